@@ -1,0 +1,1 @@
+"""Benchmarks and the paper's example: scripts that measure and write results (run with `python -m`)."""

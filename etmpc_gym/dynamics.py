@@ -1,0 +1,140 @@
+"""The plant: rigid-body forward dynamics from `pin.aba`, integrated with classic RK4.
+
+State `x = [q, v]`, input `u = tau` (joint torques), nominal ODE `dx/dt = f(x, u) = [v, aba(q, v, u)]`.
+
+- `time_model="discrete"`: `x_{k+1} = F(x_k, u_k) + w_k`, where `F` is **one** RK4 step of the nominal ODE
+  over the control period `dt`. This is exactly the map the NMPC predicts with (its CasADi twin applies the
+  same formula), so in the nominal case the prediction error is zero.
+- `time_model="continuous"`: `dx/dt = f(x, u) + w(t)` integrated with `substeps` RK4 steps per control
+  period, `w` drawn once per sub-step and held over it (the disturbance varies in time). The default
+  `substeps = 32` (h = 1.6 ms at dt = 0.05 s) is accurate to better than 1e-6 per control period on the
+  2-link arm against a 1000-sub-step reference, over states and torques drawn from the whole of X x U
+  (largest error of 200 samples 5.6e-7; 10 sub-steps give 6.5e-5; see `tests/test_dynamics.py`).
+
+Joint damping and friction of the URDF are not modelled (rigid-body dynamics only, as in the paper's
+example, which has no friction).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import numpy as np
+import pinocchio as pin
+
+__all__ = ["DEFAULT_CONTINUOUS_SUBSTEPS", "TIME_MODELS", "Plant"]
+
+TIME_MODELS = ("discrete", "continuous")
+_RK4_WEIGHTS = np.array([1.0, 2.0, 2.0, 1.0])
+DEFAULT_CONTINUOUS_SUBSTEPS = 32
+
+#: A callable giving the disturbance on the state at a sub-step: `w(t, h) -> (nx,)`.
+DisturbanceFn = Callable[[float], np.ndarray]
+
+
+class Plant:
+    """Numerical forward simulation of a `pinocchio.Model`.
+
+    Args:
+        model: The Pinocchio model (fixed base, `nq == nv`).
+        dt: Control period in seconds (> 0).
+        time_model: `"discrete"` or `"continuous"`.
+        substeps: RK4 sub-steps per control period in continuous time (>= 1). Default
+            `DEFAULT_CONTINUOUS_SUBSTEPS`. Must be 1 (or `None`) in discrete time, where the map is one RK4
+            step by definition.
+
+    Raises:
+        ValueError: Non-positive or non-finite `dt`, unknown `time_model`, bad `substeps`.
+    """
+
+    def __init__(
+        self, model: pin.Model, dt: float, time_model: str = "discrete", substeps: int | None = None
+    ) -> None:
+        if not (isinstance(dt, int | float) and math.isfinite(dt) and dt > 0):
+            raise ValueError(f"dt must be a finite number > 0 seconds, got {dt!r}")
+        if time_model not in TIME_MODELS:
+            raise ValueError(f"time_model must be one of {TIME_MODELS}, got {time_model!r}")
+        if time_model == "discrete":
+            if substeps not in (None, 1):
+                raise ValueError(
+                    f"substeps={substeps!r} is only for time_model='continuous'; the discrete plant takes "
+                    "exactly one RK4 step per control period"
+                )
+            substeps = 1
+        elif substeps is None:
+            substeps = DEFAULT_CONTINUOUS_SUBSTEPS
+        if not (isinstance(substeps, int) and substeps >= 1):
+            raise ValueError(f"substeps must be an integer >= 1, got {substeps!r}")
+        self.model = model
+        self.data = model.createData()
+        self.dt = float(dt)
+        self.time_model = time_model
+        self.substeps = substeps
+        self.nv = int(model.nv)
+        self._slopes = np.empty((4, 2 * self.nv))  # RK4 stage slopes, reused by every step
+
+    def f(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """Nominal continuous-time dynamics `dx/dt = [v, aba(q, v, u)]`."""
+        n = self.nv
+        return np.concatenate([x[n:], pin.aba(self.model, self.data, x[:n], x[n:], u)])
+
+    def rk4(self, x: np.ndarray, u: np.ndarray, h: float, w: np.ndarray | None = None) -> np.ndarray:
+        """One classic RK4 step of `dx/dt = f(x, u) + w` over `h` with `u` and `w` held constant.
+
+        The textbook `x + h/6 (k1 + 2 k2 + 2 k3 + k4)` with the stage slopes `k_i` as the rows of a
+        preallocated buffer (the CasADi twin of `etmpc_gym.mpc` applies the same formula, so both agree to
+        round-off). Written for speed: numpy's per-call overhead, not `pin.aba`, dominates a small arm.
+        """
+        n, model, data, k = self.nv, self.model, self.data, self._slopes
+        k[0, :n] = x[n:]
+        k[0, n:] = pin.aba(model, data, x[:n], x[n:], u)
+        if w is not None:
+            k[0] += w
+        for stage, fraction in ((1, 0.5), (2, 0.5), (3, 1.0)):
+            y = x + (fraction * h) * k[stage - 1]
+            k[stage, :n] = y[n:]
+            k[stage, n:] = pin.aba(model, data, y[:n], y[n:], u)
+            if w is not None:
+                k[stage] += w
+        return x + (h / 6.0) * (_RK4_WEIGHTS @ k)
+
+    def nominal_step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """The nominal map over one control period (`F` in discrete time)."""
+        if self.substeps == 1:
+            return self.rk4(x, u, self.dt)
+        h = self.dt / self.substeps
+        for _ in range(self.substeps):
+            x = self.rk4(x, u, h)
+        return x
+
+    def step(
+        self, x: np.ndarray, u: np.ndarray, t: float, disturbance: DisturbanceFn | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Advance one control period from time `t` under the disturbance.
+
+        Args:
+            x: State at `t`.
+            u: Torque held over the period.
+            t: Time at the start of the period (passed to the disturbance).
+            disturbance: `w(t) -> (nx,)`; called once per control step (discrete) or per sub-step
+                (continuous). `None` for the nominal plant.
+
+        Returns:
+            The state at `t + dt` and the applied disturbance: shape `(nx,)` in discrete time,
+            `(substeps, nx)` (one row per sub-step) in continuous time.
+        """
+        if self.time_model == "discrete":
+            x_next = self.rk4(x, u, self.dt)
+            if disturbance is None:
+                return x_next, np.zeros(2 * self.nv)
+            w = disturbance(t)
+            return x_next + w, w
+        h = self.dt / self.substeps
+        applied = np.zeros((self.substeps, 2 * self.nv))
+        for i in range(self.substeps):
+            w = None
+            if disturbance is not None:
+                w = applied[i] = disturbance(t + i * h)
+            x = self.rk4(x, u, h, w)
+        return x, applied

@@ -1,0 +1,249 @@
+"""Torque-controlled manipulator environment over a Pinocchio model."""
+
+from __future__ import annotations
+
+import math
+from typing import Any, ClassVar
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from etmpc_gym.cost import QuadraticCost
+from etmpc_gym.disturbances import Disturbance, NoDisturbance, make_disturbance
+from etmpc_gym.dynamics import Plant
+from etmpc_gym.robots import Robot, load_robot
+
+__all__ = ["DISTURBANCE_TARGETS", "ManipulatorEnv"]
+
+DISTURBANCE_TARGETS = ("velocity", "state")
+
+
+class ManipulatorEnv(gym.Env[np.ndarray, np.ndarray]):
+    """A fixed-base manipulator driven by joint torques, with a bounded additive disturbance.
+
+    ## Description
+    The robot is any `example-robot-data` arm (or URDF) accepted by `etmpc_gym.robots.load_robot`. The task
+    is to bring the state `x = [q, v]` from the robot's start state to its goal state and hold it there,
+    within the state constraint box `X` (position and velocity limits) and the input box `U` (torque
+    limits). The robust NMPC of `etmpc_gym.mpc` is built from the same model and the same weights.
+
+    ## Dynamics
+    `time_model="discrete"` (default): `x_{k+1} = F(x_k, u_k) + w_k`, `F` one RK4 step of
+    `dx/dt = [v, aba(q, v, u)]` over `dt` (`pin.aba`). `time_model="continuous"`:
+    `dx/dt = f(x, u) + w(t)` integrated with `substeps` RK4 steps per control period, `w` drawn per
+    sub-step. See `etmpc_gym.dynamics`.
+
+    ## Disturbances
+    `disturbance=` a name of `etmpc_gym.disturbances.DISTURBANCES` (`"none"`, `"uniform"` (ball), `"box"`,
+    `"sinusoidal"`, `"bias"`, `"impulse"`, `"gaussian"`) with `disturbance_bound=` (the supremum of
+    `||w||`), or a `Disturbance` object. It acts on the joint velocities (`disturbance_target="velocity"`,
+    torque-like; `w = [0, w_v]`) or on the whole state (`"state"`). Its bound is
+    `env.unwrapped.disturbance_bound`; the applied `w` is `info["disturbance"]` (shape `(nx,)` in discrete
+    time, `(substeps, nx)` in continuous time). All randomness comes from `env.np_random`.
+
+    ## Action Space
+    `Box(-tau_max, tau_max, (nv,), float64)` = U. A torque outside U saturates like a real actuator: it is
+    clipped and `info["action_clipped"]` is `True`. A wrong shape or a non-finite entry raises
+    `ValueError`.
+
+    ## Observation Space
+    `Box(-inf, inf, (2 nv,), float64)`: the state `[q, v]` (rad or m, rad/s or m/s), never clipped.
+
+    ## Rewards
+    `r = -L(x_k, u_k) dt` with `L` the quadratic stage cost of `etmpc_gym.cost.QuadraticCost` on the error to
+    the goal (`x_k` the state before the step, `u_k` the applied torque, `u_g` the goal's gravity torque).
+    Default `Q = diag(1 per position, 0.1 per velocity)`, `R = diag(0.1 / tau_max^2)`. `info` holds
+    `reward_state` and `reward_control` (each `-term dt`).
+
+    ## Starting State
+    `robot.x_start` (the paper's arm: `[pi/2, 0, 0, 0]`), plus `U(-reset_noise_scale, reset_noise_scale)`
+    on every coordinate (default 0: a deterministic start). `reset(options={"state": x0})` starts at `x0`.
+
+    ## Episode End
+    `terminated` when the state becomes non-finite or leaves the safety envelope: `X` scaled by
+    `safety_factor` about its centre (`info["diverged"]` is `True`). Truncation comes from the registration's
+    `max_episode_steps` (200 steps, 10 s at the default `dt`).
+
+    ## Info
+    Every step: `distance` (`||x - x_goal||`), `constraint_violation` (Euclidean distance from `x` to `X`,
+    0 inside), `disturbance`, `action_clipped`, `diverged`, `reward_state`, `reward_control`, `time`.
+
+    ## Arguments
+    `robot` (name, URDF path or `Robot`), `dt=0.05`, `time_model="discrete"`, `substeps=None`,
+    `disturbance="none"`, `disturbance_bound=None`, `disturbance_target="velocity"`,
+    `disturbance_kwargs=None`, `Q=None`, `R=None`, `reset_noise_scale=0.0`, `safety_factor=10.0`,
+    `render_mode=None` (or `"rgb_array"`), `width=480`, `height=480`.
+
+    ## Version History
+    - v0: initial release.
+    """
+
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 20}
+
+    def __init__(
+        self,
+        robot: str | Robot,
+        *,
+        dt: float = 0.05,
+        time_model: str = "discrete",
+        substeps: int | None = None,
+        disturbance: str | Disturbance | None = "none",
+        disturbance_bound: float | None = None,
+        disturbance_target: str = "velocity",
+        disturbance_kwargs: dict[str, Any] | None = None,
+        Q: np.ndarray | list | None = None,
+        R: np.ndarray | list | None = None,
+        reset_noise_scale: float = 0.0,
+        safety_factor: float = 10.0,
+        render_mode: str | None = None,
+        width: int = 480,
+        height: int = 480,
+    ) -> None:
+        self.robot = robot if isinstance(robot, Robot) else load_robot(robot)
+        self.plant = Plant(self.robot.model, dt, time_model, substeps)
+        self.dt = self.plant.dt
+        self.time_model = time_model
+        self.cost = QuadraticCost.for_robot(self.robot, Q, R)
+        if disturbance_target not in DISTURBANCE_TARGETS:
+            raise ValueError(
+                f"disturbance_target must be one of {DISTURBANCE_TARGETS}, got {disturbance_target!r}"
+            )
+        self.disturbance = make_disturbance(disturbance, disturbance_bound, **(disturbance_kwargs or {}))
+        self.disturbance_target = disturbance_target
+        if not (math.isfinite(reset_noise_scale) and reset_noise_scale >= 0):
+            raise ValueError(f"reset_noise_scale must be finite and >= 0, got {reset_noise_scale!r}")
+        if not (math.isfinite(safety_factor) and safety_factor >= 1):
+            raise ValueError(f"safety_factor must be finite and >= 1, got {safety_factor!r}")
+        self.reset_noise_scale = float(reset_noise_scale)
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}")
+        self.render_mode = render_mode
+        self._width, self._height = int(width), int(height)
+        self._renderer = None
+
+        nv, nx = self.robot.nv, self.robot.nx
+        self.action_space = spaces.Box(self.robot.u_min, self.robot.u_max, (nv,), np.float64)
+        self.observation_space = spaces.Box(-np.inf, np.inf, (nx,), np.float64)
+        self.metadata = {**self.metadata, "render_fps": round(1.0 / self.dt)}
+
+        self.x_min, self.x_max = self.robot.x_min, self.robot.x_max
+        centre, half = (self.x_max + self.x_min) / 2, (self.x_max - self.x_min) / 2
+        self.envelope_min, self.envelope_max = centre - safety_factor * half, centre + safety_factor * half
+        self._u_min, self._u_max = self.robot.u_min, self.robot.u_max
+        self._u_bounds = (self._u_min.tolist(), self._u_max.tolist())
+        self._x_bounds = (self.x_min.tolist(), self.x_max.tolist())
+        self._w_dim = nv if disturbance_target == "velocity" else nx
+        self._nv = nv
+        self._state = np.array(self.robot.x_start, dtype=float)
+        self._time = 0.0
+        nominal = isinstance(self.disturbance, NoDisturbance)
+        self._disturbance_fn = None if nominal else self._sample_disturbance
+
+    # -- public read-only views -------------------------------------------------------------------
+    @property
+    def state(self) -> np.ndarray:
+        """A copy of the current state `[q, v]`."""
+        return self._state.copy()
+
+    @property
+    def time(self) -> float:
+        """Time since reset, in seconds."""
+        return self._time
+
+    @property
+    def disturbance_bound(self) -> float:
+        """The bound on `||w||` (the paper's `gamma_d`, or `gamma_sup` in continuous time)."""
+        return float(self.disturbance.bound)
+
+    # -- gymnasium API ------------------------------------------------------------------------------
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        """Reset to the start state (or `options["state"]`); see the class docstring."""
+        super().reset(seed=seed)
+        options = options or {}
+        if "state" in options:
+            x0 = np.array(options["state"], dtype=float).ravel()
+            if x0.shape != (self.robot.nx,) or not np.all(np.isfinite(x0)):
+                raise ValueError(f"options['state'] must be a finite array of shape ({self.robot.nx},)")
+        else:
+            x0 = np.array(self.robot.x_start, dtype=float)
+            if self.reset_noise_scale > 0:
+                x0 += self.np_random.uniform(-self.reset_noise_scale, self.reset_noise_scale, x0.shape)
+        self._state = x0
+        self._time = 0.0
+        self.disturbance.reset(self.np_random, self._w_dim)
+        return self._state.copy(), {"distance": float(np.linalg.norm(x0 - self.cost.x_goal))}
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        """Apply a torque for one control period; see the class docstring."""
+        u, clipped = self._saturate(action)
+        x = self._state
+        state_cost, control_cost = self.cost.terms(x, u)
+        x_next, w = self.plant.step(x, u, self._time, self._disturbance_fn)
+        self._state = x_next
+        self._time += self.dt
+        distance, violation, diverged = self._measure(x_next)
+        dt = self.dt
+        info = {
+            "distance": distance,
+            "constraint_violation": violation,
+            "diverged": diverged,
+            "time": self._time,
+            "disturbance": w,
+            "action_clipped": clipped,
+            "reward_state": -state_cost * dt,
+            "reward_control": -control_cost * dt,
+        }
+        return x_next.copy(), -(state_cost + control_cost) * dt, diverged, False, info
+
+    def render(self) -> np.ndarray | None:
+        """Return an RGB frame (`render_mode="rgb_array"`): the arm as a stick figure, the goal as a ghost."""
+        if self.render_mode is None:
+            gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' to make()")
+            return None
+        if self._renderer is None:
+            from etmpc_gym.rendering import StickFigureRenderer
+
+            self._renderer = StickFigureRenderer(self.robot.model, self._width, self._height)
+        nq = self.robot.nq
+        q = self._state[:nq]
+        if not np.isfinite(q).all():  # a diverged state: show the goal alone rather than fail
+            q = self.cost.x_goal[:nq]
+        return self._renderer.render(q, self.cost.x_goal[:nq])
+
+    # -- helpers shared with the trigger environments ----------------------------------------------
+    def _saturate(self, action: np.ndarray) -> tuple[np.ndarray, bool]:
+        u = np.asarray(action, dtype=float)
+        if u.shape != (self._nv,):
+            raise ValueError(
+                f"action must be a torque vector of shape ({self._nv},), got shape {np.shape(action)}"
+            )
+        # Plain-Python comparisons (see `_measure`); NaN fails both.
+        if all(low <= value <= high for value, low, high in zip(u.tolist(), *self._u_bounds, strict=True)):
+            return u, False
+        if not np.isfinite(u).all():
+            raise ValueError(f"action must be finite (shape ({self._nv},)), got {u}")
+        return np.minimum(np.maximum(u, self._u_min), self._u_max), True
+
+    def _sample_disturbance(self, t: float) -> np.ndarray:
+        w = self.disturbance.sample(self.np_random, t)
+        if self._w_dim == self._nv:
+            full = np.zeros(2 * self._nv)
+            full[self._nv :] = w
+            return full
+        return np.asarray(w, dtype=float)
+
+    def _measure(self, x: np.ndarray) -> tuple[float, float, bool]:
+        """Distance to the goal, distance to X (0 inside) and whether `x` left the safety envelope."""
+        error = x - self.cost.x_goal
+        distance = math.sqrt(float(error @ error))
+        # Plain-Python comparisons: faster than numpy on a handful of joints. NaN fails every one.
+        if all(low <= value <= high for value, low, high in zip(x.tolist(), *self._x_bounds, strict=True)):
+            return distance, 0.0, False
+        if not math.isfinite(distance):
+            return distance, math.inf, True
+        outside = x - np.minimum(np.maximum(x, self.x_min), self.x_max)
+        diverged = bool((x < self.envelope_min).any() or (x > self.envelope_max).any())
+        return distance, math.sqrt(float(outside @ outside)), diverged

@@ -1,0 +1,252 @@
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env as gym_check_env
+
+import etmpc_gym
+from etmpc_gym.cost import QuadraticCost
+from etmpc_gym.disturbances import BallUniform
+
+# Every registered id, with the arguments it needs (Manipulator-v0 takes any compatible arm).
+ENV_CASES = [
+    ("etmpc_gym/TwoLinkArm-v0", {}),
+    ("etmpc_gym/UR5-v0", {}),
+    ("etmpc_gym/Panda-v0", {}),
+    ("etmpc_gym/Manipulator-v0", {"robot": "z1"}),
+]
+
+
+def test_every_registered_id_is_covered() -> None:
+    assert {case[0] for case in ENV_CASES} == set(etmpc_gym.ENV_IDS)
+
+
+@pytest.mark.parametrize(("env_id", "kwargs"), ENV_CASES)
+def test_gymnasium_env_checker(env_id: str, kwargs: dict) -> None:
+    env = gym.make(env_id, disturbance="uniform", disturbance_bound=0.01, **kwargs)
+    gym_check_env(env.unwrapped, skip_render_check=False)
+
+
+@pytest.mark.parametrize(("env_id", "kwargs"), ENV_CASES)
+def test_sb3_env_checker(env_id: str, kwargs: dict) -> None:
+    sb3_checker = pytest.importorskip("stable_baselines3.common.env_checker")
+    env = gym.make(env_id, **kwargs)
+    with pytest.warns(UserWarning, match="symmetric and normalized"):  # torques are in N·m, not [-1, 1]
+        sb3_checker.check_env(env.unwrapped, warn=True)
+
+
+def test_one_call_form_and_make_vec() -> None:
+    env = gym.make("etmpc_gym:etmpc_gym/TwoLinkArm-v0")
+    assert env.spec.max_episode_steps == 200
+    vec = gym.make_vec("etmpc_gym/TwoLinkArm-v0", num_envs=2, vectorization_mode="sync")
+    obs, _ = vec.reset(seed=0)
+    assert obs.shape == (2, 4)
+    obs, reward, terminated, truncated, info = vec.step(np.zeros((2, 2)))
+    assert reward.shape == (2,) and "distance" in info
+
+
+def test_spaces_and_start() -> None:
+    env = gym.make("etmpc_gym/TwoLinkArm-v0")
+    assert env.observation_space.shape == (4,) and env.observation_space.dtype == np.float64
+    np.testing.assert_allclose(env.action_space.high, [150.0, 150.0])
+    obs, info = env.reset(seed=0)
+    np.testing.assert_allclose(obs, [math.pi / 2, 0, 0, 0])
+    assert math.isclose(info["distance"], math.pi / 2)
+
+
+def _rollout(seed: int, steps: int = 30, **kwargs) -> tuple[np.ndarray, np.ndarray]:
+    env = gym.make("etmpc_gym/TwoLinkArm-v0", **kwargs)
+    obs, _ = env.reset(seed=seed)
+    states, disturbances = [obs], []
+    u_goal = env.unwrapped.cost.u_goal
+    for _ in range(steps):
+        obs, *_, info = env.step(u_goal)
+        states.append(obs)
+        disturbances.append(info["disturbance"])
+    return np.array(states), np.array(disturbances)
+
+
+@pytest.mark.parametrize("name", ["uniform", "box", "sinusoidal", "bias", "impulse", "gaussian"])
+def test_same_seed_same_trajectory(name: str) -> None:
+    a = _rollout(3, disturbance=name, disturbance_bound=0.05)
+    b = _rollout(3, disturbance=name, disturbance_bound=0.05)
+    np.testing.assert_array_equal(a[0], b[0])
+    np.testing.assert_array_equal(a[1], b[1])
+    if name != "impulse":
+        c = _rollout(4, disturbance=name, disturbance_bound=0.05)
+        assert not np.array_equal(a[0], c[0])
+
+
+def test_disturbance_is_added_on_the_velocities_within_the_bound() -> None:
+    env = gym.make("etmpc_gym/TwoLinkArm-v0", disturbance="uniform", disturbance_bound=0.02)
+    base = env.unwrapped
+    assert base.disturbance_bound == 0.02
+    obs, _ = env.reset(seed=1)
+    u = base.cost.u_goal
+    for _ in range(20):
+        predicted = base.plant.nominal_step(obs, u)
+        obs, *_, info = env.step(u)
+        w = info["disturbance"]
+        np.testing.assert_array_equal(w[:2], 0.0)
+        assert 0 < np.linalg.norm(w) <= 0.02
+        np.testing.assert_allclose(obs, predicted + w, atol=1e-14)
+
+
+def test_state_target_and_user_object() -> None:
+    env = gym.make("etmpc_gym/TwoLinkArm-v0", disturbance=BallUniform(0.01), disturbance_target="state")
+    env.reset(seed=0)
+    *_, info = env.step(np.zeros(2))
+    assert np.all(info["disturbance"] != 0) and env.unwrapped.disturbance_bound == 0.01
+
+
+def test_continuous_time_model() -> None:
+    env = gym.make(
+        "etmpc_gym/TwoLinkArm-v0",
+        time_model="continuous",
+        substeps=8,
+        disturbance="sinusoidal",
+        disturbance_bound=0.1,
+    )
+    env.reset(seed=0)
+    obs, reward, terminated, truncated, info = env.step(np.zeros(2))
+    assert info["disturbance"].shape == (8, 4)
+    assert np.all(np.linalg.norm(info["disturbance"], axis=1) <= 0.1 + 1e-12)
+
+
+def test_reward_is_minus_the_stage_cost_times_dt() -> None:
+    env = gym.make("etmpc_gym/UR5-v0")
+    base = env.unwrapped
+    obs, _ = env.reset(seed=0)
+    u = np.linspace(-5.0, 5.0, 6)
+    cost: QuadraticCost = base.cost
+    _, reward, _, _, info = env.step(u)
+    assert math.isclose(reward, -cost(obs, u) * base.dt, rel_tol=1e-12)
+    assert math.isclose(reward, info["reward_state"] + info["reward_control"], rel_tol=1e-12)
+    np.testing.assert_allclose(np.diag(cost.Q), [1.0] * 6 + [0.1] * 6)
+    np.testing.assert_allclose(np.diag(cost.R), 0.1 / base.robot.tau_max**2)
+
+
+def test_holding_the_goal_costs_nothing() -> None:
+    env = gym.make("etmpc_gym/TwoLinkArm-v0")
+    base = env.unwrapped
+    env.reset(seed=0, options={"state": base.cost.x_goal})
+    obs, reward, *_, info = env.step(base.cost.u_goal)
+    assert reward == 0.0
+    assert info["distance"] < 1e-9  # the goal torque holds the arm still
+
+
+def test_action_saturates_like_an_actuator() -> None:
+    env = gym.make("etmpc_gym/TwoLinkArm-v0")
+    env.reset(seed=0)
+    *_, info = env.step(np.array([500.0, 0.0]))
+    assert info["action_clipped"] is True
+    env.reset(seed=0)
+    clipped_obs, *_ = env.step(np.array([500.0, 0.0]))
+    env.reset(seed=0)
+    limit_obs, *_, info = env.step(np.array([150.0, 0.0]))
+    np.testing.assert_array_equal(clipped_obs, limit_obs)
+    assert info["action_clipped"] is False
+
+
+@pytest.mark.parametrize("action", [np.zeros(3), np.zeros((2, 1)), np.zeros(0)])
+def test_wrong_action_shape(action: np.ndarray) -> None:
+    env = gym.make("etmpc_gym/TwoLinkArm-v0")
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=r"shape \(2,\)"):
+        env.unwrapped.step(action)
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf])
+def test_non_finite_action(bad: float) -> None:
+    env = gym.make("etmpc_gym/TwoLinkArm-v0")
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="finite"):
+        env.unwrapped.step(np.array([bad, 0.0]))
+
+
+def test_constraint_violation_and_divergence() -> None:
+    env = gym.make("etmpc_gym/TwoLinkArm-v0")
+    base = env.unwrapped
+    env.reset(seed=0, options={"state": [0.0, 0.0, 4.0, 0.0]})  # |v1| > 3.15: outside X
+    *_, info = env.step(base.cost.u_goal)
+    assert info["constraint_violation"] > 0.5 and not info["diverged"]
+    env.reset(seed=0, options={"state": [0.0, 0.0, 40.0, 0.0]})  # beyond the safety envelope
+    _, _, terminated, _, info = env.step(base.cost.u_goal)
+    assert terminated and info["diverged"]
+    env.reset(seed=0)
+    *_, info = env.step(base.cost.u_goal)
+    assert info["constraint_violation"] == 0.0
+
+
+def test_episode_is_truncated_by_the_registration() -> None:
+    env = gym.make("etmpc_gym/TwoLinkArm-v0", max_episode_steps=5)
+    env.reset(seed=0)
+    for _ in range(5):
+        *_, truncated, _ = env.step(env.unwrapped.robot.x_goal[:2] * 0 + env.unwrapped.cost.u_goal)
+    assert truncated
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"robot": "nope"}, "unknown robot 'nope'.*two_link"),
+        ({"robot": "kinova"}, "joint .* is a JointModelRUBZ"),
+        ({"robot": "z1", "dt": 0.0}, "dt must be a finite number > 0"),
+        ({"robot": "z1", "dt": -0.05}, "dt must be a finite number > 0"),
+        ({"robot": "z1", "disturbance": "uniform", "disturbance_bound": -1.0}, "finite and >= 0"),
+        ({"robot": "z1", "disturbance": "uniform", "disturbance_bound": math.nan}, "finite and >= 0"),
+        ({"robot": "z1", "disturbance": "storm", "disturbance_bound": 0.1}, "unknown disturbance"),
+        ({"robot": "z1", "disturbance_target": "q"}, "disturbance_target must be one of"),
+        ({"robot": "z1", "time_model": "hybrid"}, "time_model must be one of"),
+        ({"robot": "z1", "Q": np.eye(3)}, "Q must be"),
+        ({"robot": "z1", "R": -np.eye(6)}, "positive definite"),
+        ({"robot": "z1", "render_mode": "ansi"}, "render_mode must be None"),
+    ],
+)
+def test_bad_arguments(kwargs: dict, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        gym.make("etmpc_gym/Manipulator-v0", **kwargs)
+
+
+def test_bad_reset_state() -> None:
+    env = gym.make("etmpc_gym/TwoLinkArm-v0")
+    with pytest.raises(ValueError, match=r"shape \(4,\)"):
+        env.reset(options={"state": [0.0, 0.0]})
+
+
+@pytest.mark.parametrize(("env_id", "kwargs"), ENV_CASES)
+def test_render_rgb_array(env_id: str, kwargs: dict) -> None:
+    env = gym.make(env_id, render_mode="rgb_array", width=160, height=120, **kwargs)
+    env.reset(seed=0)
+    first = env.render()
+    assert first.shape == (120, 160, 3) and first.dtype == np.uint8
+    for _ in range(5):
+        env.step(env.unwrapped.cost.u_goal + 0.05 * env.unwrapped.action_space.high)
+    assert not np.array_equal(first, env.render())
+
+
+def test_record_video(tmp_path) -> None:
+    pytest.importorskip("moviepy")
+    env = gym.make(
+        "etmpc_gym/TwoLinkArm-v0", render_mode="rgb_array", width=96, height=96, max_episode_steps=10
+    )
+    env = gym.wrappers.RecordVideo(env, str(tmp_path), episode_trigger=lambda episode: True)
+    env.reset(seed=0)
+    done = False
+    while not done:
+        *_, terminated, truncated, _ = env.step(env.unwrapped.cost.u_goal)
+        done = terminated or truncated
+    env.close()
+    assert list(tmp_path.glob("*.mp4"))
+
+
+def test_import_is_light() -> None:
+    heavy = "('torch', 'ray', 'casadi', 'matplotlib', 'stable_baselines3')"
+    code = f"import sys, etmpc_gym; print(any(m in sys.modules for m in {heavy}))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
