@@ -1,4 +1,17 @@
-"""Triggering policies for the recompute-or-hold environments (periodic, event-triggered, learned).
+"""Triggering policies for the recompute-or-hold environments of etmpc_gym.
 
-The agents arrive with the trigger environments; this package is the place they live.
+Every agent is built from the trigger environment it runs on and has stable-baselines3's
+`predict(observation, state=None, episode_start=None, deterministic=True)` and a `reset()`.
+
+- `PeriodicMPC(env, period=1)`: standard NMPC; `period=k` recomputes every k steps.
+- `EventTriggeredMPC(env, rule="discrete" | "continuous", sigma=0.5)`: the paper's rules.
+- `ThresholdTrigger(env, epsilon)`: recompute when `||x - xhat|| > epsilon`.
+- `RandomTrigger(env, p)`: a sanity baseline.
 """
+
+from agents.base import TriggerAgent
+from agents.event_triggered import EventTriggeredMPC
+from agents.periodic import PeriodicMPC
+from agents.threshold import RandomTrigger, ThresholdTrigger
+
+__all__ = ["EventTriggeredMPC", "PeriodicMPC", "RandomTrigger", "ThresholdTrigger", "TriggerAgent"]

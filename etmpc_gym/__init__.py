@@ -6,6 +6,8 @@ when an environment or a controller is built):
 - `etmpc_gym/TwoLinkArm-v0`: the paper's 2-link planar arm.
 - `etmpc_gym/UR5-v0`, `etmpc_gym/Panda-v0`: 6- and 7-DoF arms.
 - `etmpc_gym/Manipulator-v0`: any compatible arm, `gym.make("etmpc_gym/Manipulator-v0", robot="z1")`.
+- `etmpc_gym/TwoLinkArmTrigger-v0`, `UR5Trigger-v0`, `PandaTrigger-v0`, `ManipulatorTrigger-v0` (`robot=`):
+  the recompute-or-hold environments (action 0 hold, 1 recompute) with the robust NMPC inside.
 """
 
 from __future__ import annotations
@@ -17,18 +19,23 @@ __version__ = "0.1.0"
 #: Steps per episode of every registered environment (10 s at the default dt = 0.05 s).
 MAX_EPISODE_STEPS = 200
 
-_ENVS = {
-    "etmpc_gym/TwoLinkArm-v0": "etmpc_gym.envs.two_link_arm:TwoLinkArmEnv",
-    "etmpc_gym/UR5-v0": "etmpc_gym.envs.ur5:UR5Env",
-    "etmpc_gym/Panda-v0": "etmpc_gym.envs.panda:PandaEnv",
-    "etmpc_gym/Manipulator-v0": "etmpc_gym.envs.manipulator:ManipulatorEnv",
+_TRIGGER = "etmpc_gym.envs.trigger:TriggerEnv"
+_ENVS: dict[str, tuple[str, dict]] = {
+    "etmpc_gym/TwoLinkArm-v0": ("etmpc_gym.envs.two_link_arm:TwoLinkArmEnv", {}),
+    "etmpc_gym/UR5-v0": ("etmpc_gym.envs.ur5:UR5Env", {}),
+    "etmpc_gym/Panda-v0": ("etmpc_gym.envs.panda:PandaEnv", {}),
+    "etmpc_gym/Manipulator-v0": ("etmpc_gym.envs.manipulator:ManipulatorEnv", {}),
+    "etmpc_gym/TwoLinkArmTrigger-v0": (_TRIGGER, {"robot": "two_link"}),
+    "etmpc_gym/UR5Trigger-v0": (_TRIGGER, {"robot": "ur5"}),
+    "etmpc_gym/PandaTrigger-v0": (_TRIGGER, {"robot": "panda"}),
+    "etmpc_gym/ManipulatorTrigger-v0": (_TRIGGER, {}),
 }
 
 
 def _register_all() -> None:
-    for env_id, entry_point in _ENVS.items():
+    for env_id, (entry_point, kwargs) in _ENVS.items():
         if env_id not in registry:
-            register(id=env_id, entry_point=entry_point, max_episode_steps=MAX_EPISODE_STEPS)
+            register(id=env_id, entry_point=entry_point, max_episode_steps=MAX_EPISODE_STEPS, kwargs=kwargs)
 
 
 _register_all()

@@ -109,7 +109,12 @@ class Plant:
         return x
 
     def step(
-        self, x: np.ndarray, u: np.ndarray, t: float, disturbance: DisturbanceFn | None = None
+        self,
+        x: np.ndarray,
+        u: np.ndarray,
+        t: float,
+        disturbance: DisturbanceFn | None = None,
+        path: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Advance one control period from time `t` under the disturbance.
 
@@ -119,6 +124,8 @@ class Plant:
             t: Time at the start of the period (passed to the disturbance).
             disturbance: `w(t) -> (nx,)`; called once per control step (discrete) or per sub-step
                 (continuous). `None` for the nominal plant.
+            path: Optional `(substeps, nx)` array that receives the state at the end of every sub-step
+                (continuous time; what a continuously monitored triggering rule sees).
 
         Returns:
             The state at `t + dt` and the applied disturbance: shape `(nx,)` in discrete time,
@@ -137,4 +144,6 @@ class Plant:
             if disturbance is not None:
                 w = applied[i] = disturbance(t + i * h)
             x = self.rk4(x, u, h, w)
+            if path is not None:
+                path[i] = x
         return x, applied

@@ -232,7 +232,7 @@ def load_robot(
             Default: the robot's own; otherwise the goal shifted by 0.3 on every joint, kept inside 90 % of
             the position box.
         goal: Goal state or configuration, as `start`. Default: the robot's own; otherwise `q = 0`
-            clipped into the position box, `v = 0`.
+            clipped into 90 % of the position box (so the goal is strictly inside X), `v = 0`.
         velocity_limit: Override of the velocity limits (scalar or one per joint, > 0).
         effort_limit: Override of the torque limits (scalar or one per joint, > 0).
 
@@ -260,12 +260,12 @@ def load_robot(
     notes += more
 
     nv = model.nv
+    centre, half = (q_max + q_min) / 2, 0.9 * (q_max - q_min) / 2
     goal_state = _state(goal if goal is not None else entry.goal, nv, "goal")
     if goal_state is None:
-        goal_state = np.concatenate([np.clip(np.zeros(nv), q_min, q_max), np.zeros(nv)])
+        goal_state = np.concatenate([np.clip(np.zeros(nv), centre - half, centre + half), np.zeros(nv)])
     start_state = _state(start if start is not None else entry.start, nv, "start")
     if start_state is None:
-        centre, half = (q_max + q_min) / 2, 0.9 * (q_max - q_min) / 2
         q_start = np.clip(goal_state[:nv] + 0.3, centre - half, centre + half)
         start_state = np.concatenate([q_start, np.zeros(nv)])
     return Robot(

@@ -137,6 +137,8 @@ class ManipulatorEnv(gym.Env[np.ndarray, np.ndarray]):
         self._nv = nv
         self._state = np.array(self.robot.x_start, dtype=float)
         self._time = 0.0
+        #: Set to `True` to get `info["substep_states"]` (the state after every plant sub-step).
+        self.record_substeps = False
         nominal = isinstance(self.disturbance, NoDisturbance)
         self._disturbance_fn = None if nominal else self._sample_disturbance
 
@@ -181,7 +183,8 @@ class ManipulatorEnv(gym.Env[np.ndarray, np.ndarray]):
         u, clipped = self._saturate(action)
         x = self._state
         state_cost, control_cost = self.cost.terms(x, u)
-        x_next, w = self.plant.step(x, u, self._time, self._disturbance_fn)
+        path = np.empty((self.plant.substeps, 2 * self._nv)) if self.record_substeps else None
+        x_next, w = self.plant.step(x, u, self._time, self._disturbance_fn, path)
         self._state = x_next
         self._time += self.dt
         distance, violation, diverged = self._measure(x_next)
@@ -196,6 +199,8 @@ class ManipulatorEnv(gym.Env[np.ndarray, np.ndarray]):
             "reward_state": -state_cost * dt,
             "reward_control": -control_cost * dt,
         }
+        if path is not None:
+            info["substep_states"] = path
         return x_next.copy(), -(state_cost + control_cost) * dt, diverged, False, info
 
     def render(self) -> np.ndarray | None:

@@ -23,7 +23,7 @@ ENV_CASES = [
 
 
 def test_every_registered_id_is_covered() -> None:
-    assert {case[0] for case in ENV_CASES} == set(etmpc_gym.ENV_IDS)
+    assert {case[0] for case in ENV_CASES} == {i for i in etmpc_gym.ENV_IDS if "Trigger" not in i}
 
 
 @pytest.mark.parametrize(("env_id", "kwargs"), ENV_CASES)

@@ -1,0 +1,491 @@
+"""The robust NMPC: the paper's discrete-time OCP (23) on the CasADi twin of the Pinocchio model.
+
+`RobustNMPC(robot, settings).solve(x) -> Plan` solves
+
+    min  sum_{k=0}^{N-1} L(x_k, u_k) + V(x_N)
+    s.t. x_0 = x (the measured state),  x_{k+1} = F(x_k, u_k),
+         x_j in X_j = X - B(r_j)  (j = 1..N),  u_k in U,  V(x_N) <= alpha_v  (terminal set X_f),
+
+with `F` the same RK4 step the plant takes (`etmpc_gym.mpc.symbolic`), `L` the quadratic stage cost of the
+environments (`etmpc_gym.cost`), `V` and `alpha_v` from `etmpc_gym.mpc.terminal`, and the tightening radii
+`r_j` from the estimated Lipschitz constants (`etmpc_gym.mpc.constants`): discrete time
+`r_j = gamma_d (L_fd^j - 1) / (L_fd - 1)` (the derived form of the paper's `B_j`, see PAPER_NOTES), continuous
+time `r_j = gamma(j dt)` of (5). A Pontryagin difference of a box and a Euclidean ball shrinks every bound by
+the radius.
+
+The problem is a multiple-shooting NLP with the variables interleaved `x_0, u_0, x_1, ..., x_N`. The default
+backend is CasADi's `sqpmethod` with the `qrqp` QP solver and a constant Gauss-Newton Hessian (the Hessian
+of the quadratic cost; the dynamics' curvature is ignored), warm-started from the previous solution shifted
+by the steps elapsed, primal and dual. A failed solve never raises: `Plan.success` is `False` and
+`Plan.status` says why.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import time
+import warnings
+from dataclasses import dataclass
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from etmpc_gym.cost import QuadraticCost
+from etmpc_gym.mpc.settings import MPCSettings
+from etmpc_gym.mpc.symbolic import continuous_dynamics, rk4_step
+from etmpc_gym.robots import Robot
+
+__all__ = ["Plan", "RobustNMPC"]
+
+logger = logging.getLogger(__name__)
+
+# Above this many expression nodes in the inlined horizon, the NLP is built with MX calls of F (fast to
+# build) instead of SX (faster to evaluate, slow to build for 6-7 DoF arms).
+_SX_NODE_BUDGET = 60_000
+
+
+# sqpmethod statuses that still leave a usable iterate when it is feasible (checked in `solve`): at a
+# converged point the step can shrink below its floor; a real-time iteration stops at one iteration.
+_ACCEPTABLE = ("Search_Direction_Becomes_Too_Small",)
+_ACCEPTABLE_RTI = (*_ACCEPTABLE, "Maximum_Iterations_Exceeded")
+
+
+def _solver_time(stats: dict[str, Any]) -> float:
+    """The solver's own wall time: ipopt reports a total, sqpmethod its parts."""
+    if "t_wall_total" in stats:
+        return float(stats["t_wall_total"])
+    return float(sum(v for k, v in stats.items() if k.startswith("t_wall_")))
+
+
+@dataclass(frozen=True, eq=False)
+class Plan:
+    """The result of one solve.
+
+    Attributes:
+        u: Planned inputs `u*(k+i | k)`, shape `(N, nu)`.
+        x: Predicted states `xhat(k+i | k)`, shape `(N + 1, nx)`; `x[0]` is the measured state.
+        cost: Optimal cost `J_N*` (NaN if the solve failed before producing an iterate).
+        success: Whether the solver converged (a real-time iteration counts as converged when its QP
+            was solved).
+        status: The solver's return status, or the reason of a failure.
+        iterations: Solver iterations.
+        wall_time: Wall time of the `solve` call in seconds (Python overhead included).
+        solver_time: The solver's own time in seconds.
+    """
+
+    u: np.ndarray
+    x: np.ndarray
+    cost: float
+    success: bool
+    status: str
+    iterations: int
+    wall_time: float
+    solver_time: float
+
+    @property
+    def horizon(self) -> int:
+        """Number of planned inputs `N`."""
+        return int(self.u.shape[0])
+
+
+class RobustNMPC:
+    """Robust NMPC on a robot (see the module docstring).
+
+    Args:
+        robot: The robot (its model, limits and goal).
+        settings: The settings; `None` for the defaults.
+        **overrides: Fields of `MPCSettings` that replace those of `settings`.
+
+    Attributes:
+        robot: The robot.
+        settings: The settings in force.
+        cost: The stage cost (the environments' reward uses the same).
+        f: CasADi `f(x, u)`, continuous dynamics.
+        F: CasADi `F(x, u)`, one RK4 step over `dt` (the discrete plant's map).
+        terminal: Terminal ingredients (`P`, `K`, `alpha`, `alpha_v`).
+        constants: Estimated Lipschitz constants and the other constants of the paper.
+        radii: Tightening radius of every predicted state `x_j`, `j = 0..N` (`r_0 = 0`), after the cap.
+        robust_bound: The disturbance bound up to which robust feasibility is guaranteed (estimate).
+    """
+
+    def __init__(self, robot: Robot, settings: MPCSettings | None = None, **overrides: Any) -> None:
+        settings = settings or MPCSettings()
+        if overrides:
+            settings = dataclasses.replace(settings, **overrides)
+        self.robot = robot
+        self.settings = settings
+        self.cost = QuadraticCost.for_robot(robot, settings.Q, settings.R)
+        self.f = continuous_dynamics(robot.model)
+        self.F = rk4_step(self.f, settings.dt)
+        self._design_constraints()
+        self._build()
+        self._warm: dict[str, np.ndarray] | None = None
+
+    @classmethod
+    def for_env(cls, env: Any, settings: MPCSettings | None = None, **overrides: Any) -> RobustNMPC:
+        """Build the controller for an etmpc_gym environment: its robot, `dt`, time model and bound.
+
+        Args:
+            env: A `ManipulatorEnv` or any wrapper of one.
+            settings: Base settings; the environment's `dt`, `time_model` and disturbance bound replace
+                theirs unless given in `overrides`.
+            **overrides: Fields of `MPCSettings`.
+        """
+        base = env.unwrapped
+        fields = {
+            "dt": base.dt,
+            "time_model": base.time_model,
+            "disturbance_bound": base.disturbance_bound,
+            "Q": base.cost.Q,
+            "R": base.cost.R,
+        }
+        fields.update(overrides)
+        return cls(base.robot, settings, **fields)
+
+    # -- design: terminal set, constants, tightening ------------------------------------------------
+    def _design_constraints(self) -> None:
+        from etmpc_gym.mpc.constants import cached_constants, estimate_constants
+        from etmpc_gym.mpc.terminal import continuous_terminal, discrete_terminal
+
+        s, robot, cost = self.settings, self.robot, self.cost
+        box = (cost.Q, cost.R, cost.x_goal, cost.u_goal, robot.x_min, robot.x_max, robot.u_min, robot.u_max)
+        common = {"samples": s.constants_samples, "seed": s.seed}
+        terminal = discrete_terminal(self.F, *box, **common)
+        continuous = s.time_model == "continuous"
+        terminal_c = continuous_terminal(self.f, *box, dt=s.dt, **common) if continuous else None
+
+        def compute() -> Any:
+            return estimate_constants(
+                self.f,
+                self.F,
+                *box,
+                terminal,
+                terminal_c,
+                region=s.constants_region,
+                samples=s.constants_samples,
+                safety_factor=s.safety_factor,
+                seed=s.seed,
+            )
+
+        constants = cached_constants(self._cache_key(), compute) if s.cache else compute()
+        radii = self._tightening(constants)
+        if s.terminal != "none" and radii[-2] > 0:
+            # Phi must lie in the tightened X_{N-1}: redo the terminal set inside it.
+            terminal = discrete_terminal(self.F, *box, tightening=float(radii[-2]), **common)
+        self.terminal = terminal
+        self.terminal_continuous = terminal_c
+        self.constants = constants
+        self.radii = radii
+        if s.time_model == "discrete":
+            self.robust_bound = constants.robust_bound_discrete(terminal, s.horizon)
+        else:
+            self.robust_bound = constants.robust_bound_continuous(terminal_c, s.prediction_time)
+        if s.robust and s.disturbance_bound > self.robust_bound:
+            warnings.warn(
+                f"disturbance bound {s.disturbance_bound:g} exceeds the estimated robust-feasibility bound "
+                f"{self.robust_bound:.3g} of {robot.name} (N={s.horizon}, dt={s.dt}, L_fd="
+                f"{constants.L_fd:.3g}): recursive feasibility is not guaranteed",
+                RuntimeWarning,
+                stacklevel=3,
+            )
+
+    def _cache_key(self) -> dict[str, Any]:
+        s, robot = self.settings, self.robot
+        return {
+            "robot": robot.name,
+            "urdf": robot.urdf_path.rsplit("/", 1)[-1],
+            "joints": list(robot.joint_names),
+            "x_min": robot.x_min.tolist(),
+            "x_max": robot.x_max.tolist(),
+            "u_max": robot.u_max.tolist(),
+            "x_goal": robot.x_goal.tolist(),
+            "dt": s.dt,
+            "Q": self.cost.Q.tolist(),
+            "R": self.cost.R.tolist(),
+            "time_model": s.time_model,
+            "region": s.constants_region,
+            "samples": s.constants_samples,
+            "safety_factor": s.safety_factor,
+            "seed": s.seed,
+        }
+
+    def _tightening(self, constants: Any) -> np.ndarray:
+        s = self.settings
+        n = s.horizon
+        if not s.robust or s.disturbance_bound == 0:
+            return np.zeros(n + 1)
+        if s.time_model == "discrete":
+            radii = np.asarray(constants.tightening_radii(s.disturbance_bound, n), dtype=float)
+        else:
+            radii = np.array([constants.gamma(j * s.dt, s.disturbance_bound) for j in range(n + 1)])
+        goal = self.cost.x_goal
+        margin = float(np.min(np.minimum(goal - self.robot.x_min, self.robot.x_max - goal)))
+        cap = s.max_tightening * margin
+        if np.any(~np.isfinite(radii) | (radii > cap)):
+            first = int(np.argmax(~np.isfinite(radii) | (radii > cap)))
+            warnings.warn(
+                f"tightening radius exceeds {s.max_tightening:g} of the goal's margin to X from "
+                f"step {first} on (r_{first} = {radii[first]:.3g}, L_fd = {constants.L_fd:.3g}): capped at "
+                f"{cap:.3g}; constraint satisfaction under the disturbance is no longer guaranteed",
+                RuntimeWarning,
+                stacklevel=4,
+            )
+            radii = np.where(np.isfinite(radii), np.minimum(radii, cap), cap)
+        return radii
+
+    # -- the NLP --------------------------------------------------------------------------------------
+    def _build(self) -> None:
+        s, robot, cost = self.settings, self.robot, self.cost
+        nx, nu, n = robot.nx, robot.nu, s.horizon
+        inlined = self.F.n_nodes() * n <= _SX_NODE_BUDGET if isinstance(self.F, ca.Function) else True
+        sym = ca.SX if inlined else ca.MX
+        xs = [sym.sym(f"x{k}", nx) for k in range(n + 1)]
+        us = [sym.sym(f"u{k}", nu) for k in range(n)]
+        x_init = sym.sym("x_init", nx)
+        xg, ug = ca.DM(cost.x_goal), ca.DM(cost.u_goal)
+        q, r = ca.DM(cost.Q), ca.DM(cost.R)
+        p_matrix = ca.DM(self.terminal.P)
+
+        objective = 0
+        constraints = [xs[0] - x_init]
+        for k in range(n):
+            dx, du = xs[k] - xg, us[k] - ug
+            objective += ca.bilin(q, dx, dx) + ca.bilin(r, du, du)
+            constraints.append(xs[k + 1] - self.F(xs[k], us[k]))
+        dx_n = xs[n] - xg
+        if s.terminal != "none":
+            objective += ca.bilin(p_matrix, dx_n, dx_n)
+        if s.terminal == "set":
+            constraints.append(ca.bilin(p_matrix, dx_n, dx_n))
+
+        variables = []
+        for k in range(n):
+            variables += [xs[k], us[k]]
+        variables.append(xs[n])
+        w = ca.vertcat(*variables)
+        g = ca.vertcat(*constraints)
+        nlp = {"x": w, "p": x_init, "f": objective, "g": g}
+
+        # Layout of w: stage k holds x_k then u_k; x_N last.
+        stride = nx + nu
+        self._x_index = np.array([np.arange(nx) + k * stride for k in range(n + 1)])
+        self._u_index = np.array([np.arange(nu) + nx + k * stride for k in range(n)])
+        self._n_w = int(w.numel())
+        self._n_g = int(g.numel())
+
+        lbw, ubw = np.full(self._n_w, -np.inf), np.full(self._n_w, np.inf)
+        for j in range(1, n + 1):
+            lbw[self._x_index[j]] = robot.x_min + self.radii[j]
+            ubw[self._x_index[j]] = robot.x_max - self.radii[j]
+        for k in range(n):
+            lbw[self._u_index[k]] = robot.u_min
+            ubw[self._u_index[k]] = robot.u_max
+        lbg, ubg = np.zeros(self._n_g), np.zeros(self._n_g)
+        if s.terminal == "set":
+            lbg[-1], ubg[-1] = -np.inf, self.terminal.alpha_v
+        self._bounds = {"lbx": lbw, "ubx": ubw, "lbg": lbg, "ubg": ubg}
+
+        start = time.perf_counter()
+        self._solver = self._make_solver(nlp, s.max_iter)
+        self._rti_solver = self._make_solver(nlp, 1) if s.real_time_iteration else None
+        self.build_time = time.perf_counter() - start
+        self._cost_fn = ca.Function("J", [w, x_init], [objective])
+
+    def _gauss_newton_hessian(self, nlp: dict[str, Any]) -> ca.Function:
+        """Constant Hessian of the quadratic objective, as sqpmethod's `hess_lag` (full, symmetric)."""
+        w, p = nlp["x"], nlp["p"]
+        w_sx = ca.SX.sym("w", w.numel())
+        nx, n = self.robot.nx, self.settings.horizon
+        blocks = []
+        for _ in range(n):
+            blocks += [2 * self.cost.Q, 2 * self.cost.R]
+        terminal = 2 * self.terminal.P if self.settings.terminal != "none" else np.zeros((nx, nx))
+        blocks.append(terminal)
+        hessian = ca.diagcat(*[ca.DM(block) for block in blocks])
+        lam_f = ca.SX.sym("lam_f")
+        lam_g = ca.SX.sym("lam_g", nlp["g"].numel())
+        p_sx = ca.SX.sym("p", p.numel())
+        return ca.Function(
+            "nlp_hess_l",
+            [w_sx, p_sx, lam_f, lam_g],
+            [lam_f * ca.SX(ca.sparsify(hessian))],
+            ["x", "p", "lam_f", "lam_g"],
+            ["hess_gamma_x_x"],
+        )
+
+    def _make_solver(self, nlp: dict[str, Any], max_iter: int) -> ca.Function:
+        s = self.settings
+        if s.backend == "sqp":
+            options = {
+                "qpsol": "qrqp",
+                "qpsol_options": {
+                    "print_iter": False,
+                    "print_header": False,
+                    "print_info": False,
+                    "error_on_fail": False,
+                },
+                "hess_lag": self._gauss_newton_hessian(nlp),
+                "max_iter": max_iter,
+                "tol_pr": s.tol,
+                "tol_du": s.tol,
+                "min_step_size": 1e-12,
+                "print_header": False,
+                "print_iteration": False,
+                "print_status": False,
+                "print_time": False,
+                "error_on_fail": False,
+            }
+            return ca.nlpsol("nmpc", "sqpmethod", nlp, options)
+        options = {
+            "ipopt.print_level": 0,
+            "ipopt.sb": "yes",
+            "ipopt.tol": s.tol,
+            "ipopt.max_iter": max_iter,
+            "ipopt.warm_start_init_point": "yes",
+            "ipopt.mu_init": 1e-3,
+            "print_time": False,
+            "error_on_fail": False,
+        }
+        return ca.nlpsol("nmpc", "ipopt", nlp, options)
+
+    # -- solving --------------------------------------------------------------------------------------
+    def reset(self) -> None:
+        """Forget the warm start (the next solve is cold)."""
+        self._warm = None
+
+    def solve(self, x: np.ndarray, *, shift: int = 1, warm_start: bool = True) -> Plan:
+        """Solve the OCP from the measured state `x`.
+
+        Args:
+            x: Measured state `[q, v]`, shape `(nx,)`.
+            shift: Steps elapsed since the previous solve: the warm start is that solution shifted by
+                `shift` stages (padded with the terminal controller).
+            warm_start: Use the previous solution (if any); `False` for a cold start.
+
+        Returns:
+            The plan. Never raises on a solver failure: `success=False` and `status` says why.
+
+        Raises:
+            ValueError: If `x` has the wrong shape (a programming error, not a solver failure).
+        """
+        start = time.perf_counter()
+        x = np.asarray(x, dtype=float)
+        if x.shape != (self.robot.nx,):
+            raise ValueError(f"x must have shape ({self.robot.nx},), got {x.shape}")
+        if not np.all(np.isfinite(x)):
+            return self._failed(x, "non-finite state", start)
+        guess = self._initial_guess(x, shift if warm_start else None)
+        solver = self._solver
+        if self._rti_solver is not None and warm_start and self._warm is not None:
+            solver = self._rti_solver
+        try:
+            solution = solver(p=x, **guess, **self._bounds)
+        except RuntimeError as err:  # CasADi raises on evaluation errors (e.g. NaN in the dynamics)
+            return self._failed(x, f"solver error: {err}", start)
+        stats = solver.stats()
+        w = np.asarray(solution["x"]).ravel()
+        status = str(stats.get("return_status", "unknown"))
+        success = bool(stats.get("success", False))
+        if not success and solver is self._rti_solver:
+            # A real-time iteration stops after one QP by design; its iterate is the plan.
+            success = status in _ACCEPTABLE_RTI
+        elif not success and self.settings.backend == "sqp" and status in _ACCEPTABLE:
+            success = self._feasible(np.asarray(solution["g"]).ravel(), w)
+        if not np.all(np.isfinite(w)):
+            return self._failed(x, f"non-finite iterate ({status})", start)
+        u_plan = w[self._u_index]
+        x_plan = w[self._x_index]
+        x_plan[0] = x
+        if success:
+            self._warm = {
+                "w": w,
+                "lam_x": np.asarray(solution["lam_x"]).ravel(),
+                "lam_g": np.asarray(solution["lam_g"]).ravel(),
+            }
+        else:
+            self._warm = None
+        return Plan(
+            u=u_plan,
+            x=x_plan,
+            cost=float(solution["f"]),
+            success=success,
+            status=status,
+            iterations=int(stats.get("iter_count", 0)),
+            wall_time=time.perf_counter() - start,
+            solver_time=_solver_time(stats),
+        )
+
+    def _feasible(self, g: np.ndarray, w: np.ndarray, tol: float = 1e-6) -> bool:
+        b = self._bounds
+        return bool(
+            np.all(g >= b["lbg"] - tol)
+            and np.all(g <= b["ubg"] + tol)
+            and np.all(w >= b["lbx"] - tol)
+            and np.all(w <= b["ubx"] + tol)
+        )
+
+    def _failed(self, x: np.ndarray, reason: str, start: float) -> Plan:
+        n = self.settings.horizon
+        self._warm = None
+        return Plan(
+            u=np.tile(self.cost.u_goal, (n, 1)),
+            x=np.tile(x, (n + 1, 1)),
+            cost=math.nan,
+            success=False,
+            status=reason,
+            iterations=0,
+            wall_time=time.perf_counter() - start,
+            solver_time=0.0,
+        )
+
+    def _initial_guess(self, x: np.ndarray, shift: int | None) -> dict[str, np.ndarray]:
+        n = self.settings.horizon
+        if shift is None or self._warm is None:
+            w = np.empty(self._n_w)
+            w[self._x_index] = x
+            w[self._u_index] = self.cost.u_goal
+            return {"x0": w}
+        shift = int(min(max(shift, 0), n))
+        old = self._warm["w"]
+        x_old, u_old = old[self._x_index], old[self._u_index]
+        x_new = np.empty_like(x_old)
+        u_new = np.empty_like(u_old)
+        x_new[: n + 1 - shift] = x_old[shift:]
+        u_new[: n - shift] = u_old[shift:]
+        for k in range(n - shift, n):  # pad with the terminal controller
+            u_new[k] = self.terminal.h(x_new[k])
+            x_new[k + 1] = np.asarray(self.F(x_new[k], u_new[k])).ravel()
+        x_new[0] = x
+        w = np.empty(self._n_w)
+        w[self._x_index] = x_new
+        w[self._u_index] = u_new
+        lam_x = self._shift_multipliers(self._warm["lam_x"], shift, self.robot.nx + self.robot.nu)
+        lam_g = self._shift_multipliers(self._warm["lam_g"], shift, self.robot.nx)
+        return {"x0": w, "lam_x0": lam_x, "lam_g0": lam_g}
+
+    @staticmethod
+    def _shift_multipliers(lam: np.ndarray, shift: int, stride: int) -> np.ndarray:
+        if shift == 0:
+            return lam
+        shifted = lam.copy()
+        cut = shift * stride
+        shifted[: len(lam) - cut] = lam[cut:]
+        return shifted
+
+    # -- helpers ----------------------------------------------------------------------------------------
+    def predict(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """Nominal prediction `xhat` of `F` from `x` under the inputs `u` (shape `(k, nu)`): `(k + 1, nx)`."""
+        states = [np.asarray(x, dtype=float)]
+        for u_k in np.atleast_2d(u):
+            states.append(np.asarray(self.F(states[-1], u_k)).ravel())
+        return np.array(states)
+
+    def objective(self, plan: Plan) -> float:
+        """Evaluate `J_N` of a plan (its own inputs and predicted states)."""
+        w = np.empty(self._n_w)
+        w[self._x_index] = plan.x
+        w[self._u_index] = plan.u
+        return float(self._cost_fn(w, plan.x[0]))

@@ -1,0 +1,121 @@
+"""Validated settings of the robust NMPC."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ["BACKENDS", "REGIONS", "TERMINALS", "MPCSettings"]
+
+#: Solver backends: `"sqp"` (CasADi sqpmethod + the qrqp active-set QP, with the constant Gauss-Newton
+#: Hessian of the quadratic cost; the fast default) and `"ipopt"` (interior point with the exact Hessian;
+#: the robust reference).
+BACKENDS = ("sqp", "ipopt")
+#: Terminal ingredients: `"set"` (cost V and constraint V <= alpha_v, the paper's (23d)), `"cost"` (V only),
+#: `"none"`.
+TERMINALS = ("set", "cost", "none")
+#: Where the Lipschitz constants are estimated: `"box"` (X x U, the theory's literal requirement),
+#: `"terminal"` (the terminal region and its local controller).
+REGIONS = ("box", "terminal")
+
+
+def _matrix(value: np.ndarray | list | None, name: str) -> np.ndarray | None:
+    if value is None:
+        return None
+    array = np.array(value, dtype=float)
+    if array.ndim == 1:
+        array = np.diag(array)
+    if array.ndim != 2 or array.shape[0] != array.shape[1]:
+        raise ValueError(f"{name} must be a square matrix or a diagonal vector, got shape {array.shape}")
+    if not np.all(np.isfinite(array)) or not np.allclose(array, array.T):
+        raise ValueError(f"{name} must be finite and symmetric")
+    if np.linalg.eigvalsh(array).min() <= 0:
+        raise ValueError(f"{name} must be positive definite (smallest eigenvalue > 0)")
+    array.setflags(write=False)
+    return array
+
+
+@dataclass(frozen=True)
+class MPCSettings:
+    """Settings of `etmpc_gym.mpc.RobustNMPC`.
+
+    Attributes:
+        horizon: Prediction horizon `N` in control steps (>= 1). Continuous time: `T_p = N dt`.
+        dt: Control period in seconds (> 0); the controller of an environment takes the environment's.
+        Q: State weight (SPD, `(nx, nx)` or its diagonal); `None` takes `etmpc_gym.cost.default_weights`.
+        R: Input weight (SPD); `None` takes the default.
+        backend: One of `BACKENDS`.
+        tol: Convergence tolerance of the solver (> 0).
+        max_iter: Iteration limit of a solve (>= 1).
+        real_time_iteration: Warm solves take a single SQP iteration (`"sqp"` only); the first is full.
+        terminal: One of `TERMINALS`.
+        robust: Tighten the state constraints for the disturbance bound (the paper's `X_j = X - B_j`).
+        disturbance_bound: The bound `gamma` on `||w||` the controller assumes (>= 0).
+        time_model: `"discrete"` (radii `gamma_d (L^j - 1)/(L - 1)`) or `"continuous"` (`gamma(j dt)`).
+        max_tightening: Cap on each tightening radius as a fraction of the goal's margin to X (its
+            smallest distance to a state bound), in `(0, 1)`, so that the goal stays strictly inside every
+            tightened set. Where the Lipschitz radius exceeds it, the cap applies and a warning says the
+            robust guarantee is void for that disturbance bound.
+        constants_region: One of `REGIONS`.
+        constants_samples: Samples for the constants and the terminal set (>= 10).
+        safety_factor: Factor (>= 1) on the sampled Lipschitz estimates.
+        seed: Seed of the sampling (the constants are deterministic given it).
+        cache: Cache the terminal set and the constants on disk (`ETMPC_GYM_CACHE`, default
+            `~/.cache/etmpc_gym`).
+    """
+
+    horizon: int = 20
+    dt: float = 0.05
+    Q: np.ndarray | None = field(default=None, compare=False)
+    R: np.ndarray | None = field(default=None, compare=False)
+    backend: str = "sqp"
+    tol: float = 1e-6
+    max_iter: int = 50
+    real_time_iteration: bool = False
+    terminal: str = "set"
+    robust: bool = True
+    disturbance_bound: float = 0.0
+    time_model: str = "discrete"
+    max_tightening: float = 0.5
+    constants_region: str = "box"
+    constants_samples: int = 2000
+    safety_factor: float = 1.1
+    seed: int = 0
+    cache: bool = True
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.horizon, int | np.integer) and self.horizon >= 1):
+            raise ValueError(f"horizon (N) must be an integer >= 1, got {self.horizon!r}")
+        if not (isinstance(self.dt, int | float) and math.isfinite(self.dt) and self.dt > 0):
+            raise ValueError(f"dt must be a finite number > 0 seconds, got {self.dt!r}")
+        object.__setattr__(self, "Q", _matrix(self.Q, "Q"))
+        object.__setattr__(self, "R", _matrix(self.R, "R"))
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
+        if not (math.isfinite(self.tol) and self.tol > 0):
+            raise ValueError(f"tol must be finite and > 0, got {self.tol!r}")
+        if not (isinstance(self.max_iter, int | np.integer) and self.max_iter >= 1):
+            raise ValueError(f"max_iter must be an integer >= 1, got {self.max_iter!r}")
+        if self.real_time_iteration and self.backend != "sqp":
+            raise ValueError("real_time_iteration needs backend='sqp'")
+        if self.terminal not in TERMINALS:
+            raise ValueError(f"terminal must be one of {TERMINALS}, got {self.terminal!r}")
+        if not (math.isfinite(self.disturbance_bound) and self.disturbance_bound >= 0):
+            raise ValueError(f"disturbance_bound must be finite and >= 0, got {self.disturbance_bound!r}")
+        if self.time_model not in ("discrete", "continuous"):
+            raise ValueError(f"time_model must be 'discrete' or 'continuous', got {self.time_model!r}")
+        if not (0 < self.max_tightening < 1):
+            raise ValueError(f"max_tightening must be in (0, 1), got {self.max_tightening!r}")
+        if self.constants_region not in REGIONS:
+            raise ValueError(f"constants_region must be one of {REGIONS}, got {self.constants_region!r}")
+        if not (isinstance(self.constants_samples, int | np.integer) and self.constants_samples >= 10):
+            raise ValueError(f"constants_samples must be an integer >= 10, got {self.constants_samples!r}")
+        if not (math.isfinite(self.safety_factor) and self.safety_factor >= 1):
+            raise ValueError(f"safety_factor must be finite and >= 1, got {self.safety_factor!r}")
+
+    @property
+    def prediction_time(self) -> float:
+        """`T_p = N dt` in seconds."""
+        return self.horizon * self.dt

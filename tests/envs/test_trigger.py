@@ -1,0 +1,215 @@
+from __future__ import annotations
+
+import math
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env as gym_check_env
+
+import etmpc_gym
+from agents import EventTriggeredMPC, PeriodicMPC
+from etmpc_gym.envs.trigger import HOLD, RECOMPUTE, TriggerEnv, _ratio, make_trigger_env
+from etmpc_gym.mpc.settings import MPCSettings
+
+SMALL = MPCSettings(horizon=15)  # the shortest horizon that reaches X_f from the start
+# With a disturbance above the (tiny) robust bound the tightened problem is infeasible from the start:
+# the tests of the trigger mechanics under disturbance use the nominal OCP.
+UNTIGHTENED = MPCSettings(horizon=15, robust=False)
+
+TRIGGER_CASES = [
+    ("etmpc_gym/TwoLinkArmTrigger-v0", {}),
+    ("etmpc_gym/UR5Trigger-v0", {}),
+    ("etmpc_gym/PandaTrigger-v0", {}),
+    ("etmpc_gym/ManipulatorTrigger-v0", {"robot": "z1"}),
+]
+
+
+def test_every_trigger_id_is_covered() -> None:
+    assert {case[0] for case in TRIGGER_CASES} == {i for i in etmpc_gym.ENV_IDS if "Trigger" in i}
+
+
+@pytest.mark.parametrize(("env_id", "kwargs"), TRIGGER_CASES)
+def test_check_env(env_id: str, kwargs: dict) -> None:
+    settings = MPCSettings(horizon=4, constants_samples=200)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        env = gym.make(
+            env_id,
+            mpc_settings=settings,
+            disturbance="uniform",
+            disturbance_bound=0.001,
+            report_timing=False,  # wall-clock solve times would make the infos differ between runs
+            **kwargs,
+        )
+    gym_check_env(env.unwrapped, skip_render_check=True)
+    assert env.observation_space.shape == (2 * env.unwrapped.nx + 6,)
+
+
+def _run(env: gym.Env, actions) -> tuple[list[dict], np.ndarray]:
+    obs, _ = env.reset(seed=0)
+    infos, observations = [], [obs]
+    for action in actions:
+        obs, _, terminated, truncated, info = env.step(action)
+        infos.append(info)
+        observations.append(obs)
+        if terminated or truncated:
+            break
+    return infos, np.array(observations)
+
+
+def test_first_step_and_exhausted_plan_force_a_solve() -> None:
+    env = gym.make("etmpc_gym/TwoLinkArmTrigger-v0", mpc_settings=SMALL)
+    infos, _ = _run(env, [HOLD] * 35)
+    solved = [i["solved"] for i in infos]
+    assert np.flatnonzero(solved).tolist() == [0, 15, 30]
+    assert all(infos[k]["forced"] for k in (0, 15, 30))
+    assert [i["plan_age"] for i in infos[:17]] == [*range(1, 16), 1, 2]
+
+
+def test_hold_replays_the_plan_exactly() -> None:
+    env = gym.make(
+        "etmpc_gym/TwoLinkArmTrigger-v0",
+        mpc_settings=UNTIGHTENED,
+        disturbance="uniform",
+        disturbance_bound=0.01,
+    )
+    base = env.unwrapped
+    infos, _ = _run(env, [HOLD] * 15)
+    plan = base._plan
+    applied = np.array([i["applied_input"] for i in infos])
+    np.testing.assert_array_equal(applied, plan.u)
+
+
+def test_nominal_prediction_error_is_exactly_zero() -> None:
+    env = gym.make("etmpc_gym/TwoLinkArmTrigger-v0", mpc_settings=SMALL)
+    infos, observations = _run(env, [HOLD] * 35)
+    base = env.unwrapped
+    assert all(i["prediction_error"] == 0.0 for i in infos)
+    s = base.obs_slices
+    np.testing.assert_array_equal(observations[:, s["x"]], observations[:, s["xhat"]])
+
+
+def test_nominal_event_triggered_solves_only_at_start_and_exhaustion() -> None:
+    env = gym.make("etmpc_gym/TwoLinkArmTrigger-v0", mpc_settings=SMALL)
+    agent = EventTriggeredMPC(env, rule="discrete", sigma=0.5)
+    obs, _ = env.reset(seed=0)
+    solves = []
+    for _ in range(50):
+        action, _ = agent.predict(obs)
+        assert action == HOLD or solves == []
+        obs, _, _, _, info = env.step(action)
+        solves.append(info["solved"])
+    assert np.flatnonzero(solves).tolist() == [0, 15, 30, 45]
+
+
+def test_nominal_continuous_rule_holds_too() -> None:
+    env = gym.make("etmpc_gym/TwoLinkArmTrigger-v0", mpc_settings=SMALL, time_model="continuous", substeps=4)
+    agent = EventTriggeredMPC(env, rule="continuous", sigma=0.5)
+    obs, _ = env.reset(seed=0)
+    solves = []
+    for _ in range(32):
+        action, _ = agent.predict(obs)
+        obs, _, _, _, info = env.step(action)
+        solves.append(info["solved"])
+        assert info["prediction_error"] == 0.0 and info["rule_19_lhs"] == 0.0
+    assert np.flatnonzero(solves).tolist() == [0, 15, 30]
+
+
+def test_rule_terms_match_a_hand_computation() -> None:
+    env = gym.make(
+        "etmpc_gym/TwoLinkArmTrigger-v0",
+        mpc_settings=UNTIGHTENED,
+        disturbance="uniform",
+        disturbance_bound=1e-3,
+    )
+    base = env.unwrapped
+    c = base.mpc.constants
+    infos, observations = _run(env, [HOLD] * 3)
+    s = base.obs_slices
+    goal = base.torque_env.cost.x_goal
+    norms = [float(np.linalg.norm(o[s["x"]] - goal)) ** 2 for o in observations[1:4]]
+    e = [i["prediction_error"] for i in infos]
+    # Step 3: j = 2 since the solve at step 0 ("k - 1"), states x_k, x_{k+1}, x_{k+2}.
+    lhs_a = c.L_Z(2, 15) * e[2]
+    sum_a = c.alpha_cost * sum(norms)
+    assert math.isclose(infos[2]["L_Zj_e_j"], lhs_a, rel_tol=1e-12)
+    assert math.isclose(infos[2]["S_j_over_sigma"], sum_a, rel_tol=1e-12)
+    assert math.isclose(observations[3][s["ratio_24a"]], lhs_a / sum_a, rel_tol=1e-12)
+    lhs_b = lhs_a - c.L_Z(1, 15) * e[1]
+    assert math.isclose(infos[2]["rule_24b_lhs"], lhs_b, rel_tol=1e-12)
+    assert math.isclose(observations[3][s["ratio_24b"]], lhs_b / (c.alpha_cost * norms[0]), rel_tol=1e-12)
+    assert observations[1][s["ratio_24b"]] == 0.0  # (24b) does not apply at j = 0
+
+
+def test_ratio_conventions() -> None:
+    assert _ratio(0.0, 0.0) == 0.0
+    assert _ratio(1.0, 0.0) == math.inf
+    assert _ratio(-1.0, 0.0) == -math.inf
+    assert _ratio(3.0, 2.0) == 1.5
+
+
+def test_reward_has_a_solve_price() -> None:
+    env = gym.make("etmpc_gym/TwoLinkArmTrigger-v0", mpc_settings=SMALL, solve_penalty=0.5)
+    env.reset(seed=0)
+    _, reward, _, _, info = env.step(RECOMPUTE)
+    assert info["reward_solve"] == -0.5
+    assert math.isclose(reward, info["reward_cost"] - 0.5)
+    _, reward, _, _, info = env.step(HOLD)
+    assert info["reward_solve"] == 0.0 and reward == info["reward_cost"]
+
+
+def test_same_seed_same_trajectory_and_instants() -> None:
+    def run() -> tuple[np.ndarray, list[bool]]:
+        env = gym.make(
+            "etmpc_gym/TwoLinkArmTrigger-v0",
+            mpc_settings=SMALL,
+            disturbance="uniform",
+            disturbance_bound=0.02,
+        )
+        agent = PeriodicMPC(env, period=3)
+        obs, _ = env.reset(seed=5)
+        states, solves = [obs], []
+        for _ in range(30):
+            action, _ = agent.predict(obs)
+            obs, _, _, _, info = env.step(action)
+            states.append(obs)
+            solves.append(info["solved"])
+        return np.array(states), solves
+
+    a, b = run(), run()
+    np.testing.assert_array_equal(a[0], b[0])
+    assert a[1] == b[1]
+
+
+def test_failed_solve_holds_and_flags() -> None:
+    env = gym.make("etmpc_gym/TwoLinkArmTrigger-v0", mpc_settings=SMALL)
+    base = env.unwrapped
+    env.reset(seed=0)
+    env.step(RECOMPUTE)
+    plan = base._plan
+    real = base.mpc.solve
+    base.mpc.solve = lambda x, **kw: real(np.full(4, np.nan))
+    _, _, _, _, info = env.step(RECOMPUTE)
+    assert info["solve_failed"] and info["solved"]
+    np.testing.assert_array_equal(info["applied_input"], plan.u[1])
+    _, _, _, _, info = env.step(HOLD)
+    assert info["forced"]  # after a failure the next step retries
+
+
+def test_bad_action() -> None:
+    env = gym.make("etmpc_gym/TwoLinkArmTrigger-v0", mpc_settings=SMALL)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="0 \\(hold\\) or 1 \\(recompute\\)"):
+        env.unwrapped.step(2)
+
+
+def test_make_trigger_env_from_a_torque_env() -> None:
+    torque = gym.make("etmpc_gym/UR5-v0", dt=0.05)
+    env = make_trigger_env(torque, MPCSettings(horizon=3, constants_samples=100))
+    assert isinstance(env, TriggerEnv) and env.torque_env is torque.unwrapped
+    with pytest.raises(ValueError, match="robot="):
+        TriggerEnv()
+    with pytest.raises(ValueError, match="solve_penalty"):
+        TriggerEnv("two_link", solve_penalty=-1.0, mpc_settings=SMALL)

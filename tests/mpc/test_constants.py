@@ -1,0 +1,352 @@
+"""Tests for the estimated constants and their cache (`etmpc_gym.mpc.constants`)."""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import replace
+from functools import cache
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from etmpc_gym.cost import QuadraticCost
+from etmpc_gym.mpc.constants import (
+    Constants,
+    cache_path,
+    cached_constants,
+    estimate_constants,
+    geometric_sum,
+)
+from etmpc_gym.mpc.symbolic import continuous_dynamics, rk4_step
+from etmpc_gym.mpc.terminal import continuous_terminal, discrete_terminal
+from etmpc_gym.robots import load_robot
+
+DT = 0.05
+
+
+@cache
+def setup():
+    robot = load_robot("two_link")
+    cost = QuadraticCost.for_robot(robot)
+    f = continuous_dynamics(robot.model)
+    F = rk4_step(f, DT)
+    args = (cost.Q, cost.R, cost.x_goal, cost.u_goal, robot.x_min, robot.x_max, robot.u_min, robot.u_max)
+    td = discrete_terminal(F, *args)
+    tc = continuous_terminal(f, *args, dt=DT)
+    return robot, cost, f, F, args, td, tc
+
+
+@cache
+def constants(region: str = "box") -> Constants:
+    _, _, f, F, args, td, tc = setup()
+    return estimate_constants(f, F, *args, td, tc, region=region, samples=1000)
+
+
+def simple(**changes) -> Constants:
+    base = Constants(
+        L_f=2.0,
+        L_fd=1.5,
+        L_c=3.0,
+        L_F=3.0,
+        L_V=2.0,
+        L_E=1.0,
+        alpha_cost=0.1,
+        lambda_min_Q=0.1,
+        lambda_min_QR=0.01,
+        safety_factor=1.1,
+        samples=10,
+        region="box",
+        method="hand-made",
+    )
+    return replace(base, **changes)
+
+
+@pytest.mark.parametrize("region", ["box", "terminal"])
+def test_constants_finite_positive(region):
+    k = constants(region)
+    _, cost, _, _, _, td, tc = setup()
+    for name in ("L_f", "L_fd", "L_c", "L_F", "L_V", "L_E", "alpha_cost", "lambda_min_Q", "lambda_min_QR"):
+        value = getattr(k, name)
+        assert math.isfinite(value) and value > 0, name
+    assert k.L_fd >= 1
+    assert pytest.approx(2 * math.sqrt(td.alpha * np.linalg.eigvalsh(td.P).max())) == k.L_V
+    assert pytest.approx(2 * math.sqrt(tc.alpha * np.linalg.eigvalsh(tc.P).max())) == k.L_E
+    assert k.alpha_cost == pytest.approx(np.linalg.eigvalsh(cost.Q).min())
+    assert k.lambda_min_QR <= k.lambda_min_Q
+    assert k.L_c == k.L_F
+    assert k.omega == 2.0
+    assert k.region == region and "Estimates" in k.method
+
+
+def test_box_is_more_conservative_than_terminal():
+    assert constants("box").L_fd > constants("terminal").L_fd
+    assert constants("box").L_f > constants("terminal").L_f
+
+
+def test_box_cost_lipschitz_is_the_vertex_maximum():
+    robot, cost, *_ = setup()
+    corners = np.array(np.meshgrid(*zip(robot.x_min, robot.x_max, strict=True))).reshape(robot.nx, -1).T
+    expected = np.linalg.norm((corners - cost.x_goal) @ (2 * cost.Q).T, axis=1).max()
+    assert constants("box").L_c == pytest.approx(expected)
+
+
+def test_samples_region():
+    robot, cost, f, F, args, td, _ = setup()
+    rng = np.random.default_rng(5)
+    states = cost.x_goal + 0.05 * rng.standard_normal((50, robot.nx))
+    inputs = cost.u_goal + rng.standard_normal((50, robot.nu))
+    k = estimate_constants(f, F, *args, td, region="samples", states=states, inputs=inputs)
+    assert k.samples == 50 and math.isnan(k.L_E)
+    assert 1 <= k.L_fd < constants("terminal").L_fd * 1.5
+    with pytest.raises(ValueError, match="states"):
+        estimate_constants(f, F, *args, td, region="samples")
+    with pytest.raises(ValueError, match="inputs"):
+        estimate_constants(f, F, *args, td, region="samples", states=states, inputs=inputs[:3])
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 2**31 - 1))
+def test_L_fd_bounds_difference_quotients_on_the_box(seed):
+    robot, _, _, F, *_ = setup()
+    k = constants("box")
+    rng = np.random.default_rng(seed)
+    n = 200
+    x1 = rng.uniform(robot.x_min, robot.x_max, (n, robot.nx))
+    # pairs at all scales: far apart and close together
+    x2 = x1 + rng.standard_normal((n, robot.nx)) * np.logspace(-4, 0, n)[:, None]
+    x2 = np.clip(x2, robot.x_min, robot.x_max)
+    u = rng.uniform(robot.u_min, robot.u_max, (n, robot.nu))
+    Fm = F.map(n)
+    diff = np.array(Fm(x1.T, u.T) - Fm(x2.T, u.T)).T
+    ratio = np.linalg.norm(diff, axis=1) / np.linalg.norm(x1 - x2, axis=1)
+    assert np.all(ratio <= k.L_fd)
+
+
+def test_L_fd_bounds_difference_quotients_on_phi():
+    _, cost, _, F, _, td, _ = setup()
+    k = constants("terminal")
+    rng = np.random.default_rng(8)
+    n = 500
+    w, v = np.linalg.eigh(td.P)
+    root = (v / np.sqrt(w)) @ v.T * math.sqrt(td.alpha)
+
+    def inside(m):
+        g = rng.standard_normal((m, td.nx))
+        g *= (rng.uniform(size=m) ** (1 / td.nx) / np.linalg.norm(g, axis=1))[:, None]
+        return td.x_goal + g @ root.T
+
+    x1, x2, xu = inside(n), inside(n), inside(n)
+    u = td.h(xu)
+    Fm = F.map(n)
+    diff = np.array(Fm(x1.T, u.T) - Fm(x2.T, u.T)).T
+    ratio = np.linalg.norm(diff, axis=1) / np.linalg.norm(x1 - x2, axis=1)
+    assert np.all(ratio <= k.L_fd)
+    assert cost is not None
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Formulas
+# ---------------------------------------------------------------------------------------------------------
+
+
+def test_tightening_radii_closed_form():
+    k = simple(L_fd=1.5)
+    r = k.tightening_radii(0.01, 6)
+    assert r.shape == (7,)
+    assert r[0] == 0 and r[1] == pytest.approx(0.01)
+    assert np.all(np.diff(r) > 0)
+    j = np.arange(7)
+    assert np.allclose(r, 0.01 * (1.5**j - 1) / 0.5)
+    # r_{j+1} = L r_j + gamma_d: one more step of propagated disturbance
+    assert np.allclose(r[1:], 1.5 * r[:-1] + 0.01)
+
+
+def test_tightening_radii_unit_limit_and_contraction():
+    assert np.allclose(simple(L_fd=1.0).tightening_radii(0.02, 5), 0.02 * np.arange(6))
+    near = simple(L_fd=1 + 1e-12).tightening_radii(0.02, 5)
+    assert np.allclose(near, 0.02 * np.arange(6), rtol=1e-9)
+    assert np.allclose(simple(L_fd=0.5).tightening_radii(1.0, 3), [0, 1, 1.5, 1.75])
+    assert np.all(simple().tightening_radii(0.0, 4) == 0)
+
+
+def test_overflow_gives_inf():
+    k = simple(L_fd=1e10, L_f=1e3)
+    assert math.isinf(k.tightening_radii(1.0, 100)[-1])
+    assert math.isinf(k.L_Z(0, 100))
+    assert k.robust_bound_discrete(setup()[5], 100) == 0.0
+    assert math.isinf(k.gamma(10.0, 1.0))
+    assert k.robust_bound_continuous(setup()[6], 10.0) == 0.0
+
+
+def test_L_Z_hand_computed():
+    k = simple(L_V=2.0, L_c=3.0, L_fd=1.5)
+    # N = 4: m = 3 - j
+    assert k.L_Z(0, 4) == pytest.approx(2 * 1.5**3 + 3 * (1 + 1.5 + 2.25))  # 6.75 + 14.25 = 21.0
+    assert k.L_Z(0, 4) == pytest.approx(21.0)
+    assert k.L_Z(1, 4) == pytest.approx(2 * 2.25 + 3 * 2.5)  # 12.0
+    assert k.L_Z(2, 4) == pytest.approx(2 * 1.5 + 3 * 1)  # 6.0
+    assert k.L_Z(3, 4) == pytest.approx(2.0)
+    assert simple(L_fd=1.0, L_V=2.0, L_c=3.0).L_Z(0, 4) == pytest.approx(2 + 3 * 3)
+
+
+def test_gamma_mu_hand_computed():
+    k = simple(L_f=2.0)
+    assert k.gamma(0.0, 0.1) == 0.0
+    assert k.gamma(0.5, 0.1) == pytest.approx(0.05 * (math.e - 1))
+    assert k.mu(0.5, 0.1) == pytest.approx(0.05 * ((math.e - 1) / 2 - 0.5))
+    s = np.array([0.0, 1e-6, 0.1, 1.0])
+    assert k.gamma(s, 0.1).shape == (4,)
+    assert np.all(k.mu(s, 0.1) >= 0)
+
+
+@pytest.mark.parametrize("s", [1e-5, 1e-3, 0.2, 1.5])
+def test_mu_is_the_integral_of_gamma(s):
+    k = simple(L_f=3.0)
+    t = np.linspace(0.0, s, 20001)
+    values = k.gamma(t, 0.7)
+    integral = float(np.sum((values[1:] + values[:-1]) / 2 * np.diff(t)))
+    assert k.mu(s, 0.7) == pytest.approx(integral, rel=1e-6)
+
+
+def test_geometric_sum():
+    assert geometric_sum(2.0, 0) == 0.0
+    assert geometric_sum(2.0, 5) == pytest.approx(31.0)
+    assert geometric_sum(1.0, 7) == 7.0
+    with pytest.raises(ValueError, match="L must be > 0"):
+        geometric_sum(0.0, 3)
+
+
+def test_robust_bounds():
+    _, _, _, _, _, td, tc = setup()
+    k = constants("terminal")
+    N, T_p = 20, 1.0
+    bd = k.robust_bound_discrete(td, N)
+    assert bd == pytest.approx((td.alpha - td.alpha_v) / (td.lipschitz * k.L_fd ** (N - 1)))
+    assert bd > 0
+    bc = k.robust_bound_continuous(tc, T_p)
+    assert bc == pytest.approx((tc.alpha - tc.alpha_v) * k.L_f / (tc.lipschitz * math.expm1(k.L_f * T_p)))
+    assert bc > 0
+    assert k.robust_bound_discrete(td, 5) > bd
+    with pytest.raises(ValueError, match="discrete"):
+        k.robust_bound_discrete(tc, N)
+    with pytest.raises(ValueError, match="continuous"):
+        k.robust_bound_continuous(td, T_p)
+    with pytest.raises(ValueError, match="T_p"):
+        k.robust_bound_continuous(tc, 0.0)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Validation
+# ---------------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("changes", "match"),
+    [
+        ({"L_f": 0.0}, "L_f"),
+        ({"L_fd": math.inf}, "L_fd"),
+        ({"L_V": -1.0}, "L_V"),
+        ({"L_E": 0.0}, "L_E"),
+        ({"safety_factor": 0.9}, "safety_factor"),
+        ({"region": "everywhere"}, "region"),
+        ({"samples": 0}, "samples"),
+        ({"omega": 0.5}, "omega"),
+    ],
+)
+def test_constants_validation(changes, match):
+    with pytest.raises(ValueError, match=match):
+        simple(**changes)
+
+
+def test_method_argument_validation():
+    k = simple()
+    with pytest.raises(ValueError, match="gamma_d"):
+        k.tightening_radii(-1.0, 3)
+    with pytest.raises(ValueError, match="N must be"):
+        k.tightening_radii(0.1, 0)
+    with pytest.raises(ValueError, match=r"j must be in \[0, N-1\]"):
+        k.L_Z(4, 4)
+    with pytest.raises(ValueError, match="s must be"):
+        k.gamma(-1.0, 0.1)
+    with pytest.raises(ValueError, match="gamma_sup"):
+        k.mu(1.0, -0.1)
+
+
+def test_estimate_validation():
+    _, _, f, F, args, td, tc = setup()
+    with pytest.raises(ValueError, match="region"):
+        estimate_constants(f, F, *args, td, region="bad")
+    with pytest.raises(ValueError, match="safety_factor"):
+        estimate_constants(f, F, *args, td, safety_factor=0.5)
+    with pytest.raises(ValueError, match="terminal_d"):
+        estimate_constants(f, F, *args, tc)
+    with pytest.raises(ValueError, match="terminal_c"):
+        estimate_constants(f, F, *args, td, td)
+    with pytest.raises(ValueError, match="samples"):
+        estimate_constants(f, F, *args, td, samples=0)
+    with pytest.raises(ValueError, match="only used with region='samples'"):
+        estimate_constants(f, F, *args, td, states=np.zeros((2, 4)))
+    with pytest.raises(ValueError, match="Q must be"):
+        estimate_constants(f, F, np.eye(3), *args[1:], td)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Cache
+# ---------------------------------------------------------------------------------------------------------
+
+
+def test_cache_round_trip(tmp_path, monkeypatch):
+    monkeypatch.setenv("ETMPC_GYM_CACHE", str(tmp_path))
+    key = {"robot": "two_link", "dt": DT, "Q": np.eye(2), "limits": (1.0, 2.0)}
+    calls = []
+
+    def compute():
+        calls.append(1)
+        return simple(L_E=math.nan)
+
+    first = cached_constants(key, compute)
+    path = cache_path(key)
+    assert path.is_file() and path.parent == tmp_path / "constants"
+    second = cached_constants(dict(reversed(list(key.items()))), compute)  # key order does not matter
+    assert len(calls) == 1
+    assert second.L_fd == first.L_fd and math.isnan(second.L_E) and second.method == first.method
+    assert not list(path.parent.glob("*.tmp"))
+    # a different key misses
+    cached_constants({**key, "dt": 0.01}, compute)
+    assert len(calls) == 2
+
+
+def test_cache_corrupt_file_recomputed(tmp_path, monkeypatch):
+    monkeypatch.setenv("ETMPC_GYM_CACHE", str(tmp_path))
+    key = {"robot": "two_link"}
+    cached_constants(key, simple)
+    path = cache_path(key)
+    path.write_text("{not json")
+    calls = []
+
+    def compute():
+        calls.append(1)
+        return simple(L_fd=2.5)
+
+    with pytest.warns(UserWarning, match="recomputing"):
+        got = cached_constants(key, compute)
+    assert calls == [1] and got.L_fd == 2.5
+    assert json.loads(path.read_text())["constants"]["L_fd"] == 2.5
+    # a file with valid JSON but invalid content is recomputed as well
+    data = json.loads(path.read_text())
+    data["constants"]["L_fd"] = -1.0
+    path.write_text(json.dumps(data))
+    with pytest.warns(UserWarning, match="recomputing"):
+        assert cached_constants(key, compute).L_fd == 2.5
+    assert calls == [1, 1]
+
+
+def test_cache_bad_arguments(tmp_path, monkeypatch):
+    monkeypatch.setenv("ETMPC_GYM_CACHE", str(tmp_path))
+    with pytest.raises(ValueError, match="JSON-like"):
+        cached_constants({"model": object()}, simple)
+    with pytest.raises(ValueError, match="compute must return Constants"):
+        cached_constants({"a": 1}, lambda: 3.0)

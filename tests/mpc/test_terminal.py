@@ -1,0 +1,280 @@
+"""Tests for the terminal ingredients (`etmpc_gym.mpc.terminal`)."""
+
+from __future__ import annotations
+
+import math
+from functools import cache
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from etmpc_gym.cost import QuadraticCost
+from etmpc_gym.mpc.symbolic import continuous_dynamics, rk4_step
+from etmpc_gym.mpc.terminal import (
+    TerminalIngredients,
+    care_residual,
+    continuous_terminal,
+    dare_residual,
+    discrete_terminal,
+    solve_care,
+    solve_dare,
+)
+from etmpc_gym.robots import load_robot
+
+DT = 0.05
+
+
+@cache
+def setup():
+    robot = load_robot("two_link")
+    cost = QuadraticCost.for_robot(robot)
+    f = continuous_dynamics(robot.model)
+    F = rk4_step(f, DT)
+    args = (cost.Q, cost.R, cost.x_goal, cost.u_goal, robot.x_min, robot.x_max, robot.u_min, robot.u_max)
+    return robot, cost, f, F, args
+
+
+@cache
+def terminal_d(tightening: float = 0.0) -> TerminalIngredients:
+    _, _, _, F, args = setup()
+    return discrete_terminal(F, *args, tightening=tightening)
+
+
+@cache
+def terminal_c() -> TerminalIngredients:
+    _, _, f, _, args = setup()
+    return continuous_terminal(f, *args, dt=DT)
+
+
+def linearise(fun, x, u):
+    xs, us = ca.SX.sym("x", x.size), ca.SX.sym("u", u.size)
+    out = fun(xs, us)
+    lin = ca.Function("lin", [xs, us], [ca.jacobian(out, xs), ca.jacobian(out, us)])
+    return (np.array(m) for m in lin(x, u))
+
+
+def phi_samples(terminal, n, seed, shell_fraction=0.5):
+    """Fresh samples of {V <= alpha}: some on the boundary, the rest uniform inside."""
+    rng = np.random.default_rng(seed)
+    g = rng.standard_normal((n, terminal.nx))
+    g /= np.linalg.norm(g, axis=1, keepdims=True)
+    radii = rng.uniform(size=n) ** (1 / terminal.nx)
+    radii[: int(shell_fraction * n)] = 1.0
+    w, v = np.linalg.eigh(terminal.P)
+    p_inv_sqrt = (v / np.sqrt(w)) @ v.T
+    return terminal.x_goal + (g * radii[:, None]) @ p_inv_sqrt.T * math.sqrt(terminal.alpha)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Riccati equations
+# ---------------------------------------------------------------------------------------------------------
+
+
+def test_dare_solution_and_gain():
+    _, cost, _, F, _ = setup()
+    A, B = linearise(F, cost.x_goal, cost.u_goal)
+    P, K = solve_dare(A, B, cost.Q, cost.R)
+    assert dare_residual(A, B, cost.Q, cost.R, P) < 1e-9
+    assert np.allclose(P, P.T)
+    assert np.linalg.eigvalsh(P).min() > 0
+    assert np.abs(np.linalg.eigvals(A + B @ K)).max() < 1
+    assert np.allclose(K, -np.linalg.solve(cost.R + B.T @ P @ B, B.T @ P @ A))
+
+
+def test_care_solution_and_gain():
+    _, cost, f, _, _ = setup()
+    A, B = linearise(f, cost.x_goal, cost.u_goal)
+    P, K = solve_care(A, B, cost.Q, cost.R)
+    assert care_residual(A, B, cost.Q, cost.R, P) < 1e-9
+    assert np.linalg.eigvalsh(P).min() > 0
+    assert np.linalg.eigvals(A + B @ K).real.max() < 0
+    assert np.allclose(K, -np.linalg.solve(cost.R, B.T @ P))
+
+
+def test_riccati_matches_scipy():
+    linalg = pytest.importorskip("scipy.linalg")
+    rng = np.random.default_rng(3)
+    A = rng.standard_normal((5, 5))
+    B = rng.standard_normal((5, 2))
+    Q, R = np.eye(5), np.diag([1.0, 2.0])
+    Pd, _ = solve_dare(A, B, Q, R)
+    Pc, _ = solve_care(A, B, Q, R)
+    assert np.allclose(Pd, linalg.solve_discrete_are(A, B, Q, R), rtol=1e-8)
+    assert np.allclose(Pc, linalg.solve_continuous_are(A, B, Q, R), rtol=1e-8)
+
+
+def test_unstabilisable_pair_rejected():
+    A = np.diag([1.5, 0.5])  # the unstable first mode is not actuated
+    B = np.array([[0.0], [1.0]])
+    with pytest.raises(ValueError, match="stabilisable"):
+        solve_dare(A, B, np.eye(2), np.eye(1))
+    with pytest.raises(ValueError, match="stabilisable"):
+        solve_care(np.diag([1.0, -1.0]), B, np.eye(2), np.eye(1))
+
+
+def test_riccati_bad_data_rejected():
+    with pytest.raises(ValueError, match="positive definite"):
+        solve_dare(np.eye(2), np.eye(2), -np.eye(2), np.eye(2))
+    with pytest.raises(ValueError, match="B must have shape"):
+        solve_care(np.eye(2), np.eye(3), np.eye(2), np.eye(3))
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Level sets
+# ---------------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("tightening", [0.0, 3.0])
+def test_discrete_terminal_conditions_on_fresh_samples(tightening):
+    robot, cost, _, F, _ = setup()
+    term = terminal_d(tightening)
+    assert term.time_model == "discrete"
+    assert 0 < term.alpha_v <= term.alpha
+    X = phi_samples(term, 4000, seed=12345)
+    assert np.all(term.V(X) <= term.alpha * (1 + 1e-9))
+    U = term.h(X)
+    assert np.all((robot.u_min <= U) & (robot.u_max >= U))
+    assert np.all((robot.x_min + tightening <= X) & (robot.x_max - tightening >= X))
+    X_next = np.array(F.map(X.shape[0])(X.T, U.T)).T
+    stage = np.einsum("ni,ij,nj->n", X - cost.x_goal, cost.Q, X - cost.x_goal)
+    stage += np.einsum("ni,ij,nj->n", U - cost.u_goal, cost.R, U - cost.u_goal)
+    assert np.all(term.V(X_next) - term.V(X) <= -stage + 1e-12)
+    assert np.all(term.V(X_next) <= term.alpha_v)
+    assert np.all(term.contains(X_next))
+
+
+def test_tightening_shrinks_the_level():
+    assert terminal_d(3.0).alpha < terminal_d(0.0).alpha  # velocity box 3.15 -> 0.15: the box binds
+
+
+def test_continuous_terminal_conditions_on_fresh_samples():
+    robot, cost, f, _, _ = setup()
+    term = terminal_c()
+    assert term.time_model == "continuous"
+    assert 0 < term.alpha_v <= term.alpha
+    X = phi_samples(term, 4000, seed=999)
+    U = term.h(X)
+    assert np.all((robot.u_min <= U) & (robot.u_max >= U))
+    assert np.all((robot.x_min <= X) & (robot.x_max >= X))
+    xdot = np.array(f.map(X.shape[0])(X.T, U.T)).T
+    dX, dU = X - cost.x_goal, U - cost.u_goal
+    stage = np.einsum("ni,ij,nj->n", dX, cost.Q, dX) + np.einsum("ni,ij,nj->n", dU, cost.R, dU)
+    assert np.all(2 * np.einsum("ni,ij,nj->n", dX, term.P, xdot) + stage <= 1e-12)
+    # one dt of the closed-loop flow (fine RK4 with h evaluated continuously) lands in E_f
+    x = X[:200].copy()
+    steps = 400
+    for _ in range(steps):
+
+        def rhs(z):
+            return np.array(f.map(z.shape[0])(z.T, term.h(z).T)).T
+
+        h = DT / steps
+        k1 = rhs(x)
+        k2 = rhs(x + h / 2 * k1)
+        k3 = rhs(x + h / 2 * k2)
+        k4 = rhs(x + h * k3)
+        x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    assert np.all(term.V(x) <= term.alpha_v * (1 + 1e-9))
+
+
+def test_deterministic_given_seed():
+    _, _, _, F, args = setup()
+    a = discrete_terminal(F, *args, seed=4, samples=500)
+    b = discrete_terminal(F, *args, seed=4, samples=500)
+    assert a.alpha == b.alpha and a.alpha_v == b.alpha_v
+    assert np.array_equal(a.P, b.P)
+
+
+def test_cost_scale_scales_riccati():
+    _, cost, _, F, args = setup()
+    scaled = discrete_terminal(F, *args, cost_scale=DT, samples=500)
+    A, B = linearise(F, cost.x_goal, cost.u_goal)
+    P, _ = solve_dare(A, B, DT * cost.Q, DT * cost.R)
+    assert np.allclose(scaled.P, 1.5 * P)
+
+
+def test_decrease_binding_for_loose_boxes():
+    """With loose boxes the nonlinear decrease, not a box, limits alpha, and it still holds on Phi."""
+    robot, cost, _, F, _ = setup()
+    x_min, x_max, u_min, u_max = 10 * robot.x_min, 10 * robot.x_max, 100 * robot.u_min, 100 * robot.u_max
+    term = discrete_terminal(
+        F, cost.Q, cost.R, cost.x_goal, cost.u_goal, x_min, x_max, u_min, u_max, samples=1000
+    )
+    # level allowed by the boxes alone (support function of the ellipsoid)
+    p_inv = np.linalg.inv(term.P)
+    room_x = np.minimum(x_max - cost.x_goal, cost.x_goal - x_min)
+    room_u = np.minimum(u_max - cost.u_goal, cost.u_goal - u_min)
+    linear = min(
+        np.min(room_x**2 / np.diag(p_inv)),
+        np.min(room_u**2 / np.einsum("ij,jk,ik->i", term.K, p_inv, term.K)),
+    )
+    assert term.alpha < 0.5 * linear
+    X = phi_samples(term, 4000, seed=77)
+    U = term.h(X)
+    X_next = np.array(F.map(X.shape[0])(X.T, U.T)).T
+    dX, dU = X - cost.x_goal, U - cost.u_goal
+    stage = np.einsum("ni,ij,nj->n", dX, cost.Q, dX) + np.einsum("ni,ij,nj->n", dU, cost.R, dU)
+    assert np.all(term.V(X_next) - term.V(X) <= -stage + 1e-12)
+    assert np.all(term.V(X_next) <= term.alpha_v)
+    # a larger inflation leaves more room for the nonlinear remainder: a larger set (in state space)
+    wider = discrete_terminal(
+        F, cost.Q, cost.R, cost.x_goal, cost.u_goal, x_min, x_max, u_min, u_max, samples=1000, inflation=3.0
+    )
+    assert wider.alpha / 3.0 > term.alpha / 1.5
+
+
+def test_serialisation_round_trip():
+    term = terminal_d()
+    back = TerminalIngredients.from_dict(term.to_dict())
+    assert np.array_equal(back.P, term.P) and back.alpha == term.alpha and back.time_model == term.time_model
+
+
+def test_lipschitz_of_v():
+    term = terminal_d()
+    assert term.lipschitz == pytest.approx(2 * math.sqrt(term.alpha * np.linalg.eigvalsh(term.P).max()))
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"tightening": -1.0}, "tightening"),
+        ({"tightening": 10.0}, "x_goal must lie"),
+        ({"samples": 1}, "samples"),
+        ({"seed": -1}, "seed"),
+        ({"cost_scale": 0.0}, "cost_scale"),
+        ({"inflation": 1.0}, "inflation"),
+        ({"backoff": 0.0}, "backoff"),
+        ({"alpha_v_gap": 1.0}, "alpha_v_gap"),
+    ],
+)
+def test_discrete_terminal_bad_input(kwargs, match):
+    _, _, _, F, args = setup()
+    with pytest.raises(ValueError, match=match):
+        discrete_terminal(F, *args, **kwargs)
+
+
+def test_bad_shapes_rejected():
+    robot, cost, f, F, args = setup()
+    with pytest.raises(ValueError, match="Q must have shape"):
+        discrete_terminal(F, np.eye(3), *args[1:])
+    with pytest.raises(ValueError, match="u_goal must lie"):
+        discrete_terminal(F, cost.Q, cost.R, cost.x_goal, robot.u_max * 2, *args[4:])
+    with pytest.raises(ValueError, match="dt"):
+        continuous_terminal(f, *args, dt=0.0)
+    with pytest.raises(ValueError, match="casadi.Function"):
+        discrete_terminal(lambda x, u: x, *args)
+
+
+def test_ingredients_validation():
+    term = terminal_d()
+    base = term.to_dict()
+    for change, match in [
+        ({"alpha_v": 2 * term.alpha}, "alpha_v"),
+        ({"alpha": -1.0}, "alpha"),
+        ({"time_model": "hybrid"}, "time_model"),
+        ({"P": -np.eye(4)}, "P must be positive definite"),
+        ({"K": np.zeros((3, 4))}, "K must have shape"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            TerminalIngredients.from_dict({**base, **change})
