@@ -22,8 +22,9 @@ class EventTriggeredMPC(TriggerAgent):
       `S_j = sigma alpha sum_{i=0..j} ||x_{k+j-i}||^omega` and `S'_(j-1)` the sum over `i = 0..j-1`, as
       printed in the paper. With those sums the two sides of (24b) differ by `sigma alpha ||x_k||^omega`
       only (the first state after the solve); reading `S'_(j-1)` as "the same expression one step
-      earlier" (`sum_{i=1..j} ||x_{k+j-i}||^omega`) would replace `x_k` by the newest state `x_{k+j}`. The environment provides both rules as the `sigma`-free ratios `ratio_24a` and
-      `ratio_24b`; a rule holds iff its ratio is `<= sigma`.
+      earlier" (`sum_{i=1..j} ||x_{k+j-i}||^omega`) would replace `x_k` by the newest state `x_{k+j}`.
+      The environment provides both rules as the `sigma`-free ratios `ratio_24a` and `ratio_24b`; a
+      rule holds iff its ratio is `<= sigma`.
     - `rule="continuous"` (19): hold while `(L_F s + L_E) e(t) + L_F mu(s) + L_E gamma(s) <= sigma L_Q(t)`,
       with the derived forms of PAPER_NOTES. It needs `time_model="continuous"`; the environment evaluates
       it at every plant sub-step, and the solve happens at the first control step after a violation: this

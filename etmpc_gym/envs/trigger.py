@@ -68,10 +68,10 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
     ## Info
     The torque environment's keys, plus `solved`, `forced`, `solve_failed`, `solve_time` (wall seconds of
     this step's solve, 0 on a hold), `applied_input`, `solver_status`, `n_solves`, `plan_age` (`m`),
-    `prediction_error`, the discrete rule's terms `L_Zj_e_j`, `S_j_over_sigma` (`alpha sum ||x||^omega`, so that
-    `S_j = sigma S_j_over_sigma`), `rule_24b_lhs` (`L_Zj e_j - L_Z(j-1) e_(j-1)`), `rule_24b_rhs_over_sigma`
-    (`alpha ||x_k||^omega`), and the continuous rule's sides `rule_19_lhs` and `rule_19_L_Q` (at the end of
-    the step).
+    `prediction_error`, the discrete rule's terms `L_Zj_e_j`, `S_j_over_sigma` (`alpha sum ||x||^omega`,
+    so that `S_j = sigma S_j_over_sigma`), `rule_24b_lhs` (`L_Zj e_j - L_Z(j-1) e_(j-1)`),
+    `rule_24b_rhs_over_sigma` (`alpha ||x_k||^omega`), and the continuous rule's sides `rule_19_lhs` and
+    `rule_19_L_Q` (at the end of the step).
 
     ## Arguments
     `robot` (or `env=` an existing `ManipulatorEnv`), `mpc_settings` (an `MPCSettings`; the environment's
