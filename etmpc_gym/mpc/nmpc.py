@@ -13,11 +13,15 @@ environments (`etmpc_gym.cost`), `V` and `alpha_v` from `etmpc_gym.mpc.terminal`
 time `r_j = gamma(j dt)` of (5). A Pontryagin difference of a box and a Euclidean ball shrinks every bound by
 the radius.
 
-The problem is a multiple-shooting NLP with the variables interleaved `x_0, u_0, x_1, ..., x_N`. The default
-backend is CasADi's `sqpmethod` with the `qrqp` QP solver and a constant Gauss-Newton Hessian (the Hessian
-of the quadratic cost; the dynamics' curvature is ignored), warm-started from the previous solution shifted
-by the steps elapsed, primal and dual. A failed solve never raises: `Plan.success` is `False` and
-`Plan.status` says why.
+The problem is a multiple-shooting NLP with the variables interleaved `x_0, u_0, x_1, ..., x_N` and `x_0`
+fixed by its bounds. The default backend is CasADi's `sqpmethod` with the `qrqp` QP solver and a constant
+Gauss-Newton Hessian (the Hessian of the quadratic cost; the dynamics' curvature is ignored), full steps
+(a warm solve is one iteration), warm-started from the previous solution shifted by the steps elapsed,
+primal and dual; a solve that fails is retried with a line search. The horizon is one RK4 step mapped N
+times, its NLP functions are compiled to C once and cached on disk (`etmpc_gym.mpc.compiled`), and the
+solver is called through CasADi's buffer interface. Measured here (N = 20, warm median of the solver's
+own time): 0.3 ms on the 2-link arm, 3-4 ms on UR5, 4-6 ms on Panda (`benchmarks/solver_speed.py`).
+A failed solve never raises: `Plan.success` is `False` and `Plan.status` says why.
 """
 
 from __future__ import annotations
@@ -42,22 +46,11 @@ __all__ = ["Plan", "RobustNMPC"]
 
 logger = logging.getLogger(__name__)
 
-# Above this many expression nodes in the inlined horizon, the NLP is built with MX calls of F (fast to
-# build) instead of SX (faster to evaluate, slow to build for 6-7 DoF arms).
-_SX_NODE_BUDGET = 60_000
-
 
 # sqpmethod statuses that still leave a usable iterate when it is feasible (checked in `solve`): at a
 # converged point the step can shrink below its floor; a real-time iteration stops at one iteration.
 _ACCEPTABLE = ("Search_Direction_Becomes_Too_Small",)
 _ACCEPTABLE_RTI = (*_ACCEPTABLE, "Maximum_Iterations_Exceeded")
-
-
-def _solver_time(stats: dict[str, Any]) -> float:
-    """The solver's own wall time: ipopt reports a total, sqpmethod its parts."""
-    if "t_wall_total" in stats:
-        return float(stats["t_wall_total"])
-    return float(sum(v for k, v in stats.items() if k.startswith("t_wall_")))
 
 
 @dataclass(frozen=True, eq=False)
@@ -240,43 +233,36 @@ class RobustNMPC:
     def _build(self) -> None:
         s, robot, cost = self.settings, self.robot, self.cost
         nx, nu, n = robot.nx, robot.nu, s.horizon
-        inlined = self.F.n_nodes() * n <= _SX_NODE_BUDGET if isinstance(self.F, ca.Function) else True
-        sym = ca.SX if inlined else ca.MX
-        xs = [sym.sym(f"x{k}", nx) for k in range(n + 1)]
-        us = [sym.sym(f"u{k}", nu) for k in range(n)]
-        x_init = sym.sym("x_init", nx)
-        xg, ug = ca.DM(cost.x_goal), ca.DM(cost.u_goal)
-        q, r = ca.DM(cost.Q), ca.DM(cost.R)
-        p_matrix = ca.DM(self.terminal.P)
-
-        objective = 0
-        constraints = [xs[0] - x_init]
-        for k in range(n):
-            dx, du = xs[k] - xg, us[k] - ug
-            objective += ca.bilin(q, dx, dx) + ca.bilin(r, du, du)
-            constraints.append(xs[k + 1] - self.F(xs[k], us[k]))
-        dx_n = xs[n] - xg
-        if s.terminal != "none":
-            objective += ca.bilin(p_matrix, dx_n, dx_n)
-        if s.terminal == "set":
-            constraints.append(ca.bilin(p_matrix, dx_n, dx_n))
-
-        variables = []
-        for k in range(n):
-            variables += [xs[k], us[k]]
-        variables.append(xs[n])
-        w = ca.vertcat(*variables)
-        g = ca.vertcat(*constraints)
-        nlp = {"x": w, "p": x_init, "f": objective, "g": g}
-
-        # Layout of w: stage k holds x_k then u_k; x_N last.
         stride = nx + nu
+        n_w = n * stride + nx
+        w = ca.MX.sym("w", n_w)
+        stages = ca.reshape(w[: n * stride], stride, n)
+        xs, us, x_n = stages[:nx, :], stages[nx:, :], w[n * stride :]
+        # One RK4 step written once and mapped over the horizon, on a dynamics function whose
+        # derivatives come from its own (small) Jacobian: compact generated code, fast to compile.
+        step = _chained_rk4(self.f, s.dt)
+        gaps = ca.horzcat(xs[:, 1:], x_n) - step.map(n, "serial")(xs, us)
+        dx = xs - ca.repmat(ca.DM(cost.x_goal), 1, n)
+        du = us - ca.repmat(ca.DM(cost.u_goal), 1, n)
+        objective = ca.sum2(ca.sum1(dx * ca.mtimes(ca.DM(cost.Q), dx)))
+        objective += ca.sum2(ca.sum1(du * ca.mtimes(ca.DM(cost.R), du)))
+        dx_n = x_n - ca.DM(cost.x_goal)
+        terminal_value = ca.bilin(ca.DM(self.terminal.P), dx_n, dx_n)
+        if s.terminal != "none":
+            objective += terminal_value
+        constraints = [ca.vec(gaps)]
+        if s.terminal == "set":
+            constraints.append(terminal_value)
+        g = ca.vertcat(*constraints)
+        nlp = {"x": w, "f": objective, "g": g}
+
+        # Layout of w: stage k holds x_k then u_k; x_N last. x_0 is fixed by its bounds at every solve
+        # (not by an equality constraint), which keeps the QP in the plain OCP shape.
         self._x_index = np.array([np.arange(nx) + k * stride for k in range(n + 1)])
         self._u_index = np.array([np.arange(nu) + nx + k * stride for k in range(n)])
-        self._n_w = int(w.numel())
+        self._n_w = n_w
         self._n_g = int(g.numel())
-
-        lbw, ubw = np.full(self._n_w, -np.inf), np.full(self._n_w, np.inf)
+        lbw, ubw = np.full(n_w, -np.inf), np.full(n_w, np.inf)
         for j in range(1, n + 1):
             lbw[self._x_index[j]] = robot.x_min + self.radii[j]
             ubw[self._x_index[j]] = robot.x_max - self.radii[j]
@@ -289,67 +275,78 @@ class RobustNMPC:
         self._bounds = {"lbx": lbw, "ubx": ubw, "lbg": lbg, "ubg": ubg}
 
         start = time.perf_counter()
-        self._solver = self._make_solver(nlp, s.max_iter)
-        self._rti_solver = self._make_solver(nlp, 1) if s.real_time_iteration else None
+        self.build_log: dict[str, Any] = {}
+        self._solver = self._make_solver(nlp, s.max_iter, fast=True)
+        self._rti_solver = self._make_solver(nlp, 1, fast=True) if s.real_time_iteration else None
+        # Full steps (no line search) make warm solves one iteration long; when that fails, the same
+        # problem is retried with a line search (interpreted: it is rarely needed).
+        self._fallback = self._make_solver(nlp, s.max_iter, fast=False) if s.backend == "sqp" else None
         self.build_time = time.perf_counter() - start
-        self._cost_fn = ca.Function("J", [w, x_init], [objective])
+        self._cost_fn = ca.Function("J", [w], [objective])
 
     def _gauss_newton_hessian(self, nlp: dict[str, Any]) -> ca.Function:
         """Constant Hessian of the quadratic objective, as sqpmethod's `hess_lag` (full, symmetric)."""
-        w, p = nlp["x"], nlp["p"]
-        w_sx = ca.SX.sym("w", w.numel())
         nx, n = self.robot.nx, self.settings.horizon
         blocks = []
         for _ in range(n):
             blocks += [2 * self.cost.Q, 2 * self.cost.R]
-        terminal = 2 * self.terminal.P if self.settings.terminal != "none" else np.zeros((nx, nx))
-        blocks.append(terminal)
-        hessian = ca.diagcat(*[ca.DM(block) for block in blocks])
+        blocks.append(2 * self.terminal.P if self.settings.terminal != "none" else np.zeros((nx, nx)))
+        hessian = ca.sparsify(ca.diagcat(*[ca.DM(block) for block in blocks]))
+        w = ca.SX.sym("w", nlp["x"].numel())
+        p = ca.SX.sym("p", 0)
         lam_f = ca.SX.sym("lam_f")
         lam_g = ca.SX.sym("lam_g", nlp["g"].numel())
-        p_sx = ca.SX.sym("p", p.numel())
         return ca.Function(
             "nlp_hess_l",
-            [w_sx, p_sx, lam_f, lam_g],
-            [lam_f * ca.SX(ca.sparsify(hessian))],
+            [w, p, lam_f, lam_g],
+            [lam_f * ca.SX(hessian)],
             ["x", "p", "lam_f", "lam_g"],
             ["hess_gamma_x_x"],
         )
 
-    def _make_solver(self, nlp: dict[str, Any], max_iter: int) -> ca.Function:
+    def _make_solver(self, nlp: dict[str, Any], max_iter: int, fast: bool) -> _BufferedSolver:
         s = self.settings
-        if s.backend == "sqp":
+        if s.backend == "ipopt":
             options = {
-                "qpsol": "qrqp",
-                "qpsol_options": {
-                    "print_iter": False,
-                    "print_header": False,
-                    "print_info": False,
-                    "error_on_fail": False,
-                },
-                "hess_lag": self._gauss_newton_hessian(nlp),
-                "max_iter": max_iter,
-                "tol_pr": s.tol,
-                "tol_du": s.tol,
-                "min_step_size": 1e-12,
-                "print_header": False,
-                "print_iteration": False,
-                "print_status": False,
+                "ipopt.print_level": 0,
+                "ipopt.sb": "yes",
+                "ipopt.tol": s.tol,
+                "ipopt.max_iter": max_iter,
+                "ipopt.warm_start_init_point": "yes",
+                "ipopt.mu_init": 1e-3,
                 "print_time": False,
                 "error_on_fail": False,
             }
-            return ca.nlpsol("nmpc", "sqpmethod", nlp, options)
+            return _BufferedSolver(ca.nlpsol("nmpc", "ipopt", nlp, options))
         options = {
-            "ipopt.print_level": 0,
-            "ipopt.sb": "yes",
-            "ipopt.tol": s.tol,
-            "ipopt.max_iter": max_iter,
-            "ipopt.warm_start_init_point": "yes",
-            "ipopt.mu_init": 1e-3,
+            "qpsol": "qrqp",
+            "qpsol_options": {
+                "print_iter": False,
+                "print_header": False,
+                "print_info": False,
+                "error_on_fail": False,
+            },
+            "hess_lag": self._gauss_newton_hessian(nlp),
+            "max_iter": max_iter,
+            "tol_pr": s.tol,
+            "tol_du": s.tol,
+            "min_step_size": 1e-12,
+            "print_header": False,
+            "print_iteration": False,
+            "print_status": False,
             "print_time": False,
             "error_on_fail": False,
         }
-        return ca.nlpsol("nmpc", "ipopt", nlp, options)
+        if not fast:
+            return _BufferedSolver(ca.nlpsol("nmpc_ls", "sqpmethod", nlp, options))
+        options["max_iter_ls"] = 0
+        if not s.compile:
+            return _BufferedSolver(ca.nlpsol("nmpc", "sqpmethod", nlp, options))
+        from etmpc_gym.mpc.compiled import compiled_nlpsol
+
+        solver, log = compiled_nlpsol("nmpc", "sqpmethod", nlp, options)
+        self.build_log = log
+        return _BufferedSolver(solver)
 
     # -- solving --------------------------------------------------------------------------------------
     def reset(self) -> None:
@@ -377,55 +374,58 @@ class RobustNMPC:
             raise ValueError(f"x must have shape ({self.robot.nx},), got {x.shape}")
         if not np.all(np.isfinite(x)):
             return self._failed(x, "non-finite state", start)
+        warm = warm_start and self._warm is not None
         guess = self._initial_guess(x, shift if warm_start else None)
-        solver = self._solver
-        if self._rti_solver is not None and warm_start and self._warm is not None:
-            solver = self._rti_solver
+        solver = self._rti_solver if (self._rti_solver is not None and warm) else self._solver
         try:
-            solution = solver(p=x, **guess, **self._bounds)
+            stats, solver_time = solver.solve(guess, self._bounds, self._x_index[0], x)
+            success, status = self._judge(solver, stats)
+            if not success and self._fallback is not None and solver is not self._rti_solver:
+                stats, more = self._fallback.solve(guess, self._bounds, self._x_index[0], x)
+                solver_time += more
+                solver = self._fallback
+                success, status = self._judge(solver, stats)
         except RuntimeError as err:  # CasADi raises on evaluation errors (e.g. NaN in the dynamics)
             return self._failed(x, f"solver error: {err}", start)
-        stats = solver.stats()
-        w = np.asarray(solution["x"]).ravel()
+        w = solver.outputs["x"].copy()
+        if not np.all(np.isfinite(w)):
+            return self._failed(x, f"non-finite iterate ({status})", start)
+        if success:
+            self._warm = {
+                "w": w,
+                "lam_x": solver.outputs["lam_x"].copy(),
+                "lam_g": solver.outputs["lam_g"].copy(),
+            }
+        else:
+            self._warm = None
+        x_plan = w[self._x_index]
+        x_plan[0] = x
+        return Plan(
+            u=w[self._u_index],
+            x=x_plan,
+            cost=float(solver.outputs["f"][0]),
+            success=success,
+            status=status,
+            iterations=int(stats.get("iter_count", 0)),
+            wall_time=time.perf_counter() - start,
+            solver_time=solver_time,
+        )
+
+    def _judge(self, solver: _BufferedSolver, stats: dict[str, Any]) -> tuple[bool, str]:
         status = str(stats.get("return_status", "unknown"))
         success = bool(stats.get("success", False))
         if not success and solver is self._rti_solver:
             # A real-time iteration stops after one QP by design; its iterate is the plan.
             success = status in _ACCEPTABLE_RTI
         elif not success and self.settings.backend == "sqp" and status in _ACCEPTABLE:
-            success = self._feasible(np.asarray(solution["g"]).ravel(), w)
-        if not np.all(np.isfinite(w)):
-            return self._failed(x, f"non-finite iterate ({status})", start)
-        u_plan = w[self._u_index]
-        x_plan = w[self._x_index]
-        x_plan[0] = x
-        if success:
-            self._warm = {
-                "w": w,
-                "lam_x": np.asarray(solution["lam_x"]).ravel(),
-                "lam_g": np.asarray(solution["lam_g"]).ravel(),
-            }
-        else:
-            self._warm = None
-        return Plan(
-            u=u_plan,
-            x=x_plan,
-            cost=float(solution["f"]),
-            success=success,
-            status=status,
-            iterations=int(stats.get("iter_count", 0)),
-            wall_time=time.perf_counter() - start,
-            solver_time=_solver_time(stats),
-        )
+            success = self._feasible(solver.outputs["g"], solver.outputs["x"])
+        return success, status
 
     def _feasible(self, g: np.ndarray, w: np.ndarray, tol: float = 1e-6) -> bool:
         b = self._bounds
-        return bool(
-            np.all(g >= b["lbg"] - tol)
-            and np.all(g <= b["ubg"] + tol)
-            and np.all(w >= b["lbx"] - tol)
-            and np.all(w <= b["ubx"] + tol)
-        )
+        inside = (w >= b["lbx"] - tol) & (w <= b["ubx"] + tol)
+        inside[self._x_index[0]] = True  # fixed to the measurement at every solve
+        return bool(np.all(g >= b["lbg"] - tol) and np.all(g <= b["ubg"] + tol) and np.all(inside))
 
     def _failed(self, x: np.ndarray, reason: str, start: float) -> Plan:
         n = self.settings.horizon
@@ -447,7 +447,7 @@ class RobustNMPC:
             w = np.empty(self._n_w)
             w[self._x_index] = x
             w[self._u_index] = self.cost.u_goal
-            return {"x0": w}
+            return {"x0": w, "lam_x0": np.zeros(self._n_w), "lam_g0": np.zeros(self._n_g)}
         shift = int(min(max(shift, 0), n))
         old = self._warm["w"]
         x_old, u_old = old[self._x_index], old[self._u_index]
@@ -456,14 +456,16 @@ class RobustNMPC:
         x_new[: n + 1 - shift] = x_old[shift:]
         u_new[: n - shift] = u_old[shift:]
         for k in range(n - shift, n):  # pad with the terminal controller
-            u_new[k] = self.terminal.h(x_new[k])
+            u_new[k] = np.clip(self.terminal.h(x_new[k]), self.robot.u_min, self.robot.u_max)
             x_new[k + 1] = np.asarray(self.F(x_new[k], u_new[k])).ravel()
         x_new[0] = x
         w = np.empty(self._n_w)
         w[self._x_index] = x_new
         w[self._u_index] = u_new
         lam_x = self._shift_multipliers(self._warm["lam_x"], shift, self.robot.nx + self.robot.nu)
-        lam_g = self._shift_multipliers(self._warm["lam_g"], shift, self.robot.nx)
+        n_gaps = n * self.robot.nx
+        lam_g = self._warm["lam_g"].copy()
+        lam_g[:n_gaps] = self._shift_multipliers(lam_g[:n_gaps], shift, self.robot.nx)
         return {"x0": w, "lam_x0": lam_x, "lam_g0": lam_g}
 
     @staticmethod
@@ -488,4 +490,60 @@ class RobustNMPC:
         w = np.empty(self._n_w)
         w[self._x_index] = plan.x
         w[self._u_index] = plan.u
-        return float(self._cost_fn(w, plan.x[0]))
+        return float(self._cost_fn(w))
+
+
+def _chained_rk4(f: ca.Function, dt: float) -> ca.Function:
+    """The RK4 step of `etmpc_gym.mpc.symbolic.rk4_step` in MX over four calls of `f`.
+
+    `f` is wrapped with `jac_penalty = 0`, so CasADi differentiates its calls through its full Jacobian
+    (one small SX function) instead of forward sweeps through the articulated-body expression: the NLP's
+    generated code shrinks about tenfold on a 6-7 DoF arm (7 MB -> 0.8 MB of C on UR5).
+    """
+    x_sx = ca.SX.sym("x", f.sparsity_in(0))
+    u_sx = ca.SX.sym("u", f.sparsity_in(1))
+    f_jac = ca.Function("f_jac", [x_sx, u_sx], [f(x_sx, u_sx)], ["x", "u"], ["xdot"], {"jac_penalty": 0})
+    x = ca.MX.sym("x", f.sparsity_in(0))
+    u = ca.MX.sym("u", f.sparsity_in(1))
+    k1 = f_jac(x, u)
+    k2 = f_jac(x + dt / 2 * k1, u)
+    k3 = f_jac(x + dt / 2 * k2, u)
+    k4 = f_jac(x + dt * k3, u)
+    return ca.Function("F_chain", [x, u], [x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)], ["x", "u"], ["x_next"])
+
+
+class _BufferedSolver:
+    """An `nlpsol` called through CasADi's buffer interface: numpy arrays bound once, no conversions.
+
+    A plain call converts every numpy argument to a CasADi matrix (about 0.1 ms each here), which costs
+    more than a warm solve of the 2-link arm.
+    """
+
+    def __init__(self, solver: ca.Function) -> None:
+        self.solver = solver
+        self.inputs = {name: np.zeros(solver.nnz_in(i)) for i, name in enumerate(solver.name_in())}
+        self.outputs = {name: np.zeros(solver.nnz_out(i)) for i, name in enumerate(solver.name_out())}
+        self._buffer, self._trigger = solver.buffer()
+        for i, name in enumerate(solver.name_in()):
+            self._buffer.set_arg(i, memoryview(self.inputs[name]))
+        for i, name in enumerate(solver.name_out()):
+            self._buffer.set_res(i, memoryview(self.outputs[name]))
+
+    def solve(
+        self,
+        guess: dict[str, np.ndarray],
+        bounds: dict[str, np.ndarray],
+        x0_index: np.ndarray,
+        x0: np.ndarray,
+    ) -> tuple[dict[str, Any], float]:
+        """Solve with the initial guess and bounds (`x_0` fixed to `x0`); return stats and seconds."""
+        for name, value in guess.items():
+            self.inputs[name][:] = value
+        for name, value in bounds.items():
+            self.inputs[name][:] = value
+        self.inputs["lbx"][x0_index] = x0
+        self.inputs["ubx"][x0_index] = x0
+        start = time.perf_counter()
+        self._trigger()
+        elapsed = time.perf_counter() - start
+        return self._buffer.stats(), elapsed

@@ -64,6 +64,8 @@ class MPCSettings:
         seed: Seed of the sampling (the constants are deterministic given it).
         cache: Cache the terminal set and the constants on disk (`ETMPC_GYM_CACHE`, default
             `~/.cache/etmpc_gym`).
+        compile: Generate C for the NLP functions and compile it once with the system C compiler, cached
+            on disk (`etmpc_gym.mpc.compiled`); without a compiler the interpreted solver is used.
     """
 
     horizon: int = 20
@@ -84,6 +86,7 @@ class MPCSettings:
     safety_factor: float = 1.1
     seed: int = 0
     cache: bool = True
+    compile: bool = True
 
     def __post_init__(self) -> None:
         if not (isinstance(self.horizon, int | np.integer) and self.horizon >= 1):

@@ -32,7 +32,8 @@ def test_every_trigger_id_is_covered() -> None:
 
 @pytest.mark.parametrize(("env_id", "kwargs"), TRIGGER_CASES)
 def test_check_env(env_id: str, kwargs: dict) -> None:
-    settings = MPCSettings(horizon=4, constants_samples=200)
+    # The API is under test, not the speed: skip compiling the 6-7 DoF solvers.
+    settings = MPCSettings(horizon=4, constants_samples=200, compile=False)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         env = gym.make(
@@ -207,7 +208,7 @@ def test_bad_action() -> None:
 
 def test_make_trigger_env_from_a_torque_env() -> None:
     torque = gym.make("etmpc_gym/UR5-v0", dt=0.05)
-    env = make_trigger_env(torque, MPCSettings(horizon=3, constants_samples=100))
+    env = make_trigger_env(torque, MPCSettings(horizon=3, constants_samples=100, compile=False))
     assert isinstance(env, TriggerEnv) and env.torque_env is torque.unwrapped
     with pytest.raises(ValueError, match="robot="):
         TriggerEnv()

@@ -166,3 +166,11 @@ def test_real_time_iteration(two_link) -> None:
 def test_bad_settings(kwargs: dict, message: str) -> None:
     with pytest.raises(ValueError, match=message):
         MPCSettings(**kwargs)
+
+
+def test_compiled_and_interpreted_solvers_agree(mpc, two_link) -> None:
+    interpreted = RobustNMPC(two_link, horizon=N_TEST, compile=False)
+    a = mpc.solve(two_link.x_start, warm_start=False)
+    b = interpreted.solve(two_link.x_start, warm_start=False)
+    assert a.success and b.success
+    np.testing.assert_allclose(a.u, b.u, atol=1e-8)

@@ -1,0 +1,275 @@
+"""Compare triggering agents: agents x robots x disturbances x seeds, on the same trigger environments.
+
+Per run: solves and % saved against periodic NMPC (period 1, the baseline of every scenario), closed-loop
+cost and its ratio to periodic, RMSE to the goal, final distance, ultimate bound (largest distance over
+the last 20 % of the steps), state-constraint violations (count, largest), solve time mean and p95, solve
+failures, mean and smallest steps between solves. Writes `compare.csv` (one row per run),
+`compare.md` (means over seeds) and `pareto.png` (solves against cost, one marker per agent).
+
+The rule study (`--rule-study`, on by default) explains the event-triggered agent with data: the terms
+of (24a) in a perturbed run on the 2-link arm (which one dominates), and how `sigma`, the constants'
+safety factor and the region where they are estimated move its number of solves.
+
+    python -m benchmarks.compare --out results/compare
+    python -m benchmarks.compare --robots two_link ur5 --disturbances uniform:0.01 box:0.02 --seeds 0 1 2
+
+Agent specs: `periodic:K`, `et:SIGMA` (discrete rule), `threshold:EPS`, `random:P`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import warnings
+from collections import defaultdict
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+import etmpc_gym  # noqa: F401  (registers the environments)
+from agents import EventTriggeredMPC, PeriodicMPC, RandomTrigger, ThresholdTrigger
+from benchmarks.common import run_episode, summarize
+from etmpc_gym.mpc.settings import MPCSettings
+
+DEFAULT_AGENTS = (
+    "periodic:1",
+    "periodic:2",
+    "periodic:4",
+    "et:0.5",
+    "threshold:0.005",
+    "threshold:0.02",
+    "random:0.3",
+)
+DEFAULT_DISTURBANCES = ("uniform:0.01",)
+BASELINE = "periodic:1"
+
+
+def make_agent(spec: str, env: gym.Env, seed: int) -> Any:
+    """Build an agent from its spec (`kind:parameter`)."""
+    kind, _, value = spec.partition(":")
+    factories: dict[str, Callable[[], Any]] = {
+        "periodic": lambda: PeriodicMPC(env, int(value or 1)),
+        "et": lambda: EventTriggeredMPC(env, "discrete", float(value or 0.5)),
+        "et_continuous": lambda: EventTriggeredMPC(env, "continuous", float(value or 0.5)),
+        "threshold": lambda: ThresholdTrigger(env, float(value or 0.01)),
+        "random": lambda: RandomTrigger(env, float(value or 0.5), seed=seed),
+    }
+    if kind not in factories:
+        raise ValueError(f"unknown agent {spec!r}; use one of {', '.join(k + ':<value>' for k in factories)}")
+    return factories[kind]()
+
+
+def parse_disturbance(spec: str) -> tuple[str, float | None]:
+    """`"uniform:0.01"` -> `("uniform", 0.01)`; `"none"` -> `("none", None)`."""
+    name, _, bound = spec.partition(":")
+    return name, (float(bound) if bound else None)
+
+
+def make_env(robot: str, disturbance: str, steps: int, settings: MPCSettings) -> gym.Env:
+    """The trigger environment of one scenario (no solve price: the cost is measured separately)."""
+    name, bound = parse_disturbance(disturbance)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # robust bound and tightening cap warnings
+        return gym.make(
+            "etmpc_gym/ManipulatorTrigger-v0",
+            robot=robot,
+            disturbance=name,
+            disturbance_bound=bound,
+            mpc_settings=settings,
+            solve_penalty=0.0,
+            max_episode_steps=steps,
+        )
+
+
+def compare(
+    robots: list[str],
+    disturbances: list[str],
+    agents: list[str],
+    seeds: list[int],
+    steps: int,
+    settings: MPCSettings,
+) -> list[dict[str, Any]]:
+    """Run every cell; return one row of metrics per (robot, disturbance, seed, agent)."""
+    rows = []
+    agents = [BASELINE, *[a for a in agents if a != BASELINE]]
+    for robot in robots:
+        for disturbance in disturbances:
+            env = make_env(robot, disturbance, steps, settings)
+            for seed in seeds:
+                logs = {spec: run_episode(env, make_agent(spec, env, seed), seed) for spec in agents}
+                for spec, log in logs.items():
+                    row = {"robot": robot, "disturbance": disturbance, "seed": seed, "agent": spec}
+                    row.update(summarize(log, logs[BASELINE]))
+                    rows.append(row)
+                    print(
+                        f"{robot:10s} {disturbance:14s} seed {seed} {spec:16s} solves {row['solves']:4d} "
+                        f"saved {row['solves_saved_pct']:6.1f} % cost ratio {row['cost_ratio']:.4f} "
+                        f"violations {row['violations']}"
+                    )
+    return rows
+
+
+def rule_study(steps: int, settings: MPCSettings, disturbance: str = "uniform:0.01", seed: int = 0) -> dict:
+    """Why the discrete rule triggers: its terms, and how sigma, safety factor and region move it."""
+    env = make_env("two_link", disturbance, steps, settings)
+    log = run_episode(env, EventTriggeredMPC(env, "discrete", 0.5), seed)
+    constants = env.unwrapped.mpc.constants
+    horizon = settings.horizon
+    terms = {
+        "L_Z0": constants.L_Z(0, horizon),
+        "L_Z(N-1)": constants.L_Z(horizon - 1, horizon),
+        "L_fd^(N-1)": float(constants.L_fd) ** (horizon - 1),
+        "median e_j": float(np.median(log.prediction_error)),
+        "median L_Zj e_j": float(np.median(log.lhs_24a)),
+        "median alpha sum ||x||^2": float(np.median(log.sum_24a)),
+        "median ratio_24a (sigma needed)": float(np.median(np.asarray(log.ratio_24a))),
+    }
+    sweep = []
+    for region in ("box", "terminal"):
+        for safety in (1.0, 1.1, 2.0):
+            variant = MPCSettings(
+                horizon=horizon,
+                dt=settings.dt,
+                constants_region=region,
+                safety_factor=safety,
+                max_tightening=settings.max_tightening,
+            )
+            env_v = make_env("two_link", disturbance, steps, variant)
+            for sigma in (0.1, 0.5, 0.99):
+                run = run_episode(env_v, EventTriggeredMPC(env_v, "discrete", sigma), seed)
+                sweep.append(
+                    {
+                        "region": region,
+                        "safety_factor": safety,
+                        "sigma": sigma,
+                        "solves": int(np.sum(run.solved)),
+                        "L_fd": env_v.unwrapped.mpc.constants.L_fd,
+                        "median_ratio_24a": float(np.median(run.ratio_24a)),
+                    }
+                )
+    return {"terms": terms, "sweep": sweep, "steps": len(log.solved)}
+
+
+def aggregate(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Means over seeds per (robot, disturbance, agent)."""
+    groups: dict[tuple, list[dict]] = defaultdict(list)
+    for row in rows:
+        groups[(row["robot"], row["disturbance"], row["agent"])].append(row)
+    out = []
+    for (robot, disturbance, agent), members in groups.items():
+        mean = {"robot": robot, "disturbance": disturbance, "agent": agent, "seeds": len(members)}
+        for key in members[0]:
+            if key not in mean and isinstance(members[0][key], int | float) and key != "seed":
+                mean[key] = float(np.mean([m[key] for m in members]))
+        out.append(mean)
+    return out
+
+
+def markdown(table: list[dict[str, Any]], study: dict | None) -> str:
+    """The comparison table (and the rule study) in Markdown."""
+    lines = [
+        "| robot | disturbance | agent | solves | saved vs periodic | cost ratio | RMSE | ultimate bound | "
+        "violations | max violation | solve ms (mean / p95) | failures | steps between solves (mean / min) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in table:
+        cells = [
+            r["robot"],
+            r["disturbance"],
+            r["agent"],
+            f"{r['solves']:.1f}",
+            f"{r['solves_saved_pct']:.1f} %",
+            f"{r['cost_ratio']:.4f}",
+            f"{r['rmse']:.3f}",
+            f"{r['ultimate_bound']:.2e}",
+            f"{r['violations']:.1f}",
+            f"{r['max_violation']:.2e}",
+            f"{1e3 * r['solve_time_mean']:.2f} / {1e3 * r['solve_time_p95']:.2f}",
+            f"{r['solve_failures']:.1f}",
+            f"{r['mean_steps_between_solves']:.2f} / {r['min_steps_between_solves']:.0f}",
+        ]
+        lines.append("| " + " | ".join(cells) + " |")
+    if study:
+        lines += ["", "Rule study (two_link, perturbed, sigma = 0.5):", ""]
+        lines += [f"- {k}: {v:.3g}" for k, v in study["terms"].items()]
+        lines += [
+            "",
+            "| constants region | safety factor | sigma | L_fd | solves | median ratio_24a |",
+            "|---|---|---|---|---|---|",
+        ]
+        for s in study["sweep"]:
+            lines.append(
+                f"| {s['region']} | {s['safety_factor']} | {s['sigma']} | {s['L_fd']:.3g} | {s['solves']} / "
+                f"{study['steps']} | {s['median_ratio_24a']:.3g} |"
+            )
+    return "\n".join(lines) + "\n"
+
+
+def pareto(table: list[dict[str, Any]], path: Path) -> None:
+    """Solves against closed-loop cost, one marker per agent, one panel per scenario."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    scenarios = sorted({(r["robot"], r["disturbance"]) for r in table})
+    fig, axes = plt.subplots(1, len(scenarios), figsize=(5.2 * len(scenarios), 4), squeeze=False)
+    markers = "osD^v<>ph*"
+    agents = sorted({r["agent"] for r in table})
+    for ax, (robot, disturbance) in zip(axes[0], scenarios, strict=True):
+        for i, agent in enumerate(agents):
+            rows = [
+                r for r in table if (r["robot"], r["disturbance"], r["agent"]) == (robot, disturbance, agent)
+            ]
+            for r in rows:
+                ax.plot(r["solves"], r["cost"], markers[i % len(markers)], label=agent, markersize=8)
+        ax.set_xlabel("solves per episode")
+        ax.set_ylabel("closed-loop cost")
+        ax.set_title(f"{robot}, {disturbance}")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    """Run the comparison and write its outputs."""
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--robots", nargs="+", default=["two_link"])
+    parser.add_argument("--disturbances", nargs="+", default=list(DEFAULT_DISTURBANCES))
+    parser.add_argument("--agents", nargs="+", default=list(DEFAULT_AGENTS))
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    parser.add_argument("--steps", type=int, default=200)
+    parser.add_argument("--horizon", type=int, default=20)
+    parser.add_argument("--no-rule-study", action="store_true", help="skip the study of the discrete rule")
+    parser.add_argument("--quick", action="store_true", help="one seed, 60 steps, no rule study")
+    parser.add_argument("--out", type=Path, default=Path("results/compare"))
+    args = parser.parse_args(argv)
+    if args.quick:
+        args.seeds, args.steps, args.no_rule_study = args.seeds[:1], 60, True
+    settings = MPCSettings(horizon=args.horizon)
+    rows = compare(args.robots, args.disturbances, args.agents, args.seeds, args.steps, settings)
+    table = aggregate(rows)
+    study = None if args.no_rule_study else rule_study(args.steps, settings)
+    args.out.mkdir(parents=True, exist_ok=True)
+    with open(args.out / "compare.csv", "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    text = markdown(table, study)
+    (args.out / "compare.md").write_text(text)
+    (args.out / "compare.json").write_text(json.dumps({"table": table, "rule_study": study}, indent=2))
+    pareto(table, args.out / "pareto.png")
+    print(text)
+    print(f"wrote {args.out / 'compare.csv'}, compare.md, compare.json, pareto.png")
+    return {"rows": rows, "table": table, "rule_study": study}
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,259 @@
+"""The paper's example (Section V): the 2-link arm from [pi/2, 0, 0, 0] to 0, event-triggered NMPC.
+
+Runs the discrete-time rule (24a)/(24b) on `etmpc_gym/TwoLinkArmTrigger-v0`, nominal and perturbed, next
+to periodic NMPC on the same scenarios, and writes
+
+- `fig1_distance.png`: `||x - x_desired||` per time step, nominal (blue) and perturbed (red) (Fig. 1);
+- `fig2_triggers.png`: the trigger instants, 1 = solve, 0 = hold, nominal and perturbed (Fig. 2);
+- `fig3_rule_terms.png`: the two sides of (24a) in the perturbed run (why the rule triggers);
+- `paper_example.csv` (per step), `paper_example.json` and `paper_example.md` (summary).
+
+Every chosen parameter (the paper gives none) is in `PaperExample` below, and in the README.
+
+    python -m benchmarks.paper_example --out results/paper
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import warnings
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+import etmpc_gym  # noqa: F401  (registers the environments)
+from agents import EventTriggeredMPC, PeriodicMPC
+from benchmarks.common import EpisodeLog, run_episode, summarize
+from etmpc_gym.mpc.settings import MPCSettings
+
+
+@dataclass(frozen=True)
+class PaperExample:
+    """The parameters of the example, all in one place.
+
+    Attributes:
+        robot: The 2-link planar arm (`etmpc_gym/TwoLinkArm-v0`: the UR5's shoulder-lift and elbow).
+        dt: Control period (s).
+        horizon: NMPC horizon `N` (steps); `T_p = N dt = 1 s`.
+        steps: Length of each run (the paper's figures show about 100 steps).
+        sigma: The rule's `sigma` in (0, 1).
+        disturbance: Disturbance type: uniform in the Euclidean ball, on the joint velocities.
+        disturbance_bound: `gamma_d`, the bound on `||w_k||` (rad/s per step) of the perturbed run.
+        constants_region: Where the Lipschitz constants are estimated (`"box"`: X x U, as the theory asks).
+        safety_factor: Factor on the sampled Lipschitz estimates.
+        max_tightening: Cap of the tightening radii (fraction of the goal's margin to X).
+        seed: Seed of the perturbed run.
+    """
+
+    robot: str = "two_link"
+    dt: float = 0.05
+    horizon: int = 20
+    steps: int = 150
+    sigma: float = 0.5
+    disturbance: str = "uniform"
+    disturbance_bound: float = 0.01
+    constants_region: str = "box"
+    safety_factor: float = 1.1
+    max_tightening: float = 0.5
+    seed: int = 0
+
+    def settings(self) -> MPCSettings:
+        """The NMPC settings of the example."""
+        return MPCSettings(
+            horizon=self.horizon,
+            dt=self.dt,
+            constants_region=self.constants_region,
+            safety_factor=self.safety_factor,
+            max_tightening=self.max_tightening,
+        )
+
+    def env(self, perturbed: bool) -> gym.Env:
+        """The trigger environment of the nominal or the perturbed run."""
+        kwargs = {"disturbance": self.disturbance, "disturbance_bound": self.disturbance_bound}
+        with warnings.catch_warnings():
+            # The estimated robust bound is far below any visible disturbance: the NMPC warns, and the
+            # summary reports the bound.
+            warnings.simplefilter("ignore", RuntimeWarning)
+            return gym.make(
+                "etmpc_gym/ManipulatorTrigger-v0",
+                robot=self.robot,
+                dt=self.dt,
+                mpc_settings=self.settings(),
+                solve_penalty=0.0,
+                max_episode_steps=self.steps,
+                **(kwargs if perturbed else {}),
+            )
+
+
+def run(config: PaperExample) -> dict:
+    """Run the four episodes (event-triggered and periodic, nominal and perturbed)."""
+    logs: dict[str, EpisodeLog] = {}
+    constants = None
+    for perturbed in (False, True):
+        env = config.env(perturbed)
+        name = "perturbed" if perturbed else "nominal"
+        logs[f"et_{name}"] = run_episode(env, EventTriggeredMPC(env, "discrete", config.sigma), config.seed)
+        logs[f"periodic_{name}"] = run_episode(env, PeriodicMPC(env), config.seed)
+        mpc = env.unwrapped.mpc
+        constants = mpc.constants
+        robust_bound = mpc.robust_bound
+        radii = mpc.radii
+    summary = {
+        name: summarize(log, logs[name.replace("et_", "periodic_")] if name.startswith("et_") else None)
+        for name, log in logs.items()
+    }
+    return {
+        "config": asdict(config),
+        "summary": summary,
+        "constants": constants.to_dict(),
+        "L_Z0": constants.L_Z(0, config.horizon),
+        "robust_bound": robust_bound,
+        "tightening_radii": radii.tolist(),
+        "logs": logs,
+    }
+
+
+def write(result: dict, out: Path) -> list[Path]:
+    """Write the figures, the CSV, the JSON and the Markdown summary; return the paths."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out.mkdir(parents=True, exist_ok=True)
+    logs = result["logs"]
+    nominal, perturbed = logs["et_nominal"].as_arrays(), logs["et_perturbed"].as_arrays()
+    paths = []
+
+    fig, ax = plt.subplots(figsize=(6.4, 3.6))
+    for log, color, label in ((logs["et_nominal"], "b", "nominal"), (logs["et_perturbed"], "r", "perturbed")):
+        distance = [log.initial_distance, *log.distance]
+        ax.plot(range(len(distance)), distance, color=color, label=label)
+    ax.set_xlabel("time step")
+    ax.set_ylabel(r"dist $= \|x - x_{desired}\|$")
+    ax.set_title("Fig. 1: event-triggered NMPC (24a)/(24b), 2-link arm")
+    ax.legend()
+    fig.tight_layout()
+    paths.append(out / "fig1_distance.png")
+    fig.savefig(paths[-1], dpi=130)
+    plt.close(fig)
+
+    fig, axes = plt.subplots(2, 1, figsize=(6.4, 3.8), sharex=True)
+    for ax, arrays, color, label in (
+        (axes[0], nominal, "b", "nominal"),
+        (axes[1], perturbed, "r", "perturbed"),
+    ):
+        steps = np.arange(len(arrays["solved"]))
+        ax.vlines(steps[arrays["solved"]], 0, 1, color=color, linewidth=1)
+        ax.set_ylim(-0.1, 1.1)
+        ax.set_yticks([0, 1])
+        ax.set_ylabel(label)
+    axes[1].set_xlabel("time step")
+    axes[0].set_title("Fig. 2: triggering instants (1 = solve, 0 = hold)")
+    fig.tight_layout()
+    paths.append(out / "fig2_triggers.png")
+    fig.savefig(paths[-1], dpi=130)
+    plt.close(fig)
+
+    sigma = result["config"]["sigma"]
+    fig, ax = plt.subplots(figsize=(6.4, 3.6))
+    steps = np.arange(len(perturbed["lhs_24a"]))
+    ax.semilogy(steps, np.maximum(perturbed["lhs_24a"], 1e-300), "r-", label=r"$L_{Z_j} e_j$")
+    ax.semilogy(steps, np.maximum(sigma * perturbed["sum_24a"], 1e-300), "k--", label=r"$S_j$")
+    ax.set_xlabel("time step")
+    ax.set_title(f"(24a) in the perturbed run (sigma = {sigma:g}): hold iff red <= black")
+    ax.legend()
+    fig.tight_layout()
+    paths.append(out / "fig3_rule_terms.png")
+    fig.savefig(paths[-1], dpi=130)
+    plt.close(fig)
+
+    paths.append(out / "paper_example.csv")
+    with open(paths[-1], "w", newline="") as handle:
+        writer = csv.writer(handle)
+        columns = ["distance", "solved", "stage_cost", "prediction_error", "ratio_24a", "ratio_24b"]
+        writer.writerow(["step", *[f"{c}_{run}" for run in ("nominal", "perturbed") for c in columns]])
+        for k in range(len(nominal["distance"])):
+            row = [k]
+            for arrays in (nominal, perturbed):
+                row += [arrays[c][k] if k < len(arrays[c]) else "" for c in columns]
+            writer.writerow(row)
+
+    serialisable = {k: v for k, v in result.items() if k != "logs"}
+    paths.append(out / "paper_example.json")
+    paths[-1].write_text(json.dumps(serialisable, indent=2, default=float))
+    paths.append(out / "paper_example.md")
+    paths[-1].write_text(markdown(result))
+    return paths
+
+
+def markdown(result: dict) -> str:
+    """The summary table in Markdown."""
+    s = result["summary"]
+    c = result["constants"]
+    lines = [
+        "| run | solves | solves saved vs periodic | closed-loop cost | cost ratio | ultimate bound | "
+        "violations | solve time mean (ms) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for name in ("et_nominal", "periodic_nominal", "et_perturbed", "periodic_perturbed"):
+        row = s[name]
+        saved = f"{row['solves_saved_pct']:.0f} %" if "solves_saved_pct" in row else "-"
+        ratio = f"{row['cost_ratio']:.4f}" if "cost_ratio" in row else "-"
+        lines.append(
+            f"| {name.replace('_', ' ')} | {row['solves']} | {saved} | {row['cost']:.4f} | {ratio} | "
+            f"{row['ultimate_bound']:.2e} | {row['violations']} | {1e3 * row['solve_time_mean']:.2f} |"
+        )
+    lines += [
+        "",
+        f"Constants ({c['region']} region, safety factor {c['safety_factor']}): L_fd = {c['L_fd']:.3g}, "
+        f"L_V = {c['L_V']:.3g}, L_c = {c['L_c']:.3g}, alpha = lambda_min(Q) = {c['alpha_cost']:.3g}; "
+        f"L_Z0 = {result['L_Z0']:.3g}; estimated robust-feasibility bound {result['robust_bound']:.3g} "
+        f"(the perturbed run uses {result['config']['disturbance_bound']:g}).",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> dict:
+    """Run the example and write its outputs."""
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--out", type=Path, default=Path("results/paper"), help="output folder")
+    parser.add_argument("--seed", type=int, default=PaperExample.seed, help="seed of the perturbed run")
+    parser.add_argument("--steps", type=int, default=PaperExample.steps, help="steps per run")
+    parser.add_argument("--sigma", type=float, default=PaperExample.sigma, help="the rule's sigma")
+    parser.add_argument("--bound", type=float, default=PaperExample.disturbance_bound, help="gamma_d")
+    args = parser.parse_args(argv)
+    config = PaperExample(steps=args.steps, seed=args.seed, sigma=args.sigma, disturbance_bound=args.bound)
+    result = run(config)
+    paths = write(result, args.out)
+    print(markdown(result))
+    s = result["summary"]
+    for run_name in ("nominal", "perturbed"):
+        et, periodic = s[f"et_{run_name}"], s[f"periodic_{run_name}"]
+        print(
+            f"{run_name}: event-triggered {et['solves']} solves vs periodic {periodic['solves']} "
+            f"({et['solves_saved_pct']:.0f} % saved), cost {et['cost']:.4f} vs {periodic['cost']:.4f}, "
+            f"ultimate bound {et['ultimate_bound']:.2e}"
+        )
+    ratios = np.asarray(result["logs"]["et_perturbed"].ratio_24a)
+    finite = ratios[np.isfinite(ratios) & (ratios > 0)]
+    if len(finite):
+        print(
+            "perturbed: (24a) would hold only with sigma >= L_Zj e_j / (alpha sum): "
+            f"median {np.median(finite):.3g}, smallest {finite.min():.3g} (sigma must be < 1)"
+        )
+    print("wrote " + ", ".join(str(p) for p in paths))
+    if not math.isfinite(s["et_nominal"]["final_distance"]):
+        raise SystemExit("the nominal run diverged")
+    return result
+
+
+if __name__ == "__main__":
+    main()

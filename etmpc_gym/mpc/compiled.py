@@ -1,0 +1,96 @@
+"""NLP solvers whose functions are generated C, compiled once and cached on disk.
+
+CasADi's own `jit` recompiles in every process (17-66 s per solver measured here) and keeps no cache.
+`compiled_nlpsol` generates the C code of the NLP's functions (`generate_dependencies`), compiles it with
+the system C compiler into `$ETMPC_GYM_CACHE/nlp/<name>_<hash>.so` (the hash covers the generated source,
+the flags and the CasADi version), and loads the solver from the library. The write is atomic (temporary
+file, then `os.replace`), so concurrent builds never see half a library. Without a C compiler, or when
+compiling fails, it warns and returns the interpreted solver: slower, same results.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+import warnings
+from pathlib import Path
+from typing import Any
+
+import casadi as ca
+
+__all__ = ["COMPILE_FLAGS", "compiled_nlpsol", "nlp_cache_dir"]
+
+COMPILE_FLAGS = ("-O1",)
+
+
+def nlp_cache_dir() -> Path:
+    """`$ETMPC_GYM_CACHE/nlp`, default `~/.cache/etmpc_gym/nlp`."""
+    root = os.environ.get("ETMPC_GYM_CACHE") or str(Path("~/.cache/etmpc_gym").expanduser())
+    return Path(root).expanduser() / "nlp"
+
+
+def _compiler() -> str | None:
+    return os.environ.get("CC") or shutil.which("gcc") or shutil.which("cc")
+
+
+def compiled_nlpsol(
+    name: str,
+    plugin: str,
+    nlp: dict[str, Any],
+    options: dict[str, Any],
+    flags: tuple[str, ...] = COMPILE_FLAGS,
+) -> tuple[ca.Function, dict[str, Any]]:
+    """Build `nlpsol(name, plugin, nlp, options)` on compiled NLP functions, caching the library.
+
+    Returns:
+        The solver and a log: `compiled` (bool), `cache_hit` (bool), `library` (path or None), `reason`
+        (why it is not compiled, if so).
+    """
+    interpreted = ca.nlpsol(name, plugin, nlp, options)
+    compiler = _compiler()
+    if compiler is None:
+        return interpreted, {
+            "compiled": False,
+            "cache_hit": False,
+            "library": None,
+            "reason": "no C compiler",
+        }
+    with tempfile.TemporaryDirectory() as tmp:
+        here = os.getcwd()
+        os.chdir(tmp)  # generate_dependencies writes into the working directory
+        try:
+            interpreted.generate_dependencies(f"{name}_nlp.c")
+            source = Path(f"{name}_nlp.c").read_bytes()
+        finally:
+            os.chdir(here)
+    key = hashlib.sha256(source + " ".join(flags).encode() + ca.__version__.encode()).hexdigest()[:20]
+    folder = nlp_cache_dir()
+    library = folder / f"{name}_{key}.so"
+    hit = library.is_file()
+    if not hit:
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            c_file = folder / f"{name}_{key}.{os.getpid()}.c"
+            c_file.write_bytes(source)
+            partial = folder / f"{name}_{key}.so.{os.getpid()}.tmp"
+            subprocess.run(
+                [compiler, "-shared", "-fPIC", *flags, str(c_file), "-o", str(partial), "-lm"],
+                check=True,
+                capture_output=True,
+            )
+            os.replace(partial, library)
+            c_file.unlink(missing_ok=True)
+        except (OSError, subprocess.CalledProcessError) as err:
+            detail = getattr(err, "stderr", b"") or b""
+            warnings.warn(
+                f"compiling the NLP failed ({err}; {detail.decode(errors='replace')[:200]}): using the "
+                "interpreted solver",
+                RuntimeWarning,
+                stacklevel=3,
+            )
+            return interpreted, {"compiled": False, "cache_hit": False, "library": None, "reason": str(err)}
+    solver = ca.nlpsol(name, plugin, str(library), options)
+    return solver, {"compiled": True, "cache_hit": hit, "library": str(library), "reason": ""}

@@ -1,0 +1,28 @@
+from __future__ import annotations
+
+import csv
+
+import pytest
+
+from benchmarks.compare import main, make_agent, parse_disturbance
+
+
+def test_quick_comparison_writes_its_outputs(tmp_path) -> None:
+    out = main(["--quick", "--agents", "periodic:1", "et:0.5", "threshold:0.02", "--out", str(tmp_path)])
+    agents = {row["agent"] for row in out["rows"]}
+    assert agents == {"periodic:1", "et:0.5", "threshold:0.02"}
+    baseline = next(r for r in out["rows"] if r["agent"] == "periodic:1")
+    assert baseline["solves"] == 60 and baseline["solves_saved_pct"] == 0.0 and baseline["cost_ratio"] == 1.0
+    threshold = next(r for r in out["rows"] if r["agent"] == "threshold:0.02")
+    assert threshold["solves"] < 60
+    with open(tmp_path / "compare.csv") as handle:
+        assert len(list(csv.DictReader(handle))) == 3
+    assert (tmp_path / "pareto.png").stat().st_size > 0
+    assert "threshold:0.02" in (tmp_path / "compare.md").read_text()
+
+
+def test_specs() -> None:
+    assert parse_disturbance("uniform:0.01") == ("uniform", 0.01)
+    assert parse_disturbance("none") == ("none", None)
+    with pytest.raises(ValueError, match="unknown agent 'magic:1'"):
+        make_agent("magic:1", None, 0)
