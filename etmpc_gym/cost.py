@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from etmpc_gym._validation import spd_matrix
 from etmpc_gym.robots import Robot
 
 __all__ = ["QuadraticCost", "default_weights"]
@@ -29,19 +30,6 @@ def default_weights(robot: Robot) -> tuple[np.ndarray, np.ndarray]:
     q = np.diag(np.concatenate([np.full(robot.nv, POSITION_WEIGHT), np.full(robot.nv, VELOCITY_WEIGHT)]))
     r = np.diag(TORQUE_WEIGHT / np.asarray(robot.tau_max) ** 2)
     return q, r
-
-
-def _weight(matrix: np.ndarray | list | None, size: int, name: str) -> np.ndarray:
-    array = np.asarray(matrix, dtype=float)
-    if array.ndim == 1:
-        array = np.diag(array)
-    if array.shape != (size, size):
-        raise ValueError(f"{name} must be ({size}, {size}) or a diagonal of length {size}, got {array.shape}")
-    if not np.all(np.isfinite(array)) or not np.allclose(array, array.T):
-        raise ValueError(f"{name} must be finite and symmetric")
-    if np.linalg.eigvalsh(array).min() <= 0:
-        raise ValueError(f"{name} must be positive definite (smallest eigenvalue > 0)")
-    return array
 
 
 @dataclass(frozen=True, eq=False)
@@ -71,8 +59,8 @@ class QuadraticCost:
         """
         q_default, r_default = default_weights(robot)
         return cls(
-            Q=_weight(q_default if Q is None else Q, robot.nx, "Q"),
-            R=_weight(r_default if R is None else R, robot.nu, "R"),
+            Q=spd_matrix(q_default if Q is None else Q, "Q", robot.nx),
+            R=spd_matrix(r_default if R is None else R, "R", robot.nu),
             x_goal=np.array(robot.x_goal, dtype=float),
             u_goal=robot.u_goal,
         )

@@ -59,6 +59,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
+from etmpc_gym._validation import finite_vector, spd_matrix
 from etmpc_gym.mpc.terminal import TerminalIngredients
 
 __all__ = [
@@ -328,26 +329,6 @@ def _times(s: float | np.ndarray) -> np.ndarray:
 # ----------------------------------------------------------------------------------------------------------
 
 
-def _vector(value, size: int, name: str) -> np.ndarray:
-    array = np.array(value, dtype=float).reshape(-1)
-    if array.shape != (size,) or not np.all(np.isfinite(array)):
-        raise ValueError(f"{name} must be a finite vector of shape ({size},), got shape {np.shape(value)}")
-    return array
-
-
-def _matrix(value, size: int, name: str) -> np.ndarray:
-    array = np.array(value, dtype=float)
-    if array.ndim == 1:
-        array = np.diag(array)
-    if array.shape != (size, size) or not np.all(np.isfinite(array)) or not np.allclose(array, array.T):
-        raise ValueError(
-            f"{name} must be a finite symmetric ({size}, {size}) matrix, got shape {array.shape}"
-        )
-    if np.linalg.eigvalsh(array).min() <= 0:
-        raise ValueError(f"{name} must be positive definite (smallest eigenvalue > 0)")
-    return (array + array.T) / 2
-
-
 def _jacobian_norms(fun: ca.Function, X: np.ndarray, U: np.ndarray) -> np.ndarray:
     """Spectral norms of `d fun / dx` at the columns of `X (nx, n)`, `U (nu, n)`."""
     nx, n = X.shape
@@ -422,10 +403,10 @@ def estimate_constants(
     nx, nu = F.numel_in(0), F.numel_in(1)
     if (f.numel_in(0), f.numel_in(1)) != (nx, nu):
         raise ValueError(f"f and F must take the same (x, u) sizes, got {f.size_in(0)}/{F.size_in(0)}")
-    Q, R = _matrix(Q, nx, "Q"), _matrix(R, nu, "R")
-    x_goal, u_goal = _vector(x_goal, nx, "x_goal"), _vector(u_goal, nu, "u_goal")
-    x_min, x_max = _vector(x_min, nx, "x_min"), _vector(x_max, nx, "x_max")
-    u_min, u_max = _vector(u_min, nu, "u_min"), _vector(u_max, nu, "u_max")
+    Q, R = spd_matrix(Q, "Q", nx), spd_matrix(R, "R", nu)
+    x_goal, u_goal = finite_vector(x_goal, nx, "x_goal"), finite_vector(u_goal, nu, "u_goal")
+    x_min, x_max = finite_vector(x_min, nx, "x_min"), finite_vector(x_max, nx, "x_max")
+    u_min, u_max = finite_vector(u_min, nu, "u_min"), finite_vector(u_max, nu, "u_max")
     if np.any(x_min >= x_max) or np.any(u_min >= u_max):
         raise ValueError("the boxes need x_min < x_max and u_min < u_max componentwise")
     if not isinstance(terminal_d, TerminalIngredients) or terminal_d.time_model != "discrete":

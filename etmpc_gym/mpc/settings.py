@@ -7,6 +7,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from etmpc_gym._validation import spd_matrix
+
 __all__ = ["BACKENDS", "REGIONS", "TERMINALS", "MPCSettings"]
 
 #: Solver backends: `"sqp"` (CasADi sqpmethod + the qrqp active-set QP, with the constant Gauss-Newton
@@ -24,15 +26,7 @@ REGIONS = ("box", "terminal")
 def _matrix(value: np.ndarray | list | None, name: str) -> np.ndarray | None:
     if value is None:
         return None
-    array = np.array(value, dtype=float)
-    if array.ndim == 1:
-        array = np.diag(array)
-    if array.ndim != 2 or array.shape[0] != array.shape[1]:
-        raise ValueError(f"{name} must be a square matrix or a diagonal vector, got shape {array.shape}")
-    if not np.all(np.isfinite(array)) or not np.allclose(array, array.T):
-        raise ValueError(f"{name} must be finite and symmetric")
-    if np.linalg.eigvalsh(array).min() <= 0:
-        raise ValueError(f"{name} must be positive definite (smallest eigenvalue > 0)")
+    array = spd_matrix(value, name)
     array.setflags(write=False)
     return array
 

@@ -54,6 +54,8 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from etmpc_gym._validation import finite_vector, spd_matrix
+
 __all__ = [
     "TerminalIngredients",
     "care_residual",
@@ -427,28 +429,6 @@ def solve_care(
 # ----------------------------------------------------------------------------------------------------------
 
 
-def _as_vector(value, size: int, name: str) -> np.ndarray:
-    array = np.array(value, dtype=float).reshape(-1)
-    if array.shape != (size,):
-        raise ValueError(f"{name} must have shape ({size},), got {np.shape(value)}")
-    if not np.all(np.isfinite(array)):
-        raise ValueError(f"{name} must be finite")
-    return array
-
-
-def _as_weight(value, size: int, name: str) -> np.ndarray:
-    array = np.array(value, dtype=float)
-    if array.ndim == 1:
-        array = np.diag(array)
-    if array.shape != (size, size):
-        raise ValueError(f"{name} must have shape ({size}, {size}), got {array.shape}")
-    if not np.all(np.isfinite(array)) or not np.allclose(array, array.T):
-        raise ValueError(f"{name} must be finite and symmetric")
-    if np.linalg.eigvalsh(array).min() <= 0:
-        raise ValueError(f"{name} must be positive definite (smallest eigenvalue > 0)")
-    return (array + array.T) / 2
-
-
 def _function_dims(fun: ca.Function, name: str) -> tuple[int, int]:
     if not isinstance(fun, ca.Function) or fun.n_in() != 2 or fun.n_out() < 1:
         raise ValueError(f"{name} must be a casadi.Function (x, u) -> x_next/xdot")
@@ -488,12 +468,12 @@ class _Problem:
 
 
 def _problem(nx, nu, Q, R, x_goal, u_goal, x_min, x_max, u_min, u_max, tightening) -> _Problem:
-    Q = _as_weight(Q, nx, "Q")
-    R = _as_weight(R, nu, "R")
-    x_goal = _as_vector(x_goal, nx, "x_goal")
-    u_goal = _as_vector(u_goal, nu, "u_goal")
-    x_min, x_max = _as_vector(x_min, nx, "x_min"), _as_vector(x_max, nx, "x_max")
-    u_min, u_max = _as_vector(u_min, nu, "u_min"), _as_vector(u_max, nu, "u_max")
+    Q = spd_matrix(Q, "Q", nx)
+    R = spd_matrix(R, "R", nu)
+    x_goal = finite_vector(x_goal, nx, "x_goal")
+    u_goal = finite_vector(u_goal, nu, "u_goal")
+    x_min, x_max = finite_vector(x_min, nx, "x_min"), finite_vector(x_max, nx, "x_max")
+    u_min, u_max = finite_vector(u_min, nu, "u_min"), finite_vector(u_max, nu, "u_max")
     if not (math.isfinite(tightening) and tightening >= 0):
         raise ValueError(f"tightening must be finite and >= 0, got {tightening}")
     if np.any(x_min >= x_max) or np.any(u_min >= u_max):

@@ -256,7 +256,7 @@ def test_discrete_terminal_bad_input(kwargs, match):
 
 def test_bad_shapes_rejected():
     robot, cost, f, F, args = setup()
-    with pytest.raises(ValueError, match="Q must have shape"):
+    with pytest.raises(ValueError, match=r"Q must be \(4, 4\) or a diagonal of length 4, got shape \(3, 3\)"):
         discrete_terminal(F, np.eye(3), *args[1:])
     with pytest.raises(ValueError, match="u_goal must lie"):
         discrete_terminal(F, cost.Q, cost.R, cost.x_goal, robot.u_max * 2, *args[4:])
