@@ -106,7 +106,13 @@ def main(argv: list[str] | None = None) -> dict:
     )
     parser.add_argument("--steps", type=int, default=20000, help="steps per repeat (default 20000)")
     parser.add_argument("--out", type=Path, default=Path("results/throughput"), help="output folder")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the actions and the resets")
+    parser.add_argument("--quick", action="store_true", help="1000 steps per repeat (a smoke test)")
     args = parser.parse_args(argv)
+    if args.quick:
+        args.steps = 1000
+    if args.steps < 1:
+        parser.error(f"--steps must be >= 1, got {args.steps}")
 
     import etmpc_gym  # noqa: F401  (registers the ids)
 
@@ -114,11 +120,11 @@ def main(argv: list[str] | None = None) -> dict:
     try:
         import mujoco  # noqa: F401
 
-        rows[REFERENCE] = steps_per_second(REFERENCE, {}, args.steps)
+        rows[REFERENCE] = steps_per_second(REFERENCE, {}, args.steps, args.seed)
     except Exception as err:  # MuJoCo or its Gymnasium extras missing: report, do not fail
         print(f"{REFERENCE}: skipped ({type(err).__name__}: {err}); install the 'compare' extra")
     for env_id, kwargs in CASES:
-        rows[env_id] = steps_per_second(env_id, kwargs, args.steps)
+        rows[env_id] = steps_per_second(env_id, kwargs, args.steps, args.seed)
 
     reference = rows.get(REFERENCE)
     print(f"{'environment':32s} {'steps/s':>10s} {'x Reacher-v5':>13s}")

@@ -229,8 +229,14 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--steps", type=int, default=PaperExample.steps, help="steps per run")
     parser.add_argument("--sigma", type=float, default=PaperExample.sigma, help="the rule's sigma")
     parser.add_argument("--bound", type=float, default=PaperExample.disturbance_bound, help="gamma_d")
+    parser.add_argument("--quick", action="store_true", help="40 steps (a smoke test)")
     args = parser.parse_args(argv)
-    config = PaperExample(steps=args.steps, seed=args.seed, sigma=args.sigma, disturbance_bound=args.bound)
+    if not (0 < args.sigma < 1):
+        parser.error(f"--sigma must be in (0, 1), got {args.sigma}")
+    if args.steps < 1:
+        parser.error(f"--steps must be >= 1, got {args.steps}")
+    steps = 40 if args.quick else args.steps
+    config = PaperExample(steps=steps, seed=args.seed, sigma=args.sigma, disturbance_bound=args.bound)
     result = run(config)
     paths = write(result, args.out)
     print(markdown(result))

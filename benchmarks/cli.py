@@ -1,0 +1,66 @@
+"""`etmpc`: one command line for the paper's example, the comparison, the benchmarks and training.
+
+    etmpc paper       the paper's example (Fig. 1, Fig. 2), event-triggered vs periodic NMPC
+    etmpc compare     agents x robots x disturbances x seeds (process pool or Ray)
+    etmpc speed       NMPC solver speed per robot and backend, against do-mpc
+    etmpc throughput  environment steps per second, against MuJoCo's Reacher-v5
+    etmpc train       learned triggers with stable-baselines3 (and the solve-penalty sweep)
+
+Every subcommand takes `--help`, `--out DIR`, `--seed` and `--quick` (small and fast, for smoke tests),
+writes its results (CSV, JSON, PNG figures, a Markdown summary) into the out folder and prints where.
+Bad input (an unknown environment, agent or robot, an invalid value) exits with code 2 and a message
+that names the valid choices.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+__all__ = ["COMMANDS", "main"]
+
+#: Subcommand -> (module whose `main(argv)` runs it, one-line help).
+COMMANDS: dict[str, tuple[str, str]] = {
+    "paper": ("benchmarks.paper_example", "the paper's example: Fig. 1, Fig. 2, solves and costs"),
+    "compare": ("benchmarks.compare", "compare agents across robots, disturbances and seeds"),
+    "speed": ("benchmarks.solver_speed", "NMPC solver speed per robot and backend, against do-mpc"),
+    "throughput": ("benchmarks.env_throughput", "environment steps per second, against Reacher-v5"),
+    "train": ("benchmarks.train_trigger", "train learned triggers (PPO, DQN) with stable-baselines3"),
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Dispatch to a subcommand; return the exit code (0 ok, 2 bad input)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = argparse.ArgumentParser(
+        prog="etmpc", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    commands = parser.add_subparsers(dest="command", metavar="{" + ",".join(COMMANDS) + "}")
+    for name, (_, summary) in COMMANDS.items():
+        commands.add_parser(name, help=summary, add_help=False)  # the subcommand parses its own options
+    args, rest = parser.parse_known_args(argv[:1])
+    if args.command is None:
+        parser.print_help()
+        return 2
+    module = importlib.import_module(COMMANDS[args.command][0])
+    program = sys.argv[0]
+    sys.argv[0] = f"etmpc {args.command}"  # so the subcommand's usage and errors read "etmpc <command>"
+    try:
+        module.main(rest + argv[1:])
+    except SystemExit as exit_:
+        return int(exit_.code or 0) if not isinstance(exit_.code, str) else _fail(args.command, exit_.code)
+    except (ValueError, FileNotFoundError) as err:
+        return _fail(args.command, str(err))
+    finally:
+        sys.argv[0] = program
+    return 0
+
+
+def _fail(command: str, message: str) -> int:
+    print(f"etmpc {command}: error: {message}", file=sys.stderr)
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
