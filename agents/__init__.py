@@ -7,11 +7,33 @@ Every agent is built from the trigger environment it runs on and has stable-base
 - `EventTriggeredMPC(env, rule="discrete" | "continuous", sigma=0.5)`: the paper's rules.
 - `ThresholdTrigger(env, epsilon)`: recompute when `||x - xhat|| > epsilon`.
 - `RandomTrigger(env, p)`: a sanity baseline.
+- `LearnedTrigger(env, path)`: a policy trained by `agents.learned.train` (needs the `rl` extra; loaded
+  on first access, so that `import agents` does not import torch).
 """
+
+from __future__ import annotations
+
+from typing import Any
 
 from agents.base import TriggerAgent
 from agents.event_triggered import EventTriggeredMPC
 from agents.periodic import PeriodicMPC
 from agents.threshold import RandomTrigger, ThresholdTrigger
 
-__all__ = ["EventTriggeredMPC", "PeriodicMPC", "RandomTrigger", "ThresholdTrigger", "TriggerAgent"]
+__all__ = [
+    "EventTriggeredMPC",
+    "LearnedTrigger",
+    "PeriodicMPC",
+    "RandomTrigger",
+    "ThresholdTrigger",
+    "TriggerAgent",
+]
+
+
+def __getattr__(name: str) -> Any:
+    """Import `LearnedTrigger` (stable-baselines3, torch) only when it is asked for."""
+    if name == "LearnedTrigger":
+        from agents.learned import LearnedTrigger
+
+        return LearnedTrigger
+    raise AttributeError(f"module 'agents' has no attribute {name!r}")

@@ -13,7 +13,12 @@ safety factor and the region where they are estimated move its number of solves.
     python -m benchmarks.compare --out results/compare
     python -m benchmarks.compare --robots two_link ur5 --disturbances uniform:0.01 box:0.02 --seeds 0 1 2
 
-Agent specs: `periodic:K`, `et:SIGMA` (discrete rule), `threshold:EPS`, `random:P`.
+Agent specs: `periodic:K`, `et:SIGMA` (discrete rule), `threshold:EPS`, `random:P`, `learned:PATH` (a
+model trained by `benchmarks.train_trigger`; needs the `rl` extra). `--learned PATH ...` adds learned
+agents and draws them on the Pareto figure as one front (e.g. a solve-penalty sweep), annotated with the
+models' directory names.
+
+    python -m benchmarks.compare --learned runs/trigger/ppo_p0.001 runs/trigger/ppo_p0.01 --out results/cmp
 """
 
 from __future__ import annotations
@@ -57,10 +62,30 @@ def make_agent(spec: str, env: gym.Env, seed: int) -> Any:
         "et_continuous": lambda: EventTriggeredMPC(env, "continuous", float(value or 0.5)),
         "threshold": lambda: ThresholdTrigger(env, float(value or 0.01)),
         "random": lambda: RandomTrigger(env, float(value or 0.5), seed=seed),
+        "learned": lambda: _learned(env, value),
     }
     if kind not in factories:
         raise ValueError(f"unknown agent {spec!r}; use one of {', '.join(k + ':<value>' for k in factories)}")
     return factories[kind]()
+
+
+def _learned(env: gym.Env, path: str) -> Any:
+    """A `LearnedTrigger` (imported here: torch only loads when a learned agent is asked for)."""
+    if not path:
+        raise ValueError("learned agents need a path: learned:PATH")
+    from agents.learned import LearnedTrigger
+
+    return LearnedTrigger(env, path)
+
+
+def _front_label(spec: str) -> str:
+    """Short label of a learned agent on the figure: its directory name (`best`/`final`: the run's)."""
+    path = Path(spec.partition(":")[2])
+    if path.suffix == ".zip":
+        path = path.parent
+    if path.name in ("best", "final") and path.parent.name:
+        path = path.parent
+    return path.name or str(path)
 
 
 def parse_disturbance(spec: str) -> tuple[str, float | None]:
@@ -210,7 +235,11 @@ def markdown(table: list[dict[str, Any]], study: dict | None) -> str:
 
 
 def pareto(table: list[dict[str, Any]], path: Path) -> None:
-    """Solves against closed-loop cost, one marker per agent, one panel per scenario."""
+    """Solves against closed-loop cost, one marker per agent, one panel per scenario.
+
+    Learned agents (`learned:PATH`) are drawn as one front, a line through their points sorted by solves,
+    each annotated with its model's directory name.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -219,8 +248,17 @@ def pareto(table: list[dict[str, Any]], path: Path) -> None:
     scenarios = sorted({(r["robot"], r["disturbance"]) for r in table})
     fig, axes = plt.subplots(1, len(scenarios), figsize=(5.2 * len(scenarios), 4), squeeze=False)
     markers = "osD^v<>ph*"
-    agents = sorted({r["agent"] for r in table})
+    agents = sorted({r["agent"] for r in table if not r["agent"].startswith("learned:")})
     for ax, (robot, disturbance) in zip(axes[0], scenarios, strict=True):
+        front = sorted(
+            (r["solves"], r["cost"], _front_label(r["agent"]))
+            for r in table
+            if (r["robot"], r["disturbance"]) == (robot, disturbance) and r["agent"].startswith("learned:")
+        )
+        if front:
+            ax.plot([f[0] for f in front], [f[1] for f in front], "k-x", label="learned", markersize=8)
+            for solves, cost, label in front:
+                ax.annotate(label, (solves, cost), fontsize=6, xytext=(3, 3), textcoords="offset points")
         for i, agent in enumerate(agents):
             rows = [
                 r for r in table if (r["robot"], r["disturbance"], r["agent"]) == (robot, disturbance, agent)
@@ -244,6 +282,9 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--robots", nargs="+", default=["two_link"])
     parser.add_argument("--disturbances", nargs="+", default=list(DEFAULT_DISTURBANCES))
     parser.add_argument("--agents", nargs="+", default=list(DEFAULT_AGENTS))
+    parser.add_argument(
+        "--learned", nargs="+", default=[], metavar="PATH", help="learned models, drawn as one front"
+    )
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     parser.add_argument("--steps", type=int, default=200)
     parser.add_argument("--horizon", type=int, default=20)
@@ -254,6 +295,7 @@ def main(argv: list[str] | None = None) -> dict:
     if args.quick:
         args.seeds, args.steps, args.no_rule_study = args.seeds[:1], 60, True
     settings = MPCSettings(horizon=args.horizon)
+    args.agents = [*args.agents, *(f"learned:{path}" for path in args.learned)]
     rows = compare(args.robots, args.disturbances, args.agents, args.seeds, args.steps, settings)
     table = aggregate(rows)
     study = None if args.no_rule_study else rule_study(args.steps, settings)

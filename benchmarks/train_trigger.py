@@ -1,0 +1,204 @@
+r"""Train a learned trigger (PPO, A2C or DQN) on a trigger environment, or a solve-penalty sweep of them.
+
+Each model is trained by `agents.learned.train` (vectorised workers, `TriggerFeatures`, `VecNormalize`,
+TensorBoard logs under `<run>/tb`, checkpoints, the best model by evaluation on held-out seeds) and then
+evaluated with `benchmarks.compare` on other held-out seeds (`--test-seeds`), beside the baselines
+(`--baselines`, periodic NMPC first): solves per episode and closed-loop cost (without the solve price),
+written as `sweep.json` / `sweep.csv` (one row per model), the comparison's `compare.csv` / `compare.md`
+and `pareto.png` (the learned front over the baselines).
+
+    python -m benchmarks.train_trigger --env etmpc_gym/TwoLinkArmTrigger-v0 --algo ppo --timesteps 100000 \
+        --solve-penalty 0.001 --n-envs 2 --out runs/trigger
+    python -m benchmarks.train_trigger --sweep 0.001 0.003 0.01 0.03 --out runs/trigger_sweep
+
+The evaluation runs the scenario of the comparison (`ManipulatorTrigger-v0` with the environment's robot,
+the disturbance and horizon given here, episodes of `--steps`); the training environment takes the same
+disturbance, horizon and episode length.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+
+import etmpc_gym  # noqa: F401  (registers the environments)
+from agents.learned import ALGORITHMS, TrainConfig, TriggerFeatures, load_metadata, train
+from benchmarks import compare
+from etmpc_gym.mpc.settings import MPCSettings
+
+DEFAULT_BASELINES = ("periodic:1", "periodic:2", "periodic:4", "et:0.5", "threshold:0.005", "threshold:0.02")
+DEFAULT_TEST_SEEDS = tuple(range(100, 110))
+
+
+def robot_of(env_id: str) -> str:
+    """The robot name of a registered trigger environment id (from its registered arguments)."""
+    robot = gym.spec(env_id).kwargs.get("robot")
+    if robot is None:
+        raise ValueError(f"{env_id} has no registered robot: pass --robot")
+    return robot
+
+
+def evaluate(
+    models: list[Path],
+    robot: str,
+    disturbance: str,
+    baselines: list[str],
+    seeds: list[int],
+    steps: int,
+    horizon: int,
+    out: Path,
+) -> dict[str, Any]:
+    """Run the learned models beside the baselines on held-out seeds; write the comparison's outputs."""
+    argv = [
+        "--robots",
+        robot,
+        "--disturbances",
+        disturbance,
+        "--agents",
+        *baselines,
+        "--learned",
+        *(str(m) for m in models),
+        "--seeds",
+        *(str(s) for s in seeds),
+        "--steps",
+        str(steps),
+        "--horizon",
+        str(horizon),
+        "--no-rule-study",
+        "--out",
+        str(out),
+    ]
+    return compare.main(argv)
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    """Train (a sweep of) learned triggers, evaluate them, write the results."""
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--env", default="etmpc_gym/TwoLinkArmTrigger-v0", help="a trigger environment id")
+    parser.add_argument("--robot", default=None, help="robot name (default: the id's registered robot)")
+    parser.add_argument("--algo", choices=sorted(ALGORITHMS), default="ppo")
+    parser.add_argument("--timesteps", type=int, default=100_000, help="training steps per model")
+    parser.add_argument("--solve-penalty", type=float, default=0.001, help="reward price of a solve")
+    parser.add_argument("--sweep", type=float, nargs="+", default=None, help="solve penalties to train")
+    parser.add_argument("--n-envs", type=int, default=2)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--disturbance", default="uniform:0.01", help="NAME:BOUND (or none)")
+    parser.add_argument("--steps", type=int, default=200, help="steps per episode")
+    parser.add_argument("--horizon", type=int, default=20)
+    parser.add_argument("--eval-freq", type=int, default=10_000, help="evaluate every this many steps")
+    parser.add_argument("--eval-episodes", type=int, default=4)
+    parser.add_argument("--eval-seed", type=int, default=10_000, help="seed of the model selection")
+    parser.add_argument("--checkpoint-freq", type=int, default=50_000)
+    parser.add_argument("--no-normalize", action="store_true", help="no VecNormalize")
+    parser.add_argument("--no-ratios", action="store_true", help="zero the rules' ratios in the features")
+    parser.add_argument("--no-progress-bar", action="store_true")
+    parser.add_argument("--baselines", nargs="+", default=list(DEFAULT_BASELINES))
+    parser.add_argument("--test-seeds", type=int, nargs="+", default=list(DEFAULT_TEST_SEEDS))
+    parser.add_argument("--no-eval", action="store_true", help="train only")
+    parser.add_argument("--verbose", type=int, default=0)
+    parser.add_argument("--out", type=Path, default=Path("runs/trigger"))
+    args = parser.parse_args(argv)
+
+    name, bound = compare.parse_disturbance(args.disturbance)
+    penalties = args.sweep if args.sweep else [args.solve_penalty]
+    settings = MPCSettings(horizon=args.horizon)
+    args.out.mkdir(parents=True, exist_ok=True)
+    models: list[Path] = []
+    trained: list[dict[str, Any]] = []
+    for penalty in penalties:
+        config = TrainConfig(
+            env_id=args.env,
+            env_kwargs={
+                "disturbance": name,
+                "disturbance_bound": bound,
+                "solve_penalty": penalty,
+                "mpc_settings": settings,
+            },
+            algo=args.algo,
+            total_timesteps=args.timesteps,
+            n_envs=args.n_envs,
+            seed=args.seed,
+            eval_seed=args.eval_seed,
+            n_eval_episodes=args.eval_episodes,
+            eval_freq=args.eval_freq,
+            checkpoint_freq=args.checkpoint_freq,
+            normalize=not args.no_normalize,
+            features=TriggerFeatures(ratios=not args.no_ratios),
+            max_episode_steps=args.steps,
+            progress_bar=not args.no_progress_bar,
+            verbose=args.verbose,
+        )
+        run = args.out / f"{args.algo}_p{penalty:g}"
+        print(f"training {args.algo} with solve penalty {penalty:g} for {args.timesteps} steps -> {run}")
+        result = train(config, run)
+        print(
+            f"  {result.timesteps} steps in {result.wall_time:.0f} s, "
+            f"best eval reward {result.best_mean_reward:.4f}"
+        )
+        models.append(result.model)
+        trained.append(
+            {
+                "solve_penalty": penalty,
+                "model": str(result.model),
+                "train_wall_time_s": result.wall_time,
+                "timesteps": result.timesteps,
+                "best_eval_reward": result.best_mean_reward,
+            }
+        )
+    if args.no_eval:
+        (args.out / "sweep.json").write_text(json.dumps({"models": trained}, indent=2))
+        return {"models": trained}
+
+    start = time.perf_counter()
+    robot = args.robot or robot_of(args.env)
+    evaluation = evaluate(
+        models, robot, args.disturbance, args.baselines, args.test_seeds, args.steps, args.horizon, args.out
+    )
+    table = {row["agent"]: row for row in evaluation["table"]}
+    for entry, model in zip(trained, models, strict=True):
+        row = table[f"learned:{model}"]
+        keys = ("solves", "solves_saved_pct", "cost", "cost_ratio", "ultimate_bound", "violations")
+        entry.update({k: row[k] for k in keys})
+        entry["timesteps_of_model"] = load_metadata(model)["timesteps"]
+    baselines = {
+        a: {k: v for k, v in r.items() if k not in ("robot", "disturbance")}
+        for a, r in table.items()
+        if not a.startswith("learned:")
+    }
+    result = {
+        "env": args.env,
+        "algo": args.algo,
+        "disturbance": args.disturbance,
+        "test_seeds": args.test_seeds,
+        "steps": args.steps,
+        "models": trained,
+        "baselines": baselines,
+        "eval_wall_time_s": time.perf_counter() - start,
+    }
+    (args.out / "sweep.json").write_text(json.dumps(result, indent=2))
+    with open(args.out / "sweep.csv", "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(trained[0]))
+        writer.writeheader()
+        writer.writerows(trained)
+    print("\nlearned front (means over the test seeds):")
+    print("| solve penalty | solves | saved vs periodic | cost ratio | train wall time |")
+    print("|---|---|---|---|---|")
+    for t in trained:
+        print(
+            f"| {t['solve_penalty']:g} | {t['solves']:.1f} | {t['solves_saved_pct']:.1f} % "
+            f"| {t['cost_ratio']:.5f} | {t['train_wall_time_s']:.0f} s |"
+        )
+    print(f"wrote {args.out / 'sweep.json'}, sweep.csv, compare.csv, compare.md, pareto.png")
+    return result
+
+
+if __name__ == "__main__":
+    main()
