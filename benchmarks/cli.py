@@ -52,6 +52,12 @@ def main(argv: list[str] | None = None) -> int:
         return int(exit_.code or 0) if not isinstance(exit_.code, str) else _fail(args.command, exit_.code)
     except (ValueError, FileNotFoundError) as err:
         return _fail(args.command, str(err))
+    except Exception as err:
+        import gymnasium
+
+        if isinstance(err, gymnasium.error.Error):  # e.g. an unknown environment id
+            return _fail(args.command, str(err))
+        raise
     finally:
         sys.argv[0] = program
     return 0

@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import math
 import warnings
 from collections import defaultdict
 from collections.abc import Callable
@@ -38,7 +39,9 @@ import numpy as np
 import etmpc_gym  # noqa: F401  (registers the environments)
 from agents import EventTriggeredMPC, PeriodicMPC, RandomTrigger, ThresholdTrigger
 from benchmarks.common import run_episode, summarize
+from benchmarks.sweep import BACKENDS, run_sweep
 from etmpc_gym.mpc.settings import MPCSettings
+from etmpc_gym.robots import load_robot
 
 DEFAULT_AGENTS = (
     "periodic:1",
@@ -51,6 +54,7 @@ DEFAULT_AGENTS = (
 )
 DEFAULT_DISTURBANCES = ("uniform:0.01",)
 BASELINE = "periodic:1"
+AGENT_KINDS = ("periodic", "et", "et_continuous", "threshold", "random", "learned")
 
 
 def make_agent(spec: str, env: gym.Env, seed: int) -> Any:
@@ -65,7 +69,9 @@ def make_agent(spec: str, env: gym.Env, seed: int) -> Any:
         "learned": lambda: _learned(env, value),
     }
     if kind not in factories:
-        raise ValueError(f"unknown agent {spec!r}; use one of {', '.join(k + ':<value>' for k in factories)}")
+        raise ValueError(
+            f"unknown agent {spec!r}; use one of {', '.join(k + ':<value>' for k in AGENT_KINDS)}"
+        )
     return factories[kind]()
 
 
@@ -89,9 +95,23 @@ def _front_label(spec: str) -> str:
 
 
 def parse_disturbance(spec: str) -> tuple[str, float | None]:
-    """`"uniform:0.01"` -> `("uniform", 0.01)`; `"none"` -> `("none", None)`."""
+    """`"uniform:0.01"` -> `("uniform", 0.01)`; `"none"` -> `("none", None)`.
+
+    Raises:
+        ValueError: An unknown disturbance name (the message lists them) or a bound that is not a number.
+    """
+    from etmpc_gym.disturbances import DISTURBANCES
+
     name, _, bound = spec.partition(":")
-    return name, (float(bound) if bound else None)
+    if name not in DISTURBANCES:
+        raise ValueError(f"unknown disturbance {name!r} in {spec!r}; use one of {', '.join(DISTURBANCES)}")
+    try:
+        value = float(bound) if bound else None
+    except ValueError:
+        raise ValueError(f"disturbance bound in {spec!r} must be a number, e.g. uniform:0.01") from None
+    if value is not None and not (math.isfinite(value) and value >= 0):
+        raise ValueError(f"disturbance bound in {spec!r} must be finite and >= 0")
+    return name, value
 
 
 def make_env(robot: str, disturbance: str, steps: int, settings: MPCSettings) -> gym.Env:
@@ -110,6 +130,23 @@ def make_env(robot: str, disturbance: str, steps: int, settings: MPCSettings) ->
         )
 
 
+def run_cell(cell: dict[str, Any]) -> dict[str, Any]:
+    """One sweep cell: every agent on one (robot, disturbance, seed), periodic NMPC first.
+
+    Runs in a worker process: the environment and its NMPC are built here, never pickled.
+    """
+    settings = MPCSettings(horizon=cell["horizon"])
+    env = make_env(cell["robot"], cell["disturbance"], cell["steps"], settings)
+    seed = cell["seed"]
+    logs = {spec: run_episode(env, make_agent(spec, env, seed), seed) for spec in cell["agents"]}
+    rows = []
+    for spec, log in logs.items():
+        row = {"robot": cell["robot"], "disturbance": cell["disturbance"], "seed": seed, "agent": spec}
+        row.update(summarize(log, logs[BASELINE]))
+        rows.append(row)
+    return {"rows": rows}
+
+
 def compare(
     robots: list[str],
     disturbances: list[str],
@@ -117,24 +154,60 @@ def compare(
     seeds: list[int],
     steps: int,
     settings: MPCSettings,
+    out: Path,
+    backend: str = "process",
+    workers: int | None = None,
+    address: str | None = None,
 ) -> list[dict[str, Any]]:
-    """Run every cell; return one row of metrics per (robot, disturbance, seed, agent)."""
-    rows = []
+    """Run every (robot, disturbance, seed) cell with `benchmarks.sweep.run_sweep`.
+
+    Cells are keyed by their parameters under `out/cells/`: a rerun skips the finished ones, and a cell
+    that fails is recorded (and reported) without stopping the others.
+
+    Returns:
+        One row of metrics per (robot, disturbance, seed, agent) of the cells that finished.
+    """
     agents = [BASELINE, *[a for a in agents if a != BASELINE]]
+    for spec in agents:  # bad specs fail here, with the valid choices, before any worker starts
+        kind = spec.partition(":")[0]
+        if kind not in AGENT_KINDS:
+            raise ValueError(
+                f"unknown agent {spec!r}; use one of {', '.join(k + ':<value>' for k in AGENT_KINDS)}"
+            )
+    for disturbance in disturbances:
+        parse_disturbance(disturbance)
     for robot in robots:
-        for disturbance in disturbances:
-            env = make_env(robot, disturbance, steps, settings)
-            for seed in seeds:
-                logs = {spec: run_episode(env, make_agent(spec, env, seed), seed) for spec in agents}
-                for spec, log in logs.items():
-                    row = {"robot": robot, "disturbance": disturbance, "seed": seed, "agent": spec}
-                    row.update(summarize(log, logs[BASELINE]))
-                    rows.append(row)
-                    print(
-                        f"{robot:10s} {disturbance:14s} seed {seed} {spec:16s} solves {row['solves']:4d} "
-                        f"saved {row['solves_saved_pct']:6.1f} % cost ratio {row['cost_ratio']:.4f} "
-                        f"violations {row['violations']}"
-                    )
+        load_robot(robot)  # an unknown robot fails here with the known names, not in every cell
+    cells = [
+        {
+            "robot": robot,
+            "disturbance": disturbance,
+            "seed": seed,
+            "agents": agents,
+            "steps": steps,
+            "horizon": settings.horizon,
+        }
+        for robot in robots
+        for disturbance in disturbances
+        for seed in seeds
+    ]
+    records = run_sweep(
+        cells, run_cell, out, backend=backend, workers=workers, address=address, description="compare"
+    )
+    rows = []
+    for record in records:
+        cell = record["cell"]
+        if record["status"] != "ok":
+            last = record["error"].strip().splitlines()[-1]
+            print(f"{cell['robot']:10s} {cell['disturbance']:14s} seed {cell['seed']}: FAILED ({last})")
+            continue
+        for row in record["result"]["rows"]:
+            rows.append(row)
+            print(
+                f"{row['robot']:10s} {row['disturbance']:14s} seed {row['seed']} {row['agent']:16s} "
+                f"solves {row['solves']:4d} saved {row['solves_saved_pct']:6.1f} % "
+                f"cost ratio {row['cost_ratio']:.4f} violations {row['violations']}"
+            )
     return rows
 
 
@@ -246,10 +319,14 @@ def pareto(table: list[dict[str, Any]], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     scenarios = sorted({(r["robot"], r["disturbance"]) for r in table})
-    fig, axes = plt.subplots(1, len(scenarios), figsize=(5.2 * len(scenarios), 4), squeeze=False)
+    columns = min(2, len(scenarios))
+    rows_ = math.ceil(len(scenarios) / columns)
+    fig, axes = plt.subplots(rows_, columns, figsize=(5.6 * columns, 4.2 * rows_), squeeze=False)
+    for ax in axes.flat[len(scenarios) :]:
+        ax.set_visible(False)
     markers = "osD^v<>ph*"
     agents = sorted({r["agent"] for r in table if not r["agent"].startswith("learned:")})
-    for ax, (robot, disturbance) in zip(axes[0], scenarios, strict=True):
+    for ax, (robot, disturbance) in zip(axes.flat, scenarios, strict=False):
         front = sorted(
             (r["solves"], r["cost"], _front_label(r["agent"]))
             for r in table
@@ -285,18 +362,40 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument(
         "--learned", nargs="+", default=[], metavar="PATH", help="learned models, drawn as one front"
     )
-    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    parser.add_argument("--seeds", nargs="+", type=int, default=None, help="default: --seed, +1, +2")
+    parser.add_argument("--seed", type=int, default=0, help="first seed when --seeds is not given")
+    parser.add_argument("--backend", choices=BACKENDS, default="process", help="where the cells run")
+    parser.add_argument("--workers", type=int, default=None, help="parallel cells (default: CPU count)")
+    parser.add_argument("--address", default=None, help="Ray cluster to join (with --backend ray)")
     parser.add_argument("--steps", type=int, default=200)
     parser.add_argument("--horizon", type=int, default=20)
     parser.add_argument("--no-rule-study", action="store_true", help="skip the study of the discrete rule")
     parser.add_argument("--quick", action="store_true", help="one seed, 60 steps, no rule study")
     parser.add_argument("--out", type=Path, default=Path("results/compare"))
     args = parser.parse_args(argv)
+    if args.seeds is None:
+        args.seeds = [args.seed + i for i in range(3)]
     if args.quick:
         args.seeds, args.steps, args.no_rule_study = args.seeds[:1], 60, True
+    if args.steps < 1 or args.horizon < 1:
+        parser.error("--steps and --horizon must be >= 1")
     settings = MPCSettings(horizon=args.horizon)
-    args.agents = [*args.agents, *(f"learned:{path}" for path in args.learned)]
-    rows = compare(args.robots, args.disturbances, args.agents, args.seeds, args.steps, settings)
+    learned = [f"learned:{Path(path).resolve()}" for path in args.learned]  # workers may run elsewhere
+    args.agents = [*args.agents, *learned]
+    rows = compare(
+        args.robots,
+        args.disturbances,
+        args.agents,
+        args.seeds,
+        args.steps,
+        settings,
+        args.out,
+        backend=args.backend,
+        workers=args.workers,
+        address=args.address,
+    )
+    if not rows:
+        raise ValueError(f"every cell failed; see the records under {args.out / 'cells'}")
     table = aggregate(rows)
     study = None if args.no_rule_study else rule_study(args.steps, settings)
     args.out.mkdir(parents=True, exist_ok=True)

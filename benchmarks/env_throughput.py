@@ -13,6 +13,7 @@ Targets (issue 2): `TwoLinkArm-v0` at least 1.5x Reacher-v5's steps per second; 
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import subprocess
 import sys
@@ -147,10 +148,42 @@ def main(argv: list[str] | None = None) -> dict:
         "memory_mb": memory,
     }
     args.out.mkdir(parents=True, exist_ok=True)
-    path = args.out / "env_throughput.json"
-    path.write_text(json.dumps(results, indent=2))
-    print(f"wrote {path}")
+    (args.out / "env_throughput.json").write_text(json.dumps(results, indent=2))
+    write_tables(rows, reference, args.out)
+    print(
+        f"wrote {args.out / 'env_throughput.json'}, env_throughput.csv, env_throughput.md, env_throughput.png"
+    )
     return results
+
+
+def write_tables(rows: dict[str, float], reference: float | None, out: Path) -> None:
+    """`env_throughput.csv`, `.md` and a bar chart `.png` of the steps per second."""
+    with open(out / "env_throughput.csv", "w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(["environment", "steps_per_second", "ratio_to_reacher_v5"])
+        for env_id, rate in rows.items():
+            writer.writerow([env_id, f"{rate:.1f}", f"{rate / reference:.3f}" if reference else ""])
+    lines = ["| environment | steps/s | x Reacher-v5 |", "|---|---|---|"]
+    lines += [
+        f"| {env_id} | {rate:.0f} | {f'{rate / reference:.2f}' if reference else '-'} |"
+        for env_id, rate in rows.items()
+    ]
+    (out / "env_throughput.md").write_text("\n".join(lines) + "\n")
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:  # the figure needs the 'plots' extra; the tables do not
+        return
+    fig, ax = plt.subplots(figsize=(6.4, 3.2))
+    names = [env_id.split("/")[-1] for env_id in rows]
+    ax.barh(names, list(rows.values()), color=["grey" if n == REFERENCE else "tab:blue" for n in names])
+    ax.set_xlabel("steps per second (through gym.make)")
+    ax.invert_yaxis()
+    fig.tight_layout()
+    fig.savefig(out / "env_throughput.png", dpi=120)
+    plt.close(fig)
 
 
 if __name__ == "__main__":

@@ -55,6 +55,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import csv
 import importlib.util
 import json
 import os
@@ -596,8 +597,37 @@ def main(argv: list[str] | None = None) -> dict:
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "solver_speed.json").write_text(json.dumps(results, indent=2))
     (args.out / "solver_speed.md").write_text(render_markdown(rows, checks, dompc))
-    print(f"wrote {args.out / 'solver_speed.json'}, solver_speed.md")
+    with open(args.out / "solver_speed.csv", "w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(HEADER)
+        writer.writerows(rows)
+    plot_warm_medians(cells, dompc, args.out / "solver_speed.png")
+    print(f"wrote {args.out / 'solver_speed.json'}, solver_speed.md, solver_speed.csv, solver_speed.png")
     return results
+
+
+def plot_warm_medians(cells: list[dict[str, Any]], dompc: dict[str, Any] | None, path: Path) -> None:
+    """Bar chart of the warm median solve time (solver's own) per robot and backend, log scale."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:  # the figure needs the 'plots' extra; the tables do not
+        return
+    bars = [
+        (f"{c['robot']} {c['backend']}", 1e3 * c["warm_solver_median"]) for c in cells if "error" not in c
+    ]
+    if dompc and "warm_solver_median" in dompc:
+        bars.append((f"two_link do-mpc {dompc['version']}", 1e3 * dompc["warm_solver_median"]))
+    fig, ax = plt.subplots(figsize=(6.4, 0.35 * len(bars) + 1.2))
+    ax.barh([b[0] for b in bars], [b[1] for b in bars], color="tab:blue")
+    ax.set_xscale("log")
+    ax.set_xlabel("warm median solve time (ms, solver's own), N = 20")
+    ax.invert_yaxis()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
 
 
 if __name__ == "__main__":

@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import os
 import time
 from pathlib import Path
 from typing import Any
@@ -30,6 +31,7 @@ import gymnasium as gym
 import etmpc_gym  # noqa: F401  (registers the environments)
 from agents.learned import ALGORITHMS, TrainConfig, TriggerFeatures, load_metadata, train
 from benchmarks import compare
+from benchmarks.sweep import BACKENDS, run_sweep
 from etmpc_gym.mpc.settings import MPCSettings
 
 DEFAULT_BASELINES = ("periodic:1", "periodic:2", "periodic:4", "et:0.5", "threshold:0.005", "threshold:0.02")
@@ -77,6 +79,41 @@ def evaluate(
     return compare.main(argv)
 
 
+def train_cell(cell: dict[str, Any]) -> dict[str, Any]:
+    """Train one model of the sweep (in a worker process: its NMPCs are built there)."""
+    name, bound = compare.parse_disturbance(cell["disturbance"])
+    config = TrainConfig(
+        env_id=cell["env"],
+        env_kwargs={
+            "disturbance": name,
+            "disturbance_bound": bound,
+            "solve_penalty": cell["solve_penalty"],
+            "mpc_settings": MPCSettings(horizon=cell["horizon"]),
+        },
+        algo=cell["algo"],
+        total_timesteps=cell["timesteps"],
+        n_envs=cell["n_envs"],
+        seed=cell["seed"],
+        eval_seed=cell["eval_seed"],
+        n_eval_episodes=cell["eval_episodes"],
+        eval_freq=cell["eval_freq"],
+        checkpoint_freq=cell["checkpoint_freq"],
+        normalize=cell["normalize"],
+        features=TriggerFeatures(ratios=cell["ratios"]),
+        max_episode_steps=cell["steps"],
+        progress_bar=cell["progress_bar"],
+        verbose=cell["verbose"],
+    )
+    result = train(config, Path(cell["run"]))
+    return {
+        "solve_penalty": cell["solve_penalty"],
+        "model": str(Path(result.model).resolve()),
+        "train_wall_time_s": result.wall_time,
+        "timesteps": result.timesteps,
+        "best_eval_reward": result.best_mean_reward,
+    }
+
+
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     """Train (a sweep of) learned triggers, evaluate them, write the results."""
     parser = argparse.ArgumentParser(
@@ -105,53 +142,71 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--no-eval", action="store_true", help="train only")
     parser.add_argument("--verbose", type=int, default=0)
     parser.add_argument("--out", type=Path, default=Path("runs/trigger"))
+    parser.add_argument("--quick", action="store_true", help="256 steps, 1 worker, 40-step episodes")
+    parser.add_argument(
+        "--backend", choices=BACKENDS, default="process", help="where the sweep's models train"
+    )
+    parser.add_argument("--workers", type=int, default=None, help="models trained at once")
+    parser.add_argument("--address", default=None, help="Ray cluster to join (with --backend ray)")
     args = parser.parse_args(argv)
 
-    name, bound = compare.parse_disturbance(args.disturbance)
+    compare.parse_disturbance(args.disturbance)  # fails early, with the valid choices
+    gym.spec(args.env)  # an unknown id fails here (gymnasium names the close matches)
     penalties = args.sweep if args.sweep else [args.solve_penalty]
-    settings = MPCSettings(horizon=args.horizon)
+    if args.quick:
+        args.timesteps, args.n_envs, args.steps = 256, 1, 40
+        args.eval_freq, args.eval_episodes, args.checkpoint_freq = 128, 1, 256
+        args.test_seeds, args.baselines = args.test_seeds[:1], ["periodic:1", "et:0.5"]
+    if args.timesteps < 1 or args.n_envs < 1 or args.steps < 1:
+        parser.error("--timesteps, --n-envs and --steps must be >= 1")
     args.out.mkdir(parents=True, exist_ok=True)
-    models: list[Path] = []
-    trained: list[dict[str, Any]] = []
-    for penalty in penalties:
-        config = TrainConfig(
-            env_id=args.env,
-            env_kwargs={
-                "disturbance": name,
-                "disturbance_bound": bound,
-                "solve_penalty": penalty,
-                "mpc_settings": settings,
-            },
-            algo=args.algo,
-            total_timesteps=args.timesteps,
-            n_envs=args.n_envs,
-            seed=args.seed,
-            eval_seed=args.eval_seed,
-            n_eval_episodes=args.eval_episodes,
-            eval_freq=args.eval_freq,
-            checkpoint_freq=args.checkpoint_freq,
-            normalize=not args.no_normalize,
-            features=TriggerFeatures(ratios=not args.no_ratios),
-            max_episode_steps=args.steps,
-            progress_bar=not args.no_progress_bar,
-            verbose=args.verbose,
-        )
-        run = args.out / f"{args.algo}_p{penalty:g}"
-        print(f"training {args.algo} with solve penalty {penalty:g} for {args.timesteps} steps -> {run}")
-        result = train(config, run)
+    cells = [
+        {
+            "env": args.env,
+            "algo": args.algo,
+            "disturbance": args.disturbance,
+            "solve_penalty": penalty,
+            "horizon": args.horizon,
+            "timesteps": args.timesteps,
+            "n_envs": args.n_envs,
+            "seed": args.seed,
+            "eval_seed": args.eval_seed,
+            "eval_episodes": args.eval_episodes,
+            "eval_freq": args.eval_freq,
+            "checkpoint_freq": args.checkpoint_freq,
+            "normalize": not args.no_normalize,
+            "ratios": not args.no_ratios,
+            "steps": args.steps,
+            "progress_bar": not args.no_progress_bar and len(penalties) == 1,
+            "verbose": args.verbose,
+            "run": str((args.out / f"{args.algo}_p{penalty:g}").resolve()),
+        }
+        for penalty in penalties
+    ]
+    # One worker per model, each with its own n_envs training workers: keep within the CPU count.
+    workers = args.workers or max(1, (os.cpu_count() or 1) // args.n_envs)
+    backend = "serial" if len(cells) == 1 and args.backend == "process" else args.backend
+    records = run_sweep(
+        cells,
+        train_cell,
+        args.out / "training",  # the evaluation's comparison keeps its own cells under args.out
+        backend=backend,
+        workers=workers,
+        address=args.address,
+        description="train",
+    )
+    failed = [r for r in records if r["status"] != "ok"]
+    for record in failed:
+        last = record["error"].strip().splitlines()[-1]
+        print(f"training with solve penalty {record['cell']['solve_penalty']:g} FAILED: {last}")
+    trained = [r["result"] for r in records if r["status"] == "ok"]
+    if not trained:
+        raise ValueError(f"every training run failed; see the records under {args.out / 'training'}")
+    models = [Path(t["model"]) for t in trained]
+    for t in trained:
         print(
-            f"  {result.timesteps} steps in {result.wall_time:.0f} s, "
-            f"best eval reward {result.best_mean_reward:.4f}"
-        )
-        models.append(result.model)
-        trained.append(
-            {
-                "solve_penalty": penalty,
-                "model": str(result.model),
-                "train_wall_time_s": result.wall_time,
-                "timesteps": result.timesteps,
-                "best_eval_reward": result.best_mean_reward,
-            }
+            f"solve penalty {t['solve_penalty']:g}: {t['timesteps']} steps in "
+            f"{t['train_wall_time_s']:.0f} s, best eval reward {t['best_eval_reward']:.4f} -> {t['model']}"
         )
     if args.no_eval:
         (args.out / "sweep.json").write_text(json.dumps({"models": trained}, indent=2))
@@ -164,7 +219,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     )
     table = {row["agent"]: row for row in evaluation["table"]}
     for entry, model in zip(trained, models, strict=True):
-        row = table[f"learned:{model}"]
+        row = table[f"learned:{Path(model).resolve()}"]
         keys = ("solves", "solves_saved_pct", "cost", "cost_ratio", "ultimate_bound", "violations")
         entry.update({k: row[k] for k in keys})
         entry["timesteps_of_model"] = load_metadata(model)["timesteps"]

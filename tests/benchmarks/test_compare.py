@@ -26,3 +26,23 @@ def test_specs() -> None:
     assert parse_disturbance("none") == ("none", None)
     with pytest.raises(ValueError, match="unknown agent 'magic:1'"):
         make_agent("magic:1", None, 0)
+
+
+def test_rerun_skips_finished_cells(tmp_path) -> None:
+    argv = [
+        "--quick",
+        "--agents",
+        "periodic:1",
+        "threshold:0.02",
+        "--out",
+        str(tmp_path),
+        "--backend",
+        "serial",
+    ]
+    main(argv)
+    cells = sorted((tmp_path / "cells").glob("*.json"))
+    assert len(cells) == 1
+    stamp = cells[0].stat().st_mtime_ns
+    again = main(argv)
+    assert cells[0].stat().st_mtime_ns == stamp  # not recomputed
+    assert {r["agent"] for r in again["rows"]} == {"periodic:1", "threshold:0.02"}
