@@ -66,20 +66,27 @@ class QuadraticCost:
         )
 
     def __post_init__(self) -> None:
-        # Diagonal weights (the default) take one product less per term on the hot path.
+        # Diagonal weights (the default) take a shorter path on every step.
         diagonal = np.count_nonzero(self.Q - np.diag(np.diag(self.Q))) == 0
         diagonal &= np.count_nonzero(self.R - np.diag(np.diag(self.R))) == 0
-        object.__setattr__(
-            self, "_diagonal", (np.diag(self.Q).copy(), np.diag(self.R).copy()) if diagonal else None
+        # The diagonals and the goal as plain-Python floats: cheaper than numpy calls on a few joints.
+        lists = (
+            np.diag(self.Q).tolist(),
+            self.x_goal.tolist(),
+            np.diag(self.R).tolist(),
+            self.u_goal.tolist(),
         )
+        object.__setattr__(self, "_diagonal", lists if diagonal else None)
 
     def terms(self, x: np.ndarray, u: np.ndarray) -> tuple[float, float]:
         """Return the state term and the input term of `L(x, u)`."""
+        if self._diagonal is not None:
+            q, x_goal, r, u_goal = self._diagonal
+            state = sum(w * (a - b) ** 2 for w, a, b in zip(q, x.tolist(), x_goal))
+            control = sum(w * (a - b) ** 2 for w, a, b in zip(r, u.tolist(), u_goal))
+            return float(state), float(control)
         dx = x - self.x_goal
         du = u - self.u_goal
-        if self._diagonal is not None:
-            q, r = self._diagonal
-            return float(dx @ (q * dx)), float(du @ (r * du))
         return float(dx @ (self.Q @ dx)), float(du @ (self.R @ du))
 
     def __call__(self, x: np.ndarray, u: np.ndarray) -> float:

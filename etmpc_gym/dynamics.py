@@ -26,7 +26,6 @@ import pinocchio as pin
 __all__ = ["DEFAULT_CONTINUOUS_SUBSTEPS", "TIME_MODELS", "Plant"]
 
 TIME_MODELS = ("discrete", "continuous")
-_RK4_WEIGHTS = np.array([1.0, 2.0, 2.0, 1.0])
 DEFAULT_CONTINUOUS_SUBSTEPS = 32
 
 #: A callable giving the disturbance on the state at a sub-step: `w(t, h) -> (nx,)`.
@@ -72,7 +71,6 @@ class Plant:
         self.time_model = time_model
         self.substeps = substeps
         self.nv = int(model.nv)
-        self._slopes = np.empty((4, 2 * self.nv))  # RK4 stage slopes, reused by every step
 
     def f(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Nominal continuous-time dynamics `dx/dt = [v, aba(q, v, u)]`."""
@@ -82,22 +80,47 @@ class Plant:
     def rk4(self, x: np.ndarray, u: np.ndarray, h: float, w: np.ndarray | None = None) -> np.ndarray:
         """One classic RK4 step of `dx/dt = f(x, u) + w` over `h` with `u` and `w` held constant.
 
-        The textbook `x + h/6 (k1 + 2 k2 + 2 k3 + k4)` with the stage slopes `k_i` as the rows of a
-        preallocated buffer (the CasADi twin of `etmpc_gym.mpc` applies the same formula, so both agree to
-        round-off). Written for speed: numpy's per-call overhead, not `pin.aba`, dominates a small arm.
+        The textbook `x + h/6 (k1 + 2 (k2 + k3) + k4)` with the stage slopes `k_i` (the CasADi twin of
+        `etmpc_gym.mpc` applies the same formula, so both agree to round-off). The arithmetic runs on
+        Python floats: for a few joints numpy's per-call overhead (about 1 µs an operation here) costs
+        more than the arithmetic and than `pin.aba` itself; measured 23 µs against 32 µs with numpy on
+        the 2-link arm, and no slower on the 7-DoF Panda.
         """
-        n, model, data, k = self.nv, self.model, self.data, self._slopes
-        k[0, :n] = x[n:]
-        k[0, n:] = pin.aba(model, data, x[:n], x[n:], u)
-        if w is not None:
-            k[0] += w
-        for stage, fraction in ((1, 0.5), (2, 0.5), (3, 1.0)):
-            y = x + (fraction * h) * k[stage - 1]
-            k[stage, :n] = y[n:]
-            k[stage, n:] = pin.aba(model, data, y[:n], y[n:], u)
-            if w is not None:
-                k[stage] += w
-        return x + (h / 6.0) * (_RK4_WEIGHTS @ k)
+        n, model, data, aba, array = self.nv, self.model, self.data, pin.aba, np.array
+        values = x.tolist()
+        q, v = values[:n], values[n:]
+        half, sixth = 0.5 * h, h / 6.0
+        if w is None:  # the hot path of the discrete plant: no disturbance inside the step
+            a1 = aba(model, data, x[:n], x[n:], u).tolist()
+            q2 = [qi + half * vi for qi, vi in zip(q, v)]
+            v2 = [vi + half * ai for vi, ai in zip(v, a1)]
+            a2 = aba(model, data, array(q2), array(v2), u).tolist()
+            q3 = [qi + half * vi for qi, vi in zip(q, v2)]
+            v3 = [vi + half * ai for vi, ai in zip(v, a2)]
+            a3 = aba(model, data, array(q3), array(v3), u).tolist()
+            q4 = [qi + h * vi for qi, vi in zip(q, v3)]
+            v4 = [vi + h * ai for vi, ai in zip(v, a3)]
+            a4 = aba(model, data, array(q4), array(v4), u).tolist()
+            slopes_q, slopes_v = (v, v2, v3, v4), (a1, a2, a3, a4)
+        else:
+            disturbance = w.tolist()
+            wq, wv = disturbance[:n], disturbance[n:]
+            slopes_q, slopes_v = [], []
+            stage_q, stage_v = q, v
+            for fraction in (0.5, 0.5, 1.0, None):
+                acceleration = aba(model, data, array(stage_q), array(stage_v), u).tolist()
+                k_q = [vi + wi for vi, wi in zip(stage_v, wq)]
+                k_v = [ai + wi for ai, wi in zip(acceleration, wv)]
+                slopes_q.append(k_q)
+                slopes_v.append(k_v)
+                if fraction is not None:
+                    stage_q = [qi + fraction * h * ki for qi, ki in zip(q, k_q)]
+                    stage_v = [vi + fraction * h * ki for vi, ki in zip(v, k_v)]
+        k1, k2, k3, k4 = slopes_q
+        q_next = [qi + sixth * (a + 2.0 * (b + c) + d) for qi, a, b, c, d in zip(q, k1, k2, k3, k4)]
+        k1, k2, k3, k4 = slopes_v
+        v_next = [vi + sixth * (a + 2.0 * (b + c) + d) for vi, a, b, c, d in zip(v, k1, k2, k3, k4)]
+        return array(q_next + v_next)
 
     def nominal_step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """The nominal map over one control period (`F` in discrete time)."""

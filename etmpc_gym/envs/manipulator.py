@@ -133,6 +133,8 @@ class ManipulatorEnv(gym.Env[np.ndarray, np.ndarray]):
         self._u_min, self._u_max = self.robot.u_min, self.robot.u_max
         self._u_bounds = (self._u_min.tolist(), self._u_max.tolist())
         self._x_bounds = (self.x_min.tolist(), self.x_max.tolist())
+        self._x_goal = self.cost.x_goal.tolist()
+        self._envelope_bounds = (self.envelope_min.tolist(), self.envelope_max.tolist())
         self._w_dim = nv if disturbance_target == "velocity" else nx
         self._nv = nv
         self._state = np.array(self.robot.x_start, dtype=float)
@@ -226,7 +228,7 @@ class ManipulatorEnv(gym.Env[np.ndarray, np.ndarray]):
                 f"action must be a torque vector of shape ({self._nv},), got shape {np.shape(action)}"
             )
         # Plain-Python comparisons (see `_measure`); NaN fails both.
-        if all(low <= value <= high for value, low, high in zip(u.tolist(), *self._u_bounds, strict=True)):
+        if all(low <= value <= high for value, low, high in zip(u.tolist(), *self._u_bounds)):
             return u, False
         if not np.isfinite(u).all():
             raise ValueError(f"action must be finite (shape ({self._nv},)), got {u}")
@@ -242,13 +244,19 @@ class ManipulatorEnv(gym.Env[np.ndarray, np.ndarray]):
 
     def _measure(self, x: np.ndarray) -> tuple[float, float, bool]:
         """Distance to the goal, distance to X (0 inside) and whether `x` left the safety envelope."""
-        error = x - self.cost.x_goal
-        distance = math.sqrt(float(error @ error))
-        # Plain-Python comparisons: faster than numpy on a handful of joints. NaN fails every one.
-        if all(low <= value <= high for value, low, high in zip(x.tolist(), *self._x_bounds, strict=True)):
+        values = x.tolist()  # plain-Python floats: faster than numpy calls on a handful of joints
+        distance = math.sqrt(sum((a - b) ** 2 for a, b in zip(values, self._x_goal)))
+        # NaN fails every comparison, so a non-finite state never passes as inside.
+        if all(low <= value <= high for value, low, high in zip(values, *self._x_bounds)):
             return distance, 0.0, False
         if not math.isfinite(distance):
             return distance, math.inf, True
-        outside = x - np.minimum(np.maximum(x, self.x_min), self.x_max)
-        diverged = bool((x < self.envelope_min).any() or (x > self.envelope_max).any())
-        return distance, math.sqrt(float(outside @ outside)), diverged
+        low, high = self._x_bounds
+        violation = math.sqrt(
+            sum(
+                (lo - a) ** 2 if a < lo else (a - hi) ** 2 if a > hi else 0.0
+                for a, lo, hi in zip(values, low, high)
+            )
+        )
+        inside_envelope = all(lo <= a <= hi for a, lo, hi in zip(values, *self._envelope_bounds))
+        return distance, violation, not inside_envelope
