@@ -165,7 +165,7 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
                 self._adopt(plan, x)
             else:
                 failed = True
-        u = self._input(x, failed)
+        u = self._input(x)
         self._last_failed = failed
         x_next, cost_reward, terminated, truncated, info = self.torque_env.step(u)
         self._advance(x_next, info.get("substep_states"))
@@ -248,7 +248,7 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
         self._t_since_solve = 0.0
         self._last_19 = (0.0, 0.0)
 
-    def _input(self, x: np.ndarray, failed: bool) -> np.ndarray:
+    def _input(self, x: np.ndarray) -> np.ndarray:
         if self._plan is not None and self._age < self.horizon:
             return self._plan.u[self._age]
         robot = self.torque_env.robot
