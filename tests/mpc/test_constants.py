@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from two_link_problem import DT, problem
 
-from etmpc_gym.cost import QuadraticCost
 from etmpc_gym.mpc.constants import (
     Constants,
     cache_path,
@@ -20,20 +20,12 @@ from etmpc_gym.mpc.constants import (
     estimate_constants,
     geometric_sum,
 )
-from etmpc_gym.mpc.symbolic import continuous_dynamics, rk4_step
 from etmpc_gym.mpc.terminal import continuous_terminal, discrete_terminal
-from etmpc_gym.robots import load_robot
-
-DT = 0.05
 
 
 @cache
 def setup():
-    robot = load_robot("two_link")
-    cost = QuadraticCost.for_robot(robot)
-    f = continuous_dynamics(robot.model)
-    F = rk4_step(f, DT)
-    args = (cost.Q, cost.R, cost.x_goal, cost.u_goal, robot.x_min, robot.x_max, robot.u_min, robot.u_max)
+    robot, cost, f, F, args = problem()
     td = discrete_terminal(F, *args)
     tc = continuous_terminal(f, *args, dt=DT)
     return robot, cost, f, F, args, td, tc

@@ -8,9 +8,8 @@ from functools import cache
 import casadi as ca
 import numpy as np
 import pytest
+from two_link_problem import DT, problem
 
-from etmpc_gym.cost import QuadraticCost
-from etmpc_gym.mpc.symbolic import continuous_dynamics, rk4_step
 from etmpc_gym.mpc.terminal import (
     TerminalIngredients,
     care_residual,
@@ -20,19 +19,10 @@ from etmpc_gym.mpc.terminal import (
     solve_care,
     solve_dare,
 )
-from etmpc_gym.robots import load_robot
-
-DT = 0.05
 
 
-@cache
 def setup():
-    robot = load_robot("two_link")
-    cost = QuadraticCost.for_robot(robot)
-    f = continuous_dynamics(robot.model)
-    F = rk4_step(f, DT)
-    args = (cost.Q, cost.R, cost.x_goal, cost.u_goal, robot.x_min, robot.x_max, robot.u_min, robot.u_max)
-    return robot, cost, f, F, args
+    return problem()
 
 
 @cache
