@@ -42,6 +42,13 @@ class TriggerAgent:
         """Return `True` to recompute at this observation."""
         raise NotImplementedError
 
+    def decide_batch(self, observations: np.ndarray, deterministic: bool = True) -> np.ndarray:
+        """Actions (0 or 1) for a batch `(n, obs_dim)`; by default `decide` row by row.
+
+        Agents that evaluate a whole batch at once (a neural policy) override this instead of `predict`.
+        """
+        return np.array([RECOMPUTE if self.decide(row) else 0 for row in observations], dtype=np.int64)
+
     def predict(
         self,
         observation: np.ndarray,
@@ -54,9 +61,8 @@ class TriggerAgent:
         if episode_start is not None and np.any(episode_start):
             self.reset()
         if obs.ndim == 1:
-            return np.int64(RECOMPUTE if self.decide(obs) else 0), state
-        actions = np.array([RECOMPUTE if self.decide(row) else 0 for row in obs], dtype=np.int64)
-        return actions, state
+            return np.int64(self.decide_batch(obs[None], deterministic)[0]), state
+        return self.decide_batch(obs, deterministic), state
 
     def plan_age_steps(self, observation: np.ndarray) -> int:
         """Steps since the last solve, `m`, from the observation."""

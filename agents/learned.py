@@ -666,26 +666,12 @@ class LearnedTrigger(TriggerAgent):
 
     def decide(self, observation: np.ndarray) -> bool:
         """Recompute iff the policy's (deterministic) action is 1."""
-        features = self._policy_input(np.asarray(observation, dtype=float))
-        action, _ = self.model.predict(features, deterministic=True)
-        return bool(int(np.asarray(action).ravel()[0]) == RECOMPUTE)
+        return bool(self.decide_batch(np.asarray(observation, dtype=float)[None])[0] == RECOMPUTE)
 
-    def predict(
-        self,
-        observation: np.ndarray,
-        state: Any = None,
-        episode_start: np.ndarray | None = None,
-        deterministic: bool = True,
-    ) -> tuple[np.ndarray, Any]:
-        """Return the action(s) for one observation `(obs_dim,)` or a batch `(n, obs_dim)`."""
-        obs = np.asarray(observation, dtype=float)
-        if episode_start is not None and np.any(episode_start):
-            self.reset()
-        action, _ = self.model.predict(self._policy_input(obs), deterministic=deterministic)
-        action = np.asarray(action, dtype=np.int64)
-        if obs.ndim == 1:
-            return np.int64(action.ravel()[0]), state
-        return action.reshape(obs.shape[0]), state
+    def decide_batch(self, observations: np.ndarray, deterministic: bool = True) -> np.ndarray:
+        """The policy's actions for a batch of observations, in one forward pass."""
+        action, _ = self.model.predict(self._policy_input(observations), deterministic=deterministic)
+        return np.asarray(action, dtype=np.int64).reshape(observations.shape[0])
 
     def __repr__(self) -> str:
         return (
