@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+import time
+import warnings
 from typing import Any
 
 import gymnasium as gym
@@ -10,6 +12,8 @@ import numpy as np
 from gymnasium import spaces
 
 from etmpc_gym.envs.manipulator import ManipulatorEnv
+from etmpc_gym.mpc.bounds import RULE_CONSTANTS, GlobalBounds, PlanAnalyzer
+from etmpc_gym.mpc.hold import HOLD_MODES, CandidateCheck, invariance_bound
 from etmpc_gym.mpc.nmpc import Plan, RobustNMPC
 from etmpc_gym.mpc.settings import MPCSettings
 
@@ -26,22 +30,28 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
     ## Description
     Wraps a torque environment (`ManipulatorEnv`) and the robust NMPC of `etmpc_gym.mpc` built from the
     same model. A *solve* computes the plan `u*(k | k), ..., u*(k+N-1 | k)` from the measured `x_k`; a
-    *hold* applies the next input of the stored plan, `u*(k+m | k)` after `m` held steps, open loop, as in
-    the paper's (6). The paper's triggering rules are evaluated by the environment after every step and
-    exposed in the observation, so that the agents of `agents` (periodic, event-triggered (24a)/(24b) and
-    (19), threshold, learned) all decide from the same data.
+    *hold* keeps using the stored plan: by default its next input `u*(k+m | k)` after `m` held steps, open
+    loop, as in the paper's (6) (`hold="open_loop"`); with `hold="feedback"`,
+    `u*(k+m | k) + K_m (x - xhat_m)` clipped into U, with `K_m` the time-varying LQR gains of the plan's
+    linearisation (`etmpc_gym.mpc.hold`). With `dual_mode=True`, a hold inside the terminal region
+    `Phi = {V(x) <= alpha}` applies the local controller `h(x)` instead (and drops the plan), and the
+    end of the plan inside `Phi` does not force a solve. The triggering rules are evaluated by the
+    environment after every step and exposed in the observation, so that the agents of `agents`
+    (periodic, event-triggered (24a)/(24b), (19) and the cost check, threshold, learned) all decide from
+    the same data. The theory, the constants and the corrected (19) are in `docs/theory.md`.
 
     ## Action Space
     `Discrete(2)`: `0` hold, `1` recompute. A step solves regardless of the action ("forced",
-    `info["forced"]`) at the first step of an episode, when the plan is exhausted (`m = N`) and after a
-    failed solve. A failed solve keeps holding what is left of the previous plan, else applies the terminal
-    controller `h(x)` (clipped into U), flags `info["solve_failed"]` and never raises.
+    `info["forced"]`) at the first step of an episode, when the plan is exhausted (`m = N`; in dual mode
+    only outside `Phi`), when the state left `Phi` after a local-control hold, and after a failed solve. A
+    failed solve keeps holding what is left of the previous plan, else applies `h(x)` (clipped into U),
+    flags `info["solve_failed"]` and never raises.
 
     ## Observation Space
-    `Box(-inf, inf, (2 nx + 6,), float64)`, in this order (`env.unwrapped.obs_slices` names them):
-    - `x` (nx): the measured state; `xhat` (nx): the nominal prediction of the held plan for this step
-      (the plant's own nominal map applied to the plan from the state it was computed at, so in the nominal
-      case `xhat = x` exactly);
+    `Box(-inf, inf, (2 nx + 12,), float64)`, in this order (`env.unwrapped.obs_slices` names them):
+    - `x` (nx): the measured state; `xhat` (nx): the nominal prediction of the plan for this step (the
+      plant's own nominal map applied to the plan from the state it was computed at, so in the nominal case
+      `xhat = x` exactly; after a local-control hold, the one-step prediction `F(x_prev, h(x_prev))`);
     - `e`: the prediction error `||x - xhat||` ((11)/(22));
     - `plan_age`: `m / N`, the share of the plan already applied;
     - `distance`: `||x - x_goal||`;
@@ -49,13 +59,22 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
       `<= sigma`;
     - `ratio_24b`: `(L_Zj e_j - L_Z(j-1) e_(j-1)) / (alpha ||x_k - x_g||^omega)`: (24b) holds iff it is
       `<= sigma` (0 at `j = 0`, where (24b) does not apply);
-    - `ratio_19`: the largest of `[(L_F s + L_E) e(t) + L_F mu(s) + L_E gamma(s)] / L_Q(t)` over the plant
-      sub-steps since the solve (continuous time; in discrete time, over the control steps): (19) held
-      throughout iff it is `<= sigma`.
+    - `ratio_19`: the largest ratio of the corrected (19), `lhs(t) / L_Q(t)`, over the plant sub-steps
+      since the solve (continuous time; in discrete time over the control steps): it held throughout iff
+      it is `<= sigma`; `ratio_19_printed`: the same with (19) as printed (for the record: it fails right
+      after every solve);
+    - `in_terminal_set`: 1 if `V(x) <= alpha` (`x` in `Phi`), else 0;
+    - `candidate_feasible`, `cost_candidate`, `cost_plan`, `cost_since_solve` (with `cost_check=True`,
+      else 0): whether the candidate of the hold law from `x` (the rest of the plan, then `h`) is feasible
+      for the OCP, its nominal cost `Jbar`, the last plan's optimal cost `J*`, and the sum of the stage
+      costs `L(x_i, u_i)` applied since that solve: the certified cost check holds iff the candidate is
+      feasible and `Jbar <= max(J* - sigma cost_since_solve, level)`.
     Here the last solve was at step `k - 1`, now is step `k + j` (`j = m - 1`), states are measured
-    relative to the goal, and `L_Zj`, `alpha`, `omega`, `L_F`, `L_E`, `gamma`, `mu`, `L_Q` are those of
-    PAPER_NOTES with the constants estimated by `etmpc_gym.mpc.constants` (`env.unwrapped.mpc.constants`).
-    The ratios are free of `sigma`, so each agent applies its own. `0/0` counts as 0, `x/0` as `inf`.
+    relative to the goal, and `L_Zj` comes from the constants selected by `rule_constants`: `"plan"`
+    (default) bounds the change of the plan's tail cost along the plan itself (`etmpc_gym.mpc.bounds`),
+    `"box"` and `"terminal"` are the paper's products of Lipschitz constants estimated over X x U or over
+    the terminal region. The ratios are free of `sigma`, so each agent applies its own. `0/0` counts as 0,
+    `x/0` as `inf`; the rules' ratios are 0 after a local-control hold (they do not apply).
 
     ## Rewards
     `-L(x_k, u_k) dt - solve_penalty * solved`: the torque environment's reward (minus the stage cost)
@@ -67,20 +86,26 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
 
     ## Info
     The torque environment's keys, plus `solved`, `forced`, `solve_failed`, `solve_time` (wall seconds of
-    this step's solve, 0 on a hold), `applied_input`, `solver_status`, `n_solves`, `plan_age` (`m`),
-    `prediction_error`, the discrete rule's terms `L_Zj_e_j`, `S_j_over_sigma` (`alpha sum ||x||^omega`,
-    so that `S_j = sigma S_j_over_sigma`), `rule_24b_lhs` (`L_Zj e_j - L_Z(j-1) e_(j-1)`),
-    `rule_24b_rhs_over_sigma` (`alpha ||x_k||^omega`), and the continuous rule's sides `rule_19_lhs` and
-    `rule_19_L_Q` (at the end of the step).
+    this step's solve, 0 on a hold), `check_time` (wall seconds of this step's plan analysis and cost
+    check), `applied_input`, `hold_source` (`"solve"`, `"plan"`, `"feedback"`, `"local"` or
+    `"fallback"`), `solver_status`, `n_solves`, `plan_age` (`m`), `prediction_error`, `rule_constants`,
+    `hold_mode`, `dual_mode_invariant` (whether `Phi` is robustly invariant at the disturbance bound),
+    the discrete rule's terms `L_Zj_e_j`, `S_j_over_sigma` (`alpha sum ||x||^omega`, so that
+    `S_j = sigma S_j_over_sigma`), `rule_24b_lhs`, `rule_24b_rhs_over_sigma` (`alpha ||x_k||^omega`), and the
+    continuous rule's sides `rule_19_lhs` and `rule_19_L_Q` (at the end of the step).
 
     ## Arguments
     `robot` (or `env=` an existing `ManipulatorEnv`), `mpc_settings` (an `MPCSettings`; the environment's
-    `dt`, time model and disturbance bound fill in), `solve_penalty`, and every argument of
-    `ManipulatorEnv` (`dt`, `time_model`, `disturbance`, `disturbance_bound`, ...). `report_timing=False`
-    reports `solve_time = 0` so that `info` is bitwise reproducible (wall-clock times never are).
+    `dt`, time model and disturbance bound fill in), `solve_penalty`, `rule_constants` (one of
+    `RULE_CONSTANTS`, default `"plan"`), `curvature_factor` (the safety factor on the plan bound's
+    second-order term, >= 1, default 2), `hold` (one of `HOLD_MODES`), `dual_mode` (bool), `cost_check`
+    (compute the candidate check at every step), and every argument of `ManipulatorEnv` (`dt`,
+    `time_model`, `disturbance`, `disturbance_bound`, ...). `report_timing=False` reports
+    `solve_time = check_time = 0` so that `info` is bitwise reproducible (wall-clock times never are).
 
     ## Version History
-    - v0: initial release.
+    - v0: initial release; plan-local rule constants (the default), the corrected (19), hold laws, dual
+      mode and the cost check were added before the first tagged release.
     """
 
     metadata = ManipulatorEnv.metadata
@@ -93,6 +118,11 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
         mpc_settings: MPCSettings | None = None,
         solve_penalty: float = DEFAULT_SOLVE_PENALTY,
         report_timing: bool = True,
+        rule_constants: str = "plan",
+        curvature_factor: float = 2.0,
+        hold: str = "open_loop",
+        dual_mode: bool = False,
+        cost_check: bool = False,
         **env_kwargs: Any,
     ) -> None:
         if env is None:
@@ -108,9 +138,21 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
             raise TypeError(f"env must be a ManipulatorEnv (or wrap one), got {type(env).__name__}")
         if not (math.isfinite(solve_penalty) and solve_penalty >= 0):
             raise ValueError(f"solve_penalty must be finite and >= 0, got {solve_penalty!r}")
+        if rule_constants not in RULE_CONSTANTS:
+            raise ValueError(f"rule_constants must be one of {RULE_CONSTANTS}, got {rule_constants!r}")
+        if hold not in HOLD_MODES:
+            raise ValueError(f"hold must be one of {HOLD_MODES}, got {hold!r}")
+        if not (isinstance(curvature_factor, int | float) and math.isfinite(curvature_factor)):
+            raise ValueError(f"curvature_factor must be a finite number >= 1, got {curvature_factor!r}")
+        if curvature_factor < 1:
+            raise ValueError(f"curvature_factor must be >= 1, got {curvature_factor!r}")
         self.torque_env = env
         self.solve_penalty = float(solve_penalty)
         self.report_timing = bool(report_timing)
+        self.rule_constants = rule_constants
+        self.hold_mode = hold
+        self.dual_mode = bool(dual_mode)
+        self.cost_check = bool(cost_check)
         self.mpc = RobustNMPC.for_env(env, mpc_settings)
         self.render_mode = env.render_mode
         self.metadata = env.metadata
@@ -118,22 +160,70 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
         self.continuous = env.time_model == "continuous"
         env.record_substeps = self.continuous
 
-        nx = env.robot.nx
+        nx, nu = env.robot.nx, env.robot.nu
         self.nx = nx
         self.action_space = spaces.Discrete(2)
-        self.observation_space = spaces.Box(-np.inf, np.inf, (2 * nx + 6,), np.float64)
-        self.obs_slices = {
-            "x": slice(0, nx),
-            "xhat": slice(nx, 2 * nx),
-            "e": 2 * nx,
-            "plan_age": 2 * nx + 1,
-            "distance": 2 * nx + 2,
-            "ratio_24a": 2 * nx + 3,
-            "ratio_24b": 2 * nx + 4,
-            "ratio_19": 2 * nx + 5,
-        }
-        c = self.mpc.constants
-        self._L_Z = np.array([c.L_Z(j, self.horizon) for j in range(self.horizon)])
+        names = (
+            "e",
+            "plan_age",
+            "distance",
+            "ratio_24a",
+            "ratio_24b",
+            "ratio_19",
+            "ratio_19_printed",
+            "in_terminal_set",
+            "candidate_feasible",
+            "cost_candidate",
+            "cost_plan",
+            "cost_since_solve",
+        )
+        self.observation_space = spaces.Box(-np.inf, np.inf, (2 * nx + len(names),), np.float64)
+        self.obs_slices: dict[str, Any] = {"x": slice(0, nx), "xhat": slice(nx, 2 * nx)}
+        self.obs_slices.update({name: 2 * nx + i for i, name in enumerate(names)})
+
+        s, terminal = self.mpc.settings, self.mpc.terminal
+        if rule_constants == "plan":
+            self._global_bounds = None
+        else:
+            constants = self.mpc.constants_for(rule_constants)
+            self._global_bounds = GlobalBounds(constants, self.horizon, s.dt, rule_constants)
+        self.analyzer = None
+        if rule_constants == "plan" or hold == "feedback":
+            self.analyzer = PlanAnalyzer(
+                self.mpc.f,
+                s.dt,
+                self.horizon,
+                self.mpc.cost.Q,
+                self.mpc.cost.R,
+                terminal.P,
+                self.mpc.cost.x_goal,
+                curvature_factor=curvature_factor,
+                compile=s.compile,
+            )
+        self.candidate = CandidateCheck(self.mpc, compile=s.compile) if cost_check else None
+        self._printed = self.mpc.constants  # the printed (19) uses the NMPC's own constants
+        disturbed = (
+            np.arange(nx)
+            if env.disturbance_target == "state" or self.continuous
+            else np.arange(env.robot.nv, nx)
+        )
+        bound = invariance_bound(terminal.P, terminal.alpha, terminal.alpha_v, disturbed)
+        if self.continuous:  # the state moves by at most gamma(dt) over one period under w(t)
+            per_step = self.mpc.constants.gamma(s.dt, 1.0)
+            bound = bound / per_step if per_step > 0 else math.inf
+        self.invariance_bound = float(bound)
+        self.dual_mode_invariant = env.disturbance_bound <= self.invariance_bound
+        if self.dual_mode and not self.dual_mode_invariant:
+            warnings.warn(
+                f"dual mode: the disturbance bound {env.disturbance_bound:g} exceeds "
+                f"{self.invariance_bound:.3g}, "
+                "the bound under which the terminal region Phi is robustly invariant under h(x): the state "
+                "may leave Phi while the local controller acts (it then solves again)",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+        self._K_terminal = np.broadcast_to(terminal.K, (self.horizon, nu, nx))
+        self._zero_gains = np.zeros((self.horizon, nu, nx))
         self._x_goal = env.cost.x_goal
         self._plan: Plan | None = None
         self._reset_episode_state(env.state)
@@ -147,34 +237,43 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
         x, info = self.torque_env.reset(seed=seed, options=options)
         self.mpc.reset()
         self._reset_episode_state(x)
+        self._update_check()
         info.update(n_solves=0, plan_age=0, prediction_error=0.0)
         return self._observation(), info
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        """Hold or recompute, apply one input of the plan, and evaluate the triggering rules."""
+        """Hold or recompute, apply one input, and evaluate the triggering rules for the next decision."""
         recompute = self._decode(action)
         x = self._x
         forced = self._must_solve()
         solved, failed, solve_time, status = False, False, 0.0, "held"
+        check_time = 0.0
         if recompute or forced:
             solved = True
             plan = self.mpc.solve(x, shift=self._age if self._plan is not None else 1)
             solve_time, status = (plan.wall_time if self.report_timing else 0.0), plan.status
             self.n_solves += 1
             if plan.success:
+                start = time.perf_counter()
                 self._adopt(plan, x)
+                check_time += time.perf_counter() - start
             else:
                 failed = True
-        u = self._input(x)
+        u, source = self._input(x, solved and not failed)
         self._last_failed = failed
+        self._cost_since_solve += self.mpc.cost(x, u)
         x_next, cost_reward, terminated, truncated, info = self.torque_env.step(u)
-        self._advance(x_next, info.get("substep_states"))
+        self._advance(x, u, x_next, source, info.get("substep_states"))
+        start = time.perf_counter()
+        self._update_check()
+        check_time += time.perf_counter() - start
         reward_solve = -self.solve_penalty * solved
         info.update(
             solved=solved,
             forced=bool(forced),
             solve_failed=failed,
             solve_time=solve_time,
+            check_time=check_time if self.report_timing else 0.0,
             solver_status=status,
             n_solves=self.n_solves,
             plan_age=self._age,
@@ -182,6 +281,10 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
             reward_cost=cost_reward,
             reward_solve=reward_solve,
             applied_input=u,
+            hold_source=source,
+            rule_constants=self.rule_constants,
+            hold_mode=self.hold_mode,
+            dual_mode_invariant=self.dual_mode_invariant,
             **self._rule_info,
         )
         return self._observation(), cost_reward + reward_solve, terminated, truncated, info
@@ -204,15 +307,20 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
     def _reset_episode_state(self, x: np.ndarray) -> None:
         self._x = np.array(x, dtype=float)
         self._plan = None
+        self._bounds: Any = self._global_bounds
+        self._gains = self._zero_gains
         self._xhat = [self._x.copy()]
-        self._last_19 = (0.0, 0.0)
+        self._xhat_local: np.ndarray | None = None
+        self._last_19 = (0.0, 0.0, 0.0)
         self._age = 0
         self._e = 0.0
-        self._e_prev = 0.0
+        self._lhs_prev = 0.0
         self._sum_since_solve = 0.0
         self._first_term = 0.0
-        self._ratio_a = self._ratio_b = self._ratio_19 = 0.0
+        self._cost_since_solve = 0.0
+        self._ratio_a = self._ratio_b = self._ratio_19 = self._ratio_19p = 0.0
         self._rule_info = self._empty_rule_info()
+        self._check = (0.0, 0.0)
         self._last_failed = False
         self._lq = 0.0
         self._t_since_solve = 0.0
@@ -229,63 +337,102 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
             "rule_19_L_Q": 0.0,
         }
 
+    def in_terminal_set(self, x: np.ndarray) -> bool:
+        """Whether `x` is in `Phi = {V(x) <= alpha}` (where `h(x)` is in U and the decrease holds)."""
+        return bool(self.mpc.terminal.V(x) <= self.mpc.terminal.alpha)
+
     def _must_solve(self) -> bool:
-        return self._plan is None or self._age >= self.horizon or self._last_failed
+        if self._last_failed:
+            return True
+        if self._plan is None:
+            # No plan (the first step, or after local-control holds): in dual mode h needs none in Phi.
+            return not (self.dual_mode and self.in_terminal_set(self._x))
+        if self._age >= self.horizon:
+            return not (self.dual_mode and self.in_terminal_set(self._x))
+        return False
 
     def _adopt(self, plan: Plan, x: np.ndarray) -> None:
-        """Store a new plan and its nominal prediction with the plant's own map."""
+        """Store a new plan, its nominal prediction with the plant's own map, its bounds and gains."""
         self._plan = plan
         plant = self.torque_env.plant
         self._xhat = [x.copy()]
         for u in plan.u:
             self._xhat.append(plant.nominal_step(self._xhat[-1], u))
+        self._xhat_local = None
+        if self.analyzer is not None:
+            analysis = self.analyzer.analyse(plan.x, plan.u)
+            if self.rule_constants == "plan":
+                self._bounds = analysis
+            self._gains = analysis.gains if self.hold_mode == "feedback" else self._zero_gains
         self._age = 0
-        self._e = self._e_prev = 0.0
+        self._e = self._lhs_prev = 0.0
         self._sum_since_solve = 0.0
         self._first_term = 0.0
-        self._ratio_19 = 0.0
+        self._cost_since_solve = 0.0
+        self._ratio_19 = self._ratio_19p = 0.0
         self._lq = 0.0
         self._t_since_solve = 0.0
-        self._last_19 = (0.0, 0.0)
+        self._last_19 = (0.0, 0.0, 0.0)
 
-    def _input(self, x: np.ndarray) -> np.ndarray:
+    def _input(self, x: np.ndarray, fresh: bool) -> tuple[np.ndarray, str]:
+        """The input of this step and where it comes from."""
+        if self.dual_mode and not fresh and self.in_terminal_set(x):
+            self._plan = None  # the local controller takes over; leaving Phi forces a solve
+            return self.mpc.local_control(x), "local"
         if self._plan is not None and self._age < self.horizon:
-            return self._plan.u[self._age]
-        robot = self.torque_env.robot
-        return np.clip(self.mpc.terminal.h(x), robot.u_min, robot.u_max)
+            u = self._plan.u[self._age]
+            if fresh:
+                return u, "solve"
+            if self.hold_mode == "feedback":
+                robot = self.torque_env.robot
+                u = np.clip(
+                    u + self._gains[self._age] @ (x - self._xhat[self._age]), robot.u_min, robot.u_max
+                )
+                return u, "feedback"
+            return u, "plan"
+        return self.mpc.local_control(x), "fallback"
 
-    def _advance(self, x_next: np.ndarray, substates: np.ndarray | None) -> None:
+    def _advance(
+        self, x: np.ndarray, u: np.ndarray, x_next: np.ndarray, source: str, substates: np.ndarray | None
+    ) -> None:
         """Update the plan age, the prediction error and the triggering rules after a step."""
-        holding_plan = self._plan is not None and self._age < self.horizon
-        if holding_plan and self.continuous and substates is not None:
-            self._monitor_continuous(substates)
+        following = source in ("solve", "plan", "feedback")
+        if following and self.continuous and substates is not None:
+            self._monitor_continuous(u, substates)
         self._x = np.array(x_next, dtype=float)
-        if not holding_plan:  # the terminal controller acted: no prediction to compare with
-            self._e, self._ratio_a, self._ratio_b = 0.0, 0.0, 0.0
+        if not following:
+            if source == "local":  # the local controller's one-step prediction
+                self._xhat_local = self.torque_env.plant.nominal_step(x, u)
+                self._e = float(np.linalg.norm(self._x - self._xhat_local))
+            else:
+                self._xhat_local, self._e = None, 0.0
+            self._ratio_a = self._ratio_b = 0.0
             self._rule_info = self._empty_rule_info()
             return
         self._age += 1
         m = self._age
         e = float(np.linalg.norm(self._x - self._xhat[m]))
-        self._e_prev, self._e = (self._e if m > 1 else 0.0), e
+        self._e = e
         c = self.mpc.constants
         term = float(np.linalg.norm(self._x - self._x_goal)) ** c.omega
         if m == 1:
             self._first_term = term
         self._sum_since_solve += term
         j = m - 1
-        lhs_a = self._L_Z[j] * e
+        lhs_a = self._bounds.tail_cost_change(m, e)
         sum_a = c.alpha_cost * self._sum_since_solve
         # (24b) compares with the same expression one step earlier; it does not apply at j = 0.
-        lhs_b = lhs_a - self._L_Z[j - 1] * self._e_prev if j >= 1 else 0.0
+        lhs_b = lhs_a - self._lhs_prev if j >= 1 else 0.0
+        self._lhs_prev = lhs_a
         rhs_b = c.alpha_cost * self._first_term
         self._ratio_a = _ratio(lhs_a, sum_a)
         self._ratio_b = _ratio(lhs_b, rhs_b) if j >= 1 else 0.0
         if self.continuous:
-            lhs_19, lq = self._last_19
+            lhs_19, lq, lhs_p = self._last_19
         else:  # (19) sampled at the control steps
-            lhs_19, lq = self._rule_19(self._x, self._xhat[m], m * self.torque_env.dt)
+            lhs_19, lq, lhs_p = self._rule_19(self._x, self._xhat[m], m * self.torque_env.dt)
             self._ratio_19 = max(self._ratio_19, _ratio(lhs_19, lq))
+            self._ratio_19p = max(self._ratio_19p, _ratio(lhs_p, lq))
         self._rule_info = {
             "L_Zj_e_j": lhs_a,
             "S_j_over_sigma": sum_a,
@@ -295,13 +442,17 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
             "rule_19_L_Q": lq,
         }
 
-    def _rule_19(self, x: np.ndarray, xhat: np.ndarray, elapsed: float) -> tuple[float, float]:
-        """Left side of (19) and `L_Q(t)`, `elapsed` seconds after the solve (accumulates `L_Q`)."""
-        c, s = self.mpc.constants, self.mpc.settings
+    def _rule_19(self, x: np.ndarray, xhat: np.ndarray, elapsed: float) -> tuple[float, float, float]:
+        """Corrected and printed left sides of (19) and `L_Q(t)`, `elapsed` s after the solve."""
+        c, s = self._printed, self.mpc.settings
         gamma_sup = s.disturbance_bound
         remaining = max(s.prediction_time - elapsed, 0.0)  # s = t_i + T_p - t
         e = float(np.linalg.norm(x - xhat))
-        lhs = (
+        if self._bounds is not None:
+            lhs = self._bounds.continuous_lhs(elapsed, e, xhat)
+        else:
+            lhs = GlobalBounds(c, self.horizon, s.dt, "box").continuous_lhs(elapsed, e, xhat)
+        printed = (
             (c.L_F * remaining + c.L_E) * e
             + c.L_F * c.mu(remaining, gamma_sup)
             + c.L_E * c.gamma(remaining, gamma_sup)
@@ -310,26 +461,55 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
         error = xhat - self._x_goal
         self._lq += c.lambda_min_Q * float(error @ error) * (elapsed - self._t_since_solve)
         self._t_since_solve = elapsed
-        return float(lhs), self._lq
+        return float(lhs), self._lq, float(printed)
 
-    def _monitor_continuous(self, substates: np.ndarray) -> None:
+    def _monitor_continuous(self, u: np.ndarray, substates: np.ndarray) -> None:
         """Evaluate (19) at every plant sub-step of this control step (sampled continuous monitoring).
 
         The nominal flow is integrated with the plant's own sub-steps, so without disturbance `e(t) = 0`.
         """
         plant = self.torque_env.plant
-        u = self._plan.u[self._age]
+        u_plan = self._plan.u[self._age]
         h = plant.dt / plant.substeps
         xhat = self._xhat[self._age]
         start = self._age * plant.dt
         for i, x in enumerate(substates):
-            xhat = plant.rk4(xhat, u, h)
+            xhat = plant.rk4(xhat, u_plan, h)
             self._last_19 = self._rule_19(x, xhat, start + (i + 1) * h)
-            self._ratio_19 = max(self._ratio_19, _ratio(*self._last_19))
+            lhs, lq, printed = self._last_19
+            self._ratio_19 = max(self._ratio_19, _ratio(lhs, lq))
+            self._ratio_19p = max(self._ratio_19p, _ratio(printed, lq))
+
+    def _update_check(self) -> None:
+        """The candidate check for the next decision (with `cost_check=True`)."""
+        if self.candidate is None:
+            return
+        x, n = self._x, self.horizon
+        if (self.dual_mode and self.in_terminal_set(x)) or self._plan is None or self._age >= n:
+            m = n  # the hold would apply h from here on
+        else:
+            m = self._age
+        plan_part = n - m
+        u_ref = np.tile(self.mpc.cost.u_goal, (n, 1))
+        x_ref = np.tile(self._x_goal, (n, 1))
+        gains = self._K_terminal.copy()
+        if plan_part:
+            u_ref[:plan_part] = self._plan.u[m:]
+            x_ref[:plan_part] = np.asarray(self._xhat[m:n])
+            gains[:plan_part] = self._gains[m:]
+        result = self.candidate(x, u_ref, x_ref, gains)
+        self._check = (float(result.feasible), result.cost)
 
     def _observation(self) -> np.ndarray:
         x = self._x
-        xhat = self._xhat[self._age] if self._plan is not None and self._age <= self.horizon else x
+        if self._plan is not None and self._age <= self.horizon:
+            xhat = self._xhat[self._age]
+        elif self._xhat_local is not None:
+            xhat = self._xhat_local
+        else:
+            xhat = x
+        cost_plan = self._plan.cost if (self._plan is not None and self.candidate is not None) else 0.0
+        feasible, cost_candidate = self._check
         return np.concatenate(
             [
                 x,
@@ -341,6 +521,12 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
                     self._ratio_a,
                     self._ratio_b,
                     self._ratio_19,
+                    self._ratio_19p,
+                    float(self.in_terminal_set(x)),
+                    feasible,
+                    cost_candidate,
+                    cost_plan,
+                    self._cost_since_solve if self.candidate is not None else 0.0,
                 ],
             ]
         )
@@ -359,6 +545,7 @@ def make_trigger_env(
     env: ManipulatorEnv | gym.Env,
     mpc_settings: MPCSettings | None = None,
     solve_penalty: float = DEFAULT_SOLVE_PENALTY,
+    **trigger_kwargs: Any,
 ) -> TriggerEnv:
     """Turn a torque environment (and NMPC settings) into a recompute-or-hold environment.
 
@@ -368,8 +555,12 @@ def make_trigger_env(
             (`gymnasium.wrappers.TimeLimit`).
         mpc_settings: NMPC settings.
         solve_penalty: Reward price of a solve.
+        **trigger_kwargs: `rule_constants`, `curvature_factor`, `hold`, `dual_mode`, `cost_check`,
+            `report_timing` (see `TriggerEnv`).
 
     Returns:
         The trigger environment.
     """
-    return TriggerEnv(env=env.unwrapped, mpc_settings=mpc_settings, solve_penalty=solve_penalty)
+    return TriggerEnv(
+        env=env.unwrapped, mpc_settings=mpc_settings, solve_penalty=solve_penalty, **trigger_kwargs
+    )

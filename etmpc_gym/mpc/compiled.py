@@ -21,7 +21,7 @@ from typing import Any
 
 import casadi as ca
 
-__all__ = ["COMPILE_FLAGS", "compiled_nlpsol", "nlp_cache_dir"]
+__all__ = ["COMPILE_FLAGS", "compiled_function", "compiled_nlpsol", "nlp_cache_dir"]
 
 COMPILE_FLAGS = ("-O1",)
 
@@ -34,6 +34,46 @@ def nlp_cache_dir() -> Path:
 
 def _compiler() -> str | None:
     return os.environ.get("CC") or shutil.which("gcc") or shutil.which("cc")
+
+
+def _compile(name: str, source: bytes, flags: tuple[str, ...]) -> tuple[Path | None, bool, str]:
+    """Compile C `source` into the cache (atomically); return `(library or None, cache_hit, reason)`."""
+    compiler = _compiler()
+    if compiler is None:
+        return None, False, "no C compiler"
+    key = hashlib.sha256(source + " ".join(flags).encode() + ca.__version__.encode()).hexdigest()[:20]
+    folder = nlp_cache_dir()
+    library = folder / f"{name}_{key}.so"
+    if library.is_file():
+        return library, True, ""
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        c_file = folder / f"{name}_{key}.{os.getpid()}.c"
+        c_file.write_bytes(source)
+        partial = folder / f"{name}_{key}.so.{os.getpid()}.tmp"
+        subprocess.run(
+            [compiler, "-shared", "-fPIC", *flags, str(c_file), "-o", str(partial), "-lm"],
+            check=True,
+            capture_output=True,
+        )
+        os.replace(partial, library)
+        c_file.unlink(missing_ok=True)
+    except (OSError, subprocess.CalledProcessError) as err:
+        detail = getattr(err, "stderr", b"") or b""
+        return None, False, f"{err}; {detail.decode(errors='replace')[:200]}"
+    return library, False, ""
+
+
+def _generated(write: Any, file_name: str) -> bytes:
+    """Run `write(file_name)` (a CasADi code generator) in a temporary folder; return the source."""
+    with tempfile.TemporaryDirectory() as tmp:
+        here = os.getcwd()
+        os.chdir(tmp)  # CasADi's generators write into the working directory
+        try:
+            write(file_name)
+            return Path(file_name).read_bytes()
+        finally:
+            os.chdir(here)
 
 
 def compiled_nlpsol(
@@ -50,47 +90,35 @@ def compiled_nlpsol(
         (why it is not compiled, if so).
     """
     interpreted = ca.nlpsol(name, plugin, nlp, options)
-    compiler = _compiler()
-    if compiler is None:
+    if _compiler() is None:
         return interpreted, {
             "compiled": False,
             "cache_hit": False,
             "library": None,
             "reason": "no C compiler",
         }
-    with tempfile.TemporaryDirectory() as tmp:
-        here = os.getcwd()
-        os.chdir(tmp)  # generate_dependencies writes into the working directory
-        try:
-            interpreted.generate_dependencies(f"{name}_nlp.c")
-            source = Path(f"{name}_nlp.c").read_bytes()
-        finally:
-            os.chdir(here)
-    key = hashlib.sha256(source + " ".join(flags).encode() + ca.__version__.encode()).hexdigest()[:20]
-    folder = nlp_cache_dir()
-    library = folder / f"{name}_{key}.so"
-    hit = library.is_file()
-    if not hit:
-        try:
-            folder.mkdir(parents=True, exist_ok=True)
-            c_file = folder / f"{name}_{key}.{os.getpid()}.c"
-            c_file.write_bytes(source)
-            partial = folder / f"{name}_{key}.so.{os.getpid()}.tmp"
-            subprocess.run(
-                [compiler, "-shared", "-fPIC", *flags, str(c_file), "-o", str(partial), "-lm"],
-                check=True,
-                capture_output=True,
-            )
-            os.replace(partial, library)
-            c_file.unlink(missing_ok=True)
-        except (OSError, subprocess.CalledProcessError) as err:
-            detail = getattr(err, "stderr", b"") or b""
-            warnings.warn(
-                f"compiling the NLP failed ({err}; {detail.decode(errors='replace')[:200]}): using the "
-                "interpreted solver",
-                RuntimeWarning,
-                stacklevel=3,
-            )
-            return interpreted, {"compiled": False, "cache_hit": False, "library": None, "reason": str(err)}
+    source = _generated(interpreted.generate_dependencies, f"{name}_nlp.c")
+    library, hit, reason = _compile(name, source, flags)
+    if library is None:
+        warnings.warn(
+            f"compiling the NLP failed ({reason}): using the interpreted solver", RuntimeWarning, stacklevel=3
+        )
+        return interpreted, {"compiled": False, "cache_hit": False, "library": None, "reason": reason}
     solver = ca.nlpsol(name, plugin, str(library), options)
     return solver, {"compiled": True, "cache_hit": hit, "library": str(library), "reason": ""}
+
+
+def compiled_function(fun: ca.Function, flags: tuple[str, ...] = COMPILE_FLAGS) -> ca.Function:
+    """`fun` as generated C, compiled once and cached like the NLP solvers; `fun` itself without a compiler.
+
+    Used for the per-plan analysis and the candidate simulation of the trigger environments, which run
+    once per solve or per step and must cost a small fraction of a solve.
+    """
+    name = fun.name()
+    source = _generated(lambda file_name: fun.generate(file_name), f"{name}.c")
+    library, _, reason = _compile(name, source, flags)
+    if library is None:
+        if reason != "no C compiler":
+            warnings.warn(f"compiling {name} failed ({reason}): interpreted", RuntimeWarning, stacklevel=3)
+        return fun
+    return ca.external(name, str(library))

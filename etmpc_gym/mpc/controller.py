@@ -57,4 +57,4 @@ class NMPCController:
         self._fallback_age += 1
         if self._fallback is not None and self._fallback_age < self._fallback.horizon:
             return self._fallback.u[self._fallback_age].copy(), state
-        return np.clip(self.mpc.terminal.h(x), self.mpc.robot.u_min, self.mpc.robot.u_max), state
+        return self.mpc.local_control(x), state

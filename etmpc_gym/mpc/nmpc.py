@@ -140,7 +140,7 @@ class RobustNMPC:
 
     # -- design: terminal set, constants, tightening ------------------------------------------------
     def _design_constraints(self) -> None:
-        from etmpc_gym.mpc.constants import cached_constants, estimate_constants
+        from etmpc_gym.mpc.constants import cached_constants
         from etmpc_gym.mpc.terminal import continuous_terminal, discrete_terminal
 
         s, robot, cost = self.settings, self.robot, self.cost
@@ -151,18 +151,9 @@ class RobustNMPC:
         terminal_c = continuous_terminal(self.f, *box, dt=s.dt, **common) if continuous else None
 
         def compute() -> Any:
-            return estimate_constants(
-                self.f,
-                self.F,
-                *box,
-                terminal,
-                terminal_c,
-                region=s.constants_region,
-                samples=s.constants_samples,
-                safety_factor=s.safety_factor,
-                seed=s.seed,
-            )
+            return self._estimate(s.constants_region, terminal, terminal_c)
 
+        terminal_for_constants = terminal
         constants = cached_constants(self._cache_key(), compute) if s.cache else compute()
         radii = self._tightening(constants)
         if s.terminal != "none" and radii[-2] > 0:
@@ -170,6 +161,7 @@ class RobustNMPC:
             terminal = discrete_terminal(self.F, *box, tightening=float(radii[-2]), **common)
         self.terminal = terminal
         self.terminal_continuous = terminal_c
+        self._terminal_for_constants = (terminal_for_constants, terminal_c)
         self.constants = constants
         self.radii = radii
         if s.time_model == "discrete":
@@ -184,6 +176,41 @@ class RobustNMPC:
                 RuntimeWarning,
                 stacklevel=3,
             )
+
+    def _estimate(self, region: str, terminal: Any, terminal_c: Any) -> Any:
+        from etmpc_gym.mpc.constants import estimate_constants
+
+        s, robot, cost = self.settings, self.robot, self.cost
+        box = (cost.Q, cost.R, cost.x_goal, cost.u_goal, robot.x_min, robot.x_max, robot.u_min, robot.u_max)
+        return estimate_constants(
+            self.f,
+            self.F,
+            *box,
+            terminal,
+            terminal_c,
+            region=region,
+            samples=s.constants_samples,
+            safety_factor=s.safety_factor,
+            seed=s.seed,
+        )
+
+    def constants_for(self, region: str) -> Any:
+        """The paper's constants estimated over `region` (`"box"` or `"terminal"`), cached like `constants`.
+
+        The NMPC's own `constants` (used by its tightening) are those of `settings.constants_region`; the
+        triggering rules may ask for another region.
+        """
+        from etmpc_gym.mpc.constants import cached_constants
+
+        if region == self.settings.constants_region:
+            return self.constants
+        terminal, terminal_c = self._terminal_for_constants
+
+        def compute() -> Any:
+            return self._estimate(region, terminal, terminal_c)
+
+        key = {**self._cache_key(), "region": region}
+        return cached_constants(key, compute) if self.settings.cache else compute()
 
     def _cache_key(self) -> dict[str, Any]:
         s, robot = self.settings, self.robot
@@ -456,7 +483,7 @@ class RobustNMPC:
         x_new[: n + 1 - shift] = x_old[shift:]
         u_new[: n - shift] = u_old[shift:]
         for k in range(n - shift, n):  # pad with the terminal controller
-            u_new[k] = np.clip(self.terminal.h(x_new[k]), self.robot.u_min, self.robot.u_max)
+            u_new[k] = self.local_control(x_new[k])
             x_new[k + 1] = np.asarray(self.F(x_new[k], u_new[k])).ravel()
         x_new[0] = x
         w = np.empty(self._n_w)
@@ -478,6 +505,17 @@ class RobustNMPC:
         return shifted
 
     # -- helpers ----------------------------------------------------------------------------------------
+    def local_control(self, x: np.ndarray) -> np.ndarray:
+        """The terminal controller `h(x) = K (x - x_g) + u_g`, clipped into U (one state or a batch)."""
+        return np.clip(self.terminal.h(x), self.robot.u_min, self.robot.u_max)
+
+    def state_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """The tightened state boxes `X_j = X - B(r_j)`, `j = 0..N`: lower and upper, `(N + 1, nx)` each."""
+        lower = self._bounds["lbx"][self._x_index].copy()
+        upper = self._bounds["ubx"][self._x_index].copy()
+        lower[0], upper[0] = self.robot.x_min, self.robot.x_max
+        return lower, upper
+
     def predict(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Nominal prediction `xhat` of `F` from `x` under the inputs `u` (shape `(k, nu)`): `(k + 1, nx)`."""
         states = [np.asarray(x, dtype=float)]

@@ -114,7 +114,7 @@ def test_ppo_trains_end_to_end_and_reloads(ppo_run) -> None:
     assert list((ppo_run.out / "tb").rglob("events.out.tfevents.*"))
     assert (ppo_run.out / "eval" / "evaluations.npz").exists()
     meta = load_metadata(ppo_run.out)
-    assert meta["observation_shape"] == [14] and meta["feature_shape"] == [15]
+    assert meta["observation_shape"] == [20] and meta["feature_shape"] == [15]
     assert meta["env_id"] == "etmpc_gym/TwoLinkArmTrigger-v0" and meta["robot"] == "two_link"
     assert meta["solve_penalty"] == 0.001 and meta["algo"] == "ppo"
 
@@ -151,7 +151,7 @@ def test_refuses_another_robot(ppo_run) -> None:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         z1 = gym.make("etmpc_gym/ManipulatorTrigger-v0", robot="z1", mpc_settings=settings)
-    with pytest.raises(ValueError, match=r"observation shape \(14,\).*'z1'.*\(30,\)"):
+    with pytest.raises(ValueError, match=r"observation shape \(20,\).*'z1'.*\(36,\)"):
         LearnedTrigger(z1, ppo_run.out)
 
 

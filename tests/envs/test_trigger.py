@@ -45,7 +45,7 @@ def test_check_env(env_id: str, kwargs: dict) -> None:
             **kwargs,
         )
     gym_check_env(env.unwrapped, skip_render_check=True)
-    assert env.observation_space.shape == (2 * env.unwrapped.nx + 6,)
+    assert env.observation_space.shape == (2 * env.unwrapped.nx + 12,)
 
 
 def _run(env: gym.Env, actions) -> tuple[list[dict], np.ndarray]:
@@ -124,6 +124,7 @@ def test_rule_terms_match_a_hand_computation() -> None:
         mpc_settings=UNTIGHTENED,
         disturbance="uniform",
         disturbance_bound=1e-3,
+        rule_constants="box",
     )
     base = env.unwrapped
     c = base.mpc.constants

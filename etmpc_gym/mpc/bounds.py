@@ -1,0 +1,327 @@
+"""How far an error can move the cost of a plan: the bounds behind the triggering rules.
+
+Every Lipschitz step in the proofs of the paper compares two trajectories driven by the *same* planned
+inputs: the nominal prediction `xhat` of the last plan, and the candidate that restarts the rest of that
+plan from the measured state `x = xhat + delta`. What the rules need is therefore a bound on how much the
+*tail cost* of the plan,
+
+    J_m(x) = sum_{l=m}^{N-1} L(x_l, u*_l) + V(x_N),   x_m = x,  x_{l+1} = F(x_l, u*_l),
+
+can change when its initial state moves by `e = ||delta||`. The paper bounds it with constants over all of
+`X x U`: `L_Zj e` with `L_Zj = L_V L_fd^(N-m) + L_c (L_fd^(N-m) - 1)/(L_fd - 1)` (`m = j + 1`), which for a
+manipulator is 1e26 too large (`L_fd` is set by the torque range, not by the plan). Two kinds of bounds are
+provided, behind one interface (`RuleBounds`):
+
+- `GlobalBounds` (rule constants `"box"` and `"terminal"`): the paper's constants, estimated over a region
+  by `etmpc_gym.mpc.constants`.
+- `PlanBounds` (rule constants `"plan"`), computed at every solve from the new plan in one compiled CasADi
+  call (`PlanAnalyzer`). The Jacobians `A_l = dF/dx (xhat_l, u*_l)` give the costate of the tail cost by
+  the backward (adjoint) pass `lambda_N = grad V(xhat_N)`, `lambda_l = grad L(xhat_l) + A_l' lambda_{l+1}`:
+  `lambda_m` is exactly the gradient of `J_m` at `xhat_m`, so `||lambda_m||` is the plan-local Lipschitz
+  constant of the tail cost to first order, the tightest one the norm `e` allows. It replaces the whole
+  product structure of `L_Zj`: to first order, `L_V L^(N-m)` and `L_c sum L^i` are the norms of the terms
+  of `lambda_m` bounded one factor at a time. The second-order remainder is bounded with the Gauss-Newton
+  curvature of the tail cost, `W_N = 2 P`, `W_l = 2 Q + A_l' W_{l+1} A_l` (the Hessian of `J_m` under the
+  linearised dynamics), so that
+
+      |J_m(xhat_m + delta) - J_m(xhat_m)| <= (||lambda_m|| + (kappa / 2) ||W_m|| e) e,  e = ||delta||.
+
+  **What is estimated.** The first-order term is exact. The second-order term neglects the curvature of
+  the dynamics (`sum_l lambda_{l+1}' d2F_l`, small where the costate is small, i.e. near the goal) and the
+  change of the Hessian over the tube; `kappa` (the `curvature_factor`, default 2) is the safety factor
+  that covers both. A certified bound would replace `kappa lambda_max(W_m)` by an upper bound of the
+  Hessian of `J_m` over the ball of radius `e` around the plan, e.g. by interval arithmetic on the second
+  derivatives of the RK4 map. The tests check the bound against the simulated cost change for random
+  plans and errors.
+
+The same pass gives the time-varying LQR gains of the plan's linearisation (Riccati with terminal weight
+`P`), used by the feedback hold: `K_l = -(R + B_l' S_{l+1} B_l)^-1 B_l' S_{l+1} A_l`,
+`S_l = Q + A_l' S_{l+1} (A_l + B_l K_l)`, `S_N = P`.
+
+Continuous time (rule (19)): the derivation is the paper's with Gronwall's inequality in place of (12).
+Two nominal predictions under the same inputs that start `e` apart stay within `e exp(L_f tau)`, so
+
+    J(t) - J*(t_i) <= [L_F (exp(L_f s) - 1) / L_f + L_E exp(L_f s)] e(t) - L_Q(t),   s = t_i + T_p - t,
+
+and the corrected rule holds while `[L_F (exp(L_f s) - 1)/L_f + L_E exp(L_f s)] e(t) <= sigma L_Q(t)`: it
+holds at `e = 0`, right after a solve (the printed (19) has the extra terms `L_F mu(s) + L_E gamma(s)`,
+which come from adding the disturbance's growth to two *nominal* trajectories, and fail right after every
+solve). With plan constants the bracket is the costate of the next control instant, scaled by `dt` (the
+OCP's sum of stage costs is the continuous cost's rectangle rule, `int L dt ~ dt sum L`), with the error
+grown to that instant at the plan's local rate.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Protocol
+
+import casadi as ca
+import numpy as np
+
+__all__ = [
+    "RULE_CONSTANTS",
+    "GlobalBounds",
+    "PlanAnalyzer",
+    "PlanBounds",
+    "RuleBounds",
+]
+
+#: Where the rules' constants come from: `"plan"` (along the current plan, recomputed at every solve),
+#: `"box"` (over X x U), `"terminal"` (over the terminal region `Phi x h(Phi)`).
+RULE_CONSTANTS = ("plan", "box", "terminal")
+
+
+class RuleBounds(Protocol):
+    """What the triggering rules ask: bounds on the change of the tail cost for an error `e`."""
+
+    name: str
+
+    def tail_cost_change(self, m: int, e: float) -> float:
+        """Upper bound on `|J_m(xhat_m + delta) - J_m(xhat_m)|` for `||delta|| = e` (discrete rules)."""
+        ...
+
+    def continuous_lhs(self, t: float, e: float, xhat: np.ndarray) -> float:
+        """Left side of the corrected (19) at `t` seconds after the solve, error `e`, prediction `xhat`."""
+        ...
+
+
+@dataclass(frozen=True, eq=False)
+class GlobalBounds:
+    """The paper's constants over a region: `L_Zj e` and the corrected (19) with global `L_f`, `L_F`, `L_E`.
+
+    Attributes:
+        constants: The estimated constants (`etmpc_gym.mpc.constants.Constants`).
+        horizon: `N`.
+        dt: Control period (s).
+        name: `"box"` or `"terminal"`.
+    """
+
+    constants: object
+    horizon: int
+    dt: float
+    name: str
+
+    def __post_init__(self) -> None:
+        c, n = self.constants, self.horizon
+        object.__setattr__(self, "_L_Z", np.array([c.L_Z(j, n) for j in range(n)]))
+
+    def L_Z(self, m: int) -> float:
+        """`L_Zj` at plan index `m = j + 1` (`1 <= m <= N`)."""
+        return float(self._L_Z[m - 1])
+
+    def tail_cost_change(self, m: int, e: float) -> float:
+        """`L_Zj e` with `j = m - 1`."""
+        return self.L_Z(m) * e
+
+    def continuous_lhs(self, t: float, e: float, xhat: np.ndarray) -> float:
+        """`[L_F (exp(L_f s) - 1)/L_f + L_E exp(L_f s)] e`, `s = T_p - t` (Gronwall; see the module)."""
+        c = self.constants
+        s = max(self.horizon * self.dt - t, 0.0)
+        L_E = c.L_E if math.isfinite(c.L_E) else c.L_V
+        try:
+            growth = math.exp(c.L_f * s)
+        except OverflowError:
+            return math.inf if e > 0 else 0.0
+        return (c.L_F * math.expm1(c.L_f * s) / c.L_f + L_E * growth) * e if e > 0 else 0.0
+
+
+@dataclass(frozen=True, eq=False)
+class PlanBounds:
+    """Bounds along one plan (see the module docstring); built by `PlanAnalyzer.analyse`.
+
+    Attributes:
+        sensitivity: `||lambda_m||`, `m = 0..N`: the gradient norm of the tail cost `J_m` at `xhat_m`.
+        curvature: `||W_m||_F >= lambda_max(W_m)`, `m = 0..N`: the Gauss-Newton curvature of `J_m`.
+        gains: Time-varying LQR gains `K_l` of the plan's linearisation, `(N, nu, nx)`.
+        A_norm: `||dF/dx (xhat_l, u*_l)||_F`, `l = 0..N-1` (an upper bound of the spectral norm).
+        grad_stage: `||grad L(xhat_l)|| = ||2 Q (xhat_l - x_g)||`, `l = 0..N` (the last entry is `V`'s).
+        curvature_factor: The safety factor `kappa` on the second-order term.
+        dt: Control period (s).
+        name: `"plan"`.
+    """
+
+    sensitivity: np.ndarray
+    curvature: np.ndarray
+    gains: np.ndarray
+    A_norm: np.ndarray
+    grad_stage: np.ndarray
+    curvature_factor: float
+    dt: float
+    name: str = "plan"
+
+    @property
+    def horizon(self) -> int:
+        """`N`."""
+        return int(self.gains.shape[0])
+
+    def L_Z(self, m: int, e: float = 0.0) -> float:
+        """The plan's `L_Zj` at plan index `m` for an error `e`: `||lambda_m|| + kappa ||W_m|| e / 2`."""
+        return float(self.sensitivity[m] + 0.5 * self.curvature_factor * self.curvature[m] * e)
+
+    def tail_cost_change(self, m: int, e: float) -> float:
+        """Upper bound on the change of `J_m` for an error `e` at plan index `m` (estimate, see module)."""
+        return self.L_Z(m, e) * e
+
+    def continuous_lhs(self, t: float, e: float, xhat: np.ndarray) -> float:
+        """The corrected (19) with the plan's costate at the next control instant (see the module).
+
+        `t` in `(l dt, (l + 1) dt]`: the error is grown to `(l + 1) dt` at the plan's local rate
+        `log(max(||A_l||_F, 1)) / dt` (times `kappa`), the partial interval's stage cost enters with
+        `||2 Q (xhat - x_g)||`, and the tail from `l + 1` with `dt L_Z(l + 1)`.
+        """
+        if e <= 0:
+            return 0.0
+        n, dt = self.horizon, self.dt
+        step = min(max(math.ceil(t / dt - 1e-9), 1), n)  # the next control instant l + 1
+        remaining = max(step * dt - t, 0.0)
+        rate = math.log(max(float(self.A_norm[step - 1]), 1.0)) / dt
+        grown = e * math.exp(self.curvature_factor * rate * remaining)
+        partial = self.grad_stage[step - 1] * grown * remaining
+        return partial + dt * self.tail_cost_change(step, grown)
+
+
+class PlanAnalyzer:
+    """Builds `PlanBounds` for the plans of one NMPC: one compiled CasADi call per plan.
+
+    The function maps the Jacobian of the RK4 step over the plan (written as the NLP writes it, through the
+    small Jacobian of `f`) and runs the adjoint, Gauss-Newton and Riccati passes on it; numpy only takes the
+    results out of the buffers.
+
+    Args:
+        f: The continuous dynamics `f(x, u)` (CasADi).
+        dt: Control period.
+        horizon: `N`.
+        Q: State weight.
+        R: Input weight.
+        P: Terminal weight.
+        x_goal: Goal state.
+        curvature_factor: `kappa` (>= 1).
+        compile: Compile the function to C (cached on disk) when a compiler is available.
+    """
+
+    def __init__(
+        self,
+        f: ca.Function,
+        dt: float,
+        horizon: int,
+        Q: np.ndarray,
+        R: np.ndarray,
+        P: np.ndarray,
+        x_goal: np.ndarray,
+        curvature_factor: float = 2.0,
+        compile: bool = True,
+    ) -> None:
+        if not (math.isfinite(curvature_factor) and curvature_factor >= 1):
+            raise ValueError(f"curvature_factor must be finite and >= 1, got {curvature_factor!r}")
+        from etmpc_gym.mpc.nmpc import _chained_rk4
+
+        self.nx, self.nu = int(f.numel_in(0)), int(f.numel_in(1))
+        self.horizon, self.dt = int(horizon), float(dt)
+        self.curvature_factor = float(curvature_factor)
+        self.Q = np.asarray(Q, dtype=float)
+        self.x_goal = np.asarray(x_goal, dtype=float)
+        fun = _analysis_function(_chained_rk4(f, dt), self.horizon, Q, R, P, x_goal)
+        if compile:
+            from etmpc_gym.mpc.compiled import compiled_function
+
+            fun = compiled_function(fun)
+        self._fun = fun
+        self._in = [np.zeros(fun.nnz_in(i)) for i in range(fun.n_in())]
+        self._out = [np.zeros(fun.nnz_out(i)) for i in range(fun.n_out())]
+        self._buffer, self._trigger = fun.buffer()
+        for i, array in enumerate(self._in):
+            self._buffer.set_arg(i, memoryview(array))
+        for i, array in enumerate(self._out):
+            self._buffer.set_res(i, memoryview(array))
+
+    def analyse(self, x: np.ndarray, u: np.ndarray) -> PlanBounds:
+        """The bounds of the plan with predicted states `x` `(N + 1, nx)` and inputs `u` `(N, nu)`."""
+        # Column-major (nx, N + 1) and (nu, N) inputs are the row-major (N + 1, nx) and (N, nu) arrays.
+        self._in[0][:] = np.asarray(x, dtype=float).ravel()
+        self._in[1][:] = np.asarray(u, dtype=float).ravel()
+        self._trigger()
+        sensitivity, curvature, grad, A_norm, K = (out.copy() for out in self._out)
+        return PlanBounds(
+            sensitivity=sensitivity,
+            curvature=curvature,
+            gains=K.reshape(self.horizon, self.nx, self.nu).transpose(0, 2, 1),
+            A_norm=A_norm,
+            grad_stage=grad,
+            curvature_factor=self.curvature_factor,
+            dt=self.dt,
+        )
+
+
+def _analysis_function(
+    step: ca.Function,
+    n: int,
+    Q: np.ndarray,
+    R: np.ndarray,
+    P: np.ndarray,
+    x_goal: np.ndarray,
+) -> ca.Function:
+    """`(X (nx, N+1), U (nu, N))` -> sensitivity, curvature, stage gradient norms, `||A_l||_F`, gains.
+
+    The Jacobians are mapped MX calls (compact code through the small Jacobian of `f`); one step of the
+    backward passes is a flat SX function (scalar code) called `N` times, so the generated code stays small
+    on a 7-DoF arm.
+    """
+    nx, nu = step.numel_in(0), step.numel_in(1)
+    x, u = ca.MX.sym("x", nx), ca.MX.sym("u", nu)
+    x_next = step(x, u)
+    jac = ca.Function("plan_jac", [x, u], [ca.jacobian(x_next, x), ca.jacobian(x_next, u)]).map(n, "serial")
+    backward = _backward_step(nx, nu, Q, R, x_goal)
+    X, U = ca.MX.sym("X", nx, n + 1), ca.MX.sym("U", nu, n)
+    A_all, B_all = jac(X[:, :n], U)
+    P_dm, goal = ca.DM(P), ca.DM(x_goal)
+    lam = 2 * ca.mtimes(P_dm, X[:, n] - goal)
+    W, S = 2 * P_dm, P_dm
+    sensitivity = [ca.norm_2(lam)]
+    curvature = [ca.DM(float(np.linalg.norm(2 * P)))]
+    grad = [ca.norm_2(2 * ca.mtimes(P_dm, X[:, n] - goal))]
+    gains, norms = [], []
+    for i in range(n - 1, -1, -1):
+        A = A_all[:, i * nx : (i + 1) * nx]
+        B = B_all[:, i * nu : (i + 1) * nu]
+        lam, W, S, K, lam_norm, W_norm, g_norm, A_norm = backward(X[:, i], A, B, lam, W, S)
+        sensitivity.append(lam_norm)
+        curvature.append(W_norm)
+        grad.append(g_norm)
+        gains.append(K)
+        norms.append(A_norm)
+    return ca.Function(
+        "etmpc_plan_analysis",
+        [X, U],
+        [
+            ca.horzcat(*reversed(sensitivity)),
+            ca.horzcat(*reversed(curvature)),
+            ca.horzcat(*reversed(grad)),
+            ca.horzcat(*reversed(norms)),
+            ca.horzcat(*reversed(gains)),
+        ],
+        ["X", "U"],
+        ["sensitivity", "curvature", "grad_stage", "A_norm", "K"],
+    )
+
+
+def _backward_step(nx: int, nu: int, Q: np.ndarray, R: np.ndarray, x_goal: np.ndarray) -> ca.Function:
+    """One step of the adjoint, Gauss-Newton and Riccati passes, as a flat SX function."""
+    x = ca.SX.sym("x", nx)
+    A, B = ca.SX.sym("A", nx, nx), ca.SX.sym("B", nx, nu)
+    lam_next, W_next, S_next = ca.SX.sym("lam", nx), ca.SX.sym("W", nx, nx), ca.SX.sym("S", nx, nx)
+    Q, R = ca.DM(Q), ca.DM(R)
+    grad = 2 * ca.mtimes(Q, x - ca.DM(x_goal))
+    lam = grad + ca.mtimes(A.T, lam_next)
+    W = 2 * Q + ca.mtimes([A.T, W_next, A])
+    SB = ca.mtimes(S_next, B)
+    K = -ca.solve(R + ca.mtimes(B.T, SB), ca.mtimes(SB.T, A))
+    S = Q + ca.mtimes([A.T, S_next, A + ca.mtimes(B, K)])
+    S = (S + S.T) / 2
+    return ca.Function(
+        "plan_backward_step",
+        [x, A, B, lam_next, W_next, S_next],
+        # ||W||_F >= lambda_max(W) for W >= 0; ||A||_F >= ||A||_2.
+        [lam, W, S, K, ca.norm_2(lam), ca.norm_fro(W), ca.norm_2(grad), ca.norm_fro(A)],
+    )

@@ -1,0 +1,156 @@
+"""What a trigger environment applies when the agent holds, and the certified check of that choice.
+
+A *hold* keeps using the last plan instead of solving again. Every hold law here is an affine feedback
+around a reference, clipped into the input box `U`:
+
+    u = clip(u_ref_l + K_l (x - x_ref_l), u_min, u_max),
+
+- `"open_loop"` (the paper's (6)): `u_ref = u*`, `K = 0`: the stored plan, open loop;
+- `"feedback"`: `u_ref = u*`, `x_ref = xhat` (the plan's nominal prediction), `K_l` the time-varying LQR
+  gains of the plan's linearisation (`etmpc_gym.mpc.bounds`): an ancillary feedback that keeps the state
+  near the plan. `xhat` and `e = ||x - xhat||` keep their meaning: the plan's nominal prediction and the
+  deviation from it (which the feedback now shrinks instead of letting it grow open loop);
+- the local controller `h(x) = K (x - x_g) + u_g` of the terminal ingredients (`u_ref = u_g`,
+  `x_ref = x_g`), applied after the plan in the candidate of the proofs and, in *dual mode*, on every hold
+  inside `Phi = {V <= alpha}`.
+
+`CandidateCheck` simulates the candidate of the proofs from the measured state with the nominal model (the
+rest of the plan under the hold law, then `h` up to `N` steps) in one compiled CasADi call and says whether
+it is feasible for the OCP (tightened state sets, `V(x_N) <= alpha_v`; inputs are in `U` by the clipping)
+and what it costs, `Jbar`. This is the certificate behind `EventTriggeredMPC(rule="cost")`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+__all__ = ["HOLD_MODES", "CandidateCheck", "CandidateResult", "invariance_bound"]
+
+#: Hold laws of the trigger environments.
+HOLD_MODES = ("open_loop", "feedback")
+
+
+@dataclass(frozen=True)
+class CandidateResult:
+    """The candidate's nominal simulation.
+
+    Attributes:
+        cost: `Jbar = sum_{i<N} L(xbar_i, ubar_i) + V(xbar_N)`.
+        feasible: Every `xbar_i` (`i = 1..N`) in its tightened set and `V(xbar_N) <= alpha_v`.
+        states: `xbar`, `(N + 1, nx)`.
+    """
+
+    cost: float
+    feasible: bool
+    states: np.ndarray
+
+
+class CandidateCheck:
+    """Simulate the hold law's candidate with the nominal model and check it (one compiled call).
+
+    Args:
+        mpc: The `RobustNMPC` whose OCP the candidate must be feasible for.
+        compile: Compile the simulation to C (cached on disk) when a compiler is available.
+    """
+
+    def __init__(self, mpc, compile: bool = True) -> None:
+        from etmpc_gym.mpc.nmpc import _chained_rk4
+
+        robot, cost, s = mpc.robot, mpc.cost, mpc.settings
+        nx, nu, n = robot.nx, robot.nu, s.horizon
+        self.nx, self.nu, self.horizon = nx, nu, n
+        step = _chained_rk4(mpc.f, s.dt)
+        x, u_ref, x_ref = ca.MX.sym("x", nx), ca.MX.sym("u_ref", nu), ca.MX.sym("x_ref", nx)
+        K = ca.MX.sym("K", nu, nx)
+        u = ca.fmin(ca.fmax(u_ref + ca.mtimes(K, x - x_ref), ca.DM(robot.u_min)), ca.DM(robot.u_max))
+        dx, du = x - ca.DM(cost.x_goal), u - ca.DM(cost.u_goal)
+        stage = ca.bilin(ca.DM(cost.Q), dx, dx) + ca.bilin(ca.DM(cost.R), du, du)
+        one = ca.Function("candidate_step", [x, u_ref, x_ref, K], [step(x, u), stage])
+        x0 = ca.MX.sym("x0", nx)
+        U_ref, X_ref = ca.MX.sym("U_ref", nu, n), ca.MX.sym("X_ref", nx, n)
+        K_all = ca.MX.sym("K_all", nu, nx * n)
+        states, total = [x0], 0
+        for i in range(n):
+            x_next, stage_i = one(states[-1], U_ref[:, i], X_ref[:, i], K_all[:, i * nx : (i + 1) * nx])
+            states.append(x_next)
+            total += stage_i
+        dx_n = states[-1] - ca.DM(cost.x_goal)
+        total += ca.bilin(ca.DM(mpc.terminal.P), dx_n, dx_n)
+        fun = ca.Function(
+            "etmpc_candidate",
+            [x0, U_ref, X_ref, K_all],
+            [ca.horzcat(*states), total],
+            ["x0", "U_ref", "X_ref", "K"],
+            ["X", "J"],
+        )
+        if compile:
+            from etmpc_gym.mpc.compiled import compiled_function
+
+            fun = compiled_function(fun)
+        self._in = [np.zeros(fun.nnz_in(i)) for i in range(fun.n_in())]
+        self._out = [np.zeros(fun.nnz_out(i)) for i in range(fun.n_out())]
+        self._buffer, self._trigger = fun.buffer()
+        for i, array in enumerate(self._in):
+            self._buffer.set_arg(i, memoryview(array))
+        for i, array in enumerate(self._out):
+            self._buffer.set_res(i, memoryview(array))
+        lower, upper = mpc.state_bounds()
+        self._lower, self._upper = lower[1:], upper[1:]
+        self._P, self._x_goal, self._alpha_v = mpc.terminal.P, cost.x_goal, mpc.terminal.alpha_v
+
+    def __call__(self, x: np.ndarray, U_ref: np.ndarray, X_ref: np.ndarray, K: np.ndarray) -> CandidateResult:
+        """Check the candidate from `x` with references `U_ref` `(N, nu)`, `X_ref` `(N, nx)`, gains `K`.
+
+        `K` has shape `(N, nu, nx)`.
+        """
+        self._in[0][:] = x
+        self._in[1][:] = U_ref.ravel()
+        self._in[2][:] = X_ref.ravel()
+        self._in[3][:] = np.ascontiguousarray(K.transpose(0, 2, 1)).ravel()
+        self._trigger()
+        states = self._out[0].reshape(self.horizon + 1, self.nx).copy()
+        cost = float(self._out[1][0])
+        inner = states[1:]
+        tol = 1e-9
+        feasible = bool(
+            np.all(np.isfinite(states))
+            and np.all(inner >= self._lower - tol)
+            and np.all(inner <= self._upper + tol)
+        )
+        if feasible:
+            d = states[-1] - self._x_goal
+            feasible = float(d @ self._P @ d) <= self._alpha_v * (1 + 1e-9)
+        return CandidateResult(
+            cost=cost if math.isfinite(cost) else math.inf, feasible=feasible, states=states
+        )
+
+
+def invariance_bound(P: np.ndarray, alpha: float, alpha_v: float, disturbed: np.ndarray) -> float:
+    """The disturbance bound under which `Phi = {V <= alpha}` is robustly invariant under `h`.
+
+    For `x` in `Phi`, `V(F(x, h(x))) <= alpha_v` (the terminal ingredients' property), and `sqrt(V)` is a
+    norm (the `P`-norm of `x - x_g`), so `sqrt(V(F + E w)) <= sqrt(alpha_v) + ||E w||_P` with
+    `||E w||_P <= sqrt(lambda_max(E' P E)) ||w||`. The next state stays in `Phi` whenever
+
+        gamma_d <= (sqrt(alpha) - sqrt(alpha_v)) / sqrt(lambda_max(E' P E)),
+
+    with `E` the columns of the state the disturbance acts on (`disturbed`, indices). This is never smaller
+    than the Lipschitz bound `(alpha - alpha_v) / L_V`, `L_V = 2 sqrt(alpha lambda_max(P))`.
+
+    Args:
+        P: Terminal weight `(nx, nx)`.
+        alpha: Level of `Phi`.
+        alpha_v: Level of the terminal set (`V(F(x, h(x))) <= alpha_v` on `Phi`).
+        disturbed: Indices of the state components the disturbance enters.
+
+    Returns:
+        The bound (>= 0).
+    """
+    idx = np.asarray(disturbed, dtype=int)
+    block = np.asarray(P)[np.ix_(idx, idx)]
+    scale = math.sqrt(float(np.linalg.eigvalsh(block).max()))
+    return max(math.sqrt(alpha) - math.sqrt(alpha_v), 0.0) / scale

@@ -1,0 +1,117 @@
+"""Plan-local bounds: the costate, the curvature, the Riccati gains and the corrected (19)."""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import casadi as ca
+import gymnasium as gym
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+import etmpc_gym  # noqa: F401
+from etmpc_gym.mpc.bounds import GlobalBounds, PlanAnalyzer
+from etmpc_gym.mpc.settings import MPCSettings
+
+
+@pytest.fixture(scope="module")
+def setup():
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        env = gym.make("etmpc_gym/TwoLinkArmTrigger-v0", mpc_settings=MPCSettings(horizon=15))
+    mpc = env.unwrapped.mpc
+    analyzer = env.unwrapped.analyzer
+    x = ca.MX.sym("x", mpc.robot.nx)
+    u = ca.MX.sym("u", mpc.robot.nu)
+    jac = ca.Function("step_jacobians", [x, u], [ca.jacobian(mpc.F(x, u), x), ca.jacobian(mpc.F(x, u), u)])
+    return mpc, analyzer, jac
+
+
+def _plan(mpc, rng):
+    start = mpc.cost.x_goal + rng.uniform(-1, 1, mpc.robot.nx) * np.array([0.8, 0.8, 0.5, 0.5])
+    mpc.reset()
+    plan = mpc.solve(start)
+    assert plan.success
+    return plan
+
+
+def test_costate_curvature_and_gains_match_a_numpy_pass(setup) -> None:
+    mpc, analyzer, jac = setup
+    plan = _plan(mpc, np.random.default_rng(0))
+    bounds = analyzer.analyse(plan.x, plan.u)
+    Q, R, P, goal = mpc.cost.Q, mpc.cost.R, mpc.terminal.P, mpc.cost.x_goal
+    n = plan.horizon
+    lam, W, S = 2 * P @ (plan.x[n] - goal), 2 * P, P.copy()
+    for i in range(n - 1, -1, -1):
+        A, B = (np.array(m) for m in jac(plan.x[i], plan.u[i]))
+        lam = 2 * Q @ (plan.x[i] - goal) + A.T @ lam
+        W = 2 * Q + A.T @ W @ A
+        K = -np.linalg.solve(R + B.T @ S @ B, B.T @ S @ A)
+        S = Q + A.T @ S @ (A + B @ K)
+        assert math.isclose(bounds.sensitivity[i], np.linalg.norm(lam), rel_tol=1e-9)
+        assert math.isclose(bounds.curvature[i], np.linalg.norm(W), rel_tol=1e-9)
+        np.testing.assert_allclose(bounds.gains[i], K, rtol=1e-8, atol=1e-8)
+
+
+def test_time_invariant_riccati_converges_to_the_dare(setup) -> None:
+    """At the goal the plan is constant: the backward Riccati pass approaches the DARE's LQR gain."""
+    scipy_linalg = pytest.importorskip("scipy.linalg")
+    mpc, _, jac = setup
+    goal, u_goal = mpc.cost.x_goal, mpc.cost.u_goal
+    n = 200
+    analyzer = PlanAnalyzer(
+        mpc.f, mpc.settings.dt, n, mpc.cost.Q, mpc.cost.R, mpc.terminal.P, goal, compile=False
+    )
+    bounds = analyzer.analyse(np.tile(goal, (n + 1, 1)), np.tile(u_goal, (n, 1)))
+    A, B = (np.array(m) for m in jac(goal, u_goal))
+    P = scipy_linalg.solve_discrete_are(A, B, mpc.cost.Q, mpc.cost.R)
+    K = -np.linalg.solve(mpc.cost.R + B.T @ P @ B, B.T @ P @ A)
+    np.testing.assert_allclose(bounds.gains[0], K, rtol=1e-6, atol=1e-6)
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(seed=st.integers(0, 10_000), m=st.integers(1, 14), e=st.floats(1e-4, 0.05))
+def test_plan_bound_bounds_the_real_change_of_the_tail_cost(setup, seed, m, e) -> None:
+    """For random plans and errors, |J_m(xhat_m + delta) - J_m(xhat_m)| <= L_Z(m, e) e."""
+    mpc, analyzer, _ = setup
+    rng = np.random.default_rng(seed)
+    plan = _plan(mpc, rng)
+    bounds = analyzer.analyse(plan.x, plan.u)
+    delta = rng.standard_normal(mpc.robot.nx)
+    delta *= e / np.linalg.norm(delta)
+
+    def tail(x0):
+        x, total = x0, 0.0
+        for i in range(m, plan.horizon):
+            total += mpc.cost(x, plan.u[i])
+            x = np.asarray(mpc.F(x, plan.u[i])).ravel()
+        return total + mpc.terminal.V(x)
+
+    change = abs(tail(plan.x[m] + delta) - tail(plan.x[m]))
+    assert change <= bounds.tail_cost_change(m, e)
+    # and the plan bound is far below the paper's constant over X x U
+    assert bounds.L_Z(m, e) < mpc.constants.L_Z(m - 1, plan.horizon)
+
+
+def test_corrected_rule_19_is_zero_at_zero_error_and_grows_with_it(setup) -> None:
+    mpc, analyzer, _ = setup
+    glob = GlobalBounds(mpc.constants, 15, mpc.settings.dt, "box")
+    plan = _plan(mpc, np.random.default_rng(1))
+    local = analyzer.analyse(plan.x, plan.u)
+    for b in (glob, local):
+        assert b.continuous_lhs(0.01, 0.0, plan.x[0]) == 0.0
+        assert 0 < b.continuous_lhs(0.3, 1e-3, plan.x[6]) < b.continuous_lhs(0.3, 2e-3, plan.x[6])
+    # Gronwall's form with the global constants, by hand
+    c, s = mpc.constants, 15 * mpc.settings.dt - 0.3
+    L_E = c.L_E if math.isfinite(c.L_E) else c.L_V  # discrete terminal ingredients: L_V
+    by_hand = (c.L_F * math.expm1(c.L_f * s) / c.L_f + L_E * math.exp(c.L_f * s)) * 1e-3
+    assert math.isclose(glob.continuous_lhs(0.3, 1e-3, plan.x[6]), by_hand, rel_tol=1e-12)
+
+
+def test_curvature_factor_is_validated(setup) -> None:
+    mpc = setup[0]
+    with pytest.raises(ValueError, match="curvature_factor"):
+        PlanAnalyzer(mpc.f, 0.05, 3, mpc.cost.Q, mpc.cost.R, mpc.terminal.P, mpc.cost.x_goal, 0.5)
