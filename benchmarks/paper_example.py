@@ -1,11 +1,13 @@
 """The paper's example (Section V): the 2-link arm from [pi/2, 0, 0, 0] to 0, event-triggered NMPC.
 
-Runs the discrete-time rule (24a)/(24b) on `etmpc_gym/TwoLinkArmTrigger-v0`, nominal and perturbed, next
-to periodic NMPC on the same scenarios, and writes
+Runs the discrete-time rule (24a)/(24b) on `etmpc_gym/TwoLinkArmTrigger-v0` with plan-local constants,
+nominal and perturbed, next to periodic NMPC on the same scenarios (and the perturbed run once more with the
+paper's constants over X x U), and writes
 
-- `fig1_distance.png`: `||x - x_desired||` per time step, nominal (blue) and perturbed (red) (Fig. 1);
+- `fig1_distance.png`: `||x - x_desired||` (positions and velocities) per time step, log scale, nominal
+  (blue) and perturbed (red) (Fig. 1);
 - `fig2_triggers.png`: the trigger instants, 1 = solve, 0 = hold, nominal and perturbed (Fig. 2);
-- `fig3_rule_terms.png`: the two sides of (24a) in the perturbed run (why the rule triggers);
+- `fig3_rule_terms.png`: the two sides of (24a) in the perturbed run, plan-local and X x U constants;
 - `paper_example.csv` (per step), `paper_example.json` and `paper_example.md` (summary).
 
 Every chosen parameter (the paper gives none) is in `PaperExample` below, and in the README.
@@ -44,7 +46,10 @@ class PaperExample:
         sigma: The rule's `sigma` in (0, 1).
         disturbance: Disturbance type: uniform in the Euclidean ball, on the joint velocities.
         disturbance_bound: `gamma_d`, the bound on `||w_k||` (rad/s per step) of the perturbed run.
-        constants_region: Where the Lipschitz constants are estimated (`"box"`: X x U, as the theory asks).
+        constants_region: Where the NMPC's Lipschitz constants (its tightening) are estimated (`"box"`:
+            X x U, as the theory asks).
+        rule_constants: The rule's constants: `"plan"` (along the current plan, see `docs/theory.md`);
+            the perturbed run is repeated with `"box"` (the paper's constants over X x U) for Fig. 3.
         safety_factor: Factor on the sampled Lipschitz estimates.
         max_tightening: Cap of the tightening radii (fraction of the goal's margin to X).
         seed: Seed of the perturbed run.
@@ -58,6 +63,7 @@ class PaperExample:
     disturbance: str = "uniform"
     disturbance_bound: float = 0.01
     constants_region: str = "box"
+    rule_constants: str = "plan"
     safety_factor: float = 1.1
     max_tightening: float = 0.5
     seed: int = 0
@@ -72,7 +78,7 @@ class PaperExample:
             max_tightening=self.max_tightening,
         )
 
-    def env(self, perturbed: bool) -> gym.Env:
+    def env(self, perturbed: bool, rule_constants: str | None = None) -> gym.Env:
         """The trigger environment of the nominal or the perturbed run."""
         kwargs = {"disturbance": self.disturbance, "disturbance_bound": self.disturbance_bound}
         with warnings.catch_warnings():
@@ -86,6 +92,7 @@ class PaperExample:
                 mpc_settings=self.settings(),
                 solve_penalty=0.0,
                 max_episode_steps=self.steps,
+                rule_constants=rule_constants or self.rule_constants,
                 **(kwargs if perturbed else {}),
             )
 
@@ -103,10 +110,16 @@ def run(config: PaperExample) -> dict:
         constants = mpc.constants
         robust_bound = mpc.robust_bound
         radii = mpc.radii
+    box_env = config.env(True, "box")
+    box_log = run_episode(box_env, EventTriggeredMPC(box_env, "discrete", config.sigma), config.seed)
     summary = {
         name: summarize(log, logs[name.replace("et_", "periodic_")] if name.startswith("et_") else None)
         for name, log in logs.items()
     }
+    summary["et_perturbed_box"] = summarize(box_log, logs["periodic_perturbed"])
+    logs["et_perturbed_box"] = box_log
+    for name in ("et_nominal", "et_perturbed", "et_perturbed_box"):
+        summary[name]["holds_in_first_20"] = int(20 - np.sum(logs[name].solved[:20]))
     return {
         "config": asdict(config),
         "summary": summary,
@@ -133,9 +146,9 @@ def write(result: dict, out: Path) -> list[Path]:
     fig, ax = plt.subplots(figsize=(6.4, 3.6))
     for log, color, label in ((logs["et_nominal"], "b", "nominal"), (logs["et_perturbed"], "r", "perturbed")):
         distance = [log.initial_distance, *log.distance]
-        ax.plot(range(len(distance)), distance, color=color, label=label)
+        ax.semilogy(range(len(distance)), distance, color=color, label=label)
     ax.set_xlabel("time step")
-    ax.set_ylabel(r"dist $= \|x - x_{desired}\|$")
+    ax.set_ylabel(r"dist $= \|x - x_{desired}\|$ (positions and velocities)")
     ax.set_title("Fig. 1: event-triggered NMPC (24a)/(24b), 2-link arm")
     ax.legend()
     fig.tight_layout()
@@ -161,13 +174,20 @@ def write(result: dict, out: Path) -> list[Path]:
     plt.close(fig)
 
     sigma = result["config"]["sigma"]
-    fig, ax = plt.subplots(figsize=(6.4, 3.6))
-    steps = np.arange(len(perturbed["lhs_24a"]))
-    ax.semilogy(steps, np.maximum(perturbed["lhs_24a"], 1e-300), "r-", label=r"$L_{Z_j} e_j$")
-    ax.semilogy(steps, np.maximum(sigma * perturbed["sum_24a"], 1e-300), "k--", label=r"$S_j$")
-    ax.set_xlabel("time step")
-    ax.set_title(f"(24a) in the perturbed run (sigma = {sigma:g}): hold iff red <= black")
-    ax.legend()
+    fig, axes = plt.subplots(1, 2, figsize=(9.6, 3.6), sharey=True)
+    for ax, name, title in (
+        (axes[0], "et_perturbed", "plan-local constants"),
+        (axes[1], "et_perturbed_box", "constants over X x U"),
+    ):
+        arrays = logs[name].as_arrays()
+        steps = np.arange(len(arrays["lhs_24a"]))
+        ax.semilogy(steps, np.maximum(arrays["lhs_24a"], 1e-300), "r-", label=r"$L_{Z_j} e_j$")
+        ax.semilogy(steps, np.maximum(sigma * arrays["sum_24a"], 1e-300), "k--", label=r"$S_j$")
+        ax.set_xlabel("time step")
+        ax.set_title(title)
+    axes[0].set_ylabel("the two sides of (24a)")
+    axes[0].legend()
+    fig.suptitle(f"(24a) in the perturbed run (sigma = {sigma:g}): hold iff red <= black")
     fig.tight_layout()
     paths.append(out / "fig3_rule_terms.png")
     fig.savefig(paths[-1], dpi=130)
@@ -197,16 +217,17 @@ def markdown(result: dict) -> str:
     s = result["summary"]
     c = result["constants"]
     lines = [
-        "| run | solves | solves saved vs periodic | closed-loop cost | cost ratio | ultimate bound | "
-        "violations | solve time mean (ms) |",
-        "|---|---|---|---|---|---|---|---|",
+        "| run | solves | holds in the first 20 steps | solves saved vs periodic | closed-loop cost | "
+        "cost ratio | ultimate bound | violations | solve time mean (ms) |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
-    for name in ("et_nominal", "periodic_nominal", "et_perturbed", "periodic_perturbed"):
+    for name in ("et_nominal", "periodic_nominal", "et_perturbed", "et_perturbed_box", "periodic_perturbed"):
         row = s[name]
         saved = f"{row['solves_saved_pct']:.0f} %" if "solves_saved_pct" in row else "-"
         ratio = f"{row['cost_ratio']:.4f}" if "cost_ratio" in row else "-"
         lines.append(
-            f"| {name.replace('_', ' ')} | {row['solves']} | {saved} | {row['cost']:.4f} | {ratio} | "
+            f"| {name.replace('_', ' ')} | {row['solves']} | {row.get('holds_in_first_20', '-')} | {saved} | "
+            f"{row['cost']:.4f} | {ratio} | "
             f"{row['ultimate_bound']:.2e} | {row['violations']} | {1e3 * row['solve_time_mean']:.2f} |"
         )
     lines += [

@@ -191,7 +191,7 @@ class Constants:
     def tightening_radii(self, gamma_d: float, N: int) -> np.ndarray:
         """Radii `r_j = gamma_d (L^j - 1) / (L - 1)`, `j = 0..N`, with `L = L_fd` (`gamma_d j` if `L == 1`).
 
-        The derived form of PAPER_NOTES: `r_0 = 0`, `r_1 = gamma_d` (the paper prints `L^(j-1)`, which is 0
+        The derived form of docs/theory.md: `r_0 = 0`, `r_1 = gamma_d` (the paper prints `L^(j-1)`, which is 0
         at `j = 1`). `X_j` is the state box shrunk by `r_j` on every bound. Entries overflow to `inf`.
 
         Args:
@@ -212,7 +212,7 @@ class Constants:
     def L_Z(self, j: int, N: int) -> float:
         """`L_Zj = L_V L^((N-1)-j) + L_c (L^((N-1)-j) - 1) / (L - 1)`, `L = L_fd`, `j in [0, N-1]`.
 
-        The paper prints the numerator as `L^((N-1)-j-1)`; read as the geometric sum (PAPER_NOTES).
+        The paper prints the numerator as `L^((N-1)-j-1)`; read as the geometric sum (docs/theory.md).
         `inf` on overflow.
 
         Raises:
@@ -262,7 +262,7 @@ class Constants:
     def mu(self, s: float | np.ndarray, gamma_sup: float) -> float | np.ndarray:
         """`mu(s) = integral_0^s gamma = (gamma_sup / L_f) ((exp(L_f s) - 1) / L_f - s)` (derived form).
 
-        PAPER_NOTES: the paper prints a form depending on absolute time; this is the integral of (5). A
+        docs/theory.md: the paper prints a form depending on absolute time; this is the integral of (5). A
         Taylor series is used for `L_f s < 1e-3` (the closed form cancels). `inf` on overflow.
         """
         s_arr, gamma_sup = _times(s), _nonnegative(gamma_sup, "gamma_sup")

@@ -9,7 +9,8 @@
 with `F` the same RK4 step the plant takes (`etmpc_gym.mpc.symbolic`), `L` the quadratic stage cost of the
 environments (`etmpc_gym.cost`), `V` and `alpha_v` from `etmpc_gym.mpc.terminal`, and the tightening radii
 `r_j` from the estimated Lipschitz constants (`etmpc_gym.mpc.constants`): discrete time
-`r_j = gamma_d (L_fd^j - 1) / (L_fd - 1)` (the derived form of the paper's `B_j`, see PAPER_NOTES), continuous
+`r_j = gamma_d (L_fd^j - 1) / (L_fd - 1)` (the derived form of the paper's `B_j`, see docs/theory.md),
+continuous
 time `r_j = gamma(j dt)` of (5). A Pontryagin difference of a box and a Euclidean ball shrinks every bound by
 the radius.
 

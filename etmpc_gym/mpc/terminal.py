@@ -7,7 +7,7 @@ The paper (Assumption 2 ii for discrete time, Assumption 1 ii-iii for continuous
   `Phi = {V <= alpha}`, where `Phi` lies in the tightened state box `X_{N-1}` and `h(Phi)` in `U`;
 - a terminal set `X_f = {V <= alpha_v}`, `alpha_v <= alpha`, with `F(x, h(x)) in X_f` for all `x in Phi`.
 
-The construction here is the usual one (see PAPER_NOTES "Robust NMPC"):
+The construction here is the usual one (see docs/theory.md):
 
 1. Linearise at the goal `(x_g, u_g)` with CasADi Jacobians: `A = dF/dx`, `B = dF/du` (continuous time:
    of `f`).
