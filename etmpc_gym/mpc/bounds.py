@@ -60,6 +60,8 @@ from typing import Protocol
 import casadi as ca
 import numpy as np
 
+from etmpc_gym.mpc.compiled import BufferedFunction, compiled_function
+
 __all__ = [
     "RULE_CONSTANTS",
     "GlobalBounds",
@@ -223,26 +225,18 @@ class PlanAnalyzer:
         self.Q = np.asarray(Q, dtype=float)
         self.x_goal = np.asarray(x_goal, dtype=float)
         fun = _analysis_function(_chained_rk4(f, dt), self.horizon, Q, R, P, x_goal)
-        if compile:
-            from etmpc_gym.mpc.compiled import compiled_function
-
-            fun = compiled_function(fun)
-        self._fun = fun
-        self._in = [np.zeros(fun.nnz_in(i)) for i in range(fun.n_in())]
-        self._out = [np.zeros(fun.nnz_out(i)) for i in range(fun.n_out())]
-        self._buffer, self._trigger = fun.buffer()
-        for i, array in enumerate(self._in):
-            self._buffer.set_arg(i, memoryview(array))
-        for i, array in enumerate(self._out):
-            self._buffer.set_res(i, memoryview(array))
+        self._fun = BufferedFunction(compiled_function(fun) if compile else fun)
 
     def analyse(self, x: np.ndarray, u: np.ndarray) -> PlanBounds:
         """The bounds of the plan with predicted states `x` `(N + 1, nx)` and inputs `u` `(N, nu)`."""
         # Column-major (nx, N + 1) and (nu, N) inputs are the row-major (N + 1, nx) and (N, nu) arrays.
-        self._in[0][:] = np.asarray(x, dtype=float).ravel()
-        self._in[1][:] = np.asarray(u, dtype=float).ravel()
-        self._trigger()
-        sensitivity, curvature, grad, A_norm, K = (out.copy() for out in self._out)
+        fun = self._fun
+        fun.inputs["X"][:] = np.asarray(x, dtype=float).ravel()
+        fun.inputs["U"][:] = np.asarray(u, dtype=float).ravel()
+        fun()
+        sensitivity, curvature, grad, A_norm, K = (
+            fun.outputs[name].copy() for name in ("sensitivity", "curvature", "grad_stage", "A_norm", "K")
+        )
         return PlanBounds(
             sensitivity=sensitivity,
             curvature=curvature,

@@ -20,8 +20,9 @@ from pathlib import Path
 from typing import Any
 
 import casadi as ca
+import numpy as np
 
-__all__ = ["COMPILE_FLAGS", "compiled_function", "compiled_nlpsol", "nlp_cache_dir"]
+__all__ = ["COMPILE_FLAGS", "BufferedFunction", "compiled_function", "compiled_nlpsol", "nlp_cache_dir"]
 
 COMPILE_FLAGS = ("-O1",)
 
@@ -122,3 +123,29 @@ def compiled_function(fun: ca.Function, flags: tuple[str, ...] = COMPILE_FLAGS) 
             warnings.warn(f"compiling {name} failed ({reason}): interpreted", RuntimeWarning, stacklevel=3)
         return fun
     return ca.external(name, str(library))
+
+
+class BufferedFunction:
+    """A CasADi function called through its buffer interface: numpy arrays bound once, no conversions.
+
+    A plain call converts every numpy argument to a CasADi matrix (about 0.1 ms each here), which costs
+    more than a warm solve of the 2-link arm. Write the inputs into `inputs[name]` (flat, column-major),
+    call the object, read `outputs[name]`.
+
+    Args:
+        fun: The function (an `nlpsol`, a compiled `external`, any `casadi.Function`).
+    """
+
+    def __init__(self, fun: ca.Function) -> None:
+        self.function = fun
+        self.inputs = {name: np.zeros(fun.nnz_in(i)) for i, name in enumerate(fun.name_in())}
+        self.outputs = {name: np.zeros(fun.nnz_out(i)) for i, name in enumerate(fun.name_out())}
+        self.buffer, self._trigger = fun.buffer()
+        for i, name in enumerate(fun.name_in()):
+            self.buffer.set_arg(i, memoryview(self.inputs[name]))
+        for i, name in enumerate(fun.name_out()):
+            self.buffer.set_res(i, memoryview(self.outputs[name]))
+
+    def __call__(self) -> None:
+        """Evaluate on the current `inputs`, into `outputs`."""
+        self._trigger()

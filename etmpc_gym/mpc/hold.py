@@ -28,6 +28,8 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from etmpc_gym.mpc.compiled import BufferedFunction, compiled_function
+
 __all__ = ["HOLD_MODES", "CandidateCheck", "CandidateResult", "invariance_bound"]
 
 #: Hold laws of the trigger environments.
@@ -87,17 +89,7 @@ class CandidateCheck:
             ["x0", "U_ref", "X_ref", "K"],
             ["X", "J"],
         )
-        if compile:
-            from etmpc_gym.mpc.compiled import compiled_function
-
-            fun = compiled_function(fun)
-        self._in = [np.zeros(fun.nnz_in(i)) for i in range(fun.n_in())]
-        self._out = [np.zeros(fun.nnz_out(i)) for i in range(fun.n_out())]
-        self._buffer, self._trigger = fun.buffer()
-        for i, array in enumerate(self._in):
-            self._buffer.set_arg(i, memoryview(array))
-        for i, array in enumerate(self._out):
-            self._buffer.set_res(i, memoryview(array))
+        self._fun = BufferedFunction(compiled_function(fun) if compile else fun)
         lower, upper = mpc.state_bounds()
         self._lower, self._upper = lower[1:], upper[1:]
         self._P, self._x_goal, self._alpha_v = mpc.terminal.P, cost.x_goal, mpc.terminal.alpha_v
@@ -107,13 +99,14 @@ class CandidateCheck:
 
         `K` has shape `(N, nu, nx)`.
         """
-        self._in[0][:] = x
-        self._in[1][:] = U_ref.ravel()
-        self._in[2][:] = X_ref.ravel()
-        self._in[3][:] = np.ascontiguousarray(K.transpose(0, 2, 1)).ravel()
-        self._trigger()
-        states = self._out[0].reshape(self.horizon + 1, self.nx).copy()
-        cost = float(self._out[1][0])
+        fun = self._fun
+        fun.inputs["x0"][:] = x
+        fun.inputs["U_ref"][:] = U_ref.ravel()
+        fun.inputs["X_ref"][:] = X_ref.ravel()
+        fun.inputs["K"][:] = np.ascontiguousarray(K.transpose(0, 2, 1)).ravel()
+        fun()
+        states = fun.outputs["X"].reshape(self.horizon + 1, self.nx).copy()
+        cost = float(fun.outputs["J"][0])
         inner = states[1:]
         tol = 1e-9
         feasible = bool(

@@ -39,6 +39,7 @@ import casadi as ca
 import numpy as np
 
 from etmpc_gym.cost import QuadraticCost
+from etmpc_gym.mpc.compiled import BufferedFunction
 from etmpc_gym.mpc.settings import MPCSettings
 from etmpc_gym.mpc.symbolic import continuous_dynamics, rk4_step
 from etmpc_gym.robots import Robot
@@ -551,22 +552,8 @@ def _chained_rk4(f: ca.Function, dt: float) -> ca.Function:
     return ca.Function("F_chain", [x, u], [x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)], ["x", "u"], ["x_next"])
 
 
-class _BufferedSolver:
-    """An `nlpsol` called through CasADi's buffer interface: numpy arrays bound once, no conversions.
-
-    A plain call converts every numpy argument to a CasADi matrix (about 0.1 ms each here), which costs
-    more than a warm solve of the 2-link arm.
-    """
-
-    def __init__(self, solver: ca.Function) -> None:
-        self.solver = solver
-        self.inputs = {name: np.zeros(solver.nnz_in(i)) for i, name in enumerate(solver.name_in())}
-        self.outputs = {name: np.zeros(solver.nnz_out(i)) for i, name in enumerate(solver.name_out())}
-        self._buffer, self._trigger = solver.buffer()
-        for i, name in enumerate(solver.name_in()):
-            self._buffer.set_arg(i, memoryview(self.inputs[name]))
-        for i, name in enumerate(solver.name_out()):
-            self._buffer.set_res(i, memoryview(self.outputs[name]))
+class _BufferedSolver(BufferedFunction):
+    """An `nlpsol` through the buffer interface (`BufferedFunction`), with the OCP's bounds and `x_0`."""
 
     def solve(
         self,
@@ -583,6 +570,6 @@ class _BufferedSolver:
         self.inputs["lbx"][x0_index] = x0
         self.inputs["ubx"][x0_index] = x0
         start = time.perf_counter()
-        self._trigger()
+        self()
         elapsed = time.perf_counter() - start
-        return self._buffer.stats(), elapsed
+        return self.buffer.stats(), elapsed
