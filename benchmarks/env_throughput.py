@@ -6,7 +6,7 @@ table and writes JSON.
 
     python -m benchmarks.env_throughput --steps 20000 --out results/throughput
 
-Targets (issue 2): `TwoLinkArm-v0` at least 1.5x Reacher-v5's steps per second; UR5 and Panda at least
+Targets: `TwoLinkArm-v0` at least 1.5x Reacher-v5's steps per second; UR5 and Panda at least
 0.75x. `import etmpc_gym` under 1 s without torch or ray; one `TwoLinkArm-v0` under 50 MB.
 """
 

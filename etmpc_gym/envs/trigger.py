@@ -201,7 +201,6 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
                 compile=s.compile,
             )
         self.candidate = CandidateCheck(self.mpc, compile=s.compile) if cost_check else None
-        self._printed = self.mpc.constants  # the printed (19) uses the NMPC's own constants
         disturbed = (
             np.arange(nx)
             if env.disturbance_target == "state" or self.continuous
@@ -306,6 +305,7 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
 
     def _reset_episode_state(self, x: np.ndarray) -> None:
         self._x = np.array(x, dtype=float)
+        self._in_phi = self.in_terminal_set(self._x)  # of the current state, read several times a step
         self._plan = None
         self._bounds: Any = self._global_bounds
         self._gains = self._zero_gains
@@ -344,11 +344,9 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
     def _must_solve(self) -> bool:
         if self._last_failed:
             return True
-        if self._plan is None:
-            # No plan (the first step, or after local-control holds): in dual mode h needs none in Phi.
-            return not (self.dual_mode and self.in_terminal_set(self._x))
-        if self._age >= self.horizon:
-            return not (self.dual_mode and self.in_terminal_set(self._x))
+        if self._plan is None or self._age >= self.horizon:
+            # No plan left (first step, local-control holds, exhaustion): dual mode's h needs none in Phi.
+            return not (self.dual_mode and self._in_phi)
         return False
 
     def _adopt(self, plan: Plan, x: np.ndarray) -> None:
@@ -376,7 +374,7 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
 
     def _input(self, x: np.ndarray, fresh: bool) -> tuple[np.ndarray, str]:
         """The input of this step and where it comes from."""
-        if self.dual_mode and not fresh and self.in_terminal_set(x):
+        if self.dual_mode and not fresh and self._in_phi:
             self._plan = None  # the local controller takes over; leaving Phi forces a solve
             return self.mpc.local_control(x), "local"
         if self._plan is not None and self._age < self.horizon:
@@ -400,6 +398,7 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
         if following and self.continuous and substates is not None:
             self._monitor_continuous(u, substates)
         self._x = np.array(x_next, dtype=float)
+        self._in_phi = self.in_terminal_set(self._x)
         if not following:
             if source == "local":  # the local controller's one-step prediction
                 self._xhat_local = self.torque_env.plant.nominal_step(x, u)
@@ -444,14 +443,11 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
 
     def _rule_19(self, x: np.ndarray, xhat: np.ndarray, elapsed: float) -> tuple[float, float, float]:
         """Corrected and printed left sides of (19) and `L_Q(t)`, `elapsed` s after the solve."""
-        c, s = self._printed, self.mpc.settings
+        c, s = self.mpc.constants, self.mpc.settings  # the printed (19) uses the NMPC's own constants
         gamma_sup = s.disturbance_bound
         remaining = max(s.prediction_time - elapsed, 0.0)  # s = t_i + T_p - t
         e = float(np.linalg.norm(x - xhat))
-        if self._bounds is not None:
-            lhs = self._bounds.continuous_lhs(elapsed, e, xhat)
-        else:
-            lhs = GlobalBounds(c, self.horizon, s.dt, "box").continuous_lhs(elapsed, e, xhat)
+        lhs = self._bounds.continuous_lhs(elapsed, e, xhat)  # set by the plan being followed
         printed = (
             (c.L_F * remaining + c.L_E) * e
             + c.L_F * c.mu(remaining, gamma_sup)
@@ -485,10 +481,8 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
         if self.candidate is None:
             return
         x, n = self._x, self.horizon
-        if (self.dual_mode and self.in_terminal_set(x)) or self._plan is None or self._age >= n:
-            m = n  # the hold would apply h from here on
-        else:
-            m = self._age
+        local = (self.dual_mode and self._in_phi) or self._plan is None or self._age >= n
+        m = n if local else self._age  # from plan index m on; m = N: the hold applies h throughout
         plan_part = n - m
         u_ref = np.tile(self.mpc.cost.u_goal, (n, 1))
         x_ref = np.tile(self._x_goal, (n, 1))
@@ -522,7 +516,7 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
                     self._ratio_b,
                     self._ratio_19,
                     self._ratio_19p,
-                    float(self.in_terminal_set(x)),
+                    float(self._in_phi),
                     feasible,
                     cost_candidate,
                     cost_plan,
