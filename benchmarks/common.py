@@ -22,6 +22,7 @@ class EpisodeLog:
     stage_cost: list[float] = field(default_factory=list)
     constraint_violation: list[float] = field(default_factory=list)
     solve_time: list[float] = field(default_factory=list)
+    check_time: list[float] = field(default_factory=list)
     prediction_error: list[float] = field(default_factory=list)
     lhs_24a: list[float] = field(default_factory=list)
     sum_24a: list[float] = field(default_factory=list)
@@ -53,6 +54,7 @@ def run_episode(env: Any, agent: Any, seed: int, steps: int | None = None) -> Ep
         log.stage_cost.append(-float(info["reward_cost"]))
         log.constraint_violation.append(float(info["constraint_violation"]))
         log.solve_time.append(float(info["solve_time"]))
+        log.check_time.append(float(info["check_time"]))
         log.prediction_error.append(float(info["prediction_error"]))
         log.lhs_24a.append(float(info["L_Zj_e_j"]))
         log.sum_24a.append(float(info["S_j_over_sigma"]))
@@ -86,6 +88,8 @@ def summarize(log: EpisodeLog, periodic: EpisodeLog | None = None) -> dict[str, 
         "max_violation": float(violations.max()) if n else 0.0,
         "solve_time_mean": float(solve_times.mean()) if len(solve_times) else 0.0,
         "solve_time_p95": float(np.percentile(solve_times, 95)) if len(solve_times) else 0.0,
+        "check_time_mean": float(a["check_time"].mean()) if n else 0.0,
+        "holds_first_20": int(min(n, 20) - a["solved"][:20].sum()),
         "solve_failures": int(a["failed"].sum()),
         "mean_steps_between_solves": float(gaps.mean()),
         "min_steps_between_solves": int(gaps.min()),

@@ -3,18 +3,20 @@
 Per run: solves and % saved against periodic NMPC (period 1, the baseline of every scenario), closed-loop
 cost and its ratio to periodic, RMSE to the goal, final distance, ultimate bound (largest distance over
 the last 20 % of the steps), state-constraint violations (count, largest), solve time mean and p95, solve
-failures, mean and smallest steps between solves. Writes `compare.csv` (one row per run),
+failures, mean and smallest steps between solves, holds in the first 20 steps, the trigger's check time per
+step (plan analysis and candidate check) and the episode length. Writes `compare.csv` (one row per run),
 `compare.md` (means over seeds) and `pareto.png` (solves against cost, one marker per agent).
-
-The rule study (`--rule-study`, on by default) explains the event-triggered agent with data: the terms
-of (24a) in a perturbed run on the 2-link arm (which one dominates), and how `sigma`, the constants'
-safety factor and the region where they are estimated move its number of solves.
 
     python -m benchmarks.compare --out results/compare
     python -m benchmarks.compare --robots two_link ur5 --disturbances uniform:0.01 box:0.02 --seeds 0 1 2
 
-Agent specs: `periodic:K`, `et:SIGMA` (discrete rule), `threshold:EPS`, `random:P`, `learned:PATH` (a
-model trained by `benchmarks.train_trigger`; needs the `rl` extra). `--learned PATH ...` adds learned
+Agent specs (`agents.specs`): `KIND[:VALUES][@OPTIONS]`, with KIND `periodic:K`, `et:SIGMA` (the discrete
+rule (24a)/(24b)), `et_continuous:SIGMA` (the corrected (19), plant in continuous time),
+`cost:SIGMA[,LEVEL]` (the certified cost check), `threshold:EPS`, `random:P`, `learned:PATH` (a model
+trained by `benchmarks.train_trigger`; needs the `rl` extra), and OPTIONS the trigger environment's hold
+law and constants, `+`-joined: `open_loop` | `feedback`, `dual`, `plan` | `box` | `terminal`, `discrete` |
+`continuous` (e.g. `cost:2,0.1@feedback+dual`, `et:0.5@box`). Agents with the same options share one
+environment per cell; the baseline `periodic:1` runs on the default one. `--learned PATH ...` adds learned
 agents and draws them on the Pareto figure as one front (e.g. a solve-penalty sweep), annotated with the
 models' directory names.
 
@@ -29,7 +31,6 @@ import json
 import math
 import warnings
 from collections import defaultdict
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -37,8 +38,8 @@ import gymnasium as gym
 import numpy as np
 
 import etmpc_gym  # noqa: F401  (registers the environments)
-from agents import EventTriggeredMPC, PeriodicMPC, RandomTrigger, ThresholdTrigger
-from benchmarks.common import run_episode, summarize
+from agents.specs import parse_agent_spec
+from benchmarks.common import EpisodeLog, run_episode, summarize
 from benchmarks.sweep import BACKENDS, run_sweep
 from etmpc_gym.mpc.settings import MPCSettings
 from etmpc_gym.robots import load_robot
@@ -48,40 +49,16 @@ DEFAULT_AGENTS = (
     "periodic:2",
     "periodic:4",
     "et:0.5",
+    "et:0.5@feedback",
+    "cost:2,0.1@feedback+dual",
+    "cost:1,0.1@open_loop+dual",
     "threshold:0.005",
     "threshold:0.02",
+    "threshold:0.02@feedback",
     "random:0.3",
 )
 DEFAULT_DISTURBANCES = ("uniform:0.01",)
 BASELINE = "periodic:1"
-AGENT_KINDS = ("periodic", "et", "et_continuous", "threshold", "random", "learned")
-
-
-def make_agent(spec: str, env: gym.Env, seed: int) -> Any:
-    """Build an agent from its spec (`kind:parameter`)."""
-    kind, _, value = spec.partition(":")
-    factories: dict[str, Callable[[], Any]] = {
-        "periodic": lambda: PeriodicMPC(env, int(value or 1)),
-        "et": lambda: EventTriggeredMPC(env, "discrete", float(value or 0.5)),
-        "et_continuous": lambda: EventTriggeredMPC(env, "continuous", float(value or 0.5)),
-        "threshold": lambda: ThresholdTrigger(env, float(value or 0.01)),
-        "random": lambda: RandomTrigger(env, float(value or 0.5), seed=seed),
-        "learned": lambda: _learned(env, value),
-    }
-    if kind not in factories:
-        raise ValueError(
-            f"unknown agent {spec!r}; use one of {', '.join(k + ':<value>' for k in AGENT_KINDS)}"
-        )
-    return factories[kind]()
-
-
-def _learned(env: gym.Env, path: str) -> Any:
-    """A `LearnedTrigger` (imported here: torch only loads when a learned agent is asked for)."""
-    if not path:
-        raise ValueError("learned agents need a path: learned:PATH")
-    from agents.learned import LearnedTrigger
-
-    return LearnedTrigger(env, path)
 
 
 def _front_label(spec: str) -> str:
@@ -114,8 +91,14 @@ def parse_disturbance(spec: str) -> tuple[str, float | None]:
     return name, value
 
 
-def make_env(robot: str, disturbance: str, steps: int, settings: MPCSettings) -> gym.Env:
-    """The trigger environment of one scenario (no solve price: the cost is measured separately)."""
+def make_env(
+    robot: str, disturbance: str, steps: int, settings: MPCSettings, **trigger_kwargs: Any
+) -> gym.Env:
+    """The trigger environment of one scenario (no solve price: the cost is measured separately).
+
+    `trigger_kwargs` are an agent spec's environment options (`AgentSpec.env_kwargs`: hold law, dual mode,
+    rule constants, cost check, time model).
+    """
     name, bound = parse_disturbance(disturbance)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # robust bound and tightening cap warnings
@@ -127,7 +110,41 @@ def make_env(robot: str, disturbance: str, steps: int, settings: MPCSettings) ->
             mpc_settings=settings,
             solve_penalty=0.0,
             max_episode_steps=steps,
+            **trigger_kwargs,
         )
+
+
+def run_agents(
+    robot: str,
+    disturbance: str,
+    steps: int,
+    settings: MPCSettings,
+    specs: list[str],
+    seed: int,
+    envs: dict[tuple, gym.Env] | None = None,
+    **env_kwargs: Any,
+) -> dict[str, EpisodeLog]:
+    """One episode per agent spec from the same seed; agents with the same environment options share one.
+
+    Args:
+        robot: Robot name or URDF path.
+        disturbance: Disturbance spec, e.g. `"uniform:0.01"`.
+        steps: Episode length.
+        settings: The NMPC settings.
+        specs: Agent specs (`agents.specs`).
+        seed: The episode seed (the same for every agent).
+        envs: A cache of environments by their options, reused across calls (filled in here).
+        **env_kwargs: Arguments of every environment (e.g. the torque environment's `dt`).
+    """
+    envs = {} if envs is None else envs
+    logs = {}
+    for text in specs:
+        spec = parse_agent_spec(text)
+        key = (robot, disturbance, steps, settings, spec.env_options, tuple(sorted(env_kwargs.items())))
+        if key not in envs:
+            envs[key] = make_env(robot, disturbance, steps, settings, **env_kwargs, **spec.env_kwargs)
+        logs[text] = run_episode(envs[key], spec.build(envs[key], seed), seed)
+    return logs
 
 
 def run_cell(cell: dict[str, Any]) -> dict[str, Any]:
@@ -136,9 +153,8 @@ def run_cell(cell: dict[str, Any]) -> dict[str, Any]:
     Runs in a worker process: the environment and its NMPC are built here, never pickled.
     """
     settings = MPCSettings(horizon=cell["horizon"])
-    env = make_env(cell["robot"], cell["disturbance"], cell["steps"], settings)
     seed = cell["seed"]
-    logs = {spec: run_episode(env, make_agent(spec, env, seed), seed) for spec in cell["agents"]}
+    logs = run_agents(cell["robot"], cell["disturbance"], cell["steps"], settings, cell["agents"], seed)
     rows = []
     for spec, log in logs.items():
         row = {"robot": cell["robot"], "disturbance": cell["disturbance"], "seed": seed, "agent": spec}
@@ -169,11 +185,7 @@ def compare(
     """
     agents = [BASELINE, *[a for a in agents if a != BASELINE]]
     for spec in agents:  # bad specs fail here, with the valid choices, before any worker starts
-        kind = spec.partition(":")[0]
-        if kind not in AGENT_KINDS:
-            raise ValueError(
-                f"unknown agent {spec!r}; use one of {', '.join(k + ':<value>' for k in AGENT_KINDS)}"
-            )
+        parse_agent_spec(spec)
     for disturbance in disturbances:
         parse_disturbance(disturbance)
     for robot in robots:
@@ -211,47 +223,6 @@ def compare(
     return rows
 
 
-def rule_study(steps: int, settings: MPCSettings, disturbance: str = "uniform:0.01", seed: int = 0) -> dict:
-    """Why the discrete rule triggers: its terms, and how sigma, safety factor and region move it."""
-    env = make_env("two_link", disturbance, steps, settings)
-    log = run_episode(env, EventTriggeredMPC(env, "discrete", 0.5), seed)
-    constants = env.unwrapped.mpc.constants
-    horizon = settings.horizon
-    terms = {
-        "L_Z0": constants.L_Z(0, horizon),
-        "L_Z(N-1)": constants.L_Z(horizon - 1, horizon),
-        "L_fd^(N-1)": float(constants.L_fd) ** (horizon - 1),
-        "median e_j": float(np.median(log.prediction_error)),
-        "median L_Zj e_j": float(np.median(log.lhs_24a)),
-        "median alpha sum ||x||^2": float(np.median(log.sum_24a)),
-        "median ratio_24a (sigma needed)": float(np.median(np.asarray(log.ratio_24a))),
-    }
-    sweep = []
-    for region in ("box", "terminal"):
-        for safety in (1.0, 1.1, 2.0):
-            variant = MPCSettings(
-                horizon=horizon,
-                dt=settings.dt,
-                constants_region=region,
-                safety_factor=safety,
-                max_tightening=settings.max_tightening,
-            )
-            env_v = make_env("two_link", disturbance, steps, variant)
-            for sigma in (0.1, 0.5, 0.99):
-                run = run_episode(env_v, EventTriggeredMPC(env_v, "discrete", sigma), seed)
-                sweep.append(
-                    {
-                        "region": region,
-                        "safety_factor": safety,
-                        "sigma": sigma,
-                        "solves": int(np.sum(run.solved)),
-                        "L_fd": env_v.unwrapped.mpc.constants.L_fd,
-                        "median_ratio_24a": float(np.median(run.ratio_24a)),
-                    }
-                )
-    return {"terms": terms, "sweep": sweep, "steps": len(log.solved)}
-
-
 def aggregate(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """Means over seeds per (robot, disturbance, agent)."""
     groups: dict[tuple, list[dict]] = defaultdict(list)
@@ -267,12 +238,13 @@ def aggregate(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return out
 
 
-def markdown(table: list[dict[str, Any]], study: dict | None) -> str:
-    """The comparison table (and the rule study) in Markdown."""
+def markdown(table: list[dict[str, Any]]) -> str:
+    """The comparison table in Markdown."""
     lines = [
         "| robot | disturbance | agent | solves | saved vs periodic | cost ratio | RMSE | ultimate bound | "
-        "violations | max violation | solve ms (mean / p95) | failures | steps between solves (mean / min) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "violations | max violation | solve ms (mean / p95) | check ms per step | failures | "
+        "steps between solves (mean / min) | episode length |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in table:
         cells = [
@@ -287,23 +259,12 @@ def markdown(table: list[dict[str, Any]], study: dict | None) -> str:
             f"{r['violations']:.1f}",
             f"{r['max_violation']:.2e}",
             f"{1e3 * r['solve_time_mean']:.2f} / {1e3 * r['solve_time_p95']:.2f}",
+            f"{1e3 * r['check_time_mean']:.3f}",
             f"{r['solve_failures']:.1f}",
             f"{r['mean_steps_between_solves']:.2f} / {r['min_steps_between_solves']:.0f}",
+            f"{r['steps']:.0f}",
         ]
         lines.append("| " + " | ".join(cells) + " |")
-    if study:
-        lines += ["", "Rule study (two_link, perturbed, sigma = 0.5):", ""]
-        lines += [f"- {k}: {v:.3g}" for k, v in study["terms"].items()]
-        lines += [
-            "",
-            "| constants region | safety factor | sigma | L_fd | solves | median ratio_24a |",
-            "|---|---|---|---|---|---|",
-        ]
-        for s in study["sweep"]:
-            lines.append(
-                f"| {s['region']} | {s['safety_factor']} | {s['sigma']} | {s['L_fd']:.3g} | {s['solves']} / "
-                f"{study['steps']} | {s['median_ratio_24a']:.3g} |"
-            )
     return "\n".join(lines) + "\n"
 
 
@@ -369,14 +330,13 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--address", default=None, help="Ray cluster to join (with --backend ray)")
     parser.add_argument("--steps", type=int, default=200)
     parser.add_argument("--horizon", type=int, default=20)
-    parser.add_argument("--no-rule-study", action="store_true", help="skip the study of the discrete rule")
-    parser.add_argument("--quick", action="store_true", help="one seed, 60 steps, no rule study")
+    parser.add_argument("--quick", action="store_true", help="one seed, 60 steps")
     parser.add_argument("--out", type=Path, default=Path("results/compare"))
     args = parser.parse_args(argv)
     if args.seeds is None:
         args.seeds = [args.seed + i for i in range(3)]
     if args.quick:
-        args.seeds, args.steps, args.no_rule_study = args.seeds[:1], 60, True
+        args.seeds, args.steps = args.seeds[:1], 60
     if args.steps < 1 or args.horizon < 1:
         parser.error("--steps and --horizon must be >= 1")
     settings = MPCSettings(horizon=args.horizon)
@@ -397,19 +357,18 @@ def main(argv: list[str] | None = None) -> dict:
     if not rows:
         raise ValueError(f"every cell failed; see the records under {args.out / 'cells'}")
     table = aggregate(rows)
-    study = None if args.no_rule_study else rule_study(args.steps, settings)
     args.out.mkdir(parents=True, exist_ok=True)
     with open(args.out / "compare.csv", "w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
         writer.writeheader()
         writer.writerows(rows)
-    text = markdown(table, study)
+    text = markdown(table)
     (args.out / "compare.md").write_text(text)
-    (args.out / "compare.json").write_text(json.dumps({"table": table, "rule_study": study}, indent=2))
+    (args.out / "compare.json").write_text(json.dumps({"table": table}, indent=2))
     pareto(table, args.out / "pareto.png")
     print(text)
     print(f"wrote {args.out / 'compare.csv'}, compare.md, compare.json, pareto.png")
-    return {"rows": rows, "table": table, "rule_study": study}
+    return {"rows": rows, "table": table}
 
 
 if __name__ == "__main__":

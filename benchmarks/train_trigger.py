@@ -72,7 +72,6 @@ def evaluate(
         str(steps),
         "--horizon",
         str(horizon),
-        "--no-rule-study",
         "--out",
         str(out),
     ]

@@ -1,0 +1,177 @@
+"""Agent specs: one string names a triggering agent and the trigger environment it runs on.
+
+    KIND[:VALUES][@OPTION+OPTION...]
+
+| kind | values | agent |
+|---|---|---|
+| `periodic` | `K` (int >= 1, default 1) | `PeriodicMPC(env, K)` |
+| `et` | `SIGMA` in (0, 1) (default 0.5) | `EventTriggeredMPC(env, "discrete", SIGMA)` |
+| `et_continuous` | `SIGMA` in (0, 1) (default 0.5) | `EventTriggeredMPC(env, "continuous", SIGMA)` |
+| `cost` | `SIGMA[,LEVEL]` (> 0, >= 0; default 1,0) | `EventTriggeredMPC(env, "cost", SIGMA, LEVEL)` |
+| `threshold` | `EPS` >= 0 (default 0.01) | `ThresholdTrigger(env, EPS)` |
+| `random` | `P` in [0, 1] (default 0.5) | `RandomTrigger(env, P, seed=...)` |
+| `learned` | `PATH` | `LearnedTrigger(env, PATH)` (the `rl` extra) |
+
+Options after `@` choose the trigger environment (joined with `+`, any order):
+
+- hold law: `open_loop` (default) or `feedback`;
+- `dual`: dual mode (the local controller inside the terminal region);
+- rule constants: `plan` (default), `box` or `terminal`;
+- time model of the plant: `discrete` (default) or `continuous`.
+
+`cost` agents always run with the environment's candidate check (`cost_check=True`), and `et_continuous`
+with `time_model="continuous"`. Examples: `et:0.5`, `et:0.5@box`, `cost:2,0.1@feedback+dual`,
+`threshold:0.02@feedback`. `parse_agent_spec` checks a spec completely (the values' ranges, the options,
+a learned model's folder) before anything is built, so that a sweep fails before its first cell.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+
+__all__ = ["AGENT_KINDS", "SPEC_OPTIONS", "AgentSpec", "make_agent", "parse_agent_spec"]
+
+AGENT_KINDS = ("periodic", "et", "et_continuous", "cost", "threshold", "random", "learned")
+#: The options after `@`, by the trigger-environment keyword they set.
+SPEC_OPTIONS: dict[str, tuple[str, ...]] = {
+    "hold": ("open_loop", "feedback"),
+    "dual_mode": ("dual",),
+    "rule_constants": ("plan", "box", "terminal"),
+    "time_model": ("discrete", "continuous"),
+}
+_USAGE = (
+    "KIND[:VALUES][@OPTIONS] with KIND one of "
+    + ", ".join(AGENT_KINDS)
+    + " and OPTIONS '+'-joined from open_loop|feedback, dual, plan|box|terminal, discrete|continuous"
+)
+
+
+@dataclass(frozen=True)
+class AgentSpec:
+    """A parsed agent spec.
+
+    Attributes:
+        text: The spec as written.
+        kind: One of `AGENT_KINDS`.
+        values: The numbers after `:` (defaults filled in); empty for `learned`.
+        path: The model folder of a `learned` agent, else `None`.
+        env_options: The trigger-environment keywords the spec sets, as sorted `(name, value)` pairs
+            (`hold`, `dual_mode`, `rule_constants`, `time_model`, `cost_check`); agents with equal
+            options share one environment.
+    """
+
+    text: str
+    kind: str
+    values: tuple[float, ...]
+    path: str | None
+    env_options: tuple[tuple[str, Any], ...]
+
+    @property
+    def env_kwargs(self) -> dict[str, Any]:
+        """`env_options` as keyword arguments of the trigger environment."""
+        return dict(self.env_options)
+
+    def build(self, env: gym.Env, seed: int = 0) -> Any:
+        """The agent on `env` (a trigger environment made with `env_kwargs`)."""
+        from agents import EventTriggeredMPC, PeriodicMPC, RandomTrigger, ThresholdTrigger
+
+        v = self.values
+        if self.kind == "periodic":
+            return PeriodicMPC(env, int(v[0]))
+        if self.kind == "et":
+            return EventTriggeredMPC(env, "discrete", v[0])
+        if self.kind == "et_continuous":
+            return EventTriggeredMPC(env, "continuous", v[0])
+        if self.kind == "cost":
+            return EventTriggeredMPC(env, "cost", v[0], v[1])
+        if self.kind == "threshold":
+            return ThresholdTrigger(env, v[0])
+        if self.kind == "random":
+            return RandomTrigger(env, v[0], seed=seed)
+        from agents.learned import LearnedTrigger  # torch loads only when a learned agent is asked for
+
+        return LearnedTrigger(env, self.path)
+
+
+def parse_agent_spec(text: str) -> AgentSpec:
+    """Parse and check an agent spec (see the module docstring for the grammar).
+
+    Raises:
+        ValueError: An unknown kind or option, a value out of its range, or a missing learned model;
+            the message says what is allowed.
+    """
+    if not isinstance(text, str) or not text:
+        raise ValueError(f"an agent spec must be a non-empty string ({_USAGE}), got {text!r}")
+    body, at, options = text.rpartition("@") if "@" in text else (text, "", "")
+    kind, _, raw = body.partition(":")
+    if kind not in AGENT_KINDS:
+        raise ValueError(f"unknown agent {text!r}; use {_USAGE}")
+    env: dict[str, Any] = {}
+    if at:
+        for option in options.split("+"):
+            key = next((k for k, allowed in SPEC_OPTIONS.items() if option in allowed), None)
+            if key is None:
+                allowed = ", ".join(o for group in SPEC_OPTIONS.values() for o in group)
+                raise ValueError(f"unknown option {option!r} in agent {text!r}; options are {allowed}")
+            if key in env:
+                raise ValueError(f"agent {text!r} sets {key} twice")
+            env[key] = True if key == "dual_mode" else option
+    if kind == "cost":
+        env["cost_check"] = True
+    if kind == "et_continuous":
+        if env.get("time_model", "continuous") != "continuous":
+            raise ValueError(f"agent {text!r}: the continuous rule (19) needs the continuous time model")
+        env["time_model"] = "continuous"
+    if kind == "learned":
+        if not raw:
+            raise ValueError(f"learned agents need a model folder: learned:PATH (got {text!r})")
+        if not Path(raw).exists():
+            raise ValueError(f"no learned model at {raw!r} (agent {text!r})")
+        return AgentSpec(text, kind, (), raw, tuple(sorted(env.items())))
+    return AgentSpec(text, kind, _values(text, kind, raw), None, tuple(sorted(env.items())))
+
+
+def make_agent(spec: str | AgentSpec, env: gym.Env, seed: int = 0) -> Any:
+    """Build the agent of `spec` on `env` (which must have been made with the spec's `env_kwargs`)."""
+    parsed = spec if isinstance(spec, AgentSpec) else parse_agent_spec(spec)
+    return parsed.build(env, seed)
+
+
+def _values(text: str, kind: str, raw: str) -> tuple[float, ...]:
+    """The numbers of a spec, with defaults, checked against their ranges."""
+    defaults = {
+        "periodic": (1.0,),
+        "et": (0.5,),
+        "et_continuous": (0.5,),
+        "cost": (1.0, 0.0),
+        "threshold": (0.01,),
+        "random": (0.5,),
+    }[kind]
+    parts = [p for p in raw.split(",")] if raw else []
+    if len(parts) > len(defaults):
+        raise ValueError(f"agent {text!r} takes at most {len(defaults)} value(s) after ':'")
+    try:
+        numbers = [float(p) for p in parts]
+    except ValueError:
+        raise ValueError(f"the values of agent {text!r} must be numbers") from None
+    values = (*numbers, *defaults[len(numbers) :])
+    if not all(math.isfinite(v) for v in values):
+        raise ValueError(f"the values of agent {text!r} must be finite")
+    first = values[0]
+    checks = {
+        "periodic": (first >= 1 and first == int(first), "the period K must be an integer >= 1"),
+        "et": (0 < first < 1, "sigma must be in (0, 1)"),
+        "et_continuous": (0 < first < 1, "sigma must be in (0, 1)"),
+        "cost": (first > 0 and values[-1] >= 0, "sigma must be > 0 and the level >= 0"),
+        "threshold": (first >= 0, "the threshold must be >= 0"),
+        "random": (0 <= first <= 1, "the probability must be in [0, 1]"),
+    }
+    ok, rule = checks[kind]
+    if not ok:
+        raise ValueError(f"agent {text!r}: {rule}")
+    return values
