@@ -2,7 +2,9 @@
 
     etmpc paper       the paper's example (Fig. 1, Fig. 2), event-triggered vs periodic NMPC
     etmpc compare     agents x robots x disturbances x seeds (process pool or Ray)
+    etmpc rules       the paper's rules under disturbance: targets per seed, constants x sigma x (dt, N)
     etmpc speed       NMPC solver speed per robot and backend, against do-mpc
+    etmpc overhead    the trigger's plan analysis and cost check against a warm solve
     etmpc throughput  environment steps per second, against MuJoCo's Reacher-v5
     etmpc train       learned triggers with stable-baselines3 (and the solve-penalty sweep)
 
@@ -24,7 +26,9 @@ __all__ = ["COMMANDS", "main"]
 COMMANDS: dict[str, tuple[str, str]] = {
     "paper": ("benchmarks.paper_example", "the paper's example: Fig. 1, Fig. 2, solves and costs"),
     "compare": ("benchmarks.compare", "compare agents across robots, disturbances and seeds"),
+    "rules": ("benchmarks.rule_study", "the paper's rules under disturbance: targets and rule study"),
     "speed": ("benchmarks.solver_speed", "NMPC solver speed per robot and backend, against do-mpc"),
+    "overhead": ("benchmarks.trigger_overhead", "plan analysis and cost check against a warm solve"),
     "throughput": ("benchmarks.env_throughput", "environment steps per second, against Reacher-v5"),
     "train": ("benchmarks.train_trigger", "train learned triggers (PPO, DQN) with stable-baselines3"),
 }

@@ -4,7 +4,8 @@ import csv
 
 import pytest
 
-from benchmarks.compare import main, make_agent, parse_disturbance
+from agents.specs import make_agent
+from benchmarks.compare import main, parse_disturbance
 
 
 def test_quick_comparison_writes_its_outputs(tmp_path) -> None:
@@ -26,6 +27,20 @@ def test_specs() -> None:
     assert parse_disturbance("none") == ("none", None)
     with pytest.raises(ValueError, match="unknown agent 'magic:1'"):
         make_agent("magic:1", None, 0)
+    with pytest.raises(ValueError, match="sigma must be in"):
+        main(["--quick", "--agents", "et:1.5", "--out", "unused"])  # before any cell runs
+
+
+def test_hold_modes_run_on_their_own_environments(tmp_path) -> None:
+    agents = ["periodic:2", "periodic:2@feedback", "cost:2,0.1@feedback+dual"]
+    out = main(["--quick", "--steps", "30", "--horizon", "8", "--agents", *agents, "--out", str(tmp_path)])
+    rows = {row["agent"]: row for row in out["rows"]}
+    assert set(rows) == {"periodic:1", *agents}
+    assert rows["periodic:2"]["solves"] == rows["periodic:2@feedback"]["solves"] == 15
+    assert rows["periodic:2"]["cost"] != rows["periodic:2@feedback"]["cost"]  # the hold law acts
+    assert rows["cost:2,0.1@feedback+dual"]["check_time_mean"] > 0
+    assert rows["periodic:1"]["check_time_mean"] >= 0
+    assert "check ms per step" in (tmp_path / "compare.md").read_text()
 
 
 def test_rerun_skips_finished_cells(tmp_path) -> None:

@@ -1,0 +1,147 @@
+"""What a trigger costs beside the solve: the plan analysis and the candidate check against a warm solve.
+
+Per robot, a perturbed closed loop (uniform disturbance 0.01, `--steps` steps, NMPC solving at every step
+from the measured state, as periodic NMPC does) times three calls at every step, interleaved, on the same
+plan and state:
+
+- the warm solve (`RobustNMPC.solve`, wall time);
+- the plan analysis (`PlanAnalyzer.analyse`: the plan-local rule constants, the costate, the curvature and
+  the Riccati gains of the feedback hold; one compiled call, done once per solve);
+- the certified cost check (`CandidateCheck`: the nominal simulation of the hold law's candidate from the
+  state, with the tightened sets and the terminal set; one compiled call, done at every step when the cost
+  rule is used).
+
+The loop is repeated `--repeats` times (default 3); each repeat gives the median of each call over its
+steps and the ratios of the medians; the table shows the median of the ratios over the repeats and their
+range (min - max). The targets: the analysis at most a quarter of a warm solve, the check "far cheaper"
+than a warm solve (reported against 0.1x).
+
+    python -m benchmarks.trigger_overhead --robots two_link ur5 panda --out results/trigger_overhead
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+import warnings
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+import etmpc_gym  # noqa: F401  (registers the environments)
+from etmpc_gym.mpc.settings import MPCSettings
+from etmpc_gym.robots import load_robot
+
+ROBOTS = ("two_link", "ur5", "panda")
+ANALYSIS_TARGET = 0.25
+CHECK_TARGET = 0.1
+
+
+def measure(robot: str, steps: int, repeats: int, horizon: int = 20, seed: int = 0) -> dict[str, Any]:
+    """The per-repeat medians of solve, analysis and check wall times, and their ratios."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # robust bound and tightening cap warnings
+        env = gym.make(
+            "etmpc_gym/ManipulatorTrigger-v0",
+            robot=robot,
+            disturbance="uniform",
+            disturbance_bound=0.01,
+            mpc_settings=MPCSettings(horizon=horizon),
+            hold="feedback",
+            cost_check=True,
+            max_episode_steps=steps,
+        ).unwrapped
+    mpc, analyzer, check, torque = env.mpc, env.analyzer, env.candidate, env.torque_env
+    repeats_out = []
+    for _ in range(repeats):
+        torque.reset(seed=seed)
+        x = torque.state.copy()
+        times: dict[str, list[float]] = {"solve": [], "analysis": [], "check": []}
+        for k in range(steps):
+            start = time.perf_counter()
+            plan = mpc.solve(x, shift=1 if k else 0)
+            times["solve"].append(time.perf_counter() - start)
+            start = time.perf_counter()
+            bounds = analyzer.analyse(plan.x, plan.u)
+            times["analysis"].append(time.perf_counter() - start)
+            start = time.perf_counter()
+            check(x, plan.u, plan.x[:-1], bounds.gains)
+            times["check"].append(time.perf_counter() - start)
+            _, _, terminated, truncated, _ = torque.step(plan.u[0])
+            x = torque.state.copy()
+            if terminated or truncated:
+                break
+        medians = {name: float(np.median(values[1:])) for name, values in times.items()}  # warm only
+        repeats_out.append(
+            {
+                **{f"{name}_median": value for name, value in medians.items()},
+                "analysis_ratio": medians["analysis"] / medians["solve"],
+                "check_ratio": medians["check"] / medians["solve"],
+                "steps": len(times["solve"]),
+            }
+        )
+    out: dict[str, Any] = {"robot": robot, "horizon": horizon, "repeats": repeats_out}
+    for key in ("solve_median", "analysis_median", "check_median", "analysis_ratio", "check_ratio"):
+        values = [r[key] for r in repeats_out]
+        out[key] = float(np.median(values))
+        out[key + "_range"] = (float(min(values)), float(max(values)))
+    out["analysis_ok"] = out["analysis_ratio"] <= ANALYSIS_TARGET
+    out["check_ok"] = out["check_ratio"] <= CHECK_TARGET
+    return out
+
+
+def markdown(rows: list[dict[str, Any]]) -> str:
+    """The table: medians in microseconds, ratios with their range over the repeats."""
+    lines = [
+        "| robot | warm solve (us) | analysis (us) | check (us) | analysis / solve | check / solve |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        a_lo, a_hi = r["analysis_ratio_range"]
+        c_lo, c_hi = r["check_ratio_range"]
+        lines.append(
+            f"| {r['robot']} | {1e6 * r['solve_median']:.0f} | {1e6 * r['analysis_median']:.0f} | "
+            f"{1e6 * r['check_median']:.0f} | {r['analysis_ratio']:.2f} ({a_lo:.2f}-{a_hi:.2f}) "
+            f"{'PASS' if r['analysis_ok'] else 'FAIL'} | {r['check_ratio']:.2f} ({c_lo:.2f}-{c_hi:.2f}) "
+            f"{'PASS' if r['check_ok'] else 'FAIL'} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> dict:
+    """Measure every robot; print the table and write `trigger_overhead.json` and `.md`."""
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--robots", nargs="+", default=list(ROBOTS))
+    parser.add_argument("--steps", type=int, default=150)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--horizon", type=int, default=20)
+    parser.add_argument("--seed", type=int, default=0, help="seed of the disturbance")
+    parser.add_argument("--quick", action="store_true", help="two_link, 40 steps, horizon 10")
+    parser.add_argument("--out", type=Path, default=Path("results/trigger_overhead"))
+    args = parser.parse_args(argv)
+    if args.quick:
+        args.robots, args.steps, args.horizon = ["two_link"], 40, 10
+    if args.steps < 3 or args.repeats < 1 or args.horizon < 1:
+        parser.error("--steps must be >= 3, --repeats and --horizon >= 1")
+    try:
+        for robot in args.robots:
+            load_robot(robot)
+    except ValueError as error:
+        parser.error(str(error))
+    rows = [measure(robot, args.steps, args.repeats, args.horizon, args.seed) for robot in args.robots]
+    text = markdown(rows)
+    print(text)
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "trigger_overhead.json").write_text(json.dumps(rows, indent=2))
+    (args.out / "trigger_overhead.md").write_text(text)
+    print(f"wrote {args.out / 'trigger_overhead.json'}, trigger_overhead.md")
+    return {"rows": rows}
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,19 @@
+from __future__ import annotations
+
+from benchmarks.trigger_overhead import main, measure
+
+
+def test_measure_times_the_three_calls_interleaved() -> None:
+    row = measure("two_link", steps=6, repeats=2, horizon=5)
+    assert len(row["repeats"]) == 2 and row["repeats"][0]["steps"] == 6
+    for key in ("solve_median", "analysis_median", "check_median"):
+        assert row[key] > 0
+        low, high = row[key + "_range"]
+        assert low <= row[key] <= high
+    ratios = sorted(r["analysis_ratio"] for r in row["repeats"])
+    assert ratios[0] <= row["analysis_ratio"] <= ratios[-1]
+
+
+def test_main_writes_the_table(tmp_path) -> None:
+    main(["--quick", "--steps", "5", "--repeats", "1", "--out", str(tmp_path)])
+    assert "analysis / solve" in (tmp_path / "trigger_overhead.md").read_text()
