@@ -61,9 +61,15 @@ DEFAULT_DISTURBANCES = ("uniform:0.01",)
 BASELINE = "periodic:1"
 
 
+def _learned_spec(path: str) -> str:
+    """`learned:` + the absolute model path (workers may run elsewhere), keeping an `@OPTIONS` suffix."""
+    body, at, options = path.rpartition("@") if "@" in path else (path, "", "")
+    return f"learned:{Path(body).resolve()}{at}{options}"
+
+
 def _front_label(spec: str) -> str:
     """Short label of a learned agent on the figure: its directory name (`best`/`final`: the run's)."""
-    path = Path(spec.partition(":")[2])
+    path = Path(spec.partition(":")[2].partition("@")[0])
     if path.suffix == ".zip":
         path = path.parent
     if path.name in ("best", "final") and path.parent.name:
@@ -321,7 +327,11 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--disturbances", nargs="+", default=list(DEFAULT_DISTURBANCES))
     parser.add_argument("--agents", nargs="+", default=list(DEFAULT_AGENTS))
     parser.add_argument(
-        "--learned", nargs="+", default=[], metavar="PATH", help="learned models, drawn as one front"
+        "--learned",
+        nargs="+",
+        default=[],
+        metavar="PATH[@OPTIONS]",
+        help="learned models, drawn as one front (OPTIONS: the hold law they were trained with)",
     )
     parser.add_argument("--seeds", nargs="+", type=int, default=None, help="default: --seed, +1, +2")
     parser.add_argument("--seed", type=int, default=0, help="first seed when --seeds is not given")
@@ -340,7 +350,7 @@ def main(argv: list[str] | None = None) -> dict:
     if args.steps < 1 or args.horizon < 1:
         parser.error("--steps and --horizon must be >= 1")
     settings = MPCSettings(horizon=args.horizon)
-    learned = [f"learned:{Path(path).resolve()}" for path in args.learned]  # workers may run elsewhere
+    learned = [_learned_spec(path) for path in args.learned]
     args.agents = [*args.agents, *learned]
     rows = compare(
         args.robots,

@@ -10,6 +10,7 @@ and `pareto.png` (the learned front over the baselines).
     python -m benchmarks.train_trigger --env etmpc_gym/TwoLinkArmTrigger-v0 --algo ppo --timesteps 100000 \
         --solve-penalty 0.001 --n-envs 2 --out runs/trigger
     python -m benchmarks.train_trigger --sweep 0.001 0.003 0.01 0.03 --out runs/trigger_sweep
+    python -m benchmarks.train_trigger --hold feedback --dual-mode --out runs/trigger_fb_dual
 
 The evaluation runs the scenario of the comparison (`ManipulatorTrigger-v0` with the environment's robot,
 the disturbance and horizon given here, episodes of `--steps`); the training environment takes the same
@@ -32,6 +33,7 @@ import etmpc_gym  # noqa: F401  (registers the environments)
 from agents.learned import ALGORITHMS, TrainConfig, TriggerFeatures, load_metadata, train
 from benchmarks import compare
 from benchmarks.sweep import BACKENDS, run_sweep
+from etmpc_gym.mpc.hold import HOLD_MODES
 from etmpc_gym.mpc.settings import MPCSettings
 
 DEFAULT_BASELINES = ("periodic:1", "periodic:2", "periodic:4", "et:0.5", "threshold:0.005", "threshold:0.02")
@@ -47,7 +49,7 @@ def robot_of(env_id: str) -> str:
 
 
 def evaluate(
-    models: list[Path],
+    models: list[Path | str],
     robot: str,
     disturbance: str,
     baselines: list[str],
@@ -88,6 +90,8 @@ def train_cell(cell: dict[str, Any]) -> dict[str, Any]:
             "disturbance_bound": bound,
             "solve_penalty": cell["solve_penalty"],
             "mpc_settings": MPCSettings(horizon=cell["horizon"]),
+            "hold": cell["hold"],
+            "dual_mode": cell["dual_mode"],
         },
         algo=cell["algo"],
         total_timesteps=cell["timesteps"],
@@ -129,6 +133,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--disturbance", default="uniform:0.01", help="NAME:BOUND (or none)")
     parser.add_argument("--steps", type=int, default=200, help="steps per episode")
     parser.add_argument("--horizon", type=int, default=20)
+    parser.add_argument(
+        "--hold", choices=HOLD_MODES, default="open_loop", help="what a hold applies (training and test)"
+    )
+    parser.add_argument("--dual-mode", action="store_true", help="the local controller inside Phi")
     parser.add_argument("--eval-freq", type=int, default=10_000, help="evaluate every this many steps")
     parser.add_argument("--eval-episodes", type=int, default=4)
     parser.add_argument("--eval-seed", type=int, default=10_000, help="seed of the model selection")
@@ -166,6 +174,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             "disturbance": args.disturbance,
             "solve_penalty": penalty,
             "horizon": args.horizon,
+            "hold": args.hold,
+            "dual_mode": args.dual_mode,
             "timesteps": args.timesteps,
             "n_envs": args.n_envs,
             "seed": args.seed,
@@ -213,15 +223,17 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
     start = time.perf_counter()
     robot = args.robot or robot_of(args.env)
+    options = "+".join([args.hold, *(["dual"] if args.dual_mode else [])])
+    specs = [f"{Path(model).resolve()}@{options}" for model in models]
     evaluation = evaluate(
-        models, robot, args.disturbance, args.baselines, args.test_seeds, args.steps, args.horizon, args.out
+        specs, robot, args.disturbance, args.baselines, args.test_seeds, args.steps, args.horizon, args.out
     )
     table = {row["agent"]: row for row in evaluation["table"]}
-    for entry, model in zip(trained, models, strict=True):
-        row = table[f"learned:{Path(model).resolve()}"]
+    for entry, spec in zip(trained, specs, strict=True):
+        row = table[f"learned:{spec}"]
         keys = ("solves", "solves_saved_pct", "cost", "cost_ratio", "ultimate_bound", "violations")
         entry.update({k: row[k] for k in keys})
-        entry["timesteps_of_model"] = load_metadata(model)["timesteps"]
+        entry["timesteps_of_model"] = load_metadata(Path(spec.rpartition("@")[0]))["timesteps"]
     baselines = {
         a: {k: v for k, v in r.items() if k not in ("robot", "disturbance")}
         for a, r in table.items()

@@ -39,10 +39,13 @@ def test_quick_subcommands(tmp_path, command: str, outputs: list[str]) -> None:
 def test_quick_train(tmp_path) -> None:
     pytest.importorskip("stable_baselines3")
     out = tmp_path / "train"
-    result = etmpc("train", "--quick", "--seed", "1", "--out", str(out))
+    result = etmpc("train", "--quick", "--seed", "1", "--hold", "feedback", "--dual-mode", "--out", str(out))
     assert result.returncode == 0, result.stderr[-2000:]
     sweep = json.loads((out / "sweep.json").read_text())
     assert sweep["models"] and (out / "pareto.png").is_file()
+    # Trained and evaluated with the same hold law.
+    assert "@feedback+dual" in (out / "compare.md").read_text()
+    assert sweep["models"][0]["solves"] >= 1
 
 
 @pytest.mark.parametrize(
