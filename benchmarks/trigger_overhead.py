@@ -1,8 +1,8 @@
 """What a trigger costs beside the solve: the plan analysis and the candidate check against a warm solve.
 
-Per robot, a perturbed closed loop (uniform disturbance 0.01, `--steps` steps, NMPC solving at every step
-from the measured state, as periodic NMPC does) times three calls at every step, interleaved, on the same
-plan and state:
+Per robot, two closed loops (nominal, and perturbed by a uniform disturbance of 0.01 with the NMPC
+tightened for it; `--steps` steps, the NMPC solving at every step from the measured state, as periodic
+NMPC does) time three calls at every step, interleaved, on the same plan and state:
 
 - the warm solve (`RobustNMPC.solve`, wall time);
 - the plan analysis (`PlanAnalyzer.analyse`: the plan-local rule constants, the costate, the curvature and
@@ -14,7 +14,9 @@ plan and state:
 The loop is repeated `--repeats` times (default 3); each repeat gives the median of each call over its
 steps and the ratios of the medians; the table shows the median of the ratios over the repeats and their
 range (min - max). The targets: the analysis at most a quarter of a warm solve, the check "far cheaper"
-than a warm solve (reported against 0.1x).
+than a warm solve (reported against 0.1x). The perturbed solve is slower than the nominal one at the same
+number of SQP iterations: its QP has many more active bounds (the tightened sets), which an active-set QP
+pays for; the nominal loop is the harder test of the ratios.
 
     python -m benchmarks.trigger_overhead --robots two_link ur5 panda --out results/trigger_overhead
 """
@@ -40,15 +42,26 @@ ANALYSIS_TARGET = 0.25
 CHECK_TARGET = 0.1
 
 
-def measure(robot: str, steps: int, repeats: int, horizon: int = 20, seed: int = 0) -> dict[str, Any]:
-    """The per-repeat medians of solve, analysis and check wall times, and their ratios."""
+def measure(
+    robot: str, steps: int, repeats: int, horizon: int = 20, seed: int = 0, bound: float | None = 0.01
+) -> dict[str, Any]:
+    """The per-repeat medians of solve, analysis and check wall times, and their ratios.
+
+    Args:
+        robot: Robot name.
+        steps: Closed-loop steps per repeat.
+        repeats: Repeats of the loop.
+        horizon: `N`.
+        seed: Seed of the disturbance.
+        bound: The uniform disturbance's bound (the NMPC is tightened for it); `None`: nominal.
+    """
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # robust bound and tightening cap warnings
         env = gym.make(
             "etmpc_gym/ManipulatorTrigger-v0",
             robot=robot,
-            disturbance="uniform",
-            disturbance_bound=0.01,
+            disturbance="uniform" if bound else "none",
+            disturbance_bound=bound or None,
             mpc_settings=MPCSettings(horizon=horizon),
             hold="feedback",
             cost_check=True,
@@ -60,10 +73,12 @@ def measure(robot: str, steps: int, repeats: int, horizon: int = 20, seed: int =
         torque.reset(seed=seed)
         x = torque.state.copy()
         times: dict[str, list[float]] = {"solve": [], "analysis": [], "check": []}
+        iterations = []
         for k in range(steps):
             start = time.perf_counter()
             plan = mpc.solve(x, shift=1 if k else 0)
             times["solve"].append(time.perf_counter() - start)
+            iterations.append(plan.iterations)
             start = time.perf_counter()
             bounds = analyzer.analyse(plan.x, plan.u)
             times["analysis"].append(time.perf_counter() - start)
@@ -81,13 +96,16 @@ def measure(robot: str, steps: int, repeats: int, horizon: int = 20, seed: int =
                 "analysis_ratio": medians["analysis"] / medians["solve"],
                 "check_ratio": medians["check"] / medians["solve"],
                 "steps": len(times["solve"]),
+                "solve_iterations_median": float(np.median(iterations[1:])),
             }
         )
-    out: dict[str, Any] = {"robot": robot, "horizon": horizon, "repeats": repeats_out}
+    loop = f"uniform {bound:g}" if bound else "nominal"
+    out: dict[str, Any] = {"robot": robot, "loop": loop, "horizon": horizon, "repeats": repeats_out}
     for key in ("solve_median", "analysis_median", "check_median", "analysis_ratio", "check_ratio"):
         values = [r[key] for r in repeats_out]
         out[key] = float(np.median(values))
         out[key + "_range"] = (float(min(values)), float(max(values)))
+    out["solve_iterations"] = float(np.median([r["solve_iterations_median"] for r in repeats_out]))
     out["analysis_ok"] = out["analysis_ratio"] <= ANALYSIS_TARGET
     out["check_ok"] = out["check_ratio"] <= CHECK_TARGET
     return out
@@ -96,14 +114,16 @@ def measure(robot: str, steps: int, repeats: int, horizon: int = 20, seed: int =
 def markdown(rows: list[dict[str, Any]]) -> str:
     """The table: medians in microseconds, ratios with their range over the repeats."""
     lines = [
-        "| robot | warm solve (us) | analysis (us) | check (us) | analysis / solve | check / solve |",
-        "|---|---|---|---|---|---|",
+        "| robot | loop | warm solve (us, iterations) | analysis (us) | check (us) | analysis / solve "
+        "| check / solve |",
+        "|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         a_lo, a_hi = r["analysis_ratio_range"]
         c_lo, c_hi = r["check_ratio_range"]
         lines.append(
-            f"| {r['robot']} | {1e6 * r['solve_median']:.0f} | {1e6 * r['analysis_median']:.0f} | "
+            f"| {r['robot']} | {r['loop']} | {1e6 * r['solve_median']:.0f} ({r['solve_iterations']:.0f}) | "
+            f"{1e6 * r['analysis_median']:.0f} | "
             f"{1e6 * r['check_median']:.0f} | {r['analysis_ratio']:.2f} ({a_lo:.2f}-{a_hi:.2f}) "
             f"{'PASS' if r['analysis_ok'] else 'FAIL'} | {r['check_ratio']:.2f} ({c_lo:.2f}-{c_hi:.2f}) "
             f"{'PASS' if r['check_ok'] else 'FAIL'} |"
@@ -133,7 +153,11 @@ def main(argv: list[str] | None = None) -> dict:
             load_robot(robot)
     except ValueError as error:
         parser.error(str(error))
-    rows = [measure(robot, args.steps, args.repeats, args.horizon, args.seed) for robot in args.robots]
+    rows = [
+        measure(robot, args.steps, args.repeats, args.horizon, args.seed, bound)
+        for robot in args.robots
+        for bound in (None, 0.01)
+    ]
     text = markdown(rows)
     print(text)
     args.out.mkdir(parents=True, exist_ok=True)

@@ -71,7 +71,8 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
       feasible and `Jbar <= max(J* - sigma cost_since_solve, level)`.
     Here the last solve was at step `k - 1`, now is step `k + j` (`j = m - 1`), states are measured
     relative to the goal, and `L_Zj` comes from the constants selected by `rule_constants`: `"plan"`
-    (default) bounds the change of the plan's tail cost along the plan itself (`etmpc_gym.mpc.bounds`),
+    (default) bounds the change of the plan's tail cost along the plan itself (`etmpc_gym.mpc.bounds`;
+    with `hold="feedback"`, under the feedback law, along the closed-loop Jacobians `A + B K`),
     `"box"` and `"terminal"` are the paper's products of Lipschitz constants estimated over X x U or over
     the terminal region. The ratios are free of `sigma`, so each agent applies its own. `0/0` counts as 0,
     `x/0` as `inf`; the rules' ratios are 0 after a local-control hold (they do not apply).
@@ -199,6 +200,7 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
                 self.mpc.cost.x_goal,
                 curvature_factor=curvature_factor,
                 compile=s.compile,
+                u_goal=self.mpc.cost.u_goal,
             )
         self.candidate = CandidateCheck(self.mpc, compile=s.compile) if cost_check else None
         disturbed = (
@@ -358,7 +360,7 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
             self._xhat.append(plant.nominal_step(self._xhat[-1], u))
         self._xhat_local = None
         if self.analyzer is not None:
-            analysis = self.analyzer.analyse(plan.x, plan.u)
+            analysis = self.analyzer.analyse(plan.x, plan.u, feedback=self.hold_mode == "feedback")
             if self.rule_constants == "plan":
                 self._bounds = analysis
             self._gains = analysis.gains if self.hold_mode == "feedback" else self._zero_gains

@@ -36,7 +36,15 @@ provided, behind one interface (`RuleBounds`):
 
 The same pass gives the time-varying LQR gains of the plan's linearisation (Riccati with terminal weight
 `P`), used by the feedback hold: `K_l = -(R + B_l' S_{l+1} B_l)^-1 B_l' S_{l+1} A_l`,
-`S_l = Q + A_l' S_{l+1} (A_l + B_l K_l)`, `S_N = P`.
+`S_l = Q + A_l' S_{l+1} (A_l + B_l K_l)`, `S_N = P`. Under the feedback hold the candidate from
+`xhat_m + delta` applies `u*_l + K_l (x_l - xhat_l)`, so its tail cost changes, to first order, along the
+closed-loop Jacobians `A_l + B_l K_l`: the same passes with `lambda_l = grad_x L + K_l' grad_u L +
+(A_l + B_l K_l)' lambda_{l+1}` and `W_l = 2 (Q + K_l' R K_l) + (A_l + B_l K_l)' W_{l+1} (A_l + B_l K_l)`
+give the bound the rules use with `hold="feedback"` (`analyse(..., feedback=True)`). It neglects the
+clipping of the input into U (where the plan's input saturates, the feedback cannot act), which `kappa`
+does not cover: with saturated plans it is an estimate, not a bound. Where the open-loop plan is unstable
+(an arm held against gravity: UR5's open-loop curvature reaches 9e5), the closed-loop one is orders of
+magnitude smaller.
 
 Continuous time (rule (19)): the derivation is the paper's with Gronwall's inequality in place of (12).
 Two nominal predictions under the same inputs that start `e` apart stay within `e exp(L_f tau)`, so
@@ -141,6 +149,8 @@ class PlanBounds:
         grad_stage: `||grad L(xhat_l)|| = ||2 Q (xhat_l - x_g)||`, `l = 0..N` (the last entry is `V`'s).
         curvature_factor: The safety factor `kappa` on the second-order term.
         dt: Control period (s).
+        feedback: Whether `sensitivity`, `curvature` and `A_norm` are those of the tail cost under the
+            feedback hold (closed-loop Jacobians `A_l + B_l K_l`) rather than the open-loop plan.
         name: `"plan"`.
     """
 
@@ -151,6 +161,7 @@ class PlanBounds:
     grad_stage: np.ndarray
     curvature_factor: float
     dt: float
+    feedback: bool = False
     name: str = "plan"
 
     @property
@@ -201,6 +212,8 @@ class PlanAnalyzer:
         x_goal: Goal state.
         curvature_factor: `kappa` (>= 1).
         compile: Compile the function to C (cached on disk) when a compiler is available.
+        u_goal: The input at the goal (the stage cost's `u` reference; default 0), which the bounds under
+            the feedback hold need.
     """
 
     def __init__(
@@ -214,6 +227,7 @@ class PlanAnalyzer:
         x_goal: np.ndarray,
         curvature_factor: float = 2.0,
         compile: bool = True,
+        u_goal: np.ndarray | None = None,
     ) -> None:
         if not (math.isfinite(curvature_factor) and curvature_factor >= 1):
             raise ValueError(f"curvature_factor must be finite and >= 1, got {curvature_factor!r}")
@@ -224,27 +238,35 @@ class PlanAnalyzer:
         self.curvature_factor = float(curvature_factor)
         self.Q = np.asarray(Q, dtype=float)
         self.x_goal = np.asarray(x_goal, dtype=float)
-        fun = _analysis_function(_chained_rk4(f, dt), self.horizon, Q, R, P, x_goal)
+        u_goal = np.zeros(self.nu) if u_goal is None else np.asarray(u_goal, dtype=float)
+        fun = _analysis_function(_chained_rk4(f, dt), self.horizon, Q, R, P, x_goal, u_goal)
         self._fun = BufferedFunction(compiled_function(fun) if compile else fun)
 
-    def analyse(self, x: np.ndarray, u: np.ndarray) -> PlanBounds:
-        """The bounds of the plan with predicted states `x` `(N + 1, nx)` and inputs `u` `(N, nu)`."""
+    def analyse(self, x: np.ndarray, u: np.ndarray, feedback: bool = False) -> PlanBounds:
+        """The bounds of the plan with predicted states `x` `(N + 1, nx)` and inputs `u` `(N, nu)`.
+
+        Args:
+            x: The plan's predicted states.
+            u: The plan's inputs.
+            feedback: Bound the tail cost under the feedback hold `u* + K (x - xhat)` (the closed-loop
+                Jacobians `A_l + B_l K_l`) instead of under the open-loop plan.
+        """
         # Column-major (nx, N + 1) and (nu, N) inputs are the row-major (N + 1, nx) and (N, nu) arrays.
         fun = self._fun
         fun.inputs["X"][:] = np.asarray(x, dtype=float).ravel()
         fun.inputs["U"][:] = np.asarray(u, dtype=float).ravel()
         fun()
-        sensitivity, curvature, grad, A_norm, K = (
-            fun.outputs[name].copy() for name in ("sensitivity", "curvature", "grad_stage", "A_norm", "K")
-        )
+        out = fun.outputs
+        suffix = "_fb" if feedback else ""
         return PlanBounds(
-            sensitivity=sensitivity,
-            curvature=curvature,
-            gains=K.reshape(self.horizon, self.nx, self.nu).transpose(0, 2, 1),
-            A_norm=A_norm,
-            grad_stage=grad,
+            sensitivity=out["sensitivity" + suffix].copy(),
+            curvature=out["curvature" + suffix].copy(),
+            gains=out["K"].reshape(self.horizon, self.nx, self.nu).transpose(0, 2, 1),
+            A_norm=out["A_norm" + suffix].copy(),
+            grad_stage=out["grad_stage"].copy(),
             curvature_factor=self.curvature_factor,
             dt=self.dt,
+            feedback=bool(feedback),
         )
 
 
@@ -255,8 +277,9 @@ def _analysis_function(
     R: np.ndarray,
     P: np.ndarray,
     x_goal: np.ndarray,
+    u_goal: np.ndarray,
 ) -> ca.Function:
-    """`(X (nx, N+1), U (nu, N))` -> sensitivity, curvature, stage gradient norms, `||A_l||_F`, gains.
+    """`(X (nx, N+1), U (nu, N))` -> the open-loop and feedback bounds, `||A_l||_F`, gains (see `OUTPUTS`).
 
     The Jacobians are mapped MX calls (compact code through the small Jacobian of `f`); one step of the
     backward passes is a flat SX function (scalar code) called `N` times, so the generated code stays small
@@ -266,56 +289,104 @@ def _analysis_function(
     x, u = ca.MX.sym("x", nx), ca.MX.sym("u", nu)
     x_next = step(x, u)
     jac = ca.Function("plan_jac", [x, u], [ca.jacobian(x_next, x), ca.jacobian(x_next, u)]).map(n, "serial")
-    backward = _backward_step(nx, nu, Q, R, x_goal)
+    backward = _backward_step(nx, nu, Q, R, x_goal, u_goal)
     X, U = ca.MX.sym("X", nx, n + 1), ca.MX.sym("U", nu, n)
     A_all, B_all = jac(X[:, :n], U)
     P_dm, goal = ca.DM(P), ca.DM(x_goal)
-    lam = 2 * ca.mtimes(P_dm, X[:, n] - goal)
-    W, S = 2 * P_dm, P_dm
-    sensitivity = [ca.norm_2(lam)]
-    curvature = [ca.DM(float(np.linalg.norm(2 * P)))]
-    grad = [ca.norm_2(2 * ca.mtimes(P_dm, X[:, n] - goal))]
-    gains, norms = [], []
+    lam = lam_fb = 2 * ca.mtimes(P_dm, X[:, n] - goal)
+    W = W_fb = 2 * P_dm
+    S = P_dm
+    terminal_curvature = ca.DM(float(np.linalg.norm(2 * P)))
+    columns: dict[str, list] = {name: [] for name in OUTPUTS}
+    for name, value in (
+        ("sensitivity", ca.norm_2(lam)),
+        ("curvature", terminal_curvature),
+        ("grad_stage", ca.norm_2(lam)),
+        ("sensitivity_fb", ca.norm_2(lam)),
+        ("curvature_fb", terminal_curvature),
+    ):
+        columns[name].append(value)
     for i in range(n - 1, -1, -1):
         A = A_all[:, i * nx : (i + 1) * nx]
         B = B_all[:, i * nu : (i + 1) * nu]
-        lam, W, S, K, lam_norm, W_norm, g_norm, A_norm = backward(X[:, i], A, B, lam, W, S)
-        sensitivity.append(lam_norm)
-        curvature.append(W_norm)
-        grad.append(g_norm)
-        gains.append(K)
-        norms.append(A_norm)
+        lam, W, S, K, lam_fb, W_fb, *norms = backward(X[:, i], U[:, i], A, B, lam, W, S, lam_fb, W_fb)
+        columns["K"].append(K)
+        for name, value in zip(
+            (
+                "sensitivity",
+                "curvature",
+                "grad_stage",
+                "A_norm",
+                "sensitivity_fb",
+                "curvature_fb",
+                "A_norm_fb",
+            ),
+            norms,
+            strict=True,
+        ):
+            columns[name].append(value)
     return ca.Function(
         "etmpc_plan_analysis",
         [X, U],
-        [
-            ca.horzcat(*reversed(sensitivity)),
-            ca.horzcat(*reversed(curvature)),
-            ca.horzcat(*reversed(grad)),
-            ca.horzcat(*reversed(norms)),
-            ca.horzcat(*reversed(gains)),
-        ],
+        [ca.horzcat(*reversed(columns[name])) for name in OUTPUTS],
         ["X", "U"],
-        ["sensitivity", "curvature", "grad_stage", "A_norm", "K"],
+        list(OUTPUTS),
     )
 
 
-def _backward_step(nx: int, nu: int, Q: np.ndarray, R: np.ndarray, x_goal: np.ndarray) -> ca.Function:
-    """One step of the adjoint, Gauss-Newton and Riccati passes, as a flat SX function."""
-    x = ca.SX.sym("x", nx)
+#: Outputs of the analysis function: the open-loop costate and curvature norms (`m = 0..N`), the stage
+#: gradient norms (`0..N`), `||A_l||_F` (`0..N-1`), the same under the feedback hold, and the gains.
+OUTPUTS = (
+    "sensitivity",
+    "curvature",
+    "grad_stage",
+    "A_norm",
+    "sensitivity_fb",
+    "curvature_fb",
+    "A_norm_fb",
+    "K",
+)
+
+
+def _backward_step(
+    nx: int, nu: int, Q: np.ndarray, R: np.ndarray, x_goal: np.ndarray, u_goal: np.ndarray
+) -> ca.Function:
+    """One step of the adjoint, Gauss-Newton and Riccati passes, open loop and under the plan's feedback."""
+    x, u = ca.SX.sym("x", nx), ca.SX.sym("u", nu)
     A, B = ca.SX.sym("A", nx, nx), ca.SX.sym("B", nx, nu)
     lam_next, W_next, S_next = ca.SX.sym("lam", nx), ca.SX.sym("W", nx, nx), ca.SX.sym("S", nx, nx)
+    lam_fb_next, W_fb_next = ca.SX.sym("lam_fb", nx), ca.SX.sym("W_fb", nx, nx)
     Q, R = ca.DM(Q), ca.DM(R)
     grad = 2 * ca.mtimes(Q, x - ca.DM(x_goal))
     lam = grad + ca.mtimes(A.T, lam_next)
     W = 2 * Q + ca.mtimes([A.T, W_next, A])
     SB = ca.mtimes(S_next, B)
     K = -ca.solve(R + ca.mtimes(B.T, SB), ca.mtimes(SB.T, A))
-    S = Q + ca.mtimes([A.T, S_next, A + ca.mtimes(B, K)])
+    A_cl = A + ca.mtimes(B, K)
+    S = Q + ca.mtimes([A.T, S_next, A_cl])
     S = (S + S.T) / 2
+    # Under the hold u = u* + K (x - xhat) the tail cost's gradient and Gauss-Newton curvature follow the
+    # closed-loop Jacobian A + B K, and the stage cost's input term enters through K.
+    grad_u = 2 * ca.mtimes(R, u - ca.DM(u_goal))
+    lam_fb = grad + ca.mtimes(K.T, grad_u) + ca.mtimes(A_cl.T, lam_fb_next)
+    W_fb = 2 * (Q + ca.mtimes([K.T, R, K])) + ca.mtimes([A_cl.T, W_fb_next, A_cl])
     return ca.Function(
         "plan_backward_step",
-        [x, A, B, lam_next, W_next, S_next],
+        [x, u, A, B, lam_next, W_next, S_next, lam_fb_next, W_fb_next],
         # ||W||_F >= lambda_max(W) for W >= 0; ||A||_F >= ||A||_2.
-        [lam, W, S, K, ca.norm_2(lam), ca.norm_fro(W), ca.norm_2(grad), ca.norm_fro(A)],
+        [
+            lam,
+            W,
+            S,
+            K,
+            lam_fb,
+            W_fb,
+            ca.norm_2(lam),
+            ca.norm_fro(W),
+            ca.norm_2(grad),
+            ca.norm_fro(A),
+            ca.norm_2(lam_fb),
+            ca.norm_fro(W_fb),
+            ca.norm_fro(A_cl),
+        ],
     )

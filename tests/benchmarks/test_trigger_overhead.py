@@ -5,6 +5,7 @@ from benchmarks.trigger_overhead import main, measure
 
 def test_measure_times_the_three_calls_interleaved() -> None:
     row = measure("two_link", steps=6, repeats=2, horizon=5)
+    assert row["loop"] == "uniform 0.01" and measure("two_link", 4, 1, 5, bound=None)["loop"] == "nominal"
     assert len(row["repeats"]) == 2 and row["repeats"][0]["steps"] == 6
     for key in ("solve_median", "analysis_median", "check_median"):
         assert row[key] > 0

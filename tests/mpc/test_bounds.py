@@ -56,6 +56,49 @@ def test_costate_curvature_and_gains_match_a_numpy_pass(setup) -> None:
         np.testing.assert_allclose(bounds.gains[i], K, rtol=1e-8, atol=1e-8)
 
 
+def test_feedback_bounds_match_a_numpy_closed_loop_pass(setup) -> None:
+    mpc, analyzer, jac = setup
+    plan = _plan(mpc, np.random.default_rng(3))
+    bounds = analyzer.analyse(plan.x, plan.u, feedback=True)
+    assert bounds.feedback and not analyzer.analyse(plan.x, plan.u).feedback
+    Q, R, P = mpc.cost.Q, mpc.cost.R, mpc.terminal.P
+    goal, u_goal = mpc.cost.x_goal, mpc.cost.u_goal
+    n = plan.horizon
+    lam, W = 2 * P @ (plan.x[n] - goal), 2 * P
+    for i in range(n - 1, -1, -1):
+        A, B = (np.array(m) for m in jac(plan.x[i], plan.u[i]))
+        K = bounds.gains[i]
+        A_cl = A + B @ K
+        lam = 2 * Q @ (plan.x[i] - goal) + K.T @ (2 * R @ (plan.u[i] - u_goal)) + A_cl.T @ lam
+        W = 2 * (Q + K.T @ R @ K) + A_cl.T @ W @ A_cl
+        assert math.isclose(bounds.sensitivity[i], np.linalg.norm(lam), rel_tol=1e-9)
+        assert math.isclose(bounds.curvature[i], np.linalg.norm(W), rel_tol=1e-9)
+        assert math.isclose(bounds.A_norm[i], np.linalg.norm(A_cl), rel_tol=1e-9)
+
+
+@settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(seed=st.integers(0, 10_000), m=st.integers(1, 14), e=st.floats(1e-4, 0.05))
+def test_feedback_bound_bounds_the_change_of_the_candidate_cost(setup, seed, m, e) -> None:
+    """Under the feedback hold (unsaturated), |Jbar_m(xhat_m + delta) - J_m(xhat_m)| <= L_Z(m, e) e."""
+    mpc, analyzer, _ = setup
+    rng = np.random.default_rng(seed)
+    plan = _plan(mpc, rng)
+    bounds = analyzer.analyse(plan.x, plan.u, feedback=True)
+    delta = rng.standard_normal(mpc.robot.nx)
+    delta *= e / np.linalg.norm(delta)
+
+    def tail(x0):  # the feedback law without clipping: the linearisation the bound is about
+        x, total = x0, 0.0
+        for i in range(m, plan.horizon):
+            u = plan.u[i] + bounds.gains[i] @ (x - plan.x[i])
+            total += mpc.cost(x, u)
+            x = np.asarray(mpc.F(x, u)).ravel()
+        return total + mpc.terminal.V(x)
+
+    change = abs(tail(plan.x[m] + delta) - tail(plan.x[m]))
+    assert change <= bounds.tail_cost_change(m, e)
+
+
 def test_time_invariant_riccati_converges_to_the_dare(setup) -> None:
     """At the goal the plan is constant: the backward Riccati pass approaches the DARE's LQR gain."""
     scipy_linalg = pytest.importorskip("scipy.linalg")
