@@ -4,14 +4,18 @@ CasADi's own `jit` recompiles in every process (17-66 s per solver measured here
 `compiled_nlpsol` generates the C code of the NLP's functions (`generate_dependencies`), compiles it with
 the system C compiler into `$ETMPC_GYM_CACHE/nlp/<name>_<hash>.so` (the hash covers the generated source,
 the flags and the CasADi version), and loads the solver from the library. The write is atomic (temporary
-file, then `os.replace`), so concurrent builds never see half a library. Without a C compiler, or when
-compiling fails, it warns and returns the interpreted solver: slower, same results.
+file, fsync, `os.replace`, then an integrity record of its size and sha256, `etmpc_gym.cache`), and a
+cached library is loaded only after it matches that record: a truncated or damaged one is deleted and
+compiled again, with a `CacheWarning`, instead of failing to load (or crashing the process with SIGBUS).
+`$CC` may carry arguments (`CC="gcc -O2"`). Without a C compiler, or when compiling fails, it warns
+(`CompilerFallbackWarning`) and returns the interpreted solver: slower, same results; no temporary file
+is left behind.
 """
 
 from __future__ import annotations
 
-import hashlib
 import os
+import shlex
 import shutil
 import subprocess
 import tempfile
@@ -22,46 +26,90 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-__all__ = ["COMPILE_FLAGS", "BufferedFunction", "compiled_function", "compiled_nlpsol", "nlp_cache_dir"]
+from etmpc_gym.cache import (
+    CacheWarning,
+    EtmpcGymWarning,
+    commit,
+    content_key,
+    remove_entry,
+    section,
+    verified,
+)
+
+__all__ = [
+    "COMPILE_FLAGS",
+    "BufferedFunction",
+    "CompilerFallbackWarning",
+    "compiled_function",
+    "compiled_nlpsol",
+    "compiler_command",
+    "nlp_cache_dir",
+]
 
 COMPILE_FLAGS = ("-O1",)
 
 
+class CompilerFallbackWarning(EtmpcGymWarning):
+    """Compiling failed: the interpreted solver is used (same results, slower)."""
+
+
 def nlp_cache_dir() -> Path:
-    """`$ETMPC_GYM_CACHE/nlp`, default `~/.cache/etmpc_gym/nlp`."""
-    root = os.environ.get("ETMPC_GYM_CACHE") or str(Path("~/.cache/etmpc_gym").expanduser())
-    return Path(root).expanduser() / "nlp"
+    """`$ETMPC_GYM_CACHE/nlp` (default `~/.cache/etmpc_gym/nlp`), created 0700 (`etmpc_gym.cache`)."""
+    return section("nlp")
 
 
-def _compiler() -> str | None:
-    return os.environ.get("CC") or shutil.which("gcc") or shutil.which("cc")
+def compiler_command() -> tuple[list[str] | None, str]:
+    """The C compiler as an argument list (`$CC` split like a shell does, else `gcc` or `cc`).
+
+    Returns:
+        The command (or `None`) and why there is none (empty when there is one).
+    """
+    spec = os.environ.get("CC")
+    if spec:
+        try:
+            command = shlex.split(spec)
+        except ValueError as err:
+            return None, f"CC={spec!r} cannot be split into a command ({err})"
+        if not command:
+            return None, "CC is empty"
+        if shutil.which(command[0]) is None:
+            return None, f"CC={spec!r}: no program {command[0]!r} on PATH"
+        return command, ""
+    found = shutil.which("gcc") or shutil.which("cc")
+    return ([found], "") if found else (None, "no C compiler (gcc or cc, or set CC)")
 
 
 def _compile(name: str, source: bytes, flags: tuple[str, ...]) -> tuple[Path | None, bool, str]:
-    """Compile C `source` into the cache (atomically); return `(library or None, cache_hit, reason)`."""
-    compiler = _compiler()
-    if compiler is None:
-        return None, False, "no C compiler"
-    key = hashlib.sha256(source + " ".join(flags).encode() + ca.__version__.encode()).hexdigest()[:20]
+    """Compile C `source` into the cache (atomically); return `(library or None, cache_hit, reason)`.
+
+    A cached library is loaded only once it matches its integrity record (`etmpc_gym.cache.verified`):
+    a damaged one is deleted, with a `CacheWarning`, and compiled again. The C file and the partial
+    library live in a private temporary folder inside the cache, removed whatever happens.
+    """
+    command, missing = compiler_command()
+    if command is None:
+        return None, False, missing
+    key = content_key(source, list(flags), command, ca.__version__)[:20]
     folder = nlp_cache_dir()
     library = folder / f"{name}_{key}.so"
-    if library.is_file():
+    if verified(library, "compiled solver", stacklevel=3):
         return library, True, ""
     try:
-        folder.mkdir(parents=True, exist_ok=True)
-        c_file = folder / f"{name}_{key}.{os.getpid()}.c"
-        c_file.write_bytes(source)
-        partial = folder / f"{name}_{key}.so.{os.getpid()}.tmp"
-        subprocess.run(
-            [compiler, "-shared", "-fPIC", *flags, str(c_file), "-o", str(partial), "-lm"],
-            check=True,
-            capture_output=True,
-        )
-        os.replace(partial, library)
-        c_file.unlink(missing_ok=True)
+        with tempfile.TemporaryDirectory(prefix=f".{name}_{key}.", dir=folder) as work:
+            c_file = Path(work) / f"{name}_{key}.c"
+            c_file.write_bytes(source)
+            partial = Path(work) / f"{name}_{key}.so"
+            subprocess.run(
+                [*command, "-shared", "-fPIC", *flags, str(c_file), "-o", str(partial), "-lm"],
+                check=True,
+                capture_output=True,
+            )
+            staged = folder / f".{name}_{key}.so.{os.getpid()}.tmp"
+            shutil.move(partial, staged)
+            commit(staged, library)
     except (OSError, subprocess.CalledProcessError) as err:
         detail = getattr(err, "stderr", b"") or b""
-        return None, False, f"{err}; {detail.decode(errors='replace')[:200]}"
+        return None, False, f"{err}; {detail.decode(errors='replace')[:200]}".rstrip("; ")
     return library, False, ""
 
 
@@ -77,6 +125,26 @@ def _generated(write: Any, file_name: str) -> bytes:
             os.chdir(here)
 
 
+def _load(name: str, source: bytes, flags: tuple[str, ...], load: Any) -> tuple[Any, bool, str]:
+    """Compile (or find) the library of `source` and `load(path)` it; one rebuild if the load fails.
+
+    Returns:
+        The loaded object (or `None`), whether it came from the cache, and why not (if so).
+    """
+    reason = ""
+    for _ in range(2):
+        library, hit, reason = _compile(name, source, flags)
+        if library is None:
+            return None, False, reason
+        try:
+            return (load(str(library)), library), hit, ""
+        except RuntimeError as err:  # a library that verifies but does not load: rebuild it once
+            remove_entry(library)
+            reason = f"cannot load {library}: {str(err).strip().splitlines()[0]}"
+            warnings.warn(f"{reason}; deleted, rebuilding it", CacheWarning, stacklevel=3)
+    return None, False, reason
+
+
 def compiled_nlpsol(
     name: str,
     plugin: str,
@@ -86,27 +154,28 @@ def compiled_nlpsol(
 ) -> tuple[ca.Function, dict[str, Any]]:
     """Build `nlpsol(name, plugin, nlp, options)` on compiled NLP functions, caching the library.
 
+    Without a working compiler, or when compiling fails, it warns (`CompilerFallbackWarning`, which the
+    benchmarks' filters of `RuntimeWarning` do not hide) and returns the interpreted solver.
+
     Returns:
         The solver and a log: `compiled` (bool), `cache_hit` (bool), `library` (path or None), `reason`
         (why it is not compiled, if so).
     """
     interpreted = ca.nlpsol(name, plugin, nlp, options)
-    if _compiler() is None:
-        return interpreted, {
-            "compiled": False,
-            "cache_hit": False,
-            "library": None,
-            "reason": "no C compiler",
-        }
-    source = _generated(interpreted.generate_dependencies, f"{name}_nlp.c")
-    library, hit, reason = _compile(name, source, flags)
-    if library is None:
-        warnings.warn(
-            f"compiling the NLP failed ({reason}): using the interpreted solver", RuntimeWarning, stacklevel=3
-        )
-        return interpreted, {"compiled": False, "cache_hit": False, "library": None, "reason": reason}
-    solver = ca.nlpsol(name, plugin, str(library), options)
-    return solver, {"compiled": True, "cache_hit": hit, "library": str(library), "reason": ""}
+    command, missing = compiler_command()
+    reason = missing
+    if command is not None:
+        source = _generated(interpreted.generate_dependencies, f"{name}_nlp.c")
+        loaded, hit, reason = _load(name, source, flags, lambda path: ca.nlpsol(name, plugin, path, options))
+        if loaded is not None:
+            solver, library = loaded
+            return solver, {"compiled": True, "cache_hit": hit, "library": str(library), "reason": ""}
+    warnings.warn(
+        f"compiling the NLP failed ({reason}): using the interpreted solver (same results, slower)",
+        CompilerFallbackWarning,
+        stacklevel=2,
+    )
+    return interpreted, {"compiled": False, "cache_hit": False, "library": None, "reason": reason}
 
 
 def compiled_function(fun: ca.Function, flags: tuple[str, ...] = COMPILE_FLAGS) -> ca.Function:
@@ -116,13 +185,16 @@ def compiled_function(fun: ca.Function, flags: tuple[str, ...] = COMPILE_FLAGS) 
     once per solve or per step and must cost a small fraction of a solve.
     """
     name = fun.name()
+    if compiler_command()[0] is None:
+        return fun  # compiled_nlpsol has already said so
     source = _generated(lambda file_name: fun.generate(file_name), f"{name}.c")
-    library, _, reason = _compile(name, source, flags)
-    if library is None:
-        if reason != "no C compiler":
-            warnings.warn(f"compiling {name} failed ({reason}): interpreted", RuntimeWarning, stacklevel=3)
+    loaded, _, reason = _load(name, source, flags, lambda path: ca.external(name, path))
+    if loaded is None:
+        warnings.warn(
+            f"compiling {name} failed ({reason}): interpreted", CompilerFallbackWarning, stacklevel=2
+        )
         return fun
-    return ca.external(name, str(library))
+    return loaded[0]
 
 
 class BufferedFunction:

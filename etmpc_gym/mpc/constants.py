@@ -49,8 +49,6 @@ import itertools
 import json
 import logging
 import math
-import os
-import tempfile
 import warnings
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, fields
@@ -60,6 +58,7 @@ import casadi as ca
 import numpy as np
 
 from etmpc_gym._validation import finite_vector, spd_matrix
+from etmpc_gym.cache import CacheWarning, canonical, remove_entry, section, verified, write_atomic
 from etmpc_gym.mpc.terminal import TerminalIngredients
 
 __all__ = [
@@ -296,9 +295,15 @@ class Constants:
 
     # -- serialisation -------------------------------------------------------------------------------------
 
-    def to_dict(self) -> dict:
-        """JSON-serialisable form, inverse of `from_dict`."""
-        return asdict(self)
+    def to_dict(self, *, json_safe: bool = False) -> dict:
+        """Plain-data form, inverse of `from_dict`.
+
+        Args:
+            json_safe: Write `nan` (`L_E` when not estimated) as `None`, so that `json.dumps(...,
+                allow_nan=False)` gives valid JSON; `from_dict` reads `None` back as `nan`.
+        """
+        data = asdict(self)
+        return _json_safe(data) if json_safe else data
 
     @classmethod
     def from_dict(cls, data: Mapping) -> Constants:
@@ -307,7 +312,10 @@ class Constants:
         unknown = set(data) - names
         if unknown:
             raise ValueError(f"unknown Constants fields {sorted(unknown)}")
-        return cls(**dict(data))
+        values = dict(data)
+        if values.get("L_E", 0.0) is None:
+            values["L_E"] = math.nan
+        return cls(**values)
 
 
 def _nonnegative(value: float, name: str) -> float:
@@ -518,35 +526,15 @@ def _ellipsoid_samples(rng: np.random.Generator, terminal: TerminalIngredients, 
 
 
 def cache_dir() -> Path:
-    """`$ETMPC_GYM_CACHE/constants`, default `~/.cache/etmpc_gym/constants`."""
-    root = os.environ.get("ETMPC_GYM_CACHE") or str(Path("~/.cache/etmpc_gym").expanduser())
-    return Path(root).expanduser() / "constants"
-
-
-def _canonical(value):
-    """Plain JSON types: arrays and tuples to lists, numpy scalars to Python, mapping keys to strings."""
-    if isinstance(value, Mapping):
-        return {str(k): _canonical(v) for k, v in value.items()}
-    if isinstance(value, np.ndarray):
-        return _canonical(value.tolist())
-    if isinstance(value, (list, tuple)):
-        return [_canonical(v) for v in value]
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, Path):
-        return str(value)
-    if value is None or isinstance(value, (bool, int, float, str)):
-        return value
-    raise ValueError(
-        f"key_parts values must be JSON-like (numbers, strings, arrays, dicts), got {type(value)}"
-    )
+    """`$ETMPC_GYM_CACHE/constants` (default `~/.cache/etmpc_gym/constants`), via `etmpc_gym.cache`."""
+    return section("constants")
 
 
 def _key_text(key_parts: Mapping) -> str:
     if not isinstance(key_parts, Mapping):
         raise ValueError(f"key_parts must be a mapping, got {type(key_parts).__name__}")
-    payload = {"format": CACHE_FORMAT, "key": _canonical(key_parts)}
-    return json.dumps(payload, sort_keys=True, separators=(",", ":"), allow_nan=True)
+    payload = {"format": CACHE_FORMAT, "key": canonical(key_parts)}
+    return json.dumps(payload, sort_keys=True, separators=(",", ":"))
 
 
 def cache_path(key_parts: Mapping) -> Path:
@@ -558,10 +546,13 @@ def cache_path(key_parts: Mapping) -> Path:
 def cached_constants(key_parts: Mapping, compute: Callable[[], Constants]) -> Constants:
     """Load the constants for `key_parts` from the disk cache, or compute and store them.
 
-    The key is the canonical JSON (sorted keys, arrays as lists) of `key_parts` plus `CACHE_FORMAT`; the
-    caller puts everything the estimate depends on in it (URDF, joints, limits, `dt`, `Q`, `R`, region,
-    samples, safety factor, seed). A missing, corrupt or mismatching file is recomputed (with a warning when
-    it existed); the write is atomic (temporary file + `os.replace`); a failed write only warns.
+    The key is the canonical JSON (sorted keys, arrays as lists, `etmpc_gym.cache.canonical`) of
+    `key_parts` plus `CACHE_FORMAT`; the caller puts everything the estimate depends on in it (the NMPC
+    puts the whole model content, `etmpc_gym.cache.model_content`: every inertia, placement and limit,
+    and the gravity; the limits, `dt`, `Q`, `R`, region, samples, safety factor, seed). The entry is
+    read only after it matches its integrity record; a missing record, a damaged, corrupt or
+    mismatching file is deleted and recomputed with a `CacheWarning`. The write is atomic (temporary
+    file, fsync, `os.replace`, then the record); a failed write only warns.
 
     Args:
         key_parts: JSON-like description of the inputs.
@@ -574,36 +565,35 @@ def cached_constants(key_parts: Mapping, compute: Callable[[], Constants]) -> Co
         ValueError: If `key_parts` is not JSON-like or `compute` does not return `Constants`.
     """
     key_text = _key_text(key_parts)
+    key = json.loads(key_text)["key"]
     path = cache_path(key_parts)
-    if path.exists():
+    if verified(path, "constants", stacklevel=2):
         try:
             data = json.loads(path.read_text())
-            if data.get("format") != CACHE_FORMAT or data.get("key") != json.loads(key_text)["key"]:
+            if data.get("format") != CACHE_FORMAT or data.get("key") != key:
                 raise ValueError("format or key mismatch")
             constants = Constants.from_dict(data["constants"])
         except (OSError, ValueError, KeyError, TypeError, AttributeError) as err:
-            warnings.warn(f"ignoring unreadable constants cache {path} ({err}); recomputing", stacklevel=2)
+            remove_entry(path)
+            warnings.warn(
+                f"ignoring unreadable constants cache {path} ({err}); recomputing", CacheWarning, stacklevel=2
+            )
         else:
             _LOG.debug("constants loaded from %s", path)
             return constants
     constants = compute()
     if not isinstance(constants, Constants):
         raise ValueError(f"compute must return Constants, got {type(constants).__name__}")
-    record = {"format": CACHE_FORMAT, "key": json.loads(key_text)["key"], "constants": constants.to_dict()}
+    record = {"format": CACHE_FORMAT, "key": key, "constants": constants.to_dict(json_safe=True)}
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=path.stem, suffix=".tmp", dir=path.parent)
-        try:
-            with os.fdopen(fd, "w") as handle:
-                json.dump(record, handle, indent=1, allow_nan=True)
-                handle.flush()
-                os.fsync(handle.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        write_atomic(path, json.dumps(record, indent=1, allow_nan=False).encode())
     except OSError as err:
-        warnings.warn(f"could not write the constants cache {path}: {err}", stacklevel=2)
+        warnings.warn(f"could not write the constants cache {path}: {err}", CacheWarning, stacklevel=2)
     else:
         _LOG.debug("constants stored in %s", path)
     return constants
+
+
+def _json_safe(data: dict) -> dict:
+    """`nan` values (`L_E` when not estimated) as `None`, so that the file is valid JSON."""
+    return {k: None if isinstance(v, float) and math.isnan(v) else v for k, v in data.items()}

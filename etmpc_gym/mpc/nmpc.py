@@ -215,15 +215,18 @@ class RobustNMPC:
         return cached_constants(key, compute) if self.settings.cache else compute()
 
     def _cache_key(self) -> dict[str, Any]:
+        """Everything the constants depend on: the model's whole content, never its file name."""
+        from etmpc_gym.cache import model_content
+
         s, robot = self.settings, self.robot
         return {
-            "robot": robot.name,
-            "urdf": robot.urdf_path.rsplit("/", 1)[-1],
-            "joints": list(robot.joint_names),
+            "model": model_content(robot.model),
             "x_min": robot.x_min.tolist(),
             "x_max": robot.x_max.tolist(),
+            "u_min": robot.u_min.tolist(),
             "u_max": robot.u_max.tolist(),
-            "x_goal": robot.x_goal.tolist(),
+            "x_goal": self.cost.x_goal.tolist(),
+            "u_goal": self.cost.u_goal.tolist(),
             "dt": s.dt,
             "Q": self.cost.Q.tolist(),
             "R": self.cost.R.tolist(),

@@ -1,10 +1,14 @@
 from __future__ import annotations
 
+import gc
+from pathlib import Path
+
 import casadi as ca
 import numpy as np
 import pytest
 
-from etmpc_gym.mpc.compiled import compiled_nlpsol, nlp_cache_dir
+from etmpc_gym.cache import CacheWarning
+from etmpc_gym.mpc.compiled import CompilerFallbackWarning, compiled_nlpsol, compiler_command, nlp_cache_dir
 
 
 def _nlp() -> dict:
@@ -31,8 +35,76 @@ def test_compiles_once_then_loads_from_the_cache(tmp_path, monkeypatch) -> None:
 def test_falls_back_to_the_interpreted_solver(tmp_path, monkeypatch) -> None:
     monkeypatch.setenv("ETMPC_GYM_CACHE", str(tmp_path))
     monkeypatch.setenv("CC", str(tmp_path / "no-such-compiler"))
-    with pytest.warns(RuntimeWarning, match="compiling the NLP failed"):
+    with pytest.warns(CompilerFallbackWarning, match="compiling the NLP failed.*no-such-compiler"):
         solver, log = compiled_nlpsol("toy", "ipopt", _nlp(), OPTIONS)
     assert not log["compiled"]
     solution = solver(x0=[0, 0], lbg=-10, ubg=10)
     np.testing.assert_allclose(np.asarray(solution["x"]).ravel(), [1, -2], atol=1e-6)
+    # the fallback is not a RuntimeWarning, so the benchmarks' filters of those do not hide it
+    assert not issubclass(CompilerFallbackWarning, RuntimeWarning)
+
+
+def _compiled_or_skip(log: dict) -> None:
+    if not log["compiled"]:
+        pytest.skip(f"no working C compiler here: {log['reason']}")
+
+
+def test_a_failed_compile_leaves_no_temporary_files(tmp_path, monkeypatch) -> None:
+    monkeypatch.setenv("ETMPC_GYM_CACHE", str(tmp_path))
+    if compiler_command()[0] is None:
+        pytest.skip("no C compiler")
+    monkeypatch.setenv("CC", "gcc -Werror=no-such-warning-flag")  # gcc runs, and fails
+    with pytest.warns(CompilerFallbackWarning, match="compiling the NLP failed"):
+        _, log = compiled_nlpsol("toy", "ipopt", _nlp(), OPTIONS)
+    assert not log["compiled"]
+    left = [p.name for p in tmp_path.rglob("*") if p.is_file() or p.name.startswith(".")]
+    assert left == [], left
+
+
+def test_cc_with_arguments_is_split_like_a_shell(tmp_path, monkeypatch) -> None:
+    monkeypatch.setenv("ETMPC_GYM_CACHE", str(tmp_path))
+    monkeypatch.setenv("CC", "gcc -O2")
+    command, reason = compiler_command()
+    if command is None:
+        pytest.skip(reason)
+    assert command[1:] == ["-O2"]
+    _, log = compiled_nlpsol("toy", "ipopt", _nlp(), OPTIONS)
+    assert log["compiled"], log["reason"]
+    monkeypatch.setenv("CC", "'unterminated")
+    assert "cannot be split" in compiler_command()[1]
+
+
+@pytest.mark.parametrize("fraction", [0.0, 0.5])
+def test_a_truncated_library_is_detected_deleted_and_rebuilt(tmp_path, monkeypatch, fraction) -> None:
+    monkeypatch.setenv("ETMPC_GYM_CACHE", str(tmp_path))
+    first, log = compiled_nlpsol("toy", "ipopt", _nlp(), OPTIONS)
+    _compiled_or_skip(log)
+    del first  # unloads the library: this process must not hold a mapping of the file it truncates
+    gc.collect()
+    library = Path(log["library"])
+    size = library.stat().st_size
+    with open(library, "r+b") as handle:
+        handle.truncate(int(size * fraction))
+    with pytest.warns(CacheWarning, match="damaged compiled solver.*size"):
+        solver, log2 = compiled_nlpsol("toy", "ipopt", _nlp(), OPTIONS)
+    assert log2["compiled"] and not log2["cache_hit"]
+    assert library.stat().st_size == size
+    solution = solver(x0=[0, 0], lbg=-10, ubg=10)
+    np.testing.assert_allclose(np.asarray(solution["x"]).ravel(), [1, -2], atol=1e-6)
+
+
+def test_a_library_changed_in_place_fails_its_checksum(tmp_path, monkeypatch) -> None:
+    monkeypatch.setenv("ETMPC_GYM_CACHE", str(tmp_path))
+    first, log = compiled_nlpsol("toy", "ipopt", _nlp(), OPTIONS)
+    _compiled_or_skip(log)
+    del first
+    gc.collect()
+    library = Path(log["library"])
+    data = bytearray(library.read_bytes())
+    data[len(data) // 2] ^= 0xFF  # same size, one byte flipped
+    library.write_bytes(bytes(data))
+    with pytest.warns(CacheWarning, match="checksum"):
+        _, log2 = compiled_nlpsol("toy", "ipopt", _nlp(), OPTIONS)
+    assert log2["compiled"] and not log2["cache_hit"]
+    _, log3 = compiled_nlpsol("toy", "ipopt", _nlp(), OPTIONS)
+    assert log3["cache_hit"]

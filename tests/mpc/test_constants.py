@@ -13,6 +13,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from two_link_problem import DT, problem
 
+from etmpc_gym.cache import CacheWarning, remove_entry, write_atomic
 from etmpc_gym.mpc.constants import (
     Constants,
     cache_path,
@@ -323,15 +324,16 @@ def test_cache_corrupt_file_recomputed(tmp_path, monkeypatch):
         calls.append(1)
         return simple(L_fd=2.5)
 
-    with pytest.warns(UserWarning, match="recomputing"):
+    with pytest.warns(CacheWarning, match="damaged constants.*rebuilding"):
         got = cached_constants(key, compute)
     assert calls == [1] and got.L_fd == 2.5
     assert json.loads(path.read_text())["constants"]["L_fd"] == 2.5
-    # a file with valid JSON but invalid content is recomputed as well
+    # a file that passes its integrity record but holds invalid content is recomputed as well
     data = json.loads(path.read_text())
     data["constants"]["L_fd"] = -1.0
-    path.write_text(json.dumps(data))
-    with pytest.warns(UserWarning, match="recomputing"):
+    remove_entry(path)
+    write_atomic(path, json.dumps(data).encode())
+    with pytest.warns(CacheWarning, match="recomputing"):
         assert cached_constants(key, compute).L_fd == 2.5
     assert calls == [1, 1]
 

@@ -1,0 +1,339 @@
+"""The on-disk cache of etmpc_gym: one root, content keys, atomic writes and self-healing loads.
+
+Two kinds of entries live here: the NMPC's estimated constants (`constants/`, JSON) and the compiled NLP
+solvers (`nlp/`, shared libraries loaded as code). Both go through this module:
+
+- **Root.** `$ETMPC_GYM_CACHE`, default `~/.cache/etmpc_gym`. It is created with mode 0700; a root or
+  section that is writable by every user is refused (`UnsafeCacheError`), since its libraries are loaded
+  as code.
+- **Keys.** `content_key(...)` is the sha256 of the canonical JSON of everything an entry depends on
+  (arrays as lists, mapping keys sorted, bytes by their own sha256). `model_content(model)` lists the
+  whole content of a `pin.Model` (every inertia, placement, limit, the gravity), so that two URDFs with
+  the same file name but one different mass never share an entry.
+- **Writes.** `commit(tmp, path)` makes a finished temporary file (in the same folder) the entry: fsync,
+  `os.replace`, then a sidecar `<entry>.integrity` with its size and sha256, written the same way. The
+  two renames happen under an exclusive lock of the entry (`fcntl`), so a reader never sees an entry
+  whose record is still to come.
+- **Loads.** `verified(path)` checks the entry against its record before anything reads it. A missing
+  record, a size or a checksum that differs (a truncated or damaged file) deletes the entry and its
+  record and warns with `CacheWarning`: the caller rebuilds it. Nothing unverified is ever loaded.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import math
+import os
+import stat
+import tempfile
+import warnings
+from collections.abc import Iterator, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "INTEGRITY_SUFFIX",
+    "CacheWarning",
+    "EtmpcGymWarning",
+    "UnsafeCacheError",
+    "cache_root",
+    "canonical",
+    "commit",
+    "content_key",
+    "entry_lock",
+    "model_content",
+    "remove_entry",
+    "section",
+    "verified",
+    "write_atomic",
+]
+
+#: Suffix of the integrity record written beside every entry.
+INTEGRITY_SUFFIX = ".integrity"
+_DEFAULT_ROOT = "~/.cache/etmpc_gym"
+
+
+class EtmpcGymWarning(UserWarning):
+    """Base class of the warnings etmpc_gym issues about its own machinery (cache, compiler)."""
+
+
+class CacheWarning(EtmpcGymWarning):
+    """A cache entry was damaged or unreadable: it was deleted and is rebuilt."""
+
+
+class UnsafeCacheError(PermissionError):
+    """The cache folder is writable by every user (its compiled solvers are loaded as code)."""
+
+
+def _safe_dir(path: Path) -> Path:
+    """Create `path` (mode 0700) if needed; refuse it if it is not a folder or is world-writable."""
+    try:
+        path.mkdir(mode=0o700, parents=True, exist_ok=True)
+    except FileExistsError:
+        raise NotADirectoryError(f"the etmpc_gym cache {path} exists and is not a folder") from None
+    if not path.is_dir():
+        raise NotADirectoryError(f"the etmpc_gym cache {path} exists and is not a folder")
+    mode = path.stat().st_mode
+    if mode & stat.S_IWOTH:
+        raise UnsafeCacheError(
+            f"the etmpc_gym cache {path} is writable by every user (mode {stat.filemode(mode)}); its "
+            f"compiled solvers are loaded as code: run `chmod o-w {path}` or point ETMPC_GYM_CACHE at a "
+            "private folder"
+        )
+    return path
+
+
+def cache_root() -> Path:
+    """The cache root, `$ETMPC_GYM_CACHE` or `~/.cache/etmpc_gym`, created 0700 and checked.
+
+    Raises:
+        UnsafeCacheError: The root is writable by every user.
+        NotADirectoryError: The root exists and is not a folder.
+    """
+    root = os.environ.get("ETMPC_GYM_CACHE") or _DEFAULT_ROOT
+    return _safe_dir(Path(root).expanduser())
+
+
+def section(name: str) -> Path:
+    """The folder of one kind of entry under the root (`"constants"`, `"nlp"`), created 0700 and checked."""
+    if not name or "/" in name or name.startswith("."):
+        raise ValueError(f"cache section must be a plain folder name, got {name!r}")
+    return _safe_dir(cache_root() / name)
+
+
+def canonical(value: Any) -> Any:
+    """`value` as plain JSON types: arrays and tuples to lists, numpy scalars to Python, keys to strings.
+
+    Bytes become `{"sha256": ...}` of their content. Floats keep their exact value (`repr` in JSON);
+    `nan` and `inf` become strings, so that the canonical JSON is valid JSON.
+
+    Raises:
+        ValueError: A value that is not JSON-like (numbers, strings, bytes, arrays, mappings, paths).
+    """
+    if isinstance(value, Mapping):
+        return {str(k): canonical(v) for k, v in value.items()}
+    if isinstance(value, np.ndarray):
+        return canonical(value.tolist())
+    if isinstance(value, list | tuple):
+        return [canonical(v) for v in value]
+    if isinstance(value, np.generic):
+        return canonical(value.item())
+    if isinstance(value, bytes | bytearray | memoryview):
+        return {"sha256": hashlib.sha256(bytes(value)).hexdigest()}
+    if isinstance(value, Path):
+        return str(value)
+    if isinstance(value, float) and not math.isfinite(value):
+        return repr(value)
+    if value is None or isinstance(value, bool | int | float | str):
+        return value
+    raise ValueError(
+        f"cache key values must be JSON-like (numbers, strings, bytes, arrays, dicts), got {type(value)}"
+    )
+
+
+def content_key(*parts: Any) -> str:
+    """sha256 (hex) of the canonical JSON of `parts` (order of mapping keys does not matter)."""
+    text = json.dumps(canonical(list(parts)), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def model_content(model: Any) -> dict[str, Any]:
+    """Everything a `pin.Model` holds that its dynamics depend on, as JSON-like data.
+
+    Joint names and types, the kinematic tree, every joint placement (4x4), every body inertia (mass,
+    centre of mass, rotational inertia), position, velocity and effort limits, friction, damping,
+    armature, rotor inertia and gear ratios, and the gravity vector.
+    """
+    joints = []
+    for j in range(model.njoints):
+        inertia = model.inertias[j]
+        joints.append(
+            {
+                "name": model.names[j],
+                "type": model.joints[j].shortname(),
+                "parent": int(model.parents[j]),
+                "placement": np.asarray(model.jointPlacements[j].homogeneous).tolist(),
+                "mass": float(inertia.mass),
+                "lever": np.asarray(inertia.lever).tolist(),
+                "inertia": np.asarray(inertia.inertia).tolist(),
+            }
+        )
+    vectors = {}
+    for name in (
+        "lowerPositionLimit",
+        "upperPositionLimit",
+        "velocityLimit",
+        "effortLimit",
+        "friction",
+        "damping",
+        "armature",
+        "rotorInertia",
+        "rotorGearRatio",
+    ):
+        if hasattr(model, name):
+            vectors[name] = np.asarray(getattr(model, name)).tolist()
+    return {
+        "nq": int(model.nq),
+        "nv": int(model.nv),
+        "joints": joints,
+        "gravity": np.asarray(model.gravity.linear).tolist(),
+        **vectors,
+    }
+
+
+def _record_path(path: Path) -> Path:
+    return path.with_name(path.name + INTEGRITY_SUFFIX)
+
+
+def _digest(path: Path) -> tuple[int, str]:
+    sha = hashlib.sha256()
+    size = 0
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            sha.update(block)
+            size += len(block)
+    return size, sha.hexdigest()
+
+
+def _fsync_dir(folder: Path) -> None:
+    with contextlib.suppress(OSError):  # not every file system lets a folder be fsynced
+        fd = os.open(folder, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+@contextlib.contextmanager
+def entry_lock(path: Path) -> Iterator[None]:
+    """An exclusive lock of the entry `path` (a `<entry>.lock` file), for its commit or its check."""
+    try:
+        import fcntl
+    except ImportError:  # no advisory locks here: atomic renames still hold
+        yield
+        return
+    fd = os.open(path.with_name(path.name + ".lock"), os.O_RDWR | os.O_CREAT, 0o600)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)  # closing releases the lock
+
+
+def _replace_synced(tmp: Path, path: Path) -> None:
+    with open(tmp, "rb+") as handle:
+        os.fsync(handle.fileno())
+    os.replace(tmp, path)
+
+
+def _write_record(path: Path, size: int, digest: str) -> None:
+    record = _record_path(path)
+    fd, tmp = tempfile.mkstemp(prefix=record.name, suffix=".tmp", dir=record.parent)
+    try:
+        with os.fdopen(fd, "w") as handle:
+            json.dump({"size": size, "sha256": digest}, handle)
+        _replace_synced(Path(tmp), record)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def commit(tmp: Path, path: Path) -> Path:
+    """Make the finished temporary file `tmp` (same folder as `path`) the entry `path`, with its record.
+
+    If another process committed a valid entry meanwhile, that one is kept and `tmp` is deleted.
+
+    Returns:
+        `path`.
+    """
+    tmp, path = Path(tmp), Path(path)
+    try:
+        with entry_lock(path):
+            if _matches(path):
+                Path(tmp).unlink(missing_ok=True)
+                return path
+            size, digest = _digest(tmp)
+            _replace_synced(tmp, path)
+            _write_record(path, size, digest)
+            _fsync_dir(path.parent)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def write_atomic(path: Path, data: bytes) -> Path:
+    """Write `data` as the entry `path` (temporary file, fsync, rename, then its integrity record)."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=path.name, suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            handle.write(data)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return commit(Path(tmp), path)
+
+
+def _matches(path: Path) -> bool:
+    return _problem(path) is None
+
+
+def _problem(path: Path) -> str | None:
+    """Why the entry `path` fails its record (`None` if it matches it)."""
+    record_path = _record_path(path)
+    try:
+        record = json.loads(record_path.read_text())
+        size, digest = int(record["size"]), str(record["sha256"])
+    except FileNotFoundError:
+        return "no integrity record"
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        return f"unreadable integrity record ({err})"
+    try:
+        actual = path.stat().st_size
+    except OSError as err:
+        return f"unreadable ({err})"
+    if actual != size:
+        return f"size {actual} bytes, its record says {size}"
+    if _digest(path)[1] != digest:
+        return "checksum differs from its record"
+    return None
+
+
+def remove_entry(path: Path) -> None:
+    """Delete the entry `path` and its integrity record (missing files are fine)."""
+    for file in (Path(path), _record_path(Path(path))):
+        with contextlib.suppress(OSError):
+            file.unlink()
+
+
+def verified(path: Path, what: str = "cache entry", stacklevel: int = 2) -> bool:
+    """Whether the entry `path` exists and matches its integrity record; a damaged one is deleted.
+
+    Args:
+        path: The entry.
+        what: What it is, for the warning (e.g. "compiled solver").
+        stacklevel: Passed to `warnings.warn` (2: the caller of `verified`).
+
+    Returns:
+        `True` if the entry may be read; `False` if it is missing or was damaged (and is now deleted,
+        with a `CacheWarning`): rebuild it.
+    """
+    path = Path(path)
+    if not path.exists():
+        return False
+    with entry_lock(path):
+        problem = _problem(path)
+        if problem is None:
+            return True
+        remove_entry(path)
+    warnings.warn(
+        f"damaged {what} in the cache: {path} ({problem}); deleted, rebuilding it",
+        CacheWarning,
+        stacklevel=stacklevel + 1,
+    )
+    return False
