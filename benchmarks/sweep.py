@@ -4,12 +4,20 @@ A *cell* is a dict of JSON-like parameters; `run_sweep(cells, function, out)` ca
 each one (in worker processes, so anything heavy such as the NMPC solver is built inside the worker and
 never pickled) and stores its result as `out/cells/<key>.json`, where `<key>` is a hash of the cell's
 parameters. Each file is written to a temporary name and renamed, so an interrupted sweep loses only the
-cells in flight; a rerun skips every cell whose file says `"status": "ok"`. A cell that raises is recorded
-with `"status": "error"` and its traceback, and the others go on; the next rerun retries it.
+cells in flight; a rerun skips every cell whose file says `"status": "ok"`.
 
-Backends: `"process"` (default: a local `ProcessPoolExecutor` with spawned workers), `"ray"` (joins the
-cluster at `address`, or starts a local Ray with `workers` CPUs; `pip install -e ".[distributed]"`) and
-`"serial"` (in this process, for debugging).
+No cell takes another down with it. A cell that raises (`SystemExit` included) or returns something that
+is not JSON (numbers, strings, lists, dicts; numpy scalars and arrays are converted) is recorded with
+`"status": "error"` and its traceback. On the process backend every cell runs in its own spawned worker
+process (at most `workers` at once), so a worker that dies (SIGKILL, SIGSEGV, `os._exit`) costs only its
+own cell, recorded as an error that names the signal or the exit code, while the cells beside it finish
+and new workers take the next cells. On Ray a dead worker's task is retried (`retries` times, Ray's
+`max_retries`) and the cell is recorded as an error after the last retry. The next rerun retries every
+failed cell.
+
+Backends: `"process"` (default: spawned worker processes), `"ray"` (joins the cluster at `address`, or
+starts a local Ray with `workers` CPUs; `pip install -e ".[distributed]"`) and `"serial"` (in this
+process, for debugging: a cell that kills its process kills the sweep).
 """
 
 from __future__ import annotations
@@ -17,18 +25,21 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import signal
 import sys
 import time
 import traceback
 from collections.abc import Callable, Iterable
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from multiprocessing import get_context
+from multiprocessing.connection import wait
 from pathlib import Path
 from typing import Any
 
-__all__ = ["BACKENDS", "cell_key", "load_results", "run_sweep"]
+__all__ = ["BACKENDS", "RAY_RETRIES", "cell_key", "load_results", "run_sweep"]
 
 BACKENDS = ("process", "ray", "serial")
+#: Ray's retries of a task whose worker died, before the cell is recorded as an error.
+RAY_RETRIES = 2
 
 
 def cell_key(cell: dict[str, Any]) -> str:
@@ -39,23 +50,89 @@ def cell_key(cell: dict[str, Any]) -> str:
 
 def _write_atomic(path: Path, payload: dict[str, Any]) -> None:
     partial = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-    partial.write_text(json.dumps(payload, indent=1, default=float))
+    partial.write_text(json.dumps(payload, indent=1))
     os.replace(partial, path)
 
 
+def _plain(value: Any) -> Any:
+    """`json.dumps` hook: numpy scalars and arrays as Python values; anything else is not JSON."""
+    if hasattr(value, "tolist") and type(value).__module__ == "numpy":
+        return value.tolist()
+    raise TypeError(f"a cell's result must be JSON-like, got {type(value).__name__}: {value!r:.80}")
+
+
+def _error(cell: dict[str, Any], message: str, start: float) -> dict[str, Any]:
+    return {"cell": cell, "status": "error", "error": message, "seconds": time.perf_counter() - start}
+
+
 def _run_cell(function: Callable[[dict[str, Any]], dict[str, Any]], cell: dict[str, Any]) -> dict[str, Any]:
-    """Run one cell; never raises (an exception becomes an error record)."""
+    """Run one cell; never raises: an exception, `SystemExit` or a non-JSON result is an error record.
+
+    The record is returned as plain JSON data (the result is round-tripped through `json`).
+    """
     start = time.perf_counter()
     try:
         result = function(cell)
-        return {"cell": cell, "status": "ok", "result": result, "seconds": time.perf_counter() - start}
-    except Exception:  # a failing cell must not stop the sweep: record it
-        return {
-            "cell": cell,
-            "status": "error",
-            "error": traceback.format_exc(),
-            "seconds": time.perf_counter() - start,
-        }
+        result = json.loads(json.dumps(result, default=_plain))
+    except (Exception, SystemExit):  # a failing cell must not stop the sweep: record it
+        return _error(cell, traceback.format_exc(), start)
+    return {"cell": cell, "status": "ok", "result": result, "seconds": time.perf_counter() - start}
+
+
+def _child(conn: Any, function: Callable[[dict[str, Any]], dict[str, Any]], cell: dict[str, Any]) -> None:
+    """Worker process of one cell: send its record as JSON text, then exit."""
+    conn.send_bytes(json.dumps(_run_cell(function, cell)).encode())
+    conn.close()
+
+
+def _death(exitcode: int | None) -> str:
+    """Why a worker ended without a result, from its exit code."""
+    if exitcode is not None and exitcode < 0:
+        try:
+            name = signal.Signals(-exitcode).name
+        except ValueError:
+            name = f"signal {-exitcode}"
+        return f"worker process killed by {name} (exit code {exitcode}) before returning a result"
+    return f"worker process exited with code {exitcode} before returning a result"
+
+
+def _run_processes(
+    todo: dict[str, dict[str, Any]],
+    function: Callable[[dict[str, Any]], dict[str, Any]],
+    workers: int,
+    store: Callable[[str, dict[str, Any]], None],
+) -> None:
+    """One spawned process per cell, at most `workers` at once; a dead worker is an error record."""
+    context = get_context("spawn")
+    queue = list(todo.items())
+    running: dict[str, tuple[Any, Any, float]] = {}
+    try:
+        while queue or running:
+            while queue and len(running) < workers:
+                key, cell = queue.pop(0)
+                receiver, sender = context.Pipe(duplex=False)
+                process = context.Process(target=_child, args=(sender, function, cell), daemon=True)
+                process.start()
+                sender.close()  # the child holds the only writer: its death reads as EOF here
+                running[key] = (process, receiver, time.perf_counter())
+            handles = {conn: key for key, (_, conn, _) in running.items()}
+            for conn in wait(list(handles)):
+                key = handles[conn]
+                process, _, start = running.pop(key)
+                try:
+                    record = json.loads(conn.recv_bytes())
+                except (EOFError, OSError, ValueError):
+                    record = None
+                conn.close()
+                process.join()
+                if record is None:
+                    record = _error(todo[key], _death(process.exitcode), start)
+                store(key, record)
+    finally:
+        for process, conn, _ in running.values():  # interrupted: stop the cells still in flight
+            process.kill()
+            process.join()
+            conn.close()
 
 
 def _finished(path: Path) -> bool:
@@ -96,7 +173,8 @@ def run_sweep(
         description: Label of the progress bar.
 
     Returns:
-        One record per cell: `cell`, `status` (`"ok"` or `"error"`), `result` or `error`, `seconds`.
+        One record per cell: `cell`, `status` (`"ok"` or `"error"`), `result` or `error` (a traceback,
+        or why the worker died: the signal's name or the exit code), `seconds`.
 
     Raises:
         ValueError: Unknown backend or a non-positive number of workers.
@@ -123,10 +201,7 @@ def run_sweep(
         for key, cell in todo.items():
             store(key, _run_cell(function, cell))
     elif todo and backend == "process":
-        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
-            futures = {pool.submit(_run_cell, function, cell): key for key, cell in todo.items()}
-            for future in as_completed(futures):
-                store(futures[future], future.result())
+        _run_processes(todo, function, workers, store)
     elif todo:
         _run_on_ray(todo, function, workers, address, store)
     if bar is not None:
@@ -160,12 +235,21 @@ def _run_on_ray(
                 runtime_env={"env_vars": {"PYTHONPATH": os.pathsep.join(p for p in sys.path if p)}},
             )
     try:
-        remote = ray.remote(_run_cell)
-        pending = {remote.remote(function, cell): key for key, cell in todo.items()}
+        # Retries cover a dead worker (a system failure); a cell's own exception is already a record.
+        remote = ray.remote(max_retries=RAY_RETRIES, retry_exceptions=False)(_run_cell)
+        pending = {
+            remote.remote(function, cell): (key, cell, time.perf_counter()) for key, cell in todo.items()
+        }
         while pending:
             done, _ = ray.wait(list(pending), num_returns=1)
             for ref in done:
-                store(pending.pop(ref), ray.get(ref))
+                key, cell, start = pending.pop(ref)
+                try:
+                    record = ray.get(ref)
+                except ray.exceptions.RayError as err:  # the worker died on every try
+                    first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+                    record = _error(cell, f"{type(err).__name__} after {RAY_RETRIES} retries: {first}", start)
+                store(key, record)
     finally:
         if started_here:
             ray.shutdown()

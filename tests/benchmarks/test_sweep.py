@@ -5,7 +5,8 @@ import json
 import numpy as np
 import pytest
 
-from benchmarks.sweep import cell_key, load_results, run_sweep
+from benchmarks.sweep import RAY_RETRIES, cell_key, load_results, run_sweep
+from tests.benchmarks.faulty_cells import dying_cell
 
 CALLS: list[dict] = []
 
@@ -18,6 +19,11 @@ def rollout_cell(cell: dict) -> dict:
 
     if cell.get("fail"):
         raise RuntimeError("this cell fails on purpose")
+    if cell.get("kill"):
+        import os
+        import signal
+
+        os.kill(os.getpid(), signal.SIGKILL)
     env = gym.make("etmpc_gym/TwoLinkArm-v0", disturbance="uniform", disturbance_bound=cell["bound"])
     obs, _ = env.reset(seed=cell["seed"])
     base = env.unwrapped
@@ -63,13 +69,54 @@ def test_process_pool_runs_cells_in_workers(tmp_path) -> None:
 
 def test_ray_backend_matches_the_process_pool(tmp_path) -> None:
     pytest.importorskip("ray")
-    cells = [{"seed": 0, "bound": 0.02}, {"seed": 3, "bound": 0.02}]
+    cells = [{"seed": 0, "bound": 0.02}, {"seed": 3, "bound": 0.02}, {"kill": True}]
     on_ray = run_sweep(cells, rollout_cell, tmp_path / "ray", backend="ray", workers=2)
     on_pool = run_sweep(cells, rollout_cell, tmp_path / "pool", backend="process", workers=2)
-    assert [r["status"] for r in on_ray] == ["ok", "ok"]
-    assert [r["result"] for r in on_ray] == [r["result"] for r in on_pool]
+    assert [r["status"] for r in on_ray] == ["ok", "ok", "error"]
+    assert [r["result"] for r in on_ray[:2]] == [r["result"] for r in on_pool[:2]]
+    # a worker killed on every try is reported after Ray's last retry; the other cells finish
+    assert f"after {RAY_RETRIES} retries" in on_ray[2]["error"]
+    assert "killed by SIGKILL" in on_pool[2]["error"]
 
 
 def test_bad_backend(tmp_path) -> None:
     with pytest.raises(ValueError, match="backend must be one of"):
         run_sweep([{"x": 1}], counting_cell, tmp_path, backend="dask")
+
+
+FAULTS = ("sigkill", "sigsegv", "exit", "systemexit", "not_json")
+EXPECTED = {
+    "sigkill": "killed by SIGKILL",
+    "sigsegv": "killed by SIGSEGV",
+    "exit": "exited with code 3",
+    "systemexit": "SystemExit: 4",
+    "not_json": "must be JSON-like, got object",
+}
+
+
+def test_dying_workers_cost_only_their_own_cells(tmp_path) -> None:
+    cells = []
+    for i, how in enumerate(FAULTS):  # each fault between two normal cells that are running beside it
+        cells += [{"how": "ok", "x": 2 * i, "sleep": 0.3}, {"how": how}, {"how": "ok", "x": 2 * i + 1}]
+    cells.append({"how": "numpy", "x": 10})
+    records = run_sweep(cells, dying_cell, tmp_path, backend="process", workers=2)
+    normal = [r for r in records if r["cell"]["how"] in ("ok", "numpy")]
+    assert [r["status"] for r in normal] == ["ok"] * len(normal)
+    assert sorted(r["result"]["x"] for r in normal) == list(range(2 * len(FAULTS) + 1))
+    assert normal[-1]["result"]["numpy"] == [10.0, 10.0]
+    for record in records:
+        how = record["cell"]["how"]
+        if how in EXPECTED:
+            assert record["status"] == "error", how
+            assert EXPECTED[how] in record["error"], (how, record["error"])
+    # every record is on disk, and a rerun runs only the failed cells again
+    assert len(load_results(tmp_path)) == len(cells)
+    again = run_sweep(cells, dying_cell, tmp_path, backend="process", workers=2)
+    assert [r["seconds"] for r in again if r["status"] == "ok"] == [r["seconds"] for r in normal]
+
+
+def test_serial_backend_records_systemexit_and_non_json(tmp_path) -> None:
+    cells = [{"how": "systemexit"}, {"how": "not_json"}, {"how": "ok", "x": 1}]
+    records = run_sweep(cells, dying_cell, tmp_path, backend="serial")
+    assert [r["status"] for r in records] == ["error", "error", "ok"]
+    assert "SystemExit" in records[0]["error"] and "JSON-like" in records[1]["error"]
