@@ -2,9 +2,29 @@
 
 from __future__ import annotations
 
+import math
+import numbers
+
 import numpy as np
 
-__all__ = ["finite_vector", "spd_matrix"]
+__all__ = ["finite_vector", "positive_seconds", "spd_matrix"]
+
+
+def positive_seconds(value: object, name: str = "dt") -> float:
+    """A duration in seconds: a real number (Python or numpy, e.g. `np.float32`), finite and > 0.
+
+    Raises:
+        ValueError: A bool (`True` is not 1 s), a non-number, a non-finite or non-positive value.
+    """
+    if isinstance(value, bool | np.bool_) or not isinstance(value, numbers.Real):
+        raise ValueError(
+            f"{name} must be a finite number > 0 seconds (int, float or a numpy float; not a bool), "
+            f"got {value!r} of type {type(value).__name__}"
+        )
+    seconds = float(value)
+    if not (math.isfinite(seconds) and seconds > 0):
+        raise ValueError(f"{name} must be a finite number > 0 seconds, got {value!r}")
+    return seconds
 
 
 def spd_matrix(value: np.ndarray | list, name: str, size: int | None = None) -> np.ndarray:

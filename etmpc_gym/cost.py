@@ -82,8 +82,9 @@ class QuadraticCost:
         """Return the state term and the input term of `L(x, u)`."""
         if self._diagonal is not None:
             q, x_goal, r, u_goal = self._diagonal
-            state = sum(w * (a - b) ** 2 for w, a, b in zip(q, x.tolist(), x_goal))
-            control = sum(w * (a - b) ** 2 for w, a, b in zip(r, u.tolist(), u_goal))
+            # d * d, not d ** 2: a float product overflows to inf, a power raises OverflowError.
+            state = sum(w * (a - b) * (a - b) for w, a, b in zip(q, x.tolist(), x_goal))
+            control = sum(w * (a - b) * (a - b) for w, a, b in zip(r, u.tolist(), u_goal))
             return float(state), float(control)
         dx = x - self.x_goal
         du = u - self.u_goal

@@ -10,7 +10,11 @@ control step (discrete time) or once per plant sub-step (continuous time; `w` is
 `dim` is the number of components the disturbance acts on: the joint velocities (`target="velocity"`, a
 torque-like disturbance, the default) or the whole state (`target="state"`).
 
-A user disturbance only needs the `Disturbance` protocol: a `bound` attribute and the two methods.
+A user disturbance only needs the `Disturbance` protocol: a `bound` attribute and the two methods. The
+environments check every `w` it returns (`check_sample`): a wrong shape (a scalar, `(1,)`, `None`), a
+non-finite entry or a norm above `bound` (beyond round-off) raises `ValueError` naming the disturbance and
+what it returned; nothing is clipped silently. The built-in disturbances hold their bound by construction
+(up to `bound = 1e300`: norms are computed without overflow).
 """
 
 from __future__ import annotations
@@ -30,7 +34,9 @@ __all__ = [
     "Impulses",
     "NoDisturbance",
     "Sinusoidal",
+    "check_sample",
     "make_disturbance",
+    "safe_norm",
 ]
 
 
@@ -52,6 +58,38 @@ class Disturbance(Protocol):
         ...
 
 
+def check_sample(disturbance: Any, w: Any, dim: int, t: float) -> np.ndarray:
+    """`w` as a float array, checked against what `disturbance.sample(rng, t)` promises.
+
+    Args:
+        disturbance: The disturbance that returned `w` (named in the message).
+        w: What its `sample` returned.
+        dim: The number of components it acts on.
+        t: The time it was sampled at.
+
+    Returns:
+        `w` as a float array of shape `(dim,)`.
+
+    Raises:
+        ValueError: `w` is not a finite array of shape `(dim,)`, or its norm exceeds `disturbance.bound`.
+    """
+    where = f"disturbance {disturbance!r} returned {w!r:.120} from sample(rng, t={t:g})"
+    try:
+        array = np.asarray(w, dtype=float)
+    except (TypeError, ValueError):
+        array = None
+    if array is None or array.shape != (dim,):
+        shape = "no array" if array is None else f"shape {array.shape}"
+        raise ValueError(f"{where}: {shape}, expected a finite array of shape ({dim},)")
+    if not np.all(np.isfinite(array)):
+        raise ValueError(f"{where}: non-finite entries, expected a finite array of shape ({dim},)")
+    bound = float(disturbance.bound)
+    norm = safe_norm(array)
+    if norm > bound * (1 + 1e-9) + 1e-300:
+        raise ValueError(f"{where}: ||w|| = {norm:.6g} exceeds its declared bound {bound:.6g}")
+    return array
+
+
 def _check_bound(bound: float) -> float:
     value = float(bound)
     if not math.isfinite(value) or value < 0:
@@ -68,9 +106,17 @@ def _ball(rng: np.random.Generator, dim: int, radius: float) -> np.ndarray:
     return direction * (radius * rng.uniform() ** (1.0 / dim) / norm)
 
 
+def safe_norm(w: np.ndarray) -> float:
+    """`||w||` without overflow for huge finite entries (`np.linalg.norm` squares them: 1e300 -> inf)."""
+    scale = float(np.max(np.abs(w))) if np.size(w) else 0.0
+    if scale == 0.0 or not math.isfinite(scale):
+        return scale
+    return scale * float(np.linalg.norm(w / scale))
+
+
 def _into_ball(w: np.ndarray, radius: float) -> np.ndarray:
     """Scale `w` onto the ball of `radius` if it lies outside (guards round-off too)."""
-    norm = float(np.linalg.norm(w))
+    norm = safe_norm(w)
     return w * (radius / norm) if norm > radius else w
 
 
@@ -207,7 +253,7 @@ class Impulses(_Base):
         if rng.uniform() >= self.rate:
             return np.zeros(self.dim)
         direction = rng.standard_normal(self.dim)
-        return _into_ball(direction * (self._bound / np.linalg.norm(direction)), self._bound)
+        return _into_ball(direction * (self._bound / safe_norm(direction)), self._bound)
 
 
 class ClippedGaussian(_Base):

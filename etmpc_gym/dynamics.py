@@ -17,11 +17,12 @@ example, which has no friction).
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 
 import numpy as np
 import pinocchio as pin
+
+from etmpc_gym._validation import positive_seconds
 
 __all__ = ["DEFAULT_CONTINUOUS_SUBSTEPS", "TIME_MODELS", "Plant"]
 
@@ -50,8 +51,7 @@ class Plant:
     def __init__(
         self, model: pin.Model, dt: float, time_model: str = "discrete", substeps: int | None = None
     ) -> None:
-        if not (isinstance(dt, int | float) and math.isfinite(dt) and dt > 0):
-            raise ValueError(f"dt must be a finite number > 0 seconds, got {dt!r}")
+        dt = positive_seconds(dt, "dt")
         if time_model not in TIME_MODELS:
             raise ValueError(f"time_model must be one of {TIME_MODELS}, got {time_model!r}")
         if time_model == "discrete":

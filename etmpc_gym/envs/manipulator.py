@@ -10,7 +10,7 @@ import numpy as np
 from gymnasium import spaces
 
 from etmpc_gym.cost import QuadraticCost
-from etmpc_gym.disturbances import Disturbance, NoDisturbance, make_disturbance
+from etmpc_gym.disturbances import DISTURBANCES, Disturbance, NoDisturbance, check_sample, make_disturbance
 from etmpc_gym.dynamics import Plant
 from etmpc_gym.robots import Robot, load_robot
 
@@ -40,7 +40,9 @@ class ManipulatorEnv(gym.Env[np.ndarray, np.ndarray]):
     `||w||`), or a `Disturbance` object. It acts on the joint velocities (`disturbance_target="velocity"`,
     torque-like; `w = [0, w_v]`) or on the whole state (`"state"`). Its bound is
     `env.unwrapped.disturbance_bound`; the applied `w` is `info["disturbance"]` (shape `(nx,)` in discrete
-    time, `(substeps, nx)` in continuous time). All randomness comes from `env.np_random`.
+    time, `(substeps, nx)` in continuous time). All randomness comes from `env.np_random`. Every sample of
+    a user object is checked: a wrong shape, a non-finite entry or a norm above its `bound` raises
+    `ValueError` naming the disturbance and what it returned (it is never clipped silently).
 
     ## Action Space
     `Box(-tau_max, tau_max, (nv,), float64)` = U. A torque outside U saturates like a real actuator: it is
@@ -61,7 +63,8 @@ class ManipulatorEnv(gym.Env[np.ndarray, np.ndarray]):
     on every coordinate (default 0: a deterministic start). `reset(options={"state": x0})` starts at `x0`.
 
     ## Episode End
-    `terminated` when the state becomes non-finite or leaves the safety envelope: `X` scaled by
+    `terminated` when the state becomes non-finite (a huge but finite state overflows to `inf`, it never
+    raises) or leaves the safety envelope: `X` scaled by
     `safety_factor` about its centre (`info["diverged"]` is `True`). Truncation comes from the registration's
     `max_episode_steps` (200 steps, 10 s at the default `dt`).
 
@@ -142,6 +145,8 @@ class ManipulatorEnv(gym.Env[np.ndarray, np.ndarray]):
         #: Set to `True` to get `info["substep_states"]` (the state after every plant sub-step).
         self.record_substeps = False
         nominal = isinstance(self.disturbance, NoDisturbance)
+        # A user object's samples are checked at every call; the built-ins hold their bound by construction.
+        self._check_samples = type(self.disturbance) not in DISTURBANCES.values()
         self._disturbance_fn = None if nominal else self._sample_disturbance
 
     # -- public read-only views -------------------------------------------------------------------
@@ -178,7 +183,7 @@ class ManipulatorEnv(gym.Env[np.ndarray, np.ndarray]):
         self._state = x0
         self._time = 0.0
         self.disturbance.reset(self.np_random, self._w_dim)
-        return self._state.copy(), {"distance": float(np.linalg.norm(x0 - self.cost.x_goal))}
+        return self._state.copy(), {"distance": self._measure(x0)[0]}
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         """Apply a torque for one control period; see the class docstring."""
@@ -236,6 +241,8 @@ class ManipulatorEnv(gym.Env[np.ndarray, np.ndarray]):
 
     def _sample_disturbance(self, t: float) -> np.ndarray:
         w = self.disturbance.sample(self.np_random, t)
+        if self._check_samples:
+            w = check_sample(self.disturbance, w, self._w_dim, t)
         if self._w_dim == self._nv:
             full = np.zeros(2 * self._nv)
             full[self._nv :] = w
@@ -245,7 +252,8 @@ class ManipulatorEnv(gym.Env[np.ndarray, np.ndarray]):
     def _measure(self, x: np.ndarray) -> tuple[float, float, bool]:
         """Distance to the goal, distance to X (0 inside) and whether `x` left the safety envelope."""
         values = x.tolist()  # plain-Python floats: faster than numpy calls on a handful of joints
-        distance = math.sqrt(sum((a - b) ** 2 for a, b in zip(values, self._x_goal)))
+        # d * d, not d ** 2: a huge but finite state overflows to inf instead of raising OverflowError.
+        distance = math.sqrt(sum((a - b) * (a - b) for a, b in zip(values, self._x_goal)))
         # NaN fails every comparison, so a non-finite state never passes as inside.
         if all(low <= value <= high for value, low, high in zip(values, *self._x_bounds)):
             return distance, 0.0, False
@@ -254,7 +262,7 @@ class ManipulatorEnv(gym.Env[np.ndarray, np.ndarray]):
         low, high = self._x_bounds
         violation = math.sqrt(
             sum(
-                (lo - a) ** 2 if a < lo else (a - hi) ** 2 if a > hi else 0.0
+                (lo - a) * (lo - a) if a < lo else (a - hi) * (a - hi) if a > hi else 0.0
                 for a, lo, hi in zip(values, low, high)
             )
         )

@@ -297,8 +297,17 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
         self.torque_env.close()
 
     # -- internals --------------------------------------------------------------------------------------
+    def __reduce_ex__(self, protocol: Any) -> Any:
+        """Refuse to pickle, with the reason and what to do instead (not `cannot pickle 'SwigPyObject'`)."""
+        raise TypeError(
+            "a TriggerEnv cannot be pickled: it holds compiled CasADi solvers; build one in each process "
+            "instead (e.g. pass a factory such as `lambda: gym.make(env_id, **kwargs)` to a vectorised env)"
+        )
+
     def _decode(self, action: Any) -> bool:
-        value = np.asarray(action)
+        value = np.asarray(action) if action is not None and not isinstance(action, str | bytes) else None
+        if value is None or value.dtype.kind not in "biuf":
+            raise ValueError(f"action must be 0 (hold) or 1 (recompute), got {action!r}")
         if value.size != 1 or not np.isfinite(value).all() or float(value.ravel()[0]) not in (0.0, 1.0):
             raise ValueError(f"action must be 0 (hold) or 1 (recompute), got {action!r}")
         return bool(value.ravel()[0] == RECOMPUTE)

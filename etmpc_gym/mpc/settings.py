@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from etmpc_gym._validation import spd_matrix
+from etmpc_gym._validation import positive_seconds, spd_matrix
 
 __all__ = ["BACKENDS", "REGIONS", "TERMINALS", "MPCSettings"]
 
@@ -83,10 +83,11 @@ class MPCSettings:
     compile: bool = True
 
     def __post_init__(self) -> None:
-        if not (isinstance(self.horizon, int | np.integer) and self.horizon >= 1):
+        if isinstance(self.horizon, bool) or not (
+            isinstance(self.horizon, int | np.integer) and self.horizon >= 1
+        ):
             raise ValueError(f"horizon (N) must be an integer >= 1, got {self.horizon!r}")
-        if not (isinstance(self.dt, int | float) and math.isfinite(self.dt) and self.dt > 0):
-            raise ValueError(f"dt must be a finite number > 0 seconds, got {self.dt!r}")
+        object.__setattr__(self, "dt", positive_seconds(self.dt, "dt"))
         object.__setattr__(self, "Q", _matrix(self.Q, "Q"))
         object.__setattr__(self, "R", _matrix(self.R, "R"))
         if self.backend not in BACKENDS:
