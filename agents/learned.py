@@ -35,13 +35,26 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-import torch
 from gymnasium import spaces
-from stable_baselines3 import A2C, DQN, PPO
-from stable_baselines3.common.base_class import BaseAlgorithm
-from stable_baselines3.common.callbacks import BaseCallback, CallbackList, CheckpointCallback, EvalCallback
-from stable_baselines3.common.monitor import Monitor
-from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecNormalize
+from gymnasium.error import DependencyNotInstalled
+
+try:
+    import torch
+    from stable_baselines3 import A2C, DQN, PPO
+    from stable_baselines3.common.base_class import BaseAlgorithm
+    from stable_baselines3.common.callbacks import (
+        BaseCallback,
+        CallbackList,
+        CheckpointCallback,
+        EvalCallback,
+    )
+    from stable_baselines3.common.monitor import Monitor
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecNormalize
+except ImportError as _missing:  # as gymnasium does for its optional dependencies
+    raise DependencyNotInstalled(
+        f"learned triggers need the 'rl' extra (stable-baselines3 and torch), which is not installed "
+        f"({_missing}): pip install -e '.[rl]'"
+    ) from _missing
 
 from agents.base import TriggerAgent
 from etmpc_gym.envs.trigger import RECOMPUTE, TriggerEnv

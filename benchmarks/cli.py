@@ -18,6 +18,8 @@ import argparse
 import importlib
 import sys
 
+from etmpc_gym.cache import UnsafeCacheError
+
 __all__ = ["COMMANDS", "main"]
 
 #: Subcommand -> (module whose `main(argv)` runs it, one-line help).
@@ -50,7 +52,7 @@ def main(argv: list[str] | None = None) -> int:
         module.main(rest + argv[1:])
     except SystemExit as exit_:
         return int(exit_.code or 0) if not isinstance(exit_.code, str) else _fail(args.command, exit_.code)
-    except (ValueError, FileNotFoundError) as err:
+    except (ValueError, FileNotFoundError, NotADirectoryError, UnsafeCacheError) as err:
         return _fail(args.command, str(err))
     except Exception as err:
         import gymnasium

@@ -38,6 +38,7 @@ import numpy as np
 
 import etmpc_gym  # noqa: F401  (registers the environments)
 from agents import EventTriggeredMPC, PeriodicMPC, RandomTrigger, ThresholdTrigger
+from benchmarks.checks import agent_spec, backend_available, output_dir
 from benchmarks.common import run_episode, summarize
 from benchmarks.sweep import BACKENDS, run_sweep
 from etmpc_gym.mpc.settings import MPCSettings
@@ -174,6 +175,7 @@ def compare(
             raise ValueError(
                 f"unknown agent {spec!r}; use one of {', '.join(k + ':<value>' for k in AGENT_KINDS)}"
             )
+        agent_spec(spec, settings.horizon)  # its value too (et:1.5, periodic:0, a missing model)
     for disturbance in disturbances:
         parse_disturbance(disturbance)
     for robot in robots:
@@ -379,6 +381,10 @@ def main(argv: list[str] | None = None) -> dict:
         args.seeds, args.steps, args.no_rule_study = args.seeds[:1], 60, True
     if args.steps < 1 or args.horizon < 1:
         parser.error("--steps and --horizon must be >= 1")
+    if args.workers is not None and args.workers < 1:
+        parser.error(f"--workers must be >= 1, got {args.workers}")
+    output_dir(args.out)  # a file, or a folder that cannot be written, fails now and not after the sweep
+    backend_available(args.backend)
     settings = MPCSettings(horizon=args.horizon)
     learned = [f"learned:{Path(path).resolve()}" for path in args.learned]  # workers may run elsewhere
     args.agents = [*args.agents, *learned]

@@ -22,6 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.checks import output_dir
+
 CASES = [
     ("etmpc_gym/TwoLinkArm-v0", {}),
     ("etmpc_gym/UR5-v0", {}),
@@ -110,6 +112,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--seed", type=int, default=0, help="seed of the actions and the resets")
     parser.add_argument("--quick", action="store_true", help="1000 steps per repeat (a smoke test)")
     args = parser.parse_args(argv)
+    output_dir(args.out)  # before any work
     if args.quick:
         args.steps = 1000
     if args.steps < 1:

@@ -30,6 +30,7 @@ import numpy as np
 
 import etmpc_gym  # noqa: F401  (registers the environments)
 from agents import EventTriggeredMPC, PeriodicMPC
+from benchmarks.checks import output_dir
 from benchmarks.common import EpisodeLog, run_episode, summarize
 from etmpc_gym.mpc.settings import MPCSettings
 
@@ -256,6 +257,9 @@ def main(argv: list[str] | None = None) -> dict:
         parser.error(f"--sigma must be in (0, 1), got {args.sigma}")
     if args.steps < 1:
         parser.error(f"--steps must be >= 1, got {args.steps}")
+    if not (math.isfinite(args.bound) and args.bound >= 0):
+        parser.error(f"--bound must be finite and >= 0, got {args.bound}")
+    output_dir(args.out)  # before the runs, not after them
     steps = 40 if args.quick else args.steps
     config = PaperExample(steps=steps, seed=args.seed, sigma=args.sigma, disturbance_bound=args.bound)
     result = run(config)

@@ -69,6 +69,8 @@ from typing import Any
 
 import numpy as np
 
+from benchmarks.checks import output_dir
+
 ROBOTS = ("two_link", "ur5", "panda")
 #: Benchmark backend name -> `RobustNMPC` settings.
 BACKENDS: dict[str, dict[str, Any]] = {
@@ -553,6 +555,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--quick", action="store_true", help=f"two_link, sqp, {QUICK_STEPS} steps")
     parser.add_argument("--out", type=Path, default=Path("results/solver_speed"), help="output folder")
     args = parser.parse_args(argv)
+    output_dir(args.out)  # before any work
     if args.quick:
         args.robots, args.backends = ["two_link"], ["sqp"]
     if args.steps is None:

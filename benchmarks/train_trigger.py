@@ -29,10 +29,14 @@ from typing import Any
 import gymnasium as gym
 
 import etmpc_gym  # noqa: F401  (registers the environments)
-from agents.learned import ALGORITHMS, TrainConfig, TriggerFeatures, load_metadata, train
 from benchmarks import compare
+from benchmarks.checks import agent_spec, backend_available, output_dir, require_rl
 from benchmarks.sweep import BACKENDS, run_sweep
 from etmpc_gym.mpc.settings import MPCSettings
+from etmpc_gym.robots import load_robot
+
+# The keys of `agents.learned.ALGORITHMS`, here so that `--help` works without the 'rl' extra.
+ALGORITHM_NAMES = ("a2c", "dqn", "ppo")
 
 DEFAULT_BASELINES = ("periodic:1", "periodic:2", "periodic:4", "et:0.5", "threshold:0.005", "threshold:0.02")
 DEFAULT_TEST_SEEDS = tuple(range(100, 110))
@@ -44,6 +48,26 @@ def robot_of(env_id: str) -> str:
     if robot is None:
         raise ValueError(f"{env_id} has no registered robot: pass --robot")
     return robot
+
+
+def training_robot(env_id: str, robot: str | None) -> tuple[str, str | None]:
+    """The robot trained (and evaluated) on, and the `robot=` to pass to the environment (if any).
+
+    Raises:
+        ValueError: `robot` contradicts the robot registered with `env_id`, or neither names one.
+    """
+    registered = gym.spec(env_id).kwargs.get("robot")
+    if robot is None:
+        if registered is None:
+            raise ValueError(f"{env_id} has no registered robot: pass --robot (e.g. --robot ur5)")
+        return registered, None
+    load_robot(robot)  # an unknown robot fails here, with the known names
+    if registered is not None and registered != robot:
+        raise ValueError(
+            f"--robot {robot} contradicts --env {env_id} (robot {registered}): use "
+            f"--env etmpc_gym/ManipulatorTrigger-v0 --robot {robot}"
+        )
+    return robot, (robot if registered is None else None)
 
 
 def evaluate(
@@ -81,15 +105,20 @@ def evaluate(
 
 def train_cell(cell: dict[str, Any]) -> dict[str, Any]:
     """Train one model of the sweep (in a worker process: its NMPCs are built there)."""
+    from agents.learned import TrainConfig, TriggerFeatures, train
+
     name, bound = compare.parse_disturbance(cell["disturbance"])
+    env_kwargs = {
+        "disturbance": name,
+        "disturbance_bound": bound,
+        "solve_penalty": cell["solve_penalty"],
+        "mpc_settings": MPCSettings(horizon=cell["horizon"]),
+    }
+    if cell.get("robot"):
+        env_kwargs["robot"] = cell["robot"]
     config = TrainConfig(
         env_id=cell["env"],
-        env_kwargs={
-            "disturbance": name,
-            "disturbance_bound": bound,
-            "solve_penalty": cell["solve_penalty"],
-            "mpc_settings": MPCSettings(horizon=cell["horizon"]),
-        },
+        env_kwargs=env_kwargs,
         algo=cell["algo"],
         total_timesteps=cell["timesteps"],
         n_envs=cell["n_envs"],
@@ -121,7 +150,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     )
     parser.add_argument("--env", default="etmpc_gym/TwoLinkArmTrigger-v0", help="a trigger environment id")
     parser.add_argument("--robot", default=None, help="robot name (default: the id's registered robot)")
-    parser.add_argument("--algo", choices=sorted(ALGORITHMS), default="ppo")
+    parser.add_argument("--algo", choices=ALGORITHM_NAMES, default="ppo")
     parser.add_argument("--timesteps", type=int, default=100_000, help="training steps per model")
     parser.add_argument("--solve-penalty", type=float, default=0.001, help="reward price of a solve")
     parser.add_argument("--sweep", type=float, nargs="+", default=None, help="solve penalties to train")
@@ -152,6 +181,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
     compare.parse_disturbance(args.disturbance)  # fails early, with the valid choices
     gym.spec(args.env)  # an unknown id fails here (gymnasium names the close matches)
+    robot, robot_kwarg = training_robot(args.env, args.robot)
+    require_rl("etmpc train")
+    backend_available(args.backend)
+    if args.workers is not None and args.workers < 1:
+        parser.error(f"--workers must be >= 1, got {args.workers}")
+    for spec in args.baselines:
+        agent_spec(spec, args.horizon)
+    output_dir(args.out)
     penalties = args.sweep if args.sweep else [args.solve_penalty]
     if args.quick:
         args.timesteps, args.n_envs, args.steps = 256, 1, 40
@@ -163,6 +200,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     cells = [
         {
             "env": args.env,
+            "robot": robot_kwarg,
             "algo": args.algo,
             "disturbance": args.disturbance,
             "solve_penalty": penalty,
@@ -212,8 +250,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         (args.out / "sweep.json").write_text(json.dumps({"models": trained}, indent=2))
         return {"models": trained}
 
+    from agents.learned import load_metadata
+
     start = time.perf_counter()
-    robot = args.robot or robot_of(args.env)
     evaluation = evaluate(
         models, robot, args.disturbance, args.baselines, args.test_seeds, args.steps, args.horizon, args.out
     )

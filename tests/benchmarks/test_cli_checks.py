@@ -1,0 +1,140 @@
+"""The command line checks every argument before any work starts: exit 2 and one clear line."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from benchmarks.checks import agent_spec, output_dir
+from benchmarks.cli import main
+
+
+def _run(capsys, *args: str) -> tuple[int, str]:
+    code = main(list(args))
+    return code, capsys.readouterr().err
+
+
+@pytest.mark.parametrize("command", ["paper", "compare", "speed", "throughput", "train"])
+def test_out_that_is_a_file(tmp_path, capsys, command) -> None:
+    if command == "train":
+        pytest.importorskip("stable_baselines3")
+    target = tmp_path / "results.txt"
+    target.write_text("not a folder")
+    code, err = _run(capsys, command, "--quick", "--out", str(target))
+    assert code == 2
+    assert (
+        err.strip()
+        == f"etmpc {command}: error: --out {target} is a file: pass a folder (it is created if missing)"
+    )
+
+
+def test_out_that_cannot_be_created(capsys) -> None:
+    code, err = _run(capsys, "paper", "--quick", "--out", "/proc/etmpc-gym-test/x")
+    assert code == 2 and len(err.strip().splitlines()) == 1
+    assert "--out /proc/etmpc-gym-test/x cannot be used as the output folder" in err
+
+
+@pytest.mark.parametrize(
+    ("agent", "message"),
+    [
+        ("et:1.5", r"agent 'et:1.5': sigma must be in \(0, 1\)"),
+        ("periodic:0", r"period must be an integer in \[1, N=20\]"),
+        ("periodic:2.5", "period must be an integer"),
+        ("threshold:-1", "threshold must be >= 0"),
+        ("random:2", r"probability must be in \[0, 1\]"),
+        ("et:abc", "'abc' is not a number"),
+        ("learned:/no/such/model", "no model at /no/such/model"),
+    ],
+)
+def test_bad_agent_values_fail_before_any_cell(tmp_path, capsys, agent, message) -> None:
+    import re
+
+    out = tmp_path / "cmp"
+    code, err = _run(capsys, "compare", "--quick", "--agents", agent, "--out", str(out))
+    assert code == 2 and len(err.strip().splitlines()) == 1, err
+    assert re.search(message, err), err
+    assert not (out / "cells").exists() or not list((out / "cells").iterdir())
+
+
+def test_good_agent_values_pass() -> None:
+    for spec in ("periodic:1", "periodic:20", "periodic", "et:0.5", "et", "threshold:0", "random:1"):
+        agent_spec(spec, 20)
+    agent_spec("newkind:whatever", 20)  # kinds it does not know are left to compare's own check
+
+
+def test_output_dir_creates_the_folder(tmp_path) -> None:
+    assert output_dir(tmp_path / "a" / "b").is_dir()
+    assert not list((tmp_path / "a" / "b").iterdir())  # the write test leaves nothing behind
+
+
+def test_workers_and_bound_are_checked(tmp_path, capsys) -> None:
+    code, _ = _run(capsys, "compare", "--quick", "--workers", "0", "--out", str(tmp_path / "w"))
+    assert code == 2
+    code, _ = _run(capsys, "paper", "--bound", "-1", "--out", str(tmp_path / "p"))
+    assert code == 2
+
+
+WITHOUT_RL = textwrap.dedent(
+    """\
+    import sys
+    sys.modules["torch"] = None  # `import torch` raises ImportError, as without the 'rl' extra
+    sys.modules["stable_baselines3"] = None
+    from benchmarks.cli import main
+    sys.exit(main(sys.argv[1:]))
+    """
+)
+
+
+def _without_rl(*args: str) -> subprocess.CompletedProcess:
+    root = Path(__file__).resolve().parents[2]
+    return subprocess.run(
+        [sys.executable, "-c", WITHOUT_RL, *args], capture_output=True, text=True, timeout=300, cwd=root
+    )
+
+
+def test_without_the_rl_extra_help_works_and_errors_name_the_extra(tmp_path) -> None:
+    helped = _without_rl("train", "--help")
+    assert helped.returncode == 0 and "--algo" in helped.stdout, helped.stderr[-1500:]
+    trained = _without_rl("train", "--quick", "--out", str(tmp_path / "t"))
+    assert trained.returncode == 2, trained.stderr[-1500:]
+    assert "needs the 'rl' extra" in trained.stderr and "pip install -e '.[rl]'" in trained.stderr
+    assert len(trained.stderr.strip().splitlines()) == 1
+    model = tmp_path / "model"
+    model.mkdir()
+    compared = _without_rl("compare", "--quick", "--agents", f"learned:{model}", "--out", str(tmp_path / "c"))
+    assert compared.returncode == 2 and "needs the 'rl' extra" in compared.stderr, compared.stderr[-1500:]
+    assert not (tmp_path / "c" / "cells").exists() or not list((tmp_path / "c" / "cells").iterdir())
+
+
+def test_train_robot_is_checked_against_the_environment(tmp_path, capsys) -> None:
+    pytest.importorskip("stable_baselines3")
+    code, err = _run(capsys, "train", "--quick", "--robot", "ur5", "--out", str(tmp_path / "a"))
+    assert code == 2 and "--env etmpc_gym/ManipulatorTrigger-v0 --robot ur5" in err
+    code, err = _run(
+        capsys, "train", "--quick", "--env", "etmpc_gym/ManipulatorTrigger-v0", "--out", str(tmp_path / "b")
+    )
+    assert code == 2 and "pass --robot" in err
+    code, err = _run(
+        capsys,
+        "train",
+        "--quick",
+        "--env",
+        "etmpc_gym/ManipulatorTrigger-v0",
+        "--robot",
+        "r2d2",
+        "--out",
+        str(tmp_path / "c"),
+    )
+    assert code == 2 and "r2d2" in err
+
+
+def test_algorithm_names_match_the_learned_module() -> None:
+    pytest.importorskip("stable_baselines3")
+    from agents.learned import ALGORITHMS
+    from benchmarks.train_trigger import ALGORITHM_NAMES
+
+    assert tuple(sorted(ALGORITHMS)) == ALGORITHM_NAMES
