@@ -65,7 +65,12 @@ def run_episode(env: Any, agent: Any, seed: int, steps: int | None = None) -> Ep
 
 
 def summarize(log: EpisodeLog, periodic: EpisodeLog | None = None) -> dict[str, float]:
-    """The comparison metrics of one episode (against the periodic NMPC run when given)."""
+    """The comparison metrics of one episode (against the periodic NMPC run when given).
+
+    Against periodic NMPC, `solves_saved_pct` and `cost_ratio` compare totals when both episodes have
+    the same length, and per step (solves per step, cost per step) when they do not (an episode that
+    ended early, e.g. diverged, must not look cheap); `unequal_length` flags those rows.
+    """
     a = log.as_arrays()
     n = len(a["distance"])
     solves = int(a["solved"].sum())
@@ -92,6 +97,10 @@ def summarize(log: EpisodeLog, periodic: EpisodeLog | None = None) -> dict[str, 
     }
     if periodic is not None:
         p = summarize(periodic)
-        out["solves_saved_pct"] = 100.0 * (1 - solves / p["solves"]) if p["solves"] else math.nan
-        out["cost_ratio"] = cost / p["cost"] if p["cost"] > 0 else math.nan
+        unequal = n != p["steps"]
+        # Per step when the lengths differ (the factors cancel when they are equal).
+        scale = p["steps"] / n if unequal and n else 1.0
+        out["unequal_length"] = unequal
+        out["solves_saved_pct"] = 100.0 * (1 - scale * solves / p["solves"]) if p["solves"] else math.nan
+        out["cost_ratio"] = scale * cost / p["cost"] if p["cost"] > 0 and n else math.nan
     return out

@@ -272,18 +272,21 @@ def aggregate(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
 def markdown(table: list[dict[str, Any]], study: dict | None) -> str:
     """The comparison table (and the rule study) in Markdown."""
     lines = [
-        "| robot | disturbance | agent | solves | saved vs periodic | cost ratio | RMSE | ultimate bound | "
-        "violations | max violation | solve ms (mean / p95) | failures | steps between solves (mean / min) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| robot | disturbance | agent | episode length | solves | saved vs periodic | cost ratio | RMSE | "
+        "ultimate bound | violations | max violation | solve ms (mean / p95) | failures | "
+        "steps between solves (mean / min) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in table:
         cells = [
             r["robot"],
             r["disturbance"],
             r["agent"],
+            f"{r['steps']:.0f}",
             f"{r['solves']:.1f}",
-            f"{r['solves_saved_pct']:.1f} %",
-            f"{r['cost_ratio']:.4f}",
+            # per step when the episode's length differs from periodic's (`summarize`), marked *
+            f"{r['solves_saved_pct']:.1f} %{' *' if r.get('unequal_length') else ''}",
+            f"{r['cost_ratio']:.4f}{' *' if r.get('unequal_length') else ''}",
             f"{r['rmse']:.3f}",
             f"{r['ultimate_bound']:.2e}",
             f"{r['violations']:.1f}",
@@ -293,6 +296,8 @@ def markdown(table: list[dict[str, Any]], study: dict | None) -> str:
             f"{r['mean_steps_between_solves']:.2f} / {r['min_steps_between_solves']:.0f}",
         ]
         lines.append("| " + " | ".join(cells) + " |")
+    if any(r.get("unequal_length") for r in table):
+        lines += ["", "\\* an episode of another length than periodic NMPC's: compared per step."]
     if study:
         lines += ["", "Rule study (two_link, perturbed, sigma = 0.5):", ""]
         lines += [f"- {k}: {v:.3g}" for k, v in study["terms"].items()]
