@@ -24,6 +24,7 @@ import math
 import warnings
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -207,7 +208,7 @@ def write(result: dict, out: Path) -> list[Path]:
 
     serialisable = {k: v for k, v in result.items() if k != "logs"}
     paths.append(out / "paper_example.json")
-    paths[-1].write_text(json.dumps(serialisable, indent=2, default=float))
+    paths[-1].write_text(json.dumps(json_safe(serialisable), indent=2, allow_nan=False))
     paths.append(out / "paper_example.md")
     paths[-1].write_text(markdown(result))
     return paths
@@ -239,6 +240,23 @@ def markdown(result: dict) -> str:
         f"(the perturbed run uses {result['config']['disturbance_bound']:g}).",
     ]
     return "\n".join(lines) + "\n"
+
+
+def json_safe(value: Any) -> Any:
+    """`value` for strict JSON (`NaN` is not JSON).
+
+    `nan` (e.g. `L_E`, not estimated in discrete time) becomes `null`, `+-inf` the strings `"inf"` /
+    `"-inf"`, numpy values Python ones.
+    """
+    if isinstance(value, dict):
+        return {str(k): json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_safe(v) for v in value]
+    if isinstance(value, np.ndarray | np.generic):
+        return json_safe(value.tolist())
+    if isinstance(value, float) and not math.isfinite(value):
+        return None if math.isnan(value) else ("inf" if value > 0 else "-inf")
+    return value
 
 
 def main(argv: list[str] | None = None) -> dict:

@@ -1,6 +1,10 @@
 from __future__ import annotations
 
+import json
+import math
+
 import numpy as np
+import pytest
 
 from benchmarks.paper_example import PaperExample, run, write
 
@@ -19,3 +23,14 @@ def test_paper_example_end_to_end(tmp_path) -> None:
     for name in ("fig1_distance.png", "fig2_triggers.png", "paper_example.csv", "paper_example.md"):
         assert (tmp_path / name).stat().st_size > 0
     assert len(paths) == 6
+    # strict JSON: L_E is NaN in discrete time and must not be written as NaN
+    text = (tmp_path / "paper_example.json").read_text()
+    data = json.loads(text, parse_constant=lambda c: pytest.fail(f"{c} is not JSON"))
+    assert "NaN" not in text and data
+
+
+def test_json_safe() -> None:
+    from benchmarks.paper_example import json_safe
+
+    value = {"a": math.nan, "b": [math.inf, -math.inf, np.float64(1.5)], "c": np.array([1, 2])}
+    assert json_safe(value) == {"a": None, "b": ["inf", "-inf", 1.5], "c": [1, 2]}
