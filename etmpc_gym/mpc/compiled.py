@@ -3,7 +3,7 @@
 CasADi's own `jit` recompiles in every process (17-66 s per solver measured here) and keeps no cache.
 `compiled_nlpsol` generates the C code of the NLP's functions (`generate_dependencies`), compiles it with
 the system C compiler into `$ETMPC_GYM_CACHE/nlp/<name>_<hash>.so` (the hash covers the generated source,
-the flags and the CasADi version), and loads the solver from the library. The write is atomic (temporary
+the flags, the compiler command and the CasADi version), and loads the solver from the library. The write is atomic (temporary
 file, fsync, `os.replace`, then an integrity record of its size and sha256, `etmpc_gym.cache`), and a
 cached library is loaded only after it matches that record: a truncated or damaged one is deleted and
 compiled again, with a `CacheWarning`, instead of failing to load (or crashing the process with SIGBUS).
