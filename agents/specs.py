@@ -131,7 +131,7 @@ def parse_agent_spec(text: str) -> AgentSpec:
         if not raw:
             raise ValueError(f"learned agents need a model folder: learned:PATH (got {text!r})")
         if not Path(raw).exists():
-            raise ValueError(f"no learned model at {raw!r} (agent {text!r})")
+            raise ValueError(f"agent {text!r}: no model at {raw} (a run folder, best/, final/ or a .zip)")
         return AgentSpec(text, kind, (), raw, tuple(sorted(env.items())))
     return AgentSpec(text, kind, _values(text, kind, raw), None, tuple(sorted(env.items())))
 
@@ -158,18 +158,18 @@ def _values(text: str, kind: str, raw: str) -> tuple[float, ...]:
     try:
         numbers = [float(p) for p in parts]
     except ValueError:
-        raise ValueError(f"the values of agent {text!r} must be numbers") from None
+        raise ValueError(f"agent {text!r}: {raw!r} is not a number") from None
     values = (*numbers, *defaults[len(numbers) :])
     if not all(math.isfinite(v) for v in values):
         raise ValueError(f"the values of agent {text!r} must be finite")
     first = values[0]
     checks = {
-        "periodic": (first >= 1 and first == int(first), "the period K must be an integer >= 1"),
-        "et": (0 < first < 1, "sigma must be in (0, 1)"),
-        "et_continuous": (0 < first < 1, "sigma must be in (0, 1)"),
+        "periodic": (first >= 1 and first == int(first), "the period must be an integer >= 1"),
+        "et": (0 < first < 1, "sigma must be in (0, 1), e.g. et:0.5"),
+        "et_continuous": (0 < first < 1, "sigma must be in (0, 1), e.g. et_continuous:0.5"),
         "cost": (first > 0 and values[-1] >= 0, "sigma must be > 0 and the level >= 0"),
-        "threshold": (first >= 0, "the threshold must be >= 0"),
-        "random": (0 <= first <= 1, "the probability must be in [0, 1]"),
+        "threshold": (first >= 0, "the threshold must be >= 0, e.g. threshold:0.01"),
+        "random": (0 <= first <= 1, "the probability must be in [0, 1], e.g. random:0.3"),
     }
     ok, rule = checks[kind]
     if not ok:

@@ -39,6 +39,7 @@ import numpy as np
 
 import etmpc_gym  # noqa: F401  (registers the environments)
 from agents.specs import parse_agent_spec
+from benchmarks.checks import agent_spec, backend_available, output_dir
 from benchmarks.common import EpisodeLog, run_episode, summarize
 from benchmarks.sweep import BACKENDS, run_sweep
 from etmpc_gym.mpc.settings import MPCSettings
@@ -191,7 +192,7 @@ def compare(
     """
     agents = [BASELINE, *[a for a in agents if a != BASELINE]]
     for spec in agents:  # bad specs fail here, with the valid choices, before any worker starts
-        parse_agent_spec(spec)
+        agent_spec(spec, settings.horizon)  # its values and options too (et:1.5, periodic:0, a missing model)
     for disturbance in disturbances:
         parse_disturbance(disturbance)
     for robot in robots:
@@ -247,9 +248,9 @@ def aggregate(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
 def markdown(table: list[dict[str, Any]]) -> str:
     """The comparison table in Markdown."""
     lines = [
-        "| robot | disturbance | agent | solves | saved vs periodic | cost ratio | RMSE | ultimate bound | "
-        "violations | max violation | solve ms (mean / p95) | check ms per step | failures | "
-        "steps between solves (mean / min) | episode length |",
+        "| robot | disturbance | agent | episode length | solves | saved vs periodic | cost ratio | RMSE | "
+        "ultimate bound | violations | max violation | solve ms (mean / p95) | check ms per step | failures | "
+        "steps between solves (mean / min) |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in table:
@@ -257,9 +258,11 @@ def markdown(table: list[dict[str, Any]]) -> str:
             r["robot"],
             r["disturbance"],
             r["agent"],
+            f"{r['steps']:.0f}",
             f"{r['solves']:.1f}",
-            f"{r['solves_saved_pct']:.1f} %",
-            f"{r['cost_ratio']:.4f}",
+            # per step when the episode's length differs from periodic's (`summarize`), marked *
+            f"{r['solves_saved_pct']:.1f} %{' *' if r.get('unequal_length') else ''}",
+            f"{r['cost_ratio']:.4f}{' *' if r.get('unequal_length') else ''}",
             f"{r['rmse']:.3f}",
             f"{r['ultimate_bound']:.2e}",
             f"{r['violations']:.1f}",
@@ -268,9 +271,10 @@ def markdown(table: list[dict[str, Any]]) -> str:
             f"{1e3 * r['check_time_mean']:.3f}",
             f"{r['solve_failures']:.1f}",
             f"{r['mean_steps_between_solves']:.2f} / {r['min_steps_between_solves']:.0f}",
-            f"{r['steps']:.0f}",
         ]
         lines.append("| " + " | ".join(cells) + " |")
+    if any(r.get("unequal_length") for r in table):
+        lines += ["", "\\* an episode of another length than periodic NMPC's: compared per step."]
     return "\n".join(lines) + "\n"
 
 
@@ -349,6 +353,10 @@ def main(argv: list[str] | None = None) -> dict:
         args.seeds, args.steps = args.seeds[:1], 60
     if args.steps < 1 or args.horizon < 1:
         parser.error("--steps and --horizon must be >= 1")
+    if args.workers is not None and args.workers < 1:
+        parser.error(f"--workers must be >= 1, got {args.workers}")
+    output_dir(args.out)  # a file, or a folder that cannot be written, fails now and not after the sweep
+    backend_available(args.backend)
     settings = MPCSettings(horizon=args.horizon)
     learned = [_learned_spec(path) for path in args.learned]
     args.agents = [*args.agents, *learned]

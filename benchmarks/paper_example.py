@@ -24,12 +24,14 @@ import math
 import warnings
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
 import etmpc_gym  # noqa: F401  (registers the environments)
 from agents import EventTriggeredMPC, PeriodicMPC
+from benchmarks.checks import output_dir
 from benchmarks.common import EpisodeLog, run_episode, summarize
 from etmpc_gym.mpc.settings import MPCSettings
 
@@ -206,7 +208,7 @@ def write(result: dict, out: Path) -> list[Path]:
 
     serialisable = {k: v for k, v in result.items() if k != "logs"}
     paths.append(out / "paper_example.json")
-    paths[-1].write_text(json.dumps(serialisable, indent=2, default=float))
+    paths[-1].write_text(json.dumps(json_safe(serialisable), indent=2, allow_nan=False))
     paths.append(out / "paper_example.md")
     paths[-1].write_text(markdown(result))
     return paths
@@ -240,6 +242,23 @@ def markdown(result: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def json_safe(value: Any) -> Any:
+    """`value` for strict JSON (`NaN` is not JSON).
+
+    `nan` (e.g. `L_E`, not estimated in discrete time) becomes `null`, `+-inf` the strings `"inf"` /
+    `"-inf"`, numpy values Python ones.
+    """
+    if isinstance(value, dict):
+        return {str(k): json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_safe(v) for v in value]
+    if isinstance(value, np.ndarray | np.generic):
+        return json_safe(value.tolist())
+    if isinstance(value, float) and not math.isfinite(value):
+        return None if math.isnan(value) else ("inf" if value > 0 else "-inf")
+    return value
+
+
 def main(argv: list[str] | None = None) -> dict:
     """Run the example and write its outputs."""
     parser = argparse.ArgumentParser(
@@ -256,6 +275,9 @@ def main(argv: list[str] | None = None) -> dict:
         parser.error(f"--sigma must be in (0, 1), got {args.sigma}")
     if args.steps < 1:
         parser.error(f"--steps must be >= 1, got {args.steps}")
+    if not (math.isfinite(args.bound) and args.bound >= 0):
+        parser.error(f"--bound must be finite and >= 0, got {args.bound}")
+    output_dir(args.out)  # before the runs, not after them
     steps = 40 if args.quick else args.steps
     config = PaperExample(steps=steps, seed=args.seed, sigma=args.sigma, disturbance_bound=args.bound)
     result = run(config)

@@ -28,7 +28,7 @@ def test_defaults_values_and_options() -> None:
     [
         ("magic:1", "unknown agent 'magic:1'"),
         ("et:1.5", "sigma must be in"),
-        ("et:abc", "must be numbers"),
+        ("et:abc", "is not a number"),
         ("periodic:2.5", "integer >= 1"),
         ("periodic:0", "integer >= 1"),
         ("random:2", r"\[0, 1\]"),
@@ -41,7 +41,7 @@ def test_defaults_values_and_options() -> None:
         ("et:0.5@feedback+open_loop", "sets hold twice"),
         ("et_continuous:0.5@discrete", "continuous time model"),
         ("learned:", "model folder"),
-        ("learned:/no/such/folder", "no learned model"),
+        ("learned:/no/such/folder", "no model at"),
         ("", "non-empty"),
     ],
 )

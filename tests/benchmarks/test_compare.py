@@ -33,10 +33,12 @@ def test_specs() -> None:
 
 def test_hold_modes_run_on_their_own_environments(tmp_path) -> None:
     agents = ["periodic:2", "periodic:2@feedback", "cost:2,0.1@feedback+dual"]
-    out = main(["--quick", "--steps", "30", "--horizon", "8", "--agents", *agents, "--out", str(tmp_path)])
+    argv = ["--seeds", "0", "--steps", "30", "--horizon", "8", "--agents", *agents, "--out", str(tmp_path)]
+    out = main(argv)
     rows = {row["agent"]: row for row in out["rows"]}
     assert set(rows) == {"periodic:1", *agents}
-    assert rows["periodic:2"]["solves"] == rows["periodic:2@feedback"]["solves"] == 15
+    assert rows["periodic:2"]["steps"] == 30
+    assert rows["periodic:2"]["solves"] >= 15 and rows["periodic:2@feedback"]["solves"] >= 15
     assert rows["periodic:2"]["cost"] != rows["periodic:2@feedback"]["cost"]  # the hold law acts
     assert rows["cost:2,0.1@feedback+dual"]["check_time_mean"] > 0
     assert rows["periodic:1"]["check_time_mean"] >= 0

@@ -42,8 +42,8 @@ def test_feedback_hold_with_zero_gains_is_the_open_loop_hold() -> None:
     feedback = _make(hold="feedback", **kwargs)
     analyse = feedback.unwrapped.analyzer.analyse
 
-    def zero_gains(x, u):
-        bounds = analyse(x, u)
+    def zero_gains(x, u, feedback=False):  # the actions are given: the rules' bounds do not matter here
+        bounds = analyse(x, u, feedback=feedback)
         return dataclasses.replace(bounds, gains=np.zeros_like(bounds.gains))
 
     feedback.unwrapped.analyzer.analyse = zero_gains

@@ -1,0 +1,91 @@
+"""Checks of the command line's arguments, run before any work starts.
+
+Each check raises `ValueError` (or gymnasium's `DependencyNotInstalled` for a missing extra) with one line
+that names the argument, what was wrong and what is allowed; `etmpc` turns it into exit code 2.
+"""
+
+from __future__ import annotations
+
+import importlib
+import tempfile
+from pathlib import Path
+
+__all__ = ["RL_EXTRA", "agent_spec", "backend_available", "output_dir", "require_rl"]
+
+#: How to install the extra of the learned triggers.
+RL_EXTRA = "pip install -e '.[rl]'"
+
+
+def output_dir(path: Path | str, flag: str = "--out") -> Path:
+    """Create the output folder `path` now and make sure files can be written into it.
+
+    Raises:
+        ValueError: `path` is a file, cannot be created, or is not writable.
+    """
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise ValueError(f"{flag} {path} is a file: pass a folder (it is created if missing)")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=path, prefix=".write-test-"):
+            pass
+    except OSError as err:
+        raise ValueError(
+            f"{flag} {path} cannot be used as the output folder ({err.strerror or err}): "
+            "pass a writable folder"
+        ) from None
+    return path
+
+
+def require_rl(what: str) -> None:
+    """Make sure the `rl` extra (stable-baselines3, torch) imports.
+
+    Raises:
+        gymnasium.error.DependencyNotInstalled: It does not; the message names the extra to install.
+    """
+    from gymnasium.error import DependencyNotInstalled
+
+    for module in ("torch", "stable_baselines3"):
+        try:
+            importlib.import_module(module)
+        except ImportError as err:
+            raise DependencyNotInstalled(
+                f"{what} needs the 'rl' extra (stable-baselines3 and torch), which is not installed "
+                f"({err}): {RL_EXTRA}"
+            ) from None
+
+
+def backend_available(backend: str) -> None:
+    """Make sure the sweep backend's package imports (`ray` needs the `distributed` extra).
+
+    Raises:
+        ValueError: It does not.
+    """
+    if backend != "ray":
+        return
+    try:
+        importlib.import_module("ray")
+    except ImportError as err:
+        raise ValueError(
+            f"--backend ray needs the 'distributed' extra ({err}): pip install -e '.[distributed]'"
+        ) from None
+
+
+def agent_spec(spec: str, horizon: int) -> None:
+    """Check an agent spec completely, with what depends on the run.
+
+    `agents.specs.parse_agent_spec` checks the kind, values and options; here also a period `K <= N`, and
+    the `rl` extra for `learned:` agents.
+
+    Raises:
+        ValueError: An unknown kind or option, a value outside its range (the message names the spec and
+            what is allowed), a missing model.
+        gymnasium.error.DependencyNotInstalled: `learned:` without the `rl` extra.
+    """
+    from agents.specs import parse_agent_spec
+
+    parsed = parse_agent_spec(spec)
+    if parsed.kind == "periodic" and parsed.values[0] > horizon:
+        raise ValueError(f"agent {spec!r}: the period must be an integer in [1, N={horizon}]")
+    if parsed.kind == "learned":
+        require_rl(f"agent {spec!r}")
