@@ -249,8 +249,8 @@ def markdown(table: list[dict[str, Any]]) -> str:
     """The comparison table in Markdown."""
     lines = [
         "| robot | disturbance | agent | episode length | solves | saved vs periodic | cost ratio | RMSE | "
-        "ultimate bound | violations | max violation | solve ms (mean / p95) | check ms per step | failures | "
-        "steps between solves (mean / min) |",
+        "ultimate bound | violations | max violation | solve ms (mean / p95) | check ms per step | "
+        "failures | steps between solves (mean / min) |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in table:
