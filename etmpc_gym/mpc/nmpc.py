@@ -15,10 +15,16 @@ time `r_j = gamma(j dt)` of (5). A Pontryagin difference of a box and a Euclidea
 the radius.
 
 The problem is a multiple-shooting NLP with the variables interleaved `x_0, u_0, x_1, ..., x_N` and `x_0`
-fixed by its bounds. The default backend is CasADi's `sqpmethod` with the `qrqp` QP solver and a constant
-Gauss-Newton Hessian (the Hessian of the quadratic cost; the dynamics' curvature is ignored), full steps
-(a warm solve is one iteration), warm-started from the previous solution shifted by the steps elapsed,
-primal and dual; a solve that fails is retried with a line search. The horizon is one RK4 step mapped N
+fixed by its bounds. The default backend is CasADi's `sqpmethod` with a constant Gauss-Newton Hessian
+(the Hessian of the quadratic cost; the dynamics' curvature is ignored), full steps (a warm solve is one
+step, then a linearisation that confirms convergence), warm-started from the previous solution shifted
+by the steps elapsed, primal and dual; a solve that fails is retried with a line search.
+Its QP solver is `qrqp` (dense
+active-set, the reference) or `hpipm` (`MPCSettings.qp_solver`: the Riccati-structured interior point of
+HPIPM on the stage structure, linear in `N`; same closed loop to rounding). With `real_time_iteration`, a
+warm solve is one Gauss-Newton step: one linearisation and one QP in a single compiled call
+(`_RealTimeIteration`), about half the work of a warm full solve (which linearises again to check
+convergence); a step whose QP fails is replaced by a full solve. The horizon is one RK4 step mapped N
 times, its NLP functions are compiled to C once and cached on disk (`etmpc_gym.mpc.compiled`), and the
 solver is called through CasADi's buffer interface. Measured here (N = 20, warm median of the solver's
 own time): 0.3 ms on the 2-link arm, 3-4 ms on UR5, 4-6 ms on Panda (`benchmarks/solver_speed.py`).
@@ -50,9 +56,8 @@ logger = logging.getLogger(__name__)
 
 
 # sqpmethod statuses that still leave a usable iterate when it is feasible (checked in `solve`): at a
-# converged point the step can shrink below its floor; a real-time iteration stops at one iteration.
+# converged point the step can shrink below its floor.
 _ACCEPTABLE = ("Search_Direction_Becomes_Too_Small",)
-_ACCEPTABLE_RTI = (*_ACCEPTABLE, "Maximum_Iterations_Exceeded")
 
 
 @dataclass(frozen=True, eq=False)
@@ -306,7 +311,7 @@ class RobustNMPC:
         start = time.perf_counter()
         self.build_log: dict[str, Any] = {}
         self._solver = self._make_solver(nlp, s.max_iter, fast=True)
-        self._rti_solver = self._make_solver(nlp, 1, fast=True) if s.real_time_iteration else None
+        self._rti_solver = self._make_rti(nlp) if s.real_time_iteration else None
         # Full steps (no line search) make warm solves one iteration long; when that fails, the same
         # problem is retried with a line search (interpreted: it is rarely needed).
         self._fallback = self._make_solver(nlp, s.max_iter, fast=False) if s.backend == "sqp" else None
@@ -333,6 +338,40 @@ class RobustNMPC:
             ["hess_gamma_x_x"],
         )
 
+    def _make_rti(self, nlp: dict[str, Any]) -> _RealTimeIteration:
+        """The real-time iteration: one Gauss-Newton SQP step, one linearisation and one QP."""
+        hessian = self._gauss_newton_hessian(nlp)(np.zeros(self._n_w), [], 1.0, np.zeros(self._n_g))
+        return _RealTimeIteration(
+            nlp,
+            ca.DM(hessian),
+            self.settings.qp_solver,
+            self._qp_options(),
+            self.settings.compile,
+            10 * self.settings.tol,
+        )
+
+    def _qp_options(self) -> dict[str, Any]:
+        """Options of the QP solver `settings.qp_solver` (for `sqpmethod`'s `qpsol_options` and `conic`).
+
+        hpipm gets the stage structure of the interleaved NLP explicitly: `N` stages of `nx` states and
+        `nu` inputs, then the terminal state (`nu_N = 0`); the gap rows `x_{k+1} - F(x_k, u_k)` are its
+        dynamics (their `+I` block on `x_{k+1}` is read from the Jacobian), and the only general
+        constraint is the terminal set's `V(x_N) <= alpha_v` on the last stage (`ng_N = 1`). `x_0` stays
+        a stage-0 state fixed by equal bounds, as the NLP has it.
+        """
+        s, nx, nu = self.settings, self.robot.nx, self.robot.nu
+        n = s.horizon
+        if s.qp_solver == "hpipm":
+            return {
+                "N": n,
+                "nx": [nx] * (n + 1),
+                "nu": [nu] * n + [0],
+                "ng": [0] * n + [1 if s.terminal == "set" else 0],
+                "hpipm": {"mode": "speed"},
+                "error_on_fail": False,
+            }
+        return {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False}
+
     def _make_solver(self, nlp: dict[str, Any], max_iter: int, fast: bool) -> _BufferedSolver:
         s = self.settings
         if s.backend == "ipopt":
@@ -348,13 +387,8 @@ class RobustNMPC:
             }
             return _BufferedSolver(ca.nlpsol("nmpc", "ipopt", nlp, options))
         options = {
-            "qpsol": "qrqp",
-            "qpsol_options": {
-                "print_iter": False,
-                "print_header": False,
-                "print_info": False,
-                "error_on_fail": False,
-            },
+            "qpsol": s.qp_solver,
+            "qpsol_options": self._qp_options(),
             "hess_lag": self._gauss_newton_hessian(nlp),
             "max_iter": max_iter,
             "tol_pr": s.tol,
@@ -409,6 +443,11 @@ class RobustNMPC:
         try:
             stats, solver_time = solver.solve(guess, self._bounds, self._x_index[0], x)
             success, status = self._judge(solver, stats)
+            if not success and solver is self._rti_solver:  # the step's QP failed: a full solve
+                stats, more = self._solver.solve(guess, self._bounds, self._x_index[0], x)
+                solver_time += more
+                solver = self._solver
+                success, status = self._judge(solver, stats)
             if not success and self._fallback is not None and solver is not self._rti_solver:
                 stats, more = self._fallback.solve(guess, self._bounds, self._x_index[0], x)
                 solver_time += more
@@ -440,13 +479,12 @@ class RobustNMPC:
             solver_time=solver_time,
         )
 
-    def _judge(self, solver: _BufferedSolver, stats: dict[str, Any]) -> tuple[bool, str]:
+    def _judge(self, solver: _BufferedSolver | _RealTimeIteration, stats: dict[str, Any]) -> tuple[bool, str]:
         status = str(stats.get("return_status", "unknown"))
         success = bool(stats.get("success", False))
-        if not success and solver is self._rti_solver:
-            # A real-time iteration stops after one QP by design; its iterate is the plan.
-            success = status in _ACCEPTABLE_RTI
-        elif not success and self.settings.backend == "sqp" and status in _ACCEPTABLE:
+        if solver is self._rti_solver:
+            return success, status  # the step's QP solved: its iterate is the plan
+        if not success and self.settings.backend == "sqp" and status in _ACCEPTABLE:
             success = self._feasible(solver.outputs["g"], solver.outputs["x"])
         return success, status
 
@@ -573,3 +611,99 @@ class _BufferedSolver(BufferedFunction):
         self()
         elapsed = time.perf_counter() - start
         return self.buffer.stats(), elapsed
+
+
+class _RealTimeIteration(BufferedFunction):
+    """One full Gauss-Newton SQP step from the warm start: one linearisation, one QP, no convergence check.
+
+    `sqpmethod` with `max_iter = 1` linearises twice (before the step, and after it to report the
+    convergence measures), which made a real-time iteration cost as much as a warm full solve (that
+    converges after one step too). Here one CasADi function takes the inputs of an `nlpsol` (`x0`,
+    `lam_x0`, `lam_g0`, `lbx`, `ubx`, `lbg`, `ubg`) and returns its outputs: it linearises the NLP at
+    `x0` (`g`, `grad f`, `jac g`, `f`: one compiled function), solves the QP for the step `dw` with the
+    constant Gauss-Newton Hessian (`conic` with the solver of `MPCSettings.qp_solver`, warm-started with
+    the multipliers), and returns `x0 + dw` with the QP's multipliers and the exact cost (`f` is
+    quadratic: `f(w + dw) = f(w) + grad f' dw + dw' H dw / 2`). The QP is embedded in the function
+    (called on its work vectors, as `sqpmethod` calls it) and the whole step goes through one buffer call.
+    Its `g` output is the linearised `g + jac g dw`; `solve` judges the step by it (finite, within the
+    bounds to `tol`) since the QP's own status does not reach the buffer.
+    """
+
+    def __init__(
+        self,
+        nlp: dict[str, Any],
+        hessian: ca.DM,
+        qp_solver: str,
+        qp_options: dict[str, Any],
+        compile: bool,
+        tol: float,
+    ) -> None:
+        w, f, g = nlp["x"], nlp["f"], nlp["g"]
+        jac = ca.jacobian(g, w)
+        linearise = ca.Function(
+            "nmpc_linearise", [w], [g, ca.gradient(f, w), jac, f], ["w"], ["g", "grad_f", "jac_g", "f"]
+        )
+        if compile:
+            from etmpc_gym.mpc.compiled import compiled_function
+
+            linearise = compiled_function(linearise)
+        qp = ca.conic("nmpc_rti_qp", qp_solver, {"h": hessian.sparsity(), "a": jac.sparsity()}, qp_options)
+        names = ("x0", "lam_x0", "lam_g0", "lbx", "ubx", "lbg", "ubg")
+        n_w, n_g = int(w.numel()), int(g.numel())
+        args = {name: ca.MX.sym(name, n_g if name in ("lam_g0", "lbg", "ubg") else n_w) for name in names}
+        w0 = args["x0"]
+        g0, grad, jac_value, f0 = linearise(w0)
+        sol = qp(
+            h=ca.MX(hessian),
+            g=grad,
+            a=jac_value,
+            lba=args["lbg"] - g0,
+            uba=args["ubg"] - g0,
+            lbx=args["lbx"] - w0,
+            ubx=args["ubx"] - w0,
+            x0=ca.MX.zeros(n_w),
+            lam_x0=args["lam_x0"],
+            lam_a0=args["lam_g0"],
+        )
+        step = sol["x"]
+        outputs = {
+            "x": w0 + step,
+            "f": f0 + sol["cost"],
+            "g": g0 + ca.mtimes(jac_value, step),
+            "lam_x": sol["lam_x"],
+            "lam_g": sol["lam_a"],
+        }
+        super().__init__(
+            ca.Function("nmpc_rti", [args[n] for n in names], list(outputs.values()), names, list(outputs))
+        )
+        self.tol = tol
+
+    def solve(
+        self,
+        guess: dict[str, np.ndarray],
+        bounds: dict[str, np.ndarray],
+        x0_index: np.ndarray,
+        x0: np.ndarray,
+    ) -> tuple[dict[str, Any], float]:
+        """One step from `guess["x0"]` (with `x_0` fixed to `x0`); return a status and the seconds."""
+        for name, value in guess.items():
+            self.inputs[name][:] = value
+        for name, value in bounds.items():
+            self.inputs[name][:] = value
+        self.inputs["lbx"][x0_index] = x0
+        self.inputs["ubx"][x0_index] = x0
+        start = time.perf_counter()
+        self()
+        elapsed = time.perf_counter() - start
+        out, tol = self.outputs, self.tol
+        w, g = out["x"], out["g"]
+        ok = bool(
+            np.all(np.isfinite(w))
+            and np.all(np.isfinite(out["lam_g"]))
+            and np.all(w >= bounds["lbx"] - tol)
+            and np.all(w <= bounds["ubx"] + tol)
+            and np.all(g >= bounds["lbg"] - tol)
+            and np.all(g <= bounds["ubg"] + tol)
+        )
+        status = "RTI_Step" if ok else "RTI_Step_Infeasible"
+        return {"success": ok, "return_status": status, "iter_count": 1}, elapsed

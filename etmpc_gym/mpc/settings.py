@@ -9,12 +9,16 @@ import numpy as np
 
 from etmpc_gym._validation import spd_matrix
 
-__all__ = ["BACKENDS", "REGIONS", "TERMINALS", "MPCSettings"]
+__all__ = ["BACKENDS", "QP_SOLVERS", "REGIONS", "TERMINALS", "MPCSettings"]
 
 #: Solver backends: `"sqp"` (CasADi sqpmethod + the qrqp active-set QP, with the constant Gauss-Newton
 #: Hessian of the quadratic cost; the fast default) and `"ipopt"` (interior point with the exact Hessian;
 #: the robust reference).
 BACKENDS = ("sqp", "ipopt")
+#: QP solvers of the `"sqp"` backend: `"qrqp"` (CasADi's dense-algebra active-set solver over all
+#: `N (nx + nu) + nx` variables; the reference) and `"hpipm"` (the interior-point solver of HPIPM on the
+#: stage structure `x_0, u_0, x_1, ...`, a Riccati recursion linear in `N`; shipped with CasADi).
+QP_SOLVERS = ("qrqp", "hpipm")
 #: Terminal ingredients: `"set"` (cost V and constraint V <= alpha_v, the paper's (23d)), `"cost"` (V only),
 #: `"none"`.
 TERMINALS = ("set", "cost", "none")
@@ -41,9 +45,12 @@ class MPCSettings:
         Q: State weight (SPD, `(nx, nx)` or its diagonal); `None` takes `etmpc_gym.cost.default_weights`.
         R: Input weight (SPD); `None` takes the default.
         backend: One of `BACKENDS`.
+        qp_solver: One of `QP_SOLVERS` (`"sqp"` only; ignored by `"ipopt"`).
         tol: Convergence tolerance of the solver (> 0).
         max_iter: Iteration limit of a solve (>= 1).
-        real_time_iteration: Warm solves take a single SQP iteration (`"sqp"` only); the first is full.
+        real_time_iteration: Warm solves take a single Gauss-Newton SQP step, one linearisation and one
+            QP, without a convergence check (`"sqp"` only); the first solve, and any whose step fails, is
+            full.
         terminal: One of `TERMINALS`.
         robust: Tighten the state constraints for the disturbance bound (the paper's `X_j = X - B_j`).
         disturbance_bound: The bound `gamma` on `||w||` the controller assumes (>= 0).
@@ -67,6 +74,7 @@ class MPCSettings:
     Q: np.ndarray | None = field(default=None, compare=False)
     R: np.ndarray | None = field(default=None, compare=False)
     backend: str = "sqp"
+    qp_solver: str = "qrqp"
     tol: float = 1e-6
     max_iter: int = 50
     real_time_iteration: bool = False
@@ -91,6 +99,8 @@ class MPCSettings:
         object.__setattr__(self, "R", _matrix(self.R, "R"))
         if self.backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
+        if self.qp_solver not in QP_SOLVERS:
+            raise ValueError(f"qp_solver must be one of {QP_SOLVERS}, got {self.qp_solver!r}")
         if not (math.isfinite(self.tol) and self.tol > 0):
             raise ValueError(f"tol must be finite and > 0, got {self.tol!r}")
         if not (isinstance(self.max_iter, int | np.integer) and self.max_iter >= 1):

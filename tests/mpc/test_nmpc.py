@@ -147,6 +147,49 @@ def test_real_time_iteration(two_link) -> None:
     first = rti.solve(two_link.x_start)
     second = rti.solve(first.x[1])
     assert first.success and second.success and second.iterations == 1
+    assert first.status == "Solve_Succeeded" and second.status == "RTI_Step"  # the first is a full solve
+    # The step's cost is the objective at its iterate (exact: the objective is quadratic).
+    assert second.cost == pytest.approx(rti.objective(second), rel=1e-12)
+
+
+def _closed_loop(mpc: RobustNMPC, robot, steps: int) -> tuple[float, np.ndarray]:
+    """Nominal closed loop from `x_start`: its cost `sum L dt` and the applied inputs."""
+    plant = Plant(robot.model, mpc.settings.dt)
+    x, total, inputs = np.array(robot.x_start, dtype=float), 0.0, []
+    for _ in range(steps):
+        plan = mpc.solve(x)
+        assert plan.success, plan.status
+        total += mpc.cost(x, plan.u[0]) * mpc.settings.dt
+        inputs.append(plan.u[0])
+        x = plant.nominal_step(x, plan.u[0])
+    return total, np.array(inputs)
+
+
+@pytest.mark.parametrize("rti", [False, True], ids=["sqp", "rti"])
+def test_hpipm_closed_loop_equals_qrqp(two_link, rti: bool) -> None:
+    reference = RobustNMPC(two_link, horizon=N_TEST, qp_solver="qrqp", real_time_iteration=rti)
+    structured = RobustNMPC(two_link, horizon=N_TEST, qp_solver="hpipm", real_time_iteration=rti)
+    cost_ref, u_ref = _closed_loop(reference, two_link, 60)
+    cost, u = _closed_loop(structured, two_link, 60)
+    assert cost == pytest.approx(cost_ref, rel=1e-6)
+    np.testing.assert_allclose(u, u_ref, atol=1e-4 * float(np.max(two_link.u_max)))
+
+
+def test_real_time_iteration_closed_loop_equals_full_sqp(two_link) -> None:
+    full, _ = _closed_loop(RobustNMPC(two_link, horizon=N_TEST, qp_solver="hpipm"), two_link, 60)
+    rti, _ = _closed_loop(
+        RobustNMPC(two_link, horizon=N_TEST, qp_solver="hpipm", real_time_iteration=True), two_link, 60
+    )
+    assert rti == pytest.approx(full, rel=1e-6)
+
+
+def test_real_time_iteration_falls_back_to_a_full_solve(two_link) -> None:
+    rti = RobustNMPC(two_link, horizon=N_TEST, real_time_iteration=True)
+    rti.solve(two_link.x_start)
+    far = np.array(two_link.x_goal, dtype=float)  # a jump the shifted warm start cannot follow in one step
+    rti._rti_solver.tol = -1.0  # every step "infeasible": the full solve must take over
+    plan = rti.solve(far)
+    assert plan.success and plan.status == "Solve_Succeeded"
 
 
 @pytest.mark.parametrize(
@@ -157,6 +200,7 @@ def test_real_time_iteration(two_link) -> None:
         ({"Q": -np.eye(4)}, "Q must be positive definite"),
         ({"R": [1.0, 0.0]}, "R must be positive definite"),
         ({"backend": "acados"}, "backend must be one of"),
+        ({"qp_solver": "osqp"}, "qp_solver must be one of"),
         ({"terminal": "box"}, "terminal must be one of"),
         ({"disturbance_bound": -1.0}, "disturbance_bound"),
         ({"real_time_iteration": True, "backend": "ipopt"}, "real_time_iteration"),
