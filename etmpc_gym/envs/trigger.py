@@ -50,8 +50,9 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
     ## Observation Space
     `Box(-inf, inf, (2 nx + 12,), float64)`, in this order (`env.unwrapped.obs_slices` names them):
     - `x` (nx): the measured state; `xhat` (nx): the nominal prediction of the plan for this step (the
-      plant's own nominal map applied to the plan from the state it was computed at, so in the nominal case
-      `xhat = x` exactly; after a local-control hold, the one-step prediction `F(x_prev, h(x_prev))`);
+      plant's own nominal map applied to the plan from the state it was computed at, in one compiled
+      rollout, so in the nominal case `xhat = x` to round-off, `e` below 1e-12; after a local-control hold,
+      the one-step prediction `F(x_prev, h(x_prev))`);
     - `e`: the prediction error `||x - xhat||` ((11)/(22));
     - `plan_age`: `m / N`, the share of the plan already applied;
     - `distance`: `||x - x_goal||`;
@@ -225,6 +226,7 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
         self._zero_gains = np.zeros((self.horizon, nu, nx))
         self._x_goal = env.cost.x_goal
         self._plan: Plan | None = None
+        self._printed_terms: dict[float, float] = {}
         self._reset_episode_state(env.state)
 
     # -- gymnasium API ------------------------------------------------------------------------------
@@ -350,12 +352,16 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
         return False
 
     def _adopt(self, plan: Plan, x: np.ndarray) -> None:
-        """Store a new plan, its nominal prediction with the plant's own map, its bounds and gains."""
+        """Store a new plan, its nominal prediction with the plant's own map, its bounds and gains.
+
+        The prediction is the plant's nominal map (RK4 with the plant's sub-steps) applied to the plan
+        from `x`, in one compiled call (`RobustNMPC.nominal_rollout`) rather than `N` Python plant steps:
+        it agrees with `Plant.nominal_step` to round-off, so in the nominal case `e` is below 1e-12
+        (measured: about 1e-15), not bitwise 0. The solver's own states `plan.x` would not do: they meet
+        the dynamics only to the solver's tolerance.
+        """
         self._plan = plan
-        plant = self.torque_env.plant
-        self._xhat = [x.copy()]
-        for u in plan.u:
-            self._xhat.append(plant.nominal_step(self._xhat[-1], u))
+        self._xhat = self.mpc.nominal_rollout(x, plan.u, substeps=self.torque_env.plant.substeps)
         self._xhat_local = None
         if self.analyzer is not None:
             analysis = self.analyzer.analyse(plan.x, plan.u)
@@ -448,11 +454,13 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
         remaining = max(s.prediction_time - elapsed, 0.0)  # s = t_i + T_p - t
         e = float(np.linalg.norm(x - xhat))
         lhs = self._bounds.continuous_lhs(elapsed, e, xhat)  # set by the plan being followed
-        printed = (
-            (c.L_F * remaining + c.L_E) * e
-            + c.L_F * c.mu(remaining, gamma_sup)
-            + c.L_E * c.gamma(remaining, gamma_sup)
-        )
+        # The disturbance terms depend on `remaining` alone, which takes the same few values (control
+        # steps, or sub-steps, after a solve) in every episode: computed once each.
+        terms = self._printed_terms.get(remaining)
+        if terms is None:
+            terms = c.L_F * c.mu(remaining, gamma_sup) + c.L_E * c.gamma(remaining, gamma_sup)
+            self._printed_terms[remaining] = terms
+        printed = (c.L_F * remaining + c.L_E) * e + terms
         # L_Q(t) = lambda_min(Q) * integral of ||xhat - x_g||^2, by the rectangle rule on the sub-steps.
         error = xhat - self._x_goal
         self._lq += c.lambda_min_Q * float(error @ error) * (elapsed - self._t_since_solve)
@@ -462,7 +470,8 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
     def _monitor_continuous(self, u: np.ndarray, substates: np.ndarray) -> None:
         """Evaluate (19) at every plant sub-step of this control step (sampled continuous monitoring).
 
-        The nominal flow is integrated with the plant's own sub-steps, so without disturbance `e(t) = 0`.
+        The nominal flow is integrated with the plant's own sub-steps, so without disturbance `e(t)` is
+        round-off (below 1e-12).
         """
         plant = self.torque_env.plant
         u_plan = self._plan.u[self._age]

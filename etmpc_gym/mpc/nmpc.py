@@ -123,6 +123,7 @@ class RobustNMPC:
         self._design_constraints()
         self._build()
         self._warm: dict[str, np.ndarray] | None = None
+        self._rollouts: dict[int, BufferedFunction] = {}
 
     @classmethod
     def for_env(cls, env: Any, settings: MPCSettings | None = None, **overrides: Any) -> RobustNMPC:
@@ -562,6 +563,43 @@ class RobustNMPC:
         for u_k in np.atleast_2d(u):
             states.append(np.asarray(self.F(states[-1], u_k)).ravel())
         return np.array(states)
+
+    def nominal_rollout(self, x: np.ndarray, u: np.ndarray, substeps: int = 1) -> np.ndarray:
+        """The nominal states from `x` under a full plan `u` (shape `(N, nu)`): `(N + 1, nx)`.
+
+        One call of a compiled function (the RK4 step over `dt / substeps`, `substeps` times per input,
+        accumulated over the horizon), cached per `substeps`: the plant's own nominal map (`Plant`
+        with the same `substeps`) to round-off, at the cost of a few microseconds instead of `N`
+        Python plant steps. Measured agreement with `Plant.nominal_step` on the arms: about 1e-15
+        relative per step, under 1e-12 over the horizon.
+
+        Args:
+            x: Initial state, `(nx,)`.
+            u: Inputs, `(N, nu)` (the horizon's length).
+            substeps: RK4 sub-steps per input (the plant's `substeps`).
+        """
+        function = self._rollouts.get(substeps)
+        if function is None:
+            function = self._rollouts[substeps] = self._rollout_function(substeps)
+        function.inputs["x"][:] = x
+        function.inputs["u"][:] = np.ravel(np.asarray(u, dtype=float))  # u_0, u_1, ...
+        function()
+        states = np.empty((self.settings.horizon + 1, self.robot.nx))
+        states[0] = x
+        states[1:] = function.outputs["x_next"].reshape(self.settings.horizon, self.robot.nx)
+        return states
+
+    def _rollout_function(self, substeps: int) -> BufferedFunction:
+        from etmpc_gym.mpc.compiled import compiled_function
+
+        nx, nu, n = self.robot.nx, self.robot.nu, self.settings.horizon
+        step = rk4_step(self.f, self.settings.dt, substeps=substeps, name=f"nmpc_F{substeps}")
+        x = ca.MX.sym("x", nx)
+        u = ca.MX.sym("u", nu * n)  # row-major (N, nu): u_0, u_1, ...
+        states = step.mapaccum("rollout", n)(x, ca.reshape(u, nu, n))
+        # The name is the C symbol of the compiled library; the cache key is the generated source.
+        rollout = ca.Function(f"nmpc_rollout_{substeps}", [x, u], [ca.vec(states)], ["x", "u"], ["x_next"])
+        return BufferedFunction(compiled_function(rollout) if self.settings.compile else rollout)
 
     def objective(self, plan: Plan) -> float:
         """Evaluate `J_N` of a plan (its own inputs and predicted states)."""

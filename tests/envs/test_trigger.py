@@ -83,13 +83,32 @@ def test_hold_replays_the_plan_exactly() -> None:
     np.testing.assert_array_equal(applied, plan.u)
 
 
-def test_nominal_prediction_error_is_exactly_zero() -> None:
+# The plan's prediction is one compiled rollout of the plant's RK4 map, the plant steps in Python: the
+# nominal prediction error is round-off, documented below this floor (measured: about 1e-15).
+E_FLOOR = 1e-12
+
+
+def test_nominal_prediction_error_is_round_off() -> None:
     env = gym.make("etmpc_gym/TwoLinkArmTrigger-v0", mpc_settings=SMALL)
     infos, observations = _run(env, [HOLD] * 35)
     base = env.unwrapped
-    assert all(i["prediction_error"] == 0.0 for i in infos)
+    assert all(i["prediction_error"] <= E_FLOOR for i in infos)
+    assert any(i["solved"] for i in infos[1:])  # a forced solve at exhaustion starts a new rollout
     s = base.obs_slices
-    np.testing.assert_array_equal(observations[:, s["x"]], observations[:, s["xhat"]])
+    np.testing.assert_allclose(observations[:, s["xhat"]], observations[:, s["x"]], rtol=0, atol=E_FLOOR)
+
+
+def test_rollout_is_the_plant_map() -> None:
+    base = gym.make("etmpc_gym/TwoLinkArmTrigger-v0", mpc_settings=SMALL).unwrapped
+    base.reset(seed=0)
+    plant, x = base.torque_env.plant, base.torque_env.state
+    rng = np.random.default_rng(0)
+    robot = base.torque_env.robot
+    u = rng.uniform(robot.u_min, robot.u_max, size=(base.horizon, robot.nu))
+    expected = [x]
+    for u_k in u:
+        expected.append(plant.nominal_step(expected[-1], u_k))
+    np.testing.assert_allclose(base.mpc.nominal_rollout(x, u), np.array(expected), rtol=1e-13, atol=1e-13)
 
 
 def test_nominal_event_triggered_solves_only_at_start_and_exhaustion() -> None:
@@ -114,7 +133,7 @@ def test_nominal_continuous_rule_holds_too() -> None:
         action, _ = agent.predict(obs)
         obs, _, _, _, info = env.step(action)
         solves.append(info["solved"])
-        assert info["prediction_error"] == 0.0 and info["rule_19_lhs"] == 0.0
+        assert info["prediction_error"] <= E_FLOOR and info["rule_19_lhs"] <= 1e3 * E_FLOOR
     assert np.flatnonzero(solves).tolist() == [0, 15, 30]
 
 
