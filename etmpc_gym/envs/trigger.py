@@ -300,6 +300,8 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
 
     # -- internals --------------------------------------------------------------------------------------
     def _decode(self, action: Any) -> bool:
+        if type(action) in (int, np.int64) and action in (HOLD, RECOMPUTE):  # the usual case, fast
+            return bool(action == RECOMPUTE)
         value = np.asarray(action)
         if value.size != 1 or not np.isfinite(value).all() or float(value.ravel()[0]) not in (0.0, 1.0):
             raise ValueError(f"action must be 0 (hold) or 1 (recompute), got {action!r}")
@@ -408,7 +410,7 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
         if not following:
             if source == "local":  # the local controller's one-step prediction
                 self._xhat_local = self.torque_env.plant.nominal_step(x, u)
-                self._e = float(np.linalg.norm(self._x - self._xhat_local))
+                self._e = _norm(self._x - self._xhat_local)
             else:
                 self._xhat_local, self._e = None, 0.0
             self._ratio_a = self._ratio_b = 0.0
@@ -416,10 +418,10 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
             return
         self._age += 1
         m = self._age
-        e = float(np.linalg.norm(self._x - self._xhat[m]))
+        e = _norm(self._x - self._xhat[m])
         self._e = e
         c = self.mpc.constants
-        term = float(np.linalg.norm(self._x - self._x_goal)) ** c.omega
+        term = _norm(self._x - self._x_goal) ** c.omega
         if m == 1:
             self._first_term = term
         self._sum_since_solve += term
@@ -452,7 +454,7 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
         c, s = self.mpc.constants, self.mpc.settings  # the printed (19) uses the NMPC's own constants
         gamma_sup = s.disturbance_bound
         remaining = max(s.prediction_time - elapsed, 0.0)  # s = t_i + T_p - t
-        e = float(np.linalg.norm(x - xhat))
+        e = _norm(x - xhat)
         lhs = self._bounds.continuous_lhs(elapsed, e, xhat)  # set by the plan being followed
         # The disturbance terms depend on `remaining` alone, which takes the same few values (control
         # steps, or sub-steps, after a solve) in every episode: computed once each.
@@ -520,7 +522,7 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
                 [
                     self._e,
                     self._age / self.horizon,
-                    float(np.linalg.norm(x - self._x_goal)),
+                    _norm(x - self._x_goal),
                     self._ratio_a,
                     self._ratio_b,
                     self._ratio_19,
@@ -533,6 +535,11 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
                 ],
             ]
         )
+
+
+def _norm(v: np.ndarray) -> float:
+    """`||v||` of a small vector (`np.linalg.norm` costs a few microseconds of overhead a call)."""
+    return math.sqrt(float(v @ v))
 
 
 def _ratio(numerator: float, denominator: float) -> float:
