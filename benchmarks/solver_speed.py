@@ -43,6 +43,7 @@ time of `make_step` and the solver's own time (the call of its CasADi `nlpsol` i
     python -m benchmarks.solver_speed --out results/solver_speed
     python -m benchmarks.solver_speed --robots two_link ur5 --backends sqp ipopt --steps 200
     python -m benchmarks.solver_speed --quick  # two_link, sqp, 80 steps (do-mpc if installed), ~10 s
+    python -m benchmarks.solver_speed --qp --robots two_link ur5 --horizons 20 80  # benchmarks.qp_speed
 
 Targets (printed with PASS/FAIL; the warm medians are those of `sqp`, judged on the solver's own time,
 the wall time shown beside): two_link warm median <= 1 ms, UR5 and Panda <= 10 ms; the first build of
@@ -552,7 +553,17 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--seed", type=int, default=0, help="seed of the NMPC constants' sampling")
     parser.add_argument("--quick", action="store_true", help=f"two_link, sqp, {QUICK_STEPS} steps")
     parser.add_argument("--out", type=Path, default=Path("results/solver_speed"), help="output folder")
+    parser.add_argument(
+        "--qp",
+        action="store_true",
+        help="instead: QP solvers and modes in the same closed loops, interleaved (benchmarks.qp_speed), "
+        "nominal and perturbed, per --horizons, and the trigger steps' costs",
+    )
+    parser.add_argument("--horizons", nargs="+", type=int, default=None, help="with --qp (10 20 40 80)")
+    parser.add_argument("--repeats", type=int, default=3, help="with --qp: interleaved rounds (>= 3)")
     args = parser.parse_args(argv)
+    if args.qp:
+        return _run_qp(args)
     if args.quick:
         args.robots, args.backends = ["two_link"], ["sqp"]
     if args.steps is None:
@@ -603,6 +614,26 @@ def main(argv: list[str] | None = None) -> dict:
         writer.writerows(rows)
     plot_warm_medians(cells, dompc, args.out / "solver_speed.png")
     print(f"wrote {args.out / 'solver_speed.json'}, solver_speed.md, solver_speed.csv, solver_speed.png")
+    return results
+
+
+def _run_qp(args: argparse.Namespace) -> dict:
+    """`--qp`: the interleaved comparison of `benchmarks.qp_speed`; writes `qp_speed.json`."""
+    from benchmarks import qp_speed
+
+    if args.repeats < 1:
+        raise ValueError(f"--repeats must be >= 1, got {args.repeats}")
+    horizons = tuple(args.horizons or ((HORIZON,) if args.quick else qp_speed.HORIZONS))
+    variants = [v for v in qp_speed.VARIANTS if v != "ipopt" or "ipopt" in args.backends]
+    steps = args.steps if args.steps is not None else (QUICK_STEPS if args.quick else 150)
+    start = time.perf_counter()
+    rows = qp_speed.compare(args.robots, horizons, variants, steps, args.repeats, args.seed)
+    trigger = qp_speed.trigger_costs(repeats=args.repeats)
+    results = {"steps": steps, "repeats": args.repeats, "rows": rows, "trigger_steps": trigger}
+    results["seconds"] = time.perf_counter() - start
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "qp_speed.json").write_text(json.dumps(results, indent=2))
+    print(f"wrote {args.out / 'qp_speed.json'}")
     return results
 
 

@@ -24,3 +24,19 @@ def test_quick_run_writes_the_two_link_sqp_cell(tmp_path) -> None:
     if cell["first_build"]["compiled"]:  # with a C compiler: the second process loads the library
         assert cell["cached_build"]["cache_hit"]
     assert "two_link" in (tmp_path / "solver_speed.md").read_text()
+
+
+def test_qp_comparison_interleaves_variants_and_times_the_trigger_steps(tmp_path) -> None:
+    from benchmarks.solver_speed import main
+
+    args = ["--qp", "--robots", "two_link", "--horizons", "15", "--steps", "30", "--repeats", "1"]
+    results = main([*args, "--backends", "sqp", "--out", str(tmp_path)])
+    rows = results["rows"]
+    assert {r["variant"] for r in rows} == {"qrqp", "hpipm", "qrqp_rti", "hpipm_rti"}
+    assert {r["loop"] for r in rows} == {"nominal", "perturbed"}
+    for row in rows:
+        assert row["failures"] == 0
+        assert row["cost_rel_diff"] <= 1e-4  # same OCP, same loop: the modes differ only in convergence
+    trigger = results["trigger_steps"]
+    assert 0 < trigger["torque"] < trigger["hold"] and 0 < trigger["solve"] < trigger["solve_step"]
+    assert (tmp_path / "qp_speed.json").is_file()

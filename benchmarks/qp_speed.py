@@ -1,0 +1,168 @@
+"""QP solvers and modes of the NMPC in the same closed loop, interleaved, and the trigger steps' costs.
+
+Run by `etmpc speed --qp` (`benchmarks.solver_speed`). Per robot and horizon (10/20/40/80 by default),
+every variant is built once, then `--repeats` rounds run each variant's closed loop in turn
+(interleaved, so that the machine's load hits all alike): the nominal loop from `x_start` and a
+perturbed one (uniform disturbance of `||w||_inf <= 0.01` added to the state after every step, the same
+sequence for every variant). Reported per variant: the median over the rounds of the warm median and
+p95 of the wall time of `solve()` (Python overhead included), the spread (min-max over the rounds) of
+the warm median, its ratio to `qrqp` (full SQP) of the same round (median of the ratios), and the
+closed-loop cost's relative difference to `qrqp`'s.
+
+Variants: `qrqp` and `hpipm` (full SQP: sqpmethod, warm solves one step plus the convergence check),
+`qrqp_rti` and `hpipm_rti` (one Gauss-Newton step: one linearisation, one QP), `ipopt`.
+
+The trigger steps (TwoLinkArmTrigger-v0, rounds interleaved like the solves): the median wall time of
+a torque step of the plain environment, of a hold step, and of a solve step, against the solve
+itself (`info["solve_time"]`).
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from typing import Any
+
+import numpy as np
+
+#: Variant -> `RobustNMPC` settings.
+VARIANTS: dict[str, dict[str, Any]] = {
+    "qrqp": {"backend": "sqp", "qp_solver": "qrqp"},
+    "hpipm": {"backend": "sqp", "qp_solver": "hpipm"},
+    "qrqp_rti": {"backend": "sqp", "qp_solver": "qrqp", "real_time_iteration": True},
+    "hpipm_rti": {"backend": "sqp", "qp_solver": "hpipm", "real_time_iteration": True},
+    "ipopt": {"backend": "ipopt"},
+}
+HORIZONS = (10, 20, 40, 80)
+PERTURBATION = 0.01
+DT = 0.05
+
+
+def _loop(mpc: Any, plant: Any, robot: Any, steps: int, noise: np.ndarray | None) -> dict[str, Any]:
+    mpc.reset()
+    x = np.array(robot.x_start, dtype=float)
+    wall, total, failures = [], 0.0, 0
+    for k in range(steps):
+        plan = mpc.solve(x)
+        wall.append(plan.wall_time)
+        failures += not plan.success
+        total += float(mpc.cost(x, plan.u[0])) * DT
+        x = plant.nominal_step(x, plan.u[0])
+        if noise is not None:
+            x = x + noise[k]
+    warm = np.asarray(wall[1:])
+    return {
+        "median": float(np.median(warm)),
+        "p95": float(np.percentile(warm, 95)),
+        "cost": total,
+        "failures": failures,
+    }
+
+
+def compare(
+    robots: list[str], horizons: tuple[int, ...], variants: list[str], steps: int, repeats: int, seed: int = 0
+) -> list[dict[str, Any]]:
+    """Closed loops of every variant, interleaved over `repeats` rounds; a row per robot, N, loop, variant."""
+    from etmpc_gym.dynamics import Plant
+    from etmpc_gym.mpc.nmpc import RobustNMPC
+    from etmpc_gym.robots import load_robot
+
+    rows = []
+    for name in robots:
+        robot = load_robot(name)
+        plant = Plant(robot.model, DT)
+        noise = np.random.default_rng(seed).uniform(-PERTURBATION, PERTURBATION, (steps, robot.nx))
+        for n in horizons:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)
+                built = {v: RobustNMPC(robot, horizon=n, dt=DT, **VARIANTS[v]) for v in variants}
+            for loop, w in (("nominal", None), ("perturbed", noise)):
+                runs: dict[str, list[dict[str, Any]]] = {v: [] for v in variants}
+                for _ in range(repeats):
+                    for v in variants:
+                        runs[v].append(_loop(built[v], plant, robot, steps, w))
+                ref = runs.get("qrqp")
+                for v in variants:
+                    medians = np.array([r["median"] for r in runs[v]])
+                    row = {
+                        "robot": name,
+                        "horizon": n,
+                        "loop": loop,
+                        "variant": v,
+                        "median_ms": 1e3 * float(np.median(medians)),
+                        "spread_ms": (1e3 * float(medians.min()), 1e3 * float(medians.max())),
+                        "p95_ms": 1e3 * float(np.median([r["p95"] for r in runs[v]])),
+                        "cost": runs[v][0]["cost"],
+                        "failures": runs[v][0]["failures"],
+                    }
+                    if ref:
+                        ratios = medians / np.array([r["median"] for r in ref])
+                        row["ratio_to_qrqp"] = float(np.median(ratios))
+                        row["ratio_spread"] = (float(ratios.min()), float(ratios.max()))
+                        row["cost_rel_diff"] = abs(row["cost"] - ref[0]["cost"]) / abs(ref[0]["cost"])
+                    rows.append(row)
+                    print(_format(row), flush=True)
+    return rows
+
+
+def _format(row: dict[str, Any]) -> str:
+    ratio = row.get("ratio_to_qrqp")
+    text = (
+        f"{row['robot']:9s} N={row['horizon']:<3d} {row['loop']:9s} {row['variant']:10s} "
+        f"warm median {row['median_ms']:7.3f} ms [{row['spread_ms'][0]:.3f}, {row['spread_ms'][1]:.3f}] "
+        f"p95 {row['p95_ms']:7.3f} ms (p95/median {row['p95_ms'] / row['median_ms']:.2f})"
+    )
+    if ratio is not None:
+        text += (
+            f"  x{ratio:.2f} of qrqp [{row['ratio_spread'][0]:.2f}, {row['ratio_spread'][1]:.2f}]"
+            f"  cost rel diff {row['cost_rel_diff']:.1e}"
+        )
+    return text + (f"  failures {row['failures']}" if row["failures"] else "")
+
+
+def trigger_costs(repeats: int = 5, episodes: int = 20, seed: int = 0) -> dict[str, Any]:
+    """Median wall times (us) of a torque step, a hold step, a solve step and its solve (2-link arm)."""
+    import gymnasium as gym
+
+    import etmpc_gym  # noqa: F401
+
+    env = gym.make("etmpc_gym/TwoLinkArmTrigger-v0").unwrapped
+    torque_env = env.torque_env
+    u_hold = np.zeros(torque_env.robot.nu)
+    rounds: dict[str, list[float]] = {"torque": [], "hold": [], "solve_step": [], "solve": [], "overhead": []}
+    for _ in range(repeats):
+        torque, hold, step, solve = [], [], [], []
+        torque_env.reset(seed=seed)
+        for _ in range(10 * episodes):
+            start = time.perf_counter()
+            torque_env.step(u_hold)
+            torque.append(time.perf_counter() - start)
+        for _ in range(episodes):
+            env.reset(seed=seed)
+            env.step(1)
+            for k in range(10):  # alternate so that holds and solves see the same states and load
+                start = time.perf_counter()
+                info = env.step(k % 2)[4]
+                elapsed = time.perf_counter() - start
+                if info["solved"]:
+                    step.append(elapsed)
+                    solve.append(info["solve_time"])
+                else:
+                    hold.append(elapsed)
+        rounds["torque"].append(float(np.median(torque)))
+        rounds["hold"].append(float(np.median(hold)))
+        rounds["solve_step"].append(float(np.median(step)))
+        rounds["solve"].append(float(np.median(solve)))
+        rounds["overhead"].append(float(np.median(np.array(step) - np.array(solve))))
+    out = {k: 1e6 * float(np.median(v)) for k, v in rounds.items()}
+    out["spread"] = {k: (1e6 * min(v), 1e6 * max(v)) for k, v in rounds.items()}
+    out["hold_over_torque"] = float(np.median(np.array(rounds["hold"]) / np.array(rounds["torque"])))
+    out["overhead_over_torque"] = float(np.median(np.array(rounds["overhead"]) / np.array(rounds["torque"])))
+    print(
+        f"trigger steps (us, median of {repeats} rounds): torque {out['torque']:.1f}, hold {out['hold']:.1f} "
+        f"(x{out['hold_over_torque']:.2f} of torque, target <= 1.5), solve step {out['solve_step']:.1f} = "
+        f"solve {out['solve']:.1f} + {out['overhead']:.1f} (x{out['overhead_over_torque']:.2f} of torque, "
+        "target <= 1.5)",
+        flush=True,
+    )
+    return out
