@@ -19,6 +19,7 @@ number of SQP iterations: its QP has many more active bounds (the tightened sets
 pays for; the nominal loop is the harder test of the ratios.
 
     python -m benchmarks.trigger_overhead --robots two_link ur5 panda --out results/trigger_overhead
+    etmpc speed --overhead --out results/trigger_overhead   # the same
 """
 
 from __future__ import annotations

@@ -50,8 +50,9 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
     ## Observation Space
     `Box(-inf, inf, (2 nx + 12,), float64)`, in this order (`env.unwrapped.obs_slices` names them):
     - `x` (nx): the measured state; `xhat` (nx): the nominal prediction of the plan for this step (the
-      plant's own nominal map applied to the plan from the state it was computed at, so in the nominal case
-      `xhat = x` exactly; after a local-control hold, the one-step prediction `F(x_prev, h(x_prev))`);
+      plant's own nominal map applied to the plan from the state it was computed at, in one compiled
+      rollout, so in the nominal case `xhat = x` to round-off, `e` below 1e-12; after a local-control hold,
+      the one-step prediction `F(x_prev, h(x_prev))`);
     - `e`: the prediction error `||x - xhat||` ((11)/(22));
     - `plan_age`: `m / N`, the share of the plan already applied;
     - `distance`: `||x - x_goal||`;
@@ -66,9 +67,10 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
     - `in_terminal_set`: 1 if `V(x) <= alpha` (`x` in `Phi`), else 0;
     - `candidate_feasible`, `cost_candidate`, `cost_plan`, `cost_since_solve` (with `cost_check=True`,
       else 0): whether the candidate of the hold law from `x` (the rest of the plan, then `h`) is feasible
-      for the OCP, its nominal cost `Jbar`, the last plan's optimal cost `J*`, and the sum of the stage
-      costs `L(x_i, u_i)` applied since that solve: the certified cost check holds iff the candidate is
-      feasible and `Jbar <= max(J* - sigma cost_since_solve, level)`.
+      for the OCP, its nominal cost `Jbar`, the reference cost `J*` (the last plan's optimal cost; in
+      dual mode, after the local controller took over inside `Phi`, the cost of its candidate at that
+      step), and the sum of the stage costs `L(x_i, u_i)` applied since then: the certified cost check
+      holds iff the candidate is feasible and `Jbar <= max(J* - sigma cost_since_solve, level)`.
     Here the last solve was at step `k - 1`, now is step `k + j` (`j = m - 1`), states are measured
     relative to the goal, and `L_Zj` comes from the constants selected by `rule_constants`: `"plan"`
     (default) bounds the change of the plan's tail cost along the plan itself (`etmpc_gym.mpc.bounds`;
@@ -227,6 +229,7 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
         self._zero_gains = np.zeros((self.horizon, nu, nx))
         self._x_goal = env.cost.x_goal
         self._plan: Plan | None = None
+        self._printed_terms: dict[float, float] = {}
         self._reset_episode_state(env.state)
 
     # -- gymnasium API ------------------------------------------------------------------------------
@@ -307,6 +310,8 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
         )
 
     def _decode(self, action: Any) -> bool:
+        if type(action) in (int, np.int64) and action in (HOLD, RECOMPUTE):  # the usual case, fast
+            return bool(action == RECOMPUTE)
         value = np.asarray(action) if action is not None and not isinstance(action, str | bytes) else None
         if value is None or value.dtype.kind not in "biuf":
             raise ValueError(f"action must be 0 (hold) or 1 (recompute), got {action!r}")
@@ -329,6 +334,7 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
         self._sum_since_solve = 0.0
         self._first_term = 0.0
         self._cost_since_solve = 0.0
+        self._reference_cost = 0.0
         self._ratio_a = self._ratio_b = self._ratio_19 = self._ratio_19p = 0.0
         self._rule_info = self._empty_rule_info()
         self._check = (0.0, 0.0)
@@ -361,18 +367,23 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
         return False
 
     def _adopt(self, plan: Plan, x: np.ndarray) -> None:
-        """Store a new plan, its nominal prediction with the plant's own map, its bounds and gains."""
+        """Store a new plan, its nominal prediction with the plant's own map, its bounds and gains.
+
+        The prediction is the plant's nominal map (RK4 with the plant's sub-steps) applied to the plan
+        from `x`, in one compiled call (`RobustNMPC.nominal_rollout`) rather than `N` Python plant steps:
+        it agrees with `Plant.nominal_step` to round-off, so in the nominal case `e` is below 1e-12
+        (measured: about 1e-15), not bitwise 0. The solver's own states `plan.x` would not do: they meet
+        the dynamics only to the solver's tolerance.
+        """
         self._plan = plan
-        plant = self.torque_env.plant
-        self._xhat = [x.copy()]
-        for u in plan.u:
-            self._xhat.append(plant.nominal_step(self._xhat[-1], u))
+        self._xhat = self.mpc.nominal_rollout(x, plan.u, substeps=self.torque_env.plant.substeps)
         self._xhat_local = None
         if self.analyzer is not None:
             analysis = self.analyzer.analyse(plan.x, plan.u, feedback=self.hold_mode == "feedback")
             if self.rule_constants == "plan":
                 self._bounds = analysis
             self._gains = analysis.gains if self.hold_mode == "feedback" else self._zero_gains
+        self._reference_cost = float(plan.cost) if math.isfinite(plan.cost) else 0.0
         self._age = 0
         self._e = self._lhs_prev = 0.0
         self._sum_since_solve = 0.0
@@ -386,7 +397,13 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
     def _input(self, x: np.ndarray, fresh: bool) -> tuple[np.ndarray, str]:
         """The input of this step and where it comes from."""
         if self.dual_mode and not fresh and self._in_phi:
-            self._plan = None  # the local controller takes over; leaving Phi forces a solve
+            if self._plan is not None:  # the local controller takes over; leaving Phi forces a solve
+                # Its candidate from x (checked for this decision) becomes the reference cost, as a
+                # solve's J* would be: the decrease is demanded along the local controller from here.
+                self._plan = None
+                cost = self._check[1] if self.candidate is not None else 0.0
+                self._reference_cost = cost if math.isfinite(cost) else 0.0
+                self._cost_since_solve = 0.0
             return self.mpc.local_control(x), "local"
         if self._plan is not None and self._age < self.horizon:
             u = self._plan.u[self._age]
@@ -413,7 +430,7 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
         if not following:
             if source == "local":  # the local controller's one-step prediction
                 self._xhat_local = self.torque_env.plant.nominal_step(x, u)
-                self._e = float(np.linalg.norm(self._x - self._xhat_local))
+                self._e = _norm(self._x - self._xhat_local)
             else:
                 self._xhat_local, self._e = None, 0.0
             self._ratio_a = self._ratio_b = 0.0
@@ -421,10 +438,10 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
             return
         self._age += 1
         m = self._age
-        e = float(np.linalg.norm(self._x - self._xhat[m]))
+        e = _norm(self._x - self._xhat[m])
         self._e = e
         c = self.mpc.constants
-        term = float(np.linalg.norm(self._x - self._x_goal)) ** c.omega
+        term = _norm(self._x - self._x_goal) ** c.omega
         if m == 1:
             self._first_term = term
         self._sum_since_solve += term
@@ -457,13 +474,15 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
         c, s = self.mpc.constants, self.mpc.settings  # the printed (19) uses the NMPC's own constants
         gamma_sup = s.disturbance_bound
         remaining = max(s.prediction_time - elapsed, 0.0)  # s = t_i + T_p - t
-        e = float(np.linalg.norm(x - xhat))
+        e = _norm(x - xhat)
         lhs = self._bounds.continuous_lhs(elapsed, e, xhat)  # set by the plan being followed
-        printed = (
-            (c.L_F * remaining + c.L_E) * e
-            + c.L_F * c.mu(remaining, gamma_sup)
-            + c.L_E * c.gamma(remaining, gamma_sup)
-        )
+        # The disturbance terms depend on `remaining` alone, which takes the same few values (control
+        # steps, or sub-steps, after a solve) in every episode: computed once each.
+        terms = self._printed_terms.get(remaining)
+        if terms is None:
+            terms = c.L_F * c.mu(remaining, gamma_sup) + c.L_E * c.gamma(remaining, gamma_sup)
+            self._printed_terms[remaining] = terms
+        printed = (c.L_F * remaining + c.L_E) * e + terms
         # L_Q(t) = lambda_min(Q) * integral of ||xhat - x_g||^2, by the rectangle rule on the sub-steps.
         error = xhat - self._x_goal
         self._lq += c.lambda_min_Q * float(error @ error) * (elapsed - self._t_since_solve)
@@ -473,7 +492,8 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
     def _monitor_continuous(self, u: np.ndarray, substates: np.ndarray) -> None:
         """Evaluate (19) at every plant sub-step of this control step (sampled continuous monitoring).
 
-        The nominal flow is integrated with the plant's own sub-steps, so without disturbance `e(t) = 0`.
+        The nominal flow is integrated with the plant's own sub-steps, so without disturbance `e(t)` is
+        round-off (below 1e-12).
         """
         plant = self.torque_env.plant
         u_plan = self._plan.u[self._age]
@@ -513,7 +533,7 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
             xhat = self._xhat_local
         else:
             xhat = x
-        cost_plan = self._plan.cost if (self._plan is not None and self.candidate is not None) else 0.0
+        cost_plan = self._reference_cost if self.candidate is not None else 0.0
         feasible, cost_candidate = self._check
         return np.concatenate(
             [
@@ -522,7 +542,7 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
                 [
                     self._e,
                     self._age / self.horizon,
-                    float(np.linalg.norm(x - self._x_goal)),
+                    _norm(x - self._x_goal),
                     self._ratio_a,
                     self._ratio_b,
                     self._ratio_19,
@@ -535,6 +555,11 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
                 ],
             ]
         )
+
+
+def _norm(v: np.ndarray) -> float:
+    """`||v||` of a small vector (`np.linalg.norm` costs a few microseconds of overhead a call)."""
+    return math.sqrt(float(v @ v))
 
 
 def _ratio(numerator: float, denominator: float) -> float:

@@ -18,3 +18,10 @@ def test_measure_times_the_three_calls_interleaved() -> None:
 def test_main_writes_the_table(tmp_path) -> None:
     main(["--quick", "--steps", "5", "--repeats", "1", "--out", str(tmp_path)])
     assert "analysis / solve" in (tmp_path / "trigger_overhead.md").read_text()
+
+
+def test_speed_runs_it_with_overhead(tmp_path) -> None:
+    from benchmarks.solver_speed import main as speed
+
+    out = speed(["--overhead", "--quick", "--steps", "4", "--repeats", "1", "--out", str(tmp_path)])
+    assert [r["loop"] for r in out["rows"]] == ["nominal", "uniform 0.01"]
