@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 
 import etmpc_gym  # noqa: F401
 from agents import EventTriggeredMPC, PeriodicMPC
-from etmpc_gym.envs.trigger import HOLD
+from etmpc_gym.envs.trigger import HOLD, RECOMPUTE
 from etmpc_gym.mpc.hold import invariance_bound
 from etmpc_gym.mpc.settings import MPCSettings
 
@@ -183,3 +183,19 @@ def test_bad_trigger_keywords() -> None:
     ):
         with pytest.raises(ValueError, match=match):
             _make(**kwargs)
+
+
+def test_dual_mode_takeover_makes_the_local_candidate_the_reference_cost() -> None:
+    """When h takes over inside Phi, its candidate's cost at that step replaces J* (not 0)."""
+    env = _make(
+        disturbance="uniform", disturbance_bound=0.01, hold="feedback", dual_mode=True, cost_check=True
+    )
+    s = env.unwrapped.obs_slices
+    obs, _ = env.reset(seed=0, options={"state": env.unwrapped.mpc.cost.x_goal + 0.01})
+    obs, *_, info = env.step(RECOMPUTE)
+    assert obs[s["in_terminal_set"]] == 1.0 and obs[s["cost_plan"]] == env.unwrapped._plan.cost
+    candidate = float(obs[s["cost_candidate"]])
+    obs, *_, info = env.step(HOLD)
+    assert info["hold_source"] == "local"
+    assert obs[s["cost_plan"]] == candidate > 0  # the reference carries on along h
+    assert obs[s["cost_since_solve"]] > 0  # the stage cost of the local step
