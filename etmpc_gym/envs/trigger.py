@@ -33,7 +33,10 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
     *hold* keeps using the stored plan: by default its next input `u*(k+m | k)` after `m` held steps, open
     loop, as in the paper's (6) (`hold="open_loop"`); with `hold="feedback"`,
     `u*(k+m | k) + K_m (x - xhat_m)` clipped into U, with `K_m` the time-varying LQR gains of the plan's
-    linearisation (`etmpc_gym.mpc.hold`). With `dual_mode=True`, a hold inside the terminal region
+    linearisation (`etmpc_gym.mpc.hold`). With `MPCSettings(tightening="feedback")` every held input is
+    `u*(k+m | k) + K_m (x - xhat_m)` with the gains of the tube's ancillary feedback
+    (`RobustNMPC.ancillary_gains`), whatever `hold` says (a solve's first input is the plan's: `x =
+    xhat_0`). With `dual_mode=True`, a hold inside the terminal region
     `Phi = {V(x) <= alpha}` applies the local controller `h(x)` instead (and drops the plan), and the
     end of the plan inside `Phi` does not force a solve. The triggering rules are evaluated by the
     environment after every step and exposed in the observation, so that the agents of `agents`
@@ -383,6 +386,8 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
             if self.rule_constants == "plan":
                 self._bounds = analysis
             self._gains = analysis.gains if self.hold_mode == "feedback" else self._zero_gains
+        if self.mpc.ancillary is not None:  # tightening="feedback": the tube's feedback on every plan input
+            self._gains = self.mpc.ancillary_gains(self._xhat, plan.u)
         self._reference_cost = float(plan.cost) if math.isfinite(plan.cost) else 0.0
         self._age = 0
         self._e = self._lhs_prev = 0.0
@@ -409,7 +414,7 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
             u = self._plan.u[self._age]
             if fresh:
                 return u, "solve"
-            if self.hold_mode == "feedback":
+            if self.hold_mode == "feedback" or self.mpc.ancillary is not None:
                 robot = self.torque_env.robot
                 u = np.clip(
                     u + self._gains[self._age] @ (x - self._xhat[self._age]), robot.u_min, robot.u_max

@@ -107,7 +107,15 @@ class RobustNMPC:
         F: CasADi `F(x, u)`, one RK4 step over `dt` (the discrete plant's map).
         terminal: Terminal ingredients (`P`, `K`, `alpha`, `alpha_v`).
         constants: Estimated Lipschitz constants and the other constants of the paper.
-        radii: Tightening radius of every predicted state `x_j`, `j = 0..N` (`r_0 = 0`), after the cap.
+        radii: Tightening radius of every predicted state `x_j`, `j = 0..N` (`r_0 = 0`), after the cap
+            (Euclidean; with `tightening="feedback"` the radius of the tube in the feedback's `P`-norm).
+        state_radii: Per-coordinate shrink of `X` for every `x_j`, `(N + 1, nx)`.
+        input_radii: Per-joint shrink of the input box for every `u_j`, `(N + 1, nu)` (zero unless
+            `tightening="feedback"`).
+        u_lower: Lower corner of the OCP's input box before its tightening (`U`, or `U_R` of the feedback).
+        u_upper: Its upper corner.
+        ancillary: The ancillary feedback (`etmpc_gym.mpc.tube.AncillaryFeedback`) with
+            `tightening="feedback"`, else `None`.
         robust_bound: The disturbance bound up to which robust feasibility is guaranteed (estimate).
     """
 
@@ -140,6 +148,7 @@ class RobustNMPC:
             "dt": base.dt,
             "time_model": base.time_model,
             "disturbance_bound": base.disturbance_bound,
+            "disturbance_target": "state" if base.time_model == "continuous" else base.disturbance_target,
             "Q": base.cost.Q,
             "R": base.cost.R,
         }
@@ -163,15 +172,22 @@ class RobustNMPC:
 
         terminal_for_constants = terminal
         constants = cached_constants(self._cache_key(), compute) if s.cache else compute()
+        self.constants = constants
+        self.terminal_continuous = terminal_c
+        self._terminal_for_constants = (terminal_for_constants, terminal_c)
+        self.ancillary = None
+        self.u_lower, self.u_upper = robot.u_min.copy(), robot.u_max.copy()
+        if s.tightening == "feedback":
+            self._design_feedback(box, common)
+            return
         radii = self._tightening(constants)
         if s.terminal != "none" and radii[-2] > 0:
             # Phi must lie in the tightened X_{N-1}: redo the terminal set inside it.
             terminal = discrete_terminal(self.F, *box, tightening=float(radii[-2]), **common)
         self.terminal = terminal
-        self.terminal_continuous = terminal_c
-        self._terminal_for_constants = (terminal_for_constants, terminal_c)
-        self.constants = constants
         self.radii = radii
+        self.state_radii = np.outer(radii, np.ones(robot.nx))
+        self.input_radii = np.zeros((s.horizon + 1, robot.nu))
         if s.time_model == "discrete":
             self.robust_bound = constants.robust_bound_discrete(terminal, s.horizon)
         else:
@@ -184,6 +200,106 @@ class RobustNMPC:
                 RuntimeWarning,
                 stacklevel=3,
             )
+
+    def _design_feedback(self, box: tuple, common: dict[str, Any]) -> None:
+        """`tightening="feedback"`: ancillary feedback, tube radii, tightened sets, terminal set, bound.
+
+        See `etmpc_gym.mpc.tube` and docs/theory.md, Section 10. The contraction rate is estimated twice:
+        at the plan points, then with deviations sampled in the tube that first rate gives.
+        """
+        from etmpc_gym.mpc.terminal import discrete_terminal
+        from etmpc_gym.mpc.tube import design_ancillary
+
+        s, robot, cost = self.settings, self.robot, self.cost
+        n, gamma = s.horizon, (s.disturbance_bound if s.robust else 0.0)
+        disturbed = np.arange(robot.nx) if s.disturbance_target == "state" else np.arange(robot.nq, robot.nx)
+        design = {
+            "omega": s.feedback_omega,
+            "zeta": s.feedback_damping,
+            "input_fraction": np.asarray(s.feedback_input_fraction, dtype=float),
+            "samples": s.constants_samples,
+            "seed": s.seed,
+            "safety_factor": s.safety_factor,
+        }
+        args = (self.F, robot.nq, s.dt, robot.x_min, robot.x_max, robot.u_min, robot.u_max, disturbed)
+        anc = design_ancillary(*args, tube_radius=0.0, **design)
+        if gamma > 0:
+            anc = design_ancillary(*args, tube_radius=anc.radius_limit(gamma), **design)
+        self.ancillary = anc
+        self.u_lower, self.u_upper = anc.u_lo.copy(), anc.u_hi.copy()
+        if not np.all((anc.u_lo < cost.u_goal) & (cost.u_goal < anc.u_hi)):
+            raise ValueError(
+                f"the goal input {cost.u_goal} is outside the feedback's input region U_R [{anc.u_lo}, "
+                f"{anc.u_hi}]: raise feedback_input_fraction"
+            )
+        state_radii = anc.state_tightening(gamma, n)
+        input_radii = anc.input_tightening(gamma, n)
+        goal = cost.x_goal
+        state_cap = s.max_tightening * np.minimum(goal - robot.x_min, robot.x_max - goal)
+        input_cap = s.max_tightening * np.minimum(cost.u_goal - anc.u_lo, anc.u_hi - cost.u_goal)
+        # Largest disturbance whose tube (every N: the limit radius) keeps the goal inside the caps.
+        unit = anc.radius_limit(1.0)
+        fit = min(
+            float(np.min(state_cap / (unit * anc.state_spread))),
+            float(np.min(input_cap / np.maximum(unit * anc.input_spread, 1e-300))),
+        )
+        over = np.any(state_radii > state_cap) or np.any(input_radii > input_cap)
+        if over:
+            warnings.warn(
+                f"the feedback tube at disturbance bound {gamma:g} exceeds {s.max_tightening:g} of the goal's "
+                f"margin (tube fits up to {fit:.3g}): radii capped; constraint satisfaction under the "
+                "disturbance is no longer guaranteed",
+                RuntimeWarning,
+                stacklevel=4,
+            )
+            state_radii = np.minimum(state_radii, state_cap)
+            input_radii = np.minimum(input_radii, input_cap)
+        terminal = discrete_terminal(
+            self.F,
+            *box[:6],
+            anc.u_lo,
+            anc.u_hi,
+            tightening=state_radii[-1],
+            input_tightening=input_radii[-1],
+            **common,
+        )
+        self.terminal = terminal
+        self.radii = anc.radii(gamma, n)
+        self.state_radii, self.input_radii = state_radii, input_radii
+        # The shifted candidate's state at N-1 lies within rho^(N-1) c_w (P-norm) of x_N in X_f; in V's
+        # norm within c_PV times that; it is in Phi when sqrt(alpha_v) + that <= sqrt(alpha).
+        P_inv_half = np.linalg.inv(np.linalg.cholesky(anc.P)).T
+        c_pv = math.sqrt(float(np.linalg.eigvalsh(P_inv_half.T @ terminal.P @ P_inv_half).max()))
+        gap = math.sqrt(terminal.alpha) - math.sqrt(terminal.alpha_v)
+        terminal_bound = gap / (c_pv * anc.disturbance_gain * anc.rho ** (n - 1))
+        self.robust_bound_terminal = terminal_bound
+        self.robust_bound_fit = fit
+        self.robust_bound = min(terminal_bound, fit)
+        if s.robust and gamma > self.robust_bound and not over:
+            warnings.warn(
+                f"disturbance bound {gamma:g} exceeds the estimated robust-feasibility bound "
+                f"{self.robust_bound:.3g} of {robot.name} (feedback tube, rho = {anc.rho:.4g}): recursive "
+                "feasibility is not guaranteed",
+                RuntimeWarning,
+                stacklevel=3,
+            )
+
+    def ancillary_gains(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """The ancillary feedback's gains `K(z_l, v_l)` along a plan (`tightening="feedback"`).
+
+        Args:
+            x: The plan's states `(N + 1, nx)` (or `(N, nx)`).
+            u: Its inputs `(N, nu)`.
+
+        Returns:
+            `(N, nu, nx)`: the applied input at plan index `l` is `u_l + K_l (x - z_l)`.
+
+        Raises:
+            ValueError: Without the feedback tightening.
+        """
+        if self.ancillary is None:
+            raise ValueError("ancillary_gains needs MPCSettings(tightening='feedback')")
+        return self.ancillary.gains(x, u)
 
     def _estimate(self, region: str, terminal: Any, terminal_c: Any) -> Any:
         from etmpc_gym.mpc.constants import estimate_constants
@@ -302,11 +418,11 @@ class RobustNMPC:
         self._n_g = int(g.numel())
         lbw, ubw = np.full(n_w, -np.inf), np.full(n_w, np.inf)
         for j in range(1, n + 1):
-            lbw[self._x_index[j]] = robot.x_min + self.radii[j]
-            ubw[self._x_index[j]] = robot.x_max - self.radii[j]
+            lbw[self._x_index[j]] = robot.x_min + self.state_radii[j]
+            ubw[self._x_index[j]] = robot.x_max - self.state_radii[j]
         for k in range(n):
-            lbw[self._u_index[k]] = robot.u_min
-            ubw[self._u_index[k]] = robot.u_max
+            lbw[self._u_index[k]] = self.u_lower + self.input_radii[k]
+            ubw[self._u_index[k]] = self.u_upper - self.input_radii[k]
         lbg, ubg = np.zeros(self._n_g), np.zeros(self._n_g)
         if s.terminal == "set":
             lbg[-1], ubg[-1] = -np.inf, self.terminal.alpha_v

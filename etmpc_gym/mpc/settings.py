@@ -9,7 +9,15 @@ import numpy as np
 
 from etmpc_gym._validation import positive_seconds, spd_matrix
 
-__all__ = ["BACKENDS", "QP_SOLVERS", "REGIONS", "TERMINALS", "MPCSettings"]
+__all__ = [
+    "BACKENDS",
+    "DISTURBANCE_TARGETS",
+    "QP_SOLVERS",
+    "REGIONS",
+    "TERMINALS",
+    "TIGHTENINGS",
+    "MPCSettings",
+]
 
 #: Solver backends: `"sqp"` (CasADi sqpmethod + the qrqp active-set QP, with the constant Gauss-Newton
 #: Hessian of the quadratic cost; the fast default) and `"ipopt"` (interior point with the exact Hessian;
@@ -25,6 +33,11 @@ TERMINALS = ("set", "cost", "none")
 #: Where the Lipschitz constants are estimated: `"box"` (X x U, the theory's literal requirement),
 #: `"terminal"` (the terminal region and its local controller).
 REGIONS = ("box", "terminal")
+#: How the state constraints are tightened: `"lipschitz"` (the paper's open-loop radii from `L_fd`) or
+#: `"feedback"` (the tube of an ancillary feedback, `etmpc_gym.mpc.tube`; discrete time only).
+TIGHTENINGS = ("lipschitz", "feedback")
+#: Where the disturbance enters: the joint velocities or the whole state.
+DISTURBANCE_TARGETS = ("velocity", "state")
 
 
 def _matrix(value: np.ndarray | list | None, name: str) -> np.ndarray | None:
@@ -59,6 +72,16 @@ class MPCSettings:
             smallest distance to a state bound), in `(0, 1)`, so that the goal stays strictly inside every
             tightened set. Where the Lipschitz radius exceeds it, the cap applies and a warning says the
             robust guarantee is void for that disturbance bound.
+        tightening: One of `TIGHTENINGS`. With `"feedback"` the applied input is the plan's input plus the
+            ancillary feedback on the deviation from the plan (`RobustNMPC.ancillary_gains`), the radii are
+            those of its tube (bounded for every `N`), the inputs are restricted to the region `U_R` of
+            the contraction estimate, tightened by the feedback's largest torque, and the terminal set
+            lies in the tightened sets (docs/theory.md, Section 10).
+        feedback_omega: Natural frequency (rad/s, > 0) of the ancillary feedback's target error dynamics.
+        feedback_damping: Its damping ratio (> 0).
+        feedback_input_fraction: Size of `U_R` relative to `U` about its centre, in `(0, 1]`: one number
+            or a tuple with one per joint.
+        disturbance_target: One of `DISTURBANCE_TARGETS` (the columns of `E` in the feedback tube).
         constants_region: One of `REGIONS`.
         constants_samples: Samples for the constants and the terminal set (>= 10).
         safety_factor: Factor (>= 1) on the sampled Lipschitz estimates.
@@ -83,6 +106,11 @@ class MPCSettings:
     disturbance_bound: float = 0.0
     time_model: str = "discrete"
     max_tightening: float = 0.5
+    tightening: str = "lipschitz"
+    feedback_omega: float = 15.0
+    feedback_damping: float = 1.0
+    feedback_input_fraction: float | tuple[float, ...] = 1.0
+    disturbance_target: str = "velocity"
     constants_region: str = "box"
     constants_samples: int = 2000
     safety_factor: float = 1.1
@@ -116,6 +144,31 @@ class MPCSettings:
             raise ValueError(f"time_model must be 'discrete' or 'continuous', got {self.time_model!r}")
         if not (0 < self.max_tightening < 1):
             raise ValueError(f"max_tightening must be in (0, 1), got {self.max_tightening!r}")
+        if self.tightening not in TIGHTENINGS:
+            raise ValueError(f"tightening must be one of {TIGHTENINGS}, got {self.tightening!r}")
+        if self.tightening == "feedback" and self.time_model != "discrete":
+            raise ValueError("tightening='feedback' needs time_model='discrete'")
+        for name in ("feedback_omega", "feedback_damping"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not (
+                isinstance(value, int | float) and math.isfinite(value) and value > 0
+            ):
+                raise ValueError(f"{name} must be finite and > 0, got {value!r}")
+        fraction = self.feedback_input_fraction
+        if isinstance(fraction, list | np.ndarray):
+            fraction = tuple(float(f) for f in fraction)
+            object.__setattr__(self, "feedback_input_fraction", fraction)
+        values = fraction if isinstance(fraction, tuple) else (fraction,)
+        if not values or not all(
+            isinstance(f, int | float) and not isinstance(f, bool) and 0 < f <= 1 for f in values
+        ):
+            raise ValueError(
+                f"feedback_input_fraction must be in (0, 1] (a number or one per joint), got {fraction!r}"
+            )
+        if self.disturbance_target not in DISTURBANCE_TARGETS:
+            raise ValueError(
+                f"disturbance_target must be one of {DISTURBANCE_TARGETS}, got {self.disturbance_target!r}"
+            )
         if self.constants_region not in REGIONS:
             raise ValueError(f"constants_region must be one of {REGIONS}, got {self.constants_region!r}")
         if not (isinstance(self.constants_samples, int | np.integer) and self.constants_samples >= 10):

@@ -467,15 +467,25 @@ class _Problem:
         return K.T @ self.R @ K
 
 
-def _problem(nx, nu, Q, R, x_goal, u_goal, x_min, x_max, u_min, u_max, tightening) -> _Problem:
+def _problem(
+    nx, nu, Q, R, x_goal, u_goal, x_min, x_max, u_min, u_max, tightening, input_tightening=0.0
+) -> _Problem:
     Q = spd_matrix(Q, "Q", nx)
     R = spd_matrix(R, "R", nu)
     x_goal = finite_vector(x_goal, nx, "x_goal")
     u_goal = finite_vector(u_goal, nu, "u_goal")
     x_min, x_max = finite_vector(x_min, nx, "x_min"), finite_vector(x_max, nx, "x_max")
     u_min, u_max = finite_vector(u_min, nu, "u_min"), finite_vector(u_max, nu, "u_max")
-    if not (math.isfinite(tightening) and tightening >= 0):
-        raise ValueError(f"tightening must be finite and >= 0, got {tightening}")
+    tightening = np.asarray(tightening, dtype=float)
+    input_tightening = np.asarray(input_tightening, dtype=float)
+    if tightening.shape not in ((), (nx,)) or not np.all(np.isfinite(tightening) & (tightening >= 0)):
+        raise ValueError(f"tightening must be finite and >= 0 (a number or one per state), got {tightening}")
+    if input_tightening.shape not in ((), (nu,)) or not np.all(
+        np.isfinite(input_tightening) & (input_tightening >= 0)
+    ):
+        raise ValueError(
+            f"input_tightening must be finite and >= 0 (a number or one per input), got {input_tightening}"
+        )
     if np.any(x_min >= x_max) or np.any(u_min >= u_max):
         raise ValueError("the boxes need x_min < x_max and u_min < u_max componentwise")
     x_lo, x_hi = x_min + tightening, x_max - tightening
@@ -484,9 +494,12 @@ def _problem(nx, nu, Q, R, x_goal, u_goal, x_min, x_max, u_min, u_max, tightenin
             f"x_goal must lie strictly inside the state box shrunk by tightening={tightening}: "
             f"[{x_lo}, {x_hi}] does not contain {x_goal}"
         )
-    if not np.all((u_min < u_goal) & (u_goal < u_max)):
-        raise ValueError(f"u_goal must lie strictly inside the input box [{u_min}, {u_max}], got {u_goal}")
-    return _Problem(Q, R, x_goal, u_goal, x_lo, x_hi, u_min, u_max)
+    u_lo, u_hi = u_min + input_tightening, u_max - input_tightening
+    if not np.all((u_lo < u_goal) & (u_goal < u_hi)):
+        raise ValueError(
+            f"u_goal must lie strictly inside the (tightened) input box [{u_lo}, {u_hi}], got {u_goal}"
+        )
+    return _Problem(Q, R, x_goal, u_goal, x_lo, x_hi, u_lo, u_hi)
 
 
 def _linear_level(prob: _Problem, P: np.ndarray, K: np.ndarray) -> float:
@@ -674,7 +687,8 @@ def discrete_terminal(
     u_min: np.ndarray,
     u_max: np.ndarray,
     *,
-    tightening: float = 0.0,
+    tightening: float | np.ndarray = 0.0,
+    input_tightening: float | np.ndarray = 0.0,
     samples: int = 2000,
     seed: int = 0,
     cost_scale: float = 1.0,
@@ -694,7 +708,9 @@ def discrete_terminal(
         x_max: Upper corner of `X`.
         u_min: Lower corner of the input box `U`.
         u_max: Upper corner of `U`.
-        tightening: Radius `r_{N-1}` of the tightening ball: `Phi` must lie in `X` shrunk by it (>= 0).
+        tightening: Radius `r_{N-1}` of the tightening ball: `Phi` must lie in `X` shrunk by it (>= 0); or
+            one shrink per state coordinate.
+        input_tightening: Shrink of `U` (a number or one per input) that `h(Phi)` must lie in (>= 0).
         samples: Number of seeded samples of the level sets (>= 2).
         seed: Seed of the samples.
         cost_scale: Factor `c > 0` of the stage cost in the OCP (e.g. `dt` if the OCP sums `L dt`): the
@@ -712,7 +728,7 @@ def discrete_terminal(
             decrease fails at every level tried.
     """
     nx, nu = _function_dims(F, "F")
-    prob = _problem(nx, nu, Q, R, x_goal, u_goal, x_min, x_max, u_min, u_max, tightening)
+    prob = _problem(nx, nu, Q, R, x_goal, u_goal, x_min, x_max, u_min, u_max, tightening, input_tightening)
     _check_options(samples, seed, inflation, backoff, alpha_v_gap)
     if not (math.isfinite(cost_scale) and cost_scale > 0):
         raise ValueError(f"cost_scale must be finite and > 0, got {cost_scale}")
