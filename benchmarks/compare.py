@@ -161,10 +161,13 @@ def run_cell(cell: dict[str, Any]) -> dict[str, Any]:
     """
     settings = MPCSettings(horizon=cell["horizon"])
     seed = cell["seed"]
-    logs = run_agents(cell["robot"], cell["disturbance"], cell["steps"], settings, cell["agents"], seed)
+    envs: dict[tuple, gym.Env] = {}
+    logs = run_agents(cell["robot"], cell["disturbance"], cell["steps"], settings, cell["agents"], seed, envs)
+    bound = float(next(iter(envs.values())).unwrapped.mpc.robust_bound)  # the same NMPC design in every env
     rows = []
     for spec, log in logs.items():
         row = {"robot": cell["robot"], "disturbance": cell["disturbance"], "seed": seed, "agent": spec}
+        row["robust_bound"] = bound
         row.update(summarize(log, logs[BASELINE]))
         rows.append(row)
     return {"rows": rows}
@@ -223,7 +226,9 @@ def compare(
         for row in record["result"]["rows"]:
             rows.append(row)
             print(
-                f"{row['robot']:10s} {row['disturbance']:14s} seed {row['seed']} {row['agent']:16s} "
+                f"{row['robot']:10s} {row['disturbance']:14s} "
+                f"(robust bound {row.get('robust_bound', math.nan):.2g}) "
+                f"seed {row['seed']} {row['agent']:16s} "
                 f"solves {row['solves']:4d} saved {row['solves_saved_pct']:6.1f} % "
                 f"cost ratio {row['cost_ratio']:.4f} violations {row['violations']}"
             )

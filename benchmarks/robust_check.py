@@ -20,13 +20,13 @@ import numpy as np
 
 from etmpc_gym.envs.trigger import TriggerEnv
 from etmpc_gym.mpc.nmpc import RobustNMPC
-from etmpc_gym.robots import load_robot
 from etmpc_gym.mpc.settings import MPCSettings
+from etmpc_gym.robots import load_robot
 
 #: Design per robot: (gamma_d, feedback_input_fraction), N = 20, dt = 0.05.
 DESIGNS: dict[str, tuple[float, float | tuple[float, ...]]] = {
     "two_link": (0.01, (1.0, 0.5)),
-    "ur5": (0.005, 0.3),
+    "ur5": (0.0045, 0.3),
     "panda": (0.005, 0.3),
 }
 
@@ -38,7 +38,7 @@ def settings_for(robot: str) -> MPCSettings:
 
 
 def nominal_cost(robot: str, settings: MPCSettings | None, gamma: float, steps: int) -> float:
-    """Closed-loop cost `sum L(x_k, u_k)` of periodic NMPC from the start, undisturbed (designed for `gamma`)."""
+    """Closed-loop cost `sum L(x_k, u_k)` of periodic NMPC from the start, undisturbed (design: `gamma`)."""
     mpc = RobustNMPC(load_robot(robot), settings, disturbance_bound=gamma)
     x = mpc.robot.x_start.copy()
     total = 0.0

@@ -246,8 +246,8 @@ class RobustNMPC:
         over = np.any(state_radii > state_cap) or np.any(input_radii > input_cap)
         if over:
             warnings.warn(
-                f"the feedback tube at disturbance bound {gamma:g} exceeds {s.max_tightening:g} of the goal's "
-                f"margin (tube fits up to {fit:.3g}): radii capped; constraint satisfaction under the "
+                f"the feedback tube at disturbance bound {gamma:g} exceeds {s.max_tightening:g} of the goal"
+                f"'s margin (tube fits up to {fit:.3g}): radii capped; constraint satisfaction under the "
                 "disturbance is no longer guaranteed",
                 RuntimeWarning,
                 stacklevel=4,

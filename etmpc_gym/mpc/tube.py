@@ -111,7 +111,7 @@ class AncillaryFeedback:
     _gain: ca.Function
 
     def radii(self, gamma_d: float, N: int) -> np.ndarray:
-        """`P`-norm tube radii `r_j = c_w (1 - rho^j)/(1 - rho)`, `c_w = disturbance_gain gamma_d`, `j = 0..N`."""
+        """`P`-norm tube radii `r_j = c_w (1 - rho^j)/(1 - rho)`, `c_w = disturbance_gain gamma_d`, j <= N."""
         j = np.arange(N + 1)
         return self.disturbance_gain * gamma_d * (1.0 - self.rho**j) / (1.0 - self.rho)
 
@@ -120,7 +120,7 @@ class AncillaryFeedback:
         return self.disturbance_gain * gamma_d / (1.0 - self.rho)
 
     def state_tightening(self, gamma_d: float, N: int) -> np.ndarray:
-        """Per-coordinate shrink of `X` at each step, `(N + 1, nx)`: `r_j sqrt((P^-1)_ii)` (exact for the ellipsoid)."""
+        """Per-coordinate shrink of `X` at each step, `(N + 1, nx)`: `r_j sqrt((P^-1)_ii)` (exact)."""
         return np.outer(self.radii(gamma_d, N), self.state_spread)
 
     def input_tightening(self, gamma_d: float, N: int) -> np.ndarray:
