@@ -5,7 +5,8 @@ cost and its ratio to periodic, RMSE to the goal, final distance, ultimate bound
 the last 20 % of the steps), state-constraint violations (count, largest), solve time mean and p95, solve
 failures, mean and smallest steps between solves, holds in the first 20 steps, the trigger's check time per
 step (plan analysis and candidate check) and the episode length. Writes `compare.csv` (one row per run),
-`compare.md` (means over seeds) and `pareto.png` (solves against cost, one marker per agent).
+`compare.md` (means over seeds), `pareto.png` (solves against the cost ratio, one marker per agent, one
+panel per scenario) and `pareto_<robot>.png` (the same, per robot).
 
     python -m benchmarks.compare --out results/compare
     python -m benchmarks.compare --robots two_link ur5 --disturbances uniform:0.01 box:0.02 --seeds 0 1 2
@@ -284,10 +285,10 @@ def markdown(table: list[dict[str, Any]]) -> str:
 
 
 def pareto(table: list[dict[str, Any]], path: Path) -> None:
-    """Solves against closed-loop cost, one marker per agent, one panel per scenario.
+    """Solves against the cost ratio to periodic NMPC, one marker per agent, one panel per scenario.
 
     Learned agents (`learned:PATH`) are drawn as one front, a line through their points sorted by solves,
-    each annotated with its model's directory name.
+    each annotated with its model's directory name. Every agent keeps its marker and colour across panels.
     """
     import matplotlib
 
@@ -295,35 +296,38 @@ def pareto(table: list[dict[str, Any]], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     scenarios = sorted({(r["robot"], r["disturbance"]) for r in table})
-    columns = min(2, len(scenarios))
+    columns = min(3, len(scenarios))
     rows_ = math.ceil(len(scenarios) / columns)
-    fig, axes = plt.subplots(rows_, columns, figsize=(5.6 * columns, 4.2 * rows_), squeeze=False)
+    fig, axes = plt.subplots(rows_, columns, figsize=(5.0 * columns, 4.0 * rows_), squeeze=False)
     for ax in axes.flat[len(scenarios) :]:
         ax.set_visible(False)
-    markers = "osD^v<>ph*"
     agents = sorted({r["agent"] for r in table if not r["agent"].startswith("learned:")})
+    markers, colours = "osD^v<>ph*XP", plt.get_cmap("tab20").colors
+    style = {a: (markers[i % len(markers)], colours[i % len(colours)]) for i, a in enumerate(agents)}
     for ax, (robot, disturbance) in zip(axes.flat, scenarios, strict=False):
         front = sorted(
-            (r["solves"], r["cost"], _front_label(r["agent"]))
+            (r["solves"], r["cost_ratio"], _front_label(r["agent"]))
             for r in table
             if (r["robot"], r["disturbance"]) == (robot, disturbance) and r["agent"].startswith("learned:")
         )
         if front:
             ax.plot([f[0] for f in front], [f[1] for f in front], "k-x", label="learned", markersize=8)
-            for solves, cost, label in front:
-                ax.annotate(label, (solves, cost), fontsize=6, xytext=(3, 3), textcoords="offset points")
-        for i, agent in enumerate(agents):
-            rows = [
-                r for r in table if (r["robot"], r["disturbance"], r["agent"]) == (robot, disturbance, agent)
-            ]
-            for r in rows:
-                ax.plot(r["solves"], r["cost"], markers[i % len(markers)], label=agent, markersize=8)
+            for solves, ratio, label in front:
+                ax.annotate(label, (solves, ratio), fontsize=6, xytext=(3, 3), textcoords="offset points")
+        for agent in agents:
+            for r in table:
+                if (r["robot"], r["disturbance"], r["agent"]) == (robot, disturbance, agent):
+                    marker, colour = style[agent]
+                    ax.plot(r["solves"], r["cost_ratio"], marker, color=colour, label=agent, markersize=7)
         ax.set_xlabel("solves per episode")
-        ax.set_ylabel("closed-loop cost")
+        ax.set_ylabel("closed-loop cost / periodic NMPC's")
         ax.set_title(f"{robot}, {disturbance}")
-        ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=130)
+        ax.grid(alpha=0.3)
+    handles, labels = axes.flat[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=min(5, len(labels)), fontsize=8)
+    legend_inches = 0.3 + 0.22 * math.ceil(len(labels) / 5)
+    fig.tight_layout(rect=(0, legend_inches / fig.get_figheight(), 1, 1))
+    fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
@@ -389,6 +393,8 @@ def main(argv: list[str] | None = None) -> dict:
     (args.out / "compare.md").write_text(text)
     (args.out / "compare.json").write_text(json.dumps({"table": table}, indent=2))
     pareto(table, args.out / "pareto.png")
+    for robot in args.robots:  # one figure per robot as well
+        pareto([r for r in table if r["robot"] == robot], args.out / f"pareto_{robot}.png")
     print(text)
     print(f"wrote {args.out / 'compare.csv'}, compare.md, compare.json, pareto.png")
     return {"rows": rows, "table": table}
