@@ -121,6 +121,10 @@ class RobustNMPC:
         self.f = continuous_dynamics(robot.model)
         self.F = rk4_step(self.f, settings.dt)
         self._design_constraints()
+        # The goal the design above was made for (the per-goal design is calibrated on it).
+        self._nominal_goal = (self.cost.x_goal, self.cost.u_goal)
+        self._nominal_terminal = self.terminal
+        self._u_guess = np.tile(self.cost.u_goal, (settings.horizon, 1))
         self._build()
         self._warm: dict[str, np.ndarray] | None = None
         self._rollouts: dict[int, BufferedFunction] = {}
@@ -280,12 +284,22 @@ class RobustNMPC:
         # derivatives come from its own (small) Jacobian: compact generated code, fast to compile.
         step = _chained_rk4(self.f, s.dt)
         gaps = ca.horzcat(xs[:, 1:], x_n) - step.map(n, "serial")(xs, us)
-        dx = xs - ca.repmat(ca.DM(cost.x_goal), 1, n)
-        du = us - ca.repmat(ca.DM(cost.u_goal), 1, n)
+        if s.parametric:
+            # p = [x_ref(0..N), u_ref(0..N-1), vec(P)]: the task is a runtime input of the compiled NLP.
+            p = ca.MX.sym("p", (n + 1) * nx + n * nu + nx * nx)
+            x_ref = ca.reshape(p[: (n + 1) * nx], nx, n + 1)
+            u_ref = ca.reshape(p[(n + 1) * nx : (n + 1) * nx + n * nu], nu, n)
+            weight_n = ca.reshape(p[(n + 1) * nx + n * nu :], nx, nx)
+            dx, du, dx_n = xs - x_ref[:, :n], us - u_ref, x_n - x_ref[:, n]
+        else:
+            p = ca.MX.sym("p", 0)
+            dx = xs - ca.repmat(ca.DM(cost.x_goal), 1, n)
+            du = us - ca.repmat(ca.DM(cost.u_goal), 1, n)
+            dx_n = x_n - ca.DM(cost.x_goal)
+            weight_n = ca.DM(self.terminal.P)
         objective = ca.sum2(ca.sum1(dx * ca.mtimes(ca.DM(cost.Q), dx)))
         objective += ca.sum2(ca.sum1(du * ca.mtimes(ca.DM(cost.R), du)))
-        dx_n = x_n - ca.DM(cost.x_goal)
-        terminal_value = ca.bilin(ca.DM(self.terminal.P), dx_n, dx_n)
+        terminal_value = ca.bilin(weight_n, dx_n, dx_n)
         if s.terminal != "none":
             objective += terminal_value
         constraints = [ca.vec(gaps)]
@@ -293,6 +307,8 @@ class RobustNMPC:
             constraints.append(terminal_value)
         g = ca.vertcat(*constraints)
         nlp = {"x": w, "f": objective, "g": g}
+        if s.parametric:
+            nlp["p"] = p
 
         # Layout of w: stage k holds x_k then u_k; x_N last. x_0 is fixed by its bounds at every solve
         # (not by an equality constraint), which keeps the QP in the plain OCP shape.
@@ -311,6 +327,11 @@ class RobustNMPC:
         if s.terminal == "set":
             lbg[-1], ubg[-1] = -np.inf, self.terminal.alpha_v
         self._bounds = {"lbx": lbw, "ubx": ubw, "lbg": lbg, "ubg": ubg}
+        if s.parametric:  # the runtime parameter is written into the solvers with the bounds
+            self._bounds["p"] = self._parameter(
+                np.tile(cost.x_goal, (n + 1, 1)), np.tile(cost.u_goal, (n, 1)), self.terminal.P
+            )
+            self._goal_design: Any = None
 
         start = time.perf_counter()
         self.build_log: dict[str, Any] = {}
@@ -320,7 +341,7 @@ class RobustNMPC:
         # problem is retried with a line search (interpreted: it is rarely needed).
         self._fallback = self._make_solver(nlp, s.max_iter, fast=False) if s.backend == "sqp" else None
         self.build_time = time.perf_counter() - start
-        self._cost_fn = ca.Function("J", [w], [objective])
+        self._cost_fn = ca.Function("J", [w, p], [objective])
 
     def _gauss_newton_hessian(self, nlp: dict[str, Any]) -> ca.Function:
         """Constant Hessian of the quadratic objective, as sqpmethod's `hess_lag` (full, symmetric)."""
@@ -328,26 +349,35 @@ class RobustNMPC:
         blocks = []
         for _ in range(n):
             blocks += [2 * self.cost.Q, 2 * self.cost.R]
-        blocks.append(2 * self.terminal.P if self.settings.terminal != "none" else np.zeros((nx, nx)))
-        hessian = ca.sparsify(ca.diagcat(*[ca.DM(block) for block in blocks]))
+        p = ca.SX.sym("p", nlp["p"].numel() if "p" in nlp else 0)
+        if "p" in nlp:  # the terminal block is 2 P, P read from the parameter (a dense block)
+            last = 2 * ca.reshape(p[p.numel() - nx * nx :], nx, nx)
+            if self.settings.terminal == "none":
+                last = ca.SX(nx, nx)
+            stages = ca.sparsify(ca.diagcat(*[ca.DM(block) for block in blocks]))
+            hessian = ca.diagcat(ca.SX(stages), last)
+        else:
+            blocks.append(2 * self.terminal.P if self.settings.terminal != "none" else np.zeros((nx, nx)))
+            hessian = ca.SX(ca.sparsify(ca.diagcat(*[ca.DM(block) for block in blocks])))
         w = ca.SX.sym("w", nlp["x"].numel())
-        p = ca.SX.sym("p", 0)
         lam_f = ca.SX.sym("lam_f")
         lam_g = ca.SX.sym("lam_g", nlp["g"].numel())
         return ca.Function(
             "nlp_hess_l",
             [w, p, lam_f, lam_g],
-            [lam_f * ca.SX(hessian)],
+            [lam_f * hessian],
             ["x", "p", "lam_f", "lam_g"],
             ["hess_gamma_x_x"],
         )
 
     def _make_rti(self, nlp: dict[str, Any]) -> _RealTimeIteration:
         """The real-time iteration: one Gauss-Newton SQP step, one linearisation and one QP."""
-        hessian = self._gauss_newton_hessian(nlp)(np.zeros(self._n_w), [], 1.0, np.zeros(self._n_g))
+        hessian = self._gauss_newton_hessian(nlp)
+        if "p" not in nlp:
+            hessian = ca.DM(hessian(np.zeros(self._n_w), [], 1.0, np.zeros(self._n_g)))
         return _RealTimeIteration(
             nlp,
-            ca.DM(hessian),
+            hessian,
             self.settings.qp_solver,
             self._qp_options(),
             self.settings.compile,
@@ -502,7 +532,7 @@ class RobustNMPC:
         n = self.settings.horizon
         self._warm = None
         return Plan(
-            u=np.tile(self.cost.u_goal, (n, 1)),
+            u=self._u_guess.copy(),
             x=np.tile(x, (n + 1, 1)),
             cost=math.nan,
             success=False,
@@ -517,7 +547,7 @@ class RobustNMPC:
         if shift is None or self._warm is None:
             w = np.empty(self._n_w)
             w[self._x_index] = x
-            w[self._u_index] = self.cost.u_goal
+            w[self._u_index] = self._u_guess
             return {"x0": w, "lam_x0": np.zeros(self._n_w), "lam_g0": np.zeros(self._n_g)}
         shift = int(min(max(shift, 0), n))
         old = self._warm["w"]
@@ -609,7 +639,134 @@ class RobustNMPC:
         w = np.empty(self._n_w)
         w[self._x_index] = plan.x
         w[self._u_index] = plan.u
-        return float(self._cost_fn(w))
+        return float(self._cost_fn(w, self._bounds.get("p", [])))
+
+    # -- the task as a runtime parameter (settings.parametric) ---------------------------------------------
+    def _parameter(self, x_ref: np.ndarray, u_ref: np.ndarray, P: np.ndarray) -> np.ndarray:
+        """`p = [x_ref(0..N), u_ref(0..N-1), vec(P)]` (column-major, as the NLP reshapes it)."""
+        return np.concatenate([np.ravel(x_ref), np.ravel(u_ref), np.ravel(P, order="F")])
+
+    def _require_parametric(self, what: str) -> None:
+        if not self.settings.parametric:
+            raise ValueError(
+                f"{what} needs an NMPC built with parametric=True (the goal is a constant of this NLP)"
+            )
+
+    @property
+    def goal_design(self) -> Any:
+        """The per-goal terminal design (`etmpc_gym.mpc.terminal.GoalTerminalDesign`), built on first use.
+
+        Its levels are scaled by `min(1, alpha / alpha_fast)` at the robot's own goal, with `alpha` the
+        thorough design of `discrete_terminal` and `alpha_fast` the per-goal one there: the fast design
+        is calibrated once to be no larger than the thorough one at the goal both can afford.
+        """
+        self._require_parametric("goal_design")
+        if self._goal_design is None:
+            from etmpc_gym.mpc.terminal import GoalTerminalDesign
+
+            s, robot, cost = self.settings, self.robot, self.cost
+            design = GoalTerminalDesign(
+                _chained_rk4(self.f, s.dt),
+                cost.Q,
+                cost.R,
+                robot.x_min,
+                robot.x_max,
+                robot.u_min,
+                robot.u_max,
+                tightening=float(self.radii[-2]) if s.terminal != "none" else 0.0,
+                seed=s.seed,
+                compile=s.compile,
+            )
+            reference = design(self._nominal_goal[0], self._nominal_goal[1])
+            design.level_scale = min(1.0, self._nominal_terminal.alpha / reference.alpha)
+            self._goal_design = design
+        return self._goal_design
+
+    def gravity(self, q: np.ndarray) -> np.ndarray:
+        """The torque that holds the configuration `q` still, `g(q)` (the input reference at a goal)."""
+        import pinocchio as pin
+
+        model = self.robot.model
+        return pin.computeGeneralizedGravity(model, model.createData(), np.asarray(q, dtype=float)).copy()
+
+    def set_goal(self, x_goal: np.ndarray, u_goal: np.ndarray | None = None) -> Any:
+        """Move the goal of the OCP to `x_goal` (`parametric=True`): no rebuild, a new runtime parameter.
+
+        The stage cost, the terminal weight `P`, the terminal set level `alpha_v` and the local controller
+        `h` become those of the new goal (`goal_design`: the LQR of the linearisation at the goal and its
+        levels, a few milliseconds); the warm start is kept (the next solve starts from the old plan).
+
+        Args:
+            x_goal: The goal state `(nx,)`; an equilibrium needs zero velocities.
+            u_goal: Its input reference; default the gravity torque `g(q_goal)` (which makes a goal at rest
+                an equilibrium).
+
+        Returns:
+            The new terminal ingredients (also `self.terminal`).
+
+        Raises:
+            ValueError: If the NMPC is not parametric, the goal has the wrong shape or lies outside the
+                tightened box, or its terminal design fails.
+        """
+        from etmpc_gym._validation import finite_vector
+        from etmpc_gym.cost import QuadraticCost
+
+        self._require_parametric("set_goal")
+        nx, nu, n = self.robot.nx, self.robot.nu, self.settings.horizon
+        x_goal = finite_vector(x_goal, nx, "x_goal")
+        u_goal = (
+            self.gravity(x_goal[: self.robot.nq]) if u_goal is None else finite_vector(u_goal, nu, "u_goal")
+        )
+        terminal = self.goal_design(x_goal, u_goal)
+        self.terminal = terminal
+        self.cost = QuadraticCost(self.cost.Q, self.cost.R, x_goal, u_goal)
+        self._bounds["p"] = self._parameter(np.tile(x_goal, (n + 1, 1)), np.tile(u_goal, (n, 1)), terminal.P)
+        if self.settings.terminal == "set":
+            self._bounds["ubg"][-1] = terminal.alpha_v
+        self._u_guess = np.tile(u_goal, (n, 1))
+        return terminal
+
+    def set_reference(
+        self, x_ref: np.ndarray, u_ref: np.ndarray, terminal: Any, *, terminal_set: bool = False
+    ) -> None:
+        """Track a time-varying reference over the horizon (`parametric=True`): no rebuild.
+
+        Args:
+            x_ref: Reference states `x_ref(k..k+N)`, `(N + 1, nx)`, for the stage cost and, at `N`, the
+                terminal cost `(x_N - x_ref(N))' P (x_N - x_ref(N))`.
+            u_ref: Reference inputs `(N, nu)`.
+            terminal: Terminal ingredients whose `P` weighs the terminal error and whose gain `K` is the
+                local controller about the reference (`h(x) = K (x - x_ref(0)) + u_ref(0)`), e.g. those of
+                `set_goal` at the reference's centre.
+            terminal_set: Keep the terminal constraint `V(x_N) <= alpha_v` about `x_ref(N)`; off by
+                default: about a moving reference, `{V <= alpha_v}` is not an invariant set of `h`, so the
+                OCP keeps the terminal cost only.
+
+        Raises:
+            ValueError: If the NMPC is not parametric or a reference has the wrong shape or is not finite.
+        """
+        from etmpc_gym.cost import QuadraticCost
+        from etmpc_gym.mpc.terminal import TerminalIngredients
+
+        self._require_parametric("set_reference")
+        nx, nu, n = self.robot.nx, self.robot.nu, self.settings.horizon
+        x_ref = np.asarray(x_ref, dtype=float)
+        u_ref = np.asarray(u_ref, dtype=float)
+        if x_ref.shape != (n + 1, nx) or u_ref.shape != (n, nu):
+            raise ValueError(
+                f"x_ref must be ({n + 1}, {nx}) and u_ref ({n}, {nu}), got {x_ref.shape}, {u_ref.shape}"
+            )
+        if not (np.all(np.isfinite(x_ref)) and np.all(np.isfinite(u_ref))):
+            raise ValueError("x_ref and u_ref must be finite")
+        # The local controller and V about the reference's current point.
+        self.terminal = TerminalIngredients(
+            terminal.P, terminal.K, x_ref[0], u_ref[0], terminal.alpha, terminal.alpha_v, terminal.time_model
+        )
+        self.cost = QuadraticCost(self.cost.Q, self.cost.R, x_ref[0].copy(), u_ref[0].copy())
+        self._bounds["p"] = self._parameter(x_ref, u_ref, terminal.P)
+        if self.settings.terminal == "set":
+            self._bounds["ubg"][-1] = terminal.alpha_v if terminal_set else np.inf
+        self._u_guess = u_ref.copy()
 
 
 def _chained_rk4(f: ca.Function, dt: float) -> ca.Function:
@@ -673,29 +830,48 @@ class _RealTimeIteration(BufferedFunction):
     def __init__(
         self,
         nlp: dict[str, Any],
-        hessian: ca.DM,
+        hessian: ca.DM | ca.Function,
         qp_solver: str,
         qp_options: dict[str, Any],
         compile: bool,
         tol: float,
     ) -> None:
         w, f, g = nlp["x"], nlp["f"], nlp["g"]
+        parametric = "p" in nlp
+        p = nlp["p"] if parametric else ca.MX.sym("p", 0)
         jac = ca.jacobian(g, w)
-        linearise = ca.Function(
-            "nmpc_linearise", [w], [g, ca.gradient(f, w), jac, f], ["w"], ["g", "grad_f", "jac_g", "f"]
-        )
+        if parametric:
+            linearise = ca.Function(
+                "nmpc_linearise_p",
+                [w, p],
+                [g, ca.gradient(f, w), jac, f],
+                ["w", "p"],
+                ["g", "grad_f", "jac_g", "f"],
+            )
+        else:
+            linearise = ca.Function(
+                "nmpc_linearise", [w], [g, ca.gradient(f, w), jac, f], ["w"], ["g", "grad_f", "jac_g", "f"]
+            )
         if compile:
             from etmpc_gym.mpc.compiled import compiled_function
 
             linearise = compiled_function(linearise)
-        qp = ca.conic("nmpc_rti_qp", qp_solver, {"h": hessian.sparsity(), "a": jac.sparsity()}, qp_options)
-        names = ("x0", "lam_x0", "lam_g0", "lbx", "ubx", "lbg", "ubg")
+        # A parametric NLP's Hessian is the function of p of `_gauss_newton_hessian` (the 2 P block).
+        h_sparsity = hessian.sparsity_out(0) if parametric else hessian.sparsity()
+        qp = ca.conic("nmpc_rti_qp", qp_solver, {"h": h_sparsity, "a": jac.sparsity()}, qp_options)
+        names = ("x0", "lam_x0", "lam_g0", "lbx", "ubx", "lbg", "ubg") + (("p",) if parametric else ())
         n_w, n_g = int(w.numel()), int(g.numel())
-        args = {name: ca.MX.sym(name, n_g if name in ("lam_g0", "lbg", "ubg") else n_w) for name in names}
+        sizes = {"lam_g0": n_g, "lbg": n_g, "ubg": n_g, "p": int(p.numel())}
+        args = {name: ca.MX.sym(name, sizes.get(name, n_w)) for name in names}
         w0 = args["x0"]
-        g0, grad, jac_value, f0 = linearise(w0)
+        if parametric:
+            g0, grad, jac_value, f0 = linearise(w0, args["p"])
+            h_value = hessian(w0, args["p"], 1.0, ca.MX.zeros(n_g))
+        else:
+            g0, grad, jac_value, f0 = linearise(w0)
+            h_value = ca.MX(hessian)
         sol = qp(
-            h=ca.MX(hessian),
+            h=h_value,
             g=grad,
             a=jac_value,
             lba=args["lbg"] - g0,

@@ -67,6 +67,10 @@ class MPCSettings:
             `~/.cache/etmpc_gym`).
         compile: Generate C for the NLP functions and compile it once with the system C compiler, cached
             on disk (`etmpc_gym.mpc.compiled`); without a compiler the interpreted solver is used.
+        parametric: Make the reference (`x_ref(0..N)`, `u_ref(0..N-1)`) and the terminal weight `P`
+            runtime parameters of the compiled NLP, so that `RobustNMPC.set_goal` and `set_reference`
+            change the task without a rebuild (the goal-conditioned tasks, `etmpc_gym.tasks`). Off by
+            default: the fixed-goal NLP keeps its goal as constants.
     """
 
     horizon: int = 20
@@ -89,6 +93,7 @@ class MPCSettings:
     seed: int = 0
     cache: bool = True
     compile: bool = True
+    parametric: bool = False
 
     def __post_init__(self) -> None:
         if isinstance(self.horizon, bool) or not (
