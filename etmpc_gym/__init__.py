@@ -8,6 +8,9 @@ when an environment or a controller is built):
 - `etmpc_gym/Manipulator-v0`: any compatible arm, `gym.make("etmpc_gym/Manipulator-v0", robot="z1")`.
 - `etmpc_gym/TwoLinkArmTrigger-v0`, `UR5Trigger-v0`, `PandaTrigger-v0`, `ManipulatorTrigger-v0` (`robot=`):
   the recompute-or-hold environments (action 0 hold, 1 recompute) with the robust NMPC inside.
+- `etmpc_gym/TwoLinkArmReach-v0`, `UR5Reach-v0`, `PandaReach-v0`, `ManipulatorReach-v0` and their
+  `...ReachTrigger-v0` twins: a new start and goal every episode (`etmpc_gym.tasks`), goal switches
+  (`goal_period=`, `goal_tolerance=`) and trajectory tracking (`task="track"`).
 """
 
 from __future__ import annotations
@@ -20,6 +23,8 @@ __version__ = "0.1.0"
 MAX_EPISODE_STEPS = 200
 
 _TRIGGER = "etmpc_gym.envs.trigger:TriggerEnv"
+_REACH = "etmpc_gym.envs.reach:ReachEnv"
+_REACH_TRIGGER = "etmpc_gym.envs.reach:ReachTriggerEnv"
 _ENVS: dict[str, tuple[str, dict]] = {
     "etmpc_gym/TwoLinkArm-v0": ("etmpc_gym.envs.two_link_arm:TwoLinkArmEnv", {}),
     "etmpc_gym/UR5-v0": ("etmpc_gym.envs.ur5:UR5Env", {}),
@@ -29,6 +34,14 @@ _ENVS: dict[str, tuple[str, dict]] = {
     "etmpc_gym/UR5Trigger-v0": (_TRIGGER, {"robot": "ur5"}),
     "etmpc_gym/PandaTrigger-v0": (_TRIGGER, {"robot": "panda"}),
     "etmpc_gym/ManipulatorTrigger-v0": (_TRIGGER, {}),
+    "etmpc_gym/TwoLinkArmReach-v0": (_REACH, {"robot": "two_link"}),
+    "etmpc_gym/UR5Reach-v0": (_REACH, {"robot": "ur5"}),
+    "etmpc_gym/PandaReach-v0": (_REACH, {"robot": "panda"}),
+    "etmpc_gym/ManipulatorReach-v0": (_REACH, {}),
+    "etmpc_gym/TwoLinkArmReachTrigger-v0": (_REACH_TRIGGER, {"robot": "two_link"}),
+    "etmpc_gym/UR5ReachTrigger-v0": (_REACH_TRIGGER, {"robot": "ur5"}),
+    "etmpc_gym/PandaReachTrigger-v0": (_REACH_TRIGGER, {"robot": "panda"}),
+    "etmpc_gym/ManipulatorReachTrigger-v0": (_REACH_TRIGGER, {}),
 }
 
 

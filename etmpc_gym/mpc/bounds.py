@@ -214,6 +214,9 @@ class PlanAnalyzer:
         compile: Compile the function to C (cached on disk) when a compiler is available.
         u_goal: The input at the goal (the stage cost's `u` reference; default 0), which the bounds under
             the feedback hold need.
+        parametric: Take the reference and the terminal weight as inputs of the compiled function instead
+            of the constants `x_goal`, `u_goal`, `P` (the goal-conditioned tasks): `set_reference` moves
+            them without a rebuild; until then they are the constants given here.
     """
 
     def __init__(
@@ -228,6 +231,7 @@ class PlanAnalyzer:
         curvature_factor: float = 2.0,
         compile: bool = True,
         u_goal: np.ndarray | None = None,
+        parametric: bool = False,
     ) -> None:
         if not (math.isfinite(curvature_factor) and curvature_factor >= 1):
             raise ValueError(f"curvature_factor must be finite and >= 1, got {curvature_factor!r}")
@@ -239,8 +243,32 @@ class PlanAnalyzer:
         self.Q = np.asarray(Q, dtype=float)
         self.x_goal = np.asarray(x_goal, dtype=float)
         u_goal = np.zeros(self.nu) if u_goal is None else np.asarray(u_goal, dtype=float)
-        fun = _analysis_function(_chained_rk4(f, dt), self.horizon, Q, R, P, x_goal, u_goal)
+        fun = _analysis_function(_chained_rk4(f, dt), self.horizon, Q, R, P, x_goal, u_goal, parametric)
         self._fun = BufferedFunction(compiled_function(fun) if compile else fun)
+        self.parametric = bool(parametric)
+        if self.parametric:
+            n = self.horizon
+            self.set_reference(np.tile(self.x_goal, (n + 1, 1)), np.tile(u_goal, (n, 1)), np.asarray(P))
+
+    def set_reference(self, x_ref: np.ndarray, u_ref: np.ndarray, P: np.ndarray) -> None:
+        """The reference `x_ref (N + 1, nx)`, `u_ref (N, nu)` and terminal weight `P` of the next plans.
+
+        Raises:
+            ValueError: If the analyzer was not built with `parametric=True`, or on a wrong shape.
+        """
+        if not self.parametric:
+            raise ValueError("set_reference needs a PlanAnalyzer built with parametric=True")
+        n, nx, nu = self.horizon, self.nx, self.nu
+        x_ref, u_ref, P = (np.asarray(a, dtype=float) for a in (x_ref, u_ref, P))
+        if x_ref.shape != (n + 1, nx) or u_ref.shape != (n, nu) or P.shape != (nx, nx):
+            raise ValueError(
+                f"x_ref, u_ref, P must be ({n + 1}, {nx}), ({n}, {nu}), ({nx}, {nx}); got "
+                f"{x_ref.shape}, {u_ref.shape}, {P.shape}"
+            )
+        inputs = self._fun.inputs
+        inputs["X_ref"][:] = x_ref.ravel()
+        inputs["U_ref"][:] = u_ref.ravel()
+        inputs["P"][:] = P.ravel(order="F")
 
     def analyse(self, x: np.ndarray, u: np.ndarray, feedback: bool = False) -> PlanBounds:
         """The bounds of the plan with predicted states `x` `(N + 1, nx)` and inputs `u` `(N, nu)`.
@@ -278,8 +306,12 @@ def _analysis_function(
     P: np.ndarray,
     x_goal: np.ndarray,
     u_goal: np.ndarray,
+    parametric: bool = False,
 ) -> ca.Function:
     """`(X (nx, N+1), U (nu, N))` -> the open-loop and feedback bounds, `||A_l||_F`, gains (see `OUTPUTS`).
+
+    With `parametric`, three more inputs replace the constants: `X_ref (nx, N+1)`, `U_ref (nu, N)` (the
+    stage cost's reference per stage) and `P (nx, nx)`.
 
     The Jacobians are mapped MX calls (compact code through the small Jacobian of `f`); one step of the
     backward passes is a flat SX function (scalar code) called `N` times, so the generated code stays small
@@ -289,14 +321,19 @@ def _analysis_function(
     x, u = ca.MX.sym("x", nx), ca.MX.sym("u", nu)
     x_next = step(x, u)
     jac = ca.Function("plan_jac", [x, u], [ca.jacobian(x_next, x), ca.jacobian(x_next, u)]).map(n, "serial")
-    backward = _backward_step(nx, nu, Q, R, x_goal, u_goal)
+    backward = _backward_step(nx, nu, Q, R, x_goal, u_goal, parametric)
     X, U = ca.MX.sym("X", nx, n + 1), ca.MX.sym("U", nu, n)
     A_all, B_all = jac(X[:, :n], U)
-    P_dm, goal = ca.DM(P), ca.DM(x_goal)
+    if parametric:
+        X_ref, U_ref = ca.MX.sym("X_ref", nx, n + 1), ca.MX.sym("U_ref", nu, n)
+        P_in = ca.MX.sym("P", nx, nx)
+        P_dm, goal = P_in, X_ref[:, n]
+    else:
+        P_dm, goal = ca.DM(P), ca.DM(x_goal)
     lam = lam_fb = 2 * ca.mtimes(P_dm, X[:, n] - goal)
     W = W_fb = 2 * P_dm
     S = P_dm
-    terminal_curvature = ca.DM(float(np.linalg.norm(2 * P)))
+    terminal_curvature = ca.norm_fro(2 * P_dm) if parametric else ca.DM(float(np.linalg.norm(2 * P)))
     columns: dict[str, list] = {name: [] for name in OUTPUTS}
     for name, value in (
         ("sensitivity", ca.norm_2(lam)),
@@ -309,7 +346,8 @@ def _analysis_function(
     for i in range(n - 1, -1, -1):
         A = A_all[:, i * nx : (i + 1) * nx]
         B = B_all[:, i * nu : (i + 1) * nu]
-        lam, W, S, K, lam_fb, W_fb, *norms = backward(X[:, i], U[:, i], A, B, lam, W, S, lam_fb, W_fb)
+        refs = (X_ref[:, i], U_ref[:, i]) if parametric else ()
+        lam, W, S, K, lam_fb, W_fb, *norms = backward(X[:, i], U[:, i], A, B, lam, W, S, lam_fb, W_fb, *refs)
         columns["K"].append(K)
         for name, value in zip(
             (
@@ -325,13 +363,16 @@ def _analysis_function(
             strict=True,
         ):
             columns[name].append(value)
-    return ca.Function(
-        "etmpc_plan_analysis",
-        [X, U],
-        [ca.horzcat(*reversed(columns[name])) for name in OUTPUTS],
-        ["X", "U"],
-        list(OUTPUTS),
-    )
+    outputs = [ca.horzcat(*reversed(columns[name])) for name in OUTPUTS]
+    if parametric:
+        return ca.Function(
+            "etmpc_plan_analysis_p",
+            [X, U, X_ref, U_ref, P_in],
+            outputs,
+            ["X", "U", "X_ref", "U_ref", "P"],
+            list(OUTPUTS),
+        )
+    return ca.Function("etmpc_plan_analysis", [X, U], outputs, ["X", "U"], list(OUTPUTS))
 
 
 #: Outputs of the analysis function: the open-loop costate and curvature norms (`m = 0..N`), the stage
@@ -349,15 +390,26 @@ OUTPUTS = (
 
 
 def _backward_step(
-    nx: int, nu: int, Q: np.ndarray, R: np.ndarray, x_goal: np.ndarray, u_goal: np.ndarray
+    nx: int,
+    nu: int,
+    Q: np.ndarray,
+    R: np.ndarray,
+    x_goal: np.ndarray,
+    u_goal: np.ndarray,
+    parametric: bool = False,
 ) -> ca.Function:
-    """One step of the adjoint, Gauss-Newton and Riccati passes, open loop and under the plan's feedback."""
+    """One step of the adjoint, Gauss-Newton and Riccati passes, open loop and under the plan's feedback.
+
+    With `parametric`, the stage's references `x_ref`, `u_ref` are two more (last) inputs.
+    """
     x, u = ca.SX.sym("x", nx), ca.SX.sym("u", nu)
     A, B = ca.SX.sym("A", nx, nx), ca.SX.sym("B", nx, nu)
     lam_next, W_next, S_next = ca.SX.sym("lam", nx), ca.SX.sym("W", nx, nx), ca.SX.sym("S", nx, nx)
     lam_fb_next, W_fb_next = ca.SX.sym("lam_fb", nx), ca.SX.sym("W_fb", nx, nx)
+    refs = [ca.SX.sym("x_ref", nx), ca.SX.sym("u_ref", nu)] if parametric else []
+    x_goal_s, u_goal_s = (refs[0], refs[1]) if parametric else (ca.DM(x_goal), ca.DM(u_goal))
     Q, R = ca.DM(Q), ca.DM(R)
-    grad = 2 * ca.mtimes(Q, x - ca.DM(x_goal))
+    grad = 2 * ca.mtimes(Q, x - x_goal_s)
     lam = grad + ca.mtimes(A.T, lam_next)
     W = 2 * Q + ca.mtimes([A.T, W_next, A])
     SB = ca.mtimes(S_next, B)
@@ -367,12 +419,12 @@ def _backward_step(
     S = (S + S.T) / 2
     # Under the hold u = u* + K (x - xhat) the tail cost's gradient and Gauss-Newton curvature follow the
     # closed-loop Jacobian A + B K, and the stage cost's input term enters through K.
-    grad_u = 2 * ca.mtimes(R, u - ca.DM(u_goal))
+    grad_u = 2 * ca.mtimes(R, u - u_goal_s)
     lam_fb = grad + ca.mtimes(K.T, grad_u) + ca.mtimes(A_cl.T, lam_fb_next)
     W_fb = 2 * (Q + ca.mtimes([K.T, R, K])) + ca.mtimes([A_cl.T, W_fb_next, A_cl])
     return ca.Function(
         "plan_backward_step",
-        [x, u, A, B, lam_next, W_next, S_next, lam_fb_next, W_fb_next],
+        [x, u, A, B, lam_next, W_next, S_next, lam_fb_next, W_fb_next, *refs],
         # ||W||_F >= lambda_max(W) for W >= 0; ||A||_F >= ||A||_2.
         [
             lam,
