@@ -1,0 +1,194 @@
+"""Goal-conditioned tasks: sampling, options, switches, tracking, the parametric NMPC and the trigger twin."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import etmpc_gym
+from etmpc_gym.dynamics import Plant
+from etmpc_gym.envs.reach import ReachEnv, ReachTriggerEnv
+from etmpc_gym.mpc.nmpc import RobustNMPC
+from etmpc_gym.mpc.terminal import GoalTerminalDesign, _inv_sqrt, _unit_samples
+from etmpc_gym.robots import load_robot
+
+
+@pytest.fixture(scope="module")
+def two_link():
+    return load_robot("two_link")
+
+
+@pytest.fixture(scope="module")
+def mpc(two_link):
+    return RobustNMPC(two_link, parametric=True)
+
+
+def test_ids_are_registered() -> None:
+    for name in ("TwoLinkArm", "UR5", "Panda", "Manipulator"):
+        assert f"etmpc_gym/{name}Reach-v0" in etmpc_gym.ENV_IDS
+        assert f"etmpc_gym/{name}ReachTrigger-v0" in etmpc_gym.ENV_IDS
+
+
+def test_reset_samples_seeded_tasks_inside_the_workspace(two_link) -> None:
+    env = ReachEnv(two_link)
+    starts, goals = [], []
+    for seed in range(20):
+        obs, info = env.reset(seed=seed)
+        assert obs.shape == env.observation_space.shape == (8,)
+        np.testing.assert_array_equal(obs[env.obs_slices["goal"]], info["goal"])
+        starts.append(obs[:2])
+        goals.append(info["goal"][:2])
+        assert np.all(info["goal"][2:] == 0) and np.all(obs[2:4] == 0)
+    starts, goals = np.array(starts), np.array(goals)
+    low, high = env.sampler.low, env.sampler.high
+    assert np.all((starts >= low) & (starts <= high)) and np.all((goals >= low) & (goals <= high))
+    assert np.all(np.abs(goals - starts) <= env.sampler.reach + 1e-12)
+    assert np.unique(goals.round(6), axis=0).shape[0] == 20  # a new goal every episode
+    first, _ = env.reset(seed=3)
+    again, _ = ReachEnv(two_link).reset(seed=3)
+    np.testing.assert_array_equal(first, again)
+
+
+def test_options_set_the_goal_and_reward_follows_it(two_link) -> None:
+    env = ReachEnv(two_link)
+    obs, info = env.reset(seed=0, options={"goal": [0.3, -0.2], "state": [0.0, 0.0, 0.0, 0.0]})
+    np.testing.assert_array_equal(info["goal"], [0.3, -0.2, 0.0, 0.0])
+    np.testing.assert_array_equal(obs[:4], 0.0)
+    u_goal = env.reference[1]
+    _, reward, *_ = env.step(u_goal)
+    assert reward == pytest.approx(-(0.3**2 + 0.2**2) * env.dt)
+    with pytest.raises(ValueError, match="goal"):
+        env.reset(options={"goal": [0.1, 0.2, 0.3]})
+    with pytest.raises(ValueError, match="reset_noise_scale"):
+        ReachEnv(two_link, reset_noise_scale=0.1)
+
+
+def test_goal_period_switches_goals(two_link) -> None:
+    env = ReachEnv(two_link, goal_period=1.0)
+    env.reset(seed=1)
+    switches, goals = [], []
+    for k in range(60):
+        _, _, _, _, info = env.step(np.zeros(2))
+        if info["goal_switched"]:
+            switches.append(k + 1)
+            goals.append(info["goal"])
+    assert switches == [20, 40, 60]
+    assert len({tuple(g) for g in goals}) == 3
+
+
+def test_tracking_reference_is_consistent(two_link) -> None:
+    env = ReachEnv(two_link, task="track")
+    obs, _ = env.reset(seed=2)
+    task = env.task
+    x0, _ = task.reference(two_link, 0.0)
+    np.testing.assert_array_equal(obs[:4], x0)  # starts on the trajectory
+    t = np.linspace(0, 5, 501)
+    x, u = task.reference(two_link, t)
+    np.testing.assert_allclose(np.gradient(x[:, 0], t), x[:, 2], atol=2e-3)  # v_ref = dq_ref/dt
+    # u_ref is the inverse dynamics: the forward dynamics under it give the reference's acceleration.
+    import pinocchio as pin
+
+    data = two_link.model.createData()
+    accel = np.array([pin.aba(two_link.model, data, xi[:2], xi[2:], ui).copy() for xi, ui in zip(x, u)])
+    np.testing.assert_allclose(accel[1:-1], np.gradient(x[:, 2:], t, axis=0)[1:-1], atol=2e-3)
+    assert np.all(np.abs(x[:, :2] - task.goal[:2]) <= env.sampler.amplitude + 1e-12)
+    with pytest.raises(ValueError, match="reach"):
+        ReachEnv(two_link, task="track", goal_period=1.0)
+
+
+def test_set_goal_keeps_the_solver_and_converges(two_link, mpc) -> None:
+    solver = mpc._solver
+    plant = Plant(two_link.model, mpc.settings.dt)
+    for goal in ([0.4, -0.3, 0, 0], [-0.5, 0.6, 0, 0]):
+        terminal = mpc.set_goal(goal)
+        assert mpc._solver is solver
+        np.testing.assert_array_equal(terminal.x_goal, goal)
+        np.testing.assert_allclose(terminal.u_goal, mpc.gravity(np.array(goal[:2])))
+        x = np.zeros(4)
+        for _ in range(80):
+            plan = mpc.solve(x)
+            assert plan.success
+            x = plant.nominal_step(x, plan.u[0])
+        assert np.linalg.norm(x - goal) < 1e-4
+    with pytest.raises(ValueError, match="x_goal"):
+        mpc.set_goal([100.0, 0, 0, 0])
+    with pytest.raises(ValueError, match="parametric"):
+        RobustNMPC(two_link).set_goal([0.0, 0, 0, 0])
+
+
+def test_parametric_nmpc_matches_the_fixed_one_at_the_robot_goal(two_link, mpc) -> None:
+    fixed = RobustNMPC(two_link)
+    mpc.set_goal(two_link.x_goal)
+    mpc.reset()
+    mpc.terminal = fixed.terminal  # the same P and level: the same OCP
+    mpc._bounds["p"][-16:] = fixed.terminal.P.ravel(order="F")
+    mpc._bounds["ubg"][-1] = fixed.terminal.alpha_v
+    a, b = fixed.solve(two_link.x_start), mpc.solve(two_link.x_start)
+    np.testing.assert_allclose(a.u, b.u, atol=1e-9)
+    assert a.cost == pytest.approx(b.cost, rel=1e-9)
+
+
+def test_goal_design_agrees_with_the_decrease(two_link, mpc) -> None:
+    design: GoalTerminalDesign = mpc.goal_design
+    assert 0 < design.level_scale <= 1
+    # At the robot's goal it is no larger than the thorough design it is calibrated on.
+    at_goal = design(two_link.x_goal, two_link.u_goal)
+    assert at_goal.alpha <= mpc._nominal_terminal.alpha * (1 + 1e-9)
+    rng = np.random.default_rng(5)
+    for goal in ([0.5, -0.4, 0, 0], [-0.6, 0.9, 0, 0]):
+        term = mpc.set_goal(goal)
+        assert 0 < term.alpha_v <= term.alpha
+        # Fresh samples of Phi: the decrease V(F(x, h(x))) - V(x) <= -L(x, h(x)) and F(x, h(x)) in X_f.
+        dX = _inv_sqrt(term.P) @ _unit_samples(rng, 4, 400) * np.sqrt(term.alpha)
+        X = term.x_goal[:, None] + dX
+        for x in X.T:
+            u = term.h(x)
+            x_next = np.asarray(mpc.F(x, u)).ravel()
+            stage = mpc.cost(x, u)
+            assert term.V(x_next) - term.V(x) <= -stage + 1e-9
+            assert term.V(x_next) <= term.alpha_v * (1 + 1e-9)
+            assert np.all((u >= two_link.u_min) & (u <= two_link.u_max))
+
+
+def test_reach_trigger_env(two_link) -> None:
+    env = gym.make("etmpc_gym/TwoLinkArmReachTrigger-v0", report_timing=False, goal_period=2.0)
+    base = env.unwrapped
+    assert isinstance(base, ReachTriggerEnv)
+    obs, info = env.reset(seed=4)
+    assert obs.shape == base.observation_space.shape
+    np.testing.assert_array_equal(obs[base.obs_slices["goal"]], base.reach_env.task.goal)
+    solver = base.mpc._solver
+    forced_after_switch, goals = [], set()
+    switched = False
+    for _ in range(200):
+        obs, _, term, trunc, info = env.step(0)
+        assert not info["solve_failed"]
+        if switched:
+            forced_after_switch.append(info["forced"])
+        switched = info["goal_switched"]
+        goals.add(tuple(info["goal"]))
+        if term or trunc:
+            break
+    assert base.mpc._solver is solver
+    assert len(goals) >= 5 and all(forced_after_switch)
+    assert info["distance"] < 0.05  # it reached the last goal (2 s after the switch)
+    # Same seed, same trajectory.
+    first = [env.reset(seed=9)[0]] + [env.step(1)[0] for _ in range(5)]
+    second = [env.reset(seed=9)[0]] + [env.step(1)[0] for _ in range(5)]
+    np.testing.assert_array_equal(np.array(first), np.array(second))
+
+
+def test_reach_trigger_tracks(two_link) -> None:
+    env = ReachTriggerEnv("two_link", task="track", report_timing=False)
+    env.reset(seed=0)
+    errors = []
+    for _ in range(100):
+        _, _, _, _, info = env.step(1)
+        assert not info["solve_failed"]
+        errors.append(info["distance"])
+    assert np.median(errors[20:]) < 0.05
+    with pytest.raises(ValueError, match="cost_check"):
+        ReachTriggerEnv("two_link", cost_check=True)
+    with pytest.raises(ValueError, match="dual_mode"):
+        ReachTriggerEnv("two_link", task="track", dual_mode=True)
