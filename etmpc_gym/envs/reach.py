@@ -11,7 +11,6 @@ from gymnasium import spaces
 from etmpc_gym.cost import QuadraticCost
 from etmpc_gym.envs.manipulator import ManipulatorEnv
 from etmpc_gym.envs.trigger import TriggerEnv
-from etmpc_gym.mpc.bounds import PlanAnalyzer
 from etmpc_gym.mpc.settings import MPCSettings
 from etmpc_gym.robots import Robot
 from etmpc_gym.tasks import Task, TaskSampler
@@ -262,21 +261,6 @@ class ReachTriggerEnv(TriggerEnv):
         self.reach_env = env
         env.observe_goal = False
         env.sampler.set_tightening(float(np.max(self.mpc.radii)))
-        if self.analyzer is not None:  # the same analysis, with the reference as an input
-            s = self.mpc.settings
-            self.analyzer = PlanAnalyzer(
-                self.mpc.f,
-                s.dt,
-                self.horizon,
-                self.mpc.cost.Q,
-                self.mpc.cost.R,
-                self.mpc.terminal.P,
-                self.mpc.cost.x_goal,
-                curvature_factor=curvature_factor,
-                compile=s.compile,
-                u_goal=self.mpc.cost.u_goal,
-                parametric=True,
-            )
         nx = env.robot.nx
         base = self.observation_space.shape[0]
         self.observation_space = spaces.Box(-np.inf, np.inf, (base + nx,), np.float64)

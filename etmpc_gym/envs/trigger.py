@@ -203,6 +203,7 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
                 curvature_factor=curvature_factor,
                 compile=s.compile,
                 u_goal=self.mpc.cost.u_goal,
+                parametric=s.parametric,  # a parametric NMPC's goal moves: the analysis takes it as input
             )
         self.candidate = CandidateCheck(self.mpc, compile=s.compile) if cost_check else None
         disturbed = (

@@ -29,6 +29,14 @@ times, its NLP functions are compiled to C once and cached on disk (`etmpc_gym.m
 solver is called through CasADi's buffer interface. Measured here (N = 20, warm median of the solver's
 own time): 0.3 ms on the 2-link arm, 3-4 ms on UR5, 4-6 ms on Panda (`benchmarks/solver_speed.py`).
 A failed solve never raises: `Plan.success` is `False` and `Plan.status` says why.
+
+With `MPCSettings(parametric=True)` the task is a runtime parameter of the compiled NLP,
+`p = [x_ref(0..N), u_ref(0..N-1), vec(P)]`: the stage cost is `L` on `x_k - x_ref(k)`, `u_k - u_ref(k)`,
+the terminal cost and set are `(x_N - x_ref(N))' P (x_N - x_ref(N)) (<= alpha_v)`, and the Gauss-Newton
+Hessian's terminal block is `2 P` from `p`. `set_goal` moves the goal (terminal ingredients per goal from
+`etmpc_gym.mpc.terminal.GoalTerminalDesign`, a few milliseconds), `set_reference` writes a trajectory
+over the horizon; neither rebuilds anything. The tightening radii and the Lipschitz constants stay those
+designed at the robot's own goal.
 """
 
 from __future__ import annotations

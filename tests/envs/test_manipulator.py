@@ -19,6 +19,10 @@ ENV_CASES = [
     ("etmpc_gym/UR5-v0", {}),
     ("etmpc_gym/Panda-v0", {}),
     ("etmpc_gym/Manipulator-v0", {"robot": "z1"}),
+    ("etmpc_gym/TwoLinkArmReach-v0", {}),
+    ("etmpc_gym/UR5Reach-v0", {"goal_period": 1.0}),
+    ("etmpc_gym/PandaReach-v0", {"task": "track"}),
+    ("etmpc_gym/ManipulatorReach-v0", {"robot": "z1"}),
 ]
 
 
