@@ -23,6 +23,10 @@ TRIGGER_CASES = [
     ("etmpc_gym/UR5Trigger-v0", {}),
     ("etmpc_gym/PandaTrigger-v0", {}),
     ("etmpc_gym/ManipulatorTrigger-v0", {"robot": "z1"}),
+    ("etmpc_gym/TwoLinkArmReachTrigger-v0", {"goal_period": 0.5}),
+    ("etmpc_gym/UR5ReachTrigger-v0", {}),
+    ("etmpc_gym/PandaReachTrigger-v0", {"task": "track"}),
+    ("etmpc_gym/ManipulatorReachTrigger-v0", {"robot": "z1"}),
 ]
 
 
@@ -45,7 +49,8 @@ def test_check_env(env_id: str, kwargs: dict) -> None:
             **kwargs,
         )
     gym_check_env(env.unwrapped, skip_render_check=True)
-    assert env.observation_space.shape == (2 * env.unwrapped.nx + 12,)
+    goal = env.unwrapped.nx if "Reach" in env_id else 0  # the reach twins append the goal
+    assert env.observation_space.shape == (2 * env.unwrapped.nx + 12 + goal,)
 
 
 def _run(env: gym.Env, actions) -> tuple[list[dict], np.ndarray]:
