@@ -2,6 +2,8 @@
 
     etmpc paper       the paper's example (Fig. 1, Fig. 2), event-triggered vs periodic NMPC
     etmpc compare     agents x robots x disturbances x seeds (process pool or Ray)
+    etmpc bench       the versioned benchmark etmpc-bench-v0: any trigger (a built-in spec or
+                      package.module:factory) scored against periodic NMPC; --compare A.json B.json
     etmpc rules       the paper's rules under disturbance: targets per seed, constants x sigma x (dt, N)
     etmpc speed       NMPC solver speed per robot and backend, against do-mpc (--qp: QP solvers and
                       RTI; --overhead: the trigger's plan analysis and cost check against a warm solve)
@@ -28,6 +30,7 @@ __all__ = ["COMMANDS", "main"]
 COMMANDS: dict[str, tuple[str, str]] = {
     "paper": ("benchmarks.paper_example", "the paper's example: Fig. 1, Fig. 2, solves and costs"),
     "compare": ("benchmarks.compare", "compare agents across robots, disturbances and seeds"),
+    "bench": ("benchmarks.bench", "the versioned benchmark: score any trigger (yours too) against NMPC"),
     "rules": ("benchmarks.rule_study", "the paper's rules under disturbance: targets and rule study"),
     "speed": ("benchmarks.solver_speed", "NMPC solver speed per robot and backend, against do-mpc"),
     "throughput": ("benchmarks.env_throughput", "environment steps per second, against Reacher-v5"),
