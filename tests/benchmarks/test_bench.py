@@ -1,0 +1,271 @@
+"""The versioned benchmark: task set and hash, user agents, refusals (exit 2), score, schema, comparison."""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import json
+import re
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from benchmarks import bench
+from benchmarks.cli import main as cli
+
+README = Path(__file__).resolve().parents[2] / "README.md"
+#: A tiny task set for the tests: the 2-link arm's fixed and reach tasks, 2 seeds, 12 steps.
+MINI = dataclasses.replace(
+    bench.BENCH_QUICK,
+    name="test-mini",
+    tasks=bench.BENCH_QUICK.tasks[:2],
+    steps=12,
+)
+
+AGENT_MODULE = '''
+class EveryThird:
+    """Recompute every third step (a user trigger with a reset and SB3's predict)."""
+
+    def __init__(self, env):
+        self.k = 0
+
+    def reset(self):
+        self.k = 0
+
+    def predict(self, obs, deterministic=True):
+        self.k += 1
+        return int(self.k % 3 == 1), None
+
+
+def make(env):
+    return EveryThird(env)
+
+
+def no_predict(env):
+    return object()
+
+
+def refuses(env):
+    if "goal" in env.unwrapped.obs_slices:
+        raise ValueError("fixed tasks only")
+    return EveryThird(env)
+
+
+NOT_CALLABLE = 3
+'''
+
+
+@pytest.fixture
+def user_module(tmp_path, monkeypatch) -> str:
+    """A module of user agents importable by name (also in the spawned workers)."""
+    folder = tmp_path / "user"
+    folder.mkdir()
+    name = f"user_triggers_{abs(hash(str(tmp_path))) % 10**8}"
+    (folder / f"{name}.py").write_text(AGENT_MODULE)
+    monkeypatch.syspath_prepend(str(folder))
+    yield name
+    sys.modules.pop(name, None)
+
+
+def test_v0_is_pinned_and_complete() -> None:
+    v0 = bench.BENCH_V0
+    # Changing any parameter (a task, a seed, the length, an NMPC setting or default, the tolerances,
+    # the score) changes the hash: make a new version then, and pin its hash here.
+    assert v0.name == "etmpc-bench-v0"
+    assert v0.content_hash() == "46a7296cac572174"
+    kinds = {t.name.split("/")[1] for t in v0.tasks}
+    assert kinds == {"fixed", "reach", "track"}
+    assert {t.disturbance for t in v0.tasks} == {"uniform", "impulse"}
+    assert any(dict(t.options).get("goal_period") for t in v0.tasks)
+    assert len({t.name for t in v0.tasks}) == len(v0.tasks)
+    changed = dataclasses.replace(v0, steps=151)
+    assert changed.content_hash() != v0.content_hash()
+    changed = dataclasses.replace(v0, mpc=bench._mpc_fields(horizon=20, tol=1e-7))
+    assert changed.content_hash() != v0.content_hash()
+    text = v0.describe()
+    assert v0.content_hash() in text and "horizon=20" in text and "rate=0.03" in text
+
+
+def test_impulses_push_the_two_link_arm_out_of_the_terminal_set() -> None:
+    task = bench.BENCH_V0.task("two_link/fixed/impulse")
+    env = bench.make_env(task, bench.BENCH_V0)
+    terminal = env.unwrapped.mpc.terminal
+    nv = env.unwrapped.torque_env.robot.nv
+    p_vv = np.asarray(terminal.P)[nv:, nv:]
+    # The smallest kick that leaves Phi = {V <= alpha} from the goal in the least sensitive direction.
+    largest_needed = np.sqrt(terminal.alpha / np.linalg.eigvalsh(p_vv)[0])
+    assert task.disturbance_bound > largest_needed
+    env.close()
+
+
+def test_a_user_agent_from_a_module_path_runs(user_module, tmp_path) -> None:
+    agents = [f"{user_module}:make", f"{user_module}:refuses", "cost:2,0.1@feedback+dual"]
+    doc = bench.bench(agents, MINI, tmp_path / "out", workers=2)
+    bench.validate_results(doc)
+    card = doc["agents"][f"{user_module}:make"]
+    fixed, reach = (card["tasks"][t.name] for t in MINI.tasks)
+    assert fixed["status"] == reach["status"] == "ok"
+    # every third step from the first: 4 of 12 solves (forced solves aside), a third of periodic's
+    assert [e["solves"] for e in fixed["episodes"]] == [4, 4]
+    assert fixed["solves_saved_pct"]["mean"] == pytest.approx(100 * 8 / 12)
+    assert doc["agents"]["periodic:1"]["overall"]["score"]["mean"] == 0.0
+    # n/a: a factory that refuses a task, and the cost check on a goal-conditioned task
+    refused = doc["agents"][f"{user_module}:refuses"]["tasks"][MINI.tasks[1].name]
+    assert refused == {"status": "n/a", "reason": "fixed tasks only"}
+    cost = doc["agents"]["cost:2,0.1@feedback+dual"]
+    assert cost["tasks"][MINI.tasks[1].name]["status"] == "n/a"
+    assert cost["overall"]["applicable"] == 1
+    fixed_score = cost["tasks"][MINI.tasks[0].name]["score"]["mean"]
+    assert cost["overall"]["score"]["mean"] == pytest.approx(fixed_score / 2)  # n/a counts 0
+    # resumable: a rerun reuses every cell (the files are not rewritten)
+    cells = sorted((tmp_path / "out" / "cells").glob("*.json"))
+    stamps = [p.stat().st_mtime_ns for p in cells]
+    bench.bench(agents, MINI, tmp_path / "out", workers=2)
+    assert [p.stat().st_mtime_ns for p in cells] == stamps
+
+
+@pytest.mark.parametrize(
+    ("suffix", "message"),
+    [
+        ("no_such_module_xyz:make", "cannot import module 'no_such_module_xyz'"),
+        ("{m}:missing", "has no attribute 'missing'"),
+        ("{m}:NOT_CALLABLE", "'NOT_CALLABLE' is a int, not a callable"),
+        ("{m}:no_predict", "the factory returned a object without a predict(obs) method"),
+        ("not a path!", "neither a built-in spec"),
+        ("et:1.5", "sigma must be in (0, 1)"),
+    ],
+)
+def test_bad_agents_are_refused_before_any_work(user_module, tmp_path, capsys, suffix, message) -> None:
+    out = tmp_path / "out"
+    code = cli(["bench", "--quick", "--agent", suffix.format(m=user_module), "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert len(err.strip().splitlines()) == 1 and message in err, err
+    assert not (out / "cells").exists()  # no cell ran
+
+
+def _fake_doc(scores: dict[str, list[list[float]]], taskset: bench.TaskSet = MINI) -> dict:
+    """A results document whose agents have the given per-task, per-seed episode rows."""
+    baseline = {
+        t.name: [
+            {
+                "seed": s,
+                "steps": 12,
+                "solves": 12,
+                "cost": 1.0,
+                "ultimate_bound": 0.01,
+                "violations": 0,
+                "solve_failures": 0,
+                "solve_time_mean": 1e-3,
+                "check_time_mean": 1e-4,
+            }
+            for s in taskset.seeds
+        ]
+        for t in taskset.tasks
+    }
+    cards = {}
+    for agent, per_task in scores.items():
+        cells = {}
+        for task, solves in zip(taskset.tasks, per_task, strict=True):
+            rows = [dict(b, solves=n) for b, n in zip(baseline[task.name], solves, strict=True)]
+            cells[task.name] = {"status": "ok", "episodes": rows}
+        cards[agent] = bench.scorecard(taskset, baseline, cells)
+    return bench.results_document(taskset, cards)
+
+
+def test_the_schema_round_trips(tmp_path) -> None:
+    doc = _fake_doc({"a": [[6, 3], [12, 9]]})
+    path = tmp_path / "bench.json"
+    path.write_text(json.dumps(doc))
+    assert bench.load_results(path) == doc
+    assert doc["schema"] == bench.RESULTS_SCHEMA and doc["benchmark"]["hash"] == MINI.content_hash()
+    broken = copy.deepcopy(doc)
+    broken["schema"] = "etmpc-bench-results/0"
+    with pytest.raises(ValueError, match="not an etmpc-bench-results/1 document"):
+        bench.validate_results(broken)
+    broken = copy.deepcopy(doc)
+    del broken["agents"]["a"]["tasks"][MINI.tasks[1].name]
+    with pytest.raises(ValueError, match=re.escape(f"missing field agents.a.tasks.{MINI.tasks[1].name}")):
+        bench.validate_results(broken)
+    broken = copy.deepcopy(doc)
+    broken["agents"]["a"]["tasks"][MINI.tasks[0].name]["episodes"].pop()
+    with pytest.raises(ValueError, match="do not cover the seeds"):
+        bench.validate_results(broken)
+    path.write_text("{not json")
+    with pytest.raises(ValueError, match="is not JSON"):
+        bench.load_results(path)
+
+
+def test_the_score_rewards_saving_only_at_equal_quality() -> None:
+    tol = bench.QualityTolerance(1.01, 1.2)
+    base = {
+        "seed": 0,
+        "steps": 100,
+        "solves": 100,
+        "cost": 2.0,
+        "ultimate_bound": 0.01,
+        "violations": 0,
+        "solve_failures": 0,
+        "solve_time_mean": 0.0,
+        "check_time_mean": 0.0,
+    }
+    same = bench.score_episode(dict(base, solves=20, cost=2.01), base, tol)
+    assert same["quality_ok"] and same["score"] == pytest.approx(80.0)
+    dearer = bench.score_episode(dict(base, solves=20, cost=2.03), base, tol)
+    assert not dearer["quality_ok"] and dearer["score"] == pytest.approx(-20.0)
+    looser = bench.score_episode(dict(base, solves=20, ultimate_bound=0.013), base, tol)
+    assert looser["score"] == pytest.approx(-20.0)
+    violating = bench.score_episode(dict(base, solves=20, violations=1), base, tol)
+    assert violating["score"] == pytest.approx(-20.0) and violating["extra_violations"] == 1
+    short = bench.score_episode(dict(base, steps=50, solves=10, cost=1.0), base, tol)
+    assert short["solves_saved_pct"] == pytest.approx(80.0) and not short["quality_ok"]
+    assert short["failures"] == 1
+    # every episode at periodic quality outranks every other one
+    assert bench.score_episode(dict(base, solves=99), base, tol)["score"] > dearer["score"]
+
+
+def test_sign_flip_test_and_bootstrap() -> None:
+    assert bench.sign_flip_p(np.ones(5)) == pytest.approx(2 / 32)
+    assert bench.sign_flip_p(np.zeros(5)) == 1.0
+    assert bench.sign_flip_p(np.array([1.0, -1.0, 2.0, -2.0])) == 1.0
+    assert bench.sign_flip_p(np.full(40, 0.5) + np.linspace(-0.1, 0.1, 40)) < 1e-3
+    low, high = bench.bootstrap_ci(np.array([1.0, 2.0, 3.0, 4.0]))
+    assert 1.0 <= low < 2.5 < high <= 4.0
+
+
+def test_compare_two_results_files(tmp_path, capsys) -> None:
+    a = _fake_doc({"mine": [[6, 6], [6, 6]]})
+    b = _fake_doc({"mine": [[3, 3], [3, 3]]})
+    rows = bench.compare_results(a, b)
+    overall = rows[-1]
+    assert overall["task"] == "overall" and overall["pairs"] == 4
+    assert overall["difference"] == pytest.approx(25.0) and overall["p_value"] == pytest.approx(2 / 16)
+    assert not overall["significant"]  # 4 pairs cannot reach p < 0.05
+    pa, pb = tmp_path / "a.json", tmp_path / "b.json"
+    pa.write_text(json.dumps(a))
+    pb.write_text(json.dumps(b))
+    assert cli(["bench", "--compare", str(pa), str(pb)]) == 0
+    assert "+25.0" in capsys.readouterr().out
+    other = _fake_doc({"mine": [[6, 6]]}, dataclasses.replace(MINI, tasks=MINI.tasks[:1]))
+    pb.write_text(json.dumps(other))
+    assert cli(["bench", "--compare", str(pa), str(pb)]) == 2
+    assert "different benchmarks" in capsys.readouterr().err
+
+
+def test_the_readme_plugging_example_runs(tmp_path, monkeypatch) -> None:
+    text = README.read_text()
+    section = text[text.index("## Benchmark") :]
+    module = re.search(r"```python\n# (\w+)\.py.*?\n(.*?)```", section, flags=re.DOTALL)
+    assert module is not None, "the Benchmark section has no '# NAME.py' Python block"
+    name, code = module.group(1), module.group(0).split("\n", 1)[1].rsplit("```", 1)[0]
+    assert len(code.strip().splitlines()) <= 12
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / f"{name}.py").write_text(code)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    command = re.search(rf"etmpc bench --agent ({name}:\w+)", section)
+    assert command is not None
+    doc = bench.bench([command.group(1)], MINI, tmp_path / "out", backend="serial")
+    assert doc["agents"][command.group(1)]["overall"]["applicable"] == len(MINI.tasks)
+    sys.modules.pop(name, None)
