@@ -282,6 +282,21 @@ BENCH_QUICK = TaskSet(
 TASK_SETS = {s.name: s for s in (BENCH_V0, BENCH_QUICK)}
 
 
+def subset(taskset: TaskSet, patterns: Sequence[str]) -> TaskSet:
+    """The tasks of `taskset` whose name contains one of `patterns`, as a set of its own name and hash.
+
+    Raises:
+        ValueError: No task matches.
+    """
+    tasks = tuple(t for t in taskset.tasks if any(p in t.name for p in patterns))
+    if not tasks:
+        names = ", ".join(t.name for t in taskset.tasks)
+        raise ValueError(f"--only {' '.join(patterns)} matches no task of {taskset.name}; tasks: {names}")
+    if len(tasks) == len(taskset.tasks):
+        return taskset
+    return dataclasses.replace(taskset, name=f"{taskset.name}[{','.join(patterns)}]", tasks=tasks)
+
+
 def make_env(task: BenchTask, taskset: TaskSet, **env_options: Any) -> Any:
     """The trigger environment of `task` (no solve price; `env_options`: an agent spec's options)."""
     import gymnasium as gym
@@ -441,7 +456,7 @@ def run_cell(cell: dict[str, Any]) -> dict[str, Any]:
     from benchmarks.common import run_episode, summarize
 
     taskset = TaskSet(
-        cell["benchmark"],
+        "cell",
         (BenchTask.from_parameters(cell["task"]),),
         tuple(cell["seeds"]),
         cell["steps"],
@@ -469,9 +484,7 @@ def run_cell(cell: dict[str, Any]) -> dict[str, Any]:
 
 def _cells(taskset: TaskSet, agents: Sequence[BenchAgent]) -> list[dict[str, Any]]:
     return [
-        {
-            "benchmark": taskset.name,
-            "hash": taskset.content_hash(),
+        {  # what determines the result, not the set's name: sets that share a task share its cells
             "task": task.parameters(),
             "agent": agent.text,
             "factory": agent.factory,
@@ -860,6 +873,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--compare", nargs=2, type=Path, metavar=("A.json", "B.json"), default=None)
     parser.add_argument("--list", action="store_true", help="print the task set and exit")
     parser.add_argument("--quick", action="store_true", help=f"the {BENCH_QUICK.name} subset (a smoke test)")
+    parser.add_argument(
+        "--only",
+        nargs="+",
+        default=None,
+        metavar="TEXT",
+        help="a partial run: the tasks whose name contains one of TEXT (another set name and hash)",
+    )
     parser.add_argument("--backend", choices=BACKENDS, default="process", help="where the cells run")
     parser.add_argument("--workers", type=int, default=None, help="parallel cells (default: CPU count)")
     parser.add_argument("--address", default=None, help="Ray cluster to join (with --backend ray)")
@@ -874,6 +894,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         print(text)
         return {"differences": rows}
     taskset = BENCH_QUICK if args.quick else BENCH_V0
+    if args.only:
+        taskset = subset(taskset, args.only)
     if args.list:
         print(taskset.describe())
         print(SCORE_DOC)
