@@ -277,8 +277,9 @@ def test_a_partial_run_is_a_set_of_its_own(tmp_path, capsys) -> None:
     assert part.name == "etmpc-bench-v0[two_link/fixed]"
     assert part.content_hash() != bench.BENCH_V0.content_hash()
     # sets that share a task share its cells: the cell does not carry the set's name
-    assert bench._cells(part, [bench.BenchAgent("et:0.5", False)])[0] == bench._cells(
-        bench.BENCH_V0, [bench.BenchAgent("et:0.5", False)]
-    )[0]
+    assert (
+        bench._cells(part, [bench.BenchAgent("et:0.5", False)])[0]
+        == bench._cells(bench.BENCH_V0, [bench.BenchAgent("et:0.5", False)])[0]
+    )
     code = cli(["bench", "--only", "panda", "--out", str(tmp_path / "out")])
     assert code == 2 and "--only panda matches no task of etmpc-bench-v0" in capsys.readouterr().err
