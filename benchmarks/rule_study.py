@@ -5,9 +5,11 @@ the corrected continuous rule (19) (`et_continuous:SIGMA`, plant in continuous t
 NMPC in the same time model, one episode per seed: holds in the first 20 steps (the target: at least 5
 for (24a)/(24b) and 3 for (19) on every seed), solves saved, closed-loop cost ratio, violations.
 
-Both at the default cap on the tightening radii (`MPCSettings.max_tightening = 0.5` of the goal's margin to
-X) and at 0.1: with the Lipschitz tightening the radii reach the cap within a few steps, and the first plan,
-which the rule holds, is shaped by it.
+Both at the default cap on the Lipschitz tightening radii (`MPCSettings.max_tightening = 0.5` of the goal's
+margin to X) and at 0.1: with the Lipschitz tightening the radii reach the cap within a few steps, and the
+first plan, which the rule holds, is shaped by it. And with the ancillary-feedback tightening
+(`tightening="feedback"`, the robot's design in `benchmarks.robust_check`, where its robust-feasibility
+bound covers the disturbance: the guarantee holds).
 
 Study (per robot): constants mode (`plan`, `box`, `terminal`) x `sigma` x `(dt, N, cap)`: the same
 columns as means over the seeds, and the smallest number of holds in the first 20 steps over the seeds.
@@ -28,6 +30,7 @@ import numpy as np
 
 from benchmarks.common import summarize
 from benchmarks.compare import parse_disturbance, run_agents
+from benchmarks.robust_check import DESIGNS, settings_for
 from etmpc_gym.mpc.bounds import RULE_CONSTANTS
 from etmpc_gym.mpc.settings import MPCSettings
 from etmpc_gym.robots import load_robot
@@ -42,23 +45,48 @@ COLUMNS = ("solves", "holds_first_20", "solves_saved_pct", "cost_ratio", "violat
 
 
 def targets(
-    robot: str, seeds: list[int], steps: int, sigma: float, disturbance: str, caps: tuple[float, ...] = CAPS
+    robot: str,
+    seeds: list[int],
+    steps: int,
+    sigma: float,
+    disturbance: str,
+    caps: tuple[float, ...] = CAPS,
+    tube: bool = True,
 ) -> list[dict[str, Any]]:
-    """One row per (cap, rule, seed): the rules against periodic NMPC in the same time model and settings."""
+    """One row per (tightening, rule, seed): the rules against periodic NMPC in the same settings.
+
+    Args:
+        robot: Robot name.
+        seeds: Episode seeds.
+        steps: Episode length.
+        sigma: The rules' `sigma`.
+        disturbance: Disturbance spec.
+        caps: Caps on the Lipschitz tightening radii (`MPCSettings.max_tightening`), one group each.
+        tube: Also the ancillary-feedback tightening (`tightening="feedback"`, the design of
+            `benchmarks.robust_check` for the robot, when it has one whose robust-feasibility bound
+            covers the disturbance; the continuous rule does not apply there).
+    """
+    groups: list[tuple[str, MPCSettings, bool]] = [
+        (f"Lipschitz, cap {cap:g}", MPCSettings(horizon=20, max_tightening=cap), True) for cap in caps
+    ]
+    bound = parse_disturbance(disturbance)[1] or 0.0
+    if tube and robot in DESIGNS and DESIGNS[robot][0] >= bound:
+        groups.append(("feedback tube", settings_for(robot), False))
     rows = []
-    for cap in caps:
-        settings = MPCSettings(horizon=20, max_tightening=cap)
+    for label, settings, continuous in groups:
         envs: dict[tuple, Any] = {}
+        rules = [
+            ("(24a)/(24b)", ["periodic:1", f"et:{sigma}"]),
+            ("(24a)/(24b), feedback hold", ["periodic:1", f"et:{sigma}@feedback"]),
+        ]
+        if continuous:
+            rules.append(("(19) corrected", ["periodic:1@continuous", f"et_continuous:{sigma}"]))
         for seed in seeds:
-            for rule, specs in (
-                ("(24a)/(24b)", ["periodic:1", f"et:{sigma}"]),
-                ("(24a)/(24b), feedback hold", ["periodic:1", f"et:{sigma}@feedback"]),
-                ("(19) corrected", ["periodic:1@continuous", f"et_continuous:{sigma}"]),
-            ):
+            for rule, specs in rules:
                 logs = run_agents(robot, disturbance, steps, settings, specs, seed, envs)
                 row = summarize(logs[specs[1]], logs[specs[0]])
                 rows.append(
-                    {"robot": robot, "max_tightening": cap, "rule": rule, "seed": seed}
+                    {"robot": robot, "tightening": label, "rule": rule, "seed": seed}
                     | {k: row[k] for k in COLUMNS}
                 )
     return rows
@@ -99,18 +127,18 @@ def markdown(target_rows: list[dict], study_rows: list[dict], sigma: float) -> s
         lines += [
             f"Targets (sigma = {sigma}): per rule, the worst seed and the mean over seeds.",
             "",
-            "| robot | tightening cap | rule | seeds | holds in first 20 (min / mean) | saved (mean) "
+            "| robot | tightening | rule | seeds | holds in first 20 (min / mean) | saved (mean) "
             "| cost ratio (mean / max) | violations (total) |",
             "|---|---|---|---|---|---|---|---|",
         ]
         groups: dict[tuple, list[dict]] = {}
         for r in target_rows:
-            groups.setdefault((r["robot"], r["max_tightening"], r["rule"]), []).append(r)
-        for (robot, cap, rule), members in groups.items():
+            groups.setdefault((r["robot"], r["tightening"], r["rule"]), []).append(r)
+        for (robot, tightening, rule), members in groups.items():
             holds = [m["holds_first_20"] for m in members]
             ratios = [m["cost_ratio"] for m in members]
             lines.append(
-                f"| {robot} | {cap} | {rule} | {len(members)} | {min(holds)} / {np.mean(holds):.1f} | "
+                f"| {robot} | {tightening} | {rule} | {len(members)} | {min(holds)} / {np.mean(holds):.1f} | "
                 f"{np.mean([m['solves_saved_pct'] for m in members]):.1f} % | {np.mean(ratios):.4f} / "
                 f"{max(ratios):.4f} | {sum(m['violations'] for m in members)} |"
             )

@@ -4,7 +4,7 @@ from benchmarks.rule_study import main, markdown, study, targets
 
 
 def test_targets_compare_each_rule_with_periodic_in_its_own_time_model() -> None:
-    rows = targets("two_link", [0], 25, 0.5, "uniform:0.01", caps=(0.5,))
+    rows = targets("two_link", [0], 25, 0.5, "uniform:0.01", caps=(0.5,), tube=False)
     assert [r["rule"] for r in rows] == ["(24a)/(24b)", "(24a)/(24b), feedback hold", "(19) corrected"]
     for row in rows:
         assert 0 <= row["holds_first_20"] <= 20
@@ -31,4 +31,8 @@ def test_main_writes_outputs(tmp_path) -> None:
     assert (tmp_path / "rule_study.json").exists() and "(19) corrected" in (
         tmp_path / "rule_study.md"
     ).read_text()
-    assert out["study"] == [] and len(out["targets"]) == 6
+    # two caps x three rules, and the feedback tube with the two discrete rules
+    assert out["study"] == [] and len(out["targets"]) == 8
+    tube = [r for r in out["targets"] if r["tightening"] == "feedback tube"]
+    assert [r["rule"] for r in tube] == ["(24a)/(24b)", "(24a)/(24b), feedback hold"]
+    assert all(r["violations"] == 0 for r in tube)
