@@ -575,24 +575,17 @@ def main(argv: list[str] | None = None) -> dict:
     if args.qp:
         return _run_qp(args)
     if args.overhead:
-        from benchmarks import trigger_overhead
+        from benchmarks import trigger_overhead as overhead
 
-        quick = ["--quick"] if args.quick else []
-        steps = ["--steps", str(args.steps)] if args.steps is not None else []
-        robots = [] if args.quick else ["--robots", *args.robots]
-        return trigger_overhead.main(
-            [
-                *quick,
-                *steps,
-                *robots,
-                "--repeats",
-                str(args.repeats),
-                "--seed",
-                str(args.seed),
-                "--out",
-                str(args.out),
-            ]
-        )
+        if args.quick:
+            robots, steps, horizon = (
+                overhead.QUICK["robots"],
+                overhead.QUICK["steps"],
+                overhead.QUICK["horizon"],
+            )
+        else:
+            robots, steps, horizon = args.robots, 150 if args.steps is None else args.steps, 20
+        return overhead.run(robots, steps, args.repeats, horizon, args.seed, args.out)
     if args.quick:
         args.robots, args.backends = ["two_link"], ["sqp"]
     if args.steps is None:

@@ -132,8 +132,35 @@ def markdown(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
+QUICK = {"robots": ["two_link"], "steps": 40, "horizon": 10}
+
+
+def run(
+    robots: list[str], steps: int, repeats: int, horizon: int, seed: int, out: Path
+) -> dict[str, list[dict[str, Any]]]:
+    """Measure every robot in both loops; print the table and write `trigger_overhead.json` and `.md`.
+
+    Raises:
+        ValueError: `steps < 3`, `repeats` or `horizon < 1`, or an unknown robot.
+    """
+    if steps < 3 or repeats < 1 or horizon < 1:
+        raise ValueError("--steps must be >= 3, --repeats and --horizon >= 1")
+    for robot in robots:
+        load_robot(robot)
+    rows = [
+        measure(robot, steps, repeats, horizon, seed, bound) for robot in robots for bound in (None, 0.01)
+    ]
+    text = markdown(rows)
+    print(text)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "trigger_overhead.json").write_text(json.dumps(rows, indent=2))
+    (out / "trigger_overhead.md").write_text(text)
+    print(f"wrote {out / 'trigger_overhead.json'}, trigger_overhead.md")
+    return {"rows": rows}
+
+
 def main(argv: list[str] | None = None) -> dict:
-    """Measure every robot; print the table and write `trigger_overhead.json` and `.md`."""
+    """Parse the command line and `run`."""
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
@@ -146,26 +173,11 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--out", type=Path, default=Path("results/trigger_overhead"))
     args = parser.parse_args(argv)
     if args.quick:
-        args.robots, args.steps, args.horizon = ["two_link"], 40, 10
-    if args.steps < 3 or args.repeats < 1 or args.horizon < 1:
-        parser.error("--steps must be >= 3, --repeats and --horizon >= 1")
+        args.robots, args.steps, args.horizon = QUICK["robots"], QUICK["steps"], QUICK["horizon"]
     try:
-        for robot in args.robots:
-            load_robot(robot)
+        return run(args.robots, args.steps, args.repeats, args.horizon, args.seed, args.out)
     except ValueError as error:
         parser.error(str(error))
-    rows = [
-        measure(robot, args.steps, args.repeats, args.horizon, args.seed, bound)
-        for robot in args.robots
-        for bound in (None, 0.01)
-    ]
-    text = markdown(rows)
-    print(text)
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "trigger_overhead.json").write_text(json.dumps(rows, indent=2))
-    (args.out / "trigger_overhead.md").write_text(text)
-    print(f"wrote {args.out / 'trigger_overhead.json'}, trigger_overhead.md")
-    return {"rows": rows}
 
 
 if __name__ == "__main__":

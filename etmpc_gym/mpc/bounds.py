@@ -349,19 +349,7 @@ def _analysis_function(
         refs = (X_ref[:, i], U_ref[:, i]) if parametric else ()
         lam, W, S, K, lam_fb, W_fb, *norms = backward(X[:, i], U[:, i], A, B, lam, W, S, lam_fb, W_fb, *refs)
         columns["K"].append(K)
-        for name, value in zip(
-            (
-                "sensitivity",
-                "curvature",
-                "grad_stage",
-                "A_norm",
-                "sensitivity_fb",
-                "curvature_fb",
-                "A_norm_fb",
-            ),
-            norms,
-            strict=True,
-        ):
+        for name, value in zip(OUTPUTS[:-1], norms, strict=True):  # the backward step's norms, in order
             columns[name].append(value)
     outputs = [ca.horzcat(*reversed(columns[name])) for name in OUTPUTS]
     if parametric:

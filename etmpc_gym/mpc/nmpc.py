@@ -912,6 +912,23 @@ def _chained_rk4(f: ca.Function, dt: float) -> ca.Function:
     return ca.Function("F_chain", [x, u], [x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)], ["x", "u"], ["x_next"])
 
 
+def _call_from(
+    fun: BufferedFunction,
+    guess: dict[str, np.ndarray],
+    bounds: dict[str, np.ndarray],
+    x0_index: np.ndarray,
+    x0: np.ndarray,
+) -> float:
+    """Write the guess and the bounds (with `x_0` fixed to `x0`) into `fun`'s inputs, call it; the seconds."""
+    for name, value in (*guess.items(), *bounds.items()):
+        fun.inputs[name][:] = value
+    fun.inputs["lbx"][x0_index] = x0
+    fun.inputs["ubx"][x0_index] = x0
+    start = time.perf_counter()
+    fun()
+    return time.perf_counter() - start
+
+
 class _BufferedSolver(BufferedFunction):
     """An `nlpsol` through the buffer interface (`BufferedFunction`), with the OCP's bounds and `x_0`."""
 
@@ -923,15 +940,7 @@ class _BufferedSolver(BufferedFunction):
         x0: np.ndarray,
     ) -> tuple[dict[str, Any], float]:
         """Solve with the initial guess and bounds (`x_0` fixed to `x0`); return stats and seconds."""
-        for name, value in guess.items():
-            self.inputs[name][:] = value
-        for name, value in bounds.items():
-            self.inputs[name][:] = value
-        self.inputs["lbx"][x0_index] = x0
-        self.inputs["ubx"][x0_index] = x0
-        start = time.perf_counter()
-        self()
-        elapsed = time.perf_counter() - start
+        elapsed = _call_from(self, guess, bounds, x0_index, x0)
         return self.buffer.stats(), elapsed
 
 
@@ -1027,15 +1036,7 @@ class _RealTimeIteration(BufferedFunction):
         x0: np.ndarray,
     ) -> tuple[dict[str, Any], float]:
         """One step from `guess["x0"]` (with `x_0` fixed to `x0`); return a status and the seconds."""
-        for name, value in guess.items():
-            self.inputs[name][:] = value
-        for name, value in bounds.items():
-            self.inputs[name][:] = value
-        self.inputs["lbx"][x0_index] = x0
-        self.inputs["ubx"][x0_index] = x0
-        start = time.perf_counter()
-        self()
-        elapsed = time.perf_counter() - start
+        elapsed = _call_from(self, guess, bounds, x0_index, x0)
         out, tol = self.outputs, self.tol
         w, g = out["x"], out["g"]
         ok = bool(

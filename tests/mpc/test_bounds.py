@@ -38,6 +38,16 @@ def _plan(mpc, rng):
     return plan
 
 
+def _tail_cost(mpc, plan, m, x0, gains=None):
+    """The plan's tail cost from plan index `m` and state `x0`: open loop, or under `u* + K (x - xhat)`."""
+    x, total = x0, 0.0
+    for i in range(m, plan.horizon):
+        u = plan.u[i] if gains is None else plan.u[i] + gains[i] @ (x - plan.x[i])
+        total += mpc.cost(x, u)
+        x = np.asarray(mpc.F(x, u)).ravel()
+    return total + mpc.terminal.V(x)
+
+
 def test_costate_curvature_and_gains_match_a_numpy_pass(setup) -> None:
     mpc, analyzer, jac = setup
     plan = _plan(mpc, np.random.default_rng(0))
@@ -87,15 +97,11 @@ def test_feedback_bound_bounds_the_change_of_the_candidate_cost(setup, seed, m, 
     delta = rng.standard_normal(mpc.robot.nx)
     delta *= e / np.linalg.norm(delta)
 
-    def tail(x0):  # the feedback law without clipping: the linearisation the bound is about
-        x, total = x0, 0.0
-        for i in range(m, plan.horizon):
-            u = plan.u[i] + bounds.gains[i] @ (x - plan.x[i])
-            total += mpc.cost(x, u)
-            x = np.asarray(mpc.F(x, u)).ravel()
-        return total + mpc.terminal.V(x)
-
-    change = abs(tail(plan.x[m] + delta) - tail(plan.x[m]))
+    # the feedback law without clipping: the linearisation the bound is about
+    change = abs(
+        _tail_cost(mpc, plan, m, plan.x[m] + delta, bounds.gains)
+        - _tail_cost(mpc, plan, m, plan.x[m], bounds.gains)
+    )
     assert change <= bounds.tail_cost_change(m, e)
 
 
@@ -126,14 +132,7 @@ def test_plan_bound_bounds_the_real_change_of_the_tail_cost(setup, seed, m, e) -
     delta = rng.standard_normal(mpc.robot.nx)
     delta *= e / np.linalg.norm(delta)
 
-    def tail(x0):
-        x, total = x0, 0.0
-        for i in range(m, plan.horizon):
-            total += mpc.cost(x, plan.u[i])
-            x = np.asarray(mpc.F(x, plan.u[i])).ravel()
-        return total + mpc.terminal.V(x)
-
-    change = abs(tail(plan.x[m] + delta) - tail(plan.x[m]))
+    change = abs(_tail_cost(mpc, plan, m, plan.x[m] + delta) - _tail_cost(mpc, plan, m, plan.x[m]))
     assert change <= bounds.tail_cost_change(m, e)
     # and the plan bound is far below the paper's constant over X x U
     assert bounds.L_Z(m, e) < mpc.constants.L_Z(m - 1, plan.horizon)
