@@ -58,6 +58,7 @@ except ImportError as _missing:  # as gymnasium does for its optional dependenci
 
 from agents.base import TriggerAgent
 from etmpc_gym.envs.trigger import RECOMPUTE, TriggerEnv
+from etmpc_gym.errors import GuaranteeWarning, ModelMismatchWarning
 
 __all__ = [
     "ALGORITHMS",
@@ -223,7 +224,7 @@ def _build_env(
     import etmpc_gym  # noqa: F401  (registers the ids in a fresh worker process)
 
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # robust bound and tightening cap warnings
+        warnings.simplefilter("ignore", GuaranteeWarning)  # robust bound and tightening cap warnings
         env = gym.make(env_id, max_episode_steps=max_episode_steps, **env_kwargs)
     return TriggerFeaturesWrapper(Monitor(env), features)
 
@@ -650,7 +651,7 @@ class LearnedTrigger(TriggerAgent):
             warnings.warn(
                 f"the model {model_path} was trained on robot {self.metadata['robot']!r}, this environment "
                 f"is {base.torque_env.robot.name!r} (same observation shape)",
-                RuntimeWarning,
+                ModelMismatchWarning,
                 stacklevel=2,
             )
         self.features = TriggerFeatures(**self.metadata["features"])

@@ -51,6 +51,7 @@ import numpy as np
 
 from benchmarks.checks import agent_spec, backend_available, output_dir
 from benchmarks.sweep import BACKENDS, run_sweep
+from etmpc_gym.errors import GuaranteeWarning
 
 __all__ = [
     "BASELINE",
@@ -304,7 +305,7 @@ def make_env(task: BenchTask, taskset: TaskSet, **env_options: Any) -> Any:
     import etmpc_gym  # noqa: F401  (registers the environments)
 
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # robust bound, tightening cap, dual-mode warnings
+        warnings.simplefilter("ignore", GuaranteeWarning)  # robust bound, tightening cap, dual-mode warnings
         return gym.make(
             task.env_id,
             disturbance=task.disturbance,

@@ -43,6 +43,7 @@ from agents.specs import parse_agent_spec
 from benchmarks.checks import agent_spec, backend_available, output_dir
 from benchmarks.common import EpisodeLog, run_episode, summarize
 from benchmarks.sweep import BACKENDS, run_sweep
+from etmpc_gym.errors import GuaranteeWarning
 from etmpc_gym.mpc.settings import MPCSettings
 from etmpc_gym.robots import load_robot
 
@@ -109,7 +110,7 @@ def make_env(
     """
     name, bound = parse_disturbance(disturbance)
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # robust bound and tightening cap warnings
+        warnings.simplefilter("ignore", GuaranteeWarning)  # robust bound and tightening cap warnings
         return gym.make(
             "etmpc_gym/ManipulatorTrigger-v0",
             robot=robot,

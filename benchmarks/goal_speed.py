@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from etmpc_gym.envs.reach import ReachEnv
+from etmpc_gym.errors import GuaranteeWarning
 from etmpc_gym.mpc.nmpc import RobustNMPC
 from etmpc_gym.robots import load_robot
 
@@ -108,7 +109,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if args.goals < 1 or args.repeats < 1:
         parser.error("--goals and --repeats must be >= 1")
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
+        warnings.simplefilter("ignore", GuaranteeWarning)
         rows = [measure(name, args.goals, args.repeats, args.horizon) for name in args.robots]
     text = table(rows)
     print(text)

@@ -33,6 +33,7 @@ import etmpc_gym  # noqa: F401  (registers the environments)
 from agents import EventTriggeredMPC, PeriodicMPC
 from benchmarks.checks import output_dir
 from benchmarks.common import EpisodeLog, run_episode, summarize
+from etmpc_gym.errors import GuaranteeWarning
 from etmpc_gym.mpc.settings import MPCSettings
 
 
@@ -86,7 +87,7 @@ class PaperExample:
         with warnings.catch_warnings():
             # The estimated robust bound is far below any visible disturbance: the NMPC warns, and the
             # summary reports the bound.
-            warnings.simplefilter("ignore", RuntimeWarning)
+            warnings.simplefilter("ignore", GuaranteeWarning)
             return gym.make(
                 "etmpc_gym/ManipulatorTrigger-v0",
                 robot=self.robot,

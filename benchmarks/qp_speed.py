@@ -25,6 +25,8 @@ from typing import Any
 
 import numpy as np
 
+from etmpc_gym.errors import GuaranteeWarning
+
 #: Variant -> `RobustNMPC` settings.
 VARIANTS: dict[str, dict[str, Any]] = {
     "qrqp": {"backend": "sqp", "qp_solver": "qrqp"},
@@ -74,7 +76,7 @@ def compare(
         noise = np.random.default_rng(seed).uniform(-PERTURBATION, PERTURBATION, (steps, robot.nx))
         for n in horizons:
             with warnings.catch_warnings():
-                warnings.simplefilter("ignore", RuntimeWarning)
+                warnings.simplefilter("ignore", GuaranteeWarning)
                 built = {v: RobustNMPC(robot, horizon=n, dt=DT, **VARIANTS[v]) for v in variants}
             for loop, w in (("nominal", None), ("perturbed", noise)):
                 runs: dict[str, list[dict[str, Any]]] = {v: [] for v in variants}

@@ -19,6 +19,7 @@ import warnings
 import numpy as np
 
 from etmpc_gym.envs.trigger import TriggerEnv
+from etmpc_gym.errors import GuaranteeWarning
 from etmpc_gym.mpc.nmpc import RobustNMPC
 from etmpc_gym.mpc.settings import MPCSettings
 from etmpc_gym.robots import load_robot
@@ -103,7 +104,7 @@ def main(argv: list[str] | None = None) -> None:
             f"tube fit {mpc.robust_bound_fit:.3g}); U_R = [{np.round(anc.u_lo, 1)}, {np.round(anc.u_hi, 1)}]"
         )
         with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
+            warnings.simplefilter("ignore", GuaranteeWarning)  # today's default: the guarantee is void
             today = nominal_cost(robot, None, 0.0, 150)
         tube = nominal_cost(robot, settings_for(robot), gamma, 150)
         print(

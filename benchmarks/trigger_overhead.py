@@ -35,6 +35,7 @@ import gymnasium as gym
 import numpy as np
 
 import etmpc_gym  # noqa: F401  (registers the environments)
+from etmpc_gym.errors import GuaranteeWarning
 from etmpc_gym.mpc.settings import MPCSettings
 from etmpc_gym.robots import load_robot
 
@@ -57,7 +58,7 @@ def measure(
         bound: The uniform disturbance's bound (the NMPC is tightened for it); `None`: nominal.
     """
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # robust bound and tightening cap warnings
+        warnings.simplefilter("ignore", GuaranteeWarning)  # robust bound and tightening cap warnings
         env = gym.make(
             "etmpc_gym/ManipulatorTrigger-v0",
             robot=robot,

@@ -35,6 +35,8 @@ from typing import Any
 
 import numpy as np
 
+from etmpc_gym.errors import CacheWarning, EtmpcGymWarning
+
 __all__ = [
     "INTEGRITY_SUFFIX",
     "CacheWarning",
@@ -55,14 +57,6 @@ __all__ = [
 #: Suffix of the integrity record written beside every entry.
 INTEGRITY_SUFFIX = ".integrity"
 _DEFAULT_ROOT = "~/.cache/etmpc_gym"
-
-
-class EtmpcGymWarning(UserWarning):
-    """Base class of the warnings etmpc_gym issues about its own machinery (cache, compiler)."""
-
-
-class CacheWarning(EtmpcGymWarning):
-    """A cache entry was damaged or unreadable: it was deleted and is rebuilt."""
 
 
 class UnsafeCacheError(PermissionError):

@@ -8,6 +8,8 @@ from pathlib import Path
 
 import pytest
 
+from etmpc_gym.errors import GuaranteeWarning
+
 README = Path(__file__).resolve().parents[1] / "README.md"
 BLOCKS = re.findall(r"```python\n(.*?)```", README.read_text(), flags=re.DOTALL)
 
@@ -21,7 +23,7 @@ def test_readme_block_runs(index: int, tmp_path, monkeypatch) -> None:
     monkeypatch.chdir(tmp_path)
     namespace: dict = {"__name__": "__readme__"}
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
+        warnings.simplefilter("ignore", GuaranteeWarning)
         # Blocks build on the earlier ones (imports, environments), as a reader runs them in order.
         for block in BLOCKS[: index + 1]:
             exec(compile(block, f"README block {index}", "exec"), namespace)

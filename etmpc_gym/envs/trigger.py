@@ -12,6 +12,7 @@ import numpy as np
 from gymnasium import spaces
 
 from etmpc_gym.envs.manipulator import ManipulatorEnv
+from etmpc_gym.errors import GuaranteeWarning
 from etmpc_gym.mpc.bounds import RULE_CONSTANTS, GlobalBounds, PlanAnalyzer
 from etmpc_gym.mpc.hold import HOLD_MODES, CandidateCheck, invariance_bound
 from etmpc_gym.mpc.nmpc import Plan, RobustNMPC
@@ -226,7 +227,7 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
                 f"{self.invariance_bound:.3g}, "
                 "the bound under which the terminal region Phi is robustly invariant under h(x): the state "
                 "may leave Phi while the local controller acts (it then solves again)",
-                RuntimeWarning,
+                GuaranteeWarning,
                 stacklevel=2,
             )
         self._K_terminal = np.broadcast_to(terminal.K, (self.horizon, nu, nx))

@@ -28,14 +28,13 @@ import casadi as ca
 import numpy as np
 
 from etmpc_gym.cache import (
-    CacheWarning,
-    EtmpcGymWarning,
     commit,
     content_key,
     remove_entry,
     section,
     verified,
 )
+from etmpc_gym.errors import CacheWarning, CompilerFallbackWarning
 
 __all__ = [
     "COMPILE_FLAGS",
@@ -48,10 +47,6 @@ __all__ = [
 ]
 
 COMPILE_FLAGS = ("-O1",)
-
-
-class CompilerFallbackWarning(EtmpcGymWarning):
-    """Compiling failed: the interpreted solver is used (same results, slower)."""
 
 
 def nlp_cache_dir() -> Path:
@@ -156,7 +151,7 @@ def compiled_nlpsol(
     """Build `nlpsol(name, plugin, nlp, options)` on compiled NLP functions, caching the library.
 
     Without a working compiler, or when compiling fails, it warns (`CompilerFallbackWarning`, which the
-    benchmarks' filters of `RuntimeWarning` do not hide) and returns the interpreted solver.
+    warning filters of `RuntimeWarning` do not hide) and returns the interpreted solver.
 
     Returns:
         The solver and a log: `compiled` (bool), `cache_hit` (bool), `library` (path or None), `reason`

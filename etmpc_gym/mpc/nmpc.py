@@ -53,6 +53,7 @@ import casadi as ca
 import numpy as np
 
 from etmpc_gym.cost import QuadraticCost
+from etmpc_gym.errors import GuaranteeWarning
 from etmpc_gym.mpc.compiled import BufferedFunction
 from etmpc_gym.mpc.settings import MPCSettings
 from etmpc_gym.mpc.symbolic import continuous_dynamics, rk4_step
@@ -209,7 +210,7 @@ class RobustNMPC:
                 f"disturbance bound {s.disturbance_bound:g} exceeds the estimated robust-feasibility bound "
                 f"{self.robust_bound:.3g} of {robot.name} (N={s.horizon}, dt={s.dt}, L_fd="
                 f"{constants.L_fd:.3g}): recursive feasibility is not guaranteed",
-                RuntimeWarning,
+                GuaranteeWarning,
                 stacklevel=3,
             )
 
@@ -261,7 +262,7 @@ class RobustNMPC:
                 f"the feedback tube at disturbance bound {gamma:g} exceeds {s.max_tightening:g} of the goal"
                 f"'s margin (tube fits up to {fit:.3g}): radii capped; constraint satisfaction under the "
                 "disturbance is no longer guaranteed",
-                RuntimeWarning,
+                GuaranteeWarning,
                 stacklevel=4,
             )
             state_radii = np.minimum(state_radii, state_cap)
@@ -292,7 +293,7 @@ class RobustNMPC:
                 f"disturbance bound {gamma:g} exceeds the estimated robust-feasibility bound "
                 f"{self.robust_bound:.3g} of {robot.name} (feedback tube, rho = {anc.rho:.4g}): recursive "
                 "feasibility is not guaranteed",
-                RuntimeWarning,
+                GuaranteeWarning,
                 stacklevel=3,
             )
 
@@ -389,7 +390,7 @@ class RobustNMPC:
                 f"tightening radius exceeds {s.max_tightening:g} of the goal's margin to X from "
                 f"step {first} on (r_{first} = {radii[first]:.3g}, L_fd = {constants.L_fd:.3g}): capped at "
                 f"{cap:.3g}; constraint satisfaction under the disturbance is no longer guaranteed",
-                RuntimeWarning,
+                GuaranteeWarning,
                 stacklevel=4,
             )
             radii = np.where(np.isfinite(radii), np.minimum(radii, cap), cap)

@@ -55,6 +55,7 @@ import casadi as ca
 import numpy as np
 
 from etmpc_gym._validation import finite_vector, spd_matrix
+from etmpc_gym.errors import DesignWarning
 
 __all__ = [
     "GoalTerminalDesign",
@@ -576,7 +577,7 @@ def _alpha_v(v_max: float, alpha: float, gap: float) -> float:
             warnings.warn(
                 f"sampled max of V after one step ({v_max:.4g}) exceeds alpha ({alpha:.4g}): "
                 "alpha_v set to alpha; the decrease check missed a direction",
-                RuntimeWarning,
+                DesignWarning,
                 stacklevel=3,
             )
         return alpha
@@ -671,7 +672,7 @@ def _decrease_level(decrease, P: np.ndarray, upper: float, backoff: float, Z: np
     warnings.warn(
         f"the decrease check still finds violations after {_CLIMB_ROUNDS} rounds; alpha={alpha:.4g} may be "
         "too large (raise `samples` or lower `backoff`)",
-        RuntimeWarning,
+        DesignWarning,
         stacklevel=3,
     )
     return alpha

@@ -21,6 +21,7 @@ from agents.learned import (
     resolve_model,
     train,
 )
+from etmpc_gym.errors import GuaranteeWarning
 from etmpc_gym.mpc.settings import MPCSettings
 
 # The shortest horizon that is feasible from the start; under a disturbance above the (tiny) robust bound
@@ -40,7 +41,7 @@ TINY = {
 
 def _env(**kwargs) -> gym.Env:
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
+        warnings.simplefilter("ignore", GuaranteeWarning)
         return gym.make("etmpc_gym/TwoLinkArmTrigger-v0", **{**ENV_KWARGS, **kwargs})
 
 
@@ -149,7 +150,7 @@ def test_dqn_trains_end_to_end(tmp_path) -> None:
 def test_refuses_another_robot(ppo_run) -> None:
     settings = MPCSettings(horizon=4, constants_samples=200, compile=False)
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
+        warnings.simplefilter("ignore", GuaranteeWarning)
         z1 = gym.make("etmpc_gym/ManipulatorTrigger-v0", robot="z1", mpc_settings=settings)
     with pytest.raises(ValueError, match=r"observation shape \(20,\).*'z1'.*\(36,\)"):
         LearnedTrigger(z1, ppo_run.out)

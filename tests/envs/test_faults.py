@@ -13,6 +13,7 @@ import etmpc_gym  # noqa: F401
 from etmpc_gym.disturbances import DISTURBANCES, make_disturbance, safe_norm
 from etmpc_gym.dynamics import Plant
 from etmpc_gym.envs.manipulator import ManipulatorEnv
+from etmpc_gym.errors import GuaranteeWarning
 from etmpc_gym.mpc.settings import MPCSettings
 
 TINY = MPCSettings(horizon=4, constants_samples=50, compile=False)
@@ -20,7 +21,7 @@ TINY = MPCSettings(horizon=4, constants_samples=50, compile=False)
 
 def _trigger(**kwargs) -> gym.Env:
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
+        warnings.simplefilter("ignore", GuaranteeWarning)
         return gym.make("etmpc_gym/TwoLinkArmTrigger-v0", mpc_settings=TINY, **kwargs).unwrapped
 
 
@@ -38,7 +39,7 @@ def test_a_huge_finite_state_ends_the_episode(state) -> None:
 def test_a_huge_finite_state_ends_the_trigger_episode() -> None:
     env = _trigger()
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
+        warnings.simplefilter("ignore", GuaranteeWarning)
         env.reset(options={"state": [0, 0, 1e160, 0]})
         _, _, terminated, _, info = env.step(1)
     assert terminated and info["diverged"]

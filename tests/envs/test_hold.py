@@ -15,6 +15,7 @@ from hypothesis import strategies as st
 import etmpc_gym  # noqa: F401
 from agents import EventTriggeredMPC, PeriodicMPC
 from etmpc_gym.envs.trigger import HOLD, RECOMPUTE
+from etmpc_gym.errors import GuaranteeWarning
 from etmpc_gym.mpc.hold import invariance_bound
 from etmpc_gym.mpc.settings import MPCSettings
 
@@ -25,7 +26,7 @@ UNTIGHTENED = MPCSettings(horizon=15, robust=False)
 
 def _make(settings: MPCSettings = SMALL, **kwargs):
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
+        warnings.simplefilter("ignore", GuaranteeWarning)
         return gym.make(
             "etmpc_gym/TwoLinkArmTrigger-v0", mpc_settings=settings, report_timing=False, **kwargs
         )
@@ -93,7 +94,7 @@ def test_dual_mode_stays_in_phi_below_the_invariance_bound(seed) -> None:
 
 
 def test_dual_mode_warns_above_the_invariance_bound() -> None:
-    with pytest.warns(RuntimeWarning, match="robustly invariant"):
+    with pytest.warns(GuaranteeWarning, match="robustly invariant"):
         env = gym.make(
             "etmpc_gym/TwoLinkArmTrigger-v0",
             mpc_settings=MPCSettings(horizon=15, robust=False),

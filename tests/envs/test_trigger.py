@@ -11,6 +11,7 @@ from gymnasium.utils.env_checker import check_env as gym_check_env
 import etmpc_gym
 from agents import EventTriggeredMPC, PeriodicMPC
 from etmpc_gym.envs.trigger import HOLD, RECOMPUTE, TriggerEnv, _ratio, make_trigger_env
+from etmpc_gym.errors import GuaranteeWarning
 from etmpc_gym.mpc.settings import MPCSettings
 
 SMALL = MPCSettings(horizon=15)  # the shortest horizon that reaches X_f from the start
@@ -39,7 +40,7 @@ def test_check_env(env_id: str, kwargs: dict) -> None:
     # The API is under test, not the speed: skip compiling the 6-7 DoF solvers.
     settings = MPCSettings(horizon=4, constants_samples=200, compile=False)
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
+        warnings.simplefilter("ignore", GuaranteeWarning)
         env = gym.make(
             env_id,
             mpc_settings=settings,

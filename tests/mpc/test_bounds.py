@@ -13,6 +13,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import etmpc_gym  # noqa: F401
+from etmpc_gym.errors import GuaranteeWarning
 from etmpc_gym.mpc.bounds import GlobalBounds, PlanAnalyzer
 from etmpc_gym.mpc.settings import MPCSettings
 
@@ -20,7 +21,7 @@ from etmpc_gym.mpc.settings import MPCSettings
 @pytest.fixture(scope="module")
 def setup():
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
+        warnings.simplefilter("ignore", GuaranteeWarning)
         env = gym.make("etmpc_gym/TwoLinkArmTrigger-v0", mpc_settings=MPCSettings(horizon=15))
     mpc = env.unwrapped.mpc
     analyzer = env.unwrapped.analyzer

@@ -9,6 +9,7 @@ import pytest
 
 import etmpc_gym  # noqa: F401
 from etmpc_gym.dynamics import Plant
+from etmpc_gym.errors import GuaranteeWarning
 from etmpc_gym.mpc.controller import NMPCController
 from etmpc_gym.mpc.nmpc import RobustNMPC
 from etmpc_gym.mpc.settings import MPCSettings
@@ -48,7 +49,7 @@ def test_robust_closed_loop_never_leaves_X(two_link) -> None:
     for seed in range(3):
         env = gym.make("etmpc_gym/TwoLinkArm-v0", disturbance="uniform", disturbance_bound=bound)
         with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)  # the cap warning, if any, is tested elsewhere
+            warnings.simplefilter("ignore", GuaranteeWarning)  # the cap warning, if any, is tested elsewhere
             controller = NMPCController(env, horizon=N_TEST)
         obs, _ = env.reset(seed=seed)
         for _ in range(120):
@@ -106,7 +107,7 @@ def test_constants_are_finite_and_positive(mpc) -> None:
 
 def test_tightening_shrinks_the_state_bounds(two_link) -> None:
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
+        warnings.simplefilter("ignore", GuaranteeWarning)
         tight = RobustNMPC(two_link, horizon=5, disturbance_bound=1e-3)
     assert tight.radii[1] == pytest.approx(1e-3)
     lbx = tight._bounds["lbx"]
@@ -114,7 +115,7 @@ def test_tightening_shrinks_the_state_bounds(two_link) -> None:
 
 
 def test_excessive_bound_warns_and_caps(two_link) -> None:
-    with pytest.warns(RuntimeWarning, match="robust-feasibility bound|tightening radius"):
+    with pytest.warns(GuaranteeWarning, match="robust-feasibility bound|tightening radius"):
         capped = RobustNMPC(two_link, horizon=N_TEST, disturbance_bound=0.5)
     half = float(np.min(two_link.x_max - two_link.x_min) / 2)
     assert capped.radii.max() <= 0.5 * half + 1e-12

@@ -10,6 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from etmpc_gym.envs.trigger import TriggerEnv
+from etmpc_gym.errors import GuaranteeWarning
 from etmpc_gym.mpc.nmpc import RobustNMPC
 from etmpc_gym.mpc.settings import MPCSettings
 from etmpc_gym.mpc.tube import design_ancillary, pd_error_dynamics
@@ -22,7 +23,7 @@ FEEDBACK = MPCSettings(tightening="feedback", feedback_input_fraction=(1.0, 0.5)
 @pytest.fixture(scope="module")
 def mpc() -> RobustNMPC:
     with warnings.catch_warnings():
-        warnings.simplefilter("error", RuntimeWarning)  # no 'guarantee void' warning at this bound
+        warnings.simplefilter("error", GuaranteeWarning)  # no 'guarantee void' warning at this bound
         return RobustNMPC(load_robot("two_link"), FEEDBACK, disturbance_bound=GAMMA)
 
 
