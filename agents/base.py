@@ -1,29 +1,51 @@
-"""The base of the triggering agents: SB3's `predict` over the trigger environments' observations."""
+"""The base of the triggering agents, and the `predict` protocol they share with the NMPC controller."""
 
 from __future__ import annotations
 
-from typing import Any
+import abc
+from typing import Any, Protocol, runtime_checkable
 
 import gymnasium as gym
 import numpy as np
 
 from etmpc_gym.envs.trigger import RECOMPUTE, TriggerEnv
 
-__all__ = ["TriggerAgent"]
+__all__ = ["Policy", "TriggerAgent"]
 
 
-class TriggerAgent:
+@runtime_checkable
+class Policy(Protocol):
+    """Anything that acts through stable-baselines3's `predict`.
+
+    The trigger agents, `etmpc_gym.mpc.controller.NMPCController` and a trained SB3 model all have it:
+    `predict(observation, state=None, episode_start=None, deterministic=True) -> (action, state)` for one
+    observation (the trigger agents and SB3 models take a batch too); a recurrent policy carries `state`
+    from call to call, the others return it unchanged. A policy may also have `reset()` (start an
+    episode); the episode runner (`agents.evaluation.run_episode`) calls it when it exists.
+    """
+
+    def predict(
+        self,
+        observation: np.ndarray,
+        state: Any = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = True,
+    ) -> tuple[Any, Any]:
+        """Return the action(s) for `observation` and the (recurrent) state."""
+        ...
+
+
+class TriggerAgent(abc.ABC):
     """A policy that answers "hold (0) or recompute (1)" from a `TriggerEnv` observation.
 
-    Subclasses implement `decide(observation) -> bool` for one observation. `predict` follows
-    stable-baselines3 (`predict(observation, state=None, episode_start=None, deterministic=True)
-    -> (action, state)`), accepts one observation or a batch (vector environments), and calls `reset`
-    where `episode_start` is set, so `stable_baselines3.common.evaluation.evaluate_policy` runs an agent
-    like a trained model.
+    Subclasses implement `decide(observation) -> bool` for one observation (a class without it cannot be
+    instantiated). `predict` follows the `Policy` protocol, accepts one observation or a batch (vector
+    environments), and calls `reset` where `episode_start` is set, so
+    `stable_baselines3.common.evaluation.evaluate_policy` runs an agent like a trained model.
 
     Args:
         env: The trigger environment the agent runs on (or any wrapper of one): the agent reads the
-            observation layout, the horizon and the constants from it.
+            observation layout, the horizon and the time model from it.
     """
 
     def __init__(self, env: gym.Env) -> None:
@@ -32,15 +54,14 @@ class TriggerAgent:
             raise TypeError(f"agents run on trigger environments (TriggerEnv), got {type(base).__name__}")
         self.slices = base.obs_slices
         self.horizon = base.horizon
-        self.constants = base.mpc.constants
         self.continuous = base.continuous
 
-    def reset(self) -> None:
+    def reset(self) -> None:  # noqa: B027 (an optional hook: stateless agents keep the empty one)
         """Start an episode (stateless agents have nothing to forget)."""
 
+    @abc.abstractmethod
     def decide(self, observation: np.ndarray) -> bool:
         """Return `True` to recompute at this observation."""
-        raise NotImplementedError
 
     def decide_batch(self, observations: np.ndarray, deterministic: bool = True) -> np.ndarray:
         """Actions (0 or 1) for a batch `(n, obs_dim)`; by default `decide` row by row.

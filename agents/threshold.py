@@ -40,7 +40,8 @@ class RandomTrigger(TriggerAgent):
     Args:
         env: The trigger environment.
         p: Probability of a solve, in `[0, 1]`.
-        seed: Seed of the agent's own generator (or a `numpy.random.Generator`).
+        seed: Seed of the agent's own generator, or a `numpy.random.Generator` to draw from (the agent's
+            only source of randomness).
     """
 
     def __init__(self, env: gym.Env, p: float, seed: int | np.random.Generator | None = 0) -> None:
@@ -48,15 +49,10 @@ class RandomTrigger(TriggerAgent):
         if not (isinstance(p, int | float) and 0 <= p <= 1):
             raise ValueError(f"p must be in [0, 1], got {p!r}")
         self.p = float(p)
-        self._seed = seed
         self.rng = np.random.default_rng(seed)
 
     def reset(self) -> None:
-        """Keep the generator running across episodes (reseed with `reseed`)."""
-
-    def reseed(self, seed: int | None) -> None:
-        """Restart the generator from `seed`."""
-        self.rng = np.random.default_rng(seed)
+        """Keep the generator running across episodes: a seed gives one stream over all of them."""
 
     def decide(self, observation: np.ndarray) -> bool:
         """Draw the decision."""

@@ -454,7 +454,7 @@ def run_cell(cell: dict[str, Any]) -> dict[str, Any]:
         seed), or `{"status": "n/a", "reason": ...}` when the environment or the agent refuses the task
         with a `ValueError`.
     """
-    from benchmarks.common import run_episode, summarize
+    from agents.evaluation import run_episode, summarize
 
     taskset = TaskSet(
         "cell",

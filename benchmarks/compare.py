@@ -39,9 +39,9 @@ import gymnasium as gym
 import numpy as np
 
 import etmpc_gym  # noqa: F401  (registers the environments)
+from agents.evaluation import EpisodeLog, run_episode, summarize
 from agents.specs import parse_agent_spec
 from benchmarks.checks import agent_spec, backend_available, output_dir
-from benchmarks.common import EpisodeLog, run_episode, summarize
 from benchmarks.sweep import BACKENDS, run_sweep
 from etmpc_gym.errors import GuaranteeWarning
 from etmpc_gym.mpc.settings import MPCSettings
@@ -332,6 +332,71 @@ def pareto(table: list[dict[str, Any]], path: Path) -> None:
     plt.close(fig)
 
 
+def run_comparison(
+    robots: list[str],
+    disturbances: list[str],
+    agents: list[str],
+    seeds: list[int],
+    steps: int,
+    settings: MPCSettings,
+    out: Path,
+    learned: list[str] | None = None,
+    backend: str = "process",
+    workers: int | None = None,
+    address: str | None = None,
+) -> dict[str, Any]:
+    """Run the comparison (`compare`) and write its outputs into `out`: what `main` does once parsed.
+
+    Args:
+        robots: Robot names or URDF paths.
+        disturbances: Disturbance specs, e.g. `"uniform:0.01"`.
+        agents: Agent specs (`agents.specs`); periodic NMPC runs first in any case.
+        seeds: Episode seeds.
+        steps: Episode length.
+        settings: The NMPC settings.
+        out: The output folder (its `cells/` keeps the finished cells).
+        learned: Learned models, `PATH[@OPTIONS]`, added to `agents` as `learned:` specs (one front).
+        backend: Where the cells run (`benchmarks.sweep.BACKENDS`).
+        workers: Parallel cells (`None`: the CPU count).
+        address: The Ray cluster to join (with `backend="ray"`).
+
+    Returns:
+        `{"rows": one row per run, "table": the means over seeds}`.
+
+    Raises:
+        ValueError: Every cell failed.
+    """
+    rows = compare(
+        robots,
+        disturbances,
+        [*agents, *(_learned_spec(path) for path in learned or ())],
+        seeds,
+        steps,
+        settings,
+        out,
+        backend=backend,
+        workers=workers,
+        address=address,
+    )
+    if not rows:
+        raise ValueError(f"every cell failed; see the records under {out / 'cells'}")
+    table = aggregate(rows)
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / "compare.csv", "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    text = markdown(table)
+    (out / "compare.md").write_text(text)
+    (out / "compare.json").write_text(json.dumps({"table": table}, indent=2))
+    pareto(table, out / "pareto.png")
+    for robot in robots:  # one figure per robot as well
+        pareto([r for r in table if r["robot"] == robot], out / f"pareto_{robot}.png")
+    print(text)
+    print(f"wrote {out / 'compare.csv'}, compare.md, compare.json, pareto.png")
+    return {"rows": rows, "table": table}
+
+
 def main(argv: list[str] | None = None) -> dict:
     """Run the comparison and write its outputs."""
     parser = argparse.ArgumentParser(
@@ -367,38 +432,19 @@ def main(argv: list[str] | None = None) -> dict:
         parser.error(f"--workers must be >= 1, got {args.workers}")
     output_dir(args.out)  # a file, or a folder that cannot be written, fails now and not after the sweep
     backend_available(args.backend)
-    settings = MPCSettings(horizon=args.horizon)
-    learned = [_learned_spec(path) for path in args.learned]
-    args.agents = [*args.agents, *learned]
-    rows = compare(
+    return run_comparison(
         args.robots,
         args.disturbances,
         args.agents,
         args.seeds,
         args.steps,
-        settings,
+        MPCSettings(horizon=args.horizon),
         args.out,
+        learned=args.learned,
         backend=args.backend,
         workers=args.workers,
         address=args.address,
     )
-    if not rows:
-        raise ValueError(f"every cell failed; see the records under {args.out / 'cells'}")
-    table = aggregate(rows)
-    args.out.mkdir(parents=True, exist_ok=True)
-    with open(args.out / "compare.csv", "w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
-    text = markdown(table)
-    (args.out / "compare.md").write_text(text)
-    (args.out / "compare.json").write_text(json.dumps({"table": table}, indent=2))
-    pareto(table, args.out / "pareto.png")
-    for robot in args.robots:  # one figure per robot as well
-        pareto([r for r in table if r["robot"] == robot], args.out / f"pareto_{robot}.png")
-    print(text)
-    print(f"wrote {args.out / 'compare.csv'}, compare.md, compare.json, pareto.png")
-    return {"rows": rows, "table": table}
 
 
 if __name__ == "__main__":

@@ -31,8 +31,8 @@ import numpy as np
 
 import etmpc_gym  # noqa: F401  (registers the environments)
 from agents import EventTriggeredMPC, PeriodicMPC
+from agents.evaluation import EpisodeLog, run_episode, summarize
 from benchmarks.checks import output_dir
-from benchmarks.common import EpisodeLog, run_episode, summarize
 from etmpc_gym.errors import GuaranteeWarning
 from etmpc_gym.mpc.settings import MPCSettings
 

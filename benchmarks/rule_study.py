@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from benchmarks.common import summarize
+from agents.evaluation import summarize
 from benchmarks.compare import parse_disturbance, run_agents
 from benchmarks.robust_check import DESIGNS, settings_for
 from etmpc_gym.mpc.bounds import RULE_CONSTANTS

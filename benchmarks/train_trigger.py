@@ -83,25 +83,16 @@ def evaluate(
     out: Path,
 ) -> dict[str, Any]:
     """Run the learned models beside the baselines on held-out seeds; write the comparison's outputs."""
-    argv = [
-        "--robots",
-        robot,
-        "--disturbances",
-        disturbance,
-        "--agents",
-        *baselines,
-        "--learned",
-        *(str(m) for m in models),
-        "--seeds",
-        *(str(s) for s in seeds),
-        "--steps",
-        str(steps),
-        "--horizon",
-        str(horizon),
-        "--out",
-        str(out),
-    ]
-    return compare.main(argv)
+    return compare.run_comparison(
+        [robot],
+        [disturbance],
+        baselines,
+        seeds,
+        steps,
+        MPCSettings(horizon=horizon),
+        out,
+        learned=[str(m) for m in models],
+    )
 
 
 def train_cell(cell: dict[str, Any]) -> dict[str, Any]:

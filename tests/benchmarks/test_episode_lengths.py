@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from benchmarks.common import EpisodeLog, summarize
+from agents.evaluation import EpisodeLog, summarize
 from benchmarks.compare import aggregate, markdown
 
 

@@ -1,0 +1,137 @@
+"""The observation transform of the learned triggers: `TriggerFeatures` and its wrapper.
+
+The same transform runs at training (`TriggerFeaturesWrapper` over the training environments) and in
+`LearnedTrigger` (on the raw observation), with the settings saved in the model's metadata.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from etmpc_gym.envs.trigger import TriggerEnv
+
+__all__ = ["TriggerFeatures", "TriggerFeaturesWrapper"]
+
+
+@dataclass(frozen=True)
+class TriggerFeatures:
+    """The observation transform for learning, used identically at training and by `LearnedTrigger`.
+
+    The raw observation of a `TriggerEnv` mixes scales: states of order 1, prediction errors of 1e-4 to
+    1e-2, and the rules' ratios up to 1e30 or `inf`. The features (`2 nx + 7`, float32), in order:
+
+    - `x - x_goal` (nx);
+    - `xhat - x` (nx), the prediction error vector;
+    - `log10(e + floor)`, the log-scaled prediction error `e = ||x - xhat||`;
+    - `plan_age` (`m / N`, in [0, 1]);
+    - `distance` `||x - x_goal||` and `log10(distance + floor)`;
+    - `slog(ratio_24a)`, `slog(ratio_24b)`, `slog(ratio_19)` with `slog(r) = sign(r) log10(1 + |r|)`
+      clipped to `[-ratio_clip, ratio_clip]` (`inf` becomes `+-ratio_clip`, NaN becomes 0), or zeros when
+      `ratios=False` (the features keep their size).
+
+    Non-finite entries elsewhere become 0 (a diverged state ends the episode anyway).
+
+    Attributes:
+        floor: Added to `e` and the distance before the logarithm (> 0).
+        ratio_clip: Clip of the log-scaled ratios (> 0; `log10(1e30) = 30`).
+        ratios: Include the rules' ratios.
+    """
+
+    floor: float = 1e-6
+    ratio_clip: float = 40.0
+    ratios: bool = True
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.floor, int | float) and math.isfinite(self.floor) and self.floor > 0):
+            raise ValueError(f"floor must be finite and > 0, got {self.floor!r}")
+        if not (
+            isinstance(self.ratio_clip, int | float)
+            and math.isfinite(self.ratio_clip)
+            and self.ratio_clip > 0
+        ):
+            raise ValueError(f"ratio_clip must be finite and > 0, got {self.ratio_clip!r}")
+
+    @staticmethod
+    def size(nx: int) -> int:
+        """Number of features for a state of dimension `nx`."""
+        return 2 * nx + 7
+
+    @staticmethod
+    def names(nx: int) -> list[str]:
+        """The features' names, in order."""
+        return [
+            *(f"x{i}-goal" for i in range(nx)),
+            *(f"xhat{i}-x{i}" for i in range(nx)),
+            "log10_e",
+            "plan_age",
+            "distance",
+            "log10_distance",
+            "slog_ratio_24a",
+            "slog_ratio_24b",
+            "slog_ratio_19",
+        ]
+
+    def transform(self, observation: np.ndarray, slices: Mapping[str, Any], x_goal: np.ndarray) -> np.ndarray:
+        """Features of one raw observation `(obs_dim,)` or a batch `(n, obs_dim)`.
+
+        Args:
+            observation: Raw `TriggerEnv` observation(s).
+            slices: The environment's `obs_slices`.
+            x_goal: The goal state.
+
+        Returns:
+            The features, float32, `(..., 2 nx + 7)`.
+        """
+        obs = np.asarray(observation, dtype=np.float64)
+        x = obs[..., slices["x"]]
+        xhat = obs[..., slices["xhat"]]
+        e = np.abs(obs[..., slices["e"]])
+        distance = np.abs(obs[..., slices["distance"]])
+        with np.errstate(invalid="ignore", over="ignore"):
+            parts = [
+                x - np.asarray(x_goal, dtype=np.float64),
+                xhat - x,
+                np.log10(e + self.floor)[..., None],
+                obs[..., slices["plan_age"]][..., None],
+                distance[..., None],
+                np.log10(distance + self.floor)[..., None],
+            ]
+            ratios = np.stack([obs[..., slices[k]] for k in ("ratio_24a", "ratio_24b", "ratio_19")], -1)
+            if self.ratios:
+                scaled = np.sign(ratios) * np.log10(1.0 + np.abs(ratios))
+                scaled = np.clip(np.nan_to_num(scaled, nan=0.0), -self.ratio_clip, self.ratio_clip)
+            else:
+                scaled = np.zeros_like(ratios)
+            features = np.concatenate([*parts, scaled], axis=-1)
+        return np.nan_to_num(features, nan=0.0, posinf=0.0, neginf=0.0).astype(np.float32)
+
+
+class TriggerFeaturesWrapper(gym.ObservationWrapper):
+    """Replace a trigger environment's raw observation by its `TriggerFeatures`.
+
+    Args:
+        env: A `TriggerEnv` or a wrapper of one.
+        features: The transform.
+    """
+
+    def __init__(self, env: gym.Env, features: TriggerFeatures | None = None) -> None:
+        super().__init__(env)
+        base = env.unwrapped
+        if not isinstance(base, TriggerEnv):
+            raise TypeError(f"TriggerFeatures needs a trigger environment, got {type(base).__name__}")
+        self.features = features or TriggerFeatures()
+        self.slices = base.obs_slices
+        self.x_goal = np.array(base.torque_env.cost.x_goal, dtype=float)
+        n = TriggerFeatures.size(base.nx)
+        self.observation_space = spaces.Box(-np.inf, np.inf, (n,), np.float32)
+
+    def observation(self, observation: np.ndarray) -> np.ndarray:
+        """The features of `observation`."""
+        return self.features.transform(observation, self.slices, self.x_goal)

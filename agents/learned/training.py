@@ -1,0 +1,219 @@
+"""Train a stable-baselines3 policy on a trigger environment: `train(TrainConfig(...), out)`.
+
+PPO, A2C or DQN on any trigger environment id: vectorised workers (each builds its own NMPC from a
+picklable factory), `TriggerFeatures` observations, `VecNormalize`, TensorBoard logs, a progress bar,
+periodic checkpoints and the best model by evaluation on held-out seeds, saved as `agents.learned.storage`
+describes.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import math
+import time
+import warnings
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList, CheckpointCallback, EvalCallback
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecNormalize
+
+from agents.learned.config import ALGORITHMS, ON_POLICY, TrainConfig, TrainResult
+from agents.learned.features import TriggerFeatures, TriggerFeaturesWrapper
+from agents.learned.storage import METADATA, MODEL, model_metadata, save_model
+from etmpc_gym.errors import GuaranteeWarning
+
+__all__ = ["make_env_factory", "make_vec_env", "train"]
+
+
+def _build_env(
+    env_id: str, env_kwargs: dict[str, Any], features: TriggerFeatures, max_episode_steps: int | None
+) -> gym.Env:
+    """One training environment: `gym.make(env_id)` under a `Monitor`, with the features as observation."""
+    import etmpc_gym  # noqa: F401  (registers the ids in a fresh worker process)
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", GuaranteeWarning)  # robust bound and tightening cap warnings
+        env = gym.make(env_id, max_episode_steps=max_episode_steps, **env_kwargs)
+    return TriggerFeaturesWrapper(Monitor(env), features)
+
+
+def make_env_factory(
+    env_id: str,
+    env_kwargs: Mapping[str, Any] | None = None,
+    features: TriggerFeatures | None = None,
+    max_episode_steps: int | None = None,
+) -> Callable[[], gym.Env]:
+    """A picklable factory of one training environment (features over a `Monitor`).
+
+    The factory carries only the id and the arguments: each worker process builds (and compiles or loads
+    from the cache) its own NMPC; no solver is ever pickled.
+
+    Args:
+        env_id: A registered trigger environment id, e.g. `"etmpc_gym/TwoLinkArmTrigger-v0"`.
+        env_kwargs: Arguments of `gym.make` (disturbance, `mpc_settings`, `solve_penalty`, ...).
+        features: The observation transform.
+        max_episode_steps: Episode length (`None`: the registered 200 steps).
+
+    Returns:
+        A callable without arguments that builds the environment.
+    """
+    return functools.partial(
+        _build_env, env_id, dict(env_kwargs or {}), features or TriggerFeatures(), max_episode_steps
+    )
+
+
+def make_vec_env(factory: Callable[[], gym.Env], n_envs: int, vec_env: str = "auto") -> VecEnv:
+    """`n_envs` copies of `factory`: `SubprocVecEnv` when `n_envs > 1` (or `vec_env="subproc"`)."""
+    if vec_env not in ("auto", "subproc", "dummy"):
+        raise ValueError(f"vec_env must be 'auto', 'subproc' or 'dummy', got {vec_env!r}")
+    if vec_env == "subproc" or (vec_env == "auto" and n_envs > 1):
+        return SubprocVecEnv([factory] * n_envs)
+    return DummyVecEnv([factory] * n_envs)
+
+
+class _SaveBest(BaseCallback):
+    """Called by `EvalCallback` on a new best: save model, normalisation statistics and metadata."""
+
+    def __init__(self, directory: Path, metadata: dict[str, Any]) -> None:
+        super().__init__()
+        self.directory = directory
+        self.metadata = metadata
+
+    def _on_step(self) -> bool:
+        best = float(self.parent.best_mean_reward) if self.parent is not None else math.nan
+        save_model(self.model, self.directory, {**self.metadata, "best_mean_reward": best})
+        return True
+
+
+class _HeldOutEval(EvalCallback):
+    """`EvalCallback` that reseeds the evaluation environment before every evaluation.
+
+    Every evaluation then plays the same held-out episodes, so "best" compares models, not luck.
+    """
+
+    def __init__(self, *args: Any, eval_seed: int, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.eval_seed = eval_seed
+
+    def _on_step(self) -> bool:
+        if self.eval_freq > 0 and self.n_calls % self.eval_freq == 0:
+            self.eval_env.seed(self.eval_seed)
+        return super()._on_step()
+
+
+class _EpisodeStats(BaseCallback):
+    """Log solves and closed-loop cost per finished training episode (`rollout/ep_solves`, `ep_cost`)."""
+
+    def _on_training_start(self) -> None:
+        self._cost = np.zeros(self.training_env.num_envs)
+
+    def _on_step(self) -> bool:
+        for i, (info, done) in enumerate(zip(self.locals["infos"], self.locals["dones"], strict=True)):
+            self._cost[i] -= float(info.get("reward_cost", 0.0))
+            if done:
+                self.logger.record_mean("rollout/ep_solves", float(info.get("n_solves", math.nan)))
+                self.logger.record_mean("rollout/ep_cost", float(self._cost[i]))
+                self._cost[i] = 0.0
+        return True
+
+
+def train(config: TrainConfig, out: str | Path) -> TrainResult:
+    """Train a trigger policy and save it (see the module docstring for the layout of `out`).
+
+    Args:
+        config: What to train, and how.
+        out: The run directory (created; existing files are overwritten).
+
+    Returns:
+        Where the models are, and how long training took.
+    """
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    if config.torch_threads is not None:
+        torch.set_num_threads(config.torch_threads)
+    factory = make_env_factory(config.env_id, config.env_kwargs, config.features, config.max_episode_steps)
+    probe = factory()
+    metadata = model_metadata(config, probe.unwrapped, probe.observation_space.shape)
+    probe.close()
+    (out / METADATA).write_text(json.dumps(metadata, indent=2))  # that of the checkpoints
+    venv = make_vec_env(factory, config.n_envs, config.vec_env)
+    eval_env: VecEnv | None = None
+    try:
+        venv.seed(config.seed)
+        on_policy = config.algo in ON_POLICY
+        if config.normalize:
+            gamma = config.hyperparameters().get("gamma", 0.99)
+            venv = VecNormalize(venv, norm_obs=True, norm_reward=on_policy, gamma=gamma)
+        algo = ALGORITHMS[config.algo]
+        model = algo(
+            "MlpPolicy",
+            venv,
+            seed=config.seed,
+            device=config.device,
+            verbose=config.verbose,
+            tensorboard_log=str(out / "tb") if config.tensorboard else None,
+            **config.hyperparameters(),
+        )
+        callbacks: list[BaseCallback] = [_EpisodeStats()]
+        best_dir = out / "best"
+        if config.eval_freq > 0:
+            eval_env = DummyVecEnv([factory])
+            if config.normalize:
+                eval_env = VecNormalize(eval_env, training=False, norm_obs=True, norm_reward=False)
+            callbacks.append(
+                _HeldOutEval(
+                    eval_env,
+                    eval_seed=config.eval_seed,
+                    callback_on_new_best=_SaveBest(best_dir, metadata),
+                    n_eval_episodes=config.n_eval_episodes,
+                    eval_freq=max(config.eval_freq // config.n_envs, 1),
+                    log_path=str(out / "eval"),
+                    best_model_save_path=None,
+                    deterministic=True,
+                    verbose=config.verbose,
+                )
+            )
+        if config.checkpoint_freq > 0:
+            callbacks.append(
+                CheckpointCallback(
+                    save_freq=max(config.checkpoint_freq // config.n_envs, 1),
+                    save_path=str(out / "checkpoints"),
+                    name_prefix="model",
+                    save_vecnormalize=config.normalize,
+                )
+            )
+        start = time.perf_counter()
+        model.learn(
+            config.total_timesteps,
+            callback=CallbackList(callbacks),
+            progress_bar=config.progress_bar,
+            tb_log_name=config.algo,
+        )
+        wall_time = time.perf_counter() - start
+        final_dir = out / "final"
+        save_model(model, final_dir, {**metadata, "wall_time_s": wall_time})
+        best_reward = -math.inf
+        if config.eval_freq > 0 and (best_dir / METADATA).exists():
+            best_reward = float(callbacks[1].best_mean_reward)
+            meta = json.loads((best_dir / METADATA).read_text())
+            meta["wall_time_s"] = wall_time
+            (best_dir / METADATA).write_text(json.dumps(meta, indent=2))
+        return TrainResult(
+            out=out,
+            best=best_dir if (best_dir / MODEL).exists() else None,
+            final=final_dir,
+            wall_time=wall_time,
+            timesteps=int(model.num_timesteps),
+            best_mean_reward=best_reward,
+        )
+    finally:
+        venv.close()
+        if eval_env is not None:
+            eval_env.close()

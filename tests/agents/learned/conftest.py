@@ -1,0 +1,13 @@
+from __future__ import annotations
+
+import pytest
+from learned_cases import make_config
+
+
+@pytest.fixture(scope="session")
+def ppo_run(tmp_path_factory):
+    """One small PPO run (two workers, TensorBoard on), trained once for every test that loads it."""
+    pytest.importorskip("stable_baselines3")
+    from agents.learned import train
+
+    return train(make_config("ppo", n_envs=2, tensorboard=True), tmp_path_factory.mktemp("ppo"))

@@ -1,0 +1,53 @@
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("stable_baselines3")
+
+from learned_cases import make_env, observations
+
+from agents.learned import TriggerFeatures, TriggerFeaturesWrapper
+
+
+def test_features_are_finite_and_scaled() -> None:
+    env = make_env()
+    base = env.unwrapped
+    obs = observations(env)
+    obs[5, base.obs_slices["ratio_24a"]] = np.inf
+    obs[6, base.obs_slices["ratio_24b"]] = -np.inf
+    obs[7, base.obs_slices["ratio_19"]] = np.nan
+    features = TriggerFeatures()
+    out = features.transform(obs, base.obs_slices, base.torque_env.cost.x_goal)
+    assert out.shape == (len(obs), TriggerFeatures.size(base.nx)) == (len(obs), 15)
+    assert out.dtype == np.float32 and np.isfinite(out).all()
+    assert np.abs(out[:, -3:]).max() <= features.ratio_clip
+    assert out[5, -3] == features.ratio_clip and out[6, -2] == -features.ratio_clip and out[7, -1] == 0
+    single = features.transform(obs[4], base.obs_slices, base.torque_env.cost.x_goal)
+    np.testing.assert_array_equal(single, out[4])
+    assert len(TriggerFeatures.names(base.nx)) == out.shape[1]
+    wrapped = TriggerFeaturesWrapper(make_env())
+    assert wrapped.observation_space.shape == (15,)
+    assert wrapped.observation_space.contains(wrapped.reset(seed=0)[0])
+    with pytest.raises(ValueError, match="ratio_clip"):
+        TriggerFeatures(ratio_clip=0)
+
+
+def test_without_ratios_the_features_keep_their_size_with_zeros() -> None:
+    env = make_env()
+    base = env.unwrapped
+    obs = observations(env, 5)
+    with_ratios = TriggerFeatures().transform(obs, base.obs_slices, base.torque_env.cost.x_goal)
+    without = TriggerFeatures(ratios=False).transform(obs, base.obs_slices, base.torque_env.cost.x_goal)
+    assert without.shape == with_ratios.shape
+    np.testing.assert_array_equal(without[:, -3:], 0.0)
+    np.testing.assert_array_equal(without[:, :-3], with_ratios[:, :-3])
+    with pytest.raises(ValueError, match="floor"):
+        TriggerFeatures(floor=0.0)
+
+
+def test_the_wrapper_refuses_a_torque_environment() -> None:
+    import gymnasium as gym
+
+    with pytest.raises(TypeError, match="trigger environment"):
+        TriggerFeaturesWrapper(gym.make("etmpc_gym/TwoLinkArm-v0"))
