@@ -142,6 +142,8 @@ class ManipulatorEnv(gym.Env[np.ndarray, np.ndarray]):
         self._nv = nv
         self._state = np.array(self.robot.x_start, dtype=float)
         self._time = 0.0
+        #: `L(x, u)` of the last step (the input after saturation), for wrappers that accumulate it.
+        self.stage_cost = 0.0
         #: Set to `True` to get `info["substep_states"]` (the state after every plant sub-step).
         self.record_substeps = False
         nominal = isinstance(self.disturbance, NoDisturbance)
@@ -194,6 +196,7 @@ class ManipulatorEnv(gym.Env[np.ndarray, np.ndarray]):
         x_next, w = self.plant.step(x, u, self._time, self._disturbance_fn, path)
         self._state = x_next
         self._time += self.dt
+        self.stage_cost = state_cost + control_cost
         distance, violation, diverged = self._measure(x_next)
         dt = self.dt
         info = {

@@ -12,6 +12,7 @@ import numpy as np
 from gymnasium import spaces
 
 from etmpc_gym.envs.manipulator import ManipulatorEnv
+from etmpc_gym.envs.rules import RuleMonitor, distance
 from etmpc_gym.errors import GuaranteeWarning
 from etmpc_gym.mpc.bounds import RULE_CONSTANTS, GlobalBounds, PlanAnalyzer
 from etmpc_gym.mpc.hold import HOLD_MODES, CandidateCheck, invariance_bound
@@ -106,7 +107,10 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
     `dt`, time model and disturbance bound fill in), `solve_penalty`, `rule_constants` (one of
     `RULE_CONSTANTS`, default `"plan"`), `curvature_factor` (the safety factor on the plan bound's
     second-order term, >= 1, default 2), `hold` (one of `HOLD_MODES`), `dual_mode` (bool), `cost_check`
-    (compute the candidate check at every step), and every argument of `ManipulatorEnv` (`dt`,
+    (compute the candidate check at every step), `observe_rules` (default `True`; with `False` the rules'
+    ratios and `info` terms read 0 and neither the plan analysis, unless the feedback hold needs its
+    gains, nor the per-step rule updates run: for agents that never read them, such as periodic,
+    threshold and cost-check agents), and every argument of `ManipulatorEnv` (`dt`,
     `time_model`, `disturbance`, `disturbance_bound`, ...). `report_timing=False` reports
     `solve_time = check_time = 0` so that `info` is bitwise reproducible (wall-clock times never are).
 
@@ -130,6 +134,7 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
         hold: str = "open_loop",
         dual_mode: bool = False,
         cost_check: bool = False,
+        observe_rules: bool = True,
         **env_kwargs: Any,
     ) -> None:
         if env is None:
@@ -160,6 +165,7 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
         self.hold_mode = hold
         self.dual_mode = bool(dual_mode)
         self.cost_check = bool(cost_check)
+        self.observe_rules = bool(observe_rules)
         self.mpc = RobustNMPC.for_env(env, mpc_settings)
         self.render_mode = env.render_mode
         self.metadata = env.metadata
@@ -195,7 +201,7 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
             constants = self.mpc.constants_for(rule_constants)
             self._global_bounds = GlobalBounds(constants, self.horizon, s.dt, rule_constants)
         self.analyzer = None
-        if rule_constants == "plan" or hold == "feedback":
+        if (rule_constants == "plan" and self.observe_rules) or hold == "feedback":
             self.analyzer = PlanAnalyzer(
                 self.mpc.f,
                 s.dt,
@@ -234,7 +240,11 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
         self._zero_gains = np.zeros((self.horizon, nu, nx))
         self._x_goal = env.cost.x_goal
         self._plan: Plan | None = None
-        self._printed_terms: dict[float, float] = {}
+        self.rules = RuleMonitor(
+            self.mpc.constants, s.disturbance_bound, s.prediction_time, self._x_goal, env.dt, self.continuous
+        )
+        # The observation's buffer: `x`, `xhat`, then the scalars in `obs_slices` order.
+        self._obs = np.zeros(self.observation_space.shape)
         self._reset_episode_state(env.state)
 
     # -- gymnasium API ------------------------------------------------------------------------------
@@ -270,8 +280,8 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
                 failed = True
         u, source = self._input(x, solved and not failed)
         self._last_failed = failed
-        self._cost_since_solve += self.mpc.cost(x, u)
         x_next, cost_reward, terminated, truncated, info = self.torque_env.step(u)
+        self._cost_since_solve += self.torque_env.stage_cost  # L(x, u) of the input applied
         self._advance(x, u, x_next, source, info.get("substep_states"))
         start = time.perf_counter()
         self._update_check()
@@ -294,7 +304,7 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
             rule_constants=self.rule_constants,
             hold_mode=self.hold_mode,
             dual_mode_invariant=self.dual_mode_invariant,
-            **self._rule_info,
+            **self.rules.info,
         )
         return self._observation(), cost_reward + reward_solve, terminated, truncated, info
 
@@ -332,36 +342,20 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
         self._gains = self._zero_gains
         self._xhat = [self._x.copy()]
         self._xhat_local: np.ndarray | None = None
-        self._last_19 = (0.0, 0.0, 0.0)
         self._age = 0
         self._e = 0.0
-        self._lhs_prev = 0.0
-        self._sum_since_solve = 0.0
-        self._first_term = 0.0
         self._cost_since_solve = 0.0
         self._reference_cost = 0.0
-        self._ratio_a = self._ratio_b = self._ratio_19 = self._ratio_19p = 0.0
-        self._rule_info = self._empty_rule_info()
+        self.rules.restart(self._global_bounds)
         self._check = (0.0, 0.0)
         self._last_failed = False
-        self._lq = 0.0
-        self._t_since_solve = 0.0
         self.n_solves = 0
-
-    @staticmethod
-    def _empty_rule_info() -> dict[str, float]:
-        return {
-            "L_Zj_e_j": 0.0,
-            "S_j_over_sigma": 0.0,
-            "rule_24b_lhs": 0.0,
-            "rule_24b_rhs_over_sigma": 0.0,
-            "rule_19_lhs": 0.0,
-            "rule_19_L_Q": 0.0,
-        }
 
     def in_terminal_set(self, x: np.ndarray) -> bool:
         """Whether `x` is in `Phi = {V(x) <= alpha}` (where `h(x)` is in U and the decrease holds)."""
-        return bool(self.mpc.terminal.V(x) <= self.mpc.terminal.alpha)
+        terminal = self.mpc.terminal
+        dx = x - terminal.x_goal  # `terminal.V` without its batch and conversion checks: once a step
+        return bool(dx @ terminal.P @ dx <= terminal.alpha)
 
     def _must_solve(self) -> bool:
         if self._last_failed:
@@ -385,21 +379,16 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
         self._xhat_local = None
         if self.analyzer is not None:
             analysis = self.analyzer.analyse(plan.x, plan.u, feedback=self.hold_mode == "feedback")
-            if self.rule_constants == "plan":
+            if self.rule_constants == "plan" and self.observe_rules:
                 self._bounds = analysis
             self._gains = analysis.gains if self.hold_mode == "feedback" else self._zero_gains
         if self.mpc.ancillary is not None:  # tightening="feedback": the tube's feedback on every plan input
             self._gains = self.mpc.ancillary_gains(self._xhat, plan.u)
         self._reference_cost = float(plan.cost) if math.isfinite(plan.cost) else 0.0
         self._age = 0
-        self._e = self._lhs_prev = 0.0
-        self._sum_since_solve = 0.0
-        self._first_term = 0.0
+        self._e = 0.0
         self._cost_since_solve = 0.0
-        self._ratio_19 = self._ratio_19p = 0.0
-        self._lq = 0.0
-        self._t_since_solve = 0.0
-        self._last_19 = (0.0, 0.0, 0.0)
+        self.rules.restart(self._bounds)
 
     def _input(self, x: np.ndarray, fresh: bool) -> tuple[np.ndarray, str]:
         """The input of this step and where it comes from."""
@@ -430,89 +419,23 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
     ) -> None:
         """Update the plan age, the prediction error and the triggering rules after a step."""
         following = source in ("solve", "plan", "feedback")
-        if following and self.continuous and substates is not None:
-            self._monitor_continuous(u, substates)
+        if following and self.continuous and substates is not None and self.observe_rules:
+            m, plant = self._age, self.torque_env.plant
+            self.rules.monitor_substeps(plant.rk4, self._plan.u[m], self._xhat[m], m, substates)
         self._x = np.array(x_next, dtype=float)
         self._in_phi = self.in_terminal_set(self._x)
         if not following:
             if source == "local":  # the local controller's one-step prediction
                 self._xhat_local = self.torque_env.plant.nominal_step(x, u)
-                self._e = _norm(self._x - self._xhat_local)
+                self._e = distance(self._x, self._xhat_local)
             else:
                 self._xhat_local, self._e = None, 0.0
-            self._ratio_a = self._ratio_b = 0.0
-            self._rule_info = self._empty_rule_info()
+            self.rules.clear()
             return
         self._age += 1
-        m = self._age
-        e = _norm(self._x - self._xhat[m])
-        self._e = e
-        c = self.mpc.constants
-        term = _norm(self._x - self._x_goal) ** c.omega
-        if m == 1:
-            self._first_term = term
-        self._sum_since_solve += term
-        j = m - 1
-        lhs_a = self._bounds.tail_cost_change(m, e)
-        sum_a = c.alpha_cost * self._sum_since_solve
-        # (24b) compares with the same expression one step earlier; it does not apply at j = 0.
-        lhs_b = lhs_a - self._lhs_prev if j >= 1 else 0.0
-        self._lhs_prev = lhs_a
-        rhs_b = c.alpha_cost * self._first_term
-        self._ratio_a = _ratio(lhs_a, sum_a)
-        self._ratio_b = _ratio(lhs_b, rhs_b) if j >= 1 else 0.0
-        if self.continuous:
-            lhs_19, lq, lhs_p = self._last_19
-        else:  # (19) sampled at the control steps
-            lhs_19, lq, lhs_p = self._rule_19(self._x, self._xhat[m], m * self.torque_env.dt)
-            self._ratio_19 = max(self._ratio_19, _ratio(lhs_19, lq))
-            self._ratio_19p = max(self._ratio_19p, _ratio(lhs_p, lq))
-        self._rule_info = {
-            "L_Zj_e_j": lhs_a,
-            "S_j_over_sigma": sum_a,
-            "rule_24b_lhs": lhs_b,
-            "rule_24b_rhs_over_sigma": rhs_b,
-            "rule_19_lhs": lhs_19,
-            "rule_19_L_Q": lq,
-        }
-
-    def _rule_19(self, x: np.ndarray, xhat: np.ndarray, elapsed: float) -> tuple[float, float, float]:
-        """Corrected and printed left sides of (19) and `L_Q(t)`, `elapsed` s after the solve."""
-        c, s = self.mpc.constants, self.mpc.settings  # the printed (19) uses the NMPC's own constants
-        gamma_sup = s.disturbance_bound
-        remaining = max(s.prediction_time - elapsed, 0.0)  # s = t_i + T_p - t
-        e = _norm(x - xhat)
-        lhs = self._bounds.continuous_lhs(elapsed, e, xhat)  # set by the plan being followed
-        # The disturbance terms depend on `remaining` alone, which takes the same few values (control
-        # steps, or sub-steps, after a solve) in every episode: computed once each.
-        terms = self._printed_terms.get(remaining)
-        if terms is None:
-            terms = c.L_F * c.mu(remaining, gamma_sup) + c.L_E * c.gamma(remaining, gamma_sup)
-            self._printed_terms[remaining] = terms
-        printed = (c.L_F * remaining + c.L_E) * e + terms
-        # L_Q(t) = lambda_min(Q) * integral of ||xhat - x_g||^2, by the rectangle rule on the sub-steps.
-        error = xhat - self._x_goal
-        self._lq += c.lambda_min_Q * float(error @ error) * (elapsed - self._t_since_solve)
-        self._t_since_solve = elapsed
-        return float(lhs), self._lq, float(printed)
-
-    def _monitor_continuous(self, u: np.ndarray, substates: np.ndarray) -> None:
-        """Evaluate (19) at every plant sub-step of this control step (sampled continuous monitoring).
-
-        The nominal flow is integrated with the plant's own sub-steps, so without disturbance `e(t)` is
-        round-off (below 1e-12).
-        """
-        plant = self.torque_env.plant
-        u_plan = self._plan.u[self._age]
-        h = plant.dt / plant.substeps
-        xhat = self._xhat[self._age]
-        start = self._age * plant.dt
-        for i, x in enumerate(substates):
-            xhat = plant.rk4(xhat, u_plan, h)
-            self._last_19 = self._rule_19(x, xhat, start + (i + 1) * h)
-            lhs, lq, printed = self._last_19
-            self._ratio_19 = max(self._ratio_19, _ratio(lhs, lq))
-            self._ratio_19p = max(self._ratio_19p, _ratio(printed, lq))
+        self._e = distance(self._x, self._xhat[self._age])
+        if self.observe_rules:
+            self.rules.after_step(self._age, self._x, self._xhat[self._age], self._e)
 
     def _update_check(self) -> None:
         """The candidate check for the next decision (with `cost_check=True`)."""
@@ -533,49 +456,33 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
         self._check = (float(result.feasible), result.cost)
 
     def _observation(self) -> np.ndarray:
-        x = self._x
+        x, nx, rules = self._x, self.nx, self.rules
         if self._plan is not None and self._age <= self.horizon:
             xhat = self._xhat[self._age]
         elif self._xhat_local is not None:
             xhat = self._xhat_local
         else:
             xhat = x
-        cost_plan = self._reference_cost if self.candidate is not None else 0.0
+        checked = self.candidate is not None
         feasible, cost_candidate = self._check
-        return np.concatenate(
-            [
-                x,
-                xhat,
-                [
-                    self._e,
-                    self._age / self.horizon,
-                    _norm(x - self._x_goal),
-                    self._ratio_a,
-                    self._ratio_b,
-                    self._ratio_19,
-                    self._ratio_19p,
-                    float(self._in_phi),
-                    feasible,
-                    cost_candidate,
-                    cost_plan,
-                    self._cost_since_solve if self.candidate is not None else 0.0,
-                ],
-            ]
+        obs = self._obs
+        obs[:nx] = x
+        obs[nx : 2 * nx] = xhat
+        obs[2 * nx :] = (
+            self._e,
+            self._age / self.horizon,
+            distance(x, self._x_goal),
+            rules.ratio_a,
+            rules.ratio_b,
+            rules.ratio_19,
+            rules.ratio_19_printed,
+            float(self._in_phi),
+            feasible,
+            cost_candidate,
+            self._reference_cost if checked else 0.0,
+            self._cost_since_solve if checked else 0.0,
         )
-
-
-def _norm(v: np.ndarray) -> float:
-    """`||v||` of a small vector (`np.linalg.norm` costs a few microseconds of overhead a call)."""
-    return math.sqrt(float(v @ v))
-
-
-def _ratio(numerator: float, denominator: float) -> float:
-    """`numerator / denominator` with `0/0 = 0` and `x/0 = +-inf`."""
-    if denominator > 0:
-        return numerator / denominator
-    if numerator == 0 or not math.isfinite(numerator):
-        return 0.0 if numerator == 0 else math.copysign(math.inf, numerator)
-    return math.copysign(math.inf, numerator)
+        return obs.copy()
 
 
 def make_trigger_env(

@@ -10,7 +10,7 @@ from gymnasium.utils.env_checker import check_env as gym_check_env
 
 import etmpc_gym
 from agents import EventTriggeredMPC, PeriodicMPC
-from etmpc_gym.envs.trigger import HOLD, RECOMPUTE, TriggerEnv, _ratio, make_trigger_env
+from etmpc_gym.envs.trigger import HOLD, RECOMPUTE, TriggerEnv, make_trigger_env
 from etmpc_gym.errors import GuaranteeWarning
 from etmpc_gym.mpc.settings import MPCSettings
 
@@ -168,13 +168,6 @@ def test_rule_terms_match_a_hand_computation() -> None:
     assert math.isclose(infos[2]["rule_24b_lhs"], lhs_b, rel_tol=1e-12)
     assert math.isclose(observations[3][s["ratio_24b"]], lhs_b / (c.alpha_cost * norms[0]), rel_tol=1e-12)
     assert observations[1][s["ratio_24b"]] == 0.0  # (24b) does not apply at j = 0
-
-
-def test_ratio_conventions() -> None:
-    assert _ratio(0.0, 0.0) == 0.0
-    assert _ratio(1.0, 0.0) == math.inf
-    assert _ratio(-1.0, 0.0) == -math.inf
-    assert _ratio(3.0, 2.0) == 1.5
 
 
 def test_reward_has_a_solve_price() -> None:

@@ -1,0 +1,185 @@
+"""The triggering rules' bookkeeping between two solves, for the trigger environments.
+
+`RuleMonitor` keeps what the rules (24a)/(24b) and (19) accumulate since the last solve (the sums of
+`||x - x_g||^omega`, the previous left side of (24b), the integral `L_Q(t)`, the largest ratio of (19)) and
+turns one step of the plant into the ratios the observation carries. The bounds it evaluates (`L_Zj e_j`,
+the left side of the corrected (19)) come from the plan being followed (`PlanBounds`) or from the global
+constants (`GlobalBounds`), both in `etmpc_gym.mpc.bounds`; the theory is in `docs/theory.md`.
+
+The ratios are free of `sigma` (each agent applies its own): a rule holds iff its ratio is `<= sigma`.
+`0/0` counts as 0 and `x/0` as `inf`.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+__all__ = ["RULE_INFO_KEYS", "RuleMonitor", "distance", "ratio"]
+
+#: The `info` keys of the rules' terms, in the order `RuleMonitor.info` lists them.
+RULE_INFO_KEYS = (
+    "L_Zj_e_j",
+    "S_j_over_sigma",
+    "rule_24b_lhs",
+    "rule_24b_rhs_over_sigma",
+    "rule_19_lhs",
+    "rule_19_L_Q",
+)
+
+
+def distance(a: np.ndarray, b: np.ndarray) -> float:
+    """`||a - b||` of two small vectors.
+
+    `math.dist` on plain-Python lists costs about a quarter of `np.linalg.norm(a - b)` (or of
+    `sqrt((a - b) @ (a - b))`) for a few joints, and it scales instead of squaring, so a huge finite
+    state gives a finite distance rather than an overflow.
+    """
+    return math.dist(a.tolist(), b.tolist())
+
+
+def ratio(numerator: float, denominator: float) -> float:
+    """`numerator / denominator` with `0/0 = 0` and `x/0 = +-inf` (also for a non-finite numerator)."""
+    if denominator > 0:
+        return numerator / denominator
+    if numerator == 0:
+        return 0.0
+    return math.copysign(math.inf, numerator)
+
+
+class RuleMonitor:
+    """Evaluates (24a)/(24b) at the control steps and (19) at the plant's sub-steps, since the last solve.
+
+    Args:
+        constants: The NMPC's `Constants` (`omega`, `alpha_cost`, `lambda_min_Q`, and for the printed
+            (19) `L_F`, `L_E`, `mu`, `gamma`).
+        disturbance_bound: The disturbance bound the NMPC assumes (the printed (19)'s `gamma`).
+        prediction_time: `T_p = N dt` (s).
+        x_goal: The goal state (the rules measure states relative to it).
+        dt: Control period (s).
+        continuous: Whether (19) is monitored at the plant's sub-steps (`time_model="continuous"`) or
+            sampled at the control steps.
+    """
+
+    def __init__(
+        self,
+        constants: Any,
+        disturbance_bound: float,
+        prediction_time: float,
+        x_goal: np.ndarray,
+        dt: float,
+        continuous: bool,
+    ) -> None:
+        self.constants = constants
+        self.disturbance_bound = float(disturbance_bound)
+        self.prediction_time = float(prediction_time)
+        self.x_goal = x_goal
+        self.dt = float(dt)
+        self.continuous = bool(continuous)
+        # The printed (19)'s disturbance terms depend on the time left alone, which takes the same few
+        # values (control steps or sub-steps after a solve) in every episode: computed once each.
+        self._printed_terms: dict[float, float] = {}
+        self.bounds: Any = None
+        self.restart(None)
+
+    def restart(self, bounds: Any) -> None:
+        """Forget what was accumulated (a solve, or the start of an episode); `bounds` of the new plan."""
+        self.bounds = bounds
+        self.ratio_a = self.ratio_b = self.ratio_19 = self.ratio_19_printed = 0.0
+        self.info = dict.fromkeys(RULE_INFO_KEYS, 0.0)
+        self._sum = 0.0
+        self._first_term = 0.0
+        self._lhs_prev = 0.0
+        self._lq = 0.0
+        self._t_since_solve = 0.0
+        self._last_19 = (0.0, 0.0, 0.0)
+
+    def clear(self) -> None:
+        """The rules do not apply to this step (a local-control or fallback input): the ratios are 0."""
+        self.ratio_a = self.ratio_b = 0.0
+        self.info = dict.fromkeys(RULE_INFO_KEYS, 0.0)
+
+    def monitor_substeps(
+        self, rk4: Any, u_plan: np.ndarray, xhat: np.ndarray, m: int, substates: np.ndarray
+    ) -> None:
+        """Evaluate (19) at every plant sub-step of the control step that applied plan input `m`.
+
+        Args:
+            rk4: The plant's nominal RK4 step `rk4(x, u, h)`, so that without disturbance `e(t)` is
+                round-off (below 1e-12).
+            u_plan: The plan's input of this step.
+            xhat: The plan's nominal state at the start of this step.
+            m: The plan index of this step's input.
+            substates: The measured states at the end of each sub-step, `(substeps, nx)`.
+        """
+        h = self.dt / len(substates)
+        start = m * self.dt
+        for i, x in enumerate(substates):
+            xhat = rk4(xhat, u_plan, h)
+            self._last_19 = self._rule_19(distance(x, xhat), xhat, start + (i + 1) * h)
+            lhs, lq, printed = self._last_19
+            self.ratio_19 = max(self.ratio_19, ratio(lhs, lq))
+            self.ratio_19_printed = max(self.ratio_19_printed, ratio(printed, lq))
+
+    def after_step(self, m: int, x: np.ndarray, xhat: np.ndarray, e: float) -> None:
+        """Update the rules after the step that brought the plan's age to `m`.
+
+        Args:
+            m: The plan's age after this step (`j = m - 1` in the paper's notation).
+            x: The measured state.
+            xhat: The plan's nominal prediction of `x`.
+            e: The prediction error `||x - xhat||`.
+        """
+        c = self.constants
+        term = distance(x, self.x_goal) ** c.omega
+        if m == 1:
+            self._first_term = term
+        self._sum += term
+        lhs_a = self.bounds.tail_cost_change(m, e)
+        sum_a = c.alpha_cost * self._sum
+        # (24b) compares with the same expression one step earlier; it does not apply at j = 0.
+        first = m == 1
+        lhs_b = 0.0 if first else lhs_a - self._lhs_prev
+        self._lhs_prev = lhs_a
+        rhs_b = c.alpha_cost * self._first_term
+        self.ratio_a = ratio(lhs_a, sum_a)
+        self.ratio_b = 0.0 if first else ratio(lhs_b, rhs_b)
+        if self.continuous:
+            lhs_19, lq, _ = self._last_19
+        else:  # (19) sampled at the control steps
+            lhs_19, lq, printed = self._rule_19(e, xhat, m * self.dt)
+            self.ratio_19 = max(self.ratio_19, ratio(lhs_19, lq))
+            self.ratio_19_printed = max(self.ratio_19_printed, ratio(printed, lq))
+        self.info = {
+            "L_Zj_e_j": lhs_a,
+            "S_j_over_sigma": sum_a,
+            "rule_24b_lhs": lhs_b,
+            "rule_24b_rhs_over_sigma": rhs_b,
+            "rule_19_lhs": lhs_19,
+            "rule_19_L_Q": lq,
+        }
+
+    def _rule_19(self, e: float, xhat: np.ndarray, elapsed: float) -> tuple[float, float, float]:
+        """Corrected and printed left sides of (19) and `L_Q(t)`, `elapsed` s after the solve.
+
+        Args:
+            e: The prediction error `||x(t) - xhat(t)||`.
+            xhat: The nominal state `xhat(t)`.
+            elapsed: Seconds since the solve.
+        """
+        c = self.constants  # the printed (19) uses the NMPC's own constants
+        remaining = max(self.prediction_time - elapsed, 0.0)  # s = t_i + T_p - t
+        lhs = self.bounds.continuous_lhs(elapsed, e, xhat)
+        terms = self._printed_terms.get(remaining)
+        if terms is None:
+            gamma = self.disturbance_bound
+            terms = c.L_F * c.mu(remaining, gamma) + c.L_E * c.gamma(remaining, gamma)
+            self._printed_terms[remaining] = terms
+        printed = (c.L_F * remaining + c.L_E) * e + terms
+        # L_Q(t) = lambda_min(Q) * integral of ||xhat - x_g||^2, by the rectangle rule on the sub-steps.
+        off_goal = distance(xhat, self.x_goal)
+        self._lq += c.lambda_min_Q * off_goal * off_goal * (elapsed - self._t_since_solve)
+        self._t_since_solve = elapsed
+        return float(lhs), self._lq, float(printed)
