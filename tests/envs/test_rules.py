@@ -139,5 +139,7 @@ def test_distance_is_the_euclidean_norm_and_never_overflows(pair: tuple[list[flo
     assert math.isfinite(d)
     with np.errstate(over="ignore"):
         difference = a - b
-    if np.all(np.abs(difference) < 1e150):  # where numpy's own norm does not overflow
+    size = np.abs(difference)
+    if np.all((size < 1e150) & ((size > 1e-150) | (size == 0))):  # where numpy's norm neither over- nor
+        # underflows
         assert d == pytest.approx(float(np.linalg.norm(difference)), rel=1e-12, abs=1e-300)
