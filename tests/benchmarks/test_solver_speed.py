@@ -38,5 +38,7 @@ def test_qp_comparison_interleaves_variants_and_times_the_trigger_steps(tmp_path
         assert row["failures"] == 0
         assert row["cost_rel_diff"] <= 1e-4  # same OCP, same loop: the modes differ only in convergence
     trigger = results["trigger_steps"]
-    assert 0 < trigger["torque"] < trigger["hold"] and 0 < trigger["solve"] < trigger["solve_step"]
+    for variant in ("rules", "no_rules"):
+        steps = trigger[variant]
+        assert 0 < trigger["torque"] < steps["hold"] and 0 < steps["solve"] < steps["solve_step"]
     assert (tmp_path / "qp_speed.json").is_file()
