@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 import math
 from typing import Any
 
@@ -15,7 +16,10 @@ from etmpc_gym.mpc.settings import MPCSettings
 from etmpc_gym.robots import Robot
 from etmpc_gym.tasks import Task, TaskSampler
 
-__all__ = ["ReachEnv", "ReachTriggerEnv"]
+__all__ = ["TASK_DISTRIBUTION_ARGS", "ReachEnv", "ReachTriggerEnv"]
+
+#: The keyword arguments of `TaskSampler` after the robot and the mode: the task distribution.
+TASK_DISTRIBUTION_ARGS = tuple(inspect.signature(TaskSampler).parameters)[2:]
 
 
 class ReachEnv(ManipulatorEnv):
@@ -53,8 +57,9 @@ class ReachEnv(ManipulatorEnv):
 
     ## Arguments
     `robot`, `task="reach"` (or `"track"`), `goal_period=None` (seconds, > 0), `goal_tolerance=None` (> 0),
-    `spread=0.8`, `reach=0.8`, `margin=0.1` (rad), `amplitude=0.3` (rad), `frequency_range=(0.1, 0.4)`
-    (Hz), `n_components=2`, and every argument of `ManipulatorEnv` except `reset_noise_scale`.
+    the task distribution's arguments of `TaskSampler` (`TASK_DISTRIBUTION_ARGS`: `spread=0.8`,
+    `reach=0.8`, `margin=0.1` (rad), `amplitude=0.3` (rad), `frequency_range=(0.1, 0.4)` (Hz),
+    `n_components=2`), and every argument of `ManipulatorEnv` except `reset_noise_scale`.
 
     ## Version History
     - v0: initial release.
@@ -67,18 +72,14 @@ class ReachEnv(ManipulatorEnv):
         task: str = "reach",
         goal_period: float | None = None,
         goal_tolerance: float | None = None,
-        spread: float | np.ndarray = 0.8,
-        reach: float = 0.8,
-        margin: float = 0.1,
-        amplitude: float = 0.3,
-        frequency_range: tuple[float, float] = (0.1, 0.4),
-        n_components: int = 2,
         **kwargs: Any,
     ) -> None:
         if "reset_noise_scale" in kwargs:
             raise ValueError(
                 "ReachEnv draws its starts from the task distribution; reset_noise_scale does not apply"
             )
+        # The task distribution's arguments (and their defaults) are TaskSampler's own, defined once there.
+        distribution = {k: kwargs.pop(k) for k in TASK_DISTRIBUTION_ARGS if k in kwargs}
         super().__init__(robot, **kwargs)
         for name, value in (("goal_period", goal_period), ("goal_tolerance", goal_tolerance)):
             if value is not None and not (
@@ -87,16 +88,7 @@ class ReachEnv(ManipulatorEnv):
                 raise ValueError(f"{name} must be None or a finite number > 0, got {value!r}")
         if task == "track" and (goal_period is not None or goal_tolerance is not None):
             raise ValueError("goal_period and goal_tolerance apply to task='reach' only")
-        self.sampler = TaskSampler(
-            self.robot,
-            task,
-            spread=spread,
-            reach=reach,
-            margin=margin,
-            amplitude=amplitude,
-            frequency_range=frequency_range,
-            n_components=n_components,
-        )
+        self.sampler = TaskSampler(self.robot, task, **distribution)
         self.task_mode = task
         self.goal_period = None if goal_period is None else float(goal_period)
         self.goal_tolerance = None if goal_tolerance is None else float(goal_tolerance)
@@ -280,7 +272,7 @@ class ReachTriggerEnv(TriggerEnv):
                 self.analyzer.set_reference(
                     np.tile(mpc.cost.x_goal, (n + 1, 1)), np.tile(mpc.cost.u_goal, (n, 1)), terminal.P
                 )
-        self._x_goal = mpc.cost.x_goal
+        self.rules.x_goal = mpc.cost.x_goal  # the rules and `distance` measure against the goal
 
     def _apply_window(self) -> None:
         """Tracking: the reference over the horizon from now into the NMPC and the analysis."""
@@ -289,7 +281,7 @@ class ReachTriggerEnv(TriggerEnv):
         self.mpc.set_reference(x_ref, u_ref, self._track_terminal)
         if self.analyzer is not None:
             self.analyzer.set_reference(x_ref, u_ref, self._track_terminal.P)
-        self._x_goal = x_ref[0]
+        self.rules.x_goal = x_ref[0]
 
     # -- gymnasium API ------------------------------------------------------------------------------
     def reset(
@@ -315,7 +307,7 @@ class ReachTriggerEnv(TriggerEnv):
             self._in_phi = self.in_terminal_set(self._x)
             obs = self._observation()
         elif self.reach_env.task_mode == "track":
-            self._x_goal = self.reach_env.cost.x_goal
+            self.rules.x_goal = self.reach_env.cost.x_goal
             obs = self._observation()
         return obs, reward, terminated, truncated, info
 

@@ -238,10 +238,15 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
             )
         self._K_terminal = np.broadcast_to(terminal.K, (self.horizon, nu, nx))
         self._zero_gains = np.zeros((self.horizon, nu, nx))
-        self._x_goal = env.cost.x_goal
         self._plan: Plan | None = None
+        #: The rules' bookkeeping; its `x_goal` is the state the rules and `distance` measure against.
         self.rules = RuleMonitor(
-            self.mpc.constants, s.disturbance_bound, s.prediction_time, self._x_goal, env.dt, self.continuous
+            self.mpc.constants,
+            s.disturbance_bound,
+            s.prediction_time,
+            env.cost.x_goal,
+            env.dt,
+            self.continuous,
         )
         # The observation's buffer: `x`, `xhat`, then the scalars in `obs_slices` order.
         self._obs = np.zeros(self.observation_space.shape)
@@ -446,7 +451,7 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
         m = n if local else self._age  # from plan index m on; m = N: the hold applies h throughout
         plan_part = n - m
         u_ref = np.tile(self.mpc.cost.u_goal, (n, 1))
-        x_ref = np.tile(self._x_goal, (n, 1))
+        x_ref = np.tile(self.rules.x_goal, (n, 1))
         gains = self._K_terminal.copy()
         if plan_part:
             u_ref[:plan_part] = self._plan.u[m:]
@@ -471,7 +476,7 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
         obs[2 * nx :] = (
             self._e,
             self._age / self.horizon,
-            distance(x, self._x_goal),
+            distance(x, self.rules.x_goal),
             rules.ratio_a,
             rules.ratio_b,
             rules.ratio_19,

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -9,7 +11,9 @@ import pytest
 import etmpc_gym
 from etmpc_gym.dynamics import Plant
 from etmpc_gym.envs.reach import ReachEnv, ReachTriggerEnv
+from etmpc_gym.errors import GuaranteeWarning
 from etmpc_gym.mpc.nmpc import RobustNMPC
+from etmpc_gym.mpc.settings import MPCSettings
 from etmpc_gym.mpc.terminal import GoalTerminalDesign, _inv_sqrt, _unit_samples
 from etmpc_gym.robots import load_robot
 
@@ -192,3 +196,43 @@ def test_reach_trigger_tracks(two_link) -> None:
         ReachTriggerEnv("two_link", cost_check=True)
     with pytest.raises(ValueError, match="dual_mode"):
         ReachTriggerEnv("two_link", task="track", dual_mode=True)
+
+
+def test_the_task_distribution_arguments_are_the_samplers() -> None:
+    import inspect
+
+    from etmpc_gym.envs.reach import TASK_DISTRIBUTION_ARGS, ReachEnv
+    from etmpc_gym.tasks import TaskSampler
+
+    params = inspect.signature(TaskSampler).parameters
+    assert TASK_DISTRIBUTION_ARGS == (
+        "spread",
+        "reach",
+        "margin",
+        "amplitude",
+        "frequency_range",
+        "n_components",
+    )
+    env = ReachEnv("two_link", reach=0.2, spread=0.5)
+    assert env.sampler.reach == 0.2 and params["reach"].default == 0.8
+    with pytest.raises(TypeError):
+        ReachEnv("two_link", no_such_argument=1)
+
+
+def test_the_rules_measure_against_the_new_goal_after_a_switch() -> None:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", GuaranteeWarning)
+        env = gym.make(
+            "etmpc_gym/TwoLinkArmReachTrigger-v0", mpc_settings=MPCSettings(horizon=10), goal_period=0.2
+        ).unwrapped
+    env.reset(seed=1)
+    switched = False
+    for _ in range(12):
+        obs, _, _, _, info = env.step(0)
+        switched |= info["goal_switched"]
+        goal = env.reach_env.cost.x_goal
+        np.testing.assert_array_equal(env.rules.x_goal, goal)
+        assert obs[env.obs_slices["distance"]] == pytest.approx(
+            np.linalg.norm(obs[: env.nx] - goal), rel=1e-12
+        )
+    assert switched
