@@ -20,6 +20,9 @@ from agents.event_triggered import EventTriggeredMPC
 from agents.periodic import PeriodicMPC
 from agents.threshold import RandomTrigger, ThresholdTrigger
 
+#: Marks the package as etmpc_gym's (`etmpc_gym.installation.require`).
+__etmpc_gym__ = True
+
 __all__ = [
     "EventTriggeredMPC",
     "LearnedTrigger",
