@@ -1,12 +1,17 @@
 """Environment throughput: steps per second through `gym.make`, and the memory of one instance.
 
-Runs every registered etmpc_gym environment and, in the same run, Gymnasium's MuJoCo `Reacher-v5` (the
-2-link arm a user would pick instead) when MuJoCo is installed (`pip install -e ".[compare]"`). Prints a
-table and writes JSON.
+Runs every registered torque environment of etmpc_gym and, in the same run, Gymnasium's MuJoCo
+`Reacher-v5` (the 2-link arm a user would pick instead) when MuJoCo is installed (`pip install -e
+".[compare]"`). The machines this runs on are shared, so absolute rates vary 2-3x between runs: what is
+reported is the ratio to Reacher-v5 *within* a round. Every round measures every environment in turn
+(interleaved, so that a change of load hits all alike), once with `float64` actions and once with
+`float32` actions (what a torch policy emits); the table gives the median rate and, per environment, the
+median of the per-round ratios with their range over `--repeats` rounds (default 5). Prints the table and
+writes JSON, CSV, Markdown and a bar chart.
 
-    python -m benchmarks.env_throughput --steps 20000 --out results/throughput
+    python -m benchmarks.env_throughput --steps 20000 --repeats 5 --out results/throughput
 
-Targets: `TwoLinkArm-v0` at least 1.5x Reacher-v5's steps per second; UR5 and Panda at least
+Targets: `TwoLinkArm-v0` at least 2x Reacher-v5's steps per second; UR5 and Panda at least
 0.75x. `import etmpc_gym` under 1 s without torch or ray; one `TwoLinkArm-v0` under 50 MB.
 """
 
@@ -19,6 +24,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -33,29 +39,71 @@ CASES = [
 REFERENCE = "Reacher-v5"
 
 
-def steps_per_second(env_id: str, kwargs: dict, steps: int, seed: int = 0) -> float:
-    """Median over 3 repeats of the steps per second of `gym.make(env_id)`.
+DTYPES = ("float64", "float32")
 
-    The actions are 1000 torques drawn uniformly from the action space with a seeded generator before
-    the clock starts, then cycled: every environment (Reacher-v5 included) gets the same treatment, and
-    the cost of sampling stays out of the measurement.
-    """
-    import gymnasium as gym
 
-    env = gym.make(env_id, **kwargs)
-    space = env.action_space
-    actions = np.random.default_rng(seed).uniform(space.low, space.high, size=(1000, *space.shape))
-    rates = []
-    for _ in range(3):
-        env.reset(seed=seed)
+class _Runner:
+    """One environment and its actions, stepped for a fixed number of steps per call."""
+
+    def __init__(self, env_id: str, kwargs: dict, dtype: str, seed: int) -> None:
+        import gymnasium as gym
+
+        self.env = gym.make(env_id, **kwargs)
+        space = self.env.action_space
+        # 1000 torques drawn before the clock starts, then cycled: every environment (Reacher-v5
+        # included) gets the same treatment, and the cost of sampling stays out of the measurement.
+        rng = np.random.default_rng(seed)
+        self.actions = rng.uniform(space.low, space.high, size=(1000, *space.shape)).astype(dtype)
+        self.seed = seed
+
+    def rate(self, steps: int) -> float:
+        env, actions = self.env, self.actions
+        env.reset(seed=self.seed)
         start = time.perf_counter()
         for i in range(steps):
             _, _, terminated, truncated, _ = env.step(actions[i % 1000])
             if terminated or truncated:
                 env.reset()
-        rates.append(steps / (time.perf_counter() - start))
-    env.close()
-    return float(np.median(rates))
+        return steps / (time.perf_counter() - start)
+
+
+def interleaved_rates(
+    cases: list[tuple[str, dict]], steps: int, repeats: int, seed: int = 0
+) -> dict[str, dict[str, list[float]]]:
+    """Steps per second of every case and action dtype, `repeats` rounds, interleaved within a round.
+
+    Returns:
+        `{dtype: {env_id: [rate per round]}}`.
+    """
+    runners = {(d, env_id): _Runner(env_id, kwargs, d, seed) for d in DTYPES for env_id, kwargs in cases}
+    rates: dict[str, dict[str, list[float]]] = {d: {env_id: [] for env_id, _ in cases} for d in DTYPES}
+    for _ in range(repeats):
+        for (dtype, env_id), runner in runners.items():
+            rates[dtype][env_id].append(runner.rate(steps))
+    for runner in runners.values():
+        runner.env.close()
+    return rates
+
+
+def summarize_rates(rates: dict[str, dict[str, list[float]]]) -> dict[str, dict[str, dict[str, Any]]]:
+    """Per dtype and environment: the median rate, and the median and range of the ratios to Reacher-v5.
+
+    The ratios are taken per round (same round, same load), so the spread of the machine's speed between
+    rounds cancels; without Reacher-v5 in `rates` there are none.
+    """
+    out: dict[str, dict[str, dict[str, Any]]] = {}
+    for dtype, rows in rates.items():
+        reference = np.array(rows[REFERENCE]) if REFERENCE in rows else None
+        out[dtype] = {}
+        for env_id, values in rows.items():
+            row: dict[str, Any] = {"rate": float(np.median(values)), "rates": values}
+            if reference is not None:
+                ratios = np.array(values) / reference
+                row.update(
+                    ratio=float(np.median(ratios)), ratio_range=(float(ratios.min()), float(ratios.max()))
+                )
+            out[dtype][env_id] = row
+    return out
 
 
 def _subprocess_json(code: str) -> dict:
@@ -110,31 +158,30 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--steps", type=int, default=20000, help="steps per repeat (default 20000)")
     parser.add_argument("--out", type=Path, default=Path("results/throughput"), help="output folder")
     parser.add_argument("--seed", type=int, default=0, help="seed of the actions and the resets")
-    parser.add_argument("--quick", action="store_true", help="1000 steps per repeat (a smoke test)")
+    parser.add_argument("--repeats", type=int, default=5, help="interleaved rounds (default 5)")
+    parser.add_argument("--quick", action="store_true", help="1000 steps, 1 round (a smoke test)")
     args = parser.parse_args(argv)
     output_dir(args.out)  # before any work
     if args.quick:
-        args.steps = 1000
+        args.steps, args.repeats = 1000, 1
     if args.steps < 1:
         parser.error(f"--steps must be >= 1, got {args.steps}")
+    if args.repeats < 1:
+        parser.error(f"--repeats must be >= 1, got {args.repeats}")
 
     import etmpc_gym  # noqa: F401  (registers the ids)
 
-    rows = {}
+    cases = list(CASES)
     try:
+        import gymnasium as gym
         import mujoco  # noqa: F401
 
-        rows[REFERENCE] = steps_per_second(REFERENCE, {}, args.steps, args.seed)
+        gym.make(REFERENCE).close()
+        cases.insert(0, (REFERENCE, {}))
     except Exception as err:  # MuJoCo or its Gymnasium extras missing: report, do not fail
         print(f"{REFERENCE}: skipped ({type(err).__name__}: {err}); install the 'compare' extra")
-    for env_id, kwargs in CASES:
-        rows[env_id] = steps_per_second(env_id, kwargs, args.steps, args.seed)
-
-    reference = rows.get(REFERENCE)
-    print(f"{'environment':32s} {'steps/s':>10s} {'x Reacher-v5':>13s}")
-    for env_id, rate in rows.items():
-        ratio = f"{rate / reference:13.2f}" if reference else f"{'-':>13s}"
-        print(f"{env_id:32s} {rate:10.0f} {ratio}")
+    summary = summarize_rates(interleaved_rates(cases, args.steps, args.repeats, args.seed))
+    print(markdown(summary, args.repeats))
     imports = import_cost()
     memory = instance_memory()
     print(f"import etmpc_gym: {imports['seconds']:.3f} s (torch: {imports['torch']}, ray: {imports['ray']})")
@@ -145,33 +192,49 @@ def main(argv: list[str] | None = None) -> dict:
 
     results = {
         "steps": args.steps,
-        "steps_per_second": rows,
-        "ratio_to_reacher": {k: v / reference for k, v in rows.items()} if reference else None,
+        "repeats": args.repeats,
+        "throughput": summary,
         "import": imports,
         "memory_mb": memory,
     }
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "env_throughput.json").write_text(json.dumps(results, indent=2))
-    write_tables(rows, reference, args.out)
+    write_tables(summary, args.repeats, args.out)
     print(
         f"wrote {args.out / 'env_throughput.json'}, env_throughput.csv, env_throughput.md, env_throughput.png"
     )
     return results
 
 
-def write_tables(rows: dict[str, float], reference: float | None, out: Path) -> None:
-    """`env_throughput.csv`, `.md` and a bar chart `.png` of the steps per second."""
+def markdown(summary: dict[str, dict[str, dict[str, Any]]], repeats: int) -> str:
+    """The table: median steps/s per action dtype, and the median (range) of the ratios to Reacher-v5."""
+    head = "| environment | " + " | ".join(f"steps/s ({d}) | x Reacher-v5 ({d})" for d in DTYPES) + " |"
+    lines = [head, "|---|" + "---|---|" * len(DTYPES)]
+    for env_id in summary[DTYPES[0]]:
+        cells = []
+        for dtype in DTYPES:
+            row = summary[dtype][env_id]
+            ratio = "-"
+            if "ratio" in row:
+                lo, hi = row["ratio_range"]
+                ratio = f"{row['ratio']:.2f} ({lo:.2f}-{hi:.2f})" if repeats > 1 else f"{row['ratio']:.2f}"
+            cells += [f"{row['rate']:,.0f}".replace(",", " "), ratio]
+        lines.append(f"| `{env_id}` | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def write_tables(summary: dict[str, dict[str, dict[str, Any]]], repeats: int, out: Path) -> None:
+    """`env_throughput.csv`, `.md` and a bar chart `.png` of the median steps per second."""
     with open(out / "env_throughput.csv", "w", newline="") as handle:
         writer = csv.writer(handle)
-        writer.writerow(["environment", "steps_per_second", "ratio_to_reacher_v5"])
-        for env_id, rate in rows.items():
-            writer.writerow([env_id, f"{rate:.1f}", f"{rate / reference:.3f}" if reference else ""])
-    lines = ["| environment | steps/s | x Reacher-v5 |", "|---|---|---|"]
-    lines += [
-        f"| {env_id} | {rate:.0f} | {f'{rate / reference:.2f}' if reference else '-'} |"
-        for env_id, rate in rows.items()
-    ]
-    (out / "env_throughput.md").write_text("\n".join(lines) + "\n")
+        writer.writerow(
+            ["environment", "action_dtype", "steps_per_second", "ratio_to_reacher_v5", "low", "high"]
+        )
+        for dtype in DTYPES:
+            for env_id, row in summary[dtype].items():
+                lo, hi = row.get("ratio_range", ("", ""))
+                writer.writerow([env_id, dtype, f"{row['rate']:.1f}", row.get("ratio", ""), lo, hi])
+    (out / "env_throughput.md").write_text(markdown(summary, repeats) + "\n")
     try:
         import matplotlib
 
@@ -179,10 +242,12 @@ def write_tables(rows: dict[str, float], reference: float | None, out: Path) -> 
         import matplotlib.pyplot as plt
     except ImportError:  # the figure needs the 'plots' extra; the tables do not
         return
+    rows = summary[DTYPES[0]]
     fig, ax = plt.subplots(figsize=(6.4, 3.2))
     names = [env_id.split("/")[-1] for env_id in rows]
-    ax.barh(names, list(rows.values()), color=["grey" if n == REFERENCE else "tab:blue" for n in names])
-    ax.set_xlabel("steps per second (through gym.make)")
+    rates = [row["rate"] for row in rows.values()]
+    ax.barh(names, rates, color=["grey" if n == REFERENCE else "tab:blue" for n in names])
+    ax.set_xlabel("steps per second (through gym.make, float64 actions)")
     ax.invert_yaxis()
     fig.tight_layout()
     fig.savefig(out / "env_throughput.png", dpi=120)
