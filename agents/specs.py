@@ -20,7 +20,9 @@ Options after `@` choose the trigger environment (joined with `+`, any order):
 - time model of the plant: `discrete` (default) or `continuous`.
 
 `cost` agents always run with the environment's candidate check (`cost_check=True`), and `et_continuous`
-with `time_model="continuous"`. Examples: `et:0.5`, `et:0.5@box`, `cost:2,0.1@feedback+dual`,
+with `time_model="continuous"`. Agents that never read the rules' ratios (`RULE_BLIND_KINDS`: periodic,
+cost, threshold, random) run with `observe_rules=False`, so that their check time is their own.
+Examples: `et:0.5`, `et:0.5@box`, `cost:2,0.1@feedback+dual`,
 `threshold:0.02@feedback`. `parse_agent_spec` checks a spec completely (the values' ranges, the options,
 a learned model's folder) before anything is built, so that a sweep fails before its first cell.
 """
@@ -34,9 +36,12 @@ from typing import Any
 
 import gymnasium as gym
 
-__all__ = ["AGENT_KINDS", "SPEC_OPTIONS", "AgentSpec", "make_agent", "parse_agent_spec"]
+__all__ = ["AGENT_KINDS", "RULE_BLIND_KINDS", "SPEC_OPTIONS", "AgentSpec", "make_agent", "parse_agent_spec"]
 
 AGENT_KINDS = ("periodic", "et", "et_continuous", "cost", "threshold", "random", "learned")
+#: The kinds whose agents never read the rules' ratios: they run with `observe_rules=False` (the
+#: trigger environment then skips the plan analysis and the per-step rule updates; same trajectory).
+RULE_BLIND_KINDS = ("periodic", "cost", "threshold", "random")
 #: The options after `@`, by the trigger-environment keyword they set.
 SPEC_OPTIONS: dict[str, tuple[str, ...]] = {
     "hold": ("open_loop", "feedback"),
@@ -61,8 +66,8 @@ class AgentSpec:
         values: The numbers after `:` (defaults filled in); empty for `learned`.
         path: The model folder of a `learned` agent, else `None`.
         env_options: The trigger-environment keywords the spec sets, as sorted `(name, value)` pairs
-            (`hold`, `dual_mode`, `rule_constants`, `time_model`, `cost_check`); agents with equal
-            options share one environment.
+            (`hold`, `dual_mode`, `rule_constants`, `time_model`, `cost_check`, `observe_rules`);
+            agents with equal options share one environment.
     """
 
     text: str
@@ -123,6 +128,8 @@ def parse_agent_spec(text: str) -> AgentSpec:
             env[key] = True if key == "dual_mode" else option
     if kind == "cost":
         env["cost_check"] = True
+    if kind in RULE_BLIND_KINDS:
+        env["observe_rules"] = False  # the agent never reads the rules' ratios: skip computing them
     if kind == "et_continuous":
         if env.get("time_model", "continuous") != "continuous":
             raise ValueError(f"agent {text!r}: the continuous rule (19) needs the continuous time model")

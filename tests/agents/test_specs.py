@@ -11,11 +11,16 @@ from etmpc_gym.mpc.settings import MPCSettings
 def test_defaults_values_and_options() -> None:
     spec = parse_agent_spec("cost:2,0.1@feedback+dual")
     assert spec.kind == "cost" and spec.values == (2.0, 0.1)
-    assert spec.env_kwargs == {"hold": "feedback", "dual_mode": True, "cost_check": True}
+    expected = {"hold": "feedback", "dual_mode": True, "cost_check": True, "observe_rules": False}
+    assert spec.env_kwargs == expected
     assert parse_agent_spec("cost:2").values == (2.0, 0.0)
     assert parse_agent_spec("periodic").values == (1.0,)
     assert parse_agent_spec("et:0.5@box").env_kwargs == {"rule_constants": "box"}
     assert parse_agent_spec("et_continuous:0.3").env_kwargs == {"time_model": "continuous"}
+    # Agents that never read the rules' ratios run without them; the rules' agents keep them.
+    for blind in ("periodic:2", "threshold:0.02", "random:0.3", "cost:1"):
+        assert parse_agent_spec(blind).env_kwargs["observe_rules"] is False
+    assert "observe_rules" not in parse_agent_spec("et:0.5").env_kwargs
     # Options in any order give the same environment.
     assert (
         parse_agent_spec("et:0.5@dual+feedback").env_options
