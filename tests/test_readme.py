@@ -21,9 +21,9 @@ def test_the_readme_has_python_blocks() -> None:
 @pytest.mark.parametrize("index", range(len(BLOCKS)))
 def test_readme_block_runs(index: int, tmp_path, monkeypatch) -> None:
     monkeypatch.chdir(tmp_path)
+    # Each block on its own, as a reader who copies one block runs it: its own imports, no names from the
+    # blocks above; and without a warning the text does not prepare for ("guarantee void" included).
     namespace: dict = {"__name__": "__readme__"}
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore", GuaranteeWarning)
-        # Blocks build on the earlier ones (imports, environments), as a reader runs them in order.
-        for block in BLOCKS[: index + 1]:
-            exec(compile(block, f"README block {index}", "exec"), namespace)
+        warnings.simplefilter("error", GuaranteeWarning)
+        exec(compile(BLOCKS[index], f"README block {index}", "exec"), namespace)
