@@ -11,6 +11,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from etmpc_gym.envs.fallback import BrakeLaw
 from etmpc_gym.envs.manipulator import ManipulatorEnv
 from etmpc_gym.envs.rules import RuleMonitor, distance
 from etmpc_gym.errors import GuaranteeWarning
@@ -49,8 +50,10 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
     `Discrete(2)`: `0` hold, `1` recompute. A step solves regardless of the action ("forced",
     `info["forced"]`) at the first step of an episode, when the plan is exhausted (`m = N`; in dual mode
     only outside `Phi`), when the state left `Phi` after a local-control hold, and after a failed solve. A
-    failed solve keeps holding what is left of the previous plan, else applies `h(x)` (clipped into U),
-    flags `info["solve_failed"]` and never raises.
+    failed solve keeps holding what is left of the previous plan, else applies `h(x)` (clipped into U)
+    inside `Phi` and outside it the brake `clip(g(q) - M(q) v / (2 dt))` (`etmpc_gym.envs.fallback`:
+    it holds the arm where it is and halves its speed per step), flags `info["solve_failed"]` and never
+    raises.
 
     ## Observation Space
     `Box(-inf, inf, (2 nx + 12,), float64)`, in this order (`env.unwrapped.obs_slices` names them):
@@ -236,6 +239,8 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
                 GuaranteeWarning,
                 stacklevel=2,
             )
+        #: What a step applies without a plan outside `Phi` (`etmpc_gym.envs.fallback`).
+        self.brake = BrakeLaw(env.robot, env.dt)
         self._K_terminal = np.broadcast_to(terminal.K, (self.horizon, nu, nx))
         self._zero_gains = np.zeros((self.horizon, nu, nx))
         self._plan: Plan | None = None
@@ -417,7 +422,9 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
                 )
                 return u, "feedback"
             return u, "plan"
-        return self.mpc.local_control(x), "fallback"
+        # No plan (a failed solve with nothing left of the last one): h(x) where it is designed to act,
+        # else brake (far from the goal a clipped h(x) saturates every joint and can fling the arm).
+        return (self.mpc.local_control(x) if self._in_phi else self.brake(x)), "fallback"
 
     def _advance(
         self, x: np.ndarray, u: np.ndarray, x_next: np.ndarray, source: str, substates: np.ndarray | None
