@@ -1,8 +1,8 @@
-"""The input a trigger environment applies when it has neither a plan nor a valid local controller.
+"""The input a trigger environment applies when it has neither a plan nor a usable local controller.
 
-After a failed solve with nothing left of the previous plan, outside the terminal region `Phi` (where the
-terminal controller `h(x)` is not designed to act: far from the goal it asks for torques many times the
-limits, and clipped into `U` it can fling the arm against its position limits), the environment brakes:
+After a failed solve with nothing left of the previous plan, where the terminal controller `h(x)` would
+saturate (far from the goal it asks for torques many times the limits, and clipped into `U` it can fling
+the arm against its position limits), the environment brakes:
 
     u = clip(g(q) - rate M(q) v / dt, u_min, u_max),
 

@@ -50,10 +50,10 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
     `Discrete(2)`: `0` hold, `1` recompute. A step solves regardless of the action ("forced",
     `info["forced"]`) at the first step of an episode, when the plan is exhausted (`m = N`; in dual mode
     only outside `Phi`), when the state left `Phi` after a local-control hold, and after a failed solve. A
-    failed solve keeps holding what is left of the previous plan, else applies `h(x)` (clipped into U)
-    inside `Phi` and outside it the brake `clip(g(q) - M(q) v / (2 dt))` (`etmpc_gym.envs.fallback`:
-    it holds the arm where it is and halves its speed per step), flags `info["solve_failed"]` and never
-    raises.
+    failed solve keeps holding what is left of the previous plan, else applies `h(x)` where it does not
+    saturate (always inside `Phi`) and otherwise the brake `clip(g(q) - M(q) v / (2 dt))`
+    (`etmpc_gym.envs.fallback`: it holds the arm where it is and halves its speed per step), flags
+    `info["solve_failed"]` and never raises.
 
     ## Observation Space
     `Box(-inf, inf, (2 nx + 12,), float64)`, in this order (`env.unwrapped.obs_slices` names them):
@@ -422,9 +422,20 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
                 )
                 return u, "feedback"
             return u, "plan"
-        # No plan (a failed solve with nothing left of the last one): h(x) where it is designed to act,
-        # else brake (far from the goal a clipped h(x) saturates every joint and can fling the arm).
-        return (self.mpc.local_control(x) if self._in_phi else self.brake(x)), "fallback"
+        return self._fallback(x), "fallback"
+
+    def _fallback(self, x: np.ndarray) -> np.ndarray:
+        """No plan (a failed solve with nothing left of the last one): `h(x)` unless it saturates.
+
+        Inside `Phi` `h(x)` is in U by design; outside, while it stays in U it still pulls towards the
+        goal. Where it would saturate (far from the goal it asks for many times the torque limits, and
+        clipped it can fling the arm into its limits) the environment brakes instead.
+        """
+        terminal, robot = self.mpc.terminal, self.torque_env.robot
+        u = terminal.h(x)
+        if self._in_phi or (np.all(u >= robot.u_min) and np.all(u <= robot.u_max)):
+            return np.clip(u, robot.u_min, robot.u_max)
+        return self.brake(x)
 
     def _advance(
         self, x: np.ndarray, u: np.ndarray, x_next: np.ndarray, source: str, substates: np.ndarray | None

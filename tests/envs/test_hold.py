@@ -38,7 +38,8 @@ def _states(env, actions, seed=0):
 
 
 def test_feedback_hold_with_zero_gains_is_the_open_loop_hold() -> None:
-    kwargs = {"disturbance": "uniform", "disturbance_bound": 0.01}
+    # The untightened OCP, so that the solves succeed and the holds follow a plan.
+    kwargs = {"disturbance": "uniform", "disturbance_bound": 0.01, "settings": UNTIGHTENED}
     open_loop = _make(**kwargs)
     feedback = _make(hold="feedback", **kwargs)
     analyse = feedback.unwrapped.analyzer.analyse
@@ -55,7 +56,7 @@ def test_feedback_hold_with_zero_gains_is_the_open_loop_hold() -> None:
 
 
 def test_feedback_hold_tracks_the_plan_closer_than_open_loop() -> None:
-    kwargs = {"disturbance": "uniform", "disturbance_bound": 0.01}
+    kwargs = {"disturbance": "uniform", "disturbance_bound": 0.01, "settings": UNTIGHTENED}
     errors = {}
     for hold in ("open_loop", "feedback"):
         env = _make(hold=hold, **kwargs)
