@@ -222,7 +222,7 @@ class ReachTriggerEnv(TriggerEnv):
         curvature_factor: float = 2.0,
         **kwargs: Any,
     ) -> None:
-        trigger_names = ("solve_penalty", "report_timing", "rule_constants", "hold")
+        trigger_names = ("solve_penalty", "report_timing", "rule_constants", "hold", "observe_rules")
         trigger_kwargs = {k: kwargs.pop(k) for k in trigger_names if k in kwargs}
         if cost_check:
             raise ValueError(
