@@ -1,7 +1,8 @@
 """The on-disk cache of etmpc_gym: one root, content keys, atomic writes and self-healing loads.
 
-Two kinds of entries live here: the NMPC's estimated constants (`constants/`, JSON) and the compiled NLP
-solvers (`nlp/`, shared libraries loaded as code). Both go through this module:
+Two kinds of entries live here: the NMPC's estimated constants (`constants/`, JSON, written and read by
+`cached_constants` below) and the compiled NLP solvers (`nlp/`, shared libraries loaded as code, by
+`etmpc_gym.mpc.compiled`). Both go through this module:
 
 - **Root.** `$ETMPC_GYM_CACHE`, default `~/.cache/etmpc_gym`. It is created with mode 0700; a root or
   section that is writable by every user is refused (`UnsafeCacheError`), since its libraries are loaded
@@ -17,6 +18,9 @@ solvers (`nlp/`, shared libraries loaded as code). Both go through this module:
 - **Loads.** `verified(path)` checks the entry against its record before anything reads it. A missing
   record, a size or a checksum that differs (a truncated or damaged file) deletes the entry and its
   record and warns with `CacheWarning`: the caller rebuilds it. Nothing unverified is ever loaded.
+- **Constants.** `cached_constants(key_parts, compute)` keeps one `etmpc_gym.mpc.constants.Constants` per
+  key as `constants/<sha256>.json` (`constants_path`), the key being the canonical JSON of the caller's
+  description plus `CONSTANTS_FORMAT`.
 """
 
 from __future__ import annotations
@@ -24,30 +28,39 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
+import logging
 import math
 import os
 import stat
 import tempfile
 import warnings
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from etmpc_gym.errors import CacheWarning, EtmpcGymWarning
 
+if TYPE_CHECKING:
+    from etmpc_gym.mpc.constants import Constants
+
 __all__ = [
+    "CONSTANTS_FORMAT",
     "INTEGRITY_SUFFIX",
     "CacheWarning",
     "EtmpcGymWarning",
     "UnsafeCacheError",
     "cache_root",
+    "cached_constants",
     "canonical",
     "commit",
+    "constants_dir",
+    "constants_path",
     "content_key",
     "entry_lock",
     "model_content",
+    "nan_to_none",
     "remove_entry",
     "section",
     "verified",
@@ -57,6 +70,10 @@ __all__ = [
 #: Suffix of the integrity record written beside every entry.
 INTEGRITY_SUFFIX = ".integrity"
 _DEFAULT_ROOT = "~/.cache/etmpc_gym"
+#: Version of the constants' file format; part of their cache key.
+CONSTANTS_FORMAT = "etmpc_gym.constants/1"
+
+_LOG = logging.getLogger(__name__)
 
 
 class UnsafeCacheError(PermissionError):
@@ -331,3 +348,79 @@ def verified(path: Path, what: str = "cache entry", stacklevel: int = 2) -> bool
         stacklevel=stacklevel + 1,
     )
     return False
+
+
+def constants_dir() -> Path:
+    """`$ETMPC_GYM_CACHE/constants` (default `~/.cache/etmpc_gym/constants`), created 0700 and checked."""
+    return section("constants")
+
+
+def _constants_key_text(key_parts: Mapping) -> str:
+    if not isinstance(key_parts, Mapping):
+        raise ValueError(f"key_parts must be a mapping, got {type(key_parts).__name__}")
+    payload = {"format": CONSTANTS_FORMAT, "key": canonical(key_parts)}
+    return json.dumps(payload, sort_keys=True, separators=(",", ":"))
+
+
+def constants_path(key_parts: Mapping) -> Path:
+    """The file of the constants for `key_parts`: `constants_dir() / (sha256(key JSON) + ".json")`."""
+    digest = hashlib.sha256(_constants_key_text(key_parts).encode()).hexdigest()
+    return constants_dir() / f"{digest}.json"
+
+
+def cached_constants(key_parts: Mapping, compute: Callable[[], Constants]) -> Constants:
+    """Load the constants for `key_parts` from the disk cache, or compute and store them.
+
+    The key is the canonical JSON (sorted keys, arrays as lists, `canonical`) of
+    `key_parts` plus `CONSTANTS_FORMAT`; the caller puts everything the estimate depends on in it (the NMPC
+    puts the whole model content, `model_content`: every inertia, placement and limit,
+    and the gravity; the limits, `dt`, `Q`, `R`, region, samples, safety factor, seed). The entry is
+    read only after it matches its integrity record; a missing record, a damaged, corrupt or
+    mismatching file is deleted and recomputed with a `CacheWarning`. The write is atomic (temporary
+    file, fsync, `os.replace`, then the record); a failed write only warns.
+
+    Args:
+        key_parts: JSON-like description of the inputs.
+        compute: Called without arguments on a cache miss; must return `Constants`.
+
+    Returns:
+        The cached or freshly computed constants.
+
+    Raises:
+        ValueError: If `key_parts` is not JSON-like or `compute` does not return `Constants`.
+    """
+    from etmpc_gym.mpc.constants import Constants  # the estimate's module imports CasADi: only on use
+
+    key_text = _constants_key_text(key_parts)
+    key = json.loads(key_text)["key"]
+    path = constants_path(key_parts)
+    if verified(path, "constants", stacklevel=2):
+        try:
+            data = json.loads(path.read_text())
+            if data.get("format") != CONSTANTS_FORMAT or data.get("key") != key:
+                raise ValueError("format or key mismatch")
+            constants = Constants.from_dict(data["constants"])
+        except (OSError, ValueError, KeyError, TypeError, AttributeError) as err:
+            remove_entry(path)
+            warnings.warn(
+                f"ignoring unreadable constants cache {path} ({err}); recomputing", CacheWarning, stacklevel=2
+            )
+        else:
+            _LOG.debug("constants loaded from %s", path)
+            return constants
+    constants = compute()
+    if not isinstance(constants, Constants):
+        raise ValueError(f"compute must return Constants, got {type(constants).__name__}")
+    record = {"format": CONSTANTS_FORMAT, "key": key, "constants": constants.to_dict(json_safe=True)}
+    try:
+        write_atomic(path, json.dumps(record, indent=1, allow_nan=False).encode())
+    except OSError as err:
+        warnings.warn(f"could not write the constants cache {path}: {err}", CacheWarning, stacklevel=2)
+    else:
+        _LOG.debug("constants stored in %s", path)
+    return constants
+
+
+def nan_to_none(data: dict) -> dict:
+    """`nan` values (`L_E` when not estimated) as `None`, so that the file is valid JSON."""
+    return {k: None if isinstance(v, float) and math.isnan(v) else v for k, v in data.items()}

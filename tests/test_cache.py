@@ -112,7 +112,9 @@ def test_constants_key_covers_the_model_content_not_the_file_name(tmp_path, monk
 def test_a_damaged_constants_entry_is_recomputed(tmp_path, monkeypatch) -> None:
     from dataclasses import replace
 
-    from etmpc_gym.mpc.constants import Constants, cache_path, cached_constants
+    from etmpc_gym.cache import cached_constants
+    from etmpc_gym.cache import constants_path as cache_path
+    from etmpc_gym.mpc.constants import Constants
 
     base = Constants(
         **dict.fromkeys(("L_f", "L_fd", "L_c", "L_F", "L_V", "L_E"), 2.0),

@@ -235,7 +235,7 @@ class PlanAnalyzer:
     ) -> None:
         if not (math.isfinite(curvature_factor) and curvature_factor >= 1):
             raise ValueError(f"curvature_factor must be finite and >= 1, got {curvature_factor!r}")
-        from etmpc_gym.mpc.nmpc import _chained_rk4
+        from etmpc_gym.mpc.symbolic import compact_rk4_step
 
         self.nx, self.nu = int(f.numel_in(0)), int(f.numel_in(1))
         self.horizon, self.dt = int(horizon), float(dt)
@@ -243,7 +243,7 @@ class PlanAnalyzer:
         self.Q = np.asarray(Q, dtype=float)
         self.x_goal = np.asarray(x_goal, dtype=float)
         u_goal = np.zeros(self.nu) if u_goal is None else np.asarray(u_goal, dtype=float)
-        fun = _analysis_function(_chained_rk4(f, dt), self.horizon, Q, R, P, x_goal, u_goal, parametric)
+        fun = _analysis_function(compact_rk4_step(f, dt), self.horizon, Q, R, P, x_goal, u_goal, parametric)
         self._fun = BufferedFunction(compiled_function(fun) if compile else fun)
         self.parametric = bool(parametric)
         if self.parametric:

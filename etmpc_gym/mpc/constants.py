@@ -37,47 +37,31 @@ Regions (`region`):
 `L^N` can overflow for large `L` and `N`: every method catches the overflow and returns `inf` (tightening
 radii, `L_Z`, `gamma`, `mu`) or `0.0` (robust bounds) instead of raising.
 
-`cached_constants` stores the constants as JSON under
+`etmpc_gym.cache.cached_constants` stores the constants as JSON under
 `$ETMPC_GYM_CACHE/constants/<sha256>.json` (default `~/.cache/etmpc_gym`), keyed by the caller's
 description of everything the estimate depends on.
 """
 
 from __future__ import annotations
 
-import hashlib
 import itertools
-import json
-import logging
 import math
-import warnings
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, fields
-from pathlib import Path
 
 import casadi as ca
 import numpy as np
 
-from etmpc_gym._validation import finite_vector, spd_matrix
-from etmpc_gym.cache import CacheWarning, canonical, remove_entry, section, verified, write_atomic
+from etmpc_gym.cache import nan_to_none
+from etmpc_gym.mpc.levels import inv_sqrt
+from etmpc_gym.mpc.problem import OCPProblem
 from etmpc_gym.mpc.terminal import TerminalIngredients
 
-__all__ = [
-    "CACHE_FORMAT",
-    "REGIONS",
-    "Constants",
-    "cache_dir",
-    "cache_path",
-    "cached_constants",
-    "estimate_constants",
-    "geometric_sum",
-]
+__all__ = ["ESTIMATION_REGIONS", "Constants", "estimate_constants", "geometric_sum"]
 
-_LOG = logging.getLogger(__name__)
-
-#: Allowed values of `region`.
-REGIONS = ("box", "terminal", "samples")
-#: Version of the cache file format; part of the cache key.
-CACHE_FORMAT = "etmpc_gym.constants/1"
+#: Where `estimate_constants` samples (`region`); the NMPC's own choice is one of
+#: `etmpc_gym.mpc.settings.CONSTANTS_REGIONS`, the first two.
+ESTIMATION_REGIONS = ("box", "terminal", "samples")
 # Enumerate the vertices of X for L_c up to this state dimension (2^16 vertices).
 _MAX_VERTEX_DIM = 16
 
@@ -176,8 +160,8 @@ class Constants:
             raise ValueError(f"safety_factor must be finite and >= 1, got {self.safety_factor}")
         object.__setattr__(self, "safety_factor", factor)
         object.__setattr__(self, "samples", _integer(self.samples, "samples", 1))
-        if self.region not in REGIONS:
-            raise ValueError(f"region must be one of {REGIONS}, got {self.region!r}")
+        if self.region not in ESTIMATION_REGIONS:
+            raise ValueError(f"region must be one of {ESTIMATION_REGIONS}, got {self.region!r}")
         if not isinstance(self.method, str):
             raise ValueError(f"method must be a string, got {type(self.method).__name__}")
         omega = float(self.omega)
@@ -303,7 +287,7 @@ class Constants:
                 allow_nan=False)` gives valid JSON; `from_dict` reads `None` back as `nan`.
         """
         data = asdict(self)
-        return _json_safe(data) if json_safe else data
+        return nan_to_none(data) if json_safe else data
 
     @classmethod
     def from_dict(cls, data: Mapping) -> Constants:
@@ -357,16 +341,7 @@ def _box_vertices_max(Q2: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> float:
 
 
 def estimate_constants(
-    f: ca.Function,
-    F: ca.Function,
-    Q: np.ndarray,
-    R: np.ndarray,
-    x_goal: np.ndarray,
-    u_goal: np.ndarray,
-    x_min: np.ndarray,
-    x_max: np.ndarray,
-    u_min: np.ndarray,
-    u_max: np.ndarray,
+    problem: OCPProblem,
     terminal_d: TerminalIngredients,
     terminal_c: TerminalIngredients | None = None,
     *,
@@ -380,16 +355,8 @@ def estimate_constants(
     """Estimate the constants on a region (see the module docstring for every choice).
 
     Args:
-        f: Continuous dynamics `f(x, u) -> xdot`.
-        F: Discrete map `F(x, u) -> x_next` (the one the OCP predicts with).
-        Q: State weight (SPD).
-        R: Input weight (SPD).
-        x_goal: Goal state.
-        u_goal: Goal input.
-        x_min: Lower corner of `X`.
-        x_max: Upper corner of `X`.
-        u_min: Lower corner of `U`.
-        u_max: Upper corner of `U`.
+        problem: The OCP: the continuous dynamics `f`, the discrete map `F` the OCP predicts with, the
+            weights, the goal and the boxes.
         terminal_d: Discrete terminal ingredients (gives `L_V`, and `Phi` for `region="terminal"`).
         terminal_c: Continuous terminal ingredients (gives `L_E`); `None` leaves `L_E = nan`.
         region: `"box"`, `"terminal"` or `"samples"`.
@@ -405,18 +372,10 @@ def estimate_constants(
     Raises:
         ValueError: On an invalid argument (the message names it and its allowed values).
     """
-    for name, fun in (("f", f), ("F", F)):
-        if not isinstance(fun, ca.Function) or fun.n_in() != 2:
-            raise ValueError(f"{name} must be a casadi.Function (x, u) -> vector")
-    nx, nu = F.numel_in(0), F.numel_in(1)
-    if (f.numel_in(0), f.numel_in(1)) != (nx, nu):
-        raise ValueError(f"f and F must take the same (x, u) sizes, got {f.size_in(0)}/{F.size_in(0)}")
-    Q, R = spd_matrix(Q, "Q", nx), spd_matrix(R, "R", nu)
-    x_goal, u_goal = finite_vector(x_goal, nx, "x_goal"), finite_vector(u_goal, nu, "u_goal")
-    x_min, x_max = finite_vector(x_min, nx, "x_min"), finite_vector(x_max, nx, "x_max")
-    u_min, u_max = finite_vector(u_min, nu, "u_min"), finite_vector(u_max, nu, "u_max")
-    if np.any(x_min >= x_max) or np.any(u_min >= u_max):
-        raise ValueError("the boxes need x_min < x_max and u_min < u_max componentwise")
+    f, F, Q, R = problem.f, problem.F, problem.Q, problem.R
+    nx, nu = problem.nx, problem.nu
+    x_goal, u_goal = problem.x_goal, problem.u_goal
+    x_min, x_max, u_min, u_max = problem.x_min, problem.x_max, problem.u_min, problem.u_max
     if not isinstance(terminal_d, TerminalIngredients) or terminal_d.time_model != "discrete":
         raise ValueError("terminal_d must be TerminalIngredients with time_model='discrete'")
     if terminal_d.nx != nx or terminal_d.nu != nu:
@@ -425,8 +384,8 @@ def estimate_constants(
         not isinstance(terminal_c, TerminalIngredients) or terminal_c.time_model != "continuous"
     ):
         raise ValueError("terminal_c must be None or TerminalIngredients with time_model='continuous'")
-    if region not in REGIONS:
-        raise ValueError(f"region must be one of {REGIONS}, got {region!r}")
+    if region not in ESTIMATION_REGIONS:
+        raise ValueError(f"region must be one of {ESTIMATION_REGIONS}, got {region!r}")
     safety_factor = float(safety_factor)
     if not (math.isfinite(safety_factor) and safety_factor >= 1):
         raise ValueError(f"safety_factor must be finite and >= 1, got {safety_factor}")
@@ -456,7 +415,7 @@ def estimate_constants(
         X = x_goal[:, None] + S
         U = u_goal[:, None] + terminal_d.K @ S_u
         where = f"{samples} seeded samples of Phi x h(Phi) (discrete Phi) plus the goal"
-        Pis = _inv_sqrt(terminal_d.P)
+        Pis = inv_sqrt(terminal_d.P)
         L_c = 2 * math.sqrt(terminal_d.alpha * float(np.linalg.eigvalsh(Pis @ Q @ Q @ Pis).max()))
         cost_note = "max ||2 Q (x - x_g)|| over Phi, 2 sqrt(alpha lambda_max(P^-1/2 Q^2 P^-1/2)) (exact)"
     else:
@@ -507,93 +466,9 @@ def estimate_constants(
     )
 
 
-def _inv_sqrt(P: np.ndarray) -> np.ndarray:
-    w, v = np.linalg.eigh(P)
-    return (v / np.sqrt(w)) @ v.T
-
-
 def _ellipsoid_samples(rng: np.random.Generator, terminal: TerminalIngredients, n: int) -> np.ndarray:
     """`(nx, n)` offsets uniform in `{d' P d <= alpha}`."""
     nx = terminal.nx
     g = rng.standard_normal((nx, n))
     g *= rng.uniform(size=n) ** (1.0 / nx) / np.linalg.norm(g, axis=0)
-    return _inv_sqrt(terminal.P) @ g * math.sqrt(terminal.alpha)
-
-
-# ----------------------------------------------------------------------------------------------------------
-# Cache
-# ----------------------------------------------------------------------------------------------------------
-
-
-def cache_dir() -> Path:
-    """`$ETMPC_GYM_CACHE/constants` (default `~/.cache/etmpc_gym/constants`), via `etmpc_gym.cache`."""
-    return section("constants")
-
-
-def _key_text(key_parts: Mapping) -> str:
-    if not isinstance(key_parts, Mapping):
-        raise ValueError(f"key_parts must be a mapping, got {type(key_parts).__name__}")
-    payload = {"format": CACHE_FORMAT, "key": canonical(key_parts)}
-    return json.dumps(payload, sort_keys=True, separators=(",", ":"))
-
-
-def cache_path(key_parts: Mapping) -> Path:
-    """File of the cached constants for `key_parts`: `cache_dir() / (sha256(canonical JSON) + ".json")`."""
-    digest = hashlib.sha256(_key_text(key_parts).encode()).hexdigest()
-    return cache_dir() / f"{digest}.json"
-
-
-def cached_constants(key_parts: Mapping, compute: Callable[[], Constants]) -> Constants:
-    """Load the constants for `key_parts` from the disk cache, or compute and store them.
-
-    The key is the canonical JSON (sorted keys, arrays as lists, `etmpc_gym.cache.canonical`) of
-    `key_parts` plus `CACHE_FORMAT`; the caller puts everything the estimate depends on in it (the NMPC
-    puts the whole model content, `etmpc_gym.cache.model_content`: every inertia, placement and limit,
-    and the gravity; the limits, `dt`, `Q`, `R`, region, samples, safety factor, seed). The entry is
-    read only after it matches its integrity record; a missing record, a damaged, corrupt or
-    mismatching file is deleted and recomputed with a `CacheWarning`. The write is atomic (temporary
-    file, fsync, `os.replace`, then the record); a failed write only warns.
-
-    Args:
-        key_parts: JSON-like description of the inputs.
-        compute: Called without arguments on a cache miss; must return `Constants`.
-
-    Returns:
-        The cached or freshly computed constants.
-
-    Raises:
-        ValueError: If `key_parts` is not JSON-like or `compute` does not return `Constants`.
-    """
-    key_text = _key_text(key_parts)
-    key = json.loads(key_text)["key"]
-    path = cache_path(key_parts)
-    if verified(path, "constants", stacklevel=2):
-        try:
-            data = json.loads(path.read_text())
-            if data.get("format") != CACHE_FORMAT or data.get("key") != key:
-                raise ValueError("format or key mismatch")
-            constants = Constants.from_dict(data["constants"])
-        except (OSError, ValueError, KeyError, TypeError, AttributeError) as err:
-            remove_entry(path)
-            warnings.warn(
-                f"ignoring unreadable constants cache {path} ({err}); recomputing", CacheWarning, stacklevel=2
-            )
-        else:
-            _LOG.debug("constants loaded from %s", path)
-            return constants
-    constants = compute()
-    if not isinstance(constants, Constants):
-        raise ValueError(f"compute must return Constants, got {type(constants).__name__}")
-    record = {"format": CACHE_FORMAT, "key": key, "constants": constants.to_dict(json_safe=True)}
-    try:
-        write_atomic(path, json.dumps(record, indent=1, allow_nan=False).encode())
-    except OSError as err:
-        warnings.warn(f"could not write the constants cache {path}: {err}", CacheWarning, stacklevel=2)
-    else:
-        _LOG.debug("constants stored in %s", path)
-    return constants
-
-
-def _json_safe(data: dict) -> dict:
-    """`nan` values (`L_E` when not estimated) as `None`, so that the file is valid JSON."""
-    return {k: None if isinstance(v, float) and math.isnan(v) else v for k, v in data.items()}
+    return inv_sqrt(terminal.P) @ g * math.sqrt(terminal.alpha)

@@ -14,6 +14,9 @@ around a reference, clipped into the input box `U`:
   `x_ref = x_g`), applied after the plan in the candidate of the proofs and, in *dual mode*, on every hold
   inside `Phi = {V <= alpha}`.
 
+`clipped_feedback` is that law in numpy, the one place where an input is clipped into `U` (the trigger
+environments' feedback hold, `RobustNMPC.local_control`); `CandidateCheck` writes the same law in CasADi.
+
 `CandidateCheck` simulates the candidate of the proofs from the measured state with the nominal model (the
 rest of the plan under the hold law, then `h` up to `N` steps) in one compiled CasADi call and says whether
 it is feasible for the OCP (tightened state sets, `V(x_N) <= alpha_v`; inputs are in `U` by the clipping)
@@ -30,10 +33,27 @@ import numpy as np
 
 from etmpc_gym.mpc.compiled import BufferedFunction, compiled_function
 
-__all__ = ["HOLD_MODES", "CandidateCheck", "CandidateResult", "invariance_bound"]
+__all__ = ["HOLD_MODES", "CandidateCheck", "CandidateResult", "clipped_feedback", "invariance_bound"]
 
 #: Hold laws of the trigger environments.
 HOLD_MODES = ("open_loop", "feedback")
+
+
+def clipped_feedback(
+    x: np.ndarray,
+    x_ref: np.ndarray,
+    u_ref: np.ndarray,
+    K: np.ndarray,
+    u_min: np.ndarray,
+    u_max: np.ndarray,
+) -> np.ndarray:
+    """The hold law `clip(u_ref + K (x - x_ref), u_min, u_max)` for a state `(nx,)` or a batch `(n, nx)`.
+
+    With `(x_ref, u_ref, K)` the terminal ingredients' `(x_g, u_g, K)` it is the local controller `h(x)`
+    clipped into `U`; with a plan's `(xhat_l, u*_l, K_l)` the feedback hold.
+    """
+    dx = np.asarray(x, dtype=float) - x_ref
+    return np.clip(dx @ np.asarray(K).T + u_ref, u_min, u_max)
 
 
 @dataclass(frozen=True)
@@ -60,14 +80,15 @@ class CandidateCheck:
     """
 
     def __init__(self, mpc, compile: bool = True) -> None:
-        from etmpc_gym.mpc.nmpc import _chained_rk4
+        from etmpc_gym.mpc.symbolic import compact_rk4_step
 
         robot, cost, s = mpc.robot, mpc.cost, mpc.settings
         nx, nu, n = robot.nx, robot.nu, s.horizon
         self.nx, self.nu, self.horizon = nx, nu, n
-        step = _chained_rk4(mpc.f, s.dt)
+        step = compact_rk4_step(mpc.f, s.dt)
         x, u_ref, x_ref = ca.MX.sym("x", nx), ca.MX.sym("u_ref", nu), ca.MX.sym("x_ref", nx)
         K = ca.MX.sym("K", nu, nx)
+        # `clipped_feedback` in CasADi
         u = ca.fmin(ca.fmax(u_ref + ca.mtimes(K, x - x_ref), ca.DM(robot.u_min)), ca.DM(robot.u_max))
         dx, du = x - ca.DM(cost.x_goal), u - ca.DM(cost.u_goal)
         stage = ca.bilin(ca.DM(cost.Q), dx, dx) + ca.bilin(ca.DM(cost.R), du, du)

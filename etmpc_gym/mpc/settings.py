@@ -8,12 +8,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from etmpc_gym._validation import positive_seconds, spd_matrix
+from etmpc_gym.dynamics import TIME_MODELS
 
 __all__ = [
     "BACKENDS",
+    "CONSTANTS_REGIONS",
     "DISTURBANCE_TARGETS",
     "QP_SOLVERS",
-    "REGIONS",
     "TERMINALS",
     "TIGHTENINGS",
     "MPCSettings",
@@ -30,9 +31,10 @@ QP_SOLVERS = ("qrqp", "hpipm")
 #: Terminal ingredients: `"set"` (cost V and constraint V <= alpha_v, the paper's (23d)), `"cost"` (V only),
 #: `"none"`.
 TERMINALS = ("set", "cost", "none")
-#: Where the Lipschitz constants are estimated: `"box"` (X x U, the theory's literal requirement),
-#: `"terminal"` (the terminal region and its local controller).
-REGIONS = ("box", "terminal")
+#: Where the NMPC's own Lipschitz constants are estimated: `"box"` (X x U, the theory's literal
+#: requirement), `"terminal"` (the terminal region and its local controller); `estimate_constants` also
+#: takes given samples (`etmpc_gym.mpc.constants.ESTIMATION_REGIONS`).
+CONSTANTS_REGIONS = ("box", "terminal")
 #: How the state constraints are tightened: `"lipschitz"` (the paper's open-loop radii from `L_fd`) or
 #: `"feedback"` (the tube of an ancillary feedback, `etmpc_gym.mpc.tube`; discrete time only).
 TIGHTENINGS = ("lipschitz", "feedback")
@@ -82,7 +84,7 @@ class MPCSettings:
         feedback_input_fraction: Size of `U_R` relative to `U` about its centre, in `(0, 1]`: one number
             or a tuple with one per joint.
         disturbance_target: One of `DISTURBANCE_TARGETS` (the columns of `E` in the feedback tube).
-        constants_region: One of `REGIONS`.
+        constants_region: One of `CONSTANTS_REGIONS`.
         constants_samples: Samples for the constants and the terminal set (>= 10).
         safety_factor: Factor (>= 1) on the sampled Lipschitz estimates.
         seed: Seed of the sampling (the constants are deterministic given it).
@@ -145,7 +147,7 @@ class MPCSettings:
             raise ValueError(f"terminal must be one of {TERMINALS}, got {self.terminal!r}")
         if not (math.isfinite(self.disturbance_bound) and self.disturbance_bound >= 0):
             raise ValueError(f"disturbance_bound must be finite and >= 0, got {self.disturbance_bound!r}")
-        if self.time_model not in ("discrete", "continuous"):
+        if self.time_model not in TIME_MODELS:
             raise ValueError(f"time_model must be 'discrete' or 'continuous', got {self.time_model!r}")
         if not (0 < self.max_tightening < 1):
             raise ValueError(f"max_tightening must be in (0, 1), got {self.max_tightening!r}")
@@ -174,8 +176,10 @@ class MPCSettings:
             raise ValueError(
                 f"disturbance_target must be one of {DISTURBANCE_TARGETS}, got {self.disturbance_target!r}"
             )
-        if self.constants_region not in REGIONS:
-            raise ValueError(f"constants_region must be one of {REGIONS}, got {self.constants_region!r}")
+        if self.constants_region not in CONSTANTS_REGIONS:
+            raise ValueError(
+                f"constants_region must be one of {CONSTANTS_REGIONS}, got {self.constants_region!r}"
+            )
         if not (isinstance(self.constants_samples, int | np.integer) and self.constants_samples >= 10):
             raise ValueError(f"constants_samples must be an integer >= 10, got {self.constants_samples!r}")
         if not (math.isfinite(self.safety_factor) and self.safety_factor >= 1):

@@ -47,7 +47,7 @@ import casadi as ca
 import numpy as np
 import pinocchio as pin
 
-__all__ = ["continuous_dynamics", "forward_dynamics", "rk4_step"]
+__all__ = ["compact_rk4_step", "continuous_dynamics", "forward_dynamics", "rk4_step"]
 
 _REVOLUTE_AXES = {
     "JointModelRX": (1.0, 0.0, 0.0),
@@ -386,9 +386,30 @@ def rk4_step(f: ca.Function, dt: float, substeps: int = 1, name: str = "F") -> c
     h = dt / int(substeps)
     x = x0
     for _ in range(int(substeps)):
-        k1 = f(x, u)
-        k2 = f(x + h / 2 * k1, u)
-        k3 = f(x + h / 2 * k2, u)
-        k4 = f(x + h * k3, u)
-        x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        x = _rk4(f, x, u, h)
     return ca.Function(name, [x0, u], [x], ["x", "u"], ["x_next"])
+
+
+def compact_rk4_step(f: ca.Function, dt: float) -> ca.Function:
+    """The RK4 step of `rk4_step(f, dt)` in MX over four calls of `f`, for compact generated code.
+
+    `f` is wrapped with `jac_penalty = 0`, so CasADi differentiates its calls through its full Jacobian
+    (one small SX function) instead of forward sweeps through the articulated-body expression: the NLP's
+    generated code shrinks about tenfold on a 6-7 DoF arm (7 MB -> 0.8 MB of C on UR5). The NMPC's
+    horizon, the per-goal terminal design and the hold law's candidate all predict with it.
+    """
+    x_sx = ca.SX.sym("x", f.sparsity_in(0))
+    u_sx = ca.SX.sym("u", f.sparsity_in(1))
+    f_jac = ca.Function("f_jac", [x_sx, u_sx], [f(x_sx, u_sx)], ["x", "u"], ["xdot"], {"jac_penalty": 0})
+    x = ca.MX.sym("x", f.sparsity_in(0))
+    u = ca.MX.sym("u", f.sparsity_in(1))
+    return ca.Function("F_chain", [x, u], [_rk4(f_jac, x, u, dt)], ["x", "u"], ["x_next"])
+
+
+def _rk4(f: ca.Function, x: ca.SX | ca.MX, u: ca.SX | ca.MX, h: float) -> ca.SX | ca.MX:
+    """One classic RK4 step `x + h/6 (k1 + 2 k2 + 2 k3 + k4)` of `xdot = f(x, u)`: the one formula of both."""
+    k1 = f(x, u)
+    k2 = f(x + h / 2 * k1, u)
+    k3 = f(x + h / 2 * k2, u)
+    k4 = f(x + h * k3, u)
+    return x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)

@@ -202,7 +202,7 @@ def design_ancillary(
     nx, nu = 2 * nq, F.size1_in(1)
     A_star = pd_error_dynamics(nq, dt, omega, zeta)
     weight = np.diag(np.r_[np.full(nq, omega**2), np.ones(nq)])
-    from etmpc_gym.mpc.terminal import _lyap_discrete
+    from etmpc_gym.mpc.riccati import lyap_discrete as _lyap_discrete
 
     P = _lyap_discrete(A_star, weight)
     P_half, P_inv_half = _sqrtm(P)

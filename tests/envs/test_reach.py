@@ -12,9 +12,11 @@ import etmpc_gym
 from etmpc_gym.dynamics import Plant
 from etmpc_gym.envs.reach import ReachEnv, ReachTriggerEnv
 from etmpc_gym.errors import GuaranteeWarning
+from etmpc_gym.mpc.goal_design import GoalTerminalDesign
+from etmpc_gym.mpc.levels import inv_sqrt as _inv_sqrt
+from etmpc_gym.mpc.levels import unit_samples as _unit_samples
 from etmpc_gym.mpc.nmpc import RobustNMPC
 from etmpc_gym.mpc.settings import MPCSettings
-from etmpc_gym.mpc.terminal import GoalTerminalDesign, _inv_sqrt, _unit_samples
 from etmpc_gym.robots import load_robot
 
 

@@ -1,4 +1,4 @@
-"""Tests for the estimated constants and their cache (`etmpc_gym.mpc.constants`)."""
+"""Tests for the estimated constants (`etmpc_gym.mpc.constants`) and their disk cache (`etmpc_gym.cache`)."""
 
 from __future__ import annotations
 
@@ -13,29 +13,23 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from two_link_problem import DT, problem
 
-from etmpc_gym.cache import CacheWarning, remove_entry, write_atomic
-from etmpc_gym.mpc.constants import (
-    Constants,
-    cache_path,
-    cached_constants,
-    estimate_constants,
-    geometric_sum,
-)
+from etmpc_gym.cache import CacheWarning, cached_constants, constants_path, remove_entry, write_atomic
+from etmpc_gym.mpc.constants import Constants, estimate_constants, geometric_sum
 from etmpc_gym.mpc.terminal import continuous_terminal, discrete_terminal
 
 
 @cache
 def setup():
-    robot, cost, f, F, args = problem()
-    td = discrete_terminal(F, *args)
-    tc = continuous_terminal(f, *args, dt=DT)
-    return robot, cost, f, F, args, td, tc
+    robot, cost, f, F, ocp = problem()
+    td = discrete_terminal(ocp)
+    tc = continuous_terminal(ocp)
+    return robot, cost, f, F, ocp, td, tc
 
 
 @cache
 def constants(region: str = "box") -> Constants:
-    _, _, f, F, args, td, tc = setup()
-    return estimate_constants(f, F, *args, td, tc, region=region, samples=1000)
+    _, _, _, _, ocp, td, tc = setup()
+    return estimate_constants(ocp, td, tc, region=region, samples=1000)
 
 
 def simple(**changes) -> Constants:
@@ -87,17 +81,17 @@ def test_box_cost_lipschitz_is_the_vertex_maximum():
 
 
 def test_samples_region():
-    robot, cost, f, F, args, td, _ = setup()
+    robot, cost, _, _, ocp, td, _ = setup()
     rng = np.random.default_rng(5)
     states = cost.x_goal + 0.05 * rng.standard_normal((50, robot.nx))
     inputs = cost.u_goal + rng.standard_normal((50, robot.nu))
-    k = estimate_constants(f, F, *args, td, region="samples", states=states, inputs=inputs)
+    k = estimate_constants(ocp, td, region="samples", states=states, inputs=inputs)
     assert k.samples == 50 and math.isnan(k.L_E)
     assert 1 <= k.L_fd < constants("terminal").L_fd * 1.5
     with pytest.raises(ValueError, match="states"):
-        estimate_constants(f, F, *args, td, region="samples")
+        estimate_constants(ocp, td, region="samples")
     with pytest.raises(ValueError, match="inputs"):
-        estimate_constants(f, F, *args, td, region="samples", states=states, inputs=inputs[:3])
+        estimate_constants(ocp, td, region="samples", states=states, inputs=inputs[:3])
 
 
 @settings(max_examples=25, deadline=None)
@@ -137,7 +131,11 @@ def test_L_fd_bounds_difference_quotients_on_phi():
     diff = np.array(Fm(x1.T, u.T) - Fm(x2.T, u.T)).T
     ratio = np.linalg.norm(diff, axis=1) / np.linalg.norm(x1 - x2, axis=1)
     assert np.all(ratio <= k.L_fd)
-    assert cost is not None
+    # The pairs lie in Phi about the cost's goal, and the estimate is no vacuous bound: the largest
+    # sampled quotient (1.18 here) reaches more than half of it (1.52).
+    np.testing.assert_array_equal(td.x_goal, cost.x_goal)
+    assert np.all(td.V(x1) <= td.alpha * (1 + 1e-9))
+    assert ratio.max() > 0.5 * k.L_fd
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -269,21 +267,19 @@ def test_method_argument_validation():
 
 
 def test_estimate_validation():
-    _, _, f, F, args, td, tc = setup()
+    _, _, _, _, ocp, td, tc = setup()
     with pytest.raises(ValueError, match="region"):
-        estimate_constants(f, F, *args, td, region="bad")
+        estimate_constants(ocp, td, region="bad")
     with pytest.raises(ValueError, match="safety_factor"):
-        estimate_constants(f, F, *args, td, safety_factor=0.5)
+        estimate_constants(ocp, td, safety_factor=0.5)
     with pytest.raises(ValueError, match="terminal_d"):
-        estimate_constants(f, F, *args, tc)
+        estimate_constants(ocp, tc)
     with pytest.raises(ValueError, match="terminal_c"):
-        estimate_constants(f, F, *args, td, td)
+        estimate_constants(ocp, td, td)
     with pytest.raises(ValueError, match="samples"):
-        estimate_constants(f, F, *args, td, samples=0)
+        estimate_constants(ocp, td, samples=0)
     with pytest.raises(ValueError, match="only used with region='samples'"):
-        estimate_constants(f, F, *args, td, states=np.zeros((2, 4)))
-    with pytest.raises(ValueError, match="Q must be"):
-        estimate_constants(f, F, np.eye(3), *args[1:], td)
+        estimate_constants(ocp, td, states=np.zeros((2, 4)))
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -301,7 +297,7 @@ def test_cache_round_trip(tmp_path, monkeypatch):
         return simple(L_E=math.nan)
 
     first = cached_constants(key, compute)
-    path = cache_path(key)
+    path = constants_path(key)
     assert path.is_file() and path.parent == tmp_path / "constants"
     second = cached_constants(dict(reversed(list(key.items()))), compute)  # key order does not matter
     assert len(calls) == 1
@@ -316,7 +312,7 @@ def test_cache_corrupt_file_recomputed(tmp_path, monkeypatch):
     monkeypatch.setenv("ETMPC_GYM_CACHE", str(tmp_path))
     key = {"robot": "two_link"}
     cached_constants(key, simple)
-    path = cache_path(key)
+    path = constants_path(key)
     path.write_text("{not json")
     calls = []
 

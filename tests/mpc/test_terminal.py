@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from functools import cache
 
 import casadi as ca
@@ -10,15 +11,8 @@ import numpy as np
 import pytest
 from two_link_problem import DT, problem
 
-from etmpc_gym.mpc.terminal import (
-    TerminalIngredients,
-    care_residual,
-    continuous_terminal,
-    dare_residual,
-    discrete_terminal,
-    solve_care,
-    solve_dare,
-)
+from etmpc_gym.mpc.riccati import solve_dare
+from etmpc_gym.mpc.terminal import TerminalIngredients, continuous_terminal, discrete_terminal
 
 
 def setup():
@@ -27,14 +21,12 @@ def setup():
 
 @cache
 def terminal_d(tightening: float = 0.0) -> TerminalIngredients:
-    _, _, _, F, args = setup()
-    return discrete_terminal(F, *args, tightening=tightening)
+    return discrete_terminal(setup()[4], tightening=tightening)
 
 
 @cache
 def terminal_c() -> TerminalIngredients:
-    _, _, f, _, args = setup()
-    return continuous_terminal(f, *args, dt=DT)
+    return continuous_terminal(setup()[4])
 
 
 def linearise(fun, x, u):
@@ -54,60 +46,6 @@ def phi_samples(terminal, n, seed, shell_fraction=0.5):
     w, v = np.linalg.eigh(terminal.P)
     p_inv_sqrt = (v / np.sqrt(w)) @ v.T
     return terminal.x_goal + (g * radii[:, None]) @ p_inv_sqrt.T * math.sqrt(terminal.alpha)
-
-
-# ---------------------------------------------------------------------------------------------------------
-# Riccati equations
-# ---------------------------------------------------------------------------------------------------------
-
-
-def test_dare_solution_and_gain():
-    _, cost, _, F, _ = setup()
-    A, B = linearise(F, cost.x_goal, cost.u_goal)
-    P, K = solve_dare(A, B, cost.Q, cost.R)
-    assert dare_residual(A, B, cost.Q, cost.R, P) < 1e-9
-    assert np.allclose(P, P.T)
-    assert np.linalg.eigvalsh(P).min() > 0
-    assert np.abs(np.linalg.eigvals(A + B @ K)).max() < 1
-    assert np.allclose(K, -np.linalg.solve(cost.R + B.T @ P @ B, B.T @ P @ A))
-
-
-def test_care_solution_and_gain():
-    _, cost, f, _, _ = setup()
-    A, B = linearise(f, cost.x_goal, cost.u_goal)
-    P, K = solve_care(A, B, cost.Q, cost.R)
-    assert care_residual(A, B, cost.Q, cost.R, P) < 1e-9
-    assert np.linalg.eigvalsh(P).min() > 0
-    assert np.linalg.eigvals(A + B @ K).real.max() < 0
-    assert np.allclose(K, -np.linalg.solve(cost.R, B.T @ P))
-
-
-def test_riccati_matches_scipy():
-    linalg = pytest.importorskip("scipy.linalg")
-    rng = np.random.default_rng(3)
-    A = rng.standard_normal((5, 5))
-    B = rng.standard_normal((5, 2))
-    Q, R = np.eye(5), np.diag([1.0, 2.0])
-    Pd, _ = solve_dare(A, B, Q, R)
-    Pc, _ = solve_care(A, B, Q, R)
-    assert np.allclose(Pd, linalg.solve_discrete_are(A, B, Q, R), rtol=1e-8)
-    assert np.allclose(Pc, linalg.solve_continuous_are(A, B, Q, R), rtol=1e-8)
-
-
-def test_unstabilisable_pair_rejected():
-    A = np.diag([1.5, 0.5])  # the unstable first mode is not actuated
-    B = np.array([[0.0], [1.0]])
-    with pytest.raises(ValueError, match="stabilisable"):
-        solve_dare(A, B, np.eye(2), np.eye(1))
-    with pytest.raises(ValueError, match="stabilisable"):
-        solve_care(np.diag([1.0, -1.0]), B, np.eye(2), np.eye(1))
-
-
-def test_riccati_bad_data_rejected():
-    with pytest.raises(ValueError, match="positive definite"):
-        solve_dare(np.eye(2), np.eye(2), -np.eye(2), np.eye(2))
-    with pytest.raises(ValueError, match="B must have shape"):
-        solve_care(np.eye(2), np.eye(3), np.eye(2), np.eye(3))
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -169,16 +107,16 @@ def test_continuous_terminal_conditions_on_fresh_samples():
 
 
 def test_deterministic_given_seed():
-    _, _, _, F, args = setup()
-    a = discrete_terminal(F, *args, seed=4, samples=500)
-    b = discrete_terminal(F, *args, seed=4, samples=500)
+    ocp = setup()[4]
+    a = discrete_terminal(ocp, seed=4, samples=500)
+    b = discrete_terminal(ocp, seed=4, samples=500)
     assert a.alpha == b.alpha and a.alpha_v == b.alpha_v
     assert np.array_equal(a.P, b.P)
 
 
 def test_cost_scale_scales_riccati():
-    _, cost, _, F, args = setup()
-    scaled = discrete_terminal(F, *args, cost_scale=DT, samples=500)
+    _, cost, _, F, ocp = setup()
+    scaled = discrete_terminal(ocp, cost_scale=DT, samples=500)
     A, B = linearise(F, cost.x_goal, cost.u_goal)
     P, _ = solve_dare(A, B, DT * cost.Q, DT * cost.R)
     assert np.allclose(scaled.P, 1.5 * P)
@@ -186,11 +124,10 @@ def test_cost_scale_scales_riccati():
 
 def test_decrease_binding_for_loose_boxes():
     """With loose boxes the nonlinear decrease, not a box, limits alpha, and it still holds on Phi."""
-    robot, cost, _, F, _ = setup()
+    robot, cost, _, F, ocp = setup()
     x_min, x_max, u_min, u_max = 10 * robot.x_min, 10 * robot.x_max, 100 * robot.u_min, 100 * robot.u_max
-    term = discrete_terminal(
-        F, cost.Q, cost.R, cost.x_goal, cost.u_goal, x_min, x_max, u_min, u_max, samples=1000
-    )
+    loose = replace(ocp, x_min=x_min, x_max=x_max, u_min=u_min, u_max=u_max)
+    term = discrete_terminal(loose, samples=1000)
     # level allowed by the boxes alone (support function of the ellipsoid)
     p_inv = np.linalg.inv(term.P)
     room_x = np.minimum(x_max - cost.x_goal, cost.x_goal - x_min)
@@ -208,9 +145,7 @@ def test_decrease_binding_for_loose_boxes():
     assert np.all(term.V(X_next) - term.V(X) <= -stage + 1e-12)
     assert np.all(term.V(X_next) <= term.alpha_v)
     # a larger inflation leaves more room for the nonlinear remainder: a larger set (in state space)
-    wider = discrete_terminal(
-        F, cost.Q, cost.R, cost.x_goal, cost.u_goal, x_min, x_max, u_min, u_max, samples=1000, inflation=3.0
-    )
+    wider = discrete_terminal(loose, samples=1000, inflation=3.0)
     assert wider.alpha / 3.0 > term.alpha / 1.5
 
 
@@ -239,21 +174,8 @@ def test_lipschitz_of_v():
     ],
 )
 def test_discrete_terminal_bad_input(kwargs, match):
-    _, _, _, F, args = setup()
     with pytest.raises(ValueError, match=match):
-        discrete_terminal(F, *args, **kwargs)
-
-
-def test_bad_shapes_rejected():
-    robot, cost, f, F, args = setup()
-    with pytest.raises(ValueError, match=r"Q must be \(4, 4\) or a diagonal of length 4, got shape \(3, 3\)"):
-        discrete_terminal(F, np.eye(3), *args[1:])
-    with pytest.raises(ValueError, match="u_goal must lie"):
-        discrete_terminal(F, cost.Q, cost.R, cost.x_goal, robot.u_max * 2, *args[4:])
-    with pytest.raises(ValueError, match="dt"):
-        continuous_terminal(f, *args, dt=0.0)
-    with pytest.raises(ValueError, match="casadi.Function"):
-        discrete_terminal(lambda x, u: x, *args)
+        discrete_terminal(setup()[4], **kwargs)
 
 
 def test_ingredients_validation():

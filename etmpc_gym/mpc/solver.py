@@ -1,0 +1,252 @@
+"""The OCP solver (acados' "OCP solver"): the NLP's solvers, the warm start, and one solve -> `Plan`.
+
+`OCPSolver(problem, settings, terminal, ...)` transcribes the OCP (`etmpc_gym.mpc.transcription`), builds
+its solvers (`etmpc_gym.mpc.backends`: the compiled full-step SQP, the real-time iteration, the
+interpreted retry with a line search) and solves from a measured state, warm-started from the previous
+solution shifted by the steps elapsed, primal and dual (padded with the local controller). A solve that
+fails is retried: a failed real-time step with a full solve, a failed full-step SQP with a line search. A
+failed solve never raises: `Plan.success` is `False` and `Plan.status` says why.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from etmpc_gym.mpc.backends import make_rti, make_solver
+from etmpc_gym.mpc.problem import OCPProblem
+from etmpc_gym.mpc.settings import MPCSettings
+from etmpc_gym.mpc.transcription import transcribe
+
+__all__ = ["OCPSolver", "Plan"]
+
+# sqpmethod statuses that still leave a usable iterate when it is feasible (checked in `solve`): at a
+# converged point the step can shrink below its floor.
+_ACCEPTABLE = ("Search_Direction_Becomes_Too_Small",)
+
+
+@dataclass(frozen=True, eq=False)
+class Plan:
+    """The result of one solve.
+
+    Attributes:
+        u: Planned inputs `u*(k+i | k)`, shape `(N, nu)`.
+        x: Predicted states `xhat(k+i | k)`, shape `(N + 1, nx)`; `x[0]` is the measured state.
+        cost: Optimal cost `J_N*` (NaN if the solve failed before producing an iterate).
+        success: Whether the solver converged (a real-time iteration counts as converged when its QP
+            was solved).
+        status: The solver's return status, or the reason of a failure.
+        iterations: Solver iterations.
+        wall_time: Wall time of the `solve` call in seconds (Python overhead included).
+        solver_time: The solver's own time in seconds.
+    """
+
+    u: np.ndarray
+    x: np.ndarray
+    cost: float
+    success: bool
+    status: str
+    iterations: int
+    wall_time: float
+    solver_time: float
+
+    @property
+    def horizon(self) -> int:
+        """Number of planned inputs `N`."""
+        return int(self.u.shape[0])
+
+
+class OCPSolver:
+    """The NLP of the OCP, its solvers and the warm start.
+
+    Args:
+        problem: The OCP (dynamics, weights, goal, state box).
+        settings: The settings (horizon, backend, QP solver, tolerances, RTI, compile, parametric).
+        terminal: Terminal ingredients of the design (`P`, `alpha_v`).
+        state_radii: Per-coordinate shrink of `X` for every `x_j`, `(N + 1, nx)`.
+        input_radii: Per-joint shrink of the input box for every `u_j`, `(N + 1, nu)`.
+        u_lower: Lower corner of the input box before its tightening.
+        u_upper: Its upper corner.
+        local_control: `h(x)` clipped into U, which pads a shifted warm start.
+
+    Attributes:
+        bounds: The bounds (and the runtime parameter) written into the solvers at every solve; change
+            its entries in place to move the goal or the terminal level.
+        x_index: Indices of `x_0..x_N` in the NLP's variables, `(N + 1, nx)`.
+        u_index: Indices of `u_0..u_{N-1}`, `(N, nu)`.
+        u_guess: The inputs of a cold start, `(N, nu)`.
+        solver: The main solver; `rti`: the real-time iteration (or `None`); `fallback`: the retry with
+            a line search (`"sqp"` only, else `None`).
+        build_log: What the compiled build did (`etmpc_gym.mpc.compiled`); empty when interpreted.
+        build_time: Seconds spent building the solvers.
+    """
+
+    def __init__(
+        self,
+        problem: OCPProblem,
+        settings: MPCSettings,
+        terminal: Any,
+        state_radii: np.ndarray,
+        input_radii: np.ndarray,
+        u_lower: np.ndarray,
+        u_upper: np.ndarray,
+        local_control: Callable[[np.ndarray], np.ndarray],
+    ) -> None:
+        s = settings
+        self.problem, self.settings, self._local_control = problem, settings, local_control
+        tr = transcribe(problem, s, terminal, state_radii, input_radii, u_lower, u_upper)
+        self.x_index, self.u_index, self.bounds = tr.x_index, tr.u_index, tr.bounds
+        self._n_w, self._n_g, self._cost_fn = tr.n_w, tr.n_g, tr.objective
+        self.u_guess = np.tile(problem.u_goal, (s.horizon, 1))
+        start = time.perf_counter()
+        self.solver, self.build_log = make_solver(tr, problem, s, terminal.P, s.max_iter, fast=True)
+        self.rti = make_rti(tr, problem, s, terminal.P) if s.real_time_iteration else None
+        # Full steps (no line search) make warm solves one iteration long; when that fails, the same
+        # problem is retried with a line search (interpreted: it is rarely needed).
+        self.fallback = None
+        if s.backend == "sqp":
+            self.fallback = make_solver(tr, problem, s, terminal.P, s.max_iter, fast=False)[0]
+        self.build_time = time.perf_counter() - start
+        self._warm: dict[str, np.ndarray] | None = None
+
+    def reset(self) -> None:
+        """Forget the warm start (the next solve is cold)."""
+        self._warm = None
+
+    def solve(self, x: np.ndarray, *, shift: int = 1, warm_start: bool = True) -> Plan:
+        """Solve the OCP from the measured state `x` (see `RobustNMPC.solve`)."""
+        start = time.perf_counter()
+        x = np.asarray(x, dtype=float)
+        nx = self.problem.nx
+        if x.shape != (nx,):
+            raise ValueError(f"x must have shape ({nx},), got {x.shape}")
+        if not np.all(np.isfinite(x)):
+            return self._failed(x, "non-finite state", start)
+        warm = warm_start and self._warm is not None
+        guess = self._initial_guess(x, shift if warm_start else None)
+        solver = self.rti if (self.rti is not None and warm) else self.solver
+        x0_index = self.x_index[0]
+        try:
+            stats, solver_time = solver.solve(guess, self.bounds, x0_index, x)
+            success, status = self._judge(solver, stats)
+            if not success and solver is self.rti:  # the step's QP failed: a full solve
+                stats, more = self.solver.solve(guess, self.bounds, x0_index, x)
+                solver_time += more
+                solver = self.solver
+                success, status = self._judge(solver, stats)
+            if not success and self.fallback is not None and solver is not self.rti:
+                stats, more = self.fallback.solve(guess, self.bounds, x0_index, x)
+                solver_time += more
+                solver = self.fallback
+                success, status = self._judge(solver, stats)
+        except RuntimeError as err:  # CasADi raises on evaluation errors (e.g. NaN in the dynamics)
+            return self._failed(x, f"solver error: {err}", start)
+        w = solver.outputs["x"].copy()
+        if not np.all(np.isfinite(w)):
+            return self._failed(x, f"non-finite iterate ({status})", start)
+        if success:
+            self._warm = {
+                "w": w,
+                "lam_x": solver.outputs["lam_x"].copy(),
+                "lam_g": solver.outputs["lam_g"].copy(),
+            }
+        else:
+            self._warm = None
+        x_plan = w[self.x_index]
+        x_plan[0] = x
+        return Plan(
+            u=w[self.u_index],
+            x=x_plan,
+            cost=float(solver.outputs["f"][0]),
+            success=success,
+            status=status,
+            iterations=int(stats.get("iter_count", 0)),
+            wall_time=time.perf_counter() - start,
+            solver_time=solver_time,
+        )
+
+    def objective(self, plan: Plan) -> float:
+        """`J_N` of a plan (its own inputs and predicted states)."""
+        w = np.empty(self._n_w)
+        w[self.x_index] = plan.x
+        w[self.u_index] = plan.u
+        return float(self._cost_fn(w, self.bounds.get("p", [])))
+
+    def state_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """The tightened state boxes `X_j`, `j = 0..N` (`X` itself at `j = 0`), `(N + 1, nx)` each."""
+        lower = self.bounds["lbx"][self.x_index].copy()
+        upper = self.bounds["ubx"][self.x_index].copy()
+        lower[0], upper[0] = self.problem.x_min, self.problem.x_max
+        return lower, upper
+
+    def _judge(self, solver: Any, stats: dict[str, Any]) -> tuple[bool, str]:
+        status = str(stats.get("return_status", "unknown"))
+        success = bool(stats.get("success", False))
+        if solver is self.rti:
+            return success, status  # the step's QP solved: its iterate is the plan
+        if not success and self.settings.backend == "sqp" and status in _ACCEPTABLE:
+            success = self._feasible(solver.outputs["g"], solver.outputs["x"])
+        return success, status
+
+    def _feasible(self, g: np.ndarray, w: np.ndarray, tol: float = 1e-6) -> bool:
+        b = self.bounds
+        inside = (w >= b["lbx"] - tol) & (w <= b["ubx"] + tol)
+        inside[self.x_index[0]] = True  # fixed to the measurement at every solve
+        return bool(np.all(g >= b["lbg"] - tol) and np.all(g <= b["ubg"] + tol) and np.all(inside))
+
+    def _failed(self, x: np.ndarray, reason: str, start: float) -> Plan:
+        n = self.settings.horizon
+        self._warm = None
+        return Plan(
+            u=self.u_guess.copy(),
+            x=np.tile(x, (n + 1, 1)),
+            cost=math.nan,
+            success=False,
+            status=reason,
+            iterations=0,
+            wall_time=time.perf_counter() - start,
+            solver_time=0.0,
+        )
+
+    def _initial_guess(self, x: np.ndarray, shift: int | None) -> dict[str, np.ndarray]:
+        n, nx, nu = self.settings.horizon, self.problem.nx, self.problem.nu
+        if shift is None or self._warm is None:
+            w = np.empty(self._n_w)
+            w[self.x_index] = x
+            w[self.u_index] = self.u_guess
+            return {"x0": w, "lam_x0": np.zeros(self._n_w), "lam_g0": np.zeros(self._n_g)}
+        shift = int(min(max(shift, 0), n))
+        old = self._warm["w"]
+        x_old, u_old = old[self.x_index], old[self.u_index]
+        x_new = np.empty_like(x_old)
+        u_new = np.empty_like(u_old)
+        x_new[: n + 1 - shift] = x_old[shift:]
+        u_new[: n - shift] = u_old[shift:]
+        F = self.problem.F
+        for k in range(n - shift, n):  # pad with the terminal controller
+            u_new[k] = self._local_control(x_new[k])
+            x_new[k + 1] = np.asarray(F(x_new[k], u_new[k])).ravel()
+        x_new[0] = x
+        w = np.empty(self._n_w)
+        w[self.x_index] = x_new
+        w[self.u_index] = u_new
+        lam_x = _shift_multipliers(self._warm["lam_x"], shift, nx + nu)
+        n_gaps = n * nx
+        lam_g = self._warm["lam_g"].copy()
+        lam_g[:n_gaps] = _shift_multipliers(lam_g[:n_gaps], shift, nx)
+        return {"x0": w, "lam_x0": lam_x, "lam_g0": lam_g}
+
+
+def _shift_multipliers(lam: np.ndarray, shift: int, stride: int) -> np.ndarray:
+    """The multipliers of the stages shifted `shift` stages earlier (the tail keeps the old values)."""
+    if shift == 0:
+        return lam
+    shifted = lam.copy()
+    cut = shift * stride
+    shifted[: len(lam) - cut] = lam[cut:]
+    return shifted

@@ -1,0 +1,112 @@
+"""Tests for the OCP solver (`etmpc_gym.mpc.solver`, `etmpc_gym.mpc.backends`): warm start, RTI, QPs."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from etmpc_gym.dynamics import Plant
+from etmpc_gym.mpc.nmpc import RobustNMPC
+from etmpc_gym.robots import load_robot
+
+N_TEST = 15  # a short horizon keeps the tests fast; the benchmarks use N = 20
+
+
+@pytest.fixture(scope="module")
+def two_link():
+    return load_robot("two_link")
+
+
+@pytest.fixture(scope="module")
+def mpc(two_link) -> RobustNMPC:
+    return RobustNMPC(two_link, horizon=N_TEST)
+
+
+def test_warm_and_cold_solves_agree(mpc, two_link) -> None:
+    x = two_link.x_start
+    first = mpc.solve(x, warm_start=False)
+    x_next = first.x[1]
+    warm = mpc.solve(x_next, shift=1)
+    cold = mpc.solve(x_next, warm_start=False)
+    assert warm.success and cold.success
+    np.testing.assert_allclose(warm.u, cold.u, atol=1e-3 * two_link.tau_max.max())
+    assert math.isclose(warm.cost, cold.cost, rel_tol=1e-5)
+    assert warm.iterations <= cold.iterations
+
+
+def test_ipopt_backend_agrees_with_sqp(mpc, two_link) -> None:
+    reference = RobustNMPC(two_link, horizon=N_TEST, backend="ipopt")
+    a = mpc.solve(two_link.x_start, warm_start=False)
+    b = reference.solve(two_link.x_start, warm_start=False)
+    assert b.success, b.status
+    assert math.isclose(a.cost, b.cost, rel_tol=1e-4)
+
+
+def test_failures_are_reported_not_raised(two_link) -> None:
+    mpc = RobustNMPC(two_link, horizon=N_TEST, max_iter=1)
+    plan = mpc.solve(two_link.x_start, warm_start=False)
+    assert not plan.success and plan.status
+    nan_plan = mpc.solve(np.full(4, np.nan))
+    assert not nan_plan.success and "non-finite" in nan_plan.status
+    with pytest.raises(ValueError, match=r"shape \(4,\)"):
+        mpc.solve(np.zeros(3))
+
+
+def test_real_time_iteration(two_link) -> None:
+    rti = RobustNMPC(two_link, horizon=N_TEST, real_time_iteration=True)
+    first = rti.solve(two_link.x_start)
+    second = rti.solve(first.x[1])
+    assert first.success and second.success and second.iterations == 1
+    assert first.status == "Solve_Succeeded" and second.status == "RTI_Step"  # the first is a full solve
+    # The step's cost is the objective at its iterate (exact: the objective is quadratic).
+    assert second.cost == pytest.approx(rti.objective(second), rel=1e-12)
+
+
+def _closed_loop(mpc: RobustNMPC, robot, steps: int) -> tuple[float, np.ndarray]:
+    """Nominal closed loop from `x_start`: its cost `sum L dt` and the applied inputs."""
+    plant = Plant(robot.model, mpc.settings.dt)
+    x, total, inputs = np.array(robot.x_start, dtype=float), 0.0, []
+    for _ in range(steps):
+        plan = mpc.solve(x)
+        assert plan.success, plan.status
+        total += mpc.cost(x, plan.u[0]) * mpc.settings.dt
+        inputs.append(plan.u[0])
+        x = plant.nominal_step(x, plan.u[0])
+    return total, np.array(inputs)
+
+
+@pytest.mark.parametrize("rti", [False, True], ids=["sqp", "rti"])
+def test_hpipm_closed_loop_equals_qrqp(two_link, rti: bool) -> None:
+    reference = RobustNMPC(two_link, horizon=N_TEST, qp_solver="qrqp", real_time_iteration=rti)
+    structured = RobustNMPC(two_link, horizon=N_TEST, qp_solver="hpipm", real_time_iteration=rti)
+    cost_ref, u_ref = _closed_loop(reference, two_link, 60)
+    cost, u = _closed_loop(structured, two_link, 60)
+    assert cost == pytest.approx(cost_ref, rel=1e-6)
+    np.testing.assert_allclose(u, u_ref, atol=1e-4 * float(np.max(two_link.u_max)))
+
+
+def test_real_time_iteration_closed_loop_equals_full_sqp(two_link) -> None:
+    full, _ = _closed_loop(RobustNMPC(two_link, horizon=N_TEST, qp_solver="hpipm"), two_link, 60)
+    rti, _ = _closed_loop(
+        RobustNMPC(two_link, horizon=N_TEST, qp_solver="hpipm", real_time_iteration=True), two_link, 60
+    )
+    assert rti == pytest.approx(full, rel=1e-6)
+
+
+def test_real_time_iteration_falls_back_to_a_full_solve(two_link) -> None:
+    rti = RobustNMPC(two_link, horizon=N_TEST, real_time_iteration=True)
+    rti.solve(two_link.x_start)
+    far = np.array(two_link.x_goal, dtype=float)  # a jump the shifted warm start cannot follow in one step
+    rti._rti_solver.tol = -1.0  # every step "infeasible": the full solve must take over
+    plan = rti.solve(far)
+    assert plan.success and plan.status == "Solve_Succeeded"
+
+
+def test_compiled_and_interpreted_solvers_agree(mpc, two_link) -> None:
+    interpreted = RobustNMPC(two_link, horizon=N_TEST, compile=False)
+    a = mpc.solve(two_link.x_start, warm_start=False)
+    b = interpreted.solve(two_link.x_start, warm_start=False)
+    assert a.success and b.success
+    np.testing.assert_allclose(a.u, b.u, atol=1e-8)
