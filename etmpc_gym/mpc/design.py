@@ -3,7 +3,7 @@
 `design_robust(problem, settings, robot)` computes, from the problem and the settings,
 
 - the terminal ingredients (`etmpc_gym.mpc.terminal`) and, in continuous time, their continuous twin;
-- the constants of the paper (`etmpc_gym.mpc.constants`, cached on disk by `etmpc_gym.cache`);
+- the constants of the paper (`etmpc_gym.mpc.estimation`, cached on disk by `etmpc_gym.cache`);
 - the tightening: with `tightening="lipschitz"` the radii `r_j = gamma_d (L_fd^j - 1) / (L_fd - 1)`
   (discrete time, the derived form of the paper's `B_j`, docs/theory.md) or `r_j = gamma(j dt)` of (5)
   (continuous time), capped at `max_tightening` of the goal's margin, with the terminal set redone inside
@@ -26,7 +26,8 @@ from typing import Any
 import numpy as np
 
 from etmpc_gym.errors import GuaranteeWarning
-from etmpc_gym.mpc.constants import Constants, estimate_constants
+from etmpc_gym.mpc.constants import Constants
+from etmpc_gym.mpc.estimation import estimate_constants
 from etmpc_gym.mpc.problem import OCPProblem
 from etmpc_gym.mpc.settings import MPCSettings
 from etmpc_gym.mpc.terminal import TerminalIngredients, continuous_terminal, discrete_terminal

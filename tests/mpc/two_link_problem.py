@@ -1,12 +1,15 @@
-"""The 2-link arm's OCP problem, shared by the terminal, constants and level-set tests."""
+"""The 2-link arm's OCP problem, its terminal ingredients and constants, shared by the mpc tests."""
 
 from __future__ import annotations
 
 from functools import cache
 
 from etmpc_gym.cost import QuadraticCost
+from etmpc_gym.mpc.constants import Constants
+from etmpc_gym.mpc.estimation import estimate_constants
 from etmpc_gym.mpc.problem import OCPProblem
 from etmpc_gym.mpc.symbolic import continuous_dynamics, rk4_step
+from etmpc_gym.mpc.terminal import continuous_terminal, discrete_terminal
 from etmpc_gym.robots import load_robot
 
 DT = 0.05
@@ -23,3 +26,19 @@ def problem():
         f, F, cost.Q, cost.R, cost.x_goal, cost.u_goal, robot.x_min, robot.x_max, robot.u_min, robot.u_max, DT
     )
     return robot, cost, f, F, ocp
+
+
+@cache
+def setup():
+    """`problem()` and its discrete and continuous terminal ingredients."""
+    robot, cost, f, F, ocp = problem()
+    td = discrete_terminal(ocp)
+    tc = continuous_terminal(ocp)
+    return robot, cost, f, F, ocp, td, tc
+
+
+@cache
+def constants(region: str = "box") -> Constants:
+    """The constants over `region` (1000 samples)."""
+    _, _, _, _, ocp, td, tc = setup()
+    return estimate_constants(ocp, td, tc, region=region, samples=1000)
