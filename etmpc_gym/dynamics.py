@@ -26,6 +26,8 @@ from etmpc_gym._validation import positive_seconds
 
 __all__ = ["DEFAULT_CONTINUOUS_SUBSTEPS", "TIME_MODELS", "Plant"]
 
+#: Time models of the plant, and of the NMPC that predicts it (`MPCSettings.time_model`, the terminal
+#: ingredients' `time_model`).
 TIME_MODELS = ("discrete", "continuous")
 DEFAULT_CONTINUOUS_SUBSTEPS = 32
 
@@ -80,8 +82,9 @@ class Plant:
     def rk4(self, x: np.ndarray, u: np.ndarray, h: float, w: np.ndarray | None = None) -> np.ndarray:
         """One classic RK4 step of `dx/dt = f(x, u) + w` over `h` with `u` and `w` held constant.
 
-        The textbook `x + h/6 (k1 + 2 (k2 + k3) + k4)` with the stage slopes `k_i` (the CasADi twin of
-        `etmpc_gym.mpc` applies the same formula, so both agree to round-off). The arithmetic runs on
+        The textbook `x + h/6 (k1 + 2 (k2 + k3) + k4)` with the stage slopes `k_i`. The CasADi twin
+        (`etmpc_gym.mpc.symbolic`, the one symbolic RK4 of the NMPC) is the same method grouped as
+        `k1 + 2 k2 + 2 k3 + k4`, so both agree to round-off. The arithmetic runs on
         Python floats: for a few joints numpy's per-call overhead (about 1 µs an operation here) costs
         more than the arithmetic and than `pin.aba` itself; measured 23 µs against 32 µs with numpy on
         the 2-link arm, and no slower on the 7-DoF Panda.
