@@ -43,7 +43,7 @@ __all__ = [
     "unit_samples",
 ]
 
-# Hill climb for violations of the decrease (see `_decrease_level`).
+# Hill climb for violations of the decrease (see `decrease_level`).
 _CLIMB_STARTS = 32
 _CLIMB_PROPOSALS = 8
 _CLIMB_STEPS = 25
