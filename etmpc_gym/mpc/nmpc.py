@@ -123,9 +123,12 @@ class RobustNMPC:
             settings.dt,
         )
         self._design = design = design_robust(self.problem, settings, robot, self._cache_key())
-        for field in dataclasses.fields(design):
-            if field.name != "terminal_for_constants":
-                setattr(self, field.name, getattr(design, field.name))
+        self.terminal, self.terminal_continuous = design.terminal, design.terminal_continuous
+        self.constants, self.ancillary = design.constants, design.ancillary
+        self.radii, self.state_radii, self.input_radii = design.radii, design.state_radii, design.input_radii
+        self.u_lower, self.u_upper = design.u_lower, design.u_upper
+        self.robust_bound, self.robust_bound_fit = design.robust_bound, design.robust_bound_fit
+        self.robust_bound_terminal = design.robust_bound_terminal
         # The goal the design above was made for (the per-goal design is calibrated on it).
         self._nominal_goal = (self.cost.x_goal, self.cost.u_goal)
         self._nominal_terminal = self.terminal
