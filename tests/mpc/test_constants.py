@@ -1,41 +1,17 @@
-"""Tests for the estimated constants and their cache (`etmpc_gym.mpc.constants`)."""
+"""Tests for the constants' formulas (`etmpc_gym.mpc.constants`) and their disk cache (`etmpc_gym.cache`)."""
 
 from __future__ import annotations
 
 import json
 import math
 from dataclasses import replace
-from functools import cache
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
-from two_link_problem import DT, problem
+from two_link_problem import DT, constants, setup
 
-from etmpc_gym.cache import CacheWarning, remove_entry, write_atomic
-from etmpc_gym.mpc.constants import (
-    Constants,
-    cache_path,
-    cached_constants,
-    estimate_constants,
-    geometric_sum,
-)
-from etmpc_gym.mpc.terminal import continuous_terminal, discrete_terminal
-
-
-@cache
-def setup():
-    robot, cost, f, F, args = problem()
-    td = discrete_terminal(F, *args)
-    tc = continuous_terminal(f, *args, dt=DT)
-    return robot, cost, f, F, args, td, tc
-
-
-@cache
-def constants(region: str = "box") -> Constants:
-    _, _, f, F, args, td, tc = setup()
-    return estimate_constants(f, F, *args, td, tc, region=region, samples=1000)
+from etmpc_gym.cache import CacheWarning, cached_constants, constants_path, remove_entry, write_atomic
+from etmpc_gym.mpc.constants import Constants, geometric_sum
 
 
 def simple(**changes) -> Constants:
@@ -55,89 +31,6 @@ def simple(**changes) -> Constants:
         method="hand-made",
     )
     return replace(base, **changes)
-
-
-@pytest.mark.parametrize("region", ["box", "terminal"])
-def test_constants_finite_positive(region):
-    k = constants(region)
-    _, cost, _, _, _, td, tc = setup()
-    for name in ("L_f", "L_fd", "L_c", "L_F", "L_V", "L_E", "alpha_cost", "lambda_min_Q", "lambda_min_QR"):
-        value = getattr(k, name)
-        assert math.isfinite(value) and value > 0, name
-    assert k.L_fd >= 1
-    assert pytest.approx(2 * math.sqrt(td.alpha * np.linalg.eigvalsh(td.P).max())) == k.L_V
-    assert pytest.approx(2 * math.sqrt(tc.alpha * np.linalg.eigvalsh(tc.P).max())) == k.L_E
-    assert k.alpha_cost == pytest.approx(np.linalg.eigvalsh(cost.Q).min())
-    assert k.lambda_min_QR <= k.lambda_min_Q
-    assert k.L_c == k.L_F
-    assert k.omega == 2.0
-    assert k.region == region and "Estimates" in k.method
-
-
-def test_box_is_more_conservative_than_terminal():
-    assert constants("box").L_fd > constants("terminal").L_fd
-    assert constants("box").L_f > constants("terminal").L_f
-
-
-def test_box_cost_lipschitz_is_the_vertex_maximum():
-    robot, cost, *_ = setup()
-    corners = np.array(np.meshgrid(*zip(robot.x_min, robot.x_max, strict=True))).reshape(robot.nx, -1).T
-    expected = np.linalg.norm((corners - cost.x_goal) @ (2 * cost.Q).T, axis=1).max()
-    assert constants("box").L_c == pytest.approx(expected)
-
-
-def test_samples_region():
-    robot, cost, f, F, args, td, _ = setup()
-    rng = np.random.default_rng(5)
-    states = cost.x_goal + 0.05 * rng.standard_normal((50, robot.nx))
-    inputs = cost.u_goal + rng.standard_normal((50, robot.nu))
-    k = estimate_constants(f, F, *args, td, region="samples", states=states, inputs=inputs)
-    assert k.samples == 50 and math.isnan(k.L_E)
-    assert 1 <= k.L_fd < constants("terminal").L_fd * 1.5
-    with pytest.raises(ValueError, match="states"):
-        estimate_constants(f, F, *args, td, region="samples")
-    with pytest.raises(ValueError, match="inputs"):
-        estimate_constants(f, F, *args, td, region="samples", states=states, inputs=inputs[:3])
-
-
-@settings(max_examples=25, deadline=None)
-@given(st.integers(0, 2**31 - 1))
-def test_L_fd_bounds_difference_quotients_on_the_box(seed):
-    robot, _, _, F, *_ = setup()
-    k = constants("box")
-    rng = np.random.default_rng(seed)
-    n = 200
-    x1 = rng.uniform(robot.x_min, robot.x_max, (n, robot.nx))
-    # pairs at all scales: far apart and close together
-    x2 = x1 + rng.standard_normal((n, robot.nx)) * np.logspace(-4, 0, n)[:, None]
-    x2 = np.clip(x2, robot.x_min, robot.x_max)
-    u = rng.uniform(robot.u_min, robot.u_max, (n, robot.nu))
-    Fm = F.map(n)
-    diff = np.array(Fm(x1.T, u.T) - Fm(x2.T, u.T)).T
-    ratio = np.linalg.norm(diff, axis=1) / np.linalg.norm(x1 - x2, axis=1)
-    assert np.all(ratio <= k.L_fd)
-
-
-def test_L_fd_bounds_difference_quotients_on_phi():
-    _, cost, _, F, _, td, _ = setup()
-    k = constants("terminal")
-    rng = np.random.default_rng(8)
-    n = 500
-    w, v = np.linalg.eigh(td.P)
-    root = (v / np.sqrt(w)) @ v.T * math.sqrt(td.alpha)
-
-    def inside(m):
-        g = rng.standard_normal((m, td.nx))
-        g *= (rng.uniform(size=m) ** (1 / td.nx) / np.linalg.norm(g, axis=1))[:, None]
-        return td.x_goal + g @ root.T
-
-    x1, x2, xu = inside(n), inside(n), inside(n)
-    u = td.h(xu)
-    Fm = F.map(n)
-    diff = np.array(Fm(x1.T, u.T) - Fm(x2.T, u.T)).T
-    ratio = np.linalg.norm(diff, axis=1) / np.linalg.norm(x1 - x2, axis=1)
-    assert np.all(ratio <= k.L_fd)
-    assert cost is not None
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -268,24 +161,6 @@ def test_method_argument_validation():
         k.mu(1.0, -0.1)
 
 
-def test_estimate_validation():
-    _, _, f, F, args, td, tc = setup()
-    with pytest.raises(ValueError, match="region"):
-        estimate_constants(f, F, *args, td, region="bad")
-    with pytest.raises(ValueError, match="safety_factor"):
-        estimate_constants(f, F, *args, td, safety_factor=0.5)
-    with pytest.raises(ValueError, match="terminal_d"):
-        estimate_constants(f, F, *args, tc)
-    with pytest.raises(ValueError, match="terminal_c"):
-        estimate_constants(f, F, *args, td, td)
-    with pytest.raises(ValueError, match="samples"):
-        estimate_constants(f, F, *args, td, samples=0)
-    with pytest.raises(ValueError, match="only used with region='samples'"):
-        estimate_constants(f, F, *args, td, states=np.zeros((2, 4)))
-    with pytest.raises(ValueError, match="Q must be"):
-        estimate_constants(f, F, np.eye(3), *args[1:], td)
-
-
 # ---------------------------------------------------------------------------------------------------------
 # Cache
 # ---------------------------------------------------------------------------------------------------------
@@ -301,7 +176,7 @@ def test_cache_round_trip(tmp_path, monkeypatch):
         return simple(L_E=math.nan)
 
     first = cached_constants(key, compute)
-    path = cache_path(key)
+    path = constants_path(key)
     assert path.is_file() and path.parent == tmp_path / "constants"
     second = cached_constants(dict(reversed(list(key.items()))), compute)  # key order does not matter
     assert len(calls) == 1
@@ -316,7 +191,7 @@ def test_cache_corrupt_file_recomputed(tmp_path, monkeypatch):
     monkeypatch.setenv("ETMPC_GYM_CACHE", str(tmp_path))
     key = {"robot": "two_link"}
     cached_constants(key, simple)
-    path = cache_path(key)
+    path = constants_path(key)
     path.write_text("{not json")
     calls = []
 
