@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import logging
+import math
 from typing import Any
 
 import numpy as np
@@ -9,33 +11,64 @@ import numpy as np
 from etmpc_gym.mpc.nmpc import Plan, RobustNMPC
 from etmpc_gym.mpc.settings import MPCSettings
 
-__all__ = ["NMPCController"]
+__all__ = ["FALLBACKS", "NMPCController"]
+
+logger = logging.getLogger(__name__)
+
+#: What `NMPCController` applies after a failed solve (`NMPCController.last_fallback`), in order of
+#: preference: the last good plan's shifted input, the terminal controller inside the terminal set, the
+#: brake elsewhere.
+FALLBACKS = ("plan", "terminal", "brake")
 
 
 class NMPCController:
     """The reference periodic NMPC for `ManipulatorEnv`: one solve per control step.
 
     It has stable-baselines3's `predict` signature, so `evaluate_policy` and the benchmarks run it like
-    any policy. When a solve fails it applies the next input of the last successful plan, and once that
-    plan is used up the terminal controller `h(x)`; `last_plan` and `failures` tell what happened.
+    any policy. A failed solve's iterate is never applied; the controller falls back to, in order:
+
+    1. `"plan"`: the last successful plan's input for the steps elapsed since it was solved, `u*(m)`,
+       with `tightening="feedback"` plus the ancillary feedback on the deviation from its prediction,
+       `u*(m) + K_m (x - xhat(m))` (the tube's own candidate), while that plan lasts;
+    2. `"terminal"`: the terminal controller `h(x)`, only inside the terminal set `V(x) <= alpha_v`,
+       where it is designed to keep the state (far from the goal the LQR of the goal's linearisation
+       asks for the largest torques and flings the arm);
+    3. `"brake"`: elsewhere, the torque that holds the arm against gravity and Coriolis forces and
+       decelerates every joint with the time constant `brake_time`, `rnea(q, v, -v / brake_time)`.
+
+    Every fallback is clipped into U. `last_plan`, `last_fallback` (one of `FALLBACKS`, `None` after a
+    successful solve), `failures` and `fallbacks` (counts per kind) tell what happened, and each failure
+    is logged (`logging`, warning level) with the solver's status.
 
     Args:
         env: The torque environment (its robot, `dt`, time model and disturbance bound are read).
         settings: NMPC settings (the environment's `dt` and bound override theirs).
+        brake_time: Time constant (s, > 0) of the brake's deceleration.
         **overrides: Fields of `MPCSettings`.
     """
 
-    def __init__(self, env: Any, settings: MPCSettings | None = None, **overrides: Any) -> None:
+    def __init__(
+        self, env: Any, settings: MPCSettings | None = None, *, brake_time: float = 0.25, **overrides: Any
+    ) -> None:
+        if not (isinstance(brake_time, int | float) and math.isfinite(brake_time) and brake_time > 0):
+            raise ValueError(f"brake_time must be a finite number of seconds > 0, got {brake_time!r}")
         self.mpc = RobustNMPC.for_env(env, settings, **overrides)
+        self.brake_time = float(brake_time)
         self.last_plan: Plan | None = None
+        self.last_fallback: str | None = None
         self.failures = 0
+        self.fallbacks = dict.fromkeys(FALLBACKS, 0)
         self._fallback: Plan | None = None
+        self._fallback_gains: np.ndarray | None = None
         self._fallback_age = 0
+        self._data = self.mpc.robot.model.createData()
 
     def reset(self) -> None:
-        """Forget the warm start and the fallback plan (call at every episode start)."""
+        """Forget the warm start, the fallback plan and the counts (call at every episode start)."""
         self.mpc.reset()
-        self.last_plan, self._fallback, self._fallback_age, self.failures = None, None, 0, 0
+        self.last_plan, self.last_fallback, self._fallback, self._fallback_gains = None, None, None, None
+        self._fallback_age = self.failures = 0
+        self.fallbacks = dict.fromkeys(FALLBACKS, 0)
 
     def predict(
         self,
@@ -51,10 +84,43 @@ class NMPCController:
         plan = self.mpc.solve(x)
         self.last_plan = plan
         if plan.success:
-            self._fallback, self._fallback_age = plan, 0
+            self._fallback, self._fallback_gains, self._fallback_age = plan, None, 0
+            self.last_fallback = None
             return plan.u[0].copy(), state
         self.failures += 1
         self._fallback_age += 1
-        if self._fallback is not None and self._fallback_age < self._fallback.horizon:
-            return self._fallback.u[self._fallback_age].copy(), state
-        return self.mpc.local_control(x), state
+        kind, u = self._fall_back(x)
+        self.last_fallback = kind
+        self.fallbacks[kind] += 1
+        logger.warning("NMPC solve failed (%s): applying the %s fallback", plan.status, kind)
+        return u, state
+
+    def _fall_back(self, x: np.ndarray) -> tuple[str, np.ndarray]:
+        """The fallback after a failed solve at `x` (see the class docstring): its kind and input."""
+        robot, plan, m = self.mpc.robot, self._fallback, self._fallback_age
+        finite = bool(np.all(np.isfinite(x)))
+        if plan is not None and m < plan.horizon:
+            u = plan.u[m].copy()
+            if self.mpc.ancillary is not None and finite:
+                if self._fallback_gains is None:
+                    self._fallback_gains = self.mpc.ancillary_gains(plan.x, plan.u)
+                u = u + self._fallback_gains[m] @ (x - plan.x[m])
+            return "plan", np.clip(u, robot.u_min, robot.u_max)
+        if finite and self.mpc.terminal.contains(x):
+            return "terminal", self.mpc.local_control(x)
+        return "brake", self.brake(x)
+
+    def brake(self, x: np.ndarray) -> np.ndarray:
+        """`rnea(q, v, -v / brake_time)` clipped into U: hold against gravity, decelerate every joint.
+
+        With a non-finite measurement nothing state-dependent can be computed: the goal's input (the
+        gravity torque that holds the goal) is returned.
+        """
+        import pinocchio as pin
+
+        robot = self.mpc.robot
+        if not np.all(np.isfinite(x)):
+            return np.clip(self.mpc.cost.u_goal, robot.u_min, robot.u_max)
+        q, v = x[: robot.nq], x[robot.nq :]
+        tau = pin.rnea(robot.model, self._data, q, v, -v / self.brake_time)
+        return np.clip(np.asarray(tau, dtype=float), robot.u_min, robot.u_max)

@@ -233,6 +233,8 @@ class RobustNMPC:
             "samples": s.constants_samples,
             "seed": s.seed,
             "safety_factor": s.safety_factor,
+            "centre": cost.u_goal,  # U_R about the goal's gravity torque: symmetric feedback headroom
+            "cache": s.cache,
         }
         args = (self.F, robot.nq, s.dt, robot.x_min, robot.x_max, robot.u_min, robot.u_max, disturbed)
         anc = design_ancillary(*args, tube_radius=0.0, **design)

@@ -45,13 +45,33 @@ inputs are restricted to `U_R` tightened by the feedback's largest torque: the a
 
 from __future__ import annotations
 
+import json
+import logging
 import math
+import warnings
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import casadi as ca
 import numpy as np
 
-__all__ = ["AncillaryFeedback", "design_ancillary", "pd_error_dynamics"]
+from etmpc_gym._validation import finite_vector
+from etmpc_gym.cache import canonical, content_key, remove_entry, section, verified, write_atomic
+from etmpc_gym.errors import CacheWarning
+
+__all__ = [
+    "CACHE_FORMAT",
+    "AncillaryFeedback",
+    "ancillary_cache_path",
+    "cached_ancillary",
+    "design_ancillary",
+    "input_region",
+    "pd_error_dynamics",
+]
+
+_LOG = logging.getLogger(__name__)
 
 
 def pd_error_dynamics(nq: int, dt: float, omega: float, zeta: float) -> np.ndarray:
@@ -163,6 +183,8 @@ def design_ancillary(
     samples: int = 2000,
     seed: int = 0,
     safety_factor: float = 1.1,
+    centre: np.ndarray | None = None,
+    cache: bool = False,
 ) -> AncillaryFeedback:
     """Design the ancillary feedback and estimate its contraction rate (module docstring).
 
@@ -182,6 +204,9 @@ def design_ancillary(
         samples: Number of samples (>= 10).
         seed: Seed of the samples.
         safety_factor: Factor (>= 1) dividing the sampled contraction margin `1 - rho_sampled`.
+        centre: Centre of `U_R`, `(nu,)` (the NMPC passes the goal's input, its gravity torque); `None`
+            for the centre of `U`. A box that would leave `U` is shifted back inside it, keeping its size.
+        cache: Load the design from the disk cache, or compute and store it (`cached_ancillary`).
 
     Returns:
         The design.
@@ -199,6 +224,78 @@ def design_ancillary(
         )
     if not (math.isfinite(tube_radius) and tube_radius >= 0):
         raise ValueError(f"tube_radius must be finite and >= 0, got {tube_radius!r}")
+    u_lo, u_hi = input_region(u_min, u_max, fraction, centre)
+    problem = {
+        "nq": int(nq),
+        "dt": float(dt),
+        "x_min": np.asarray(x_min, dtype=float),
+        "x_max": np.asarray(x_max, dtype=float),
+        "u_lo": u_lo,
+        "u_hi": u_hi,
+        "disturbed": np.asarray(disturbed, dtype=int),
+        "omega": float(omega),
+        "zeta": float(zeta),
+        "tube_radius": float(tube_radius),
+        "samples": int(samples),
+        "seed": int(seed),
+        "safety_factor": float(safety_factor),
+    }
+    if not cache:
+        return _design(F, **problem)
+    # The key holds the RK4 map itself (its serialised expression graph: the model's every mass and
+    # length, dt, the integrator) and every argument of the design.
+    key = {"F": F.serialize().encode(), **problem}
+    return cached_ancillary(key, lambda: _design(F, **problem), F)
+
+
+def input_region(
+    u_min: np.ndarray, u_max: np.ndarray, fraction: float | np.ndarray, centre: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """`U_R`: the box of `fraction` times the size of `U = [u_min, u_max]` about `centre`, inside `U`.
+
+    Centred on the goal's input, the feedback's torque headroom is the same on both sides of where the
+    arm holds still (a shoulder holding its link against gravity has most of it on one side of U's
+    centre); a box that would leave `U` is shifted back inside it, keeping its size.
+
+    Args:
+        u_min: Lower corner of `U`.
+        u_max: Upper corner of `U`.
+        fraction: Size of `U_R` relative to `U`, in `(0, 1]`: one number or one per joint.
+        centre: Its centre, `(nu,)`; `None` for the centre of `U`.
+
+    Returns:
+        The lower and upper corners of `U_R`.
+
+    Raises:
+        ValueError: If `centre` has the wrong shape or is not finite.
+    """
+    u_min, u_max = np.asarray(u_min, dtype=float), np.asarray(u_max, dtype=float)
+    half = np.broadcast_to(np.asarray(fraction, dtype=float), u_min.shape) * (u_max - u_min) / 2
+    if centre is None:
+        middle = (u_min + u_max) / 2
+    else:
+        middle = np.clip(finite_vector(centre, u_min.size, "centre"), u_min + half, u_max - half)
+    return middle - half, middle + half
+
+
+def _design(
+    F: ca.Function,
+    *,
+    nq: int,
+    dt: float,
+    x_min: np.ndarray,
+    x_max: np.ndarray,
+    u_lo: np.ndarray,
+    u_hi: np.ndarray,
+    disturbed: np.ndarray,
+    omega: float,
+    zeta: float,
+    tube_radius: float,
+    samples: int,
+    seed: int,
+    safety_factor: float,
+) -> AncillaryFeedback:
+    """`design_ancillary` on the checked arguments, with `U_R = [u_lo, u_hi]` (never cached)."""
     nx, nu = 2 * nq, F.size1_in(1)
     A_star = pd_error_dynamics(nq, dt, omega, zeta)
     weight = np.diag(np.r_[np.full(nq, omega**2), np.ones(nq)])
@@ -207,8 +304,6 @@ def design_ancillary(
     P = _lyap_discrete(A_star, weight)
     P_half, P_inv_half = _sqrtm(P)
     gain = _gain_function(F, P, A_star)
-    centre, half = (u_min + u_max) / 2, (u_max - u_min) / 2
-    u_lo, u_hi = centre - fraction * half, centre + fraction * half
 
     z, v, e = ca.SX.sym("z", nx), ca.SX.sym("v", nu), ca.SX.sym("e", nx)
     K = gain(z, v)
@@ -233,7 +328,7 @@ def design_ancillary(
     if rho_sampled >= 1:
         raise ValueError(
             f"the ancillary feedback does not contract over X x U_R (sampled rate {rho_sampled:.4g} >= 1 "
-            f"with input_fraction={input_fraction}, omega={omega:g}, zeta={zeta:g}): lower "
+            f"over U_R = [{u_lo}, {u_hi}], omega={omega:g}, zeta={zeta:g}): lower "
             "feedback_input_fraction or change the gains"
         )
     rho = 1.0 - (1.0 - rho_sampled) / safety_factor
@@ -254,3 +349,91 @@ def design_ancillary(
         zeta=float(zeta),
         _gain=gain,
     )
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Cache
+# ----------------------------------------------------------------------------------------------------------
+
+#: Version of the cached design's file format; part of the key.
+CACHE_FORMAT = "etmpc_gym.ancillary/1"
+#: The design's arrays and numbers stored in the cache (the gain function is rebuilt from `F`, `P`, `A*`).
+_STORED = (
+    "P",
+    "A_star",
+    "rho",
+    "rho_sampled",
+    "disturbance_gain",
+    "state_spread",
+    "input_spread",
+    "u_lo",
+    "u_hi",
+    "omega",
+    "zeta",
+)
+
+
+def ancillary_cache_path(key_parts: Mapping[str, Any]) -> Path:
+    """The cache entry of the design for `key_parts`: `$ETMPC_GYM_CACHE/ancillary/<content key>.json`."""
+    return section("ancillary") / f"{content_key(CACHE_FORMAT, key_parts)}.json"
+
+
+def _from_record(data: Mapping[str, Any], F: ca.Function) -> AncillaryFeedback:
+    values = {name: data[name] for name in _STORED}
+    arrays = {k: np.array(v, dtype=float) for k, v in values.items() if isinstance(v, list)}
+    scalars = {k: float(v) for k, v in values.items() if not isinstance(v, list)}
+    nx = F.size1_in(0)
+    if arrays["P"].shape != (nx, nx) or arrays["A_star"].shape != (nx, nx) or len(scalars) != 5:
+        raise ValueError("the stored design does not fit the map's dimensions")
+    gain = _gain_function(F, arrays["P"], arrays["A_star"])
+    return AncillaryFeedback(**arrays, **scalars, _gain=gain)
+
+
+def cached_ancillary(
+    key_parts: Mapping[str, Any], compute: Callable[[], AncillaryFeedback], F: ca.Function
+) -> AncillaryFeedback:
+    """Load the design for `key_parts` from the disk cache, or compute and store it.
+
+    The entry (JSON, under the `ancillary` section of `etmpc_gym.cache`, named by the content key of
+    `key_parts` and `CACHE_FORMAT`) is read only after it matches its integrity record
+    (`etmpc_gym.cache.verified`); an entry that is damaged, unreadable or stored for another key is
+    deleted and recomputed with a `CacheWarning`. The write is atomic; a failed write only warns. The
+    gain function is not stored: it is rebuilt from `F` and the stored `P` and `A*` (a few tenths of a
+    second on a 6-DoF arm, against seconds for the sampled rate).
+
+    Args:
+        key_parts: JSON-like description of everything the design depends on.
+        compute: Called without arguments on a miss.
+        F: The RK4 map the design is for (to rebuild the gain function).
+
+    Returns:
+        The cached or freshly computed design.
+    """
+    key = canonical(key_parts)
+    path = ancillary_cache_path(key_parts)
+    if verified(path, "ancillary design", stacklevel=2):
+        try:
+            data = json.loads(path.read_text())
+            if data.get("format") != CACHE_FORMAT or data.get("key") != key:
+                raise ValueError("format or key mismatch")
+            design = _from_record(data["design"], F)
+        except (OSError, ValueError, KeyError, TypeError) as err:
+            remove_entry(path)
+            warnings.warn(
+                f"ignoring unreadable ancillary design cache {path} ({err}); recomputing",
+                CacheWarning,
+                stacklevel=2,
+            )
+        else:
+            _LOG.debug("ancillary design loaded from %s", path)
+            return design
+    design = compute()
+    stored = {name: canonical(getattr(design, name)) for name in _STORED}
+    record = {"format": CACHE_FORMAT, "key": key, "design": stored}
+    try:
+        write_atomic(path, json.dumps(record, allow_nan=False).encode())
+    except OSError as err:
+        warnings.warn(f"could not write the ancillary design cache {path}: {err}", CacheWarning, stacklevel=2)
+    else:
+        _LOG.debug("ancillary design stored in %s", path)
+    return design
