@@ -1,11 +1,16 @@
 """Monte Carlo check of the feedback tube (`MPCSettings(tightening="feedback")`).
 
-For each robot: build the robust NMPC with the ancillary-feedback tightening for a design disturbance
-`gamma`, print the contraction rate and the robust-feasibility bound, then run disturbed episodes of the
-trigger environment at that bound's design value (uniform in the ball and sinusoidal, on the joint
-velocities) with a solve every `period` steps (the holds in between apply the plan plus the ancillary
-feedback), and count violations of X and U and failed solves. Also the nominal (undisturbed) closed-loop
-cost of periodic NMPC against the default (Lipschitz) controller on the same start.
+For each robot: build the robust NMPC with the ancillary-feedback tightening for its design disturbance
+`gamma` (`DESIGNS`, at most its robust-feasibility bound), print the contraction rate and the bound, the
+nominal (undisturbed) closed-loop cost of periodic NMPC against the default (Lipschitz) controller from the
+same start, then run disturbed episodes of the trigger environment at `gamma` (uniform in the ball and
+sinusoidal, on the joint velocities) with a solve every `period` steps (the holds in between apply the plan
+plus the ancillary feedback), and count violations of X and U and failed solves. A U violation is an input
+`u*(m) + K_m (x - xhat_m)` of the feedback outside U before the environment clips it (clipping would hide
+it), or a plan input outside U.
+
+The episodes run in chunks through the sweep machinery (`benchmarks.sweep`: worker processes, one result
+file per chunk under `--out`, a rerun skips the finished chunks).
 
     python -m benchmarks.robust_check --robots two_link ur5 --episodes 200
 """
@@ -15,27 +20,63 @@ from __future__ import annotations
 import argparse
 import time
 import warnings
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 
+from benchmarks.sweep import BACKENDS, run_sweep
 from etmpc_gym.envs.trigger import TriggerEnv
 from etmpc_gym.errors import GuaranteeWarning
 from etmpc_gym.mpc.nmpc import RobustNMPC
 from etmpc_gym.mpc.settings import MPCSettings
 from etmpc_gym.robots import load_robot
 
-#: Design per robot: (gamma_d, feedback_input_fraction), N = 20, dt = 0.05.
+#: Design per robot: (gamma_d, feedback_input_fraction), N = 20, dt = 0.05. `gamma_d` is at most the
+#: robust-feasibility bound of the design made for it (`U_R` centred on the goal's gravity torque).
 DESIGNS: dict[str, tuple[float, float | tuple[float, ...]]] = {
-    "two_link": (0.01, (1.0, 0.5)),
-    "ur5": (0.0045, 0.3),
-    "panda": (0.005, 0.3),
+    "two_link": (0.03, (1.0, 0.3)),
+    "ur5": (0.01, 0.3),
+    "panda": (0.005, 0.1),
 }
+#: The disturbances of the Monte Carlo runs.
+KINDS = ("uniform", "sinusoidal")
+# Tolerance of the U check (the solver meets its bounds to about its tolerance).
+_U_TOL = 1e-6
 
 
 def settings_for(robot: str) -> MPCSettings:
     """The feedback-tightening settings of `robot` (its `DESIGNS` entry)."""
     _, fraction = DESIGNS[robot]
     return MPCSettings(tightening="feedback", feedback_input_fraction=fraction)
+
+
+def design_report(robot: str, gamma: float | None = None) -> dict[str, Any]:
+    """The design's numbers: rate, bounds, `U_R`, build time; `{"error": ...}` if there is no design.
+
+    Args:
+        robot: Robot name (a `DESIGNS` key).
+        gamma: Design disturbance; default the robot's `DESIGNS` value.
+    """
+    gamma = DESIGNS[robot][0] if gamma is None else gamma
+    start = time.perf_counter()
+    try:
+        mpc = RobustNMPC(load_robot(robot), settings_for(robot), disturbance_bound=gamma)
+    except ValueError as err:  # no contraction over the region: no tube for this robot
+        return {"robot": robot, "gamma": gamma, "error": str(err)}
+    anc = mpc.ancillary
+    return {
+        "robot": robot,
+        "gamma": gamma,
+        "rho": anc.rho,
+        "rho_sampled": anc.rho_sampled,
+        "robust_bound": mpc.robust_bound,
+        "robust_bound_terminal": mpc.robust_bound_terminal,
+        "robust_bound_fit": mpc.robust_bound_fit,
+        "u_lo": anc.u_lo.tolist(),
+        "u_hi": anc.u_hi.tolist(),
+        "build_seconds": time.perf_counter() - start,
+    }
 
 
 def nominal_cost(robot: str, settings: MPCSettings | None, gamma: float, steps: int) -> float:
@@ -50,74 +91,163 @@ def nominal_cost(robot: str, settings: MPCSettings | None, gamma: float, steps: 
     return total
 
 
-def episodes(robot: str, kind: str, gamma: float, count: int, steps: int, period: int) -> dict[str, float]:
-    """Disturbed episodes at `gamma`: violations of X and U, failed solves."""
+def _commanded_input(env: TriggerEnv) -> np.ndarray | None:
+    """The feedback hold's input before the environment clips it into U (`None` when it will solve).
+
+    Read from the environment's plan, gains and prediction: the clipped `info["applied_input"]` would
+    hide an input the tube did not keep inside U.
+    """
+    if env._plan is None or env._age >= env.horizon or env._must_solve():
+        return None
+    m = env._age
+    return env._plan.u[m] + env._gains[m] @ (env._x - env._xhat[m])
+
+
+def episodes(cell: dict[str, Any]) -> dict[str, Any]:
+    """Disturbed episodes of one chunk (a sweep cell): violations of X and U, failed solves.
+
+    Args:
+        cell: `robot`, `kind` (a `KINDS` entry), `gamma`, `seeds` (`[first, stop)`), `steps`, `period`.
+
+    Returns:
+        Counts over the chunk: `episodes`, `steps`, `x_violations` and `u_violations` (steps),
+        `episodes_violating`, `failed` (solves), `solves`, the largest `||x - xhat||` and the largest
+        excess of an input over U (`worst_u_excess`, <= 0 inside).
+    """
+    robot, gamma = cell["robot"], float(cell["gamma"])
     env = TriggerEnv(
         robot,
         mpc_settings=settings_for(robot),
-        disturbance=kind,
+        disturbance=cell["kind"],
         disturbance_bound=gamma,
         report_timing=False,
     )
-    robot_model = env.torque_env.robot
-    x_violations = u_violations = failed = 0
-    worst = 0.0
-    for seed in range(count):
+    u_min, u_max = env.torque_env.robot.u_min, env.torque_env.robot.u_max
+    totals = dict.fromkeys(("episodes", "steps", "x_violations", "u_violations", "failed", "solves"), 0)
+    totals |= {"episodes_violating": 0, "worst_e": 0.0, "worst_u_excess": -np.inf}
+    for seed in range(*cell["seeds"]):
         env.reset(seed=seed)
-        for k in range(steps):
-            _, _, terminated, truncated, info = env.step(1 if k % period == 0 else 0)
-            u = info["applied_input"]
-            x_violations += info["constraint_violation"] > 0
-            u_violations += bool(np.any(u < robot_model.u_min - 1e-9) or np.any(u > robot_model.u_max + 1e-9))
-            failed += info["solve_failed"]
-            worst = max(worst, info["prediction_error"])
+        violated = False
+        for k in range(cell["steps"]):
+            action = 1 if k % cell["period"] == 0 else 0
+            commanded = None if action else _commanded_input(env)
+            _, _, terminated, truncated, info = env.step(action)
+            u = info["applied_input"] if commanded is None else commanded
+            excess = float(np.max(np.r_[u_min - u, u - u_max]))
+            totals["worst_u_excess"] = max(totals["worst_u_excess"], excess)
+            x_bad, u_bad = info["constraint_violation"] > 0, excess > _U_TOL
+            totals["x_violations"] += x_bad
+            totals["u_violations"] += u_bad
+            violated |= x_bad or u_bad
+            totals["failed"] += info["solve_failed"]
+            totals["solves"] += info["solved"]
+            totals["steps"] += 1
+            totals["worst_e"] = max(totals["worst_e"], info["prediction_error"])
             if terminated or truncated:
                 break
-    return {"x_violations": x_violations, "u_violations": u_violations, "failed": failed, "worst_e": worst}
+        totals["episodes"] += 1
+        totals["episodes_violating"] += violated
+    return totals
 
 
-def main(argv: list[str] | None = None) -> None:
-    """Run the check and print one block per robot."""
+def monte_carlo(
+    robot: str,
+    count: int,
+    steps: int,
+    period: int,
+    out: Path,
+    *,
+    gamma: float | None = None,
+    chunk: int = 25,
+    backend: str = "process",
+    workers: int | None = None,
+) -> dict[str, dict[str, Any]]:
+    """`count` episodes per disturbance kind at `gamma` (default the design's), summed per kind."""
+    gamma = DESIGNS[robot][0] if gamma is None else gamma
+    cells = [
+        {
+            "robot": robot,
+            "kind": kind,
+            "gamma": gamma,
+            "seeds": [first, min(first + chunk, count)],
+            "steps": steps,
+            "period": period,
+        }
+        for kind in KINDS
+        for first in range(0, count, chunk)
+    ]
+    records = run_sweep(cells, episodes, out, backend=backend, workers=workers, description=robot)
+    errors = [r["error"] for r in records if r["status"] != "ok"]
+    if errors:
+        raise RuntimeError(f"{len(errors)} Monte Carlo chunks failed; the first: {errors[0]}")
+    summary: dict[str, dict[str, Any]] = {}
+    for record in records:
+        kind, result = record["cell"]["kind"], record["result"]
+        total = summary.setdefault(kind, {"gamma": gamma})
+        for name, value in result.items():
+            if name.startswith("worst"):
+                total[name] = max(total.get(name, -np.inf), value)
+            else:
+                total[name] = total.get(name, 0) + value
+    return summary
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    """Run the check and print one block per robot; return the numbers."""
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--robots", nargs="+", default=["two_link", "ur5"], choices=sorted(DESIGNS))
-    parser.add_argument("--episodes", type=int, default=200)
-    parser.add_argument("--steps", type=int, default=100)
+    parser.add_argument("--episodes", type=int, default=200, help="episodes per disturbance kind")
+    parser.add_argument("--steps", type=int, default=100, help="steps per episode")
     parser.add_argument("--period", type=int, default=4, help="solve every this many steps")
+    parser.add_argument("--nominal-steps", type=int, default=150, help="steps of the nominal cost runs")
+    parser.add_argument("--out", type=Path, default=Path("results/robust_check"), help="chunk results")
+    parser.add_argument("--backend", choices=BACKENDS, default="process")
+    parser.add_argument("--workers", type=int, default=None, help="worker processes (default: CPUs)")
     args = parser.parse_args(argv)
+    for name in ("episodes", "steps", "period", "nominal_steps"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    results: dict[str, Any] = {}
     for robot in args.robots:
-        gamma, _ = DESIGNS[robot]
         start = time.perf_counter()
-        env = TriggerEnv(
-            robot,
-            mpc_settings=settings_for(robot),
-            disturbance="uniform",
-            disturbance_bound=gamma,
-            report_timing=False,
-        )
-        mpc = env.mpc
-        anc = mpc.ancillary
+        report = design_report(robot)
+        results[robot] = report
+        if "error" in report:
+            print(f"{robot}: no feedback tube at design gamma_d = {report['gamma']:g}: {report['error']}")
+            continue
         print(
-            f"{robot}: design gamma_d = {gamma:g}, rho = {anc.rho:.4f} (sampled {anc.rho_sampled:.4f}), "
-            f"robust-feasibility bound {mpc.robust_bound:.3g} (terminal {mpc.robust_bound_terminal:.3g}, "
-            f"tube fit {mpc.robust_bound_fit:.3g}); U_R = [{np.round(anc.u_lo, 1)}, {np.round(anc.u_hi, 1)}]"
+            f"{robot}: design gamma_d = {report['gamma']:g}, rho = {report['rho']:.4f} (sampled "
+            f"{report['rho_sampled']:.4f}), robust-feasibility bound {report['robust_bound']:.3g} (terminal "
+            f"{report['robust_bound_terminal']:.3g}, tube fit {report['robust_bound_fit']:.3g}); U_R = "
+            f"[{np.round(report['u_lo'], 1)}, {np.round(report['u_hi'], 1)}]"
         )
         with warnings.catch_warnings():
-            warnings.simplefilter("ignore", GuaranteeWarning)  # today's default: the guarantee is void
-            today = nominal_cost(robot, None, 0.0, 150)
-        tube = nominal_cost(robot, settings_for(robot), gamma, 150)
-        print(
-            f"  nominal cost: feedback tube {tube:.5g}, today's default {today:.5g}, ratio {tube / today:.4f}"
+            warnings.simplefilter("ignore", GuaranteeWarning)  # the default's guarantee is void here
+            default = nominal_cost(robot, None, 0.0, args.nominal_steps)
+        tube = nominal_cost(robot, settings_for(robot), report["gamma"], args.nominal_steps)
+        report["nominal_cost_ratio"] = tube / default
+        print(f"  nominal cost: feedback tube {tube:.5g}, default {default:.5g}, ratio {tube / default:.4f}")
+        mc = monte_carlo(
+            robot,
+            args.episodes,
+            args.steps,
+            args.period,
+            args.out / robot,
+            backend=args.backend,
+            workers=args.workers,
         )
-        for kind in ("uniform", "sinusoidal"):
-            r = episodes(robot, kind, gamma, args.episodes, args.steps, args.period)
+        report["monte_carlo"] = mc
+        for kind, r in mc.items():
             print(
-                f"  {kind} at {gamma:g}: {args.episodes} episodes x {args.steps} steps, solve every "
-                f"{args.period}: X violations {r['x_violations']}, U violations {r['u_violations']}, "
-                f"failed solves {r['failed']}, largest ||x - xhat|| {r['worst_e']:.3g}"
+                f"  {kind} at {r['gamma']:g}: {r['episodes']} episodes, {r['steps']} steps, {r['solves']} "
+                f"solves (every {args.period}): X violations {r['x_violations']}, U violations "
+                f"{r['u_violations']} (largest excess {r['worst_u_excess']:.3g}), failed solves "
+                f"{r['failed']}, largest ||x - xhat|| {r['worst_e']:.3g}"
             )
         print(f"  [{time.perf_counter() - start:.0f} s]")
+    return results
 
 
 if __name__ == "__main__":
