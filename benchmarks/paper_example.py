@@ -34,7 +34,7 @@ from agents import EventTriggeredMPC, PeriodicMPC
 from benchmarks.checks import output_dir
 from benchmarks.common import EpisodeLog, run_episode, summarize
 from etmpc_gym.errors import GuaranteeWarning
-from etmpc_gym.mpc.settings import MPCSettings
+from etmpc_gym.mpc.settings import TIGHTENINGS, MPCSettings
 
 
 @dataclass(frozen=True)
@@ -55,6 +55,11 @@ class PaperExample:
             the perturbed run is repeated with `"box"` (the paper's constants over X x U) for Fig. 3.
         safety_factor: Factor on the sampled Lipschitz estimates.
         max_tightening: Cap of the tightening radii (fraction of the goal's margin to X).
+        tightening: The NMPC's tightening (`MPCSettings.tightening`): `"lipschitz"` (the paper's radii
+            from `L_fd`, whose robust-feasibility bound is far below any visible disturbance: the
+            guarantee is void and its warning silenced) or `"feedback"` (the ancillary-feedback tube with
+            the robot's design of `benchmarks.robust_check`; its bound covers the example's disturbance,
+            and a disturbance above it warns with `GuaranteeWarning`).
         seed: Seed of the perturbed run.
     """
 
@@ -69,25 +74,40 @@ class PaperExample:
     rule_constants: str = "plan"
     safety_factor: float = 1.1
     max_tightening: float = 0.5
+    tightening: str = "lipschitz"
     seed: int = 0
 
+    def __post_init__(self) -> None:
+        if self.tightening not in TIGHTENINGS:
+            raise ValueError(f"tightening must be one of {TIGHTENINGS}, got {self.tightening!r}")
+
     def settings(self) -> MPCSettings:
-        """The NMPC settings of the example."""
+        """The NMPC settings of the example (with `"feedback"`: the robot's tube design)."""
+        tube = {}
+        if self.tightening == "feedback":
+            from benchmarks.robust_check import settings_for
+
+            tube = {
+                "tightening": "feedback",
+                "feedback_input_fraction": settings_for(self.robot).feedback_input_fraction,
+            }
         return MPCSettings(
             horizon=self.horizon,
             dt=self.dt,
             constants_region=self.constants_region,
             safety_factor=self.safety_factor,
             max_tightening=self.max_tightening,
+            **tube,
         )
 
     def env(self, perturbed: bool, rule_constants: str | None = None) -> gym.Env:
         """The trigger environment of the nominal or the perturbed run."""
         kwargs = {"disturbance": self.disturbance, "disturbance_bound": self.disturbance_bound}
         with warnings.catch_warnings():
-            # The estimated robust bound is far below any visible disturbance: the NMPC warns, and the
-            # summary reports the bound.
-            warnings.simplefilter("ignore", GuaranteeWarning)
+            if self.tightening == "lipschitz":
+                # The Lipschitz bound is far below any visible disturbance: the NMPC warns, and the
+                # summary reports the bound. The feedback tube's warning, if any, is shown.
+                warnings.simplefilter("ignore", GuaranteeWarning)
             return gym.make(
                 "etmpc_gym/ManipulatorTrigger-v0",
                 robot=self.robot,
@@ -113,6 +133,7 @@ def run(config: PaperExample) -> dict:
         constants = mpc.constants
         robust_bound = mpc.robust_bound
         radii = mpc.radii
+        rho = mpc.ancillary.rho if mpc.ancillary is not None else None
     box_env = config.env(True, "box")
     box_log = run_episode(box_env, EventTriggeredMPC(box_env, "discrete", config.sigma), config.seed)
     summary = {
@@ -129,6 +150,8 @@ def run(config: PaperExample) -> dict:
         "constants": constants.to_dict(),
         "L_Z0": constants.L_Z(0, config.horizon),
         "robust_bound": robust_bound,
+        "guaranteed": bool(robust_bound >= config.disturbance_bound),
+        "rho": rho,
         "tightening_radii": radii.tolist(),
         "logs": logs,
     }
@@ -237,10 +260,27 @@ def markdown(result: dict) -> str:
         "",
         f"Constants ({c['region']} region, safety factor {c['safety_factor']}): L_fd = {c['L_fd']:.3g}, "
         f"L_V = {c['L_V']:.3g}, L_c = {c['L_c']:.3g}, alpha = lambda_min(Q) = {c['alpha_cost']:.3g}; "
-        f"L_Z0 = {result['L_Z0']:.3g}; estimated robust-feasibility bound {result['robust_bound']:.3g} "
-        f"(the perturbed run uses {result['config']['disturbance_bound']:g}).",
+        f"L_Z0 = {result['L_Z0']:.3g}.",
+        "",
+        robustness(result),
     ]
     return "\n".join(lines) + "\n"
+
+
+def robustness(result: dict) -> str:
+    """One line: the tightening, its robust-feasibility bound next to the disturbance bound, the verdict."""
+    config = result["config"]
+    bound, gamma = result["robust_bound"], config["disturbance_bound"]
+    how = (
+        "Lipschitz radii"
+        if config["tightening"] == "lipschitz"
+        else f"feedback tube, rho = {result['rho']:.4f}"
+    )
+    verdict = "recursive feasibility guaranteed (estimate)" if bound >= gamma else "guarantee void"
+    return (
+        f"Tightening: {how}; estimated robust-feasibility bound {bound:.3g}, disturbance bound of the "
+        f"perturbed run {gamma:g}: {verdict}."
+    )
 
 
 def json_safe(value: Any) -> Any:
@@ -270,6 +310,12 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--steps", type=int, default=PaperExample.steps, help="steps per run")
     parser.add_argument("--sigma", type=float, default=PaperExample.sigma, help="the rule's sigma")
     parser.add_argument("--bound", type=float, default=PaperExample.disturbance_bound, help="gamma_d")
+    parser.add_argument(
+        "--tightening",
+        choices=TIGHTENINGS,
+        default=PaperExample.tightening,
+        help="the NMPC's tightening: the paper's Lipschitz radii, or the ancillary-feedback tube",
+    )
     parser.add_argument("--quick", action="store_true", help="40 steps (a smoke test)")
     args = parser.parse_args(argv)
     if not (0 < args.sigma < 1):
@@ -280,7 +326,13 @@ def main(argv: list[str] | None = None) -> dict:
         parser.error(f"--bound must be finite and >= 0, got {args.bound}")
     output_dir(args.out)  # before the runs, not after them
     steps = 40 if args.quick else args.steps
-    config = PaperExample(steps=steps, seed=args.seed, sigma=args.sigma, disturbance_bound=args.bound)
+    config = PaperExample(
+        steps=steps,
+        seed=args.seed,
+        sigma=args.sigma,
+        disturbance_bound=args.bound,
+        tightening=args.tightening,
+    )
     result = run(config)
     paths = write(result, args.out)
     print(markdown(result))

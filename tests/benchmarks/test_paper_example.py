@@ -2,11 +2,13 @@ from __future__ import annotations
 
 import json
 import math
+import warnings
 
 import numpy as np
 import pytest
 
-from benchmarks.paper_example import PaperExample, run, write
+from benchmarks.paper_example import PaperExample, main, markdown, run, write
+from etmpc_gym.errors import GuaranteeWarning
 
 
 def test_paper_example_end_to_end(tmp_path) -> None:
@@ -27,6 +29,29 @@ def test_paper_example_end_to_end(tmp_path) -> None:
     text = (tmp_path / "paper_example.json").read_text()
     data = json.loads(text, parse_constant=lambda c: pytest.fail(f"{c} is not JSON"))
     assert "NaN" not in text and data
+    # The paper's Lipschitz radii: the bound is far below the disturbance, and the summary says so.
+    assert not data["guaranteed"] and data["robust_bound"] < config.disturbance_bound
+    assert "guarantee void" in markdown(result)
+
+
+def test_feedback_tube_covers_the_example_disturbance() -> None:
+    config = PaperExample(steps=25, tightening="feedback")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", GuaranteeWarning)  # no "guarantee void" at the example's bound
+        result = run(config)
+    assert result["guaranteed"] and result["robust_bound"] >= config.disturbance_bound > 0
+    assert 0 < result["rho"] < 1
+    assert result["summary"]["et_perturbed"]["violations"] == 0
+    assert result["summary"]["periodic_perturbed"]["violations"] == 0
+    text = markdown(result)
+    assert "feedback tube" in text and "recursive feasibility guaranteed" in text
+
+
+def test_bad_tightening_is_rejected() -> None:
+    with pytest.raises(ValueError, match="tightening must be one of"):
+        PaperExample(tightening="tube")
+    with pytest.raises(SystemExit):
+        main(["--tightening", "tube"])
 
 
 def test_json_safe() -> None:
