@@ -13,11 +13,12 @@ from etmpc_gym.envs.trigger import TriggerEnv
 from etmpc_gym.errors import GuaranteeWarning
 from etmpc_gym.mpc.nmpc import RobustNMPC
 from etmpc_gym.mpc.settings import MPCSettings
-from etmpc_gym.mpc.tube import design_ancillary, pd_error_dynamics
+from etmpc_gym.mpc.tube import design_ancillary, input_region, pd_error_dynamics
 from etmpc_gym.robots import load_robot
 
-GAMMA = 0.01
-FEEDBACK = MPCSettings(tightening="feedback", feedback_input_fraction=(1.0, 0.5), horizon=15)
+# The design of benchmarks/robust_check.py (U_R about the goal's gravity torque), at its disturbance.
+GAMMA = 0.03
+FEEDBACK = MPCSettings(tightening="feedback", feedback_input_fraction=(1.0, 0.3), horizon=15)
 
 
 @pytest.fixture(scope="module")
@@ -60,6 +61,60 @@ def test_radii_are_bounded_for_every_horizon(mpc: RobustNMPC, N: int, gamma: flo
     # r_{j+1} = r_j + rho^j c_w: the recursion behind recursive feasibility.
     j = np.arange(N)
     np.testing.assert_allclose(radii[1:] - radii[:-1], anc.rho**j * anc.disturbance_gain * gamma, atol=1e-12)
+
+
+@settings(max_examples=60, deadline=None)
+@given(N=st.integers(1, 5_000), share=st.floats(0, 1))
+def test_tightened_state_and_input_sets_are_nonempty_nested_and_bounded(
+    mpc: RobustNMPC, N: int, share: float
+) -> None:
+    """For every horizon and every disturbance up to the tube fit: `X_j` and `U_R,j` hold the goal."""
+    anc, robot, goal, u_goal = mpc.ancillary, mpc.robot, mpc.cost.x_goal, mpc.cost.u_goal
+    gamma = share * mpc.robust_bound_fit
+    x_shrink, u_shrink = anc.state_tightening(gamma, N), anc.input_tightening(gamma, N)
+    assert x_shrink.shape == (N + 1, robot.nx) and u_shrink.shape == (N + 1, robot.nu)
+    for shrink, limit_spread in ((x_shrink, anc.state_spread), (u_shrink, anc.input_spread)):
+        assert np.all(shrink[0] == 0) and np.all(np.diff(shrink, axis=0) >= -1e-15)  # nested
+        assert np.all(shrink <= anc.radius_limit(gamma) * limit_spread * (1 + 1e-12))  # bounded in N
+    x_lo, x_hi = robot.x_min + x_shrink, robot.x_max - x_shrink
+    u_lo, u_hi = anc.u_lo + u_shrink, anc.u_hi - u_shrink
+    cap = mpc.settings.max_tightening
+    # Within the fit, the goal keeps at least (1 - cap) of its margins in every tightened set.
+    assert np.all(goal - x_lo >= (1 - cap) * (goal - robot.x_min) * (1 - 1e-9))
+    assert np.all(x_hi - goal >= (1 - cap) * (robot.x_max - goal) * (1 - 1e-9))
+    assert np.all(u_goal - u_lo >= (1 - cap) * (u_goal - anc.u_lo) * (1 - 1e-9))
+    assert np.all(u_hi - u_goal >= (1 - cap) * (anc.u_hi - u_goal) * (1 - 1e-9))
+    assert np.all(robot.u_min <= anc.u_lo) and np.all(anc.u_hi <= robot.u_max)
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    fraction=st.lists(st.floats(0.01, 1), min_size=3, max_size=3),
+    centre=st.lists(st.floats(-20, 20), min_size=3, max_size=3),
+)
+def test_input_region_keeps_its_size_inside_U_about_the_centre(fraction: list, centre: list) -> None:
+    u_min, u_max = np.array([-10.0, -5.0, -1.0]), np.array([10.0, 15.0, 1.0])
+    lo, hi = input_region(u_min, u_max, np.array(fraction), np.array(centre))
+    assert np.all(u_min <= lo + 1e-12) and np.all(hi <= u_max + 1e-12)
+    np.testing.assert_allclose(hi - lo, np.array(fraction) * (u_max - u_min))
+    # Centred on `centre` unless that would leave U; then against U's edge.
+    inside = (np.array(centre) - lo >= -1e-12) & (hi - np.array(centre) >= -1e-12)
+    middle = (lo + hi) / 2
+    at_edge = np.isclose(lo, u_min) | np.isclose(hi, u_max)
+    assert np.all(np.isclose(middle, centre) | at_edge)
+    assert np.all(inside | at_edge)
+    lo_mid, hi_mid = input_region(u_min, u_max, 0.5)
+    np.testing.assert_allclose((lo_mid + hi_mid) / 2, (u_min + u_max) / 2)
+    with pytest.raises(ValueError, match="centre"):
+        input_region(u_min, u_max, 0.5, np.array([0.0, np.nan, 0.0]))
+
+
+def test_input_region_is_centred_on_the_goal_input(mpc: RobustNMPC) -> None:
+    """The arm's gravity torque at the goal is the middle of U_R (symmetric feedback headroom)."""
+    anc, robot, u_goal = mpc.ancillary, mpc.robot, mpc.cost.u_goal
+    shrunk = anc.u_hi - anc.u_lo < robot.u_max - robot.u_min  # joints whose U_R is smaller than U
+    assert np.any(shrunk)
+    np.testing.assert_allclose(((anc.u_lo + anc.u_hi) / 2)[shrunk], u_goal[shrunk])
 
 
 def test_gain_makes_the_linearised_error_dynamics_the_target(mpc: RobustNMPC) -> None:
@@ -140,3 +195,60 @@ def test_disturbed_closed_loops_at_the_bound_stay_in_X_and_U(kind: str) -> None:
             if terminated or truncated:
                 break
     assert "feedback" in sources  # the holds applied the ancillary feedback
+
+
+def _design_args(robot, F) -> tuple:
+    return (F, robot.nq, 0.05, robot.x_min, robot.x_max, robot.u_min, robot.u_max, np.arange(2, 4))
+
+
+TUBE_KW = {"omega": 15.0, "zeta": 1.0, "input_fraction": (1.0, 0.3), "tube_radius": 0.05, "samples": 200}
+
+
+def test_the_design_is_cached_on_disk_and_checked(mpc: RobustNMPC, tmp_path, monkeypatch) -> None:
+    from etmpc_gym.errors import CacheWarning
+    from etmpc_gym.mpc.tube import ancillary_cache_path
+
+    monkeypatch.setenv("ETMPC_GYM_CACHE", str(tmp_path))
+    args = _design_args(mpc.robot, mpc.F)
+    fresh = design_ancillary(*args, **TUBE_KW, centre=mpc.cost.u_goal, cache=True)
+    entries = sorted((tmp_path / "ancillary").glob("*.json"))
+    assert len(entries) == 1 and entries[0].with_name(entries[0].name + ".integrity").exists()
+    loaded = design_ancillary(*args, **TUBE_KW, centre=mpc.cost.u_goal, cache=True)
+    for name in ("P", "A_star", "state_spread", "input_spread", "u_lo", "u_hi"):
+        np.testing.assert_array_equal(getattr(loaded, name), getattr(fresh, name))
+    assert (loaded.rho, loaded.rho_sampled, loaded.disturbance_gain) == (
+        fresh.rho,
+        fresh.rho_sampled,
+        fresh.disturbance_gain,
+    )
+    z, v = np.tile(mpc.cost.x_goal, (3, 1)) + 0.1, np.tile(mpc.cost.u_goal, (3, 1))
+    np.testing.assert_array_equal(loaded.gains(z, v), fresh.gains(z, v))
+    # Another argument, another entry; the uncached design equals the cached one.
+    other = design_ancillary(*args, **TUBE_KW, cache=True)  # U_R about U's centre
+    assert len(list((tmp_path / "ancillary").glob("*.json"))) == 2
+    assert not np.array_equal(other.u_lo, fresh.u_lo)
+    assert design_ancillary(*args, **TUBE_KW, centre=mpc.cost.u_goal).rho == fresh.rho
+    # A damaged entry is deleted with a CacheWarning and recomputed.
+    entries[0].write_text(entries[0].read_text().replace('"rho"', '"rhx"'))
+    with pytest.warns(CacheWarning, match="ancillary design"):
+        again = design_ancillary(*args, **TUBE_KW, centre=mpc.cost.u_goal, cache=True)
+    assert again.rho == fresh.rho
+    path = ancillary_cache_path({"F": b"x"})
+    assert path.parent == tmp_path / "ancillary"
+
+
+def test_the_cache_key_holds_the_model(tmp_path, monkeypatch) -> None:
+    """Another mass, another RK4 map: the design is not shared."""
+    import pinocchio as pin
+
+    from etmpc_gym.mpc.symbolic import continuous_dynamics, rk4_step
+
+    monkeypatch.setenv("ETMPC_GYM_CACHE", str(tmp_path))
+    robot = load_robot("two_link")
+    heavier = robot.model.copy()
+    inertia = heavier.inertias[2]
+    heavier.inertias[2] = pin.Inertia(inertia.mass * 1.5, inertia.lever, inertia.inertia)
+    for model in (robot.model, heavier):
+        F = rk4_step(continuous_dynamics(model), 0.05)
+        design_ancillary(*_design_args(robot, F), **TUBE_KW, cache=True)
+    assert len(list((tmp_path / "ancillary").glob("*.json"))) == 2
