@@ -38,9 +38,13 @@ maximum can only underestimate the supremum; certifying it would need an upper b
 **The input region `U_R`.** Where opposite extreme torques accelerate a light distal link within one step
 the RK4 map is far from its linearisation, and no gain linearised at the step's start contracts (the
 2-link arm's sampled rate is 1.15 over all of `U`, 0.98 over half of it). The contraction is therefore
-estimated over `U_R`, the input box shrunk about its centre to `input_fraction` of its size, and the OCP's
-inputs are restricted to `U_R` tightened by the feedback's largest torque: the applied input then stays in
-`U_R` (inside `U`), which is the torque headroom computed torque costs.
+estimated over `U_R`, a box of `input_fraction` times the size of `U` about the goal's input (its gravity
+torque; `input_region`), and the OCP's inputs are restricted to `U_R` tightened by the feedback's largest
+torque: the applied input then stays in `U_R` (inside `U`), which is the torque headroom computed torque
+costs. Centred on the goal's input, that headroom is the same on both sides of where the arm holds still.
+
+**The cache.** With `cache=True` the design is stored on disk (`cached_ancillary`, the `ancillary` section
+of `etmpc_gym.cache`), keyed by the serialised RK4 map and every argument.
 """
 
 from __future__ import annotations
