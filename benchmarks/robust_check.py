@@ -111,8 +111,8 @@ def episodes(cell: dict[str, Any]) -> dict[str, Any]:
 
     Returns:
         Counts over the chunk: `episodes`, `steps`, `x_violations` and `u_violations` (steps),
-        `episodes_violating`, `failed` (solves), `solves`, the largest `||x - xhat||` and the largest
-        excess of an input over U (`worst_u_excess`, <= 0 inside).
+        `episodes_violating`, `failed` (solves), `solves`, `held` (feedback holds checked), the largest
+        `||x - xhat||` and the largest excess of an input over U (`worst_u_excess`, <= 0 inside).
     """
     robot, gamma = cell["robot"], float(cell["gamma"])
     env = TriggerEnv(
@@ -123,7 +123,8 @@ def episodes(cell: dict[str, Any]) -> dict[str, Any]:
         report_timing=False,
     )
     u_min, u_max = env.torque_env.robot.u_min, env.torque_env.robot.u_max
-    totals = dict.fromkeys(("episodes", "steps", "x_violations", "u_violations", "failed", "solves"), 0)
+    names = ("episodes", "steps", "x_violations", "u_violations", "failed", "solves", "held")
+    totals = dict.fromkeys(names, 0)
     totals |= {"episodes_violating": 0, "worst_e": 0.0, "worst_u_excess": -np.inf}
     for seed in range(*cell["seeds"]):
         env.reset(seed=seed)
@@ -132,7 +133,11 @@ def episodes(cell: dict[str, Any]) -> dict[str, Any]:
             action = 1 if k % cell["period"] == 0 else 0
             commanded = None if action else _commanded_input(env)
             _, _, terminated, truncated, info = env.step(action)
-            u = info["applied_input"] if commanded is None else commanded
+            applied = info["applied_input"]
+            # The check reads the environment's internals: make sure they are what it applied.
+            if commanded is not None and not np.allclose(np.clip(commanded, u_min, u_max), applied):
+                raise RuntimeError(f"the environment applied {applied}, not the feedback hold's {commanded}")
+            u = applied if commanded is None else commanded
             excess = float(np.max(np.r_[u_min - u, u - u_max]))
             totals["worst_u_excess"] = max(totals["worst_u_excess"], excess)
             x_bad, u_bad = info["constraint_violation"] > 0, excess > _U_TOL
@@ -141,6 +146,7 @@ def episodes(cell: dict[str, Any]) -> dict[str, Any]:
             violated |= x_bad or u_bad
             totals["failed"] += info["solve_failed"]
             totals["solves"] += info["solved"]
+            totals["held"] += commanded is not None
             totals["steps"] += 1
             totals["worst_e"] = max(totals["worst_e"], info["prediction_error"])
             if terminated or truncated:

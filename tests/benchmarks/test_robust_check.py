@@ -19,7 +19,7 @@ def test_monte_carlo_counts_every_episode_and_resumes(tmp_path) -> None:
     summary = monte_carlo("two_link", 3, 20, 4, tmp_path, **kw)
     assert sorted(summary) == sorted(KINDS)
     for r in summary.values():
-        assert r["episodes"] == 3 and r["steps"] == 60 and r["solves"] == 15
+        assert r["episodes"] == 3 and r["steps"] == 60 and r["solves"] == 15 and r["held"] == 45
         assert r["x_violations"] == r["u_violations"] == r["failed"] == r["episodes_violating"] == 0
         assert r["worst_u_excess"] <= 1e-6 and r["worst_e"] > 0  # disturbed, inside U
     assert len(list((tmp_path / "cells").glob("*.json"))) == 4  # two chunks per kind
