@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import logging
-import math
 from typing import Any
 
 import numpy as np
 
+from etmpc_gym.envs.fallback import BrakeLaw
 from etmpc_gym.mpc.nmpc import Plan, RobustNMPC
 from etmpc_gym.mpc.settings import MPCSettings
 
@@ -33,8 +33,9 @@ class NMPCController:
     2. `"terminal"`: the terminal controller `h(x)`, only inside the terminal set `V(x) <= alpha_v`,
        where it is designed to keep the state (far from the goal the LQR of the goal's linearisation
        asks for the largest torques and flings the arm);
-    3. `"brake"`: elsewhere, the torque that holds the arm against gravity and Coriolis forces and
-       decelerates every joint with the time constant `brake_time`, `rnea(q, v, -v / brake_time)`.
+    3. `"brake"`: elsewhere, the trigger environments' brake (`etmpc_gym.envs.fallback.BrakeLaw`):
+       gravity compensation minus `brake_rate M(q) v / dt`, which holds the arm and removes about
+       `brake_rate` of its velocity per step.
 
     Every fallback is clipped into U. `last_plan`, `last_fallback` (one of `FALLBACKS`, `None` after a
     successful solve), `failures` and `fallbacks` (counts per kind) tell what happened, and each failure
@@ -43,17 +44,15 @@ class NMPCController:
     Args:
         env: The torque environment (its robot, `dt`, time model and disturbance bound are read).
         settings: NMPC settings (the environment's `dt` and bound override theirs).
-        brake_time: Time constant (s, > 0) of the brake's deceleration.
+        brake_rate: Share of the velocity the brake removes per control period, in `(0, 1]`.
         **overrides: Fields of `MPCSettings`.
     """
 
     def __init__(
-        self, env: Any, settings: MPCSettings | None = None, *, brake_time: float = 0.25, **overrides: Any
+        self, env: Any, settings: MPCSettings | None = None, *, brake_rate: float = 0.5, **overrides: Any
     ) -> None:
-        if not (isinstance(brake_time, int | float) and math.isfinite(brake_time) and brake_time > 0):
-            raise ValueError(f"brake_time must be a finite number of seconds > 0, got {brake_time!r}")
         self.mpc = RobustNMPC.for_env(env, settings, **overrides)
-        self.brake_time = float(brake_time)
+        self.brake = BrakeLaw(self.mpc.robot, self.mpc.settings.dt, brake_rate)
         self.last_plan: Plan | None = None
         self.last_fallback: str | None = None
         self.failures = 0
@@ -61,7 +60,6 @@ class NMPCController:
         self._fallback: Plan | None = None
         self._fallback_gains: np.ndarray | None = None
         self._fallback_age = 0
-        self._data = self.mpc.robot.model.createData()
 
     def reset(self) -> None:
         """Forget the warm start, the fallback plan and the counts (call at every episode start)."""
@@ -109,18 +107,3 @@ class NMPCController:
         if finite and self.mpc.terminal.contains(x):
             return "terminal", self.mpc.local_control(x)
         return "brake", self.brake(x)
-
-    def brake(self, x: np.ndarray) -> np.ndarray:
-        """`rnea(q, v, -v / brake_time)` clipped into U: hold against gravity, decelerate every joint.
-
-        With a non-finite measurement nothing state-dependent can be computed: the goal's input (the
-        gravity torque that holds the goal) is returned.
-        """
-        import pinocchio as pin
-
-        robot = self.mpc.robot
-        if not np.all(np.isfinite(x)):
-            return np.clip(self.mpc.cost.u_goal, robot.u_min, robot.u_max)
-        q, v = x[: robot.nq], x[robot.nq :]
-        tau = pin.rnea(robot.model, self._data, q, v, -v / self.brake_time)
-        return np.clip(np.asarray(tau, dtype=float), robot.u_min, robot.u_max)

@@ -7,10 +7,10 @@ import logging
 
 import gymnasium as gym
 import numpy as np
-import pinocchio as pin
 import pytest
 
 import etmpc_gym  # noqa: F401
+from etmpc_gym.envs.fallback import BrakeLaw
 from etmpc_gym.mpc.controller import NMPCController
 from etmpc_gym.mpc.nmpc import Plan
 from etmpc_gym.mpc.settings import MPCSettings
@@ -57,9 +57,7 @@ def test_failed_solves_use_the_shifted_plan_then_brake_far_from_the_goal(env, ca
     assert controller.last_fallback == "brake"
     assert not np.allclose(action, controller.mpc.local_control(moving))
     assert np.all(action >= robot.u_min) and np.all(action <= robot.u_max)
-    q, v = moving[: robot.nq], moving[robot.nq :]
-    expected = pin.rnea(robot.model, robot.model.createData(), q, v, -v / controller.brake_time)
-    np.testing.assert_allclose(action, np.clip(expected, robot.u_min, robot.u_max))
+    np.testing.assert_allclose(action, BrakeLaw(robot, controller.mpc.settings.dt)(moving))
     assert controller.failures == N_TEST
     assert controller.fallbacks == {"plan": N_TEST - 1, "terminal": 0, "brake": 1}
     controller.reset()
@@ -105,10 +103,9 @@ def test_feedback_tube_fallback_applies_the_ancillary_feedback() -> None:
     assert controller.last_fallback == "plan"
 
 
-def test_non_finite_measurement_and_bad_brake_time(env) -> None:
+def test_non_finite_measurement_and_bad_brake_rate(env) -> None:
     controller = NMPCController(env, horizon=N_TEST)
     action, _ = controller.predict(np.full(4, np.nan))  # no plan yet, nothing measurable
-    assert controller.last_fallback == "brake"
-    np.testing.assert_allclose(action, controller.mpc.cost.u_goal)
-    with pytest.raises(ValueError, match="brake_time"):
-        NMPCController(env, horizon=N_TEST, brake_time=0.0)
+    assert controller.last_fallback == "brake" and np.all(np.isfinite(action))
+    with pytest.raises(ValueError, match="rate"):
+        NMPCController(env, horizon=N_TEST, brake_rate=0.0)
