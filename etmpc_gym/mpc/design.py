@@ -223,6 +223,8 @@ def _design_feedback(
         "samples": s.constants_samples,
         "seed": s.seed,
         "safety_factor": s.safety_factor,
+        "centre": p.u_goal,  # U_R about the goal's gravity torque: symmetric feedback headroom
+        "cache": s.cache,
     }
     args = (p.F, robot.nq, s.dt, p.x_min, p.x_max, p.u_min, p.u_max, disturbed)
     anc = design_ancillary(*args, tube_radius=0.0, **design)

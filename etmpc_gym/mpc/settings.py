@@ -81,7 +81,8 @@ class MPCSettings:
             lies in the tightened sets (docs/theory.md, Section 10).
         feedback_omega: Natural frequency (rad/s, > 0) of the ancillary feedback's target error dynamics.
         feedback_damping: Its damping ratio (> 0).
-        feedback_input_fraction: Size of `U_R` relative to `U` about its centre, in `(0, 1]`: one number
+        feedback_input_fraction: Size of `U_R` relative to `U`, in `(0, 1]`, centred on the goal's input
+            (shifted back inside `U` where it would leave it): one number
             or a tuple with one per joint.
         disturbance_target: One of `DISTURBANCE_TARGETS` (the columns of `E` in the feedback tube).
         constants_region: One of `CONSTANTS_REGIONS`.
