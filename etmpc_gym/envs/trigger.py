@@ -16,7 +16,7 @@ from etmpc_gym.envs.manipulator import ManipulatorEnv
 from etmpc_gym.envs.rules import RuleMonitor, distance
 from etmpc_gym.errors import GuaranteeWarning
 from etmpc_gym.mpc.bounds import RULE_CONSTANTS, GlobalBounds, PlanAnalyzer
-from etmpc_gym.mpc.hold import HOLD_MODES, CandidateCheck, invariance_bound
+from etmpc_gym.mpc.hold import HOLD_MODES, CandidateCheck, clipped_feedback, invariance_bound
 from etmpc_gym.mpc.nmpc import Plan, RobustNMPC
 from etmpc_gym.mpc.settings import MPCSettings
 
@@ -50,10 +50,13 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
     `Discrete(2)`: `0` hold, `1` recompute. A step solves regardless of the action ("forced",
     `info["forced"]`) at the first step of an episode, when the plan is exhausted (`m = N`; in dual mode
     only outside `Phi`), when the state left `Phi` after a local-control hold, and after a failed solve. A
-    failed solve keeps holding what is left of the previous plan, else applies `h(x)` where it does not
-    saturate (always inside `Phi`) and otherwise the brake `clip(g(q) - M(q) v / (2 dt))`
-    (`etmpc_gym.envs.fallback`: it holds the arm where it is and halves its speed per step), flags
-    `info["solve_failed"]` and never raises.
+    failed solve keeps holding what is left of the previous plan. With nothing left it solves the
+    recovery problem (`RobustNMPC.solve(relaxed=True)`: `X` and `U` untightened, no terminal constraint,
+    no robust guarantee) and follows that plan (`info["recovered"]`, `hold_source="recovery"`; its solve
+    time counts in `solve_time`); if that fails too it applies `h(x)` where it does not saturate (always
+    inside `Phi`) and otherwise the brake `clip(g(q) - M(q) v / (2 dt))` (`etmpc_gym.envs.fallback`: it
+    holds the arm where it is and halves its speed per step). It flags `info["solve_failed"]`, forces a
+    solve of the OCP at the next step, and never raises.
 
     ## Observation Space
     `Box(-inf, inf, (2 nx + 12,), float64)`, in this order (`env.unwrapped.obs_slices` names them):
@@ -96,10 +99,11 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
     Those of the torque environment (the registered ids use its 200-step time limit).
 
     ## Info
-    The torque environment's keys, plus `solved`, `forced`, `solve_failed`, `solve_time` (wall seconds of
-    this step's solve, 0 on a hold), `check_time` (wall seconds of this step's plan analysis and cost
-    check), `applied_input`, `hold_source` (`"solve"`, `"plan"`, `"feedback"`, `"local"` or
-    `"fallback"`), `solver_status`, `n_solves`, `plan_age` (`m`), `prediction_error`, `rule_constants`,
+    The torque environment's keys, plus `solved`, `forced`, `solve_failed`, `recovered`, `solve_time`
+    (wall seconds of this step's solves, 0 on a hold), `check_time` (wall seconds of this step's plan
+    analysis and cost check), `applied_input`, `hold_source` (`"solve"`, `"recovery"`, `"plan"`,
+    `"feedback"`, `"local"` or `"fallback"`), `solver_status` (of the OCP's solve), `n_solves`,
+    `plan_age` (`m`), `prediction_error`, `rule_constants`,
     `hold_mode`, `dual_mode_invariant` (whether `Phi` is robustly invariant at the disturbance bound),
     the discrete rule's terms `L_Zj_e_j`, `S_j_over_sigma` (`alpha sum ||x||^omega`, so that
     `S_j = sigma S_j_over_sigma`), `rule_24b_lhs`, `rule_24b_rhs_over_sigma` (`alpha ||x_k||^omega`), and the
@@ -275,20 +279,27 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
         recompute = self._decode(action)
         x = self._x
         forced = self._must_solve()
-        solved, failed, solve_time, status = False, False, 0.0, "held"
+        solved, failed, recovered, solve_time, status = False, False, False, 0.0, "held"
         check_time = 0.0
         if recompute or forced:
             solved = True
             plan = self.mpc.solve(x, shift=self._age if self._plan is not None else 1)
-            solve_time, status = (plan.wall_time if self.report_timing else 0.0), plan.status
+            status = plan.status
             self.n_solves += 1
+            if not plan.success:
+                failed = True
+                if self._plan is None or self._age >= self.horizon:  # nothing left to hold: recover
+                    solve_time += plan.wall_time
+                    plan = self.mpc.solve(x, warm_start=False, relaxed=True)
+                    recovered = plan.success
+            solve_time += plan.wall_time
             if plan.success:
                 start = time.perf_counter()
                 self._adopt(plan, x)
                 check_time += time.perf_counter() - start
-            else:
-                failed = True
-        u, source = self._input(x, solved and not failed)
+        u, source = self._input(x, solved and (recovered or not failed))
+        if recovered:
+            source = "recovery"
         self._last_failed = failed
         x_next, cost_reward, terminated, truncated, info = self.torque_env.step(u)
         self._cost_since_solve += self.torque_env.stage_cost  # L(x, u) of the input applied
@@ -301,7 +312,8 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
             solved=solved,
             forced=bool(forced),
             solve_failed=failed,
-            solve_time=solve_time,
+            recovered=recovered,
+            solve_time=solve_time if self.report_timing else 0.0,
             check_time=check_time if self.report_timing else 0.0,
             solver_status=status,
             n_solves=self.n_solves,
@@ -416,10 +428,8 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
             if fresh:
                 return u, "solve"
             if self.hold_mode == "feedback" or self.mpc.ancillary is not None:
-                robot = self.torque_env.robot
-                u = np.clip(
-                    u + self._gains[self._age] @ (x - self._xhat[self._age]), robot.u_min, robot.u_max
-                )
+                robot, m = self.torque_env.robot, self._age
+                u = clipped_feedback(x, self._xhat[m], u, self._gains[m], robot.u_min, robot.u_max)
                 return u, "feedback"
             return u, "plan"
         return self._fallback(x), "fallback"
@@ -434,14 +444,14 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
         terminal, robot = self.mpc.terminal, self.torque_env.robot
         u = terminal.h(x)
         if self._in_phi or (np.all(u >= robot.u_min) and np.all(u <= robot.u_max)):
-            return np.clip(u, robot.u_min, robot.u_max)
+            return self.mpc.local_control(x)
         return self.brake(x)
 
     def _advance(
         self, x: np.ndarray, u: np.ndarray, x_next: np.ndarray, source: str, substates: np.ndarray | None
     ) -> None:
         """Update the plan age, the prediction error and the triggering rules after a step."""
-        following = source in ("solve", "plan", "feedback")
+        following = source in ("solve", "recovery", "plan", "feedback")
         if following and self.continuous and substates is not None and self.observe_rules:
             m, plant = self._age, self.torque_env.plant
             self.rules.monitor_substeps(plant.rk4, self._plan.u[m], self._xhat[m], m, substates)

@@ -229,7 +229,7 @@ class RobustNMPC:
         """Forget the warm start (the next solve is cold)."""
         self._ocp.reset()
 
-    def solve(self, x: np.ndarray, *, shift: int = 1, warm_start: bool = True) -> Plan:
+    def solve(self, x: np.ndarray, *, shift: int = 1, warm_start: bool = True, relaxed: bool = False) -> Plan:
         """Solve the OCP from the measured state `x`.
 
         Args:
@@ -237,6 +237,9 @@ class RobustNMPC:
             shift: Steps elapsed since the previous solve: the warm start is that solution shifted by
                 `shift` stages (padded with the terminal controller).
             warm_start: Use the previous solution (if any); `False` for a cold start.
+            relaxed: Solve the recovery problem instead: `X` and `U` untightened and no terminal
+                constraint (`OCPSolver.relaxed_bounds`). Its plan carries no robust guarantee; it is
+                what a caller can apply when the OCP itself has no solution from `x`.
 
         Returns:
             The plan. Never raises on a solver failure: `success=False` and `status` says why.
@@ -244,7 +247,7 @@ class RobustNMPC:
         Raises:
             ValueError: If `x` has the wrong shape (a programming error, not a solver failure).
         """
-        return self._ocp.solve(x, shift=shift, warm_start=warm_start)
+        return self._ocp.solve(x, shift=shift, warm_start=warm_start, relaxed=relaxed)
 
     def objective(self, plan: Plan) -> float:
         """Evaluate `J_N` of a plan (its own inputs and predicted states)."""

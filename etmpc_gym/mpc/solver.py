@@ -113,14 +113,16 @@ class OCPSolver:
             self.fallback = make_solver(tr, problem, s, terminal.P, s.max_iter, fast=False)[0]
         self.build_time = time.perf_counter() - start
         self._warm: dict[str, np.ndarray] | None = None
+        self._relaxed: dict[str, np.ndarray] | None = None
 
     def reset(self) -> None:
         """Forget the warm start (the next solve is cold)."""
         self._warm = None
 
-    def solve(self, x: np.ndarray, *, shift: int = 1, warm_start: bool = True) -> Plan:
+    def solve(self, x: np.ndarray, *, shift: int = 1, warm_start: bool = True, relaxed: bool = False) -> Plan:
         """Solve the OCP from the measured state `x` (see `RobustNMPC.solve`)."""
         start = time.perf_counter()
+        bounds = self.relaxed_bounds() if relaxed else self.bounds
         x = np.asarray(x, dtype=float)
         nx = self.problem.nx
         if x.shape != (nx,):
@@ -132,18 +134,18 @@ class OCPSolver:
         solver = self.rti if (self.rti is not None and warm) else self.solver
         x0_index = self.x_index[0]
         try:
-            stats, solver_time = solver.solve(guess, self.bounds, x0_index, x)
-            success, status = self._judge(solver, stats)
+            stats, solver_time = solver.solve(guess, bounds, x0_index, x)
+            success, status = self._judge(solver, stats, bounds)
             if not success and solver is self.rti:  # the step's QP failed: a full solve
-                stats, more = self.solver.solve(guess, self.bounds, x0_index, x)
+                stats, more = self.solver.solve(guess, bounds, x0_index, x)
                 solver_time += more
                 solver = self.solver
-                success, status = self._judge(solver, stats)
+                success, status = self._judge(solver, stats, bounds)
             if not success and self.fallback is not None and solver is not self.rti:
-                stats, more = self.fallback.solve(guess, self.bounds, x0_index, x)
+                stats, more = self.fallback.solve(guess, bounds, x0_index, x)
                 solver_time += more
                 solver = self.fallback
-                success, status = self._judge(solver, stats)
+                success, status = self._judge(solver, stats, bounds)
         except RuntimeError as err:  # CasADi raises on evaluation errors (e.g. NaN in the dynamics)
             return self._failed(x, f"solver error: {err}", start)
         w = solver.outputs["x"].copy()
@@ -184,17 +186,40 @@ class OCPSolver:
         lower[0], upper[0] = self.problem.x_min, self.problem.x_max
         return lower, upper
 
-    def _judge(self, solver: Any, stats: dict[str, Any]) -> tuple[bool, str]:
+    def relaxed_bounds(self) -> dict[str, np.ndarray]:
+        """The bounds of the recovery problem: `X` and `U` untightened, no terminal constraint.
+
+        It keeps the runtime parameter (goal, reference, `P`) of `bounds`; the terminal cost stays. From
+        a state in `X` it is feasible whenever some input sequence in `U` keeps the prediction in `X`
+        for `N` steps (for a manipulator near rest, braking does), which the tightened OCP with its
+        terminal set need not be (a short horizon, a large disturbance bound).
+        """
+        if self._relaxed is None:
+            p, n = self.problem, self.settings.horizon
+            lbx, ubx = self.bounds["lbx"].copy(), self.bounds["ubx"].copy()
+            lbx[self.x_index[1:]] = np.tile(p.x_min, (n, 1))
+            ubx[self.x_index[1:]] = np.tile(p.x_max, (n, 1))
+            lbx[self.u_index] = np.tile(p.u_min, (n, 1))
+            ubx[self.u_index] = np.tile(p.u_max, (n, 1))
+            ubg = self.bounds["ubg"].copy()
+            if self.settings.terminal == "set":
+                ubg[-1] = np.inf
+            self._relaxed = {"lbx": lbx, "ubx": ubx, "lbg": self.bounds["lbg"], "ubg": ubg}
+        relaxed = dict(self._relaxed)
+        if "p" in self.bounds:
+            relaxed["p"] = self.bounds["p"]
+        return relaxed
+
+    def _judge(self, solver: Any, stats: dict[str, Any], bounds: dict[str, np.ndarray]) -> tuple[bool, str]:
         status = str(stats.get("return_status", "unknown"))
         success = bool(stats.get("success", False))
         if solver is self.rti:
             return success, status  # the step's QP solved: its iterate is the plan
         if not success and self.settings.backend == "sqp" and status in _ACCEPTABLE:
-            success = self._feasible(solver.outputs["g"], solver.outputs["x"])
+            success = self._feasible(solver.outputs["g"], solver.outputs["x"], bounds)
         return success, status
 
-    def _feasible(self, g: np.ndarray, w: np.ndarray, tol: float = 1e-6) -> bool:
-        b = self.bounds
+    def _feasible(self, g: np.ndarray, w: np.ndarray, b: dict[str, np.ndarray], tol: float = 1e-6) -> bool:
         inside = (w >= b["lbx"] - tol) & (w <= b["ubx"] + tol)
         inside[self.x_index[0]] = True  # fixed to the measurement at every solve
         return bool(np.all(g >= b["lbg"] - tol) and np.all(g <= b["ubg"] + tol) and np.all(inside))

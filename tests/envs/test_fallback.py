@@ -76,3 +76,27 @@ def test_without_a_plan_outside_phi_the_trigger_env_brakes_instead_of_flinging()
         assert info["constraint_violation"] == 0.0
         speeds.append(np.linalg.norm(env._x[robot.nq :]))
     assert speeds[-1] < 0.1 * np.linalg.norm(start[robot.nq :])
+
+
+def test_an_infeasible_ocp_recovers_with_the_relaxed_plan_and_then_solves() -> None:
+    import warnings
+
+    from etmpc_gym.errors import GuaranteeWarning
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", GuaranteeWarning)
+        env = gym.make(
+            "etmpc_gym/TwoLinkArmTrigger-v0",
+            mpc_settings=MPCSettings(horizon=8),
+            disturbance="uniform",
+            disturbance_bound=0.01,
+        ).unwrapped
+    env.reset(seed=0)
+    infos = [env.step(0)[4] for _ in range(20)]
+    first = infos[0]
+    assert first["solve_failed"] and first["recovered"] and first["hold_source"] == "recovery"
+    # The recovery plan is not tightened: the disturbance may push the state out of X, by about its size
+    assert max(i["constraint_violation"] for i in infos) < 0.01
+    assert any(i["solved"] and not i["solve_failed"] for i in infos)  # the OCP becomes feasible
+    # every failed step was either recovered or held what was left of the recovery plan
+    assert all(i["hold_source"] != "fallback" for i in infos)

@@ -110,3 +110,27 @@ def test_compiled_and_interpreted_solvers_agree(mpc, two_link) -> None:
     b = interpreted.solve(two_link.x_start, warm_start=False)
     assert a.success and b.success
     np.testing.assert_allclose(a.u, b.u, atol=1e-8)
+
+
+def test_the_recovery_problem_drops_the_tightening_and_the_terminal_set(two_link) -> None:
+    import warnings
+
+    from etmpc_gym.errors import GuaranteeWarning
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", GuaranteeWarning)
+        tight = RobustNMPC(two_link, horizon=8, disturbance_bound=0.01)
+    ocp = tight._ocp
+    relaxed = ocp.relaxed_bounds()
+    n = tight.settings.horizon
+    np.testing.assert_array_equal(relaxed["lbx"][ocp.x_index[1:]], np.tile(two_link.x_min, (n, 1)))
+    np.testing.assert_array_equal(relaxed["ubx"][ocp.u_index], np.tile(two_link.u_max, (n, 1)))
+    assert relaxed["ubg"][-1] == np.inf and ocp.bounds["ubg"][-1] < np.inf  # the OCP's own stay
+    assert np.all(ocp.bounds["ubx"][ocp.x_index[1:]] < relaxed["ubx"][ocp.x_index[1:]])
+    # From the start the tightened OCP of this short horizon has no solution; the recovery problem has.
+    x = two_link.x_start
+    assert not tight.solve(x, warm_start=False).success
+    plan = tight.solve(x, warm_start=False, relaxed=True)
+    assert plan.success
+    assert np.all(plan.x >= two_link.x_min - 1e-6) and np.all(plan.x <= two_link.x_max + 1e-6)
+    assert np.all(np.abs(plan.u) <= two_link.tau_max + 1e-6)
