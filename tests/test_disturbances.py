@@ -14,6 +14,7 @@ from etmpc_gym.disturbances import (
     NoDisturbance,
     Sinusoidal,
     make_disturbance,
+    safe_norm,
 )
 
 NAMED = [name for name in DISTURBANCES if name != "none"]
@@ -35,7 +36,8 @@ def test_every_sample_is_within_the_bound(name: str, bound: float, dim: int, see
         w = disturbance.sample(rng, t + 0.05 * k)
         assert w.shape == (dim,)
         assert np.all(np.isfinite(w))
-        assert np.linalg.norm(w) <= disturbance.bound * (1 + 1e-12)
+        # safe_norm: np.linalg.norm squares the entries, which underflow to subnormals below ~1e-154
+        assert safe_norm(w) <= disturbance.bound * (1 + 1e-12)
 
 
 @pytest.mark.parametrize("name", NAMED)
