@@ -51,6 +51,7 @@ import numpy as np
 
 from benchmarks.checks import agent_spec, backend_available, output_dir
 from benchmarks.sweep import BACKENDS, run_sweep
+from etmpc_gym.disturbances import make_disturbance
 from etmpc_gym.errors import GuaranteeWarning
 
 __all__ = [
@@ -119,6 +120,9 @@ class BenchTask:
         disturbance: A name of `etmpc_gym.disturbances.DISTURBANCES`.
         disturbance_bound: The supremum of `||w||`.
         disturbance_options: Extra arguments of the disturbance (e.g. the impulses' `rate`), sorted pairs.
+        assumed_bound: The bound on `||w||` the controller is designed for (its tightening, robust bound
+            and dual-mode invariance), or `None` for `disturbance_bound` itself (v0). Smaller than
+            `disturbance_bound` for rare large kicks: the NMPC is not told their amplitude.
     """
 
     name: str
@@ -127,10 +131,16 @@ class BenchTask:
     disturbance: str
     disturbance_bound: float
     disturbance_options: tuple[tuple[str, Any], ...] = ()
+    assumed_bound: float | None = None
+
+    @property
+    def controller_bound(self) -> float:
+        """The disturbance bound the NMPC assumes."""
+        return self.disturbance_bound if self.assumed_bound is None else self.assumed_bound
 
     def parameters(self) -> dict[str, Any]:
-        """The task as JSON data."""
-        return {
+        """The task as JSON data (`assumed_bound` only when set, so that v0's hash stays what it was)."""
+        data = {
             "name": self.name,
             "env_id": self.env_id,
             "options": dict(self.options),
@@ -138,6 +148,9 @@ class BenchTask:
             "disturbance_bound": self.disturbance_bound,
             "disturbance_options": dict(self.disturbance_options),
         }
+        if self.assumed_bound is not None:
+            data["assumed_bound"] = self.assumed_bound
+        return data
 
     @classmethod
     def from_parameters(cls, data: dict[str, Any]) -> BenchTask:
@@ -149,6 +162,7 @@ class BenchTask:
             data["disturbance"],
             float(data["disturbance_bound"]),
             tuple(sorted(data["disturbance_options"].items())),
+            None if data.get("assumed_bound") is None else float(data["assumed_bound"]),
         )
 
 
@@ -215,6 +229,8 @@ class TaskSet:
         for task in self.tasks:
             options = ", ".join(f"{k}={v}" for k, v in task.options) or "fixed task"
             extra = "".join(f", {k}={v}" for k, v in task.disturbance_options)
+            if task.assumed_bound is not None:
+                extra += f", NMPC assumes {task.assumed_bound:g}"
             lines.append(
                 f"  {task.name:26s} {task.env_id} ({options}); "
                 f"{task.disturbance} {task.disturbance_bound:g}{extra}"
@@ -231,11 +247,19 @@ def _mpc_fields(**overrides: Any) -> tuple[tuple[str, Any], ...]:
     return tuple(sorted((k, v.tolist() if hasattr(v, "tolist") else v) for k, v in values.items()))
 
 
+#: A disturbance of a task: name, bound (the supremum of `||w||`), extra arguments, and the bound the
+#: controller assumes (`None`: the disturbance's own).
+Disturbance = tuple[str, float, tuple[tuple[str, Any], ...], float | None]
+UNIFORM: Disturbance = ("uniform", 0.01, (), None)
 #: Impulses: about 4.5 kicks per 150-step episode, each of norm 2 rad/s on the joint velocities; the
 #: terminal set Phi = {V <= alpha} is left from the goal by a kick of 1.23-1.42 (2-link arm) and
-#: 1.42-1.61 rad/s (UR5) depending on its direction, so every kick near the goal leaves Phi.
-IMPULSE = ("impulse", 2.0, (("rate", 0.03),))
-UNIFORM = ("uniform", 0.01, ())
+#: 1.42-1.61 rad/s (UR5) depending on its direction, so every kick near the goal leaves Phi. In v0 the
+#: NMPC is designed for the kick's amplitude (its tightening at the cap from the start, a cautious plan
+#: that holding costs nothing against).
+IMPULSE_V0: Disturbance = ("impulse", 2.0, (("rate", 0.03),), None)
+#: v1: the same kicks, but the NMPC assumes the suite's continuous bound (`UNIFORM`'s 0.01): a kick is a
+#: rare event outside its design, which pushes the arm out of Phi and which it must recover from.
+IMPULSE_V1: Disturbance = ("impulse", 2.0, (("rate", 0.03),), UNIFORM[1])
 _ROBOTS = {"two_link": "TwoLinkArm", "ur5": "UR5"}
 _KINDS: dict[str, tuple[str, tuple[tuple[str, Any], ...]]] = {
     "fixed": ("Trigger-v0", ()),
@@ -245,7 +269,7 @@ _KINDS: dict[str, tuple[str, tuple[tuple[str, Any], ...]]] = {
 
 
 def _tasks(
-    robots: Sequence[str], kinds: Sequence[str], disturbances: Sequence[tuple]
+    robots: Sequence[str], kinds: Sequence[str], disturbances: Sequence[Disturbance]
 ) -> tuple[BenchTask, ...]:
     return tuple(
         BenchTask(
@@ -255,32 +279,40 @@ def _tasks(
             name,
             bound,
             extra,
+            assumed,
         )
         for robot in robots
         for kind in kinds
-        for name, bound, extra in disturbances
+        for name, bound, extra, assumed in disturbances
     )
 
 
+_ALL = (("two_link", "ur5"), ("fixed", "reach", "track"))
 #: The benchmark, version 0: 2 robots x (the paper's fixed task, reaching with a new goal every 2 s,
-#: tracking) x (uniform 0.01, impulses 2.0 at rate 0.03) = 12 tasks, 5 seeds, 150 steps, N = 20.
+#: tracking) x (uniform 0.01, impulses 2.0 at rate 0.03, the NMPC designed for 2.0) = 12 tasks, 5 seeds,
+#: 150 steps, N = 20. Kept so that its published results stay reproducible (`--task-set etmpc-bench-v0`).
 BENCH_V0 = TaskSet(
-    "etmpc-bench-v0",
-    _tasks(("two_link", "ur5"), ("fixed", "reach", "track"), (UNIFORM, IMPULSE)),
-    (0, 1, 2, 3, 4),
-    150,
-    _mpc_fields(horizon=20),
+    "etmpc-bench-v0", _tasks(*_ALL, (UNIFORM, IMPULSE_V0)), (0, 1, 2, 3, 4), 150, _mpc_fields(horizon=20)
+)
+#: Version 1 (the default): v0 with the impulse tasks' NMPC designed for the continuous bound 0.01.
+BENCH_V1 = TaskSet(
+    "etmpc-bench-v1", _tasks(*_ALL, (UNIFORM, IMPULSE_V1)), (0, 1, 2, 3, 4), 150, _mpc_fields(horizon=20)
 )
 #: A small subset for smoke tests (`--quick`): the 2-link arm's three tasks, uniform disturbance, 2 seeds,
 #: 30 steps. Its results are not comparable with the full set's (another name and hash).
 BENCH_QUICK = TaskSet(
-    "etmpc-bench-v0-quick",
+    "etmpc-bench-v1-quick",
     _tasks(("two_link",), ("fixed", "reach", "track"), (UNIFORM,)),
     (0, 1),
     30,
     _mpc_fields(horizon=20),
 )
-TASK_SETS = {s.name: s for s in (BENCH_V0, BENCH_QUICK)}
+BENCH_V0_QUICK = dataclasses.replace(BENCH_QUICK, name="etmpc-bench-v0-quick")
+#: Every task set by name; `DEFAULT_TASK_SET` is the one `etmpc bench` runs.
+TASK_SETS = {s.name: s for s in (BENCH_V1, BENCH_V0, BENCH_QUICK, BENCH_V0_QUICK)}
+DEFAULT_TASK_SET = BENCH_V1.name
+#: The quick subset of each full set.
+QUICK_OF = {BENCH_V1.name: BENCH_QUICK, BENCH_V0.name: BENCH_V0_QUICK}
 
 
 def subset(taskset: TaskSet, patterns: Sequence[str]) -> TaskSet:
@@ -306,10 +338,10 @@ def make_env(task: BenchTask, taskset: TaskSet, **env_options: Any) -> Any:
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", GuaranteeWarning)  # robust bound, tightening cap, dual-mode warnings
-        return gym.make(
+        env = gym.make(
             task.env_id,
             disturbance=task.disturbance,
-            disturbance_bound=task.disturbance_bound,
+            disturbance_bound=task.controller_bound,
             disturbance_kwargs=dict(task.disturbance_options),
             mpc_settings=taskset.settings(),
             solve_penalty=0.0,
@@ -317,6 +349,13 @@ def make_env(task: BenchTask, taskset: TaskSet, **env_options: Any) -> Any:
             **dict(task.options),
             **env_options,
         )
+    if task.assumed_bound is not None:
+        # The environment designs its NMPC for the bound of the disturbance it is built with; the plant
+        # then gets the real one, whose kicks the controller was not designed for.
+        env.unwrapped.torque_env.disturbance = make_disturbance(
+            task.disturbance, task.disturbance_bound, **dict(task.disturbance_options)
+        )
+    return env
 
 
 # -- agents ------------------------------------------------------------------------------------------------
@@ -873,7 +912,15 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     )
     parser.add_argument("--compare", nargs=2, type=Path, metavar=("A.json", "B.json"), default=None)
     parser.add_argument("--list", action="store_true", help="print the task set and exit")
-    parser.add_argument("--quick", action="store_true", help=f"the {BENCH_QUICK.name} subset (a smoke test)")
+    parser.add_argument(
+        "--task-set",
+        choices=[name for name in TASK_SETS if name in QUICK_OF],
+        default=DEFAULT_TASK_SET,
+        help=f"the task set (default {DEFAULT_TASK_SET}; earlier versions stay reproducible)",
+    )
+    parser.add_argument(
+        "--quick", action="store_true", help="the task set's quick subset (a smoke test, another hash)"
+    )
     parser.add_argument(
         "--only",
         nargs="+",
@@ -894,7 +941,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         print(f"benchmark {a['benchmark']['name']} (hash {a['benchmark']['hash']}): B - A, paired over seeds")
         print(text)
         return {"differences": rows}
-    taskset = BENCH_QUICK if args.quick else BENCH_V0
+    taskset = QUICK_OF[args.task_set] if args.quick else TASK_SETS[args.task_set]
     if args.only:
         taskset = subset(taskset, args.only)
     if args.list:
