@@ -88,16 +88,64 @@ def test_v0_is_pinned_and_complete() -> None:
     assert v0.content_hash() in text and "horizon=20" in text and "rate=0.03" in text
 
 
-def test_impulses_push_the_two_link_arm_out_of_the_terminal_set() -> None:
-    task = bench.BENCH_V0.task("two_link/fixed/impulse")
-    env = bench.make_env(task, bench.BENCH_V0)
+def test_v1_is_pinned_and_differs_from_v0_only_in_the_impulses_assumed_bound(capsys) -> None:
+    v0, v1 = bench.BENCH_V0, bench.BENCH_V1
+    assert v1.name == "etmpc-bench-v1" and bench.DEFAULT_TASK_SET == v1.name
+    assert v1.content_hash() == "abd16d9212121bf5"
+    assert v1.content_hash() != v0.content_hash()
+    uniform = {t.name: t for t in v1.tasks if t.disturbance == "uniform"}
+    impulses = [t for t in v1.tasks if t.disturbance == "impulse"]
+    assert len(impulses) == len(uniform) == 6
+    small = {t.disturbance_bound for t in uniform.values()}
+    assert small == {0.01}
+    for task in impulses:
+        # the kick stays large, the bound the NMPC is designed for is the suite's continuous one
+        assert task.disturbance_bound == 2.0 and task.assumed_bound == task.controller_bound == 0.01
+        assert v0.task(task.name).controller_bound == 2.0
+    for name, task in uniform.items():
+        assert task == v0.task(name)  # the uniform tasks are v0's (and share its cells)
+    assert "NMPC assumes 0.01" in v1.describe()
+    assert cli(["bench", "--task-set", "etmpc-bench-v0", "--list"]) == 0
+    assert v0.content_hash() in capsys.readouterr().out
+
+
+def _largest_kick_needed(env) -> float:
+    """The smallest kick that leaves Phi = {V <= alpha} from the goal in the least sensitive direction."""
     terminal = env.unwrapped.mpc.terminal
     nv = env.unwrapped.torque_env.robot.nv
     p_vv = np.asarray(terminal.P)[nv:, nv:]
-    # The smallest kick that leaves Phi = {V <= alpha} from the goal in the least sensitive direction.
-    largest_needed = np.sqrt(terminal.alpha / np.linalg.eigvalsh(p_vv)[0])
-    assert task.disturbance_bound > largest_needed
+    return float(np.sqrt(terminal.alpha / np.linalg.eigvalsh(p_vv)[0]))
+
+
+def test_impulses_push_the_two_link_arm_out_of_the_terminal_set() -> None:
+    task = bench.BENCH_V0.task("two_link/fixed/impulse")
+    env = bench.make_env(task, bench.BENCH_V0)
+    assert task.disturbance_bound > _largest_kick_needed(env)
     env.close()
+
+
+def test_v1_kicks_leave_phi_and_periodic_nmpc_recovers() -> None:
+    task = bench.BENCH_V1.task("two_link/fixed/impulse")
+    env = bench.make_env(task, bench.BENCH_V1)
+    inner = env.unwrapped
+    assert inner.mpc.settings.disturbance_bound == 0.01  # the design bound
+    assert inner.torque_env.disturbance.bound == 2.0 > _largest_kick_needed(env)  # the plant's kicks
+    env.reset(seed=0)
+    in_phi, kicks = [], []
+    for k in range(bench.BENCH_V1.steps):
+        obs, _, terminated, truncated, info = env.step(1)
+        in_phi.append(bool(obs[inner.obs_slices["in_terminal_set"]]))
+        if np.linalg.norm(info["disturbance"]) > 1.0:
+            kicks.append(k)
+        assert not terminated and not info["solve_failed"]
+    env.close()
+    from_inside = [k for k in kicks if k > 0 and in_phi[k - 1]]
+    assert from_inside, "no kick hit the arm at rest in Phi"
+    for k in from_inside:
+        assert not in_phi[k]  # the kick leaves Phi ...
+        back = next((j for j in range(k + 1, len(in_phi)) if in_phi[j]), None)
+        assert back is not None and back - k <= 20  # ... and periodic NMPC brings it back within 1 s
+    assert in_phi[-1] or kicks[-1] > len(in_phi) - 20
 
 
 def test_a_user_agent_from_a_module_path_runs(user_module, tmp_path) -> None:
@@ -282,4 +330,4 @@ def test_a_partial_run_is_a_set_of_its_own(tmp_path, capsys) -> None:
         == bench._cells(bench.BENCH_V0, [bench.BenchAgent("et:0.5", False)])[0]
     )
     code = cli(["bench", "--only", "panda", "--out", str(tmp_path / "out")])
-    assert code == 2 and "--only panda matches no task of etmpc-bench-v0" in capsys.readouterr().err
+    assert code == 2 and "--only panda matches no task of etmpc-bench-v1" in capsys.readouterr().err

@@ -1,0 +1,241 @@
+"""The results file of `etmpc bench` (schema `RESULTS_SCHEMA`), its Markdown, and the paired comparison."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from benchmarks.bench.scoring import bootstrap_ci
+from benchmarks.bench.tasks import TaskSet
+
+__all__ = [
+    "RESULTS_SCHEMA",
+    "compare_markdown",
+    "compare_results",
+    "load_results",
+    "markdown",
+    "results_document",
+    "sign_flip_p",
+    "validate_results",
+]
+
+#: The version of the results file's layout (independent of the task set's version).
+RESULTS_SCHEMA = "etmpc-bench-results/1"
+
+
+# -- results file ------------------------------------------------------------------------------------------
+def results_document(taskset: TaskSet, cards: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """The results as JSON data (schema `RESULTS_SCHEMA`, documented in `docs/benchmark.md`)."""
+    import etmpc_gym
+
+    return {
+        "schema": RESULTS_SCHEMA,
+        "benchmark": {
+            "name": taskset.name,
+            "hash": taskset.content_hash(),
+            "parameters": taskset.parameters(),
+        },
+        "package_version": etmpc_gym.__version__,
+        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "agents": cards,
+    }
+
+
+def validate_results(doc: Any, where: str = "results") -> dict[str, Any]:
+    """Check a results document against `RESULTS_SCHEMA`.
+
+    Raises:
+        ValueError: Another schema, a missing or mistyped field; the message names it.
+    """
+
+    def need(container: Any, key: str, kind: type | tuple[type, ...], path: str) -> Any:
+        if not isinstance(container, dict) or key not in container:
+            raise ValueError(f"{where}: missing field {path}{key}")
+        if not isinstance(container[key], kind):
+            raise ValueError(f"{where}: field {path}{key} is not a {getattr(kind, '__name__', kind)}")
+        return container[key]
+
+    if not isinstance(doc, dict) or doc.get("schema") != RESULTS_SCHEMA:
+        found = doc.get("schema") if isinstance(doc, dict) else type(doc).__name__
+        raise ValueError(f"{where}: not an {RESULTS_SCHEMA} document (schema {found!r})")
+    bench_ = need(doc, "benchmark", dict, "")
+    need(bench_, "name", str, "benchmark.")
+    need(bench_, "hash", str, "benchmark.")
+    parameters = need(bench_, "parameters", dict, "benchmark.")
+    seeds = need(parameters, "seeds", list, "benchmark.parameters.")
+    task_names = [t["name"] for t in need(parameters, "tasks", list, "benchmark.parameters.")]
+    for agent, card in need(doc, "agents", dict, "").items():
+        path = f"agents.{agent}."
+        overall = need(card, "overall", dict, path)
+        need(need(overall, "score", dict, path + "overall."), "mean", (int, float), path + "overall.score.")
+        tasks = need(card, "tasks", dict, path)
+        for name in task_names:
+            task = need(tasks, name, dict, path + "tasks.")
+            status = need(task, "status", str, f"{path}tasks.{name}.")
+            if status == "n/a":
+                need(task, "reason", str, f"{path}tasks.{name}.")
+            elif status == "ok":
+                episodes = need(task, "episodes", list, f"{path}tasks.{name}.")
+                if sorted(e.get("seed") for e in episodes) != sorted(seeds):
+                    raise ValueError(f"{where}: {path}tasks.{name}.episodes do not cover the seeds {seeds}")
+            else:
+                raise ValueError(f"{where}: {path}tasks.{name}.status must be 'ok' or 'n/a', got {status!r}")
+    return doc
+
+
+def load_results(path: Path | str) -> dict[str, Any]:
+    """Read and validate a results file.
+
+    Raises:
+        ValueError: The file is missing, not JSON, or not a valid results document.
+    """
+    path = Path(path)
+    try:
+        doc = json.loads(path.read_text())
+    except OSError as err:
+        raise ValueError(f"cannot read results file {path} ({err.strerror or err})") from None
+    except json.JSONDecodeError as err:
+        raise ValueError(f"results file {path} is not JSON ({err})") from None
+    return validate_results(doc, str(path))
+
+
+# -- Markdown ----------------------------------------------------------------------------------------------
+def _ci(stat: dict[str, Any], digits: int = 1) -> str:
+    low, high = stat["ci95"]
+    return f"{stat['mean']:.{digits}f} [{low:.{digits}f}, {high:.{digits}f}]"
+
+
+def markdown(doc: dict[str, Any]) -> str:
+    """The scoreboard (one row per agent) and every agent's scorecard per task."""
+    bench_ = doc["benchmark"]
+    agents = sorted(doc["agents"].items(), key=lambda kv: -kv[1]["overall"]["score"]["mean"])
+    lines = [
+        f"Benchmark `{bench_['name']}` (hash `{bench_['hash']}`), "
+        f"{len(bench_['parameters']['seeds'])} seeds, {bench_['parameters']['steps']} steps.",
+        "",
+        "| agent | score [95 % CI] | solves saved | cost ratio | ultimate-bound ratio | episodes at "
+        "periodic quality | violations | failures | solve ms | check ms | tasks run |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name, card in agents:
+        o = card["overall"]
+        lines.append(
+            f"| `{name}` | {_ci(o['score'])} | {o['solves_saved_pct']:.1f} % | {o['cost_ratio']:.4f} | "
+            f"{o['bound_ratio']:.2f} | {o['quality_ok']} / {o['episodes']} | {o['violations']} | "
+            f"{o['failures']} | {o['solve_ms']:.2f} | {o['check_ms']:.3f} | "
+            f"{o['applicable']} / {o['tasks']} |"
+        )
+    lines += ["", "Per task (score [95 % CI], solves saved, cost ratio, ultimate-bound ratio):", ""]
+    names = [t["name"] for t in bench_["parameters"]["tasks"]]
+    lines.append("| agent | " + " | ".join(names) + " |")
+    lines.append("|---|" + "---|" * len(names))
+    for name, card in agents:
+        row = []
+        for task in names:
+            t = card["tasks"][task]
+            if t["status"] != "ok":
+                row.append("n/a")
+                continue
+            row.append(
+                f"{_ci(t['score'])}; {t['solves_saved_pct']['mean']:.0f} %, "
+                f"{t['cost_ratio']['mean']:.3f}, {t['bound_ratio']['mean']:.2f}"
+            )
+        lines.append(f"| `{name}` | " + " | ".join(row) + " |")
+    return "\n".join(lines) + "\n"
+
+
+# -- comparison of two results files -----------------------------------------------------------------------
+def sign_flip_p(differences: np.ndarray, samples: int = 20000, seed: int = 0) -> float:
+    """Two-sided p-value of the paired sign-flip (randomisation) test of a zero mean difference.
+
+    Exact (every sign pattern) for up to 16 pairs, else `samples` random patterns. With n pairs the
+    smallest possible p is `2 / 2^n` (1/16 for 5 seeds).
+    """
+    d = np.asarray(differences, dtype=float)
+    d = d[np.isfinite(d)]
+    if len(d) == 0 or not np.any(d):
+        return 1.0
+    observed = abs(d.mean())
+    if len(d) <= 16:
+        signs = np.array(list(itertools.product((1.0, -1.0), repeat=len(d))))
+    else:
+        signs = np.random.default_rng(seed).choice((1.0, -1.0), (samples, len(d)))
+    means = np.abs(signs @ d / len(d))
+    return float(np.mean(means >= observed - 1e-12))
+
+
+def compare_results(a: dict[str, Any], b: dict[str, Any]) -> list[dict[str, Any]]:
+    """Score differences B - A per agent pair, per task and overall, paired over seeds.
+
+    Agents with the same name in both files are compared with each other; if the files share none,
+    every agent of A is compared with every agent of B. Per task the pairs are the seeds; overall they
+    are every (task, seed) episode both ran (n/a tasks left out).
+
+    Raises:
+        ValueError: The files are of different benchmarks (name or hash).
+    """
+    ba, bb = a["benchmark"], b["benchmark"]
+    if (ba["name"], ba["hash"]) != (bb["name"], bb["hash"]):
+        raise ValueError(
+            f"the results are of different benchmarks ({ba['name']} {ba['hash']} vs {bb['name']} "
+            f"{bb['hash']}): only results of the same task set compare"
+        )
+    common = sorted(set(a["agents"]) & set(b["agents"]))
+    pairs = [(n, n) for n in common] or list(itertools.product(sorted(a["agents"]), sorted(b["agents"])))
+    rows = []
+    tasks = [t["name"] for t in ba["parameters"]["tasks"]]
+    for name_a, name_b in pairs:
+        all_d: list[float] = []
+        for task in tasks:
+            ta, tb = a["agents"][name_a]["tasks"][task], b["agents"][name_b]["tasks"][task]
+            if ta["status"] != "ok" or tb["status"] != "ok":
+                continue
+            sa = {e["seed"]: e["score"] for e in ta["episodes"]}
+            d = np.array([e["score"] - sa[e["seed"]] for e in tb["episodes"] if e["seed"] in sa])
+            all_d.extend(d.tolist())
+            rows.append(_difference(name_a, name_b, task, ta["score"]["mean"], tb["score"]["mean"], d))
+        oa, ob = a["agents"][name_a]["overall"], b["agents"][name_b]["overall"]
+        rows.append(
+            _difference(name_a, name_b, "overall", oa["score"]["mean"], ob["score"]["mean"], np.array(all_d))
+        )
+    return rows
+
+
+def _difference(name_a: str, name_b: str, task: str, mean_a: float, mean_b: float, d: np.ndarray) -> dict:
+    low, high = bootstrap_ci(d) if len(d) else (math.nan, math.nan)
+    p = sign_flip_p(d)
+    return {
+        "agent_a": name_a,
+        "agent_b": name_b,
+        "task": task,
+        "score_a": mean_a,
+        "score_b": mean_b,
+        "difference": float(d.mean()) if len(d) else math.nan,
+        "ci95": [low, high],
+        "pairs": len(d),
+        "p_value": p,
+        "significant": bool(p < 0.05 and (low > 0 or high < 0)),
+    }
+
+
+def compare_markdown(rows: list[dict[str, Any]]) -> str:
+    """The differences as a Markdown table."""
+    lines = [
+        "| agent A | agent B | task | score A | score B | B - A [95 % CI] | pairs | p (sign-flip) | |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        low, high = r["ci95"]
+        lines.append(
+            f"| `{r['agent_a']}` | `{r['agent_b']}` | {r['task']} | "
+            f"{r['score_a']:.1f} | {r['score_b']:.1f} | "
+            f"{r['difference']:+.1f} [{low:+.1f}, {high:+.1f}] | {r['pairs']} | {r['p_value']:.3g} | "
+            f"{'significant' if r['significant'] else ''} |"
+        )
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,204 @@
+"""The run of `etmpc bench`: the sweep's cells, the scorecards, and the command line (`main`)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from benchmarks.bench.agent import BUILTIN_AGENTS, BenchAgent, check_agent, parse_bench_agent
+from benchmarks.bench.results import (
+    compare_markdown,
+    compare_results,
+    load_results,
+    markdown,
+    results_document,
+)
+from benchmarks.bench.scoring import scorecard
+from benchmarks.bench.tasks import (
+    BASELINE,
+    DEFAULT_TASK_SET,
+    QUICK_OF,
+    SCORE_DOC,
+    TASK_SETS,
+    BenchTask,
+    TaskSet,
+    make_env,
+    subset,
+)
+from benchmarks.checks import backend_available, output_dir
+from benchmarks.sweep import BACKENDS, run_sweep
+
+__all__ = ["bench", "main", "run_cell"]
+
+
+# -- cells -------------------------------------------------------------------------------------------------
+def run_cell(cell: dict[str, Any]) -> dict[str, Any]:
+    """One sweep cell: one agent on one task, every seed (in a worker: everything is built here).
+
+    Returns:
+        `{"status": "ok", "episodes": [...]}` (one `agents.evaluation.summarize` row per seed, with its
+        seed), or `{"status": "n/a", "reason": ...}` when the environment or the agent refuses the task
+        with a `ValueError`.
+    """
+    from agents.evaluation import run_episode, summarize
+
+    taskset = TaskSet(
+        "cell",
+        (BenchTask.from_parameters(cell["task"]),),
+        tuple(cell["seeds"]),
+        cell["steps"],
+        tuple(sorted(cell["mpc"].items())),
+    )
+    task = taskset.tasks[0]
+    agent = BenchAgent(cell["agent"], cell["factory"])
+    options = agent.env_options()
+    if options.get("time_model", "discrete") != "discrete":
+        return {"status": "n/a", "reason": "the benchmark's plant is the discrete-time one"}
+    try:
+        env = make_env(task, taskset, **options)
+        agents = [agent.build(env, seed) for seed in taskset.seeds]
+    except ValueError as err:
+        return {"status": "n/a", "reason": str(err).strip().splitlines()[0]}
+    episodes = []
+    for seed, built in zip(taskset.seeds, agents, strict=True):
+        start = time.perf_counter()
+        log = run_episode(env, built, seed, taskset.steps)
+        row = {"seed": seed, **summarize(log), "wall_seconds": time.perf_counter() - start}
+        episodes.append(row)
+    env.close()
+    return {"status": "ok", "episodes": episodes}
+
+
+def _cells(taskset: TaskSet, agents: Sequence[BenchAgent]) -> list[dict[str, Any]]:
+    return [
+        {  # what determines the result, not the set's name: sets that share a task share its cells
+            "task": task.parameters(),
+            "agent": agent.text,
+            "factory": agent.factory,
+            "seeds": list(taskset.seeds),
+            "steps": taskset.steps,
+            "mpc": dict(taskset.mpc),
+        }
+        for agent in agents
+        for task in taskset.tasks
+    ]
+
+
+# -- the run -----------------------------------------------------------------------------------------------
+def bench(
+    agents: Sequence[str],
+    taskset: TaskSet,
+    out: Path,
+    backend: str = "process",
+    workers: int | None = None,
+    address: str | None = None,
+) -> dict[str, Any]:
+    """Run `agents` (and the baseline) on every task of `taskset`; return the results document.
+
+    Every agent is checked before any cell runs (`check_agent`).
+
+    Raises:
+        ValueError: A bad agent, or a baseline cell that failed (no score is possible without it).
+    """
+    parsed = [parse_bench_agent(text) for text in dict.fromkeys(agents)]
+    for agent in parsed:
+        check_agent(agent, taskset)
+    everyone = [BenchAgent(BASELINE, False), *[a for a in parsed if a.text != BASELINE]]
+    records = run_sweep(
+        _cells(taskset, everyone),
+        run_cell,
+        out,
+        backend=backend,
+        workers=workers,
+        address=address,
+        description="bench",
+    )
+    results: dict[str, dict[str, dict]] = {a.text: {} for a in everyone}
+    for record in records:
+        cell = record["cell"]
+        if record["status"] != "ok":
+            last = record["error"].strip().splitlines()[-1]
+            print(f"{cell['task']['name']:26s} {cell['agent']}: FAILED ({last})")
+            result = {"status": "n/a", "reason": f"the cell failed: {last}"}
+        else:
+            result = record["result"]
+        results[cell["agent"]][cell["task"]["name"]] = result
+    baseline = {}
+    for task, result in results[BASELINE].items():
+        if result["status"] != "ok":
+            raise ValueError(f"the baseline {BASELINE} could not run on {task}: {result['reason']}")
+        baseline[task] = result["episodes"]
+    cards = {a.text: scorecard(taskset, baseline, results[a.text]) for a in everyone}
+    return results_document(taskset, cards)
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    """Run the benchmark (or compare two results files) and write `bench.json` and `bench.md`."""
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument(
+        "--agent",
+        "--agents",
+        nargs="+",
+        default=None,
+        dest="agents",
+        metavar="AGENT",
+        help="built-in specs or package.module:factory (default: the built-in scoreboard)",
+    )
+    parser.add_argument("--compare", nargs=2, type=Path, metavar=("A.json", "B.json"), default=None)
+    parser.add_argument("--list", action="store_true", help="print the task set and exit")
+    parser.add_argument(
+        "--task-set",
+        choices=[name for name in TASK_SETS if name in QUICK_OF],
+        default=DEFAULT_TASK_SET,
+        help=f"the task set (default {DEFAULT_TASK_SET}; earlier versions stay reproducible)",
+    )
+    parser.add_argument(
+        "--quick", action="store_true", help="the task set's quick subset (a smoke test, another hash)"
+    )
+    parser.add_argument(
+        "--only",
+        nargs="+",
+        default=None,
+        metavar="TEXT",
+        help="a partial run: the tasks whose name contains one of TEXT (another set name and hash)",
+    )
+    parser.add_argument("--backend", choices=BACKENDS, default="process", help="where the cells run")
+    parser.add_argument("--workers", type=int, default=None, help="parallel cells (default: CPU count)")
+    parser.add_argument("--address", default=None, help="Ray cluster to join (with --backend ray)")
+    parser.add_argument("--seed", type=int, default=0, help="unused: the task set fixes the seeds")
+    parser.add_argument("--out", type=Path, default=Path("results/bench"))
+    args = parser.parse_args(argv)
+    if args.compare is not None:
+        a, b = (load_results(path) for path in args.compare)
+        rows = compare_results(a, b)
+        text = compare_markdown(rows)
+        print(f"benchmark {a['benchmark']['name']} (hash {a['benchmark']['hash']}): B - A, paired over seeds")
+        print(text)
+        return {"differences": rows}
+    taskset = QUICK_OF[args.task_set] if args.quick else TASK_SETS[args.task_set]
+    if args.only:
+        taskset = subset(taskset, args.only)
+    if args.list:
+        print(taskset.describe())
+        print(SCORE_DOC)
+        return {"benchmark": taskset.parameters()}
+    if args.workers is not None and args.workers < 1:
+        parser.error(f"--workers must be >= 1, got {args.workers}")
+    output_dir(args.out)
+    backend_available(args.backend)
+    print(taskset.describe(), flush=True)
+    doc = bench(
+        args.agents or list(BUILTIN_AGENTS), taskset, args.out, args.backend, args.workers, args.address
+    )
+    (args.out / "bench.json").write_text(json.dumps(doc, indent=1))
+    text = markdown(doc)
+    (args.out / "bench.md").write_text(text)
+    print(text)
+    print(f"wrote {args.out / 'bench.json'} and bench.md")
+    return doc
