@@ -90,7 +90,7 @@ def test_v0_is_pinned_and_complete() -> None:
 
 def test_v1_is_pinned_and_differs_from_v0_only_in_the_impulses_assumed_bound(capsys) -> None:
     v0, v1 = bench.BENCH_V0, bench.BENCH_V1
-    assert v1.name == "etmpc-bench-v1" and bench.DEFAULT_TASK_SET == v1.name
+    assert v1.name == "etmpc-bench-v1" and v1.name == bench.DEFAULT_TASK_SET
     assert v1.content_hash() == "abd16d9212121bf5"
     assert v1.content_hash() != v0.content_hash()
     uniform = {t.name: t for t in v1.tasks if t.disturbance == "uniform"}
