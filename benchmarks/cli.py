@@ -2,13 +2,13 @@
 
     etmpc paper       the paper's example (Fig. 1, Fig. 2), event-triggered vs periodic NMPC
     etmpc compare     agents x robots x disturbances x seeds (process pool or Ray)
-    etmpc bench       the versioned benchmark etmpc-bench-v0: any trigger (a built-in spec or
+    etmpc bench       the versioned benchmark etmpc-bench-v1: any trigger (a built-in spec or
                       package.module:factory) scored against periodic NMPC; --compare A.json B.json
     etmpc rules       the paper's rules under disturbance: targets per seed, constants x sigma x (dt, N)
-    etmpc speed       NMPC solver speed per robot and backend, against do-mpc (--qp: QP solvers and
-                      RTI; --overhead: the trigger's plan analysis and cost check against a warm solve)
+    etmpc speed       NMPC solver speed per robot and backend (--slow: with ipopt on Panda and do-mpc;
+                      --qp: QP solvers and RTI; --overhead: the trigger's plan analysis and cost check)
     etmpc throughput  environment steps per second, against MuJoCo's Reacher-v5
-    etmpc train       learned triggers with stable-baselines3 (and the solve-penalty sweep)
+    etmpc train       learned triggers (PPO, A2C, DQN) with stable-baselines3, and the solve-penalty sweep
 
 Every subcommand takes `--help`, `--out DIR`, `--seed` and `--quick` (small and fast, for smoke tests),
 writes its results (CSV, JSON, PNG figures, a Markdown summary) into the out folder and prints where.
@@ -32,9 +32,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "compare": ("benchmarks.compare", "compare agents across robots, disturbances and seeds"),
     "bench": ("benchmarks.bench", "the versioned benchmark: score any trigger (yours too) against NMPC"),
     "rules": ("benchmarks.rule_study", "the paper's rules under disturbance: targets and rule study"),
-    "speed": ("benchmarks.solver_speed", "NMPC solver speed per robot and backend, against do-mpc"),
+    "speed": ("benchmarks.solver_speed", "NMPC solver speed per robot and backend (--slow: against do-mpc)"),
     "throughput": ("benchmarks.env_throughput", "environment steps per second, against Reacher-v5"),
-    "train": ("benchmarks.train_trigger", "train learned triggers (PPO, DQN) with stable-baselines3"),
+    "train": ("benchmarks.train_trigger", "train learned triggers (PPO, A2C, DQN) with stable-baselines3"),
 }
 
 
@@ -52,8 +52,6 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     module = importlib.import_module(COMMANDS[args.command][0])
-    program = sys.argv[0]
-    sys.argv[0] = f"etmpc {args.command}"  # so the subcommand's usage and errors read "etmpc <command>"
     try:
         module.main(rest + argv[1:])
     except SystemExit as exit_:
@@ -66,8 +64,6 @@ def main(argv: list[str] | None = None) -> int:
         if isinstance(err, gymnasium.error.Error):  # e.g. an unknown environment id
             return _fail(args.command, str(err))
         raise
-    finally:
-        sys.argv[0] = program
     return 0
 
 

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import json
 import math
 import warnings
@@ -42,7 +43,7 @@ import etmpc_gym  # noqa: F401  (registers the environments)
 from agents.evaluation import EpisodeLog, run_episode, summarize
 from agents.specs import parse_agent_spec
 from benchmarks.checks import agent_spec, backend_available, output_dir
-from benchmarks.sweep import BACKENDS, run_sweep
+from benchmarks.sweep import EXECUTORS, run_sweep
 from etmpc_gym.errors import GuaranteeWarning
 from etmpc_gym.mpc.settings import MPCSettings
 from etmpc_gym.robots import load_robot
@@ -62,6 +63,10 @@ DEFAULT_AGENTS = (
 )
 DEFAULT_DISTURBANCES = ("uniform:0.01",)
 BASELINE = "periodic:1"
+#: The constraint tightenings of `--tightening` (`MPCSettings.tightening`): `lipschitz` (the default, whose
+#: robust-feasibility bound is about 0 on the arms) and `feedback` (the ancillary-feedback tube, a valid
+#: guarantee up to its bound, e.g. 0.033 on the 2-link arm, 0.0048 on UR5).
+TIGHTENINGS = ("lipschitz", "feedback")
 
 
 def _learned_spec(path: str) -> str:
@@ -156,12 +161,31 @@ def run_agents(
     return logs
 
 
+def cell_settings(robot: str, horizon: int, tightening: str = "lipschitz") -> MPCSettings:
+    """The NMPC settings of a cell: the defaults, or the feedback tube designed for `robot`.
+
+    `"feedback"` takes `benchmarks.robust_check.settings_for(robot)` (its ancillary-feedback input share)
+    for a built-in robot, `MPCSettings(tightening="feedback")` for any other.
+
+    Raises:
+        ValueError: `tightening` is not one of `TIGHTENINGS`.
+    """
+    if tightening not in TIGHTENINGS:
+        raise ValueError(f"tightening must be one of {', '.join(TIGHTENINGS)}, got {tightening!r}")
+    if tightening == "lipschitz":
+        return MPCSettings(horizon=horizon)
+    from benchmarks.robust_check import DESIGNS, settings_for
+
+    base = settings_for(robot) if robot in DESIGNS else MPCSettings(tightening="feedback")
+    return dataclasses.replace(base, horizon=horizon)
+
+
 def run_cell(cell: dict[str, Any]) -> dict[str, Any]:
     """One sweep cell: every agent on one (robot, disturbance, seed), periodic NMPC first.
 
     Runs in a worker process: the environment and its NMPC are built here, never pickled.
     """
-    settings = MPCSettings(horizon=cell["horizon"])
+    settings = cell_settings(cell["robot"], cell["horizon"], cell.get("tightening", "lipschitz"))
     seed = cell["seed"]
     envs: dict[tuple, gym.Env] = {}
     logs = run_agents(cell["robot"], cell["disturbance"], cell["steps"], settings, cell["agents"], seed, envs)
@@ -186,8 +210,12 @@ def compare(
     backend: str = "process",
     workers: int | None = None,
     address: str | None = None,
+    tightening: str = "lipschitz",
 ) -> list[dict[str, Any]]:
     """Run every (robot, disturbance, seed) cell with `benchmarks.sweep.run_sweep`.
+
+    `tightening` (one of `TIGHTENINGS`) selects the NMPC's constraint tightening in every cell
+    (`cell_settings`); `settings` gives the horizon.
 
     Cells are keyed by their parameters under `out/cells/`: a rerun skips the finished ones, and a cell
     that fails is recorded (and reported) without stopping the others.
@@ -200,6 +228,7 @@ def compare(
         agent_spec(spec, settings.horizon)  # its values and options too (et:1.5, periodic:0, a missing model)
     for disturbance in disturbances:
         parse_disturbance(disturbance)
+    cell_settings("two_link", settings.horizon, tightening)  # a bad tightening fails here
     for robot in robots:
         load_robot(robot)  # an unknown robot fails here with the known names, not in every cell
     cells = [
@@ -210,6 +239,7 @@ def compare(
             "agents": agents,
             "steps": steps,
             "horizon": settings.horizon,
+            "tightening": tightening,
         }
         for robot in robots
         for disturbance in disturbances
@@ -228,13 +258,21 @@ def compare(
         for row in record["result"]["rows"]:
             rows.append(row)
             print(
-                f"{row['robot']:10s} {row['disturbance']:14s} "
-                f"(robust bound {row.get('robust_bound', math.nan):.2g}) "
+                f"{row['robot']:10s} {row['disturbance']:14s} {_guarantee(row)} "
                 f"seed {row['seed']} {row['agent']:16s} "
                 f"solves {row['solves']:4d} saved {row['solves_saved_pct']:6.1f} % "
                 f"cost ratio {row['cost_ratio']:.4f} violations {row['violations']}"
             )
     return rows
+
+
+def _guarantee(row: dict[str, Any]) -> str:
+    """The disturbance bound beside the robust-feasibility bound, e.g. `(0.01 <= robust bound 0.033)`."""
+    _, gamma = parse_disturbance(row["disturbance"])
+    bound = row.get("robust_bound", math.nan)
+    gamma = gamma or 0.0
+    holds = gamma <= bound
+    return f"({gamma:g} {'<=' if holds else '>'} robust bound {bound:.2g}{'' if holds else ': no guarantee'})"
 
 
 def aggregate(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -263,7 +301,7 @@ def markdown(table: list[dict[str, Any]]) -> str:
     for r in table:
         cells = [
             r["robot"],
-            r["disturbance"],
+            f"{r['disturbance']} {_guarantee(r)}" if "robust_bound" in r else r["disturbance"],
             r["agent"],
             f"{r['steps']:.0f}",
             f"{r['solves']:.1f}",
@@ -344,6 +382,7 @@ def run_comparison(
     backend: str = "process",
     workers: int | None = None,
     address: str | None = None,
+    tightening: str = "lipschitz",
 ) -> dict[str, Any]:
     """Run the comparison (`compare`) and write its outputs into `out`: what `main` does once parsed.
 
@@ -356,9 +395,10 @@ def run_comparison(
         settings: The NMPC settings.
         out: The output folder (its `cells/` keeps the finished cells).
         learned: Learned models, `PATH[@OPTIONS]`, added to `agents` as `learned:` specs (one front).
-        backend: Where the cells run (`benchmarks.sweep.BACKENDS`).
+        backend: Where the cells run (`benchmarks.sweep.EXECUTORS`).
         workers: Parallel cells (`None`: the CPU count).
         address: The Ray cluster to join (with `backend="ray"`).
+        tightening: The NMPC's constraint tightening, one of `TIGHTENINGS` (`cell_settings`).
 
     Returns:
         `{"rows": one row per run, "table": the means over seeds}`.
@@ -377,6 +417,7 @@ def run_comparison(
         backend=backend,
         workers=workers,
         address=address,
+        tightening=tightening,
     )
     if not rows:
         raise ValueError(f"every cell failed; see the records under {out / 'cells'}")
@@ -400,11 +441,30 @@ def run_comparison(
 def main(argv: list[str] | None = None) -> dict:
     """Run the comparison and write its outputs."""
     parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+        prog="etmpc compare", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--robots", nargs="+", default=["two_link"])
-    parser.add_argument("--disturbances", nargs="+", default=list(DEFAULT_DISTURBANCES))
-    parser.add_argument("--agents", nargs="+", default=list(DEFAULT_AGENTS))
+    parser.add_argument(
+        "--robots",
+        nargs="+",
+        default=["two_link"],
+        metavar="ROBOT",
+        help="built-in robots (two_link, ur5, panda) or URDF paths (default: two_link)",
+    )
+    parser.add_argument(
+        "--disturbances",
+        nargs="+",
+        default=list(DEFAULT_DISTURBANCES),
+        metavar="NAME:BOUND",
+        help="disturbances of etmpc_gym.disturbances with their bound on ||w|| (default: uniform:0.01)",
+    )
+    parser.add_argument(
+        "--agents",
+        nargs="+",
+        default=list(DEFAULT_AGENTS),
+        metavar="SPEC",
+        help="agent specs KIND[:VALUES][@OPTIONS] (default: periodic, the paper's rule, the cost check, "
+        "thresholds, random); periodic:1 always runs as the baseline",
+    )
     parser.add_argument(
         "--learned",
         nargs="+",
@@ -414,13 +474,20 @@ def main(argv: list[str] | None = None) -> dict:
     )
     parser.add_argument("--seeds", nargs="+", type=int, default=None, help="default: --seed, +1, +2")
     parser.add_argument("--seed", type=int, default=0, help="first seed when --seeds is not given")
-    parser.add_argument("--backend", choices=BACKENDS, default="process", help="where the cells run")
+    parser.add_argument("--backend", choices=EXECUTORS, default="process", help="where the cells run")
     parser.add_argument("--workers", type=int, default=None, help="parallel cells (default: CPU count)")
     parser.add_argument("--address", default=None, help="Ray cluster to join (with --backend ray)")
-    parser.add_argument("--steps", type=int, default=200)
-    parser.add_argument("--horizon", type=int, default=20)
+    parser.add_argument("--steps", type=int, default=200, help="steps per episode (default 200)")
+    parser.add_argument("--horizon", type=int, default=20, help="NMPC horizon N (default 20)")
+    parser.add_argument(
+        "--tightening",
+        choices=TIGHTENINGS,
+        default="lipschitz",
+        help="the NMPC's constraint tightening: lipschitz (default; its robust-feasibility bound is about 0) "
+        "or feedback (the ancillary-feedback tube: a valid guarantee up to its bound, printed per row)",
+    )
     parser.add_argument("--quick", action="store_true", help="one seed, 60 steps")
-    parser.add_argument("--out", type=Path, default=Path("results/compare"))
+    parser.add_argument("--out", type=Path, default=Path("results/compare"), help="output folder")
     args = parser.parse_args(argv)
     if args.seeds is None:
         args.seeds = [args.seed + i for i in range(3)]
@@ -444,6 +511,7 @@ def main(argv: list[str] | None = None) -> dict:
         backend=args.backend,
         workers=args.workers,
         address=args.address,
+        tightening=args.tightening,
     )
 
 

@@ -35,9 +35,13 @@ from multiprocessing.connection import wait
 from pathlib import Path
 from typing import Any
 
-__all__ = ["BACKENDS", "RAY_RETRIES", "cell_key", "load_results", "run_sweep"]
+__all__ = ["EXECUTORS", "RAY_RETRIES", "cell_key", "load_results", "run_sweep"]
 
-BACKENDS = ("process", "ray", "serial")
+#: Where a sweep's cells run (the `--backend` option of the sweeping commands): a local process pool, Ray,
+#: or in this process one after the other. Not the NMPC's backends (`etmpc_gym.mpc.settings.BACKENDS`).
+EXECUTORS = ("process", "ray", "serial")
+#: The former name, kept for `benchmarks.train_trigger` until it imports `EXECUTORS`; not for new code.
+BACKENDS = EXECUTORS
 #: Ray's retries of a task whose worker died, before the cell is recorded as an error.
 RAY_RETRIES = 2
 
@@ -167,7 +171,7 @@ def run_sweep(
         cells: The cells (JSON-like dicts; duplicates are run once).
         function: A picklable top-level function `cell -> dict of results`.
         out: The sweep's folder; results go to `out/cells/`.
-        backend: One of `BACKENDS`.
+        backend: One of `EXECUTORS`.
         workers: Worker processes (default: the CPU count, at most the number of cells).
         address: Ray cluster address (`backend="ray"`); `None` starts a local Ray.
         description: Label of the progress bar.
@@ -179,8 +183,8 @@ def run_sweep(
     Raises:
         ValueError: Unknown backend or a non-positive number of workers.
     """
-    if backend not in BACKENDS:
-        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    if backend not in EXECUTORS:
+        raise ValueError(f"backend must be one of {EXECUTORS}, got {backend!r}")
     if workers is not None and workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers!r}")
     unique: dict[str, dict[str, Any]] = {}

@@ -30,7 +30,7 @@ from benchmarks.bench.tasks import (
     subset,
 )
 from benchmarks.checks import backend_available, output_dir
-from benchmarks.sweep import BACKENDS, run_sweep
+from benchmarks.sweep import EXECUTORS, run_sweep
 
 __all__ = ["bench", "main", "run_cell"]
 
@@ -138,8 +138,10 @@ def bench(
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     """Run the benchmark (or compare two results files) and write `bench.json` and `bench.md`."""
+    import benchmarks.bench as package  # its docstring is the command's description
+
     parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+        prog="etmpc bench", description=package.__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument(
         "--agent",
@@ -150,7 +152,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         metavar="AGENT",
         help="built-in specs or package.module:factory (default: the built-in scoreboard)",
     )
-    parser.add_argument("--compare", nargs=2, type=Path, metavar=("A.json", "B.json"), default=None)
+    parser.add_argument(
+        "--compare",
+        nargs=2,
+        type=Path,
+        metavar=("A.json", "B.json"),
+        default=None,
+        help="instead of a run: B - A per agent and task, paired over seeds (the same task set only)",
+    )
     parser.add_argument("--list", action="store_true", help="print the task set and exit")
     parser.add_argument(
         "--task-set",
@@ -168,11 +177,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         metavar="TEXT",
         help="a partial run: the tasks whose name contains one of TEXT (another set name and hash)",
     )
-    parser.add_argument("--backend", choices=BACKENDS, default="process", help="where the cells run")
+    parser.add_argument("--backend", choices=EXECUTORS, default="process", help="where the cells run")
     parser.add_argument("--workers", type=int, default=None, help="parallel cells (default: CPU count)")
     parser.add_argument("--address", default=None, help="Ray cluster to join (with --backend ray)")
     parser.add_argument("--seed", type=int, default=0, help="unused: the task set fixes the seeds")
-    parser.add_argument("--out", type=Path, default=Path("results/bench"))
+    parser.add_argument(
+        "--out", type=Path, default=Path("results/bench"), help="output folder (a rerun resumes its cells)"
+    )
     args = parser.parse_args(argv)
     if args.compare is not None:
         a, b = (load_results(path) for path in args.compare)

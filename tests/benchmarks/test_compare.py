@@ -1,11 +1,12 @@
 from __future__ import annotations
 
 import csv
+import re
 
 import pytest
 
 from agents.specs import make_agent
-from benchmarks.compare import main, parse_disturbance
+from benchmarks.compare import cell_settings, main, parse_disturbance
 
 
 def test_quick_comparison_writes_its_outputs(tmp_path) -> None:
@@ -63,3 +64,21 @@ def test_rerun_skips_finished_cells(tmp_path) -> None:
     again = main(argv)
     assert cells[0].stat().st_mtime_ns == stamp  # not recomputed
     assert {r["agent"] for r in again["rows"]} == {"periodic:1", "threshold:0.02"}
+
+
+def test_the_feedback_tightening_gives_a_valid_robust_bound(tmp_path, capsys) -> None:
+    out = main(["--quick", "--agents", "periodic:1", "--tightening", "feedback", "--out", str(tmp_path)])
+    (row,) = out["rows"]
+    assert row["robust_bound"] > 0.01  # uniform:0.01 is within the guarantee (about 0.033 on the 2-link arm)
+    printed = capsys.readouterr().out
+    assert re.search(r"uniform:0.01 +\(0.01 <= robust bound 0.03\d\)", printed), printed
+    assert "(0.01 <= robust bound 0.03" in (tmp_path / "compare.md").read_text()
+
+
+def test_cell_settings() -> None:
+    assert cell_settings("two_link", 12).tightening == "lipschitz"
+    feedback = cell_settings("ur5", 12, "feedback")
+    assert (feedback.tightening, feedback.horizon, feedback.feedback_input_fraction) == ("feedback", 12, 0.3)
+    assert cell_settings("/some/arm.urdf", 20, "feedback").tightening == "feedback"
+    with pytest.raises(ValueError, match="tightening must be one of lipschitz, feedback, got 'tube'"):
+        cell_settings("two_link", 20, "tube")

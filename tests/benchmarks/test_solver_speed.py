@@ -5,8 +5,12 @@ import json
 from benchmarks.solver_speed import main
 
 
-def test_quick_run_writes_the_two_link_sqp_cell(tmp_path) -> None:
+def test_quick_run_writes_the_two_link_sqp_cell(tmp_path, capsys) -> None:
     main(["--quick", "--out", str(tmp_path)])
+    printed = capsys.readouterr().out
+    # progress before each of the cell's two processes, then its result
+    assert "[1/1" in printed and "two_link sqp: first build (empty cache) ..." in printed
+    assert "two_link sqp: cached build, then a 80-step closed loop ..." in printed
     results = json.loads((tmp_path / "solver_speed.json").read_text())
     cells = {(c["robot"], c["backend"]): c for c in results["cells"]}
     assert set(cells) == {("two_link", "sqp")}
@@ -24,6 +28,14 @@ def test_quick_run_writes_the_two_link_sqp_cell(tmp_path) -> None:
     if cell["first_build"]["compiled"]:  # with a C compiler: the second process loads the library
         assert cell["cached_build"]["cache_hit"]
     assert "two_link" in (tmp_path / "solver_speed.md").read_text()
+    assert results["dompc"] is None  # do-mpc is a slow reference: only with --slow
+
+
+def test_slow_references_run_only_with_slow(tmp_path, capsys) -> None:
+    results = main(["--robots", "panda", "--backends", "ipopt", "--out", str(tmp_path)])
+    assert results["skipped"] == [["panda", "ipopt"]] and results["cells"] == []
+    assert "panda      ipopt            skipped: a slow reference (--slow runs it)" in capsys.readouterr().out
+    assert all(t["ok"] is None for t in results["targets"])  # nothing ran, nothing judged
 
 
 def test_qp_comparison_interleaves_variants_and_times_the_trigger_steps(tmp_path) -> None:
