@@ -144,8 +144,8 @@ def test_v1_kicks_leave_phi_and_periodic_nmpc_recovers() -> None:
     for k in from_inside:
         assert not in_phi[k]  # the kick leaves Phi ...
         back = next((j for j in range(k + 1, len(in_phi)) if in_phi[j]), None)
-        assert back is not None and back - k <= 20  # ... and periodic NMPC brings it back within 1 s
-    assert in_phi[-1] or kicks[-1] > len(in_phi) - 20
+        assert back is not None and back - k <= 5  # ... and periodic NMPC brings it back (1-2 steps)
+    assert in_phi[-1] or kicks[-1] > len(in_phi) - 5
 
 
 def test_a_user_agent_from_a_module_path_runs(user_module, tmp_path) -> None:
@@ -331,3 +331,9 @@ def test_a_partial_run_is_a_set_of_its_own(tmp_path, capsys) -> None:
     )
     code = cli(["bench", "--only", "panda", "--out", str(tmp_path / "out")])
     assert code == 2 and "--only panda matches no task of etmpc-bench-v1" in capsys.readouterr().err
+
+
+def test_the_docs_list_every_task_set_with_its_hash() -> None:
+    text = (README.parent / "docs" / "benchmark.md").read_text()
+    for name, taskset in bench.TASK_SETS.items():
+        assert f"| `{name}`" in text and f"`{taskset.content_hash()}`" in text, name
