@@ -111,7 +111,7 @@ class TaskSet:
     """A named, versioned benchmark protocol: tasks, seeds, episode length, NMPC settings, tolerances.
 
     Attributes:
-        name: The set's name with its version, e.g. `etmpc-bench-v0`.
+        name: The set's name with its version, e.g. `etmpc-bench-v1`.
         tasks: The tasks.
         seeds: Episode seeds, the same for every agent (the comparison is paired over them).
         steps: Steps per episode.
