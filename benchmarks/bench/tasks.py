@@ -189,17 +189,19 @@ def _mpc_fields(**overrides: Any) -> tuple[tuple[str, Any], ...]:
 
 #: A disturbance of a task: name, bound (the supremum of `||w||`), extra arguments, and the bound the
 #: controller assumes (`None`: the disturbance's own).
-Disturbance = tuple[str, float, tuple[tuple[str, Any], ...], float | None]
-UNIFORM: Disturbance = ("uniform", 0.01, (), None)
+TaskDisturbance = tuple[str, float, tuple[tuple[str, Any], ...], float | None]
+UNIFORM: TaskDisturbance = ("uniform", 0.01, (), None)
 #: Impulses: about 4.5 kicks per 150-step episode, each of norm 2 rad/s on the joint velocities; the
 #: terminal set Phi = {V <= alpha} is left from the goal by a kick of 1.23-1.42 (2-link arm) and
 #: 1.42-1.61 rad/s (UR5) depending on its direction, so every kick near the goal leaves Phi. In v0 the
 #: NMPC is designed for the kick's amplitude (its tightening at the cap from the start, a cautious plan
 #: that holding costs nothing against).
-IMPULSE_V0: Disturbance = ("impulse", 2.0, (("rate", 0.03),), None)
+IMPULSE_V0: TaskDisturbance = ("impulse", 2.0, (("rate", 0.03),), None)
 #: v1: the same kicks, but the NMPC assumes the suite's continuous bound (`UNIFORM`'s 0.01): a kick is a
-#: rare event outside its design, which pushes the arm out of Phi and which it must recover from.
-IMPULSE_V1: Disturbance = ("impulse", 2.0, (("rate", 0.03),), UNIFORM[1])
+#: rare event outside its design, which pushes the arm out of Phi and which it must recover from. (Its
+#: Lipschitz radii still reach their cap from step 2 or 3 of the horizon, but the first ones, dual mode's
+#: invariance and the robust-bound check follow 0.01.)
+IMPULSE_V1: TaskDisturbance = ("impulse", 2.0, (("rate", 0.03),), UNIFORM[1])
 _ROBOTS = {"two_link": "TwoLinkArm", "ur5": "UR5"}
 _KINDS: dict[str, tuple[str, tuple[tuple[str, Any], ...]]] = {
     "fixed": ("Trigger-v0", ()),
@@ -209,7 +211,7 @@ _KINDS: dict[str, tuple[str, tuple[tuple[str, Any], ...]]] = {
 
 
 def _tasks(
-    robots: Sequence[str], kinds: Sequence[str], disturbances: Sequence[Disturbance]
+    robots: Sequence[str], kinds: Sequence[str], disturbances: Sequence[TaskDisturbance]
 ) -> tuple[BenchTask, ...]:
     return tuple(
         BenchTask(
