@@ -65,7 +65,7 @@ DEFAULT_DISTURBANCES = ("uniform:0.01",)
 BASELINE = "periodic:1"
 #: The constraint tightenings of `--tightening` (`MPCSettings.tightening`): `lipschitz` (the default, whose
 #: robust-feasibility bound is about 0 on the arms) and `feedback` (the ancillary-feedback tube, a valid
-#: guarantee up to its bound, e.g. 0.033 on the 2-link arm, 0.0048 on UR5).
+#: guarantee up to its bound, e.g. 0.038 on the 2-link arm, 0.011 on UR5 at N = 20).
 TIGHTENINGS = ("lipschitz", "feedback")
 
 
@@ -267,7 +267,7 @@ def compare(
 
 
 def _guarantee(row: dict[str, Any]) -> str:
-    """The disturbance bound beside the robust-feasibility bound, e.g. `(0.01 <= robust bound 0.033)`."""
+    """The disturbance bound beside the robust-feasibility bound, e.g. `(0.01 <= robust bound 0.038)`."""
     _, gamma = parse_disturbance(row["disturbance"])
     bound = row.get("robust_bound", math.nan)
     gamma = gamma or 0.0
