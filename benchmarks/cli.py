@@ -22,6 +22,7 @@ import argparse
 import importlib
 import sys
 
+from etmpc_gym import installation
 from etmpc_gym.cache import UnsafeCacheError
 
 __all__ = ["COMMANDS", "main"]
@@ -51,6 +52,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 2
+    try:  # another distribution's `agents` or `benchmarks` in this environment: say so, do not crash
+        for name in installation.TOP_LEVEL_PACKAGES:
+            installation.require(name)
+    except ImportError as err:
+        return _fail(args.command, str(err))
     module = importlib.import_module(COMMANDS[args.command][0])
     try:
         module.main(rest + argv[1:])

@@ -153,7 +153,7 @@ print(json.dumps({"first": r1 - r0, "instance": (r2 - r1) / 10}))
 def main(argv: list[str] | None = None) -> dict:
     """Run the benchmark; return the results."""
     parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+        prog="etmpc throughput", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--steps", type=int, default=20000, help="steps per repeat (default 20000)")
     parser.add_argument("--out", type=Path, default=Path("results/throughput"), help="output folder")

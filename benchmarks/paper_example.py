@@ -306,7 +306,7 @@ def json_safe(value: Any) -> Any:
 def main(argv: list[str] | None = None) -> dict:
     """Run the example and write its outputs."""
     parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+        prog="etmpc paper", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--out", type=Path, default=Path("results/paper"), help="output folder")
     parser.add_argument("--seed", type=int, default=PaperExample.seed, help="seed of the perturbed run")

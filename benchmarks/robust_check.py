@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from benchmarks.sweep import BACKENDS, run_sweep
+from benchmarks.sweep import EXECUTORS, run_sweep
 from etmpc_gym.envs.trigger import TriggerEnv
 from etmpc_gym.errors import GuaranteeWarning
 from etmpc_gym.mpc.nmpc import RobustNMPC
@@ -209,7 +209,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--period", type=int, default=4, help="solve every this many steps")
     parser.add_argument("--nominal-steps", type=int, default=150, help="steps of the nominal cost runs")
     parser.add_argument("--out", type=Path, default=Path("results/robust_check"), help="chunk results")
-    parser.add_argument("--backend", choices=BACKENDS, default="process")
+    parser.add_argument("--backend", choices=EXECUTORS, default="process")
     parser.add_argument("--workers", type=int, default=None, help="worker processes (default: CPUs)")
     args = parser.parse_args(argv)
     for name in ("episodes", "steps", "period", "nominal_steps"):

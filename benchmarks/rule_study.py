@@ -164,7 +164,7 @@ def markdown(target_rows: list[dict], study_rows: list[dict], sigma: float) -> s
 def main(argv: list[str] | None = None) -> dict:
     """Run the targets and/or the study; print and write `rule_study.json` and `rule_study.md`."""
     parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+        prog="etmpc rules", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--robots", nargs="+", default=["two_link"])
     parser.add_argument(

@@ -40,8 +40,6 @@ __all__ = ["EXECUTORS", "RAY_RETRIES", "cell_key", "load_results", "run_sweep"]
 #: Where a sweep's cells run (the `--backend` option of the sweeping commands): a local process pool, Ray,
 #: or in this process one after the other. Not the NMPC's backends (`etmpc_gym.mpc.settings.BACKENDS`).
 EXECUTORS = ("process", "ray", "serial")
-#: The former name, kept for `benchmarks.train_trigger` until it imports `EXECUTORS`; not for new code.
-BACKENDS = EXECUTORS
 #: Ray's retries of a task whose worker died, before the cell is recorded as an error.
 RAY_RETRIES = 2
 

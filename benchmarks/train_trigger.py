@@ -32,7 +32,7 @@ import gymnasium as gym
 import etmpc_gym  # noqa: F401  (registers the environments)
 from benchmarks import compare
 from benchmarks.checks import agent_spec, backend_available, output_dir, require_rl
-from benchmarks.sweep import BACKENDS, run_sweep
+from benchmarks.sweep import EXECUTORS, run_sweep
 from etmpc_gym.mpc.hold import HOLD_MODES
 from etmpc_gym.mpc.settings import MPCSettings
 from etmpc_gym.robots import load_robot
@@ -140,7 +140,7 @@ def train_cell(cell: dict[str, Any]) -> dict[str, Any]:
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     """Train (a sweep of) learned triggers, evaluate them, write the results."""
     parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+        prog="etmpc train", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--env", default="etmpc_gym/TwoLinkArmTrigger-v0", help="a trigger environment id")
     parser.add_argument("--robot", default=None, help="robot name (default: the id's registered robot)")
@@ -171,7 +171,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--out", type=Path, default=Path("runs/trigger"))
     parser.add_argument("--quick", action="store_true", help="256 steps, 1 worker, 40-step episodes")
     parser.add_argument(
-        "--backend", choices=BACKENDS, default="process", help="where the sweep's models train"
+        "--backend", choices=EXECUTORS, default="process", help="where the sweep's models train"
     )
     parser.add_argument("--workers", type=int, default=None, help="models trained at once")
     parser.add_argument("--address", default=None, help="Ray cluster to join (with --backend ray)")

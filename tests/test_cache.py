@@ -168,7 +168,8 @@ def test_trigger_env_builds_again_after_its_solver_was_truncated(tmp_path, fract
         return done.stdout.split("RESULT")[-1].split()
 
     assert run() == ["True", "False", "False"]
-    libraries = list((tmp_path / "nlp").glob("nmpc_*.so"))
+    # the NLP solver's library (the plan's nominal rollout has one of its own, `nmpc_rollout_*`)
+    libraries = [p for p in (tmp_path / "nlp").glob("nmpc_*.so") if not p.name.startswith("nmpc_rollout")]
     assert len(libraries) == 1
     size = libraries[0].stat().st_size
     with open(libraries[0], "r+b") as handle:

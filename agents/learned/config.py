@@ -123,8 +123,19 @@ class TrainConfig:
             raise ValueError(f"env_kwargs['solve_penalty'] must be finite and >= 0, got {penalty!r}")
 
     def hyperparameters(self) -> dict[str, Any]:
-        """The algorithm's keyword arguments: the defaults updated by `algo_kwargs`."""
-        return {**DEFAULT_ALGO_KWARGS[self.algo], **dict(self.algo_kwargs)}
+        """The algorithm's keyword arguments: the defaults updated by `algo_kwargs`.
+
+        An on-policy rollout (`n_steps` per environment) never exceeds the training budget: SB3 finishes
+        a whole rollout before it checks `total_timesteps`, so a 256-step run with the default 512-step
+        rollout would train 512 steps. The default `n_steps` is capped at `total_timesteps / n_envs`
+        (and PPO's `batch_size` at the rollout), unless `algo_kwargs` sets them.
+        """
+        kwargs = {**DEFAULT_ALGO_KWARGS[self.algo], **dict(self.algo_kwargs)}
+        if "n_steps" in kwargs and "n_steps" not in dict(self.algo_kwargs):
+            kwargs["n_steps"] = max(1, min(kwargs["n_steps"], self.total_timesteps // self.n_envs))
+            if "batch_size" in kwargs and "batch_size" not in dict(self.algo_kwargs):
+                kwargs["batch_size"] = max(1, min(kwargs["batch_size"], kwargs["n_steps"] * self.n_envs))
+        return kwargs
 
 
 @dataclass(frozen=True)
