@@ -16,6 +16,12 @@ else.
 
 from __future__ import annotations
 
+import os
+import sys
+import warnings
+
+import gymnasium
+
 __all__ = [
     "CacheWarning",
     "CompilerFallbackWarning",
@@ -23,7 +29,24 @@ __all__ = [
     "EtmpcGymWarning",
     "GuaranteeWarning",
     "ModelMismatchWarning",
+    "warn",
 ]
+
+_PACKAGE = os.path.dirname(os.path.abspath(__file__))
+# Frames of these folders are not "the caller": etmpc_gym's own, and Gymnasium's `make` machinery.
+_SKIPPED = (_PACKAGE + os.sep, os.path.dirname(os.path.abspath(gymnasium.__file__)) + os.sep)
+
+
+def warn(message: str, category: type[Warning]) -> None:
+    """`warnings.warn` attributed to the first frame outside etmpc_gym and Gymnasium: the user's line.
+
+    A warning raised deep inside a design (the NMPC built by a trigger environment built by `gym.make`)
+    then points at the `gym.make(...)` or `RobustNMPC(...)` call that asked for it, whatever the depth.
+    """
+    frame, level = sys._getframe(1), 2
+    while frame is not None and os.path.abspath(frame.f_code.co_filename).startswith(_SKIPPED):
+        frame, level = frame.f_back, level + 1
+    warnings.warn(message, category, stacklevel=level)
 
 
 class EtmpcGymWarning(UserWarning):

@@ -10,7 +10,7 @@ import pytest
 from etmpc_gym import errors
 from etmpc_gym.robots import load_robot
 
-CLASSES = [getattr(errors, name) for name in errors.__all__ if name != "EtmpcGymWarning"]
+CLASSES = [getattr(errors, name) for name in errors.__all__ if name not in ("EtmpcGymWarning", "warn")]
 
 
 @pytest.mark.parametrize("cls", CLASSES, ids=lambda c: c.__name__)
@@ -35,3 +35,19 @@ def test_the_robust_nmpc_above_its_bound_warns_with_a_guarantee_warning() -> Non
 
     with pytest.warns(errors.GuaranteeWarning, match="robust-feasibility bound|tightening radius"):
         RobustNMPC(load_robot("two_link"), MPCSettings(horizon=5, disturbance_bound=0.05))
+
+
+def test_a_warning_from_deep_inside_points_at_the_users_line() -> None:
+    import gymnasium as gym
+
+    from etmpc_gym.mpc import MPCSettings
+
+    with pytest.warns(errors.GuaranteeWarning) as caught:
+        settings = MPCSettings(horizon=5)
+        gym.make(
+            "etmpc_gym/TwoLinkArmTrigger-v0",
+            mpc_settings=settings,
+            disturbance="uniform",
+            disturbance_bound=0.05,
+        )
+    assert {w.filename for w in caught} == {__file__}

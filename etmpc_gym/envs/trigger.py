@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import math
 import time
-import warnings
 from typing import Any
 
 import gymnasium as gym
@@ -14,7 +13,7 @@ from gymnasium import spaces
 from etmpc_gym.envs.fallback import BrakeLaw
 from etmpc_gym.envs.manipulator import ManipulatorEnv
 from etmpc_gym.envs.rules import RuleMonitor, distance
-from etmpc_gym.errors import GuaranteeWarning
+from etmpc_gym.errors import GuaranteeWarning, warn
 from etmpc_gym.mpc.bounds import RULE_CONSTANTS, GlobalBounds, PlanAnalyzer
 from etmpc_gym.mpc.hold import HOLD_MODES, CandidateCheck, clipped_feedback, invariance_bound
 from etmpc_gym.mpc.nmpc import Plan, RobustNMPC
@@ -235,13 +234,12 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
         self.invariance_bound = float(bound)
         self.dual_mode_invariant = env.disturbance_bound <= self.invariance_bound
         if self.dual_mode and not self.dual_mode_invariant:
-            warnings.warn(
+            warn(
                 f"dual mode: the disturbance bound {env.disturbance_bound:g} exceeds "
                 f"{self.invariance_bound:.3g}, "
                 "the bound under which the terminal region Phi is robustly invariant under h(x): the state "
                 "may leave Phi while the local controller acts (it then solves again)",
                 GuaranteeWarning,
-                stacklevel=2,
             )
         #: What a step applies without a plan outside `Phi` (`etmpc_gym.envs.fallback`).
         self.brake = BrakeLaw(env.robot, env.dt)

@@ -19,13 +19,12 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import warnings
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from etmpc_gym.errors import GuaranteeWarning
+from etmpc_gym.errors import GuaranteeWarning, warn
 from etmpc_gym.mpc.constants import Constants
 from etmpc_gym.mpc.estimation import estimate_constants
 from etmpc_gym.mpc.problem import OCPProblem
@@ -158,12 +157,11 @@ def design_robust(
     else:
         robust_bound = constants.robust_bound_continuous(terminal_c, s.prediction_time)
     if s.robust and s.disturbance_bound > robust_bound:
-        warnings.warn(
+        warn(
             f"disturbance bound {s.disturbance_bound:g} exceeds the estimated robust-feasibility bound "
             f"{robust_bound:.3g} of {robot.name} (N={s.horizon}, dt={s.dt}, L_fd="
             f"{constants.L_fd:.3g}): recursive feasibility is not guaranteed",
             GuaranteeWarning,
-            stacklevel=3,
         )
     return RobustDesign(
         terminal=terminal,
@@ -192,12 +190,11 @@ def _lipschitz_radii(problem: OCPProblem, settings: MPCSettings, constants: Cons
     cap = s.max_tightening * margin
     if np.any(~np.isfinite(radii) | (radii > cap)):
         first = int(np.argmax(~np.isfinite(radii) | (radii > cap)))
-        warnings.warn(
+        warn(
             f"tightening radius exceeds {s.max_tightening:g} of the goal's margin to X from "
             f"step {first} on (r_{first} = {radii[first]:.3g}, L_fd = {constants.L_fd:.3g}): capped at "
             f"{cap:.3g}; constraint satisfaction under the disturbance is no longer guaranteed",
             GuaranteeWarning,
-            stacklevel=4,
         )
         radii = np.where(np.isfinite(radii), np.minimum(radii, cap), cap)
     return radii
@@ -247,12 +244,11 @@ def _design_feedback(
     )
     over = np.any(state_radii > state_cap) or np.any(input_radii > input_cap)
     if over:
-        warnings.warn(
+        warn(
             f"the feedback tube at disturbance bound {gamma:g} exceeds {s.max_tightening:g} of the goal"
             f"'s margin (tube fits up to {fit:.3g}): radii capped; constraint satisfaction under the "
             "disturbance is no longer guaranteed",
             GuaranteeWarning,
-            stacklevel=4,
         )
         state_radii = np.minimum(state_radii, state_cap)
         input_radii = np.minimum(input_radii, input_cap)
@@ -270,12 +266,11 @@ def _design_feedback(
     terminal_bound = gap / (c_pv * anc.disturbance_gain * anc.rho ** (n - 1))
     robust_bound = min(terminal_bound, fit)
     if s.robust and gamma > robust_bound and not over:
-        warnings.warn(
+        warn(
             f"disturbance bound {gamma:g} exceeds the estimated robust-feasibility bound "
             f"{robust_bound:.3g} of {robot.name} (feedback tube, rho = {anc.rho:.4g}): recursive "
             "feasibility is not guaranteed",
             GuaranteeWarning,
-            stacklevel=3,
         )
     return RobustDesign(
         terminal=terminal,

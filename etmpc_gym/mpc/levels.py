@@ -17,14 +17,13 @@ See the module docstring of `etmpc_gym.mpc.terminal` for the construction they s
 from __future__ import annotations
 
 import math
-import warnings
 from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
 
 from etmpc_gym._validation import finite_vector
-from etmpc_gym.errors import DesignWarning
+from etmpc_gym.errors import DesignWarning, warn
 from etmpc_gym.mpc.problem import OCPProblem
 
 __all__ = [
@@ -204,11 +203,10 @@ def alpha_v_level(v_max: float, alpha: float, gap: float) -> float:
     """`v_max + gap (alpha - v_max)`, in `(0, alpha]` (`alpha` if the samples do not decrease)."""
     if not (math.isfinite(v_max) and 0 < v_max < alpha):
         if math.isfinite(v_max) and v_max > alpha:
-            warnings.warn(
+            warn(
                 f"sampled max of V after one step ({v_max:.4g}) exceeds alpha ({alpha:.4g}): "
                 "alpha_v set to alpha; the decrease check missed a direction",
                 DesignWarning,
-                stacklevel=3,
             )
         return alpha
     return v_max + gap * (alpha - v_max)
@@ -302,10 +300,9 @@ def decrease_level(decrease, P: np.ndarray, upper: float, backoff: float, Z: np.
         if found.shape[1] == 0:
             return alpha
         Z = np.concatenate([Z, found], axis=1)
-    warnings.warn(
+    warn(
         f"the decrease check still finds violations after {_CLIMB_ROUNDS} rounds; alpha={alpha:.4g} may be "
         "too large (raise `samples` or lower `backoff`)",
         DesignWarning,
-        stacklevel=3,
     )
     return alpha
