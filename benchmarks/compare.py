@@ -351,13 +351,25 @@ def pareto(table: list[dict[str, Any]], path: Path) -> None:
         )
         if front:
             ax.plot([f[0] for f in front], [f[1] for f in front], "k-x", label="learned", markersize=8)
-            for solves, ratio, label in front:
-                ax.annotate(label, (solves, ratio), fontsize=6, xytext=(3, 3), textcoords="offset points")
-        for agent in agents:
+            for i, (solves, ratio, label) in enumerate(front):  # alternate sides: neighbours do not overlap
+                offset = (4, 4) if i % 2 == 0 else (4, -10)
+                ax.annotate(label, (solves, ratio), fontsize=6, xytext=offset, textcoords="offset points")
+        for i, agent in enumerate(agents):
             for r in table:
                 if (r["robot"], r["disturbance"], r["agent"]) == (robot, disturbance, agent):
                     marker, colour = style[agent]
-                    ax.plot(r["solves"], r["cost_ratio"], marker, color=colour, label=agent, markersize=7)
+                    # Hollow markers, larger for the earlier agents: agents on the same point stay visible.
+                    size = max(13 - 1.5 * i, 4)
+                    ax.plot(
+                        r["solves"],
+                        r["cost_ratio"],
+                        marker,
+                        color=colour,
+                        label=agent,
+                        markersize=size,
+                        fillstyle="none",
+                        markeredgewidth=1.4,
+                    )
         ax.set_xlabel("solves per episode")
         ax.set_ylabel("closed-loop cost / periodic NMPC's")
         ax.set_title(f"{robot}, {disturbance}")
