@@ -15,7 +15,13 @@ from etmpc_gym.envs.manipulator import ManipulatorEnv
 from etmpc_gym.envs.rules import RuleMonitor, distance
 from etmpc_gym.errors import GuaranteeWarning, warn
 from etmpc_gym.mpc.bounds import RULE_CONSTANTS, GlobalBounds, PlanAnalyzer
-from etmpc_gym.mpc.hold import HOLD_MODES, CandidateCheck, clipped_feedback, invariance_bound
+from etmpc_gym.mpc.hold import (
+    HOLD_MODES,
+    CandidateCheck,
+    candidate_references,
+    clipped_feedback,
+    phi_invariance_bound,
+)
 from etmpc_gym.mpc.nmpc import Plan, RobustNMPC
 from etmpc_gym.mpc.settings import MPCSettings
 
@@ -222,16 +228,7 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
                 parametric=s.parametric,  # a parametric NMPC's goal moves: the analysis takes it as input
             )
         self.candidate = CandidateCheck(self.mpc, compile=s.compile) if cost_check else None
-        disturbed = (
-            np.arange(nx)
-            if env.disturbance_target == "state" or self.continuous
-            else np.arange(env.robot.nv, nx)
-        )
-        bound = invariance_bound(terminal.P, terminal.alpha, terminal.alpha_v, disturbed)
-        if self.continuous:  # the state moves by at most gamma(dt) over one period under w(t)
-            per_step = self.mpc.constants.gamma(s.dt, 1.0)
-            bound = bound / per_step if per_step > 0 else math.inf
-        self.invariance_bound = float(bound)
+        self.invariance_bound = phi_invariance_bound(self.mpc, env.disturbance_target, self.continuous)
         self.dual_mode_invariant = env.disturbance_bound <= self.invariance_bound
         if self.dual_mode and not self.dual_mode_invariant:
             warn(
@@ -472,18 +469,12 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
         """The candidate check for the next decision (with `cost_check=True`)."""
         if self.candidate is None:
             return
-        x, n = self._x, self.horizon
+        n = self.horizon
         local = (self.dual_mode and self._in_phi) or self._plan is None or self._age >= n
         m = n if local else self._age  # from plan index m on; m = N: the hold applies h throughout
-        plan_part = n - m
-        u_ref = np.tile(self.mpc.cost.u_goal, (n, 1))
-        x_ref = np.tile(self.rules.x_goal, (n, 1))
-        gains = self._K_terminal.copy()
-        if plan_part:
-            u_ref[:plan_part] = self._plan.u[m:]
-            x_ref[:plan_part] = np.asarray(self._xhat[m:n])
-            gains[:plan_part] = self._gains[m:]
-        result = self.candidate(x, u_ref, x_ref, gains)
+        plan = None if local else (self._plan.u, np.asarray(self._xhat), self._gains)
+        references = candidate_references(plan, m, self.mpc.cost.u_goal, self.rules.x_goal, self._K_terminal)
+        result = self.candidate(self._x, *references)
         self._check = (float(result.feasible), result.cost)
 
     def _observation(self) -> np.ndarray:

@@ -27,13 +27,22 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import casadi as ca
 import numpy as np
 
 from etmpc_gym.mpc.compiled import BufferedFunction, compiled_function
 
-__all__ = ["HOLD_MODES", "CandidateCheck", "CandidateResult", "clipped_feedback", "invariance_bound"]
+__all__ = [
+    "HOLD_MODES",
+    "CandidateCheck",
+    "CandidateResult",
+    "candidate_references",
+    "clipped_feedback",
+    "invariance_bound",
+    "phi_invariance_bound",
+]
 
 #: Hold laws of the trigger environments.
 HOLD_MODES = ("open_loop", "feedback")
@@ -168,3 +177,55 @@ def invariance_bound(P: np.ndarray, alpha: float, alpha_v: float, disturbed: np.
     block = np.asarray(P)[np.ix_(idx, idx)]
     scale = math.sqrt(float(np.linalg.eigvalsh(block).max()))
     return max(math.sqrt(alpha) - math.sqrt(alpha_v), 0.0) / scale
+
+
+def phi_invariance_bound(mpc: Any, disturbance_target: str, continuous: bool) -> float:
+    """`invariance_bound` of an NMPC's terminal region for a disturbance on `disturbance_target`.
+
+    The disturbance enters the velocities (`"velocity"`) or the whole state (`"state"`, and always in
+    continuous time, where `w(t)` moves the whole state over a period). In continuous time the bound is
+    on `sup ||w(t)||`: the discrete bound divided by the state's largest move over one period per unit
+    disturbance, `gamma(dt, 1)`.
+    """
+    terminal, nx, nv = mpc.terminal, mpc.robot.nx, mpc.robot.nv
+    disturbed = np.arange(nx) if disturbance_target == "state" or continuous else np.arange(nv, nx)
+    bound = invariance_bound(terminal.P, terminal.alpha, terminal.alpha_v, disturbed)
+    if continuous:
+        per_step = mpc.constants.gamma(mpc.settings.dt, 1.0)
+        bound = bound / per_step if per_step > 0 else math.inf
+    return float(bound)
+
+
+def candidate_references(
+    plan: tuple[np.ndarray, np.ndarray, np.ndarray] | None,
+    m: int,
+    u_goal: np.ndarray,
+    x_goal: np.ndarray,
+    terminal_gains: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The references and gains of the hold law's candidate from plan index `m` (`CandidateCheck` inputs).
+
+    The rest of the plan under the hold law (`u*_l`, `xhat_l`, `K_l` for `l = m..N-1`), then the local
+    controller (`u_g`, `x_g`, its `K`) up to `N` steps.
+
+    Args:
+        plan: The plan's inputs `(N, nu)`, nominal states `(N + 1, nx)` and hold gains `(N, nu, nx)`;
+            `None` when the local controller acts throughout (no plan, or a dual-mode hold in `Phi`).
+        m: The plan index the candidate starts from (ignored without a plan).
+        u_goal: The goal's input.
+        x_goal: The goal state (the current reference).
+        terminal_gains: The local controller's gain repeated `N` times, `(N, nu, nx)`.
+
+    Returns:
+        `U_ref` `(N, nu)`, `X_ref` `(N, nx)`, `K` `(N, nu, nx)`.
+    """
+    n = terminal_gains.shape[0]
+    u_ref = np.tile(u_goal, (n, 1))
+    x_ref = np.tile(x_goal, (n, 1))
+    gains = np.array(terminal_gains)
+    if plan is not None and m < n:
+        u_plan, x_plan, plan_gains = plan
+        u_ref[: n - m] = u_plan[m:]
+        x_ref[: n - m] = x_plan[m:n]
+        gains[: n - m] = plan_gains[m:]
+    return u_ref, x_ref, gains
