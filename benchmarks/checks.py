@@ -7,10 +7,11 @@ that names the argument, what was wrong and what is allowed; `etmpc` turns it in
 from __future__ import annotations
 
 import importlib
+import math
 import tempfile
 from pathlib import Path
 
-__all__ = ["RL_EXTRA", "agent_spec", "backend_available", "output_dir", "require_rl"]
+__all__ = ["RL_EXTRA", "agent_spec", "backend_available", "output_dir", "parse_disturbance", "require_rl"]
 
 #: How to install the extra of the learned triggers.
 RL_EXTRA = "pip install -e '.[rl]'"
@@ -89,3 +90,23 @@ def agent_spec(spec: str, horizon: int) -> None:
         raise ValueError(f"agent {spec!r}: the period must be an integer in [1, N={horizon}]")
     if parsed.kind == "learned":
         require_rl(f"agent {spec!r}")
+
+
+def parse_disturbance(spec: str) -> tuple[str, float | None]:
+    """`"uniform:0.01"` -> `("uniform", 0.01)`; `"none"` -> `("none", None)`.
+
+    Raises:
+        ValueError: An unknown disturbance name (the message lists them) or a bound that is not a number.
+    """
+    from etmpc_gym.disturbances import DISTURBANCES
+
+    name, _, bound = spec.partition(":")
+    if name not in DISTURBANCES:
+        raise ValueError(f"unknown disturbance {name!r} in {spec!r}; use one of {', '.join(DISTURBANCES)}")
+    try:
+        value = float(bound) if bound else None
+    except ValueError:
+        raise ValueError(f"disturbance bound in {spec!r} must be a number, e.g. uniform:0.01") from None
+    if value is not None and not (math.isfinite(value) and value >= 0):
+        raise ValueError(f"disturbance bound in {spec!r} must be finite and >= 0")
+    return name, value

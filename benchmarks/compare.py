@@ -30,19 +30,17 @@ import argparse
 import csv
 import dataclasses
 import json
-import math
 import warnings
-from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
-import numpy as np
 
 import etmpc_gym  # noqa: F401  (registers the environments)
 from agents.evaluation import EpisodeLog, run_episode, summarize
 from agents.specs import parse_agent_spec
-from benchmarks.checks import agent_spec, backend_available, output_dir
+from benchmarks.checks import agent_spec, backend_available, output_dir, parse_disturbance
+from benchmarks.compare_report import aggregate, guarantee, markdown, pareto
 from benchmarks.sweep import EXECUTORS, run_sweep
 from etmpc_gym.errors import GuaranteeWarning
 from etmpc_gym.mpc.settings import MPCSettings
@@ -73,36 +71,6 @@ def _learned_spec(path: str) -> str:
     """`learned:` + the absolute model path (workers may run elsewhere), keeping an `@OPTIONS` suffix."""
     body, at, options = path.rpartition("@") if "@" in path else (path, "", "")
     return f"learned:{Path(body).resolve()}{at}{options}"
-
-
-def _front_label(spec: str) -> str:
-    """Short label of a learned agent on the figure: its directory name (`best`/`final`: the run's)."""
-    path = Path(spec.partition(":")[2].partition("@")[0])
-    if path.suffix == ".zip":
-        path = path.parent
-    if path.name in ("best", "final") and path.parent.name:
-        path = path.parent
-    return path.name or str(path)
-
-
-def parse_disturbance(spec: str) -> tuple[str, float | None]:
-    """`"uniform:0.01"` -> `("uniform", 0.01)`; `"none"` -> `("none", None)`.
-
-    Raises:
-        ValueError: An unknown disturbance name (the message lists them) or a bound that is not a number.
-    """
-    from etmpc_gym.disturbances import DISTURBANCES
-
-    name, _, bound = spec.partition(":")
-    if name not in DISTURBANCES:
-        raise ValueError(f"unknown disturbance {name!r} in {spec!r}; use one of {', '.join(DISTURBANCES)}")
-    try:
-        value = float(bound) if bound else None
-    except ValueError:
-        raise ValueError(f"disturbance bound in {spec!r} must be a number, e.g. uniform:0.01") from None
-    if value is not None and not (math.isfinite(value) and value >= 0):
-        raise ValueError(f"disturbance bound in {spec!r} must be finite and >= 0")
-    return name, value
 
 
 def make_env(
@@ -258,128 +226,12 @@ def compare(
         for row in record["result"]["rows"]:
             rows.append(row)
             print(
-                f"{row['robot']:10s} {row['disturbance']:14s} {_guarantee(row)} "
+                f"{row['robot']:10s} {row['disturbance']:14s} {guarantee(row)} "
                 f"seed {row['seed']} {row['agent']:16s} "
                 f"solves {row['solves']:4d} saved {row['solves_saved_pct']:6.1f} % "
                 f"cost ratio {row['cost_ratio']:.4f} violations {row['violations']}"
             )
     return rows
-
-
-def _guarantee(row: dict[str, Any]) -> str:
-    """The disturbance bound beside the robust-feasibility bound, e.g. `(0.01 <= robust bound 0.038)`."""
-    _, gamma = parse_disturbance(row["disturbance"])
-    bound = row.get("robust_bound", math.nan)
-    gamma = gamma or 0.0
-    holds = gamma <= bound
-    return f"({gamma:g} {'<=' if holds else '>'} robust bound {bound:.2g}{'' if holds else ': no guarantee'})"
-
-
-def aggregate(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Means over seeds per (robot, disturbance, agent)."""
-    groups: dict[tuple, list[dict]] = defaultdict(list)
-    for row in rows:
-        groups[(row["robot"], row["disturbance"], row["agent"])].append(row)
-    out = []
-    for (robot, disturbance, agent), members in groups.items():
-        mean = {"robot": robot, "disturbance": disturbance, "agent": agent, "seeds": len(members)}
-        for key in members[0]:
-            if key not in mean and isinstance(members[0][key], int | float) and key != "seed":
-                mean[key] = float(np.mean([m[key] for m in members]))
-        out.append(mean)
-    return out
-
-
-def markdown(table: list[dict[str, Any]]) -> str:
-    """The comparison table in Markdown."""
-    lines = [
-        "| robot | disturbance | agent | episode length | solves | saved vs periodic | cost ratio | RMSE | "
-        "ultimate bound | violations | max violation | solve ms (mean / p95) | check ms per step | "
-        "failures | steps between solves (mean / min) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
-    ]
-    for r in table:
-        cells = [
-            r["robot"],
-            f"{r['disturbance']} {_guarantee(r)}" if "robust_bound" in r else r["disturbance"],
-            r["agent"],
-            f"{r['steps']:.0f}",
-            f"{r['solves']:.1f}",
-            # per step when the episode's length differs from periodic's (`summarize`), marked *
-            f"{r['solves_saved_pct']:.1f} %{' *' if r.get('unequal_length') else ''}",
-            f"{r['cost_ratio']:.4f}{' *' if r.get('unequal_length') else ''}",
-            f"{r['rmse']:.3f}",
-            f"{r['ultimate_bound']:.2e}",
-            f"{r['violations']:.1f}",
-            f"{r['max_violation']:.2e}",
-            f"{1e3 * r['solve_time_mean']:.2f} / {1e3 * r['solve_time_p95']:.2f}",
-            f"{1e3 * r['check_time_mean']:.3f}",
-            f"{r['solve_failures']:.1f}",
-            f"{r['mean_steps_between_solves']:.2f} / {r['min_steps_between_solves']:.0f}",
-        ]
-        lines.append("| " + " | ".join(cells) + " |")
-    if any(r.get("unequal_length") for r in table):
-        lines += ["", "\\* an episode of another length than periodic NMPC's: compared per step."]
-    return "\n".join(lines) + "\n"
-
-
-def pareto(table: list[dict[str, Any]], path: Path) -> None:
-    """Solves against the cost ratio to periodic NMPC, one marker per agent, one panel per scenario.
-
-    Learned agents (`learned:PATH`) are drawn as one front, a line through their points sorted by solves,
-    each annotated with its model's directory name. Every agent keeps its marker and colour across panels.
-    """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    scenarios = sorted({(r["robot"], r["disturbance"]) for r in table})
-    columns = min(3, len(scenarios))
-    rows_ = math.ceil(len(scenarios) / columns)
-    fig, axes = plt.subplots(rows_, columns, figsize=(5.0 * columns, 4.0 * rows_), squeeze=False)
-    for ax in axes.flat[len(scenarios) :]:
-        ax.set_visible(False)
-    agents = sorted({r["agent"] for r in table if not r["agent"].startswith("learned:")})
-    markers, colours = "osD^v<>ph*XP", plt.get_cmap("tab20").colors
-    style = {a: (markers[i % len(markers)], colours[i % len(colours)]) for i, a in enumerate(agents)}
-    for ax, (robot, disturbance) in zip(axes.flat, scenarios, strict=False):
-        front = sorted(
-            (r["solves"], r["cost_ratio"], _front_label(r["agent"]))
-            for r in table
-            if (r["robot"], r["disturbance"]) == (robot, disturbance) and r["agent"].startswith("learned:")
-        )
-        if front:
-            ax.plot([f[0] for f in front], [f[1] for f in front], "k-x", label="learned", markersize=8)
-            for i, (solves, ratio, label) in enumerate(front):  # alternate sides: neighbours do not overlap
-                offset = (4, 4) if i % 2 == 0 else (4, -10)
-                ax.annotate(label, (solves, ratio), fontsize=6, xytext=offset, textcoords="offset points")
-        for i, agent in enumerate(agents):
-            for r in table:
-                if (r["robot"], r["disturbance"], r["agent"]) == (robot, disturbance, agent):
-                    marker, colour = style[agent]
-                    # Hollow markers, larger for the earlier agents: agents on the same point stay visible.
-                    size = max(13 - 1.5 * i, 4)
-                    ax.plot(
-                        r["solves"],
-                        r["cost_ratio"],
-                        marker,
-                        color=colour,
-                        label=agent,
-                        markersize=size,
-                        fillstyle="none",
-                        markeredgewidth=1.4,
-                    )
-        ax.set_xlabel("solves per episode")
-        ax.set_ylabel("closed-loop cost / periodic NMPC's")
-        ax.set_title(f"{robot}, {disturbance}")
-        ax.grid(alpha=0.3)
-    handles, labels = axes.flat[0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="lower center", ncol=min(5, len(labels)), fontsize=8)
-    legend_inches = 0.3 + 0.22 * math.ceil(len(labels) / 5)
-    fig.tight_layout(rect=(0, legend_inches / fig.get_figheight(), 1, 1))
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 def run_comparison(
