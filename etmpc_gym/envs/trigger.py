@@ -10,7 +10,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from etmpc_gym.envs.fallback import BrakeLaw
+from etmpc_gym.envs.holding import HoldPolicy
 from etmpc_gym.envs.manipulator import ManipulatorEnv
 from etmpc_gym.envs.rules import RuleMonitor, distance
 from etmpc_gym.errors import GuaranteeWarning, warn
@@ -18,8 +18,6 @@ from etmpc_gym.mpc.bounds import RULE_CONSTANTS, GlobalBounds, PlanAnalyzer
 from etmpc_gym.mpc.hold import (
     HOLD_MODES,
     CandidateCheck,
-    candidate_references,
-    clipped_feedback,
     phi_invariance_bound,
 )
 from etmpc_gym.mpc.nmpc import Plan, RobustNMPC
@@ -59,7 +57,7 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
     recovery problem (`RobustNMPC.solve(relaxed=True)`: `X` and `U` untightened, no terminal constraint,
     no robust guarantee) and follows that plan (`info["recovered"]`, `hold_source="recovery"`; its solve
     time counts in `solve_time`); if that fails too it applies `h(x)` where it does not saturate (always
-    inside `Phi`) and otherwise the brake `clip(g(q) - M(q) v / (2 dt))` (`etmpc_gym.envs.fallback`: it
+    inside `Phi`) and otherwise the brake `clip(g(q) - M(q) v / (2 dt))` (`etmpc_gym.envs.holding`: it
     holds the arm where it is and halves its speed per step). It flags `info["solve_failed"]`, forces a
     solve of the OCP at the next step, and never raises.
 
@@ -164,7 +162,7 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
             raise ValueError(f"solve_penalty must be finite and >= 0, got {solve_penalty!r}")
         if rule_constants not in RULE_CONSTANTS:
             raise ValueError(f"rule_constants must be one of {RULE_CONSTANTS}, got {rule_constants!r}")
-        if hold not in HOLD_MODES:
+        if hold not in HOLD_MODES:  # before the NMPC is built: bad input fails fast
             raise ValueError(f"hold must be one of {HOLD_MODES}, got {hold!r}")
         if not (isinstance(curvature_factor, int | float) and math.isfinite(curvature_factor)):
             raise ValueError(f"curvature_factor must be a finite number >= 1, got {curvature_factor!r}")
@@ -238,9 +236,8 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
                 "may leave Phi while the local controller acts (it then solves again)",
                 GuaranteeWarning,
             )
-        #: What a step applies without a plan outside `Phi` (`etmpc_gym.envs.fallback`).
-        self.brake = BrakeLaw(env.robot, env.dt)
-        self._K_terminal = np.broadcast_to(terminal.K, (self.horizon, nu, nx))
+        #: What a hold applies, and without a plan the fallback (`etmpc_gym.envs.holding`).
+        self.holding = HoldPolicy(self.mpc, env.robot, env.dt, hold)
         self._zero_gains = np.zeros((self.horizon, nu, nx))
         self._plan: Plan | None = None
         #: The rules' bookkeeping; its `x_goal` is the state the rules and `distance` measure against.
@@ -422,25 +419,9 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
             u = self._plan.u[self._age]
             if fresh:
                 return u, "solve"
-            if self.hold_mode == "feedback" or self.mpc.ancillary is not None:
-                robot, m = self.torque_env.robot, self._age
-                u = clipped_feedback(x, self._xhat[m], u, self._gains[m], robot.u_min, robot.u_max)
-                return u, "feedback"
-            return u, "plan"
-        return self._fallback(x), "fallback"
-
-    def _fallback(self, x: np.ndarray) -> np.ndarray:
-        """No plan (a failed solve with nothing left of the last one): `h(x)` unless it saturates.
-
-        Inside `Phi` `h(x)` is in U by design; outside, while it stays in U it still pulls towards the
-        goal. Where it would saturate (far from the goal it asks for many times the torque limits, and
-        clipped it can fling the arm into its limits) the environment brakes instead.
-        """
-        terminal, robot = self.mpc.terminal, self.torque_env.robot
-        u = terminal.h(x)
-        if self._in_phi or (np.all(u >= robot.u_min) and np.all(u <= robot.u_max)):
-            return self.mpc.local_control(x)
-        return self.brake(x)
+            m = self._age
+            return self.holding.held(x, u, self._xhat[m], self._gains[m])
+        return self.holding.without_plan(x, self._in_phi), "fallback"
 
     def _advance(
         self, x: np.ndarray, u: np.ndarray, x_next: np.ndarray, source: str, substates: np.ndarray | None
@@ -473,8 +454,7 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
         local = (self.dual_mode and self._in_phi) or self._plan is None or self._age >= n
         m = n if local else self._age  # from plan index m on; m = N: the hold applies h throughout
         plan = None if local else (self._plan.u, np.asarray(self._xhat), self._gains)
-        references = candidate_references(plan, m, self.mpc.cost.u_goal, self.rules.x_goal, self._K_terminal)
-        result = self.candidate(self._x, *references)
+        result = self.candidate(self._x, *self.holding.candidate(plan, m, self.rules.x_goal))
         self._check = (float(result.feasible), result.cost)
 
     def _observation(self) -> np.ndarray:

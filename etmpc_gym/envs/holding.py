@@ -1,0 +1,76 @@
+"""What a trigger environment applies on a step that does not take a fresh plan's first input.
+
+`HoldPolicy` answers the environment's one question, "what do I apply now?", for the three cases that
+are not a fresh solve:
+
+- a hold that follows the stored plan: its input `u*_m`, open loop (`hold="open_loop"`, the paper's),
+  or with the feedback on the deviation from the plan's prediction, `clip(u*_m + K_m (x - xhat_m))`
+  (`hold="feedback"`, or always with the feedback tube, whose ancillary gains the plan carries);
+- no plan at all (a failed solve with nothing left to hold): `h(x)` where it does not saturate, else the
+  brake of `etmpc_gym.envs.fallback`;
+- the references and gains of the same law for the certified cost check's candidate
+  (`etmpc_gym.mpc.hold.candidate_references`): the rest of the plan, then the local controller.
+
+The dual-mode hold inside `Phi` is `mpc.local_control(x)`; the environment decides when it applies.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from etmpc_gym.envs.fallback import BrakeLaw
+from etmpc_gym.mpc.hold import HOLD_MODES, candidate_references, clipped_feedback
+
+__all__ = ["HoldPolicy"]
+
+
+class HoldPolicy:
+    """The hold law of a trigger environment and its fallback without a plan.
+
+    Args:
+        mpc: The environment's `RobustNMPC` (its terminal ingredients, its tube if any).
+        robot: The robot (torque limits, the brake's model).
+        dt: Control period (s).
+        mode: One of `HOLD_MODES`.
+
+    Attributes:
+        feedback: Whether held inputs get the feedback on `x - xhat` (feedback hold, or the tube).
+        brake: The fallback far from the goal.
+    """
+
+    def __init__(self, mpc: Any, robot: Any, dt: float, mode: str) -> None:
+        if mode not in HOLD_MODES:
+            raise ValueError(f"hold must be one of {HOLD_MODES}, got {mode!r}")
+        self.mpc, self.robot, self.mode = mpc, robot, mode
+        self.feedback = mode == "feedback" or mpc.ancillary is not None
+        self.brake = BrakeLaw(robot, dt)
+        n, nu, nx = mpc.settings.horizon, robot.nu, robot.nx
+        self._terminal_gains = np.broadcast_to(mpc.terminal.K, (n, nu, nx))
+
+    def held(
+        self, x: np.ndarray, u_plan: np.ndarray, xhat: np.ndarray, gains: np.ndarray
+    ) -> tuple[np.ndarray, str]:
+        """The held input at plan index `m`: `u*_m` (`"plan"`) or with the feedback (`"feedback"`)."""
+        if not self.feedback:
+            return u_plan, "plan"
+        return clipped_feedback(x, xhat, u_plan, gains, self.robot.u_min, self.robot.u_max), "feedback"
+
+    def without_plan(self, x: np.ndarray, in_phi: bool) -> np.ndarray:
+        """No plan: `h(x)` clipped where it does not saturate (always inside `Phi`), else the brake.
+
+        Inside `Phi` `h(x)` is in U by design; outside, while it stays in U it still pulls towards the
+        goal. Where it would saturate (far from the goal it asks for many times the torque limits, and
+        clipped it can fling the arm into its limits) it brakes instead.
+        """
+        u = self.mpc.terminal.h(x)
+        if in_phi or (np.all(u >= self.robot.u_min) and np.all(u <= self.robot.u_max)):
+            return self.mpc.local_control(x)
+        return self.brake(x)
+
+    def candidate(
+        self, plan: tuple[np.ndarray, np.ndarray, np.ndarray] | None, m: int, x_goal: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """`CandidateCheck`'s references and gains from plan index `m` (`None`: the local controller)."""
+        return candidate_references(plan, m, self.mpc.cost.u_goal, x_goal, self._terminal_gains)
