@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from etmpc_gym.mpc.backends import make_rti, make_solver
+from etmpc_gym.mpc.compiled import BufferedFunction
 from etmpc_gym.mpc.problem import OCPProblem
 from etmpc_gym.mpc.settings import MPCSettings
 from etmpc_gym.mpc.transcription import transcribe
@@ -113,6 +114,10 @@ class OCPSolver:
             self.fallback = make_solver(tr, problem, s, terminal.P, s.max_iter, fast=False)[0]
         self.build_time = time.perf_counter() - start
         self._warm: dict[str, np.ndarray] | None = None
+        # The prediction map through its buffer: a plain call with numpy arguments converts each of
+        # them (about 0.1 ms apiece), which cost as much as the rest of a warm solve's padding.
+        self._pad_step = BufferedFunction(problem.F)
+        self._pad_names = (tuple(problem.F.name_in()), tuple(problem.F.name_out()[:1]))
         self._relaxed: dict[str, np.ndarray] | None = None
 
     def reset(self) -> None:
@@ -252,10 +257,13 @@ class OCPSolver:
         u_new = np.empty_like(u_old)
         x_new[: n + 1 - shift] = x_old[shift:]
         u_new[: n - shift] = u_old[shift:]
-        F = self.problem.F
+        step, ((x_in, u_in), (x_out,)) = self._pad_step, self._pad_names
         for k in range(n - shift, n):  # pad with the terminal controller
             u_new[k] = self._local_control(x_new[k])
-            x_new[k + 1] = np.asarray(F(x_new[k], u_new[k])).ravel()
+            step.inputs[x_in][:] = x_new[k]
+            step.inputs[u_in][:] = u_new[k]
+            step()
+            x_new[k + 1] = step.outputs[x_out]
         x_new[0] = x
         w = np.empty(self._n_w)
         w[self.x_index] = x_new
