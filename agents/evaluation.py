@@ -136,7 +136,7 @@ def _solving(a: dict[str, np.ndarray], n: int) -> dict[str, float]:
     return {
         "solve_time_mean": float(solve_times.mean()) if len(solve_times) else 0.0,
         "solve_time_p95": float(np.percentile(solve_times, 95)) if len(solve_times) else 0.0,
-        "check_time_mean": float(a["check_time"].mean()) if n else 0.0,
+        "check_time_mean": float(a["check_time"].mean()) if a["check_time"].size else 0.0,
         "holds_first_20": int(min(n, 20) - solved[:20].sum()),
         "solve_failures": int(a["failed"].sum()),
         "mean_steps_between_solves": float(gaps.mean()),
