@@ -70,7 +70,14 @@ class HoldPolicy:
         return self.brake(x)
 
     def candidate(
-        self, plan: tuple[np.ndarray, np.ndarray, np.ndarray] | None, m: int, x_goal: np.ndarray
+        self,
+        plan: tuple[np.ndarray, np.ndarray, np.ndarray] | None,
+        m: int,
+        x_goal: np.ndarray,
+        u_goal: np.ndarray,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """`CandidateCheck`'s references and gains from plan index `m` (`None`: the local controller)."""
-        return candidate_references(plan, m, self.mpc.cost.u_goal, x_goal, self._terminal_gains)
+        """`CandidateCheck`'s references and gains from plan index `m` (`None`: the local controller).
+
+        `x_goal`, `u_goal`: the local controller's reference, one point or one per step (tracking).
+        """
+        return candidate_references(plan, m, u_goal, x_goal, self._terminal_gains)

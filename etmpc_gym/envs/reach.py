@@ -192,9 +192,11 @@ class ReachTriggerEnv(TriggerEnv):
     drawn inside `X` shrunk by the NMPC's largest tightening radius (plus the task's `margin`).
 
     The paper's global constants (`rule_constants="box"`/`"terminal"`) and the dual-mode invariance bound
-    stay those of the robot's own goal; `cost_check` is not available on tasks (its simulation holds
-    the goal as a constant), nor is `dual_mode` with `task="track"` (`Phi` about a moving reference is not
-    invariant).
+    stay those of the robot's own goal; `dual_mode` is not available with `task="track"` (`Phi` about a
+    moving reference is not invariant). With `cost_check=True` the candidate is simulated and costed on
+    the NMPC's current runtime parameter (the goal, or the reference window from now, and `P`; the
+    terminal constraint as the OCP has it: none while tracking), with the local controller about the
+    goal or, tracking, about the window's point at each step.
 
     ## Observation Space
     That of `TriggerEnv` (`2 nx + 12`) followed by the current reference state (`nx`): `obs_slices["goal"]`.
@@ -224,10 +226,6 @@ class ReachTriggerEnv(TriggerEnv):
     ) -> None:
         trigger_names = ("solve_penalty", "report_timing", "rule_constants", "hold", "observe_rules")
         trigger_kwargs = {k: kwargs.pop(k) for k in trigger_names if k in kwargs}
-        if cost_check:
-            raise ValueError(
-                "cost_check is not available on goal-conditioned tasks (its simulation fixes the goal)"
-            )
         if env is None:
             if robot is None:
                 raise ValueError("pass robot= (a name or URDF path) or env= (a ReachEnv)")
@@ -248,6 +246,7 @@ class ReachTriggerEnv(TriggerEnv):
             mpc_settings=settings,
             dual_mode=dual_mode,
             curvature_factor=curvature_factor,
+            cost_check=cost_check,
             **trigger_kwargs,
         )
         self.reach_env = env
@@ -258,6 +257,7 @@ class ReachTriggerEnv(TriggerEnv):
         self.observation_space = spaces.Box(-np.inf, np.inf, (base + nx,), np.float64)
         self.obs_slices["goal"] = slice(base, base + nx)
         self._track_terminal: Any = None
+        self._window: tuple[np.ndarray, np.ndarray] | None = None
 
     # -- the task into the NMPC -------------------------------------------------------------------------
     def _apply_goal(self) -> None:
@@ -282,6 +282,7 @@ class ReachTriggerEnv(TriggerEnv):
         if self.analyzer is not None:
             self.analyzer.set_reference(x_ref, u_ref, self._track_terminal.P)
         self.rules.x_goal = x_ref[0]
+        self._window = (x_ref[: self.horizon], u_ref)
 
     # -- gymnasium API ------------------------------------------------------------------------------
     def reset(
@@ -293,23 +294,30 @@ class ReachTriggerEnv(TriggerEnv):
         self._apply_goal()
         self.mpc.reset()
         self._reset_episode_state(x)
+        self._update_check()
         info.update(n_solves=0, plan_age=0, prediction_error=0.0)
         return self._observation(), info
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         """As `TriggerEnv.step`, on the current reference; a goal switch drops the plan."""
-        if self.reach_env.task_mode == "track":
-            self._apply_window()
         obs, reward, terminated, truncated, info = super().step(action)
-        if info.get("goal_switched"):
+        switched = bool(info.get("goal_switched"))
+        if switched:
             self._apply_goal()
             self._plan = None  # the next step solves for the new goal
             self._in_phi = self.in_terminal_set(self._x)
-            obs = self._observation()
         elif self.reach_env.task_mode == "track":
-            self.rules.x_goal = self.reach_env.cost.x_goal
+            self._apply_window()  # the reference from the new time: for the next solve and the check
+        if switched or self.reach_env.task_mode == "track":
+            self._update_check()  # the candidate of the next decision, on the new reference
             obs = self._observation()
         return obs, reward, terminated, truncated, info
+
+    def _local_reference(self) -> tuple[np.ndarray, np.ndarray]:
+        """Tracking: the reference window, one point per candidate step; reaching: the goal."""
+        if self.reach_env.task_mode == "track" and self._window is not None:
+            return self._window
+        return super()._local_reference()
 
     def _observation(self) -> np.ndarray:
         return np.concatenate([super()._observation(), self.reach_env.cost.x_goal])

@@ -454,8 +454,12 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
         local = (self.dual_mode and self._in_phi) or self._plan is None or self._age >= n
         m = n if local else self._age  # from plan index m on; m = N: the hold applies h throughout
         plan = None if local else (self._plan.u, np.asarray(self._xhat), self._gains)
-        result = self.candidate(self._x, *self.holding.candidate(plan, m, self.rules.x_goal))
+        result = self.candidate(self._x, *self.holding.candidate(plan, m, *self._local_reference()))
         self._check = (float(result.feasible), result.cost)
+
+    def _local_reference(self) -> tuple[np.ndarray, np.ndarray]:
+        """The local controller's reference in the candidate: the goal state and input."""
+        return self.rules.x_goal, self.mpc.cost.u_goal
 
     def _observation(self) -> np.ndarray:
         x, nx, rules = self._x, self.nx, self.rules

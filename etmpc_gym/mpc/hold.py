@@ -94,31 +94,40 @@ class CandidateCheck:
         robot, cost, s = mpc.robot, mpc.cost, mpc.settings
         nx, nu, n = robot.nx, robot.nu, s.horizon
         self.nx, self.nu, self.horizon = nx, nu, n
+        self.mpc, self.parametric = mpc, bool(s.parametric)
         step = compact_rk4_step(mpc.f, s.dt)
         x, u_ref, x_ref = ca.MX.sym("x", nx), ca.MX.sym("u_ref", nu), ca.MX.sym("x_ref", nx)
         K = ca.MX.sym("K", nu, nx)
+        goal_x, goal_u = ca.MX.sym("goal_x", nx), ca.MX.sym("goal_u", nu)  # the cost's reference
         # `clipped_feedback` in CasADi
         u = ca.fmin(ca.fmax(u_ref + ca.mtimes(K, x - x_ref), ca.DM(robot.u_min)), ca.DM(robot.u_max))
-        dx, du = x - ca.DM(cost.x_goal), u - ca.DM(cost.u_goal)
+        dx, du = x - goal_x, u - goal_u
         stage = ca.bilin(ca.DM(cost.Q), dx, dx) + ca.bilin(ca.DM(cost.R), du, du)
-        one = ca.Function("candidate_step", [x, u_ref, x_ref, K], [step(x, u), stage])
+        one = ca.Function("candidate_step", [x, u_ref, x_ref, K, goal_x, goal_u], [step(x, u), stage])
         x0 = ca.MX.sym("x0", nx)
         U_ref, X_ref = ca.MX.sym("U_ref", nu, n), ca.MX.sym("X_ref", nx, n)
         K_all = ca.MX.sym("K_all", nu, nx * n)
+        if self.parametric:  # the NMPC's runtime parameter: the goal or the reference window, and P
+            p = ca.MX.sym("p", (n + 1) * nx + n * nu + nx * nx)
+            goals_x = ca.reshape(p[: (n + 1) * nx], nx, n + 1)
+            goals_u = ca.reshape(p[(n + 1) * nx : (n + 1) * nx + n * nu], nu, n)
+            weight_n = ca.reshape(p[(n + 1) * nx + n * nu :], nx, nx)
+        else:
+            goals_x = ca.repmat(ca.DM(cost.x_goal), 1, n + 1)
+            goals_u = ca.repmat(ca.DM(cost.u_goal), 1, n)
+            weight_n = ca.DM(mpc.terminal.P)
         states, total = [x0], 0
         for i in range(n):
-            x_next, stage_i = one(states[-1], U_ref[:, i], X_ref[:, i], K_all[:, i * nx : (i + 1) * nx])
+            gains = K_all[:, i * nx : (i + 1) * nx]
+            x_next, stage_i = one(states[-1], U_ref[:, i], X_ref[:, i], gains, goals_x[:, i], goals_u[:, i])
             states.append(x_next)
             total += stage_i
-        dx_n = states[-1] - ca.DM(cost.x_goal)
-        total += ca.bilin(ca.DM(mpc.terminal.P), dx_n, dx_n)
-        fun = ca.Function(
-            "etmpc_candidate",
-            [x0, U_ref, X_ref, K_all],
-            [ca.horzcat(*states), total],
-            ["x0", "U_ref", "X_ref", "K"],
-            ["X", "J"],
-        )
+        dx_n = states[-1] - goals_x[:, n]
+        total += ca.bilin(weight_n, dx_n, dx_n)
+        inputs, names = [x0, U_ref, X_ref, K_all], ["x0", "U_ref", "X_ref", "K"]
+        if self.parametric:
+            inputs, names = [*inputs, p], [*names, "p"]
+        fun = ca.Function("etmpc_candidate", inputs, [ca.horzcat(*states), total], names, ["X", "J"])
         self._fun = BufferedFunction(compiled_function(fun) if compile else fun)
         lower, upper = mpc.state_bounds()
         self._lower, self._upper = lower[1:], upper[1:]
@@ -130,6 +139,14 @@ class CandidateCheck:
         `K` has shape `(N, nu, nx)`.
         """
         fun = self._fun
+        if self.parametric:  # the task as the NMPC has it now: the cost's reference, P and the level
+            fun.inputs["p"][:] = self.mpc.parameter
+            terminal = self.mpc.terminal
+            self._P, self._x_goal, self._alpha_v = (
+                terminal.P,
+                self.mpc.parameter_goal,
+                self.mpc.terminal_level,
+            )
         fun.inputs["x0"][:] = x
         fun.inputs["U_ref"][:] = U_ref.ravel()
         fun.inputs["X_ref"][:] = X_ref.ravel()
@@ -144,7 +161,7 @@ class CandidateCheck:
             and np.all(inner >= self._lower - tol)
             and np.all(inner <= self._upper + tol)
         )
-        if feasible:
+        if feasible and math.isfinite(self._alpha_v):  # no terminal constraint in the OCP: none here
             d = states[-1] - self._x_goal
             feasible = float(d @ self._P @ d) <= self._alpha_v * (1 + 1e-9)
         return CandidateResult(
@@ -212,16 +229,16 @@ def candidate_references(
         plan: The plan's inputs `(N, nu)`, nominal states `(N + 1, nx)` and hold gains `(N, nu, nx)`;
             `None` when the local controller acts throughout (no plan, or a dual-mode hold in `Phi`).
         m: The plan index the candidate starts from (ignored without a plan).
-        u_goal: The goal's input.
-        x_goal: The goal state (the current reference).
+        u_goal: The goal's input `(nu,)`, or one per candidate step `(N, nu)` (a moving reference).
+        x_goal: The goal state `(nx,)` (the current reference), or one per candidate step `(N, nx)`.
         terminal_gains: The local controller's gain repeated `N` times, `(N, nu, nx)`.
 
     Returns:
         `U_ref` `(N, nu)`, `X_ref` `(N, nx)`, `K` `(N, nu, nx)`.
     """
-    n = terminal_gains.shape[0]
-    u_ref = np.tile(u_goal, (n, 1))
-    x_ref = np.tile(x_goal, (n, 1))
+    n, nu, nx = terminal_gains.shape
+    u_ref = np.array(np.broadcast_to(u_goal, (n, nu)))
+    x_ref = np.array(np.broadcast_to(x_goal, (n, nx)))
     gains = np.array(terminal_gains)
     if plan is not None and m < n:
         u_plan, x_plan, plan_gains = plan

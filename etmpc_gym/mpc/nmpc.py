@@ -47,6 +47,7 @@ designed at the robot's own goal.
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any
 
 import numpy as np
@@ -335,6 +336,23 @@ class RobustNMPC:
 
         model = self.robot.model
         return pin.computeGeneralizedGravity(model, model.createData(), np.asarray(q, dtype=float)).copy()
+
+    @property
+    def parameter(self) -> np.ndarray:
+        """The runtime parameter `p = [x_ref(0..N), u_ref(0..N-1), vec(P)]` of a parametric NMPC."""
+        self._require_parametric("parameter")
+        return self._bounds["p"]
+
+    @property
+    def parameter_goal(self) -> np.ndarray:
+        """`x_ref(N)` of the runtime parameter: the centre of the terminal constraint."""
+        n, nx = self.settings.horizon, self.robot.nx
+        return self.parameter[n * nx : (n + 1) * nx]
+
+    @property
+    def terminal_level(self) -> float:
+        """The level of the terminal constraint `V(x_N) <= level` as the solver has it (inf without one)."""
+        return float(self._bounds["ubg"][-1]) if self.settings.terminal == "set" else math.inf
 
     def set_goal(self, x_goal: np.ndarray, u_goal: np.ndarray | None = None) -> Any:
         """Move the goal of the OCP to `x_goal` (`parametric=True`): no rebuild, a new runtime parameter.

@@ -159,14 +159,15 @@ def test_a_user_agent_from_a_module_path_runs(user_module, tmp_path) -> None:
     assert [e["solves"] for e in fixed["episodes"]] == [4, 4]
     assert fixed["solves_saved_pct"]["mean"] == pytest.approx(100 * 8 / 12)
     assert doc["agents"]["periodic:1"]["overall"]["score"]["mean"] == 0.0
-    # n/a: a factory that refuses a task, and the cost check on a goal-conditioned task
-    refused = doc["agents"][f"{user_module}:refuses"]["tasks"][MINI.tasks[1].name]
-    assert refused == {"status": "n/a", "reason": "fixed tasks only"}
+    # n/a: a factory that refuses a task counts 0 there
+    refuses = doc["agents"][f"{user_module}:refuses"]
+    assert refuses["tasks"][MINI.tasks[1].name] == {"status": "n/a", "reason": "fixed tasks only"}
+    assert refuses["overall"]["applicable"] == 1
+    fixed_score = refuses["tasks"][MINI.tasks[0].name]["score"]["mean"]
+    assert refuses["overall"]["score"]["mean"] == pytest.approx(fixed_score / 2)
+    # the cost check runs on the goal-conditioned task too (its candidate on the task's reference)
     cost = doc["agents"]["cost:2,0.1@feedback+dual"]
-    assert cost["tasks"][MINI.tasks[1].name]["status"] == "n/a"
-    assert cost["overall"]["applicable"] == 1
-    fixed_score = cost["tasks"][MINI.tasks[0].name]["score"]["mean"]
-    assert cost["overall"]["score"]["mean"] == pytest.approx(fixed_score / 2)  # n/a counts 0
+    assert cost["tasks"][MINI.tasks[1].name]["status"] == "ok" and cost["overall"]["applicable"] == 2
     # resumable: a rerun reuses every cell (the files are not rewritten)
     cells = sorted((tmp_path / "out" / "cells").glob("*.json"))
     stamps = [p.stat().st_mtime_ns for p in cells]

@@ -194,8 +194,6 @@ def test_reach_trigger_tracks(two_link) -> None:
         assert not info["solve_failed"]
         errors.append(info["distance"])
     assert np.median(errors[20:]) < 0.05
-    with pytest.raises(ValueError, match="cost_check"):
-        ReachTriggerEnv("two_link", cost_check=True)
     with pytest.raises(ValueError, match="dual_mode"):
         ReachTriggerEnv("two_link", task="track", dual_mode=True)
 
@@ -238,3 +236,25 @@ def test_the_rules_measure_against_the_new_goal_after_a_switch() -> None:
             np.linalg.norm(obs[: env.nx] - goal), rel=1e-12
         )
     assert switched
+
+
+@pytest.mark.parametrize("task", ["reach", "track"])
+def test_the_cost_check_runs_on_the_tasks_reference(task: str) -> None:
+    kwargs = {"goal_period": 0.5} if task == "reach" else {}
+    env = ReachTriggerEnv("two_link", task=task, cost_check=True, report_timing=False, **kwargs)
+    s = env.obs_slices
+    obs, _ = env.reset(seed=2)
+    switched = False
+    for k in range(14):
+        obs, _, _, _, info = env.step(1 if k % 3 == 0 else 0)
+        switched |= bool(info.get("goal_switched"))
+        feasible = obs[s["candidate_feasible"]]
+        candidate, plan = obs[s["cost_candidate"]], obs[s["cost_plan"]]
+        assert np.isfinite(candidate) and candidate > 0 and feasible in (0.0, 1.0)
+        fresh = info["solved"] and not info["solve_failed"] and not info.get("goal_switched")
+        if task == "reach" and fresh:
+            # Nominal and one step after the solve: the candidate (the plan's rest, then h) costs at
+            # most J* (the decrease of the proofs), on the goal the NMPC has. Tracking has no terminal
+            # set and a moving reference: no such decrease, the check is a heuristic there.
+            assert feasible == 1.0 and candidate <= plan * (1 + 1e-9)
+    assert switched or task == "track"
