@@ -350,6 +350,59 @@ def verified(path: Path, what: str = "cache entry", stacklevel: int = 2) -> bool
     return False
 
 
+def cached_json(
+    path: Path,
+    what: str,
+    header: Mapping[str, Any],
+    field: str,
+    decode: Callable[[Any], Any],
+    compute: Callable[[], Any],
+    encode: Callable[[Any], Any],
+) -> Any:
+    """Load a JSON entry `{**header, field: value}` from the cache, or compute the value and store it.
+
+    The entry is read only after it matches its integrity record (`verified`); an entry that is damaged,
+    unreadable, or stored under another `header` (format and key) is deleted and recomputed with a
+    `CacheWarning`. The write is atomic (`write_atomic`); a failed write only warns. The warnings point
+    at the caller of the function that calls this one.
+
+    Args:
+        path: The entry's file.
+        what: What the entry holds, for the messages ("constants", "ancillary design").
+        header: The fields that must match on load (the format and the content key).
+        field: The field that holds the value.
+        decode: The stored value (JSON data) -> the object.
+        compute: Called without arguments on a miss.
+        encode: The object -> JSON data (no NaN).
+
+    Returns:
+        The cached or freshly computed object.
+    """
+    if verified(path, what, stacklevel=3):
+        try:
+            data = json.loads(path.read_text())
+            if any(data.get(name) != value for name, value in header.items()):
+                raise ValueError("format or key mismatch")
+            value = decode(data[field])
+        except (OSError, ValueError, KeyError, TypeError, AttributeError) as err:
+            remove_entry(path)
+            warnings.warn(
+                f"ignoring unreadable {what} cache {path} ({err}); recomputing", CacheWarning, stacklevel=3
+            )
+        else:
+            _LOG.debug("%s loaded from %s", what, path)
+            return value
+    value = compute()
+    record = {**header, field: encode(value)}
+    try:
+        write_atomic(path, json.dumps(record, indent=1, allow_nan=False).encode())
+    except OSError as err:
+        warnings.warn(f"could not write the {what} cache {path}: {err}", CacheWarning, stacklevel=3)
+    else:
+        _LOG.debug("%s stored in %s", what, path)
+    return value
+
+
 def constants_dir() -> Path:
     """`$ETMPC_GYM_CACHE/constants` (default `~/.cache/etmpc_gym/constants`), created 0700 and checked."""
     return section("constants")
@@ -391,34 +444,23 @@ def cached_constants(key_parts: Mapping, compute: Callable[[], Constants]) -> Co
     """
     from etmpc_gym.mpc.constants import Constants  # the estimate's module imports CasADi: only on use
 
-    key_text = _constants_key_text(key_parts)
-    key = json.loads(key_text)["key"]
-    path = constants_path(key_parts)
-    if verified(path, "constants", stacklevel=2):
-        try:
-            data = json.loads(path.read_text())
-            if data.get("format") != CONSTANTS_FORMAT or data.get("key") != key:
-                raise ValueError("format or key mismatch")
-            constants = Constants.from_dict(data["constants"])
-        except (OSError, ValueError, KeyError, TypeError, AttributeError) as err:
-            remove_entry(path)
-            warnings.warn(
-                f"ignoring unreadable constants cache {path} ({err}); recomputing", CacheWarning, stacklevel=2
-            )
-        else:
-            _LOG.debug("constants loaded from %s", path)
-            return constants
-    constants = compute()
-    if not isinstance(constants, Constants):
-        raise ValueError(f"compute must return Constants, got {type(constants).__name__}")
-    record = {"format": CONSTANTS_FORMAT, "key": key, "constants": constants.to_dict(json_safe=True)}
-    try:
-        write_atomic(path, json.dumps(record, indent=1, allow_nan=False).encode())
-    except OSError as err:
-        warnings.warn(f"could not write the constants cache {path}: {err}", CacheWarning, stacklevel=2)
-    else:
-        _LOG.debug("constants stored in %s", path)
-    return constants
+    key = json.loads(_constants_key_text(key_parts))["key"]
+
+    def checked() -> Constants:
+        constants = compute()
+        if not isinstance(constants, Constants):
+            raise ValueError(f"compute must return Constants, got {type(constants).__name__}")
+        return constants
+
+    return cached_json(
+        constants_path(key_parts),
+        "constants",
+        {"format": CONSTANTS_FORMAT, "key": key},
+        "constants",
+        Constants.from_dict,
+        checked,
+        lambda constants: constants.to_dict(json_safe=True),
+    )
 
 
 def nan_to_none(data: dict) -> dict:

@@ -49,10 +49,7 @@ of `etmpc_gym.cache`), keyed by the serialised RK4 map and every argument.
 
 from __future__ import annotations
 
-import json
-import logging
 import math
-import warnings
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -62,8 +59,7 @@ import casadi as ca
 import numpy as np
 
 from etmpc_gym._validation import finite_vector
-from etmpc_gym.cache import canonical, content_key, remove_entry, section, verified, write_atomic
-from etmpc_gym.errors import CacheWarning
+from etmpc_gym.cache import cached_json, canonical, content_key, section
 
 __all__ = [
     "CACHE_FORMAT",
@@ -74,8 +70,6 @@ __all__ = [
     "input_region",
     "pd_error_dynamics",
 ]
-
-_LOG = logging.getLogger(__name__)
 
 
 def pd_error_dynamics(nq: int, dt: float, omega: float, zeta: float) -> np.ndarray:
@@ -413,31 +407,12 @@ def cached_ancillary(
     Returns:
         The cached or freshly computed design.
     """
-    key = canonical(key_parts)
-    path = ancillary_cache_path(key_parts)
-    if verified(path, "ancillary design", stacklevel=2):
-        try:
-            data = json.loads(path.read_text())
-            if data.get("format") != CACHE_FORMAT or data.get("key") != key:
-                raise ValueError("format or key mismatch")
-            design = _from_record(data["design"], F)
-        except (OSError, ValueError, KeyError, TypeError) as err:
-            remove_entry(path)
-            warnings.warn(
-                f"ignoring unreadable ancillary design cache {path} ({err}); recomputing",
-                CacheWarning,
-                stacklevel=2,
-            )
-        else:
-            _LOG.debug("ancillary design loaded from %s", path)
-            return design
-    design = compute()
-    stored = {name: canonical(getattr(design, name)) for name in _STORED}
-    record = {"format": CACHE_FORMAT, "key": key, "design": stored}
-    try:
-        write_atomic(path, json.dumps(record, allow_nan=False).encode())
-    except OSError as err:
-        warnings.warn(f"could not write the ancillary design cache {path}: {err}", CacheWarning, stacklevel=2)
-    else:
-        _LOG.debug("ancillary design stored in %s", path)
-    return design
+    return cached_json(
+        ancillary_cache_path(key_parts),
+        "ancillary design",
+        {"format": CACHE_FORMAT, "key": canonical(key_parts)},
+        "design",
+        lambda stored: _from_record(stored, F),
+        compute,
+        lambda design: {name: canonical(getattr(design, name)) for name in _STORED},
+    )
