@@ -8,14 +8,13 @@ import logging
 import gymnasium as gym
 import numpy as np
 import pytest
+from two_link_problem import N_TEST
 
 import etmpc_gym  # noqa: F401
 from etmpc_gym.envs.fallback import BrakeLaw
 from etmpc_gym.mpc.controller import NMPCController
 from etmpc_gym.mpc.nmpc import Plan
 from etmpc_gym.mpc.settings import MPCSettings
-
-N_TEST = 15  # as tests/mpc/test_nmpc.py: its compiled solver is shared
 
 
 def _fail_from_now_on(controller: NMPCController) -> None:

@@ -7,22 +7,10 @@ import warnings
 
 import numpy as np
 import pytest
+from two_link_problem import N_TEST
 
 from etmpc_gym.errors import GuaranteeWarning
 from etmpc_gym.mpc.nmpc import RobustNMPC
-from etmpc_gym.robots import load_robot
-
-N_TEST = 15  # a short horizon keeps the tests fast; the benchmarks use N = 20
-
-
-@pytest.fixture(scope="module")
-def two_link():
-    return load_robot("two_link")
-
-
-@pytest.fixture(scope="module")
-def mpc(two_link) -> RobustNMPC:
-    return RobustNMPC(two_link, horizon=N_TEST)
 
 
 def test_constants_are_finite_and_positive(mpc) -> None:

@@ -8,6 +8,7 @@ import warnings
 import gymnasium as gym
 import numpy as np
 import pytest
+from two_link_problem import N_TEST
 
 import etmpc_gym  # noqa: F401
 from etmpc_gym.dynamics import Plant
@@ -15,19 +16,6 @@ from etmpc_gym.errors import GuaranteeWarning
 from etmpc_gym.mpc.controller import NMPCController
 from etmpc_gym.mpc.nmpc import RobustNMPC
 from etmpc_gym.mpc.settings import MPCSettings
-from etmpc_gym.robots import load_robot
-
-N_TEST = 15  # a short horizon keeps the tests fast; the benchmarks use N = 20
-
-
-@pytest.fixture(scope="module")
-def two_link():
-    return load_robot("two_link")
-
-
-@pytest.fixture(scope="module")
-def mpc(two_link) -> RobustNMPC:
-    return RobustNMPC(two_link, horizon=N_TEST)
 
 
 def test_nominal_closed_loop_reaches_the_goal() -> None:

@@ -6,22 +6,10 @@ import math
 
 import numpy as np
 import pytest
+from two_link_problem import N_TEST
 
 from etmpc_gym.dynamics import Plant
 from etmpc_gym.mpc.nmpc import RobustNMPC
-from etmpc_gym.robots import load_robot
-
-N_TEST = 15  # a short horizon keeps the tests fast; the benchmarks use N = 20
-
-
-@pytest.fixture(scope="module")
-def two_link():
-    return load_robot("two_link")
-
-
-@pytest.fixture(scope="module")
-def mpc(two_link) -> RobustNMPC:
-    return RobustNMPC(two_link, horizon=N_TEST)
 
 
 def test_warm_and_cold_solves_agree(mpc, two_link) -> None:

@@ -13,6 +13,9 @@ from etmpc_gym.mpc.terminal import continuous_terminal, discrete_terminal
 from etmpc_gym.robots import load_robot
 
 DT = 0.05
+#: The mpc tests' horizon: short keeps them fast (the benchmarks use N = 20), and one value lets the
+#: modules share the compiled solver.
+N_TEST = 15
 
 
 @cache
