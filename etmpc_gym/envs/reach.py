@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import inspect
 import math
 from typing import Any
@@ -16,10 +17,16 @@ from etmpc_gym.mpc.settings import MPCSettings
 from etmpc_gym.robots import Robot
 from etmpc_gym.tasks import Task, TaskSampler
 
-__all__ = ["TASK_DISTRIBUTION_ARGS", "ReachEnv", "ReachTriggerEnv"]
+__all__ = ["TASK_DISTRIBUTION_ARGS", "TRIGGER_ARGS", "ReachEnv", "ReachTriggerEnv"]
 
 #: The keyword arguments of `TaskSampler` after the robot and the mode: the task distribution.
 TASK_DISTRIBUTION_ARGS = tuple(inspect.signature(TaskSampler).parameters)[2:]
+#: The keyword arguments of `TriggerEnv` that `ReachTriggerEnv` passes on (all but the environment's).
+TRIGGER_ARGS = tuple(
+    name
+    for name, parameter in inspect.signature(TriggerEnv).parameters.items()
+    if parameter.kind is inspect.Parameter.KEYWORD_ONLY and name not in ("env", "mpc_settings")
+)
 
 
 class ReachEnv(ManipulatorEnv):
@@ -219,13 +226,10 @@ class ReachTriggerEnv(TriggerEnv):
         *,
         env: ReachEnv | None = None,
         mpc_settings: MPCSettings | None = None,
-        cost_check: bool = False,
-        dual_mode: bool = False,
-        curvature_factor: float = 2.0,
         **kwargs: Any,
     ) -> None:
-        trigger_names = ("solve_penalty", "report_timing", "rule_constants", "hold", "observe_rules")
-        trigger_kwargs = {k: kwargs.pop(k) for k in trigger_names if k in kwargs}
+        # TriggerEnv's own arguments (and their defaults) stay TriggerEnv's; the rest are the task's.
+        trigger_kwargs = {k: kwargs.pop(k) for k in TRIGGER_ARGS if k in kwargs}
         if env is None:
             if robot is None:
                 raise ValueError("pass robot= (a name or URDF path) or env= (a ReachEnv)")
@@ -235,20 +239,10 @@ class ReachTriggerEnv(TriggerEnv):
         env = env.unwrapped
         if not isinstance(env, ReachEnv):
             raise TypeError(f"env must be a ReachEnv (or wrap one), got {type(env).__name__}")
-        if dual_mode and env.task_mode == "track":
+        if trigger_kwargs.get("dual_mode") and env.task_mode == "track":
             raise ValueError("dual_mode is not available with task='track' (Phi about a moving reference)")
-        settings = mpc_settings or MPCSettings()
-        import dataclasses
-
-        settings = dataclasses.replace(settings, parametric=True)
-        super().__init__(
-            env=env,
-            mpc_settings=settings,
-            dual_mode=dual_mode,
-            curvature_factor=curvature_factor,
-            cost_check=cost_check,
-            **trigger_kwargs,
-        )
+        settings = dataclasses.replace(mpc_settings or MPCSettings(), parametric=True)
+        super().__init__(env=env, mpc_settings=settings, **trigger_kwargs)
         self.reach_env = env
         env.observe_goal = False
         env.sampler.set_tightening(float(np.max(self.mpc.radii)))
