@@ -141,12 +141,9 @@ class CandidateCheck:
         fun = self._fun
         if self.parametric:  # the task as the NMPC has it now: the cost's reference, P and the level
             fun.inputs["p"][:] = self.mpc.parameter
-            terminal = self.mpc.terminal
-            self._P, self._x_goal, self._alpha_v = (
-                terminal.P,
-                self.mpc.parameter_goal,
-                self.mpc.terminal_level,
-            )
+            P, x_goal, alpha_v = self.mpc.terminal.P, self.mpc.parameter_goal, self.mpc.terminal_level
+        else:
+            P, x_goal, alpha_v = self._P, self._x_goal, self._alpha_v
         fun.inputs["x0"][:] = x
         fun.inputs["U_ref"][:] = U_ref.ravel()
         fun.inputs["X_ref"][:] = X_ref.ravel()
@@ -161,9 +158,9 @@ class CandidateCheck:
             and np.all(inner >= self._lower - tol)
             and np.all(inner <= self._upper + tol)
         )
-        if feasible and math.isfinite(self._alpha_v):  # no terminal constraint in the OCP: none here
-            d = states[-1] - self._x_goal
-            feasible = float(d @ self._P @ d) <= self._alpha_v * (1 + 1e-9)
+        if feasible and math.isfinite(alpha_v):  # no terminal constraint in the OCP: none here
+            d = states[-1] - x_goal
+            feasible = float(d @ P @ d) <= alpha_v * (1 + 1e-9)
         return CandidateResult(
             cost=cost if math.isfinite(cost) else math.inf, feasible=feasible, states=states
         )
