@@ -36,7 +36,15 @@ from typing import Any
 
 import gymnasium as gym
 
-__all__ = ["AGENT_KINDS", "RULE_BLIND_KINDS", "SPEC_OPTIONS", "AgentSpec", "make_agent", "parse_agent_spec"]
+__all__ = [
+    "AGENT_KINDS",
+    "RULE_BLIND_KINDS",
+    "SPEC_OPTIONS",
+    "AgentSpec",
+    "make_agent",
+    "parse_agent_spec",
+    "parse_options",
+]
 
 AGENT_KINDS = ("periodic", "et", "et_continuous", "cost", "threshold", "random", "learned")
 #: The kinds whose agents never read the rules' ratios: they run with `observe_rules=False` (the
@@ -116,16 +124,7 @@ def parse_agent_spec(text: str) -> AgentSpec:
     kind, _, raw = body.partition(":")
     if kind not in AGENT_KINDS:
         raise ValueError(f"unknown agent {text!r}; use {_USAGE}")
-    env: dict[str, Any] = {}
-    if at:
-        for option in options.split("+"):
-            key = next((k for k, allowed in SPEC_OPTIONS.items() if option in allowed), None)
-            if key is None:
-                allowed = ", ".join(o for group in SPEC_OPTIONS.values() for o in group)
-                raise ValueError(f"unknown option {option!r} in agent {text!r}; options are {allowed}")
-            if key in env:
-                raise ValueError(f"agent {text!r} sets {key} twice")
-            env[key] = True if key == "dual_mode" else option
+    env = parse_options(options, text) if at else {}
     if kind == "cost":
         env["cost_check"] = True
     if kind in RULE_BLIND_KINDS:
@@ -141,6 +140,29 @@ def parse_agent_spec(text: str) -> AgentSpec:
             raise ValueError(f"agent {text!r}: no model at {raw} (a run folder, best/, final/ or a .zip)")
         return AgentSpec(text, kind, (), raw, tuple(sorted(env.items())))
     return AgentSpec(text, kind, _values(text, kind, raw), None, tuple(sorted(env.items())))
+
+
+def parse_options(options: str, text: str | None = None) -> dict[str, Any]:
+    """The trigger-environment keywords of a spec's options, e.g. `"feedback+dual"`.
+
+    Args:
+        options: The text after `@`.
+        text: The whole spec, for the messages (default: `options`).
+
+    Raises:
+        ValueError: An unknown option, or two options that set the same keyword.
+    """
+    text = options if text is None else text
+    env: dict[str, Any] = {}
+    for option in options.split("+"):
+        key = next((k for k, allowed in SPEC_OPTIONS.items() if option in allowed), None)
+        if key is None:
+            allowed = ", ".join(o for group in SPEC_OPTIONS.values() for o in group)
+            raise ValueError(f"unknown option {option!r} in agent {text!r}; options are {allowed}")
+        if key in env:
+            raise ValueError(f"agent {text!r} sets {key} twice")
+        env[key] = True if key == "dual_mode" else option
+    return env
 
 
 def make_agent(spec: str | AgentSpec, env: gym.Env, seed: int = 0) -> Any:

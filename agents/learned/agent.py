@@ -29,33 +29,36 @@ class LearnedTrigger(TriggerAgent):
 
     Args:
         env: The trigger environment (or a wrapper of one).
-        path: A run directory, a model directory or a model `.zip` (see `resolve_model`).
+        path: A run directory, a model directory, a model `.zip`, or a model set with one run per robot
+            (the environment's robot's is taken; see `resolve_model`).
         device: Torch device.
 
+    The features are the same on every task of a robot (the fixed goal, reaching, tracking: the goal is
+    read from the observation where it carries one), so one model acts on all of them.
+
     Raises:
-        ValueError: The environment's observation shape is not the one the model was trained on (another
-            robot), or the saved files do not match each other.
+        ValueError: The model was trained on a robot of another state dimension, a model set has no
+            model for this robot, or the saved files do not match each other.
     """
 
     def __init__(self, env: gym.Env, path: str | Path, device: str = "cpu") -> None:
         super().__init__(env)
         base = env.unwrapped
-        model_path, meta_path, stats_path = resolve_model(path)
+        robot = base.torque_env.robot.name
+        model_path, meta_path, stats_path = resolve_model(path, robot)
         self.path = model_path
         self.metadata = json.loads(meta_path.read_text())
-        trained = tuple(self.metadata["observation_shape"])
-        if trained != tuple(base.observation_space.shape):
+        if self.metadata["nx"] != base.nx:
             raise ValueError(
                 f"the model {model_path} was trained on {self.metadata['env_id']} (robot "
-                f"{self.metadata['robot']!r}, observation shape {trained}); this environment (robot "
-                f"{base.torque_env.robot.name!r}) has observation shape "
-                f"{tuple(base.observation_space.shape)}: "
-                "a trigger policy does not transfer between observation layouts, train one for this robot"
+                f"{self.metadata['robot']!r}, state dimension {self.metadata['nx']}); this environment "
+                f"(robot {robot!r}) has state dimension {base.nx}: a trigger policy does not transfer "
+                "between robots, train one for this robot"
             )
-        if self.metadata["robot"] != base.torque_env.robot.name:
+        if self.metadata["robot"] != robot:
             warnings.warn(
                 f"the model {model_path} was trained on robot {self.metadata['robot']!r}, this environment "
-                f"is {base.torque_env.robot.name!r} (same observation shape)",
+                f"is {robot!r} (same state dimension)",
                 ModelMismatchWarning,
                 stacklevel=2,
             )

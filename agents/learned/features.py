@@ -27,7 +27,9 @@ class TriggerFeatures:
     The raw observation of a `TriggerEnv` mixes scales: states of order 1, prediction errors of 1e-4 to
     1e-2, and the rules' ratios up to 1e30 or `inf`. The features (`2 nx + 7`, float32), in order:
 
-    - `x - x_goal` (nx);
+    - `x - x_goal` (nx), with `x_goal` the current goal: the observation's own `obs_slices["goal"]` in a
+      goal-conditioned environment (reaching, tracking), else the environment's fixed goal, so that one
+      model acts on every task of its robot;
     - `xhat - x` (nx), the prediction error vector;
     - `log10(e + floor)`, the log-scaled prediction error `e = ||x - xhat||`;
     - `plan_age` (`m / N`, in [0, 1]);
@@ -83,8 +85,8 @@ class TriggerFeatures:
 
         Args:
             observation: Raw `TriggerEnv` observation(s).
-            slices: The environment's `obs_slices`.
-            x_goal: The goal state.
+            slices: The environment's `obs_slices`; with a `"goal"` entry the goal is read from there.
+            x_goal: The goal state of an environment whose observation does not carry one.
 
         Returns:
             The features, float32, `(..., 2 nx + 7)`.
@@ -94,9 +96,10 @@ class TriggerFeatures:
         xhat = obs[..., slices["xhat"]]
         e = np.abs(obs[..., slices["e"]])
         distance = np.abs(obs[..., slices["distance"]])
+        goal = obs[..., slices["goal"]] if "goal" in slices else np.asarray(x_goal, dtype=np.float64)
         with np.errstate(invalid="ignore", over="ignore"):
             parts = [
-                x - np.asarray(x_goal, dtype=np.float64),
+                x - goal,
                 xhat - x,
                 np.log10(e + self.floor)[..., None],
                 obs[..., slices["plan_age"]][..., None],

@@ -33,6 +33,7 @@ __all__ = [
     "METADATA_FORMAT",
     "MODEL",
     "VECNORMALIZE",
+    "config_metadata",
     "load_metadata",
     "model_metadata",
     "resolve_model",
@@ -65,25 +66,32 @@ def _jsonable(value: Any) -> Any:
     return repr(value)
 
 
-def model_metadata(config: TrainConfig, base: TriggerEnv, feature_shape: tuple[int, ...]) -> dict[str, Any]:
-    """The metadata of a run: what was trained, on which environment, with which observations."""
+def config_metadata(config: TrainConfig) -> dict[str, Any]:
+    """The part of a run's metadata that `config` alone determines (what a rerun compares to reuse it)."""
     return {
         "format": METADATA_FORMAT,
         "algo": config.algo,
         "env_id": config.env_id,
         "env_kwargs": _jsonable(config.env_kwargs),
+        "features": dataclasses.asdict(config.features),
+        "normalize": bool(config.normalize),
+        "total_timesteps": int(config.total_timesteps),
+        "n_envs": int(config.n_envs),
+        "seed": int(config.seed),
+        "hyperparameters": _jsonable(config.hyperparameters()),
+    }
+
+
+def model_metadata(config: TrainConfig, base: TriggerEnv, feature_shape: tuple[int, ...]) -> dict[str, Any]:
+    """The metadata of a run: what was trained, on which environment, with which observations."""
+    return {
+        **config_metadata(config),
         "robot": base.torque_env.robot.name,
         "nx": int(base.nx),
         "horizon": int(base.horizon),
         "observation_shape": list(base.observation_space.shape),
         "feature_shape": list(feature_shape),
-        "features": dataclasses.asdict(config.features),
-        "normalize": bool(config.normalize),
         "solve_penalty": float(base.solve_penalty),
-        "total_timesteps": int(config.total_timesteps),
-        "n_envs": int(config.n_envs),
-        "seed": int(config.seed),
-        "hyperparameters": _jsonable(config.hyperparameters()),
     }
 
 
@@ -101,27 +109,47 @@ def save_model(model: BaseAlgorithm, directory: Path, metadata: dict[str, Any]) 
 _CHECKPOINT = re.compile(r"^(?P<prefix>.+)_(?P<steps>\d+)_steps$")
 
 
-def resolve_model(path: str | Path) -> tuple[Path, Path, Path | None]:
+def _model_dir(path: Path) -> Path | None:
+    """The directory of `path`'s model (itself, its `best/`, else its `final/`), or `None`."""
+    return next((d for d in (path, path / "best", path / "final") if (d / MODEL).exists()), None)
+
+
+def resolve_model(path: str | Path, robot: str | None = None) -> tuple[Path, Path, Path | None]:
     """Find the model, its metadata and its normalisation statistics from a run, model dir or zip.
 
     Args:
         path: A run directory (its `best/`, else its `final/`), a model directory (with `model.zip`),
-            or a model file (`.zip`; a checkpoint's metadata is that of its run).
+            a model file (`.zip`; a checkpoint's metadata is that of its run), or a *model set*: a folder
+            holding one run per robot, named by the robot (`PATH/two_link`, `PATH/ur5`).
+        robot: The robot whose model to take from a model set (ignored for a single model).
 
     Returns:
         `(model.zip, metadata.json, vecnormalize.pkl or None)`.
 
     Raises:
         FileNotFoundError: No model or no metadata there.
+        ValueError: A model set without a model for `robot` (the message lists the robots it has).
     """
     path = Path(path)
+    if path.is_dir() and _model_dir(path) is None:
+        members = sorted(d.name for d in path.iterdir() if d.is_dir() and _model_dir(d) is not None)
+        if members and robot is None:
+            raise ValueError(f"{path} is a model set (robots {', '.join(members)}): say which robot")
+        if members and robot not in members:
+            raise ValueError(
+                f"the model set {path} has no model for robot {robot!r}; it has {', '.join(members)}"
+            )
+        if members:
+            path = path / str(robot)
+    path = Path(path)
     if path.is_dir():
-        for candidate in (path, path / "best", path / "final"):
-            if (candidate / MODEL).exists():
-                path = candidate / MODEL
-                break
-        else:
-            raise FileNotFoundError(f"no {MODEL} in {path}, {path / 'best'} or {path / 'final'}")
+        found = _model_dir(path)
+        if found is None:
+            raise FileNotFoundError(
+                f"no {MODEL} in {path}, {path / 'best'} or {path / 'final'}, and no model set (one run "
+                "per robot) either"
+            )
+        path = found / MODEL
     elif path.suffix != ".zip" and path.with_suffix(".zip").exists():
         path = path.with_suffix(".zip")
     if not path.exists():
@@ -140,6 +168,6 @@ def resolve_model(path: str | Path) -> tuple[Path, Path, Path | None]:
     return path, metadata, (stats if stats.exists() else None)
 
 
-def load_metadata(path: str | Path) -> dict[str, Any]:
-    """The metadata of a saved model (see `resolve_model` for `path`)."""
-    return json.loads(resolve_model(path)[1].read_text())
+def load_metadata(path: str | Path, robot: str | None = None) -> dict[str, Any]:
+    """The metadata of a saved model (see `resolve_model` for `path` and `robot`)."""
+    return json.loads(resolve_model(path, robot)[1].read_text())

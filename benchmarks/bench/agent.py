@@ -58,6 +58,14 @@ class BenchAgent:
 
         return parse_agent_spec(self.text).env_kwargs
 
+    def model_path(self) -> str | None:
+        """The model folder of a `learned:` spec, else `None`."""
+        if self.factory:
+            return None
+        from agents.specs import parse_agent_spec
+
+        return parse_agent_spec(self.text).path
+
     def build(self, env: Any, seed: int) -> Any:
         """The agent on `env`, with a `reset()` (a factory's object may lack one)."""
         if not self.factory:

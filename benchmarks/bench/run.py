@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 from benchmarks.bench.agent import BUILTIN_AGENTS, BenchAgent, check_agent, parse_bench_agent
+from benchmarks.bench.learned import LEARNED_ALGOS, bench_models, model_fingerprint
 from benchmarks.bench.results import (
     compare_markdown,
     compare_results,
@@ -29,7 +31,7 @@ from benchmarks.bench.tasks import (
     make_env,
     subset,
 )
-from benchmarks.checks import backend_available, output_dir
+from benchmarks.checks import backend_available, output_dir, require_rl
 from benchmarks.sweep import EXECUTORS, run_sweep
 
 __all__ = ["bench", "main", "run_cell"]
@@ -74,18 +76,22 @@ def run_cell(cell: dict[str, Any]) -> dict[str, Any]:
 
 
 def _cells(taskset: TaskSet, agents: Sequence[BenchAgent]) -> list[dict[str, Any]]:
-    return [
-        {  # what determines the result, not the set's name: sets that share a task share its cells
-            "task": task.parameters(),
-            "agent": agent.text,
-            "factory": agent.factory,
-            "seeds": list(taskset.seeds),
-            "steps": taskset.steps,
-            "mpc": dict(taskset.mpc),
-        }
-        for agent in agents
-        for task in taskset.tasks
-    ]
+    cells = []
+    for agent in agents:
+        model = agent.model_path()
+        for task in taskset.tasks:
+            cell = {  # what determines the result, not the set's name: sets that share a task share its cells
+                "task": task.parameters(),
+                "agent": agent.text,
+                "factory": agent.factory,
+                "seeds": list(taskset.seeds),
+                "steps": taskset.steps,
+                "mpc": dict(taskset.mpc),
+            }
+            if model is not None:  # a retrained model under the same path is another cell
+                cell["model"] = model_fingerprint(model)
+            cells.append(cell)
+    return cells
 
 
 # -- the run -----------------------------------------------------------------------------------------------
@@ -177,6 +183,24 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         metavar="TEXT",
         help="a partial run: the tasks whose name contains one of TEXT (another set name and hash)",
     )
+    parser.add_argument(
+        "--learned",
+        nargs="+",
+        choices=LEARNED_ALGOS,
+        default=(),
+        metavar="ALGO",
+        help="also train (or reuse) one model per robot with each ALGO (ppo, a2c, dqn; the 'rl' extra) in "
+        "OUT/models/ALGO and score it as learned:OUT/models/ALGO@feedback+dual",
+    )
+    parser.add_argument(
+        "--learned-steps", type=int, default=80_000, help="training steps per learned model (default 80000)"
+    )
+    parser.add_argument(
+        "--solve-penalty",
+        type=float,
+        default=1e-3,
+        help="the reward's price of a solve when training the learned models (default 1e-3)",
+    )
     parser.add_argument("--backend", choices=EXECUTORS, default="process", help="where the cells run")
     parser.add_argument("--workers", type=int, default=None, help="parallel cells (default: CPU count)")
     parser.add_argument("--address", default=None, help="Ray cluster to join (with --backend ray)")
@@ -201,12 +225,20 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         return {"benchmark": taskset.parameters()}
     if args.workers is not None and args.workers < 1:
         parser.error(f"--workers must be >= 1, got {args.workers}")
+    if args.learned_steps < 1:
+        parser.error(f"--learned-steps must be >= 1, got {args.learned_steps}")
+    if not (args.solve_penalty >= 0 and math.isfinite(args.solve_penalty)):
+        parser.error(f"--solve-penalty must be finite and >= 0, got {args.solve_penalty}")
+    agents = list(args.agents or BUILTIN_AGENTS)
+    for text in agents:  # a bad agent is refused before any model trains
+        parse_bench_agent(text)
     output_dir(args.out)
     backend_available(args.backend)
     print(taskset.describe(), flush=True)
-    doc = bench(
-        args.agents or list(BUILTIN_AGENTS), taskset, args.out, args.backend, args.workers, args.address
-    )
+    if args.learned:
+        require_rl("--learned")
+        agents += bench_models(taskset, args.out, args.learned, args.learned_steps, args.solve_penalty)
+    doc = bench(agents, taskset, args.out, args.backend, args.workers, args.address)
     (args.out / "bench.json").write_text(json.dumps(doc, indent=1))
     text = markdown(doc)
     (args.out / "bench.md").write_text(text)

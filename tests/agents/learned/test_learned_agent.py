@@ -23,7 +23,7 @@ def test_refuses_another_robot(ppo_run) -> None:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", GuaranteeWarning)
         z1 = gym.make("etmpc_gym/ManipulatorTrigger-v0", robot="z1", mpc_settings=settings)
-    with pytest.raises(ValueError, match=r"observation shape \(20,\).*'z1'.*\(36,\)"):
+    with pytest.raises(ValueError, match=r"state dimension 4\).*'z1'.*state dimension 12"):
         LearnedTrigger(z1, ppo_run.out)
 
 

@@ -1,13 +1,17 @@
 from __future__ import annotations
 
+import warnings
+
+import gymnasium as gym
 import numpy as np
 import pytest
 
 pytest.importorskip("stable_baselines3")
 
-from learned_cases import make_env, observations
+from learned_cases import ENV_KWARGS, make_env, observations
 
 from agents.learned import TriggerFeatures, TriggerFeaturesWrapper
+from etmpc_gym.errors import GuaranteeWarning
 
 
 def test_features_are_finite_and_scaled() -> None:
@@ -51,3 +55,21 @@ def test_the_wrapper_refuses_a_torque_environment() -> None:
 
     with pytest.raises(TypeError, match="trigger environment"):
         TriggerFeaturesWrapper(gym.make("etmpc_gym/TwoLinkArm-v0"))
+
+
+def test_in_a_goal_conditioned_environment_the_goal_comes_from_the_observation() -> None:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", GuaranteeWarning)
+        env = gym.make("etmpc_gym/TwoLinkArmReachTrigger-v0", goal_period=0.5, **ENV_KWARGS)
+    wrapped = TriggerFeaturesWrapper(env)
+    base = env.unwrapped
+    obs, _ = env.reset(seed=1)
+    goals = set()
+    for _ in range(25):  # a new goal every 10 steps
+        obs, *_ = env.step(1)
+        goal = obs[base.obs_slices["goal"]]
+        goals.add(tuple(goal))
+        features = wrapped.observation(obs)
+        np.testing.assert_allclose(features[: base.nx], obs[base.obs_slices["x"]] - goal, rtol=1e-6)
+    assert len(goals) >= 3
+    assert wrapped.observation_space.shape == (TriggerFeatures.size(base.nx),)  # as on the fixed task

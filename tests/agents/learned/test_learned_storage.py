@@ -1,5 +1,7 @@
 from __future__ import annotations
 
+import shutil
+
 import pytest
 
 pytest.importorskip("stable_baselines3")
@@ -31,3 +33,16 @@ def test_missing_model_or_metadata_is_a_clear_error(tmp_path) -> None:
     (tmp_path / "model.zip").write_bytes(b"")
     with pytest.raises(FileNotFoundError, match="no metadata.json"):
         resolve_model(tmp_path)
+
+
+def test_a_model_set_resolves_to_the_robots_model_and_names_the_ones_it_has(ppo_run, tmp_path) -> None:
+    shutil.copytree(ppo_run.out, tmp_path / "two_link")
+    (tmp_path / "notes").mkdir()  # a folder without a model is not a member
+    model, meta, _ = resolve_model(tmp_path, "two_link")
+    assert model == tmp_path / "two_link" / "best" / "model.zip"
+    assert load_metadata(tmp_path, "two_link")["robot"] == "two_link"
+    with pytest.raises(ValueError, match=r"no model for robot 'ur5'; it has two_link"):
+        resolve_model(tmp_path, "ur5")
+    with pytest.raises(ValueError, match="model set .*say which robot"):
+        resolve_model(tmp_path)
+    assert resolve_model(ppo_run.out, "ur5")[0] == ppo_run.best / "model.zip"  # a single model: as it is
