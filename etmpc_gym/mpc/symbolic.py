@@ -34,7 +34,9 @@ small the implementation works on 3x3 blocks rather than 6x6 spatial
 matrices, transforms inertias with the block formula for ``X* Y X^-1``,
 keeps articulated inertias exactly symmetric (only the upper triangle is
 computed), lets CasADi fold the numeric constants (zeros and ones of the
-joint axes, leaf-link inertias, gravity) and finally runs ``ca.cse``.
+joint axes, leaf-link inertias, gravity) and finally runs ``ca.cse``.  The
+joints' kinds and axes and those block transforms are in
+``etmpc_gym.mpc.spatial``.
 
 Only 1-DoF revolute and prismatic joints (``nq == nv == 1``) on a fixed base
 are supported; anything else raises ``ValueError``.  Joint damping and
@@ -47,151 +49,17 @@ import casadi as ca
 import numpy as np
 import pinocchio as pin
 
+from etmpc_gym.mpc.spatial import (
+    act_force,
+    act_inertia,
+    act_inv_motion,
+    check_model,
+    clean,
+    joint_motion,
+    sym3,
+)
+
 __all__ = ["compact_rk4_step", "continuous_dynamics", "forward_dynamics", "rk4_step"]
-
-_REVOLUTE_AXES = {
-    "JointModelRX": (1.0, 0.0, 0.0),
-    "JointModelRY": (0.0, 1.0, 0.0),
-    "JointModelRZ": (0.0, 0.0, 1.0),
-}
-_PRISMATIC_AXES = {
-    "JointModelPX": (1.0, 0.0, 0.0),
-    "JointModelPY": (0.0, 1.0, 0.0),
-    "JointModelPZ": (0.0, 0.0, 1.0),
-}
-# Numeric entries below this magnitude (e.g. cos(pi/2) = 6e-17 in joint
-# placements) are treated as exact zeros so CasADi can drop the products.
-_ZERO_TOL = 1e-14
-
-
-def _clean(a: np.ndarray) -> np.ndarray:
-    """Return a float copy of ``a`` with round-off-sized entries set to zero."""
-    out = np.array(a, dtype=float, copy=True)
-    out[np.abs(out) < _ZERO_TOL] = 0.0
-    return out
-
-
-def _joint_kind(model: pin.Model, joint_id: int) -> tuple[str, np.ndarray]:
-    """Classify a joint as revolute or prismatic and return its unit axis.
-
-    Args:
-        model: The Pinocchio model.
-        joint_id: Index of the joint in ``model.joints`` (>= 1).
-
-    Returns:
-        ``("revolute" | "prismatic", axis)`` with ``axis`` a unit 3-vector
-        expressed in the joint frame.
-
-    Raises:
-        ValueError: If the joint is not a supported 1-DoF joint.
-    """
-    joint = model.joints[joint_id]
-    kind = joint.shortname()
-    name = model.names[joint_id]
-    if joint.nq != 1 or joint.nv != 1:
-        raise ValueError(
-            f"joint {name!r} ({kind}) has nq={joint.nq}, nv={joint.nv}; only 1-DoF "
-            "revolute/prismatic joints with nq == nv == 1 are supported (no "
-            "continuous/unbounded, spherical, planar or free-flyer joints)"
-        )
-    if kind in _REVOLUTE_AXES:
-        return "revolute", np.array(_REVOLUTE_AXES[kind])
-    if kind in _PRISMATIC_AXES:
-        return "prismatic", np.array(_PRISMATIC_AXES[kind])
-    if kind in ("JointModelRevoluteUnaligned", "JointModelPrismaticUnaligned"):
-        axis = np.asarray(joint.extract().axis, dtype=float).reshape(3)
-        norm = np.linalg.norm(axis)
-        if not np.isfinite(norm) or norm == 0.0:
-            raise ValueError(f"joint {name!r} ({kind}) has a degenerate axis {axis}")
-        axis = _clean(axis / norm)
-        return ("revolute" if "Revolute" in kind else "prismatic"), axis
-    raise ValueError(
-        f"joint {name!r} has unsupported type {kind}; only JointModelRX/RY/RZ, "
-        "JointModelRevoluteUnaligned, JointModelPX/PY/PZ and "
-        "JointModelPrismaticUnaligned are supported"
-    )
-
-
-def _skew(p: ca.SX) -> ca.SX:
-    """Return the 3x3 cross-product matrix ``[p]x`` of a 3-vector."""
-    return ca.vertcat(
-        ca.horzcat(0, -p[2], p[1]),
-        ca.horzcat(p[2], 0, -p[0]),
-        ca.horzcat(-p[1], p[0], 0),
-    )
-
-
-def _sym3(m: ca.SX) -> ca.SX:
-    """Mirror the upper triangle of a square matrix onto its lower triangle."""
-    return ca.triu(m) + ca.triu(m, False).T
-
-
-def _rotation(kind: str, axis: np.ndarray, q: ca.SX) -> tuple[ca.SX, ca.SX]:
-    """Joint motion ``(R_j(q), p_j(q))`` of a 1-DoF joint in its own frame."""
-    if kind == "prismatic":
-        return ca.SX.eye(3), ca.SX(axis) * q
-    c, s = ca.cos(q), ca.sin(q)
-    nz = np.flatnonzero(axis)
-    if len(nz) == 1 and axis[nz[0]] == 1.0:  # aligned axis: plain elementary rotation
-        i = int(nz[0])
-        j, k = (i + 1) % 3, (i + 2) % 3
-        rot = ca.SX.zeros(3, 3)
-        rot[i, i] = 1
-        rot[j, j] = c
-        rot[k, k] = c
-        rot[j, k] = -s
-        rot[k, j] = s
-        rot = ca.densify(rot)
-    else:  # Rodrigues' formula
-        a = ca.SX(axis)
-        rot = c * ca.SX.eye(3) + s * _skew(a) + (1 - c) * ca.SX(np.outer(axis, axis))
-    return rot, ca.SX.zeros(3, 1)
-
-
-def _act_force(rot: ca.SX, pos: ca.SX, f_lin: ca.SX, f_ang: ca.SX) -> tuple[ca.SX, ca.SX]:
-    """Transform a force from the child frame to the parent frame."""
-    lin = rot @ f_lin
-    return lin, rot @ f_ang + ca.cross(pos, lin)
-
-
-def _act_inv_motion(rot: ca.SX, pos: ca.SX, m_lin: ca.SX, m_ang: ca.SX) -> tuple[ca.SX, ca.SX]:
-    """Transform a motion from the parent frame to the child frame."""
-    rt = rot.T
-    return rt @ (m_lin - ca.cross(pos, m_ang)), rt @ m_ang
-
-
-def _act_inertia(rot: ca.SX, pos: ca.SX, a: ca.SX, b: ca.SX, c: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX]:
-    """Transform a spatial inertia ``[[A, B], [B^T, C]]`` child -> parent.
-
-    Computes ``X* Y X^-1`` blockwise, with ``X*`` = ``[[R, 0], [P R, R]]`` and
-    ``P = [pos]x``, keeping the diagonal blocks exactly symmetric.
-    """
-    rt = rot.T
-    a2 = _sym3(rot @ a @ rt)
-    b2 = rot @ b @ rt
-    c2 = _sym3(rot @ c @ rt)
-    skew = _skew(pos)
-    e = skew @ a2 + b2.T  # lower-left block
-    # E P^T + P B' + C' with P^T = -P
-    d = _sym3(c2 - e @ skew + skew @ b2)
-    return a2, e.T, d
-
-
-def _check_model(model: pin.Model) -> list[tuple[str, np.ndarray]]:
-    """Validate ``model`` and return the (kind, axis) of every joint 1..njoints-1."""
-    if model.nq != model.nv:
-        # Report the first offending joint by name.
-        for jid in range(1, model.njoints):
-            _joint_kind(model, jid)
-        raise ValueError(f"model has nq={model.nq} != nv={model.nv}")
-    kinds = [_joint_kind(model, jid) for jid in range(1, model.njoints)]
-    for jid in range(1, model.njoints):
-        joint = model.joints[jid]
-        if joint.idx_q != joint.idx_v:
-            raise ValueError(f"joint {model.names[jid]!r} has idx_q={joint.idx_q} != idx_v={joint.idx_v}")
-        if model.parents[jid] >= jid:
-            raise ValueError(f"joint {model.names[jid]!r} has parent {model.parents[jid]} >= itself")
-    return kinds
 
 
 def forward_dynamics(model: pin.Model) -> ca.Function:
@@ -214,7 +82,7 @@ def forward_dynamics(model: pin.Model) -> ca.Function:
     Raises:
         ValueError: If a joint is unsupported (the message names the joint).
     """
-    kinds = _check_model(model)
+    kinds = check_model(model)
     nv = model.nv
     q = ca.SX.sym("q", nv)
     v = ca.SX.sym("v", nv)
@@ -236,9 +104,9 @@ def forward_dynamics(model: pin.Model) -> ca.Function:
         iv = model.joints[jid].idx_v
         parent = model.parents[jid]
         placement = model.jointPlacements[jid]
-        rp = ca.SX(_clean(placement.rotation))
-        pp = ca.SX(_clean(placement.translation))
-        rj, pj = _rotation(kind, axis, q[iv])
+        rp = ca.SX(clean(placement.rotation))
+        pp = ca.SX(clean(placement.translation))
+        rj, pj = joint_motion(kind, axis, q[iv])
         rots[jid] = rp @ rj
         poss[jid] = pp + rp @ pj if kind == "prismatic" else pp
         if kind == "revolute":
@@ -251,24 +119,24 @@ def forward_dynamics(model: pin.Model) -> ca.Function:
             vel[jid] = (vj_lin, vj_ang)
             cor[jid] = None  # v_i is parallel to S_i: c_i = 0
         else:
-            lin, ang = _act_inv_motion(rots[jid], poss[jid], *vel[parent])
+            lin, ang = act_inv_motion(rots[jid], poss[jid], *vel[parent])
             vel[jid] = (lin + vj_lin, ang + vj_ang)
             wl, wa = vel[jid]
             cor[jid] = (ca.cross(wa, vj_lin) + ca.cross(wl, vj_ang), ca.cross(wa, vj_ang))
 
         inertia = model.inertias[jid]
         mass = float(inertia.mass)
-        lever = _clean(inertia.lever)
+        lever = clean(inertia.lever)
         cx = np.array([[0, -lever[2], lever[1]], [lever[2], 0, -lever[0]], [-lever[1], lever[0], 0]])
         ya[jid] = [
-            ca.SX(_clean(mass * np.eye(3))),
-            ca.SX(_clean(-mass * cx)),
-            ca.SX(_clean(inertia.inertia - mass * cx @ cx)),
+            ca.SX(clean(mass * np.eye(3))),
+            ca.SX(clean(-mass * cx)),
+            ca.SX(clean(inertia.inertia - mass * cx @ cx)),
         ]
         # Rigid-body bias force v x* (I v), with I v from mass, lever and inertia.
         wl, wa = vel[jid]
         h_lin = mass * (wl - ca.cross(ca.SX(lever), wa))
-        h_ang = ca.SX(_clean(inertia.inertia)) @ wa + ca.cross(ca.SX(lever), h_lin)
+        h_ang = ca.SX(clean(inertia.inertia)) @ wa + ca.cross(ca.SX(lever), h_lin)
         pa[jid] = [ca.cross(wa, h_lin), ca.cross(wa, h_ang) + ca.cross(wl, h_lin)]
 
     # Pass 2: articulated inertias and bias forces, leaves to root.
@@ -288,9 +156,9 @@ def forward_dynamics(model: pin.Model) -> ca.Function:
         if parent == 0:
             continue
         # Ia = Y - U U^T / D, kept symmetric.
-        ia_a = _sym3(a - (u_lin * d_inv) @ u_lin.T)
+        ia_a = sym3(a - (u_lin * d_inv) @ u_lin.T)
         ia_b = b - (u_lin * d_inv) @ u_ang.T
-        ia_c = _sym3(c - (u_ang * d_inv) @ u_ang.T)
+        ia_c = sym3(c - (u_ang * d_inv) @ u_ang.T)
         # pa = p + Ia c + U u / D
         f_lin = pa[jid][0] + u_lin * (u_j * d_inv)
         f_ang = pa[jid][1] + u_ang * (u_j * d_inv)
@@ -299,8 +167,8 @@ def forward_dynamics(model: pin.Model) -> ca.Function:
             f_lin = f_lin + ia_a @ cl + ia_b @ cang
             f_ang = f_ang + ia_b.T @ cl + ia_c @ cang
         rot, pos = rots[jid], poss[jid]
-        ta, tb, tc = _act_inertia(rot, pos, ia_a, ia_b, ia_c)
-        fl, fa = _act_force(rot, pos, f_lin, f_ang)
+        ta, tb, tc = act_inertia(rot, pos, ia_a, ia_b, ia_c)
+        fl, fa = act_force(rot, pos, f_lin, f_ang)
         pya = ya[parent]
         ya[parent] = [pya[0] + ta, pya[1] + tb, pya[2] + tc]
         ppa = pa[parent]
@@ -309,12 +177,12 @@ def forward_dynamics(model: pin.Model) -> ca.Function:
     # Pass 3: accelerations, root to leaves; a_0 = -gravity.
     g = model.gravity
     acc: list[tuple[ca.SX, ca.SX]] = [
-        (ca.SX(_clean(-np.asarray(g.linear))), ca.SX(_clean(-np.asarray(g.angular))))
+        (ca.SX(clean(-np.asarray(g.linear))), ca.SX(clean(-np.asarray(g.angular))))
     ] * njoints
     ddq: list[ca.SX] = [ca.SX(0)] * nv
     for jid in range(1, njoints):
         iv = model.joints[jid].idx_v
-        lin, ang = _act_inv_motion(rots[jid], poss[jid], *acc[model.parents[jid]])
+        lin, ang = act_inv_motion(rots[jid], poss[jid], *acc[model.parents[jid]])
         if cor[jid] is not None:
             lin, ang = lin + cor[jid][0], ang + cor[jid][1]
         u_lin, u_ang = u_vec[jid]
