@@ -1,18 +1,12 @@
 """Robot models: a `pinocchio.Model` with its constraint sets, start and goal.
 
-`load_robot` accepts the name of an `example-robot-data` robot (see `ROBOT_NAMES`) or the path of a URDF
-file. The model is always fixed-base (no free-flyer is added) and every joint must be a 1-DoF revolute or
-prismatic joint with `nq == nv`; anything else is rejected with an error that names the joint.
+`load_robot` accepts the name of an `example-robot-data` robot (see `etmpc_gym.robot_catalog.ROBOT_NAMES`)
+or the path of a URDF file. The model is always fixed-base (no free-flyer is added) and every joint must
+be a 1-DoF revolute or prismatic joint with `nq == nv`; anything else is rejected with an error that names
+the joint.
 
-Limits that a URDF leaves out (several `example-robot-data` files carry zero effort, velocity or position
-limits) get documented defaults, recorded in `Robot.defaulted_limits`:
-
-- position: `[-pi, pi]` rad for a revolute joint, `[-1, 1]` m for a prismatic one, where the URDF gives
-  `lower >= upper` or a non-finite bound;
-- velocity: 5 rad/s (revolute) or 1 m/s (prismatic) where the URDF gives `<= 0` or a non-finite value;
-- effort: twice the largest gravity torque the joint has to hold anywhere in its position box (estimated
-  with `pin.computeGeneralizedGravity` on 1024 seeded samples of the box), rounded up to 0.1 N·m,
-  and at least 1 N·m. The arm can therefore always hold itself still with half its torque.
+Limits that a URDF leaves out get documented defaults (`etmpc_gym.robot_limits`), recorded in
+`Robot.defaulted_limits`. The robots known by name are listed in `etmpc_gym.robot_catalog`.
 
 The state is `x = [q, v]`; the constraint set `X` is the box of position and velocity limits, the input set
 `U` the box `[-effort, effort]`.
@@ -20,8 +14,6 @@ The state is `x = [q, v]`; the constraint set `X` is the box of position and vel
 
 from __future__ import annotations
 
-import importlib.metadata
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,80 +21,10 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
-__all__ = [
-    "ROBOT_NAMES",
-    "Robot",
-    "example_robot_data_dir",
-    "load_robot",
-]
+from etmpc_gym.robot_catalog import RobotEntry, resolve
+from etmpc_gym.robot_limits import PRISMATIC, REVOLUTE, effort_limits, position_limits, velocity_limits
 
-# Joint types with one position and one velocity coordinate (nq == nv == 1).
-_REVOLUTE = {"JointModelRX", "JointModelRY", "JointModelRZ", "JointModelRevoluteUnaligned"}
-_PRISMATIC = {"JointModelPX", "JointModelPY", "JointModelPZ", "JointModelPrismaticUnaligned"}
-
-_DEFAULT_REVOLUTE_RANGE = math.pi
-_DEFAULT_PRISMATIC_RANGE = 1.0
-_DEFAULT_REVOLUTE_VELOCITY = 5.0
-_DEFAULT_PRISMATIC_VELOCITY = 1.0
-_MIN_DEFAULT_EFFORT = 1.0
-_EFFORT_GRAVITY_FACTOR = 2.0
-_EFFORT_SAMPLES = 1024
-
-
-@dataclass(frozen=True)
-class _Entry:
-    """A known robot: its URDF inside example-robot-data and how to use it."""
-
-    urdf: str
-    locked_joints: tuple[str, ...] = ()
-    start: tuple[float, ...] | None = None
-    goal: tuple[float, ...] | None = None
-    description: str = ""
-
-
-_HALF_PI = math.pi / 2
-_ROBOTS: dict[str, _Entry] = {
-    "two_link": _Entry(
-        "ur_description/urdf/ur5_robot.urdf",
-        locked_joints=("shoulder_pan_joint", "wrist_1_joint", "wrist_2_joint", "wrist_3_joint"),
-        start=(_HALF_PI, 0.0, 0.0, 0.0),
-        goal=(0.0, 0.0, 0.0, 0.0),
-        description="the paper's 2-link planar arm: the UR5's shoulder-lift and elbow joints",
-    ),
-    "double_pendulum": _Entry("double_pendulum_description/urdf/double_pendulum.urdf"),
-    "double_pendulum_simple": _Entry("double_pendulum_description/urdf/double_pendulum_simple.urdf"),
-    "double_pendulum_continuous": _Entry("double_pendulum_description/urdf/double_pendulum_continuous.urdf"),
-    "asr_twodof": _Entry("asr_twodof_description/urdf/TwoDofs.urdf"),
-    "ur3": _Entry("ur_description/urdf/ur3_robot.urdf"),
-    "ur3_limited": _Entry("ur_description/urdf/ur3_joint_limited_robot.urdf"),
-    "ur5": _Entry(
-        "ur_description/urdf/ur5_robot.urdf",
-        start=(0.0, -_HALF_PI, _HALF_PI, -_HALF_PI, -_HALF_PI, 0.0) + (0.0,) * 6,
-        goal=(0.6, -1.2, 1.2, -1.6, -_HALF_PI, 0.4) + (0.0,) * 6,
-    ),
-    "ur5_limited": _Entry("ur_description/urdf/ur5_joint_limited_robot.urdf"),
-    "ur10": _Entry("ur_description/urdf/ur10_robot.urdf"),
-    "ur10_limited": _Entry("ur_description/urdf/ur10_joint_limited_robot.urdf"),
-    "panda": _Entry(
-        "panda_description/urdf/panda.urdf",
-        locked_joints=("panda_finger_joint1", "panda_finger_joint2"),
-        start=(0.0, -0.3, 0.0, -2.2, 0.0, 2.0, math.pi / 4) + (0.0,) * 7,
-        goal=(0.4, -math.pi / 4, 0.2, -3 * math.pi / 4, 0.0, _HALF_PI, math.pi / 4) + (0.0,) * 7,
-    ),
-    "z1": _Entry("z1_description/urdf/z1.urdf", locked_joints=("jointGripper",)),
-    # so100 keeps its gripper joint: its URDF names a link and a joint "gripper", which
-    # pin.buildReducedModel (pin 4.1) cannot disambiguate.
-    "so100": _Entry("so_arm_description/urdf/so100.urdf"),
-    "so101": _Entry("so_arm_description/urdf/so101.urdf", locked_joints=("gripper",)),
-    "xarm7": _Entry("xarm_description/urdf/xarm7.urdf"),
-    "kinova": _Entry("kinova_description/robots/kinova.urdf"),
-    "finger_edu": _Entry("finger_edu_description/robots/finger_edu.urdf"),
-    "talos_arm": _Entry("talos_data/robots/talos_left_arm.urdf"),
-    "baxter": _Entry("baxter_description/urdf/baxter.urdf"),
-}
-
-#: Every robot name `load_robot` knows, sorted.
-ROBOT_NAMES: tuple[str, ...] = tuple(sorted(_ROBOTS))
+__all__ = ["Robot", "load_robot"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -110,7 +32,7 @@ class Robot:
     """A fixed-base manipulator model with its constraint sets.
 
     Attributes:
-        name: Robot name (a key of `ROBOT_NAMES`, or the URDF file stem).
+        name: Robot name (a key of `etmpc_gym.robot_catalog.ROBOT_NAMES`, or the URDF file stem).
         model: The Pinocchio model (fixed base, locked joints removed). Treat it as read-only: the plant
             and the controller are both built from it.
         urdf_path: The URDF the model was built from.
@@ -193,24 +115,6 @@ class Robot:
         return f"Robot(name={self.name!r}, nq={self.nq}, joints={list(self.joint_names)})"
 
 
-def example_robot_data_dir() -> Path:
-    """Return the folder holding the URDFs of the installed `example-robot-data` package.
-
-    Raises:
-        FileNotFoundError: If `example-robot-data` is not installed or its robots folder is missing.
-    """
-    try:
-        dist = importlib.metadata.distribution("example-robot-data")
-    except importlib.metadata.PackageNotFoundError as err:
-        raise FileNotFoundError(
-            "example-robot-data is not installed; install it with `pip install example-robot-data`"
-        ) from err
-    root = Path(str(dist.locate_file("cmeel.prefix/share/example-robot-data/robots")))
-    if not root.is_dir():
-        raise FileNotFoundError(f"example-robot-data is installed but its robots folder {root} is missing")
-    return root
-
-
 def load_robot(
     name_or_path: str | Path,
     *,
@@ -223,8 +127,8 @@ def load_robot(
     """Load a robot by `example-robot-data` name or URDF path.
 
     Args:
-        name_or_path: A name from `ROBOT_NAMES` (e.g. `"two_link"`, `"ur5"`, `"panda"`) or the path of a
-            URDF file.
+        name_or_path: A name from `etmpc_gym.robot_catalog.ROBOT_NAMES` (e.g. `"two_link"`, `"ur5"`,
+            `"panda"`) or the path of a URDF file.
         locked_joints: Joints to remove from the model, locked at position 0 (clipped into their limits).
             Defaults to the robot's own list (Panda and Z1 lock their fingers, `two_link` keeps two joints
             of the UR5); for a URDF path, none. Passing a list drops the robot's own start and goal.
@@ -244,19 +148,19 @@ def load_robot(
             revolute or prismatic joint, a locked joint does not exist, or an override is invalid.
         FileNotFoundError: If a URDF path does not exist.
     """
-    entry, urdf_path, name = _resolve(name_or_path)
+    entry, urdf_path, name = resolve(name_or_path)
     model = pin.buildModelFromUrdf(str(urdf_path))
     if locked_joints is not None:  # another set of joints: the entry's start and goal no longer apply
-        entry = _Entry(entry.urdf, tuple(locked_joints))
+        entry = RobotEntry(entry.urdf, tuple(locked_joints))
     locked = entry.locked_joints
     if locked:
         model = _lock_joints(model, locked)
     _check_joints(model, name)
 
-    q_min, q_max, notes = _position_limits(model)
-    v_max, more = _velocity_limits(model, velocity_limit)
+    q_min, q_max, notes = position_limits(model)
+    v_max, more = velocity_limits(model, velocity_limit)
     notes += more
-    tau_max, more = _effort_limits(model, q_min, q_max, effort_limit)
+    tau_max, more = effort_limits(model, q_min, q_max, effort_limit)
     notes += more
 
     nv = model.nv
@@ -282,22 +186,6 @@ def load_robot(
     )
 
 
-def _resolve(name_or_path: str | Path) -> tuple[_Entry, Path, str]:
-    text = str(name_or_path)
-    if text in _ROBOTS:
-        entry = _ROBOTS[text]
-        return entry, example_robot_data_dir() / entry.urdf, text
-    if isinstance(name_or_path, Path) or text.lower().endswith(".urdf") or "/" in text:
-        path = Path(text).expanduser()
-        if not path.is_file():
-            raise FileNotFoundError(f"URDF file {text!r} does not exist")
-        return _Entry(str(path)), path, path.stem
-    raise ValueError(
-        f"unknown robot {text!r}: pass a URDF path or one of the example-robot-data names "
-        f"{', '.join(ROBOT_NAMES)}"
-    )
-
-
 def _lock_joints(model: pin.Model, names: Sequence[str]) -> pin.Model:
     ids = []
     for joint in names:
@@ -315,84 +203,12 @@ def _check_joints(model: pin.Model, robot: str) -> None:
     for i in range(1, model.njoints):
         joint = model.joints[i]
         kind = joint.shortname()
-        if kind not in _REVOLUTE | _PRISMATIC or joint.nq != 1 or joint.nv != 1:
+        if kind not in REVOLUTE | PRISMATIC or joint.nq != 1 or joint.nv != 1:
             raise ValueError(
                 f"robot {robot!r}: joint {model.names[i]!r} is a {kind} with nq={joint.nq}, nv={joint.nv}; "
                 "etmpc_gym supports only 1-DoF revolute or prismatic joints with nq == nv (continuous, "
                 "spherical, planar and free-flyer joints are not supported: lock them or edit the URDF)"
             )
-
-
-def _is_revolute(model: pin.Model) -> np.ndarray:
-    return np.array([model.joints[i].shortname() in _REVOLUTE for i in range(1, model.njoints)])
-
-
-def _position_limits(model: pin.Model) -> tuple[np.ndarray, np.ndarray, list[str]]:
-    q_min = np.array(model.lowerPositionLimit, dtype=float)
-    q_max = np.array(model.upperPositionLimit, dtype=float)
-    revolute = _is_revolute(model)
-    notes = []
-    for i in range(model.nq):
-        if not (np.isfinite(q_min[i]) and np.isfinite(q_max[i]) and q_min[i] < q_max[i]):
-            half = _DEFAULT_REVOLUTE_RANGE if revolute[i] else _DEFAULT_PRISMATIC_RANGE
-            q_min[i], q_max[i] = -half, half
-            notes.append(f"{model.names[i + 1]}: position limits defaulted to [{-half:.4g}, {half:.4g}]")
-    return q_min, q_max, notes
-
-
-def _per_joint(value: float | Sequence[float], n: int, what: str) -> np.ndarray:
-    array = np.broadcast_to(np.asarray(value, dtype=float), (n,)).copy() if np.ndim(value) == 0 else None
-    if array is None:
-        array = np.asarray(value, dtype=float)
-        if array.shape != (n,):
-            raise ValueError(f"{what} must be a scalar or have shape ({n},), got shape {array.shape}")
-    if not np.all(np.isfinite(array)) or np.any(array <= 0):
-        raise ValueError(f"{what} must be finite and > 0, got {array}")
-    return array
-
-
-def _velocity_limits(
-    model: pin.Model, override: float | Sequence[float] | None
-) -> tuple[np.ndarray, list[str]]:
-    if override is not None:
-        return _per_joint(override, model.nv, "velocity_limit"), []
-    v_max = np.array(model.velocityLimit, dtype=float)
-    revolute = _is_revolute(model)
-    notes = []
-    for i in range(model.nv):
-        if not (np.isfinite(v_max[i]) and v_max[i] > 0):
-            v_max[i] = _DEFAULT_REVOLUTE_VELOCITY if revolute[i] else _DEFAULT_PRISMATIC_VELOCITY
-            notes.append(f"{model.names[i + 1]}: velocity limit defaulted to {v_max[i]:.4g}")
-    return v_max, notes
-
-
-def _effort_limits(
-    model: pin.Model, q_min: np.ndarray, q_max: np.ndarray, override: float | Sequence[float] | None
-) -> tuple[np.ndarray, list[str]]:
-    if override is not None:
-        return _per_joint(override, model.nv, "effort_limit"), []
-    tau_max = np.array(model.effortLimit, dtype=float)
-    missing = ~(np.isfinite(tau_max) & (tau_max > 0))
-    if not missing.any():
-        return tau_max, []
-    holding = _max_gravity_torque(model, q_min, q_max)
-    notes = []
-    for i in map(int, np.flatnonzero(missing)):
-        tau_max[i] = max(_MIN_DEFAULT_EFFORT, math.ceil(10 * _EFFORT_GRAVITY_FACTOR * holding[i]) / 10)
-        notes.append(
-            f"{model.names[i + 1]}: effort limit defaulted to {tau_max[i]:.4g} "
-            f"(2x the largest gravity torque {holding[i]:.3g})"
-        )
-    return tau_max, notes
-
-
-def _max_gravity_torque(model: pin.Model, q_min: np.ndarray, q_max: np.ndarray) -> np.ndarray:
-    data = model.createData()
-    samples = np.random.default_rng(0).uniform(q_min, q_max, size=(_EFFORT_SAMPLES, model.nq))
-    largest = np.zeros(model.nv)
-    for q in samples:
-        largest = np.maximum(largest, np.abs(pin.computeGeneralizedGravity(model, data, q)))
-    return largest
 
 
 def _state(value: Sequence[float] | np.ndarray | None, nv: int, what: str) -> np.ndarray | None:

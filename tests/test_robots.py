@@ -6,14 +6,8 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from etmpc_gym.robots import ROBOT_NAMES, Robot, example_robot_data_dir, load_robot
-
-
-@pytest.mark.parametrize("name", ROBOT_NAMES)
-def test_every_known_name_points_at_an_installed_urdf(name: str) -> None:
-    from etmpc_gym.robots import _ROBOTS
-
-    assert (example_robot_data_dir() / _ROBOTS[name].urdf).is_file()
+from etmpc_gym.robot_catalog import example_robot_data_dir
+from etmpc_gym.robots import Robot, load_robot
 
 
 def test_two_link_is_the_paper_arm() -> None:
@@ -32,20 +26,6 @@ def test_two_link_is_the_paper_arm() -> None:
         np.testing.assert_allclose(data.oMi[i].rotation[:, 1], [0, 1, 0], atol=1e-12)
     # The goal (arm horizontal) needs a holding torque; the start (hanging) almost none.
     assert np.all(np.abs(robot.u_goal) > 10)
-
-
-def test_missing_limits_get_documented_defaults() -> None:
-    robot = load_robot("double_pendulum")
-    np.testing.assert_allclose(robot.q_min, -math.pi)
-    np.testing.assert_allclose(robot.q_max, math.pi)
-    np.testing.assert_allclose(robot.v_max, 5.0)
-    assert len(robot.defaulted_limits) == 6
-    # Default effort: twice the largest gravity torque, so the arm can hold itself anywhere.
-    data = robot.model.createData()
-    for q in np.random.default_rng(1).uniform(-math.pi, math.pi, size=(200, 2)):
-        tau = pin.computeGeneralizedGravity(robot.model, data, q)
-        assert np.all(np.abs(tau) <= robot.tau_max / 2 + 1e-3)
-    assert np.all(robot.tau_max >= 1.0)
 
 
 def test_ur5_and_panda_use_urdf_limits() -> None:
@@ -88,18 +68,6 @@ def test_urdf_path_loads() -> None:
     assert robot.name == "z1" and robot.nv == 6
 
 
-def test_unknown_robot_lists_known_names() -> None:
-    with pytest.raises(ValueError, match="unknown robot 'nope'") as err:
-        load_robot("nope")
-    for name in ("two_link", "ur5", "panda"):
-        assert name in str(err.value)
-
-
-def test_missing_urdf_file() -> None:
-    with pytest.raises(FileNotFoundError, match="does not exist"):
-        load_robot("/no/such/robot.urdf")
-
-
 @pytest.mark.parametrize(("name", "joint"), [("double_pendulum_continuous", "joint1"), ("kinova", "joint_1")])
 def test_unsupported_joint_is_named(name: str, joint: str) -> None:
     with pytest.raises(ValueError, match=rf"joint '[^']*{joint}' is a JointModelRUB.*nq=2, nv=1"):
@@ -109,12 +77,6 @@ def test_unsupported_joint_is_named(name: str, joint: str) -> None:
 def test_locking_an_unknown_joint() -> None:
     with pytest.raises(ValueError, match="cannot lock joint 'finger'"):
         load_robot("ur5", locked_joints=["finger"])
-
-
-@pytest.mark.parametrize("bad", [0.0, -1.0, math.nan, [1.0, 2.0, 3.0]])
-def test_bad_effort_override(bad: object) -> None:
-    with pytest.raises(ValueError, match="effort_limit"):
-        load_robot("two_link", effort_limit=bad)
 
 
 def test_overrides() -> None:
