@@ -22,7 +22,8 @@ Geometry:
   the frames of a video do not jump and the robot is centred in its workspace.
 
 The static layer (background and ground) is drawn once, and the goal ghost is cached while the goal does
-not change, so a 480x480 frame takes a few milliseconds.
+not change, so a 480x480 frame takes a few milliseconds. The robot's skeleton (joint axes, planarity, tips,
+the sampled configurations) comes from `etmpc_gym.skeleton`, the pixels are painted by `etmpc_gym.raster`.
 """
 
 from __future__ import annotations
@@ -31,6 +32,16 @@ import math
 
 import numpy as np
 import pinocchio as pin
+
+from etmpc_gym.raster import disc, segment
+from etmpc_gym.skeleton import (
+    dominant_normal,
+    joint_axes,
+    planar_normal,
+    sample_configurations,
+    tip_offset,
+    unit,
+)
 
 __all__ = [
     "BACKGROUND_COLOR",
@@ -61,17 +72,10 @@ BASE_COLOR = (90, 90, 90)
 GHOST_LINK_COLOR = (190, 214, 232)
 GHOST_JOINT_COLOR = (205, 205, 205)
 
-_AXIS_TOL = 1e-3  # |sin| (or |cos|) of the angle under which two joint axes count as parallel (or normal)
-_ZERO_TOL = 1e-9
 _AZIMUTH = math.radians(45.0)
 _ELEVATION = math.radians(25.0)
 _FIT_SAMPLES = 512  # random configurations sampled to fix the scale and centre
 _FIT_MARGIN = 1.08  # slack on the sampled extent, for configurations between the samples
-_DEFAULT_TRAVEL = 1.0  # m, prismatic travel assumed when the URDF gives no usable position limits
-
-
-def _unit(v: np.ndarray) -> np.ndarray:
-    return v / np.linalg.norm(v)
 
 
 def _nice_step(x: float) -> float:
@@ -115,15 +119,15 @@ class StickFigureRenderer:
         self.height = int(height)
 
         q0 = pin.neutral(model)
-        axes = self._joint_axes(q0)
+        axes = joint_axes(model, self.data, q0)
         self._kinds = [kind for kind, _ in axes]
-        normal = self._planar_normal(axes)
+        normal = planar_normal(axes)
         if view == "auto":
             self._planar = normal is not None
         else:
             self._planar = view == "planar"
         if self._planar and normal is None:
-            normal = self._dominant_normal(axes)
+            normal = dominant_normal(axes)
 
         parents = [int(p) for p in model.parents]
         children = {i: [] for i in range(model.njoints)}
@@ -131,13 +135,13 @@ class StickFigureRenderer:
             children[parents[i]].append(i)
         self._parents = parents
         self._leaves = [i for i in range(1, model.njoints) if not children[i]]
-        self._tips = {i: self._tip_offset(i, parents) for i in self._leaves}
+        self._tips = {i: tip_offset(model, i, parents) for i in self._leaves}
 
         # Camera: rows of `_basis` are the screen right, screen up and towards-the-viewer directions.
         if self._planar:
             z = np.array([0.0, 0.0, 1.0])
             up_hint = z if abs(float(normal @ z)) < 0.99 else np.array([0.0, 1.0, 0.0])
-            up = _unit(up_hint - (up_hint @ normal) * normal)
+            up = unit(up_hint - (up_hint @ normal) * normal)
             right = np.cross(up, normal)
             self._basis = np.vstack([right, up, normal])
         else:
@@ -208,134 +212,10 @@ class StickFigureRenderer:
             raise ValueError(f"{name} has non-finite entries: {arr}")
         return arr
 
-    def _joint_axes(self, q0: np.ndarray) -> list[tuple[str, np.ndarray]]:
-        """World axis of each joint at `q0`: `(kind, unit axis)`, kind "revolute", "prismatic" or "other"."""
-        model, data = self.model, self.data
-        pin.computeJointJacobians(model, data, q0)
-        axes: list[tuple[str, np.ndarray]] = []
-        for i in range(1, model.njoints):
-            joint = model.joints[i]
-            if joint.nv != 1:
-                axes.append(("other", np.zeros(3)))
-                continue
-            col = pin.getJointJacobian(model, data, i, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)[:, joint.idx_v]
-            lin, ang = col[:3], col[3:]
-            if np.linalg.norm(ang) > _ZERO_TOL and np.linalg.norm(lin) <= _ZERO_TOL:
-                axes.append(("revolute", _unit(ang)))
-            elif np.linalg.norm(ang) <= _ZERO_TOL and np.linalg.norm(lin) > _ZERO_TOL:
-                axes.append(("prismatic", _unit(lin)))
-            else:
-                axes.append(("other", np.zeros(3)))
-        return axes
-
-    @staticmethod
-    def _planar_normal(axes: list[tuple[str, np.ndarray]]) -> np.ndarray | None:
-        """Normal of the common motion plane, or None if the robot is not planar."""
-        if not axes or any(kind == "other" for kind, _ in axes):
-            return None
-        revolute = [a for kind, a in axes if kind == "revolute"]
-        prismatic = [a for kind, a in axes if kind == "prismatic"]
-        if revolute:
-            n = revolute[0]
-            if any(np.linalg.norm(np.cross(a, n)) > _AXIS_TOL for a in revolute):
-                return None
-            if any(abs(float(a @ n)) > _AXIS_TOL for a in prismatic):
-                return None
-            return n
-        # Prismatic only: planar if the axes span at most a plane.
-        d = prismatic[0]
-        others = [a for a in prismatic if np.linalg.norm(np.cross(a, d)) > _AXIS_TOL]
-        if others:
-            n = _unit(np.cross(d, others[0]))
-            if any(abs(float(a @ n)) > _AXIS_TOL for a in prismatic):
-                return None
-        else:
-            z = np.array([0.0, 0.0, 1.0])
-            c = np.cross(d, z)
-            n = _unit(c) if np.linalg.norm(c) > _AXIS_TOL else np.array([1.0, 0.0, 0.0])
-        # Orient so that the screen "right" has a positive dominant component (x right in an xz view).
-        z = np.array([0.0, 0.0, 1.0])
-        up_hint = z if abs(float(n @ z)) < 0.99 else np.array([0.0, 1.0, 0.0])
-        right = np.cross(up_hint, n)
-        return -n if right[np.argmax(np.abs(right))] < 0 else n
-
-    @staticmethod
-    def _dominant_normal(axes: list[tuple[str, np.ndarray]]) -> np.ndarray:
-        """View axis for a forced planar view of a non-planar robot: the dominant revolute axis."""
-        revolute = [a for kind, a in axes if kind == "revolute"]
-        if not revolute:
-            return np.array([0.0, -1.0, 0.0])  # side view of the xz plane, x to the right
-        scatter = sum(np.outer(a, a) for a in revolute)
-        _, vecs = np.linalg.eigh(scatter)
-        n = vecs[:, -1]
-        ref = next((a for a in revolute if abs(float(a @ n)) > 0.5), revolute[0])
-        return -n if float(ref @ n) < 0 else n
-
-    def _tip_offset(self, leaf: int, parents: list[int]) -> np.ndarray:
-        """Tip of a leaf joint, in the leaf joint frame."""
-        model = self.model
-        best = np.zeros(3)
-        for frame in model.frames:
-            if frame.parentJoint != leaf or frame.type == pin.FrameType.JOINT:
-                continue
-            t = np.asarray(frame.placement.translation, dtype=float)
-            if np.linalg.norm(t) > np.linalg.norm(best):
-                best = t.copy()
-        if np.linalg.norm(best) > 1e-6:
-            return best
-        inertia = model.inertias[leaf]
-        lever = np.asarray(inertia.lever, dtype=float)
-        if inertia.mass > 0 and np.linalg.norm(lever) > 1e-6:
-            return 2.0 * lever
-        # Extend the last non-degenerate link by half its length.
-        j = leaf
-        while j > 0:
-            placement = model.jointPlacements[j]
-            t = np.asarray(placement.translation, dtype=float)
-            if np.linalg.norm(t) > 1e-6:
-                # Direction of the incoming link at the neutral configuration, in the leaf frame.
-                rot = np.eye(3)
-                k = leaf
-                while k != parents[j]:
-                    rot = np.asarray(model.jointPlacements[k].rotation) @ rot
-                    k = parents[k]
-                # rot maps leaf-frame vectors to the frame of parent(j) (joints at neutral); t is in it.
-                return 0.5 * (rot.T @ t)
-            j = parents[j]
-        return np.array([0.0, 0.0, 0.1])
-
-    def _sample_configurations(self, count: int) -> np.ndarray:
-        """Neutral plus `count` seeded random configurations within the position limits.
-
-        A revolute joint without usable limits (non-finite or `lower >= upper`) is sampled in `[-pi, pi]`,
-        a prismatic one in `[-1, 1]` m; a joint that is neither keeps its neutral value.
-        """
-        model = self.model
-        rng = np.random.default_rng(0)
-        lower = np.asarray(model.lowerPositionLimit, dtype=float)
-        upper = np.asarray(model.upperPositionLimit, dtype=float)
-        qs = np.tile(pin.neutral(model), (count + 1, 1))
-        for i in range(1, model.njoints):
-            joint = model.joints[i]
-            kind = self._kinds[i - 1]
-            if joint.nv != 1 or kind == "other":
-                continue
-            if joint.nq == 2:  # continuous revolute joint stored as (cos, sin)
-                theta = rng.uniform(-math.pi, math.pi, count)
-                qs[1:, joint.idx_q] = np.cos(theta)
-                qs[1:, joint.idx_q + 1] = np.sin(theta)
-                continue
-            lo, hi = lower[joint.idx_q], upper[joint.idx_q]
-            if not (np.isfinite(lo) and np.isfinite(hi) and lo < hi and max(abs(lo), abs(hi)) < 1e3):
-                half = math.pi if kind == "revolute" else _DEFAULT_TRAVEL
-                lo, hi = -half, half
-            qs[1:, joint.idx_q] = rng.uniform(lo, hi, count)
-        return qs
-
     def _fit_view(self) -> None:
         """Fixes the scale and centre so that the robot fits the image at every sampled configuration."""
         clouds = [np.zeros((1, 3))]
-        for q in self._sample_configurations(_FIT_SAMPLES):
+        for q in sample_configurations(self.model, self._kinds, _FIT_SAMPLES):
             pts, tips = self._points(q)
             clouds.append(pts)
             clouds.append(np.array(list(tips.values())).reshape(-1, 3))
@@ -378,7 +258,7 @@ class StickFigureRenderer:
         if self._planar and abs(float(normal @ z)) < 0.99:
             # Vertical plane: a ground line at z = 0 across the image.
             _, v0 = self._to_pixels(np.zeros((1, 3)))[0][0]
-            _segment(image, (-10.0, v0), (self.width + 10.0, v0), 1.2 * line_r + 0.5, GROUND_COLOR)
+            segment(image, (-10.0, v0), (self.width + 10.0, v0), 1.2 * line_r + 0.5, GROUND_COLOR)
             return image
         # Horizontal plane (planar view from above) or 3-D view: a ground grid around the centre.
         (x0, y0), (x1, y1) = self._xy_box
@@ -392,7 +272,7 @@ class StickFigureRenderer:
             ends.append(((x0, y, 0.0), (x1, y, 0.0)))
         for a, b in ends:
             (pa, pb), _ = self._to_pixels(np.array([a, b]))
-            _segment(image, pa, pb, line_r, GRID_COLOR)
+            segment(image, pa, pb, line_r, GRID_COLOR)
         return image
 
     def _draw_robot(self, image: np.ndarray, q: np.ndarray, ghost_mode: bool) -> None:
@@ -408,11 +288,11 @@ class StickFigureRenderer:
 
         if ghost_mode:
             for _, a, b in links:
-                _segment(image, a, b, self._link_r, GHOST_LINK_COLOR)
+                segment(image, a, b, self._link_r, GHOST_LINK_COLOR)
             for i in range(1, len(pts)):
-                _disc(image, px[i], self._joint_r, GHOST_JOINT_COLOR)
+                disc(image, px[i], self._joint_r, GHOST_JOINT_COLOR)
             for k in range(len(leaves)):
-                _disc(image, tip_px[k], self._tip_r, GHOST_JOINT_COLOR)
+                disc(image, tip_px[k], self._tip_r, GHOST_JOINT_COLOR)
             return
 
         if not self._planar:
@@ -426,9 +306,9 @@ class StickFigureRenderer:
             shadow_r = 0.7 * self._link_r
             for i, p in enumerate(self._parents):
                 if i > 0:
-                    _segment(image, spx[p], spx[i], shadow_r, SHADOW_COLOR)
+                    segment(image, spx[p], spx[i], shadow_r, SHADOW_COLOR)
             for k, i in enumerate(leaves):
-                _segment(image, spx[i], stip[k], shadow_r, SHADOW_COLOR)
+                segment(image, spx[i], stip[k], shadow_r, SHADOW_COLOR)
 
         # Base square, links (far to near), then joints and tips (far to near).
         u0, v0 = px[0]
@@ -438,39 +318,9 @@ class StickFigureRenderer:
         if r0 < r1 and c0 < c1:
             image[r0:r1, c0:c1] = BASE_COLOR
         for _, a, b in links:
-            _segment(image, a, b, self._link_r, LINK_COLOR)
+            segment(image, a, b, self._link_r, LINK_COLOR)
         discs = [(depth[i], px[i], self._joint_r, JOINT_COLOR) for i in range(1, len(pts))]
         discs += [(tip_depth[k], tip_px[k], self._tip_r, TIP_COLOR) for k in range(len(leaves))]
         discs.sort(key=lambda item: item[0])
         for _, c, r, color in discs:
-            _disc(image, c, r, color)
-
-
-def _segment(image: np.ndarray, a: np.ndarray, b: np.ndarray, radius: float, color: tuple) -> None:
-    """Paints the pixels within `radius` of the segment `a`-`b` (pixel coordinates `(u, v)`)."""
-    height, width = image.shape[:2]
-    ax, ay = float(a[0]), float(a[1])
-    bx, by = float(b[0]), float(b[1])
-    c0 = max(0, math.floor(min(ax, bx) - radius))
-    c1 = min(width, math.ceil(max(ax, bx) + radius) + 1)
-    r0 = max(0, math.floor(min(ay, by) - radius))
-    r1 = min(height, math.ceil(max(ay, by) + radius) + 1)
-    if c0 >= c1 or r0 >= r1:
-        return
-    dx, dy = bx - ax, by - ay
-    length2 = dx * dx + dy * dy
-    xs = np.arange(c0, c1, dtype=np.float32)[None, :] - ax
-    ys = np.arange(r0, r1, dtype=np.float32)[:, None] - ay
-    if length2 < 1e-12:
-        dist2 = xs * xs + ys * ys
-    else:
-        t = np.clip((xs * dx + ys * dy) * (1.0 / length2), 0.0, 1.0)
-        ex = xs - t * dx
-        ey = ys - t * dy
-        dist2 = ex * ex + ey * ey
-    image[r0:r1, c0:c1][dist2 <= radius * radius] = color
-
-
-def _disc(image: np.ndarray, c: np.ndarray, radius: float, color: tuple) -> None:
-    """Paints a filled disc of `radius` pixels centred at `c` (pixel coordinates `(u, v)`)."""
-    _segment(image, c, c, radius, color)
+            disc(image, c, r, color)
