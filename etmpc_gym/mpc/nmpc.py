@@ -91,7 +91,7 @@ class RobustNMPC:
             `tightening="feedback"`).
         u_lower: Lower corner of the OCP's input box before its tightening (`U`, or `U_R` of the feedback).
         u_upper: Its upper corner.
-        ancillary: The ancillary feedback (`etmpc_gym.mpc.tube.AncillaryFeedback`) with
+        ancillary: The ancillary feedback (`etmpc_gym.mpc.ancillary.AncillaryFeedback`) with
             `tightening="feedback"`, else `None`.
         robust_bound: The disturbance bound up to which robust feasibility is guaranteed (estimate).
         robust_bound_terminal: With `tightening="feedback"`: the bound from the terminal set's margin.
