@@ -1,4 +1,5 @@
-"""Plan-local bounds: the costate, the curvature, the Riccati gains and the corrected (19)."""
+"""Plan-local bounds (`etmpc_gym.mpc.plan_bounds`): the costate, the curvature, the Riccati gains and the
+corrected (19), against the global bounds."""
 
 from __future__ import annotations
 
@@ -14,7 +15,8 @@ from hypothesis import strategies as st
 
 import etmpc_gym  # noqa: F401
 from etmpc_gym.errors import GuaranteeWarning
-from etmpc_gym.mpc.bounds import GlobalBounds, PlanAnalyzer
+from etmpc_gym.mpc.bounds import GlobalBounds
+from etmpc_gym.mpc.plan_bounds import PlanAnalyzer
 from etmpc_gym.mpc.settings import MPCSettings
 
 
