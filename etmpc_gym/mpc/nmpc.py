@@ -40,14 +40,13 @@ With `MPCSettings(parametric=True)` the task is a runtime parameter of the compi
 the terminal cost and set are `(x_N - x_ref(N))' P (x_N - x_ref(N)) (<= alpha_v)`, and the Gauss-Newton
 Hessian's terminal block is `2 P` from `p`. `set_goal` moves the goal (terminal ingredients per goal from
 `etmpc_gym.mpc.goal_design.GoalTerminalDesign`, a few milliseconds), `set_reference` writes a trajectory
-over the horizon; neither rebuilds anything. The tightening radii and the Lipschitz constants stay those
-designed at the robot's own goal.
+over the horizon; neither rebuilds anything (`etmpc_gym.mpc.parametric`). The tightening radii and the
+Lipschitz constants stay those designed at the robot's own goal.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import math
 from typing import Any
 
 import numpy as np
@@ -56,17 +55,18 @@ from etmpc_gym.cost import QuadraticCost
 from etmpc_gym.mpc.compiled import BufferedFunction
 from etmpc_gym.mpc.design import constants_cache_key, design_robust, estimate_region
 from etmpc_gym.mpc.hold import clipped_feedback
+from etmpc_gym.mpc.parametric import ParametricTask
 from etmpc_gym.mpc.problem import OCPProblem
 from etmpc_gym.mpc.settings import MPCSettings
 from etmpc_gym.mpc.solver import OCPSolver, Plan
 from etmpc_gym.mpc.symbolic import continuous_dynamics, rk4_step
-from etmpc_gym.mpc.transcription import rollout_function, task_parameter
+from etmpc_gym.mpc.transcription import rollout_function
 from etmpc_gym.robots import Robot
 
 __all__ = ["Plan", "RobustNMPC"]
 
 
-class RobustNMPC:
+class RobustNMPC(ParametricTask):
     """Robust NMPC on a robot (see the module docstring).
 
     Args:
@@ -297,136 +297,3 @@ class RobustNMPC:
         states[0] = x
         states[1:] = function.outputs["x_next"].reshape(s.horizon, self.robot.nx)
         return states
-
-    # -- the task as a runtime parameter (settings.parametric) ---------------------------------------------
-    def _require_parametric(self, what: str) -> None:
-        if not self.settings.parametric:
-            raise ValueError(
-                f"{what} needs an NMPC built with parametric=True (the goal is a constant of this NLP)"
-            )
-
-    @property
-    def goal_design(self) -> Any:
-        """The per-goal terminal design (`etmpc_gym.mpc.goal_design.GoalTerminalDesign`), built on first use.
-
-        Its levels are scaled by `min(1, alpha / alpha_fast)` at the robot's own goal, with `alpha` the
-        thorough design of `discrete_terminal` and `alpha_fast` the per-goal one there: the fast design
-        is calibrated once to be no larger than the thorough one at the goal both can afford.
-        """
-        self._require_parametric("goal_design")
-        if self._goal_design is None:
-            from etmpc_gym.mpc.goal_design import GoalTerminalDesign
-            from etmpc_gym.mpc.symbolic import compact_rk4_step
-
-            s = self.settings
-            design = GoalTerminalDesign(
-                dataclasses.replace(self.problem, F=compact_rk4_step(self.f, s.dt)),
-                tightening=float(self.radii[-2]) if s.terminal != "none" else 0.0,
-                seed=s.seed,
-                compile=s.compile,
-            )
-            reference = design(self._nominal_goal[0], self._nominal_goal[1])
-            design.level_scale = min(1.0, self._nominal_terminal.alpha / reference.alpha)
-            self._goal_design = design
-        return self._goal_design
-
-    def gravity(self, q: np.ndarray) -> np.ndarray:
-        """The torque that holds the configuration `q` still, `g(q)` (the input reference at a goal)."""
-        import pinocchio as pin
-
-        model = self.robot.model
-        return pin.computeGeneralizedGravity(model, model.createData(), np.asarray(q, dtype=float)).copy()
-
-    @property
-    def parameter(self) -> np.ndarray:
-        """The runtime parameter `p = [x_ref(0..N), u_ref(0..N-1), vec(P)]` of a parametric NMPC."""
-        self._require_parametric("parameter")
-        return self._bounds["p"]
-
-    @property
-    def parameter_goal(self) -> np.ndarray:
-        """`x_ref(N)` of the runtime parameter: the centre of the terminal constraint."""
-        n, nx = self.settings.horizon, self.robot.nx
-        return self.parameter[n * nx : (n + 1) * nx]
-
-    @property
-    def terminal_level(self) -> float:
-        """The level of the terminal constraint `V(x_N) <= level` as the solver has it (inf without one)."""
-        return float(self._bounds["ubg"][-1]) if self.settings.terminal == "set" else math.inf
-
-    def set_goal(self, x_goal: np.ndarray, u_goal: np.ndarray | None = None) -> Any:
-        """Move the goal of the OCP to `x_goal` (`parametric=True`): no rebuild, a new runtime parameter.
-
-        The stage cost, the terminal weight `P`, the terminal set level `alpha_v` and the local controller
-        `h` become those of the new goal (`goal_design`: the LQR of the linearisation at the goal and its
-        levels, a few milliseconds); the warm start is kept (the next solve starts from the old plan).
-
-        Args:
-            x_goal: The goal state `(nx,)`; an equilibrium needs zero velocities.
-            u_goal: Its input reference; default the gravity torque `g(q_goal)` (which makes a goal at rest
-                an equilibrium).
-
-        Returns:
-            The new terminal ingredients (also `self.terminal`).
-
-        Raises:
-            ValueError: If the NMPC is not parametric, the goal has the wrong shape or lies outside the
-                tightened box, or its terminal design fails.
-        """
-        from etmpc_gym._validation import finite_vector
-
-        self._require_parametric("set_goal")
-        nx, nu, n = self.robot.nx, self.robot.nu, self.settings.horizon
-        x_goal = finite_vector(x_goal, nx, "x_goal")
-        u_goal = (
-            self.gravity(x_goal[: self.robot.nq]) if u_goal is None else finite_vector(u_goal, nu, "u_goal")
-        )
-        terminal = self.goal_design(x_goal, u_goal)
-        self.terminal = terminal
-        self.cost = QuadraticCost(self.cost.Q, self.cost.R, x_goal, u_goal)
-        self._bounds["p"] = task_parameter(np.tile(x_goal, (n + 1, 1)), np.tile(u_goal, (n, 1)), terminal.P)
-        if self.settings.terminal == "set":
-            self._bounds["ubg"][-1] = terminal.alpha_v
-        self._ocp.u_guess = np.tile(u_goal, (n, 1))
-        return terminal
-
-    def set_reference(
-        self, x_ref: np.ndarray, u_ref: np.ndarray, terminal: Any, *, terminal_set: bool = False
-    ) -> None:
-        """Track a time-varying reference over the horizon (`parametric=True`): no rebuild.
-
-        Args:
-            x_ref: Reference states `x_ref(k..k+N)`, `(N + 1, nx)`, for the stage cost and, at `N`, the
-                terminal cost `(x_N - x_ref(N))' P (x_N - x_ref(N))`.
-            u_ref: Reference inputs `(N, nu)`.
-            terminal: Terminal ingredients whose `P` weighs the terminal error and whose gain `K` is the
-                local controller about the reference (`h(x) = K (x - x_ref(0)) + u_ref(0)`), e.g. those of
-                `set_goal` at the reference's centre.
-            terminal_set: Keep the terminal constraint `V(x_N) <= alpha_v` about `x_ref(N)`; off by
-                default: about a moving reference, `{V <= alpha_v}` is not an invariant set of `h`, so the
-                OCP keeps the terminal cost only.
-
-        Raises:
-            ValueError: If the NMPC is not parametric or a reference has the wrong shape or is not finite.
-        """
-        from etmpc_gym.mpc.terminal import TerminalIngredients
-
-        self._require_parametric("set_reference")
-        nx, nu, n = self.robot.nx, self.robot.nu, self.settings.horizon
-        x_ref = np.asarray(x_ref, dtype=float)
-        u_ref = np.asarray(u_ref, dtype=float)
-        if x_ref.shape != (n + 1, nx) or u_ref.shape != (n, nu):
-            raise ValueError(
-                f"x_ref must be ({n + 1}, {nx}) and u_ref ({n}, {nu}), got {x_ref.shape}, {u_ref.shape}"
-            )
-        if not (np.all(np.isfinite(x_ref)) and np.all(np.isfinite(u_ref))):
-            raise ValueError("x_ref and u_ref must be finite")
-        # The local controller and V about the reference's current point.
-        self.terminal = TerminalIngredients(
-            terminal.P, terminal.K, x_ref[0], u_ref[0], terminal.alpha, terminal.alpha_v, terminal.time_model
-        )
-        self.cost = QuadraticCost(self.cost.Q, self.cost.R, x_ref[0].copy(), u_ref[0].copy())
-        self._bounds["p"] = task_parameter(x_ref, u_ref, terminal.P)
-        if self.settings.terminal == "set":
-            self._bounds["ubg"][-1] = terminal.alpha_v if terminal_set else np.inf
-        self._ocp.u_guess = u_ref.copy()

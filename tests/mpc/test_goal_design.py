@@ -1,5 +1,5 @@
 """Tests for the per-goal terminal design (`etmpc_gym.mpc.goal_design`); its use by `set_goal` is tested in
-`tests/envs/test_reach.py`."""
+`tests/mpc/test_parametric.py`."""
 
 from __future__ import annotations
 
