@@ -1,8 +1,9 @@
 """The on-disk cache of etmpc_gym: one root, content keys, atomic writes and self-healing loads.
 
-Two kinds of entries live here: the NMPC's estimated constants (`constants/`, JSON, written and read by
-`cached_constants` below) and the compiled NLP solvers (`nlp/`, shared libraries loaded as code, by
-`etmpc_gym.mpc.compiled`). Both go through this module:
+Two kinds of entries live here: JSON records, read and written by `cached_json` (the NMPC's estimated
+constants under `constants/`, `etmpc_gym.mpc.constants.cached_constants`; the feedback tube's designs under
+`ancillary/`, `etmpc_gym.mpc.ancillary.cached_ancillary`), and the compiled NLP solvers (`nlp/`, shared
+libraries loaded as code, by `etmpc_gym.mpc.compiled`). Both go through this module:
 
 - **Root.** `$ETMPC_GYM_CACHE`, default `~/.cache/etmpc_gym`. It is created with mode 0700; a root or
   section that is writable by every user is refused (`UnsafeCacheError`), since its libraries are loaded
@@ -18,9 +19,6 @@ Two kinds of entries live here: the NMPC's estimated constants (`constants/`, JS
 - **Loads.** `verified(path)` checks the entry against its record before anything reads it. A missing
   record, a size or a checksum that differs (a truncated or damaged file) deletes the entry and its
   record and warns with `CacheWarning`: the caller rebuilds it. Nothing unverified is ever loaded.
-- **Constants.** `cached_constants(key_parts, compute)` keeps one `etmpc_gym.mpc.constants.Constants` per
-  key as `constants/<sha256>.json` (`constants_path`), the key being the canonical JSON of the caller's
-  description plus `CONSTANTS_FORMAT`.
 """
 
 from __future__ import annotations
@@ -36,31 +34,24 @@ import tempfile
 import warnings
 from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from etmpc_gym.errors import CacheWarning, EtmpcGymWarning
 
-if TYPE_CHECKING:
-    from etmpc_gym.mpc.constants import Constants
-
 __all__ = [
-    "CONSTANTS_FORMAT",
     "INTEGRITY_SUFFIX",
     "CacheWarning",
     "EtmpcGymWarning",
     "UnsafeCacheError",
     "cache_root",
-    "cached_constants",
+    "cached_json",
     "canonical",
     "commit",
-    "constants_dir",
-    "constants_path",
     "content_key",
     "entry_lock",
     "model_content",
-    "nan_to_none",
     "remove_entry",
     "section",
     "verified",
@@ -70,8 +61,6 @@ __all__ = [
 #: Suffix of the integrity record written beside every entry.
 INTEGRITY_SUFFIX = ".integrity"
 _DEFAULT_ROOT = "~/.cache/etmpc_gym"
-#: Version of the constants' file format; part of their cache key.
-CONSTANTS_FORMAT = "etmpc_gym.constants/1"
 
 _LOG = logging.getLogger(__name__)
 
@@ -401,68 +390,3 @@ def cached_json(
     else:
         _LOG.debug("%s stored in %s", what, path)
     return value
-
-
-def constants_dir() -> Path:
-    """`$ETMPC_GYM_CACHE/constants` (default `~/.cache/etmpc_gym/constants`), created 0700 and checked."""
-    return section("constants")
-
-
-def _constants_key_text(key_parts: Mapping) -> str:
-    if not isinstance(key_parts, Mapping):
-        raise ValueError(f"key_parts must be a mapping, got {type(key_parts).__name__}")
-    payload = {"format": CONSTANTS_FORMAT, "key": canonical(key_parts)}
-    return json.dumps(payload, sort_keys=True, separators=(",", ":"))
-
-
-def constants_path(key_parts: Mapping) -> Path:
-    """The file of the constants for `key_parts`: `constants_dir() / (sha256(key JSON) + ".json")`."""
-    digest = hashlib.sha256(_constants_key_text(key_parts).encode()).hexdigest()
-    return constants_dir() / f"{digest}.json"
-
-
-def cached_constants(key_parts: Mapping, compute: Callable[[], Constants]) -> Constants:
-    """Load the constants for `key_parts` from the disk cache, or compute and store them.
-
-    The key is the canonical JSON (sorted keys, arrays as lists, `canonical`) of
-    `key_parts` plus `CONSTANTS_FORMAT`; the caller puts everything the estimate depends on in it (the NMPC
-    puts the whole model content, `model_content`: every inertia, placement and limit,
-    and the gravity; the limits, `dt`, `Q`, `R`, region, samples, safety factor, seed). The entry is
-    read only after it matches its integrity record; a missing record, a damaged, corrupt or
-    mismatching file is deleted and recomputed with a `CacheWarning`. The write is atomic (temporary
-    file, fsync, `os.replace`, then the record); a failed write only warns.
-
-    Args:
-        key_parts: JSON-like description of the inputs.
-        compute: Called without arguments on a cache miss; must return `Constants`.
-
-    Returns:
-        The cached or freshly computed constants.
-
-    Raises:
-        ValueError: If `key_parts` is not JSON-like or `compute` does not return `Constants`.
-    """
-    from etmpc_gym.mpc.constants import Constants  # the estimate's module imports CasADi: only on use
-
-    key = json.loads(_constants_key_text(key_parts))["key"]
-
-    def checked() -> Constants:
-        constants = compute()
-        if not isinstance(constants, Constants):
-            raise ValueError(f"compute must return Constants, got {type(constants).__name__}")
-        return constants
-
-    return cached_json(
-        constants_path(key_parts),
-        "constants",
-        {"format": CONSTANTS_FORMAT, "key": key},
-        "constants",
-        Constants.from_dict,
-        checked,
-        lambda constants: constants.to_dict(json_safe=True),
-    )
-
-
-def nan_to_none(data: dict) -> dict:
-    """`nan` values (`L_E` when not estimated) as `None`, so that the file is valid JSON."""
-    return {k: None if isinstance(v, float) and math.isnan(v) else v for k, v in data.items()}

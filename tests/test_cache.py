@@ -1,3 +1,5 @@
+"""The disk cache (`etmpc_gym.cache`): root, keys, integrity records, damaged entries, recomputation."""
+
 from __future__ import annotations
 
 import json
@@ -8,13 +10,28 @@ import stat
 import subprocess
 import sys
 import textwrap
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from etmpc_gym import cache
-from etmpc_gym.cache import CacheWarning, UnsafeCacheError
+from etmpc_gym.cache import CacheWarning, UnsafeCacheError, remove_entry, write_atomic
+from etmpc_gym.mpc.constants import Constants, cached_constants, constants_path
+
+
+def simple(**changes: float) -> Constants:
+    """Hand-made constants (the cache stores and checks them; their values do not matter here)."""
+    base = Constants(
+        **dict.fromkeys(("L_f", "L_fd", "L_c", "L_F", "L_V", "L_E"), 2.0),
+        **dict.fromkeys(("alpha_cost", "lambda_min_Q", "lambda_min_QR"), 0.1),
+        safety_factor=1.1,
+        samples=10,
+        region="box",
+        method="hand-made",
+    )
+    return replace(base, **changes)
 
 
 def test_root_is_created_private_and_a_world_writable_one_is_refused(tmp_path, monkeypatch) -> None:
@@ -110,32 +127,67 @@ def test_constants_key_covers_the_model_content_not_the_file_name(tmp_path, monk
 
 
 def test_a_damaged_constants_entry_is_recomputed(tmp_path, monkeypatch) -> None:
-    from dataclasses import replace
-
-    from etmpc_gym.cache import cached_constants
-    from etmpc_gym.cache import constants_path as cache_path
-    from etmpc_gym.mpc.constants import Constants
-
-    base = Constants(
-        **dict.fromkeys(("L_f", "L_fd", "L_c", "L_F", "L_V", "L_E"), 2.0),
-        **dict.fromkeys(("alpha_cost", "lambda_min_Q", "lambda_min_QR"), 0.1),
-        safety_factor=1.1,
-        samples=10,
-        region="box",
-        method="hand-made",
-    )
-
-    def simple(**changes: float) -> Constants:
-        return replace(base, **changes)
-
     monkeypatch.setenv("ETMPC_GYM_CACHE", str(tmp_path))
     key = {"robot": "x"}
     cached_constants(key, simple)
-    path = cache_path(key)
+    path = constants_path(key)
     path.write_bytes(path.read_bytes()[:20])
     with pytest.warns(CacheWarning, match="damaged constants"):
         got = cached_constants(key, lambda: simple(L_fd=3.0))
     assert got.L_fd == 3.0 and cache.verified(path)
+
+
+def test_cache_round_trip(tmp_path, monkeypatch):
+    monkeypatch.setenv("ETMPC_GYM_CACHE", str(tmp_path))
+    key = {"robot": "two_link", "dt": 0.05, "Q": np.eye(2), "limits": (1.0, 2.0)}
+    calls = []
+
+    def compute():
+        calls.append(1)
+        return simple(L_E=math.nan)
+
+    first = cached_constants(key, compute)
+    path = constants_path(key)
+    assert path.is_file() and path.parent == tmp_path / "constants"
+    second = cached_constants(dict(reversed(list(key.items()))), compute)  # key order does not matter
+    assert len(calls) == 1
+    assert second.L_fd == first.L_fd and math.isnan(second.L_E) and second.method == first.method
+    assert not list(path.parent.glob("*.tmp"))
+    # a different key misses
+    cached_constants({**key, "dt": 0.01}, compute)
+    assert len(calls) == 2
+
+
+def test_cache_corrupt_file_recomputed(tmp_path, monkeypatch):
+    monkeypatch.setenv("ETMPC_GYM_CACHE", str(tmp_path))
+    key = {"robot": "two_link"}
+    cached_constants(key, simple)
+    path = constants_path(key)
+    path.write_text("{not json")
+    calls = []
+
+    def compute():
+        calls.append(1)
+        return simple(L_fd=2.5)
+
+    with pytest.warns(CacheWarning, match="damaged constants.*rebuilding"):
+        got = cached_constants(key, compute)
+    assert calls == [1] and got.L_fd == 2.5
+    assert json.loads(path.read_text())["constants"]["L_fd"] == 2.5
+    # a file that passes its integrity record but holds invalid content is recomputed as well
+    data = json.loads(path.read_text())
+    data["constants"]["L_fd"] = -1.0
+    remove_entry(path)
+    write_atomic(path, json.dumps(data).encode())
+    with pytest.warns(CacheWarning, match="recomputing"):
+        assert cached_constants(key, compute).L_fd == 2.5
+    assert calls == [1, 1]
+
+
+def test_cache_key_must_be_json_like(tmp_path, monkeypatch):
+    monkeypatch.setenv("ETMPC_GYM_CACHE", str(tmp_path))
+    with pytest.raises(ValueError, match="JSON-like"):
+        cached_constants({"model": object()}, simple)
 
 
 @pytest.mark.skipif(shutil.which("gcc") is None and shutil.which("cc") is None, reason="no C compiler")

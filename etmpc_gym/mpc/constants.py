@@ -10,27 +10,41 @@ bounds `gamma` and `mu`, and the robust-feasibility bounds.
 `L^N` can overflow for large `L` and `N`: every method catches the overflow and returns `inf` (tightening
 radii, `L_Z`, `gamma`, `mu`) or `0.0` (robust bounds) instead of raising.
 
-`etmpc_gym.cache.cached_constants` stores the constants as JSON under
-`$ETMPC_GYM_CACHE/constants/<sha256>.json` (default `~/.cache/etmpc_gym`), keyed by the caller's
-description of everything the estimate depends on.
+`cached_constants` stores the constants as JSON under `$ETMPC_GYM_CACHE/constants/<sha256>.json` (default
+`~/.cache/etmpc_gym`, through `etmpc_gym.cache`), keyed by the caller's description of everything the
+estimate depends on.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, fields
+from pathlib import Path
 
 import numpy as np
 
-from etmpc_gym.cache import nan_to_none
+from etmpc_gym.cache import cached_json, canonical, section
 from etmpc_gym.mpc.terminal import TerminalIngredients
 
-__all__ = ["ESTIMATION_REGIONS", "Constants", "geometric_sum"]
+__all__ = [
+    "CONSTANTS_FORMAT",
+    "ESTIMATION_REGIONS",
+    "Constants",
+    "cached_constants",
+    "constants_dir",
+    "constants_path",
+    "geometric_sum",
+    "nan_to_none",
+]
 
 #: Where `estimate_constants` samples (`region`); the NMPC's own choice is one of
 #: `etmpc_gym.mpc.settings.CONSTANTS_REGIONS`, the first two.
 ESTIMATION_REGIONS = ("box", "terminal", "samples")
+#: Version of the constants' file format; part of their cache key.
+CONSTANTS_FORMAT = "etmpc_gym.constants/1"
 
 
 def _power(L: float, m: float) -> float:
@@ -282,3 +296,71 @@ def _times(s: float | np.ndarray) -> np.ndarray:
     if not np.all(np.isfinite(s_arr)) or np.any(s_arr < 0):
         raise ValueError(f"s must be finite and >= 0, got {s}")
     return s_arr
+
+
+# ---------------------------------------------------------------------------------------------------------
+# The disk cache
+# ---------------------------------------------------------------------------------------------------------
+
+
+def constants_dir() -> Path:
+    """`$ETMPC_GYM_CACHE/constants` (default `~/.cache/etmpc_gym/constants`), created 0700 and checked."""
+    return section("constants")
+
+
+def _constants_key_text(key_parts: Mapping) -> str:
+    if not isinstance(key_parts, Mapping):
+        raise ValueError(f"key_parts must be a mapping, got {type(key_parts).__name__}")
+    payload = {"format": CONSTANTS_FORMAT, "key": canonical(key_parts)}
+    return json.dumps(payload, sort_keys=True, separators=(",", ":"))
+
+
+def constants_path(key_parts: Mapping) -> Path:
+    """The file of the constants for `key_parts`: `constants_dir() / (sha256(key JSON) + ".json")`."""
+    digest = hashlib.sha256(_constants_key_text(key_parts).encode()).hexdigest()
+    return constants_dir() / f"{digest}.json"
+
+
+def cached_constants(key_parts: Mapping, compute: Callable[[], Constants]) -> Constants:
+    """Load the constants for `key_parts` from the disk cache, or compute and store them.
+
+    The key is the canonical JSON (sorted keys, arrays as lists, `canonical`) of
+    `key_parts` plus `CONSTANTS_FORMAT`; the caller puts everything the estimate depends on in it (the NMPC
+    puts the whole model content, `etmpc_gym.cache.model_content`: every inertia, placement and limit,
+    and the gravity; the limits, `dt`, `Q`, `R`, region, samples, safety factor, seed). The entry is
+    read only after it matches its integrity record; a missing record, a damaged, corrupt or
+    mismatching file is deleted and recomputed with a `CacheWarning`. The write is atomic (temporary
+    file, fsync, `os.replace`, then the record); a failed write only warns.
+
+    Args:
+        key_parts: JSON-like description of the inputs.
+        compute: Called without arguments on a cache miss; must return `Constants`.
+
+    Returns:
+        The cached or freshly computed constants.
+
+    Raises:
+        ValueError: If `key_parts` is not JSON-like or `compute` does not return `Constants`.
+    """
+    key = json.loads(_constants_key_text(key_parts))["key"]
+
+    def checked() -> Constants:
+        constants = compute()
+        if not isinstance(constants, Constants):
+            raise ValueError(f"compute must return Constants, got {type(constants).__name__}")
+        return constants
+
+    return cached_json(
+        constants_path(key_parts),
+        "constants",
+        {"format": CONSTANTS_FORMAT, "key": key},
+        "constants",
+        Constants.from_dict,
+        checked,
+        lambda constants: constants.to_dict(json_safe=True),
+    )
+
+
+def nan_to_none(data: dict) -> dict:
+    """`nan` values (`L_E` when not estimated) as `None`, so that the file is valid JSON."""
+    return {k: None if isinstance(v, float) and math.isnan(v) else v for k, v in data.items()}

@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from etmpc_gym.errors import GuaranteeWarning, warn
-from etmpc_gym.mpc.constants import Constants
+from etmpc_gym.mpc.constants import Constants, cached_constants
 from etmpc_gym.mpc.estimation import estimate_constants
 from etmpc_gym.mpc.problem import OCPProblem
 from etmpc_gym.mpc.settings import MPCSettings
@@ -108,8 +108,6 @@ def estimate_region(
     cache_key: dict[str, Any],
 ) -> Constants:
     """The constants over `region`, from the disk cache when `settings.cache` (keyed by `cache_key`)."""
-    from etmpc_gym.cache import cached_constants
-
     s = settings
 
     def compute() -> Constants:

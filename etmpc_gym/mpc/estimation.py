@@ -33,7 +33,7 @@ Regions (`region`):
 - `"samples"`: the given `states` `(n, nx)` and `inputs` `(n, nu)` (e.g. the states a closed loop visits,
   each with a few perturbations around it), used as they are.
 
-The result is a `Constants`; `etmpc_gym.cache.cached_constants` keeps it on disk.
+The result is a `Constants`; `etmpc_gym.mpc.constants.cached_constants` keeps it on disk.
 """
 
 from __future__ import annotations

@@ -1,17 +1,16 @@
-"""Tests for the constants' formulas (`etmpc_gym.mpc.constants`) and their disk cache (`etmpc_gym.cache`)."""
+"""Tests for the constants' formulas and their disk entry (`etmpc_gym.mpc.constants`); the cache itself is
+tested in `tests/test_cache.py`."""
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import replace
 
 import numpy as np
 import pytest
-from two_link_problem import DT, constants, setup
+from two_link_problem import constants, setup
 
-from etmpc_gym.cache import CacheWarning, cached_constants, constants_path, remove_entry, write_atomic
-from etmpc_gym.mpc.constants import Constants, geometric_sum
+from etmpc_gym.mpc.constants import Constants, cached_constants, geometric_sum
 
 
 def simple(**changes) -> Constants:
@@ -166,56 +165,7 @@ def test_method_argument_validation():
 # ---------------------------------------------------------------------------------------------------------
 
 
-def test_cache_round_trip(tmp_path, monkeypatch):
+def test_cache_compute_must_return_constants(tmp_path, monkeypatch):
     monkeypatch.setenv("ETMPC_GYM_CACHE", str(tmp_path))
-    key = {"robot": "two_link", "dt": DT, "Q": np.eye(2), "limits": (1.0, 2.0)}
-    calls = []
-
-    def compute():
-        calls.append(1)
-        return simple(L_E=math.nan)
-
-    first = cached_constants(key, compute)
-    path = constants_path(key)
-    assert path.is_file() and path.parent == tmp_path / "constants"
-    second = cached_constants(dict(reversed(list(key.items()))), compute)  # key order does not matter
-    assert len(calls) == 1
-    assert second.L_fd == first.L_fd and math.isnan(second.L_E) and second.method == first.method
-    assert not list(path.parent.glob("*.tmp"))
-    # a different key misses
-    cached_constants({**key, "dt": 0.01}, compute)
-    assert len(calls) == 2
-
-
-def test_cache_corrupt_file_recomputed(tmp_path, monkeypatch):
-    monkeypatch.setenv("ETMPC_GYM_CACHE", str(tmp_path))
-    key = {"robot": "two_link"}
-    cached_constants(key, simple)
-    path = constants_path(key)
-    path.write_text("{not json")
-    calls = []
-
-    def compute():
-        calls.append(1)
-        return simple(L_fd=2.5)
-
-    with pytest.warns(CacheWarning, match="damaged constants.*rebuilding"):
-        got = cached_constants(key, compute)
-    assert calls == [1] and got.L_fd == 2.5
-    assert json.loads(path.read_text())["constants"]["L_fd"] == 2.5
-    # a file that passes its integrity record but holds invalid content is recomputed as well
-    data = json.loads(path.read_text())
-    data["constants"]["L_fd"] = -1.0
-    remove_entry(path)
-    write_atomic(path, json.dumps(data).encode())
-    with pytest.warns(CacheWarning, match="recomputing"):
-        assert cached_constants(key, compute).L_fd == 2.5
-    assert calls == [1, 1]
-
-
-def test_cache_bad_arguments(tmp_path, monkeypatch):
-    monkeypatch.setenv("ETMPC_GYM_CACHE", str(tmp_path))
-    with pytest.raises(ValueError, match="JSON-like"):
-        cached_constants({"model": object()}, simple)
     with pytest.raises(ValueError, match="compute must return Constants"):
         cached_constants({"a": 1}, lambda: 3.0)
