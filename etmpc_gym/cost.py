@@ -82,10 +82,7 @@ class QuadraticCost:
         """Return the state term and the input term of `L(x, u)`."""
         if self._diagonal is not None:
             q, x_goal, r, u_goal = self._diagonal
-            # d * d, not d ** 2: a float product overflows to inf, a power raises OverflowError.
-            state = sum(w * (a - b) * (a - b) for w, a, b in zip(q, x.tolist(), x_goal))
-            control = sum(w * (a - b) * (a - b) for w, a, b in zip(r, u.tolist(), u_goal))
-            return float(state), float(control)
+            return _weighted_square(q, x.tolist(), x_goal), _weighted_square(r, u.tolist(), u_goal)
         dx = x - self.x_goal
         du = u - self.u_goal
         return float(dx @ (self.Q @ dx)), float(du @ (self.R @ du))
@@ -94,3 +91,12 @@ class QuadraticCost:
         """Evaluate `L(x, u)`."""
         state, control = self.terms(x, u)
         return state + control
+
+
+def _weighted_square(weights: list[float], values: list[float], reference: list[float]) -> float:
+    """`sum_i w_i (a_i - b_i)^2` on plain-Python floats, in a loop (cheaper than numpy or a generator)."""
+    total = 0.0
+    for w, a, b in zip(weights, values, reference):
+        # d * d, not d ** 2: a float product overflows to inf, a power raises OverflowError.
+        total += w * (a - b) * (a - b)
+    return total

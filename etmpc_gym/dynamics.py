@@ -17,7 +17,7 @@ example, which has no friction).
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import numpy as np
 import pinocchio as pin
@@ -73,6 +73,8 @@ class Plant:
         self.time_model = time_model
         self.substeps = substeps
         self.nv = int(model.nv)
+        # The RK4 stage configuration and velocity that `pin.aba` reads, overwritten at every stage.
+        self._q_stage, self._v_stage = np.zeros(self.nv), np.zeros(self.nv)
 
     def f(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Nominal continuous-time dynamics `dx/dt = [v, aba(q, v, u)]`."""
@@ -84,46 +86,68 @@ class Plant:
 
         The textbook `x + h/6 (k1 + 2 (k2 + k3) + k4)` with the stage slopes `k_i`. The CasADi twin
         (`etmpc_gym.mpc.symbolic`, the one symbolic RK4 of the NMPC) is the same method grouped as
-        `k1 + 2 k2 + 2 k3 + k4`, so both agree to round-off. The arithmetic runs on
-        Python floats: for a few joints numpy's per-call overhead (about 1 µs an operation here) costs
-        more than the arithmetic and than `pin.aba` itself; measured 23 µs against 32 µs with numpy on
-        the 2-link arm, and no slower on the 7-DoF Panda.
+        `k1 + 2 k2 + 2 k3 + k4`, so both agree to round-off. The arithmetic runs on Python floats in
+        plain `for` loops: for a few joints numpy's per-call overhead (about 1 µs an operation here)
+        costs more than the arithmetic and than `pin.aba` itself, and in Python 3.11 a loop is cheaper
+        than a comprehension or a generator (each builds a function object). Measured on the 2-link
+        arm: the four `pin.aba` calls take 40 % of the step, numpy arithmetic would double it.
         """
-        n, model, data, aba, array = self.nv, self.model, self.data, pin.aba, np.array
+        if w is None:  # the hot path of the discrete plant: no disturbance inside the step
+            return self._rk4_nominal(x, u, h)
+        n, model, data, aba = self.nv, self.model, self.data, pin.aba
+        q_stage, v_stage = self._q_stage, self._v_stage
+        values, disturbance = x.tolist(), w.tolist()
+        q, v = values[:n], values[n:]
+        w_q, w_v = disturbance[:n], disturbance[n:]
+        slopes_q: list[list[float]] = []
+        slopes_v: list[list[float]] = []
+        velocity = v
+        acceleration = aba(model, data, x[:n], x[n:], u).tolist()
+        for fraction in (0.5, 0.5, 1.0, None):
+            k_q, k_v = [0.0] * n, [0.0] * n
+            for i in range(n):
+                k_q[i] = velocity[i] + w_q[i]
+                k_v[i] = acceleration[i] + w_v[i]
+            slopes_q.append(k_q)
+            slopes_v.append(k_v)
+            if fraction is None:
+                break
+            step = fraction * h
+            velocity = [0.0] * n
+            for i in range(n):
+                q_stage[i] = q[i] + step * k_q[i]
+                v_stage[i] = velocity[i] = v[i] + step * k_v[i]
+            acceleration = aba(model, data, q_stage, v_stage, u).tolist()
+        return np.array(_combine(q, v, h / 6.0, slopes_q, slopes_v))
+
+    def _rk4_nominal(self, x: np.ndarray, u: np.ndarray, h: float) -> np.ndarray:
+        """`rk4(x, u, h)` without disturbance: the slopes of `q` are the stage velocities themselves.
+
+        The stage states go straight into two preallocated arrays that `pin.aba` reads (cheaper than a
+        new array per stage); only the velocities are kept as floats, for the final combination.
+        """
+        n, model, data, aba = self.nv, self.model, self.data, pin.aba
+        q_stage, v_stage = self._q_stage, self._v_stage
         values = x.tolist()
         q, v = values[:n], values[n:]
-        half, sixth = 0.5 * h, h / 6.0
-        if w is None:  # the hot path of the discrete plant: no disturbance inside the step
-            a1 = aba(model, data, x[:n], x[n:], u).tolist()
-            q2 = [qi + half * vi for qi, vi in zip(q, v)]
-            v2 = [vi + half * ai for vi, ai in zip(v, a1)]
-            a2 = aba(model, data, array(q2), array(v2), u).tolist()
-            q3 = [qi + half * vi for qi, vi in zip(q, v2)]
-            v3 = [vi + half * ai for vi, ai in zip(v, a2)]
-            a3 = aba(model, data, array(q3), array(v3), u).tolist()
-            q4 = [qi + h * vi for qi, vi in zip(q, v3)]
-            v4 = [vi + h * ai for vi, ai in zip(v, a3)]
-            a4 = aba(model, data, array(q4), array(v4), u).tolist()
-            slopes_q, slopes_v = (v, v2, v3, v4), (a1, a2, a3, a4)
-        else:
-            disturbance = w.tolist()
-            wq, wv = disturbance[:n], disturbance[n:]
-            slopes_q, slopes_v = [], []
-            stage_q, stage_v = q, v
-            for fraction in (0.5, 0.5, 1.0, None):
-                acceleration = aba(model, data, array(stage_q), array(stage_v), u).tolist()
-                k_q = [vi + wi for vi, wi in zip(stage_v, wq)]
-                k_v = [ai + wi for ai, wi in zip(acceleration, wv)]
-                slopes_q.append(k_q)
-                slopes_v.append(k_v)
-                if fraction is not None:
-                    stage_q = [qi + fraction * h * ki for qi, ki in zip(q, k_q)]
-                    stage_v = [vi + fraction * h * ki for vi, ki in zip(v, k_v)]
-        k1, k2, k3, k4 = slopes_q
-        q_next = [qi + sixth * (a + 2.0 * (b + c) + d) for qi, a, b, c, d in zip(q, k1, k2, k3, k4)]
-        k1, k2, k3, k4 = slopes_v
-        v_next = [vi + sixth * (a + 2.0 * (b + c) + d) for vi, a, b, c, d in zip(v, k1, k2, k3, k4)]
-        return array(q_next + v_next)
+        half = 0.5 * h
+        a1 = aba(model, data, x[:n], x[n:], u).tolist()
+        v2 = [0.0] * n
+        for i in range(n):
+            q_stage[i] = q[i] + half * v[i]
+            v_stage[i] = v2[i] = v[i] + half * a1[i]
+        a2 = aba(model, data, q_stage, v_stage, u).tolist()
+        v3 = [0.0] * n
+        for i in range(n):
+            q_stage[i] = q[i] + half * v2[i]
+            v_stage[i] = v3[i] = v[i] + half * a2[i]
+        a3 = aba(model, data, q_stage, v_stage, u).tolist()
+        v4 = [0.0] * n
+        for i in range(n):
+            q_stage[i] = q[i] + h * v3[i]
+            v_stage[i] = v4[i] = v[i] + h * a3[i]
+        a4 = aba(model, data, q_stage, v_stage, u).tolist()
+        return np.array(_combine(q, v, h / 6.0, (v, v2, v3, v4), (a1, a2, a3, a4)))
 
     def nominal_step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """The nominal map over one control period (`F` in discrete time)."""
@@ -158,7 +182,7 @@ class Plant:
             `(substeps, nx)` (one row per sub-step) in continuous time.
         """
         if self.time_model == "discrete":
-            x_next = self.rk4(x, u, self.dt)
+            x_next = self._rk4_nominal(x, u, self.dt)
             if disturbance is None:
                 return x_next, np.zeros(2 * self.nv)
             w = disturbance(t)
@@ -173,3 +197,20 @@ class Plant:
             if path is not None:
                 path[i] = x
         return x, applied
+
+
+def _combine(
+    q: list[float],
+    v: list[float],
+    sixth: float,
+    slopes_q: Sequence[list[float]],
+    slopes_v: Sequence[list[float]],
+) -> list[float]:
+    """`[q + h/6 (k1 + 2 (k2 + k3) + k4), v + ...]` of the four stage slopes, `sixth = h / 6`."""
+    n = len(q)
+    (a, b, c, d), (e, f, g, k) = slopes_q, slopes_v
+    out = [0.0] * (2 * n)
+    for i in range(n):
+        out[i] = q[i] + sixth * (a[i] + 2.0 * (b[i] + c[i]) + d[i])
+        out[n + i] = v[i] + sixth * (e[i] + 2.0 * (f[i] + g[i]) + k[i])
+    return out

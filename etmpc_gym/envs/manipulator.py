@@ -17,6 +17,7 @@ from etmpc_gym.robots import Robot, load_robot
 __all__ = ["DISTURBANCE_TARGETS", "ManipulatorEnv"]
 
 DISTURBANCE_TARGETS = ("velocity", "state")
+_FLOAT64, _FLOAT32 = np.dtype(np.float64), np.dtype(np.float32)  # native byte order: the fast path's
 
 
 class ManipulatorEnv(gym.Env[np.ndarray, np.ndarray]):
@@ -140,6 +141,7 @@ class ManipulatorEnv(gym.Env[np.ndarray, np.ndarray]):
         self._envelope_bounds = (self.envelope_min.tolist(), self.envelope_max.tolist())
         self._w_dim = nv if disturbance_target == "velocity" else nx
         self._nv = nv
+        self._u_shape = (nv,)
         self._state = np.array(self.robot.x_start, dtype=float)
         self._time = 0.0
         #: `L(x, u)` of the last step (the input after saturation), for wrappers that accumulate it.
@@ -230,13 +232,25 @@ class ManipulatorEnv(gym.Env[np.ndarray, np.ndarray]):
 
     # -- helpers shared with the trigger environments ----------------------------------------------
     def _saturate(self, action: np.ndarray) -> tuple[np.ndarray, bool]:
-        u = np.asarray(action, dtype=float)
-        if u.shape != (self._nv,):
-            raise ValueError(
-                f"action must be a torque vector of shape ({self._nv},), got shape {np.shape(action)}"
-            )
-        # Plain-Python comparisons (see `_measure`); NaN fails both.
-        if all(low <= value <= high for value, low, high in zip(u.tolist(), *self._u_bounds)):
+        # The usual action, a float64 or float32 array of the right shape (a policy's, a space's sample),
+        # skips numpy's generic conversion; anything else goes through it and the shape check.
+        dtype = getattr(action, "dtype", None)
+        if type(action) is np.ndarray and action.shape == self._u_shape and dtype is _FLOAT64:
+            u = action
+        elif type(action) is np.ndarray and action.shape == self._u_shape and dtype is _FLOAT32:
+            u = action.astype(np.float64)
+        else:
+            u = np.asarray(action, dtype=float)
+            if u.shape != self._u_shape:
+                raise ValueError(
+                    f"action must be a torque vector of shape ({self._nv},), got shape {np.shape(action)}"
+                )
+        # Plain-Python comparisons in a loop (see `_measure`); NaN fails both, so it never passes.
+        low, high = self._u_bounds
+        for value, lo, hi in zip(u.tolist(), low, high):
+            if not lo <= value <= hi:
+                break
+        else:
             return u, False
         if not np.isfinite(u).all():
             raise ValueError(f"action must be finite (shape ({self._nv},)), got {u}")
@@ -253,21 +267,33 @@ class ManipulatorEnv(gym.Env[np.ndarray, np.ndarray]):
         return np.asarray(w, dtype=float)
 
     def _measure(self, x: np.ndarray) -> tuple[float, float, bool]:
-        """Distance to the goal, distance to X (0 inside) and whether `x` left the safety envelope."""
-        values = x.tolist()  # plain-Python floats: faster than numpy calls on a handful of joints
-        # d * d, not d ** 2: a huge but finite state overflows to inf instead of raising OverflowError.
-        distance = math.sqrt(sum((a - b) * (a - b) for a, b in zip(values, self._x_goal)))
-        # NaN fails every comparison, so a non-finite state never passes as inside.
-        if all(low <= value <= high for value, low, high in zip(values, *self._x_bounds)):
+        """Distance to the goal, distance to X (0 inside) and whether `x` left the safety envelope.
+
+        Plain-Python floats in `for` loops: for a handful of joints numpy's per-call overhead costs more
+        than the arithmetic, and a loop is cheaper than a generator expression.
+        """
+        values = x.tolist()
+        total = 0.0
+        for a, b in zip(values, self._x_goal):
+            d = a - b
+            total += d * d  # d * d, not d ** 2: a huge but finite state overflows to inf, never raises
+        distance = math.sqrt(total)
+        low, high = self._x_bounds
+        for a, lo, hi in zip(values, low, high):
+            if not lo <= a <= hi:  # NaN fails every comparison: a non-finite state is never inside
+                break
+        else:
             return distance, 0.0, False
         if not math.isfinite(distance):
             return distance, math.inf, True
-        low, high = self._x_bounds
-        violation = math.sqrt(
-            sum(
-                (lo - a) * (lo - a) if a < lo else (a - hi) * (a - hi) if a > hi else 0.0
-                for a, lo, hi in zip(values, low, high)
-            )
-        )
-        inside_envelope = all(lo <= a <= hi for a, lo, hi in zip(values, *self._envelope_bounds))
-        return distance, violation, not inside_envelope
+        total = 0.0
+        for a, lo, hi in zip(values, low, high):
+            if a < lo:
+                total += (lo - a) * (lo - a)
+            elif a > hi:
+                total += (a - hi) * (a - hi)
+        low, high = self._envelope_bounds
+        for a, lo, hi in zip(values, low, high):
+            if not lo <= a <= hi:
+                return distance, math.sqrt(total), True
+        return distance, math.sqrt(total), False
