@@ -20,6 +20,13 @@ pays for; the nominal loop is the harder test of the ratios.
 
     python -m benchmarks.trigger_overhead --robots two_link ur5 panda --out results/trigger_overhead
     etmpc speed --overhead --out results/trigger_overhead   # the same
+
+`--step-costs` measures instead what a step of the trigger environment costs against a step of its
+torque environment (`step_costs`): the hold step, and the solve step minus its solve, each over the torque
+step, with the rules' ratios evaluated (the default) and without (`observe_rules=False`). Targets: both
+at most 1.5x the torque step.
+
+    python -m benchmarks.trigger_overhead --step-costs --repeats 5 --out results/trigger_overhead
 """
 
 from __future__ import annotations
@@ -42,6 +49,9 @@ from etmpc_gym.robots import load_robot
 ROBOTS = ("two_link", "ur5", "panda")
 ANALYSIS_TARGET = 0.25
 CHECK_TARGET = 0.1
+STEP_TARGET = 1.5
+#: The trigger environments of `step_costs`: the default one, and one without the rules' ratios.
+STEP_VARIANTS = {"rules": {}, "no_rules": {"observe_rules": False}}
 
 
 def measure(
@@ -133,6 +143,118 @@ def markdown(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def step_costs(
+    robot: str = "two_link", repeats: int = 3, episodes: int = 20, period: int = 5, seed: int = 0
+) -> dict[str, Any]:
+    """The wall time of trigger steps against torque steps, interleaved, per round and over the rounds.
+
+    Every round runs `episodes` episodes of `4 period` steps of each trigger environment of
+    `STEP_VARIANTS` (unwrapped, nominal), recomputing every `period` steps and holding in between, as
+    a periodic agent does (so a hold follows holds, as it mostly does under a trigger), and after each of
+    them the same inputs on the plain torque environment (unwrapped): the same states, the same load.
+    Per round: the median torque step, hold step, and solve step minus its own solve
+    (`info["solve_time"]`); the ratios are those per round, reported as their median and range.
+
+    Args:
+        robot: Robot name.
+        repeats: Rounds.
+        episodes: Episodes per round and variant.
+        period: Steps between two solves (>= 2).
+        seed: Seed of the resets.
+
+    Returns:
+        `torque` (us), and per variant `hold`, `solve_overhead` (us) and `hold_over_torque`,
+        `overhead_over_torque`, each with its `_range` over the rounds, and the `_ok` of the target.
+    """
+    if repeats < 1 or episodes < 1 or period < 2:
+        raise ValueError("repeats and episodes must be >= 1, period >= 2")
+    torque_env = gym.make("etmpc_gym/ManipulatorTrigger-v0", robot=robot).unwrapped.torque_env
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", GuaranteeWarning)
+        envs = {
+            name: gym.make("etmpc_gym/ManipulatorTrigger-v0", robot=robot, **kwargs).unwrapped
+            for name, kwargs in STEP_VARIANTS.items()
+        }
+    actions = [int(k % period == 0) for k in range(4 * period)]
+    rounds: dict[str, Any] = {"torque": [], **{name: {"hold": [], "solve_overhead": []} for name in envs}}
+    for _ in range(repeats):
+        torque: list[float] = []
+        times: dict[str, dict[str, list[float]]] = {n: {"hold": [], "solve_overhead": []} for n in envs}
+        for episode in range(episodes):
+            for name, env in envs.items():
+                inputs = _trigger_episode(env, actions, seed + episode, times[name])
+                torque += _torque_episode(torque_env, inputs, seed + episode)
+        rounds["torque"].append(float(np.median(torque)))
+        for name in envs:
+            for key in ("hold", "solve_overhead"):
+                rounds[name][key].append(float(np.median(times[name][key])))
+    torque_rounds = np.array(rounds["torque"])
+    out: dict[str, Any] = {"robot": robot, "period": period, "repeats": repeats}
+    out["torque"] = 1e6 * float(np.median(torque_rounds))
+    out["torque_range"] = (1e6 * float(torque_rounds.min()), 1e6 * float(torque_rounds.max()))
+    for name in envs:
+        row: dict[str, Any] = {}
+        for key, ratio in (("hold", "hold_over_torque"), ("solve_overhead", "overhead_over_torque")):
+            values = np.array(rounds[name][key])
+            ratios = values / torque_rounds
+            row[key] = 1e6 * float(np.median(values))
+            row[ratio] = float(np.median(ratios))
+            row[ratio + "_range"] = (float(ratios.min()), float(ratios.max()))
+            row[ratio + "_ok"] = row[ratio] <= STEP_TARGET
+        out[name] = row
+    return out
+
+
+def _trigger_episode(env: Any, actions: list[int], seed: int, times: dict[str, list[float]]) -> list:
+    """One episode of `actions`; appends the hold and solve-overhead times; returns the applied inputs."""
+    env.reset(seed=seed)
+    inputs = []
+    for action in actions:
+        start = time.perf_counter()
+        _, _, terminated, truncated, info = env.step(action)
+        elapsed = time.perf_counter() - start
+        if info["solved"]:
+            times["solve_overhead"].append(elapsed - info["solve_time"])
+        else:
+            times["hold"].append(elapsed)
+        inputs.append(info["applied_input"].copy())
+        if terminated or truncated:
+            break
+    return inputs
+
+
+def _torque_episode(env: Any, inputs: list, seed: int) -> list[float]:
+    """The same inputs on the torque environment: the wall time of each step."""
+    env.reset(seed=seed)
+    times = []
+    for u in inputs:
+        start = time.perf_counter()
+        env.step(u)
+        times.append(time.perf_counter() - start)
+    return times
+
+
+def step_markdown(result: dict[str, Any]) -> str:
+    """The table of `step_costs`: medians in microseconds, ratios with their range over the rounds."""
+    lo, hi = result["torque_range"]
+    lines = [
+        f"torque step of `{result['robot']}`: {result['torque']:.1f} us (rounds {lo:.1f}-{hi:.1f}); "
+        f"a solve every {result['period']} steps; median (range) of {result['repeats']} rounds",
+        "",
+        "| variant | hold (us) | hold / torque | solve step - solve (us) | (solve step - solve) / torque |",
+        "|---|---|---|---|---|",
+    ]
+    for name in STEP_VARIANTS:
+        r = result[name]
+        cells = []
+        for key, ratio in (("hold", "hold_over_torque"), ("solve_overhead", "overhead_over_torque")):
+            a, b = r[ratio + "_range"]
+            verdict = "PASS" if r[ratio + "_ok"] else "FAIL"
+            cells += [f"{r[key]:.1f}", f"{r[ratio]:.2f} ({a:.2f}-{b:.2f}) {verdict}"]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
 QUICK = {"robots": ["two_link"], "steps": 40, "horizon": 10}
 
 
@@ -172,13 +294,38 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--seed", type=int, default=0, help="seed of the disturbance")
     parser.add_argument("--quick", action="store_true", help="two_link, 40 steps, horizon 10")
     parser.add_argument("--out", type=Path, default=Path("results/trigger_overhead"))
+    parser.add_argument(
+        "--step-costs",
+        action="store_true",
+        help=f"the trigger steps against the torque step instead (target <= {STEP_TARGET}x; first robot)",
+    )
+    parser.add_argument("--episodes", type=int, default=20, help="--step-costs: episodes per round")
     args = parser.parse_args(argv)
+    if args.step_costs:
+        return _run_step_costs(args, parser)
     if args.quick:
         args.robots, args.steps, args.horizon = QUICK["robots"], QUICK["steps"], QUICK["horizon"]
     try:
         return run(args.robots, args.steps, args.repeats, args.horizon, args.seed, args.out)
     except ValueError as error:
         parser.error(str(error))
+
+
+def _run_step_costs(args: argparse.Namespace, parser: argparse.ArgumentParser) -> dict:
+    """`--step-costs`: print the table, write `trigger_steps.json` and `.md`."""
+    robot = QUICK["robots"][0] if args.quick else args.robots[0]
+    episodes = 2 if args.quick else args.episodes
+    try:
+        result = step_costs(robot, args.repeats, episodes, seed=args.seed)
+    except ValueError as error:
+        parser.error(str(error))
+    text = step_markdown(result)
+    print(text)
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "trigger_steps.json").write_text(json.dumps(result, indent=2))
+    (args.out / "trigger_steps.md").write_text(text)
+    print(f"wrote {args.out / 'trigger_steps.json'}, trigger_steps.md")
+    return result
 
 
 if __name__ == "__main__":

@@ -84,6 +84,16 @@ class RuleMonitor:
         self.bounds: Any = None
         self.restart(None)
 
+    @property
+    def x_goal(self) -> np.ndarray:
+        """The state the rules measure against (the goal, or the reference's current point)."""
+        return self._x_goal
+
+    @x_goal.setter
+    def x_goal(self, value: np.ndarray) -> None:
+        self._x_goal = value
+        self.goal_values = np.asarray(value, dtype=float).tolist()  # for `math.dist` at every step
+
     def restart(self, bounds: Any) -> None:
         """Forget what was accumulated (a solve, or the start of an episode); `bounds` of the new plan."""
         self.bounds = bounds
@@ -133,14 +143,14 @@ class RuleMonitor:
             e: The prediction error `||x - xhat||`.
         """
         c = self.constants
-        term = distance(x, self.x_goal) ** c.omega
-        if m == 1:
+        term = math.dist(x.tolist(), self.goal_values) ** c.omega
+        first = m == 1
+        if first:
             self._first_term = term
         self._sum += term
         lhs_a = self.bounds.tail_cost_change(m, e)
         sum_a = c.alpha_cost * self._sum
         # (24b) compares with the same expression one step earlier; it does not apply at j = 0.
-        first = m == 1
         lhs_b = 0.0 if first else lhs_a - self._lhs_prev
         self._lhs_prev = lhs_a
         rhs_b = c.alpha_cost * self._first_term
@@ -179,7 +189,7 @@ class RuleMonitor:
             self._printed_terms[remaining] = terms
         printed = (c.L_F * remaining + c.L_E) * e + terms
         # L_Q(t) = lambda_min(Q) * integral of ||xhat - x_g||^2, by the rectangle rule on the sub-steps.
-        off_goal = distance(xhat, self.x_goal)
+        off_goal = math.dist(xhat.tolist(), self.goal_values)
         self._lq += c.lambda_min_Q * off_goal * off_goal * (elapsed - self._t_since_solve)
         self._t_since_solve = elapsed
         return float(lhs), self._lq, float(printed)

@@ -10,9 +10,11 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from etmpc_gym.envs.following import PlanFollowing
 from etmpc_gym.envs.holding import HoldPolicy
 from etmpc_gym.envs.manipulator import ManipulatorEnv
-from etmpc_gym.envs.rules import RuleMonitor, distance
+from etmpc_gym.envs.rules import RuleMonitor
+from etmpc_gym.envs.trigger_io import HOLD, RECOMPUTE, decode_action, observation, observation_layout
 from etmpc_gym.errors import GuaranteeWarning, warn
 from etmpc_gym.mpc.bounds import RULE_CONSTANTS, GlobalBounds, PlanAnalyzer
 from etmpc_gym.mpc.hold import (
@@ -25,12 +27,10 @@ from etmpc_gym.mpc.settings import MPCSettings
 
 __all__ = ["HOLD", "RECOMPUTE", "TriggerEnv", "make_trigger_env"]
 
-HOLD = 0
-RECOMPUTE = 1
 DEFAULT_SOLVE_PENALTY = 0.01
 
 
-class TriggerEnv(gym.Env[np.ndarray, np.int64]):
+class TriggerEnv(PlanFollowing, gym.Env[np.ndarray, np.int64]):
     """At every step the policy decides: recompute the NMPC from the measured state, or hold the plan.
 
     ## Description
@@ -186,23 +186,7 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
         nx, nu = env.robot.nx, env.robot.nu
         self.nx = nx
         self.action_space = spaces.Discrete(2)
-        names = (
-            "e",
-            "plan_age",
-            "distance",
-            "ratio_24a",
-            "ratio_24b",
-            "ratio_19",
-            "ratio_19_printed",
-            "in_terminal_set",
-            "candidate_feasible",
-            "cost_candidate",
-            "cost_plan",
-            "cost_since_solve",
-        )
-        self.observation_space = spaces.Box(-np.inf, np.inf, (2 * nx + len(names),), np.float64)
-        self.obs_slices: dict[str, Any] = {"x": slice(0, nx), "xhat": slice(nx, 2 * nx)}
-        self.obs_slices.update({name: 2 * nx + i for i, name in enumerate(names)})
+        self.observation_space, self.obs_slices = observation_layout(nx)
 
         s, terminal = self.mpc.settings, self.mpc.terminal
         if rule_constants == "plan":
@@ -249,8 +233,12 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
             env.dt,
             self.continuous,
         )
-        # The observation's buffer: `x`, `xhat`, then the scalars in `obs_slices` order.
-        self._obs = np.zeros(self.observation_space.shape)
+        # The step's `info` entries that never change.
+        self._static_info = {
+            "rule_constants": rule_constants,
+            "hold_mode": hold,
+            "dual_mode_invariant": self.dual_mode_invariant,
+        }
         self._reset_episode_state(env.state)
 
     # -- gymnasium API ------------------------------------------------------------------------------
@@ -268,59 +256,71 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         """Hold or recompute, apply one input, and evaluate the triggering rules for the next decision."""
-        recompute = self._decode(action)
+        recompute = decode_action(action)
         x = self._x
         forced = self._must_solve()
-        solved, failed, recovered, solve_time, status = False, False, False, 0.0, "held"
-        check_time = 0.0
+        solved, failed, recovered, solve_time, status, check_time = False, False, False, 0.0, "held", 0.0
         if recompute or forced:
             solved = True
-            plan = self.mpc.solve(x, shift=self._age if self._plan is not None else 1)
-            status = plan.status
-            self.n_solves += 1
-            if not plan.success:
-                failed = True
-                if self._plan is None or self._age >= self.horizon:  # nothing left to hold: recover
-                    solve_time += plan.wall_time
-                    plan = self.mpc.solve(x, warm_start=False, relaxed=True)
-                    recovered = plan.success
-            solve_time += plan.wall_time
-            if plan.success:
-                start = time.perf_counter()
-                self._adopt(plan, x)
-                check_time += time.perf_counter() - start
+            failed, recovered, solve_time, status, check_time = self._solve(x)
         u, source = self._input(x, solved and (recovered or not failed))
         if recovered:
             source = "recovery"
         self._last_failed = failed
-        x_next, cost_reward, terminated, truncated, info = self.torque_env.step(u)
-        self._cost_since_solve += self.torque_env.stage_cost  # L(x, u) of the input applied
+        torque = self.torque_env
+        x_next, cost_reward, terminated, truncated, info = torque.step(u)
+        self._cost_since_solve += torque.stage_cost  # L(x, u) of the input applied
         self._advance(x, u, x_next, source, info.get("substep_states"))
-        start = time.perf_counter()
-        self._update_check()
-        check_time += time.perf_counter() - start
+        if self.candidate is not None:
+            start = time.perf_counter()
+            self._update_check()
+            check_time += time.perf_counter() - start
         reward_solve = -self.solve_penalty * solved
+        timing = self.report_timing
         info.update(
-            solved=solved,
-            forced=bool(forced),
-            solve_failed=failed,
-            recovered=recovered,
-            solve_time=solve_time if self.report_timing else 0.0,
-            check_time=check_time if self.report_timing else 0.0,
-            solver_status=status,
-            n_solves=self.n_solves,
-            plan_age=self._age,
-            prediction_error=self._e,
-            reward_cost=cost_reward,
-            reward_solve=reward_solve,
-            applied_input=u,
-            hold_source=source,
-            rule_constants=self.rule_constants,
-            hold_mode=self.hold_mode,
-            dual_mode_invariant=self.dual_mode_invariant,
-            **self.rules.info,
+            {
+                "solved": solved,
+                "forced": forced,
+                "solve_failed": failed,
+                "recovered": recovered,
+                "solve_time": solve_time if timing else 0.0,
+                "check_time": check_time if timing else 0.0,
+                "solver_status": status,
+                "n_solves": self.n_solves,
+                "plan_age": self._age,
+                "prediction_error": self._e,
+                "reward_cost": cost_reward,
+                "reward_solve": reward_solve,
+                "applied_input": u,
+                "hold_source": source,
+                **self._static_info,
+                **self.rules.info,
+            }
         )
         return self._observation(), cost_reward + reward_solve, terminated, truncated, info
+
+    def _solve(self, x: np.ndarray) -> tuple[bool, bool, float, str, float]:
+        """Solve from `x` (and recover if nothing is left to hold); adopt a successful plan.
+
+        Returns:
+            Whether the OCP's solve failed, whether the recovery problem was solved instead, the wall
+            time of the solves, the OCP's solver status, and the wall time of adopting the plan.
+        """
+        plan = self.mpc.solve(x, shift=self._age if self._plan is not None else 1)
+        status, failed, recovered, solve_time, check_time = plan.status, False, False, 0.0, 0.0
+        self.n_solves += 1
+        if not plan.success:
+            failed = True
+            if self._plan is None or self._age >= self.horizon:  # nothing left to hold: recover
+                solve_time += plan.wall_time
+                plan = self.mpc.solve(x, warm_start=False, relaxed=True)
+                recovered = plan.success
+        solve_time += plan.wall_time
+        if plan.success:
+            start = time.perf_counter()
+            self._adopt(plan, x)
+            check_time = time.perf_counter() - start
+        return failed, recovered, solve_time, status, check_time
 
     def render(self) -> np.ndarray | None:
         """Render the torque environment."""
@@ -338,146 +338,20 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
             "instead (e.g. pass a factory such as `lambda: gym.make(env_id, **kwargs)` to a vectorised env)"
         )
 
-    def _decode(self, action: Any) -> bool:
-        if type(action) in (int, np.int64) and action in (HOLD, RECOMPUTE):  # the usual case, fast
-            return bool(action == RECOMPUTE)
-        value = np.asarray(action) if action is not None and not isinstance(action, str | bytes) else None
-        if value is None or value.dtype.kind not in "biuf":
-            raise ValueError(f"action must be 0 (hold) or 1 (recompute), got {action!r}")
-        if value.size != 1 or not np.isfinite(value).all() or float(value.ravel()[0]) not in (0.0, 1.0):
-            raise ValueError(f"action must be 0 (hold) or 1 (recompute), got {action!r}")
-        return bool(value.ravel()[0] == RECOMPUTE)
-
-    def _reset_episode_state(self, x: np.ndarray) -> None:
-        self._x = np.array(x, dtype=float)
-        self._in_phi = self.in_terminal_set(self._x)  # of the current state, read several times a step
-        self._plan = None
-        self._bounds: Any = self._global_bounds
-        self._gains = self._zero_gains
-        self._xhat = [self._x.copy()]
-        self._xhat_local: np.ndarray | None = None
-        self._age = 0
-        self._e = 0.0
-        self._cost_since_solve = 0.0
-        self._reference_cost = 0.0
-        self.rules.restart(self._global_bounds)
-        self._check = (0.0, 0.0)
-        self._last_failed = False
-        self.n_solves = 0
-
-    def in_terminal_set(self, x: np.ndarray) -> bool:
-        """Whether `x` is in `Phi = {V(x) <= alpha}` (where `h(x)` is in U and the decrease holds)."""
-        terminal = self.mpc.terminal
-        dx = x - terminal.x_goal  # `terminal.V` without its batch and conversion checks: once a step
-        return bool(dx @ terminal.P @ dx <= terminal.alpha)
-
-    def _must_solve(self) -> bool:
-        if self._last_failed:
-            return True
-        if self._plan is None or self._age >= self.horizon:
-            # No plan left (first step, local-control holds, exhaustion): dual mode's h needs none in Phi.
-            return not (self.dual_mode and self._in_phi)
-        return False
-
-    def _adopt(self, plan: Plan, x: np.ndarray) -> None:
-        """Store a new plan, its nominal prediction with the plant's own map, its bounds and gains.
-
-        The prediction is the plant's nominal map (RK4 with the plant's sub-steps) applied to the plan
-        from `x`, in one compiled call (`RobustNMPC.nominal_rollout`) rather than `N` Python plant steps:
-        it agrees with `Plant.nominal_step` to round-off, so in the nominal case `e` is below 1e-12
-        (measured: about 1e-15), not bitwise 0. The solver's own states `plan.x` would not do: they meet
-        the dynamics only to the solver's tolerance.
-        """
-        self._plan = plan
-        self._xhat = self.mpc.nominal_rollout(x, plan.u, substeps=self.torque_env.plant.substeps)
-        self._xhat_local = None
-        if self.analyzer is not None:
-            analysis = self.analyzer.analyse(plan.x, plan.u, feedback=self.hold_mode == "feedback")
-            if self.rule_constants == "plan" and self.observe_rules:
-                self._bounds = analysis
-            self._gains = analysis.gains if self.hold_mode == "feedback" else self._zero_gains
-        if self.mpc.ancillary is not None:  # tightening="feedback": the tube's feedback on every plan input
-            self._gains = self.mpc.ancillary_gains(self._xhat, plan.u)
-        self._reference_cost = float(plan.cost) if math.isfinite(plan.cost) else 0.0
-        self._age = 0
-        self._e = 0.0
-        self._cost_since_solve = 0.0
-        self.rules.restart(self._bounds)
-
-    def _input(self, x: np.ndarray, fresh: bool) -> tuple[np.ndarray, str]:
-        """The input of this step and where it comes from."""
-        if self.dual_mode and not fresh and self._in_phi:
-            if self._plan is not None:  # the local controller takes over; leaving Phi forces a solve
-                # Its candidate from x (checked for this decision) becomes the reference cost, as a
-                # solve's J* would be: the decrease is demanded along the local controller from here.
-                self._plan = None
-                cost = self._check[1] if self.candidate is not None else 0.0
-                self._reference_cost = cost if math.isfinite(cost) else 0.0
-                self._cost_since_solve = 0.0
-            return self.mpc.local_control(x), "local"
-        if self._plan is not None and self._age < self.horizon:
-            u = self._plan.u[self._age]
-            if fresh:
-                return u, "solve"
-            m = self._age
-            return self.holding.held(x, u, self._xhat[m], self._gains[m])
-        return self.holding.without_plan(x, self._in_phi), "fallback"
-
-    def _advance(
-        self, x: np.ndarray, u: np.ndarray, x_next: np.ndarray, source: str, substates: np.ndarray | None
-    ) -> None:
-        """Update the plan age, the prediction error and the triggering rules after a step."""
-        following = source in ("solve", "recovery", "plan", "feedback")
-        if following and self.continuous and substates is not None and self.observe_rules:
-            m, plant = self._age, self.torque_env.plant
-            self.rules.monitor_substeps(plant.rk4, self._plan.u[m], self._xhat[m], m, substates)
-        self._x = np.array(x_next, dtype=float)
-        self._in_phi = self.in_terminal_set(self._x)
-        if not following:
-            if source == "local":  # the local controller's one-step prediction
-                self._xhat_local = self.torque_env.plant.nominal_step(x, u)
-                self._e = distance(self._x, self._xhat_local)
-            else:
-                self._xhat_local, self._e = None, 0.0
-            self.rules.clear()
-            return
-        self._age += 1
-        self._e = distance(self._x, self._xhat[self._age])
-        if self.observe_rules:
-            self.rules.after_step(self._age, self._x, self._xhat[self._age], self._e)
-
-    def _update_check(self) -> None:
-        """The candidate check for the next decision (with `cost_check=True`)."""
-        if self.candidate is None:
-            return
-        n = self.horizon
-        local = (self.dual_mode and self._in_phi) or self._plan is None or self._age >= n
-        m = n if local else self._age  # from plan index m on; m = N: the hold applies h throughout
-        plan = None if local else (self._plan.u, np.asarray(self._xhat), self._gains)
-        result = self.candidate(self._x, *self.holding.candidate(plan, m, *self._local_reference()))
-        self._check = (float(result.feasible), result.cost)
-
-    def _local_reference(self) -> tuple[np.ndarray, np.ndarray]:
-        """The local controller's reference in the candidate: the goal state and input."""
-        return self.rules.x_goal, self.mpc.cost.u_goal
-
     def _observation(self) -> np.ndarray:
-        x, nx, rules = self._x, self.nx, self.rules
+        x, rules = self._x_values, self.rules
         if self._plan is not None and self._age <= self.horizon:
-            xhat = self._xhat[self._age]
-        elif self._xhat_local is not None:
-            xhat = self._xhat_local
+            xhat = self._xhat_values[self._age]
+        elif self._xhat_local_values is not None:
+            xhat = self._xhat_local_values
         else:
             xhat = x
         checked = self.candidate is not None
         feasible, cost_candidate = self._check
-        obs = self._obs
-        obs[:nx] = x
-        obs[nx : 2 * nx] = xhat
-        obs[2 * nx :] = (
+        scalars = [
             self._e,
             self._age / self.horizon,
-            distance(x, self.rules.x_goal),
+            math.dist(x, rules.goal_values),
             rules.ratio_a,
             rules.ratio_b,
             rules.ratio_19,
@@ -487,8 +361,8 @@ class TriggerEnv(gym.Env[np.ndarray, np.int64]):
             cost_candidate,
             self._reference_cost if checked else 0.0,
             self._cost_since_solve if checked else 0.0,
-        )
-        return obs.copy()
+        ]
+        return observation(x, xhat, scalars)
 
 
 def make_trigger_env(

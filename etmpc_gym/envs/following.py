@@ -1,0 +1,180 @@
+"""The plan bookkeeping of a trigger environment: the plan being followed and what a step does to it.
+
+`TriggerEnv` (`etmpc_gym.envs.trigger`, whose class docstring is the spec) inherits it: `PlanFollowing`
+keeps the stored plan, its nominal prediction `xhat` (the plant's own map, one compiled rollout), its
+age `m`, the hold gains and the rules' bounds of the plan, the prediction error `e` and the cost since the
+solve; it adopts a new plan, chooses the input of a step (the plan's, the hold law's, the local
+controller's or the fallback's) and advances the prediction and the rules after the step.
+
+The state lives on the environment itself (`_plan`, `_xhat`, `_age`, `_gains`, `_x`, ...): the step reads
+it several times, and tools that inspect a running environment read it too.
+
+Per step it works on plain-Python floats where it can (`x` and `xhat` are kept as lists next to their
+arrays): for a few joints numpy's per-call overhead costs more than the arithmetic.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from etmpc_gym.mpc.nmpc import Plan
+
+__all__ = ["FOLLOWING_SOURCES", "PlanFollowing"]
+
+#: The inputs that follow the stored plan (its prediction error and rules apply).
+FOLLOWING_SOURCES = frozenset(("solve", "recovery", "plan", "feedback"))
+
+
+class PlanFollowing:
+    """The plan bookkeeping of `TriggerEnv` (a mixin: it works on the environment's own attributes).
+
+    It expects the attributes `TriggerEnv.__init__` sets: `mpc`, `horizon`, `torque_env`, `continuous`,
+    `dual_mode`, `hold_mode`, `rule_constants`, `observe_rules`, `analyzer`, `candidate`, `holding`,
+    `rules`, `_global_bounds` and `_zero_gains`.
+    """
+
+    mpc: Any
+    horizon: int
+    torque_env: Any
+    continuous: bool
+    dual_mode: bool
+    hold_mode: str
+    rule_constants: str
+    observe_rules: bool
+    analyzer: Any
+    candidate: Any
+    holding: Any
+    rules: Any
+    _global_bounds: Any
+    _zero_gains: np.ndarray
+
+    def _reset_episode_state(self, x: np.ndarray) -> None:
+        self._x = np.array(x, dtype=float)
+        self._x_values = self._x.tolist()
+        self._in_phi = self.in_terminal_set(self._x)  # of the current state, read several times a step
+        self._plan = None
+        self._bounds: Any = self._global_bounds
+        self._gains = self._zero_gains
+        self._set_prediction(self._x[None].copy())
+        self._xhat_local: np.ndarray | None = None
+        self._xhat_local_values: list[float] | None = None
+        self._age = 0
+        self._e = 0.0
+        self._cost_since_solve = 0.0
+        self._reference_cost = 0.0
+        self.rules.restart(self._global_bounds)
+        self._check = (0.0, 0.0)
+        self._last_failed = False
+        self.n_solves = 0
+
+    def _set_prediction(self, xhat: np.ndarray) -> None:
+        """The plan's nominal states `xhat` `(N + 1, nx)`, also as lists of floats for the step's math."""
+        self._xhat = xhat
+        self._xhat_values = xhat.tolist()
+
+    def in_terminal_set(self, x: np.ndarray) -> bool:
+        """Whether `x` is in `Phi = {V(x) <= alpha}` (where `h(x)` is in U and the decrease holds)."""
+        terminal = self.mpc.terminal
+        dx = x - terminal.x_goal  # `terminal.V` without its batch and conversion checks: once a step
+        return bool(dx.dot(terminal.P).dot(dx) <= terminal.alpha)  # methods: cheaper than `@` here
+
+    def _must_solve(self) -> bool:
+        if self._last_failed:
+            return True
+        if self._plan is None or self._age >= self.horizon:
+            # No plan left (first step, local-control holds, exhaustion): dual mode's h needs none in Phi.
+            return not (self.dual_mode and self._in_phi)
+        return False
+
+    def _adopt(self, plan: Plan, x: np.ndarray) -> None:
+        """Store a new plan, its nominal prediction with the plant's own map, its bounds and gains.
+
+        The prediction is the plant's nominal map (RK4 with the plant's sub-steps) applied to the plan
+        from `x`, in one compiled call (`RobustNMPC.nominal_rollout`) rather than `N` Python plant steps:
+        it agrees with `Plant.nominal_step` to round-off, so in the nominal case `e` is below 1e-12
+        (measured: about 1e-15), not bitwise 0. The solver's own states `plan.x` would not do: they meet
+        the dynamics only to the solver's tolerance.
+        """
+        self._plan = plan
+        self._set_prediction(self.mpc.nominal_rollout(x, plan.u, substeps=self.torque_env.plant.substeps))
+        self._xhat_local = self._xhat_local_values = None
+        if self.analyzer is not None:
+            analysis = self.analyzer.analyse(plan.x, plan.u, feedback=self.hold_mode == "feedback")
+            if self.rule_constants == "plan" and self.observe_rules:
+                self._bounds = analysis
+            self._gains = analysis.gains if self.hold_mode == "feedback" else self._zero_gains
+        if self.mpc.ancillary is not None:  # tightening="feedback": the tube's feedback on every plan input
+            self._gains = self.mpc.ancillary_gains(self._xhat, plan.u)
+        self._reference_cost = float(plan.cost) if math.isfinite(plan.cost) else 0.0
+        self._age = 0
+        self._e = 0.0
+        self._cost_since_solve = 0.0
+        self.rules.restart(self._bounds)
+
+    def _input(self, x: np.ndarray, fresh: bool) -> tuple[np.ndarray, str]:
+        """The input of this step and where it comes from."""
+        if self.dual_mode and not fresh and self._in_phi:
+            if self._plan is not None:  # the local controller takes over; leaving Phi forces a solve
+                # Its candidate from x (checked for this decision) becomes the reference cost, as a
+                # solve's J* would be: the decrease is demanded along the local controller from here.
+                self._plan = None
+                cost = self._check[1] if self.candidate is not None else 0.0
+                self._reference_cost = cost if math.isfinite(cost) else 0.0
+                self._cost_since_solve = 0.0
+            return self.mpc.local_control(x), "local"
+        m = self._age
+        if self._plan is not None and m < self.horizon:
+            u = self._plan.u[m]
+            if fresh:
+                return u, "solve"
+            if not self.holding.feedback:  # the open-loop hold: no views of the prediction and gains
+                return u, "plan"
+            return self.holding.held(x, u, self._xhat[m], self._gains[m])
+        return self.holding.without_plan(x, self._in_phi), "fallback"
+
+    def _advance(
+        self, x: np.ndarray, u: np.ndarray, x_next: np.ndarray, source: str, substates: np.ndarray | None
+    ) -> None:
+        """Update the plan age, the prediction error and the triggering rules after a step.
+
+        `x_next` is the torque environment's own copy of its state: kept as is, not copied again.
+        """
+        following = source in FOLLOWING_SOURCES
+        if following and self.continuous and substates is not None and self.observe_rules:
+            m, plant = self._age, self.torque_env.plant
+            self.rules.monitor_substeps(plant.rk4, self._plan.u[m], self._xhat[m], m, substates)
+        self._x = x_next = np.asarray(x_next, dtype=float)
+        self._x_values = values = x_next.tolist()
+        self._in_phi = self.in_terminal_set(x_next)
+        if not following:
+            if source == "local":  # the local controller's one-step prediction
+                self._xhat_local = self.torque_env.plant.nominal_step(x, u)
+                self._xhat_local_values = self._xhat_local.tolist()
+                self._e = math.dist(values, self._xhat_local_values)
+            else:
+                self._xhat_local = self._xhat_local_values = None
+                self._e = 0.0
+            self.rules.clear()
+            return
+        m = self._age = self._age + 1
+        self._e = math.dist(values, self._xhat_values[m])
+        if self.observe_rules:
+            self.rules.after_step(m, x_next, self._xhat[m], self._e)
+
+    def _update_check(self) -> None:
+        """The candidate check for the next decision (with `cost_check=True`)."""
+        if self.candidate is None:
+            return
+        n = self.horizon
+        local = (self.dual_mode and self._in_phi) or self._plan is None or self._age >= n
+        m = n if local else self._age  # from plan index m on; m = N: the hold applies h throughout
+        plan = None if local else (self._plan.u, np.asarray(self._xhat), self._gains)
+        result = self.candidate(self._x, *self.holding.candidate(plan, m, *self._local_reference()))
+        self._check = (float(result.feasible), result.cost)
+
+    def _local_reference(self) -> tuple[np.ndarray, np.ndarray]:
+        """The local controller's reference in the candidate: the goal state and input."""
+        return self.rules.x_goal, self.mpc.cost.u_goal
