@@ -134,3 +134,18 @@ def test_bad_time_model_and_substeps() -> None:
         Plant(model, 0.05, "discrete", substeps=4)
     with pytest.raises(ValueError, match="substeps must be an integer >= 1"):
         Plant(model, 0.05, "continuous", substeps=0)
+
+
+def test_rk4_with_a_zero_disturbance_is_the_nominal_step_and_keeps_no_state(robot) -> None:
+    # The nominal and the disturbed RK4 are two code paths sharing the stage buffers: with w = 0 they
+    # agree to round-off, and a step does not depend on the steps taken before it.
+    plant, fresh = Plant(robot.model, 0.05), Plant(robot.model, 0.05)
+    rng = np.random.default_rng(2)
+    states = [_random_state(robot, rng) for _ in range(10)]
+    for x, u in states:
+        nominal = plant.rk4(x, u, 0.05)
+        np.testing.assert_allclose(plant.rk4(x, u, 0.05, np.zeros(robot.nx)), nominal, rtol=1e-14, atol=1e-14)
+    x, u = states[0]
+    np.testing.assert_array_equal(plant.rk4(x, u, 0.05), fresh.rk4(x, u, 0.05))
+    w = rng.normal(size=robot.nx)
+    np.testing.assert_array_equal(plant.rk4(x, u, 0.01, w), fresh.rk4(x, u, 0.01, w))

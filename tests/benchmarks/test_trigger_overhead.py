@@ -25,3 +25,23 @@ def test_speed_runs_it_with_overhead(tmp_path) -> None:
 
     out = speed(["--overhead", "--quick", "--steps", "4", "--repeats", "1", "--out", str(tmp_path)])
     assert [r["loop"] for r in out["rows"]] == ["nominal", "uniform 0.01"]
+
+
+def test_step_costs_time_holds_and_solves_against_the_torque_step() -> None:
+    from benchmarks.trigger_overhead import STEP_VARIANTS, step_costs, step_markdown
+
+    result = step_costs("two_link", repeats=2, episodes=1, period=3)
+    assert result["torque"] > 0 and result["torque_range"][0] <= result["torque"] <= result["torque_range"][1]
+    for name in STEP_VARIANTS:
+        row = result[name]
+        assert row["hold"] > 0 and row["solve_overhead"] > 0
+        for ratio in ("hold_over_torque", "overhead_over_torque"):
+            low, high = row[ratio + "_range"]
+            assert 0 < low <= row[ratio] <= high
+            assert row[ratio + "_ok"] == (row[ratio] <= 1.5)
+    assert "hold / torque" in step_markdown(result)
+
+
+def test_main_with_step_costs_writes_its_table(tmp_path) -> None:
+    main(["--step-costs", "--quick", "--repeats", "1", "--out", str(tmp_path)])
+    assert "(solve step - solve) / torque" in (tmp_path / "trigger_steps.md").read_text()

@@ -254,3 +254,43 @@ def test_import_is_light() -> None:
     code = f"import sys, etmpc_gym; print(any(m in sys.modules for m in {heavy}))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_every_float_action_form_gives_the_same_step() -> None:
+    # float64 and float32 arrays take the fast path; lists, ints, big-endian and strided arrays the
+    # generic one: all are the same torque.
+    env = gym.make("etmpc_gym/TwoLinkArm-v0").unwrapped
+    action = np.array([12.5, -3.0])  # exact in float32
+    forms = [
+        action,
+        action.astype(np.float32),
+        action.tolist(),
+        action.astype(">f8"),
+        np.array([[12.5, 0.0], [-3.0, 0.0]])[:, 0],
+        np.array([12, -3]) + np.array([0.5, 0.0]),
+    ]
+    results = []
+    for form in forms:
+        env.reset(seed=0)
+        obs, reward, *_, info = env.step(form)
+        results.append((obs, reward, info["action_clipped"]))
+    for obs, reward, clipped in results[1:]:
+        np.testing.assert_array_equal(obs, results[0][0])
+        assert reward == results[0][1] and clipped is False
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+def test_non_finite_action_is_refused_in_either_float_width(dtype: type, bad: float) -> None:
+    env = gym.make("etmpc_gym/TwoLinkArm-v0").unwrapped
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="finite"):
+        env.step(np.array([0.0, bad], dtype=dtype))
+
+
+@pytest.mark.parametrize("action", [np.zeros(3, np.float32), np.zeros((1, 2)), np.zeros((2, 1), np.float32)])
+def test_wrong_shape_is_refused_on_the_fast_path_too(action: np.ndarray) -> None:
+    env = gym.make("etmpc_gym/TwoLinkArm-v0").unwrapped
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=r"shape \(2,\)"):
+        env.step(action)
