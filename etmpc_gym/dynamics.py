@@ -90,7 +90,8 @@ class Plant:
         plain `for` loops: for a few joints numpy's per-call overhead (about 1 µs an operation here)
         costs more than the arithmetic and than `pin.aba` itself, and in Python 3.11 a loop is cheaper
         than a comprehension or a generator (each builds a function object). Measured on the 2-link
-        arm: the four `pin.aba` calls take 40 % of the step, numpy arithmetic would double it.
+        arm: the four `pin.aba` calls are about 40 % of the step's time; the same step with
+        comprehensions took 1.3x as long, with numpy arithmetic on the stage vectors 1.3-2x.
         """
         if w is None:  # the hot path of the discrete plant: no disturbance inside the step
             return self._rk4_nominal(x, u, h)
