@@ -15,7 +15,7 @@ import numpy as np
 
 from etmpc_gym.mpc.compiled import BufferedFunction, compiled_function
 
-__all__ = ["OUTPUTS", "PlanAnalyzer", "PlanBounds"]
+__all__ = ["OUTPUTS", "SCALAR_JACOBIAN_MAX_NX", "PlanAnalyzer", "PlanBounds"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -194,14 +194,18 @@ def _analysis_function(
     With `parametric`, three more inputs replace the constants: `X_ref (nx, N+1)`, `U_ref (nu, N)` (the
     stage cost's reference per stage) and `P (nx, nx)`.
 
-    The Jacobians are mapped MX calls (compact code through the small Jacobian of `f`); one step of the
-    backward passes is a flat SX function (scalar code) called `N` times, so the generated code stays small
-    on a 7-DoF arm.
+    The Jacobians are mapped calls of one stage's Jacobian: scalar (SX) code up to
+    `SCALAR_JACOBIAN_MAX_NX` states, compact MX code through the small Jacobian of `f` above; one step of
+    the backward passes is a flat SX function (scalar code) called `N` times, so the generated code stays
+    small on a 7-DoF arm.
     """
     nx, nu = step.numel_in(0), step.numel_in(1)
     x, u = ca.MX.sym("x", nx), ca.MX.sym("u", nu)
     x_next = step(x, u)
-    jac = ca.Function("plan_jac", [x, u], [ca.jacobian(x_next, x), ca.jacobian(x_next, u)]).map(n, "serial")
+    jac = ca.Function("plan_jac", [x, u], [ca.jacobian(x_next, x), ca.jacobian(x_next, u)])
+    if nx <= SCALAR_JACOBIAN_MAX_NX:
+        jac = jac.expand()
+    jac = jac.map(n, "serial")
     backward = _backward_step(nx, nu, Q, R, x_goal, u_goal, parametric)
     X, U = ca.MX.sym("X", nx, n + 1), ca.MX.sym("U", nu, n)
     A_all, B_all = jac(X[:, :n], U)
@@ -244,6 +248,11 @@ def _analysis_function(
     return ca.Function("etmpc_plan_analysis", [X, U], outputs, ["X", "U"], list(OUTPUTS))
 
 
+#: The largest state dimension whose stage Jacobian the analysis expands to scalar code. Measured, N = 20,
+#: compiled at -O1: on the 2-link arm (nx = 4) the analysis then takes 0.25-0.31x the time of the MX
+#: version (about 20 against 68 us) and compiles in under a second; on UR5 (nx = 12) 0.46-0.59x, but its
+#: scalar code takes about 45 s to compile, once per horizon and task, against 0.2 s.
+SCALAR_JACOBIAN_MAX_NX = 8
 #: Outputs of the analysis function: the open-loop costate and curvature norms (`m = 0..N`), the stage
 #: gradient norms (`0..N`), `||A_l||_F` (`0..N-1`), the same under the feedback hold, and the gains.
 OUTPUTS = (

@@ -160,3 +160,27 @@ def test_curvature_factor_is_validated(setup) -> None:
     mpc = setup[0]
     with pytest.raises(ValueError, match="curvature_factor"):
         PlanAnalyzer(mpc.f, 0.05, 3, mpc.cost.Q, mpc.cost.R, mpc.terminal.P, mpc.cost.x_goal, 0.5)
+
+
+def test_the_scalar_stage_jacobian_gives_the_compact_one_results(setup, monkeypatch) -> None:
+    import etmpc_gym.mpc.plan_bounds as plan_bounds
+
+    mpc, analyzer, _ = setup
+    assert mpc.robot.nx <= plan_bounds.SCALAR_JACOBIAN_MAX_NX  # the 2-link arm gets scalar code
+    plan = _plan(mpc, np.random.default_rng(7))
+    monkeypatch.setattr(plan_bounds, "SCALAR_JACOBIAN_MAX_NX", 0)  # force the compact MX code
+    compact = PlanAnalyzer(
+        mpc.f,
+        mpc.settings.dt,
+        plan.horizon,
+        mpc.cost.Q,
+        mpc.cost.R,
+        mpc.terminal.P,
+        mpc.cost.x_goal,
+        compile=False,
+        u_goal=mpc.cost.u_goal,
+    )
+    for feedback in (False, True):
+        a, b = analyzer.analyse(plan.x, plan.u, feedback), compact.analyse(plan.x, plan.u, feedback)
+        for name in ("sensitivity", "curvature", "A_norm", "grad_stage", "gains"):
+            np.testing.assert_allclose(getattr(a, name), getattr(b, name), rtol=1e-9, atol=1e-12)
