@@ -4,8 +4,9 @@
 that robot's reaching task under the uniform disturbance (`OUT/models/ALGO/ROBOT`, a model set), and then
 scores `learned:OUT/models/ALGO@feedback+dual` on every task like any other agent: the features read the
 current goal from the observation, so one model acts on the fixed, reaching and tracking tasks of its
-robot. A rerun reuses a model whose training settings are the same (its metadata), so the command that
-regenerates the scoreboard resumes where it stopped.
+robot. A rerun reuses a model trained for the same task set (its hash), robot and training protocol (the
+record `bench_training.json` in its run folder), so the command that regenerates the scoreboard resumes
+where it stopped.
 
 Training is seeded away from the benchmark's seeds (`TRAIN_SEED`, `EVAL_SEED`), so that no training or
 model-selection episode is one of the scored ones.
@@ -13,6 +14,7 @@ model-selection episode is one of the scored ones.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import time
@@ -25,10 +27,12 @@ from benchmarks.bench.tasks import BenchTask, TaskSet
 __all__ = [
     "HOLD_OPTIONS",
     "LEARNED_ALGOS",
+    "TRAINING_RECORD",
     "TRAIN_SEED",
     "bench_models",
     "model_fingerprint",
     "train_config",
+    "training_key",
     "training_task",
 ]
 
@@ -96,16 +100,41 @@ def _robots(taskset: TaskSet) -> list[str]:
     return list(dict.fromkeys(task.name.split("/")[0] for task in taskset.tasks))
 
 
-def _same_training(run: Path, config: Any) -> bool:
-    """Whether `run` holds a finished model trained with `config` (the same settings in its metadata)."""
-    from agents.learned.storage import METADATA, config_metadata
+#: The file in a model's run folder that records what it was trained for (`training_key`).
+TRAINING_RECORD = "bench_training.json"
 
-    meta_path = run / "final" / METADATA
-    if not meta_path.exists():
+
+def training_key(taskset: TaskSet, robot: str, config: Any) -> dict[str, Any]:
+    """What determines a benchmark model: the task set's hash, the robot and the training protocol.
+
+    A model is reused when its record equals this; settings of the NMPC that the task set leaves out (how
+    the OCP is solved, not its solution) do not force a retraining.
+    """
+    return json.loads(
+        json.dumps(
+            {
+                "task_set": taskset.content_hash(),
+                "robot": robot,
+                "algo": config.algo,
+                "timesteps": int(config.total_timesteps),
+                "solve_penalty": float(config.env_kwargs["solve_penalty"]),
+                "hold": HOLD_OPTIONS,
+                "seeds": [int(config.seed), int(config.eval_seed)],
+                "n_envs": int(config.n_envs),
+                "features": dataclasses.asdict(config.features),
+                "hyperparameters": config.hyperparameters(),
+            },
+            default=str,
+        )
+    )
+
+
+def _trained(run: Path, key: dict[str, Any]) -> bool:
+    """Whether `run` holds a finished model whose record is `key`."""
+    record = run / TRAINING_RECORD
+    if not (record.exists() and (run / "final" / "model.zip").exists()):
         return False
-    saved = json.loads(meta_path.read_text())
-    wanted = json.loads(json.dumps(config_metadata(config)))  # as JSON stores it (lists, not tuples)
-    return all(saved.get(key) == value for key, value in wanted.items())
+    return json.loads(record.read_text()) == key
 
 
 def bench_models(
@@ -146,12 +175,14 @@ def bench_models(
         for robot in robots:
             run = out / "models" / algo / robot
             config = configs[algo, robot]
-            if _same_training(run, config):
+            key = training_key(taskset, robot, config)
+            if _trained(run, key):
                 print(f"learned {algo} {robot}: reusing {run}", flush=True)
                 continue
             print(f"learned {algo} {robot}: training {timesteps} steps on {config.env_id}", flush=True)
             start = time.perf_counter()
             train(config, run)
+            (run / TRAINING_RECORD).write_text(json.dumps(key, indent=1))
             print(f"learned {algo} {robot}: trained in {time.perf_counter() - start:.0f} s", flush=True)
         specs.append(f"learned:{out / 'models' / algo}@{HOLD_OPTIONS}")
     return specs

@@ -10,7 +10,14 @@ import pytest
 pytest.importorskip("stable_baselines3")
 
 from benchmarks import bench
-from benchmarks.bench.learned import TRAIN_SEED, bench_models, model_fingerprint
+from benchmarks.bench.learned import (
+    TRAIN_SEED,
+    TRAINING_RECORD,
+    bench_models,
+    model_fingerprint,
+    train_config,
+    training_key,
+)
 from benchmarks.cli import main as cli
 
 #: The 2-link arm's fixed and reaching tasks, 2 seeds, 12 steps.
@@ -38,6 +45,11 @@ def test_one_model_per_robot_runs_on_every_task_and_a_rerun_reuses_it(tmp_path, 
     bench_models(MINI, out, ["ppo"], timesteps=128)
     assert "reusing" in capsys.readouterr().out and model.stat().st_mtime_ns == stamp
     assert model_fingerprint(out / "models" / "ppo") == fingerprint
+    record = json.loads((run / TRAINING_RECORD).read_text())
+    assert record == training_key(MINI, "two_link", train_config(MINI, "two_link", "ppo", 128, 1e-3))
+    assert record["task_set"] == MINI.content_hash()
+    other = training_key(MINI, "two_link", train_config(MINI, "two_link", "ppo", 128, 1e-2))
+    assert other != record  # another solve penalty is another model
     cells = [json.loads(p.read_text())["cell"] for p in (out / "cells").glob("*.json")]
     assert {c.get("model") for c in cells if c["agent"] == spec} == {fingerprint}
 
