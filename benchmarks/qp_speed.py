@@ -10,7 +10,12 @@ the warm median, its ratio to `qrqp` (full SQP) of the same round (median of the
 closed-loop cost's relative difference to `qrqp`'s.
 
 Variants: `qrqp` and `hpipm` (full SQP: sqpmethod, warm solves one step plus the convergence check),
-`qrqp_rti` and `hpipm_rti` (one Gauss-Newton step: one linearisation, one QP), `ipopt`.
+`qrqp_rti` and `hpipm_rti` (one Gauss-Newton step: one linearisation, one QP), `ipopt`. With more than
+one `--linearisations` (`MPCSettings.linearisation`: `stage`, the default, and `nlp`, CasADi's AD of the
+whole constraint vector) every variant runs with each, named `variant[linearisation]`, all interleaved;
+the rows then also give the ratio to the same variant with the first linearisation of the same round
+(`ratio_to_first`) and the closed-loop cost's relative difference to it. Every row has the variant's
+build time (`build_s`, `RobustNMPC.build_time`: the solvers, compiling included, on the current cache).
 
 The trigger steps (TwoLinkArmTrigger-v0, rounds interleaved like the solves): the median wall time of
 a torque step of the plain environment, of a hold step, and of a solve step, against the solve
@@ -37,6 +42,8 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "ipopt": {"backend": "ipopt"},
 }
 HORIZONS = (10, 20, 40, 80)
+#: `MPCSettings.linearisation` values measured by default.
+LINEARISATIONS = ("stage",)
 PERTURBATION = 0.01
 DT = 0.05
 
@@ -63,55 +70,96 @@ def _loop(mpc: Any, plant: Any, robot: Any, steps: int, noise: np.ndarray | None
 
 
 def compare(
-    robots: list[str], horizons: tuple[int, ...], variants: list[str], steps: int, repeats: int, seed: int = 0
+    robots: list[str],
+    horizons: tuple[int, ...],
+    variants: list[str],
+    steps: int,
+    repeats: int,
+    seed: int = 0,
+    linearisations: tuple[str, ...] = LINEARISATIONS,
 ) -> list[dict[str, Any]]:
-    """Closed loops of every variant, interleaved over `repeats` rounds; a row per robot, N, loop, variant."""
+    """Closed loops of every variant, interleaved over `repeats` rounds; a row per robot, N, loop, variant.
+
+    Args:
+        robots: Robot names.
+        horizons: Horizons `N`.
+        variants: Names of `VARIANTS`.
+        steps: Closed-loop steps.
+        repeats: Interleaved rounds.
+        seed: Seed of the perturbation.
+        linearisations: `MPCSettings.linearisation` values; each variant runs with each (labelled
+            `variant[linearisation]` when there are several).
+    """
     from etmpc_gym.dynamics import Plant
     from etmpc_gym.mpc.nmpc import RobustNMPC
     from etmpc_gym.robots import load_robot
 
+    labels = {
+        (v, lin): v if len(linearisations) == 1 else f"{v}[{lin}]" for lin in linearisations for v in variants
+    }
     rows = []
     for name in robots:
         robot = load_robot(name)
         plant = Plant(robot.model, DT)
         noise = np.random.default_rng(seed).uniform(-PERTURBATION, PERTURBATION, (steps, robot.nx))
         for n in horizons:
+            built = {}
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", GuaranteeWarning)
-                built = {v: RobustNMPC(robot, horizon=n, dt=DT, **VARIANTS[v]) for v in variants}
+                for (v, lin), label in labels.items():  # one build at a time (compiling takes memory)
+                    built[label] = RobustNMPC(robot, horizon=n, dt=DT, linearisation=lin, **VARIANTS[v])
             for loop, w in (("nominal", None), ("perturbed", noise)):
-                runs: dict[str, list[dict[str, Any]]] = {v: [] for v in variants}
+                runs: dict[str, list[dict[str, Any]]] = {label: [] for label in built}
                 for _ in range(repeats):
-                    for v in variants:
-                        runs[v].append(_loop(built[v], plant, robot, steps, w))
-                ref = runs.get("qrqp")
-                for v in variants:
-                    medians = np.array([r["median"] for r in runs[v]])
-                    row = {
-                        "robot": name,
-                        "horizon": n,
-                        "loop": loop,
-                        "variant": v,
-                        "median_ms": 1e3 * float(np.median(medians)),
-                        "spread_ms": (1e3 * float(medians.min()), 1e3 * float(medians.max())),
-                        "p95_ms": 1e3 * float(np.median([r["p95"] for r in runs[v]])),
-                        "cost": runs[v][0]["cost"],
-                        "failures": runs[v][0]["failures"],
-                    }
-                    if ref:
-                        ratios = medians / np.array([r["median"] for r in ref])
-                        row["ratio_to_qrqp"] = float(np.median(ratios))
-                        row["ratio_spread"] = (float(ratios.min()), float(ratios.max()))
-                        row["cost_rel_diff"] = abs(row["cost"] - ref[0]["cost"]) / abs(ref[0]["cost"])
+                    for label in built:
+                        runs[label].append(_loop(built[label], plant, robot, steps, w))
+                for (v, lin), label in labels.items():
+                    row = _row(runs, label, runs.get(labels.get(("qrqp", lin), "")))
+                    row.update(robot=name, horizon=n, loop=loop, variant=label, linearisation=lin)
+                    row["build_s"] = built[label].build_time
+                    first = labels[(v, linearisations[0])]
+                    if lin != linearisations[0]:
+                        ratios = _medians(runs[label]) / _medians(runs[first])
+                        row["ratio_to_first"] = float(np.median(ratios))
+                        row["ratio_to_first_spread"] = (float(ratios.min()), float(ratios.max()))
+                        row["cost_rel_diff_first"] = _relative(row["cost"], runs[first][0]["cost"])
                     rows.append(row)
                     print(_format(row), flush=True)
     return rows
 
 
+def _medians(runs: list[dict[str, Any]]) -> np.ndarray:
+    return np.array([r["median"] for r in runs])
+
+
+def _relative(value: float, reference: float) -> float:
+    return abs(value - reference) / abs(reference)
+
+
+def _row(
+    runs: dict[str, list[dict[str, Any]]], label: str, ref: list[dict[str, Any]] | None
+) -> dict[str, Any]:
+    """Medians over the rounds, the spread, and the ratios to the rounds of `ref` (`qrqp`) if measured."""
+    medians = _medians(runs[label])
+    row: dict[str, Any] = {
+        "median_ms": 1e3 * float(np.median(medians)),
+        "spread_ms": (1e3 * float(medians.min()), 1e3 * float(medians.max())),
+        "p95_ms": 1e3 * float(np.median([r["p95"] for r in runs[label]])),
+        "cost": runs[label][0]["cost"],
+        "failures": runs[label][0]["failures"],
+    }
+    if ref:
+        ratios = medians / _medians(ref)
+        row["ratio_to_qrqp"] = float(np.median(ratios))
+        row["ratio_spread"] = (float(ratios.min()), float(ratios.max()))
+        row["cost_rel_diff"] = _relative(row["cost"], ref[0]["cost"])
+    return row
+
+
 def _format(row: dict[str, Any]) -> str:
     ratio = row.get("ratio_to_qrqp")
     text = (
-        f"{row['robot']:9s} N={row['horizon']:<3d} {row['loop']:9s} {row['variant']:10s} "
+        f"{row['robot']:9s} N={row['horizon']:<3d} {row['loop']:9s} {row['variant']:16s} "
         f"warm median {row['median_ms']:7.3f} ms [{row['spread_ms'][0]:.3f}, {row['spread_ms'][1]:.3f}] "
         f"p95 {row['p95_ms']:7.3f} ms (p95/median {row['p95_ms'] / row['median_ms']:.2f})"
     )
@@ -120,6 +168,13 @@ def _format(row: dict[str, Any]) -> str:
             f"  x{ratio:.2f} of qrqp [{row['ratio_spread'][0]:.2f}, {row['ratio_spread'][1]:.2f}]"
             f"  cost rel diff {row['cost_rel_diff']:.1e}"
         )
+    if "ratio_to_first" in row:
+        low, high = row["ratio_to_first_spread"]
+        text += (
+            f"  x{row['ratio_to_first']:.2f} of the first linearisation [{low:.2f}, {high:.2f}]"
+            f"  cost rel diff {row['cost_rel_diff_first']:.1e}"
+        )
+    text += f"  build {row['build_s']:.1f} s"
     return text + (f"  failures {row['failures']}" if row["failures"] else "")
 
 

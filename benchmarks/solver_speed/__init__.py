@@ -1,8 +1,9 @@
 """Solver speed: build time, cold and warm solve time, and memory of the robust NMPC, against do-mpc.
 
 Per robot (`two_link`, `ur5`, `panda`) and backend (`sqp`: sqpmethod on compiled NLP functions, the
-default; `sqp_interpreted`: the same with `compile=False`; `ipopt`), with `horizon=20`, `dt=0.05` and
-the default settings otherwise:
+default; `sqp_interpreted`: the same with `compile=False`; `ipopt`; on request `sqp_nlp`: `sqp` with
+`linearisation="nlp"`, the reference of the stage-wise Jacobian), with `horizon=20`, `dt=0.05` and the
+default settings otherwise:
 
 - build time, first (empty cache) and cached (second process on the same cache): `build` is
   `mpc.build_time` (the solvers, compiling included), `construct` the whole `RobustNMPC(...)` call
@@ -46,6 +47,8 @@ CasADi `nlpsol` inside `make_step`).
     python -m benchmarks.solver_speed --robots two_link ur5 --backends sqp ipopt --steps 200
     python -m benchmarks.solver_speed --quick  # two_link, sqp, 80 steps, ~10 s
     python -m benchmarks.solver_speed --qp --robots two_link ur5 --horizons 20 80  # benchmarks.qp_speed
+    python -m benchmarks.solver_speed --qp --robots ur5 --horizons 20 --linearisations stage nlp
+    python -m benchmarks.solver_speed --robots ur5 panda --backends sqp sqp_nlp  # build time and memory
     python -m benchmarks.solver_speed --overhead    # benchmarks.trigger_overhead: plan analysis, cost check
 
 Targets (printed with PASS/FAIL; the warm medians are those of `sqp`, judged on the solver's own time,

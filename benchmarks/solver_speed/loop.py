@@ -26,6 +26,7 @@ from benchmarks.solver_speed.memory import TreeMemorySampler, peaks_mb, rss_mb
 
 __all__ = [
     "CONVERGED",
+    "DEFAULT_CONFIGS",
     "DT",
     "HORIZON",
     "ROBOTS",
@@ -43,7 +44,11 @@ SOLVER_CONFIGS: dict[str, dict[str, Any]] = {
     "sqp": {"backend": "sqp", "compile": True},
     "sqp_interpreted": {"backend": "sqp", "compile": False},
     "ipopt": {"backend": "ipopt"},
+    "sqp_nlp": {"backend": "sqp", "compile": True, "linearisation": "nlp"},
 }
+#: The configurations measured unless `--backends` says otherwise (`sqp_nlp` is the reference of the
+#: stage-wise linearisation, `MPCSettings.linearisation`).
+DEFAULT_CONFIGS = ("sqp", "sqp_interpreted", "ipopt")
 HORIZON = 20
 DT = 0.05
 CONVERGED = 1e-3

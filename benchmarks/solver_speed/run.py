@@ -11,7 +11,15 @@ from pathlib import Path
 from typing import Any
 
 from benchmarks.checks import output_dir
-from benchmarks.solver_speed.loop import DT, HORIZON, ROBOTS, SOLVER_CONFIGS, run_cell, run_dompc
+from benchmarks.solver_speed.loop import (
+    DEFAULT_CONFIGS,
+    DT,
+    HORIZON,
+    ROBOTS,
+    SOLVER_CONFIGS,
+    run_cell,
+    run_dompc,
+)
 from benchmarks.solver_speed.report import (
     HEADER,
     plot_warm_medians,
@@ -20,6 +28,7 @@ from benchmarks.solver_speed.report import (
     table_rows,
     targets,
 )
+from etmpc_gym.mpc.settings import LINEARISATIONS
 
 __all__ = ["QUICK_STEPS", "SLOW_CELLS", "main"]
 
@@ -42,9 +51,10 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--backends",
         nargs="+",
-        default=list(SOLVER_CONFIGS),
+        default=list(DEFAULT_CONFIGS),
         choices=list(SOLVER_CONFIGS),
-        help="solver configurations: sqp (compiled), sqp_interpreted, ipopt",
+        help="solver configurations: sqp (compiled), sqp_interpreted, ipopt (the default three), and sqp_nlp "
+        "(sqp with linearisation='nlp', CasADi's AD of the whole constraint vector)",
     )
     parser.add_argument(
         "--steps", type=int, default=None, help=f"closed-loop steps (default 150, {QUICK_STEPS} with --quick)"
@@ -72,6 +82,13 @@ def _parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--horizons", nargs="+", type=int, default=None, help="with --qp (10 20 40 80)")
     parser.add_argument("--repeats", type=int, default=3, help="with --qp: interleaved rounds (>= 3)")
+    parser.add_argument(
+        "--linearisations",
+        nargs="+",
+        default=None,
+        choices=list(LINEARISATIONS),
+        help="with --qp: MPCSettings.linearisation values, every variant with each, interleaved (stage)",
+    )
     return parser
 
 
@@ -190,9 +207,11 @@ def _run_qp(args: argparse.Namespace) -> dict:
     variants = [v for v in qp_speed.VARIANTS if v != "ipopt" or "ipopt" in args.backends]
     steps = args.steps if args.steps is not None else (QUICK_STEPS if args.quick else 150)
     start = time.perf_counter()
-    rows = qp_speed.compare(args.robots, horizons, variants, steps, args.repeats, args.seed)
+    linearisations = tuple(args.linearisations or qp_speed.LINEARISATIONS)
+    rows = qp_speed.compare(args.robots, horizons, variants, steps, args.repeats, args.seed, linearisations)
     trigger = qp_speed.trigger_costs(repeats=args.repeats)
-    results = {"steps": steps, "repeats": args.repeats, "rows": rows, "trigger_steps": trigger}
+    results = {"steps": steps, "repeats": args.repeats, "linearisations": list(linearisations), "rows": rows}
+    results["trigger_steps"] = trigger
     results["seconds"] = time.perf_counter() - start
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "qp_speed.json").write_text(json.dumps(results, indent=2))

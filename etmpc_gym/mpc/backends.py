@@ -71,7 +71,8 @@ class _RealTimeIteration(BufferedFunction):
     quadratic: `f(w + dw) = f(w) + grad f' dw + dw' H dw / 2`). The QP is embedded in the function
     (called on its work vectors, as `sqpmethod` calls it) and the whole step goes through one buffer call.
     Its `g` output is the linearised `g + jac g dw`; `solve` judges the step by it (finite, within the
-    bounds to `tol`) since the QP's own status does not reach the buffer.
+    bounds to `tol`) since the QP's own status does not reach the buffer. The linearisation is
+    `Transcription.linearisation` when given (the stage Jacobians), else CasADi's AD of the NLP.
     """
 
     def __init__(
@@ -82,41 +83,29 @@ class _RealTimeIteration(BufferedFunction):
         qp_options: dict[str, Any],
         compile: bool,
         tol: float,
+        linearisation: ca.Function | None = None,
     ) -> None:
-        w, f, g = nlp["x"], nlp["f"], nlp["g"]
+        w, g = nlp["x"], nlp["g"]
         parametric = "p" in nlp
         p = nlp["p"] if parametric else ca.MX.sym("p", 0)
-        jac = ca.jacobian(g, w)
-        if parametric:
-            linearise = ca.Function(
-                "nmpc_linearise_p",
-                [w, p],
-                [g, ca.gradient(f, w), jac, f],
-                ["w", "p"],
-                ["g", "grad_f", "jac_g", "f"],
-            )
-        else:
-            linearise = ca.Function(
-                "nmpc_linearise", [w], [g, ca.gradient(f, w), jac, f], ["w"], ["g", "grad_f", "jac_g", "f"]
-            )
+        if linearisation is None:
+            linearisation = _ad_linearisation(nlp, p)
         if compile:
             from etmpc_gym.mpc.compiled import compiled_function
 
-            linearise = compiled_function(linearise)
+            linearisation = compiled_function(linearisation)
+        jac_sparsity = linearisation.sparsity_out("jac_g_x")
         # A parametric NLP's Hessian is the function of p of `_gauss_newton_hessian` (the 2 P block).
         h_sparsity = hessian.sparsity_out(0) if parametric else hessian.sparsity()
-        qp = ca.conic("nmpc_rti_qp", qp_solver, {"h": h_sparsity, "a": jac.sparsity()}, qp_options)
+        qp = ca.conic("nmpc_rti_qp", qp_solver, {"h": h_sparsity, "a": jac_sparsity}, qp_options)
         names = ("x0", "lam_x0", "lam_g0", "lbx", "ubx", "lbg", "ubg") + (("p",) if parametric else ())
         n_w, n_g = int(w.numel()), int(g.numel())
         sizes = {"lam_g0": n_g, "lbg": n_g, "ubg": n_g, "p": int(p.numel())}
         args = {name: ca.MX.sym(name, sizes.get(name, n_w)) for name in names}
         w0 = args["x0"]
-        if parametric:
-            g0, grad, jac_value, f0 = linearise(w0, args["p"])
-            h_value = hessian(w0, args["p"], 1.0, ca.MX.zeros(n_g))
-        else:
-            g0, grad, jac_value, f0 = linearise(w0)
-            h_value = ca.MX(hessian)
+        p0 = args["p"] if parametric else ca.MX(0, 1)
+        f0, grad, g0, jac_value = linearisation(w0, p0)
+        h_value = hessian(w0, p0, 1.0, ca.MX.zeros(n_g)) if parametric else ca.MX(hessian)
         sol = qp(
             h=h_value,
             g=grad,
@@ -165,6 +154,14 @@ class _RealTimeIteration(BufferedFunction):
         return {"success": ok, "return_status": status, "iter_count": 1}, elapsed
 
 
+def _ad_linearisation(nlp: dict[str, Any], p: ca.MX) -> ca.Function:
+    """`(w, p) -> f, grad_f_x, g, jac_g_x` by CasADi's AD of the NLP (`MPCSettings.linearisation="nlp"`)."""
+    w, f, g = nlp["x"], nlp["f"], nlp["g"]
+    name = "nmpc_linearise_p" if "p" in nlp else "nmpc_linearise"
+    outputs = [f, ca.gradient(f, w), g, ca.jacobian(g, w)]
+    return ca.Function(name, [w, p], outputs, ["x", "p"], ["f", "grad_f_x", "g", "jac_g_x"])
+
+
 def make_rti(
     tr: Transcription, problem: OCPProblem, settings: MPCSettings, P: np.ndarray
 ) -> _RealTimeIteration:
@@ -179,6 +176,7 @@ def make_rti(
         qp_options(settings, problem.nx, problem.nu),
         settings.compile,
         10 * settings.tol,
+        tr.linearisation,
     )
 
 
@@ -223,6 +221,8 @@ def make_solver(
         "print_time": False,
         "error_on_fail": False,
     }
+    if tr.linearisation is not None:  # the stage Jacobians, instead of sqpmethod's AD of g
+        options["jac_fg"] = tr.linearisation
     if not fast:
         return _BufferedSolver(ca.nlpsol("nmpc_ls", "sqpmethod", nlp, options)), {}
     options["max_iter_ls"] = 0

@@ -14,6 +14,7 @@ __all__ = [
     "BACKENDS",
     "CONSTANTS_REGIONS",
     "DISTURBANCE_TARGETS",
+    "LINEARISATIONS",
     "QP_SOLVERS",
     "TERMINALS",
     "TIGHTENINGS",
@@ -28,6 +29,11 @@ BACKENDS = ("sqp", "ipopt")
 #: `N (nx + nu) + nx` variables; the reference) and `"hpipm"` (the interior-point solver of HPIPM on the
 #: stage structure `x_0, u_0, x_1, ...`, a Riccati recursion linear in `N`; shipped with CasADi).
 QP_SOLVERS = ("qrqp", "hpipm")
+#: How the `"sqp"` backend linearises the gaps `x_{k+1} - F(x_k, u_k)`: `"stage"` (the Jacobian of one
+#: RK4 stage, `etmpc_gym.mpc.transcription.stage_jacobian`, mapped over the horizon: the generated code
+#: holds it once; about 2.5x faster on a 6-7 DoF arm, same values) or `"nlp"` (CasADi's AD of the whole
+#: constraint vector; the reference).
+LINEARISATIONS = ("stage", "nlp")
 #: Terminal ingredients: `"set"` (cost V and constraint V <= alpha_v, the paper's (23d)), `"cost"` (V only),
 #: `"none"`.
 TERMINALS = ("set", "cost", "none")
@@ -63,6 +69,7 @@ class MPCSettings:
         qp_solver: One of `QP_SOLVERS` (`"sqp"` only; ignored by `"ipopt"`).
         tol: Convergence tolerance of the solver (> 0).
         max_iter: Iteration limit of a solve (>= 1).
+        linearisation: One of `LINEARISATIONS` (`"sqp"` only; `"ipopt"` takes CasADi's AD).
         real_time_iteration: Warm solves take a single Gauss-Newton SQP step, one linearisation and one
             QP, without a convergence check (`"sqp"` only); the first solve, and any whose step fails, is
             full.
@@ -107,6 +114,7 @@ class MPCSettings:
     qp_solver: str = "qrqp"
     tol: float = 1e-6
     max_iter: int = 50
+    linearisation: str = "stage"
     real_time_iteration: bool = False
     terminal: str = "set"
     robust: bool = True
@@ -142,6 +150,8 @@ class MPCSettings:
             raise ValueError(f"tol must be finite and > 0, got {self.tol!r}")
         if not (isinstance(self.max_iter, int | np.integer) and self.max_iter >= 1):
             raise ValueError(f"max_iter must be an integer >= 1, got {self.max_iter!r}")
+        if self.linearisation not in LINEARISATIONS:
+            raise ValueError(f"linearisation must be one of {LINEARISATIONS}, got {self.linearisation!r}")
         if self.real_time_iteration and self.backend != "sqp":
             raise ValueError("real_time_iteration needs backend='sqp'")
         if self.terminal not in TERMINALS:

@@ -12,6 +12,11 @@ with the variables interleaved `w = x_0, u_0, x_1, ..., x_N` and `x_0` fixed by 
 goal (constants of the NLP), or with `MPCSettings(parametric=True)` the runtime parameter
 `p = [x_ref(0..N), u_ref(0..N-1), vec(P)]` (`task_parameter`).
 
+The linearisation of the NLP (`Transcription.linearisation`: `f`, `grad f`, `g`, `jac g` at a point, the
+`nlp_jac_fg` of sqpmethod and the first half of a real-time iteration) comes, with the default
+`MPCSettings(linearisation="stage")`, from the Jacobian of one stage (`stage_jacobian`) mapped over the
+horizon and placed into the gap rows; with `"nlp"` from CasADi's AD of the whole constraint vector.
+
 `gauss_newton_hessian` is the constant Hessian of the quadratic cost (sqpmethod's `hess_lag`),
 `qp_options` the options of its QP solver (the stage structure for hpipm), `rollout_function` the compiled
 nominal rollout of a plan.
@@ -34,6 +39,7 @@ __all__ = [
     "gauss_newton_hessian",
     "qp_options",
     "rollout_function",
+    "stage_jacobian",
     "task_parameter",
     "transcribe",
 ]
@@ -52,6 +58,9 @@ class Transcription:
         n_g: Number of constraints (the gaps, then the terminal level when `terminal="set"`).
         bounds: `lbx`, `ubx`, `lbg`, `ubg` (and `p` when parametric), written into the solvers at every
             solve; the entries are updated in place by a goal or reference change.
+        linearisation: `(w, p) -> f, grad_f_x, g, jac_g_x`, sqpmethod's `nlp_jac_fg`, assembled from the
+            stage Jacobians (`MPCSettings.linearisation == "stage"`); `None` with `"nlp"`, where the
+            solvers take CasADi's AD of `g`.
     """
 
     nlp: dict[str, Any]
@@ -61,6 +70,7 @@ class Transcription:
     n_w: int
     n_g: int
     bounds: dict[str, np.ndarray]
+    linearisation: ca.Function | None = None
 
 
 def task_parameter(x_ref: np.ndarray, u_ref: np.ndarray, P: np.ndarray) -> np.ndarray:
@@ -146,7 +156,73 @@ def transcribe(
             np.tile(problem.x_goal, (n + 1, 1)), np.tile(problem.u_goal, (n, 1)), terminal.P
         )
     cost = ca.Function("J", [w, p], [objective])
-    return Transcription(nlp, cost, x_index, u_index, n_w, n_g, bounds)
+    linearisation = None
+    if s.linearisation == "stage":
+        gap_jac, gap_values = _gap_jacobian(stage_jacobian(problem.f, s.dt), xs, us, x_n, n_w)
+        values, jac_rows = [ca.vec(gap_values)], [gap_jac]
+        if s.terminal == "set":
+            values.append(terminal_value)
+            jac_rows.append(ca.jacobian(terminal_value, w))
+        linearisation = ca.Function(
+            "nmpc_jac_fg_p" if s.parametric else "nmpc_jac_fg",
+            [w, p],
+            [objective, ca.gradient(objective, w), ca.vertcat(*values), ca.vertcat(*jac_rows)],
+            ["x", "p"],
+            ["f", "grad_f_x", "g", "jac_g_x"],
+        )
+    return Transcription(nlp, cost, x_index, u_index, n_w, n_g, bounds, linearisation)
+
+
+def stage_jacobian(f: ca.Function, dt: float) -> ca.Function:
+    """`x, u -> F(x, u), [dF/dx, dF/du]`: the RK4 step of `compact_rk4_step(f, dt)` and its Jacobian.
+
+    Written as four calls of one SX function `z = (x, u) -> f(z), df/dz` and one SX function of the RK4
+    chain rule `dk_i/dz = df/dz(z_i) (dz_i/dz)` on their results, so that the generated code holds the
+    Jacobian of `f` once and the chain rule as straight-line code with the structural zeros and ones of
+    `dz_i/dz` folded. CasADi's AD of the MX step (`"nlp"`) instead pushes one seed direction per
+    variable through the step's dense matrix products, each a generic sparse product at run time: on
+    UR5 (`N = 20`) a linearisation takes about 0.65 ms this way against 1.3-1.8 ms (same values).
+    """
+    nx, nu = f.numel_in(0), f.numel_in(1)
+    z = ca.SX.sym("z", nx + nu)
+    xdot = f(z[:nx], z[nx:])
+    f_jac = ca.Function("nmpc_f_jac", [z], [xdot, ca.jacobian(xdot, z)], ["z"], ["xdot", "jac"])
+    # The chain rule of the four stages: z_1 = (x, u), z_i = (x + c_i h k_{i-1}, u).
+    x, ks = ca.SX.sym("x", nx), [ca.SX.sym(f"k{i}", nx) for i in range(1, 5)]
+    jacs = [ca.SX.sym(f"j{i}", f_jac.sparsity_out(1)) for i in range(1, 5)]
+    eye = ca.SX(ca.DM.eye(nx + nu))
+    dx_dz, du_dz = eye[:nx, :], eye[nx:, :]
+    sens = [jacs[0]]
+    for jac, c in zip(jacs[1:], (dt / 2, dt / 2, dt), strict=True):
+        sens.append(ca.mtimes(jac, ca.vertcat(dx_dz + c * sens[-1], du_dz)))
+    x_next = x + dt / 6 * (ks[0] + 2 * ks[1] + 2 * ks[2] + ks[3])
+    jac_next = dx_dz + dt / 6 * (sens[0] + 2 * sens[1] + 2 * sens[2] + sens[3])
+    chain = ca.Function("nmpc_rk4_chain", [x, *ks, *jacs], [x_next, jac_next])
+    x_mx, u_mx = ca.MX.sym("x", nx), ca.MX.sym("u", nu)
+    k1, j1 = f_jac(ca.vertcat(x_mx, u_mx))
+    k2, j2 = f_jac(ca.vertcat(x_mx + dt / 2 * k1, u_mx))
+    k3, j3 = f_jac(ca.vertcat(x_mx + dt / 2 * k2, u_mx))
+    k4, j4 = f_jac(ca.vertcat(x_mx + dt * k3, u_mx))
+    x_next_mx, jac_mx = chain(x_mx, k1, k2, k3, k4, j1, j2, j3, j4)
+    return ca.Function("nmpc_stage_jac", [x_mx, u_mx], [x_next_mx, jac_mx], ["x", "u"], ["x_next", "jac_xu"])
+
+
+def _gap_jacobian(stage: ca.Function, xs: ca.MX, us: ca.MX, x_n: ca.MX, n_w: int) -> tuple[ca.MX, ca.MX]:
+    """The gaps' Jacobian `d(x_{k+1} - F(x_k, u_k))/dw` from `stage` mapped over the horizon, and the gaps.
+
+    Row block `k` holds `-[dF/dx dF/du]` on the columns of `(x_k, u_k)` and `+I` on those of `x_{k+1}`,
+    with the sparsity CasADi's AD of the gaps gives (the QP solvers are built on it).
+    """
+    nx, n = xs.size1(), xs.size2()
+    stride = nx + us.size1()
+    x_next, jacs = stage.map(n, "serial")(xs, us)
+    rows = []
+    for k in range(n):
+        blocks = [ca.MX(nx, k * stride), -jacs[:, k * stride : (k + 1) * stride], ca.MX.eye(nx)]
+        if n_w > (k + 1) * stride + nx:
+            blocks.append(ca.MX(nx, n_w - (k + 1) * stride - nx))
+        rows.append(ca.horzcat(*blocks))
+    return ca.vertcat(*rows), ca.horzcat(xs[:, 1:], x_n) - x_next
 
 
 def gauss_newton_hessian(
