@@ -12,6 +12,7 @@ returns the stats and the seconds the call took.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from typing import Any
 
@@ -23,7 +24,7 @@ from etmpc_gym.mpc.problem import OCPProblem
 from etmpc_gym.mpc.settings import MPCSettings
 from etmpc_gym.mpc.transcription import Transcription, gauss_newton_hessian, qp_options
 
-__all__ = ["make_rti", "make_solver"]
+__all__ = ["compiled_linearisation", "make_rti", "make_solver"]
 
 
 def _call_from(
@@ -72,7 +73,8 @@ class _RealTimeIteration(BufferedFunction):
     (called on its work vectors, as `sqpmethod` calls it) and the whole step goes through one buffer call.
     Its `g` output is the linearised `g + jac g dw`; `solve` judges the step by it (finite, within the
     bounds to `tol`) since the QP's own status does not reach the buffer. The linearisation is
-    `Transcription.linearisation` when given (the stage Jacobians), else CasADi's AD of the NLP.
+    `Transcription.linearisation` when given (the stage Jacobians, used as given: `compiled_linearisation`
+    compiles it), else CasADi's AD of the NLP (compiled here when `compile`).
     """
 
     def __init__(
@@ -88,12 +90,12 @@ class _RealTimeIteration(BufferedFunction):
         w, g = nlp["x"], nlp["g"]
         parametric = "p" in nlp
         p = nlp["p"] if parametric else ca.MX.sym("p", 0)
-        if linearisation is None:
+        if linearisation is None:  # CasADi's AD of the NLP, compiled here (a given one comes compiled)
             linearisation = _ad_linearisation(nlp, p)
-        if compile:
-            from etmpc_gym.mpc.compiled import compiled_function
+            if compile:
+                from etmpc_gym.mpc.compiled import compiled_function
 
-            linearisation = compiled_function(linearisation)
+                linearisation = compiled_function(linearisation)
         jac_sparsity = linearisation.sparsity_out("jac_g_x")
         # A parametric NLP's Hessian is the function of p of `_gauss_newton_hessian` (the 2 P block).
         h_sparsity = hessian.sparsity_out(0) if parametric else hessian.sparsity()
@@ -152,6 +154,20 @@ class _RealTimeIteration(BufferedFunction):
         )
         status = "RTI_Step" if ok else "RTI_Step_Infeasible"
         return {"success": ok, "return_status": status, "iter_count": 1}, elapsed
+
+
+def compiled_linearisation(tr: Transcription, settings: MPCSettings) -> Transcription:
+    """`tr` with its stage-wise linearisation compiled (`MPCSettings.compile`), once for all the solvers.
+
+    sqpmethod takes it as `jac_fg`, and its generated code (`compiled_nlpsol`) leaves out a function
+    given as an option: compiled on its own, the one library serves the full-step SQP, the real-time
+    iteration and the interpreted retry alike.
+    """
+    if tr.linearisation is None or not settings.compile or settings.backend != "sqp":
+        return tr
+    from etmpc_gym.mpc.compiled import compiled_function
+
+    return dataclasses.replace(tr, linearisation=compiled_function(tr.linearisation))
 
 
 def _ad_linearisation(nlp: dict[str, Any], p: ca.MX) -> ca.Function:

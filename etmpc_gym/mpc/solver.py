@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from etmpc_gym.mpc.backends import make_rti, make_solver
+from etmpc_gym.mpc.backends import compiled_linearisation, make_rti, make_solver
 from etmpc_gym.mpc.compiled import BufferedFunction
 from etmpc_gym.mpc.problem import OCPProblem
 from etmpc_gym.mpc.settings import MPCSettings
@@ -105,6 +105,7 @@ class OCPSolver:
         self._n_w, self._n_g, self._cost_fn = tr.n_w, tr.n_g, tr.objective
         self.u_guess = np.tile(problem.u_goal, (s.horizon, 1))
         start = time.perf_counter()
+        tr = compiled_linearisation(tr, s)
         self.solver, self.build_log = make_solver(tr, problem, s, terminal.P, s.max_iter, fast=True)
         self.rti = make_rti(tr, problem, s, terminal.P) if s.real_time_iteration else None
         # Full steps (no line search) make warm solves one iteration long; when that fails, the same
