@@ -161,13 +161,15 @@ def compiled_linearisation(tr: Transcription, settings: MPCSettings) -> Transcri
 
     sqpmethod takes it as `jac_fg`, and its generated code (`compiled_nlpsol`) leaves out a function
     given as an option: compiled on its own, the one library serves the full-step SQP, the real-time
-    iteration and the interpreted retry alike.
+    iteration and the interpreted retry alike. It is compiled with `MPCSettings.linearisation_flags`
+    (`COMPILE_FLAGS` if the compiler rejects them).
     """
     if tr.linearisation is None or not settings.compile or settings.backend != "sqp":
         return tr
-    from etmpc_gym.mpc.compiled import compiled_function
+    from etmpc_gym.mpc.compiled import COMPILE_FLAGS, compiled_function
 
-    return dataclasses.replace(tr, linearisation=compiled_function(tr.linearisation))
+    compiled = compiled_function(tr.linearisation, settings.linearisation_flags, fallback_flags=COMPILE_FLAGS)
+    return dataclasses.replace(tr, linearisation=compiled)
 
 
 def _ad_linearisation(nlp: dict[str, Any], p: ca.MX) -> ca.Function:

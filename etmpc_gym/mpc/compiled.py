@@ -8,6 +8,9 @@ is atomic (temporary file, fsync, `os.replace`, then an integrity record of its 
 `etmpc_gym.cache`), and a cached library is loaded only after it matches that record: a truncated or
 damaged one is deleted and compiled again, with a `CacheWarning`, instead of failing to load (or crashing
 the process with SIGBUS).
+Flags that tune the code for the compiling machine's CPU (`-march=native`, `-mcpu=native`,
+`-mtune=native`) add the CPU (its model and feature flags) to the hash, so that a cache shared between
+machines never hands one a library built for another's instruction set.
 `$CC` may carry arguments (`CC="gcc -O2"`). Without a C compiler, or when compiling fails, it warns
 (`CompilerFallbackWarning`) and returns the interpreted solver: slower, same results; no temporary file
 is left behind.
@@ -15,7 +18,9 @@ is left behind.
 
 from __future__ import annotations
 
+import functools
 import os
+import platform
 import shlex
 import shutil
 import subprocess
@@ -47,6 +52,27 @@ __all__ = [
 ]
 
 COMPILE_FLAGS = ("-O1",)
+
+
+@functools.cache
+def _cpu() -> str:
+    """The CPU's model and feature flags (Linux `/proc/cpuinfo`; elsewhere what `platform` knows)."""
+    fields = {}
+    try:
+        with open("/proc/cpuinfo") as info:
+            for line in info:
+                key, _, value = line.partition(":")
+                key = key.strip()
+                if key in ("model name", "flags", "Features", "CPU part") and key not in fields:
+                    fields[key] = " ".join(sorted(value.split()))
+    except OSError:
+        pass
+    return " | ".join([platform.machine(), platform.processor(), *(f"{k}: {v}" for k, v in fields.items())])
+
+
+def _machine_part(flags: tuple[str, ...]) -> list[str]:
+    """The CPU, for the cache key of code compiled for it (a `native` flag); nothing otherwise."""
+    return [_cpu()] if any(flag.endswith("=native") for flag in flags) else []
 
 
 def nlp_cache_dir() -> Path:
@@ -85,7 +111,7 @@ def _compile(name: str, source: bytes, flags: tuple[str, ...]) -> tuple[Path | N
     command, missing = compiler_command()
     if command is None:
         return None, False, missing
-    key = content_key(source, list(flags), command, ca.__version__)[:20]
+    key = content_key(source, list(flags), command, ca.__version__, *_machine_part(flags))[:20]
     folder = nlp_cache_dir()
     library = folder / f"{name}_{key}.so"
     if verified(library, "compiled solver", stacklevel=3):
@@ -174,17 +200,32 @@ def compiled_nlpsol(
     return interpreted, {"compiled": False, "cache_hit": False, "library": None, "reason": reason}
 
 
-def compiled_function(fun: ca.Function, flags: tuple[str, ...] = COMPILE_FLAGS) -> ca.Function:
+def compiled_function(
+    fun: ca.Function, flags: tuple[str, ...] = COMPILE_FLAGS, fallback_flags: tuple[str, ...] | None = None
+) -> ca.Function:
     """`fun` as generated C, compiled once and cached like the NLP solvers; `fun` itself without a compiler.
 
     Used for the per-plan analysis and the candidate simulation of the trigger environments, which run
-    once per solve or per step and must cost a small fraction of a solve.
+    once per solve or per step and must cost a small fraction of a solve, and for the NMPC's
+    linearisation (`MPCSettings.linearisation_flags`).
+
+    Args:
+        fun: The function.
+        flags: The compiler's flags.
+        fallback_flags: Flags to compile with when `flags` fail (a compiler that rejects one of them,
+            e.g. `-march=native`), before falling back to the interpreted `fun`.
     """
     name = fun.name()
     if compiler_command()[0] is None:
         return fun  # compiled_nlpsol has already said so
     source = _generated(lambda file_name: fun.generate(file_name), f"{name}.c")
-    loaded, _, reason = _load(name, source, flags, lambda path: ca.external(name, path))
+    loaded, reason = None, ""
+    for attempt in (flags, fallback_flags):
+        if attempt is None:
+            continue
+        loaded, _, reason = _load(name, source, attempt, lambda path: ca.external(name, path))
+        if loaded is not None:
+            break
     if loaded is None:
         warnings.warn(
             f"compiling {name} failed ({reason}): interpreted", CompilerFallbackWarning, stacklevel=2

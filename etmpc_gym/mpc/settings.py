@@ -70,6 +70,13 @@ class MPCSettings:
         tol: Convergence tolerance of the solver (> 0).
         max_iter: Iteration limit of a solve (>= 1).
         linearisation: One of `LINEARISATIONS` (`"sqp"` only; `"ipopt"` takes CasADi's AD).
+        linearisation_flags: C compiler flags of the compiled stage-wise linearisation (a library of its
+            own; the rest of the NLP keeps `etmpc_gym.mpc.compiled.COMPILE_FLAGS`, `-O1`). The default
+            `-O2 -march=native` lets the compiler use the CPU's vector and fused multiply-add
+            instructions: the linearisation takes about 0.36 ms instead of 0.6 ms on UR5 (`N = 20`) for
+            about the same compile time and memory; the library is cached per CPU, and a compiler that
+            rejects the flags compiles with `COMPILE_FLAGS` instead. Fused multiply-adds round
+            differently: the plans agree with `("-O1",)` to round-off, not bit for bit.
         real_time_iteration: Warm solves take a single Gauss-Newton SQP step, one linearisation and one
             QP, without a convergence check (`"sqp"` only); the first solve, and any whose step fails, is
             full.
@@ -115,6 +122,7 @@ class MPCSettings:
     tol: float = 1e-6
     max_iter: int = 50
     linearisation: str = "stage"
+    linearisation_flags: tuple[str, ...] = ("-O2", "-march=native")
     real_time_iteration: bool = False
     terminal: str = "set"
     robust: bool = True
@@ -152,6 +160,14 @@ class MPCSettings:
             raise ValueError(f"max_iter must be an integer >= 1, got {self.max_iter!r}")
         if self.linearisation not in LINEARISATIONS:
             raise ValueError(f"linearisation must be one of {LINEARISATIONS}, got {self.linearisation!r}")
+        flags = self.linearisation_flags
+        if isinstance(flags, list):
+            flags = tuple(flags)
+            object.__setattr__(self, "linearisation_flags", flags)
+        if not (isinstance(flags, tuple) and all(isinstance(f, str) and f.strip() for f in flags)):
+            raise ValueError(
+                f"linearisation_flags must be a tuple of non-empty strings (compiler flags), got {flags!r}"
+            )
         if self.real_time_iteration and self.backend != "sqp":
             raise ValueError("real_time_iteration needs backend='sqp'")
         if self.terminal not in TERMINALS:

@@ -8,7 +8,13 @@ import numpy as np
 import pytest
 
 from etmpc_gym.cache import CacheWarning
-from etmpc_gym.mpc.compiled import CompilerFallbackWarning, compiled_nlpsol, compiler_command, nlp_cache_dir
+from etmpc_gym.mpc.compiled import (
+    CompilerFallbackWarning,
+    compiled_function,
+    compiled_nlpsol,
+    compiler_command,
+    nlp_cache_dir,
+)
 
 
 def _nlp() -> dict:
@@ -108,3 +114,43 @@ def test_a_library_changed_in_place_fails_its_checksum(tmp_path, monkeypatch) ->
     assert log2["compiled"] and not log2["cache_hit"]
     _, log3 = compiled_nlpsol("toy", "ipopt", _nlp(), OPTIONS)
     assert log3["cache_hit"]
+
+
+def _toy_function() -> ca.Function:
+    x = ca.SX.sym("x", 2)
+    return ca.Function("toy_fun", [x], [ca.vertcat(x[0] * x[1], ca.sin(x[0]))])
+
+
+def test_rejected_flags_fall_back_to_the_given_ones_without_a_warning(tmp_path, monkeypatch) -> None:
+    import warnings
+
+    monkeypatch.setenv("ETMPC_GYM_CACHE", str(tmp_path))
+    if compiler_command()[0] is None:
+        pytest.skip("no C compiler")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", CompilerFallbackWarning)
+        fun = compiled_function(_toy_function(), ("-Werror=no-such-warning-flag",), fallback_flags=("-O1",))
+    assert fun.is_a("External")
+    np.testing.assert_allclose(np.array(fun([2.0, 3.0])).ravel(), [6.0, np.sin(2.0)])
+    libraries = list(nlp_cache_dir().glob("toy_fun_*.so"))
+    assert len(libraries) == 1  # only the fallback's build is cached
+    with pytest.warns(CompilerFallbackWarning, match="compiling toy_fun failed"):
+        interpreted = compiled_function(_toy_function(), ("-Werror=no-such-warning-flag",))
+    assert not interpreted.is_a("External")
+
+
+def test_code_for_the_native_cpu_is_cached_per_cpu(tmp_path, monkeypatch) -> None:
+    from etmpc_gym.mpc import compiled
+
+    monkeypatch.setenv("ETMPC_GYM_CACHE", str(tmp_path))
+    assert compiled._machine_part(("-O2",)) == []
+    assert compiled._machine_part(("-O2", "-march=native")) == [compiled._cpu()]
+    if compiler_command()[0] is None:
+        pytest.skip("no C compiler")
+    compiled_function(_toy_function(), ("-O1",), fallback_flags=("-O1",))
+    monkeypatch.setattr(compiled, "_cpu", lambda: "another cpu")
+    compiled_function(_toy_function(), ("-O1", "-mtune=native"), fallback_flags=("-O1",))
+    compiled_function(_toy_function(), ("-O1",), fallback_flags=("-O1",))  # no CPU in its key: a hit
+    monkeypatch.setattr(compiled, "_cpu", lambda: "a third cpu")
+    compiled_function(_toy_function(), ("-O1", "-mtune=native"), fallback_flags=("-O1",))
+    assert len(list(nlp_cache_dir().glob("toy_fun_*.so"))) == 3

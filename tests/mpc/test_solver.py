@@ -122,3 +122,21 @@ def test_the_recovery_problem_drops_the_tightening_and_the_terminal_set(two_link
     assert plan.success
     assert np.all(plan.x >= two_link.x_min - 1e-6) and np.all(plan.x <= two_link.x_max + 1e-6)
     assert np.all(np.abs(plan.u) <= two_link.tau_max + 1e-6)
+
+
+@pytest.mark.parametrize(
+    ("qp_solver", "rti"), [("qrqp", False), ("hpipm", True)], ids=["qrqp-sqp", "hpipm-rti"]
+)
+def test_stage_linearisation_keeps_the_closed_loop(two_link, qp_solver: str, rti: bool) -> None:
+    """The stage-wise Jacobian (compiled with its own flags) gives the closed loop of CasADi's AD of g."""
+    settings = {"horizon": N_TEST, "qp_solver": qp_solver, "real_time_iteration": rti}
+    reference = RobustNMPC(two_link, linearisation="nlp", **settings)
+    staged = RobustNMPC(two_link, linearisation="stage", **settings)
+    portable = RobustNMPC(two_link, linearisation="stage", linearisation_flags=("-O1",), **settings)
+    assert reference._ocp.solver.function.get_function("nlp_jac_fg").name() != "nmpc_jac_fg"
+    assert staged._ocp.solver.function.get_function("nlp_jac_fg").name() == "nmpc_jac_fg"
+    cost_ref, u_ref = _closed_loop(reference, two_link, 100)
+    for mpc in (staged, portable):
+        cost, u = _closed_loop(mpc, two_link, 100)
+        assert cost == pytest.approx(cost_ref, rel=1e-6)
+        np.testing.assert_allclose(u, u_ref, atol=1e-6 * float(np.max(two_link.u_max)))

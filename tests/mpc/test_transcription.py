@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import casadi as ca
 import numpy as np
 import pytest
 from two_link_problem import problem
 
 from etmpc_gym.mpc.settings import MPCSettings
+from etmpc_gym.mpc.symbolic import compact_rk4_step
 from etmpc_gym.mpc.terminal import discrete_terminal
-from etmpc_gym.mpc.transcription import gauss_newton_hessian, task_parameter, transcribe
+from etmpc_gym.mpc.transcription import gauss_newton_hessian, stage_jacobian, task_parameter, transcribe
 
 
 def _transcription(**settings):
@@ -49,3 +51,42 @@ def test_task_parameter_is_column_major() -> None:
     P = np.arange(4.0).reshape(2, 2)
     p = task_parameter(np.zeros((2, 2)), np.ones((1, 1)), P)
     np.testing.assert_array_equal(p, [0, 0, 0, 0, 1, 0, 2, 1, 3])
+
+
+@pytest.mark.parametrize(
+    "settings",
+    [{}, {"parametric": True}, {"terminal": "cost"}, {"terminal": "none", "parametric": True}],
+    ids=["set", "set-parametric", "cost", "none-parametric"],
+)
+def test_stage_linearisation_equals_the_ad_of_the_whole_nlp(settings) -> None:
+    _, term, tr = _transcription(**settings)
+    w, g = tr.nlp["x"], tr.nlp["g"]
+    p = tr.nlp.get("p", ca.MX.sym("p", 0))
+    f = tr.nlp["f"]
+    reference = ca.Function("ref", [w, p], [f, ca.gradient(f, w), g, ca.jacobian(g, w)])
+    lin = tr.linearisation
+    # the QP solvers are built on the Jacobian's sparsity: the stage-wise one must have AD's
+    assert lin.sparsity_out("jac_g_x") == reference.sparsity_out(3)
+    rng = np.random.default_rng(3)
+    for _ in range(3):
+        point = rng.uniform(-1.0, 1.0, tr.n_w)
+        param = tr.bounds.get("p", np.zeros(0)) + 0.1 * (p.numel() > 0)
+        for ours, theirs in zip(lin(point, param), reference(point, param), strict=True):
+            np.testing.assert_allclose(np.array(ours), np.array(theirs), rtol=1e-12, atol=1e-12)
+
+
+def test_stage_jacobian_is_the_jacobian_of_the_rk4_step() -> None:
+    _, _, f, _, ocp = problem()
+    stage = stage_jacobian(f, ocp.dt)
+    x, u = ca.MX.sym("x", 4), ca.MX.sym("u", 2)
+    step = compact_rk4_step(f, ocp.dt)(x, u)
+    reference = ca.Function("ref", [x, u], [step, ca.jacobian(step, ca.vertcat(x, u))])
+    point = (np.array([0.3, -0.2, 1.0, -0.5]), np.array([2.0, -1.0]))
+    for ours, theirs in zip(stage(*point), reference(*point), strict=True):
+        np.testing.assert_allclose(np.array(ours), np.array(theirs), rtol=1e-12, atol=1e-14)
+    assert stage.size_out(1) == (4, 6)
+
+
+def test_the_nlp_linearisation_leaves_the_solvers_to_casadi() -> None:
+    _, _, tr = _transcription(linearisation="nlp")
+    assert tr.linearisation is None

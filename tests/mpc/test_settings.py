@@ -1,0 +1,28 @@
+"""Tests for the validation of `etmpc_gym.mpc.settings.MPCSettings` (the linearisation's fields)."""
+
+from __future__ import annotations
+
+import pytest
+
+from etmpc_gym.mpc.settings import LINEARISATIONS, MPCSettings
+
+
+def test_linearisation_defaults_and_choices() -> None:
+    s = MPCSettings()
+    assert s.linearisation == "stage" and s.linearisation in LINEARISATIONS
+    assert s.linearisation_flags == ("-O2", "-march=native")
+    assert MPCSettings(linearisation_flags=["-O3"]).linearisation_flags == ("-O3",)  # a list is taken
+
+
+@pytest.mark.parametrize(
+    ("fields", "message"),
+    [
+        ({"linearisation": "fd"}, r"linearisation must be one of \('stage', 'nlp'\), got 'fd'"),
+        ({"linearisation_flags": "-O2"}, "linearisation_flags must be a tuple of non-empty strings"),
+        ({"linearisation_flags": ("-O2", "")}, "linearisation_flags must be a tuple of non-empty strings"),
+        ({"linearisation_flags": (2,)}, "linearisation_flags must be a tuple of non-empty strings"),
+    ],
+)
+def test_bad_linearisation_settings_are_named(fields, message) -> None:
+    with pytest.raises(ValueError, match=message):
+        MPCSettings(**fields)
