@@ -184,9 +184,7 @@ def stage_jacobian(f: ca.Function, dt: float) -> ca.Function:
     UR5 (`N = 20`) a linearisation takes about 0.65 ms this way against 1.3-1.8 ms (same values).
     """
     nx, nu = f.numel_in(0), f.numel_in(1)
-    z = ca.SX.sym("z", nx + nu)
-    xdot = f(z[:nx], z[nx:])
-    f_jac = ca.Function("nmpc_f_jac", [z], [xdot, ca.jacobian(xdot, z)], ["z"], ["xdot", "jac"])
+    f_jac = _dynamics_jacobian(f)
     # The chain rule of the four stages: z_1 = (x, u), z_i = (x + c_i h k_{i-1}, u).
     x, ks = ca.SX.sym("x", nx), [ca.SX.sym(f"k{i}", nx) for i in range(1, 5)]
     jacs = [ca.SX.sym(f"j{i}", f_jac.sparsity_out(1)) for i in range(1, 5)]
@@ -205,6 +203,22 @@ def stage_jacobian(f: ca.Function, dt: float) -> ca.Function:
     k4, j4 = f_jac(ca.vertcat(x_mx + dt * k3, u_mx))
     x_next_mx, jac_mx = chain(x_mx, k1, k2, k3, k4, j1, j2, j3, j4)
     return ca.Function("nmpc_stage_jac", [x_mx, u_mx], [x_next_mx, jac_mx], ["x", "u"], ["x_next", "jac_xu"])
+
+
+def _dynamics_jacobian(f: ca.Function) -> ca.Function:
+    """`z = (x, u) -> f(z), df/dz` as one SX function: forward mode, common subexpressions merged.
+
+    CasADi's heuristic picks reverse mode here (`nx` outputs, `nx + nu` inputs); forcing forward mode
+    (`ad_weight = 0`) and eliminating common subexpressions (`cse`) gives about 30 % fewer operations,
+    and a linearisation 25-30 % faster with a smaller library that compiles faster in less memory, on
+    UR5 and Panda (the Jacobians agree to round-off).
+    """
+    nx, nu = f.numel_in(0), f.numel_in(1)
+    z = ca.SX.sym("z", nx + nu)
+    forward = ca.Function("f_z", [z], [f(z[:nx], z[nx:])], {"ad_weight": 0, "ad_weight_sp": 0})
+    xdot = forward(z)
+    jac = forward.jacobian()(z, xdot)
+    return ca.Function("nmpc_f_jac", [z], [xdot, jac], ["z"], ["xdot", "jac"], {"cse": True})
 
 
 def _gap_jacobian(stage: ca.Function, xs: ca.MX, us: ca.MX, x_n: ca.MX, n_w: int) -> tuple[ca.MX, ca.MX]:
