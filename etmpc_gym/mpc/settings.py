@@ -31,8 +31,8 @@ BACKENDS = ("sqp", "ipopt")
 QP_SOLVERS = ("qrqp", "hpipm")
 #: How the `"sqp"` backend linearises the gaps `x_{k+1} - F(x_k, u_k)`: `"stage"` (the Jacobian of one
 #: RK4 stage, `etmpc_gym.mpc.transcription.stage_jacobian`, mapped over the horizon: the generated code
-#: holds it once; about 2.5x faster on a 6-7 DoF arm, same values) or `"nlp"` (CasADi's AD of the whole
-#: constraint vector; the reference).
+#: holds it once; a linearisation 4-5x and a warm real-time iteration about 2x faster on UR5 and Panda,
+#: same values to round-off) or `"nlp"` (CasADi's AD of the whole constraint vector; the reference).
 LINEARISATIONS = ("stage", "nlp")
 #: Terminal ingredients: `"set"` (cost V and constraint V <= alpha_v, the paper's (23d)), `"cost"` (V only),
 #: `"none"`.
@@ -73,10 +73,11 @@ class MPCSettings:
         linearisation_flags: C compiler flags of the compiled stage-wise linearisation (a library of its
             own; the rest of the NLP keeps `etmpc_gym.mpc.compiled.COMPILE_FLAGS`, `-O1`). The default
             `-O2 -march=native` lets the compiler use the CPU's vector and fused multiply-add
-            instructions: the linearisation takes about 0.36 ms instead of 0.6 ms on UR5 (`N = 20`) for
-            about the same compile time and memory; the library is cached per CPU, and a compiler that
-            rejects the flags compiles with `COMPILE_FLAGS` instead. Fused multiply-adds round
-            differently: the plans agree with `("-O1",)` to round-off, not bit for bit.
+            instructions: a linearisation 1.5-1.7x faster than at `-O1` on UR5 and Panda (`N = 20`),
+            for the same compile time and memory on UR5 and about 1.5x the compile time on Panda
+            (measured once, then cached); the library is cached per CPU, and a compiler that rejects
+            the flags compiles with `COMPILE_FLAGS` instead. Fused multiply-adds round differently: the
+            plans agree with `("-O1",)` to round-off, not bit for bit.
         real_time_iteration: Warm solves take a single Gauss-Newton SQP step, one linearisation and one
             QP, without a convergence check (`"sqp"` only); the first solve, and any whose step fails, is
             full.

@@ -180,8 +180,9 @@ def stage_jacobian(f: ca.Function, dt: float) -> ca.Function:
     chain rule `dk_i/dz = df/dz(z_i) (dz_i/dz)` on their results, so that the generated code holds the
     Jacobian of `f` once and the chain rule as straight-line code with the structural zeros and ones of
     `dz_i/dz` folded. CasADi's AD of the MX step (`"nlp"`) instead pushes one seed direction per
-    variable through the step's dense matrix products, each a generic sparse product at run time: on
-    UR5 (`N = 20`) a linearisation takes about 0.65 ms this way against 1.3-1.8 ms (same values).
+    variable through the step's matrix products, each a generic sparse product at run time. On UR5
+    (`N = 20`, all compiled at `-O1`) a linearisation takes about 0.65 ms this way against 1.3-1.8 ms
+    (same values); `_dynamics_jacobian` and `MPCSettings.linearisation_flags` bring it to about 0.35 ms.
     """
     nx, nu = f.numel_in(0), f.numel_in(1)
     f_jac = _dynamics_jacobian(f)
