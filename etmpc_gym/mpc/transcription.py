@@ -59,8 +59,8 @@ class Transcription:
         bounds: `lbx`, `ubx`, `lbg`, `ubg` (and `p` when parametric), written into the solvers at every
             solve; the entries are updated in place by a goal or reference change.
         linearisation: `(w, p) -> f, grad_f_x, g, jac_g_x`, sqpmethod's `nlp_jac_fg`, assembled from the
-            stage Jacobians (`MPCSettings.linearisation == "stage"`); `None` with `"nlp"`, where the
-            solvers take CasADi's AD of `g`.
+            stage Jacobians (`MPCSettings.linearisation == "stage"`); `None` with `"nlp"` or the
+            `"ipopt"` backend, where the solvers take CasADi's AD of `g`.
     """
 
     nlp: dict[str, Any]
@@ -157,7 +157,7 @@ def transcribe(
         )
     cost = ca.Function("J", [w, p], [objective])
     linearisation = None
-    if s.linearisation == "stage":
+    if s.linearisation == "stage" and s.backend == "sqp":  # ipopt differentiates the NLP itself
         gap_jac, gap_values = _gap_jacobian(stage_jacobian(problem.f, s.dt), xs, us, x_n, n_w)
         values, jac_rows = [ca.vec(gap_values)], [gap_jac]
         if s.terminal == "set":

@@ -87,6 +87,7 @@ def test_stage_jacobian_is_the_jacobian_of_the_rk4_step() -> None:
     assert stage.size_out(1) == (4, 6)
 
 
-def test_the_nlp_linearisation_leaves_the_solvers_to_casadi() -> None:
-    _, _, tr = _transcription(linearisation="nlp")
+@pytest.mark.parametrize("settings", [{"linearisation": "nlp"}, {"backend": "ipopt"}], ids=["nlp", "ipopt"])
+def test_the_nlp_linearisation_leaves_the_solvers_to_casadi(settings) -> None:
+    _, _, tr = _transcription(**settings)
     assert tr.linearisation is None
