@@ -168,7 +168,8 @@ def compiled_linearisation(tr: Transcription, settings: MPCSettings) -> Transcri
         return tr
     from etmpc_gym.mpc.compiled import COMPILE_FLAGS, compiled_function
 
-    compiled = compiled_function(tr.linearisation, settings.linearisation_flags, fallback_flags=COMPILE_FLAGS)
+    flags = settings.compiler_flags()
+    compiled = compiled_function(tr.linearisation, flags, fallback_flags=COMPILE_FLAGS)
     return dataclasses.replace(tr, linearisation=compiled)
 
 

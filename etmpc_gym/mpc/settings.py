@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import shlex
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -70,14 +71,15 @@ class MPCSettings:
         tol: Convergence tolerance of the solver (> 0).
         max_iter: Iteration limit of a solve (>= 1).
         linearisation: One of `LINEARISATIONS` (`"sqp"` only; `"ipopt"` takes CasADi's AD).
-        linearisation_flags: C compiler flags of the compiled stage-wise linearisation (a library of its
-            own; the rest of the NLP keeps `etmpc_gym.mpc.compiled.COMPILE_FLAGS`, `-O1`). The default
+        linearisation_flags: C compiler flags of the compiled stage-wise linearisation, split like a
+            shell does (a library of its own; the rest of the NLP keeps
+            `etmpc_gym.mpc.compiled.COMPILE_FLAGS`, `-O1`). The default
             `-O2 -march=native` lets the compiler use the CPU's vector and fused multiply-add
             instructions: a linearisation 1.5-1.7x faster than at `-O1` on UR5 and Panda (`N = 20`),
             for the same compile time and memory on UR5 and about 1.5x the compile time on Panda
             (measured once, then cached); the library is cached per CPU, and a compiler that rejects
             the flags compiles with `COMPILE_FLAGS` instead. Fused multiply-adds round differently: the
-            plans agree with `("-O1",)` to round-off, not bit for bit.
+            plans agree with `"-O1"` to round-off, not bit for bit.
         real_time_iteration: Warm solves take a single Gauss-Newton SQP step, one linearisation and one
             QP, without a convergence check (`"sqp"` only); the first solve, and any whose step fails, is
             full.
@@ -123,7 +125,7 @@ class MPCSettings:
     tol: float = 1e-6
     max_iter: int = 50
     linearisation: str = "stage"
-    linearisation_flags: tuple[str, ...] = ("-O2", "-march=native")
+    linearisation_flags: str = "-O2 -march=native"
     real_time_iteration: bool = False
     terminal: str = "set"
     robust: bool = True
@@ -161,14 +163,7 @@ class MPCSettings:
             raise ValueError(f"max_iter must be an integer >= 1, got {self.max_iter!r}")
         if self.linearisation not in LINEARISATIONS:
             raise ValueError(f"linearisation must be one of {LINEARISATIONS}, got {self.linearisation!r}")
-        flags = self.linearisation_flags
-        if isinstance(flags, list):
-            flags = tuple(flags)
-            object.__setattr__(self, "linearisation_flags", flags)
-        if not (isinstance(flags, tuple) and all(isinstance(f, str) and f.strip() for f in flags)):
-            raise ValueError(
-                f"linearisation_flags must be a tuple of non-empty strings (compiler flags), got {flags!r}"
-            )
+        self.compiler_flags()  # raises on flags that are not a string of shell words
         if self.real_time_iteration and self.backend != "sqp":
             raise ValueError("real_time_iteration needs backend='sqp'")
         if self.terminal not in TERMINALS:
@@ -212,6 +207,16 @@ class MPCSettings:
             raise ValueError(f"constants_samples must be an integer >= 10, got {self.constants_samples!r}")
         if not (math.isfinite(self.safety_factor) and self.safety_factor >= 1):
             raise ValueError(f"safety_factor must be finite and >= 1, got {self.safety_factor!r}")
+
+    def compiler_flags(self) -> tuple[str, ...]:
+        """`linearisation_flags` as the compiler's arguments (split like a shell does)."""
+        flags = self.linearisation_flags
+        if not isinstance(flags, str):
+            raise ValueError(f"linearisation_flags must be a string of compiler flags, got {flags!r}")
+        try:
+            return tuple(shlex.split(flags))
+        except ValueError as err:
+            raise ValueError(f"linearisation_flags={flags!r} cannot be split into flags ({err})") from None
 
     @property
     def prediction_time(self) -> float:

@@ -164,7 +164,8 @@ def transcribe(
             values.append(terminal_value)
             jac_rows.append(ca.jacobian(terminal_value, w))
         linearisation = ca.Function(
-            "nmpc_jac_fg_p" if s.parametric else "nmpc_jac_fg",
+            # its own library, beside the NLP solver's `nmpc_*` (and the C symbol of the compiled one)
+            "ocp_linearisation_p" if s.parametric else "ocp_linearisation",
             [w, p],
             [objective, ca.gradient(objective, w), ca.vertcat(*values), ca.vertcat(*jac_rows)],
             ["x", "p"],

@@ -10,17 +10,18 @@ from etmpc_gym.mpc.settings import LINEARISATIONS, MPCSettings
 def test_linearisation_defaults_and_choices() -> None:
     s = MPCSettings()
     assert s.linearisation == "stage" and s.linearisation in LINEARISATIONS
-    assert s.linearisation_flags == ("-O2", "-march=native")
-    assert MPCSettings(linearisation_flags=["-O3"]).linearisation_flags == ("-O3",)  # a list is taken
+    assert s.linearisation_flags == "-O2 -march=native"
+    assert s.compiler_flags() == ("-O2", "-march=native")
+    assert MPCSettings(linearisation_flags="-O3 '-DNAME=a b'").compiler_flags() == ("-O3", "-DNAME=a b")
+    assert MPCSettings(linearisation_flags="").compiler_flags() == ()  # the compiler's defaults
 
 
 @pytest.mark.parametrize(
     ("fields", "message"),
     [
         ({"linearisation": "fd"}, r"linearisation must be one of \('stage', 'nlp'\), got 'fd'"),
-        ({"linearisation_flags": "-O2"}, "linearisation_flags must be a tuple of non-empty strings"),
-        ({"linearisation_flags": ("-O2", "")}, "linearisation_flags must be a tuple of non-empty strings"),
-        ({"linearisation_flags": (2,)}, "linearisation_flags must be a tuple of non-empty strings"),
+        ({"linearisation_flags": ("-O2",)}, "linearisation_flags must be a string of compiler flags"),
+        ({"linearisation_flags": "-O2 '-g"}, "cannot be split into flags \\(No closing quotation\\)"),
     ],
 )
 def test_bad_linearisation_settings_are_named(fields, message) -> None:

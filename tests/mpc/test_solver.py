@@ -132,9 +132,9 @@ def test_stage_linearisation_keeps_the_closed_loop(two_link, qp_solver: str, rti
     settings = {"horizon": N_TEST, "qp_solver": qp_solver, "real_time_iteration": rti}
     reference = RobustNMPC(two_link, linearisation="nlp", **settings)
     staged = RobustNMPC(two_link, linearisation="stage", **settings)
-    portable = RobustNMPC(two_link, linearisation="stage", linearisation_flags=("-O1",), **settings)
-    assert reference._ocp.solver.function.get_function("nlp_jac_fg").name() != "nmpc_jac_fg"
-    assert staged._ocp.solver.function.get_function("nlp_jac_fg").name() == "nmpc_jac_fg"
+    portable = RobustNMPC(two_link, linearisation="stage", linearisation_flags="-O1", **settings)
+    assert reference._ocp.solver.function.get_function("nlp_jac_fg").name() != "ocp_linearisation"
+    assert staged._ocp.solver.function.get_function("nlp_jac_fg").name() == "ocp_linearisation"
     cost_ref, u_ref = _closed_loop(reference, two_link, 100)
     for mpc in (staged, portable):
         cost, u = _closed_loop(mpc, two_link, 100)
