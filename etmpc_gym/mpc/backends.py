@@ -12,6 +12,7 @@ returns the stats and the seconds the call took.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from typing import Any
 
@@ -23,7 +24,7 @@ from etmpc_gym.mpc.problem import OCPProblem
 from etmpc_gym.mpc.settings import MPCSettings
 from etmpc_gym.mpc.transcription import Transcription, gauss_newton_hessian, qp_options
 
-__all__ = ["make_rti", "make_solver"]
+__all__ = ["compiled_linearisation", "make_rti", "make_solver"]
 
 
 def _call_from(
@@ -71,7 +72,9 @@ class _RealTimeIteration(BufferedFunction):
     quadratic: `f(w + dw) = f(w) + grad f' dw + dw' H dw / 2`). The QP is embedded in the function
     (called on its work vectors, as `sqpmethod` calls it) and the whole step goes through one buffer call.
     Its `g` output is the linearised `g + jac g dw`; `solve` judges the step by it (finite, within the
-    bounds to `tol`) since the QP's own status does not reach the buffer.
+    bounds to `tol`) since the QP's own status does not reach the buffer. The linearisation is
+    `Transcription.linearisation` when given (the stage Jacobians, used as given: `compiled_linearisation`
+    compiles it), else CasADi's AD of the NLP (compiled here when `compile`).
     """
 
     def __init__(
@@ -82,41 +85,29 @@ class _RealTimeIteration(BufferedFunction):
         qp_options: dict[str, Any],
         compile: bool,
         tol: float,
+        linearisation: ca.Function | None = None,
     ) -> None:
-        w, f, g = nlp["x"], nlp["f"], nlp["g"]
+        w, g = nlp["x"], nlp["g"]
         parametric = "p" in nlp
         p = nlp["p"] if parametric else ca.MX.sym("p", 0)
-        jac = ca.jacobian(g, w)
-        if parametric:
-            linearise = ca.Function(
-                "nmpc_linearise_p",
-                [w, p],
-                [g, ca.gradient(f, w), jac, f],
-                ["w", "p"],
-                ["g", "grad_f", "jac_g", "f"],
-            )
-        else:
-            linearise = ca.Function(
-                "nmpc_linearise", [w], [g, ca.gradient(f, w), jac, f], ["w"], ["g", "grad_f", "jac_g", "f"]
-            )
-        if compile:
-            from etmpc_gym.mpc.compiled import compiled_function
+        if linearisation is None:  # CasADi's AD of the NLP, compiled here (a given one comes compiled)
+            linearisation = _ad_linearisation(nlp, p)
+            if compile:
+                from etmpc_gym.mpc.compiled import compiled_function
 
-            linearise = compiled_function(linearise)
+                linearisation = compiled_function(linearisation)
+        jac_sparsity = linearisation.sparsity_out("jac_g_x")
         # A parametric NLP's Hessian is the function of p of `_gauss_newton_hessian` (the 2 P block).
         h_sparsity = hessian.sparsity_out(0) if parametric else hessian.sparsity()
-        qp = ca.conic("nmpc_rti_qp", qp_solver, {"h": h_sparsity, "a": jac.sparsity()}, qp_options)
+        qp = ca.conic("nmpc_rti_qp", qp_solver, {"h": h_sparsity, "a": jac_sparsity}, qp_options)
         names = ("x0", "lam_x0", "lam_g0", "lbx", "ubx", "lbg", "ubg") + (("p",) if parametric else ())
         n_w, n_g = int(w.numel()), int(g.numel())
         sizes = {"lam_g0": n_g, "lbg": n_g, "ubg": n_g, "p": int(p.numel())}
         args = {name: ca.MX.sym(name, sizes.get(name, n_w)) for name in names}
         w0 = args["x0"]
-        if parametric:
-            g0, grad, jac_value, f0 = linearise(w0, args["p"])
-            h_value = hessian(w0, args["p"], 1.0, ca.MX.zeros(n_g))
-        else:
-            g0, grad, jac_value, f0 = linearise(w0)
-            h_value = ca.MX(hessian)
+        p0 = args["p"] if parametric else ca.MX(0, 1)
+        f0, grad, g0, jac_value = linearisation(w0, p0)
+        h_value = hessian(w0, p0, 1.0, ca.MX.zeros(n_g)) if parametric else ca.MX(hessian)
         sol = qp(
             h=h_value,
             g=grad,
@@ -165,6 +156,31 @@ class _RealTimeIteration(BufferedFunction):
         return {"success": ok, "return_status": status, "iter_count": 1}, elapsed
 
 
+def compiled_linearisation(tr: Transcription, settings: MPCSettings) -> Transcription:
+    """`tr` with its stage-wise linearisation compiled (`MPCSettings.compile`), once for all the solvers.
+
+    sqpmethod takes it as `jac_fg`, and its generated code (`compiled_nlpsol`) leaves out a function
+    given as an option: compiled on its own, the one library serves the full-step SQP, the real-time
+    iteration and the interpreted retry alike. It is compiled with `MPCSettings.linearisation_flags`
+    (`COMPILE_FLAGS` if the compiler rejects them).
+    """
+    if tr.linearisation is None or not settings.compile or settings.backend != "sqp":
+        return tr
+    from etmpc_gym.mpc.compiled import COMPILE_FLAGS, compiled_function
+
+    flags = settings.compiler_flags()
+    compiled = compiled_function(tr.linearisation, flags, fallback_flags=COMPILE_FLAGS)
+    return dataclasses.replace(tr, linearisation=compiled)
+
+
+def _ad_linearisation(nlp: dict[str, Any], p: ca.MX) -> ca.Function:
+    """`(w, p) -> f, grad_f_x, g, jac_g_x` by CasADi's AD of the NLP (`MPCSettings.linearisation="nlp"`)."""
+    w, f, g = nlp["x"], nlp["f"], nlp["g"]
+    name = "nmpc_linearise_p" if "p" in nlp else "nmpc_linearise"
+    outputs = [f, ca.gradient(f, w), g, ca.jacobian(g, w)]
+    return ca.Function(name, [w, p], outputs, ["x", "p"], ["f", "grad_f_x", "g", "jac_g_x"])
+
+
 def make_rti(
     tr: Transcription, problem: OCPProblem, settings: MPCSettings, P: np.ndarray
 ) -> _RealTimeIteration:
@@ -179,6 +195,7 @@ def make_rti(
         qp_options(settings, problem.nx, problem.nu),
         settings.compile,
         10 * settings.tol,
+        tr.linearisation,
     )
 
 
@@ -223,6 +240,8 @@ def make_solver(
         "print_time": False,
         "error_on_fail": False,
     }
+    if tr.linearisation is not None:  # the stage Jacobians, instead of sqpmethod's AD of g
+        options["jac_fg"] = tr.linearisation
     if not fast:
         return _BufferedSolver(ca.nlpsol("nmpc_ls", "sqpmethod", nlp, options)), {}
     options["max_iter_ls"] = 0
