@@ -178,12 +178,19 @@ class TaskSet:
         return "\n".join(lines)
 
 
+#: Fields of `MPCSettings` that choose how the OCP is solved, not what its solution is (the closed loop
+#: agrees to round-off, which the NMPC's tests check): a task set leaves them out, so that such a solver
+#: option, added or changed, keeps the published hashes and cells; they run at their defaults.
+HOW_NOT_WHAT = ("linearisation", "linearisation_flags")
+
+
 def _mpc_fields(**overrides: Any) -> tuple[tuple[str, Any], ...]:
-    """Every init field of `MPCSettings` (defaults resolved now, so the hash sees a changed default)."""
+    """Every init field of `MPCSettings` but `HOW_NOT_WHAT`, defaults resolved now (a changed one shows)."""
     from etmpc_gym.mpc.settings import MPCSettings
 
     settings = MPCSettings(**overrides)
-    values = {f.name: getattr(settings, f.name) for f in dataclasses.fields(settings) if f.init}
+    fields = [f.name for f in dataclasses.fields(settings) if f.init and f.name not in HOW_NOT_WHAT]
+    values = {name: getattr(settings, name) for name in fields}
     return tuple(sorted((k, v.tolist() if hasattr(v, "tolist") else v) for k, v in values.items()))
 
 

@@ -88,6 +88,17 @@ def test_v0_is_pinned_and_complete() -> None:
     assert v0.content_hash() in text and "horizon=20" in text and "rate=0.03" in text
 
 
+def test_a_task_set_fixes_every_nmpc_setting_but_the_solver_implementation_choices() -> None:
+    from benchmarks.bench.tasks import HOW_NOT_WHAT
+    from etmpc_gym.mpc.settings import MPCSettings
+
+    fields = {f.name for f in dataclasses.fields(MPCSettings) if f.init}
+    # a new MPCSettings field changes every hash unless it is listed as changing how, not what, is solved
+    assert {name for name, _ in bench.BENCH_V1.mpc} == fields - set(HOW_NOT_WHAT)
+    assert set(HOW_NOT_WHAT) <= fields
+    assert bench.BENCH_V1.settings().linearisation == MPCSettings().linearisation  # run at the default
+
+
 def test_v1_is_pinned_and_differs_from_v0_only_in_the_impulses_assumed_bound(capsys) -> None:
     v0, v1 = bench.BENCH_V0, bench.BENCH_V1
     assert v1.name == "etmpc-bench-v1" and v1.name == bench.DEFAULT_TASK_SET
