@@ -116,15 +116,13 @@ class PlanAnalyzer:
     ) -> None:
         if not (math.isfinite(curvature_factor) and curvature_factor >= 1):
             raise ValueError(f"curvature_factor must be finite and >= 1, got {curvature_factor!r}")
-        from etmpc_gym.mpc.symbolic import compact_rk4_step
-
         self.nx, self.nu = int(f.numel_in(0)), int(f.numel_in(1))
         self.horizon, self.dt = int(horizon), float(dt)
         self.curvature_factor = float(curvature_factor)
         self.Q = np.asarray(Q, dtype=float)
         self.x_goal = np.asarray(x_goal, dtype=float)
         u_goal = np.zeros(self.nu) if u_goal is None else np.asarray(u_goal, dtype=float)
-        fun = _analysis_function(compact_rk4_step(f, dt), self.horizon, Q, R, P, x_goal, u_goal, parametric)
+        fun = _analysis_function(_step_jacobians(f, dt), self.horizon, Q, R, P, x_goal, u_goal, parametric)
         self._fun = BufferedFunction(compiled_function(fun) if compile else fun)
         self.parametric = bool(parametric)
         if self.parametric:
@@ -179,8 +177,28 @@ class PlanAnalyzer:
         )
 
 
+def _step_jacobians(f: ca.Function, dt: float) -> ca.Function:
+    """`x, u -> (A, B)`, the Jacobians of the RK4 step of `f`.
+
+    Scalar (SX) code of the whole step up to `SCALAR_JACOBIAN_MAX_NX` states; above, the NMPC's own stage
+    linearisation (`transcription.stage_jacobian`: the Jacobian of `f` once, the RK4 chain rule as scalar
+    code), whose generated code stays small on a 7-DoF arm.
+    """
+    from etmpc_gym.mpc.symbolic import compact_rk4_step
+    from etmpc_gym.mpc.transcription import stage_jacobian
+
+    nx, nu = f.numel_in(0), f.numel_in(1)
+    x, u = ca.MX.sym("x", nx), ca.MX.sym("u", nu)
+    if nx <= SCALAR_JACOBIAN_MAX_NX:
+        x_next = compact_rk4_step(f, dt)(x, u)
+        jac = ca.Function("plan_jac", [x, u], [ca.jacobian(x_next, x), ca.jacobian(x_next, u)])
+        return jac.expand()
+    _, jac_xu = stage_jacobian(f, dt)(x, u)
+    return ca.Function("plan_jac", [x, u], [jac_xu[:, :nx], jac_xu[:, nx:]])
+
+
 def _analysis_function(
-    step: ca.Function,
+    step_jacobians: ca.Function,
     n: int,
     Q: np.ndarray,
     R: np.ndarray,
@@ -194,18 +212,12 @@ def _analysis_function(
     With `parametric`, three more inputs replace the constants: `X_ref (nx, N+1)`, `U_ref (nu, N)` (the
     stage cost's reference per stage) and `P (nx, nx)`.
 
-    The Jacobians are mapped calls of one stage's Jacobian: scalar (SX) code up to
-    `SCALAR_JACOBIAN_MAX_NX` states, compact MX code through the small Jacobian of `f` above; one step of
-    the backward passes is a flat SX function (scalar code) called `N` times, so the generated code stays
-    small on a 7-DoF arm.
+    The Jacobians are `step_jacobians` (`_step_jacobians`) mapped over the plan; one step of the backward
+    passes is a flat SX function (scalar code) called `N` times, so the generated code stays small on a
+    7-DoF arm.
     """
-    nx, nu = step.numel_in(0), step.numel_in(1)
-    x, u = ca.MX.sym("x", nx), ca.MX.sym("u", nu)
-    x_next = step(x, u)
-    jac = ca.Function("plan_jac", [x, u], [ca.jacobian(x_next, x), ca.jacobian(x_next, u)])
-    if nx <= SCALAR_JACOBIAN_MAX_NX:
-        jac = jac.expand()
-    jac = jac.map(n, "serial")
+    nx, nu = step_jacobians.numel_in(0), step_jacobians.numel_in(1)
+    jac = step_jacobians.map(n, "serial")
     backward = _backward_step(nx, nu, Q, R, x_goal, u_goal, parametric)
     X, U = ca.MX.sym("X", nx, n + 1), ca.MX.sym("U", nu, n)
     A_all, B_all = jac(X[:, :n], U)
@@ -248,10 +260,11 @@ def _analysis_function(
     return ca.Function("etmpc_plan_analysis", [X, U], outputs, ["X", "U"], list(OUTPUTS))
 
 
-#: The largest state dimension whose stage Jacobian the analysis expands to scalar code. Measured, N = 20,
-#: compiled at -O1: on the 2-link arm (nx = 4) the analysis then takes 0.25-0.31x the time of the MX
-#: version (about 20 against 68 us) and compiles in under a second; on UR5 (nx = 12) 0.46-0.59x, but its
-#: scalar code takes about 45 s to compile, once per horizon and task, against 0.2 s.
+#: The largest state dimension whose RK4 step the analysis differentiates as one piece of scalar code.
+#: Measured, N = 20, compiled at -O1: on the 2-link arm (nx = 4) the analysis then takes 0.25-0.31x the
+#: time of CasADi's AD of the compact MX step (about 20 against 68 us) and compiles in under a second; on
+#: UR5 (nx = 12) 0.46-0.59x, but that code takes about 45 s to compile, so larger arms use the NMPC's
+#: stage linearisation instead.
 SCALAR_JACOBIAN_MAX_NX = 8
 #: Outputs of the analysis function: the open-loop costate and curvature norms (`m = 0..N`), the stage
 #: gradient norms (`0..N`), `||A_l||_F` (`0..N-1`), the same under the feedback hold, and the gains.

@@ -162,13 +162,13 @@ def test_curvature_factor_is_validated(setup) -> None:
         PlanAnalyzer(mpc.f, 0.05, 3, mpc.cost.Q, mpc.cost.R, mpc.terminal.P, mpc.cost.x_goal, 0.5)
 
 
-def test_the_scalar_stage_jacobian_gives_the_compact_one_results(setup, monkeypatch) -> None:
+def test_both_codes_of_the_step_jacobians_give_the_same_bounds(setup, monkeypatch) -> None:
     import etmpc_gym.mpc.plan_bounds as plan_bounds
 
     mpc, analyzer, _ = setup
     assert mpc.robot.nx <= plan_bounds.SCALAR_JACOBIAN_MAX_NX  # the 2-link arm gets scalar code
     plan = _plan(mpc, np.random.default_rng(7))
-    monkeypatch.setattr(plan_bounds, "SCALAR_JACOBIAN_MAX_NX", 0)  # force the compact MX code
+    monkeypatch.setattr(plan_bounds, "SCALAR_JACOBIAN_MAX_NX", 0)  # the larger arms' stage linearisation
     compact = PlanAnalyzer(
         mpc.f,
         mpc.settings.dt,
