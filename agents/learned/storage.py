@@ -33,7 +33,6 @@ __all__ = [
     "METADATA_FORMAT",
     "MODEL",
     "VECNORMALIZE",
-    "config_metadata",
     "load_metadata",
     "model_metadata",
     "resolve_model",
@@ -66,32 +65,25 @@ def _jsonable(value: Any) -> Any:
     return repr(value)
 
 
-def config_metadata(config: TrainConfig) -> dict[str, Any]:
-    """The part of a run's metadata that `config` alone determines (what a rerun compares to reuse it)."""
+def model_metadata(config: TrainConfig, base: TriggerEnv, feature_shape: tuple[int, ...]) -> dict[str, Any]:
+    """The metadata of a run: what was trained, on which environment, with which observations."""
     return {
         "format": METADATA_FORMAT,
         "algo": config.algo,
         "env_id": config.env_id,
         "env_kwargs": _jsonable(config.env_kwargs),
-        "features": dataclasses.asdict(config.features),
-        "normalize": bool(config.normalize),
-        "total_timesteps": int(config.total_timesteps),
-        "n_envs": int(config.n_envs),
-        "seed": int(config.seed),
-        "hyperparameters": _jsonable(config.hyperparameters()),
-    }
-
-
-def model_metadata(config: TrainConfig, base: TriggerEnv, feature_shape: tuple[int, ...]) -> dict[str, Any]:
-    """The metadata of a run: what was trained, on which environment, with which observations."""
-    return {
-        **config_metadata(config),
         "robot": base.torque_env.robot.name,
         "nx": int(base.nx),
         "horizon": int(base.horizon),
         "observation_shape": list(base.observation_space.shape),
         "feature_shape": list(feature_shape),
+        "features": dataclasses.asdict(config.features),
+        "normalize": bool(config.normalize),
         "solve_penalty": float(base.solve_penalty),
+        "total_timesteps": int(config.total_timesteps),
+        "n_envs": int(config.n_envs),
+        "seed": int(config.seed),
+        "hyperparameters": _jsonable(config.hyperparameters()),
     }
 
 
@@ -131,16 +123,17 @@ def resolve_model(path: str | Path, robot: str | None = None) -> tuple[Path, Pat
         ValueError: A model set without a model for `robot` (the message lists the robots it has).
     """
     path = Path(path)
+    members = []
     if path.is_dir() and _model_dir(path) is None:
         members = sorted(d.name for d in path.iterdir() if d.is_dir() and _model_dir(d) is not None)
-        if members and robot is None:
+    if members:
+        if robot is None:
             raise ValueError(f"{path} is a model set (robots {', '.join(members)}): say which robot")
-        if members and robot not in members:
+        if robot not in members:
             raise ValueError(
                 f"the model set {path} has no model for robot {robot!r}; it has {', '.join(members)}"
             )
-        if members:
-            path = path / str(robot)
+        path = path / robot
     path = Path(path)
     if path.is_dir():
         found = _model_dir(path)

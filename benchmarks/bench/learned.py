@@ -25,6 +25,7 @@ from typing import Any
 from benchmarks.bench.tasks import BenchTask, TaskSet
 
 __all__ = [
+    "EVAL_SEED",
     "HOLD_OPTIONS",
     "LEARNED_ALGOS",
     "TRAINING_RECORD",
