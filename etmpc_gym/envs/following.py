@@ -22,10 +22,27 @@ import numpy as np
 
 from etmpc_gym.mpc.nmpc import Plan
 
-__all__ = ["FOLLOWING_SOURCES", "PlanFollowing"]
+__all__ = ["FOLLOWING_SOURCES", "PlanFollowing", "phi_screen"]
 
 #: The inputs that follow the stored plan (its prediction error and rules apply).
 FOLLOWING_SOURCES = frozenset(("solve", "recovery", "plan", "feedback"))
+
+
+def phi_screen(terminal: Any) -> tuple[list[float], float, float]:
+    """The goal and the two distances that decide `V(x) <= alpha` without the quadratic form.
+
+    Returns:
+        `(x_goal, outside, inside)`: `x` is outside `Phi` if `||x - x_goal|| > outside`
+        (`sqrt(alpha / lambda_min(P))`) and inside if `||x - x_goal|| < inside`
+        (`sqrt(alpha / lambda_max(P))`), each with a relative margin of 1e-9 towards the boundary.
+    """
+    eigenvalues = np.linalg.eigvalsh(np.asarray(terminal.P, dtype=float))
+    alpha = float(terminal.alpha)
+    low, high = float(eigenvalues[0]), float(eigenvalues[-1])
+    outside = math.sqrt(alpha / low) * (1 + 1e-9) if low > 0 else math.inf
+    inside = math.sqrt(alpha / high) * (1 - 1e-9) if high > 0 else 0.0
+    goal = np.asarray(terminal.x_goal, dtype=float).tolist()
+    return goal, outside, inside
 
 
 class PlanFollowing:
@@ -50,11 +67,14 @@ class PlanFollowing:
     rules: Any
     _global_bounds: Any
     _zero_gains: np.ndarray
+    #: The terminal ingredients `_phi_screen` was computed for (`in_terminal_set`).
+    _phi_terminal: Any = None
+    _phi_screen: tuple[list[float], float, float]
 
     def _reset_episode_state(self, x: np.ndarray) -> None:
         self._x = np.array(x, dtype=float)
         self._x_values = self._x.tolist()
-        self._in_phi = self.in_terminal_set(self._x)  # of the current state, read several times a step
+        self._in_phi = self.in_terminal_set(self._x, self._x_values)  # read several times a step
         self._plan = None
         self._bounds: Any = self._global_bounds
         self._gains = self._zero_gains
@@ -75,10 +95,25 @@ class PlanFollowing:
         self._xhat = xhat
         self._xhat_values = xhat.tolist()
 
-    def in_terminal_set(self, x: np.ndarray) -> bool:
-        """Whether `x` is in `Phi = {V(x) <= alpha}` (where `h(x)` is in U and the decrease holds)."""
+    def in_terminal_set(self, x: np.ndarray, values: list[float] | None = None) -> bool:
+        """Whether `x` is in `Phi = {V(x) <= alpha}` (where `h(x)` is in U and the decrease holds).
+
+        `values` is `x.tolist()` if the caller has it. The distance to the goal decides first where it
+        can: `lambda_min(P) d^2 <= V(x) <= lambda_max(P) d^2`, so far from the goal (most steps of a
+        reach) or deep inside `Phi` (most steps at rest) the quadratic form is not needed. The screen
+        keeps a relative margin of 1e-9, so that round-off never decides: near the boundary the form
+        decides as before.
+        """
         terminal = self.mpc.terminal
-        dx = x - terminal.x_goal  # `terminal.V` without its batch and conversion checks: once a step
+        if terminal is not self._phi_terminal:  # a new goal (parametric NMPC) or the first call
+            self._phi_terminal, self._phi_screen = terminal, phi_screen(terminal)
+        goal, outside, inside = self._phi_screen
+        d = math.dist(x.tolist() if values is None else values, goal)
+        if d > outside:
+            return False
+        if d < inside:
+            return True
+        dx = x - terminal.x_goal  # `terminal.V` without its batch and conversion checks
         return bool(dx.dot(terminal.P).dot(dx) <= terminal.alpha)  # methods: cheaper than `@` here
 
     def _must_solve(self) -> bool:
@@ -148,7 +183,7 @@ class PlanFollowing:
             self.rules.monitor_substeps(plant.rk4, self._plan.u[m], self._xhat[m], m, substates)
         self._x = x_next = np.asarray(x_next, dtype=float)
         self._x_values = values = x_next.tolist()
-        self._in_phi = self.in_terminal_set(x_next)
+        self._in_phi = self.in_terminal_set(x_next, values)
         if not following:
             if source == "local":  # the local controller's one-step prediction
                 self._xhat_local = self.torque_env.plant.nominal_step(x, u)
@@ -162,7 +197,7 @@ class PlanFollowing:
         m = self._age = self._age + 1
         self._e = math.dist(values, self._xhat_values[m])
         if self.observe_rules:
-            self.rules.after_step(m, x_next, self._xhat[m], self._e)
+            self.rules.after_step(m, values, self._xhat_values[m], self._e)
 
     def _update_check(self) -> None:
         """The candidate check for the next decision (with `cost_check=True`)."""

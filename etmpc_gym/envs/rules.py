@@ -13,6 +13,7 @@ The ratios are free of `sigma` (each agent applies its own): a rule holds iff it
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -80,7 +81,8 @@ class RuleMonitor:
         self.continuous = bool(continuous)
         # The printed (19)'s disturbance terms depend on the time left alone, which takes the same few
         # values (control steps or sub-steps after a solve) in every episode: computed once each.
-        self._printed_terms: dict[float, float] = {}
+        self._printed_terms: dict[float, tuple[float, float]] = {}
+        self._lambda_min_Q = constants.lambda_min_Q
         self.bounds: Any = None
         self.restart(None)
 
@@ -126,24 +128,25 @@ class RuleMonitor:
         """
         h = self.dt / len(substates)
         start = m * self.dt
-        for i, x in enumerate(substates):
+        for i, x in enumerate(substates.tolist()):
             xhat = rk4(xhat, u_plan, h)
-            self._last_19 = self._rule_19(distance(x, xhat), xhat, start + (i + 1) * h)
+            xhat_values = xhat.tolist()
+            self._last_19 = self._rule_19(math.dist(x, xhat_values), xhat_values, start + (i + 1) * h)
             lhs, lq, printed = self._last_19
             self.ratio_19 = max(self.ratio_19, ratio(lhs, lq))
             self.ratio_19_printed = max(self.ratio_19_printed, ratio(printed, lq))
 
-    def after_step(self, m: int, x: np.ndarray, xhat: np.ndarray, e: float) -> None:
+    def after_step(self, m: int, x: Sequence[float], xhat: Sequence[float], e: float) -> None:
         """Update the rules after the step that brought the plan's age to `m`.
 
         Args:
             m: The plan's age after this step (`j = m - 1` in the paper's notation).
-            x: The measured state.
-            xhat: The plan's nominal prediction of `x`.
+            x: The measured state (plain-Python floats are the cheapest: `ndarray.tolist()`).
+            xhat: The plan's nominal prediction of `x` (the same).
             e: The prediction error `||x - xhat||`.
         """
         c = self.constants
-        term = math.dist(x.tolist(), self.goal_values) ** c.omega
+        term = math.dist(x, self.goal_values) ** c.omega
         first = m == 1
         if first:
             self._first_term = term
@@ -171,25 +174,28 @@ class RuleMonitor:
             "rule_19_L_Q": lq,
         }
 
-    def _rule_19(self, e: float, xhat: np.ndarray, elapsed: float) -> tuple[float, float, float]:
+    def _rule_19(self, e: float, xhat: Sequence[float], elapsed: float) -> tuple[float, float, float]:
         """Corrected and printed left sides of (19) and `L_Q(t)`, `elapsed` s after the solve.
 
         Args:
             e: The prediction error `||x(t) - xhat(t)||`.
-            xhat: The nominal state `xhat(t)`.
+            xhat: The nominal state `xhat(t)` (plain-Python floats).
             elapsed: Seconds since the solve.
         """
-        c = self.constants  # the printed (19) uses the NMPC's own constants
         remaining = max(self.prediction_time - elapsed, 0.0)  # s = t_i + T_p - t
         lhs = self.bounds.continuous_lhs(elapsed, e, xhat)
-        terms = self._printed_terms.get(remaining)
-        if terms is None:
-            gamma = self.disturbance_bound
-            terms = c.L_F * c.mu(remaining, gamma) + c.L_E * c.gamma(remaining, gamma)
-            self._printed_terms[remaining] = terms
-        printed = (c.L_F * remaining + c.L_E) * e + terms
+        # The printed (19) uses the NMPC's own constants; its terms in `remaining` alone are cached.
+        slope, terms = self._printed_terms.get(remaining) or self._printed(remaining)
+        printed = slope * e + terms
         # L_Q(t) = lambda_min(Q) * integral of ||xhat - x_g||^2, by the rectangle rule on the sub-steps.
-        off_goal = math.dist(xhat.tolist(), self.goal_values)
-        self._lq += c.lambda_min_Q * off_goal * off_goal * (elapsed - self._t_since_solve)
+        off_goal = math.dist(xhat, self.goal_values)
+        self._lq += self._lambda_min_Q * off_goal * off_goal * (elapsed - self._t_since_solve)
         self._t_since_solve = elapsed
         return float(lhs), self._lq, float(printed)
+
+    def _printed(self, remaining: float) -> tuple[float, float]:
+        """The printed (19)'s factor of `e` and its disturbance terms, `remaining` s before `t_i + T_p`."""
+        c, gamma = self.constants, self.disturbance_bound
+        terms = c.L_F * c.mu(remaining, gamma) + c.L_E * c.gamma(remaining, gamma)
+        self._printed_terms[remaining] = (c.L_F * remaining + c.L_E, terms)
+        return self._printed_terms[remaining]

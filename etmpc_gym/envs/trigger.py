@@ -277,6 +277,7 @@ class TriggerEnv(PlanFollowing, gym.Env[np.ndarray, np.int64]):
             check_time += time.perf_counter() - start
         reward_solve = -self.solve_penalty * solved
         timing = self.report_timing
+        # Three updates: cheaper than one literal that unpacks the other two into it (measured).
         info.update(
             {
                 "solved": solved,
@@ -293,10 +294,10 @@ class TriggerEnv(PlanFollowing, gym.Env[np.ndarray, np.int64]):
                 "reward_solve": reward_solve,
                 "applied_input": u,
                 "hold_source": source,
-                **self._static_info,
-                **self.rules.info,
             }
         )
+        info.update(self._static_info)
+        info.update(self.rules.info)
         return self._observation(), cost_reward + reward_solve, terminated, truncated, info
 
     def _solve(self, x: np.ndarray) -> tuple[bool, bool, float, str, float]:
@@ -348,7 +349,9 @@ class TriggerEnv(PlanFollowing, gym.Env[np.ndarray, np.int64]):
             xhat = x
         checked = self.candidate is not None
         feasible, cost_candidate = self._check
-        scalars = [
+        return observation(
+            x,
+            xhat,
             self._e,
             self._age / self.horizon,
             math.dist(x, rules.goal_values),
@@ -361,8 +364,7 @@ class TriggerEnv(PlanFollowing, gym.Env[np.ndarray, np.int64]):
             cost_candidate,
             self._reference_cost if checked else 0.0,
             self._cost_since_solve if checked else 0.0,
-        ]
-        return observation(x, xhat, scalars)
+        )
 
 
 def make_trigger_env(

@@ -85,12 +85,13 @@ def observation_layout(nx: int) -> tuple[spaces.Box, dict[str, Any]]:
     return space, slices
 
 
-def observation(x: list[float], xhat: list[float], scalars: list[float]) -> np.ndarray:
+def observation(x: list[float], xhat: list[float], *scalars: float) -> np.ndarray:
     """The observation `[x, xhat, scalars]` (`scalars` in `OBS_NAMES` order) as a new float array.
 
-    One array call on plain-Python floats: cheaper than writing three slices of a buffer and copying it.
+    One call on plain-Python floats: cheaper than writing three slices of a buffer and copying it, and
+    `fromiter` with the size known is cheaper than `np.array` of a list (measured).
     """
-    return np.array(x + xhat + scalars, dtype=np.float64)
+    return np.fromiter((*x, *xhat, *scalars), np.float64, len(x) + len(xhat) + len(scalars))
 
 
 def decode_action(action: Any) -> bool:

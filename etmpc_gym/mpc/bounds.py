@@ -115,15 +115,16 @@ class GlobalBounds:
 
     def __post_init__(self) -> None:
         c, n = self.constants, self.horizon
-        object.__setattr__(self, "_L_Z", np.array([c.L_Z(j, n) for j in range(n)]))
+        # Plain-Python floats: the rules read them at every step.
+        object.__setattr__(self, "_L_Z", [float(c.L_Z(j, n)) for j in range(n)])
 
     def L_Z(self, m: int) -> float:
         """`L_Zj` at plan index `m = j + 1` (`1 <= m <= N`)."""
-        return float(self._L_Z[m - 1])
+        return self._L_Z[m - 1]
 
     def tail_cost_change(self, m: int, e: float) -> float:
         """`L_Zj e` with `j = m - 1`."""
-        return self.L_Z(m) * e
+        return self._L_Z[m - 1] * e
 
     def continuous_lhs(self, t: float, e: float, xhat: np.ndarray) -> float:
         """`[L_F (exp(L_f s) - 1)/L_f + L_E exp(L_f s)] e`, `s = T_p - t` (Gronwall; see the module)."""

@@ -45,34 +45,47 @@ class PlanBounds:
     feedback: bool = False
     name: str = "plan"
 
+    def __post_init__(self) -> None:
+        # The rules read these at every step of a trigger environment: plain-Python floats, since indexing
+        # a numpy array and converting the scalar costs more than the arithmetic.
+        set_ = object.__setattr__
+        set_(self, "_sensitivity", self.sensitivity.tolist())
+        set_(self, "_half_kappa_curvature", (0.5 * self.curvature_factor * self.curvature).tolist())
+        set_(self, "_A_norm", self.A_norm.tolist())
+        set_(self, "_grad_stage", self.grad_stage.tolist())
+        set_(self, "_horizon", int(self.gains.shape[0]))
+
     @property
     def horizon(self) -> int:
         """`N`."""
-        return int(self.gains.shape[0])
+        return self._horizon
 
     def L_Z(self, m: int, e: float = 0.0) -> float:
         """The plan's `L_Zj` at plan index `m` for an error `e`: `||lambda_m|| + kappa ||W_m|| e / 2`."""
-        return float(self.sensitivity[m] + 0.5 * self.curvature_factor * self.curvature[m] * e)
+        return self._sensitivity[m] + self._half_kappa_curvature[m] * e
 
     def tail_cost_change(self, m: int, e: float) -> float:
         """Upper bound on the change of `J_m` for an error `e` at plan index `m` (estimate, see module)."""
-        return self.L_Z(m, e) * e
+        return (self._sensitivity[m] + self._half_kappa_curvature[m] * e) * e
 
     def continuous_lhs(self, t: float, e: float, xhat: np.ndarray) -> float:
         """The corrected (19) with the plan's costate at the next control instant (see the module).
 
         `t` in `(l dt, (l + 1) dt]`: the error is grown to `(l + 1) dt` at the plan's local rate
         `log(max(||A_l||_F, 1)) / dt` (times `kappa`), the partial interval's stage cost enters with
-        `||2 Q (xhat - x_g)||`, and the tail from `l + 1` with `dt L_Z(l + 1)`.
+        `||2 Q (xhat - x_g)||`, and the tail from `l + 1` with `dt L_Z(l + 1)`. At a control instant
+        (`t = (l + 1) dt`, the discrete-time monitoring) nothing is left to grow: `dt L_Z(l + 1) e`.
         """
         if e <= 0:
             return 0.0
-        n, dt = self.horizon, self.dt
+        n, dt = self._horizon, self.dt
         step = min(max(math.ceil(t / dt - 1e-9), 1), n)  # the next control instant l + 1
         remaining = max(step * dt - t, 0.0)
-        rate = math.log(max(float(self.A_norm[step - 1]), 1.0)) / dt
+        if remaining == 0.0:
+            return dt * self.tail_cost_change(step, e)
+        rate = math.log(max(self._A_norm[step - 1], 1.0)) / dt
         grown = e * math.exp(self.curvature_factor * rate * remaining)
-        partial = self.grad_stage[step - 1] * grown * remaining
+        partial = self._grad_stage[step - 1] * grown * remaining
         return partial + dt * self.tail_cost_change(step, grown)
 
 

@@ -44,7 +44,7 @@ def test_layout_and_assembly_agree() -> None:
     space, slices = observation_layout(4)
     assert space.shape == (8 + len(OBS_NAMES),)
     x, xhat, scalars = [1.0, 2.0, 3.0, 4.0], [5.0, 6.0, 7.0, 8.0], [float(i) for i in range(len(OBS_NAMES))]
-    obs = observation(x, xhat, scalars)
+    obs = observation(x, xhat, *scalars)
     assert obs.dtype == np.float64 and space.contains(obs)
     np.testing.assert_array_equal(obs[slices["x"]], x)
     np.testing.assert_array_equal(obs[slices["xhat"]], xhat)

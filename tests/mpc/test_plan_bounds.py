@@ -156,6 +156,20 @@ def test_corrected_rule_19_is_zero_at_zero_error_and_grows_with_it(setup) -> Non
     assert math.isclose(glob.continuous_lhs(0.3, 1e-3, plan.x[6]), by_hand, rel_tol=1e-12)
 
 
+def test_corrected_rule_19_at_a_control_instant_is_the_sampled_tail_bound(setup) -> None:
+    """At `t = m dt` nothing is left to grow: `dt L_Z(m) e`, and just before it the general form."""
+    mpc, analyzer, _ = setup
+    plan = _plan(mpc, np.random.default_rng(2))
+    bounds = analyzer.analyse(plan.x, plan.u)
+    dt, e = mpc.settings.dt, 1e-3
+    for m in range(1, plan.horizon + 1):
+        at = bounds.continuous_lhs(m * dt, e, plan.x[m])
+        assert at == dt * bounds.tail_cost_change(m, e)
+        before = bounds.continuous_lhs(m * dt - 0.25 * dt, e, plan.x[m])
+        assert before >= dt * bounds.tail_cost_change(m, e)  # the error grows to the instant, never shrinks
+    assert bounds.L_Z(3, e) == float(bounds.sensitivity[3] + 0.5 * 2.0 * bounds.curvature[3] * e)
+
+
 def test_curvature_factor_is_validated(setup) -> None:
     mpc = setup[0]
     with pytest.raises(ValueError, match="curvature_factor"):
