@@ -208,6 +208,7 @@ class TriggerEnv(PlanFollowing, gym.Env[np.ndarray, np.int64]):
                 compile=s.compile,
                 u_goal=self.mpc.cost.u_goal,
                 parametric=s.parametric,  # a parametric NMPC's goal moves: the analysis takes it as input
+                flags=s.compiler_flags(),  # once per solve: compiled like the NMPC's linearisation
             )
         self.candidate = CandidateCheck(self.mpc, compile=s.compile) if cost_check else None
         self.invariance_bound = phi_invariance_bound(self.mpc, env.disturbance_target, self.continuous)

@@ -32,7 +32,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from etmpc_gym.mpc.compiled import BufferedFunction, compiled_function
+from etmpc_gym.mpc.compiled import COMPILE_FLAGS, BufferedFunction, compiled_function
 
 __all__ = [
     "HOLD_MODES",
@@ -128,7 +128,9 @@ class CandidateCheck:
         if self.parametric:
             inputs, names = [*inputs, p], [*names, "p"]
         fun = ca.Function("etmpc_candidate", inputs, [ca.horzcat(*states), total], names, ["X", "J"])
-        self._fun = BufferedFunction(compiled_function(fun) if compile else fun)
+        if compile:  # it runs at every step: compiled like the NMPC's linearisation (`linearisation_flags`)
+            fun = compiled_function(fun, s.compiler_flags(), fallback_flags=COMPILE_FLAGS)
+        self._fun = BufferedFunction(fun)
         lower, upper = mpc.state_bounds()
         self._lower, self._upper = lower[1:], upper[1:]
         self._P, self._x_goal, self._alpha_v = mpc.terminal.P, cost.x_goal, mpc.terminal.alpha_v

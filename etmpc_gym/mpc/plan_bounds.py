@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from etmpc_gym.mpc.compiled import BufferedFunction, compiled_function
+from etmpc_gym.mpc.compiled import COMPILE_FLAGS, BufferedFunction, compiled_function
 
 __all__ = ["OUTPUTS", "SCALAR_JACOBIAN_MAX_NX", "PlanAnalyzer", "PlanBounds"]
 
@@ -126,6 +126,7 @@ class PlanAnalyzer:
         compile: bool = True,
         u_goal: np.ndarray | None = None,
         parametric: bool = False,
+        flags: tuple[str, ...] = COMPILE_FLAGS,
     ) -> None:
         if not (math.isfinite(curvature_factor) and curvature_factor >= 1):
             raise ValueError(f"curvature_factor must be finite and >= 1, got {curvature_factor!r}")
@@ -136,7 +137,8 @@ class PlanAnalyzer:
         self.x_goal = np.asarray(x_goal, dtype=float)
         u_goal = np.zeros(self.nu) if u_goal is None else np.asarray(u_goal, dtype=float)
         fun = _analysis_function(_step_jacobians(f, dt), self.horizon, Q, R, P, x_goal, u_goal, parametric)
-        self._fun = BufferedFunction(compiled_function(fun) if compile else fun)
+        compiled = compiled_function(fun, flags, fallback_flags=COMPILE_FLAGS) if compile else fun
+        self._fun = BufferedFunction(compiled)
         self.parametric = bool(parametric)
         if self.parametric:
             n = self.horizon

@@ -198,3 +198,16 @@ def test_both_codes_of_the_step_jacobians_give_the_same_bounds(setup, monkeypatc
         a, b = analyzer.analyse(plan.x, plan.u, feedback), compact.analyse(plan.x, plan.u, feedback)
         for name in ("sensitivity", "curvature", "A_norm", "grad_stage", "gains"):
             np.testing.assert_allclose(getattr(a, name), getattr(b, name), rtol=1e-9, atol=1e-12)
+
+
+def test_the_analysis_compiled_with_other_flags_gives_the_same_bounds(setup) -> None:
+    """The trigger environments compile it with `linearisation_flags`; a flag the compiler refuses
+    falls back to `-O1`, and every build gives the same bounds to round-off."""
+    mpc, analyzer, _ = setup
+    plan = _plan(mpc, np.random.default_rng(8))
+    args = (mpc.f, mpc.settings.dt, plan.horizon, mpc.cost.Q, mpc.cost.R, mpc.terminal.P, mpc.cost.x_goal)
+    for flags in (("-O1",), ("-O1", "-fno-such-flag-here")):
+        other = PlanAnalyzer(*args, u_goal=mpc.cost.u_goal, flags=flags)
+        a, b = analyzer.analyse(plan.x, plan.u, True), other.analyse(plan.x, plan.u, True)
+        for name in ("sensitivity", "curvature", "A_norm", "grad_stage", "gains"):
+            np.testing.assert_allclose(getattr(a, name), getattr(b, name), rtol=1e-12, atol=1e-14)
