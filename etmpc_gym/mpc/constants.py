@@ -218,10 +218,11 @@ class Constants:
             gamma_sup: Disturbance bound `||w(t)|| <= gamma_sup`, >= 0.
         """
         s_arr, gamma_sup = _times(s), _nonnegative(gamma_sup, "gamma_sup")
-        with np.errstate(over="ignore"):
-            out = (gamma_sup / self.L_f) * np.expm1(self.L_f * s_arr)
-        if gamma_sup == 0:
+        if gamma_sup == 0:  # no disturbance, no error: not 0 * inf where exp overflows
             out = np.zeros_like(s_arr)
+        else:
+            with np.errstate(over="ignore"):
+                out = (gamma_sup / self.L_f) * np.expm1(self.L_f * s_arr)
         return float(out) if np.ndim(s) == 0 else out
 
     def mu(self, s: float | np.ndarray, gamma_sup: float) -> float | np.ndarray:
@@ -231,13 +232,14 @@ class Constants:
         Taylor series is used for `L_f s < 1e-3` (the closed form cancels). `inf` on overflow.
         """
         s_arr, gamma_sup = _times(s), _nonnegative(gamma_sup, "gamma_sup")
+        if gamma_sup == 0:  # no disturbance, no error: not 0 * inf where exp overflows
+            out = np.zeros_like(s_arr)
+            return float(out) if np.ndim(s) == 0 else out
         z = self.L_f * s_arr
         with np.errstate(over="ignore", invalid="ignore"):
             closed = (np.expm1(z) - z) / self.L_f**2
-        series = (z**2 / 2 + z**3 / 6 + z**4 / 24 + z**5 / 120) / self.L_f**2
+            series = (z**2 / 2 + z**3 / 6 + z**4 / 24 + z**5 / 120) / self.L_f**2
         out = gamma_sup * np.where(z < 1e-3, series, closed)
-        if gamma_sup == 0:
-            out = np.zeros_like(s_arr)
         return float(out) if np.ndim(s) == 0 else out
 
     def robust_bound_continuous(self, terminal: TerminalIngredients, T_p: float) -> float:

@@ -4,6 +4,7 @@ tested in `tests/test_cache.py`."""
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import replace
 
 import numpy as np
@@ -85,6 +86,17 @@ def test_gamma_mu_hand_computed():
     s = np.array([0.0, 1e-6, 0.1, 1.0])
     assert k.gamma(s, 0.1).shape == (4,)
     assert np.all(k.mu(s, 0.1) >= 0)
+
+
+def test_no_disturbance_gives_zero_bounds_without_warnings_even_where_exp_overflows():
+    k = simple(L_f=1e4)  # exp(L_f s) overflows for s > 0.071
+    s = np.array([0.0, 0.05, 1.0])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no 0 * inf on the way
+        assert k.gamma(1.0, 0.0) == 0.0 and k.mu(1.0, 0.0) == 0.0
+        np.testing.assert_array_equal(k.gamma(s, 0.0), 0.0)
+        np.testing.assert_array_equal(k.mu(s, 0.0), 0.0)
+    assert math.isinf(k.gamma(1.0, 0.1)) and math.isinf(k.mu(1.0, 0.1))
 
 
 @pytest.mark.parametrize("s", [1e-5, 1e-3, 0.2, 1.5])
