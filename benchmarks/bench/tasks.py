@@ -181,7 +181,7 @@ class TaskSet:
 #: Fields of `MPCSettings` that choose how the OCP is solved, not what its solution is (the closed loop
 #: agrees to round-off, which the NMPC's tests check): a task set leaves them out, so that such a solver
 #: option, added or changed, keeps the published hashes and cells; they run at their defaults.
-HOW_NOT_WHAT = ("linearisation", "linearisation_flags")
+HOW_NOT_WHAT = ("linearisation", "linearisation_flags", "rti_hpipm_mode")
 
 
 def _mpc_fields(**overrides: Any) -> tuple[tuple[str, Any], ...]:

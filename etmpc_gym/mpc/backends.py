@@ -31,14 +31,16 @@ def _call_from(
     fun: BufferedFunction,
     guess: dict[str, np.ndarray],
     bounds: dict[str, np.ndarray],
-    x0_index: np.ndarray,
+    x0_index: np.ndarray | slice,
     x0: np.ndarray,
 ) -> float:
     """Write the guess and the bounds (with `x_0` fixed to `x0`) into `fun`'s inputs, call it; the seconds."""
-    for name, value in (*guess.items(), *bounds.items()):
-        fun.inputs[name][:] = value
-    fun.inputs["lbx"][x0_index] = x0
-    fun.inputs["ubx"][x0_index] = x0
+    inputs = fun.inputs
+    for values in (guess, bounds):
+        for name, value in values.items():
+            np.copyto(inputs[name], value)
+    inputs["lbx"][x0_index] = x0
+    inputs["ubx"][x0_index] = x0
     start = time.perf_counter()
     fun()
     return time.perf_counter() - start
@@ -142,15 +144,16 @@ class _RealTimeIteration(BufferedFunction):
     ) -> tuple[dict[str, Any], float]:
         """One step from `guess["x0"]` (with `x_0` fixed to `x0`); return a status and the seconds."""
         elapsed = _call_from(self, guess, bounds, x0_index, x0)
-        out, tol = self.outputs, self.tol
+        out, tol = self.outputs, -self.tol
         w, g = out["x"], out["g"]
+        # The smallest margin to each bound: NaN (which `min` propagates, and `>=` rejects) for a
+        # non-finite iterate, so that these four reductions also check that the step is finite.
         ok = bool(
-            np.all(np.isfinite(w))
-            and np.all(np.isfinite(out["lam_g"]))
-            and np.all(w >= bounds["lbx"] - tol)
-            and np.all(w <= bounds["ubx"] + tol)
-            and np.all(g >= bounds["lbg"] - tol)
-            and np.all(g <= bounds["ubg"] + tol)
+            (w - bounds["lbx"]).min() >= tol
+            and (bounds["ubx"] - w).min() >= tol
+            and (g - bounds["lbg"]).min() >= tol
+            and (bounds["ubg"] - g).min() >= tol
+            and np.isfinite(out["lam_g"]).all()
         )
         status = "RTI_Step" if ok else "RTI_Step_Infeasible"
         return {"success": ok, "return_status": status, "iter_count": 1}, elapsed
@@ -192,7 +195,7 @@ def make_rti(
         tr.nlp,
         hessian,
         settings.qp_solver,
-        qp_options(settings, problem.nx, problem.nu),
+        qp_options(settings, problem.nx, problem.nu, settings.rti_hpipm_mode),
         settings.compile,
         10 * settings.tol,
         tr.linearisation,

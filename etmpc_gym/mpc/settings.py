@@ -15,6 +15,7 @@ __all__ = [
     "BACKENDS",
     "CONSTANTS_REGIONS",
     "DISTURBANCE_TARGETS",
+    "HPIPM_MODES",
     "LINEARISATIONS",
     "QP_SOLVERS",
     "TERMINALS",
@@ -35,6 +36,10 @@ QP_SOLVERS = ("qrqp", "hpipm")
 #: holds it once; a linearisation 4-5x and a warm real-time iteration about 2x faster on UR5 and Panda,
 #: same values to round-off) or `"nlp"` (CasADi's AD of the whole constraint vector; the reference).
 LINEARISATIONS = ("stage", "nlp")
+#: hpipm's modes (its own presets of tolerances and algorithm options), for `MPCSettings.rti_hpipm_mode`:
+#: `"speed_abs"` (the step's variables themselves, stopping on the complementarity alone, no residuals
+#: computed), `"speed"`, `"balance"`, `"robust"` (more iterative refinement, more iterations allowed).
+HPIPM_MODES = ("speed_abs", "speed", "balance", "robust")
 #: Terminal ingredients: `"set"` (cost V and constraint V <= alpha_v, the paper's (23d)), `"cost"` (V only),
 #: `"none"`.
 TERMINALS = ("set", "cost", "none")
@@ -83,6 +88,12 @@ class MPCSettings:
         real_time_iteration: Warm solves take a single Gauss-Newton SQP step, one linearisation and one
             QP, without a convergence check (`"sqp"` only); the first solve, and any whose step fails, is
             full.
+        rti_hpipm_mode: One of `HPIPM_MODES`: hpipm's mode in the real-time iteration's QP
+            (`qp_solver="hpipm"`). `"speed_abs"` skips the residuals that `"speed"` computes at every
+            iteration: its QP about 10-25 % faster on UR5 and Panda (`N = 20`), the same closed loops
+            to 1e-10 relative in cost (its stopping test is the complementarity alone: a step differs
+            from `"speed"`'s by up to about 1e-5). The full SQP keeps `"speed"`: its convergence test
+            needs those residuals small, and with `"speed_abs"` it took about twice the iterations.
         terminal: One of `TERMINALS`.
         robust: Tighten the state constraints for the disturbance bound (the paper's `X_j = X - B_j`).
         disturbance_bound: The bound `gamma` on `||w||` the controller assumes (>= 0).
@@ -127,6 +138,7 @@ class MPCSettings:
     linearisation: str = "stage"
     linearisation_flags: str = "-O2 -march=native"
     real_time_iteration: bool = False
+    rti_hpipm_mode: str = "speed_abs"
     terminal: str = "set"
     robust: bool = True
     disturbance_bound: float = 0.0
@@ -164,6 +176,8 @@ class MPCSettings:
         if self.linearisation not in LINEARISATIONS:
             raise ValueError(f"linearisation must be one of {LINEARISATIONS}, got {self.linearisation!r}")
         self.compiler_flags()  # raises on flags that are not a string of shell words
+        if self.rti_hpipm_mode not in HPIPM_MODES:
+            raise ValueError(f"rti_hpipm_mode must be one of {HPIPM_MODES}, got {self.rti_hpipm_mode!r}")
         if self.real_time_iteration and self.backend != "sqp":
             raise ValueError("real_time_iteration needs backend='sqp'")
         if self.terminal not in TERMINALS:

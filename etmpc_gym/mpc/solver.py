@@ -114,7 +114,14 @@ class OCPSolver:
         if s.backend == "sqp":
             self.fallback = make_solver(tr, problem, s, terminal.P, s.max_iter, fast=False)[0]
         self.build_time = time.perf_counter() - start
-        self._warm: dict[str, np.ndarray] | None = None
+        # The warm start (the last successful solve's iterate and multipliers) and the initial guess
+        # live in arrays allocated once: a warm solve shifts and copies slices of them (the stage
+        # layout makes a shift by `k` stages a shift of the flat vectors), no fancy indexing.
+        self._has_warm = False
+        self._warm = {"w": np.zeros(tr.n_w), "lam_x": np.zeros(tr.n_w), "lam_g": np.zeros(tr.n_g)}
+        self._guess = {"x0": np.zeros(tr.n_w), "lam_x0": np.zeros(tr.n_w), "lam_g0": np.zeros(tr.n_g)}
+        # x_0 is the first block of w (`x_index[0]`): a slice writes it without an index array.
+        self._x0 = slice(0, problem.nx)
         # The prediction map through its buffer: a plain call with numpy arguments converts each of
         # them (about 0.1 ms apiece), which cost as much as the rest of a warm solve's padding.
         self._pad_step = BufferedFunction(problem.F)
@@ -123,7 +130,7 @@ class OCPSolver:
 
     def reset(self) -> None:
         """Forget the warm start (the next solve is cold)."""
-        self._warm = None
+        self._has_warm = False
 
     def solve(self, x: np.ndarray, *, shift: int = 1, warm_start: bool = True, relaxed: bool = False) -> Plan:
         """Solve the OCP from the measured state `x` (see `RobustNMPC.solve`)."""
@@ -133,12 +140,12 @@ class OCPSolver:
         nx = self.problem.nx
         if x.shape != (nx,):
             raise ValueError(f"x must have shape ({nx},), got {x.shape}")
-        if not np.all(np.isfinite(x)):
+        if not np.isfinite(x).all():
             return self._failed(x, "non-finite state", start)
-        warm = warm_start and self._warm is not None
-        guess = self._initial_guess(x, shift if warm_start else None)
+        warm = warm_start and self._has_warm
+        guess = self._initial_guess(x, shift if warm else None)
         solver = self.rti if (self.rti is not None and warm) else self.solver
-        x0_index = self.x_index[0]
+        x0_index = self._x0
         try:
             stats, solver_time = solver.solve(guess, bounds, x0_index, x)
             success, status = self._judge(solver, stats, bounds)
@@ -154,23 +161,22 @@ class OCPSolver:
                 success, status = self._judge(solver, stats, bounds)
         except RuntimeError as err:  # CasADi raises on evaluation errors (e.g. NaN in the dynamics)
             return self._failed(x, f"solver error: {err}", start)
-        w = solver.outputs["x"].copy()
-        if not np.all(np.isfinite(w)):
+        out = solver.outputs
+        w = out["x"]
+        if not np.isfinite(w).all():
             return self._failed(x, f"non-finite iterate ({status})", start)
+        self._has_warm = success
         if success:
-            self._warm = {
-                "w": w,
-                "lam_x": solver.outputs["lam_x"].copy(),
-                "lam_g": solver.outputs["lam_g"].copy(),
-            }
-        else:
-            self._warm = None
+            warm_start_of = self._warm
+            np.copyto(warm_start_of["w"], w)
+            np.copyto(warm_start_of["lam_x"], out["lam_x"])
+            np.copyto(warm_start_of["lam_g"], out["lam_g"])
         x_plan = w[self.x_index]
         x_plan[0] = x
         return Plan(
             u=w[self.u_index],
             x=x_plan,
-            cost=float(solver.outputs["f"][0]),
+            cost=float(out["f"][0]),
             success=success,
             status=status,
             iterations=int(stats.get("iter_count", 0)),
@@ -232,7 +238,7 @@ class OCPSolver:
 
     def _failed(self, x: np.ndarray, reason: str, start: float) -> Plan:
         n = self.settings.horizon
-        self._warm = None
+        self._has_warm = False
         return Plan(
             u=self.u_guess.copy(),
             x=np.tile(x, (n + 1, 1)),
@@ -245,42 +251,47 @@ class OCPSolver:
         )
 
     def _initial_guess(self, x: np.ndarray, shift: int | None) -> dict[str, np.ndarray]:
+        """The guess of a solve from `x`, in the arrays of `_guess`: cold (`shift=None`) or warm.
+
+        Warm: the last solution shifted `shift` stages earlier, primal and dual; the primal's free tail
+        is padded with the local controller along the prediction map, the multipliers' keeps the old
+        values. `w` is stage-major (`x_k, u_k`, then `x_N`), so that the shift is one of the flat vector.
+        """
         n, nx, nu = self.settings.horizon, self.problem.nx, self.problem.nu
-        if shift is None or self._warm is None:
-            w = np.empty(self._n_w)
-            w[self.x_index] = x
-            w[self.u_index] = self.u_guess
-            return {"x0": w, "lam_x0": np.zeros(self._n_w), "lam_g0": np.zeros(self._n_g)}
+        guess = self._guess
+        w, lam_x, lam_g = guess["x0"], guess["lam_x0"], guess["lam_g0"]
+        stride, n_w = nx + nu, self._n_w
+        if shift is None:
+            stages = w[: n * stride].reshape(n, stride)
+            stages[:, :nx] = x
+            stages[:, nx:] = self.u_guess
+            w[n * stride :] = x
+            lam_x.fill(0.0)
+            lam_g.fill(0.0)
+            return guess
         shift = int(min(max(shift, 0), n))
-        old = self._warm["w"]
-        x_old, u_old = old[self.x_index], old[self.u_index]
-        x_new = np.empty_like(x_old)
-        u_new = np.empty_like(u_old)
-        x_new[: n + 1 - shift] = x_old[shift:]
-        u_new[: n - shift] = u_old[shift:]
+        old = self._warm
+        cut = shift * stride
+        w[: n_w - cut] = old["w"][cut:]
         step, ((x_in, u_in), (x_out,)) = self._pad_step, self._pad_names
         for k in range(n - shift, n):  # pad with the terminal controller
-            u_new[k] = self._local_control(x_new[k])
-            step.inputs[x_in][:] = x_new[k]
-            step.inputs[u_in][:] = u_new[k]
+            x_k = w[k * stride : k * stride + nx]
+            u_k = self._local_control(x_k)
+            w[k * stride + nx : (k + 1) * stride] = u_k
+            step.inputs[x_in][:] = x_k
+            step.inputs[u_in][:] = u_k
             step()
-            x_new[k + 1] = step.outputs[x_out]
-        x_new[0] = x
-        w = np.empty(self._n_w)
-        w[self.x_index] = x_new
-        w[self.u_index] = u_new
-        lam_x = _shift_multipliers(self._warm["lam_x"], shift, nx + nu)
-        n_gaps = n * nx
-        lam_g = self._warm["lam_g"].copy()
-        lam_g[:n_gaps] = _shift_multipliers(lam_g[:n_gaps], shift, nx)
-        return {"x0": w, "lam_x0": lam_x, "lam_g0": lam_g}
+            w[(k + 1) * stride : (k + 1) * stride + nx] = step.outputs[x_out]
+        w[:nx] = x
+        _shift_into(lam_x, old["lam_x"], cut)
+        gaps = n * nx
+        _shift_into(lam_g[:gaps], old["lam_g"][:gaps], shift * nx)
+        lam_g[gaps:] = old["lam_g"][gaps:]
+        return guess
 
 
-def _shift_multipliers(lam: np.ndarray, shift: int, stride: int) -> np.ndarray:
-    """The multipliers of the stages shifted `shift` stages earlier (the tail keeps the old values)."""
-    if shift == 0:
-        return lam
-    shifted = lam.copy()
-    cut = shift * stride
-    shifted[: len(lam) - cut] = lam[cut:]
-    return shifted
+def _shift_into(out: np.ndarray, lam: np.ndarray, cut: int) -> None:
+    """`out` = the multipliers `lam` shifted `cut` entries earlier (the last `cut` keep their old values)."""
+    size = len(lam)
+    out[: size - cut] = lam[cut:]
+    out[size - cut :] = lam[size - cut :]

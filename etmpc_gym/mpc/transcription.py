@@ -275,14 +275,15 @@ def gauss_newton_hessian(
     )
 
 
-def qp_options(settings: MPCSettings, nx: int, nu: int) -> dict[str, Any]:
+def qp_options(settings: MPCSettings, nx: int, nu: int, hpipm_mode: str = "speed") -> dict[str, Any]:
     """Options of the QP solver `settings.qp_solver` (for `sqpmethod`'s `qpsol_options` and `conic`).
 
     hpipm gets the stage structure of the interleaved NLP explicitly: `N` stages of `nx` states and
     `nu` inputs, then the terminal state (`nu_N = 0`); the gap rows `x_{k+1} - F(x_k, u_k)` are its
     dynamics (their `+I` block on `x_{k+1}` is read from the Jacobian), and the only general
     constraint is the terminal set's `V(x_N) <= alpha_v` on the last stage (`ng_N = 1`). `x_0` stays
-    a stage-0 state fixed by equal bounds, as the NLP has it.
+    a stage-0 state fixed by equal bounds, as the NLP has it. `hpipm_mode` is hpipm's mode
+    (`etmpc_gym.mpc.settings.HPIPM_MODES`; the real-time iteration takes `MPCSettings.rti_hpipm_mode`).
     """
     n = settings.horizon
     if settings.qp_solver == "hpipm":
@@ -291,7 +292,7 @@ def qp_options(settings: MPCSettings, nx: int, nu: int) -> dict[str, Any]:
             "nx": [nx] * (n + 1),
             "nu": [nu] * n + [0],
             "ng": [0] * n + [1 if settings.terminal == "set" else 0],
-            "hpipm": {"mode": "speed"},
+            "hpipm": {"mode": hpipm_mode},
             "error_on_fail": False,
         }
     return {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False}
