@@ -13,6 +13,7 @@ returns the stats and the seconds the call took.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import time
 from typing import Any
 
@@ -53,7 +54,7 @@ class _BufferedSolver(BufferedFunction):
         self,
         guess: dict[str, np.ndarray],
         bounds: dict[str, np.ndarray],
-        x0_index: np.ndarray,
+        x0_index: np.ndarray | slice,
         x0: np.ndarray,
     ) -> tuple[dict[str, Any], float]:
         """Solve with the initial guess and bounds (`x_0` fixed to `x0`); return stats and seconds."""
@@ -134,27 +135,30 @@ class _RealTimeIteration(BufferedFunction):
             ca.Function("nmpc_rti", [args[n] for n in names], list(outputs.values()), names, list(outputs))
         )
         self.tol = tol
+        # The step's margins to its four bounds, in one array (`solve` reduces it once).
+        self._margins = np.empty(2 * (n_w + n_g))
+        cuts = np.cumsum([0, n_w, n_w, n_g, n_g])
+        self._margin_parts = [self._margins[a:b] for a, b in itertools.pairwise(cuts)]
 
     def solve(
         self,
         guess: dict[str, np.ndarray],
         bounds: dict[str, np.ndarray],
-        x0_index: np.ndarray,
+        x0_index: np.ndarray | slice,
         x0: np.ndarray,
     ) -> tuple[dict[str, Any], float]:
         """One step from `guess["x0"]` (with `x_0` fixed to `x0`); return a status and the seconds."""
         elapsed = _call_from(self, guess, bounds, x0_index, x0)
-        out, tol = self.outputs, -self.tol
+        out = self.outputs
         w, g = out["x"], out["g"]
-        # The smallest margin to each bound: NaN (which `min` propagates, and `>=` rejects) for a
-        # non-finite iterate, so that these four reductions also check that the step is finite.
-        ok = bool(
-            (w - bounds["lbx"]).min() >= tol
-            and (bounds["ubx"] - w).min() >= tol
-            and (g - bounds["lbg"]).min() >= tol
-            and (bounds["ubg"] - g).min() >= tol
-            and np.isfinite(out["lam_g"]).all()
-        )
+        above_lbx, below_ubx, above_lbg, below_ubg = self._margin_parts
+        np.subtract(w, bounds["lbx"], out=above_lbx)
+        np.subtract(bounds["ubx"], w, out=below_ubx)
+        np.subtract(g, bounds["lbg"], out=above_lbg)
+        np.subtract(bounds["ubg"], g, out=below_ubg)
+        # The smallest margin is NaN (which `minimum` propagates and `>=` rejects) for a non-finite
+        # step, so that this one reduction also checks that the step is finite.
+        ok = bool(np.minimum.reduce(self._margins) >= -self.tol and np.isfinite(out["lam_g"]).all())
         status = "RTI_Step" if ok else "RTI_Step_Infeasible"
         return {"success": ok, "return_status": status, "iter_count": 1}, elapsed
 
