@@ -83,6 +83,69 @@ def test_real_time_iteration_closed_loop_equals_full_sqp(two_link) -> None:
     assert rti == pytest.approx(full, rel=1e-6)
 
 
+@pytest.mark.parametrize("mode", ["speed", "robust"])
+def test_rti_hpipm_mode_keeps_the_closed_loop(two_link, mode: str) -> None:
+    """hpipm's `speed_abs` (the RTI's default) and its stricter modes give the same closed loop."""
+    settings = {"horizon": N_TEST, "qp_solver": "hpipm", "real_time_iteration": True}
+    default, u_default = _closed_loop(RobustNMPC(two_link, **settings), two_link, 60)
+    other, u_other = _closed_loop(RobustNMPC(two_link, rti_hpipm_mode=mode, **settings), two_link, 60)
+    assert default == pytest.approx(other, rel=1e-6)
+    np.testing.assert_allclose(u_default, u_other, atol=1e-4 * float(np.max(two_link.u_max)))
+
+
+def _reference_guess(mpc: RobustNMPC, x: np.ndarray, shift: int) -> dict[str, np.ndarray]:
+    """The warm start written out stage by stage: states and inputs shifted, the tail padded with the
+    local controller along `F` (interpreted), the multipliers shifted by stages (the tail keeps its own)."""
+    ocp, n, nx, nu = mpc._ocp, mpc.settings.horizon, mpc.robot.nx, mpc.robot.nu
+    old = ocp._warm
+    x_old, u_old = old["w"][ocp.x_index], old["w"][ocp.u_index]
+    x_new, u_new = x_old.copy(), u_old.copy()
+    x_new[: n + 1 - shift] = x_old[shift:]
+    u_new[: n - shift] = u_old[shift:]
+    for k in range(n - shift, n):
+        u_new[k] = mpc.local_control(x_new[k])
+        x_new[k + 1] = np.asarray(mpc.F(x_new[k], u_new[k])).ravel()
+    x_new[0] = x
+    w = np.empty_like(old["w"])
+    w[ocp.x_index], w[ocp.u_index] = x_new, u_new
+    lam_x, lam_g = old["lam_x"].copy(), old["lam_g"].copy()
+    stride, gaps = nx + nu, n * nx
+    if shift:
+        lam_x[: -shift * stride] = old["lam_x"][shift * stride :]
+        lam_g[: gaps - shift * nx] = old["lam_g"][shift * nx : gaps]
+    return {"x0": w, "lam_x0": lam_x, "lam_g0": lam_g}
+
+
+@pytest.mark.parametrize("shift", [0, 1, 3, N_TEST])
+def test_warm_start_shifts_and_pads_the_last_solution(mpc, two_link, shift: int) -> None:
+    mpc.reset()
+    plan = mpc.solve(two_link.x_start)
+    assert plan.success
+    x = plan.x[min(shift, N_TEST)]
+    expected = _reference_guess(mpc, x, shift)
+    guess = mpc._ocp._initial_guess(x, shift)
+    for name, value in expected.items():
+        np.testing.assert_allclose(guess[name], value, rtol=0, atol=1e-12, err_msg=name)
+    cold = mpc._ocp._initial_guess(x, None)
+    np.testing.assert_array_equal(cold["x0"][mpc._ocp.x_index], np.tile(x, (N_TEST + 1, 1)))
+    np.testing.assert_array_equal(cold["x0"][mpc._ocp.u_index], mpc._ocp.u_guess)
+    assert not cold["lam_x0"].any() and not cold["lam_g0"].any()
+
+
+def test_the_warm_start_pads_with_the_compiled_prediction_map(mpc, two_link) -> None:
+    """Compiled with the linearisation's flags, the padding's step agrees with `F` to round-off."""
+    step = mpc._ocp._pad_step
+    assert step.function.is_a("External")
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        x = rng.uniform(two_link.x_min, two_link.x_max)
+        u = rng.uniform(two_link.u_min, two_link.u_max)
+        step.inputs["x"][:], step.inputs["u"][:] = x, u
+        step()
+        expected = np.asarray(mpc.F(x, u)).ravel()
+        np.testing.assert_allclose(step.outputs["x_next"], expected, rtol=1e-12, atol=1e-12)
+
+
 def test_real_time_iteration_falls_back_to_a_full_solve(two_link) -> None:
     rti = RobustNMPC(two_link, horizon=N_TEST, real_time_iteration=True)
     rti.solve(two_link.x_start)
