@@ -10,7 +10,8 @@ the warm median, its ratio to `qrqp` (full SQP) of the same round (median of the
 closed-loop cost's relative difference to `qrqp`'s.
 
 Variants: `qrqp` and `hpipm` (full SQP: sqpmethod, warm solves one step plus the convergence check),
-`qrqp_rti` and `hpipm_rti` (one Gauss-Newton step: one linearisation, one QP), `ipopt`. With more than
+`qrqp_rti` and `hpipm_rti` (one Gauss-Newton step: one linearisation, one QP; hpipm in the mode of
+`MPCSettings.rti_hpipm_mode`, `speed_abs`), `ipopt`. With more than
 one `--linearisations` (`MPCSettings.linearisation`: `stage`, the default, and `nlp`, CasADi's AD of the
 whole constraint vector) every variant runs with each, named `variant[linearisation]`, all interleaved;
 the rows then also give the ratio to the same variant with the first linearisation of the same round

@@ -39,7 +39,8 @@ def _call_from(
     inputs = fun.inputs
     for values in (guess, bounds):
         for name, value in values.items():
-            np.copyto(inputs[name], value)
+            if inputs[name] is not value:  # the guess may have been written into them already
+                np.copyto(inputs[name], value)
     inputs["lbx"][x0_index] = x0
     inputs["ubx"][x0_index] = x0
     start = time.perf_counter()

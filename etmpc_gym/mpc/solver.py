@@ -120,7 +120,10 @@ class OCPSolver:
         # layout makes a shift by `k` stages a shift of the flat vectors), no fancy indexing.
         self._has_warm = False
         self._warm = {"w": np.zeros(tr.n_w), "lam_x": np.zeros(tr.n_w), "lam_g": np.zeros(tr.n_g)}
-        self._guess = {"x0": np.zeros(tr.n_w), "lam_x0": np.zeros(tr.n_w), "lam_g0": np.zeros(tr.n_g)}
+        # The guess is written straight into the inputs of the solver that a warm solve calls first
+        # (the real-time iteration, else the full SQP), which then need no copy; the retries copy it.
+        first = self.rti if self.rti is not None else self.solver
+        self._guess = {name: first.inputs[name] for name in ("x0", "lam_x0", "lam_g0")}
         # x_0 is the first block of w (`x_index[0]`): a slice writes it without an index array.
         self._x0 = slice(0, problem.nx)
         # The prediction map through its buffer: a plain call with numpy arguments converts each of
