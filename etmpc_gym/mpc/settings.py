@@ -90,10 +90,12 @@ class MPCSettings:
             full.
         rti_hpipm_mode: One of `HPIPM_MODES`: hpipm's mode in the real-time iteration's QP
             (`qp_solver="hpipm"`). `"speed_abs"` skips the residuals that `"speed"` computes at every
-            iteration: its QP about 10-25 % faster on UR5 and Panda (`N = 20`), the same closed loops
-            to 1e-10 relative in cost (its stopping test is the complementarity alone: a step differs
-            from `"speed"`'s by up to about 1e-5). The full SQP keeps `"speed"`: its convergence test
-            needs those residuals small, and with `"speed_abs"` it took about twice the iterations.
+            iteration: a warm real-time iteration 10-20 % faster on UR5 and Panda (`N = 20`). Its
+            stopping test is the complementarity alone, so its steps are less exact: over 150-step
+            closed loops (nominal and perturbed) the costs agreed with `"speed"`'s to 6e-9 relative and
+            the applied inputs to 1e-5 of the torque limits. The full SQP keeps `"speed"`: its
+            convergence test needs those residuals small, and with `"speed_abs"` it took about twice
+            the time.
         terminal: One of `TERMINALS`.
         robust: Tighten the state constraints for the disturbance bound (the paper's `X_j = X - B_j`).
         disturbance_bound: The bound `gamma` on `||w||` the controller assumes (>= 0).
