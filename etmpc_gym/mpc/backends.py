@@ -13,7 +13,6 @@ returns the stats and the seconds the call took.
 from __future__ import annotations
 
 import dataclasses
-import itertools
 import time
 from typing import Any
 
@@ -75,10 +74,10 @@ class _RealTimeIteration(BufferedFunction):
     the multipliers), and returns `x0 + dw` with the QP's multipliers and the exact cost (`f` is
     quadratic: `f(w + dw) = f(w) + grad f' dw + dw' H dw / 2`). The QP is embedded in the function
     (called on its work vectors, as `sqpmethod` calls it) and the whole step goes through one buffer call.
-    Its `g` output is the linearised `g + jac g dw`; `solve` judges the step by it (finite, within the
-    bounds to `tol`) since the QP's own status does not reach the buffer. The linearisation is
-    `Transcription.linearisation` when given (the stage Jacobians, used as given: `compiled_linearisation`
-    compiles it), else CasADi's AD of the NLP (compiled here when `compile`).
+    Its `g` output is the linearised `g + jac g dw`; its `ok` output judges the step by it (finite,
+    within the bounds to `tol`, an input) since the QP's own status does not reach the buffer. The
+    linearisation is `Transcription.linearisation` when given (the stage Jacobians, used as given:
+    `compiled_linearisation` compiles it), else CasADi's AD of the NLP (compiled here when `compile`).
     """
 
     def __init__(
@@ -132,14 +131,24 @@ class _RealTimeIteration(BufferedFunction):
             "lam_x": sol["lam_x"],
             "lam_g": sol["lam_a"],
         }
+        # The step's check, in the call: within the bounds to `tol` (an input, so that it can change),
+        # finite, with finite multipliers; one 0/1 output instead of a dozen numpy reductions after it.
+        names += ("tol",)
+        args["tol"] = ca.MX.sym("tol")
+        outputs["ok"] = _usable_step(outputs, args)
         super().__init__(
             ca.Function("nmpc_rti", [args[n] for n in names], list(outputs.values()), names, list(outputs))
         )
         self.tol = tol
-        # The step's margins to its four bounds, in one array (`solve` reduces it once).
-        self._margins = np.empty(2 * (n_w + n_g))
-        cuts = np.cumsum([0, n_w, n_w, n_g, n_g])
-        self._margin_parts = [self._margins[a:b] for a, b in itertools.pairwise(cuts)]
+
+    @property
+    def tol(self) -> float:
+        """How far (absolute) the step may leave its bounds and still count as a solved step."""
+        return float(self.inputs["tol"][0])
+
+    @tol.setter
+    def tol(self, value: float) -> None:
+        self.inputs["tol"][0] = value
 
     def solve(
         self,
@@ -150,18 +159,28 @@ class _RealTimeIteration(BufferedFunction):
     ) -> tuple[dict[str, Any], float]:
         """One step from `guess["x0"]` (with `x_0` fixed to `x0`); return a status and the seconds."""
         elapsed = _call_from(self, guess, bounds, x0_index, x0)
-        out = self.outputs
-        w, g = out["x"], out["g"]
-        above_lbx, below_ubx, above_lbg, below_ubg = self._margin_parts
-        np.subtract(w, bounds["lbx"], out=above_lbx)
-        np.subtract(bounds["ubx"], w, out=below_ubx)
-        np.subtract(g, bounds["lbg"], out=above_lbg)
-        np.subtract(bounds["ubg"], g, out=below_ubg)
-        # The smallest margin is NaN (which `minimum` propagates and `>=` rejects) for a non-finite
-        # step, so that this one reduction also checks that the step is finite.
-        ok = bool(np.minimum.reduce(self._margins) >= -self.tol and np.isfinite(out["lam_g"]).all())
+        ok = bool(self.outputs["ok"][0] == 1.0)
         status = "RTI_Step" if ok else "RTI_Step_Infeasible"
         return {"success": ok, "return_status": status, "iter_count": 1}, elapsed
+
+
+def _usable_step(outputs: dict[str, ca.MX], args: dict[str, ca.MX]) -> ca.MX:
+    """1 if the step's `x` and `g` lie within their bounds to `tol` and it and `lam_g` are finite, else 0.
+
+    A comparison with NaN is false, and so is `|v| < inf` for an infinite `v`: a non-finite step gives 0
+    (the minimum of the 0/1 comparisons; `mmin` of the values themselves would skip a NaN, and CasADi
+    simplifies `v - v` to 0).
+    """
+    w, g, lam_g, tol = outputs["x"], outputs["g"], outputs["lam_g"], args["tol"]
+    checks = [
+        w >= args["lbx"] - tol,
+        w <= args["ubx"] + tol,
+        g >= args["lbg"] - tol,
+        g <= args["ubg"] + tol,
+        ca.fabs(w) < ca.inf,
+        ca.fabs(lam_g) < ca.inf,
+    ]
+    return ca.mmin(ca.vertcat(*checks))
 
 
 def compiled_linearisation(tr: Transcription, settings: MPCSettings) -> Transcription:

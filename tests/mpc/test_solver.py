@@ -155,6 +155,19 @@ def test_real_time_iteration_falls_back_to_a_full_solve(two_link) -> None:
     assert plan.success and plan.status == "Solve_Succeeded"
 
 
+def test_real_time_iteration_rejects_a_non_finite_step(two_link) -> None:
+    rti = RobustNMPC(two_link, horizon=N_TEST, real_time_iteration=True)
+    first = rti.solve(two_link.x_start)
+    ocp = rti._ocp
+    guess = ocp._initial_guess(first.x[1], 1)
+    stats, _ = ocp.rti.solve(guess, ocp.bounds, ocp._x0, first.x[1])
+    assert stats["success"] and stats["return_status"] == "RTI_Step"
+    guess["lam_g0"][0] = np.nan  # a NaN multiplier warm-starts the active-set QP into a NaN step
+    stats, _ = ocp.rti.solve(guess, ocp.bounds, ocp._x0, first.x[1])
+    assert not stats["success"] and stats["return_status"] == "RTI_Step_Infeasible"
+    assert not np.isfinite(ocp.rti.outputs["x"]).all()  # rejected for it
+
+
 def test_compiled_and_interpreted_solvers_agree(mpc, two_link) -> None:
     interpreted = RobustNMPC(two_link, horizon=N_TEST, compile=False)
     a = mpc.solve(two_link.x_start, warm_start=False)
