@@ -171,10 +171,10 @@ class OCPSolver:
             return self._failed(x, f"non-finite iterate ({status})", start)
         self._has_warm = success
         if success:
-            warm_start_of = self._warm
-            np.copyto(warm_start_of["w"], w)
-            np.copyto(warm_start_of["lam_x"], out["lam_x"])
-            np.copyto(warm_start_of["lam_g"], out["lam_g"])
+            kept = self._warm
+            np.copyto(kept["w"], w)
+            np.copyto(kept["lam_x"], out["lam_x"])
+            np.copyto(kept["lam_g"], out["lam_g"])
         x_plan = w[self.x_index]
         x_plan[0] = x
         return Plan(
@@ -315,5 +315,5 @@ def _pad_function(F: ca.Function, settings: MPCSettings) -> ca.Function:
     sym = ca.SX if F.is_a("SXFunction") else ca.MX
     x, u = sym.sym("x", F.sparsity_in(0)), sym.sym("u", F.sparsity_in(1))
     names = (F.name_in(), F.name_out()[:1])
-    pad = ca.Function("ocp_pad_step", [x, u], [F(x, u) if F.n_out() == 1 else F(x, u)[0]], *names)
+    pad = ca.Function("ocp_pad_step", [x, u], [F.call([x, u])[0]], *names)
     return compiled_function(pad, settings.compiler_flags(), fallback_flags=COMPILE_FLAGS)
