@@ -31,14 +31,17 @@ def _call_from(
     fun: BufferedFunction,
     guess: dict[str, np.ndarray],
     bounds: dict[str, np.ndarray],
-    x0_index: np.ndarray,
+    x0_index: np.ndarray | slice,
     x0: np.ndarray,
 ) -> float:
     """Write the guess and the bounds (with `x_0` fixed to `x0`) into `fun`'s inputs, call it; the seconds."""
-    for name, value in (*guess.items(), *bounds.items()):
-        fun.inputs[name][:] = value
-    fun.inputs["lbx"][x0_index] = x0
-    fun.inputs["ubx"][x0_index] = x0
+    inputs = fun.inputs
+    for values in (guess, bounds):
+        for name, value in values.items():
+            if inputs[name] is not value:  # the guess may have been written into them already
+                np.copyto(inputs[name], value)
+    inputs["lbx"][x0_index] = x0
+    inputs["ubx"][x0_index] = x0
     start = time.perf_counter()
     fun()
     return time.perf_counter() - start
@@ -51,7 +54,7 @@ class _BufferedSolver(BufferedFunction):
         self,
         guess: dict[str, np.ndarray],
         bounds: dict[str, np.ndarray],
-        x0_index: np.ndarray,
+        x0_index: np.ndarray | slice,
         x0: np.ndarray,
     ) -> tuple[dict[str, Any], float]:
         """Solve with the initial guess and bounds (`x_0` fixed to `x0`); return stats and seconds."""
@@ -71,10 +74,10 @@ class _RealTimeIteration(BufferedFunction):
     the multipliers), and returns `x0 + dw` with the QP's multipliers and the exact cost (`f` is
     quadratic: `f(w + dw) = f(w) + grad f' dw + dw' H dw / 2`). The QP is embedded in the function
     (called on its work vectors, as `sqpmethod` calls it) and the whole step goes through one buffer call.
-    Its `g` output is the linearised `g + jac g dw`; `solve` judges the step by it (finite, within the
-    bounds to `tol`) since the QP's own status does not reach the buffer. The linearisation is
-    `Transcription.linearisation` when given (the stage Jacobians, used as given: `compiled_linearisation`
-    compiles it), else CasADi's AD of the NLP (compiled here when `compile`).
+    Its `g` output is the linearised `g + jac g dw`; its `ok` output judges the step by it (finite,
+    within the bounds to `tol`, an input) since the QP's own status does not reach the buffer. The
+    linearisation is `Transcription.linearisation` when given (the stage Jacobians, used as given:
+    `compiled_linearisation` compiles it), else CasADi's AD of the NLP (compiled here when `compile`).
     """
 
     def __init__(
@@ -128,32 +131,56 @@ class _RealTimeIteration(BufferedFunction):
             "lam_x": sol["lam_x"],
             "lam_g": sol["lam_a"],
         }
+        # The step's check, in the call: within the bounds to `tol` (an input, so that it can change),
+        # finite, with finite multipliers; one 0/1 output instead of a dozen numpy reductions after it.
+        names += ("tol",)
+        args["tol"] = ca.MX.sym("tol")
+        outputs["ok"] = _usable_step(outputs, args)
         super().__init__(
             ca.Function("nmpc_rti", [args[n] for n in names], list(outputs.values()), names, list(outputs))
         )
         self.tol = tol
 
+    @property
+    def tol(self) -> float:
+        """How far (absolute) the step may leave its bounds and still count as a solved step."""
+        return float(self.inputs["tol"][0])
+
+    @tol.setter
+    def tol(self, value: float) -> None:
+        self.inputs["tol"][0] = value
+
     def solve(
         self,
         guess: dict[str, np.ndarray],
         bounds: dict[str, np.ndarray],
-        x0_index: np.ndarray,
+        x0_index: np.ndarray | slice,
         x0: np.ndarray,
     ) -> tuple[dict[str, Any], float]:
         """One step from `guess["x0"]` (with `x_0` fixed to `x0`); return a status and the seconds."""
         elapsed = _call_from(self, guess, bounds, x0_index, x0)
-        out, tol = self.outputs, self.tol
-        w, g = out["x"], out["g"]
-        ok = bool(
-            np.all(np.isfinite(w))
-            and np.all(np.isfinite(out["lam_g"]))
-            and np.all(w >= bounds["lbx"] - tol)
-            and np.all(w <= bounds["ubx"] + tol)
-            and np.all(g >= bounds["lbg"] - tol)
-            and np.all(g <= bounds["ubg"] + tol)
-        )
+        ok = bool(self.outputs["ok"][0] == 1.0)
         status = "RTI_Step" if ok else "RTI_Step_Infeasible"
         return {"success": ok, "return_status": status, "iter_count": 1}, elapsed
+
+
+def _usable_step(outputs: dict[str, ca.MX], args: dict[str, ca.MX]) -> ca.MX:
+    """1 if the step's `x` and `g` lie within their bounds to `tol` and it and `lam_g` are finite, else 0.
+
+    A comparison with NaN is false, and so is `|v| < inf` for an infinite `v`: a non-finite step gives 0
+    (the minimum of the 0/1 comparisons; `mmin` of the values themselves would skip a NaN, and CasADi
+    simplifies `v - v` to 0).
+    """
+    w, g, lam_g, tol = outputs["x"], outputs["g"], outputs["lam_g"], args["tol"]
+    checks = [
+        w >= args["lbx"] - tol,
+        w <= args["ubx"] + tol,
+        g >= args["lbg"] - tol,
+        g <= args["ubg"] + tol,
+        ca.fabs(w) < ca.inf,
+        ca.fabs(lam_g) < ca.inf,
+    ]
+    return ca.mmin(ca.vertcat(*checks))
 
 
 def compiled_linearisation(tr: Transcription, settings: MPCSettings) -> Transcription:
@@ -192,7 +219,7 @@ def make_rti(
         tr.nlp,
         hessian,
         settings.qp_solver,
-        qp_options(settings, problem.nx, problem.nu),
+        qp_options(settings, problem.nx, problem.nu, settings.rti_hpipm_mode),
         settings.compile,
         10 * settings.tol,
         tr.linearisation,
