@@ -62,7 +62,8 @@ def clipped_feedback(
     clipped into `U`; with a plan's `(xhat_l, u*_l, K_l)` the feedback hold.
     """
     dx = np.asarray(x, dtype=float) - x_ref
-    return np.clip(dx @ np.asarray(K).T + u_ref, u_min, u_max)
+    # `np.minimum(np.maximum(...))` is `np.clip` (NaN included) without its per-call dispatch cost.
+    return np.minimum(np.maximum(dx @ np.asarray(K).T + u_ref, u_min), u_max)
 
 
 @dataclass(frozen=True)
