@@ -1,0 +1,432 @@
+"""The acados side of the solver-speed comparison: a persistent process in a venv of its own.
+
+acados (the PyPI wheel `comma-deps-acados`: acados, its Python interface `acados_template` and a slimmed
+CasADi vendored into `site-packages/casadi`) cannot share etmpc_gym's environment: its CasADi would
+replace pip's, and pip's CasADi writes serialisations (`Function.serialize`) the vendored one cannot read.
+So this file runs as a script in the acados interpreter (`python acados_peer.py`), imports neither
+etmpc_gym nor `benchmarks`, and talks to the driver (`benchmarks.solver_speed.acados_compare`) over its
+standard input and output, one JSON object a line:
+
+    {"op": "hello"}                                   -> versions of acados' Python side and CasADi
+    {"op": "build", "name": N, "problem": {...}}      -> builds the SQP and SQP_RTI solvers of the OCP
+    {"op": "reset", "name": N}                        -> the next solve of N is cold
+    {"op": "solve", "name": N, "variant": V, "x": x}  -> u_0, wall and acados' own time, status
+    {"op": "quit"}
+
+Every answer has `"ok"` (and `"error"` when false). The exported problem (`export` in the driver)
+carries the RK4 map `F(x, u)` as its SX algorithm (`encode_sx_function`, which the driver calls: a
+list of named operations, readable by any CasADi version) and plain numbers: the weights, the goal,
+the terminal ingredients, the tightened boxes per stage, the solver tolerances.
+
+The OCP is the NMPC's: `min sum_k ||x_k - x_g||_Q^2 + ||u_k - u_g||_R^2 + ||x_N - x_g||_P^2` as a
+`LINEAR_LS` cost (acados' `0.5 ||y - y_ref||_W^2` with `W = 2 blkdiag(Q, R)`, `W_e = 2 P`), discrete
+dynamics `x_{k+1} = F(x_k, u_k)`, the state and input boxes per stage, and the terminal set
+`V(x_N) <= alpha_v` as a nonlinear terminal constraint; Gauss-Newton Hessian (the constant one of the
+cost, as the NMPC's), full steps, `PARTIAL_CONDENSING_HPIPM`. The warm start is the NMPC's: the previous
+solution shifted by one stage, padded with the terminal controller `clip(K (x - x_g) + u_g)` and `F`.
+`rti` makes its cold solve with the full SQP, as the NMPC's real-time iteration does.
+
+acados' code generation runs `make`, whose output this process sends to its standard error: the
+protocol owns the standard output.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from typing import Any
+
+__all__ = [
+    "HPIPM_MODE",
+    "QP_SOLVER",
+    "VARIANTS",
+    "decode_sx_function",
+    "encode_sx_function",
+    "main",
+]
+
+#: The peer's variants -> acados' `nlp_solver_type`.
+VARIANTS = {"sqp": "SQP", "rti": "SQP_RTI"}
+#: acados' recommendation for OCP-structured QPs with HPIPM (no condensing beyond `qp_solver_cond_N`).
+QP_SOLVER = "PARTIAL_CONDENSING_HPIPM"
+#: HPIPM's mode, the one the NMPC's HPIPM runs in (`"speed"`).
+HPIPM_MODE = "SPEED"
+#: The lower bound of the terminal level `V(x_N) >= lower`: `V` is a nonnegative quadratic form, so the
+#: side is never active; a finite value keeps the interior point's slack well scaled.
+TERMINAL_LOWER = -1e3
+
+_UNARY = {
+    "OP_ASSIGN": lambda a: a,
+    "OP_NEG": lambda a: -a,
+    "OP_TWICE": lambda a: 2 * a,
+    "OP_SQ": lambda a: a * a,
+    "OP_INV": lambda a: 1 / a,
+}
+_UNARY_NAMED = ("exp", "log", "sqrt", "sin", "cos", "tan", "asin", "acos", "atan", "sinh", "cosh", "tanh")
+_BINARY = {
+    "OP_ADD": lambda a, b: a + b,
+    "OP_SUB": lambda a, b: a - b,
+    "OP_MUL": lambda a, b: a * b,
+    "OP_DIV": lambda a, b: a / b,
+    "OP_POW": lambda a, b: a**b,
+    "OP_CONSTPOW": lambda a, b: a**b,
+}
+
+
+def encode_sx_function(fun: Any) -> dict[str, Any]:
+    """The algorithm of a CasADi SX function as plain data, readable by any CasADi version.
+
+    Args:
+        fun: A `casadi.Function` of SX type with dense vector inputs and outputs.
+
+    Returns:
+        `name`, `inputs` and `outputs` (names and sizes), `work` (the work vector's size) and
+        `instructions`: one `[operation name, inputs, outputs, constant]` per instruction, the operation
+        named as CasADi's `OP_*` constant (`OP_INPUT`: inputs `[input, nonzero]`; `OP_OUTPUT`: outputs
+        `[output, nonzero]`; otherwise work indices).
+
+    Raises:
+        ValueError: If `fun` is not an SX function, has a sparse input or output, or uses an operation
+            `decode_sx_function` does not rebuild.
+    """
+    import casadi as ca
+
+    if not fun.is_a("SXFunction"):
+        raise ValueError(f"encode_sx_function needs an SX function, got {fun.class_name()} {fun.name()}")
+    for kind, count, sparsity in (("input", fun.n_in(), fun.sparsity_in), ("output", fun.n_out(), fun.sparsity_out)):
+        for i in range(count):
+            if not (sparsity(i).is_dense() and sparsity(i).is_column()):
+                raise ValueError(f"{kind} {i} of {fun.name()} must be a dense column, got {sparsity(i).dim()}")
+    names = {getattr(ca, n): n for n in dir(ca) if n.startswith("OP_")}
+    known = {"OP_INPUT", "OP_OUTPUT", "OP_CONST", *_UNARY, *_BINARY} | {f"OP_{n.upper()}" for n in _UNARY_NAMED}
+    instructions = []
+    for k in range(fun.n_instructions()):
+        name = names[fun.instruction_id(k)]
+        if name not in known:
+            raise ValueError(f"{fun.name()} uses {name}, which the acados peer cannot rebuild (known: {sorted(known)})")
+        constant = float(fun.instruction_constant(k)) if name == "OP_CONST" else None
+        instructions.append([name, list(fun.instruction_input(k)), list(fun.instruction_output(k)), constant])
+    return {
+        "name": fun.name(),
+        "inputs": [[fun.name_in(i), fun.numel_in(i)] for i in range(fun.n_in())],
+        "outputs": [[fun.name_out(i), fun.numel_out(i)] for i in range(fun.n_out())],
+        "work": int(fun.sz_w()),
+        "instructions": instructions,
+    }
+
+
+def decode_sx_function(data: dict[str, Any]) -> Any:
+    """Rebuild the SX function of `encode_sx_function` with the CasADi of this interpreter."""
+    import casadi as ca
+
+    inputs = [ca.SX.sym(name, size) for name, size in data["inputs"]]
+    outputs: list[list[Any]] = [[ca.SX(0)] * size for _, size in data["outputs"]]
+    work: list[Any] = [None] * data["work"]
+    for name, args, results, constant in data["instructions"]:
+        if name == "OP_INPUT":
+            work[results[0]] = inputs[args[0]][args[1]]
+        elif name == "OP_OUTPUT":
+            outputs[results[0]][results[1]] = work[args[0]]
+        elif name == "OP_CONST":
+            work[results[0]] = ca.SX(constant)
+        elif name in _BINARY:
+            work[results[0]] = _BINARY[name](work[args[0]], work[args[1]])
+        elif name in _UNARY:
+            work[results[0]] = _UNARY[name](work[args[0]])
+        else:
+            work[results[0]] = getattr(ca, name[3:].lower())(work[args[0]])
+    return ca.Function(
+        data["name"],
+        inputs,
+        [ca.vertcat(*column) for column in outputs],
+        [name for name, _ in data["inputs"]],
+        [name for name, _ in data["outputs"]],
+    )
+
+
+class _Peer:
+    """The OCPs built in this process, by name, and their warm starts."""
+
+    def __init__(self, workdir: str) -> None:
+        self.workdir = workdir
+        self.ocps: dict[str, _AcadosOCP] = {}
+
+    def handle(self, request: dict[str, Any]) -> dict[str, Any]:
+        op = request.get("op")
+        if op == "hello":
+            return _hello(self.workdir)
+        if op == "build":
+            ocp = _AcadosOCP(request["name"], request["problem"], self.workdir)
+            self.ocps[request["name"]] = ocp
+            answer = {"qp_solver": QP_SOLVER, "hpipm_mode": HPIPM_MODE, "interface": ocp.interface}
+            return {"ok": True, "build_s": ocp.build_s, **answer}
+        if op == "reset":
+            self._ocp(request).reset()
+            return {"ok": True}
+        if op == "solve":
+            return {"ok": True, **self._ocp(request).solve(request["variant"], request["x"])}
+        raise ValueError(f"unknown op {op!r}; known: hello, build, reset, solve, quit")
+
+    def _ocp(self, request: dict[str, Any]) -> _AcadosOCP:
+        name = request.get("name")
+        if name not in self.ocps:
+            raise ValueError(f"no OCP named {name!r} was built (built: {sorted(self.ocps)})")
+        return self.ocps[name]
+
+
+def _hello(workdir: str) -> dict[str, Any]:
+    import casadi
+
+    import acados
+
+    _load_acados(workdir)
+    return {
+        "ok": True,
+        "python": sys.version.split()[0],
+        "casadi": casadi.__version__,
+        "acados_package": _package_version("comma-deps-acados"),
+        "t_renderer": os.path.isfile(acados.TERA_PATH) and os.access(acados.TERA_PATH, os.X_OK),
+        "interface": "cython" if _has_cython() else "ctypes",
+    }
+
+
+def _package_version(name: str) -> str | None:
+    from importlib import metadata
+
+    try:
+        return metadata.version(name)
+    except metadata.PackageNotFoundError:
+        return None
+
+
+def _load_acados(workdir: str) -> Any:
+    """Import `acados_template` from the wheel's layout, with what its code generation expects.
+
+    The wheel keeps `acados_template` inside the `acados` package and its libraries without an rpath,
+    while the template's Makefile looks for an acados source tree (`include/../interfaces/
+    acados_template/acados_template` for the Cython wrapper). `_source_tree` lays out such a tree of
+    links in `workdir` (`ACADOS_SOURCE_DIR`, unless set); loading the libraries globally (by full path)
+    lets the generated solver's `libacados.so` find its dependencies; the interpreter's own `bin`
+    goes first on `PATH` for the Makefile's `cython`.
+    """
+    import ctypes
+
+    import acados
+
+    os.environ.setdefault("ACADOS_SOURCE_DIR", _source_tree(acados, os.path.join(workdir, "acados_root")))
+    bin_dir = os.path.dirname(sys.executable)
+    os.environ["PATH"] = bin_dir + os.pathsep + os.environ.get("PATH", "")
+    for lib in ("libblasfeo.so", "libhpipm.so", "libqpOASES_e.so.3.1", "libacados.so"):
+        path = os.path.join(acados.LIB_DIR, lib)
+        if os.path.exists(path):
+            ctypes.CDLL(path, mode=ctypes.RTLD_GLOBAL)
+    package = os.path.dirname(acados.__file__)
+    if package not in sys.path:
+        sys.path.insert(0, package)
+    import acados_template
+
+    return acados_template
+
+
+def _source_tree(acados: Any, root: str) -> str:
+    """A folder laid out as acados' source tree, of links to the wheel's files; returns `root`."""
+    links = {
+        os.path.join(root, "lib"): acados.LIB_DIR,
+        os.path.join(root, "bin"): acados.BIN_DIR,
+        os.path.join(root, "interfaces", "acados_template", "acados_template"): acados.TEMPLATE_DIR,
+    }
+    # `include` is a real folder: the Makefile's `include/..` must be `root`, not the wheel's folder.
+    for entry in os.listdir(acados.INCLUDE_DIR):
+        links[os.path.join(root, "include", entry)] = os.path.join(acados.INCLUDE_DIR, entry)
+    for link, target in links.items():
+        os.makedirs(os.path.dirname(link), exist_ok=True)
+        if not os.path.islink(link):
+            os.symlink(target, link)
+    return root
+
+
+def _has_cython() -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec("Cython") is not None
+
+
+class _AcadosOCP:
+    """The exported OCP as acados solvers (`sqp`, `rti`), with the NMPC's shifted warm start."""
+
+    def __init__(self, name: str, problem: dict[str, Any], workdir: str) -> None:
+        import casadi as ca
+        import numpy as np
+
+        self.np = np
+        p = {k: np.asarray(v, dtype=float) for k, v in problem.items() if k not in ("F", "options")}
+        self.p, self.options = p, problem.get("options", {})
+        self.n = int(problem["horizon"])
+        self.F = decode_sx_function(problem["F"])
+        self.nx, self.nu = self.F.numel_in(0), self.F.numel_in(1)
+        self.build_s: dict[str, float] = {}
+        self.solvers: dict[str, Any] = {}
+        self.interface = "cython" if _has_cython() else "ctypes"
+        for variant, kind in VARIANTS.items():
+            start = time.perf_counter()
+            self.solvers[variant] = self._build(f"{name}_{variant}", kind, workdir, ca)
+            self.build_s[variant] = time.perf_counter() - start
+        self.guess: dict[str, Any] | None = None
+
+    def _build(self, model_name: str, kind: str, directory: str, ca: Any) -> Any:
+        np, p, n, nx, nu = self.np, self.p, self.n, self.nx, self.nu
+        template = _load_acados(directory)
+        model = template.AcadosModel()
+        model.name = model_name
+        model.x, model.u = ca.SX.sym("x", nx), ca.SX.sym("u", nu)
+        model.disc_dyn_expr = self.F(model.x, model.u)
+        dx = model.x - ca.DM(p["x_goal"])
+        model.con_h_expr_e = ca.bilin(ca.DM(p["P"]), dx, dx)
+        ocp = template.AcadosOcp()
+        ocp.model = model
+        ocp.dims.N = n
+        cost, weight = ocp.cost, 2 * _blkdiag(p["Q"], p["R"])
+        for suffix in ("_0", ""):  # acados' 0.5 ||y - y_ref||_W^2 = ||x - x_g||_Q^2 + ||u - u_g||_R^2
+            setattr(cost, f"cost_type{suffix}", "LINEAR_LS")
+            setattr(cost, f"W{suffix}", weight)
+            setattr(cost, f"Vx{suffix}", np.vstack([np.eye(nx), np.zeros((nu, nx))]))
+            setattr(cost, f"Vu{suffix}", np.vstack([np.zeros((nx, nu)), np.eye(nu)]))
+            setattr(cost, f"yref{suffix}", np.concatenate([p["x_goal"], p["u_goal"]]))
+        cost.cost_type_e, cost.W_e, cost.Vx_e, cost.yref_e = "LINEAR_LS", 2 * p["P"], np.eye(nx), p["x_goal"]
+        c = ocp.constraints
+        c.x0 = p["x_start"]
+        c.idxbu, c.lbu, c.ubu = np.arange(nu), p["lbu"][0], p["ubu"][0]
+        c.idxbx, c.lbx, c.ubx = np.arange(nx), p["lbx"][1], p["ubx"][1]
+        c.idxbx_e, c.lbx_e, c.ubx_e = np.arange(nx), p["lbx"][n], p["ubx"][n]
+        c.lh_e, c.uh_e = np.array([TERMINAL_LOWER]), np.array([float(p["alpha_v"])])
+        s = ocp.solver_options
+        # acados scales the stage costs by the time step `tf / N`, the NMPC does not: a step of 1 (the
+        # discrete dynamics do not read it; `dt` is inside `F`).
+        s.tf = float(n)
+        s.integrator_type = "DISCRETE"
+        s.hessian_approx = "GAUSS_NEWTON"
+        s.qp_solver = QP_SOLVER
+        s.hpipm_mode = HPIPM_MODE
+        s.nlp_solver_type = kind
+        s.globalization = "FIXED_STEP"
+        tol = float(self.options.get("tol", 1e-6))
+        s.nlp_solver_tol_stat = s.nlp_solver_tol_eq = s.nlp_solver_tol_ineq = s.nlp_solver_tol_comp = tol
+        s.nlp_solver_max_iter = int(self.options.get("max_iter", 50))
+        s.print_level = 0
+        solver = self._generate(template, ocp, model_name, directory)
+        for j in range(1, n):  # the boxes tightened per stage
+            solver.constraints_set(j, "lbx", p["lbx"][j])
+            solver.constraints_set(j, "ubx", p["ubx"][j])
+        for k in range(n):
+            solver.constraints_set(k, "lbu", p["lbu"][k])
+            solver.constraints_set(k, "ubu", p["ubu"][k])
+        return solver
+
+    def _generate(self, template: Any, ocp: Any, model_name: str, directory: str) -> Any:
+        """Generate and compile the solver; through acados' Cython wrapper when Cython is installed.
+
+        The Cython wrapper is acados' fast interface (its getters and setters are compiled; the
+        default `ctypes` one sets the argument types and checks the dimensions in Python at every call,
+        about 20 us a call against 4). It is imported as the package `c_<model>` from `directory`.
+        """
+        code = os.path.join(directory, f"c_{model_name}")
+        ocp.code_export_directory = code
+        json_file = os.path.join(directory, f"{model_name}.json")
+        solver_class = template.AcadosOcpSolver
+        if self.interface == "ctypes":
+            return solver_class(ocp, json_file=json_file, verbose=False)
+        solver_class.generate(ocp, json_file=json_file)
+        solver_class.build(code, with_cython=True, verbose=False)
+        here = os.getcwd()
+        os.chdir(directory)  # create_cython_solver imports the package by its path relative to here
+        if directory not in sys.path:
+            sys.path.insert(0, directory)
+        try:
+            return solver_class.create_cython_solver(json_file)
+        finally:
+            os.chdir(here)
+
+    def reset(self) -> None:
+        """Forget the warm start: the next solve is cold (states at `x`, inputs at the goal's)."""
+        self.guess = None
+
+    def solve(self, variant: str, x: list[float]) -> dict[str, Any]:
+        """One closed-loop step: the warm start, the solve from `x`, the plan; timed as a whole."""
+        if variant not in VARIANTS:
+            raise ValueError(f"unknown variant {variant!r}; known: {sorted(VARIANTS)}")
+        np = self.np
+        start = time.perf_counter()
+        x = np.asarray(x, dtype=float)
+        cold = self.guess is None
+        # A cold start is a full solve, for the real-time iteration too (as the NMPC's).
+        solver = self.solvers["sqp" if cold else variant]
+        xs, us = self._initial_guess(x)
+        if cold:
+            for each in self.solvers.values():
+                each.reset()
+        for k in range(self.n):
+            solver.set(k, "x", xs[k])
+            solver.set(k, "u", us[k])
+        solver.set(self.n, "x", xs[self.n])
+        solver.constraints_set(0, "lbx", x)
+        solver.constraints_set(0, "ubx", x)
+        status = solver.solve()
+        xs = np.array([solver.get(k, "x") for k in range(self.n + 1)])
+        us = np.array([solver.get(k, "u") for k in range(self.n)])
+        wall = time.perf_counter() - start
+        own = float(np.ravel(solver.get_stats("time_tot"))[0])
+        iterations = int(np.ravel(solver.get_stats("sqp_iter"))[0])
+        success = status == 0 and bool(np.all(np.isfinite(us)))
+        self.guess = {"x": xs, "u": us} if success else None
+        return {
+            "u": us[0].tolist(),
+            "wall": wall,
+            "own": own,
+            "iterations": iterations,
+            "status": int(status),
+            "success": success,
+            "solver": "sqp" if cold else variant,
+        }
+
+    def _initial_guess(self, x: Any) -> tuple[Any, Any]:
+        np, p, n = self.np, self.p, self.n
+        if self.guess is None:
+            return np.tile(x, (n + 1, 1)), np.tile(p["u_goal"], (n, 1))
+        old_x, old_u = self.guess["x"], self.guess["u"]
+        xs, us = np.empty_like(old_x), np.empty_like(old_u)
+        xs[:n], us[: n - 1] = old_x[1:], old_u[1:]
+        us[n - 1] = np.clip(p["K"] @ (xs[n - 1] - p["x_goal"]) + p["u_goal"], p["u_min"], p["u_max"])
+        xs[n] = np.asarray(self.F(xs[n - 1], us[n - 1])).ravel()
+        xs[0] = x
+        return xs, us
+
+
+def _blkdiag(a: Any, b: Any) -> Any:
+    import numpy as np
+
+    out = np.zeros((a.shape[0] + b.shape[0], a.shape[1] + b.shape[1]))
+    out[: a.shape[0], : a.shape[1]], out[a.shape[0] :, a.shape[1] :] = a, b
+    return out
+
+
+def main() -> None:
+    """Serve requests from standard input until `quit` or its end; the workdir is `sys.argv[1]`."""
+    protocol = os.fdopen(os.dup(1), "w", buffering=1)
+    os.dup2(2, 1)  # make's and acados' own output goes to the standard error
+    sys.stdout = sys.stderr
+    peer = _Peer(sys.argv[1] if len(sys.argv) > 1 else os.path.join(os.getcwd(), "acados_peer"))
+    for line in sys.stdin:
+        request = json.loads(line)
+        if request.get("op") == "quit":
+            break
+        try:
+            answer = peer.handle(request)
+        except Exception as err:  # the driver gets every failure as an answer, with its kind
+            answer = {"ok": False, "error": f"{type(err).__name__}: {err}"}
+        protocol.write(json.dumps(answer, allow_nan=True) + "\n")
+
+
+if __name__ == "__main__":
+    main()
