@@ -53,6 +53,7 @@ __all__ = [
     "VARIANTS",
     "AcadosPeer",
     "PeerError",
+    "check_peer",
     "compare",
     "export_problem",
     "resolve_python",
@@ -65,7 +66,10 @@ PEER_SCRIPT = Path(__file__).with_name("acados_peer.py")
 #: The robots' torque environments.
 ENV_IDS = {"two_link": "etmpc_gym/TwoLinkArm-v0", "ur5": "etmpc_gym/UR5-v0", "panda": "etmpc_gym/Panda-v0"}
 #: Our variants -> `MPCSettings` overrides.
-OURS: dict[str, dict[str, Any]] = {"ours": {}, "ours_fast": {"qp_solver": "hpipm", "real_time_iteration": True}}
+OURS: dict[str, dict[str, Any]] = {
+    "ours": {},
+    "ours_fast": {"qp_solver": "hpipm", "real_time_iteration": True},
+}
 #: Every variant in the order of a round; acados' -> the peer's variant.
 VARIANTS = ("ours", "ours_fast", "acados_sqp", "acados_rti")
 _PEER_VARIANTS = {"acados_sqp": "sqp", "acados_rti": "rti"}
@@ -82,7 +86,9 @@ class PeerError(RuntimeError):
     """The acados peer failed: it could not start, answered an error, or stopped answering."""
 
 
-def resolve_python(option: str | os.PathLike[str] | None, environ: dict[str, str] | None = None) -> Path | None:
+def resolve_python(
+    option: str | os.PathLike[str] | None, environ: dict[str, str] | None = None
+) -> Path | None:
     """The acados interpreter from `--acados-python` or `ETMPC_ACADOS_PYTHON`, checked; `None` if neither.
 
     Raises:
@@ -105,6 +111,20 @@ def resolve_python(option: str | os.PathLike[str] | None, environ: dict[str, str
     return path
 
 
+def check_peer(python: Path) -> dict[str, Any]:
+    """Start the peer under `python` once and return its versions (a check before any work).
+
+    Raises:
+        ValueError: `python` cannot run the peer (the message says why: `AcadosPeer`).
+    """
+    with tempfile.TemporaryDirectory(prefix="etmpc_acados_check_") as folder:
+        try:
+            with AcadosPeer(python, Path(folder)) as peer:
+                return peer.versions
+        except PeerError as err:
+            raise ValueError(f"--acados-python {python}: {err}") from None
+
+
 class AcadosPeer:
     """The peer process (`acados_peer.py` under the acados interpreter), spoken to one line at a time.
 
@@ -121,7 +141,7 @@ class AcadosPeer:
         self.python, self.workdir = Path(python), Path(workdir)
         self.workdir.mkdir(parents=True, exist_ok=True)
         self.log_path = self.workdir / "peer.log"
-        self._log: IO[str] = open(self.log_path, "w+")
+        self._log: IO[str] = open(self.log_path, "w+")  # noqa: SIM115  (open while the peer runs)
         env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME", "VIRTUAL_ENV")}
         try:
             self.process = subprocess.Popen(
@@ -158,7 +178,8 @@ class AcadosPeer:
             stdin.write(json.dumps(message) + "\n")
             stdin.flush()
         except (BrokenPipeError, OSError):
-            raise PeerError(f"the peer has stopped (exit {self.process.poll()}): {self._log_tail()}") from None
+            code = self.process.poll()
+            raise PeerError(f"the peer has stopped (exit {code}): {self._log_tail()}") from None
         ready, _, _ = select.select([stdout], [], [], timeout)
         if not ready:
             raise PeerError(f"no answer to {message['op']!r} within {timeout:.0f} s: {self._log_tail()}")
@@ -264,7 +285,14 @@ def _same_ocp(a: dict[str, Any], b: dict[str, Any]) -> bool:
 
 
 def run_loop(
-    step: Any, reset: Any, plant: Any, cost: Any, x0: np.ndarray, dt: float, steps: int, noise: np.ndarray | None
+    step: Any,
+    reset: Any,
+    plant: Any,
+    cost: Any,
+    x0: np.ndarray,
+    dt: float,
+    steps: int,
+    noise: np.ndarray | None,
 ) -> dict[str, Any]:
     """One closed loop of `steps` solves from `x0`, cold first; its warm statistics and cost.
 
@@ -336,7 +364,8 @@ def summarize_rounds(runs: dict[str, list[dict[str, Any]]]) -> list[dict[str, An
         other = COUNTERPART.get(variant)
         if other in runs:
             ratios = wall / np.array([r["wall_median"] for r in runs[other]])
-            own = np.array([r["own_median"] for r in rounds]) / np.array([r["own_median"] for r in runs[other]])
+            own = np.array([r["own_median"] for r in rounds])
+            own /= np.array([r["own_median"] for r in runs[other]])
             reference = runs[other][0]["cost"]
             row.update(
                 vs=other,
@@ -370,7 +399,8 @@ def compare(
         progress: Called with a line before each build and after each row.
 
     Returns:
-        `versions` (the peer's), `qp_solver`, `hpipm_mode`, `steps`, `repeats`, `build_s` per robot and
+        `versions` (the peer's), `qp_solver`, `hpipm_mode`, `interface` (acados' Python wrapper),
+        `steps`, `repeats`, `build_s` per robot and
         `rows`: one per robot, loop (`nominal`, `perturbed`) and variant (`summarize_rounds`).
     """
     if repeats < 1:
@@ -406,11 +436,14 @@ def _compare_robot(
         mpcs = {name: RobustNMPC.for_env(env, horizon=HORIZON, **o) for name, o in OURS.items()}
     problem = export_problem(mpcs["ours"], x0)
     if not _same_ocp(problem, export_problem(mpcs["ours_fast"], x0)):
-        raise RuntimeError(f"{robot}: our default and fast NMPC solve different OCPs; the comparison needs one")
+        raise RuntimeError(
+            f"{robot}: our default and fast NMPC have different OCPs (bounds, terminal set); need one"
+        )
     progress(f"acados comparison, {robot}: building acados' SQP and SQP_RTI (code generation, compiling) ...")
     start = time.perf_counter()
     built = peer.build(robot, problem)
-    result["qp_solver"], result["hpipm_mode"] = built["qp_solver"], built["hpipm_mode"]
+    for key in ("qp_solver", "hpipm_mode", "interface"):
+        result[key] = built[key]
     result["build_s"][robot] = {"acados": built["build_s"], "acados_total": time.perf_counter() - start}
     result["build_s"][robot].update({name: mpc.build_time for name, mpc in mpcs.items()})
     controllers = {name: _our_controller(mpc) for name, mpc in mpcs.items()}
@@ -441,8 +474,9 @@ def format_row(row: dict[str, Any]) -> str:
     """One printed line of a row of `compare`."""
     low, high = row["wall_spread_ms"]
     text = (
-        f"{row['robot']:9s} {row['loop']:9s} {row['variant']:11s} warm median {row['wall_median_ms']:7.3f} ms "
-        f"[{low:.3f}, {high:.3f}] p95 {row['wall_p95_ms']:7.3f} ms, own {row['own_median_ms']:7.3f} ms"
+        f"{row['robot']:9s} {row['loop']:9s} {row['variant']:11s} warm median "
+        f"{row['wall_median_ms']:7.3f} ms [{low:.3f}, {high:.3f}] p95 {row['wall_p95_ms']:7.3f} ms, "
+        f"own {row['own_median_ms']:7.3f} ms"
     )
     if "vs" in row:
         a, b = row["ratio_spread"]

@@ -95,17 +95,22 @@ def encode_sx_function(fun: Any) -> dict[str, Any]:
 
     if not fun.is_a("SXFunction"):
         raise ValueError(f"encode_sx_function needs an SX function, got {fun.class_name()} {fun.name()}")
-    for kind, count, sparsity in (("input", fun.n_in(), fun.sparsity_in), ("output", fun.n_out(), fun.sparsity_out)):
+    sides = (("input", fun.n_in(), fun.sparsity_in), ("output", fun.n_out(), fun.sparsity_out))
+    for kind, count, sparsity in sides:
         for i in range(count):
             if not (sparsity(i).is_dense() and sparsity(i).is_column()):
-                raise ValueError(f"{kind} {i} of {fun.name()} must be a dense column, got {sparsity(i).dim()}")
+                shape = sparsity(i).dim()
+                raise ValueError(f"{kind} {i} of {fun.name()} must be a dense column, got {shape}")
     names = {getattr(ca, n): n for n in dir(ca) if n.startswith("OP_")}
-    known = {"OP_INPUT", "OP_OUTPUT", "OP_CONST", *_UNARY, *_BINARY} | {f"OP_{n.upper()}" for n in _UNARY_NAMED}
+    known = {"OP_INPUT", "OP_OUTPUT", "OP_CONST", *_UNARY, *_BINARY}
+    known |= {f"OP_{n.upper()}" for n in _UNARY_NAMED}
     instructions = []
     for k in range(fun.n_instructions()):
         name = names[fun.instruction_id(k)]
         if name not in known:
-            raise ValueError(f"{fun.name()} uses {name}, which the acados peer cannot rebuild (known: {sorted(known)})")
+            raise ValueError(
+                f"{fun.name()} uses {name}, which the acados peer cannot rebuild (known: {sorted(known)})"
+            )
         constant = float(fun.instruction_constant(k)) if name == "OP_CONST" else None
         instructions.append([name, list(fun.instruction_input(k)), list(fun.instruction_output(k)), constant])
     return {
@@ -177,9 +182,8 @@ class _Peer:
 
 
 def _hello(workdir: str) -> dict[str, Any]:
-    import casadi
-
     import acados
+    import casadi
 
     _load_acados(workdir)
     return {

@@ -6,8 +6,12 @@ from pathlib import Path
 from typing import Any
 
 __all__ = [
+    "ACADOS_HEADER",
+    "ACADOS_QUOTED_MS",
     "HEADER",
     "WARM_TARGETS",
+    "acados_lines",
+    "acados_rows",
     "plot_warm_medians",
     "render_markdown",
     "render_text",
@@ -134,24 +138,121 @@ def _loop_row(robot: str, backend: str, s: dict[str, Any]) -> list[str]:
     ]
 
 
-def render_text(rows: list[list[str]], checks: list[dict[str, Any]], dompc: dict[str, Any] | None) -> str:
-    """The table with aligned columns, the comparison with do-mpc and the targets."""
-    widths = [max([len(h), *(len(r[i]) for r in rows)]) for i, h in enumerate(HEADER)]
-    lines = ["  ".join(h.ljust(w) for h, w in zip(HEADER, widths, strict=True))]
-    lines += ["  ".join(cell.ljust(w) for cell, w in zip(row, widths, strict=True)) for row in rows]
-    lines += ["", *_comparison(dompc), "", "targets:"]
+def render_text(
+    rows: list[list[str]],
+    checks: list[dict[str, Any]],
+    dompc: dict[str, Any] | None,
+    acados: dict[str, Any] | None = None,
+) -> str:
+    """The table with aligned columns, the comparison with do-mpc, acados' (if given) and the targets."""
+    lines = [*_aligned(HEADER, rows), "", *_comparison(dompc)]
+    if acados is not None:
+        lines += ["", *acados_lines(acados)]
+    lines += ["", "targets:"]
     width = max(len(c["target"]) for c in checks)
     lines += [f"  {_verdict(c['ok']):7s} {c['target'].ljust(width)}  {c['value']}" for c in checks]
     return "\n".join(lines)
 
 
-def render_markdown(rows: list[list[str]], checks: list[dict[str, Any]], dompc: dict[str, Any] | None) -> str:
+def render_markdown(
+    rows: list[list[str]],
+    checks: list[dict[str, Any]],
+    dompc: dict[str, Any] | None,
+    acados: dict[str, Any] | None = None,
+) -> str:
     """The same in Markdown."""
-    lines = ["| " + " | ".join(HEADER) + " |", "|" + "---|" * len(HEADER)]
-    lines += ["| " + " | ".join(row) + " |" for row in rows]
-    lines += ["", *_comparison(dompc), "", "| target | result | value |", "|---|---|---|"]
+    lines = [*_markdown_table(HEADER, rows), "", *_comparison(dompc)]
+    if acados is not None:
+        lines += ["", *acados_lines(acados, markdown=True)]
+    lines += ["", "| target | result | value |", "|---|---|---|"]
     lines += [f"| {c['target']} | {_verdict(c['ok'])} | {c['value']} |" for c in checks]
     return "\n".join(lines) + "\n"
+
+
+def _aligned(header: tuple[str, ...], rows: list[list[str]]) -> list[str]:
+    widths = [max([len(h), *(len(r[i]) for r in rows)]) for i, h in enumerate(header)]
+    lines = ["  ".join(h.ljust(w) for h, w in zip(header, widths, strict=True))]
+    return lines + ["  ".join(cell.ljust(w) for cell, w in zip(row, widths, strict=True)) for row in rows]
+
+
+def _markdown_table(header: tuple[str, ...], rows: list[list[str]]) -> list[str]:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    return lines + ["| " + " | ".join(row) + " |" for row in rows]
+
+
+#: acados' warm medians (ms, its own time, N = 20) measured once on another machine, which the speed
+#: targets were stated against: SQP_RTI and full SQP (HPIPM) per robot. Shown beside the figures
+#: measured in the same run.
+ACADOS_QUOTED_MS = {
+    "two_link": {"acados_rti": 0.18, "acados_sqp": 0.21},
+    "ur5": {"acados_rti": 1.1, "acados_sqp": 1.87},
+    "panda": {"acados_rti": 1.6, "acados_sqp": 2.86},
+}
+ACADOS_HEADER = (
+    "robot",
+    "loop",
+    "variant",
+    "warm median wall (ms) [rounds]",
+    "p95 wall (ms)",
+    "own median / p95 (ms)",
+    "quoted own (ms)",
+    "vs",
+    "x wall [rounds]",
+    "x own",
+    "iterations (warm mean)",
+    "closed-loop cost",
+    "cost rel diff",
+    "failures",
+)
+
+
+def acados_rows(acados: dict[str, Any]) -> list[list[str]]:
+    """One row of strings per robot, loop and variant of the acados comparison (`ACADOS_HEADER`)."""
+    out = []
+    for r in acados.get("rows", []):
+        low, high = r["wall_spread_ms"]
+        quoted = ACADOS_QUOTED_MS.get(r["robot"], {}).get(r["variant"])
+        compared = "vs" in r
+        ratio = "-"
+        if compared:
+            ratio = f"{r['ratio']:.2f} [{r['ratio_spread'][0]:.2f}, {r['ratio_spread'][1]:.2f}]"
+        out.append(
+            [
+                r["robot"],
+                r["loop"],
+                r["variant"],
+                f"{r['wall_median_ms']:.3f} [{low:.3f}, {high:.3f}]",
+                f"{r['wall_p95_ms']:.3f}",
+                f"{r['own_median_ms']:.3f} / {r['own_p95_ms']:.3f}",
+                "-" if quoted is None else f"{quoted:g}",
+                r.get("vs", "-"),
+                ratio,
+                f"{r['ratio_own']:.2f}" if compared else "-",
+                f"{r['iterations_mean']:.2f}",
+                f"{r['cost']:.8f}",
+                f"{r['cost_rel_diff']:.1e}" if compared else "-",
+                f"{r['failures']}",
+            ]
+        )
+    return out
+
+
+def acados_lines(acados: dict[str, Any], markdown: bool = False) -> list[str]:
+    """The acados comparison: what ran, then its table; or why it did not run."""
+    if "skipped" in acados or "error" in acados:
+        reason = acados.get("skipped") or f"error: {acados['error']}"
+        return [f"acados: not run ({reason})"]
+    versions = acados.get("versions", {})
+    intro = (
+        f"acados (comma-deps-acados {versions.get('acados_package')}, CasADi {versions.get('casadi')}, "
+        f"{acados.get('interface', versions.get('interface'))} interface, {acados.get('qp_solver')}, "
+        f"HPIPM mode {acados.get('hpipm_mode')}) in the same run, interleaved over {acados['repeats']} "
+        f"rounds, {acados['steps']}-step closed loops; 'x wall' and 'x own' are per-round ratios to 'vs' "
+        "(median [min, max]), 'cost rel diff' the closed-loop cost's relative difference to it:"
+    )
+    rows = acados_rows(acados)
+    table = _markdown_table(ACADOS_HEADER, rows) if markdown else _aligned(ACADOS_HEADER, rows)
+    return [intro, "", *table]
 
 
 def _comparison(dompc: dict[str, Any] | None) -> list[str]:

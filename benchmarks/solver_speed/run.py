@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from benchmarks.checks import output_dir
+from benchmarks.solver_speed import acados_compare
 from benchmarks.solver_speed.loop import (
     DEFAULT_CONFIGS,
     DT,
@@ -22,6 +23,7 @@ from benchmarks.solver_speed.loop import (
 )
 from benchmarks.solver_speed.report import (
     HEADER,
+    acados_lines,
     plot_warm_medians,
     render_markdown,
     render_text,
@@ -81,7 +83,25 @@ def _parser() -> argparse.ArgumentParser:
         "(benchmarks.trigger_overhead), nominal and perturbed",
     )
     parser.add_argument("--horizons", nargs="+", type=int, default=None, help="with --qp (10 20 40 80)")
-    parser.add_argument("--repeats", type=int, default=3, help="with --qp: interleaved rounds (>= 3)")
+    parser.add_argument(
+        "--repeats",
+        type=int,
+        default=3,
+        help="with --qp and the acados comparison: interleaved rounds (>= 3)",
+    )
+    parser.add_argument(
+        "--acados-python",
+        default=None,
+        metavar="PATH",
+        help=f"the python of a venv with comma-deps-acados (or ${acados_compare.ENV_VAR}): acados' SQP and "
+        "SQP_RTI on the same OCPs and closed loops as our default and fastest NMPC, interleaved; skipped "
+        "without it",
+    )
+    parser.add_argument(
+        "--acados-only",
+        action="store_true",
+        help="only the acados comparison (--robots, --steps, --repeats); writes acados_speed.{json,md}",
+    )
     parser.add_argument(
         "--linearisations",
         nargs="+",
@@ -97,6 +117,11 @@ def main(argv: list[str] | None = None) -> dict:
     parser = _parser()
     args = parser.parse_args(argv)
     output_dir(args.out)  # before any work
+    acados_python = acados_compare.resolve_python(args.acados_python)
+    if acados_python is not None:
+        acados_compare.check_peer(acados_python)  # a wrong interpreter fails now, not after the cells
+    if args.acados_only:
+        return _run_acados_only(args, acados_python)
     if args.qp:
         return _run_qp(args)
     if args.overhead:
@@ -116,9 +141,10 @@ def main(argv: list[str] | None = None) -> dict:
         print(f"{robot:10s} {backend:16s} skipped: a slow reference (--slow runs it)", flush=True)
     cells = [_measure(i, len(todo), robot, backend, args, start) for i, (robot, backend) in enumerate(todo)]
     dompc = _dompc(args, cells, start)
+    acados = _acados(args, acados_python, start)
     checks = targets(cells, dompc)
     rows = table_rows(cells, dompc)
-    print(render_text(rows, checks, dompc))
+    print(render_text(rows, checks, dompc, acados))
 
     results = {
         "horizon": HORIZON,
@@ -128,9 +154,10 @@ def main(argv: list[str] | None = None) -> dict:
         "skipped": [list(pair) for pair in skipped],
         "cells": cells,
         "dompc": dompc,
+        "acados": acados,
         "targets": checks,
     }
-    _write(args.out, results, rows, checks, cells, dompc)
+    _write(args.out, results, rows, checks, cells, dompc, acados)
     return results
 
 
@@ -174,16 +201,56 @@ def _write(
     checks: list[dict[str, Any]],
     cells: list[dict[str, Any]],
     dompc: dict[str, Any] | None,
+    acados: dict[str, Any],
 ) -> None:
     out.mkdir(parents=True, exist_ok=True)
     (out / "solver_speed.json").write_text(json.dumps(results, indent=2))
-    (out / "solver_speed.md").write_text(render_markdown(rows, checks, dompc))
+    (out / "solver_speed.md").write_text(render_markdown(rows, checks, dompc, acados))
     with open(out / "solver_speed.csv", "w", newline="") as handle:
         writer = csv.writer(handle)
         writer.writerow(HEADER)
         writer.writerows(rows)
     plot_warm_medians(cells, dompc, out / "solver_speed.png")
     print(f"wrote {out / 'solver_speed.json'}, solver_speed.md, solver_speed.csv, solver_speed.png")
+
+
+def _acados(args: argparse.Namespace, python: Path | None, start: float) -> dict[str, Any]:
+    """The acados comparison (`acados_compare.compare`), or why not: no interpreter, or the peer failed."""
+    if python is None:
+        reason = (
+            f"skipped: no acados interpreter (--acados-python PATH or ${acados_compare.ENV_VAR}: the python "
+            "of a venv with comma-deps-acados)"
+        )
+        print(f"acados: {reason}", flush=True)
+        return {"skipped": reason}
+    print(f"[{time.perf_counter() - start:6.0f} s] acados: peer {python} ...", flush=True)
+    try:
+        return acados_compare.compare(python, args.robots, args.steps, args.repeats, args.seed)
+    except acados_compare.PeerError as err:
+        print(f"acados: error: {err}", flush=True)
+        return {"error": str(err)}
+
+
+def _run_acados_only(args: argparse.Namespace, python: Path | None) -> dict[str, Any]:
+    """`--acados-only`: the acados comparison alone; writes `acados_speed.json` and `.md`."""
+    if python is None:
+        raise ValueError(
+            f"--acados-only needs the acados interpreter: --acados-python PATH or ${acados_compare.ENV_VAR}"
+        )
+    if args.repeats < 1:
+        raise ValueError(f"--repeats must be >= 1, got {args.repeats}")
+    steps = 150 if args.steps is None else args.steps
+    if steps < 2:
+        raise ValueError(f"--steps must be at least 2 (one cold solve and warm ones), got {steps}")
+    start = time.perf_counter()
+    results = acados_compare.compare(python, args.robots, steps, args.repeats, args.seed)
+    results["seconds"] = time.perf_counter() - start
+    text = acados_lines(results)
+    print("\n".join(text))
+    (args.out / "acados_speed.json").write_text(json.dumps(results, indent=2))
+    (args.out / "acados_speed.md").write_text("\n".join(acados_lines(results, markdown=True)) + "\n")
+    print(f"wrote {args.out / 'acados_speed.json'}, acados_speed.md")
+    return results
 
 
 def _run_overhead(args: argparse.Namespace) -> dict:
