@@ -386,6 +386,7 @@ def compare(
     seed: int = 0,
     workdir: Path | None = None,
     progress: Any = print,
+    acados_options: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Our NMPC and acados on the same OCPs and closed loops, interleaved (module docstring).
 
@@ -397,11 +398,12 @@ def compare(
         seed: Seed of the perturbation.
         workdir: Folder of acados' generated code; a temporary one by default.
         progress: Called with a line before each build and after each row.
+        acados_options: Other QP options of the peer (`qp_solver`, `qp_solver_cond_N`, `hpipm_mode`).
 
     Returns:
-        `versions` (the peer's), `qp_solver`, `hpipm_mode`, `interface` (acados' Python wrapper),
-        `steps`, `repeats`, `build_s` per robot and
-        `rows`: one per robot, loop (`nominal`, `perturbed`) and variant (`summarize_rounds`).
+        `versions` (the peer's), `qp_solver`, `hpipm_mode`, `qp_solver_cond_N`, `interface` (acados'
+        Python wrapper), `steps`, `repeats`, `build_s` per robot and `rows`: one per robot, loop
+        (`nominal`, `perturbed`) and variant (`summarize_rounds`).
     """
     if repeats < 1:
         raise ValueError(f"repeats must be >= 1, got {repeats}")
@@ -414,12 +416,19 @@ def compare(
             result: dict[str, Any] = {"versions": peer.versions, "steps": steps, "repeats": repeats}
             result.update(rows=[], build_s={})
             for robot in robots:
-                _compare_robot(peer, robot, steps, repeats, seed, result, progress)
+                _compare_robot(peer, robot, steps, repeats, seed, result, progress, acados_options or {})
     return result
 
 
 def _compare_robot(
-    peer: AcadosPeer, robot: str, steps: int, repeats: int, seed: int, result: dict[str, Any], progress: Any
+    peer: AcadosPeer,
+    robot: str,
+    steps: int,
+    repeats: int,
+    seed: int,
+    result: dict[str, Any],
+    progress: Any,
+    acados_options: dict[str, Any],
 ) -> None:
     import gymnasium as gym
 
@@ -435,6 +444,7 @@ def _compare_robot(
         warnings.simplefilter("ignore", GuaranteeWarning)
         mpcs = {name: RobustNMPC.for_env(env, horizon=HORIZON, **o) for name, o in OURS.items()}
     problem = export_problem(mpcs["ours"], x0)
+    problem["options"].update(acados_options)
     if not _same_ocp(problem, export_problem(mpcs["ours_fast"], x0)):
         raise RuntimeError(
             f"{robot}: our default and fast NMPC have different OCPs (bounds, terminal set); need one"
@@ -442,7 +452,7 @@ def _compare_robot(
     progress(f"acados comparison, {robot}: building acados' SQP and SQP_RTI (code generation, compiling) ...")
     start = time.perf_counter()
     built = peer.build(robot, problem)
-    for key in ("qp_solver", "hpipm_mode", "interface"):
+    for key in ("qp_solver", "hpipm_mode", "qp_solver_cond_N", "interface"):
         result[key] = built[key]
     result["build_s"][robot] = {"acados": built["build_s"], "acados_total": time.perf_counter() - start}
     result["build_s"][robot].update({name: mpc.build_time for name, mpc in mpcs.items()})

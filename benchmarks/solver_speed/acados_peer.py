@@ -49,7 +49,8 @@ __all__ = [
 
 #: The peer's variants -> acados' `nlp_solver_type`.
 VARIANTS = {"sqp": "SQP", "rti": "SQP_RTI"}
-#: acados' recommendation for OCP-structured QPs with HPIPM (no condensing beyond `qp_solver_cond_N`).
+#: acados' recommendation for OCP-structured QPs with HPIPM; `qp_solver_cond_N` (the horizon after
+#: the partial condensing) defaults to `N` (no condensing), `options` may say otherwise.
 QP_SOLVER = "PARTIAL_CONDENSING_HPIPM"
 #: HPIPM's mode, the one the NMPC's HPIPM runs in (`"speed"`).
 HPIPM_MODE = "SPEED"
@@ -165,7 +166,8 @@ class _Peer:
         if op == "build":
             ocp = _AcadosOCP(request["name"], request["problem"], self.workdir)
             self.ocps[request["name"]] = ocp
-            answer = {"qp_solver": QP_SOLVER, "hpipm_mode": HPIPM_MODE, "interface": ocp.interface}
+            answer = {"qp_solver": ocp.qp_solver, "hpipm_mode": ocp.hpipm_mode, "interface": ocp.interface}
+            answer["qp_solver_cond_N"] = ocp.cond_n
             return {"ok": True, "build_s": ocp.build_s, **answer}
         if op == "reset":
             self._ocp(request).reset()
@@ -273,6 +275,10 @@ class _AcadosOCP:
         self.build_s: dict[str, float] = {}
         self.solvers: dict[str, Any] = {}
         self.interface = "cython" if _has_cython() else "ctypes"
+        # The QP's options (`options` may name others, e.g. for a condensing study).
+        self.qp_solver = str(self.options.get("qp_solver", QP_SOLVER))
+        self.hpipm_mode = str(self.options.get("hpipm_mode", HPIPM_MODE))
+        self.cond_n = int(self.options.get("qp_solver_cond_N", self.n))
         for variant, kind in VARIANTS.items():
             start = time.perf_counter()
             self.solvers[variant] = self._build(f"{name}_{variant}", kind, workdir, ca)
@@ -311,8 +317,7 @@ class _AcadosOCP:
         s.tf = float(n)
         s.integrator_type = "DISCRETE"
         s.hessian_approx = "GAUSS_NEWTON"
-        s.qp_solver = QP_SOLVER
-        s.hpipm_mode = HPIPM_MODE
+        s.qp_solver, s.hpipm_mode, s.qp_solver_cond_N = self.qp_solver, self.hpipm_mode, self.cond_n
         s.nlp_solver_type = kind
         s.globalization = "FIXED_STEP"
         tol = float(self.options.get("tol", 1e-6))
