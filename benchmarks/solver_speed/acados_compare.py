@@ -456,6 +456,7 @@ def _compare_robot(
         result[key] = built[key]
     result["build_s"][robot] = {"acados": built["build_s"], "acados_total": time.perf_counter() - start}
     result["build_s"][robot].update({name: mpc.build_time for name, mpc in mpcs.items()})
+    result["build_s"][robot]["acados_reused"] = built["reused"]
     controllers = {name: _our_controller(mpc) for name, mpc in mpcs.items()}
     controllers.update({v: peer.controller(robot, pv) for v, pv in _PEER_VARIANTS.items()})
     noise = np.random.default_rng(seed).uniform(-PERTURBATION, PERTURBATION, (steps, base.robot.nx))

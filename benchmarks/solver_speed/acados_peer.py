@@ -32,6 +32,7 @@ protocol owns the standard output.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import sys
@@ -167,7 +168,7 @@ class _Peer:
             ocp = _AcadosOCP(request["name"], request["problem"], self.workdir)
             self.ocps[request["name"]] = ocp
             answer = {"qp_solver": ocp.qp_solver, "hpipm_mode": ocp.hpipm_mode, "interface": ocp.interface}
-            answer["qp_solver_cond_N"] = ocp.cond_n
+            answer["qp_solver_cond_N"], answer["reused"] = ocp.cond_n, ocp.reused
             return {"ok": True, "build_s": ocp.build_s, **answer}
         if op == "reset":
             self._ocp(request).reset()
@@ -273,16 +274,19 @@ class _AcadosOCP:
         self.F = decode_sx_function(problem["F"])
         self.nx, self.nu = self.F.numel_in(0), self.F.numel_in(1)
         self.build_s: dict[str, float] = {}
+        self.reused: dict[str, bool] = {}
         self.solvers: dict[str, Any] = {}
         self.interface = "cython" if _has_cython() else "ctypes"
         # The QP's options (`options` may name others, e.g. for a condensing study).
         self.qp_solver = str(self.options.get("qp_solver", QP_SOLVER))
         self.hpipm_mode = str(self.options.get("hpipm_mode", HPIPM_MODE))
         self.cond_n = int(self.options.get("qp_solver_cond_N", self.n))
+        self.key = _build_key(problem, self.interface, self.qp_solver, self.hpipm_mode, self.cond_n)
         for variant, kind in VARIANTS.items():
             start = time.perf_counter()
             self.solvers[variant] = self._build(f"{name}_{variant}", kind, workdir, ca)
             self.build_s[variant] = time.perf_counter() - start
+            self.reused[variant] = self._reused
         self.guess: dict[str, Any] | None = None
 
     def _build(self, model_name: str, kind: str, directory: str, ca: Any) -> Any:
@@ -334,7 +338,10 @@ class _AcadosOCP:
         return solver
 
     def _generate(self, template: Any, ocp: Any, model_name: str, directory: str) -> Any:
-        """Generate and compile the solver; through acados' Cython wrapper when Cython is installed.
+        """Generate and compile the solver (Cython wrapper when Cython is installed), or reuse its build.
+
+        A build in `directory` is reused when its key file says it was made from the same problem,
+        options and peer code (`_build_key`); the key is written once the build is complete.
 
         The Cython wrapper is acados' fast interface (its getters and setters are compiled; the
         default `ctypes` one sets the argument types and checks the dimensions in Python at every call,
@@ -343,11 +350,23 @@ class _AcadosOCP:
         code = os.path.join(directory, f"c_{model_name}")
         ocp.code_export_directory = code
         json_file = os.path.join(directory, f"{model_name}.json")
+        key_file, key = (
+            os.path.join(directory, f"{model_name}.key"),
+            f"{self.key} {ocp.solver_options.nlp_solver_type}",
+        )
         solver_class = template.AcadosOcpSolver
+        self._reused = _read(key_file) == key
+        if os.path.exists(key_file):
+            os.remove(key_file)  # until the build below is complete
         if self.interface == "ctypes":
-            return solver_class(ocp, json_file=json_file, verbose=False)
-        solver_class.generate(ocp, json_file=json_file)
-        solver_class.build(code, with_cython=True, verbose=False)
+            reuse = {"build": False, "generate": False} if self._reused else {}
+            solver = solver_class(ocp, json_file=json_file, verbose=False, **reuse)
+            _write(key_file, key)
+            return solver
+        if not self._reused:
+            solver_class.generate(ocp, json_file=json_file)
+            solver_class.build(code, with_cython=True, verbose=False)
+        _write(key_file, key)
         here = os.getcwd()
         os.chdir(directory)  # create_cython_solver imports the package by its path relative to here
         if directory not in sys.path:
@@ -410,6 +429,28 @@ class _AcadosOCP:
         xs[n] = np.asarray(self.F(xs[n - 1], us[n - 1])).ravel()
         xs[0] = x
         return xs, us
+
+
+def _build_key(problem: dict[str, Any], *choices: object) -> str:
+    """What a build depends on: the problem, the QP's options and this file (its code writes the OCP)."""
+    digest = hashlib.sha256(json.dumps(problem, sort_keys=True).encode())
+    digest.update(repr(choices).encode())
+    with open(__file__, "rb") as source:
+        digest.update(source.read())
+    return f"{digest.hexdigest()} {_package_version('comma-deps-acados')}"
+
+
+def _read(path: str) -> str | None:
+    try:
+        with open(path) as handle:
+            return handle.read()
+    except OSError:
+        return None
+
+
+def _write(path: str, text: str) -> None:
+    with open(path, "w") as handle:
+        handle.write(text)
 
 
 def _blkdiag(a: Any, b: Any) -> Any:

@@ -98,6 +98,14 @@ def _parser() -> argparse.ArgumentParser:
         "without it",
     )
     parser.add_argument(
+        "--acados-dir",
+        type=Path,
+        default=None,
+        metavar="PATH",
+        help="folder of acados' generated code, kept (default: a temporary one); a later run on the same "
+        "OCPs reuses its builds (a Panda build compiles for minutes)",
+    )
+    parser.add_argument(
         "--acados-only",
         action="store_true",
         help="only the acados comparison (--robots, --steps, --repeats); writes acados_speed.{json,md}",
@@ -118,6 +126,8 @@ def main(argv: list[str] | None = None) -> dict:
     args = parser.parse_args(argv)
     output_dir(args.out)  # before any work
     acados_python = acados_compare.resolve_python(args.acados_python)
+    if args.acados_dir is not None:
+        output_dir(args.acados_dir, "--acados-dir")
     if acados_python is not None:
         acados_compare.check_peer(acados_python)  # a wrong interpreter fails now, not after the cells
     if args.acados_only:
@@ -225,7 +235,9 @@ def _acados(args: argparse.Namespace, python: Path | None, start: float) -> dict
         return {"skipped": reason}
     print(f"[{time.perf_counter() - start:6.0f} s] acados: peer {python} ...", flush=True)
     try:
-        return acados_compare.compare(python, args.robots, args.steps, args.repeats, args.seed)
+        return acados_compare.compare(
+            python, args.robots, args.steps, args.repeats, args.seed, workdir=args.acados_dir
+        )
     except acados_compare.PeerError as err:
         print(f"acados: error: {err}", flush=True)
         return {"error": str(err)}
@@ -243,7 +255,7 @@ def _run_acados_only(args: argparse.Namespace, python: Path | None) -> dict[str,
     if steps < 2:
         raise ValueError(f"--steps must be at least 2 (one cold solve and warm ones), got {steps}")
     start = time.perf_counter()
-    results = acados_compare.compare(python, args.robots, steps, args.repeats, args.seed)
+    results = acados_compare.compare(python, args.robots, steps, args.repeats, args.seed, args.acados_dir)
     results["seconds"] = time.perf_counter() - start
     text = acados_lines(results)
     print("\n".join(text))
