@@ -198,9 +198,9 @@ class AcadosPeer:
     def controller(self, name: str, variant: str) -> tuple[Any, Any]:
         """`(step, reset)` of a closed loop with the peer's `variant` (`"sqp"` or `"rti"`) of `name`."""
 
-        def step(x: np.ndarray) -> tuple[np.ndarray, float, float, int, bool]:
+        def step(x: np.ndarray) -> tuple[np.ndarray, float, float, int, bool, dict[str, float]]:
             a = self.request({"op": "solve", "name": name, "variant": variant, "x": x.tolist()})
-            return np.asarray(a["u"]), a["wall"], a["own"], a["iterations"], a["success"]
+            return np.asarray(a["u"]), a["wall"], a["own"], a["iterations"], a["success"], a["parts"]
 
         return step, lambda: self.request({"op": "reset", "name": name})
 
@@ -297,7 +297,8 @@ def run_loop(
     """One closed loop of `steps` solves from `x0`, cold first; its warm statistics and cost.
 
     Args:
-        step: `x -> (u_0, wall, own, iterations, success)`.
+        step: `x -> (u_0, wall, own, iterations, success, parts)`, `parts` a split of the own time
+            (`{}` if none).
         reset: Forgets the controller's warm start.
         plant: The plant (`nominal_step(x, u)`).
         cost: The stage cost `L(x, u)`.
@@ -308,10 +309,11 @@ def run_loop(
     """
     reset()
     x = np.array(x0, dtype=float)
-    wall, own, iterations = [], [], []
+    wall, own, iterations, parts = [], [], [], []
     total, failures = 0.0, 0
     for k in range(steps):
-        u, wall_k, own_k, iterations_k, success = step(x)
+        u, wall_k, own_k, iterations_k, success, parts_k = step(x)
+        parts.append(parts_k)
         wall.append(wall_k)
         own.append(own_k)
         iterations.append(iterations_k)
@@ -329,6 +331,7 @@ def run_loop(
         "cold_wall": float(wall[0]),
         "cost": total,
         "failures": failures,
+        "parts_median": {k: float(np.median([p[k] for p in parts[1:]])) for k in parts[-1]},
     }
 
 
@@ -361,6 +364,11 @@ def summarize_rounds(runs: dict[str, list[dict[str, Any]]]) -> list[dict[str, An
             "cost": rounds[0]["cost"],
             "failures": rounds[0]["failures"],
         }
+        if rounds[0].get("parts_median"):  # acados' own time split, median over the rounds
+            names = rounds[0]["parts_median"]
+            row["own_parts_ms"] = {
+                k: 1e3 * float(np.median([r["parts_median"][k] for r in rounds])) for k in names
+            }
         other = COUNTERPART.get(variant)
         if other in runs:
             ratios = wall / np.array([r["wall_median"] for r in runs[other]])
@@ -474,9 +482,9 @@ def _compare_robot(
 
 
 def _our_controller(mpc: Any) -> tuple[Any, Any]:
-    def step(x: np.ndarray) -> tuple[np.ndarray, float, float, int, bool]:
+    def step(x: np.ndarray) -> tuple[np.ndarray, float, float, int, bool, dict[str, float]]:
         plan = mpc.solve(x)
-        return plan.u[0], plan.wall_time, plan.solver_time, plan.iterations, plan.success
+        return plan.u[0], plan.wall_time, plan.solver_time, plan.iterations, plan.success, {}
 
     return step, mpc.reset
 

@@ -13,7 +13,7 @@ standard input and output, one JSON object a line:
     {"op": "solve", "name": N, "variant": V, "x": x}  -> u_0, wall and acados' own time, status
     {"op": "quit"}
 
-Every answer has `"ok"` (and `"error"` when false). The exported problem (`export` in the driver)
+Every answer has `"ok"` (and `"error"` when false). The exported problem (`export_problem` in the driver)
 carries the RK4 map `F(x, u)` as its SX algorithm (`encode_sx_function`, which the driver calls: a
 list of named operations, readable by any CasADi version) and plain numbers: the weights, the goal,
 the terminal ingredients, the tightened boxes per stage, the solver tolerances.
@@ -23,8 +23,11 @@ The OCP is the NMPC's: `min sum_k ||x_k - x_g||_Q^2 + ||u_k - u_g||_R^2 + ||x_N 
 dynamics `x_{k+1} = F(x_k, u_k)`, the state and input boxes per stage, and the terminal set
 `V(x_N) <= alpha_v` as a nonlinear terminal constraint; Gauss-Newton Hessian (the constant one of the
 cost, as the NMPC's), full steps, `PARTIAL_CONDENSING_HPIPM`. The warm start is the NMPC's: the previous
-solution shifted by one stage, padded with the terminal controller `clip(K (x - x_g) + u_g)` and `F`.
-`rti` makes its cold solve with the full SQP, as the NMPC's real-time iteration does.
+solution shifted by one stage, padded with the terminal controller `clip(K (x - x_g) + u_g)` and `F`
+(the multipliers stay acados' own: with the Gauss-Newton Hessian and HPIPM's QPs started cold they
+enter only the convergence test). `rti` makes its cold solve with the full SQP, as the NMPC's
+real-time iteration does. Builds are kept in the peer's folder and reused when their key (problem, QP
+options, this file, the wheel's version) matches.
 
 acados' code generation runs `make`, whose output this process sends to its standard error: the
 protocol owns the standard output.
@@ -55,6 +58,9 @@ VARIANTS = {"sqp": "SQP", "rti": "SQP_RTI"}
 QP_SOLVER = "PARTIAL_CONDENSING_HPIPM"
 #: HPIPM's mode, the one the NMPC's HPIPM runs in (`"speed"`).
 HPIPM_MODE = "SPEED"
+#: acados' own time split (`time_<part>` of `get_stats`): linearisation (the dynamics' sensitivities
+#: included), the QP (condensing included), the QP solver's call alone.
+_PARTS = ("lin", "qp", "qp_solver_call")
 #: The lower bound of the terminal level `V(x_N) >= lower`: `V` is a nonnegative quadratic form, so the
 #: side is never active; a finite value keeps the interior point's slack well scaled.
 TERMINAL_LOWER = -1e3
@@ -406,6 +412,7 @@ class _AcadosOCP:
         wall = time.perf_counter() - start
         own = float(np.ravel(solver.get_stats("time_tot"))[0])
         iterations = int(np.ravel(solver.get_stats("sqp_iter"))[0])
+        parts = {name: float(np.ravel(solver.get_stats(f"time_{name}"))[0]) for name in _PARTS}
         success = status == 0 and bool(np.all(np.isfinite(us)))
         self.guess = {"x": xs, "u": us} if success else None
         return {
@@ -416,6 +423,7 @@ class _AcadosOCP:
             "status": int(status),
             "success": success,
             "solver": "sqp" if cold else variant,
+            "parts": parts,
         }
 
     def _initial_guess(self, x: Any) -> tuple[Any, Any]:

@@ -195,7 +195,7 @@ ACADOS_HEADER = (
     "warm median wall (ms) [rounds]",
     "p95 wall (ms)",
     "own median / p95 (ms)",
-    "quoted own (ms)",
+    "quoted, other machine (ms)",
     "vs",
     "x wall [rounds]",
     "x own",
@@ -242,13 +242,14 @@ def acados_lines(acados: dict[str, Any], markdown: bool = False) -> list[str]:
     if "skipped" in acados or "error" in acados:
         reason = acados.get("skipped") or f"error: {acados['error']}"
         return [f"acados: not run ({reason})"]
-    versions = acados.get("versions", {})
+    versions, repeats = acados.get("versions", {}), acados["repeats"]
     intro = (
         f"acados (comma-deps-acados {versions.get('acados_package')}, CasADi {versions.get('casadi')}, "
         f"{acados.get('interface', versions.get('interface'))} interface, {acados.get('qp_solver')}, "
-        f"HPIPM mode {acados.get('hpipm_mode')}) in the same run, interleaved over {acados['repeats']} "
-        f"rounds, {acados['steps']}-step closed loops; 'x wall' and 'x own' are per-round ratios to 'vs' "
-        "(median [min, max]), 'cost rel diff' the closed-loop cost's relative difference to it:"
+        f"HPIPM mode {acados.get('hpipm_mode')}) in the same run, interleaved over {repeats} "
+        f"round{'s' if repeats != 1 else ''}, {acados['steps']}-step closed loops; 'x wall' and 'x own' "
+        "are per-round ratios to 'vs' (median [min, max]), 'cost rel diff' the closed-loop cost's "
+        "relative difference to it:"
     )
     rows = acados_rows(acados)
     table = _markdown_table(ACADOS_HEADER, rows) if markdown else _aligned(ACADOS_HEADER, rows)

@@ -213,7 +213,7 @@ def test_the_sx_encoding_names_operations_and_refuses_what_it_cannot_rebuild() -
         encode_sx_function(ca.Function("m", [ca.MX.sym("z")], [ca.MX.sym("z") * 0]))
 
 
-def _round(wall: float, own: float, cost: float) -> dict:
+def _round(wall: float, own: float, cost: float, parts: dict | None = None) -> dict:
     return {
         "wall_median": wall,
         "wall_p95": 2 * wall,
@@ -223,6 +223,7 @@ def _round(wall: float, own: float, cost: float) -> dict:
         "cold_wall": 10 * wall,
         "cost": cost,
         "failures": 0,
+        "parts_median": parts or {},
     }
 
 
@@ -231,7 +232,7 @@ def _recorded() -> dict:
     runs = {
         "ours": [_round(1e-3, 0.5e-3, 2.0), _round(2e-3, 1e-3, 2.0), _round(1e-3, 0.5e-3, 2.0)],
         "ours_fast": [_round(0.5e-3, 0.25e-3, 2.0), _round(1e-3, 0.5e-3, 2.0), _round(0.6e-3, 0.3e-3, 2.0)],
-        "acados_sqp": [_round(2e-3, 0.4e-3, 2.0 + 2e-6)] * 3,
+        "acados_sqp": [_round(2e-3, 0.4e-3, 2.0 + 2e-6, {"lin": 1e-4, "qp": 2e-4})] * 3,
         "acados_rti": [_round(1e-3, 0.2e-3, 2.0)] * 3,
     }
     rows = acados_compare.summarize_rounds(runs)
@@ -255,6 +256,8 @@ def test_rounds_are_compared_round_by_round_with_the_counterpart() -> None:
     assert sqp["ratio_spread"] == pytest.approx([1.0, 2.0])
     assert sqp["ratio_own"] == pytest.approx(0.8)
     assert sqp["cost_rel_diff"] == pytest.approx(1e-6)
+    assert sqp["own_parts_ms"] == pytest.approx({"lin": 0.1, "qp": 0.2})  # acados' own split
+    assert "own_parts_ms" not in rows["ours"]
     rti = rows["acados_rti"]
     assert rti["vs"] == "ours_fast" and rti["ratio"] == pytest.approx(1 / 0.6)
     assert rti["ratio_spread"] == pytest.approx([1.0, 2.0])
