@@ -237,10 +237,11 @@ def export_problem(mpc: Any, x_start: np.ndarray) -> dict[str, Any]:
         x_start: The closed loop's first state (acados' `x0` at build time; every solve sets its own).
 
     Returns:
-        `F` (the RK4 step's SX algorithm, `encode_sx_function`), `horizon`, `dt`, `Q`, `R`, `P`, `K`,
-        `alpha_v`, `x_goal`, `u_goal`, `x_start`, `u_min`, `u_max` (the terminal controller's clip), the
-        boxes per stage `lbx`, `ubx` (`(N + 1, nx)`, row 0 unused: `x_0` is fixed) and `lbu`, `ubu`
-        (`(N, nu)`), as the NMPC writes them into its solvers, and `options` (`tol`, `max_iter`).
+        `f` and `F` (the continuous dynamics' and the RK4 step's SX algorithms, `encode_sx_function`),
+        `horizon`, `dt`, `Q`, `R`, `P`, `K`, `alpha_v`, `x_goal`, `u_goal`, `x_start`, `u_min`, `u_max` (the
+        terminal controller's clip), the boxes per stage `lbx`, `ubx` (`(N + 1, nx)`, row 0 unused: `x_0` is
+        fixed) and `lbu`, `ubu` (`(N, nu)`), as the NMPC writes them into its solvers, and `options` (`tol`,
+        `max_iter`).
 
     Raises:
         ValueError: The NMPC's OCP is not the one the peer builds (another terminal, parametric).
@@ -270,6 +271,7 @@ def export_problem(mpc: Any, x_start: np.ndarray) -> dict[str, Any]:
     }
     problem: dict[str, Any] = {k: np.asarray(v, dtype=float).tolist() for k, v in arrays.items()}
     problem.update(
+        f=encode_sx_function(mpc.f),
         F=encode_sx_function(mpc.F),
         horizon=int(s.horizon),
         dt=float(s.dt),
@@ -406,7 +408,8 @@ def compare(
         seed: Seed of the perturbation.
         workdir: Folder of acados' generated code; a temporary one by default.
         progress: Called with a line before each build and after each row.
-        acados_options: Other QP options of the peer (`qp_solver`, `qp_solver_cond_N`, `hpipm_mode`).
+        acados_options: Other options of the peer (`integrator`, `qp_solver`, `qp_solver_cond_N`,
+            `hpipm_mode`).
 
     Returns:
         `versions` (the peer's), `qp_solver`, `hpipm_mode`, `qp_solver_cond_N`, `interface` (acados'
@@ -460,7 +463,7 @@ def _compare_robot(
     progress(f"acados comparison, {robot}: building acados' SQP and SQP_RTI (code generation, compiling) ...")
     start = time.perf_counter()
     built = peer.build(robot, problem)
-    for key in ("qp_solver", "hpipm_mode", "qp_solver_cond_N", "interface"):
+    for key in ("qp_solver", "hpipm_mode", "qp_solver_cond_N", "interface", "integrator"):
         result[key] = built[key]
     result["build_s"][robot] = {"acados": built["build_s"], "acados_total": time.perf_counter() - start}
     result["build_s"][robot].update({name: mpc.build_time for name, mpc in mpcs.items()})

@@ -18,16 +18,16 @@ carries the RK4 map `F(x, u)` as its SX algorithm (`encode_sx_function`, which t
 list of named operations, readable by any CasADi version) and plain numbers: the weights, the goal,
 the terminal ingredients, the tightened boxes per stage, the solver tolerances.
 
-The OCP is the NMPC's: `min sum_k ||x_k - x_g||_Q^2 + ||u_k - u_g||_R^2 + ||x_N - x_g||_P^2` as a
-`LINEAR_LS` cost (acados' `0.5 ||y - y_ref||_W^2` with `W = 2 blkdiag(Q, R)`, `W_e = 2 P`), discrete
-dynamics `x_{k+1} = F(x_k, u_k)`, the state and input boxes per stage, and the terminal set
-`V(x_N) <= alpha_v` as a nonlinear terminal constraint; Gauss-Newton Hessian (the constant one of the
-cost, as the NMPC's), full steps, `PARTIAL_CONDENSING_HPIPM`. The warm start is the NMPC's: the previous
-solution shifted by one stage, padded with the terminal controller `clip(K (x - x_g) + u_g)` and `F`
-(the multipliers stay acados' own: with the Gauss-Newton Hessian and HPIPM's QPs started cold they
-enter only the convergence test). `rti` makes its cold solve with the full SQP, as the NMPC's
-real-time iteration does. Builds are kept in the peer's folder and reused when their key (problem, QP
-options, this file, the wheel's version) matches.
+The OCP is the NMPC's: `min sum_k ||x_k - x_g||_Q^2 + ||u_k - u_g||_R^2 + ||x_N - x_g||_P^2` as a `LINEAR_LS`
+cost (acados' `0.5 ||y - y_ref||_W^2` with `W = 2 blkdiag(Q, R)`, `W_e = 2 P`), the dynamics `x_{k+1} = F(x_k,
+u_k)` (acados' own RK4 on `f`, or `F` itself: `INTEGRATOR`), the state and input boxes per stage, and the
+terminal set `V(x_N) <= alpha_v` as a nonlinear terminal constraint; Gauss-Newton Hessian (the constant one of
+the cost, as the NMPC's), full steps, `PARTIAL_CONDENSING_HPIPM`. The warm start is the NMPC's: the previous
+solution shifted by one stage, padded with the terminal controller `clip(K (x - x_g) + u_g)` and `F` (the
+multipliers stay acados' own: with the Gauss-Newton Hessian and HPIPM's QPs started cold they enter only the
+convergence test). `rti` makes its cold solve with the full SQP, as the NMPC's real-time iteration does.
+Builds are kept in the peer's folder and reused when their key (problem, QP options, this file, the wheel's
+version) matches.
 
 acados' code generation runs `make`, whose output this process sends to its standard error: the
 protocol owns the standard output.
@@ -44,6 +44,7 @@ from typing import Any
 
 __all__ = [
     "HPIPM_MODE",
+    "INTEGRATOR",
     "QP_SOLVER",
     "VARIANTS",
     "decode_sx_function",
@@ -56,6 +57,11 @@ VARIANTS = {"sqp": "SQP", "rti": "SQP_RTI"}
 #: acados' recommendation for OCP-structured QPs with HPIPM; `qp_solver_cond_N` (the horizon after
 #: the partial condensing) defaults to `N` (no condensing), `options` may say otherwise.
 QP_SOLVER = "PARTIAL_CONDENSING_HPIPM"
+#: The dynamics: `"ERK"`, acados' explicit Runge-Kutta integrator on the continuous `f` with 4 stages
+#: and 1 step over `dt` (the classical RK4, the NMPC's `F`; its sensitivities from the forward
+#: variational equations of `f`), the way acados is used; `"DISCRETE"`, `F` itself as the discrete
+#: dynamics (its Jacobian by CasADi's AD of the whole RK4 step, generated as one large function).
+INTEGRATOR = "ERK"
 #: HPIPM's mode, the one the NMPC's HPIPM runs in (`"speed"`).
 HPIPM_MODE = "SPEED"
 #: acados' own time split (`time_<part>` of `get_stats`): linearisation (the dynamics' sensitivities
@@ -175,6 +181,7 @@ class _Peer:
             self.ocps[request["name"]] = ocp
             answer = {"qp_solver": ocp.qp_solver, "hpipm_mode": ocp.hpipm_mode, "interface": ocp.interface}
             answer["qp_solver_cond_N"], answer["reused"] = ocp.cond_n, ocp.reused
+            answer["integrator"] = ocp.integrator
             return {"ok": True, "build_s": ocp.build_s, **answer}
         if op == "reset":
             self._ocp(request).reset()
@@ -274,10 +281,11 @@ class _AcadosOCP:
         import numpy as np
 
         self.np = np
-        p = {k: np.asarray(v, dtype=float) for k, v in problem.items() if k not in ("F", "options")}
+        p = {k: np.asarray(v, dtype=float) for k, v in problem.items() if k not in ("f", "F", "options")}
         self.p, self.options = p, problem.get("options", {})
         self.n = int(problem["horizon"])
         self.F = decode_sx_function(problem["F"])
+        self.f = decode_sx_function(problem["f"]) if "f" in problem else None
         self.nx, self.nu = self.F.numel_in(0), self.F.numel_in(1)
         self.build_s: dict[str, float] = {}
         self.reused: dict[str, bool] = {}
@@ -287,10 +295,17 @@ class _AcadosOCP:
         self.qp_solver = str(self.options.get("qp_solver", QP_SOLVER))
         self.hpipm_mode = str(self.options.get("hpipm_mode", HPIPM_MODE))
         self.cond_n = int(self.options.get("qp_solver_cond_N", self.n))
-        self.key = _build_key(problem, self.interface, self.qp_solver, self.hpipm_mode, self.cond_n)
+        self.integrator = str(
+            self.options.get("integrator", INTEGRATOR if self.f is not None else "DISCRETE")
+        )
+        if self.integrator not in ("ERK", "DISCRETE"):
+            raise ValueError(f"integrator must be 'ERK' or 'DISCRETE', got {self.integrator!r}")
+        choices = (self.interface, self.qp_solver, self.hpipm_mode, self.cond_n, self.integrator)
+        self.key = _build_key(problem, *choices)
         for variant, kind in VARIANTS.items():
             start = time.perf_counter()
-            self.solvers[variant] = self._build(f"{name}_{variant}", kind, workdir, ca)
+            model_name = f"{name}_{variant}_{self.integrator.lower()}"
+            self.solvers[variant] = self._build(model_name, kind, workdir, ca)
             self.build_s[variant] = time.perf_counter() - start
             self.reused[variant] = self._reused
         self.guess: dict[str, Any] | None = None
@@ -301,13 +316,19 @@ class _AcadosOCP:
         model = template.AcadosModel()
         model.name = model_name
         model.x, model.u = ca.SX.sym("x", nx), ca.SX.sym("u", nu)
-        model.disc_dyn_expr = self.F(model.x, model.u)
+        if self.integrator == "ERK":  # acados' RK4: one step of 4 stages over dt, sensitivities from f's VDE
+            model.f_expl_expr = self.f(model.x, model.u)
+        else:
+            model.disc_dyn_expr = self.F(model.x, model.u)
         dx = model.x - ca.DM(p["x_goal"])
         model.con_h_expr_e = ca.bilin(ca.DM(p["P"]), dx, dx)
         ocp = template.AcadosOcp()
         ocp.model = model
         ocp.dims.N = n
-        cost, weight = ocp.cost, 2 * _blkdiag(p["Q"], p["R"])
+        # acados scales the stage costs by its time step `tf / N`, the NMPC does not: with ERK the step is
+        # `dt` and the weight is divided by it; with DISCRETE (`dt` inside `F`) the step is 1.
+        step = float(p["dt"]) if self.integrator == "ERK" else 1.0
+        cost, weight = ocp.cost, 2 * _blkdiag(p["Q"], p["R"]) / step
         for suffix in ("_0", ""):  # acados' 0.5 ||y - y_ref||_W^2 = ||x - x_g||_Q^2 + ||u - u_g||_R^2
             setattr(cost, f"cost_type{suffix}", "LINEAR_LS")
             setattr(cost, f"W{suffix}", weight)
@@ -322,10 +343,9 @@ class _AcadosOCP:
         c.idxbx_e, c.lbx_e, c.ubx_e = np.arange(nx), p["lbx"][n], p["ubx"][n]
         c.lh_e, c.uh_e = np.array([TERMINAL_LOWER]), np.array([float(p["alpha_v"])])
         s = ocp.solver_options
-        # acados scales the stage costs by the time step `tf / N`, the NMPC does not: a step of 1 (the
-        # discrete dynamics do not read it; `dt` is inside `F`).
-        s.tf = float(n)
-        s.integrator_type = "DISCRETE"
+        s.tf = n * step
+        s.integrator_type = self.integrator
+        s.sim_method_num_stages, s.sim_method_num_steps = 4, 1
         s.hessian_approx = "GAUSS_NEWTON"
         s.qp_solver, s.hpipm_mode, s.qp_solver_cond_N = self.qp_solver, self.hpipm_mode, self.cond_n
         s.nlp_solver_type = kind

@@ -245,7 +245,8 @@ def acados_lines(acados: dict[str, Any], markdown: bool = False) -> list[str]:
     versions, repeats = acados.get("versions", {}), acados["repeats"]
     intro = (
         f"acados (comma-deps-acados {versions.get('acados_package')}, CasADi {versions.get('casadi')}, "
-        f"{acados.get('interface', versions.get('interface'))} interface, {acados.get('qp_solver')}, "
+        f"{acados.get('interface', versions.get('interface'))} interface, {acados.get('integrator')} "
+        f"dynamics, {acados.get('qp_solver')}, "
         f"HPIPM mode {acados.get('hpipm_mode')}) in the same run, interleaved over {repeats} "
         f"round{'s' if repeats != 1 else ''}, {acados['steps']}-step closed loops; 'x wall' and 'x own' "
         "are per-round ratios to 'vs' (median [min, max]), 'cost rel diff' the closed-loop cost's "

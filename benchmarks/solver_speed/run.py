@@ -106,6 +106,14 @@ def _parser() -> argparse.ArgumentParser:
         "OCPs reuses its builds (a Panda build compiles for minutes)",
     )
     parser.add_argument(
+        "--acados-integrator",
+        default="ERK",
+        choices=["ERK", "DISCRETE"],
+        help="acados' dynamics: ERK, its own RK4 (4 stages, 1 step over dt: the NMPC's map) with "
+        "sensitivities from f's variational equations (the default), or DISCRETE, the NMPC's RK4 step "
+        "itself with CasADi's AD of it (one large generated function: minutes to compile on Panda)",
+    )
+    parser.add_argument(
         "--acados-only",
         action="store_true",
         help="only the acados comparison (--robots, --steps, --repeats); writes acados_speed.{json,md}",
@@ -236,11 +244,15 @@ def _acados(args: argparse.Namespace, python: Path | None, start: float) -> dict
     print(f"[{time.perf_counter() - start:6.0f} s] acados: peer {python} ...", flush=True)
     try:
         return acados_compare.compare(
-            python, args.robots, args.steps, args.repeats, args.seed, workdir=args.acados_dir
+            python, args.robots, args.steps, args.repeats, args.seed, args.acados_dir, **_peer_options(args)
         )
     except acados_compare.PeerError as err:
         print(f"acados: error: {err}", flush=True)
         return {"error": str(err)}
+
+
+def _peer_options(args: argparse.Namespace) -> dict[str, Any]:
+    return {"acados_options": {"integrator": args.acados_integrator}}
 
 
 def _run_acados_only(args: argparse.Namespace, python: Path | None) -> dict[str, Any]:
@@ -255,7 +267,10 @@ def _run_acados_only(args: argparse.Namespace, python: Path | None) -> dict[str,
     if steps < 2:
         raise ValueError(f"--steps must be at least 2 (one cold solve and warm ones), got {steps}")
     start = time.perf_counter()
-    results = acados_compare.compare(python, args.robots, steps, args.repeats, args.seed, args.acados_dir)
+    options = _peer_options(args)
+    results = acados_compare.compare(
+        python, args.robots, steps, args.repeats, args.seed, args.acados_dir, **options
+    )
     results["seconds"] = time.perf_counter() - start
     text = acados_lines(results)
     print("\n".join(text))

@@ -188,6 +188,8 @@ def test_the_exported_problem_is_the_nmpcs_ocp_as_plain_data() -> None:
         x, u = rng.uniform(-1, 1, nx), rng.uniform(-5, 5, nu)
         expected = np.asarray(mpc.F(x, u)).ravel()
         assert np.allclose(np.asarray(F(x, u)).ravel(), expected, rtol=1e-14, atol=1e-14)
+    f = decode_sx_function(problem["f"])  # acados' ERK integrates the continuous dynamics itself
+    assert np.allclose(np.asarray(f(x, u)).ravel(), np.asarray(mpc.f(x, u)).ravel(), rtol=1e-14, atol=1e-12)
     # our fastest mode solves the same OCP (one export serves both)
     fast, _ = _nmpc(qp_solver="hpipm", real_time_iteration=True)
     assert acados_compare._same_ocp(problem, acados_compare.export_problem(fast, x0))
@@ -240,6 +242,7 @@ def _recorded() -> dict:
         row.update(robot="two_link", loop="nominal")
     versions = {"acados_package": "0.2.2", "casadi": "3.6.7", "interface": "cython"}
     return {"versions": versions, "qp_solver": "PARTIAL_CONDENSING_HPIPM", "hpipm_mode": "SPEED"} | {
+        "integrator": "ERK",
         "interface": "cython",
         "steps": 150,
         "repeats": 3,
@@ -276,6 +279,7 @@ def test_the_report_rows_of_recorded_acados_numbers() -> None:
     assert rows["ours"][6:10] == ["-", "-", "-", "-"]
     text = "\n".join(acados_lines(recorded))
     assert "PARTIAL_CONDENSING_HPIPM" in text and "cython interface" in text and "3 rounds" in text
+    assert "ERK dynamics" in text
     markdown = acados_lines(recorded, markdown=True)
     assert markdown[2].startswith("| robot | loop | variant |") and len(markdown) == 2 + 2 + 4
     assert acados_lines({"error": "the peer has stopped"}) == [
