@@ -56,7 +56,9 @@ __all__ = [
     "check_peer",
     "compare",
     "export_problem",
+    "format_row",
     "resolve_python",
+    "run_loop",
     "summarize_rounds",
 ]
 
@@ -75,7 +77,9 @@ VARIANTS = ("ours", "ours_fast", "acados_sqp", "acados_rti")
 _PEER_VARIANTS = {"acados_sqp": "sqp", "acados_rti": "rti"}
 #: What each variant is compared with (ratio of the same round, closed-loop cost).
 COUNTERPART = {"ours_fast": "ours", "acados_sqp": "ours", "acados_rti": "ours_fast"}
+#: The horizon of every variant (the benchmark's `N`).
 HORIZON = 20
+#: Bound of the perturbed loop's uniform disturbance (`||w||_inf`), added to the state after each step.
 PERTURBATION = 0.01
 #: Seconds the driver waits for one answer of the peer (a first Panda build compiles for minutes).
 BUILD_TIMEOUT = 1800.0
