@@ -116,6 +116,7 @@ def train_cell(cell: dict[str, Any]) -> dict[str, Any]:
         algo=cell["algo"],
         total_timesteps=cell["timesteps"],
         n_envs=cell["n_envs"],
+        n_workers=cell.get("n_workers"),
         seed=cell["seed"],
         eval_seed=cell["eval_seed"],
         n_eval_episodes=cell["eval_episodes"],
@@ -134,6 +135,7 @@ def train_cell(cell: dict[str, Any]) -> dict[str, Any]:
         "train_wall_time_s": result.wall_time,
         "timesteps": result.timesteps,
         "best_eval_reward": result.best_mean_reward,
+        "timing": result.timing.as_dict() if result.timing is not None else None,
     }
 
 
@@ -148,7 +150,20 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--timesteps", type=int, default=100_000, help="training steps per model")
     parser.add_argument("--solve-penalty", type=float, default=0.001, help="reward price of a solve")
     parser.add_argument("--sweep", type=float, nargs="+", default=None, help="solve penalties to train")
-    parser.add_argument("--n-envs", type=int, default=2)
+    parser.add_argument(
+        "--n-envs",
+        type=int,
+        default=None,
+        help="training environments per model, one forward pass of the policy for all (default: 8 for "
+        "ppo, 2 for a2c and dqn)",
+    )
+    parser.add_argument(
+        "--n-workers",
+        type=int,
+        default=None,
+        help="processes that step a model's environments (default: one per CPU, at most --n-envs; "
+        "does not change the model)",
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--disturbance", default="uniform:0.01", help="NAME:BOUND (or none)")
     parser.add_argument("--steps", type=int, default=200, help="steps per episode")
@@ -192,8 +207,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         args.timesteps, args.n_envs, args.steps = 256, 1, 40
         args.eval_freq, args.eval_episodes, args.checkpoint_freq = 128, 1, 256
         args.test_seeds, args.baselines = args.test_seeds[:1], ["periodic:1", "et:0.5"]
+    if args.n_envs is None:
+        from agents.learned.config import DEFAULT_N_ENVS  # the rl extra is there (require_rl)
+
+        args.n_envs = DEFAULT_N_ENVS[args.algo]
     if args.timesteps < 1 or args.n_envs < 1 or args.steps < 1:
         parser.error("--timesteps, --n-envs and --steps must be >= 1")
+    if args.n_workers is not None and not 1 <= args.n_workers <= args.n_envs:
+        parser.error(f"--n-workers must be in [1, --n-envs = {args.n_envs}], got {args.n_workers}")
     args.out.mkdir(parents=True, exist_ok=True)
     cells = [
         {
@@ -207,6 +228,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             "dual_mode": args.dual_mode,
             "timesteps": args.timesteps,
             "n_envs": args.n_envs,
+            "n_workers": args.n_workers,
             "seed": args.seed,
             "eval_seed": args.eval_seed,
             "eval_episodes": args.eval_episodes,
@@ -221,8 +243,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         }
         for penalty in penalties
     ]
-    # One worker per model, each with its own n_envs training workers: keep within the CPU count.
-    workers = args.workers or max(1, (os.cpu_count() or 1) // args.n_envs)
+    # One worker per model, each with its own training workers: keep within the CPU count.
+    cpus = os.cpu_count() or 1
+    env_workers = args.n_workers or min(args.n_envs, cpus)
+    workers = args.workers or max(1, cpus // env_workers)
     backend = "serial" if len(cells) == 1 and args.backend == "process" else args.backend
     records = run_sweep(
         cells,
@@ -241,11 +265,15 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if not trained:
         raise ValueError(f"every training run failed; see the records under {args.out / 'training'}")
     models = [Path(t["model"]) for t in trained]
+    from agents.learned.timing import TrainTiming
+
     for t in trained:
         print(
             f"solve penalty {t['solve_penalty']:g}: {t['timesteps']} steps in "
             f"{t['train_wall_time_s']:.0f} s, best eval reward {t['best_eval_reward']:.4f} -> {t['model']}"
         )
+        if t.get("timing"):
+            print(f"  time: {TrainTiming(**t['timing']).summary()}")
     if args.no_eval:
         (args.out / "sweep.json").write_text(json.dumps({"models": trained}, indent=2))
         return {"models": trained}

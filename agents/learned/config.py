@@ -13,17 +13,35 @@ from stable_baselines3 import A2C, DQN, PPO
 from stable_baselines3.common.base_class import BaseAlgorithm
 
 from agents.learned.features import TriggerFeatures
+from agents.learned.timing import TrainTiming
 
-__all__ = ["ALGORITHMS", "DEFAULT_ALGO_KWARGS", "ON_POLICY", "TrainConfig", "TrainResult"]
+__all__ = [
+    "ALGORITHMS",
+    "DEFAULT_ALGO_KWARGS",
+    "DEFAULT_N_ENVS",
+    "DEFAULT_ROLLOUT",
+    "ON_POLICY",
+    "TrainConfig",
+    "TrainResult",
+]
 
 #: The algorithms `train` knows, by name.
 ALGORITHMS: dict[str, type[BaseAlgorithm]] = {"ppo": PPO, "a2c": A2C, "dqn": DQN}
 #: On-policy algorithms also normalise the reward (an off-policy replay buffer would keep stale scales).
 ON_POLICY = ("ppo", "a2c")
-#: Defaults per algorithm (overridden key by key by `TrainConfig.algo_kwargs`).
+#: Training environments per algorithm when `TrainConfig.n_envs` is not given. PPO steps 8 per forward
+#: pass of its policy (spread over the worker processes): the forward passes and the messages to the
+#: workers, not the environments, dominated its training with one environment per worker. A2C and DQN
+#: keep 2: their update schedules count vector steps, so more environments would change what they learn.
+DEFAULT_N_ENVS: dict[str, int] = {"ppo": 8, "a2c": 2, "dqn": 2}
+#: Environment steps per on-policy rollout, over all environments: `n_steps` is this over `n_envs` unless
+#: `algo_kwargs` sets it, so that an update sees the same amount of experience whatever `n_envs` is.
+DEFAULT_ROLLOUT: dict[str, int] = {"ppo": 1024, "a2c": 32}
+#: Defaults per algorithm (overridden key by key by `TrainConfig.algo_kwargs`; the on-policy `n_steps`
+#: comes from `DEFAULT_ROLLOUT`).
 DEFAULT_ALGO_KWARGS: dict[str, dict[str, Any]] = {
-    "ppo": {"n_steps": 512, "batch_size": 256, "n_epochs": 10, "gamma": 0.99, "learning_rate": 3e-4},
-    "a2c": {"n_steps": 16, "gamma": 0.99},
+    "ppo": {"batch_size": 256, "n_epochs": 10, "gamma": 0.99, "learning_rate": 3e-4},
+    "a2c": {"gamma": 0.99},
     "dqn": {
         "learning_rate": 1e-4,
         "buffer_size": 100_000,
@@ -48,7 +66,12 @@ class TrainConfig:
             `disturbance_bound=0.01`, `solve_penalty=0.003`, `mpc_settings=MPCSettings(...)`).
         algo: A key of `ALGORITHMS`.
         total_timesteps: Environment steps to train for (>= 1).
-        n_envs: Parallel training environments (>= 1; more than one runs them in worker processes).
+        n_envs: Training environments, stepped together for one forward pass of the policy (>= 1; more
+            than one runs them in worker processes; `None`: `DEFAULT_N_ENVS[algo]`, resolved at
+            construction). With the seed it determines the trained model.
+        n_workers: Worker processes that step the environments, each a contiguous share of them (`None`:
+            one per CPU, at most `n_envs`). It does not change the trained model: every environment keeps
+            its rank and seed whichever worker steps it (unused with `vec_env="dummy"`).
         seed: Seed of the algorithm and of the training environments (`seed + rank` at their first reset).
         eval_seed: Seed of the evaluation environment, reset to it before every evaluation so that every
             evaluation plays the same held-out episodes (keep it away from `seed + rank`).
@@ -62,7 +85,8 @@ class TrainConfig:
         max_episode_steps: Episode length (`None`: the registered 200 steps).
         progress_bar: Show SB3's progress bar (needs `tqdm` and `rich`).
         tensorboard: Write TensorBoard logs under `tb/`.
-        vec_env: `"auto"` (subprocesses iff `n_envs > 1`), `"subproc"` or `"dummy"`.
+        vec_env: `"auto"` (worker processes iff `n_envs > 1`), `"subproc"` (worker processes) or
+            `"dummy"` (all environments in the training process).
         device: Torch device.
         torch_threads: Torch's intra-op threads in the training process (`None`: torch's default). One is
             fastest for these small networks, and avoids OpenMP threads spinning against the
@@ -76,7 +100,8 @@ class TrainConfig:
     )
     algo: str = "ppo"
     total_timesteps: int = 100_000
-    n_envs: int = 2
+    n_envs: int | None = None
+    n_workers: int | None = None
     seed: int = 0
     eval_seed: int = 10_000
     n_eval_episodes: int = 4
@@ -96,6 +121,8 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.algo not in ALGORITHMS:
             raise ValueError(f"algo must be one of {sorted(ALGORITHMS)}, got {self.algo!r}")
+        if self.n_envs is None:  # frozen: the resolved default is set once, here
+            object.__setattr__(self, "n_envs", DEFAULT_N_ENVS[self.algo])
         for name in ("total_timesteps", "n_envs", "n_eval_episodes"):
             value = getattr(self, name)
             if not (isinstance(value, int | np.integer) and value >= 1):
@@ -109,6 +136,12 @@ class TrainConfig:
         ):
             raise ValueError(
                 f"max_episode_steps must be None or an integer >= 1, got {self.max_episode_steps!r}"
+            )
+        if self.n_workers is not None and not (
+            isinstance(self.n_workers, int | np.integer) and 1 <= self.n_workers <= self.n_envs
+        ):
+            raise ValueError(
+                f"n_workers must be None or an integer in [1, n_envs = {self.n_envs}], got {self.n_workers!r}"
             )
         if self.vec_env not in ("auto", "subproc", "dummy"):
             raise ValueError(f"vec_env must be 'auto', 'subproc' or 'dummy', got {self.vec_env!r}")
@@ -125,14 +158,16 @@ class TrainConfig:
     def hyperparameters(self) -> dict[str, Any]:
         """The algorithm's keyword arguments: the defaults updated by `algo_kwargs`.
 
-        An on-policy rollout (`n_steps` per environment) never exceeds the training budget: SB3 finishes
-        a whole rollout before it checks `total_timesteps`, so a 256-step run with the default 512-step
-        rollout would train 512 steps. The default `n_steps` is capped at `total_timesteps / n_envs`
-        (and PPO's `batch_size` at the rollout), unless `algo_kwargs` sets them.
+        An on-policy algorithm's default `n_steps` (per environment) is `DEFAULT_ROLLOUT[algo] // n_envs`.
+        A rollout never exceeds the training budget: SB3 finishes a whole rollout before it checks
+        `total_timesteps`, so a 256-step run with a 1024-step rollout would train 1024 steps. The default
+        `n_steps` is capped at `total_timesteps / n_envs` (and PPO's `batch_size` at the rollout), unless
+        `algo_kwargs` sets them.
         """
         kwargs = {**DEFAULT_ALGO_KWARGS[self.algo], **dict(self.algo_kwargs)}
-        if "n_steps" in kwargs and "n_steps" not in dict(self.algo_kwargs):
-            kwargs["n_steps"] = max(1, min(kwargs["n_steps"], self.total_timesteps // self.n_envs))
+        if self.algo in DEFAULT_ROLLOUT and "n_steps" not in dict(self.algo_kwargs):
+            rollout = max(1, DEFAULT_ROLLOUT[self.algo] // self.n_envs)
+            kwargs = {"n_steps": max(1, min(rollout, self.total_timesteps // self.n_envs)), **kwargs}
             if "batch_size" in kwargs and "batch_size" not in dict(self.algo_kwargs):
                 kwargs["batch_size"] = max(1, min(kwargs["batch_size"], kwargs["n_steps"] * self.n_envs))
         return kwargs
@@ -149,6 +184,7 @@ class TrainResult:
         wall_time: Seconds spent in `learn` (environments included).
         timesteps: Environment steps trained.
         best_mean_reward: Best mean evaluation reward (`-inf` without evaluation).
+        timing: Where the time went (`TrainTiming`: setup, environment steps, policy, updates, evaluation).
     """
 
     out: Path
@@ -157,6 +193,7 @@ class TrainResult:
     wall_time: float
     timesteps: int
     best_mean_reward: float
+    timing: TrainTiming | None = None
 
     @property
     def model(self) -> Path:

@@ -93,27 +93,39 @@ class TriggerFeatures:
         """
         obs = np.asarray(observation, dtype=np.float64)
         x = obs[..., slices["x"]]
-        xhat = obs[..., slices["xhat"]]
-        e = np.abs(obs[..., slices["e"]])
-        distance = np.abs(obs[..., slices["distance"]])
         goal = obs[..., slices["goal"]] if "goal" in slices else np.asarray(x_goal, dtype=np.float64)
+        # One gather of the scalars (e, distance, plan age, the three ratios): this runs at every step of
+        # every training environment, where the number of numpy calls, not their size, is the cost.
+        scalars = obs[..., [slices[key] for key in _SCALARS]]
         with np.errstate(invalid="ignore", over="ignore"):
-            parts = [
-                x - goal,
-                xhat - x,
-                np.log10(e + self.floor)[..., None],
-                obs[..., slices["plan_age"]][..., None],
-                distance[..., None],
-                np.log10(distance + self.floor)[..., None],
-            ]
-            ratios = np.stack([obs[..., slices[k]] for k in ("ratio_24a", "ratio_24b", "ratio_19")], -1)
+            magnitudes = np.abs(scalars[..., :2])  # e, distance
+            logs = np.log10(magnitudes + self.floor)
+            ratios = scalars[..., 3:]
             if self.ratios:
-                scaled = np.sign(ratios) * np.log10(1.0 + np.abs(ratios))
-                scaled = np.clip(np.nan_to_num(scaled, nan=0.0), -self.ratio_clip, self.ratio_clip)
+                # NaN stays NaN through the clip and becomes 0 below; +-inf clips to +-ratio_clip
+                scaled = np.clip(
+                    np.sign(ratios) * np.log10(1.0 + np.abs(ratios)), -self.ratio_clip, self.ratio_clip
+                )
             else:
                 scaled = np.zeros_like(ratios)
-            features = np.concatenate([*parts, scaled], axis=-1)
-        return np.nan_to_num(features, nan=0.0, posinf=0.0, neginf=0.0).astype(np.float32)
+            features = np.concatenate(
+                [
+                    x - goal,
+                    obs[..., slices["xhat"]] - x,
+                    logs[..., :1],
+                    scalars[..., 2:3],
+                    magnitudes[..., 1:],
+                    logs[..., 1:],
+                    scaled,
+                ],
+                axis=-1,
+            )
+        features[~np.isfinite(features)] = 0.0
+        return features.astype(np.float32)
+
+
+#: The scalars of the raw observation that the features read, in the order `transform` gathers them.
+_SCALARS = ("e", "distance", "plan_age", "ratio_24a", "ratio_24b", "ratio_19")
 
 
 class TriggerFeaturesWrapper(gym.ObservationWrapper):

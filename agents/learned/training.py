@@ -1,9 +1,10 @@
 """Train a stable-baselines3 policy on a trigger environment: `train(TrainConfig(...), out)`.
 
-PPO, A2C or DQN on any trigger environment id: vectorised workers (each builds its own NMPC from a
-picklable factory), `TriggerFeatures` observations, `VecNormalize`, TensorBoard logs, a progress bar,
-periodic checkpoints and the best model by evaluation on held-out seeds, saved as `agents.learned.storage`
-describes.
+PPO, A2C or DQN on any trigger environment id: vectorised workers (`WorkerVecEnv`: each process steps a
+share of the environments and builds their NMPCs from a picklable factory), `TriggerFeatures`
+observations, `VecNormalize`, TensorBoard logs, a progress bar, periodic checkpoints and the best model
+by evaluation on held-out seeds, saved as `agents.learned.storage` describes. `TrainResult.timing` says
+where the time went (`agents.learned.timing`).
 """
 
 from __future__ import annotations
@@ -22,11 +23,13 @@ import numpy as np
 import torch
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, CheckpointCallback, EvalCallback
 from stable_baselines3.common.monitor import Monitor
-from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecNormalize
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecNormalize
 
 from agents.learned.config import ALGORITHMS, ON_POLICY, TrainConfig, TrainResult
 from agents.learned.features import TriggerFeatures, TriggerFeaturesWrapper
 from agents.learned.storage import METADATA, MODEL, model_metadata, save_model
+from agents.learned.timing import PhaseTimer, StepTimer, TrainTiming
+from agents.learned.vec_env import WorkerVecEnv
 from etmpc_gym.errors import GuaranteeWarning
 
 __all__ = ["make_env_factory", "make_vec_env", "train"]
@@ -69,12 +72,26 @@ def make_env_factory(
     )
 
 
-def make_vec_env(factory: Callable[[], gym.Env], n_envs: int, vec_env: str = "auto") -> VecEnv:
-    """`n_envs` copies of `factory`: `SubprocVecEnv` when `n_envs > 1` (or `vec_env="subproc"`)."""
+def make_vec_env(
+    factory: Callable[[], gym.Env], n_envs: int, vec_env: str = "auto", n_workers: int | None = None
+) -> VecEnv:
+    """`n_envs` copies of `factory`.
+
+    Args:
+        factory: A picklable factory of one environment (`make_env_factory`).
+        n_envs: Environments (>= 1).
+        vec_env: `"auto"` (worker processes iff `n_envs > 1`), `"subproc"` or `"dummy"`.
+        n_workers: Worker processes of a `WorkerVecEnv` (`None`: one per CPU, at most `n_envs`).
+
+    Returns:
+        A `WorkerVecEnv` or a `DummyVecEnv`.
+    """
     if vec_env not in ("auto", "subproc", "dummy"):
         raise ValueError(f"vec_env must be 'auto', 'subproc' or 'dummy', got {vec_env!r}")
     if vec_env == "subproc" or (vec_env == "auto" and n_envs > 1):
-        return SubprocVecEnv([factory] * n_envs)
+        # The workers unpickle the factory, which imports this module (torch, SB3, etmpc_gym): imported
+        # once by the forkserver, not by every worker.
+        return WorkerVecEnv([factory] * n_envs, n_workers, preload=(__name__,))
     return DummyVecEnv([factory] * n_envs)
 
 
@@ -101,11 +118,17 @@ class _HeldOutEval(EvalCallback):
     def __init__(self, *args: Any, eval_seed: int, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         self.eval_seed = eval_seed
+        #: Wall seconds spent in the evaluations.
+        self.seconds = 0.0
 
     def _on_step(self) -> bool:
-        if self.eval_freq > 0 and self.n_calls % self.eval_freq == 0:
-            self.eval_env.seed(self.eval_seed)
-        return super()._on_step()
+        if not (self.eval_freq > 0 and self.n_calls % self.eval_freq == 0):
+            return super()._on_step()
+        start = time.perf_counter()
+        self.eval_env.seed(self.eval_seed)
+        result = super()._on_step()
+        self.seconds += time.perf_counter() - start
+        return result
 
 
 class _EpisodeStats(BaseCallback):
@@ -132,8 +155,9 @@ def train(config: TrainConfig, out: str | Path) -> TrainResult:
         out: The run directory (created; existing files are overwritten).
 
     Returns:
-        Where the models are, and how long training took.
+        Where the models are, how long training took and where the time went.
     """
+    began = time.perf_counter()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     if config.torch_threads is not None:
@@ -143,7 +167,10 @@ def train(config: TrainConfig, out: str | Path) -> TrainResult:
     metadata = model_metadata(config, probe.unwrapped, probe.observation_space.shape)
     probe.close()
     (out / METADATA).write_text(json.dumps(metadata, indent=2))  # that of the checkpoints
-    venv = make_vec_env(factory, config.n_envs, config.vec_env)
+    # The step timer sits under VecNormalize, in the evaluation environment too: SB3 syncs the
+    # normalisation by walking both wrapper chains side by side.
+    steps = StepTimer(make_vec_env(factory, config.n_envs, config.vec_env, config.n_workers))
+    venv: VecEnv = steps
     eval_env: VecEnv | None = None
     try:
         venv.seed(config.seed)
@@ -161,25 +188,26 @@ def train(config: TrainConfig, out: str | Path) -> TrainResult:
             tensorboard_log=str(out / "tb") if config.tensorboard else None,
             **config.hyperparameters(),
         )
-        callbacks: list[BaseCallback] = [_EpisodeStats()]
+        phases = PhaseTimer()
+        callbacks: list[BaseCallback] = [phases, _EpisodeStats()]
+        evaluation: _HeldOutEval | None = None
         best_dir = out / "best"
         if config.eval_freq > 0:
-            eval_env = DummyVecEnv([factory])
+            eval_env = StepTimer(DummyVecEnv([factory]))
             if config.normalize:
                 eval_env = VecNormalize(eval_env, training=False, norm_obs=True, norm_reward=False)
-            callbacks.append(
-                _HeldOutEval(
-                    eval_env,
-                    eval_seed=config.eval_seed,
-                    callback_on_new_best=_SaveBest(best_dir, metadata),
-                    n_eval_episodes=config.n_eval_episodes,
-                    eval_freq=max(config.eval_freq // config.n_envs, 1),
-                    log_path=str(out / "eval"),
-                    best_model_save_path=None,
-                    deterministic=True,
-                    verbose=config.verbose,
-                )
+            evaluation = _HeldOutEval(
+                eval_env,
+                eval_seed=config.eval_seed,
+                callback_on_new_best=_SaveBest(best_dir, metadata),
+                n_eval_episodes=config.n_eval_episodes,
+                eval_freq=max(config.eval_freq // config.n_envs, 1),
+                log_path=str(out / "eval"),
+                best_model_save_path=None,
+                deterministic=True,
+                verbose=config.verbose,
             )
+            callbacks.append(evaluation)
         if config.checkpoint_freq > 0:
             callbacks.append(
                 CheckpointCallback(
@@ -196,12 +224,14 @@ def train(config: TrainConfig, out: str | Path) -> TrainResult:
             progress_bar=config.progress_bar,
             tb_log_name=config.algo,
         )
-        wall_time = time.perf_counter() - start
+        end = time.perf_counter()
+        wall_time = end - start
+        timing = _timing(began, end, steps, phases, evaluation)
         final_dir = out / "final"
         save_model(model, final_dir, {**metadata, "wall_time_s": wall_time})
         best_reward = -math.inf
-        if config.eval_freq > 0 and (best_dir / METADATA).exists():
-            best_reward = float(callbacks[1].best_mean_reward)
+        if evaluation is not None and (best_dir / METADATA).exists():
+            best_reward = float(evaluation.best_mean_reward)
             meta = json.loads((best_dir / METADATA).read_text())
             meta["wall_time_s"] = wall_time
             (best_dir / METADATA).write_text(json.dumps(meta, indent=2))
@@ -212,8 +242,24 @@ def train(config: TrainConfig, out: str | Path) -> TrainResult:
             wall_time=wall_time,
             timesteps=int(model.num_timesteps),
             best_mean_reward=best_reward,
+            timing=timing,
         )
     finally:
         venv.close()
         if eval_env is not None:
             eval_env.close()
+
+
+def _timing(
+    began: float, end: float, steps: StepTimer, phases: PhaseTimer, evaluation: _HeldOutEval | None
+) -> TrainTiming:
+    """The phases of a run that began at `began` and whose `learn` ended at `end` (`perf_counter`)."""
+    evaluated = evaluation.seconds if evaluation is not None else 0.0
+    return TrainTiming(
+        setup=phases.training_start - began,
+        env_steps=steps.seconds,
+        policy=max(0.0, phases.rollouts - steps.seconds - evaluated),
+        updates=max(0.0, end - phases.training_start - phases.rollouts),
+        evaluation=evaluated,
+        learn=end - phases.training_start,
+    )
