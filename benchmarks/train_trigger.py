@@ -120,6 +120,7 @@ def train_cell(cell: dict[str, Any]) -> dict[str, Any]:
         seed=cell["seed"],
         eval_seed=cell["eval_seed"],
         n_eval_episodes=cell["eval_episodes"],
+        n_eval_envs=cell.get("eval_envs", 1),
         eval_freq=cell["eval_freq"],
         checkpoint_freq=cell["checkpoint_freq"],
         normalize=cell["normalize"],
@@ -174,6 +175,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--dual-mode", action="store_true", help="the local controller inside Phi")
     parser.add_argument("--eval-freq", type=int, default=10_000, help="evaluate every this many steps")
     parser.add_argument("--eval-episodes", type=int, default=4)
+    parser.add_argument(
+        "--eval-envs", type=int, default=1, help="evaluation episodes side by side (<= --eval-episodes)"
+    )
     parser.add_argument("--eval-seed", type=int, default=10_000, help="seed of the model selection")
     parser.add_argument("--checkpoint-freq", type=int, default=50_000)
     parser.add_argument("--no-normalize", action="store_true", help="no VecNormalize")
@@ -205,7 +209,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     penalties = args.sweep if args.sweep else [args.solve_penalty]
     if args.quick:
         args.timesteps, args.n_envs, args.steps = 256, 1, 40
-        args.eval_freq, args.eval_episodes, args.checkpoint_freq = 128, 1, 256
+        args.eval_freq, args.eval_episodes, args.eval_envs, args.checkpoint_freq = 128, 1, 1, 256
         args.test_seeds, args.baselines = args.test_seeds[:1], ["periodic:1", "et:0.5"]
     if args.n_envs is None:
         from agents.learned.config import DEFAULT_N_ENVS  # the rl extra is there (require_rl)
@@ -213,6 +217,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         args.n_envs = DEFAULT_N_ENVS[args.algo]
     if args.timesteps < 1 or args.n_envs < 1 or args.steps < 1:
         parser.error("--timesteps, --n-envs and --steps must be >= 1")
+    if not 1 <= args.eval_envs <= args.eval_episodes:
+        parser.error(
+            f"--eval-envs must be in [1, --eval-episodes = {args.eval_episodes}], got {args.eval_envs}"
+        )
     if args.n_workers is not None and not 1 <= args.n_workers <= args.n_envs:
         parser.error(f"--n-workers must be in [1, --n-envs = {args.n_envs}], got {args.n_workers}")
     args.out.mkdir(parents=True, exist_ok=True)
@@ -232,6 +240,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             "seed": args.seed,
             "eval_seed": args.eval_seed,
             "eval_episodes": args.eval_episodes,
+            "eval_envs": args.eval_envs,
             "eval_freq": args.eval_freq,
             "checkpoint_freq": args.checkpoint_freq,
             "normalize": not args.no_normalize,

@@ -76,6 +76,10 @@ class TrainConfig:
         eval_seed: Seed of the evaluation environment, reset to it before every evaluation so that every
             evaluation plays the same held-out episodes (keep it away from `seed + rank`).
         n_eval_episodes: Episodes per evaluation (>= 1).
+        n_eval_envs: Evaluation environments, playing the episodes side by side (>= 1, at most
+            `n_eval_episodes`; more than one runs them in worker processes, as the training ones). With
+            one, the episodes follow each other from one reset to `eval_seed`; with more, environment `i`
+            starts from `eval_seed + i`: other held-out episodes, so another best model.
         eval_freq: Evaluate every this many training steps (>= 1; 0 disables evaluation and `best/`).
         checkpoint_freq: Save a checkpoint every this many training steps (0 disables them).
         normalize: Wrap the environments in `VecNormalize` (observations, and the reward for on-policy
@@ -105,6 +109,7 @@ class TrainConfig:
     seed: int = 0
     eval_seed: int = 10_000
     n_eval_episodes: int = 4
+    n_eval_envs: int = 1
     eval_freq: int = 10_000
     checkpoint_freq: int = 50_000
     normalize: bool = True
@@ -123,7 +128,7 @@ class TrainConfig:
             raise ValueError(f"algo must be one of {sorted(ALGORITHMS)}, got {self.algo!r}")
         if self.n_envs is None:  # frozen: the resolved default is set once, here
             object.__setattr__(self, "n_envs", DEFAULT_N_ENVS[self.algo])
-        for name in ("total_timesteps", "n_envs", "n_eval_episodes"):
+        for name in ("total_timesteps", "n_envs", "n_eval_episodes", "n_eval_envs"):
             value = getattr(self, name)
             if not (isinstance(value, int | np.integer) and value >= 1):
                 raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
@@ -142,6 +147,11 @@ class TrainConfig:
         ):
             raise ValueError(
                 f"n_workers must be None or an integer in [1, n_envs = {self.n_envs}], got {self.n_workers!r}"
+            )
+        if self.n_eval_envs > self.n_eval_episodes:
+            raise ValueError(
+                f"n_eval_envs must be at most n_eval_episodes = {self.n_eval_episodes}, "
+                f"got {self.n_eval_envs!r}"
             )
         if self.vec_env not in ("auto", "subproc", "dummy"):
             raise ValueError(f"vec_env must be 'auto', 'subproc' or 'dummy', got {self.vec_env!r}")

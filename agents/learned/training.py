@@ -193,7 +193,10 @@ def train(config: TrainConfig, out: str | Path) -> TrainResult:
         evaluation: _HeldOutEval | None = None
         best_dir = out / "best"
         if config.eval_freq > 0:
-            eval_env = StepTimer(DummyVecEnv([factory]))
+            # one evaluation environment stays in this process, as it always did
+            eval_vec = "dummy" if config.n_eval_envs == 1 else config.vec_env
+            eval_workers = None if config.n_workers is None else min(config.n_workers, config.n_eval_envs)
+            eval_env = StepTimer(make_vec_env(factory, config.n_eval_envs, eval_vec, eval_workers))
             if config.normalize:
                 eval_env = VecNormalize(eval_env, training=False, norm_obs=True, norm_reward=False)
             evaluation = _HeldOutEval(

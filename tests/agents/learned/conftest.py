@@ -10,4 +10,5 @@ def ppo_run(tmp_path_factory):
     pytest.importorskip("stable_baselines3")
     from agents.learned import train
 
-    return train(make_config("ppo", n_envs=2, tensorboard=True), tmp_path_factory.mktemp("ppo"))
+    config = make_config("ppo", n_envs=2, n_workers=2, tensorboard=True)
+    return train(config, tmp_path_factory.mktemp("ppo"))

@@ -5,6 +5,7 @@ import pytest
 pytest.importorskip("stable_baselines3")
 
 from agents.learned import ALGORITHMS, DEFAULT_ALGO_KWARGS, TrainConfig
+from agents.learned.config import DEFAULT_N_ENVS, DEFAULT_ROLLOUT
 
 
 def test_bad_settings_name_what_is_allowed() -> None:
@@ -12,6 +13,12 @@ def test_bad_settings_name_what_is_allowed() -> None:
         TrainConfig(algo="sac")
     with pytest.raises(ValueError, match="n_envs"):
         TrainConfig(n_envs=0)
+    with pytest.raises(ValueError, match=r"n_workers must be None or an integer in \[1, n_envs = 2\]"):
+        TrainConfig(n_envs=2, n_workers=3)
+    with pytest.raises(ValueError, match="n_workers"):
+        TrainConfig(n_workers=0)
+    with pytest.raises(ValueError, match="n_eval_envs must be at most n_eval_episodes = 4, got 5"):
+        TrainConfig(n_eval_envs=5)
     with pytest.raises(ValueError, match="vec_env"):
         TrainConfig(vec_env="threads")
     with pytest.raises(ValueError, match="solve_penalty"):
@@ -30,7 +37,31 @@ def test_a_rollout_never_exceeds_the_training_budget() -> None:
     short = TrainConfig(algo="ppo", total_timesteps=256, n_envs=2).hyperparameters()
     assert short["n_steps"] * 2 == 256 and short["batch_size"] <= 256
     full = TrainConfig(algo="ppo", total_timesteps=100_000, n_envs=2).hyperparameters()
-    assert full["n_steps"] == DEFAULT_ALGO_KWARGS["ppo"]["n_steps"]
+    assert full["n_steps"] * 2 == DEFAULT_ROLLOUT["ppo"]
     # what the user sets stays as set
     mine = TrainConfig(algo="ppo", total_timesteps=256, n_envs=2, algo_kwargs={"n_steps": 512})
     assert mine.hyperparameters()["n_steps"] == 512
+
+
+def test_the_number_of_environments_defaults_per_algorithm() -> None:
+    assert TrainConfig().n_envs == DEFAULT_N_ENVS["ppo"] == 8
+    assert TrainConfig(algo="dqn").n_envs == DEFAULT_N_ENVS["dqn"] == 2
+    assert TrainConfig(algo="a2c", n_envs=4).n_envs == 4
+    assert set(DEFAULT_N_ENVS) == set(ALGORITHMS)
+
+
+def test_an_on_policy_update_sees_the_same_rollout_whatever_the_number_of_environments() -> None:
+    for n_envs in (1, 2, 8):
+        ppo = TrainConfig(algo="ppo", n_envs=n_envs, total_timesteps=80_000).hyperparameters()
+        assert ppo["n_steps"] * n_envs == 1024 and ppo["batch_size"] == 256
+    # the settings recorded with models trained on two environments before the rollout was a total
+    assert TrainConfig(algo="ppo", n_envs=2).hyperparameters() == {
+        "n_steps": 512,
+        "batch_size": 256,
+        "n_epochs": 10,
+        "gamma": 0.99,
+        "learning_rate": 3e-4,
+    }
+    assert TrainConfig(algo="a2c", n_envs=2).hyperparameters() == {"n_steps": 16, "gamma": 0.99}
+    assert TrainConfig(algo="ppo", algo_kwargs={"n_steps": 64}).hyperparameters()["n_steps"] == 64
+    assert "n_steps" not in TrainConfig(algo="dqn").hyperparameters()

@@ -73,3 +73,47 @@ def test_in_a_goal_conditioned_environment_the_goal_comes_from_the_observation()
         np.testing.assert_allclose(features[: base.nx], obs[base.obs_slices["x"]] - goal, rtol=1e-6)
     assert len(goals) >= 3
     assert wrapped.observation_space.shape == (TriggerFeatures.size(base.nx),)  # as on the fixed task
+
+
+def _reference(features: TriggerFeatures, obs: np.ndarray, slices, x_goal) -> np.ndarray:
+    """The features as first written, step by step: trained models depend on every bit of them."""
+    x, xhat = obs[..., slices["x"]], obs[..., slices["xhat"]]
+    e, distance = np.abs(obs[..., slices["e"]]), np.abs(obs[..., slices["distance"]])
+    goal = obs[..., slices["goal"]] if "goal" in slices else np.asarray(x_goal, dtype=np.float64)
+    with np.errstate(invalid="ignore", over="ignore"):
+        parts = [
+            x - goal,
+            xhat - x,
+            np.log10(e + features.floor)[..., None],
+            obs[..., slices["plan_age"]][..., None],
+            distance[..., None],
+            np.log10(distance + features.floor)[..., None],
+        ]
+        ratios = np.stack([obs[..., slices[k]] for k in ("ratio_24a", "ratio_24b", "ratio_19")], -1)
+        scaled = np.zeros_like(ratios)
+        if features.ratios:
+            scaled = np.sign(ratios) * np.log10(1.0 + np.abs(ratios))
+            scaled = np.clip(np.nan_to_num(scaled, nan=0.0), -features.ratio_clip, features.ratio_clip)
+        out = np.concatenate([*parts, scaled], axis=-1)
+    return np.nan_to_num(out, nan=0.0, posinf=0.0, neginf=0.0).astype(np.float32)
+
+
+@pytest.mark.parametrize(
+    "features", [TriggerFeatures(), TriggerFeatures(1e-3, 5.0), TriggerFeatures(ratios=False)]
+)
+def test_the_features_are_bitwise_those_of_the_reference(features) -> None:
+    env = make_env()
+    base = env.unwrapped
+    real = observations(env, 60)
+    rng = np.random.default_rng(1)
+    wild = rng.standard_normal((3000, real.shape[1])) * 10.0 ** rng.uniform(-12, 30, (3000, real.shape[1]))
+    draw = rng.random(wild.shape)
+    wild[draw < 0.02], wild[draw > 0.98], wild[(draw > 0.5) & (draw < 0.52)] = np.inf, np.nan, 0.0
+    wild[(draw > 0.3) & (draw < 0.32)] = -np.inf
+    for obs in (real, wild):
+        expected = _reference(features, obs, base.obs_slices, base.torque_env.cost.x_goal)
+        batch = features.transform(obs, base.obs_slices, base.torque_env.cost.x_goal)
+        np.testing.assert_array_equal(batch.view(np.uint32), expected.view(np.uint32))
+        for row in range(0, len(obs), 37):  # one observation at a time, as the training wrapper does
+            single = features.transform(obs[row], base.obs_slices, base.torque_env.cost.x_goal)
+            np.testing.assert_array_equal(single.view(np.uint32), expected[row].view(np.uint32))

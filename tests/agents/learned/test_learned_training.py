@@ -2,6 +2,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 
 pytest.importorskip("stable_baselines3")
 
@@ -35,6 +36,32 @@ def test_ppo_trains_end_to_end_and_reloads(ppo_run) -> None:
     model, _, stats = resolve_model(checkpoint)
     assert stats is not None and stats.name.startswith("model_vecnormalize_")
     assert set(actions(LearnedTrigger(env, checkpoint), obs)) <= {0, 1}
+
+
+def test_the_worker_split_does_not_change_the_model(ppo_run, tmp_path) -> None:
+    from stable_baselines3 import PPO
+
+    # the same two environments stepped by one process instead of two; the evaluation (two episodes side
+    # by side in worker processes) selects the best model but never touches the training
+    one = train(make_config("ppo", n_envs=2, n_workers=1, n_eval_envs=2, n_eval_episodes=2), tmp_path)
+    first = PPO.load(ppo_run.final / "model.zip").policy.state_dict()
+    second = PPO.load(one.final / "model.zip").policy.state_dict()
+    assert first.keys() == second.keys()
+    for key in first:
+        assert torch.equal(first[key], second[key]), key
+    assert (one.final / "vecnormalize.pkl").read_bytes() == (ppo_run.final / "vecnormalize.pkl").read_bytes()
+    evaluations = np.load(one.out / "eval" / "evaluations.npz")
+    assert evaluations["results"].shape == (2, 2) and one.best is not None  # at 128 and 256 steps
+
+
+def test_the_timing_adds_up_to_the_time_in_learn(ppo_run) -> None:
+    timing = ppo_run.timing
+    phases = (timing.env_steps, timing.policy, timing.updates, timing.evaluation)
+    assert timing.setup > 0 and all(p > 0 for p in phases)  # every phase ran (evaluation every 128 steps)
+    assert sum(phases) == pytest.approx(timing.learn, rel=1e-6)
+    assert timing.learn <= ppo_run.wall_time
+    assert set(timing.as_dict()) == {"setup", "env_steps", "policy", "updates", "evaluation", "learn"}
+    assert "env_steps" in timing.summary() and "%" in timing.summary()
 
 
 def test_dqn_trains_end_to_end(tmp_path) -> None:
