@@ -120,7 +120,7 @@ def train_cell(cell: dict[str, Any]) -> dict[str, Any]:
         seed=cell["seed"],
         eval_seed=cell["eval_seed"],
         n_eval_episodes=cell["eval_episodes"],
-        n_eval_envs=cell.get("eval_envs", 1),
+        n_eval_envs=cell.get("eval_envs"),
         eval_freq=cell["eval_freq"],
         checkpoint_freq=cell["checkpoint_freq"],
         normalize=cell["normalize"],
@@ -176,7 +176,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--eval-freq", type=int, default=10_000, help="evaluate every this many steps")
     parser.add_argument("--eval-episodes", type=int, default=4)
     parser.add_argument(
-        "--eval-envs", type=int, default=1, help="evaluation episodes side by side (<= --eval-episodes)"
+        "--eval-envs",
+        type=int,
+        default=None,
+        help="evaluation episodes side by side (<= --eval-episodes; default: up to 4)",
     )
     parser.add_argument("--eval-seed", type=int, default=10_000, help="seed of the model selection")
     parser.add_argument("--checkpoint-freq", type=int, default=50_000)
@@ -217,7 +220,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         args.n_envs = DEFAULT_N_ENVS[args.algo]
     if args.timesteps < 1 or args.n_envs < 1 or args.steps < 1:
         parser.error("--timesteps, --n-envs and --steps must be >= 1")
-    if not 1 <= args.eval_envs <= args.eval_episodes:
+    if args.eval_envs is not None and not 1 <= args.eval_envs <= args.eval_episodes:
         parser.error(
             f"--eval-envs must be in [1, --eval-episodes = {args.eval_episodes}], got {args.eval_envs}"
         )

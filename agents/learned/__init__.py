@@ -9,6 +9,9 @@ and the best model by evaluation on held-out seeds), and `LearnedTrigger(env, ou
   its wrapper;
 - `agents.learned.config`: the algorithms, `TrainConfig` and `TrainResult`;
 - `agents.learned.training`: `train` and the (vectorised) training environments;
+- `agents.learned.vec_env`: `WorkerVecEnv`, several environments per worker process (one forward pass
+  of the policy for all of them);
+- `agents.learned.timing`: where a run's time goes (`TrainResult.timing`);
 - `agents.learned.storage`: the files of a run (layout, metadata) and `resolve_model` / `load_metadata`;
 - `agents.learned.agent`: `LearnedTrigger`.
 

@@ -18,6 +18,7 @@ from agents.learned.timing import TrainTiming
 __all__ = [
     "ALGORITHMS",
     "DEFAULT_ALGO_KWARGS",
+    "DEFAULT_EVAL_ENVS",
     "DEFAULT_N_ENVS",
     "DEFAULT_ROLLOUT",
     "ON_POLICY",
@@ -34,6 +35,9 @@ ON_POLICY = ("ppo", "a2c")
 #: workers, not the environments, dominated its training with one environment per worker. A2C and DQN
 #: keep 2: their update schedules count vector steps, so more environments would change what they learn.
 DEFAULT_N_ENVS: dict[str, int] = {"ppo": 8, "a2c": 2, "dqn": 2}
+#: Evaluation environments when `TrainConfig.n_eval_envs` is not given (at most the episodes): the four
+#: held-out episodes of an evaluation play side by side on the training's cores, one forward pass for all.
+DEFAULT_EVAL_ENVS = 4
 #: Environment steps per on-policy rollout, over all environments: `n_steps` is this over `n_envs` unless
 #: `algo_kwargs` sets it, so that an update sees the same amount of experience whatever `n_envs` is.
 DEFAULT_ROLLOUT: dict[str, int] = {"ppo": 1024, "a2c": 32}
@@ -77,9 +81,11 @@ class TrainConfig:
             evaluation plays the same held-out episodes (keep it away from `seed + rank`).
         n_eval_episodes: Episodes per evaluation (>= 1).
         n_eval_envs: Evaluation environments, playing the episodes side by side (>= 1, at most
-            `n_eval_episodes`; more than one runs them in worker processes, as the training ones). With
-            one, the episodes follow each other from one reset to `eval_seed`; with more, environment `i`
-            starts from `eval_seed + i`: other held-out episodes, so another best model.
+            `n_eval_episodes`; more than one runs them in worker processes, as the training ones, while
+            the training workers wait; `None`: `min(DEFAULT_EVAL_ENVS, n_eval_episodes)`, resolved at
+            construction). With one, the episodes follow each other from one reset to `eval_seed`; with
+            more, environment `i` starts from `eval_seed + i`: other held-out episodes, so possibly
+            another best model (the training itself does not change).
         eval_freq: Evaluate every this many training steps (>= 1; 0 disables evaluation and `best/`).
         checkpoint_freq: Save a checkpoint every this many training steps (0 disables them).
         normalize: Wrap the environments in `VecNormalize` (observations, and the reward for on-policy
@@ -109,7 +115,7 @@ class TrainConfig:
     seed: int = 0
     eval_seed: int = 10_000
     n_eval_episodes: int = 4
-    n_eval_envs: int = 1
+    n_eval_envs: int | None = None
     eval_freq: int = 10_000
     checkpoint_freq: int = 50_000
     normalize: bool = True
@@ -128,6 +134,8 @@ class TrainConfig:
             raise ValueError(f"algo must be one of {sorted(ALGORITHMS)}, got {self.algo!r}")
         if self.n_envs is None:  # frozen: the resolved default is set once, here
             object.__setattr__(self, "n_envs", DEFAULT_N_ENVS[self.algo])
+        if self.n_eval_envs is None and isinstance(self.n_eval_episodes, int | np.integer):
+            object.__setattr__(self, "n_eval_envs", max(1, min(DEFAULT_EVAL_ENVS, self.n_eval_episodes)))
         for name in ("total_timesteps", "n_envs", "n_eval_episodes", "n_eval_envs"):
             value = getattr(self, name)
             if not (isinstance(value, int | np.integer) and value >= 1):

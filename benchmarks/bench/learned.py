@@ -94,6 +94,8 @@ def train_config(
         max_episode_steps=taskset.steps,
         checkpoint_freq=0,
         tensorboard=False,
+        # the model selection of the published models: their held-out episodes one after the other
+        n_eval_envs=1,
     )
 
 

@@ -142,3 +142,12 @@ def test_algorithm_names_match_the_learned_module() -> None:
     from benchmarks.train_trigger import ALGORITHM_NAMES
 
     assert tuple(sorted(ALGORITHMS)) == ALGORITHM_NAMES
+
+
+def test_train_worker_and_evaluation_counts_are_checked(tmp_path, capsys) -> None:
+    pytest.importorskip("stable_baselines3")
+    code, err = _run(capsys, "train", "--n-envs", "2", "--n-workers", "3", "--out", str(tmp_path / "a"))
+    assert code == 2 and "--n-workers must be in [1, --n-envs = 2], got 3" in err
+    code, err = _run(capsys, "train", "--eval-envs", "5", "--out", str(tmp_path / "b"))
+    assert code == 2 and "--eval-envs must be in [1, --eval-episodes = 4], got 5" in err
+    assert not (tmp_path / "a" / "training").exists() and not (tmp_path / "b" / "training").exists()

@@ -48,6 +48,9 @@ def test_the_number_of_environments_defaults_per_algorithm() -> None:
     assert TrainConfig(algo="dqn").n_envs == DEFAULT_N_ENVS["dqn"] == 2
     assert TrainConfig(algo="a2c", n_envs=4).n_envs == 4
     assert set(DEFAULT_N_ENVS) == set(ALGORITHMS)
+    # the evaluation's episodes side by side, at most as many environments as episodes
+    assert TrainConfig().n_eval_envs == 4 and TrainConfig(n_eval_episodes=2).n_eval_envs == 2
+    assert TrainConfig(n_eval_envs=1).n_eval_envs == 1
 
 
 def test_an_on_policy_update_sees_the_same_rollout_whatever_the_number_of_environments() -> None:
