@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import json
 import os
 import time
@@ -136,7 +137,8 @@ def train_cell(cell: dict[str, Any]) -> dict[str, Any]:
         "train_wall_time_s": result.wall_time,
         "timesteps": result.timesteps,
         "best_eval_reward": result.best_mean_reward,
-        "timing": result.timing.as_dict() if result.timing is not None else None,
+        # where the time went, one column per phase (train_setup_s, train_env_steps_s, ...)
+        **{f"train_{phase}_s": seconds for phase, seconds in result.timing.as_dict().items()},
     }
 
 
@@ -284,8 +286,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             f"solve penalty {t['solve_penalty']:g}: {t['timesteps']} steps in "
             f"{t['train_wall_time_s']:.0f} s, best eval reward {t['best_eval_reward']:.4f} -> {t['model']}"
         )
-        if t.get("timing"):
-            print(f"  time: {TrainTiming(**t['timing']).summary()}")
+        phases = {f.name: t[f"train_{f.name}_s"] for f in dataclasses.fields(TrainTiming)}
+        print(f"  time: {TrainTiming(**phases).summary()}")
     if args.no_eval:
         (args.out / "sweep.json").write_text(json.dumps({"models": trained}, indent=2))
         return {"models": trained}
