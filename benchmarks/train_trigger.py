@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import json
 import os
 import time
@@ -116,9 +117,11 @@ def train_cell(cell: dict[str, Any]) -> dict[str, Any]:
         algo=cell["algo"],
         total_timesteps=cell["timesteps"],
         n_envs=cell["n_envs"],
+        n_workers=cell.get("n_workers"),
         seed=cell["seed"],
         eval_seed=cell["eval_seed"],
         n_eval_episodes=cell["eval_episodes"],
+        n_eval_envs=cell.get("eval_envs"),
         eval_freq=cell["eval_freq"],
         checkpoint_freq=cell["checkpoint_freq"],
         normalize=cell["normalize"],
@@ -134,6 +137,8 @@ def train_cell(cell: dict[str, Any]) -> dict[str, Any]:
         "train_wall_time_s": result.wall_time,
         "timesteps": result.timesteps,
         "best_eval_reward": result.best_mean_reward,
+        # where the time went, one column per phase (train_setup_s, train_env_steps_s, ...)
+        **{f"train_{phase}_s": seconds for phase, seconds in result.timing.as_dict().items()},
     }
 
 
@@ -148,7 +153,20 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--timesteps", type=int, default=100_000, help="training steps per model")
     parser.add_argument("--solve-penalty", type=float, default=0.001, help="reward price of a solve")
     parser.add_argument("--sweep", type=float, nargs="+", default=None, help="solve penalties to train")
-    parser.add_argument("--n-envs", type=int, default=2)
+    parser.add_argument(
+        "--n-envs",
+        type=int,
+        default=None,
+        help="training environments per model, one forward pass of the policy for all (default: 8 for "
+        "ppo, 2 for a2c and dqn)",
+    )
+    parser.add_argument(
+        "--n-workers",
+        type=int,
+        default=None,
+        help="processes that step a model's environments (default: one per CPU, at most --n-envs; "
+        "does not change the model)",
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--disturbance", default="uniform:0.01", help="NAME:BOUND (or none)")
     parser.add_argument("--steps", type=int, default=200, help="steps per episode")
@@ -159,6 +177,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--dual-mode", action="store_true", help="the local controller inside Phi")
     parser.add_argument("--eval-freq", type=int, default=10_000, help="evaluate every this many steps")
     parser.add_argument("--eval-episodes", type=int, default=4)
+    parser.add_argument(
+        "--eval-envs",
+        type=int,
+        default=None,
+        help="evaluation episodes side by side (<= --eval-episodes; default: up to 4)",
+    )
     parser.add_argument("--eval-seed", type=int, default=10_000, help="seed of the model selection")
     parser.add_argument("--checkpoint-freq", type=int, default=50_000)
     parser.add_argument("--no-normalize", action="store_true", help="no VecNormalize")
@@ -190,10 +214,20 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     penalties = args.sweep if args.sweep else [args.solve_penalty]
     if args.quick:
         args.timesteps, args.n_envs, args.steps = 256, 1, 40
-        args.eval_freq, args.eval_episodes, args.checkpoint_freq = 128, 1, 256
+        args.eval_freq, args.eval_episodes, args.eval_envs, args.checkpoint_freq = 128, 1, 1, 256
         args.test_seeds, args.baselines = args.test_seeds[:1], ["periodic:1", "et:0.5"]
+    if args.n_envs is None:
+        from agents.learned.config import DEFAULT_N_ENVS  # the rl extra is there (require_rl)
+
+        args.n_envs = DEFAULT_N_ENVS[args.algo]
     if args.timesteps < 1 or args.n_envs < 1 or args.steps < 1:
         parser.error("--timesteps, --n-envs and --steps must be >= 1")
+    if args.eval_envs is not None and not 1 <= args.eval_envs <= args.eval_episodes:
+        parser.error(
+            f"--eval-envs must be in [1, --eval-episodes = {args.eval_episodes}], got {args.eval_envs}"
+        )
+    if args.n_workers is not None and not 1 <= args.n_workers <= args.n_envs:
+        parser.error(f"--n-workers must be in [1, --n-envs = {args.n_envs}], got {args.n_workers}")
     args.out.mkdir(parents=True, exist_ok=True)
     cells = [
         {
@@ -207,9 +241,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             "dual_mode": args.dual_mode,
             "timesteps": args.timesteps,
             "n_envs": args.n_envs,
+            "n_workers": args.n_workers,
             "seed": args.seed,
             "eval_seed": args.eval_seed,
             "eval_episodes": args.eval_episodes,
+            "eval_envs": args.eval_envs,
             "eval_freq": args.eval_freq,
             "checkpoint_freq": args.checkpoint_freq,
             "normalize": not args.no_normalize,
@@ -221,8 +257,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         }
         for penalty in penalties
     ]
-    # One worker per model, each with its own n_envs training workers: keep within the CPU count.
-    workers = args.workers or max(1, (os.cpu_count() or 1) // args.n_envs)
+    # One worker per model, each with its own training workers: keep within the CPU count.
+    cpus = os.cpu_count() or 1
+    env_workers = args.n_workers or min(args.n_envs, cpus)
+    workers = args.workers or max(1, cpus // env_workers)
     backend = "serial" if len(cells) == 1 and args.backend == "process" else args.backend
     records = run_sweep(
         cells,
@@ -241,11 +279,15 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if not trained:
         raise ValueError(f"every training run failed; see the records under {args.out / 'training'}")
     models = [Path(t["model"]) for t in trained]
+    from agents.learned.timing import TrainTiming
+
     for t in trained:
         print(
             f"solve penalty {t['solve_penalty']:g}: {t['timesteps']} steps in "
             f"{t['train_wall_time_s']:.0f} s, best eval reward {t['best_eval_reward']:.4f} -> {t['model']}"
         )
+        phases = {f.name: t[f"train_{f.name}_s"] for f in dataclasses.fields(TrainTiming)}
+        print(f"  time: {TrainTiming(**phases).summary()}")
     if args.no_eval:
         (args.out / "sweep.json").write_text(json.dumps({"models": trained}, indent=2))
         return {"models": trained}
