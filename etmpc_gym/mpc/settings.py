@@ -84,7 +84,10 @@ class MPCSettings:
             for the same compile time and memory on UR5 and about 1.5x the compile time on Panda
             (measured once, then cached); the library is cached per CPU, and a compiler that rejects
             the flags compiles with `COMPILE_FLAGS` instead. Fused multiply-adds round differently: the
-            plans agree with `"-O1"` to round-off, not bit for bit.
+            plans agree with `"-O1"` to round-off, not bit for bit. The same flags compile the warm
+            start's padding step and, in the trigger environments, the plan analysis and the candidate
+            check (the nominal rollout that gives `xhat` keeps `-O1`: its nominal prediction error,
+            round-off that the paper's global constants multiply by 1e26, stays what it was).
         real_time_iteration: Warm solves take a single Gauss-Newton SQP step, one linearisation and one
             QP, without a convergence check (`"sqp"` only); the first solve, and any whose step fails, is
             full.
