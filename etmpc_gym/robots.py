@@ -14,6 +14,7 @@ The state is `x = [q, v]`; the constraint set `X` is the box of position and vel
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -95,10 +96,12 @@ class Robot:
         """Upper corner of the state constraint box X."""
         return np.concatenate([self.q_max, self.v_max])
 
-    @property
+    @functools.cached_property
     def u_min(self) -> np.ndarray:
-        """Lower corner of the input box U."""
-        return -np.asarray(self.tau_max)
+        """Lower corner of the input box U (read-only, like `u_max`: computed once, read at every step)."""
+        u_min = -np.asarray(self.tau_max)
+        u_min.setflags(write=False)
+        return u_min
 
     @property
     def u_max(self) -> np.ndarray:

@@ -60,6 +60,9 @@ def test_limits_are_read_only() -> None:
     robot = load_robot("two_link")
     with pytest.raises(ValueError):
         robot.tau_max[0] = 100.0
+    with pytest.raises(ValueError):  # the input box is shared by every reader, so it is read-only too
+        robot.u_min[0] = -100.0
+    assert robot.u_min is robot.u_min and robot.u_max is robot.u_max
 
 
 def test_urdf_path_loads() -> None:

@@ -46,7 +46,6 @@ class HoldPolicy:
         self.mpc, self.robot, self.mode = mpc, robot, mode
         self.feedback = mode == "feedback" or mpc.ancillary is not None
         self.brake = BrakeLaw(robot, dt)
-        self._u_box = (robot.u_min, robot.u_max)  # a property that builds new arrays: read once
         n, nu, nx = mpc.settings.horizon, robot.nu, robot.nx
         self._terminal_gains = np.broadcast_to(mpc.terminal.K, (n, nu, nx))
 
@@ -56,7 +55,7 @@ class HoldPolicy:
         """The held input at plan index `m`: `u*_m` (`"plan"`) or with the feedback (`"feedback"`)."""
         if not self.feedback:
             return u_plan, "plan"
-        return clipped_feedback(x, xhat, u_plan, gains, *self._u_box), "feedback"
+        return clipped_feedback(x, xhat, u_plan, gains, self.robot.u_min, self.robot.u_max), "feedback"
 
     def without_plan(self, x: np.ndarray, in_phi: bool) -> np.ndarray:
         """No plan: `h(x)` clipped where it does not saturate (always inside `Phi`), else the brake.
@@ -66,8 +65,7 @@ class HoldPolicy:
         clipped it can fling the arm into its limits) it brakes instead.
         """
         u = self.mpc.terminal.h(x)
-        low, high = self._u_box
-        if in_phi or (np.all(u >= low) and np.all(u <= high)):
+        if in_phi or (np.all(u >= self.robot.u_min) and np.all(u <= self.robot.u_max)):
             return self.mpc.local_control(x)
         return self.brake(x)
 

@@ -82,7 +82,6 @@ class RuleMonitor:
         # The printed (19)'s disturbance terms depend on the time left alone, which takes the same few
         # values (control steps or sub-steps after a solve) in every episode: computed once each.
         self._printed_terms: dict[float, tuple[float, float]] = {}
-        self._lambda_min_Q = constants.lambda_min_Q
         self.bounds: Any = None
         self.restart(None)
 
@@ -189,7 +188,7 @@ class RuleMonitor:
         printed = slope * e + terms
         # L_Q(t) = lambda_min(Q) * integral of ||xhat - x_g||^2, by the rectangle rule on the sub-steps.
         off_goal = math.dist(xhat, self.goal_values)
-        self._lq += self._lambda_min_Q * off_goal * off_goal * (elapsed - self._t_since_solve)
+        self._lq += self.constants.lambda_min_Q * off_goal * off_goal * (elapsed - self._t_since_solve)
         self._t_since_solve = elapsed
         return float(lhs), self._lq, float(printed)
 

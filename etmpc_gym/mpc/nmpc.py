@@ -106,8 +106,6 @@ class RobustNMPC(ParametricTask):
             settings = dataclasses.replace(settings, **overrides)
         self.robot = robot
         self.settings = settings
-        # `local_control` runs in every warm solve's padding and on every local-control hold: the box once.
-        self._u_box = (robot.u_min, robot.u_max)
         self.cost = QuadraticCost.for_robot(robot, settings.Q, settings.R)
         self.f = continuous_dynamics(robot.model)
         self.F = rk4_step(self.f, settings.dt)
@@ -260,7 +258,7 @@ class RobustNMPC(ParametricTask):
     def local_control(self, x: np.ndarray) -> np.ndarray:
         """The terminal controller `h(x) = K (x - x_g) + u_g`, clipped into U (one state or a batch)."""
         t = self.terminal
-        return clipped_feedback(x, t.x_goal, t.u_goal, t.K, *self._u_box)
+        return clipped_feedback(x, t.x_goal, t.u_goal, t.K, self.robot.u_min, self.robot.u_max)
 
     def state_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """The tightened state boxes `X_j = X - B(r_j)`, `j = 0..N`: lower and upper, `(N + 1, nx)` each."""
