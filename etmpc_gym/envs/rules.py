@@ -29,6 +29,7 @@ RULE_INFO_KEYS = (
     "rule_19_lhs",
     "rule_19_L_Q",
 )
+_NO_TERMS = (0.0,) * len(RULE_INFO_KEYS)
 
 
 def distance(a: np.ndarray, b: np.ndarray) -> float:
@@ -82,6 +83,7 @@ class RuleMonitor:
         # The printed (19)'s disturbance terms depend on the time left alone, which takes the same few
         # values (control steps or sub-steps after a solve) in every episode: computed once each.
         self._printed_terms: dict[float, tuple[float, float]] = {}
+        self._printed_steps: dict[int, tuple[float, float]] = {}  # the same by control step `m`
         self.bounds: Any = None
         self.restart(None)
 
@@ -98,19 +100,23 @@ class RuleMonitor:
     def restart(self, bounds: Any) -> None:
         """Forget what was accumulated (a solve, or the start of an episode); `bounds` of the new plan."""
         self.bounds = bounds
+        # (19) sampled at the control instants: the bounds' own shortcut where they have one (`PlanBounds`,
+        # `GlobalBounds`: `sampled_lhs(m, e)`, equal to `continuous_lhs(m dt, e, xhat)`).
+        self._sampled_lhs = getattr(bounds, "sampled_lhs", None)
         self.ratio_a = self.ratio_b = self.ratio_19 = self.ratio_19_printed = 0.0
-        self.info = dict.fromkeys(RULE_INFO_KEYS, 0.0)
-        self._sum = 0.0
-        self._first_term = 0.0
-        self._lhs_prev = 0.0
-        self._lq = 0.0
-        self._t_since_solve = 0.0
+        self.terms = _NO_TERMS
+        self._sum = self._first_term = self._lhs_prev = self._lq = self._t_since_solve = 0.0
         self._last_19 = (0.0, 0.0, 0.0)
 
     def clear(self) -> None:
         """The rules do not apply to this step (a local-control or fallback input): the ratios are 0."""
         self.ratio_a = self.ratio_b = 0.0
-        self.info = dict.fromkeys(RULE_INFO_KEYS, 0.0)
+        self.terms = _NO_TERMS
+
+    @property
+    def info(self) -> dict[str, float]:
+        """The rules' terms of the last step by name (`RULE_INFO_KEYS`; 0 where the rules do not apply)."""
+        return dict(zip(RULE_INFO_KEYS, self.terms))
 
     def monitor_substeps(
         self, rk4: Any, u_plan: np.ndarray, xhat: np.ndarray, m: int, substates: np.ndarray
@@ -161,17 +167,25 @@ class RuleMonitor:
         if self.continuous:
             lhs_19, lq, _ = self._last_19
         else:  # (19) sampled at the control steps
-            lhs_19, lq, printed = self._rule_19(e, xhat, m * self.dt)
+            lhs_19, lq, printed = self._sampled_19(m, e, xhat)
             self.ratio_19 = max(self.ratio_19, ratio(lhs_19, lq))
             self.ratio_19_printed = max(self.ratio_19_printed, ratio(printed, lq))
-        self.info = {
-            "L_Zj_e_j": lhs_a,
-            "S_j_over_sigma": sum_a,
-            "rule_24b_lhs": lhs_b,
-            "rule_24b_rhs_over_sigma": rhs_b,
-            "rule_19_lhs": lhs_19,
-            "rule_19_L_Q": lq,
-        }
+        self.terms = (lhs_a, sum_a, lhs_b, rhs_b, lhs_19, lq)
+
+    def _sampled_19(self, m: int, e: float, xhat: Sequence[float]) -> tuple[float, float, float]:
+        """`_rule_19` at the control instant `m dt`, with the terms that depend on `m` alone cached."""
+        sampled = self._sampled_lhs
+        if sampled is None:
+            return self._rule_19(e, xhat, m * self.dt)
+        elapsed = m * self.dt
+        printed_terms = self._printed_steps.get(m)
+        if printed_terms is None:
+            printed_terms = self._printed_steps[m] = self._printed(max(self.prediction_time - elapsed, 0.0))
+        slope, terms = printed_terms
+        off_goal = math.dist(xhat, self.goal_values)
+        self._lq += self.constants.lambda_min_Q * off_goal * off_goal * (elapsed - self._t_since_solve)
+        self._t_since_solve = elapsed
+        return float(sampled(m, e)), self._lq, float(slope * e + terms)
 
     def _rule_19(self, e: float, xhat: Sequence[float], elapsed: float) -> tuple[float, float, float]:
         """Corrected and printed left sides of (19) and `L_Q(t)`, `elapsed` s after the solve.

@@ -234,12 +234,6 @@ class TriggerEnv(PlanFollowing, gym.Env[np.ndarray, np.int64]):
             env.dt,
             self.continuous,
         )
-        # The step's `info` entries that never change.
-        self._static_info = {
-            "rule_constants": rule_constants,
-            "hold_mode": hold,
-            "dual_mode_invariant": self.dual_mode_invariant,
-        }
         self._reset_episode_state(env.state)
 
     # -- gymnasium API ------------------------------------------------------------------------------
@@ -278,7 +272,8 @@ class TriggerEnv(PlanFollowing, gym.Env[np.ndarray, np.int64]):
             check_time += time.perf_counter() - start
         reward_solve = -self.solve_penalty * solved
         timing = self.report_timing
-        # Three updates: cheaper than one literal that unpacks the other two into it (measured).
+        lz_e, s_over_sigma, lhs_24b, rhs_24b, lhs_19, l_q = self.rules.terms
+        # One literal of plain values (`STEP_INFO_KEYS`' order): cheaper than merging dicts (measured).
         info.update(
             {
                 "solved": solved,
@@ -295,10 +290,17 @@ class TriggerEnv(PlanFollowing, gym.Env[np.ndarray, np.int64]):
                 "reward_solve": reward_solve,
                 "applied_input": u,
                 "hold_source": source,
+                "rule_constants": self.rule_constants,
+                "hold_mode": self.hold_mode,
+                "dual_mode_invariant": self.dual_mode_invariant,
+                "L_Zj_e_j": lz_e,
+                "S_j_over_sigma": s_over_sigma,
+                "rule_24b_lhs": lhs_24b,
+                "rule_24b_rhs_over_sigma": rhs_24b,
+                "rule_19_lhs": lhs_19,
+                "rule_19_L_Q": l_q,
             }
         )
-        info.update(self._static_info)
-        info.update(self.rules.info)
         return self._observation(), cost_reward + reward_solve, terminated, truncated, info
 
     def _solve(self, x: np.ndarray) -> tuple[bool, bool, float, str, float]:

@@ -96,6 +96,9 @@ class RuleBounds(Protocol):
         """Left side of the corrected (19) at `t` seconds after the solve, error `e`, prediction `xhat`."""
         ...
 
+    # Optional: `sampled_lhs(m, e)`, equal to `continuous_lhs(m dt, e, xhat)` at the control instant `m dt`
+    # without `xhat`; the rules use it for (19) sampled at the control steps when the bounds have it.
+
 
 @dataclass(frozen=True, eq=False)
 class GlobalBounds:
@@ -117,6 +120,7 @@ class GlobalBounds:
         c, n = self.constants, self.horizon
         # Plain-Python floats: the rules read them at every step.
         object.__setattr__(self, "_L_Z", [float(c.L_Z(j, n)) for j in range(n)])
+        object.__setattr__(self, "_sampled_factors", {})  # `sampled_lhs`' factor of `e`, by `m`
 
     def L_Z(self, m: int) -> float:
         """`L_Zj` at plan index `m = j + 1` (`1 <= m <= N`)."""
@@ -128,11 +132,22 @@ class GlobalBounds:
 
     def continuous_lhs(self, t: float, e: float, xhat: np.ndarray) -> float:
         """`[L_F (exp(L_f s) - 1)/L_f + L_E exp(L_f s)] e`, `s = T_p - t` (Gronwall; see the module)."""
+        return self._factor(t) * e if e > 0 else 0.0
+
+    def sampled_lhs(self, m: int, e: float) -> float:
+        """`continuous_lhs(m dt, e, xhat)`: the corrected (19) at the control instant `m dt`, cached."""
+        factor = self._sampled_factors.get(m)
+        if factor is None:
+            factor = self._sampled_factors[m] = self._factor(m * self.dt)
+        return factor * e if e > 0 else 0.0
+
+    def _factor(self, t: float) -> float:
+        """The factor of `e` in `continuous_lhs` at `t` (inf where `exp(L_f s)` overflows)."""
         c = self.constants
         s = max(self.horizon * self.dt - t, 0.0)
         L_E = c.L_E if math.isfinite(c.L_E) else c.L_V
         try:
             growth = math.exp(c.L_f * s)
         except OverflowError:
-            return math.inf if e > 0 else 0.0
-        return (c.L_F * math.expm1(c.L_f * s) / c.L_f + L_E * growth) * e if e > 0 else 0.0
+            return math.inf
+        return c.L_F * math.expm1(c.L_f * s) / c.L_f + L_E * growth

@@ -50,7 +50,8 @@ class PlanBounds:
         # a numpy array and converting the scalar costs more than the arithmetic.
         set_ = object.__setattr__
         set_(self, "_sensitivity", self.sensitivity.tolist())
-        set_(self, "_half_kappa_curvature", (0.5 * self.curvature_factor * self.curvature).tolist())
+        set_(self, "_half_kappa", 0.5 * self.curvature_factor)  # times `_curvature[m]`: no array product
+        set_(self, "_curvature", self.curvature.tolist())
         set_(self, "_A_norm", self.A_norm.tolist())
         set_(self, "_grad_stage", self.grad_stage.tolist())
         set_(self, "_horizon", int(self.gains.shape[0]))
@@ -62,11 +63,17 @@ class PlanBounds:
 
     def L_Z(self, m: int, e: float = 0.0) -> float:
         """The plan's `L_Zj` at plan index `m` for an error `e`: `||lambda_m|| + kappa ||W_m|| e / 2`."""
-        return self._sensitivity[m] + self._half_kappa_curvature[m] * e
+        return self._sensitivity[m] + self._half_kappa * self._curvature[m] * e
 
     def tail_cost_change(self, m: int, e: float) -> float:
         """Upper bound on the change of `J_m` for an error `e` at plan index `m` (estimate, see module)."""
-        return (self._sensitivity[m] + self._half_kappa_curvature[m] * e) * e
+        return (self._sensitivity[m] + self._half_kappa * self._curvature[m] * e) * e
+
+    def sampled_lhs(self, m: int, e: float) -> float:
+        """`continuous_lhs(m dt, e, xhat)` at the control instant `m dt` (`1 <= m <= N`): `dt L_Z(m) e`."""
+        if e <= 0:
+            return 0.0
+        return self.dt * ((self._sensitivity[m] + self._half_kappa * self._curvature[m] * e) * e)
 
     def continuous_lhs(self, t: float, e: float, xhat: np.ndarray) -> float:
         """The corrected (19) with the plan's costate at the next control instant (see the module).
@@ -183,7 +190,8 @@ class PlanAnalyzer:
         return PlanBounds(
             sensitivity=out["sensitivity" + suffix].copy(),
             curvature=out["curvature" + suffix].copy(),
-            gains=out["K"].reshape(self.horizon, self.nx, self.nu).transpose(0, 2, 1),
+            # Of a copy: a view of the buffer itself would change under the next plan's analysis.
+            gains=out["K"].copy().reshape(self.horizon, self.nx, self.nu).transpose(0, 2, 1),
             A_norm=out["A_norm" + suffix].copy(),
             grad_stage=out["grad_stage"].copy(),
             curvature_factor=self.curvature_factor,

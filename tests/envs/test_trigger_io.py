@@ -4,15 +4,20 @@ from __future__ import annotations
 
 import math
 
+import gymnasium as gym
 import numpy as np
 import pytest
 
+import etmpc_gym  # noqa: F401
+from etmpc_gym.envs.rules import RULE_INFO_KEYS
 from etmpc_gym.envs.trigger_io import (
     OBS_NAMES,
+    STEP_INFO_KEYS,
     decode_action,
     observation,
     observation_layout,
 )
+from etmpc_gym.mpc.settings import MPCSettings
 
 
 @pytest.mark.parametrize(
@@ -49,3 +54,18 @@ def test_layout_and_assembly_agree() -> None:
     np.testing.assert_array_equal(obs[slices["x"]], x)
     np.testing.assert_array_equal(obs[slices["xhat"]], xhat)
     assert [obs[slices[name]] for name in OBS_NAMES] == scalars
+
+
+@pytest.mark.parametrize("kwargs", [{}, {"time_model": "continuous", "cost_check": True}])
+def test_a_step_adds_the_documented_info_keys_in_order(kwargs: dict) -> None:
+    """`info` is the torque environment's keys, then `STEP_INFO_KEYS` in order, on solves and holds."""
+    env = gym.make("etmpc_gym/TwoLinkArmTrigger-v0", mpc_settings=MPCSettings(horizon=15), **kwargs)
+    torque = env.unwrapped.torque_env
+    torque_keys = list(torque.step(np.zeros(torque.robot.nu))[4])
+    env.reset(seed=0)
+    for action in (1, 0, 0):
+        info = env.step(action)[4]
+        assert list(info) == [*torque_keys, *STEP_INFO_KEYS]
+        assert info["solved"] is (action == 1) and not info["solve_failed"]
+        rules = dict(zip(RULE_INFO_KEYS, env.unwrapped.rules.terms))
+        assert {key: info[key] for key in RULE_INFO_KEYS} == rules == env.unwrapped.rules.info

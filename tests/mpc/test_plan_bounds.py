@@ -170,6 +170,35 @@ def test_corrected_rule_19_at_a_control_instant_is_the_sampled_tail_bound(setup)
     assert bounds.L_Z(3, e) == float(bounds.sensitivity[3] + 0.5 * 2.0 * bounds.curvature[3] * e)
 
 
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(
+    m=st.integers(1, 15),
+    e=st.one_of(st.floats(-1.0, 10.0), st.just(0.0), st.just(math.inf), st.just(math.nan)),
+)
+def test_sampled_lhs_is_the_corrected_rule_19_at_the_control_instant(setup, m: int, e: float) -> None:
+    """The rules' shortcut for (19) sampled at `m dt` equals the general form there, bitwise."""
+    mpc, analyzer, _ = setup
+    plan = _plan(mpc, np.random.default_rng(4))
+    dt = mpc.settings.dt
+    for bounds in (analyzer.analyse(plan.x, plan.u), GlobalBounds(mpc.constants, 15, dt, "box")):
+        general = bounds.continuous_lhs(m * dt, e, plan.x[m])
+        sampled = bounds.sampled_lhs(m, e)
+        assert sampled == general or (math.isnan(general) and math.isnan(sampled))
+
+
+def test_bounds_of_a_plan_do_not_change_under_the_next_analysis(setup) -> None:
+    """Each `PlanBounds` owns its arrays: the analyzer's output buffers are reused by the next plan."""
+    mpc, analyzer, _ = setup
+    first_plan = _plan(mpc, np.random.default_rng(5))
+    first = analyzer.analyse(first_plan.x, first_plan.u)
+    saved = {name: getattr(first, name).copy() for name in ("sensitivity", "curvature", "gains", "A_norm")}
+    second_plan = _plan(mpc, np.random.default_rng(6))
+    second = analyzer.analyse(second_plan.x, second_plan.u)
+    assert not np.array_equal(second.gains, saved["gains"])
+    for name, values in saved.items():
+        np.testing.assert_array_equal(getattr(first, name), values)
+
+
 def test_curvature_factor_is_validated(setup) -> None:
     mpc = setup[0]
     with pytest.raises(ValueError, match="curvature_factor"):
