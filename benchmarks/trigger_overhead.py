@@ -24,7 +24,8 @@ pays for; the nominal loop is the harder test of the ratios.
 `--step-costs` measures instead what a step of the trigger environment costs against a step of its
 torque environment (`step_costs`): the hold step, and the solve step minus its solve, each over the torque
 step, with the rules' ratios evaluated (the default) and without (`observe_rules=False`). Targets: both
-at most 1.5x the torque step.
+at most 1.5x the torque step. The solve step is also set against periodic NMPC done by hand on the torque
+environment (`RobustNMPC.solve`, then the step, minus the solve): what the trigger environment adds to it.
 
     python -m benchmarks.trigger_overhead --step-costs --repeats 5 --out results/trigger_overhead
 """
@@ -152,8 +153,12 @@ def step_costs(
     `STEP_VARIANTS` (unwrapped, nominal), recomputing every `period` steps and holding in between, as
     a periodic agent does (so a hold follows holds, as it mostly does under a trigger), and after each of
     them the same inputs on the plain torque environment (unwrapped): the same states, the same load.
-    Per round: the median torque step, hold step, and solve step minus its own solve
-    (`info["solve_time"]`); the ratios are those per round, reported as their median and range.
+    Where the trigger solved, the torque loop solves too, by hand (`RobustNMPC.solve` from the state,
+    then the step, as periodic NMPC without a trigger environment does): the baseline of a solve step,
+    whose torque step pays for the caches the solve leaves as the trigger's does.
+    Per round: the median torque step (where the trigger held), hold step, solve step minus its own solve
+    (`info["solve_time"]`) and solve-by-hand step minus its solve; the ratios are those per round,
+    reported as their median and range.
 
     Args:
         robot: Robot name.
@@ -163,12 +168,14 @@ def step_costs(
         seed: Seed of the resets.
 
     Returns:
-        `torque` (us), and per variant `hold`, `solve_overhead` (us) and `hold_over_torque`,
-        `overhead_over_torque`, each with its `_range` over the rounds, and the `_ok` of the target.
+        `torque` and `mpc_overhead` (us, the solve-by-hand step minus its solve), and per variant `hold`,
+        `solve_overhead` (us) and `hold_over_torque`, `overhead_over_torque`, `overhead_over_mpc`, each
+        ratio with its `_range` over the rounds, and the `_ok` of the target (the first two).
     """
     if repeats < 1 or episodes < 1 or period < 2:
         raise ValueError("repeats and episodes must be >= 1, period >= 2")
-    torque_env = gym.make("etmpc_gym/ManipulatorTrigger-v0", robot=robot).unwrapped.torque_env
+    baseline = gym.make("etmpc_gym/ManipulatorTrigger-v0", robot=robot).unwrapped
+    torque_env, mpc = baseline.torque_env, baseline.mpc  # the torque env, and an NMPC to solve by hand
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", GuaranteeWarning)
         envs = {
@@ -176,15 +183,23 @@ def step_costs(
             for name, kwargs in STEP_VARIANTS.items()
         }
     actions = [int(k % period == 0) for k in range(4 * period)]
-    rounds: dict[str, Any] = {"torque": [], **{name: {"hold": [], "solve_overhead": []} for name in envs}}
+    rounds: dict[str, Any] = {
+        "torque": [],
+        "mpc_overhead": [],
+        **{name: {"hold": [], "solve_overhead": []} for name in envs},
+    }
     for _ in range(repeats):
         torque: list[float] = []
+        by_hand: list[float] = []
         times: dict[str, dict[str, list[float]]] = {n: {"hold": [], "solve_overhead": []} for n in envs}
         for episode in range(episodes):
             for name, env in envs.items():
-                inputs = _trigger_episode(env, actions, seed + episode, times[name])
-                torque += _torque_episode(torque_env, inputs, seed + episode)
+                inputs, solves = _trigger_episode(env, actions, seed + episode, times[name])
+                holds, solve_steps = _torque_episode(torque_env, inputs, solves, seed + episode, mpc)
+                torque += holds
+                by_hand += solve_steps
         rounds["torque"].append(float(np.median(torque)))
+        rounds["mpc_overhead"].append(float(np.median(by_hand)))
         for name in envs:
             for key in ("hold", "solve_overhead"):
                 rounds[name][key].append(float(np.median(times[name][key])))
@@ -192,23 +207,37 @@ def step_costs(
     out: dict[str, Any] = {"robot": robot, "period": period, "repeats": repeats}
     out["torque"] = 1e6 * float(np.median(torque_rounds))
     out["torque_range"] = (1e6 * float(torque_rounds.min()), 1e6 * float(torque_rounds.max()))
+    mpc_rounds = np.array(rounds["mpc_overhead"])
+    out["mpc_overhead"] = 1e6 * float(np.median(mpc_rounds))
+    out["mpc_overhead_range"] = (1e6 * float(mpc_rounds.min()), 1e6 * float(mpc_rounds.max()))
     for name in envs:
         row: dict[str, Any] = {}
         for key, ratio in (("hold", "hold_over_torque"), ("solve_overhead", "overhead_over_torque")):
             values = np.array(rounds[name][key])
-            ratios = values / torque_rounds
+            _ratio_entries(row, ratio, values / torque_rounds)
             row[key] = 1e6 * float(np.median(values))
-            row[ratio] = float(np.median(ratios))
-            row[ratio + "_range"] = (float(ratios.min()), float(ratios.max()))
             row[ratio + "_ok"] = row[ratio] <= STEP_TARGET
+        _ratio_entries(row, "overhead_over_mpc", np.array(rounds[name]["solve_overhead"]) / mpc_rounds)
         out[name] = row
     return out
 
 
-def _trigger_episode(env: Any, actions: list[int], seed: int, times: dict[str, list[float]]) -> list:
-    """One episode of `actions`; appends the hold and solve-overhead times; returns the applied inputs."""
+def _ratio_entries(row: dict[str, Any], name: str, ratios: np.ndarray) -> None:
+    """`row[name]`, the median of the per-round `ratios`, and `row[name + "_range"]`, their range."""
+    row[name] = float(np.median(ratios))
+    row[name + "_range"] = (float(ratios.min()), float(ratios.max()))
+
+
+def _trigger_episode(
+    env: Any, actions: list[int], seed: int, times: dict[str, list[float]]
+) -> tuple[list[np.ndarray], list[bool]]:
+    """One episode of `actions`; appends the hold and solve-overhead times.
+
+    Returns:
+        The applied inputs and whether each step solved.
+    """
     env.reset(seed=seed)
-    inputs = []
+    inputs, solves = [], []
     for action in actions:
         start = time.perf_counter()
         _, _, terminated, truncated, info = env.step(action)
@@ -218,31 +247,53 @@ def _trigger_episode(env: Any, actions: list[int], seed: int, times: dict[str, l
         else:
             times["hold"].append(elapsed)
         inputs.append(info["applied_input"].copy())
+        solves.append(bool(info["solved"]))
         if terminated or truncated:
             break
-    return inputs
+    return inputs, solves
 
 
-def _torque_episode(env: Any, inputs: list, seed: int) -> list[float]:
-    """The same inputs on the torque environment: the wall time of each step."""
-    env.reset(seed=seed)
-    times = []
-    for u in inputs:
+def _torque_episode(
+    env: Any, inputs: list, solves: list[bool], seed: int, mpc: Any
+) -> tuple[list[float], list[float]]:
+    """The same inputs on the torque environment, solving by hand where the trigger solved.
+
+    Returns:
+        The wall time of each torque step where the trigger held, and of each step where it solved minus
+        the solve's own time (`mpc.solve` from the state, then the step: periodic NMPC without a trigger
+        environment, with the caches a solve leaves).
+    """
+    x, _ = env.reset(seed=seed)
+    mpc.reset()
+    holds, solve_steps, age = [], [], 1
+    for u, solved in zip(inputs, solves):
         start = time.perf_counter()
-        env.step(u)
-        times.append(time.perf_counter() - start)
-    return times
+        if solved:
+            plan = mpc.solve(x, shift=age)
+            age = 0
+        x = env.step(u)[0]
+        elapsed = time.perf_counter() - start
+        age += 1
+        if solved:
+            solve_steps.append(elapsed - plan.wall_time)
+        else:
+            holds.append(elapsed)
+    return holds, solve_steps
 
 
 def step_markdown(result: dict[str, Any]) -> str:
     """The table of `step_costs`: medians in microseconds, ratios with their range over the rounds."""
     lo, hi = result["torque_range"]
+    m_lo, m_hi = result["mpc_overhead_range"]
     lines = [
         f"torque step of `{result['robot']}`: {result['torque']:.1f} us (rounds {lo:.1f}-{hi:.1f}); "
-        f"a solve every {result['period']} steps; median (range) of {result['repeats']} rounds",
+        f"solve by hand, then the torque step, minus the solve: {result['mpc_overhead']:.1f} us "
+        f"({m_lo:.1f}-{m_hi:.1f}); a solve every {result['period']} steps; median (range) of "
+        f"{result['repeats']} rounds",
         "",
-        "| variant | hold (us) | hold / torque | solve step - solve (us) | (solve step - solve) / torque |",
-        "|---|---|---|---|---|",
+        "| variant | hold (us) | hold / torque | solve step - solve (us) | (solve step - solve) / torque "
+        "| / (by hand - solve) |",
+        "|---|---|---|---|---|---|",
     ]
     for name in STEP_VARIANTS:
         r = result[name]
@@ -251,6 +302,8 @@ def step_markdown(result: dict[str, Any]) -> str:
             a, b = r[ratio + "_range"]
             verdict = "PASS" if r[ratio + "_ok"] else "FAIL"
             cells += [f"{r[key]:.1f}", f"{r[ratio]:.2f} ({a:.2f}-{b:.2f}) {verdict}"]
+        a, b = r["overhead_over_mpc_range"]
+        cells.append(f"{r['overhead_over_mpc']:.2f} ({a:.2f}-{b:.2f})")
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 

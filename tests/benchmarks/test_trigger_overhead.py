@@ -31,15 +31,17 @@ def test_step_costs_time_holds_and_solves_against_the_torque_step() -> None:
     from benchmarks.trigger_overhead import STEP_VARIANTS, step_costs, step_markdown
 
     result = step_costs("two_link", repeats=2, episodes=1, period=3)
-    assert result["torque"] > 0 and result["torque_range"][0] <= result["torque"] <= result["torque_range"][1]
+    for key in ("torque", "mpc_overhead"):  # the torque step, and solving by hand before it
+        assert result[key] > 0 and result[key + "_range"][0] <= result[key] <= result[key + "_range"][1]
     for name in STEP_VARIANTS:
         row = result[name]
         assert row["hold"] > 0 and row["solve_overhead"] > 0
-        for ratio in ("hold_over_torque", "overhead_over_torque"):
+        for ratio in ("hold_over_torque", "overhead_over_torque", "overhead_over_mpc"):
             low, high = row[ratio + "_range"]
             assert 0 < low <= row[ratio] <= high
+        for ratio in ("hold_over_torque", "overhead_over_torque"):
             assert row[ratio + "_ok"] == (row[ratio] <= 1.5)
-    assert "hold / torque" in step_markdown(result)
+    assert "hold / torque" in step_markdown(result) and "by hand" in step_markdown(result)
 
 
 def test_main_with_step_costs_writes_its_table(tmp_path) -> None:
