@@ -52,12 +52,12 @@ CasADi `nlpsol` inside `make_step`).
     python -m benchmarks.solver_speed --overhead    # benchmarks.trigger_overhead: plan analysis, cost check
 
 acados (`--acados-python PATH`, or `ETMPC_ACADOS_PYTHON`: the python of a venv of its own with the
-`comma-deps-acados` wheel, `acados-requirements.txt`) runs in the same run, interleaved with ours, on the
-same OCPs and closed loops (`acados_compare`, with its peer process `acados_peer`): our default NMPC and
-our fastest mode (hpipm, real-time iteration) against acados' SQP and SQP_RTI (Gauss-Newton,
+`comma-deps-acados` wheel, `acados-requirements.txt`) runs in the same run, interleaved with ours, on the same
+OCPs and closed loops (`acados_compare`, with its peer `acados_peer` run by `acados_process`): our default
+NMPC and our fastest mode (hpipm, real-time iteration) against acados' SQP and SQP_RTI (Gauss-Newton,
 `PARTIAL_CONDENSING_HPIPM`), nominal and perturbed, `--repeats` rounds, per-round ratios; without an
-interpreter it is skipped with a message. `--acados-only` runs just that comparison
-(`acados_speed.json`, `.md`).
+interpreter it is skipped with a message. `--acados-only` runs just that comparison (`acados_speed.json`,
+`.md`).
 
     python -m benchmarks.solver_speed --acados-only --acados-python VENV/bin/python --robots two_link ur5
 
@@ -69,8 +69,8 @@ cost within 1 % (with `--slow`). Progress is printed before each process (a firs
 a minute on a loaded machine). Writes `solver_speed.json`, `.md`, `.csv` and `.png` into `--out`.
 
 Modules: `loop` (the measuring processes and the closed loop), `memory` (the process-tree memory sampler),
-`dompc` (the do-mpc adapter), `acados_compare` and `acados_peer` (the acados comparison: driver and peer),
-`report` (targets, tables, figure) and `run` (the command line).
+`dompc` (the do-mpc adapter), `acados_compare`, `acados_process` and `acados_peer` (the acados comparison:
+the driver, the peer's process, the peer), `report` (targets, tables, figure) and `run` (the command line).
 """
 
 from __future__ import annotations

@@ -14,7 +14,7 @@ standard input and output, one JSON object a line:
     {"op": "quit"}
 
 Every answer has `"ok"` (and `"error"` when false). The exported problem (`export_problem` in the driver)
-carries the RK4 map `F(x, u)` as its SX algorithm (`encode_sx_function`, which the driver calls: a
+carries the RK4 map `F(x, u)` as its SX algorithm (`sx_codec.encode_sx_function`, which the driver calls: a
 list of named operations, readable by any CasADi version) and plain numbers: the weights, the goal,
 the terminal ingredients, the tightened boxes per stage, the solver tolerances.
 
@@ -42,15 +42,12 @@ import sys
 import time
 from typing import Any
 
-__all__ = [
-    "HPIPM_MODE",
-    "INTEGRATOR",
-    "QP_SOLVER",
-    "VARIANTS",
-    "decode_sx_function",
-    "encode_sx_function",
-    "main",
-]
+if __package__:  # imported as `benchmarks.solver_speed.acados_peer`
+    from benchmarks.solver_speed.sx_codec import decode_sx_function
+else:  # run as a script by the acados interpreter: its own folder is on `sys.path`
+    from sx_codec import decode_sx_function
+
+__all__ = ["HPIPM_MODE", "INTEGRATOR", "QP_SOLVER", "VARIANTS", "main"]
 
 #: The peer's variants -> acados' `nlp_solver_type`.
 VARIANTS = {"sqp": "SQP", "rti": "SQP_RTI"}
@@ -70,99 +67,6 @@ _PARTS = ("lin", "qp", "qp_solver_call")
 #: The lower bound of the terminal level `V(x_N) >= lower`: `V` is a nonnegative quadratic form, so the
 #: side is never active; a finite value keeps the interior point's slack well scaled.
 TERMINAL_LOWER = -1e3
-
-_UNARY = {
-    "OP_ASSIGN": lambda a: a,
-    "OP_NEG": lambda a: -a,
-    "OP_TWICE": lambda a: 2 * a,
-    "OP_SQ": lambda a: a * a,
-    "OP_INV": lambda a: 1 / a,
-}
-_UNARY_NAMED = ("exp", "log", "sqrt", "sin", "cos", "tan", "asin", "acos", "atan", "sinh", "cosh", "tanh")
-_BINARY = {
-    "OP_ADD": lambda a, b: a + b,
-    "OP_SUB": lambda a, b: a - b,
-    "OP_MUL": lambda a, b: a * b,
-    "OP_DIV": lambda a, b: a / b,
-    "OP_POW": lambda a, b: a**b,
-    "OP_CONSTPOW": lambda a, b: a**b,
-}
-
-
-def encode_sx_function(fun: Any) -> dict[str, Any]:
-    """The algorithm of a CasADi SX function as plain data, readable by any CasADi version.
-
-    Args:
-        fun: A `casadi.Function` of SX type with dense vector inputs and outputs.
-
-    Returns:
-        `name`, `inputs` and `outputs` (names and sizes), `work` (the work vector's size) and
-        `instructions`: one `[operation name, inputs, outputs, constant]` per instruction, the operation
-        named as CasADi's `OP_*` constant (`OP_INPUT`: inputs `[input, nonzero]`; `OP_OUTPUT`: outputs
-        `[output, nonzero]`; otherwise work indices).
-
-    Raises:
-        ValueError: If `fun` is not an SX function, has a sparse input or output, or uses an operation
-            `decode_sx_function` does not rebuild.
-    """
-    import casadi as ca
-
-    if not fun.is_a("SXFunction"):
-        raise ValueError(f"encode_sx_function needs an SX function, got {fun.class_name()} {fun.name()}")
-    sides = (("input", fun.n_in(), fun.sparsity_in), ("output", fun.n_out(), fun.sparsity_out))
-    for kind, count, sparsity in sides:
-        for i in range(count):
-            if not (sparsity(i).is_dense() and sparsity(i).is_column()):
-                shape = sparsity(i).dim()
-                raise ValueError(f"{kind} {i} of {fun.name()} must be a dense column, got {shape}")
-    names = {getattr(ca, n): n for n in dir(ca) if n.startswith("OP_")}
-    known = {"OP_INPUT", "OP_OUTPUT", "OP_CONST", *_UNARY, *_BINARY}
-    known |= {f"OP_{n.upper()}" for n in _UNARY_NAMED}
-    instructions = []
-    for k in range(fun.n_instructions()):
-        name = names[fun.instruction_id(k)]
-        if name not in known:
-            raise ValueError(
-                f"{fun.name()} uses {name}, which the acados peer cannot rebuild (known: {sorted(known)})"
-            )
-        constant = float(fun.instruction_constant(k)) if name == "OP_CONST" else None
-        instructions.append([name, list(fun.instruction_input(k)), list(fun.instruction_output(k)), constant])
-    return {
-        "name": fun.name(),
-        "inputs": [[fun.name_in(i), fun.numel_in(i)] for i in range(fun.n_in())],
-        "outputs": [[fun.name_out(i), fun.numel_out(i)] for i in range(fun.n_out())],
-        "work": int(fun.sz_w()),
-        "instructions": instructions,
-    }
-
-
-def decode_sx_function(data: dict[str, Any]) -> Any:
-    """Rebuild the SX function of `encode_sx_function` with the CasADi of this interpreter."""
-    import casadi as ca
-
-    inputs = [ca.SX.sym(name, size) for name, size in data["inputs"]]
-    outputs: list[list[Any]] = [[ca.SX(0)] * size for _, size in data["outputs"]]
-    work: list[Any] = [None] * data["work"]
-    for name, args, results, constant in data["instructions"]:
-        if name == "OP_INPUT":
-            work[results[0]] = inputs[args[0]][args[1]]
-        elif name == "OP_OUTPUT":
-            outputs[results[0]][results[1]] = work[args[0]]
-        elif name == "OP_CONST":
-            work[results[0]] = ca.SX(constant)
-        elif name in _BINARY:
-            work[results[0]] = _BINARY[name](work[args[0]], work[args[1]])
-        elif name in _UNARY:
-            work[results[0]] = _UNARY[name](work[args[0]])
-        else:
-            work[results[0]] = getattr(ca, name[3:].lower())(work[args[0]])
-    return ca.Function(
-        data["name"],
-        inputs,
-        [ca.vertcat(*column) for column in outputs],
-        [name for name, _ in data["inputs"]],
-        [name for name, _ in data["outputs"]],
-    )
 
 
 class _Peer:
@@ -460,11 +364,15 @@ class _AcadosOCP:
 
 
 def _build_key(problem: dict[str, Any], *choices: object) -> str:
-    """What a build depends on: the problem, the QP's options and this file (its code writes the OCP)."""
+    """What a build depends on: the problem, the QP's options and the code that writes the OCP.
+
+    That code is this file and the codec that rebuilds the dynamics (`sx_codec.py` beside it).
+    """
     digest = hashlib.sha256(json.dumps(problem, sort_keys=True).encode())
     digest.update(repr(choices).encode())
-    with open(__file__, "rb") as source:
-        digest.update(source.read())
+    for path in (__file__, os.path.join(os.path.dirname(os.path.abspath(__file__)), "sx_codec.py")):
+        with open(path, "rb") as source:
+            digest.update(source.read())
     return f"{digest.hexdigest()} {_package_version('comma-deps-acados')}"
 
 

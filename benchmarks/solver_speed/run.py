@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from benchmarks.checks import output_dir
-from benchmarks.solver_speed import acados_compare
+from benchmarks.solver_speed import acados_compare, acados_process
 from benchmarks.solver_speed.loop import (
     DEFAULT_CONFIGS,
     DT,
@@ -93,7 +93,7 @@ def _parser() -> argparse.ArgumentParser:
         "--acados-python",
         default=None,
         metavar="PATH",
-        help=f"the python of a venv with comma-deps-acados (or ${acados_compare.ENV_VAR}): acados' SQP and "
+        help=f"the python of a venv with comma-deps-acados (or ${acados_process.ENV_VAR}): acados' SQP and "
         "SQP_RTI on the same OCPs and closed loops as our default and fastest NMPC, interleaved; skipped "
         "without it",
     )
@@ -133,11 +133,11 @@ def main(argv: list[str] | None = None) -> dict:
     parser = _parser()
     args = parser.parse_args(argv)
     output_dir(args.out)  # before any work
-    acados_python = acados_compare.resolve_python(args.acados_python)
+    acados_python = acados_process.resolve_python(args.acados_python)
     if args.acados_dir is not None:
         output_dir(args.acados_dir, "--acados-dir")
     if acados_python is not None:
-        acados_compare.check_peer(acados_python)  # a wrong interpreter fails now, not after the cells
+        acados_process.check_peer(acados_python)  # a wrong interpreter fails now, not after the cells
     if args.acados_only:
         return _run_acados_only(args, acados_python)
     if args.qp:
@@ -236,7 +236,7 @@ def _acados(args: argparse.Namespace, python: Path | None, start: float) -> dict
     """The acados comparison (`acados_compare.compare`), or why not: no interpreter, or the peer failed."""
     if python is None:
         reason = (
-            f"skipped: no acados interpreter (--acados-python PATH or ${acados_compare.ENV_VAR}: the python "
+            f"skipped: no acados interpreter (--acados-python PATH or ${acados_process.ENV_VAR}: the python "
             "of a venv with comma-deps-acados)"
         )
         print(f"acados: {reason}", flush=True)
@@ -246,7 +246,7 @@ def _acados(args: argparse.Namespace, python: Path | None, start: float) -> dict
         return acados_compare.compare(
             python, args.robots, args.steps, args.repeats, args.seed, args.acados_dir, **_peer_options(args)
         )
-    except acados_compare.PeerError as err:
+    except acados_process.PeerError as err:
         print(f"acados: error: {err}", flush=True)
         return {"error": str(err)}
 
@@ -259,7 +259,7 @@ def _run_acados_only(args: argparse.Namespace, python: Path | None) -> dict[str,
     """`--acados-only`: the acados comparison alone; writes `acados_speed.json` and `.md`."""
     if python is None:
         raise ValueError(
-            f"--acados-only needs the acados interpreter: --acados-python PATH or ${acados_compare.ENV_VAR}"
+            f"--acados-only needs the acados interpreter: --acados-python PATH or ${acados_process.ENV_VAR}"
         )
     if args.repeats < 1:
         raise ValueError(f"--repeats must be >= 1, got {args.repeats}")

@@ -10,14 +10,14 @@ import numpy as np
 import pytest
 
 from benchmarks.cli import main as cli_main
-from benchmarks.solver_speed import acados_compare, main
-from benchmarks.solver_speed.acados_peer import decode_sx_function, encode_sx_function
+from benchmarks.solver_speed import acados_compare, acados_process, main
 from benchmarks.solver_speed.report import acados_lines, acados_rows
+from benchmarks.solver_speed.sx_codec import decode_sx_function, encode_sx_function
 from etmpc_gym.errors import GuaranteeWarning
 
 
 def test_quick_run_writes_the_two_link_sqp_cell(tmp_path, capsys, monkeypatch) -> None:
-    monkeypatch.delenv(acados_compare.ENV_VAR, raising=False)
+    monkeypatch.delenv(acados_process.ENV_VAR, raising=False)
     main(["--quick", "--out", str(tmp_path)])
     printed = capsys.readouterr().out
     # progress before each of the cell's two processes, then its result
@@ -112,7 +112,7 @@ def test_an_interpreter_without_acados_is_named_with_the_reason(tmp_path, capsys
 
 
 def test_acados_only_needs_an_interpreter(tmp_path, capsys, monkeypatch) -> None:
-    monkeypatch.delenv(acados_compare.ENV_VAR, raising=False)
+    monkeypatch.delenv(acados_process.ENV_VAR, raising=False)
     code = cli_main(["speed", "--acados-only", "--out", str(tmp_path)])
     assert code == 2
     assert "--acados-only needs the acados interpreter: --acados-python PATH or $ETMPC_ACADOS_PYTHON" in (
@@ -121,18 +121,18 @@ def test_acados_only_needs_an_interpreter(tmp_path, capsys, monkeypatch) -> None
 
 
 def test_the_option_wins_over_the_environment_variable(tmp_path) -> None:
-    environ = {acados_compare.ENV_VAR: sys.executable}
-    assert acados_compare.resolve_python(None, environ) == acados_compare.Path(sys.executable)
-    assert acados_compare.resolve_python(None, {}) is None
+    environ = {acados_process.ENV_VAR: sys.executable}
+    assert acados_process.resolve_python(None, environ) == acados_process.Path(sys.executable)
+    assert acados_process.resolve_python(None, {}) is None
     with pytest.raises(ValueError, match=r"^--acados-python .*: no such file"):
-        acados_compare.resolve_python(str(tmp_path / "nope"), environ)
+        acados_process.resolve_python(str(tmp_path / "nope"), environ)
     with pytest.raises(ValueError, match=r"^ETMPC_ACADOS_PYTHON .*: no such file"):
-        acados_compare.resolve_python(None, {acados_compare.ENV_VAR: str(tmp_path / "nope")})
+        acados_process.resolve_python(None, {acados_process.ENV_VAR: str(tmp_path / "nope")})
 
 
 def test_the_peer_answers_every_request_on_its_own_line_and_errors_as_answers(tmp_path) -> None:
     # The protocol without acados: the peer's script under this interpreter, requests that need no build.
-    script = acados_compare.PEER_SCRIPT
+    script = acados_process.PEER_SCRIPT
     requests = [
         {"op": "reset", "name": "two_link"},
         {"op": "teleport"},
