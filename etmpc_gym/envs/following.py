@@ -206,9 +206,9 @@ class PlanFollowing:
         n = self.horizon
         local = (self.dual_mode and self._in_phi) or self._plan is None or self._age >= n
         m = n if local else self._age  # from plan index m on; m = N: the hold applies h throughout
-        plan = None if local else (self._plan.u, np.asarray(self._xhat), self._gains)
-        result = self.candidate(self._x, *self.holding.candidate(plan, m, *self._local_reference()))
-        self._check = (float(result.feasible), result.cost)
+        plan = None if local else (self._plan.u, self._xhat, self._gains)
+        inputs = self.holding.candidate(plan, m, *self._local_reference())  # laid out once per plan
+        self._check = self.candidate.decide(self._x, *inputs)  # (feasible, cost): two numbers, no arrays
 
     def _local_reference(self) -> tuple[np.ndarray, np.ndarray]:
         """The local controller's reference in the candidate: the goal state and input."""

@@ -9,7 +9,8 @@ are not a fresh solve:
 - no plan at all (a failed solve with nothing left to hold): `h(x)` where it does not saturate, else the
   brake of `etmpc_gym.envs.fallback`;
 - the references and gains of the same law for the certified cost check's candidate
-  (`etmpc_gym.mpc.hold.candidate_references`): the rest of the plan, then the local controller.
+  (`etmpc_gym.mpc.hold.CandidateInputs`, laid out once per plan): the rest of the plan, then the local
+  controller.
 
 The dual-mode hold inside `Phi` is `mpc.local_control(x)`; the environment decides when it applies.
 """
@@ -21,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from etmpc_gym.envs.fallback import BrakeLaw
-from etmpc_gym.mpc.hold import HOLD_MODES, candidate_references, clipped_feedback
+from etmpc_gym.mpc.hold import HOLD_MODES, CandidateInputs, clipped_feedback
 
 __all__ = ["HoldPolicy"]
 
@@ -48,6 +49,9 @@ class HoldPolicy:
         self.brake = BrakeLaw(robot, dt)
         n, nu, nx = mpc.settings.horizon, robot.nu, robot.nx
         self._terminal_gains = np.broadcast_to(mpc.terminal.K, (n, nu, nx))
+        # `candidate`'s inputs with their key, for the plan and for the local controller (a dual-mode
+        # hold in `Phi` alternates with the plan's holds).
+        self._candidate_inputs: dict[bool, tuple[tuple, CandidateInputs]] = {}
 
     def held(
         self, x: np.ndarray, u_plan: np.ndarray, xhat: np.ndarray, gains: np.ndarray
@@ -76,8 +80,26 @@ class HoldPolicy:
         x_goal: np.ndarray,
         u_goal: np.ndarray,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """`CandidateCheck`'s references and gains from plan index `m` (`None`: the local controller).
+        """`CandidateCheck.decide`'s references and gains from plan index `m` (`None`: the local controller).
 
         `x_goal`, `u_goal`: the local controller's reference, one point or one per step (tracking).
+        The layout is built once per plan and reference (`CandidateInputs`, kept while the same arrays
+        come back: the plan's inputs, prediction and gains, and the reference); a step takes its slices.
+        The arrays are not copied: a caller that changes one in place must pass a new one instead.
+
+        Returns:
+            `U_ref`, `X_ref` and `K`, flat (views: read them, do not write into them).
         """
-        return candidate_references(plan, m, u_goal, x_goal, self._terminal_gains)
+        key = (None, None, None) if plan is None else plan
+        cached = self._candidate_inputs.get(plan is None)
+        if cached is None or not _same(cached[0], (*key, x_goal, u_goal)):
+            inputs = CandidateInputs(plan, u_goal, x_goal, self._terminal_gains)
+            # The key keeps its arrays alive, so that no other array can take their identities.
+            cached = ((*key, x_goal, u_goal), inputs)
+            self._candidate_inputs[plan is None] = cached
+        return cached[1].window(m)
+
+
+def _same(old: tuple, new: tuple) -> bool:
+    """Whether two keys hold the same objects (identity, not equality: no array is compared)."""
+    return all(a is b for a, b in zip(old, new))
