@@ -49,9 +49,10 @@ class HoldPolicy:
         self.brake = BrakeLaw(robot, dt)
         n, nu, nx = mpc.settings.horizon, robot.nu, robot.nx
         self._terminal_gains = np.broadcast_to(mpc.terminal.K, (n, nu, nx))
-        # `candidate`'s inputs with their key, for the plan and for the local controller (a dual-mode
-        # hold in `Phi` alternates with the plan's holds).
-        self._candidate_inputs: dict[bool, tuple[tuple, CandidateInputs]] = {}
+        # `candidate`'s layout, and the plan and reference it holds (the arrays themselves).
+        self._candidate_inputs = CandidateInputs(n, nu, nx)
+        self._candidate_plan: tuple = ()
+        self._candidate_reference: tuple = (None, None)
 
     def held(
         self, x: np.ndarray, u_plan: np.ndarray, xhat: np.ndarray, gains: np.ndarray
@@ -83,23 +84,26 @@ class HoldPolicy:
         """`CandidateCheck.decide`'s references and gains from plan index `m` (`None`: the local controller).
 
         `x_goal`, `u_goal`: the local controller's reference, one point or one per step (tracking).
-        The layout is built once per plan and reference (`CandidateInputs`, kept while the same arrays
-        come back: the plan's inputs, prediction and gains, and the reference); a step takes its slices.
-        The arrays are not copied: a caller that changes one in place must pass a new one instead.
+        The plan and the reference are laid out again only when other arrays come (`CandidateInputs`:
+        the plan's inputs, prediction and gains, the reference's arrays, compared by identity); a step
+        otherwise takes three slices. An array changed in place must therefore be passed as a new one.
 
         Returns:
-            `U_ref`, `X_ref` and `K`, flat (views: read them, do not write into them).
+            `U_ref`, `X_ref` and `K`, flat: views, valid until the next call (read them, do not write).
         """
-        key = (None, None, None) if plan is None else plan
-        cached = self._candidate_inputs.get(plan is None)
-        if cached is None or not _same(cached[0], (*key, x_goal, u_goal)):
-            inputs = CandidateInputs(plan, u_goal, x_goal, self._terminal_gains)
-            # The key keeps its arrays alive, so that no other array can take their identities.
-            cached = ((*key, x_goal, u_goal), inputs)
-            self._candidate_inputs[plan is None] = cached
-        return cached[1].window(m)
+        inputs = self._candidate_inputs
+        if x_goal is not self._candidate_reference[0] or u_goal is not self._candidate_reference[1]:
+            inputs.set_reference(u_goal, x_goal, self._terminal_gains)
+            self._candidate_reference = (x_goal, u_goal)
+        if plan is None:
+            return inputs.window(self.mpc.settings.horizon)
+        if not _same(self._candidate_plan, plan):
+            inputs.set_plan(plan)
+            # The key keeps the arrays alive, so that no other array can take one of their identities.
+            self._candidate_plan = tuple(plan)
+        return inputs.window(m)
 
 
 def _same(old: tuple, new: tuple) -> bool:
     """Whether two keys hold the same objects (identity, not equality: no array is compared)."""
-    return all(a is b for a, b in zip(old, new))
+    return len(old) == len(new) and all(a is b for a, b in zip(old, new))

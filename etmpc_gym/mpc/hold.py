@@ -362,65 +362,98 @@ def candidate_references(
 
 
 class CandidateInputs:
-    """`candidate_references` of one plan from every plan index, flat in `CandidateCheck.decide`'s layout.
+    """`candidate_references` laid out for `CandidateCheck.decide`, written when the plan or the goal change.
 
     The plan's references and gains change only at a solve, and the goal only with the task, while the
-    candidate is checked at every step from the next plan index: built once per plan and goal, the inputs
-    from index `m` are three slices (`window(m)`) of the plan followed by `N` steps of the local
-    controller. A moving reference (one goal per candidate step) is laid out at every `window` call
-    instead, since its part in the candidate shifts with `m`.
+    candidate is checked at every step from the next plan index. Here the plan (`set_plan`) is followed
+    by `N` steps of the local controller (`set_reference`) in one flat array per input, in the compiled
+    function's layout, so that the inputs from plan index `m` are three slices of them (`window(m)`); from
+    `m = N` on they are the local controller's alone. A moving reference (one goal per candidate step)
+    is written into the window at every call instead, since its part in the candidate shifts with `m`.
 
     Args:
-        plan: The plan's inputs `(N, nu)`, nominal states `(N + 1, nx)` and hold gains `(N, nu, nx)`;
-            `None` when the local controller acts throughout.
-        u_goal: The goal's input `(nu,)`, or one per candidate step `(N, nu)`.
-        x_goal: The goal state `(nx,)`, or one per candidate step `(N, nx)`.
-        terminal_gains: The local controller's gain repeated `N` times, `(N, nu, nx)`.
+        horizon: `N`.
+        nu: Inputs.
+        nx: States.
     """
 
-    def __init__(
-        self,
-        plan: tuple[np.ndarray, np.ndarray, np.ndarray] | None,
-        u_goal: np.ndarray,
-        x_goal: np.ndarray,
-        terminal_gains: np.ndarray,
-    ) -> None:
-        n, nu, nx = terminal_gains.shape
-        self.horizon, self.nu, self.nx = n, nu, nx
-        self.moving = np.ndim(u_goal) == 2 or np.ndim(x_goal) == 2
-        # What `decide` reads: the rows of `U_ref` and `X_ref` and the transposed gains `K_l'`, flat.
-        u_tail = np.broadcast_to(u_goal, (n, nu))
-        x_tail = np.broadcast_to(x_goal, (n, nx))
-        k_tail = np.asarray(terminal_gains).transpose(0, 2, 1)
-        if plan is None:
-            self._plan = None
-            self._local = (u_tail.ravel(), x_tail.ravel(), k_tail.ravel())
-            return
-        u_plan, x_plan, gains = plan
-        self._plan = (np.asarray(u_plan), np.asarray(x_plan)[:n], np.asarray(gains).transpose(0, 2, 1))
-        if self.moving:  # the tails follow the window: laid out per call
-            self._tails = (u_tail, x_tail, k_tail)
-            return
-        self._padded = tuple(
-            np.concatenate((head, tail)).ravel() for head, tail in zip(self._plan, (u_tail, x_tail, k_tail))
+    def __init__(self, horizon: int, nu: int, nx: int) -> None:
+        n = self.horizon = int(horizon)
+        self.nu, self.nx = nu, nx
+        # The plan's rows 0..N-1, then the local controller's N rows: U_ref, X_ref and the gains K_l'.
+        self._flat = (np.zeros(2 * n * nu), np.zeros(2 * n * nx), np.zeros(2 * n * nx * nu))
+        self._rows = (
+            self._flat[0].reshape(2 * n, nu),
+            self._flat[1].reshape(2 * n, nx),
+            self._flat[2].reshape(2 * n, nx, nu),
         )
+        self._moving: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._window = tuple(np.zeros(n * size) for size in (nu, nx, nx * nu))
+        self._window_rows = (
+            self._window[0].reshape(n, nu),
+            self._window[1].reshape(n, nx),
+            self._window[2].reshape(n, nx, nu),
+        )
+
+    def set_plan(self, plan: tuple[np.ndarray, np.ndarray, np.ndarray]) -> None:
+        """Lay out a plan: inputs `(N, nu)`, states `(N + 1, nx)` (the last unused), gains `(N, nu, nx)`.
+
+        Raises:
+            ValueError: If a part of the plan does not have its shape.
+        """
+        n, nu, nx = self.horizon, self.nu, self.nx
+        u_plan, x_plan, gains = (np.asarray(part) for part in plan)
+        shapes_ok = u_plan.shape == (n, nu) and gains.shape == (n, nu, nx)
+        if not shapes_ok or x_plan.ndim != 2 or x_plan.shape[0] < n or x_plan.shape[1] != nx:
+            raise ValueError(
+                f"the plan must be inputs ({n}, {nu}), states ({n + 1}, {nx}) and gains ({n}, {nu}, {nx}), "
+                f"got {u_plan.shape}, {x_plan.shape}, {gains.shape}"
+            )
+        U, X, K = self._rows
+        U[:n] = u_plan
+        X[:n] = x_plan[:n]
+        K[:n] = gains.transpose(0, 2, 1)
+
+    def set_reference(self, u_goal: np.ndarray, x_goal: np.ndarray, terminal_gains: np.ndarray) -> None:
+        """The local controller's reference `(nu,)`, `(nx,)`, or one per candidate step, and its gains.
+
+        Args:
+            u_goal: The goal's input `(nu,)`, or one per candidate step `(N, nu)`.
+            x_goal: The goal state `(nx,)`, or one per candidate step `(N, nx)`.
+            terminal_gains: The local controller's gain repeated `N` times, `(N, nu, nx)`.
+        """
+        n = self.horizon
+        U, X, K = self._rows
+        K[n:] = np.asarray(terminal_gains).transpose(0, 2, 1)
+        if np.ndim(u_goal) == 2 or np.ndim(x_goal) == 2:
+            self._moving = (
+                np.broadcast_to(u_goal, (n, self.nu)),
+                np.broadcast_to(x_goal, (n, self.nx)),
+                K[n:],
+            )
+        else:
+            self._moving = None
+            U[n:] = u_goal
+            X[n:] = x_goal
 
     def window(self, m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """`U_ref`, `X_ref`, `K` of the candidate from plan index `m`, flat (`CandidateCheck.decide`).
 
-        The arrays may be views of this object's own: read them, do not write into them.
+        They are views of this object's arrays, valid until the next `set_plan`, `set_reference` or
+        `window`: read them, do not keep or write into them.
+
+        Raises:
+            ValueError: If `m < 0`.
         """
-        if self._plan is None:
-            return self._local
         n = self.horizon
         if m < 0:
             raise ValueError(f"the plan index m must be >= 0, got {m}")
         m = min(m, n)  # from N on the local controller acts throughout
-        if self.moving:
-            return tuple(
-                np.concatenate((head[m:], tail[n - m :])).ravel()
-                for head, tail in zip(self._plan, self._tails)
-            )
+        if self._moving is not None:
+            for rows, plan_rows, goal_rows in zip(self._window_rows, self._rows, self._moving):
+                rows[: n - m] = plan_rows[m:n]
+                rows[n - m :] = goal_rows[n - m :]
+            return self._window
         nu, nx = self.nu, self.nx
-        U, X, K = self._padded
+        U, X, K = self._flat
         return U[m * nu : (m + n) * nu], X[m * nx : (m + n) * nx], K[m * nx * nu : (m + n) * nx * nu]
