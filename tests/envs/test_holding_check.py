@@ -31,7 +31,7 @@ def _reference_update_check(env) -> None:
     m = n if local else env._age
     plan = None if local else (env._plan.u, np.asarray(env._xhat), env._gains)
     x_goal, u_goal = env._local_reference()
-    gains = np.broadcast_to(mpc.terminal.K, (n, mpc.robot.nu, mpc.robot.nx))
+    gains = env.holding._terminal_gains  # the local controller's gain the hold law was built with
     result = env.candidate(env._x, *candidate_references(plan, m, u_goal, x_goal, gains))
     states = result.states.copy()
     lower, upper = mpc.state_bounds()
@@ -41,9 +41,13 @@ def _reference_update_check(env) -> None:
         and np.all(inner >= lower[1:] - 1e-9)
         and np.all(inner <= upper[1:] + 1e-9)
     )
-    if feasible and math.isfinite(mpc.terminal.alpha_v):
-        d = states[-1] - mpc.cost.x_goal
-        feasible = float(d @ mpc.terminal.P @ d) <= mpc.terminal.alpha_v * (1 + 1e-9)
+    if mpc.settings.parametric:  # the task and the level as the solver has them
+        P, centre, level = mpc.terminal.P, mpc.parameter_goal, mpc.terminal_level
+    else:
+        P, centre, level = mpc.terminal.P, mpc.cost.x_goal, mpc.terminal.alpha_v
+    if feasible and math.isfinite(level):
+        d = states[-1] - centre
+        feasible = float(d @ P @ d) <= level * (1 + 1e-9)
     env._check = (float(feasible), result.cost)
 
 
@@ -103,6 +107,27 @@ def test_the_check_decides_as_before(dual_mode, hold, bound) -> None:
         assert feasible == {0.0, 1.0}  # the disturbance makes some candidates infeasible
     for k, (a, b) in enumerate(zip(now, before)):
         _assert_close(a[1:], b[1:], f"step {k}")
+
+
+@pytest.mark.parametrize("task", ["reach", "track"])
+def test_the_check_on_a_moving_goal_decides_as_before(task: str) -> None:
+    """Goal switches (a parametric NMPC: the task and level at runtime) and a reference per step."""
+    from etmpc_gym.envs.reach import ReachTriggerEnv
+
+    kwargs = {"goal_period": 0.5} if task == "reach" else {}
+    env = ReachTriggerEnv("two_link", task=task, cost_check=True, report_timing=False, **kwargs)
+    records = []
+    for reference in (False, True):
+        if reference:
+            env._update_check = lambda: _reference_update_check(env)
+        obs, info = env.reset(seed=2)
+        record = [(obs, info)]
+        for k in range(24):
+            record.append(env.step(1 if k % 4 == 0 else 0))
+        records.append(record)
+    assert any(r[4].get("goal_switched") for r in records[0][1:]) or task == "track"
+    for k, (a, b) in enumerate(zip(*records)):
+        _assert_close(a, b, f"step {k}")
 
 
 def test_the_layout_is_kept_while_the_plan_is(monkeypatch) -> None:
