@@ -20,7 +20,9 @@ environments' feedback hold, `RobustNMPC.local_control`); `CandidateCheck` write
 `CandidateCheck` simulates the candidate of the proofs from the measured state with the nominal model (the
 rest of the plan under the hold law, then `h` up to `N` steps) in one compiled CasADi call and says whether
 it is feasible for the OCP (tightened state sets, `V(x_N) <= alpha_v`; inputs are in `U` by the clipping)
-and what it costs, `Jbar`. This is the certificate behind `EventTriggeredMPC(rule="cost")`.
+and what it costs, `Jbar`. This is the certificate behind `EventTriggeredMPC(rule="cost")`. The verdict
+is an output of the compiled function too, so that a check costs the call and a few numbers in and out;
+`CandidateInputs` lays out a plan's references and gains once, for the checks from each of its indices.
 """
 
 from __future__ import annotations
