@@ -48,11 +48,10 @@ class HoldPolicy:
         self.feedback = mode == "feedback" or mpc.ancillary is not None
         self.brake = BrakeLaw(robot, dt)
         n, nu, nx = mpc.settings.horizon, robot.nu, robot.nx
-        self._terminal_gains = np.broadcast_to(mpc.terminal.K, (n, nu, nx))
-        # `candidate`'s layout, and the plan and reference it holds (the arrays themselves).
+        # `candidate`'s layout, and the plan and the reference (goal, input, gain) it holds: the arrays.
         self._candidate_inputs = CandidateInputs(n, nu, nx)
         self._candidate_plan: tuple = ()
-        self._candidate_reference: tuple = (None, None)
+        self._candidate_reference: tuple = (None, None, None)
 
     def held(
         self, x: np.ndarray, u_plan: np.ndarray, xhat: np.ndarray, gains: np.ndarray
@@ -83,18 +82,23 @@ class HoldPolicy:
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """`CandidateCheck.decide`'s references and gains from plan index `m` (`None`: the local controller).
 
-        `x_goal`, `u_goal`: the local controller's reference, one point or one per step (tracking).
-        The plan and the reference are laid out again only when other arrays come (`CandidateInputs`:
-        the plan's inputs, prediction and gains, the reference's arrays, compared by identity); a step
-        otherwise takes three slices. An array changed in place must therefore be passed as a new one.
+        `x_goal`, `u_goal`: the local controller's reference, one point or one per step (tracking); its
+        gain is that of the NMPC's terminal ingredients now (`mpc.terminal.K`). The plan and the
+        reference are laid out again only when other arrays come (`CandidateInputs`: the plan's inputs,
+        prediction and gains, the reference's arrays, compared by identity); a step otherwise takes three
+        slices. An array changed in place must therefore be passed as a new one.
 
         Returns:
             `U_ref`, `X_ref` and `K`, flat: views, valid until the next call (read them, do not write).
         """
         inputs = self._candidate_inputs
-        if x_goal is not self._candidate_reference[0] or u_goal is not self._candidate_reference[1]:
-            inputs.set_reference(u_goal, x_goal, self._terminal_gains)
-            self._candidate_reference = (x_goal, u_goal)
+        # The local controller of the NMPC's terminal ingredients as they are now: a parametric NMPC
+        # has those of the current goal or reference point (`set_goal`, `set_reference`).
+        gain = self.mpc.terminal.K
+        if not _same(self._candidate_reference, (x_goal, u_goal, gain)):
+            n, nu, nx = inputs.horizon, inputs.nu, inputs.nx
+            inputs.set_reference(u_goal, x_goal, np.broadcast_to(gain, (n, nu, nx)))
+            self._candidate_reference = (x_goal, u_goal, gain)
         if plan is None:
             return inputs.window(self.mpc.settings.horizon)
         if not _same(self._candidate_plan, plan):

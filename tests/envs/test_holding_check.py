@@ -31,7 +31,7 @@ def _reference_update_check(env) -> None:
     m = n if local else env._age
     plan = None if local else (env._plan.u, np.asarray(env._xhat), env._gains)
     x_goal, u_goal = env._local_reference()
-    gains = env.holding._terminal_gains  # the local controller's gain the hold law was built with
+    gains = np.broadcast_to(mpc.terminal.K, (n, mpc.robot.nu, mpc.robot.nx))
     result = env.candidate(env._x, *candidate_references(plan, m, u_goal, x_goal, gains))
     states = result.states.copy()
     lower, upper = mpc.state_bounds()
@@ -160,3 +160,21 @@ def test_the_layout_is_kept_while_the_plan_is(monkeypatch) -> None:
     local = policy.candidate(None, 0, *goal)  # the local controller: no plan to lay out
     np.testing.assert_array_equal(local[0], np.tile(goal[1], n))
     assert len(calls) == 2
+
+
+def test_the_local_controller_of_the_candidate_is_the_current_goals() -> None:
+    """A parametric NMPC moved to another goal: the candidate's `h` has that goal's gain."""
+    from etmpc_gym.mpc import RobustNMPC
+    from etmpc_gym.robots import load_robot
+
+    robot = load_robot("two_link")
+    mpc = RobustNMPC(robot, MPCSettings(horizon=5, parametric=True))
+    policy = HoldPolicy(mpc, robot, 0.05, "feedback")
+    before = mpc.terminal.K
+    first = policy.candidate(None, 5, mpc.cost.x_goal, mpc.cost.u_goal)[2]
+    np.testing.assert_array_equal(first, np.tile(before.T.ravel(), 5))
+    terminal = mpc.set_goal([0.4, -0.3, 0.0, 0.0])
+    assert not np.allclose(terminal.K, before)
+    _, X, K = policy.candidate(None, 5, mpc.cost.x_goal, mpc.cost.u_goal)
+    np.testing.assert_array_equal(K, np.tile(terminal.K.T.ravel(), 5))
+    np.testing.assert_array_equal(X, np.tile([0.4, -0.3, 0.0, 0.0], 5))
