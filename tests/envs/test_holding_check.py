@@ -111,7 +111,11 @@ def test_the_check_decides_as_before(dual_mode, hold, bound) -> None:
 
 @pytest.mark.parametrize("task", ["reach", "track"])
 def test_the_check_on_a_moving_goal_decides_as_before(task: str) -> None:
-    """Goal switches (a parametric NMPC: the task and level at runtime) and a reference per step."""
+    """Goal switches (a parametric NMPC: the task and level at runtime) and a reference per step.
+
+    The reference takes the local controller's gain from the NMPC's terminal ingredients as they are at
+    the step (`HoldPolicy.candidate`), as the dual-mode hold does.
+    """
     from etmpc_gym.envs.reach import ReachTriggerEnv
 
     kwargs = {"goal_period": 0.5} if task == "reach" else {}
