@@ -9,7 +9,8 @@ are not a fresh solve:
 - no plan at all (a failed solve with nothing left to hold): `h(x)` where it does not saturate, else the
   brake of `etmpc_gym.envs.fallback`;
 - the references and gains of the same law for the certified cost check's candidate
-  (`etmpc_gym.mpc.hold.candidate_references`): the rest of the plan, then the local controller.
+  (`etmpc_gym.mpc.hold.CandidateInputs`, laid out once per plan): the rest of the plan, then the local
+  controller.
 
 The dual-mode hold inside `Phi` is `mpc.local_control(x)`; the environment decides when it applies.
 """
@@ -21,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from etmpc_gym.envs.fallback import BrakeLaw
-from etmpc_gym.mpc.hold import HOLD_MODES, candidate_references, clipped_feedback
+from etmpc_gym.mpc.hold import HOLD_MODES, CandidateInputs, clipped_feedback
 
 __all__ = ["HoldPolicy"]
 
@@ -47,7 +48,10 @@ class HoldPolicy:
         self.feedback = mode == "feedback" or mpc.ancillary is not None
         self.brake = BrakeLaw(robot, dt)
         n, nu, nx = mpc.settings.horizon, robot.nu, robot.nx
-        self._terminal_gains = np.broadcast_to(mpc.terminal.K, (n, nu, nx))
+        # `candidate`'s layout, and the plan and the reference (goal, input, gain) it holds: the arrays.
+        self._candidate_inputs = CandidateInputs(n, nu, nx)
+        self._candidate_plan: tuple = ()
+        self._candidate_reference: tuple = (None, None, None)
 
     def held(
         self, x: np.ndarray, u_plan: np.ndarray, xhat: np.ndarray, gains: np.ndarray
@@ -76,8 +80,34 @@ class HoldPolicy:
         x_goal: np.ndarray,
         u_goal: np.ndarray,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """`CandidateCheck`'s references and gains from plan index `m` (`None`: the local controller).
+        """`CandidateCheck.decide`'s references and gains from plan index `m` (`None`: the local controller).
 
-        `x_goal`, `u_goal`: the local controller's reference, one point or one per step (tracking).
+        `x_goal`, `u_goal`: the local controller's reference, one point or one per step (tracking); its
+        gain is that of the NMPC's terminal ingredients now (`mpc.terminal.K`). The plan and the
+        reference are laid out again only when other arrays come (`CandidateInputs`: the plan's inputs,
+        prediction and gains, the reference's arrays, compared by identity); a step otherwise takes three
+        slices. An array changed in place must therefore be passed as a new one.
+
+        Returns:
+            `U_ref`, `X_ref` and `K`, flat: views, valid until the next call (read them, do not write).
         """
-        return candidate_references(plan, m, u_goal, x_goal, self._terminal_gains)
+        inputs = self._candidate_inputs
+        # The local controller of the NMPC's terminal ingredients as they are now: a parametric NMPC
+        # has those of the current goal or reference point (`set_goal`, `set_reference`).
+        gain = self.mpc.terminal.K
+        if not _same(self._candidate_reference, (x_goal, u_goal, gain)):
+            n, nu, nx = inputs.horizon, inputs.nu, inputs.nx
+            inputs.set_reference(u_goal, x_goal, np.broadcast_to(gain, (n, nu, nx)))
+            self._candidate_reference = (x_goal, u_goal, gain)
+        if plan is None:
+            return inputs.window(self.mpc.settings.horizon)
+        if not _same(self._candidate_plan, plan):
+            inputs.set_plan(plan)
+            # The key keeps the arrays alive, so that no other array can take one of their identities.
+            self._candidate_plan = tuple(plan)
+        return inputs.window(m)
+
+
+def _same(old: tuple, new: tuple) -> bool:
+    """Whether two keys hold the same objects (identity, not equality: no array is compared)."""
+    return len(old) == len(new) and all(a is b for a, b in zip(old, new))
