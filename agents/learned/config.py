@@ -22,6 +22,7 @@ __all__ = [
     "DEFAULT_N_ENVS",
     "DEFAULT_ROLLOUT",
     "ON_POLICY",
+    "TRAINING_INFO_KEYS",
     "TrainConfig",
     "TrainResult",
 ]
@@ -41,6 +42,11 @@ DEFAULT_EVAL_ENVS = 4
 #: Environment steps per on-policy rollout, over all environments: `n_steps` is this over `n_envs` unless
 #: `algo_kwargs` sets it, so that an update sees the same amount of experience whatever `n_envs` is.
 DEFAULT_ROLLOUT: dict[str, int] = {"ppo": 1024, "a2c": 32}
+#: The keys of the environments' step infos that `train` reads (`TrainConfig.info_keys`): SB3's episode
+#: statistics (`Monitor`'s `episode`, `is_success` if an environment reports it) and the training's own
+#: episode log (`n_solves`, `reward_cost`). The VecEnv's `terminal_observation` and `TimeLimit.truncated`
+#: (the bootstrap of truncated episodes, `VecNormalize`) always come along.
+TRAINING_INFO_KEYS = ("episode", "is_success", "n_solves", "reward_cost")
 #: Defaults per algorithm (overridden key by key by `TrainConfig.algo_kwargs`; the on-policy `n_steps`
 #: comes from `DEFAULT_ROLLOUT`).
 DEFAULT_ALGO_KWARGS: dict[str, dict[str, Any]] = {
@@ -97,6 +103,14 @@ class TrainConfig:
         tensorboard: Write TensorBoard logs under `tb/`.
         vec_env: `"auto"` (worker processes iff `n_envs > 1`), `"subproc"` (worker processes) or
             `"dummy"` (all environments in the training process).
+        in_process: With worker processes, the training process steps the first share of the environments
+            itself while the workers step theirs (one worker process fewer, one message per step fewer). It
+            does not change the trained model.
+        info_keys: The keys of the environments' step infos sent to the training process (`None`: all):
+            by default those that SB3 and the training read (`TRAINING_INFO_KEYS`), since pickling the
+            whole info of a trigger environment at every step costs more than a hold step. Fewer keys than
+            these lose the episode statistics (and fail with `reward_cost` or `episode` missing); it does
+            not change the trained model.
         device: Torch device.
         torch_threads: Torch's intra-op threads in the training process (`None`: torch's default). One is
             fastest for these small networks, and avoids OpenMP threads spinning against the
@@ -125,6 +139,8 @@ class TrainConfig:
     progress_bar: bool = False
     tensorboard: bool = True
     vec_env: str = "auto"
+    in_process: bool = True
+    info_keys: tuple[str, ...] | None = TRAINING_INFO_KEYS
     device: str = "cpu"
     torch_threads: int | None = 1
     verbose: int = 0
@@ -163,6 +179,12 @@ class TrainConfig:
             )
         if self.vec_env not in ("auto", "subproc", "dummy"):
             raise ValueError(f"vec_env must be 'auto', 'subproc' or 'dummy', got {self.vec_env!r}")
+        if self.info_keys is not None:
+            if not (
+                isinstance(self.info_keys, tuple | list) and all(isinstance(k, str) for k in self.info_keys)
+            ):
+                raise ValueError(f"info_keys must be None or a tuple of strings, got {self.info_keys!r}")
+            object.__setattr__(self, "info_keys", tuple(self.info_keys))
         if self.torch_threads is not None and not (
             isinstance(self.torch_threads, int | np.integer) and self.torch_threads >= 1
         ):

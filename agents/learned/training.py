@@ -9,12 +9,13 @@ where the time went (`agents.learned.timing`).
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import math
 import time
 import warnings
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Collection, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -73,7 +74,14 @@ def make_env_factory(
 
 
 def make_vec_env(
-    factory: Callable[[], gym.Env], n_envs: int, vec_env: str = "auto", n_workers: int | None = None
+    factory: Callable[[], gym.Env],
+    n_envs: int,
+    vec_env: str = "auto",
+    n_workers: int | None = None,
+    *,
+    in_process: bool = False,
+    info_keys: Collection[str] | None = None,
+    spaces: tuple[gym.Space, gym.Space] | None = None,
 ) -> VecEnv:
     """`n_envs` copies of `factory`.
 
@@ -81,7 +89,11 @@ def make_vec_env(
         factory: A picklable factory of one environment (`make_env_factory`).
         n_envs: Environments (>= 1).
         vec_env: `"auto"` (worker processes iff `n_envs > 1`), `"subproc"` or `"dummy"`.
-        n_workers: Worker processes of a `WorkerVecEnv` (`None`: one per CPU, at most `n_envs`).
+        n_workers: Shares of a `WorkerVecEnv` stepped side by side (`None`: one per CPU, at most `n_envs`).
+        in_process: A `WorkerVecEnv` steps its first share in this process (`WorkerVecEnv`).
+        info_keys: The step infos' keys that a `WorkerVecEnv` forwards (`None`: all).
+        spaces: The environments' observation and action spaces, if known: a `WorkerVecEnv` then does
+            not wait for its workers to build their environments.
 
     Returns:
         A `WorkerVecEnv` or a `DummyVecEnv`.
@@ -91,7 +103,14 @@ def make_vec_env(
     if vec_env == "subproc" or (vec_env == "auto" and n_envs > 1):
         # The workers unpickle the factory, which imports this module (torch, SB3, etmpc_gym): imported
         # once by the forkserver, not by every worker.
-        return WorkerVecEnv([factory] * n_envs, n_workers, preload=(__name__,))
+        return WorkerVecEnv(
+            [factory] * n_envs,
+            n_workers,
+            preload=(__name__,),
+            in_process=in_process,
+            info_keys=info_keys,
+            spaces=spaces,
+        )
     return DummyVecEnv([factory] * n_envs)
 
 
@@ -147,6 +166,22 @@ class _EpisodeStats(BaseCallback):
         return True
 
 
+@contextlib.contextmanager
+def _unchecked_distributions() -> Iterator[None]:
+    """Skip the argument checks of `torch.distributions` (restored afterwards).
+
+    The policy builds a distribution at every forward pass and every minibatch, and the checks (that the
+    logits are real, that the actions are in the support) are a tenth of the policy's time; they change
+    no number, and a NaN logit still fails, in the sampling.
+    """
+    previous = torch.distributions.Distribution._validate_args
+    torch.distributions.Distribution.set_default_validate_args(False)
+    try:
+        yield
+    finally:
+        torch.distributions.Distribution.set_default_validate_args(previous)
+
+
 def train(config: TrainConfig, out: str | Path) -> TrainResult:
     """Train a trigger policy and save it (see the module docstring for the layout of `out`).
 
@@ -165,14 +200,27 @@ def train(config: TrainConfig, out: str | Path) -> TrainResult:
     factory = make_env_factory(config.env_id, config.env_kwargs, config.features, config.max_episode_steps)
     probe = factory()
     metadata = model_metadata(config, probe.unwrapped, probe.observation_space.shape)
+    # known spaces: the workers build their environments while this process goes on with the setup
+    options = {
+        "in_process": config.in_process,
+        "info_keys": config.info_keys,
+        "spaces": (probe.observation_space, probe.action_space),
+    }
     probe.close()
     (out / METADATA).write_text(json.dumps(metadata, indent=2))  # that of the checkpoints
     # The step timer sits under VecNormalize, in the evaluation environment too: SB3 syncs the
     # normalisation by walking both wrapper chains side by side.
-    steps = StepTimer(make_vec_env(factory, config.n_envs, config.vec_env, config.n_workers))
+    steps = StepTimer(make_vec_env(factory, config.n_envs, config.vec_env, config.n_workers, **options))
     venv: VecEnv = steps
     eval_env: VecEnv | None = None
     try:
+        if config.eval_freq > 0:  # before the model, so that its workers build while the model is set up
+            # one evaluation environment stays in this process, as it always did
+            eval_vec = "dummy" if config.n_eval_envs == 1 else config.vec_env
+            eval_workers = None if config.n_workers is None else min(config.n_workers, config.n_eval_envs)
+            eval_env = StepTimer(make_vec_env(factory, config.n_eval_envs, eval_vec, eval_workers, **options))
+            if config.normalize:
+                eval_env = VecNormalize(eval_env, training=False, norm_obs=True, norm_reward=False)
         venv.seed(config.seed)
         on_policy = config.algo in ON_POLICY
         if config.normalize:
@@ -192,13 +240,7 @@ def train(config: TrainConfig, out: str | Path) -> TrainResult:
         callbacks: list[BaseCallback] = [phases, _EpisodeStats()]
         evaluation: _HeldOutEval | None = None
         best_dir = out / "best"
-        if config.eval_freq > 0:
-            # one evaluation environment stays in this process, as it always did
-            eval_vec = "dummy" if config.n_eval_envs == 1 else config.vec_env
-            eval_workers = None if config.n_workers is None else min(config.n_workers, config.n_eval_envs)
-            eval_env = StepTimer(make_vec_env(factory, config.n_eval_envs, eval_vec, eval_workers))
-            if config.normalize:
-                eval_env = VecNormalize(eval_env, training=False, norm_obs=True, norm_reward=False)
+        if eval_env is not None:
             evaluation = _HeldOutEval(
                 eval_env,
                 eval_seed=config.eval_seed,
@@ -221,12 +263,13 @@ def train(config: TrainConfig, out: str | Path) -> TrainResult:
                 )
             )
         start = time.perf_counter()
-        model.learn(
-            config.total_timesteps,
-            callback=CallbackList(callbacks),
-            progress_bar=config.progress_bar,
-            tb_log_name=config.algo,
-        )
+        with _unchecked_distributions():
+            model.learn(
+                config.total_timesteps,
+                callback=CallbackList(callbacks),
+                progress_bar=config.progress_bar,
+                tb_log_name=config.algo,
+            )
         end = time.perf_counter()
         wall_time = end - start
         timing = _timing(began, end, steps, phases, evaluation)

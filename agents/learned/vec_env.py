@@ -6,6 +6,12 @@ environments as there are processes. Here `n_envs` environments are split over `
 and one message per worker carries its whole share. The results are those of `SubprocVecEnv` with the same
 environments, for any number of workers: each environment keeps its rank (its seed is `seed + rank`), is
 reset the same way, and the rewards are stacked the same way.
+
+Two options send less through the pipes. With `in_process=True` this process steps the first share itself
+while the workers step theirs (on two cores: one worker process instead of two, one message per step
+instead of two, and one wake-up of a sleeping process instead of two). With `info_keys` only the named keys
+of the step infos are pickled: a trigger environment's info has some thirty keys, numpy arrays among them,
+which cost more to pickle and unpickle than a hold step costs to compute.
 """
 
 from __future__ import annotations
@@ -13,7 +19,7 @@ from __future__ import annotations
 import itertools
 import multiprocessing as mp
 import os
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Collection, Sequence
 from typing import Any
 
 import gymnasium as gym
@@ -47,9 +53,16 @@ def split_ranks(n_envs: int, n_workers: int) -> list[range]:
     return [range(int(a), int(b)) for a, b in itertools.pairwise(bounds)]
 
 
-def _step(env: gym.Env, action: Any) -> tuple[Any, Any, bool, dict[str, Any], dict[str, Any]]:
-    """One step of one environment, in SB3's VecEnv convention (as `SubprocVecEnv`'s worker does it)."""
+def _step(
+    env: gym.Env, action: Any, info_keys: frozenset[str] | None = None
+) -> tuple[Any, Any, bool, dict[str, Any], dict[str, Any]]:
+    """One step of one environment, in SB3's VecEnv convention (as `SubprocVecEnv`'s worker does it).
+
+    With `info_keys`, the step's info keeps only those of its keys (and the two that the VecEnv adds).
+    """
     observation, reward, terminated, truncated, info = env.step(action)
+    if info_keys is not None:
+        info = {key: value for key, value in info.items() if key in info_keys}
     done = terminated or truncated
     info["TimeLimit.truncated"] = truncated and not terminated
     reset_info: dict[str, Any] = {}
@@ -59,50 +72,32 @@ def _step(env: gym.Env, action: Any) -> tuple[Any, Any, bool, dict[str, Any], di
     return observation, reward, done, info, reset_info
 
 
-def _worker(remote: Any, parent_remote: Any, factories: CloudpickleWrapper) -> None:
-    """Serve the commands of `WorkerVecEnv` for this worker's environments until `close`."""
+def _serve(envs: list[gym.Env], cmd: str, data: Any, info_keys: frozenset[str] | None) -> list[Any]:
+    """The answer of a share of environments to one command of `WorkerVecEnv` (all but `close`)."""
+    if cmd == "step":
+        return [_step(env, action, info_keys) for env, action in zip(envs, data, strict=True)]
+    if cmd == "reset":
+        return [
+            env.reset(seed=seed, **({"options": options} if options else {}))
+            for env, (seed, options) in zip(envs, data, strict=True)
+        ]
+    if cmd == "render":
+        return [env.render() for env in envs]
+    if cmd not in _QUERIES:
+        raise NotImplementedError(f"{cmd!r} is not a command of the WorkerVecEnv worker")
+    locals_, payload = data
+    return [_QUERIES[cmd](envs[i], payload) for i in locals_]
+
+
+def _env_method(env: gym.Env, call: tuple[str, tuple[Any, ...], dict[str, Any]]) -> Any:
+    name, args, kwargs = call
+    return env.get_wrapper_attr(name)(*args, **kwargs)
+
+
+def _is_wrapped(env: gym.Env, wrapper: type[gym.Wrapper]) -> bool:
     from stable_baselines3.common.env_util import is_wrapped
 
-    parent_remote.close()
-    envs = [_patch_env(factory()) for factory in factories.var]
-    while True:
-        try:
-            cmd, data = remote.recv()
-        except (EOFError, KeyboardInterrupt):
-            break
-        if cmd == "step":
-            remote.send([_step(env, action) for env, action in zip(envs, data, strict=True)])
-        elif cmd == "reset":
-            remote.send(
-                [
-                    env.reset(seed=seed, **({"options": options} if options else {}))
-                    for env, (seed, options) in zip(envs, data, strict=True)
-                ]
-            )
-        elif cmd == "get_attr":
-            locals_, name = data
-            remote.send([envs[i].get_wrapper_attr(name) for i in locals_])
-        elif cmd == "has_attr":
-            locals_, name = data
-            remote.send([_has_attr(envs[i], name) for i in locals_])
-        elif cmd == "set_attr":
-            locals_, (name, value) = data
-            remote.send([setattr(envs[i], name, value) for i in locals_])
-        elif cmd == "env_method":
-            locals_, (name, args, kwargs) = data
-            remote.send([envs[i].get_wrapper_attr(name)(*args, **kwargs) for i in locals_])
-        elif cmd == "is_wrapped":
-            locals_, wrapper = data
-            remote.send([is_wrapped(envs[i], wrapper) for i in locals_])
-        elif cmd == "render":
-            remote.send([env.render() for env in envs])
-        elif cmd == "close":
-            for env in envs:
-                env.close()
-            remote.close()
-            break
-        else:
-            raise NotImplementedError(f"{cmd!r} is not a command of the WorkerVecEnv worker")
+    return is_wrapped(env, wrapper)
 
 
 def _has_attr(env: gym.Env, name: str) -> bool:
@@ -113,18 +108,87 @@ def _has_attr(env: gym.Env, name: str) -> bool:
     return True
 
 
+#: The commands that ask some environments of a share (by local index) one thing each.
+_QUERIES: dict[str, Callable[[gym.Env, Any], Any]] = {
+    "get_attr": lambda env, name: env.get_wrapper_attr(name),
+    "has_attr": _has_attr,
+    "set_attr": lambda env, item: setattr(env, *item),
+    "env_method": _env_method,
+    "is_wrapped": _is_wrapped,
+}
+
+
+def _worker(
+    remote: Any, parent_remote: Any, factories: CloudpickleWrapper, info_keys: frozenset[str] | None
+) -> None:
+    """Serve the commands of `WorkerVecEnv` for this worker's environments until `close`."""
+    parent_remote.close()
+    envs = [_patch_env(factory()) for factory in factories.var]
+    while True:
+        try:
+            cmd, data = remote.recv()
+        except (EOFError, KeyboardInterrupt):
+            break
+        if cmd == "close":
+            for env in envs:
+                env.close()
+            remote.close()
+            break
+        remote.send(_serve(envs, cmd, data, info_keys))
+
+
+class _LocalShare:
+    """A share of environments stepped by the process that owns the `WorkerVecEnv`, behind a worker's pipe.
+
+    `send` only notes the command; `recv` runs it. `WorkerVecEnv` sends every share its command before it
+    receives the first answer, so this share runs while the worker processes run theirs.
+    """
+
+    def __init__(self, factories: Sequence[Callable[[], gym.Env]], info_keys: frozenset[str] | None) -> None:
+        self.envs = [_patch_env(factory()) for factory in factories]
+        self.info_keys = info_keys
+        self._pending: tuple[str, Any] | None = None
+
+    def send(self, message: tuple[str, Any]) -> None:
+        cmd, _ = message
+        if cmd == "close":
+            for env in self.envs:
+                env.close()
+            return
+        self._pending = message
+
+    def recv(self) -> list[Any]:
+        if self._pending is None:
+            raise RuntimeError("the local share of a WorkerVecEnv was asked for an answer before a command")
+        (cmd, data), self._pending = self._pending, None
+        return _serve(self.envs, cmd, data, self.info_keys)
+
+    def close(self) -> None:
+        """Nothing to release: the environments close with the `close` command."""
+
+
 class WorkerVecEnv(VecEnv):
     """`len(env_fns)` environments stepped by `n_workers` processes (contiguous ranks per worker).
 
     Args:
         env_fns: Picklable factories of the environments (one per rank).
-        n_workers: Worker processes (`None`: `default_workers(len(env_fns))`).
+        n_workers: Shares of the environments stepped side by side (`None`: `default_workers(len(env_fns))`),
+            each by a worker process, except the first with `in_process`.
         start_method: The `multiprocessing` start method (`None`: `"forkserver"` where available, else
             `"spawn"`, as `SubprocVecEnv`: never `fork` a process that holds torch's threads).
         preload: Modules that the forkserver imports once, before it forks the workers, so that every
             worker inherits them instead of importing them itself (`multiprocessing.set_forkserver_preload`;
             it applies only if this process's forkserver is not running yet, and then to every later
             forkserver child of this process too).
+        in_process: This process steps the first share itself, after it has sent the other shares their
+            actions and before it gathers their results: one process fewer, and that share's results
+            never cross a pipe. The results are the same as without (same environments, ranks, seeds).
+        info_keys: Keep only these keys of the environments' step infos (`None`: all), so that fewer bytes
+            are pickled per step; the VecEnv's own `TimeLimit.truncated` and `terminal_observation` are
+            always there. Whoever reads the infos must need no other key.
+        spaces: The environments' observation and action spaces, if known (e.g. from a probe): the
+            constructor then returns while the workers still build their environments, instead of asking
+            the first worker (without a worker process, or with `in_process`, the first environment tells).
 
     Raises:
         ValueError: No factories, or `n_workers` not in `[1, len(env_fns)]`.
@@ -136,36 +200,65 @@ class WorkerVecEnv(VecEnv):
         n_workers: int | None = None,
         start_method: str | None = None,
         preload: Sequence[str] = (),
+        *,
+        in_process: bool = False,
+        info_keys: Collection[str] | None = None,
+        spaces: tuple[gym.Space, gym.Space] | None = None,
     ) -> None:
         n_envs = len(env_fns)
         if n_envs < 1:
             raise ValueError("WorkerVecEnv needs at least one environment factory")
         n_workers = default_workers(n_envs) if n_workers is None else n_workers
         self.shares = split_ranks(n_envs, n_workers)
+        self.info_keys = None if info_keys is None else frozenset(info_keys)
         self.waiting = False
         self.closed = False
+        remote_shares = self.shares[1:] if in_process else self.shares
+        self.remotes: list[Any] = []
+        self.processes = []
+        if remote_shares:
+            self._start_workers(env_fns, remote_shares, start_method, preload)
+        if in_process:  # built while the workers build theirs
+            local = _LocalShare([env_fns[i] for i in self.shares[0]], self.info_keys)
+            self.remotes.insert(0, local)
+            spaces = spaces or (local.envs[0].observation_space, local.envs[0].action_space)
+        observation_space, action_space = spaces or self._probe_spaces()
+        super().__init__(n_envs, observation_space, action_space)
+
+    def _start_workers(
+        self,
+        env_fns: Sequence[Callable[[], gym.Env]],
+        shares: list[range],
+        start_method: str | None,
+        preload: Sequence[str],
+    ) -> None:
         if start_method is None:
             start_method = "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
         ctx = mp.get_context(start_method)
         if start_method == "forkserver" and preload:
             # `__main__` first, as the default preload (no effect once this process's server runs)
             mp.set_forkserver_preload(list(dict.fromkeys(["__main__", *preload])))
-        self.remotes, work_remotes = zip(*[ctx.Pipe() for _ in self.shares], strict=True)
-        self.processes = []
-        for work_remote, remote, share in zip(work_remotes, self.remotes, self.shares, strict=True):
+        for share in shares:
+            remote, work_remote = ctx.Pipe()
             wrapped = CloudpickleWrapper([env_fns[i] for i in share])
             # daemon: a crashed training process does not leave its workers behind
-            process = ctx.Process(target=_worker, args=(work_remote, remote, wrapped), daemon=True)
+            process = ctx.Process(
+                target=_worker, args=(work_remote, remote, wrapped, self.info_keys), daemon=True
+            )
             process.start()
+            self.remotes.append(remote)
             self.processes.append(process)
             work_remote.close()
-        observation_space, action_space = self._probe_spaces()
-        super().__init__(n_envs, observation_space, action_space)
 
     @property
     def n_workers(self) -> int:
-        """The number of worker processes."""
+        """The number of shares stepped side by side (by the workers, and this process with `in_process`)."""
         return len(self.shares)
+
+    @property
+    def in_process(self) -> bool:
+        """Whether this process steps the first share."""
+        return bool(self.remotes) and isinstance(self.remotes[0], _LocalShare)
 
     def _probe_spaces(self) -> tuple[gym.Space, gym.Space]:
         self.remotes[0].send(("get_attr", ([0], "observation_space")))
@@ -175,7 +268,7 @@ class WorkerVecEnv(VecEnv):
         return observation_space, action_space
 
     def step_async(self, actions: np.ndarray) -> None:
-        """Send each worker the actions of its share."""
+        """Send each share its actions (a local share steps in `step_wait`)."""
         for remote, share in zip(self.remotes, self.shares, strict=True):
             remote.send(("step", actions[share.start : share.stop]))
         self.waiting = True
