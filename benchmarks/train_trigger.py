@@ -164,8 +164,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "--n-workers",
         type=int,
         default=None,
-        help="processes that step a model's environments (default: one per CPU, at most --n-envs; "
-        "does not change the model)",
+        help="shares of a model's environments stepped side by side, the first by the training process "
+        "itself, the others by worker processes (default: one per CPU, at most --n-envs; does not change "
+        "the model)",
     )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--disturbance", default="uniform:0.01", help="NAME:BOUND (or none)")

@@ -10,7 +10,8 @@ and the best model by evaluation on held-out seeds), and `LearnedTrigger(env, ou
 - `agents.learned.config`: the algorithms, `TrainConfig` and `TrainResult`;
 - `agents.learned.training`: `train` and the (vectorised) training environments;
 - `agents.learned.vec_env`: `WorkerVecEnv`, several environments per worker process (one forward pass
-  of the policy for all of them);
+  of the policy for all of them; the first share optionally in the training process, and only the step
+  infos' keys that are read sent back);
 - `agents.learned.timing`: where a run's time goes (`TrainResult.timing`);
 - `agents.learned.storage`: the files of a run (layout, metadata) and `resolve_model` / `load_metadata`;
 - `agents.learned.agent`: `LearnedTrigger`.

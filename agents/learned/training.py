@@ -1,7 +1,8 @@
 """Train a stable-baselines3 policy on a trigger environment: `train(TrainConfig(...), out)`.
 
 PPO, A2C or DQN on any trigger environment id: vectorised workers (`WorkerVecEnv`: each process steps a
-share of the environments and builds their NMPCs from a picklable factory), `TriggerFeatures`
+share of the environments and builds their NMPCs from a picklable factory; the training process steps the
+first share, and the workers send back only the infos' keys that the training reads), `TriggerFeatures`
 observations, `VecNormalize`, TensorBoard logs, a progress bar, periodic checkpoints and the best model
 by evaluation on held-out seeds, saved as `agents.learned.storage` describes. `TrainResult.timing` says
 where the time went (`agents.learned.timing`).
@@ -11,8 +12,10 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import importlib
 import json
 import math
+import threading
 import time
 import warnings
 from collections.abc import Callable, Collection, Iterator, Mapping
@@ -81,7 +84,6 @@ def make_vec_env(
     *,
     in_process: bool = False,
     info_keys: Collection[str] | None = None,
-    spaces: tuple[gym.Space, gym.Space] | None = None,
 ) -> VecEnv:
     """`n_envs` copies of `factory`.
 
@@ -92,8 +94,6 @@ def make_vec_env(
         n_workers: Shares of a `WorkerVecEnv` stepped side by side (`None`: one per CPU, at most `n_envs`).
         in_process: A `WorkerVecEnv` steps its first share in this process (`WorkerVecEnv`).
         info_keys: The step infos' keys that a `WorkerVecEnv` forwards (`None`: all).
-        spaces: The environments' observation and action spaces, if known: a `WorkerVecEnv` then does
-            not wait for its workers to build their environments.
 
     Returns:
         A `WorkerVecEnv` or a `DummyVecEnv`.
@@ -109,7 +109,6 @@ def make_vec_env(
             preload=(__name__,),
             in_process=in_process,
             info_keys=info_keys,
-            spaces=spaces,
         )
     return DummyVecEnv([factory] * n_envs)
 
@@ -182,6 +181,24 @@ def _unchecked_distributions() -> Iterator[None]:
         torch.distributions.Distribution.set_default_validate_args(previous)
 
 
+def _import_in_background(name: str) -> threading.Thread:
+    """Start importing module `name` in a thread; join it before the module is needed.
+
+    The optimiser's first call imports `torch._dynamo`, seconds of Python that this process would otherwise
+    spend after the environments are ready; started first, the import runs while this process waits for
+    its workers to build their environments. A failed import is left to the module's user, which imports
+    it again and raises.
+    """
+
+    def load() -> None:
+        with contextlib.suppress(Exception):
+            importlib.import_module(name)
+
+    thread = threading.Thread(target=load, name=f"import {name}", daemon=True)
+    thread.start()
+    return thread
+
+
 def train(config: TrainConfig, out: str | Path) -> TrainResult:
     """Train a trigger policy and save it (see the module docstring for the layout of `out`).
 
@@ -193,6 +210,7 @@ def train(config: TrainConfig, out: str | Path) -> TrainResult:
         Where the models are, how long training took and where the time went.
     """
     began = time.perf_counter()
+    warm = _import_in_background("torch._dynamo")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     if config.torch_threads is not None:
@@ -200,13 +218,8 @@ def train(config: TrainConfig, out: str | Path) -> TrainResult:
     factory = make_env_factory(config.env_id, config.env_kwargs, config.features, config.max_episode_steps)
     probe = factory()
     metadata = model_metadata(config, probe.unwrapped, probe.observation_space.shape)
-    # known spaces: the workers build their environments while this process goes on with the setup
-    options = {
-        "in_process": config.in_process,
-        "info_keys": config.info_keys,
-        "spaces": (probe.observation_space, probe.action_space),
-    }
     probe.close()
+    options = {"in_process": config.in_process, "info_keys": config.info_keys}
     (out / METADATA).write_text(json.dumps(metadata, indent=2))  # that of the checkpoints
     # The step timer sits under VecNormalize, in the evaluation environment too: SB3 syncs the
     # normalisation by walking both wrapper chains side by side.
@@ -227,6 +240,7 @@ def train(config: TrainConfig, out: str | Path) -> TrainResult:
             gamma = config.hyperparameters().get("gamma", 0.99)
             venv = VecNormalize(venv, norm_obs=True, norm_reward=on_policy, gamma=gamma)
         algo = ALGORITHMS[config.algo]
+        warm.join()
         model = algo(
             "MlpPolicy",
             venv,

@@ -186,9 +186,6 @@ class WorkerVecEnv(VecEnv):
         info_keys: Keep only these keys of the environments' step infos (`None`: all), so that fewer bytes
             are pickled per step; the VecEnv's own `TimeLimit.truncated` and `terminal_observation` are
             always there. Whoever reads the infos must need no other key.
-        spaces: The environments' observation and action spaces, if known (e.g. from a probe): the
-            constructor then returns while the workers still build their environments, instead of asking
-            the first worker (without a worker process, or with `in_process`, the first environment tells).
 
     Raises:
         ValueError: No factories, or `n_workers` not in `[1, len(env_fns)]`.
@@ -203,7 +200,6 @@ class WorkerVecEnv(VecEnv):
         *,
         in_process: bool = False,
         info_keys: Collection[str] | None = None,
-        spaces: tuple[gym.Space, gym.Space] | None = None,
     ) -> None:
         n_envs = len(env_fns)
         if n_envs < 1:
@@ -219,10 +215,8 @@ class WorkerVecEnv(VecEnv):
         if remote_shares:
             self._start_workers(env_fns, remote_shares, start_method, preload)
         if in_process:  # built while the workers build theirs
-            local = _LocalShare([env_fns[i] for i in self.shares[0]], self.info_keys)
-            self.remotes.insert(0, local)
-            spaces = spaces or (local.envs[0].observation_space, local.envs[0].action_space)
-        observation_space, action_space = spaces or self._probe_spaces()
+            self.remotes.insert(0, _LocalShare([env_fns[i] for i in self.shares[0]], self.info_keys))
+        observation_space, action_space = self._probe_spaces()
         super().__init__(n_envs, observation_space, action_space)
 
     def _start_workers(

@@ -6,7 +6,8 @@ from learned_cases import make_config
 
 @pytest.fixture(scope="session")
 def ppo_run(tmp_path_factory):
-    """One small PPO run (two workers, TensorBoard on), trained once for every test that loads it."""
+    """One small PPO run (two shares: one in a worker, one in this process; TensorBoard on), trained once
+    for every test that loads it."""
     pytest.importorskip("stable_baselines3")
     from agents.learned import train
 

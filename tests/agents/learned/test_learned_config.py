@@ -5,7 +5,7 @@ import pytest
 pytest.importorskip("stable_baselines3")
 
 from agents.learned import ALGORITHMS, DEFAULT_ALGO_KWARGS, TrainConfig
-from agents.learned.config import DEFAULT_N_ENVS, DEFAULT_ROLLOUT
+from agents.learned.config import DEFAULT_N_ENVS, DEFAULT_ROLLOUT, TRAINING_INFO_KEYS
 
 
 def test_bad_settings_name_what_is_allowed() -> None:
@@ -25,6 +25,16 @@ def test_bad_settings_name_what_is_allowed() -> None:
         TrainConfig(env_kwargs={"solve_penalty": -1.0})
     with pytest.raises(TypeError, match="TriggerFeatures"):
         TrainConfig(features={"floor": 1e-6})
+    with pytest.raises(ValueError, match="info_keys must be None or a tuple of strings, got 'episode'"):
+        TrainConfig(info_keys="episode")
+
+
+def test_the_workers_send_what_the_training_reads_by_default() -> None:
+    config = TrainConfig()
+    assert config.info_keys == TRAINING_INFO_KEYS and config.in_process is True
+    assert {"episode", "n_solves", "reward_cost"} <= set(TRAINING_INFO_KEYS)
+    assert TrainConfig(info_keys=["episode"]).info_keys == ("episode",)  # stored as a tuple
+    assert TrainConfig(info_keys=None).info_keys is None
 
 
 def test_hyperparameters_override_the_defaults_key_by_key() -> None:

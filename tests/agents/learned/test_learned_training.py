@@ -41,9 +41,13 @@ def test_ppo_trains_end_to_end_and_reloads(ppo_run) -> None:
 def test_the_worker_split_does_not_change_the_model(ppo_run, tmp_path) -> None:
     from stable_baselines3 import PPO
 
-    # the same two environments stepped by one process instead of two; the evaluation (two episodes side
-    # by side in worker processes) selects the best model but never touches the training
-    one = train(make_config("ppo", n_envs=2, n_workers=1, n_eval_envs=2, n_eval_episodes=2), tmp_path)
+    # the same two environments stepped by one worker process, with whole infos, instead of one in the
+    # training process and one in a worker, sending only the keys that are read; the evaluation (two
+    # episodes side by side) selects the best model but never touches the training
+    config = make_config(
+        "ppo", n_envs=2, n_workers=1, in_process=False, info_keys=None, n_eval_envs=2, n_eval_episodes=2
+    )
+    one = train(config, tmp_path)
     first = PPO.load(ppo_run.final / "model.zip").policy.state_dict()
     second = PPO.load(one.final / "model.zip").policy.state_dict()
     assert first.keys() == second.keys()
@@ -52,6 +56,20 @@ def test_the_worker_split_does_not_change_the_model(ppo_run, tmp_path) -> None:
     assert (one.final / "vecnormalize.pkl").read_bytes() == (ppo_run.final / "vecnormalize.pkl").read_bytes()
     evaluations = np.load(one.out / "eval" / "evaluations.npz")
     assert evaluations["results"].shape == (2, 2) and one.best is not None  # at 128 and 256 steps
+
+
+def test_the_episode_statistics_reach_the_log(ppo_run) -> None:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    # the step infos that the workers send (TRAINING_INFO_KEYS) carry what SB3 and the training log
+    (events,) = {path.parent for path in (ppo_run.out / "tb").rglob("events.out.tfevents.*")}
+    log = EventAccumulator(str(events))
+    log.Reload()
+    for tag in ("rollout/ep_solves", "rollout/ep_cost", "rollout/ep_rew_mean", "rollout/ep_len_mean"):
+        values = [event.value for event in log.Scalars(tag)]
+        assert values and all(np.isfinite(values)), tag
+    assert all(event.value >= 1 for event in log.Scalars("rollout/ep_solves"))  # the forced first solve
+    assert all(event.value == 40 for event in log.Scalars("rollout/ep_len_mean"))
 
 
 def test_the_timing_adds_up_to_the_time_in_learn(ppo_run) -> None:

@@ -18,6 +18,18 @@ def _cartpole() -> gym.Env:
     return Monitor(gym.make("CartPole-v1", max_episode_steps=30))
 
 
+class _Chatty(gym.Wrapper):
+    """Adds keys to every step's info, as a trigger environment's long info does."""
+
+    def step(self, action):
+        observation, reward, terminated, truncated, info = self.env.step(action)
+        return observation, reward, terminated, truncated, {**info, "array": np.arange(3.0), "flag": True}
+
+
+def _chatty() -> gym.Env:
+    return _Chatty(_cartpole())
+
+
 def _rollout(venv, steps: int = 100) -> list:
     """Observations, rewards, dones, infos and reset infos of `steps` seeded random steps."""
     venv.seed(7)
@@ -64,17 +76,55 @@ def test_any_split_steps_as_subprocvecenv_does() -> None:
         expected = _rollout(reference)  # 100 steps of 30-step episodes: the workers reset on their own
     finally:
         reference.close()
-    for n_workers in (1, 3):
-        venv = WorkerVecEnv(factories, n_workers)
+    for n_workers, in_process in ((1, False), (3, False), (1, True), (3, True)):
+        venv = WorkerVecEnv(factories, n_workers, in_process=in_process)
         try:
-            assert venv.n_workers == n_workers and venv.num_envs == 4
+            assert venv.n_workers == n_workers and venv.num_envs == 4 and venv.in_process == in_process
+            # the first share in this process: one worker process fewer (none for a single share)
+            assert len(venv.processes) == n_workers - in_process
             _assert_same(_rollout(venv), expected)
         finally:
             venv.close()
 
 
+def test_info_keys_keep_only_those_keys_and_the_vec_env_ones() -> None:
+    factories = [functools.partial(_chatty)] * 3
+    full = WorkerVecEnv(factories, 1, in_process=True)  # no worker process: the reference, whole infos
+    try:
+        expected = _rollout(full)
+    finally:
+        full.close()
+    assert all({"array", "flag"} <= set(info) for step in expected[2:] for info in step[3])
+    for in_process in (False, True):
+        venv = WorkerVecEnv(factories, 2, in_process=in_process, info_keys=("flag", "episode"))
+        try:
+            trace = _rollout(venv)
+        finally:
+            venv.close()
+        truncated = 0
+        for got, want in zip(trace[2:], expected[2:], strict=True):
+            for x, y in zip(got[:3], want[:3], strict=True):
+                np.testing.assert_array_equal(x, y)
+            for info, full_info in zip(got[3], want[3], strict=True):
+                assert "array" not in info and info["flag"] is True
+                assert info["TimeLimit.truncated"] == full_info["TimeLimit.truncated"]
+                truncated += info["TimeLimit.truncated"]
+                if "terminal_observation" in full_info:
+                    final = full_info["terminal_observation"]
+                    np.testing.assert_array_equal(info["terminal_observation"], final)
+                assert set(info) == set(full_info) - {"array"}
+        assert truncated > 0  # 30-step episodes: the VecEnv's keys were there to check
+
+
 def test_attributes_and_methods_reach_the_right_environments() -> None:
-    venv = WorkerVecEnv([functools.partial(_cartpole)] * 5, 2)  # ranks 0-2 and 3-4
+    for in_process in (False, True):
+        _assert_attributes_reach(WorkerVecEnv([functools.partial(_cartpole)] * 5, 2, in_process=in_process))
+    with pytest.raises(ValueError, match="n_workers"):
+        WorkerVecEnv([functools.partial(_cartpole)] * 2, 3)
+
+
+def _assert_attributes_reach(venv: WorkerVecEnv) -> None:
+    """Ranks 0-2 and 3-4: the queries reach the environments of both shares."""
     try:
         venv.set_attr("tag", "changed", indices=[1, 4])
         assert venv.get_attr("tag", indices=[4, 1]) == ["changed", "changed"]
@@ -82,7 +132,5 @@ def test_attributes_and_methods_reach_the_right_environments() -> None:
         assert venv.env_method("get_episode_rewards", indices=[3]) == [[]]
         assert venv.env_is_wrapped(Monitor) == [True] * 5
         assert venv.get_attr("render_mode") == [None] * 5
-        with pytest.raises(ValueError, match="n_workers"):
-            WorkerVecEnv([functools.partial(_cartpole)] * 2, 3)
     finally:
         venv.close()
