@@ -25,6 +25,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch
+from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, CheckpointCallback, EvalCallback
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecNormalize
@@ -36,7 +37,7 @@ from agents.learned.timing import PhaseTimer, StepTimer, TrainTiming
 from agents.learned.vec_env import WorkerVecEnv
 from etmpc_gym.errors import GuaranteeWarning
 
-__all__ = ["make_env_factory", "make_vec_env", "train"]
+__all__ = ["batched_optimizer_steps", "make_env_factory", "make_vec_env", "train"]
 
 
 def _build_env(
@@ -181,6 +182,19 @@ def _unchecked_distributions() -> Iterator[None]:
         torch.distributions.Distribution.set_default_validate_args(previous)
 
 
+def batched_optimizer_steps(model: BaseAlgorithm) -> None:
+    """Let `model`'s optimiser update all its parameters with torch's `foreach` kernels.
+
+    On a CPU torch steps Adam (PPO, DQN) and RMSprop (A2C) one parameter tensor after the other by default,
+    a dozen small tensors here, each with its own handful of kernel calls: a fifth of a PPO minibatch. The
+    `foreach` kernels do each operation for all of them at once and give the same numbers. A choice made
+    in the policy's `optimizer_kwargs` stays.
+    """
+    for group in model.policy.optimizer.param_groups:
+        if "foreach" in group and group["foreach"] is None:
+            group["foreach"] = True
+
+
 def _import_in_background(name: str) -> threading.Thread:
     """Start importing module `name` in a thread; join it before the module is needed.
 
@@ -250,6 +264,7 @@ def train(config: TrainConfig, out: str | Path) -> TrainResult:
             tensorboard_log=str(out / "tb") if config.tensorboard else None,
             **config.hyperparameters(),
         )
+        batched_optimizer_steps(model)
         phases = PhaseTimer()
         callbacks: list[BaseCallback] = [phases, _EpisodeStats()]
         evaluation: _HeldOutEval | None = None

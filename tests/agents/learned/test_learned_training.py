@@ -82,6 +82,30 @@ def test_the_timing_adds_up_to_the_time_in_learn(ppo_run) -> None:
     assert "env_steps" in timing.summary() and "%" in timing.summary()
 
 
+def test_batched_optimizer_steps_give_the_same_model() -> None:
+    from stable_baselines3 import A2C, PPO
+    from stable_baselines3.common.env_util import make_vec_env as sb3_vec_env
+
+    from agents.learned.training import batched_optimizer_steps
+
+    for algo, kwargs in ((PPO, {"n_steps": 64, "batch_size": 32, "n_epochs": 3}), (A2C, {"n_steps": 8})):
+        trained = []
+        for batched in (False, True):
+            env = sb3_vec_env("CartPole-v1", n_envs=2, seed=0)
+            model = algo("MlpPolicy", env, seed=0, device="cpu", **kwargs)
+            if batched:
+                batched_optimizer_steps(model)
+                assert all(group["foreach"] for group in model.policy.optimizer.param_groups)
+            model.learn(256)
+            trained.append(model.policy.state_dict())
+        for key, value in trained[0].items():
+            assert torch.equal(value, trained[1][key]), (algo.__name__, key)
+    # a choice of the policy's optimizer_kwargs stays
+    chosen = PPO("MlpPolicy", "CartPole-v1", policy_kwargs={"optimizer_kwargs": {"foreach": False}})
+    batched_optimizer_steps(chosen)
+    assert [group["foreach"] for group in chosen.policy.optimizer.param_groups] == [False]
+
+
 def test_dqn_trains_end_to_end(tmp_path) -> None:
     run = train(make_config("dqn", normalize=False), tmp_path)
     assert run.timesteps >= 256 and run.best is not None
