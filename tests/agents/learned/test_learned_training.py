@@ -1,5 +1,7 @@
 from __future__ import annotations
 
+import pickle
+
 import numpy as np
 import pytest
 import torch
@@ -53,7 +55,14 @@ def test_the_worker_split_does_not_change_the_model(ppo_run, tmp_path) -> None:
     assert first.keys() == second.keys()
     for key in first:
         assert torch.equal(first[key], second[key]), key
-    assert (one.final / "vecnormalize.pkl").read_bytes() == (ppo_run.final / "vecnormalize.pkl").read_bytes()
+    # the same statistics (the pickles differ in bytes: one run's spaces came through a pipe)
+    stats = [pickle.loads((run.final / "vecnormalize.pkl").read_bytes()) for run in (one, ppo_run)]
+    for name in ("obs_rms", "ret_rms"):
+        left, right = (getattr(s, name) for s in stats)
+        np.testing.assert_array_equal(left.mean, right.mean)
+        np.testing.assert_array_equal(left.var, right.var)
+        assert left.count == right.count
+    assert stats[0].observation_space == stats[1].observation_space
     evaluations = np.load(one.out / "eval" / "evaluations.npz")
     assert evaluations["results"].shape == (2, 2) and one.best is not None  # at 128 and 256 steps
 
