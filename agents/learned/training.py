@@ -171,8 +171,8 @@ def _unchecked_distributions() -> Iterator[None]:
     """Skip the argument checks of `torch.distributions` (restored afterwards).
 
     The policy builds a distribution at every forward pass and every minibatch, and the checks (that the
-    logits are real, that the actions are in the support) are a tenth of the policy's time; they change
-    no number, and a NaN logit still fails, in the sampling.
+    logits are real, that the actions are in the support) cost about a tenth of the rollouts' own time
+    and a twentieth of the updates'; they change no number, and a NaN logit still fails, in the sampling.
     """
     previous = torch.distributions.Distribution._validate_args
     torch.distributions.Distribution.set_default_validate_args(False)
@@ -186,9 +186,9 @@ def batched_optimizer_steps(model: BaseAlgorithm) -> None:
     """Let `model`'s optimiser update all its parameters with torch's `foreach` kernels.
 
     On a CPU torch steps Adam (PPO, DQN) and RMSprop (A2C) one parameter tensor after the other by default,
-    a dozen small tensors here, each with its own handful of kernel calls: a fifth of a PPO minibatch. The
-    `foreach` kernels do each operation for all of them at once and give the same numbers. A choice made
-    in the policy's `optimizer_kwargs` stays.
+    a dozen small tensors here, each with its own handful of kernel calls (an eighth of a PPO minibatch).
+    The `foreach` kernels do each operation for all of them at once, a fifth faster, and give the same
+    numbers. A choice made in the policy's `optimizer_kwargs` stays.
     """
     for group in model.policy.optimizer.param_groups:
         if "foreach" in group and group["foreach"] is None:
