@@ -157,6 +157,11 @@ class _LocalShare:
             return
         self._pending = message
 
+    @property
+    def idle(self) -> bool:
+        """Whether no command waits for `recv`."""
+        return self._pending is None
+
     def recv(self) -> list[Any]:
         if self._pending is None:
             raise RuntimeError("the local share of a WorkerVecEnv was asked for an answer before a command")
@@ -288,9 +293,10 @@ class WorkerVecEnv(VecEnv):
         """Close the environments and join the workers."""
         if self.closed:
             return
-        if self.waiting:
+        if self.waiting:  # collect the answers still due (a local share that failed owes none)
             for remote in self.remotes:
-                remote.recv()
+                if not (isinstance(remote, _LocalShare) and remote.idle):
+                    remote.recv()
         for remote in self.remotes:
             remote.send(("close", None))
         for process in self.processes:

@@ -30,6 +30,15 @@ def _chatty() -> gym.Env:
     return _Chatty(_cartpole())
 
 
+class _Failing(gym.Wrapper):
+    def step(self, action):
+        raise RuntimeError("this environment fails at every step")
+
+
+def _failing() -> gym.Env:
+    return _Failing(_cartpole())
+
+
 def _rollout(venv, steps: int = 100) -> list:
     """Observations, rewards, dones, infos and reset infos of `steps` seeded random steps."""
     venv.seed(7)
@@ -85,6 +94,15 @@ def test_any_split_steps_as_subprocvecenv_does() -> None:
             _assert_same(_rollout(venv), expected)
         finally:
             venv.close()
+
+
+def test_a_failing_local_share_still_closes_the_workers() -> None:
+    venv = WorkerVecEnv([_failing, _cartpole], 2, in_process=True)
+    venv.reset()
+    with pytest.raises(RuntimeError, match="fails at every step"):
+        venv.step(np.zeros(2, dtype=np.int64))
+    venv.close()  # the worker's answer is collected, the worker joined
+    assert venv.closed and not any(process.is_alive() for process in venv.processes)
 
 
 def test_info_keys_keep_only_those_keys_and_the_vec_env_ones() -> None:
