@@ -1,7 +1,8 @@
 """Train a stable-baselines3 policy on a trigger environment: `train(TrainConfig(...), out)`.
 
 PPO, A2C or DQN on any trigger environment id: vectorised workers (`WorkerVecEnv`: each process steps a
-share of the environments and builds their NMPCs from a picklable factory), `TriggerFeatures`
+share of the environments and builds their NMPCs from a picklable factory; the training process steps the
+first share, and the workers send back only the infos' keys that the training reads), `TriggerFeatures`
 observations, `VecNormalize`, TensorBoard logs, a progress bar, periodic checkpoints and the best model
 by evaluation on held-out seeds, saved as `agents.learned.storage` describes. `TrainResult.timing` says
 where the time went (`agents.learned.timing`).
@@ -9,18 +10,22 @@ where the time went (`agents.learned.timing`).
 
 from __future__ import annotations
 
+import contextlib
 import functools
+import importlib
 import json
 import math
+import threading
 import time
 import warnings
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Collection, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 import torch
+from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, CheckpointCallback, EvalCallback
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecNormalize
@@ -32,7 +37,7 @@ from agents.learned.timing import PhaseTimer, StepTimer, TrainTiming
 from agents.learned.vec_env import WorkerVecEnv
 from etmpc_gym.errors import GuaranteeWarning
 
-__all__ = ["make_env_factory", "make_vec_env", "train"]
+__all__ = ["batched_optimizer_steps", "make_env_factory", "make_vec_env", "train"]
 
 
 def _build_env(
@@ -73,7 +78,13 @@ def make_env_factory(
 
 
 def make_vec_env(
-    factory: Callable[[], gym.Env], n_envs: int, vec_env: str = "auto", n_workers: int | None = None
+    factory: Callable[[], gym.Env],
+    n_envs: int,
+    vec_env: str = "auto",
+    n_workers: int | None = None,
+    *,
+    in_process: bool = False,
+    info_keys: Collection[str] | None = None,
 ) -> VecEnv:
     """`n_envs` copies of `factory`.
 
@@ -81,7 +92,9 @@ def make_vec_env(
         factory: A picklable factory of one environment (`make_env_factory`).
         n_envs: Environments (>= 1).
         vec_env: `"auto"` (worker processes iff `n_envs > 1`), `"subproc"` or `"dummy"`.
-        n_workers: Worker processes of a `WorkerVecEnv` (`None`: one per CPU, at most `n_envs`).
+        n_workers: Shares of a `WorkerVecEnv` stepped side by side (`None`: one per CPU, at most `n_envs`).
+        in_process: A `WorkerVecEnv` steps its first share in this process (`WorkerVecEnv`).
+        info_keys: The step infos' keys that a `WorkerVecEnv` forwards (`None`: all).
 
     Returns:
         A `WorkerVecEnv` or a `DummyVecEnv`.
@@ -91,7 +104,13 @@ def make_vec_env(
     if vec_env == "subproc" or (vec_env == "auto" and n_envs > 1):
         # The workers unpickle the factory, which imports this module (torch, SB3, etmpc_gym): imported
         # once by the forkserver, not by every worker.
-        return WorkerVecEnv([factory] * n_envs, n_workers, preload=(__name__,))
+        return WorkerVecEnv(
+            [factory] * n_envs,
+            n_workers,
+            preload=(__name__,),
+            in_process=in_process,
+            info_keys=info_keys,
+        )
     return DummyVecEnv([factory] * n_envs)
 
 
@@ -147,6 +166,53 @@ class _EpisodeStats(BaseCallback):
         return True
 
 
+@contextlib.contextmanager
+def _unchecked_distributions() -> Iterator[None]:
+    """Skip the argument checks of `torch.distributions` (restored afterwards).
+
+    The policy builds a distribution at every forward pass and every minibatch, and the checks (that the
+    logits are real, that the actions are in the support) cost about a tenth of the rollouts' own time
+    and a twentieth of the updates'; they change no number, and a NaN logit still fails, in the sampling.
+    """
+    previous = torch.distributions.Distribution._validate_args
+    torch.distributions.Distribution.set_default_validate_args(False)
+    try:
+        yield
+    finally:
+        torch.distributions.Distribution.set_default_validate_args(previous)
+
+
+def batched_optimizer_steps(model: BaseAlgorithm) -> None:
+    """Let `model`'s optimiser update all its parameters with torch's `foreach` kernels.
+
+    On a CPU torch steps Adam (PPO, DQN) and RMSprop (A2C) one parameter tensor after the other by default,
+    a dozen small tensors here, each with its own handful of kernel calls (an eighth of a PPO minibatch).
+    The `foreach` kernels do each operation for all of them at once, a fifth faster, and give the same
+    numbers. A choice made in the policy's `optimizer_kwargs` stays.
+    """
+    for group in model.policy.optimizer.param_groups:
+        if "foreach" in group and group["foreach"] is None:
+            group["foreach"] = True
+
+
+def _import_in_background(name: str) -> threading.Thread:
+    """Start importing module `name` in a thread; join it before the module is needed.
+
+    The optimiser's first call imports `torch._dynamo`, seconds of Python that this process would otherwise
+    spend after the environments are ready; started first, the import runs while this process waits for
+    its workers to build their environments. A failed import is left to the module's user, which imports
+    it again and raises.
+    """
+
+    def load() -> None:
+        with contextlib.suppress(Exception):
+            importlib.import_module(name)
+
+    thread = threading.Thread(target=load, name=f"import {name}", daemon=True)
+    thread.start()
+    return thread
+
+
 def train(config: TrainConfig, out: str | Path) -> TrainResult:
     """Train a trigger policy and save it (see the module docstring for the layout of `out`).
 
@@ -158,6 +224,7 @@ def train(config: TrainConfig, out: str | Path) -> TrainResult:
         Where the models are, how long training took and where the time went.
     """
     began = time.perf_counter()
+    warm = _import_in_background("torch._dynamo")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     if config.torch_threads is not None:
@@ -166,19 +233,28 @@ def train(config: TrainConfig, out: str | Path) -> TrainResult:
     probe = factory()
     metadata = model_metadata(config, probe.unwrapped, probe.observation_space.shape)
     probe.close()
+    options = {"in_process": config.in_process, "info_keys": config.info_keys}
     (out / METADATA).write_text(json.dumps(metadata, indent=2))  # that of the checkpoints
     # The step timer sits under VecNormalize, in the evaluation environment too: SB3 syncs the
     # normalisation by walking both wrapper chains side by side.
-    steps = StepTimer(make_vec_env(factory, config.n_envs, config.vec_env, config.n_workers))
+    steps = StepTimer(make_vec_env(factory, config.n_envs, config.vec_env, config.n_workers, **options))
     venv: VecEnv = steps
     eval_env: VecEnv | None = None
     try:
+        if config.eval_freq > 0:  # before the model, so that its workers build while the model is set up
+            # one evaluation environment stays in this process, as it always did
+            eval_vec = "dummy" if config.n_eval_envs == 1 else config.vec_env
+            eval_workers = None if config.n_workers is None else min(config.n_workers, config.n_eval_envs)
+            eval_env = StepTimer(make_vec_env(factory, config.n_eval_envs, eval_vec, eval_workers, **options))
+            if config.normalize:
+                eval_env = VecNormalize(eval_env, training=False, norm_obs=True, norm_reward=False)
         venv.seed(config.seed)
         on_policy = config.algo in ON_POLICY
         if config.normalize:
             gamma = config.hyperparameters().get("gamma", 0.99)
             venv = VecNormalize(venv, norm_obs=True, norm_reward=on_policy, gamma=gamma)
         algo = ALGORITHMS[config.algo]
+        warm.join()
         model = algo(
             "MlpPolicy",
             venv,
@@ -188,17 +264,12 @@ def train(config: TrainConfig, out: str | Path) -> TrainResult:
             tensorboard_log=str(out / "tb") if config.tensorboard else None,
             **config.hyperparameters(),
         )
+        batched_optimizer_steps(model)
         phases = PhaseTimer()
         callbacks: list[BaseCallback] = [phases, _EpisodeStats()]
         evaluation: _HeldOutEval | None = None
         best_dir = out / "best"
-        if config.eval_freq > 0:
-            # one evaluation environment stays in this process, as it always did
-            eval_vec = "dummy" if config.n_eval_envs == 1 else config.vec_env
-            eval_workers = None if config.n_workers is None else min(config.n_workers, config.n_eval_envs)
-            eval_env = StepTimer(make_vec_env(factory, config.n_eval_envs, eval_vec, eval_workers))
-            if config.normalize:
-                eval_env = VecNormalize(eval_env, training=False, norm_obs=True, norm_reward=False)
+        if eval_env is not None:
             evaluation = _HeldOutEval(
                 eval_env,
                 eval_seed=config.eval_seed,
@@ -221,12 +292,13 @@ def train(config: TrainConfig, out: str | Path) -> TrainResult:
                 )
             )
         start = time.perf_counter()
-        model.learn(
-            config.total_timesteps,
-            callback=CallbackList(callbacks),
-            progress_bar=config.progress_bar,
-            tb_log_name=config.algo,
-        )
+        with _unchecked_distributions():
+            model.learn(
+                config.total_timesteps,
+                callback=CallbackList(callbacks),
+                progress_bar=config.progress_bar,
+                tb_log_name=config.algo,
+            )
         end = time.perf_counter()
         wall_time = end - start
         timing = _timing(began, end, steps, phases, evaluation)

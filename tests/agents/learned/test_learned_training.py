@@ -1,5 +1,7 @@
 from __future__ import annotations
 
+import pickle
+
 import numpy as np
 import pytest
 import torch
@@ -41,17 +43,42 @@ def test_ppo_trains_end_to_end_and_reloads(ppo_run) -> None:
 def test_the_worker_split_does_not_change_the_model(ppo_run, tmp_path) -> None:
     from stable_baselines3 import PPO
 
-    # the same two environments stepped by one process instead of two; the evaluation (two episodes side
-    # by side in worker processes) selects the best model but never touches the training
-    one = train(make_config("ppo", n_envs=2, n_workers=1, n_eval_envs=2, n_eval_episodes=2), tmp_path)
+    # the same two environments stepped by one worker process, with whole infos, instead of one in the
+    # training process and one in a worker, sending only the keys that are read; the evaluation (two
+    # episodes side by side) selects the best model but never touches the training
+    config = make_config(
+        "ppo", n_envs=2, n_workers=1, in_process=False, info_keys=None, n_eval_envs=2, n_eval_episodes=2
+    )
+    one = train(config, tmp_path)
     first = PPO.load(ppo_run.final / "model.zip").policy.state_dict()
     second = PPO.load(one.final / "model.zip").policy.state_dict()
     assert first.keys() == second.keys()
     for key in first:
         assert torch.equal(first[key], second[key]), key
-    assert (one.final / "vecnormalize.pkl").read_bytes() == (ppo_run.final / "vecnormalize.pkl").read_bytes()
+    # the same statistics (the pickles differ in bytes: one run's spaces came through a pipe)
+    stats = [pickle.loads((run.final / "vecnormalize.pkl").read_bytes()) for run in (one, ppo_run)]
+    for name in ("obs_rms", "ret_rms"):
+        left, right = (getattr(s, name) for s in stats)
+        np.testing.assert_array_equal(left.mean, right.mean)
+        np.testing.assert_array_equal(left.var, right.var)
+        assert left.count == right.count
+    assert stats[0].observation_space == stats[1].observation_space
     evaluations = np.load(one.out / "eval" / "evaluations.npz")
     assert evaluations["results"].shape == (2, 2) and one.best is not None  # at 128 and 256 steps
+
+
+def test_the_episode_statistics_reach_the_log(ppo_run) -> None:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    # the step infos that the workers send (TRAINING_INFO_KEYS) carry what SB3 and the training log
+    (events,) = {path.parent for path in (ppo_run.out / "tb").rglob("events.out.tfevents.*")}
+    log = EventAccumulator(str(events))
+    log.Reload()
+    for tag in ("rollout/ep_solves", "rollout/ep_cost", "rollout/ep_rew_mean", "rollout/ep_len_mean"):
+        values = [event.value for event in log.Scalars(tag)]
+        assert values and all(np.isfinite(values)), tag
+    assert all(event.value >= 1 for event in log.Scalars("rollout/ep_solves"))  # the forced first solve
+    assert all(event.value == 40 for event in log.Scalars("rollout/ep_len_mean"))
 
 
 def test_the_timing_adds_up_to_the_time_in_learn(ppo_run) -> None:
@@ -62,6 +89,30 @@ def test_the_timing_adds_up_to_the_time_in_learn(ppo_run) -> None:
     assert timing.learn <= ppo_run.wall_time
     assert set(timing.as_dict()) == {"setup", "env_steps", "policy", "updates", "evaluation", "learn"}
     assert "env_steps" in timing.summary() and "%" in timing.summary()
+
+
+def test_batched_optimizer_steps_give_the_same_model() -> None:
+    from stable_baselines3 import A2C, PPO
+    from stable_baselines3.common.env_util import make_vec_env as sb3_vec_env
+
+    from agents.learned.training import batched_optimizer_steps
+
+    for algo, kwargs in ((PPO, {"n_steps": 64, "batch_size": 32, "n_epochs": 3}), (A2C, {"n_steps": 8})):
+        trained = []
+        for batched in (False, True):
+            env = sb3_vec_env("CartPole-v1", n_envs=2, seed=0)
+            model = algo("MlpPolicy", env, seed=0, device="cpu", **kwargs)
+            if batched:
+                batched_optimizer_steps(model)
+                assert all(group["foreach"] for group in model.policy.optimizer.param_groups)
+            model.learn(256)
+            trained.append(model.policy.state_dict())
+        for key, value in trained[0].items():
+            assert torch.equal(value, trained[1][key]), (algo.__name__, key)
+    # a choice of the policy's optimizer_kwargs stays
+    chosen = PPO("MlpPolicy", "CartPole-v1", policy_kwargs={"optimizer_kwargs": {"foreach": False}})
+    batched_optimizer_steps(chosen)
+    assert [group["foreach"] for group in chosen.policy.optimizer.param_groups] == [False]
 
 
 def test_dqn_trains_end_to_end(tmp_path) -> None:
