@@ -150,8 +150,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--env", default="etmpc_gym/TwoLinkArmTrigger-v0", help="a trigger environment id")
     parser.add_argument("--robot", default=None, help="robot name (default: the id's registered robot)")
     parser.add_argument("--algo", choices=ALGORITHM_NAMES, default="ppo")
-    parser.add_argument("--timesteps", type=int, default=100_000, help="training steps per model")
-    parser.add_argument("--solve-penalty", type=float, default=0.001, help="reward price of a solve")
+    parser.add_argument(
+        "--timesteps", type=int, default=100_000, help="training steps per model (default 100000)"
+    )
+    parser.add_argument(
+        "--solve-penalty", type=float, default=0.001, help="reward price of a solve (default 1e-3)"
+    )
     parser.add_argument("--sweep", type=float, nargs="+", default=None, help="solve penalties to train")
     parser.add_argument(
         "--n-envs",
