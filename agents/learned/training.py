@@ -15,6 +15,7 @@ import functools
 import importlib
 import json
 import math
+import multiprocessing
 import threading
 import time
 import warnings
@@ -93,6 +94,7 @@ def make_vec_env(
         n_envs: Environments (>= 1).
         vec_env: `"auto"` (worker processes iff `n_envs > 1`), `"subproc"` or `"dummy"`.
         n_workers: Shares of a `WorkerVecEnv` stepped side by side (`None`: one per CPU, at most `n_envs`).
+            In a daemonic process, which may not start processes, one share stepped in this process.
         in_process: A `WorkerVecEnv` steps its first share in this process (`WorkerVecEnv`).
         info_keys: The step infos' keys that a `WorkerVecEnv` forwards (`None`: all).
 
@@ -101,6 +103,10 @@ def make_vec_env(
     """
     if vec_env not in ("auto", "subproc", "dummy"):
         raise ValueError(f"vec_env must be 'auto', 'subproc' or 'dummy', got {vec_env!r}")
+    if multiprocessing.current_process().daemon:
+        # A daemonic process (a cell of `benchmarks.sweep`, a `multiprocessing.Pool` worker) may not start
+        # processes of its own: it steps every environment itself, which gives the same results.
+        n_workers, in_process = 1, True
     if vec_env == "subproc" or (vec_env == "auto" and n_envs > 1):
         # The workers unpickle the factory, which imports this module (torch, SB3, etmpc_gym): imported
         # once by the forkserver, not by every worker.

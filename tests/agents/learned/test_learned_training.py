@@ -124,3 +124,26 @@ def test_dqn_trains_end_to_end(tmp_path) -> None:
     assert agent.metadata["algo"] == "dqn" and agent.normalizer is None
     obs = observations(env, 20)
     np.testing.assert_array_equal(actions(agent, obs), actions(LearnedTrigger(env, run.best), obs))
+
+
+def _cartpole():
+    import gymnasium as gym
+
+    return gym.make("CartPole-v1", max_episode_steps=30)
+
+
+def test_a_daemonic_process_steps_every_environment_itself(monkeypatch) -> None:
+    """A sweep's cell is a daemonic process, which may not start any: no worker processes there."""
+    import multiprocessing
+
+    from agents.learned.training import make_vec_env
+
+    monkeypatch.setattr(multiprocessing.current_process(), "daemon", True)
+    venv = make_vec_env(_cartpole, 3, n_workers=2)
+    try:
+        assert venv.processes == [] and venv.in_process and venv.num_envs == 3
+        venv.reset()
+        _, rewards, _, _ = venv.step(np.zeros(3, dtype=int))
+        assert rewards.shape == (3,)
+    finally:
+        venv.close()
