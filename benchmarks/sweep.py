@@ -113,7 +113,9 @@ def _run_processes(
             while queue and len(running) < workers:
                 key, cell = queue.pop(0)
                 receiver, sender = context.Pipe(duplex=False)
-                process = context.Process(target=_child, args=(sender, function, cell), daemon=True)
+                # Not daemonic: a cell may start processes of its own (a training's environment workers);
+                # the `finally` below still stops every cell in flight when the sweep is interrupted.
+                process = context.Process(target=_child, args=(sender, function, cell), daemon=False)
                 process.start()
                 sender.close()  # the child holds the only writer: its death reads as EOF here
                 running[key] = (process, receiver, time.perf_counter())

@@ -198,7 +198,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--no-eval", action="store_true", help="train only")
     parser.add_argument("--verbose", type=int, default=0)
     parser.add_argument("--out", type=Path, default=Path("runs/trigger"))
-    parser.add_argument("--quick", action="store_true", help="256 steps, 1 worker, 40-step episodes")
+    parser.add_argument("--quick", action="store_true", help="256 steps, 2 environments, 40-step episodes")
     parser.add_argument(
         "--backend", choices=EXECUTORS, default="process", help="where the sweep's models train"
     )
@@ -218,7 +218,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     output_dir(args.out)
     penalties = args.sweep if args.sweep else [args.solve_penalty]
     if args.quick:
-        args.timesteps, args.n_envs, args.steps = 256, 1, 40
+        # 2 environments: the quick run takes the vectorised path of a sweep's cell, as a full run does
+        args.timesteps, args.n_envs, args.steps = 256, 2, 40
         args.eval_freq, args.eval_episodes, args.eval_envs, args.checkpoint_freq = 128, 1, 1, 256
         args.test_seeds, args.baselines = args.test_seeds[:1], ["periodic:1", "et:0.5"]
     if args.n_envs is None:
