@@ -83,7 +83,6 @@ class RuleMonitor:
         # The printed (19)'s disturbance terms depend on the time left alone, which takes the same few
         # values (control steps or sub-steps after a solve) in every episode: computed once each.
         self._printed_terms: dict[float, tuple[float, float]] = {}
-        self._printed_steps: dict[int, tuple[float, float]] = {}  # the same by control step `m`
         self.bounds: Any = None
         self.restart(None)
 
@@ -167,36 +166,28 @@ class RuleMonitor:
         if self.continuous:
             lhs_19, lq, _ = self._last_19
         else:  # (19) sampled at the control steps
-            lhs_19, lq, printed = self._sampled_19(m, e, xhat)
+            # the bounds' shortcut at a control instant where they have one (no exponential to grow)
+            sampled = self._sampled_lhs
+            lhs = None if sampled is None else sampled(m, e)
+            lhs_19, lq, printed = self._rule_19(e, xhat, m * self.dt, lhs)
             self.ratio_19 = max(self.ratio_19, ratio(lhs_19, lq))
             self.ratio_19_printed = max(self.ratio_19_printed, ratio(printed, lq))
         self.terms = (lhs_a, sum_a, lhs_b, rhs_b, lhs_19, lq)
 
-    def _sampled_19(self, m: int, e: float, xhat: Sequence[float]) -> tuple[float, float, float]:
-        """`_rule_19` at the control instant `m dt`, with the terms that depend on `m` alone cached."""
-        sampled = self._sampled_lhs
-        if sampled is None:
-            return self._rule_19(e, xhat, m * self.dt)
-        elapsed = m * self.dt
-        printed_terms = self._printed_steps.get(m)
-        if printed_terms is None:
-            printed_terms = self._printed_steps[m] = self._printed(max(self.prediction_time - elapsed, 0.0))
-        slope, terms = printed_terms
-        off_goal = math.dist(xhat, self.goal_values)
-        self._lq += self.constants.lambda_min_Q * off_goal * off_goal * (elapsed - self._t_since_solve)
-        self._t_since_solve = elapsed
-        return float(sampled(m, e)), self._lq, float(slope * e + terms)
-
-    def _rule_19(self, e: float, xhat: Sequence[float], elapsed: float) -> tuple[float, float, float]:
+    def _rule_19(
+        self, e: float, xhat: Sequence[float], elapsed: float, lhs: float | None = None
+    ) -> tuple[float, float, float]:
         """Corrected and printed left sides of (19) and `L_Q(t)`, `elapsed` s after the solve.
 
         Args:
             e: The prediction error `||x(t) - xhat(t)||`.
             xhat: The nominal state `xhat(t)` (plain-Python floats).
             elapsed: Seconds since the solve.
+            lhs: The corrected left side if the caller has it (`None`: `bounds.continuous_lhs`).
         """
         remaining = max(self.prediction_time - elapsed, 0.0)  # s = t_i + T_p - t
-        lhs = self.bounds.continuous_lhs(elapsed, e, xhat)
+        if lhs is None:
+            lhs = self.bounds.continuous_lhs(elapsed, e, xhat)
         # The printed (19) uses the NMPC's own constants; its terms in `remaining` alone are cached.
         slope, terms = self._printed_terms.get(remaining) or self._printed(remaining)
         printed = slope * e + terms

@@ -67,13 +67,11 @@ class PlanBounds:
 
     def tail_cost_change(self, m: int, e: float) -> float:
         """Upper bound on the change of `J_m` for an error `e` at plan index `m` (estimate, see module)."""
-        return (self._sensitivity[m] + self._half_kappa * self._curvature[m] * e) * e
+        return self.L_Z(m, e) * e
 
     def sampled_lhs(self, m: int, e: float) -> float:
         """`continuous_lhs(m dt, e, xhat)` at the control instant `m dt` (`1 <= m <= N`): `dt L_Z(m) e`."""
-        if e <= 0:
-            return 0.0
-        return self.dt * ((self._sensitivity[m] + self._half_kappa * self._curvature[m] * e) * e)
+        return 0.0 if e <= 0 else self.dt * self.tail_cost_change(m, e)  # NaN stays NaN, as there
 
     def continuous_lhs(self, t: float, e: float, xhat: np.ndarray) -> float:
         """The corrected (19) with the plan's costate at the next control instant (see the module).
