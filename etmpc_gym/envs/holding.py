@@ -9,7 +9,7 @@ are not a fresh solve:
 - no plan at all (a failed solve with nothing left to hold): `h(x)` where it does not saturate, else the
   brake of `etmpc_gym.envs.fallback`;
 - the references and gains of the same law for the certified cost check's candidate
-  (`etmpc_gym.mpc.hold.CandidateInputs`, laid out once per plan): the rest of the plan, then the local
+  (`etmpc_gym.mpc.candidate.CandidateInputs`, laid out once per plan): the rest of the plan, then the local
   controller.
 
 The dual-mode hold inside `Phi` is `mpc.local_control(x)`; the environment decides when it applies.
@@ -22,7 +22,8 @@ from typing import Any
 import numpy as np
 
 from etmpc_gym.envs.fallback import BrakeLaw
-from etmpc_gym.mpc.hold import HOLD_MODES, CandidateInputs, clipped_feedback
+from etmpc_gym.mpc.candidate import CandidateInputs
+from etmpc_gym.mpc.hold import HOLD_MODES, clipped_feedback
 
 __all__ = ["HoldPolicy"]
 

@@ -17,11 +17,8 @@ from etmpc_gym.envs.rules import RuleMonitor
 from etmpc_gym.envs.trigger_io import HOLD, RECOMPUTE, decode_action, observation, observation_layout
 from etmpc_gym.errors import GuaranteeWarning, warn
 from etmpc_gym.mpc.bounds import RULE_CONSTANTS, GlobalBounds, PlanAnalyzer
-from etmpc_gym.mpc.hold import (
-    HOLD_MODES,
-    CandidateCheck,
-    phi_invariance_bound,
-)
+from etmpc_gym.mpc.candidate import CandidateCheck
+from etmpc_gym.mpc.hold import HOLD_MODES, phi_invariance_bound
 from etmpc_gym.mpc.nmpc import Plan, RobustNMPC
 from etmpc_gym.mpc.settings import MPCSettings
 

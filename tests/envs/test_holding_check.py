@@ -18,7 +18,7 @@ import etmpc_gym  # noqa: F401
 from agents import EventTriggeredMPC
 from etmpc_gym.envs.holding import HoldPolicy
 from etmpc_gym.errors import GuaranteeWarning
-from etmpc_gym.mpc.hold import candidate_references
+from etmpc_gym.mpc.candidate import candidate_references
 from etmpc_gym.mpc.settings import MPCSettings
 
 UNTIGHTENED = MPCSettings(horizon=15, robust=False)
@@ -137,7 +137,7 @@ def test_the_check_on_a_moving_goal_decides_as_before(task: str) -> None:
 def test_the_layout_is_kept_while_the_plan_is(monkeypatch) -> None:
     """A new plan (other arrays) is laid out once; the same arrays are not laid out again."""
     from etmpc_gym.mpc import RobustNMPC
-    from etmpc_gym.mpc.hold import CandidateInputs
+    from etmpc_gym.mpc.candidate import CandidateInputs
     from etmpc_gym.robots import load_robot
 
     robot = load_robot("two_link")

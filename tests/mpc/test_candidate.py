@@ -1,5 +1,5 @@
 """The certified cost check's verdict in the compiled function against its numpy reference, its lazy
-states, and the per-plan layout of its inputs (`etmpc_gym.mpc.hold`)."""
+states, and the per-plan layout of its inputs (`etmpc_gym.mpc.candidate`)."""
 
 from __future__ import annotations
 
@@ -12,14 +12,15 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from two_link_problem import N_TEST
 
-from etmpc_gym.mpc.hold import (
+from etmpc_gym.mpc import candidate, hold
+from etmpc_gym.mpc.candidate import (
     BOX_TOL,
     TERMINAL_RTOL,
     CandidateCheck,
     CandidateInputs,
     candidate_references,
-    clipped_feedback,
 )
+from etmpc_gym.mpc.hold import clipped_feedback
 from etmpc_gym.mpc.nmpc import RobustNMPC
 
 FIXTURE_OK = settings(deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
@@ -278,3 +279,28 @@ def test_candidate_inputs_are_the_references_laid_out(moving, with_plan) -> None
         expected = candidate_references(plan if with_plan else None, m, u_goal, x_goal, terminal)
         for got, want in zip(inputs.window(m if with_plan else n), _flat(*expected)):
             np.testing.assert_array_equal(got, want)
+
+
+def test_candidate_references_follow_the_plan_then_the_local_controller() -> None:
+    n, nu, nx = 4, 1, 2
+    u_plan = np.arange(n, dtype=float).reshape(n, nu)
+    x_plan = np.arange((n + 1) * nx, dtype=float).reshape(n + 1, nx)
+    gains = np.full((n, nu, nx), 7.0)
+    terminal = np.zeros((n, nu, nx))
+    u_ref, x_ref, K = candidate_references(
+        (u_plan, x_plan, gains), 1, np.array([9.0]), np.array([5.0, 5.0]), terminal
+    )
+    np.testing.assert_array_equal(u_ref[:, 0], [1, 2, 3, 9])
+    np.testing.assert_array_equal(x_ref[:3], x_plan[1:4])
+    np.testing.assert_array_equal(x_ref[3], [5, 5])
+    assert np.all(K[:3] == 7) and np.all(K[3] == 0)
+    local = candidate_references(None, 0, np.array([9.0]), np.array([5.0, 5.0]), terminal)
+    assert np.all(local[0] == 9) and np.all(local[1] == 5) and not np.any(local[2])
+    assert not np.shares_memory(K, terminal)  # the caller's gains stay untouched
+
+
+def test_the_check_stays_importable_from_the_hold_module() -> None:
+    # It lived in `etmpc_gym.mpc.hold` first: code written against that keeps working.
+    for name in ("CandidateCheck", "CandidateInputs", "CandidateResult", "candidate_references"):
+        assert getattr(hold, name) is getattr(candidate, name)
+        assert name in hold.__all__
