@@ -81,3 +81,21 @@ def test_sb3_evaluate_policy_runs_an_agent(env) -> None:
     short = gym.make("etmpc_gym/TwoLinkArmTrigger-v0", mpc_settings=SMALL, max_episode_steps=20)
     mean, _ = evaluation.evaluate_policy(ThresholdTrigger(short, 0.01), short, n_eval_episodes=1, warn=False)
     assert np.isfinite(mean)
+
+
+@pytest.mark.parametrize("rule", ["discrete", "continuous", "continuous_printed"])
+def test_rules_refuse_an_environment_that_does_not_observe_them(rule: str) -> None:
+    # With observe_rules=False every ratio reads 0: the rule would hold for ever, silently.
+    blind = gym.make(
+        "etmpc_gym/TwoLinkArmTrigger-v0",
+        mpc_settings=SMALL,
+        observe_rules=False,
+        time_model="continuous" if rule.startswith("continuous") else "discrete",
+        substeps=4 if rule.startswith("continuous") else None,
+    )
+    with pytest.raises(ValueError, match="observe_rules=True"):
+        EventTriggeredMPC(blind, rule=rule, sigma=0.5)
+    checked = gym.make(
+        "etmpc_gym/TwoLinkArmTrigger-v0", mpc_settings=SMALL, observe_rules=False, cost_check=True
+    )
+    assert EventTriggeredMPC(checked, rule="cost", sigma=1.0).rule == "cost"  # the check needs no ratios
