@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import math
 from typing import Any, ClassVar
 
@@ -41,7 +42,10 @@ class ManipulatorEnv(gym.Env[np.ndarray, np.ndarray]):
     `||w||`), or a `Disturbance` object. It acts on the joint velocities (`disturbance_target="velocity"`,
     torque-like; `w = [0, w_v]`) or on the whole state (`"state"`). Its bound is
     `env.unwrapped.disturbance_bound`; the applied `w` is `info["disturbance"]` (shape `(nx,)` in discrete
-    time, `(substeps, nx)` in continuous time). All randomness comes from `env.np_random`. Every sample of
+    time, `(substeps, nx)` in continuous time). All randomness comes from `env.np_random`. A `Disturbance`
+    object is copied (`copy.deepcopy`; `env.unwrapped.disturbance` is the copy), so that one object can
+    configure several environments (`gym.make_vec` hands the same arguments to each) without one's reset
+    overwriting the per-episode state (phases, bias) of another. Every sample of
     a user object is checked: a wrong shape, a non-finite entry or a norm above its `bound` raises
     `ValueError` naming the disturbance and what it returned (it is never clipped silently).
 
@@ -113,7 +117,9 @@ class ManipulatorEnv(gym.Env[np.ndarray, np.ndarray]):
             raise ValueError(
                 f"disturbance_target must be one of {DISTURBANCE_TARGETS}, got {disturbance_target!r}"
             )
-        self.disturbance = make_disturbance(disturbance, disturbance_bound, **(disturbance_kwargs or {}))
+        self.disturbance = _own_copy(
+            make_disturbance(disturbance, disturbance_bound, **(disturbance_kwargs or {}))
+        )
         self.disturbance_target = disturbance_target
         if not (math.isfinite(reset_noise_scale) and reset_noise_scale >= 0):
             raise ValueError(f"reset_noise_scale must be finite and >= 0, got {reset_noise_scale!r}")
@@ -297,3 +303,14 @@ class ManipulatorEnv(gym.Env[np.ndarray, np.ndarray]):
             if not lo <= a <= hi:
                 return distance, math.sqrt(total), True
         return distance, math.sqrt(total), False
+
+
+def _own_copy(disturbance: Disturbance) -> Disturbance:
+    """A private copy of `disturbance`: its per-episode state (phases, bias) is this environment's alone.
+
+    An object that cannot be copied (it holds a lock, a file, ...) is used as it is, as before.
+    """
+    try:
+        return copy.deepcopy(disturbance)
+    except Exception:  # deepcopy raises whatever the object's own __deepcopy__ or __reduce_ex__ raises
+        return disturbance

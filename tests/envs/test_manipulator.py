@@ -11,7 +11,7 @@ from gymnasium.utils.env_checker import check_env as gym_check_env
 
 import etmpc_gym
 from etmpc_gym.cost import QuadraticCost
-from etmpc_gym.disturbances import BallUniform
+from etmpc_gym.disturbances import BallUniform, ConstantBias, Sinusoidal
 
 # Every registered id, with the arguments it needs (Manipulator-v0 takes any compatible arm).
 ENV_CASES = [
@@ -106,6 +106,20 @@ def test_state_target_and_user_object() -> None:
     env.reset(seed=0)
     *_, info = env.step(np.zeros(2))
     assert np.all(info["disturbance"] != 0) and env.unwrapped.disturbance_bound == 0.01
+
+
+@pytest.mark.parametrize("make", [lambda: Sinusoidal(0.01), lambda: ConstantBias(0.01)])
+def test_one_disturbance_object_configures_independent_environments(make) -> None:
+    # gym.make_vec passes the same keyword arguments to every environment: a disturbance with
+    # per-episode state (phases, the bias) must not be reset by the other environments' resets.
+    vec = gym.make_vec("etmpc_gym/TwoLinkArm-v0", num_envs=2, vectorization_mode="sync", disturbance=make())
+    vec.reset(seed=[0, 1])
+    alone = gym.make("etmpc_gym/TwoLinkArm-v0", disturbance=make())
+    alone.reset(seed=0)
+    for _ in range(3):
+        *_, infos = vec.step(np.zeros((2, 2)))
+        *_, info = alone.step(np.zeros(2))
+        np.testing.assert_array_equal(infos["disturbance"][0], info["disturbance"])
 
 
 def test_continuous_time_model() -> None:
