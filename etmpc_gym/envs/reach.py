@@ -59,8 +59,9 @@ class ReachEnv(ManipulatorEnv):
     sampled one (a given goal is not checked against `W`, only for shape and finiteness).
 
     ## Info
-    The keys of `ManipulatorEnv` (`distance` to the current reference), plus `goal` (the current reference
-    state) and `goal_switched` (a new goal was drawn after this step).
+    The keys of `ManipulatorEnv` (`distance` to the current reference; tracking: to the reference at the
+    step's end, the one `goal` holds), plus `goal` (the current reference state) and `goal_switched` (a
+    new goal was drawn after this step).
 
     ## Arguments
     `robot`, `task="reach"` (or `"track"`), `goal_period=None` (seconds, > 0), `goal_tolerance=None` (> 0),
@@ -163,6 +164,8 @@ class ReachEnv(ManipulatorEnv):
         switched = self._update_task(x_next)
         if self.task_mode == "track":  # the observation shows the reference of the next step
             self._set_reference(*self.task.reference(self.robot, self._time))
+            # The step measured `x_next` against the reference of its start; it is at the new time.
+            info["distance"] = self._measure(x_next)[0]
         info["goal"] = self.cost.x_goal.copy()
         info["goal_switched"] = switched
         return self._obs(x_next), reward, terminated, truncated, info
@@ -306,6 +309,18 @@ class ReachTriggerEnv(TriggerEnv):
             self._update_check()  # the candidate of the next decision, on the new reference
             obs = self._observation()
         return obs, reward, terminated, truncated, info
+
+    def _advance(
+        self, x: np.ndarray, u: np.ndarray, x_next: np.ndarray, source: str, substates: np.ndarray | None
+    ) -> None:
+        """As `TriggerEnv`'s; tracking: the rules measure `x_next` against the reference at its own time.
+
+        The torque environment has moved its reference to the step's end (`ReachEnv.step`); without
+        this the rules' sums would measure every state against the reference one step earlier.
+        """
+        if self.reach_env.task_mode == "track":
+            self.rules.x_goal = self.reach_env.cost.x_goal
+        super()._advance(x, u, x_next, source, substates)
 
     def _local_reference(self) -> tuple[np.ndarray, np.ndarray]:
         """Tracking: the reference window, one point per candidate step; reaching: the goal."""

@@ -195,3 +195,30 @@ def test_the_cost_check_runs_on_the_tasks_reference(task: str) -> None:
             # set and a moving reference: no such decrease, the check is a heuristic there.
             assert feasible == 1.0 and candidate <= plan * (1 + 1e-9)
     assert switched or task == "track"
+
+
+def test_tracking_distance_is_to_the_reference_at_the_states_own_time(two_link) -> None:
+    # x_{k+1} is measured against x_ref(t_{k+1}) (the reference the observation and info["goal"] show),
+    # not against x_ref(t_k) of the step's start, which lags by one step of the trajectory's motion.
+    env = ReachEnv(two_link, task="track")
+    obs, _ = env.reset(seed=0)
+    for _ in range(5):
+        obs, _, _, _, info = env.step(np.zeros(2))
+        x_ref, _ = env.task.reference(two_link, env.time)
+        np.testing.assert_array_equal(info["goal"], x_ref)
+        assert info["distance"] == pytest.approx(np.linalg.norm(obs[:4] - x_ref), rel=1e-12)
+
+
+def test_tracking_trigger_rules_measure_the_state_against_the_reference_at_its_time() -> None:
+    env = ReachTriggerEnv("two_link", task="track", report_timing=False, mpc_settings=MPCSettings(horizon=10))
+    s, c = env.obs_slices, env.mpc.constants
+    env.reset(seed=0)
+    errors = []
+    for _ in range(30):
+        obs, _, _, _, info = env.step(1)
+        error = np.linalg.norm(obs[s["x"]] - obs[s["goal"]])
+        assert info["distance"] == pytest.approx(error, rel=1e-12)
+        # One step after a solve the sum of (24a) has one term: ||x_{k+1} - x_ref(t_{k+1})||^omega.
+        assert info["S_j_over_sigma"] == pytest.approx(c.alpha_cost * error**c.omega, rel=1e-12)
+        errors.append(error)
+    assert max(errors[15:]) < 2e-3  # periodic NMPC follows the reference closely
