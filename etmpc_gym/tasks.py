@@ -170,11 +170,23 @@ class TaskSampler:
         lo = np.maximum(self.centre - self.spread, self.robot.q_min + inset)
         hi = np.minimum(self.centre + self.spread, self.robot.q_max - inset)
         if np.any(lo > hi):
-            raise ValueError(
-                f"the workspace box is empty: spread {self.spread} about {self.centre} within the limits "
-                f"shrunk by {inset:.3g}"
-            )
+            raise ValueError(self._empty_message(np.flatnonzero(lo > hi), float(radius)))
         self.low, self.high = lo, hi
+
+    def _empty_message(self, joints: np.ndarray, radius: float) -> str:
+        """Which joints have no room left, by name and limits, and what to change."""
+        robot = self.robot
+        names = robot.joint_names  # one 1-DoF joint per coordinate, in order
+        rows = ", ".join(
+            f"{names[i]} [{robot.q_min[i]:.4g}, {robot.q_max[i]:.4g}] (goal {self.centre[i]:.4g})"
+            for i in joints
+        )
+        tightening = f" plus the NMPC's tightening {radius:.3g}" if radius > 0 else ""
+        return (
+            f"the workspace box is empty for joint(s) {rows}: their limits shrunk by margin={self.margin:g}"
+            f"{tightening} leave no room (spread={self.spread[joints].max():g} about the goal); pass a "
+            "smaller margin=, a spread= that reaches into the shrunk limits, or lock those joints"
+        )
 
     def sample(self, rng: np.random.Generator) -> Task:
         """A task: start, goal, and (`"track"`) the trajectory."""
