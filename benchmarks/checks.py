@@ -96,7 +96,9 @@ def parse_disturbance(spec: str) -> tuple[str, float | None]:
     """`"uniform:0.01"` -> `("uniform", 0.01)`; `"none"` -> `("none", None)`.
 
     Raises:
-        ValueError: An unknown disturbance name (the message lists them) or a bound that is not a number.
+        ValueError: An unknown disturbance name (the message lists them), a bound that is not a number,
+            a named disturbance without a bound, or `none` with one (what the environments refuse, so
+            that a sweep fails here and not in every cell).
     """
     from etmpc_gym.disturbances import DISTURBANCES
 
@@ -109,4 +111,8 @@ def parse_disturbance(spec: str) -> tuple[str, float | None]:
         raise ValueError(f"disturbance bound in {spec!r} must be a number, e.g. uniform:0.01") from None
     if value is not None and not (math.isfinite(value) and value >= 0):
         raise ValueError(f"disturbance bound in {spec!r} must be finite and >= 0")
+    if name == "none" and value is not None:
+        raise ValueError(f"disturbance 'none' takes no bound: write none, not {spec!r}")
+    if name != "none" and value is None:
+        raise ValueError(f"disturbance {name!r} needs a bound, e.g. {name}:0.01 (got {spec!r})")
     return name, value

@@ -151,3 +151,21 @@ def test_train_worker_and_evaluation_counts_are_checked(tmp_path, capsys) -> Non
     code, err = _run(capsys, "train", "--eval-envs", "5", "--out", str(tmp_path / "b"))
     assert code == 2 and "--eval-envs must be in [1, --eval-episodes = 4], got 5" in err
     assert not (tmp_path / "a" / "training").exists() and not (tmp_path / "b" / "training").exists()
+
+
+@pytest.mark.parametrize(
+    ("disturbance", "message"),
+    [
+        ("uniform", r"disturbance 'uniform' needs a bound, e\.g\. uniform:0\.01"),
+        ("impulse:", r"disturbance 'impulse' needs a bound"),
+        ("none:0.01", r"disturbance 'none' takes no bound: write none"),
+    ],
+)
+def test_a_disturbance_bound_is_checked_before_any_cell(tmp_path, capsys, disturbance, message) -> None:
+    import re
+
+    out = tmp_path / "cmp"
+    code, err = _run(capsys, "compare", "--quick", "--disturbances", disturbance, "--out", str(out))
+    assert code == 2 and len(err.strip().splitlines()) == 1, err
+    assert re.search(message, err), err
+    assert not (out / "cells").exists() or not list((out / "cells").iterdir())
