@@ -75,10 +75,27 @@ class NMPCController:
         episode_start: np.ndarray | None = None,
         deterministic: bool = True,
     ) -> tuple[np.ndarray, Any]:
-        """Solve from `observation` and return the first planned torque (and `state` unchanged)."""
+        """Solve from `observation` and return the first planned torque (and `state` unchanged).
+
+        `observation` is one state `(nx,)`, or a batch of one `(1, nx)` (what SB3's `evaluate_policy`
+        passes from its one-environment `VecEnv`), which gets a batch `(1, nu)` back.
+
+        Raises:
+            ValueError: A batch of more than one state: the warm start and the fallback plan belong to one
+                environment (use one controller per environment).
+        """
+        x = np.asarray(observation, dtype=float)
+        if x.ndim == 2:
+            if x.shape[0] != 1:
+                raise ValueError(
+                    f"NMPCController controls one environment (its warm start and fallback plan are that "
+                    f"environment's): pass one state ({self.mpc.robot.nx},) or a batch of one, got "
+                    f"shape {x.shape}; use one controller per environment"
+                )
+            action, state = self.predict(x[0], state, episode_start, deterministic)
+            return action[None], state
         if episode_start is not None and np.any(episode_start):
             self.reset()
-        x = np.asarray(observation, dtype=float)
         plan = self.mpc.solve(x)
         self.last_plan = plan
         if plan.success:

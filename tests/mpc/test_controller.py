@@ -108,3 +108,20 @@ def test_non_finite_measurement_and_bad_brake_rate(env) -> None:
     assert controller.last_fallback == "brake" and np.all(np.isfinite(action))
     with pytest.raises(ValueError, match="rate"):
         NMPCController(env, horizon=N_TEST, brake_rate=0.0)
+
+
+def test_sb3_evaluate_policy_runs_the_controller() -> None:
+    # evaluate_policy wraps the environment in a one-environment VecEnv: observations come as (1, nx).
+    evaluation = pytest.importorskip("stable_baselines3.common.evaluation")
+    short = gym.make("etmpc_gym/TwoLinkArm-v0", max_episode_steps=5)
+    controller = NMPCController(short, horizon=N_TEST)
+    mean, _ = evaluation.evaluate_policy(controller, short, n_eval_episodes=1, warn=False)
+    obs, _ = short.reset(seed=0)
+    controller.reset()
+    single, _ = controller.predict(obs)
+    controller.reset()
+    batch, _ = controller.predict(obs[None])
+    assert batch.shape == (1, 2) and np.isfinite(mean)
+    np.testing.assert_array_equal(batch[0], single)
+    with pytest.raises(ValueError, match="one environment"):
+        controller.predict(np.stack([obs, obs]))  # one warm start and fallback plan: one environment
