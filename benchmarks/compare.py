@@ -30,6 +30,7 @@ import argparse
 import csv
 import dataclasses
 import json
+import re
 import warnings
 from pathlib import Path
 from typing import Any
@@ -71,6 +72,21 @@ def _learned_spec(path: str) -> str:
     """`learned:` + the absolute model path (workers may run elsewhere), keeping an `@OPTIONS` suffix."""
     body, at, options = path.rpartition("@") if "@" in path else (path, "", "")
     return f"learned:{Path(body).resolve()}{at}{options}"
+
+
+def figure_labels(robots: list[str]) -> dict[str, str]:
+    """The per-robot figures' name part: a robot's name, or a URDF path's file stem (unique in the run).
+
+    A path cannot go into a file name as it is: its separators would name folders that do not exist.
+    """
+    labels: dict[str, str] = {}
+    for robot in robots:
+        stem = re.sub(r"[^A-Za-z0-9_.-]+", "_", Path(robot).stem) or "robot"
+        label, n = stem, 2
+        while label in labels.values():  # two URDFs of the same file name
+            label, n = f"{stem}_{n}", n + 1
+        labels[robot] = label
+    return labels
 
 
 def make_env(
@@ -295,8 +311,8 @@ def run_comparison(
     (out / "compare.md").write_text(text)
     (out / "compare.json").write_text(json.dumps({"table": table}, indent=2))
     pareto(table, out / "pareto.png")
-    for robot in robots:  # one figure per robot as well
-        pareto([r for r in table if r["robot"] == robot], out / f"pareto_{robot}.png")
+    for robot, label in figure_labels(robots).items():  # one figure per robot as well
+        pareto([r for r in table if r["robot"] == robot], out / f"pareto_{label}.png")
     print(text)
     print(f"wrote {out / 'compare.csv'}, compare.md, compare.json, pareto.png")
     return {"rows": rows, "table": table}

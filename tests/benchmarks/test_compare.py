@@ -82,3 +82,15 @@ def test_cell_settings() -> None:
     assert cell_settings("/some/arm.urdf", 20, "feedback").tightening == "feedback"
     with pytest.raises(ValueError, match="tightening must be one of lipschitz, feedback, got 'tube'"):
         cell_settings("two_link", 20, "tube")
+
+
+def test_a_urdf_path_gets_a_figure_of_its_own(tmp_path) -> None:
+    # A robot given by its URDF path: the per-robot figure is named after the file, not written into
+    # a folder named after the path (which does not exist: the run failed after the whole sweep).
+    from etmpc_gym.robot_catalog import ROBOTS, example_robot_data_dir
+
+    urdf = example_robot_data_dir() / ROBOTS["double_pendulum_simple"].urdf
+    argv = ["--robots", str(urdf), "two_link", "--seeds", "0", "--steps", "3", "--horizon", "5"]
+    main([*argv, "--agents", "periodic:2", "--backend", "serial", "--out", str(tmp_path)])
+    figures = sorted(path.name for path in tmp_path.glob("pareto_*.png"))
+    assert figures == ["pareto_double_pendulum_simple.png", "pareto_two_link.png"]
