@@ -146,7 +146,8 @@ def run(config: PaperExample) -> dict:
     summary["et_perturbed_box"] = summarize(box_log, logs["periodic_perturbed"])
     logs["et_perturbed_box"] = box_log
     for name in ("et_nominal", "et_perturbed", "et_perturbed_box"):
-        summary[name]["holds_in_first_20"] = int(20 - np.sum(logs[name].solved[:20]))
+        solved = logs[name].solved[:20]  # fewer in a shorter run: only the steps that ran can hold
+        summary[name]["holds_in_first_20"] = int(len(solved) - np.sum(solved))
     return {
         "config": asdict(config),
         "summary": summary,

@@ -59,3 +59,12 @@ def test_json_safe() -> None:
 
     value = {"a": math.nan, "b": [math.inf, -math.inf, np.float64(1.5)], "c": np.array([1, 2])}
     assert json_safe(value) == {"a": None, "b": ["inf", "-inf", 1.5], "c": [1, 2]}
+
+
+def test_holds_in_the_first_20_steps_count_only_the_steps_run() -> None:
+    # A 3-step run solves at its first step and holds at most 2: not "19 of the first 20".
+    result = run(PaperExample(steps=3))
+    for name in ("et_nominal", "et_perturbed", "et_perturbed_box"):
+        solved = result["logs"][name].solved
+        assert len(solved) == 3
+        assert result["summary"][name]["holds_in_first_20"] == 3 - sum(solved) <= 2
