@@ -198,8 +198,11 @@ class ReachTriggerEnv(TriggerEnv):
     the goal, `P`, `alpha`, `alpha_v`, the local controller; no rebuild), and with `task="track"` the
     reference over the horizon before every solve (`set_reference`, terminal cost only, with `P` and `K`
     of the LQR at the trajectory's centre). The plan analysis of the rules (`rule_constants="plan"`)
-    takes the same reference. A goal switch drops the plan, so the next step solves (forced). Goals are
-    drawn inside `X` shrunk by the NMPC's largest tightening radius (plus the task's `margin`).
+    takes the same reference. A goal switch drops the plan, so the next step solves (forced; in dual mode
+    inside the new goal's `Phi` the local controller goes on), and restarts the cost check's reference:
+    `cost_plan` becomes the cost of the local controller's candidate for the new goal and
+    `cost_since_solve` starts from 0. Goals are drawn inside `X` shrunk by the NMPC's largest tightening
+    radius (plus the task's `margin`).
 
     The paper's global constants (`rule_constants="box"`/`"terminal"`) and the dual-mode invariance bound
     stay those of the robot's own goal; `dual_mode` is not available with `task="track"` (`Phi` about a
@@ -307,6 +310,13 @@ class ReachTriggerEnv(TriggerEnv):
             self._apply_window()  # the reference from the new time: for the next solve and the check
         if switched or self.reach_env.task_mode == "track":
             self._update_check()  # the candidate of the next decision, on the new reference
+            if switched:
+                # The old goal's J* and the stage costs measured against it certify nothing about the new
+                # goal: the local controller's candidate from here is the reference (as when it takes
+                # over inside Phi); outside Phi the next step solves and its J* replaces it.
+                cost = self._check[1] if self.candidate is not None else 0.0
+                self._reference_cost = cost if math.isfinite(cost) else 0.0
+                self._cost_since_solve = 0.0
             obs = self._observation()
         return obs, reward, terminated, truncated, info
 

@@ -222,3 +222,27 @@ def test_tracking_trigger_rules_measure_the_state_against_the_reference_at_its_t
         assert info["S_j_over_sigma"] == pytest.approx(c.alpha_cost * error**c.omega, rel=1e-12)
         errors.append(error)
     assert max(errors[15:]) < 2e-3  # periodic NMPC follows the reference closely
+
+
+def test_a_goal_switch_inside_phi_restarts_the_cost_checks_reference() -> None:
+    # Dual mode: the arm rests at its goal under the local controller; the new goal is next to it, so
+    # the local controller goes on (no solve). The check's J* and its sum of stage costs were the old
+    # goal's: after the switch the reference is the local controller's candidate for the new goal.
+    from agents import EventTriggeredMPC
+
+    env = ReachTriggerEnv(
+        "two_link", goal_period=2.0, dual_mode=True, cost_check=True, hold="feedback", report_timing=False
+    )
+    s = env.obs_slices
+    env.reset(seed=0, options={"goal": [0.3, -0.2]})
+    env.reach_env.sampler.next_goal = lambda rng, about: np.r_[env.reach_env.state[:2] + 0.01, 0.0, 0.0]
+    agent = EventTriggeredMPC(env, "cost", sigma=1.0, level=0.0)
+    for _ in range(40):
+        obs, _, _, _, info = env.step(0)
+        if info["goal_switched"]:
+            break
+    assert info["goal_switched"] and obs[s["in_terminal_set"]] == 1.0
+    assert obs[s["cost_plan"]] == obs[s["cost_candidate"]] > 0 and obs[s["cost_since_solve"]] == 0.0
+    assert agent.predict(obs)[0] == 0  # the local controller's own candidate: hold
+    obs, _, _, _, info = env.step(0)
+    assert info["hold_source"] == "local" and 0 < obs[s["cost_since_solve"]] < obs[s["cost_plan"]]
