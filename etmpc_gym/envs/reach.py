@@ -13,7 +13,7 @@ from gymnasium import spaces
 from etmpc_gym.cost import QuadraticCost
 from etmpc_gym.envs.manipulator import ManipulatorEnv
 from etmpc_gym.envs.trigger import TriggerEnv
-from etmpc_gym.mpc.settings import MPCSettings
+from etmpc_gym.mpc.settings import MPCSettings, settings_or_default
 from etmpc_gym.robots import Robot
 from etmpc_gym.tasks import Task, TaskSampler
 
@@ -247,7 +247,7 @@ class ReachTriggerEnv(TriggerEnv):
             raise TypeError(f"env must be a ReachEnv (or wrap one), got {type(env).__name__}")
         if trigger_kwargs.get("dual_mode") and env.task_mode == "track":
             raise ValueError("dual_mode is not available with task='track' (Phi about a moving reference)")
-        settings = dataclasses.replace(mpc_settings or MPCSettings(), parametric=True)
+        settings = dataclasses.replace(settings_or_default(mpc_settings), parametric=True)
         super().__init__(env=env, mpc_settings=settings, **trigger_kwargs)
         self.reach_env = env
         env.observe_goal = False

@@ -57,7 +57,7 @@ from etmpc_gym.mpc.design import constants_cache_key, design_robust, estimate_re
 from etmpc_gym.mpc.hold import clipped_feedback
 from etmpc_gym.mpc.parametric import ParametricTask
 from etmpc_gym.mpc.problem import OCPProblem
-from etmpc_gym.mpc.settings import MPCSettings
+from etmpc_gym.mpc.settings import MPCSettings, settings_or_default
 from etmpc_gym.mpc.solver import OCPSolver, Plan
 from etmpc_gym.mpc.symbolic import continuous_dynamics, rk4_step
 from etmpc_gym.mpc.transcription import rollout_function
@@ -101,7 +101,7 @@ class RobustNMPC(ParametricTask):
     """
 
     def __init__(self, robot: Robot, settings: MPCSettings | None = None, **overrides: Any) -> None:
-        settings = settings or MPCSettings()
+        settings = settings_or_default(settings)
         if overrides:
             settings = dataclasses.replace(settings, **overrides)
         self.robot = robot

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import shlex
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -21,6 +22,7 @@ __all__ = [
     "TERMINALS",
     "TIGHTENINGS",
     "MPCSettings",
+    "settings_or_default",
 ]
 
 #: Solver backends: `"sqp"` (CasADi sqpmethod + the qrqp active-set QP, with the constant Gauss-Newton
@@ -241,3 +243,20 @@ class MPCSettings:
     def prediction_time(self) -> float:
         """`T_p = N dt` in seconds."""
         return self.horizon * self.dt
+
+
+def settings_or_default(settings: Any) -> MPCSettings:
+    """`settings` itself, `MPCSettings()` for `None`; anything else is refused with what to pass.
+
+    Raises:
+        TypeError: `settings` is not an `MPCSettings` (a dict of its fields, a string, ...).
+    """
+    if settings is None:
+        return MPCSettings()
+    if not isinstance(settings, MPCSettings):
+        raise TypeError(
+            "NMPC settings (settings=, or a trigger environment's mpc_settings=) must be an MPCSettings, "
+            f"got {type(settings).__name__} {settings!r:.60}: build one with its fields, e.g. "
+            "MPCSettings(horizon=10) (from etmpc_gym.mpc)"
+        )
+    return settings

@@ -94,3 +94,14 @@ def test_controller_falls_back_on_failure() -> None:
 def test_bad_settings(kwargs: dict, message: str) -> None:
     with pytest.raises(ValueError, match=message):
         MPCSettings(**kwargs)
+
+
+@pytest.mark.parametrize("settings", [{"horizon": 10}, "fast", 20])
+def test_settings_that_are_not_mpc_settings_are_named(two_link, settings) -> None:
+    # Not "replace() should be called on dataclass instances" from deep inside the constructor.
+    message = r"mpc_settings=\) must be an MPCSettings.*MPCSettings\(horizon=10\)"
+    with pytest.raises(TypeError, match=message):
+        RobustNMPC(two_link, settings)
+    for env_id in ("etmpc_gym/TwoLinkArmTrigger-v0", "etmpc_gym/TwoLinkArmReachTrigger-v0"):
+        with pytest.raises(TypeError, match=message):
+            gym.make(env_id, mpc_settings=settings)
