@@ -68,14 +68,15 @@ def check_sample(disturbance: Any, w: Any, dim: int, t: float) -> np.ndarray:
         t: The time it was sampled at.
 
     Returns:
-        `w` as a float array of shape `(dim,)`.
+        `w` as a float array of shape `(dim,)`, of its own: a disturbance may write every sample into
+        one buffer, and the environment hands `w` out in `info["disturbance"]`.
 
     Raises:
         ValueError: `w` is not a finite array of shape `(dim,)`, or its norm exceeds `disturbance.bound`.
     """
     where = f"disturbance {disturbance!r} returned {w!r:.120} from sample(rng, t={t:g})"
     try:
-        array = np.asarray(w, dtype=float)
+        array = np.array(w, dtype=float)
     except (TypeError, ValueError):
         array = None
     if array is None or array.shape != (dim,):

@@ -308,3 +308,26 @@ def test_wrong_shape_is_refused_on_the_fast_path_too(action: np.ndarray) -> None
     env.reset(seed=0)
     with pytest.raises(ValueError, match=r"shape \(2,\)"):
         env.step(action)
+
+
+class _BufferedKick:
+    """A user disturbance that writes every sample into one buffer of its own (and returns it)."""
+
+    bound = 0.01
+
+    def reset(self, rng: np.random.Generator, dim: int) -> None:
+        self._w = np.zeros(dim)
+
+    def sample(self, rng: np.random.Generator, t: float) -> np.ndarray:
+        self._w[:] = rng.uniform(-0.004, 0.004, self._w.size)
+        return self._w
+
+
+@pytest.mark.parametrize("target", ["velocity", "state"])
+def test_info_disturbance_is_not_a_users_reused_buffer(target: str) -> None:
+    env = gym.make("etmpc_gym/TwoLinkArm-v0", disturbance=_BufferedKick(), disturbance_target=target)
+    env.reset(seed=0)
+    first = env.step(np.zeros(2))[-1]["disturbance"]
+    kept = first.copy()
+    env.step(np.zeros(2))
+    np.testing.assert_array_equal(first, kept)  # the next sample did not overwrite it
