@@ -65,8 +65,10 @@ class Plant:
             substeps = 1
         elif substeps is None:
             substeps = DEFAULT_CONTINUOUS_SUBSTEPS
-        if not (isinstance(substeps, int) and substeps >= 1):
+        # A numpy integer (a sweep's `np.arange`) is an integer; a bool is not a count.
+        if isinstance(substeps, bool) or not (isinstance(substeps, int | np.integer) and substeps >= 1):
             raise ValueError(f"substeps must be an integer >= 1, got {substeps!r}")
+        substeps = int(substeps)
         self.model = model
         self.data = model.createData()
         self.dt = float(dt)

@@ -149,3 +149,14 @@ def test_rk4_with_a_zero_disturbance_is_the_nominal_step_and_keeps_no_state(robo
     np.testing.assert_array_equal(plant.rk4(x, u, 0.05), fresh.rk4(x, u, 0.05))
     w = rng.normal(size=robot.nx)
     np.testing.assert_array_equal(plant.rk4(x, u, 0.01, w), fresh.rk4(x, u, 0.01, w))
+
+
+def test_numpy_integer_substeps_are_integers() -> None:
+    # substeps from a numpy range (a sweep) is an integer: not "must be an integer >= 1, got 4".
+    model = load_robot("two_link").model
+    plant = Plant(model, 0.05, "continuous", substeps=np.int64(4))
+    assert plant.substeps == 4 and type(plant.substeps) is int
+    assert Plant(model, 0.05, "discrete", substeps=np.int64(1)).substeps == 1
+    for bad in (True, 2.5, np.float64(4.0)):
+        with pytest.raises(ValueError, match="substeps must be an integer >= 1"):
+            Plant(model, 0.05, "continuous", substeps=bad)
