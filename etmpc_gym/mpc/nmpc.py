@@ -149,15 +149,32 @@ class RobustNMPC(ParametricTask):
 
     @classmethod
     def for_env(cls, env: Any, settings: MPCSettings | None = None, **overrides: Any) -> RobustNMPC:
-        """Build the controller for an etmpc_gym environment: its robot, `dt`, time model and bound.
+        """Build the controller for an etmpc_gym environment: its robot, `dt`, time model, bound and weights.
 
         Args:
             env: A `ManipulatorEnv` or any wrapper of one.
-            settings: Base settings; the environment's `dt`, `time_model` and disturbance bound replace
-                theirs unless given in `overrides`.
+            settings: Base settings; the environment's `dt`, `time_model`, disturbance bound and target,
+                and its stage cost's `Q` and `R` replace theirs unless given in `overrides`.
             **overrides: Fields of `MPCSettings`.
+
+        Raises:
+            ValueError: `settings` has a `Q` or `R` of its own that is not the environment's (and no
+                override replaces it): the NMPC optimises the environment's stage cost, its reward.
         """
         base = env.unwrapped
+        settings = settings_or_default(settings)
+        for name in ("Q", "R"):
+            weight = getattr(settings, name)
+            if (
+                name not in overrides
+                and weight is not None
+                and not np.array_equal(weight, getattr(base.cost, name))
+            ):
+                raise ValueError(
+                    f"the settings' {name} differs from the environment's: the NMPC optimises the "
+                    f"environment's stage cost (its reward), so give the weight to the environment "
+                    f"(gym.make(..., {name}=...)) and leave the settings' {name} unset"
+                )
         fields = {
             "dt": base.dt,
             "time_model": base.time_model,

@@ -105,3 +105,19 @@ def test_settings_that_are_not_mpc_settings_are_named(two_link, settings) -> Non
     for env_id in ("etmpc_gym/TwoLinkArmTrigger-v0", "etmpc_gym/TwoLinkArmReachTrigger-v0"):
         with pytest.raises(TypeError, match=message):
             gym.make(env_id, mpc_settings=settings)
+
+
+def test_weights_in_the_settings_must_be_the_environments(two_link) -> None:
+    # The NMPC optimises the environment's stage cost (its reward): other weights in the settings were
+    # silently replaced by the environment's.
+    env = gym.make("etmpc_gym/TwoLinkArm-v0")
+    heavy = MPCSettings(horizon=N_TEST, Q=np.diag([10.0, 10.0, 1.0, 1.0]))
+    with pytest.raises(
+        ValueError, match=r"settings' Q differs from the environment's.*gym\.make\(\.\.\., Q="
+    ):
+        RobustNMPC.for_env(env, heavy)
+    with pytest.raises(ValueError, match="settings' R differs"):
+        gym.make("etmpc_gym/TwoLinkArmTrigger-v0", mpc_settings=MPCSettings(R=np.eye(2)))
+    weighted = gym.make("etmpc_gym/TwoLinkArm-v0", Q=np.diag([10.0, 10.0, 1.0, 1.0]))
+    np.testing.assert_array_equal(RobustNMPC.for_env(weighted, heavy).cost.Q, heavy.Q)  # the same: fine
+    assert RobustNMPC.for_env(env, heavy, Q=env.unwrapped.cost.Q).cost.Q[0, 0] == 1.0  # an override wins
