@@ -13,7 +13,7 @@ from gymnasium import spaces
 from etmpc_gym.cost import QuadraticCost
 from etmpc_gym.envs.manipulator import ManipulatorEnv
 from etmpc_gym.envs.trigger import TriggerEnv
-from etmpc_gym.mpc.settings import MPCSettings
+from etmpc_gym.mpc.settings import MPCSettings, settings_or_default
 from etmpc_gym.robots import Robot
 from etmpc_gym.tasks import Task, TaskSampler
 
@@ -59,8 +59,9 @@ class ReachEnv(ManipulatorEnv):
     sampled one (a given goal is not checked against `W`, only for shape and finiteness).
 
     ## Info
-    The keys of `ManipulatorEnv` (`distance` to the current reference), plus `goal` (the current reference
-    state) and `goal_switched` (a new goal was drawn after this step).
+    The keys of `ManipulatorEnv` (`distance` to the current reference; tracking: to the reference at the
+    step's end, the one `goal` holds), plus `goal` (the current reference state) and `goal_switched` (a
+    new goal was drawn after this step).
 
     ## Arguments
     `robot`, `task="reach"` (or `"track"`), `goal_period=None` (seconds, > 0), `goal_tolerance=None` (> 0),
@@ -163,6 +164,8 @@ class ReachEnv(ManipulatorEnv):
         switched = self._update_task(x_next)
         if self.task_mode == "track":  # the observation shows the reference of the next step
             self._set_reference(*self.task.reference(self.robot, self._time))
+            # The step measured `x_next` against the reference of its start; it is at the new time.
+            info["distance"] = self._measure(x_next)[0]
         info["goal"] = self.cost.x_goal.copy()
         info["goal_switched"] = switched
         return self._obs(x_next), reward, terminated, truncated, info
@@ -195,8 +198,11 @@ class ReachTriggerEnv(TriggerEnv):
     the goal, `P`, `alpha`, `alpha_v`, the local controller; no rebuild), and with `task="track"` the
     reference over the horizon before every solve (`set_reference`, terminal cost only, with `P` and `K`
     of the LQR at the trajectory's centre). The plan analysis of the rules (`rule_constants="plan"`)
-    takes the same reference. A goal switch drops the plan, so the next step solves (forced). Goals are
-    drawn inside `X` shrunk by the NMPC's largest tightening radius (plus the task's `margin`).
+    takes the same reference. A goal switch drops the plan, so the next step solves (forced; in dual mode
+    inside the new goal's `Phi` the local controller goes on), and restarts the cost check's reference:
+    `cost_plan` becomes the cost of the local controller's candidate for the new goal and
+    `cost_since_solve` starts from 0. Goals are drawn inside `X` shrunk by the NMPC's largest tightening
+    radius (plus the task's `margin`).
 
     The paper's global constants (`rule_constants="box"`/`"terminal"`) and the dual-mode invariance bound
     stay those of the robot's own goal; `dual_mode` is not available with `task="track"` (`Phi` about a
@@ -241,7 +247,7 @@ class ReachTriggerEnv(TriggerEnv):
             raise TypeError(f"env must be a ReachEnv (or wrap one), got {type(env).__name__}")
         if trigger_kwargs.get("dual_mode") and env.task_mode == "track":
             raise ValueError("dual_mode is not available with task='track' (Phi about a moving reference)")
-        settings = dataclasses.replace(mpc_settings or MPCSettings(), parametric=True)
+        settings = dataclasses.replace(settings_or_default(mpc_settings), parametric=True)
         super().__init__(env=env, mpc_settings=settings, **trigger_kwargs)
         self.reach_env = env
         env.observe_goal = False
@@ -304,8 +310,27 @@ class ReachTriggerEnv(TriggerEnv):
             self._apply_window()  # the reference from the new time: for the next solve and the check
         if switched or self.reach_env.task_mode == "track":
             self._update_check()  # the candidate of the next decision, on the new reference
+            if switched:
+                # The old goal's J* and the stage costs measured against it certify nothing about the new
+                # goal: the local controller's candidate from here is the reference (as when it takes
+                # over inside Phi); outside Phi the next step solves and its J* replaces it.
+                cost = self._check[1] if self.candidate is not None else 0.0
+                self._reference_cost = cost if math.isfinite(cost) else 0.0
+                self._cost_since_solve = 0.0
             obs = self._observation()
         return obs, reward, terminated, truncated, info
+
+    def _advance(
+        self, x: np.ndarray, u: np.ndarray, x_next: np.ndarray, source: str, substates: np.ndarray | None
+    ) -> None:
+        """As `TriggerEnv`'s; tracking: the rules measure `x_next` against the reference at its own time.
+
+        The torque environment has moved its reference to the step's end (`ReachEnv.step`); without
+        this the rules' sums would measure every state against the reference one step earlier.
+        """
+        if self.reach_env.task_mode == "track":
+            self.rules.x_goal = self.reach_env.cost.x_goal
+        super()._advance(x, u, x_next, source, substates)
 
     def _local_reference(self) -> tuple[np.ndarray, np.ndarray]:
         """Tracking: the reference window, one point per candidate step; reaching: the goal."""

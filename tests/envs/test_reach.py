@@ -195,3 +195,54 @@ def test_the_cost_check_runs_on_the_tasks_reference(task: str) -> None:
             # set and a moving reference: no such decrease, the check is a heuristic there.
             assert feasible == 1.0 and candidate <= plan * (1 + 1e-9)
     assert switched or task == "track"
+
+
+def test_tracking_distance_is_to_the_reference_at_the_states_own_time(two_link) -> None:
+    # x_{k+1} is measured against x_ref(t_{k+1}) (the reference the observation and info["goal"] show),
+    # not against x_ref(t_k) of the step's start, which lags by one step of the trajectory's motion.
+    env = ReachEnv(two_link, task="track")
+    obs, _ = env.reset(seed=0)
+    for _ in range(5):
+        obs, _, _, _, info = env.step(np.zeros(2))
+        x_ref, _ = env.task.reference(two_link, env.time)
+        np.testing.assert_array_equal(info["goal"], x_ref)
+        assert info["distance"] == pytest.approx(np.linalg.norm(obs[:4] - x_ref), rel=1e-12)
+
+
+def test_tracking_trigger_rules_measure_the_state_against_the_reference_at_its_time() -> None:
+    env = ReachTriggerEnv("two_link", task="track", report_timing=False, mpc_settings=MPCSettings(horizon=10))
+    s, c = env.obs_slices, env.mpc.constants
+    env.reset(seed=0)
+    errors = []
+    for _ in range(30):
+        obs, _, _, _, info = env.step(1)
+        error = np.linalg.norm(obs[s["x"]] - obs[s["goal"]])
+        assert info["distance"] == pytest.approx(error, rel=1e-12)
+        # One step after a solve the sum of (24a) has one term: ||x_{k+1} - x_ref(t_{k+1})||^omega.
+        assert info["S_j_over_sigma"] == pytest.approx(c.alpha_cost * error**c.omega, rel=1e-12)
+        errors.append(error)
+    assert max(errors[15:]) < 2e-3  # periodic NMPC follows the reference closely
+
+
+def test_a_goal_switch_inside_phi_restarts_the_cost_checks_reference() -> None:
+    # Dual mode: the arm rests at its goal under the local controller; the new goal is next to it, so
+    # the local controller goes on (no solve). The check's J* and its sum of stage costs were the old
+    # goal's: after the switch the reference is the local controller's candidate for the new goal.
+    from agents import EventTriggeredMPC
+
+    env = ReachTriggerEnv(
+        "two_link", goal_period=2.0, dual_mode=True, cost_check=True, hold="feedback", report_timing=False
+    )
+    s = env.obs_slices
+    env.reset(seed=0, options={"goal": [0.3, -0.2]})
+    env.reach_env.sampler.next_goal = lambda rng, about: np.r_[env.reach_env.state[:2] + 0.01, 0.0, 0.0]
+    agent = EventTriggeredMPC(env, "cost", sigma=1.0, level=0.0)
+    for _ in range(40):
+        obs, _, _, _, info = env.step(0)
+        if info["goal_switched"]:
+            break
+    assert info["goal_switched"] and obs[s["in_terminal_set"]] == 1.0
+    assert obs[s["cost_plan"]] == obs[s["cost_candidate"]] > 0 and obs[s["cost_since_solve"]] == 0.0
+    assert agent.predict(obs)[0] == 0  # the local controller's own candidate: hold
+    obs, _, _, _, info = env.step(0)
+    assert info["hold_source"] == "local" and 0 < obs[s["cost_since_solve"]] < obs[s["cost_plan"]]
