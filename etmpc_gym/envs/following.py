@@ -163,10 +163,10 @@ class PlanFollowing:
         m = self._age
         if self._plan is not None and m < self.horizon:
             u = self._plan.u[m]
-            if fresh:
-                return u, "solve"
+            if fresh:  # a copy: `info["applied_input"]` must not be a view into the stored plan
+                return u.copy(), "solve"
             if not self.holding.feedback:  # the open-loop hold: no views of the prediction and gains
-                return u, "plan"
+                return u.copy(), "plan"
             return self.holding.held(x, u, self._xhat[m], self._gains[m])
         return self.holding.without_plan(x, self._in_phi), "fallback"
 

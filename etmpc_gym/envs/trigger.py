@@ -48,15 +48,15 @@ class TriggerEnv(PlanFollowing, gym.Env[np.ndarray, np.int64]):
 
     ## Action Space
     `Discrete(2)`: `0` hold, `1` recompute. A step solves regardless of the action ("forced",
-    `info["forced"]`) at the first step of an episode, when the plan is exhausted (`m = N`; in dual mode
-    only outside `Phi`), when the state left `Phi` after a local-control hold, and after a failed solve. A
-    failed solve keeps holding what is left of the previous plan. With nothing left it solves the
-    recovery problem (`RobustNMPC.solve(relaxed=True)`: `X` and `U` untightened, no terminal constraint,
-    no robust guarantee) and follows that plan (`info["recovered"]`, `hold_source="recovery"`; its solve
-    time counts in `solve_time`); if that fails too it applies `h(x)` where it does not saturate (always
-    inside `Phi`) and otherwise the brake `clip(g(q) - M(q) v / (2 dt))` (`etmpc_gym.envs.holding`: it
-    holds the arm where it is and halves its speed per step). It flags `info["solve_failed"]`, forces a
-    solve of the OCP at the next step, and never raises.
+    `info["forced"]`) at the first step of an episode and when the plan is exhausted (`m = N`; in dual mode
+    both only outside `Phi`, where `h` needs no plan), when the state left `Phi` after a local-control hold,
+    and after a failed solve. A failed solve keeps holding what is left of the previous plan. With nothing
+    left it solves the recovery problem (`RobustNMPC.solve(relaxed=True)`: `X` and `U` untightened, no
+    terminal constraint, no robust guarantee) and follows that plan (`info["recovered"]`,
+    `hold_source="recovery"`; its solve time counts in `solve_time`); if that fails too it applies `h(x)`
+    where it does not saturate (always inside `Phi`) and otherwise the brake `clip(g(q) - M(q) v / (2 dt))`
+    (`etmpc_gym.envs.holding`: it holds the arm where it is and halves its speed per step). It flags
+    `info["solve_failed"]`, forces a solve of the OCP at the next step, and never raises.
 
     ## Observation Space
     `Box(-inf, inf, (2 nx + 12,), float64)`, in this order (`env.unwrapped.obs_slices` names them):
@@ -111,15 +111,16 @@ class TriggerEnv(PlanFollowing, gym.Env[np.ndarray, np.int64]):
 
     ## Arguments
     `robot` (or `env=` an existing `ManipulatorEnv`), `mpc_settings` (an `MPCSettings`; the environment's
-    `dt`, time model and disturbance bound fill in), `solve_penalty`, `rule_constants` (one of
+    `dt`, time model, disturbance bound and target and its stage cost's `Q` and `R` fill in: settings with
+    other weights are refused, give them to the environment), `solve_penalty`, `rule_constants` (one of
     `RULE_CONSTANTS`, default `"plan"`), `curvature_factor` (the safety factor on the plan bound's
     second-order term, >= 1, default 2), `hold` (one of `HOLD_MODES`), `dual_mode` (bool), `cost_check`
     (compute the candidate check at every step), `observe_rules` (default `True`; with `False` the rules'
-    ratios and `info` terms read 0 and neither the plan analysis, unless the feedback hold needs its
-    gains, nor the per-step rule updates run: for agents that never read them, such as periodic,
-    threshold and cost-check agents), and every argument of `ManipulatorEnv` (`dt`,
-    `time_model`, `disturbance`, `disturbance_bound`, ...). `report_timing=False` reports
-    `solve_time = check_time = 0` so that `info` is bitwise reproducible (wall-clock times never are).
+    ratios and `info` terms read 0 and neither the plan analysis, unless the feedback hold needs its gains,
+    nor the per-step rule updates run: for agents that never read them, such as periodic, threshold and
+    cost-check agents), and every argument of `ManipulatorEnv` (`dt`, `time_model`, `disturbance`,
+    `disturbance_bound`, ...). `report_timing=False` reports `solve_time = check_time = 0` so that `info` is
+    bitwise reproducible (wall-clock times never are).
 
     ## Version History
     - v0: initial release; plan-local rule constants (the default), the corrected (19), hold laws, dual
@@ -165,6 +166,18 @@ class TriggerEnv(PlanFollowing, gym.Env[np.ndarray, np.int64]):
             raise ValueError(f"curvature_factor must be a finite number >= 1, got {curvature_factor!r}")
         if curvature_factor < 1:
             raise ValueError(f"curvature_factor must be >= 1, got {curvature_factor!r}")
+        flags = {"report_timing": report_timing, "dual_mode": dual_mode, "cost_check": cost_check}
+        for name, value in {**flags, "observe_rules": observe_rules}.items():
+            if not isinstance(value, bool | np.bool_):  # `bool("no")` would be True
+                raise TypeError(f"{name} must be True or False, got {value!r}")
+        from etmpc_gym.envs.reach import ReachEnv, ReachTriggerEnv  # they build on this module
+
+        if isinstance(env, ReachEnv) and not isinstance(self, ReachTriggerEnv):
+            # A goal-conditioned task moves the goal that the NMPC, the rules and the check must follow.
+            raise TypeError(
+                f"env is a goal-conditioned {type(env).__name__}: use ReachTriggerEnv(env=...) (or "
+                "make_trigger_env, which picks it), whose NMPC follows the task's goal"
+            )
         self.torque_env = env
         self.solve_penalty = float(solve_penalty)
         self.report_timing = bool(report_timing)
@@ -208,6 +221,9 @@ class TriggerEnv(PlanFollowing, gym.Env[np.ndarray, np.int64]):
                 flags=s.compiler_flags(),  # once per solve: compiled like the NMPC's linearisation
             )
         self.candidate = CandidateCheck(self.mpc, compile=s.compile) if cost_check else None
+        # The plan's rollout (`_adopt`) is compiled, or loaded from the cache, now: not inside the first
+        # solve step, whose `check_time` would count it.
+        self.mpc.nominal_rollout(env.state, np.zeros((self.horizon, nu)), substeps=env.plant.substeps)
         self.invariance_bound = phi_invariance_bound(self.mpc, env.disturbance_target, self.continuous)
         self.dual_mode_invariant = env.disturbance_bound <= self.invariance_bound
         if self.dual_mode and not self.dual_mode_invariant:
@@ -237,7 +253,7 @@ class TriggerEnv(PlanFollowing, gym.Env[np.ndarray, np.int64]):
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
-        """Reset the torque environment and forget the plan (the first step always solves)."""
+        """Reset the torque environment and forget the plan (the next step solves, unless `h` acts)."""
         super().reset(seed=seed)
         x, info = self.torque_env.reset(seed=seed, options=options)
         self.mpc.reset()
@@ -378,15 +394,20 @@ def make_trigger_env(
     Args:
         env: A `ManipulatorEnv` or a wrapper of one (e.g. from `gym.make("etmpc_gym/UR5-v0", ...)`);
             its unwrapped environment is used, so add a time limit on the result if you need one
-            (`gymnasium.wrappers.TimeLimit`).
+            (`gymnasium.wrappers.TimeLimit`). A goal-conditioned `ReachEnv` gives a `ReachTriggerEnv`.
         mpc_settings: NMPC settings.
         solve_penalty: Reward price of a solve.
         **trigger_kwargs: `rule_constants`, `curvature_factor`, `hold`, `dual_mode`, `cost_check`,
             `report_timing` (see `TriggerEnv`).
 
     Returns:
-        The trigger environment.
+        The trigger environment (a `ReachTriggerEnv` for a `ReachEnv`).
     """
-    return TriggerEnv(
-        env=env.unwrapped, mpc_settings=mpc_settings, solve_penalty=solve_penalty, **trigger_kwargs
-    )
+    from etmpc_gym.envs.reach import ReachEnv, ReachTriggerEnv  # they build on this module
+
+    base = env.unwrapped
+    if isinstance(base, ReachEnv):  # a goal-conditioned task: its trigger twin follows the goal
+        cls: type[TriggerEnv] = ReachTriggerEnv
+    else:
+        cls = TriggerEnv
+    return cls(env=base, mpc_settings=mpc_settings, solve_penalty=solve_penalty, **trigger_kwargs)

@@ -233,3 +233,40 @@ def test_make_trigger_env_from_a_torque_env() -> None:
         TriggerEnv()
     with pytest.raises(ValueError, match="solve_penalty"):
         TriggerEnv("two_link", solve_penalty=-1.0, mpc_settings=SMALL)
+
+
+def test_make_trigger_env_of_a_goal_conditioned_task_is_its_trigger_twin() -> None:
+    from etmpc_gym.envs.reach import ReachEnv, ReachTriggerEnv
+
+    reach = ReachEnv("two_link", goal_period=1.0)
+    env = make_trigger_env(reach, SMALL)
+    assert isinstance(env, ReachTriggerEnv) and env.torque_env is reach
+    env.reset(seed=0)
+    env.step(RECOMPUTE)
+    # TriggerEnv itself would follow the robot's own goal while the task moves it: refused, with the fix.
+    with pytest.raises(TypeError, match="ReachTriggerEnv"):
+        TriggerEnv(env=ReachEnv("two_link"), mpc_settings=SMALL)
+
+
+@pytest.mark.parametrize("name", ["dual_mode", "cost_check", "observe_rules", "report_timing"])
+@pytest.mark.parametrize("value", ["yes", 1, None])
+def test_switches_must_be_booleans(name: str, value: object) -> None:
+    with pytest.raises(TypeError, match=f"{name} must be True or False"):
+        TriggerEnv("two_link", mpc_settings=SMALL, **{name: value})
+
+
+@pytest.mark.parametrize("hold", ["open_loop", "feedback"])
+def test_applied_input_is_not_a_view_of_the_plan(hold: str) -> None:
+    env = TriggerEnv("two_link", mpc_settings=SMALL, hold=hold, report_timing=False)
+    env.reset(seed=0)
+    for action in (RECOMPUTE, HOLD):
+        _, _, _, _, info = env.step(action)
+        plan = env._plan.u.copy()
+        info["applied_input"][:] = 1e3  # a caller's scratch use of its info
+        np.testing.assert_array_equal(env._plan.u, plan)
+
+
+def test_the_rollout_is_built_with_the_environment() -> None:
+    # Compiled (or loaded) in __init__, so that the first solve step's check_time does not count it.
+    env = TriggerEnv("two_link", mpc_settings=SMALL)
+    assert env.torque_env.plant.substeps in env.mpc._rollouts
