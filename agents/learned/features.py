@@ -7,7 +7,7 @@ The same transform runs at training (`TriggerFeaturesWrapper` over the training 
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -123,6 +123,51 @@ class TriggerFeatures:
         features[~np.isfinite(features)] = 0.0
         return features.astype(np.float32)
 
+    def single(self, slices: Mapping[str, Any], x_goal: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
+        """`transform` of one raw observation `(obs_dim,)` for fixed `slices` and `x_goal`, faster.
+
+        A training environment transforms one observation per step; `transform`'s dozen array operations on
+        a few numbers cost about as much as a hold step of the NMPC. This one reads the observation once as
+        Python floats and does the scalar arithmetic in Python, with the same double-precision operations in
+        the same order (the logarithms stay numpy's, whose last bit can differ from `math.log10`'s), so its
+        features equal `transform`'s bit for bit.
+
+        Args:
+            slices: The environment's `obs_slices`; with a `"goal"` entry the goal is read from there.
+            x_goal: The goal state of an environment whose observation does not carry one.
+
+        Returns:
+            A function of one raw observation that returns its features (float32, `(2 nx + 7,)`).
+        """
+        x_at, xhat_at = slices["x"], slices["xhat"]
+        goal_at = slices.get("goal")
+        fixed_goal = np.asarray(x_goal, dtype=np.float64).ravel().tolist()
+        e_at, distance_at, age_at, *ratios_at = (int(slices[key]) for key in _SCALARS)
+        floor, bound, with_ratios = float(self.floor), float(self.ratio_clip), self.ratios
+        log10, isfinite, as_array, float32 = np.log10, math.isfinite, np.array, np.float32
+
+        def features(observation: np.ndarray) -> np.ndarray:
+            obs = np.asarray(observation, dtype=np.float64).tolist()
+            x, xhat = obs[x_at], obs[xhat_at]
+            goal = fixed_goal if goal_at is None else obs[goal_at]
+            distance = abs(obs[distance_at])
+            ratios = [obs[i] for i in ratios_at]
+            # one call for the five logarithms: e and distance (+ floor), then 1 + |ratio|
+            logs = log10([abs(obs[e_at]) + floor, distance + floor, *[1.0 + abs(r) for r in ratios]]).tolist()
+            values = [a - b for a, b in zip(x, goal, strict=True)]
+            values += [a - b for a, b in zip(xhat, x, strict=True)]
+            values += [logs[0], obs[age_at], distance, logs[1]]
+            for ratio, log in zip(ratios, logs[2:], strict=True):
+                if not with_ratios:
+                    values.append(0.0)
+                    continue
+                # np.sign (0.0 for either zero, NaN for NaN), then np.clip (NaN stays, zeros keep their sign)
+                scaled = log if ratio > 0.0 else -log if ratio < 0.0 else 0.0 if ratio == 0.0 else ratio
+                values.append(bound if scaled > bound else -bound if scaled < -bound else scaled)
+            return as_array([v if isfinite(v) else 0.0 for v in values], dtype=float32)
+
+        return features
+
 
 #: The scalars of the raw observation that the features read, in the order `transform` gathers them.
 _SCALARS = ("e", "distance", "plan_age", "ratio_24a", "ratio_24b", "ratio_19")
@@ -146,7 +191,8 @@ class TriggerFeaturesWrapper(gym.ObservationWrapper):
         self.x_goal = np.array(base.torque_env.cost.x_goal, dtype=float)
         n = TriggerFeatures.size(base.nx)
         self.observation_space = spaces.Box(-np.inf, np.inf, (n,), np.float32)
+        self._single = self.features.single(self.slices, self.x_goal)
 
     def observation(self, observation: np.ndarray) -> np.ndarray:
-        """The features of `observation`."""
-        return self.features.transform(observation, self.slices, self.x_goal)
+        """The features of `observation` (`TriggerFeatures.single`: those of `transform`)."""
+        return self._single(observation)

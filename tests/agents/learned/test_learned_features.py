@@ -71,6 +71,8 @@ def test_in_a_goal_conditioned_environment_the_goal_comes_from_the_observation()
         goals.add(tuple(goal))
         features = wrapped.observation(obs)
         np.testing.assert_allclose(features[: base.nx], obs[base.obs_slices["x"]] - goal, rtol=1e-6)
+        batch = wrapped.features.transform(obs[None], base.obs_slices, wrapped.x_goal)[0]
+        np.testing.assert_array_equal(features.view(np.uint32), batch.view(np.uint32))
     assert len(goals) >= 3
     assert wrapped.observation_space.shape == (TriggerFeatures.size(base.nx),)  # as on the fixed task
 
@@ -110,10 +112,15 @@ def test_the_features_are_bitwise_those_of_the_reference(features) -> None:
     draw = rng.random(wild.shape)
     wild[draw < 0.02], wild[draw > 0.98], wild[(draw > 0.5) & (draw < 0.52)] = np.inf, np.nan, 0.0
     wild[(draw > 0.3) & (draw < 0.32)] = -np.inf
+    wild[(draw > 0.6) & (draw < 0.62)] = -0.0
+    one = features.single(base.obs_slices, base.torque_env.cost.x_goal)  # the training wrapper's
     for obs in (real, wild):
         expected = _reference(features, obs, base.obs_slices, base.torque_env.cost.x_goal)
         batch = features.transform(obs, base.obs_slices, base.torque_env.cost.x_goal)
         np.testing.assert_array_equal(batch.view(np.uint32), expected.view(np.uint32))
-        for row in range(0, len(obs), 37):  # one observation at a time, as the training wrapper does
+        for row in range(0, len(obs), 37):  # one observation at a time
             single = features.transform(obs[row], base.obs_slices, base.torque_env.cost.x_goal)
             np.testing.assert_array_equal(single.view(np.uint32), expected[row].view(np.uint32))
+        fast = np.array([one(row) for row in obs])
+        assert fast.dtype == np.float32
+        np.testing.assert_array_equal(fast.view(np.uint32), expected.view(np.uint32))
