@@ -12,31 +12,56 @@ and the best model by evaluation on held-out seeds), and `LearnedTrigger(env, ou
 - `agents.learned.vec_env`: `WorkerVecEnv`, several environments per worker process (one forward pass
   of the policy for all of them; the first share optionally in the training process, and only the step
   infos' keys that are read sent back);
+- `agents.learned.worker`: what a worker process runs (the environments' factory and monitor, the
+  command loop), without torch or stable-baselines3;
 - `agents.learned.timing`: where a run's time goes (`TrainResult.timing`);
 - `agents.learned.storage`: the files of a run (layout, metadata) and `resolve_model` / `load_metadata`;
 - `agents.learned.agent`: `LearnedTrigger`.
 
-This package imports stable-baselines3 and torch (the `rl` extra); `import agents` does not.
+This package needs stable-baselines3 and torch (the `rl` extra); importing it without them fails, naming
+the extra. Its names load their modules (and so torch) on first access, so that a worker process, which
+imports only `agents.learned.worker`, never imports torch; `import agents` does not either.
 """
 
 from __future__ import annotations
 
+import importlib
+import importlib.util
+from typing import TYPE_CHECKING, Any
+
 from gymnasium.error import DependencyNotInstalled
 
-try:
-    import stable_baselines3  # noqa: F401
-    import torch  # noqa: F401
-except ImportError as _missing:  # as gymnasium does for its optional dependencies
-    raise DependencyNotInstalled(
-        f"learned triggers need the 'rl' extra (stable-baselines3 and torch), which is not installed "
-        f"({_missing}): pip install -e '.[rl]'"
-    ) from _missing
+#: The modules of the `rl` extra, checked (found, not imported) when this package is imported.
+_RL_MODULES = ("stable_baselines3", "torch")
 
-from agents.learned.agent import LearnedTrigger
-from agents.learned.config import ALGORITHMS, DEFAULT_ALGO_KWARGS, TrainConfig, TrainResult
-from agents.learned.features import TriggerFeatures, TriggerFeaturesWrapper
-from agents.learned.storage import load_metadata, resolve_model
-from agents.learned.training import make_env_factory, make_vec_env, train
+
+def _require_rl() -> None:
+    """Raise `DependencyNotInstalled`, naming the extra, if a module of the `rl` extra is missing."""
+    missing = [name for name in _RL_MODULES if importlib.util.find_spec(name) is None]
+    if missing:  # as gymnasium does for its optional dependencies
+        raise DependencyNotInstalled(
+            f"learned triggers need the 'rl' extra (stable-baselines3 and torch), which is not installed "
+            f"(No module named {', '.join(repr(name) for name in missing)}): pip install -e '.[rl]'"
+        )
+
+
+_require_rl()
+
+#: The public names and the modules that define them, imported on first access (PEP 562).
+_EXPORTS = {
+    "ALGORITHMS": "config",
+    "DEFAULT_ALGO_KWARGS": "config",
+    "LearnedTrigger": "agent",
+    "TrainConfig": "config",
+    "TrainResult": "config",
+    "TriggerFeatures": "features",
+    "TriggerFeaturesWrapper": "features",
+    "load_metadata": "storage",
+    "make_env_factory": "training",
+    "make_vec_env": "training",
+    "resolve_model": "storage",
+    "train": "training",
+}
 
 __all__ = [
     "ALGORITHMS",
@@ -52,3 +77,23 @@ __all__ = [
     "resolve_model",
     "train",
 ]
+
+if TYPE_CHECKING:
+    from agents.learned.agent import LearnedTrigger
+    from agents.learned.config import ALGORITHMS, DEFAULT_ALGO_KWARGS, TrainConfig, TrainResult
+    from agents.learned.features import TriggerFeatures, TriggerFeaturesWrapper
+    from agents.learned.storage import load_metadata, resolve_model
+    from agents.learned.training import make_env_factory, make_vec_env, train
+
+
+def __getattr__(name: str) -> Any:
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"{__name__}.{module}"), name)
+    globals()[name] = value  # later accesses skip this function
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *_EXPORTS})

@@ -18,7 +18,6 @@ import math
 import multiprocessing
 import threading
 import time
-import warnings
 from collections.abc import Callable, Collection, Iterator, Mapping
 from pathlib import Path
 from typing import Any
@@ -31,26 +30,15 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList, Check
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecNormalize
 
+from agents.learned import worker
 from agents.learned.config import ALGORITHMS, ON_POLICY, TrainConfig, TrainResult
-from agents.learned.features import TriggerFeatures, TriggerFeaturesWrapper
+from agents.learned.features import TriggerFeatures
 from agents.learned.storage import METADATA, MODEL, model_metadata, save_model
 from agents.learned.timing import PhaseTimer, StepTimer, TrainTiming
 from agents.learned.vec_env import WorkerVecEnv
-from etmpc_gym.errors import GuaranteeWarning
+from agents.learned.worker import build_env
 
 __all__ = ["batched_optimizer_steps", "make_env_factory", "make_vec_env", "train"]
-
-
-def _build_env(
-    env_id: str, env_kwargs: dict[str, Any], features: TriggerFeatures, max_episode_steps: int | None
-) -> gym.Env:
-    """One training environment: `gym.make(env_id)` under a `Monitor`, with the features as observation."""
-    import etmpc_gym  # noqa: F401  (registers the ids in a fresh worker process)
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", GuaranteeWarning)  # robust bound and tightening cap warnings
-        env = gym.make(env_id, max_episode_steps=max_episode_steps, **env_kwargs)
-    return TriggerFeaturesWrapper(Monitor(env), features)
 
 
 def make_env_factory(
@@ -58,23 +46,28 @@ def make_env_factory(
     env_kwargs: Mapping[str, Any] | None = None,
     features: TriggerFeatures | None = None,
     max_episode_steps: int | None = None,
+    monitor: Callable[[gym.Env], gym.Env] | None = None,
 ) -> Callable[[], gym.Env]:
-    """A picklable factory of one training environment (features over a `Monitor`).
+    """A picklable factory of one training environment (features over a monitor).
 
     The factory carries only the id and the arguments: each worker process builds (and compiles or loads
-    from the cache) its own NMPC; no solver is ever pickled.
+    from the cache) its own NMPC; no solver is ever pickled. With the default monitor it imports neither
+    torch nor stable-baselines3 where it is unpickled (`agents.learned.worker`).
 
     Args:
         env_id: A registered trigger environment id, e.g. `"etmpc_gym/TwoLinkArmTrigger-v0"`.
         env_kwargs: Arguments of `gym.make` (disturbance, `mpc_settings`, `solve_penalty`, ...).
         features: The observation transform.
         max_episode_steps: Episode length (`None`: the registered 200 steps).
+        monitor: The wrapper that adds the episode statistics to the infos (`None`: `EpisodeMonitor`, the
+            statistics of SB3's `Monitor` without SB3; an evaluation environment takes SB3's `Monitor`,
+            which SB3's `evaluate_policy` looks for).
 
     Returns:
         A callable without arguments that builds the environment.
     """
     return functools.partial(
-        _build_env, env_id, dict(env_kwargs or {}), features or TriggerFeatures(), max_episode_steps
+        build_env, env_id, dict(env_kwargs or {}), features or TriggerFeatures(), max_episode_steps, monitor
     )
 
 
@@ -108,12 +101,12 @@ def make_vec_env(
         # processes of its own: it steps every environment itself, which gives the same results.
         n_workers, in_process = 1, True
     if vec_env == "subproc" or (vec_env == "auto" and n_envs > 1):
-        # The workers unpickle the factory, which imports this module (torch, SB3, etmpc_gym): imported
-        # once by the forkserver, not by every worker.
+        # The workers unpickle the factory, which imports the worker module (etmpc_gym, not torch or SB3):
+        # imported once by the forkserver, not by every worker.
         return WorkerVecEnv(
             [factory] * n_envs,
             n_workers,
-            preload=(__name__,),
+            preload=(worker.__name__,),
             in_process=in_process,
             info_keys=info_keys,
         )
@@ -236,6 +229,11 @@ def train(config: TrainConfig, out: str | Path) -> TrainResult:
     if config.torch_threads is not None:
         torch.set_num_threads(config.torch_threads)
     factory = make_env_factory(config.env_id, config.env_kwargs, config.features, config.max_episode_steps)
+    # SB3's evaluation reads the episode rewards from its own `Monitor` (rounded), so the evaluation's
+    # environments keep that one
+    eval_factory = make_env_factory(
+        config.env_id, config.env_kwargs, config.features, config.max_episode_steps, Monitor
+    )
     probe = factory()
     metadata = model_metadata(config, probe.unwrapped, probe.observation_space.shape)
     probe.close()
@@ -251,7 +249,9 @@ def train(config: TrainConfig, out: str | Path) -> TrainResult:
             # one evaluation environment stays in this process, as it always did
             eval_vec = "dummy" if config.n_eval_envs == 1 else config.vec_env
             eval_workers = None if config.n_workers is None else min(config.n_workers, config.n_eval_envs)
-            eval_env = StepTimer(make_vec_env(factory, config.n_eval_envs, eval_vec, eval_workers, **options))
+            eval_env = StepTimer(
+                make_vec_env(eval_factory, config.n_eval_envs, eval_vec, eval_workers, **options)
+            )
             if config.normalize:
                 eval_env = VecNormalize(eval_env, training=False, norm_obs=True, norm_reward=False)
         venv.seed(config.seed)

@@ -12,6 +12,10 @@ while the workers step theirs (on two cores: one worker process instead of two, 
 instead of two, and one wake-up of a sleeping process instead of two). With `info_keys` only the named keys
 of the step infos are pickled: a trigger environment's info has some thirty keys, numpy arrays among them,
 which cost more to pickle and unpickle than a hold step costs to compute.
+
+The workers run `agents.learned.worker`, which imports neither torch nor stable-baselines3: give them
+factories that do not either (`agents.learned.make_env_factory`), and preload that module, to spare every
+worker (and the forkserver) those imports.
 """
 
 from __future__ import annotations
@@ -24,14 +28,9 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-from stable_baselines3.common.vec_env.base_vec_env import (
-    CloudpickleWrapper,
-    VecEnv,
-    VecEnvIndices,
-    VecEnvObs,
-    VecEnvStepReturn,
-)
-from stable_baselines3.common.vec_env.patch_gym import _patch_env
+from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvObs, VecEnvStepReturn
+
+from agents.learned.worker import Cloudpickled, as_gymnasium, serve, worker_loop
 
 __all__ = ["WorkerVecEnv", "default_workers", "split_ranks"]
 
@@ -53,90 +52,6 @@ def split_ranks(n_envs: int, n_workers: int) -> list[range]:
     return [range(int(a), int(b)) for a, b in itertools.pairwise(bounds)]
 
 
-def _step(
-    env: gym.Env, action: Any, info_keys: frozenset[str] | None = None
-) -> tuple[Any, Any, bool, dict[str, Any], dict[str, Any]]:
-    """One step of one environment, in SB3's VecEnv convention (as `SubprocVecEnv`'s worker does it).
-
-    With `info_keys`, the step's info keeps only those of its keys (and the two that the VecEnv adds).
-    """
-    observation, reward, terminated, truncated, info = env.step(action)
-    if info_keys is not None:
-        info = {key: value for key, value in info.items() if key in info_keys}
-    done = terminated or truncated
-    info["TimeLimit.truncated"] = truncated and not terminated
-    reset_info: dict[str, Any] = {}
-    if done:  # keep the final observation, then reset
-        info["terminal_observation"] = observation
-        observation, reset_info = env.reset()
-    return observation, reward, done, info, reset_info
-
-
-def _serve(envs: list[gym.Env], cmd: str, data: Any, info_keys: frozenset[str] | None) -> list[Any]:
-    """The answer of a share of environments to one command of `WorkerVecEnv` (all but `close`)."""
-    if cmd == "step":
-        return [_step(env, action, info_keys) for env, action in zip(envs, data, strict=True)]
-    if cmd == "reset":
-        return [
-            env.reset(seed=seed, **({"options": options} if options else {}))
-            for env, (seed, options) in zip(envs, data, strict=True)
-        ]
-    if cmd == "render":
-        return [env.render() for env in envs]
-    if cmd not in _QUERIES:
-        raise NotImplementedError(f"{cmd!r} is not a command of the WorkerVecEnv worker")
-    locals_, payload = data
-    return [_QUERIES[cmd](envs[i], payload) for i in locals_]
-
-
-def _env_method(env: gym.Env, call: tuple[str, tuple[Any, ...], dict[str, Any]]) -> Any:
-    name, args, kwargs = call
-    return env.get_wrapper_attr(name)(*args, **kwargs)
-
-
-def _is_wrapped(env: gym.Env, wrapper: type[gym.Wrapper]) -> bool:
-    from stable_baselines3.common.env_util import is_wrapped
-
-    return is_wrapped(env, wrapper)
-
-
-def _has_attr(env: gym.Env, name: str) -> bool:
-    try:
-        env.get_wrapper_attr(name)
-    except AttributeError:
-        return False
-    return True
-
-
-#: The commands that ask some environments of a share (by local index) one thing each.
-_QUERIES: dict[str, Callable[[gym.Env, Any], Any]] = {
-    "get_attr": lambda env, name: env.get_wrapper_attr(name),
-    "has_attr": _has_attr,
-    "set_attr": lambda env, item: setattr(env, *item),
-    "env_method": _env_method,
-    "is_wrapped": _is_wrapped,
-}
-
-
-def _worker(
-    remote: Any, parent_remote: Any, factories: CloudpickleWrapper, info_keys: frozenset[str] | None
-) -> None:
-    """Serve the commands of `WorkerVecEnv` for this worker's environments until `close`."""
-    parent_remote.close()
-    envs = [_patch_env(factory()) for factory in factories.var]
-    while True:
-        try:
-            cmd, data = remote.recv()
-        except (EOFError, KeyboardInterrupt):
-            break
-        if cmd == "close":
-            for env in envs:
-                env.close()
-            remote.close()
-            break
-        remote.send(_serve(envs, cmd, data, info_keys))
-
-
 class _LocalShare:
     """A share of environments stepped by the process that owns the `WorkerVecEnv`, behind a worker's pipe.
 
@@ -145,7 +60,7 @@ class _LocalShare:
     """
 
     def __init__(self, factories: Sequence[Callable[[], gym.Env]], info_keys: frozenset[str] | None) -> None:
-        self.envs = [_patch_env(factory()) for factory in factories]
+        self.envs = [as_gymnasium(factory()) for factory in factories]
         self.info_keys = info_keys
         self._pending: tuple[str, Any] | None = None
 
@@ -166,7 +81,7 @@ class _LocalShare:
         if self._pending is None:
             raise RuntimeError("the local share of a WorkerVecEnv was asked for an answer before a command")
         (cmd, data), self._pending = self._pending, None
-        return _serve(self.envs, cmd, data, self.info_keys)
+        return serve(self.envs, cmd, data, self.info_keys)
 
     def close(self) -> None:
         """Nothing to release: the environments close with the `close` command."""
@@ -239,10 +154,10 @@ class WorkerVecEnv(VecEnv):
             mp.set_forkserver_preload(list(dict.fromkeys(["__main__", *preload])))
         for share in shares:
             remote, work_remote = ctx.Pipe()
-            wrapped = CloudpickleWrapper([env_fns[i] for i in share])
+            wrapped = Cloudpickled([env_fns[i] for i in share])
             # daemon: a crashed training process does not leave its workers behind
             process = ctx.Process(
-                target=_worker, args=(work_remote, remote, wrapped, self.info_keys), daemon=True
+                target=worker_loop, args=(work_remote, remote, wrapped, self.info_keys), daemon=True
             )
             process.start()
             self.remotes.append(remote)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 import warnings
 
 import gymnasium as gym
@@ -62,3 +63,16 @@ def observations(env: gym.Env, steps: int = 40) -> np.ndarray:
         obs, *_ = env.step(int(rng.integers(2)))
         rows.append(obs)
     return np.array(rows)
+
+
+class ModulesProbe(gym.Wrapper):
+    """Says which of torch and stable-baselines3 the process that steps it has imported."""
+
+    @property
+    def heavy_modules(self) -> list[str]:
+        return sorted(name for name in ("stable_baselines3", "torch") if name in sys.modules)
+
+
+def probed(factory) -> gym.Env:
+    """`factory()` under a `ModulesProbe` (this module imports neither torch nor stable-baselines3)."""
+    return ModulesProbe(factory())

@@ -8,6 +8,7 @@ import pytest
 
 pytest.importorskip("stable_baselines3")
 
+from learned_cases import ENV_KWARGS, probed
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import SubprocVecEnv
 
@@ -150,5 +151,26 @@ def _assert_attributes_reach(venv: WorkerVecEnv) -> None:
         assert venv.env_method("get_episode_rewards", indices=[3]) == [[]]
         assert venv.env_is_wrapped(Monitor) == [True] * 5
         assert venv.get_attr("render_mode") == [None] * 5
+    finally:
+        venv.close()
+
+
+def test_the_workers_import_neither_torch_nor_stable_baselines3() -> None:
+    from agents.learned.training import make_env_factory, make_vec_env
+
+    factory = make_env_factory("etmpc_gym/TwoLinkArmTrigger-v0", ENV_KWARGS, max_episode_steps=20)
+    venv = make_vec_env(functools.partial(probed, factory), 2, n_workers=2, in_process=True)
+    try:
+        assert len(venv.processes) == 1  # the first share here, the second in a worker process
+        here, worker = venv.get_attr("heavy_modules")
+        assert here == ["stable_baselines3", "torch"] and worker == []
+        venv.seed(0)
+        venv.reset()
+        episodes = []
+        for _ in range(25):  # past the end of an episode: the monitor's statistics come back
+            _, _, dones, infos = venv.step(np.ones(2, dtype=int))
+            episodes += [info["episode"]["l"] for info, done in zip(infos, dones, strict=True) if done]
+        assert episodes == [20, 20]
+        assert venv.get_attr("heavy_modules", [1]) == [[]]
     finally:
         venv.close()
