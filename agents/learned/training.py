@@ -32,6 +32,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecNormalize
 
 from agents.learned import worker
 from agents.learned.config import ALGORITHMS, ON_POLICY, TrainConfig, TrainResult
+from agents.learned.evaluation import BackgroundEval
 from agents.learned.features import TriggerFeatures
 from agents.learned.storage import METADATA, MODEL, model_metadata, save_model
 from agents.learned.timing import PhaseTimer, StepTimer, TrainTiming
@@ -136,8 +137,13 @@ class _HeldOutEval(EvalCallback):
     def __init__(self, *args: Any, eval_seed: int, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         self.eval_seed = eval_seed
-        #: Wall seconds spent in the evaluations.
+        #: Wall seconds spent in the evaluations (all of them during the rollouts).
         self.seconds = 0.0
+
+    @property
+    def seconds_in_rollouts(self) -> float:
+        """The evaluations' seconds during the rollouts: all of them."""
+        return self.seconds
 
     def _on_step(self) -> bool:
         if not (self.eval_freq > 0 and self.n_calls % self.eval_freq == 0):
@@ -244,8 +250,25 @@ def train(config: TrainConfig, out: str | Path) -> TrainResult:
     steps = StepTimer(make_vec_env(factory, config.n_envs, config.vec_env, config.n_workers, **options))
     venv: VecEnv = steps
     eval_env: VecEnv | None = None
+    background: BackgroundEval | None = None
+    best_dir = out / "best"
     try:
-        if config.eval_freq > 0:  # before the model, so that its workers build while the model is set up
+        if config.eval_freq > 0 and config.background_eval and not multiprocessing.current_process().daemon:
+            # started before the model, so that it imports and builds while the model is set up
+            background = BackgroundEval(
+                eval_factory,
+                config.n_eval_envs,
+                config.n_eval_episodes,
+                eval_freq=max(config.eval_freq // config.n_envs, 1),
+                eval_seed=config.eval_seed,
+                best_dir=best_dir,
+                metadata=metadata,
+                pending_dir=out / "eval" / "pending",
+                log_path=out / "eval" / "evaluations",
+                normalize=config.normalize,
+                torch_threads=config.torch_threads,
+            )
+        elif config.eval_freq > 0:  # before the model, so that its workers build while the model is set up
             # one evaluation environment stays in this process, as it always did
             eval_vec = "dummy" if config.n_eval_envs == 1 else config.vec_env
             eval_workers = None if config.n_workers is None else min(config.n_workers, config.n_eval_envs)
@@ -273,9 +296,10 @@ def train(config: TrainConfig, out: str | Path) -> TrainResult:
         batched_optimizer_steps(model)
         phases = PhaseTimer()
         callbacks: list[BaseCallback] = [phases, _EpisodeStats()]
-        evaluation: _HeldOutEval | None = None
-        best_dir = out / "best"
-        if eval_env is not None:
+        evaluation: _HeldOutEval | BackgroundEval | None = background
+        if background is not None:
+            callbacks.append(background)
+        elif eval_env is not None:
             evaluation = _HeldOutEval(
                 eval_env,
                 eval_seed=config.eval_seed,
@@ -329,18 +353,26 @@ def train(config: TrainConfig, out: str | Path) -> TrainResult:
         venv.close()
         if eval_env is not None:
             eval_env.close()
+        if background is not None:
+            background.close()
 
 
 def _timing(
-    began: float, end: float, steps: StepTimer, phases: PhaseTimer, evaluation: _HeldOutEval | None
+    began: float,
+    end: float,
+    steps: StepTimer,
+    phases: PhaseTimer,
+    evaluation: _HeldOutEval | BackgroundEval | None,
 ) -> TrainTiming:
     """The phases of a run that began at `began` and whose `learn` ended at `end` (`perf_counter`)."""
     evaluated = evaluation.seconds if evaluation is not None else 0.0
+    # a background evaluation's last results are awaited after the rollouts, at the end of `learn`
+    in_rollouts = evaluation.seconds_in_rollouts if evaluation is not None else 0.0
     return TrainTiming(
         setup=phases.training_start - began,
         env_steps=steps.seconds,
-        policy=max(0.0, phases.rollouts - steps.seconds - evaluated),
-        updates=max(0.0, end - phases.training_start - phases.rollouts),
+        policy=max(0.0, phases.rollouts - steps.seconds - in_rollouts),
+        updates=max(0.0, end - phases.training_start - phases.rollouts - (evaluated - in_rollouts)),
         evaluation=evaluated,
         learn=end - phases.training_start,
     )

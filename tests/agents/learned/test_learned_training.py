@@ -45,16 +45,36 @@ def test_the_worker_split_does_not_change_the_model(ppo_run, tmp_path) -> None:
 
     # the same two environments stepped by one worker process, with whole infos, instead of one in the
     # training process and one in a worker, sending only the keys that are read; the evaluation (two
-    # episodes side by side) selects the best model but never touches the training
+    # episodes side by side) in the training process, the training waiting, instead of in the background:
+    # it selects the same best model and never touches the training
     config = make_config(
-        "ppo", n_envs=2, n_workers=1, in_process=False, info_keys=None, n_eval_envs=2, n_eval_episodes=2
+        "ppo",
+        n_envs=2,
+        n_workers=1,
+        in_process=False,
+        info_keys=None,
+        n_eval_envs=2,
+        n_eval_episodes=2,
+        background_eval=False,
     )
     one = train(config, tmp_path)
-    first = PPO.load(ppo_run.final / "model.zip").policy.state_dict()
-    second = PPO.load(one.final / "model.zip").policy.state_dict()
-    assert first.keys() == second.keys()
-    for key in first:
-        assert torch.equal(first[key], second[key]), key
+    for model in ("final", "best"):
+        first = PPO.load(ppo_run.out / model / "model.zip").policy.state_dict()
+        second = PPO.load(one.out / model / "model.zip").policy.state_dict()
+        assert first.keys() == second.keys()
+        for key in first:
+            assert torch.equal(first[key], second[key]), (model, key)
+    assert one.best_mean_reward == ppo_run.best_mean_reward
+    metadata = [load_metadata(run.best) for run in (one, ppo_run)]
+    for meta in metadata:
+        meta.pop("wall_time_s")
+    assert metadata[0] == metadata[1] and metadata[0]["best_mean_reward"] == one.best_mean_reward
+    background = np.load(ppo_run.out / "eval" / "evaluations.npz")
+    waited = np.load(one.out / "eval" / "evaluations.npz")
+    assert background.files == waited.files
+    for name in background.files:
+        np.testing.assert_array_equal(background[name], waited[name])
+    assert not (ppo_run.out / "eval" / "pending").exists()  # the candidates not selected are gone
     # the same statistics (the pickles differ in bytes: one run's spaces came through a pipe)
     stats = [pickle.loads((run.final / "vecnormalize.pkl").read_bytes()) for run in (one, ppo_run)]
     for name in ("obs_rms", "ret_rms"):
