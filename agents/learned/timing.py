@@ -4,7 +4,8 @@
 evaluation environments alike, so that SB3's normalisation sync walks both the same way) and adds up the
 seconds spent waiting for its steps and resets; `PhaseTimer` is a callback that adds up the rollouts
 (everything between `on_rollout_start` and `on_rollout_end`) and the evaluations. The rest of `learn` is
-the gradient updates. The timers only read `time.perf_counter`: they change no result.
+the gradient updates. A background evaluation adds what it costs the training process. The timers only
+read `time.perf_counter`: they change no result.
 """
 
 from __future__ import annotations
@@ -85,7 +86,9 @@ class TrainTiming:
         policy: The rest of the rollouts: the policy's forward passes, the rollout buffer, the
             normalisation and the callbacks other than the evaluation.
         updates: The gradient updates (and SB3's logging), `learn` minus the rollouts.
-        evaluation: The periodic evaluations (their environment steps and forward passes).
+        evaluation: What the periodic evaluations cost the training process: with `background_eval`
+            (the default) saving their candidates and waiting for the last results at the end, else
+            their whole time (their environment steps and forward passes, the training waiting).
         learn: From the first rollout to the end of `learn`: `env_steps + policy + updates + evaluation`.
     """
 

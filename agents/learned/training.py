@@ -4,7 +4,8 @@ PPO, A2C or DQN on any trigger environment id: vectorised workers (`WorkerVecEnv
 share of the environments and builds their NMPCs from a picklable factory; the training process steps the
 first share, and the workers send back only the infos' keys that the training reads), `TriggerFeatures`
 observations, `VecNormalize`, TensorBoard logs, a progress bar, periodic checkpoints and the best model
-by evaluation on held-out seeds, saved as `agents.learned.storage` describes. `TrainResult.timing` says
+by evaluation on held-out seeds (played in the background while the training goes on,
+`agents.learned.evaluation`), saved as `agents.learned.storage` describes. `TrainResult.timing` says
 where the time went (`agents.learned.timing`).
 """
 

@@ -81,3 +81,11 @@ def test_import_agents_does_not_import_torch() -> None:
         "agents.LearnedTrigger; assert 'torch' in sys.modules"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+    # a worker process imports only agents.learned.worker; the package's names load torch when first used
+    code = (
+        "import sys, agents.learned.worker; assert 'torch' not in sys.modules, 'worker'; "
+        "import agents.learned; assert 'stable_baselines3' not in sys.modules, 'package'; "
+        "from agents.learned import train; assert 'torch' in sys.modules; "
+        "assert 'train' in dir(agents.learned)"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True)
