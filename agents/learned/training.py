@@ -81,6 +81,7 @@ def make_vec_env(
     *,
     in_process: bool = False,
     info_keys: Collection[str] | None = None,
+    first: gym.Env | None = None,
 ) -> VecEnv:
     """`n_envs` copies of `factory`.
 
@@ -92,6 +93,8 @@ def make_vec_env(
             In a daemonic process, which may not start processes, one share stepped in this process.
         in_process: A `WorkerVecEnv` steps its first share in this process (`WorkerVecEnv`).
         info_keys: The step infos' keys that a `WorkerVecEnv` forwards (`None`: all).
+        first: An environment that `factory` built and nothing used yet: the first one, if this process
+            steps it (one environment fewer to build), else closed.
 
     Returns:
         A `WorkerVecEnv` or a `DummyVecEnv`.
@@ -102,17 +105,19 @@ def make_vec_env(
         # A daemonic process (a cell of `benchmarks.sweep`, a `multiprocessing.Pool` worker) may not start
         # processes of its own: it steps every environment itself, which gives the same results.
         n_workers, in_process = 1, True
-    if vec_env == "subproc" or (vec_env == "auto" and n_envs > 1):
+    workers = vec_env == "subproc" or (vec_env == "auto" and n_envs > 1)
+    factories = [factory] * n_envs
+    if first is not None and workers and not in_process:
+        first.close()  # the first environment is a worker's, which builds its own
+    elif first is not None:  # never pickled: the first environment is built in this process
+        factories[0] = lambda: first
+    if workers:
         # The workers unpickle the factory, which imports the worker module (etmpc_gym, not torch or SB3):
         # imported once by the forkserver, not by every worker.
         return WorkerVecEnv(
-            [factory] * n_envs,
-            n_workers,
-            preload=(worker.__name__,),
-            in_process=in_process,
-            info_keys=info_keys,
+            factories, n_workers, preload=(worker.__name__,), in_process=in_process, info_keys=info_keys
         )
-    return DummyVecEnv([factory] * n_envs)
+    return DummyVecEnv(factories)
 
 
 class _SaveBest(BaseCallback):
@@ -241,14 +246,15 @@ def train(config: TrainConfig, out: str | Path) -> TrainResult:
     eval_factory = make_env_factory(
         config.env_id, config.env_kwargs, config.features, config.max_episode_steps, Monitor
     )
-    probe = factory()
+    probe = factory()  # then the first training environment, if this process steps it
     metadata = model_metadata(config, probe.unwrapped, probe.observation_space.shape)
-    probe.close()
     options = {"in_process": config.in_process, "info_keys": config.info_keys}
     (out / METADATA).write_text(json.dumps(metadata, indent=2))  # that of the checkpoints
     # The step timer sits under VecNormalize, in the evaluation environment too: SB3 syncs the
     # normalisation by walking both wrapper chains side by side.
-    steps = StepTimer(make_vec_env(factory, config.n_envs, config.vec_env, config.n_workers, **options))
+    steps = StepTimer(
+        make_vec_env(factory, config.n_envs, config.vec_env, config.n_workers, **options, first=probe)
+    )
     venv: VecEnv = steps
     eval_env: VecEnv | None = None
     background: BackgroundEval | None = None
