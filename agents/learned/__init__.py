@@ -14,8 +14,8 @@ and the best model by evaluation on held-out seeds), and `LearnedTrigger(env, ou
   infos' keys that are read sent back);
 - `agents.learned.worker`: what a worker process runs (the environments' factory and monitor, the
   command loop), without torch or stable-baselines3;
-- `agents.learned.evaluation`: `BackgroundEval`, the model selection played by a process of its own, at
-  a lower priority, while the training goes on;
+- `agents.learned.evaluation`: `BackgroundEval`, the model selection played by a process of its own
+  (`agents.learned.evaluator`) between rollouts, while the training goes on;
 - `agents.learned.timing`: where a run's time goes (`TrainResult.timing`);
 - `agents.learned.storage`: the files of a run (layout, metadata) and `resolve_model` / `load_metadata`;
 - `agents.learned.agent`: `LearnedTrigger`.

@@ -93,11 +93,11 @@ class TrainConfig:
             more, environment `i` starts from `eval_seed + i`: other held-out episodes, so possibly
             another best model (the training itself does not change).
         eval_freq: Evaluate every this many training steps (>= 1; 0 disables evaluation and `best/`).
-        background_eval: Play the evaluations in a process of their own at a lower priority while the
-            training goes on (`agents.learned.evaluation`), on the cores' idle time; `False`: SB3's
-            `EvalCallback`, the training waiting. The same evaluations, the same best model, and the
-            training does not change; a daemonic process (which may not start processes) evaluates in
-            the training process.
+        background_eval: Play the evaluations in a process of their own while the training goes on
+            (`agents.learned.evaluation`), between rollouts, on a core that the training leaves idle;
+            `False`: SB3's `EvalCallback`, the training waiting. The same evaluations, the same best
+            model, and the training does not change; a daemonic process (which may not start processes)
+            evaluates in the training process.
         checkpoint_freq: Save a checkpoint every this many training steps (0 disables them).
         normalize: Wrap the environments in `VecNormalize` (observations, and the reward for on-policy
             algorithms), saved next to the model.

@@ -1,4 +1,4 @@
-"""The model selection in the background: held-out evaluations in a process of their own, at low priority.
+"""The model selection in the background: held-out evaluations in a process of their own, between rollouts.
 
 SB3's `EvalCallback` stops the training at every evaluation while its episodes play. The evaluation
 only reads the policy and the normalisation statistics, so `BackgroundEval` instead saves the model as
@@ -7,8 +7,9 @@ training go on; the evaluator plays the same held-out episodes (reseeded to `eva
 policy deterministic) and the callback collects the result at a later step: `evaluations.npz`, the
 `eval/` log entries and `best/` are those that `EvalCallback` writes, and the training is untouched.
 
-The evaluator runs at a lower priority (`NICENESS`): it takes the cores' idle time (the training's
-workers wait while the policy acts and learns) rather than the training's.
+The evaluator (`agents.learned.evaluator`) plays only between rollouts, while the training process
+learns and its environment workers wait, and after the training: it takes a core that the training
+leaves idle, never the rollouts' own.
 """
 
 from __future__ import annotations
@@ -17,7 +18,6 @@ import contextlib
 import json
 import math
 import multiprocessing as mp
-import os
 import shutil
 import time
 from collections.abc import Callable
@@ -26,76 +26,13 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-import torch
 from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.evaluation import evaluate_policy
-from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
+from agents.learned.evaluator import evaluator_loop
 from agents.learned.storage import METADATA, save_model
 from agents.learned.worker import Cloudpickled
 
-__all__ = ["NICENESS", "BackgroundEval"]
-
-#: How much lower the evaluator's priority is than the training's (`os.nice`): at 10 it gets about a tenth
-#: of a core that the training wants, all of an idle one.
-NICENESS = 10
-
-
-def _evaluator(
-    remote: Any,
-    parent_remote: Any,
-    factories: Cloudpickled,
-    settings: dict[str, Any],
-) -> None:
-    """Play the held-out episodes of every request until `close` (the evaluator process)."""
-    parent_remote.close()
-    os.nice(settings["niceness"])
-    if settings["torch_threads"] is not None:
-        torch.set_num_threads(settings["torch_threads"])
-    envs = DummyVecEnv(list(factories.value))
-    venv = (
-        VecNormalize(envs, training=False, norm_obs=True, norm_reward=False)
-        if settings["normalize"]
-        else envs
-    )
-    policy = None
-    while True:
-        try:
-            cmd, data = remote.recv()
-        except (EOFError, KeyboardInterrupt):
-            break
-        if cmd == "close":
-            venv.close()
-            remote.close()
-            break
-        weights, obs_rms, constructor = data
-        if policy is None:
-            policy_class, parameters = constructor
-            policy = policy_class(**parameters)
-        policy.load_state_dict({key: torch.from_numpy(value) for key, value in weights.items()})
-        if obs_rms is not None:
-            venv.obs_rms = obs_rms
-        remote.send(_play(policy, venv, settings["eval_seed"], settings["n_eval_episodes"]))
-
-
-def _play(policy: Any, venv: Any, eval_seed: int, n_eval_episodes: int) -> tuple[list, list, list]:
-    """The held-out episodes' rewards, lengths and successes (if reported), as `EvalCallback` plays them."""
-    successes: list[Any] = []
-
-    def success(locals_: dict[str, Any], _: dict[str, Any]) -> None:
-        if locals_["done"] and locals_["info"].get("is_success") is not None:
-            successes.append(locals_["info"]["is_success"])
-
-    venv.seed(eval_seed)
-    rewards, lengths = evaluate_policy(
-        policy,
-        venv,
-        n_eval_episodes=n_eval_episodes,
-        deterministic=True,
-        return_episode_rewards=True,
-        callback=success,
-    )
-    return rewards, lengths, successes
+__all__ = ["BackgroundEval"]
 
 
 class BackgroundEval(BaseCallback):
@@ -121,7 +58,6 @@ class BackgroundEval(BaseCallback):
         log_path: The `.npz` file of the results (`None`: none), as `EvalCallback`'s `evaluations.npz`.
         normalize: Whether the training normalises observations (`VecNormalize`).
         torch_threads: Torch's threads in the evaluator (`None`: torch's default).
-        niceness: The evaluator's `os.nice` increment.
     """
 
     def __init__(
@@ -137,7 +73,6 @@ class BackgroundEval(BaseCallback):
         log_path: Path | None = None,
         normalize: bool = True,
         torch_threads: int | None = 1,
-        niceness: int = NICENESS,
     ) -> None:
         super().__init__()
         self.eval_freq = eval_freq
@@ -164,33 +99,43 @@ class BackgroundEval(BaseCallback):
             "n_eval_episodes": n_eval_episodes,
             "normalize": normalize,
             "torch_threads": torch_threads,
-            "niceness": niceness,
         }
         method = "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
         ctx = mp.get_context(method)
         self._remote, work_remote = ctx.Pipe()
+        #: Set while the evaluator may run: between rollouts and after the training.
+        self.gate = ctx.Event()
         # daemon: a crashed training process does not leave the evaluator behind
         self._process = ctx.Process(
-            target=_evaluator,
-            args=(work_remote, self._remote, Cloudpickled([factory] * n_eval_envs), settings),
+            target=evaluator_loop,
+            args=(work_remote, self._remote, Cloudpickled([factory] * n_eval_envs), settings, self.gate),
             daemon=True,
         )
         self._process.start()
         work_remote.close()
 
     def _on_step(self) -> bool:
+        due = self.n_calls % self.eval_freq == 0
+        if not (due or (self._pending and self._remote.poll())):
+            return True
         start = time.perf_counter()
-        if self.n_calls % self.eval_freq == 0:
+        if due:
             self._submit()
         while self._pending and self._remote.poll():
             self._collect()
-        if self._pending or self.n_calls % self.eval_freq == 0:
-            elapsed = time.perf_counter() - start
-            self.seconds += elapsed
-            self.seconds_in_rollouts += elapsed
+        elapsed = time.perf_counter() - start
+        self.seconds += elapsed
+        self.seconds_in_rollouts += elapsed
         return True
 
+    def _on_rollout_start(self) -> None:
+        self.gate.clear()
+
+    def _on_rollout_end(self) -> None:
+        self.gate.set()
+
     def _on_training_end(self) -> None:
+        self.gate.set()
         start = time.perf_counter()
         while self._pending:
             self._collect()
@@ -266,6 +211,7 @@ class BackgroundEval(BaseCallback):
 
     def close(self) -> None:
         """Stop the evaluator and remove the candidates not collected."""
+        self.gate.set()
         if self._process.is_alive():
             with contextlib.suppress(OSError):  # a broken pipe: the evaluator is ending anyway
                 self._remote.send(("close", None))

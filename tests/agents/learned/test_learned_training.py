@@ -167,3 +167,23 @@ def test_a_daemonic_process_steps_every_environment_itself(monkeypatch) -> None:
         assert rewards.shape == (3,)
     finally:
         venv.close()
+
+
+def _unbuildable():
+    raise RuntimeError("this evaluation environment cannot be built")
+
+
+def test_a_failed_background_evaluator_is_an_error_not_a_wait(tmp_path) -> None:
+    from agents.learned.evaluation import BackgroundEval
+
+    evaluation = BackgroundEval(
+        _unbuildable, 1, 1, 1, 0, tmp_path / "best", {}, tmp_path / "pending", normalize=False
+    )
+    try:
+        assert not evaluation.gate.is_set()  # it waits for the end of a rollout
+        evaluation._pending.append((1, tmp_path / "pending" / "1"))  # a result that never comes
+        with pytest.raises(RuntimeError, match="evaluation process ended without an answer"):
+            evaluation.on_training_end()  # opens the gate: the evaluator builds its environment, and fails
+    finally:
+        evaluation.close()
+    assert not evaluation._process.is_alive() and not (tmp_path / "pending").exists()
