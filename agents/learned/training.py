@@ -4,7 +4,8 @@ PPO, A2C or DQN on any trigger environment id: vectorised workers (`WorkerVecEnv
 share of the environments and builds their NMPCs from a picklable factory; the training process steps the
 first share, and the workers send back only the infos' keys that the training reads), `TriggerFeatures`
 observations, `VecNormalize`, TensorBoard logs, a progress bar, periodic checkpoints and the best model
-by evaluation on held-out seeds, saved as `agents.learned.storage` describes. `TrainResult.timing` says
+by evaluation on held-out seeds (played in the background while the training goes on,
+`agents.learned.evaluation`), saved as `agents.learned.storage` describes. `TrainResult.timing` says
 where the time went (`agents.learned.timing`).
 """
 
@@ -18,7 +19,6 @@ import math
 import multiprocessing
 import threading
 import time
-import warnings
 from collections.abc import Callable, Collection, Iterator, Mapping
 from pathlib import Path
 from typing import Any
@@ -31,26 +31,16 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList, Check
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecNormalize
 
+from agents.learned import worker
 from agents.learned.config import ALGORITHMS, ON_POLICY, TrainConfig, TrainResult
-from agents.learned.features import TriggerFeatures, TriggerFeaturesWrapper
+from agents.learned.evaluation import BackgroundEval
+from agents.learned.features import TriggerFeatures
 from agents.learned.storage import METADATA, MODEL, model_metadata, save_model
 from agents.learned.timing import PhaseTimer, StepTimer, TrainTiming
 from agents.learned.vec_env import WorkerVecEnv
-from etmpc_gym.errors import GuaranteeWarning
+from agents.learned.worker import build_env
 
 __all__ = ["batched_optimizer_steps", "make_env_factory", "make_vec_env", "train"]
-
-
-def _build_env(
-    env_id: str, env_kwargs: dict[str, Any], features: TriggerFeatures, max_episode_steps: int | None
-) -> gym.Env:
-    """One training environment: `gym.make(env_id)` under a `Monitor`, with the features as observation."""
-    import etmpc_gym  # noqa: F401  (registers the ids in a fresh worker process)
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", GuaranteeWarning)  # robust bound and tightening cap warnings
-        env = gym.make(env_id, max_episode_steps=max_episode_steps, **env_kwargs)
-    return TriggerFeaturesWrapper(Monitor(env), features)
 
 
 def make_env_factory(
@@ -58,23 +48,28 @@ def make_env_factory(
     env_kwargs: Mapping[str, Any] | None = None,
     features: TriggerFeatures | None = None,
     max_episode_steps: int | None = None,
+    monitor: Callable[[gym.Env], gym.Env] | None = None,
 ) -> Callable[[], gym.Env]:
-    """A picklable factory of one training environment (features over a `Monitor`).
+    """A picklable factory of one training environment (features over a monitor).
 
     The factory carries only the id and the arguments: each worker process builds (and compiles or loads
-    from the cache) its own NMPC; no solver is ever pickled.
+    from the cache) its own NMPC; no solver is ever pickled. With the default monitor it imports neither
+    torch nor stable-baselines3 where it is unpickled (`agents.learned.worker`).
 
     Args:
         env_id: A registered trigger environment id, e.g. `"etmpc_gym/TwoLinkArmTrigger-v0"`.
         env_kwargs: Arguments of `gym.make` (disturbance, `mpc_settings`, `solve_penalty`, ...).
         features: The observation transform.
         max_episode_steps: Episode length (`None`: the registered 200 steps).
+        monitor: The wrapper that adds the episode statistics to the infos (`None`: `EpisodeMonitor`, the
+            statistics of SB3's `Monitor` without SB3; an evaluation environment takes SB3's `Monitor`,
+            which SB3's `evaluate_policy` looks for).
 
     Returns:
         A callable without arguments that builds the environment.
     """
     return functools.partial(
-        _build_env, env_id, dict(env_kwargs or {}), features or TriggerFeatures(), max_episode_steps
+        build_env, env_id, dict(env_kwargs or {}), features or TriggerFeatures(), max_episode_steps, monitor
     )
 
 
@@ -86,6 +81,7 @@ def make_vec_env(
     *,
     in_process: bool = False,
     info_keys: Collection[str] | None = None,
+    first: gym.Env | None = None,
 ) -> VecEnv:
     """`n_envs` copies of `factory`.
 
@@ -97,6 +93,8 @@ def make_vec_env(
             In a daemonic process, which may not start processes, one share stepped in this process.
         in_process: A `WorkerVecEnv` steps its first share in this process (`WorkerVecEnv`).
         info_keys: The step infos' keys that a `WorkerVecEnv` forwards (`None`: all).
+        first: An environment that `factory` built and nothing used yet: the first one, if this process
+            steps it (one environment fewer to build), else closed.
 
     Returns:
         A `WorkerVecEnv` or a `DummyVecEnv`.
@@ -107,17 +105,19 @@ def make_vec_env(
         # A daemonic process (a cell of `benchmarks.sweep`, a `multiprocessing.Pool` worker) may not start
         # processes of its own: it steps every environment itself, which gives the same results.
         n_workers, in_process = 1, True
-    if vec_env == "subproc" or (vec_env == "auto" and n_envs > 1):
-        # The workers unpickle the factory, which imports this module (torch, SB3, etmpc_gym): imported
-        # once by the forkserver, not by every worker.
+    workers = vec_env == "subproc" or (vec_env == "auto" and n_envs > 1)
+    factories = [factory] * n_envs
+    if first is not None and workers and not in_process:
+        first.close()  # the first environment is a worker's, which builds its own
+    elif first is not None:  # never pickled: the first environment is built in this process
+        factories[0] = lambda: first
+    if workers:
+        # The workers unpickle the factory, which imports the worker module (etmpc_gym, not torch or SB3):
+        # imported once by the forkserver, not by every worker.
         return WorkerVecEnv(
-            [factory] * n_envs,
-            n_workers,
-            preload=(__name__,),
-            in_process=in_process,
-            info_keys=info_keys,
+            factories, n_workers, preload=(worker.__name__,), in_process=in_process, info_keys=info_keys
         )
-    return DummyVecEnv([factory] * n_envs)
+    return DummyVecEnv(factories)
 
 
 class _SaveBest(BaseCallback):
@@ -143,8 +143,13 @@ class _HeldOutEval(EvalCallback):
     def __init__(self, *args: Any, eval_seed: int, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         self.eval_seed = eval_seed
-        #: Wall seconds spent in the evaluations.
+        #: Wall seconds spent in the evaluations (all of them during the rollouts).
         self.seconds = 0.0
+
+    @property
+    def seconds_in_rollouts(self) -> float:
+        """The evaluations' seconds during the rollouts: all of them."""
+        return self.seconds
 
     def _on_step(self) -> bool:
         if not (self.eval_freq > 0 and self.n_calls % self.eval_freq == 0):
@@ -236,22 +241,47 @@ def train(config: TrainConfig, out: str | Path) -> TrainResult:
     if config.torch_threads is not None:
         torch.set_num_threads(config.torch_threads)
     factory = make_env_factory(config.env_id, config.env_kwargs, config.features, config.max_episode_steps)
-    probe = factory()
+    # SB3's evaluation reads the episode rewards from its own `Monitor` (rounded), so the evaluation's
+    # environments keep that one
+    eval_factory = make_env_factory(
+        config.env_id, config.env_kwargs, config.features, config.max_episode_steps, Monitor
+    )
+    probe = factory()  # then the first training environment, if this process steps it
     metadata = model_metadata(config, probe.unwrapped, probe.observation_space.shape)
-    probe.close()
     options = {"in_process": config.in_process, "info_keys": config.info_keys}
     (out / METADATA).write_text(json.dumps(metadata, indent=2))  # that of the checkpoints
     # The step timer sits under VecNormalize, in the evaluation environment too: SB3 syncs the
     # normalisation by walking both wrapper chains side by side.
-    steps = StepTimer(make_vec_env(factory, config.n_envs, config.vec_env, config.n_workers, **options))
+    steps = StepTimer(
+        make_vec_env(factory, config.n_envs, config.vec_env, config.n_workers, **options, first=probe)
+    )
     venv: VecEnv = steps
     eval_env: VecEnv | None = None
+    background: BackgroundEval | None = None
+    best_dir = out / "best"
     try:
-        if config.eval_freq > 0:  # before the model, so that its workers build while the model is set up
+        if config.eval_freq > 0 and config.background_eval and not multiprocessing.current_process().daemon:
+            # started before the model, so that it imports and builds while the model is set up
+            background = BackgroundEval(
+                eval_factory,
+                config.n_eval_envs,
+                config.n_eval_episodes,
+                eval_freq=max(config.eval_freq // config.n_envs, 1),
+                eval_seed=config.eval_seed,
+                best_dir=best_dir,
+                metadata=metadata,
+                pending_dir=out / "eval" / "pending",
+                log_path=out / "eval" / "evaluations",
+                normalize=config.normalize,
+                torch_threads=config.torch_threads,
+            )
+        elif config.eval_freq > 0:  # before the model, so that its workers build while the model is set up
             # one evaluation environment stays in this process, as it always did
             eval_vec = "dummy" if config.n_eval_envs == 1 else config.vec_env
             eval_workers = None if config.n_workers is None else min(config.n_workers, config.n_eval_envs)
-            eval_env = StepTimer(make_vec_env(factory, config.n_eval_envs, eval_vec, eval_workers, **options))
+            eval_env = StepTimer(
+                make_vec_env(eval_factory, config.n_eval_envs, eval_vec, eval_workers, **options)
+            )
             if config.normalize:
                 eval_env = VecNormalize(eval_env, training=False, norm_obs=True, norm_reward=False)
         venv.seed(config.seed)
@@ -273,9 +303,10 @@ def train(config: TrainConfig, out: str | Path) -> TrainResult:
         batched_optimizer_steps(model)
         phases = PhaseTimer()
         callbacks: list[BaseCallback] = [phases, _EpisodeStats()]
-        evaluation: _HeldOutEval | None = None
-        best_dir = out / "best"
-        if eval_env is not None:
+        evaluation: _HeldOutEval | BackgroundEval | None = background
+        if background is not None:
+            callbacks.append(background)
+        elif eval_env is not None:
             evaluation = _HeldOutEval(
                 eval_env,
                 eval_seed=config.eval_seed,
@@ -329,18 +360,26 @@ def train(config: TrainConfig, out: str | Path) -> TrainResult:
         venv.close()
         if eval_env is not None:
             eval_env.close()
+        if background is not None:
+            background.close()
 
 
 def _timing(
-    began: float, end: float, steps: StepTimer, phases: PhaseTimer, evaluation: _HeldOutEval | None
+    began: float,
+    end: float,
+    steps: StepTimer,
+    phases: PhaseTimer,
+    evaluation: _HeldOutEval | BackgroundEval | None,
 ) -> TrainTiming:
     """The phases of a run that began at `began` and whose `learn` ended at `end` (`perf_counter`)."""
     evaluated = evaluation.seconds if evaluation is not None else 0.0
+    # a background evaluation's last results are awaited after the rollouts, at the end of `learn`
+    in_rollouts = evaluation.seconds_in_rollouts if evaluation is not None else 0.0
     return TrainTiming(
         setup=phases.training_start - began,
         env_steps=steps.seconds,
-        policy=max(0.0, phases.rollouts - steps.seconds - evaluated),
-        updates=max(0.0, end - phases.training_start - phases.rollouts),
+        policy=max(0.0, phases.rollouts - steps.seconds - in_rollouts),
+        updates=max(0.0, end - phases.training_start - phases.rollouts - (evaluated - in_rollouts)),
         evaluation=evaluated,
         learn=end - phases.training_start,
     )
