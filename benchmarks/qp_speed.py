@@ -18,15 +18,13 @@ the rows then also give the ratio to the same variant with the first linearisati
 (`ratio_to_first`) and the closed-loop cost's relative difference to it. Every row has the variant's
 build time (`build_s`, `RobustNMPC.build_time`: the solvers, compiling included, on the current cache).
 
-The trigger steps (TwoLinkArmTrigger-v0, rounds interleaved like the solves): the median wall time of
-a torque step of the plain environment, of a hold step, and of a solve step, against the solve
-itself (`info["solve_time"]`), with the rules' ratios evaluated (the default) and without
-(`observe_rules=False`).
+The trigger steps (the 2-link arm's trigger environment, with the rules' ratios evaluated, the default, and
+without, `observe_rules=False`): `benchmarks.trigger_overhead.step_costs`, hold and solve steps against
+torque steps on the same states and against solving by hand.
 """
 
 from __future__ import annotations
 
-import time
 import warnings
 from typing import Any
 
@@ -180,70 +178,18 @@ def _format(row: dict[str, Any]) -> str:
 
 
 def trigger_costs(repeats: int = 5, episodes: int = 20, seed: int = 0) -> dict[str, Any]:
-    """Median wall times (us) of a torque step, hold steps and solve steps (2-link arm).
+    """The trigger steps' costs on the 2-link arm: `benchmarks.trigger_overhead.step_costs`, printed.
 
-    Two trigger environments run in every round, interleaved with the torque steps: one that evaluates
-    the rules' ratios (`observe_rules=True`, the default) and one that does not (`observe_rules=False`,
-    for agents that never read them: no plan analysis after a solve, no rule update after a step).
+    One measurement for both commands (`etmpc speed --qp` and `python -m benchmarks.trigger_overhead
+    --step-costs`): hold and solve steps against torque steps on the same states, and the solve step also
+    against solving by hand on the torque environment (see `step_costs`).
 
     Returns:
-        `torque`, and per variant (`rules`, `no_rules`) `hold`, `solve_step`, `solve`, `overhead`
-        (solve step minus its solve), their spread over the rounds, and `hold_over_torque`,
-        `overhead_over_torque` (medians over the rounds of the per-round ratios).
+        What `step_costs` returns (`torque`, `mpc_overhead`, per variant `rules` and `no_rules` the
+        `hold`, `solve_overhead` and their ratios).
     """
-    import gymnasium as gym
+    from benchmarks.trigger_overhead import step_costs, step_markdown
 
-    import etmpc_gym  # noqa: F401
-
-    envs = {
-        "rules": gym.make("etmpc_gym/TwoLinkArmTrigger-v0").unwrapped,
-        "no_rules": gym.make("etmpc_gym/TwoLinkArmTrigger-v0", observe_rules=False).unwrapped,
-    }
-    torque_env = envs["rules"].torque_env
-    u_hold = np.zeros(torque_env.robot.nu)
-    keys = ("hold", "solve_step", "solve", "overhead")
-    rounds: dict[str, Any] = {"torque": [], **{name: {k: [] for k in keys} for name in envs}}
-    for _ in range(repeats):
-        torque = []
-        torque_env.reset(seed=seed)
-        for _ in range(10 * episodes):
-            start = time.perf_counter()
-            torque_env.step(u_hold)
-            torque.append(time.perf_counter() - start)
-        rounds["torque"].append(float(np.median(torque)))
-        for name, env in envs.items():
-            hold, step, solve = [], [], []
-            for _ in range(episodes):
-                env.reset(seed=seed)
-                env.step(1)
-                for k in range(10):  # alternate so that holds and solves see the same states and load
-                    start = time.perf_counter()
-                    info = env.step(k % 2)[4]
-                    elapsed = time.perf_counter() - start
-                    if info["solved"]:
-                        step.append(elapsed)
-                        solve.append(info["solve_time"])
-                    else:
-                        hold.append(elapsed)
-            row = rounds[name]
-            row["hold"].append(float(np.median(hold)))
-            row["solve_step"].append(float(np.median(step)))
-            row["solve"].append(float(np.median(solve)))
-            row["overhead"].append(float(np.median(np.array(step) - np.array(solve))))
-    torque = np.array(rounds["torque"])
-    out: dict[str, Any] = {"torque": 1e6 * float(np.median(torque))}
-    for name in envs:
-        row = rounds[name]
-        result = {k: 1e6 * float(np.median(v)) for k, v in row.items()}
-        result["spread"] = {k: (1e6 * min(v), 1e6 * max(v)) for k, v in row.items()}
-        result["hold_over_torque"] = float(np.median(np.array(row["hold"]) / torque))
-        result["overhead_over_torque"] = float(np.median(np.array(row["overhead"]) / torque))
-        out[name] = result
-        print(
-            f"trigger steps, {name} (us, median of {repeats} rounds): torque {out['torque']:.1f}, hold "
-            f"{result['hold']:.1f} (x{result['hold_over_torque']:.2f} of torque, target <= 1.5), solve step "
-            f"{result['solve_step']:.1f} = solve {result['solve']:.1f} + {result['overhead']:.1f} "
-            f"(x{result['overhead_over_torque']:.2f} of torque, target <= 1.5)",
-            flush=True,
-        )
+    out = step_costs("two_link", repeats=repeats, episodes=episodes, seed=seed)
+    print(step_markdown(out), flush=True)
     return out

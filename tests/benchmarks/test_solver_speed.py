@@ -65,10 +65,11 @@ def test_qp_comparison_interleaves_variants_and_times_the_trigger_steps(tmp_path
     for row in rows:
         assert row["failures"] == 0
         assert row["cost_rel_diff"] <= 1e-4  # same OCP, same loop: the modes differ only in convergence
-    trigger = results["trigger_steps"]
+    trigger = results["trigger_steps"]  # `trigger_overhead.step_costs`: the same measurement as there
     for variant in ("rules", "no_rules"):
         steps = trigger[variant]
-        assert 0 < trigger["torque"] < steps["hold"] and 0 < steps["solve"] < steps["solve_step"]
+        assert 0 < trigger["torque"] < steps["hold"] and steps["solve_overhead"] > 0
+        assert steps["hold_over_torque"] == pytest.approx(steps["hold"] / trigger["torque"], rel=0.5)
     assert (tmp_path / "qp_speed.json").is_file()
 
 
