@@ -89,3 +89,10 @@ def test_import_agents_does_not_import_torch() -> None:
         "assert 'train' in dir(agents.learned)"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_refuses_an_environment_without_the_rules_ratios(ppo_run) -> None:
+    # With observe_rules=False every ratio reads 0: a policy trained on them would decide on features it
+    # never saw in training, without a word.
+    with pytest.raises(ValueError, match="observe_rules=True"):
+        LearnedTrigger(make_env(observe_rules=False), ppo_run.out)
