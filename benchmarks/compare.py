@@ -357,7 +357,9 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--backend", choices=EXECUTORS, default="process", help="where the cells run")
     parser.add_argument("--workers", type=int, default=None, help="parallel cells (default: CPU count)")
     parser.add_argument("--address", default=None, help="Ray cluster to join (with --backend ray)")
-    parser.add_argument("--steps", type=int, default=200, help="steps per episode (default 200)")
+    parser.add_argument(
+        "--steps", type=int, default=None, help="steps per episode (default 200; 60 with --quick)"
+    )
     parser.add_argument("--horizon", type=int, default=20, help="NMPC horizon N (default 20)")
     parser.add_argument(
         "--tightening",
@@ -366,13 +368,14 @@ def main(argv: list[str] | None = None) -> dict:
         help="the NMPC's constraint tightening: lipschitz (default; its robust-feasibility bound is about 0) "
         "or feedback (the ancillary-feedback tube: a valid guarantee up to its bound, printed per row)",
     )
-    parser.add_argument("--quick", action="store_true", help="one seed, 60 steps")
+    parser.add_argument("--quick", action="store_true", help="one seed, 60 steps (unless --seeds, --steps)")
     parser.add_argument("--out", type=Path, default=Path("results/compare"), help="output folder")
     args = parser.parse_args(argv)
+    # Explicit --seeds and --steps win over --quick.
     if args.seeds is None:
-        args.seeds = [args.seed + i for i in range(3)]
-    if args.quick:
-        args.seeds, args.steps = args.seeds[:1], 60
+        args.seeds = [args.seed] if args.quick else [args.seed + i for i in range(3)]
+    if args.steps is None:
+        args.steps = 60 if args.quick else 200
     if args.steps < 1 or args.horizon < 1:
         parser.error("--steps and --horizon must be >= 1")
     if args.workers is not None and args.workers < 1:

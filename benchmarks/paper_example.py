@@ -311,7 +311,12 @@ def main(argv: list[str] | None = None) -> dict:
     )
     parser.add_argument("--out", type=Path, default=Path("results/paper"), help="output folder")
     parser.add_argument("--seed", type=int, default=PaperExample.seed, help="seed of the perturbed run")
-    parser.add_argument("--steps", type=int, default=PaperExample.steps, help="steps per run")
+    parser.add_argument(
+        "--steps",
+        type=int,
+        default=None,
+        help=f"steps per run (default {PaperExample.steps}; 40 with --quick)",
+    )
     parser.add_argument("--sigma", type=float, default=PaperExample.sigma, help="the rule's sigma")
     parser.add_argument("--bound", type=float, default=PaperExample.disturbance_bound, help="gamma_d")
     parser.add_argument(
@@ -320,8 +325,10 @@ def main(argv: list[str] | None = None) -> dict:
         default=PaperExample.tightening,
         help="the NMPC's tightening: the paper's Lipschitz radii, or the ancillary-feedback tube",
     )
-    parser.add_argument("--quick", action="store_true", help="40 steps (a smoke test)")
+    parser.add_argument("--quick", action="store_true", help="40 steps unless --steps (a smoke test)")
     args = parser.parse_args(argv)
+    if args.steps is None:  # an explicit --steps wins over --quick
+        args.steps = 40 if args.quick else PaperExample.steps
     if not (0 < args.sigma < 1):
         parser.error(f"--sigma must be in (0, 1), got {args.sigma}")
     if args.steps < 1:
@@ -329,9 +336,8 @@ def main(argv: list[str] | None = None) -> dict:
     if not (math.isfinite(args.bound) and args.bound >= 0):
         parser.error(f"--bound must be finite and >= 0, got {args.bound}")
     output_dir(args.out)  # before the runs, not after them
-    steps = 40 if args.quick else args.steps
     config = PaperExample(
-        steps=steps,
+        steps=args.steps,
         seed=args.seed,
         sigma=args.sigma,
         disturbance_bound=args.bound,

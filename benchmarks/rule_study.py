@@ -171,18 +171,24 @@ def main(argv: list[str] | None = None) -> dict:
         "--seeds", type=int, default=None, help="number of seeds (--seed, --seed + 1, ...; default 10)"
     )
     parser.add_argument("--seed", type=int, default=0, help="first seed")
-    parser.add_argument("--steps", type=int, default=150)
+    parser.add_argument(
+        "--steps", type=int, default=None, help="steps per episode (default 150; 40 with --quick)"
+    )
     parser.add_argument("--sigma", type=float, default=0.5, help="sigma of the targets table")
     parser.add_argument("--disturbance", default="uniform:0.01")
     parser.add_argument("--no-targets", action="store_true", help="skip the targets table")
     parser.add_argument("--no-study", action="store_true", help="skip the constants x sigma x (dt, N) study")
     parser.add_argument(
-        "--quick", action="store_true", help="two_link, 2 seeds (unless --seeds), 40 steps, one grid point"
+        "--quick",
+        action="store_true",
+        help="two_link, 2 seeds (unless --seeds), 40 steps (unless --steps), one grid point",
     )
     parser.add_argument("--out", type=Path, default=Path("results/rule_study"))
     args = parser.parse_args(argv)
-    if args.seeds is None:
+    if args.seeds is None:  # explicit --seeds and --steps win over --quick
         args.seeds = 2 if args.quick else 10
+    if args.steps is None:
+        args.steps = 40 if args.quick else 150
     if args.seeds < 1 or args.steps < 1:
         parser.error("--seeds and --steps must be >= 1")
     if not 0 < args.sigma < 1:
@@ -195,7 +201,7 @@ def main(argv: list[str] | None = None) -> dict:
         parser.error(str(error))
     grids = GRIDS
     if args.quick:
-        args.robots, args.steps, grids = ["two_link"], 40, GRIDS[:1]
+        args.robots, grids = ["two_link"], GRIDS[:1]
     seeds = [args.seed + i for i in range(args.seeds)]
     start = time.perf_counter()
     target_rows, study_rows = [], []

@@ -68,3 +68,9 @@ def test_holds_in_the_first_20_steps_count_only_the_steps_run() -> None:
         solved = result["logs"][name].solved
         assert len(solved) == 3
         assert result["summary"][name]["holds_in_first_20"] == 3 - sum(solved) <= 2
+
+
+def test_an_explicit_steps_wins_over_quick(tmp_path) -> None:
+    result = main(["--quick", "--steps", "3", "--out", str(tmp_path)])
+    assert result["config"]["steps"] == 3
+    assert len(result["logs"]["et_nominal"].solved) == 3

@@ -36,3 +36,8 @@ def test_main_writes_outputs(tmp_path) -> None:
     tube = [r for r in out["targets"] if r["tightening"] == "feedback tube"]
     assert [r["rule"] for r in tube] == ["(24a)/(24b)", "(24a)/(24b), feedback hold"]
     assert all(r["violations"] == 0 for r in tube)
+
+
+def test_an_explicit_steps_wins_over_quick(tmp_path) -> None:
+    out = main(["--quick", "--no-study", "--seeds", "1", "--steps", "5", "--out", str(tmp_path)])
+    assert out["steps"] == 5
