@@ -55,6 +55,22 @@ class TriggerAgent(abc.ABC):
         self.slices = base.obs_slices
         self.horizon = base.horizon
         self.continuous = base.continuous
+        self._observes_rules = base.observe_rules
+
+    def _require_rules(self, reader: str) -> None:
+        """Refuse an environment made with `observe_rules=False`, whose rules' ratios all read 0.
+
+        Args:
+            reader: What reads the ratios, for the message (e.g. `"rule='24'"`).
+
+        Raises:
+            ValueError: The environment does not compute the ratios: the agent would decide on zeros.
+        """
+        if not self._observes_rules:
+            raise ValueError(
+                f"{reader} reads the rules' ratios: make the environment with observe_rules=True "
+                "(the default)"
+            )
 
     def reset(self) -> None:  # noqa: B027 (an optional hook: stateless agents keep the empty one)
         """Start an episode (stateless agents have nothing to forget)."""

@@ -75,12 +75,8 @@ class EventTriggeredMPC(TriggerAgent):
                 f"rule={rule!r} is the continuous-time condition (19): make the environment with "
                 "time_model='continuous'"
             )
-        if rule != "cost" and not env.unwrapped.observe_rules:
-            # The environment then reports every ratio as 0: the rule would hold whatever happens.
-            raise ValueError(
-                f"rule={rule!r} reads the rules' ratios: make the environment with observe_rules=True "
-                "(the default)"
-            )
+        if rule != "cost":  # with every ratio at 0 the rule would hold whatever happens
+            self._require_rules(f"rule={rule!r}")
         if rule == "cost" and not env.unwrapped.cost_check:
             raise ValueError(
                 "rule='cost' reads the candidate check: make the environment with cost_check=True"

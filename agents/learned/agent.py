@@ -63,12 +63,8 @@ class LearnedTrigger(TriggerAgent):
                 stacklevel=2,
             )
         self.features = TriggerFeatures(**self.metadata["features"])
-        if self.features.ratios and not base.observe_rules:
-            # The environment then reports every ratio as 0: the policy would decide on features it never saw.
-            raise ValueError(
-                f"the model {model_path} reads the rules' ratios: make the environment with "
-                "observe_rules=True (the default)"
-            )
+        if self.features.ratios:  # with every ratio at 0 it would decide on features it never saw
+            self._require_rules(f"the model {model_path}")
         self.x_goal = np.array(base.torque_env.cost.x_goal, dtype=float)
         self.model = ALGORITHMS[self.metadata["algo"]].load(model_path, device=device)
         expected = (TriggerFeatures.size(base.nx),)

@@ -166,8 +166,13 @@ class TriggerEnv(PlanFollowing, gym.Env[np.ndarray, np.int64]):
             raise ValueError(f"curvature_factor must be a finite number >= 1, got {curvature_factor!r}")
         if curvature_factor < 1:
             raise ValueError(f"curvature_factor must be >= 1, got {curvature_factor!r}")
-        flags = {"report_timing": report_timing, "dual_mode": dual_mode, "cost_check": cost_check}
-        for name, value in {**flags, "observe_rules": observe_rules}.items():
+        switches = {
+            "report_timing": report_timing,
+            "dual_mode": dual_mode,
+            "cost_check": cost_check,
+            "observe_rules": observe_rules,
+        }
+        for name, value in switches.items():
             if not isinstance(value, bool | np.bool_):  # `bool("no")` would be True
                 raise TypeError(f"{name} must be True or False, got {value!r}")
         from etmpc_gym.envs.reach import ReachEnv, ReachTriggerEnv  # they build on this module
