@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from agents.learned.worker import Cloudpickled
+from agents.learned.worker import Cloudpickled, serve_commands
 
 __all__ = ["evaluator_loop"]
 
@@ -43,15 +43,9 @@ def evaluator_loop(
         else envs
     )
     policy = None
-    while True:
-        try:
-            cmd, data = remote.recv()
-        except (EOFError, KeyboardInterrupt):
-            break
-        if cmd == "close":
-            venv.close()
-            remote.close()
-            break
+
+    def evaluate(cmd: str, data: Any) -> tuple[list, list, list]:  # every request is an evaluation
+        nonlocal policy
         weights, obs_rms, constructor = data
         if policy is None:
             policy_class, parameters = constructor
@@ -59,7 +53,9 @@ def evaluator_loop(
         policy.load_state_dict({key: torch.from_numpy(value) for key, value in weights.items()})
         if obs_rms is not None:
             venv.obs_rms = obs_rms
-        remote.send(_play(policy, venv, settings["eval_seed"], settings["n_eval_episodes"], gate))
+        return _play(policy, venv, settings["eval_seed"], settings["n_eval_episodes"], gate)
+
+    serve_commands(remote, evaluate, venv.close)
 
 
 def _play(policy: Any, venv: Any, eval_seed: int, n_eval_episodes: int, gate: Any) -> tuple[list, list, list]:

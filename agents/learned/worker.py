@@ -24,7 +24,15 @@ import gymnasium as gym
 from agents.learned.features import TriggerFeatures, TriggerFeaturesWrapper
 from etmpc_gym.errors import GuaranteeWarning
 
-__all__ = ["Cloudpickled", "EpisodeMonitor", "build_env", "serve", "step_env", "worker_loop"]
+__all__ = [
+    "Cloudpickled",
+    "EpisodeMonitor",
+    "build_env",
+    "serve",
+    "serve_commands",
+    "step_env",
+    "worker_loop",
+]
 
 
 class EpisodeMonitor(gym.Wrapper):
@@ -185,14 +193,27 @@ def worker_loop(
     """Serve the commands of `WorkerVecEnv` for this worker's environments until `close`."""
     parent_remote.close()
     envs = [as_gymnasium(factory()) for factory in factories.value]
+
+    def close() -> None:
+        for env in envs:
+            env.close()
+
+    serve_commands(remote, lambda cmd, data: serve(envs, cmd, data, info_keys), close)
+
+
+def serve_commands(remote: Any, answer: Callable[[str, Any], Any], close: Callable[[], None]) -> None:
+    """A process's command loop: send `answer(cmd, data)` for every command until `close` or the pipe ends.
+
+    On `close` it calls `close()` and closes its end of the pipe; a pipe closed by the other side (or an
+    interrupt) ends the loop without an answer. The environment workers and the evaluator both run it.
+    """
     while True:
         try:
             cmd, data = remote.recv()
         except (EOFError, KeyboardInterrupt):
             break
         if cmd == "close":
-            for env in envs:
-                env.close()
+            close()
             remote.close()
             break
-        remote.send(serve(envs, cmd, data, info_keys))
+        remote.send(answer(cmd, data))
