@@ -8,7 +8,7 @@ from typing import Any, Protocol, runtime_checkable
 import gymnasium as gym
 import numpy as np
 
-from etmpc_gym.envs.trigger import RECOMPUTE, TriggerEnv
+from etmpc_gym.trigger.env import RECOMPUTE, TriggerEnv
 
 __all__ = ["Policy", "TriggerAgent"]
 

@@ -26,11 +26,11 @@ from typing import Any
 import numpy as np
 
 from benchmarks.sweep import EXECUTORS, run_sweep
-from etmpc_gym.envs.trigger import TriggerEnv
 from etmpc_gym.errors import GuaranteeWarning
 from etmpc_gym.mpc.nmpc import RobustNMPC
 from etmpc_gym.mpc.settings import MPCSettings
 from etmpc_gym.robots import load_robot
+from etmpc_gym.trigger.env import TriggerEnv
 
 #: Design per robot: (gamma_d, feedback_input_fraction), N = 20, dt = 0.05. `gamma_d` is at most the
 #: robust-feasibility bound of the design made for it (`U_R` centred on the goal's gravity torque).
@@ -97,10 +97,7 @@ def _commanded_input(env: TriggerEnv) -> np.ndarray | None:
     Read from the environment's plan, gains and prediction: the clipped `info["applied_input"]` would
     hide an input the tube did not keep inside U.
     """
-    if env._plan is None or env._age >= env.horizon or env._must_solve():
-        return None
-    m = env._age
-    return env._plan.u[m] + env._gains[m] @ (env._x - env._xhat[m])
+    return env.unclipped_hold_input()
 
 
 def episodes(cell: dict[str, Any]) -> dict[str, Any]:

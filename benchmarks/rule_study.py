@@ -31,9 +31,9 @@ import numpy as np
 from agents.evaluation import summarize
 from benchmarks.compare import parse_disturbance, run_agents
 from benchmarks.robust_check import DESIGNS, settings_for
-from etmpc_gym.mpc.bounds import RULE_CONSTANTS
 from etmpc_gym.mpc.settings import MPCSettings
 from etmpc_gym.robots import load_robot
+from etmpc_gym.trigger.bounds import RULE_CONSTANTS
 
 SIGMAS = (0.1, 0.5, 0.9)
 #: `(dt, N, max_tightening)` of the study: the paper's example with the default cap on the tightening

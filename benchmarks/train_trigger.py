@@ -34,9 +34,9 @@ import etmpc_gym  # noqa: F401  (registers the environments)
 from benchmarks import compare
 from benchmarks.checks import agent_spec, backend_available, output_dir, require_rl
 from benchmarks.sweep import EXECUTORS, run_sweep
-from etmpc_gym.mpc.hold import HOLD_MODES
 from etmpc_gym.mpc.settings import MPCSettings
 from etmpc_gym.robots import load_robot
+from etmpc_gym.trigger.hold import HOLD_MODES
 
 # The keys of `agents.learned.ALGORITHMS`, here so that `--help` works without the 'rl' extra.
 ALGORITHM_NAMES = ("a2c", "dqn", "ppo")

@@ -22,9 +22,9 @@ __version__ = "0.1.0"
 #: Steps per episode of every registered environment (10 s at the default dt = 0.05 s).
 MAX_EPISODE_STEPS = 200
 
-_TRIGGER = "etmpc_gym.envs.trigger:TriggerEnv"
+_TRIGGER = "etmpc_gym.trigger.env:TriggerEnv"
 _REACH = "etmpc_gym.envs.reach:ReachEnv"
-_REACH_TRIGGER = "etmpc_gym.envs.reach:ReachTriggerEnv"
+_REACH_TRIGGER = "etmpc_gym.trigger.reach:ReachTriggerEnv"
 _ENVS: dict[str, tuple[str, dict]] = {
     "etmpc_gym/TwoLinkArm-v0": ("etmpc_gym.envs.two_link_arm:TwoLinkArmEnv", {}),
     "etmpc_gym/UR5-v0": ("etmpc_gym.envs.ur5:UR5Env", {}),

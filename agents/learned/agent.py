@@ -15,8 +15,8 @@ from agents.base import TriggerAgent
 from agents.learned.config import ALGORITHMS
 from agents.learned.features import TriggerFeatures
 from agents.learned.storage import resolve_model
-from etmpc_gym.envs.trigger import RECOMPUTE
 from etmpc_gym.errors import ModelMismatchWarning
+from etmpc_gym.trigger.env import RECOMPUTE
 
 __all__ = ["LearnedTrigger"]
 

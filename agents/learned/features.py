@@ -15,7 +15,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from etmpc_gym.envs.trigger import TriggerEnv
+from etmpc_gym.trigger.env import TriggerEnv
 
 __all__ = ["TriggerFeatures", "TriggerFeaturesWrapper"]
 

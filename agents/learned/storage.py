@@ -26,7 +26,7 @@ if TYPE_CHECKING:  # only for the annotations: the training module imports this 
     from stable_baselines3.common.base_class import BaseAlgorithm
 
     from agents.learned.config import TrainConfig
-    from etmpc_gym.envs.trigger import TriggerEnv
+    from etmpc_gym.trigger.env import TriggerEnv
 
 __all__ = [
     "METADATA",

@@ -88,6 +88,8 @@ class ManipulatorEnv(gym.Env[np.ndarray, np.ndarray]):
     """
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 20}
+    #: Whether the goal moves within or between episodes (a task environment): a controller of it must follow.
+    goal_conditioned: ClassVar[bool] = False
 
     def __init__(
         self,

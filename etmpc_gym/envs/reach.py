@@ -2,31 +2,22 @@
 
 from __future__ import annotations
 
-import dataclasses
 import inspect
 import math
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 from gymnasium import spaces
 
 from etmpc_gym.cost import QuadraticCost
 from etmpc_gym.envs.manipulator import ManipulatorEnv
-from etmpc_gym.envs.trigger import TriggerEnv
-from etmpc_gym.mpc.settings import MPCSettings, settings_or_default
 from etmpc_gym.robots import Robot
 from etmpc_gym.tasks import Task, TaskSampler
 
-__all__ = ["TASK_DISTRIBUTION_ARGS", "TRIGGER_ARGS", "ReachEnv", "ReachTriggerEnv"]
+__all__ = ["TASK_DISTRIBUTION_ARGS", "ReachEnv"]
 
 #: The keyword arguments of `TaskSampler` after the robot and the mode: the task distribution.
 TASK_DISTRIBUTION_ARGS = tuple(inspect.signature(TaskSampler).parameters)[2:]
-#: The keyword arguments of `TriggerEnv` that `ReachTriggerEnv` passes on (all but the environment's).
-TRIGGER_ARGS = tuple(
-    name
-    for name, parameter in inspect.signature(TriggerEnv).parameters.items()
-    if parameter.kind is inspect.Parameter.KEYWORD_ONLY and name not in ("env", "mpc_settings")
-)
 
 
 class ReachEnv(ManipulatorEnv):
@@ -72,6 +63,8 @@ class ReachEnv(ManipulatorEnv):
     ## Version History
     - v0: initial release.
     """
+
+    goal_conditioned: ClassVar[bool] = True
 
     def __init__(
         self,
@@ -187,156 +180,3 @@ class ReachEnv(ManipulatorEnv):
         if not self.observe_goal:
             return x.copy()
         return np.concatenate([x, self.cost.x_goal])
-
-
-class ReachTriggerEnv(TriggerEnv):
-    """The recompute-or-hold environment on a goal-conditioned task (`etmpc_gym/...ReachTrigger-v0`).
-
-    ## Description
-    `TriggerEnv` around a `ReachEnv`, with the NMPC built `parametric=True`: at every reset and goal switch
-    the new goal is written into the compiled solver (`RobustNMPC.set_goal`: the stage cost, the LQR at
-    the goal, `P`, `alpha`, `alpha_v`, the local controller; no rebuild), and with `task="track"` the
-    reference over the horizon before every solve (`set_reference`, terminal cost only, with `P` and `K`
-    of the LQR at the trajectory's centre). The plan analysis of the rules (`rule_constants="plan"`)
-    takes the same reference. A goal switch drops the plan, so the next step solves (forced; in dual mode
-    inside the new goal's `Phi` the local controller goes on), and restarts the cost check's reference:
-    `cost_plan` becomes the cost of the local controller's candidate for the new goal and
-    `cost_since_solve` starts from 0. Goals are drawn inside `X` shrunk by the NMPC's largest tightening
-    radius (plus the task's `margin`).
-
-    The paper's global constants (`rule_constants="box"`/`"terminal"`) and the dual-mode invariance bound
-    stay those of the robot's own goal; `dual_mode` is not available with `task="track"` (`Phi` about a
-    moving reference is not invariant). With `cost_check=True` the candidate is simulated and costed on
-    the NMPC's current runtime parameter (the goal, or the reference window from now, and `P`; the
-    terminal constraint as the OCP has it: none while tracking), with the local controller about the
-    goal or, tracking, about the window's point at each step.
-
-    ## Observation Space
-    That of `TriggerEnv` (`2 nx + 12`) followed by the current reference state (`nx`): `obs_slices["goal"]`.
-    `distance` and the rules' sums measure the state against the current reference.
-
-    ## Everything else
-    As in `TriggerEnv` (actions, reward, info) and `ReachEnv` (tasks, options, `info["goal"]`,
-    `info["goal_switched"]`).
-
-    ## Arguments
-    `robot` (or `env=` a `ReachEnv`), the arguments of `TriggerEnv` and of `ReachEnv`.
-
-    ## Version History
-    - v0: initial release.
-    """
-
-    def __init__(
-        self,
-        robot: str | None = None,
-        *,
-        env: ReachEnv | None = None,
-        mpc_settings: MPCSettings | None = None,
-        **kwargs: Any,
-    ) -> None:
-        # TriggerEnv's own arguments (and their defaults) stay TriggerEnv's; the rest are the task's.
-        trigger_kwargs = {k: kwargs.pop(k) for k in TRIGGER_ARGS if k in kwargs}
-        if env is None:
-            if robot is None:
-                raise ValueError("pass robot= (a name or URDF path) or env= (a ReachEnv)")
-            env = ReachEnv(robot, **kwargs)
-        elif kwargs:
-            raise ValueError(f"pass either env= or the task environment's arguments, not both: {kwargs}")
-        env = env.unwrapped
-        if not isinstance(env, ReachEnv):
-            raise TypeError(f"env must be a ReachEnv (or wrap one), got {type(env).__name__}")
-        if trigger_kwargs.get("dual_mode") and env.task_mode == "track":
-            raise ValueError("dual_mode is not available with task='track' (Phi about a moving reference)")
-        settings = dataclasses.replace(settings_or_default(mpc_settings), parametric=True)
-        super().__init__(env=env, mpc_settings=settings, **trigger_kwargs)
-        self.reach_env = env
-        env.observe_goal = False
-        env.sampler.set_tightening(float(np.max(self.mpc.radii)))
-        nx = env.robot.nx
-        base = self.observation_space.shape[0]
-        self.observation_space = spaces.Box(-np.inf, np.inf, (base + nx,), np.float64)
-        self.obs_slices["goal"] = slice(base, base + nx)
-        self._track_terminal: Any = None
-        self._window: tuple[np.ndarray, np.ndarray] | None = None
-
-    # -- the task into the NMPC -------------------------------------------------------------------------
-    def _apply_goal(self) -> None:
-        """Write the torque environment's current goal into the NMPC and the analysis."""
-        env, mpc, n = self.reach_env, self.mpc, self.horizon
-        if env.task_mode == "track":
-            self._track_terminal = mpc.set_goal(env.task.goal)
-            self._apply_window()
-        else:
-            terminal = mpc.set_goal(env.task.goal)
-            if self.analyzer is not None:
-                self.analyzer.set_reference(
-                    np.tile(mpc.cost.x_goal, (n + 1, 1)), np.tile(mpc.cost.u_goal, (n, 1)), terminal.P
-                )
-        self.rules.x_goal = mpc.cost.x_goal  # the rules and `distance` measure against the goal
-
-    def _apply_window(self) -> None:
-        """Tracking: the reference over the horizon from now into the NMPC and the analysis."""
-        env = self.reach_env
-        x_ref, u_ref = env.task.window(env.robot, env.time, self.horizon, env.dt)
-        self.mpc.set_reference(x_ref, u_ref, self._track_terminal)
-        if self.analyzer is not None:
-            self.analyzer.set_reference(x_ref, u_ref, self._track_terminal.P)
-        self.rules.x_goal = x_ref[0]
-        self._window = (x_ref[: self.horizon], u_ref)
-
-    # -- gymnasium API ------------------------------------------------------------------------------
-    def reset(
-        self, *, seed: int | None = None, options: dict[str, Any] | None = None
-    ) -> tuple[np.ndarray, dict[str, Any]]:
-        """Reset the task environment, write its goal into the NMPC, forget the plan."""
-        super(TriggerEnv, self).reset(seed=seed)
-        x, info = self.torque_env.reset(seed=seed, options=options)
-        self._apply_goal()
-        self.mpc.reset()
-        self._reset_episode_state(x)
-        self._update_check()
-        info.update(n_solves=0, plan_age=0, prediction_error=0.0)
-        return self._observation(), info
-
-    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        """As `TriggerEnv.step`, on the current reference; a goal switch drops the plan."""
-        obs, reward, terminated, truncated, info = super().step(action)
-        switched = bool(info.get("goal_switched"))
-        if switched:
-            self._apply_goal()
-            self._plan = None  # the next step solves for the new goal
-            self._in_phi = self.in_terminal_set(self._x)
-        elif self.reach_env.task_mode == "track":
-            self._apply_window()  # the reference from the new time: for the next solve and the check
-        if switched or self.reach_env.task_mode == "track":
-            self._update_check()  # the candidate of the next decision, on the new reference
-            if switched:
-                # The old goal's J* and the stage costs measured against it certify nothing about the new
-                # goal: the local controller's candidate from here is the reference (as when it takes
-                # over inside Phi); outside Phi the next step solves and its J* replaces it.
-                cost = self._check[1] if self.candidate is not None else 0.0
-                self._reference_cost = cost if math.isfinite(cost) else 0.0
-                self._cost_since_solve = 0.0
-            obs = self._observation()
-        return obs, reward, terminated, truncated, info
-
-    def _advance(
-        self, x: np.ndarray, u: np.ndarray, x_next: np.ndarray, source: str, substates: np.ndarray | None
-    ) -> None:
-        """As `TriggerEnv`'s; tracking: the rules measure `x_next` against the reference at its own time.
-
-        The torque environment has moved its reference to the step's end (`ReachEnv.step`); without
-        this the rules' sums would measure every state against the reference one step earlier.
-        """
-        if self.reach_env.task_mode == "track":
-            self.rules.x_goal = self.reach_env.cost.x_goal
-        super()._advance(x, u, x_next, source, substates)
-
-    def _local_reference(self) -> tuple[np.ndarray, np.ndarray]:
-        """Tracking: the reference window, one point per candidate step; reaching: the goal."""
-        if self.reach_env.task_mode == "track" and self._window is not None:
-            return self._window
-        return super()._local_reference()
-
-    def _observation(self) -> np.ndarray:
-        return np.concatenate([super()._observation(), self.reach_env.cost.x_goal])

@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from etmpc_gym.envs.fallback import BrakeLaw
+from etmpc_gym.mpc.brake import BrakeLaw
 from etmpc_gym.mpc.nmpc import Plan, RobustNMPC
 from etmpc_gym.mpc.settings import MPCSettings
 
@@ -33,7 +33,7 @@ class NMPCController:
     2. `"terminal"`: the terminal controller `h(x)`, only inside the terminal set `V(x) <= alpha_v`,
        where it is designed to keep the state (far from the goal the LQR of the goal's linearisation
        asks for the largest torques and flings the arm);
-    3. `"brake"`: elsewhere, the trigger environments' brake (`etmpc_gym.envs.fallback.BrakeLaw`):
+    3. `"brake"`: elsewhere, the trigger environments' brake (`etmpc_gym.mpc.brake.BrakeLaw`):
        gravity compensation minus `brake_rate M(q) v / dt`, which holds the arm and removes about
        `brake_rate` of its velocity per step.
 

@@ -54,7 +54,7 @@ import numpy as np
 from etmpc_gym.cost import QuadraticCost
 from etmpc_gym.mpc.compiled import BufferedFunction
 from etmpc_gym.mpc.design import constants_cache_key, design_robust, estimate_region
-from etmpc_gym.mpc.hold import clipped_feedback
+from etmpc_gym.mpc.local_control import clipped_feedback
 from etmpc_gym.mpc.parametric import ParametricTask
 from etmpc_gym.mpc.problem import OCPProblem
 from etmpc_gym.mpc.settings import MPCSettings, settings_or_default

@@ -21,8 +21,8 @@ metric (weighted least squares; `B` has full column rank):
 
     K(z, v) = -(B' P B)^-1 B' P (A - A*).
 
-It is affine in `x` for each plan step, so it is applied exactly as the feedback hold (`etmpc_gym.mpc.hold`),
-and `K(z, z) e = 0` at a solve: a fresh plan's first input is unchanged.
+It is affine in `x` for each plan step, so it is applied exactly as the feedback hold
+(`etmpc_gym.trigger.hold`), and `K(z, z) e = 0` at a solve: a fresh plan's first input is unchanged.
 
 **The metric.** `P` solves `P = A*' P A* + diag(omega^2 I, I)` (an energy-like weight): `||A*||_P` is the
 ideal rate (0.916 for `omega = 6`, `zeta = 1`, `dt = 0.05`).

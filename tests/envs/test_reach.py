@@ -10,10 +10,11 @@ import numpy as np
 import pytest
 
 import etmpc_gym
-from etmpc_gym.envs.reach import ReachEnv, ReachTriggerEnv
+from etmpc_gym.envs.reach import ReachEnv
 from etmpc_gym.errors import GuaranteeWarning
 from etmpc_gym.mpc.settings import MPCSettings
 from etmpc_gym.robots import load_robot
+from etmpc_gym.trigger.reach import ReachTriggerEnv
 
 
 @pytest.fixture(scope="module")

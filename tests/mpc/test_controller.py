@@ -11,7 +11,7 @@ import pytest
 from two_link_problem import N_TEST
 
 import etmpc_gym  # noqa: F401
-from etmpc_gym.envs.fallback import BrakeLaw
+from etmpc_gym.mpc.brake import BrakeLaw
 from etmpc_gym.mpc.controller import NMPCController
 from etmpc_gym.mpc.nmpc import Plan
 from etmpc_gym.mpc.settings import MPCSettings

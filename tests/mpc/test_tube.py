@@ -9,12 +9,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from etmpc_gym.envs.trigger import TriggerEnv
 from etmpc_gym.errors import GuaranteeWarning
 from etmpc_gym.mpc.nmpc import RobustNMPC
 from etmpc_gym.mpc.settings import MPCSettings
 from etmpc_gym.mpc.tube import design_ancillary, input_region, pd_error_dynamics
 from etmpc_gym.robots import load_robot
+from etmpc_gym.trigger.env import TriggerEnv
 
 # The design of benchmarks/robust_check.py (U_R about the goal's gravity torque), at its disturbance.
 GAMMA = 0.03

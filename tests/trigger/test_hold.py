@@ -14,10 +14,10 @@ from hypothesis import strategies as st
 
 import etmpc_gym  # noqa: F401
 from agents import EventTriggeredMPC, PeriodicMPC
-from etmpc_gym.envs.trigger import HOLD, RECOMPUTE
 from etmpc_gym.errors import GuaranteeWarning
-from etmpc_gym.mpc.hold import invariance_bound
+from etmpc_gym.mpc.local_control import invariance_bound
 from etmpc_gym.mpc.settings import MPCSettings
+from etmpc_gym.trigger.env import HOLD, RECOMPUTE
 
 SMALL = MPCSettings(horizon=15)
 # Under a visible disturbance the tightened OCP of this short horizon is infeasible from the start.

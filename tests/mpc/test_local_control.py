@@ -1,12 +1,12 @@
-"""Tests for the numeric hold law (`etmpc_gym.mpc.hold.clipped_feedback`); the trigger's use of it and
-`CandidateCheck` are tested in `tests/envs/test_hold.py` and `test_candidate.py`."""
+"""Tests for the numeric hold law (`etmpc_gym.mpc.local_control.clipped_feedback`); the trigger's use of it
+and `CandidateCheck` are tested in `tests/trigger/test_hold.py` and `test_cost_check.py`."""
 
 from __future__ import annotations
 
 import numpy as np
 from two_link_problem import problem
 
-from etmpc_gym.mpc.hold import clipped_feedback
+from etmpc_gym.mpc.local_control import clipped_feedback
 from etmpc_gym.mpc.terminal import discrete_terminal
 
 

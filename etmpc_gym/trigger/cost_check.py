@@ -1,7 +1,7 @@
 """The certified cost check of a hold: the candidate of the proofs, simulated, costed and judged.
 
 `CandidateCheck` simulates the candidate from the measured state with the nominal model (the rest of the
-plan under the hold law of `etmpc_gym.mpc.hold`, then the local controller `h` up to `N` steps) in one
+plan under the hold law of `etmpc_gym.trigger.hold`, then the local controller `h` up to `N` steps) in one
 compiled CasADi call and says whether it is feasible for the OCP (tightened state sets,
 `V(x_N) <= alpha_v`; inputs are in `U` by the clipping) and what it costs, `Jbar`. This is the
 certificate behind `EventTriggeredMPC(rule="cost")`. The verdict is an output of the compiled function

@@ -1,6 +1,6 @@
 """What a trigger environment takes and gives: the action, the observation's layout, the step's `info`.
 
-`TriggerEnv` (`etmpc_gym.envs.trigger`, whose class docstring is the spec) decides and simulates; this
+`TriggerEnv` (`etmpc_gym.trigger.env`, whose class docstring is the spec) decides and simulates; this
 module holds the parts of its interface that do not depend on the plan being followed: the decoding of
 the action (`0` hold, `1` recompute), the layout of the observation (`OBS_NAMES`, `observation_layout`)
 and the keys a step adds to the torque environment's `info` (`STEP_INFO_KEYS`).
@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 
-from etmpc_gym.envs.rules import RULE_INFO_KEYS
+from etmpc_gym.trigger.rules import RULE_INFO_KEYS
 
 __all__ = [
     "HOLD",

@@ -14,7 +14,7 @@ provided, behind one interface (`RuleBounds`):
 
 - `GlobalBounds` (rule constants `"box"` and `"terminal"`): the paper's constants, estimated over a region
   by `etmpc_gym.mpc.constants`.
-- `PlanBounds` (rule constants `"plan"`; `etmpc_gym.mpc.plan_bounds`), computed at every solve from the
+- `PlanBounds` (rule constants `"plan"`; `etmpc_gym.trigger.plan_bounds`), computed at every solve from the
   new plan in one compiled CasADi call (`PlanAnalyzer`). The Jacobians `A_l = dF/dx (xhat_l, u*_l)` give
   the costate of the tail cost by the backward (adjoint) pass `lambda_N = grad V(xhat_N)`,
   `lambda_l = grad L(xhat_l) + A_l' lambda_{l+1}`:
@@ -68,8 +68,8 @@ from typing import Protocol
 
 import numpy as np
 
-# The rules (etmpc_gym.envs.trigger) import PlanAnalyzer from here.
-from etmpc_gym.mpc.plan_bounds import PlanAnalyzer
+# The rules (etmpc_gym.trigger.env) import PlanAnalyzer from here.
+from etmpc_gym.trigger.plan_bounds import PlanAnalyzer
 
 __all__ = [
     "RULE_CONSTANTS",

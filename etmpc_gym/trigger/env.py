@@ -4,25 +4,24 @@ from __future__ import annotations
 
 import math
 import time
-from typing import Any
+from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from etmpc_gym.envs.following import PlanFollowing
-from etmpc_gym.envs.holding import HoldPolicy
 from etmpc_gym.envs.manipulator import ManipulatorEnv
-from etmpc_gym.envs.rules import RuleMonitor
-from etmpc_gym.envs.trigger_io import HOLD, RECOMPUTE, decode_action, observation, observation_layout
 from etmpc_gym.errors import GuaranteeWarning, warn
-from etmpc_gym.mpc.bounds import RULE_CONSTANTS, GlobalBounds, PlanAnalyzer
-from etmpc_gym.mpc.candidate import CandidateCheck
-from etmpc_gym.mpc.hold import HOLD_MODES, phi_invariance_bound
 from etmpc_gym.mpc.nmpc import Plan, RobustNMPC
 from etmpc_gym.mpc.settings import MPCSettings
+from etmpc_gym.trigger.bounds import RULE_CONSTANTS, GlobalBounds, PlanAnalyzer
+from etmpc_gym.trigger.cost_check import CandidateCheck
+from etmpc_gym.trigger.following import PlanFollowing
+from etmpc_gym.trigger.hold import HOLD_MODES, HoldPolicy, phi_invariance_bound
+from etmpc_gym.trigger.interface import HOLD, RECOMPUTE, decode_action, observation, observation_layout
+from etmpc_gym.trigger.rules import RuleMonitor
 
-__all__ = ["HOLD", "RECOMPUTE", "TriggerEnv", "make_trigger_env"]
+__all__ = ["DEFAULT_SOLVE_PENALTY", "HOLD", "RECOMPUTE", "TriggerEnv"]
 
 DEFAULT_SOLVE_PENALTY = 0.01
 
@@ -36,7 +35,7 @@ class TriggerEnv(PlanFollowing, gym.Env[np.ndarray, np.int64]):
     *hold* keeps using the stored plan: by default its next input `u*(k+m | k)` after `m` held steps, open
     loop, as in the paper's (6) (`hold="open_loop"`); with `hold="feedback"`,
     `u*(k+m | k) + K_m (x - xhat_m)` clipped into U, with `K_m` the time-varying LQR gains of the plan's
-    linearisation (`etmpc_gym.mpc.hold`). With `MPCSettings(tightening="feedback")` every held input is
+    linearisation (`etmpc_gym.trigger.hold`). With `MPCSettings(tightening="feedback")` every held input is
     `u*(k+m | k) + K_m (x - xhat_m)` with the gains of the tube's ancillary feedback
     (`RobustNMPC.ancillary_gains`), whatever `hold` says (a solve's first input is the plan's: `x =
     xhat_0`). With `dual_mode=True`, a hold inside the terminal region
@@ -55,7 +54,7 @@ class TriggerEnv(PlanFollowing, gym.Env[np.ndarray, np.int64]):
     terminal constraint, no robust guarantee) and follows that plan (`info["recovered"]`,
     `hold_source="recovery"`; its solve time counts in `solve_time`); if that fails too it applies `h(x)`
     where it does not saturate (always inside `Phi`) and otherwise the brake `clip(g(q) - M(q) v / (2 dt))`
-    (`etmpc_gym.envs.holding`: it holds the arm where it is and halves its speed per step). It flags
+    (`etmpc_gym.trigger.hold`: it holds the arm where it is and halves its speed per step). It flags
     `info["solve_failed"]`, forces a solve of the OCP at the next step, and never raises.
 
     ## Observation Space
@@ -84,7 +83,7 @@ class TriggerEnv(PlanFollowing, gym.Env[np.ndarray, np.int64]):
       holds iff the candidate is feasible and `Jbar <= max(J* - sigma cost_since_solve, level)`.
     Here the last solve was at step `k - 1`, now is step `k + j` (`j = m - 1`), states are measured
     relative to the goal, and `L_Zj` comes from the constants selected by `rule_constants`: `"plan"`
-    (default) bounds the change of the plan's tail cost along the plan itself (`etmpc_gym.mpc.bounds`;
+    (default) bounds the change of the plan's tail cost along the plan itself (`etmpc_gym.trigger.bounds`;
     with `hold="feedback"`, under the feedback law, along the closed-loop Jacobians `A + B K`),
     `"box"` and `"terminal"` are the paper's products of Lipschitz constants estimated over X x U or over
     the terminal region. The ratios are free of `sigma`, so each agent applies its own. `0/0` counts as 0,
@@ -128,6 +127,8 @@ class TriggerEnv(PlanFollowing, gym.Env[np.ndarray, np.int64]):
     """
 
     metadata = ManipulatorEnv.metadata
+    #: Whether this environment's NMPC follows a goal that the torque environment moves (the reach twin).
+    follows_goal: ClassVar[bool] = False
 
     def __init__(
         self,
@@ -175,9 +176,7 @@ class TriggerEnv(PlanFollowing, gym.Env[np.ndarray, np.int64]):
         for name, value in switches.items():
             if not isinstance(value, bool | np.bool_):  # `bool("no")` would be True
                 raise TypeError(f"{name} must be True or False, got {value!r}")
-        from etmpc_gym.envs.reach import ReachEnv, ReachTriggerEnv  # they build on this module
-
-        if isinstance(env, ReachEnv) and not isinstance(self, ReachTriggerEnv):
+        if env.goal_conditioned and not self.follows_goal:
             # A goal-conditioned task moves the goal that the NMPC, the rules and the check must follow.
             raise TypeError(
                 f"env is a goal-conditioned {type(env).__name__}: use ReachTriggerEnv(env=...) (or "
@@ -239,7 +238,7 @@ class TriggerEnv(PlanFollowing, gym.Env[np.ndarray, np.int64]):
                 "may leave Phi while the local controller acts (it then solves again)",
                 GuaranteeWarning,
             )
-        #: What a hold applies, and without a plan the fallback (`etmpc_gym.envs.holding`).
+        #: What a hold applies, and without a plan the fallback (`etmpc_gym.trigger.hold`).
         self.holding = HoldPolicy(self.mpc, env.robot, env.dt, hold)
         self._zero_gains = np.zeros((self.horizon, nu, nx))
         self._plan: Plan | None = None
@@ -386,33 +385,3 @@ class TriggerEnv(PlanFollowing, gym.Env[np.ndarray, np.int64]):
             self._reference_cost if checked else 0.0,
             self._cost_since_solve if checked else 0.0,
         )
-
-
-def make_trigger_env(
-    env: ManipulatorEnv | gym.Env,
-    mpc_settings: MPCSettings | None = None,
-    solve_penalty: float = DEFAULT_SOLVE_PENALTY,
-    **trigger_kwargs: Any,
-) -> TriggerEnv:
-    """Turn a torque environment (and NMPC settings) into a recompute-or-hold environment.
-
-    Args:
-        env: A `ManipulatorEnv` or a wrapper of one (e.g. from `gym.make("etmpc_gym/UR5-v0", ...)`);
-            its unwrapped environment is used, so add a time limit on the result if you need one
-            (`gymnasium.wrappers.TimeLimit`). A goal-conditioned `ReachEnv` gives a `ReachTriggerEnv`.
-        mpc_settings: NMPC settings.
-        solve_penalty: Reward price of a solve.
-        **trigger_kwargs: `rule_constants`, `curvature_factor`, `hold`, `dual_mode`, `cost_check`,
-            `report_timing` (see `TriggerEnv`).
-
-    Returns:
-        The trigger environment (a `ReachTriggerEnv` for a `ReachEnv`).
-    """
-    from etmpc_gym.envs.reach import ReachEnv, ReachTriggerEnv  # they build on this module
-
-    base = env.unwrapped
-    if isinstance(base, ReachEnv):  # a goal-conditioned task: its trigger twin follows the goal
-        cls: type[TriggerEnv] = ReachTriggerEnv
-    else:
-        cls = TriggerEnv
-    return cls(env=base, mpc_settings=mpc_settings, solve_penalty=solve_penalty, **trigger_kwargs)

@@ -16,10 +16,10 @@ import pytest
 
 import etmpc_gym  # noqa: F401
 from agents import EventTriggeredMPC
-from etmpc_gym.envs.holding import HoldPolicy
 from etmpc_gym.errors import GuaranteeWarning
-from etmpc_gym.mpc.candidate import candidate_references
 from etmpc_gym.mpc.settings import MPCSettings
+from etmpc_gym.trigger.cost_check import candidate_references
+from etmpc_gym.trigger.hold import HoldPolicy
 
 UNTIGHTENED = MPCSettings(horizon=15, robust=False)
 
@@ -116,7 +116,7 @@ def test_the_check_on_a_moving_goal_decides_as_before(task: str) -> None:
     The reference takes the local controller's gain from the NMPC's terminal ingredients as they are at
     the step (`HoldPolicy.candidate`), as the dual-mode hold does.
     """
-    from etmpc_gym.envs.reach import ReachTriggerEnv
+    from etmpc_gym.trigger.reach import ReachTriggerEnv
 
     kwargs = {"goal_period": 0.5} if task == "reach" else {}
     env = ReachTriggerEnv("two_link", task=task, cost_check=True, report_timing=False, **kwargs)
@@ -137,8 +137,8 @@ def test_the_check_on_a_moving_goal_decides_as_before(task: str) -> None:
 def test_the_layout_is_kept_while_the_plan_is(monkeypatch) -> None:
     """A new plan (other arrays) is laid out once; the same arrays are not laid out again."""
     from etmpc_gym.mpc import RobustNMPC
-    from etmpc_gym.mpc.candidate import CandidateInputs
     from etmpc_gym.robots import load_robot
+    from etmpc_gym.trigger.cost_check import CandidateInputs
 
     robot = load_robot("two_link")
     mpc = RobustNMPC(robot, MPCSettings(horizon=5))

@@ -1,5 +1,5 @@
 """The certified cost check's verdict in the compiled function against its numpy reference, its lazy
-states, and the per-plan layout of its inputs (`etmpc_gym.mpc.candidate`)."""
+states, and the per-plan layout of its inputs (`etmpc_gym.trigger.cost_check`)."""
 
 from __future__ import annotations
 
@@ -12,16 +12,15 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from two_link_problem import N_TEST
 
-from etmpc_gym.mpc import candidate, hold
-from etmpc_gym.mpc.candidate import (
+from etmpc_gym.mpc.local_control import clipped_feedback
+from etmpc_gym.mpc.nmpc import RobustNMPC
+from etmpc_gym.trigger.cost_check import (
     BOX_TOL,
     TERMINAL_RTOL,
     CandidateCheck,
     CandidateInputs,
     candidate_references,
 )
-from etmpc_gym.mpc.hold import clipped_feedback
-from etmpc_gym.mpc.nmpc import RobustNMPC
 
 FIXTURE_OK = settings(deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 
@@ -297,10 +296,3 @@ def test_candidate_references_follow_the_plan_then_the_local_controller() -> Non
     local = candidate_references(None, 0, np.array([9.0]), np.array([5.0, 5.0]), terminal)
     assert np.all(local[0] == 9) and np.all(local[1] == 5) and not np.any(local[2])
     assert not np.shares_memory(K, terminal)  # the caller's gains stay untouched
-
-
-def test_the_check_stays_importable_from_the_hold_module() -> None:
-    # It lived in `etmpc_gym.mpc.hold` first: code written against that keeps working.
-    for name in ("CandidateCheck", "CandidateInputs", "CandidateResult", "candidate_references"):
-        assert getattr(hold, name) is getattr(candidate, name)
-        assert name in hold.__all__

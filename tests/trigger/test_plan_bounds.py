@@ -1,4 +1,4 @@
-"""Plan-local bounds (`etmpc_gym.mpc.plan_bounds`): the costate, the curvature, the Riccati gains and the
+"""Plan-local bounds (`etmpc_gym.trigger.plan_bounds`): the costate, the curvature, the Riccati gains and the
 corrected (19), against the global bounds."""
 
 from __future__ import annotations
@@ -15,9 +15,9 @@ from hypothesis import strategies as st
 
 import etmpc_gym  # noqa: F401
 from etmpc_gym.errors import GuaranteeWarning
-from etmpc_gym.mpc.bounds import GlobalBounds
-from etmpc_gym.mpc.plan_bounds import PlanAnalyzer
 from etmpc_gym.mpc.settings import MPCSettings
+from etmpc_gym.trigger.bounds import GlobalBounds
+from etmpc_gym.trigger.plan_bounds import PlanAnalyzer
 
 
 @pytest.fixture(scope="module")
@@ -206,7 +206,7 @@ def test_curvature_factor_is_validated(setup) -> None:
 
 
 def test_both_codes_of_the_step_jacobians_give_the_same_bounds(setup, monkeypatch) -> None:
-    import etmpc_gym.mpc.plan_bounds as plan_bounds
+    import etmpc_gym.trigger.plan_bounds as plan_bounds
 
     mpc, analyzer, _ = setup
     assert mpc.robot.nx <= plan_bounds.SCALAR_JACOBIAN_MAX_NX  # the 2-link arm gets scalar code

@@ -12,8 +12,8 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 import etmpc_gym  # noqa: F401
-from etmpc_gym.envs.rules import RULE_INFO_KEYS, RuleMonitor, distance, ratio
 from etmpc_gym.mpc.settings import MPCSettings
+from etmpc_gym.trigger.rules import RULE_INFO_KEYS, RuleMonitor, distance, ratio
 
 SMALL = MPCSettings(horizon=15)
 

@@ -9,15 +9,15 @@ import numpy as np
 import pytest
 
 import etmpc_gym  # noqa: F401
-from etmpc_gym.envs.rules import RULE_INFO_KEYS
-from etmpc_gym.envs.trigger_io import (
+from etmpc_gym.mpc.settings import MPCSettings
+from etmpc_gym.trigger.interface import (
     OBS_NAMES,
     STEP_INFO_KEYS,
     decode_action,
     observation,
     observation_layout,
 )
-from etmpc_gym.mpc.settings import MPCSettings
+from etmpc_gym.trigger.rules import RULE_INFO_KEYS
 
 
 @pytest.mark.parametrize(

@@ -1,6 +1,6 @@
 """The plan bookkeeping of a trigger environment: the plan being followed and what a step does to it.
 
-`TriggerEnv` (`etmpc_gym.envs.trigger`, whose class docstring is the spec) inherits it: `PlanFollowing`
+`TriggerEnv` (`etmpc_gym.trigger.env`, whose class docstring is the spec) inherits it: `PlanFollowing`
 keeps the stored plan, its nominal prediction `xhat` (the plant's own map, one compiled rollout), its
 age `m`, the hold gains and the rules' bounds of the plan, the prediction error `e` and the cost since the
 solve; it adopts a new plan, chooses the input of a step (the plan's, the hold law's, the local
@@ -149,16 +149,39 @@ class PlanFollowing:
         self._cost_since_solve = 0.0
         self.rules.restart(self._bounds)
 
+    def _drop_plan(self) -> None:
+        """Forget the plan (the next step solves, unless dual mode's `h` acts inside `Phi`)."""
+        self._plan = None
+        self._in_phi = self.in_terminal_set(self._x)
+
+    def _restart_reference_from_check(self) -> None:
+        """The cost check's reference becomes the candidate just checked from `x`, as a solve's `J*` would.
+
+        The decrease is then demanded along that candidate (the local controller's, without a plan) from
+        here, and the stage costs are summed from 0 again.
+        """
+        cost = self._check[1] if self.candidate is not None else 0.0
+        self._reference_cost = cost if math.isfinite(cost) else 0.0
+        self._cost_since_solve = 0.0
+
+    def unclipped_hold_input(self) -> np.ndarray | None:
+        """The input the next step applies if it holds the plan, before it is clipped into `U`.
+
+        `u*_m + K_m (x - xhat_m)` with the hold's gains (zero for the open-loop hold); `None` when the
+        next step solves whatever the action (no plan left, a failed solve) or the plan is exhausted.
+        `info["applied_input"]` is clipped: a checker of the input constraints reads this instead.
+        """
+        if self._plan is None or self._age >= self.horizon or self._must_solve():
+            return None
+        m = self._age
+        return self._plan.u[m] + self._gains[m] @ (self._x - self._xhat[m])
+
     def _input(self, x: np.ndarray, fresh: bool) -> tuple[np.ndarray, str]:
         """The input of this step and where it comes from."""
         if self.dual_mode and not fresh and self._in_phi:
             if self._plan is not None:  # the local controller takes over; leaving Phi forces a solve
-                # Its candidate from x (checked for this decision) becomes the reference cost, as a
-                # solve's J* would be: the decrease is demanded along the local controller from here.
                 self._plan = None
-                cost = self._check[1] if self.candidate is not None else 0.0
-                self._reference_cost = cost if math.isfinite(cost) else 0.0
-                self._cost_since_solve = 0.0
+                self._restart_reference_from_check()
             return self.mpc.local_control(x), "local"
         m = self._age
         if self._plan is not None and m < self.horizon:

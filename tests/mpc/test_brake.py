@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 import etmpc_gym  # noqa: F401
 from etmpc_gym.dynamics import Plant
-from etmpc_gym.envs.fallback import BrakeLaw
+from etmpc_gym.mpc.brake import BrakeLaw
 from etmpc_gym.mpc.settings import MPCSettings
 from etmpc_gym.robots import load_robot
 

@@ -1,4 +1,4 @@
-"""The plan bookkeeping of the trigger environments (`etmpc_gym.envs.following`)."""
+"""The plan bookkeeping of the trigger environments (`etmpc_gym.trigger.following`)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from etmpc_gym.envs.following import PlanFollowing, phi_screen
+from etmpc_gym.trigger.following import PlanFollowing, phi_screen
 
 
 def _terminal(rng: np.random.Generator, nx: int, alpha: float) -> types.SimpleNamespace:

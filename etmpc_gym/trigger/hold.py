@@ -1,4 +1,4 @@
-"""What a trigger environment applies on a step that does not take a fresh plan's first input.
+"""What a trigger environment applies on a step that does not take a fresh plan's first input (a hold).
 
 `HoldPolicy` answers the environment's one question, "what do I apply now?", for the three cases that
 are not a fresh solve:
@@ -7,25 +7,31 @@ are not a fresh solve:
   or with the feedback on the deviation from the plan's prediction, `clip(u*_m + K_m (x - xhat_m))`
   (`hold="feedback"`, or always with the feedback tube, whose ancillary gains the plan carries);
 - no plan at all (a failed solve with nothing left to hold): `h(x)` where it does not saturate, else the
-  brake of `etmpc_gym.envs.fallback`;
+  brake of `etmpc_gym.mpc.brake`;
 - the references and gains of the same law for the certified cost check's candidate
-  (`etmpc_gym.mpc.candidate.CandidateInputs`, laid out once per plan): the rest of the plan, then the local
-  controller.
+  (`etmpc_gym.trigger.cost_check.CandidateInputs`, laid out once per plan): the rest of the plan, then
+  the local controller.
 
-The dual-mode hold inside `Phi` is `mpc.local_control(x)`; the environment decides when it applies.
+The dual-mode hold inside `Phi` is `mpc.local_control(x)`; the environment decides when it applies, and
+`phi_invariance_bound` says up to which disturbance bound `Phi` stays robustly invariant under it.
 """
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
 
-from etmpc_gym.envs.fallback import BrakeLaw
-from etmpc_gym.mpc.candidate import CandidateInputs
-from etmpc_gym.mpc.hold import HOLD_MODES, clipped_feedback
+from etmpc_gym.mpc.brake import BrakeLaw
+from etmpc_gym.mpc.local_control import clipped_feedback, invariance_bound
+from etmpc_gym.trigger.cost_check import CandidateInputs
 
-__all__ = ["HoldPolicy"]
+__all__ = ["HOLD_MODES", "HoldPolicy", "phi_invariance_bound"]
+
+#: Hold laws of the trigger environments: the plan open loop (the paper's (6)), or with the feedback on
+#: the deviation from its prediction.
+HOLD_MODES = ("open_loop", "feedback")
 
 
 class HoldPolicy:
@@ -112,3 +118,20 @@ class HoldPolicy:
 def _same(old: tuple, new: tuple) -> bool:
     """Whether two keys hold the same objects (identity, not equality: no array is compared)."""
     return len(old) == len(new) and all(a is b for a, b in zip(old, new))
+
+
+def phi_invariance_bound(mpc: Any, disturbance_target: str, continuous: bool) -> float:
+    """`invariance_bound` of an NMPC's terminal region for a disturbance on `disturbance_target`.
+
+    The disturbance enters the velocities (`"velocity"`) or the whole state (`"state"`, and always in
+    continuous time, where `w(t)` moves the whole state over a period). In continuous time the bound is
+    on `sup ||w(t)||`: the discrete bound divided by the state's largest move over one period per unit
+    disturbance, `gamma(dt, 1)`.
+    """
+    terminal, nx, nv = mpc.terminal, mpc.robot.nx, mpc.robot.nv
+    disturbed = np.arange(nx) if disturbance_target == "state" or continuous else np.arange(nv, nx)
+    bound = invariance_bound(terminal.P, terminal.alpha, terminal.alpha_v, disturbed)
+    if continuous:
+        per_step = mpc.constants.gamma(mpc.settings.dt, 1.0)
+        bound = bound / per_step if per_step > 0 else math.inf
+    return float(bound)

@@ -10,9 +10,9 @@ from gymnasium.utils.env_checker import check_env as gym_check_env
 
 import etmpc_gym
 from agents import EventTriggeredMPC, PeriodicMPC
-from etmpc_gym.envs.trigger import HOLD, RECOMPUTE, TriggerEnv, make_trigger_env
 from etmpc_gym.errors import GuaranteeWarning
 from etmpc_gym.mpc.settings import MPCSettings
+from etmpc_gym.trigger import HOLD, RECOMPUTE, TriggerEnv, make_trigger_env
 
 SMALL = MPCSettings(horizon=15)  # the shortest horizon that reaches X_f from the start
 # With a disturbance above the (tiny) robust bound the tightened problem is infeasible from the start:
@@ -236,7 +236,8 @@ def test_make_trigger_env_from_a_torque_env() -> None:
 
 
 def test_make_trigger_env_of_a_goal_conditioned_task_is_its_trigger_twin() -> None:
-    from etmpc_gym.envs.reach import ReachEnv, ReachTriggerEnv
+    from etmpc_gym.envs.reach import ReachEnv
+    from etmpc_gym.trigger.reach import ReachTriggerEnv
 
     reach = ReachEnv("two_link", goal_period=1.0)
     env = make_trigger_env(reach, SMALL)

@@ -1,13 +1,13 @@
-"""The hold law and the fallback without a plan (`etmpc_gym.envs.holding.HoldPolicy`)."""
+"""The hold law and the fallback without a plan (`etmpc_gym.trigger.hold.HoldPolicy`)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from etmpc_gym.envs.holding import HoldPolicy
 from etmpc_gym.mpc import MPCSettings, RobustNMPC
 from etmpc_gym.robots import load_robot
+from etmpc_gym.trigger.hold import HoldPolicy
 
 ROBOT = load_robot("two_link")
 

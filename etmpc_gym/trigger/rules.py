@@ -4,7 +4,7 @@
 `||x - x_g||^omega`, the previous left side of (24b), the integral `L_Q(t)`, the largest ratio of (19)) and
 turns one step of the plant into the ratios the observation carries. The bounds it evaluates (`L_Zj e_j`,
 the left side of the corrected (19)) come from the plan being followed (`PlanBounds`) or from the global
-constants (`GlobalBounds`), both in `etmpc_gym.mpc.bounds`; the theory is in `docs/theory.md`.
+constants (`GlobalBounds`), both in `etmpc_gym.trigger.bounds`; the theory is in `docs/theory.md`.
 
 The ratios are free of `sigma` (each agent applies its own): a rule holds iff its ratio is `<= sigma`.
 `0/0` counts as 0 and `x/0` as `inf`.

@@ -1,7 +1,7 @@
 """The bounds along one plan (`PlanBounds`) and their computation in one compiled call (`PlanAnalyzer`).
 
 The derivation (the costate of the tail cost, its Gauss-Newton curvature, the plan's Riccati gains, the
-bounds under the feedback hold and the corrected (19)) is in `etmpc_gym.mpc.bounds`, beside the paper's
+bounds under the feedback hold and the corrected (19)) is in `etmpc_gym.trigger.bounds`, beside the paper's
 global constants (`GlobalBounds`) and the interface the rules use (`RuleBounds`).
 """
 
