@@ -33,8 +33,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "compare": ("benchmarks.compare", "compare agents across robots, disturbances and seeds"),
     "bench": ("benchmarks.bench", "the versioned benchmark: score any trigger (yours too) against NMPC"),
     "rules": ("benchmarks.rule_study", "the paper's rules under disturbance: targets and rule study"),
-    "speed": ("benchmarks.solver_speed", "NMPC solver speed per robot and backend (--slow: against do-mpc)"),
-    "throughput": ("benchmarks.env_throughput", "environment steps per second, against Reacher-v5"),
+    "speed": ("benchmarks.speed", "NMPC solver speed per robot and backend (--slow: against do-mpc)"),
+    "throughput": ("benchmarks.speed.throughput", "environment steps per second, against Reacher-v5"),
     "train": ("benchmarks.train_trigger", "train learned triggers (PPO, A2C, DQN) with stable-baselines3"),
 }
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+import shutil
 import subprocess
 import sys
 import zipfile
@@ -14,6 +15,8 @@ import etmpc_gym
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("etmpc_gym", "agents", "benchmarks")
+#: Scaffolding of a source checkout that the wheel leaves out on purpose.
+CHECKOUT_ONLY = "benchmarks/peers/"
 
 
 def _source_modules() -> set[str]:
@@ -21,7 +24,7 @@ def _source_modules() -> set[str]:
         path.relative_to(ROOT).as_posix()
         for package in PACKAGES
         for path in (ROOT / package).rglob("*.py")
-        if "__pycache__" not in path.parts
+        if "__pycache__" not in path.parts and not path.relative_to(ROOT).as_posix().startswith(CHECKOUT_ONLY)
     }
 
 
@@ -29,6 +32,11 @@ def _source_modules() -> set[str]:
 def wheel_names(tmp_path_factory: pytest.TempPathFactory) -> set[str]:
     pytest.importorskip("setuptools", minversion="77")
     out = tmp_path_factory.mktemp("dist")
+    source = tmp_path_factory.mktemp("source")  # a copy: setuptools' build/ folder stays out of the checkout
+    for name in ("pyproject.toml", "README.md", "LICENSE"):
+        shutil.copy(ROOT / name, source / name)
+    for package in PACKAGES:
+        shutil.copytree(ROOT / package, source / package, ignore=shutil.ignore_patterns("__pycache__"))
     subprocess.run(
         [
             sys.executable,
@@ -40,7 +48,7 @@ def wheel_names(tmp_path_factory: pytest.TempPathFactory) -> set[str]:
             "--no-build-isolation",
             "--wheel-dir",
             str(out),
-            str(ROOT),
+            str(source),
         ],
         check=True,
         capture_output=True,
@@ -56,8 +64,8 @@ def test_wheel_carries_every_module(wheel_names: set[str]) -> None:
     assert "etmpc_gym/py.typed" in wheel_names
 
 
-def test_wheel_carries_no_tests_and_no_version_clash(wheel_names: set[str]) -> None:
-    assert not [name for name in wheel_names if name.startswith("tests/")]
+def test_wheel_carries_no_tests_no_peers_and_its_version(wheel_names: set[str]) -> None:
+    assert not [name for name in wheel_names if name.startswith(("tests/", CHECKOUT_ONLY))]
     (metadata,) = [name for name in wheel_names if name.endswith(".dist-info/METADATA")]
     assert f"etmpc_gym-{etmpc_gym.__version__}.dist-info" in metadata
 

@@ -32,7 +32,7 @@ warm solve is one Gauss-Newton step: one linearisation and one QP in a single co
 convergence); a step whose QP fails is replaced by a full solve. The horizon is one RK4 step mapped N
 times, its NLP functions are compiled to C once and cached on disk (`etmpc_gym.mpc.compiled`), and the
 solver is called through CasADi's buffer interface. Measured here (N = 20, warm median of the solver's
-own time): 0.3 ms on the 2-link arm, 3-4 ms on UR5, 4-6 ms on Panda (`benchmarks/solver_speed/`).
+own time): 0.3 ms on the 2-link arm, 3-4 ms on UR5, 4-6 ms on Panda (`benchmarks/speed/`).
 A failed solve never raises: `Plan.success` is `False` and `Plan.status` says why.
 
 With `MPCSettings(parametric=True)` the task is a runtime parameter of the compiled NLP,

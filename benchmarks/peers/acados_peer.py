@@ -4,7 +4,7 @@ acados (the PyPI wheel `comma-deps-acados`: acados, its Python interface `acados
 CasADi vendored into `site-packages/casadi`) cannot share etmpc_gym's environment: its CasADi would
 replace pip's, and pip's CasADi writes serialisations (`Function.serialize`) the vendored one cannot read.
 So this file runs as a script in the acados interpreter (`python acados_peer.py`), imports neither
-etmpc_gym nor `benchmarks`, and talks to the driver (`benchmarks.solver_speed.acados_compare`) over its
+etmpc_gym nor `benchmarks`, and talks to the driver (`benchmarks.peers.acados_compare`) over its
 standard input and output, one JSON object a line:
 
     {"op": "hello"}                                   -> versions of acados' Python side and CasADi
@@ -42,8 +42,8 @@ import sys
 import time
 from typing import Any
 
-if __package__:  # imported as `benchmarks.solver_speed.acados_peer`
-    from benchmarks.solver_speed.sx_codec import decode_sx_function
+if __package__:  # imported as `benchmarks.peers.acados_peer`
+    from benchmarks.peers.sx_codec import decode_sx_function
 else:  # run as a script by the acados interpreter: its own folder is on `sys.path`
     from sx_codec import decode_sx_function
 

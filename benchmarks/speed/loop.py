@@ -1,7 +1,7 @@
 """The measurements of the solver-speed benchmark, each in a process of its own.
 
 `run_cell` builds one robot x solver configuration twice (a first build on an empty cache, then a cached
-build that runs the nominal closed loop), `run_dompc` runs do-mpc's closed loop (`benchmarks.solver_speed.
+build that runs the nominal closed loop), `run_dompc` runs do-mpc's closed loop (`benchmarks.speed.
 dompc`); each measurement is a fresh interpreter (`child`) on a fresh cache folder, which prints its result
 as one marked JSON line. `summarize_loop` turns a closed loop's per-solve times into cold and warm
 statistics.
@@ -10,6 +10,7 @@ statistics.
 from __future__ import annotations
 
 import contextlib
+import importlib
 import json
 import os
 import subprocess
@@ -22,7 +23,10 @@ from typing import Any
 
 import numpy as np
 
-from benchmarks.solver_speed.memory import TreeMemorySampler, peaks_mb, rss_mb
+from benchmarks.speed.memory import TreeMemorySampler, peaks_mb, rss_mb
+
+#: The package of the peer comparisons (a source checkout's: they are not installed with the wheel).
+PEERS = "benchmarks.peers"
 
 __all__ = [
     "CONVERGED",
@@ -149,10 +153,9 @@ def child() -> None:
 
     warnings.simplefilter("ignore")  # robust-bound and rterm warnings; not what is measured
     spec = json.loads(sys.argv[1])
-    if spec["kind"] == "dompc":
-        from benchmarks.solver_speed.dompc import dompc_cell
-
-        result = dompc_cell(spec)
+    if "entry" in spec:  # a peer's cell (`module:function`): the peers build on this module, not it on them
+        module, name = spec["entry"].split(":")
+        result = getattr(importlib.import_module(module), name)(spec)
     else:
         result = _build_cell(spec)
     print(_MARKER + json.dumps(result), flush=True)
@@ -162,7 +165,7 @@ def _run_child(spec: dict[str, Any], cache: Path, timeout: float = 3600.0) -> di
     """Run `child` with `spec` in a fresh interpreter on the cache folder `cache`."""
     env = dict(os.environ, ETMPC_GYM_CACHE=str(cache))
     env["PYTHONPATH"] = os.pathsep.join(p for p in (str(_ROOT), env.get("PYTHONPATH", "")) if p)
-    code = "from benchmarks.solver_speed.loop import child; child()"
+    code = "from benchmarks.speed.loop import child; child()"
     try:
         out = subprocess.run(
             [sys.executable, "-c", code, json.dumps(spec)],
@@ -235,7 +238,8 @@ def run_cell(
 def run_dompc(steps: int) -> dict[str, Any]:
     """do-mpc's closed loop on the 2-link arm, in a process of its own."""
     with tempfile.TemporaryDirectory(prefix="etmpc_solver_speed_") as cache:
-        result = _run_child({"kind": "dompc", "robot": "two_link", "steps": steps}, Path(cache))
+        spec = {"kind": "dompc", "entry": f"{PEERS}.dompc:dompc_cell", "robot": "two_link", "steps": steps}
+        result = _run_child(spec, Path(cache))
     if "error" in result:
         return result
     return {"version": result["version"], "setup_time": result["setup_time"], "samples": result["loop"]} | (

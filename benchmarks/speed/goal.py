@@ -13,7 +13,7 @@ gives the median of each call over its goals; the table shows the median over th
 (min - max). Target: `set_goal` at most 20 ms on UR5 (a new goal every episode costs less than a
 handful of solves).
 
-    python -m benchmarks.goal_speed --robots two_link ur5 --out results/goal_speed
+    python -m benchmarks.speed.goal --robots two_link ur5 --out results/goal_speed
 """
 
 from __future__ import annotations

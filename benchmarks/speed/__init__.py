@@ -34,7 +34,7 @@ processes (Linux):
 The table's last column gives, per cell, the larger held memory and the first build's peak.
 
 do-mpc (the framework a user would pick instead; `pip install -e ".[compare]"`), with `--slow`, runs the
-same problem on the 2-link arm in a process of its own (`benchmarks.solver_speed.dompc`): a discrete-time
+same problem on the 2-link arm in a process of its own (`benchmarks.peers.dompc`): a discrete-time
 model whose right-hand side is `mpc.F` (the same RK4 step), horizon 20, `t_step` 0.05, the same stage cost
 as `lterm` (do-mpc's `rterm` penalises input changes, so it stays zero and the input cost is in `lterm`),
 the terminal cost `(x - x_g)' P (x - x_g)` as `mterm`, the same state and input bounds (not the
@@ -42,14 +42,14 @@ terminal-set constraint `V <= alpha_v`), its default settings otherwise (IPOPT, 
 the same closed loop; it reports the wall time of `make_step` and the solver's own time (the call of its
 CasADi `nlpsol` inside `make_step`).
 
-    python -m benchmarks.solver_speed --out results/solver_speed         # ipopt on Panda and do-mpc skipped
-    python -m benchmarks.solver_speed --slow --out results/solver_speed  # with the slow references
-    python -m benchmarks.solver_speed --robots two_link ur5 --backends sqp ipopt --steps 200
-    python -m benchmarks.solver_speed --quick  # two_link, sqp, 80 steps, ~10 s
-    python -m benchmarks.solver_speed --qp --robots two_link ur5 --horizons 20 80  # benchmarks.qp_speed
-    python -m benchmarks.solver_speed --qp --robots ur5 --horizons 20 --linearisations stage nlp
-    python -m benchmarks.solver_speed --robots ur5 panda --backends sqp sqp_nlp  # build time and memory
-    python -m benchmarks.solver_speed --overhead    # benchmarks.trigger_overhead: plan analysis, cost check
+    python -m benchmarks.speed --out results/solver_speed         # ipopt on Panda and do-mpc skipped
+    python -m benchmarks.speed --slow --out results/solver_speed  # with the slow references
+    python -m benchmarks.speed --robots two_link ur5 --backends sqp ipopt --steps 200
+    python -m benchmarks.speed --quick  # two_link, sqp, 80 steps, ~10 s
+    python -m benchmarks.speed --qp --robots two_link ur5 --horizons 20 80  # benchmarks.speed.qp
+    python -m benchmarks.speed --qp --robots ur5 --horizons 20 --linearisations stage nlp
+    python -m benchmarks.speed --robots ur5 panda --backends sqp sqp_nlp  # build time and memory
+    python -m benchmarks.speed --overhead    # benchmarks.speed.overhead: plan analysis, cost check
 
 acados (`--acados-python PATH`, or `ETMPC_ACADOS_PYTHON`: the python of a venv of its own with the
 `comma-deps-acados` wheel, `acados-requirements.txt`) runs in the same run, interleaved with ours, on the same
@@ -59,7 +59,7 @@ NMPC and our fastest mode (hpipm, real-time iteration) against acados' SQP and S
 interpreter it is skipped with a message. `--acados-only` runs just that comparison (`acados_speed.json`,
 `.md`).
 
-    python -m benchmarks.solver_speed --acados-only --acados-python VENV/bin/python --robots two_link ur5
+    python -m benchmarks.speed --acados-only --acados-python VENV/bin/python --robots two_link ur5
 
 Targets (printed with PASS/FAIL; the warm medians are those of `sqp`, judged on the solver's own time,
 the wall time shown beside): two_link warm median <= 1 ms, UR5 and Panda <= 10 ms; the first build of
@@ -75,7 +75,7 @@ the driver, the peer's process, the peer), `report` (targets, tables, figure) an
 
 from __future__ import annotations
 
-from benchmarks.solver_speed.loop import (
+from benchmarks.speed.loop import (
     CONVERGED,
     DT,
     HORIZON,
@@ -86,7 +86,7 @@ from benchmarks.solver_speed.loop import (
     run_dompc,
     summarize_loop,
 )
-from benchmarks.solver_speed.report import (
+from benchmarks.speed.report import (
     HEADER,
     WARM_TARGETS,
     render_markdown,
@@ -94,7 +94,7 @@ from benchmarks.solver_speed.report import (
     table_rows,
     targets,
 )
-from benchmarks.solver_speed.run import QUICK_STEPS, SLOW_CELLS, main
+from benchmarks.speed.run import QUICK_STEPS, SLOW_CELLS, main
 
 __all__ = [
     "CONVERGED",

@@ -9,7 +9,7 @@ reported is the ratio to Reacher-v5 *within* a round. Every round measures every
 median of the per-round ratios with their range over `--repeats` rounds (default 5). Prints the table and
 writes JSON, CSV, Markdown and a bar chart.
 
-    python -m benchmarks.env_throughput --steps 20000 --repeats 5 --out results/throughput
+    python -m benchmarks.speed.throughput --steps 20000 --repeats 5 --out results/throughput
 
 Targets: `TwoLinkArm-v0` at least 2x Reacher-v5's steps per second; UR5 and Panda at least
 0.75x. `import etmpc_gym` under 1 s without torch or ray; one `TwoLinkArm-v0` under 50 MB.

@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from benchmarks.solver_speed.loop import DT, HORIZON, closed_loop
+from benchmarks.speed.loop import DT, HORIZON, closed_loop
 
 __all__ = ["TimedSolver", "dompc_cell"]
 

@@ -18,7 +18,7 @@ than a warm solve (reported against 0.1x). The perturbed solve is slower than th
 number of SQP iterations: its QP has many more active bounds (the tightened sets), which an active-set QP
 pays for; the nominal loop is the harder test of the ratios.
 
-    python -m benchmarks.trigger_overhead --robots two_link ur5 panda --out results/trigger_overhead
+    python -m benchmarks.speed.overhead --robots two_link ur5 panda --out results/trigger_overhead
     etmpc speed --overhead --out results/trigger_overhead   # the same
 
 `--step-costs` measures instead what a step of the trigger environment costs against a step of its
@@ -27,7 +27,7 @@ step, with the rules' ratios evaluated (the default) and without (`observe_rules
 at most 1.5x the torque step. The solve step is also set against periodic NMPC done by hand on the torque
 environment (`RobustNMPC.solve`, then the step, minus the solve): what the trigger environment adds to it.
 
-    python -m benchmarks.trigger_overhead --step-costs --repeats 5 --out results/trigger_overhead
+    python -m benchmarks.speed.overhead --step-costs --repeats 5 --out results/trigger_overhead
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 from __future__ import annotations
 
-from benchmarks.trigger_overhead import main, measure
+from benchmarks.speed.overhead import main, measure
 
 
 def test_measure_times_the_three_calls_interleaved() -> None:
@@ -21,14 +21,14 @@ def test_main_writes_the_table(tmp_path) -> None:
 
 
 def test_speed_runs_it_with_overhead(tmp_path) -> None:
-    from benchmarks.solver_speed import main as speed
+    from benchmarks.speed import main as speed
 
     out = speed(["--overhead", "--quick", "--steps", "4", "--repeats", "1", "--out", str(tmp_path)])
     assert [r["loop"] for r in out["rows"]] == ["nominal", "uniform 0.01"]
 
 
 def test_step_costs_time_holds_and_solves_against_the_torque_step() -> None:
-    from benchmarks.trigger_overhead import STEP_VARIANTS, step_costs, step_markdown
+    from benchmarks.speed.overhead import STEP_VARIANTS, step_costs, step_markdown
 
     result = step_costs("two_link", repeats=2, episodes=1, period=3)
     for key in ("torque", "mpc_overhead"):  # the torque step, and solving by hand before it

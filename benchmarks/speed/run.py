@@ -1,27 +1,30 @@
-"""The command line of the solver-speed benchmark (`etmpc speed`, `python -m benchmarks.solver_speed`)."""
+"""The command line of the solver-speed benchmark (`etmpc speed`, `python -m benchmarks.speed`)."""
 
 from __future__ import annotations
 
 import argparse
 import csv
+import importlib
 import importlib.util
 import json
+import os
 import time
 from pathlib import Path
+from types import ModuleType
 from typing import Any
 
 from benchmarks.checks import output_dir
-from benchmarks.solver_speed import acados_compare, acados_process
-from benchmarks.solver_speed.loop import (
+from benchmarks.speed.loop import (
     DEFAULT_CONFIGS,
     DT,
     HORIZON,
+    PEERS,
     ROBOTS,
     SOLVER_CONFIGS,
     run_cell,
     run_dompc,
 )
-from benchmarks.solver_speed.report import (
+from benchmarks.speed.report import (
     HEADER,
     acados_lines,
     plot_warm_medians,
@@ -42,7 +45,7 @@ SLOW_CELLS = {("panda", "ipopt")}
 
 
 def _parser() -> argparse.ArgumentParser:
-    from benchmarks import solver_speed
+    from benchmarks import speed as solver_speed
 
     parser = argparse.ArgumentParser(
         prog="etmpc speed",
@@ -73,14 +76,19 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--qp",
         action="store_true",
-        help="instead: QP solvers and modes in the same closed loops, interleaved (benchmarks.qp_speed), "
+        help="instead: QP solvers and modes in the same closed loops, interleaved (benchmarks.speed.qp), "
         "nominal and perturbed, per --horizons, and the trigger steps' costs",
     )
     parser.add_argument(
         "--overhead",
         action="store_true",
         help="instead: the trigger's plan analysis and cost check against a warm solve, interleaved "
-        "(benchmarks.trigger_overhead), nominal and perturbed",
+        "(benchmarks.speed.overhead), nominal and perturbed",
+    )
+    parser.add_argument(
+        "--goal",
+        action="store_true",
+        help="instead: the cost of a new goal, a runtime parameter against a rebuild (benchmarks.speed.goal)",
     )
     parser.add_argument("--horizons", nargs="+", type=int, default=None, help="with --qp (10 20 40 80)")
     parser.add_argument(
@@ -93,7 +101,7 @@ def _parser() -> argparse.ArgumentParser:
         "--acados-python",
         default=None,
         metavar="PATH",
-        help=f"the python of a venv with comma-deps-acados (or ${acados_process.ENV_VAR}): acados' SQP and "
+        help="the python of a venv with comma-deps-acados (or $ETMPC_ACADOS_PYTHON): acados' SQP and "
         "SQP_RTI on the same OCPs and closed loops as our default and fastest NMPC, interleaved; skipped "
         "without it",
     )
@@ -133,17 +141,21 @@ def main(argv: list[str] | None = None) -> dict:
     parser = _parser()
     args = parser.parse_args(argv)
     output_dir(args.out)  # before any work
-    acados_python = acados_process.resolve_python(args.acados_python)
+    acados_python = None
+    if args.acados_python is not None or os.environ.get("ETMPC_ACADOS_PYTHON") or args.acados_only:
+        acados_python = _peer("acados_process").resolve_python(args.acados_python)
     if args.acados_dir is not None:
         output_dir(args.acados_dir, "--acados-dir")
     if acados_python is not None:
-        acados_process.check_peer(acados_python)  # a wrong interpreter fails now, not after the cells
+        _peer("acados_process").check_peer(acados_python)  # a wrong interpreter fails now, not later
     if args.acados_only:
         return _run_acados_only(args, acados_python)
     if args.qp:
         return _run_qp(args)
     if args.overhead:
         return _run_overhead(args)
+    if args.goal:
+        return _run_goal(args)
     if args.quick:
         args.robots, args.backends = ["two_link"], ["sqp"]
     if args.steps is None:
@@ -236,19 +248,34 @@ def _acados(args: argparse.Namespace, python: Path | None, start: float) -> dict
     """The acados comparison (`acados_compare.compare`), or why not: no interpreter, or the peer failed."""
     if python is None:
         reason = (
-            f"skipped: no acados interpreter (--acados-python PATH or ${acados_process.ENV_VAR}: the python "
+            "skipped: no acados interpreter (--acados-python PATH or $ETMPC_ACADOS_PYTHON: the python "
             "of a venv with comma-deps-acados)"
         )
         print(f"acados: {reason}", flush=True)
         return {"skipped": reason}
     print(f"[{time.perf_counter() - start:6.0f} s] acados: peer {python} ...", flush=True)
     try:
-        return acados_compare.compare(
+        return _peer("acados_compare").compare(
             python, args.robots, args.steps, args.repeats, args.seed, args.acados_dir, **_peer_options(args)
         )
-    except acados_process.PeerError as err:
+    except _peer("acados_process").PeerError as err:
         print(f"acados: error: {err}", flush=True)
         return {"error": str(err)}
+
+
+def _peer(name: str) -> ModuleType:
+    """A module of the peer comparisons (`benchmarks.peers`), or why it is not there.
+
+    The peers (acados, do-mpc) are measurement scaffolding of a source checkout: the wheel does not carry
+    them, so from an installed package the comparison explains where it runs instead of crashing.
+    """
+    try:
+        return importlib.import_module(f"{PEERS}.{name}")
+    except ModuleNotFoundError as err:
+        raise ValueError(
+            f"the peer comparisons run from a source checkout of etmpc_gym ({PEERS} is not installed with "
+            f"the package): clone the repository and run `python -m benchmarks.speed` there ({err})"
+        ) from err
 
 
 def _peer_options(args: argparse.Namespace) -> dict[str, Any]:
@@ -259,7 +286,7 @@ def _run_acados_only(args: argparse.Namespace, python: Path | None) -> dict[str,
     """`--acados-only`: the acados comparison alone; writes `acados_speed.json` and `.md`."""
     if python is None:
         raise ValueError(
-            f"--acados-only needs the acados interpreter: --acados-python PATH or ${acados_process.ENV_VAR}"
+            "--acados-only needs the acados interpreter: --acados-python PATH or $ETMPC_ACADOS_PYTHON"
         )
     if args.repeats < 1:
         raise ValueError(f"--repeats must be >= 1, got {args.repeats}")
@@ -268,7 +295,7 @@ def _run_acados_only(args: argparse.Namespace, python: Path | None) -> dict[str,
         raise ValueError(f"--steps must be at least 2 (one cold solve and warm ones), got {steps}")
     start = time.perf_counter()
     options = _peer_options(args)
-    results = acados_compare.compare(
+    results = _peer("acados_compare").compare(
         python, args.robots, steps, args.repeats, args.seed, args.acados_dir, **options
     )
     results["seconds"] = time.perf_counter() - start
@@ -281,8 +308,8 @@ def _run_acados_only(args: argparse.Namespace, python: Path | None) -> dict[str,
 
 
 def _run_overhead(args: argparse.Namespace) -> dict:
-    """`--overhead`: `benchmarks.trigger_overhead`."""
-    from benchmarks import trigger_overhead as overhead
+    """`--overhead`: `benchmarks.speed.overhead`."""
+    from benchmarks.speed import overhead
 
     if args.quick:
         robots, steps, horizon = overhead.QUICK["robots"], overhead.QUICK["steps"], overhead.QUICK["horizon"]
@@ -291,9 +318,19 @@ def _run_overhead(args: argparse.Namespace) -> dict:
     return overhead.run(robots, steps, args.repeats, horizon, args.seed, args.out)
 
 
+def _run_goal(args: argparse.Namespace) -> dict:
+    """`--goal`: `benchmarks.speed.goal`, the cost of a new goal (runtime parameter against a rebuild)."""
+    from benchmarks.speed import goal
+
+    argv = ["--robots", *args.robots, "--repeats", str(args.repeats), "--out", str(args.out)]
+    if args.quick:
+        argv += ["--goals", "3", "--horizon", "10"]
+    return goal.main(argv)
+
+
 def _run_qp(args: argparse.Namespace) -> dict:
-    """`--qp`: the interleaved comparison of `benchmarks.qp_speed`; writes `qp_speed.json`."""
-    from benchmarks import qp_speed
+    """`--qp`: the interleaved comparison of `benchmarks.speed.qp`; writes `qp_speed.json`."""
+    from benchmarks.speed import qp as qp_speed
 
     if args.repeats < 1:
         raise ValueError(f"--repeats must be >= 1, got {args.repeats}")

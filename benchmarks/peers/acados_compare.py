@@ -1,4 +1,4 @@
-"""acados in the same run as the NMPC: the driver of `benchmarks.solver_speed.acados_peer`.
+"""acados in the same run as the NMPC: the driver of `benchmarks.peers.acados_peer`.
 
 `etmpc speed --acados-python PATH` (or `ETMPC_ACADOS_PYTHON=PATH`) names the interpreter of a venv with the
 `comma-deps-acados` wheel (never etmpc_gym's own: the wheel vendors its CasADi into pip's `casadi` folder).
@@ -38,8 +38,8 @@ from typing import Any
 
 import numpy as np
 
-from benchmarks.solver_speed.acados_process import AcadosPeer
-from benchmarks.solver_speed.sx_codec import encode_sx_function
+from benchmarks.peers.acados_process import AcadosPeer
+from benchmarks.peers.sx_codec import encode_sx_function
 
 __all__ = [
     "COUNTERPART",

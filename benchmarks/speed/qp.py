@@ -1,6 +1,6 @@
 """QP solvers and modes of the NMPC in the same closed loop, interleaved, and the trigger steps' costs.
 
-Run by `etmpc speed --qp` (`benchmarks.solver_speed`). Per robot and horizon (10/20/40/80 by default),
+Run by `etmpc speed --qp` (`benchmarks.speed`). Per robot and horizon (10/20/40/80 by default),
 every variant is built once, then `--repeats` rounds run each variant's closed loop in turn
 (interleaved, so that the machine's load hits all alike): the nominal loop from `x_start` and a
 perturbed one (uniform disturbance of `||w||_inf <= 0.01` added to the state after every step, the same
@@ -19,7 +19,7 @@ the rows then also give the ratio to the same variant with the first linearisati
 build time (`build_s`, `RobustNMPC.build_time`: the solvers, compiling included, on the current cache).
 
 The trigger steps (the 2-link arm's trigger environment, with the rules' ratios evaluated, the default, and
-without, `observe_rules=False`): `benchmarks.trigger_overhead.step_costs`, hold and solve steps against
+without, `observe_rules=False`): `benchmarks.speed.overhead.step_costs`, hold and solve steps against
 torque steps on the same states and against solving by hand.
 """
 
@@ -178,9 +178,9 @@ def _format(row: dict[str, Any]) -> str:
 
 
 def trigger_costs(repeats: int = 5, episodes: int = 20, seed: int = 0) -> dict[str, Any]:
-    """The trigger steps' costs on the 2-link arm: `benchmarks.trigger_overhead.step_costs`, printed.
+    """The trigger steps' costs on the 2-link arm: `benchmarks.speed.overhead.step_costs`, printed.
 
-    One measurement for both commands (`etmpc speed --qp` and `python -m benchmarks.trigger_overhead
+    One measurement for both commands (`etmpc speed --qp` and `python -m benchmarks.speed.overhead
     --step-costs`): hold and solve steps against torque steps on the same states, and the solve step also
     against solving by hand on the torque environment (see `step_costs`).
 
@@ -188,7 +188,7 @@ def trigger_costs(repeats: int = 5, episodes: int = 20, seed: int = 0) -> dict[s
         What `step_costs` returns (`torque`, `mpc_overhead`, per variant `rules` and `no_rules` the
         `hold`, `solve_overhead` and their ratios).
     """
-    from benchmarks.trigger_overhead import step_costs, step_markdown
+    from benchmarks.speed.overhead import step_costs, step_markdown
 
     out = step_costs("two_link", repeats=repeats, episodes=episodes, seed=seed)
     print(step_markdown(out), flush=True)

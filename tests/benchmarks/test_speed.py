@@ -10,9 +10,10 @@ import numpy as np
 import pytest
 
 from benchmarks.cli import main as cli_main
-from benchmarks.solver_speed import acados_compare, acados_process, main
-from benchmarks.solver_speed.report import acados_lines, acados_rows
-from benchmarks.solver_speed.sx_codec import decode_sx_function, encode_sx_function
+from benchmarks.peers import acados_compare, acados_process
+from benchmarks.peers.sx_codec import decode_sx_function, encode_sx_function
+from benchmarks.speed import main
+from benchmarks.speed.report import acados_lines, acados_rows
 from etmpc_gym.errors import GuaranteeWarning
 
 
@@ -55,7 +56,7 @@ def test_slow_references_run_only_with_slow(tmp_path, capsys) -> None:
 
 
 def test_qp_comparison_interleaves_variants_and_times_the_trigger_steps(tmp_path) -> None:
-    from benchmarks.solver_speed import main
+    from benchmarks.speed import main
 
     args = ["--qp", "--robots", "two_link", "--horizons", "15", "--steps", "30", "--repeats", "1"]
     results = main([*args, "--backends", "sqp", "--out", str(tmp_path)])
