@@ -19,7 +19,7 @@ import math
 import multiprocessing
 import threading
 import time
-from collections.abc import Callable, Collection, Iterator, Mapping
+from collections.abc import Callable, Collection, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -224,16 +224,24 @@ def _import_in_background(name: str) -> threading.Thread:
     return thread
 
 
-def train(config: TrainConfig, out: str | Path) -> TrainResult:
+def train(config: TrainConfig, out: str | Path, callbacks: Sequence[BaseCallback] = ()) -> TrainResult:
     """Train a trigger policy and save it (see the module docstring for the layout of `out`).
 
     Args:
         config: What to train, and how.
         out: The run directory (created; existing files are overwritten).
+        callbacks: Your own stable-baselines3 callbacks (e.g. a Weights & Biases or a custom logger),
+            called after the built-in ones at every step of `model.learn`.
 
     Returns:
         Where the models are, how long training took and where the time went.
     """
+    user_callbacks = list(callbacks)
+    for callback in user_callbacks:  # before any environment is built: bad input fails fast
+        if not isinstance(callback, BaseCallback):
+            raise TypeError(
+                f"callbacks must be stable-baselines3 BaseCallback instances, got {callback!r:.60}"
+            )
     began = time.perf_counter()
     warm = _import_in_background("torch._dynamo")
     out = Path(out)
@@ -302,7 +310,7 @@ def train(config: TrainConfig, out: str | Path) -> TrainResult:
         )
         batched_optimizer_steps(model)
         phases = PhaseTimer()
-        callbacks: list[BaseCallback] = [phases, _EpisodeStats()]
+        callbacks = [phases, _EpisodeStats()]
         evaluation: _HeldOutEval | BackgroundEval | None = background
         if background is not None:
             callbacks.append(background)
@@ -328,6 +336,7 @@ def train(config: TrainConfig, out: str | Path) -> TrainResult:
                     save_vecnormalize=config.normalize,
                 )
             )
+        callbacks.extend(user_callbacks)
         start = time.perf_counter()
         with _unchecked_distributions():
             model.learn(

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import shlex
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -246,17 +248,31 @@ class MPCSettings:
 
 
 def settings_or_default(settings: Any) -> MPCSettings:
-    """`settings` itself, `MPCSettings()` for `None`; anything else is refused with what to pass.
+    """`settings` itself, `MPCSettings()` for `None`, `MPCSettings(**settings)` for a mapping of its fields.
+
+    A mapping is what configuration files give (YAML, Hydra, RL Zoo's `env_kwargs`): its keys must be
+    fields of `MPCSettings`, and a list where a tuple is expected (`feedback_input_fraction`) is taken as
+    the tuple. Anything else is refused with what to pass.
 
     Raises:
-        TypeError: `settings` is not an `MPCSettings` (a dict of its fields, a string, ...).
+        TypeError: `settings` is neither an `MPCSettings` nor a mapping (a string, ...), or a mapping has
+            keys that are not fields (the message names them and the fields).
     """
     if settings is None:
         return MPCSettings()
+    if isinstance(settings, Mapping):
+        fields = {field.name for field in dataclasses.fields(MPCSettings) if field.init}
+        unknown = sorted(str(key) for key in settings if key not in fields)
+        if unknown:
+            raise TypeError(
+                f"unknown NMPC settings {unknown}: the fields of MPCSettings are {sorted(fields)}"
+            )
+        values = {key: tuple(value) if isinstance(value, list) else value for key, value in settings.items()}
+        return MPCSettings(**values)
     if not isinstance(settings, MPCSettings):
         raise TypeError(
-            "NMPC settings (settings=, or a trigger environment's mpc_settings=) must be an MPCSettings, "
-            f"got {type(settings).__name__} {settings!r:.60}: build one with its fields, e.g. "
-            "MPCSettings(horizon=10) (from etmpc_gym.mpc)"
+            "NMPC settings (settings=, or a trigger environment's mpc_settings=) must be an MPCSettings or "
+            f"a mapping of its fields, got {type(settings).__name__} {settings!r:.60}: e.g. "
+            "MPCSettings(horizon=10) (from etmpc_gym.mpc) or {'horizon': 10}"
         )
     return settings

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Mapping
 from typing import Any, ClassVar
 
 import gymnasium as gym
@@ -109,9 +110,10 @@ class TriggerEnv(PlanFollowing, gym.Env[np.ndarray, np.int64]):
     continuous rule's sides `rule_19_lhs` and `rule_19_L_Q` (at the end of the step).
 
     ## Arguments
-    `robot` (or `env=` an existing `ManipulatorEnv`), `mpc_settings` (an `MPCSettings`; the environment's
-    `dt`, time model, disturbance bound and target and its stage cost's `Q` and `R` fill in: settings with
-    other weights are refused, give them to the environment), `solve_penalty`, `rule_constants` (one of
+    `robot` (or `env=` an existing `ManipulatorEnv`), `mpc_settings` (an `MPCSettings`, or a mapping of its
+    fields as configuration files give them; the environment's `dt`, time model, disturbance bound and
+    target and its stage cost's `Q` and `R` fill in: settings with other weights are refused, give them
+    to the environment), `solve_penalty`, `rule_constants` (one of
     `RULE_CONSTANTS`, default `"plan"`), `curvature_factor` (the safety factor on the plan bound's
     second-order term, >= 1, default 2), `hold` (one of `HOLD_MODES`), `dual_mode` (bool), `cost_check`
     (compute the candidate check at every step), `observe_rules` (default `True`; with `False` the rules'
@@ -135,7 +137,7 @@ class TriggerEnv(PlanFollowing, gym.Env[np.ndarray, np.int64]):
         robot: str | None = None,
         *,
         env: ManipulatorEnv | None = None,
-        mpc_settings: MPCSettings | None = None,
+        mpc_settings: MPCSettings | Mapping[str, Any] | None = None,
         solve_penalty: float = DEFAULT_SOLVE_PENALTY,
         report_timing: bool = True,
         rule_constants: str = "plan",

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any
 
 import gymnasium as gym
@@ -17,7 +18,7 @@ __all__ = ["make_trigger_env"]
 
 def make_trigger_env(
     env: ManipulatorEnv | gym.Env,
-    mpc_settings: MPCSettings | None = None,
+    mpc_settings: MPCSettings | Mapping[str, Any] | None = None,
     solve_penalty: float = DEFAULT_SOLVE_PENALTY,
     **trigger_kwargs: Any,
 ) -> TriggerEnv:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import inspect
+from collections.abc import Mapping
 from typing import Any, ClassVar
 
 import numpy as np
@@ -67,7 +68,7 @@ class ReachTriggerEnv(TriggerEnv):
         robot: str | None = None,
         *,
         env: ReachEnv | None = None,
-        mpc_settings: MPCSettings | None = None,
+        mpc_settings: MPCSettings | Mapping[str, Any] | None = None,
         **kwargs: Any,
     ) -> None:
         # TriggerEnv's own arguments (and their defaults) stay TriggerEnv's; the rest are the task's.

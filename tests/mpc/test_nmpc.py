@@ -96,15 +96,28 @@ def test_bad_settings(kwargs: dict, message: str) -> None:
         MPCSettings(**kwargs)
 
 
-@pytest.mark.parametrize("settings", [{"horizon": 10}, "fast", 20])
+@pytest.mark.parametrize("settings", ["fast", 20, ["horizon", 10]])
 def test_settings_that_are_not_mpc_settings_are_named(two_link, settings) -> None:
     # Not "replace() should be called on dataclass instances" from deep inside the constructor.
-    message = r"mpc_settings=\) must be an MPCSettings.*MPCSettings\(horizon=10\)"
+    message = r"mpc_settings=\) must be an MPCSettings or a mapping.*MPCSettings\(horizon=10\)"
     with pytest.raises(TypeError, match=message):
         RobustNMPC(two_link, settings)
     for env_id in ("etmpc_gym/TwoLinkArmTrigger-v0", "etmpc_gym/TwoLinkArmReachTrigger-v0"):
         with pytest.raises(TypeError, match=message):
             gym.make(env_id, mpc_settings=settings)
+
+
+def test_a_mapping_of_fields_is_taken_as_settings_as_config_files_give_them() -> None:
+    from etmpc_gym.mpc.settings import settings_or_default
+
+    settings = settings_or_default({"horizon": 10, "feedback_input_fraction": [1.0, 0.3]})
+    assert settings == MPCSettings(horizon=10, feedback_input_fraction=(1.0, 0.3))
+    env = gym.make("etmpc_gym/TwoLinkArmTrigger-v0", mpc_settings={"horizon": 4, "compile": False})
+    assert env.unwrapped.mpc.settings.horizon == 4
+    with pytest.raises(TypeError, match=r"unknown NMPC settings \['horizn'\].*'horizon'"):
+        settings_or_default({"horizn": 10})
+    with pytest.raises(ValueError, match="horizon"):
+        settings_or_default({"horizon": 0})
 
 
 def test_weights_in_the_settings_must_be_the_environments(two_link) -> None:

@@ -135,8 +135,20 @@ def test_batched_optimizer_steps_give_the_same_model() -> None:
     assert [group["foreach"] for group in chosen.policy.optimizer.param_groups] == [False]
 
 
-def test_dqn_trains_end_to_end(tmp_path) -> None:
-    run = train(make_config("dqn", normalize=False), tmp_path)
+def test_dqn_trains_end_to_end_and_calls_the_users_callbacks(tmp_path) -> None:
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class Count(BaseCallback):
+        steps = 0
+
+        def _on_step(self) -> bool:
+            Count.steps += 1
+            return True
+
+    with pytest.raises(TypeError, match="BaseCallback"):
+        train(make_config("dqn", normalize=False), tmp_path, callbacks=[print])
+    run = train(make_config("dqn", normalize=False), tmp_path, callbacks=[Count()])
+    assert Count.steps >= run.timesteps // make_config("dqn").n_envs
     assert run.timesteps >= 256 and run.best is not None
     assert not (run.final / "vecnormalize.pkl").exists()
     env = make_env()
