@@ -87,8 +87,10 @@ class TriggerEnv(PlanFollowing, gym.Env[np.ndarray, np.int64]):
     (default) bounds the change of the plan's tail cost along the plan itself (`etmpc_gym.trigger.bounds`;
     with `hold="feedback"`, under the feedback law, along the closed-loop Jacobians `A + B K`),
     `"box"` and `"terminal"` are the paper's products of Lipschitz constants estimated over X x U or over
-    the terminal region. The ratios are free of `sigma`, so each agent applies its own. `0/0` counts as 0,
-    `x/0` as `inf`; the rules' ratios are 0 after a local-control hold (they do not apply).
+    the terminal region. The ratios are free of `sigma`, so each agent applies its own. `0/0` counts as 0;
+    `x/0`, an overflow and an undefined ratio read `RATIO_CAP = 1e12` (`etmpc_gym.trigger.rules`: the
+    observation stays finite, and the rule is violated for every `sigma`); the rules' ratios are 0 after a
+    local-control hold (they do not apply).
 
     ## Rewards
     `-L(x_k, u_k) dt - solve_penalty * solved`: the torque environment's reward (minus the stage cost)

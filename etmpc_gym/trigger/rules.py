@@ -7,7 +7,11 @@ the left side of the corrected (19)) come from the plan being followed (`PlanBou
 constants (`GlobalBounds`), both in `etmpc_gym.trigger.bounds`; the theory is in `docs/theory.md`.
 
 The ratios are free of `sigma` (each agent applies its own): a rule holds iff its ratio is `<= sigma`.
-`0/0` counts as 0 and `x/0` as `inf`.
+`0/0` counts as 0. The arithmetic saturates, so that no overflow is raised and no `inf` or NaN reaches an
+observation, whatever the state or the disturbance bound: `x/0`, a ratio beyond `RATIO_CAP` and an
+undefined ratio (NaN: e.g. a constant that is not defined in this time model, or `inf/inf` far outside
+the constraints) read `RATIO_CAP`, which violates the rule for every `sigma < 1` as `inf` would; a power
+that overflows is `inf` before it is divided.
 """
 
 from __future__ import annotations
@@ -18,7 +22,10 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["RULE_INFO_KEYS", "RuleMonitor", "distance", "ratio"]
+__all__ = ["RATIO_CAP", "RULE_INFO_KEYS", "RuleMonitor", "distance", "ratio"]
+
+#: The largest ratio a rule reports (`x/0`, overflow and undefined ratios read it): far above any `sigma`.
+RATIO_CAP = 1e12
 
 #: The `info` keys of the rules' terms, in the order `RuleMonitor.info` lists them.
 RULE_INFO_KEYS = (
@@ -43,12 +50,27 @@ def distance(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def ratio(numerator: float, denominator: float) -> float:
-    """`numerator / denominator` with `0/0 = 0` and `x/0 = +-inf` (also for a non-finite numerator)."""
+    """`numerator / denominator`, saturated at `+-RATIO_CAP`: `0/0 = 0`, `x/0 = +-RATIO_CAP`, NaN `RATIO_CAP`.
+
+    A NaN (an undefined term, `inf/inf`) reads `RATIO_CAP`: a rule that cannot be evaluated is violated.
+    """
     if denominator > 0:
-        return numerator / denominator
-    if numerator == 0:
+        value = numerator / denominator
+    elif numerator == 0:
         return 0.0
-    return math.copysign(math.inf, numerator)
+    else:
+        value = math.copysign(math.inf, numerator)
+    if -RATIO_CAP <= value <= RATIO_CAP:
+        return value
+    return -RATIO_CAP if value < 0 else RATIO_CAP  # NaN fails both comparisons: it reads RATIO_CAP
+
+
+def _power(base: float, exponent: float) -> float:
+    """`base ** exponent` for `base >= 0`, `inf` where it overflows (`**` on floats raises instead)."""
+    try:
+        return base**exponent
+    except OverflowError:
+        return math.inf
 
 
 class RuleMonitor:
@@ -150,7 +172,7 @@ class RuleMonitor:
             e: The prediction error `||x - xhat||`.
         """
         c = self.constants
-        term = math.dist(x, self.goal_values) ** c.omega
+        term = _power(math.dist(x, self.goal_values), c.omega)
         first = m == 1
         if first:
             self._first_term = term

@@ -271,3 +271,31 @@ def test_the_rollout_is_built_with_the_environment() -> None:
     # Compiled (or loaded) in __init__, so that the first solve step's check_time does not count it.
     env = TriggerEnv("two_link", mpc_settings=SMALL)
     assert env.torque_env.plant.substeps in env.mpc._rollouts
+
+
+@pytest.mark.parametrize("bound", [1e300, 5.0])
+def test_an_absurd_disturbance_bound_never_raises_and_keeps_observations_finite(bound) -> None:
+    # The rules' arithmetic saturates: no OverflowError, no inf or NaN in the observation.
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        env = gym.make(
+            "etmpc_gym/TwoLinkArmTrigger-v0",
+            disturbance="uniform",
+            disturbance_bound=bound,
+            mpc_settings={"horizon": 4, "compile": False},
+        )
+        obs, _ = env.reset(seed=0)
+        for action in (1, 0, 0, 1, 0, 0, 1):
+            obs, reward, terminated, _, _ = env.step(action)
+            assert np.all(np.isfinite(obs)) and np.isfinite(reward)
+            if terminated:
+                break
+
+
+def test_a_reset_onto_the_goal_gives_finite_ratios() -> None:
+    env = gym.make("etmpc_gym/TwoLinkArmTrigger-v0", mpc_settings={"horizon": 4, "compile": False})
+    goal = env.unwrapped.torque_env.cost.x_goal.copy()
+    obs, _ = env.reset(seed=0, options={"state": goal})
+    for action in (1, 0, 1):
+        obs, *_ = env.step(action)
+        assert np.all(np.isfinite(obs))

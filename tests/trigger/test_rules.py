@@ -8,31 +8,55 @@ import types
 import gymnasium as gym
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import etmpc_gym  # noqa: F401
 from etmpc_gym.mpc.settings import MPCSettings
-from etmpc_gym.trigger.rules import RULE_INFO_KEYS, RuleMonitor, distance, ratio
+from etmpc_gym.trigger.rules import RATIO_CAP, RULE_INFO_KEYS, RuleMonitor, distance, ratio
 
 SMALL = MPCSettings(horizon=15)
 
 
 def test_ratio_conventions() -> None:
     assert ratio(0.0, 0.0) == 0.0
-    assert ratio(1.0, 0.0) == math.inf
-    assert ratio(-1.0, 0.0) == -math.inf
+    assert ratio(1.0, 0.0) == RATIO_CAP
+    assert ratio(-1.0, 0.0) == -RATIO_CAP
     assert ratio(3.0, 2.0) == 1.5
-    assert math.isnan(ratio(math.nan, 2.0))
+    assert ratio(math.nan, 2.0) == RATIO_CAP  # undefined: violated, never NaN in an observation
+    assert ratio(math.inf, math.inf) == RATIO_CAP
+    assert ratio(1e300, 1e-300) == RATIO_CAP
 
 
-@given(st.floats(allow_nan=False), st.floats(min_value=0, allow_nan=False, allow_infinity=False))
-def test_ratio_is_the_quotient_or_its_sign_at_zero(numerator: float, denominator: float) -> None:
+@given(st.floats(), st.floats())
+def test_ratio_is_the_quotient_saturated(numerator: float, denominator: float) -> None:
     r = ratio(numerator, denominator)
-    if denominator > 0:
+    assert math.isfinite(r) and abs(r) <= RATIO_CAP
+    if denominator > 0 and math.isfinite(numerator) and abs(numerator / denominator) <= RATIO_CAP:
         assert r == numerator / denominator
-    else:
-        assert r == (0.0 if numerator == 0 else math.copysign(math.inf, numerator))
+    elif not denominator > 0 and numerator == 0:
+        assert r == 0.0
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    st.lists(st.floats(-1e308, 1e308), min_size=4, max_size=4),
+    st.lists(st.floats(-1e308, 1e308), min_size=4, max_size=4),
+    st.floats(0, 1e308),
+    st.floats(0, 1e308),
+    st.sampled_from([1.0, 2.0, 3.0]),
+    st.booleans(),
+)
+def test_the_rules_saturate_for_extreme_states_and_bounds(x, xhat, e, bound, omega, continuous) -> None:
+    # No OverflowError and no inf or NaN ratio, however far the state and however large the bound.
+    monitor = RuleMonitor(_constants(omega), bound, 1.0, np.zeros(4), 0.05, continuous)
+    monitor.restart(_LinearBounds())
+    for m in (1, 2, 3):
+        if continuous:
+            monitor._last_19 = monitor._rule_19(e, xhat, m * 0.05)
+        monitor.after_step(m, x, xhat, e)
+        for value in (monitor.ratio_a, monitor.ratio_b, monitor.ratio_19, monitor.ratio_19_printed):
+            assert math.isfinite(value) and abs(value) <= RATIO_CAP
 
 
 class _LinearBounds:
