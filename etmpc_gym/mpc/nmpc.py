@@ -281,6 +281,14 @@ class RobustNMPC(ParametricTask):
         """The tightened state boxes `X_j = X - B(r_j)`, `j = 0..N`: lower and upper, `(N + 1, nx)` each."""
         return self._ocp.state_bounds()
 
+    def input_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """The OCP's input boxes of `u_j`, `j = 0..N-1`: lower and upper, `(N, nu)` each.
+
+        `U` itself with the Lipschitz tightening; with `tightening="feedback"` the feedback's region `U_R`
+        shrunk by the feedback's largest torque at each step (`input_radii`), inside `U`.
+        """
+        return self._ocp.input_bounds()
+
     def predict(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Nominal prediction `xhat` of `F` from `x` under the inputs `u` (shape `(k, nu)`): `(k + 1, nx)`."""
         states = [np.asarray(x, dtype=float)]

@@ -3,7 +3,12 @@
 `CandidateCheck` simulates the candidate from the measured state with the nominal model (the rest of the
 plan under the hold law of `etmpc_gym.trigger.hold`, then the local controller `h` up to `N` steps) in one
 compiled CasADi call and says whether it is feasible for the OCP (tightened state sets,
-`V(x_N) <= alpha_v`; inputs are in `U` by the clipping) and what it costs, `Jbar`. This is the
+`V(x_N) <= alpha_v`) and what it costs, `Jbar`. Its inputs are the hold law's clipped into the OCP's own
+input box of each stage (`RobustNMPC.input_bounds`: `U` with the Lipschitz tightening, `U_R` tightened by
+the feedback's torque with the tube), so the candidate is an input sequence the OCP admits, and its
+verdict is feasibility for that OCP: clipping into the larger `U` would accept a candidate the tube's OCP
+does not (any admissible input sequence bounds the optimal cost, so the clipped law certifies as much as
+the raw one would). This is the
 certificate behind `EventTriggeredMPC(rule="cost")`. The verdict is an output of the compiled function
 too, so that a check costs the call and a few numbers in and out; `CandidateInputs` lays out a plan's
 references and gains once, for the checks from each of its indices (`candidate_references` is the same
@@ -200,11 +205,12 @@ def _candidate_function(mpc) -> ca.Function:
     x, u_ref, x_ref = ca.MX.sym("x", nx), ca.MX.sym("u_ref", nu), ca.MX.sym("x_ref", nx)
     K = ca.MX.sym("K", nu, nx)
     goal_x, goal_u = ca.MX.sym("goal_x", nx), ca.MX.sym("goal_u", nu)  # the cost's reference
-    # `clipped_feedback` in CasADi
-    u = ca.fmin(ca.fmax(u_ref + ca.mtimes(K, x - x_ref), ca.DM(robot.u_min)), ca.DM(robot.u_max))
+    # `clipped_feedback` in CasADi, into the OCP's input box of the stage
+    u_lo, u_hi = ca.MX.sym("u_lo", nu), ca.MX.sym("u_hi", nu)
+    u = ca.fmin(ca.fmax(u_ref + ca.mtimes(K, x - x_ref), u_lo), u_hi)
     dx, du = x - goal_x, u - goal_u
     stage = ca.bilin(ca.DM(cost.Q), dx, dx) + ca.bilin(ca.DM(cost.R), du, du)
-    one = ca.Function("candidate_step", [x, u_ref, x_ref, K, goal_x, goal_u], [step(x, u), stage])
+    one = ca.Function("candidate_step", [x, u_ref, x_ref, K, goal_x, goal_u, u_lo, u_hi], [step(x, u), stage])
     x0 = ca.MX.sym("x0", nx)
     U_ref, X_ref = ca.MX.sym("U_ref", nu, n), ca.MX.sym("X_ref", nx, n)
     K_all = ca.MX.sym("K_all", nu, nx * n)
@@ -222,9 +228,13 @@ def _candidate_function(mpc) -> ca.Function:
         weight_n = ca.DM(mpc.terminal.P)
         threshold = ca.DM(mpc.terminal.alpha_v * (1 + TERMINAL_RTOL))  # inf without a level: no test
     states, total = [x0], 0
+    u_lower, u_upper = mpc.input_bounds()
     for i in range(n):
         gains = K_all[:, i * nx : (i + 1) * nx]
-        x_next, stage_i = one(states[-1], U_ref[:, i], X_ref[:, i], gains, goals_x[:, i], goals_u[:, i])
+        lo, hi = ca.DM(u_lower[i]), ca.DM(u_upper[i])
+        x_next, stage_i = one(
+            states[-1], U_ref[:, i], X_ref[:, i], gains, goals_x[:, i], goals_u[:, i], lo, hi
+        )
         states.append(x_next)
         total += stage_i
     dx_n = states[-1] - goals_x[:, n]

@@ -296,3 +296,31 @@ def test_candidate_references_follow_the_plan_then_the_local_controller() -> Non
     local = candidate_references(None, 0, np.array([9.0]), np.array([5.0, 5.0]), terminal)
     assert np.all(local[0] == 9) and np.all(local[1] == 5) and not np.any(local[2])
     assert not np.shares_memory(K, terminal)  # the caller's gains stay untouched
+
+
+def test_with_the_tube_the_candidate_keeps_to_the_ocps_input_boxes() -> None:
+    # The tube's OCP admits inputs in U_R tightened by the feedback's torque: a candidate clipped into
+    # the larger U would be "feasible" with inputs that OCP refuses.
+    import warnings
+
+    from etmpc_gym.errors import GuaranteeWarning
+    from etmpc_gym.mpc.settings import MPCSettings
+    from etmpc_gym.robots import load_robot
+
+    settings = MPCSettings(tightening="feedback", feedback_input_fraction=(1.0, 0.3), horizon=6)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", GuaranteeWarning)
+        tube = RobustNMPC(load_robot("two_link"), settings, disturbance_bound=0.01)
+    u_lower, u_upper = tube.input_bounds()
+    assert np.all(u_lower >= tube.robot.u_min) and np.all(u_upper <= tube.robot.u_max)
+    assert np.any(u_upper < tube.robot.u_max)  # strictly inside U: the case that matters
+    check = CandidateCheck(tube)
+    n, nu, nx = 6, tube.robot.nu, tube.robot.nx
+    x = tube.cost.x_goal.copy()
+    U = np.tile(tube.robot.u_max, (n, 1))  # the plan's reference at U's corner, outside U_R
+    X = np.tile(x, (n, 1))
+    result = check(x, U, X, np.zeros((n, nu, nx)))
+    states = result.states
+    for i in range(n):  # the simulation applied the inputs clipped into the OCP's box of each stage
+        u = np.minimum(np.maximum(U[i], u_lower[i]), u_upper[i])
+        np.testing.assert_allclose(states[i + 1], np.asarray(tube.F(states[i], u)).ravel(), atol=1e-12)
