@@ -10,8 +10,8 @@ paper's constants over X x U), and writes
 - `fig3_rule_terms.png`: the two sides of (24a) in the perturbed run, plan-local and X x U constants;
 - `paper_example.csv` (per step), `paper_example.json` and `paper_example.md` (summary).
 
-Every chosen parameter (the paper gives none) is in `PaperExample` below, and in the README. The summary
-ends with the NMPC's estimated robust-feasibility bound next to the run's disturbance bound: with the
+Every chosen parameter (the paper gives none) is in `PaperExample` below, and in `docs/results.md`. The
+summary ends with the NMPC's estimated robust-feasibility bound next to the run's disturbance bound: with the
 paper's Lipschitz radii (`--tightening lipschitz`, the default) the guarantee is void at any visible
 disturbance; `--tightening feedback` uses the ancillary-feedback tube, whose bound covers it.
 

@@ -23,7 +23,7 @@ __all__ = [
     "resolve_factory",
 ]
 
-#: The scoreboard's agents (the README's table): periodic, every-k, thresholds, random, the paper's rule,
+#: The scoreboard's agents (the table of docs/benchmark.md): periodic, every-k, thresholds, random, the paper's rule,
 #: the certified cost check and the hold modes.
 BUILTIN_AGENTS = (
     "periodic:1",
