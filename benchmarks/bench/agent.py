@@ -23,8 +23,8 @@ __all__ = [
     "resolve_factory",
 ]
 
-#: The scoreboard's agents (the table of docs/benchmark.md): periodic, every-k, thresholds, random, the paper's rule,
-#: the certified cost check and the hold modes.
+#: The scoreboard's agents (the table of docs/benchmark.md): periodic, every-k, thresholds, random, the
+#: paper's rule, the certified cost check and the hold modes.
 BUILTIN_AGENTS = (
     "periodic:1",
     "periodic:2",
