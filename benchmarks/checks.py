@@ -6,12 +6,23 @@ that names the argument, what was wrong and what is allowed; `etmpc` turns it in
 
 from __future__ import annotations
 
+import argparse
 import importlib
 import math
 import tempfile
+from collections.abc import Sequence
 from pathlib import Path
 
-__all__ = ["RL_EXTRA", "agent_spec", "backend_available", "output_dir", "parse_disturbance", "require_rl"]
+__all__ = [
+    "RL_EXTRA",
+    "agent_spec",
+    "backend_available",
+    "explicit_options",
+    "learned_model",
+    "output_dir",
+    "parse_disturbance",
+    "require_rl",
+]
 
 #: How to install the extra of the learned triggers.
 RL_EXTRA = "pip install -e '.[rl]'"
@@ -92,6 +103,34 @@ def agent_spec(spec: str, horizon: int) -> None:
         require_rl(f"agent {spec!r}")
 
 
+def learned_model(text: str, path: str | Path, robots: Sequence[str]) -> None:
+    """Make sure a `learned:` agent's model runs on `robots`, before any cell runs.
+
+    A model set (one run per robot, `PATH/ROBOT`) must hold a model of every robot; a single model must be
+    of one of them (on the others' tasks it is not applicable).
+
+    Raises:
+        ValueError: A model set without some robot's model (the message lists what it holds), no model at
+            `path`, an unreadable model, or a single model of none of `robots`.
+    """
+    from agents.learned.storage import load_metadata
+
+    trained = set()
+    for robot in robots:
+        try:
+            trained.add(load_metadata(path, robot)["robot"])
+        except (ValueError, FileNotFoundError) as err:
+            raise ValueError(f"agent {text!r}: {err}") from None
+        except (OSError, KeyError, TypeError) as err:  # an unreadable or foreign metadata file
+            raise ValueError(f"agent {text!r}: the model at {path} cannot be read ({err})") from None
+    if not trained & set(robots):
+        raise ValueError(
+            f"agent {text!r}: the model at {path} was trained on robot {', '.join(sorted(trained))}, and "
+            f"the run has {', '.join(robots)}: give a model of one of them, or a model set with one run "
+            "per robot (PATH/ROBOT)"
+        )
+
+
 def parse_disturbance(spec: str) -> tuple[str, float | None]:
     """`"uniform:0.01"` -> `("uniform", 0.01)`; `"none"` -> `("none", None)`.
 
@@ -116,3 +155,24 @@ def parse_disturbance(spec: str) -> tuple[str, float | None]:
     if name != "none" and value is None:
         raise ValueError(f"disturbance {name!r} needs a bound, e.g. {name}:0.01 (got {spec!r})")
     return name, value
+
+
+def explicit_options(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> dict[str, str]:
+    """The options given on the command line `argv` (not taken from their defaults), by `dest`.
+
+    So that `--quick` sets only what was not given, and options that do not go together are refused even
+    when their value equals the default. `argv` must already parse (call after `parser.parse_args`).
+
+    Returns:
+        `dest -> the option's first spelling` (e.g. `"agents" -> "--agent"`), for every option given.
+    """
+    saved = [(action, action.default) for action in parser._actions]
+    try:
+        for action, _ in saved:
+            action.default = argparse.SUPPRESS
+        given = vars(parser.parse_args(argv))
+    finally:
+        for action, default in saved:
+            action.default = default
+    spelling = {a.dest: (a.option_strings or [a.dest])[0] for a, _ in saved}
+    return {dest: spelling[dest] for dest in given}

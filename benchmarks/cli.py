@@ -64,6 +64,9 @@ def main(argv: list[str] | None = None) -> int:
         return int(exit_.code or 0) if not isinstance(exit_.code, str) else _fail(args.command, exit_.code)
     except (ValueError, FileNotFoundError, NotADirectoryError, UnsafeCacheError) as err:
         return _fail(args.command, str(err))
+    except OSError as err:  # a full disk, a folder that cannot be written: the machine's, not a bug
+        where = f" ({err.filename})" if err.filename else ""
+        return _fail(args.command, f"{err.strerror or err}{where}")
     except Exception as err:
         import gymnasium
 

@@ -40,7 +40,8 @@ import gymnasium as gym
 import etmpc_gym  # noqa: F401  (registers the environments)
 from agents.evaluation import EpisodeLog, run_episode, summarize
 from agents.specs import parse_agent_spec
-from benchmarks.checks import agent_spec, backend_available, output_dir, parse_disturbance
+from benchmarks.bench.learned import model_fingerprint
+from benchmarks.checks import agent_spec, backend_available, learned_model, output_dir, parse_disturbance
 from benchmarks.compare_report import aggregate, guarantee, markdown, pareto
 from benchmarks.sweep import EXECUTORS, run_sweep
 from etmpc_gym.errors import GuaranteeWarning
@@ -213,8 +214,16 @@ def compare(
     for disturbance in disturbances:
         parse_disturbance(disturbance)
     cell_settings("two_link", settings.horizon, tightening)  # a bad tightening fails here
-    for robot in robots:
-        load_robot(robot)  # an unknown robot fails here with the known names, not in every cell
+    names = [load_robot(robot).name for robot in robots]  # an unknown robot fails here, not in every cell
+    models = {}
+    for spec in agents:
+        path = parse_agent_spec(spec).path
+        if path is not None:
+            learned_model(spec, path, names)  # a model set without a robot's model fails here
+            models[spec] = model_fingerprint(path)  # a retrained model under the same path: new cells
+    negative = [seed for seed in seeds if seed < 0]
+    if negative:
+        raise ValueError(f"--seeds must be integers >= 0 (episode seeds), got {negative[0]}")
     cells = [
         {
             "robot": robot,
@@ -224,6 +233,7 @@ def compare(
             "steps": steps,
             "horizon": settings.horizon,
             "tightening": tightening,
+            **({"models": models} if models else {}),
         }
         for robot in robots
         for disturbance in disturbances

@@ -29,8 +29,10 @@ from typing import Any
 import numpy as np
 
 from agents.evaluation import summarize
+from benchmarks.checks import explicit_options, output_dir
 from benchmarks.compare import parse_disturbance, run_agents
 from benchmarks.robust_check import DESIGNS, settings_for
+from benchmarks.sweep import write_atomic
 from etmpc_gym.mpc.bounds import RULE_CONSTANTS
 from etmpc_gym.mpc.settings import MPCSettings
 from etmpc_gym.robots import load_robot
@@ -181,7 +183,8 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument(
         "--quick",
         action="store_true",
-        help="two_link, 2 seeds (unless --seeds), 40 steps (unless --steps), one grid point",
+        help="two_link (unless --robots), 2 seeds (unless --seeds), 40 steps (unless --steps), one grid "
+        "point",
     )
     parser.add_argument("--out", type=Path, default=Path("results/rule_study"))
     args = parser.parse_args(argv)
@@ -191,6 +194,8 @@ def main(argv: list[str] | None = None) -> dict:
         args.steps = 40 if args.quick else 150
     if args.seeds < 1 or args.steps < 1:
         parser.error("--seeds and --steps must be >= 1")
+    if args.seed < 0:
+        parser.error(f"--seed must be >= 0 (the first episode seed), got {args.seed}")
     if not 0 < args.sigma < 1:
         parser.error("--sigma must be in (0, 1)")
     try:
@@ -199,9 +204,12 @@ def main(argv: list[str] | None = None) -> dict:
             load_robot(robot)
     except ValueError as error:
         parser.error(str(error))
+    output_dir(args.out)  # a file, or a folder that cannot be written, fails now and not after the run
     grids = GRIDS
     if args.quick:
-        args.robots, grids = ["two_link"], GRIDS[:1]
+        grids = GRIDS[:1]
+        if "robots" not in explicit_options(parser, argv):  # explicit --robots win over --quick
+            args.robots = ["two_link"]
     seeds = [args.seed + i for i in range(args.seeds)]
     start = time.perf_counter()
     target_rows, study_rows = [], []
@@ -222,8 +230,8 @@ def main(argv: list[str] | None = None) -> dict:
         "targets": target_rows,
         "study": study_rows,
     }
-    (args.out / "rule_study.json").write_text(json.dumps(result, indent=2))
-    (args.out / "rule_study.md").write_text(text)
+    write_atomic(args.out / "rule_study.json", json.dumps(result, indent=2))
+    write_atomic(args.out / "rule_study.md", text)
     print(f"wrote {args.out / 'rule_study.json'}, rule_study.md")
     return result
 

@@ -35,7 +35,7 @@ from multiprocessing.connection import wait
 from pathlib import Path
 from typing import Any
 
-__all__ = ["EXECUTORS", "RAY_RETRIES", "cell_key", "load_results", "run_sweep"]
+__all__ = ["EXECUTORS", "RAY_RETRIES", "cell_key", "load_results", "run_sweep", "write_atomic"]
 
 #: Where a sweep's cells run (the `--backend` option of the sweeping commands): a local process pool, Ray,
 #: or in this process one after the other. Not the NMPC's backends (`etmpc_gym.mpc.settings.BACKENDS`).
@@ -50,10 +50,30 @@ def cell_key(cell: dict[str, Any]) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
+def write_atomic(path: Path | str, data: str | bytes) -> None:
+    """Write `data` to `path` through a temporary file beside it and a rename.
+
+    A reader sees the old file or the whole new one, never a part: a failed write (a full disk, a folder
+    made read-only) removes its temporary file and raises, leaving `path` as it was.
+
+    Raises:
+        OSError: The file could not be written (`path` is unchanged).
+    """
+    path = Path(path)
+    partial = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        if isinstance(data, bytes):
+            partial.write_bytes(data)
+        else:
+            partial.write_text(data)
+        os.replace(partial, path)
+    except BaseException:
+        partial.unlink(missing_ok=True)
+        raise
+
+
 def _write_atomic(path: Path, payload: dict[str, Any]) -> None:
-    partial = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-    partial.write_text(json.dumps(payload, indent=1))
-    os.replace(partial, path)
+    write_atomic(path, json.dumps(payload, indent=1))
 
 
 def _plain(value: Any) -> Any:
@@ -139,11 +159,23 @@ def _run_processes(
             conn.close()
 
 
-def _finished(path: Path) -> bool:
+def _finished(path: Path, cell: dict[str, Any]) -> bool:
+    """Whether `path` holds a complete, finished record of `cell` (anything else is run again).
+
+    A record counts only if it parses, says `"status": "ok"`, has its `result`, and names this very cell
+    (its own key), so that a truncated, hand-edited or misplaced file is recomputed, never read as done.
+    """
     try:
-        return json.loads(path.read_text()).get("status") == "ok"
+        record = json.loads(path.read_text())
     except (OSError, ValueError):
         return False
+    return (
+        isinstance(record, dict)
+        and record.get("status") == "ok"
+        and "result" in record
+        and isinstance(record.get("cell"), dict)
+        and cell_key(record["cell"]) == cell_key(cell)
+    )
 
 
 def _progress(total: int, description: str) -> Any:
@@ -192,7 +224,13 @@ def run_sweep(
         unique.setdefault(cell_key(cell), cell)
     folder = Path(out) / "cells"
     folder.mkdir(parents=True, exist_ok=True)
-    todo = {key: cell for key, cell in unique.items() if not _finished(folder / f"{key}.json")}
+    todo = {key: cell for key, cell in unique.items() if not _finished(folder / f"{key}.json", cell)}
+    if len(todo) < len(unique):
+        print(
+            f"{description}: reusing {len(unique) - len(todo)} of {len(unique)} cells finished in {folder} "
+            f"({len(todo)} to run)",
+            flush=True,
+        )
     workers = max(1, min(workers or os.cpu_count() or 1, len(todo) or 1))
     bar = _progress(len(todo), description)
 

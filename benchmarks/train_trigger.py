@@ -96,6 +96,15 @@ def evaluate(
     )
 
 
+def trained_agent_spec(run: str | Path, options: str) -> str:
+    """The agent spec that names a model `etmpc train` wrote: `learned:RUN@OPTIONS`, RUN its run folder.
+
+    The one name of a trained model that `etmpc train` prints and `etmpc bench --agent` and `etmpc compare
+    --agents` accept (the run folder's `best/` model, else its `final/` one).
+    """
+    return f"learned:{Path(run)}@{options}"
+
+
 def train_cell(cell: dict[str, Any]) -> dict[str, Any]:
     """Train one model of the sweep (in a worker process: its NMPCs are built there)."""
     from agents.learned import TrainConfig, TriggerFeatures, train
@@ -287,13 +296,16 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     models = [Path(t["model"]) for t in trained]
     from agents.learned.timing import TrainTiming
 
-    for t in trained:
+    options = "+".join([args.hold, *(["dual"] if args.dual_mode else [])])
+    for t, record in zip(trained, (r for r in records if r["status"] == "ok"), strict=True):
+        t["agent"] = trained_agent_spec(record["cell"]["run"], options)
         print(
             f"solve penalty {t['solve_penalty']:g}: {t['timesteps']} steps in "
             f"{t['train_wall_time_s']:.0f} s, best eval reward {t['best_eval_reward']:.4f} -> {t['model']}"
         )
         phases = {f.name: t[f"train_{f.name}_s"] for f in dataclasses.fields(TrainTiming)}
         print(f"  time: {TrainTiming(**phases).summary()}")
+        print(f"  the agent: {t['agent']}  (etmpc bench --agent {t['agent']}, etmpc compare --agents ...)")
     if args.no_eval:
         (args.out / "sweep.json").write_text(json.dumps({"models": trained}, indent=2))
         return {"models": trained}
@@ -301,7 +313,6 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     from agents.learned import load_metadata
 
     start = time.perf_counter()
-    options = "+".join([args.hold, *(["dual"] if args.dual_mode else [])])
     specs = [f"{Path(model).resolve()}@{options}" for model in models]
     evaluation = evaluate(
         specs, robot, args.disturbance, args.baselines, args.test_seeds, args.steps, args.horizon, args.out

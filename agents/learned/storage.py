@@ -131,7 +131,9 @@ def resolve_model(path: str | Path, robot: str | None = None) -> tuple[Path, Pat
             raise ValueError(f"{path} is a model set (robots {', '.join(members)}): say which robot")
         if robot not in members:
             raise ValueError(
-                f"the model set {path} has no model for robot {robot!r}; it has {', '.join(members)}"
+                f"the model set {path} has no model for robot {robot!r}; it has {', '.join(members)} "
+                f"(a model set names its runs by robot; for one run name its folder, e.g. "
+                f"{path / members[0]})"
             )
         path = path / robot
     path = Path(path)

@@ -12,13 +12,15 @@ from pathlib import Path
 from typing import Any
 
 from benchmarks.bench.tasks import TaskSet, make_env
-from benchmarks.checks import agent_spec
+from benchmarks.checks import agent_spec, learned_model
 
 __all__ = [
     "BUILTIN_AGENTS",
     "BenchAgent",
     "check_agent",
+    "check_model",
     "check_predict",
+    "module_fingerprint",
     "parse_bench_agent",
     "resolve_factory",
 ]
@@ -66,6 +68,12 @@ class BenchAgent:
 
         return parse_agent_spec(self.text).path
 
+    def source_fingerprint(self) -> str | None:
+        """sha256 (16 hex digits) of a factory's module source, else `None`: an edit makes new cells."""
+        if not self.factory:
+            return None
+        return module_fingerprint(self.text.partition(":")[0])
+
     def build(self, env: Any, seed: int) -> Any:
         """The agent on `env`, with a `reset()` (a factory's object may lack one)."""
         if not self.factory:
@@ -97,6 +105,11 @@ class _Adapter:
         return self.inner.predict(obs)
 
 
+def _first_line(err: BaseException) -> str:
+    text = str(err).strip()
+    return text.splitlines()[0] if text else type(err).__name__
+
+
 def check_predict(obj: Any, text: str) -> None:
     """Make sure a factory's result has a callable `predict`.
 
@@ -123,12 +136,44 @@ def resolve_factory(text: str) -> Callable[[Any], Any]:
         module = importlib.import_module(module_name)
     except ImportError as err:
         raise ValueError(f"agent {text!r}: cannot import module {module_name!r} ({err})") from None
+    except Exception as err:  # the module's own code fails: its error in one line, not a traceback
+        raise ValueError(
+            f"agent {text!r}: importing module {module_name!r} raised "
+            f"{type(err).__name__}: {_first_line(err)}"
+        ) from None
     factory = getattr(module, attribute, None)
     if factory is None:
         raise ValueError(f"agent {text!r}: module {module_name!r} has no attribute {attribute!r}")
     if not callable(factory):
         raise ValueError(f"agent {text!r}: {attribute!r} is a {type(factory).__name__}, not a callable")
     return factory
+
+
+def module_fingerprint(module_name: str) -> str:
+    """sha256 (16 hex digits) of the source file of `module_name`, read from disk now (not imported).
+
+    A package hashes its `__init__.py`; a module without a source file (compiled, built-in) hashes its
+    name only, since nothing on disk says what runs.
+
+    Raises:
+        ValueError: The module cannot be found.
+    """
+    import hashlib
+    import importlib.util
+
+    if "" not in sys.path and str(Path.cwd()) not in sys.path:
+        sys.path.insert(0, str(Path.cwd()))
+    try:
+        spec = importlib.util.find_spec(module_name)
+    except (ImportError, ValueError) as err:
+        raise ValueError(f"cannot find module {module_name!r} ({err})") from None
+    if spec is None:
+        raise ValueError(f"cannot find module {module_name!r}")
+    digest = hashlib.sha256(module_name.encode())
+    origin = Path(spec.origin) if spec.origin and spec.has_location else None
+    if origin is not None and origin.is_file():
+        digest.update(origin.read_bytes())
+    return digest.hexdigest()[:16]
 
 
 def parse_bench_agent(text: str) -> BenchAgent:
@@ -151,6 +196,16 @@ def parse_bench_agent(text: str) -> BenchAgent:
     )
 
 
+def check_model(text: str, path: str, taskset: TaskSet) -> None:
+    """Make sure a `learned:` agent's model runs on the task set's robots (`benchmarks.checks.learned_model`).
+
+    Raises:
+        ValueError: A model set without some robot's model, no model at `path`, or a single model of a
+            robot the task set does not run.
+    """
+    learned_model(text, path, list(dict.fromkeys(task.name.split("/")[0] for task in taskset.tasks)))
+
+
 def check_agent(agent: BenchAgent, taskset: TaskSet) -> None:
     """Check an agent completely before any cell runs.
 
@@ -162,6 +217,9 @@ def check_agent(agent: BenchAgent, taskset: TaskSet) -> None:
     """
     if not agent.factory:
         agent_spec(agent.text, taskset.settings().horizon)
+        path = agent.model_path()
+        if path is not None:
+            check_model(agent.text, path, taskset)
         return
     factory = resolve_factory(agent.text)
     env = make_env(taskset.tasks[0], taskset)
@@ -169,7 +227,12 @@ def check_agent(agent: BenchAgent, taskset: TaskSet) -> None:
         obj = factory(env)
     except ValueError as err:
         raise ValueError(
-            f"agent {agent.text!r}: the factory refused {taskset.tasks[0].name}: {err}"
+            f"agent {agent.text!r}: the factory refused {taskset.tasks[0].name}: {_first_line(err)}"
+        ) from None
+    except Exception as err:  # a factory that crashes is bad input of the run, reported in one line
+        raise ValueError(
+            f"agent {agent.text!r}: the factory raised {type(err).__name__} on {taskset.tasks[0].name}: "
+            f"{_first_line(err)}"
         ) from None
     finally:
         env.close()

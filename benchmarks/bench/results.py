@@ -18,8 +18,11 @@ __all__ = [
     "RESULTS_SCHEMA",
     "compare_markdown",
     "compare_results",
+    "compared_agents_markdown",
     "load_results",
     "markdown",
+    "merge_results",
+    "pair_agents",
     "results_document",
     "sign_flip_p",
     "validate_results",
@@ -105,6 +108,38 @@ def load_results(path: Path | str) -> dict[str, Any]:
     return validate_results(doc, str(path))
 
 
+def merge_results(previous: Path | str, doc: dict[str, Any]) -> tuple[dict[str, Any], list[str], str | None]:
+    """`doc` with the agents of the results file `previous` that `doc` does not hold (same benchmark only).
+
+    So that benching a second agent into a folder keeps the first agent's row in its `bench.json`. An agent
+    `doc` holds replaces its earlier row.
+
+    Returns:
+        The merged document, the names of the agents kept from `previous`, and why nothing was kept from
+        an existing `previous` (another benchmark, or not a valid results file), else `None`.
+    """
+    previous = Path(previous)
+    if not previous.exists():
+        return doc, [], None
+    try:
+        old = load_results(previous)
+    except ValueError as err:
+        return doc, [], f"{previous} was replaced: {err}"
+    ours, theirs = doc["benchmark"], old["benchmark"]
+    if (theirs["name"], theirs["hash"]) != (ours["name"], ours["hash"]):
+        return (
+            doc,
+            [],
+            (
+                f"{previous} held results of {theirs['name']} (hash {theirs['hash']}), not of {ours['name']} "
+                f"(hash {ours['hash']}): replaced"
+            ),
+        )
+    kept = [name for name in old["agents"] if name not in doc["agents"]]
+    merged = dict(doc, agents={**{n: old["agents"][n] for n in kept}, **doc["agents"]})
+    return merged, kept, None
+
+
 # -- Markdown ----------------------------------------------------------------------------------------------
 def _ci(stat: dict[str, Any], digits: int = 1) -> str:
     low, high = stat["ci95"]
@@ -170,12 +205,32 @@ def sign_flip_p(differences: np.ndarray, samples: int = 20000, seed: int = 0) ->
     return float(np.mean(means >= observed - 1e-12))
 
 
+def pair_agents(a: dict[str, Any], b: dict[str, Any]) -> tuple[list[tuple[str, str]], list[str], list[str]]:
+    """Which agents of two results files are compared: `(pairs, only in A, only in B)`.
+
+    An agent in both files is paired with itself. The agents of one file that are not in the other and are
+    not the baseline (`periodic:1`, in every file) are paired with every such agent of the other file, so
+    that two user triggers benched into two folders compare with each other. What is left over (an agent of
+    one file when the other has no unmatched agent) is returned, never dropped silently.
+    """
+    from benchmarks.bench.tasks import BASELINE
+
+    names_a, names_b = sorted(a["agents"]), sorted(b["agents"])
+    common = [n for n in names_a if n in b["agents"]]
+    only_a = [n for n in names_a if n not in b["agents"] and n != BASELINE]
+    only_b = [n for n in names_b if n not in a["agents"] and n != BASELINE]
+    pairs = [(n, n) for n in common] + list(itertools.product(only_a, only_b))
+    if only_a and only_b:
+        return pairs, [], []
+    return pairs, only_a, only_b
+
+
 def compare_results(a: dict[str, Any], b: dict[str, Any]) -> list[dict[str, Any]]:
     """Score differences B - A per agent pair, per task and overall, paired over seeds.
 
-    Agents with the same name in both files are compared with each other; if the files share none,
-    every agent of A is compared with every agent of B. Per task the pairs are the seeds; overall they
-    are every (task, seed) episode both ran (n/a tasks left out).
+    The pairs are those of `pair_agents`: the agents both files hold, and every agent only A holds with
+    every agent only B holds (the baseline aside). Per task the pairs are the seeds; overall they are every
+    (task, seed) episode both ran (n/a tasks left out).
 
     Raises:
         ValueError: The files are of different benchmarks (name or hash).
@@ -186,8 +241,7 @@ def compare_results(a: dict[str, Any], b: dict[str, Any]) -> list[dict[str, Any]
             f"the results are of different benchmarks ({ba['name']} {ba['hash']} vs {bb['name']} "
             f"{bb['hash']}): only results of the same task set compare"
         )
-    common = sorted(set(a["agents"]) & set(b["agents"]))
-    pairs = [(n, n) for n in common] or list(itertools.product(sorted(a["agents"]), sorted(b["agents"])))
+    pairs = pair_agents(a, b)[0]
     rows = []
     tasks = [t["name"] for t in ba["parameters"]["tasks"]]
     for name_a, name_b in pairs:
@@ -205,6 +259,30 @@ def compare_results(a: dict[str, Any], b: dict[str, Any]) -> list[dict[str, Any]
             _difference(name_a, name_b, "overall", oa["score"]["mean"], ob["score"]["mean"], np.array(all_d))
         )
     return rows
+
+
+def compared_agents_markdown(a: dict[str, Any], b: dict[str, Any]) -> str:
+    """The scoreboard rows of the agents `pair_agents` compares, each from its own file, and the leftovers."""
+    pairs, only_a, only_b = pair_agents(a, b)
+    lines = [
+        "| file | agent | score [95 % CI] | solves saved | episodes at periodic quality | tasks run |",
+        "|---|---|---|---|---|---|",
+    ]
+    for label, doc, names in (("A", a, [p[0] for p in pairs]), ("B", b, [p[1] for p in pairs])):
+        for name in dict.fromkeys(names):
+            o = doc["agents"][name]["overall"]
+            lines.append(
+                f"| {label} | `{name}` | {_ci(o['score'])} | {o['solves_saved_pct']:.1f} % | "
+                f"{o['quality_ok']} / {o['episodes']} | {o['applicable']} / {o['tasks']} |"
+            )
+    for label, names, other in (("A", only_a, "B"), ("B", only_b, "A")):
+        if names:
+            lines.append("")
+            lines.append(
+                f"Not compared (only in {label}, and {other} holds no agent of its own beside the baseline): "
+                + ", ".join(f"`{n}`" for n in names)
+            )
+    return "\n".join(lines) + "\n"
 
 
 def _difference(name_a: str, name_b: str, task: str, mean_a: float, mean_b: float, d: np.ndarray) -> dict:

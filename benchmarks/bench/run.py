@@ -15,8 +15,10 @@ from benchmarks.bench.learned import LEARNED_ALGOS, bench_models, model_fingerpr
 from benchmarks.bench.results import (
     compare_markdown,
     compare_results,
+    compared_agents_markdown,
     load_results,
     markdown,
+    merge_results,
     results_document,
 )
 from benchmarks.bench.scoring import scorecard
@@ -31,8 +33,8 @@ from benchmarks.bench.tasks import (
     make_env,
     subset,
 )
-from benchmarks.checks import backend_available, output_dir, require_rl
-from benchmarks.sweep import EXECUTORS, run_sweep
+from benchmarks.checks import backend_available, explicit_options, output_dir, require_rl
+from benchmarks.sweep import EXECUTORS, run_sweep, write_atomic
 
 __all__ = ["bench", "main", "run_cell"]
 
@@ -79,6 +81,7 @@ def _cells(taskset: TaskSet, agents: Sequence[BenchAgent]) -> list[dict[str, Any
     cells = []
     for agent in agents:
         model = agent.model_path()
+        source = agent.source_fingerprint()
         for task in taskset.tasks:
             cell = {  # what determines the result, not the set's name: sets that share a task share its cells
                 "task": task.parameters(),
@@ -90,6 +93,8 @@ def _cells(taskset: TaskSet, agents: Sequence[BenchAgent]) -> list[dict[str, Any
             }
             if model is not None:  # a retrained model under the same path is another cell
                 cell["model"] = model_fingerprint(model)
+            if source is not None:  # so is an edited factory module: cells are keyed by what runs
+                cell["source"] = source
             cells.append(cell)
     return cells
 
@@ -210,11 +215,17 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     )
     args = parser.parse_args(argv)
     if args.compare is not None:
+        beside = [flag for dest, flag in explicit_options(parser, argv).items() if dest != "compare"]
+        if beside:
+            parser.error(
+                f"{', '.join(beside)} cannot go with --compare, which compares two results files and runs "
+                "nothing: bench each agent into its own --out first, then compare their bench.json"
+            )
         a, b = (load_results(path) for path in args.compare)
         rows = compare_results(a, b)
-        text = compare_markdown(rows)
         print(f"benchmark {a['benchmark']['name']} (hash {a['benchmark']['hash']}): B - A, paired over seeds")
-        print(text)
+        print(compared_agents_markdown(a, b))
+        print(compare_markdown(rows))
         return {"differences": rows}
     taskset = QUICK_OF[args.task_set] if args.quick else TASK_SETS[args.task_set]
     if args.only:
@@ -239,9 +250,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         require_rl("--learned")
         agents += bench_models(taskset, args.out, args.learned, args.learned_steps, args.solve_penalty)
     doc = bench(agents, taskset, args.out, args.backend, args.workers, args.address)
-    (args.out / "bench.json").write_text(json.dumps(doc, indent=1))
+    doc, kept, note = merge_results(args.out / "bench.json", doc)
+    if note:
+        print(note)
+    if kept:
+        print(f"kept the rows of {', '.join(kept)} from the earlier bench.json in {args.out}")
+    write_atomic(args.out / "bench.json", json.dumps(doc, indent=1))
     text = markdown(doc)
-    (args.out / "bench.md").write_text(text)
+    write_atomic(args.out / "bench.md", text)
     print(text)
     print(f"wrote {args.out / 'bench.json'} and bench.md")
     return doc

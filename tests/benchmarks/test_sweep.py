@@ -120,3 +120,42 @@ def test_serial_backend_records_systemexit_and_non_json(tmp_path) -> None:
     records = run_sweep(cells, dying_cell, tmp_path, backend="serial")
     assert [r["status"] for r in records] == ["error", "error", "ok"]
     assert "SystemExit" in records[0]["error"] and "JSON-like" in records[1]["error"]
+
+
+@pytest.mark.parametrize(
+    "record",
+    [
+        '{"status": "ok"}',  # no result
+        '{"status": "ok", "result": {"square": 99}',  # truncated
+        "",  # a 0-byte file
+        '{"status": "ok", "result": {"square": 99}, "cell": {"x": 5}}',  # another cell's record
+        "[1, 2]",
+    ],
+)
+def test_corrupt_or_partial_records_are_recomputed(tmp_path, record) -> None:
+    CALLS.clear()
+    (tmp_path / "cells").mkdir()
+    (tmp_path / "cells" / f"{cell_key({'x': 2})}.json").write_text(record)
+    [again] = run_sweep([{"x": 2}], counting_cell, tmp_path, backend="serial")
+    assert CALLS == [{"x": 2}] and again["status"] == "ok" and again["result"] == {"square": 4}
+
+
+def test_a_failed_write_leaves_no_partial_file(tmp_path, monkeypatch) -> None:
+    from pathlib import Path
+
+    from benchmarks.sweep import write_atomic
+
+    target = tmp_path / "out.json"
+    target.write_text("old")
+
+    def full_disk(self, data, *args, **kwargs):
+        with open(self, "w") as handle:
+            handle.write(data[:3])
+        raise OSError(28, "No space left on device", str(self))
+
+    monkeypatch.setattr(Path, "write_text", full_disk)
+    with pytest.raises(OSError, match="No space left"):
+        write_atomic(target, "new contents")
+    monkeypatch.undo()
+    assert target.read_text() == "old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.json"]
