@@ -195,7 +195,7 @@ def main(argv: list[str] | None = None) -> dict:
     if args.seeds < 1 or args.steps < 1:
         parser.error("--seeds and --steps must be >= 1")
     if args.seed < 0:
-        parser.error(f"--seed must be >= 0 (the first episode seed), got {args.seed}")
+        raise ValueError(f"--seed must be >= 0 (the first episode seed), got {args.seed}")
     if not 0 < args.sigma < 1:
         parser.error("--sigma must be in (0, 1)")
     try:

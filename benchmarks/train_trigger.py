@@ -23,6 +23,7 @@ import argparse
 import csv
 import dataclasses
 import json
+import math
 import os
 import time
 from pathlib import Path
@@ -32,7 +33,7 @@ import gymnasium as gym
 
 import etmpc_gym  # noqa: F401  (registers the environments)
 from benchmarks import compare
-from benchmarks.checks import agent_spec, backend_available, output_dir, require_rl
+from benchmarks.checks import agent_spec, backend_available, explicit_options, output_dir, require_rl
 from benchmarks.sweep import EXECUTORS, run_sweep
 from etmpc_gym.mpc.hold import HOLD_MODES
 from etmpc_gym.mpc.settings import MPCSettings
@@ -226,17 +227,47 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         agent_spec(spec, args.horizon)
     output_dir(args.out)
     penalties = args.sweep if args.sweep else [args.solve_penalty]
+    for penalty in penalties:
+        if not (math.isfinite(penalty) and penalty >= 0):
+            raise ValueError(f"--solve-penalty and --sweep must be finite and >= 0, got {penalty}")
     if args.quick:
-        # 2 environments: the quick run takes the vectorised path of a sweep's cell, as a full run does
-        args.timesteps, args.n_envs, args.steps = 256, 2, 40
-        args.eval_freq, args.eval_episodes, args.eval_envs, args.checkpoint_freq = 128, 1, 1, 256
-        args.test_seeds, args.baselines = args.test_seeds[:1], ["periodic:1", "et:0.5"]
+        # 2 environments: the quick run takes the vectorised path of a sweep's cell, as a full run does.
+        # It sets only what was not given: an explicit value wins.
+        given = explicit_options(parser, argv)
+        quick = {
+            "timesteps": 256,
+            "n_envs": 2,
+            "steps": 40,
+            "eval_freq": 128,
+            "eval_episodes": 1,
+            "eval_envs": 1,
+            "checkpoint_freq": 256,
+            "test_seeds": args.test_seeds[:1],
+            "baselines": ["periodic:1", "et:0.5"],
+        }
+        for name, value in quick.items():
+            if name not in given:
+                setattr(args, name, value)
     if args.n_envs is None:
         from agents.learned.config import DEFAULT_N_ENVS  # the rl extra is there (require_rl)
 
         args.n_envs = DEFAULT_N_ENVS[args.algo]
-    if args.timesteps < 1 or args.n_envs < 1 or args.steps < 1:
-        parser.error("--timesteps, --n-envs and --steps must be >= 1")
+    for flag, value in (
+        ("--timesteps", args.timesteps),
+        ("--n-envs", args.n_envs),
+        ("--steps", args.steps),
+        ("--horizon", args.horizon),
+        ("--eval-freq", args.eval_freq),
+        ("--eval-episodes", args.eval_episodes),
+    ):
+        if value < 1:
+            raise ValueError(f"{flag} must be >= 1, got {value}")
+    if args.checkpoint_freq < 0:
+        raise ValueError(f"--checkpoint-freq must be >= 0 (0: none), got {args.checkpoint_freq}")
+    seeds = (("--seed", [args.seed]), ("--eval-seed", [args.eval_seed]), ("--test-seeds", args.test_seeds))
+    for flag, values in seeds:
+        if min(values) < 0:
+            raise ValueError(f"{flag} must be >= 0, got {min(values)}")
     if args.eval_envs is not None and not 1 <= args.eval_envs <= args.eval_episodes:
         parser.error(
             f"--eval-envs must be in [1, --eval-episodes = {args.eval_episodes}], got {args.eval_envs}"

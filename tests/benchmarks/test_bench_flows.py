@@ -246,3 +246,22 @@ def test_rules_into_a_file_exits_2(tmp_path, capsys) -> None:
     target.write_text("")
     assert cli(["rules", "--quick", "--no-study", "--out", str(target)]) == 2
     assert "is a file" in capsys.readouterr().err
+
+
+# -- train, then bench what it printed ---------------------------------------------------------------------
+def test_the_agent_etmpc_train_prints_is_what_bench_accepts(tmp_path, capsys) -> None:
+    pytest.importorskip("stable_baselines3")
+    import re
+
+    out = tmp_path / "runs" / "X"
+    args = ["train", "--quick", "--no-eval", "--no-progress-bar", "--timesteps", "64", "--out", str(out)]
+    assert cli(args) == 0
+    printed = re.findall(r"the agent: (\S+)", capsys.readouterr().out)
+    assert printed == [f"learned:{(out / 'ppo_p0.001').resolve()}@open_loop"]
+    doc = bench.bench(printed, ONE_TASK, tmp_path / "bench", backend="serial")
+    card = doc["agents"][printed[0]]
+    assert card["overall"]["applicable"] == 1, card
+    # the folder given to --out is not a model: an error before any cell, naming the run to give
+    assert cli(["bench", "--quick", "--agent", f"learned:{out}", "--out", str(tmp_path / "b2")]) == 2
+    assert "ppo_p0.001" in capsys.readouterr().err
+    assert not (tmp_path / "b2" / "cells").exists()

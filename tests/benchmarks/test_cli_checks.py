@@ -169,3 +169,40 @@ def test_a_disturbance_bound_is_checked_before_any_cell(tmp_path, capsys, distur
     assert code == 2 and len(err.strip().splitlines()) == 1, err
     assert re.search(message, err), err
     assert not (out / "cells").exists() or not list((out / "cells").iterdir())
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--quick", "--timesteps", "-1"], "--timesteps must be >= 1, got -1"),
+        (["--quick", "--n-envs", "0"], "--n-envs must be >= 1, got 0"),
+        (["--quick", "--steps", "0"], "--steps must be >= 1, got 0"),
+        (["--solve-penalty", "nan"], "--solve-penalty and --sweep must be finite and >= 0, got nan"),
+        (["--sweep", "1e-3", "-1"], "--solve-penalty and --sweep must be finite and >= 0, got -1"),
+        (["--quick", "--seed", "-1"], "--seed must be >= 0, got -1"),
+        (["--quick", "--test-seeds", "3", "-2"], "--test-seeds must be >= 0, got -2"),
+    ],
+)
+def test_train_refuses_bad_counts_even_with_quick(tmp_path, capsys, args, message) -> None:
+    pytest.importorskip("stable_baselines3")
+    code, err = _run(capsys, "train", *args, "--out", str(tmp_path / "t"))
+    assert code == 2 and message in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "t" / "training").exists()
+
+
+def test_train_quick_sets_only_what_was_not_given(tmp_path, monkeypatch) -> None:
+    pytest.importorskip("stable_baselines3")
+    from benchmarks import train_trigger
+
+    seen = []
+
+    def stop(cells, *args, **kwargs):
+        seen.extend(cells)
+        raise RuntimeError("stopped before training")
+
+    monkeypatch.setattr(train_trigger, "run_sweep", stop)
+    with pytest.raises(RuntimeError, match="stopped"):
+        train_trigger.main(["--quick", "--timesteps", "300", "--steps", "7", "--out", str(tmp_path)])
+    [cell] = seen
+    assert (cell["timesteps"], cell["steps"]) == (300, 7)  # given
+    assert (cell["n_envs"], cell["eval_freq"]) == (2, 128)  # --quick's
