@@ -181,7 +181,10 @@ class TaskSet:
 #: Fields of `MPCSettings` that choose how the OCP is solved, not what its solution is (the closed loop
 #: agrees to round-off, which the NMPC's tests check): a task set leaves them out, so that such a solver
 #: option, added or changed, keeps the published hashes and cells; they run at their defaults.
-HOW_NOT_WHAT = ("linearisation", "linearisation_flags", "rti_hpipm_mode")
+#: `max_solve_time` is a safeguard of a controller in the loop, not part of the OCP; at its default (no
+#: limit) every solve runs to its end, and a benchmark never sets it (its results must not depend on the
+#: machine's speed).
+HOW_NOT_WHAT = ("linearisation", "linearisation_flags", "rti_hpipm_mode", "max_solve_time")
 
 
 def _mpc_fields(**overrides: Any) -> tuple[tuple[str, Any], ...]:

@@ -227,7 +227,13 @@ def make_rti(
 
 
 def make_solver(
-    tr: Transcription, problem: OCPProblem, settings: MPCSettings, P: np.ndarray, max_iter: int, fast: bool
+    tr: Transcription,
+    problem: OCPProblem,
+    settings: MPCSettings,
+    P: np.ndarray,
+    max_iter: int,
+    fast: bool,
+    deadline: ca.Callback | None = None,
 ) -> tuple[_BufferedSolver, dict[str, Any]]:
     """The NLP solver of `settings.backend`, and the log of its compiled build (empty when interpreted).
 
@@ -239,8 +245,11 @@ def make_solver(
         max_iter: Iteration limit.
         fast: Full steps (`max_iter_ls = 0`), compiled when `settings.compile`; else the interpreted
             retry with a line search.
+        deadline: The solver's iteration callback that stops it at the wall-time limit
+            (`etmpc_gym.mpc.deadline.Deadline`), or `None`.
     """
     s, nlp = settings, tr.nlp
+    limit = {} if deadline is None else {"iteration_callback": deadline}
     if s.backend == "ipopt":
         options = {
             "ipopt.print_level": 0,
@@ -251,6 +260,7 @@ def make_solver(
             "ipopt.mu_init": 1e-3,
             "print_time": False,
             "error_on_fail": False,
+            **limit,
         }
         return _BufferedSolver(ca.nlpsol("nmpc", "ipopt", nlp, options)), {}
     options = {
@@ -266,6 +276,7 @@ def make_solver(
         "print_status": False,
         "print_time": False,
         "error_on_fail": False,
+        **limit,
     }
     if tr.linearisation is not None:  # the stage Jacobians, instead of sqpmethod's AD of g
         options["jac_fg"] = tr.linearisation

@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from etmpc_gym._validation import positive_seconds, spd_matrix
+from etmpc_gym._validation import integer, positive_seconds, real_number, spd_matrix, switch
 from etmpc_gym.dynamics import TIME_MODELS
 
 __all__ = [
@@ -18,6 +18,9 @@ __all__ = [
     "DISTURBANCE_TARGETS",
     "HPIPM_MODES",
     "LINEARISATIONS",
+    "MAX_HORIZON",
+    "MAX_ITER",
+    "MAX_SAMPLES",
     "QP_SOLVERS",
     "TERMINALS",
     "TIGHTENINGS",
@@ -52,6 +55,15 @@ CONSTANTS_REGIONS = ("box", "terminal")
 #: How the state constraints are tightened: `"lipschitz"` (the paper's open-loop radii from `L_fd`) or
 #: `"feedback"` (the tube of an ancillary feedback, `etmpc_gym.mpc.tube`; discrete time only).
 TIGHTENINGS = ("lipschitz", "feedback")
+#: The largest `max_iter`: CasADi's solvers take the limit as a C `int`.
+MAX_ITER = 2**31 - 1
+#: The largest `horizon`: the dense QP of the default `"qrqp"` solver holds `(N (nx + nu) + nx)^2`
+#: doubles and its factorisation costs their cube; at `N = 1000` on a 6-joint arm that is 2.6 GB and
+#: minutes per solve, so a larger horizon is refused rather than left to exhaust the memory.
+MAX_HORIZON = 1000
+#: The most samples of the constants' estimation: each holds a state and an input, and the estimation
+#: keeps Jacobians of all of them; 10^6 samples of a 7-joint arm are already several GB.
+MAX_SAMPLES = 10**6
 #: Where the disturbance enters: the joint velocities or the whole state.
 DISTURBANCE_TARGETS = ("velocity", "state")
 
@@ -76,7 +88,14 @@ class MPCSettings:
         backend: One of `BACKENDS`.
         qp_solver: One of `QP_SOLVERS` (`"sqp"` only; ignored by `"ipopt"`).
         tol: Convergence tolerance of the solver (> 0).
-        max_iter: Iteration limit of a solve (>= 1).
+        max_iter: Iteration limit of a solve (>= 1, at most `MAX_ITER`).
+        max_solve_time: Wall-time limit of one solve in seconds (> 0), or `None` (the default) for none.
+            The solver stops at the first iteration after it (`etmpc_gym.mpc.deadline`), the solve counts
+            as failed (its status starts with "time limit") and the caller's fallback applies; a solve
+            whose first attempt ran out of time is not retried. Off by default because a limit in wall
+            time makes a run depend on the machine's speed and load, where every other setting gives the
+            same trajectory for the same seed; for closed-loop control at a fixed rate set it to a few
+            control periods (e.g. `0.5`), which only ever cuts solves that would stall.
         linearisation: One of `LINEARISATIONS` (`"sqp"` only; `"ipopt"` takes CasADi's AD).
         linearisation_flags: C compiler flags of the compiled stage-wise linearisation, split like a
             shell does (a library of its own; the rest of the NLP keeps
@@ -142,6 +161,7 @@ class MPCSettings:
     qp_solver: str = "qrqp"
     tol: float = 1e-6
     max_iter: int = 50
+    max_solve_time: float | None = None
     linearisation: str = "stage"
     linearisation_flags: str = "-O2 -march=native"
     real_time_iteration: bool = False
@@ -166,9 +186,12 @@ class MPCSettings:
 
     def __post_init__(self) -> None:
         if isinstance(self.horizon, bool) or not (
-            isinstance(self.horizon, int | np.integer) and self.horizon >= 1
+            isinstance(self.horizon, int | np.integer) and 1 <= self.horizon <= MAX_HORIZON
         ):
-            raise ValueError(f"horizon (N) must be an integer >= 1, got {self.horizon!r}")
+            raise ValueError(
+                f"horizon (N) must be an integer in [1, {MAX_HORIZON}] (the NLP's memory and build time "
+                f"grow with N: see MAX_HORIZON), got {self.horizon!r}"
+            )
         object.__setattr__(self, "dt", positive_seconds(self.dt, "dt"))
         object.__setattr__(self, "Q", _matrix(self.Q, "Q"))
         object.__setattr__(self, "R", _matrix(self.R, "R"))
@@ -176,25 +199,44 @@ class MPCSettings:
             raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
         if self.qp_solver not in QP_SOLVERS:
             raise ValueError(f"qp_solver must be one of {QP_SOLVERS}, got {self.qp_solver!r}")
-        if not (math.isfinite(self.tol) and self.tol > 0):
-            raise ValueError(f"tol must be finite and > 0, got {self.tol!r}")
-        if not (isinstance(self.max_iter, int | np.integer) and self.max_iter >= 1):
-            raise ValueError(f"max_iter must be an integer >= 1, got {self.max_iter!r}")
+        object.__setattr__(self, "tol", real_number(self.tol, "tol", 0.0, low_open=True))
+        if isinstance(self.max_iter, bool) or not (
+            isinstance(self.max_iter, int | np.integer) and 1 <= self.max_iter <= MAX_ITER
+        ):
+            raise ValueError(
+                f"max_iter must be an integer in [1, {MAX_ITER}] (the solvers take a C int), "
+                f"got {self.max_iter!r}"
+            )
+        if self.max_solve_time is not None:
+            time_limit = self.max_solve_time
+            if isinstance(time_limit, bool) or not (
+                isinstance(time_limit, int | float | np.integer | np.floating)
+                and math.isfinite(time_limit)
+                and time_limit > 0
+            ):
+                raise ValueError(
+                    f"max_solve_time must be None (no limit) or finite seconds > 0, got {time_limit!r}"
+                )
+            object.__setattr__(self, "max_solve_time", float(time_limit))
         if self.linearisation not in LINEARISATIONS:
             raise ValueError(f"linearisation must be one of {LINEARISATIONS}, got {self.linearisation!r}")
         self.compiler_flags()  # raises on flags that are not a string of shell words
         if self.rti_hpipm_mode not in HPIPM_MODES:
             raise ValueError(f"rti_hpipm_mode must be one of {HPIPM_MODES}, got {self.rti_hpipm_mode!r}")
+        for name in ("real_time_iteration", "robust", "cache", "compile", "parametric"):
+            object.__setattr__(self, name, switch(getattr(self, name), name))
         if self.real_time_iteration and self.backend != "sqp":
             raise ValueError("real_time_iteration needs backend='sqp'")
         if self.terminal not in TERMINALS:
             raise ValueError(f"terminal must be one of {TERMINALS}, got {self.terminal!r}")
-        if not (math.isfinite(self.disturbance_bound) and self.disturbance_bound >= 0):
-            raise ValueError(f"disturbance_bound must be finite and >= 0, got {self.disturbance_bound!r}")
+        bound = real_number(self.disturbance_bound, "disturbance_bound", 0.0)
+        object.__setattr__(self, "disturbance_bound", bound)
         if self.time_model not in TIME_MODELS:
             raise ValueError(f"time_model must be 'discrete' or 'continuous', got {self.time_model!r}")
-        if not (0 < self.max_tightening < 1):
-            raise ValueError(f"max_tightening must be in (0, 1), got {self.max_tightening!r}")
+        fraction_cap = real_number(
+            self.max_tightening, "max_tightening", 0.0, 1.0, low_open=True, high_open=True
+        )
+        object.__setattr__(self, "max_tightening", fraction_cap)
         if self.tightening not in TIGHTENINGS:
             raise ValueError(f"tightening must be one of {TIGHTENINGS}, got {self.tightening!r}")
         if self.tightening == "feedback" and self.time_model != "discrete":
@@ -224,10 +266,10 @@ class MPCSettings:
             raise ValueError(
                 f"constants_region must be one of {CONSTANTS_REGIONS}, got {self.constants_region!r}"
             )
-        if not (isinstance(self.constants_samples, int | np.integer) and self.constants_samples >= 10):
-            raise ValueError(f"constants_samples must be an integer >= 10, got {self.constants_samples!r}")
-        if not (math.isfinite(self.safety_factor) and self.safety_factor >= 1):
-            raise ValueError(f"safety_factor must be finite and >= 1, got {self.safety_factor!r}")
+        samples = integer(self.constants_samples, "constants_samples", 10, MAX_SAMPLES)
+        object.__setattr__(self, "constants_samples", samples)
+        object.__setattr__(self, "safety_factor", real_number(self.safety_factor, "safety_factor", 1.0))
+        object.__setattr__(self, "seed", integer(self.seed, "seed", 0))
 
     def compiler_flags(self) -> tuple[str, ...]:
         """`linearisation_flags` as the compiler's arguments (split like a shell does)."""

@@ -21,6 +21,7 @@ import numpy as np
 
 from etmpc_gym.mpc.backends import compiled_linearisation, make_rti, make_solver
 from etmpc_gym.mpc.compiled import BufferedFunction
+from etmpc_gym.mpc.deadline import Deadline
 from etmpc_gym.mpc.problem import OCPProblem
 from etmpc_gym.mpc.settings import MPCSettings
 from etmpc_gym.mpc.transcription import transcribe
@@ -107,13 +108,19 @@ class OCPSolver:
         self.u_guess = np.tile(problem.u_goal, (s.horizon, 1))
         start = time.perf_counter()
         tr = compiled_linearisation(tr, s)
-        self.solver, self.build_log = make_solver(tr, problem, s, terminal.P, s.max_iter, fast=True)
+        #: The wall-time limit of a solve (`MPCSettings.max_solve_time`), armed by every `solve`.
+        self.deadline = None
+        if s.max_solve_time is not None:
+            n_p = int(tr.nlp["p"].numel()) if "p" in tr.nlp else 0
+            self.deadline = Deadline(s.max_solve_time, (tr.n_w, tr.n_g, n_p))
+        deadline = self.deadline
+        self.solver, self.build_log = make_solver(tr, problem, s, terminal.P, s.max_iter, True, deadline)
         self.rti = make_rti(tr, problem, s, terminal.P) if s.real_time_iteration else None
         # Full steps (no line search) make warm solves one iteration long; when that fails, the same
         # problem is retried with a line search (interpreted: it is rarely needed).
         self.fallback = None
         if s.backend == "sqp":
-            self.fallback = make_solver(tr, problem, s, terminal.P, s.max_iter, fast=False)[0]
+            self.fallback = make_solver(tr, problem, s, terminal.P, s.max_iter, False, deadline)[0]
         self.build_time = time.perf_counter() - start
         # The warm start (the last successful solve's iterate and multipliers) and the initial guess
         # live in arrays allocated once: a warm solve shifts and copies slices of them (the stage
@@ -150,21 +157,28 @@ class OCPSolver:
         guess = self._initial_guess(x, shift if warm else None)
         solver = self.rti if (self.rti is not None and warm) else self.solver
         x0_index = self._x0
+        deadline = self.deadline
+        if deadline is not None:
+            deadline.start()
         try:
             stats, solver_time = solver.solve(guess, bounds, x0_index, x)
             success, status = self._judge(solver, stats, bounds)
-            if not success and solver is self.rti:  # the step's QP failed: a full solve
+            if not success and solver is self.rti and not _expired(deadline):  # the step failed: a full solve
                 stats, more = self.solver.solve(guess, bounds, x0_index, x)
                 solver_time += more
                 solver = self.solver
                 success, status = self._judge(solver, stats, bounds)
-            if not success and self.fallback is not None and solver is not self.rti:
+            retry = not success and self.fallback is not None and solver is not self.rti
+            if retry and not _expired(deadline):
                 stats, more = self.fallback.solve(guess, bounds, x0_index, x)
                 solver_time += more
                 solver = self.fallback
                 success, status = self._judge(solver, stats, bounds)
         except RuntimeError as err:  # CasADi raises on evaluation errors (e.g. NaN in the dynamics)
+            _reraise_interrupt(err)
             return self._failed(x, f"solver error: {err}", start)
+        if not success and deadline is not None and deadline.hit:
+            status = deadline.status(status)
         out = solver.outputs
         w = out["x"]
         if not np.isfinite(w).all():
@@ -292,6 +306,21 @@ class OCPSolver:
         _shift_into(lam_g[:gaps], old["lam_g"][:gaps], shift * nx)
         lam_g[gaps:] = old["lam_g"][gaps:]
         return guess
+
+
+def _expired(deadline: Deadline | None) -> bool:
+    """Whether the solve's time limit (if any) has passed: no retry starts after it."""
+    return deadline is not None and deadline.expired()
+
+
+def _reraise_interrupt(err: RuntimeError) -> None:
+    """Raise `KeyboardInterrupt` if CasADi's error is an interrupt (Ctrl-C during a solve), else return.
+
+    CasADi checks for Ctrl-C inside its solvers and turns it into a `RuntimeError` whose message names
+    `KeyboardInterrupt`; taken as a failed solve it would be swallowed and the loop would go on.
+    """
+    if "KeyboardInterrupt" in str(err):
+        raise KeyboardInterrupt(str(err).strip().splitlines()[-1] if str(err).strip() else "") from err
 
 
 def _shift_into(out: np.ndarray, lam: np.ndarray, cut: int) -> None:
