@@ -15,10 +15,13 @@ libraries loaded as code, by `etmpc_gym.mpc.compiled`). Both go through this mod
 - **Writes.** `commit(tmp, path)` makes a finished temporary file (in the same folder) the entry: fsync,
   `os.replace`, then a sidecar `<entry>.integrity` with its size and sha256, written the same way. The
   two renames happen under an exclusive lock of the entry (`fcntl`), so a reader never sees an entry
-  whose record is still to come.
+  whose record is still to come. The record names its entry (the file name, which holds the content key),
+  so that an entry moved under another key together with its record is refused as damaged.
 - **Loads.** `verified(path)` checks the entry against its record before anything reads it. A missing
   record, a size or a checksum that differs (a truncated or damaged file) deletes the entry and its
-  record and warns with `CacheWarning`: the caller rebuilds it. Nothing unverified is ever loaded.
+  record and warns with `CacheWarning`: the caller rebuilds it. Nothing unverified is ever loaded. A check
+  takes a shared lock, which a cache that cannot be written still allows: a read-only cache serves the
+  entries it verifies, and what it lacks is built without being stored, with a warning.
 """
 
 from __future__ import annotations
@@ -209,16 +212,33 @@ def _fsync_dir(folder: Path) -> None:
 
 
 @contextlib.contextmanager
-def entry_lock(path: Path) -> Iterator[None]:
-    """An exclusive lock of the entry `path` (a `<entry>.lock` file), for its commit or its check."""
+def entry_lock(path: Path, shared: bool = False) -> Iterator[None]:
+    """A lock of the entry `path` (a `<entry>.lock` file): exclusive for a commit, `shared` for a check.
+
+    A shared lock works in a cache that cannot be written (a read-only file system or folder): it takes
+    the existing lock file read-only, or, without one, no lock at all, since nothing can commit there.
+
+    Raises:
+        OSError: An exclusive lock in a cache that cannot be written.
+    """
     try:
         import fcntl
     except ImportError:  # no advisory locks here: atomic renames still hold
         yield
         return
-    fd = os.open(path.with_name(path.name + ".lock"), os.O_RDWR | os.O_CREAT, 0o600)
+    lock = path.with_name(path.name + ".lock")
     try:
-        fcntl.flock(fd, fcntl.LOCK_EX)
+        fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o600)
+    except OSError:
+        if not shared:
+            raise
+        try:
+            fd = os.open(lock, os.O_RDONLY)
+        except OSError:  # read-only and never locked: no writer can be committing it
+            yield
+            return
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH if shared else fcntl.LOCK_EX)
         yield
     finally:
         os.close(fd)  # closing releases the lock
@@ -235,7 +255,7 @@ def _write_record(path: Path, size: int, digest: str) -> None:
     fd, tmp = tempfile.mkstemp(prefix=record.name, suffix=".tmp", dir=record.parent)
     try:
         with os.fdopen(fd, "w") as handle:
-            json.dump({"size": size, "sha256": digest}, handle)
+            json.dump({"size": size, "sha256": digest, "entry": path.name}, handle)
         _replace_synced(Path(tmp), record)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -289,10 +309,13 @@ def _problem(path: Path) -> str | None:
     try:
         record = json.loads(record_path.read_text())
         size, digest = int(record["size"]), str(record["sha256"])
+        entry = record.get("entry", path.name)  # records written before they named their entry
     except FileNotFoundError:
         return "no integrity record"
-    except (OSError, ValueError, KeyError, TypeError) as err:
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as err:
         return f"unreadable integrity record ({err})"
+    if entry != path.name:  # an entry (with its record) of another key, moved under this one's name
+        return f"its record is that of another entry, {entry!r}"
     try:
         actual = path.stat().st_size
     except OSError as err:
@@ -326,7 +349,7 @@ def verified(path: Path, what: str = "cache entry", stacklevel: int = 2) -> bool
     path = Path(path)
     if not path.exists():
         return False
-    with entry_lock(path):
+    with entry_lock(path, shared=True):
         problem = _problem(path)
         if problem is None:
             return True
@@ -340,7 +363,7 @@ def verified(path: Path, what: str = "cache entry", stacklevel: int = 2) -> bool
 
 
 def cached_json(
-    path: Path,
+    path: Path | Callable[[], Path],
     what: str,
     header: Mapping[str, Any],
     field: str,
@@ -355,8 +378,11 @@ def cached_json(
     `CacheWarning`. The write is atomic (`write_atomic`); a failed write only warns. The warnings point
     at the caller of the function that calls this one.
 
+    A cache that cannot be read or written (its folder cannot be created, a read-only or full file
+    system) costs the caching only: the value is computed, with a `CacheWarning`.
+
     Args:
-        path: The entry's file.
+        path: The entry's file, or a function that returns it (creating its section of the cache).
         what: What the entry holds, for the messages ("constants", "ancillary design").
         header: The fields that must match on load (the format and the content key).
         field: The field that holds the value.
@@ -367,6 +393,19 @@ def cached_json(
     Returns:
         The cached or freshly computed object.
     """
+    if callable(path):
+        try:
+            path = path()
+        except UnsafeCacheError:
+            raise  # a cache others can write is refused, not worked around
+        except OSError as err:
+            warnings.warn(
+                f"the etmpc_gym cache cannot be used for the {what} ({err.strerror or err}): computing them "
+                "without it",
+                CacheWarning,
+                stacklevel=3,
+            )
+            return compute()
     if verified(path, what, stacklevel=3):
         try:
             data = json.loads(path.read_text())

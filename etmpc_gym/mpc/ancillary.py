@@ -151,7 +151,7 @@ def cached_ancillary(
         The cached or freshly computed design.
     """
     return cached_json(
-        ancillary_cache_path(key_parts),
+        lambda: ancillary_cache_path(key_parts),
         "ancillary design",
         {"format": CACHE_FORMAT, "key": canonical(key_parts)},
         "design",

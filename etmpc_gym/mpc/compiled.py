@@ -18,6 +18,7 @@ is left behind.
 
 from __future__ import annotations
 
+import atexit
 import functools
 import os
 import platform
@@ -33,6 +34,7 @@ import casadi as ca
 import numpy as np
 
 from etmpc_gym.cache import (
+    UnsafeCacheError,
     commit,
     content_key,
     remove_entry,
@@ -106,32 +108,85 @@ def _compile(name: str, source: bytes, flags: tuple[str, ...]) -> tuple[Path | N
 
     A cached library is loaded only once it matches its integrity record (`etmpc_gym.cache.verified`):
     a damaged one is deleted, with a `CacheWarning`, and compiled again. The C file and the partial
-    library live in a private temporary folder inside the cache, removed whatever happens.
+    library live in a private temporary folder inside the cache, removed whatever happens. A cache that
+    cannot be written (read-only, full, or a folder that cannot be created) still serves the libraries it
+    verifies; a missing one is then compiled into a private temporary folder outside it and loaded from
+    there, with a `CacheWarning`: compiled, but not cached.
     """
     command, missing = compiler_command()
     if command is None:
         return None, False, missing
     key = content_key(source, list(flags), command, ca.__version__, *_machine_part(flags))[:20]
-    folder = nlp_cache_dir()
+    try:
+        folder = nlp_cache_dir()
+    except UnsafeCacheError:
+        raise  # a cache others can write is refused, not worked around
+    except OSError as err:
+        return _compile_uncached(command, name, key, source, flags, err)
     library = folder / f"{name}_{key}.so"
     if verified(library, "compiled solver", stacklevel=3):
         return library, True, ""
     try:
-        with tempfile.TemporaryDirectory(prefix=f".{name}_{key}.", dir=folder) as work:
-            c_file = Path(work) / f"{name}_{key}.c"
-            c_file.write_bytes(source)
-            partial = Path(work) / f"{name}_{key}.so"
-            subprocess.run(
-                [*command, "-shared", "-fPIC", *flags, str(c_file), "-o", str(partial), "-lm"],
-                check=True,
-                capture_output=True,
-            )
-            staged = folder / f".{name}_{key}.so.{os.getpid()}.tmp"
-            shutil.move(partial, staged)
-            commit(staged, library)
-    except (OSError, subprocess.CalledProcessError) as err:
-        detail = getattr(err, "stderr", b"") or b""
+        _build(command, name, key, source, flags, folder, library)
+    except subprocess.CalledProcessError as err:
+        detail = err.stderr or b""
         return None, False, f"{err}; {detail.decode(errors='replace')[:200]}".rstrip("; ")
+    except OSError as err:  # the cache cannot be written: compile outside it
+        return _compile_uncached(command, name, key, source, flags, err)
+    return library, False, ""
+
+
+def _build(
+    command: list[str],
+    name: str,
+    key: str,
+    source: bytes,
+    flags: tuple[str, ...],
+    folder: Path,
+    library: Path,
+) -> None:
+    """Compile `source` in a private temporary folder inside `folder` and commit it as `library`."""
+    with tempfile.TemporaryDirectory(prefix=f".{name}_{key}.", dir=folder) as work:
+        c_file = Path(work) / f"{name}_{key}.c"
+        c_file.write_bytes(source)
+        partial = Path(work) / f"{name}_{key}.so"
+        subprocess.run(
+            [*command, "-shared", "-fPIC", *flags, str(c_file), "-o", str(partial), "-lm"],
+            check=True,
+            capture_output=True,
+        )
+        staged = folder / f".{name}_{key}.so.{os.getpid()}.tmp"
+        shutil.move(partial, staged)
+        commit(staged, library)
+
+
+def _compile_uncached(
+    command: list[str], name: str, key: str, source: bytes, flags: tuple[str, ...], why: OSError
+) -> tuple[Path | None, bool, str]:
+    """Compile into a private temporary folder (removed at exit) when the cache cannot be written."""
+    try:
+        folder = Path(tempfile.mkdtemp(prefix="etmpc_gym-uncached-"))
+        atexit.register(shutil.rmtree, folder, True)
+        library = folder / f"{name}_{key}.so"
+        c_file = folder / f"{name}_{key}.c"
+        c_file.write_bytes(source)
+        subprocess.run(
+            [*command, "-shared", "-fPIC", *flags, str(c_file), "-o", str(library), "-lm"],
+            check=True,
+            capture_output=True,
+        )
+    except subprocess.CalledProcessError as err:
+        detail = err.stderr or b""
+        return None, False, f"{err}; {detail.decode(errors='replace')[:200]}".rstrip("; ")
+    except OSError as err:
+        reason = f"the cache cannot be written ({why.strerror or why}) nor a temporary folder ({err})"
+        return None, False, reason
+    warnings.warn(
+        f"the etmpc_gym cache cannot be written ({why.strerror or why}): {name} compiled into a temporary "
+        "folder, not cached (it is compiled again next time)",
+        CacheWarning,
+        stacklevel=4,
+    )
     return library, False, ""
 
 

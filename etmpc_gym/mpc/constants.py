@@ -353,7 +353,7 @@ def cached_constants(key_parts: Mapping, compute: Callable[[], Constants]) -> Co
         return constants
 
     return cached_json(
-        constants_path(key_parts),
+        lambda: constants_path(key_parts),
         "constants",
         {"format": CONSTANTS_FORMAT, "key": key},
         "constants",
