@@ -9,10 +9,12 @@ import numpy as np
 
 __all__ = [
     "ArgumentTypeError",
+    "choice",
     "finite_vector",
     "integer",
     "positive_seconds",
     "real_number",
+    "real_vector",
     "spd_matrix",
     "switch",
 ]
@@ -186,3 +188,42 @@ def switch(value: object, name: str) -> bool:
             f"{name} must be True or False, got {value!r:.60} of type {type(value).__name__}"
         )
     return bool(value)
+
+
+def real_vector(value: object, size: int, name: str, *, shape_only: bool = False) -> np.ndarray:
+    """A float vector of exactly `size` real numbers, given as a 1-D sequence or array (a new array).
+
+    Strings, complex numbers, masked arrays and booleans are refused rather than converted (`"1"` to 1.0, a
+    complex to its real part, a masked entry to the value under its mask, `True` to 1.0), and so is any
+    other shape (a `(2, 2)` array is not 4 numbers).
+
+    Args:
+        value: The value given.
+        size: Its length.
+        name: The argument's name, for the messages.
+        shape_only: Check the type and the shape only, not finiteness (the caller checks it).
+
+    Raises:
+        ArgumentTypeError: Not real numbers.
+        ValueError: Another shape, or (unless `shape_only`) a non-finite entry.
+    """
+    array = _float_array(value, name, f"a vector of {size} real numbers")
+    if array.shape != (size,):
+        raise ValueError(f"{name} must have shape ({size},), got shape {array.shape}")
+    if not shape_only and not np.all(np.isfinite(array)):
+        raise ValueError(f"{name} must be finite, got {array}")
+    return array
+
+
+def choice(value: object, allowed: tuple[str, ...], name: str) -> str:
+    """One of the names `allowed` (a string; an array or a number is refused, never compared).
+
+    Raises:
+        ArgumentTypeError: Not a string.
+        ValueError: Not one of `allowed`.
+    """
+    if not isinstance(value, str):
+        raise ArgumentTypeError(f"{name} must be one of {allowed}, got {type(value).__name__} {value!r:.60}")
+    if value not in allowed:
+        raise ValueError(f"{name} must be one of {allowed}, got {value!r}")
+    return value

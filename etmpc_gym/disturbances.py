@@ -20,9 +20,12 @@ what it returned; nothing is clipped silently. The built-in disturbances hold th
 from __future__ import annotations
 
 import math
+import numbers
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
+
+from etmpc_gym._validation import ArgumentTypeError
 
 __all__ = [
     "DISTURBANCES",
@@ -91,10 +94,15 @@ def check_sample(disturbance: Any, w: Any, dim: int, t: float) -> np.ndarray:
     return array
 
 
-def _check_bound(bound: float) -> float:
+def _check_bound(bound: float, name: str = "disturbance bound") -> float:
+    if isinstance(bound, bool | np.bool_) or not isinstance(bound, numbers.Real):
+        raise ArgumentTypeError(
+            f"{name} must be a real number >= 0 (not a bool), got {bound!r:.60} of type "
+            f"{type(bound).__name__}"
+        )
     value = float(bound)
     if not math.isfinite(value) or value < 0:
-        raise ValueError(f"disturbance bound must be finite and >= 0, got {bound!r}")
+        raise ValueError(f"{name} must be finite and >= 0, got {bound!r}")
     return value
 
 
@@ -308,7 +316,9 @@ def make_disturbance(
         ValueError: Unknown name, missing, negative or non-finite bound, or a bad extra argument.
         TypeError: An object that does not implement the `Disturbance` protocol.
     """
-    if spec is None or spec == "none":
+    if bound is not None:
+        _check_bound(bound, "disturbance_bound")
+    if spec is None or (isinstance(spec, str) and spec == "none"):
         if bound not in (None, 0, 0.0):
             raise ValueError(f"disturbance 'none' takes no bound, got disturbance_bound={bound!r}")
         return NoDisturbance()
@@ -317,16 +327,22 @@ def make_disturbance(
             raise ValueError(f"unknown disturbance {spec!r}; choose one of {', '.join(DISTURBANCES)}")
         if bound is None:
             raise ValueError(f"disturbance {spec!r} needs a bound: pass disturbance_bound=<float >= 0>")
+        _check_bound(bound, "disturbance_bound")
         try:
             return DISTURBANCES[spec](bound, **kwargs)
         except TypeError as err:
             raise ValueError(f"bad arguments for disturbance {spec!r}: {err}") from err
+    if isinstance(spec, type):
+        raise ArgumentTypeError(
+            f"disturbance must be a Disturbance object, got the class {spec.__name__} itself: pass an "
+            f"instance, e.g. disturbance={spec.__name__}(...)"
+        )
     if not isinstance(spec, Disturbance):
-        raise TypeError(
+        raise ArgumentTypeError(
             f"disturbance must be a name ({', '.join(DISTURBANCES)}) or implement the Disturbance "
             f"protocol (bound, reset(rng, dim), sample(rng, t)); got {type(spec).__name__}"
         )
     if bound is not None:
         raise ValueError("disturbance_bound is only for named disturbances; a Disturbance object has its own")
-    _check_bound(spec.bound)
+    _check_bound(spec.bound, f"the bound of disturbance {type(spec).__name__}")
     return spec

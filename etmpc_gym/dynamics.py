@@ -22,14 +22,19 @@ from collections.abc import Callable, Sequence
 import numpy as np
 import pinocchio as pin
 
-from etmpc_gym._validation import positive_seconds
+from etmpc_gym._validation import choice, positive_seconds
 
-__all__ = ["DEFAULT_CONTINUOUS_SUBSTEPS", "TIME_MODELS", "Plant"]
+__all__ = ["DEFAULT_CONTINUOUS_SUBSTEPS", "MAX_DT", "MAX_SUBSTEPS", "TIME_MODELS", "Plant"]
 
 #: Time models of the plant, and of the NMPC that predicts it (`MPCSettings.time_model`, the terminal
 #: ingredients' `time_model`).
 TIME_MODELS = ("discrete", "continuous")
 DEFAULT_CONTINUOUS_SUBSTEPS = 32
+#: The longest control period in seconds (the paper's is 0.05 s).
+MAX_DT = 1.0
+#: The most RK4 sub-steps per control period: each costs tens of microseconds in Python, so 10^4 already
+#: make a step take about a second (and 10^7, minutes and gigabytes of recorded disturbances).
+MAX_SUBSTEPS = 10_000
 
 #: A callable giving the disturbance on the state at a sub-step: `w(t, h) -> (nx,)`.
 DisturbanceFn = Callable[[float], np.ndarray]
@@ -54,10 +59,14 @@ class Plant:
         self, model: pin.Model, dt: float, time_model: str = "discrete", substeps: int | None = None
     ) -> None:
         dt = positive_seconds(dt, "dt")
-        if time_model not in TIME_MODELS:
-            raise ValueError(f"time_model must be one of {TIME_MODELS}, got {time_model!r}")
+        if dt > MAX_DT:
+            raise ValueError(
+                f"dt must be at most {MAX_DT:g} s (one RK4 step over a longer control period leaves the "
+                f"arm's dynamics and diverges), got {dt!r}"
+            )
+        choice(time_model, TIME_MODELS, "time_model")
         if time_model == "discrete":
-            if substeps not in (None, 1):
+            if substeps is not None and not (isinstance(substeps, int | np.integer) and substeps == 1):
                 raise ValueError(
                     f"substeps={substeps!r} is only for time_model='continuous'; the discrete plant takes "
                     "exactly one RK4 step per control period"
@@ -68,6 +77,11 @@ class Plant:
         # A numpy integer (a sweep's `np.arange`) is an integer; a bool is not a count.
         if isinstance(substeps, bool) or not (isinstance(substeps, int | np.integer) and substeps >= 1):
             raise ValueError(f"substeps must be an integer >= 1, got {substeps!r}")
+        if substeps > MAX_SUBSTEPS:
+            raise ValueError(
+                f"substeps must be at most {MAX_SUBSTEPS} (every step integrates that many RK4 steps in "
+                f"Python and returns a (substeps, nx) array of disturbances), got {substeps!r}"
+            )
         substeps = int(substeps)
         self.model = model
         self.data = model.createData()

@@ -15,6 +15,7 @@ The state is `x = [q, v]`; the constraint set `X` is the box of position and vel
 from __future__ import annotations
 
 import functools
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,7 +26,7 @@ import pinocchio as pin
 from etmpc_gym.robot_catalog import RobotEntry, resolve
 from etmpc_gym.robot_limits import PRISMATIC, REVOLUTE, effort_limits, position_limits, velocity_limits
 
-__all__ = ["Robot", "load_robot"]
+__all__ = ["MAX_EFFORT", "MAX_POSITION_RANGE", "MAX_VELOCITY", "MIN_LIMIT", "Robot", "load_robot"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -159,6 +160,7 @@ def load_robot(
     if locked:
         model = _lock_joints(model, locked)
     _check_joints(model, name)
+    _check_bodies(model, name)
 
     q_min, q_max, notes = position_limits(model)
     v_max, more = velocity_limits(model, velocity_limit)
@@ -166,6 +168,7 @@ def load_robot(
     tau_max, more = effort_limits(model, q_min, q_max, effort_limit)
     notes += more
 
+    _check_limits(model, name, q_min, q_max, v_max, tau_max)
     nv = model.nv
     centre, half = (q_max + q_min) / 2, 0.9 * (q_max - q_min) / 2
     goal_state = _state(goal if goal is not None else entry.goal, nv, "goal")
@@ -175,6 +178,7 @@ def load_robot(
     if start_state is None:
         q_start = np.clip(goal_state[:nv] + 0.3, centre - half, centre + half)
         start_state = np.concatenate([q_start, np.zeros(nv)])
+    _check_mass_matrix(model, name, [goal_state[:nv], start_state[:nv]], q_min, q_max)
     return Robot(
         name=name,
         model=model,
@@ -211,6 +215,111 @@ def _check_joints(model: pin.Model, robot: str) -> None:
                 f"robot {robot!r}: joint {model.names[i]!r} is a {kind} with nq={joint.nq}, nv={joint.nv}; "
                 "etmpc_gym supports only 1-DoF revolute or prismatic joints with nq == nv (continuous, "
                 "spherical, planar and free-flyer joints are not supported: lock them or edit the URDF)"
+            )
+
+
+#: The largest limits a model may carry: beyond them a URDF's number is a placeholder (1e300), not a
+#: limit, and the NMPC's weights (scaled by `1 / tau_max^2`) and constants underflow or overflow. The
+#: largest of the known robots are Baxter's 5e4 N m and 1e4 rad/s.
+MAX_EFFORT = 1e6
+MAX_VELOCITY = 1e5
+MAX_POSITION_RANGE = 1e4
+#: The smallest limits: below them the boxes X and U are degenerate.
+MIN_LIMIT = 1e-6
+
+
+def _link_of(model: pin.Model, joint: int) -> str:
+    """The name of the link that `joint` moves (its first body frame), for the messages."""
+    for frame in model.frames:
+        if frame.parentJoint == joint and frame.type == pin.FrameType.BODY:
+            return frame.name
+    return model.names[joint]
+
+
+def _check_bodies(model: pin.Model, robot: str) -> None:
+    """Physical checks of every moving body and joint axis, naming the link or joint.
+
+    Raises:
+        ValueError: A mass that is not finite and > 0, a rotational inertia that is not finite,
+            symmetric and positive semi-definite with the triangle inequality (`I_a <= I_b + I_c` for its
+            principal moments), or a joint axis that is zero or not finite.
+    """
+    for i in range(1, model.njoints):
+        link, joint = _link_of(model, i), model.names[i]
+        inertia = model.inertias[i]
+        mass = float(inertia.mass)
+        where = f"robot {robot!r}: link {link!r} (moved by joint {joint!r})"
+        if not (math.isfinite(mass) and mass > 0):
+            raise ValueError(
+                f"{where} has mass {mass!r}: every link a joint moves needs a finite mass > 0 (an "
+                "<inertial> with <mass value=...> in the URDF)"
+            )
+        moments = np.asarray(inertia.inertia, dtype=float)
+        if not (np.all(np.isfinite(moments)) and np.allclose(moments, moments.T)):
+            raise ValueError(f"{where} has a rotational inertia that is not finite and symmetric: {moments}")
+        principal = np.linalg.eigvalsh(moments)
+        scale = max(float(np.abs(principal).max()), 1e-300)
+        largest = float(principal.max())
+        if principal.min() < -1e-9 * scale or largest > principal.sum() - largest + 1e-9 * scale:
+            raise ValueError(
+                f"{where} has an inertia that no body has (principal moments {principal.tolist()}: they must "
+                "be >= 0 and each at most the sum of the other two)"
+            )
+        axis = getattr(model.joints[i].extract(), "axis", None)
+        if axis is not None:
+            axis = np.asarray(axis, dtype=float)
+            norm = float(np.linalg.norm(axis)) if np.all(np.isfinite(axis)) else math.nan
+            if not (math.isfinite(norm) and norm > 1e-9):
+                raise ValueError(
+                    f"robot {robot!r}: joint {joint!r} has the axis {axis.tolist()}: an axis must be a "
+                    "finite, non-zero vector (<axis xyz=...> in the URDF)"
+                )
+
+
+def _check_limits(
+    model: pin.Model, robot: str, q_min: np.ndarray, q_max: np.ndarray, v_max: np.ndarray, tau_max: np.ndarray
+) -> None:
+    """The limits must be finite, positive and of a physical size (`MIN_LIMIT` to `MAX_EFFORT`, ...).
+
+    Raises:
+        ValueError: The first joint whose limit is not, with the limit and what is allowed.
+    """
+    checks = (
+        ("position range", q_max - q_min, MAX_POSITION_RANGE, "lower/upper of <limit>"),
+        ("velocity limit", v_max, MAX_VELOCITY, "velocity= of <limit>, or velocity_limit="),
+        ("effort limit", tau_max, MAX_EFFORT, "effort= of <limit>, or effort_limit="),
+    )
+    for what, values, largest, where in checks:
+        for i, value in enumerate(np.asarray(values, dtype=float)):
+            if not (math.isfinite(value) and MIN_LIMIT <= value <= largest):
+                raise ValueError(
+                    f"robot {robot!r}: joint {model.names[i + 1]!r} has the {what} {value:g}; it must be "
+                    f"finite and in [{MIN_LIMIT:g}, {largest:g}] ({where})"
+                )
+
+
+def _check_mass_matrix(
+    model: pin.Model, robot: str, configurations: list[np.ndarray], q_min: np.ndarray, q_max: np.ndarray
+) -> None:
+    """The joint-space mass matrix must be positive definite (else the dynamics divide by zero).
+
+    Checked at `configurations` (the goal, the start) and at seeded samples of the position box.
+
+    Raises:
+        ValueError: It is singular somewhere; the message names the joint whose row is the weakest.
+    """
+    data = model.createData()
+    samples = np.random.default_rng(0).uniform(q_min, q_max, size=(8, model.nq))
+    for q in [*configurations, *samples]:
+        mass = pin.crba(model, data, np.asarray(q, dtype=float))
+        mass = np.triu(mass) + np.triu(mass, 1).T
+        values, vectors = np.linalg.eigh(mass)
+        if not (np.all(np.isfinite(values)) and values.min() > 1e-12 * max(float(values.max()), 1e-300)):
+            joint = model.names[int(np.argmax(np.abs(vectors[:, 0]))) + 1]
+            raise ValueError(
+                f"robot {robot!r}: the mass matrix is singular at q = {np.round(q, 4).tolist()} (smallest "
+                f"eigenvalue {values.min():.3g}, mostly joint {joint!r}): that joint moves no inertia about "
+                "its axis; give the links it moves a mass and an inertia (<inertial>)"
             )
 
 

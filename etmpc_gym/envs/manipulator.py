@@ -4,20 +4,34 @@ from __future__ import annotations
 
 import copy
 import math
+import os
+from collections.abc import Mapping
 from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from etmpc_gym._validation import ArgumentTypeError, choice, integer, real_number, real_vector
 from etmpc_gym.cost import QuadraticCost
 from etmpc_gym.disturbances import DISTURBANCES, Disturbance, NoDisturbance, check_sample, make_disturbance
 from etmpc_gym.dynamics import Plant
 from etmpc_gym.robots import Robot, load_robot
 
-__all__ = ["DISTURBANCE_TARGETS", "ManipulatorEnv"]
+__all__ = [
+    "DISTURBANCE_TARGETS",
+    "MAX_FRAME_SIZE",
+    "MAX_SAFETY_FACTOR",
+    "ManipulatorEnv",
+    "check_reset_options",
+]
 
 DISTURBANCE_TARGETS = ("velocity", "state")
+#: The largest rendered frame side in pixels (a 8192 x 8192 RGB frame is 200 MB).
+MAX_FRAME_SIZE = 8192
+#: The largest safety envelope, as a multiple of X: beyond it the envelope's corners are no longer a
+#: meaningful stop (and an `inf` factor would never stop a diverging run).
+MAX_SAFETY_FACTOR = 1e6
 _FLOAT64, _FLOAT32 = np.dtype(np.float64), np.dtype(np.float32)  # native byte order: the fast path's
 
 
@@ -88,6 +102,9 @@ class ManipulatorEnv(gym.Env[np.ndarray, np.ndarray]):
     """
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 20}
+    #: The keys `reset(options=...)` takes; any other key is refused (a subclass that takes more, e.g. a
+    #: goal, pops its own before calling this `reset`, or extends the tuple).
+    RESET_OPTIONS: ClassVar[tuple[str, ...]] = ("state",)
 
     def __init__(
         self,
@@ -108,28 +125,36 @@ class ManipulatorEnv(gym.Env[np.ndarray, np.ndarray]):
         width: int = 480,
         height: int = 480,
     ) -> None:
+        if not isinstance(robot, Robot | str | os.PathLike):
+            raise ArgumentTypeError(
+                f"robot must be a name (e.g. 'two_link'), a URDF path or a Robot, got {type(robot).__name__} "
+                f"{robot!r:.60}"
+            )
         self.robot = robot if isinstance(robot, Robot) else load_robot(robot)
         self.plant = Plant(self.robot.model, dt, time_model, substeps)
         self.dt = self.plant.dt
         self.time_model = time_model
         self.cost = QuadraticCost.for_robot(self.robot, Q, R)
-        if disturbance_target not in DISTURBANCE_TARGETS:
-            raise ValueError(
-                f"disturbance_target must be one of {DISTURBANCE_TARGETS}, got {disturbance_target!r}"
+        choice(disturbance_target, DISTURBANCE_TARGETS, "disturbance_target")
+        if disturbance_kwargs is not None and not isinstance(disturbance_kwargs, Mapping):
+            raise ArgumentTypeError(
+                f"disturbance_kwargs must be a dict of the disturbance's arguments or None, got "
+                f"{type(disturbance_kwargs).__name__} {disturbance_kwargs!r:.60}"
             )
         self.disturbance = _own_copy(
             make_disturbance(disturbance, disturbance_bound, **(disturbance_kwargs or {}))
         )
         self.disturbance_target = disturbance_target
-        if not (math.isfinite(reset_noise_scale) and reset_noise_scale >= 0):
-            raise ValueError(f"reset_noise_scale must be finite and >= 0, got {reset_noise_scale!r}")
-        if not (math.isfinite(safety_factor) and safety_factor >= 1):
-            raise ValueError(f"safety_factor must be finite and >= 1, got {safety_factor!r}")
-        self.reset_noise_scale = float(reset_noise_scale)
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}")
+        reset_noise_scale = real_number(reset_noise_scale, "reset_noise_scale", 0.0)
+        safety_factor = real_number(safety_factor, "safety_factor", 1.0, MAX_SAFETY_FACTOR)
+        self.reset_noise_scale = reset_noise_scale
+        modes = tuple(self.metadata["render_modes"])
+        if render_mode is not None and (not isinstance(render_mode, str) or render_mode not in modes):
+            error = ValueError if isinstance(render_mode, str) else ArgumentTypeError
+            raise error(f"render_mode must be None or one of {modes}, got {render_mode!r:.60}")
         self.render_mode = render_mode
-        self._width, self._height = int(width), int(height)
+        self._width = integer(width, "width", 1, MAX_FRAME_SIZE)
+        self._height = integer(height, "height", 1, MAX_FRAME_SIZE)
         self._renderer = None
 
         nv, nx = self.robot.nv, self.robot.nx
@@ -181,11 +206,9 @@ class ManipulatorEnv(gym.Env[np.ndarray, np.ndarray]):
     ) -> tuple[np.ndarray, dict[str, Any]]:
         """Reset to the start state (or `options["state"]`); see the class docstring."""
         super().reset(seed=seed)
-        options = options or {}
+        options = check_reset_options(options, self.RESET_OPTIONS)
         if "state" in options:
-            x0 = np.array(options["state"], dtype=float).ravel()
-            if x0.shape != (self.robot.nx,) or not np.all(np.isfinite(x0)):
-                raise ValueError(f"options['state'] must be a finite array of shape ({self.robot.nx},)")
+            x0 = real_vector(options["state"], self.robot.nx, "options['state']")
         else:
             x0 = np.array(self.robot.x_start, dtype=float)
             if self.reset_noise_scale > 0:
@@ -246,7 +269,7 @@ class ManipulatorEnv(gym.Env[np.ndarray, np.ndarray]):
         elif type(action) is np.ndarray and action.shape == self._u_shape and dtype is _FLOAT32:
             u = action.astype(np.float64)
         else:
-            u = np.asarray(action, dtype=float)
+            u = real_vector(action, self._nv, "action", shape_only=True)
             if u.shape != self._u_shape:
                 raise ValueError(
                     f"action must be a torque vector of shape ({self._nv},), got shape {np.shape(action)}"
@@ -303,6 +326,28 @@ class ManipulatorEnv(gym.Env[np.ndarray, np.ndarray]):
             if not lo <= a <= hi:
                 return distance, math.sqrt(total), True
         return distance, math.sqrt(total), False
+
+
+def check_reset_options(options: Any, allowed: tuple[str, ...]) -> dict[str, Any]:
+    """`reset`'s `options` as a dict, refusing a non-mapping and any key not in `allowed`.
+
+    Raises:
+        ArgumentTypeError: `options` is neither `None` nor a mapping.
+        ValueError: An unknown key (the message lists the allowed ones).
+    """
+    if options is None:
+        return {}
+    if not isinstance(options, Mapping):
+        raise ArgumentTypeError(
+            f"reset options must be a dict or None, got {type(options).__name__} {options!r:.60}"
+        )
+    unknown = [key for key in options if key not in allowed]
+    if unknown:
+        raise ValueError(
+            f"unknown reset option(s) {', '.join(map(repr, unknown))}; the options are "
+            f"{', '.join(map(repr, allowed))}"
+        )
+    return dict(options)
 
 
 def _own_copy(disturbance: Disturbance) -> Disturbance:

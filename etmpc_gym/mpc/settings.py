@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from etmpc_gym._validation import integer, positive_seconds, real_number, spd_matrix, switch
+from etmpc_gym._validation import choice, integer, positive_seconds, real_number, spd_matrix, switch
 from etmpc_gym.dynamics import TIME_MODELS
 
 __all__ = [
@@ -195,10 +195,8 @@ class MPCSettings:
         object.__setattr__(self, "dt", positive_seconds(self.dt, "dt"))
         object.__setattr__(self, "Q", _matrix(self.Q, "Q"))
         object.__setattr__(self, "R", _matrix(self.R, "R"))
-        if self.backend not in BACKENDS:
-            raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
-        if self.qp_solver not in QP_SOLVERS:
-            raise ValueError(f"qp_solver must be one of {QP_SOLVERS}, got {self.qp_solver!r}")
+        choice(self.backend, BACKENDS, "backend")
+        choice(self.qp_solver, QP_SOLVERS, "qp_solver")
         object.__setattr__(self, "tol", real_number(self.tol, "tol", 0.0, low_open=True))
         if isinstance(self.max_iter, bool) or not (
             isinstance(self.max_iter, int | np.integer) and 1 <= self.max_iter <= MAX_ITER
@@ -218,27 +216,22 @@ class MPCSettings:
                     f"max_solve_time must be None (no limit) or finite seconds > 0, got {time_limit!r}"
                 )
             object.__setattr__(self, "max_solve_time", float(time_limit))
-        if self.linearisation not in LINEARISATIONS:
-            raise ValueError(f"linearisation must be one of {LINEARISATIONS}, got {self.linearisation!r}")
+        choice(self.linearisation, LINEARISATIONS, "linearisation")
         self.compiler_flags()  # raises on flags that are not a string of shell words
-        if self.rti_hpipm_mode not in HPIPM_MODES:
-            raise ValueError(f"rti_hpipm_mode must be one of {HPIPM_MODES}, got {self.rti_hpipm_mode!r}")
+        choice(self.rti_hpipm_mode, HPIPM_MODES, "rti_hpipm_mode")
         for name in ("real_time_iteration", "robust", "cache", "compile", "parametric"):
             object.__setattr__(self, name, switch(getattr(self, name), name))
         if self.real_time_iteration and self.backend != "sqp":
             raise ValueError("real_time_iteration needs backend='sqp'")
-        if self.terminal not in TERMINALS:
-            raise ValueError(f"terminal must be one of {TERMINALS}, got {self.terminal!r}")
+        choice(self.terminal, TERMINALS, "terminal")
         bound = real_number(self.disturbance_bound, "disturbance_bound", 0.0)
         object.__setattr__(self, "disturbance_bound", bound)
-        if self.time_model not in TIME_MODELS:
-            raise ValueError(f"time_model must be 'discrete' or 'continuous', got {self.time_model!r}")
+        choice(self.time_model, TIME_MODELS, "time_model")
         fraction_cap = real_number(
             self.max_tightening, "max_tightening", 0.0, 1.0, low_open=True, high_open=True
         )
         object.__setattr__(self, "max_tightening", fraction_cap)
-        if self.tightening not in TIGHTENINGS:
-            raise ValueError(f"tightening must be one of {TIGHTENINGS}, got {self.tightening!r}")
+        choice(self.tightening, TIGHTENINGS, "tightening")
         if self.tightening == "feedback" and self.time_model != "discrete":
             raise ValueError("tightening='feedback' needs time_model='discrete'")
         for name in ("feedback_omega", "feedback_damping"):
@@ -258,14 +251,8 @@ class MPCSettings:
             raise ValueError(
                 f"feedback_input_fraction must be in (0, 1] (a number or one per joint), got {fraction!r}"
             )
-        if self.disturbance_target not in DISTURBANCE_TARGETS:
-            raise ValueError(
-                f"disturbance_target must be one of {DISTURBANCE_TARGETS}, got {self.disturbance_target!r}"
-            )
-        if self.constants_region not in CONSTANTS_REGIONS:
-            raise ValueError(
-                f"constants_region must be one of {CONSTANTS_REGIONS}, got {self.constants_region!r}"
-            )
+        choice(self.disturbance_target, DISTURBANCE_TARGETS, "disturbance_target")
+        choice(self.constants_region, CONSTANTS_REGIONS, "constants_region")
         samples = integer(self.constants_samples, "constants_samples", 10, MAX_SAMPLES)
         object.__setattr__(self, "constants_samples", samples)
         object.__setattr__(self, "safety_factor", real_number(self.safety_factor, "safety_factor", 1.0))

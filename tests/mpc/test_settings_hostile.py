@@ -24,6 +24,8 @@ HOSTILE = st.one_of(
     st.just(object()),
     st.just(np.float32("nan")),
     st.just(np.int64(-3)),
+    st.just(np.array(["sqp", "ipopt"])),
+    st.just(np.ma.masked_array([1.0, 2.0], mask=[True, False])),
 )
 FIELDS = [f.name for f in dataclasses.fields(MPCSettings) if f.init]
 
