@@ -249,7 +249,11 @@ def make_solver(
             (`etmpc_gym.mpc.deadline.Deadline`), or `None`.
     """
     s, nlp = settings, tr.nlp
-    limit = {} if deadline is None else {"iteration_callback": deadline}
+    # CasADi prints a warning line for every function evaluation that gives NaN (hundreds per failed
+    # episode); the solve's status reports the failure, and `OCPSolver` counts and logs it instead.
+    limit = {"show_eval_warnings": False}
+    if deadline is not None:
+        limit["iteration_callback"] = deadline
     if s.backend == "ipopt":
         options = {
             "ipopt.print_level": 0,

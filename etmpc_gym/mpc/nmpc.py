@@ -186,6 +186,23 @@ class RobustNMPC(ParametricTask):
         fields.update(overrides)
         return cls(base.robot, settings, **fields)
 
+    # -- what the solves reported --------------------------------------------------------------------------
+    def solver_report(self) -> dict[str, Any]:
+        """Counts of what went wrong in the solves so far, for an episode's `info` or a run's summary.
+
+        CasADi's own warning lines (one per NaN evaluation) are turned off; this is their summary.
+
+        Returns:
+            `{"failed": failed solves, "by_status": {status: count}, "nan_evaluations": solve attempts
+            whose functions evaluated to NaN}`.
+        """
+        failures = self._ocp.failures
+        return {
+            "failed": sum(failures.values()),
+            "by_status": dict(failures),
+            "nan_evaluations": self._ocp.nan_evaluations,
+        }
+
     # -- the solver's state, under the names tests and benchmarks use --------------------------------------
     @property
     def _bounds(self) -> dict[str, np.ndarray]:

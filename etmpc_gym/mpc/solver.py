@@ -10,8 +10,10 @@ failed solve never raises: `Plan.success` is `False` and `Plan.status` says why.
 
 from __future__ import annotations
 
+import logging
 import math
 import time
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -27,6 +29,8 @@ from etmpc_gym.mpc.settings import MPCSettings
 from etmpc_gym.mpc.transcription import transcribe
 
 __all__ = ["OCPSolver", "Plan"]
+
+_LOG = logging.getLogger(__name__)
 
 # sqpmethod statuses that still leave a usable iterate when it is feasible (checked in `solve`): at a
 # converged point the step can shrink below its floor.
@@ -138,6 +142,10 @@ class OCPSolver:
         self._pad_step = BufferedFunction(_pad_function(problem.F, s))
         self._pad_names = (tuple(problem.F.name_in()), tuple(problem.F.name_out()[:1]))
         self._relaxed: dict[str, np.ndarray] | None = None
+        #: Failed solves by final status, and attempts whose functions evaluated to NaN (CasADi's own
+        #: warning lines are off; each failure is logged at DEBUG by `etmpc_gym.mpc.solver` instead).
+        self.failures: Counter[str] = Counter()
+        self.nan_evaluations = 0
 
     def reset(self) -> None:
         """Forget the warm start (the next solve is cold)."""
@@ -184,6 +192,9 @@ class OCPSolver:
         if not np.isfinite(w).all():
             return self._failed(x, f"non-finite iterate ({status})", start)
         self._has_warm = success
+        if not success:
+            self.failures[status] += 1
+            _LOG.debug("solve failed: %s", status)
         if success:
             kept = self._warm
             np.copyto(kept["w"], w)
@@ -242,6 +253,9 @@ class OCPSolver:
 
     def _judge(self, solver: Any, stats: dict[str, Any], bounds: dict[str, np.ndarray]) -> tuple[bool, str]:
         status = str(stats.get("return_status", "unknown"))
+        if stats.get("unified_return_status") == "SOLVER_RET_NAN":
+            self.nan_evaluations += 1
+            _LOG.debug("solve attempt: NaN in the NLP's functions (%s)", status)
         success = bool(stats.get("success", False))
         if solver is self.rti:
             return success, status  # the step's QP solved: its iterate is the plan
@@ -257,6 +271,8 @@ class OCPSolver:
     def _failed(self, x: np.ndarray, reason: str, start: float) -> Plan:
         n = self.settings.horizon
         self._has_warm = False
+        self.failures[reason] += 1
+        _LOG.debug("solve failed: %s", reason)
         return Plan(
             u=self.u_guess.copy(),
             x=np.tile(x, (n + 1, 1)),

@@ -82,3 +82,17 @@ def test_casadi_reports_ctrl_c_in_sqpmethod_as_the_solver_expects() -> None:
     assert result.stdout.strip().splitlines()[-1] in ("interrupt", "returned"), result.stderr[-2000:]
     if result.stdout.strip().endswith("returned"):
         pytest.skip("the solve ended before the signal (a fast machine)")
+
+
+def test_failed_solves_are_counted_not_printed(two_link, capfd) -> None:
+    mpc = RobustNMPC(two_link, horizon=10, max_iter=3)
+    rng = np.random.default_rng(0)
+    capfd.readouterr()
+    scale = np.array([1.0, 1.0, 10.0, 10.0])
+    for _ in range(5):  # far outside X: the line search's trial points overflow to NaN
+        mpc.solve((two_link.x_start + rng.normal(0, 3, 4) * scale) * 1e8, warm_start=False)
+    out, err = capfd.readouterr()
+    assert "CasADi" not in out + err and "NaN detected" not in out + err
+    report = mpc.solver_report()
+    assert report["failed"] == 5 == sum(report["by_status"].values())
+    assert report["nan_evaluations"] >= 0
