@@ -265,3 +265,20 @@ def test_the_agent_etmpc_train_prints_is_what_bench_accepts(tmp_path, capsys) ->
     assert cli(["bench", "--quick", "--agent", f"learned:{out}", "--out", str(tmp_path / "b2")]) == 2
     assert "ppo_p0.001" in capsys.readouterr().err
     assert not (tmp_path / "b2" / "cells").exists()
+
+
+def test_the_readme_compare_flow_runs_end_to_end(tmp_path, monkeypatch, capsys, trigger_module) -> None:
+    """Bench the built-ins into one folder, a user trigger into another, compare: both agents' rows."""
+    name, _ = trigger_module
+    monkeypatch.setitem(bench_run.QUICK_OF, bench.DEFAULT_TASK_SET, ONE_TASK)
+    a, b = tmp_path / "bench", tmp_path / "mine"
+    common = ["bench", "--quick", "--backend", "serial"]
+    assert cli([*common, "--agent", "periodic:2", "et:0.5", "--out", str(a)]) == 0
+    assert cli([*common, "--agent", f"{name}:make", "--out", str(b)]) == 0
+    capsys.readouterr()
+    assert cli(["bench", "--compare", str(a / "bench.json"), str(b / "bench.json")]) == 0
+    out = capsys.readouterr().out
+    assert f"| B | `{name}:make` |" in out and "| A | `periodic:2` |" in out and "| A | `et:0.5` |" in out
+    for agent in ("periodic:2", "et:0.5"):
+        assert f"`{agent}` | `{name}:make` | overall" in out
+    assert "Not compared" not in out
