@@ -43,7 +43,7 @@ from agents.specs import parse_agent_spec
 from benchmarks.bench.learned import model_fingerprint
 from benchmarks.checks import agent_spec, backend_available, learned_model, output_dir, parse_disturbance
 from benchmarks.compare_report import aggregate, guarantee, markdown, pareto
-from benchmarks.sweep import EXECUTORS, run_sweep
+from benchmarks.sweep import EXECUTORS, atomic_output, run_sweep, write_atomic
 from etmpc_gym.errors import GuaranteeWarning
 from etmpc_gym.mpc.settings import MPCSettings
 from etmpc_gym.robots import load_robot
@@ -313,13 +313,13 @@ def run_comparison(
         raise ValueError(f"every cell failed; see the records under {out / 'cells'}")
     table = aggregate(rows)
     out.mkdir(parents=True, exist_ok=True)
-    with open(out / "compare.csv", "w", newline="") as handle:
+    with atomic_output(out / "compare.csv") as partial, open(partial, "w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
         writer.writeheader()
         writer.writerows(rows)
     text = markdown(table)
-    (out / "compare.md").write_text(text)
-    (out / "compare.json").write_text(json.dumps({"table": table}, indent=2))
+    write_atomic(out / "compare.md", text)
+    write_atomic(out / "compare.json", json.dumps({"table": table}, indent=2))
     pareto(table, out / "pareto.png")
     for robot, label in figure_labels(robots).items():  # one figure per robot as well
         pareto([r for r in table if r["robot"] == robot], out / f"pareto_{label}.png")

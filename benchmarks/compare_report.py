@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from benchmarks.checks import parse_disturbance
+from benchmarks.sweep import atomic_output
 
 __all__ = ["aggregate", "guarantee", "markdown", "pareto"]
 
@@ -139,5 +140,6 @@ def pareto(table: list[dict[str, Any]], path: Path) -> None:
     fig.legend(handles, labels, loc="lower center", ncol=min(5, len(labels)), fontsize=8)
     legend_inches = 0.3 + 0.22 * math.ceil(len(labels) / 5)
     fig.tight_layout(rect=(0, legend_inches / fig.get_figheight(), 1, 1))
-    fig.savefig(path, dpi=110)
+    with atomic_output(path) as partial:
+        fig.savefig(partial, dpi=110, format=Path(path).suffix.lstrip(".") or "png")
     plt.close(fig)

@@ -36,6 +36,7 @@ import etmpc_gym  # noqa: F401  (registers the environments)
 from agents import EventTriggeredMPC, PeriodicMPC
 from agents.evaluation import EpisodeLog, run_episode, summarize
 from benchmarks.checks import output_dir
+from benchmarks.sweep import atomic_output, write_atomic
 from etmpc_gym.errors import GuaranteeWarning
 from etmpc_gym.mpc.settings import TIGHTENINGS, MPCSettings
 
@@ -161,6 +162,15 @@ def run(config: PaperExample) -> dict:
     }
 
 
+def _save(fig: Any, path: Path) -> None:
+    """Save `fig` as `path` atomically (a full disk leaves no truncated figure) and close it."""
+    import matplotlib.pyplot as plt
+
+    with atomic_output(path) as partial:
+        fig.savefig(partial, dpi=130, format=path.suffix.lstrip("."))
+    plt.close(fig)
+
+
 def write(result: dict, out: Path) -> list[Path]:
     """Write the figures, the CSV, the JSON and the Markdown summary; return the paths."""
     import matplotlib
@@ -183,8 +193,7 @@ def write(result: dict, out: Path) -> list[Path]:
     ax.legend()
     fig.tight_layout()
     paths.append(out / "fig1_distance.png")
-    fig.savefig(paths[-1], dpi=130)
-    plt.close(fig)
+    _save(fig, paths[-1])
 
     fig, axes = plt.subplots(2, 1, figsize=(6.4, 3.8), sharex=True)
     for ax, arrays, color, label in (
@@ -200,8 +209,7 @@ def write(result: dict, out: Path) -> list[Path]:
     axes[0].set_title("Fig. 2: triggering instants (1 = solve, 0 = hold)")
     fig.tight_layout()
     paths.append(out / "fig2_triggers.png")
-    fig.savefig(paths[-1], dpi=130)
-    plt.close(fig)
+    _save(fig, paths[-1])
 
     sigma = result["config"]["sigma"]
     fig, axes = plt.subplots(1, 2, figsize=(9.6, 3.6), sharey=True)
@@ -220,11 +228,10 @@ def write(result: dict, out: Path) -> list[Path]:
     fig.suptitle(f"(24a) in the perturbed run (sigma = {sigma:g}): hold iff red <= black")
     fig.tight_layout()
     paths.append(out / "fig3_rule_terms.png")
-    fig.savefig(paths[-1], dpi=130)
-    plt.close(fig)
+    _save(fig, paths[-1])
 
     paths.append(out / "paper_example.csv")
-    with open(paths[-1], "w", newline="") as handle:
+    with atomic_output(paths[-1]) as partial, open(partial, "w", newline="") as handle:
         writer = csv.writer(handle)
         columns = ["distance", "solved", "stage_cost", "prediction_error", "ratio_24a", "ratio_24b"]
         writer.writerow(["step", *[f"{c}_{run}" for run in ("nominal", "perturbed") for c in columns]])
@@ -236,9 +243,9 @@ def write(result: dict, out: Path) -> list[Path]:
 
     serialisable = {k: v for k, v in result.items() if k != "logs"}
     paths.append(out / "paper_example.json")
-    paths[-1].write_text(json.dumps(json_safe(serialisable), indent=2, allow_nan=False))
+    write_atomic(paths[-1], json.dumps(json_safe(serialisable), indent=2, allow_nan=False))
     paths.append(out / "paper_example.md")
-    paths[-1].write_text(markdown(result))
+    write_atomic(paths[-1], markdown(result))
     return paths
 
 

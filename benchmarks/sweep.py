@@ -22,6 +22,7 @@ process, for debugging: a cell that kills its process kills the sweep).
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -29,13 +30,21 @@ import signal
 import sys
 import time
 import traceback
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from multiprocessing import get_context
 from multiprocessing.connection import wait
 from pathlib import Path
 from typing import Any
 
-__all__ = ["EXECUTORS", "RAY_RETRIES", "cell_key", "load_results", "run_sweep", "write_atomic"]
+__all__ = [
+    "EXECUTORS",
+    "RAY_RETRIES",
+    "atomic_output",
+    "cell_key",
+    "load_results",
+    "run_sweep",
+    "write_atomic",
+]
 
 #: Where a sweep's cells run (the `--backend` option of the sweeping commands): a local process pool, Ray,
 #: or in this process one after the other. Not the NMPC's backends (`etmpc_gym.mpc.settings.BACKENDS`).
@@ -50,11 +59,13 @@ def cell_key(cell: dict[str, Any]) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
-def write_atomic(path: Path | str, data: str | bytes) -> None:
-    """Write `data` to `path` through a temporary file beside it and a rename.
+@contextlib.contextmanager
+def atomic_output(path: Path | str) -> Iterator[Path]:
+    """A temporary path beside `path` to write to; renamed to `path` when the block ends without error.
 
     A reader sees the old file or the whole new one, never a part: a failed write (a full disk, a folder
-    made read-only) removes its temporary file and raises, leaving `path` as it was.
+    made read-only, an exception in the block) removes the temporary file and raises, leaving `path` as it
+    was. Write figures with `format=` (the temporary name's suffix is `.tmp`).
 
     Raises:
         OSError: The file could not be written (`path` is unchanged).
@@ -62,14 +73,24 @@ def write_atomic(path: Path | str, data: str | bytes) -> None:
     path = Path(path)
     partial = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
-        if isinstance(data, bytes):
-            partial.write_bytes(data)
-        else:
-            partial.write_text(data)
+        yield partial
         os.replace(partial, path)
     except BaseException:
         partial.unlink(missing_ok=True)
         raise
+
+
+def write_atomic(path: Path | str, data: str | bytes) -> None:
+    """Write `data` to `path` through a temporary file beside it and a rename (`atomic_output`).
+
+    Raises:
+        OSError: The file could not be written (`path` is unchanged).
+    """
+    with atomic_output(path) as partial:
+        if isinstance(data, bytes):
+            partial.write_bytes(data)
+        else:
+            partial.write_text(data)
 
 
 def _write_atomic(path: Path, payload: dict[str, Any]) -> None:

@@ -34,7 +34,7 @@ import gymnasium as gym
 import etmpc_gym  # noqa: F401  (registers the environments)
 from benchmarks import compare
 from benchmarks.checks import agent_spec, backend_available, explicit_options, output_dir, require_rl
-from benchmarks.sweep import EXECUTORS, run_sweep
+from benchmarks.sweep import EXECUTORS, atomic_output, run_sweep, write_atomic
 from etmpc_gym.mpc.hold import HOLD_MODES
 from etmpc_gym.mpc.settings import MPCSettings
 from etmpc_gym.robots import load_robot
@@ -338,7 +338,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         print(f"  time: {TrainTiming(**phases).summary()}")
         print(f"  the agent: {t['agent']}  (etmpc bench --agent {t['agent']}, etmpc compare --agents ...)")
     if args.no_eval:
-        (args.out / "sweep.json").write_text(json.dumps({"models": trained}, indent=2))
+        write_atomic(args.out / "sweep.json", json.dumps({"models": trained}, indent=2))
         return {"models": trained}
 
     from agents.learned import load_metadata
@@ -369,8 +369,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "baselines": baselines,
         "eval_wall_time_s": time.perf_counter() - start,
     }
-    (args.out / "sweep.json").write_text(json.dumps(result, indent=2))
-    with open(args.out / "sweep.csv", "w", newline="") as handle:
+    write_atomic(args.out / "sweep.json", json.dumps(result, indent=2))
+    with atomic_output(args.out / "sweep.csv") as partial, open(partial, "w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=list(trained[0]))
         writer.writeheader()
         writer.writerows(trained)

@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from benchmarks.bench.tasks import BenchTask, TaskSet
+from benchmarks.sweep import write_atomic
 
 __all__ = [
     "EVAL_SEED",
@@ -185,7 +186,7 @@ def bench_models(
             print(f"learned {algo} {robot}: training {timesteps} steps on {config.env_id}", flush=True)
             start = time.perf_counter()
             train(config, run)
-            (run / TRAINING_RECORD).write_text(json.dumps(key, indent=1))
+            write_atomic(run / TRAINING_RECORD, json.dumps(key, indent=1))
             print(f"learned {algo} {robot}: trained in {time.perf_counter() - start:.0f} s", flush=True)
         specs.append(f"learned:{out / 'models' / algo}@{HOLD_OPTIONS}")
     return specs

@@ -159,3 +159,18 @@ def test_a_failed_write_leaves_no_partial_file(tmp_path, monkeypatch) -> None:
     monkeypatch.undo()
     assert target.read_text() == "old"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out.json"]
+
+
+def test_a_figure_that_fails_half_way_leaves_the_old_file(tmp_path) -> None:
+    from benchmarks.sweep import atomic_output
+
+    target = tmp_path / "pareto.png"
+    target.write_bytes(b"old figure")
+    with pytest.raises(OSError, match="No space left"), atomic_output(target) as partial:
+        partial.write_bytes(b"half a fig")
+        raise OSError(28, "No space left on device")
+    assert target.read_bytes() == b"old figure"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["pareto.png"]
+    with atomic_output(target) as partial:
+        partial.write_bytes(b"new figure")
+    assert target.read_bytes() == b"new figure"
