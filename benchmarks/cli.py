@@ -12,8 +12,9 @@
 
 Every subcommand takes `--help`, `--out DIR`, `--seed` and `--quick` (small and fast, for smoke tests),
 writes its results (CSV, JSON, PNG figures, a Markdown summary) into the out folder and prints where.
-Bad input (an unknown environment, agent or robot, an invalid value) exits with code 2 and a message
-that names the valid choices.
+Bad input (an unknown environment, agent or robot, an invalid value, a factory that raises) exits with code
+2 and a message that names the valid choices, and so does an output that cannot be written (a read-only
+folder, a full disk): one line, no traceback. `docs/cli.md` says how runs are named, resumed and reused.
 """
 
 from __future__ import annotations

@@ -217,7 +217,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if args.compare is not None:
         beside = [flag for dest, flag in explicit_options(parser, argv).items() if dest != "compare"]
         if beside:
-            parser.error(
+            raise ValueError(
                 f"{', '.join(beside)} cannot go with --compare, which compares two results files and runs "
                 "nothing: bench each agent into its own --out first, then compare their bench.json"
             )

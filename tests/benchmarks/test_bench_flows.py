@@ -94,7 +94,7 @@ def test_run_options_beside_compare_are_an_error(tmp_path, capsys, extra) -> Non
     path.write_text(json.dumps(doc))
     assert cli(["bench", "--compare", str(path), str(path), *extra]) == 2
     err = capsys.readouterr().err
-    assert f"{extra[0]} cannot go with --compare" in err, err
+    assert f"{extra[0]} cannot go with --compare" in err and len(err.strip().splitlines()) == 1, err
 
 
 # -- one bench.json per folder -----------------------------------------------------------------------------
