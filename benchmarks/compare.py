@@ -40,9 +40,10 @@ import gymnasium as gym
 import etmpc_gym  # noqa: F401  (registers the environments)
 from agents.evaluation import EpisodeLog, run_episode, summarize
 from agents.specs import parse_agent_spec
-from benchmarks.checks import agent_spec, backend_available, output_dir, parse_disturbance
+from benchmarks.bench.learned import model_fingerprint
+from benchmarks.checks import agent_spec, backend_available, learned_model, output_dir, parse_disturbance
 from benchmarks.compare_report import aggregate, guarantee, markdown, pareto
-from benchmarks.sweep import EXECUTORS, run_sweep
+from benchmarks.sweep import EXECUTORS, atomic_output, run_sweep, write_atomic
 from etmpc_gym.errors import GuaranteeWarning
 from etmpc_gym.mpc.settings import MPCSettings
 from etmpc_gym.robots import load_robot
@@ -213,8 +214,16 @@ def compare(
     for disturbance in disturbances:
         parse_disturbance(disturbance)
     cell_settings("two_link", settings.horizon, tightening)  # a bad tightening fails here
-    for robot in robots:
-        load_robot(robot)  # an unknown robot fails here with the known names, not in every cell
+    names = [load_robot(robot).name for robot in robots]  # an unknown robot fails here, not in every cell
+    models = {}
+    for spec in agents:
+        path = parse_agent_spec(spec).path
+        if path is not None:
+            learned_model(spec, path, names)  # a model set without a robot's model fails here
+            models[spec] = model_fingerprint(path)  # a retrained model under the same path: new cells
+    negative = [seed for seed in seeds if seed < 0]
+    if negative:
+        raise ValueError(f"--seeds must be integers >= 0 (episode seeds), got {negative[0]}")
     cells = [
         {
             "robot": robot,
@@ -224,6 +233,7 @@ def compare(
             "steps": steps,
             "horizon": settings.horizon,
             "tightening": tightening,
+            **({"models": models} if models else {}),
         }
         for robot in robots
         for disturbance in disturbances
@@ -303,13 +313,13 @@ def run_comparison(
         raise ValueError(f"every cell failed; see the records under {out / 'cells'}")
     table = aggregate(rows)
     out.mkdir(parents=True, exist_ok=True)
-    with open(out / "compare.csv", "w", newline="") as handle:
+    with atomic_output(out / "compare.csv") as partial, open(partial, "w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
         writer.writeheader()
         writer.writerows(rows)
     text = markdown(table)
-    (out / "compare.md").write_text(text)
-    (out / "compare.json").write_text(json.dumps({"table": table}, indent=2))
+    write_atomic(out / "compare.md", text)
+    write_atomic(out / "compare.json", json.dumps({"table": table}, indent=2))
     pareto(table, out / "pareto.png")
     for robot, label in figure_labels(robots).items():  # one figure per robot as well
         pareto([r for r in table if r["robot"] == robot], out / f"pareto_{label}.png")
