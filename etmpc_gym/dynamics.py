@@ -31,8 +31,9 @@ __all__ = ["DEFAULT_CONTINUOUS_SUBSTEPS", "TIME_MODELS", "Plant"]
 TIME_MODELS = ("discrete", "continuous")
 DEFAULT_CONTINUOUS_SUBSTEPS = 32
 
-#: A callable giving the disturbance on the state at a sub-step: `w(t, h) -> (nx,)`.
-DisturbanceFn = Callable[[float], np.ndarray]
+#: A callable giving the disturbance on the state at a (sub-)step: `w(t) -> (nx,)`, or `w(t, x, u)` for a
+#: disturbance that reads the state (`Plant.step(..., reads_state=True)`).
+DisturbanceFn = Callable[..., np.ndarray]
 
 
 class Plant:
@@ -168,6 +169,7 @@ class Plant:
         t: float,
         disturbance: DisturbanceFn | None = None,
         path: np.ndarray | None = None,
+        reads_state: bool = False,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Advance one control period from time `t` under the disturbance.
 
@@ -179,6 +181,8 @@ class Plant:
                 (continuous). `None` for the nominal plant.
             path: Optional `(substeps, nx)` array that receives the state at the end of every sub-step
                 (continuous time; what a continuously monitored triggering rule sees).
+            reads_state: Call the disturbance as `w(t, x, u)` with the state at the start of the control
+                step (discrete time) or of the sub-step (continuous time) and the input, instead of `w(t)`.
 
         Returns:
             The state at `t + dt` and the applied disturbance: shape `(nx,)` in discrete time,
@@ -188,14 +192,14 @@ class Plant:
             x_next = self._rk4_nominal(x, u, self.dt)
             if disturbance is None:
                 return x_next, np.zeros(2 * self.nv)
-            w = disturbance(t)
+            w = disturbance(t, x, u) if reads_state else disturbance(t)
             return x_next + w, w
         h = self.dt / self.substeps
         applied = np.zeros((self.substeps, 2 * self.nv))
         for i in range(self.substeps):
             w = None
             if disturbance is not None:
-                w = applied[i] = disturbance(t + i * h)
+                w = applied[i] = disturbance(t + i * h, x, u) if reads_state else disturbance(t + i * h)
             x = self.rk4(x, u, h, w)
             if path is not None:
                 path[i] = x

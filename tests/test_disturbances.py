@@ -13,11 +13,13 @@ from etmpc_gym.disturbances import (
     Disturbance,
     NoDisturbance,
     Sinusoidal,
+    is_state_aware,
     make_disturbance,
     safe_norm,
 )
 
-NAMED = [name for name in DISTURBANCES if name != "none"]
+# The disturbances sampled as `sample(rng, t)`; the state-aware ones (the adversary) have their own tests.
+NAMED = [name for name in DISTURBANCES if name != "none" and not is_state_aware(DISTURBANCES[name])]
 
 
 @settings(max_examples=60, deadline=None)

@@ -11,7 +11,15 @@ import numpy as np
 from gymnasium import spaces
 
 from etmpc_gym.cost import QuadraticCost
-from etmpc_gym.disturbances import DISTURBANCES, Disturbance, NoDisturbance, check_sample, make_disturbance
+from etmpc_gym.disturbances import (
+    DISTURBANCES,
+    Disturbance,
+    DisturbanceContext,
+    NoDisturbance,
+    check_sample,
+    is_state_aware,
+    make_disturbance,
+)
 from etmpc_gym.dynamics import Plant
 from etmpc_gym.robots import Robot, load_robot
 
@@ -39,8 +47,12 @@ class ManipulatorEnv(gym.Env[np.ndarray, np.ndarray]):
     ## Disturbances
     `disturbance=` a name of `etmpc_gym.disturbances.DISTURBANCES` (`"none"`, `"uniform"` (ball), `"box"`,
     `"sinusoidal"`, `"bias"`, `"impulse"`, `"gaussian"`) with `disturbance_bound=` (the supremum of
-    `||w||`), or a `Disturbance` object. It acts on the joint velocities (`disturbance_target="velocity"`,
-    torque-like; `w = [0, w_v]`) or on the whole state (`"state"`). Its bound is
+    `||w||`), or a `Disturbance` object; `"corners"` (a random corner of the box each step) and
+    `"adversarial"` (the worst case within the bound, `etmpc_gym.adversary`) too. A disturbance that
+    declares `state_aware = True` is bound to the plant (`bind(DisturbanceContext)`) and sampled as
+    `sample(rng, t, x, u)` with the state and the applied input (`etmpc_gym.disturbances`). It acts on
+    the joint velocities (`disturbance_target="velocity"`, torque-like; `w = [0, w_v]`) or on the whole
+    state (`"state"`). Its bound is
     `env.unwrapped.disturbance_bound`; the applied `w` is `info["disturbance"]` (shape `(nx,)` in discrete
     time, `(substeps, nx)` in continuous time). All randomness comes from `env.np_random`. A `Disturbance`
     object is copied (`copy.deepcopy`; `env.unwrapped.disturbance` is the copy), so that one object can
@@ -157,7 +169,16 @@ class ManipulatorEnv(gym.Env[np.ndarray, np.ndarray]):
         nominal = isinstance(self.disturbance, NoDisturbance)
         # A user object's samples are checked at every call; the built-ins hold their bound by construction.
         self._check_samples = type(self.disturbance) not in DISTURBANCES.values()
-        self._disturbance_fn = None if nominal else self._sample_disturbance
+        # A state-aware disturbance (`state_aware = True`, e.g. the adversary) is told about the plant once
+        # and then sees the state and the input at every sample; the others are called as `sample(rng, t)`.
+        self._reads_state = is_state_aware(self.disturbance)
+        if self._reads_state:
+            bind = getattr(self.disturbance, "bind", None)
+            if bind is not None:
+                bind(self._disturbance_context())
+            self._disturbance_fn = self._sample_disturbance_state
+        else:
+            self._disturbance_fn = None if nominal else self._sample_disturbance
 
     # -- public read-only views -------------------------------------------------------------------
     @property
@@ -201,7 +222,7 @@ class ManipulatorEnv(gym.Env[np.ndarray, np.ndarray]):
         x = self._state
         state_cost, control_cost = self.cost.terms(x, u)
         path = np.empty((self.plant.substeps, 2 * self._nv)) if self.record_substeps else None
-        x_next, w = self.plant.step(x, u, self._time, self._disturbance_fn, path)
+        x_next, w = self.plant.step(x, u, self._time, self._disturbance_fn, path, self._reads_state)
         self._state = x_next
         self._time += self.dt
         self.stage_cost = state_cost + control_cost
@@ -271,6 +292,33 @@ class ManipulatorEnv(gym.Env[np.ndarray, np.ndarray]):
             full[self._nv :] = w
             return full
         return np.asarray(w, dtype=float)
+
+    def _sample_disturbance_state(self, t: float, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        w = self.disturbance.sample(self.np_random, t, x, u)
+        if self._check_samples:
+            w = check_sample(self.disturbance, w, self._w_dim, t)
+        if self._w_dim == self._nv:
+            full = np.zeros(2 * self._nv)
+            full[self._nv :] = w
+            return full
+        return np.asarray(w, dtype=float)
+
+    def _disturbance_context(self) -> DisturbanceContext:
+        """The plant as a state-aware disturbance sees it (read live: a task may move the goal)."""
+        return DisturbanceContext(
+            model=self.robot.model,
+            dt=self.dt,
+            time_model=self.time_model,
+            substeps=self.plant.substeps,
+            target=self.disturbance_target,
+            x_min=self.x_min.copy(),
+            x_max=self.x_max.copy(),
+            u_min=np.array(self._u_min),
+            u_max=np.array(self._u_max),
+            Q=self.cost.Q.copy(),
+            R=self.cost.R.copy(),
+            goal=lambda: (self.cost.x_goal, self.cost.u_goal),
+        )
 
     def _measure(self, x: np.ndarray) -> tuple[float, float, bool]:
         """Distance to the goal, distance to X (0 inside) and whether `x` left the safety envelope.

@@ -75,7 +75,7 @@ def _rollout(seed: int, steps: int = 30, **kwargs) -> tuple[np.ndarray, np.ndarr
     return np.array(states), np.array(disturbances)
 
 
-@pytest.mark.parametrize("name", ["uniform", "box", "sinusoidal", "bias", "impulse", "gaussian"])
+@pytest.mark.parametrize("name", ["uniform", "box", "sinusoidal", "bias", "impulse", "gaussian", "corners"])
 def test_same_seed_same_trajectory(name: str) -> None:
     a = _rollout(3, disturbance=name, disturbance_bound=0.05)
     b = _rollout(3, disturbance=name, disturbance_bound=0.05)
