@@ -32,6 +32,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "paper": ("benchmarks.paper_example", "the paper's example: Fig. 1, Fig. 2, solves and costs"),
     "compare": ("benchmarks.compare", "compare agents across robots, disturbances and seeds"),
     "bench": ("benchmarks.bench", "the versioned benchmark: score any trigger (yours too) against NMPC"),
+    "falsify": ("benchmarks.falsify", "try to break the guarantees: adversarial and worst-case disturbances"),
     "rules": ("benchmarks.rule_study", "the paper's rules under disturbance: targets and rule study"),
     "speed": ("benchmarks.solver_speed", "NMPC solver speed per robot and backend (--slow: against do-mpc)"),
     "throughput": ("benchmarks.env_throughput", "environment steps per second, against Reacher-v5"),

@@ -166,19 +166,7 @@ class ManipulatorEnv(gym.Env[np.ndarray, np.ndarray]):
         self.stage_cost = 0.0
         #: Set to `True` to get `info["substep_states"]` (the state after every plant sub-step).
         self.record_substeps = False
-        nominal = isinstance(self.disturbance, NoDisturbance)
-        # A user object's samples are checked at every call; the built-ins hold their bound by construction.
-        self._check_samples = type(self.disturbance) not in DISTURBANCES.values()
-        # A state-aware disturbance (`state_aware = True`, e.g. the adversary) is told about the plant once
-        # and then sees the state and the input at every sample; the others are called as `sample(rng, t)`.
-        self._reads_state = is_state_aware(self.disturbance)
-        if self._reads_state:
-            bind = getattr(self.disturbance, "bind", None)
-            if bind is not None:
-                bind(self._disturbance_context())
-            self._disturbance_fn = self._sample_disturbance_state
-        else:
-            self._disturbance_fn = None if nominal else self._sample_disturbance
+        self._attach_disturbance()
 
     # -- public read-only views -------------------------------------------------------------------
     @property
@@ -282,6 +270,37 @@ class ManipulatorEnv(gym.Env[np.ndarray, np.ndarray]):
         if not np.isfinite(u).all():
             raise ValueError(f"action must be finite (shape ({self._nv},)), got {u}")
         return np.minimum(np.maximum(u, self._u_min), self._u_max), True
+
+    def set_disturbance(
+        self,
+        disturbance: str | Disturbance | None,
+        disturbance_bound: float | None = None,
+        disturbance_kwargs: dict[str, Any] | None = None,
+    ) -> None:
+        """Replace the disturbance (same arguments as the constructor's); it applies from the next reset.
+
+        For running a controller designed for one disturbance against another (a falsification at a
+        bound above the design's, say): a trigger environment's NMPC keeps the bound it was designed for.
+        """
+        self.disturbance = _own_copy(
+            make_disturbance(disturbance, disturbance_bound, **(disturbance_kwargs or {}))
+        )
+        self._attach_disturbance()
+
+    def _attach_disturbance(self) -> None:
+        nominal = isinstance(self.disturbance, NoDisturbance)
+        # A user object's samples are checked at every call; the built-ins hold their bound by construction.
+        self._check_samples = type(self.disturbance) not in DISTURBANCES.values()
+        # A state-aware disturbance (`state_aware = True`, e.g. the adversary) is told about the plant once
+        # and then sees the state and the input at every sample; the others are called as `sample(rng, t)`.
+        self._reads_state = is_state_aware(self.disturbance)
+        if self._reads_state:
+            bind = getattr(self.disturbance, "bind", None)
+            if bind is not None:
+                bind(self._disturbance_context())
+            self._disturbance_fn = self._sample_disturbance_state
+        else:
+            self._disturbance_fn = None if nominal else self._sample_disturbance
 
     def _sample_disturbance(self, t: float) -> np.ndarray:
         w = self.disturbance.sample(self.np_random, t)

@@ -1,0 +1,525 @@
+"""Try to break the robust NMPC's guarantees: `etmpc falsify`.
+
+For every robot, every disturbance and every triggering agent, run disturbed episodes of the trigger
+environment at one disturbance bound and count what the robust design promises never happens:
+
+- X violations: steps whose state lies outside the state box X by more than 1e-9 (the state is never
+  clipped; the largest excess is reported as measured);
+- U violations: steps whose commanded input lies outside U before anything clips it (a held input
+  `u*(m) + K_m (x - xhat_m)` of the feedback tube is read from the plan before the environment clips it;
+  a plan's input is what the environment hands the plant, which would saturate it), beyond 1e-6;
+- failed solves (and the recoveries and fallbacks they caused), episodes that diverged;
+- the largest hold: the most consecutive steps without a solve.
+
+Disturbances (`--disturbances`): `adversarial` (the worst case within the bound a few steps ahead,
+`etmpc_gym.adversary`; `adversarial:lyapunov` and `adversarial:deviation` pick its other objectives),
+`corners` (a random corner of the bound's box each step), `uniform` (the ball) and `sinusoidal`, or any
+other name of `etmpc_gym.disturbances.DISTURBANCES`; all act on the joint velocities. Agents (`--agents`,
+the specs of `agents.specs`): periodic NMPC every `K` steps, the certified cost check, the paper's rule
+(24a)/(24b) and the prediction-error threshold.
+
+The bound (`--bound`) defaults to the NMPC's robust-feasibility bound where its design has one (the
+feedback tube, `--tightening feedback`), else to 0.01, the suite's standard disturbance. Episodes run in
+chunks (`--chunk` seeds per cell) on the sweep engine (`benchmarks.sweep`): worker processes, one result file
+per cell under `--out/cells`, and a rerun skips the finished cells. The totals go to `falsify.json`,
+`falsify.csv` and `falsify.md` in `--out`.
+
+    etmpc falsify --robots two_link --tightening feedback --input-fraction 1.0 0.3 --bound 0.03
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import time
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from benchmarks.checks import agent_spec, backend_available, output_dir
+from benchmarks.sweep import EXECUTORS, run_sweep
+
+__all__ = [
+    "AGENTS",
+    "COUNTS",
+    "DISTURBANCE_KINDS",
+    "MAXIMA",
+    "MINIMA",
+    "episodes",
+    "falsify",
+    "main",
+    "parse_kind",
+]
+
+#: The disturbances of a run by default.
+DISTURBANCE_KINDS = ("adversarial", "corners", "uniform", "sinusoidal")
+#: The agents of a run by default: periodic every 4, the cost check, the paper's rule, a threshold.
+AGENTS = ("periodic:4", "cost:1", "et:0.5", "threshold:0.05")
+#: The bound when the NMPC's design has no robust-feasibility bound of its own.
+FALLBACK_BOUND = 0.01
+#: Tightenings offered (`default`: the settings' own).
+TIGHTENINGS = ("default", "lipschitz", "feedback")
+#: The counts of a cell, summed over cells; `worst_*` and `largest_hold` are maxima.
+COUNTS = (
+    "episodes",
+    "steps",
+    "x_violations",
+    "u_violations",
+    "episodes_violating",
+    "failed",
+    "recovered",
+    "fallbacks",
+    "diverged",
+    "solves",
+)
+MAXIMA = ("largest_hold", "worst_x_excess", "worst_u_excess", "worst_e")
+#: The closest approaches to the boundaries of X and U: the smallest margin of any bound over the episode,
+#: in units of the box's half-width (1 at the centre, 0 on the boundary, negative outside); minima.
+MINIMA = ("min_x_margin", "min_u_margin")
+# Tolerance of the X and U checks (the solver meets its bounds to about its tolerance; the adversary drives
+# the state exactly onto a bound the tightening leaves no margin to, up to round-off). The worst excesses
+# are reported as measured.
+_X_TOL = 1e-9
+_U_TOL = 1e-6
+# The violations recorded per cell for reproduction (seed, step, what).
+_EXAMPLES = 5
+
+
+def parse_kind(kind: str) -> tuple[str, dict[str, Any]]:
+    """`"adversarial:deviation"` -> `("adversarial", {"objective": "deviation"})`; `"uniform"` -> as is.
+
+    Raises:
+        ValueError: An unknown disturbance or adversary objective (the message lists them).
+    """
+    from etmpc_gym.adversary import ADVERSARY_OBJECTIVES
+    from etmpc_gym.disturbances import DISTURBANCES
+
+    name, _, option = kind.partition(":")
+    if name not in DISTURBANCES or name == "none":
+        choices = ", ".join(n for n in DISTURBANCES if n != "none")
+        raise ValueError(f"--disturbances: unknown disturbance {kind!r}; use one of {choices}")
+    if name == "adversarial" and option:
+        if option not in ADVERSARY_OBJECTIVES:
+            raise ValueError(
+                f"--disturbances: unknown adversary objective in {kind!r}; use adversarial or "
+                + ", ".join(f"adversarial:{o}" for o in ADVERSARY_OBJECTIVES)
+            )
+        return name, {"objective": option}
+    if option:
+        raise ValueError(
+            f"--disturbances: {name!r} takes no option (got {kind!r}); only adversarial:OBJECTIVE"
+        )
+    return name, {}
+
+
+def _settings(cell: dict[str, Any]) -> Any:
+    from etmpc_gym.mpc.settings import MPCSettings
+
+    options: dict[str, Any] = {"horizon": int(cell["horizon"])}
+    if cell["tightening"] != "default":
+        options["tightening"] = cell["tightening"]
+    if cell.get("input_fraction") is not None:
+        fraction = cell["input_fraction"]
+        options["feedback_input_fraction"] = fraction[0] if len(fraction) == 1 else tuple(fraction)
+    return MPCSettings(**options)
+
+
+def _make_env(cell: dict[str, Any], env_options: dict[str, Any]) -> Any:
+    import gymnasium as gym
+
+    from etmpc_gym.errors import GuaranteeWarning
+
+    name, kwargs = parse_kind(cell["kind"])
+    bound = float(cell["bound"])
+    design = bound if cell.get("design_bound") is None else float(cell["design_bound"])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", GuaranteeWarning)  # the run measures what a void guarantee does
+        env = gym.make(
+            "etmpc_gym/ManipulatorTrigger-v0",
+            robot=cell["robot"],
+            disturbance=name,
+            disturbance_bound=design,  # the NMPC is designed for the environment's bound
+            disturbance_kwargs=kwargs or None,
+            mpc_settings=_settings(cell),
+            solve_penalty=0.0,
+            report_timing=False,
+            max_episode_steps=int(cell["steps"]),
+            **env_options,
+        )
+    if design != bound:  # then the plant meets a disturbance other than the design's
+        env.unwrapped.torque_env.set_disturbance(name, bound, kwargs or None)
+    return env
+
+
+def _commanded_input(env: Any, recompute: bool) -> np.ndarray | None:
+    """The feedback hold's input of this step before the environment clips it into U (`None` otherwise).
+
+    Read from the trigger environment's plan, gains and prediction: the clipped `info["applied_input"]`
+    would hide an input the tube did not keep inside U. `None` when the step solves (its input is the new
+    plan's), when the local controller or a fallback acts, and for an open-loop hold (the plan's input).
+    """
+    if recompute or env._plan is None or env._age >= env.horizon or env._must_solve():
+        return None
+    if (env.dual_mode and env._in_phi) or not env.holding.feedback:
+        return None
+    m = env._age
+    return env._plan.u[m] + env._gains[m] @ (env._x - env._xhat[m])
+
+
+def episodes(cell: dict[str, Any]) -> dict[str, Any]:
+    """The episodes of one sweep cell: one robot, disturbance, agent and chunk of seeds.
+
+    Args:
+        cell: `robot`, `kind` (a disturbance, `parse_kind`), `agent` (a spec), `bound`, `seeds`
+            (`[first, stop)`), `steps`, `horizon`, `tightening`, `input_fraction` (or `None`) and
+            optionally `design_bound` (the disturbance the NMPC is designed for; default `bound`).
+
+    Returns:
+        The `COUNTS` and `MAXIMA` over the chunk, and `examples`: up to a few `[seed, step, what]` of
+        the violations and failures found, to replay them.
+    """
+    from agents.specs import parse_agent_spec
+
+    spec = parse_agent_spec(cell["agent"])
+    env = _make_env(cell, spec.env_kwargs)
+    base = env.unwrapped
+    u_min, u_max = base.torque_env.robot.u_min, base.torque_env.robot.u_max
+    totals: dict[str, Any] = dict.fromkeys(COUNTS, 0)
+    totals |= {"largest_hold": 0, "worst_x_excess": 0.0, "worst_u_excess": -math.inf, "worst_e": 0.0}
+    totals |= dict.fromkeys(MINIMA, math.inf)
+    x_lo, x_hi = base.torque_env.x_min, base.torque_env.x_max
+    x_half = np.where(np.isfinite(x_hi - x_lo), (x_hi - x_lo) / 2, np.inf)
+    u_half = (u_max - u_min) / 2
+    examples: list[list[Any]] = []
+    for seed in range(*cell["seeds"]):
+        agent = spec.build(env, seed)
+        obs, _ = env.reset(seed=seed)
+        reset = getattr(agent, "reset", None)
+        if callable(reset):
+            reset()
+        violated, hold = False, 0
+        for k in range(int(cell["steps"])):
+            action, _ = agent.predict(obs)
+            recompute = bool(int(action))
+            commanded = _commanded_input(base, recompute)
+            obs, _, terminated, truncated, info = env.step(action)
+            applied = info["applied_input"]
+            if commanded is not None and not np.allclose(np.clip(commanded, u_min, u_max), applied):
+                raise RuntimeError(f"the environment applied {applied}, not the feedback hold's {commanded}")
+            u = applied if commanded is None else commanded
+            u_excess = float(np.max(np.r_[u_min - u, u - u_max]))
+            x_excess = float(info["constraint_violation"])
+            x_bad, u_bad = x_excess > _X_TOL, u_excess > _U_TOL
+            totals["x_violations"] += x_bad
+            totals["u_violations"] += u_bad
+            totals["failed"] += bool(info["solve_failed"])
+            totals["recovered"] += bool(info["recovered"])
+            totals["fallbacks"] += info["hold_source"] == "fallback"
+            totals["solves"] += bool(info["solved"])
+            totals["steps"] += 1
+            totals["worst_x_excess"] = max(totals["worst_x_excess"], x_excess)
+            totals["worst_u_excess"] = max(totals["worst_u_excess"], u_excess)
+            totals["worst_e"] = max(totals["worst_e"], float(info["prediction_error"]))
+            x = base.torque_env.state
+            x_margin = float(np.min(np.minimum(x_hi - x, x - x_lo) / x_half))
+            u_margin = float(np.min(np.minimum(u_max - u, u - u_min) / u_half))
+            totals["min_x_margin"] = min(totals["min_x_margin"], x_margin)
+            totals["min_u_margin"] = min(totals["min_u_margin"], u_margin)
+            hold = 0 if info["solved"] else hold + 1
+            totals["largest_hold"] = max(totals["largest_hold"], hold)
+            for flag, what in ((x_bad, "X"), (u_bad, "U"), (info["solve_failed"], "failed solve")):
+                if flag and len(examples) < _EXAMPLES:
+                    examples.append([seed, k, what])
+            violated |= x_bad or u_bad
+            if terminated or truncated:
+                totals["diverged"] += bool(info["diverged"])
+                break
+        totals["episodes"] += 1
+        totals["episodes_violating"] += violated
+    env.close()
+    totals["examples"] = examples
+    return totals
+
+
+def default_bound(robot: str, tightening: str, input_fraction: list[float] | None, horizon: int) -> float:
+    """The default bound of `robot`: the NMPC's robust-feasibility bound, else `FALLBACK_BOUND`.
+
+    Only the feedback tube has a bound worth its name (the Lipschitz tightening's is of order 1e-29):
+    `FALLBACK_BOUND` stands in for it there.
+    """
+    from etmpc_gym.errors import GuaranteeWarning
+    from etmpc_gym.mpc.nmpc import RobustNMPC
+    from etmpc_gym.robots import load_robot
+
+    cell = {"horizon": horizon, "tightening": tightening, "input_fraction": input_fraction}
+    settings = _settings(cell)
+    if settings.tightening != "feedback":
+        return FALLBACK_BOUND
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", GuaranteeWarning)
+        mpc = RobustNMPC(load_robot(robot), settings, disturbance_bound=FALLBACK_BOUND)
+    bound = float(mpc.robust_bound)
+    return bound if math.isfinite(bound) and bound > 0 else FALLBACK_BOUND
+
+
+def falsify(
+    robots: list[str],
+    out: Path,
+    *,
+    kinds: tuple[str, ...] = DISTURBANCE_KINDS,
+    agents: tuple[str, ...] = AGENTS,
+    bound: float | None = None,
+    episodes_per: int = 100,
+    steps: int = 150,
+    horizon: int = 20,
+    tightening: str = "default",
+    input_fraction: list[float] | None = None,
+    design_bound: float | None = None,
+    chunk: int = 10,
+    first_seed: int = 0,
+    backend: str = "process",
+    workers: int | None = None,
+) -> list[dict[str, Any]]:
+    """Run the cells (resuming finished ones) and return one summary row per (robot, disturbance, agent).
+
+    Args:
+        robots: Robot names or URDF paths.
+        out: The run's folder (cells under `out/cells`).
+        kinds: Disturbances (`parse_kind`).
+        agents: Agent specs.
+        bound: The disturbance bound; `None`: `default_bound` per robot.
+        design_bound: The disturbance the NMPC is designed for (`None`: the bound itself).
+        episodes_per: Episodes per (robot, disturbance, agent), seeds `first_seed, first_seed + 1, ...`.
+        steps: Steps per episode.
+        horizon: The NMPC's horizon `N`.
+        tightening: One of `TIGHTENINGS`.
+        input_fraction: `feedback_input_fraction` of the tube (one value or one per joint), or `None`.
+        chunk: Episodes per cell.
+        first_seed: The first seed.
+        backend: One of `benchmarks.sweep.EXECUTORS`.
+        workers: Worker processes (default: the CPU count).
+
+    Raises:
+        RuntimeError: A cell failed (its traceback is in its file under `out/cells`).
+    """
+    rows = []
+    cells = []
+    bounds = {}
+    for robot in robots:
+        bounds[robot] = default_bound(robot, tightening, input_fraction, horizon) if bound is None else bound
+        for kind in kinds:
+            for agent in agents:
+                for first in range(first_seed, first_seed + episodes_per, chunk):
+                    cells.append(
+                        {
+                            "robot": robot,
+                            "kind": kind,
+                            "agent": agent,
+                            "bound": bounds[robot],
+                            "seeds": [first, min(first + chunk, first_seed + episodes_per)],
+                            "steps": steps,
+                            "horizon": horizon,
+                            "tightening": tightening,
+                            "input_fraction": input_fraction,
+                            "design_bound": design_bound,
+                        }
+                    )
+    records = run_sweep(cells, episodes, out, backend=backend, workers=workers, description="falsify")
+    errors = [r for r in records if r["status"] != "ok"]
+    if errors:
+        raise RuntimeError(
+            f"{len(errors)} of {len(records)} cells failed (rerun to retry them); the first: "
+            f"{errors[0]['error'].strip().splitlines()[-1]}"
+        )
+    totals: dict[tuple[str, str, str], dict[str, Any]] = {}
+    for record in records:
+        cell, result = record["cell"], record["result"]
+        key = (cell["robot"], cell["kind"], cell["agent"])
+        row = totals.setdefault(
+            key,
+            {"robot": key[0], "disturbance": key[1], "agent": key[2], "bound": cell["bound"]}
+            | {"design_bound": cell["bound"] if cell.get("design_bound") is None else cell["design_bound"]}
+            | {"examples": []}
+            | dict.fromkeys(COUNTS, 0)
+            | dict.fromkeys(MAXIMA, -math.inf)
+            | dict.fromkeys(MINIMA, math.inf),
+        )
+        for name in COUNTS:
+            row[name] += result[name]
+        for name in MAXIMA:
+            row[name] = max(row[name], result[name])
+        for name in MINIMA:
+            row[name] = min(row[name], result[name])
+        row["examples"].extend(result["examples"])
+    for row in totals.values():
+        row["examples"] = row["examples"][:_EXAMPLES]
+        rows.append(row)
+    return rows
+
+
+def _markdown(rows: list[dict[str, Any]], meta: dict[str, Any]) -> str:
+    lines = [
+        "# Falsification of the robust NMPC",
+        "",
+        f"Tightening `{meta['tightening']}`"
+        + (f", feedback input fraction {meta['input_fraction']}" if meta["input_fraction"] else "")
+        + f"; N = {meta['horizon']}, {meta['steps']} steps per episode, {meta['episodes']} episodes per row.",
+        "X and U violations count steps (U before any clipping); the largest hold is the most consecutive "
+        "steps without a solve; the margins are the closest approach to the boundary of X and U (in units "
+        "of the box's half-width: 0 on the boundary, negative outside).",
+        "",
+        "| robot | bound (design) | disturbance | agent | episodes | X viol. | U viol. | episodes violating "
+        "| failed solves | diverged | largest hold | solves/step | worst X excess | worst U excess "
+        "| X margin | U margin |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['robot']} | {r['bound']:.4g} ({r['design_bound']:.4g}) | {r['disturbance']} | "
+            f"`{r['agent']}` | {r['episodes']} | "
+            f"{r['x_violations']} | {r['u_violations']} | {r['episodes_violating']} | {r['failed']} | "
+            f"{r['diverged']} | {r['largest_hold']} | {r['solves'] / max(r['steps'], 1):.3f} | "
+            f"{r['worst_x_excess']:.3g} | {r['worst_u_excess']:.3g} | {r['min_x_margin']:.4f} | "
+            f"{r['min_u_margin']:.4f} |"
+        )
+    found = [r for r in rows if r["examples"]]
+    if found:
+        lines += ["", "First violations and failures (seed, step, what) to replay:", ""]
+        for r in found:
+            lines.append(f"- {r['robot']}, {r['disturbance']}, `{r['agent']}`: {r['examples']}")
+    return "\n".join(lines) + "\n"
+
+
+def _write(out: Path, rows: list[dict[str, Any]], meta: dict[str, Any]) -> None:
+    (out / "falsify.json").write_text(json.dumps({"settings": meta, "rows": rows}, indent=1))
+    names = ["robot", "bound", "design_bound", "disturbance", "agent", *COUNTS, *MAXIMA, *MINIMA]
+    with open(out / "falsify.csv", "w", newline="") as handle:
+        writer = csv.DictWriter(handle, names, extrasaction="ignore")
+        writer.writeheader()
+        writer.writerows(rows)
+    (out / "falsify.md").write_text(_markdown(rows, meta))
+
+
+def _positive(name: str, value: int) -> None:
+    if value < 1:
+        raise ValueError(f"--{name} must be an integer >= 1, got {value}")
+
+
+def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
+    """Parse the arguments, run the falsification, write and print the summary; return its rows."""
+    parser = argparse.ArgumentParser(
+        prog="etmpc falsify", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    add = parser.add_argument
+    add("--robots", nargs="+", default=None, help="robot names or URDF paths (default: two_link)")
+    add(
+        "--bound",
+        type=float,
+        default=None,
+        help="disturbance bound (default: the NMPC's robust bound, or 0.01)",
+    )
+    add("--disturbances", nargs="+", default=None, help=f"default: {' '.join(DISTURBANCE_KINDS)}")
+    add("--agents", nargs="+", default=None, help=f"agent specs (default: {' '.join(AGENTS)})")
+    add("--episodes", type=int, default=None, help="episodes per robot, disturbance and agent (default 100)")
+    add("--steps", type=int, default=None, help="steps per episode (default 150)")
+    add("--horizon", type=int, default=None, help="the NMPC's horizon N (default 20)")
+    add(
+        "--tightening",
+        choices=TIGHTENINGS,
+        default="default",
+        help="the NMPC's tightening (default: its own)",
+    )
+    parser.add_argument(
+        "--input-fraction",
+        type=float,
+        nargs="+",
+        default=None,
+        help="feedback_input_fraction of the tube: one value or one per joint",
+    )
+    add(
+        "--design-bound",
+        type=float,
+        default=None,
+        help="the disturbance the NMPC is designed for (default: --bound): test a design beyond its bound",
+    )
+    parser.add_argument("--chunk", type=int, default=None, help="episodes per sweep cell (10)")
+    parser.add_argument("--seed", type=int, default=0, help="first episode seed")
+    parser.add_argument("--out", type=Path, default=Path("results/falsify"), help="output folder (resumable)")
+    parser.add_argument("--backend", choices=EXECUTORS, default="process", help="where the cells run")
+    parser.add_argument("--workers", type=int, default=None, help="worker processes (default: the CPUs)")
+    parser.add_argument(
+        "--quick", action="store_true", help="2 episodes of 20 steps, one per cell (unless given)"
+    )
+    args = parser.parse_args(argv)
+    quick = args.quick
+    robots = args.robots or ["two_link"]
+    kinds = tuple(args.disturbances or DISTURBANCE_KINDS)
+    agents = tuple(args.agents or AGENTS)
+    n_episodes = args.episodes if args.episodes is not None else (2 if quick else 100)
+    steps = args.steps if args.steps is not None else (20 if quick else 150)
+    horizon = args.horizon if args.horizon is not None else 20
+    chunk = args.chunk if args.chunk is not None else (1 if quick else 10)
+    for name, value in (("episodes", n_episodes), ("steps", steps), ("horizon", horizon), ("chunk", chunk)):
+        _positive(name, value)
+    if args.workers is not None:
+        _positive("workers", args.workers)
+    if args.bound is not None and not (math.isfinite(args.bound) and args.bound >= 0):
+        raise ValueError(f"--bound must be finite and >= 0, got {args.bound}")
+    if args.design_bound is not None and not (math.isfinite(args.design_bound) and args.design_bound >= 0):
+        raise ValueError(f"--design-bound must be finite and >= 0, got {args.design_bound}")
+    if args.input_fraction is not None:
+        if args.tightening != "feedback":
+            raise ValueError("--input-fraction is the feedback tube's: pass --tightening feedback too")
+        if not all(0 < f <= 1 for f in args.input_fraction):
+            raise ValueError(f"--input-fraction values must be in (0, 1], got {args.input_fraction}")
+    for kind in kinds:
+        parse_kind(kind)
+    for spec in agents:
+        agent_spec(spec, horizon)
+    from etmpc_gym.robots import load_robot
+
+    for robot in robots:
+        load_robot(robot)  # an unknown robot fails now, naming the choices
+    out = output_dir(args.out)
+    backend_available(args.backend)
+    start = time.perf_counter()
+    rows = falsify(
+        robots,
+        out,
+        kinds=kinds,
+        agents=agents,
+        bound=args.bound,
+        episodes_per=n_episodes,
+        steps=steps,
+        horizon=horizon,
+        tightening=args.tightening,
+        input_fraction=args.input_fraction,
+        design_bound=args.design_bound,
+        chunk=chunk,
+        first_seed=args.seed,
+        backend=args.backend,
+        workers=args.workers,
+    )
+    meta = {
+        "robots": robots,
+        "tightening": args.tightening,
+        "input_fraction": args.input_fraction,
+        "horizon": horizon,
+        "steps": steps,
+        "episodes": n_episodes,
+        "first_seed": args.seed,
+        "bound": args.bound,
+        "design_bound": args.design_bound,
+    }
+    _write(out, rows, meta)
+    print(_markdown(rows, meta))
+    print(f"[{time.perf_counter() - start:.0f} s] wrote {out / 'falsify.md'}, falsify.json, falsify.csv")
+    return rows
+
+
+if __name__ == "__main__":
+    main()
