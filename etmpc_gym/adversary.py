@@ -250,12 +250,14 @@ class Adversarial(StateAwareDisturbance):
         u = np.asarray(u, dtype=float)
         if bound == 0.0 or not (np.all(np.isfinite(x)) and np.all(np.isfinite(u))):
             return zero
-        if self.objective == "constraint":
-            w = self._nearest_constraint(x, u)
-        elif self.objective == "lyapunov":
-            w = self._ascent(x, u, rng, deviation=False)
-        else:
-            w = self._ascent(x, u, rng, deviation=True)
+        # A huge (diverging) state may overflow the lookahead: such a push is dropped below, quietly.
+        with np.errstate(over="ignore", invalid="ignore"):
+            if self.objective == "constraint":
+                w = self._nearest_constraint(x, u)
+            elif self.objective == "lyapunov":
+                w = self._ascent(x, u, rng, deviation=False)
+            else:
+                w = self._ascent(x, u, rng, deviation=True)
         if not np.all(np.isfinite(w)):
             w = zero
         w = _into_ball(w, bound)

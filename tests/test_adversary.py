@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import math
+import warnings
 
 import gymnasium as gym
 import numpy as np
@@ -22,6 +23,7 @@ from etmpc_gym.disturbances import (
     safe_norm,
 )
 from etmpc_gym.envs.manipulator import ManipulatorEnv
+from etmpc_gym.errors import GuaranteeWarning
 
 
 class Recorder(StateAwareDisturbance):
@@ -161,7 +163,9 @@ def test_the_adversary_never_exceeds_its_bound(
     dim = 2 if target == "velocity" else 4
     adversary.reset(rng, dim)
     for _ in range(2):
-        w = adversary.sample(rng, 0.0, np.array(x), np.array(u))
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # a diverging state neither raises nor warns
+            w = adversary.sample(rng, 0.0, np.array(x), np.array(u))
         assert w.shape == (dim,) and np.all(np.isfinite(w))
         assert safe_norm(w) <= bound * (1 + 1e-12)
 
@@ -278,13 +282,15 @@ def test_the_adversary_runs_in_continuous_time_and_in_a_trigger_environment() ->
     _, _, _, _, info = env.step(env.cost.u_goal)
     assert info["disturbance"].shape == (4, 4)
     np.testing.assert_allclose(np.linalg.norm(info["disturbance"], axis=1), 0.1)
-    trigger = gym.make(
-        "etmpc_gym/TwoLinkArmTrigger-v0",
-        disturbance="adversarial",
-        disturbance_bound=0.01,
-        mpc_settings=None,
-        report_timing=False,
-    )
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", GuaranteeWarning)  # the default tightening's bound is void here
+        trigger = gym.make(
+            "etmpc_gym/TwoLinkArmTrigger-v0",
+            disturbance="adversarial",
+            disturbance_bound=0.01,
+            mpc_settings=None,
+            report_timing=False,
+        )
     trigger.reset(seed=0)
     for k in range(3):
         _, _, _, _, info = trigger.step(1 if k == 0 else 0)
