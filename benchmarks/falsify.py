@@ -383,8 +383,8 @@ def _markdown(rows: list[dict[str, Any]], meta: dict[str, Any]) -> str:
             f"`{r['agent']}` | {r['episodes']} | "
             f"{r['x_violations']} | {r['u_violations']} | {r['episodes_violating']} | {r['failed']} | "
             f"{r['diverged']} | {r['largest_hold']} | {r['solves'] / max(r['steps'], 1):.3f} | "
-            f"{r['worst_x_excess']:.3g} | {r['worst_u_excess']:.3g} | {r['min_x_margin']:.4f} | "
-            f"{r['min_u_margin']:.4f} |"
+            f"{r['worst_x_excess']:.3g} | {r['worst_u_excess']:.3g} | {r['min_x_margin']:.3g} | "
+            f"{r['min_u_margin']:.3g} |"
         )
     found = [r for r in rows if r["examples"]]
     if found:
