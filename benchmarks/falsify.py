@@ -19,7 +19,8 @@ the specs of `agents.specs`): periodic NMPC every `K` steps, the certified cost 
 (24a)/(24b) and the prediction-error threshold.
 
 The bound (`--bound`) defaults to the NMPC's robust-feasibility bound where its design has one (the
-feedback tube, `--tightening feedback`), else to 0.01, the suite's standard disturbance. Episodes run in
+feedback tube, `--tightening feedback`, designed for 0.01: its bound depends on the disturbance it is
+designed for), else to 0.01, the suite's standard disturbance. Episodes run in
 chunks (`--chunk` seeds per cell) on the sweep engine (`benchmarks.sweep`): worker processes, one result file
 per cell under `--out/cells`, and a rerun skips the finished cells. The totals go to `falsify.json`,
 `falsify.csv` and `falsify.md` in `--out`.
@@ -249,7 +250,8 @@ def default_bound(robot: str, tightening: str, input_fraction: list[float] | Non
     """The default bound of `robot`: the NMPC's robust-feasibility bound, else `FALLBACK_BOUND`.
 
     Only the feedback tube has a bound worth its name (the Lipschitz tightening's is of order 1e-29):
-    `FALLBACK_BOUND` stands in for it there.
+    `FALLBACK_BOUND` stands in for it there. The tube is designed for `FALLBACK_BOUND` (its sampled rate,
+    and with it its bound, depend on the disturbance it is designed for).
     """
     from etmpc_gym.errors import GuaranteeWarning
     from etmpc_gym.mpc.nmpc import RobustNMPC
