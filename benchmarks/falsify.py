@@ -20,7 +20,9 @@ the specs of `agents.specs`): periodic NMPC every `K` steps, the certified cost 
 
 The bound (`--bound`) defaults to the NMPC's robust-feasibility bound where its design has one (the
 feedback tube, `--tightening feedback`, designed for 0.01: its bound depends on the disturbance it is
-designed for), else to 0.01, the suite's standard disturbance. Episodes run in
+designed for), else to 0.01, the suite's standard disturbance. Every episode starts from the robot's start
+state plus `U(-s, s)` on every coordinate (`--reset-noise`, default 0.05): the adversary is deterministic,
+so without it all its episodes would be one. Episodes run in
 chunks (`--chunk` seeds per cell) on the sweep engine (`benchmarks.sweep`): worker processes, one result file
 per cell under `--out/cells`, and a rerun skips the finished cells. The totals go to `falsify.json`,
 `falsify.csv` and `falsify.md` in `--out`.
@@ -62,6 +64,9 @@ DISTURBANCE_KINDS = ("adversarial", "corners", "uniform", "sinusoidal")
 AGENTS = ("periodic:4", "cost:1", "et:0.5", "threshold:0.05")
 #: The bound when the NMPC's design has no robust-feasibility bound of its own.
 FALLBACK_BOUND = 0.01
+#: The start state's noise of a run by default: without it every episode under a deterministic disturbance
+#: (the adversary's default objective) would be the same episode.
+DEFAULT_RESET_NOISE = 0.05
 #: Tightenings offered (`default`: the settings' own).
 TIGHTENINGS = ("default", "lipschitz", "feedback")
 #: The counts of a cell, summed over cells; `worst_*` and `largest_hold` are maxima.
@@ -149,6 +154,7 @@ def _make_env(cell: dict[str, Any], env_options: dict[str, Any]) -> Any:
             solve_penalty=0.0,
             report_timing=False,
             max_episode_steps=int(cell["steps"]),
+            reset_noise_scale=float(cell.get("reset_noise", 0.0)),
             **env_options,
         )
     if design != bound:  # then the plant meets a disturbance other than the design's
@@ -177,7 +183,8 @@ def episodes(cell: dict[str, Any]) -> dict[str, Any]:
     Args:
         cell: `robot`, `kind` (a disturbance, `parse_kind`), `agent` (a spec), `bound`, `seeds`
             (`[first, stop)`), `steps`, `horizon`, `tightening`, `input_fraction` (or `None`) and
-            optionally `design_bound` (the disturbance the NMPC is designed for; default `bound`).
+            optionally `design_bound` (the disturbance the NMPC is designed for; default `bound`) and
+            `reset_noise` (the start state's noise, `ManipulatorEnv`'s `reset_noise_scale`; default 0).
 
     Returns:
         The `COUNTS` and `MAXIMA` over the chunk, and `examples`: up to a few `[seed, step, what]` of
@@ -281,6 +288,7 @@ def falsify(
     tightening: str = "default",
     input_fraction: list[float] | None = None,
     design_bound: float | None = None,
+    reset_noise: float = 0.0,
     chunk: int = 10,
     first_seed: int = 0,
     backend: str = "process",
@@ -295,6 +303,7 @@ def falsify(
         agents: Agent specs.
         bound: The disturbance bound; `None`: `default_bound` per robot.
         design_bound: The disturbance the NMPC is designed for (`None`: the bound itself).
+        reset_noise: Noise `U(-s, s)` on every coordinate of the start state (0: the robot's start).
         episodes_per: Episodes per (robot, disturbance, agent), seeds `first_seed, first_seed + 1, ...`.
         steps: Steps per episode.
         horizon: The NMPC's horizon `N`.
@@ -328,6 +337,7 @@ def falsify(
                             "tightening": tightening,
                             "input_fraction": input_fraction,
                             "design_bound": design_bound,
+                            "reset_noise": reset_noise,
                         }
                     )
     records = run_sweep(cells, episodes, out, backend=backend, workers=workers, description="falsify")
@@ -369,7 +379,8 @@ def _markdown(rows: list[dict[str, Any]], meta: dict[str, Any]) -> str:
         "",
         f"Tightening `{meta['tightening']}`"
         + (f", feedback input fraction {meta['input_fraction']}" if meta["input_fraction"] else "")
-        + f"; N = {meta['horizon']}, {meta['steps']} steps per episode, {meta['episodes']} episodes per row.",
+        + f"; N = {meta['horizon']}, {meta['steps']} steps per episode, {meta['episodes']} episodes per row, "
+        f"start state noise {meta['reset_noise']:g}.",
         "X and U violations count steps (U before any clipping); the largest hold is the most consecutive "
         "steps without a solve; the margins are the closest approach to the boundary of X and U (in units "
         "of the box's half-width: 0 on the boundary, negative outside).",
@@ -448,6 +459,12 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         default=None,
         help="the disturbance the NMPC is designed for (default: --bound): test a design beyond its bound",
     )
+    add(
+        "--reset-noise",
+        type=float,
+        default=None,
+        help="noise U(-s, s) on every coordinate of the start state (default 0.05; 0: the robot's start)",
+    )
     parser.add_argument("--chunk", type=int, default=None, help="episodes per sweep cell (10)")
     parser.add_argument("--seed", type=int, default=0, help="first episode seed")
     parser.add_argument("--out", type=Path, default=Path("results/falsify"), help="output folder (resumable)")
@@ -473,6 +490,9 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         raise ValueError(f"--bound must be finite and >= 0, got {args.bound}")
     if args.design_bound is not None and not (math.isfinite(args.design_bound) and args.design_bound >= 0):
         raise ValueError(f"--design-bound must be finite and >= 0, got {args.design_bound}")
+    reset_noise = DEFAULT_RESET_NOISE if args.reset_noise is None else args.reset_noise
+    if not (math.isfinite(reset_noise) and reset_noise >= 0):
+        raise ValueError(f"--reset-noise must be finite and >= 0, got {reset_noise}")
     if args.input_fraction is not None:
         if args.tightening != "feedback":
             raise ValueError("--input-fraction is the feedback tube's: pass --tightening feedback too")
@@ -501,6 +521,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         tightening=args.tightening,
         input_fraction=args.input_fraction,
         design_bound=args.design_bound,
+        reset_noise=reset_noise,
         chunk=chunk,
         first_seed=args.seed,
         backend=args.backend,
@@ -516,6 +537,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         "first_seed": args.seed,
         "bound": args.bound,
         "design_bound": args.design_bound,
+        "reset_noise": reset_noise,
     }
     _write(out, rows, meta)
     print(_markdown(rows, meta))

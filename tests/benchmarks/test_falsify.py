@@ -50,6 +50,15 @@ def test_a_design_run_beyond_its_bound_is_caught() -> None:
     assert inside["x_violations"] == 0 and inside["min_x_margin"] > -1e-12
 
 
+def test_start_noise_makes_the_adversarys_episodes_differ() -> None:
+    # The adversary is deterministic: without noise on the start every seed gives the same episode.
+    def margin(first: int, noise: float) -> float:
+        return episodes(_cell(seeds=[first, first + 1], reset_noise=noise))["min_x_margin"]
+
+    assert margin(0, 0.0) == margin(1, 0.0)
+    assert margin(0, 0.05) != margin(1, 0.05)
+
+
 def test_feedback_holds_are_checked_before_clipping() -> None:
     result = episodes(
         _cell(tightening="feedback", input_fraction=[1.0, 0.3], bound=0.03, agent="periodic:4", steps=9)
@@ -98,6 +107,7 @@ def test_quick_run_writes_the_summary_and_resumes(tmp_path, capsys) -> None:
         (["--input-fraction", "0.5"], "pass --tightening feedback too"),
         (["--tightening", "feedback", "--input-fraction", "1.5"], r"must be in \(0, 1\]"),
         (["--episodes", "0"], "--episodes must be an integer >= 1"),
+        (["--reset-noise", "-0.1"], "--reset-noise must be finite and >= 0"),
         (["--robots", "no_such_arm"], "no_such_arm"),
     ],
 )
@@ -114,7 +124,7 @@ def test_help(capsys) -> None:
     assert cli(["falsify", "--help"]) == 0
     text = capsys.readouterr().out
     assert text.startswith("usage: etmpc falsify ")
-    for option in ("--bound", "--design-bound", "--disturbances", "--agents", "--quick", "--out"):
+    for option in ("--bound", "--design-bound", "--reset-noise", "--disturbances", "--agents", "--quick"):
         assert option in text
 
 
