@@ -227,7 +227,8 @@ class Adversarial(StateAwareDisturbance):
         fun()
         nw = w.size
         # Column-major outputs: vec(X) stacks x_1, x_2, ...; J is (nx H) x nw.
-        return fun.outputs["X"].copy(), fun.outputs["J"].reshape(nw, -1).T
+        # Copies: the next call overwrites the buffers.
+        return fun.outputs["X"].copy(), fun.outputs["J"].reshape(nw, -1).T.copy()
 
     def _weight(self) -> np.ndarray:
         x_goal, u_goal = self.context.goal()
