@@ -9,6 +9,7 @@ from typing import Any, ClassVar
 import numpy as np
 from gymnasium import spaces
 
+from etmpc_gym._validation import real_vector
 from etmpc_gym.cost import QuadraticCost
 from etmpc_gym.envs.manipulator import ManipulatorEnv
 from etmpc_gym.robots import Robot
@@ -65,6 +66,7 @@ class ReachEnv(ManipulatorEnv):
     """
 
     goal_conditioned: ClassVar[bool] = True
+    RESET_OPTIONS: ClassVar[tuple[str, ...]] = ("state", "goal")
 
     def __init__(
         self,
@@ -121,12 +123,13 @@ class ReachEnv(ManipulatorEnv):
 
     def _goal_option(self, goal: Any) -> np.ndarray:
         nq, nx = self.robot.nq, self.robot.nx
-        g = np.array(goal, dtype=float).ravel()
-        if g.shape == (nq,):
-            g = np.concatenate([g, np.zeros(nq)])
-        if g.shape != (nx,) or not np.all(np.isfinite(g)):
-            raise ValueError(f"options['goal'] must be a finite configuration ({nq},) or state ({nx},)")
-        return g
+        if np.ndim(goal) != 1 or np.shape(goal)[0] not in (nq, nx):  # a (2, 2) goal is not 4 numbers
+            raise ValueError(
+                f"options['goal'] must be a finite configuration ({nq},) or state ({nx},), got shape "
+                f"{np.shape(goal)}"
+            )
+        g = real_vector(goal, len(goal), "options['goal']")
+        return np.concatenate([g, np.zeros(nq)]) if g.shape == (nq,) else g
 
     # -- gymnasium API ------------------------------------------------------------------------------
     def reset(

@@ -11,6 +11,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from etmpc_gym._validation import choice, real_number, switch
 from etmpc_gym.envs.manipulator import ManipulatorEnv
 from etmpc_gym.errors import GuaranteeWarning, warn
 from etmpc_gym.mpc.nmpc import Plan, RobustNMPC
@@ -161,25 +162,15 @@ class TriggerEnv(PlanFollowing, gym.Env[np.ndarray, np.int64]):
         env = env.unwrapped
         if not isinstance(env, ManipulatorEnv):
             raise TypeError(f"env must be a ManipulatorEnv (or wrap one), got {type(env).__name__}")
-        if not (math.isfinite(solve_penalty) and solve_penalty >= 0):
-            raise ValueError(f"solve_penalty must be finite and >= 0, got {solve_penalty!r}")
-        if rule_constants not in RULE_CONSTANTS:
-            raise ValueError(f"rule_constants must be one of {RULE_CONSTANTS}, got {rule_constants!r}")
-        if hold not in HOLD_MODES:  # before the NMPC is built: bad input fails fast
-            raise ValueError(f"hold must be one of {HOLD_MODES}, got {hold!r}")
-        if not (isinstance(curvature_factor, int | float) and math.isfinite(curvature_factor)):
-            raise ValueError(f"curvature_factor must be a finite number >= 1, got {curvature_factor!r}")
-        if curvature_factor < 1:
-            raise ValueError(f"curvature_factor must be >= 1, got {curvature_factor!r}")
-        switches = {
-            "report_timing": report_timing,
-            "dual_mode": dual_mode,
-            "cost_check": cost_check,
-            "observe_rules": observe_rules,
-        }
-        for name, value in switches.items():
-            if not isinstance(value, bool | np.bool_):  # `bool("no")` would be True
-                raise TypeError(f"{name} must be True or False, got {value!r}")
+        # Before the NMPC is built: bad input fails fast, with the argument's name.
+        solve_penalty = real_number(solve_penalty, "solve_penalty", 0.0)
+        rule_constants = choice(rule_constants, RULE_CONSTANTS, "rule_constants")
+        hold = choice(hold, HOLD_MODES, "hold")
+        curvature_factor = real_number(curvature_factor, "curvature_factor", 1.0)
+        report_timing = switch(report_timing, "report_timing")  # `bool("no")` would be True
+        dual_mode = switch(dual_mode, "dual_mode")
+        cost_check = switch(cost_check, "cost_check")
+        observe_rules = switch(observe_rules, "observe_rules")
         if env.goal_conditioned and not self.follows_goal:
             # A goal-conditioned task moves the goal that the NMPC, the rules and the check must follow.
             raise TypeError(

@@ -299,3 +299,35 @@ def test_a_reset_onto_the_goal_gives_finite_ratios() -> None:
     for action in (1, 0, 1):
         obs, *_ = env.step(action)
         assert np.all(np.isfinite(obs))
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "name"),
+    [
+        ({"solve_penalty": "0.1"}, "solve_penalty"),
+        ({"solve_penalty": math.nan}, "solve_penalty"),
+        ({"solve_penalty": -1.0}, "solve_penalty"),
+        ({"solve_penalty": True}, "solve_penalty"),
+        ({"curvature_factor": 0.5}, "curvature_factor"),
+        ({"curvature_factor": "2"}, "curvature_factor"),
+        ({"hold": 1}, "hold"),
+        ({"rule_constants": None}, "rule_constants"),
+        ({"dual_mode": "yes"}, "dual_mode"),
+        ({"observe_rules": 1}, "observe_rules"),
+    ],
+)
+def test_hostile_trigger_arguments_are_refused_by_name_before_the_nmpc_is_built(kwargs, name) -> None:
+    with pytest.raises((TypeError, ValueError), match=name):
+        TriggerEnv("two_link", **kwargs)
+
+
+@pytest.mark.parametrize("goal", [np.zeros((2, 2)), "0 0", [0.0, 1j], [0.0, math.inf], [0.0, 0.0, 0.0]])
+def test_a_reach_goal_of_another_shape_or_type_is_refused(goal) -> None:
+    from etmpc_gym.envs.reach import ReachEnv
+
+    env = ReachEnv("two_link")
+    with pytest.raises((TypeError, ValueError), match=r"options\['goal'\]"):
+        env.reset(seed=0, options={"goal": goal})
+    with pytest.raises(ValueError, match="bogus"):
+        env.reset(seed=0, options={"bogus": 1})
+    env.reset(seed=0, options={"goal": [0.1, -0.2]})  # a configuration still works
