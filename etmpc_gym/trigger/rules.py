@@ -24,8 +24,9 @@ import numpy as np
 
 __all__ = ["RATIO_CAP", "RULE_INFO_KEYS", "RuleMonitor", "distance", "ratio"]
 
-#: The largest ratio a rule reports (`x/0`, overflow and undefined ratios read it): far above any `sigma`.
-RATIO_CAP = 1e12
+#: The largest ratio a rule reports (`x/0`, overflow and undefined ratios read it): far above any `sigma`,
+#: and above every finite ratio the constants give (the paper's over X x U reach 1e189 on `z1`).
+RATIO_CAP = 1e300
 
 #: The `info` keys of the rules' terms, in the order `RuleMonitor.info` lists them.
 RULE_INFO_KEYS = (
