@@ -23,6 +23,8 @@ __version__ = "0.1.0"
 MAX_EPISODE_STEPS = 200
 
 _TRIGGER = "etmpc_gym.trigger.env:TriggerEnv"
+_VECTOR = "etmpc_gym.vector.torque:"
+_VECTOR_TRIGGER = "etmpc_gym.vector.trigger:TriggerVectorEnv"
 _REACH = "etmpc_gym.envs.reach:ReachEnv"
 _REACH_TRIGGER = "etmpc_gym.trigger.reach:ReachTriggerEnv"
 _ENVS: dict[str, tuple[str, dict]] = {
@@ -45,10 +47,30 @@ _ENVS: dict[str, tuple[str, dict]] = {
 }
 
 
+#: The native vector environments (`gym.make_vec(id, num_envs=B, vectorization_mode="vector_entry_point")`,
+#: `etmpc_gym.vector`): the batch steps as arrays, its plants in one compiled call.
+_VECTOR_ENVS: dict[str, str] = {
+    "etmpc_gym/TwoLinkArm-v0": _VECTOR + "TwoLinkArmVectorEnv",
+    "etmpc_gym/UR5-v0": _VECTOR + "UR5VectorEnv",
+    "etmpc_gym/Panda-v0": _VECTOR + "PandaVectorEnv",
+    "etmpc_gym/Manipulator-v0": _VECTOR + "ManipulatorVectorEnv",
+    "etmpc_gym/TwoLinkArmTrigger-v0": _VECTOR_TRIGGER,
+    "etmpc_gym/UR5Trigger-v0": _VECTOR_TRIGGER,
+    "etmpc_gym/PandaTrigger-v0": _VECTOR_TRIGGER,
+    "etmpc_gym/ManipulatorTrigger-v0": _VECTOR_TRIGGER,
+}
+
+
 def _register_all() -> None:
     for env_id, (entry_point, kwargs) in _ENVS.items():
         if env_id not in registry:
-            register(id=env_id, entry_point=entry_point, max_episode_steps=MAX_EPISODE_STEPS, kwargs=kwargs)
+            register(
+                id=env_id,
+                entry_point=entry_point,
+                vector_entry_point=_VECTOR_ENVS.get(env_id),
+                max_episode_steps=MAX_EPISODE_STEPS,
+                kwargs=kwargs,
+            )
 
 
 _register_all()
