@@ -1,0 +1,14 @@
+"""Native vector environments: a batch of environments stepped as arrays, one compiled plant call per step.
+
+`gym.make_vec(env_id, num_envs=B, vectorization_mode="vector_entry_point")` builds them for the torque
+ids (`etmpc_gym.vector.torque.ManipulatorVectorEnv` and its robot twins) and the trigger ids
+(`etmpc_gym.vector.trigger.TriggerVectorEnv`). Their rooms:
+
+- `plant`: `BatchPlant`, the CasADi twin's RK4 mapped over the batch, compiled and cached;
+- `disturbances`: `BatchDisturbance`, the built-in disturbances drawn for the batch in one operation;
+- `base`: Gymnasium's vector conventions (autoreset modes, one generator, masked `info`);
+- `torque`, `trigger`: the environments.
+
+Importing this package imports nothing heavy; its modules import CasADi (the torque environments
+themselves do not).
+"""

@@ -35,7 +35,9 @@ def autoreset_mode_of(value: Any) -> AutoresetMode:
         return AutoresetMode(value)
     except ValueError:
         allowed = ", ".join(repr(mode.value) for mode in AutoresetMode)
-        raise ValueError(f"autoreset_mode must be an AutoresetMode or one of {allowed}, got {value!r}") from None
+        raise ValueError(
+            f"autoreset_mode must be an AutoresetMode or one of {allowed}, got {value!r}"
+        ) from None
 
 
 def check_num_envs(num_envs: Any) -> int:
@@ -81,8 +83,12 @@ class BatchedVectorEnv(VectorEnv):
     def _step_rows(
         self, actions: Any, active: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, np.ndarray]]:
-        """Step every environment where `active`: observations, rewards, terminations (all `(B, ...)`,
-        meaningful where active) and the step info's arrays `(B, ...)`."""
+        """Step every environment where `active`.
+
+        Returns:
+            Observations, rewards, terminations and the step info's arrays, all `(B, ...)` (meaningful
+            where `active`).
+        """
         raise NotImplementedError
 
     # -- gymnasium API ----------------------------------------------------------------------------------
@@ -163,7 +169,9 @@ class BatchedVectorEnv(VectorEnv):
             final_obs = np.empty(n, dtype=object)
             for i in rows:
                 final_obs[i] = self._observations[i].copy()
-            final_info = {key: (value & done if key.startswith("_") else value) for key, value in infos.items()}
+            final_info = {
+                key: (value & done if key.startswith("_") else value) for key, value in infos.items()
+            }
             obs_reset, row_info = self._reset_rows(rows, None)
             self._observations[rows] = obs_reset
             self._elapsed[rows] = 0

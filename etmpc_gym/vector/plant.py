@@ -117,7 +117,5 @@ def _batched_step(
         return single.map(name, "serial", num_envs, [], [])
     w = ca.MX.sym("w", nx * substeps)  # sub-step by sub-step: w_0, w_1, ...
     path = stage.mapaccum("substeps", substeps)(x, u, ca.reshape(w, nx, substeps))
-    single = ca.Function(
-        "one", [x, u, w], [path[:, -1], ca.vec(path)], ["x", "u", "w"], ["x_next", "path"]
-    )
+    single = ca.Function("one", [x, u, w], [path[:, -1], ca.vec(path)], ["x", "u", "w"], ["x_next", "path"])
     return single.map(name, "serial", num_envs, [], [])

@@ -20,7 +20,6 @@ import copy
 from typing import Any, ClassVar
 
 import numpy as np
-from gymnasium import spaces
 from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space
 
@@ -107,7 +106,7 @@ class TorqueBatch:
         u = np.asarray(actions, dtype=float)
         if u.shape != (self.num_envs, self.nv):
             raise ValueError(
-                f"actions must be torques of shape ({self.num_envs}, {self.nv}), got shape {np.shape(actions)}"
+                f"actions must be torques of shape ({self.num_envs}, {self.nv}), got {np.shape(actions)}"
             )
         finite = np.isfinite(u).all(axis=1)
         if not finite[active].all():

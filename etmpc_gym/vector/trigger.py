@@ -1,0 +1,282 @@
+"""`TriggerVectorEnv`: `num_envs` recompute-or-hold environments sharing one NMPC, plants stepped as arrays.
+
+The native vector twin of `etmpc_gym.trigger.env.TriggerEnv` (whose class docstring is the spec of every
+environment of the batch: the action `0` hold / `1` recompute, the observation, the reward, the forced
+solves, the failure handling, `info`). One step of the batch:
+
+1. every environment decides and, where it recomputes (asked or forced), solves: one loop over the
+   solving environments, each from its own warm start, through the one compiled NMPC the batch shares
+   (its warm start is swapped in and out around each solve, `WarmStarts`), then takes its input;
+2. the `B` plants advance in one compiled call and the disturbances are drawn in one array operation
+   (`etmpc_gym.vector.torque.TorqueBatch`), with the torque environment's saturation, cost and
+   measurements on arrays;
+3. every environment advances its plan's prediction and its triggering rules and builds its
+   observation, with `TriggerEnv`'s own code.
+
+Each environment of the batch is a *lane*: a `TriggerEnv` that shares the built parts of the first one
+(the NMPC and its compiled functions, the plan analysis, the hold law, the cost check, the torque
+environment's plant, which the lanes read and never step) and keeps its own episode (the plan, its
+prediction and age, the rules, the warm start). Building the batch therefore costs one `TriggerEnv`
+plus a few kilobytes per environment, whatever `B`.
+
+With `num_envs = 1` and the same seed and actions, a trajectory equals the single environment's to
+round-off (the plant's twin, `etmpc_gym.vector.plant`; the solves then see states that differ by about
+1e-15 and return plans equal to the solver's round-off). Wall-clock `solve_time` and `check_time` are
+measured per environment as in the single environment.
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from typing import Any, ClassVar
+
+import numpy as np
+from gymnasium.vector import AutoresetMode
+from gymnasium.vector.utils import batch_space
+
+from etmpc_gym.trigger.env import TriggerEnv
+from etmpc_gym.trigger.interface import decode_action
+from etmpc_gym.trigger.rules import RULE_INFO_KEYS
+from etmpc_gym.vector.base import BatchedVectorEnv, check_num_envs
+from etmpc_gym.vector.torque import TorqueBatch
+
+__all__ = ["TriggerVectorEnv", "WarmStarts"]
+
+
+class WarmStarts:
+    """One warm start per environment for an NMPC that solves for several (its solver keeps one).
+
+    `load(i)` before environment `i` solves, `store(i)` after; `forget(i)` at its reset (the single
+    environment's `mpc.reset()`).
+
+    This reads and writes the warm start of `RobustNMPC`'s OCP solver (`_ocp._has_warm` and the arrays of
+    `_ocp._warm`), which it does not expose: a public `RobustNMPC.warm_start()` /
+    `load_warm_start(state)` pair would replace the two private names.
+    """
+
+    def __init__(self, mpc: Any, num_envs: int) -> None:
+        self._ocp = ocp = mpc._ocp
+        self._has = [False] * num_envs
+        self._arrays = [{k: np.zeros_like(v) for k, v in ocp._warm.items()} for _ in range(num_envs)]
+
+    def load(self, i: int) -> None:
+        """Put environment `i`'s warm start into the solver."""
+        ocp = self._ocp
+        ocp._has_warm = self._has[i]
+        if self._has[i]:
+            for key, value in self._arrays[i].items():
+                np.copyto(ocp._warm[key], value)
+
+    def store(self, i: int) -> None:
+        """Keep the solver's warm start as environment `i`'s."""
+        ocp = self._ocp
+        self._has[i] = bool(ocp._has_warm)
+        if ocp._has_warm:
+            for key, value in ocp._warm.items():
+                np.copyto(self._arrays[i][key], value)
+
+    def forget(self, i: int) -> None:
+        """The next solve of environment `i` is cold."""
+        self._has[i] = False
+
+
+def _lane(prototype: TriggerEnv) -> TriggerEnv:
+    """A `TriggerEnv` that shares `prototype`'s built parts and has an episode of its own.
+
+    The shared parts are read-only during a step or laid out again when another plan comes (the hold
+    law's candidate inputs are keyed by the plan's identity); the rules' monitor is the lane's own.
+    """
+    lane = object.__new__(type(prototype))  # TriggerEnv refuses to be copied (it holds solvers)
+    lane.__dict__.update(prototype.__dict__)
+    lane.rules = copy.copy(prototype.rules)  # its per-episode sums are reassigned by `restart`
+    lane._reset_episode_state(prototype.torque_env.state)
+    return lane
+
+
+class TriggerVectorEnv(BatchedVectorEnv):
+    """`num_envs` recompute-or-hold environments of one arm (see the module docstring).
+
+    Args:
+        num_envs: The batch size `B` (>= 1).
+        robot: As `TriggerEnv` (the registered ids pass it).
+        max_episode_steps: The time limit (`None`: none; `gym.make_vec` passes the registration's 200).
+        autoreset_mode: `"NextStep"` (default), `"SameStep"` or `"Disabled"` (or the `AutoresetMode`).
+        compile: Compile the batched plant (default); `False`: CasADi's virtual machine. The NMPC's own
+            compilation is `mpc_settings`' `compile`, as in the single environment.
+        **trigger_kwargs: Every other argument of `TriggerEnv` (`mpc_settings`, `solve_penalty`, `hold`,
+            `dual_mode`, `cost_check`, `observe_rules`, `report_timing`, ...) and of the torque environment
+            (`dt`, `time_model`, `disturbance`, ...), the same for every environment. `env=` and a
+            `render_mode` are refused.
+
+    Attributes:
+        lanes: The environments' `TriggerEnv`s (their plans, rules and observations; never stepped).
+        batch: The physics (`TorqueBatch`).
+        mpc: The shared NMPC.
+
+    Raises:
+        ValueError: A bad argument (as `TriggerEnv`'s, or `num_envs`, `autoreset_mode`, ...).
+    """
+
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
+
+    def __init__(
+        self,
+        num_envs: int = 1,
+        robot: Any = None,
+        *,
+        max_episode_steps: int | None = None,
+        autoreset_mode: Any = AutoresetMode.NEXT_STEP,
+        compile: bool = True,
+        **trigger_kwargs: Any,
+    ) -> None:
+        if "env" in trigger_kwargs:
+            raise ValueError(
+                "TriggerVectorEnv builds its environments: pass robot= and their arguments, not env="
+            )
+        if trigger_kwargs.get("render_mode") is not None:
+            raise ValueError("the vector environment does not render: render_mode must be None")
+        if robot is None:
+            raise ValueError("pass robot= (a name or URDF path)")
+        self.num_envs = n = check_num_envs(num_envs)
+        prototype = TriggerEnv(robot, **trigger_kwargs)
+        self.prototype = prototype
+        self.mpc = prototype.mpc
+        self.lanes = [prototype] + [_lane(prototype) for _ in range(n - 1)]
+        self.batch = TorqueBatch(prototype.torque_env, n, compile=compile)
+        self.warm = WarmStarts(prototype.mpc, n)
+        self.robot, self.dt = prototype.torque_env.robot, prototype.torque_env.dt
+        self.solve_penalty = prototype.solve_penalty
+        self.render_mode = None
+        self.single_observation_space = prototype.observation_space
+        self.single_action_space = prototype.action_space
+        self.observation_space = batch_space(self.single_observation_space, n)
+        self.action_space = batch_space(self.single_action_space, n)
+        self.obs_slices = prototype.obs_slices
+        self._nx = self.robot.nx
+        self._observations = np.zeros((n, self.single_observation_space.shape[0]))
+        self._init_episodes(max_episode_steps, autoreset_mode)
+
+    @property
+    def disturbance_bound(self) -> float:
+        """The bound on `||w||` of every environment."""
+        return self.batch.disturbance_bound
+
+    def _reset_rows(self, rows: np.ndarray, states: np.ndarray | None) -> tuple[np.ndarray, dict[str, Any]]:
+        distance = self.batch.reset_rows(self.np_random, rows, states)
+        obs = np.empty((len(rows), self._observations.shape[1]))
+        for j, i in enumerate(rows.tolist()):
+            lane = self.lanes[i]
+            self.warm.forget(i)
+            lane._reset_episode_state(self.batch.state[i].copy())
+            lane._update_check()
+            obs[j] = lane._observation()
+        zeros = np.zeros(len(rows))
+        info = {"distance": distance, "n_solves": zeros.astype(np.int64), "plan_age": zeros.astype(np.int64)}
+        info["prediction_error"] = zeros
+        return obs, info
+
+    def _step_rows(
+        self, actions: Any, active: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+        n, batch, lanes, warm = self.num_envs, self.batch, self.lanes, self.warm
+        actions = np.asarray(actions)
+        if actions.shape != (n,):
+            raise ValueError(f"actions must have shape ({n},) (0 hold, 1 recompute), got {actions.shape}")
+        nu = self.robot.nu
+        U = np.zeros((n, nu))
+        solved, forced, failed, recovered = [False] * n, [False] * n, [False] * n, [False] * n
+        solve_time, check_time = [0.0] * n, [0.0] * n
+        status, source = ["held"] * n, [""] * n
+        rows = np.flatnonzero(active).tolist()
+        values = actions.tolist()
+        states: list[Any] = [None] * n
+        inputs: list[Any] = [None] * n
+        # 1. decide, solve where asked or forced, take the input (TriggerEnv.step before the plant)
+        for i in rows:
+            lane = lanes[i]
+            recompute = decode_action(values[i])
+            x = states[i] = lane._x
+            forced[i] = must = lane._must_solve()
+            fail = recover = solve = False
+            if recompute or must:
+                solve = solved[i] = True
+                warm.load(i)
+                fail, recover, solve_time[i], status[i], check_time[i] = lane._solve(x)
+                warm.store(i)
+                failed[i], recovered[i] = fail, recover
+            u, source[i] = lane._input(x, solve and (recover or not fail))
+            if recover:
+                source[i] = "recovery"
+            lane._last_failed = fail
+            inputs[i] = u
+        for i in rows:
+            U[i] = inputs[i]
+        # 2. the plants, as arrays
+        u_sat, clipped = batch.saturate(U, active)
+        state_cost, control_cost = batch.cost_terms(batch.state, u_sat)
+        result = batch.advance(self.np_random, u_sat, active)
+        x_next = result["x_next"]
+        distance, violation, diverged = batch.measure(x_next)
+        path = result.get("path")
+        # 3. the prediction, the rules and the observation of every lane (TriggerEnv.step after the plant)
+        obs = self._observations.copy()
+        stage = (state_cost + control_cost).tolist()
+        n_solves, ages, errors = [0] * n, [0] * n, [0.0] * n
+        terms = [(0.0,) * len(RULE_INFO_KEYS)] * n
+        rows_next = x_next.tolist()
+        for i in rows:
+            lane = lanes[i]
+            lane._cost_since_solve += stage[i]
+            lane._advance(
+                states[i], inputs[i], np.array(rows_next[i]), source[i], None if path is None else path[i]
+            )
+            if lane.candidate is not None:
+                start = time.perf_counter()
+                lane._update_check()
+                check_time[i] += time.perf_counter() - start
+            obs[i] = lane._observation()
+            n_solves[i], ages[i], errors[i] = lane.n_solves, lane._age, lane._e
+            terms[i] = lane.rules.terms
+        solved_array = np.array(solved)
+        terms_array = np.array(terms, dtype=float)
+        dt = self.dt
+        cost_reward = -(state_cost + control_cost) * dt
+        reward_solve = -self.solve_penalty * solved_array
+        timing = self.prototype.report_timing
+        info: dict[str, Any] = {
+            "distance": distance,
+            "constraint_violation": violation,
+            "diverged": diverged,
+            "time": batch.time.copy(),
+            "disturbance": result["disturbance"],
+            "action_clipped": clipped,
+            "reward_state": -state_cost * dt,
+            "reward_control": -control_cost * dt,
+        }
+        if path is not None:
+            info["substep_states"] = path
+        info.update(
+            {
+                "solved": solved_array,
+                "forced": np.array(forced),
+                "solve_failed": np.array(failed),
+                "recovered": np.array(recovered),
+                "solve_time": np.array(solve_time) if timing else np.zeros(n),
+                "check_time": np.array(check_time) if timing else np.zeros(n),
+                "solver_status": np.array(status, dtype=object),
+                "n_solves": np.array(n_solves, dtype=np.int64),
+                "plan_age": np.array(ages, dtype=np.int64),
+                "prediction_error": np.array(errors),
+                "reward_cost": cost_reward,
+                "reward_solve": reward_solve,
+                "applied_input": U,
+                "hold_source": np.array(source, dtype=object),
+                "rule_constants": np.full(n, self.prototype.rule_constants, dtype=object),
+                "hold_mode": np.full(n, self.prototype.hold_mode, dtype=object),
+                "dual_mode_invariant": np.full(n, self.prototype.dual_mode_invariant),
+            }
+        )
+        for k, key in enumerate(RULE_INFO_KEYS):
+            info[key] = terms_array[:, k].copy()
+        return obs, cost_reward + reward_solve, diverged, info
