@@ -153,7 +153,10 @@ class BatchedVectorEnv(VectorEnv):
             active = ~resetting
         else:
             active = np.ones(n, dtype=bool)
-        obs, rewards, terminated, step_info = self._step_rows(actions, active)
+        # One silenced floating-point state for the whole step (a diverged state overflows to inf, which the
+        # measurements handle; the single environment never warns either).
+        with np.errstate(all="ignore"):
+            obs, rewards, terminated, step_info = self._step_rows(actions, active)
         rewards = np.where(active, rewards, 0.0)
         terminated = terminated & active
         self._elapsed[active] += 1

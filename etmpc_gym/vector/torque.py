@@ -118,17 +118,20 @@ class TorqueBatch:
         return u, outside & active
 
     def cost_terms(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The state and input terms of `L(x, u)` per row."""
+        """The state and input terms of `L(x, u)` per row.
+
+        The per-step methods expect numpy's floating-point warnings silenced by the caller
+        (`BatchedVectorEnv.step` does): a diverged state overflows to `inf`, which they handle.
+        """
         dx, du = x - self.x_goal, u - self.u_goal
-        with np.errstate(over="ignore", invalid="ignore"):
-            if self._q_diag is not None:
-                state = (self._q_diag * dx * dx).sum(axis=1)
-            else:
-                state = np.einsum("bi,ij,bj->b", dx, self.cost.Q, dx)
-            if self._r_diag is not None:
-                control = (self._r_diag * du * du).sum(axis=1)
-            else:
-                control = np.einsum("bi,ij,bj->b", du, self.cost.R, du)
+        if self._q_diag is not None:
+            state = np.einsum("bi,i,bi->b", dx, self._q_diag, dx)
+        else:
+            state = np.einsum("bi,ij,bj->b", dx, self.cost.Q, dx)
+        if self._r_diag is not None:
+            control = np.einsum("bi,i,bi->b", du, self._r_diag, du)
+        else:
+            control = np.einsum("bi,ij,bj->b", du, self.cost.R, du)
         return state, control
 
     def advance(self, rng: np.random.Generator, u: np.ndarray, active: np.ndarray) -> dict[str, Any]:
@@ -179,21 +182,23 @@ class TorqueBatch:
     def distance(self, x: np.ndarray) -> np.ndarray:
         """`||x - x_goal||` per row."""
         d = x - self.x_goal
-        with np.errstate(over="ignore", invalid="ignore"):
-            return np.sqrt((d * d).sum(axis=1))
+        return np.sqrt(np.einsum("bi,bi->b", d, d))
 
     def measure(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Distance to the goal, distance to X (0 inside) and whether each row left the safety envelope."""
         distance = self.distance(x)
-        with np.errstate(over="ignore", invalid="ignore"):
-            inside = ((x >= self.x_min) & (x <= self.x_max)).all(axis=1)  # NaN fails: never inside
-            below, above = np.maximum(self.x_min - x, 0.0), np.maximum(x - self.x_max, 0.0)
-            excess = np.where(x < self.x_min, below, np.where(x > self.x_max, above, 0.0))
-            violation = np.sqrt((excess * excess).sum(axis=1))
-            in_envelope = ((x >= self.envelope_min) & (x <= self.envelope_max)).all(axis=1)
-        finite = np.isfinite(distance)
-        violation = np.where(inside, 0.0, np.where(finite, violation, np.inf))
-        diverged = ~inside & (~finite | ~in_envelope)
+        inside = ((x >= self.x_min) & (x <= self.x_max)).all(axis=1)  # NaN fails: never inside
+        violation = np.zeros(len(x))
+        diverged = np.zeros(len(x), dtype=bool)
+        if inside.all():  # the usual step: nothing more to measure
+            return distance, violation, diverged
+        out = ~inside
+        xo = x[out]
+        excess = np.maximum(self.x_min - xo, 0.0) + np.maximum(xo - self.x_max, 0.0)  # NaN: NaN
+        finite = np.isfinite(distance[out])
+        violation[out] = np.where(finite, np.sqrt(np.einsum("bi,bi->b", excess, excess)), np.inf)
+        in_envelope = ((xo >= self.envelope_min) & (xo <= self.envelope_max)).all(axis=1)
+        diverged[out] = ~finite | ~in_envelope
         return distance, violation, diverged
 
 

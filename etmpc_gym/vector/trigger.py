@@ -39,6 +39,7 @@ from etmpc_gym.trigger.env import TriggerEnv
 from etmpc_gym.trigger.interface import decode_action
 from etmpc_gym.trigger.rules import RULE_INFO_KEYS
 from etmpc_gym.vector.base import BatchedVectorEnv, check_num_envs
+from etmpc_gym.vector.hold_arrays import HoldArrays, applies_to
 from etmpc_gym.vector.torque import TorqueBatch
 
 __all__ = ["TriggerVectorEnv", "WarmStarts"]
@@ -104,6 +105,9 @@ class TriggerVectorEnv(BatchedVectorEnv):
         autoreset_mode: `"NextStep"` (default), `"SameStep"` or `"Disabled"` (or the `AutoresetMode`).
         compile: Compile the batched plant (default); `False`: CasADi's virtual machine. The NMPC's own
             compilation is `mpc_settings`' `compile`, as in the single environment.
+        fast_holds: Take the plain hold steps of the batch as array operations (`HoldArrays`) where the
+            configuration allows (default); `False`: every step through the lanes' own code (the
+            reference the arrays are tested against).
         **trigger_kwargs: Every other argument of `TriggerEnv` (`mpc_settings`, `solve_penalty`, `hold`,
             `dual_mode`, `cost_check`, `observe_rules`, `report_timing`, ...) and of the torque environment
             (`dt`, `time_model`, `disturbance`, ...), the same for every environment. `env=` and a
@@ -128,6 +132,7 @@ class TriggerVectorEnv(BatchedVectorEnv):
         max_episode_steps: int | None = None,
         autoreset_mode: Any = AutoresetMode.NEXT_STEP,
         compile: bool = True,
+        fast_holds: bool = True,
         **trigger_kwargs: Any,
     ) -> None:
         if "env" in trigger_kwargs:
@@ -145,6 +150,8 @@ class TriggerVectorEnv(BatchedVectorEnv):
         self.lanes = [prototype] + [_lane(prototype) for _ in range(n - 1)]
         self.batch = TorqueBatch(prototype.torque_env, n, compile=compile)
         self.warm = WarmStarts(prototype.mpc, n)
+        #: The hold steps as arrays where the configuration allows (`hold_arrays`), else `None`.
+        self.hold_arrays = HoldArrays(prototype, n) if fast_holds and applies_to(prototype) else None
         self.robot, self.dt = prototype.torque_env.robot, prototype.torque_env.dt
         self.solve_penalty = prototype.solve_penalty
         self.render_mode = None
@@ -156,50 +163,80 @@ class TriggerVectorEnv(BatchedVectorEnv):
         self._nx = self.robot.nx
         self._observations = np.zeros((n, self.single_observation_space.shape[0]))
         self._init_episodes(max_episode_steps, autoreset_mode)
+        self._constant_info = {
+            "rule_constants": np.full(n, prototype.rule_constants, dtype=object),
+            "hold_mode": np.full(n, prototype.hold_mode, dtype=object),
+            "dual_mode_invariant": np.full(n, prototype.dual_mode_invariant),
+            "held": np.full(n, "held", dtype=object),
+            "plan": np.full(n, "plan", dtype=object),
+        }
 
     @property
     def disturbance_bound(self) -> float:
         """The bound on `||w||` of every environment."""
         return self.batch.disturbance_bound
 
+    def sync(self) -> None:
+        """Write the holding environments' state into their lanes (`lanes[i]` is then up to date)."""
+        if self.hold_arrays is not None:
+            for i, lane in enumerate(self.lanes):
+                self.hold_arrays.push(i, lane, self.batch.state[i])
+
     def _reset_rows(self, rows: np.ndarray, states: np.ndarray | None) -> tuple[np.ndarray, dict[str, Any]]:
         distance = self.batch.reset_rows(self.np_random, rows, states)
         obs = np.empty((len(rows), self._observations.shape[1]))
+        arrays = self.hold_arrays
         for j, i in enumerate(rows.tolist()):
             lane = self.lanes[i]
             self.warm.forget(i)
             lane._reset_episode_state(self.batch.state[i].copy())
             lane._update_check()
             obs[j] = lane._observation()
+            if arrays is not None:
+                arrays.pull(i, lane)
         zeros = np.zeros(len(rows))
         info = {"distance": distance, "n_solves": zeros.astype(np.int64), "plan_age": zeros.astype(np.int64)}
         info["prediction_error"] = zeros
         return obs, info
 
+    def _recompute(self, actions: Any) -> np.ndarray:
+        """The decoded actions: whether each environment asks for a solve (`decode_action`'s rules)."""
+        n = self.num_envs
+        a = np.asarray(actions)
+        if a.shape != (n,):
+            raise ValueError(f"actions must have shape ({n},) (0 hold, 1 recompute), got {a.shape}")
+        numeric = a.dtype.kind in "biu" or (a.dtype.kind == "f" and np.isfinite(a).all())
+        if numeric and ((a == 0) | (a == 1)).all():
+            return a == 1
+        return np.array([decode_action(value) for value in a.tolist()])  # raises, naming the bad one
+
     def _step_rows(
         self, actions: Any, active: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, np.ndarray]]:
-        n, batch, lanes, warm = self.num_envs, self.batch, self.lanes, self.warm
-        actions = np.asarray(actions)
-        if actions.shape != (n,):
-            raise ValueError(f"actions must have shape ({n},) (0 hold, 1 recompute), got {actions.shape}")
-        nu = self.robot.nu
-        U = np.zeros((n, nu))
+        n, batch, lanes, warm, arrays = self.num_envs, self.batch, self.lanes, self.warm, self.hold_arrays
+        recompute = self._recompute(actions)
+        U = np.zeros((n, self.robot.nu))
         solved, forced, failed, recovered = [False] * n, [False] * n, [False] * n, [False] * n
         solve_time, check_time = [0.0] * n, [0.0] * n
-        status, source = ["held"] * n, [""] * n
-        rows = np.flatnonzero(active).tolist()
-        values = actions.tolist()
+        status, source = ["held"] * n, ["plan"] * n
+        if arrays is not None:
+            hold = arrays.holding(recompute, active)
+            general = np.flatnonzero(active & ~hold).tolist()
+            hold_rows = np.flatnonzero(hold)
+        else:
+            general, hold_rows = np.flatnonzero(active).tolist(), np.zeros(0, dtype=np.int64)
+        wants = recompute.tolist()
         states: list[Any] = [None] * n
         inputs: list[Any] = [None] * n
         # 1. decide, solve where asked or forced, take the input (TriggerEnv.step before the plant)
-        for i in rows:
+        for i in general:
             lane = lanes[i]
-            recompute = decode_action(values[i])
+            if arrays is not None:
+                arrays.push(i, lane, batch.state[i])
             x = states[i] = lane._x
             forced[i] = must = lane._must_solve()
             fail = recover = solve = False
-            if recompute or must:
+            if wants[i] or must:
                 solve = solved[i] = True
                 warm.load(i)
                 fail, recover, solve_time[i], status[i], check_time[i] = lane._solve(x)
@@ -210,8 +247,10 @@ class TriggerVectorEnv(BatchedVectorEnv):
                 source[i] = "recovery"
             lane._last_failed = fail
             inputs[i] = u
-        for i in rows:
+        for i in general:
             U[i] = inputs[i]
+        if len(hold_rows):
+            U[hold_rows] = arrays.inputs(hold_rows)
         # 2. the plants, as arrays
         u_sat, clipped = batch.saturate(U, active)
         state_cost, control_cost = batch.cost_terms(batch.state, u_sat)
@@ -221,11 +260,12 @@ class TriggerVectorEnv(BatchedVectorEnv):
         path = result.get("path")
         # 3. the prediction, the rules and the observation of every lane (TriggerEnv.step after the plant)
         obs = self._observations.copy()
-        stage = (state_cost + control_cost).tolist()
+        stage_array = state_cost + control_cost
+        stage = stage_array.tolist()
         n_solves, ages, errors = [0] * n, [0] * n, [0.0] * n
         terms = [(0.0,) * len(RULE_INFO_KEYS)] * n
         rows_next = x_next.tolist()
-        for i in rows:
+        for i in general:
             lane = lanes[i]
             lane._cost_since_solve += stage[i]
             lane._advance(
@@ -238,10 +278,29 @@ class TriggerVectorEnv(BatchedVectorEnv):
             obs[i] = lane._observation()
             n_solves[i], ages[i], errors[i] = lane.n_solves, lane._age, lane._e
             terms[i] = lane.rules.terms
-        solved_array = np.array(solved)
+            if arrays is not None:
+                arrays.pull(i, lane)
+        n_solves_array = np.array(n_solves, dtype=np.int64)
+        ages_array, errors_array = np.array(ages, dtype=np.int64), np.array(errors)
         terms_array = np.array(terms, dtype=float)
+        if len(hold_rows):
+            obs[hold_rows] = arrays.advance(hold_rows, x_next[hold_rows], stage_array[hold_rows])
+            n_solves_array[hold_rows] = arrays.n_solves[hold_rows]
+            ages_array[hold_rows] = arrays.age[hold_rows]
+            errors_array[hold_rows] = arrays.e[hold_rows]
+            terms_array[hold_rows] = arrays.terms[hold_rows]
+        if general:
+            solved_array, forced_array = np.array(solved), np.array(forced)
+            failed_array, recovered_array = np.array(failed), np.array(recovered)
+            solve_times, check_times = np.array(solve_time), np.array(check_time)
+            status_array, source_array = np.array(status, dtype=object), np.array(source, dtype=object)
+        else:  # every environment held: nothing solved, nothing failed, every input the plan's
+            constant = self._constant_info
+            solved_array = forced_array = failed_array = recovered_array = np.zeros(n, dtype=bool)
+            solve_times = check_times = np.zeros(n)
+            status_array, source_array = constant["held"].copy(), constant["plan"].copy()
         dt = self.dt
-        cost_reward = -(state_cost + control_cost) * dt
+        cost_reward = -stage_array * dt
         reward_solve = -self.solve_penalty * solved_array
         timing = self.prototype.report_timing
         info: dict[str, Any] = {
@@ -258,23 +317,23 @@ class TriggerVectorEnv(BatchedVectorEnv):
             info["substep_states"] = path
         info.update(
             {
-                "solved": solved_array,
-                "forced": np.array(forced),
-                "solve_failed": np.array(failed),
-                "recovered": np.array(recovered),
-                "solve_time": np.array(solve_time) if timing else np.zeros(n),
-                "check_time": np.array(check_time) if timing else np.zeros(n),
-                "solver_status": np.array(status, dtype=object),
-                "n_solves": np.array(n_solves, dtype=np.int64),
-                "plan_age": np.array(ages, dtype=np.int64),
-                "prediction_error": np.array(errors),
+                "solved": solved_array.copy(),
+                "forced": forced_array,
+                "solve_failed": failed_array.copy(),
+                "recovered": recovered_array.copy(),
+                "solve_time": solve_times if timing else np.zeros(n),
+                "check_time": check_times.copy() if timing else np.zeros(n),
+                "solver_status": status_array,
+                "n_solves": n_solves_array,
+                "plan_age": ages_array,
+                "prediction_error": errors_array,
                 "reward_cost": cost_reward,
                 "reward_solve": reward_solve,
                 "applied_input": U,
-                "hold_source": np.array(source, dtype=object),
-                "rule_constants": np.full(n, self.prototype.rule_constants, dtype=object),
-                "hold_mode": np.full(n, self.prototype.hold_mode, dtype=object),
-                "dual_mode_invariant": np.full(n, self.prototype.dual_mode_invariant),
+                "hold_source": source_array,
+                "rule_constants": self._constant_info["rule_constants"].copy(),
+                "hold_mode": self._constant_info["hold_mode"].copy(),
+                "dual_mode_invariant": self._constant_info["dual_mode_invariant"].copy(),
             }
         )
         for k, key in enumerate(RULE_INFO_KEYS):

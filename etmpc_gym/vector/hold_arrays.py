@@ -1,0 +1,245 @@
+"""`HoldArrays`: the hold steps of a batch of trigger environments as array operations.
+
+A hold step of `TriggerEnv` (no solve, the open-loop plan followed) does per environment: take the plan's
+input `u*_m`, advance the age, measure the prediction error `e = ||x - xhat_m||`, decide `x in Phi`,
+update the rules (24a)/(24b) and the sampled (19) (`RuleMonitor.after_step` with the plan's bounds) and
+build the observation. In Python that is some twenty microseconds per environment; here the environments
+that hold in a step take it together on `(B, ...)` arrays, with the same formulas in the same order, so
+that the results agree with the lanes' own code to round-off (tested against it).
+
+The arrays are the truth of the holding environments between two steps that take the general path (a
+solve, a forced solve, a failure, a reset): `push(i)` writes environment `i`'s state into its lane
+(`TriggerEnv`) before such a step, `pull(i)` reads it back after.
+
+It applies where a hold is that simple (`applies_to`): discrete time, the open-loop hold without the feedback
+tube, no dual mode, no cost check, the rules observed with the plan's own bounds (`rule_constants="plan"`,
+the default) and a fixed goal. Elsewhere every step takes the lanes' own code.
+
+It reads the per-episode sums of the lanes' `RuleMonitor` (`_sum`, `_first_term`, `_lhs_prev`, `_lq`,
+`_t_since_solve`) and the printed (19)'s cached terms (`_printed`): a `RuleMonitor.state()` /
+`load_state()` pair would replace those names.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from etmpc_gym.trigger.following import phi_screen
+from etmpc_gym.trigger.plan_bounds import PlanBounds
+from etmpc_gym.trigger.rules import RATIO_CAP
+
+__all__ = ["HoldArrays"]
+
+
+def applies_to(env: Any) -> bool:
+    """Whether the hold steps of trigger environment `env`'s configuration can be taken as arrays."""
+    return (
+        not env.continuous
+        and env.hold_mode == "open_loop"
+        and env.mpc.ancillary is None
+        and not env.dual_mode
+        and env.candidate is None
+        and env.observe_rules
+        and env.rule_constants == "plan"
+        and not env.mpc.settings.parametric
+        and not env.follows_goal
+    )
+
+
+def _ratio(numerator: np.ndarray, denominator: np.ndarray) -> np.ndarray:
+    """`etmpc_gym.trigger.rules.ratio` on arrays: saturated at `+-RATIO_CAP`, `0/0 = 0`, NaN `RATIO_CAP`."""
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        positive = denominator > 0
+        value = np.where(
+            positive, numerator / np.where(positive, denominator, 1.0), np.copysign(np.inf, numerator)
+        )
+        value = np.where(~positive & (numerator == 0), 0.0, value)
+        return np.where(np.isnan(value), RATIO_CAP, np.clip(value, -RATIO_CAP, RATIO_CAP))
+
+
+class HoldArrays:
+    """The state of a batch's plans and rules as arrays (see the module docstring).
+
+    Args:
+        prototype: The batch's first `TriggerEnv` (its NMPC, horizon, rules' constants).
+        num_envs: The batch size.
+    """
+
+    def __init__(self, prototype: Any, num_envs: int) -> None:
+        env, n = prototype, num_envs
+        self.horizon = N = env.horizon
+        nx, nu = env.nx, env.torque_env.robot.nu
+        self.nx = nx
+        self.plan_u = np.zeros((n, N, nu))
+        self.xhat = np.zeros((n, N + 1, nx))
+        self.sensitivity = np.zeros((n, N + 1))
+        self.curvature = np.zeros((n, N + 1))
+        self.half_kappa = np.zeros(n)
+        self.has_plan = np.zeros(n, dtype=bool)
+        self.last_failed = np.zeros(n, dtype=bool)
+        self.age = np.zeros(n, dtype=np.int64)
+        self.e = np.zeros(n)
+        self.in_phi = np.zeros(n, dtype=bool)
+        self.cost_since_solve = np.zeros(n)
+        self.n_solves = np.zeros(n, dtype=np.int64)
+        # the rules' per-episode sums and ratios
+        self.sum = np.zeros(n)
+        self.first_term = np.zeros(n)
+        self.lhs_prev = np.zeros(n)
+        self.lq = np.zeros(n)
+        self.t_since = np.zeros(n)
+        self.ratios = np.zeros((n, 4))  # ratio_a, ratio_b, ratio_19, ratio_19_printed
+        self.terms = np.zeros((n, 6))
+        #: Whether environment `i`'s arrays moved on since its lane was written (`push`).
+        self.dirty = np.zeros(n, dtype=bool)
+        rules, c = env.rules, env.rules.constants
+        self.omega, self.alpha_cost, self.lambda_min_Q = (
+            float(c.omega),
+            float(c.alpha_cost),
+            float(c.lambda_min_Q),
+        )
+        self.dt, self.prediction_time = float(env.torque_env.dt), float(rules.prediction_time)
+        self.goal = np.asarray(rules.x_goal, dtype=float)
+        # The printed (19)'s factor of e and its disturbance terms at every plan age m = 0..N (cached as the
+        # monitor caches them, by the time left).
+        self.printed_slope, self.printed_terms = np.zeros(N + 1), np.zeros(N + 1)
+        for m in range(N + 1):
+            remaining = max(self.prediction_time - m * self.dt, 0.0)
+            self.printed_slope[m], self.printed_terms[m] = rules._printed_terms.get(
+                remaining
+            ) or rules._printed(remaining)
+        terminal = env.mpc.terminal
+        _, self.phi_outside, self.phi_inside = phi_screen(terminal)
+        self.phi_goal = np.asarray(terminal.x_goal, dtype=float)
+        self.P, self.alpha = np.asarray(terminal.P, dtype=float), float(terminal.alpha)
+
+    # -- the lanes <-> the arrays ---------------------------------------------------------------------
+    def pull(self, i: int, lane: Any) -> None:
+        """Read environment `i`'s state from its lane (after a step of the general path or a reset)."""
+        plan = lane._plan
+        self.has_plan[i] = plan is not None
+        if plan is not None:
+            self.plan_u[i] = plan.u
+            self.xhat[i, : len(lane._xhat)] = lane._xhat
+            bounds = lane._bounds
+            if isinstance(bounds, PlanBounds):
+                self.sensitivity[i] = bounds.sensitivity
+                self.curvature[i] = bounds.curvature
+                self.half_kappa[i] = 0.5 * bounds.curvature_factor
+        self.last_failed[i] = lane._last_failed
+        self.age[i], self.e[i], self.in_phi[i] = lane._age, lane._e, lane._in_phi
+        self.cost_since_solve[i], self.n_solves[i] = lane._cost_since_solve, lane.n_solves
+        rules = lane.rules
+        self.sum[i], self.first_term[i], self.lhs_prev[i] = rules._sum, rules._first_term, rules._lhs_prev
+        self.lq[i], self.t_since[i] = rules._lq, rules._t_since_solve
+        self.ratios[i] = (rules.ratio_a, rules.ratio_b, rules.ratio_19, rules.ratio_19_printed)
+        self.terms[i] = rules.terms
+        self.dirty[i] = False
+
+    def push(self, i: int, lane: Any, x: np.ndarray) -> None:
+        """Write environment `i`'s state into its lane (before a step of the general path), `x` its state."""
+        if not self.dirty[i]:
+            return
+        lane._x = np.array(x, dtype=float)
+        lane._x_values = lane._x.tolist()
+        lane._age, lane._e, lane._in_phi = int(self.age[i]), float(self.e[i]), bool(self.in_phi[i])
+        lane._cost_since_solve = float(self.cost_since_solve[i])
+        rules = lane.rules
+        rules._sum, rules._first_term = float(self.sum[i]), float(self.first_term[i])
+        rules._lhs_prev, rules._lq, rules._t_since_solve = (
+            float(self.lhs_prev[i]),
+            float(self.lq[i]),
+            float(self.t_since[i]),
+        )
+        rules.ratio_a, rules.ratio_b, rules.ratio_19, rules.ratio_19_printed = self.ratios[i].tolist()
+        rules.terms = tuple(self.terms[i].tolist())
+        self.dirty[i] = False
+
+    # -- a hold step ----------------------------------------------------------------------------------
+    def holding(self, recompute: np.ndarray, active: np.ndarray) -> np.ndarray:
+        """The environments whose step is a plain hold: active, asked to hold, a plan left, no failure."""
+        return active & ~recompute & self.has_plan & ~self.last_failed & (self.age < self.horizon)
+
+    def inputs(self, rows: np.ndarray) -> np.ndarray:
+        """The plan inputs `u*_m` of the holding `rows`."""
+        return self.plan_u[rows, self.age[rows]]
+
+    def advance(self, rows: np.ndarray, x: np.ndarray, stage_cost: np.ndarray) -> np.ndarray:
+        """After the plant step of the holding `rows` (`x` their new states): age, error, `Phi`, rules.
+
+        Returns:
+            Their observations `(len(rows), 2 nx + 12)`.
+        """
+        every = len(rows) == len(self.age)
+        r = slice(None) if every else rows  # a slice where every environment holds: no copies
+        m = self.age[r] + 1
+        self.age[r] = m
+        xh = self.xhat[rows, m]
+        # numpy's floating-point warnings are silenced by the caller (`BatchedVectorEnv.step`)
+        d = x - xh
+        e = np.sqrt(np.einsum("ij,ij->i", d, d))
+        dg = x - self.goal
+        distance = np.sqrt(np.einsum("ij,ij->i", dg, dg))
+        # x in Phi: the distance decides where it can, the quadratic form elsewhere
+        dp = x - self.phi_goal
+        d_phi = np.sqrt(np.einsum("ij,ij->i", dp, dp))
+        in_phi = d_phi < self.phi_inside
+        edge = ~in_phi & (d_phi <= self.phi_outside)
+        if edge.any():
+            in_phi[edge] = np.einsum("ij,jk,ik->i", dp[edge], self.P, dp[edge]) <= self.alpha
+        # (24a)/(24b)
+        term = np.power(distance, self.omega)
+        first = m == 1
+        if first.any():
+            self.first_term[rows[first] if not every else first] = term[first]
+        total = self.sum[r] + term
+        self.sum[r] = total
+        lhs_a = (self.sensitivity[rows, m] + self.half_kappa[r] * self.curvature[rows, m] * e) * e
+        sum_a = self.alpha_cost * total
+        lhs_b = lhs_a - self.lhs_prev[r]
+        self.lhs_prev[r] = lhs_a
+        rhs_b = self.alpha_cost * self.first_term[r]
+        ratios = np.empty((len(rows), 4))
+        ratios[:, 0] = _ratio(lhs_a, sum_a)
+        ratios[:, 1] = _ratio(lhs_b, rhs_b)
+        if first.any():  # (24b) does not apply at j = 0
+            lhs_b[first] = 0.0
+            ratios[first, 1] = 0.0
+        # (19) sampled at the control steps, with the plan's shortcut
+        lhs_19 = np.where(e <= 0, 0.0, self.dt * lhs_a)
+        printed = self.printed_slope[m] * e + self.printed_terms[m]
+        dh = xh - self.goal
+        off_goal = np.einsum("ij,ij->i", dh, dh)  # squared: the monitor multiplies the norm by itself
+        off_goal = np.sqrt(off_goal)
+        elapsed = m * self.dt
+        lq = self.lq[r] + self.lambda_min_Q * off_goal * off_goal * (elapsed - self.t_since[r])
+        self.lq[r], self.t_since[r] = lq, elapsed
+        old = self.ratios[r]
+        ratios[:, 2] = np.maximum(old[:, 2], _ratio(lhs_19, lq))
+        ratios[:, 3] = np.maximum(old[:, 3], _ratio(printed, lq))
+        self.ratios[r] = ratios
+        terms = self.terms[r] if every else np.empty((len(rows), 6))
+        terms[:, 0], terms[:, 1], terms[:, 2], terms[:, 3], terms[:, 4], terms[:, 5] = (
+            lhs_a,
+            sum_a,
+            lhs_b,
+            rhs_b,
+            lhs_19,
+            lq,
+        )
+        if not every:
+            self.terms[rows] = terms
+        self.e[r], self.in_phi[r] = e, in_phi
+        self.cost_since_solve[r] += stage_cost
+        self.dirty[r] = True
+        nx = self.nx
+        obs = np.zeros((len(rows), 2 * nx + 12))
+        obs[:, :nx], obs[:, nx : 2 * nx] = x, xh
+        obs[:, 2 * nx] = e
+        obs[:, 2 * nx + 1] = m / self.horizon
+        obs[:, 2 * nx + 2] = distance
+        obs[:, 2 * nx + 3 : 2 * nx + 7] = ratios
+        obs[:, 2 * nx + 7] = in_phi
+        return obs
