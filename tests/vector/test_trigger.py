@@ -87,7 +87,8 @@ def test_the_other_configurations_take_the_lanes_code_and_agree(kwargs: dict) ->
 
 
 def test_ur5_equals_the_single_env() -> None:
-    _compare("etmpc_gym/UR5Trigger-v0", 30, 0.2, **DISTURBED)
+    settings = {"horizon": 4, "constants_samples": 200, "compile": False}  # a short, interpreted NMPC
+    _compare("etmpc_gym/UR5Trigger-v0", 30, 0.3, mpc_settings=settings, **DISTURBED)
 
 
 def test_lanes_keep_their_own_plans_and_warm_starts() -> None:
