@@ -106,8 +106,11 @@ class TrainConfig:
         max_episode_steps: Episode length (`None`: the registered 200 steps).
         progress_bar: Show SB3's progress bar (needs `tqdm` and `rich`).
         tensorboard: Write TensorBoard logs under `tb/`.
-        vec_env: `"auto"` (worker processes iff `n_envs > 1`), `"subproc"` (worker processes) or
-            `"dummy"` (all environments in the training process).
+        vec_env: `"auto"` (worker processes iff `n_envs > 1`), `"subproc"` (worker processes),
+            `"dummy"` (all environments in the training process) or `"native"` (the id's native vector
+            environment in the training process, `agents.learned.native_vec.NativeVecEnv`: the batch
+            stepped as arrays; one generator for the batch, so not `"dummy"`'s trajectories for a seed;
+            the evaluation environments stay the usual ones).
         in_process: With worker processes, the training process steps the first share of the environments
             itself while the workers step theirs (one worker process fewer, one message per step fewer). It
             does not change the trained model.
@@ -183,8 +186,8 @@ class TrainConfig:
                 f"n_eval_envs must be at most n_eval_episodes = {self.n_eval_episodes}, "
                 f"got {self.n_eval_envs!r}"
             )
-        if self.vec_env not in ("auto", "subproc", "dummy"):
-            raise ValueError(f"vec_env must be 'auto', 'subproc' or 'dummy', got {self.vec_env!r}")
+        if self.vec_env not in ("auto", "subproc", "dummy", "native"):
+            raise ValueError(f"vec_env must be 'auto', 'subproc', 'dummy' or 'native', got {self.vec_env!r}")
         if self.info_keys is not None:
             if not (
                 isinstance(self.info_keys, tuple | list) and all(isinstance(k, str) for k in self.info_keys)

@@ -260,9 +260,23 @@ def train(config: TrainConfig, out: str | Path, callbacks: Sequence[BaseCallback
     (out / METADATA).write_text(json.dumps(metadata, indent=2))  # that of the checkpoints
     # The step timer sits under VecNormalize, in the evaluation environment too: SB3 syncs the
     # normalisation by walking both wrapper chains side by side.
-    steps = StepTimer(
-        make_vec_env(factory, config.n_envs, config.vec_env, config.n_workers, **options, first=probe)
-    )
+    if config.vec_env == "native":  # the batch stepped as arrays in this process
+        from agents.learned.native_vec import NativeVecEnv
+
+        probe.close()
+        training_env: VecEnv = NativeVecEnv(
+            config.env_id,
+            config.n_envs,
+            config.env_kwargs,
+            config.features,
+            config.max_episode_steps,
+            info_keys=config.info_keys,
+        )
+    else:
+        training_env = make_vec_env(
+            factory, config.n_envs, config.vec_env, config.n_workers, **options, first=probe
+        )
+    steps = StepTimer(training_env)
     venv: VecEnv = steps
     eval_env: VecEnv | None = None
     background: BackgroundEval | None = None
@@ -286,6 +300,7 @@ def train(config: TrainConfig, out: str | Path, callbacks: Sequence[BaseCallback
         elif config.eval_freq > 0:  # before the model, so that its workers build while the model is set up
             # one evaluation environment stays in this process, as it always did
             eval_vec = "dummy" if config.n_eval_envs == 1 else config.vec_env
+            eval_vec = "auto" if eval_vec == "native" else eval_vec  # evaluation: the usual environments
             eval_workers = None if config.n_workers is None else min(config.n_workers, config.n_eval_envs)
             eval_env = StepTimer(
                 make_vec_env(eval_factory, config.n_eval_envs, eval_vec, eval_workers, **options)
