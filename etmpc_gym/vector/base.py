@@ -143,9 +143,10 @@ class BatchedVectorEnv(VectorEnv):
                 "autoreset_mode=DISABLED: reset the environments whose episode ended first "
                 f"(reset(options={{'reset_mask': ...}})), rows {np.flatnonzero(self._autoreset).tolist()}"
             )
-        reset_rows = np.flatnonzero(resetting) if resetting is not None else self._all[:0]
+        any_reset = resetting is not None and resetting.any()
+        reset_rows = np.flatnonzero(resetting) if any_reset else self._all[:0]
         reset_info: dict[str, Any] = {}
-        if len(reset_rows):
+        if any_reset:
             obs, row_info = self._reset_rows(reset_rows, None)
             self._observations[reset_rows] = obs
             self._elapsed[reset_rows] = 0
@@ -157,14 +158,20 @@ class BatchedVectorEnv(VectorEnv):
         # measurements handle; the single environment never warns either).
         with np.errstate(all="ignore"):
             obs, rewards, terminated, step_info = self._step_rows(actions, active)
-        rewards = np.where(active, rewards, 0.0)
-        terminated = terminated & active
-        self._elapsed[active] += 1
+        if any_reset:
+            rewards = np.where(active, rewards, 0.0)
+            terminated = terminated & active
+            self._elapsed[active] += 1
+            self._observations[active] = obs[active]
+        else:  # the usual step: every environment stepped
+            self._elapsed += 1
+            self._observations[:] = obs
         if self.max_episode_steps is None:
             truncated = np.zeros(n, dtype=bool)
         else:
-            truncated = active & (self._elapsed >= self.max_episode_steps)
-        self._observations[active] = obs[active]
+            truncated = self._elapsed >= self.max_episode_steps
+            if any_reset:
+                truncated &= active
         infos = _merge(step_info, active, reset_info)
         done = terminated | truncated
         if self.autoreset_mode is AutoresetMode.SAME_STEP and done.any():
@@ -226,8 +233,7 @@ def _merge(
     for key, value in step_info.items():
         if key.startswith("_"):
             continue
-        mask = step_info["_" + key] & active if masks else active.copy()
-        out[key], out["_" + key] = value, mask
+        out[key], out["_" + key] = value, step_info["_" + key] & active if masks else active.copy()
     for key, value in reset_info.items():
         if key.startswith("_"):
             continue

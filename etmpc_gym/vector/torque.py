@@ -108,13 +108,15 @@ class TorqueBatch:
             raise ValueError(
                 f"actions must be torques of shape ({self.num_envs}, {self.nv}), got {np.shape(actions)}"
             )
+        inside = (u >= self.u_min) & (u <= self.u_max)  # NaN fails both
+        if inside.all():  # the usual step: nothing to clip, nothing to check
+            return u, np.zeros(self.num_envs, dtype=bool)
         finite = np.isfinite(u).all(axis=1)
         if not finite[active].all():
             bad = np.flatnonzero(active & ~finite).tolist()
             raise ValueError(f"actions must be finite; rows {bad} are not")
-        outside = ((u < self.u_min) | (u > self.u_max)).any(axis=1)
-        if outside.any():
-            u = np.where(finite[:, None], np.minimum(np.maximum(u, self.u_min), self.u_max), 0.0)
+        outside = ~inside.all(axis=1)
+        u = np.where(finite[:, None], np.minimum(np.maximum(u, self.u_min), self.u_max), 0.0)
         return u, outside & active
 
     def cost_terms(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -124,6 +126,10 @@ class TorqueBatch:
         (`BatchedVectorEnv.step` does): a diverged state overflows to `inf`, which they handle.
         """
         dx, du = x - self.x_goal, u - self.u_goal
+        if self._q_diag is not None and self._r_diag is not None:
+            return np.einsum("bi,i,bi->b", dx, self._q_diag, dx), np.einsum(
+                "bi,i,bi->b", du, self._r_diag, du
+            )
         if self._q_diag is not None:
             state = np.einsum("bi,i,bi->b", dx, self._q_diag, dx)
         else:
@@ -159,13 +165,17 @@ class TorqueBatch:
             out["path"] = plant.path.copy()
         else:
             applied = np.zeros((n, self.nx))
-            if not disturbance.nominal:
+            if disturbance.nominal:
+                x_next = plant.step().copy()
+            else:
                 self._sample(rng, self.time, rows, applied)
-            x_next = plant.step() + applied
+                x_next = plant.step() + applied
         if rows is not None:
             x_next[~active] = self.state[~active]
+            self.time = np.where(active, self.time + self.dt, self.time)
+        else:
+            self.time = self.time + self.dt
         self.state = x_next
-        self.time = np.where(active, self.time + self.dt, self.time)
         out["x_next"], out["disturbance"] = x_next, applied
         return out
 
