@@ -308,8 +308,9 @@ def _rate_list(text: str) -> tuple[float, ...]:
 
 
 class _VectorRunner:
-    """A batch (`num_envs=B`, a native vector environment) or one environment (`num_envs=None`), and its
-    actions: random torques, or recompute with probability `rate` (drawn before the clock starts).
+    """A batch (`num_envs=B`, a native vector environment) or one environment (`num_envs=None`).
+
+    Its actions: random torques, or recompute with probability `rate` (drawn before the clock starts).
     """
 
     def __init__(self, env_id: str, num_envs: int | None, seed: int) -> None:
@@ -371,15 +372,24 @@ class _VectorRunner:
 
 
 def vector_rates(
-    sizes: tuple[int, ...], rates: tuple[float, ...], steps: int, repeats: int, seed: int, reference: bool
+    sizes: tuple[int, ...],
+    rates: tuple[float, ...],
+    steps: int,
+    repeats: int,
+    seed: int,
+    reference: bool,
+    ids: tuple[str, ...] = VECTOR_TRIGGER_IDS + VECTOR_TORQUE_IDS,
 ) -> dict[str, Any]:
     """Steps per second of every (id, B, solve rate) and of the single environments, interleaved rounds.
+
+    `ids`: the environments (trigger ids get every solve rate and a hold-cost row; torque ids one row per
+    batch size, with random torques).
 
     Returns:
         `{"rows": [{env_id, B, solve_rate, rates, single_rates, ratio, ratio_range}], "hold": [...],
         "reference": [Reacher-v5's rates] or None}`.
     """
-    ids = list(VECTOR_TRIGGER_IDS) + list(VECTOR_TORQUE_IDS)
+    triggers = [env_id for env_id in ids if "Trigger" in env_id]
     singles = {env_id: _VectorRunner(env_id, None, seed) for env_id in ids}
     batches = {(env_id, b): _VectorRunner(env_id, b, seed) for env_id in ids for b in sizes}
     reacher = _Runner(REFERENCE, {}, "float64", seed) if reference else None
@@ -398,7 +408,7 @@ def vector_rates(
                 got[(env_id, b, p)].append(batches[(env_id, b)].rate(steps, p))
         if reacher is not None:
             reference_rates.append(reacher.rate(steps))
-        for env_id in VECTOR_TRIGGER_IDS:
+        for env_id in triggers:
             b = 64 if 64 in sizes else max(sizes)
             hold.setdefault((env_id, b), []).append(batches[(env_id, b)].hold_cost(60))
             hold.setdefault((env_id, None), []).append(singles[env_id].hold_cost(120))
@@ -420,7 +430,7 @@ def vector_rates(
             }
         )
     holds = []
-    for env_id in VECTOR_TRIGGER_IDS:
+    for env_id in triggers:
         b = 64 if 64 in sizes else max(sizes)
         batch, single = np.array(hold[(env_id, b)]), np.array(hold[(env_id, None)])
         ratios = single / batch
@@ -440,11 +450,13 @@ def vector_rates(
 
 
 def vector_memory(env_id: str, sizes: tuple[int, int]) -> dict:
-    """Resident memory (MB) per environment of a batch: the growth from `B = sizes[0]` to `sizes[1]`, per
-    added environment, and that of one more single environment, in a fresh interpreter each.
+    """Resident memory (MB) per environment of a batch, and of one more single environment.
+
+    The batch's: the growth from a batch of `sizes[0]` to one of `sizes[1]` more, per environment; both
+    measured in one fresh interpreter.
     """
     code = f"""
-import json, gc, gymnasium as gym, numpy as np, warnings, etmpc_gym
+import json, gymnasium as gym, numpy as np, warnings, etmpc_gym
 warnings.simplefilter("ignore")
 
 def rss():

@@ -287,3 +287,21 @@ def test_the_report_rows_of_recorded_acados_numbers() -> None:
     assert acados_lines({"error": "the peer has stopped"}) == [
         "acados: not run (error: the peer has stopped)"
     ]
+
+
+def test_vector_throughput_rows_and_table() -> None:
+    """`etmpc throughput --vector`'s measurement on the 2-link ids: one row per cell, ratios per round."""
+    from benchmarks.speed.throughput import vector_markdown, vector_rates
+
+    ids = ("etmpc_gym/TwoLinkArmTrigger-v0", "etmpc_gym/TwoLinkArm-v0")
+    results = vector_rates((1, 2), (0.0, 1.0), 16, 2, 0, False, ids=ids)
+    cells = {(row["env_id"], row["B"], row["solve_rate"]) for row in results["rows"]}
+    assert cells == {(ids[0], b, p) for b in (1, 2) for p in (0.0, 1.0)} | {(ids[1], b, 0.0) for b in (1, 2)}
+    for row in results["rows"]:
+        assert len(row["rates"]) == len(row["single_rates"]) == 2 and row["ratio"] > 0
+        lo, hi = row["ratio_range"]
+        assert lo <= row["ratio"] <= hi
+    (hold,) = results["hold"]
+    assert hold["B"] == 2 and hold["batch_seconds"] > 0 and hold["single_seconds"] > 0
+    table = vector_markdown(results, 2)
+    assert "TwoLinkArmTrigger-v0` | 2 | 100%" in table and "hold step per env" in table
