@@ -43,6 +43,12 @@ class BatchPlant:
             the step (discrete time, where `substeps` must be 1).
         compile: Generate C for the mapped step and compile it (cached); `False` runs CasADi's virtual
             machine (slower, same results to round-off; what the tests use).
+        limits: The torque environment's bookkeeping in the same call (`u_min`, `u_max`, `x_min`,
+            `x_max`, `x_goal`, `u_goal`, `Q`, `R`): the input `u` is then the raw torque, clipped into
+            `[u_min, u_max]` before the step, the disturbance `w` `(B, nx)` is an input in discrete time
+            too (added after the step), and `outputs` holds per environment `u_sat`, `clipped` (1.0 if
+            clipped), `cost_x` and `cost_u` (the stage cost's terms at `x` and `u_sat`), `distance`
+            (`||x_next - x_goal||`) and `inside` (1.0 if `x_next` is in `[x_min, x_max]`; NaN is not).
 
     Attributes:
         nx, nu: State and input dimensions.
@@ -63,6 +69,7 @@ class BatchPlant:
         *,
         continuous: bool,
         compile: bool = True,
+        limits: dict[str, np.ndarray] | None = None,
     ) -> None:
         if isinstance(num_envs, bool) or not (isinstance(num_envs, int | np.integer) and num_envs >= 1):
             raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
@@ -77,9 +84,11 @@ class BatchPlant:
         f = continuous_dynamics(model)
         nx, nu = f.numel_in(0), f.numel_in(1)
         self.nx, self.nu = nx, nu
-        batched = _batched_step(f, self.dt, self.substeps, self.num_envs, self.continuous, nx, nu)
+        batched = _batched_step(f, self.dt, self.substeps, self.num_envs, self.continuous, nx, nu, limits)
         self._function = BufferedFunction(compiled_function(batched) if compile else batched)
         inputs, outputs = self._function.inputs, self._function.outputs
+        #: The function's outputs by name (flat buffers, overwritten by every `step()`).
+        self.outputs = outputs
         # CasADi's matrices are column-major, one column per environment: the flat buffer of an
         # `nx x B` input is the row-major `(B, nx)` array of the states.
         self.x = inputs["x"].reshape(self.num_envs, nx)
@@ -88,6 +97,8 @@ class BatchPlant:
         if self.continuous:
             self.w = inputs["w"].reshape(self.num_envs, self.substeps, nx)
             self.path = outputs["path"].reshape(self.num_envs, self.substeps, nx)
+        elif limits is not None:
+            self.w = inputs["w"].reshape(self.num_envs, nx)
 
     def step(self) -> np.ndarray:
         """Advance every plant one control period from `x` under `u` (and `w`): the new states `(B, nx)`.
@@ -99,9 +110,19 @@ class BatchPlant:
 
 
 def _batched_step(
-    f: ca.Function, dt: float, substeps: int, num_envs: int, continuous: bool, nx: int, nu: int
+    f: ca.Function,
+    dt: float,
+    substeps: int,
+    num_envs: int,
+    continuous: bool,
+    nx: int,
+    nu: int,
+    limits: dict[str, np.ndarray] | None = None,
 ) -> ca.Function:
-    """The mapped step: `(x (nx x B), u (nu x B)[, w (nx substeps x B)]) -> x_next[, path]`."""
+    """The mapped step: `(x (nx x B), u (nu x B)[, w (nx substeps x B)]) -> x_next[, path]`.
+
+    With `limits`, the torque environment's bookkeeping too (see `BatchPlant`).
+    """
     h = dt / substeps
     x_sx, u_sx, w_sx = ca.SX.sym("x", nx), ca.SX.sym("u", nu), ca.SX.sym("w", nx)
     # One RK4 step of `f(x, u) + w`: the formula of `etmpc_gym.mpc.symbolic._rk4` on the shifted field.
@@ -110,8 +131,12 @@ def _batched_step(
     k3 = f(x_sx + h / 2 * k2, u_sx) + w_sx
     k4 = f(x_sx + h * k3, u_sx) + w_sx
     stage = ca.Function("rk4_w", [x_sx, u_sx, w_sx], [x_sx + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)])
-    name = f"vector_plant_{'c' if continuous else 'd'}{substeps}_{num_envs}"
+    name = f"vector_plant_{'c' if continuous else 'd'}{substeps}_{num_envs}{'_env' if limits else ''}"
     x, u = ca.MX.sym("x", nx), ca.MX.sym("u", nu)
+    if limits is not None:
+        return _bookkept(stage, x, u, nx, nu, substeps, continuous, limits).map(
+            name, "serial", num_envs, [], []
+        )
     if not continuous:
         single = ca.Function("one", [x, u], [stage(x, u, ca.MX.zeros(nx))], ["x", "u"], ["x_next"])
         return single.map(name, "serial", num_envs, [], [])
@@ -119,3 +144,35 @@ def _batched_step(
     path = stage.mapaccum("substeps", substeps)(x, u, ca.reshape(w, nx, substeps))
     single = ca.Function("one", [x, u, w], [path[:, -1], ca.vec(path)], ["x", "u", "w"], ["x_next", "path"])
     return single.map(name, "serial", num_envs, [], [])
+
+
+def _bookkept(
+    stage: ca.Function,
+    x: ca.MX,
+    u: ca.MX,
+    nx: int,
+    nu: int,
+    substeps: int,
+    continuous: bool,
+    limits: dict[str, np.ndarray],
+) -> ca.Function:
+    """One environment's step with the torque environment's saturation, cost and measurements."""
+    dm = {key: ca.DM(np.asarray(value, dtype=float)) for key, value in limits.items()}
+    u_sat = ca.fmin(ca.fmax(u, dm["u_min"]), dm["u_max"])
+    clipped = (ca.sum1(u < dm["u_min"]) + ca.sum1(u > dm["u_max"])) > 0
+    dx, du = x - dm["x_goal"], u_sat - dm["u_goal"]
+    cost_x, cost_u = ca.dot(dx, ca.mtimes(dm["Q"], dx)), ca.dot(du, ca.mtimes(dm["R"], du))
+    names_in, outputs, names_out = ["x", "u", "w"], [], []
+    if continuous:
+        w = ca.MX.sym("w", nx * substeps)
+        path = stage.mapaccum("substeps", substeps)(x, u_sat, ca.reshape(w, nx, substeps))
+        x_next = path[:, -1]
+        outputs, names_out = [ca.vec(path)], ["path"]
+    else:
+        w = ca.MX.sym("w", nx)
+        x_next = stage(x, u_sat, ca.MX.zeros(nx)) + w  # the disturbance after the step, as the plant adds it
+    dg = x_next - dm["x_goal"]
+    inside = ca.sum1((x_next >= dm["x_min"]) * (x_next <= dm["x_max"])) == nx  # NaN fails both
+    values = [x_next, *outputs, u_sat, clipped, cost_x, cost_u, ca.sqrt(ca.dot(dg, dg)), inside]
+    names = ["x_next", *names_out, "u_sat", "clipped", "cost_x", "cost_u", "distance", "inside"]
+    return ca.Function("one", [x, u, w], values, names_in, names)

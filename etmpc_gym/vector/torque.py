@@ -55,9 +55,27 @@ class TorqueBatch:
         self.nx, self.nv = env.robot.nx, env.robot.nv
         self.continuous = env.time_model == "continuous"
         self.substeps = env.plant.substeps
+        limits = {
+            "u_min": env.robot.u_min,
+            "u_max": env.robot.u_max,
+            "x_min": env.x_min,
+            "x_max": env.x_max,
+            "x_goal": env.cost.x_goal,
+            "u_goal": env.cost.u_goal,
+            "Q": env.cost.Q,
+            "R": env.cost.R,
+        }
         self.plant = BatchPlant(
-            env.robot.model, env.dt, self.substeps, n, continuous=self.continuous, compile=compile
+            env.robot.model,
+            env.dt,
+            self.substeps,
+            n,
+            continuous=self.continuous,
+            compile=compile,
+            limits=limits,
         )
+        outputs = self.plant.outputs
+        self._u_sat = outputs["u_sat"].reshape(n, self.nv)
         dim = self.nv if env.disturbance_target == "velocity" else self.nx
         # Every environment its own copy, as every single environment copies the object it is given.
         self.disturbance = BatchDisturbance([_copy(env.disturbance) for _ in range(n)], dim, self.nx)
@@ -66,12 +84,8 @@ class TorqueBatch:
         self.x_min, self.x_max = env.x_min, env.x_max
         self.envelope_min, self.envelope_max = env.envelope_min, env.envelope_max
         self.x_goal, self.u_goal = env.cost.x_goal, env.cost.u_goal
-        Q, R = env.cost.Q, env.cost.R
-        self._q_diag = np.diag(Q).copy() if np.count_nonzero(Q - np.diag(np.diag(Q))) == 0 else None
-        self._r_diag = np.diag(R).copy() if np.count_nonzero(R - np.diag(np.diag(R))) == 0 else None
         self.state = np.tile(np.asarray(env.robot.x_start, dtype=float), (n, 1))
         self.time = np.zeros(n)
-        self._w = np.zeros((n, self.nx))
 
     @property
     def disturbance_bound(self) -> float:
@@ -97,87 +111,85 @@ class TorqueBatch:
             self.disturbance.reset(rng, i)
         return self.distance(x0)
 
-    def saturate(self, actions: Any, active: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The torques clipped into U, `(B, nu)`, and which rows were clipped.
+    def step_batch(self, rng: np.random.Generator, actions: Any, active: np.ndarray) -> dict[str, Any]:
+        """One control period of every active row under the torques `actions` `(B, nu)`, in one call.
+
+        The torques are clipped into U, the stage cost's terms are those of the state before the step
+        and the clipped torque, the measurements those of the new state (as `ManipulatorEnv.step`).
+
+        Returns:
+            New arrays: `x_next` `(B, nx)` (inactive rows keep their state), `u` (clipped), `clipped`,
+            `state_cost`, `control_cost`, `distance`, `violation`, `diverged`, `disturbance` (`(B, nx)`,
+            or `(B, substeps, nx)` in continuous time) and in continuous time `path`.
 
         Raises:
             ValueError: A wrong shape, or a non-finite torque of an active row.
         """
+        n, plant = self.num_envs, self.plant
         u = np.asarray(actions, dtype=float)
-        if u.shape != (self.num_envs, self.nv):
-            raise ValueError(
-                f"actions must be torques of shape ({self.num_envs}, {self.nv}), got {np.shape(actions)}"
-            )
-        inside = (u >= self.u_min) & (u <= self.u_max)  # NaN fails both
-        if inside.all():  # the usual step: nothing to clip, nothing to check
-            return u, np.zeros(self.num_envs, dtype=bool)
-        finite = np.isfinite(u).all(axis=1)
-        if not finite[active].all():
-            bad = np.flatnonzero(active & ~finite).tolist()
-            raise ValueError(f"actions must be finite; rows {bad} are not")
-        outside = ~inside.all(axis=1)
-        u = np.where(finite[:, None], np.minimum(np.maximum(u, self.u_min), self.u_max), 0.0)
-        return u, outside & active
-
-    def cost_terms(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The state and input terms of `L(x, u)` per row.
-
-        The per-step methods expect numpy's floating-point warnings silenced by the caller
-        (`BatchedVectorEnv.step` does): a diverged state overflows to `inf`, which they handle.
-        """
-        dx, du = x - self.x_goal, u - self.u_goal
-        if self._q_diag is not None and self._r_diag is not None:
-            return np.einsum("bi,i,bi->b", dx, self._q_diag, dx), np.einsum(
-                "bi,i,bi->b", du, self._r_diag, du
-            )
-        if self._q_diag is not None:
-            state = np.einsum("bi,i,bi->b", dx, self._q_diag, dx)
-        else:
-            state = np.einsum("bi,ij,bj->b", dx, self.cost.Q, dx)
-        if self._r_diag is not None:
-            control = np.einsum("bi,i,bi->b", du, self._r_diag, du)
-        else:
-            control = np.einsum("bi,ij,bj->b", du, self.cost.R, du)
-        return state, control
-
-    def advance(self, rng: np.random.Generator, u: np.ndarray, active: np.ndarray) -> dict[str, Any]:
-        """One control period of every active row under the saturated torques `u`.
-
-        Returns:
-            `x_next` `(B, nx)` (a new array; inactive rows keep their state), `disturbance` (`(B, nx)`, or
-            `(B, substeps, nx)` in continuous time) and in continuous time `path` `(B, substeps, nx)`.
-        """
-        plant, n = self.plant, self.num_envs
+        if u.shape != (n, self.nv):
+            raise ValueError(f"actions must be torques of shape ({n}, {self.nv}), got {np.shape(actions)}")
+        finite = np.isfinite(u)
+        if not finite.all():
+            bad = ~finite.all(axis=1)
+            if (bad & active).any():
+                raise ValueError(
+                    f"actions must be finite; rows {np.flatnonzero(bad & active).tolist()} are not"
+                )
+            u = np.where(finite, u, 0.0)  # the rows being reset: their actions are ignored
         every = bool(active.all())
         rows = None if every else np.flatnonzero(active)
         plant.x[:] = self.state
         plant.u[:] = u
-        disturbance = self.disturbance
-        out: dict[str, Any] = {}
+        result: dict[str, Any] = {}
         if self.continuous:
             h = self.dt / self.substeps
             applied = np.zeros((n, self.substeps, self.nx))
-            if not disturbance.nominal:
+            if not self.disturbance.nominal:
                 for i in range(self.substeps):
                     self._sample(rng, self.time + i * h, rows, applied[:, i])
-            plant.w[:] = applied
-            x_next = plant.step().copy()
-            out["path"] = plant.path.copy()
         else:
             applied = np.zeros((n, self.nx))
-            if disturbance.nominal:
-                x_next = plant.step().copy()
-            else:
+            if not self.disturbance.nominal:
                 self._sample(rng, self.time, rows, applied)
-                x_next = plant.step() + applied
+        plant.w[:] = applied
+        x_next = plant.step().copy()
+        out = plant.outputs
+        if self.continuous:
+            result["path"] = plant.path.copy()
+        distance = out["distance"].copy()
+        inside = out["inside"] > 0.5
+        violation, diverged = np.zeros(n), np.zeros(n, dtype=bool)
+        if not inside.all():
+            violation[~inside], diverged[~inside] = self._outside(x_next[~inside], distance[~inside])
+        clipped = out["clipped"] > 0.5
         if rows is not None:
             x_next[~active] = self.state[~active]
             self.time = np.where(active, self.time + self.dt, self.time)
+            clipped &= active
         else:
             self.time = self.time + self.dt
         self.state = x_next
-        out["x_next"], out["disturbance"] = x_next, applied
-        return out
+        result.update(
+            x_next=x_next,
+            u=self._u_sat.copy(),
+            clipped=clipped,
+            state_cost=out["cost_x"].copy(),
+            control_cost=out["cost_u"].copy(),
+            distance=distance,
+            violation=violation,
+            diverged=diverged,
+            disturbance=applied,
+        )
+        return result
+
+    def _outside(self, x: np.ndarray, distance: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Distance to X and divergence of rows outside X (`ManipulatorEnv._measure`'s second half)."""
+        excess = np.maximum(self.x_min - x, 0.0) + np.maximum(x - self.x_max, 0.0)  # NaN: NaN
+        finite = np.isfinite(distance)
+        violation = np.where(finite, np.sqrt(np.einsum("bi,bi->b", excess, excess)), np.inf)
+        in_envelope = ((x >= self.envelope_min) & (x <= self.envelope_max)).all(axis=1)
+        return violation, ~finite | ~in_envelope
 
     def _sample(
         self, rng: np.random.Generator, times: np.ndarray, rows: np.ndarray | None, out: np.ndarray
@@ -193,23 +205,6 @@ class TorqueBatch:
         """`||x - x_goal||` per row."""
         d = x - self.x_goal
         return np.sqrt(np.einsum("bi,bi->b", d, d))
-
-    def measure(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Distance to the goal, distance to X (0 inside) and whether each row left the safety envelope."""
-        distance = self.distance(x)
-        inside = ((x >= self.x_min) & (x <= self.x_max)).all(axis=1)  # NaN fails: never inside
-        violation = np.zeros(len(x))
-        diverged = np.zeros(len(x), dtype=bool)
-        if inside.all():  # the usual step: nothing more to measure
-            return distance, violation, diverged
-        out = ~inside
-        xo = x[out]
-        excess = np.maximum(self.x_min - xo, 0.0) + np.maximum(xo - self.x_max, 0.0)  # NaN: NaN
-        finite = np.isfinite(distance[out])
-        violation[out] = np.where(finite, np.sqrt(np.einsum("bi,bi->b", excess, excess)), np.inf)
-        in_envelope = ((xo >= self.envelope_min) & (xo <= self.envelope_max)).all(axis=1)
-        diverged[out] = ~finite | ~in_envelope
-        return distance, violation, diverged
 
 
 class ManipulatorVectorEnv(BatchedVectorEnv):
@@ -281,22 +276,19 @@ class ManipulatorVectorEnv(BatchedVectorEnv):
         self, actions: Any, active: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, np.ndarray]]:
         batch = self.batch
-        u, clipped = batch.saturate(actions, active)
-        state_cost, control_cost = batch.cost_terms(batch.state, u)
-        result = batch.advance(self.np_random, u, active)
-        x_next = result["x_next"]
-        distance, violation, diverged = batch.measure(x_next)
-        dt = self.dt
+        r = batch.step_batch(self.np_random, actions, active)
+        state_cost, control_cost, dt = r["state_cost"], r["control_cost"], self.dt
         info = {
-            "distance": distance,
-            "constraint_violation": violation,
-            "diverged": diverged,
+            "distance": r["distance"],
+            "constraint_violation": r["violation"],
+            "diverged": r["diverged"],
             "time": batch.time.copy(),
-            "disturbance": result["disturbance"],
-            "action_clipped": clipped,
+            "disturbance": r["disturbance"],
+            "action_clipped": r["clipped"],
             "reward_state": -state_cost * dt,
             "reward_control": -control_cost * dt,
         }
+        x_next, diverged = r["x_next"], r["diverged"]
         return x_next, -(state_cost + control_cost) * dt, diverged, info
 
 

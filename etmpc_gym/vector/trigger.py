@@ -251,12 +251,11 @@ class TriggerVectorEnv(BatchedVectorEnv):
             U[i] = inputs[i]
         if len(hold_rows):
             U[hold_rows] = arrays.inputs(hold_rows)
-        # 2. the plants, as arrays
-        u_sat, clipped = batch.saturate(U, active)
-        state_cost, control_cost = batch.cost_terms(batch.state, u_sat)
-        result = batch.advance(self.np_random, u_sat, active)
-        x_next = result["x_next"]
-        distance, violation, diverged = batch.measure(x_next)
+        # 2. the plants, as arrays, with the torque environment's bookkeeping, in one call
+        result = batch.step_batch(self.np_random, U, active)
+        state_cost, control_cost = result["state_cost"], result["control_cost"]
+        x_next, distance = result["x_next"], result["distance"]
+        violation, diverged, clipped = result["violation"], result["diverged"], result["clipped"]
         path = result.get("path")
         # 3. the prediction, the rules and the observation of every lane (TriggerEnv.step after the plant)
         obs = self._observations.copy()
