@@ -25,6 +25,20 @@ MAX_EPISODE_STEPS = 200
 _TRIGGER = "etmpc_gym.trigger.env:TriggerEnv"
 _REACH = "etmpc_gym.envs.reach:ReachEnv"
 _REACH_TRIGGER = "etmpc_gym.trigger.reach:ReachTriggerEnv"
+_SELF = "etmpc_gym.trigger.self_env:SelfTriggerEnv"
+_REACH_SELF = "etmpc_gym.trigger.self_env:ReachSelfTriggerEnv"
+#: The self-triggered environments count their episode in plant steps themselves (`episode_steps`): a
+#: `TimeLimit` would count decisions.
+_SELF_ENVS: dict[str, tuple[str, dict]] = {
+    "etmpc_gym/TwoLinkArmSelfTrigger-v0": (_SELF, {"robot": "two_link"}),
+    "etmpc_gym/UR5SelfTrigger-v0": (_SELF, {"robot": "ur5"}),
+    "etmpc_gym/PandaSelfTrigger-v0": (_SELF, {"robot": "panda"}),
+    "etmpc_gym/ManipulatorSelfTrigger-v0": (_SELF, {}),
+    "etmpc_gym/TwoLinkArmReachSelfTrigger-v0": (_REACH_SELF, {"robot": "two_link"}),
+    "etmpc_gym/UR5ReachSelfTrigger-v0": (_REACH_SELF, {"robot": "ur5"}),
+    "etmpc_gym/PandaReachSelfTrigger-v0": (_REACH_SELF, {"robot": "panda"}),
+    "etmpc_gym/ManipulatorReachSelfTrigger-v0": (_REACH_SELF, {}),
+}
 _ENVS: dict[str, tuple[str, dict]] = {
     "etmpc_gym/TwoLinkArm-v0": ("etmpc_gym.envs.two_link_arm:TwoLinkArmEnv", {}),
     "etmpc_gym/UR5-v0": ("etmpc_gym.envs.ur5:UR5Env", {}),
@@ -49,9 +63,14 @@ def _register_all() -> None:
     for env_id, (entry_point, kwargs) in _ENVS.items():
         if env_id not in registry:
             register(id=env_id, entry_point=entry_point, max_episode_steps=MAX_EPISODE_STEPS, kwargs=kwargs)
+    for env_id, (entry_point, kwargs) in _SELF_ENVS.items():
+        if env_id not in registry:
+            register(id=env_id, entry_point=entry_point, kwargs=kwargs)
 
 
 _register_all()
 
 #: The registered environment ids.
 ENV_IDS: tuple[str, ...] = tuple(_ENVS)
+#: The registered self-triggered environment ids.
+SELF_TRIGGER_ENV_IDS: tuple[str, ...] = tuple(_SELF_ENVS)
