@@ -1,0 +1,284 @@
+"""How long a self-triggered hold may run: the tube of an open-loop hold and the certificates built on it.
+
+At a decision of a `SelfTriggerEnv` the plan `u*_0..u*_{N-1}` and its nominal prediction `xhat_0 = x, ...,
+xhat_N` are known. Held open loop, the plant is `x_{j+1} = F(x_j, u*_j) + E w_j` with `||w_j|| <= gamma`,
+so the deviation `delta_j = x_j - xhat_j` obeys `delta_0 = 0`, `delta_{j+1} = F(xhat_j + delta_j, u*_j) -
+F(xhat_j, u*_j) + E w_j`. `HoldTube` bounds it per coordinate, in one of two ways (`growth`):
+
+- `"global"`: with the design's Lipschitz constant `L = L_fd` over `X x U`, `||delta_j|| <= gamma (L^j -
+  1)/(L - 1) = r_j` (the radii of the Lipschitz tightening, before their cap), the same bound on every
+  coordinate. A bound, as far as the sampled `L_fd` is one; on the arms `L_fd` (about 24 on the 2-link
+  arm at `dt = 0.05`) makes it useless beyond two steps.
+- `"plan"` (default): the linearisation along the plan, `A_j = dF/dx (xhat_j, u*_j)`, gives
+  `delta_j = sum_{i<j} Phi(j, i+1) E w_i` to first order (`Phi(j, i) = A_{j-1} ... A_i`), hence
+  `|delta_j[c]| <= gamma sum_{i<j} ||(Phi(j, i+1) E)[c, :]||` for every coordinate `c` and
+  `||delta_j|| <= gamma sum_{i<j} ||Phi(j, i+1) E||_2`: exact for the linearised error (every `w_i` at the
+  bound in the worst direction attains each term), times the safety factor `tube_factor` (default 1.5)
+  for what the linearisation neglects (the curvature of `F` over the tube, second order in `gamma`). An
+  estimate, not a bound; the tests compare it with sampled and adversarial disturbances.
+
+`HoldCertificate` turns the tube into the largest hold `k <= K` for which, for every disturbance the tube
+covers: (X) `xhat_j +- b_j` lies in `X` for `j = 1..k`; (U) the held inputs `u*_0..u*_{k-1}` lie in `U`;
+(F) the candidate after `k` steps (the rest of the plan from `x_k`, then `k` steps of `h`) is feasible:
+its states `xhat_l + Phi(l, k) delta_k`, `l = k..N`, lie in the OCP's tightened boxes `X_{l-k}`, and its
+state at the plan's end lies in `Phi`, where `h` keeps it in `Phi` and steps into `X_f`; (C) the cost
+decreases as the paper's theorem demands,
+
+    Jbar_k <= max(J* - sigma sum_{i<k} Lmin_i, level),
+
+with `J* = J_0(xhat_0)` the plan's cost, `Lmin_i = max(L(xhat_i, u*_i) - ||2 Q (xhat_i - x_g)|| e_i, 0)`
+a lower bound of the stage cost the plant will pay (`e_i` the tube's Euclidean radius), and `Jbar_k` an
+upper bound of the candidate's cost: for `rule="tube"`, `J_k(xhat_k) + L_Z(k, e_k) e_k` (the plan's tail
+cost plus its bound `PlanBounds.tail_cost_change`; the `k` steps of `h` cost no more than the terminal
+cost they replace, by the decrease `V(F(x, h(x))) <= V(x) - L(x, h(x))` on `Phi`), and for
+`rule="cost"`, the nominal candidate from `xhat_k` simulated with the compiled candidate check
+(`CandidateCheck`: the rest of the plan, then `h`, costed exactly) plus the same worst case
+`L_Z(k, e_k) e_k`, against `J* - sigma sum_{i<k} L(xhat_i, u*_i)` (the nominal stage costs: an a-priori
+counterpart of the event-triggered cost check). `k = 1` is always allowed: it is periodic NMPC, whose
+guarantee is the robust design's. `paper_rule_hold` is the self-triggered reading of (24a)/(24b): the rules
+evaluated on the prediction, with the tube's radius in place of the measured error.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+__all__ = ["GROWTHS", "HoldCertificate", "HoldTube", "paper_rule_hold"]
+
+#: How the tube grows: along the plan's linearisation (`"plan"`) or with the global Lipschitz constant.
+GROWTHS = ("plan", "global")
+#: Slack of the input and state boxes for the solver's own tolerance.
+_TOL = 1e-7
+
+
+class HoldTube:
+    """The per-coordinate bound `b_j` of `x_j - xhat_j` over an open-loop hold (module docstring).
+
+    Args:
+        mpc: The NMPC (`F`, its constants, the disturbance target).
+        gamma: The bound of `||w||` per step.
+        growth: One of `GROWTHS`.
+        tube_factor: Safety factor on the linearised tube (`growth="plan"`), >= 1.
+    """
+
+    def __init__(self, mpc: Any, gamma: float, growth: str = "plan", tube_factor: float = 1.5) -> None:
+        if growth not in GROWTHS:
+            raise ValueError(f"growth must be one of {GROWTHS}, got {growth!r}")
+        if not (isinstance(tube_factor, int | float) and math.isfinite(tube_factor) and tube_factor >= 1):
+            raise ValueError(f"tube_factor must be a finite number >= 1, got {tube_factor!r}")
+        s = mpc.settings
+        if s.time_model != "discrete":
+            raise ValueError("self-triggered certificates are for time_model='discrete'")
+        self.growth, self.tube_factor, self.gamma = growth, float(tube_factor), float(gamma)
+        self.horizon = n = s.horizon
+        nx, nv = mpc.robot.nx, mpc.robot.nv
+        self.nx = nx
+        disturbed = np.arange(nx) if s.disturbance_target == "state" else np.arange(nx - nv, nx)
+        self.E = np.zeros((nx, len(disturbed)))
+        self.E[disturbed, np.arange(len(disturbed))] = 1.0
+        self.L = float(mpc.constants.L_fd)
+        if growth == "plan":
+            x, u = ca.SX.sym("x", nx), ca.SX.sym("u", mpc.robot.nu)
+            step = mpc.F.expand() if nx <= 8 else mpc.F
+            x_s = ca.MX.sym("x", nx) if nx > 8 else x
+            u_s = ca.MX.sym("u", mpc.robot.nu) if nx > 8 else u
+            jac = ca.Function("hold_jac", [x_s, u_s], [ca.jacobian(step(x_s, u_s), x_s)])
+            self._jac = jac.map(n, "serial")
+
+    def jacobians(self, xhat: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """`A_j = dF/dx (xhat_j, u*_j)`, `(N, nx, nx)`."""
+        n, nx = self.horizon, self.nx
+        out = np.asarray(self._jac(xhat[:n].T, u.T))  # (nx, N nx), block j is A_j
+        return out.reshape(nx, n, nx).transpose(1, 0, 2)
+
+    def bounds(self, xhat: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The tube of a hold of the whole plan.
+
+        Returns:
+            `b` `(N + 1, nx)`: the per-coordinate bound of `|x_j - xhat_j|`; `e` `(N + 1,)`: the Euclidean
+            bound of `||x_j - xhat_j||`; `spread` `(N + 1, N + 1, nx)`: `spread[k, l]` bounds, per coordinate,
+            the part of `delta_l` that the disturbances before step `k` cause, propagated without further
+            disturbance (the candidate's deviation at `l` when the hold ends at `k`; for `l >= k`).
+        """
+        n, nx, g = self.horizon, self.nx, self.gamma
+        if self.growth == "global":
+            L = self.L
+            r = np.array([g * j if L == 1 else g * (L**j - 1) / (L - 1) for j in range(n + 1)])
+            spread = np.zeros((n + 1, n + 1, nx))
+            for k in range(n + 1):
+                for l_ in range(k, n + 1):
+                    spread[k, l_] = r[k] * L ** (l_ - k)
+            return np.outer(r, np.ones(nx)), r, spread
+        A = self.jacobians(xhat, u)
+        # M[i] = Phi(j, i + 1) E for the current j; each row's norm bounds that coordinate's share of w_i.
+        row = np.zeros((n + 1, n + 1, nx))  # row[j, i, c] = ||(Phi(j, i+1) E)[c, :]||, i < j
+        full = np.zeros((n + 1, n + 1))  # full[j, i] = ||Phi(j, i+1) E||_2
+        M = np.zeros((0, nx, self.E.shape[1]))
+        for j in range(1, n + 1):
+            M = np.concatenate([np.einsum("ab,ibc->iac", A[j - 1], M), self.E[None]], axis=0)
+            row[j, :j] = np.linalg.norm(M, axis=2)
+            full[j, :j] = np.linalg.norm(M, ord=2, axis=(1, 2))
+        factor = self.tube_factor * g
+        b = factor * row.sum(axis=1)
+        e = factor * full.sum(axis=1)
+        # the disturbances before k, seen at l: sum over i < k of row[l, i]
+        cumulative = np.cumsum(row, axis=1)  # cumulative[l, i] = sum_{i' <= i} row[l, i']
+        spread = np.zeros((n + 1, n + 1, nx))
+        for k in range(1, n + 1):
+            spread[k, k:] = factor * cumulative[k:, k - 1]
+        return b, e, spread
+
+
+class HoldCertificate:
+    """The largest certified hold of a `SelfTriggerEnv`'s current plan (module docstring).
+
+    Args:
+        env: The self-triggered environment (or a wrapper of one).
+        rule: `"tube"` (the candidate's cost bounded through the plan's tail cost) or `"cost"` (the
+            nominal candidate simulated, plus the tube's worst case).
+        sigma: The share of the stage costs the cost must decrease by (> 0).
+        level: The cost level below which the decrease is not demanded (>= 0; practical stability).
+        growth: One of `GROWTHS`.
+        tube_factor: Safety factor of the plan's tube (>= 1).
+    """
+
+    def __init__(
+        self,
+        env: Any,
+        rule: str = "tube",
+        sigma: float = 0.5,
+        level: float = 0.0,
+        growth: str = "plan",
+        tube_factor: float = 1.5,
+    ) -> None:
+        from etmpc_gym.trigger.self_env import SelfTriggerEnv
+
+        base = env.unwrapped
+        if not isinstance(base, SelfTriggerEnv):
+            raise TypeError(f"HoldCertificate needs a SelfTriggerEnv, got {type(base).__name__}")
+        if rule not in ("tube", "cost"):
+            raise ValueError(f"rule must be 'tube' or 'cost', got {rule!r}")
+        if not (isinstance(sigma, int | float) and math.isfinite(sigma) and sigma > 0):
+            raise ValueError(f"sigma must be finite and > 0, got {sigma!r}")
+        if not (isinstance(level, int | float) and math.isfinite(level) and level >= 0):
+            raise ValueError(f"level must be finite and >= 0, got {level!r}")
+        if base.trigger.analyzer is None:
+            raise ValueError(
+                "the certificate reads the plan's bounds: make the environment with rule_constants='plan' "
+                "and observe_rules=True (the defaults)"
+            )
+        if getattr(base.trigger, "reach_env", None) is not None and base.trigger.reach_env.task_mode == "track":
+            raise ValueError("the hold certificates need a fixed goal (task='reach' or the fixed task), not 'track'")
+        self.env, self.rule, self.sigma, self.level = base, rule, float(sigma), float(level)
+        mpc = base.mpc
+        self.tube = HoldTube(mpc, base.torque_env.disturbance_bound, growth, tube_factor)
+        robot = base.torque_env.robot
+        self.x_min, self.x_max = np.asarray(robot.x_min, float), np.asarray(robot.x_max, float)
+        self.u_min, self.u_max = np.asarray(robot.u_min, float), np.asarray(robot.u_max, float)
+        self.candidate = None
+        if rule == "cost":
+            from etmpc_gym.trigger.cost_check import CandidateCheck
+            from etmpc_gym.trigger.hold import HoldPolicy
+
+            self.candidate = CandidateCheck(mpc, compile=mpc.settings.compile)
+            self._holding = HoldPolicy(mpc, robot, base.torque_env.dt, "open_loop")
+        #: The last evaluation's parts (for tests and plots): `k_X`, `k_U`, `k_F`, `k_C`, the tube.
+        self.last: dict[str, Any] = {}
+
+    def hold(self, max_hold: int | None = None) -> int:
+        """The largest certified `k` in `1..max_hold` (default the environment's `K`) for the current plan."""
+        env = self.env
+        K = env.max_hold if max_hold is None else int(max_hold)
+        if not env.decision_valid:
+            self.last = {"k": 1, "reason": "no fresh plan"}
+            return 1
+        mpc, n = env.mpc, env.horizon
+        xhat, u = env.plan_states, env.plan_inputs
+        b, e, spread = self.tube.bounds(xhat, u)
+        # (X): the state in X over the hold, j = 1..k
+        margin = np.minimum(xhat - self.x_min, self.x_max - xhat)  # (N + 1, nx)
+        x_ok = np.all(b <= margin + _TOL, axis=1)
+        # (U): the open-loop inputs in U
+        u_ok = np.all((u >= self.u_min - _TOL) & (u <= self.u_max + _TOL), axis=1)
+        lower, upper = mpc.state_bounds()
+        terminal, Q = mpc.terminal, mpc.cost.Q
+        goal, u_goal = mpc.cost.x_goal, mpc.cost.u_goal
+        dx, du = xhat - goal, u - u_goal
+        stage = np.einsum("ja,ab,jb->j", dx[:n], Q, dx[:n]) + np.einsum("ja,ab,jb->j", du, mpc.cost.R, du)
+        v_end = float(dx[n] @ terminal.P @ dx[n])
+        tail = np.concatenate([np.cumsum(stage[::-1])[::-1], [0.0]]) + v_end  # J_k(xhat_k), k = 0..N
+        grad = 2 * np.linalg.norm(dx[:n] @ Q, axis=1)
+        lower_cost = np.maximum(stage - grad * e[:n], 0.0)
+        bounds = env.plan_bounds
+        sqrt_p = math.sqrt(float(np.max(np.linalg.eigvalsh(terminal.P))))
+        k_x = k_u = k_f = k_c = 0
+        best = 1
+        for k in range(1, K + 1):
+            if not (x_ok[k] and u_ok[k - 1]):
+                break
+            k_x = k_u = k
+            # (F): the candidate in the tightened boxes X_{l-k} and in Phi at the plan's end
+            dev = spread[k, k:]  # (N + 1 - k, nx), l = k..N
+            box_ok = np.all(xhat[k:] - dev >= lower[: n + 1 - k] - _TOL) and np.all(
+                xhat[k:] + dev <= upper[: n + 1 - k] + _TOL
+            )
+            in_phi = math.sqrt(max(v_end, 0.0)) + sqrt_p * float(np.linalg.norm(dev[-1])) <= math.sqrt(
+                terminal.alpha
+            )
+            if not (box_ok and in_phi):
+                continue
+            k_f = max(k_f, k)
+            worst = bounds.tail_cost_change(k, float(e[k]))
+            if self.rule == "tube":
+                bound = tail[k] + worst
+                allowed = max(tail[0] - self.sigma * float(lower_cost[:k].sum()), self.level)
+            else:
+                plan = (u, xhat, np.zeros((n, *mpc.terminal.K.shape)))
+                inputs = self._holding.candidate(plan, k, goal, u_goal)
+                feasible, cost = self.candidate.decide(xhat[k], *inputs)
+                if feasible < 0.5:
+                    continue
+                bound = cost + worst
+                allowed = max(tail[0] - self.sigma * float(stage[:k].sum()), self.level)
+            if bound <= allowed:
+                k_c = max(k_c, k)
+                best = k
+        self.last = {"k": best, "k_X": k_x, "k_U": k_u, "k_F": k_f, "k_C": k_c, "b": b, "e": e}
+        return best
+
+
+def paper_rule_hold(env: Any, sigma: float, tube: HoldTube, max_hold: int | None = None) -> int:
+    """The self-triggered reading of (24a)/(24b): the longest hold over which both rules hold on the prediction.
+
+    After `m` held steps the event-triggered agent holds once more iff `ratio_24a(m) <= sigma` and
+    `ratio_24b(m) <= sigma`, with the measured error. Here the error is the tube's Euclidean radius `e_m`
+    and the states are the prediction `xhat_1..xhat_m` (as `RuleMonitor.after_step` sums them): `k = 1 +`
+    the largest `m < K` such that both hold for every `m' <= m`.
+    """
+    from etmpc_gym.trigger.rules import ratio
+
+    base = env.unwrapped
+    K = base.max_hold if max_hold is None else int(max_hold)
+    if not base.decision_valid:
+        return 1
+    bounds = base.plan_bounds
+    c = base.mpc.constants
+    xhat, u = base.plan_states, base.plan_inputs
+    _, e, _ = tube.bounds(xhat, u)
+    goal = base.mpc.cost.x_goal
+    terms = np.linalg.norm(xhat - goal, axis=1) ** c.omega
+    total, previous, k = 0.0, 0.0, 1
+    for m in range(1, K):
+        total += float(terms[m])
+        lhs = bounds.tail_cost_change(m, float(e[m]))
+        ratio_a = ratio(lhs, c.alpha_cost * total)
+        ratio_b = 0.0 if m == 1 else ratio(lhs - previous, c.alpha_cost * float(terms[1]))
+        previous = lhs
+        if ratio_a > sigma or ratio_b > sigma:
+            break
+        k = m + 1
+    return k
