@@ -113,7 +113,9 @@ class SelfTriggeredMPC(SelfTriggerAgent):
             if not (isinstance(sigma, int | float) and math.isfinite(sigma) and 0 < sigma < 1):
                 raise ValueError(f"sigma must be in (0, 1) for rule='paper', got {sigma!r}")
             if self.env.plan_bounds is None and self.env.trigger.analyzer is None:
-                raise ValueError("rule='paper' reads the plan's bounds: keep rule_constants='plan', observe_rules")
+                raise ValueError(
+                    "rule='paper' reads the plan's bounds: keep rule_constants='plan', observe_rules"
+                )
             self.tube = HoldTube(self.env.mpc, self.env.torque_env.disturbance_bound, growth, tube_factor)
             self.certificate = None
         else:

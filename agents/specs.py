@@ -11,6 +11,15 @@
 | `threshold` | `EPS` >= 0 (default 0.01) | `ThresholdTrigger(env, EPS)` |
 | `random` | `P` in [0, 1] (default 0.5) | `RandomTrigger(env, P, seed=...)` |
 | `learned` | `PATH` | `LearnedTrigger(env, PATH)` (the `rl` extra) |
+| `self` | `RULE[,SIGMA[,LEVEL]]` (see below) | `SelfTriggeredMPC(env, RULE, SIGMA, LEVEL)` |
+| `every` | `K` (int >= 1, default 1) | `FixedHoldMPC(env, K)`: measure and solve every K steps |
+
+`self` takes `tube` or `cost` (`SIGMA > 0`, `LEVEL >= 0`; default 0.5, 0) or `paper[,SIGMA]` (in (0, 1)).
+
+`self` and `every` are self-triggered agents: they run on the self-triggered twin (`SelfTriggerEnv`, the
+spec's `env_options` carry `self_triggered=True`, which `SELF_TRIGGER_KINDS` lists), where one step is a
+hold of `k` plant steps without a measurement; `every:K` is that twin's fixed schedule (unlike
+`periodic:K`, which measures every step and only skips solves).
 
 Options after `@` choose the trigger environment (joined with `+`, any order):
 
@@ -39,17 +48,24 @@ import gymnasium as gym
 __all__ = [
     "AGENT_KINDS",
     "RULE_BLIND_KINDS",
+    "SELF_SPEC_RULES",
+    "SELF_TRIGGER_KINDS",
     "SPEC_OPTIONS",
     "AgentSpec",
     "make_agent",
+    "make_self_trigger_env",
     "parse_agent_spec",
     "parse_options",
 ]
 
-AGENT_KINDS = ("periodic", "et", "et_continuous", "cost", "threshold", "random", "learned")
+AGENT_KINDS = ("periodic", "et", "et_continuous", "cost", "threshold", "random", "learned", "self", "every")
+#: The kinds that run on the self-triggered twin of the trigger environment (`self_triggered=True`).
+SELF_TRIGGER_KINDS = ("self", "every")
+#: The rules of a `self` spec, in order of its first value.
+SELF_SPEC_RULES = ("tube", "cost", "paper")
 #: The kinds whose agents never read the rules' ratios: they run with `observe_rules=False` (the
 #: trigger environment then skips the plan analysis and the per-step rule updates; same trajectory).
-RULE_BLIND_KINDS = ("periodic", "cost", "threshold", "random")
+RULE_BLIND_KINDS = ("periodic", "cost", "threshold", "random", "every")
 #: The options after `@`, by the trigger-environment keyword they set.
 SPEC_OPTIONS: dict[str, tuple[str, ...]] = {
     "hold": ("open_loop", "feedback"),
@@ -106,6 +122,13 @@ class AgentSpec:
             return ThresholdTrigger(env, v[0])
         if self.kind == "random":
             return RandomTrigger(env, v[0], seed=seed)
+        if self.kind in SELF_TRIGGER_KINDS:
+            from agents.self_triggered import FixedHoldMPC, SelfTriggeredMPC
+
+            if self.kind == "every":
+                return FixedHoldMPC(env, int(v[0]))
+            rule = SELF_SPEC_RULES[int(v[0])]
+            return SelfTriggeredMPC(env, rule, v[1], v[2] if rule != "paper" else 0.0)
         from agents.learned import LearnedTrigger  # torch loads only when a learned agent is asked for
 
         return LearnedTrigger(env, self.path)
@@ -125,6 +148,19 @@ def parse_agent_spec(text: str) -> AgentSpec:
     if kind not in AGENT_KINDS:
         raise ValueError(f"unknown agent {text!r}; use {_USAGE}")
     env = parse_options(options, text) if at else {}
+    if kind in SELF_TRIGGER_KINDS:
+        if (
+            env.get("hold", "open_loop") != "open_loop"
+            or env.get("dual_mode")
+            or env.get("time_model") == "continuous"
+        ):
+            raise ValueError(
+                f"agent {text!r}: a self-triggered hold runs open loop in discrete time (no feedback, dual "
+                "mode or continuous time)"
+            )
+        env["self_triggered"] = True
+        if kind == "self":
+            return AgentSpec(text, kind, _self_values(text, raw), None, tuple(sorted(env.items())))
     if kind == "cost":
         env["cost_check"] = True
     if kind in RULE_BLIND_KINDS:
@@ -180,6 +216,7 @@ def _values(text: str, kind: str, raw: str) -> tuple[float, ...]:
         "cost": (1.0, 0.0),
         "threshold": (0.01,),
         "random": (0.5,),
+        "every": (1.0,),
     }[kind]
     parts = [p for p in raw.split(",")] if raw else []
     if len(parts) > len(defaults):
@@ -199,8 +236,49 @@ def _values(text: str, kind: str, raw: str) -> tuple[float, ...]:
         "cost": (first > 0 and values[-1] >= 0, "sigma must be > 0 and the level >= 0"),
         "threshold": (first >= 0, "the threshold must be >= 0, e.g. threshold:0.01"),
         "random": (0 <= first <= 1, "the probability must be in [0, 1], e.g. random:0.3"),
+        "every": (first >= 1 and first == int(first), "the hold must be an integer >= 1, e.g. every:2"),
     }
     ok, rule = checks[kind]
     if not ok:
         raise ValueError(f"agent {text!r}: {rule}")
     return values
+
+
+def _self_values(text: str, raw: str) -> tuple[float, ...]:
+    """`(rule index, sigma, level)` of a `self:RULE[,SIGMA[,LEVEL]]` spec, checked."""
+    parts = raw.split(",") if raw else ["tube"]
+    rule = parts[0]
+    if rule not in SELF_SPEC_RULES:
+        raise ValueError(
+            f"agent {text!r}: the rule must be one of {', '.join(SELF_SPEC_RULES)}, e.g. self:tube"
+        )
+    most = 2 if rule == "paper" else 3
+    if len(parts) > most:
+        raise ValueError(f"agent {text!r}: self:{rule} takes at most {most - 1} value(s) after the rule")
+    try:
+        numbers = [float(p) for p in parts[1:]]
+    except ValueError:
+        raise ValueError(f"agent {text!r}: {raw!r} has a value that is not a number") from None
+    defaults = (0.5, 0.0)
+    sigma, level = (*numbers, *defaults[len(numbers) :])
+    if not (math.isfinite(sigma) and math.isfinite(level)):
+        raise ValueError(f"the values of agent {text!r} must be finite")
+    if rule == "paper" and not 0 < sigma < 1:
+        raise ValueError(f"agent {text!r}: sigma must be in (0, 1), e.g. self:paper,0.5")
+    if rule != "paper" and not (sigma > 0 and level >= 0):
+        raise ValueError(f"agent {text!r}: sigma must be > 0 and the level >= 0, e.g. self:tube,0.5,0.2")
+    return (float(SELF_SPEC_RULES.index(rule)), sigma, level)
+
+
+def make_self_trigger_env(robot: str, spec: AgentSpec, **kwargs: Any) -> gym.Env:
+    """The environment a spec's agent runs on: the self-triggered twin or the trigger environment.
+
+    Args:
+        robot: Robot name or URDF path.
+        spec: The parsed spec.
+        **kwargs: Arguments of the environment (`disturbance`, `mpc_settings`, ...).
+    """
+    options = spec.env_kwargs
+    self_triggered = options.pop("self_triggered", False)
+    env_id = "etmpc_gym/ManipulatorSelfTrigger-v0" if self_triggered else "etmpc_gym/ManipulatorTrigger-v0"
+    return gym.make(env_id, robot=robot, **kwargs, **options)

@@ -42,7 +42,8 @@ class LearnedTrigger(TriggerAgent):
     """
 
     def __init__(self, env: gym.Env, path: str | Path, device: str = "cpu") -> None:
-        super().__init__(env)
+        # On a self-triggered twin the observation is its trigger environment's; the actions are `k - 1`.
+        super().__init__(getattr(env.unwrapped, "trigger", env))
         base = env.unwrapped
         robot = base.torque_env.robot.name
         model_path, meta_path, stats_path = resolve_model(path, robot)

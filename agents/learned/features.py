@@ -184,6 +184,7 @@ class TriggerFeaturesWrapper(gym.ObservationWrapper):
     def __init__(self, env: gym.Env, features: TriggerFeatures | None = None) -> None:
         super().__init__(env)
         base = env.unwrapped
+        base = getattr(base, "trigger", base)  # a self-triggered twin observes its trigger environment's
         if not isinstance(base, TriggerEnv):
             raise TypeError(f"TriggerFeatures needs a trigger environment, got {type(base).__name__}")
         self.features = features or TriggerFeatures()

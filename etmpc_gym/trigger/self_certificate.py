@@ -171,8 +171,13 @@ class HoldCertificate:
                 "the certificate reads the plan's bounds: make the environment with rule_constants='plan' "
                 "and observe_rules=True (the defaults)"
             )
-        if getattr(base.trigger, "reach_env", None) is not None and base.trigger.reach_env.task_mode == "track":
-            raise ValueError("the hold certificates need a fixed goal (task='reach' or the fixed task), not 'track'")
+        if (
+            getattr(base.trigger, "reach_env", None) is not None
+            and base.trigger.reach_env.task_mode == "track"
+        ):
+            raise ValueError(
+                "the hold certificates need a fixed goal (task='reach' or the fixed task), not 'track'"
+            )
         self.env, self.rule, self.sigma, self.level = base, rule, float(sigma), float(level)
         mpc = base.mpc
         self.tube = HoldTube(mpc, base.torque_env.disturbance_bound, growth, tube_factor)
@@ -252,7 +257,7 @@ class HoldCertificate:
 
 
 def paper_rule_hold(env: Any, sigma: float, tube: HoldTube, max_hold: int | None = None) -> int:
-    """The self-triggered reading of (24a)/(24b): the longest hold over which both rules hold on the prediction.
+    """The self-triggered reading of (24a)/(24b): the longest hold both rules allow on the prediction.
 
     After `m` held steps the event-triggered agent holds once more iff `ratio_24a(m) <= sigma` and
     `ratio_24b(m) <= sigma`, with the measured error. Here the error is the tube's Euclidean radius `e_m`

@@ -1,4 +1,4 @@
-"""Self-triggered environments: at every solve the policy decides how many steps run before the next measurement.
+"""Self-triggered environments: at every solve the policy decides how long to hold before measuring again.
 
 `SelfTriggerEnv` composes a recompute-or-hold environment (`TriggerEnv`, or `ReachTriggerEnv` for the
 goal-conditioned tasks): it reuses its NMPC, its stored plan, its nominal prediction, its hold law and its
@@ -168,7 +168,9 @@ class SelfTriggerEnv(gym.Env[np.ndarray, np.int64]):
         if not (isinstance(max_hold, int | np.integer) and not isinstance(max_hold, bool)):
             raise ValueError(f"max_hold must be an integer in [1, N={n}], got {max_hold!r}")
         if not 1 <= max_hold <= n:
-            raise ValueError(f"max_hold must be in [1, N={n}] (a hold cannot outrun its plan), got {max_hold}")
+            raise ValueError(
+                f"max_hold must be in [1, N={n}] (a hold cannot outrun its plan), got {max_hold}"
+            )
         self.max_hold = int(max_hold)
         self.measurement_penalty = float(measurement_penalty)
         self.solve_penalty = inner.solve_penalty
