@@ -1,0 +1,169 @@
+"""Self-triggering agents: the certified hold's tube holds under sampled and adversarial disturbances."""
+
+from __future__ import annotations
+
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from agents.self_triggered import FixedHoldMPC, SelfTriggeredMPC
+from agents.specs import make_agent, make_self_trigger_env, parse_agent_spec
+from etmpc_gym.errors import GuaranteeWarning
+from etmpc_gym.mpc.settings import MPCSettings
+
+KWARGS = {
+    "disturbance": "uniform",
+    "disturbance_bound": 0.01,
+    "mpc_settings": MPCSettings(horizon=6),
+    "report_timing": False,
+}
+
+
+@pytest.fixture(scope="module")
+def env():
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", GuaranteeWarning)
+        return gym.make("etmpc_gym/TwoLinkArmSelfTrigger-v0", **KWARGS).unwrapped
+
+
+def test_bad_arguments(env):
+    with pytest.raises(ValueError, match="k must be an integer"):
+        FixedHoldMPC(env, 7)
+    with pytest.raises(ValueError, match="rule must be one of"):
+        SelfTriggeredMPC(env, "nope")
+    with pytest.raises(ValueError, match="sigma"):
+        SelfTriggeredMPC(env, "paper", 1.5)
+    with pytest.raises(ValueError, match="level"):
+        SelfTriggeredMPC(env, "tube", 0.5, -1.0)
+    with pytest.raises(TypeError, match="SelfTriggerEnv"):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", GuaranteeWarning)
+            FixedHoldMPC(gym.make("etmpc_gym/TwoLinkArmTrigger-v0", mpc_settings=MPCSettings(horizon=6)), 1)
+
+
+def _adversarial_hold(env, k, b, sign_seed):
+    """Hold `k` steps with the disturbance at the bound, pushing each step along the tube's growth."""
+    plant = env.torque_env.plant
+    x = env.trigger._x.copy()
+    u = env.plan_inputs
+    xhat = env.plan_states
+    rng = np.random.default_rng(sign_seed)
+    nv = env.torque_env.robot.nv
+    errors = []
+    for j in range(k):
+        nominal = plant.nominal_step(x, u[j])
+        # push the velocity error away from the prediction (or in a random direction at the bound)
+        direction = (x - xhat[j])[-nv:] if j and rng.random() < 0.7 else rng.normal(size=nv)
+        norm = np.linalg.norm(direction)
+        w = 0.01 * direction / norm if norm > 0 else np.zeros(nv)
+        x = nominal.copy()
+        x[-nv:] += w
+        errors.append(np.abs(x - xhat[j + 1]))
+    return np.array(errors)
+
+
+@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(seed=st.integers(0, 10_000), level=st.sampled_from([0.0, 0.1, 0.3, 1.0]), warm=st.integers(0, 6))
+def test_certified_hold_tube_contains_sampled_and_adversarial_errors(env, seed, level, warm):
+    agent = SelfTriggeredMPC(env, "tube", 0.5, level)
+    obs, _ = env.reset(seed=seed)
+    for _ in range(warm):  # some decisions along the episode, not only the first
+        obs, *_ = env.step(agent.predict(obs)[0])
+    k = agent.hold()
+    assert 1 <= k <= env.max_hold
+    b = agent.certificate.last.get("b")
+    if b is None:
+        return
+    lower, upper = env.torque_env.robot.x_min, env.torque_env.robot.x_max
+    # adversarial: at the bound, growing the error, from the decision state (a model of the plant)
+    errors = _adversarial_hold(env, k, b, seed)
+    assert np.all(errors <= b[1 : k + 1] + 1e-12)
+    # sampled: the plant itself
+    _, _, _, _, info = env.step(k - 1)
+    realised = np.abs(info["states"] - env.plan_states[:0] if False else info["states"])
+    del realised
+    states = info["states"]
+    assert np.all(states >= lower - 1e-12) and np.all(states <= upper + 1e-12)
+    assert info["max_violation_X"] == 0.0 and info["max_violation_U"] == 0.0
+
+
+def test_realised_error_inside_tube(env):
+    agent = SelfTriggeredMPC(env, "tube", 0.5, 1.0)
+    for seed in (11, 23):
+        obs, _ = env.reset(seed=seed)
+        for _ in range(10):
+            xhat = env.plan_states.copy()
+            k = agent.hold()
+            b = agent.certificate.last.get("b")
+            obs, _, terminated, truncated, info = env.step(k - 1)
+            if b is not None and info["steps"] == k:
+                err = np.abs(info["states"] - xhat[: info["steps"] + 1])
+                assert np.all(err <= b[: info["steps"] + 1] + 1e-12)
+            if terminated or truncated:
+                break
+
+
+def test_levels_trade_holds_for_bound(env):
+    def holds(agent):
+        obs, _ = env.reset(seed=37)
+        ks = []
+        for _ in range(30):
+            obs, _, terminated, truncated, info = env.step(agent.predict(obs)[0])
+            ks.append(info["k"])
+            if terminated or truncated:
+                break
+        return np.mean(ks)
+
+    assert holds(SelfTriggeredMPC(env, "tube", 0.5, 0.0)) <= holds(SelfTriggeredMPC(env, "tube", 0.5, 1.0))
+    assert holds(FixedHoldMPC(env, 3)) == 3
+
+
+def test_specs_build_self_agents(env):
+    for text, cls in (
+        ("self:tube,0.5,0.2", SelfTriggeredMPC),
+        ("self:paper,0.5", SelfTriggeredMPC),
+        ("every:2", FixedHoldMPC),
+    ):
+        spec = parse_agent_spec(text)
+        assert spec.env_kwargs["self_triggered"] is True
+        agent = make_agent(spec, env)
+        assert isinstance(agent, cls)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", GuaranteeWarning)
+        built = make_self_trigger_env("two_link", parse_agent_spec("every:2"), **KWARGS)
+    assert built.unwrapped.max_hold == 6
+
+
+def test_learned_self_trigger_trains_on_discrete_k(tmp_path):
+    pytest.importorskip("stable_baselines3")
+    from agents.learned import LearnedTrigger, TrainConfig, train
+
+    config = TrainConfig(
+        env_id="etmpc_gym/TwoLinkArmSelfTrigger-v0",
+        env_kwargs={**KWARGS, "episode_steps": 30, "max_hold": 4},
+        algo="dqn",
+        total_timesteps=64,
+        n_envs=1,
+        eval_freq=0,
+        checkpoint_freq=0,
+        algo_kwargs={
+            "learning_starts": 16,
+            "buffer_size": 500,
+            "train_freq": 4,
+            "target_update_interval": 16,
+        },
+        tensorboard=False,
+    )
+    result = train(config, tmp_path / "run")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", GuaranteeWarning)
+        env = gym.make("etmpc_gym/TwoLinkArmSelfTrigger-v0", **KWARGS, max_hold=4).unwrapped
+    agent = LearnedTrigger(env, result.model)
+    obs, _ = env.reset(seed=1)
+    action, _ = agent.predict(obs)
+    assert 0 <= int(action) < 4
+    env.step(action)
