@@ -36,6 +36,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "speed": ("benchmarks.speed", "NMPC solver speed per robot and backend (--slow: against do-mpc)"),
     "throughput": ("benchmarks.speed.throughput", "environment steps per second, against Reacher-v5"),
     "train": ("benchmarks.train_trigger", "train learned triggers (PPO, A2C, DQN) with stable-baselines3"),
+    "selftrigger": ("benchmarks.self_trigger", "self-triggered NMPC: measurements and solves saved, bounds"),
 }
 
 

@@ -39,10 +39,9 @@ def test_bad_arguments(env):
         SelfTriggeredMPC(env, "paper", 1.5)
     with pytest.raises(ValueError, match="level"):
         SelfTriggeredMPC(env, "tube", 0.5, -1.0)
-    with pytest.raises(TypeError, match="SelfTriggerEnv"):
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", GuaranteeWarning)
-            FixedHoldMPC(gym.make("etmpc_gym/TwoLinkArmTrigger-v0", mpc_settings=MPCSettings(horizon=6)), 1)
+    with pytest.raises(TypeError, match="SelfTriggerEnv"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", GuaranteeWarning)
+        FixedHoldMPC(gym.make("etmpc_gym/TwoLinkArmTrigger-v0", mpc_settings=MPCSettings(horizon=6)), 1)
 
 
 def _adversarial_hold(env, k, b, sign_seed):
