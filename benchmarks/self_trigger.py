@@ -135,6 +135,8 @@ def train_learned(
             total_timesteps=timesteps,
             seed=seed,
             eval_freq=max(timesteps // 8, 1),
+            n_envs=4,
+            background_eval=False,  # the evaluation in this process: simplest on a loaded machine
             checkpoint_freq=0,
             tensorboard=False,
         )
@@ -190,6 +192,48 @@ def benchmark(
         )
     holds = {t: r[0]["holds"] for t, r in runs.items() if r[0]["holds"]}
     return rows, holds
+
+
+def step_overhead(
+    robot: str, holds: tuple[int, ...], steps: int, bound: float, horizon: int, repeats: int = 3
+) -> dict[int, float]:
+    """Wall time of a self-triggered episode over that of its torque steps plus its solves (median).
+
+    Per hold `k` (`every:k`) and repeat, interleaved: one episode of the self-triggered environment
+    (its wall time `W` and its solves' own time `S`, `info["solve_time"]`), then the same inputs replayed
+    on the bare torque environment (`T`). The ratio `W / (T + S)` is what a self-triggered step costs
+    beyond its `k` torque steps and one solve.
+    """
+    env = gym.make(
+        "etmpc_gym/ManipulatorSelfTrigger-v0",
+        robot=robot,
+        disturbance="uniform",
+        disturbance_bound=bound,
+        mpc_settings=MPCSettings(horizon=horizon),
+        episode_steps=steps,
+    ).unwrapped
+    torque = env.torque_env
+    ratios: dict[int, list[float]] = {k: [] for k in holds}
+    for _ in range(repeats):
+        for k in holds:
+            env.reset(seed=11)
+            inputs, solve_time = [], 0.0
+            start = time.perf_counter()
+            done = False
+            while not done:
+                _, _, terminated, truncated, info = env.step(k - 1)
+                inputs.append(info["inputs"])
+                solve_time += info["solve_time"]
+                done = terminated or truncated
+            wall = time.perf_counter() - start
+            replay = np.concatenate(inputs)
+            torque.reset(seed=11)
+            start = time.perf_counter()
+            for u in replay:
+                torque.step(u)
+            plain = time.perf_counter() - start
+            ratios[k].append(wall / (plain + solve_time))
+    return {k: float(np.median(v)) for k, v in ratios.items()}
 
 
 def _learned_env_id(path: str | None) -> str:
@@ -291,10 +335,23 @@ def main(argv: list[str] | None = None) -> int:
         "--train-ppo", type=int, default=0, help="train PPO self-triggers for this many steps"
     )
     parser.add_argument("--train-seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument(
+        "--overhead",
+        action="store_true",
+        help="only measure a step's cost against its torque steps and solve",
+    )
     args = parser.parse_args(argv)
     for text in args.agents:
         parse_agent_spec(text)  # bad specs fail before any episode
     args.out.mkdir(parents=True, exist_ok=True)
+    if args.overhead:
+        for robot in args.robots:
+            ratios = step_overhead(robot, (1, 2, 4), args.steps, args.bound, args.horizon)
+            for k, value in ratios.items():
+                print(
+                    f"{robot} every:{k}: episode wall / (torque steps + solves) = {value:.3f} (median of 3)"
+                )
+        return 0
     rows, holds = [], {}
     for robot in args.robots:
         agents = list(args.agents)
