@@ -128,3 +128,9 @@ def test_reach_goal_switch_ends_the_hold():
     _, _, _, _, info = env.step(4)
     assert info["steps"] == 3 and info["forced"] == "goal_switch"
     assert env.obs_slices["goal"].stop == env.observation_space.shape[0]
+
+
+def test_reach_twin_passes_the_checkers():
+    from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+    sb3_check_env(make("etmpc_gym/TwoLinkArmReachSelfTrigger-v0"))
