@@ -323,18 +323,18 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--robots", nargs="+", default=["two_link"])
-    parser.add_argument("--agents", nargs="+", default=list(DEFAULT_AGENTS))
-    parser.add_argument("--seeds", nargs="+", type=int, default=[11, 23, 37])
-    parser.add_argument("--steps", type=int, default=200)
+    parser.add_argument("--robots", nargs="+", default=["two_link"], help="robot names or URDF paths")
+    parser.add_argument("--agents", nargs="+", default=list(DEFAULT_AGENTS), help="agent specs")
+    parser.add_argument("--seeds", nargs="+", type=int, default=[11, 23, 37], help="episode seeds")
+    parser.add_argument("--steps", type=int, default=200, help="plant steps per episode")
     parser.add_argument("--bound", type=float, default=0.01, help="uniform disturbance bound")
-    parser.add_argument("--horizon", type=int, default=20)
+    parser.add_argument("--horizon", type=int, default=20, help="NMPC horizon N")
     parser.add_argument("--tail", type=int, default=50, help="steps of the ultimate bound")
-    parser.add_argument("--out", type=Path, default=Path("results/self_trigger"))
+    parser.add_argument("--out", type=Path, default=Path("results/self_trigger"), help="output folder")
     parser.add_argument(
         "--train-ppo", type=int, default=0, help="train PPO self-triggers for this many steps"
     )
-    parser.add_argument("--train-seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--train-seeds", type=int, nargs="+", default=[0, 1, 2], help="PPO training seeds")
     parser.add_argument(
         "--overhead",
         action="store_true",
