@@ -93,6 +93,8 @@ class SelfTriggeredMPC(SelfTriggerAgent):
         level: The cost level below which no decrease is demanded (`"tube"`, `"cost"`; >= 0).
         growth: The tube's growth (`"plan"` or `"global"`).
         tube_factor: The safety factor of the plan's tube (>= 1).
+        candidate: The candidate after the hold (`"feedback"` or `"open_loop"`; `None`: `"feedback"`
+            with `growth="plan"`, else `"open_loop"`).
     """
 
     def __init__(
@@ -103,8 +105,11 @@ class SelfTriggeredMPC(SelfTriggerAgent):
         level: float = 0.0,
         growth: str = "plan",
         tube_factor: float = 1.5,
+        candidate: str | None = None,
     ) -> None:
         super().__init__(env)
+        if candidate is None:
+            candidate = "feedback" if growth == "plan" else "open_loop"
         from etmpc_gym.trigger.self_certificate import HoldCertificate, HoldTube
 
         if rule not in SELF_RULES:
@@ -119,7 +124,7 @@ class SelfTriggeredMPC(SelfTriggerAgent):
             self.tube = HoldTube(self.env.mpc, self.env.torque_env.disturbance_bound, growth, tube_factor)
             self.certificate = None
         else:
-            self.certificate = HoldCertificate(env, rule, sigma, level, growth, tube_factor)
+            self.certificate = HoldCertificate(env, rule, sigma, level, growth, tube_factor, candidate)
             self.tube = self.certificate.tube
         self.rule, self.sigma, self.level = rule, float(sigma), float(level)
 

@@ -38,11 +38,10 @@ DEFAULT_AGENTS = (
     "every:4",
     "cost:1,0.01",
     "cost:2,0.1@feedback+dual",
+    "self:tube,0.9,0.03",
+    "self:tube,0.9,0.12",
     "self:tube,0.5,0.12",
-    "self:tube,0.5,0.3",
-    "self:tube,0.5,1",
-    "self:cost,0.5,0.12",
-    "self:cost,0.5,0.3",
+    "self:cost,0.9,0.12",
     "self:paper,0.5",
 )
 #: Learned self-triggers: `--train-ppo STEPS` trains one per `--train-seeds` through `agents.learned.train`.

@@ -47,7 +47,10 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-__all__ = ["GROWTHS", "HoldCertificate", "HoldTube", "paper_rule_hold"]
+__all__ = ["CANDIDATES", "GROWTHS", "HoldCertificate", "HoldTube", "paper_rule_hold"]
+
+#: The candidate after a hold: the rest of the plan with the plan's feedback, or open loop.
+CANDIDATES = ("feedback", "open_loop")
 
 #: How the tube grows: along the plan's linearisation (`"plan"`) or with the global Lipschitz constant.
 GROWTHS = ("plan", "global")
@@ -86,14 +89,43 @@ class HoldTube:
             step = mpc.F.expand() if nx <= 8 else mpc.F
             x_s = ca.MX.sym("x", nx) if nx > 8 else x
             u_s = ca.MX.sym("u", mpc.robot.nu) if nx > 8 else u
-            jac = ca.Function("hold_jac", [x_s, u_s], [ca.jacobian(step(x_s, u_s), x_s)])
+            x_next = step(x_s, u_s)
+            jac = ca.Function("hold_jac", [x_s, u_s], [ca.jacobian(x_next, x_s), ca.jacobian(x_next, u_s)])
             self._jac = jac.map(n, "serial")
+        self._last_jacobians: tuple[np.ndarray, np.ndarray] | None = None
 
     def jacobians(self, xhat: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """`A_j = dF/dx (xhat_j, u*_j)`, `(N, nx, nx)`."""
+        """`A_j = dF/dx (xhat_j, u*_j)`, `(N, nx, nx)` (and `B_j` into `input_jacobians`)."""
         n, nx = self.horizon, self.nx
-        out = np.asarray(self._jac(xhat[:n].T, u.T))  # (nx, N nx), block j is A_j
-        return out.reshape(nx, n, nx).transpose(1, 0, 2)
+        a, b = self._jac(xhat[:n].T, u.T)  # (nx, N nx) and (nx, N nu), block j is A_j, B_j
+        A = np.asarray(a).reshape(nx, n, nx).transpose(1, 0, 2)
+        B = np.asarray(b).reshape(nx, n, -1).transpose(1, 0, 2)
+        self._last_jacobians = (A, B)
+        return A
+
+    def closed_loop_spread(self, gains: np.ndarray, k_max: int) -> tuple[np.ndarray, np.ndarray]:
+        """The deviation of the feedback candidate: the disturbances before `k`, then `A_l + B_l K_l`.
+
+        After `bounds` (it reuses its Jacobians). `spread[k, l]` bounds per coordinate the deviation at
+        plan index `l >= k` of the candidate `u*_l + K_l (x_l - xhat_l)` from `x_k`, and `du[k, l]`
+        per input the feedback `K_l (x_l - xhat_l)` (`l < N`), for `k = 1..k_max`.
+        """
+        A, B = self._last_jacobians
+        n, nx, nu = self.horizon, self.nx, B.shape[2]
+        factor = self.tube_factor * self.gamma
+        spread = np.zeros((n + 1, n + 1, nx))
+        du = np.zeros((n + 1, n + 1, nu))
+        M = np.zeros((0, nx, self.E.shape[1]))
+        for k in range(1, k_max + 1):
+            M = np.concatenate([np.einsum("ab,ibc->iac", A[k - 1], M), self.E[None]], axis=0)
+            D = M  # (k, nx, nw): Phi(k, i+1) E, i < k
+            spread[k, k] = factor * np.linalg.norm(D, axis=2).sum(axis=0)
+            for l_ in range(k, n):
+                KD = np.einsum("ab,ibc->iac", gains[l_], D)
+                du[k, l_] = factor * np.linalg.norm(KD, axis=2).sum(axis=0)
+                D = np.einsum("ab,ibc->iac", A[l_], D) + np.einsum("ab,ibc->iac", B[l_], KD)
+                spread[k, l_ + 1] = factor * np.linalg.norm(D, axis=2).sum(axis=0)
+        return spread, du
 
     def bounds(self, xhat: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The tube of a hold of the whole plan.
@@ -144,6 +176,9 @@ class HoldCertificate:
         level: The cost level below which the decrease is not demanded (>= 0; practical stability).
         growth: One of `GROWTHS`.
         tube_factor: Safety factor of the plan's tube (>= 1).
+        candidate: The candidate after the hold: `"feedback"` (the rest of the plan with the plan's LQR
+            feedback on the measured deviation, `growth="plan"` only) or `"open_loop"` (the paper's: the
+            rest of the plan open loop). See the module docstring.
     """
 
     def __init__(
@@ -154,6 +189,7 @@ class HoldCertificate:
         level: float = 0.0,
         growth: str = "plan",
         tube_factor: float = 1.5,
+        candidate: str = "feedback",
     ) -> None:
         from etmpc_gym.trigger.self_env import SelfTriggerEnv
 
@@ -162,6 +198,11 @@ class HoldCertificate:
             raise TypeError(f"HoldCertificate needs a SelfTriggerEnv, got {type(base).__name__}")
         if rule not in ("tube", "cost"):
             raise ValueError(f"rule must be 'tube' or 'cost', got {rule!r}")
+        if candidate not in CANDIDATES:
+            raise ValueError(f"candidate must be one of {CANDIDATES}, got {candidate!r}")
+        if candidate == "feedback" and growth != "plan":
+            raise ValueError("candidate='feedback' propagates along the plan's linearisation: growth='plan'")
+        self.candidate_law = candidate
         if not (isinstance(sigma, int | float) and math.isfinite(sigma) and sigma > 0):
             raise ValueError(f"sigma must be finite and > 0, got {sigma!r}")
         if not (isinstance(level, int | float) and math.isfinite(level) and level >= 0):
@@ -219,6 +260,11 @@ class HoldCertificate:
         grad = 2 * np.linalg.norm(dx[:n] @ Q, axis=1)
         lower_cost = np.maximum(stage - grad * e[:n], 0.0)
         bounds = env.plan_bounds
+        feedback = self.candidate_law == "feedback"
+        if feedback:
+            plan = env.trigger._plan
+            bounds = env.trigger.analyzer.analyse(plan.x, plan.u, feedback=True)
+            spread, du = self.tube.closed_loop_spread(bounds.gains, K)
         sqrt_p = math.sqrt(float(np.max(np.linalg.eigvalsh(terminal.P))))
         k_x = k_u = k_f = k_c = 0
         best = 1
@@ -234,6 +280,9 @@ class HoldCertificate:
             in_phi = math.sqrt(max(v_end, 0.0)) + sqrt_p * float(np.linalg.norm(dev[-1])) <= math.sqrt(
                 terminal.alpha
             )
+            if feedback:  # the candidate's feedback inputs stay in U
+                room = np.minimum(u[k:] - self.u_min, self.u_max - u[k:])
+                box_ok = box_ok and bool(np.all(du[k, k:n] <= room + _TOL))
             if not (box_ok and in_phi):
                 continue
             k_f = max(k_f, k)
@@ -242,7 +291,8 @@ class HoldCertificate:
                 bound = tail[k] + worst
                 allowed = max(tail[0] - self.sigma * float(lower_cost[:k].sum()), self.level)
             else:
-                plan = (u, xhat, np.zeros((n, *mpc.terminal.K.shape)))
+                gains = bounds.gains if feedback else np.zeros((n, *mpc.terminal.K.shape))
+                plan = (u, xhat, gains)
                 inputs = self._holding.candidate(plan, k, goal, u_goal)
                 feasible, cost = self.candidate.decide(xhat[k], *inputs)
                 if feasible < 0.5:
