@@ -166,3 +166,15 @@ def test_learned_self_trigger_trains_on_discrete_k(tmp_path):
     action, _ = agent.predict(obs)
     assert 0 <= int(action) < 4
     env.step(action)
+
+
+def test_feedback_candidate_certifies_at_least_the_open_loop_one_here(env):
+    closed = SelfTriggeredMPC(env, "tube", 0.9, 0.1)
+    opened = SelfTriggeredMPC(env, "tube", 0.9, 0.1, candidate="open_loop")
+    obs, _ = env.reset(seed=11)
+    pairs = []
+    for _ in range(12):
+        pairs.append((closed.hold(), opened.hold()))
+        obs, *_ = env.step(0)
+    assert all(1 <= a <= env.max_hold and 1 <= b <= env.max_hold for a, b in pairs)
+    assert sum(a for a, _ in pairs) >= sum(b for _, b in pairs)
