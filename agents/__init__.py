@@ -20,6 +20,7 @@ from typing import Any
 from agents.base import Policy, TriggerAgent
 from agents.event_triggered import EventTriggeredMPC
 from agents.periodic import PeriodicMPC
+from agents.self_triggered import FixedHoldMPC, SelfTriggeredMPC
 from agents.threshold import RandomTrigger, ThresholdTrigger
 
 #: Marks the package as etmpc_gym's (`etmpc_gym.installation.require`).
@@ -27,10 +28,12 @@ __etmpc_gym__ = True
 
 __all__ = [
     "EventTriggeredMPC",
+    "FixedHoldMPC",
     "LearnedTrigger",
     "PeriodicMPC",
     "Policy",
     "RandomTrigger",
+    "SelfTriggeredMPC",
     "ThresholdTrigger",
     "TriggerAgent",
 ]
