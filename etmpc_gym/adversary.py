@@ -45,7 +45,7 @@ from typing import Any
 
 import numpy as np
 
-from etmpc_gym.cache import content_key, model_content
+from etmpc_gym.cache_keys import content_key, model_content
 from etmpc_gym.disturbances import (
     DisturbanceContext,
     StateAwareDisturbance,

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from etmpc_gym import cache
+from etmpc_gym import cache, cache_keys
 from etmpc_gym.cache import CacheWarning, UnsafeCacheError, remove_entry, write_atomic
 from etmpc_gym.mpc.constants import Constants, cached_constants, constants_path
 
@@ -55,13 +55,13 @@ def test_root_is_created_private_and_a_world_writable_one_is_refused(tmp_path, m
 
 
 def test_content_key_is_order_free_exact_and_rejects_objects() -> None:
-    a = cache.content_key({"x": np.array([1.0, 2.0]), "y": (1, "a")}, b"source")
-    assert a == cache.content_key({"y": [1, "a"], "x": [1.0, 2.0]}, b"source")
-    assert a != cache.content_key({"y": [1, "a"], "x": [1.0, 2.0 + 1e-15]}, b"source")
-    assert a != cache.content_key({"y": [1, "a"], "x": [1.0, 2.0]}, b"sourcf")
-    assert json.dumps(cache.canonical({"n": math.nan}), allow_nan=False)
+    a = cache_keys.content_key({"x": np.array([1.0, 2.0]), "y": (1, "a")}, b"source")
+    assert a == cache_keys.content_key({"y": [1, "a"], "x": [1.0, 2.0]}, b"source")
+    assert a != cache_keys.content_key({"y": [1, "a"], "x": [1.0, 2.0 + 1e-15]}, b"source")
+    assert a != cache_keys.content_key({"y": [1, "a"], "x": [1.0, 2.0]}, b"sourcf")
+    assert json.dumps(cache_keys.canonical({"n": math.nan}), allow_nan=False)
     with pytest.raises(ValueError, match="JSON-like"):
-        cache.content_key(object())
+        cache_keys.content_key(object())
 
 
 def test_write_atomic_then_verify_and_heal(tmp_path) -> None:
@@ -115,7 +115,7 @@ def test_constants_key_covers_the_model_content_not_the_file_name(tmp_path, monk
     same = load_robot(str(_urdf_with_mass(tmp_path / "c", 1.0)))
     settings = {"horizon": 3, "compile": False, "constants_samples": 50, "robust": False}
     mpcs = [RobustNMPC(robot, **settings) for robot in (light, heavy, same)]
-    keys = [cache.content_key(m._cache_key()) for m in mpcs]
+    keys = [cache_keys.content_key(m._cache_key()) for m in mpcs]
     assert keys[0] != keys[1], "one different mass must give another cache entry"
     assert keys[0] == keys[2], "the same content under another folder shares the entry"
     assert mpcs[0].constants.L_fd != mpcs[1].constants.L_fd

@@ -16,7 +16,8 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from etmpc_gym.cache import cached_json, canonical, content_key, section
+from etmpc_gym.cache import cached_json, section
+from etmpc_gym.cache_keys import canonical, content_key
 
 __all__ = [
     "CACHE_FORMAT",

@@ -33,14 +33,8 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from etmpc_gym.cache import (
-    UnsafeCacheError,
-    commit,
-    content_key,
-    remove_entry,
-    section,
-    verified,
-)
+from etmpc_gym.cache import UnsafeCacheError, commit, remove_entry, section, verified
+from etmpc_gym.cache_keys import content_key
 from etmpc_gym.errors import CacheWarning, CompilerFallbackWarning
 
 __all__ = [

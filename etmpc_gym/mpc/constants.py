@@ -26,7 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-from etmpc_gym.cache import cached_json, canonical, section
+from etmpc_gym.cache import cached_json, section
+from etmpc_gym.cache_keys import canonical
 from etmpc_gym.mpc.terminal import TerminalIngredients
 
 __all__ = [
@@ -328,7 +329,7 @@ def cached_constants(key_parts: Mapping, compute: Callable[[], Constants]) -> Co
 
     The key is the canonical JSON (sorted keys, arrays as lists, `canonical`) of
     `key_parts` plus `CONSTANTS_FORMAT`; the caller puts everything the estimate depends on in it (the NMPC
-    puts the whole model content, `etmpc_gym.cache.model_content`: every inertia, placement and limit,
+    puts the whole model content, `etmpc_gym.cache_keys.model_content`: every inertia, placement and limit,
     and the gravity; the limits, `dt`, `Q`, `R`, region, samples, safety factor, seed). The entry is
     read only after it matches its integrity record; a missing record, a damaged, corrupt or
     mismatching file is deleted and recomputed with a `CacheWarning`. The write is atomic (temporary

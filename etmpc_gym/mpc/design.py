@@ -77,7 +77,7 @@ def constants_cache_key(problem: OCPProblem, settings: MPCSettings, model: Any) 
     The model's whole content (never its file name), the boxes, the goal, `dt`, the weights and the
     estimate's settings.
     """
-    from etmpc_gym.cache import model_content
+    from etmpc_gym.cache_keys import model_content
 
     s = settings
     return {
