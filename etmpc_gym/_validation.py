@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import math
 import numbers
+from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 
@@ -227,3 +229,25 @@ def choice(value: object, allowed: tuple[str, ...], name: str) -> str:
     if value not in allowed:
         raise ValueError(f"{name} must be one of {allowed}, got {value!r}")
     return value
+
+
+def check_reset_options(options: Any, allowed: tuple[str, ...]) -> dict[str, Any]:
+    """`reset`'s `options` as a dict, refusing a non-mapping and any key not in `allowed`.
+
+    Raises:
+        ArgumentTypeError: `options` is neither `None` nor a mapping.
+        ValueError: An unknown key (the message lists the allowed ones).
+    """
+    if options is None:
+        return {}
+    if not isinstance(options, Mapping):
+        raise ArgumentTypeError(
+            f"reset options must be a dict or None, got {type(options).__name__} {options!r:.60}"
+        )
+    unknown = [key for key in options if key not in allowed]
+    if unknown:
+        raise ValueError(
+            f"unknown reset option(s) {', '.join(map(repr, unknown))}; the options are "
+            f"{', '.join(map(repr, allowed))}"
+        )
+    return dict(options)

@@ -12,7 +12,14 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from etmpc_gym._validation import ArgumentTypeError, choice, integer, real_number, real_vector
+from etmpc_gym._validation import (
+    ArgumentTypeError,
+    check_reset_options,
+    choice,
+    integer,
+    real_number,
+    real_vector,
+)
 from etmpc_gym.cost import QuadraticCost
 from etmpc_gym.disturbances import (
     DISTURBANCES,
@@ -31,7 +38,6 @@ __all__ = [
     "MAX_FRAME_SIZE",
     "MAX_SAFETY_FACTOR",
     "ManipulatorEnv",
-    "check_reset_options",
 ]
 
 DISTURBANCE_TARGETS = ("velocity", "state")
@@ -395,28 +401,6 @@ class ManipulatorEnv(gym.Env[np.ndarray, np.ndarray]):
             if not lo <= a <= hi:
                 return distance, math.sqrt(total), True
         return distance, math.sqrt(total), False
-
-
-def check_reset_options(options: Any, allowed: tuple[str, ...]) -> dict[str, Any]:
-    """`reset`'s `options` as a dict, refusing a non-mapping and any key not in `allowed`.
-
-    Raises:
-        ArgumentTypeError: `options` is neither `None` nor a mapping.
-        ValueError: An unknown key (the message lists the allowed ones).
-    """
-    if options is None:
-        return {}
-    if not isinstance(options, Mapping):
-        raise ArgumentTypeError(
-            f"reset options must be a dict or None, got {type(options).__name__} {options!r:.60}"
-        )
-    unknown = [key for key in options if key not in allowed]
-    if unknown:
-        raise ValueError(
-            f"unknown reset option(s) {', '.join(map(repr, unknown))}; the options are "
-            f"{', '.join(map(repr, allowed))}"
-        )
-    return dict(options)
 
 
 def _own_copy(disturbance: Disturbance) -> Disturbance:
