@@ -296,7 +296,9 @@ class Adversarial(StateAwareDisturbance):
             w = step
             X, J = self._evaluate(x, u, w)
             m_true = float(np.min(self._margins(X, J)[0]))
-            if m_true < best_m:
+            if not math.isfinite(m_true):  # the push overflows the lookahead: as harmful as it gets
+                m_true = -math.inf
+            if m_true < best_m or best_w is None:
                 best_w, best_m = w, m_true
         return best_w if best_w is not None else np.zeros(self.dim)
 
@@ -334,7 +336,9 @@ class Adversarial(StateAwareDisturbance):
             X, J = self._evaluate(x, u, w)
             d = X[(H - 1) * nx :] - reference
             value = float(d @ P @ d)
-            if value > best_value:
+            if not math.isfinite(value):  # the push overflows the lookahead: as harmful as it gets
+                value = math.inf
+            if value > best_value or best_w is None:
                 best_w, best_value = w, value
         return best_w if best_w is not None else zero
 

@@ -170,6 +170,16 @@ def test_the_adversary_never_exceeds_its_bound(
         assert safe_norm(w) <= bound * (1 + 1e-12)
 
 
+@pytest.mark.parametrize("objective", ADVERSARY_OBJECTIVES)
+def test_a_huge_bound_is_used_not_dropped(bound_adversaries, objective) -> None:
+    adversary = bound_adversaries[objective, "velocity"]
+    adversary._bound = 1e300  # the lookahead overflows: the push is still the full bound
+    rng = np.random.default_rng(0)
+    adversary.reset(rng, 2)
+    w = adversary.sample(rng, 0.0, np.array([1.0, -0.5, 0.3, -0.2]), np.zeros(2))
+    assert 1e299 < safe_norm(w) <= 1e300 * (1 + 1e-12)
+
+
 def test_the_adversary_pushes_towards_the_nearest_constraint_harder_than_random(bound_adversaries) -> None:
     adversary = bound_adversaries["constraint", "velocity"]
     adversary._bound = 0.5

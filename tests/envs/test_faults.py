@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import etmpc_gym  # noqa: F401
-from etmpc_gym.disturbances import DISTURBANCES, make_disturbance, safe_norm
+from etmpc_gym.disturbances import DISTURBANCES, is_state_aware, make_disturbance, safe_norm
 from etmpc_gym.dynamics import Plant
 from etmpc_gym.envs.manipulator import ManipulatorEnv
 from etmpc_gym.errors import GuaranteeWarning
@@ -86,7 +86,10 @@ def test_a_good_user_disturbance_is_applied() -> None:
     np.testing.assert_allclose(info["disturbance"], [0, 0, 0.06, -0.08])
 
 
-@pytest.mark.parametrize("name", [n for n in DISTURBANCES if n != "none"])
+# The state-aware adversary is sampled with a state: `tests/test_adversary.py` covers its huge bounds.
+@pytest.mark.parametrize(
+    "name", [n for n in DISTURBANCES if n != "none" and not is_state_aware(DISTURBANCES[n])]
+)
 def test_builtin_disturbances_with_a_huge_bound_are_not_zero(name) -> None:
     kwargs = {"rate": 1.0} if name == "impulse" else {}
     disturbance = make_disturbance(name, 1e300, **kwargs)
