@@ -9,6 +9,8 @@
                       --qp: QP solvers and RTI; --overhead: the trigger's plan analysis and cost check)
     etmpc throughput  environment steps per second, against MuJoCo's Reacher-v5
     etmpc train       learned triggers (PPO, A2C, DQN) with stable-baselines3, and the solve-penalty sweep
+    etmpc falsify     try to break the guarantees: adversarial and worst-case disturbances, violations counted
+    etmpc selftrigger self-triggered NMPC: solves and measurements saved, cost and ultimate bound
 
 Every subcommand takes `--help`, `--out DIR`, `--seed` and `--quick` (small and fast, for smoke tests),
 writes its results (CSV, JSON, PNG figures, a Markdown summary) into the out folder and prints where.

@@ -169,12 +169,9 @@ def _commanded_input(env: Any, recompute: bool) -> np.ndarray | None:
     would hide an input the tube did not keep inside U. `None` when the step solves (its input is the new
     plan's), when the local controller or a fallback acts, and for an open-loop hold (the plan's input).
     """
-    if recompute or env._plan is None or env._age >= env.horizon or env._must_solve():
+    if recompute or not env.holding.feedback:
         return None
-    if (env.dual_mode and env._in_phi) or not env.holding.feedback:
-        return None
-    m = env._age
-    return env._plan.u[m] + env._gains[m] @ (env._x - env._xhat[m])
+    return env.unclipped_hold_input()
 
 
 def episodes(cell: dict[str, Any]) -> dict[str, Any]:

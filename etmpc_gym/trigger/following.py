@@ -168,10 +168,13 @@ class PlanFollowing:
         """The input the next step applies if it holds the plan, before it is clipped into `U`.
 
         `u*_m + K_m (x - xhat_m)` with the hold's gains (zero for the open-loop hold); `None` when the
-        next step solves whatever the action (no plan left, a failed solve) or the plan is exhausted.
-        `info["applied_input"]` is clipped: a checker of the input constraints reads this instead.
+        next step solves whatever the action (no plan left, a failed solve), the plan is exhausted, or
+        dual mode's local controller acts inside `Phi`. `info["applied_input"]` is clipped: a checker of
+        the input constraints reads this instead.
         """
         if self._plan is None or self._age >= self.horizon or self._must_solve():
+            return None
+        if self.dual_mode and self._in_phi:
             return None
         m = self._age
         return self._plan.u[m] + self._gains[m] @ (self._x - self._xhat[m])
