@@ -8,6 +8,7 @@ section of `etmpc_gym.cache`), keyed by the serialised RK4 map and every argumen
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -34,16 +35,30 @@ class AncillaryFeedback:
     Attributes:
         P: Metric of the incremental Lyapunov function `||x - z||_P`, `(nx, nx)`.
         A_star: Target error dynamics `(nx, nx)`.
-        rho: Contraction rate used (sampled maximum with the safety factor applied to its margin), `< 1`.
-        rho_sampled: The sampled maximum itself.
+        rho: Contraction rate used, `< 1`: the worst rate found (`rho_found`) with the safety factor
+            applied to its margin, on the tube of the radius this rate gives (a fixed point); with
+            `certificate == "certified"` a proven upper bound of the supremum over the design region.
+        rho_sampled: The sampled maximum alone (its gap to `rho` is `rate_gap`).
         disturbance_gain: `sqrt(lambda_max(E' P E))`: `||E w||_P <= disturbance_gain ||w||`.
         state_spread: `sqrt(diag(P^-1))`: the largest change of each state coordinate over `||e||_P <= 1`.
-        input_spread: Largest `||K_i(z, v) P^-1/2||` over the samples: the largest feedback torque of
-            joint `i` over `||e||_P <= 1` (estimate).
+        input_spread: Largest `||K_i(z, v) P^-1/2||` found over `X_R x U_R` (samples raised by the
+            worst-case ascent; a proven bound when certified): the largest feedback torque of joint `i`
+            over `||e||_P <= 1`.
         u_lo: Lower corner of the input region `U_R`.
         u_hi: Upper corner of `U_R`.
         omega: Natural frequency of the target error dynamics (rad/s).
         zeta: Its damping ratio.
+        x_lo: Lower corner of the state region `X_R` (the plan is kept inside it).
+        x_hi: Upper corner of `X_R`.
+        rho_found: The worst rate found before the safety factor (sampled, then raised by the ascent).
+        input_spread_sampled: The sampled maximum of the input spread alone.
+        tube_radius: The `P`-norm radius of the tube the rate was evaluated on.
+        certificate: How far the rate and the spread can be trusted: `"certified"` (an upper bound
+            proven over cells covering the region, `etmpc_gym.mpc.tube_certify`), `"falsified"` (the
+            worst value a many-start worst-case ascent found: an estimate no local search beat) or
+            `"sampled"` (the maximum of the samples alone).
+        metric: `"identity"` or `"inertia"` (`etmpc_gym.mpc.tube_search`), `"given"` for a given `S`.
+        choice: The searched or given knobs, `{"omega": ..., "position_margin": ..., ...}`.
     """
 
     P: np.ndarray
@@ -58,6 +73,19 @@ class AncillaryFeedback:
     omega: float
     zeta: float
     _gain: ca.Function
+    x_lo: np.ndarray | None = None
+    x_hi: np.ndarray | None = None
+    rho_found: float = math.nan
+    input_spread_sampled: np.ndarray | None = None
+    tube_radius: float = 0.0
+    certificate: str = "sampled"
+    metric: str = "identity"
+    choice: dict | None = None
+
+    @property
+    def rate_gap(self) -> float:
+        """`rho - rho_sampled`: how much the worst case (and the safety factor) added to the samples."""
+        return self.rho - self.rho_sampled
 
     def radii(self, gamma_d: float, N: int) -> np.ndarray:
         """`P`-norm tube radii `r_j = c_w (1 - rho^j)/(1 - rho)`, `c_w = disturbance_gain gamma_d`, j <= N."""
@@ -97,7 +125,7 @@ def gain_function(F: ca.Function, P: np.ndarray, A_star: np.ndarray) -> ca.Funct
 
 
 #: Version of the cached design's file format; part of the key.
-CACHE_FORMAT = "etmpc_gym.ancillary/1"
+CACHE_FORMAT = "etmpc_gym.ancillary/2"
 #: The design's arrays and numbers stored in the cache (the gain function is rebuilt from `F`, `P`, `A*`).
 _STORED = (
     "P",
@@ -111,6 +139,14 @@ _STORED = (
     "u_hi",
     "omega",
     "zeta",
+    "x_lo",
+    "x_hi",
+    "rho_found",
+    "input_spread_sampled",
+    "tube_radius",
+    "certificate",
+    "metric",
+    "choice",
 )
 
 
@@ -121,13 +157,17 @@ def ancillary_cache_path(key_parts: Mapping[str, Any]) -> Path:
 
 def _from_record(data: Mapping[str, Any], F: ca.Function) -> AncillaryFeedback:
     values = {name: data[name] for name in _STORED}
+    texts = {k: str(values.pop(k)) for k in ("certificate", "metric")}
+    choice = values.pop("choice")
+    if not isinstance(choice, dict):
+        raise ValueError("the stored design's choice is not a mapping")
     arrays = {k: np.array(v, dtype=float) for k, v in values.items() if isinstance(v, list)}
     scalars = {k: float(v) for k, v in values.items() if not isinstance(v, list)}
     nx = F.size1_in(0)
-    if arrays["P"].shape != (nx, nx) or arrays["A_star"].shape != (nx, nx) or len(scalars) != 5:
+    if arrays["P"].shape != (nx, nx) or arrays["A_star"].shape != (nx, nx) or len(scalars) != 7:
         raise ValueError("the stored design does not fit the map's dimensions")
     gain = gain_function(F, arrays["P"], arrays["A_star"])
-    return AncillaryFeedback(**arrays, **scalars, _gain=gain)
+    return AncillaryFeedback(**arrays, **scalars, **texts, choice=choice, _gain=gain)
 
 
 def cached_ancillary(

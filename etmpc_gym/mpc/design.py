@@ -9,7 +9,9 @@
   (continuous time), capped at `max_tightening` of the goal's margin, with the terminal set redone inside
   `X_{N-1}`; with `tightening="feedback"` the tube of the ancillary feedback (`etmpc_gym.mpc.tube`), its
   input region `U_R` and tightened inputs, and the terminal set inside the tightened sets;
-- the disturbance bound up to which robust feasibility is guaranteed (an estimate), with a
+- the disturbance bound up to which robust feasibility is guaranteed (an estimate with the Lipschitz
+  constants; with the feedback tube as good as its rate's certificate, `AncillaryFeedback.certificate`),
+  the bound after an `m`-step hold (`RobustDesign.hold_bound`, `max_hold`), with a
   `GuaranteeWarning` when the settings' bound exceeds it or a radius had to be capped.
 
 The result is a `RobustDesign`; `RobustNMPC` copies its fields onto itself and hands them to the solver.
@@ -30,8 +32,9 @@ from etmpc_gym.mpc.estimation import estimate_constants
 from etmpc_gym.mpc.problem import OCPProblem
 from etmpc_gym.mpc.settings import MPCSettings
 from etmpc_gym.mpc.terminal import TerminalIngredients, continuous_terminal, discrete_terminal
+from etmpc_gym.mpc.tube_search import TubeRegionData
 
-__all__ = ["RobustDesign", "constants_cache_key", "design_robust", "estimate_region"]
+__all__ = ["RobustDesign", "constants_cache_key", "design_robust", "estimate_region", "tube_pinned"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -54,6 +57,13 @@ class RobustDesign:
         ancillary: The ancillary feedback with `tightening="feedback"`, else `None`.
         robust_bound_terminal: Feedback tube: the bound from the terminal set's margin (else `None`).
         robust_bound_fit: Feedback tube: the largest bound whose tube fits the caps (else `None`).
+        x_lower: Feedback tube: lower corner of the state region `X_R` the OCP's states are kept in
+            (shrunk by `state_radii`), else `None` (`X`).
+        x_upper: Its upper corner.
+        horizon: Feedback tube: the horizon `N` the bounds are for.
+
+    The bounds are as trustworthy as the tube's rate: `ancillary.certificate` says whether it is
+    certified, falsified (the worst a many-start ascent found) or sampled.
     """
 
     terminal: TerminalIngredients
@@ -69,6 +79,66 @@ class RobustDesign:
     ancillary: Any = None
     robust_bound_terminal: float | None = None
     robust_bound_fit: float | None = None
+    x_lower: np.ndarray | None = None
+    x_upper: np.ndarray | None = None
+    horizon: int | None = None
+
+    def hold_bound(self, m: int) -> float:
+        """The robust-feasibility bound after an `m`-step hold, `1 <= m <= N` (feedback tube).
+
+        Held for `m` steps under the ancillary feedback, the state lies within `r_m` (`P`-norm) of the
+        plan's `z_m`; the candidate restarted from it under the same feedback stays within `rho^j r_m`
+        of `z_(j+m)`, which satisfies every tightened constraint of the new OCP because `r_(j+m) = r_j +
+        rho^j r_m`, and its state at `N - m` lies within `rho^(N-m) r_m` of `z_N` in `X_f`. It enters
+        `Phi` (and the terminal controller's `m` more steps end in `X_f`) when
+
+            gamma_d (1 - rho^m)/(1 - rho) c_w1 rho^(N-m) <= (sqrt(alpha) - sqrt(alpha_v)) / c_PV,
+
+        `c_w1 = disturbance_gain` (docs/theory.md, Section 10). The bound is the smaller of the `gamma_d`
+        this allows and the tube-fit bound; `m = 1` is `robust_bound`. The rate is the design's
+        (`ancillary.certificate` says how far it can be trusted).
+
+        Raises:
+            ValueError: Not a feedback-tube design, or `m` not an integer in `[1, N]`.
+        """
+        anc, n = self._tube("hold_bound")
+        if isinstance(m, bool) or not isinstance(m, int | np.integer) or not 1 <= m <= n:
+            raise ValueError(f"m must be an integer in [1, N={n}], got {m!r}")
+        if m == 1:
+            return float(self.robust_bound)
+        rho = anc.rho
+        reach = anc.disturbance_gain * (1.0 - rho**m) / (1.0 - rho) * rho ** (n - m)
+        return float(min(_terminal_gap(anc, self.terminal) / reach, self.robust_bound_fit))
+
+    def max_hold(self, gamma: float) -> int:
+        """The largest `m` in `[0, N]` whose `hold_bound(m)` covers `gamma` (0: not even one step).
+
+        A trigger that holds a plan longer than this must solve: beyond it the candidate the held plan
+        leaves need not be feasible for the OCP at disturbance `gamma`.
+
+        Raises:
+            ValueError: Not a feedback-tube design, or `gamma` not finite and >= 0.
+        """
+        _, n = self._tube("max_hold")
+        if not (isinstance(gamma, int | float | np.floating) and math.isfinite(gamma) and gamma >= 0):
+            raise ValueError(f"gamma must be finite and >= 0, got {gamma!r}")
+        best = 0
+        for m in range(1, n + 1):
+            if self.hold_bound(m) >= gamma:
+                best = m
+            else:
+                break  # the reach grows with m while rho^(N-m) (1 - rho^m) does
+        return best
+
+    def tightened_inputs(self) -> tuple[np.ndarray, np.ndarray]:
+        """The OCP's input boxes `u_j`, `j = 0..N-1`: `[u_lower + input_radii_j, u_upper - input_radii_j]`."""
+        n = self.input_radii.shape[0] - 1
+        return self.u_lower + self.input_radii[:n], self.u_upper - self.input_radii[:n]
+
+    def _tube(self, what: str) -> tuple[Any, int]:
+        if self.ancillary is None or self.horizon is None:
+            raise ValueError(f"{what} needs a feedback-tube design (MPCSettings(tightening='feedback'))")
+        return self.ancillary, int(self.horizon)
 
 
 def constants_cache_key(problem: OCPProblem, settings: MPCSettings, model: Any) -> dict[str, Any]:
@@ -198,49 +268,91 @@ def _lipschitz_radii(problem: OCPProblem, settings: MPCSettings, constants: Cons
     return radii
 
 
+def _tube_data(problem: OCPProblem, settings: MPCSettings, robot: Any) -> TubeRegionData:
+    """The boxes, goal, start, inertia and gravity torques the tube's regions are made from."""
+    import pinocchio as pin
+
+    p, nq = problem, robot.nq
+    data = robot.model.createData()
+    q_goal = p.x_goal[:nq]
+    M = np.asarray(pin.crba(robot.model, data, q_goal), dtype=float)
+    M = np.triu(M) + np.triu(M, 1).T  # crba fills the upper triangle
+    start = np.asarray(robot.x_start, dtype=float)
+    u_start = np.asarray(pin.computeGeneralizedGravity(robot.model, data, start[:nq]), dtype=float)
+    fraction = settings.feedback_input_fraction
+    return TubeRegionData(
+        x_min=p.x_min,
+        x_max=p.x_max,
+        u_min=p.u_min,
+        u_max=p.u_max,
+        x_goal=p.x_goal,
+        u_goal=p.u_goal,
+        x_start=start,
+        u_start=u_start,
+        mass_matrix=M,
+        input_fraction=None if fraction is None else np.broadcast_to(np.asarray(fraction, float), (p.nu,)).copy(),
+    )
+
+
+def tube_pinned(settings: MPCSettings) -> dict[str, object]:
+    """The tube's knobs the settings give (`etmpc_gym.mpc.tube_search.TubeChoice` fields); others are searched."""
+    s = settings
+    pinned: dict[str, object] = {}
+    for field, name in (
+        ("omega", "feedback_omega"),
+        ("metric", "feedback_metric"),
+        ("position_margin", "feedback_position_margin"),
+        ("velocity_fraction", "feedback_velocity_fraction"),
+        ("acceleration", "feedback_acceleration"),
+    ):
+        value = getattr(s, name)
+        if value is not None:
+            pinned[field] = value if isinstance(value, str) else float(value)
+    if s.feedback_input_fraction is not None:
+        pinned["acceleration"] = math.inf  # the given fraction replaces the budget
+    return pinned
+
+
 def _design_feedback(
     problem: OCPProblem, settings: MPCSettings, robot: Any, common: dict[str, Any], base: dict[str, Any]
 ) -> RobustDesign:
     """`tightening="feedback"`: ancillary feedback, tube radii, tightened sets, terminal set, bound.
 
-    See `etmpc_gym.mpc.tube` and docs/theory.md, Section 10. The contraction rate is estimated twice:
-    at the plan points, then with deviations sampled in the tube that first rate gives.
+    See `etmpc_gym.mpc.tube`, `etmpc_gym.mpc.tube_search` and docs/theory.md, Section 10. The knobs the
+    settings leave at `None` are searched; the rate is the fixed point on the tube of its own radius,
+    falsified by a worst-case ascent (certified on a 2-joint arm where the certificate closes).
     """
-    from etmpc_gym.mpc.tube import design_ancillary
+    from etmpc_gym.mpc.tube import design_tube, fit_bound
 
     s, p = settings, problem
     n, gamma = s.horizon, (s.disturbance_bound if s.robust else 0.0)
     disturbed = np.arange(p.nx) if s.disturbance_target == "state" else np.arange(robot.nq, p.nx)
-    design = {
-        "omega": s.feedback_omega,
-        "zeta": s.feedback_damping,
-        "input_fraction": np.asarray(s.feedback_input_fraction, dtype=float),
-        "samples": s.constants_samples,
-        "seed": s.seed,
-        "safety_factor": s.safety_factor,
-        "centre": p.u_goal,  # U_R about the goal's gravity torque: symmetric feedback headroom
-        "cache": s.cache,
-    }
-    args = (p.F, robot.nq, s.dt, p.x_min, p.x_max, p.u_min, p.u_max, disturbed)
-    anc = design_ancillary(*args, tube_radius=0.0, **design)
-    if gamma > 0:
-        anc = design_ancillary(*args, tube_radius=anc.radius_limit(gamma), **design)
+    anc = design_tube(
+        p.F,
+        _tube_data(p, s, robot),
+        s.dt,
+        disturbed,
+        gamma=gamma,
+        zeta=s.feedback_damping,
+        pinned=tube_pinned(s),
+        max_tightening=s.max_tightening,
+        samples=s.constants_samples,
+        seed=s.seed,
+        safety_factor=s.safety_factor,
+        cache=s.cache,
+    )
     if not np.all((anc.u_lo < p.u_goal) & (p.u_goal < anc.u_hi)):
         raise ValueError(
             f"the goal input {p.u_goal} is outside the feedback's input region U_R [{anc.u_lo}, "
             f"{anc.u_hi}]: raise feedback_input_fraction"
         )
-    state_radii = anc.state_tightening(gamma, n)
+    region = dataclasses.replace(p, x_min=anc.x_lo, x_max=anc.x_hi, u_min=anc.u_lo, u_max=anc.u_hi)
+    tube_x = anc.state_tightening(gamma, n)
     input_radii = anc.input_tightening(gamma, n)
-    state_cap = s.max_tightening * np.minimum(p.x_goal - p.x_min, p.x_max - p.x_goal)
+    state_cap = s.max_tightening * np.minimum(p.x_goal - anc.x_lo, anc.x_hi - p.x_goal)
     input_cap = s.max_tightening * np.minimum(p.u_goal - anc.u_lo, anc.u_hi - p.u_goal)
-    # Largest disturbance whose tube (every N: the limit radius) keeps the goal inside the caps.
-    unit = anc.radius_limit(1.0)
-    fit = min(
-        float(np.min(state_cap / (unit * anc.state_spread))),
-        float(np.min(input_cap / np.maximum(unit * anc.input_spread, 1e-300))),
-    )
-    over = np.any(state_radii > state_cap) or np.any(input_radii > input_cap)
+    fit = fit_bound(anc, p.x_goal, p.u_goal, s.max_tightening)
+    over = np.any(tube_x > state_cap) or np.any(input_radii > input_cap)
     if over:
         warn(
             f"the feedback tube at disturbance bound {gamma:g} exceeds {s.max_tightening:g} of the goal"
@@ -248,32 +360,22 @@ def _design_feedback(
             "disturbance is no longer guaranteed",
             GuaranteeWarning,
         )
-        state_radii = np.minimum(state_radii, state_cap)
+        tube_x = np.minimum(tube_x, state_cap)
         input_radii = np.minimum(input_radii, input_cap)
-    terminal = discrete_terminal(
-        dataclasses.replace(p, u_min=anc.u_lo, u_max=anc.u_hi),
-        tightening=state_radii[-1],
-        input_tightening=input_radii[-1],
-        **common,
-    )
-    # The shifted candidate's state at N-1 lies within rho^(N-1) c_w (P-norm) of x_N in X_f; in V's
-    # norm within c_PV times that; it is in Phi when sqrt(alpha_v) + that <= sqrt(alpha).
-    P_inv_half = np.linalg.inv(np.linalg.cholesky(anc.P)).T
-    c_pv = math.sqrt(float(np.linalg.eigvalsh(P_inv_half.T @ terminal.P @ P_inv_half).max()))
-    gap = math.sqrt(terminal.alpha) - math.sqrt(terminal.alpha_v)
-    terminal_bound = gap / (c_pv * anc.disturbance_gain * anc.rho ** (n - 1))
+    terminal = discrete_terminal(region, tightening=tube_x[-1], input_tightening=input_radii[-1], **common)
+    terminal_bound = _terminal_gap(anc, terminal) / (anc.disturbance_gain * anc.rho ** (n - 1))
     robust_bound = min(terminal_bound, fit)
     if s.robust and gamma > robust_bound and not over:
         warn(
-            f"disturbance bound {gamma:g} exceeds the estimated robust-feasibility bound "
-            f"{robust_bound:.3g} of {robot.name} (feedback tube, rho = {anc.rho:.4g}): recursive "
+            f"disturbance bound {gamma:g} exceeds the robust-feasibility bound {robust_bound:.3g} of "
+            f"{robot.name} (feedback tube, rho = {anc.rho:.4g}, {anc.certificate}): recursive "
             "feasibility is not guaranteed",
             GuaranteeWarning,
         )
     return RobustDesign(
         terminal=terminal,
         radii=anc.radii(gamma, n),
-        state_radii=state_radii,
+        state_radii=tube_x,
         input_radii=input_radii,
         u_lower=anc.u_lo.copy(),
         u_upper=anc.u_hi.copy(),
@@ -281,5 +383,19 @@ def _design_feedback(
         ancillary=anc,
         robust_bound_terminal=terminal_bound,
         robust_bound_fit=fit,
+        x_lower=anc.x_lo.copy(),
+        x_upper=anc.x_hi.copy(),
+        horizon=n,
         **base,
     )
+
+
+def _terminal_gap(anc: Any, terminal: TerminalIngredients) -> float:
+    """`(sqrt(alpha) - sqrt(alpha_v)) / c_PV`: the `P`-norm room from `X_f` to the edge of `Phi`.
+
+    `c_PV^2 = lambda_max(P^-1/2 P_V P^-1/2)`: a deviation of `P`-norm `d` changes `sqrt(V)` by at most
+    `c_PV d`.
+    """
+    P_inv_half = np.linalg.inv(np.linalg.cholesky(anc.P)).T
+    c_pv = math.sqrt(float(np.linalg.eigvalsh(P_inv_half.T @ terminal.P @ P_inv_half).max()))
+    return (math.sqrt(terminal.alpha) - math.sqrt(terminal.alpha_v)) / c_pv

@@ -133,8 +133,11 @@ class RobustNMPC(ParametricTask):
         # The goal the design above was made for (the per-goal design is calibrated on it).
         self._nominal_goal = (self.cost.x_goal, self.cost.u_goal)
         self._nominal_terminal = self.terminal
+        ocp_problem = self.problem
+        if design.x_lower is not None:  # the feedback tube keeps the plan in its state region X_R
+            ocp_problem = dataclasses.replace(ocp_problem, x_min=design.x_lower, x_max=design.x_upper)
         self._ocp = OCPSolver(
-            self.problem,
+            ocp_problem,
             settings,
             self.terminal,
             self.state_radii,
@@ -208,6 +211,19 @@ class RobustNMPC(ParametricTask):
         return self._ocp.x_index
 
     # -- design ---------------------------------------------------------------------------------------------
+    @property
+    def design(self) -> Any:
+        """The robust design (`etmpc_gym.mpc.design.RobustDesign`): sets, constants, bounds."""
+        return self._design
+
+    def hold_bound(self, m: int) -> float:
+        """The robust-feasibility bound after an `m`-step hold (`RobustDesign.hold_bound`; feedback tube)."""
+        return self._design.hold_bound(m)
+
+    def max_hold(self, gamma: float | None = None) -> int:
+        """The longest hold covered at `gamma` (default the settings' bound; `RobustDesign.max_hold`)."""
+        return self._design.max_hold(self.settings.disturbance_bound if gamma is None else gamma)
+
     def ancillary_gains(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """The ancillary feedback's gains `K(z_l, v_l)` along a plan (`tightening="feedback"`).
 

@@ -114,11 +114,21 @@ class MPCSettings:
             those of its tube (bounded for every `N`), the inputs are restricted to the region `U_R` of
             the contraction estimate, tightened by the feedback's largest torque, and the terminal set
             lies in the tightened sets (docs/theory.md, Section 10).
-        feedback_omega: Natural frequency (rad/s, > 0) of the ancillary feedback's target error dynamics.
+        feedback_omega: Natural frequency (rad/s, > 0) of the ancillary feedback's target error dynamics;
+            `None` (default): searched (`etmpc_gym.mpc.tube_search`). Every `feedback_*` knob left at
+            `None` is searched for the largest robust bound; a given value wins.
         feedback_damping: Its damping ratio (> 0).
         feedback_input_fraction: Size of `U_R` relative to `U`, in `(0, 1]`, centred on the goal's input
-            (shifted back inside `U` where it would leave it): one number
-            or a tuple with one per joint.
+            (shifted back inside `U` where it would leave it): one number or a tuple with one per joint;
+            `None` (default): made from `feedback_acceleration`.
+        feedback_acceleration: The input region's acceleration budget (rad/s^2, > 0, `inf` for all of
+            `U`): per joint the torque `a / (M^-1)_ii` about the goal's input; `None`: searched.
+        feedback_metric: `"inertia"` or `"identity"` (`etmpc_gym.mpc.tube_search.METRICS`); `None`:
+            searched.
+        feedback_position_margin: The state region's positions: the box of the start's and the goal's
+            widened by this (rad, > 0; `inf`: all of `X`'s positions); `None`: searched.
+        feedback_velocity_fraction: The state region's velocities: this fraction of `X`'s velocity box,
+            in `(0, 1]`; `None`: searched.
         disturbance_target: One of `DISTURBANCE_TARGETS` (the columns of `E` in the feedback tube).
         constants_region: One of `CONSTANTS_REGIONS`.
         constants_samples: Samples for the constants and the terminal set (>= 10).
@@ -152,9 +162,13 @@ class MPCSettings:
     time_model: str = "discrete"
     max_tightening: float = 0.5
     tightening: str = "lipschitz"
-    feedback_omega: float = 15.0
+    feedback_omega: float | None = None
     feedback_damping: float = 1.0
-    feedback_input_fraction: float | tuple[float, ...] = 1.0
+    feedback_input_fraction: float | tuple[float, ...] | None = None
+    feedback_acceleration: float | None = None
+    feedback_metric: str | None = None
+    feedback_position_margin: float | None = None
+    feedback_velocity_fraction: float | None = None
     disturbance_target: str = "velocity"
     constants_region: str = "box"
     constants_samples: int = 2000
@@ -201,18 +215,35 @@ class MPCSettings:
             raise ValueError("tightening='feedback' needs time_model='discrete'")
         for name in ("feedback_omega", "feedback_damping"):
             value = getattr(self, name)
+            if value is None and name == "feedback_omega":
+                continue
             if isinstance(value, bool) or not (
                 isinstance(value, int | float) and math.isfinite(value) and value > 0
             ):
                 raise ValueError(f"{name} must be finite and > 0, got {value!r}")
+        for name, top in (("feedback_acceleration", math.inf), ("feedback_position_margin", math.inf)):
+            value = getattr(self, name)
+            if value is not None and (
+                isinstance(value, bool) or not (isinstance(value, int | float) and 0 < value <= top)
+            ):
+                raise ValueError(f"{name} must be > 0 (inf allowed) or None (searched), got {value!r}")
+        value = self.feedback_velocity_fraction
+        if value is not None and (
+            isinstance(value, bool) or not (isinstance(value, int | float) and 0 < value <= 1)
+        ):
+            raise ValueError(f"feedback_velocity_fraction must be in (0, 1] or None (searched), got {value!r}")
+        if self.feedback_metric is not None and self.feedback_metric not in ("inertia", "identity"):
+            raise ValueError(
+                f"feedback_metric must be 'inertia', 'identity' or None (searched), got {self.feedback_metric!r}"
+            )
         fraction = self.feedback_input_fraction
         if isinstance(fraction, list | np.ndarray):
             fraction = tuple(float(f) for f in fraction)
             object.__setattr__(self, "feedback_input_fraction", fraction)
         values = fraction if isinstance(fraction, tuple) else (fraction,)
-        if not values or not all(
+        if fraction is not None and not (values and all(
             isinstance(f, int | float) and not isinstance(f, bool) and 0 < f <= 1 for f in values
-        ):
+        )):
             raise ValueError(
                 f"feedback_input_fraction must be in (0, 1] (a number or one per joint), got {fraction!r}"
             )

@@ -1,0 +1,357 @@
+"""The feedback tube's contraction rate and input spread: sampled, then falsified by a worst-case ascent.
+
+The rate of the ancillary feedback (`etmpc_gym.mpc.tube`) is the supremum over the design region
+`X_R x U_R x {||e||_P <= r}` of
+
+    g(z, v, e) = ||P^1/2 J(z, v, e) P^-1/2||_2,   J = dF/dx + dF/du K(z, v)  at  (z + e, v + K(z, v) e),
+
+and the feedback's input spread of joint `i` the supremum over `X_R x U_R` of `||K_i(z, v) P^-1/2||`. A
+sample maximum can only underestimate a supremum. `RateModel` evaluates both (compiled once per RK4 map:
+the metric `P` and the target `A*` are arguments, so a search over metrics and gains builds nothing new)
+and looks for their worst case:
+
+- **sampled**: the maximum over seeded uniform samples of the region (a quarter of them at `e = 0`);
+- **falsified**: from the worst samples, a many-start projected-gradient ascent (the gradient of
+  `||P^1/2 J P^-1/2 y||^2` for the top right singular vector `y`, Danskin's theorem; the steps projected
+  back onto the box and the tube's ellipsoid, an iterate kept only where it raises the value). The worst
+  value found is used. It is still a lower bound of the supremum: an estimate that a local search could
+  not beat, not a certificate (`etmpc_gym.mpc.tube_certify` certifies small arms).
+
+`fixed_point_rate` iterates the tube radius and the rate it gives until the rate evaluated on the tube of
+its own radius does not exceed it (the tube grows with the rate, the rate with the tube).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+__all__ = ["RateModel", "Region", "RateEstimate", "fixed_point_rate", "sqrtm_pair"]
+
+# Ascent: starts, iterations, initial step (relative to the region's widths) and its decay per rejection.
+_ASCENT_STARTS = 32
+_ASCENT_STEPS = 25
+_ASCENT_STEP0 = 0.05
+_ASCENT_SHRINK = 0.5
+_ASCENT_GROW = 1.3
+
+
+def sqrtm_pair(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`(P^1/2, P^-1/2)` of a symmetric positive definite `P` (eigendecomposition)."""
+    w, V = np.linalg.eigh(P)
+    return (V * np.sqrt(w)) @ V.T, (V / np.sqrt(w)) @ V.T
+
+
+@dataclass(frozen=True)
+class Region:
+    """The design region: `X_R = [x_lo, x_hi]`, `U_R = [u_lo, u_hi]`, the tube's `P`-norm radius `r`."""
+
+    x_lo: np.ndarray
+    x_hi: np.ndarray
+    u_lo: np.ndarray
+    u_hi: np.ndarray
+    radius: float = 0.0
+
+    def with_radius(self, radius: float) -> Region:
+        """The same boxes with the tube radius `radius`."""
+        return Region(self.x_lo, self.x_hi, self.u_lo, self.u_hi, float(radius))
+
+
+@dataclass(frozen=True)
+class RateEstimate:
+    """A rate and input spread with how they were found.
+
+    Attributes:
+        rho: The worst contraction rate found (sampled, then raised by the ascent when `kind` is
+            `"falsified"`).
+        rho_sampled: The sampled maximum alone.
+        input_spread: The worst `||K_i P^-1/2||` found per joint.
+        input_spread_sampled: The sampled maximum alone.
+        kind: `"sampled"` or `"falsified"`.
+    """
+
+    rho: float
+    rho_sampled: float
+    input_spread: np.ndarray
+    input_spread_sampled: np.ndarray
+    kind: str
+
+
+class RateModel:
+    """The closed-loop Jacobian, the gains and their gradients for one RK4 map (compiled once).
+
+    Args:
+        F: The RK4 map `F(x, u)`.
+        threads: Threads of the mapped evaluations.
+    """
+
+    def __init__(self, F: ca.Function, threads: int = 2) -> None:
+        self.F = F
+        self.nx, self.nu = F.size1_in(0), F.size1_in(1)
+        self.threads = threads
+        nx, nu = self.nx, self.nu
+        z, v, e = ca.SX.sym("z", nx), ca.SX.sym("v", nu), ca.SX.sym("e", nx)
+        P, As = ca.SX.sym("P", nx, nx), ca.SX.sym("As", nx, nx)
+        x_next = F(z, v)
+        A, B = ca.jacobian(x_next, z), ca.jacobian(x_next, v)
+        BtP = ca.mtimes(B.T, P)
+        K = -ca.solve(ca.mtimes(BtP, B), ca.mtimes(BtP, A - As))
+        J = ca.jacobian(F(z + e, v + ca.mtimes(K, e)), e)
+        self._closed = ca.Function("tube_closed_loop", [z, v, e, P, As], [J, K])
+        # Gradients for the ascent: of ||Ph J Pih y||^2 (y fixed) and of ||K_i Pih||^2 (one per joint).
+        Ph, Pih, y = ca.SX.sym("Ph", nx, nx), ca.SX.sym("Pih", nx, nx), ca.SX.sym("y", nx)
+        value = ca.sumsqr(ca.mtimes([Ph, J, Pih, y]))
+        w = ca.vertcat(z, v, e)
+        self._rate_grad = ca.Function(
+            "tube_rate_gradient", [z, v, e, y, Ph, Pih, P, As], [value, ca.gradient(value, w)]
+        )
+        c = ca.SX.sym("c", nu)  # weights of the joints: c_i ||K_i Pih||^2 summed
+        spread = ca.sum1(c * ca.sum2(ca.mtimes(K, Pih) ** 2))
+        zv = ca.vertcat(z, v)
+        self._spread_grad = ca.Function(
+            "tube_spread_gradient", [z, v, c, Pih, P, As], [spread, ca.gradient(spread, zv)]
+        )
+        self._maps: dict[tuple[str, int], ca.Function] = {}
+
+    def _mapped(self, name: str, n: int) -> ca.Function:
+        key = (name, n)
+        if key not in self._maps:
+            fun = {"closed": self._closed, "rate": self._rate_grad, "spread": self._spread_grad}[name]
+            self._maps[key] = fun.map(n, "thread", self.threads)
+        return self._maps[key]
+
+    def jacobians(
+        self, Z: np.ndarray, V: np.ndarray, E: np.ndarray, P: np.ndarray, A_star: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """`J (n, nx, nx)` and `K (n, nu, nx)` at the rows of `Z (n, nx)`, `V (n, nu)`, `E (n, nx)`."""
+        n, nx, nu = Z.shape[0], self.nx, self.nu
+        J, K = self._mapped("closed", n)(Z.T, V.T, E.T, ca.DM(P), ca.DM(A_star))
+        J = np.array(J).reshape(nx, n, nx).transpose(1, 0, 2)
+        K = np.array(K).reshape(nu, n, nx).transpose(1, 0, 2)
+        return J, K
+
+    def rates(
+        self, Z: np.ndarray, V: np.ndarray, E: np.ndarray, P: np.ndarray, A_star: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """`g` at the rows (`(n,)`, non-finite values as `inf`) and `||K_i P^-1/2||` `(n, nu)`."""
+        P_half, P_inv_half = sqrtm_pair(P)
+        J, K = self.jacobians(Z, V, E, P, A_star)
+        with np.errstate(invalid="ignore", over="ignore"):
+            finite = np.all(np.isfinite(J), axis=(1, 2))
+            J = np.where(finite[:, None, None], J, 0.0)
+            g = np.linalg.norm(P_half @ J @ P_inv_half, 2, axis=(1, 2))
+        g[~finite] = np.inf
+        spread = np.linalg.norm(K @ P_inv_half, axis=2)
+        spread[~np.all(np.isfinite(K), axis=(1, 2))] = np.inf
+        return g, spread
+
+    def samples(
+        self, region: Region, count: int, seed: int, P: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Seeded samples of the region: `Z`, `V`, `E`.
+
+        Half of the points are uniform in `X_R x U_R`, the other half have their velocities and inputs
+        at random corners of their boxes (the positions uniform): the worst rates sit where fast motion
+        meets extreme torques. A quarter of all have `e = 0`, the rest are uniform in the tube.
+        """
+        rng = np.random.default_rng(seed)
+        nx, nu = self.nx, self.nu
+        unit_z, unit_v = rng.uniform(size=(count, nx)), rng.uniform(size=(count, nu))
+        nq = nx // 2
+        corners = np.arange(count) % 2 == 1
+        unit_z[corners, nq:] = rng.integers(0, 2, size=(int(corners.sum()), nx - nq))
+        unit_v[corners] = rng.integers(0, 2, size=(int(corners.sum()), nu))
+        D = rng.standard_normal((count, nx))
+        D /= np.linalg.norm(D, axis=1, keepdims=True)
+        D *= rng.uniform(size=(count, 1)) ** (1.0 / nx)
+        D[: count // 4] = 0.0
+        D[count - count // 8 :] /= np.linalg.norm(D[count - count // 8 :], axis=1, keepdims=True).clip(1e-300)
+        _, P_inv_half = sqrtm_pair(P)
+        Z = region.x_lo + unit_z * (region.x_hi - region.x_lo)
+        V = region.u_lo + unit_v * (region.u_hi - region.u_lo)
+        return Z, V, region.radius * D @ P_inv_half
+
+    def estimate(
+        self,
+        region: Region,
+        P: np.ndarray,
+        A_star: np.ndarray,
+        *,
+        samples: int,
+        seed: int,
+        ascent: bool = True,
+    ) -> RateEstimate:
+        """The sampled maxima, raised by the worst-case ascent when `ascent` (module docstring)."""
+        Z, V, E = self.samples(region, samples, seed, P)
+        g, spread = self.rates(Z, V, E, P, A_star)
+        rho_s, spread_s = float(np.max(g)), np.max(spread, axis=0)
+        if not ascent or not np.isfinite(rho_s):
+            return RateEstimate(rho_s, rho_s, spread_s, spread_s, "sampled")
+        order = np.argsort(g)[::-1][:_ASCENT_STARTS]
+        rho = max(rho_s, self._rate_ascent(region, P, A_star, Z[order], V[order], E[order]))
+        per_joint = max(4, _ASCENT_STARTS // (2 * self.nu))
+        rows = np.concatenate([np.argsort(spread[:, i])[::-1][:per_joint] for i in range(self.nu)])
+        joints = np.repeat(np.arange(self.nu), per_joint)
+        found = self._spread_ascent(region, P, A_star, Z[rows], V[rows], joints)
+        spread_f = np.maximum(spread_s, found)
+        return RateEstimate(rho, rho_s, spread_f, spread_s, "falsified")
+
+    def _rate_ascent(
+        self,
+        region: Region,
+        P: np.ndarray,
+        A_star: np.ndarray,
+        Z: np.ndarray,
+        V: np.ndarray,
+        E: np.ndarray,
+    ) -> float:
+        """Projected-gradient ascent of `g` from the rows of `Z, V, E`; the largest value reached."""
+        P_half, P_inv_half = sqrtm_pair(P)
+        n, nx = Z.shape
+        lo = np.r_[region.x_lo, region.u_lo]
+        width = np.r_[region.x_hi - region.x_lo, region.u_hi - region.u_lo]
+        # Work in the box's unit coordinates and the tube's unit ball: d = P^1/2 e / r.
+        p = (np.c_[Z, V] - lo) / width
+        d = E @ P_half / region.radius if region.radius > 0 else np.zeros((n, nx))
+        step = np.full(n, _ASCENT_STEP0)
+        fun = self._mapped("rate", n)
+        args = (ca.DM(P_half), ca.DM(P_inv_half), ca.DM(P), ca.DM(A_star))
+
+        def evaluate(p: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            zv = lo + p * width
+            z, v, e = zv[:, :nx], zv[:, nx:], region.radius * d @ P_inv_half
+            J, _ = self.jacobians(z, v, e, P, A_star)
+            with np.errstate(invalid="ignore", over="ignore"):
+                ok = np.all(np.isfinite(J), axis=(1, 2))
+                _, s, Vt = np.linalg.svd(P_half @ np.where(ok[:, None, None], J, 0.0) @ P_inv_half)
+            y = Vt[:, 0, :]
+            value, grad = fun(z.T, v.T, e.T, y.T, *args)
+            grad = np.array(grad).T
+            value = np.where(ok, s[:, 0], np.inf)
+            return value, grad, ok
+
+        best, grad, ok = evaluate(p, d)
+        top = float(np.max(best))
+        for _ in range(_ASCENT_STEPS):
+            if not np.isfinite(top):
+                return top
+            g_zv = grad[:, : nx + self.nu] * width  # chain rule into unit coordinates
+            g_d = grad[:, nx + self.nu :] @ P_inv_half.T * region.radius
+            g_all = np.c_[g_zv, g_d if region.radius > 0 else np.zeros_like(g_d)]
+            norm = np.linalg.norm(g_all, axis=1, keepdims=True)
+            direction = g_all / np.maximum(norm, 1e-300)
+            trial_p = np.clip(p + step[:, None] * direction[:, : nx + self.nu], 0.0, 1.0)
+            trial_d = d + step[:, None] * direction[:, nx + self.nu :]
+            trial_d /= np.maximum(1.0, np.linalg.norm(trial_d, axis=1, keepdims=True))
+            value, trial_grad, ok = evaluate(trial_p, trial_d)
+            better = ok & (value > best)
+            p[better], d[better], grad[better] = trial_p[better], trial_d[better], trial_grad[better]
+            best[better] = value[better]
+            top = max(top, float(np.max(np.where(ok, value, -np.inf))), float(np.max(best)))
+            if np.any(~ok):
+                return math.inf
+            step = np.where(better, step * _ASCENT_GROW, step * _ASCENT_SHRINK)
+            if np.all(step < 1e-4):
+                break
+        return top
+
+    def _spread_ascent(
+        self,
+        region: Region,
+        P: np.ndarray,
+        A_star: np.ndarray,
+        Z: np.ndarray,
+        V: np.ndarray,
+        joints: np.ndarray,
+    ) -> np.ndarray:
+        """Projected-gradient ascent of `||K_i P^-1/2||` over `X_R x U_R`, row `k` for joint `joints[k]`.
+
+        Returns:
+            The largest value reached per joint, `(nu,)`.
+        """
+        _, P_inv_half = sqrtm_pair(P)
+        n, nx = Z.shape
+        lo = np.r_[region.x_lo, region.u_lo]
+        width = np.r_[region.x_hi - region.x_lo, region.u_hi - region.u_lo]
+        p = (np.c_[Z, V] - lo) / width
+        c = np.zeros((self.nu, n))
+        c[joints, np.arange(n)] = 1.0
+        fun = self._mapped("spread", n)
+        args = (ca.DM(P_inv_half), ca.DM(P), ca.DM(A_star))
+
+        def evaluate(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            zv = lo + p * width
+            value, grad = fun(zv[:, :nx].T, zv[:, nx:].T, c, *args)
+            value = np.sqrt(np.maximum(np.array(value).ravel(), 0.0))
+            return np.where(np.isfinite(value), value, np.inf), np.array(grad).T * width
+
+        best, grad = evaluate(p)
+        step = np.full(n, _ASCENT_STEP0)
+        for _ in range(_ASCENT_STEPS // 2):
+            direction = grad / np.maximum(np.linalg.norm(grad, axis=1, keepdims=True), 1e-300)
+            trial = np.clip(p + step[:, None] * direction, 0.0, 1.0)
+            value, trial_grad = evaluate(trial)
+            better = value > best
+            p[better], grad[better], best[better] = trial[better], trial_grad[better], value[better]
+            step = np.where(better, step * _ASCENT_GROW, step * _ASCENT_SHRINK)
+            if np.all(step < 1e-4):
+                break
+        out = np.zeros(self.nu)
+        np.maximum.at(out, joints, best)
+        return out
+
+
+def fixed_point_rate(
+    model: RateModel,
+    region: Region,
+    P: np.ndarray,
+    A_star: np.ndarray,
+    radius_of,
+    *,
+    samples: int,
+    seed: int,
+    safety_factor: float,
+    ascent: bool = True,
+    max_rounds: int = 8,
+) -> tuple[RateEstimate, float, float, bool]:
+    """The rate on the tube of its own radius.
+
+    Starting at `e = 0`, the rate is estimated on the tube of radius `radius_of(rho)` (`rho` with the
+    safety factor applied to the margin) until the estimate on that tube does not exceed the rate the
+    radius was made with (the region grows with the rate, so the rates found increase).
+
+    Args:
+        model: The compiled rate model.
+        region: The boxes (its radius is ignored).
+        P: The metric.
+        A_star: The target error dynamics.
+        radius_of: `rho -> r`: the tube radius for a rate (`c_w / (1 - rho)`).
+        samples: Samples per round.
+        seed: Seed of the samples.
+        safety_factor: `rho = 1 - (1 - rho_found)/safety_factor`.
+        ascent: Falsify each round's estimate by the ascent.
+        max_rounds: At most this many rounds.
+
+    Returns:
+        The final round's estimate, the rate used (with the safety factor), the tube radius it was
+        checked on, and whether the iteration reached its fixed point (the estimate on the tube of
+        radius `radius_of(rho)` is at most `rho`). A rate `>= 1` means no contraction.
+    """
+    estimate = model.estimate(region.with_radius(0.0), P, A_star, samples=samples, seed=seed, ascent=ascent)
+    rho = 1.0 - (1.0 - estimate.rho) / safety_factor
+    radius = 0.0
+    for _ in range(max_rounds):
+        if not rho < 1:
+            return estimate, rho, radius, False
+        wanted = float(radius_of(rho))
+        if wanted <= radius * (1 + 1e-9):
+            return estimate, rho, radius, True
+        radius = wanted
+        estimate = model.estimate(
+            region.with_radius(radius), P, A_star, samples=samples, seed=seed, ascent=ascent
+        )
+        rho = max(rho, 1.0 - (1.0 - estimate.rho) / safety_factor)
+    return estimate, rho, radius, False

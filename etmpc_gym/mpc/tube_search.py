@@ -1,0 +1,217 @@
+"""The feedback tube that designs itself: a search over metric, gains and design region.
+
+`MPCSettings(tightening="feedback")` needs, besides the gain law of `etmpc_gym.mpc.tube`, four choices
+that decide whether the closed loop contracts and how large the robust bound is. Each is a setting; one
+left at `None` is searched here (an explicit value wins):
+
+- **the metric** `P = kron(P_1, S)` (`feedback_metric`): `P_1` solves the scalar Lyapunov equation of the
+  PD target, `S` is the identity (`"identity"`: every joint's error weighs the same) or the mass matrix at
+  the goal (`"inertia"`: the error's kinetic energy, so that a light wrist's error does not count as much
+  as a heavy shoulder's). Both satisfy `P = A*' P A* + kron(diag(omega^2, 1), S)` (`A*` is per joint);
+- **the gains** (`feedback_omega`): the natural frequency of the target error dynamics;
+- **the state region** `X_R` (`feedback_position_margin`, `feedback_velocity_fraction`): the box of the
+  start's and the goal's positions widened by the margin (`inf`: all of `X`'s positions) times the given
+  fraction of `X`'s velocity box. The RK4 map of a 7-DoF arm is far from its linearisation over its whole
+  configuration space (gravity and inertia change too much within a step); the plan is kept inside `X_R`
+  (the OCP's state bounds are `X_R` tightened), so the state stays there;
+- **the input region** `U_R` (`feedback_acceleration`, or `feedback_input_fraction`): per joint the torque
+  that accelerates the joint alone by the given amount at the goal, `a / (M^-1)_ii`, at least 1.5 times
+  the change of its gravity torque between start and goal, at most `U`'s half width, about the goal's
+  input. A light distal link that opposite extreme torques throw across its range within one step is
+  what breaks the contraction; an acceleration budget gives each joint the torque its inertia tolerates.
+
+**The search** maximises the tube-fit bound (the largest disturbance whose limit tube keeps the goal
+within `max_tightening` of its margins to `X_R` and `U_R`), a coordinate ascent over the grids below from
+a middle point, each candidate screened with a sampled rate at `e = 0` (`SCREEN_SAMPLES` samples, the
+same unit samples for every candidate). The best `FINALISTS` screened candidates are then designed in
+full (`etmpc_gym.mpc.tube_rates.fixed_point_rate`: the falsified rate on the tube of its own radius) and
+the one with the largest fit bound is kept. Without a contracting candidate it raises a `ValueError`
+that lists what was tried and the rates found.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+__all__ = [
+    "ACCELERATIONS",
+    "FINALISTS",
+    "METRICS",
+    "OMEGAS",
+    "POSITION_MARGINS",
+    "SCREEN_SAMPLES",
+    "VELOCITY_FRACTIONS",
+    "TubeChoice",
+    "TubeRegionData",
+    "coordinate_search",
+]
+
+#: Metrics of the incremental Lyapunov function (module docstring).
+METRICS = ("inertia", "identity")
+#: Natural frequencies searched (rad/s).
+OMEGAS = (3.0, 4.5, 6.0, 8.0, 11.0, 15.0, 20.0)
+#: Margins of the position region about the start and the goal searched (rad; `inf`: all of X).
+POSITION_MARGINS = (math.inf, 1.0, 0.5, 0.25)
+#: Fractions of X's velocity box searched.
+VELOCITY_FRACTIONS = (1.0, 0.5, 0.25)
+#: Acceleration budgets of the input region searched (rad/s^2; `inf`: all of U).
+ACCELERATIONS = (math.inf, 80.0, 40.0, 20.0, 10.0, 5.0, 2.5)
+#: Samples of the screening rate.
+SCREEN_SAMPLES = 128
+#: Screened candidates ranked again with a fixed-point sampled rate (`samples // 4`); the best of them
+#: is designed in full (the next on failure).
+FINALISTS = 2
+# Start of the coordinate ascent.
+_START = {
+    "metric": "inertia",
+    "omega": 8.0,
+    "position_margin": math.inf,
+    "velocity_fraction": 0.5,
+    "acceleration": 20.0,
+}
+_AXES = {
+    "metric": METRICS,
+    "omega": OMEGAS,
+    "position_margin": POSITION_MARGINS,
+    "velocity_fraction": VELOCITY_FRACTIONS,
+    "acceleration": ACCELERATIONS,
+}
+
+
+@dataclass(frozen=True)
+class TubeChoice:
+    """One point of the search: the metric, the gains and the region (module docstring)."""
+
+    metric: str
+    omega: float
+    position_margin: float
+    velocity_fraction: float
+    acceleration: float
+
+    def describe(self) -> str:
+        """`metric=inertia, omega=8, ...` for messages."""
+        return (
+            f"metric={self.metric}, omega={self.omega:g}, position_margin={self.position_margin:g}, "
+            f"velocity_fraction={self.velocity_fraction:g}, acceleration={self.acceleration:g}"
+        )
+
+
+@dataclass(frozen=True)
+class TubeRegionData:
+    """What the regions are made from: the boxes, the goal and start, the inertia and gravity torques.
+
+    Attributes:
+        x_min: Lower corner of `X`.
+        x_max: Upper corner of `X`.
+        u_min: Lower corner of `U`.
+        u_max: Upper corner of `U`.
+        x_goal: The goal state.
+        u_goal: The goal's input (gravity torque).
+        x_start: The start state (the position region spans it and the goal).
+        u_start: The gravity torque at the start.
+        mass_matrix: `M(q_goal)`, `(nq, nq)`.
+        input_fraction: An explicit `feedback_input_fraction` (then the acceleration is not searched),
+            else `None`.
+    """
+
+    x_min: np.ndarray
+    x_max: np.ndarray
+    u_min: np.ndarray
+    u_max: np.ndarray
+    x_goal: np.ndarray
+    u_goal: np.ndarray
+    x_start: np.ndarray
+    u_start: np.ndarray
+    mass_matrix: np.ndarray
+    input_fraction: np.ndarray | None = None
+
+    @property
+    def nq(self) -> int:
+        """Number of joints."""
+        return self.u_min.size
+
+    def state_region(self, choice: TubeChoice) -> tuple[np.ndarray, np.ndarray]:
+        """`X_R`: positions spanning start and goal widened by the margin, a fraction of the velocities."""
+        nq = self.nq
+        lo, hi = self.x_min.copy(), self.x_max.copy()
+        if math.isfinite(choice.position_margin):
+            q_lo = np.minimum(self.x_start[:nq], self.x_goal[:nq]) - choice.position_margin
+            q_hi = np.maximum(self.x_start[:nq], self.x_goal[:nq]) + choice.position_margin
+            lo[:nq], hi[:nq] = np.maximum(lo[:nq], q_lo), np.minimum(hi[:nq], q_hi)
+        middle = (self.x_min[nq:] + self.x_max[nq:]) / 2
+        half = choice.velocity_fraction * (self.x_max[nq:] - self.x_min[nq:]) / 2
+        lo[nq:], hi[nq:] = middle - half, middle + half
+        return lo, hi
+
+    def input_fraction_for(self, choice: TubeChoice) -> np.ndarray:
+        """`U_R`'s size relative to `U` per joint (the explicit fraction, or the acceleration budget's)."""
+        if self.input_fraction is not None:
+            return np.broadcast_to(self.input_fraction, self.u_min.shape).astype(float)
+        width = self.u_max - self.u_min
+        if not math.isfinite(choice.acceleration):
+            return np.ones_like(width)
+        inverse = np.diag(np.linalg.inv(self.mass_matrix))
+        half = choice.acceleration / inverse
+        half = np.maximum(half, 1.5 * np.abs(self.u_start - self.u_goal))
+        return np.clip(2 * half / width, 1e-6, 1.0)
+
+    def metric_weight(self, choice: TubeChoice) -> np.ndarray:
+        """`S` of `P = kron(P_1, S)`, normalised to `trace(S) = nq`."""
+        if choice.metric == "identity":
+            return np.eye(self.nq)
+        M = (self.mass_matrix + self.mass_matrix.T) / 2
+        return M * self.nq / np.trace(M)
+
+
+def coordinate_search(
+    evaluate: Callable[[TubeChoice], float],
+    pinned: dict[str, object],
+    *,
+    sweeps: int = 3,
+) -> list[tuple[float, TubeChoice]]:
+    """Coordinate ascent of `evaluate` over the grids, the `pinned` knobs held at their values.
+
+    Args:
+        evaluate: `choice -> score` (larger is better; memoised here).
+        pinned: Knobs (field names of `TubeChoice`) with a fixed value.
+        sweeps: At most this many sweeps over the axes.
+
+    Returns:
+        Every evaluated `(score, choice)`, best first.
+    """
+    scores: dict[TubeChoice, float] = {}
+
+    def score(choice: TubeChoice) -> float:
+        if choice not in scores:
+            scores[choice] = evaluate(choice)
+        return scores[choice]
+
+    current = TubeChoice(**{**_START, **pinned})
+    for _ in range(sweeps):
+        before = current
+        for axis, values in _AXES.items():
+            if axis in pinned:
+                continue
+            options = [replace(current, **{axis: value}) for value in values]
+            best = max(options, key=lambda c: (score(c), c == current))
+            if score(best) > score(current):
+                current = best
+        if current == before:
+            break
+    return sorted(((s, c) for c, s in scores.items()), key=lambda item: -item[0])
+
+
+def grid_size(pinned: dict[str, object]) -> int:
+    """Number of points of the full grid with the `pinned` knobs fixed (for messages)."""
+    return math.prod(len(v) for k, v in _AXES.items() if k not in pinned)
+
+
+def all_choices(pinned: dict[str, object]) -> list[TubeChoice]:
+    """Every grid point with the `pinned` knobs fixed (the exhaustive fallback)."""
+    axes = {k: ((pinned[k],) if k in pinned else v) for k, v in _AXES.items()}
+    return [TubeChoice(**dict(zip(axes, values, strict=True))) for values in itertools.product(*axes.values())]
