@@ -290,12 +290,20 @@ def _tube_data(problem: OCPProblem, settings: MPCSettings, robot: Any) -> TubeRe
         x_start=start,
         u_start=u_start,
         mass_matrix=M,
-        input_fraction=None if fraction is None else np.broadcast_to(np.asarray(fraction, float), (p.nu,)).copy(),
+        input_fraction=None
+        if fraction is None
+        else np.broadcast_to(np.asarray(fraction, float), (p.nu,)).copy(),
     )
 
 
 def tube_pinned(settings: MPCSettings) -> dict[str, object]:
-    """The tube's knobs the settings give (`etmpc_gym.mpc.tube_search.TubeChoice` fields); others are searched."""
+    """The tube's knobs the settings give (`TubeChoice` fields, `etmpc_gym.mpc.tube_search`).
+
+    The knobs the settings leave at `None` are searched.
+
+    A given `feedback_input_fraction` pins the gains to those it was tuned with (`omega = 15`, the identity
+    metric) unless they are given as well; the state region is still searched.
+    """
     s = settings
     pinned: dict[str, object] = {}
     for field, name in (
@@ -309,7 +317,11 @@ def tube_pinned(settings: MPCSettings) -> dict[str, object]:
         if value is not None:
             pinned[field] = value if isinstance(value, str) else float(value)
     if s.feedback_input_fraction is not None:
-        pinned["acceleration"] = math.inf  # the given fraction replaces the budget
+        # A given input region keeps the gains it was tuned with (omega 15, the identity metric, each
+        # unless given too); the budget is replaced by the fraction; the state region is searched.
+        pinned["acceleration"] = math.inf
+        pinned.setdefault("omega", 15.0)
+        pinned.setdefault("metric", "identity")
     return pinned
 
 

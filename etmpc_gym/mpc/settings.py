@@ -231,19 +231,23 @@ class MPCSettings:
         if value is not None and (
             isinstance(value, bool) or not (isinstance(value, int | float) and 0 < value <= 1)
         ):
-            raise ValueError(f"feedback_velocity_fraction must be in (0, 1] or None (searched), got {value!r}")
+            raise ValueError(
+                f"feedback_velocity_fraction must be in (0, 1] or None (searched), got {value!r}"
+            )
         if self.feedback_metric is not None and self.feedback_metric not in ("inertia", "identity"):
             raise ValueError(
-                f"feedback_metric must be 'inertia', 'identity' or None (searched), got {self.feedback_metric!r}"
+                "feedback_metric must be 'inertia', 'identity' or None (searched), got "
+                f"{self.feedback_metric!r}"
             )
         fraction = self.feedback_input_fraction
         if isinstance(fraction, list | np.ndarray):
             fraction = tuple(float(f) for f in fraction)
             object.__setattr__(self, "feedback_input_fraction", fraction)
         values = fraction if isinstance(fraction, tuple) else (fraction,)
-        if fraction is not None and not (values and all(
-            isinstance(f, int | float) and not isinstance(f, bool) and 0 < f <= 1 for f in values
-        )):
+        if fraction is not None and not (
+            values
+            and all(isinstance(f, int | float) and not isinstance(f, bool) and 0 < f <= 1 for f in values)
+        ):
             raise ValueError(
                 f"feedback_input_fraction must be in (0, 1] (a number or one per joint), got {fraction!r}"
             )

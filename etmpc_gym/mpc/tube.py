@@ -66,6 +66,8 @@ from etmpc_gym.mpc.tube_search import (
     OMEGAS,
     POSITION_MARGINS,
     SCREEN_SAMPLES,
+    SCREEN_STARTS,
+    SCREEN_STEPS,
     VELOCITY_FRACTIONS,
     TubeChoice,
     TubeRegionData,
@@ -147,7 +149,9 @@ def rate_model(F: ca.Function) -> RateModel:
     return _RATE_MODELS[key]
 
 
-def metric_matrix(nq: int, dt: float, omega: float, zeta: float, S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def metric_matrix(
+    nq: int, dt: float, omega: float, zeta: float, S: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """`(P, A*)`: `P = kron(P_1, S)` with `P_1 = A_1*' P_1 A_1* + diag(omega^2, 1)` (`A_1*` one joint's)."""
     from etmpc_gym.mpc.riccati import lyap_discrete
 
@@ -178,6 +182,7 @@ def _design(
     safety_factor: float,
     ascent: bool,
     choice: dict | None = None,
+    initial_rho: float | None = None,
 ) -> AncillaryFeedback:
     """One design on the checked arguments (never cached).
 
@@ -205,6 +210,7 @@ def _design(
             seed=seed,
             safety_factor=safety_factor,
             ascent=ascent,
+            initial_rho=initial_rho,
         )
         if rho < 1 and not converged:
             raise ValueError(
@@ -212,7 +218,9 @@ def _design(
                 f"disturbance {gamma:g} (rate {rho:.4g}): lower the disturbance bound"
             )
     else:
-        estimate = model.estimate(region.with_radius(tube_radius), P, A_star, samples=samples, seed=seed, ascent=ascent)
+        estimate = model.estimate(
+            region.with_radius(tube_radius), P, A_star, samples=samples, seed=seed, ascent=ascent
+        )
         rho, radius = 1.0 - (1.0 - max(estimate.rho, ideal)) / safety_factor, float(tube_radius)
     rho_found = max(estimate.rho, ideal)
     if not (np.isfinite(rho_found) and rho_found < 1 and rho < 1):
@@ -354,9 +362,7 @@ def design_ancillary(
     return cached_ancillary(key, lambda: _design(F, **problem), F)
 
 
-def fit_bound(
-    anc: AncillaryFeedback, x_goal: np.ndarray, u_goal: np.ndarray, max_tightening: float
-) -> float:
+def fit_bound(anc: AncillaryFeedback, x_goal: np.ndarray, u_goal: np.ndarray, max_tightening: float) -> float:
     """The largest disturbance whose limit tube keeps the goal within `max_tightening` of its margins.
 
     The margins are the goal's to `X_R` and to `U_R`; the tube's radius for every horizon is
@@ -447,6 +453,7 @@ def design_tube(
             "velocity_fractions": VELOCITY_FRACTIONS,
             "accelerations": ACCELERATIONS,
             "screen_samples": SCREEN_SAMPLES,
+            "screen_ascent": (SCREEN_STARTS, SCREEN_STEPS),
             "finalists": FINALISTS,
         },
         **args,
@@ -476,8 +483,6 @@ def _search(
     """`design_tube` without the cache."""
     nq = data.nq
     model = rate_model(F)
-    unit = Region(np.zeros(2 * nq), np.ones(2 * nq), np.zeros(nq), np.ones(nq))
-    Zu, Vu, _ = model.samples(unit, SCREEN_SAMPLES, seed, np.eye(2 * nq))
     idx = np.asarray(disturbed, dtype=int)
     screened: dict[TubeChoice, tuple[float, float]] = {}
 
@@ -492,8 +497,18 @@ def _search(
         if not np.all((u_lo < data.u_goal) & (data.u_goal < u_hi)):
             screened[choice] = (math.inf, 0.0)
             return -math.inf
-        g, spread = model.rates(x_lo + Zu * (x_hi - x_lo), u_lo + Vu * (u_hi - u_lo), 0 * Zu, P, A_star)
-        rho_s = float(np.max(g))
+        region = Region(x_lo, x_hi, u_lo, u_hi)
+        est = model.estimate(
+            region,
+            P,
+            A_star,
+            samples=SCREEN_SAMPLES,
+            seed=seed,
+            starts=SCREEN_STARTS,
+            steps=SCREEN_STEPS,
+            spread_ascent=False,
+        )
+        rho_s, spread = est.rho, est.input_spread
         if not (np.isfinite(rho_s) and rho_s < 1):
             screened[choice] = (rho_s, 0.0)
             return -min(rho_s, 1e12) if np.isfinite(rho_s) else -1e12
@@ -504,7 +519,7 @@ def _search(
             rho_sampled=rho_s,
             disturbance_gain=math.sqrt(float(np.linalg.eigvalsh(P[np.ix_(idx, idx)]).max())),
             state_spread=np.sqrt(np.diag(np.linalg.inv(P))),
-            input_spread=np.max(spread, axis=0),
+            input_spread=spread,
             u_lo=u_lo,
             u_hi=u_hi,
             omega=choice.omega,
@@ -520,7 +535,9 @@ def _search(
     ranked = coordinate_search(screen, pinned)
     errors: list[str] = []
 
-    def full(choice: TubeChoice, count: int, ascent: bool) -> AncillaryFeedback:
+    def full(
+        choice: TubeChoice, count: int, ascent: bool, initial_rho: float | None = None
+    ) -> AncillaryFeedback:
         x_lo, x_hi, u_lo, u_hi = regions(choice)
         return _design(
             F,
@@ -542,14 +559,16 @@ def _search(
             safety_factor=safety_factor,
             ascent=ascent,
             choice=_choice_record(choice, data),
+            initial_rho=initial_rho,
         )
 
     # Rank the best screened candidates again on the tube of their own radius (sampled), then design
     # the best in full (falsified); on failure the next.
     contenders = [c for score, c in ranked if score > 0][: 4 * FINALISTS]
     reranked: list[tuple[float, TubeChoice]] = []
+    first_rates: dict[TubeChoice, float] = {}
     for choice in contenders:
-        if len(reranked) >= 2 * FINALISTS:
+        if len(reranked) >= FINALISTS:
             break
         try:
             anc = full(choice, max(64, samples // 4), False)
@@ -557,12 +576,13 @@ def _search(
             errors.append(f"{choice.describe()}: {err}")
             continue
         reranked.append((fit_bound(anc, data.x_goal, data.u_goal, max_tightening), choice))
+        first_rates[choice] = anc.rho
     best: tuple[float, AncillaryFeedback] | None = None
     order = [c for _, c in sorted(reranked, key=lambda item: -item[0])]
     order += [c for c in contenders if c not in order]
     for choice in order[: 2 * FINALISTS]:
         try:
-            anc = full(choice, samples, True)
+            anc = full(choice, samples, True, first_rates.get(choice))
         except ValueError as err:
             errors.append(f"{choice.describe()}: {err}")
             continue

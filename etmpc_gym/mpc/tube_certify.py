@@ -32,6 +32,7 @@ import logging
 import math
 import time
 from dataclasses import dataclass
+from typing import ClassVar
 
 import casadi as ca
 import numpy as np
@@ -100,7 +101,7 @@ class IntervalFunction:
         ValueError: `fun` is not an SX function or holds an operation without an interval rule.
     """
 
-    _UNARY_MONOTONE = {ca.OP_SQRT: np.sqrt, ca.OP_EXP: np.exp, ca.OP_LOG: np.log}
+    _UNARY_MONOTONE: ClassVar[dict] = {ca.OP_SQRT: np.sqrt, ca.OP_EXP: np.exp, ca.OP_LOG: np.log}
 
     def __init__(self, fun: ca.Function) -> None:
         if not fun.is_a("SXFunction"):
@@ -299,8 +300,13 @@ def certify_rates(
     while active_lo.shape[0]:
         if evaluated >= max_cells or time.perf_counter() - start > max_seconds:
             return Certificate(
-                False, math.inf, np.full(nu, math.inf), 0, evaluated,
-                f"budget exhausted with {active_lo.shape[0]} open cells", time.perf_counter() - start,
+                False,
+                math.inf,
+                np.full(nu, math.inf),
+                0,
+                evaluated,
+                f"budget exhausted with {active_lo.shape[0]} open cells",
+                time.perf_counter() - start,
             )
         cl, ch = active_lo[:batch], active_hi[:batch]
         active_lo, active_hi = active_lo[batch:], active_hi[batch:]
@@ -337,7 +343,11 @@ def certify_rates(
         s_mid = np.linalg.norm(Kp @ P_inv_half, axis=2)
         if np.any(g_mid > rho_target) or np.any(s_mid > spread_target):
             return Certificate(
-                False, math.inf, np.full(nu, math.inf), 0, evaluated,
+                False,
+                math.inf,
+                np.full(nu, math.inf),
+                0,
+                evaluated,
                 f"a cell centre exceeds the target (rate {g_mid.max():.6g} vs {rho_target:.6g})",
                 time.perf_counter() - start,
             )
@@ -352,8 +362,15 @@ def certify_rates(
         active_hi = np.concatenate([active_hi, left_hi, open_hi])
     lower, upper = np.concatenate(closed_lo), np.concatenate(closed_hi)
     return Certificate(
-        True, rho_bound, spread_bound, lower.shape[0], evaluated, "", time.perf_counter() - start,
-        lower, upper,
+        True,
+        rho_bound,
+        spread_bound,
+        lower.shape[0],
+        evaluated,
+        "",
+        time.perf_counter() - start,
+        lower,
+        upper,
     )
 
 
@@ -365,9 +382,13 @@ def certify_design(F: ca.Function, anc: AncillaryFeedback, **options) -> Ancilla
     """
     result = certify_rates(F, anc, **options)
     if not result.certified:
-        _log.info("tube rate not certified: %s (%d cells, %.1f s)", result.reason, result.evaluated, result.seconds)
+        _log.info(
+            "tube rate not certified: %s (%d cells, %.1f s)", result.reason, result.evaluated, result.seconds
+        )
         return anc
-    _log.info("tube rate certified: bound %.6g <= %.6g over %d cells", result.rho_bound, anc.rho, result.cells)
+    _log.info(
+        "tube rate certified: bound %.6g <= %.6g over %d cells", result.rho_bound, anc.rho, result.cells
+    )
     return dataclasses.replace(
         anc, certificate="certified", input_spread=np.maximum(result.spread_bound, anc.input_spread)
     )

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-__all__ = ["RateModel", "Region", "RateEstimate", "fixed_point_rate", "sqrtm_pair"]
+__all__ = ["RateEstimate", "RateModel", "Region", "fixed_point_rate", "sqrtm_pair"]
 
 # Ascent: starts, iterations, initial step (relative to the region's widths) and its decay per rejection.
 _ASCENT_STARTS = 32
@@ -37,6 +37,8 @@ _ASCENT_STEPS = 25
 _ASCENT_STEP0 = 0.05
 _ASCENT_SHRINK = 0.5
 _ASCENT_GROW = 1.3
+# The fixed point tries the rate 1 - (1 - rho) * this (a slightly larger tube) at each round.
+_FIXED_POINT_ROOM = 0.97
 
 
 def sqrtm_pair(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -183,15 +185,32 @@ class RateModel:
         samples: int,
         seed: int,
         ascent: bool = True,
+        starts: int = _ASCENT_STARTS,
+        steps: int = _ASCENT_STEPS,
+        spread_ascent: bool = True,
     ) -> RateEstimate:
-        """The sampled maxima, raised by the worst-case ascent when `ascent` (module docstring)."""
+        """The sampled maxima, raised by the worst-case ascent when `ascent` (module docstring).
+
+        Args:
+            region: The boxes and the tube's radius.
+            P: The metric.
+            A_star: The target error dynamics.
+            samples: Number of samples.
+            seed: Seed of the samples.
+            ascent: Run the ascent.
+            starts: Starts of the rate's ascent (the worst samples).
+            steps: Its iterations.
+            spread_ascent: Also run the input spread's ascent.
+        """
         Z, V, E = self.samples(region, samples, seed, P)
         g, spread = self.rates(Z, V, E, P, A_star)
         rho_s, spread_s = float(np.max(g)), np.max(spread, axis=0)
         if not ascent or not np.isfinite(rho_s):
             return RateEstimate(rho_s, rho_s, spread_s, spread_s, "sampled")
-        order = np.argsort(g)[::-1][:_ASCENT_STARTS]
-        rho = max(rho_s, self._rate_ascent(region, P, A_star, Z[order], V[order], E[order]))
+        order = np.argsort(g)[::-1][:starts]
+        rho = max(rho_s, self._rate_ascent(region, P, A_star, Z[order], V[order], E[order], steps))
+        if not spread_ascent:
+            return RateEstimate(rho, rho_s, spread_s, spread_s, "falsified")
         per_joint = max(4, _ASCENT_STARTS // (2 * self.nu))
         rows = np.concatenate([np.argsort(spread[:, i])[::-1][:per_joint] for i in range(self.nu)])
         joints = np.repeat(np.arange(self.nu), per_joint)
@@ -207,6 +226,7 @@ class RateModel:
         Z: np.ndarray,
         V: np.ndarray,
         E: np.ndarray,
+        steps: int = _ASCENT_STEPS,
     ) -> float:
         """Projected-gradient ascent of `g` from the rows of `Z, V, E`; the largest value reached."""
         P_half, P_inv_half = sqrtm_pair(P)
@@ -235,7 +255,7 @@ class RateModel:
 
         best, grad, ok = evaluate(p, d)
         top = float(np.max(best))
-        for _ in range(_ASCENT_STEPS):
+        for _ in range(steps):
             if not np.isfinite(top):
                 return top
             g_zv = grad[:, : nx + self.nu] * width  # chain rule into unit coordinates
@@ -316,12 +336,15 @@ def fixed_point_rate(
     safety_factor: float,
     ascent: bool = True,
     max_rounds: int = 8,
+    initial_rho: float | None = None,
+    later_samples: int | None = None,
 ) -> tuple[RateEstimate, float, float, bool]:
     """The rate on the tube of its own radius.
 
-    Starting at `e = 0`, the rate is estimated on the tube of radius `radius_of(rho)` (`rho` with the
-    safety factor applied to the margin) until the estimate on that tube does not exceed the rate the
-    radius was made with (the region grows with the rate, so the rates found increase).
+    Starting at `e = 0`, each round tries a rate a little above the last one found (3 % of its margin),
+    estimates the rate on the tube of the radius `radius_of` gives for it (the safety factor applied to
+    the margin), and stops when that estimate does not exceed the rate tried: the rate used is then an
+    upper bound of what the search finds on the tube of its own radius.
 
     Args:
         model: The compiled rate model.
@@ -334,24 +357,41 @@ def fixed_point_rate(
         safety_factor: `rho = 1 - (1 - rho_found)/safety_factor`.
         ascent: Falsify each round's estimate by the ascent.
         max_rounds: At most this many rounds.
+        initial_rho: A rate to start from (e.g. a cheaper estimate's) instead of the estimate at
+            `e = 0`; the rounds then start at the tube it gives.
+        later_samples: Samples of the rounds after the first (default `samples`): the ascent starts
+            from their worst, and the first round's worst are kept as well.
 
     Returns:
         The final round's estimate, the rate used (with the safety factor), the tube radius it was
         checked on, and whether the iteration reached its fixed point (the estimate on the tube of
         radius `radius_of(rho)` is at most `rho`). A rate `>= 1` means no contraction.
     """
-    estimate = model.estimate(region.with_radius(0.0), P, A_star, samples=samples, seed=seed, ascent=ascent)
-    rho = 1.0 - (1.0 - estimate.rho) / safety_factor
+    no_tube = float(radius_of(0.0)) == 0.0
+    if initial_rho is None or no_tube:
+        estimate = model.estimate(
+            region.with_radius(0.0), P, A_star, samples=samples, seed=seed, ascent=ascent
+        )
+        rho = 1.0 - (1.0 - estimate.rho) / safety_factor
+        if no_tube:  # no disturbance: the tube is the plan itself
+            return estimate, rho, 0.0, True
+    else:
+        rho = float(initial_rho)
     radius = 0.0
+    count = samples
     for _ in range(max_rounds):
         if not rho < 1:
             return estimate, rho, radius, False
-        wanted = float(radius_of(rho))
-        if wanted <= radius * (1 + 1e-9):
-            return estimate, rho, radius, True
-        radius = wanted
+        # Try a rate a little above the last one found: its larger tube leaves room for the rate to
+        # grow with the tube, so that the round can close.
+        trial = 1.0 - (1.0 - rho) * _FIXED_POINT_ROOM
+        radius = float(radius_of(trial))
         estimate = model.estimate(
-            region.with_radius(radius), P, A_star, samples=samples, seed=seed, ascent=ascent
+            region.with_radius(radius), P, A_star, samples=count, seed=seed, ascent=ascent
         )
-        rho = max(rho, 1.0 - (1.0 - estimate.rho) / safety_factor)
+        count = samples if later_samples is None else later_samples
+        found = 1.0 - (1.0 - estimate.rho) / safety_factor
+        if found <= trial:
+            return estimate, trial, radius, True
+        rho = found
     return estimate, rho, radius, False

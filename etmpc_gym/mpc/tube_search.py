@@ -22,8 +22,10 @@ left at `None` is searched here (an explicit value wins):
 
 **The search** maximises the tube-fit bound (the largest disturbance whose limit tube keeps the goal
 within `max_tightening` of its margins to `X_R` and `U_R`), a coordinate ascent over the grids below from
-a middle point, each candidate screened with a sampled rate at `e = 0` (`SCREEN_SAMPLES` samples, the
-same unit samples for every candidate). The best `FINALISTS` screened candidates are then designed in
+a middle point, each candidate screened with a rate at `e = 0`: the maximum of `SCREEN_SAMPLES` samples
+(the same seed for every candidate) raised by a short ascent from the worst of them (`SCREEN_STARTS`
+starts, `SCREEN_STEPS` steps; without it the screening prefers aggressive gains whose worst case the
+full design then finds above 1). The best `FINALISTS` screened candidates are then designed in
 full (`etmpc_gym.mpc.tube_rates.fixed_point_rate`: the falsified rate on the tube of its own radius) and
 the one with the largest fit bound is kept. Without a contracting candidate it raises a `ValueError`
 that lists what was tried and the rates found.
@@ -31,7 +33,6 @@ that lists what was tried and the rates found.
 
 from __future__ import annotations
 
-import itertools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, replace
@@ -45,6 +46,8 @@ __all__ = [
     "OMEGAS",
     "POSITION_MARGINS",
     "SCREEN_SAMPLES",
+    "SCREEN_STARTS",
+    "SCREEN_STEPS",
     "VELOCITY_FRACTIONS",
     "TubeChoice",
     "TubeRegionData",
@@ -54,24 +57,27 @@ __all__ = [
 #: Metrics of the incremental Lyapunov function (module docstring).
 METRICS = ("inertia", "identity")
 #: Natural frequencies searched (rad/s).
-OMEGAS = (3.0, 4.5, 6.0, 8.0, 11.0, 15.0, 20.0)
+OMEGAS = (4.5, 6.0, 8.0, 11.0, 15.0, 20.0)
 #: Margins of the position region about the start and the goal searched (rad; `inf`: all of X).
-POSITION_MARGINS = (math.inf, 1.0, 0.5, 0.25)
+POSITION_MARGINS = (math.inf, 1.0, 0.5, 0.25, 0.12)
 #: Fractions of X's velocity box searched.
-VELOCITY_FRACTIONS = (1.0, 0.5, 0.25)
+VELOCITY_FRACTIONS = (1.0, 0.5, 0.25, 0.12)
 #: Acceleration budgets of the input region searched (rad/s^2; `inf`: all of U).
-ACCELERATIONS = (math.inf, 80.0, 40.0, 20.0, 10.0, 5.0, 2.5)
-#: Samples of the screening rate.
-SCREEN_SAMPLES = 128
+ACCELERATIONS = (math.inf, 80.0, 40.0, 20.0, 10.0, 5.0)
+#: Samples of the screening rate (the same seed for every candidate).
+SCREEN_SAMPLES = 96
+#: Starts and iterations of the screening's short worst-case ascent from its worst samples.
+SCREEN_STARTS = 4
+SCREEN_STEPS = 8
 #: Screened candidates ranked again with a fixed-point sampled rate (`samples // 4`); the best of them
 #: is designed in full (the next on failure).
 FINALISTS = 2
 # Start of the coordinate ascent.
 _START = {
     "metric": "inertia",
-    "omega": 8.0,
-    "position_margin": math.inf,
-    "velocity_fraction": 0.5,
+    "omega": 11.0,
+    "position_margin": 0.5,
+    "velocity_fraction": 0.25,
     "acceleration": 20.0,
 }
 _AXES = {
@@ -172,7 +178,7 @@ def coordinate_search(
     evaluate: Callable[[TubeChoice], float],
     pinned: dict[str, object],
     *,
-    sweeps: int = 3,
+    sweeps: int = 2,
 ) -> list[tuple[float, TubeChoice]]:
     """Coordinate ascent of `evaluate` over the grids, the `pinned` knobs held at their values.
 
@@ -192,6 +198,7 @@ def coordinate_search(
         return scores[choice]
 
     current = TubeChoice(**{**_START, **pinned})
+    score(current)
     for _ in range(sweeps):
         before = current
         for axis, values in _AXES.items():
@@ -209,9 +216,3 @@ def coordinate_search(
 def grid_size(pinned: dict[str, object]) -> int:
     """Number of points of the full grid with the `pinned` knobs fixed (for messages)."""
     return math.prod(len(v) for k, v in _AXES.items() if k not in pinned)
-
-
-def all_choices(pinned: dict[str, object]) -> list[TubeChoice]:
-    """Every grid point with the `pinned` knobs fixed (the exhaustive fallback)."""
-    axes = {k: ((pinned[k],) if k in pinned else v) for k, v in _AXES.items()}
-    return [TubeChoice(**dict(zip(axes, values, strict=True))) for values in itertools.product(*axes.values())]

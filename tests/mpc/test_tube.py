@@ -16,7 +16,7 @@ from etmpc_gym.mpc.settings import MPCSettings
 from etmpc_gym.mpc.tube import design_ancillary, input_region, pd_error_dynamics
 from etmpc_gym.robots import load_robot
 
-# The design of benchmarks/robust_check.py (U_R about the goal's gravity torque), at its disturbance.
+# A given input region (U_R about the goal's gravity torque; the other knobs searched), at its disturbance.
 GAMMA = 0.03
 FEEDBACK = MPCSettings(tightening="feedback", feedback_input_fraction=(1.0, 0.3), horizon=15)
 
@@ -76,12 +76,12 @@ def test_tightened_state_and_input_sets_are_nonempty_nested_and_bounded(
     for shrink, limit_spread in ((x_shrink, anc.state_spread), (u_shrink, anc.input_spread)):
         assert np.all(shrink[0] == 0) and np.all(np.diff(shrink, axis=0) >= -1e-15)  # nested
         assert np.all(shrink <= anc.radius_limit(gamma) * limit_spread * (1 + 1e-12))  # bounded in N
-    x_lo, x_hi = robot.x_min + x_shrink, robot.x_max - x_shrink
+    x_lo, x_hi = anc.x_lo + x_shrink, anc.x_hi - x_shrink
     u_lo, u_hi = anc.u_lo + u_shrink, anc.u_hi - u_shrink
     cap = mpc.settings.max_tightening
-    # Within the fit, the goal keeps at least (1 - cap) of its margins in every tightened set.
-    assert np.all(goal - x_lo >= (1 - cap) * (goal - robot.x_min) * (1 - 1e-9))
-    assert np.all(x_hi - goal >= (1 - cap) * (robot.x_max - goal) * (1 - 1e-9))
+    # Within the fit, the goal keeps at least (1 - cap) of its margins to X_R in every tightened set.
+    assert np.all(goal - x_lo >= (1 - cap) * (goal - anc.x_lo) * (1 - 1e-9))
+    assert np.all(x_hi - goal >= (1 - cap) * (anc.x_hi - goal) * (1 - 1e-9))
     assert np.all(u_goal - u_lo >= (1 - cap) * (u_goal - anc.u_lo) * (1 - 1e-9))
     assert np.all(u_hi - u_goal >= (1 - cap) * (anc.u_hi - u_goal) * (1 - 1e-9))
     assert np.all(robot.u_min <= anc.u_lo) and np.all(anc.u_hi <= robot.u_max)
@@ -120,7 +120,7 @@ def test_input_region_is_centred_on_the_goal_input(mpc: RobustNMPC) -> None:
 def test_gain_makes_the_linearised_error_dynamics_the_target(mpc: RobustNMPC) -> None:
     anc = mpc.ancillary
     rng = np.random.default_rng(1)
-    z = rng.uniform(mpc.robot.x_min, mpc.robot.x_max, (5, mpc.robot.nx)) * 0.3
+    z = rng.uniform(anc.x_lo, anc.x_hi, (5, mpc.robot.nx))
     v = rng.uniform(anc.u_lo, anc.u_hi, (5, mpc.robot.nu)) * 0.3
     K = anc.gains(z, v)
     P_half = np.linalg.cholesky(anc.P).T
@@ -134,7 +134,7 @@ def test_gain_makes_the_linearised_error_dynamics_the_target(mpc: RobustNMPC) ->
             e[c] = eps
             J[:, c] = (np.asarray(mpc.F(z[i] + e, v[i] + K[i] @ e)).ravel() - base) / eps
         rate = np.linalg.norm(P_half @ J @ np.linalg.inv(P_half), 2)
-        assert rate < 1 and rate <= anc.rho_sampled + 1e-6
+        assert rate < 1 and rate <= anc.rho_found + 1e-6
         assert rate == pytest.approx(target, abs=0.1)
 
 

@@ -1,0 +1,145 @@
+"""The self-designed feedback tube per robot: what the search chose, its rates and its bounds.
+
+For each robot, build the robust design of `MPCSettings(tightening="feedback")` (N = 20, dt = 0.05 by
+default) with nothing tuned, and print the searched knobs, the sampled and final contraction rates (and
+their gap), the certificate kind, the robust-feasibility bound (terminal; tube fit), the bound after
+holds of 4, 8 and N steps, the longest hold covered at the design disturbance and the design's time. The
+design is made in a fresh cache folder (the time is a first build; the OCP's solver is not built), then
+loaded again from it (the cached time).
+
+    python -m benchmarks.tube_design --robots two_link ur5 panda z1 ur10 --gamma 0.005
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+import time
+import warnings
+from typing import Any
+
+import numpy as np
+
+from etmpc_gym.cost import QuadraticCost
+from etmpc_gym.errors import GuaranteeWarning
+from etmpc_gym.mpc.design import constants_cache_key, design_robust
+from etmpc_gym.mpc.problem import OCPProblem
+from etmpc_gym.mpc.settings import MPCSettings
+from etmpc_gym.mpc.symbolic import continuous_dynamics, rk4_step
+from etmpc_gym.robots import load_robot
+
+#: The robust-bound targets the issue of the self-designed tube set (N = 20, dt = 0.05).
+TARGETS = {"two_link": 0.01, "ur5": 0.005, "panda": 0.003}
+
+
+def design_for(robot_name: str, gamma: float, horizon: int, dt: float) -> tuple[Any, float]:
+    """The robust design (`RobustDesign`) of the feedback tube and the seconds it took."""
+    robot = load_robot(robot_name)
+    settings = MPCSettings(tightening="feedback", horizon=horizon, dt=dt, disturbance_bound=gamma)
+    cost = QuadraticCost.for_robot(robot, settings.Q, settings.R)
+    f = continuous_dynamics(robot.model)
+    problem = OCPProblem(
+        f,
+        rk4_step(f, dt),
+        cost.Q,
+        cost.R,
+        cost.x_goal,
+        cost.u_goal,
+        robot.x_min,
+        robot.x_max,
+        robot.u_min,
+        robot.u_max,
+        dt,
+    )
+    start = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", GuaranteeWarning)
+        design = design_robust(problem, settings, robot, constants_cache_key(problem, settings, robot.model))
+    return design, time.perf_counter() - start
+
+
+def report(robot: str, gamma: float, horizon: int, dt: float) -> dict[str, Any]:
+    """Design twice (first build, then from the cache) and collect the numbers."""
+    try:
+        design, first = design_for(robot, gamma, horizon, dt)
+    except ValueError as err:
+        return {"robot": robot, "error": str(err)}
+    _, cached = design_for(robot, gamma, horizon, dt)
+    anc = design.ancillary
+    holds = sorted({m for m in (1, 4, 8, horizon) if m <= horizon})
+    return {
+        "robot": robot,
+        "choice": anc.choice,
+        "rho_sampled": anc.rho_sampled,
+        "rho_found": anc.rho_found,
+        "rho": anc.rho,
+        "gap": anc.rate_gap,
+        "certificate": anc.certificate,
+        "spread_gap": float(np.max(anc.input_spread / anc.input_spread_sampled - 1)),
+        "robust_bound": design.robust_bound,
+        "terminal": design.robust_bound_terminal,
+        "fit": design.robust_bound_fit,
+        "holds": {m: design.hold_bound(m) for m in holds},
+        "max_hold": design.max_hold(gamma),
+        "first_seconds": first,
+        "cached_seconds": cached,
+    }
+
+
+def main(argv: list[str] | None = None) -> dict[str, dict[str, Any]]:
+    """Print one block per robot; return the numbers."""
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--robots", nargs="+", default=["two_link", "ur5", "panda", "z1", "ur10"])
+    parser.add_argument("--gamma", type=float, default=0.005, help="design disturbance bound")
+    parser.add_argument("--horizon", type=int, default=20)
+    parser.add_argument("--dt", type=float, default=0.05)
+    args = parser.parse_args(argv)
+    if args.gamma < 0 or args.horizon < 1 or args.dt <= 0:
+        parser.error("--gamma must be >= 0, --horizon >= 1 and --dt > 0")
+    results = {}
+    previous = os.environ.get("ETMPC_GYM_CACHE")
+    with tempfile.TemporaryDirectory() as folder:
+        os.environ["ETMPC_GYM_CACHE"] = folder
+        try:
+            for robot in args.robots:
+                r = results[robot] = report(robot, args.gamma, args.horizon, args.dt)
+                if "error" in r:
+                    print(f"{robot}: no design: {r['error']}", flush=True)
+                    continue
+                target = TARGETS.get(robot)
+                verdict = (
+                    ""
+                    if target is None
+                    else f" (target {target:g}: {'met' if r['robust_bound'] >= target else 'MISSED'})"
+                )
+                choice = ", ".join(
+                    f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}"
+                    for k, v in r["choice"].items()
+                    if k != "input_fraction"
+                )
+                fraction = np.round(r["choice"].get("input_fraction", []), 3)
+                print(
+                    f"{robot}: {choice}, U_R fraction {fraction}\n"
+                    f"  rho sampled {r['rho_sampled']:.4f}, worst found {r['rho_found']:.4f}, used "
+                    f"{r['rho']:.4f} (gap {r['gap']:.4f}, {r['certificate']}); input spread +"
+                    f"{100 * r['spread_gap']:.1f} % over its samples\n"
+                    f"  robust bound {r['robust_bound']:.4g}{verdict} (terminal {r['terminal']:.3g}, tube "
+                    f"fit {r['fit']:.3g}); after m-step holds "
+                    + ", ".join(f"m={m}: {b:.3g}" for m, b in r["holds"].items())
+                    + f"; max_hold({args.gamma:g}) = {r['max_hold']}\n"
+                    f"  design {r['first_seconds']:.1f} s first, {r['cached_seconds']:.2f} s cached",
+                    flush=True,
+                )
+        finally:
+            if previous is None:
+                os.environ.pop("ETMPC_GYM_CACHE", None)
+            else:
+                os.environ["ETMPC_GYM_CACHE"] = previous
+    return results
+
+
+if __name__ == "__main__":
+    main()
