@@ -53,7 +53,9 @@ class RobustDesign:
         input_radii: Per-joint shrink of the input box for every `u_j`, `(N + 1, nu)`.
         u_lower: Lower corner of the OCP's input box before its tightening (`U`, or `U_R`).
         u_upper: Its upper corner.
-        robust_bound: The disturbance bound of guaranteed robust feasibility (estimate).
+        robust_bound: The disturbance bound of guaranteed robust feasibility: an estimate with the
+            Lipschitz tightening (sampled constants); with the feedback tube as trustworthy as its rate,
+            whose kind `ancillary.certificate` names (`"falsified"` for the built-in search).
         ancillary: The ancillary feedback with `tightening="feedback"`, else `None`.
         robust_bound_terminal: Feedback tube: the bound from the terminal set's margin (else `None`).
         robust_bound_fit: Feedback tube: the largest bound whose tube fits the caps (else `None`).
@@ -290,6 +292,7 @@ def _tube_data(problem: OCPProblem, settings: MPCSettings, robot: Any) -> TubeRe
         x_start=start,
         u_start=u_start,
         mass_matrix=M,
+        horizon_time=settings.horizon * settings.dt,
         input_fraction=None
         if fraction is None
         else np.broadcast_to(np.asarray(fraction, float), (p.nu,)).copy(),

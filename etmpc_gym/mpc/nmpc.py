@@ -93,7 +93,9 @@ class RobustNMPC(ParametricTask):
         u_upper: Its upper corner.
         ancillary: The ancillary feedback (`etmpc_gym.mpc.ancillary.AncillaryFeedback`) with
             `tightening="feedback"`, else `None`.
-        robust_bound: The disturbance bound up to which robust feasibility is guaranteed (estimate).
+        robust_bound: The disturbance bound up to which robust feasibility is guaranteed (an estimate;
+            with `tightening="feedback"` of the kind `ancillary.certificate` names). `hold_bound(m)` and
+            `max_hold(gamma)` give it after an `m`-step hold.
         robust_bound_terminal: With `tightening="feedback"`: the bound from the terminal set's margin.
         robust_bound_fit: With `tightening="feedback"`: the largest bound whose tube fits the caps.
         build_log: What the compiled build did (`etmpc_gym.mpc.compiled`); empty when interpreted.

@@ -24,28 +24,33 @@ metric (weighted least squares; `B` has full column rank):
 It is affine in `x` for each plan step, so it is applied exactly as the feedback hold (`etmpc_gym.mpc.hold`),
 and `K(z, z) e = 0` at a solve: a fresh plan's first input is unchanged.
 
-**The metric.** `P` solves `P = A*' P A* + diag(omega^2 I, I)` (an energy-like weight): `||A*||_P` is the
-ideal rate (0.916 for `omega = 6`, `zeta = 1`, `dt = 0.05`).
+**The metric.** `P = kron(P_1, S)`, `P_1` solving `P_1 = A_1*' P_1 A_1* + diag(omega^2, 1)` for one joint's
+target (an energy-like weight) and `S` the identity or the mass matrix at the goal (`metric_matrix`).
 
-**The rate (estimated).** `rho` is the sampled maximum, over `(z, v)` uniform in `X x U_R` and `e`
-uniform in the tube `{||e||_P <= r_inf}`, of `||P^1/2 J P^-1/2||_2`, `J = dF/dx + dF/du K(z, v)` at
-`(z + e, v + K(z, v) e)`: the mean-value theorem along the segment from the plan to the state bounds the
-error's growth by the supremum of that norm (the segment lies in `X x U_R` when its ends do: boxes are
-convex). The margin is shrunk by the safety factor, `rho = 1 - (1 - rho_sampled)/safety_factor`. A sampled
-maximum can only underestimate the supremum; certifying it would need an upper bound of the Jacobian's
-`P`-norm over the region (interval arithmetic on the second derivatives of the RK4 map).
+**The rate (falsified).** `rho` bounds, over `(z, v)` in `X_R x U_R` and `e` in the tube `{||e||_P <= r}`,
+`||P^1/2 J P^-1/2||_2`, `J = dF/dx + dF/du K(z, v)` at `(z + e, v + K(z, v) e)`: the mean-value theorem along
+the segment from the plan to the state bounds the error's growth by the supremum of that norm (the
+segment lies in the region when its ends do: boxes are convex). The value used is the worst found by
+seeded samples and a many-start projected-gradient ascent from the worst of them
+(`etmpc_gym.mpc.tube_rates`), with the safety factor on its margin, `rho = 1 - (1 - rho_found) /
+safety_factor`, on the tube of its own radius (a fixed point). It is an estimate that no local search
+could beat (`AncillaryFeedback.certificate == "falsified"`), not a proof; `etmpc_gym.mpc.tube_certify`
+proves such bounds by interval arithmetic where the enclosures are tight enough (not on an arm's RK4 map).
 
-**The input region `U_R`.** Where opposite extreme torques accelerate a light distal link within one step
-the RK4 map is far from its linearisation, and no gain linearised at the step's start contracts (the
-2-link arm's sampled rate is 1.15 over all of `U`, 0.98 over half of it). The contraction is therefore
-estimated over `U_R`, a box of `input_fraction` times the size of `U` about the goal's input (its gravity
-torque; `input_region`), and the OCP's inputs are restricted to `U_R` tightened by the feedback's largest
-torque: the applied input then stays in `U_R` (inside `U`), which is the torque headroom computed torque
-costs. Centred on the goal's input, that headroom is the same on both sides of where the arm holds still.
+**The regions `X_R` and `U_R`.** Where opposite extreme torques accelerate a light distal link within one
+step, or the configuration moves far from where the gain was linearised, the RK4 map is far from its
+linearisation and no gain linearised at the step's start contracts (Panda's sampled rate is 1.65 at rest
+over its whole position box). The rate is therefore bounded over a design region, and the OCP keeps its
+plan there: its states in `X_R` shrunk by the tube, its inputs in `U_R` shrunk by the feedback's largest
+torque, so the state stays in `X_R` and the applied input in `U_R` (inside `U`). `U_R` is centred on the
+goal's input (its gravity torque; `input_region`): that torque headroom is the same on both sides of where
+the arm holds still. The knobs (metric, `omega`, `X_R`'s position margin and velocity fraction, `U_R`'s
+acceleration budget or a given fraction) are searched by `design_tube` (`etmpc_gym.mpc.tube_search`).
 
 **The design.** `AncillaryFeedback` (`etmpc_gym.mpc.ancillary`) holds it. With `cache=True` it is stored on
 disk (`etmpc_gym.mpc.ancillary.cached_ancillary`, the `ancillary` section of `etmpc_gym.cache`), keyed by
-the serialised RK4 map and every argument.
+the serialised RK4 map and every argument (for `design_tube`: the regions' data, the pinned knobs, the
+grids and the screening's sizes as well).
 """
 
 from __future__ import annotations

@@ -11,7 +11,8 @@ left at `None` is searched here (an explicit value wins):
 - **the gains** (`feedback_omega`): the natural frequency of the target error dynamics;
 - **the state region** `X_R` (`feedback_position_margin`, `feedback_velocity_fraction`): the box of the
   start's and the goal's positions widened by the margin (`inf`: all of `X`'s positions) times the given
-  fraction of `X`'s velocity box. The RK4 map of a 7-DoF arm is far from its linearisation over its whole
+  fraction of `X`'s velocity box, per joint at least twice the speed that covers the joint's start-to-goal
+  distance within the horizon `N dt` (else the first plan cannot leave the start's neighbourhood). The RK4 map of a 7-DoF arm is far from its linearisation over its whole
   configuration space (gravity and inertia change too much within a step); the plan is kept inside `X_R`
   (the OCP's state bounds are `X_R` tightened), so the state stays there;
 - **the input region** `U_R` (`feedback_acceleration`, or `feedback_input_fraction`): per joint the torque
@@ -123,6 +124,8 @@ class TubeRegionData:
         mass_matrix: `M(q_goal)`, `(nq, nq)`.
         input_fraction: An explicit `feedback_input_fraction` (then the acceleration is not searched),
             else `None`.
+        horizon_time: `N dt` (s): the velocity region lets each joint cover its start-to-goal distance
+            within it twice over, so that the first plan can reach the goal's neighbourhood; 0 for none.
     """
 
     x_min: np.ndarray
@@ -135,6 +138,7 @@ class TubeRegionData:
     u_start: np.ndarray
     mass_matrix: np.ndarray
     input_fraction: np.ndarray | None = None
+    horizon_time: float = 0.0
 
     @property
     def nq(self) -> int:
@@ -150,7 +154,11 @@ class TubeRegionData:
             q_hi = np.maximum(self.x_start[:nq], self.x_goal[:nq]) + choice.position_margin
             lo[:nq], hi[:nq] = np.maximum(lo[:nq], q_lo), np.minimum(hi[:nq], q_hi)
         middle = (self.x_min[nq:] + self.x_max[nq:]) / 2
-        half = choice.velocity_fraction * (self.x_max[nq:] - self.x_min[nq:]) / 2
+        full = (self.x_max[nq:] - self.x_min[nq:]) / 2
+        half = choice.velocity_fraction * full
+        if self.horizon_time > 0:
+            travel = np.abs(self.x_goal[:nq] - self.x_start[:nq]) / self.horizon_time
+            half = np.minimum(full, np.maximum(half, 2 * travel))
         lo[nq:], hi[nq:] = middle - half, middle + half
         return lo, hi
 

@@ -18,7 +18,7 @@ from etmpc_gym.robots import load_robot
 
 # A given input region (U_R about the goal's gravity torque; the other knobs searched), at its disturbance.
 GAMMA = 0.03
-FEEDBACK = MPCSettings(tightening="feedback", feedback_input_fraction=(1.0, 0.3), horizon=15)
+FEEDBACK = MPCSettings(tightening="feedback", feedback_input_fraction=(1.0, 0.3), horizon=20)
 
 
 @pytest.fixture(scope="module")
