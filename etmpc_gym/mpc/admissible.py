@@ -9,9 +9,10 @@ say how far a candidate's inputs are from those boxes (`RobustDesign.tightened_i
 
 from __future__ import annotations
 
+import casadi as ca
 import numpy as np
 
-__all__ = ["input_excess", "inputs_admissible"]
+__all__ = ["input_checks", "input_excess", "inputs_admissible"]
 
 
 def input_excess(u: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
@@ -51,3 +52,24 @@ def inputs_admissible(u: np.ndarray, lower: np.ndarray, upper: np.ndarray, tol: 
     if not (tol >= 0):
         raise ValueError(f"tol must be >= 0, got {tol!r}")
     return bool(np.all(input_excess(u, lower, upper) <= tol))
+
+
+def input_checks(U: ca.MX | ca.SX | ca.DM, lower: np.ndarray, upper: np.ndarray, tol: float = 1e-9):
+    """The same test inside a CasADi graph: 0/1 per input of `U (nu, n)`, 1 where inside its box.
+
+    For a compiled candidate check (its verdict the minimum of such comparisons): step `j`, column `j`
+    of `U`, is compared with row `j` of `lower`, `upper` `(N, nu)` widened by `tol`. A NaN compares 0.
+
+    Raises:
+        ValueError: Shapes that do not fit or a negative `tol`.
+    """
+    lower, upper = np.atleast_2d(np.asarray(lower, float)), np.atleast_2d(np.asarray(upper, float))
+    nu, n = U.shape
+    if lower.shape != upper.shape or lower.shape[1] != nu or lower.shape[0] < n:
+        raise ValueError(f"the boxes must be (N >= {n}, {nu}), got {lower.shape} and {upper.shape}")
+    if not (tol >= 0):
+        raise ValueError(f"tol must be >= 0, got {tol!r}")
+    return ca.vertcat(
+        ca.vec(U >= ca.DM(lower[:n].T - tol)),
+        ca.vec(U <= ca.DM(upper[:n].T + tol)),
+    )

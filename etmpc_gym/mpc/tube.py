@@ -188,8 +188,10 @@ def _design(
     ascent: bool,
     choice: dict | None = None,
     initial_rho: float | None = None,
+    with_gain: bool = True,
 ) -> AncillaryFeedback:
-    """One design on the checked arguments (never cached).
+    """One design on the checked arguments (never cached; `with_gain=False`: no gain function, for a
+    design that is only compared).
 
     With `tube_radius=None` the rate is the fixed point on the tube of its own radius for `gamma`
     (`etmpc_gym.mpc.tube_rates.fixed_point_rate`), else it is evaluated on the tube of that radius.
@@ -216,6 +218,7 @@ def _design(
             safety_factor=safety_factor,
             ascent=ascent,
             initial_rho=initial_rho,
+            later_samples=max(64, samples // 4),
         )
         if rho < 1 and not converged:
             raise ValueError(
@@ -247,7 +250,7 @@ def _design(
         u_hi=np.asarray(u_hi, dtype=float),
         omega=float(omega),
         zeta=float(zeta),
-        _gain=gain_function(F, P, A_star),
+        _gain=gain_function(F, P, A_star) if with_gain else None,
         x_lo=np.asarray(x_lo, dtype=float),
         x_hi=np.asarray(x_hi, dtype=float),
         rho_found=float(rho_found),
@@ -565,6 +568,7 @@ def _search(
             ascent=ascent,
             choice=_choice_record(choice, data),
             initial_rho=initial_rho,
+            with_gain=ascent,
         )
 
     # Rank the best screened candidates again on the tube of their own radius (sampled), then design

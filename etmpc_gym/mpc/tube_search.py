@@ -66,7 +66,7 @@ VELOCITY_FRACTIONS = (1.0, 0.5, 0.25, 0.12)
 #: Acceleration budgets of the input region searched (rad/s^2; `inf`: all of U).
 ACCELERATIONS = (math.inf, 80.0, 40.0, 20.0, 10.0, 5.0)
 #: Samples of the screening rate (the same seed for every candidate).
-SCREEN_SAMPLES = 96
+SCREEN_SAMPLES = 64
 #: Starts and iterations of the screening's short worst-case ascent from its worst samples.
 SCREEN_STARTS = 4
 SCREEN_STEPS = 8

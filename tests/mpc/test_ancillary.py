@@ -11,7 +11,12 @@ from etmpc_gym.robots import load_robot
 
 
 def _design_args(robot, F) -> tuple:
-    return (F, robot.nq, 0.05, robot.x_min, robot.x_max, robot.u_min, robot.u_max, np.arange(2, 4))
+    # A state region with a quarter of the velocity box: over all of X the feedback does not contract
+    # at the velocity and input corners.
+    nq = robot.nq
+    x_lo, x_hi = robot.x_min.copy(), robot.x_max.copy()
+    x_lo[nq:], x_hi[nq:] = x_lo[nq:] / 4, x_hi[nq:] / 4
+    return (F, nq, 0.05, x_lo, x_hi, robot.u_min, robot.u_max, np.arange(2, 4))
 
 
 TUBE_KW = {"omega": 15.0, "zeta": 1.0, "input_fraction": (1.0, 0.3), "tube_radius": 0.05, "samples": 200}

@@ -12,7 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from etmpc_gym.errors import GuaranteeWarning
-from etmpc_gym.mpc.admissible import input_excess, inputs_admissible
+from etmpc_gym.mpc.admissible import input_checks, input_excess, inputs_admissible
 from etmpc_gym.mpc.design import tube_pinned
 from etmpc_gym.mpc.nmpc import RobustNMPC
 from etmpc_gym.mpc.settings import MPCSettings
@@ -144,6 +144,10 @@ def test_input_excess_is_positive_exactly_outside_the_box(u: list, lo: list, wid
     excess = input_excess(U, lower, upper)
     inside = np.all((lower <= U) & (upper >= U), axis=1)
     assert np.all((excess <= 0) == inside)
+    # The CasADi form for a compiled check agrees, step by step.
+    checks = np.array(input_checks(ca.DM(U.T), np.tile(lower, (3, 1)), np.tile(upper, (3, 1)), 0.0))
+    per_step = checks.reshape(2, 3, 2).transpose(1, 0, 2).reshape(3, 4).min(axis=1)
+    assert np.all((per_step == 1) == inside)
     assert inputs_admissible(np.clip(U, lower, upper), lower, upper)
 
 
