@@ -73,6 +73,7 @@ from etmpc_gym.mpc.tube_search import (
     SCREEN_SAMPLES,
     SCREEN_STARTS,
     SCREEN_STEPS,
+    TRAVEL_FACTOR,
     VELOCITY_FRACTIONS,
     TubeChoice,
     TubeRegionData,
@@ -463,6 +464,7 @@ def design_tube(
             "screen_samples": SCREEN_SAMPLES,
             "screen_ascent": (SCREEN_STARTS, SCREEN_STEPS),
             "finalists": FINALISTS,
+            "travel_factor": TRAVEL_FACTOR,
         },
         **args,
     }

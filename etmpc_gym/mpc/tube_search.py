@@ -11,8 +11,8 @@ left at `None` is searched here (an explicit value wins):
 - **the gains** (`feedback_omega`): the natural frequency of the target error dynamics;
 - **the state region** `X_R` (`feedback_position_margin`, `feedback_velocity_fraction`): the box of the
   start's and the goal's positions widened by the margin (`inf`: all of `X`'s positions) times the given
-  fraction of `X`'s velocity box, per joint at least twice the speed that covers the joint's start-to-goal
-  distance within the horizon `N dt` (else the first plan cannot leave the start's neighbourhood). The RK4 map of a 7-DoF arm is far from its linearisation over its whole
+  fraction of `X`'s velocity box, per joint at least `TRAVEL_FACTOR` times the speed that covers the
+  joint's start-to-goal distance within the horizon `N dt` (else the first plan cannot leave the start's neighbourhood). The RK4 map of a 7-DoF arm is far from its linearisation over its whole
   configuration space (gravity and inertia change too much within a step); the plan is kept inside `X_R`
   (the OCP's state bounds are `X_R` tightened), so the state stays there;
 - **the input region** `U_R` (`feedback_acceleration`, or `feedback_input_fraction`): per joint the torque
@@ -47,6 +47,7 @@ __all__ = [
     "OMEGAS",
     "POSITION_MARGINS",
     "SCREEN_SAMPLES",
+    "TRAVEL_FACTOR",
     "SCREEN_STARTS",
     "SCREEN_STEPS",
     "VELOCITY_FRACTIONS",
@@ -65,6 +66,9 @@ POSITION_MARGINS = (math.inf, 1.0, 0.5, 0.25, 0.12)
 VELOCITY_FRACTIONS = (1.0, 0.5, 0.25, 0.12)
 #: Acceleration budgets of the input region searched (rad/s^2; `inf`: all of U).
 ACCELERATIONS = (math.inf, 80.0, 40.0, 20.0, 10.0, 5.0)
+#: The velocity region's half width per joint is at least this times the speed that covers the joint's
+#: start-to-goal distance within the horizon.
+TRAVEL_FACTOR = 1.25
 #: Samples of the screening rate (the same seed for every candidate).
 SCREEN_SAMPLES = 64
 #: Starts and iterations of the screening's short worst-case ascent from its worst samples.
@@ -125,7 +129,8 @@ class TubeRegionData:
         input_fraction: An explicit `feedback_input_fraction` (then the acceleration is not searched),
             else `None`.
         horizon_time: `N dt` (s): the velocity region lets each joint cover its start-to-goal distance
-            within it twice over, so that the first plan can reach the goal's neighbourhood; 0 for none.
+            within it (`TRAVEL_FACTOR` times over), so that the first plan can reach the goal's
+            neighbourhood; 0 for none.
     """
 
     x_min: np.ndarray
@@ -158,7 +163,7 @@ class TubeRegionData:
         half = choice.velocity_fraction * full
         if self.horizon_time > 0:
             travel = np.abs(self.x_goal[:nq] - self.x_start[:nq]) / self.horizon_time
-            half = np.minimum(full, np.maximum(half, 2 * travel))
+            half = np.minimum(full, np.maximum(half, TRAVEL_FACTOR * travel))
         lo[nq:], hi[nq:] = middle - half, middle + half
         return lo, hi
 
