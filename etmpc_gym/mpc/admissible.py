@@ -70,6 +70,6 @@ def input_checks(U: ca.MX | ca.SX | ca.DM, lower: np.ndarray, upper: np.ndarray,
     if not (tol >= 0):
         raise ValueError(f"tol must be >= 0, got {tol!r}")
     return ca.vertcat(
-        ca.vec(U >= ca.DM(lower[:n].T - tol)),
-        ca.vec(U <= ca.DM(upper[:n].T + tol)),
+        ca.vec(ca.DM(lower[:n].T - tol) <= U),
+        ca.vec(ca.DM(upper[:n].T + tol) >= U),
     )

@@ -191,10 +191,10 @@ def _design(
     initial_rho: float | None = None,
     with_gain: bool = True,
 ) -> AncillaryFeedback:
-    """One design on the checked arguments (never cached; `with_gain=False`: no gain function, for a
-    design that is only compared).
+    """One design on the checked arguments (never cached).
 
-    With `tube_radius=None` the rate is the fixed point on the tube of its own radius for `gamma`
+    `with_gain=False` builds no gain function (for a design that is only compared). With
+    `tube_radius=None` the rate is the fixed point on the tube of its own radius for `gamma`
     (`etmpc_gym.mpc.tube_rates.fixed_point_rate`), else it is evaluated on the tube of that radius.
     """
     P, A_star = metric_matrix(nq, dt, omega, zeta, S)

@@ -12,8 +12,9 @@ left at `None` is searched here (an explicit value wins):
 - **the state region** `X_R` (`feedback_position_margin`, `feedback_velocity_fraction`): the box of the
   start's and the goal's positions widened by the margin (`inf`: all of `X`'s positions) times the given
   fraction of `X`'s velocity box, per joint at least `TRAVEL_FACTOR` times the speed that covers the
-  joint's start-to-goal distance within the horizon `N dt` (else the first plan cannot leave the start's neighbourhood). The RK4 map of a 7-DoF arm is far from its linearisation over its whole
-  configuration space (gravity and inertia change too much within a step); the plan is kept inside `X_R`
+  joint's start-to-goal distance within the horizon `N dt` (else the first plan cannot leave the start's
+  neighbourhood). The RK4 map of a 7-DoF arm is far from its linearisation over its whole configuration
+  space (gravity and inertia change too much within a step); the plan is kept inside `X_R`
   (the OCP's state bounds are `X_R` tightened), so the state stays there;
 - **the input region** `U_R` (`feedback_acceleration`, or `feedback_input_fraction`): per joint the torque
   that accelerates the joint alone by the given amount at the goal, `a / (M^-1)_ii`, at least 1.5 times
@@ -47,9 +48,9 @@ __all__ = [
     "OMEGAS",
     "POSITION_MARGINS",
     "SCREEN_SAMPLES",
-    "TRAVEL_FACTOR",
     "SCREEN_STARTS",
     "SCREEN_STEPS",
+    "TRAVEL_FACTOR",
     "VELOCITY_FRACTIONS",
     "TubeChoice",
     "TubeRegionData",
