@@ -11,7 +11,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from etmpc_gym._validation import choice, real_number, switch
+from etmpc_gym._validation import choice, integer, real_number, switch
 from etmpc_gym.envs.manipulator import ManipulatorEnv
 from etmpc_gym.errors import GuaranteeWarning, warn
 from etmpc_gym.mpc.nmpc import Plan, RobustNMPC
@@ -49,8 +49,10 @@ class TriggerEnv(PlanFollowing, gym.Env[np.ndarray, np.int64]):
 
     ## Action Space
     `Discrete(2)`: `0` hold, `1` recompute. A step solves regardless of the action ("forced",
-    `info["forced"]`) at the first step of an episode and when the plan is exhausted (`m = N`; in dual mode
-    both only outside `Phi`, where `h` needs no plan), when the state left `Phi` after a local-control hold,
+    `info["forced"]`) at the first step of an episode and when the plan has been held `max_hold` steps
+    (`info["max_hold"]`: `N`, the plan's end; with the feedback tube the longest hold its robust bound
+    covers at the disturbance bound, `RobustNMPC.max_hold`; in dual mode both only outside `Phi`, where `h`
+    needs no plan), when the state left `Phi` after a local-control hold,
     and after a failed solve. A failed solve keeps holding what is left of the previous plan. With nothing
     left it solves the recovery problem (`RobustNMPC.solve(relaxed=True)`: `X` and `U` untightened, no
     terminal constraint, no robust guarantee) and follows that plan (`info["recovered"]`,
@@ -122,7 +124,8 @@ class TriggerEnv(PlanFollowing, gym.Env[np.ndarray, np.int64]):
     (compute the candidate check at every step), `observe_rules` (default `True`; with `False` the rules'
     ratios and `info` terms read 0 and neither the plan analysis, unless the feedback hold needs its gains,
     nor the per-step rule updates run: for agents that never read them, such as periodic, threshold and
-    cost-check agents), and every argument of `ManipulatorEnv` (`dt`, `time_model`, `disturbance`,
+    cost-check agents), `max_hold` (an integer in `[1, N]`; default the design's, see Action Space), and
+    every argument of `ManipulatorEnv` (`dt`, `time_model`, `disturbance`,
     `disturbance_bound`, ...). `report_timing=False` reports `solve_time = check_time = 0` so that `info` is
     bitwise reproducible (wall-clock times never are).
 
@@ -149,6 +152,7 @@ class TriggerEnv(PlanFollowing, gym.Env[np.ndarray, np.int64]):
         dual_mode: bool = False,
         cost_check: bool = False,
         observe_rules: bool = True,
+        max_hold: int | None = None,
         **env_kwargs: Any,
     ) -> None:
         if env is None:
@@ -235,6 +239,8 @@ class TriggerEnv(PlanFollowing, gym.Env[np.ndarray, np.int64]):
             )
         #: What a hold applies, and without a plan the fallback (`etmpc_gym.trigger.hold`).
         self.holding = HoldPolicy(self.mpc, env.robot, env.dt, hold)
+        #: The longest hold of a plan before a solve is forced (`info["max_hold"]`).
+        self.max_hold = self._hold_limit(max_hold, env.disturbance_bound)
         self._zero_gains = np.zeros((self.horizon, nu, nx))
         self._plan: Plan | None = None
         #: The rules' bookkeeping; its `x_goal` is the state the rules and `distance` measure against.
@@ -297,6 +303,7 @@ class TriggerEnv(PlanFollowing, gym.Env[np.ndarray, np.int64]):
                 "solver_status": status,
                 "n_solves": self.n_solves,
                 "plan_age": self._age,
+                "max_hold": self.max_hold,
                 "prediction_error": self._e,
                 "reward_cost": cost_reward,
                 "reward_solve": reward_solve,
@@ -337,6 +344,30 @@ class TriggerEnv(PlanFollowing, gym.Env[np.ndarray, np.int64]):
             self._adopt(plan, x)
             check_time = time.perf_counter() - start
         return failed, recovered, solve_time, status, check_time
+
+    def _hold_limit(self, max_hold: int | None, gamma: float) -> int:
+        """`max_hold`, or the design's: the longest hold whose robust bound covers `gamma` (tube), else N.
+
+        With the feedback tube the robust-feasibility bound shrinks with the length `m` of a hold
+        (`RobustNMPC.hold_bound(m)`, docs/theory.md): beyond `mpc.max_hold(gamma)` steps the candidate
+        the held plan leaves need not be feasible for the OCP, so a solve is forced there. If the bound
+        does not cover even one step, every step solves and a `GuaranteeWarning` says so. The Lipschitz
+        tightening's bound is stated for a solve at every step, and is about 0 anyway: `N`.
+        """
+        n = self.horizon
+        if max_hold is not None:
+            return integer(max_hold, "max_hold", 1, n)
+        if self.mpc.ancillary is None:
+            return n
+        derived = self.mpc.max_hold(gamma)
+        if derived < 1:
+            warn(
+                f"the feedback tube's robust bound does not cover a one-step hold at the disturbance bound "
+                f"{gamma:g} (robust bound {self.mpc.robust_bound:.3g}): every step solves, and the "
+                "guarantee is void",
+                GuaranteeWarning,
+            )
+        return max(derived, 1)
 
     def render(self) -> np.ndarray | None:
         """Render the torque environment."""

@@ -61,6 +61,7 @@ class PlanFollowing:
     hold_mode: str
     rule_constants: str
     observe_rules: bool
+    max_hold: int
     analyzer: Any
     candidate: Any
     holding: Any
@@ -119,8 +120,9 @@ class PlanFollowing:
     def _must_solve(self) -> bool:
         if self._last_failed:
             return True
-        if self._plan is None or self._age >= self.horizon:
-            # No plan left (first step, local-control holds, exhaustion): dual mode's h needs none in Phi.
+        # No plan left (first step, local-control holds), or held as long as the robust bound covers
+        # (`max_hold`: N, or shorter with the feedback tube): dual mode's h needs no plan inside Phi.
+        if self._plan is None or self._age >= self.max_hold:
             return not (self.dual_mode and self._in_phi)
         return False
 

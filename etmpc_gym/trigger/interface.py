@@ -59,6 +59,7 @@ STEP_INFO_KEYS = (
     "solver_status",
     "n_solves",
     "plan_age",
+    "max_hold",
     "prediction_error",
     "reward_cost",
     "reward_solve",

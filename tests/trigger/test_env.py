@@ -331,3 +331,36 @@ def test_a_reach_goal_of_another_shape_or_type_is_refused(goal) -> None:
     with pytest.raises(ValueError, match="bogus"):
         env.reset(seed=0, options={"bogus": 1})
     env.reset(seed=0, options={"goal": [0.1, -0.2]})  # a configuration still works
+
+
+def test_max_hold_forces_a_solve_at_that_plan_age() -> None:
+    env = TriggerEnv("two_link", mpc_settings=UNTIGHTENED, max_hold=3, report_timing=False)
+    assert env.max_hold == 3
+    env.reset(seed=0)
+    ages, forced = [], []
+    for _ in range(9):
+        _, _, _, _, info = env.step(HOLD)
+        ages.append(info["plan_age"])
+        forced.append(info["forced"])
+        assert info["max_hold"] == 3
+    assert max(ages) == 3 and forced == [True, False, False] * 3
+    for bad in (0, 16, 2.5, True):
+        with pytest.raises((TypeError, ValueError), match="max_hold"):
+            TriggerEnv("two_link", mpc_settings=UNTIGHTENED, max_hold=bad)
+
+
+def test_the_tube_holds_no_longer_than_its_robust_bound_covers() -> None:
+    # With the feedback tube the robust bound shrinks with the hold's length: the environment solves
+    # where the design's bound stops covering the disturbance bound.
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", GuaranteeWarning)
+        env = TriggerEnv(
+            "two_link", mpc_settings={"tightening": "feedback"}, disturbance="uniform", disturbance_bound=0.03
+        )
+    mpc = env.mpc
+    assert 1 <= env.max_hold < mpc.settings.horizon
+    assert env.max_hold == mpc.max_hold(0.03)
+    assert mpc.hold_bound(env.max_hold) >= 0.03 > mpc.hold_bound(env.max_hold + 1)
+    env.reset(seed=1)
+    ages = [env.step(HOLD)[4]["plan_age"] for _ in range(2 * env.max_hold)]
+    assert max(ages) == env.max_hold
