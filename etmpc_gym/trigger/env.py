@@ -91,7 +91,7 @@ class TriggerEnv(PlanFollowing, gym.Env[np.ndarray, np.int64]):
     with `hold="feedback"`, under the feedback law, along the closed-loop Jacobians `A + B K`),
     `"box"` and `"terminal"` are the paper's products of Lipschitz constants estimated over X x U or over
     the terminal region. The ratios are free of `sigma`, so each agent applies its own. `0/0` counts as 0;
-    `x/0`, an overflow and an undefined ratio read `RATIO_CAP = 1e300` (`etmpc_gym.trigger.rules`: the
+    `x/0`, an overflow and an undefined ratio read `RATIO_CAP = 1e12` (`etmpc_gym.trigger.rules`: the
     observation stays finite, and the rule is violated for every `sigma`); the rules' ratios are 0 after a
     local-control hold (they do not apply).
 

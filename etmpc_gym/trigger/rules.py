@@ -25,8 +25,9 @@ import numpy as np
 __all__ = ["RATIO_CAP", "RULE_INFO_KEYS", "RuleMonitor", "distance", "ratio"]
 
 #: The largest ratio a rule reports (`x/0`, overflow and undefined ratios read it): far above any `sigma`,
-#: and above every finite ratio the constants give (the paper's over X x U reach 1e189 on `z1`).
-RATIO_CAP = 1e300
+#: and small enough that a network fed the raw observation stays finite (1e300 gave NaN logits in PPO's
+#: first update). The paper's constants over X x U give larger finite ratios; they read it too.
+RATIO_CAP = 1e12
 
 #: The `info` keys of the rules' terms, in the order `RuleMonitor.info` lists them.
 RULE_INFO_KEYS = (

@@ -13,6 +13,7 @@ from agents import EventTriggeredMPC, PeriodicMPC
 from etmpc_gym.errors import GuaranteeWarning
 from etmpc_gym.mpc.settings import MPCSettings
 from etmpc_gym.trigger import HOLD, RECOMPUTE, TriggerEnv, make_trigger_env
+from etmpc_gym.trigger.rules import RATIO_CAP
 
 SMALL = MPCSettings(horizon=15)  # the shortest horizon that reaches X_f from the start
 # With a disturbance above the (tiny) robust bound the tightened problem is infeasible from the start:
@@ -163,10 +164,11 @@ def test_rule_terms_match_a_hand_computation() -> None:
     sum_a = c.alpha_cost * sum(norms)
     assert math.isclose(infos[2]["L_Zj_e_j"], lhs_a, rel_tol=1e-12)
     assert math.isclose(infos[2]["S_j_over_sigma"], sum_a, rel_tol=1e-12)
-    assert math.isclose(observations[3][s["ratio_24a"]], lhs_a / sum_a, rel_tol=1e-12)
+    assert math.isclose(observations[3][s["ratio_24a"]], min(lhs_a / sum_a, RATIO_CAP), rel_tol=1e-12)
     lhs_b = lhs_a - c.L_Z(1, 15) * e[1]
     assert math.isclose(infos[2]["rule_24b_lhs"], lhs_b, rel_tol=1e-12)
-    assert math.isclose(observations[3][s["ratio_24b"]], lhs_b / (c.alpha_cost * norms[0]), rel_tol=1e-12)
+    expected_b = max(min(lhs_b / (c.alpha_cost * norms[0]), RATIO_CAP), -RATIO_CAP)
+    assert math.isclose(observations[3][s["ratio_24b"]], expected_b, rel_tol=1e-12)
     assert observations[1][s["ratio_24b"]] == 0.0  # (24b) does not apply at j = 0
 
 

@@ -25,7 +25,7 @@ def test_ratio_conventions() -> None:
     assert ratio(3.0, 2.0) == 1.5
     assert ratio(math.nan, 2.0) == RATIO_CAP  # undefined: violated, never NaN in an observation
     assert ratio(math.inf, math.inf) == RATIO_CAP
-    assert ratio(1e300, 1e-300) == RATIO_CAP and ratio(4e13, 1.0) == 4e13
+    assert ratio(1e300, 1e-300) == RATIO_CAP and ratio(4e13, 1.0) == RATIO_CAP
 
 
 @given(st.floats(), st.floats())
