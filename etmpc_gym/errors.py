@@ -29,6 +29,7 @@ __all__ = [
     "EtmpcGymWarning",
     "GuaranteeWarning",
     "ModelMismatchWarning",
+    "breach",
     "warn",
 ]
 
@@ -47,6 +48,20 @@ def warn(message: str, category: type[Warning]) -> None:
     while frame is not None and os.path.abspath(frame.f_code.co_filename).startswith(_SKIPPED):
         frame, level = frame.f_back, level + 1
     warnings.warn(message, category, stacklevel=level)
+
+
+def breach(gamma: float, bound: float) -> str:
+    """How far a disturbance bound lies beyond a robust bound, in words that scale with the breach.
+
+    The ratio `gamma / bound` is stated, so that a run at 1.2x the bound and one at 500x do not read
+    alike: up to 2x "slightly above", up to 10x "above", beyond "far above"; a bound of 0 (or one many
+    orders below, as the paper's Lipschitz tightening gives) covers no disturbance at all.
+    """
+    if not bound > 0 or gamma / bound > 1e6:
+        return f"disturbance bound {gamma:g} (the robust-feasibility bound {bound:.3g} covers none at all)"
+    ratio = gamma / bound
+    words = "slightly above" if ratio <= 2 else "above" if ratio <= 10 else "far above"
+    return f"disturbance bound {gamma:g} is {words} the robust-feasibility bound {bound:.3g} ({ratio:.3g}x)"
 
 
 class EtmpcGymWarning(UserWarning):

@@ -10,7 +10,9 @@ import pytest
 from etmpc_gym import errors
 from etmpc_gym.robots import load_robot
 
-CLASSES = [getattr(errors, name) for name in errors.__all__ if name not in ("EtmpcGymWarning", "warn")]
+CLASSES = [
+    getattr(errors, name) for name in errors.__all__ if name not in ("EtmpcGymWarning", "breach", "warn")
+]
 
 
 @pytest.mark.parametrize("cls", CLASSES, ids=lambda c: c.__name__)
@@ -51,3 +53,12 @@ def test_a_warning_from_deep_inside_points_at_the_users_line() -> None:
             disturbance_bound=0.05,
         )
     assert {w.filename for w in caught} == {__file__}
+
+
+def test_the_breach_is_stated_with_its_size() -> None:
+    assert "slightly above the robust-feasibility bound 0.01 (1.2x)" in errors.breach(0.012, 0.01)
+    assert "is above" in errors.breach(0.05, 0.01) and "(5x)" in errors.breach(0.05, 0.01)
+    assert "far above" in errors.breach(5.0, 0.01) and "(500x)" in errors.breach(5.0, 0.01)
+    assert "covers none at all" in errors.breach(0.01, 8e-29)
+    assert "covers none at all" in errors.breach(0.01, 0.0)
+    assert errors.breach(5.0, 0.01) != errors.breach(0.012, 0.01)

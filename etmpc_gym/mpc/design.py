@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from etmpc_gym.errors import GuaranteeWarning, warn
+from etmpc_gym.errors import GuaranteeWarning, breach, warn
 from etmpc_gym.mpc.constants import Constants, cached_constants
 from etmpc_gym.mpc.estimation import estimate_constants
 from etmpc_gym.mpc.problem import OCPProblem
@@ -228,9 +228,8 @@ def design_robust(
         robust_bound = constants.robust_bound_continuous(terminal_c, s.prediction_time)
     if s.robust and s.disturbance_bound > robust_bound:
         warn(
-            f"disturbance bound {s.disturbance_bound:g} exceeds the estimated robust-feasibility bound "
-            f"{robust_bound:.3g} of {robot.name} (N={s.horizon}, dt={s.dt}, L_fd="
-            f"{constants.L_fd:.3g}): recursive feasibility is not guaranteed",
+            f"{breach(s.disturbance_bound, robust_bound)} of {robot.name}, estimated (N={s.horizon}, "
+            f"dt={s.dt}, L_fd={constants.L_fd:.3g}): recursive feasibility is not guaranteed",
             GuaranteeWarning,
         )
     return RobustDesign(
@@ -382,9 +381,8 @@ def _design_feedback(
     robust_bound = min(terminal_bound, fit)
     if s.robust and gamma > robust_bound and not over:
         warn(
-            f"disturbance bound {gamma:g} exceeds the robust-feasibility bound {robust_bound:.3g} of "
-            f"{robot.name} (feedback tube, rho = {anc.rho:.4g}, {anc.certificate}): recursive "
-            "feasibility is not guaranteed",
+            f"{breach(gamma, robust_bound)} of {robot.name} (feedback tube, rho = {anc.rho:.4g}, "
+            f"{anc.certificate}): recursive feasibility is not guaranteed",
             GuaranteeWarning,
         )
     return RobustDesign(
