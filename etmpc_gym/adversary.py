@@ -46,12 +46,8 @@ from typing import Any
 import numpy as np
 
 from etmpc_gym.cache_keys import content_key, model_content
-from etmpc_gym.disturbances import (
-    DisturbanceContext,
-    StateAwareDisturbance,
-    _into_ball,
-    safe_norm,
-)
+from etmpc_gym.disturbance_context import DisturbanceContext, StateAwareDisturbance
+from etmpc_gym.disturbances import _into_ball, safe_norm
 
 __all__ = ["ADVERSARY_OBJECTIVES", "Adversarial"]
 

@@ -14,14 +14,8 @@ from hypothesis import strategies as st
 
 import etmpc_gym  # noqa: F401  (registers the environments)
 from etmpc_gym.adversary import ADVERSARY_OBJECTIVES, Adversarial
-from etmpc_gym.disturbances import (
-    BoxCorners,
-    DisturbanceContext,
-    StateAwareDisturbance,
-    is_state_aware,
-    make_disturbance,
-    safe_norm,
-)
+from etmpc_gym.disturbance_context import DisturbanceContext, StateAwareDisturbance, is_state_aware
+from etmpc_gym.disturbances import BoxCorners, make_disturbance, safe_norm
 from etmpc_gym.envs.manipulator import ManipulatorEnv
 from etmpc_gym.errors import GuaranteeWarning
 

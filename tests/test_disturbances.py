@@ -7,13 +7,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from etmpc_gym.disturbance_context import is_state_aware
 from etmpc_gym.disturbances import (
     DISTURBANCES,
     ConstantBias,
     Disturbance,
     NoDisturbance,
     Sinusoidal,
-    is_state_aware,
     make_disturbance,
     safe_norm,
 )

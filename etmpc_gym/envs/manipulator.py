@@ -21,13 +21,12 @@ from etmpc_gym._validation import (
     real_vector,
 )
 from etmpc_gym.cost import QuadraticCost
+from etmpc_gym.disturbance_context import DisturbanceContext, is_state_aware
 from etmpc_gym.disturbances import (
     DISTURBANCES,
     Disturbance,
-    DisturbanceContext,
     NoDisturbance,
     check_sample,
-    is_state_aware,
     make_disturbance,
 )
 from etmpc_gym.dynamics import Plant

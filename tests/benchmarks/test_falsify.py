@@ -7,7 +7,8 @@ import json
 import pytest
 
 from benchmarks.cli import main as cli
-from benchmarks.falsify import COUNTS, episodes, falsify, main, parse_kind
+from benchmarks.falsify import falsify, main
+from benchmarks.falsify_cells import COUNTS, episodes, parse_kind
 
 
 def _cell(**changes) -> dict:

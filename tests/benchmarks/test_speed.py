@@ -291,7 +291,7 @@ def test_the_report_rows_of_recorded_acados_numbers() -> None:
 
 def test_vector_throughput_rows_and_table() -> None:
     """`etmpc throughput --vector`'s measurement on the 2-link ids: one row per cell, ratios per round."""
-    from benchmarks.speed.throughput import vector_markdown, vector_rates
+    from benchmarks.speed.vector_throughput import vector_markdown, vector_rates
 
     ids = ("etmpc_gym/TwoLinkArmTrigger-v0", "etmpc_gym/TwoLinkArm-v0")
     results = vector_rates((1, 2), (0.0, 1.0), 16, 2, 0, False, ids=ids)

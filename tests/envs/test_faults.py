@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 import etmpc_gym  # noqa: F401
-from etmpc_gym.disturbances import DISTURBANCES, is_state_aware, make_disturbance, safe_norm
+from etmpc_gym.disturbance_context import is_state_aware
+from etmpc_gym.disturbances import DISTURBANCES, make_disturbance, safe_norm
 from etmpc_gym.dynamics import Plant
 from etmpc_gym.envs.manipulator import ManipulatorEnv
 from etmpc_gym.errors import GuaranteeWarning

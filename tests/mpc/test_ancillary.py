@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from etmpc_gym.mpc.nmpc import RobustNMPC
-from etmpc_gym.mpc.tube import design_ancillary
+from etmpc_gym.mpc.tube_feedback import design_ancillary
 from etmpc_gym.robots import load_robot
 
 

@@ -12,7 +12,8 @@ from hypothesis import strategies as st
 from etmpc_gym.errors import GuaranteeWarning
 from etmpc_gym.mpc.nmpc import RobustNMPC
 from etmpc_gym.mpc.settings import MPCSettings
-from etmpc_gym.mpc.tube import design_ancillary, input_region, pd_error_dynamics
+from etmpc_gym.mpc.tube_feedback import design_ancillary
+from etmpc_gym.mpc.tube_region import input_region, pd_error_dynamics
 from etmpc_gym.robots import load_robot
 from etmpc_gym.trigger.env import TriggerEnv
 

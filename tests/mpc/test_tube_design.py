@@ -16,9 +16,10 @@ from etmpc_gym.mpc.admissible import input_checks, input_excess, inputs_admissib
 from etmpc_gym.mpc.design import tube_pinned
 from etmpc_gym.mpc.nmpc import RobustNMPC
 from etmpc_gym.mpc.settings import MPCSettings
-from etmpc_gym.mpc.tube import design_tube, metric_matrix, rate_model
+from etmpc_gym.mpc.tube import design_tube
 from etmpc_gym.mpc.tube_certify import IntervalFunction, certify_rates
 from etmpc_gym.mpc.tube_rates import Region
+from etmpc_gym.mpc.tube_region import metric_matrix, rate_model
 from etmpc_gym.robots import load_robot
 
 GAMMA = 0.01
@@ -247,7 +248,7 @@ def test_interval_evaluation_encloses_every_value(centre: list, half: list, poin
 
 def test_certificate_closes_on_a_linear_map_and_its_cells_cover_the_region() -> None:
     """On `x+ = A x + B u` the closed loop is `A*` plus the unmatched part: constant, and provable."""
-    from etmpc_gym.mpc.tube import design_ancillary
+    from etmpc_gym.mpc.tube_feedback import design_ancillary
 
     dt = 0.05
     x, u = ca.SX.sym("x", 2), ca.SX.sym("u", 1)
