@@ -185,6 +185,16 @@ class TaskSet:
 #: limit) every solve runs to its end, and a benchmark never sets it (its results must not depend on the
 #: machine's speed).
 HOW_NOT_WHAT = ("linearisation", "linearisation_flags", "rti_hpipm_mode", "max_solve_time")
+#: The feedback tube's design knobs: they act only with `tightening="feedback"`, so a task set that runs
+#: another tightening does not carry the ones added after v1 was pinned, and keeps the two it had at the
+#: values they had then (they now default to `None`, "searched"), so that its hash stays what it was.
+TUBE_PINNED_AS = {"feedback_input_fraction": 1.0, "feedback_omega": 15.0}
+TUBE_ONLY = (
+    "feedback_acceleration",
+    "feedback_metric",
+    "feedback_position_margin",
+    "feedback_velocity_fraction",
+)
 
 
 def _mpc_fields(**overrides: Any) -> tuple[tuple[str, Any], ...]:
@@ -192,8 +202,11 @@ def _mpc_fields(**overrides: Any) -> tuple[tuple[str, Any], ...]:
     from etmpc_gym.mpc.settings import MPCSettings
 
     settings = MPCSettings(**overrides)
-    fields = [f.name for f in dataclasses.fields(settings) if f.init and f.name not in HOW_NOT_WHAT]
+    skipped = HOW_NOT_WHAT + (TUBE_ONLY if settings.tightening != "feedback" else ())
+    fields = [f.name for f in dataclasses.fields(settings) if f.init and f.name not in skipped]
     values = {name: getattr(settings, name) for name in fields}
+    if settings.tightening != "feedback":
+        values.update({k: v for k, v in TUBE_PINNED_AS.items() if values.get(k) is None})
     return tuple(sorted((k, v.tolist() if hasattr(v, "tolist") else v) for k, v in values.items()))
 
 

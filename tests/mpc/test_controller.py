@@ -87,11 +87,14 @@ def test_terminal_controller_only_inside_the_terminal_set(env) -> None:
 
 def test_feedback_tube_fallback_applies_the_ancillary_feedback() -> None:
     env = gym.make("etmpc_gym/TwoLinkArm-v0", disturbance="uniform", disturbance_bound=0.005)
-    settings = MPCSettings(tightening="feedback", feedback_input_fraction=(1.0, 0.5), horizon=N_TEST)
+    # N = 20: the tube's design region is narrow, and at the tests' N = 15 the cold first solve runs out
+    # of iterations (the premise here is a good first plan).
+    settings = MPCSettings(tightening="feedback", feedback_input_fraction=(1.0, 0.5), horizon=20)
     controller = NMPCController(env, settings)
     obs, _ = env.reset(seed=0)
     controller.predict(obs)
     plan = controller.last_plan
+    assert plan.success
     _fail_from_now_on(controller)
     x = plan.x[1] + np.array([0.0, 0.0, 0.004, -0.003])  # a disturbed measurement
     action, _ = controller.predict(x)
