@@ -89,12 +89,15 @@ def test_v0_is_pinned_and_complete() -> None:
 
 
 def test_a_task_set_fixes_every_nmpc_setting_but_the_solver_implementation_choices() -> None:
-    from benchmarks.bench.tasks import HOW_NOT_WHAT
+    from benchmarks.bench.tasks import HOW_NOT_WHAT, TUBE_ONLY, TUBE_PINNED_AS
     from etmpc_gym.mpc.settings import MPCSettings
 
     fields = {f.name for f in dataclasses.fields(MPCSettings) if f.init}
-    # a new MPCSettings field changes every hash unless it is listed as changing how, not what, is solved
-    assert {name for name, _ in bench.BENCH_V1.mpc} == fields - set(HOW_NOT_WHAT)
+    # a new MPCSettings field changes every hash unless it is listed as changing how, not what, is solved,
+    # or as a knob of the feedback tube, which acts only with that tightening (v1 runs the Lipschitz one)
+    assert bench.BENCH_V1.settings().tightening != "feedback"
+    assert {name for name, _ in bench.BENCH_V1.mpc} == fields - set(HOW_NOT_WHAT) - set(TUBE_ONLY)
+    assert set(TUBE_ONLY) <= fields and set(TUBE_PINNED_AS) <= fields
     assert set(HOW_NOT_WHAT) <= fields
     assert bench.BENCH_V1.settings().linearisation == MPCSettings().linearisation  # run at the default
 
