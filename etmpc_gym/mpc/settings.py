@@ -271,14 +271,13 @@ class MPCSettings:
             raise ValueError(
                 f"feedback_velocity_fraction must be in (0, 1] or None (searched), got {value!r}"
             )
-        if self.feedback_metric is not None and self.feedback_metric not in ("inertia", "identity"):
-            raise ValueError(
-                "feedback_metric must be 'inertia', 'identity' or None (searched), got "
-                f"{self.feedback_metric!r}"
-            )
+        if self.feedback_metric is not None:
+            choice(self.feedback_metric, ("inertia", "identity"), "feedback_metric")
         fraction = self.feedback_input_fraction
         if isinstance(fraction, list | np.ndarray):
-            fraction = tuple(float(f) for f in fraction)
+            fraction = tuple(
+                real_number(f, "feedback_input_fraction", 0.0, 1.0, low_open=True) for f in np.ravel(fraction)
+            )
             object.__setattr__(self, "feedback_input_fraction", fraction)
         values = fraction if isinstance(fraction, tuple) else (fraction,)
         if fraction is not None and not (
