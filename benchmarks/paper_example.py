@@ -61,9 +61,10 @@ class PaperExample:
         max_tightening: Cap of the tightening radii (fraction of the goal's margin to X).
         tightening: The NMPC's tightening (`MPCSettings.tightening`): `"lipschitz"` (the paper's radii
             from `L_fd`, whose robust-feasibility bound is far below any visible disturbance: the
-            guarantee is void and its warning silenced) or `"feedback"` (the ancillary-feedback tube with
-            the robot's design of `benchmarks.robust_check`; its bound covers the example's disturbance,
-            and a disturbance above it warns with `GuaranteeWarning`).
+            guarantee is void and its warning silenced) or `"feedback"` (the ancillary-feedback tube,
+            designed by the NMPC for the bound; its bound covers the example's disturbance, and a
+            disturbance above it warns with `GuaranteeWarning`). The perturbed run is repeated with the
+            other one, so the summary shows both: the paper's tightening and the tube.
         seed: Seed of the perturbed run.
     """
 
@@ -85,16 +86,9 @@ class PaperExample:
         if self.tightening not in TIGHTENINGS:
             raise ValueError(f"tightening must be one of {TIGHTENINGS}, got {self.tightening!r}")
 
-    def settings(self) -> MPCSettings:
-        """The NMPC settings of the example (with `"feedback"`: the robot's tube design)."""
-        tube = {}
-        if self.tightening == "feedback":
-            from benchmarks.robust_check import settings_for
-
-            tube = {
-                "tightening": "feedback",
-                "feedback_input_fraction": settings_for(self.robot).feedback_input_fraction,
-            }
+    def settings(self, tightening: str | None = None) -> MPCSettings:
+        """The NMPC settings of the example (with `"feedback"`: the tube designs itself for the bound)."""
+        tube = {"tightening": "feedback"} if (tightening or self.tightening) == "feedback" else {}
         return MPCSettings(
             horizon=self.horizon,
             dt=self.dt,
@@ -104,11 +98,14 @@ class PaperExample:
             **tube,
         )
 
-    def env(self, perturbed: bool, rule_constants: str | None = None) -> gym.Env:
-        """The trigger environment of the nominal or the perturbed run."""
+    def env(
+        self, perturbed: bool, rule_constants: str | None = None, tightening: str | None = None
+    ) -> gym.Env:
+        """The trigger environment of the nominal or the perturbed run (`tightening`: not its own)."""
         kwargs = {"disturbance": self.disturbance, "disturbance_bound": self.disturbance_bound}
+        tightening = tightening or self.tightening
         with warnings.catch_warnings():
-            if self.tightening == "lipschitz":
+            if tightening == "lipschitz":
                 # The Lipschitz bound is far below any visible disturbance: the NMPC warns, and the
                 # summary reports the bound. The feedback tube's warning, if any, is shown.
                 warnings.simplefilter("ignore", GuaranteeWarning)
@@ -116,7 +113,7 @@ class PaperExample:
                 "etmpc_gym/ManipulatorTrigger-v0",
                 robot=self.robot,
                 dt=self.dt,
-                mpc_settings=self.settings(),
+                mpc_settings=self.settings(tightening),
                 solve_penalty=0.0,
                 max_episode_steps=self.steps,
                 rule_constants=rule_constants or self.rule_constants,
@@ -146,7 +143,18 @@ def run(config: PaperExample) -> dict:
     }
     summary["et_perturbed_box"] = summarize(box_log, logs["periodic_perturbed"])
     logs["et_perturbed_box"] = box_log
-    for name in ("et_nominal", "et_perturbed", "et_perturbed_box"):
+    # Both tightenings: the paper's Lipschitz radii and the feedback tube, on the same perturbed run.
+    other = "feedback" if config.tightening == "lipschitz" else "lipschitz"
+    other_env = config.env(True, tightening=other)
+    other_mpc = other_env.unwrapped.mpc
+    for kind, agent in (("et", EventTriggeredMPC(other_env, "discrete", config.sigma)), ("periodic", None)):
+        agent = agent or PeriodicMPC(other_env)
+        logs[f"{kind}_perturbed_{other}"] = run_episode(other_env, agent, config.seed)
+    summary[f"periodic_perturbed_{other}"] = summarize(logs[f"periodic_perturbed_{other}"])
+    summary[f"et_perturbed_{other}"] = summarize(
+        logs[f"et_perturbed_{other}"], logs[f"periodic_perturbed_{other}"]
+    )
+    for name in ("et_nominal", "et_perturbed", "et_perturbed_box", f"et_perturbed_{other}"):
         solved = logs[name].solved[:20]  # fewer in a shorter run: only the steps that ran can hold
         summary[name]["holds_in_first_20"] = int(len(solved) - np.sum(solved))
     return {
@@ -158,6 +166,12 @@ def run(config: PaperExample) -> dict:
         "guaranteed": bool(robust_bound >= config.disturbance_bound),
         "rho": rho,
         "tightening_radii": radii.tolist(),
+        "other_tightening": {
+            "tightening": other,
+            "robust_bound": other_mpc.robust_bound,
+            "guaranteed": bool(other_mpc.robust_bound >= config.disturbance_bound),
+            "rho": other_mpc.ancillary.rho if other_mpc.ancillary is not None else None,
+        },
         "logs": logs,
     }
 
@@ -258,7 +272,9 @@ def markdown(result: dict) -> str:
         "cost ratio | ultimate bound | violations | solve time mean (ms) |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
-    for name in ("et_nominal", "periodic_nominal", "et_perturbed", "et_perturbed_box", "periodic_perturbed"):
+    other = result["other_tightening"]["tightening"]
+    names = ("et_nominal", "periodic_nominal", "et_perturbed", "et_perturbed_box", "periodic_perturbed")
+    for name in (*names, f"et_perturbed_{other}", f"periodic_perturbed_{other}"):
         row = s[name]
         saved = f"{row['solves_saved_pct']:.0f} %" if "solves_saved_pct" in row else "-"
         ratio = f"{row['cost_ratio']:.4f}" if "cost_ratio" in row else "-"
@@ -274,6 +290,11 @@ def markdown(result: dict) -> str:
         f"L_Z0 = {result['L_Z0']:.3g}.",
         "",
         robustness(result),
+        "",
+        robustness(
+            {**result, **result["other_tightening"], "config": {**result["config"], "tightening": other}}
+        )
+        + f" (the rows `... perturbed {other}`)",
     ]
     return "\n".join(lines) + "\n"
 

@@ -32,6 +32,13 @@ def test_paper_example_end_to_end(tmp_path) -> None:
     # The paper's Lipschitz radii: the bound is far below the disturbance, and the summary says so.
     assert not data["guaranteed"] and data["robust_bound"] < config.disturbance_bound
     assert "guarantee void" in markdown(result)
+    # ... and ours beside it: the same perturbed run with the feedback tube, whose bound covers it.
+    tube = data["other_tightening"]
+    assert tube["tightening"] == "feedback" and tube["guaranteed"] and tube["rho"] < 1
+    assert summary["et_perturbed_feedback"]["violations"] == 0
+    assert "et perturbed feedback" in markdown(result) and "recursive feasibility guaranteed" in markdown(
+        result
+    )
 
 
 def test_feedback_tube_covers_the_example_disturbance() -> None:
