@@ -333,17 +333,13 @@ class ManipulatorEnv(gym.Env[np.ndarray, np.ndarray]):
             self._disturbance_fn = None if nominal else self._sample_disturbance
 
     def _sample_disturbance(self, t: float) -> np.ndarray:
-        w = self.disturbance.sample(self.np_random, t)
-        if self._check_samples:
-            w = check_sample(self.disturbance, w, self._w_dim, t)
-        if self._w_dim == self._nv:
-            full = np.zeros(2 * self._nv)
-            full[self._nv :] = w
-            return full
-        return np.asarray(w, dtype=float)
+        return self._as_state_disturbance(self.disturbance.sample(self.np_random, t), t)
 
     def _sample_disturbance_state(self, t: float, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        w = self.disturbance.sample(self.np_random, t, x, u)
+        return self._as_state_disturbance(self.disturbance.sample(self.np_random, t, x, u), t)
+
+    def _as_state_disturbance(self, w: Any, t: float) -> np.ndarray:
+        """A sample checked (where the disturbance is not built in) and placed on the state `(nx,)`."""
         if self._check_samples:
             w = check_sample(self.disturbance, w, self._w_dim, t)
         if self._w_dim == self._nv:

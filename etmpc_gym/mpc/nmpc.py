@@ -322,7 +322,7 @@ class RobustNMPC(ParametricTask):
         `U` itself with the Lipschitz tightening; with `tightening="feedback"` the feedback's region `U_R`
         shrunk by the feedback's largest torque at each step (`input_radii`), inside `U`.
         """
-        return self._ocp.input_bounds()
+        return self._design.tightened_inputs()
 
     def predict(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Nominal prediction `xhat` of `F` from `x` under the inputs `u` (shape `(k, nu)`): `(k + 1, nx)`."""

@@ -227,10 +227,6 @@ class OCPSolver:
         lower[0], upper[0] = self.problem.x_min, self.problem.x_max
         return lower, upper
 
-    def input_bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        """The OCP's input boxes of `u_j`, `j = 0..N-1` (`U`, or the tube's tightened `U_R`): `(N, nu)`."""
-        return self.bounds["lbx"][self.u_index].copy(), self.bounds["ubx"][self.u_index].copy()
-
     def relaxed_bounds(self) -> dict[str, np.ndarray]:
         """The bounds of the recovery problem: `X` and `U` untightened, no terminal constraint.
 
