@@ -114,7 +114,7 @@ def _make_env(cell: dict[str, Any], env_options: dict[str, Any]) -> Any:
     return env
 
 
-def _commanded_input(env: Any, recompute: bool) -> np.ndarray | None:
+def commanded_input(env: Any, recompute: bool) -> np.ndarray | None:
     """The feedback hold's input of this step before the environment clips it into U (`None` otherwise).
 
     Read from the trigger environment's plan, gains and prediction: the clipped `info["applied_input"]`
@@ -124,6 +124,23 @@ def _commanded_input(env: Any, recompute: bool) -> np.ndarray | None:
     if recompute or not env.holding.feedback:
         return None
     return env.unclipped_hold_input()
+
+
+def step_input(
+    commanded: np.ndarray | None, applied: np.ndarray, u_min: np.ndarray, u_max: np.ndarray
+) -> tuple[np.ndarray, float]:
+    """A step's input before clipping (the commanded one, if any) and how far it lay outside U.
+
+    The excess is `<= 0` inside U. The environment must have applied `commanded` clipped into U: the
+    check reads the hold's input from the environment, and makes sure it is what was applied.
+
+    Raises:
+        RuntimeError: The applied input is not the commanded one clipped.
+    """
+    if commanded is not None and not np.allclose(np.clip(commanded, u_min, u_max), applied):
+        raise RuntimeError(f"the environment applied {applied}, not the feedback hold's {commanded}")
+    u = applied if commanded is None else commanded
+    return u, float(np.max(np.r_[u_min - u, u - u_max]))
 
 
 def episodes(cell: dict[str, Any]) -> dict[str, Any]:
@@ -162,13 +179,9 @@ def episodes(cell: dict[str, Any]) -> dict[str, Any]:
         for k in range(int(cell["steps"])):
             action, _ = agent.predict(obs)
             recompute = bool(int(action))
-            commanded = _commanded_input(base, recompute)
+            commanded = commanded_input(base, recompute)
             obs, _, terminated, truncated, info = env.step(action)
-            applied = info["applied_input"]
-            if commanded is not None and not np.allclose(np.clip(commanded, u_min, u_max), applied):
-                raise RuntimeError(f"the environment applied {applied}, not the feedback hold's {commanded}")
-            u = applied if commanded is None else commanded
-            u_excess = float(np.max(np.r_[u_min - u, u - u_max]))
+            u, u_excess = step_input(commanded, info["applied_input"], u_min, u_max)
             x_excess = float(info["constraint_violation"])
             x_bad, u_bad = x_excess > _X_TOL, u_excess > _U_TOL
             totals["x_violations"] += x_bad

@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from benchmarks.falsify_cells import commanded_input, step_input
 from benchmarks.sweep import EXECUTORS, run_sweep
 from etmpc_gym.errors import GuaranteeWarning
 from etmpc_gym.mpc.nmpc import RobustNMPC
@@ -91,15 +92,6 @@ def nominal_cost(robot: str, settings: MPCSettings | None, gamma: float, steps: 
     return total
 
 
-def _commanded_input(env: TriggerEnv) -> np.ndarray | None:
-    """The feedback hold's input before the environment clips it into U (`None` when it will solve).
-
-    Read from the environment's plan, gains and prediction: the clipped `info["applied_input"]` would
-    hide an input the tube did not keep inside U.
-    """
-    return env.unclipped_hold_input()
-
-
 def episodes(cell: dict[str, Any]) -> dict[str, Any]:
     """Disturbed episodes of one chunk (a sweep cell): violations of X and U, failed solves.
 
@@ -128,14 +120,9 @@ def episodes(cell: dict[str, Any]) -> dict[str, Any]:
         violated = False
         for k in range(cell["steps"]):
             action = 1 if k % cell["period"] == 0 else 0
-            commanded = None if action else _commanded_input(env)
+            commanded = commanded_input(env, bool(action))
             _, _, terminated, truncated, info = env.step(action)
-            applied = info["applied_input"]
-            # The check reads the environment's internals: make sure they are what it applied.
-            if commanded is not None and not np.allclose(np.clip(commanded, u_min, u_max), applied):
-                raise RuntimeError(f"the environment applied {applied}, not the feedback hold's {commanded}")
-            u = applied if commanded is None else commanded
-            excess = float(np.max(np.r_[u_min - u, u - u_max]))
+            _, excess = step_input(commanded, info["applied_input"], u_min, u_max)
             totals["worst_u_excess"] = max(totals["worst_u_excess"], excess)
             x_bad, u_bad = info["constraint_violation"] > 0, excess > _U_TOL
             totals["x_violations"] += x_bad
