@@ -39,19 +39,7 @@ def design_for(robot_name: str, gamma: float, horizon: int, dt: float) -> tuple[
     settings = MPCSettings(tightening="feedback", horizon=horizon, dt=dt, disturbance_bound=gamma)
     cost = QuadraticCost.for_robot(robot, settings.Q, settings.R)
     f = continuous_dynamics(robot.model)
-    problem = OCPProblem(
-        f,
-        rk4_step(f, dt),
-        cost.Q,
-        cost.R,
-        cost.x_goal,
-        cost.u_goal,
-        robot.x_min,
-        robot.x_max,
-        robot.u_min,
-        robot.u_max,
-        dt,
-    )
+    problem = OCPProblem.for_robot(robot, cost, f, rk4_step(f, dt), dt)
     start = time.perf_counter()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", GuaranteeWarning)

@@ -25,9 +25,7 @@ def problem():
     cost = QuadraticCost.for_robot(robot)
     f = continuous_dynamics(robot.model)
     F = rk4_step(f, DT)
-    ocp = OCPProblem(
-        f, F, cost.Q, cost.R, cost.x_goal, cost.u_goal, robot.x_min, robot.x_max, robot.u_min, robot.u_max, DT
-    )
+    ocp = OCPProblem.for_robot(robot, cost, f, F, DT)
     return robot, cost, f, F, ocp
 
 

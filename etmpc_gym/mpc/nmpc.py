@@ -111,20 +111,7 @@ class RobustNMPC(ParametricTask):
         self.cost = QuadraticCost.for_robot(robot, settings.Q, settings.R)
         self.f = continuous_dynamics(robot.model)
         self.F = rk4_step(self.f, settings.dt)
-        cost = self.cost
-        self.problem = OCPProblem(
-            self.f,
-            self.F,
-            cost.Q,
-            cost.R,
-            cost.x_goal,
-            cost.u_goal,
-            robot.x_min,
-            robot.x_max,
-            robot.u_min,
-            robot.u_max,
-            settings.dt,
-        )
+        self.problem = OCPProblem.for_robot(robot, self.cost, self.f, self.F, settings.dt)
         self._design = design = design_robust(self.problem, settings, robot, self._cache_key())
         self.terminal, self.terminal_continuous = design.terminal, design.terminal_continuous
         self.constants, self.ancillary = design.constants, design.ancillary

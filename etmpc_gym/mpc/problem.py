@@ -83,6 +83,23 @@ class OCPProblem:
             object.__setattr__(self, name, value)
         object.__setattr__(self, "dt", positive_seconds(self.dt, "dt"))
 
+    @classmethod
+    def for_robot(cls, robot: Any, cost: Any, f: ca.Function, F: ca.Function, dt: float) -> OCPProblem:
+        """The OCP of `robot` under `cost` (a `QuadraticCost`): its weights and goal, the robot's boxes."""
+        return cls(
+            f,
+            F,
+            cost.Q,
+            cost.R,
+            cost.x_goal,
+            cost.u_goal,
+            robot.x_min,
+            robot.x_max,
+            robot.u_min,
+            robot.u_max,
+            dt,
+        )
+
     @property
     def nx(self) -> int:
         """State dimension."""
