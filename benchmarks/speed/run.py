@@ -212,6 +212,8 @@ def _dompc(args: argparse.Namespace, cells: list[dict[str, Any]], start: float) 
         return None
     if importlib.util.find_spec("do_mpc") is None:
         return {"error": "do-mpc is not installed; install the 'compare' extra"}
+    if importlib.util.find_spec(PEERS) is None:  # an installed wheel: the peers stay in the checkout
+        return {"error": f"the do-mpc peer runs from a source checkout ({PEERS} is not installed)"}
     print(f"[{time.perf_counter() - start:6.0f} s] do-mpc: the {args.steps}-step closed loop ...", flush=True)
     dompc = run_dompc(args.steps)
     ours = next((c for c in cells if (c["robot"], c["backend"]) == ("two_link", "sqp")), None)
