@@ -147,8 +147,10 @@ def run(config: PaperExample) -> dict:
     other = "feedback" if config.tightening == "lipschitz" else "lipschitz"
     other_env = config.env(True, tightening=other)
     other_mpc = other_env.unwrapped.mpc
-    for kind, agent in (("et", EventTriggeredMPC(other_env, "discrete", config.sigma)), ("periodic", None)):
-        agent = agent or PeriodicMPC(other_env)
+    for kind, agent in (
+        ("et", EventTriggeredMPC(other_env, "discrete", config.sigma)),
+        ("periodic", PeriodicMPC(other_env)),
+    ):
         logs[f"{kind}_perturbed_{other}"] = run_episode(other_env, agent, config.seed)
     summary[f"periodic_perturbed_{other}"] = summarize(logs[f"periodic_perturbed_{other}"])
     summary[f"et_perturbed_{other}"] = summarize(
