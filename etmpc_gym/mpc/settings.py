@@ -314,8 +314,8 @@ def settings_or_default(settings: Any) -> MPCSettings:
     """`settings` itself, `MPCSettings()` for `None`, `MPCSettings(**settings)` for a mapping of its fields.
 
     A mapping is what configuration files give (YAML, Hydra, RL Zoo's `env_kwargs`): its keys must be
-    fields of `MPCSettings`, and a list where a tuple is expected (`feedback_input_fraction`) is taken as
-    the tuple. Anything else is refused with what to pass.
+    fields of `MPCSettings` (which takes lists where it takes arrays or tuples). Anything else is refused
+    with what to pass.
 
     Raises:
         TypeError: `settings` is neither an `MPCSettings` nor a mapping (a string, ...), or a mapping has
@@ -330,8 +330,7 @@ def settings_or_default(settings: Any) -> MPCSettings:
             raise TypeError(
                 f"unknown NMPC settings {unknown}: the fields of MPCSettings are {sorted(fields)}"
             )
-        values = {key: tuple(value) if isinstance(value, list) else value for key, value in settings.items()}
-        return MPCSettings(**values)
+        return MPCSettings(**settings)
     if not isinstance(settings, MPCSettings):
         raise TypeError(
             "NMPC settings (settings=, or a trigger environment's mpc_settings=) must be an MPCSettings or "
