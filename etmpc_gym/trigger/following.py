@@ -174,9 +174,7 @@ class PlanFollowing:
         dual mode's local controller acts inside `Phi`. `info["applied_input"]` is clipped: a checker of
         the input constraints reads this instead.
         """
-        if self._plan is None or self._age >= self.horizon or self._must_solve():
-            return None
-        if self.dual_mode and self._in_phi:
+        if self._must_solve() or (self.dual_mode and self._in_phi):  # no plan held: a solve, or h
             return None
         m = self._age
         return self._plan.u[m] + self._gains[m] @ (self._x - self._xhat[m])
