@@ -58,7 +58,7 @@ class TriggerEnv(PlanFollowing, gym.Env[np.ndarray, np.int64]):
     terminal constraint, no robust guarantee) and follows that plan (`info["recovered"]`,
     `hold_source="recovery"`; its solve time counts in `solve_time`); if that fails too it applies `h(x)`
     where it does not saturate (always inside `Phi`) and otherwise the brake `clip(g(q) - M(q) v / (2 dt))`
-    (`etmpc_gym.trigger.hold`: it holds the arm where it is and halves its speed per step). It flags
+    (`etmpc_gym.mpc.brake`: it holds the arm where it is and halves its speed per step). It flags
     `info["solve_failed"]`, forces a solve of the OCP at the next step, and never raises.
 
     ## Observation Space
