@@ -8,7 +8,9 @@ environment at one disturbance bound and count what the robust design promises n
 - U violations: steps whose commanded input lies outside U before anything clips it (a held input
   `u*(m) + K_m (x - xhat_m)` of the feedback tube is read from the plan before the environment clips it;
   a plan's input is what the environment hands the plant, which would saturate it), beyond 1e-6;
-- failed solves (and the recoveries and fallbacks they caused), episodes that diverged;
+- failed solves after the episode's first successful one (what recursive feasibility rules out), and
+  apart from them the failed solves before it (a start outside the OCP's feasible set, where no
+  guarantee applies), the recoveries and fallbacks they caused, episodes that diverged;
 - the largest hold: the most consecutive steps without a solve.
 
 Disturbances (`--disturbances`): `adversarial` (the worst case within the bound a few steps ahead,
@@ -41,7 +43,16 @@ from pathlib import Path
 from typing import Any
 
 from benchmarks.checks import agent_spec, backend_available, output_dir
-from benchmarks.falsify_cells import COUNTS, EXAMPLES, MAXIMA, MINIMA, default_bound, episodes, parse_kind
+from benchmarks.falsify_cells import (
+    COUNTS,
+    COUNTS_VERSION,
+    EXAMPLES,
+    MAXIMA,
+    MINIMA,
+    default_bound,
+    episodes,
+    parse_kind,
+)
 from benchmarks.sweep import EXECUTORS, run_sweep
 
 __all__ = ["AGENTS", "DISTURBANCE_KINDS", "falsify", "main"]
@@ -120,6 +131,7 @@ def falsify(
                             "input_fraction": input_fraction,
                             "design_bound": design_bound,
                             "reset_noise": reset_noise,
+                            "counts": COUNTS_VERSION,  # a cell of an older count set is rerun
                         }
                     )
     records = run_sweep(cells, episodes, out, backend=backend, workers=workers, description="falsify")
@@ -168,15 +180,16 @@ def _markdown(rows: list[dict[str, Any]], meta: dict[str, Any]) -> str:
         "of the box's half-width: 0 on the boundary, negative outside).",
         "",
         "| robot | bound (design) | disturbance | agent | episodes | X viol. | U viol. | episodes violating "
-        "| failed solves | diverged | largest hold | solves/step | worst X excess | worst U excess "
-        "| X margin | U margin |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| failed solves | failed starts | diverged | largest hold | solves/step | worst X excess "
+        "| worst U excess | X margin | U margin |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(
             f"| {r['robot']} | {r['bound']:.4g} ({r['design_bound']:.4g}) | {r['disturbance']} | "
             f"`{r['agent']}` | {r['episodes']} | "
             f"{r['x_violations']} | {r['u_violations']} | {r['episodes_violating']} | {r['failed']} | "
+            f"{r['start_failed']} | "
             f"{r['diverged']} | {r['largest_hold']} | {r['solves'] / max(r['steps'], 1):.3f} | "
             f"{r['worst_x_excess']:.3g} | {r['worst_u_excess']:.3g} | {r['min_x_margin']:.3g} | "
             f"{r['min_u_margin']:.3g} |"

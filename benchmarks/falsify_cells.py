@@ -21,7 +21,9 @@ __all__ = [
 
 #: The bound when the NMPC's design has no robust-feasibility bound of its own.
 FALLBACK_BOUND = 0.01
-#: The counts of a cell, summed over cells; `worst_*` and `largest_hold` are maxima.
+#: The counts of a cell, summed over cells; `worst_*` and `largest_hold` are maxima. `failed` counts the
+#: failed solves after the episode's first successful one (what recursive feasibility rules out);
+#: `start_failed` those before it, from a start outside the OCP's feasible set, where no guarantee applies.
 COUNTS = (
     "episodes",
     "steps",
@@ -29,11 +31,14 @@ COUNTS = (
     "u_violations",
     "episodes_violating",
     "failed",
+    "start_failed",
     "recovered",
     "fallbacks",
     "diverged",
     "solves",
 )
+#: The version of `COUNTS` a cell's file holds (part of its key, so that older files are recomputed).
+COUNTS_VERSION = 2
 MAXIMA = ("largest_hold", "worst_x_excess", "worst_u_excess", "worst_e")
 #: The closest approaches to the boundaries of X and U: the smallest margin of any bound over the episode,
 #: in units of the box's half-width (1 at the centre, 0 on the boundary, negative outside); minima.
@@ -175,7 +180,7 @@ def episodes(cell: dict[str, Any]) -> dict[str, Any]:
         reset = getattr(agent, "reset", None)
         if callable(reset):
             reset()
-        violated, hold = False, 0
+        violated, hold, feasible = False, 0, False
         for k in range(int(cell["steps"])):
             action, _ = agent.predict(obs)
             recompute = bool(int(action))
@@ -186,7 +191,9 @@ def episodes(cell: dict[str, Any]) -> dict[str, Any]:
             x_bad, u_bad = x_excess > _X_TOL, u_excess > _U_TOL
             totals["x_violations"] += x_bad
             totals["u_violations"] += u_bad
-            totals["failed"] += bool(info["solve_failed"])
+            failed = bool(info["solve_failed"])
+            totals["failed" if feasible else "start_failed"] += failed
+            feasible |= bool(info["solved"]) and not failed
             totals["recovered"] += bool(info["recovered"])
             totals["fallbacks"] += info["hold_source"] == "fallback"
             totals["solves"] += bool(info["solved"])
@@ -201,7 +208,8 @@ def episodes(cell: dict[str, Any]) -> dict[str, Any]:
             totals["min_u_margin"] = min(totals["min_u_margin"], u_margin)
             hold = 0 if info["solved"] else hold + 1
             totals["largest_hold"] = max(totals["largest_hold"], hold)
-            for flag, what in ((x_bad, "X"), (u_bad, "U"), (info["solve_failed"], "failed solve")):
+            failure = "failed solve" if feasible or not failed else "failed start"
+            for flag, what in ((x_bad, "X"), (u_bad, "U"), (failed, failure)):
                 if flag and len(examples) < EXAMPLES:
                     examples.append([seed, k, what])
             violated |= x_bad or u_bad
