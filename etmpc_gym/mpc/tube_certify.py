@@ -21,13 +21,13 @@ and the input spread `||K_i(z, v) P^-1/2||` over `X_R x U_R`. Here both are prov
   widest side (in units of the region's width). The certificate holds when every cell closes; the
   closed cells cover the region by construction (a split replaces a cell by its two halves).
 
-It is practical for the 2-link arm (a few thousand instructions, cells in 6 dimensions); on 6-7 DoF arms
-the evaluation is too wide for the cells a budget allows, and the design stays `"falsified"`.
+Plain intervals lose every cancellation of the closed loop `A + B K` against the target, so this proves
+linear maps only. `certify_design` uses the second-order Taylor models of `etmpc_gym.mpc.certify_rate`
+instead, which keep the first- and second-order correlations.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import math
 import time
@@ -375,20 +375,17 @@ def certify_rates(
 
 
 def certify_design(F: ca.Function, anc: AncillaryFeedback, **options) -> AncillaryFeedback:
-    """`anc` with `certificate="certified"` and the proven spreads when `certify_rates` closes, else `anc`.
+    """`anc` with a proven rate and spread (`certificate="certified"`) where it closes, else `anc`.
 
-    The rate stays `anc.rho` (proven to bound the supremum over `X_R x U_R x` the tube of its radius);
-    the input spread becomes the proven bound (at most 2 % above the falsified one).
+    Uses the second-order Taylor-model branch and bound (`etmpc_gym.mpc.certify_rate.certified_ancillary`,
+    cached on disk): the design's rate is proven on the tube of its own radius, or a slightly larger
+    rate on the tube of that rate's radius. `options` go to `certified_ancillary` (budgets, `gamma`).
     """
-    result = certify_rates(F, anc, **options)
-    if not result.certified:
+    from etmpc_gym.mpc.certify_rate import certified_ancillary
+
+    certified, result = certified_ancillary(F, anc, **options)
+    if certified is anc:
         _log.info(
             "tube rate not certified: %s (%d cells, %.1f s)", result.reason, result.evaluated, result.seconds
         )
-        return anc
-    _log.info(
-        "tube rate certified: bound %.6g <= %.6g over %d cells", result.rho_bound, anc.rho, result.cells
-    )
-    return dataclasses.replace(
-        anc, certificate="certified", input_spread=np.maximum(result.spread_bound, anc.input_spread)
-    )
+    return certified
