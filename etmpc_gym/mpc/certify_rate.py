@@ -55,6 +55,8 @@ from etmpc_gym.mpc.tube_rates import sqrtm_pair
 
 __all__ = [
     "CERTIFICATE_FORMAT",
+    "MARGIN_STEPS",
+    "CellEnclosure",
     "RateCertificate",
     "cached_certificate",
     "certified_ancillary",
@@ -201,6 +203,53 @@ def _spread_bounds(forms, nu: int, nx: int, split: int, vertices: np.ndarray) ->
     return np.where(np.isfinite(bound), bound, np.inf)
 
 
+class CellEnclosure:
+    """Proven bounds of the rate and the spreads on cells of the design's region (module docstring).
+
+    Args:
+        F: The RK4 map of the design.
+        anc: The design (metric, target, regions).
+        tube_radius: The tube's `P`-norm radius (its bounding box enters every cell).
+
+    Calling it on cells given by their corners in the region's unit coordinates, `(n, d)` each with
+    `d = nx + nu` (`z`, then `v`), returns the bounds of the rate `(n,)` and of the spreads `(n, nu)` over
+    the cells (`inf` where an enclosure is not finite), and the values at the cells' centres (at `e = 0`,
+    in float64: attained values, not bounds).
+    """
+
+    def __init__(self, F: ca.Function, anc: AncillaryFeedback, tube_radius: float) -> None:
+        self.nx, self.nu = F.size1_in(0), F.size1_in(1)
+        self.lo = np.r_[anc.x_lo, anc.u_lo].astype(float)
+        self.width = np.r_[anc.x_hi - anc.x_lo, anc.u_hi - anc.u_lo].astype(float)
+        self.dimension = self.width.size
+        centre = self.lo + self.width / 2
+        T = _input_scaling(F, anc.P, centre[: self.nx], centre[self.nx :])
+        self.taylor = TaylorFunction(closed_loop_function(F, anc.P, anc.A_star, T))
+        self.e_half = float(tube_radius) * np.sqrt(np.diag(np.linalg.inv(anc.P)))
+        self.vertices = _vertices(self.dimension)
+
+    def __call__(
+        self, cell_lo: np.ndarray, cell_hi: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """`(rate bounds, spread bounds, rates at the centres, spreads at the centres)` (class docstring)."""
+        nx, nu, d = self.nx, self.nu, self.dimension
+        n = cell_lo.shape[0]
+        mid = self.lo + (cell_lo + cell_hi) / 2 * self.width
+        half = (cell_hi - cell_lo) / 2 * self.width
+        centres = [mid[:, :nx], mid[:, nx:], np.zeros((n, nx))]
+        halves = [half[:, :nx], half[:, nx:], np.tile(self.e_half, (n, 1))]
+        g_forms, k_forms = self.taylor(centres, halves)
+        g_up = _matrix_bounds(g_forms, nx, nx, d, self.vertices)
+        s_up = _spread_bounds(k_forms, nu, nx, d, self.vertices)
+        # The forms' centres are the values at the cells' centres (e = 0), computed in float64.
+        Gc = g_forms[0].reshape(n, nx, nx).transpose(0, 2, 1)
+        Kc = k_forms[0].reshape(n, nx, nu).transpose(0, 2, 1)
+        with np.errstate(invalid="ignore"):
+            g_mid = np.linalg.norm(np.nan_to_num(Gc, nan=0.0), 2, axis=(1, 2))
+        s_mid = np.linalg.norm(Kc, axis=2)
+        return g_up, s_up, g_mid, s_mid
+
+
 def certify_rate(
     F: ca.Function,
     anc: AncillaryFeedback,
@@ -234,7 +283,7 @@ def certify_rate(
     start = time.perf_counter()
     if anc.x_lo is None or anc.x_hi is None:
         raise ValueError("anc must carry its state region X_R (x_lo, x_hi)")
-    nx, nu = F.size1_in(0), F.size1_in(1)
+    nu = F.size1_in(1)
     target = float(anc.rho if target is None else target)
     if not (math.isfinite(target) and target > 0):
         raise ValueError(f"target must be finite and > 0, got {target!r}")
@@ -248,31 +297,8 @@ def certify_rate(
     for name, value in (("max_cells", max_cells), ("batch", batch)):
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
             raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
-    lo = np.r_[anc.x_lo, anc.u_lo].astype(float)
-    width = np.r_[anc.x_hi - anc.x_lo, anc.u_hi - anc.u_lo].astype(float)
-    d = width.size
-    centre0 = lo + width / 2
-    T = _input_scaling(F, anc.P, centre0[:nx], centre0[nx:])
-    taylor = TaylorFunction(closed_loop_function(F, anc.P, anc.A_star, T))
-    e_half = radius * np.sqrt(np.diag(np.linalg.inv(anc.P)))
-    vertices = _vertices(d)
-
-    def evaluate(cl: np.ndarray, ch: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        n = cl.shape[0]
-        mid = lo + (cl + ch) / 2 * width
-        half = (ch - cl) / 2 * width
-        centres = [mid[:, :nx], mid[:, nx:], np.zeros((n, nx))]
-        halves = [half[:, :nx], half[:, nx:], np.tile(e_half, (n, 1))]
-        g_forms, k_forms = taylor(centres, halves)
-        g_up = _matrix_bounds(g_forms, nx, nx, d, vertices)
-        s_up = _spread_bounds(k_forms, nu, nx, d, vertices)
-        # The forms' centres are the values at the cells' centres (e = 0), computed in float64.
-        Gc = g_forms[0].reshape(n, nx, nx).transpose(0, 2, 1)
-        Kc = k_forms[0].reshape(n, nx, nu).transpose(0, 2, 1)
-        with np.errstate(invalid="ignore"):
-            g_mid = np.linalg.norm(np.nan_to_num(Gc, nan=0.0), 2, axis=(1, 2))
-        s_mid = np.linalg.norm(Kc, axis=2)
-        return g_up, s_up, g_mid, s_mid
+    evaluate = CellEnclosure(F, anc, radius)
+    d = evaluate.dimension
 
     # Weights of the split: each coordinate's own excess on the root cell, to the power 1/3.
     probe_lo, probe_hi = np.full((d, d), 0.5), np.full((d, d), 0.5)
