@@ -12,17 +12,20 @@ The tube (`etmpc_gym.mpc.tube`) needs, over the design region `X_R x U_R` and th
   and of `K P^-1/2` is enclosed by a second-order Taylor model in the cell's normalised coordinates
   (`etmpc_gym.mpc.certify_taylor`): `G(eps) = G_0 + sum_k G_k eps_k + eps' Q eps + Delta`, `|eps_k| <= 1`,
   `|Delta| <= R` entrywise, with rigorous remainders and outward rounding. The expression enclosed is the
-  closed loop computed in a well-conditioned form: `K = -T (C'C)^-1 C' P^1/2 (A - A*)` with `C = P^1/2 B T`
-  and `T = (B_0' P B_0)^-1/2` fixed at the region's centre, which is the design's gain
-  `-(B'PB)^-1 B'P (A - A*)` exactly (the product is invariant under `B -> B T`), and the `2 x 2` inverse by
-  its adjugate.
+  closed loop computed in a well-conditioned form: `K = -T (T'B'PBT)^-1 T'B'P (A - A*)` with
+  `T = (B_0' P B_0)^-1/2` fixed at the region's centre, which is the design's gain
+  `-(B'PB)^-1 B'P (A - A*)` exactly (the product is invariant under `B -> B T`) while its `nu x nu` system
+  stays close to the identity, and the `2 x 2` inverse by its adjugate. The cells are widened by a
+  relative `1e-12` over the round-off of their centres and half-widths, the tube's box by `1e-9`.
 - **The norm of the enclosure.** `sup ||G|| <= max_v ||G_0' + sum_k G_k v_k|| + sum_(e) ||G_k|| +
-  ||Q_abs + R||`: the affine part is convex in `eps`, so its maximum over the cell's six split
-  coordinates is at one of the 64 vertices `v`; the tube's coordinates add their coefficients' norms
+  ||Q_abs + R||`: the affine part is convex in `eps`, so its maximum over the cell's `nx + nu` split
+  coordinates is at one of its vertices `v` (64 on the 2-link arm; beyond 10 coordinates the triangle
+  inequality instead); the tube's coordinates add their coefficients' norms
   (triangle inequality); the quadratic part (its diagonal `Q_kk eps_k^2` centred into `G_0'`) and the
   remainder are bounded entrywise by a nonnegative matrix, whose spectral norm bounds that of every
   matrix it dominates. The spreads are bounded the same way, row by row. The norms (LAPACK's singular
-  values, backward stable) are raised by a relative `1e-12`.
+  values, backward stable) are raised by a relative `1e-12`, which also covers the round-off of `P^1/2`
+  and `P^-1/2` computed from `P`.
 - **Branch and bound.** A cell whose bounds are at most the targets is closed; a cell whose centre
   already exceeds a target disproves it; any other is halved along the coordinate of the largest
   weighted width (the weights measured once on the root cell: the cube root of each coordinate's own
@@ -68,6 +71,9 @@ _log = logging.getLogger(__name__)
 #: Version of the method and of the cached record; part of the cache key.
 CERTIFICATE_FORMAT = "etmpc_gym.certificate/1"
 _NORM_SLACK = 1e-12
+# Relative widening of every cell (and of the region) over the round-off of its centre and half-width.
+_COVER = 1e-12
+_MAX_VERTEX_DIMENSION = 10
 
 
 @dataclass(frozen=True, eq=False)
@@ -129,9 +135,9 @@ def closed_loop_function(F: ca.Function, P: np.ndarray, A_star: np.ndarray, T: n
     z, v, e = ca.SX.sym("z", nx), ca.SX.sym("v", nu), ca.SX.sym("e", nx)
     x_next = F(z, v)
     A, B = ca.jacobian(x_next, z), ca.jacobian(x_next, v)
-    T = ca.DM(T)
-    C = ca.mtimes([P_half, B, T])
-    N = ca.mtimes(C.T, C)
+    T, P_dm = ca.DM(T), ca.DM(P)
+    BT = ca.mtimes(B, T)
+    N = ca.mtimes([BT.T, P_dm, BT])
     if nu == 1:
         N_inv = 1 / N
     elif nu == 2:
@@ -139,7 +145,7 @@ def closed_loop_function(F: ca.Function, P: np.ndarray, A_star: np.ndarray, T: n
         N_inv = ca.vertcat(ca.horzcat(N[1, 1], -N[0, 1]), ca.horzcat(-N[1, 0], N[0, 0])) / det
     else:
         N_inv = ca.inv(N)
-    K = -ca.mtimes([T, N_inv, C.T, P_half, A - ca.DM(A_star)])
+    K = -ca.mtimes([T, N_inv, BT.T, P_dm, A - ca.DM(A_star)])
     J = ca.jacobian(F(z + e, v + ca.mtimes(K, e)), e)
     G = ca.mtimes([P_half, J, P_inv_half])
     return ca.Function("tube_certificate", [z, v, e], [ca.vec(G), ca.vec(ca.mtimes(K, P_inv_half))])
@@ -174,6 +180,7 @@ def _matrix_bounds(forms, rows: int, cols: int, split: int, vertices: np.ndarray
         finite &= np.isfinite(coef).all(axis=(1, 2, 3))
         rest, M0 = np.where(finite[:, None, None], rest, 0.0), np.where(finite[:, None, None], M0, 0.0)
         coef = np.where(finite[:, None, None, None], coef, 0.0)
+        rest = rest + _NORM_SLACK * (np.abs(M0) + np.abs(coef).sum(axis=-1))  # the corner sums' round-off
         corner = M0[:, None] + np.einsum("nijk,vk->nvij", coef[..., :split], vertices)
         affine = np.linalg.norm(corner, 2, axis=(-2, -1)).max(axis=1)
         if m > split:
@@ -195,10 +202,14 @@ def _spread_bounds(forms, nu: int, nx: int, split: int, vertices: np.ndarray) ->
         .reshape(n, nx, nu)
         .transpose(0, 2, 1)
     )
-    coef = a[..., :split].reshape(n, nx, nu, split).transpose(0, 2, 1, 3)
+    m = a.shape[-1]
+    coef = a.reshape(n, nx, nu, m).transpose(0, 2, 1, 3)
     with np.errstate(invalid="ignore", over="ignore"):
-        corner = centre[:, None] + np.einsum("nijk,vk->nvij", coef, vertices)
+        rest = rest + _NORM_SLACK * (np.abs(centre) + np.abs(coef).sum(axis=-1))  # the corner sums' round-off
+        corner = centre[:, None] + np.einsum("nijk,vk->nvij", coef[..., :split], vertices)
         affine = np.linalg.norm(corner, axis=-1).max(axis=1)
+        if m > split:  # the tube's coordinates (the gain does not depend on them: zero coefficients)
+            affine = affine + np.linalg.norm(coef[..., split:], axis=-2).sum(axis=-1)
         bound = (affine + np.linalg.norm(rest, axis=-1)) * (1 + _NORM_SLACK) + 1e-300
     return np.where(np.isfinite(bound), bound, np.inf)
 
@@ -225,22 +236,28 @@ class CellEnclosure:
         centre = self.lo + self.width / 2
         T = _input_scaling(F, anc.P, centre[: self.nx], centre[self.nx :])
         self.taylor = TaylorFunction(closed_loop_function(F, anc.P, anc.A_star, T))
-        self.e_half = float(tube_radius) * np.sqrt(np.diag(np.linalg.inv(anc.P)))
-        self.vertices = _vertices(self.dimension)
+        # The box around the tube's ellipsoid (raised over the round-off of the inverse of P).
+        self.e_half = float(tube_radius) * np.sqrt(np.diag(np.linalg.inv(anc.P))) * (1 + 1e-9)
+        # The affine part's maximum at the vertices of the split coordinates (up to 2^10 of them);
+        # beyond that every coefficient enters by the triangle inequality.
+        self.split = self.dimension if self.dimension <= _MAX_VERTEX_DIMENSION else 0
+        self.vertices = _vertices(self.split)
 
     def __call__(
         self, cell_lo: np.ndarray, cell_hi: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """`(rate bounds, spread bounds, rates at the centres, spreads at the centres)` (class docstring)."""
-        nx, nu, d = self.nx, self.nu, self.dimension
+        nx, nu = self.nx, self.nu
         n = cell_lo.shape[0]
         mid = self.lo + (cell_lo + cell_hi) / 2 * self.width
         half = (cell_hi - cell_lo) / 2 * self.width
+        # Cover the cell's exact corners despite the rounding of the centre and half-width.
+        half = half + _COVER * (np.abs(mid) + half) + 1e-300
         centres = [mid[:, :nx], mid[:, nx:], np.zeros((n, nx))]
         halves = [half[:, :nx], half[:, nx:], np.tile(self.e_half, (n, 1))]
         g_forms, k_forms = self.taylor(centres, halves)
-        g_up = _matrix_bounds(g_forms, nx, nx, d, self.vertices)
-        s_up = _spread_bounds(k_forms, nu, nx, d, self.vertices)
+        g_up = _matrix_bounds(g_forms, nx, nx, self.split, self.vertices)
+        s_up = _spread_bounds(k_forms, nu, nx, self.split, self.vertices)
         # The forms' centres are the values at the cells' centres (e = 0), computed in float64.
         Gc = g_forms[0].reshape(n, nx, nx).transpose(0, 2, 1)
         Kc = k_forms[0].reshape(n, nx, nu).transpose(0, 2, 1)

@@ -26,11 +26,12 @@ forms collapse the second-order variations of `A` and of `B K` into two independ
 longer cancel, so their enclosure of `P^1/2 (A + B K) P^-1/2` is wider than the whole variation of the
 rate unless the cells are tiny. Here the excess over the true range is third order in the cell's size.
 
-**Rounding.** Every operation adds `ROUNDING * (|c| + D + r)` to `r`: a relative `1e-13` of the form's
-magnitude, far above the few roundings (each at most `2^-53` relative) of the float64 operations that
-computed its coefficients, far below any margin, so that the form encloses the exact value of the
-operation on the exact inputs. `sin`, `cos`, `exp`, `log` and `sqrt` are numpy's (libm, errors of a few
-units in the last place, also covered).
+**Rounding.** Every operation adds `ROUNDING * (|c| + D + r)` to `r`: a relative `1e-13` of the
+form's magnitude, far above the few roundings (each at most `2^-53` relative) of the float64 operations
+that computed its coefficients, far below any margin. A product or a unary function adds the same fraction
+of the terms its coefficients are sums of (which may cancel), and of `|f(c)|`, `|f'(c)|` and `|f''(c)|`
+times what they multiply (numpy's `sin`, `cos`, `exp`, `log` and `sqrt` are within a few units in the last
+place), so that the form encloses the exact value of the operation on the exact inputs.
 """
 
 from __future__ import annotations
@@ -83,14 +84,10 @@ def _mul(x: TaylorForms, y: TaylorForms) -> TaylorForms:
     cy, ay, Qy, ry = y
     with np.errstate(invalid="ignore", over="ignore"):
         ax1, ay1, sx, sy = _abs1(ax), _abs1(ay), _absQ(Qx), _absQ(Qy)
-        r = (
-            ax1 * sy
-            + ay1 * sx
-            + sx * sy
-            + rx * (np.abs(cy) + ay1 + sy)
-            + ry * (np.abs(cx) + ax1 + sx)
-            + rx * ry
-        )
+        acx, acy = np.abs(cx), np.abs(cy)
+        r = ax1 * sy + ay1 * sx + sx * sy + rx * (acy + ay1 + sy) + ry * (acx + ax1 + sx) + rx * ry
+        # Round-off of the coefficients, relative to the terms they sum (which may cancel).
+        r = r + ROUNDING * (acx * acy + acx * (ay1 + sy) + acy * (ax1 + sx) + ax1 * ay1)
         Q = cx[:, None, None] * Qy + cy[:, None, None] * Qx + _sym_outer(ax, ay)
         return _rounded(cx * cy, cx[:, None] * ay + cy[:, None] * ax, Q, r)
 
@@ -100,6 +97,7 @@ def _sq(x: TaylorForms) -> TaylorForms:
     with np.errstate(invalid="ignore", over="ignore"):
         a1, s = _abs1(a), _absQ(Q)
         rr = 2 * a1 * s + s * s + 2 * r * (np.abs(c) + a1 + s) + r * r
+        rr = rr + ROUNDING * (c * c + 2 * np.abs(c) * (a1 + s) + a1 * a1)  # round-off of the terms
         Qz = 2 * c[:, None, None] * Q + a[:, :, None] * a[:, None, :]
         return _rounded(c * c, 2 * c[:, None] * a, Qz, rr)
 
@@ -117,6 +115,8 @@ def _unary(x: TaylorForms, d0, d1, d2, d3_bound) -> TaylorForms:
         f0, f1, f2 = d0(c), d1(c), d2(c)
         e2 = 2 * a1 * s + s * s + 2 * r * D + r * r  # d^2 minus its quadratic part (a' eps)^2
         rr = np.abs(f1) * r + 0.5 * np.abs(f2) * e2 + d3_bound(c - total, c + total) * total**3 / 6
+        # Round-off of the terms, and libm's error in f(c), f'(c), f''(c) times what they multiply.
+        rr = rr + ROUNDING * (np.abs(f0) + np.abs(f1) * (a1 + s) + 0.5 * np.abs(f2) * a1 * a1)
         Qz = f1[:, None, None] * Q + 0.5 * f2[:, None, None] * a[:, :, None] * a[:, None, :]
         return _rounded(f0, f1[:, None] * a, Qz, rr)
 

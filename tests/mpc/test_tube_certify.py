@@ -169,3 +169,36 @@ def test_certified_design_uses_the_proven_bounds_and_is_cached(pendulum, tmp_pat
     again, loaded = certified_ancillary(F, anc)
     assert loaded.cell_lo is None and loaded.cells == cert.cells  # from the cache: numbers, no cells
     assert again.rho == design.rho and np.array_equal(again.input_spread, design.input_spread)
+
+
+def test_the_enclosed_closed_loop_is_the_designs(pendulum) -> None:
+    """The well-conditioned gain and closed loop equal the design's gain and `RateModel`'s Jacobian."""
+    from etmpc_gym.mpc.certify_rate import closed_loop_function
+
+    F, anc, _ = pendulum
+    rng = np.random.default_rng(3)
+    z = rng.uniform(anc.x_lo, anc.x_hi, size=(5, 2))
+    v = rng.uniform(anc.u_lo, anc.u_hi, size=(5, 1))
+    e = 0.01 * rng.standard_normal((5, 2))
+    fun = closed_loop_function(F, anc.P, anc.A_star, np.array([[7.0]]))  # any scaling: the same values
+    P_half, P_inv_half = sqrtm_pair(anc.P)
+    J, K = RateModel(F).jacobians(z, v, e, anc.P, anc.A_star)
+    for i in range(5):
+        G, KP = (np.array(out).ravel() for out in fun(z[i], v[i], e[i]))
+        np.testing.assert_allclose(G.reshape(2, 2).T, P_half @ J[i] @ P_inv_half, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(KP, (K[i] @ P_inv_half).ravel(), rtol=1e-9)
+        np.testing.assert_allclose(K[i], anc.gains(z[i], v[i])[0], rtol=1e-9)
+
+
+def test_without_vertices_the_bounds_are_wider_and_still_hold(pendulum, monkeypatch) -> None:
+    """Beyond the vertex limit the affine part enters by the triangle inequality: looser, still a bound."""
+    import etmpc_gym.mpc.certify_rate as certify
+
+    F, anc, cert = pendulum
+    cells = slice(0, 16)
+    with_vertices = certify.CellEnclosure(F, anc, anc.tube_radius)(cert.cell_lo[cells], cert.cell_hi[cells])
+    monkeypatch.setattr(certify, "_MAX_VERTEX_DIMENSION", 0)
+    triangle = certify.CellEnclosure(F, anc, anc.tube_radius)(cert.cell_lo[cells], cert.cell_hi[cells])
+    assert np.all(triangle[0] >= with_vertices[0] * (1 - 1e-12))
+    assert np.all(triangle[1] >= with_vertices[1] * (1 - 1e-12))
+    assert np.all(with_vertices[0] >= with_vertices[2])  # a bound is above the value at the centre
