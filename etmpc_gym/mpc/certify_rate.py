@@ -235,7 +235,9 @@ class CellEnclosure:
         self.dimension = self.width.size
         centre = self.lo + self.width / 2
         T = _input_scaling(F, anc.P, centre[: self.nx], centre[self.nx :])
-        self.taylor = TaylorFunction(closed_loop_function(F, anc.P, anc.A_star, T))
+        self.function = closed_loop_function(F, anc.P, anc.A_star, T)
+        self.taylor = TaylorFunction(self.function)
+        self._maps: dict[int, ca.Function] = {}
         # The box around the tube's ellipsoid (raised over the round-off of the inverse of P).
         self.e_half = float(tube_radius) * np.sqrt(np.diag(np.linalg.inv(anc.P))) * (1 + 1e-9)
         # The affine part's maximum at the vertices of the split coordinates (up to 2^10 of them);
@@ -258,13 +260,22 @@ class CellEnclosure:
         g_forms, k_forms = self.taylor(centres, halves)
         g_up = _matrix_bounds(g_forms, nx, nx, self.split, self.vertices)
         s_up = _spread_bounds(k_forms, nu, nx, self.split, self.vertices)
-        # The forms' centres are the values at the cells' centres (e = 0), computed in float64.
-        Gc = g_forms[0].reshape(n, nx, nx).transpose(0, 2, 1)
-        Kc = k_forms[0].reshape(n, nx, nu).transpose(0, 2, 1)
-        with np.errstate(invalid="ignore"):
-            g_mid = np.linalg.norm(np.nan_to_num(Gc, nan=0.0), 2, axis=(1, 2))
-        s_mid = np.linalg.norm(Kc, axis=2)
+        g_mid, s_mid = self.values(mid)
         return g_up, s_up, g_mid, s_mid
+
+    def values(self, zv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The rate `(n,)` and spreads `(n, nu)` at the points `zv` `(n, d)` with `e = 0`, in float64."""
+        nx, nu = self.nx, self.nu
+        n = zv.shape[0]
+        if n not in self._maps:
+            self._maps[n] = self.function.map(n)
+        G, KP = self._maps[n](zv[:, :nx].T, zv[:, nx:].T, np.zeros((nx, n)))
+        G = np.array(G).reshape(nx, nx, n).transpose(2, 1, 0)
+        KP = np.array(KP).reshape(nx, nu, n).transpose(2, 1, 0)
+        with np.errstate(invalid="ignore", over="ignore"):
+            ok = np.isfinite(G).all(axis=(1, 2))
+            g = np.linalg.norm(np.where(ok[:, None, None], G, 0.0), 2, axis=(1, 2))
+        return np.where(ok, g, np.inf), np.linalg.norm(KP, axis=2)
 
 
 def certify_rate(
@@ -353,7 +364,15 @@ def certify_rate(
 
     while active_lo.shape[0]:
         if evaluated >= max_cells or time.perf_counter() - start > max_seconds:
-            return outcome(False, f"budget exhausted after {evaluated} cells with {active_lo.shape[0]} open")
+            covered = float(
+                sum(np.prod(hi - lo, axis=1).sum() for lo, hi in zip(closed_lo, closed_hi, strict=True))
+            )
+            closed = int(sum(x.shape[0] for x in closed_lo))
+            return outcome(
+                False,
+                f"budget exhausted after {evaluated} cells: {closed} closed, covering "
+                f"{100 * covered:.3g} % of the region, {active_lo.shape[0]} open",
+            )
         # Depth first (the newest cells): the queue stays short.
         cl, ch = active_lo[-batch:], active_hi[-batch:]
         active_lo, active_hi = active_lo[:-batch], active_hi[:-batch]
