@@ -40,7 +40,7 @@ import numpy as np
 from etmpc_gym.mpc.ancillary import AncillaryFeedback
 from etmpc_gym.mpc.tube_rates import sqrtm_pair
 
-__all__ = ["Certificate", "IntervalFunction", "certify_design", "certify_rates"]
+__all__ = ["CERTIFY_SECONDS", "Certificate", "IntervalFunction", "certify_design", "certify_rates"]
 
 _log = logging.getLogger(__name__)
 # Outward rounding of every interval operation (relative, plus an absolute floor).
@@ -379,13 +379,19 @@ def certify_design(F: ca.Function, anc: AncillaryFeedback, **options) -> Ancilla
 
     Uses the second-order Taylor-model branch and bound (`etmpc_gym.mpc.certify_rate.certified_ancillary`,
     cached on disk): the design's rate is proven on the tube of its own radius, or a slightly larger
-    rate on the tube of that rate's radius. `options` go to `certified_ancillary` (budgets, `gamma`).
+    rate on the tube of that rate's radius. `options` go to `certified_ancillary` (`gamma`, `cache`,
+    budgets); the time budget defaults to `CERTIFY_SECONDS` per target rate.
     """
     from etmpc_gym.mpc.certify_rate import certified_ancillary
 
+    options.setdefault("max_seconds", CERTIFY_SECONDS)
     certified, result = certified_ancillary(F, anc, **options)
     if certified is anc:
         _log.info(
             "tube rate not certified: %s (%d cells, %.1f s)", result.reason, result.evaluated, result.seconds
         )
     return certified
+
+
+#: Time budget (s) of `certify_design` per target rate (four targets at most).
+CERTIFY_SECONDS = 60.0

@@ -202,3 +202,12 @@ def test_without_vertices_the_bounds_are_wider_and_still_hold(pendulum, monkeypa
     assert np.all(triangle[0] >= with_vertices[0] * (1 - 1e-12))
     assert np.all(triangle[1] >= with_vertices[1] * (1 - 1e-12))
     assert np.all(with_vertices[0] >= with_vertices[2])  # a bound is above the value at the centre
+
+
+def test_certify_design_returns_the_certified_design_or_the_same_one(pendulum) -> None:
+    from etmpc_gym.mpc.tube_certify import certify_design
+
+    F, anc, _ = pendulum
+    assert certify_design(F, anc, cache=False).certificate == "certified"
+    # A budget that cannot close it leaves the design as it was.
+    assert certify_design(F, anc, cache=False, max_cells=1) is anc
