@@ -211,3 +211,15 @@ def test_certify_design_returns_the_certified_design_or_the_same_one(pendulum) -
     assert certify_design(F, anc, cache=False).certificate == "certified"
     # A budget that cannot close it leaves the design as it was.
     assert certify_design(F, anc, cache=False, max_cells=1) is anc
+
+
+def test_the_worst_case_ascent_stays_under_the_certified_bound(pendulum) -> None:
+    """The falsifying search (samples, then a many-start ascent) finds nothing above the proven bound."""
+    from etmpc_gym.mpc.tube_rates import Region
+
+    F, anc, cert = pendulum
+    region = Region(anc.x_lo, anc.x_hi, anc.u_lo, anc.u_hi, cert.tube_radius)
+    found = RateModel(F).estimate(region, anc.P, anc.A_star, samples=1000, seed=5)
+    assert found.kind == "falsified"
+    assert cert.lower_found <= cert.upper and found.rho <= cert.upper
+    assert np.all(found.input_spread <= cert.spread_upper)
