@@ -1,12 +1,16 @@
 """Compare triggering agents: agents x robots x disturbances x seeds, on the same trigger environments.
 
-Per run: solves and % saved against periodic NMPC (period 1, the baseline of every scenario), closed-loop
-cost and its ratio to periodic, RMSE to the goal, final distance, ultimate bound (largest distance over
-the last 20 % of the steps), state-constraint violations (count, largest), solve time mean and p95, solve
-failures, mean and smallest steps between solves, holds in the first 20 steps, the trigger's check time per
-step (plan analysis and candidate check) and the episode length. Writes `compare.csv` (one row per run),
-`compare.md` (means over seeds), `pareto.png` (solves against the cost ratio, one marker per agent, one
-panel per scenario) and `pareto_<robot>.png` (the same, per robot).
+The scenario set `compare` (`benchmarks.bench.scenarios`: a task per robot and disturbance, unversioned)
+run by the benchmark's runner (`benchmarks.bench.run`: the same environments, cells, scoring and results
+document as `etmpc bench`). Per run: solves and % saved against periodic NMPC (period 1, the baseline of
+every scenario), closed-loop cost and its ratio to periodic, RMSE to the goal, final distance, ultimate
+bound (largest distance over the last 20 % of the steps), the benchmark's score and measurements saved,
+state-constraint violations (count, largest), solve time mean and p95, solve failures, mean and smallest
+steps between solves, holds in the first 20 steps, the trigger's check time per step (plan analysis and
+candidate check) and the episode length. Writes `bench.json` and `bench.md` (the benchmark's results
+document and scoreboard of the scenario set), `compare.csv` (one row per run), `compare.md` (means over
+seeds), `pareto.png` (solves against the cost ratio, one marker per agent, one panel per scenario) and
+`pareto_<robot>.png` (the same, per robot).
 
     python -m benchmarks.compare --out results/compare
     python -m benchmarks.compare --robots two_link ur5 --disturbances uniform:0.01 box:0.02 --seeds 0 1 2
@@ -14,10 +18,12 @@ panel per scenario) and `pareto_<robot>.png` (the same, per robot).
 Agent specs (`agents.specs`): `KIND[:VALUES][@OPTIONS]`, with KIND `periodic:K`, `et:SIGMA` (the discrete
 rule (24a)/(24b)), `et_continuous:SIGMA` (the corrected (19), plant in continuous time),
 `cost:SIGMA[,LEVEL]` (the certified cost check), `threshold:EPS`, `random:P`, `learned:PATH` (a model
-trained by `benchmarks.train_trigger`; needs the `rl` extra), and OPTIONS the trigger environment's hold
+trained by `benchmarks.train_trigger`; needs the `rl` extra), the self-triggered `self:RULE[,...]` and
+`every:K` (on the self-triggered twin, measuring once per hold), and OPTIONS the trigger environment's hold
 law and constants, `+`-joined: `open_loop` | `feedback`, `dual`, `plan` | `box` | `terminal`, `discrete` |
 `continuous` (e.g. `cost:2,0.1@feedback+dual`, `et:0.5@box`). Agents with the same options share one
-environment per cell; the baseline `periodic:1` runs on the default one. `--learned PATH ...` adds learned
+environment per cell; the baseline `periodic:1` runs on the default one. Each (agent, scenario) pair is
+one cell, running every seed. `--learned PATH ...` adds learned
 agents and draws them on the Pareto figure as one front (e.g. a solve-penalty sweep), annotated with the
 models' directory names.
 
@@ -31,22 +37,33 @@ import csv
 import dataclasses
 import json
 import re
-import warnings
 from pathlib import Path
 from typing import Any
 
-import gymnasium as gym
-
-import etmpc_gym  # noqa: F401  (registers the environments)
-from agents.evaluation import EpisodeLog, run_episode, summarize
-from agents.specs import parse_agent_spec
-from benchmarks.bench.learned import model_fingerprint
-from benchmarks.checks import agent_spec, backend_available, learned_model, output_dir, parse_disturbance
-from benchmarks.compare_report import aggregate, guarantee, markdown, pareto
-from benchmarks.sweep import EXECUTORS, atomic_output, run_sweep, write_atomic
-from etmpc_gym.errors import GuaranteeWarning
+from benchmarks.bench.results import markdown as scoreboard
+from benchmarks.bench.run import run_agents, score_results
+from benchmarks.bench.scenarios import TIGHTENINGS, compare_taskset, scenario_settings
+from benchmarks.bench.tasks import BASELINE
+from benchmarks.checks import backend_available, output_dir, parse_disturbance
+from benchmarks.compare_report import aggregate, comparison_rows, guarantee, markdown, pareto
+from benchmarks.sweep import EXECUTORS, atomic_output, write_atomic
 from etmpc_gym.mpc.settings import MPCSettings
 from etmpc_gym.robots import load_robot
+
+__all__ = [
+    "BASELINE",
+    "DEFAULT_AGENTS",
+    "DEFAULT_DISTURBANCES",
+    "TIGHTENINGS",
+    "aggregate",
+    "cell_settings",
+    "compare",
+    "figure_labels",
+    "main",
+    "markdown",
+    "parse_disturbance",
+    "run_comparison",
+]
 
 DEFAULT_AGENTS = (
     "periodic:1",
@@ -62,11 +79,6 @@ DEFAULT_AGENTS = (
     "random:0.3",
 )
 DEFAULT_DISTURBANCES = ("uniform:0.01",)
-BASELINE = "periodic:1"
-#: The constraint tightenings of `--tightening` (`MPCSettings.tightening`): `lipschitz` (the default, whose
-#: robust-feasibility bound is about 0 on the arms) and `feedback` (the ancillary-feedback tube, a valid
-#: guarantee up to its bound, e.g. 0.038 on the 2-link arm, 0.011 on UR5 at N = 20).
-TIGHTENINGS = ("lipschitz", "feedback")
 
 
 def _learned_spec(path: str) -> str:
@@ -90,98 +102,17 @@ def figure_labels(robots: list[str]) -> dict[str, str]:
     return labels
 
 
-def make_env(
-    robot: str, disturbance: str, steps: int, settings: MPCSettings, **trigger_kwargs: Any
-) -> gym.Env:
-    """The trigger environment of one scenario (no solve price: the cost is measured separately).
-
-    `trigger_kwargs` are an agent spec's environment options (`AgentSpec.env_kwargs`: hold law, dual mode,
-    rule constants, cost check, time model).
-    """
-    name, bound = parse_disturbance(disturbance)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", GuaranteeWarning)  # robust bound and tightening cap warnings
-        return gym.make(
-            "etmpc_gym/ManipulatorTrigger-v0",
-            robot=robot,
-            disturbance=name,
-            disturbance_bound=bound,
-            mpc_settings=settings,
-            solve_penalty=0.0,
-            max_episode_steps=steps,
-            **trigger_kwargs,
-        )
-
-
-def run_agents(
-    robot: str,
-    disturbance: str,
-    steps: int,
-    settings: MPCSettings,
-    specs: list[str],
-    seed: int,
-    envs: dict[tuple, gym.Env] | None = None,
-    **env_kwargs: Any,
-) -> dict[str, EpisodeLog]:
-    """One episode per agent spec from the same seed; agents with the same environment options share one.
-
-    Args:
-        robot: Robot name or URDF path.
-        disturbance: Disturbance spec, e.g. `"uniform:0.01"`.
-        steps: Episode length.
-        settings: The NMPC settings.
-        specs: Agent specs (`agents.specs`).
-        seed: The episode seed (the same for every agent).
-        envs: A cache of environments by their options, reused across calls (filled in here).
-        **env_kwargs: Arguments of every environment (e.g. the torque environment's `dt`).
-    """
-    envs = {} if envs is None else envs
-    logs = {}
-    for text in specs:
-        spec = parse_agent_spec(text)
-        key = (robot, disturbance, steps, settings, spec.env_options, tuple(sorted(env_kwargs.items())))
-        if key not in envs:
-            envs[key] = make_env(robot, disturbance, steps, settings, **env_kwargs, **spec.env_kwargs)
-        logs[text] = run_episode(envs[key], spec.build(envs[key], seed), seed)
-    return logs
-
-
 def cell_settings(robot: str, horizon: int, tightening: str = "lipschitz") -> MPCSettings:
-    """The NMPC settings of a cell: the defaults, or the feedback tube designed for `robot`.
+    """The NMPC settings of a scenario: the defaults at `horizon`, with the tightening `tightening`.
 
-    `"feedback"` takes `benchmarks.robust_check.settings_for(robot)` (its ancillary-feedback input share)
-    for a built-in robot, `MPCSettings(tightening="feedback")` for any other.
+    `"feedback"` is the library's self-designing tube (`MPCSettings(tightening="feedback")`, nothing
+    tuned per robot); `robot` is accepted for the callers that name it and changes nothing.
 
     Raises:
         ValueError: `tightening` is not one of `TIGHTENINGS`.
     """
-    if tightening not in TIGHTENINGS:
-        raise ValueError(f"tightening must be one of {', '.join(TIGHTENINGS)}, got {tightening!r}")
-    if tightening == "lipschitz":
-        return MPCSettings(horizon=horizon)
-    from benchmarks.robust_check import DESIGNS, settings_for
-
-    base = settings_for(robot) if robot in DESIGNS else MPCSettings(tightening="feedback")
-    return dataclasses.replace(base, horizon=horizon)
-
-
-def run_cell(cell: dict[str, Any]) -> dict[str, Any]:
-    """One sweep cell: every agent on one (robot, disturbance, seed), periodic NMPC first.
-
-    Runs in a worker process: the environment and its NMPC are built here, never pickled.
-    """
-    settings = cell_settings(cell["robot"], cell["horizon"], cell.get("tightening", "lipschitz"))
-    seed = cell["seed"]
-    envs: dict[tuple, gym.Env] = {}
-    logs = run_agents(cell["robot"], cell["disturbance"], cell["steps"], settings, cell["agents"], seed, envs)
-    bound = float(next(iter(envs.values())).unwrapped.mpc.robust_bound)  # the same NMPC design in every env
-    rows = []
-    for spec, log in logs.items():
-        row = {"robot": cell["robot"], "disturbance": cell["disturbance"], "seed": seed, "agent": spec}
-        row["robust_bound"] = bound
-        row.update(summarize(log, logs[BASELINE]))
-        rows.append(row)
-    return {"rows": rows}
+    del robot  # every robot gets the same settings: the tube designs itself
+    return scenario_settings(MPCSettings(horizon=horizon), tightening)
 
 
 def compare(
@@ -196,68 +127,44 @@ def compare(
     workers: int | None = None,
     address: str | None = None,
     tightening: str = "lipschitz",
-) -> list[dict[str, Any]]:
-    """Run every (robot, disturbance, seed) cell with `benchmarks.sweep.run_sweep`.
+) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """Run the scenario set of (robots, disturbances, seeds) on the benchmark's runner.
 
-    `tightening` (one of `TIGHTENINGS`) selects the NMPC's constraint tightening in every cell
-    (`cell_settings`); `settings` gives the horizon.
-
-    Cells are keyed by their parameters under `out/cells/`: a rerun skips the finished ones, and a cell
-    that fails is recorded (and reported) without stopping the others.
+    `tightening` (one of `TIGHTENINGS`) selects the NMPC's constraint tightening in every cell;
+    `settings` gives the rest. Cells are keyed by their parameters under `out/cells/`: a rerun skips the
+    finished ones, and a cell that fails is recorded (and reported) without stopping the others.
 
     Returns:
-        One row of metrics per (robot, disturbance, seed, agent) of the cells that finished.
+        One row of metrics per (robot, disturbance, seed, agent) of the scenarios periodic NMPC ran, and
+        the results document of those scenarios (`benchmarks.bench.results_document`).
+
+    Raises:
+        ValueError: A bad robot, disturbance, seed, tightening or agent, before any cell runs.
     """
+    names = {f"{r}/{d}": d for r in robots for d in disturbances}
+    taskset = compare_taskset(robots, disturbances, seeds, steps, settings, tightening)
+    for robot in robots:
+        load_robot(robot)  # an unknown robot fails here, not in every cell
     agents = [BASELINE, *[a for a in agents if a != BASELINE]]
-    for spec in agents:  # bad specs fail here, with the valid choices, before any worker starts
-        agent_spec(spec, settings.horizon)  # its values and options too (et:1.5, periodic:0, a missing model)
-    for disturbance in disturbances:
-        parse_disturbance(disturbance)
-    cell_settings("two_link", settings.horizon, tightening)  # a bad tightening fails here
-    names = [load_robot(robot).name for robot in robots]  # an unknown robot fails here, not in every cell
-    models = {}
-    for spec in agents:
-        path = parse_agent_spec(spec).path
-        if path is not None:
-            learned_model(spec, path, names)  # a model set without a robot's model fails here
-            models[spec] = model_fingerprint(path)  # a retrained model under the same path: new cells
-    negative = [seed for seed in seeds if seed < 0]
-    if negative:
-        raise ValueError(f"--seeds must be integers >= 0 (episode seeds), got {negative[0]}")
-    cells = [
-        {
-            "robot": robot,
-            "disturbance": disturbance,
-            "seed": seed,
-            "agents": agents,
-            "steps": steps,
-            "horizon": settings.horizon,
-            "tightening": tightening,
-            **({"models": models} if models else {}),
-        }
-        for robot in robots
-        for disturbance in disturbances
-        for seed in seeds
-    ]
-    records = run_sweep(
-        cells, run_cell, out, backend=backend, workers=workers, address=address, description="compare"
-    )
-    rows = []
-    for record in records:
-        cell = record["cell"]
-        if record["status"] != "ok":
-            last = record["error"].strip().splitlines()[-1]
-            print(f"{cell['robot']:10s} {cell['disturbance']:14s} seed {cell['seed']}: FAILED ({last})")
-            continue
-        for row in record["result"]["rows"]:
-            rows.append(row)
-            print(
-                f"{row['robot']:10s} {row['disturbance']:14s} {guarantee(row)} "
-                f"seed {row['seed']} {row['agent']:16s} "
-                f"solves {row['solves']:4d} saved {row['solves_saved_pct']:6.1f} % "
-                f"cost ratio {row['cost_ratio']:.4f} violations {row['violations']}"
-            )
-    return rows
+    _, results = run_agents(agents, taskset, out, backend=backend, workers=workers, address=address)
+    ran = [t for t in taskset.tasks if results[BASELINE][t.name]["status"] == "ok"]
+    for task in taskset.tasks:
+        if task not in ran:
+            print(f"{task.name}: FAILED ({results[BASELINE][task.name]['reason']})")
+    if not ran:
+        return [], {}
+    taskset = dataclasses.replace(taskset, tasks=tuple(ran))
+    results = {agent: {t.name: cells[t.name] for t in ran} for agent, cells in results.items()}
+    doc = score_results(taskset, results)
+    rows = comparison_rows(taskset, results, doc, names)
+    for row in rows:
+        print(
+            f"{row['robot']:10s} {row['disturbance']:14s} {guarantee(row)} "
+            f"seed {row['seed']} {row['agent']:16s} "
+            f"solves {row['solves']:4d} saved {row['solves_saved_pct']:6.1f} % "
+            f"cost ratio {row['cost_ratio']:.4f} violations {row['violations']}"
+        )
+    return rows, doc
 
 
 def run_comparison(
@@ -291,12 +198,12 @@ def run_comparison(
         tightening: The NMPC's constraint tightening, one of `TIGHTENINGS` (`cell_settings`).
 
     Returns:
-        `{"rows": one row per run, "table": the means over seeds}`.
+        `{"rows": one row per run, "table": the means over seeds, "results": the results document}`.
 
     Raises:
         ValueError: Every cell failed.
     """
-    rows = compare(
+    rows, doc = compare(
         robots,
         disturbances,
         [*agents, *(_learned_spec(path) for path in learned or ())],
@@ -314,18 +221,20 @@ def run_comparison(
     table = aggregate(rows)
     out.mkdir(parents=True, exist_ok=True)
     with atomic_output(out / "compare.csv") as partial, open(partial, "w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+        writer = csv.DictWriter(handle, fieldnames=list(dict.fromkeys(k for row in rows for k in row)))
         writer.writeheader()
         writer.writerows(rows)
     text = markdown(table)
     write_atomic(out / "compare.md", text)
     write_atomic(out / "compare.json", json.dumps({"table": table}, indent=2))
+    write_atomic(out / "bench.json", json.dumps(doc, indent=1))
+    write_atomic(out / "bench.md", scoreboard(doc))
     pareto(table, out / "pareto.png")
     for robot, label in figure_labels(robots).items():  # one figure per robot as well
         pareto([r for r in table if r["robot"] == robot], out / f"pareto_{label}.png")
     print(text)
-    print(f"wrote {out / 'compare.csv'}, compare.md, compare.json, pareto.png")
-    return {"rows": rows, "table": table}
+    print(f"wrote {out / 'compare.csv'}, compare.md, compare.json, bench.json, bench.md, pareto.png")
+    return {"rows": rows, "table": table, "results": doc}
 
 
 def main(argv: list[str] | None = None) -> dict:

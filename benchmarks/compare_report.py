@@ -1,6 +1,9 @@
-"""The comparison's report: per-agent aggregates over the seeds, the Markdown table and the Pareto figure.
+"""The comparison's report: its rows, aggregates over the seeds, the Markdown table and the Pareto figure.
 
-`benchmarks.compare` runs the cells; this module turns their rows into what `etmpc compare` writes.
+`benchmarks.compare` runs the scenario set on the benchmark's runner; `comparison_rows` joins each episode's
+metrics (the cells' rows) with its score against periodic NMPC (the results document's scorecards), one
+row per (robot, disturbance, seed, agent), and the rest of this module turns them into what
+`etmpc compare` writes beside the results document.
 """
 
 from __future__ import annotations
@@ -12,10 +15,45 @@ from typing import Any
 
 import numpy as np
 
+from benchmarks.bench.tasks import BASELINE
 from benchmarks.checks import parse_disturbance
 from benchmarks.sweep import atomic_output
 
-__all__ = ["aggregate", "guarantee", "markdown", "pareto"]
+__all__ = ["aggregate", "comparison_rows", "guarantee", "markdown", "pareto"]
+
+#: What a comparison row takes from the episode's score (`benchmarks.bench.scoring.score_episode`).
+_SCORED = ("solves_saved_pct", "measurements_saved_pct", "cost_ratio", "bound_ratio", "score", "quality_ok")
+
+
+def comparison_rows(
+    taskset: Any, results: dict[str, dict[str, dict]], doc: dict[str, Any], disturbances: dict[str, str]
+) -> list[dict[str, Any]]:
+    """One row per (robot, disturbance, seed, agent) of the tasks the baseline ran.
+
+    Args:
+        taskset: The scenario set (`benchmarks.bench.scenarios.compare_taskset`).
+        results: The cells' results per agent and task (`benchmarks.bench.run.run_agents`).
+        doc: Their results document (`benchmarks.bench.run.score_results`).
+        disturbances: The disturbance spec of each task name, as given on the command line.
+    """
+    rows = []
+    for task in taskset.tasks:
+        for agent, cells in results.items():
+            cell, card = cells[task.name], doc["agents"][agent]["tasks"][task.name]
+            if cell["status"] != "ok":
+                continue
+            design = cell.get("design", {})
+            scored = {e["seed"]: e for e in card["episodes"]}
+            base_steps = {e["seed"]: e["steps"] for e in results[BASELINE][task.name]["episodes"]}
+            for episode in cell["episodes"]:
+                row = {"robot": task.robot, "disturbance": disturbances[task.name], "seed": episode["seed"]}
+                row |= {"agent": agent, "robust_bound": design.get("robust_bound", math.nan)}
+                row |= {"certificate": design.get("certificate", "")}
+                row |= {k: v for k, v in episode.items() if k != "seed"}
+                row |= {k: scored[episode["seed"]][k] for k in _SCORED}
+                row["unequal_length"] = episode["steps"] != base_steps[episode["seed"]]
+                rows.append(row)
+    return rows
 
 
 def _front_label(spec: str) -> str:
@@ -32,6 +70,7 @@ def guarantee(row: dict[str, Any]) -> str:
     """The disturbance bound beside the robust-feasibility bound, e.g. `(0.01 <= robust bound 0.038)`."""
     _, gamma = parse_disturbance(row["disturbance"])
     bound = row.get("robust_bound", math.nan)
+    bound = math.nan if bound is None else bound
     gamma = gamma or 0.0
     holds = gamma <= bound
     return f"({gamma:g} {'<=' if holds else '>'} robust bound {bound:.2g}{'' if holds else ': no guarantee'})"

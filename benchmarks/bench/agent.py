@@ -203,7 +203,10 @@ def check_model(text: str, path: str, taskset: TaskSet) -> None:
         ValueError: A model set without some robot's model, no model at `path`, or a single model of a
             robot the task set does not run.
     """
-    learned_model(text, path, list(dict.fromkeys(task.name.split("/")[0] for task in taskset.tasks)))
+    from etmpc_gym.robots import load_robot
+
+    robots = dict.fromkeys(task.robot for task in taskset.tasks)
+    learned_model(text, path, [load_robot(robot).name for robot in robots])
 
 
 def check_agent(agent: BenchAgent, taskset: TaskSet) -> None:

@@ -12,13 +12,15 @@ from typing import Any
 import numpy as np
 
 from benchmarks.bench.scoring import bootstrap_ci
-from benchmarks.bench.tasks import TaskSet
+from benchmarks.bench.statistics import holm
+from benchmarks.bench.tasks import BASELINE, TaskSet
 
 __all__ = [
     "RESULTS_SCHEMA",
     "compare_markdown",
     "compare_results",
     "compared_agents_markdown",
+    "designs_markdown",
     "load_results",
     "markdown",
     "merge_results",
@@ -146,6 +148,45 @@ def _ci(stat: dict[str, Any], digits: int = 1) -> str:
     return f"{stat['mean']:.{digits}f} [{low:.{digits}f}, {high:.{digits}f}]"
 
 
+def _iqm(overall: dict[str, Any]) -> str:
+    stat = overall.get("iqm")  # results files written before the IQM have none
+    if stat is None:
+        return "-"
+    return _ci({"mean": stat["value"], "ci95": stat["ci95"]})
+
+
+def _finite(value: Any) -> bool:
+    return isinstance(value, int | float) and math.isfinite(value)
+
+
+def _pct(value: Any) -> str:
+    return f"{value:.1f} %" if _finite(value) else "-"
+
+
+def _fraction(value: Any) -> str:
+    return f"{value:.3g}" if _finite(value) else "-"
+
+
+def designs_markdown(doc: dict[str, Any]) -> str:
+    """Per task, the NMPC design the baseline ran: tightening, robust bound, certificate, fallback."""
+    card = doc["agents"].get(BASELINE) or next(iter(doc["agents"].values()))
+    lines = [
+        "| task | tightening | robust bound | certificate | covers the assumed bound | note |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, task in card["tasks"].items():
+        design = task.get("design") if task["status"] == "ok" else None
+        if design is None:
+            continue
+        bound = design.get("robust_bound")
+        lines.append(
+            f"| {name} | {design['tightening']} | {'-' if bound is None else f'{bound:.3g}'} | "
+            f"{design['certificate']} | {'yes' if design['covers'] else 'no'} | "
+            f"{design.get('fallback', '')} |"
+        )
+    return "\n".join(lines) + "\n" if len(lines) > 2 else ""
+
+
 def markdown(doc: dict[str, Any]) -> str:
     """The scoreboard (one row per agent) and every agent's scorecard per task."""
     bench_ = doc["benchmark"]
@@ -154,17 +195,19 @@ def markdown(doc: dict[str, Any]) -> str:
         f"Benchmark `{bench_['name']}` (hash `{bench_['hash']}`), "
         f"{len(bench_['parameters']['seeds'])} seeds, {bench_['parameters']['steps']} steps.",
         "",
-        "| agent | score [95 % CI] | solves saved | cost ratio | ultimate-bound ratio | episodes at "
-        "periodic quality | violations | failures | solve ms | check ms | tasks run |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| agent | score [95 % CI] | IQM [95 % CI] | solves saved | measurements saved | cost ratio | "
+        "ultimate-bound ratio | episodes at periodic quality | violations | failures | solve ms | check ms | "
+        "trigger / saved solve time | tasks run |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, card in agents:
         o = card["overall"]
         lines.append(
-            f"| `{name}` | {_ci(o['score'])} | {o['solves_saved_pct']:.1f} % | {o['cost_ratio']:.4f} | "
+            f"| `{name}` | {_ci(o['score'])} | {_iqm(o)} | {o['solves_saved_pct']:.1f} % | "
+            f"{_pct(o.get('measurements_saved_pct'))} | {o['cost_ratio']:.4f} | "
             f"{o['bound_ratio']:.2f} | {o['quality_ok']} / {o['episodes']} | {o['violations']} | "
             f"{o['failures']} | {o['solve_ms']:.2f} | {o['check_ms']:.3f} | "
-            f"{o['applicable']} / {o['tasks']} |"
+            f"{_fraction(o.get('trigger_fraction'))} | {o['applicable']} / {o['tasks']} |"
         )
     lines += ["", "Per task (score [95 % CI], solves saved, cost ratio, ultimate-bound ratio):", ""]
     names = [t["name"] for t in bench_["parameters"]["tasks"]]
@@ -182,6 +225,9 @@ def markdown(doc: dict[str, Any]) -> str:
                 f"{t['cost_ratio']['mean']:.3f}, {t['bound_ratio']['mean']:.2f}"
             )
         lines.append(f"| `{name}` | " + " | ".join(row) + " |")
+    designs = designs_markdown(doc)
+    if designs:
+        lines += ["", "The NMPC's design per task (periodic NMPC's cells):", "", designs.rstrip("\n")]
     return "\n".join(lines) + "\n"
 
 
@@ -213,8 +259,6 @@ def pair_agents(a: dict[str, Any], b: dict[str, Any]) -> tuple[list[tuple[str, s
     that two user triggers benched into two folders compare with each other. What is left over (an agent of
     one file when the other has no unmatched agent) is returned, never dropped silently.
     """
-    from benchmarks.bench.tasks import BASELINE
-
     names_a, names_b = sorted(a["agents"]), sorted(b["agents"])
     common = [n for n in names_a if n in b["agents"]]
     only_a = [n for n in names_a if n not in b["agents"] and n != BASELINE]
@@ -227,6 +271,9 @@ def pair_agents(a: dict[str, Any], b: dict[str, Any]) -> tuple[list[tuple[str, s
 
 def compare_results(a: dict[str, Any], b: dict[str, Any]) -> list[dict[str, Any]]:
     """Score differences B - A per agent pair, per task and overall, paired over seeds.
+
+    Each row has the sign-flip test's `p_value` and, per task, `p_holm`: Holm-adjusted across the tasks the
+    pair compares; `significant` uses the adjusted p (the overall row is one test of its own).
 
     The pairs are those of `pair_agents`: the agents both files hold, and every agent only A holds with
     every agent only B holds (the baseline aside). Per task the pairs are the seeds; overall they are every
@@ -258,7 +305,27 @@ def compare_results(a: dict[str, Any], b: dict[str, Any]) -> list[dict[str, Any]
         rows.append(
             _difference(name_a, name_b, "overall", oa["score"]["mean"], ob["score"]["mean"], np.array(all_d))
         )
+    _adjust(rows)
     return rows
+
+
+def _adjust(rows: list[dict[str, Any]]) -> None:
+    """Holm-adjust the per-task p-values of each agent pair across the tasks it compares (in place).
+
+    The overall row is its own test and keeps its p-value. A per-task difference is significant when its
+    adjusted p is below 0.05 and its interval excludes 0.
+    """
+    pairs: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for row in rows:
+        if row["task"] != "overall":
+            pairs.setdefault((row["agent_a"], row["agent_b"]), []).append(row)
+    for members in pairs.values():
+        for row, adjusted in zip(members, holm([r["p_value"] for r in members]), strict=True):
+            row["p_holm"] = adjusted
+            low, high = row["ci95"]
+            row["significant"] = bool(adjusted < 0.05 and (low > 0 or high < 0))
+    for row in rows:
+        row.setdefault("p_holm", row["p_value"])
 
 
 def compared_agents_markdown(a: dict[str, Any], b: dict[str, Any]) -> str:
@@ -305,8 +372,9 @@ def _difference(name_a: str, name_b: str, task: str, mean_a: float, mean_b: floa
 def compare_markdown(rows: list[dict[str, Any]]) -> str:
     """The differences as a Markdown table."""
     lines = [
-        "| agent A | agent B | task | score A | score B | B - A [95 % CI] | pairs | p (sign-flip) | |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| agent A | agent B | task | score A | score B | B - A [95 % CI] | pairs | p (sign-flip) | "
+        "p (Holm, across tasks) | |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         low, high = r["ci95"]
@@ -314,6 +382,6 @@ def compare_markdown(rows: list[dict[str, Any]]) -> str:
             f"| `{r['agent_a']}` | `{r['agent_b']}` | {r['task']} | "
             f"{r['score_a']:.1f} | {r['score_b']:.1f} | "
             f"{r['difference']:+.1f} [{low:+.1f}, {high:+.1f}] | {r['pairs']} | {r['p_value']:.3g} | "
-            f"{'significant' if r['significant'] else ''} |"
+            f"{r.get('p_holm', r['p_value']):.3g} | {'significant' if r['significant'] else ''} |"
         )
     return "\n".join(lines) + "\n"

@@ -1,17 +1,21 @@
-"""The run of `etmpc bench`: the sweep's cells, the scorecards, and the command line (`main`)."""
+"""The run of a task set: its cells on the sweep engine, the scorecards, and `etmpc bench`'s command line.
+
+`run_agents` and `score_results` are the runner every front end shares (`etmpc bench`, and `etmpc compare`
+on its scenario set, `benchmarks.bench.scenarios`).
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
 import math
-import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 from benchmarks.bench.agent import BUILTIN_AGENTS, BenchAgent, check_agent, parse_bench_agent
-from benchmarks.bench.learned import LEARNED_ALGOS, bench_models, model_fingerprint
+from benchmarks.bench.cells import cells_of, probe_cell, probe_task, probes_of, run_cell
+from benchmarks.bench.learned import LEARNED_ALGOS, bench_models
 from benchmarks.bench.results import (
     compare_markdown,
     compare_results,
@@ -22,111 +26,78 @@ from benchmarks.bench.results import (
     results_document,
 )
 from benchmarks.bench.scoring import scorecard
-from benchmarks.bench.tasks import (
-    BASELINE,
-    DEFAULT_TASK_SET,
-    QUICK_OF,
-    SCORE_DOC,
-    TASK_SETS,
-    BenchTask,
-    TaskSet,
-    make_env,
-    subset,
-)
+from benchmarks.bench.tasks import BASELINE, SCORE_DOC, TaskSet
+from benchmarks.bench.versions import DEFAULT_TASK_SET, QUICK_OF, TASK_SETS, subset
 from benchmarks.checks import backend_available, explicit_options, output_dir, require_rl
 from benchmarks.sweep import EXECUTORS, run_sweep, write_atomic
 
-__all__ = ["bench", "main", "run_cell"]
-
-
-# -- cells -------------------------------------------------------------------------------------------------
-def run_cell(cell: dict[str, Any]) -> dict[str, Any]:
-    """One sweep cell: one agent on one task, every seed (in a worker: everything is built here).
-
-    Returns:
-        `{"status": "ok", "episodes": [...]}` (one `agents.evaluation.summarize` row per seed, with its
-        seed), or `{"status": "n/a", "reason": ...}` when the environment or the agent refuses the task
-        with a `ValueError`.
-    """
-    from agents.evaluation import run_episode, summarize
-
-    taskset = TaskSet(
-        "cell",
-        (BenchTask.from_parameters(cell["task"]),),
-        tuple(cell["seeds"]),
-        cell["steps"],
-        tuple(sorted(cell["mpc"].items())),
-    )
-    task = taskset.tasks[0]
-    agent = BenchAgent(cell["agent"], cell["factory"])
-    options = agent.env_options()
-    if options.get("time_model", "discrete") != "discrete":
-        return {"status": "n/a", "reason": "the benchmark's plant is the discrete-time one"}
-    try:
-        env = make_env(task, taskset, **options)
-        agents = [agent.build(env, seed) for seed in taskset.seeds]
-    except ValueError as err:
-        return {"status": "n/a", "reason": str(err).strip().splitlines()[0]}
-    episodes = []
-    for seed, built in zip(taskset.seeds, agents, strict=True):
-        start = time.perf_counter()
-        log = run_episode(env, built, seed, taskset.steps)
-        row = {"seed": seed, **summarize(log), "wall_seconds": time.perf_counter() - start}
-        episodes.append(row)
-    env.close()
-    return {"status": "ok", "episodes": episodes}
-
-
-def _cells(taskset: TaskSet, agents: Sequence[BenchAgent]) -> list[dict[str, Any]]:
-    cells = []
-    for agent in agents:
-        model = agent.model_path()
-        source = agent.source_fingerprint()
-        for task in taskset.tasks:
-            cell = {  # what determines the result, not the set's name: sets that share a task share its cells
-                "task": task.parameters(),
-                "agent": agent.text,
-                "factory": agent.factory,
-                "seeds": list(taskset.seeds),
-                "steps": taskset.steps,
-                "mpc": dict(taskset.mpc),
-            }
-            if model is not None:  # a retrained model under the same path is another cell
-                cell["model"] = model_fingerprint(model)
-            if source is not None:  # so is an edited factory module: cells are keyed by what runs
-                cell["source"] = source
-            cells.append(cell)
-    return cells
+__all__ = ["bench", "design_fallbacks", "main", "run_agents", "run_cell", "score_results"]
 
 
 # -- the run -----------------------------------------------------------------------------------------------
-def bench(
+def design_fallbacks(
+    taskset: TaskSet,
+    out: Path,
+    backend: str = "process",
+    workers: int | None = None,
+    address: str | None = None,
+) -> dict[str, str]:
+    """Why each task's tube design raised, by task name (`cells.probe_cell`; none without `tube_fallback`).
+
+    Raises:
+        ValueError: A probe cell failed (crashed), so the design it stands for is unknown.
+    """
+    probes = probes_of(taskset)
+    if not probes:
+        return {}
+    records = run_sweep(
+        probes, probe_cell, out, backend=backend, workers=workers, address=address, description="designs"
+    )
+    failed = {}
+    for record in records:
+        name = record["cell"]["task"]["name"]
+        if record["status"] != "ok":
+            last = record["error"].strip().splitlines()[-1]
+            raise ValueError(f"the design probe of {name} failed: {last}")
+        if "failed" in record["result"]:
+            failed[name] = record["result"]["failed"]
+            print(f"{name:26s} no feedback tube ({failed[name]}): {taskset.tube_fallback}, uncertified")
+    probes = {task.name: probe_task(task).name for task in taskset.tasks}
+    return {task: failed[probe] for task, probe in probes.items() if probe in failed}
+
+
+def run_agents(
     agents: Sequence[str],
     taskset: TaskSet,
     out: Path,
     backend: str = "process",
     workers: int | None = None,
     address: str | None = None,
-) -> dict[str, Any]:
-    """Run `agents` (and the baseline) on every task of `taskset`; return the results document.
+) -> tuple[list[BenchAgent], dict[str, dict[str, dict]]]:
+    """Run `agents` and the baseline on every task of `taskset` (the sweep's cells, resumable in `out`).
 
     Every agent is checked before any cell runs (`check_agent`).
 
+    Returns:
+        The agents run (the baseline first), and each one's cell result per task name (`run_cell`'s, or
+        n/a with the reason when the cell failed).
+
     Raises:
-        ValueError: A bad agent, or a baseline cell that failed (no score is possible without it).
+        ValueError: A bad agent.
     """
     parsed = [parse_bench_agent(text) for text in dict.fromkeys(agents)]
     for agent in parsed:
         check_agent(agent, taskset)
     everyone = [BenchAgent(BASELINE, False), *[a for a in parsed if a.text != BASELINE]]
+    fallbacks = design_fallbacks(taskset, out, backend, workers, address)
     records = run_sweep(
-        _cells(taskset, everyone),
+        cells_of(taskset, everyone, fallbacks),
         run_cell,
         out,
         backend=backend,
         workers=workers,
         address=address,
-        description="bench",
+        description=taskset.name,
     )
     results: dict[str, dict[str, dict]] = {a.text: {} for a in everyone}
     for record in records:
@@ -138,13 +109,39 @@ def bench(
         else:
             result = record["result"]
         results[cell["agent"]][cell["task"]["name"]] = result
+    return everyone, results
+
+
+def score_results(taskset: TaskSet, results: dict[str, dict[str, dict]]) -> dict[str, Any]:
+    """The results document of `run_agents`' results: every agent's scorecard against the baseline.
+
+    Raises:
+        ValueError: A baseline cell that did not run (no score is possible without it).
+    """
     baseline = {}
     for task, result in results[BASELINE].items():
         if result["status"] != "ok":
             raise ValueError(f"the baseline {BASELINE} could not run on {task}: {result['reason']}")
         baseline[task] = result["episodes"]
-    cards = {a.text: scorecard(taskset, baseline, results[a.text]) for a in everyone}
+    cards = {agent: scorecard(taskset, baseline, cells) for agent, cells in results.items()}
     return results_document(taskset, cards)
+
+
+def bench(
+    agents: Sequence[str],
+    taskset: TaskSet,
+    out: Path,
+    backend: str = "process",
+    workers: int | None = None,
+    address: str | None = None,
+) -> dict[str, Any]:
+    """Run `agents` (and the baseline) on every task of `taskset`; return the results document.
+
+    Raises:
+        ValueError: A bad agent, or a baseline cell that failed (no score is possible without it).
+    """
+    _, results = run_agents(agents, taskset, out, backend, workers, address)
+    return score_results(taskset, results)
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
@@ -233,6 +230,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if args.list:
         print(taskset.describe())
         print(SCORE_DOC)
+        if taskset.statistics is not None:
+            print(taskset.statistics)
         return {"benchmark": taskset.parameters()}
     if args.workers is not None and args.workers < 1:
         parser.error(f"--workers must be >= 1, got {args.workers}")

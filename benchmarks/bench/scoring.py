@@ -1,4 +1,10 @@
-"""The score of `etmpc bench` (`SCORE_DOC`): per episode against periodic NMPC, bootstrap intervals."""
+"""The score of `etmpc bench` (`SCORE_DOC`): per episode against periodic NMPC, bootstrap intervals.
+
+Beside the score, each episode gets the measurements saved (self-triggered agents measure once per hold)
+and the trigger's own compute time as a fraction of the solve time it saves (`trigger_fraction`); each
+agent the interquartile mean of its episode scores with a stratified bootstrap interval
+(`benchmarks.bench.statistics`), and each task the NMPC's design the cells ran.
+"""
 
 from __future__ import annotations
 
@@ -8,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from benchmarks.bench.statistics import iqm, stratified_bootstrap_ci
 from benchmarks.bench.tasks import TaskSet
 
 __all__ = ["QualityTolerance", "bootstrap_ci", "score_episode", "scorecard"]
@@ -31,6 +38,12 @@ def score_episode(row: dict[str, Any], base: dict[str, Any], tol: QualityToleran
     cost_ratio = scale * row["cost"] / base["cost"] if base["cost"] > 0 and n else math.inf
     bound_ratio = row["ultimate_bound"] / base["ultimate_bound"] if base["ultimate_bound"] > 0 else math.inf
     extra_violations = max(0, row["violations"] - base["violations"])
+    measured, measured_base = row.get("measurements", n), base.get("measurements", nb)
+    measurements_saved = 100.0 * (1 - scale * measured / measured_base) if measured_base else None
+    saved_seconds = base.get("solve_seconds", math.nan) - row.get("solve_seconds", math.nan)
+    trigger = row.get("trigger_seconds", math.nan)
+    # the trigger's compute per solve-second it saves (None when it saves no solve time, or is not timed)
+    trigger_fraction = trigger / saved_seconds if saved_seconds > 0 and math.isfinite(trigger) else None
     quality_ok = bool(
         n == nb and cost_ratio <= tol.cost and bound_ratio <= tol.bound and extra_violations == 0
     )
@@ -38,6 +51,8 @@ def score_episode(row: dict[str, Any], base: dict[str, Any], tol: QualityToleran
         "seed": row["seed"],
         "solves": row["solves"],
         "solves_saved_pct": saved,
+        "measurements_saved_pct": measurements_saved,
+        "trigger_fraction": trigger_fraction,
         "cost_ratio": cost_ratio,
         "bound_ratio": bound_ratio,
         "violations": row["violations"],
@@ -64,12 +79,22 @@ def bootstrap_ci(values: np.ndarray, seed: int = 0) -> tuple[float, float]:
 
 
 _METRICS = ("score", "solves_saved_pct", "cost_ratio", "bound_ratio", "solve_ms", "check_ms")
+#: Metrics averaged over the episodes where they are defined (NaN elsewhere), without an interval.
+_NAN_METRICS = ("measurements_saved_pct", "trigger_fraction")
+
+
+def _nanmean(values: list[float | None]) -> float | None:
+    """The mean of the finite values, `None` (JSON's null, which round-trips) when there is none."""
+    finite = [v for v in values if v is not None and math.isfinite(v)]
+    return float(np.mean(finite)) if finite else None
 
 
 def scorecard(
     taskset: TaskSet, baseline: dict[str, list[dict]], cells: dict[str, dict[str, Any]]
 ) -> dict[str, Any]:
     """The scorecard of one agent: per task and overall (`SCORE_DOC`).
+
+    A set that carries `STATISTICS_DOC` gets its overall interval stratified by task.
 
     Args:
         taskset: The task set.
@@ -90,17 +115,27 @@ def scorecard(
         for name in _METRICS:
             values = np.array([e[name] for e in episodes], dtype=float)
             summary[name] = {"mean": float(values.mean()), "ci95": list(bootstrap_ci(values))}
+        for name in _NAN_METRICS:
+            summary[name] = {"mean": _nanmean([e[name] for e in episodes])}
+        if "design" in result:
+            summary["design"] = result["design"]
         summary["quality_ok"] = sum(e["quality_ok"] for e in episodes)
         summary["violations"] = sum(e["violations"] for e in episodes)
         summary["failures"] = sum(e["failures"] for e in episodes)
         tasks[task.name] = summary
         per_seed[:, j] = [e["score"] for e in episodes]
     ok = [t for t in tasks.values() if t["status"] == "ok"]
+    if taskset.statistics is not None and per_seed.size:
+        interval = stratified_bootstrap_ci(per_seed, lambda m: float(m.mean()), _BOOTSTRAP)
+    else:  # v0/v1: seeds resampled jointly across tasks
+        interval = bootstrap_ci(per_seed.mean(axis=1) if per_seed.size else per_seed)
     overall: dict[str, Any] = {
-        "score": {
-            "mean": float(per_seed.mean()),
-            "ci95": list(bootstrap_ci(per_seed.mean(axis=1) if per_seed.size else per_seed)),
-        },
+        "score": {"mean": float(per_seed.mean()), "ci95": list(interval)},
+        "iqm": (
+            {"value": iqm(per_seed), "ci95": list(stratified_bootstrap_ci(per_seed, iqm, _BOOTSTRAP))}
+            if per_seed.size
+            else {"value": math.nan, "ci95": [math.nan, math.nan]}
+        ),
         "applicable": len(ok),
         "tasks": len(taskset.tasks),
         "violations": sum(t["violations"] for t in ok),
@@ -110,4 +145,6 @@ def scorecard(
     }
     for name in _METRICS[1:]:
         overall[name] = float(np.mean([t[name]["mean"] for t in ok])) if ok else math.nan
+    for name in _NAN_METRICS:
+        overall[name] = _nanmean([t[name]["mean"] for t in ok])
     return {"overall": overall, "tasks": tasks}

@@ -1,8 +1,8 @@
-"""The task sets of `etmpc bench`: versioned, hashed protocols (tasks, seeds, length, NMPC settings).
+"""The task sets of `etmpc bench`: hashed protocols (tasks, seeds, length, NMPC settings) and their envs.
 
 A `TaskSet` fixes every parameter of a run and hashes them (`TaskSet.content_hash`); a test pins the hash of
-every published version, so that a change comes as a new version, never as a silent edit. `BENCH_V1` is
-the default; `BENCH_V0` stays defined because results were published under it.
+every published version (`benchmarks.bench.versions`), so that a change comes as a new version, never as a
+silent edit. `make_env` builds a task's environment for an agent: the one environment of every runner.
 """
 
 from __future__ import annotations
@@ -11,7 +11,6 @@ import dataclasses
 import hashlib
 import json
 import warnings
-from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -20,18 +19,12 @@ from etmpc_gym.errors import GuaranteeWarning
 
 __all__ = [
     "BASELINE",
-    "BENCH_QUICK",
-    "BENCH_V0",
-    "BENCH_V0_QUICK",
-    "BENCH_V1",
-    "DEFAULT_TASK_SET",
-    "QUICK_OF",
     "SCORE_DOC",
-    "TASK_SETS",
+    "STATISTICS_DOC",
     "BenchTask",
     "TaskSet",
     "make_env",
-    "subset",
+    "self_trigger_id",
 ]
 
 BASELINE = "periodic:1"
@@ -46,6 +39,12 @@ agent is not applicable counting 0 (periodic NMPC would run there). Periodic NMP
 at periodic quality scores in [0, 100), every other one in [-100, 0): quality is lexicographically first,
 saving solves second, and no weight trades one against the other. 95 % intervals: percentile bootstrap
 over seeds (2000 resamples, seeds resampled jointly across tasks for the overall score)."""
+#: The statistics of a set that carries them (v2 on): what its overall intervals and `--compare` compute.
+STATISTICS_DOC = """\
+Overall: the mean score and the interquartile mean (IQM) of the (task, seed) episode scores, each with a
+95 % percentile interval from 2000 bootstrap resamples stratified by task (the seeds of every task
+resampled with replacement, every task kept). --compare: per task, the paired sign-flip test of B - A over
+the seeds, its p-values Holm-adjusted across the tasks compared (family-wise error 0.05)."""
 
 
 # -- the task set ------------------------------------------------------------------------------------------
@@ -58,7 +57,7 @@ class BenchTask:
         env_id: The registered trigger environment.
         options: The environment's task options as sorted `(name, value)` pairs (e.g. `goal_period`).
         disturbance: A name of `etmpc_gym.disturbances.DISTURBANCES`.
-        disturbance_bound: The supremum of `||w||`.
+        disturbance_bound: The supremum of `||w||` (`None`: the disturbance's own default, e.g. `"none"`).
         disturbance_options: Extra arguments of the disturbance (e.g. the impulses' `rate`), sorted pairs.
         assumed_bound: The bound on `||w||` the controller is designed for (its tightening, robust bound
             and dual-mode invariance), or `None` for `disturbance_bound` itself (v0). Smaller than
@@ -69,14 +68,19 @@ class BenchTask:
     env_id: str
     options: tuple[tuple[str, Any], ...]
     disturbance: str
-    disturbance_bound: float
+    disturbance_bound: float | None
     disturbance_options: tuple[tuple[str, Any], ...] = ()
     assumed_bound: float | None = None
 
     @property
-    def controller_bound(self) -> float:
+    def controller_bound(self) -> float | None:
         """The disturbance bound the NMPC assumes."""
         return self.disturbance_bound if self.assumed_bound is None else self.assumed_bound
+
+    @property
+    def robot(self) -> str:
+        """The robot: a generic id's `robot` option (a name or a URDF path), else the name's first part."""
+        return str(dict(self.options).get("robot", self.name.split("/")[0]))
 
     def parameters(self) -> dict[str, Any]:
         """The task as JSON data (`assumed_bound` only when set, so that v0's hash stays what it was)."""
@@ -100,7 +104,7 @@ class BenchTask:
             data["env_id"],
             tuple(sorted(data["options"].items())),
             data["disturbance"],
-            float(data["disturbance_bound"]),
+            None if data["disturbance_bound"] is None else float(data["disturbance_bound"]),
             tuple(sorted(data["disturbance_options"].items())),
             None if data.get("assumed_bound") is None else float(data["assumed_bound"]),
         )
@@ -118,6 +122,12 @@ class TaskSet:
         mpc: Every init field of `MPCSettings`, as sorted `(name, value)` pairs.
         cost_tolerance: Largest cost ratio to periodic NMPC that counts as equal quality.
         bound_tolerance: Largest ultimate-bound ratio to periodic NMPC that counts as equal quality.
+        tube_fallback: With `tightening="feedback"`: the tightening a task runs where the tube's design
+            raises (`"lipschitz"`, recorded per task as uncertified), or `None` (the task is then n/a).
+        time_models: The plant time models an agent may ask for (`discrete`, `continuous`); an agent
+            asking for another one is n/a.
+        statistics: The set's statistics (`STATISTICS_DOC`: stratified intervals, Holm-adjusted
+            comparisons), or `None` (v0, v1: the intervals `SCORE_DOC` describes).
     """
 
     name: str
@@ -127,10 +137,17 @@ class TaskSet:
     mpc: tuple[tuple[str, Any], ...]
     cost_tolerance: float = 1.01
     bound_tolerance: float = 1.2
+    tube_fallback: str | None = None
+    time_models: tuple[str, ...] = ("discrete",)
+    statistics: str | None = None
 
     def parameters(self) -> dict[str, Any]:
-        """Every parameter of the protocol as JSON data (what the hash covers)."""
-        return {
+        """Every parameter of the protocol as JSON data (what the hash covers).
+
+        `tube_fallback`, `time_models` and `statistics` appear only when they differ from their defaults,
+        so that the sets pinned before they existed keep their hashes.
+        """
+        data = {
             "name": self.name,
             "tasks": [task.parameters() for task in self.tasks],
             "seeds": list(self.seeds),
@@ -141,6 +158,13 @@ class TaskSet:
             "baseline": BASELINE,
             "score": SCORE_DOC,
         }
+        if self.tube_fallback is not None:
+            data["tube_fallback"] = self.tube_fallback
+        if self.time_models != ("discrete",):
+            data["time_models"] = list(self.time_models)
+        if self.statistics is not None:
+            data["statistics"] = self.statistics
+        return data
 
     def content_hash(self) -> str:
         """sha256 (16 hex digits) of the canonical JSON of `parameters`."""
@@ -166,15 +190,18 @@ class TaskSet:
             f"{self.bound_tolerance}, no more violations, full length"
         )
         lines.append("  NMPC: " + ", ".join(f"{k}={v}" for k, v in self.mpc))
+        if self.tube_fallback is not None:
+            lines.append(
+                f"  where the feedback tube's design raises: the {self.tube_fallback} tightening, "
+                "labelled uncertified (its design and robust bound printed per task)"
+            )
         for task in self.tasks:
             options = ", ".join(f"{k}={v}" for k, v in task.options) or "fixed task"
             extra = "".join(f", {k}={v}" for k, v in task.disturbance_options)
             if task.assumed_bound is not None:
                 extra += f", NMPC assumes {task.assumed_bound:g}"
-            lines.append(
-                f"  {task.name:26s} {task.env_id} ({options}); "
-                f"{task.disturbance} {task.disturbance_bound:g}{extra}"
-            )
+            bound = "" if task.disturbance_bound is None else f" {task.disturbance_bound:g}"
+            lines.append(f"  {task.name:26s} {task.env_id} ({options}); {task.disturbance}{bound}{extra}")
         return "\n".join(lines)
 
 
@@ -210,107 +237,44 @@ def _mpc_fields(**overrides: Any) -> tuple[tuple[str, Any], ...]:
     return tuple(sorted((k, v.tolist() if hasattr(v, "tolist") else v) for k, v in values.items()))
 
 
-#: A disturbance of a task: name, bound (the supremum of `||w||`), extra arguments, and the bound the
-#: controller assumes (`None`: the disturbance's own).
-TaskDisturbance = tuple[str, float, tuple[tuple[str, Any], ...], float | None]
-UNIFORM: TaskDisturbance = ("uniform", 0.01, (), None)
-#: Impulses: about 4.5 kicks per 150-step episode, each of norm 2 rad/s on the joint velocities; the
-#: terminal set Phi = {V <= alpha} is left from the goal by a kick of 1.23-1.42 (2-link arm) and
-#: 1.42-1.61 rad/s (UR5) depending on its direction, so every kick near the goal leaves Phi. In v0 the
-#: NMPC is designed for the kick's amplitude (its tightening at the cap from the start, a cautious plan
-#: that holding costs nothing against).
-IMPULSE_V0: TaskDisturbance = ("impulse", 2.0, (("rate", 0.03),), None)
-#: v1: the same kicks, but the NMPC assumes the suite's continuous bound (`UNIFORM`'s 0.01): a kick is a
-#: rare event outside its design, which pushes the arm out of Phi and which it must recover from. (Its
-#: Lipschitz radii still reach their cap from step 2 or 3 of the horizon, but the first ones, dual mode's
-#: invariance and the robust-bound check follow 0.01.)
-IMPULSE_V1: TaskDisturbance = ("impulse", 2.0, (("rate", 0.03),), UNIFORM[1])
-_ROBOTS = {"two_link": "TwoLinkArm", "ur5": "UR5"}
-_KINDS: dict[str, tuple[str, tuple[tuple[str, Any], ...]]] = {
-    "fixed": ("Trigger-v0", ()),
-    "reach": ("ReachTrigger-v0", (("goal_period", 2.0),)),
-    "track": ("ReachTrigger-v0", (("task", "track"),)),
-}
-
-
-def _tasks(
-    robots: Sequence[str], kinds: Sequence[str], disturbances: Sequence[TaskDisturbance]
-) -> tuple[BenchTask, ...]:
-    return tuple(
-        BenchTask(
-            f"{robot}/{kind}/{name}",
-            f"etmpc_gym/{_ROBOTS[robot]}{_KINDS[kind][0]}",
-            _KINDS[kind][1],
-            name,
-            bound,
-            extra,
-            assumed,
-        )
-        for robot in robots
-        for kind in kinds
-        for name, bound, extra, assumed in disturbances
-    )
-
-
-_ALL = (("two_link", "ur5"), ("fixed", "reach", "track"))
-#: The benchmark, version 0: 2 robots x (the paper's fixed task, reaching with a new goal every 2 s,
-#: tracking) x (uniform 0.01, impulses 2.0 at rate 0.03, the NMPC designed for 2.0) = 12 tasks, 5 seeds,
-#: 150 steps, N = 20. Kept so that its published results stay reproducible (`--task-set etmpc-bench-v0`).
-BENCH_V0 = TaskSet(
-    "etmpc-bench-v0", _tasks(*_ALL, (UNIFORM, IMPULSE_V0)), (0, 1, 2, 3, 4), 150, _mpc_fields(horizon=20)
-)
-#: Version 1 (the default): v0 with the impulse tasks' NMPC designed for the continuous bound 0.01.
-BENCH_V1 = TaskSet(
-    "etmpc-bench-v1", _tasks(*_ALL, (UNIFORM, IMPULSE_V1)), (0, 1, 2, 3, 4), 150, _mpc_fields(horizon=20)
-)
-#: A small subset for smoke tests (`--quick`): the 2-link arm's three tasks, uniform disturbance, 2 seeds,
-#: 30 steps. Its results are not comparable with the full set's (another name and hash).
-BENCH_QUICK = TaskSet(
-    "etmpc-bench-v1-quick",
-    _tasks(("two_link",), ("fixed", "reach", "track"), (UNIFORM,)),
-    (0, 1),
-    30,
-    _mpc_fields(horizon=20),
-)
-BENCH_V0_QUICK = dataclasses.replace(BENCH_QUICK, name="etmpc-bench-v0-quick")
-#: Every task set by name; `DEFAULT_TASK_SET` is the one `etmpc bench` runs.
-TASK_SETS = {s.name: s for s in (BENCH_V1, BENCH_V0, BENCH_QUICK, BENCH_V0_QUICK)}
-DEFAULT_TASK_SET = BENCH_V1.name
-#: The quick subset of each full set.
-QUICK_OF = {BENCH_V1.name: BENCH_QUICK, BENCH_V0.name: BENCH_V0_QUICK}
-
-
-def subset(taskset: TaskSet, patterns: Sequence[str]) -> TaskSet:
-    """The tasks of `taskset` whose name contains one of `patterns`, as a set of its own name and hash.
+def self_trigger_id(env_id: str) -> str:
+    """The self-triggered twin of a trigger environment id (`...Trigger-v0` -> `...SelfTrigger-v0`).
 
     Raises:
-        ValueError: No task matches.
+        ValueError: `env_id` is not a trigger environment's id, or has no registered twin.
     """
-    tasks = tuple(t for t in taskset.tasks if any(p in t.name for p in patterns))
-    if not tasks:
-        names = ", ".join(t.name for t in taskset.tasks)
-        raise ValueError(f"--only {' '.join(patterns)} matches no task of {taskset.name}; tasks: {names}")
-    if len(tasks) == len(taskset.tasks):
-        return taskset
-    return dataclasses.replace(taskset, name=f"{taskset.name}[{','.join(patterns)}]", tasks=tasks)
+    import etmpc_gym
+
+    twin = env_id.removesuffix("Trigger-v0") + "SelfTrigger-v0"
+    if not env_id.endswith("Trigger-v0") or twin not in etmpc_gym.SELF_TRIGGER_ENV_IDS:
+        raise ValueError(f"{env_id} has no self-triggered twin (self-triggered agents run on one)")
+    return twin
 
 
-def make_env(task: BenchTask, taskset: TaskSet, **env_options: Any) -> Any:
-    """The trigger environment of `task` (no solve price; `env_options`: an agent spec's options)."""
+def make_env(task: BenchTask, taskset: TaskSet, settings: Any = None, **env_options: Any) -> Any:
+    """The environment of `task` (no solve price; `env_options`: an agent spec's options).
+
+    A spec with `self_triggered=True` (`agents.specs.SELF_TRIGGER_KINDS`) gets the task's self-triggered
+    twin (`self_trigger_id`), whose episode is `taskset.steps` plant steps; every other one the task's
+    trigger environment. `settings` replaces the set's NMPC settings (a tube fallback, a study's grid).
+    """
     import gymnasium as gym
 
     import etmpc_gym  # noqa: F401  (registers the environments)
 
+    self_triggered = env_options.pop("self_triggered", False)
+    env_id = self_trigger_id(task.env_id) if self_triggered else task.env_id
+    length = {"episode_steps": taskset.steps} if self_triggered else {"max_episode_steps": taskset.steps}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", GuaranteeWarning)  # robust bound, tightening cap, dual-mode warnings
         env = gym.make(
-            task.env_id,
+            env_id,
             disturbance=task.disturbance,
             disturbance_bound=task.controller_bound,
             disturbance_kwargs=dict(task.disturbance_options),
-            mpc_settings=taskset.settings(),
+            mpc_settings=taskset.settings() if settings is None else settings,
             solve_penalty=0.0,
-            max_episode_steps=taskset.steps,
+            **length,
             **dict(task.options),
             **env_options,
         )

@@ -59,10 +59,10 @@ def test_rerun_skips_finished_cells(tmp_path) -> None:
     ]
     main(argv)
     cells = sorted((tmp_path / "cells").glob("*.json"))
-    assert len(cells) == 1
-    stamp = cells[0].stat().st_mtime_ns
+    assert len(cells) == 2  # one cell per (agent, scenario), every seed: the benchmark's cells
+    stamps = [cell.stat().st_mtime_ns for cell in cells]
     again = main(argv)
-    assert cells[0].stat().st_mtime_ns == stamp  # not recomputed
+    assert [cell.stat().st_mtime_ns for cell in cells] == stamps  # not recomputed
     assert {r["agent"] for r in again["rows"]} == {"periodic:1", "threshold:0.02"}
 
 
@@ -78,8 +78,9 @@ def test_the_feedback_tightening_gives_a_valid_robust_bound(tmp_path, capsys) ->
 def test_cell_settings() -> None:
     assert cell_settings("two_link", 12).tightening == "lipschitz"
     feedback = cell_settings("ur5", 12, "feedback")
-    assert (feedback.tightening, feedback.horizon, feedback.feedback_input_fraction) == ("feedback", 12, 0.3)
-    assert cell_settings("/some/arm.urdf", 20, "feedback").tightening == "feedback"
+    # the library's self-designing tube: no hand-tuned fraction per robot
+    assert (feedback.tightening, feedback.horizon, feedback.feedback_input_fraction) == ("feedback", 12, None)
+    assert cell_settings("/some/arm.urdf", 20, "feedback") == cell_settings("two_link", 20, "feedback")
     with pytest.raises(ValueError, match="tightening must be one of lipschitz, feedback, got 'tube'"):
         cell_settings("two_link", 20, "tube")
 
@@ -94,3 +95,27 @@ def test_a_urdf_path_gets_a_figure_of_its_own(tmp_path) -> None:
     main([*argv, "--agents", "periodic:2", "--backend", "serial", "--out", str(tmp_path)])
     figures = sorted(path.name for path in tmp_path.glob("pareto_*.png"))
     assert figures == ["pareto_double_pendulum_simple.png", "pareto_two_link.png"]
+
+
+def test_compare_is_the_benchmarks_runner_on_a_scenario_set(tmp_path) -> None:
+    import benchmarks.compare as compare
+    from benchmarks.bench import load_results
+    from benchmarks.bench.scenarios import compare_taskset
+
+    assert not hasattr(compare, "make_env") and not hasattr(compare, "run_cell")  # one make_env, one cell
+    argv = ["--seeds", "0", "1", "--steps", "12", "--backend", "serial"]
+    out = main([*argv, "--agents", "periodic:2", "every:2", "--out", str(tmp_path)])
+    doc = load_results(tmp_path / "bench.json")  # the benchmark's results document, validated
+    taskset = compare_taskset(["two_link"], ["uniform:0.01"], [0, 1], 12, cell_settings("two_link", 20))
+    assert doc["benchmark"]["name"] == "compare" and doc["benchmark"]["hash"] == taskset.content_hash()
+    assert out["results"]["benchmark"] == doc["benchmark"]
+    assert set(doc["agents"]) == set(out["results"]["agents"]) == {"periodic:1", "periodic:2", "every:2"}
+    assert "`every:2`" in (tmp_path / "bench.md").read_text()
+    rows = {(r["agent"], r["seed"]): r for r in out["rows"]}
+    # a self-triggered agent runs on the self-triggered twin: it measures once per hold of 2 steps
+    assert rows["every:2", 0]["measurements"] == 6 and rows["every:2", 0]["measurements_saved_pct"] == 50.0
+    assert rows["periodic:2", 0]["measurements_saved_pct"] == 0.0  # measures every step, solves every 2nd
+    assert rows["periodic:2", 0]["solves"] == rows["every:2", 0]["solves"] == 6
+    # the rows carry the benchmark's score of the same episode
+    card = doc["agents"]["every:2"]["tasks"]["two_link/uniform:0.01"]
+    assert [e["score"] for e in card["episodes"]] == [rows["every:2", s]["score"] for s in (0, 1)]
