@@ -1,13 +1,13 @@
-"""Monte Carlo check of the feedback tube (`MPCSettings(tightening="feedback")`).
+"""Monte Carlo check of the feedback tube (`MPCSettings(tightening="feedback")`, the library's own design).
 
-For each robot: build the robust NMPC with the ancillary-feedback tightening for its design disturbance
-`gamma` (`DESIGNS`, at most its robust-feasibility bound), print the contraction rate and the bound, the
+For each robot: build the robust NMPC with the self-designing feedback tube for the design disturbance
+`gamma` (`--gamma`, default 0.01, the benchmark's bound), print the contraction rate and the bound, the
 nominal (undisturbed) closed-loop cost of periodic NMPC against the default (Lipschitz) controller from the
 same start, then run disturbed episodes of the trigger environment at `gamma` (uniform in the ball and
 sinusoidal, on the joint velocities) with a solve every `period` steps (the holds in between apply the plan
 plus the ancillary feedback), and count violations of X and U and failed solves. A U violation is an input
 `u*(m) + K_m (x - xhat_m)` of the feedback outside U before the environment clips it (clipping would hide
-it), or a plan input outside U.
+it), or a plan input outside U. A robot whose tube does not design (the search raises) is reported as such.
 
 The episodes run in chunks through the sweep machinery (`benchmarks.sweep`: worker processes, one result
 file per chunk under `--out`, a rerun skips the finished chunks).
@@ -33,33 +33,30 @@ from etmpc_gym.mpc.settings import MPCSettings
 from etmpc_gym.robots import load_robot
 from etmpc_gym.trigger.env import TriggerEnv
 
-#: Design per robot: (gamma_d, feedback_input_fraction), N = 20, dt = 0.05. `gamma_d` is at most the
-#: robust-feasibility bound of the design made for it (`U_R` centred on the goal's gravity torque).
-DESIGNS: dict[str, tuple[float, float | tuple[float, ...]]] = {
-    "two_link": (0.03, (1.0, 0.3)),
-    "ur5": (0.01, 0.3),
-    "panda": (0.005, 0.1),
-}
+#: The design disturbance of the check unless `--gamma` says otherwise: the benchmark's bound.
+GAMMA = 0.01
 #: The disturbances of the Monte Carlo runs.
 KINDS = ("uniform", "sinusoidal")
 # Tolerance of the U check (the solver meets its bounds to about its tolerance).
 _U_TOL = 1e-6
 
 
-def settings_for(robot: str) -> MPCSettings:
-    """The feedback-tightening settings of `robot` (its `DESIGNS` entry)."""
-    _, fraction = DESIGNS[robot]
-    return MPCSettings(tightening="feedback", feedback_input_fraction=fraction)
+def settings_for(robot: str | None = None) -> MPCSettings:
+    """The feedback-tube settings: the library's self-designing tube, the same for every robot.
+
+    `robot` is accepted for the callers that name it; nothing is tuned per robot.
+    """
+    del robot
+    return MPCSettings(tightening="feedback")
 
 
-def design_report(robot: str, gamma: float | None = None) -> dict[str, Any]:
+def design_report(robot: str, gamma: float = GAMMA) -> dict[str, Any]:
     """The design's numbers: rate, bounds, `U_R`, build time; `{"error": ...}` if there is no design.
 
     Args:
-        robot: Robot name (a `DESIGNS` key).
-        gamma: Design disturbance; default the robot's `DESIGNS` value.
+        robot: Robot name or URDF path.
+        gamma: Design disturbance.
     """
-    gamma = DESIGNS[robot][0] if gamma is None else gamma
     start = time.perf_counter()
     try:
         mpc = RobustNMPC(load_robot(robot), settings_for(robot), disturbance_bound=gamma)
@@ -71,6 +68,7 @@ def design_report(robot: str, gamma: float | None = None) -> dict[str, Any]:
         "gamma": gamma,
         "rho": anc.rho,
         "rho_sampled": anc.rho_sampled,
+        "certificate": anc.certificate,
         "robust_bound": mpc.robust_bound,
         "robust_bound_terminal": mpc.robust_bound_terminal,
         "robust_bound_fit": mpc.robust_bound_fit,
@@ -147,13 +145,12 @@ def monte_carlo(
     period: int,
     out: Path,
     *,
-    gamma: float | None = None,
+    gamma: float = GAMMA,
     chunk: int = 25,
     backend: str = "process",
     workers: int | None = None,
 ) -> dict[str, dict[str, Any]]:
-    """`count` episodes per disturbance kind at `gamma` (default the design's), summed per kind."""
-    gamma = DESIGNS[robot][0] if gamma is None else gamma
+    """`count` episodes per disturbance kind at `gamma`, summed per kind."""
     cells = [
         {
             "robot": robot,
@@ -187,7 +184,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--robots", nargs="+", default=["two_link", "ur5"], choices=sorted(DESIGNS))
+    parser.add_argument("--robots", nargs="+", default=["two_link", "ur5"], help="robot names or URDF paths")
+    parser.add_argument("--gamma", type=float, default=GAMMA, help=f"design disturbance (default {GAMMA})")
     parser.add_argument("--episodes", type=int, default=200, help="episodes per disturbance kind")
     parser.add_argument("--steps", type=int, default=100, help="steps per episode")
     parser.add_argument("--period", type=int, default=4, help="solve every this many steps")
@@ -196,20 +194,23 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--backend", choices=EXECUTORS, default="process")
     parser.add_argument("--workers", type=int, default=None, help="worker processes (default: CPUs)")
     args = parser.parse_args(argv)
+    if not (args.gamma >= 0 and np.isfinite(args.gamma)):
+        parser.error(f"--gamma must be finite and >= 0, got {args.gamma}")
     for name in ("episodes", "steps", "period", "nominal_steps"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     results: dict[str, Any] = {}
     for robot in args.robots:
         start = time.perf_counter()
-        report = design_report(robot)
+        report = design_report(robot, args.gamma)
         results[robot] = report
         if "error" in report:
             print(f"{robot}: no feedback tube at design gamma_d = {report['gamma']:g}: {report['error']}")
             continue
         print(
             f"{robot}: design gamma_d = {report['gamma']:g}, rho = {report['rho']:.4f} (sampled "
-            f"{report['rho_sampled']:.4f}), robust-feasibility bound {report['robust_bound']:.3g} (terminal "
+            f"{report['rho_sampled']:.4f}, {report['certificate']}), robust-feasibility bound "
+            f"{report['robust_bound']:.3g} (terminal "
             f"{report['robust_bound_terminal']:.3g}, tube fit {report['robust_bound_fit']:.3g}); U_R = "
             f"[{np.round(report['u_lo'], 1)}, {np.round(report['u_hi'], 1)}]"
         )
@@ -225,6 +226,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             args.steps,
             args.period,
             args.out / robot,
+            gamma=args.gamma,
             backend=args.backend,
             workers=args.workers,
         )

@@ -8,7 +8,7 @@ for (24a)/(24b) and 3 for (19) on every seed), solves saved, closed-loop cost ra
 Both at the default cap on the Lipschitz tightening radii (`MPCSettings.max_tightening = 0.5` of the goal's
 margin to X) and at 0.1: with the Lipschitz tightening the radii reach the cap within a few steps, and the
 first plan, which the rule holds, is shaped by it. And with the ancillary-feedback tightening
-(`tightening="feedback"`, the robot's design in `benchmarks.robust_check`, where its robust-feasibility
+(`tightening="feedback"`, the library's self-designing tube, where it designs and its robust-feasibility
 bound covers the disturbance: the guarantee holds).
 
 Study (per robot): constants mode (`plan`, `box`, `terminal`) x `sigma` x `(dt, N, cap)`: the same
@@ -29,9 +29,8 @@ from typing import Any
 import numpy as np
 
 from agents.evaluation import summarize
-from benchmarks.checks import explicit_options, output_dir
-from benchmarks.compare import parse_disturbance, run_agents
-from benchmarks.robust_check import DESIGNS, settings_for
+from benchmarks.bench.scenarios import run_specs as run_agents
+from benchmarks.checks import explicit_options, output_dir, parse_disturbance
 from benchmarks.sweep import write_atomic
 from etmpc_gym.mpc.settings import MPCSettings
 from etmpc_gym.robots import load_robot
@@ -44,6 +43,22 @@ GRIDS = ((0.05, 20, 0.5), (0.05, 20, 0.1), (0.05, 10, 0.5), (0.025, 20, 0.5))
 #: Caps on the tightening radii (`MPCSettings.max_tightening`) of the targets table.
 CAPS = (0.5, 0.1)
 COLUMNS = ("solves", "holds_first_20", "solves_saved_pct", "cost_ratio", "violations")
+
+
+def tube_covers(robot: str, settings: MPCSettings, bound: float) -> bool:
+    """Whether the feedback tube of `settings` designs for `robot` at `bound` and its bound covers it."""
+    import warnings
+
+    from etmpc_gym.errors import GuaranteeWarning
+    from etmpc_gym.mpc.nmpc import RobustNMPC
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", GuaranteeWarning)  # the answer is the bound, compared below
+            mpc = RobustNMPC(load_robot(robot), settings, disturbance_bound=bound)
+    except ValueError:  # the tube's search finds no contracting feedback (Panda today)
+        return False
+    return bool(mpc.robust_bound >= bound)
 
 
 def targets(
@@ -64,16 +79,17 @@ def targets(
         sigma: The rules' `sigma`.
         disturbance: Disturbance spec.
         caps: Caps on the Lipschitz tightening radii (`MPCSettings.max_tightening`), one group each.
-        tube: Also the ancillary-feedback tightening (`tightening="feedback"`, the design of
-            `benchmarks.robust_check` for the robot, when it has one whose robust-feasibility bound
-            covers the disturbance; the continuous rule does not apply there).
+        tube: Also the ancillary-feedback tightening (`tightening="feedback"`, the library's own design),
+            when it designs for the robot and its robust-feasibility bound covers the disturbance (the
+            continuous rule does not apply there).
     """
     groups: list[tuple[str, MPCSettings, bool]] = [
         (f"Lipschitz, cap {cap:g}", MPCSettings(horizon=20, max_tightening=cap), True) for cap in caps
     ]
     bound = parse_disturbance(disturbance)[1] or 0.0
-    if tube and robot in DESIGNS and DESIGNS[robot][0] >= bound:
-        groups.append(("feedback tube", settings_for(robot), False))
+    tube_settings = MPCSettings(horizon=20, tightening="feedback")
+    if tube and tube_covers(robot, tube_settings, bound):
+        groups.append(("feedback tube", tube_settings, False))
     rows = []
     for label, settings, continuous in groups:
         envs: dict[tuple, Any] = {}

@@ -43,8 +43,10 @@ import time
 from typing import Any
 
 if __package__:  # imported as `benchmarks.peers.acados_peer`
+    from benchmarks.peers.acados_setup import has_cython, load_acados, package_version
     from benchmarks.peers.sx_codec import decode_sx_function
 else:  # run as a script by the acados interpreter: its own folder is on `sys.path`
+    from acados_setup import has_cython, load_acados, package_version
     from sx_codec import decode_sx_function
 
 __all__ = ["HPIPM_MODE", "INTEGRATOR", "QP_SOLVER", "VARIANTS", "main"]
@@ -105,76 +107,15 @@ def _hello(workdir: str) -> dict[str, Any]:
     import acados
     import casadi
 
-    _load_acados(workdir)
+    load_acados(workdir)
     return {
         "ok": True,
         "python": sys.version.split()[0],
         "casadi": casadi.__version__,
-        "acados_package": _package_version("comma-deps-acados"),
+        "acados_package": package_version("comma-deps-acados"),
         "t_renderer": os.path.isfile(acados.TERA_PATH) and os.access(acados.TERA_PATH, os.X_OK),
-        "interface": "cython" if _has_cython() else "ctypes",
+        "interface": "cython" if has_cython() else "ctypes",
     }
-
-
-def _package_version(name: str) -> str | None:
-    from importlib import metadata
-
-    try:
-        return metadata.version(name)
-    except metadata.PackageNotFoundError:
-        return None
-
-
-def _load_acados(workdir: str) -> Any:
-    """Import `acados_template` from the wheel's layout, with what its code generation expects.
-
-    The wheel keeps `acados_template` inside the `acados` package and its libraries without an rpath,
-    while the template's Makefile looks for an acados source tree (`include/../interfaces/
-    acados_template/acados_template` for the Cython wrapper). `_source_tree` lays out such a tree of
-    links in `workdir` (`ACADOS_SOURCE_DIR`, unless set); loading the libraries globally (by full path)
-    lets the generated solver's `libacados.so` find its dependencies; the interpreter's own `bin`
-    goes first on `PATH` for the Makefile's `cython`.
-    """
-    import ctypes
-
-    import acados
-
-    os.environ.setdefault("ACADOS_SOURCE_DIR", _source_tree(acados, os.path.join(workdir, "acados_root")))
-    bin_dir = os.path.dirname(sys.executable)
-    os.environ["PATH"] = bin_dir + os.pathsep + os.environ.get("PATH", "")
-    for lib in ("libblasfeo.so", "libhpipm.so", "libqpOASES_e.so.3.1", "libacados.so"):
-        path = os.path.join(acados.LIB_DIR, lib)
-        if os.path.exists(path):
-            ctypes.CDLL(path, mode=ctypes.RTLD_GLOBAL)
-    package = os.path.dirname(acados.__file__)
-    if package not in sys.path:
-        sys.path.insert(0, package)
-    import acados_template
-
-    return acados_template
-
-
-def _source_tree(acados: Any, root: str) -> str:
-    """A folder laid out as acados' source tree, of links to the wheel's files; returns `root`."""
-    links = {
-        os.path.join(root, "lib"): acados.LIB_DIR,
-        os.path.join(root, "bin"): acados.BIN_DIR,
-        os.path.join(root, "interfaces", "acados_template", "acados_template"): acados.TEMPLATE_DIR,
-    }
-    # `include` is a real folder: the Makefile's `include/..` must be `root`, not the wheel's folder.
-    for entry in os.listdir(acados.INCLUDE_DIR):
-        links[os.path.join(root, "include", entry)] = os.path.join(acados.INCLUDE_DIR, entry)
-    for link, target in links.items():
-        os.makedirs(os.path.dirname(link), exist_ok=True)
-        if not os.path.islink(link):
-            os.symlink(target, link)
-    return root
-
-
-def _has_cython() -> bool:
-    import importlib.util
-
-    return importlib.util.find_spec("Cython") is not None
 
 
 class _AcadosOCP:
@@ -194,7 +135,7 @@ class _AcadosOCP:
         self.build_s: dict[str, float] = {}
         self.reused: dict[str, bool] = {}
         self.solvers: dict[str, Any] = {}
-        self.interface = "cython" if _has_cython() else "ctypes"
+        self.interface = "cython" if has_cython() else "ctypes"
         # The QP's options (`options` may name others, e.g. for a condensing study).
         self.qp_solver = str(self.options.get("qp_solver", QP_SOLVER))
         self.hpipm_mode = str(self.options.get("hpipm_mode", HPIPM_MODE))
@@ -216,7 +157,7 @@ class _AcadosOCP:
 
     def _build(self, model_name: str, kind: str, directory: str, ca: Any) -> Any:
         np, p, n, nx, nu = self.np, self.p, self.n, self.nx, self.nu
-        template = _load_acados(directory)
+        template = load_acados(directory)
         model = template.AcadosModel()
         model.name = model_name
         model.x, model.u = ca.SX.sym("x", nx), ca.SX.sym("u", nu)
@@ -373,7 +314,7 @@ def _build_key(problem: dict[str, Any], *choices: object) -> str:
     for path in (__file__, os.path.join(os.path.dirname(os.path.abspath(__file__)), "sx_codec.py")):
         with open(path, "rb") as source:
             digest.update(source.read())
-    return f"{digest.hexdigest()} {_package_version('comma-deps-acados')}"
+    return f"{digest.hexdigest()} {package_version('comma-deps-acados')}"
 
 
 def _read(path: str) -> str | None:

@@ -352,3 +352,62 @@ def test_the_docs_list_every_task_set_with_its_hash() -> None:
     text = (README.parent / "docs" / "benchmark.md").read_text()
     for name, taskset in bench.TASK_SETS.items():
         assert f"| `{name}`" in text and f"`{taskset.content_hash()}`" in text, name
+
+
+def test_v2_is_pinned_and_runs_the_self_designing_tube_on_three_arms() -> None:
+    v2 = bench.BENCH_V2
+    assert v2.name == "etmpc-bench-v2" and v2.content_hash() == "8dabfc44e135a51e"
+    settings = v2.settings()
+    assert (
+        settings.tightening == "feedback" and settings.feedback_input_fraction is None
+    )  # nothing hand-tuned
+    assert {t.robot for t in v2.tasks} == {"two_link", "ur5", "panda"}
+    assert {t.name.split("/")[1] for t in v2.tasks} == {"fixed", "reach", "track"}
+    assert {t.disturbance for t in v2.tasks} == {"uniform", "impulse", "adversarial"}
+    assert len(v2.tasks) == 27 and len(v2.seeds) == 20 and v2.steps == 200
+    assert {t.controller_bound for t in v2.tasks} == {0.01}  # the tube is designed for the suite's bound
+    assert v2.tube_fallback == "lipschitz" and v2.parameters()["statistics"] == bench.tasks.STATISTICS_DOC
+    for old in (bench.BENCH_V0, bench.BENCH_V1, bench.BENCH_QUICK):  # the older sets carry none of it
+        assert not {"tube_fallback", "time_models", "statistics"} & set(old.parameters())
+    assert (
+        bench.QUICK_OF[v2.name] == bench.BENCH_V2_QUICK
+        and bench.BENCH_V2_QUICK.content_hash() != v2.content_hash()
+    )
+    assert "labelled uncertified" in v2.describe()
+    assert bench.self_trigger_id("etmpc_gym/UR5ReachTrigger-v0") == "etmpc_gym/UR5ReachSelfTrigger-v0"
+    with pytest.raises(ValueError, match="no self-triggered twin"):
+        bench.self_trigger_id("etmpc_gym/UR5-v0")
+
+
+#: One v2 task, one seed, 8 steps: the design probe and the cells on it.
+V2_MINI = dataclasses.replace(
+    bench.BENCH_V2_QUICK, name="test-v2-mini", tasks=bench.BENCH_V2_QUICK.tasks[:1], seeds=(0,), steps=8
+)
+
+
+def test_a_v2_task_records_its_design_and_falls_back_where_the_tube_raises(tmp_path, monkeypatch) -> None:
+    doc = bench.bench(["every:2"], V2_MINI, tmp_path / "tube", backend="serial")
+    (name,) = [t.name for t in V2_MINI.tasks]
+    design = doc["agents"]["periodic:1"]["tasks"][name]["design"]
+    assert design["tightening"] == "feedback" and design["certificate"] in ("falsified", "certified")
+    assert design["covers"] and design["robust_bound"] > 0.01 and "fallback" not in design
+    every = doc["agents"]["every:2"]["tasks"][name]
+    assert every["measurements_saved_pct"]["mean"] == 50.0 and every["design"] == design  # on the twin
+    assert "| feedback |" in bench.markdown(doc)
+    # a tube that does not design (as on Panda): the task says why and runs the Lipschitz tightening
+    import benchmarks.bench.cells as cells
+
+    real = cells.make_env
+
+    def no_tube(task, taskset, settings=None, **options):
+        if (taskset.settings() if settings is None else settings).tightening == "feedback":
+            raise ValueError("no ancillary feedback contracts: the search screened 3 points")
+        return real(task, taskset, settings, **options)
+
+    monkeypatch.setattr(cells, "make_env", no_tube)
+    doc = bench.bench(["every:2"], V2_MINI, tmp_path / "fallback", backend="serial")
+    for agent in ("periodic:1", "every:2"):
+        design = doc["agents"][agent]["tasks"][name]["design"]
+        assert design["tightening"] == "lipschitz" and design["certificate"] == "uncertified"
+        assert not design["covers"] and "no ancillary feedback contracts" in design["fallback"]
+    assert "uncertified" in bench.markdown(doc) and "the feedback tube's design raised" in bench.markdown(doc)

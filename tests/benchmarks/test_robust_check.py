@@ -4,18 +4,24 @@ from __future__ import annotations
 
 import pytest
 
-from benchmarks.robust_check import DESIGNS, KINDS, design_report, main, monte_carlo
+from benchmarks.robust_check import GAMMA, KINDS, design_report, main, monte_carlo, settings_for
+from etmpc_gym.mpc.settings import MPCSettings
 
 
-def test_designs_cover_their_disturbance() -> None:
+def test_the_check_runs_the_librarys_own_tube() -> None:
+    # no hand-tuned fraction per robot: the tube designs itself
+    assert settings_for("two_link") == settings_for("ur5") == MPCSettings(tightening="feedback")
     report = design_report("two_link")
-    assert report["gamma"] == DESIGNS["two_link"][0]
-    assert report["robust_bound"] >= report["gamma"] >= 0.01
-    assert 0 < report["rho_sampled"] < report["rho"] < 1
+    assert report["gamma"] == GAMMA == 0.01
+    assert report["robust_bound"] >= report["gamma"]
+    assert 0 < report["rho_sampled"] <= report["rho"] < 1 and report["certificate"] in (
+        "falsified",
+        "certified",
+    )
 
 
 def test_monte_carlo_counts_every_episode_and_resumes(tmp_path) -> None:
-    kw = {"gamma": DESIGNS["two_link"][0], "chunk": 2, "backend": "serial"}
+    kw = {"gamma": GAMMA, "chunk": 2, "backend": "serial"}  # the design holds 4 steps at 0.01
     summary = monte_carlo("two_link", 3, 20, 4, tmp_path, **kw)
     assert sorted(summary) == sorted(KINDS)
     for r in summary.values():
@@ -29,3 +35,5 @@ def test_monte_carlo_counts_every_episode_and_resumes(tmp_path) -> None:
 def test_bad_counts_are_rejected() -> None:
     with pytest.raises(SystemExit):
         main(["--episodes", "0"])
+    with pytest.raises(SystemExit):
+        main(["--gamma", "nan"])
