@@ -40,11 +40,12 @@ import re
 from pathlib import Path
 from typing import Any
 
+from benchmarks.bench.agent import FACTORY
 from benchmarks.bench.results import markdown as scoreboard
 from benchmarks.bench.run import run_agents, score_results
 from benchmarks.bench.scenarios import TIGHTENINGS, compare_taskset, scenario_settings
 from benchmarks.bench.tasks import BASELINE
-from benchmarks.checks import backend_available, output_dir, parse_disturbance
+from benchmarks.checks import agent_spec, backend_available, output_dir, parse_disturbance
 from benchmarks.compare_report import aggregate, comparison_rows, guarantee, markdown, pareto
 from benchmarks.sweep import EXECUTORS, atomic_output, write_atomic
 from etmpc_gym.mpc.settings import MPCSettings
@@ -146,6 +147,9 @@ def compare(
     for robot in robots:
         load_robot(robot)  # an unknown robot fails here, not in every cell
     agents = [BASELINE, *[a for a in agents if a != BASELINE]]
+    for spec in agents:  # a spec's own error (its kind, values, options) before the benchmark's wording
+        if not FACTORY.match(spec):
+            agent_spec(spec, settings.horizon)
     _, results = run_agents(agents, taskset, out, backend=backend, workers=workers, address=address)
     ran = [t for t in taskset.tasks if results[BASELINE][t.name]["status"] == "ok"]
     for task in taskset.tasks:

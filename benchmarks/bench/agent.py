@@ -16,6 +16,9 @@ from benchmarks.checks import agent_spec, learned_model
 
 __all__ = [
     "BUILTIN_AGENTS",
+    "DEFAULT_AGENTS_OF",
+    "FACTORY",
+    "SELF_TRIGGERED_AGENTS",
     "BenchAgent",
     "check_agent",
     "check_model",
@@ -41,7 +44,13 @@ BUILTIN_AGENTS = (
     "cost:2,0.1@feedback+dual",
     "cost:1,0.1@open_loop+dual",
 )
-_FACTORY = re.compile(r"^[A-Za-z_]\w*(\.[A-Za-z_]\w*)*:[A-Za-z_]\w*$")
+#: The self-triggered agents v2's scoreboard adds (on each task's self-triggered twin): the fixed schedule,
+#: the tube's certified hold and the cost certificate (`agents.specs`).
+SELF_TRIGGERED_AGENTS = ("every:2", "every:3", "self:tube,0.5,0.3", "self:cost,0.9,0.12")
+#: The scoreboard of each task set by name (`BUILTIN_AGENTS` for the others).
+DEFAULT_AGENTS_OF = {"etmpc-bench-v2": BUILTIN_AGENTS + SELF_TRIGGERED_AGENTS}
+#: A user factory's path, `package.module:factory`.
+FACTORY = re.compile(r"^[A-Za-z_]\w*(\.[A-Za-z_]\w*)*:[A-Za-z_]\w*$")
 
 
 # -- agents ------------------------------------------------------------------------------------------------
@@ -188,7 +197,7 @@ def parse_bench_agent(text: str) -> BenchAgent:
     if kind in AGENT_KINDS:
         parse_agent_spec(text)  # the spec's own errors
         return BenchAgent(text, False)
-    if _FACTORY.match(text):
+    if FACTORY.match(text):
         return BenchAgent(text, True)
     raise ValueError(
         f"agent {text!r} is neither a built-in spec (KIND[:VALUES][@OPTIONS], KIND one of "

@@ -13,7 +13,13 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from benchmarks.bench.agent import BUILTIN_AGENTS, BenchAgent, check_agent, parse_bench_agent
+from benchmarks.bench.agent import (
+    BUILTIN_AGENTS,
+    DEFAULT_AGENTS_OF,
+    BenchAgent,
+    check_agent,
+    parse_bench_agent,
+)
 from benchmarks.bench.cells import cells_of, probe_cell, probe_task, probes_of, run_cell
 from benchmarks.bench.learned import LEARNED_ALGOS, bench_models
 from benchmarks.bench.results import (
@@ -158,7 +164,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         default=None,
         dest="agents",
         metavar="AGENT",
-        help="built-in specs or package.module:factory (default: the built-in scoreboard)",
+        help="built-in specs or package.module:factory (default: the built-in scoreboard; v2 adds the "
+        "self-triggered every:2, every:3, self:tube,0.5,0.3 and self:cost,0.9,0.12)",
     )
     parser.add_argument(
         "--compare",
@@ -239,7 +246,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         parser.error(f"--learned-steps must be >= 1, got {args.learned_steps}")
     if not (args.solve_penalty >= 0 and math.isfinite(args.solve_penalty)):
         parser.error(f"--solve-penalty must be finite and >= 0, got {args.solve_penalty}")
-    agents = list(args.agents or BUILTIN_AGENTS)
+    agents = list(args.agents or DEFAULT_AGENTS_OF.get(args.task_set, BUILTIN_AGENTS))
     for text in agents:  # a bad agent is refused before any model trains
         parse_bench_agent(text)
     output_dir(args.out)
