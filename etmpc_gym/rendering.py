@@ -175,6 +175,15 @@ class StickFigureRenderer:
         """Whether the robot is drawn with the planar (orthographic, along the joint axis) view."""
         return self._planar
 
+    @property
+    def basis(self) -> np.ndarray:
+        """The camera: rows are the screen right, screen up and towards-the-viewer world directions."""
+        return self._basis.copy()
+
+    def project(self, points: np.ndarray) -> np.ndarray:
+        """Pixel coordinates `(n, 2)` (columns, rows) of world points `(n, 3)` in this renderer's frames."""
+        return self._to_pixels(np.asarray(points, dtype=float).reshape(-1, 3))[0]
+
     def render(self, q: np.ndarray, q_goal: np.ndarray | None = None) -> np.ndarray:
         """Draws the robot at configuration `q`, over a faint ghost of `q_goal` if given.
 

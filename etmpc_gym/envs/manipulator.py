@@ -16,7 +16,6 @@ from etmpc_gym._validation import (
     ArgumentTypeError,
     check_reset_options,
     choice,
-    integer,
     real_number,
     real_vector,
 )
@@ -31,6 +30,8 @@ from etmpc_gym.disturbances import (
 )
 from etmpc_gym.dynamics import Plant
 from etmpc_gym.robots import Robot, load_robot
+from etmpc_gym.viewer.env_view import Rendering
+from etmpc_gym.viewer.options import MAX_FRAME_SIZE, RENDER_MODES, check_render_arguments
 
 __all__ = [
     "DISTURBANCE_TARGETS",
@@ -40,15 +41,13 @@ __all__ = [
 ]
 
 DISTURBANCE_TARGETS = ("velocity", "state")
-#: The largest rendered frame side in pixels (a 8192 x 8192 RGB frame is 200 MB).
-MAX_FRAME_SIZE = 8192
 #: The largest safety envelope, as a multiple of X: beyond it the envelope's corners are no longer a
 #: meaningful stop (and an `inf` factor would never stop a diverging run).
 MAX_SAFETY_FACTOR = 1e6
 _FLOAT64, _FLOAT32 = np.dtype(np.float64), np.dtype(np.float32)  # native byte order: the fast path's
 
 
-class ManipulatorEnv(gym.Env[np.ndarray, np.ndarray]):
+class ManipulatorEnv(Rendering, gym.Env[np.ndarray, np.ndarray]):
     """A fixed-base manipulator driven by joint torques, with a bounded additive disturbance.
 
     ## Description
@@ -112,13 +111,14 @@ class ManipulatorEnv(gym.Env[np.ndarray, np.ndarray]):
     `robot` (name, URDF path or `Robot`), `dt=0.05`, `time_model="discrete"`, `substeps=None`,
     `disturbance="none"`, `disturbance_bound=None`, `disturbance_target="velocity"`,
     `disturbance_kwargs=None`, `Q=None`, `R=None`, `reset_noise_scale=0.0`, `safety_factor=10.0`,
-    `render_mode=None` (or `"rgb_array"`), `width=480`, `height=480`.
+    `render_mode=None` (or `"rgb_array"`, `"human"`), `width=480`, `height=480`, `renderer="stick"` (or
+    `"mesh"`); rendering is `etmpc_gym.viewer.env_view`'s.
 
     ## Version History
     - v0: initial release.
     """
 
-    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 20}
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": list(RENDER_MODES), "render_fps": 20}
     #: Whether the goal moves within or between episodes (a task environment): a controller of it must follow.
     goal_conditioned: ClassVar[bool] = False
     #: The keys `reset(options=...)` takes; any other key is refused (a subclass that takes more, e.g. a
@@ -143,6 +143,7 @@ class ManipulatorEnv(gym.Env[np.ndarray, np.ndarray]):
         render_mode: str | None = None,
         width: int = 480,
         height: int = 480,
+        renderer: str = "stick",
     ) -> None:
         if not isinstance(robot, Robot | str | os.PathLike):
             raise ArgumentTypeError(
@@ -167,14 +168,10 @@ class ManipulatorEnv(gym.Env[np.ndarray, np.ndarray]):
         reset_noise_scale = real_number(reset_noise_scale, "reset_noise_scale", 0.0)
         safety_factor = real_number(safety_factor, "safety_factor", 1.0, MAX_SAFETY_FACTOR)
         self.reset_noise_scale = reset_noise_scale
-        modes = tuple(self.metadata["render_modes"])
-        if render_mode is not None and (not isinstance(render_mode, str) or render_mode not in modes):
-            error = ValueError if isinstance(render_mode, str) else ArgumentTypeError
-            raise error(f"render_mode must be None or one of {modes}, got {render_mode!r:.60}")
-        self.render_mode = render_mode
-        self._width = integer(width, "width", 1, MAX_FRAME_SIZE)
-        self._height = integer(height, "height", 1, MAX_FRAME_SIZE)
-        self._renderer = None
+        self.render_mode, self._width, self._height, self._renderer_kind = check_render_arguments(
+            render_mode, self.metadata["render_modes"], width, height, renderer
+        )
+        self._renderer: Any = None
 
         nv, nx = self.robot.nv, self.robot.nx
         self.action_space = spaces.Box(self.robot.u_min, self.robot.u_max, (nv,), np.float64)
@@ -232,6 +229,8 @@ class ManipulatorEnv(gym.Env[np.ndarray, np.ndarray]):
         self._state = x0
         self._time = 0.0
         self.disturbance.reset(self.np_random, self._w_dim)
+        if self.render_mode == "human":
+            self.render()
         return self._state.copy(), {"distance": self._measure(x0)[0]}
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
@@ -258,22 +257,9 @@ class ManipulatorEnv(gym.Env[np.ndarray, np.ndarray]):
         }
         if path is not None:
             info["substep_states"] = path
+        if self.render_mode == "human":
+            self.render()
         return x_next.copy(), -(state_cost + control_cost) * dt, diverged, False, info
-
-    def render(self) -> np.ndarray | None:
-        """Return an RGB frame (`render_mode="rgb_array"`): the arm as a stick figure, the goal as a ghost."""
-        if self.render_mode is None:
-            gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' to make()")
-            return None
-        if self._renderer is None:
-            from etmpc_gym.rendering import StickFigureRenderer
-
-            self._renderer = StickFigureRenderer(self.robot.model, self._width, self._height)
-        nq = self.robot.nq
-        q = self._state[:nq]
-        if not np.isfinite(q).all():  # a diverged state: show the goal alone rather than fail
-            q = self.cost.x_goal[:nq]
-        return self._renderer.render(q, self.cost.x_goal[:nq])
 
     # -- helpers shared with the trigger environments ----------------------------------------------
     def _saturate(self, action: np.ndarray) -> tuple[np.ndarray, bool]:
