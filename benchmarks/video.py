@@ -1,0 +1,379 @@
+"""`etmpc video`: one episode per agent as a GIF or MP4, with the solve instants on a timeline under the arm.
+
+Every agent runs the same episode (the paper's example by default: the 2-link arm from hanging to
+horizontal under a uniform disturbance of 0.01, seed 0), and every step is drawn: the arm with its own
+meshes (or the stick figure, `--renderer stick`), the goal's ghost and end-effector position, the plan's
+predicted end-effector path (red), and under it a timeline of the episode: a tick at every step that solved
+the NMPC (orange where the solve was forced), the distance to the goal (grey, log scale) and a cursor at
+the current step, so that one sees when each trigger recomputes and what the arm does in between. One file
+per agent, and one with all of them side by side (`comparison.gif`).
+
+    etmpc video --out results/video                                   # periodic and the cost check
+    etmpc video --agent periodic:1 --agent learned:runs/X/ppo_p0.001 --out results/video
+
+`episode_videos` is the function behind it (and behind the `--video` options of other commands).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import math
+import time
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "DEFAULT_AGENTS",
+    "FORMATS",
+    "Recording",
+    "compose",
+    "episode_videos",
+    "main",
+    "record_episode",
+    "timeline",
+    "write_video",
+]
+
+_LOG = logging.getLogger(__name__)
+
+#: The agents of the default video: periodic NMPC and the certified cost check.
+DEFAULT_AGENTS = ("periodic:1", "cost:2,0.1@feedback+dual")
+#: The file formats `write_video` writes.
+FORMATS = ("gif", "mp4")
+_TIMELINE_HEIGHT = 84
+_SOLVE = (31, 119, 180)
+_FORCED = (255, 127, 14)
+_DISTANCE = (120, 120, 120)
+_CURSOR = (214, 39, 40)
+_AXIS = (200, 200, 200)
+_TEXT = (30, 30, 30)
+
+
+@dataclass
+class Recording:
+    """One agent's episode: its frames and, per step, whether it solved (forced or not) and the distance.
+
+    Attributes:
+        spec: The agent spec.
+        frames: The arm's frame after each step (the first: after the reset).
+        solved: Per step, whether the NMPC was solved.
+        forced: Per step, whether the solve was forced (first step, end of the plan, after a failure).
+        distance: Per step, `||x - x_goal||` after the step.
+        render_seconds: Wall time spent drawing the frames.
+    """
+
+    spec: str
+    frames: list[np.ndarray]
+    solved: np.ndarray
+    forced: np.ndarray
+    distance: np.ndarray
+    render_seconds: float = 0.0
+
+
+def _require_pillow() -> Any:
+    try:
+        from PIL import Image, ImageDraw, ImageFont
+    except ImportError as err:  # pragma: no cover - Pillow comes with the plots and viewer extras
+        raise ImportError('videos need Pillow: pip install "etmpc_gym[viewer]"') from err
+    return Image, ImageDraw, ImageFont
+
+
+def _paper_env(spec: Any, config: Any, renderer: str, size: int) -> Any:
+    import gymnasium as gym
+
+    from etmpc_gym.errors import GuaranteeWarning
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", GuaranteeWarning)  # the paper's tightening voids its guarantee
+        return gym.make(
+            "etmpc_gym/ManipulatorTrigger-v0",
+            robot=config.robot,
+            dt=config.dt,
+            mpc_settings=config.settings(),
+            solve_penalty=0.0,
+            max_episode_steps=config.steps,
+            disturbance=config.disturbance,
+            disturbance_bound=config.disturbance_bound,
+            render_mode="rgb_array",
+            renderer=renderer,
+            width=size,
+            height=size,
+            **spec.env_kwargs,
+        )
+
+
+def record_episode(
+    text: str, config: Any = None, *, renderer: str = "mesh", size: int = 320, env: Any = None
+) -> Recording:
+    """Run one episode of agent `text` and draw every step.
+
+    Args:
+        text: An agent spec (`agents.specs`; not a self-triggered one, whose steps are several periods).
+        config: A `benchmarks.paper_example.PaperExample` (default: the paper's example); its `seed` is
+            the episode's.
+        renderer: `"mesh"` (the robot's own meshes) or `"stick"`.
+        size: The arm frame's side in pixels.
+        env: A trigger environment made with `render_mode="rgb_array"` to use instead of the paper's (it
+            must have the spec's environment options).
+
+    Raises:
+        ValueError: A bad spec, a self-triggered spec, or a bad renderer or size.
+    """
+    from agents.specs import SELF_TRIGGER_KINDS, parse_agent_spec
+    from benchmarks.paper_example import PaperExample
+    from etmpc_gym.viewer.scene import follow_plan
+
+    spec = parse_agent_spec(text)
+    if spec.kind in SELF_TRIGGER_KINDS:
+        raise ValueError(f"agent {text!r}: a video shows one plant step per frame, not self-triggered agents")
+    config = PaperExample() if config is None else config
+    own = env is None
+    env = _paper_env(spec, config, renderer, size) if own else env
+    try:
+        agent = spec.build(env, config.seed)
+        follow_plan(env)
+        obs, _ = env.reset(seed=config.seed)
+        render = 0.0
+        start = time.perf_counter()
+        frames = [env.render()]
+        render += time.perf_counter() - start
+        solved, forced, distance = [], [], []
+        for _ in range(config.steps):
+            action, _ = agent.predict(obs, deterministic=True)
+            obs, _, terminated, truncated, info = env.step(action)
+            solved.append(bool(info["solved"]))
+            forced.append(bool(info["forced"]))
+            distance.append(float(info["distance"]))
+            start = time.perf_counter()
+            frames.append(env.render())
+            render += time.perf_counter() - start
+            if terminated or truncated:
+                break
+    finally:
+        if own:
+            env.close()
+    return Recording(text, frames, np.array(solved), np.array(forced), np.array(distance), render)
+
+
+def _font(size: int) -> Any:
+    _, _, font = _require_pillow()
+    try:
+        return font.load_default(size=size)
+    except TypeError:  # pragma: no cover - Pillow < 10.1 has one bitmap font
+        return font.load_default()
+
+
+def timeline(recording: Recording, step: int, width: int, steps: int | None = None) -> np.ndarray:
+    """The strip under the arm at `step` (0: after the reset): ticks, distance, cursor and the agent's name.
+
+    Args:
+        recording: The episode.
+        step: The number of steps shown as done.
+        width: The strip's width in pixels.
+        steps: The length of the time axis (default the episode's), so that strips of several agents align.
+    """
+    image_mod, draw_mod, _ = _require_pillow()
+    total = max(steps if steps is not None else len(recording.solved), 1)
+    image = image_mod.new("RGB", (width, _TIMELINE_HEIGHT), (255, 255, 255))
+    draw = draw_mod.Draw(image)
+    left, right, top, bottom = 8, width - 8, 24, _TIMELINE_HEIGHT - 8
+
+    def x_of(k: float) -> float:
+        return left + (right - left) * k / total
+
+    solves = int(recording.solved[:step].sum())
+    draw.text((left, 4), f"{recording.spec}   solves {solves} / {step}", fill=_TEXT, font=_font(12))
+    draw.line([(left, bottom), (right, bottom)], fill=_AXIS, width=1)
+    distance = recording.distance[:step]
+    if len(distance) > 1:
+        logs = np.log10(np.maximum(recording.distance, 1e-6))
+        lo, hi = float(logs.min()), float(logs.max())
+        span = max(hi - lo, 1e-9)
+        mid = top + (bottom - top) * 0.55
+        points = [
+            (x_of(k + 0.5), top + (mid - top) * (hi - float(v)) / span)
+            for k, v in enumerate(np.log10(np.maximum(distance, 1e-6)))
+        ]
+        draw.line(points, fill=_DISTANCE, width=1)
+    tick_top = top + (bottom - top) * 0.62
+    for k in np.flatnonzero(recording.solved[:step]):
+        color = _FORCED if recording.forced[k] else _SOLVE
+        x = x_of(k + 0.5)
+        draw.line([(x, tick_top), (x, bottom)], fill=color, width=max(1, round((right - left) / total / 2)))
+    x = x_of(step)
+    draw.line([(x, top - 2), (x, bottom + 2)], fill=_CURSOR, width=2)
+    return np.asarray(image)
+
+
+def compose(recording: Recording, steps: int | None = None) -> list[np.ndarray]:
+    """The video frames of one agent: the arm over its timeline, one frame per step."""
+    frames = []
+    for k, arm in enumerate(recording.frames):
+        strip = timeline(recording, k, arm.shape[1], steps)
+        frames.append(np.concatenate([arm, strip], axis=0))
+    return frames
+
+
+def write_video(frames: list[np.ndarray], path: Path, fps: float) -> Path:
+    """Write `frames` as a GIF (Pillow) or an MP4 (imageio with ffmpeg), by `path`'s suffix.
+
+    Raises:
+        ValueError: Another suffix, no frames, a non-positive fps.
+        ImportError: The writer's package is missing (the message names the `viewer` extra).
+    """
+    path = Path(path)
+    kind = path.suffix.lower().lstrip(".")
+    if kind not in FORMATS:
+        raise ValueError(f"video path must end in one of {FORMATS}, got {path.name!r}")
+    if not frames:
+        raise ValueError("no frames to write")
+    if not (isinstance(fps, int | float) and math.isfinite(fps) and fps > 0):
+        raise ValueError(f"fps must be a positive number, got {fps!r}")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if kind == "gif":
+        image_mod, _, _ = _require_pillow()
+        images = [image_mod.fromarray(frame) for frame in frames]
+        images[0].save(
+            path, save_all=True, append_images=images[1:], duration=round(1000 / fps), loop=0, optimize=False
+        )
+        return path
+    try:
+        import imageio.v2 as imageio
+    except ImportError as err:
+        raise ImportError(
+            'MP4 videos need imageio and imageio-ffmpeg: pip install "etmpc_gym[viewer]"'
+        ) from err
+    with imageio.get_writer(path, fps=fps, codec="libx264", quality=7, macro_block_size=8) as writer:
+        for frame in frames:
+            writer.append_data(frame)
+    return path
+
+
+def _side_by_side(videos: list[list[np.ndarray]]) -> list[np.ndarray]:
+    length = max(len(v) for v in videos)
+    frames = []
+    for k in range(length):
+        row = [v[min(k, len(v) - 1)] for v in videos]
+        gap = np.full((row[0].shape[0], 4, 3), 255, np.uint8)
+        parts = [row[0]]
+        for frame in row[1:]:
+            parts += [gap, frame]
+        frames.append(np.concatenate(parts, axis=1))
+    return frames
+
+
+def episode_videos(
+    specs: list[str] | tuple[str, ...] = DEFAULT_AGENTS,
+    out: str | Path = "results/video",
+    *,
+    config: Any = None,
+    renderer: str = "mesh",
+    size: int = 320,
+    fmt: str = "gif",
+    every: int = 1,
+) -> dict[str, Path]:
+    """One video per agent of the same episode, and all of them side by side.
+
+    Args:
+        specs: Agent specs (`agents.specs`), each run on the same seed.
+        out: The folder written.
+        config: A `benchmarks.paper_example.PaperExample` (default the paper's example; `steps` and `seed`
+            set the episode).
+        renderer: `"mesh"` or `"stick"`.
+        size: The arm frame's side in pixels.
+        fmt: `"gif"` or `"mp4"`.
+        every: Keep every `every`-th frame (the video then plays `every` times faster per frame; its
+            frame rate stays real time).
+
+    Returns:
+        The files written: by agent spec, and `"comparison"` for the side-by-side video.
+
+    Raises:
+        ValueError: Bad arguments (no agents, a repeated agent, a bad format or `every`).
+    """
+    if not specs:
+        raise ValueError("specs must name at least one agent")
+    if len(set(specs)) != len(specs):
+        raise ValueError(f"specs must not repeat an agent: {list(specs)}")
+    if fmt not in FORMATS:
+        raise ValueError(f"fmt must be one of {FORMATS}, got {fmt!r}")
+    if isinstance(every, bool) or not isinstance(every, int) or every < 1:
+        raise ValueError(f"every must be an int >= 1, got {every!r}")
+    from benchmarks.paper_example import PaperExample
+
+    config = PaperExample() if config is None else config
+    out = Path(out)
+    fps = 1.0 / (config.dt * every)
+    written: dict[str, Path] = {}
+    videos = []
+    for text in specs:
+        recording = record_episode(text, config, renderer=renderer, size=size)
+        frames = compose(recording, config.steps)[::every]
+        videos.append(frames)
+        name = "".join(c if c.isalnum() or c in "-_." else "_" for c in text)
+        written[text] = write_video(frames, out / f"{name}.{fmt}", fps)
+        _LOG.info("%s: %d solves in %d steps", text, int(recording.solved.sum()), len(recording.solved))
+    if len(videos) > 1:
+        written["comparison"] = write_video(_side_by_side(videos), out / f"comparison.{fmt}", fps)
+    return written
+
+
+def main(argv: list[str] | None = None) -> dict[str, Path]:
+    """The `etmpc video` command."""
+    from benchmarks.paper_example import PaperExample
+
+    parser = argparse.ArgumentParser(
+        prog="etmpc video", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument(
+        "--agent",
+        action="append",
+        help=f"an agent spec, repeatable (default: {' and '.join(DEFAULT_AGENTS)})",
+    )
+    parser.add_argument("--learned", metavar="PATH", help="add the learned trigger of this model folder")
+    parser.add_argument("--out", default="results/video", help="output folder (default results/video)")
+    parser.add_argument("--seed", type=int, default=PaperExample.seed, help="the episode's seed (default 0)")
+    parser.add_argument(
+        "--steps", type=int, default=None, help=f"default {PaperExample.steps}, 30 with --quick"
+    )
+    parser.add_argument("--renderer", choices=("mesh", "stick"), default="mesh", help="how the arm is drawn")
+    parser.add_argument("--size", type=int, default=320, help="the arm frame's side in pixels (default 320)")
+    parser.add_argument("--format", choices=FORMATS, default="gif", help="gif (default) or mp4")
+    parser.add_argument("--every", type=int, default=1, help="keep every K-th frame (default 1)")
+    parser.add_argument("--quick", action="store_true", help="30 steps, 160-pixel frames (a smoke test)")
+    args = parser.parse_args(argv)
+    steps = args.steps if args.steps is not None else (30 if args.quick else PaperExample.steps)
+    if steps < 1:
+        parser.error(f"--steps must be >= 1, got {steps}")
+    if not 16 <= args.size <= 2048:
+        parser.error(f"--size must be in [16, 2048], got {args.size}")
+    if args.every < 1:
+        parser.error(f"--every must be >= 1, got {args.every}")
+    specs = list(args.agent or DEFAULT_AGENTS)
+    if args.learned:
+        specs.append(f"learned:{args.learned}")
+    config = dataclasses.replace(PaperExample(), steps=steps, seed=args.seed)
+    start = time.perf_counter()
+    written = episode_videos(
+        specs,
+        args.out,
+        config=config,
+        renderer=args.renderer,
+        size=160 if args.quick else args.size,
+        fmt=args.format,
+        every=args.every,
+    )
+    for path in written.values():
+        print(f"wrote {path}")
+    print(f"{len(specs)} agents, {steps} steps, {time.perf_counter() - start:.1f} s")
+    return written
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()
