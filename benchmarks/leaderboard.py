@@ -80,7 +80,7 @@ _SCRIPT = """
   Array.prototype.forEach.call(document.querySelectorAll('table.sortable'), function (table) {
     Array.prototype.forEach.call(table.tHead.rows[0].cells, function (th, i) {
       th.addEventListener('click', function () {
-        sortBy(table, i, th.getAttribute('aria-sort') !== 'descending');
+        sortBy(table, i, th.getAttribute('aria-sort') === 'ascending');
       });
     });
   });
