@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import logging
 import math
 import time
@@ -161,6 +162,7 @@ def record_episode(
     return Recording(text, frames, np.array(solved), np.array(forced), np.array(distance), render)
 
 
+@functools.lru_cache(maxsize=4)
 def _font(size: int) -> Any:
     _, _, font = _require_pillow()
     try:
@@ -238,7 +240,13 @@ def write_video(frames: list[np.ndarray], path: Path, fps: float) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     if kind == "gif":
         image_mod, _, _ = _require_pillow()
-        images = [image_mod.fromarray(frame) for frame in frames]
+        # One palette for the whole video, from a montage of frames spread over it (fast octree), and
+        # every frame mapped onto it without dithering: a tenth of the time of a palette per frame.
+        picks = sorted({round(k * (len(frames) - 1) / 7) for k in range(8)})
+        montage = image_mod.fromarray(np.concatenate([frames[k] for k in picks], axis=0))
+        palette = montage.quantize(colors=256, method=image_mod.Quantize.FASTOCTREE)
+        plain = image_mod.Dither.NONE
+        images = [image_mod.fromarray(f).quantize(palette=palette, dither=plain) for f in frames]
         images[0].save(
             path, save_all=True, append_images=images[1:], duration=round(1000 / fps), loop=0, optimize=False
         )
