@@ -34,6 +34,7 @@ __all__ = [
     "FORMATS",
     "Recording",
     "compose",
+    "draw_scenes",
     "episode_videos",
     "main",
     "record_episode",
@@ -67,6 +68,8 @@ class Recording:
         forced: Per step, whether the solve was forced (first step, end of the plan, after a failure).
         distance: Per step, `||x - x_goal||` after the step.
         render_seconds: Wall time spent drawing the frames.
+        scenes: What every frame shows (`etmpc_gym.viewer.scene.Scene`).
+        robot: The robot drawn.
     """
 
     spec: str
@@ -75,6 +78,8 @@ class Recording:
     forced: np.ndarray
     distance: np.ndarray
     render_seconds: float = 0.0
+    scenes: list[Any] = dataclasses.field(default_factory=list)
+    robot: Any = None
 
 
 def _require_pillow() -> Any:
@@ -85,7 +90,7 @@ def _require_pillow() -> Any:
     return Image, ImageDraw, ImageFont
 
 
-def _paper_env(spec: Any, config: Any, renderer: str, size: int) -> Any:
+def _paper_env(spec: Any, config: Any) -> Any:
     import gymnasium as gym
 
     from etmpc_gym.errors import GuaranteeWarning
@@ -101,49 +106,65 @@ def _paper_env(spec: Any, config: Any, renderer: str, size: int) -> Any:
             max_episode_steps=config.steps,
             disturbance=config.disturbance,
             disturbance_bound=config.disturbance_bound,
-            render_mode="rgb_array",
-            renderer=renderer,
-            width=size,
-            height=size,
             **spec.env_kwargs,
         )
 
 
+def _check_drawing(renderer: object, size: object) -> None:
+    if renderer not in ("mesh", "stick"):
+        raise ValueError(f"renderer must be 'mesh' or 'stick', got {renderer!r}")
+    if isinstance(size, bool) or not isinstance(size, int) or not 16 <= size <= 2048:
+        raise ValueError(f"size must be an int in [16, 2048], got {size!r}")
+
+
 def record_episode(
-    text: str, config: Any = None, *, renderer: str = "mesh", size: int = 320, env: Any = None
+    text: str,
+    config: Any = None,
+    *,
+    renderer: str = "mesh",
+    size: int = 320,
+    env: Any = None,
+    fit: np.ndarray | None = None,
+    draw: bool = True,
 ) -> Recording:
-    """Run one episode of agent `text` and draw every step.
+    """Run one episode of agent `text`, then draw every step.
+
+    The scene of every step (the arm, the goal, the plan's predicted end-effector path) is recorded while
+    the episode runs; the frames are drawn afterwards, with the view fitted to the episode's
+    configurations (or to `fit`), so that the arm fills the frame and the frames do not jump.
 
     Args:
         text: An agent spec (`agents.specs`; not a self-triggered one, whose steps are several periods).
         config: A `benchmarks.paper_example.PaperExample` (default: the paper's example); its `seed` is
             the episode's.
-        renderer: `"mesh"` (the robot's own meshes) or `"stick"`.
+        renderer: `"mesh"` (the robot's own meshes) or `"stick"` (the stick figure, with the same paths).
         size: The arm frame's side in pixels.
-        env: A trigger environment made with `render_mode="rgb_array"` to use instead of the paper's (it
-            must have the spec's environment options).
+        env: A trigger environment to use instead of the paper's (it must have the spec's environment
+            options).
+        fit: Configurations `(n, nq)` to fit the mesh view to (several agents' videos then share one view).
+        draw: False: record the scenes only (`Recording.scenes`; `draw_scenes` draws them).
 
     Raises:
         ValueError: A bad spec, a self-triggered spec, or a bad renderer or size.
     """
     from agents.specs import SELF_TRIGGER_KINDS, parse_agent_spec
     from benchmarks.paper_example import PaperExample
-    from etmpc_gym.viewer.scene import follow_plan
+    from etmpc_gym.viewer.scene import EndEffector, follow_plan, scene_of
 
+    _check_drawing(renderer, size)
     spec = parse_agent_spec(text)
     if spec.kind in SELF_TRIGGER_KINDS:
         raise ValueError(f"agent {text!r}: a video shows one plant step per frame, not self-triggered agents")
     config = PaperExample() if config is None else config
     own = env is None
-    env = _paper_env(spec, config, renderer, size) if own else env
+    env = _paper_env(spec, config) if own else env
     try:
         agent = spec.build(env, config.seed)
         follow_plan(env)
+        base = env.unwrapped.torque_env
+        tip = EndEffector(base.robot.model)
         obs, _ = env.reset(seed=config.seed)
-        render = 0.0
-        start = time.perf_counter()
-        frames = [env.render()]
-        render += time.perf_counter() - start
+        scenes = [scene_of(base, tip)]
         solved, forced, distance = [], [], []
         for _ in range(config.steps):
             action, _ = agent.predict(obs, deterministic=True)
@@ -151,15 +172,43 @@ def record_episode(
             solved.append(bool(info["solved"]))
             forced.append(bool(info["forced"]))
             distance.append(float(info["distance"]))
-            start = time.perf_counter()
-            frames.append(env.render())
-            render += time.perf_counter() - start
+            scenes.append(scene_of(base, tip))
             if terminated or truncated:
                 break
+        robot = base.robot
     finally:
         if own:
             env.close()
-    return Recording(text, frames, np.array(solved), np.array(forced), np.array(distance), render)
+    recording = Recording(text, [], np.array(solved), np.array(forced), np.array(distance))
+    recording.scenes, recording.robot = scenes, robot
+    if draw:
+        start = time.perf_counter()
+        recording.frames = draw_scenes(robot, scenes, renderer, size, fit)
+        recording.render_seconds = time.perf_counter() - start
+    return recording
+
+
+def draw_scenes(
+    robot: Any, scenes: list[Any], renderer: str, size: int, fit: np.ndarray | None = None
+) -> list[np.ndarray]:
+    """The frames of recorded scenes (`etmpc_gym.viewer.scene.Scene`), the view fitted to them."""
+    from etmpc_gym.viewer.scene import draw_overlay
+
+    if renderer == "mesh":
+        from etmpc_gym.viewer.mesh_renderer import MeshRenderer
+
+        qs = np.array([s.q for s in scenes] + [s.q_goal for s in scenes if s.q_goal is not None])
+        mesh = MeshRenderer(robot, size, size, fit=qs if fit is None else fit)
+        return [mesh.render(s.q, s.q_goal, s) for s in scenes]
+    from etmpc_gym.rendering import StickFigureRenderer
+
+    stick = StickFigureRenderer(robot.model, size, size)
+    frames = []
+    for s in scenes:
+        frame = stick.render(s.q, s.q_goal)
+        draw_overlay(frame, stick.project, s, size)
+        frames.append(frame)
+    return frames
 
 
 @functools.lru_cache(maxsize=4)
@@ -190,7 +239,10 @@ def timeline(recording: Recording, step: int, width: int, steps: int | None = No
         return left + (right - left) * k / total
 
     solves = int(recording.solved[:step].sum())
-    draw.text((left, 4), f"{recording.spec}   solves {solves} / {step}", fill=_TEXT, font=_font(12))
+    font, name, count = _font(12), recording.spec, f"   solves {solves} / {step}"
+    while len(name) > 4 and draw.textlength(name + count, font=font) > right - left:
+        name = "…" + name[-(len(name) - 2) :].lstrip("…")  # keep the end: a learned model's own folder
+    draw.text((left, 4), name + count, fill=_TEXT, font=font)
     draw.line([(left, bottom), (right, bottom)], fill=_AXIS, width=1)
     distance = recording.distance[:step]
     if len(distance) > 1:
@@ -313,6 +365,7 @@ def episode_videos(
         raise ValueError(f"fmt must be one of {FORMATS}, got {fmt!r}")
     if isinstance(every, bool) or not isinstance(every, int) or every < 1:
         raise ValueError(f"every must be an int >= 1, got {every!r}")
+    _check_drawing(renderer, size)
     from benchmarks.paper_example import PaperExample
 
     config = PaperExample() if config is None else config
@@ -320,8 +373,11 @@ def episode_videos(
     fps = 1.0 / (config.dt * every)
     written: dict[str, Path] = {}
     videos = []
-    for text in specs:
-        recording = record_episode(text, config, renderer=renderer, size=size)
+    recordings = [record_episode(text, config, draw=False) for text in specs]
+    # One view for every agent, fitted to all their configurations, so that the videos compare.
+    fit = np.array([s.q for r in recordings for s in r.scenes] + [r.scenes[0].q_goal for r in recordings])
+    for text, recording in zip(specs, recordings):
+        recording.frames = draw_scenes(recording.robot, recording.scenes, renderer, size, fit)
         frames = compose(recording, config.steps)[::every]
         videos.append(frames)
         name = "".join(c if c.isalnum() or c in "-_." else "_" for c in text)

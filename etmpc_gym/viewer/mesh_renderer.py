@@ -118,12 +118,21 @@ class MeshRenderer:
         width: Frame width in pixels.
         height: Frame height in pixels.
         view: `"auto"`, `"planar"` or `"3d"`, as the stick figure's (`etmpc_gym.rendering.VIEWS`).
+        fit: Configurations `(n, nq)` the view is fitted to (e.g. an episode's, for a video); default
+            the robot's workspace (seeded configurations within its position limits).
 
     Raises:
         ValueError: A bad size or view, or meshes that cannot be loaded (`etmpc_gym.viewer.meshes`).
     """
 
-    def __init__(self, robot: Robot, width: int = 480, height: int = 480, view: str = "auto") -> None:
+    def __init__(
+        self,
+        robot: Robot,
+        width: int = 480,
+        height: int = 480,
+        view: str = "auto",
+        fit: np.ndarray | None = None,
+    ) -> None:
         stick = StickFigureRenderer(robot.model, width, height, view)  # checks the arguments
         if view not in VIEWS:  # pragma: no cover - the stick figure refused it
             raise ValueError(f"view must be one of {VIEWS}")
@@ -140,7 +149,7 @@ class MeshRenderer:
         self._colors = np.concatenate(
             [np.tile(np.asarray(m.color) * 255.0, (len(m.triangles), 1)) for m in self.meshes]
         )
-        self._fit()
+        self._fit(fit)
         self._background = self._draw_background()
         self._ghost_key: bytes | None = None
         self._ghost: np.ndarray | None = None
@@ -164,13 +173,21 @@ class MeshRenderer:
             parts.append(mesh.vertices @ np.asarray(placement.rotation).T + np.asarray(placement.translation))
         return np.concatenate(parts)
 
-    def _fit(self) -> None:
-        kinds = [kind for kind, _ in joint_axes(self.model, self.data, pin.neutral(self.model))]
-        clouds = [self._world(q) for q in sample_configurations(self.model, kinds, _FIT_SAMPLES)]
+    def _fit(self, fit: np.ndarray | None) -> None:
+        explicit = fit
+        if fit is None:
+            kinds = [kind for kind, _ in joint_axes(self.model, self.data, pin.neutral(self.model))]
+            fit = sample_configurations(self.model, kinds, _FIT_SAMPLES)
+        else:
+            fit = np.asarray(fit, dtype=float).reshape(-1, self.model.nq)
+            if not len(fit) or not np.isfinite(fit).all():
+                raise ValueError(f"fit must be finite configurations (n, {self.model.nq}), got {fit.shape}")
+            fit = fit[:: max(1, len(fit) // _FIT_SAMPLES)]
+        clouds = [self._world(q) for q in fit]
         cloud = np.concatenate(clouds)
         cam = cloud @ self._basis[:2].T
         lo, hi = cam.min(axis=0), cam.max(axis=0)
-        half = np.maximum(0.5 * (hi - lo) * 1.05, 1e-3)
+        half = np.maximum(0.5 * (hi - lo) * (1.05 if explicit is None else 1.15), 1e-3)
         self._centre = 0.5 * (lo + hi)
         self._scale = min((0.5 * self.width - 2) / half[0], (0.5 * self.height - 2) / half[1])
         self._xy_box = (cloud[:, :2].min(axis=0), cloud[:, :2].max(axis=0))
