@@ -315,6 +315,22 @@ def write_video(frames: list[np.ndarray], path: Path, fps: float) -> Path:
     return path
 
 
+def _used_rows(frames: list[np.ndarray], margin: int = 6) -> slice:
+    """The rows any frame draws on (not the background of the first pixel), with a margin.
+
+    A wide, flat motion (the paper's arm swings from hanging to horizontal) then does not leave half of
+    every frame empty.
+    """
+    background = frames[0][0, 0]
+    used = np.zeros(frames[0].shape[0], bool)
+    for frame in frames:
+        used |= np.any(frame != background, axis=(1, 2))
+    rows = np.flatnonzero(used)
+    if not len(rows):
+        return slice(None)
+    return slice(max(0, rows[0] - margin), min(len(used), rows[-1] + margin + 1))
+
+
 def _side_by_side(videos: list[list[np.ndarray]]) -> list[np.ndarray]:
     length = max(len(v) for v in videos)
     frames = []
@@ -376,8 +392,11 @@ def episode_videos(
     recordings = [record_episode(text, config, draw=False) for text in specs]
     # One view for every agent, fitted to all their configurations, so that the videos compare.
     fit = np.array([s.q for r in recordings for s in r.scenes] + [r.scenes[0].q_goal for r in recordings])
-    for text, recording in zip(specs, recordings):
+    for recording in recordings:
         recording.frames = draw_scenes(recording.robot, recording.scenes, renderer, size, fit)
+    rows = _used_rows([f for r in recordings for f in r.frames])
+    for text, recording in zip(specs, recordings):
+        recording.frames = [f[rows] for f in recording.frames]
         frames = compose(recording, config.steps)[::every]
         videos.append(frames)
         name = "".join(c if c.isalnum() or c in "-_." else "_" for c in text)
