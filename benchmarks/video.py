@@ -37,6 +37,7 @@ __all__ = [
     "draw_scenes",
     "episode_videos",
     "main",
+    "playable",
     "record_episode",
     "timeline",
     "write_video",
@@ -108,6 +109,21 @@ def _paper_env(spec: Any, config: Any) -> Any:
             disturbance_bound=config.disturbance_bound,
             **spec.env_kwargs,
         )
+
+
+def playable(specs: list[str] | tuple[str, ...]) -> list[str]:
+    """The specs of `specs` a video can show: agent specs (not factories), not self-triggered ones."""
+    from agents.specs import SELF_TRIGGER_KINDS, parse_agent_spec
+
+    kept = []
+    for text in specs:
+        try:
+            spec = parse_agent_spec(text)
+        except ValueError:  # a factory `package.module:factory`, which only its own command builds
+            continue
+        if spec.kind not in SELF_TRIGGER_KINDS:
+            kept.append(text)
+    return kept
 
 
 def _check_drawing(renderer: object, size: object) -> None:

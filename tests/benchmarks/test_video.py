@@ -82,6 +82,11 @@ def test_record_episode_logs_what_the_env_reported() -> None:
     assert (rec.distance > 0).all()
 
 
+def test_playable_keeps_the_specs_a_video_can_show() -> None:
+    specs = ["periodic:1", "every:2", "self:tube", "mytrigger:make_agent", "cost:2,0.1@feedback+dual"]
+    assert video.playable(specs) == ["periodic:1", "cost:2,0.1@feedback+dual"]
+
+
 def test_self_triggered_specs_are_refused() -> None:
     with pytest.raises(ValueError, match="self-triggered"):
         video.record_episode("every:2", _short())
@@ -113,3 +118,16 @@ def test_cli_video_quick_and_bad_input(tmp_path: Path, capsys: pytest.CaptureFix
     assert (tmp_path / "periodic_1.gif").is_file()
     assert cli_main(["video", "--steps", "0", "--out", str(tmp_path)]) == 2
     assert "--steps" in capsys.readouterr().err
+
+
+def test_mp4_round_trip(tmp_path: Path) -> None:
+    pytest.importorskip("imageio_ffmpeg", reason="MP4 needs imageio-ffmpeg (the viewer extra)")
+    import imageio.v2 as imageio
+
+    frames = [np.full((32, 48, 3), k * 40, np.uint8) for k in range(6)]
+    path = video.write_video(frames, tmp_path / "a.mp4", fps=20)
+    with imageio.get_reader(path) as reader:
+        back = [frame for frame in reader]
+        assert reader.get_meta_data()["fps"] == 20
+    assert len(back) == 6 and back[0].shape == (32, 48, 3)
+    assert abs(int(back[-1].mean()) - 200) < 8  # the last frame's grey, through the codec
