@@ -246,7 +246,8 @@ def pareto_svg(
             f'<circle class="agent-point" data-agent="{_esc(name)}" cx="{x_of(saved):.1f}" '
             f'cy="{y_of(cost):.1f}" r="4" fill="{color}"><title>{_esc(name)}: {saved:.1f} % saved, '
             f"cost ratio {cost:.4f}</title></circle>"
-            f'<text x="{x_of(saved) + 6:.1f}" y="{y_of(cost) - 6:.1f}" font-size="9" fill="#444">'
+            f'<text x="{x_of(saved) + (6 if saved < 60 else -6):.1f}" y="{y_of(cost) - 6:.1f}" '
+            f'text-anchor="{"start" if saved < 60 else "end"}" font-size="9" fill="#444">'
             f"{_esc(name if len(name) <= 24 else name[:23] + '…')}</text>"
         )
     parts.append("</svg>")

@@ -216,3 +216,14 @@ def test_light_import() -> None:
     )
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)
     assert result.returncode == 0, result.stderr
+
+
+def test_project_matches_the_drawn_base(pendulum: pin.Model) -> None:
+    renderer = StickFigureRenderer(pendulum, 120, 120)
+    image = renderer.render(np.zeros(pendulum.nq))
+    base = np.all(image == np.array(BASE_COLOR, dtype=np.uint8), axis=-1)
+    np.testing.assert_allclose(renderer.project(np.zeros(3))[0], _centroid(base), atol=1.0)
+    basis = renderer.basis
+    np.testing.assert_allclose(basis @ basis.T, np.eye(3), atol=1e-12)  # an orthonormal camera
+    basis[:] = 0  # a copy: the renderer's camera is its own
+    assert np.abs(renderer.basis).sum() > 0
