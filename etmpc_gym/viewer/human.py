@@ -44,13 +44,6 @@ def require_meshcat() -> Any:
     return meshcat
 
 
-def pin_neutral(model: Any) -> np.ndarray:
-    """The model's neutral configuration."""
-    import pinocchio as pin
-
-    return pin.neutral(model)
-
-
 def _hex(color: tuple[int, int, int]) -> int:
     return (color[0] << 16) | (color[1] << 8) | color[2]
 
@@ -85,10 +78,6 @@ class MeshcatViewer:
         self._ghost.initViewer(viewer=self.viewer)
         self._ghost.loadViewerModel(rootNodeName="etmpc/goal_ghost", visual_color=_GHOST_RGBA)
         self.end_effector = EndEffector(model)
-        reach = float(np.linalg.norm(self.end_effector.positions(pin_neutral(model))[0])) + 0.2
-        # The camera looks at the base from the front right, above (its node's frame is three.js's, y up).
-        camera = self.viewer["/Cameras/default/rotated/<object>"]
-        camera.set_property("position", [1.6 * reach, 0.9 * reach, 1.6 * reach])
         g = self._geometry
         self.viewer["etmpc/goal"].set_object(g.Sphere(0.02), g.MeshLambertMaterial(color=_hex(GOAL_COLOR)))
         self._goal_key: bytes | None = None
