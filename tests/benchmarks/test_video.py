@@ -100,7 +100,8 @@ def test_episode_videos_writes_one_per_agent_and_the_comparison(tmp_path: Path) 
     single = PIL.open(written["periodic:1"])
     both = PIL.open(written["comparison"])
     assert single.n_frames == 5 and both.n_frames == 5
-    assert both.size[0] == 2 * single.size[0] + 4 and both.size[1] == single.size[1] == 40 + 84
+    assert both.size[0] == 2 * single.size[0] + 4 and both.size[1] == single.size[1]
+    assert 84 < single.size[1] <= 40 + 84  # the arm's rows (unused ones cropped) over the timeline
 
 
 @pytest.mark.parametrize(
