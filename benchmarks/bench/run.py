@@ -161,6 +161,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "--agent",
         "--agents",
         nargs="+",
+        action="extend",  # `--agent A --agent B` keeps both
         default=None,
         dest="agents",
         metavar="AGENT",
@@ -264,6 +265,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     write_atomic(args.out / "bench.json", json.dumps(doc, indent=1))
     text = markdown(doc)
     write_atomic(args.out / "bench.md", text)
+    from benchmarks.leaderboard import write_leaderboard
+
+    write_leaderboard(doc, args.out)
     print(text)
-    print(f"wrote {args.out / 'bench.json'} and bench.md")
+    print(f"wrote {args.out / 'bench.json'}, bench.md and the leaderboard page index.html")
     return doc
