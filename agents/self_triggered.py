@@ -106,6 +106,8 @@ class SelfTriggeredMPC(SelfTriggerAgent):
         growth: str = "plan",
         tube_factor: float = 1.5,
         candidate: str | None = None,
+        ball: float | None = None,
+        spread: float = 0.0,
     ) -> None:
         super().__init__(env)
         if candidate is None:
@@ -124,7 +126,9 @@ class SelfTriggeredMPC(SelfTriggerAgent):
             self.tube = HoldTube(self.env.mpc, self.env.torque_env.disturbance_bound, growth, tube_factor)
             self.certificate = None
         else:
-            self.certificate = HoldCertificate(env, rule, sigma, level, growth, tube_factor, candidate)
+            self.certificate = HoldCertificate(
+                env, rule, sigma, level, growth, tube_factor, candidate, ball, spread
+            )
             self.tube = self.certificate.tube
         self.rule, self.sigma, self.level = rule, float(sigma), float(level)
 

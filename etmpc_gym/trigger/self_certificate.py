@@ -58,6 +58,11 @@ GROWTHS = ("plan", "global")
 _TOL = 1e-7
 
 
+def _row_norms(a: np.ndarray) -> np.ndarray:
+    """The Euclidean norms of the rows of `a` over its last axis."""
+    return np.sqrt(np.square(a).sum(axis=-1))
+
+
 class HoldTube:
     """The per-coordinate bound `b_j` of `x_j - xhat_j` over an open-loop hold (module docstring).
 
@@ -112,19 +117,29 @@ class HoldTube:
         """
         A, B = self._last_jacobians
         n, nx, nu = self.horizon, self.nx, B.shape[2]
+        nw = self.E.shape[1]
         factor = self.tube_factor * self.gamma
         spread = np.zeros((n + 1, n + 1, nx))
         du = np.zeros((n + 1, n + 1, nu))
-        M = np.zeros((0, nx, self.E.shape[1]))
+        # start[k, i] = Phi(k, i+1) E for i < k (zero beyond): the deviation at k from the w_i before it
+        start = np.zeros((k_max + 1, n, nx, nw))
+        M = np.zeros((0, nx, nw))
         for k in range(1, k_max + 1):
-            M = np.concatenate([np.einsum("ab,ibc->iac", A[k - 1], M), self.E[None]], axis=0)
-            D = M  # (k, nx, nw): Phi(k, i+1) E, i < k
-            spread[k, k] = factor * np.linalg.norm(D, axis=2).sum(axis=0)
-            for l_ in range(k, n):
-                KD = np.einsum("ab,ibc->iac", gains[l_], D)
-                du[k, l_] = factor * np.linalg.norm(KD, axis=2).sum(axis=0)
-                D = np.einsum("ab,ibc->iac", A[l_], D) + np.einsum("ab,ibc->iac", B[l_], KD)
-                spread[k, l_ + 1] = factor * np.linalg.norm(D, axis=2).sum(axis=0)
+            M = np.concatenate([A[k - 1] @ M, self.E[None]], axis=0)
+            start[k, :k] = M
+        # D[k] follows the candidate from k on, every hold length k <= l at once
+        D = np.zeros_like(start)
+        for l_ in range(1, n + 1):
+            if l_ <= k_max:
+                D[l_] = start[l_]
+                spread[l_, l_] = factor * _row_norms(D[l_]).sum(axis=0)
+            if l_ == n:
+                break
+            active = slice(1, min(l_, k_max) + 1)
+            KD = gains[l_] @ D[active]
+            du[active, l_] = factor * _row_norms(KD).sum(axis=1)
+            D[active] = A[l_] @ D[active] + B[l_] @ KD
+            spread[active, l_ + 1] = factor * _row_norms(D[active]).sum(axis=1)
         return spread, du
 
     def bounds(self, xhat: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -150,10 +165,17 @@ class HoldTube:
         row = np.zeros((n + 1, n + 1, nx))  # row[j, i, c] = ||(Phi(j, i+1) E)[c, :]||, i < j
         full = np.zeros((n + 1, n + 1))  # full[j, i] = ||Phi(j, i+1) E||_2
         M = np.zeros((0, nx, self.E.shape[1]))
+        blocks = []
         for j in range(1, n + 1):
-            M = np.concatenate([np.einsum("ab,ibc->iac", A[j - 1], M), self.E[None]], axis=0)
-            row[j, :j] = np.linalg.norm(M, axis=2)
-            full[j, :j] = np.linalg.norm(M, ord=2, axis=(1, 2))
+            M = np.concatenate([A[j - 1] @ M, self.E[None]], axis=0)
+            row[j, :j] = _row_norms(M)
+            blocks.append(M)
+        stacked = np.concatenate(blocks)  # the spectral norms of every block in one batched call
+        norms = np.linalg.norm(stacked, ord=2, axis=(1, 2))
+        offset = 0
+        for j in range(1, n + 1):
+            full[j, :j] = norms[offset : offset + j]
+            offset += j
         factor = self.tube_factor * g
         b = factor * row.sum(axis=1)
         e = factor * full.sum(axis=1)
@@ -190,6 +212,8 @@ class HoldCertificate:
         growth: str = "plan",
         tube_factor: float = 1.5,
         candidate: str = "feedback",
+        ball: float | None = None,
+        spread: float = 0.0,
     ) -> None:
         from etmpc_gym.trigger.self_env import SelfTriggerEnv
 
@@ -203,6 +227,12 @@ class HoldCertificate:
         if candidate == "feedback" and growth != "plan":
             raise ValueError("candidate='feedback' propagates along the plan's linearisation: growth='plan'")
         self.candidate_law = candidate
+        if ball is not None and not (isinstance(ball, int | float) and math.isfinite(ball) and ball > 0):
+            raise ValueError(f"ball must be None or a finite number > 0, got {ball!r}")
+        if not (isinstance(spread, int | float) and math.isfinite(spread) and spread >= 0):
+            raise ValueError(f"spread must be a finite number >= 0, got {spread!r}")
+        self.ball = None if ball is None else float(ball)
+        self.spread = float(spread)
         if not (isinstance(sigma, int | float) and math.isfinite(sigma) and sigma > 0):
             raise ValueError(f"sigma must be finite and > 0, got {sigma!r}")
         if not (isinstance(level, int | float) and math.isfinite(level) and level >= 0):
@@ -268,6 +298,7 @@ class HoldCertificate:
         sqrt_p = math.sqrt(float(np.max(np.linalg.eigvalsh(terminal.P))))
         k_x = k_u = k_f = k_c = 0
         best = 1
+        ball_ok = self._ball_ok(xhat, goal, e)
         for k in range(1, K + 1):
             if not (x_ok[k] and u_ok[k - 1]):
                 break
@@ -299,11 +330,22 @@ class HoldCertificate:
                     continue
                 bound = cost + worst
                 allowed = max(tail[0] - self.sigma * float(stage[:k].sum()), self.level)
-            if bound <= allowed:
+            if bound <= allowed or ball_ok[k]:
                 k_c = max(k_c, k)
                 best = k
         self.last = {"k": best, "k_X": k_x, "k_U": k_u, "k_F": k_f, "k_C": k_c, "b": b, "e": e}
         return best
+
+    def _ball_ok(self, xhat: np.ndarray, goal: np.ndarray, e: np.ndarray) -> np.ndarray:
+        """`ok[k]`: the tube stays in the ball for every `j <= k` (`ok[0]` unused; all `False` without)."""
+        ok = np.zeros(len(e), dtype=bool)
+        if self.ball is None:
+            return ok
+        radius = self.ball * self.tube.tube_factor * self.tube.gamma
+        distance = np.linalg.norm(xhat - goal, axis=1)
+        inside = e <= np.maximum(radius - distance, self.spread * distance)
+        ok[1:] = np.cumprod(inside[1:]).astype(bool)
+        return ok
 
 
 def paper_rule_hold(env: Any, sigma: float, tube: HoldTube, max_hold: int | None = None) -> int:

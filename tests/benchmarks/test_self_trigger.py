@@ -11,7 +11,8 @@ from benchmarks import self_trigger
 
 def test_benchmark_counts_measurements_and_solves():
     agents = ["every:1", "every:2", "self:tube,0.5,1", "cost:1,0.01"]
-    rows, holds = self_trigger.benchmark("two_link", agents, [11], steps=20, bound=0.01, horizon=5, tail=5)
+    scenario = self_trigger.Scenario("two_link", steps=20, horizon=5, tightening="lipschitz")
+    rows, holds = self_trigger.benchmark(scenario, agents, [11], tail=5)
     by = {r["agent"]: r for r in rows}
     assert by["every:1"]["measurements_saved_pct"] == 0 and by["every:1"]["ultimate_bound_ratio"] == 1
     # one measurement per decision; a failed solve (N = 5, far from the goal) ends its hold after one step
@@ -26,11 +27,36 @@ def test_benchmark_counts_measurements_and_solves():
     assert by["self:tube,0.5,1"]["violations"] <= by["every:1"]["violations"]
     assert sum(holds["every:2"]) == 20 and set(holds["every:2"]) <= {1, 2}
     assert sum(holds["self:tube,0.5,1"]) == 20
+    assert {r["family"] for r in rows} == {"fixed", "self", "event"}
+
+
+def test_ball_agent_on_the_reach_task():
+    scenario = self_trigger.Scenario("two_link", task="reach", steps=15, horizon=5, tightening="lipschitz")
+    rows, holds = self_trigger.benchmark(scenario, ["every:2", "ball:3,0.9"], [3], tail=5)
+    by = {r["agent"]: r for r in rows}
+    assert by["ball:3,0.9"]["family"] == "self" and by["ball:3,0.9"]["task"] == "reach"
+    assert sum(holds["ball:3,0.9"]) == 15
+    assert by["ball:3,0.9"]["violations"] <= by["every:1"]["violations"]
+
+
+def test_ball_spec_and_dominance():
+    assert self_trigger.parse_ball("ball:3") == (3.0, 0.0)
+    assert self_trigger.parse_ball("ball:3.2,0.9") == (3.2, 0.9)
+    for bad in ("ball:", "ball:0", "ball:x", "ball:3,-1", "ball:1,2,3"):
+        with pytest.raises(ValueError, match="ball:RADIUS"):
+            self_trigger.parse_ball(bad)
+    a = {"measurements_saved_pct": 55.0, "ultimate_bound_ratio": 1.5, "cost_ratio": 1.001}
+    b = {"measurements_saved_pct": 50.0, "ultimate_bound_ratio": 1.5, "cost_ratio": 1.001}
+    assert self_trigger.dominates(a, b) and not self_trigger.dominates(b, a)
+    assert not self_trigger.dominates(a, a)
+    assert not self_trigger.dominates({**a, "cost_ratio": 1.01}, b)
 
 
 def test_main_writes_outputs(tmp_path):
-    argv = ["--steps", "10", "--seeds", "1", "--horizon", "5", "--agents", "every:1", "every:3", "--out"]
+    argv = ["--steps", "10", "--seeds", "1", "--horizon", "5", "--tightening", "lipschitz"]
+    argv += ["--agents", "every:1", "every:3", "--out"]
     assert self_trigger.main([*argv, str(tmp_path)]) == 0
     data = json.loads((tmp_path / "self_trigger.json").read_text())
     assert [r["agent"] for r in data["rows"]] == ["every:1", "every:3"]
     assert (tmp_path / "self_trigger.md").exists()
+    assert "every:3 dominated by" in (tmp_path / "self_trigger.md").read_text()
