@@ -2,7 +2,9 @@
 
 Runs the discrete-time rule (24a)/(24b) on `etmpc_gym/TwoLinkArmTrigger-v0` with plan-local constants,
 nominal and perturbed, next to periodic NMPC on the same scenarios (and the perturbed run once more with the
-paper's constants over X x U), and writes
+paper's constants over X x U), and the self-triggered twin beside them (`SelfTriggeredMPC` with its ball
+rule on `ManipulatorSelfTrigger-v0`: at each solve it decides how long to hold, and measures nothing in
+between; the rows `self nominal` and `self perturbed`, with their measurements), and writes
 
 - `fig1_distance.png`: `||x - x_desired||` (positions and velocities) per time step, log scale, nominal
   (blue) and perturbed (red) (Fig. 1);
@@ -66,6 +68,10 @@ class PaperExample:
             disturbance above it warns with `GuaranteeWarning`). The perturbed run is repeated with the
             other one, so the summary shows both: the paper's tightening and the tube.
         seed: Seed of the perturbed run.
+        self_ball: The self-triggered rows' ball (`SelfTriggeredMPC(..., ball=)`, in units of the one-step
+            tube radius): near the goal the hold lasts while the tube stays in it.
+        self_spread: Their `spread`: away from the goal, how far the tube may reach beyond the nominal
+            distance to the goal (a share of it).
     """
 
     robot: str = "two_link"
@@ -81,6 +87,8 @@ class PaperExample:
     max_tightening: float = 0.5
     tightening: str = "lipschitz"
     seed: int = 0
+    self_ball: float = 3.0
+    self_spread: float = 0.9
 
     def __post_init__(self) -> None:
         if self.tightening not in TIGHTENINGS:
@@ -120,6 +128,57 @@ class PaperExample:
                 **(kwargs if perturbed else {}),
             )
 
+    def self_env(self, perturbed: bool) -> gym.Env:
+        """The self-triggered twin of `env(perturbed)` (the same NMPC; one step is one hold)."""
+        kwargs = {"disturbance": self.disturbance, "disturbance_bound": self.disturbance_bound}
+        with warnings.catch_warnings():
+            if self.tightening == "lipschitz":
+                warnings.simplefilter("ignore", GuaranteeWarning)
+            return gym.make(
+                "etmpc_gym/ManipulatorSelfTrigger-v0",
+                robot=self.robot,
+                dt=self.dt,
+                mpc_settings=self.settings(),
+                solve_penalty=0.0,
+                episode_steps=self.steps,
+                rule_constants=self.rule_constants,
+                **(kwargs if perturbed else {}),
+            ).unwrapped
+
+
+def run_self_triggered(config: PaperExample, perturbed: bool) -> tuple[EpisodeLog, int]:
+    """One self-triggered episode as a per-step log (a solve at each hold's first step) and its measurements.
+
+    The agent is the certified ball self-trigger (`SelfTriggeredMPC(rule="tube", ball=..., spread=...)`):
+    between two solves it measures nothing.
+    """
+    from agents.self_triggered import SelfTriggeredMPC
+
+    env = config.self_env(perturbed)
+    agent = SelfTriggeredMPC(env, "tube", 0.5, 0.0, ball=config.self_ball, spread=config.self_spread)
+    obs, info = env.reset(seed=config.seed)
+    log = EpisodeLog(initial_distance=float(info["distance"]))
+    dt = env.torque_env.dt
+    while True:
+        action, _ = agent.predict(obs)
+        obs, _, terminated, truncated, info = env.step(action)
+        for i in range(info["steps"]):
+            log.distance.append(float(info["distances"][i]))
+            log.solved.append(i == 0)
+            log.forced.append(False)
+            log.failed.append(bool(info["solve_failed"]) and i == 0)
+            log.stage_cost.append(float(info["stage_costs"][i]) * dt)  # the logs record `L dt`
+            log.constraint_violation.append(float(info["violation_X"][i]))
+            log.solve_time.append(float(info["solve_time"]) if i == 0 else 0.0)
+            log.check_time.append(0.0)
+            for name in ("prediction_error", "lhs_24a", "sum_24a", "ratio_24a", "ratio_24b", "ratio_19"):
+                getattr(log, name).append(math.nan)
+        if terminated or truncated:
+            break
+    measurements = int(info["measurements"])
+    env.close()
+    return log, measurements
+
 
 def run(config: PaperExample) -> dict:
     """Run the four episodes (event-triggered and periodic, nominal and perturbed)."""
@@ -156,7 +215,17 @@ def run(config: PaperExample) -> dict:
     summary[f"et_perturbed_{other}"] = summarize(
         logs[f"et_perturbed_{other}"], logs[f"periodic_perturbed_{other}"]
     )
-    for name in ("et_nominal", "et_perturbed", "et_perturbed_box", f"et_perturbed_{other}"):
+    # The self-triggered twin: it decides at each solve how long to hold, without measuring in between.
+    for perturbed in (False, True):
+        name = "perturbed" if perturbed else "nominal"
+        log, measurements = run_self_triggered(config, perturbed)
+        logs[f"self_{name}"] = log
+        summary[f"self_{name}"] = summarize(log, logs[f"periodic_{name}"])
+        summary[f"self_{name}"]["measurements"] = measurements
+    for name in summary:
+        summary[name].setdefault("measurements", summary[name]["steps"])  # the others measure every step
+    names = ("et_nominal", "et_perturbed", "et_perturbed_box", f"et_perturbed_{other}")
+    for name in (*names, "self_nominal", "self_perturbed"):
         solved = logs[name].solved[:20]  # fewer in a shorter run: only the steps that ran can hold
         summary[name]["holds_in_first_20"] = int(len(solved) - np.sum(solved))
     return {
@@ -270,19 +339,20 @@ def markdown(result: dict) -> str:
     s = result["summary"]
     c = result["constants"]
     lines = [
-        "| run | solves | holds in the first 20 steps | solves saved vs periodic | closed-loop cost | "
-        "cost ratio | ultimate bound | violations | solve time mean (ms) |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| run | solves | measurements | holds in the first 20 steps | solves saved vs periodic | "
+        "closed-loop cost | cost ratio | ultimate bound | violations | solve time mean (ms) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     other = result["other_tightening"]["tightening"]
-    names = ("et_nominal", "periodic_nominal", "et_perturbed", "et_perturbed_box", "periodic_perturbed")
+    names = ("et_nominal", "self_nominal", "periodic_nominal", "et_perturbed", "self_perturbed")
+    names += ("et_perturbed_box", "periodic_perturbed")
     for name in (*names, f"et_perturbed_{other}", f"periodic_perturbed_{other}"):
         row = s[name]
         saved = f"{row['solves_saved_pct']:.0f} %" if "solves_saved_pct" in row else "-"
         ratio = f"{row['cost_ratio']:.4f}" if "cost_ratio" in row else "-"
         lines.append(
-            f"| {name.replace('_', ' ')} | {row['solves']} | {row.get('holds_in_first_20', '-')} | {saved} | "
-            f"{row['cost']:.4f} | {ratio} | "
+            f"| {name.replace('_', ' ')} | {row['solves']} | {row.get('measurements', row['steps'])} | "
+            f"{row.get('holds_in_first_20', '-')} | {saved} | {row['cost']:.4f} | {ratio} | "
             f"{row['ultimate_bound']:.2e} | {row['violations']} | {1e3 * row['solve_time_mean']:.2f} |"
         )
     lines += [
@@ -379,10 +449,13 @@ def main(argv: list[str] | None = None) -> dict:
     s = result["summary"]
     for run_name in ("nominal", "perturbed"):
         et, periodic = s[f"et_{run_name}"], s[f"periodic_{run_name}"]
+        own = s[f"self_{run_name}"]
         print(
             f"{run_name}: event-triggered {et['solves']} solves vs periodic {periodic['solves']} "
             f"({et['solves_saved_pct']:.0f} % saved), cost {et['cost']:.4f} vs {periodic['cost']:.4f}, "
-            f"ultimate bound {et['ultimate_bound']:.2e}"
+            f"ultimate bound {et['ultimate_bound']:.2e}; self-triggered {own['solves']} solves and "
+            f"{own['measurements']} measurements, cost {own['cost']:.4f}, ultimate bound "
+            f"{own['ultimate_bound']:.2e}"
         )
     ratios = np.asarray(result["logs"]["et_perturbed"].ratio_24a)
     finite = ratios[np.isfinite(ratios) & (ratios > 0)]

@@ -21,6 +21,13 @@ def test_paper_example_end_to_end(tmp_path) -> None:
     assert summary["periodic_nominal"]["solves"] == 45
     assert summary["et_nominal"]["violations"] == 0
     assert summary["et_perturbed"]["ultimate_bound"] < 0.1
+    # The self-triggered row beside the event-triggered one: nominal, the tube is empty and the plan runs
+    # to its end between measurements; perturbed, it measures less than every step and stays in X.
+    assert summary["self_nominal"]["measurements"] == summary["self_nominal"]["solves"] == 3
+    assert summary["self_perturbed"]["measurements"] < summary["periodic_perturbed"]["measurements"] == 45
+    assert summary["self_perturbed"]["violations"] == 0
+    assert summary["self_perturbed"]["ultimate_bound"] < 0.1
+    assert "| self perturbed |" in markdown(result) and "| measurements |" in markdown(result)
     paths = write(result, tmp_path)
     for name in ("fig1_distance.png", "fig2_triggers.png", "paper_example.csv", "paper_example.md"):
         assert (tmp_path / name).stat().st_size > 0
