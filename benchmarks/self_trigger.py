@@ -71,6 +71,7 @@ class Scenario:
         bound: The uniform disturbance's bound.
         horizon: The NMPC's horizon `N`.
         tightening: The robust design (`MPCSettings.tightening`).
+        disturbance: The disturbance's name (the torque environment's `disturbance`).
     """
 
     robot: str
@@ -79,6 +80,7 @@ class Scenario:
     bound: float = 0.01
     horizon: int = 20
     tightening: str = TIGHTENING
+    disturbance: str = "uniform"
 
     def __post_init__(self) -> None:
         if self.task not in TASKS:
@@ -88,7 +90,7 @@ class Scenario:
         """The environment arguments every agent shares."""
         kwargs = {
             "robot": self.robot,
-            "disturbance": "uniform",
+            "disturbance": self.disturbance,
             "disturbance_bound": self.bound,
             "mpc_settings": MPCSettings(horizon=self.horizon, tightening=self.tightening),
         }

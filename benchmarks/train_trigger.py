@@ -12,6 +12,14 @@ and `pareto.png` (the learned front over the baselines).
     python -m benchmarks.train_trigger --sweep 0.001 0.003 0.01 0.03 --out runs/trigger_sweep
     python -m benchmarks.train_trigger --hold feedback --dual-mode --out runs/trigger_fb_dual
 
+On a self-triggered id (`...SelfTrigger-v0`, `Discrete(K)`: the hold length) the policy is trained with the
+same features and algorithms (`--measurement-penalty` prices each measurement) and evaluated by
+`benchmarks.self_trigger` beside self-triggered baselines (`every:K`, `self:...`, `ball:...`): solves and
+measurements saved, cost and ultimate-bound ratios against periodic NMPC (`every:1`), with the feedback
+tube by default (`--tightening`).
+
+    python -m benchmarks.train_trigger --env etmpc_gym/TwoLinkArmSelfTrigger-v0 --algo dqn --timesteps 20000
+
 The evaluation runs the scenario of the comparison (`ManipulatorTrigger-v0` with the environment's robot,
 the disturbance and horizon given here, episodes of `--steps`); the training environment takes the same
 disturbance, horizon and episode length.
@@ -44,6 +52,15 @@ ALGORITHM_NAMES = ("a2c", "dqn", "ppo")
 
 DEFAULT_BASELINES = ("periodic:1", "periodic:2", "periodic:4", "et:0.5", "threshold:0.005", "threshold:0.02")
 DEFAULT_TEST_SEEDS = tuple(range(100, 110))
+#: The baselines of a self-triggered id (`every:1`, periodic NMPC, first).
+DEFAULT_SELF_BASELINES = ("every:1", "every:2", "every:3", "self:tube,0.5,0.12", "ball:3,0.9")
+
+
+def is_self_triggered(env_id: str) -> bool:
+    """Whether `env_id` is a self-triggered environment (one step is one hold of `k` plant steps)."""
+    entry = gym.spec(env_id).entry_point
+    name = entry if isinstance(entry, str) else f"{entry.__module__}:{entry.__qualname__}"
+    return name.rpartition(":")[2] in ("SelfTriggerEnv", "ReachSelfTriggerEnv")
 
 
 def robot_of(env_id: str) -> str:
@@ -97,6 +114,88 @@ def evaluate(
     )
 
 
+def check_self_options(args: argparse.Namespace, self_triggered: bool) -> None:
+    """The options that only one kind of id takes, and the self-triggered defaults.
+
+    Raises:
+        ValueError: `--hold feedback` or `--dual-mode` on a self-triggered id (its holds see no
+            measurement), `--measurement-penalty` on a trigger id or negative.
+    """
+    if self_triggered:
+        if args.hold != "open_loop" or args.dual_mode:
+            raise ValueError(
+                f"{args.env} holds the plan open loop, without measuring: --hold feedback and --dual-mode "
+                "need the measured state"
+            )
+        if args.measurement_penalty is None:
+            from etmpc_gym.trigger.self_env import DEFAULT_MEASUREMENT_PENALTY
+
+            args.measurement_penalty = DEFAULT_MEASUREMENT_PENALTY
+        if not (math.isfinite(args.measurement_penalty) and args.measurement_penalty >= 0):
+            raise ValueError(f"--measurement-penalty must be finite and >= 0, got {args.measurement_penalty}")
+        if args.tightening is None:
+            args.tightening = "feedback"
+    elif args.measurement_penalty is not None:
+        raise ValueError(
+            f"--measurement-penalty prices the measurements of a self-triggered id, not {args.env}"
+        )
+    if args.tightening is not None:
+        from etmpc_gym.mpc.settings import TIGHTENINGS
+
+        if args.tightening not in TIGHTENINGS:
+            raise ValueError(f"--tightening must be one of {', '.join(TIGHTENINGS)}, got {args.tightening!r}")
+
+
+def evaluate_self_triggered(
+    args: argparse.Namespace, robot: str, trained: list[dict[str, Any]], models: list[Path]
+) -> dict[str, Any]:
+    """Evaluate self-triggered models with `benchmarks.self_trigger` beside the baselines; write the sweep."""
+    from agents.learned import load_metadata
+    from benchmarks import self_trigger
+
+    start = time.perf_counter()
+    name, bound = compare.parse_disturbance(args.disturbance)
+    task = "reach" if "Reach" in args.env else "fixed"
+    scenario = self_trigger.Scenario(
+        robot, task, args.steps, bound, args.horizon, args.tightening, disturbance=name
+    )
+    specs = [f"learned:{Path(model).resolve()}" for model in models]
+    rows, _ = self_trigger.benchmark(scenario, [*args.baselines, *specs], args.test_seeds)
+    table = {row["agent"]: row for row in rows}
+    keys = (
+        "solves_saved_pct",
+        "measurements_saved_pct",
+        "cost_ratio",
+        "ultimate_bound_ratio",
+        "violations",
+    )
+    for entry, spec in zip(trained, specs, strict=True):
+        entry.update({k: table[spec][k] for k in keys})
+        entry["timesteps_of_model"] = load_metadata(Path(spec.partition(":")[2]))["timesteps"]
+    result = {
+        "env": args.env,
+        "algo": args.algo,
+        "disturbance": args.disturbance,
+        "test_seeds": args.test_seeds,
+        "steps": args.steps,
+        "models": trained,
+        "baselines": {a: r for a, r in table.items() if not a.startswith("learned:")},
+        "eval_wall_time_s": time.perf_counter() - start,
+    }
+    write_atomic(args.out / "sweep.json", json.dumps(result, indent=2))
+    write_atomic(args.out / "self_trigger.md", self_trigger.markdown(rows, f"{args.env}, {args.disturbance}"))
+    print("\nlearned self-triggers (means over the test seeds, against every:1):")
+    print("| solve penalty | solves saved | measurements saved | cost ratio | UB ratio | violations |")
+    print("|---|---|---|---|---|---|")
+    for t in trained:
+        print(
+            f"| {t['solve_penalty']:g} | {t['solves_saved_pct']:.1f} % | {t['measurements_saved_pct']:.1f} % "
+            f"| {t['cost_ratio']:.4f} | {t['ultimate_bound_ratio']:.2f} | {t['violations']} |"
+        )
+    print(f"wrote {args.out / 'sweep.json'}, self_trigger.md")
+    return result
+
+
 def trained_agent_spec(run: str | Path, options: str) -> str:
     """The agent spec that names a model `etmpc train` wrote: `learned:RUN@OPTIONS`, RUN its run folder.
 
@@ -111,14 +210,20 @@ def train_cell(cell: dict[str, Any]) -> dict[str, Any]:
     from agents.learned import TrainConfig, TriggerFeatures, train
 
     name, bound = compare.parse_disturbance(cell["disturbance"])
+    tightening = {"tightening": cell["tightening"]} if cell.get("tightening") else {}
     env_kwargs = {
         "disturbance": name,
         "disturbance_bound": bound,
         "solve_penalty": cell["solve_penalty"],
-        "mpc_settings": MPCSettings(horizon=cell["horizon"]),
-        "hold": cell["hold"],
-        "dual_mode": cell["dual_mode"],
+        "mpc_settings": MPCSettings(horizon=cell["horizon"], **tightening),
     }
+    self_triggered = is_self_triggered(cell["env"])
+    if self_triggered:  # holds run open loop; the episode counts plant steps, not decisions
+        env_kwargs["measurement_penalty"] = cell["measurement_penalty"]
+        env_kwargs["episode_steps"] = cell["steps"]
+    else:
+        env_kwargs["hold"] = cell["hold"]
+        env_kwargs["dual_mode"] = cell["dual_mode"]
     if cell.get("robot"):
         env_kwargs["robot"] = cell["robot"]
     config = TrainConfig(
@@ -136,7 +241,7 @@ def train_cell(cell: dict[str, Any]) -> dict[str, Any]:
         checkpoint_freq=cell["checkpoint_freq"],
         normalize=cell["normalize"],
         features=TriggerFeatures(ratios=cell["ratios"]),
-        max_episode_steps=cell["steps"],
+        max_episode_steps=None if self_triggered else cell["steps"],
         progress_bar=cell["progress_bar"],
         verbose=cell["verbose"],
     )
@@ -190,6 +295,17 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "--hold", choices=HOLD_MODES, default="open_loop", help="what a hold applies (training and test)"
     )
     parser.add_argument("--dual-mode", action="store_true", help="the local controller inside Phi")
+    parser.add_argument(
+        "--measurement-penalty",
+        type=float,
+        default=None,
+        help="self-triggered ids: reward price of a measurement (default: the environment's, 0.01)",
+    )
+    parser.add_argument(
+        "--tightening",
+        default=None,
+        help="the NMPC's tightening (default: the NMPC's, 'lipschitz'; 'feedback' on a self-triggered id)",
+    )
     parser.add_argument("--eval-freq", type=int, default=10_000, help="evaluate every this many steps")
     parser.add_argument("--eval-episodes", type=int, default=4)
     parser.add_argument(
@@ -203,7 +319,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--no-normalize", action="store_true", help="no VecNormalize")
     parser.add_argument("--no-ratios", action="store_true", help="zero the rules' ratios in the features")
     parser.add_argument("--no-progress-bar", action="store_true")
-    parser.add_argument("--baselines", nargs="+", default=list(DEFAULT_BASELINES))
+    parser.add_argument(
+        "--baselines",
+        nargs="+",
+        default=None,
+        help=f"agent specs (default {' '.join(DEFAULT_BASELINES)}; on a self-triggered id "
+        f"{' '.join(DEFAULT_SELF_BASELINES)})",
+    )
     parser.add_argument("--test-seeds", type=int, nargs="+", default=list(DEFAULT_TEST_SEEDS))
     parser.add_argument("--no-eval", action="store_true", help="train only")
     parser.add_argument("--verbose", type=int, default=0)
@@ -223,8 +345,17 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     backend_available(args.backend)
     if args.workers is not None and args.workers < 1:
         parser.error(f"--workers must be >= 1, got {args.workers}")
+    self_triggered = is_self_triggered(args.env)
+    if args.baselines is None:
+        args.baselines = list(DEFAULT_SELF_BASELINES if self_triggered else DEFAULT_BASELINES)
+    check_self_options(args, self_triggered)
     for spec in args.baselines:
-        agent_spec(spec, args.horizon)
+        if self_triggered:
+            from benchmarks import self_trigger
+
+            self_trigger.check_agent(spec)
+        else:
+            agent_spec(spec, args.horizon)
     output_dir(args.out)
     penalties = args.sweep if args.sweep else [args.solve_penalty]
     for penalty in penalties:
@@ -243,7 +374,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             "eval_envs": 1,
             "checkpoint_freq": 256,
             "test_seeds": args.test_seeds[:1],
-            "baselines": ["periodic:1", "et:0.5"],
+            "baselines": ["every:1", "every:2"] if self_triggered else ["periodic:1", "et:0.5"],
         }
         for name, value in quick.items():
             if name not in given:
@@ -285,6 +416,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             "horizon": args.horizon,
             "hold": args.hold,
             "dual_mode": args.dual_mode,
+            "tightening": args.tightening,
+            "measurement_penalty": args.measurement_penalty,
             "timesteps": args.timesteps,
             "n_envs": args.n_envs,
             "n_workers": args.n_workers,
@@ -329,7 +462,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
     options = "+".join([args.hold, *(["dual"] if args.dual_mode else [])])
     for t, record in zip(trained, (r for r in records if r["status"] == "ok"), strict=True):
-        t["agent"] = trained_agent_spec(record["cell"]["run"], options)
+        # a self-triggered model's spec takes no hold options: its holds are open loop
+        t["agent"] = (
+            f"learned:{Path(record['cell']['run'])}"
+            if self_triggered
+            else trained_agent_spec(record["cell"]["run"], options)
+        )
         print(
             f"solve penalty {t['solve_penalty']:g}: {t['timesteps']} steps in "
             f"{t['train_wall_time_s']:.0f} s, best eval reward {t['best_eval_reward']:.4f} -> {t['model']}"
@@ -343,6 +481,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
     from agents.learned import load_metadata
 
+    if self_triggered:
+        return evaluate_self_triggered(args, robot, trained, models)
     start = time.perf_counter()
     specs = [f"{Path(model).resolve()}@{options}" for model in models]
     evaluation = evaluate(

@@ -1,6 +1,7 @@
 """Learned triggers: train stable-baselines3 policies on the trigger environments, run them as agents.
 
-`train(TrainConfig(...), out)` trains PPO, A2C or DQN on any trigger environment id (vectorised workers,
+`train(TrainConfig(...), out)` trains PPO, A2C or DQN on any trigger environment id, the self-triggered
+ones (`...SelfTrigger-v0`, whose `Discrete(K)` action is the hold length) included (vectorised workers,
 `TriggerFeatures` observations, `VecNormalize`, TensorBoard logs, a progress bar, periodic checkpoints
 and the best model by evaluation on held-out seeds), and `LearnedTrigger(env, out)` loads the result as a
 `TriggerAgent` beside the periodic, event-triggered and threshold agents.
@@ -9,6 +10,10 @@ and the best model by evaluation on held-out seeds), and `LearnedTrigger(env, ou
   its wrapper;
 - `agents.learned.config`: the algorithms, `TrainConfig` and `TrainResult`;
 - `agents.learned.training`: `train` and the (vectorised) training environments;
+- `agents.learned.callbacks`: the training's callbacks (the best model, held-out evaluations, episode
+  statistics);
+- `agents.learned.torch_setup`: the torch settings of a run (unchecked distributions, batched optimiser
+  steps, an early import);
 - `agents.learned.vec_env`: `WorkerVecEnv`, several environments per worker process (one forward pass
   of the policy for all of them; the first share optionally in the training process, and only the step
   infos' keys that are read sent back);

@@ -11,32 +11,29 @@ where the time went (`agents.learned.timing`).
 
 from __future__ import annotations
 
-import contextlib
 import functools
-import importlib
 import json
 import math
 import multiprocessing
-import threading
 import time
-from collections.abc import Callable, Collection, Iterator, Mapping, Sequence
+from collections.abc import Callable, Collection, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
-import numpy as np
 import torch
-from stable_baselines3.common.base_class import BaseAlgorithm
-from stable_baselines3.common.callbacks import BaseCallback, CallbackList, CheckpointCallback, EvalCallback
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList, CheckpointCallback
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecNormalize
 
 from agents.learned import worker
+from agents.learned.callbacks import EpisodeStats, HeldOutEval, SaveBest
 from agents.learned.config import ALGORITHMS, ON_POLICY, TrainConfig, TrainResult
 from agents.learned.evaluation import BackgroundEval
 from agents.learned.features import TriggerFeatures
 from agents.learned.storage import METADATA, MODEL, model_metadata, save_model
 from agents.learned.timing import PhaseTimer, StepTimer, TrainTiming
+from agents.learned.torch_setup import batched_optimizer_steps, import_in_background, unchecked_distributions
 from agents.learned.vec_env import WorkerVecEnv
 from agents.learned.worker import build_env
 
@@ -120,110 +117,6 @@ def make_vec_env(
     return DummyVecEnv(factories)
 
 
-class _SaveBest(BaseCallback):
-    """Called by `EvalCallback` on a new best: save model, normalisation statistics and metadata."""
-
-    def __init__(self, directory: Path, metadata: dict[str, Any]) -> None:
-        super().__init__()
-        self.directory = directory
-        self.metadata = metadata
-
-    def _on_step(self) -> bool:
-        best = float(self.parent.best_mean_reward) if self.parent is not None else math.nan
-        save_model(self.model, self.directory, {**self.metadata, "best_mean_reward": best})
-        return True
-
-
-class _HeldOutEval(EvalCallback):
-    """`EvalCallback` that reseeds the evaluation environment before every evaluation.
-
-    Every evaluation then plays the same held-out episodes, so "best" compares models, not luck.
-    """
-
-    def __init__(self, *args: Any, eval_seed: int, **kwargs: Any) -> None:
-        super().__init__(*args, **kwargs)
-        self.eval_seed = eval_seed
-        #: Wall seconds spent in the evaluations (all of them during the rollouts).
-        self.seconds = 0.0
-
-    @property
-    def seconds_in_rollouts(self) -> float:
-        """The evaluations' seconds during the rollouts: all of them."""
-        return self.seconds
-
-    def _on_step(self) -> bool:
-        if not (self.eval_freq > 0 and self.n_calls % self.eval_freq == 0):
-            return super()._on_step()
-        start = time.perf_counter()
-        self.eval_env.seed(self.eval_seed)
-        result = super()._on_step()
-        self.seconds += time.perf_counter() - start
-        return result
-
-
-class _EpisodeStats(BaseCallback):
-    """Log solves and closed-loop cost per finished training episode (`rollout/ep_solves`, `ep_cost`)."""
-
-    def _on_training_start(self) -> None:
-        self._cost = np.zeros(self.training_env.num_envs)
-
-    def _on_step(self) -> bool:
-        for i, (info, done) in enumerate(zip(self.locals["infos"], self.locals["dones"], strict=True)):
-            self._cost[i] -= float(info.get("reward_cost", 0.0))
-            if done:
-                self.logger.record_mean("rollout/ep_solves", float(info.get("n_solves", math.nan)))
-                self.logger.record_mean("rollout/ep_cost", float(self._cost[i]))
-                self._cost[i] = 0.0
-        return True
-
-
-@contextlib.contextmanager
-def _unchecked_distributions() -> Iterator[None]:
-    """Skip the argument checks of `torch.distributions` (restored afterwards).
-
-    The policy builds a distribution at every forward pass and every minibatch, and the checks (that the
-    logits are real, that the actions are in the support) cost about a tenth of the rollouts' own time
-    and a twentieth of the updates'; they change no number, and a NaN logit still fails, in the sampling.
-    """
-    previous = torch.distributions.Distribution._validate_args
-    torch.distributions.Distribution.set_default_validate_args(False)
-    try:
-        yield
-    finally:
-        torch.distributions.Distribution.set_default_validate_args(previous)
-
-
-def batched_optimizer_steps(model: BaseAlgorithm) -> None:
-    """Let `model`'s optimiser update all its parameters with torch's `foreach` kernels.
-
-    On a CPU torch steps Adam (PPO, DQN) and RMSprop (A2C) one parameter tensor after the other by default,
-    a dozen small tensors here, each with its own handful of kernel calls (an eighth of a PPO minibatch).
-    The `foreach` kernels do each operation for all of them at once, a fifth faster, and give the same
-    numbers. A choice made in the policy's `optimizer_kwargs` stays.
-    """
-    for group in model.policy.optimizer.param_groups:
-        if "foreach" in group and group["foreach"] is None:
-            group["foreach"] = True
-
-
-def _import_in_background(name: str) -> threading.Thread:
-    """Start importing module `name` in a thread; join it before the module is needed.
-
-    The optimiser's first call imports `torch._dynamo`, seconds of Python that this process would otherwise
-    spend after the environments are ready; started first, the import runs while this process waits for
-    its workers to build their environments. A failed import is left to the module's user, which imports
-    it again and raises.
-    """
-
-    def load() -> None:
-        with contextlib.suppress(Exception):
-            importlib.import_module(name)
-
-    thread = threading.Thread(target=load, name=f"import {name}", daemon=True)
-    thread.start()
-    return thread
-
-
 def train(config: TrainConfig, out: str | Path, callbacks: Sequence[BaseCallback] = ()) -> TrainResult:
     """Train a trigger policy and save it (see the module docstring for the layout of `out`).
 
@@ -243,7 +136,7 @@ def train(config: TrainConfig, out: str | Path, callbacks: Sequence[BaseCallback
                 f"callbacks must be stable-baselines3 BaseCallback instances, got {callback!r:.60}"
             )
     began = time.perf_counter()
-    warm = _import_in_background("torch._dynamo")
+    warm = import_in_background("torch._dynamo")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     if config.torch_threads is not None:
@@ -325,15 +218,15 @@ def train(config: TrainConfig, out: str | Path, callbacks: Sequence[BaseCallback
         )
         batched_optimizer_steps(model)
         phases = PhaseTimer()
-        callbacks = [phases, _EpisodeStats()]
-        evaluation: _HeldOutEval | BackgroundEval | None = background
+        callbacks = [phases, EpisodeStats()]
+        evaluation: HeldOutEval | BackgroundEval | None = background
         if background is not None:
             callbacks.append(background)
         elif eval_env is not None:
-            evaluation = _HeldOutEval(
+            evaluation = HeldOutEval(
                 eval_env,
                 eval_seed=config.eval_seed,
-                callback_on_new_best=_SaveBest(best_dir, metadata),
+                callback_on_new_best=SaveBest(best_dir, metadata),
                 n_eval_episodes=config.n_eval_episodes,
                 eval_freq=max(config.eval_freq // config.n_envs, 1),
                 log_path=str(out / "eval"),
@@ -353,7 +246,7 @@ def train(config: TrainConfig, out: str | Path, callbacks: Sequence[BaseCallback
             )
         callbacks.extend(user_callbacks)
         start = time.perf_counter()
-        with _unchecked_distributions():
+        with unchecked_distributions():
             model.learn(
                 config.total_timesteps,
                 callback=CallbackList(callbacks),
@@ -393,7 +286,7 @@ def _timing(
     end: float,
     steps: StepTimer,
     phases: PhaseTimer,
-    evaluation: _HeldOutEval | BackgroundEval | None,
+    evaluation: HeldOutEval | BackgroundEval | None,
 ) -> TrainTiming:
     """The phases of a run that began at `began` and whose `learn` ended at `end` (`perf_counter`)."""
     evaluated = evaluation.seconds if evaluation is not None else 0.0
