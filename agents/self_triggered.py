@@ -3,6 +3,8 @@
 - `SelfTriggeredMPC(env, rule="tube" | "cost", sigma, level)`: the largest certified hold
   (`etmpc_gym.trigger.self_certificate.HoldCertificate`); `rule="paper"`: the self-triggered reading of
   (24a)/(24b) on the prediction (`paper_rule_hold`).
+  With `ball=B, spread=s` a hold may also last while its tube stays in a ball about the goal (and far
+  from it, within a share `s` of the nominal distance beyond the ball).
 - `FixedHoldMPC(env, k)`: the fixed schedule, measure and solve every `k` steps (`every:K`).
 
 They read the current plan from the environment (the controller's side of the loop knows its plan): one
@@ -95,6 +97,9 @@ class SelfTriggeredMPC(SelfTriggerAgent):
         tube_factor: The safety factor of the plan's tube (>= 1).
         candidate: The candidate after the hold (`"feedback"` or `"open_loop"`; `None`: `"feedback"`
             with `growth="plan"`, else `"open_loop"`).
+        ball: `None`, or the ball about the goal (in one-step tube radii) the tube may stay in instead
+            of the cost decreasing (`HoldCertificate`; `"tube"`, `"cost"`).
+        spread: With a ball, the share of the nominal distance beyond it the tube may reach (>= 0).
     """
 
     def __init__(

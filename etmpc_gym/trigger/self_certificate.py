@@ -35,7 +35,14 @@ cost they replace, by the decrease `V(F(x, h(x))) <= V(x) - L(x, h(x))` on `Phi`
 (`CandidateCheck`: the rest of the plan, then `h`, costed exactly) plus the same worst case
 `L_Z(k, e_k) e_k`, against `J* - sigma sum_{i<k} L(xhat_i, u*_i)` (the nominal stage costs: an a-priori
 counterpart of the event-triggered cost check). `k = 1` is always allowed: it is periodic NMPC, whose
-guarantee is the robust design's. `paper_rule_hold` is the self-triggered reading of (24a)/(24b): the rules
+guarantee is the robust design's.
+
+With a `ball` (`HoldCertificate(..., ball=B, spread=s)`) (C) may also be met by the tube itself: with
+`rho = B kappa_T gamma` (`B` one-step tube radii) and `d_j = ||xhat_j - x_g||`, the hold may last `k`
+steps when `e_j <= max(rho - d_j, s (d_j - rho))` for every `j <= k`: near the goal the worst case stays
+in the ball of radius `rho` about it (practical stability to that ball instead of a cost level), and far
+from it the tube may reach a share `s` of the nominal distance beyond the ball. (X), (U) and (F) are
+checked as before. `paper_rule_hold` is the self-triggered reading of (24a)/(24b): the rules
 evaluated on the prediction, with the tube's radius in place of the measured error.
 """
 
@@ -201,6 +208,10 @@ class HoldCertificate:
         candidate: The candidate after the hold: `"feedback"` (the rest of the plan with the plan's LQR
             feedback on the measured deviation, `growth="plan"` only) or `"open_loop"` (the paper's: the
             rest of the plan open loop). See the module docstring.
+        ball: `None`, or the radius of the ball about the goal, in one-step tube radii `kappa_T gamma`,
+            in which the tube may stay instead of the cost decreasing (module docstring; > 0).
+        spread: With a ball, the share of the nominal distance beyond the ball that the tube may reach
+            far from the goal (>= 0; 0: holds beyond the ball only where the decrease certifies them).
     """
 
     def __init__(
@@ -343,7 +354,7 @@ class HoldCertificate:
             return ok
         radius = self.ball * self.tube.tube_factor * self.tube.gamma
         distance = np.linalg.norm(xhat - goal, axis=1)
-        inside = e <= np.maximum(radius - distance, self.spread * distance)
+        inside = e <= np.maximum(radius - distance, self.spread * (distance - radius))
         ok[1:] = np.cumprod(inside[1:]).astype(bool)
         return ok
 

@@ -83,11 +83,74 @@ def test_certified_hold_tube_contains_sampled_and_adversarial_errors(env, seed, 
     assert np.all(errors <= b[1 : k + 1] + 1e-12)
     # sampled: the plant itself
     _, _, _, _, info = env.step(k - 1)
-    realised = np.abs(info["states"] - env.plan_states[:0] if False else info["states"])
-    del realised
     states = info["states"]
     assert np.all(states >= lower - 1e-12) and np.all(states <= upper + 1e-12)
     assert info["max_violation_X"] == 0.0 and info["max_violation_U"] == 0.0
+
+
+@pytest.fixture(scope="module")
+def adversarial_env():
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", GuaranteeWarning)
+        return gym.make(
+            "etmpc_gym/TwoLinkArmSelfTrigger-v0",
+            **{**KWARGS, "disturbance": "adversarial", "mpc_settings": MPCSettings(horizon=8)},
+            episode_steps=30,
+        ).unwrapped
+
+
+def _certified_holds_stay_in_x_and_u(env, agent, seed):
+    """Run an episode; every hold the certificate lengthened (`k >= 2`) stays in X and its inputs in U."""
+    obs, _ = env.reset(seed=seed)
+    lengthened = 0
+    while True:
+        valid = env.decision_valid
+        action, _ = agent.predict(obs)
+        obs, _, terminated, truncated, info = env.step(action)
+        if valid and info["k"] >= 2:
+            lengthened += 1
+            assert info["max_violation_X"] == 0.0, (seed, info["k"], info["violation_X"])
+            assert info["max_violation_U"] == 0.0, (seed, info["k"], info["violation_U"])
+        if terminated or truncated:
+            return lengthened
+
+
+AGENTS = {
+    "tube": {"rule": "tube", "sigma": 0.5, "level": 0.3},
+    "cost": {"rule": "cost", "sigma": 0.9, "level": 0.12},
+    "ball": {"rule": "tube", "sigma": 0.5, "ball": 3.5, "spread": 2.0},
+}
+
+
+@settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(seed=st.integers(0, 10_000), name=st.sampled_from(sorted(AGENTS)))
+def test_certified_holds_never_leave_x_or_u_under_the_adversary(adversarial_env, seed, name):
+    agent = SelfTriggeredMPC(adversarial_env, **AGENTS[name])
+    _certified_holds_stay_in_x_and_u(adversarial_env, agent, seed)
+
+
+@settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(seed=st.integers(0, 10_000), name=st.sampled_from(sorted(AGENTS)))
+def test_certified_holds_never_leave_x_or_u_under_sampled_disturbances(env, seed, name):
+    _certified_holds_stay_in_x_and_u(env, SelfTriggeredMPC(env, **AGENTS[name]), seed)
+
+
+def test_ball_holds_longer_far_from_the_goal_and_checks_its_arguments(env):
+    with pytest.raises(ValueError, match="ball must be None or a finite number > 0"):
+        SelfTriggeredMPC(env, "tube", ball=0.0)
+    with pytest.raises(ValueError, match="spread must be a finite number >= 0"):
+        SelfTriggeredMPC(env, "tube", ball=3.0, spread=-0.1)
+    plain = SelfTriggeredMPC(env, "tube", 0.5, 0.0)
+    ball = SelfTriggeredMPC(env, "tube", 0.5, 0.0, ball=3.0, spread=2.0)
+    env.reset(seed=5)
+    # the ball only adds holds: wherever the decrease certifies k, the ball's rule certifies at least k
+    for _ in range(8):
+        k_plain, k_ball = plain.hold(), ball.hold()
+        assert k_ball >= k_plain
+        assert k_ball <= ball.certificate.last.get("k_F", 1) or k_ball == 1
+        _, _, terminated, truncated, _ = env.step(k_ball - 1)
+        if terminated or truncated:
+            break
 
 
 def test_realised_error_inside_tube(env):
