@@ -354,7 +354,9 @@ class HoldCertificate:
             return ok
         radius = self.ball * self.tube.tube_factor * self.tube.gamma
         distance = np.linalg.norm(xhat - goal, axis=1)
-        inside = e <= np.maximum(radius - distance, self.spread * (distance - radius))
+        # far from the goal at the decision the tube may reach a share of the nominal distance
+        beyond = self.spread * distance if distance[0] > radius else np.full_like(distance, -np.inf)
+        inside = e <= np.maximum(radius - distance, beyond)
         ok[1:] = np.cumprod(inside[1:]).astype(bool)
         return ok
 
