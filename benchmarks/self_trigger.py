@@ -462,7 +462,7 @@ def figures(rows: list[dict[str, Any]], holds: dict[str, dict[str, list[int]]], 
             )
             for r in members:
                 ax.annotate(
-                    f"{r['agent'][:28]} ({r['cost_ratio']:.3f}x)",
+                    f"{r['agent'][:28]} ({r['cost_ratio']:.4f}x)",
                     (r["ultimate_bound_ratio"], r["measurements_saved_pct"]),
                     fontsize=6,
                 )
