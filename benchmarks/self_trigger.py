@@ -5,11 +5,16 @@ measurements saved against periodic NMPC (which measures and solves every step: 
 ratio (closed-loop stage cost over periodic's), the ultimate-bound ratio (the largest `||x - x_goal||`
 over the last `--tail` steps, over periodic's), and the violations of X and U (steps with a state outside
 X, or an input before clipping outside U). Event-triggered agents (`cost:...`) run on the
-recompute-or-hold environment and measure every step. Writes `self_trigger.json`, `self_trigger.md`,
-`frontier.png` (measurements saved against the ultimate-bound ratio) and `holds.png` (the hold length
-`k` along one episode, like the paper's Fig. 2).
+recompute-or-hold environment and measure every step. `ball:RADIUS[,SPREAD]` is the ball self-trigger
+(`SelfTriggeredMPC(env, "tube", 0.5, 0, ball=RADIUS, spread=SPREAD)`). Per robot and task (`--tasks fixed
+reach`; 10 seeds by default; the feedback tube by default, `--tightening`) the table ends with which
+self-triggers dominate each fixed schedule (more measurements saved at no larger UB or cost ratio) and
+the best self-trigger within the issue's target (UB ratio <= 1.6, cost ratio <= 1.01). Writes
+`self_trigger.json`, `self_trigger.md`, `frontier.png` (measurements saved against the ultimate-bound
+ratio: fixed schedules, event-triggered agents, self-triggers, learned ones) and `holds.png` (the hold
+length `k` along one episode, like the paper's Fig. 2).
 
-    python -m benchmarks.self_trigger --robots two_link --out results/self_trigger
+    python -m benchmarks.self_trigger --robots two_link --tasks fixed --out results/self_trigger
 """
 
 from __future__ import annotations
