@@ -14,7 +14,10 @@
 | `self` | `RULE[,SIGMA[,LEVEL]]` (see below) | `SelfTriggeredMPC(env, RULE, SIGMA, LEVEL)` |
 | `every` | `K` (int >= 1, default 1) | `FixedHoldMPC(env, K)`: measure and solve every K steps |
 
-`self` takes `tube` or `cost` (`SIGMA > 0`, `LEVEL >= 0`; default 0.5, 0) or `paper[,SIGMA]` (in (0, 1)).
+`self` takes `tube` or `cost` (`SIGMA > 0`, `LEVEL >= 0`; default 0.5, 0), `paper[,SIGMA]` (in (0, 1)) or
+`ball,RADIUS[,SPREAD]` (`RADIUS > 0`, `SPREAD >= 0`, default 0): the tube rule held to a ball of `RADIUS`
+times the disturbance's ultimate scale about the goal, `SelfTriggeredMPC(env, "tube", 0.5, 0, ball=RADIUS,
+spread=SPREAD)`.
 
 `self` and `every` are self-triggered agents: they run on the self-triggered twin (`SelfTriggerEnv`, the
 spec's `env_options` carry `self_triggered=True`, which `SELF_TRIGGER_KINDS` lists), where one step is a
@@ -62,7 +65,7 @@ AGENT_KINDS = ("periodic", "et", "et_continuous", "cost", "threshold", "random",
 #: The kinds that run on the self-triggered twin of the trigger environment (`self_triggered=True`).
 SELF_TRIGGER_KINDS = ("self", "every")
 #: The rules of a `self` spec, in order of its first value.
-SELF_SPEC_RULES = ("tube", "cost", "paper")
+SELF_SPEC_RULES = ("tube", "cost", "paper", "ball")
 #: The kinds whose agents never read the rules' ratios: they run with `observe_rules=False` (the
 #: trigger environment then skips the plan analysis and the per-step rule updates; same trajectory).
 RULE_BLIND_KINDS = ("periodic", "cost", "threshold", "random", "every")
@@ -128,6 +131,8 @@ class AgentSpec:
             if self.kind == "every":
                 return FixedHoldMPC(env, int(v[0]))
             rule = SELF_SPEC_RULES[int(v[0])]
+            if rule == "ball":
+                return SelfTriggeredMPC(env, "tube", 0.5, 0.0, ball=v[1], spread=v[2])
             return SelfTriggeredMPC(env, rule, v[1], v[2] if rule != "paper" else 0.0)
         from agents.learned import LearnedTrigger  # torch loads only when a learned agent is asked for
 
@@ -245,13 +250,15 @@ def _values(text: str, kind: str, raw: str) -> tuple[float, ...]:
 
 
 def _self_values(text: str, raw: str) -> tuple[float, ...]:
-    """`(rule index, sigma, level)` of a `self:RULE[,SIGMA[,LEVEL]]` spec, checked."""
+    """`(rule index, sigma, level)` of a `self:RULE[,SIGMA[,LEVEL]]` spec, checked (ball: radius, spread)."""
     parts = raw.split(",") if raw else ["tube"]
     rule = parts[0]
     if rule not in SELF_SPEC_RULES:
         raise ValueError(
             f"agent {text!r}: the rule must be one of {', '.join(SELF_SPEC_RULES)}, e.g. self:tube"
         )
+    if rule == "ball" and len(parts) < 2:
+        raise ValueError(f"agent {text!r}: self:ball takes a radius, e.g. self:ball,3,0.9")
     most = 2 if rule == "paper" else 3
     if len(parts) > most:
         raise ValueError(f"agent {text!r}: self:{rule} takes at most {most - 1} value(s) after the rule")
@@ -263,6 +270,8 @@ def _self_values(text: str, raw: str) -> tuple[float, ...]:
     sigma, level = (*numbers, *defaults[len(numbers) :])
     if not (math.isfinite(sigma) and math.isfinite(level)):
         raise ValueError(f"the values of agent {text!r} must be finite")
+    if rule == "ball" and not (sigma > 0 and level >= 0):
+        raise ValueError(f"agent {text!r}: the radius must be > 0 and the spread >= 0, e.g. self:ball,3,0.9")
     if rule == "paper" and not 0 < sigma < 1:
         raise ValueError(f"agent {text!r}: sigma must be in (0, 1), e.g. self:paper,0.5")
     if rule != "paper" and not (sigma > 0 and level >= 0):

@@ -54,7 +54,7 @@ DEFAULT_AGENTS = (
 DEFAULT_SEEDS = (11, 23, 37, 41, 53, 67, 79, 83, 97, 101)
 #: The tasks: the robot's own start and goal (`fixed`), or a start and a goal drawn per seed (`reach`).
 TASKS = ("fixed", "reach")
-#: The ball self-trigger's spec prefix: `ball:RADIUS[,SPREAD]` (`SelfTriggeredMPC(..., ball=, spread=)`).
+#: The ball self-trigger's short spec prefix: `ball:RADIUS[,SPREAD]` is `self:ball,RADIUS[,SPREAD]`.
 BALL = "ball"
 #: Learned self-triggers: `--train-ppo STEPS` trains one per `--train-seeds` through `agents.learned.train`.
 LEARNED_PENALTY = 1e-4
@@ -109,30 +109,15 @@ class Scenario:
         return f"etmpc_gym/Manipulator{reach}{'SelfTrigger' if self_triggered else 'Trigger'}-v0"
 
 
-def parse_ball(text: str) -> tuple[float, float]:
-    """`(radius, spread)` of a `ball:RADIUS[,SPREAD]` spec (radius > 0, spread >= 0, default 0).
-
-    Raises:
-        ValueError: Anything else, with an example.
-    """
-    _, _, raw = text.partition(":")
-    try:
-        values = [float(v) for v in raw.split(",")] if raw else []
-    except ValueError:
-        values = []
-    if not 1 <= len(values) <= 2 or values[0] <= 0 or (len(values) == 2 and values[1] < 0):
-        raise ValueError(
-            f"agent {text!r}: use ball:RADIUS[,SPREAD] with RADIUS > 0, SPREAD >= 0, e.g. ball:3,0.9"
-        )
-    return values[0], values[1] if len(values) == 2 else 0.0
+def canonical(text: str) -> str:
+    """The project's spec of an agent: `ball:RADIUS[,SPREAD]` is short for `self:ball,RADIUS[,SPREAD]`."""
+    kind, sep, raw = text.partition(":")
+    return f"self:ball,{raw}" if kind == BALL and sep else text
 
 
 def check_agent(text: str) -> None:
     """Fail early on a bad spec (the project's specs, or `ball:`)."""
-    if text.partition(":")[0] == BALL:
-        parse_ball(text)
-    else:
-        parse_agent_spec(text)
+    parse_agent_spec(canonical(text))
 
 
 def _env(scenario: Scenario, options: dict[str, Any], self_triggered: bool) -> gym.Env:
@@ -146,13 +131,7 @@ def _env(scenario: Scenario, options: dict[str, Any], self_triggered: bool) -> g
 
 def build(scenario: Scenario, text: str) -> tuple[Any, Any, bool]:
     """The environment, the agent and whether it is self-triggered, for one agent spec."""
-    if text.partition(":")[0] == BALL:
-        from agents.self_triggered import SelfTriggeredMPC
-
-        radius, spread = parse_ball(text)
-        env = _env(scenario, {}, True)
-        return env, SelfTriggeredMPC(env, "tube", 0.5, 0.0, ball=radius, spread=spread), True
-    spec = parse_agent_spec(text)
+    spec = parse_agent_spec(canonical(text))
     learned_self = spec.kind == "learned" and "SelfTrigger" in _learned_env_id(spec.path)
     options = spec.env_kwargs
     self_triggered = bool(options.pop("self_triggered", False)) or learned_self

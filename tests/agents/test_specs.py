@@ -78,3 +78,14 @@ def test_build_on_a_matching_environment() -> None:
     assert isinstance(make_agent("periodic:3", env), PeriodicMPC)
     assert isinstance(make_agent("threshold:0.02", env), ThresholdTrigger)
     assert isinstance(make_agent("random:0.3", env, seed=4), RandomTrigger)
+
+
+def test_self_ball_spec() -> None:
+    from agents.specs import parse_agent_spec
+
+    spec = parse_agent_spec("self:ball,3,0.9")
+    assert spec.kind == "self" and spec.values == (3.0, 3.0, 0.9)
+    assert dict(spec.env_options).get("self_triggered") is True
+    for bad in ("self:ball", "self:ball,0", "self:ball,3,-1", "self:ball,1,2,3"):
+        with pytest.raises(ValueError, match="self:ball"):
+            parse_agent_spec(bad)

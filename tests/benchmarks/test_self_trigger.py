@@ -40,11 +40,13 @@ def test_ball_agent_on_the_reach_task():
 
 
 def test_ball_spec_and_dominance():
-    assert self_trigger.parse_ball("ball:3") == (3.0, 0.0)
-    assert self_trigger.parse_ball("ball:3.2,0.9") == (3.2, 0.9)
+    from agents.specs import parse_agent_spec
+
+    assert parse_agent_spec(self_trigger.canonical("ball:3")).values == (3.0, 3.0, 0.0)
+    assert parse_agent_spec(self_trigger.canonical("ball:3.2,0.9")).values == (3.0, 3.2, 0.9)
     for bad in ("ball:", "ball:0", "ball:x", "ball:3,-1", "ball:1,2,3"):
-        with pytest.raises(ValueError, match="ball:RADIUS"):
-            self_trigger.parse_ball(bad)
+        with pytest.raises(ValueError, match="self:ball"):
+            self_trigger.check_agent(bad)
     a = {"measurements_saved_pct": 55.0, "ultimate_bound_ratio": 1.5, "cost_ratio": 1.001}
     b = {"measurements_saved_pct": 50.0, "ultimate_bound_ratio": 1.5, "cost_ratio": 1.001}
     assert self_trigger.dominates(a, b) and not self_trigger.dominates(b, a)
