@@ -269,6 +269,23 @@ class RobustNMPC(ParametricTask):
         """Forget the warm start (the next solve is cold)."""
         self._ocp.reset()
 
+    def warm_start(self) -> dict[str, np.ndarray] | None:
+        """A copy of the next solve's warm start (the last good solve's iterate and multipliers), or `None`.
+
+        With `set_warm_start` one NMPC can serve several closed loops, each with its own warm start (a
+        vectorised environment keeps one per environment): take it after a loop's solve, give it back
+        before its next one.
+        """
+        return self._ocp.warm_start()
+
+    def set_warm_start(self, warm: dict[str, np.ndarray] | None) -> None:
+        """Make `warm` (from `warm_start()`) the next solve's warm start; `None`: the next solve is cold.
+
+        Raises:
+            ValueError: Arrays that are not `warm_start()`'s keys and shapes.
+        """
+        self._ocp.set_warm_start(warm)
+
     def solve(self, x: np.ndarray, *, shift: int = 1, warm_start: bool = True, relaxed: bool = False) -> Plan:
         """Solve the OCP from the measured state `x`.
 

@@ -151,6 +151,29 @@ class OCPSolver:
         """Forget the warm start (the next solve is cold)."""
         self._has_warm = False
 
+    def warm_start(self) -> dict[str, np.ndarray] | None:
+        """A copy of the warm start (`w`, `lam_x`, `lam_g` of the last good solve), `None` if none."""
+        if not self._has_warm:
+            return None
+        return {key: value.copy() for key, value in self._warm.items()}
+
+    def set_warm_start(self, warm: dict[str, np.ndarray] | None) -> None:
+        """Make `warm` (from `warm_start()` of this solver's problem; `None`: none) the next solve's start.
+
+        Raises:
+            ValueError: Arrays of other keys or shapes than `warm_start()`'s.
+        """
+        if warm is None:
+            self._has_warm = False
+            return
+        kept = self._warm
+        if set(warm) != set(kept) or any(np.shape(warm[k]) != v.shape for k, v in kept.items()):
+            shapes = {k: v.shape for k, v in kept.items()}
+            raise ValueError(f"warm must be a mapping of arrays of shapes {shapes} (from warm_start())")
+        for key, value in kept.items():
+            np.copyto(value, warm[key])
+        self._has_warm = True
+
     def solve(self, x: np.ndarray, *, shift: int = 1, warm_start: bool = True, relaxed: bool = False) -> Plan:
         """Solve the OCP from the measured state `x` (see `RobustNMPC.solve`)."""
         start = time.perf_counter()

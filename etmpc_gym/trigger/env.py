@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
+import copy
 import math
-import time
 from collections.abc import Mapping
 from typing import Any, ClassVar
 
@@ -20,7 +20,8 @@ from etmpc_gym.trigger.bounds import RULE_CONSTANTS, GlobalBounds, PlanAnalyzer
 from etmpc_gym.trigger.cost_check import CandidateCheck
 from etmpc_gym.trigger.following import PlanFollowing
 from etmpc_gym.trigger.hold import HOLD_MODES, HoldPolicy, phi_invariance_bound
-from etmpc_gym.trigger.interface import HOLD, RECOMPUTE, decode_action, observation, observation_layout
+from etmpc_gym.trigger.interface import HOLD, RECOMPUTE, observation, observation_layout
+from etmpc_gym.trigger.phases import StepPhases
 from etmpc_gym.trigger.rules import RuleMonitor
 
 __all__ = ["DEFAULT_SOLVE_PENALTY", "HOLD", "RECOMPUTE", "TriggerEnv"]
@@ -28,7 +29,7 @@ __all__ = ["DEFAULT_SOLVE_PENALTY", "HOLD", "RECOMPUTE", "TriggerEnv"]
 DEFAULT_SOLVE_PENALTY = 0.01
 
 
-class TriggerEnv(PlanFollowing, gym.Env[np.ndarray, np.int64]):
+class TriggerEnv(PlanFollowing, StepPhases, gym.Env[np.ndarray, np.int64]):
     """At every step the policy decides: recompute the NMPC from the measured state, or hold the plan.
 
     ## Description
@@ -128,6 +129,17 @@ class TriggerEnv(PlanFollowing, gym.Env[np.ndarray, np.int64]):
     every argument of `ManipulatorEnv` (`dt`, `time_model`, `disturbance`,
     `disturbance_bound`, ...). `report_timing=False` reports `solve_time = check_time = 0` so that `info` is
     bitwise reproducible (wall-clock times never are).
+
+    ## Stepping in phases, episodes as values
+    For callers that step the plant themselves (a vectorised or a self-triggered environment), `step` is
+    public in phases (`etmpc_gym.trigger.phases`): `begin_step(action)`, `solve_now(decision)` where
+    `decision.solved` (or with a `plan=` solved elsewhere), `choose_input(decision)`, the plant step, then
+    `finish_step(decision, x_next, stage_cost, substates)`, `observe()` and `step_info(decision, reward)`.
+    `start_episode(x)` starts the bookkeeping from a state, `export_episode()` / `load_episode(state)` move
+    the episode as an `EpisodeState` (`etmpc_gym.trigger.episode`), `lane()` builds another environment
+    over the same NMPC with an episode of its own, and `plan`, `plan_age`, `plan_prediction`,
+    `measured_state`, `prediction_error`, `rule_bounds` and `must_solve` read the episode. `docs/vector.md`
+    shows them at work.
 
     ## Version History
     - v0: initial release; plan-local rule constants (the default), the corrected (19), hold laws, dual
@@ -262,88 +274,56 @@ class TriggerEnv(PlanFollowing, gym.Env[np.ndarray, np.int64]):
         super().reset(seed=seed)
         x, info = self.torque_env.reset(seed=seed, options=options)
         self.mpc.reset()
-        self._reset_episode_state(x)
-        self._update_check()
+        obs = self.start_episode(x)
         info.update(n_solves=0, plan_age=0, prediction_error=0.0)
-        return self._observation(), info
+        return obs, info
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         """Hold or recompute, apply one input, and evaluate the triggering rules for the next decision."""
-        recompute = decode_action(action)
-        x = self._x
-        forced = self._must_solve()
-        solved, failed, recovered, solve_time, status, check_time = False, False, False, 0.0, "held", 0.0
-        if recompute or forced:
-            solved = True
-            failed, recovered, solve_time, status, check_time = self._solve(x)
-        u, source = self._input(x, solved and (recovered or not failed))
-        if recovered:
-            source = "recovery"
-        self._last_failed = failed
+        decision = self.begin_step(action)
+        if decision.solved:
+            self.solve_now(decision)
+        u = self.choose_input(decision)
         torque = self.torque_env
         x_next, cost_reward, terminated, truncated, info = torque.step(u)
-        self._cost_since_solve += torque.stage_cost  # L(x, u) of the input applied
-        self._advance(x, u, x_next, source, info.get("substep_states"))
-        if self.candidate is not None:
-            start = time.perf_counter()
-            self._update_check()
-            check_time += time.perf_counter() - start
-        reward_solve = -self.solve_penalty * solved
-        timing = self.report_timing
-        lz_e, s_over_sigma, lhs_24b, rhs_24b, lhs_19, l_q = self.rules.terms
-        # One literal of plain values (`STEP_INFO_KEYS`' order): cheaper than merging dicts (measured).
-        info.update(
-            {
-                "solved": solved,
-                "forced": forced,
-                "solve_failed": failed,
-                "recovered": recovered,
-                "solve_time": solve_time if timing else 0.0,
-                "check_time": check_time if timing else 0.0,
-                "solver_status": status,
-                "n_solves": self.n_solves,
-                "plan_age": self._age,
-                "max_hold": self.max_hold,
-                "prediction_error": self._e,
-                "reward_cost": cost_reward,
-                "reward_solve": reward_solve,
-                "applied_input": u,
-                "hold_source": source,
-                "rule_constants": self.rule_constants,
-                "hold_mode": self.hold_mode,
-                "dual_mode_invariant": self.dual_mode_invariant,
-                "L_Zj_e_j": lz_e,
-                "S_j_over_sigma": s_over_sigma,
-                "rule_24b_lhs": lhs_24b,
-                "rule_24b_rhs_over_sigma": rhs_24b,
-                "rule_19_lhs": lhs_19,
-                "rule_19_L_Q": l_q,
-            }
-        )
-        return self._observation(), cost_reward + reward_solve, terminated, truncated, info
+        self.finish_step(decision, x_next, torque.stage_cost, info.get("substep_states"))
+        info.update(self.step_info(decision, cost_reward))
+        return self.observe(), cost_reward + info["reward_solve"], terminated, truncated, info
 
-    def _solve(self, x: np.ndarray) -> tuple[bool, bool, float, str, float]:
-        """Solve from `x` (and recover if nothing is left to hold); adopt a successful plan.
+    def start_episode(self, x: np.ndarray) -> np.ndarray:
+        """Start a new episode of this environment's bookkeeping from the state `x`: its first observation.
 
-        Returns:
-            Whether the OCP's solve failed, whether the recovery problem was solved instead, the wall
-            time of the solves, the OCP's solver status, and the wall time of adopting the plan.
+        The plan, its prediction and the rules are forgotten (the next step solves, unless `h` acts);
+        neither the torque environment nor the NMPC's warm start is touched (`reset` resets both): for a
+        caller that owns the plant, such as a vectorised environment's `lane()`.
         """
-        plan = self.mpc.solve(x, shift=self._age if self._plan is not None else 1)
-        status, failed, recovered, solve_time, check_time = plan.status, False, False, 0.0, 0.0
-        self.n_solves += 1
-        if not plan.success:
-            failed = True
-            if self._plan is None or self._age >= self.horizon:  # nothing left to hold: recover
-                solve_time += plan.wall_time
-                plan = self.mpc.solve(x, warm_start=False, relaxed=True)
-                recovered = plan.success
-        solve_time += plan.wall_time
-        if plan.success:
-            start = time.perf_counter()
-            self._adopt(plan, x)
-            check_time = time.perf_counter() - start
-        return failed, recovered, solve_time, status, check_time
+        self._reset_episode_state(x)
+        self._update_check()
+        return self._observation()
+
+    def lane(self) -> TriggerEnv:
+        """Another environment of the same built parts with an episode of its own (for a vectorised env).
+
+        It shares this environment's NMPC and compiled functions, the plan analysis, the hold law, the
+        cost check and the torque environment, and has its own episode (`export_episode`) and rules'
+        monitor, started from the torque environment's current state. It is never `step`ped or `reset`:
+        its caller steps the plants and runs the phases (`begin_step` ... `finish_step`, `start_episode`),
+        and keeps one NMPC warm start per lane (`RobustNMPC.warm_start()` / `set_warm_start`), since the
+        lanes share one solver. A goal-conditioned environment's lanes would share its goal: refused.
+
+        Raises:
+            TypeError: On an environment whose NMPC follows a moving goal (`follows_goal`).
+        """
+        if self.follows_goal:
+            raise TypeError(
+                f"a {type(self).__name__}'s lanes would share its task's goal: build one environment per "
+                "lane (or one per goal) instead"
+            )
+        twin = object.__new__(type(self))  # a TriggerEnv refuses to be copied (it holds solvers)
+        twin.__dict__.update(self.__dict__)
+        twin.rules = copy.copy(self.rules)  # its per-episode sums are reassigned by `restart`
+        twin._reset_episode_state(self.torque_env.state)
+        return twin
 
     def _hold_limit(self, max_hold: int | None, gamma: float) -> int:
         """`max_hold`, or the design's: the longest hold whose robust bound covers `gamma` (tube), else N.

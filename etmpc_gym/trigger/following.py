@@ -6,8 +6,10 @@ age `m`, the hold gains and the rules' bounds of the plan, the prediction error 
 solve; it adopts a new plan, chooses the input of a step (the plan's, the hold law's, the local
 controller's or the fallback's) and advances the prediction and the rules after the step.
 
-The state lives on the environment itself (`_plan`, `_xhat`, `_age`, `_gains`, `_x`, ...): the step reads
-it several times, and tools that inspect a running environment read it too.
+The state lives on the environment itself (`_plan`, `_xhat`, `_age`, `_gains`, `_x`, ...), where the step
+reads it several times; outside it is public as one value, `export_episode()` / `load_episode(state)`
+(an `EpisodeState`, `etmpc_gym.trigger.episode`), and through read-only properties (`plan`, `plan_age`,
+`plan_prediction`, `measured_state`, `prediction_error`, `rule_bounds`).
 
 Per step it works on plain-Python floats where it can (`x` and `xhat` are kept as lists next to their
 arrays): for a few joints numpy's per-call overhead costs more than the arithmetic.
@@ -21,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from etmpc_gym.mpc.nmpc import Plan
+from etmpc_gym.trigger.episode import EpisodeState, export_rules, load_rules
 
 __all__ = ["FOLLOWING_SOURCES", "PlanFollowing", "phi_screen"]
 
@@ -90,6 +93,92 @@ class PlanFollowing:
         self._check = (0.0, 0.0)
         self._last_failed = False
         self.n_solves = 0
+
+    # -- the episode as a value -------------------------------------------------------------------------
+    def export_episode(self) -> EpisodeState:
+        """The current episode (plan, prediction, age, rules, ...) as an `EpisodeState` (no copies)."""
+        return EpisodeState(
+            x=self._x,
+            plan=self._plan,
+            xhat=self._xhat,
+            bounds=self._bounds,
+            gains=self._gains,
+            xhat_local=self._xhat_local,
+            age=self._age,
+            e=self._e,
+            in_phi=self._in_phi,
+            cost_since_solve=self._cost_since_solve,
+            reference_cost=self._reference_cost,
+            check=self._check,
+            solve_next=self._last_failed,
+            n_solves=self.n_solves,
+            rules=export_rules(self.rules),
+        )
+
+    def load_episode(self, state: EpisodeState) -> None:
+        """Continue the episode `state` (from `export_episode`, of this environment or of a `lane()`).
+
+        The next step then does what it would have done after the step `state` was exported at; the torque
+        environment is not touched (its state is the caller's: a vectorised environment steps its plants
+        itself).
+        """
+        self._x = x = np.asarray(state.x, dtype=float)
+        self._x_values = x.tolist()
+        self._plan, self._bounds, self._gains = state.plan, state.bounds, state.gains
+        if state.xhat is not self._xhat:
+            self._set_prediction(state.xhat)
+        self._xhat_local = state.xhat_local
+        self._xhat_local_values = None if state.xhat_local is None else state.xhat_local.tolist()
+        self._age, self._e, self._in_phi = int(state.age), float(state.e), bool(state.in_phi)
+        self._cost_since_solve, self._reference_cost = state.cost_since_solve, state.reference_cost
+        self._check, self._last_failed, self.n_solves = state.check, bool(state.solve_next), state.n_solves
+        load_rules(self.rules, state.rules)
+
+    @property
+    def plan(self) -> Plan | None:
+        """The plan being followed (`None`: none; the next step solves unless dual mode's `h` acts)."""
+        return self._plan
+
+    @property
+    def plan_age(self) -> int:
+        """`m`: the inputs of the plan applied since it was computed (`info["plan_age"]`)."""
+        return self._age
+
+    @property
+    def plan_prediction(self) -> np.ndarray:
+        """The plan's nominal states `xhat_0..xhat_N` from the state it was computed at, `(N + 1, nx)`."""
+        return self._xhat
+
+    @property
+    def measured_state(self) -> np.ndarray:
+        """The state `x` the next step starts from (read-only: copy it before writing)."""
+        return self._x
+
+    @property
+    def prediction_error(self) -> float:
+        """`e = ||x - xhat_m||` after the last step (`info["prediction_error"]`)."""
+        return self._e
+
+    @property
+    def rule_bounds(self) -> Any:
+        """The bounds the rules evaluate: the plan's `PlanBounds`, or the `GlobalBounds` (`None`: neither)."""
+        return self._bounds
+
+    def drop_hold_feedback(self) -> None:
+        """Hold the current plan open loop from now on: its hold gains become zero.
+
+        For a caller that holds without measuring (a self-triggered hold): the feedback of the hold law or
+        of the tube acts on the predicted state there, where it is zero.
+        """
+        self._gains = self._zero_gains
+
+    def update_cost_check(self) -> None:
+        """Recompute the cost check's candidate for the next decision (`cost_check=True`; else nothing).
+
+        A step and a reset do it themselves; call it after changing the episode between steps (a solve
+        through `solve_now`, a new goal).
+        """
+        self._update_check()
 
     def _set_prediction(self, xhat: np.ndarray) -> None:
         """The plan's nominal states `xhat` `(N + 1, nx)`, also as lists of floats for the step's math."""

@@ -130,10 +130,9 @@ class ReachTriggerEnv(TriggerEnv):
         x, info = self.torque_env.reset(seed=seed, options=options)
         self._apply_goal()
         self.mpc.reset()
-        self._reset_episode_state(x)
-        self._update_check()
+        obs = self.start_episode(x)
         info.update(n_solves=0, plan_age=0, prediction_error=0.0)
-        return self._observation(), info
+        return obs, info
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         """As `TriggerEnv.step`, on the current reference; a goal switch drops the plan."""

@@ -15,9 +15,8 @@ It applies where a hold is that simple (`applies_to`): discrete time, the open-l
 tube, no dual mode, no cost check, the rules observed with the plan's own bounds (`rule_constants="plan"`,
 the default) and a fixed goal. Elsewhere every step takes the lanes' own code.
 
-It reads the per-episode sums of the lanes' `RuleMonitor` (`_sum`, `_first_term`, `_lhs_prev`, `_lq`,
-`_t_since_solve`) and the printed (19)'s cached terms (`_printed`): a `RuleMonitor.state()` /
-`load_state()` pair would replace those names.
+The lanes' episodes are read and written as values (`TriggerEnv.export_episode()` / `load_episode`, an
+`EpisodeState` with the rules' `RuleState`).
 """
 
 from __future__ import annotations
@@ -26,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from etmpc_gym.trigger.episode import RuleState, printed_rule_terms
 from etmpc_gym.trigger.following import phi_screen
 from etmpc_gym.trigger.plan_bounds import PlanBounds
 from etmpc_gym.trigger.rules import RATIO_CAP
@@ -106,10 +106,7 @@ class HoldArrays:
         # monitor caches them, by the time left).
         self.printed_slope, self.printed_terms = np.zeros(N + 1), np.zeros(N + 1)
         for m in range(N + 1):
-            remaining = max(self.prediction_time - m * self.dt, 0.0)
-            self.printed_slope[m], self.printed_terms[m] = rules._printed_terms.get(
-                remaining
-            ) or rules._printed(remaining)
+            self.printed_slope[m], self.printed_terms[m] = printed_rule_terms(rules, m * self.dt)
         terminal = env.mpc.terminal
         _, self.phi_outside, self.phi_inside = phi_screen(terminal)
         self.phi_goal = np.asarray(terminal.x_goal, dtype=float)
@@ -118,23 +115,24 @@ class HoldArrays:
     # -- the lanes <-> the arrays ---------------------------------------------------------------------
     def pull(self, i: int, lane: Any) -> None:
         """Read environment `i`'s state from its lane (after a step of the general path or a reset)."""
-        plan = lane._plan
+        state = lane.export_episode()
+        plan = state.plan
         self.has_plan[i] = plan is not None
         if plan is not None:
             self.plan_u[i] = plan.u
-            self.xhat[i, : len(lane._xhat)] = lane._xhat
-            bounds = lane._bounds
+            self.xhat[i, : len(state.xhat)] = state.xhat
+            bounds = state.bounds
             if isinstance(bounds, PlanBounds):
                 self.sensitivity[i] = bounds.sensitivity
                 self.curvature[i] = bounds.curvature
                 self.half_kappa[i] = 0.5 * bounds.curvature_factor
-        self.last_failed[i] = lane._last_failed
-        self.age[i], self.e[i], self.in_phi[i] = lane._age, lane._e, lane._in_phi
-        self.cost_since_solve[i], self.n_solves[i] = lane._cost_since_solve, lane.n_solves
-        rules = lane.rules
-        self.sum[i], self.first_term[i], self.lhs_prev[i] = rules._sum, rules._first_term, rules._lhs_prev
-        self.lq[i], self.t_since[i] = rules._lq, rules._t_since_solve
-        self.ratios[i] = (rules.ratio_a, rules.ratio_b, rules.ratio_19, rules.ratio_19_printed)
+        self.last_failed[i] = state.solve_next
+        self.age[i], self.e[i], self.in_phi[i] = state.age, state.e, state.in_phi
+        self.cost_since_solve[i], self.n_solves[i] = state.cost_since_solve, state.n_solves
+        rules = state.rules
+        self.sum[i], self.first_term[i], self.lhs_prev[i] = rules.sum, rules.first_term, rules.lhs_prev
+        self.lq[i], self.t_since[i] = rules.lq, rules.t_since_solve
+        self.ratios[i] = rules.ratios
         self.terms[i] = rules.terms
         self.dirty[i] = False
 
@@ -142,19 +140,29 @@ class HoldArrays:
         """Write environment `i`'s state into its lane (before a step of the general path), `x` its state."""
         if not self.dirty[i]:
             return
-        lane._x = np.array(x, dtype=float)
-        lane._x_values = lane._x.tolist()
-        lane._age, lane._e, lane._in_phi = int(self.age[i]), float(self.e[i]), bool(self.in_phi[i])
-        lane._cost_since_solve = float(self.cost_since_solve[i])
-        rules = lane.rules
-        rules._sum, rules._first_term = float(self.sum[i]), float(self.first_term[i])
-        rules._lhs_prev, rules._lq, rules._t_since_solve = (
-            float(self.lhs_prev[i]),
-            float(self.lq[i]),
-            float(self.t_since[i]),
+        state = lane.export_episode()
+        rules = state.rules
+        lane.load_episode(
+            state.replace(
+                x=np.array(x, dtype=float),
+                age=int(self.age[i]),
+                e=float(self.e[i]),
+                in_phi=bool(self.in_phi[i]),
+                cost_since_solve=float(self.cost_since_solve[i]),
+                rules=RuleState(
+                    bounds=rules.bounds,
+                    goal=rules.goal,
+                    sum=float(self.sum[i]),
+                    first_term=float(self.first_term[i]),
+                    lhs_prev=float(self.lhs_prev[i]),
+                    lq=float(self.lq[i]),
+                    t_since_solve=float(self.t_since[i]),
+                    last_19=rules.last_19,
+                    ratios=tuple(self.ratios[i].tolist()),
+                    terms=tuple(self.terms[i].tolist()),
+                ),
+            )
         )
-        rules.ratio_a, rules.ratio_b, rules.ratio_19, rules.ratio_19_printed = self.ratios[i].tolist()
-        rules.terms = tuple(self.terms[i].tolist())
         self.dirty[i] = False
 
     # -- a hold step ----------------------------------------------------------------------------------

@@ -6,17 +6,20 @@ solves, the failure handling, `info`). One step of the batch:
 
 1. every environment decides and, where it recomputes (asked or forced), solves: one loop over the
    solving environments, each from its own warm start, through the one compiled NMPC the batch shares
-   (its warm start is swapped in and out around each solve, `WarmStarts`), then takes its input;
+   (its warm start is swapped in and out around each solve, `RobustNMPC.warm_start()` /
+   `set_warm_start`), then takes its input;
 2. the `B` plants advance in one compiled call and the disturbances are drawn in one array operation
    (`etmpc_gym.vector.torque.TorqueBatch`), with the torque environment's saturation, cost and
    measurements on arrays;
 3. every environment advances its plan's prediction and its triggering rules and builds its
    observation, with `TriggerEnv`'s own code.
 
-Each environment of the batch is a *lane*: a `TriggerEnv` that shares the built parts of the first one
-(the NMPC and its compiled functions, the plan analysis, the hold law, the cost check, the torque
-environment's plant, which the lanes read and never step) and keeps its own episode (the plan, its
-prediction and age, the rules, the warm start). Building the batch therefore costs one `TriggerEnv`
+Steps 1 and 3 are `TriggerEnv`'s public step phases (`begin_step`, `solve_now`, `choose_input`,
+`finish_step`, `observe`; `etmpc_gym.trigger.phases`). Each environment of the batch is a *lane*
+(`TriggerEnv.lane()`): a `TriggerEnv` that shares the built parts of the first one (the NMPC and its
+compiled functions, the plan analysis, the hold law, the cost check, the torque environment's plant,
+which the lanes read and never step) and keeps its own episode (the plan, its prediction and age, the
+rules; the batch keeps its warm start). Building the batch therefore costs one `TriggerEnv`
 plus a few kilobytes per environment, whatever `B`.
 
 With `num_envs = 1` and the same seed and actions, a trajectory equals the single environment's to
@@ -27,8 +30,6 @@ measured per environment as in the single environment.
 
 from __future__ import annotations
 
-import copy
-import time
 from typing import Any, ClassVar
 
 import numpy as np
@@ -50,49 +51,23 @@ class WarmStarts:
 
     `load(i)` before environment `i` solves, `store(i)` after; `forget(i)` at its reset (the single
     environment's `mpc.reset()`).
-
-    This reads and writes the warm start of `RobustNMPC`'s OCP solver (`_ocp._has_warm` and the arrays of
-    `_ocp._warm`), which it does not expose: a public `RobustNMPC.warm_start()` /
-    `load_warm_start(state)` pair would replace the two private names.
     """
 
     def __init__(self, mpc: Any, num_envs: int) -> None:
-        self._ocp = ocp = mpc._ocp
-        self._has = [False] * num_envs
-        self._arrays = [{k: np.zeros_like(v) for k, v in ocp._warm.items()} for _ in range(num_envs)]
+        self.mpc = mpc
+        self._warm: list[dict[str, np.ndarray] | None] = [None] * num_envs
 
     def load(self, i: int) -> None:
         """Put environment `i`'s warm start into the solver."""
-        ocp = self._ocp
-        ocp._has_warm = self._has[i]
-        if self._has[i]:
-            for key, value in self._arrays[i].items():
-                np.copyto(ocp._warm[key], value)
+        self.mpc.set_warm_start(self._warm[i])
 
     def store(self, i: int) -> None:
         """Keep the solver's warm start as environment `i`'s."""
-        ocp = self._ocp
-        self._has[i] = bool(ocp._has_warm)
-        if ocp._has_warm:
-            for key, value in ocp._warm.items():
-                np.copyto(self._arrays[i][key], value)
+        self._warm[i] = self.mpc.warm_start()
 
     def forget(self, i: int) -> None:
         """The next solve of environment `i` is cold."""
-        self._has[i] = False
-
-
-def _lane(prototype: TriggerEnv) -> TriggerEnv:
-    """A `TriggerEnv` that shares `prototype`'s built parts and has an episode of its own.
-
-    The shared parts are read-only during a step or laid out again when another plan comes (the hold
-    law's candidate inputs are keyed by the plan's identity); the rules' monitor is the lane's own.
-    """
-    lane = object.__new__(type(prototype))  # TriggerEnv refuses to be copied (it holds solvers)
-    lane.__dict__.update(prototype.__dict__)
-    lane.rules = copy.copy(prototype.rules)  # its per-episode sums are reassigned by `restart`
-    lane._reset_episode_state(prototype.torque_env.state)
-    return lane
+        self._warm[i] = None
 
 
 class TriggerVectorEnv(BatchedVectorEnv):
@@ -147,7 +122,7 @@ class TriggerVectorEnv(BatchedVectorEnv):
         prototype = TriggerEnv(robot, **trigger_kwargs)
         self.prototype = prototype
         self.mpc = prototype.mpc
-        self.lanes = [prototype] + [_lane(prototype) for _ in range(n - 1)]
+        self.lanes = [prototype] + [prototype.lane() for _ in range(n - 1)]
         self.batch = TorqueBatch(prototype.torque_env, n, compile=compile)
         self.warm = WarmStarts(prototype.mpc, n)
         #: The hold steps as arrays where the configuration allows (`hold_arrays`), else `None`.
@@ -189,9 +164,7 @@ class TriggerVectorEnv(BatchedVectorEnv):
         for j, i in enumerate(rows.tolist()):
             lane = self.lanes[i]
             self.warm.forget(i)
-            lane._reset_episode_state(self.batch.state[i].copy())
-            lane._update_check()
-            obs[j] = lane._observation()
+            obs[j] = lane.start_episode(self.batch.state[i].copy())
             if arrays is not None:
                 arrays.pull(i, lane)
         zeros = np.zeros(len(rows))
@@ -226,29 +199,18 @@ class TriggerVectorEnv(BatchedVectorEnv):
         else:
             general, hold_rows = np.flatnonzero(active).tolist(), np.zeros(0, dtype=np.int64)
         wants = recompute.tolist()
-        states: list[Any] = [None] * n
-        inputs: list[Any] = [None] * n
+        decisions: list[Any] = [None] * n
         # 1. decide, solve where asked or forced, take the input (TriggerEnv.step before the plant)
         for i in general:
             lane = lanes[i]
             if arrays is not None:
                 arrays.push(i, lane, batch.state[i])
-            x = states[i] = lane._x
-            forced[i] = must = lane._must_solve()
-            fail = recover = solve = False
-            if wants[i] or must:
-                solve = solved[i] = True
+            d = decisions[i] = lane.begin_step(wants[i])
+            if d.solved:
                 warm.load(i)
-                fail, recover, solve_time[i], status[i], check_time[i] = lane._solve(x)
+                lane.solve_now(d)
                 warm.store(i)
-                failed[i], recovered[i] = fail, recover
-            u, source[i] = lane._input(x, solve and (recover or not fail))
-            if recover:
-                source[i] = "recovery"
-            lane._last_failed = fail
-            inputs[i] = u
-        for i in general:
-            U[i] = inputs[i]
+            U[i] = lane.choose_input(d)
         if len(hold_rows):
             U[hold_rows] = arrays.inputs(hold_rows)
         # 2. the plants, as arrays, with the torque environment's bookkeeping, in one call
@@ -262,21 +224,19 @@ class TriggerVectorEnv(BatchedVectorEnv):
         stage_array = state_cost + control_cost
         stage = stage_array.tolist()
         n_solves, ages, errors = [0] * n, [0] * n, [0.0] * n
+        solved, forced, failed, recovered = [False] * n, [False] * n, [False] * n, [False] * n
+        solve_time, check_time = [0.0] * n, [0.0] * n
+        status, source = ["held"] * n, ["plan"] * n
         terms = [(0.0,) * len(RULE_INFO_KEYS)] * n
         rows_next = x_next.tolist()
         for i in general:
-            lane = lanes[i]
-            lane._cost_since_solve += stage[i]
-            lane._advance(
-                states[i], inputs[i], np.array(rows_next[i]), source[i], None if path is None else path[i]
-            )
-            if lane.candidate is not None:
-                start = time.perf_counter()
-                lane._update_check()
-                check_time[i] += time.perf_counter() - start
-            obs[i] = lane._observation()
-            n_solves[i], ages[i], errors[i] = lane.n_solves, lane._age, lane._e
+            lane, d = lanes[i], decisions[i]
+            lane.finish_step(d, np.array(rows_next[i]), stage[i], None if path is None else path[i])
+            obs[i] = lane.observe()
+            n_solves[i], ages[i], errors[i] = lane.n_solves, lane.plan_age, lane.prediction_error
             terms[i] = lane.rules.terms
+            solved[i], forced[i], failed[i], recovered[i] = d.solved, d.forced, d.failed, d.recovered
+            solve_time[i], check_time[i], status[i], source[i] = d.solve_time, d.check_time, d.status, d.source
             if arrays is not None:
                 arrays.pull(i, lane)
         n_solves_array = np.array(n_solves, dtype=np.int64)
