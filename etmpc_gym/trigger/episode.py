@@ -1,5 +1,4 @@
-"""The episode of a trigger environment as a value: `EpisodeState` (and the rules' `RuleState`) and a step's
-`StepDecision`.
+"""The episode of a trigger environment as a value (`EpisodeState`, `RuleState`) and a step's `StepDecision`.
 
 A `TriggerEnv` (`etmpc_gym.trigger.env`) keeps, besides the NMPC and the other parts it builds once, the
 state of its current episode: the measured state, the plan being followed and its nominal prediction, its

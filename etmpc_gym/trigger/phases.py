@@ -37,7 +37,8 @@ class StepPhases:
     """The step of `TriggerEnv` in phases (a mixin over `PlanFollowing`'s state; see the module docstring).
 
     It expects `PlanFollowing`'s methods (`_must_solve`, `_adopt`, `_input`, `_advance`, `_update_check`)
-    and `TriggerEnv`'s `_observation`."""
+    and `TriggerEnv`'s `_observation`.
+    """
 
     mpc: Any
     horizon: int

@@ -236,7 +236,8 @@ class TriggerVectorEnv(BatchedVectorEnv):
             n_solves[i], ages[i], errors[i] = lane.n_solves, lane.plan_age, lane.prediction_error
             terms[i] = lane.rules.terms
             solved[i], forced[i], failed[i], recovered[i] = d.solved, d.forced, d.failed, d.recovered
-            solve_time[i], check_time[i], status[i], source[i] = d.solve_time, d.check_time, d.status, d.source
+            solve_time[i], check_time[i] = d.solve_time, d.check_time
+            status[i], source[i] = d.status, d.source
             if arrays is not None:
                 arrays.pull(i, lane)
         n_solves_array = np.array(n_solves, dtype=np.int64)
