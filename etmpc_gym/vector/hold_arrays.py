@@ -51,6 +51,9 @@ def applies_to(env: Any) -> bool:
 def _ratio(numerator: np.ndarray, denominator: np.ndarray) -> np.ndarray:
     """`etmpc_gym.trigger.rules.ratio` on arrays: saturated at `+-RATIO_CAP`, `0/0 = 0`, NaN `RATIO_CAP`."""
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        if (denominator > 0).all():  # the usual case: a plain quotient, saturated
+            value = numerator / denominator
+            return np.clip(np.nan_to_num(value, nan=RATIO_CAP), -RATIO_CAP, RATIO_CAP)
         positive = denominator > 0
         value = np.where(
             positive, numerator / np.where(positive, denominator, 1.0), np.copysign(np.inf, numerator)
@@ -74,9 +77,9 @@ class HoldArrays:
         self.nx = nx
         self.plan_u = np.zeros((n, N, nu))
         self.xhat = np.zeros((n, N + 1, nx))
-        self.sensitivity = np.zeros((n, N + 1))
-        self.curvature = np.zeros((n, N + 1))
-        self.half_kappa = np.zeros(n)
+        #: Per environment and plan age `m`: the plan bound's sensitivity, its curvature term's factor
+        #: `kappa / 2 * curvature` and (19)'s `lambda_min(Q) ||xhat_m - x_g||^2`, laid out once per plan.
+        self.plan_table = np.zeros((n, N + 1, 3))
         self.has_plan = np.zeros(n, dtype=bool)
         self.last_failed = np.zeros(n, dtype=bool)
         self.age = np.zeros(n, dtype=np.int64)
@@ -107,9 +110,16 @@ class HoldArrays:
         self.printed_slope, self.printed_terms = np.zeros(N + 1), np.zeros(N + 1)
         for m in range(N + 1):
             self.printed_slope[m], self.printed_terms[m] = printed_rule_terms(rules, m * self.dt)
+        #: Per plan age `m`, the same for every plan: the printed (19)'s slope and terms, `m dt`, `m / N`.
+        ages = np.arange(N + 1)
+        self.age_table = np.column_stack(
+            (self.printed_slope, self.printed_terms, ages * self.dt, ages / self.horizon)
+        )
         terminal = env.mpc.terminal
         _, self.phi_outside, self.phi_inside = phi_screen(terminal)
         self.phi_goal = np.asarray(terminal.x_goal, dtype=float)
+        #: Whether `Phi`'s centre is the rules' goal (then one distance serves both).
+        self.phi_at_goal = bool(np.array_equal(self.phi_goal, self.goal))
         self.P, self.alpha = np.asarray(terminal.P, dtype=float), float(terminal.alpha)
 
     # -- the lanes <-> the arrays ---------------------------------------------------------------------
@@ -121,11 +131,14 @@ class HoldArrays:
         if plan is not None:
             self.plan_u[i] = plan.u
             self.xhat[i, : len(state.xhat)] = state.xhat
+            table = self.plan_table[i]
             bounds = state.bounds
             if isinstance(bounds, PlanBounds):
-                self.sensitivity[i] = bounds.sensitivity
-                self.curvature[i] = bounds.curvature
-                self.half_kappa[i] = 0.5 * bounds.curvature_factor
+                table[:, 0] = bounds.sensitivity
+                table[:, 1] = 0.5 * bounds.curvature_factor * bounds.curvature
+            dh = state.xhat - self.goal
+            off_goal = np.sqrt(np.einsum("ij,ij->i", dh, dh))
+            table[: len(off_goal), 2] = self.lambda_min_Q * off_goal * off_goal
         self.last_failed[i] = state.solve_next
         self.age[i], self.e[i], self.in_phi[i] = state.age, state.e, state.in_phi
         self.cost_since_solve[i], self.n_solves[i] = state.cost_since_solve, state.n_solves
@@ -177,6 +190,10 @@ class HoldArrays:
     def advance(self, rows: np.ndarray, x: np.ndarray, stage_cost: np.ndarray) -> np.ndarray:
         """After the plant step of the holding `rows` (`x` their new states): age, error, `Phi`, rules.
 
+        The formulas of `RuleMonitor.after_step` on arrays, with what depends on the plan and its age
+        alone looked up in `plan_table` and `age_table` (one gather each) and the four ratios in one
+        call: numpy's cost per call, not the arithmetic, is what a step of a few dozen rows pays.
+
         Returns:
             Their observations `(len(rows), 2 nx + 12)`.
         """
@@ -185,14 +202,19 @@ class HoldArrays:
         m = self.age[r] + 1
         self.age[r] = m
         xh = self.xhat[rows, m]
+        plan = self.plan_table[rows, m]
+        ages = self.age_table[m]
         # numpy's floating-point warnings are silenced by the caller (`BatchedVectorEnv.step`)
         d = x - xh
         e = np.sqrt(np.einsum("ij,ij->i", d, d))
         dg = x - self.goal
         distance = np.sqrt(np.einsum("ij,ij->i", dg, dg))
         # x in Phi: the distance decides where it can, the quadratic form elsewhere
-        dp = x - self.phi_goal
-        d_phi = np.sqrt(np.einsum("ij,ij->i", dp, dp))
+        if self.phi_at_goal:
+            dp, d_phi = dg, distance
+        else:
+            dp = x - self.phi_goal
+            d_phi = np.sqrt(np.einsum("ij,ij->i", dp, dp))
         in_phi = d_phi < self.phi_inside
         edge = ~in_phi & (d_phi <= self.phi_outside)
         if edge.any():
@@ -200,53 +222,47 @@ class HoldArrays:
         # (24a)/(24b)
         term = np.power(distance, self.omega)
         first = m == 1
-        if first.any():
+        any_first = first.any()
+        if any_first:
             self.first_term[rows[first] if not every else first] = term[first]
         total = self.sum[r] + term
         self.sum[r] = total
-        lhs_a = (self.sensitivity[rows, m] + self.half_kappa[r] * self.curvature[rows, m] * e) * e
-        sum_a = self.alpha_cost * total
-        lhs_b = lhs_a - self.lhs_prev[r]
+        k = len(rows)
+        terms = np.empty((k, 6))  # lhs_a, sum_a, lhs_b, rhs_b, lhs_19, lq
+        lhs_a = terms[:, 0]
+        np.multiply(plan[:, 0] + plan[:, 1] * e, e, out=lhs_a)
+        np.multiply(self.alpha_cost, total, out=terms[:, 1])
+        lhs_b = terms[:, 2]
+        np.subtract(lhs_a, self.lhs_prev[r], out=lhs_b)
         self.lhs_prev[r] = lhs_a
-        rhs_b = self.alpha_cost * self.first_term[r]
-        ratios = np.empty((len(rows), 4))
-        ratios[:, 0] = _ratio(lhs_a, sum_a)
-        ratios[:, 1] = _ratio(lhs_b, rhs_b)
-        if first.any():  # (24b) does not apply at j = 0
+        np.multiply(self.alpha_cost, self.first_term[r], out=terms[:, 3])
+        # (19) sampled at the control steps, with the plan's shortcut
+        lhs_19 = terms[:, 4]
+        lhs_19[:] = np.where(e <= 0, 0.0, self.dt * lhs_a)
+        elapsed = ages[:, 2]
+        lq = terms[:, 5]
+        np.add(self.lq[r], plan[:, 2] * (elapsed - self.t_since[r]), out=lq)
+        self.lq[r], self.t_since[r] = lq, elapsed
+        numerators = np.empty((k, 4))
+        numerators[:, :3] = terms[:, (0, 2, 4)]
+        np.add(ages[:, 0] * e, ages[:, 1], out=numerators[:, 3])  # the printed (19)
+        denominators = terms[:, (1, 3, 5, 5)]
+        ratios = _ratio(numerators, denominators)
+        if any_first:  # (24b) does not apply at j = 0
             lhs_b[first] = 0.0
             ratios[first, 1] = 0.0
-        # (19) sampled at the control steps, with the plan's shortcut
-        lhs_19 = np.where(e <= 0, 0.0, self.dt * lhs_a)
-        printed = self.printed_slope[m] * e + self.printed_terms[m]
-        dh = xh - self.goal
-        off_goal = np.einsum("ij,ij->i", dh, dh)  # squared: the monitor multiplies the norm by itself
-        off_goal = np.sqrt(off_goal)
-        elapsed = m * self.dt
-        lq = self.lq[r] + self.lambda_min_Q * off_goal * off_goal * (elapsed - self.t_since[r])
-        self.lq[r], self.t_since[r] = lq, elapsed
         old = self.ratios[r]
-        ratios[:, 2] = np.maximum(old[:, 2], _ratio(lhs_19, lq))
-        ratios[:, 3] = np.maximum(old[:, 3], _ratio(printed, lq))
+        np.maximum(old[:, 2:], ratios[:, 2:], out=ratios[:, 2:])
         self.ratios[r] = ratios
-        terms = self.terms[r] if every else np.empty((len(rows), 6))
-        terms[:, 0], terms[:, 1], terms[:, 2], terms[:, 3], terms[:, 4], terms[:, 5] = (
-            lhs_a,
-            sum_a,
-            lhs_b,
-            rhs_b,
-            lhs_19,
-            lq,
-        )
-        if not every:
-            self.terms[rows] = terms
+        self.terms[r] = terms
         self.e[r], self.in_phi[r] = e, in_phi
         self.cost_since_solve[r] += stage_cost
         self.dirty[r] = True
         nx = self.nx
-        obs = np.zeros((len(rows), 2 * nx + 12))
+        obs = np.zeros((k, 2 * nx + 12))
         obs[:, :nx], obs[:, nx : 2 * nx] = x, xh
         obs[:, 2 * nx] = e
-        obs[:, 2 * nx + 1] = m / self.horizon
+        obs[:, 2 * nx + 1] = ages[:, 3]
         obs[:, 2 * nx + 2] = distance
         obs[:, 2 * nx + 3 : 2 * nx + 7] = ratios
         obs[:, 2 * nx + 7] = in_phi

@@ -189,9 +189,6 @@ class TriggerVectorEnv(BatchedVectorEnv):
         n, batch, lanes, warm, arrays = self.num_envs, self.batch, self.lanes, self.warm, self.hold_arrays
         recompute = self._recompute(actions)
         U = np.zeros((n, self.robot.nu))
-        solved, forced, failed, recovered = [False] * n, [False] * n, [False] * n, [False] * n
-        solve_time, check_time = [0.0] * n, [0.0] * n
-        status, source = ["held"] * n, ["plan"] * n
         if arrays is not None:
             hold = arrays.holding(recompute, active)
             general = np.flatnonzero(active & ~hold).tolist()
@@ -216,86 +213,133 @@ class TriggerVectorEnv(BatchedVectorEnv):
         # 2. the plants, as arrays, with the torque environment's bookkeeping, in one call
         result = batch.step_batch(self.np_random, U, active)
         state_cost, control_cost = result["state_cost"], result["control_cost"]
-        x_next, distance = result["x_next"], result["distance"]
-        violation, diverged, clipped = result["violation"], result["diverged"], result["clipped"]
+        x_next = result["x_next"]
         path = result.get("path")
-        # 3. the prediction, the rules and the observation of every lane (TriggerEnv.step after the plant)
-        obs = self._observations.copy()
         stage_array = state_cost + control_cost
-        stage = stage_array.tolist()
-        n_solves, ages, errors = [0] * n, [0] * n, [0.0] * n
-        solved, forced, failed, recovered = [False] * n, [False] * n, [False] * n, [False] * n
-        solve_time, check_time = [0.0] * n, [0.0] * n
-        status, source = ["held"] * n, ["plan"] * n
-        terms = [(0.0,) * len(RULE_INFO_KEYS)] * n
-        rows_next = x_next.tolist()
-        for i in general:
-            lane, d = lanes[i], decisions[i]
-            lane.finish_step(d, np.array(rows_next[i]), stage[i], None if path is None else path[i])
-            obs[i] = lane.observe()
-            n_solves[i], ages[i], errors[i] = lane.n_solves, lane.plan_age, lane.prediction_error
-            terms[i] = lane.rules.terms
-            solved[i], forced[i], failed[i], recovered[i] = d.solved, d.forced, d.failed, d.recovered
-            solve_time[i], check_time[i] = d.solve_time, d.check_time
-            status[i], source[i] = d.status, d.source
-            if arrays is not None:
-                arrays.pull(i, lane)
-        n_solves_array = np.array(n_solves, dtype=np.int64)
-        ages_array, errors_array = np.array(ages, dtype=np.int64), np.array(errors)
-        terms_array = np.array(terms, dtype=float)
-        if len(hold_rows):
-            obs[hold_rows] = arrays.advance(hold_rows, x_next[hold_rows], stage_array[hold_rows])
-            n_solves_array[hold_rows] = arrays.n_solves[hold_rows]
-            ages_array[hold_rows] = arrays.age[hold_rows]
-            errors_array[hold_rows] = arrays.e[hold_rows]
-            terms_array[hold_rows] = arrays.terms[hold_rows]
+        # 3. the prediction, the rules and the observation of every lane (TriggerEnv.step after the plant)
         if general:
-            solved_array, forced_array = np.array(solved), np.array(forced)
-            failed_array, recovered_array = np.array(failed), np.array(recovered)
-            solve_times, check_times = np.array(solve_time), np.array(check_time)
-            status_array, source_array = np.array(status, dtype=object), np.array(source, dtype=object)
-        else:  # every environment held: nothing solved, nothing failed, every input the plan's
+            obs, fields = self._finish_lanes(general, decisions, x_next, stage_array, path)
+        else:  # every environment held (or is resetting): nothing solved, nothing failed
+            obs = self._observations.copy()
             constant = self._constant_info
-            solved_array = forced_array = failed_array = recovered_array = np.zeros(n, dtype=bool)
-            solve_times = check_times = np.zeros(n)
-            status_array, source_array = constant["held"].copy(), constant["plan"].copy()
+            no = np.zeros(n, dtype=bool)
+            fields = {
+                "solved": no,
+                "forced": no.copy(),
+                "solve_failed": no.copy(),
+                "recovered": no.copy(),
+                "solve_time": np.zeros(n),
+                "check_time": np.zeros(n),
+                "solver_status": constant["held"].copy(),
+                "hold_source": constant["plan"].copy(),
+            }
+        if len(hold_rows):
+            every = len(hold_rows) == n
+            x_hold = x_next if every else x_next[hold_rows]
+            advanced = arrays.advance(hold_rows, x_hold, stage_array[hold_rows])
+            if every:
+                obs = advanced
+            else:
+                obs[hold_rows] = advanced
+        if arrays is not None and not general:  # the arrays hold every environment's episode
+            n_solves, ages, errors, terms = (
+                arrays.n_solves.copy(),
+                arrays.age.copy(),
+                arrays.e.copy(),
+                arrays.terms.T.copy(),
+            )
+        else:
+            n_solves, ages, errors, terms = self._lane_fields(arrays, hold_rows)
         dt = self.dt
         cost_reward = -stage_array * dt
-        reward_solve = -self.solve_penalty * solved_array
+        reward_solve = -self.solve_penalty * fields["solved"]
         timing = self.prototype.report_timing
         info: dict[str, Any] = {
-            "distance": distance,
-            "constraint_violation": violation,
-            "diverged": diverged,
+            "distance": result["distance"],
+            "constraint_violation": result["violation"],
+            "diverged": result["diverged"],
             "time": batch.time.copy(),
             "disturbance": result["disturbance"],
-            "action_clipped": clipped,
+            "action_clipped": result["clipped"],
             "reward_state": -state_cost * dt,
             "reward_control": -control_cost * dt,
         }
         if path is not None:
             info["substep_states"] = path
+        constant = self._constant_info
         info.update(
             {
-                "solved": solved_array.copy(),
-                "forced": forced_array,
-                "solve_failed": failed_array.copy(),
-                "recovered": recovered_array.copy(),
-                "solve_time": solve_times if timing else np.zeros(n),
-                "check_time": check_times.copy() if timing else np.zeros(n),
-                "solver_status": status_array,
-                "n_solves": n_solves_array,
-                "plan_age": ages_array,
-                "prediction_error": errors_array,
+                "solved": fields["solved"],
+                "forced": fields["forced"],
+                "solve_failed": fields["solve_failed"],
+                "recovered": fields["recovered"],
+                "solve_time": fields["solve_time"] if timing else np.zeros(n),
+                "check_time": fields["check_time"] if timing else np.zeros(n),
+                "solver_status": fields["solver_status"],
+                "n_solves": n_solves,
+                "plan_age": ages,
+                "prediction_error": errors,
                 "reward_cost": cost_reward,
                 "reward_solve": reward_solve,
                 "applied_input": U,
-                "hold_source": source_array,
-                "rule_constants": self._constant_info["rule_constants"].copy(),
-                "hold_mode": self._constant_info["hold_mode"].copy(),
-                "dual_mode_invariant": self._constant_info["dual_mode_invariant"].copy(),
+                "hold_source": fields["hold_source"],
+                "rule_constants": constant["rule_constants"].copy(),
+                "hold_mode": constant["hold_mode"].copy(),
+                "dual_mode_invariant": constant["dual_mode_invariant"].copy(),
             }
         )
         for k, key in enumerate(RULE_INFO_KEYS):
-            info[key] = terms_array[:, k].copy()
-        return obs, cost_reward + reward_solve, diverged, info
+            info[key] = terms[k]
+        return obs, cost_reward + reward_solve, result["diverged"], info
+
+    def _finish_lanes(
+        self,
+        general: list[int],
+        decisions: list[Any],
+        x_next: np.ndarray,
+        stage_array: np.ndarray,
+        path: np.ndarray | None,
+    ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """Phase 5 of the lanes that took the general path: their observations and decisions' fields."""
+        n, lanes, arrays = self.num_envs, self.lanes, self.hold_arrays
+        obs = self._observations.copy()
+        stage, rows_next = stage_array.tolist(), x_next.tolist()
+        solved, forced, failed, recovered = [False] * n, [False] * n, [False] * n, [False] * n
+        solve_time, check_time = [0.0] * n, [0.0] * n
+        status, source = ["held"] * n, ["plan"] * n
+        for i in general:
+            lane, d = lanes[i], decisions[i]
+            lane.finish_step(d, np.array(rows_next[i]), stage[i], None if path is None else path[i])
+            obs[i] = lane.observe()
+            solved[i], forced[i], failed[i], recovered[i] = d.solved, d.forced, d.failed, d.recovered
+            solve_time[i], check_time[i] = d.solve_time, d.check_time
+            status[i], source[i] = d.status, d.source
+            if arrays is not None:
+                arrays.pull(i, lane)
+        fields = {
+            "solved": np.array(solved),
+            "forced": np.array(forced),
+            "solve_failed": np.array(failed),
+            "recovered": np.array(recovered),
+            "solve_time": np.array(solve_time),
+            "check_time": np.array(check_time),
+            "solver_status": np.array(status, dtype=object),
+            "hold_source": np.array(source, dtype=object),
+        }
+        return obs, fields
+
+    def _lane_fields(
+        self, arrays: Any, hold_rows: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """`n_solves`, `plan_age`, `prediction_error` and the rules' terms `(6, B)` of every environment."""
+        lanes = self.lanes
+        n_solves = np.array([lane.n_solves for lane in lanes], dtype=np.int64)
+        ages = np.array([lane.plan_age for lane in lanes], dtype=np.int64)
+        errors = np.array([lane.prediction_error for lane in lanes])
+        terms = np.array([lane.rules.terms for lane in lanes], dtype=float)
+        if len(hold_rows):
+            n_solves[hold_rows] = arrays.n_solves[hold_rows]
+            ages[hold_rows] = arrays.age[hold_rows]
+            errors[hold_rows] = arrays.e[hold_rows]
+            terms[hold_rows] = arrays.terms[hold_rows]
+        return n_solves, ages, errors, terms.T.copy()
