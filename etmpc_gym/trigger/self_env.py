@@ -200,7 +200,7 @@ class SelfTriggerEnv(gym.Env[np.ndarray, np.int64]):
         self.measurements = 0
         self._measure_and_solve()
         info.update(measurements=self.measurements, n_solves=self.trigger.n_solves)
-        return self.trigger._observation(), info
+        return self.trigger.observe(), info
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         """Run the plan `k = action + 1` steps without measuring, then measure and solve."""
@@ -208,7 +208,7 @@ class SelfTriggerEnv(gym.Env[np.ndarray, np.int64]):
         inner = self.trigger
         decision = self._decision
         solves = decision["solves"]
-        states = [inner._x.copy()]
+        states = [inner.measured_state.copy()]
         inputs, costs, distances, viol_x, viol_u = [], [], [], [], []
         reward_cost, forced, terminated, truncated = 0.0, None, False, False
         info: dict[str, Any] = {}
@@ -216,7 +216,7 @@ class SelfTriggerEnv(gym.Env[np.ndarray, np.int64]):
             if decision["failed"] and i >= 1:
                 forced = "solve_failed"  # the fallback acted on the decision's measurement: decide again
                 break
-            if not decision["failed"] and (inner._plan is None or inner._age >= inner.horizon):
+            if not decision["failed"] and (inner.plan is None or inner.plan_age >= inner.horizon):
                 forced = "plan_end"  # a guard: with K <= N a fresh plan never runs out
                 break
             unclipped = None if decision["failed"] else inner.unclipped_hold_input()
@@ -226,7 +226,7 @@ class SelfTriggerEnv(gym.Env[np.ndarray, np.int64]):
             u = info["applied_input"]
             raw = u if unclipped is None else unclipped
             excess = np.maximum(raw - self._u_max, 0.0) + np.maximum(self._u_min - raw, 0.0)
-            states.append(inner._x.copy())
+            states.append(inner.measured_state.copy())
             inputs.append(np.array(u, dtype=float))
             costs.append(-float(info["reward_cost"]) / inner.torque_env.dt)
             distances.append(float(info["distance"]))
@@ -272,7 +272,7 @@ class SelfTriggerEnv(gym.Env[np.ndarray, np.int64]):
             }
         )
         reward = reward_cost + reward_solve + reward_measurement
-        return inner._observation(), reward, bool(terminated), bool(truncated), info
+        return inner.observe(), reward, bool(terminated), bool(truncated), info
 
     def render(self) -> np.ndarray | None:
         """Render the torque environment."""
@@ -293,38 +293,37 @@ class SelfTriggerEnv(gym.Env[np.ndarray, np.int64]):
     @property
     def plan_inputs(self) -> np.ndarray:
         """The inputs of the plan of the current decision, `(N, nu)` (read-only view)."""
-        return self.trigger._plan.u
+        return self.trigger.plan.u
 
     @property
     def plan_states(self) -> np.ndarray:
         """The nominal prediction of the current plan from the measured state, `(N + 1, nx)`."""
-        return self.trigger._xhat
+        return self.trigger.plan_prediction
 
     @property
     def plan_bounds(self) -> Any:
         """The plan's `PlanBounds` (`etmpc_gym.trigger.plan_bounds`), or `None` without the plan analysis."""
         inner = self.trigger
-        return inner._bounds if inner.analyzer is not None and inner._plan is not None else None
+        return inner.rule_bounds if inner.analyzer is not None and inner.plan is not None else None
 
     @property
     def decision_valid(self) -> bool:
         """Whether the current decision has a fresh plan (its solve succeeded, or recovered)."""
-        return not self._decision.get("failed", True) and self.trigger._plan is not None
+        return not self._decision.get("failed", True) and self.trigger.plan is not None
 
     def _measure_and_solve(self) -> None:
         """Measure the state and solve from it: the next decision's plan (the trigger environment's solve)."""
         inner = self.trigger
         self.measurements += 1
-        failed, recovered, solve_time, status, _ = inner._solve(inner._x)
         # A failed solve without recovery: the trigger environment's next step solves again (forced) or
         # falls back; with a recovery plan the plan is followed like any other.
-        failed = failed and not recovered
-        inner._last_failed = failed
-        if inner.mpc.ancillary is not None and inner._plan is not None:
+        solve = inner.solve_now(force_after_recovery=False)
+        failed, status, solve_time = solve.failed and not solve.recovered, solve.status, solve.solve_time
+        if inner.mpc.ancillary is not None and inner.plan is not None:
             # The ancillary feedback acts on the predicted state, where it is zero (class docstring).
-            inner._gains = inner._zero_gains
+            inner.drop_hold_feedback()
         if inner.candidate is not None:
-            inner._update_check()
+            inner.update_cost_check()
         solve_time = solve_time if inner.report_timing else 0.0
         self._decision = {"failed": failed, "status": status, "solve_time": solve_time, "solves": 1}
 
