@@ -30,12 +30,14 @@ measured per environment as in the single environment.
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any, ClassVar
 
 import numpy as np
 from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space
 
+from etmpc_gym.mpc.nmpc import Plan, RobustNMPC
 from etmpc_gym.trigger.env import TriggerEnv
 from etmpc_gym.trigger.interface import decode_action
 from etmpc_gym.trigger.rules import RULE_INFO_KEYS
@@ -69,6 +71,14 @@ class WarmStarts:
         """The next solve of environment `i` is cold."""
         self._warm[i] = None
 
+    def get(self, i: int) -> dict[str, np.ndarray] | None:
+        """Environment `i`'s warm start (`RobustNMPC.warm_start()`'s value)."""
+        return self._warm[i]
+
+    def set(self, i: int, warm: dict[str, np.ndarray] | None) -> None:
+        """Keep `warm` (from some solver of the same problem) as environment `i`'s warm start."""
+        self._warm[i] = warm
+
 
 class TriggerVectorEnv(BatchedVectorEnv):
     """`num_envs` recompute-or-hold environments of one arm (see the module docstring).
@@ -80,6 +90,12 @@ class TriggerVectorEnv(BatchedVectorEnv):
         autoreset_mode: `"NextStep"` (default), `"SameStep"` or `"Disabled"` (or the `AutoresetMode`).
         compile: Compile the batched plant (default); `False`: CasADi's virtual machine. The NMPC's own
             compilation is `mpc_settings`' `compile`, as in the single environment.
+        solve_threads: Solve the environments that recompute in one step on this many threads (default
+            1: one after another through the shared NMPC). With `k > 1` the batch builds `k - 1` more
+            NMPCs of the same settings (one per thread; each solves from the warm start of the
+            environment it solves for), and a step in which at least two environments solve hands their
+            OCP solves to a thread pool (CasADi's compiled solvers release the GIL for part of a solve);
+            recoveries after a failed solve stay in the stepping thread.
         fast_holds: Take the plain hold steps of the batch as array operations (`HoldArrays`) where the
             configuration allows (default); `False`: every step through the lanes' own code (the
             reference the arrays are tested against).
@@ -108,6 +124,7 @@ class TriggerVectorEnv(BatchedVectorEnv):
         autoreset_mode: Any = AutoresetMode.NEXT_STEP,
         compile: bool = True,
         fast_holds: bool = True,
+        solve_threads: int = 1,
         **trigger_kwargs: Any,
     ) -> None:
         if "env" in trigger_kwargs:
@@ -119,12 +136,19 @@ class TriggerVectorEnv(BatchedVectorEnv):
         if robot is None:
             raise ValueError("pass robot= (a name or URDF path)")
         self.num_envs = n = check_num_envs(num_envs)
+        if isinstance(solve_threads, bool) or not (isinstance(solve_threads, int) and solve_threads >= 1):
+            raise ValueError(f"solve_threads must be an integer >= 1, got {solve_threads!r}")
         prototype = TriggerEnv(robot, **trigger_kwargs)
         self.prototype = prototype
         self.mpc = prototype.mpc
         self.lanes = [prototype] + [prototype.lane() for _ in range(n - 1)]
         self.batch = TorqueBatch(prototype.torque_env, n, compile=compile)
         self.warm = WarmStarts(prototype.mpc, n)
+        #: The NMPCs of the solve threads (the shared one first) and their pool (`None`: one thread).
+        self.solvers = [self.mpc] + [
+            RobustNMPC.for_env(prototype.torque_env, self.mpc.settings) for _ in range(solve_threads - 1)
+        ]
+        self._pool = ThreadPoolExecutor(solve_threads) if solve_threads > 1 else None
         #: The hold steps as arrays where the configuration allows (`hold_arrays`), else `None`.
         self.hold_arrays = HoldArrays(prototype, n) if fast_holds and applies_to(prototype) else None
         self.robot, self.dt = prototype.torque_env.robot, prototype.torque_env.dt
@@ -202,11 +226,22 @@ class TriggerVectorEnv(BatchedVectorEnv):
             lane = lanes[i]
             if arrays is not None:
                 arrays.push(i, lane, batch.state[i])
-            d = decisions[i] = lane.begin_step(wants[i])
+            decisions[i] = lane.begin_step(wants[i])
+        solved_elsewhere = self._solve_on_threads([i for i in general if decisions[i].solved])
+        for i in general:
+            lane, d = lanes[i], decisions[i]
             if d.solved:
-                warm.load(i)
-                lane.solve_now(d)
-                warm.store(i)
+                plan, after = solved_elsewhere.get(i, (None, None))
+                if plan is not None and plan.success:
+                    lane.solve_now(d, plan=plan)
+                    warm.set(i, after)
+                else:  # solved here, or failed on a thread: the recovery (if any) here, cold
+                    if plan is None:
+                        warm.load(i)
+                    else:
+                        self.mpc.set_warm_start(None)
+                    lane.solve_now(d, plan=plan)
+                    warm.store(i)
             U[i] = lane.choose_input(d)
         if len(hold_rows):
             U[hold_rows] = arrays.inputs(hold_rows)
@@ -291,6 +326,37 @@ class TriggerVectorEnv(BatchedVectorEnv):
         for k, key in enumerate(RULE_INFO_KEYS):
             info[key] = terms[k]
         return obs, cost_reward + reward_solve, result["diverged"], info
+
+    def _solve_on_threads(self, rows: list[int]) -> dict[int, tuple[Plan, Any]]:
+        """The OCP solves of `rows` on the solve threads: each row's plan and its solver's warm start after.
+
+        Nothing (`{}`) with one thread or fewer than two rows: they then solve in the stepping thread.
+        """
+        pool = self._pool
+        if pool is None or len(rows) < 2:
+            return {}
+        k = len(self.solvers)
+        chunks = [rows[t::k] for t in range(k)]
+        out: dict[int, tuple[Plan, Any]] = {}
+
+        def solve(t: int) -> None:
+            mpc, lanes, warm = self.solvers[t], self.lanes, self.warm
+            for i in chunks[t]:
+                mpc.set_warm_start(warm.get(i))
+                lane = lanes[i]
+                plan = mpc.solve(lane.measured_state, shift=lane.solve_shift())
+                out[i] = (plan, mpc.warm_start())
+
+        for future in [pool.submit(solve, t) for t in range(k) if chunks[t]]:
+            future.result()
+        return out
+
+    def close(self, **kwargs: Any) -> None:
+        """Stop the solve threads (if any)."""
+        if self._pool is not None:
+            self._pool.shutdown()
+            self._pool = None
+        super().close(**kwargs)
 
     def _finish_lanes(
         self,

@@ -162,3 +162,27 @@ def test_bad_arguments() -> None:
         TriggerVectorEnv(
             1, "two_link", disturbance="uniform", disturbance_bound=5.0, dual_mode=True, compile=False
         )
+
+
+def test_solves_on_threads_equal_the_solves_in_turn() -> None:
+    """Two solve threads (one NMPC each, the warm starts per environment) give the sequential batch's run."""
+    kwargs = {**DISTURBED, "max_episode_steps": 25}
+    pooled = _vec("etmpc_gym/TwoLinkArmTrigger-v0", 4, solve_threads=2, **kwargs)
+    plain = _vec("etmpc_gym/TwoLinkArmTrigger-v0", 4, **kwargs)
+    assert len(pooled.unwrapped.solvers) == 2 and len(plain.unwrapped.solvers) == 1
+    a, _ = pooled.reset(seed=8)
+    b, _ = plain.reset(seed=8)
+    rng = np.random.default_rng(2)
+    solves = 0
+    for _ in range(40):
+        actions = (rng.uniform(size=4) < 0.5).astype(np.int64)
+        a, ra, *_, ia = pooled.step(actions)
+        b, rb, *_, ib = plain.step(actions)
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-10)
+        np.testing.assert_allclose(ra, rb, rtol=1e-9, atol=1e-12)
+        assert (ia["solved"] == ib["solved"]).all() and (ia["hold_source"] == ib["hold_source"]).all()
+        solves += int(ia["solved"].sum())
+    assert solves > 40
+    pooled.close()
+    with pytest.raises(ValueError, match="solve_threads"):
+        TriggerVectorEnv(2, "two_link", solve_threads=0, compile=False)
