@@ -50,10 +50,11 @@ def applies_to(env: Any) -> bool:
 
 def _ratio(numerator: np.ndarray, denominator: np.ndarray) -> np.ndarray:
     """`etmpc_gym.trigger.rules.ratio` on arrays: saturated at `+-RATIO_CAP`, `0/0 = 0`, NaN `RATIO_CAP`."""
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        if (denominator > 0).all():  # the usual case: a plain quotient, saturated
+    if (denominator > 0).all():  # the usual case: a plain quotient, saturated (NaN: an undefined term)
+        with np.errstate(invalid="ignore", over="ignore"):
             value = numerator / denominator
-            return np.clip(np.nan_to_num(value, nan=RATIO_CAP), -RATIO_CAP, RATIO_CAP)
+        return np.clip(np.nan_to_num(value, copy=False, nan=RATIO_CAP), -RATIO_CAP, RATIO_CAP, out=value)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         positive = denominator > 0
         value = np.where(
             positive, numerator / np.where(positive, denominator, 1.0), np.copysign(np.inf, numerator)

@@ -276,7 +276,7 @@ class TriggerVectorEnv(BatchedVectorEnv):
                 obs = advanced
             else:
                 obs[hold_rows] = advanced
-        if arrays is not None and not general:  # the arrays hold every environment's episode
+        if arrays is not None:  # the arrays hold every environment's episode (the lanes' pulled back)
             n_solves, ages, errors, terms = (
                 arrays.n_solves.copy(),
                 arrays.age.copy(),
@@ -284,7 +284,7 @@ class TriggerVectorEnv(BatchedVectorEnv):
                 arrays.terms.T.copy(),
             )
         else:
-            n_solves, ages, errors, terms = self._lane_fields(arrays, hold_rows)
+            n_solves, ages, errors, terms = self._lane_fields()
         dt = self.dt
         cost_reward = -stage_array * dt
         reward_solve = -self.solve_penalty * fields["solved"]
@@ -394,18 +394,11 @@ class TriggerVectorEnv(BatchedVectorEnv):
         }
         return obs, fields
 
-    def _lane_fields(
-        self, arrays: Any, hold_rows: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """`n_solves`, `plan_age`, `prediction_error` and the rules' terms `(6, B)` of every environment."""
+    def _lane_fields(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """`n_solves`, `plan_age`, `prediction_error` and the rules' terms `(6, B)`, read from the lanes."""
         lanes = self.lanes
         n_solves = np.array([lane.n_solves for lane in lanes], dtype=np.int64)
         ages = np.array([lane.plan_age for lane in lanes], dtype=np.int64)
         errors = np.array([lane.prediction_error for lane in lanes])
         terms = np.array([lane.rules.terms for lane in lanes], dtype=float)
-        if len(hold_rows):
-            n_solves[hold_rows] = arrays.n_solves[hold_rows]
-            ages[hold_rows] = arrays.age[hold_rows]
-            errors[hold_rows] = arrays.e[hold_rows]
-            terms[hold_rows] = arrays.terms[hold_rows]
         return n_solves, ages, errors, terms.T.copy()

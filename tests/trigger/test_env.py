@@ -85,7 +85,7 @@ def test_hold_replays_the_plan_exactly() -> None:
     )
     base = env.unwrapped
     infos, _ = _run(env, [HOLD] * 15)
-    plan = base._plan
+    plan = base.plan
     applied = np.array([i["applied_input"] for i in infos])
     np.testing.assert_array_equal(applied, plan.u)
 
@@ -210,7 +210,7 @@ def test_failed_solve_holds_and_flags() -> None:
     base = env.unwrapped
     env.reset(seed=0)
     env.step(RECOMPUTE)
-    plan = base._plan
+    plan = base.plan
     real = base.mpc.solve
     base.mpc.solve = lambda x, **kw: real(np.full(4, np.nan))
     _, _, _, _, info = env.step(RECOMPUTE)
@@ -264,9 +264,9 @@ def test_applied_input_is_not_a_view_of_the_plan(hold: str) -> None:
     env.reset(seed=0)
     for action in (RECOMPUTE, HOLD):
         _, _, _, _, info = env.step(action)
-        plan = env._plan.u.copy()
+        plan = env.plan.u.copy()
         info["applied_input"][:] = 1e3  # a caller's scratch use of its info
-        np.testing.assert_array_equal(env._plan.u, plan)
+        np.testing.assert_array_equal(env.plan.u, plan)
 
 
 def test_the_rollout_is_built_with_the_environment() -> None:

@@ -133,7 +133,9 @@ def test_hold_arrays_agree_with_the_lanes_code() -> None:
         assert (ia["hold_source"] == ib["hold_source"]).all() and (ia["n_solves"] == ib["n_solves"]).all()
     fast.unwrapped.sync()  # the lanes then hold what the arrays hold
     for lane_a, lane_b in zip(fast.unwrapped.lanes, slow.unwrapped.lanes, strict=True):
-        assert lane_a._age == lane_b._age and lane_a.rules.ratio_a == pytest.approx(lane_b.rules.ratio_a)
+        assert lane_a.plan_age == lane_b.plan_age and lane_a.rules.ratio_a == pytest.approx(
+            lane_b.rules.ratio_a
+        )
 
 
 def test_info_and_spaces() -> None:
