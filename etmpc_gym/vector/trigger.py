@@ -219,7 +219,7 @@ class TriggerVectorEnv(BatchedVectorEnv):
             hold_rows = np.flatnonzero(hold)
         else:
             general, hold_rows = np.flatnonzero(active).tolist(), np.zeros(0, dtype=np.int64)
-        wants = recompute.tolist()
+        wants = recompute.astype(np.int64).tolist()  # Python ints: `decode_action`'s fast path
         decisions: list[Any] = [None] * n
         # 1. decide, solve where asked or forced, take the input (TriggerEnv.step before the plant)
         for i in general:
