@@ -7,6 +7,8 @@ ids (`etmpc_gym.vector.torque.ManipulatorVectorEnv` and its robot twins) and the
 - `plant`: `BatchPlant`, the CasADi twin's RK4 mapped over the batch, compiled and cached;
 - `disturbances`: `BatchDisturbance`, the built-in disturbances drawn for the batch in one operation;
 - `base`: Gymnasium's vector conventions (autoreset modes, one generator, masked `info`);
+- `hold_arrays`: the trigger environments' hold steps as array operations;
+- `solves`: the trigger environments' solves (one warm start per environment, optional solve threads);
 - `torque`, `trigger`: the environments.
 
 Importing this package imports nothing heavy; its modules import CasADi (the torque environments

@@ -30,54 +30,21 @@ measured per environment as in the single environment.
 
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor
 from typing import Any, ClassVar
 
 import numpy as np
 from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space
 
-from etmpc_gym.mpc.nmpc import Plan, RobustNMPC
 from etmpc_gym.trigger.env import TriggerEnv
 from etmpc_gym.trigger.interface import decode_action
 from etmpc_gym.trigger.rules import RULE_INFO_KEYS
 from etmpc_gym.vector.base import BatchedVectorEnv, check_num_envs
 from etmpc_gym.vector.hold_arrays import HoldArrays, applies_to
+from etmpc_gym.vector.solves import BatchSolves, check_solve_threads
 from etmpc_gym.vector.torque import TorqueBatch
 
-__all__ = ["TriggerVectorEnv", "WarmStarts"]
-
-
-class WarmStarts:
-    """One warm start per environment for an NMPC that solves for several (its solver keeps one).
-
-    `load(i)` before environment `i` solves, `store(i)` after; `forget(i)` at its reset (the single
-    environment's `mpc.reset()`).
-    """
-
-    def __init__(self, mpc: Any, num_envs: int) -> None:
-        self.mpc = mpc
-        self._warm: list[dict[str, np.ndarray] | None] = [None] * num_envs
-
-    def load(self, i: int) -> None:
-        """Put environment `i`'s warm start into the solver."""
-        self.mpc.set_warm_start(self._warm[i])
-
-    def store(self, i: int) -> None:
-        """Keep the solver's warm start as environment `i`'s."""
-        self._warm[i] = self.mpc.warm_start()
-
-    def forget(self, i: int) -> None:
-        """The next solve of environment `i` is cold."""
-        self._warm[i] = None
-
-    def get(self, i: int) -> dict[str, np.ndarray] | None:
-        """Environment `i`'s warm start (`RobustNMPC.warm_start()`'s value)."""
-        return self._warm[i]
-
-    def set(self, i: int, warm: dict[str, np.ndarray] | None) -> None:
-        """Keep `warm` (from some solver of the same problem) as environment `i`'s warm start."""
-        self._warm[i] = warm
+__all__ = ["TriggerVectorEnv"]
 
 
 class TriggerVectorEnv(BatchedVectorEnv):
@@ -136,19 +103,14 @@ class TriggerVectorEnv(BatchedVectorEnv):
         if robot is None:
             raise ValueError("pass robot= (a name or URDF path)")
         self.num_envs = n = check_num_envs(num_envs)
-        if isinstance(solve_threads, bool) or not (isinstance(solve_threads, int) and solve_threads >= 1):
-            raise ValueError(f"solve_threads must be an integer >= 1, got {solve_threads!r}")
+        check_solve_threads(solve_threads)  # before the NMPC is built
         prototype = TriggerEnv(robot, **trigger_kwargs)
         self.prototype = prototype
         self.mpc = prototype.mpc
         self.lanes = [prototype] + [prototype.lane() for _ in range(n - 1)]
         self.batch = TorqueBatch(prototype.torque_env, n, compile=compile)
-        self.warm = WarmStarts(prototype.mpc, n)
-        #: The NMPCs of the solve threads (the shared one first) and their pool (`None`: one thread).
-        self.solvers = [self.mpc] + [
-            RobustNMPC.for_env(prototype.torque_env, self.mpc.settings) for _ in range(solve_threads - 1)
-        ]
-        self._pool = ThreadPoolExecutor(solve_threads) if solve_threads > 1 else None
+        #: The batch's solves: one warm start per environment, the solve threads (`BatchSolves`).
+        self.solves = BatchSolves(prototype, n, solve_threads)
         #: The hold steps as arrays where the configuration allows (`hold_arrays`), else `None`.
         self.hold_arrays = HoldArrays(prototype, n) if fast_holds and applies_to(prototype) else None
         self.robot, self.dt = prototype.torque_env.robot, prototype.torque_env.dt
@@ -187,7 +149,7 @@ class TriggerVectorEnv(BatchedVectorEnv):
         arrays = self.hold_arrays
         for j, i in enumerate(rows.tolist()):
             lane = self.lanes[i]
-            self.warm.forget(i)
+            self.solves.warm.forget(i)
             obs[j] = lane.start_episode(self.batch.state[i].copy())
             if arrays is not None:
                 arrays.pull(i, lane)
@@ -210,7 +172,7 @@ class TriggerVectorEnv(BatchedVectorEnv):
     def _step_rows(
         self, actions: Any, active: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, np.ndarray]]:
-        n, batch, lanes, warm, arrays = self.num_envs, self.batch, self.lanes, self.warm, self.hold_arrays
+        n, batch, lanes, arrays = self.num_envs, self.batch, self.lanes, self.hold_arrays
         recompute = self._recompute(actions)
         U = np.zeros((n, self.robot.nu))
         if arrays is not None:
@@ -227,21 +189,9 @@ class TriggerVectorEnv(BatchedVectorEnv):
             if arrays is not None:
                 arrays.push(i, lane, batch.state[i])
             decisions[i] = lane.begin_step(wants[i])
-        solved_elsewhere = self._solve_on_threads([i for i in general if decisions[i].solved])
+        self.solves.run(lanes, decisions, [i for i in general if decisions[i].solved])
         for i in general:
             lane, d = lanes[i], decisions[i]
-            if d.solved:
-                plan, after = solved_elsewhere.get(i, (None, None))
-                if plan is not None and plan.success:
-                    lane.solve_now(d, plan=plan)
-                    warm.set(i, after)
-                else:  # solved here, or failed on a thread: the recovery (if any) here, cold
-                    if plan is None:
-                        warm.load(i)
-                    else:
-                        self.mpc.set_warm_start(None)
-                    lane.solve_now(d, plan=plan)
-                    warm.store(i)
             U[i] = lane.choose_input(d)
         if len(hold_rows):
             U[hold_rows] = arrays.inputs(hold_rows)
@@ -327,35 +277,9 @@ class TriggerVectorEnv(BatchedVectorEnv):
             info[key] = terms[k]
         return obs, cost_reward + reward_solve, result["diverged"], info
 
-    def _solve_on_threads(self, rows: list[int]) -> dict[int, tuple[Plan, Any]]:
-        """The OCP solves of `rows` on the solve threads: each row's plan and its solver's warm start after.
-
-        Nothing (`{}`) with one thread or fewer than two rows: they then solve in the stepping thread.
-        """
-        pool = self._pool
-        if pool is None or len(rows) < 2:
-            return {}
-        k = len(self.solvers)
-        chunks = [rows[t::k] for t in range(k)]
-        out: dict[int, tuple[Plan, Any]] = {}
-
-        def solve(t: int) -> None:
-            mpc, lanes, warm = self.solvers[t], self.lanes, self.warm
-            for i in chunks[t]:
-                mpc.set_warm_start(warm.get(i))
-                lane = lanes[i]
-                plan = mpc.solve(lane.measured_state, shift=lane.solve_shift())
-                out[i] = (plan, mpc.warm_start())
-
-        for future in [pool.submit(solve, t) for t in range(k) if chunks[t]]:
-            future.result()
-        return out
-
     def close(self, **kwargs: Any) -> None:
         """Stop the solve threads (if any)."""
-        if self._pool is not None:
-            self._pool.shutdown()
-            self._pool = None
+        self.solves.close()
         super().close(**kwargs)
 
     def _finish_lanes(

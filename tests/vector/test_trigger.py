@@ -171,7 +171,7 @@ def test_solves_on_threads_equal_the_solves_in_turn() -> None:
     kwargs = {**DISTURBED, "max_episode_steps": 25}
     pooled = _vec("etmpc_gym/TwoLinkArmTrigger-v0", 4, solve_threads=2, **kwargs)
     plain = _vec("etmpc_gym/TwoLinkArmTrigger-v0", 4, **kwargs)
-    assert len(pooled.unwrapped.solvers) == 2 and len(plain.unwrapped.solvers) == 1
+    assert len(pooled.unwrapped.solves.solvers) == 2 and len(plain.unwrapped.solves.solvers) == 1
     a, _ = pooled.reset(seed=8)
     b, _ = plain.reset(seed=8)
     rng = np.random.default_rng(2)
