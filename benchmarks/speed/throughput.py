@@ -158,6 +158,12 @@ def main(argv: list[str] | None = None) -> dict:
         default=SOLVE_RATES,
         help="--vector: probabilities of asking for a solve (default 0,0.1,0.5,1)",
     )
+    parser.add_argument(
+        "--solve-threads",
+        type=int,
+        default=1,
+        help="--vector: solve threads of the trigger batches (TriggerVectorEnv's solve_threads; default 1)",
+    )
     args = parser.parse_args(argv)
     output_dir(args.out)  # before any work
     if args.vector:

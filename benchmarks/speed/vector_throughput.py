@@ -52,7 +52,7 @@ class _VectorRunner:
     Its actions: random torques, or recompute with probability `rate` (drawn before the clock starts).
     """
 
-    def __init__(self, env_id: str, num_envs: int | None, seed: int) -> None:
+    def __init__(self, env_id: str, num_envs: int | None, seed: int, solve_threads: int = 1) -> None:
         import gymnasium as gym
 
         self.trigger = "Trigger" in env_id
@@ -61,7 +61,10 @@ class _VectorRunner:
             self.env = gym.make(env_id)
             space = self.env.action_space
         else:
-            self.env = gym.make_vec(env_id, num_envs=num_envs, vectorization_mode="vector_entry_point")
+            threads = {"solve_threads": solve_threads} if self.trigger and solve_threads > 1 else {}
+            self.env = gym.make_vec(
+                env_id, num_envs=num_envs, vectorization_mode="vector_entry_point", **threads
+            )
             space = self.env.single_action_space
         self.rng = np.random.default_rng(seed)
         self.seed = seed
@@ -118,11 +121,12 @@ def vector_rates(
     seed: int,
     reference: bool,
     ids: tuple[str, ...] = VECTOR_TRIGGER_IDS + VECTOR_TORQUE_IDS,
+    solve_threads: int = 1,
 ) -> dict[str, Any]:
     """Steps per second of every (id, B, solve rate) and of the single environments, interleaved rounds.
 
     `ids`: the environments (trigger ids get every solve rate and a hold-cost row; torque ids one row per
-    batch size, with random torques).
+    batch size, with random torques). `solve_threads`: the trigger batches' (`TriggerVectorEnv`).
 
     Returns:
         `{"rows": [{env_id, B, solve_rate, rates, single_rates, ratio, ratio_range}], "hold": [...],
@@ -130,7 +134,7 @@ def vector_rates(
     """
     triggers = [env_id for env_id in ids if "Trigger" in env_id]
     singles = {env_id: _VectorRunner(env_id, None, seed) for env_id in ids}
-    batches = {(env_id, b): _VectorRunner(env_id, b, seed) for env_id in ids for b in sizes}
+    batches = {(env_id, b): _VectorRunner(env_id, b, seed, solve_threads) for env_id in ids for b in sizes}
     reacher = Runner(REFERENCE, {}, "float64", seed) if reference else None
     cells = [
         (env_id, b, p) for env_id in ids for b in sizes for p in (rates if "Trigger" in env_id else (0.0,))
@@ -284,10 +288,17 @@ def vector_main(args: argparse.Namespace) -> dict:
         reference = False
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", GuaranteeWarning)
-        results = vector_rates(sizes, rates, args.steps, args.repeats, args.seed, reference)
+        threads = getattr(args, "solve_threads", 1)
+        if threads < 1:
+            raise SystemExit("--solve-threads must be >= 1")
+        results = vector_rates(
+            sizes, rates, args.steps, args.repeats, args.seed, reference, solve_threads=threads
+        )
     big = max(sizes)
     results["memory"] = {env_id: vector_memory(env_id, (1, big)) for env_id in VECTOR_TRIGGER_IDS if big > 1}
-    results.update(steps=args.steps, repeats=args.repeats, sizes=sizes, solve_rates=rates)
+    results.update(
+        steps=args.steps, repeats=args.repeats, sizes=sizes, solve_rates=rates, solve_threads=threads
+    )
     table = vector_markdown(results, args.repeats)
     print(table)
     args.out.mkdir(parents=True, exist_ok=True)
