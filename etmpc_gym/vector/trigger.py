@@ -6,17 +6,20 @@ solves, the failure handling, `info`). One step of the batch:
 
 1. every environment decides and, where it recomputes (asked or forced), solves: one loop over the
    solving environments, each from its own warm start, through the one compiled NMPC the batch shares
-   (its warm start is swapped in and out around each solve, `WarmStarts`), then takes its input;
+   (its warm start is swapped in and out around each solve, `RobustNMPC.warm_start()` /
+   `set_warm_start`), then takes its input;
 2. the `B` plants advance in one compiled call and the disturbances are drawn in one array operation
    (`etmpc_gym.vector.torque.TorqueBatch`), with the torque environment's saturation, cost and
    measurements on arrays;
 3. every environment advances its plan's prediction and its triggering rules and builds its
    observation, with `TriggerEnv`'s own code.
 
-Each environment of the batch is a *lane*: a `TriggerEnv` that shares the built parts of the first one
-(the NMPC and its compiled functions, the plan analysis, the hold law, the cost check, the torque
-environment's plant, which the lanes read and never step) and keeps its own episode (the plan, its
-prediction and age, the rules, the warm start). Building the batch therefore costs one `TriggerEnv`
+Steps 1 and 3 are `TriggerEnv`'s public step phases (`begin_step`, `solve_now`, `choose_input`,
+`finish_step`, `observe`; `etmpc_gym.trigger.phases`). Each environment of the batch is a *lane*
+(`TriggerEnv.lane()`): a `TriggerEnv` that shares the built parts of the first one (the NMPC and its
+compiled functions, the plan analysis, the hold law, the cost check, the torque environment's plant,
+which the lanes read and never step) and keeps its own episode (the plan, its prediction and age, the
+rules; the batch keeps its warm start). Building the batch therefore costs one `TriggerEnv`
 plus a few kilobytes per environment, whatever `B`.
 
 With `num_envs = 1` and the same seed and actions, a trajectory equals the single environment's to
@@ -27,8 +30,6 @@ measured per environment as in the single environment.
 
 from __future__ import annotations
 
-import copy
-import time
 from typing import Any, ClassVar
 
 import numpy as np
@@ -40,59 +41,10 @@ from etmpc_gym.trigger.interface import decode_action
 from etmpc_gym.trigger.rules import RULE_INFO_KEYS
 from etmpc_gym.vector.base import BatchedVectorEnv, check_num_envs
 from etmpc_gym.vector.hold_arrays import HoldArrays, applies_to
+from etmpc_gym.vector.solves import BatchSolves, check_solve_threads
 from etmpc_gym.vector.torque import TorqueBatch
 
-__all__ = ["TriggerVectorEnv", "WarmStarts"]
-
-
-class WarmStarts:
-    """One warm start per environment for an NMPC that solves for several (its solver keeps one).
-
-    `load(i)` before environment `i` solves, `store(i)` after; `forget(i)` at its reset (the single
-    environment's `mpc.reset()`).
-
-    This reads and writes the warm start of `RobustNMPC`'s OCP solver (`_ocp._has_warm` and the arrays of
-    `_ocp._warm`), which it does not expose: a public `RobustNMPC.warm_start()` /
-    `load_warm_start(state)` pair would replace the two private names.
-    """
-
-    def __init__(self, mpc: Any, num_envs: int) -> None:
-        self._ocp = ocp = mpc._ocp
-        self._has = [False] * num_envs
-        self._arrays = [{k: np.zeros_like(v) for k, v in ocp._warm.items()} for _ in range(num_envs)]
-
-    def load(self, i: int) -> None:
-        """Put environment `i`'s warm start into the solver."""
-        ocp = self._ocp
-        ocp._has_warm = self._has[i]
-        if self._has[i]:
-            for key, value in self._arrays[i].items():
-                np.copyto(ocp._warm[key], value)
-
-    def store(self, i: int) -> None:
-        """Keep the solver's warm start as environment `i`'s."""
-        ocp = self._ocp
-        self._has[i] = bool(ocp._has_warm)
-        if ocp._has_warm:
-            for key, value in ocp._warm.items():
-                np.copyto(self._arrays[i][key], value)
-
-    def forget(self, i: int) -> None:
-        """The next solve of environment `i` is cold."""
-        self._has[i] = False
-
-
-def _lane(prototype: TriggerEnv) -> TriggerEnv:
-    """A `TriggerEnv` that shares `prototype`'s built parts and has an episode of its own.
-
-    The shared parts are read-only during a step or laid out again when another plan comes (the hold
-    law's candidate inputs are keyed by the plan's identity); the rules' monitor is the lane's own.
-    """
-    lane = object.__new__(type(prototype))  # TriggerEnv refuses to be copied (it holds solvers)
-    lane.__dict__.update(prototype.__dict__)
-    lane.rules = copy.copy(prototype.rules)  # its per-episode sums are reassigned by `restart`
-    lane._reset_episode_state(prototype.torque_env.state)
-    return lane
+__all__ = ["TriggerVectorEnv"]
 
 
 class TriggerVectorEnv(BatchedVectorEnv):
@@ -105,6 +57,12 @@ class TriggerVectorEnv(BatchedVectorEnv):
         autoreset_mode: `"NextStep"` (default), `"SameStep"` or `"Disabled"` (or the `AutoresetMode`).
         compile: Compile the batched plant (default); `False`: CasADi's virtual machine. The NMPC's own
             compilation is `mpc_settings`' `compile`, as in the single environment.
+        solve_threads: Solve the environments that recompute in one step on this many threads (default
+            1: one after another through the shared NMPC). With `k > 1` the batch builds `k - 1` more
+            NMPCs of the same settings (one per thread; each solves from the warm start of the
+            environment it solves for), and a step in which at least two environments solve hands their
+            OCP solves to a thread pool (CasADi's compiled solvers release the GIL for part of a solve);
+            recoveries after a failed solve stay in the stepping thread.
         fast_holds: Take the plain hold steps of the batch as array operations (`HoldArrays`) where the
             configuration allows (default); `False`: every step through the lanes' own code (the
             reference the arrays are tested against).
@@ -133,6 +91,7 @@ class TriggerVectorEnv(BatchedVectorEnv):
         autoreset_mode: Any = AutoresetMode.NEXT_STEP,
         compile: bool = True,
         fast_holds: bool = True,
+        solve_threads: int = 1,
         **trigger_kwargs: Any,
     ) -> None:
         if "env" in trigger_kwargs:
@@ -144,12 +103,14 @@ class TriggerVectorEnv(BatchedVectorEnv):
         if robot is None:
             raise ValueError("pass robot= (a name or URDF path)")
         self.num_envs = n = check_num_envs(num_envs)
+        check_solve_threads(solve_threads)  # before the NMPC is built
         prototype = TriggerEnv(robot, **trigger_kwargs)
         self.prototype = prototype
         self.mpc = prototype.mpc
-        self.lanes = [prototype] + [_lane(prototype) for _ in range(n - 1)]
+        self.lanes = [prototype] + [prototype.lane() for _ in range(n - 1)]
         self.batch = TorqueBatch(prototype.torque_env, n, compile=compile)
-        self.warm = WarmStarts(prototype.mpc, n)
+        #: The batch's solves: one warm start per environment, the solve threads (`BatchSolves`).
+        self.solves = BatchSolves(prototype, n, solve_threads)
         #: The hold steps as arrays where the configuration allows (`hold_arrays`), else `None`.
         self.hold_arrays = HoldArrays(prototype, n) if fast_holds and applies_to(prototype) else None
         self.robot, self.dt = prototype.torque_env.robot, prototype.torque_env.dt
@@ -188,10 +149,8 @@ class TriggerVectorEnv(BatchedVectorEnv):
         arrays = self.hold_arrays
         for j, i in enumerate(rows.tolist()):
             lane = self.lanes[i]
-            self.warm.forget(i)
-            lane._reset_episode_state(self.batch.state[i].copy())
-            lane._update_check()
-            obs[j] = lane._observation()
+            self.solves.warm.forget(i)
+            obs[j] = lane.start_episode(self.batch.state[i].copy())
             if arrays is not None:
                 arrays.pull(i, lane)
         zeros = np.zeros(len(rows))
@@ -213,128 +172,157 @@ class TriggerVectorEnv(BatchedVectorEnv):
     def _step_rows(
         self, actions: Any, active: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, np.ndarray]]:
-        n, batch, lanes, warm, arrays = self.num_envs, self.batch, self.lanes, self.warm, self.hold_arrays
+        n, batch, lanes, arrays = self.num_envs, self.batch, self.lanes, self.hold_arrays
         recompute = self._recompute(actions)
         U = np.zeros((n, self.robot.nu))
-        solved, forced, failed, recovered = [False] * n, [False] * n, [False] * n, [False] * n
-        solve_time, check_time = [0.0] * n, [0.0] * n
-        status, source = ["held"] * n, ["plan"] * n
         if arrays is not None:
             hold = arrays.holding(recompute, active)
             general = np.flatnonzero(active & ~hold).tolist()
             hold_rows = np.flatnonzero(hold)
         else:
             general, hold_rows = np.flatnonzero(active).tolist(), np.zeros(0, dtype=np.int64)
-        wants = recompute.tolist()
-        states: list[Any] = [None] * n
-        inputs: list[Any] = [None] * n
+        wants = recompute.astype(np.int64).tolist()  # Python ints: `decode_action`'s fast path
+        decisions: list[Any] = [None] * n
         # 1. decide, solve where asked or forced, take the input (TriggerEnv.step before the plant)
         for i in general:
             lane = lanes[i]
             if arrays is not None:
                 arrays.push(i, lane, batch.state[i])
-            x = states[i] = lane._x
-            forced[i] = must = lane._must_solve()
-            fail = recover = solve = False
-            if wants[i] or must:
-                solve = solved[i] = True
-                warm.load(i)
-                fail, recover, solve_time[i], status[i], check_time[i] = lane._solve(x)
-                warm.store(i)
-                failed[i], recovered[i] = fail, recover
-            u, source[i] = lane._input(x, solve and (recover or not fail))
-            if recover:
-                source[i] = "recovery"
-            lane._last_failed = fail
-            inputs[i] = u
+            decisions[i] = lane.begin_step(wants[i])
+        self.solves.run(lanes, decisions, [i for i in general if decisions[i].solved])
         for i in general:
-            U[i] = inputs[i]
+            lane, d = lanes[i], decisions[i]
+            U[i] = lane.choose_input(d)
         if len(hold_rows):
             U[hold_rows] = arrays.inputs(hold_rows)
         # 2. the plants, as arrays, with the torque environment's bookkeeping, in one call
         result = batch.step_batch(self.np_random, U, active)
         state_cost, control_cost = result["state_cost"], result["control_cost"]
-        x_next, distance = result["x_next"], result["distance"]
-        violation, diverged, clipped = result["violation"], result["diverged"], result["clipped"]
+        x_next = result["x_next"]
         path = result.get("path")
-        # 3. the prediction, the rules and the observation of every lane (TriggerEnv.step after the plant)
-        obs = self._observations.copy()
         stage_array = state_cost + control_cost
-        stage = stage_array.tolist()
-        n_solves, ages, errors = [0] * n, [0] * n, [0.0] * n
-        terms = [(0.0,) * len(RULE_INFO_KEYS)] * n
-        rows_next = x_next.tolist()
-        for i in general:
-            lane = lanes[i]
-            lane._cost_since_solve += stage[i]
-            lane._advance(
-                states[i], inputs[i], np.array(rows_next[i]), source[i], None if path is None else path[i]
-            )
-            if lane.candidate is not None:
-                start = time.perf_counter()
-                lane._update_check()
-                check_time[i] += time.perf_counter() - start
-            obs[i] = lane._observation()
-            n_solves[i], ages[i], errors[i] = lane.n_solves, lane._age, lane._e
-            terms[i] = lane.rules.terms
-            if arrays is not None:
-                arrays.pull(i, lane)
-        n_solves_array = np.array(n_solves, dtype=np.int64)
-        ages_array, errors_array = np.array(ages, dtype=np.int64), np.array(errors)
-        terms_array = np.array(terms, dtype=float)
-        if len(hold_rows):
-            obs[hold_rows] = arrays.advance(hold_rows, x_next[hold_rows], stage_array[hold_rows])
-            n_solves_array[hold_rows] = arrays.n_solves[hold_rows]
-            ages_array[hold_rows] = arrays.age[hold_rows]
-            errors_array[hold_rows] = arrays.e[hold_rows]
-            terms_array[hold_rows] = arrays.terms[hold_rows]
+        # 3. the prediction, the rules and the observation of every lane (TriggerEnv.step after the plant)
         if general:
-            solved_array, forced_array = np.array(solved), np.array(forced)
-            failed_array, recovered_array = np.array(failed), np.array(recovered)
-            solve_times, check_times = np.array(solve_time), np.array(check_time)
-            status_array, source_array = np.array(status, dtype=object), np.array(source, dtype=object)
-        else:  # every environment held: nothing solved, nothing failed, every input the plan's
+            obs, fields = self._finish_lanes(general, decisions, x_next, stage_array, path)
+        else:  # every environment held (or is resetting): nothing solved, nothing failed
+            obs = self._observations.copy()
             constant = self._constant_info
-            solved_array = forced_array = failed_array = recovered_array = np.zeros(n, dtype=bool)
-            solve_times = check_times = np.zeros(n)
-            status_array, source_array = constant["held"].copy(), constant["plan"].copy()
+            no = np.zeros(n, dtype=bool)
+            fields = {
+                "solved": no,
+                "forced": no.copy(),
+                "solve_failed": no.copy(),
+                "recovered": no.copy(),
+                "solve_time": np.zeros(n),
+                "check_time": np.zeros(n),
+                "solver_status": constant["held"].copy(),
+                "hold_source": constant["plan"].copy(),
+            }
+        if len(hold_rows):
+            every = len(hold_rows) == n
+            x_hold = x_next if every else x_next[hold_rows]
+            advanced = arrays.advance(hold_rows, x_hold, stage_array[hold_rows])
+            if every:
+                obs = advanced
+            else:
+                obs[hold_rows] = advanced
+        if arrays is not None:  # the arrays hold every environment's episode (the lanes' pulled back)
+            n_solves, ages, errors, terms = (
+                arrays.n_solves.copy(),
+                arrays.age.copy(),
+                arrays.e.copy(),
+                arrays.terms.T.copy(),
+            )
+        else:
+            n_solves, ages, errors, terms = self._lane_fields()
         dt = self.dt
         cost_reward = -stage_array * dt
-        reward_solve = -self.solve_penalty * solved_array
+        reward_solve = -self.solve_penalty * fields["solved"]
         timing = self.prototype.report_timing
         info: dict[str, Any] = {
-            "distance": distance,
-            "constraint_violation": violation,
-            "diverged": diverged,
+            "distance": result["distance"],
+            "constraint_violation": result["violation"],
+            "diverged": result["diverged"],
             "time": batch.time.copy(),
             "disturbance": result["disturbance"],
-            "action_clipped": clipped,
+            "action_clipped": result["clipped"],
             "reward_state": -state_cost * dt,
             "reward_control": -control_cost * dt,
         }
         if path is not None:
             info["substep_states"] = path
+        constant = self._constant_info
         info.update(
             {
-                "solved": solved_array.copy(),
-                "forced": forced_array,
-                "solve_failed": failed_array.copy(),
-                "recovered": recovered_array.copy(),
-                "solve_time": solve_times if timing else np.zeros(n),
-                "check_time": check_times.copy() if timing else np.zeros(n),
-                "solver_status": status_array,
-                "n_solves": n_solves_array,
-                "plan_age": ages_array,
-                "prediction_error": errors_array,
+                "solved": fields["solved"],
+                "forced": fields["forced"],
+                "solve_failed": fields["solve_failed"],
+                "recovered": fields["recovered"],
+                "solve_time": fields["solve_time"] if timing else np.zeros(n),
+                "check_time": fields["check_time"] if timing else np.zeros(n),
+                "solver_status": fields["solver_status"],
+                "n_solves": n_solves,
+                "plan_age": ages,
+                "prediction_error": errors,
                 "reward_cost": cost_reward,
                 "reward_solve": reward_solve,
                 "applied_input": U,
-                "hold_source": source_array,
-                "rule_constants": self._constant_info["rule_constants"].copy(),
-                "hold_mode": self._constant_info["hold_mode"].copy(),
-                "dual_mode_invariant": self._constant_info["dual_mode_invariant"].copy(),
+                "hold_source": fields["hold_source"],
+                "rule_constants": constant["rule_constants"].copy(),
+                "hold_mode": constant["hold_mode"].copy(),
+                "dual_mode_invariant": constant["dual_mode_invariant"].copy(),
             }
         )
         for k, key in enumerate(RULE_INFO_KEYS):
-            info[key] = terms_array[:, k].copy()
-        return obs, cost_reward + reward_solve, diverged, info
+            info[key] = terms[k]
+        return obs, cost_reward + reward_solve, result["diverged"], info
+
+    def close(self, **kwargs: Any) -> None:
+        """Stop the solve threads (if any)."""
+        self.solves.close()
+        super().close(**kwargs)
+
+    def _finish_lanes(
+        self,
+        general: list[int],
+        decisions: list[Any],
+        x_next: np.ndarray,
+        stage_array: np.ndarray,
+        path: np.ndarray | None,
+    ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """Phase 5 of the lanes that took the general path: their observations and decisions' fields."""
+        n, lanes, arrays = self.num_envs, self.lanes, self.hold_arrays
+        obs = self._observations.copy()
+        stage, rows_next = stage_array.tolist(), x_next.tolist()
+        solved, forced, failed, recovered = [False] * n, [False] * n, [False] * n, [False] * n
+        solve_time, check_time = [0.0] * n, [0.0] * n
+        status, source = ["held"] * n, ["plan"] * n
+        for i in general:
+            lane, d = lanes[i], decisions[i]
+            lane.finish_step(d, np.array(rows_next[i]), stage[i], None if path is None else path[i])
+            obs[i] = lane.observe()
+            solved[i], forced[i], failed[i], recovered[i] = d.solved, d.forced, d.failed, d.recovered
+            solve_time[i], check_time[i] = d.solve_time, d.check_time
+            status[i], source[i] = d.status, d.source
+            if arrays is not None:
+                arrays.pull(i, lane)
+        fields = {
+            "solved": np.array(solved),
+            "forced": np.array(forced),
+            "solve_failed": np.array(failed),
+            "recovered": np.array(recovered),
+            "solve_time": np.array(solve_time),
+            "check_time": np.array(check_time),
+            "solver_status": np.array(status, dtype=object),
+            "hold_source": np.array(source, dtype=object),
+        }
+        return obs, fields
+
+    def _lane_fields(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """`n_solves`, `plan_age`, `prediction_error` and the rules' terms `(6, B)`, read from the lanes."""
+        lanes = self.lanes
+        n_solves = np.array([lane.n_solves for lane in lanes], dtype=np.int64)
+        ages = np.array([lane.plan_age for lane in lanes], dtype=np.int64)
+        errors = np.array([lane.prediction_error for lane in lanes])
+        terms = np.array([lane.rules.terms for lane in lanes], dtype=float)
+        return n_solves, ages, errors, terms.T.copy()
