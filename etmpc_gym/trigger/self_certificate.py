@@ -303,7 +303,7 @@ class HoldCertificate:
         bounds = env.plan_bounds
         feedback = self.candidate_law == "feedback"
         if feedback:
-            plan = env.trigger._plan
+            plan = env.trigger.plan
             bounds = env.trigger.analyzer.analyse(plan.x, plan.u, feedback=True)
             spread, du = self.tube.closed_loop_spread(bounds.gains, K)
         sqrt_p = math.sqrt(float(np.max(np.linalg.eigvalsh(terminal.P))))

@@ -81,17 +81,17 @@ class EndEffector:
 def plan_states(trigger: Any) -> np.ndarray | None:
     """The states `(n, nx)` a trigger environment's plan predicts from now to its end, or None.
 
-    Reads the plan bookkeeping of `etmpc_gym.trigger.following.PlanFollowing` (the stored plan, its
-    nominal prediction and its age); None when no plan is followed (before the first solve, after the
-    local controller took over). Called from inside the trigger's step (the torque environment has
-    stepped, the trigger has not yet advanced its plan: its `_x` is still the state before the step), it
-    starts one state later, so that the path always starts at the prediction for the current state.
+    Reads the trigger environment's public plan accessors (`plan`, `plan_prediction`, `plan_age`,
+    `measured_state`); None when no plan is followed (before the first solve, after the local controller
+    took over). Called from inside the trigger's step (the torque environment has stepped, the trigger
+    has not yet advanced its plan: its measured state is still the one before the step), it starts one
+    state later, so that the path always starts at the prediction for the current state.
     """
-    if getattr(trigger, "_plan", None) is None:
+    if getattr(trigger, "plan", None) is None:
         return None
-    xhat, age = trigger._xhat, int(trigger._age)
+    xhat, age = trigger.plan_prediction, int(trigger.plan_age)
     torque = getattr(trigger, "torque_env", None)
-    if torque is not None and not np.array_equal(torque._state, trigger._x):
+    if torque is not None and not np.array_equal(torque.state, trigger.measured_state):
         age += 1
     return None if age >= len(xhat) else np.asarray(xhat[age:])
 
