@@ -203,6 +203,10 @@ class TriggerEnv(PlanFollowing, StepPhases, gym.Env[np.ndarray, np.int64]):
         self.observe_rules = bool(observe_rules)
         self.mpc = RobustNMPC.for_env(env, mpc_settings)
         self.render_mode = env.render_mode
+        if env.render_mode is not None:  # frames and the live view draw the plan being followed
+            from etmpc_gym.viewer.scene import follow_plan
+
+            follow_plan(self)
         self.metadata = env.metadata
         self.horizon = self.mpc.settings.horizon
         self.continuous = env.time_model == "continuous"
