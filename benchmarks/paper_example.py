@@ -426,6 +426,9 @@ def main(argv: list[str] | None = None) -> dict:
         help="the NMPC's tightening: the paper's Lipschitz radii, or the ancillary-feedback tube",
     )
     parser.add_argument("--quick", action="store_true", help="40 steps unless --steps (a smoke test)")
+    parser.add_argument(
+        "--video", action="store_true", help="also write the perturbed run per agent as GIFs into OUT/video"
+    )
     args = parser.parse_args(argv)
     if args.steps is None:  # an explicit --steps wins over --quick
         args.steps = 40 if args.quick else PaperExample.steps
@@ -445,6 +448,11 @@ def main(argv: list[str] | None = None) -> dict:
     )
     result = run(config)
     paths = write(result, args.out)
+    if args.video:  # periodic NMPC and the paper's rule on the perturbed run's seed
+        from benchmarks.video import episode_videos
+
+        videos = episode_videos(["periodic:1", f"et:{config.sigma}"], args.out / "video", config=config)
+        paths = [*paths, *videos.values()]
     print(markdown(result))
     s = result["summary"]
     for run_name in ("nominal", "perturbed"):

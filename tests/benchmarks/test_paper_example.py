@@ -88,3 +88,10 @@ def test_an_explicit_steps_wins_over_quick(tmp_path) -> None:
     result = main(["--quick", "--steps", "3", "--out", str(tmp_path)])
     assert result["config"]["steps"] == 3
     assert len(result["logs"]["et_nominal"].solved) == 3
+
+
+def test_video_writes_one_gif_per_agent_and_the_comparison(tmp_path) -> None:
+    pytest.importorskip("imageio", reason="the viewer extra writes the videos")
+    main(["--quick", "--steps", "3", "--video", "--out", str(tmp_path)])
+    names = sorted(p.name for p in (tmp_path / "video").iterdir())
+    assert names == ["comparison.gif", "et_0.5.gif", "periodic_1.gif"]
