@@ -354,6 +354,7 @@ def _design_feedback(
         seed=s.seed,
         safety_factor=s.safety_factor,
         cache=s.cache,
+        robot_model=getattr(robot, "model", None),
     )
     if not np.all((anc.u_lo < p.u_goal) & (p.u_goal < anc.u_hi)):
         raise ValueError(

@@ -60,7 +60,8 @@ def _jacobian_norms(fun: ca.Function, X: np.ndarray, U: np.ndarray) -> np.ndarra
     nx, n = X.shape
     sym = ca.SX if fun.is_a("SXFunction") else ca.MX
     x, u = sym.sym("x", nx), sym.sym("u", U.shape[0])
-    jac = ca.Function("state_jacobian", [x, u], [ca.jacobian(fun(x, u), x)]).map(n)
+    # Two threads: every column is the same code, so the values are those of a serial map.
+    jac = ca.Function("state_jacobian", [x, u], [ca.jacobian(fun(x, u), x)]).map(n, "thread", 2)
     J = np.array(jac(X, U)).reshape(nx, n, nx).transpose(1, 0, 2)
     return np.linalg.norm(J, ord=2, axis=(1, 2))
 

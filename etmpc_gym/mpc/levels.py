@@ -239,7 +239,8 @@ class Batched:
         """`fun` on the columns: `(nx, n)`."""
         n = X.shape[1]
         if n not in self._maps:
-            self._maps[n] = self._fun.map(n)
+            # Two threads: every column runs the same code, so the values are a serial map's.
+            self._maps[n] = self._fun.map(n, "thread", 2)
         return np.array(self._maps[n](X, U))
 
 

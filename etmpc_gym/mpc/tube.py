@@ -60,6 +60,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -122,6 +123,7 @@ def design_tube(
     safety_factor: float,
     certify: bool = False,
     cache: bool = False,
+    robot_model: Any = None,
 ) -> AncillaryFeedback:
     """The self-designed tube: search the knobs not `pinned`, keep the design with the largest fit bound.
 
@@ -145,6 +147,9 @@ def design_tube(
         safety_factor: Factor dividing the contraction margin.
         certify: Try to certify the chosen design.
         cache: Load the design from the disk cache, or compute and store it.
+        robot_model: The Pinocchio model of which `F` is the RK4 step over `dt` (optional): the rates'
+            values then come from its analytical Jacobians (`etmpc_gym.mpc.tube_jacobian`, used only
+            once they match `F`'s), which is faster and changes nothing but rounding.
 
     Raises:
         ValueError: No candidate contracts (the message lists what was tried and the rates found).
@@ -164,7 +169,7 @@ def design_tube(
     }
 
     def compute() -> AncillaryFeedback:
-        return _search(F, data, **args)
+        return _search(F, data, robot_model=robot_model, **args)
 
     if not cache:
         return compute()
@@ -206,10 +211,11 @@ def _search(
     seed: int,
     safety_factor: float,
     certify: bool,
+    robot_model: Any = None,
 ) -> AncillaryFeedback:
     """`design_tube` without the cache."""
     nq = data.nq
-    model = rate_model(F)
+    model = rate_model(F, robot_model, dt)
     idx = np.asarray(disturbed, dtype=int)
     screened: dict[TubeChoice, tuple[float, float]] = {}
 
@@ -218,27 +224,13 @@ def _search(
         u_lo, u_hi = input_region(data.u_min, data.u_max, data.input_fraction_for(choice), data.u_goal)
         return x_lo, x_hi, u_lo, u_hi
 
-    def screen(choice: TubeChoice) -> float:
-        P, A_star = metric_matrix(nq, dt, choice.omega, zeta, data.metric_weight(choice))
+    best_exact = [0.0]  # the best screened fit so far: a candidate that cannot beat it is not ascended
+    pruned: set[TubeChoice] = set()
+
+    def fit_of(
+        choice: TubeChoice, P: np.ndarray, A_star: np.ndarray, rho_s: float, spread: np.ndarray
+    ) -> float:
         x_lo, x_hi, u_lo, u_hi = regions(choice)
-        if not np.all((u_lo < data.u_goal) & (data.u_goal < u_hi)):
-            screened[choice] = (math.inf, 0.0)
-            return -math.inf
-        region = Region(x_lo, x_hi, u_lo, u_hi)
-        est = model.estimate(
-            region,
-            P,
-            A_star,
-            samples=SCREEN_SAMPLES,
-            seed=seed,
-            starts=SCREEN_STARTS,
-            steps=SCREEN_STEPS,
-            spread_ascent=False,
-        )
-        rho_s, spread = est.rho, est.input_spread
-        if not (np.isfinite(rho_s) and rho_s < 1):
-            screened[choice] = (rho_s, 0.0)
-            return -min(rho_s, 1e12) if np.isfinite(rho_s) else -1e12
         anc = AncillaryFeedback(
             P=P,
             A_star=A_star,
@@ -255,11 +247,51 @@ def _search(
             x_lo=x_lo,
             x_hi=x_hi,
         )
-        fit = fit_bound(anc, data.x_goal, data.u_goal, max_tightening)
+        return fit_bound(anc, data.x_goal, data.u_goal, max_tightening)
+
+    def screen(choice: TubeChoice, exact: bool = False) -> float:
+        P, A_star = metric_matrix(nq, dt, choice.omega, zeta, data.metric_weight(choice))
+        x_lo, x_hi, u_lo, u_hi = regions(choice)
+        if not np.all((u_lo < data.u_goal) & (data.u_goal < u_hi)):
+            screened[choice] = (math.inf, 0.0)
+            return -math.inf
+        region = Region(x_lo, x_hi, u_lo, u_hi)
+        sizes = {"samples": SCREEN_SAMPLES, "seed": seed, "starts": SCREEN_STARTS, "steps": SCREEN_STEPS}
+        if best_exact[0] > 0 and not exact:
+            # Early rejection: the ascent only raises the rate, and the fit falls with the rate, so the
+            # samples' fit bounds the screened one. Below the best so far the candidate cannot be chosen
+            # (the coordinate ascent's current point is the best evaluated), and its ascent is skipped.
+            est = model.estimate(region, P, A_star, ascent=False, **sizes)
+            bound = (
+                fit_of(choice, P, A_star, est.rho, est.input_spread)
+                if np.isfinite(est.rho) and est.rho < 1
+                else -1.0
+            )
+            if bound < best_exact[0]:
+                screened[choice] = (est.rho, min(bound, 0.0))
+                pruned.add(choice)
+                return bound
+        est = model.estimate(region, P, A_star, spread_ascent=False, **sizes)
+        rho_s, spread = est.rho, est.input_spread
+        if not (np.isfinite(rho_s) and rho_s < 1):
+            screened[choice] = (rho_s, 0.0)
+            return -min(rho_s, 1e12) if np.isfinite(rho_s) else -1e12
+        fit = fit_of(choice, P, A_star, rho_s, spread)
         screened[choice] = (rho_s, fit)
+        best_exact[0] = max(best_exact[0], fit)
         return fit
 
     ranked = coordinate_search(screen, pinned)
+    # The finalists are screened exactly: a rejected candidate whose bound ranks it among them is
+    # ascended after all (its place then follows its screened fit).
+    while True:
+        lazy = [c for score, c in ranked if score > 0][:FINALISTS]
+        lazy = [c for c in lazy if c in pruned]
+        if not lazy:
+            break
+        exact = {c: screen(c, exact=True) for c in lazy}
+        pruned.difference_update(lazy)
+        ranked = sorted(((exact.get(c, score), c) for score, c in ranked), key=lambda item: -item[0])
     errors: list[str] = []
 
     def full(
@@ -288,6 +320,7 @@ def _search(
             choice=_choice_record(choice, data),
             initial_rho=initial_rho,
             with_gain=ascent,
+            robot_model=robot_model,
         )
 
     # Rank the best screened candidates again on the tube of their own radius (sampled), then design

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -37,17 +38,19 @@ def design_once(
     choice: dict | None = None,
     initial_rho: float | None = None,
     with_gain: bool = True,
+    robot_model: Any = None,
 ) -> AncillaryFeedback:
     """One design on the checked arguments (never cached).
 
     `with_gain=False` builds no gain function (for a design that is only compared). With
     `tube_radius=None` the rate is the fixed point on the tube of its own radius for `gamma`
     (`etmpc_gym.mpc.tube_rates.fixed_point_rate`), else it is evaluated on the tube of that radius.
+    `robot_model`: the Pinocchio model of `F` (its analytical Jacobians; `tube_region.rate_model`).
     """
     P, A_star = metric_matrix(nq, dt, omega, zeta, S)
     idx = np.asarray(disturbed, dtype=int)
     disturbance_gain = math.sqrt(float(np.linalg.eigvalsh(P[np.ix_(idx, idx)]).max()))
-    model = rate_model(F)
+    model = rate_model(F, robot_model, dt)
     region = Region(np.asarray(x_lo, float), np.asarray(x_hi, float), u_lo, u_hi)
     ideal = float(np.linalg.norm(sqrtm_pair(P)[0] @ A_star @ sqrtm_pair(P)[1], 2))
     where = (

@@ -23,11 +23,15 @@ its own radius does not exceed it (the tube grows with the rate, the rate with t
 
 from __future__ import annotations
 
+import contextlib
+import hashlib
 import math
 from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
+
+from etmpc_gym.mpc.tube_jacobian import RK4Jacobians
 
 __all__ = ["RateEstimate", "RateModel", "Region", "fixed_point_rate", "sqrtm_pair"]
 
@@ -39,6 +43,24 @@ _ASCENT_SHRINK = 0.5
 _ASCENT_GROW = 1.3
 # The fixed point tries the rate 1 - (1 - rho) * this (a slightly larger tube) at each round.
 _FIXED_POINT_ROOM = 0.97
+# Forward-difference step of the ascent's gradient with the analytical Jacobians, relative to each
+# coordinate's scale (the region's width; the tube's largest deviation for the deviation).
+_FD_STEP = 1e-7
+# Sets of points whose analytical A, B are kept.
+_AB_CACHE = 8
+
+
+def _gains(A: np.ndarray, B: np.ndarray, P: np.ndarray, A_star: np.ndarray) -> np.ndarray:
+    """`K = -(B' P B)^-1 B' P (A - A*)` for the rows of `A (n, nx, nx)`, `B (n, nx, nu)` (NaN if singular)."""
+    BtP = np.swapaxes(B, 1, 2) @ P
+    try:
+        return -np.linalg.solve(BtP @ B, BtP @ (A - A_star))
+    except np.linalg.LinAlgError:
+        out = np.full((A.shape[0], B.shape[2], A.shape[1]), np.nan)
+        for i in range(A.shape[0]):
+            with contextlib.suppress(np.linalg.LinAlgError):
+                out[i] = -np.linalg.solve(BtP[i] @ B[i], BtP[i] @ (A[i] - A_star))
+        return out
 
 
 def sqrtm_pair(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -85,15 +107,23 @@ class RateEstimate:
 class RateModel:
     """The closed-loop Jacobian, the gains and their gradients for one RK4 map (compiled once).
 
+    With `jacobians` (`etmpc_gym.mpc.tube_jacobian.analytic_jacobians`, checked against `F`) the values
+    (`J`, `K`) come from the analytical Jacobians of `F`, cached per set of points (the same seeded points
+    serve every metric and gain of a region, and every round of the fixed point); the ascent's gradients
+    stay CasADi's, evaluated only where an iterate is kept.
+
     Args:
         F: The RK4 map `F(x, u)`.
         threads: Threads of the mapped evaluations.
+        jacobians: The analytical Jacobians of `F`, or `None` (CasADi's throughout).
     """
 
-    def __init__(self, F: ca.Function, threads: int = 2) -> None:
+    def __init__(self, F: ca.Function, threads: int = 2, jacobians: RK4Jacobians | None = None) -> None:
         self.F = F
         self.nx, self.nu = F.size1_in(0), F.size1_in(1)
         self.threads = threads
+        self.analytic = jacobians
+        self._ab_cache: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
         nx, nu = self.nx, self.nu
         z, v, e = ca.SX.sym("z", nx), ca.SX.sym("v", nu), ca.SX.sym("e", nx)
         P, As = ca.SX.sym("P", nx, nx), ca.SX.sym("As", nx, nx)
@@ -126,21 +156,50 @@ class RateModel:
         return self._maps[key]
 
     def jacobians(
-        self, Z: np.ndarray, V: np.ndarray, E: np.ndarray, P: np.ndarray, A_star: np.ndarray
+        self,
+        Z: np.ndarray,
+        V: np.ndarray,
+        E: np.ndarray,
+        P: np.ndarray,
+        A_star: np.ndarray,
+        keep: bool = False,
     ) -> tuple[np.ndarray, np.ndarray]:
-        """`J (n, nx, nx)` and `K (n, nu, nx)` at the rows of `Z (n, nx)`, `V (n, nu)`, `E (n, nx)`."""
+        """`J (n, nx, nx)` and `K (n, nu, nx)` at the rows of `Z (n, nx)`, `V (n, nu)`, `E (n, nx)`.
+
+        `keep`: keep the analytical `A`, `B` at the rows of `Z`, `V` for the next call on the same points.
+        """
         n, nx, nu = Z.shape[0], self.nx, self.nu
-        J, K = self._mapped("closed", n)(Z.T, V.T, E.T, ca.DM(P), ca.DM(A_star))
-        J = np.array(J).reshape(nx, n, nx).transpose(1, 0, 2)
-        K = np.array(K).reshape(nu, n, nx).transpose(1, 0, 2)
+        if self.analytic is None:
+            J, K = self._mapped("closed", n)(Z.T, V.T, E.T, ca.DM(P), ca.DM(A_star))
+            J = np.array(J).reshape(nx, n, nx).transpose(1, 0, 2)
+            K = np.array(K).reshape(nu, n, nx).transpose(1, 0, 2)
+            return J, K
+        A, B = self._plan_jacobians(Z, V) if keep else self.analytic(Z, V)
+        with np.errstate(all="ignore"):
+            K = _gains(A, B, P, A_star)
+            J = A + B @ K
+            moved = np.any(E != 0, axis=1)
+            if np.any(moved):
+                Zm, Em, Km = Z[moved], E[moved], K[moved]
+                A1, B1 = self.analytic(Zm + Em, V[moved] + np.einsum("nij,nj->ni", Km, Em))
+                J[moved] = A1 + B1 @ Km
         return J, K
+
+    def _plan_jacobians(self, Z: np.ndarray, V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`A`, `B` at the rows of `Z`, `V` (analytical), kept for the last few sets of points."""
+        key = hashlib.sha1(np.ascontiguousarray(Z).tobytes() + np.ascontiguousarray(V).tobytes()).digest()
+        if key not in self._ab_cache:
+            if len(self._ab_cache) >= _AB_CACHE:
+                self._ab_cache.pop(next(iter(self._ab_cache)))
+            self._ab_cache[key] = self.analytic(Z, V)
+        return self._ab_cache[key]
 
     def rates(
         self, Z: np.ndarray, V: np.ndarray, E: np.ndarray, P: np.ndarray, A_star: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
         """`g` at the rows (`(n,)`, non-finite values as `inf`) and `||K_i P^-1/2||` `(n, nu)`."""
         P_half, P_inv_half = sqrtm_pair(P)
-        J, K = self.jacobians(Z, V, E, P, A_star)
+        J, K = self.jacobians(Z, V, E, P, A_star, keep=True)
         with np.errstate(invalid="ignore", over="ignore"):
             finite = np.all(np.isfinite(J), axis=(1, 2))
             J = np.where(finite[:, None, None], J, 0.0)
@@ -228,7 +287,12 @@ class RateModel:
         E: np.ndarray,
         steps: int = _ASCENT_STEPS,
     ) -> float:
-        """Projected-gradient ascent of `g` from the rows of `Z, V, E`; the largest value reached."""
+        """Projected-gradient ascent of `g` from the rows of `Z, V, E`; the largest value reached.
+
+        The gradient is of `||P^1/2 J P^-1/2 y||^2` at the current top right singular vector `y`:
+        CasADi's exact one, or with the analytical Jacobians the forward difference of the same function
+        (`_rate_gradient_fd`, steps of `_FD_STEP` of each coordinate's scale).
+        """
         P_half, P_inv_half = sqrtm_pair(P)
         n, nx = Z.shape
         lo = np.r_[region.x_lo, region.u_lo]
@@ -237,7 +301,6 @@ class RateModel:
         p = (np.c_[Z, V] - lo) / width
         d = E @ P_half / region.radius if region.radius > 0 else np.zeros((n, nx))
         step = np.full(n, _ASCENT_STEP0)
-        fun = self._mapped("rate", n)
         args = (ca.DM(P_half), ca.DM(P_inv_half), ca.DM(P), ca.DM(A_star))
 
         def evaluate(p: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -247,13 +310,23 @@ class RateModel:
             with np.errstate(invalid="ignore", over="ignore"):
                 ok = np.all(np.isfinite(J), axis=(1, 2))
                 _, s, Vt = np.linalg.svd(P_half @ np.where(ok[:, None, None], J, 0.0) @ P_inv_half)
-            y = Vt[:, 0, :]
-            value, grad = fun(z.T, v.T, e.T, y.T, *args)
-            grad = np.array(grad).T
             value = np.where(ok, s[:, 0], np.inf)
-            return value, grad, ok
+            return value, (z, v, e, Vt[:, 0, :]), ok
 
-        best, grad, ok = evaluate(p, d)
+        def gradient(point: tuple, rows: np.ndarray) -> np.ndarray:
+            """CasADi's gradient at the `rows` only (the iterates that are kept)."""
+            z, v, e, y = (a[rows] for a in point)
+            out = np.zeros((int(np.count_nonzero(rows)), 2 * nx + self.nu))
+            if not out.shape[0]:
+                return out
+            if self.analytic is not None:
+                return self._rate_gradient_fd(z, v, e, y, P_half, P_inv_half, P, A_star, width)
+            _, g = self._mapped("rate", out.shape[0])(z.T, v.T, e.T, y.T, *args)
+            out[:] = np.array(g).T
+            return out
+
+        best, point, ok = evaluate(p, d)
+        grad = gradient(point, np.ones(n, dtype=bool))
         top = float(np.max(best))
         for _ in range(steps):
             if not np.isfinite(top):
@@ -266,9 +339,9 @@ class RateModel:
             trial_p = np.clip(p + step[:, None] * direction[:, : nx + self.nu], 0.0, 1.0)
             trial_d = d + step[:, None] * direction[:, nx + self.nu :]
             trial_d /= np.maximum(1.0, np.linalg.norm(trial_d, axis=1, keepdims=True))
-            value, trial_grad, ok = evaluate(trial_p, trial_d)
+            value, point, ok = evaluate(trial_p, trial_d)
             better = ok & (value > best)
-            p[better], d[better], grad[better] = trial_p[better], trial_d[better], trial_grad[better]
+            p[better], d[better], grad[better] = trial_p[better], trial_d[better], gradient(point, better)
             best[better] = value[better]
             top = max(top, float(np.max(np.where(ok, value, -np.inf))), float(np.max(best)))
             if np.any(~ok):
@@ -277,6 +350,40 @@ class RateModel:
             if np.all(step < 1e-4):
                 break
         return top
+
+    def _rate_gradient_fd(
+        self,
+        z: np.ndarray,
+        v: np.ndarray,
+        e: np.ndarray,
+        y: np.ndarray,
+        P_half: np.ndarray,
+        P_inv_half: np.ndarray,
+        P: np.ndarray,
+        A_star: np.ndarray,
+        width: np.ndarray,
+    ) -> np.ndarray:
+        """Forward differences of `||P^1/2 J(z, v, e) P^-1/2 y||^2` in `(z, v, e)`, `(n, 2 nx + nu)`.
+
+        The plan point's `A`, `B` (hence `K`) change with `z` and `v` only; the state's with all three.
+        """
+        n, nx, nu = z.shape[0], self.nx, self.nu
+        m = 2 * nx + nu
+        scale = np.r_[width, np.full(nx, max(float(np.max(np.abs(e))), 1e-3))]
+        h = _FD_STEP * scale
+        steps = np.eye(m) * h  # row k: the step of coordinate k
+        W = np.c_[z, v, e]
+        points = np.concatenate([W[:, None, :], W[:, None, :] + steps[None]], axis=1).reshape(-1, m)
+        Zp, Vp, Ep = points[:, :nx], points[:, nx : nx + nu], points[:, nx + nu :]
+        plan = np.arange(n * (m + 1)).reshape(n, m + 1)[:, : nx + nu + 1].ravel()  # base, z and v steps
+        A0, B0 = self.analytic(Zp[plan], Vp[plan])
+        with np.errstate(all="ignore"):
+            K_plan = _gains(A0, B0, P, A_star).reshape(n, nx + nu + 1, nu, nx)
+            K = np.concatenate([K_plan, np.repeat(K_plan[:, :1], nx, axis=1)], axis=1).reshape(-1, nu, nx)
+            A1, B1 = self.analytic(Zp + Ep, Vp + np.einsum("nij,nj->ni", K, Ep))
+            J = (A1 + B1 @ K).reshape(n, m + 1, nx, nx)
+            f = np.sum((P_half @ J @ P_inv_half @ y[:, None, :, None])[..., 0] ** 2, axis=2)
+            return (f[:, 1:] - f[:, :1]) / h
 
     def _spread_ascent(
         self,
@@ -299,23 +406,51 @@ class RateModel:
         p = (np.c_[Z, V] - lo) / width
         c = np.zeros((self.nu, n))
         c[joints, np.arange(n)] = 1.0
-        fun = self._mapped("spread", n)
         args = (ca.DM(P_inv_half), ca.DM(P), ca.DM(A_star))
 
-        def evaluate(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        def evaluate(p: np.ndarray) -> np.ndarray:
             zv = lo + p * width
-            value, grad = fun(zv[:, :nx].T, zv[:, nx:].T, c, *args)
-            value = np.sqrt(np.maximum(np.array(value).ravel(), 0.0))
-            return np.where(np.isfinite(value), value, np.inf), np.array(grad).T * width
+            if self.analytic is None:
+                value = np.array(self._mapped("spread", n)(zv[:, :nx].T, zv[:, nx:].T, c, *args)[0]).ravel()
+            else:
+                _, K = self.jacobians(zv[:, :nx], zv[:, nx:], np.zeros((n, nx)), P, A_star)
+                with np.errstate(all="ignore"):
+                    value = np.sum((K @ P_inv_half) ** 2, axis=2)[np.arange(n), joints]
+            value = np.sqrt(np.maximum(value, 0.0))
+            return np.where(np.isfinite(value), value, np.inf)
 
-        best, grad = evaluate(p)
+        def gradient(p: np.ndarray, rows: np.ndarray) -> np.ndarray:
+            """The gradient at the `rows` only (the iterates that are kept).
+
+            CasADi's, or with the analytical Jacobians forward differences (`_FD_STEP` of the widths).
+            """
+            zv = (lo + p * width)[rows]
+            k = zv.shape[0]
+            if not k:
+                return np.zeros((0, nx + self.nu))
+            if self.analytic is not None:
+                m = nx + self.nu
+                h = _FD_STEP * width
+                pts = (zv[:, None, :] + np.concatenate([np.zeros((1, m)), np.diag(h)])[None]).reshape(-1, m)
+                A, B = self.analytic(pts[:, :nx], pts[:, nx:])
+                with np.errstate(all="ignore"):
+                    K = _gains(A, B, P, A_star).reshape(k, m + 1, self.nu, nx)
+                    rows_K = K[np.arange(k), :, joints[rows], :]  # (k, m + 1, nx)
+                    f = np.sum((rows_K @ P_inv_half) ** 2, axis=2)
+                    return (f[:, 1:] - f[:, :1]) / h * width
+            _, g = self._mapped("spread", k)(zv[:, :nx].T, zv[:, nx:].T, c[:, rows], *args)
+            return np.array(g).T * width
+
+        best = evaluate(p)
+        grad = gradient(p, np.ones(n, dtype=bool))
         step = np.full(n, _ASCENT_STEP0)
         for _ in range(_ASCENT_STEPS // 2):
             direction = grad / np.maximum(np.linalg.norm(grad, axis=1, keepdims=True), 1e-300)
             trial = np.clip(p + step[:, None] * direction, 0.0, 1.0)
-            value, trial_grad = evaluate(trial)
+            value = evaluate(trial)
             better = value > best
-            p[better], grad[better], best[better] = trial[better], trial_grad[better], value[better]
+            grad[better] = gradient(trial, better)
+            p[better], best[better] = trial[better], value[better]
             step = np.where(better, step * _ASCENT_GROW, step * _ASCENT_SHRINK)
             if np.all(step < 1e-4):
                 break

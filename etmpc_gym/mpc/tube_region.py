@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import casadi as ca
 import numpy as np
 
 from etmpc_gym._validation import finite_vector
+from etmpc_gym.mpc.tube_jacobian import analytic_jacobians
 from etmpc_gym.mpc.tube_rates import RateModel
 
 __all__ = ["input_region", "metric_matrix", "pd_error_dynamics", "rate_model"]
@@ -65,14 +67,21 @@ def input_region(
 _RATE_MODELS: dict[str, RateModel] = {}
 
 
-def rate_model(F: ca.Function) -> RateModel:
-    """The compiled `RateModel` of `F` (kept for the process's last few maps: the search reuses it)."""
+def rate_model(F: ca.Function, model: Any = None, dt: float | None = None) -> RateModel:
+    """The compiled `RateModel` of `F` (kept for the process's last few maps: the search reuses it).
+
+    With the Pinocchio `model` and `dt` of which `F` is the RK4 step, the rate model evaluates its
+    values with the analytical Jacobians (`etmpc_gym.mpc.tube_jacobian`), once they match `F`'s own.
+    """
     key = F.serialize()
     if key not in _RATE_MODELS:
         if len(_RATE_MODELS) >= 4:
             _RATE_MODELS.pop(next(iter(_RATE_MODELS)))
         _RATE_MODELS[key] = RateModel(F)
-    return _RATE_MODELS[key]
+    found = _RATE_MODELS[key]
+    if found.analytic is None and model is not None and dt is not None:
+        found.analytic = analytic_jacobians(F, model, dt)
+    return found
 
 
 def metric_matrix(
