@@ -8,6 +8,8 @@ section of `etmpc_gym.cache`), keyed by the serialised RK4 map and every argumen
 
 from __future__ import annotations
 
+import contextlib
+import json
 import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -17,7 +19,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from etmpc_gym.cache import cached_json, section
+from etmpc_gym.cache import cached_json, section, verified, write_atomic
 from etmpc_gym.cache_keys import canonical, content_key
 
 __all__ = [
@@ -25,6 +27,7 @@ __all__ = [
     "AncillaryFeedback",
     "ancillary_cache_path",
     "cached_ancillary",
+    "cached_failure",
     "gain_function",
 ]
 
@@ -200,3 +203,36 @@ def cached_ancillary(
         compute,
         lambda design: {name: canonical(getattr(design, name)) for name in _STORED},
     )
+
+
+def cached_failure(
+    key_parts: Mapping[str, Any], attempt: Callable[[], AncillaryFeedback]
+) -> AncillaryFeedback:
+    """`attempt()`, remembering on disk that it raised a `ValueError` for `key_parts` (a failed search).
+
+    A search that finds no contracting design costs as much as one that finds one; its message is stored
+    under the content key of `key_parts` (an integrity-checked entry of the `ancillary` section) and raised
+    again without searching. A cache that cannot be used only costs the memory of the failure.
+
+    Raises:
+        ValueError: The stored or fresh failure of `attempt`.
+    """
+    header = {"format": CACHE_FORMAT, "key": canonical({**key_parts, "outcome": "no design"})}
+    try:
+        path = ancillary_cache_path({**key_parts, "outcome": "no design"})
+    except OSError:
+        return attempt()
+    if verified(path, "ancillary design failure", stacklevel=3):
+        try:
+            data = json.loads(path.read_text())
+            stored = str(data["error"]) if all(data.get(k) == v for k, v in header.items()) else None
+        except (OSError, ValueError, KeyError, TypeError):
+            stored = None
+        if stored is not None:
+            raise ValueError(stored)
+    try:
+        return attempt()
+    except ValueError as err:
+        with contextlib.suppress(OSError):
+            write_atomic(path, json.dumps({**header, "error": str(err)}).encode())
+        raise

@@ -12,14 +12,16 @@
 - the disturbance bound up to which robust feasibility is guaranteed (an estimate with the Lipschitz
   constants; with the feedback tube as good as its rate's certificate, `AncillaryFeedback.certificate`),
   the bound after an `m`-step hold (`RobustDesign.hold_bound`, `max_hold`), with a
-  `GuaranteeWarning` when the settings' bound exceeds it or a radius had to be capped.
+  `GuaranteeWarning` when the settings' bound exceeds it or a radius had to be capped;
+- with `tightening="auto"` the feedback tube where it designs and covers the settings' disturbance bound,
+  else the Lipschitz tightening, with a `GuaranteeWarning` that says why (`RobustDesign.tightening_used`,
+  `certificate`, `fallback`; the feedback part is `etmpc_gym.mpc.design_feedback`).
 
 The result is a `RobustDesign`; `RobustNMPC` copies its fields onto itself and hands them to the solver.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -28,13 +30,13 @@ import numpy as np
 
 from etmpc_gym.errors import GuaranteeWarning, breach, warn
 from etmpc_gym.mpc.constants import Constants, cached_constants
+from etmpc_gym.mpc.design_feedback import design_feedback, terminal_gap
 from etmpc_gym.mpc.estimation import estimate_constants
 from etmpc_gym.mpc.problem import OCPProblem
 from etmpc_gym.mpc.settings import MPCSettings
 from etmpc_gym.mpc.terminal import TerminalIngredients, continuous_terminal, discrete_terminal
-from etmpc_gym.mpc.tube_search import TubeRegionData
 
-__all__ = ["RobustDesign", "constants_cache_key", "design_robust", "estimate_region", "tube_pinned"]
+__all__ = ["RobustDesign", "constants_cache_key", "design_robust", "estimate_region"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -63,6 +65,13 @@ class RobustDesign:
             (shrunk by `state_radii`), else `None` (`X`).
         x_upper: Its upper corner.
         horizon: Feedback tube: the horizon `N` the bounds are for.
+        tightening_used: The tightening the design applies, `"lipschitz"` or `"feedback"` (with
+            `tightening="auto"` the tube where it designs at the settings' bound, else the Lipschitz one).
+        certificate: How far `robust_bound` can be trusted: `"estimate"` (the Lipschitz tightening's
+            sampled constants) or the tube rate's kind (`ancillary.certificate`: `"falsified"`,
+            `"sampled"` or `"certified"`).
+        fallback: With `tightening="auto"` on the Lipschitz tightening: why the tube was not used
+            (else `None`).
 
     The bounds are as trustworthy as the tube's rate: `ancillary.certificate` says whether it is
     certified, falsified (the worst a many-start ascent found) or sampled.
@@ -84,6 +93,9 @@ class RobustDesign:
     x_lower: np.ndarray | None = None
     x_upper: np.ndarray | None = None
     horizon: int | None = None
+    tightening_used: str = "lipschitz"
+    certificate: str = "estimate"
+    fallback: str | None = None
 
     def hold_bound(self, m: int) -> float:
         """The robust-feasibility bound after an `m`-step hold, `1 <= m <= N` (feedback tube).
@@ -110,7 +122,7 @@ class RobustDesign:
             return float(self.robust_bound)
         rho = anc.rho
         reach = anc.disturbance_gain * (1.0 - rho**m) / (1.0 - rho) * rho ** (n - m)
-        return float(min(_terminal_gap(anc, self.terminal) / reach, self.robust_bound_fit))
+        return float(min(terminal_gap(anc, self.terminal) / reach, self.robust_bound_fit))
 
     def max_hold(self, gamma: float) -> int:
         """The largest `m` in `[0, N]` whose `hold_bound(m)` covers `gamma` (0: not even one step).
@@ -216,8 +228,15 @@ def design_robust(
     terminal_c = continuous_terminal(problem, **common) if s.time_model == "continuous" else None
     constants = estimate_region(problem, s, s.constants_region, terminal, terminal_c, cache_key)
     base = {"terminal_continuous": terminal_c, "terminal_for_constants": terminal, "constants": constants}
-    if s.tightening == "feedback":
-        return _design_feedback(problem, s, robot, common, base)
+    fallback = None
+    if s.tightening in ("feedback", "auto"):
+        tube, fallback = _try_tube(problem, s, robot, common)
+        if tube is not None:
+            return RobustDesign(**tube, **base)
+        warn(
+            f"tightening='auto' on {robot.name} falls back to the Lipschitz tightening: {fallback}",
+            GuaranteeWarning,
+        )
     radii = _lipschitz_radii(problem, s, constants)
     if s.terminal != "none" and radii[-2] > 0:
         # Phi must lie in the tightened X_{N-1}: redo the terminal set inside it.
@@ -240,8 +259,33 @@ def design_robust(
         u_lower=problem.u_min.copy(),
         u_upper=problem.u_max.copy(),
         robust_bound=robust_bound,
+        fallback=fallback,
         **base,
     )
+
+
+def _try_tube(
+    problem: OCPProblem, settings: MPCSettings, robot: Any, common: dict[str, Any]
+) -> tuple[dict[str, Any] | None, str | None]:
+    """The feedback tube's design fields, or (`tightening="auto"`) `None` and why it is not used.
+
+    With `tightening="feedback"` the tube is used whatever it covers (its `GuaranteeWarning`s are
+    issued) and a failed search raises. With `"auto"` it is used only where it designs and its
+    guarantee covers the settings' disturbance bound; otherwise the reason is returned.
+    """
+    if settings.tightening == "auto" and settings.time_model != "discrete":
+        return None, "the feedback tube needs time_model='discrete'"
+    try:
+        fields, issues = design_feedback(problem, settings, robot, common)
+    except ValueError as err:
+        if settings.tightening == "feedback":
+            raise
+        return None, f"no feedback tube designs ({err})"
+    if settings.tightening == "auto" and issues:
+        return None, "; ".join(issues)
+    for message in issues:
+        warn(message, GuaranteeWarning)
+    return fields, None
 
 
 def _lipschitz_radii(problem: OCPProblem, settings: MPCSettings, constants: Constants) -> np.ndarray:
@@ -267,149 +311,3 @@ def _lipschitz_radii(problem: OCPProblem, settings: MPCSettings, constants: Cons
         )
         radii = np.where(np.isfinite(radii), np.minimum(radii, cap), cap)
     return radii
-
-
-def _tube_data(problem: OCPProblem, settings: MPCSettings, robot: Any) -> TubeRegionData:
-    """The boxes, goal, start, inertia and gravity torques the tube's regions are made from."""
-    import pinocchio as pin
-
-    p, nq = problem, robot.nq
-    data = robot.model.createData()
-    q_goal = p.x_goal[:nq]
-    M = np.asarray(pin.crba(robot.model, data, q_goal), dtype=float)
-    M = np.triu(M) + np.triu(M, 1).T  # crba fills the upper triangle
-    start = np.asarray(robot.x_start, dtype=float)
-    u_start = np.asarray(pin.computeGeneralizedGravity(robot.model, data, start[:nq]), dtype=float)
-    fraction = settings.feedback_input_fraction
-    return TubeRegionData(
-        x_min=p.x_min,
-        x_max=p.x_max,
-        u_min=p.u_min,
-        u_max=p.u_max,
-        x_goal=p.x_goal,
-        u_goal=p.u_goal,
-        x_start=start,
-        u_start=u_start,
-        mass_matrix=M,
-        horizon_time=settings.horizon * settings.dt,
-        input_fraction=None
-        if fraction is None
-        else np.broadcast_to(np.asarray(fraction, float), (p.nu,)).copy(),
-    )
-
-
-def tube_pinned(settings: MPCSettings) -> dict[str, object]:
-    """The tube's knobs the settings give (`TubeChoice` fields, `etmpc_gym.mpc.tube_search`).
-
-    The knobs the settings leave at `None` are searched.
-
-    A given `feedback_input_fraction` pins the gains to those it was tuned with (`omega = 15`, the identity
-    metric) unless they are given as well; the state region is still searched.
-    """
-    s = settings
-    pinned: dict[str, object] = {}
-    for field, name in (
-        ("omega", "feedback_omega"),
-        ("metric", "feedback_metric"),
-        ("position_margin", "feedback_position_margin"),
-        ("velocity_fraction", "feedback_velocity_fraction"),
-        ("acceleration", "feedback_acceleration"),
-    ):
-        value = getattr(s, name)
-        if value is not None:
-            pinned[field] = value if isinstance(value, str) else float(value)
-    if s.feedback_input_fraction is not None:
-        # A given input region keeps the gains it was tuned with (omega 15, the identity metric, each
-        # unless given too); the budget is replaced by the fraction; the state region is searched.
-        pinned["acceleration"] = math.inf
-        pinned.setdefault("omega", 15.0)
-        pinned.setdefault("metric", "identity")
-    return pinned
-
-
-def _design_feedback(
-    problem: OCPProblem, settings: MPCSettings, robot: Any, common: dict[str, Any], base: dict[str, Any]
-) -> RobustDesign:
-    """`tightening="feedback"`: ancillary feedback, tube radii, tightened sets, terminal set, bound.
-
-    See `etmpc_gym.mpc.tube`, `etmpc_gym.mpc.tube_search` and docs/theory.md, Section 10. The knobs the
-    settings leave at `None` are searched; the rate is the fixed point on the tube of its own radius,
-    falsified by a worst-case ascent (certified on a 2-joint arm where the certificate closes).
-    """
-    from etmpc_gym.mpc.tube import design_tube, fit_bound
-
-    s, p = settings, problem
-    n, gamma = s.horizon, (s.disturbance_bound if s.robust else 0.0)
-    disturbed = np.arange(p.nx) if s.disturbance_target == "state" else np.arange(robot.nq, p.nx)
-    anc = design_tube(
-        p.F,
-        _tube_data(p, s, robot),
-        s.dt,
-        disturbed,
-        gamma=gamma,
-        zeta=s.feedback_damping,
-        pinned=tube_pinned(s),
-        max_tightening=s.max_tightening,
-        samples=s.constants_samples,
-        seed=s.seed,
-        safety_factor=s.safety_factor,
-        cache=s.cache,
-        robot_model=getattr(robot, "model", None),
-    )
-    if not np.all((anc.u_lo < p.u_goal) & (p.u_goal < anc.u_hi)):
-        raise ValueError(
-            f"the goal input {p.u_goal} is outside the feedback's input region U_R [{anc.u_lo}, "
-            f"{anc.u_hi}]: raise feedback_input_fraction"
-        )
-    region = dataclasses.replace(p, x_min=anc.x_lo, x_max=anc.x_hi, u_min=anc.u_lo, u_max=anc.u_hi)
-    tube_x = anc.state_tightening(gamma, n)
-    input_radii = anc.input_tightening(gamma, n)
-    state_cap = s.max_tightening * np.minimum(p.x_goal - anc.x_lo, anc.x_hi - p.x_goal)
-    input_cap = s.max_tightening * np.minimum(p.u_goal - anc.u_lo, anc.u_hi - p.u_goal)
-    fit = fit_bound(anc, p.x_goal, p.u_goal, s.max_tightening)
-    over = np.any(tube_x > state_cap) or np.any(input_radii > input_cap)
-    if over:
-        warn(
-            f"the feedback tube at disturbance bound {gamma:g} exceeds {s.max_tightening:g} of the goal"
-            f"'s margin (tube fits up to {fit:.3g}): radii capped; constraint satisfaction under the "
-            "disturbance is no longer guaranteed",
-            GuaranteeWarning,
-        )
-        tube_x = np.minimum(tube_x, state_cap)
-        input_radii = np.minimum(input_radii, input_cap)
-    terminal = discrete_terminal(region, tightening=tube_x[-1], input_tightening=input_radii[-1], **common)
-    terminal_bound = _terminal_gap(anc, terminal) / (anc.disturbance_gain * anc.rho ** (n - 1))
-    robust_bound = min(terminal_bound, fit)
-    if s.robust and gamma > robust_bound and not over:
-        warn(
-            f"{breach(gamma, robust_bound)} of {robot.name} (feedback tube, rho = {anc.rho:.4g}, "
-            f"{anc.certificate}): recursive feasibility is not guaranteed",
-            GuaranteeWarning,
-        )
-    return RobustDesign(
-        terminal=terminal,
-        radii=anc.radii(gamma, n),
-        state_radii=tube_x,
-        input_radii=input_radii,
-        u_lower=anc.u_lo.copy(),
-        u_upper=anc.u_hi.copy(),
-        robust_bound=robust_bound,
-        ancillary=anc,
-        robust_bound_terminal=terminal_bound,
-        robust_bound_fit=fit,
-        x_lower=anc.x_lo.copy(),
-        x_upper=anc.x_hi.copy(),
-        horizon=n,
-        **base,
-    )
-
-
-def _terminal_gap(anc: Any, terminal: TerminalIngredients) -> float:
-    """`(sqrt(alpha) - sqrt(alpha_v)) / c_PV`: the `P`-norm room from `X_f` to the edge of `Phi`.
-
-    `c_PV^2 = lambda_max(P^-1/2 P_V P^-1/2)`: a deviation of `P`-norm `d` changes `sqrt(V)` by at most
-    `c_PV d`.
-    """
-    P_inv_half = np.linalg.inv(np.linalg.cholesky(anc.P)).T
-    c_pv = math.sqrt(float(np.linalg.eigvalsh(P_inv_half.T @ terminal.P @ P_inv_half).max()))
-    return (math.sqrt(terminal.alpha) - math.sqrt(terminal.alpha_v)) / c_pv

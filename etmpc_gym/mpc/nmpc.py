@@ -98,6 +98,10 @@ class RobustNMPC(ParametricTask):
             `max_hold(gamma)` give it after an `m`-step hold.
         robust_bound_terminal: With `tightening="feedback"`: the bound from the terminal set's margin.
         robust_bound_fit: With `tightening="feedback"`: the largest bound whose tube fits the caps.
+        tightening_used: `"lipschitz"` or `"feedback"`: the tightening in force (`tightening="auto"`
+            picks one, `etmpc_gym.mpc.design.RobustDesign.tightening_used`).
+        certificate: How far `robust_bound` can be trusted: `"estimate"` (Lipschitz) or the tube
+            rate's kind (`"falsified"`, `"sampled"`, `"certified"`).
         build_log: What the compiled build did (`etmpc_gym.mpc.compiled`); empty when interpreted.
         build_time: Seconds spent building the solvers.
     """
@@ -119,6 +123,7 @@ class RobustNMPC(ParametricTask):
         self.u_lower, self.u_upper = design.u_lower, design.u_upper
         self.robust_bound, self.robust_bound_fit = design.robust_bound, design.robust_bound_fit
         self.robust_bound_terminal = design.robust_bound_terminal
+        self.tightening_used, self.certificate = design.tightening_used, design.certificate
         # The goal the design above was made for (the per-goal design is calibrated on it).
         self._nominal_goal = (self.cost.x_goal, self.cost.u_goal)
         self._nominal_terminal = self.terminal

@@ -54,9 +54,10 @@ TERMINALS = ("set", "cost", "none")
 #: requirement), `"terminal"` (the terminal region and its local controller); `estimate_constants` also
 #: takes given samples (`etmpc_gym.mpc.constants.ESTIMATION_REGIONS`).
 CONSTANTS_REGIONS = ("box", "terminal")
-#: How the state constraints are tightened: `"lipschitz"` (the paper's open-loop radii from `L_fd`) or
-#: `"feedback"` (the tube of an ancillary feedback, `etmpc_gym.mpc.tube`; discrete time only).
-TIGHTENINGS = ("lipschitz", "feedback")
+#: How the state constraints are tightened: `"lipschitz"` (the paper's open-loop radii from `L_fd`),
+#: `"feedback"` (the tube of an ancillary feedback, `etmpc_gym.mpc.tube`; discrete time only) or `"auto"`
+#: (the tube where it designs and covers the disturbance bound, else the Lipschitz radii with a warning).
+TIGHTENINGS = ("lipschitz", "feedback", "auto")
 #: The largest `max_iter`: CasADi's solvers take the limit as a C `int`.
 MAX_ITER = 2**31 - 1
 #: The largest `horizon`: the dense QP of the default `"qrqp"` solver holds `(N (nx + nu) + nx)^2`
@@ -134,7 +135,10 @@ class MPCSettings:
             ancillary feedback on the deviation from the plan (`RobustNMPC.ancillary_gains`), the radii are
             those of its tube (bounded for every `N`), the inputs are restricted to the region `U_R` of
             the contraction estimate, tightened by the feedback's largest torque, and the terminal set
-            lies in the tightened sets (docs/theory.md, Section 10).
+            lies in the tightened sets (docs/theory.md, Section 10). With `"auto"` the feedback tube is
+            used where its design exists and its robust bound covers `disturbance_bound`; elsewhere (no
+            contracting design, a bound it does not cover, continuous time) the Lipschitz tightening, with
+            a `GuaranteeWarning` that says why. `RobustNMPC.tightening_used` and `certificate` say which.
         feedback_omega: Natural frequency (rad/s, > 0) of the ancillary feedback's target error dynamics;
             `None` (default): searched (`etmpc_gym.mpc.tube_search`). Every `feedback_*` knob left at
             `None` is searched for the largest robust bound; a given value wins.

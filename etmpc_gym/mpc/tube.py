@@ -65,7 +65,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from etmpc_gym.mpc.ancillary import AncillaryFeedback, cached_ancillary
+from etmpc_gym.mpc.ancillary import AncillaryFeedback, cached_ancillary, cached_failure
 from etmpc_gym.mpc.tube_feedback import check_gains, design_once
 from etmpc_gym.mpc.tube_rates import Region
 from etmpc_gym.mpc.tube_region import input_region, metric_matrix, rate_model
@@ -146,7 +146,8 @@ def design_tube(
         seed: Seed of the samples.
         safety_factor: Factor dividing the contraction margin.
         certify: Try to certify the chosen design.
-        cache: Load the design from the disk cache, or compute and store it.
+        cache: Load the design from the disk cache, or compute and store it (a search that finds no
+            design is remembered too, and raises its `ValueError` again without searching).
         robot_model: The Pinocchio model of which `F` is the RK4 step over `dt` (optional): the rates'
             values then come from its analytical Jacobians (`etmpc_gym.mpc.tube_jacobian`, used only
             once they match `F`'s), which is faster and changes nothing but rounding.
@@ -190,7 +191,7 @@ def design_tube(
         },
         **args,
     }
-    return cached_ancillary(key, compute, F)
+    return cached_failure(key, lambda: cached_ancillary(key, compute, F))
 
 
 #: Largest number of joints whose design `design_tube` tries to certify.

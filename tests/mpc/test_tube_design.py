@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 
 from etmpc_gym.errors import GuaranteeWarning
 from etmpc_gym.mpc.admissible import input_checks, input_excess, inputs_admissible
-from etmpc_gym.mpc.design import tube_pinned
+from etmpc_gym.mpc.design_feedback import tube_data, tube_pinned
 from etmpc_gym.mpc.nmpc import RobustNMPC
 from etmpc_gym.mpc.settings import MPCSettings
 from etmpc_gym.mpc.tube import design_tube
@@ -189,10 +189,9 @@ def test_bad_tube_settings_are_rejected() -> None:
 
 
 def test_the_search_is_cached_under_every_argument(tmp_path, monkeypatch, mpc: RobustNMPC) -> None:
-    from etmpc_gym.mpc.design import _tube_data
 
     monkeypatch.setenv("ETMPC_GYM_CACHE", str(tmp_path))
-    data = _tube_data(mpc.problem, mpc.settings, mpc.robot)
+    data = tube_data(mpc.problem, mpc.settings, mpc.robot)
     common = {
         "zeta": 1.0,
         "pinned": {"metric": "identity", "position_margin": math.inf, "velocity_fraction": 0.5},

@@ -1,0 +1,181 @@
+"""The feedback tube's part of the robust design (`MPCSettings(tightening="feedback")` or `"auto"`).
+
+`design_feedback` searches the tube (`etmpc_gym.mpc.tube.design_tube`) for the settings' knobs
+(`tube_pinned`) on the regions' data of the robot (`tube_data`), tightens the state region `X_R` and the
+input region `U_R` by the tube, redoes the terminal set inside them and computes the robust-feasibility
+bounds (terminal, tube fit). `etmpc_gym.mpc.design.design_robust` turns the result into a `RobustDesign`,
+and warns or (`tightening="auto"`) falls back to the Lipschitz tightening where the guarantee does not cover
+the settings' disturbance bound.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import numpy as np
+
+from etmpc_gym.errors import breach
+from etmpc_gym.mpc.problem import OCPProblem
+from etmpc_gym.mpc.settings import MPCSettings
+from etmpc_gym.mpc.terminal import TerminalIngredients, discrete_terminal
+from etmpc_gym.mpc.tube_search import TubeRegionData
+
+__all__ = ["design_feedback", "terminal_gap", "tube_data", "tube_pinned"]
+
+
+def tube_data(problem: OCPProblem, settings: MPCSettings, robot: Any) -> TubeRegionData:
+    """The boxes, goal, start, inertia and gravity torques the tube's regions are made from."""
+    import pinocchio as pin
+
+    p, nq = problem, robot.nq
+    data = robot.model.createData()
+    q_goal = p.x_goal[:nq]
+    M = np.asarray(pin.crba(robot.model, data, q_goal), dtype=float)
+    M = np.triu(M) + np.triu(M, 1).T  # crba fills the upper triangle
+    start = np.asarray(robot.x_start, dtype=float)
+    u_start = np.asarray(pin.computeGeneralizedGravity(robot.model, data, start[:nq]), dtype=float)
+    fraction = settings.feedback_input_fraction
+    return TubeRegionData(
+        x_min=p.x_min,
+        x_max=p.x_max,
+        u_min=p.u_min,
+        u_max=p.u_max,
+        x_goal=p.x_goal,
+        u_goal=p.u_goal,
+        x_start=start,
+        u_start=u_start,
+        mass_matrix=M,
+        horizon_time=settings.horizon * settings.dt,
+        input_fraction=None
+        if fraction is None
+        else np.broadcast_to(np.asarray(fraction, float), (p.nu,)).copy(),
+    )
+
+
+def tube_pinned(settings: MPCSettings) -> dict[str, object]:
+    """The tube's knobs the settings give (`TubeChoice` fields, `etmpc_gym.mpc.tube_search`).
+
+    The knobs the settings leave at `None` are searched.
+
+    A given `feedback_input_fraction` pins the gains to those it was tuned with (`omega = 15`, the identity
+    metric) unless they are given as well; the state region is still searched.
+    """
+    s = settings
+    pinned: dict[str, object] = {}
+    for field, name in (
+        ("omega", "feedback_omega"),
+        ("metric", "feedback_metric"),
+        ("position_margin", "feedback_position_margin"),
+        ("velocity_fraction", "feedback_velocity_fraction"),
+        ("acceleration", "feedback_acceleration"),
+    ):
+        value = getattr(s, name)
+        if value is not None:
+            pinned[field] = value if isinstance(value, str) else float(value)
+    if s.feedback_input_fraction is not None:
+        # A given input region keeps the gains it was tuned with (omega 15, the identity metric, each
+        # unless given too); the budget is replaced by the fraction; the state region is searched.
+        pinned["acceleration"] = math.inf
+        pinned.setdefault("omega", 15.0)
+        pinned.setdefault("metric", "identity")
+    return pinned
+
+
+def design_feedback(
+    problem: OCPProblem, settings: MPCSettings, robot: Any, common: dict[str, Any]
+) -> tuple[dict[str, Any], list[str]]:
+    """The feedback tube's part of the robust design, and what its guarantee does not cover.
+
+    Ancillary feedback, tube radii, tightened sets, terminal set and bounds (`etmpc_gym.mpc.tube`,
+    `etmpc_gym.mpc.tube_search`, docs/theory.md, Section 10). The knobs the settings leave at `None` are
+    searched; the rate is the fixed point on the tube of its own radius, falsified by a worst-case ascent.
+
+    Returns:
+        The `RobustDesign` fields it sets (`etmpc_gym.mpc.design`), and the messages of the
+        `GuaranteeWarning`s it calls for (empty when the design covers the settings' disturbance bound):
+        the caller warns them, or (`tightening="auto"`) falls back to the Lipschitz tightening.
+
+    Raises:
+        ValueError: No ancillary feedback contracts (the search says what it tried), or the goal input
+            lies outside the input region.
+    """
+    from etmpc_gym.mpc.tube import design_tube, fit_bound
+
+    s, p = settings, problem
+    n, gamma = s.horizon, (s.disturbance_bound if s.robust else 0.0)
+    disturbed = np.arange(p.nx) if s.disturbance_target == "state" else np.arange(robot.nq, p.nx)
+    anc = design_tube(
+        p.F,
+        tube_data(p, s, robot),
+        s.dt,
+        disturbed,
+        gamma=gamma,
+        zeta=s.feedback_damping,
+        pinned=tube_pinned(s),
+        max_tightening=s.max_tightening,
+        samples=s.constants_samples,
+        seed=s.seed,
+        safety_factor=s.safety_factor,
+        cache=s.cache,
+        robot_model=getattr(robot, "model", None),
+    )
+    if not np.all((anc.u_lo < p.u_goal) & (p.u_goal < anc.u_hi)):
+        raise ValueError(
+            f"the goal input {p.u_goal} is outside the feedback's input region U_R [{anc.u_lo}, "
+            f"{anc.u_hi}]: raise feedback_input_fraction"
+        )
+    region = dataclasses.replace(p, x_min=anc.x_lo, x_max=anc.x_hi, u_min=anc.u_lo, u_max=anc.u_hi)
+    tube_x = anc.state_tightening(gamma, n)
+    input_radii = anc.input_tightening(gamma, n)
+    state_cap = s.max_tightening * np.minimum(p.x_goal - anc.x_lo, anc.x_hi - p.x_goal)
+    input_cap = s.max_tightening * np.minimum(p.u_goal - anc.u_lo, anc.u_hi - p.u_goal)
+    fit = fit_bound(anc, p.x_goal, p.u_goal, s.max_tightening)
+    over = np.any(tube_x > state_cap) or np.any(input_radii > input_cap)
+    issues: list[str] = []
+    if over:
+        issues.append(
+            f"the feedback tube at disturbance bound {gamma:g} exceeds {s.max_tightening:g} of the goal"
+            f"'s margin (tube fits up to {fit:.3g}): radii capped; constraint satisfaction under the "
+            "disturbance is no longer guaranteed"
+        )
+        tube_x = np.minimum(tube_x, state_cap)
+        input_radii = np.minimum(input_radii, input_cap)
+    terminal = discrete_terminal(region, tightening=tube_x[-1], input_tightening=input_radii[-1], **common)
+    terminal_bound = terminal_gap(anc, terminal) / (anc.disturbance_gain * anc.rho ** (n - 1))
+    robust_bound = min(terminal_bound, fit)
+    if s.robust and gamma > robust_bound and not over:
+        issues.append(
+            f"{breach(gamma, robust_bound)} of {robot.name} (feedback tube, rho = {anc.rho:.4g}, "
+            f"{anc.certificate}): recursive feasibility is not guaranteed"
+        )
+    fields = dict(
+        terminal=terminal,
+        radii=anc.radii(gamma, n),
+        state_radii=tube_x,
+        input_radii=input_radii,
+        u_lower=anc.u_lo.copy(),
+        u_upper=anc.u_hi.copy(),
+        robust_bound=robust_bound,
+        ancillary=anc,
+        robust_bound_terminal=terminal_bound,
+        robust_bound_fit=fit,
+        x_lower=anc.x_lo.copy(),
+        x_upper=anc.x_hi.copy(),
+        horizon=n,
+        tightening_used="feedback",
+        certificate=anc.certificate,
+    )
+    return fields, issues
+
+
+def terminal_gap(anc: Any, terminal: TerminalIngredients) -> float:
+    """`(sqrt(alpha) - sqrt(alpha_v)) / c_PV`: the `P`-norm room from `X_f` to the edge of `Phi`.
+
+    `c_PV^2 = lambda_max(P^-1/2 P_V P^-1/2)`: a deviation of `P`-norm `d` changes `sqrt(V)` by at most
+    `c_PV d`.
+    """
+    P_inv_half = np.linalg.inv(np.linalg.cholesky(anc.P)).T
+    c_pv = math.sqrt(float(np.linalg.eigvalsh(P_inv_half.T @ terminal.P @ P_inv_half).max()))
+    return (math.sqrt(terminal.alpha) - math.sqrt(terminal.alpha_v)) / c_pv
