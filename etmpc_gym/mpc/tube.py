@@ -73,6 +73,7 @@ from etmpc_gym.mpc.tube_search import (
     ACCELERATIONS,
     FINALISTS,
     METRICS,
+    NARROW_MARGIN,
     OMEGAS,
     POSITION_MARGINS,
     SCREEN_SAMPLES,
@@ -170,7 +171,20 @@ def design_tube(
     }
 
     def compute() -> AncillaryFeedback:
-        return _search(F, data, robot_model=robot_model, **args)
+        try:
+            return _search(F, data, robot_model=robot_model, **args)
+        except ValueError as err:
+            if "position_margin" in pinned:
+                raise
+            # A second pass in the narrow position region (the plan kept within NARROW_MARGIN of the
+            # start's and goal's positions): the 7-DoF arm's gain contracts on the tube only there.
+            narrow = {**args, "pinned": {**args["pinned"], "position_margin": NARROW_MARGIN}}
+            try:
+                return _search(F, data, robot_model=robot_model, **narrow)
+            except ValueError as second:
+                raise ValueError(
+                    f"{err}. Narrow region (position margin {NARROW_MARGIN:g} rad): {second}"
+                ) from None
 
     if not cache:
         return compute()
@@ -188,6 +202,7 @@ def design_tube(
             "screen_ascent": (SCREEN_STARTS, SCREEN_STEPS),
             "finalists": FINALISTS,
             "travel_factor": TRAVEL_FACTOR,
+            "narrow_margin": NARROW_MARGIN,
         },
         **args,
     }
@@ -283,10 +298,10 @@ def _search(
         return fit
 
     ranked = coordinate_search(screen, pinned)
-    # The finalists are screened exactly: a rejected candidate whose bound ranks it among them is
-    # ascended after all (its place then follows its screened fit).
+    # The contenders are screened exactly: a rejected candidate whose bound ranks it among them is
+    # ascended after all (its place then follows its screened fit), so that the order is the same.
     while True:
-        lazy = [c for score, c in ranked if score > 0][:FINALISTS]
+        lazy = [c for score, c in ranked if score > 0][: 4 * FINALISTS]
         lazy = [c for c in lazy if c in pruned]
         if not lazy:
             break
