@@ -133,6 +133,7 @@ class RateModel:
         K = -ca.solve(ca.mtimes(BtP, B), ca.mtimes(BtP, A - As))
         J = ca.jacobian(F(z + e, v + ca.mtimes(K, e)), e)
         self._closed = ca.Function("tube_closed_loop", [z, v, e, P, As], [J, K])
+        self.instructions = int(self._closed.n_instructions())
         # Gradients for the ascent: of ||Ph J Pih y||^2 (y fixed) and of ||K_i Pih||^2 (one per joint).
         Ph, Pih, y = ca.SX.sym("Ph", nx, nx), ca.SX.sym("Pih", nx, nx), ca.SX.sym("y", nx)
         value = ca.sumsqr(ca.mtimes([Ph, J, Pih, y]))

@@ -12,7 +12,7 @@ from etmpc_gym._validation import finite_vector
 from etmpc_gym.mpc.tube_jacobian import analytic_jacobians
 from etmpc_gym.mpc.tube_rates import RateModel
 
-__all__ = ["input_region", "metric_matrix", "pd_error_dynamics", "rate_model"]
+__all__ = ["ANALYTIC_MIN_INSTRUCTIONS", "input_region", "metric_matrix", "pd_error_dynamics", "rate_model"]
 
 
 def pd_error_dynamics(nq: int, dt: float, omega: float, zeta: float) -> np.ndarray:
@@ -65,13 +65,17 @@ def input_region(
 
 
 _RATE_MODELS: dict[str, RateModel] = {}
+#: Size of the CasADi closed-loop Jacobian (instructions) above which the analytical Jacobians are used:
+#: CasADi's virtual machine is faster on a small arm (the 2-link arm's is 5,600 instructions, UR5's 199,000).
+ANALYTIC_MIN_INSTRUCTIONS = 50_000
 
 
 def rate_model(F: ca.Function, model: Any = None, dt: float | None = None) -> RateModel:
     """The compiled `RateModel` of `F` (kept for the process's last few maps: the search reuses it).
 
-    With the Pinocchio `model` and `dt` of which `F` is the RK4 step, the rate model evaluates its
-    values with the analytical Jacobians (`etmpc_gym.mpc.tube_jacobian`), once they match `F`'s own.
+    With the Pinocchio `model` and `dt` of which `F` is the RK4 step, the rate model of a large map
+    (`ANALYTIC_MIN_INSTRUCTIONS`) evaluates its values with the analytical Jacobians
+    (`etmpc_gym.mpc.tube_jacobian`), once they match `F`'s own.
     """
     key = F.serialize()
     if key not in _RATE_MODELS:
@@ -79,7 +83,8 @@ def rate_model(F: ca.Function, model: Any = None, dt: float | None = None) -> Ra
             _RATE_MODELS.pop(next(iter(_RATE_MODELS)))
         _RATE_MODELS[key] = RateModel(F)
     found = _RATE_MODELS[key]
-    if found.analytic is None and model is not None and dt is not None:
+    big = found.instructions > ANALYTIC_MIN_INSTRUCTIONS
+    if found.analytic is None and big and model is not None and dt is not None:
         found.analytic = analytic_jacobians(F, model, dt)
     return found
 
