@@ -73,7 +73,6 @@ from etmpc_gym.mpc.tube_search import (
     ACCELERATIONS,
     FINALISTS,
     METRICS,
-    NARROW_MARGIN,
     OMEGAS,
     POSITION_MARGINS,
     SCREEN_SAMPLES,
@@ -171,20 +170,7 @@ def design_tube(
     }
 
     def compute() -> AncillaryFeedback:
-        try:
-            return _search(F, data, robot_model=robot_model, **args)
-        except ValueError as err:
-            if "position_margin" in pinned:
-                raise
-            # A second pass in the narrow position region (the plan kept within NARROW_MARGIN of the
-            # start's and goal's positions): the 7-DoF arm's gain contracts on the tube only there.
-            narrow = {**args, "pinned": {**args["pinned"], "position_margin": NARROW_MARGIN}}
-            try:
-                return _search(F, data, robot_model=robot_model, **narrow)
-            except ValueError as second:
-                raise ValueError(
-                    f"{err}. Narrow region (position margin {NARROW_MARGIN:g} rad): {second}"
-                ) from None
+        return _search(F, data, robot_model=robot_model, **args)
 
     if not cache:
         return compute()
@@ -202,7 +188,6 @@ def design_tube(
             "screen_ascent": (SCREEN_STARTS, SCREEN_STEPS),
             "finalists": FINALISTS,
             "travel_factor": TRAVEL_FACTOR,
-            "narrow_margin": NARROW_MARGIN,
         },
         **args,
     }

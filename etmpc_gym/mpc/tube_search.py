@@ -29,9 +29,8 @@ a middle point, each candidate screened with a rate at `e = 0`: the maximum of `
 starts, `SCREEN_STEPS` steps; without it the screening prefers aggressive gains whose worst case the
 full design then finds above 1). The best `FINALISTS` screened candidates are then designed in
 full (`etmpc_gym.mpc.tube_rates.fixed_point_rate`: the falsified rate on the tube of its own radius) and
-the one with the largest fit bound is kept. Without a contracting candidate the search is repeated with
-the position margin pinned at `NARROW_MARGIN` (the plan kept closer to the start's and goal's positions);
-without one there either it raises a `ValueError` that lists what was tried and the rates found.
+the one with the largest fit bound is kept. Without a contracting candidate it raises a `ValueError`
+that lists what was tried and the rates found.
 """
 
 from __future__ import annotations
@@ -46,7 +45,6 @@ __all__ = [
     "ACCELERATIONS",
     "FINALISTS",
     "METRICS",
-    "NARROW_MARGIN",
     "OMEGAS",
     "POSITION_MARGINS",
     "SCREEN_SAMPLES",
@@ -65,9 +63,6 @@ METRICS = ("inertia", "identity")
 OMEGAS = (4.5, 6.0, 8.0, 11.0, 15.0, 20.0)
 #: Margins of the position region about the start and the goal searched (rad; `inf`: all of X).
 POSITION_MARGINS = (math.inf, 1.0, 0.5, 0.25, 0.12)
-#: The position margin of the second pass when the grid has no contracting design (rad): Panda's
-#: gain contracts on its tube only this close to the start's and goal's positions.
-NARROW_MARGIN = 0.05
 #: Fractions of X's velocity box searched.
 VELOCITY_FRACTIONS = (1.0, 0.5, 0.25, 0.12)
 #: Acceleration budgets of the input region searched (rad/s^2; `inf`: all of U).
