@@ -103,7 +103,7 @@ def figure_labels(robots: list[str]) -> dict[str, str]:
     return labels
 
 
-def cell_settings(robot: str, horizon: int, tightening: str = "lipschitz") -> MPCSettings:
+def cell_settings(robot: str, horizon: int, tightening: str = "auto") -> MPCSettings:
     """The NMPC settings of a scenario: the defaults at `horizon`, with the tightening `tightening`.
 
     `"feedback"` is the library's self-designing tube (`MPCSettings(tightening="feedback")`, nothing
@@ -127,7 +127,7 @@ def compare(
     backend: str = "process",
     workers: int | None = None,
     address: str | None = None,
-    tightening: str = "lipschitz",
+    tightening: str = "auto",
 ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     """Run the scenario set of (robots, disturbances, seeds) on the benchmark's runner.
 
@@ -183,7 +183,7 @@ def run_comparison(
     backend: str = "process",
     workers: int | None = None,
     address: str | None = None,
-    tightening: str = "lipschitz",
+    tightening: str = "auto",
 ) -> dict[str, Any]:
     """Run the comparison (`compare`) and write its outputs into `out`: what `main` does once parsed.
 
@@ -287,9 +287,10 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument(
         "--tightening",
         choices=TIGHTENINGS,
-        default="lipschitz",
-        help="the NMPC's constraint tightening: lipschitz (default; its robust-feasibility bound is about 0) "
-        "or feedback (the ancillary-feedback tube: a valid guarantee up to its bound, printed per row)",
+        default="auto",
+        help="the NMPC's constraint tightening: auto (default: the ancillary-feedback tube where it designs "
+        "and covers the bound, a valid guarantee printed per row; else lipschitz), feedback (the tube, "
+        "raising where it does not design) or lipschitz (the paper's; its robust bound is about 0)",
     )
     parser.add_argument("--quick", action="store_true", help="one seed, 60 steps (unless --seeds, --steps)")
     parser.add_argument("--out", type=Path, default=Path("results/compare"), help="output folder")

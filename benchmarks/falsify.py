@@ -65,7 +65,7 @@ AGENTS = ("periodic:4", "cost:1", "et:0.5", "threshold:0.05")
 #: (the adversary's default objective) would be the same episode.
 DEFAULT_RESET_NOISE = 0.05
 #: Tightenings offered (`default`: the settings' own).
-TIGHTENINGS = ("default", "lipschitz", "feedback")
+TIGHTENINGS = ("default", "lipschitz", "feedback", "auto")
 
 
 def falsify(
@@ -239,7 +239,8 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         "--tightening",
         choices=TIGHTENINGS,
         default="default",
-        help="the NMPC's tightening (default: its own)",
+        help="the NMPC's tightening (default: the trigger environments' own, auto: the tube where it "
+        "designs and covers the bound, else the Lipschitz one)",
     )
     parser.add_argument(
         "--input-fraction",

@@ -38,7 +38,7 @@ COUNTS = (
     "solves",
 )
 #: The version of `COUNTS` a cell's file holds (part of its key, so that older files are recomputed).
-COUNTS_VERSION = 2
+COUNTS_VERSION = 3
 MAXIMA = ("largest_hold", "worst_x_excess", "worst_u_excess", "worst_e")
 #: The closest approaches to the boundaries of X and U: the smallest margin of any bound over the episode,
 #: in units of the box's half-width (1 at the centre, 0 on the boundary, negative outside); minima.
@@ -81,10 +81,13 @@ def parse_kind(kind: str) -> tuple[str, dict[str, Any]]:
 
 def _settings(cell: dict[str, Any]) -> Any:
     from etmpc_gym.mpc.settings import MPCSettings
+    from etmpc_gym.trigger.env import DEFAULT_SETTINGS
 
     options: dict[str, Any] = {"horizon": int(cell["horizon"])}
-    if cell["tightening"] != "default":
-        options["tightening"] = cell["tightening"]
+    # "default": the trigger environments' own tightening (their settings when none are given)
+    options["tightening"] = (
+        DEFAULT_SETTINGS.tightening if cell["tightening"] == "default" else cell["tightening"]
+    )
     if cell.get("input_fraction") is not None:
         fraction = cell["input_fraction"]
         options["feedback_input_fraction"] = fraction[0] if len(fraction) == 1 else tuple(fraction)
@@ -236,10 +239,12 @@ def default_bound(robot: str, tightening: str, input_fraction: list[float] | Non
 
     cell = {"horizon": horizon, "tightening": tightening, "input_fraction": input_fraction}
     settings = _settings(cell)
-    if settings.tightening != "feedback":
+    if settings.tightening == "lipschitz":
         return FALLBACK_BOUND
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", GuaranteeWarning)
         mpc = RobustNMPC(load_robot(robot), settings, disturbance_bound=FALLBACK_BOUND)
+    if mpc.tightening_used != "feedback":  # auto fell back to the Lipschitz tightening
+        return FALLBACK_BOUND
     bound = float(mpc.robust_bound)
     return bound if math.isfinite(bound) and bound > 0 else FALLBACK_BOUND

@@ -48,8 +48,9 @@ def design_record(env: Any, task: BenchTask, fallback: str | None = None) -> dic
     anc = getattr(mpc, "ancillary", None)
     bound = float(mpc.robust_bound)
     assumed = task.controller_bound or 0.0
+    fallback = fallback or getattr(mpc.design, "fallback", None)  # tightening="auto" fell back, and why
     record = {
-        "tightening": mpc.settings.tightening,
+        "tightening": getattr(mpc, "tightening_used", mpc.settings.tightening),
         "robust_bound": bound if math.isfinite(bound) else None,
         "certificate": UNCERTIFIED if anc is None or fallback else str(anc.certificate),
         "covers": bool(assumed <= bound),

@@ -35,10 +35,11 @@ __all__ = [
 SCENARIO_SET = "compare"
 #: The environment of every scenario: the generic trigger environment (`robot=` a name or a URDF path).
 GENERIC_TRIGGER = "etmpc_gym/ManipulatorTrigger-v0"
-#: The constraint tightenings of `--tightening` (`MPCSettings.tightening`): `lipschitz` (the default, whose
-#: robust-feasibility bound is about 0 on the arms) and `feedback` (the self-designing tube: a valid
-#: guarantee up to its bound, e.g. 0.042 on the 2-link arm and 0.018 on UR5 at N = 20 designed for 0.01).
-TIGHTENINGS = ("lipschitz", "feedback")
+#: The constraint tightenings of `--tightening` (`MPCSettings.tightening`): `lipschitz` (the paper's, whose
+#: robust-feasibility bound is about 0 on the arms), `feedback` (the self-designing tube: a valid
+#: guarantee up to its bound, e.g. 0.042 on the 2-link arm and 0.018 on UR5 at N = 20 designed for 0.01)
+#: and `auto` (the default: the tube where it designs and covers the bound, else the Lipschitz one).
+TIGHTENINGS = ("lipschitz", "feedback", "auto")
 
 
 def scenario_task(robot: str, disturbance: str) -> BenchTask:
@@ -51,7 +52,7 @@ def scenario_task(robot: str, disturbance: str) -> BenchTask:
     return BenchTask(f"{robot}/{disturbance}", GENERIC_TRIGGER, (("robot", robot),), name, bound)
 
 
-def scenario_settings(settings: Any, tightening: str = "lipschitz") -> Any:
+def scenario_settings(settings: Any, tightening: str = "auto") -> Any:
     """`settings` with the constraint tightening `tightening` (the feedback tube designs itself).
 
     Raises:
@@ -76,7 +77,7 @@ def compare_taskset(
     seeds: Sequence[int],
     steps: int,
     settings: Any,
-    tightening: str = "lipschitz",
+    tightening: str = "auto",
 ) -> TaskSet:
     """The scenario set of a comparison: a task per (robot, disturbance), every time model allowed.
 

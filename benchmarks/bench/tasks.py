@@ -229,10 +229,10 @@ def _mpc_fields(**overrides: Any) -> tuple[tuple[str, Any], ...]:
     from etmpc_gym.mpc.settings import MPCSettings
 
     settings = MPCSettings(**overrides)
-    skipped = HOW_NOT_WHAT + (TUBE_ONLY if settings.tightening != "feedback" else ())
+    skipped = HOW_NOT_WHAT + (TUBE_ONLY if settings.tightening == "lipschitz" else ())
     fields = [f.name for f in dataclasses.fields(settings) if f.init and f.name not in skipped]
     values = {name: getattr(settings, name) for name in fields}
-    if settings.tightening != "feedback":
+    if settings.tightening == "lipschitz":
         values.update({k: v for k, v in TUBE_PINNED_AS.items() if values.get(k) is None})
     return tuple(sorted((k, v.tolist() if hasattr(v, "tolist") else v) for k, v in values.items()))
 

@@ -229,7 +229,9 @@ def design_robust(
     constants = estimate_region(problem, s, s.constants_region, terminal, terminal_c, cache_key)
     base = {"terminal_continuous": terminal_c, "terminal_for_constants": terminal, "constants": constants}
     fallback = None
-    if s.tightening in ("feedback", "auto"):
+    if s.tightening == "auto" and (not s.robust or s.disturbance_bound == 0):
+        fallback = "no disturbance to cover: the nominal problem needs no tightening"  # exact, no warning
+    elif s.tightening in ("feedback", "auto"):
         tube, fallback = _try_tube(problem, s, robot, common)
         if tube is not None:
             return RobustDesign(**tube, **base)

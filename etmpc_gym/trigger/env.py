@@ -24,7 +24,10 @@ from etmpc_gym.trigger.interface import HOLD, RECOMPUTE, observation, observatio
 from etmpc_gym.trigger.phases import StepPhases
 from etmpc_gym.trigger.rules import RuleMonitor
 
-__all__ = ["DEFAULT_SOLVE_PENALTY", "HOLD", "RECOMPUTE", "TriggerEnv"]
+__all__ = ["DEFAULT_SETTINGS", "DEFAULT_SOLVE_PENALTY", "HOLD", "RECOMPUTE", "TriggerEnv"]
+
+#: The NMPC settings of a trigger environment given none: the tube where it designs (`tightening="auto"`).
+DEFAULT_SETTINGS = MPCSettings(tightening="auto")
 
 DEFAULT_SOLVE_PENALTY = 0.01
 
@@ -117,18 +120,19 @@ class TriggerEnv(PlanFollowing, StepPhases, gym.Env[np.ndarray, np.int64]):
 
     ## Arguments
     `robot` (or `env=` an existing `ManipulatorEnv`), `mpc_settings` (an `MPCSettings`, or a mapping of its
-    fields as configuration files give them; the environment's `dt`, time model, disturbance bound and
-    target and its stage cost's `Q` and `R` fill in: settings with other weights are refused, give them
-    to the environment), `solve_penalty`, `rule_constants` (one of
+    fields as configuration files give them; default `MPCSettings(tightening="auto")`: the feedback tube where
+    it designs and covers the disturbance bound, else the paper's Lipschitz tightening; the environment's
+    `dt`, time model, disturbance bound and target and its stage cost's `Q` and `R` fill in: settings with
+    other weights are refused, give them to the environment), `solve_penalty`, `rule_constants` (one of
     `RULE_CONSTANTS`, default `"plan"`), `curvature_factor` (the safety factor on the plan bound's
     second-order term, >= 1, default 2), `hold` (one of `HOLD_MODES`), `dual_mode` (bool), `cost_check`
     (compute the candidate check at every step), `observe_rules` (default `True`; with `False` the rules'
     ratios and `info` terms read 0 and neither the plan analysis, unless the feedback hold needs its gains,
     nor the per-step rule updates run: for agents that never read them, such as periodic, threshold and
-    cost-check agents), `max_hold` (an integer in `[1, N]`; default the design's, see Action Space), and
-    every argument of `ManipulatorEnv` (`dt`, `time_model`, `disturbance`,
-    `disturbance_bound`, ...). `report_timing=False` reports `solve_time = check_time = 0` so that `info` is
-    bitwise reproducible (wall-clock times never are).
+    cost-check agents), `max_hold` (an integer in `[1, N]`; default the design's, see Action Space), and every
+    argument of `ManipulatorEnv` (`dt`, `time_model`, `disturbance`, `disturbance_bound`, ...).
+    `report_timing=False` reports `solve_time = check_time = 0` so that `info` is bitwise reproducible
+    (wall-clock times never are).
 
     ## Stepping in phases, episodes as values
     For callers that step the plant themselves (a vectorised or a self-triggered environment), `step` is
@@ -201,7 +205,7 @@ class TriggerEnv(PlanFollowing, StepPhases, gym.Env[np.ndarray, np.int64]):
         self.dual_mode = bool(dual_mode)
         self.cost_check = bool(cost_check)
         self.observe_rules = bool(observe_rules)
-        self.mpc = RobustNMPC.for_env(env, mpc_settings)
+        self.mpc = RobustNMPC.for_env(env, DEFAULT_SETTINGS if mpc_settings is None else mpc_settings)
         self.render_mode = env.render_mode
         if env.render_mode is not None:  # frames and the live view draw the plan being followed
             from etmpc_gym.viewer.scene import follow_plan

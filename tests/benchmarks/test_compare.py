@@ -35,7 +35,7 @@ def test_specs() -> None:
 def test_hold_modes_run_on_their_own_environments(tmp_path) -> None:
     agents = ["periodic:2", "periodic:2@feedback", "cost:2,0.1@feedback+dual"]
     argv = ["--seeds", "0", "--steps", "30", "--horizon", "8", "--agents", *agents, "--out", str(tmp_path)]
-    out = main(argv)
+    out = main([*argv, "--tightening", "lipschitz"])  # the tube's holds apply its feedback in both modes
     rows = {row["agent"]: row for row in out["rows"]}
     assert set(rows) == {"periodic:1", *agents}
     assert rows["periodic:2"]["steps"] == 30
@@ -76,12 +76,13 @@ def test_the_feedback_tightening_gives_a_valid_robust_bound(tmp_path, capsys) ->
 
 
 def test_cell_settings() -> None:
-    assert cell_settings("two_link", 12).tightening == "lipschitz"
+    assert cell_settings("two_link", 12).tightening == "auto"
+    assert cell_settings("two_link", 12, "lipschitz").tightening == "lipschitz"
     feedback = cell_settings("ur5", 12, "feedback")
     # the library's self-designing tube: no hand-tuned fraction per robot
     assert (feedback.tightening, feedback.horizon, feedback.feedback_input_fraction) == ("feedback", 12, None)
     assert cell_settings("/some/arm.urdf", 20, "feedback") == cell_settings("two_link", 20, "feedback")
-    with pytest.raises(ValueError, match="tightening must be one of lipschitz, feedback, got 'tube'"):
+    with pytest.raises(ValueError, match="tightening must be one of lipschitz, feedback, auto, got 'tube'"):
         cell_settings("two_link", 20, "tube")
 
 

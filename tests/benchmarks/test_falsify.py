@@ -74,7 +74,7 @@ def test_quick_run_writes_the_summary_and_resumes(tmp_path, capsys) -> None:
         return [
             "--robots", "two_link", "--disturbances", "adversarial", "uniform", "--agents", "periodic:2",
             "threshold:0.05", "--episodes", str(episodes), "--chunk", "1", "--steps", "5", "--backend",
-            "serial", "--out", str(tmp_path), "--quick",
+            "serial", "--out", str(tmp_path), "--quick", "--tightening", "lipschitz",
         ]  # fmt: skip
 
     rows = main(args(2))
