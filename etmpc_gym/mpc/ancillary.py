@@ -108,13 +108,28 @@ class AncillaryFeedback:
         """Per-joint shrink of `U_R` at each step, `(N + 1, nu)`: `r_j max ||K_i P^-1/2||`."""
         return np.outer(self.radii(gamma_d, N), self.input_spread)
 
-    def gains(self, z: np.ndarray, v: np.ndarray) -> np.ndarray:
-        """`K(z_l, v_l)` for a plan's states `(n, nx)` and inputs `(n, nu)`: `(n, nu, nx)`."""
+    def gains(self, z: np.ndarray, v: np.ndarray, jacobians: Any = None) -> np.ndarray:
+        """`K(z_l, v_l)` for a plan's states `(n, nx)` and inputs `(n, nu)`: `(n, nu, nx)`.
+
+        With `jacobians` (`etmpc_gym.mpc.tube_jacobian.analytic_jacobians` of the same map, which checked
+        them against it) `A` and `B` come from Pinocchio's analytical derivatives and the gain is solved
+        in numpy, equal to the CasADi function's to rounding: on a 6-DoF arm about 10x faster than the
+        virtual machine's evaluation of the symbolic Jacobians.
+        """
         z, v = np.atleast_2d(z), np.atleast_2d(v)
         n = v.shape[0]
+        if jacobians is not None:
+            A, B = jacobians(np.ascontiguousarray(z[:n], dtype=float), np.ascontiguousarray(v, dtype=float))
+            BtP = np.transpose(B, (0, 2, 1)) @ self.P
+            return -np.linalg.solve(BtP @ B, BtP @ (A - self.A_star))
         out = np.array(self._gain.map(n)(z[:n].T, v.T))
         nu = v.shape[1]
         return out.reshape(nu, n, -1).transpose(1, 0, 2)
+
+    @property
+    def gain_instructions(self) -> int:
+        """The size of the gain's CasADi function (instructions of its virtual machine)."""
+        return int(self._gain.n_instructions())
 
 
 def gain_function(F: ca.Function, P: np.ndarray, A_star: np.ndarray) -> ca.Function:

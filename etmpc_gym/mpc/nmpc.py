@@ -250,7 +250,14 @@ class RobustNMPC(ParametricTask):
         """
         if self.ancillary is None:
             raise ValueError("ancillary_gains needs MPCSettings(tightening='feedback')")
-        return self.ancillary.gains(x, u)
+        if not hasattr(self, "_gain_jacobians"):  # Pinocchio's analytical Jacobians on a large map
+            from etmpc_gym.mpc.tube_jacobian import analytic_jacobians
+            from etmpc_gym.mpc.tube_region import ANALYTIC_MIN_INSTRUCTIONS
+
+            big = self.ancillary.gain_instructions > ANALYTIC_MIN_INSTRUCTIONS
+            model = self.robot.model if big else None  # no model: no analytical Jacobians
+            self._gain_jacobians = analytic_jacobians(self.F, model, self.settings.dt)
+        return self.ancillary.gains(x, u, self._gain_jacobians)
 
     def constants_for(self, region: str) -> Any:
         """The paper's constants estimated over `region` (`"box"` or `"terminal"`), cached like `constants`.

@@ -143,3 +143,20 @@ def test_a_failed_search_is_remembered(tmp_path, monkeypatch) -> None:
     with pytest.raises(ValueError) as again:
         RobustNMPC(load_robot("two_link"), s)
     assert str(again.value) == str(first.value)
+
+
+def test_the_gains_from_analytical_jacobians_are_casadis() -> None:
+    # The NMPC uses them on large maps (a 6-DoF arm); on the 2-link arm they are checked against the same
+    # CasADi gain function, along a real plan.
+    mpc = RobustNMPC(
+        load_robot("two_link"), MPCSettings(tightening="feedback", horizon=6, **SMALL), disturbance_bound=0.01
+    )
+    jacobians = analytic_jacobians(mpc.F, mpc.robot.model, mpc.settings.dt)
+    assert jacobians is not None
+    plan = mpc.solve(mpc.robot.x_start)
+    reference = mpc.ancillary.gains(plan.x, plan.u)
+    fast = mpc.ancillary.gains(plan.x, plan.u, jacobians)
+    assert fast.shape == reference.shape == (6, 2, 4)
+    np.testing.assert_allclose(fast, reference, rtol=1e-9, atol=1e-9 * np.abs(reference).max())
+    assert mpc.ancillary.gain_instructions < 50_000  # so the 2-link NMPC keeps CasADi's (bitwise as before)
+    np.testing.assert_array_equal(mpc.ancillary_gains(plan.x, plan.u), reference)
