@@ -35,8 +35,8 @@ segment lies in the region when its ends do: boxes are convex). The value used i
 seeded samples and a many-start projected-gradient ascent from the worst of them
 (`etmpc_gym.mpc.tube_rates`), with the safety factor on its margin, `rho = 1 - (1 - rho_found) /
 safety_factor`, on the tube of its own radius (a fixed point). It is an estimate that no local search
-could beat (`AncillaryFeedback.certificate == "falsified"`), not a proof; `etmpc_gym.mpc.tube_certify`
-proves such bounds by interval arithmetic where the enclosures are tight enough (not on an arm's RK4 map).
+could beat (`AncillaryFeedback.certificate == "falsified"`), not a proof; `etmpc_gym.mpc.certify_rate`
+proves such bounds with Taylor models where the cells it needs are few (a pendulum; not yet an arm).
 
 **The regions `X_R` and `U_R`.** Where opposite extreme torques accelerate a light distal link within one
 step, or the configuration moves far from where the gain was linearised, the RK4 map is far from its

@@ -53,7 +53,7 @@ def test_bad_self_options_exit_before_training(tmp_path):
     argv = ["--env", "etmpc_gym/TwoLinkArmSelfTrigger-v0", "--hold", "feedback", "--out", str(tmp_path)]
     with pytest.raises(ValueError, match="open loop"):
         train_trigger.main(argv)
-    with pytest.raises(ValueError, match="ball:RADIUS"):
+    with pytest.raises(ValueError, match="self:ball"):
         train_trigger.main([*argv[:2], "--baselines", "every:1", "ball:0", "--out", str(tmp_path)])
     assert not (tmp_path / "training").exists()
 

@@ -112,7 +112,8 @@ def test_lanes_keep_their_own_plans_and_warm_starts() -> None:
 
 def test_hold_arrays_agree_with_the_lanes_code() -> None:
     """The array hold steps against every step through the lanes, on a batch of 4 with solves and resets."""
-    kwargs = {**DISTURBED, "max_episode_steps": 30}
+    # The array holds take the open-loop holds of the Lipschitz tightening (not yet the tube's feedback).
+    kwargs = {**DISTURBED, "max_episode_steps": 30, "mpc_settings": {"tightening": "lipschitz"}}
     fast, slow = (
         _vec("etmpc_gym/TwoLinkArmTrigger-v0", 4, **kwargs),
         _vec("etmpc_gym/TwoLinkArmTrigger-v0", 4, fast_holds=False, **kwargs),
