@@ -151,7 +151,7 @@ def record_episode(
 
     Args:
         text: An agent spec (`agents.specs`; not a self-triggered one, whose steps are several periods).
-        config: A `benchmarks.paper_example.PaperExample` (default: the paper's example); its `seed` is
+        config: A `benchmarks.paper_config.PaperExample` (default: the paper's example); its `seed` is
             the episode's.
         renderer: `"mesh"` (the robot's own meshes) or `"stick"` (the stick figure, with the same paths).
         size: The arm frame's side in pixels.
@@ -164,7 +164,7 @@ def record_episode(
         ValueError: A bad spec, a self-triggered spec, or a bad renderer or size.
     """
     from agents.specs import SELF_TRIGGER_KINDS, parse_agent_spec
-    from benchmarks.paper_example import PaperExample
+    from benchmarks.paper_config import PaperExample
     from etmpc_gym.viewer.scene import EndEffector, follow_plan, scene_of
 
     _check_drawing(renderer, size)
@@ -375,7 +375,7 @@ def episode_videos(
     Args:
         specs: Agent specs (`agents.specs`), each run on the same seed.
         out: The folder written.
-        config: A `benchmarks.paper_example.PaperExample` (default the paper's example; `steps` and `seed`
+        config: A `benchmarks.paper_config.PaperExample` (default the paper's example; `steps` and `seed`
             set the episode).
         renderer: `"mesh"` or `"stick"`.
         size: The arm frame's side in pixels.
@@ -398,7 +398,7 @@ def episode_videos(
     if isinstance(every, bool) or not isinstance(every, int) or every < 1:
         raise ValueError(f"every must be an int >= 1, got {every!r}")
     _check_drawing(renderer, size)
-    from benchmarks.paper_example import PaperExample
+    from benchmarks.paper_config import PaperExample
 
     config = PaperExample() if config is None else config
     out = Path(out)
@@ -425,7 +425,7 @@ def episode_videos(
 
 def main(argv: list[str] | None = None) -> dict[str, Path]:
     """The `etmpc video` command."""
-    from benchmarks.paper_example import PaperExample
+    from benchmarks.paper_config import PaperExample
 
     parser = argparse.ArgumentParser(
         prog="etmpc video", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
