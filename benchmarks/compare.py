@@ -294,6 +294,11 @@ def main(argv: list[str] | None = None) -> dict:
     )
     parser.add_argument("--quick", action="store_true", help="one seed, 60 steps (unless --seeds, --steps)")
     parser.add_argument("--out", type=Path, default=Path("results/compare"), help="output folder")
+    parser.add_argument(
+        "--video",
+        action="store_true",
+        help="also write one episode per agent (first robot, disturbance and seed) as GIFs into OUT/video",
+    )
     args = parser.parse_args(argv)
     # Explicit --seeds and --steps win over --quick.
     if args.seeds is None:
@@ -306,7 +311,7 @@ def main(argv: list[str] | None = None) -> dict:
         parser.error(f"--workers must be >= 1, got {args.workers}")
     output_dir(args.out)  # a file, or a folder that cannot be written, fails now and not after the sweep
     backend_available(args.backend)
-    return run_comparison(
+    result = run_comparison(
         args.robots,
         args.disturbances,
         args.agents,
@@ -320,6 +325,29 @@ def main(argv: list[str] | None = None) -> dict:
         address=args.address,
         tightening=args.tightening,
     )
+    if args.video:
+        _videos(args)
+    return result
+
+
+def _videos(args: argparse.Namespace) -> None:
+    """One episode per agent the video can show, on the first scenario and seed, into `args.out/video`."""
+    from benchmarks.paper_config import PaperExample
+    from benchmarks.video import episode_videos, playable
+
+    name, bound = parse_disturbance(args.disturbances[0])
+    if bound is None:  # a disturbance without a bound (none): the video's run is undisturbed
+        name, bound = "uniform", 0.0
+    config = dataclasses.replace(
+        PaperExample(tightening="feedback" if args.tightening == "feedback" else "lipschitz"),
+        robot=args.robots[0],
+        steps=args.steps,
+        seed=args.seeds[0],
+        horizon=args.horizon,
+        disturbance=name,
+        disturbance_bound=bound,
+    )
+    episode_videos(playable([BASELINE, *args.agents]), args.out / "video", config=config)
 
 
 if __name__ == "__main__":

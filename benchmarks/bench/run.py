@@ -169,6 +169,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "self-triggered every:2, every:3, self:tube,0.5,0.3 and self:cost,0.9,0.12)",
     )
     parser.add_argument(
+        "--video", action="store_true", help="also write the paper's episode per agent as GIFs into OUT/video"
+    )
+    parser.add_argument(
         "--compare",
         nargs=2,
         type=Path,
@@ -268,6 +271,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     from benchmarks.leaderboard import write_leaderboard
 
     write_leaderboard(doc, args.out)
+    if args.video:  # the paper's episode, one video per agent a video can show
+        from benchmarks.video import episode_videos, playable
+
+        shown = playable(agents)
+        episode_videos(["periodic:1", *(a for a in shown if a != "periodic:1")], args.out / "video")
     print(text)
     print(f"wrote {args.out / 'bench.json'}, bench.md and the leaderboard page index.html")
     return doc

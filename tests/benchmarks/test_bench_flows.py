@@ -282,3 +282,14 @@ def test_the_readme_compare_flow_runs_end_to_end(tmp_path, monkeypatch, capsys, 
     for agent in ("periodic:2", "et:0.5"):
         assert f"`{agent}` | `{name}:make` | overall" in out
     assert "Not compared" not in out
+
+
+def test_a_run_writes_its_leaderboard_page_and_videos(tmp_path) -> None:
+    pytest.importorskip("imageio", reason="the viewer extra writes the videos")
+    argv = ["bench", "--quick", "--agent", "periodic:2", "--only", "two_link/fixed/uniform", "--video"]
+    assert cli([*argv, "--out", str(tmp_path)]) in (0, None)
+    page = (tmp_path / "index.html").read_text()
+    assert "periodic:2" in page and "<script" in page
+    assert sorted(p.name for p in (tmp_path / "video").iterdir()) == [
+        "comparison.gif", "periodic_1.gif", "periodic_2.gif",
+    ]  # fmt: skip

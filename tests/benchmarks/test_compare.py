@@ -120,3 +120,11 @@ def test_compare_is_the_benchmarks_runner_on_a_scenario_set(tmp_path) -> None:
     # the rows carry the benchmark's score of the same episode
     card = doc["agents"]["every:2"]["tasks"]["two_link/uniform:0.01"]
     assert [e["score"] for e in card["episodes"]] == [rows["every:2", s]["score"] for s in (0, 1)]
+
+
+def test_video_writes_one_episode_per_agent(tmp_path) -> None:
+    pytest.importorskip("imageio", reason="the viewer extra writes the videos")
+    argv = ["--quick", "--agents", "periodic:2", "every:2", "--steps", "6", "--video", "--out", str(tmp_path)]
+    main(argv)
+    names = sorted(p.name for p in (tmp_path / "video").iterdir())
+    assert names == ["comparison.gif", "periodic_1.gif", "periodic_2.gif"]  # every:2 is self-triggered
