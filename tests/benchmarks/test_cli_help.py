@@ -47,7 +47,7 @@ def test_the_check_finds_an_option_without_help() -> None:
 
 def test_compare_offers_the_tightenings(capsys) -> None:
     text = _help(capsys, "compare")
-    assert "--tightening {lipschitz,feedback}" in text
+    assert "--tightening {lipschitz,feedback,auto}" in text
     assert main(["compare", "--quick", "--tightening", "tube", "--out", "unused"]) == 2
     assert "invalid choice: 'tube'" in capsys.readouterr().err
 
