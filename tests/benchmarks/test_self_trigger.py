@@ -7,11 +7,13 @@ import json
 import pytest
 
 from benchmarks import self_trigger
+from benchmarks.self_trigger_report import dominates
+from benchmarks.self_trigger_scenario import Scenario, canonical, check_agent
 
 
 def test_benchmark_counts_measurements_and_solves():
     agents = ["every:1", "every:2", "self:tube,0.5,1", "cost:1,0.01"]
-    scenario = self_trigger.Scenario("two_link", steps=20, horizon=5, tightening="lipschitz")
+    scenario = Scenario("two_link", steps=20, horizon=5, tightening="lipschitz")
     rows, holds = self_trigger.benchmark(scenario, agents, [11], tail=5)
     by = {r["agent"]: r for r in rows}
     assert by["every:1"]["measurements_saved_pct"] == 0 and by["every:1"]["ultimate_bound_ratio"] == 1
@@ -31,7 +33,7 @@ def test_benchmark_counts_measurements_and_solves():
 
 
 def test_ball_agent_on_the_reach_task():
-    scenario = self_trigger.Scenario("two_link", task="reach", steps=15, horizon=5, tightening="lipschitz")
+    scenario = Scenario("two_link", task="reach", steps=15, horizon=5, tightening="lipschitz")
     rows, holds = self_trigger.benchmark(scenario, ["every:2", "ball:3,0.9"], [3], tail=5)
     by = {r["agent"]: r for r in rows}
     assert by["ball:3,0.9"]["family"] == "self" and by["ball:3,0.9"]["task"] == "reach"
@@ -42,16 +44,16 @@ def test_ball_agent_on_the_reach_task():
 def test_ball_spec_and_dominance():
     from agents.specs import parse_agent_spec
 
-    assert parse_agent_spec(self_trigger.canonical("ball:3")).values == (3.0, 3.0, 0.0)
-    assert parse_agent_spec(self_trigger.canonical("ball:3.2,0.9")).values == (3.0, 3.2, 0.9)
+    assert parse_agent_spec(canonical("ball:3")).values == (3.0, 3.0, 0.0)
+    assert parse_agent_spec(canonical("ball:3.2,0.9")).values == (3.0, 3.2, 0.9)
     for bad in ("ball:", "ball:0", "ball:x", "ball:3,-1", "ball:1,2,3"):
         with pytest.raises(ValueError, match="self:ball"):
-            self_trigger.check_agent(bad)
+            check_agent(bad)
     a = {"measurements_saved_pct": 55.0, "ultimate_bound_ratio": 1.5, "cost_ratio": 1.001}
     b = {"measurements_saved_pct": 50.0, "ultimate_bound_ratio": 1.5, "cost_ratio": 1.001}
-    assert self_trigger.dominates(a, b) and not self_trigger.dominates(b, a)
-    assert not self_trigger.dominates(a, a)
-    assert not self_trigger.dominates({**a, "cost_ratio": 1.01}, b)
+    assert dominates(a, b) and not dominates(b, a)
+    assert not dominates(a, a)
+    assert not dominates({**a, "cost_ratio": 1.01}, b)
 
 
 def test_main_writes_outputs(tmp_path):

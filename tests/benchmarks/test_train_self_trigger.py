@@ -8,13 +8,14 @@ import json
 import pytest
 
 from benchmarks import train_trigger
+from benchmarks.train_checks import check_self_options, is_self_triggered
 
 
 def test_self_triggered_ids_are_recognised():
-    assert train_trigger.is_self_triggered("etmpc_gym/TwoLinkArmSelfTrigger-v0")
-    assert train_trigger.is_self_triggered("etmpc_gym/UR5ReachSelfTrigger-v0")
-    assert not train_trigger.is_self_triggered("etmpc_gym/TwoLinkArmTrigger-v0")
-    assert not train_trigger.is_self_triggered("etmpc_gym/TwoLinkArmReachTrigger-v0")
+    assert is_self_triggered("etmpc_gym/TwoLinkArmSelfTrigger-v0")
+    assert is_self_triggered("etmpc_gym/UR5ReachSelfTrigger-v0")
+    assert not is_self_triggered("etmpc_gym/TwoLinkArmTrigger-v0")
+    assert not is_self_triggered("etmpc_gym/TwoLinkArmReachTrigger-v0")
 
 
 def _args(**kwargs) -> argparse.Namespace:
@@ -30,22 +31,20 @@ def _args(**kwargs) -> argparse.Namespace:
 
 def test_self_options_defaults_and_errors():
     args = _args()
-    train_trigger.check_self_options(args, True)
+    check_self_options(args, True)
     assert args.measurement_penalty == 0.01 and args.tightening == "feedback"
     with pytest.raises(ValueError, match="--hold feedback and --dual-mode"):
-        train_trigger.check_self_options(_args(hold="feedback"), True)
+        check_self_options(_args(hold="feedback"), True)
     with pytest.raises(ValueError, match="--hold feedback and --dual-mode"):
-        train_trigger.check_self_options(_args(dual_mode=True), True)
+        check_self_options(_args(dual_mode=True), True)
     with pytest.raises(ValueError, match="--measurement-penalty must be finite"):
-        train_trigger.check_self_options(_args(measurement_penalty=-1.0), True)
+        check_self_options(_args(measurement_penalty=-1.0), True)
     with pytest.raises(ValueError, match="prices the measurements of a self-triggered id"):
-        train_trigger.check_self_options(
-            _args(env="etmpc_gym/TwoLinkArmTrigger-v0", measurement_penalty=0.1), False
-        )
+        check_self_options(_args(env="etmpc_gym/TwoLinkArmTrigger-v0", measurement_penalty=0.1), False)
     with pytest.raises(ValueError, match="--tightening must be one of"):
-        train_trigger.check_self_options(_args(tightening="tube"), True)
+        check_self_options(_args(tightening="tube"), True)
     trigger = _args(env="etmpc_gym/TwoLinkArmTrigger-v0")
-    train_trigger.check_self_options(trigger, False)
+    check_self_options(trigger, False)
     assert trigger.tightening is None and trigger.measurement_penalty is None  # the NMPC's defaults stay
 
 
