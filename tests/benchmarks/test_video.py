@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from benchmarks import video
+from benchmarks import video, video_frames
 from benchmarks.cli import main as cli_main
 from benchmarks.paper_example import PaperExample
 
@@ -19,10 +19,10 @@ def _short(steps: int = 6) -> PaperExample:
     return dataclasses.replace(PaperExample(), steps=steps)
 
 
-def _recording(solved: list[bool], forced: list[bool] | None = None) -> video.Recording:
+def _recording(solved: list[bool], forced: list[bool] | None = None) -> video_frames.Recording:
     n = len(solved)
     frames = [np.zeros((8, 8, 3), np.uint8)] * (n + 1)
-    return video.Recording(
+    return video_frames.Recording(
         "periodic:2",
         frames,
         np.array(solved),
@@ -42,22 +42,22 @@ def test_timeline_marks_each_solve_where_it_happened() -> None:
     forced = [True] + [False] * 9
     rec = _recording(solved, forced)
     width = 8 + 8 + 10 * 30  # 30 pixels per step
-    strip = video.timeline(rec, 10, width)
-    blue = _tick_columns(strip, video._SOLVE)
-    orange = _tick_columns(strip, video._FORCED)
+    strip = video_frames.timeline(rec, 10, width)
+    blue = _tick_columns(strip, video_frames._SOLVE)
+    orange = _tick_columns(strip, video_frames._FORCED)
     centres = 8 + 30 * (np.array([3, 8]) + 0.5)  # the unforced solves
     assert all(np.min(np.abs(blue - c)) <= 8 for c in centres)
     assert len(orange) and np.all(np.abs(orange - (8 + 15)) <= 8)  # the forced first solve
     assert not any(np.min(np.abs(blue - (8 + 30 * (k + 0.5)))) <= 3 for k in (1, 5, 6))
     # only what has happened is shown: at step 4 the solve of step 8 has no tick yet
-    early = video.timeline(rec, 4, width)
-    assert np.min(np.abs(_tick_columns(early, video._SOLVE) - centres[0])) <= 8
-    assert not (np.abs(_tick_columns(early, video._SOLVE) - centres[1]) <= 8).any()
+    early = video_frames.timeline(rec, 4, width)
+    assert np.min(np.abs(_tick_columns(early, video_frames._SOLVE) - centres[0])) <= 8
+    assert not (np.abs(_tick_columns(early, video_frames._SOLVE) - centres[1]) <= 8).any()
 
 
 def test_gif_round_trip(tmp_path: Path) -> None:
     frames = [np.full((20, 30, 3), k * 20, np.uint8) for k in range(5)]
-    path = video.write_video(frames, tmp_path / "a.gif", fps=20)
+    path = video_frames.write_video(frames, tmp_path / "a.gif", fps=20)
     image = PIL.open(path)
     assert image.size == (30, 20) and image.n_frames == 5
     assert image.info["duration"] == 50
@@ -71,7 +71,7 @@ def test_write_video_refuses_bad_input(
     tmp_path: Path, name: str, frames: int, fps: float, match: str
 ) -> None:
     with pytest.raises(ValueError, match=match):
-        video.write_video([np.zeros((4, 4, 3), np.uint8)] * frames, tmp_path / name, fps)
+        video_frames.write_video([np.zeros((4, 4, 3), np.uint8)] * frames, tmp_path / name, fps)
 
 
 def test_record_episode_logs_what_the_env_reported() -> None:
@@ -126,7 +126,7 @@ def test_mp4_round_trip(tmp_path: Path) -> None:
     import imageio.v2 as imageio
 
     frames = [np.full((32, 48, 3), k * 40, np.uint8) for k in range(6)]
-    path = video.write_video(frames, tmp_path / "a.mp4", fps=20)
+    path = video_frames.write_video(frames, tmp_path / "a.mp4", fps=20)
     with imageio.get_reader(path) as reader:
         back = [frame for frame in reader]
         assert reader.get_meta_data()["fps"] == 20
