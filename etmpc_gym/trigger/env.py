@@ -11,11 +11,12 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from etmpc_gym._validation import choice, integer, real_number, switch
+from etmpc_gym._validation import choice, real_number, switch
 from etmpc_gym.envs.manipulator import ManipulatorEnv
 from etmpc_gym.errors import GuaranteeWarning, warn
 from etmpc_gym.mpc.nmpc import Plan, RobustNMPC
 from etmpc_gym.mpc.settings import MPCSettings
+from etmpc_gym.trigger.arguments import hold_limit, refuse_moving_goal, torque_env_of
 from etmpc_gym.trigger.bounds import RULE_CONSTANTS, GlobalBounds, PlanAnalyzer
 from etmpc_gym.trigger.cost_check import CandidateCheck
 from etmpc_gym.trigger.following import PlanFollowing
@@ -171,17 +172,7 @@ class TriggerEnv(PlanFollowing, StepPhases, gym.Env[np.ndarray, np.int64]):
         max_hold: int | None = None,
         **env_kwargs: Any,
     ) -> None:
-        if env is None:
-            if robot is None:
-                raise ValueError("pass robot= (a name or URDF path) or env= (a ManipulatorEnv)")
-            env = ManipulatorEnv(robot, **env_kwargs)
-        elif env_kwargs:
-            raise ValueError(
-                f"pass either env= or the torque environment's arguments, not both: {env_kwargs}"
-            )
-        env = env.unwrapped
-        if not isinstance(env, ManipulatorEnv):
-            raise TypeError(f"env must be a ManipulatorEnv (or wrap one), got {type(env).__name__}")
+        env = torque_env_of(robot, env, env_kwargs)
         # Before the NMPC is built: bad input fails fast, with the argument's name.
         solve_penalty = real_number(solve_penalty, "solve_penalty", 0.0)
         rule_constants = choice(rule_constants, RULE_CONSTANTS, "rule_constants")
@@ -191,12 +182,7 @@ class TriggerEnv(PlanFollowing, StepPhases, gym.Env[np.ndarray, np.int64]):
         dual_mode = switch(dual_mode, "dual_mode")
         cost_check = switch(cost_check, "cost_check")
         observe_rules = switch(observe_rules, "observe_rules")
-        if env.goal_conditioned and not self.follows_goal:
-            # A goal-conditioned task moves the goal that the NMPC, the rules and the check must follow.
-            raise TypeError(
-                f"env is a goal-conditioned {type(env).__name__}: use ReachTriggerEnv(env=...) (or "
-                "make_trigger_env, which picks it), whose NMPC follows the task's goal"
-            )
+        refuse_moving_goal(env, self.follows_goal)
         self.torque_env = env
         self.solve_penalty = float(solve_penalty)
         self.report_timing = bool(report_timing)
@@ -260,7 +246,7 @@ class TriggerEnv(PlanFollowing, StepPhases, gym.Env[np.ndarray, np.int64]):
         #: What a hold applies, and without a plan the fallback (`etmpc_gym.trigger.hold`).
         self.holding = HoldPolicy(self.mpc, env.robot, env.dt, hold)
         #: The longest hold of a plan before a solve is forced (`info["max_hold"]`).
-        self.max_hold = self._hold_limit(max_hold, env.disturbance_bound)
+        self.max_hold = hold_limit(self.mpc, max_hold, env.disturbance_bound)
         self._zero_gains = np.zeros((self.horizon, nu, nx))
         self._plan: Plan | None = None
         #: The rules' bookkeeping; its `x_goal` is the state the rules and `distance` measure against.
@@ -332,30 +318,6 @@ class TriggerEnv(PlanFollowing, StepPhases, gym.Env[np.ndarray, np.int64]):
         twin.rules = copy.copy(self.rules)  # its per-episode sums are reassigned by `restart`
         twin._reset_episode_state(self.torque_env.state)
         return twin
-
-    def _hold_limit(self, max_hold: int | None, gamma: float) -> int:
-        """`max_hold`, or the design's: the longest hold whose robust bound covers `gamma` (tube), else N.
-
-        With the feedback tube the robust-feasibility bound shrinks with the length `m` of a hold
-        (`RobustNMPC.hold_bound(m)`, docs/theory.md): beyond `mpc.max_hold(gamma)` steps the candidate
-        the held plan leaves need not be feasible for the OCP, so a solve is forced there. If the bound
-        does not cover even one step, every step solves and a `GuaranteeWarning` says so. The Lipschitz
-        tightening's bound is stated for a solve at every step, and is about 0 anyway: `N`.
-        """
-        n = self.horizon
-        if max_hold is not None:
-            return integer(max_hold, "max_hold", 1, n)
-        if self.mpc.ancillary is None:
-            return n
-        derived = self.mpc.max_hold(gamma)
-        if derived < 1:
-            warn(
-                f"the feedback tube's robust bound does not cover a one-step hold at the disturbance bound "
-                f"{gamma:g} (robust bound {self.mpc.robust_bound:.3g}): every step solves, and the "
-                "guarantee is void",
-                GuaranteeWarning,
-            )
-        return max(derived, 1)
 
     def render(self) -> np.ndarray | None:
         """Render the torque environment."""
