@@ -11,8 +11,7 @@ per agent, and one with all of them side by side (`comparison.gif`).
     etmpc video --out results/video                                   # periodic and the cost check
     etmpc video --agent periodic:1 --agent learned:runs/X/ppo_p0.001 --out results/video
 
-`episode_videos` is the function behind it (and behind the `--video` options of other commands); the
-timeline, the frame composition and the file writers are in `benchmarks.video_frames`.
+`episode_videos` is the function behind it (and behind the `--video` options of other commands).
 """
 
 from __future__ import annotations
