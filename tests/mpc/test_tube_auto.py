@@ -115,9 +115,14 @@ def test_auto_falls_back_to_lipschitz_and_says_why() -> None:
     # Continuous time has no tube.
     with pytest.warns(GuaranteeWarning, match="needs time_model='discrete'"):
         cont = RobustNMPC(
-            robot, MPCSettings(tightening="auto", time_model="continuous", horizon=4), disturbance_bound=0.0
+            robot, MPCSettings(tightening="auto", time_model="continuous", horizon=4), disturbance_bound=0.01
         )
     assert cont.tightening_used == "lipschitz"
+    # Without a disturbance there is nothing to cover: no tube is designed, and nothing warns.
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", GuaranteeWarning)
+        nominal = RobustNMPC(robot, MPCSettings(tightening="auto", horizon=4), disturbance_bound=0.0)
+    assert nominal.tightening_used == "lipschitz" and "no disturbance" in nominal._design.fallback
 
 
 def test_lipschitz_designs_report_their_kind(mpc) -> None:
