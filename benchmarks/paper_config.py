@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass
+from typing import Any
 
 import gymnasium as gym
 
@@ -86,10 +87,18 @@ class PaperExample:
         )
 
     def env(
-        self, perturbed: bool, rule_constants: str | None = None, tightening: str | None = None
+        self,
+        perturbed: bool,
+        rule_constants: str | None = None,
+        tightening: str | None = None,
+        **options: Any,
     ) -> gym.Env:
-        """The trigger environment of the nominal or the perturbed run (`tightening`: not its own)."""
+        """The trigger environment of the nominal or the perturbed run (`tightening`: not its own).
+
+        `options` are further arguments of the trigger environment (an agent spec's `env_kwargs`).
+        """
         kwargs = {"disturbance": self.disturbance, "disturbance_bound": self.disturbance_bound}
+        options = {"rule_constants": rule_constants or self.rule_constants, **options}
         tightening = tightening or self.tightening
         with warnings.catch_warnings():
             if tightening == "lipschitz":
@@ -103,7 +112,7 @@ class PaperExample:
                 mpc_settings=self.settings(tightening),
                 solve_penalty=0.0,
                 max_episode_steps=self.steps,
-                rule_constants=rule_constants or self.rule_constants,
+                **options,
                 **(kwargs if perturbed else {}),
             )
 

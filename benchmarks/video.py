@@ -20,7 +20,6 @@ import argparse
 import dataclasses
 import logging
 import time
-import warnings
 from pathlib import Path
 from typing import Any
 
@@ -44,23 +43,8 @@ DEFAULT_AGENTS = ("periodic:1", "cost:2,0.1@feedback+dual")
 
 
 def _paper_env(spec: Any, config: Any) -> Any:
-    import gymnasium as gym
-
-    from etmpc_gym.errors import GuaranteeWarning
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", GuaranteeWarning)  # the paper's tightening voids its guarantee
-        return gym.make(
-            "etmpc_gym/ManipulatorTrigger-v0",
-            robot=config.robot,
-            dt=config.dt,
-            mpc_settings=config.settings(),
-            solve_penalty=0.0,
-            max_episode_steps=config.steps,
-            disturbance=config.disturbance,
-            disturbance_bound=config.disturbance_bound,
-            **spec.env_kwargs,
-        )
+    """The perturbed run's trigger environment of `config` with the agent's own options."""
+    return config.env(True, **spec.env_kwargs)
 
 
 def playable(specs: list[str] | tuple[str, ...]) -> list[str]:
