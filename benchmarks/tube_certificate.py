@@ -31,7 +31,8 @@ import numpy as np
 from benchmarks.tube_design import design_for
 from etmpc_gym.errors import GuaranteeWarning
 from etmpc_gym.mpc import tube
-from etmpc_gym.mpc.certify_rate import MARGIN_STEPS, CellEnclosure, certified_ancillary
+from etmpc_gym.mpc.certify_cell import CellEnclosure
+from etmpc_gym.mpc.certify_rate import MARGIN_STEPS, certified_ancillary
 from etmpc_gym.mpc.symbolic import continuous_dynamics, rk4_step
 from etmpc_gym.robots import load_robot
 

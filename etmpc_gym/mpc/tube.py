@@ -67,7 +67,7 @@ import numpy as np
 
 from etmpc_gym.mpc.ancillary import AncillaryFeedback, cached_ancillary, cached_failure
 from etmpc_gym.mpc.tube_feedback import check_gains, design_once
-from etmpc_gym.mpc.tube_rates import Region
+from etmpc_gym.mpc.tube_geometry import Region
 from etmpc_gym.mpc.tube_region import input_region, metric_matrix, rate_model
 from etmpc_gym.mpc.tube_search import (
     ACCELERATIONS,

@@ -38,7 +38,7 @@ import casadi as ca
 import numpy as np
 
 from etmpc_gym.mpc.ancillary import AncillaryFeedback
-from etmpc_gym.mpc.tube_rates import sqrtm_pair
+from etmpc_gym.mpc.tube_geometry import sqrtm_pair
 
 __all__ = ["CERTIFY_SECONDS", "Certificate", "IntervalFunction", "certify_design", "certify_rates"]
 

@@ -9,7 +9,8 @@ import casadi as ca
 import numpy as np
 
 from etmpc_gym.mpc.ancillary import AncillaryFeedback, cached_ancillary, gain_function
-from etmpc_gym.mpc.tube_rates import Region, fixed_point_rate, sqrtm_pair
+from etmpc_gym.mpc.tube_geometry import Region, sqrtm_pair
+from etmpc_gym.mpc.tube_rates import fixed_point_rate
 from etmpc_gym.mpc.tube_region import input_region, metric_matrix, rate_model
 
 __all__ = ["check_gains", "design_ancillary", "design_once"]

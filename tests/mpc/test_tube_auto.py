@@ -14,8 +14,9 @@ from etmpc_gym.errors import GuaranteeWarning
 from etmpc_gym.mpc.nmpc import RobustNMPC
 from etmpc_gym.mpc.settings import MPCSettings
 from etmpc_gym.mpc.symbolic import continuous_dynamics, rk4_step
+from etmpc_gym.mpc.tube_geometry import Region
 from etmpc_gym.mpc.tube_jacobian import RK4Jacobians, analytic_jacobians
-from etmpc_gym.mpc.tube_rates import RateModel, Region
+from etmpc_gym.mpc.tube_rates import RateModel
 from etmpc_gym.mpc.tube_region import metric_matrix
 from etmpc_gym.robots import load_robot
 

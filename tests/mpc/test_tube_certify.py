@@ -12,7 +12,8 @@ from etmpc_gym.mpc.certify_rate import certified_ancillary, certify_rate
 from etmpc_gym.mpc.certify_taylor import TaylorFunction, form_bounds
 from etmpc_gym.mpc.symbolic import rk4_step
 from etmpc_gym.mpc.tube_feedback import design_ancillary
-from etmpc_gym.mpc.tube_rates import RateModel, sqrtm_pair
+from etmpc_gym.mpc.tube_geometry import sqrtm_pair
+from etmpc_gym.mpc.tube_rates import RateModel
 
 DT = 0.05
 
@@ -173,7 +174,7 @@ def test_certified_design_uses_the_proven_bounds_and_is_cached(pendulum, tmp_pat
 
 def test_the_enclosed_closed_loop_is_the_designs(pendulum) -> None:
     """The well-conditioned gain and closed loop equal the design's gain and `RateModel`'s Jacobian."""
-    from etmpc_gym.mpc.certify_rate import closed_loop_function
+    from etmpc_gym.mpc.certify_cell import closed_loop_function
 
     F, anc, _ = pendulum
     rng = np.random.default_rng(3)
@@ -192,7 +193,7 @@ def test_the_enclosed_closed_loop_is_the_designs(pendulum) -> None:
 
 def test_without_vertices_the_bounds_are_wider_and_still_hold(pendulum, monkeypatch) -> None:
     """Beyond the vertex limit the affine part enters by the triangle inequality: looser, still a bound."""
-    import etmpc_gym.mpc.certify_rate as certify
+    import etmpc_gym.mpc.certify_cell as certify
 
     F, anc, cert = pendulum
     cells = slice(0, 16)
@@ -215,7 +216,7 @@ def test_certify_design_returns_the_certified_design_or_the_same_one(pendulum) -
 
 def test_the_worst_case_ascent_stays_under_the_certified_bound(pendulum) -> None:
     """The falsifying search (samples, then a many-start ascent) finds nothing above the proven bound."""
-    from etmpc_gym.mpc.tube_rates import Region
+    from etmpc_gym.mpc.tube_geometry import Region
 
     F, anc, cert = pendulum
     region = Region(anc.x_lo, anc.x_hi, anc.u_lo, anc.u_hi, cert.tube_radius)

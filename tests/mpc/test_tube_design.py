@@ -18,7 +18,7 @@ from etmpc_gym.mpc.nmpc import RobustNMPC
 from etmpc_gym.mpc.settings import MPCSettings
 from etmpc_gym.mpc.tube import design_tube
 from etmpc_gym.mpc.tube_certify import IntervalFunction, certify_rates
-from etmpc_gym.mpc.tube_rates import Region
+from etmpc_gym.mpc.tube_geometry import Region
 from etmpc_gym.mpc.tube_region import metric_matrix, rate_model
 from etmpc_gym.robots import load_robot
 
