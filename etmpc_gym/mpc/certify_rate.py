@@ -38,6 +38,7 @@ import numpy as np
 
 from etmpc_gym.mpc.ancillary import AncillaryFeedback
 from etmpc_gym.mpc.certify_cell import CellEnclosure
+from etmpc_gym.mpc.tube_geometry import bisect_cells
 
 __all__ = [
     "CERTIFICATE_FORMAT",
@@ -215,14 +216,9 @@ def certify_rate(
         open_lo, open_hi = cl[~done], ch[~done]
         if open_lo.shape[0] == 0:
             continue
-        axis = np.argmax((open_hi - open_lo) * weights, axis=1)
-        rows = np.arange(open_lo.shape[0])
-        half = (open_lo[rows, axis] + open_hi[rows, axis]) / 2
-        left_hi, right_lo = open_hi.copy(), open_lo.copy()
-        left_hi[rows, axis] = half
-        right_lo[rows, axis] = half
-        active_lo = np.concatenate([active_lo, open_lo, right_lo])
-        active_hi = np.concatenate([active_hi, left_hi, open_hi])
+        halves_lo, halves_hi = bisect_cells(open_lo, open_hi, weights)
+        active_lo = np.concatenate([active_lo, halves_lo])
+        active_hi = np.concatenate([active_hi, halves_hi])
     return outcome(True, "")
 
 

@@ -38,7 +38,7 @@ import casadi as ca
 import numpy as np
 
 from etmpc_gym.mpc.ancillary import AncillaryFeedback
-from etmpc_gym.mpc.tube_geometry import sqrtm_pair
+from etmpc_gym.mpc.tube_geometry import bisect_cells, sqrtm_pair
 
 __all__ = ["CERTIFY_SECONDS", "Certificate", "IntervalFunction", "certify_design", "certify_rates"]
 
@@ -352,14 +352,9 @@ def certify_rates(
                 time.perf_counter() - start,
             )
         # Halve each open cell along its widest side.
-        axis = np.argmax(open_hi - open_lo, axis=1)
-        rows = np.arange(open_lo.shape[0])
-        half = (open_lo[rows, axis] + open_hi[rows, axis]) / 2
-        left_hi, right_lo = open_hi.copy(), open_lo.copy()
-        left_hi[rows, axis] = half
-        right_lo[rows, axis] = half
-        active_lo = np.concatenate([active_lo, open_lo, right_lo])
-        active_hi = np.concatenate([active_hi, left_hi, open_hi])
+        halves_lo, halves_hi = bisect_cells(open_lo, open_hi)
+        active_lo = np.concatenate([active_lo, halves_lo])
+        active_hi = np.concatenate([active_hi, halves_hi])
     lower, upper = np.concatenate(closed_lo), np.concatenate(closed_hi)
     return Certificate(
         True,

@@ -4,7 +4,8 @@ The rate model (`etmpc_gym.mpc.tube_rates`), its worst-case ascent (`etmpc_gym.m
 certifiers (`etmpc_gym.mpc.certify_cell`, `etmpc_gym.mpc.tube_certify`) share these: the region
 `X_R x U_R x {||e||_P <= r}` they search or cover (`Region`), the metric `P` they measure in
 (`sqrtm_pair`), and the ancillary gain `K = -(B' P B)^-1 B' P (A - A*)`, the `P`-weighted least-squares
-match of the target `A*`, at many points at once (`design_gains`, on the analytical-Jacobian paths).
+match of the target `A*`, at many points at once (`design_gains`, on the analytical-Jacobian paths);
+and the certifiers' halving of their open cells (`bisect_cells`).
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Region", "design_gains", "sqrtm_pair"]
+__all__ = ["Region", "bisect_cells", "design_gains", "sqrtm_pair"]
 
 
 @dataclass(frozen=True)
@@ -59,3 +60,21 @@ def sqrtm_pair(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """`(P^1/2, P^-1/2)` of a symmetric positive definite `P` (eigendecomposition)."""
     w, V = np.linalg.eigh(P)
     return (V * np.sqrt(w)) @ V.T, (V / np.sqrt(w)) @ V.T
+
+
+def bisect_cells(
+    lo: np.ndarray, hi: np.ndarray, weights: np.ndarray | float = 1.0
+) -> tuple[np.ndarray, np.ndarray]:
+    """Halve each cell `[lo_i, hi_i]` (rows of `(cells, d)`) along its widest side, `weights` weighting them.
+
+    Returns:
+        The `2 cells` halves, `(lower corners, upper corners)`: the cells' lower halves, then their upper
+        halves.
+    """
+    axis = np.argmax((hi - lo) * weights, axis=1)
+    rows = np.arange(lo.shape[0])
+    half = (lo[rows, axis] + hi[rows, axis]) / 2
+    left_hi, right_lo = hi.copy(), lo.copy()
+    left_hi[rows, axis] = half
+    right_lo[rows, axis] = half
+    return np.concatenate([lo, right_lo]), np.concatenate([left_hi, hi])
