@@ -37,12 +37,12 @@ place), so that the form encloses the exact value of the operation on the exact 
 from __future__ import annotations
 
 import math
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import casadi as ca
 import numpy as np
 
-__all__ = ["ROUNDING", "TaylorForms", "TaylorFunction", "form_bounds"]
+__all__ = ["ROUNDING", "TaylorForms", "TaylorFunction", "form_bounds", "sx_program"]
 
 #: Relative slack added to every form's remainder per operation (module docstring).
 ROUNDING = 1e-13
@@ -205,6 +205,25 @@ def _positive(x: TaylorForms, d0, d1, d2, d3_bound) -> TaylorForms:
     return _guard(x, bad, _unary((c, *x[1:]), d0, d1, d2, d3_bound))
 
 
+def sx_program(fun: ca.Function, known: set[int], rules: str) -> list[tuple[int, Any, Any, float | None]]:
+    """The instructions of the SX function `fun`: `(operation, inputs, outputs, constant)` each.
+
+    The enclosures (Taylor models here, intervals in `etmpc_gym.mpc.tube_certify`) replay them on their
+    own arithmetic, register by register.
+
+    Raises:
+        ValueError: An operation outside `known`, the operations the `rules` arithmetic encloses.
+    """
+    program = []
+    for k in range(fun.n_instructions()):
+        op = fun.instruction_id(k)
+        if op not in known:
+            raise ValueError(f"no {rules} rule for CasADi operation {op} (instruction {k})")
+        constant = fun.instruction_constant(k) if op == ca.OP_CONST else None
+        program.append((op, fun.instruction_input(k), fun.instruction_output(k), constant))
+    return program
+
+
 class TaylorFunction:
     """An SX function evaluated on second-order Taylor models (module docstring).
 
@@ -263,13 +282,7 @@ class TaylorFunction:
         known = self._OTHER | set(self._SMOOTH) | set(self._POSITIVE)
         self.fun = fun
         self.n_registers = fun.sz_w()
-        self.program = []
-        for k in range(fun.n_instructions()):
-            op = fun.instruction_id(k)
-            if op not in known:
-                raise ValueError(f"no Taylor-model rule for CasADi operation {op} (instruction {k})")
-            constant = fun.instruction_constant(k) if op == ca.OP_CONST else None
-            self.program.append((op, fun.instruction_input(k), fun.instruction_output(k), constant))
+        self.program = sx_program(fun, known, "Taylor-model")
         self.input_sizes = [fun.nnz_in(i) for i in range(fun.n_in())]
         self.output_sizes = [fun.nnz_out(i) for i in range(fun.n_out())]
         self.n_symbols = sum(self.input_sizes)

@@ -38,6 +38,7 @@ import casadi as ca
 import numpy as np
 
 from etmpc_gym.mpc.ancillary import AncillaryFeedback
+from etmpc_gym.mpc.certify_taylor import sx_program
 from etmpc_gym.mpc.tube_geometry import bisect_cells, sqrtm_pair
 
 __all__ = ["CERTIFY_SECONDS", "Certificate", "IntervalFunction", "certify_design", "certify_rates"]
@@ -108,7 +109,6 @@ class IntervalFunction:
             raise ValueError("IntervalFunction needs an SX function")
         self.fun = fun
         self.n_registers = fun.sz_w()
-        self.program = []
         known = {
             ca.OP_INPUT,
             ca.OP_OUTPUT,
@@ -129,12 +129,7 @@ class IntervalFunction:
             ca.OP_FMAX,
             *self._UNARY_MONOTONE,
         }
-        for k in range(fun.n_instructions()):
-            op = fun.instruction_id(k)
-            if op not in known:
-                raise ValueError(f"no interval rule for CasADi operation {op} (instruction {k})")
-            constant = fun.instruction_constant(k) if op == ca.OP_CONST else None
-            self.program.append((op, fun.instruction_input(k), fun.instruction_output(k), constant))
+        self.program = sx_program(fun, known, "interval")
         self.output_sizes = [fun.nnz_out(i) for i in range(fun.n_out())]
 
     def __call__(
