@@ -75,17 +75,8 @@ def evaluate_self_triggered(
     for entry, spec in zip(trained, specs, strict=True):
         entry.update({k: table[spec][k] for k in keys})
         entry["timesteps_of_model"] = load_metadata(Path(spec.partition(":")[2]))["timesteps"]
-    result = {
-        "env": args.env,
-        "algo": args.algo,
-        "disturbance": args.disturbance,
-        "test_seeds": args.test_seeds,
-        "steps": args.steps,
-        "models": trained,
-        "baselines": {a: r for a, r in table.items() if not a.startswith("learned:")},
-        "eval_wall_time_s": time.perf_counter() - start,
-    }
-    write_atomic(args.out / "sweep.json", json.dumps(result, indent=2))
+    baselines = {a: r for a, r in table.items() if not a.startswith("learned:")}
+    result = _write_sweep(args, trained, baselines, start)
     write_atomic(args.out / "self_trigger.md", markdown(rows, f"{args.env}, {args.disturbance}"))
     print("\nlearned self-triggers (means over the test seeds, against every:1):")
     print("| solve penalty | solves saved | measurements saved | cost ratio | UB ratio | violations |")
@@ -121,17 +112,7 @@ def evaluate_triggered(
         for a, r in table.items()
         if not a.startswith("learned:")
     }
-    result = {
-        "env": args.env,
-        "algo": args.algo,
-        "disturbance": args.disturbance,
-        "test_seeds": args.test_seeds,
-        "steps": args.steps,
-        "models": trained,
-        "baselines": baselines,
-        "eval_wall_time_s": time.perf_counter() - start,
-    }
-    write_atomic(args.out / "sweep.json", json.dumps(result, indent=2))
+    result = _write_sweep(args, trained, baselines, start)
     with atomic_output(args.out / "sweep.csv") as partial, open(partial, "w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=list(trained[0]))
         writer.writeheader()
@@ -145,4 +126,22 @@ def evaluate_triggered(
             f"| {t['cost_ratio']:.5f} | {t['train_wall_time_s']:.0f} s |"
         )
     print(f"wrote {args.out / 'sweep.json'}, sweep.csv, compare.csv, compare.md, pareto.png")
+    return result
+
+
+def _write_sweep(
+    args: argparse.Namespace, trained: list[dict[str, Any]], baselines: dict[str, Any], start: float
+) -> dict[str, Any]:
+    """The sweep's results (the trained models beside the baselines) written to `args.out/sweep.json`."""
+    result = {
+        "env": args.env,
+        "algo": args.algo,
+        "disturbance": args.disturbance,
+        "test_seeds": args.test_seeds,
+        "steps": args.steps,
+        "models": trained,
+        "baselines": baselines,
+        "eval_wall_time_s": time.perf_counter() - start,
+    }
+    write_atomic(args.out / "sweep.json", json.dumps(result, indent=2))
     return result
