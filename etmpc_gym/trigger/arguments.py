@@ -20,22 +20,36 @@ from etmpc_gym.mpc.nmpc import RobustNMPC
 __all__ = ["hold_limit", "refuse_moving_goal", "torque_env_of"]
 
 
-def torque_env_of(robot: str | None, env: Any, env_kwargs: dict[str, Any]) -> ManipulatorEnv:
-    """The torque environment to wrap: `env` unwrapped, or a `ManipulatorEnv(robot, **env_kwargs)`.
+def torque_env_of(
+    robot: str | None,
+    env: Any,
+    env_kwargs: dict[str, Any],
+    cls: type[ManipulatorEnv] = ManipulatorEnv,
+    kind: str = "torque",
+) -> Any:
+    """The `cls` environment to wrap: `env` unwrapped, or a `cls(robot, **env_kwargs)`.
+
+    Args:
+        robot: A robot name or URDF path (with `env=None`).
+        env: An existing environment (or a wrapper of one), else `None`.
+        env_kwargs: The arguments of a new `cls` (none with `env`).
+        cls: `ManipulatorEnv`, or a subclass the caller needs (the reach twin's `ReachEnv`).
+        kind: What the messages call it (`"torque"`, `"task"`).
 
     Raises:
-        ValueError: Neither `robot` nor `env`, or `env` together with the torque environment's arguments.
-        TypeError: `env` is not a `ManipulatorEnv` (nor wraps one).
+        ValueError: Neither `robot` nor `env`, or `env` together with the environment's arguments.
+        TypeError: `env` is not a `cls` (nor wraps one).
     """
+    name = cls.__name__
     if env is None:
         if robot is None:
-            raise ValueError("pass robot= (a name or URDF path) or env= (a ManipulatorEnv)")
-        env = ManipulatorEnv(robot, **env_kwargs)
+            raise ValueError(f"pass robot= (a name or URDF path) or env= (a {name})")
+        env = cls(robot, **env_kwargs)
     elif env_kwargs:
-        raise ValueError(f"pass either env= or the torque environment's arguments, not both: {env_kwargs}")
+        raise ValueError(f"pass either env= or the {kind} environment's arguments, not both: {env_kwargs}")
     env = env.unwrapped
-    if not isinstance(env, ManipulatorEnv):
-        raise TypeError(f"env must be a ManipulatorEnv (or wrap one), got {type(env).__name__}")
+    if not isinstance(env, cls):
+        raise TypeError(f"env must be a {name} (or wrap one), got {type(env).__name__}")
     return env
 
 

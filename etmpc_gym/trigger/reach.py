@@ -12,6 +12,7 @@ from gymnasium import spaces
 
 from etmpc_gym.envs.reach import ReachEnv
 from etmpc_gym.mpc.settings import MPCSettings, settings_or_default
+from etmpc_gym.trigger.arguments import torque_env_of
 from etmpc_gym.trigger.env import TriggerEnv
 
 __all__ = ["TRIGGER_ARGS", "ReachTriggerEnv"]
@@ -73,15 +74,7 @@ class ReachTriggerEnv(TriggerEnv):
     ) -> None:
         # TriggerEnv's own arguments (and their defaults) stay TriggerEnv's; the rest are the task's.
         trigger_kwargs = {k: kwargs.pop(k) for k in TRIGGER_ARGS if k in kwargs}
-        if env is None:
-            if robot is None:
-                raise ValueError("pass robot= (a name or URDF path) or env= (a ReachEnv)")
-            env = ReachEnv(robot, **kwargs)
-        elif kwargs:
-            raise ValueError(f"pass either env= or the task environment's arguments, not both: {kwargs}")
-        env = env.unwrapped
-        if not isinstance(env, ReachEnv):
-            raise TypeError(f"env must be a ReachEnv (or wrap one), got {type(env).__name__}")
+        env = torque_env_of(robot, env, kwargs, ReachEnv, "task")
         if trigger_kwargs.get("dual_mode") and env.task_mode == "track":
             raise ValueError("dual_mode is not available with task='track' (Phi about a moving reference)")
         settings = dataclasses.replace(settings_or_default(mpc_settings), parametric=True)
