@@ -298,6 +298,22 @@ class RobustNMPC(ParametricTask):
         """
         self._ocp.set_warm_start(warm)
 
+    def start_from(self, states: np.ndarray, inputs: np.ndarray) -> None:
+        """Make a given plan the next solve's warm start: its states and inputs, the multipliers zero.
+
+        For a plan the solver did not produce, e.g. a certified candidate after a failed solve
+        (`TriggerEnv.solve_now`): `solve(x, shift=0)` then starts at it, `solve(x, shift=k)` at it
+        shifted by `k` stages.
+
+        Args:
+            states: `(N + 1, nx)`.
+            inputs: `(N, nu)`.
+
+        Raises:
+            ValueError: Arrays of other shapes, or not finite.
+        """
+        self._ocp.start_from(states, inputs)
+
     def solve(self, x: np.ndarray, *, shift: int = 1, warm_start: bool = True, relaxed: bool = False) -> Plan:
         """Solve the OCP from the measured state `x`.
 

@@ -174,6 +174,30 @@ class OCPSolver:
             np.copyto(value, warm[key])
         self._has_warm = True
 
+    def start_from(self, states: np.ndarray, inputs: np.ndarray) -> None:
+        """Make a given plan the warm start: primal `states` `(N + 1, nx)` and `inputs` `(N, nu)`, duals 0.
+
+        The next `solve(x, shift=k)` starts from it shifted by `k` stages (`k = 0`: as it is, its `x_0`
+        replaced by the measurement), like from a solve's own iterate.
+
+        Raises:
+            ValueError: Arrays that are not of these shapes, or not finite.
+        """
+        n, nx, nu = self.settings.horizon, self.problem.nx, self.problem.nu
+        states, inputs = np.asarray(states, dtype=float), np.asarray(inputs, dtype=float)
+        if states.shape != (n + 1, nx) or inputs.shape != (n, nu):
+            raise ValueError(
+                f"states must be ({n + 1}, {nx}) and inputs ({n}, {nu}), got {states.shape}, {inputs.shape}"
+            )
+        if not (np.isfinite(states).all() and np.isfinite(inputs).all()):
+            raise ValueError("states and inputs must be finite")
+        kept = self._warm
+        kept["w"][self.x_index] = states
+        kept["w"][self.u_index] = inputs
+        kept["lam_x"].fill(0.0)
+        kept["lam_g"].fill(0.0)
+        self._has_warm = True
+
     def solve(self, x: np.ndarray, *, shift: int = 1, warm_start: bool = True, relaxed: bool = False) -> Plan:
         """Solve the OCP from the measured state `x` (see `RobustNMPC.solve`)."""
         start = time.perf_counter()

@@ -150,6 +150,33 @@ class CandidateCheck:
         self._last = weakref.ref(result)
         return result
 
+    def feasible_plan(
+        self, x: np.ndarray, U_ref: np.ndarray, X_ref: np.ndarray, K: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, float] | None:
+        """The candidate from `x` as a plan of the OCP, if it is feasible without any clipping; else `None`.
+
+        The candidate of `__call__` (same arguments), and besides its verdict its inputs
+        `u_l = U_ref_l + K_l (xbar_l - X_ref_l)` before the clipping: every one must lie in the OCP's input
+        box of its stage (`RobustNMPC.input_bounds`) to `BOX_TOL`. Then the clipping changed nothing
+        beyond that tolerance, and the candidate is a point of the OCP itself: its states in the
+        tightened boxes, its inputs in the tightened input boxes, its end in the terminal set.
+
+        Returns:
+            `(states (N + 1, nx), inputs (N, nu), cost)`: the states simulated under the inputs (clipped
+            to within `BOX_TOL`, as simulated) and `Jbar`; `None` if the candidate is infeasible or an
+            input lies outside its box.
+        """
+        result = self(x, U_ref, X_ref, K)
+        if not result.feasible:
+            return None
+        states = result.states  # its own copy
+        U_ref, X_ref, K = np.asarray(U_ref), np.asarray(X_ref), np.asarray(K)
+        inputs = U_ref + np.einsum("lij,lj->li", K, states[:-1] - X_ref)
+        lower, upper = self.mpc.input_bounds()
+        if not (np.all(inputs >= lower - BOX_TOL) and np.all(inputs <= upper + BOX_TOL)):
+            return None
+        return states, np.clip(inputs, lower, upper), result.cost
+
     def decide(
         self, x: np.ndarray, U_ref: np.ndarray, X_ref: np.ndarray, K: np.ndarray
     ) -> tuple[float, float]:

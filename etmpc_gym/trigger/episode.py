@@ -108,6 +108,7 @@ class StepDecision:
         solved: Whether the step solves (`recompute or forced`).
         failed: Whether the OCP's solve failed.
         recovered: Whether the recovery problem was solved (and its plan adopted) instead.
+        fallback: What replaced a failed solve's plan (`etmpc_gym.trigger.phases.SOLVE_FALLBACKS`).
         solve_time: Wall seconds of the step's solves.
         check_time: Wall seconds of the plan analysis and the cost check.
         status: The OCP solver's status (`"held"` without a solve).
@@ -121,6 +122,7 @@ class StepDecision:
     solved: bool
     failed: bool = False
     recovered: bool = False
+    fallback: str = "none"
     solve_time: float = 0.0
     check_time: float = 0.0
     status: str = "held"

@@ -54,6 +54,7 @@ STEP_INFO_KEYS = (
     "forced",
     "solve_failed",
     "recovered",
+    "solve_fallback",
     "solve_time",
     "check_time",
     "solver_status",
