@@ -8,9 +8,12 @@ environment at one disturbance bound and count what the robust design promises n
 - U violations: steps whose commanded input lies outside U before anything clips it (a held input
   `u*(m) + K_m (x - xhat_m)` of the feedback tube is read from the plan before the environment clips it;
   a plan's input is what the environment hands the plant, which would saturate it), beyond 1e-6;
-- failed solves after the episode's first successful one (what recursive feasibility rules out), and
-  apart from them the failed solves before it (a start outside the OCP's feasible set, where no
-  guarantee applies), the recoveries and fallbacks they caused, episodes that diverged;
+- failed solves that left no plan feasible for the OCP after the episode's first feasible plan (what
+  recursive feasibility rules out), and apart from them the failed solves before it (a start outside the
+  OCP's feasible set, where no guarantee applies), the recoveries and fallbacks they caused, episodes
+  that diverged;
+- apart from those, the solver's failures that the tube's certified candidate rescued
+  (`info["solve_fallback"]`): by a retry warm-started at it, or by adopting the candidate itself;
 - the largest hold: the most consecutive steps without a solve.
 
 Disturbances (`--disturbances`): `adversarial` (the worst case within the bound a few steps ahead,
@@ -175,21 +178,23 @@ def _markdown(rows: list[dict[str, Any]], meta: dict[str, Any]) -> str:
         + (f", feedback input fraction {meta['input_fraction']}" if meta["input_fraction"] else "")
         + f"; N = {meta['horizon']}, {meta['steps']} steps per episode, {meta['episodes']} episodes per row, "
         f"start state noise {meta['reset_noise']:g}.",
-        "X and U violations count steps (U before any clipping); the largest hold is the most consecutive "
+        "X and U violations count steps (U before any clipping); failed solves are those that left no plan "
+        "feasible for the OCP (the solver's failures the certified candidate rescued are counted apart); "
+        "the largest hold is the most consecutive "
         "steps without a solve; the margins are the closest approach to the boundary of X and U (in units "
         "of the box's half-width: 0 on the boundary, negative outside).",
         "",
         "| robot | bound (design) | disturbance | agent | episodes | X viol. | U viol. | episodes violating "
-        "| failed solves | failed starts | diverged | largest hold | solves/step | worst X excess "
-        "| worst U excess | X margin | U margin |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| failed solves | failed starts | rescued (retry / candidate) | diverged | largest hold "
+        "| solves/step | worst X excess | worst U excess | X margin | U margin |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(
             f"| {r['robot']} | {r['bound']:.4g} ({r['design_bound']:.4g}) | {r['disturbance']} | "
             f"`{r['agent']}` | {r['episodes']} | "
             f"{r['x_violations']} | {r['u_violations']} | {r['episodes_violating']} | {r['failed']} | "
-            f"{r['start_failed']} | "
+            f"{r['start_failed']} | {r['rescued_retry']} / {r['rescued_candidate']} | "
             f"{r['diverged']} | {r['largest_hold']} | {r['solves'] / max(r['steps'], 1):.3f} | "
             f"{r['worst_x_excess']:.3g} | {r['worst_u_excess']:.3g} | {r['min_x_margin']:.3g} | "
             f"{r['min_u_margin']:.3g} |"

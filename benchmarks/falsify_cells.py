@@ -22,8 +22,11 @@ __all__ = [
 #: The bound when the NMPC's design has no robust-feasibility bound of its own.
 FALLBACK_BOUND = 0.01
 #: The counts of a cell, summed over cells; `worst_*` and `largest_hold` are maxima. `failed` counts the
-#: failed solves after the episode's first successful one (what recursive feasibility rules out);
-#: `start_failed` those before it, from a start outside the OCP's feasible set, where no guarantee applies.
+#: failed solves that left no plan feasible for the OCP after the episode's first feasible plan (what
+#: recursive feasibility rules out); `start_failed` those before it, from a start outside the OCP's
+#: feasible set, where no guarantee applies. `rescued_retry` and `rescued_candidate` count the solver's
+#: failures whose plan the certified candidate replaced (`info["solve_fallback"]`): by a retry
+#: warm-started at it that converged, or by the candidate itself (feasible, not optimal).
 COUNTS = (
     "episodes",
     "steps",
@@ -32,13 +35,15 @@ COUNTS = (
     "episodes_violating",
     "failed",
     "start_failed",
+    "rescued_retry",
+    "rescued_candidate",
     "recovered",
     "fallbacks",
     "diverged",
     "solves",
 )
 #: The version of `COUNTS` a cell's file holds (part of its key, so that older files are recomputed).
-COUNTS_VERSION = 3
+COUNTS_VERSION = 4
 MAXIMA = ("largest_hold", "worst_x_excess", "worst_u_excess", "worst_e")
 #: The closest approaches to the boundaries of X and U: the smallest margin of any bound over the episode,
 #: in units of the box's half-width (1 at the centre, 0 on the boundary, negative outside); minima.
@@ -50,6 +55,8 @@ _X_TOL = 1e-9
 _U_TOL = 1e-6
 # The violations recorded per cell for reproduction (seed, step, what).
 EXAMPLES = 5
+# The solve fallbacks that leave a plan feasible for the OCP, and their counts.
+_RESCUES = {"warm_retry": "rescued_retry", "candidate": "rescued_candidate"}
 
 
 def parse_kind(kind: str) -> tuple[str, dict[str, Any]]:
@@ -194,8 +201,12 @@ def episodes(cell: dict[str, Any]) -> dict[str, Any]:
             x_bad, u_bad = x_excess > _X_TOL, u_excess > _U_TOL
             totals["x_violations"] += x_bad
             totals["u_violations"] += u_bad
-            failed = bool(info["solve_failed"])
+            fallback = info["solve_fallback"]
+            rescued = fallback in _RESCUES
+            failed = bool(info["solve_failed"]) and not rescued  # no plan feasible for the OCP
             totals["failed" if feasible else "start_failed"] += failed
+            if rescued:
+                totals[_RESCUES[fallback]] += 1
             feasible |= bool(info["solved"]) and not failed
             totals["recovered"] += bool(info["recovered"])
             totals["fallbacks"] += info["hold_source"] == "fallback"
@@ -212,7 +223,8 @@ def episodes(cell: dict[str, Any]) -> dict[str, Any]:
             hold = 0 if info["solved"] else hold + 1
             totals["largest_hold"] = max(totals["largest_hold"], hold)
             failure = "failed solve" if feasible or not failed else "failed start"
-            for flag, what in ((x_bad, "X"), (u_bad, "U"), (failed, failure)):
+            flags = ((x_bad, "X"), (u_bad, "U"), (failed, failure), (rescued, f"rescued by {fallback}"))
+            for flag, what in flags:
                 if flag and len(examples) < EXAMPLES:
                     examples.append([seed, k, what])
             violated |= x_bad or u_bad

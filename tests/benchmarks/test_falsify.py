@@ -146,3 +146,43 @@ def test_failures_from_an_infeasible_start_are_counted_apart() -> None:
     assert result["start_failed"] >= 1 and result["failed"] == 0
     assert result["solves"] == result["steps"] == 8
     assert all(what == "failed start" for _, _, what in result["examples"])
+
+
+def test_failed_solves_the_certified_candidate_rescues_are_counted_apart(monkeypatch) -> None:
+    # Two solver failures, one rescued by the retry at the certified candidate, one by the candidate
+    # itself: neither is a failed solve of the target (no plan feasible for the OCP).
+    import dataclasses
+
+    from benchmarks import falsify_cells
+
+    make = falsify_cells._make_env
+    count = {"solves": 0}
+
+    def make_failing(cell, options):
+        env = make(cell, options)
+        mpc = env.unwrapped.mpc
+        real = mpc.solve
+
+        def solve(x, *, shift=1, warm_start=True, relaxed=False):
+            result = real(x, shift=shift, warm_start=warm_start, relaxed=relaxed)
+            if relaxed:
+                return result
+            count["solves"] += shift > 0
+            if count["solves"] in (3, 4) and (shift > 0 or count["solves"] == 4):
+                mpc.reset()
+                return dataclasses.replace(result, success=False, status="Maximum_Iterations_Exceeded")
+            return result
+
+        monkeypatch.setattr(mpc, "solve", solve)
+        return env
+
+    monkeypatch.setattr(falsify_cells, "_make_env", make_failing)
+    result = episodes(
+        _cell(tightening="feedback", input_fraction=[1.0, 0.3], bound=0.03, agent="periodic:1", steps=6)
+    )
+    assert result["rescued_retry"] == 1 and result["rescued_candidate"] == 1
+    assert result["failed"] == result["start_failed"] == result["recovered"] == 0
+    assert result["x_violations"] == result["u_violations"] == 0 and result["solves"] == 6
+    assert [what for _, _, what in result["examples"]] == ["rescued by warm_retry", "rescued by candidate"]
+    assert [step for _, step, _ in result["examples"]] == [2, 3]
+    assert {"rescued_retry", "rescued_candidate"} <= set(COUNTS)

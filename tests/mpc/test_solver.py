@@ -216,3 +216,24 @@ def test_stage_linearisation_keeps_the_closed_loop(two_link, qp_solver: str, rti
         cost, u = _closed_loop(mpc, two_link, 100)
         assert cost == pytest.approx(cost_ref, rel=1e-6)
         np.testing.assert_allclose(u, u_ref, atol=1e-6 * float(np.max(two_link.u_max)))
+
+
+def test_a_given_plan_is_the_next_solves_start(mpc, two_link) -> None:
+    # A solver held to one iteration fails from a cold start, and converges from the optimal plan given
+    # as its warm start (`start_from`: primal the plan, multipliers zero).
+    plan = mpc.solve(two_link.x_start, warm_start=False)
+    assert plan.success
+    short = RobustNMPC(two_link, horizon=N_TEST, max_iter=1)
+    assert not short.solve(two_link.x_start, warm_start=False).success
+    short.start_from(plan.x, plan.u)
+    guess = short._ocp._initial_guess(two_link.x_start, 0)
+    np.testing.assert_array_equal(guess["x0"][short._ocp.x_index], plan.x)
+    np.testing.assert_array_equal(guess["x0"][short._ocp.u_index], plan.u)
+    assert not guess["lam_x0"].any() and not guess["lam_g0"].any()
+    again = short.solve(two_link.x_start, shift=0)
+    assert again.success and again.iterations == 1
+    assert math.isclose(again.cost, plan.cost, rel_tol=1e-9)
+    with pytest.raises(ValueError, match=r"states must be \(\d+, 4\) and inputs"):
+        short.start_from(plan.x[:-1], plan.u)
+    with pytest.raises(ValueError, match="finite"):
+        short.start_from(np.full_like(plan.x, np.nan), plan.u)

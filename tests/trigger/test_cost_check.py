@@ -324,3 +324,37 @@ def test_with_the_tube_the_candidate_keeps_to_the_ocps_input_boxes() -> None:
     for i in range(n):  # the simulation applied the inputs clipped into the OCP's box of each stage
         u = np.minimum(np.maximum(U[i], u_lower[i]), u_upper[i])
         np.testing.assert_allclose(states[i + 1], np.asarray(tube.F(states[i], u)).ravel(), atol=1e-12)
+
+
+def test_a_feasible_plan_needs_its_inputs_inside_the_ocps_boxes_unclipped(monkeypatch) -> None:
+    # `feasible_plan` is the candidate as a point of the OCP: an input the simulation clipped into its box
+    # makes the candidate no plan of the OCP, even where the clipped candidate is feasible.
+    import warnings
+
+    from etmpc_gym.errors import GuaranteeWarning
+    from etmpc_gym.mpc.settings import MPCSettings
+    from etmpc_gym.robots import load_robot
+
+    settings = MPCSettings(tightening="feedback", feedback_input_fraction=(1.0, 0.3), horizon=6)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", GuaranteeWarning)
+        tube = RobustNMPC(load_robot("two_link"), settings, disturbance_bound=0.01)
+    n, nu, nx = 6, tube.robot.nu, tube.robot.nx
+    x, u_goal = tube.cost.x_goal.copy(), tube.cost.u_goal
+    U, X, K = np.tile(u_goal, (n, 1)), np.tile(x, (n, 1)), np.zeros((n, nu, nx))
+    states, inputs, cost = CandidateCheck(tube).feasible_plan(x, U, X, K)  # the goal's equilibrium
+    np.testing.assert_allclose(states, np.tile(x, (n + 1, 1)), atol=1e-9)
+    np.testing.assert_array_equal(inputs, U)
+    # An OCP whose last input box ends just below the goal's input (the check and its input test read
+    # the same boxes): the clipped candidate barely moves and stays feasible, the unclipped one is out.
+    lower, upper = tube.input_bounds()
+    upper = upper.copy()
+    upper[-1, 0] = u_goal[0] - 1e-4
+    monkeypatch.setattr(tube, "input_bounds", lambda: (lower, upper))
+    check = CandidateCheck(tube)
+    assert check(x, U, X, K).feasible
+    assert check.feasible_plan(x, U, X, K) is None
+    inside = U.copy()
+    inside[-1, 0] = upper[-1, 0]
+    states, inputs, _ = check.feasible_plan(x, inside, X, K)
+    np.testing.assert_array_equal(inputs, inside)
