@@ -58,7 +58,12 @@ class TriggerEnv(PlanFollowing, StepPhases, gym.Env[np.ndarray, np.int64]):
     (`info["max_hold"]`: `N`, the plan's end; with the feedback tube the longest hold its robust bound
     covers at the disturbance bound, `RobustNMPC.max_hold`; in dual mode both only outside `Phi`, where `h`
     needs no plan), when the state left `Phi` after a local-control hold,
-    and after a failed solve. A failed solve keeps holding what is left of the previous plan. With nothing
+    and after a failed solve. With the feedback tube in force a failed solve is first rescued by the robust
+    candidate of the proofs from the measured state (the stored plan from its age on with the tube's
+    feedback, then the local controller; `StepPhases.certified_candidate`) when it is feasible for the OCP
+    without clipping: the OCP is solved again warm-started at it, and if that fails too the candidate is
+    adopted as the plan (`info["solve_fallback"]`: `"warm_retry"` or `"candidate"`, `hold_source="solve"`).
+    Otherwise a failed solve keeps holding what is left of the previous plan. With nothing
     left it solves the recovery problem (`RobustNMPC.solve(relaxed=True)`: `X` and `U` untightened, no
     terminal constraint, no robust guarantee) and follows that plan (`info["recovered"]`,
     `hold_source="recovery"`; its solve time counts in `solve_time`); if that fails too it applies `h(x)`
@@ -109,7 +114,10 @@ class TriggerEnv(PlanFollowing, StepPhases, gym.Env[np.ndarray, np.int64]):
     Those of the torque environment (the registered ids use its 200-step time limit).
 
     ## Info
-    The torque environment's keys, plus `solved`, `forced`, `solve_failed`, `recovered`, `solve_time`
+    The torque environment's keys, plus `solved`, `forced`, `solve_failed` (the OCP solver's verdict),
+    `recovered`, `solve_fallback` (what replaced a failed solve's plan, one of
+    `etmpc_gym.trigger.phases.SOLVE_FALLBACKS`: `"none"`, `"warm_retry"`, `"candidate"`, `"relaxed"`),
+    `solve_time`
     (wall seconds of this step's solves, 0 on a hold), `check_time` (wall seconds of this step's plan
     analysis and cost check), `applied_input`, `hold_source` (`"solve"`, `"recovery"`, `"plan"`,
     `"feedback"`, `"local"` or `"fallback"`), `solver_status` (of the OCP's solve), `n_solves`,

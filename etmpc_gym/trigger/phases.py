@@ -51,8 +51,8 @@ _CHECKS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 class StepPhases:
     """The step of `TriggerEnv` in phases (a mixin over `PlanFollowing`'s state; see the module docstring).
 
-    It expects `PlanFollowing`'s methods (`_must_solve`, `_adopt`, `_input`, `_advance`, `_update_check`)
-    and `TriggerEnv`'s `_observation`.
+    It expects `PlanFollowing`'s methods (`_must_solve`, `_adopt`, `_input`, `_advance`, `_update_check`,
+    `_local_reference`) and state (`_xhat`, `_gains`, `_zero_gains`), and `TriggerEnv`'s `_observation`.
     """
 
     mpc: Any
@@ -67,6 +67,9 @@ class StepPhases:
     report_timing: bool
     solve_penalty: float
     _x: np.ndarray
+    _xhat: np.ndarray
+    _gains: np.ndarray
+    _zero_gains: np.ndarray
     _plan: Plan | None
     _age: int
     _e: float

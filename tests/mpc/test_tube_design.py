@@ -12,12 +12,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from etmpc_gym.errors import GuaranteeWarning
-from etmpc_gym.mpc.admissible import input_checks, input_excess, inputs_admissible
 from etmpc_gym.mpc.design_feedback import tube_data, tube_pinned
 from etmpc_gym.mpc.nmpc import RobustNMPC
 from etmpc_gym.mpc.settings import MPCSettings
 from etmpc_gym.mpc.tube import design_tube
-from etmpc_gym.mpc.tube_certify import IntervalFunction, certify_rates
 from etmpc_gym.mpc.tube_geometry import Region
 from etmpc_gym.mpc.tube_region import metric_matrix, rate_model
 from etmpc_gym.robots import load_robot
@@ -124,43 +122,14 @@ def test_hold_bound_rejects_bad_arguments(mpc: RobustNMPC) -> None:
 def test_the_plan_inputs_are_admissible_and_tightened_boxes_are_the_ocps(mpc: RobustNMPC) -> None:
     lower, upper = mpc.design.tightened_inputs()
     assert lower.shape == (N, mpc.robot.nu)
+    np.testing.assert_array_equal(mpc._bounds["lbx"][mpc._ocp.u_index], lower)
+    np.testing.assert_array_equal(mpc._bounds["ubx"][mpc._ocp.u_index], upper)
     plan = mpc.solve(mpc.robot.x_goal + np.array([0.1, -0.1, 0.0, 0.0]))
     assert plan.success
-    assert inputs_admissible(plan.u, lower, upper, tol=1e-6)
-    # Clipped into U (what the cost check does) can leave U_R's tightened box.
-    outside = np.tile(mpc.robot.u_max, (N, 1))
-    assert not inputs_admissible(outside, lower, upper)
-
-
-@settings(max_examples=100, deadline=None)
-@given(
-    u=st.lists(st.floats(-5, 5), min_size=6, max_size=6),
-    lo=st.lists(st.floats(-3, 0), min_size=2, max_size=2),
-    width=st.lists(st.floats(0, 3), min_size=2, max_size=2),
-)
-def test_input_excess_is_positive_exactly_outside_the_box(u: list, lo: list, width: list) -> None:
-    U = np.array(u).reshape(3, 2)
-    lower = np.array(lo)
-    upper = lower + np.array(width)
-    excess = input_excess(U, lower, upper)
-    inside = np.all((lower <= U) & (upper >= U), axis=1)
-    assert np.all((excess <= 0) == inside)
-    # The CasADi form for a compiled check agrees, step by step.
-    checks = np.array(input_checks(ca.DM(U.T), np.tile(lower, (3, 1)), np.tile(upper, (3, 1)), 0.0))
-    per_step = checks.reshape(2, 3, 2).transpose(1, 0, 2).reshape(3, 4).min(axis=1)
-    assert np.all((per_step == 1) == inside)
-    assert inputs_admissible(np.clip(U, lower, upper), lower, upper)
-
-
-def test_input_excess_rejects_bad_shapes() -> None:
-    with pytest.raises(ValueError, match="one shape"):
-        input_excess(np.zeros((2, 2)), np.zeros(2), np.zeros(3))
-    with pytest.raises(ValueError, match="more than"):
-        input_excess(np.zeros((3, 2)), np.zeros((2, 2)), np.ones((2, 2)))
-    with pytest.raises(ValueError, match="finite"):
-        input_excess(np.full((1, 2), np.nan), np.zeros(2), np.ones(2))
-    with pytest.raises(ValueError, match="tol"):
-        inputs_admissible(np.zeros((1, 2)), np.zeros(2), np.ones(2), tol=-1.0)
+    assert np.all(plan.u >= lower - 1e-6) and np.all(plan.u <= upper + 1e-6)
+    # U_R's tightened boxes lie strictly inside U: an input clipped into U need not be the OCP's.
+    assert np.all(lower >= mpc.robot.u_min) and np.all(upper <= mpc.robot.u_max)
+    assert np.any(upper < mpc.robot.u_max)
 
 
 def test_no_contracting_candidate_is_a_clear_error_naming_the_search() -> None:
@@ -220,33 +189,12 @@ def test_metric_is_a_lyapunov_solution_for_any_joint_weight() -> None:
     np.testing.assert_allclose(A.T @ P @ A + W, P, rtol=1e-9, atol=1e-9)
 
 
-# ---- the interval certificate ----
-
-
-@settings(max_examples=60, deadline=None)
-@given(
-    centre=st.lists(st.floats(-2, 2), min_size=2, max_size=2),
-    half=st.lists(st.floats(0, 0.5), min_size=2, max_size=2),
-    points=st.lists(st.floats(0, 1), min_size=2, max_size=2),
-)
-def test_interval_evaluation_encloses_every_value(centre: list, half: list, points: list) -> None:
-    x = ca.SX.sym("x", 2)
-    expr = ca.vertcat(
-        ca.sin(x[0]) * x[1] - ca.cos(x[1]) ** 2,
-        x[0] * x[0] / (2 + x[1] ** 2) + ca.sqrt(1 + x[0] ** 2),
-        ca.fabs(x[0] - x[1]) * ca.exp(x[1] / 4),
-    )
-    fun = ca.Function("f", [x], [expr])
-    lo = np.array(centre) - np.array(half)
-    hi = np.array(centre) + np.array(half)
-    [(out_lo, out_hi)] = IntervalFunction(fun)([lo[:, None]], [hi[:, None]])
-    inside = lo + np.array(points) * (hi - lo)
-    value = np.array(fun(inside)).ravel()
-    assert np.all(out_lo[:, 0] <= value + 1e-12) and np.all(value <= out_hi[:, 0] + 1e-12)
+# ---- the certificate on a linear map ----
 
 
 def test_certificate_closes_on_a_linear_map_and_its_cells_cover_the_region() -> None:
     """On `x+ = A x + B u` the closed loop is `A*` plus the unmatched part: constant, and provable."""
+    from etmpc_gym.mpc.certify_rate import certify_rate
     from etmpc_gym.mpc.tube_feedback import design_ancillary
 
     dt = 0.05
@@ -256,8 +204,8 @@ def test_certificate_closes_on_a_linear_map_and_its_cells_cover_the_region() -> 
         F, 1, dt, -np.ones(2), np.ones(2), -np.ones(1), np.ones(1), np.array([1]),
         omega=6.0, zeta=1.0, input_fraction=1.0, tube_radius=0.01, samples=100,
     )  # fmt: skip
-    result = certify_rates(F, anc, max_seconds=60)
-    assert result.certified and result.rho_bound <= anc.rho
-    volume = np.prod(result.upper - result.lower, axis=1).sum()
+    result = certify_rate(F, anc, max_seconds=60)
+    assert result.certified and result.upper <= anc.rho
+    volume = np.prod(result.cell_hi - result.cell_lo, axis=1).sum()
     assert volume == pytest.approx(1.0, rel=1e-9)  # the closed cells tile the unit region
-    assert np.all(result.spread_bound >= anc.input_spread_sampled * (1 - 1e-9))
+    assert np.all(result.spread_upper >= anc.input_spread_sampled * (1 - 1e-9))
