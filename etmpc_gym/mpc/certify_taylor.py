@@ -208,8 +208,7 @@ def _positive(x: TaylorForms, d0, d1, d2, d3_bound) -> TaylorForms:
 def sx_program(fun: ca.Function, known: set[int], rules: str) -> list[tuple[int, Any, Any, float | None]]:
     """The instructions of the SX function `fun`: `(operation, inputs, outputs, constant)` each.
 
-    The enclosures (Taylor models here, intervals in `etmpc_gym.mpc.tube_certify`) replay them on their
-    own arithmetic, register by register.
+    The enclosures (the Taylor models here) replay them on their own arithmetic, register by register.
 
     Raises:
         ValueError: An operation outside `known`, the operations the `rules` arithmetic encloses.

@@ -318,7 +318,8 @@ class SelfTriggerEnv(gym.Env[np.ndarray, np.int64]):
         # A failed solve without recovery: the trigger environment's next step solves again (forced) or
         # falls back; with a recovery plan the plan is followed like any other.
         solve = inner.solve_now(force_after_recovery=False)
-        failed, status, solve_time = solve.failed and not solve.recovered, solve.status, solve.solve_time
+        failed = solve.failed and not solve.recovered and solve.fallback == "none"
+        status, solve_time = solve.status, solve.solve_time
         if inner.mpc.ancillary is not None and inner.plan is not None:
             # The ancillary feedback acts on the predicted state, where it is zero (class docstring).
             inner.drop_hold_feedback()
