@@ -1,7 +1,9 @@
 """`HoldArrays`: the hold steps of a batch of trigger environments as array operations.
 
-A hold step of `TriggerEnv` (no solve, the open-loop plan followed) does per environment: take the plan's
-input `u*_m`, advance the age, measure the prediction error `e = ||x - xhat_m||`, decide `x in Phi`,
+A hold step of `TriggerEnv` (no solve, the stored plan followed) does per environment: take the plan's
+input `u*_m` (open loop) or the feedback hold's `clip(u*_m + K_m (x - xhat_m), u_min, u_max)` (the feedback
+tube's ancillary gains, the default settings' wherever the tube designs, or `hold="feedback"`'s), advance
+the age, measure the prediction error `e = ||x - xhat_m||`, decide `x in Phi`,
 update the rules (24a)/(24b) and the sampled (19) (`RuleMonitor.after_step` with the plan's bounds) and
 build the observation. In Python that is some twenty microseconds per environment; here the environments
 that hold in a step take it together on `(B, ...)` arrays, with the same formulas in the same order, so
@@ -11,9 +13,11 @@ The arrays are the truth of the holding environments between two steps that take
 solve, a forced solve, a failure, a reset): `push(i)` writes environment `i`'s state into its lane
 (`TriggerEnv`) before such a step, `pull(i)` reads it back after.
 
-It applies where a hold is that simple (`applies_to`): discrete time, the open-loop hold without the feedback
-tube, no dual mode, no cost check, the rules observed with the plan's own bounds (`rule_constants="plan"`,
-the default) and a fixed goal. Elsewhere every step takes the lanes' own code.
+It applies where a hold is that simple (`applies_to`): discrete time, either hold law (open loop, or the
+feedback of the tube or of `hold="feedback"`), no dual mode, no cost check, the rules observed with the
+plan's own bounds (`rule_constants="plan"`, the default) and a fixed goal. Elsewhere every step takes the
+lanes' own code. A plan is held up to the environment's `max_hold` (the tube's robust hold length, or
+`N`); the step after that solves, through the lanes.
 
 The lanes' episodes are read and written as values (`TriggerEnv.export_episode()` / `load_episode`, an
 `EpisodeState` with the rules' `RuleState`).
@@ -37,8 +41,6 @@ def applies_to(env: Any) -> bool:
     """Whether the hold steps of trigger environment `env`'s configuration can be taken as arrays."""
     return (
         not env.continuous
-        and env.hold_mode == "open_loop"
-        and env.mpc.ancillary is None
         and not env.dual_mode
         and env.candidate is None
         and env.observe_rules
@@ -76,7 +78,15 @@ class HoldArrays:
         self.horizon = N = env.horizon
         nx, nu = env.nx, env.torque_env.robot.nu
         self.nx = nx
+        #: The longest hold before a solve is forced (`TriggerEnv.max_hold`).
+        self.max_hold = int(env.max_hold)
+        #: Whether a hold applies the feedback on `x - xhat_m` (`HoldPolicy.feedback`), with its limits.
+        self.feedback = bool(env.holding.feedback)
+        robot = env.torque_env.robot
+        self.u_min, self.u_max = np.asarray(robot.u_min, dtype=float), np.asarray(robot.u_max, dtype=float)
         self.plan_u = np.zeros((n, N, nu))
+        #: The hold gains `K_m` of each plan, transposed for the batched product: `(B, N, nx, nu)`.
+        self.gains_t = np.zeros((n, N, nx, nu)) if self.feedback else None
         self.xhat = np.zeros((n, N + 1, nx))
         #: Per environment and plan age `m`: the plan bound's sensitivity, its curvature term's factor
         #: `kappa / 2 * curvature` and (19)'s `lambda_min(Q) ||xhat_m - x_g||^2`, laid out once per plan.
@@ -131,6 +141,8 @@ class HoldArrays:
         self.has_plan[i] = plan is not None
         if plan is not None:
             self.plan_u[i] = plan.u
+            if self.gains_t is not None:
+                self.gains_t[i] = np.swapaxes(state.gains, 1, 2)
             self.xhat[i, : len(state.xhat)] = state.xhat
             table = self.plan_table[i]
             bounds = state.bounds
@@ -182,11 +194,22 @@ class HoldArrays:
     # -- a hold step ----------------------------------------------------------------------------------
     def holding(self, recompute: np.ndarray, active: np.ndarray) -> np.ndarray:
         """The environments whose step is a plain hold: active, asked to hold, a plan left, no failure."""
-        return active & ~recompute & self.has_plan & ~self.last_failed & (self.age < self.horizon)
+        return active & ~recompute & self.has_plan & ~self.last_failed & (self.age < self.max_hold)
 
-    def inputs(self, rows: np.ndarray) -> np.ndarray:
-        """The plan inputs `u*_m` of the holding `rows`."""
-        return self.plan_u[rows, self.age[rows]]
+    def inputs(self, rows: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """The held inputs of the holding `rows` at their states `x` `(len(rows), nx)`.
+
+        Open loop: the plan inputs `u*_m`. Feedback: `clip(u*_m + K_m (x - xhat_m), u_min, u_max)` as
+        `etmpc_gym.mpc.local_control.clipped_feedback` computes it for one state (`dx @ K.T`, here one
+        stacked product of the same shapes: the same sums, bit for bit on the arms measured).
+        """
+        m = self.age[rows]
+        u = self.plan_u[rows, m]
+        if not self.feedback:
+            return u
+        dx = x - self.xhat[rows, m]
+        du = np.matmul(dx[:, None, :], self.gains_t[rows, m])[:, 0]
+        return np.minimum(np.maximum(du + u, self.u_min), self.u_max)
 
     def advance(self, rows: np.ndarray, x: np.ndarray, stage_cost: np.ndarray) -> np.ndarray:
         """After the plant step of the holding `rows` (`x` their new states): age, error, `Phi`, rules.

@@ -124,12 +124,14 @@ class TriggerVectorEnv(BatchedVectorEnv):
         self._nx = self.robot.nx
         self._observations = np.zeros((n, self.single_observation_space.shape[0]))
         self._init_episodes(max_episode_steps, autoreset_mode)
+        #: What a plain hold reports as its `hold_source` (`"feedback"` under the tube or `hold="feedback"`).
+        self._hold_source = "feedback" if prototype.holding.feedback else "plan"
         self._constant_info = {
             "rule_constants": np.full(n, prototype.rule_constants, dtype=object),
             "hold_mode": np.full(n, prototype.hold_mode, dtype=object),
             "dual_mode_invariant": np.full(n, prototype.dual_mode_invariant),
             "held": np.full(n, "held", dtype=object),
-            "plan": np.full(n, "plan", dtype=object),
+            "plan": np.full(n, self._hold_source, dtype=object),
         }
 
     @property
@@ -194,7 +196,7 @@ class TriggerVectorEnv(BatchedVectorEnv):
             lane, d = lanes[i], decisions[i]
             U[i] = lane.choose_input(d)
         if len(hold_rows):
-            U[hold_rows] = arrays.inputs(hold_rows)
+            U[hold_rows] = arrays.inputs(hold_rows, batch.state[hold_rows])
         # 2. the plants, as arrays, with the torque environment's bookkeeping, in one call
         result = batch.step_batch(self.np_random, U, active)
         state_cost, control_cost = result["state_cost"], result["control_cost"]
@@ -296,7 +298,7 @@ class TriggerVectorEnv(BatchedVectorEnv):
         stage, rows_next = stage_array.tolist(), x_next.tolist()
         solved, forced, failed, recovered = [False] * n, [False] * n, [False] * n, [False] * n
         solve_time, check_time = [0.0] * n, [0.0] * n
-        status, source = ["held"] * n, ["plan"] * n
+        status, source = ["held"] * n, [self._hold_source] * n
         for i in general:
             lane, d = lanes[i], decisions[i]
             lane.finish_step(d, np.array(rows_next[i]), stage[i], None if path is None else path[i])

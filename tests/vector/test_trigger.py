@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -32,8 +34,13 @@ def _assert_obs(vobs: np.ndarray, obs: np.ndarray, slices: dict, rules: bool) ->
     np.testing.assert_allclose(vobs[keep], obs[keep], rtol=TOL, atol=1e-11)
 
 
-def _compare(env_id: str, steps: int, p: float, rules: bool = True, **kwargs) -> int:
-    """Same seed, same actions: the B = 1 vector environment steps as the single one; the solves done."""
+def _compare(
+    env_id: str, steps: int, p: float, rules: bool = True, sources: dict | None = None, **kwargs
+) -> int:
+    """Same seed, same actions: the B = 1 vector environment steps as the single one; the solves done.
+
+    `sources`: if given, filled with the count of every `hold_source` seen.
+    """
     kwargs.setdefault("report_timing", False)
     single, vec = gym.make(env_id, **kwargs), _vec(env_id, **kwargs)
     slices = single.unwrapped.obs_slices
@@ -53,6 +60,8 @@ def _compare(env_id: str, steps: int, p: float, rules: bool = True, **kwargs) ->
             assert vinfo[key][0] == info[key], key
         np.testing.assert_allclose(vinfo["applied_input"][0], info["applied_input"], rtol=1e-7, atol=1e-8)
         solves += info["solved"]
+        if sources is not None:
+            sources[info["hold_source"]] = sources.get(info["hold_source"], 0) + 1
         if terminated or truncated:
             obs, _ = single.reset()
             vobs, _, _, _, _ = vec.step(np.array([action]))
@@ -60,8 +69,45 @@ def _compare(env_id: str, steps: int, p: float, rules: bool = True, **kwargs) ->
     return solves
 
 
+def _array_holds(env_id: str, **kwargs) -> Any:
+    """The `HoldArrays` of a B = 1 batch of `kwargs` (asserted to exist: its holds run as arrays)."""
+    arrays = _vec(env_id, **kwargs).unwrapped.hold_arrays
+    assert arrays is not None
+    return arrays
+
+
+def test_two_link_default_settings_with_a_disturbance_equal_the_single_env() -> None:
+    # The default settings design the feedback tube at this bound: every hold is the plan's feedback,
+    # taken on arrays, and the tube's hold limit forces solves before the plan's end.
+    arrays = _array_holds("etmpc_gym/TwoLinkArmTrigger-v0", **DISTURBED)
+    assert arrays.feedback and arrays.max_hold < arrays.horizon
+    sources: dict = {}
+    assert _compare("etmpc_gym/TwoLinkArmTrigger-v0", 230, 0.05, sources=sources, **DISTURBED) > 15
+    assert sources["feedback"] > 150 and "plan" not in sources
+
+
+def test_two_link_feedback_hold_law_equals_the_single_env() -> None:
+    # The other feedback: hold="feedback" (the plan's LQR gains) under the Lipschitz tightening.
+    kwargs = {**DISTURBED, "hold": "feedback", "mpc_settings": {"tightening": "lipschitz"}}
+    arrays = _array_holds("etmpc_gym/TwoLinkArmTrigger-v0", **kwargs)
+    assert arrays.feedback and arrays.max_hold == arrays.horizon
+    sources: dict = {}
+    _compare("etmpc_gym/TwoLinkArmTrigger-v0", 120, 0.1, sources=sources, **kwargs)
+    assert sources["feedback"] > 60
+
+
+def test_a_short_max_hold_of_the_open_loop_hold_equals_the_single_env() -> None:
+    kwargs = {**DISTURBED, "max_hold": 3, "mpc_settings": {"tightening": "lipschitz"}}
+    arrays = _array_holds("etmpc_gym/TwoLinkArmTrigger-v0", **kwargs)
+    assert not arrays.feedback and arrays.max_hold == 3
+    sources: dict = {}
+    solves = _compare("etmpc_gym/TwoLinkArmTrigger-v0", 60, 0.0, sources=sources, **kwargs)
+    assert solves == 20 and sources["plan"] == 40  # a solve, two holds, a forced solve at age 3
+
+
 def test_two_link_with_a_disturbance_equals_the_single_env() -> None:
-    assert _compare("etmpc_gym/TwoLinkArmTrigger-v0", 230, 0.2, **DISTURBED) > 20  # through the time limit
+    kwargs = {**DISTURBED, "mpc_settings": {"tightening": "lipschitz"}}  # the open-loop hold
+    assert _compare("etmpc_gym/TwoLinkArmTrigger-v0", 230, 0.2, **kwargs) > 20  # through the time limit
 
 
 def test_two_link_nominal_equals_the_single_env_up_to_the_round_off_ratios() -> None:
@@ -91,6 +137,15 @@ def test_ur5_equals_the_single_env() -> None:
     _compare("etmpc_gym/UR5Trigger-v0", 30, 0.3, mpc_settings=settings, **DISTURBED)
 
 
+def test_ur5_default_settings_equal_the_single_env() -> None:
+    # The default NMPC (compiled, cached) designs the tube on UR5 at this bound: feedback holds as arrays.
+    arrays = _array_holds("etmpc_gym/UR5Trigger-v0", **DISTURBED)
+    assert arrays.feedback
+    sources: dict = {}
+    _compare("etmpc_gym/UR5Trigger-v0", 40, 0.1, sources=sources, **DISTURBED)
+    assert sources["feedback"] > 20
+
+
 def test_lanes_keep_their_own_plans_and_warm_starts() -> None:
     """Nominal, no noise: each environment of a batch of 3 is the single environment under its actions."""
     actions = (np.random.default_rng(3).uniform(size=(45, 3)) < [0.0, 0.3, 1.0]).astype(np.int64)
@@ -110,10 +165,17 @@ def test_lanes_keep_their_own_plans_and_warm_starts() -> None:
             _assert_obs(rows[k + 1, i], obs, slices, rules=False)
 
 
-def test_hold_arrays_agree_with_the_lanes_code() -> None:
+@pytest.mark.parametrize(
+    "settings",
+    [
+        {"mpc_settings": {"tightening": "lipschitz"}},  # the open-loop hold
+        {},  # the default: the tube's feedback hold, and its hold limit
+    ],
+    ids=["open_loop", "default_tube"],
+)
+def test_hold_arrays_agree_with_the_lanes_code(settings: dict) -> None:
     """The array hold steps against every step through the lanes, on a batch of 4 with solves and resets."""
-    # The array holds take the open-loop holds of the Lipschitz tightening (not yet the tube's feedback).
-    kwargs = {**DISTURBED, "max_episode_steps": 30, "mpc_settings": {"tightening": "lipschitz"}}
+    kwargs = {**DISTURBED, "max_episode_steps": 30, **settings}
     fast, slow = (
         _vec("etmpc_gym/TwoLinkArmTrigger-v0", 4, **kwargs),
         _vec("etmpc_gym/TwoLinkArmTrigger-v0", 4, fast_holds=False, **kwargs),
