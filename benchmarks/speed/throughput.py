@@ -19,10 +19,12 @@ vectorization_mode="vector_entry_point")`) instead: environment steps per second
 (`--batch-sizes`, default 1, 8, 64, 256) against the single environment, in the same rounds (and
 Reacher-v5 when MuJoCo is there), for the trigger ids at solve rates `--solve-rates` (default 0, 0.1, 0.5,
 1: every environment asks for a solve with that probability at every step; forced solves come on top)
-and the torque ids with random torques. Both run in this one process, on one core, so the ratio is per
-core. Also the cost of a hold step per environment (the steps where no environment solves: a batch of
-64 against the single environment) and the memory per environment of a batch. Writes
-`vector_throughput.json` and `.md`.
+and the torque ids with random torques. The trigger environments run under their default settings with a
+uniform disturbance of bound `--disturbance-bound` (default 0.01: the feedback tube designs on both arms,
+so the holds apply its feedback and its hold limit forces solves; 0: nominal). Both run in this one
+process, on one core, so the ratio is per core. Also the cost of a hold step per environment (the steps
+where no environment solves: a batch of 64 against the single environment) and the memory per
+environment of a batch. Writes `vector_throughput.json` and `.md`.
 
     python -m benchmarks.speed.throughput --vector --steps 4000 --repeats 3 --out results/throughput
 
@@ -163,6 +165,13 @@ def main(argv: list[str] | None = None) -> dict:
         type=int,
         default=1,
         help="--vector: solve threads of the trigger batches (TriggerVectorEnv's solve_threads; default 1)",
+    )
+    parser.add_argument(
+        "--disturbance-bound",
+        type=float,
+        default=0.01,
+        help="--vector: the trigger environments' uniform disturbance bound (default 0.01, where the default "
+        "settings design the feedback tube on both arms; 0: nominal)",
     )
     args = parser.parse_args(argv)
     output_dir(args.out)  # before any work

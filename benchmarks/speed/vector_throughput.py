@@ -18,6 +18,7 @@ __all__ = [
     "VECTOR_TRIGGER_IDS",
     "int_list",
     "rate_list",
+    "trigger_arguments",
     "vector_main",
     "vector_markdown",
     "vector_memory",
@@ -52,18 +53,27 @@ class _VectorRunner:
     Its actions: random torques, or recompute with probability `rate` (drawn before the clock starts).
     """
 
-    def __init__(self, env_id: str, num_envs: int | None, seed: int, solve_threads: int = 1) -> None:
+    def __init__(
+        self,
+        env_id: str,
+        num_envs: int | None,
+        seed: int,
+        solve_threads: int = 1,
+        trigger_kwargs: dict[str, Any] | None = None,
+    ) -> None:
         import gymnasium as gym
 
         self.trigger = "Trigger" in env_id
         self.num_envs = num_envs
+        kwargs = dict(trigger_kwargs or {}) if self.trigger else {}
         if num_envs is None:
-            self.env = gym.make(env_id)
+            self.env = gym.make(env_id, **kwargs)
             space = self.env.action_space
         else:
-            threads = {"solve_threads": solve_threads} if self.trigger and solve_threads > 1 else {}
+            if self.trigger and solve_threads > 1:
+                kwargs["solve_threads"] = solve_threads
             self.env = gym.make_vec(
-                env_id, num_envs=num_envs, vectorization_mode="vector_entry_point", **threads
+                env_id, num_envs=num_envs, vectorization_mode="vector_entry_point", **kwargs
             )
             space = self.env.single_action_space
         self.rng = np.random.default_rng(seed)
@@ -122,19 +132,25 @@ def vector_rates(
     reference: bool,
     ids: tuple[str, ...] = VECTOR_TRIGGER_IDS + VECTOR_TORQUE_IDS,
     solve_threads: int = 1,
+    trigger_kwargs: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Steps per second of every (id, B, solve rate) and of the single environments, interleaved rounds.
 
     `ids`: the environments (trigger ids get every solve rate and a hold-cost row; torque ids one row per
     batch size, with random torques). `solve_threads`: the trigger batches' (`TriggerVectorEnv`).
+    `trigger_kwargs`: arguments of every trigger environment, single and batched (e.g. the disturbance).
 
     Returns:
         `{"rows": [{env_id, B, solve_rate, rates, single_rates, ratio, ratio_range}], "hold": [...],
         "reference": [Reacher-v5's rates] or None}`.
     """
     triggers = [env_id for env_id in ids if "Trigger" in env_id]
-    singles = {env_id: _VectorRunner(env_id, None, seed) for env_id in ids}
-    batches = {(env_id, b): _VectorRunner(env_id, b, seed, solve_threads) for env_id in ids for b in sizes}
+    singles = {env_id: _VectorRunner(env_id, None, seed, 1, trigger_kwargs) for env_id in ids}
+    batches = {
+        (env_id, b): _VectorRunner(env_id, b, seed, solve_threads, trigger_kwargs)
+        for env_id in ids
+        for b in sizes
+    }
     reacher = Runner(REFERENCE, {}, "float64", seed) if reference else None
     cells = [
         (env_id, b, p) for env_id in ids for b in sizes for p in (rates if "Trigger" in env_id else (0.0,))
@@ -192,12 +208,13 @@ def vector_rates(
     return {"rows": rows, "hold": holds, "reference": reference_rates or None}
 
 
-def vector_memory(env_id: str, sizes: tuple[int, int]) -> dict:
+def vector_memory(env_id: str, sizes: tuple[int, int], kwargs: dict[str, Any] | None = None) -> dict:
     """Resident memory (MB) per environment of a batch, and of one more single environment.
 
     The batch's: the growth from a batch of `sizes[0]` to one of `sizes[1]` more, per environment; both
-    measured in one fresh interpreter.
+    measured in one fresh interpreter. `kwargs`: the environments' arguments (plain values).
     """
+    kwargs = dict(kwargs or {})
     code = f"""
 import json, gymnasium as gym, numpy as np, warnings, etmpc_gym
 warnings.simplefilter("ignore")
@@ -214,19 +231,31 @@ def stepped(env, n):
     return env
 
 def batch(n):
-    return stepped(gym.make_vec({env_id!r}, num_envs=n, vectorization_mode="vector_entry_point"), n)
+    return stepped(
+        gym.make_vec({env_id!r}, num_envs=n, vectorization_mode="vector_entry_point", **{kwargs!r}), n
+    )
 
 small = batch({sizes[0]})
 r0 = rss()
 big = batch({sizes[1]})
 r1 = rss()
-one = stepped(gym.make({env_id!r}), 0)
+one = stepped(gym.make({env_id!r}, **{kwargs!r}), 0)
 r2 = rss()
-two = stepped(gym.make({env_id!r}), 0)
+two = stepped(gym.make({env_id!r}, **{kwargs!r}), 0)
 r3 = rss()
 print(json.dumps({{"per_env": (r1 - r0) / {sizes[1]}, "single": r3 - r2}}))
 """
     return subprocess_json(code)
+
+
+def trigger_arguments(bound: float) -> dict[str, Any]:
+    """The trigger environments' arguments at disturbance bound `bound` (`--disturbance-bound`).
+
+    A uniform disturbance of that bound (none at 0). The NMPC keeps its default settings, which design the
+    feedback tube where it covers the bound (both arms at 0.01, the default): the holds then apply the
+    tube's feedback and a solve is forced at the tube's hold limit.
+    """
+    return {"disturbance": "uniform", "disturbance_bound": bound} if bound > 0 else {}
 
 
 def vector_markdown(results: dict[str, Any], repeats: int) -> str:
@@ -291,13 +320,31 @@ def vector_main(args: argparse.Namespace) -> dict:
         threads = getattr(args, "solve_threads", 1)
         if threads < 1:
             raise SystemExit("--solve-threads must be >= 1")
+        bound = float(getattr(args, "disturbance_bound", 0.0))
+        if not bound >= 0.0:
+            raise SystemExit("--disturbance-bound must be >= 0")
+        trigger_kwargs = trigger_arguments(bound)
         results = vector_rates(
-            sizes, rates, args.steps, args.repeats, args.seed, reference, solve_threads=threads
+            sizes,
+            rates,
+            args.steps,
+            args.repeats,
+            args.seed,
+            reference,
+            solve_threads=threads,
+            trigger_kwargs=trigger_kwargs,
         )
     big = max(sizes)
-    results["memory"] = {env_id: vector_memory(env_id, (1, big)) for env_id in VECTOR_TRIGGER_IDS if big > 1}
+    results["memory"] = {
+        env_id: vector_memory(env_id, (1, big), trigger_kwargs) for env_id in VECTOR_TRIGGER_IDS if big > 1
+    }
     results.update(
-        steps=args.steps, repeats=args.repeats, sizes=sizes, solve_rates=rates, solve_threads=threads
+        steps=args.steps,
+        repeats=args.repeats,
+        sizes=sizes,
+        solve_rates=rates,
+        solve_threads=threads,
+        trigger_kwargs=trigger_kwargs,
     )
     table = vector_markdown(results, args.repeats)
     print(table)

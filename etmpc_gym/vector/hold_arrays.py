@@ -13,11 +13,18 @@ The arrays are the truth of the holding environments between two steps that take
 solve, a forced solve, a failure, a reset): `push(i)` writes environment `i`'s state into its lane
 (`TriggerEnv`) before such a step, `pull(i)` reads it back after.
 
+In dual mode a hold inside `Phi` applies the local controller `h(x)` instead (`TriggerEnv`'s `"local"`
+source): the plan is dropped, the one-step prediction is `F(x, h(x))`, which in discrete time is the new
+state minus the step's disturbance (the plant adds it after the nominal step: equal to the plant's
+`nominal_step` to round-off), `e` its distance to the new state, and the rules' (24a)/(24b) read 0; these
+steps are array operations too (`local_inputs`, `advance_local`).
+
 It applies where a hold is that simple (`applies_to`): discrete time, either hold law (open loop, or the
-feedback of the tube or of `hold="feedback"`), no dual mode, no cost check, the rules observed with the
-plan's own bounds (`rule_constants="plan"`, the default) and a fixed goal. Elsewhere every step takes the
-lanes' own code. A plan is held up to the environment's `max_hold` (the tube's robust hold length, or
-`N`); the step after that solves, through the lanes.
+feedback of the tube or of `hold="feedback"`), with or without dual mode, no cost check, the rules
+observed with the plan's own bounds (`rule_constants="plan"`, the default) and a fixed goal. Elsewhere
+every step takes the lanes' own code. A plan is held up to the environment's `max_hold` (the tube's robust
+hold length, or `N`); the step after that solves, through the lanes (in dual mode inside `Phi`, `h` goes
+on).
 
 The lanes' episodes are read and written as values (`TriggerEnv.export_episode()` / `load_episode`, an
 `EpisodeState` with the rules' `RuleState`).
@@ -41,7 +48,6 @@ def applies_to(env: Any) -> bool:
     """Whether the hold steps of trigger environment `env`'s configuration can be taken as arrays."""
     return (
         not env.continuous
-        and not env.dual_mode
         and env.candidate is None
         and env.observe_rules
         and env.rule_constants == "plan"
@@ -92,6 +98,11 @@ class HoldArrays:
         #: `kappa / 2 * curvature` and (19)'s `lambda_min(Q) ||xhat_m - x_g||^2`, laid out once per plan.
         self.plan_table = np.zeros((n, N + 1, 3))
         self.has_plan = np.zeros(n, dtype=bool)
+        #: Dual mode: whether a hold inside `Phi` applies the local controller; its one-step predictions.
+        self.dual_mode = bool(env.dual_mode)
+        self.xhat_local = np.zeros((n, nx))
+        self.has_local = np.zeros(n, dtype=bool)
+        self.reference_cost = np.zeros(n)
         self.last_failed = np.zeros(n, dtype=bool)
         self.age = np.zeros(n, dtype=np.int64)
         self.e = np.zeros(n)
@@ -132,6 +143,10 @@ class HoldArrays:
         #: Whether `Phi`'s centre is the rules' goal (then one distance serves both).
         self.phi_at_goal = bool(np.array_equal(self.phi_goal, self.goal))
         self.P, self.alpha = np.asarray(terminal.P, dtype=float), float(terminal.alpha)
+        # The local controller h(x) = clip(K (x - x_g) + u_g) of the (fixed) terminal ingredients.
+        self.h_goal = np.asarray(terminal.x_goal, dtype=float)
+        self.h_u = np.asarray(terminal.u_goal, dtype=float)
+        self.h_gain_t = np.asarray(terminal.K, dtype=float).T.copy()
 
     # -- the lanes <-> the arrays ---------------------------------------------------------------------
     def pull(self, i: int, lane: Any) -> None:
@@ -152,6 +167,10 @@ class HoldArrays:
             dh = state.xhat - self.goal
             off_goal = np.sqrt(np.einsum("ij,ij->i", dh, dh))
             table[: len(off_goal), 2] = self.lambda_min_Q * off_goal * off_goal
+        self.has_local[i] = state.xhat_local is not None
+        if state.xhat_local is not None:
+            self.xhat_local[i] = state.xhat_local
+        self.reference_cost[i] = state.reference_cost
         self.last_failed[i] = state.solve_next
         self.age[i], self.e[i], self.in_phi[i] = state.age, state.e, state.in_phi
         self.cost_since_solve[i], self.n_solves[i] = state.cost_since_solve, state.n_solves
@@ -168,9 +187,16 @@ class HoldArrays:
             return
         state = lane.export_episode()
         rules = state.rules
+        local: dict[str, Any] = {}
+        if not self.has_plan[i] and state.plan is not None:  # dropped by a local-control hold
+            local["plan"] = None
+        if self.has_local[i]:
+            local["xhat_local"] = self.xhat_local[i].copy()
         lane.load_episode(
             state.replace(
+                **local,
                 x=np.array(x, dtype=float),
+                reference_cost=float(self.reference_cost[i]),
                 age=int(self.age[i]),
                 e=float(self.e[i]),
                 in_phi=bool(self.in_phi[i]),
@@ -192,9 +218,19 @@ class HoldArrays:
         self.dirty[i] = False
 
     # -- a hold step ----------------------------------------------------------------------------------
-    def holding(self, recompute: np.ndarray, active: np.ndarray) -> np.ndarray:
-        """The environments whose step is a plain hold: active, asked to hold, a plan left, no failure."""
-        return active & ~recompute & self.has_plan & ~self.last_failed & (self.age < self.max_hold)
+    def holding(self, recompute: np.ndarray, active: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """The environments whose step holds: the plan's holds and (dual mode) the local controller's.
+
+        A plan hold: active, asked to hold, no failed solve to retry, a plan held fewer than `max_hold`
+        steps (and in dual mode outside `Phi`). A local-control hold (dual mode; else `None`): active, asked
+        to hold, no failed solve to retry, inside `Phi` (`TriggerEnv`'s `_must_solve` and `_input`).
+        """
+        base = active & ~recompute & ~self.last_failed
+        plan = base & self.has_plan & (self.age < self.max_hold)
+        if not self.dual_mode:
+            return plan, None
+        inside = base & self.in_phi
+        return plan & ~inside, inside
 
     def inputs(self, rows: np.ndarray, x: np.ndarray) -> np.ndarray:
         """The held inputs of the holding `rows` at their states `x` `(len(rows), nx)`.
@@ -210,6 +246,64 @@ class HoldArrays:
         dx = x - self.xhat[rows, m]
         du = np.matmul(dx[:, None, :], self.gains_t[rows, m])[:, 0]
         return np.minimum(np.maximum(du + u, self.u_min), self.u_max)
+
+    def local_inputs(self, rows: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """`h(x)` clipped into U at the states `x` of `rows` (`RobustNMPC.local_control`, same sums)."""
+        du = np.matmul((x - self.h_goal)[:, None, :], self.h_gain_t)[:, 0]
+        return np.minimum(np.maximum(du + self.h_u, self.u_min), self.u_max)
+
+    def _measure(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`||x - x_goal||` and `x in Phi` of the states `x` (the distance decides where it can)."""
+        dg = x - self.goal
+        distance = np.sqrt(np.einsum("ij,ij->i", dg, dg))
+        if self.phi_at_goal:
+            dp, d_phi = dg, distance
+        else:
+            dp = x - self.phi_goal
+            d_phi = np.sqrt(np.einsum("ij,ij->i", dp, dp))
+        in_phi = d_phi < self.phi_inside
+        edge = ~in_phi & (d_phi <= self.phi_outside)
+        if edge.any():
+            in_phi[edge] = np.einsum("ij,jk,ik->i", dp[edge], self.P, dp[edge]) <= self.alpha
+        return distance, in_phi
+
+    def advance_local(
+        self, rows: np.ndarray, x: np.ndarray, w: np.ndarray, stage_cost: np.ndarray
+    ) -> np.ndarray:
+        """After the plant step of the local-control `rows` (new states `x`, disturbances `w`).
+
+        As `TriggerEnv`'s local-control step: the plan (if any) is dropped, with the cost check's
+        reference restarted (0 without the check) and the stage costs summed from 0; the prediction is
+        `F(x_prev, h(x_prev)) = x - w`; the age stays; (24a)/(24b) and the rules' terms read 0, the
+        (19) ratios keep their maxima.
+
+        Returns:
+            Their observations `(len(rows), 2 nx + 12)`.
+        """
+        dropped = self.has_plan[rows]
+        self.cost_since_solve[rows] = np.where(dropped, 0.0, self.cost_since_solve[rows]) + stage_cost
+        self.reference_cost[rows] = np.where(dropped, 0.0, self.reference_cost[rows])
+        self.has_plan[rows] = False
+        xl = x - w
+        self.xhat_local[rows], self.has_local[rows] = xl, True
+        d = x - xl
+        e = np.sqrt(np.einsum("ij,ij->i", d, d))
+        distance, in_phi = self._measure(x)
+        ratios = self.ratios[rows]
+        ratios[:, :2] = 0.0
+        self.ratios[rows] = ratios
+        self.terms[rows] = 0.0
+        self.e[rows], self.in_phi[rows] = e, in_phi
+        self.dirty[rows] = True
+        nx = self.nx
+        obs = np.zeros((len(rows), 2 * nx + 12))
+        obs[:, :nx], obs[:, nx : 2 * nx] = x, xl
+        obs[:, 2 * nx] = e
+        obs[:, 2 * nx + 1] = self.age_table[self.age[rows], 3]
+        obs[:, 2 * nx + 2] = distance
+        obs[:, 2 * nx + 3 : 2 * nx + 7] = ratios
+        obs[:, 2 * nx + 7] = in_phi
+        return obs
 
     def advance(self, rows: np.ndarray, x: np.ndarray, stage_cost: np.ndarray) -> np.ndarray:
         """After the plant step of the holding `rows` (`x` their new states): age, error, `Phi`, rules.
@@ -231,18 +325,7 @@ class HoldArrays:
         # numpy's floating-point warnings are silenced by the caller (`BatchedVectorEnv.step`)
         d = x - xh
         e = np.sqrt(np.einsum("ij,ij->i", d, d))
-        dg = x - self.goal
-        distance = np.sqrt(np.einsum("ij,ij->i", dg, dg))
-        # x in Phi: the distance decides where it can, the quadratic form elsewhere
-        if self.phi_at_goal:
-            dp, d_phi = dg, distance
-        else:
-            dp = x - self.phi_goal
-            d_phi = np.sqrt(np.einsum("ij,ij->i", dp, dp))
-        in_phi = d_phi < self.phi_inside
-        edge = ~in_phi & (d_phi <= self.phi_outside)
-        if edge.any():
-            in_phi[edge] = np.einsum("ij,jk,ik->i", dp[edge], self.P, dp[edge]) <= self.alpha
+        distance, in_phi = self._measure(x)
         # (24a)/(24b)
         term = np.power(distance, self.omega)
         first = m == 1

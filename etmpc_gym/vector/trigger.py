@@ -177,12 +177,16 @@ class TriggerVectorEnv(BatchedVectorEnv):
         n, batch, lanes, arrays = self.num_envs, self.batch, self.lanes, self.hold_arrays
         recompute = self._recompute(actions)
         U = np.zeros((n, self.robot.nu))
+        local_rows = np.zeros(0, dtype=np.int64)
         if arrays is not None:
-            hold = arrays.holding(recompute, active)
-            general = np.flatnonzero(active & ~hold).tolist()
+            hold, local = arrays.holding(recompute, active)
+            taken = hold if local is None else hold | local
+            general = np.flatnonzero(active & ~taken).tolist()
             hold_rows = np.flatnonzero(hold)
+            if local is not None:
+                local_rows = np.flatnonzero(local)
         else:
-            general, hold_rows = np.flatnonzero(active).tolist(), np.zeros(0, dtype=np.int64)
+            general, hold_rows = np.flatnonzero(active).tolist(), local_rows
         wants = recompute.astype(np.int64).tolist()  # Python ints: `decode_action`'s fast path
         decisions: list[Any] = [None] * n
         # 1. decide, solve where asked or forced, take the input (TriggerEnv.step before the plant)
@@ -197,6 +201,8 @@ class TriggerVectorEnv(BatchedVectorEnv):
             U[i] = lane.choose_input(d)
         if len(hold_rows):
             U[hold_rows] = arrays.inputs(hold_rows, batch.state[hold_rows])
+        if len(local_rows):
+            U[local_rows] = arrays.local_inputs(local_rows, batch.state[local_rows])
         # 2. the plants, as arrays, with the torque environment's bookkeeping, in one call
         result = batch.step_batch(self.np_random, U, active)
         state_cost, control_cost = result["state_cost"], result["control_cost"]
@@ -228,6 +234,11 @@ class TriggerVectorEnv(BatchedVectorEnv):
                 obs = advanced
             else:
                 obs[hold_rows] = advanced
+        if len(local_rows):
+            obs[local_rows] = arrays.advance_local(
+                local_rows, x_next[local_rows], result["disturbance"][local_rows], stage_array[local_rows]
+            )
+            fields["hold_source"][local_rows] = "local"
         if arrays is not None:  # the arrays hold every environment's episode (the lanes' pulled back)
             n_solves, ages, errors, terms = (
                 arrays.n_solves.copy(),

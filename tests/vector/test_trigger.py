@@ -105,6 +105,15 @@ def test_a_short_max_hold_of_the_open_loop_hold_equals_the_single_env() -> None:
     assert solves == 20 and sources["plan"] == 40  # a solve, two holds, a forced solve at age 3
 
 
+def test_dual_mode_local_control_holds_equal_the_single_env() -> None:
+    # Dual mode under the default settings: inside Phi the local controller's holds, as arrays too.
+    kwargs = {**DISTURBED, "dual_mode": True}
+    assert _array_holds("etmpc_gym/TwoLinkArmTrigger-v0", **kwargs).dual_mode
+    sources: dict = {}
+    _compare("etmpc_gym/TwoLinkArmTrigger-v0", 120, 0.1, sources=sources, **kwargs)
+    assert sources["local"] > 30 and sources["feedback"] > 5
+
+
 def test_two_link_with_a_disturbance_equals_the_single_env() -> None:
     kwargs = {**DISTURBED, "mpc_settings": {"tightening": "lipschitz"}}  # the open-loop hold
     assert _compare("etmpc_gym/TwoLinkArmTrigger-v0", 230, 0.2, **kwargs) > 20  # through the time limit
@@ -166,14 +175,15 @@ def test_lanes_keep_their_own_plans_and_warm_starts() -> None:
 
 
 @pytest.mark.parametrize(
-    "settings",
+    ("settings", "held"),
     [
-        {"mpc_settings": {"tightening": "lipschitz"}},  # the open-loop hold
-        {},  # the default: the tube's feedback hold, and its hold limit
+        ({"mpc_settings": {"tightening": "lipschitz"}}, "plan"),  # the open-loop hold
+        ({}, "feedback"),  # the default: the tube's feedback hold, and its hold limit
+        ({"dual_mode": True}, "local"),  # and the local controller's holds inside Phi
     ],
-    ids=["open_loop", "default_tube"],
+    ids=["open_loop", "default_tube", "dual_mode"],
 )
-def test_hold_arrays_agree_with_the_lanes_code(settings: dict) -> None:
+def test_hold_arrays_agree_with_the_lanes_code(settings: dict, held: str) -> None:
     """The array hold steps against every step through the lanes, on a batch of 4 with solves and resets."""
     kwargs = {**DISTURBED, "max_episode_steps": 30, **settings}
     fast, slow = (
@@ -185,15 +195,18 @@ def test_hold_arrays_agree_with_the_lanes_code(settings: dict) -> None:
     b, _ = slow.reset(seed=2)
     np.testing.assert_array_equal(a, b)
     rng = np.random.default_rng(0)
+    seen = 0
     for _ in range(70):
         actions = (rng.uniform(size=4) < 0.15).astype(np.int64)
         a, ra, ta, tra, ia = fast.step(actions)
+        seen += int((ia["hold_source"] == held).sum())
         b, rb, tb, trb, ib = slow.step(actions)
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-13)
         np.testing.assert_allclose(ra, rb, rtol=1e-12, atol=1e-14)
         for key in ("L_Zj_e_j", "S_j_over_sigma", "rule_24b_lhs", "rule_19_L_Q", "prediction_error"):
             np.testing.assert_allclose(ia[key], ib[key], rtol=1e-12, atol=1e-14, err_msg=key)
         assert (ia["hold_source"] == ib["hold_source"]).all() and (ia["n_solves"] == ib["n_solves"]).all()
+    assert seen > 30  # the hold law under test ran on arrays
     fast.unwrapped.sync()  # the lanes then hold what the arrays hold
     for lane_a, lane_b in zip(fast.unwrapped.lanes, slow.unwrapped.lanes, strict=True):
         assert lane_a.plan_age == lane_b.plan_age and lane_a.rules.ratio_a == pytest.approx(
