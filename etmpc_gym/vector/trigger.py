@@ -14,6 +14,12 @@ solves, the failure handling, `info`). One step of the batch:
 3. every environment advances its plan's prediction and its triggering rules and builds its
    observation, with `TriggerEnv`'s own code.
 
+The environments that hold in a step (no solve: the plan's input open loop, the feedback hold of the
+default settings' tube or of `hold="feedback"`, and in dual mode the local controller inside `Phi`) take
+steps 1 and 3 as array operations instead (`etmpc_gym.vector.hold_arrays.HoldArrays`, where the
+configuration allows: discrete time, no cost check, the rules with the plan's bounds); only the others run
+through their lanes.
+
 Steps 1 and 3 are `TriggerEnv`'s public step phases (`begin_step`, `solve_now`, `choose_input`,
 `finish_step`, `observe`; `etmpc_gym.trigger.phases`). Each environment of the batch is a *lane*
 (`TriggerEnv.lane()`): a `TriggerEnv` that shares the built parts of the first one (the NMPC and its
@@ -63,9 +69,9 @@ class TriggerVectorEnv(BatchedVectorEnv):
             environment it solves for), and a step in which at least two environments solve hands their
             OCP solves to a thread pool (CasADi's compiled solvers release the GIL for part of a solve);
             recoveries after a failed solve stay in the stepping thread.
-        fast_holds: Take the plain hold steps of the batch as array operations (`HoldArrays`) where the
-            configuration allows (default); `False`: every step through the lanes' own code (the
-            reference the arrays are tested against).
+        fast_holds: Take the hold steps of the batch (open loop, feedback, dual mode's local controller)
+            as array operations (`HoldArrays`) where the configuration allows (default); `False`: every
+            step through the lanes' own code (the reference the arrays are tested against).
         **trigger_kwargs: Every other argument of `TriggerEnv` (`mpc_settings`, `solve_penalty`, `hold`,
             `dual_mode`, `cost_check`, `observe_rules`, `report_timing`, ...) and of the torque environment
             (`dt`, `time_model`, `disturbance`, ...), the same for every environment. `env=` and a
