@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from etmpc_gym.trigger.episode import RuleState, printed_rule_terms
+from etmpc_gym.trigger.episode import EpisodeState, RuleState, printed_rule_terms
 from etmpc_gym.trigger.following import phi_screen
 from etmpc_gym.trigger.plan_bounds import PlanBounds
 from etmpc_gym.trigger.rules import RATIO_CAP
@@ -187,20 +187,29 @@ class HoldArrays:
             return
         state = lane.export_episode()
         rules = state.rules
-        local: dict[str, Any] = {}
-        if not self.has_plan[i] and state.plan is not None:  # dropped by a local-control hold
-            local["plan"] = None
+        plan, xhat_local = state.plan, state.xhat_local
+        if not self.has_plan[i]:  # dropped by a local-control hold (or none)
+            plan = None
         if self.has_local[i]:
-            local["xhat_local"] = self.xhat_local[i].copy()
+            xhat_local = self.xhat_local[i].copy()
+        # The constructors, not `replace`: `dataclasses.replace` introspects the fields at every call,
+        # which cost as much as the rest of the push.
         lane.load_episode(
-            state.replace(
-                **local,
+            EpisodeState(
                 x=np.array(x, dtype=float),
-                reference_cost=float(self.reference_cost[i]),
+                plan=plan,
+                xhat=state.xhat,
+                bounds=state.bounds,
+                gains=state.gains,
+                xhat_local=xhat_local,
                 age=int(self.age[i]),
                 e=float(self.e[i]),
                 in_phi=bool(self.in_phi[i]),
                 cost_since_solve=float(self.cost_since_solve[i]),
+                reference_cost=float(self.reference_cost[i]),
+                check=state.check,
+                solve_next=state.solve_next,
+                n_solves=state.n_solves,
                 rules=RuleState(
                     bounds=rules.bounds,
                     goal=rules.goal,
