@@ -21,10 +21,10 @@ steps are array operations too (`local_inputs`, `advance_local`).
 
 It applies where a hold is that simple (`applies_to`): discrete time, either hold law (open loop, or the
 feedback of the tube or of `hold="feedback"`), with or without dual mode, no cost check, the rules
-observed with the plan's own bounds (`rule_constants="plan"`, the default) and a fixed goal. Elsewhere
-every step takes the lanes' own code. A plan is held up to the environment's `max_hold` (the tube's robust
-hold length, or `N`); the step after that solves, through the lanes (in dual mode inside `Phi`, `h` goes
-on).
+observed with the plan's own bounds (`rule_constants="plan"`, the default) or not observed at all
+(`observe_rules=False`, any constants) and a fixed goal. Elsewhere every step takes the lanes' own code.
+A plan is held up to the environment's `max_hold` (the tube's robust hold length, or `N`); the step after
+that solves, through the lanes (in dual mode inside `Phi`, `h` goes on).
 
 The lanes' episodes are read and written as values (`TriggerEnv.export_episode()` / `load_episode`, an
 `EpisodeState` with the rules' `RuleState`).
@@ -49,8 +49,7 @@ def applies_to(env: Any) -> bool:
     return (
         not env.continuous
         and env.candidate is None
-        and env.observe_rules
-        and env.rule_constants == "plan"
+        and (env.rule_constants == "plan" or not env.observe_rules)
         and not env.mpc.settings.parametric
         and not env.follows_goal
     )
@@ -120,6 +119,8 @@ class HoldArrays:
         #: Whether environment `i`'s arrays moved on since its lane was written (`push`).
         self.dirty = np.zeros(n, dtype=bool)
         rules, c = env.rules, env.rules.constants
+        #: Whether the rules are updated at every step (`observe_rules`; else their ratios stay 0).
+        self.observe_rules = bool(env.observe_rules)
         self.omega, self.alpha_cost, self.lambda_min_Q = (
             float(c.omega),
             float(c.alpha_cost),
@@ -335,6 +336,36 @@ class HoldArrays:
         d = x - xh
         e = np.sqrt(np.einsum("ij,ij->i", d, d))
         distance, in_phi = self._measure(x)
+        k = len(rows)
+        if self.observe_rules:
+            ratios = self._rules(rows, r, every, m, e, distance, plan, ages)
+        else:  # the rules are not updated (`observe_rules=False`): their ratios and terms stay 0
+            ratios = self.ratios[r]
+        self.e[r], self.in_phi[r] = e, in_phi
+        self.cost_since_solve[r] += stage_cost
+        self.dirty[r] = True
+        nx = self.nx
+        obs = np.zeros((k, 2 * nx + 12))
+        obs[:, :nx], obs[:, nx : 2 * nx] = x, xh
+        obs[:, 2 * nx] = e
+        obs[:, 2 * nx + 1] = ages[:, 3]
+        obs[:, 2 * nx + 2] = distance
+        obs[:, 2 * nx + 3 : 2 * nx + 7] = ratios
+        obs[:, 2 * nx + 7] = in_phi
+        return obs
+
+    def _rules(
+        self,
+        rows: np.ndarray,
+        r: np.ndarray | slice,
+        every: bool,
+        m: np.ndarray,
+        e: np.ndarray,
+        distance: np.ndarray,
+        plan: np.ndarray,
+        ages: np.ndarray,
+    ) -> np.ndarray:
+        """`RuleMonitor.after_step` of the holding `rows` (`r`: them as an index): their new ratios."""
         # (24a)/(24b)
         term = np.power(distance, self.omega)
         first = m == 1
@@ -371,15 +402,4 @@ class HoldArrays:
         np.maximum(old[:, 2:], ratios[:, 2:], out=ratios[:, 2:])
         self.ratios[r] = ratios
         self.terms[r] = terms
-        self.e[r], self.in_phi[r] = e, in_phi
-        self.cost_since_solve[r] += stage_cost
-        self.dirty[r] = True
-        nx = self.nx
-        obs = np.zeros((k, 2 * nx + 12))
-        obs[:, :nx], obs[:, nx : 2 * nx] = x, xh
-        obs[:, 2 * nx] = e
-        obs[:, 2 * nx + 1] = ages[:, 3]
-        obs[:, 2 * nx + 2] = distance
-        obs[:, 2 * nx + 3 : 2 * nx + 7] = ratios
-        obs[:, 2 * nx + 7] = in_phi
-        return obs
+        return ratios

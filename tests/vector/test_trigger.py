@@ -114,6 +114,14 @@ def test_dual_mode_local_control_holds_equal_the_single_env() -> None:
     assert sources["local"] > 30 and sources["feedback"] > 5
 
 
+def test_unobserved_rules_equal_the_single_env() -> None:
+    kwargs = {**DISTURBED, "observe_rules": False, "rule_constants": "terminal"}
+    assert not _array_holds("etmpc_gym/TwoLinkArmTrigger-v0", **kwargs).observe_rules
+    sources: dict = {}
+    _compare("etmpc_gym/TwoLinkArmTrigger-v0", 80, 0.1, sources=sources, **kwargs)
+    assert sources["feedback"] > 40
+
+
 def test_two_link_with_a_disturbance_equals_the_single_env() -> None:
     kwargs = {**DISTURBED, "mpc_settings": {"tightening": "lipschitz"}}  # the open-loop hold
     assert _compare("etmpc_gym/TwoLinkArmTrigger-v0", 230, 0.2, **kwargs) > 20  # through the time limit
@@ -180,8 +188,9 @@ def test_lanes_keep_their_own_plans_and_warm_starts() -> None:
         ({"mpc_settings": {"tightening": "lipschitz"}}, "plan"),  # the open-loop hold
         ({}, "feedback"),  # the default: the tube's feedback hold, and its hold limit
         ({"dual_mode": True}, "local"),  # and the local controller's holds inside Phi
+        ({"observe_rules": False, "rule_constants": "box"}, "feedback"),  # no rules: any constants
     ],
-    ids=["open_loop", "default_tube", "dual_mode"],
+    ids=["open_loop", "default_tube", "dual_mode", "no_rules"],
 )
 def test_hold_arrays_agree_with_the_lanes_code(settings: dict, held: str) -> None:
     """The array hold steps against every step through the lanes, on a batch of 4 with solves and resets."""
