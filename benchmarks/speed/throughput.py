@@ -173,6 +173,12 @@ def main(argv: list[str] | None = None) -> dict:
         help="--vector: the trigger environments' uniform disturbance bound (default 0.01, where the default "
         "settings design the feedback tube on both arms; 0: nominal)",
     )
+    parser.add_argument(
+        "--whole-episodes",
+        action="store_true",
+        help="--vector: every measurement covers whole episodes from their reset (a batch of B runs "
+        "max(1, round(steps / (200 B))) episodes): the phases of an episode weigh alike for all B",
+    )
     args = parser.parse_args(argv)
     output_dir(args.out)  # before any work
     if args.vector:

@@ -26,6 +26,8 @@ __all__ = [
 ]
 
 VECTOR_SIZES = (1, 8, 64, 256)
+#: The registered ids' time limit (`gym.make_vec` and `gym.make` pass it): an episode's steps.
+EPISODE_STEPS = 200
 SOLVE_RATES = (0.0, 0.1, 0.5, 1.0)
 VECTOR_TRIGGER_IDS = ("etmpc_gym/TwoLinkArmTrigger-v0", "etmpc_gym/UR5Trigger-v0")
 VECTOR_TORQUE_IDS = ("etmpc_gym/TwoLinkArm-v0", "etmpc_gym/UR5-v0")
@@ -87,14 +89,26 @@ class _VectorRunner:
             return (self.rng.uniform(size=(steps, *width)) < rate).astype(np.int64)
         return self.rng.uniform(self.space.low, self.space.high, size=(steps, *width, *self.space.shape))
 
-    def rate(self, env_steps: int, rate: float) -> float:
-        """Environment steps per second (a batch's step counts `B`)."""
+    def rate(self, env_steps: int, rate: float, whole_episodes: bool = False) -> float:
+        """Environment steps per second (a batch's step counts `B`).
+
+        `whole_episodes`: the clock covers whole episodes from their reset on (their first, cold solves
+        included), at least one, as many as `env_steps` fill: a batch's lanes start their episodes
+        together, so a short window would measure only their first steps, where the solves take more
+        iterations than on average over an episode. Otherwise `env_steps` steps after the first two.
+        """
         env, batch = self.env, self.num_envs or 1
-        steps = max(env_steps // batch, 8)
-        actions = self._actions(steps, rate)
-        env.reset(seed=self.seed)
-        for a in actions[:2]:  # the first solves of the episode, off the clock
-            env.step(a)
+        if whole_episodes:
+            length = EPISODE_STEPS
+            steps = max(round(env_steps / (batch * length)), 1) * length
+            actions = self._actions(steps, rate)
+            env.reset(seed=self.seed)
+        else:
+            steps = max(env_steps // batch, 8)
+            actions = self._actions(steps, rate)
+            env.reset(seed=self.seed)
+            for a in actions[:2]:  # the first solves of the episode, off the clock
+                env.step(a)
         start = time.perf_counter()
         if self.num_envs is None:
             for a in actions:
@@ -133,12 +147,14 @@ def vector_rates(
     ids: tuple[str, ...] = VECTOR_TRIGGER_IDS + VECTOR_TORQUE_IDS,
     solve_threads: int = 1,
     trigger_kwargs: dict[str, Any] | None = None,
+    whole_episodes: bool = False,
 ) -> dict[str, Any]:
     """Steps per second of every (id, B, solve rate) and of the single environments, interleaved rounds.
 
     `ids`: the environments (trigger ids get every solve rate and a hold-cost row; torque ids one row per
     batch size, with random torques). `solve_threads`: the trigger batches' (`TriggerVectorEnv`).
     `trigger_kwargs`: arguments of every trigger environment, single and batched (e.g. the disturbance).
+    `whole_episodes`: every measurement covers whole episodes (`_VectorRunner.rate`).
 
     Returns:
         `{"rows": [{env_id, B, solve_rate, rates, single_rates, ratio, ratio_range}], "hold": [...],
@@ -162,9 +178,9 @@ def vector_rates(
     hold: dict[Any, list[float]] = {}
     for _ in range(repeats):
         for env_id, p in single_cells:  # one round: every cell in turn, the singles among them
-            got[("single", env_id, p)].append(singles[env_id].rate(steps, p))
+            got[("single", env_id, p)].append(singles[env_id].rate(steps, p, whole_episodes))
             for b in sizes:
-                got[(env_id, b, p)].append(batches[(env_id, b)].rate(steps, p))
+                got[(env_id, b, p)].append(batches[(env_id, b)].rate(steps, p, whole_episodes))
         if reacher is not None:
             reference_rates.append(reacher.rate(steps))
         for env_id in triggers:
@@ -333,6 +349,7 @@ def vector_main(args: argparse.Namespace) -> dict:
             reference,
             solve_threads=threads,
             trigger_kwargs=trigger_kwargs,
+            whole_episodes=bool(getattr(args, "whole_episodes", False)),
         )
     big = max(sizes)
     results["memory"] = {
@@ -345,6 +362,7 @@ def vector_main(args: argparse.Namespace) -> dict:
         solve_rates=rates,
         solve_threads=threads,
         trigger_kwargs=trigger_kwargs,
+        whole_episodes=bool(getattr(args, "whole_episodes", False)),
     )
     table = vector_markdown(results, args.repeats)
     print(table)
