@@ -18,6 +18,7 @@ __all__ = [
     "VECTOR_TRIGGER_IDS",
     "int_list",
     "rate_list",
+    "trigger_arguments",
     "vector_main",
     "vector_markdown",
     "vector_memory",
@@ -25,6 +26,8 @@ __all__ = [
 ]
 
 VECTOR_SIZES = (1, 8, 64, 256)
+#: The registered ids' time limit (`gym.make_vec` and `gym.make` pass it): an episode's steps.
+EPISODE_STEPS = 200
 SOLVE_RATES = (0.0, 0.1, 0.5, 1.0)
 VECTOR_TRIGGER_IDS = ("etmpc_gym/TwoLinkArmTrigger-v0", "etmpc_gym/UR5Trigger-v0")
 VECTOR_TORQUE_IDS = ("etmpc_gym/TwoLinkArm-v0", "etmpc_gym/UR5-v0")
@@ -52,18 +55,27 @@ class _VectorRunner:
     Its actions: random torques, or recompute with probability `rate` (drawn before the clock starts).
     """
 
-    def __init__(self, env_id: str, num_envs: int | None, seed: int, solve_threads: int = 1) -> None:
+    def __init__(
+        self,
+        env_id: str,
+        num_envs: int | None,
+        seed: int,
+        solve_threads: int = 1,
+        trigger_kwargs: dict[str, Any] | None = None,
+    ) -> None:
         import gymnasium as gym
 
         self.trigger = "Trigger" in env_id
         self.num_envs = num_envs
+        kwargs = dict(trigger_kwargs or {}) if self.trigger else {}
         if num_envs is None:
-            self.env = gym.make(env_id)
+            self.env = gym.make(env_id, **kwargs)
             space = self.env.action_space
         else:
-            threads = {"solve_threads": solve_threads} if self.trigger and solve_threads > 1 else {}
+            if self.trigger and solve_threads > 1:
+                kwargs["solve_threads"] = solve_threads
             self.env = gym.make_vec(
-                env_id, num_envs=num_envs, vectorization_mode="vector_entry_point", **threads
+                env_id, num_envs=num_envs, vectorization_mode="vector_entry_point", **kwargs
             )
             space = self.env.single_action_space
         self.rng = np.random.default_rng(seed)
@@ -77,14 +89,26 @@ class _VectorRunner:
             return (self.rng.uniform(size=(steps, *width)) < rate).astype(np.int64)
         return self.rng.uniform(self.space.low, self.space.high, size=(steps, *width, *self.space.shape))
 
-    def rate(self, env_steps: int, rate: float) -> float:
-        """Environment steps per second (a batch's step counts `B`)."""
+    def rate(self, env_steps: int, rate: float, whole_episodes: bool = False) -> float:
+        """Environment steps per second (a batch's step counts `B`).
+
+        `whole_episodes`: the clock covers whole episodes from their reset on (their first, cold solves
+        included), at least one, as many as `env_steps` fill: a batch's lanes start their episodes
+        together, so a short window would measure only their first steps, where the solves take more
+        iterations than on average over an episode. Otherwise `env_steps` steps after the first two.
+        """
         env, batch = self.env, self.num_envs or 1
-        steps = max(env_steps // batch, 8)
-        actions = self._actions(steps, rate)
-        env.reset(seed=self.seed)
-        for a in actions[:2]:  # the first solves of the episode, off the clock
-            env.step(a)
+        if whole_episodes:
+            length = EPISODE_STEPS
+            steps = max(round(env_steps / (batch * length)), 1) * length
+            actions = self._actions(steps, rate)
+            env.reset(seed=self.seed)
+        else:
+            steps = max(env_steps // batch, 8)
+            actions = self._actions(steps, rate)
+            env.reset(seed=self.seed)
+            for a in actions[:2]:  # the first solves of the episode, off the clock
+                env.step(a)
         start = time.perf_counter()
         if self.num_envs is None:
             for a in actions:
@@ -122,19 +146,27 @@ def vector_rates(
     reference: bool,
     ids: tuple[str, ...] = VECTOR_TRIGGER_IDS + VECTOR_TORQUE_IDS,
     solve_threads: int = 1,
+    trigger_kwargs: dict[str, Any] | None = None,
+    whole_episodes: bool = False,
 ) -> dict[str, Any]:
     """Steps per second of every (id, B, solve rate) and of the single environments, interleaved rounds.
 
     `ids`: the environments (trigger ids get every solve rate and a hold-cost row; torque ids one row per
     batch size, with random torques). `solve_threads`: the trigger batches' (`TriggerVectorEnv`).
+    `trigger_kwargs`: arguments of every trigger environment, single and batched (e.g. the disturbance).
+    `whole_episodes`: every measurement covers whole episodes (`_VectorRunner.rate`).
 
     Returns:
         `{"rows": [{env_id, B, solve_rate, rates, single_rates, ratio, ratio_range}], "hold": [...],
         "reference": [Reacher-v5's rates] or None}`.
     """
     triggers = [env_id for env_id in ids if "Trigger" in env_id]
-    singles = {env_id: _VectorRunner(env_id, None, seed) for env_id in ids}
-    batches = {(env_id, b): _VectorRunner(env_id, b, seed, solve_threads) for env_id in ids for b in sizes}
+    singles = {env_id: _VectorRunner(env_id, None, seed, 1, trigger_kwargs) for env_id in ids}
+    batches = {
+        (env_id, b): _VectorRunner(env_id, b, seed, solve_threads, trigger_kwargs)
+        for env_id in ids
+        for b in sizes
+    }
     reacher = Runner(REFERENCE, {}, "float64", seed) if reference else None
     cells = [
         (env_id, b, p) for env_id in ids for b in sizes for p in (rates if "Trigger" in env_id else (0.0,))
@@ -146,9 +178,9 @@ def vector_rates(
     hold: dict[Any, list[float]] = {}
     for _ in range(repeats):
         for env_id, p in single_cells:  # one round: every cell in turn, the singles among them
-            got[("single", env_id, p)].append(singles[env_id].rate(steps, p))
+            got[("single", env_id, p)].append(singles[env_id].rate(steps, p, whole_episodes))
             for b in sizes:
-                got[(env_id, b, p)].append(batches[(env_id, b)].rate(steps, p))
+                got[(env_id, b, p)].append(batches[(env_id, b)].rate(steps, p, whole_episodes))
         if reacher is not None:
             reference_rates.append(reacher.rate(steps))
         for env_id in triggers:
@@ -192,12 +224,13 @@ def vector_rates(
     return {"rows": rows, "hold": holds, "reference": reference_rates or None}
 
 
-def vector_memory(env_id: str, sizes: tuple[int, int]) -> dict:
+def vector_memory(env_id: str, sizes: tuple[int, int], kwargs: dict[str, Any] | None = None) -> dict:
     """Resident memory (MB) per environment of a batch, and of one more single environment.
 
     The batch's: the growth from a batch of `sizes[0]` to one of `sizes[1]` more, per environment; both
-    measured in one fresh interpreter.
+    measured in one fresh interpreter. `kwargs`: the environments' arguments (plain values).
     """
+    kwargs = dict(kwargs or {})
     code = f"""
 import json, gymnasium as gym, numpy as np, warnings, etmpc_gym
 warnings.simplefilter("ignore")
@@ -214,19 +247,31 @@ def stepped(env, n):
     return env
 
 def batch(n):
-    return stepped(gym.make_vec({env_id!r}, num_envs=n, vectorization_mode="vector_entry_point"), n)
+    return stepped(
+        gym.make_vec({env_id!r}, num_envs=n, vectorization_mode="vector_entry_point", **{kwargs!r}), n
+    )
 
 small = batch({sizes[0]})
 r0 = rss()
 big = batch({sizes[1]})
 r1 = rss()
-one = stepped(gym.make({env_id!r}), 0)
+one = stepped(gym.make({env_id!r}, **{kwargs!r}), 0)
 r2 = rss()
-two = stepped(gym.make({env_id!r}), 0)
+two = stepped(gym.make({env_id!r}, **{kwargs!r}), 0)
 r3 = rss()
 print(json.dumps({{"per_env": (r1 - r0) / {sizes[1]}, "single": r3 - r2}}))
 """
     return subprocess_json(code)
+
+
+def trigger_arguments(bound: float) -> dict[str, Any]:
+    """The trigger environments' arguments at disturbance bound `bound` (`--disturbance-bound`).
+
+    A uniform disturbance of that bound (none at 0). The NMPC keeps its default settings, which design the
+    feedback tube where it covers the bound (both arms at 0.01, the default): the holds then apply the
+    tube's feedback and a solve is forced at the tube's hold limit.
+    """
+    return {"disturbance": "uniform", "disturbance_bound": bound} if bound > 0 else {}
 
 
 def vector_markdown(results: dict[str, Any], repeats: int) -> str:
@@ -291,13 +336,33 @@ def vector_main(args: argparse.Namespace) -> dict:
         threads = getattr(args, "solve_threads", 1)
         if threads < 1:
             raise SystemExit("--solve-threads must be >= 1")
+        bound = float(getattr(args, "disturbance_bound", 0.0))
+        if not bound >= 0.0:
+            raise SystemExit("--disturbance-bound must be >= 0")
+        trigger_kwargs = trigger_arguments(bound)
         results = vector_rates(
-            sizes, rates, args.steps, args.repeats, args.seed, reference, solve_threads=threads
+            sizes,
+            rates,
+            args.steps,
+            args.repeats,
+            args.seed,
+            reference,
+            solve_threads=threads,
+            trigger_kwargs=trigger_kwargs,
+            whole_episodes=bool(getattr(args, "whole_episodes", False)),
         )
     big = max(sizes)
-    results["memory"] = {env_id: vector_memory(env_id, (1, big)) for env_id in VECTOR_TRIGGER_IDS if big > 1}
+    results["memory"] = {
+        env_id: vector_memory(env_id, (1, big), trigger_kwargs) for env_id in VECTOR_TRIGGER_IDS if big > 1
+    }
     results.update(
-        steps=args.steps, repeats=args.repeats, sizes=sizes, solve_rates=rates, solve_threads=threads
+        steps=args.steps,
+        repeats=args.repeats,
+        sizes=sizes,
+        solve_rates=rates,
+        solve_threads=threads,
+        trigger_kwargs=trigger_kwargs,
+        whole_episodes=bool(getattr(args, "whole_episodes", False)),
     )
     table = vector_markdown(results, args.repeats)
     print(table)

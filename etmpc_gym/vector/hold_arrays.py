@@ -1,7 +1,9 @@
 """`HoldArrays`: the hold steps of a batch of trigger environments as array operations.
 
-A hold step of `TriggerEnv` (no solve, the open-loop plan followed) does per environment: take the plan's
-input `u*_m`, advance the age, measure the prediction error `e = ||x - xhat_m||`, decide `x in Phi`,
+A hold step of `TriggerEnv` (no solve, the stored plan followed) does per environment: take the plan's
+input `u*_m` (open loop) or the feedback hold's `clip(u*_m + K_m (x - xhat_m), u_min, u_max)` (the feedback
+tube's ancillary gains, the default settings' wherever the tube designs, or `hold="feedback"`'s), advance
+the age, measure the prediction error `e = ||x - xhat_m||`, decide `x in Phi`,
 update the rules (24a)/(24b) and the sampled (19) (`RuleMonitor.after_step` with the plan's bounds) and
 build the observation. In Python that is some twenty microseconds per environment; here the environments
 that hold in a step take it together on `(B, ...)` arrays, with the same formulas in the same order, so
@@ -11,9 +13,18 @@ The arrays are the truth of the holding environments between two steps that take
 solve, a forced solve, a failure, a reset): `push(i)` writes environment `i`'s state into its lane
 (`TriggerEnv`) before such a step, `pull(i)` reads it back after.
 
-It applies where a hold is that simple (`applies_to`): discrete time, the open-loop hold without the feedback
-tube, no dual mode, no cost check, the rules observed with the plan's own bounds (`rule_constants="plan"`,
-the default) and a fixed goal. Elsewhere every step takes the lanes' own code.
+In dual mode a hold inside `Phi` applies the local controller `h(x)` instead (`TriggerEnv`'s `"local"`
+source): the plan is dropped, the one-step prediction is `F(x, h(x))`, which in discrete time is the new
+state minus the step's disturbance (the plant adds it after the nominal step: equal to the plant's
+`nominal_step` to round-off), `e` its distance to the new state, and the rules' (24a)/(24b) read 0; these
+steps are array operations too (`local_inputs`, `advance_local`).
+
+It applies where a hold is that simple (`applies_to`): discrete time, either hold law (open loop, or the
+feedback of the tube or of `hold="feedback"`), with or without dual mode, no cost check, the rules
+observed with the plan's own bounds (`rule_constants="plan"`, the default) or not observed at all
+(`observe_rules=False`, any constants) and a fixed goal. Elsewhere every step takes the lanes' own code.
+A plan is held up to the environment's `max_hold` (the tube's robust hold length, or `N`); the step after
+that solves, through the lanes (in dual mode inside `Phi`, `h` goes on).
 
 The lanes' episodes are read and written as values (`TriggerEnv.export_episode()` / `load_episode`, an
 `EpisodeState` with the rules' `RuleState`).
@@ -25,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from etmpc_gym.trigger.episode import RuleState, printed_rule_terms
+from etmpc_gym.trigger.episode import EpisodeState, RuleState, printed_rule_terms
 from etmpc_gym.trigger.following import phi_screen
 from etmpc_gym.trigger.plan_bounds import PlanBounds
 from etmpc_gym.trigger.rules import RATIO_CAP
@@ -37,12 +48,8 @@ def applies_to(env: Any) -> bool:
     """Whether the hold steps of trigger environment `env`'s configuration can be taken as arrays."""
     return (
         not env.continuous
-        and env.hold_mode == "open_loop"
-        and env.mpc.ancillary is None
-        and not env.dual_mode
         and env.candidate is None
-        and env.observe_rules
-        and env.rule_constants == "plan"
+        and (env.rule_constants == "plan" or not env.observe_rules)
         and not env.mpc.settings.parametric
         and not env.follows_goal
     )
@@ -76,12 +83,25 @@ class HoldArrays:
         self.horizon = N = env.horizon
         nx, nu = env.nx, env.torque_env.robot.nu
         self.nx = nx
+        #: The longest hold before a solve is forced (`TriggerEnv.max_hold`).
+        self.max_hold = int(env.max_hold)
+        #: Whether a hold applies the feedback on `x - xhat_m` (`HoldPolicy.feedback`), with its limits.
+        self.feedback = bool(env.holding.feedback)
+        robot = env.torque_env.robot
+        self.u_min, self.u_max = np.asarray(robot.u_min, dtype=float), np.asarray(robot.u_max, dtype=float)
         self.plan_u = np.zeros((n, N, nu))
+        #: The hold gains `K_m` of each plan, transposed for the batched product: `(B, N, nx, nu)`.
+        self.gains_t = np.zeros((n, N, nx, nu)) if self.feedback else None
         self.xhat = np.zeros((n, N + 1, nx))
         #: Per environment and plan age `m`: the plan bound's sensitivity, its curvature term's factor
         #: `kappa / 2 * curvature` and (19)'s `lambda_min(Q) ||xhat_m - x_g||^2`, laid out once per plan.
         self.plan_table = np.zeros((n, N + 1, 3))
         self.has_plan = np.zeros(n, dtype=bool)
+        #: Dual mode: whether a hold inside `Phi` applies the local controller; its one-step predictions.
+        self.dual_mode = bool(env.dual_mode)
+        self.xhat_local = np.zeros((n, nx))
+        self.has_local = np.zeros(n, dtype=bool)
+        self.reference_cost = np.zeros(n)
         self.last_failed = np.zeros(n, dtype=bool)
         self.age = np.zeros(n, dtype=np.int64)
         self.e = np.zeros(n)
@@ -99,6 +119,8 @@ class HoldArrays:
         #: Whether environment `i`'s arrays moved on since its lane was written (`push`).
         self.dirty = np.zeros(n, dtype=bool)
         rules, c = env.rules, env.rules.constants
+        #: Whether the rules are updated at every step (`observe_rules`; else their ratios stay 0).
+        self.observe_rules = bool(env.observe_rules)
         self.omega, self.alpha_cost, self.lambda_min_Q = (
             float(c.omega),
             float(c.alpha_cost),
@@ -122,6 +144,10 @@ class HoldArrays:
         #: Whether `Phi`'s centre is the rules' goal (then one distance serves both).
         self.phi_at_goal = bool(np.array_equal(self.phi_goal, self.goal))
         self.P, self.alpha = np.asarray(terminal.P, dtype=float), float(terminal.alpha)
+        # The local controller h(x) = clip(K (x - x_g) + u_g) of the (fixed) terminal ingredients.
+        self.h_goal = np.asarray(terminal.x_goal, dtype=float)
+        self.h_u = np.asarray(terminal.u_goal, dtype=float)
+        self.h_gain_t = np.asarray(terminal.K, dtype=float).T.copy()
 
     # -- the lanes <-> the arrays ---------------------------------------------------------------------
     def pull(self, i: int, lane: Any) -> None:
@@ -131,6 +157,8 @@ class HoldArrays:
         self.has_plan[i] = plan is not None
         if plan is not None:
             self.plan_u[i] = plan.u
+            if self.gains_t is not None:
+                self.gains_t[i] = np.swapaxes(state.gains, 1, 2)
             self.xhat[i, : len(state.xhat)] = state.xhat
             table = self.plan_table[i]
             bounds = state.bounds
@@ -140,6 +168,10 @@ class HoldArrays:
             dh = state.xhat - self.goal
             off_goal = np.sqrt(np.einsum("ij,ij->i", dh, dh))
             table[: len(off_goal), 2] = self.lambda_min_Q * off_goal * off_goal
+        self.has_local[i] = state.xhat_local is not None
+        if state.xhat_local is not None:
+            self.xhat_local[i] = state.xhat_local
+        self.reference_cost[i] = state.reference_cost
         self.last_failed[i] = state.solve_next
         self.age[i], self.e[i], self.in_phi[i] = state.age, state.e, state.in_phi
         self.cost_since_solve[i], self.n_solves[i] = state.cost_since_solve, state.n_solves
@@ -156,13 +188,29 @@ class HoldArrays:
             return
         state = lane.export_episode()
         rules = state.rules
+        plan, xhat_local = state.plan, state.xhat_local
+        if not self.has_plan[i]:  # dropped by a local-control hold (or none)
+            plan = None
+        if self.has_local[i]:
+            xhat_local = self.xhat_local[i].copy()
+        # The constructors, not `replace`: `dataclasses.replace` introspects the fields at every call,
+        # which cost as much as the rest of the push.
         lane.load_episode(
-            state.replace(
+            EpisodeState(
                 x=np.array(x, dtype=float),
+                plan=plan,
+                xhat=state.xhat,
+                bounds=state.bounds,
+                gains=state.gains,
+                xhat_local=xhat_local,
                 age=int(self.age[i]),
                 e=float(self.e[i]),
                 in_phi=bool(self.in_phi[i]),
                 cost_since_solve=float(self.cost_since_solve[i]),
+                reference_cost=float(self.reference_cost[i]),
+                check=state.check,
+                solve_next=state.solve_next,
+                n_solves=state.n_solves,
                 rules=RuleState(
                     bounds=rules.bounds,
                     goal=rules.goal,
@@ -180,13 +228,92 @@ class HoldArrays:
         self.dirty[i] = False
 
     # -- a hold step ----------------------------------------------------------------------------------
-    def holding(self, recompute: np.ndarray, active: np.ndarray) -> np.ndarray:
-        """The environments whose step is a plain hold: active, asked to hold, a plan left, no failure."""
-        return active & ~recompute & self.has_plan & ~self.last_failed & (self.age < self.horizon)
+    def holding(self, recompute: np.ndarray, active: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """The environments whose step holds: the plan's holds and (dual mode) the local controller's.
 
-    def inputs(self, rows: np.ndarray) -> np.ndarray:
-        """The plan inputs `u*_m` of the holding `rows`."""
-        return self.plan_u[rows, self.age[rows]]
+        A plan hold: active, asked to hold, no failed solve to retry, a plan held fewer than `max_hold`
+        steps (and in dual mode outside `Phi`). A local-control hold (dual mode; else `None`): active, asked
+        to hold, no failed solve to retry, inside `Phi` (`TriggerEnv`'s `_must_solve` and `_input`).
+        """
+        base = active & ~recompute & ~self.last_failed
+        plan = base & self.has_plan & (self.age < self.max_hold)
+        if not self.dual_mode:
+            return plan, None
+        inside = base & self.in_phi
+        return plan & ~inside, inside
+
+    def inputs(self, rows: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """The held inputs of the holding `rows` at their states `x` `(len(rows), nx)`.
+
+        Open loop: the plan inputs `u*_m`. Feedback: `clip(u*_m + K_m (x - xhat_m), u_min, u_max)` as
+        `etmpc_gym.mpc.local_control.clipped_feedback` computes it for one state (`dx @ K.T`, here one
+        stacked product of the same shapes: the same sums, bit for bit on the arms measured).
+        """
+        m = self.age[rows]
+        u = self.plan_u[rows, m]
+        if not self.feedback:
+            return u
+        dx = x - self.xhat[rows, m]
+        du = np.matmul(dx[:, None, :], self.gains_t[rows, m])[:, 0]
+        return np.minimum(np.maximum(du + u, self.u_min), self.u_max)
+
+    def local_inputs(self, rows: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """`h(x)` clipped into U at the states `x` of `rows` (`RobustNMPC.local_control`, same sums)."""
+        du = np.matmul((x - self.h_goal)[:, None, :], self.h_gain_t)[:, 0]
+        return np.minimum(np.maximum(du + self.h_u, self.u_min), self.u_max)
+
+    def _measure(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`||x - x_goal||` and `x in Phi` of the states `x` (the distance decides where it can)."""
+        dg = x - self.goal
+        distance = np.sqrt(np.einsum("ij,ij->i", dg, dg))
+        if self.phi_at_goal:
+            dp, d_phi = dg, distance
+        else:
+            dp = x - self.phi_goal
+            d_phi = np.sqrt(np.einsum("ij,ij->i", dp, dp))
+        in_phi = d_phi < self.phi_inside
+        edge = ~in_phi & (d_phi <= self.phi_outside)
+        if edge.any():
+            in_phi[edge] = np.einsum("ij,jk,ik->i", dp[edge], self.P, dp[edge]) <= self.alpha
+        return distance, in_phi
+
+    def advance_local(
+        self, rows: np.ndarray, x: np.ndarray, w: np.ndarray, stage_cost: np.ndarray
+    ) -> np.ndarray:
+        """After the plant step of the local-control `rows` (new states `x`, disturbances `w`).
+
+        As `TriggerEnv`'s local-control step: the plan (if any) is dropped, with the cost check's
+        reference restarted (0 without the check) and the stage costs summed from 0; the prediction is
+        `F(x_prev, h(x_prev)) = x - w`; the age stays; (24a)/(24b) and the rules' terms read 0, the
+        (19) ratios keep their maxima.
+
+        Returns:
+            Their observations `(len(rows), 2 nx + 12)`.
+        """
+        dropped = self.has_plan[rows]
+        self.cost_since_solve[rows] = np.where(dropped, 0.0, self.cost_since_solve[rows]) + stage_cost
+        self.reference_cost[rows] = np.where(dropped, 0.0, self.reference_cost[rows])
+        self.has_plan[rows] = False
+        xl = x - w
+        self.xhat_local[rows], self.has_local[rows] = xl, True
+        d = x - xl
+        e = np.sqrt(np.einsum("ij,ij->i", d, d))
+        distance, in_phi = self._measure(x)
+        ratios = self.ratios[rows]
+        ratios[:, :2] = 0.0
+        self.ratios[rows] = ratios
+        self.terms[rows] = 0.0
+        self.e[rows], self.in_phi[rows] = e, in_phi
+        self.dirty[rows] = True
+        nx = self.nx
+        obs = np.zeros((len(rows), 2 * nx + 12))
+        obs[:, :nx], obs[:, nx : 2 * nx] = x, xl
+        obs[:, 2 * nx] = e
+        obs[:, 2 * nx + 1] = self.age_table[self.age[rows], 3]
+        obs[:, 2 * nx + 2] = distance
+        obs[:, 2 * nx + 3 : 2 * nx + 7] = ratios
+        obs[:, 2 * nx + 7] = in_phi
+        return obs
 
     def advance(self, rows: np.ndarray, x: np.ndarray, stage_cost: np.ndarray) -> np.ndarray:
         """After the plant step of the holding `rows` (`x` their new states): age, error, `Phi`, rules.
@@ -208,18 +335,37 @@ class HoldArrays:
         # numpy's floating-point warnings are silenced by the caller (`BatchedVectorEnv.step`)
         d = x - xh
         e = np.sqrt(np.einsum("ij,ij->i", d, d))
-        dg = x - self.goal
-        distance = np.sqrt(np.einsum("ij,ij->i", dg, dg))
-        # x in Phi: the distance decides where it can, the quadratic form elsewhere
-        if self.phi_at_goal:
-            dp, d_phi = dg, distance
-        else:
-            dp = x - self.phi_goal
-            d_phi = np.sqrt(np.einsum("ij,ij->i", dp, dp))
-        in_phi = d_phi < self.phi_inside
-        edge = ~in_phi & (d_phi <= self.phi_outside)
-        if edge.any():
-            in_phi[edge] = np.einsum("ij,jk,ik->i", dp[edge], self.P, dp[edge]) <= self.alpha
+        distance, in_phi = self._measure(x)
+        k = len(rows)
+        if self.observe_rules:
+            ratios = self._rules(rows, r, every, m, e, distance, plan, ages)
+        else:  # the rules are not updated (`observe_rules=False`): their ratios and terms stay 0
+            ratios = self.ratios[r]
+        self.e[r], self.in_phi[r] = e, in_phi
+        self.cost_since_solve[r] += stage_cost
+        self.dirty[r] = True
+        nx = self.nx
+        obs = np.zeros((k, 2 * nx + 12))
+        obs[:, :nx], obs[:, nx : 2 * nx] = x, xh
+        obs[:, 2 * nx] = e
+        obs[:, 2 * nx + 1] = ages[:, 3]
+        obs[:, 2 * nx + 2] = distance
+        obs[:, 2 * nx + 3 : 2 * nx + 7] = ratios
+        obs[:, 2 * nx + 7] = in_phi
+        return obs
+
+    def _rules(
+        self,
+        rows: np.ndarray,
+        r: np.ndarray | slice,
+        every: bool,
+        m: np.ndarray,
+        e: np.ndarray,
+        distance: np.ndarray,
+        plan: np.ndarray,
+        ages: np.ndarray,
+    ) -> np.ndarray:
+        """`RuleMonitor.after_step` of the holding `rows` (`r`: them as an index): their new ratios."""
         # (24a)/(24b)
         term = np.power(distance, self.omega)
         first = m == 1
@@ -256,15 +402,4 @@ class HoldArrays:
         np.maximum(old[:, 2:], ratios[:, 2:], out=ratios[:, 2:])
         self.ratios[r] = ratios
         self.terms[r] = terms
-        self.e[r], self.in_phi[r] = e, in_phi
-        self.cost_since_solve[r] += stage_cost
-        self.dirty[r] = True
-        nx = self.nx
-        obs = np.zeros((k, 2 * nx + 12))
-        obs[:, :nx], obs[:, nx : 2 * nx] = x, xh
-        obs[:, 2 * nx] = e
-        obs[:, 2 * nx + 1] = ages[:, 3]
-        obs[:, 2 * nx + 2] = distance
-        obs[:, 2 * nx + 3 : 2 * nx + 7] = ratios
-        obs[:, 2 * nx + 7] = in_phi
-        return obs
+        return ratios

@@ -14,6 +14,12 @@ solves, the failure handling, `info`). One step of the batch:
 3. every environment advances its plan's prediction and its triggering rules and builds its
    observation, with `TriggerEnv`'s own code.
 
+The environments that hold in a step (no solve: the plan's input open loop, the feedback hold of the
+default settings' tube or of `hold="feedback"`, and in dual mode the local controller inside `Phi`) take
+steps 1 and 3 as array operations instead (`etmpc_gym.vector.hold_arrays.HoldArrays`, where the
+configuration allows: discrete time, no cost check, the rules with the plan's bounds); only the others run
+through their lanes.
+
 Steps 1 and 3 are `TriggerEnv`'s public step phases (`begin_step`, `solve_now`, `choose_input`,
 `finish_step`, `observe`; `etmpc_gym.trigger.phases`). Each environment of the batch is a *lane*
 (`TriggerEnv.lane()`): a `TriggerEnv` that shares the built parts of the first one (the NMPC and its
@@ -63,9 +69,9 @@ class TriggerVectorEnv(BatchedVectorEnv):
             environment it solves for), and a step in which at least two environments solve hands their
             OCP solves to a thread pool (CasADi's compiled solvers release the GIL for part of a solve);
             recoveries after a failed solve stay in the stepping thread.
-        fast_holds: Take the plain hold steps of the batch as array operations (`HoldArrays`) where the
-            configuration allows (default); `False`: every step through the lanes' own code (the
-            reference the arrays are tested against).
+        fast_holds: Take the hold steps of the batch (open loop, feedback, dual mode's local controller)
+            as array operations (`HoldArrays`) where the configuration allows (default); `False`: every
+            step through the lanes' own code (the reference the arrays are tested against).
         **trigger_kwargs: Every other argument of `TriggerEnv` (`mpc_settings`, `solve_penalty`, `hold`,
             `dual_mode`, `cost_check`, `observe_rules`, `report_timing`, ...) and of the torque environment
             (`dt`, `time_model`, `disturbance`, ...), the same for every environment. `env=` and a
@@ -124,12 +130,14 @@ class TriggerVectorEnv(BatchedVectorEnv):
         self._nx = self.robot.nx
         self._observations = np.zeros((n, self.single_observation_space.shape[0]))
         self._init_episodes(max_episode_steps, autoreset_mode)
+        #: What a plain hold reports as its `hold_source` (`"feedback"` under the tube or `hold="feedback"`).
+        self._hold_source = "feedback" if prototype.holding.feedback else "plan"
         self._constant_info = {
             "rule_constants": np.full(n, prototype.rule_constants, dtype=object),
             "hold_mode": np.full(n, prototype.hold_mode, dtype=object),
             "dual_mode_invariant": np.full(n, prototype.dual_mode_invariant),
             "held": np.full(n, "held", dtype=object),
-            "plan": np.full(n, "plan", dtype=object),
+            "plan": np.full(n, self._hold_source, dtype=object),
         }
 
     @property
@@ -175,12 +183,16 @@ class TriggerVectorEnv(BatchedVectorEnv):
         n, batch, lanes, arrays = self.num_envs, self.batch, self.lanes, self.hold_arrays
         recompute = self._recompute(actions)
         U = np.zeros((n, self.robot.nu))
+        local_rows = np.zeros(0, dtype=np.int64)
         if arrays is not None:
-            hold = arrays.holding(recompute, active)
-            general = np.flatnonzero(active & ~hold).tolist()
+            hold, local = arrays.holding(recompute, active)
+            taken = hold if local is None else hold | local
+            general = np.flatnonzero(active & ~taken).tolist()
             hold_rows = np.flatnonzero(hold)
+            if local is not None:
+                local_rows = np.flatnonzero(local)
         else:
-            general, hold_rows = np.flatnonzero(active).tolist(), np.zeros(0, dtype=np.int64)
+            general, hold_rows = np.flatnonzero(active).tolist(), local_rows
         wants = recompute.astype(np.int64).tolist()  # Python ints: `decode_action`'s fast path
         decisions: list[Any] = [None] * n
         # 1. decide, solve where asked or forced, take the input (TriggerEnv.step before the plant)
@@ -194,7 +206,9 @@ class TriggerVectorEnv(BatchedVectorEnv):
             lane, d = lanes[i], decisions[i]
             U[i] = lane.choose_input(d)
         if len(hold_rows):
-            U[hold_rows] = arrays.inputs(hold_rows)
+            U[hold_rows] = arrays.inputs(hold_rows, batch.state[hold_rows])
+        if len(local_rows):
+            U[local_rows] = arrays.local_inputs(local_rows, batch.state[local_rows])
         # 2. the plants, as arrays, with the torque environment's bookkeeping, in one call
         result = batch.step_batch(self.np_random, U, active)
         state_cost, control_cost = result["state_cost"], result["control_cost"]
@@ -226,6 +240,11 @@ class TriggerVectorEnv(BatchedVectorEnv):
                 obs = advanced
             else:
                 obs[hold_rows] = advanced
+        if len(local_rows):
+            obs[local_rows] = arrays.advance_local(
+                local_rows, x_next[local_rows], result["disturbance"][local_rows], stage_array[local_rows]
+            )
+            fields["hold_source"][local_rows] = "local"
         if arrays is not None:  # the arrays hold every environment's episode (the lanes' pulled back)
             n_solves, ages, errors, terms = (
                 arrays.n_solves.copy(),
@@ -296,7 +315,7 @@ class TriggerVectorEnv(BatchedVectorEnv):
         stage, rows_next = stage_array.tolist(), x_next.tolist()
         solved, forced, failed, recovered = [False] * n, [False] * n, [False] * n, [False] * n
         solve_time, check_time = [0.0] * n, [0.0] * n
-        status, source = ["held"] * n, ["plan"] * n
+        status, source = ["held"] * n, [self._hold_source] * n
         for i in general:
             lane, d = lanes[i], decisions[i]
             lane.finish_step(d, np.array(rows_next[i]), stage[i], None if path is None else path[i])
