@@ -2,8 +2,9 @@
 
 `ParametricTask` is the part of `etmpc_gym.mpc.nmpc.RobustNMPC` that moves the task without a rebuild: the
 runtime parameter `p = [x_ref(0..N), u_ref(0..N-1), vec(P)]` of the compiled NLP, `set_goal` (the terminal
-ingredients of the new goal from `etmpc_gym.mpc.goal_design.GoalTerminalDesign`, a few milliseconds) and
-`set_reference` (a trajectory over the horizon). Like the rest of the robust design, the tightening radii
+ingredients of the new goal from `etmpc_gym.mpc.goal_design.GoalTerminalDesign`, a few milliseconds),
+`set_reference` (a trajectory over the horizon) and `set_moving_reference` (a trajectory with the terminal
+set that moves with it, `etmpc_gym.mpc.tracking`). Like the rest of the robust design, the tightening radii
 and the Lipschitz constants remain those of the robot's own goal.
 """
 
@@ -175,4 +176,52 @@ class ParametricTask:
         self._bounds["p"] = task_parameter(x_ref, u_ref, terminal.P)
         if self.settings.terminal == "set":
             self._bounds["ubg"][-1] = terminal.alpha_v if terminal_set else np.inf
+        self._ocp.u_guess = u_ref.copy()
+
+    def set_moving_reference(
+        self,
+        x_ref: np.ndarray,
+        u_ref: np.ndarray,
+        terminal_weight: np.ndarray,
+        terminal_level: float,
+        local: Any,
+    ) -> None:
+        """Track a reference with a terminal set that moves with it (`parametric=True`): no rebuild.
+
+        The OCP's stage cost follows `x_ref(k..k+N-1)`, `u_ref`; its terminal cost and set are
+        `(x_N - x_ref(N))' P (x_N - x_ref(N)) (<= terminal_level)` with `P = terminal_weight`: the centre
+        and weight of the moving set at the window's end (`etmpc_gym.mpc.tracking.MovingTerminal`), which
+        the caller puts in `x_ref[N]`. The local controller and `Phi` now (`self.terminal`) are `local`'s.
+
+        Args:
+            x_ref: `(N + 1, nx)`: the reference states of the window, the terminal set's centre last.
+            u_ref: `(N, nu)`: the reference inputs.
+            terminal_weight: `P` of the terminal cost and set, symmetric positive definite `(nx, nx)`.
+            terminal_level: The terminal set's level (`inf`: the terminal cost only).
+            local: `TerminalIngredients` of the current index: `h(x) = K (x - x_goal) + u_goal`, `Phi`.
+
+        Raises:
+            ValueError: If the NMPC is not parametric, a shape is wrong, a value is not finite, or the level
+                is not positive.
+        """
+        self._require_parametric("set_moving_reference")
+        nx, nu, n = self.robot.nx, self.robot.nu, self.settings.horizon
+        x_ref = np.asarray(x_ref, dtype=float)
+        u_ref = np.asarray(u_ref, dtype=float)
+        weight = np.asarray(terminal_weight, dtype=float)
+        if x_ref.shape != (n + 1, nx) or u_ref.shape != (n, nu) or weight.shape != (nx, nx):
+            raise ValueError(
+                f"x_ref must be ({n + 1}, {nx}), u_ref ({n}, {nu}) and terminal_weight ({nx}, {nx}), got "
+                f"{x_ref.shape}, {u_ref.shape}, {weight.shape}"
+            )
+        if not (np.all(np.isfinite(x_ref)) and np.all(np.isfinite(u_ref)) and np.all(np.isfinite(weight))):
+            raise ValueError("x_ref, u_ref and terminal_weight must be finite")
+        level = float(terminal_level)
+        if not level > 0:
+            raise ValueError(f"terminal_level must be > 0 (inf: no terminal set), got {terminal_level!r}")
+        self.terminal = local
+        self.cost = QuadraticCost(self.cost.Q, self.cost.R, x_ref[0].copy(), u_ref[0].copy())
+        self._bounds["p"] = task_parameter(x_ref, u_ref, weight)
+        if self.settings.terminal == "set":
+            self._bounds["ubg"][-1] = level
         self._ocp.u_guess = u_ref.copy()

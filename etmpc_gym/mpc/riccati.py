@@ -6,6 +6,8 @@
   (`dare_residual`, `care_residual`) and the closed-loop eigenvalues.
 - `lyap_discrete`, `lyap_continuous`: the Lyapunov equations in Kronecker form (the state sizes of a
   manipulator), the Newton steps of the two solvers; the feedback tube's metric uses the discrete one.
+- `tv_riccati`: the backward Riccati recursion of a time-varying linear system (the LQR along a moving
+  reference, `etmpc_gym.mpc.tracking`).
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ __all__ = [
     "lyap_discrete",
     "solve_care",
     "solve_dare",
+    "tv_riccati",
 ]
 
 # A Riccati solution is accepted when its relative residual is below this.
@@ -245,3 +248,53 @@ def solve_care(
 
     P = _refine(P, lambda P: care_residual(A, B, Q, R, P), lambda P: _kleinman_step(A, B, Q, R, gain(P)))
     return _finish(P, gain(P), A, B, care_residual(A, B, Q, R, P), discrete=False, equation="CARE")
+
+
+def tv_riccati(
+    A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, S_end: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The backward Riccati recursion of `x_{l+1} = A_l x_l + B_l u_l` with the cost `x'Qx + u'Ru`.
+
+    `S_T = S_end`, `K_l = -(R + B_l' S_{l+1} B_l)^-1 B_l' S_{l+1} A_l`, `S_l = Q + K_l' R K_l + (A_l + B_l
+    K_l)' S_{l+1} (A_l + B_l K_l)` (the Joseph form: symmetric positive definite whenever `S_{l+1}` is),
+    for `l = T-1, ..., 0`. It gives `x' S_l x = x' Q x + u' R u + x+' S_{l+1} x+` exactly under `u = K_l x`.
+
+    Args:
+        A: State matrices `(T, n, n)`.
+        B: Input matrices `(T, n, m)`.
+        Q: State weight, symmetric positive definite.
+        R: Input weight, symmetric positive definite.
+        S_end: The terminal weight `S_T`, symmetric positive definite `(n, n)`.
+
+    Returns:
+        `(S, K)`: `S` `(T + 1, n, n)` (`S[T] = S_end`) and the gains `K` `(T, m, n)`.
+
+    Raises:
+        ValueError: On shapes that do not match, non-finite data, or weights that are not symmetric
+            positive definite.
+    """
+    A, B = np.asarray(A, dtype=float), np.asarray(B, dtype=float)
+    if A.ndim != 3 or A.shape[1] != A.shape[2] or B.ndim != 3 or B.shape[:2] != A.shape[:2]:
+        raise ValueError(f"A must be (T, n, n) and B (T, n, m), got {A.shape} and {B.shape}")
+    T, n, m = A.shape[0], A.shape[1], B.shape[2]
+    _check_lqr_data(A[0] if T else np.eye(n), B[0] if T else np.zeros((n, m)), Q, R)
+    Q, R = (np.asarray(w, dtype=float) for w in (Q, R))
+    Q, R = (Q + Q.T) / 2, (R + R.T) / 2
+    S_end = np.asarray(S_end, dtype=float)
+    if S_end.shape != (n, n) or not np.all(np.isfinite(S_end)) or not np.allclose(S_end, S_end.T):
+        raise ValueError(f"S_end must be a finite symmetric ({n}, {n}) matrix, got shape {S_end.shape}")
+    if np.linalg.eigvalsh(S_end).min() <= 0:
+        raise ValueError("S_end must be positive definite (smallest eigenvalue > 0)")
+    if not (np.all(np.isfinite(A)) and np.all(np.isfinite(B))):
+        raise ValueError("A and B must be finite")
+    S = np.empty((T + 1, n, n))
+    K = np.empty((T, m, n))
+    S[T] = (S_end + S_end.T) / 2
+    for i in range(T - 1, -1, -1):
+        Sn, Al, Bl = S[i + 1], A[i], B[i]
+        bs = Bl.T @ Sn
+        K[i] = gain = -np.linalg.solve(R + bs @ Bl, bs @ Al)
+        closed = Al + Bl @ gain
+        Sl = Q + gain.T @ R @ gain + closed.T @ Sn @ closed
+        S[i] = (Sl + Sl.T) / 2
+    return S, K

@@ -10,12 +10,19 @@ from typing import Any, ClassVar
 import numpy as np
 from gymnasium import spaces
 
+from etmpc_gym._validation import choice
 from etmpc_gym.envs.reach import ReachEnv
+from etmpc_gym.errors import GuaranteeWarning, warn
 from etmpc_gym.mpc.settings import MPCSettings, settings_or_default
 from etmpc_gym.trigger.arguments import torque_env_of
 from etmpc_gym.trigger.env import TriggerEnv
 
-__all__ = ["TRIGGER_ARGS", "ReachTriggerEnv"]
+__all__ = ["TRACK_TERMINALS", "TRIGGER_ARGS", "ReachTriggerEnv"]
+
+#: The terminal ingredients of the tracking OCP: `"cost"`, the terminal cost of the LQR at the trajectory's
+#: centre and no terminal set; `"moving"`, the time-varying LQR along the reference with the terminal set
+#: that moves with it (`etmpc_gym.mpc.tracking`).
+TRACK_TERMINALS = ("cost", "moving")
 
 #: The keyword arguments of `TriggerEnv` that `ReachTriggerEnv` passes on (all but the environment's).
 TRIGGER_ARGS = tuple(
@@ -40,12 +47,23 @@ class ReachTriggerEnv(TriggerEnv):
     `cost_since_solve` starts from 0. Goals are drawn inside `X` shrunk by the NMPC's largest tightening
     radius (plus the task's `margin`).
 
-    The paper's global constants (`rule_constants="box"`/`"terminal"`) and the dual-mode invariance bound
-    stay those of the robot's own goal; `dual_mode` is not available with `task="track"` (`Phi` about a
-    moving reference is not invariant). With `cost_check=True` the candidate is simulated and costed on
-    the NMPC's current runtime parameter (the goal, or the reference window from now, and `P`; the
-    terminal constraint as the OCP has it: none while tracking), with the local controller about the
-    goal or, tracking, about the window's point at each step.
+    The paper's global constants (`rule_constants="box"`/`"terminal"`) and, reaching, the dual-mode
+    invariance bound stay those of the robot's own goal. With `cost_check=True` the candidate is
+    simulated and costed on the NMPC's current runtime parameter (the goal, or the reference window from
+    now, and `P`; the terminal constraint as the OCP has it), with the local controller about the goal
+    or, tracking, about the window's point at each step.
+
+    ## Tracking with a moving terminal set (`track_terminal="moving"`)
+    The default with `task="track"` when `dual_mode` or `cost_check` is on (`track_terminal=None`;
+    `"cost"` keeps the terminal cost only). At every reset the episode's reference gets the terminal
+    ingredients of `etmpc_gym.mpc.tracking` (a time-varying LQR along it, `P_s`, `K_s`, the centres `c_s`
+    and one pair of levels `alpha`, `alpha_v`, designed by sampling and hill climbs: a falsified
+    certificate, `track_certificate`). At step `k` the OCP's terminal cost and set are those of index `k +
+    N`, `(x_N - c_{k+N})' P_{k+N} (x_N - c_{k+N}) <= alpha_v`, the local controller and `Phi` those of
+    index `k` (`mpc.terminal`), and the cost check's candidate applies the local controllers of the
+    indices it passes through. An index whose centre leaves the OCP's boxes has no terminal set (the
+    OCP keeps the terminal cost there, `Phi` is empty). Dual mode's invariance bound and
+    `info["dual_mode_invariant"]` are the moving set's (`invariance_bound`, per episode).
 
     ## Observation Space
     That of `TriggerEnv` (`2 nx + 12`) followed by the current reference state (`nx`): `obs_slices["goal"]`.
@@ -56,7 +74,8 @@ class ReachTriggerEnv(TriggerEnv):
     `info["goal_switched"]`).
 
     ## Arguments
-    `robot` (or `env=` a `ReachEnv`), the arguments of `TriggerEnv` and of `ReachEnv`.
+    `robot` (or `env=` a `ReachEnv`), `track_terminal` (one of `TRACK_TERMINALS` or `None`, see above),
+    the arguments of `TriggerEnv` and of `ReachEnv`.
 
     ## Version History
     - v0: initial release.
@@ -74,11 +93,30 @@ class ReachTriggerEnv(TriggerEnv):
     ) -> None:
         # TriggerEnv's own arguments (and their defaults) stay TriggerEnv's; the rest are the task's.
         trigger_kwargs = {k: kwargs.pop(k) for k in TRIGGER_ARGS if k in kwargs}
+        track_terminal = kwargs.pop("track_terminal", None)
         env = torque_env_of(robot, env, kwargs, ReachEnv, "task")
-        if trigger_kwargs.get("dual_mode") and env.task_mode == "track":
-            raise ValueError("dual_mode is not available with task='track' (Phi about a moving reference)")
+        if track_terminal is not None:
+            track_terminal = choice(track_terminal, TRACK_TERMINALS, "track_terminal")
+            if track_terminal == "moving" and env.task_mode != "track":
+                raise ValueError("track_terminal='moving' needs task='track' (a reference to move with)")
+        elif env.task_mode == "track":
+            certified = trigger_kwargs.get("dual_mode") or trigger_kwargs.get("cost_check")
+            track_terminal = "moving" if certified else "cost"
         settings = dataclasses.replace(settings_or_default(mpc_settings), parametric=True)
         super().__init__(env=env, mpc_settings=settings, **trigger_kwargs)
+        #: The tracking OCP's terminal ingredients (`TRACK_TERMINALS`), `None` when reaching.
+        self.track_terminal = track_terminal
+        self._tracking: Any = None
+        self._moving: Any = None
+        if track_terminal == "moving":
+            from etmpc_gym.mpc.tracking import TrackingDesign
+            from etmpc_gym.trigger.cost_check import CandidateInputs
+
+            s = self.mpc.settings
+            self._tracking = TrackingDesign(self.mpc, seed=s.seed, compile=s.compile)
+            self._moving_inputs = CandidateInputs(self.horizon, env.robot.nu, env.robot.nx)
+            self._laid_plan: tuple = ()
+            self._window_gains: np.ndarray | None = None
         self.reach_env = env
         env.observe_goal = False
         env.sampler.set_tightening(float(np.max(self.mpc.radii)))
@@ -93,7 +131,12 @@ class ReachTriggerEnv(TriggerEnv):
     def _apply_goal(self) -> None:
         """Write the torque environment's current goal into the NMPC and the analysis."""
         env, mpc, n = self.reach_env, self.mpc, self.horizon
-        if env.task_mode == "track":
+        if self._tracking is not None:  # the episode's moving terminal ingredients, then its first window
+            task, robot = env.task, env.robot
+            self._moving = self._tracking.episode(lambda times: task.reference(robot, times))
+            self._apply_moving_window()
+            self._moving_invariance()
+        elif env.task_mode == "track":
             self._track_terminal = mpc.set_goal(env.task.goal)
             self._apply_window()
         else:
@@ -114,6 +157,55 @@ class ReachTriggerEnv(TriggerEnv):
         self.rules.x_goal = x_ref[0]
         self._window = (x_ref[: self.horizon], u_ref)
 
+    def _apply_moving_window(self) -> None:
+        """Tracking with the moving terminal set: the window from now, its terminal set and `Phi` now."""
+        env, moving, n = self.reach_env, self._moving, self.horizon
+        k = round(env.time / env.dt)
+        x_ref, u_ref = env.task.window(env.robot, env.time, n, env.dt)
+        x_ref[n] = moving.centre(k + n)
+        weight = moving.weight(k + n)
+        level = moving.alpha_v if moving.certified(k + n) else np.inf
+        self.mpc.set_moving_reference(x_ref, u_ref, weight, level, moving.at(k))
+        if self.analyzer is not None:
+            self.analyzer.set_reference(x_ref, u_ref, weight)
+        self.rules.x_goal = x_ref[0]
+        centres, inputs, gains = moving.window(k, n)
+        self._window = (centres, inputs)
+        self._window_gains = gains
+        self._moving_index = k
+
+    def _moving_invariance(self) -> None:
+        """Dual mode's invariance bound of the episode's moving set (and the warning when it is exceeded)."""
+        env, robot = self.reach_env, self.reach_env.robot
+        target = "state" if self.continuous else env.disturbance_target
+        disturbed = np.arange(robot.nx) if target == "state" else np.arange(robot.nv, robot.nx)
+        self.invariance_bound = self._moving.invariance_bound(disturbed)
+        self.dual_mode_invariant = env.disturbance_bound <= self.invariance_bound
+        if self.dual_mode and not self.dual_mode_invariant:
+            warn(
+                f"dual mode while tracking: the disturbance bound {env.disturbance_bound:g} exceeds "
+                f"{self.invariance_bound:.3g}, the bound under which the moving terminal region is robustly "
+                "invariant under the time-varying LQR: the state may leave it (it then solves again)",
+                GuaranteeWarning,
+            )
+
+    @property
+    def moving_terminal(self) -> Any:
+        """The episode's moving terminal ingredients (`etmpc_gym.mpc.tracking.MovingTerminal`), or `None`."""
+        return self._moving
+
+    @property
+    def track_certificate(self) -> str | None:
+        """The kind of the moving terminal set's certificate (`"falsified"`), `None` without one."""
+        return None if self._moving is None else self._moving.certificate
+
+    def in_terminal_set(self, x: np.ndarray, values: list[float] | None = None) -> bool:
+        """As `TriggerEnv`'s; tracking with the moving set: `x` in `Phi_k`, empty where `k` is uncertified."""
+        moving = getattr(self, "_moving", None)
+        if moving is not None and not moving.certified(self._moving_index):
+            return False
+        return super().in_terminal_set(x, values)
+
     # -- gymnasium API ------------------------------------------------------------------------------
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -130,6 +222,8 @@ class ReachTriggerEnv(TriggerEnv):
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         """As `TriggerEnv.step`, on the current reference; a goal switch drops the plan."""
         obs, reward, terminated, truncated, info = super().step(action)
+        if self._moving is not None:  # the window, Phi and the check moved with the step (`_advance`)
+            return obs, reward, terminated, truncated, info
         switched = bool(info.get("goal_switched"))
         if switched:
             self._apply_goal()
@@ -154,9 +248,28 @@ class ReachTriggerEnv(TriggerEnv):
         The torque environment has moved its reference to the step's end (`ReachEnv.step`); without
         this the rules' sums would measure every state against the reference one step earlier.
         """
+        if self._moving is not None:  # the window, Phi and the local controller of the step's end
+            self._apply_moving_window()
         if self.reach_env.task_mode == "track":
             self.rules.x_goal = self.reach_env.cost.x_goal
         super()._advance(x, u, x_next, source, substates)
+
+    def _update_check(self) -> None:
+        """As `TriggerEnv`'s; with the moving set the local controllers are those of the indices passed."""
+        if self.candidate is None or getattr(self, "_moving", None) is None:
+            super()._update_check()
+            return
+        n = self.horizon
+        local = (self.dual_mode and self._in_phi) or self._plan is None or self._age >= n
+        inputs = self._moving_inputs
+        if not local:
+            plan = (self._plan.u, self._xhat, self._gains)
+            if len(self._laid_plan) != 3 or any(a is not b for a, b in zip(self._laid_plan, plan)):
+                inputs.set_plan(plan)
+                self._laid_plan = plan
+        centres, feedforward = self._window
+        inputs.set_reference(feedforward, centres, self._window_gains)
+        self._check = self.candidate.decide(self._x, *inputs.window(n if local else self._age))
 
     def _local_reference(self) -> tuple[np.ndarray, np.ndarray]:
         """Tracking: the reference window, one point per candidate step; reaching: the goal."""

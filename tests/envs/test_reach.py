@@ -132,8 +132,11 @@ def test_reach_trigger_tracks(two_link) -> None:
         assert not info["solve_failed"]
         errors.append(info["distance"])
     assert np.median(errors[20:]) < 0.05
-    with pytest.raises(ValueError, match="dual_mode"):
-        ReachTriggerEnv("two_link", task="track", dual_mode=True)
+    assert env.track_terminal == "cost" and env.moving_terminal is None  # the terminal cost only
+    with pytest.raises(ValueError, match="track_terminal"):
+        ReachTriggerEnv("two_link", track_terminal="moving")  # reaching: no reference to move with
+    with pytest.raises(ValueError, match="track_terminal"):
+        ReachTriggerEnv("two_link", task="track", track_terminal="set")
 
 
 def test_the_task_distribution_arguments_are_the_samplers() -> None:
