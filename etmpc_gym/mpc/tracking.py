@@ -4,15 +4,17 @@ A tracking task gives a reference `(x_r(s), u_r(s))` at the control instants `s 
 that the discrete model `F` does not follow exactly (`u_r` is the continuous inverse dynamics, held over
 a period). The fixed goal's construction (`etmpc_gym.mpc.terminal`) carries over with the time index:
 
-1. **Feed-forward.** `ubar_s = u_r(s) + B_s^+ (x_r(s+1) - F(x_r(s), u_r(s)))`, one Gauss-Newton step of
-   the least-squares input that makes `F` reach the next reference point (`B_s = dF/du`, `B_s^+` its
-   pseudo-inverse): it removes the velocity part of the hold's mismatch, the rest is second order in `dt`.
-2. **Time-varying LQR.** `A_s, B_s` of `F` at `(x_r(s), ubar_s)`; the backward Riccati recursion
+1. **Time-varying LQR.** `A_s, B_s` of `F` at `(x_r(s), u_r(s))`; the backward Riccati recursion
    (`etmpc_gym.mpc.riccati.tv_riccati`) of `(A_s, B_s, Q, R)` over a block of indices plus a look-ahead,
    from the DARE of the linearisation at the look-ahead's end (the frozen, steady solution there). `K_s`
    is its gain and `P_s = inflation S_s` the terminal weight, which satisfies the linearised decrease with
    the slack `(inflation - 1) L` as the fixed goal's `P` does. Blocks are computed as the episode needs
    them, each from its own look-ahead: `P_s` and `K_s` depend on `s` only, never on when they are asked for.
+2. **Feed-forward.** The linearised error `e = x - x_r` obeys `e+ = A_s e + B_s (u - u_r(s)) + d_s` with
+   the reference's own gap `d_s = F(x_r(s), u_r(s)) - x_r(s+1)`; the optimal affine law of that problem
+   (`affine_feedforward`) is `u = ubar_s + K_s e`, `ubar_s = u_r(s) + k_s`, `k_s = -(R + B_s' S_{s+1}
+   B_s)^-1 B_s' (S_{s+1} d_s + g_{s+1})`, `g_s = A_s' (S_{s+1} (B_s k_s + d_s) + g_{s+1})`, `g = 0` at the
+   look-ahead's end: to first order the NMPC's own tracking of a reference the model cannot follow.
 3. **Centres.** The local controller is `kappa_s(x) = ubar_s + K_s (x - x_r(s))`. Its nominal trajectory
    from the reference's start, `c_0 = x_r(0)`, `c_{s+1} = F(c_s, kappa_s(c_s))`, is a trajectory of `F`
    that stays near `x_r` (the LQR rejects the residual mismatch): the centres of the moving sets. With
@@ -58,7 +60,7 @@ from etmpc_gym.mpc.levels import check_design_options, inv_sqrt
 from etmpc_gym.mpc.riccati import solve_dare, tv_riccati
 from etmpc_gym.mpc.terminal import TerminalIngredients
 
-__all__ = ["MovingTerminal", "TrackingDesign"]
+__all__ = ["MovingTerminal", "TrackingDesign", "affine_feedforward"]
 
 #: A reference: `times (n,) -> (x_ref (n, nx), u_ref (n, nu))`.
 Reference = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
@@ -294,7 +296,7 @@ class MovingTerminal:
         )
 
     def mismatch(self, s: int) -> np.ndarray:
-        """`F(x_r(s), ubar_s) - x_r(s+1)`: what the feed-forward leaves of the reference's infeasibility."""
+        """`F(x_r(s), ubar_s) - x_r(s+1)`: the one-step gap of the feed-forward on the reference."""
         self.ensure(s)
         return self.design.step(self._x_ref[s], self._u_ff[s])[0] - self._x_ref[s + 1]
 
@@ -311,14 +313,14 @@ class MovingTerminal:
             count = stop + d.lookahead - start
             A = np.empty((count, d.nx, d.nx))
             B = np.empty((count, d.nx, d.nu))
-            u_ff = np.empty((count, d.nu))
+            gaps = np.empty((count, d.nx))
             for i in range(count):
-                x_next, _, B0 = d.step(x_ref[i], u_ref[i])
-                u_ff[i] = u_ref[i] + np.linalg.lstsq(B0, x_ref[i + 1] - x_next, rcond=None)[0]
-                _, A[i], B[i] = d.step(x_ref[i], u_ff[i])
+                x_next, A[i], B[i] = d.step(x_ref[i], u_ref[i])
+                gaps[i] = x_next - x_ref[i + 1]
             # The steady solution of the linearisation at the look-ahead's end, then backwards.
             S_end, _ = solve_dare(A[-1], B[-1], d.Q, d.R)
             S, K = tv_riccati(A, B, d.Q, d.R, S_end)
+            u_ff = u_ref[:count] + affine_feedforward(A, B, d.R, S, gaps)
             keep = slice(0, d.block)
             P = d.inflation * S[keep]
             self._x_ref = np.concatenate([self._x_ref, x_ref[keep]])
@@ -509,6 +511,32 @@ class MovingTerminal:
                     )
         self._certified[idx] = ok
         self._checked = stop
+
+
+def affine_feedforward(
+    A: np.ndarray, B: np.ndarray, R: np.ndarray, S: np.ndarray, gaps: np.ndarray
+) -> np.ndarray:
+    """The feed-forward `k_l` of the optimal affine law of `e+ = A_l e + B_l du + d_l` (module docstring).
+
+    Args:
+        A: `(T, n, n)`.
+        B: `(T, n, m)`.
+        R: The input weight.
+        S: The Riccati matrices of `(A, B)`, `(T + 1, n, n)` (`tv_riccati`).
+        gaps: The affine terms `d_l`, `(T, n)`.
+
+    Returns:
+        `k` `(T, m)`: `du = K_l e + k_l` minimises `sum e'Qe + du'R du + e_T' S_T e_T`.
+    """
+    T = A.shape[0]
+    k = np.empty((T, B.shape[2]))
+    g = np.zeros(A.shape[1])
+    for i in range(T - 1, -1, -1):
+        Sn, Bi = S[i + 1], B[i]
+        pull = Sn @ gaps[i] + g
+        k[i] = -np.linalg.solve(R + Bi.T @ Sn @ Bi, Bi.T @ pull)
+        g = A[i].T @ (Sn @ (Bi @ k[i] + gaps[i]) + g)
+    return k
 
 
 def _largest_level(feasible, upper: float) -> float:

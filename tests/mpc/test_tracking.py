@@ -57,14 +57,18 @@ def test_tv_riccati_is_the_lqr_of_a_time_invariant_system_far_from_its_end() -> 
 
 def test_the_centres_are_a_trajectory_of_the_model_near_the_reference(moving) -> None:
     mpc, robot, task, mv = moving
-    x_ref, _ = task.reference(robot, mpc.settings.dt * np.arange(150))
+    x_ref, u_ref = task.reference(robot, mpc.settings.dt * np.arange(150))
     for s in range(149):
         centre_next = np.asarray(mpc.F(mv.centre(s), mv.control(s, mv.centre(s)))).ravel()
         np.testing.assert_allclose(centre_next, mv.centre(s + 1), atol=1e-12)
     np.testing.assert_array_equal(mv.centre(0), x_ref[0])
     offsets = [np.linalg.norm(mv.centre(s) - x_ref[s]) for s in range(150)]
     assert max(offsets) < 5e-3  # the feed-forward and the LQR keep the model's trajectory on the reference
-    assert max(np.linalg.norm(mv.mismatch(s)) for s in range(150)) < 1e-3
+    # The held inverse dynamics miss the next reference point; the affine LQR's feed-forward much less.
+    raw = max(
+        np.linalg.norm(np.asarray(mpc.F(x_ref[s], u_ref[s])).ravel() - x_ref[s + 1]) for s in range(149)
+    )
+    assert max(np.linalg.norm(mv.mismatch(s)) for s in range(149)) < 0.25 * raw
 
 
 def test_the_levels_are_inside_the_boxes_and_ordered(moving) -> None:
