@@ -150,8 +150,9 @@ class ParametricTask:
                 local controller about the reference (`h(x) = K (x - x_ref(0)) + u_ref(0)`), e.g. those of
                 `set_goal` at the reference's centre.
             terminal_set: Keep the terminal constraint `V(x_N) <= alpha_v` about `x_ref(N)`; off by
-                default: about a moving reference, `{V <= alpha_v}` is not an invariant set of `h`, so the
-                OCP keeps the terminal cost only.
+                default: about a moving reference, `{V <= alpha_v}` of one fixed `P` and `K` is not an
+                invariant set of `h`, so the OCP keeps the terminal cost only. `set_moving_reference`
+                takes a terminal set that moves with the reference instead.
 
         Raises:
             ValueError: If the NMPC is not parametric or a reference has the wrong shape or is not finite.

@@ -118,7 +118,9 @@ def test_the_check_on_a_moving_goal_decides_as_before(task: str) -> None:
     """
     from etmpc_gym.trigger.reach import ReachTriggerEnv
 
-    kwargs = {"goal_period": 0.5} if task == "reach" else {}
+    # Tracking: the terminal cost of one LQR (`track_terminal="cost"`), whose gain the reference takes; the
+    # moving set's per-index gains are checked in tests/trigger/test_tracking_terminal.py.
+    kwargs = {"goal_period": 0.5} if task == "reach" else {"track_terminal": "cost"}
     env = ReachTriggerEnv("two_link", task=task, cost_check=True, report_timing=False, **kwargs)
     records = []
     for reference in (False, True):

@@ -95,6 +95,30 @@ def test_the_tracking_candidate_is_feasible_and_its_cost_decreases() -> None:
     assert checked == 40
 
 
+@pytest.mark.parametrize("dual_mode", [False, True])
+def test_the_moving_check_decides_as_the_candidate_of_the_indices_it_passes(dual_mode: bool) -> None:
+    # The check laid out once per plan (`CandidateInputs`) against the references of every step from
+    # scratch: the rest of the plan, then the local controller of each index the candidate reaches.
+    from etmpc_gym.trigger.cost_check import candidate_references
+
+    env = _env(
+        cost_check=True, dual_mode=dual_mode, hold="feedback", disturbance="uniform", disturbance_bound=0.01
+    )
+    env.reset(seed=5)
+    n, plans = env.horizon, 0
+    for k in range(30):
+        obs, _, _, _, _ = env.step(1 if k % 4 == 0 else 0)
+        local = (env.dual_mode and env._in_phi) or env._plan is None or env._age >= n
+        m = n if local else env._age
+        plan = None if local else (env._plan.u, np.asarray(env._xhat), env._gains)
+        centres, inputs, gains = env.moving_terminal.window(env._moving_index, n)
+        result = env.candidate(env._x, *candidate_references(plan, m, inputs, centres, gains))
+        assert result.cost == pytest.approx(env._check[1], rel=1e-12)
+        assert float(result.feasible) == env._check[0]
+        plans += plan is not None
+    assert plans > 0 or dual_mode  # the plan's rest, then the local controllers (without dual mode)
+
+
 def test_the_default_tracking_terminal_is_unchanged_without_a_certified_trigger() -> None:
     env = _env()
     assert env.track_terminal == "cost" and env.moving_terminal is None
