@@ -35,7 +35,9 @@ a period). The fixed goal's construction (`etmpc_gym.mpc.terminal`) carries over
 
 An index whose centre is not strictly inside the OCP's boxes (a reference that leaves the region the
 OCP's tightening keeps the plan in) has no terminal set: it is *uncertified* (`MovingTerminal.certified`),
-its window's OCP keeps the terminal cost only and dual mode's local controller does not act there.
+its window's OCP keeps the terminal cost only and dual mode's local controller does not act there. A
+reference without any certified index in the design span gets no levels (a `DesignWarning`; every index
+uncertified).
 Indices beyond the design span are checked at the design's levels on fresh samples (no hill climb); an
 index that fails becomes uncertified, with a `DesignWarning`.
 
@@ -72,6 +74,8 @@ _CLIMB_SIGMA = (0.3, 0.005)
 _CLIMB_ROUNDS = 6
 _BISECTION_LOG_WIDTH = 1e-3
 _MIN_RELATIVE_LEVEL = 1e-10
+#: The levels of a reference without a certified index (every set empty in effect; `certified` is False).
+_EMPTY_LEVEL = float(np.finfo(float).tiny)
 
 
 class TrackingDesign:
@@ -431,11 +435,15 @@ class MovingTerminal:
         d = self.design
         pool = np.flatnonzero(self._certified[:span])
         if pool.size == 0:
-            raise ValueError(
-                "no index of the reference's first "
-                f"{span} steps has its centre inside the OCP's last state and input boxes: no terminal set "
-                "can move with this reference (it leaves the region the OCP's tightening keeps the plan in)"
+            warn(
+                f"no index of the reference's first {span} steps has its centre inside the OCP's last state "
+                "and input boxes (the reference leaves the region the OCP's tightening keeps the plan in): "
+                "no terminal set moves with it, every index is uncertified",
+                DesignWarning,
             )
+            self.alpha = self.alpha_v = _EMPTY_LEVEL
+            self._checked = span
+            return
         upper = float(self._linear_levels(pool).min())
         idx, Z = self._samples(pool, d.samples)
         alpha = upper
@@ -490,6 +498,10 @@ class MovingTerminal:
         """Check the indices `start .. stop-1` at the design's levels on fresh samples (no hill climb)."""
         d = self.design
         idx = np.arange(start, stop)
+        if self.alpha == _EMPTY_LEVEL:  # no level was designed: nothing is certified
+            self._certified[idx] = False
+            self._checked = stop
+            return
         ok = self._certified[idx] & (self._linear_levels(idx) >= self.alpha * (1 - 1e-12))
         pool = idx[ok]
         if pool.size:

@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from etmpc_gym.errors import GuaranteeWarning
+from etmpc_gym.errors import DesignWarning, GuaranteeWarning
 from etmpc_gym.mpc import RobustNMPC
 from etmpc_gym.mpc.riccati import solve_dare, tv_riccati
 from etmpc_gym.mpc.settings import MPCSettings
@@ -160,7 +160,9 @@ def test_a_reference_outside_the_boxes_has_no_terminal_set(moving) -> None:
         np.tile(np.r_[10.0, 0.0, 0.0, 0.0], (np.size(t), 1)),
         np.zeros((np.size(t), robot.nu)),
     )
-    with pytest.raises(ValueError, match="no index"):
-        TrackingDesign(mpc, samples=64, design_span=20).episode(outside)
+    with pytest.warns(DesignWarning, match="no index"):
+        empty = TrackingDesign(mpc, samples=64, design_span=20).episode(outside)
+    assert not any(empty.certified(s) for s in range(40))
+    assert empty.invariance_bound(np.arange(2, 4)) == 0.0
     with pytest.raises(ValueError, match="block"):
         TrackingDesign(mpc, block=0)
