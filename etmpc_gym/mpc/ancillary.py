@@ -122,9 +122,26 @@ class AncillaryFeedback:
             A, B = jacobians(np.ascontiguousarray(z[:n], dtype=float), np.ascontiguousarray(v, dtype=float))
             BtP = np.transpose(B, (0, 2, 1)) @ self.P
             return -np.linalg.solve(BtP @ B, BtP @ (A - self.A_star))
-        out = np.array(self._gain.map(n)(z[:n].T, v.T))
+        mapped = self._mapped_gain(n)
+        np.copyto(mapped.inputs["z"], np.ascontiguousarray(z[:n], dtype=float).ravel())
+        np.copyto(mapped.inputs["v"], np.ascontiguousarray(v, dtype=float).ravel())
+        mapped()
         nu = v.shape[1]
+        out = mapped.outputs["K"].reshape(-1, nu).T  # the (nu, n nx) matrix, stored column-major
         return out.reshape(nu, n, -1).transpose(1, 0, 2)
+
+    def _mapped_gain(self, n: int) -> Any:
+        """The gain mapped over `n` points, compiled (cached on disk) and called through its buffers.
+
+        Built once per `n` (a plan's length) and kept on the design: rebuilding the map and evaluating
+        it in CasADi's virtual machine cost about as much as a warm solve of the 2-link arm.
+        """
+        from etmpc_gym.mpc.compiled import BufferedFunction, compiled_function
+
+        maps = self.__dict__.setdefault("_mapped", {})  # a cache beside the frozen fields
+        if n not in maps:
+            maps[n] = BufferedFunction(compiled_function(self._gain.map(n)))
+        return maps[n]
 
     @property
     def gain_instructions(self) -> int:

@@ -227,6 +227,7 @@ class TriggerVectorEnv(BatchedVectorEnv):
                 "forced": no.copy(),
                 "solve_failed": no.copy(),
                 "recovered": no.copy(),
+                "solve_fallback": np.full(n, "none", dtype=object),
                 "solve_time": np.zeros(n),
                 "check_time": np.zeros(n),
                 "solver_status": constant["held"].copy(),
@@ -277,6 +278,7 @@ class TriggerVectorEnv(BatchedVectorEnv):
                 "forced": fields["forced"],
                 "solve_failed": fields["solve_failed"],
                 "recovered": fields["recovered"],
+                "solve_fallback": fields["solve_fallback"],
                 "solve_time": fields["solve_time"] if timing else np.zeros(n),
                 "check_time": fields["check_time"] if timing else np.zeros(n),
                 "solver_status": fields["solver_status"],
@@ -315,14 +317,14 @@ class TriggerVectorEnv(BatchedVectorEnv):
         stage, rows_next = stage_array.tolist(), x_next.tolist()
         solved, forced, failed, recovered = [False] * n, [False] * n, [False] * n, [False] * n
         solve_time, check_time = [0.0] * n, [0.0] * n
-        status, source = ["held"] * n, [self._hold_source] * n
+        status, source, fallback = ["held"] * n, [self._hold_source] * n, ["none"] * n
         for i in general:
             lane, d = lanes[i], decisions[i]
             lane.finish_step(d, np.array(rows_next[i]), stage[i], None if path is None else path[i])
             obs[i] = lane.observe()
             solved[i], forced[i], failed[i], recovered[i] = d.solved, d.forced, d.failed, d.recovered
             solve_time[i], check_time[i] = d.solve_time, d.check_time
-            status[i], source[i] = d.status, d.source
+            status[i], source[i], fallback[i] = d.status, d.source, d.fallback
             if arrays is not None:
                 arrays.pull(i, lane)
         fields = {
@@ -330,6 +332,7 @@ class TriggerVectorEnv(BatchedVectorEnv):
             "forced": np.array(forced),
             "solve_failed": np.array(failed),
             "recovered": np.array(recovered),
+            "solve_fallback": np.array(fallback, dtype=object),
             "solve_time": np.array(solve_time),
             "check_time": np.array(check_time),
             "solver_status": np.array(status, dtype=object),
