@@ -275,6 +275,13 @@ def gauss_newton_hessian(
     )
 
 
+#: The iteration limit of one `qrqp` QP. A warm QP needs a handful of active-set changes and a cold one
+#: fewer than 100 on the built-in arms (trajectories with 100 equal those with qrqp's default 1000,
+#: bitwise); an infeasible QP used all 1000 at every SQP iteration, so that one failed UR5 solve took
+#: about 19 s (0.6 s at 100) before the step's fallback could act.
+QRQP_MAX_ITER = 200
+
+
 def qp_options(settings: MPCSettings, nx: int, nu: int, hpipm_mode: str = "speed") -> dict[str, Any]:
     """Options of the QP solver `settings.qp_solver` (for `sqpmethod`'s `qpsol_options` and `conic`).
 
@@ -295,7 +302,13 @@ def qp_options(settings: MPCSettings, nx: int, nu: int, hpipm_mode: str = "speed
             "hpipm": {"mode": hpipm_mode},
             "error_on_fail": False,
         }
-    return {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False}
+    return {
+        "max_iter": QRQP_MAX_ITER,
+        "print_iter": False,
+        "print_header": False,
+        "print_info": False,
+        "error_on_fail": False,
+    }
 
 
 def rollout_function(f: ca.Function, dt: float, horizon: int, substeps: int, compile: bool) -> Any:
