@@ -21,11 +21,13 @@ __all__ = [
     "compare_results",
     "compared_agents_markdown",
     "designs_markdown",
+    "learned_markdown",
     "load_results",
     "markdown",
     "merge_results",
     "pair_agents",
     "results_document",
+    "seed_scores",
     "sign_flip_p",
     "validate_results",
 ]
@@ -87,7 +89,17 @@ def validate_results(doc: Any, where: str = "results") -> dict[str, Any]:
                 need(task, "reason", str, f"{path}tasks.{name}.")
             elif status == "ok":
                 episodes = need(task, "episodes", list, f"{path}tasks.{name}.")
-                if sorted(e.get("seed") for e in episodes) != sorted(seeds):
+                if "learned" in card:  # a learned row over training seeds: every model, every seed
+                    trained = need(card["learned"], "training_seeds", list, path + "learned.")
+                    skipped = task.get("not_applicable_for", [])
+                    expected = sorted((s, t) for t in trained if t not in skipped for s in seeds)
+                    found = sorted((e.get("seed"), e.get("training_seed")) for e in episodes)
+                    if found != expected:
+                        raise ValueError(
+                            f"{where}: {path}tasks.{name}.episodes do not cover the seeds {seeds} of every "
+                            f"training seed {trained}"
+                        )
+                elif sorted(e.get("seed") for e in episodes) != sorted(seeds):
                     raise ValueError(f"{where}: {path}tasks.{name}.episodes do not cover the seeds {seeds}")
             else:
                 raise ValueError(f"{where}: {path}tasks.{name}.status must be 'ok' or 'n/a', got {status!r}")
@@ -187,6 +199,60 @@ def designs_markdown(doc: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n" if len(lines) > 2 else ""
 
 
+def _interval(stat: dict[str, Any], digits: int = 1) -> str:
+    low, high = stat["ci95"]
+    return f"{stat['value']:.{digits}f} [{low:.{digits}f}, {high:.{digits}f}]"
+
+
+def learned_markdown(doc: dict[str, Any]) -> str:
+    """Per learned row over training seeds: its statistics and one line per training seed (else empty).
+
+    The statistics are those of `benchmarks.bench.learned_scores` (one run per training seed).
+    """
+    lines: list[str] = []
+    for name, card in doc["agents"].items():
+        learned = card.get("learned")
+        if learned is None:
+            continue
+        o = card["overall"]
+        text = (
+            f"`{name}`: {len(learned['training_seeds'])} models, training seeds "
+            f"{', '.join(str(s) for s in learned['training_seeds'])}. Across training seeds (one run per "
+            f"training seed, its task score the mean over the environment seeds; 95 % stratified bootstrap "
+            f"over training seeds within each task): score {_ci(o['score'])}, IQM "
+            f"{_interval({'value': o['iqm']['value'], 'ci95': o['iqm']['ci95']})}; IQM of every episode "
+            f"{_interval(learned['episode_iqm'])}."
+        )
+        improvement = learned.get("probability_of_improvement")
+        if improvement is not None:
+            text += (
+                f" Probability of improvement over the best built-in agent `{learned['best_builtin']}`: "
+                f"{_interval(improvement, 2)}."
+            )
+        lines += [
+            "",
+            text,
+            "",
+            "| training seed | agent | score [95 % CI] | IQM [95 % CI] | solves saved | cost ratio | "
+            "ultimate-bound ratio | episodes at periodic quality | violations | failures | tasks run |",
+            "|---|---|---|---|---|---|---|---|---|---|---|",
+        ]
+        for run in learned["runs"]:
+            r = run["overall"]
+            lines.append(
+                f"| {run['training_seed']} | `{run['agent']}` | {_ci(r['score'])} | {_iqm(r)} | "
+                f"{r['solves_saved_pct']:.1f} % | {r['cost_ratio']:.4f} | {r['bound_ratio']:.2f} | "
+                f"{r['quality_ok']} / {r['episodes']} | {r['violations']} | {r['failures']} | "
+                f"{r['applicable']} / {r['tasks']} |"
+            )
+    if not lines:
+        return ""
+    return (
+        "\n".join(["Learned baselines over training seeds (the board's row is their aggregate):", *lines])
+        + "\n"
+    )
+
+
 def markdown(doc: dict[str, Any]) -> str:
     """The scoreboard (one row per agent) and every agent's scorecard per task."""
     bench_ = doc["benchmark"]
@@ -225,6 +291,9 @@ def markdown(doc: dict[str, Any]) -> str:
                 f"{t['cost_ratio']['mean']:.3f}, {t['bound_ratio']['mean']:.2f}"
             )
         lines.append(f"| `{name}` | " + " | ".join(row) + " |")
+    learned = learned_markdown(doc)
+    if learned:
+        lines += ["", learned.rstrip("\n")]
     designs = designs_markdown(doc)
     if designs:
         lines += ["", "The NMPC's design per task (periodic NMPC's cells):", "", designs.rstrip("\n")]
@@ -297,8 +366,8 @@ def compare_results(a: dict[str, Any], b: dict[str, Any]) -> list[dict[str, Any]
             ta, tb = a["agents"][name_a]["tasks"][task], b["agents"][name_b]["tasks"][task]
             if ta["status"] != "ok" or tb["status"] != "ok":
                 continue
-            sa = {e["seed"]: e["score"] for e in ta["episodes"]}
-            d = np.array([e["score"] - sa[e["seed"]] for e in tb["episodes"] if e["seed"] in sa])
+            sa, sb = seed_scores(ta), seed_scores(tb)
+            d = np.array([score - sa[seed] for seed, score in sb.items() if seed in sa])
             all_d.extend(d.tolist())
             rows.append(_difference(name_a, name_b, task, ta["score"]["mean"], tb["score"]["mean"], d))
         oa, ob = a["agents"][name_a]["overall"], b["agents"][name_b]["overall"]
@@ -307,6 +376,14 @@ def compare_results(a: dict[str, Any], b: dict[str, Any]) -> list[dict[str, Any]
         )
     _adjust(rows)
     return rows
+
+
+def seed_scores(task: dict[str, Any]) -> dict[int, float]:
+    """A task's score per environment seed; a learned row's is the mean over its training seeds."""
+    scores: dict[int, list[float]] = {}
+    for episode in task["episodes"]:
+        scores.setdefault(episode["seed"], []).append(episode["score"])
+    return {seed: float(np.mean(values)) for seed, values in scores.items()}
 
 
 def _adjust(rows: list[dict[str, Any]]) -> None:

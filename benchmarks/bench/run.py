@@ -21,7 +21,8 @@ from benchmarks.bench.agent import (
     parse_bench_agent,
 )
 from benchmarks.bench.cells import cells_of, probe_cell, probe_task, probes_of, run_cell
-from benchmarks.bench.learned import LEARNED_ALGOS, bench_models
+from benchmarks.bench.learned import DEFAULT_TRAINING_SEEDS, LEARNED_ALGOS, bench_models, training_seed
+from benchmarks.bench.learned_scores import fold_learned
 from benchmarks.bench.results import (
     compare_markdown,
     compare_results,
@@ -202,8 +203,17 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         choices=LEARNED_ALGOS,
         default=(),
         metavar="ALGO",
-        help="also train (or reuse) one model per robot with each ALGO (ppo, a2c, dqn; the 'rl' extra) in "
-        "OUT/models/ALGO and score it as learned:OUT/models/ALGO@feedback+dual",
+        help="also train (or reuse) one model per robot and training seed with each ALGO (ppo, a2c, dqn; "
+        "the 'rl' extra) in OUT/models/ALGO/seedI, score each as learned:OUT/models/ALGO/seedI@feedback+dual "
+        "and report their aggregate as the row learned:ALGO (T training seeds)",
+    )
+    parser.add_argument(
+        "--training-seeds",
+        type=int,
+        default=DEFAULT_TRAINING_SEEDS,
+        metavar="T",
+        help=f"models per learned algorithm and robot, each a cell of the sweep (default "
+        f"{DEFAULT_TRAINING_SEEDS})",
     )
     parser.add_argument(
         "--learned-steps", type=int, default=80_000, help="training steps per learned model (default 80000)"
@@ -246,6 +256,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         return {"benchmark": taskset.parameters()}
     if args.workers is not None and args.workers < 1:
         parser.error(f"--workers must be >= 1, got {args.workers}")
+    if args.training_seeds < 1:
+        parser.error(f"--training-seeds must be >= 1, got {args.training_seeds}")
     if args.learned_steps < 1:
         parser.error(f"--learned-steps must be >= 1, got {args.learned_steps}")
     if not (args.solve_penalty >= 0 and math.isfinite(args.solve_penalty)):
@@ -256,11 +268,26 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     output_dir(args.out)
     backend_available(args.backend)
     print(taskset.describe(), flush=True)
+    groups: dict[str, list[str]] = {}
     if args.learned:
         require_rl("--learned")
-        agents += bench_models(taskset, args.out, args.learned, args.learned_steps, args.solve_penalty)
+        groups = bench_models(
+            taskset,
+            args.out,
+            args.learned,
+            args.learned_steps,
+            args.solve_penalty,
+            args.training_seeds,
+            args.backend,
+            args.workers,
+            args.address,
+        )
+        agents += [spec for specs in groups.values() for spec in specs]
     doc = bench(agents, taskset, args.out, args.backend, args.workers, args.address)
     doc, kept, note = merge_results(args.out / "bench.json", doc)
+    if groups:  # each algorithm's models become one row (after the merge: the best built-in of the file)
+        seeds = {algo: [training_seed(i) for i in range(len(specs))] for algo, specs in groups.items()}
+        doc = fold_learned(doc, groups, seeds)
     if note:
         print(note)
     if kept:
