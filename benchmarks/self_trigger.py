@@ -20,7 +20,13 @@ length `k` along one episode, like the paper's Fig. 2).
 from __future__ import annotations
 
 import argparse
+import contextlib
+import dataclasses
+import json
+import math
+import os
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -35,6 +41,7 @@ from benchmarks.self_trigger_scenario import (
     TIGHTENING,
     Scenario,
     build,
+    canonical,
     check_agent,
     run_event,
     run_self,
@@ -58,52 +65,220 @@ DEFAULT_AGENTS = (
 DEFAULT_SEEDS = (11, 23, 37, 41, 53, 67, 79, 83, 97, 101)
 #: Learned self-triggers: `--train-ppo STEPS` trains one per `--train-seeds` through `agents.learned.train`.
 LEARNED_PENALTY = 1e-4
+#: The file in a learned self-trigger's run folder that records what it was trained for (its cell).
+TRAINING_RECORD = "self_trigger_training.json"
+
+
+def learned_cells(
+    scenario: Scenario, timesteps: int, seeds: list[int], out: Path, penalty: float = LEARNED_PENALTY
+) -> list[dict[str, Any]]:
+    """The sweep's training cells: one PPO self-trigger per training seed, keyed by what it trains.
+
+    Raises:
+        ValueError: Non-positive steps, no seed or a negative one, or a bad penalty.
+    """
+    if not (isinstance(timesteps, int) and timesteps >= 1):
+        raise ValueError(f"timesteps must be an integer >= 1, got {timesteps!r}")
+    if not seeds or any(not isinstance(s, int) or s < 0 for s in seeds):
+        raise ValueError(f"seeds must be one or more integers >= 0, got {seeds!r}")
+    if not (math.isfinite(penalty) and penalty >= 0):
+        raise ValueError(f"penalty must be finite and >= 0, got {penalty!r}")
+    return [
+        {
+            "scenario": dataclasses.asdict(scenario),
+            "algo": "ppo",
+            "timesteps": int(timesteps),
+            "seed": int(seed),
+            "penalty": float(penalty),
+            "run": str(Path(out) / f"ppo_{scenario.robot}_{scenario.task}_seed{seed}"),
+        }
+        for seed in dict.fromkeys(seeds)
+    ]
+
+
+def _learned_config(cell: dict[str, Any]) -> Any:
+    from agents.learned import TrainConfig
+
+    scenario = Scenario(**cell["scenario"])
+    timesteps, penalty = cell["timesteps"], cell["penalty"]
+    return TrainConfig(
+        env_id=scenario.env_id(True),
+        env_kwargs={
+            **scenario.env_kwargs(),
+            "episode_steps": scenario.steps,
+            "solve_penalty": penalty,
+            "measurement_penalty": penalty,
+        },
+        algo=cell["algo"],
+        total_timesteps=timesteps,
+        seed=cell["seed"],
+        eval_freq=max(timesteps // 8, 1),
+        n_envs=4,
+        background_eval=False,  # the evaluation in this process: one core per training
+        vec_env="dummy",
+        checkpoint_freq=0,
+        tensorboard=False,
+    )
+
+
+def _trained(run: Path, cell: dict[str, Any]) -> bool:
+    record = run / TRAINING_RECORD
+    if not (record.exists() and (run / "final" / "model.zip").exists()):
+        return False
+    try:
+        return json.loads(record.read_text()) == cell
+    except ValueError:
+        return False
+
+
+#: The file that marks a run folder as being trained (it holds the training process's id).
+LOCK = ".training"
+
+
+@contextlib.contextmanager
+def _training_lock(run: Path) -> Iterator[None]:
+    """Hold `run` while training into it, so that a second sweep on the same folder fails, not clobbers.
+
+    Raises:
+        ValueError: A live process holds the folder (a lock of a dead process is taken over).
+    """
+    run.mkdir(parents=True, exist_ok=True)
+    lock = run / LOCK
+    try:
+        holder = int(lock.read_text())
+    except (OSError, ValueError):
+        holder = None
+    if holder is not None and holder != os.getpid():
+        try:
+            os.kill(holder, 0)
+        except ProcessLookupError:
+            holder = None  # its trainer died: take the folder over
+        except PermissionError:
+            pass
+        if holder is not None:
+            raise ValueError(f"{run} is being trained by process {holder}: rerun when it has finished")
+    lock.write_text(str(os.getpid()))
+    try:
+        yield
+    finally:
+        lock.unlink(missing_ok=True)
+
+
+def train_learned_cell(cell: dict[str, Any]) -> dict[str, Any]:
+    """A sweep cell: train one learned self-trigger into `cell["run"]`, unless it is trained already.
+
+    Returns:
+        `{"trained": bool, "seconds": wall time of the training, "model": the directory to load}`.
+    """
+    from agents.learned import train
+
+    run = Path(cell["run"])
+    start, trained = time.perf_counter(), False
+    if not _trained(run, cell):
+        with _training_lock(run):
+            train(_learned_config(cell), run)
+            (run / TRAINING_RECORD).write_text(json.dumps(cell, indent=1))
+        trained = True
+    best = run / "best"
+    model = best if (best / "model.zip").exists() else run / "final"
+    return {"trained": trained, "seconds": time.perf_counter() - start, "model": str(model.resolve())}
 
 
 def train_learned(
-    scenario: Scenario, timesteps: int, seeds: list[int], out: Path, penalty: float = LEARNED_PENALTY
+    scenario: Scenario,
+    timesteps: int,
+    seeds: list[int],
+    out: Path,
+    penalty: float = LEARNED_PENALTY,
+    workers: int = 1,
+    backend: str = "process",
 ) -> list[str]:
-    """Train PPO self-triggers (one per seed) on the scenario's self-triggered id; their `learned:` specs."""
-    from agents.learned import TrainConfig, train
+    """Train (or reuse) PPO self-triggers, one per seed, as cells of the sweep; their `learned:` specs.
 
-    specs = []
-    for seed in seeds:
-        config = TrainConfig(
-            env_id=scenario.env_id(True),
-            env_kwargs={
-                **scenario.env_kwargs(),
-                "episode_steps": scenario.steps,
-                "solve_penalty": penalty,
-                "measurement_penalty": penalty,
-            },
-            algo="ppo",
-            total_timesteps=timesteps,
-            seed=seed,
-            eval_freq=max(timesteps // 8, 1),
-            n_envs=4,
-            background_eval=False,  # the evaluation in this process: simplest on a loaded machine
-            vec_env="dummy",  # one process, one core
-            checkpoint_freq=0,
-            tensorboard=False,
+    The cells run in `out` (`out/cells`, one process per training, `workers` at once); a rerun trains only
+    the seeds whose model is missing or was trained under other settings (`TRAINING_RECORD`).
+
+    Raises:
+        ValueError: Bad arguments, or a training that failed (its error's last line).
+    """
+    from benchmarks.sweep import cell_key, run_sweep
+
+    cells = learned_cells(scenario, timesteps, seeds, out, penalty)
+    for cell in cells:  # a finished record whose model is gone is trained again
+        if not _trained(Path(cell["run"]), cell):
+            (Path(out) / "cells" / f"{cell_key(cell)}.json").unlink(missing_ok=True)
+    records = run_sweep(
+        cells, train_learned_cell, Path(out), backend=backend, workers=workers, description="training"
+    )
+    failed = [r for r in records if r["status"] != "ok"]
+    if failed:
+        last = failed[0]["error"].strip().splitlines()[-1]
+        raise ValueError(
+            f"{len(failed)} of {len(records)} trainings failed, the first at seed "
+            f"{failed[0]['cell']['seed']}: {last}"
         )
-        result = train(config, out / f"ppo_{scenario.robot}_{scenario.task}_seed{seed}")
-        specs.append(f"learned:{result.model.resolve()}")
-    return specs
+    for record in records:
+        result = record["result"]
+        verb = f"trained in {result['seconds']:.0f} s" if result["trained"] else "reused"
+        print(f"learned PPO seed {record['cell']['seed']}: {verb} ({result['model']})", flush=True)
+    return [f"learned:{record['result']['model']}" for record in records]
+
+
+def evaluation_cells(scenario: Scenario, agents: list[str], seeds: list[int]) -> list[dict[str, Any]]:
+    """One sweep cell per agent (the baseline first): every seed, keyed by what runs (a model's files)."""
+    from agents.specs import parse_agent_spec
+    from benchmarks.bench.learned import model_fingerprint
+
+    cells = []
+    for text in [BASELINE, *[a for a in agents if a != BASELINE]]:
+        cell: dict[str, Any] = {"scenario": dataclasses.asdict(scenario), "agent": text, "seeds": list(seeds)}
+        spec = parse_agent_spec(canonical(text))
+        if spec.kind == "learned":  # a retrained model under the same path is another cell
+            cell["model"] = model_fingerprint(spec.path)
+        cells.append(cell)
+    return cells
+
+
+def evaluate_cell(cell: dict[str, Any]) -> dict[str, Any]:
+    """A sweep cell: one agent's episodes on every seed (`run_self` or `run_event` records)."""
+    env, agent, self_triggered = build(Scenario(**cell["scenario"]), cell["agent"])
+    runner = run_self if self_triggered else run_event
+    runs = [runner(env, agent, seed) for seed in cell["seeds"]]
+    env.close()
+    return {"self_triggered": self_triggered, "runs": runs}
 
 
 def benchmark(
-    scenario: Scenario, agents: list[str], seeds: list[int], tail: int = 50
+    scenario: Scenario,
+    agents: list[str],
+    seeds: list[int],
+    tail: int = 50,
+    out: Path | None = None,
+    workers: int = 1,
 ) -> tuple[list[dict[str, Any]], dict[str, list[int]]]:
-    """Rows of means over seeds per agent, and the holds of each self-triggered agent's first episode."""
-    agents = [BASELINE, *[a for a in agents if a != BASELINE]]
-    runs: dict[str, list[dict[str, Any]]] = {}
-    kinds: dict[str, bool] = {}
-    for text in agents:
-        env, agent, self_triggered = build(scenario, text)
-        runner = run_self if self_triggered else run_event
-        runs[text] = [runner(env, agent, seed) for seed in seeds]
-        kinds[text] = self_triggered
-        env.close()
+    """Rows of means over seeds per agent, and the holds of each self-triggered agent's first episode.
+
+    With `out`, each agent's episodes are a cell of the sweep engine in `out` (`workers` at once): a rerun
+    with more agents runs only theirs. Without, they run here, one after the other.
+
+    Raises:
+        ValueError: An agent's cell failed (its error's last line).
+    """
+    from benchmarks.sweep import run_sweep
+
+    cells = evaluation_cells(scenario, agents, seeds)
+    if out is None:
+        results = [evaluate_cell(cell) for cell in cells]
+    else:
+        label = f"{scenario.robot} {scenario.task}"
+        records = run_sweep(cells, evaluate_cell, Path(out), workers=workers, description=label)
+        failed = [r for r in records if r["status"] != "ok"]
+        if failed:
+            last = failed[0]["error"].strip().splitlines()[-1]
+            raise ValueError(f"the episodes of {failed[0]['cell']['agent']} failed: {last}")
+        results = [r["result"] for r in records]
+    runs = {cell["agent"]: result["runs"] for cell, result in zip(cells, results, strict=True)}
+    kinds = {cell["agent"]: result["self_triggered"] for cell, result in zip(cells, results, strict=True)}
     rows = []
     base = runs[BASELINE]
     for text, results in runs.items():
@@ -196,11 +371,16 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--train-seeds", type=int, nargs="+", default=[0, 1, 2], help="PPO training seeds")
     parser.add_argument(
+        "--workers", type=int, default=1, help="trainings at once (cells of the sweep, one core each)"
+    )
+    parser.add_argument(
         "--overhead",
         action="store_true",
         help="only measure a step's cost against its torque steps and solve",
     )
     args = parser.parse_args(argv)
+    if args.workers < 1:
+        parser.error(f"--workers must be >= 1, got {args.workers}")
     for text in args.agents:
         check_agent(text)  # bad specs fail before any episode
     args.out.mkdir(parents=True, exist_ok=True)
@@ -222,8 +402,11 @@ def main(argv: list[str] | None = None) -> int:
     for scenario in scenarios:
         agents = list(args.agents)
         if args.train_ppo:
-            agents += train_learned(scenario, args.train_ppo, args.train_seeds, args.out / "runs")
-        scenario_rows, scenario_holds = benchmark(scenario, agents, args.seeds, args.tail)
+            runs = args.out / "runs"
+            agents += train_learned(scenario, args.train_ppo, args.train_seeds, runs, workers=args.workers)
+        scenario_rows, scenario_holds = benchmark(
+            scenario, agents, args.seeds, args.tail, args.out / "evaluations", args.workers
+        )
         rows += scenario_rows
         holds[f"{scenario.robot}/{scenario.task}"] = scenario_holds
     header = (

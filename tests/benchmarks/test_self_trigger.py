@@ -64,3 +64,40 @@ def test_main_writes_outputs(tmp_path):
     assert [r["agent"] for r in data["rows"]] == ["every:1", "every:3"]
     assert (tmp_path / "self_trigger.md").exists()
     assert "every:3 dominated by" in (tmp_path / "self_trigger.md").read_text()
+
+
+def test_learned_self_triggers_train_as_sweep_cells_and_a_rerun_trains_nothing(tmp_path, capsys):
+    pytest.importorskip("stable_baselines3")
+    scenario = Scenario("two_link", steps=10, horizon=5, tightening="lipschitz")
+    [spec] = self_trigger.train_learned(scenario, 64, [3], tmp_path)
+    run = tmp_path / "ppo_two_link_fixed_seed3"
+    assert spec == f"learned:{(run / 'best').resolve()}" or spec == f"learned:{(run / 'final').resolve()}"
+    meta = json.loads((run / "metadata.json").read_text())
+    assert meta["seed"] == 3 and meta["env_id"] == scenario.env_id(True)
+    assert "trained in" in capsys.readouterr().out
+    model = run / "final" / "model.zip"
+    stamp = model.stat().st_mtime_ns
+    assert self_trigger.train_learned(scenario, 64, [3], tmp_path) == [spec]
+    printed = capsys.readouterr().out
+    assert "reusing 1 of 1 cells" in printed and "reused" in printed and model.stat().st_mtime_ns == stamp
+    # the record names what was trained: other steps are another model, trained again
+    record = json.loads((run / self_trigger.TRAINING_RECORD).read_text())
+    assert record == self_trigger.learned_cells(scenario, 64, [3], tmp_path)[0]
+    assert self_trigger.learned_cells(scenario, 65, [3], tmp_path)[0] != record
+    rows, _ = self_trigger.benchmark(scenario, ["every:2", spec], [11], tail=5)
+    assert {r["agent"]: r["family"] for r in rows}[spec] == "learned"
+
+
+def test_learned_cells_refuse_bad_arguments(tmp_path):
+    scenario = Scenario("two_link")
+    with pytest.raises(ValueError, match="timesteps must be an integer >= 1"):
+        self_trigger.learned_cells(scenario, 0, [0], tmp_path)
+    with pytest.raises(ValueError, match="seeds must be one or more integers >= 0"):
+        self_trigger.learned_cells(scenario, 64, [], tmp_path)
+    with pytest.raises(ValueError, match="seeds must be one or more integers >= 0"):
+        self_trigger.learned_cells(scenario, 64, [-1], tmp_path)
+    with pytest.raises(ValueError, match="penalty must be finite"):
+        self_trigger.learned_cells(scenario, 64, [0], tmp_path, penalty=float("nan"))
+    assert [c["seed"] for c in self_trigger.learned_cells(scenario, 64, [0, 1, 0], tmp_path)] == [0, 1]
+    with pytest.raises(SystemExit):
+        self_trigger.main(["--workers", "0", "--out", str(tmp_path)])
