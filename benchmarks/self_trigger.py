@@ -204,9 +204,9 @@ def train_learned(
     from benchmarks.sweep import cell_key, run_sweep
 
     cells = learned_cells(scenario, timesteps, seeds, out, penalty)
-    for cell in cells:  # a finished record whose model is gone is trained again
-        if not _trained(Path(cell["run"]), cell):
-            (Path(out) / "cells" / f"{cell_key(cell)}.json").unlink(missing_ok=True)
+    pending = {cell_key(c) for c in cells if not _trained(Path(c["run"]), c)}
+    for key in pending:  # a finished record whose model is gone is trained again
+        (Path(out) / "cells" / f"{key}.json").unlink(missing_ok=True)
     records = run_sweep(
         cells, train_learned_cell, Path(out), backend=backend, workers=workers, description="training"
     )
@@ -219,7 +219,8 @@ def train_learned(
         )
     for record in records:
         result = record["result"]
-        verb = f"trained in {result['seconds']:.0f} s" if result["trained"] else "reused"
+        ran = cell_key(record["cell"]) in pending and result["trained"]
+        verb = f"trained in {result['seconds']:.0f} s" if ran else "reused"
         print(f"learned PPO seed {record['cell']['seed']}: {verb} ({result['model']})", flush=True)
     return [f"learned:{record['result']['model']}" for record in records]
 

@@ -292,9 +292,9 @@ def bench_models(
     """
     cells = training_cells(taskset, out, algos, timesteps, solve_penalty, training_seeds)
     folder = Path(out) / "models"
-    for cell in cells:  # a record whose model is gone (or was retrained otherwise) is trained again
-        if not _trained(Path(cell["run"]), cell["training"]):
-            (folder / "cells" / f"{cell_key(cell)}.json").unlink(missing_ok=True)
+    pending = {cell_key(c) for c in cells if not _trained(Path(c["run"]), c["training"])}
+    for key in pending:  # a record whose model is gone (or was trained otherwise) is trained again
+        (folder / "cells" / f"{key}.json").unlink(missing_ok=True)
     start = time.perf_counter()
     records = run_sweep(
         cells, train_cell, folder, backend=backend, workers=workers, address=address, description="training"
@@ -306,7 +306,7 @@ def bench_models(
             f"{len(failed)} of {len(records)} trainings failed, the first at "
             f"{failed[0]['cell']['run']}: {last}"
         )
-    trained = [r for r in records if r["result"]["trained"]]
+    trained = [r for r in records if cell_key(r["cell"]) in pending]
     seconds = sum(r["result"]["seconds"] for r in trained)
     print(
         f"learned: {len(records)} models ready ({len(trained)} trained in this run, {seconds:.0f} s of "
