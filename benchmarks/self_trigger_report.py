@@ -29,6 +29,7 @@ __all__ = [
     "learned_summary",
     "markdown",
     "report_text",
+    "short_name",
     "write_report",
 ]
 
@@ -114,6 +115,14 @@ def learned_summary(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return out
 
 
+def short_name(agent: str, width: int = 28) -> str:
+    """A plot label: a learned model by its run folder's name (`ppo_two_link_fixed_seed0`), else the spec."""
+    if agent.startswith("learned:"):
+        path = Path(agent.removeprefix("learned:").partition("@")[0])
+        return (path.parent.name if path.name in ("best", "final") else path.name)[:width]
+    return agent[:width]
+
+
 def markdown(rows: list[dict[str, Any]], header: str) -> str:
     """The table of rows."""
     lines = [
@@ -178,8 +187,13 @@ def figures(rows: list[dict[str, Any]], holds: dict[str, dict[str, list[int]]], 
                 zorder=2,
             )
             for r in members:
+                if "ultimate_bound_ratio_range" in r:  # the learned spread: min..max over training seeds
+                    (x0, x1), (y0, y1) = r["ultimate_bound_ratio_range"], r["measurements_saved_pct_range"]
+                    x, y = r["ultimate_bound_ratio"], r["measurements_saved_pct"]
+                    spread = {"xerr": [[x - x0], [x1 - x]], "yerr": [[y - y0], [y1 - y]]}
+                    ax.errorbar(x, y, **spread, color=colour, lw=0.8)
                 ax.annotate(
-                    f"{r['agent'][:28]} ({r['cost_ratio']:.4f}x)",
+                    f"{short_name(r['agent'])} ({r['cost_ratio']:.4f}x)",
                     (r["ultimate_bound_ratio"], r["measurements_saved_pct"]),
                     fontsize=6,
                 )

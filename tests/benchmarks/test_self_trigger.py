@@ -7,7 +7,7 @@ import json
 import pytest
 
 from benchmarks import self_trigger
-from benchmarks.self_trigger_report import dominates
+from benchmarks.self_trigger_report import dominates, figures, learned_summary, short_name
 from benchmarks.self_trigger_scenario import Scenario, canonical, check_agent
 
 
@@ -84,8 +84,16 @@ def test_learned_self_triggers_train_as_sweep_cells_and_a_rerun_trains_nothing(t
     record = json.loads((run / self_trigger.TRAINING_RECORD).read_text())
     assert record == self_trigger.learned_cells(scenario, 64, [3], tmp_path)[0]
     assert self_trigger.learned_cells(scenario, 65, [3], tmp_path)[0] != record
-    rows, _ = self_trigger.benchmark(scenario, ["every:2", spec], [11], tail=5)
+    rows, holds = self_trigger.benchmark(scenario, ["every:2", spec], [11], tail=5, out=tmp_path / "eval")
     assert {r["agent"]: r["family"] for r in rows}[spec] == "learned"
+    [summary] = learned_summary(rows)
+    assert summary["measurements_saved_pct_range"] == (rows[-1]["measurements_saved_pct"],) * 2
+    figures([*rows, summary], holds, tmp_path)
+    assert (tmp_path / "frontier.png").exists() and short_name(spec) == "ppo_two_link_fixed_seed3"
+    # the episodes are cells too: a rerun with the same agents runs none
+    capsys.readouterr()
+    assert self_trigger.benchmark(scenario, ["every:2", spec], [11], tail=5, out=tmp_path / "eval")[0] == rows
+    assert "reusing 3 of 3 cells" in capsys.readouterr().out
 
 
 def test_learned_cells_refuse_bad_arguments(tmp_path):
