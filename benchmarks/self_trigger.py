@@ -11,8 +11,15 @@ reach`; 10 seeds by default; the feedback tube by default, `--tightening`) the t
 self-triggers dominate each fixed schedule (more measurements saved at no larger UB or cost ratio) and
 the best self-trigger within the issue's target (UB ratio <= 1.6, cost ratio <= 1.01). Writes
 `self_trigger.json`, `self_trigger.md`, `frontier.png` (measurements saved against the ultimate-bound
-ratio: fixed schedules, event-triggered agents, self-triggers, learned ones) and `holds.png` (the hold
-length `k` along one episode, like the paper's Fig. 2).
+ratio: fixed schedules, event-triggered agents, self-triggers, learned ones with their spread over
+training seeds) and `holds.png` (the hold length `k` along one episode, like the paper's Fig. 2).
+
+`--train-ppo STEPS --train-seeds S ...` trains one PPO self-trigger per seed first. Each training is a cell
+of the sweep engine (`OUT/runs/cells`, `--workers` at once, one core each) and so is each agent's set of
+episodes (`OUT/evaluations/cells`): a rerun trains and plays only what is missing, and a model retrained
+under the same path gets new episodes (its cells carry a hash of its files).
+
+    python -m benchmarks.self_trigger --robots two_link --tasks fixed --train-ppo 80000 --train-seeds 0 1 2
 
     python -m benchmarks.self_trigger --robots two_link --tasks fixed --out results/self_trigger
 """
