@@ -89,7 +89,7 @@ def test_training_seeds_are_cells_a_rerun_trains_nothing_and_the_row_is_their_ag
     card = folded["agents"][name]
     tasks, seeds = [t.name for t in MINI.tasks], list(MINI.seeds)
     matrix = _by_hand(card, tasks, seeds)
-    assert card["learned"]["matrix"] == pytest.approx(matrix.tolist(), abs=1e-12)
+    np.testing.assert_allclose(card["learned"]["matrix"], matrix, atol=1e-12)
     for i, spec in enumerate(specs):  # the per-seed rows are each model's own scorecard
         assert card["learned"]["runs"][i]["agent"] == spec
         assert card["learned"]["runs"][i]["overall"] == doc["agents"][spec]["overall"]
