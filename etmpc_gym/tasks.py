@@ -21,21 +21,31 @@ workspace box `W = [c - spread, c + spread] ∩ [q_min + margin, q_max - margin]
 - tracking: centre `q_c ~ U(W shrunk by amplitude)`, `n_components` sinusoids with amplitudes
   `a_i ~ U(0, amplitude / n_components)`, frequencies `f_i ~ U(f_min, f_max)` Hz, phases
   `phi_i ~ U(0, 2 pi)`; the episode starts on the reference, `x_0 = x_ref(0)`.
+
+With an `admissible` check (`TaskSampler.set_admissible`; reaching only) a start or goal it refuses is
+drawn again from the same generator (rejection sampling: the accepted ones are uniform over the admissible
+part of the box, and the same seed gives the same tasks). An NMPC with a feedback tube guarantees its
+constraints only for goals inside its design region shrunk by its tube
+(`etmpc_gym.mpc.tube_goal_set.goal_guard`); `etmpc_gym.mpc.tube_goal_set.goal_region(sampler)` is the
+sampler's own box, for designing the tube over it (`MPCSettings(feedback_goal_region=...)`).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from etmpc_gym.robots import Robot
 
-__all__ = ["TASK_MODES", "Task", "TaskSampler"]
+__all__ = ["MAX_DRAWS", "TASK_MODES", "Task", "TaskSampler"]
 
 #: The task kinds: a goal at rest (optionally switching) or a trajectory to track.
 TASK_MODES = ("reach", "track")
+#: Draws of a start or goal before `TaskSampler` gives up on its `admissible` check.
+MAX_DRAWS = 1000
 
 
 def _gravity(robot: Robot, q: np.ndarray) -> np.ndarray:
@@ -159,6 +169,20 @@ class TaskSampler:
         self.n_components = int(n_components)
         self.centre = np.array(robot.x_goal[:nq], dtype=float)
         self.set_tightening(0.0)
+        self.admissible: Callable[[np.ndarray], bool] | None = None
+
+    def workspace(self, radius: float) -> tuple[np.ndarray, np.ndarray]:
+        """The workspace box `W` with its positions `radius` further from the limits: `(low, high)`.
+
+        Raises:
+            ValueError: If the box is empty.
+        """
+        inset = self.margin + float(radius)
+        lo = np.maximum(self.centre - self.spread, self.robot.q_min + inset)
+        hi = np.minimum(self.centre + self.spread, self.robot.q_max - inset)
+        if np.any(lo > hi):
+            raise ValueError(self._empty_message(np.flatnonzero(lo > hi), float(radius)))
+        return lo, hi
 
     def set_tightening(self, radius: float) -> None:
         """Keep every sampled position `radius` further from the limits (the NMPC's largest tightening).
@@ -166,12 +190,42 @@ class TaskSampler:
         Raises:
             ValueError: If the workspace box becomes empty.
         """
-        inset = self.margin + float(radius)
-        lo = np.maximum(self.centre - self.spread, self.robot.q_min + inset)
-        hi = np.minimum(self.centre + self.spread, self.robot.q_max - inset)
-        if np.any(lo > hi):
-            raise ValueError(self._empty_message(np.flatnonzero(lo > hi), float(radius)))
-        self.low, self.high = lo, hi
+        self.low, self.high = self.workspace(radius)
+
+    def set_admissible(self, admissible: Callable[[np.ndarray], bool] | None) -> None:
+        """Draw starts and goals only where `admissible(q)` holds (`None`: everywhere in the box).
+
+        A rejected draw is drawn again from the same generator, up to `MAX_DRAWS` times (same seed, same
+        tasks). With a feedback tube, `etmpc_gym.mpc.tube_goal_set.goal_guard(mpc)` is the check of its
+        guarantee.
+
+        Raises:
+            TypeError: If `admissible` is neither `None` nor callable.
+        """
+        if admissible is not None and not callable(admissible):
+            raise TypeError(
+                f"admissible must be None or a callable q -> bool, got {type(admissible).__name__}"
+            )
+        if admissible is not None and self.mode != "reach":
+            raise ValueError("admissible applies to task='reach' (a tracked trajectory is not checked)")
+        self.admissible = admissible
+
+    def _draw(self, rng: np.random.Generator, lo: np.ndarray, hi: np.ndarray, what: str) -> np.ndarray:
+        """A uniform point of `[lo, hi]` that `admissible` accepts (module docstring)."""
+        q = rng.uniform(lo, hi)
+        if self.admissible is None:
+            return q
+        for _ in range(MAX_DRAWS - 1):
+            if self.admissible(q):
+                return q
+            q = rng.uniform(lo, hi)
+        if self.admissible(q):
+            return q
+        raise ValueError(
+            f"no admissible {what} in {MAX_DRAWS} draws from [{lo}, {hi}]: the NMPC's guarantee (its design "
+            "region shrunk by its tube) covers too little of the task's box; design the tube over the task's "
+            "goal set (MPCSettings(feedback_goal_region=...)) or draw from a smaller box (spread=, reach=)"
+        )
 
     def _empty_message(self, joints: np.ndarray, radius: float) -> str:
         """Which joints have no room left, by name and limits, and what to change."""
@@ -194,7 +248,7 @@ class TaskSampler:
         zeros = np.zeros(nq)
         empty = np.zeros((0, nq))
         if self.mode == "reach":
-            q0 = rng.uniform(self.low, self.high)
+            q0 = self._draw(rng, self.low, self.high, "start")
             start = np.concatenate([q0, zeros])
             return Task("reach", start, self.next_goal(rng, start), empty, empty, empty)
         k = self.n_components
@@ -215,4 +269,4 @@ class TaskSampler:
         q = np.asarray(about, dtype=float)[: self.robot.nq]
         lo = np.clip(q - self.reach, self.low, self.high)
         hi = np.clip(q + self.reach, self.low, self.high)
-        return np.concatenate([rng.uniform(lo, hi), np.zeros(self.robot.nq)])
+        return np.concatenate([self._draw(rng, lo, hi, "goal"), np.zeros(self.robot.nq)])

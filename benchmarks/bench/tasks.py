@@ -221,7 +221,10 @@ TUBE_ONLY = (
     "feedback_metric",
     "feedback_position_margin",
     "feedback_velocity_fraction",
+    "feedback_goal_region",
 )
+#: Settings that a task set carries only when given: a goal region is a robot's own (no set shares one).
+ONLY_WHEN_GIVEN = ("feedback_goal_region",)
 
 
 def _mpc_fields(**overrides: Any) -> tuple[tuple[str, Any], ...]:
@@ -230,6 +233,7 @@ def _mpc_fields(**overrides: Any) -> tuple[tuple[str, Any], ...]:
 
     settings = MPCSettings(**overrides)
     skipped = HOW_NOT_WHAT + (TUBE_ONLY if settings.tightening == "lipschitz" else ())
+    skipped += tuple(name for name in ONLY_WHEN_GIVEN if getattr(settings, name) is None)
     fields = [f.name for f in dataclasses.fields(settings) if f.init and f.name not in skipped]
     values = {name: getattr(settings, name) for name in fields}
     if settings.tightening == "lipschitz":

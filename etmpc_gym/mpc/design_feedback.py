@@ -37,7 +37,7 @@ def tube_data(problem: OCPProblem, settings: MPCSettings, robot: Any) -> TubeReg
     start = np.asarray(robot.x_start, dtype=float)
     u_start = np.asarray(pin.computeGeneralizedGravity(robot.model, data, start[:nq]), dtype=float)
     fraction = settings.feedback_input_fraction
-    return TubeRegionData(
+    data = TubeRegionData(
         x_min=p.x_min,
         x_max=p.x_max,
         u_min=p.u_min,
@@ -52,6 +52,11 @@ def tube_data(problem: OCPProblem, settings: MPCSettings, robot: Any) -> TubeReg
         if fraction is None
         else np.broadcast_to(np.asarray(fraction, float), (p.nu,)).copy(),
     )
+    if settings.feedback_goal_region is None:
+        return data
+    from etmpc_gym.mpc.tube_goal_set import goal_set_data  # the regions cover a task's goal set
+
+    return goal_set_data(data, settings.feedback_goal_region, robot)
 
 
 def tube_pinned(settings: MPCSettings) -> dict[str, object]:
@@ -101,14 +106,15 @@ def design_feedback(
         ValueError: No ancillary feedback contracts (the search says what it tried), or the goal input
             lies outside the input region.
     """
-    from etmpc_gym.mpc.tube import design_tube, fit_bound
+    from etmpc_gym.mpc.tube import data_fit, design_tube
 
     s, p = settings, problem
     n, gamma = s.horizon, (s.disturbance_bound if s.robust else 0.0)
     disturbed = np.arange(p.nx) if s.disturbance_target == "state" else np.arange(robot.nq, p.nx)
+    data = tube_data(p, s, robot)
     anc = design_tube(
         p.F,
-        tube_data(p, s, robot),
+        data,
         s.dt,
         disturbed,
         gamma=gamma,
@@ -129,9 +135,9 @@ def design_feedback(
     region = dataclasses.replace(p, x_min=anc.x_lo, x_max=anc.x_hi, u_min=anc.u_lo, u_max=anc.u_hi)
     tube_x = anc.state_tightening(gamma, n)
     input_radii = anc.input_tightening(gamma, n)
-    state_cap = s.max_tightening * np.minimum(p.x_goal - anc.x_lo, anc.x_hi - p.x_goal)
-    input_cap = s.max_tightening * np.minimum(p.u_goal - anc.u_lo, anc.u_hi - p.u_goal)
-    fit = fit_bound(anc, p.x_goal, p.u_goal, s.max_tightening)
+    state_margin, input_margin = data.goal_margins(anc.x_lo, anc.x_hi, anc.u_lo, anc.u_hi)
+    state_cap, input_cap = s.max_tightening * state_margin, s.max_tightening * input_margin
+    fit = data_fit(anc, data, s.max_tightening)
     over = np.any(tube_x > state_cap) or np.any(input_radii > input_cap)
     issues: list[str] = []
     if over:

@@ -7,12 +7,15 @@ import math
 import shlex
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from etmpc_gym._validation import choice, integer, positive_seconds, real_number, spd_matrix, switch
 from etmpc_gym.dynamics import TIME_MODELS
+
+if TYPE_CHECKING:
+    from etmpc_gym.mpc.tube_goal_set import GoalRegion
 
 __all__ = [
     "BACKENDS",
@@ -154,6 +157,11 @@ class MPCSettings:
             widened by this (rad, > 0; `inf`: all of `X`'s positions); `None`: searched.
         feedback_velocity_fraction: The state region's velocities: this fraction of `X`'s velocity box,
             in `(0, 1]`; `None`: searched.
+        feedback_goal_region: The goals (and starts) of a goal-conditioned task the tube's regions must
+            cover: a `etmpc_gym.mpc.tube_goal_set.GoalRegion` (or a mapping of its fields); `None`
+            (default): the regions are made about the robot's own start and goal. `X_R`'s positions then
+            span the region (widened by the margin), `U_R` its range of gravity torques plus the
+            feedback's room, and the fit bound is the worst goal's (docs/theory.md, Section 10).
         disturbance_target: One of `DISTURBANCE_TARGETS` (the columns of `E` in the feedback tube).
         constants_region: One of `CONSTANTS_REGIONS`.
         constants_samples: Samples for the constants and the terminal set (>= 10).
@@ -195,6 +203,7 @@ class MPCSettings:
     feedback_metric: str | None = None
     feedback_position_margin: float | None = None
     feedback_velocity_fraction: float | None = None
+    feedback_goal_region: GoalRegion | None = None
     disturbance_target: str = "velocity"
     constants_region: str = "box"
     constants_samples: int = 2000
@@ -291,6 +300,9 @@ class MPCSettings:
             raise ValueError(
                 f"feedback_input_fraction must be in (0, 1] (a number or one per joint), got {fraction!r}"
             )
+        from etmpc_gym.mpc.tube_goal_set import GoalRegion  # a task's goal set (tube_goal_set)
+
+        object.__setattr__(self, "feedback_goal_region", GoalRegion.coerce(self.feedback_goal_region))
         choice(self.disturbance_target, DISTURBANCE_TARGETS, "disturbance_target")
         choice(self.constants_region, CONSTANTS_REGIONS, "constants_region")
         samples = integer(self.constants_samples, "constants_samples", 10, MAX_SAMPLES)

@@ -68,7 +68,7 @@ import numpy as np
 from etmpc_gym.mpc.ancillary import AncillaryFeedback, cached_ancillary, cached_failure
 from etmpc_gym.mpc.tube_feedback import check_gains, design_once
 from etmpc_gym.mpc.tube_geometry import Region
-from etmpc_gym.mpc.tube_region import input_region, metric_matrix, rate_model
+from etmpc_gym.mpc.tube_region import metric_matrix, rate_model
 from etmpc_gym.mpc.tube_search import (
     ACCELERATIONS,
     FINALISTS,
@@ -86,7 +86,7 @@ from etmpc_gym.mpc.tube_search import (
     grid_size,
 )
 
-__all__ = ["CERTIFY_MAX_NQ", "design_tube", "fit_bound"]
+__all__ = ["CERTIFY_MAX_NQ", "data_fit", "design_tube", "fit_bound", "margin_fit"]
 
 
 def fit_bound(anc: AncillaryFeedback, x_goal: np.ndarray, u_goal: np.ndarray, max_tightening: float) -> float:
@@ -95,8 +95,16 @@ def fit_bound(anc: AncillaryFeedback, x_goal: np.ndarray, u_goal: np.ndarray, ma
     The margins are the goal's to `X_R` and to `U_R`; the tube's radius for every horizon is
     `c_w / (1 - rho)`, its shrink of coordinate `i` that times `state_spread_i` (inputs: `input_spread`).
     """
-    state_cap = max_tightening * np.minimum(x_goal - anc.x_lo, anc.x_hi - x_goal)
-    input_cap = max_tightening * np.minimum(u_goal - anc.u_lo, anc.u_hi - u_goal)
+    state_margin = np.minimum(x_goal - anc.x_lo, anc.x_hi - x_goal)
+    return margin_fit(anc, state_margin, np.minimum(u_goal - anc.u_lo, anc.u_hi - u_goal), max_tightening)
+
+
+def margin_fit(
+    anc: AncillaryFeedback, state_margin: np.ndarray, input_margin: np.ndarray, max_tightening: float
+) -> float:
+    """`fit_bound` for given margins to `X_R` and `U_R` (`TubeRegionData.goal_margins`: a goal set's)."""
+    state_cap = max_tightening * state_margin
+    input_cap = max_tightening * input_margin
     if np.any(state_cap <= 0) or np.any(input_cap <= 0):
         return 0.0
     unit = anc.radius_limit(1.0)
@@ -106,6 +114,11 @@ def fit_bound(anc: AncillaryFeedback, x_goal: np.ndarray, u_goal: np.ndarray, ma
             np.min(input_cap / np.maximum(unit * anc.input_spread, 1e-300)),
         )
     )
+
+
+def data_fit(anc: AncillaryFeedback, data: TubeRegionData, max_tightening: float) -> float:
+    """`fit_bound` at the margins of `data`'s goal (or goal set) to the design's regions."""
+    return margin_fit(anc, *data.goal_margins(anc.x_lo, anc.x_hi, anc.u_lo, anc.u_hi), max_tightening)
 
 
 def design_tube(
@@ -222,7 +235,7 @@ def _search(
 
     def regions(choice: TubeChoice) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         x_lo, x_hi = data.state_region(choice)
-        u_lo, u_hi = input_region(data.u_min, data.u_max, data.input_fraction_for(choice), data.u_goal)
+        u_lo, u_hi = data.input_region(choice)
         return x_lo, x_hi, u_lo, u_hi
 
     best_exact = [0.0]  # the best screened fit so far: a candidate that cannot beat it is not ascended
@@ -248,7 +261,7 @@ def _search(
             x_lo=x_lo,
             x_hi=x_hi,
         )
-        return fit_bound(anc, data.x_goal, data.u_goal, max_tightening)
+        return data_fit(anc, data, max_tightening)
 
     def screen(choice: TubeChoice, exact: bool = False) -> float:
         P, A_star = metric_matrix(nq, dt, choice.omega, zeta, data.metric_weight(choice))
@@ -337,7 +350,7 @@ def _search(
         except ValueError as err:
             errors.append(f"{choice.describe()}: {err}")
             continue
-        reranked.append((fit_bound(anc, data.x_goal, data.u_goal, max_tightening), choice))
+        reranked.append((data_fit(anc, data, max_tightening), choice))
         first_rates[choice] = anc.rho
     best: tuple[float, AncillaryFeedback] | None = None
     order = [c for _, c in sorted(reranked, key=lambda item: -item[0])]
@@ -348,7 +361,7 @@ def _search(
         except ValueError as err:
             errors.append(f"{choice.describe()}: {err}")
             continue
-        best = (fit_bound(anc, data.x_goal, data.u_goal, max_tightening), anc)
+        best = (data_fit(anc, data, max_tightening), anc)
         break
     if best is None:
         rates = sorted((r for r, _ in screened.values() if np.isfinite(r)), key=float)

@@ -180,6 +180,21 @@ class TubeRegionData:
         half = np.maximum(half, 1.5 * np.abs(self.u_start - self.u_goal))
         return np.clip(2 * half / width, 1e-6, 1.0)
 
+    def input_region(self, choice: TubeChoice) -> tuple[np.ndarray, np.ndarray]:
+        """`U_R`: `input_fraction_for(choice)` of `U` about the goal's input (`tube_region.input_region`)."""
+        from etmpc_gym.mpc.tube_region import input_region
+
+        return input_region(self.u_min, self.u_max, self.input_fraction_for(choice), self.u_goal)
+
+    def goal_margins(
+        self, x_lo: np.ndarray, x_hi: np.ndarray, u_lo: np.ndarray, u_hi: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The goal's margins to `X_R` and `U_R` per coordinate (a goal set's: `tube_goal_set`)."""
+        return (
+            np.minimum(self.x_goal - x_lo, x_hi - self.x_goal),
+            np.minimum(self.u_goal - u_lo, u_hi - self.u_goal),
+        )
+
     def metric_weight(self, choice: TubeChoice) -> np.ndarray:
         """`S` of `P = kron(P_1, S)`, normalised to `trace(S) = nq`."""
         if choice.metric == "identity":

@@ -1,0 +1,406 @@
+"""The feedback tube designed over a task's goal set (`MPCSettings(feedback_goal_region=GoalRegion(...))`).
+
+Without a goal region the tube's regions are made about ONE start and goal (`etmpc_gym.mpc.tube_search`):
+`X_R`'s positions span the robot's start and goal widened by the margin, and `U_R` is a box about the goal's
+gravity torque. A goal-conditioned task (`etmpc_gym.tasks.TaskSampler`) moves the goal every episode
+(`RobustNMPC.set_goal`); a goal whose gravity torque lies outside `U_R` (or whose position lies outside
+`X_R`) is not an equilibrium the OCP can hold, and every solve fails. With a `GoalRegion` the regions cover
+the whole goal set instead (`GoalSetRegionData`, the drop-in for `TubeRegionData` that the search takes):
+
+- **positions**: the box spanning the goal box, the start box and the robot's own goal, widened by
+  the searched (or given) `position_margin` and clipped to `X`;
+- **velocities**: the searched fraction of `X`'s, per joint at least `TRAVEL_FACTOR` times the speed
+  that covers the region's largest start-to-goal distance (`GoalRegion.travel`) within the horizon;
+- **inputs**: `U_R = [g_lo - h, g_hi + h]` clipped to `U`, with `[g_lo, g_hi]` the range of the gravity
+  torques over the goal box (`gravity_range`) and `h` the feedback's room (the acceleration budget's
+  torque `a / (M^-1)_ii` at the robot's own goal, or `feedback_input_fraction` times half of `U`);
+- **the fit bound** takes the worst goal of the set: the margins of the goal box (at rest) to `X_R` and of
+  the gravity range to `U_R`, per coordinate.
+
+The gravity range is an estimate, not an enclosure: the extremes of dense seeded samples of the box (its
+corners included up to `CORNER_MAX_NQ` joints), each joint's extremes then raised by a projected-gradient
+ascent (pinocchio's analytical `dg/dq`) from the best samples. `goal_guard` turns a designed NMPC into the
+check the task sampler applies (`TaskSampler.set_admissible`): a goal's position must lie in `X_R` shrunk
+by the tube's largest state radius and its gravity torque in `U_R` shrunk by the largest input radius, so
+a goal the estimate missed is rejected rather than solved for.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from etmpc_gym.mpc.tube_search import TRAVEL_FACTOR, TubeChoice, TubeRegionData
+
+__all__ = [
+    "CORNER_MAX_NQ",
+    "GoalRegion",
+    "GoalSetRegionData",
+    "goal_guard",
+    "goal_region",
+    "goal_set_data",
+    "gravity_range",
+]
+
+#: Up to this many joints the box's `2^nq` corners are evaluated besides the samples.
+CORNER_MAX_NQ = 10
+#: Projected-gradient steps of each joint's ascent of its gravity torque, and the starts it takes.
+ASCENT_STEPS = 40
+ASCENT_STARTS = 3
+
+
+def _box(value: Any, name: str) -> tuple[float, ...]:
+    array = np.asarray(value, dtype=float) if not isinstance(value, str) else None
+    if array is None or array.ndim != 1 or array.size == 0 or not np.all(np.isfinite(array)):
+        raise ValueError(f"{name} must be a non-empty 1-D sequence of finite numbers (rad), got {value!r}")
+    return tuple(float(v) for v in array)
+
+
+@dataclass(frozen=True)
+class GoalRegion:
+    """The goals (at rest) and starts a goal-conditioned task draws, in joint positions (rad).
+
+    Attributes:
+        low: Lower corner of the goal box, `(nq,)`.
+        high: Upper corner of the goal box.
+        start_low: Lower corner of the start box (starts at rest); `None`: the goal box.
+        start_high: Its upper corner (given with `start_low`).
+        travel: Per joint, the largest distance from a start (or the previous goal) to a goal (rad): the
+            velocity region lets it be covered within the horizon. `None`: the span of the boxes.
+        samples: Samples of the gravity range (>= 1).
+        seed: Their seed.
+
+    Raises:
+        ValueError: A corner that is not a finite vector, corners of different lengths, `low > high`,
+            only one of the start corners, a negative or non-finite `travel`, `samples < 1`.
+    """
+
+    low: tuple[float, ...]
+    high: tuple[float, ...]
+    start_low: tuple[float, ...] | None = None
+    start_high: tuple[float, ...] | None = None
+    travel: tuple[float, ...] | None = None
+    samples: int = 512
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        low, high = _box(self.low, "GoalRegion.low"), _box(self.high, "GoalRegion.high")
+        if len(low) != len(high):
+            raise ValueError(
+                f"GoalRegion.low and high must have the same length, got {len(low)}, {len(high)}"
+            )
+        if (self.start_low is None) != (self.start_high is None):
+            raise ValueError("GoalRegion.start_low and start_high must be given together (or neither)")
+        boxes = [("", low, high)]
+        if self.start_low is not None:
+            s_lo, s_hi = (
+                _box(self.start_low, "GoalRegion.start_low"),
+                _box(self.start_high, "GoalRegion.start_high"),
+            )
+            if not len(s_lo) == len(s_hi) == len(low):
+                raise ValueError(f"GoalRegion's start corners must have {len(low)} entries like low and high")
+            object.__setattr__(self, "start_low", s_lo)
+            object.__setattr__(self, "start_high", s_hi)
+            boxes.append(("start_", s_lo, s_hi))
+        for prefix, lo, hi in boxes:
+            if any(a > b for a, b in zip(lo, hi, strict=True)):
+                raise ValueError(f"GoalRegion.{prefix}low must be <= {prefix}high per joint, got {lo}, {hi}")
+        object.__setattr__(self, "low", low)
+        object.__setattr__(self, "high", high)
+        if self.travel is not None:
+            travel = np.broadcast_to(np.asarray(self.travel, dtype=float), (len(low),))
+            if not (np.all(np.isfinite(travel)) and np.all(travel >= 0)):
+                raise ValueError(f"GoalRegion.travel must be finite and >= 0 (rad), got {self.travel!r}")
+            object.__setattr__(self, "travel", tuple(float(t) for t in travel))
+        samples = self.samples
+        if isinstance(samples, bool) or not isinstance(samples, int | np.integer) or samples < 1:
+            raise ValueError(f"GoalRegion.samples must be an integer >= 1, got {samples!r}")
+        seed = self.seed
+        if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
+            raise ValueError(f"GoalRegion.seed must be an integer >= 0, got {seed!r}")
+        object.__setattr__(self, "samples", int(samples))
+        object.__setattr__(self, "seed", int(seed))
+
+    @classmethod
+    def coerce(cls, value: Any) -> GoalRegion | None:
+        """`None`, a `GoalRegion`, or one from a mapping of its fields (what configuration files give).
+
+        Raises:
+            TypeError: Anything else, or a mapping with keys that are not fields.
+        """
+        if value is None or isinstance(value, GoalRegion):
+            return value
+        if isinstance(value, Mapping):
+            fields = set(cls.__dataclass_fields__)
+            unknown = sorted(str(k) for k in value if k not in fields)
+            if unknown:
+                raise TypeError(f"unknown GoalRegion fields {unknown}: its fields are {sorted(fields)}")
+            return cls(**value)
+        raise TypeError(
+            "feedback_goal_region must be None, a GoalRegion (etmpc_gym.mpc.tube_goal_set) or a "
+            f"mapping of its fields, got {type(value).__name__}"
+        )
+
+    @property
+    def nq(self) -> int:
+        """Number of joints."""
+        return len(self.low)
+
+    def positions(self) -> tuple[np.ndarray, np.ndarray]:
+        """The box spanning the goal box and the start box."""
+        lo, hi = np.array(self.low), np.array(self.high)
+        if self.start_low is not None:
+            lo, hi = np.minimum(lo, self.start_low), np.maximum(hi, self.start_high)
+        return lo, hi
+
+    def travel_distance(self) -> np.ndarray:
+        """Per joint, the largest start-to-goal distance (`travel`, or the span of `positions()`)."""
+        if self.travel is not None:
+            return np.array(self.travel)
+        lo, hi = self.positions()
+        return hi - lo
+
+
+def _gravity_function(
+    model: Any,
+) -> tuple[Callable[[np.ndarray], np.ndarray], Callable[[np.ndarray], np.ndarray]]:
+    import pinocchio as pin
+
+    data = model.createData()
+
+    def gravity(q: np.ndarray) -> np.ndarray:
+        return np.array(pin.computeGeneralizedGravity(model, data, q), dtype=float)
+
+    def jacobian(q: np.ndarray) -> np.ndarray:
+        return np.array(pin.computeGeneralizedGravityDerivatives(model, data, q), dtype=float)
+
+    return gravity, jacobian
+
+
+def gravity_range(
+    model: Any, low: np.ndarray, high: np.ndarray, *, samples: int = 512, seed: int = 0
+) -> tuple[np.ndarray, np.ndarray]:
+    """The range `[g_lo, g_hi]` of the gravity torques `g(q)` over the box `[low, high]` (an estimate).
+
+    The extremes, per joint, of `samples` seeded uniform points, the box's centre and (up to
+    `CORNER_MAX_NQ` joints) its corners, each then raised by a projected-gradient ascent of that joint's
+    torque (`ASCENT_STEPS` steps with a halving step, from the `ASCENT_STARTS` best points). It is what a
+    local search finds, not an enclosure (module docstring: `goal_guard` rejects what it misses).
+
+    Args:
+        model: The Pinocchio model.
+        low: Lower corner of the box, `(nq,)`.
+        high: Upper corner.
+        samples: Uniform samples (>= 1).
+        seed: Their seed.
+
+    Returns:
+        `(g_lo, g_hi)`, each `(nq,)`.
+
+    Raises:
+        ValueError: If the corners have the wrong shape, are not finite or `low > high`.
+    """
+    low, high = np.asarray(low, dtype=float), np.asarray(high, dtype=float)
+    nq = model.nq
+    if (
+        low.shape != (nq,)
+        or high.shape != (nq,)
+        or not (np.all(np.isfinite(low)) and np.all(np.isfinite(high)))
+    ):
+        raise ValueError(f"low and high must be finite ({nq},) corners, got shapes {low.shape}, {high.shape}")
+    if np.any(low > high):
+        raise ValueError(f"low must be <= high per joint, got {low}, {high}")
+    gravity, jacobian = _gravity_function(model)
+    rng = np.random.default_rng(seed)
+    points = [rng.uniform(low, high, (int(samples), nq)), ((low + high) / 2)[None]]
+    if nq <= CORNER_MAX_NQ:
+        corners = np.array(np.meshgrid(*[(lo, hi) for lo, hi in zip(low, high, strict=True)], indexing="ij"))
+        points.append(corners.reshape(nq, -1).T)
+    q_all = np.concatenate(points)
+    g_all = np.array([gravity(q) for q in q_all])
+    g_lo, g_hi = g_all.min(axis=0), g_all.max(axis=0)
+    width = high - low
+    for joint in range(nq):
+        for sign in (1.0, -1.0):
+            order = np.argsort(-sign * g_all[:, joint])[:ASCENT_STARTS]
+            for q in q_all[order]:
+                value = sign * gravity(q)[joint]
+                step = 0.25 * width
+                for _ in range(ASCENT_STEPS):
+                    grad = sign * jacobian(q)[joint]
+                    scale = np.max(np.abs(grad) * width)
+                    if scale <= 0 or np.max(step) <= 1e-9 * max(float(np.max(width)), 1.0):
+                        break
+                    trial = np.clip(q + step * grad * width / scale, low, high)
+                    trial_value = sign * gravity(trial)[joint]
+                    if trial_value > value:
+                        q, value = trial, trial_value
+                    else:
+                        step = step / 2
+                if sign > 0:
+                    g_hi[joint] = max(g_hi[joint], value)
+                else:
+                    g_lo[joint] = min(g_lo[joint], -value)
+    return g_lo, g_hi
+
+
+@dataclass(frozen=True)
+class GoalSetRegionData(TubeRegionData):
+    """`TubeRegionData` over a goal set (module docstring): the search's regions cover every goal of it.
+
+    Attributes (besides `TubeRegionData`'s, whose goal and start stay the robot's own: the terminal set
+    and the metric are made there):
+        goal_low: Lower corner of the goal box, with the robot's own goal (`(nq,)`).
+        goal_high: Its upper corner.
+        position_low: Lower corner of the positions the region spans (goals, starts, the robot's own goal).
+        position_high: Its upper corner.
+        travel: Per joint, the largest start-to-goal distance (rad).
+        gravity_low: Lower end of the gravity range over the goal box, with the robot's own goal's.
+        gravity_high: Its upper end.
+    """
+
+    goal_low: np.ndarray = None  # type: ignore[assignment]
+    goal_high: np.ndarray = None  # type: ignore[assignment]
+    position_low: np.ndarray = None  # type: ignore[assignment]
+    position_high: np.ndarray = None  # type: ignore[assignment]
+    travel: np.ndarray = None  # type: ignore[assignment]
+    gravity_low: np.ndarray = None  # type: ignore[assignment]
+    gravity_high: np.ndarray = None  # type: ignore[assignment]
+
+    def state_region(self, choice: TubeChoice) -> tuple[np.ndarray, np.ndarray]:
+        """`X_R`: the positions widened by the margin (inside `X`), a fraction of the velocities."""
+        nq = self.nq
+        lo, hi = self.x_min.copy(), self.x_max.copy()
+        if math.isfinite(choice.position_margin):
+            lo[:nq] = np.maximum(lo[:nq], self.position_low - choice.position_margin)
+            hi[:nq] = np.minimum(hi[:nq], self.position_high + choice.position_margin)
+        middle = (self.x_min[nq:] + self.x_max[nq:]) / 2
+        full = (self.x_max[nq:] - self.x_min[nq:]) / 2
+        half = choice.velocity_fraction * full
+        if self.horizon_time > 0:
+            half = np.minimum(full, np.maximum(half, TRAVEL_FACTOR * self.travel / self.horizon_time))
+        lo[nq:], hi[nq:] = middle - half, middle + half
+        return lo, hi
+
+    def _room(self, choice: TubeChoice) -> np.ndarray:
+        """The feedback's torque room beyond the gravity range, per joint."""
+        width = self.u_max - self.u_min
+        if self.input_fraction is not None:
+            return np.broadcast_to(self.input_fraction, width.shape) * width / 2
+        if not math.isfinite(choice.acceleration):
+            return width.astype(float)
+        return choice.acceleration / np.diag(np.linalg.inv(self.mass_matrix))
+
+    def input_region(self, choice: TubeChoice) -> tuple[np.ndarray, np.ndarray]:
+        """`U_R = [g_lo - room, g_hi + room]` inside `U`."""
+        room = self._room(choice)
+        return np.maximum(self.u_min, self.gravity_low - room), np.minimum(
+            self.u_max, self.gravity_high + room
+        )
+
+    def input_fraction_for(self, choice: TubeChoice) -> np.ndarray:
+        """`U_R`'s size relative to `U` per joint (for the design's record)."""
+        u_lo, u_hi = self.input_region(choice)
+        return (u_hi - u_lo) / (self.u_max - self.u_min)
+
+    def goal_margins(
+        self, x_lo: np.ndarray, x_hi: np.ndarray, u_lo: np.ndarray, u_hi: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The worst goal's margins: of the goal box (at rest) to `X_R`, of the gravity range to `U_R`."""
+        nq = self.nq
+        state = np.minimum(self.x_goal - x_lo, x_hi - self.x_goal)
+        state[:nq] = np.minimum(self.goal_low - x_lo[:nq], x_hi[:nq] - self.goal_high)
+        return state, np.minimum(self.gravity_low - u_lo, u_hi - self.gravity_high)
+
+
+def goal_set_data(data: TubeRegionData, region: GoalRegion, robot: Any) -> GoalSetRegionData:
+    """The regions' data over `region` (module docstring), from the robot's single-goal `data`.
+
+    Raises:
+        ValueError: The region has another number of joints than the robot, leaves its position limits, or
+            its gravity range leaves `U` (no goal there is an equilibrium the inputs can hold).
+    """
+    nq = data.nq
+    if region.nq != nq:
+        raise ValueError(f"feedback_goal_region has {region.nq} joints, the robot {nq}")
+    pos_lo, pos_hi = region.positions()
+    q_min, q_max = data.x_min[:nq], data.x_max[:nq]
+    outside = np.flatnonzero((pos_lo < q_min) | (pos_hi > q_max))
+    if outside.size:
+        raise ValueError(
+            f"feedback_goal_region leaves the position limits [{q_min[outside]}, {q_max[outside]}] at "
+            f"joint(s) {outside.tolist()}: its boxes must lie inside X"
+        )
+    goal_lo = np.minimum(np.array(region.low), data.x_goal[:nq])
+    goal_hi = np.maximum(np.array(region.high), data.x_goal[:nq])
+    g_lo, g_hi = gravity_range(
+        robot.model, np.array(region.low), np.array(region.high), samples=region.samples, seed=region.seed
+    )
+    g_lo, g_hi = np.minimum(g_lo, data.u_goal), np.maximum(g_hi, data.u_goal)
+    bad = np.flatnonzero((g_lo <= data.u_min) | (g_hi >= data.u_max))
+    if bad.size:
+        raise ValueError(
+            f"the gravity torques over feedback_goal_region reach [{g_lo[bad]}, {g_hi[bad]}] at joint(s) "
+            f"{bad.tolist()}, outside the input limits [{data.u_min[bad]}, {data.u_max[bad]}]: restrict "
+            "the region"
+        )
+    own_goal = data.x_goal[:nq]  # the terminal set and the metric are designed there
+    fields = {k: getattr(data, k) for k in TubeRegionData.__dataclass_fields__}
+    return GoalSetRegionData(
+        **fields,
+        goal_low=goal_lo,
+        goal_high=goal_hi,
+        position_low=np.minimum(pos_lo, own_goal),
+        position_high=np.maximum(pos_hi, own_goal),
+        travel=region.travel_distance(),
+        gravity_low=g_lo,
+        gravity_high=g_hi,
+    )
+
+
+def goal_region(sampler: Any) -> GoalRegion:
+    """The `GoalRegion` of a reaching `etmpc_gym.tasks.TaskSampler`: its workspace box at no tightening.
+
+    Starts and goals are drawn in the box; a goal lies within `reach` of its start (or the previous goal).
+
+    Raises:
+        ValueError: The sampler tracks a trajectory (its references move and need more than gravity).
+    """
+    if sampler.mode != "reach":
+        raise ValueError(
+            f"a goal region covers goals at rest (task='reach'), not task={sampler.mode!r}: a tracked "
+            "trajectory's inputs include its accelerations' torques"
+        )
+    low, high = sampler.workspace(0.0)
+    travel = np.minimum(high - low, sampler.reach)
+    return GoalRegion(tuple(low), tuple(high), travel=tuple(travel))
+
+
+def goal_guard(mpc: Any) -> Callable[[np.ndarray], bool] | None:
+    """The check of a goal configuration `q` against the guarantee of `mpc`'s feedback tube (or `None`).
+
+    True where `q` lies in `X_R`'s positions shrunk by the tube's largest state radius and `g(q)` in `U_R`
+    shrunk by its largest input radius (the OCP's last-step bounds, which the plan's end must meet).
+    `None` for an NMPC without a feedback tube.
+    """
+    if getattr(mpc, "tightening_used", None) != "feedback" or mpc.ancillary is None:
+        return None
+    anc, nq = mpc.ancillary, mpc.robot.nq
+    state_r = np.max(np.asarray(mpc.state_radii), axis=0)[:nq]
+    input_r = np.max(np.asarray(mpc.input_radii), axis=0)
+    q_lo, q_hi = anc.x_lo[:nq] + state_r, anc.x_hi[:nq] - state_r
+    u_lo, u_hi = anc.u_lo + input_r, anc.u_hi - input_r
+    gravity, _ = _gravity_function(mpc.robot.model)
+
+    def admissible(q: np.ndarray) -> bool:
+        q = np.asarray(q, dtype=float)[:nq]
+        if not (np.all(q > q_lo) and np.all(q < q_hi)):
+            return False
+        g = gravity(q)
+        return bool(np.all(g > u_lo) and np.all(g < u_hi))
+
+    return admissible
