@@ -54,7 +54,10 @@ ASCENT_STARTS = 3
 
 
 def _box(value: Any, name: str) -> tuple[float, ...]:
-    array = np.asarray(value, dtype=float) if not isinstance(value, str) else None
+    try:
+        array = None if isinstance(value, str) else np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        array = None
     if array is None or array.ndim != 1 or array.size == 0 or not np.all(np.isfinite(array)):
         raise ValueError(f"{name} must be a non-empty 1-D sequence of finite numbers (rad), got {value!r}")
     return tuple(float(v) for v in array)
