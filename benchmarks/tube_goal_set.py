@@ -27,7 +27,7 @@ from etmpc_gym.mpc.settings import MPCSettings
 
 
 def build(
-    robot: str, gamma: float, horizon: int, single_goal: bool, margin: float | None
+    robot: str, gamma: float, horizon: int, single_goal: bool, margin: float | None, task_args: dict
 ) -> tuple[Any, float]:
     """The reach trigger environment with the goal-set tube, and the seconds its construction took."""
     from etmpc_gym.envs.reach import ReachEnv
@@ -35,7 +35,7 @@ def build(
     from etmpc_gym.trigger.reach import ReachTriggerEnv
 
     start = time.perf_counter()
-    task = ReachEnv(robot, disturbance="uniform", disturbance_bound=gamma, goal_period=2.0)
+    task = ReachEnv(robot, disturbance="uniform", disturbance_bound=gamma, goal_period=2.0, **task_args)
     region = None if single_goal else goal_region(task.sampler)
     settings = MPCSettings(
         tightening="feedback",
@@ -94,9 +94,14 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument(
         "--position-margin", type=float, default=None, help="pin X_R's margin (inf: all of X)"
     )
+    parser.add_argument("--spread", type=float, default=0.8, help="the task's workspace half-width (rad)")
+    parser.add_argument("--reach", type=float, default=0.8, help="the task's goal distance (rad)")
     args = parser.parse_args(argv)
+    task_args = {"spread": args.spread, "reach": args.reach}
     for robot in args.robots:
-        env, seconds = build(robot, args.gamma, args.horizon, args.single_goal, args.position_margin)
+        env, seconds = build(
+            robot, args.gamma, args.horizon, args.single_goal, args.position_margin, task_args
+        )
         mpc, anc = env.mpc, env.mpc.ancillary
         print(
             f"{robot}: built in {seconds:.1f} s, robust bound {mpc.robust_bound:.4g} (terminal "
@@ -112,6 +117,7 @@ def main(argv: list[str] | None = None) -> None:
                 for k, v in result.items()
             )
             print(f"  {trigger}: {args.seeds} seeds x {args.steps} steps: {cells}", flush=True)
+        print(f"  (spread {args.spread:g}, reach {args.reach:g}, goal every 2 s)", flush=True)
 
 
 if __name__ == "__main__":

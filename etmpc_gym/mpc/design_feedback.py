@@ -56,7 +56,7 @@ def tube_data(problem: OCPProblem, settings: MPCSettings, robot: Any) -> TubeReg
         return data
     from etmpc_gym.mpc.tube_goal_set import goal_set_data  # the regions cover a task's goal set
 
-    return goal_set_data(data, settings.feedback_goal_region, robot)
+    return goal_set_data(data, settings.feedback_goal_region, robot, settings.max_tightening)
 
 
 def tube_pinned(settings: MPCSettings) -> dict[str, object]:

@@ -10,7 +10,9 @@ the whole goal set instead (`GoalSetRegionData`, the drop-in for `TubeRegionData
 - **positions**: the box spanning the goal box, the start box and the robot's own goal, widened by
   the searched (or given) `position_margin` and clipped to `X`;
 - **velocities**: the searched fraction of `X`'s, per joint at least `TRAVEL_FACTOR` times the speed
-  that covers the region's largest start-to-goal distance (`GoalRegion.travel`) within the horizon;
+  that covers the region's largest start-to-goal distance (`GoalRegion.travel`) within the horizon, in
+  the velocity box left after the largest tightening the tube may take (`max_tightening` of it): a goal
+  switch must leave the OCP a solution;
 - **inputs**: `U_R = [g_lo - h, g_hi + h]` clipped to `U`, with `[g_lo, g_hi]` the range of the gravity
   torques over the goal box (`gravity_range`) and `h` the feedback's room (the acceleration budget's
   torque `a / (M^-1)_ii` at the robot's own goal, or `feedback_input_fraction` times half of `U`);
@@ -261,7 +263,7 @@ class GoalSetRegionData(TubeRegionData):
         goal_high: Its upper corner.
         position_low: Lower corner of the positions the region spans (goals, starts, the robot's own goal).
         position_high: Its upper corner.
-        travel: Per joint, the largest start-to-goal distance (rad).
+        travel: Per joint, the largest start-to-goal distance (rad) over `1 - max_tightening`.
         gravity_low: Lower end of the gravity range over the goal box, with the robot's own goal's.
         gravity_high: Its upper end.
     """
@@ -320,8 +322,14 @@ class GoalSetRegionData(TubeRegionData):
         return state, np.minimum(self.gravity_low - u_lo, u_hi - self.gravity_high)
 
 
-def goal_set_data(data: TubeRegionData, region: GoalRegion, robot: Any) -> GoalSetRegionData:
+def goal_set_data(
+    data: TubeRegionData, region: GoalRegion, robot: Any, max_tightening: float = 0.5
+) -> GoalSetRegionData:
     """The regions' data over `region` (module docstring), from the robot's single-goal `data`.
+
+    The travel is divided by `1 - max_tightening`: the tube may take up to that fraction of the velocity
+    box's margin at a goal at rest, and the plan to a new goal must still cover the distance within the
+    horizon in the box it leaves (else the first solve after a goal switch has no solution).
 
     Raises:
         ValueError: The region has another number of joints than the robot, leaves its position limits, or
@@ -359,7 +367,7 @@ def goal_set_data(data: TubeRegionData, region: GoalRegion, robot: Any) -> GoalS
         goal_high=goal_hi,
         position_low=np.minimum(pos_lo, own_goal),
         position_high=np.maximum(pos_hi, own_goal),
-        travel=region.travel_distance(),
+        travel=region.travel_distance() / (1.0 - max_tightening),
         gravity_low=g_lo,
         gravity_high=g_hi,
     )

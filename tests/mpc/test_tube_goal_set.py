@@ -123,8 +123,9 @@ def test_the_goal_set_regions_cover_the_goal_box_and_its_gravity_range_with_the_
     x_lo, x_hi = data.state_region(CHOICE)
     assert np.allclose(x_lo[:2], np.maximum(data.x_min[:2], np.minimum(LOW, data.x_goal[:2]) - 0.5))
     assert np.allclose(x_hi[:2], np.minimum(data.x_max[:2], np.maximum(HIGH, data.x_goal[:2]) + 0.5))
-    # the velocity region lets a joint travel 0.8 rad within the horizon (1 s), TRAVEL_FACTOR times over
-    assert np.all(x_hi[2:] >= 1.25 * 0.8 - 1e-12)
+    # the velocity region lets a joint travel 0.8 rad within the horizon (1 s), TRAVEL_FACTOR times over,
+    # in the box the tube leaves (at most max_tightening = 0.5 of it)
+    assert np.all(x_hi[2:] >= np.minimum(data.x_max[2:], 1.25 * 0.8 / 0.5) - 1e-12)
     u_lo, u_hi = data.input_region(CHOICE)
     room = CHOICE.acceleration / np.diag(np.linalg.inv(data.mass_matrix))
     assert np.allclose(u_lo, np.maximum(data.u_min, g_lo - room))
