@@ -31,7 +31,10 @@ class ReachEnv(ManipulatorEnv):
     sinusoids to track (`task="track"`). The distributions are those of `etmpc_gym.tasks.TaskSampler`:
     per joint, start `q_0 ~ U(W)`, goal `q_g ~ U([q_0 - reach, q_0 + reach] ∩ W)` with the workspace box
     `W = [c - spread, c + spread] ∩ [q_min + margin, q_max - margin]` about the robot's own goal
-    configuration `c`, velocities 0.
+    configuration `c`, velocities 0. `env.sampler.set_admissible(check)` restricts the draws to the
+    configurations `check(q)` accepts (rejection from the same generator: same seed, same tasks); with an
+    NMPC whose feedback tube covers the task's goal set, `etmpc_gym.mpc.tube_goal_set.goal_guard(mpc)` is
+    the check of its guarantee and `goal_region(env.sampler)` the goal set to design it over.
 
     ## Dynamics, Disturbances, Action Space, Episode End
     As in `ManipulatorEnv`.
