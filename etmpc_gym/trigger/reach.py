@@ -45,7 +45,11 @@ class ReachTriggerEnv(TriggerEnv):
     inside the new goal's `Phi` the local controller goes on), and restarts the cost check's reference:
     `cost_plan` becomes the cost of the local controller's candidate for the new goal and
     `cost_since_solve` starts from 0. Goals are drawn inside `X` shrunk by the NMPC's largest tightening
-    radius (plus the task's `margin`).
+    radius (plus the task's `margin`). With the feedback tube (`tightening="feedback"` or `"auto"`) on a
+    reaching task the tube is designed over the sampler's whole goal box (`feedback_goal_region`, unless
+    given: `etmpc_gym.mpc.tube_goal_set.goal_region`), and the sampler then draws only the starts and
+    goals its guarantee covers (`goal_guard`: inside `X_R` and with their gravity torque inside `U_R`, both
+    shrunk by the tube); a tube about the robot's own goal would exclude every sampled goal.
 
     The paper's global constants (`rule_constants="box"`/`"terminal"`) and, reaching, the dual-mode
     invariance bound stay those of the robot's own goal. With `cost_check=True` the candidate is
@@ -103,6 +107,11 @@ class ReachTriggerEnv(TriggerEnv):
             certified = trigger_kwargs.get("dual_mode") or trigger_kwargs.get("cost_check")
             track_terminal = "moving" if certified else "cost"
         settings = dataclasses.replace(settings_or_default(mpc_settings), parametric=True)
+        if settings.tightening in ("feedback", "auto") and settings.feedback_goal_region is None:
+            if env.task_mode == "reach":  # the tube must hold at every goal the task draws, not one
+                from etmpc_gym.mpc.tube_goal_set import goal_region
+
+                settings = dataclasses.replace(settings, feedback_goal_region=goal_region(env.sampler))
         super().__init__(env=env, mpc_settings=settings, **trigger_kwargs)
         #: The tracking OCP's terminal ingredients (`TRACK_TERMINALS`), `None` when reaching.
         self.track_terminal = track_terminal
@@ -120,6 +129,12 @@ class ReachTriggerEnv(TriggerEnv):
         self.reach_env = env
         env.observe_goal = False
         env.sampler.set_tightening(float(np.max(self.mpc.radii)))
+        if self.mpc.settings.feedback_goal_region is not None:
+            from etmpc_gym.mpc.tube_goal_set import goal_guard
+
+            guard = goal_guard(self.mpc)  # None where the tube fell back (tightening="auto")
+            if guard is not None:
+                env.sampler.set_admissible(guard)  # draw only goals and starts the guarantee covers
         nx = env.robot.nx
         base = self.observation_space.shape[0]
         self.observation_space = spaces.Box(-np.inf, np.inf, (base + nx,), np.float64)

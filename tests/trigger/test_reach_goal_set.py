@@ -1,0 +1,53 @@
+"""The goal-conditioned trigger environment designs its tube over the goals its task draws."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+
+from etmpc_gym.envs.reach import ReachEnv
+from etmpc_gym.errors import GuaranteeWarning
+from etmpc_gym.mpc.settings import MPCSettings
+from etmpc_gym.mpc.tube_goal_set import goal_region
+from etmpc_gym.trigger.reach import ReachTriggerEnv
+
+
+def _env(**settings: object) -> tuple[ReachEnv, ReachTriggerEnv]:
+    task = ReachEnv("two_link", disturbance="uniform", disturbance_bound=0.01, goal_period=0.5, reach=0.3)
+    s = MPCSettings(horizon=8, disturbance_bound=0.01, constants_samples=200, **settings)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", GuaranteeWarning)
+        return task, ReachTriggerEnv(env=task, mpc_settings=s)
+
+
+def test_a_tube_on_a_reaching_task_covers_the_samplers_goals_and_draws_only_those_it_guarantees() -> None:
+    task, env = _env(tightening="feedback")
+    assert env.mpc.settings.feedback_goal_region == goal_region(task.sampler)
+    assert env.mpc.tightening_used == "feedback"
+    assert task.sampler.admissible is not None  # the guard of the design's guarantee is installed
+    failed = switches = 0
+    for seed in range(2):
+        env.reset(seed=seed)
+        assert task.sampler.admissible(task.task.goal)
+        for _ in range(12):
+            _, _, terminated, truncated, info = env.step(1)
+            failed += bool(info["solve_failed"])
+            switches += bool(info["goal_switched"])
+            assert info["constraint_violation"] == 0
+            assert not (terminated or truncated)
+    assert failed == 0 and switches >= 2
+    # same seed, same goals: the guard redraws from the episode's generator
+    env.reset(seed=1)
+    goal = np.array(task.task.goal)
+    env.reset(seed=1)
+    np.testing.assert_array_equal(task.task.goal, goal)
+
+
+def test_the_lipschitz_tightening_and_a_given_region_are_left_as_they_are() -> None:
+    task, env = _env()
+    assert env.mpc.settings.feedback_goal_region is None and task.sampler.admissible is None
+    region = goal_region(task.sampler)
+    small = type(region)(region.low, region.high, travel=region.travel, samples=64)
+    _, env = _env(tightening="feedback", feedback_goal_region=small)
+    assert env.mpc.settings.feedback_goal_region == small
