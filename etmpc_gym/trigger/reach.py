@@ -107,11 +107,11 @@ class ReachTriggerEnv(TriggerEnv):
             certified = trigger_kwargs.get("dual_mode") or trigger_kwargs.get("cost_check")
             track_terminal = "moving" if certified else "cost"
         settings = dataclasses.replace(settings_or_default(mpc_settings), parametric=True)
-        if settings.tightening in ("feedback", "auto") and settings.feedback_goal_region is None:
-            if env.task_mode == "reach":  # the tube must hold at every goal the task draws, not one
-                from etmpc_gym.mpc.tube_goal_set import goal_region
+        tube = settings.tightening in ("feedback", "auto") and settings.feedback_goal_region is None
+        if tube and env.task_mode == "reach":  # the tube must hold at every goal the task draws, not one
+            from etmpc_gym.mpc.tube_goal_set import goal_region
 
-                settings = dataclasses.replace(settings, feedback_goal_region=goal_region(env.sampler))
+            settings = dataclasses.replace(settings, feedback_goal_region=goal_region(env.sampler))
         super().__init__(env=env, mpc_settings=settings, **trigger_kwargs)
         #: The tracking OCP's terminal ingredients (`TRACK_TERMINALS`), `None` when reaching.
         self.track_terminal = track_terminal
