@@ -35,8 +35,9 @@ does not match it scores 100 points less. Results: `bench.json` (schema `RESULTS
 Modules: `tasks` (task sets, their hash, the one `make_env`), `versions` (the published sets), `scenarios`
 (the unversioned scenario set `etmpc compare` runs), `agent` (specs and factories), `cells` (a cell: one
 agent on one task), `episodes` (one scored episode, self-triggered or not), `scoring`, `statistics` (IQM,
-stratified bootstrap, probability of improvement, Holm), `results` (the results file, its Markdown, the
-paired comparison) and `run` (the runner and `main`).
+stratified bootstrap, probability of improvement, Holm), `learned` and `learned_scores` (the learned
+baselines' training cells, and their rows over training seeds), `results` (the results file, its Markdown,
+the paired comparison) and `run` (the runner and `main`).
 """
 
 from __future__ import annotations
