@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import inspect
+import math
 from collections.abc import Mapping
 from typing import Any, ClassVar
 
@@ -49,7 +50,8 @@ class ReachTriggerEnv(TriggerEnv):
     reaching task the tube is designed over the sampler's whole goal box (`feedback_goal_region`, unless
     given: `etmpc_gym.mpc.tube_goal_set.goal_region`), and the sampler then draws only the starts and
     goals its guarantee covers (`goal_guard`: inside `X_R` and with their gravity torque inside `U_R`, both
-    shrunk by the tube); a tube about the robot's own goal would exclude every sampled goal.
+    shrunk by the tube); a tube about the robot's own goal would exclude every sampled goal. Tracking, its
+    positions region is all of `X`'s (`feedback_position_margin=inf`, unless given).
 
     The paper's global constants (`rule_constants="box"`/`"terminal"`) and, reaching, the dual-mode
     invariance bound stay those of the robot's own goal. With `cost_check=True` the candidate is
@@ -112,6 +114,9 @@ class ReachTriggerEnv(TriggerEnv):
             from etmpc_gym.mpc.tube_goal_set import goal_region
 
             settings = dataclasses.replace(settings, feedback_goal_region=goal_region(env.sampler))
+        elif tube and env.task_mode == "track" and settings.feedback_position_margin is None:
+            # a tracked reference sweeps the workspace: the tube's positions are all of X's
+            settings = dataclasses.replace(settings, feedback_position_margin=math.inf)
         super().__init__(env=env, mpc_settings=settings, **trigger_kwargs)
         #: The tracking OCP's terminal ingredients (`TRACK_TERMINALS`), `None` when reaching.
         self.track_terminal = track_terminal

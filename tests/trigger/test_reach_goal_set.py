@@ -51,3 +51,21 @@ def test_the_lipschitz_tightening_and_a_given_region_are_left_as_they_are() -> N
     small = type(region)(region.low, region.high, travel=region.travel, samples=64)
     _, env = _env(tightening="feedback", feedback_goal_region=small)
     assert env.mpc.settings.feedback_goal_region == small
+
+
+def test_a_tube_while_tracking_spans_every_position_of_x() -> None:
+    task = ReachEnv("two_link", task="track", disturbance="uniform", disturbance_bound=0.01)
+    s = MPCSettings(tightening="feedback", horizon=8, disturbance_bound=0.01, constants_samples=200)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", GuaranteeWarning)
+        env = ReachTriggerEnv(env=task, mpc_settings=s)
+    assert env.mpc.settings.feedback_position_margin == np.inf
+    nq = task.robot.nq
+    np.testing.assert_array_equal(env.mpc.ancillary.x_lo[:nq], task.robot.x_min[:nq])
+    failed = 0
+    env.reset(seed=0)
+    for _ in range(20):
+        _, _, _, _, info = env.step(1)
+        failed += bool(info["solve_failed"])
+        assert info["constraint_violation"] == 0
+    assert failed == 0
