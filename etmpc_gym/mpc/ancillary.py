@@ -128,7 +128,7 @@ class AncillaryFeedback:
         mapped()
         nu = v.shape[1]
         out = mapped.outputs["K"].reshape(-1, nu).T  # the (nu, n nx) matrix, stored column-major
-        return out.reshape(nu, n, -1).transpose(1, 0, 2)
+        return out.reshape(nu, n, -1).transpose(1, 0, 2).copy()  # not a view of the next call's buffer
 
     def _mapped_gain(self, n: int) -> Any:
         """The gain mapped over `n` points, compiled (cached on disk) and called through its buffers.

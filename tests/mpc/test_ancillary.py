@@ -70,3 +70,17 @@ def test_the_cache_key_holds_the_model(tmp_path, monkeypatch) -> None:
         F = rk4_step(continuous_dynamics(model), 0.05)
         design_ancillary(*_design_args(robot, F), **TUBE_KW, cache=True)
     assert len(list((tmp_path / "ancillary").glob("*.json"))) == 2
+
+
+def test_the_gains_along_a_plan_equal_the_symbolic_gain_and_survive_the_next_call(mpc: RobustNMPC) -> None:
+    robot = mpc.robot
+    anc = design_ancillary(*_design_args(robot, mpc.F), **TUBE_KW, centre=mpc.cost.u_goal)
+    rng = np.random.default_rng(0)
+    z = rng.uniform(robot.x_min / 8, robot.x_max / 8, (5, robot.nx))
+    v = rng.uniform(robot.u_min / 8, robot.u_max / 8, (5, robot.nu))
+    first = anc.gains(z, v)
+    for i in range(5):
+        np.testing.assert_array_equal(first[i], np.array(anc._gain(z[i], v[i])))
+    kept = first.copy()
+    anc.gains(z[::-1].copy(), v[::-1].copy())  # the same compiled map, other points
+    np.testing.assert_array_equal(first, kept)  # a result is not a view of the map's buffers
