@@ -36,8 +36,9 @@ Modules: `tasks` (task sets, their hash, the one `make_env`), `versions` (the pu
 (the unversioned scenario set `etmpc compare` runs), `agent` (specs and factories), `cells` (a cell: one
 agent on one task), `episodes` (one scored episode, self-triggered or not), `scoring`, `statistics` (IQM,
 stratified bootstrap, probability of improvement, Holm), `learned` and `learned_scores` (the learned
-baselines' training cells, and their rows over training seeds), `results` (the results file, its Markdown,
-the paired comparison) and `run` (the runner and `main`).
+baselines' training cells, and their rows over training seeds), `results` (the results file and its
+validator), `results_markdown` (its Markdown), `comparison` (the paired comparison of two results files) and
+`run` (the runner and `main`).
 """
 
 from __future__ import annotations
