@@ -11,7 +11,7 @@ measured state or the stored plan is held. Importing this package imports CasADi
   controller, the brake without a plan) and where dual mode's `Phi` stays invariant;
 - `rules`: the paper's triggering rules (24a)/(24b) and (19) as ratios; `bounds` and `plan_bounds`: their
   constants, global or along the plan;
-- `cost_check`: the certified cost check of the held plan's candidate.
+- `cost_check`: the certified cost check of the held plan's candidate; `candidate_inputs`: its inputs.
 """
 
 from etmpc_gym.trigger.env import DEFAULT_SOLVE_PENALTY, HOLD, RECOMPUTE, TriggerEnv
