@@ -7,7 +7,7 @@ ids (`etmpc_gym.vector.torque.ManipulatorVectorEnv` and its robot twins) and the
 - `plant`: `BatchPlant`, the CasADi twin's RK4 mapped over the batch, compiled and cached;
 - `disturbances`: `BatchDisturbance`, the built-in disturbances drawn for the batch in one operation;
 - `base`: Gymnasium's vector conventions (autoreset modes, one generator, masked `info`);
-- `hold_arrays`: the trigger environments' hold steps as array operations;
+- `hold_arrays`: the trigger environments' hold steps as array operations (`hold_rules`: their rules);
 - `solves`: the trigger environments' solves (one warm start per environment, optional solve threads);
 - `torque`, `trigger`: the environments.
 
