@@ -159,8 +159,16 @@ def inv_sqrt(P: np.ndarray) -> np.ndarray:
     return (v / np.sqrt(w)) @ v.T
 
 
-def _largest_level(feasible, upper: float) -> float:
+def largest_level(
+    feasible, upper: float, failure: str = "the decrease condition fails", advice: str | None = None
+) -> float:
     """Largest level in `(0, upper]` with `feasible(level)`, by bisection on `log(level)`.
+
+    Args:
+        feasible: The condition, monotone in the level.
+        upper: The largest level tried.
+        failure: What failed, for the error's message.
+        advice: What to do about it, for the message (default: the fixed goal's).
 
     Raises:
         ValueError: If even `upper * 1e-10` is infeasible.
@@ -169,10 +177,11 @@ def _largest_level(feasible, upper: float) -> float:
         return upper
     lo = upper * _MIN_RELATIVE_LEVEL
     if not feasible(lo):
-        raise ValueError(
-            f"the decrease condition fails even at level {lo:.3g}: increase `inflation` (the terminal "
-            "weight is too close to the LQR one) or check the dynamics/goal"
+        advice = advice or (
+            "increase `inflation` (the terminal weight is too close to the LQR one) or check the "
+            "dynamics/goal"
         )
+        raise ValueError(f"{failure} even at level {lo:.3g}: {advice}")
     log_lo, log_hi = math.log(lo), math.log(upper)
     while log_hi - log_lo > _BISECTION_LOG_WIDTH:
         mid = (log_lo + log_hi) / 2
@@ -296,7 +305,7 @@ def decrease_level(decrease, P: np.ndarray, upper: float, backoff: float, Z: np.
         def feasible(level: float, Z: np.ndarray = Z) -> bool:
             return bool(np.all(_violations(decrease, P_is, Z, level) <= 0))
 
-        alpha = min(upper, backoff * _largest_level(feasible, upper / backoff))
+        alpha = min(upper, backoff * largest_level(feasible, upper / backoff))
         found = _hill_climb(decrease, P_is, Z[:, : Z.shape[1] // 2 + 1], alpha, rng)
         if found.shape[1] == 0:
             return alpha

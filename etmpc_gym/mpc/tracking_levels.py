@@ -4,8 +4,8 @@
 checks beyond the design span: the exact box and input levels of the `Phi_s` (`_linear_levels`), the
 sampled decrease `V_{s+1}(F(x, kappa_s(x))) - V_s(x) <= -L^c_s` (`_evaluate`, `_violation`, seeded
 `_samples`), the hill climb from the worst samples (`_climb`), the bisection on the level
-(`_largest_level`), the design of `alpha` and `alpha_v` over the span (`_design_levels`) and the
-verification of later indices at those levels (`_verify`).
+(`etmpc_gym.mpc.levels.largest_level`), the design of `alpha` and `alpha_v` over the span
+(`_design_levels`) and the verification of later indices at those levels (`_verify`).
 """
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ import math
 import numpy as np
 
 from etmpc_gym.errors import DesignWarning, warn
+from etmpc_gym.mpc.levels import largest_level
 
 __all__ = ["MovingSetLevels"]
 
@@ -23,8 +24,6 @@ _CLIMB_PROPOSALS = 8
 _CLIMB_STEPS = 25
 _CLIMB_SIGMA = (0.3, 0.005)
 _CLIMB_ROUNDS = 6
-_BISECTION_LOG_WIDTH = 1e-3
-_MIN_RELATIVE_LEVEL = 1e-10
 #: The levels of a reference without a certified index (every set empty in effect; `certified` is False).
 _EMPTY_LEVEL = float(np.finfo(float).tiny)
 
@@ -134,7 +133,16 @@ class MovingSetLevels:
             def feasible(level: float, idx: np.ndarray = idx, Z: np.ndarray = Z) -> bool:
                 return bool(np.all(self._violation(idx, Z, level) <= 0))
 
-            alpha = min(upper, d.backoff * _largest_level(feasible, upper / d.backoff))
+            alpha = min(
+                upper,
+                d.backoff
+                * largest_level(
+                    feasible,
+                    upper / d.backoff,
+                    "the moving terminal set's decrease fails",
+                    "increase `inflation` or check the reference",
+                ),
+            )
             half = Z.shape[1] // 2 + 1
             found_idx, found, found_score = self._climb(
                 lambda i, z, level=alpha: self._violation(i, z, level), idx[:half], Z[:, :half]
@@ -205,27 +213,3 @@ class MovingSetLevels:
                     )
         self._certified[idx] = ok
         self._checked = stop
-
-
-def _largest_level(feasible, upper: float) -> float:
-    """Largest level in `(0, upper]` with `feasible(level)`, by bisection on `log(level)`.
-
-    Raises:
-        ValueError: If even `upper * 1e-10` is infeasible.
-    """
-    if feasible(upper):
-        return upper
-    lo = upper * _MIN_RELATIVE_LEVEL
-    if not feasible(lo):
-        raise ValueError(
-            f"the moving terminal set's decrease fails even at level {lo:.3g}: increase `inflation` or "
-            "check the reference"
-        )
-    log_lo, log_hi = math.log(lo), math.log(upper)
-    while log_hi - log_lo > _BISECTION_LOG_WIDTH:
-        mid = (log_lo + log_hi) / 2
-        if feasible(math.exp(mid)):
-            log_lo = mid
-        else:
-            log_hi = mid
-    return math.exp(log_lo)
