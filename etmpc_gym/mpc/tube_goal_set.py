@@ -139,8 +139,14 @@ class GoalRegion:
             fields = set(cls.__dataclass_fields__)
             unknown = sorted(str(k) for k in value if k not in fields)
             if unknown:
-                raise TypeError(f"unknown GoalRegion fields {unknown}: its fields are {sorted(fields)}")
-            return cls(**value)
+                raise TypeError(
+                    f"feedback_goal_region: unknown GoalRegion fields {unknown}: its fields are "
+                    f"{sorted(fields)}"
+                )
+            try:
+                return cls(**value)
+            except (TypeError, ValueError) as err:  # a missing field, or a bad value: name the setting
+                raise type(err)(f"feedback_goal_region: {err}") from None
         raise TypeError(
             "feedback_goal_region must be None, a GoalRegion (etmpc_gym.mpc.tube_goal_set) or a "
             f"mapping of its fields, got {type(value).__name__}"
