@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from benchmarks.self_trigger_scenario import Scenario
+from benchmarks.sweep import model_recorded
 
 __all__ = [
     "LEARNED_PENALTY",
@@ -88,16 +89,6 @@ def _learned_config(cell: dict[str, Any]) -> Any:
     )
 
 
-def _trained(run: Path, cell: dict[str, Any]) -> bool:
-    record = run / TRAINING_RECORD
-    if not (record.exists() and (run / "final" / "model.zip").exists()):
-        return False
-    try:
-        return json.loads(record.read_text()) == cell
-    except ValueError:
-        return False
-
-
 #: The file that marks a run folder as being trained (it holds the training process's id).
 LOCK = ".training"
 
@@ -141,7 +132,7 @@ def train_learned_cell(cell: dict[str, Any]) -> dict[str, Any]:
 
     run = Path(cell["run"])
     start, trained = time.perf_counter(), False
-    if not _trained(run, cell):
+    if not model_recorded(run, TRAINING_RECORD, cell):
         with _training_lock(run):
             train(_learned_config(cell), run)
             (run / TRAINING_RECORD).write_text(json.dumps(cell, indent=1))
@@ -168,22 +159,19 @@ def train_learned(
     Raises:
         ValueError: Bad arguments, or a training that failed (its error's last line).
     """
-    from benchmarks.sweep import cell_key, run_sweep
+    from benchmarks.sweep import cell_key, run_trainings
 
     cells = learned_cells(scenario, timesteps, seeds, out, penalty)
-    pending = {cell_key(c) for c in cells if not _trained(Path(c["run"]), c)}
-    for key in pending:  # a finished record whose model is gone is trained again
-        (Path(out) / "cells" / f"{key}.json").unlink(missing_ok=True)
-    records = run_sweep(
-        cells, train_learned_cell, Path(out), backend=backend, workers=workers, description="training"
+    records, pending = run_trainings(
+        cells,
+        train_learned_cell,
+        Path(out),
+        lambda c: model_recorded(Path(c["run"]), TRAINING_RECORD, c),
+        lambda c: f"seed {c['seed']}",
+        backend=backend,
+        workers=workers,
+        description="training",
     )
-    failed = [r for r in records if r["status"] != "ok"]
-    if failed:
-        last = failed[0]["error"].strip().splitlines()[-1]
-        raise ValueError(
-            f"{len(failed)} of {len(records)} trainings failed, the first at seed "
-            f"{failed[0]['cell']['seed']}: {last}"
-        )
     for record in records:
         result = record["result"]
         ran = cell_key(record["cell"]) in pending and result["trained"]

@@ -42,7 +42,9 @@ __all__ = [
     "atomic_output",
     "cell_key",
     "load_results",
+    "model_recorded",
     "run_sweep",
+    "run_trainings",
     "write_atomic",
 ]
 
@@ -322,3 +324,50 @@ def load_results(out: Path) -> list[dict[str, Any]]:
     """Every cell record stored under `out/cells/`."""
     folder = Path(out) / "cells"
     return [json.loads(path.read_text()) for path in sorted(folder.glob("*.json"))]
+
+
+def model_recorded(run: Path, record: str, key: dict[str, Any]) -> bool:
+    """Whether the training folder `run` holds a finished model whose record file `record` reads `key`."""
+    path = run / record
+    if not (path.exists() and (run / "final" / "model.zip").exists()):
+        return False
+    try:
+        return json.loads(path.read_text()) == key
+    except ValueError:  # a truncated record: train again
+        return False
+
+
+def run_trainings(
+    cells: list[dict[str, Any]],
+    function: Callable[[dict[str, Any]], dict[str, Any]],
+    out: Path,
+    done: Callable[[dict[str, Any]], bool],
+    where: Callable[[dict[str, Any]], str],
+    **options: Any,
+) -> tuple[list[dict[str, Any]], set[str]]:
+    """`run_sweep` over training cells, retraining the finished cells whose model is gone.
+
+    Args:
+        cells: The training cells.
+        function: The worker's training function.
+        out: The sweep's folder.
+        done: Whether a cell's model is there, as its record says (`model_recorded`).
+        where: A cell's name in the error message.
+        **options: `run_sweep`'s keyword arguments.
+
+    Returns:
+        The records, and the keys of the cells that were pending (trained by this call).
+
+    Raises:
+        ValueError: A training that failed (the first one's error, its last line).
+    """
+    pending = {cell_key(c) for c in cells if not done(c)}
+    for key in pending:  # a finished record whose model is gone (or was trained otherwise) is trained again
+        (Path(out) / "cells" / f"{key}.json").unlink(missing_ok=True)
+    records = run_sweep(cells, function, out, **options)
+    failed = [r for r in records if r["status"] != "ok"]
+    if failed:
+        last = failed[0]["error"].strip().splitlines()[-1]
+        first = where(failed[0]["cell"])
+        raise ValueError(f"{len(failed)} of {len(records)} trainings failed, the first at {first}: {last}")
+    return records, pending

@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from benchmarks.bench.tasks import BenchTask, TaskSet
-from benchmarks.sweep import cell_key, run_sweep, write_atomic
+from benchmarks.sweep import cell_key, model_recorded, run_trainings, write_atomic
 
 __all__ = [
     "DEFAULT_TRAINING_SEEDS",
@@ -153,17 +153,6 @@ def training_key(taskset: TaskSet, robot: str, config: Any) -> dict[str, Any]:
     )
 
 
-def _trained(run: Path, key: dict[str, Any]) -> bool:
-    """Whether `run` holds a finished model whose record is `key`."""
-    record = run / TRAINING_RECORD
-    if not (record.exists() and (run / "final" / "model.zip").exists()):
-        return False
-    try:
-        return json.loads(record.read_text()) == key
-    except ValueError:  # a truncated record: train again
-        return False
-
-
 def training_seed(index: int) -> int:
     """The seed of training seed number `index` (0, 1, ...): `TRAIN_SEED + 100 * index`.
 
@@ -248,7 +237,7 @@ def train_cell(cell: dict[str, Any]) -> dict[str, Any]:
         raise ValueError("the training cell's record does not match the configuration it rebuilds")
     run = Path(cell["run"])
     trained, start = False, time.perf_counter()
-    if not _trained(run, key):
+    if not model_recorded(run, TRAINING_RECORD, key):
         train(config, run)
         write_atomic(run / TRAINING_RECORD, json.dumps(key, indent=1))
         trained = True
@@ -291,21 +280,18 @@ def bench_models(
             its robots, or a training that failed (its error's last line).
     """
     cells = training_cells(taskset, out, algos, timesteps, solve_penalty, training_seeds)
-    folder = Path(out) / "models"
-    pending = {cell_key(c) for c in cells if not _trained(Path(c["run"]), c["training"])}
-    for key in pending:  # a record whose model is gone (or was trained otherwise) is trained again
-        (folder / "cells" / f"{key}.json").unlink(missing_ok=True)
     start = time.perf_counter()
-    records = run_sweep(
-        cells, train_cell, folder, backend=backend, workers=workers, address=address, description="training"
+    records, pending = run_trainings(
+        cells,
+        train_cell,
+        Path(out) / "models",
+        lambda c: model_recorded(Path(c["run"]), TRAINING_RECORD, c["training"]),
+        lambda c: str(c["run"]),
+        backend=backend,
+        workers=workers,
+        address=address,
+        description="training",
     )
-    failed = [r for r in records if r["status"] != "ok"]
-    if failed:
-        last = failed[0]["error"].strip().splitlines()[-1]
-        raise ValueError(
-            f"{len(failed)} of {len(records)} trainings failed, the first at "
-            f"{failed[0]['cell']['run']}: {last}"
-        )
     trained = [r for r in records if cell_key(r["cell"]) in pending]
     seconds = sum(r["result"]["seconds"] for r in trained)
     print(
