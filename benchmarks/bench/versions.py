@@ -22,6 +22,7 @@ __all__ = [
     "DEFAULT_TASK_SET",
     "QUICK_OF",
     "TASK_SETS",
+    "V2_ROBOT_OPTIONS",
     "V2_SEEDS",
     "subset",
 ]
@@ -53,13 +54,17 @@ _KINDS: dict[str, tuple[str, tuple[tuple[str, Any], ...]]] = {
 
 
 def _tasks(
-    robots: Sequence[str], kinds: Sequence[str], disturbances: Sequence[TaskDisturbance]
+    robots: Sequence[str],
+    kinds: Sequence[str],
+    disturbances: Sequence[TaskDisturbance],
+    robot_options: dict[tuple[str, str], tuple[tuple[str, Any], ...]] | None = None,
 ) -> tuple[BenchTask, ...]:
+    extra_options = robot_options or {}
     return tuple(
         BenchTask(
             f"{robot}/{kind}/{name}",
             f"etmpc_gym/{_ROBOTS[robot]}{_KINDS[kind][0]}",
-            _KINDS[kind][1],
+            tuple(sorted(_KINDS[kind][1] + extra_options.get((robot, kind), ()))),
             name,
             bound,
             extra,
@@ -100,9 +105,20 @@ V2_SEEDS = tuple(range(20))
 #: (fixed, reaching, tracking) x (uniform 0.01, v1's impulses, the adversary at 0.01) = 27 tasks, 20 seeds,
 #: 200 steps (10 s: the ultimate bound is read over the last 2 s), N = 20. Where the tube's design raises
 #: (Panda today) the task runs the Lipschitz tightening, labelled uncertified with the design's reason.
+#: v2's per-robot task options. UR5's reaching task draws its goals in a box of 0.25 rad about the robot's
+#: own goal, each at most 0.25 rad from the last: over the default box (0.8 rad) no ancillary feedback of
+#: the tube's search contracts, and the task would run the Lipschitz tightening without a guarantee.
+V2_ROBOT_OPTIONS: dict[tuple[str, str], tuple[tuple[str, Any], ...]] = {
+    ("ur5", "reach"): (("reach", 0.25), ("spread", 0.25)),
+}
 BENCH_V2 = TaskSet(
     "etmpc-bench-v2",
-    _tasks(("two_link", "ur5", "panda"), ("fixed", "reach", "track"), (UNIFORM, IMPULSE_V1, ADVERSARIAL)),
+    _tasks(
+        ("two_link", "ur5", "panda"),
+        ("fixed", "reach", "track"),
+        (UNIFORM, IMPULSE_V1, ADVERSARIAL),
+        V2_ROBOT_OPTIONS,
+    ),
     V2_SEEDS,
     200,
     _mpc_fields(horizon=20, tightening="feedback"),
