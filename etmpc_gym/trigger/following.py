@@ -82,6 +82,7 @@ class PlanFollowing:
         self._plan = None
         self._bounds: Any = self._global_bounds
         self._gains = self._zero_gains
+        self._dropped_gains: np.ndarray | None = None
         self._set_prediction(self._x[None].copy())
         self._xhat_local: np.ndarray | None = None
         self._xhat_local_values: list[float] | None = None
@@ -125,6 +126,7 @@ class PlanFollowing:
         self._x = x = np.asarray(state.x, dtype=float)
         self._x_values = x.tolist()
         self._plan, self._bounds, self._gains = state.plan, state.bounds, state.gains
+        self._dropped_gains = None
         if state.xhat is not self._xhat:
             self._set_prediction(state.xhat)
         self._xhat_local = state.xhat_local
@@ -168,9 +170,21 @@ class PlanFollowing:
         """Hold the current plan open loop from now on: its hold gains become zero.
 
         For a caller that holds without measuring (a self-triggered hold): the feedback of the hold law or
-        of the tube acts on the predicted state there, where it is zero.
+        of the tube acts on the predicted state there, where it is zero. `restore_hold_feedback` undoes it.
         """
+        if self._gains is not self._zero_gains:
+            self._dropped_gains = self._gains
         self._gains = self._zero_gains
+
+    def restore_hold_feedback(self) -> None:
+        """Give the held plan back the gains `drop_hold_feedback` took (nothing if none were dropped).
+
+        For a caller that measured again but has no new plan (its solve failed): the next step holds the
+        old plan from a measured state, where its feedback corrects what the open-loop hold let drift.
+        """
+        dropped = self._dropped_gains
+        if dropped is not None and self._plan is not None and len(dropped) == len(self._plan.u):
+            self._gains = dropped
 
     def update_cost_check(self) -> None:
         """Recompute the cost check's candidate for the next decision (`cost_check=True`; else nothing).
@@ -234,6 +248,7 @@ class PlanFollowing:
             self._gains = analysis.gains if self.hold_mode == "feedback" else self._zero_gains
         if self.mpc.ancillary is not None:  # tightening="feedback": the tube's feedback on every plan input
             self._gains = self.mpc.ancillary_gains(self._xhat, plan.u)
+        self._dropped_gains = None
         self._reference_cost = float(plan.cost) if math.isfinite(plan.cost) else 0.0
         self._age = 0
         self._e = 0.0

@@ -109,7 +109,8 @@ class SelfTriggerEnv(gym.Env[np.ndarray, np.int64]):
     `distances`, `violation_X` (per step, the Euclidean distance of the state to `X`), `violation_U` (per
     step, the Euclidean distance of the input *before clipping* to `U`), `max_violation_X`,
     `max_violation_U`, `forced` (why the hold ended early, one of `FORCED_REASONS`: `"solve_failed"` (the
-    decision's solve failed: the trigger environment's fallback acts one step and a new decision follows),
+    decision's solve failed: the trigger environment's fallback acts one step, from the decision's
+    measurement, so a plan it holds keeps its feedback on that measured state; then a new decision follows),
     `"plan_end"` (the plan held after a failed solve ran out), `"goal_switch"` (the task switched its goal:
     the plan for the old goal is dropped), or `None`), `solve_failed`, `solver_status`, `solve_time`
     (wall seconds of the decision's solves), `reward_cost`, `reward_solve`, `reward_measurement`.
@@ -321,8 +322,13 @@ class SelfTriggerEnv(gym.Env[np.ndarray, np.int64]):
         failed = solve.failed and not solve.recovered and solve.fallback == "none"
         status, solve_time = solve.status, solve.solve_time
         if inner.mpc.ancillary is not None and inner.plan is not None:
-            # The ancillary feedback acts on the predicted state, where it is zero (class docstring).
-            inner.drop_hold_feedback()
+            if failed:
+                # No new plan, but a fresh measurement: the old plan's first step after it is held with
+                # its feedback on the measured state (then the environment measures again).
+                inner.restore_hold_feedback()
+            else:
+                # The ancillary feedback acts on the predicted state, where it is zero (class docstring).
+                inner.drop_hold_feedback()
         if inner.candidate is not None:
             inner.update_cost_check()
         solve_time = solve_time if inner.report_timing else 0.0
