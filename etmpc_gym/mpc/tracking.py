@@ -56,7 +56,6 @@ the queries of one reference's ingredients.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from typing import Any
 
 import casadi as ca
@@ -65,12 +64,9 @@ import numpy as np
 from etmpc_gym.mpc.levels import check_design_options, inv_sqrt
 from etmpc_gym.mpc.terminal import TerminalIngredients
 from etmpc_gym.mpc.tracking_levels import MovingSetLevels
-from etmpc_gym.mpc.tracking_lqr import affine_feedforward, lqr_block
+from etmpc_gym.mpc.tracking_lqr import Reference, affine_feedforward, lqr_block
 
-__all__ = ["MovingTerminal", "TrackingDesign", "affine_feedforward"]
-
-#: A reference: `times (n,) -> (x_ref (n, nx), u_ref (n, nu))`.
-Reference = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
+__all__ = ["MovingTerminal", "Reference", "TrackingDesign", "affine_feedforward"]
 
 
 class TrackingDesign:

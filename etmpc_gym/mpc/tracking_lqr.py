@@ -9,20 +9,38 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from collections.abc import Callable
+from typing import Protocol
 
 import numpy as np
 
 from etmpc_gym.mpc.riccati import solve_dare, tv_riccati
 
-if TYPE_CHECKING:
-    from etmpc_gym.mpc.tracking import Reference, TrackingDesign
+__all__ = ["Reference", "TrackingBlocks", "affine_feedforward", "lqr_block"]
 
-__all__ = ["affine_feedforward", "lqr_block"]
+#: A reference: `times (n,) -> (x_ref (n, nx), u_ref (n, nu))`.
+Reference = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
+
+
+class TrackingBlocks(Protocol):
+    """What `lqr_block` reads of a tracking design (`etmpc_gym.mpc.tracking.TrackingDesign` has it)."""
+
+    Q: np.ndarray
+    R: np.ndarray
+    block: int
+    dt: float
+    inflation: float
+    lookahead: int
+    nu: int
+    nx: int
+
+    def step(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """`F(x, u)`, `dF/dx`, `dF/du` at one point."""
+        ...
 
 
 def lqr_block(
-    d: TrackingDesign, reference: Reference, start: int
+    d: TrackingBlocks, reference: Reference, start: int
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The time-varying LQR of the indices `start .. start + d.block - 1`, from their own look-ahead.
 
