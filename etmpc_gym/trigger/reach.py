@@ -118,6 +118,14 @@ class ReachTriggerEnv(TriggerEnv):
             # a tracked reference sweeps the workspace: the tube's positions are all of X's
             settings = dataclasses.replace(settings, feedback_position_margin=math.inf)
         super().__init__(env=env, mpc_settings=settings, **trigger_kwargs)
+        if tube and env.task_mode == "reach" and self.mpc.tightening_used != "feedback":
+            sampler = env.sampler
+            warn(
+                f"no feedback tube covers this reaching task's goal box (spread={_sizes(sampler.spread)}, "
+                f"reach={sampler.reach:g} rad): a smaller box may admit one (on UR5, spread=0.25 and "
+                "reach=0.25 design a tube for 0.01), or a smaller disturbance_bound",
+                GuaranteeWarning,
+            )
         #: The tracking OCP's terminal ingredients (`TRACK_TERMINALS`), `None` when reaching.
         self.track_terminal = track_terminal
         self._tracking: Any = None
@@ -299,3 +307,9 @@ class ReachTriggerEnv(TriggerEnv):
 
     def _observation(self) -> np.ndarray:
         return np.concatenate([super()._observation(), self.reach_env.cost.x_goal])
+
+
+def _sizes(values: np.ndarray) -> str:
+    """`0.8` when every joint has the same size, else the list."""
+    values = np.asarray(values, dtype=float)
+    return f"{values[0]:g}" if np.all(values == values[0]) else str([float(v) for v in values])

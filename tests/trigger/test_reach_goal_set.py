@@ -69,3 +69,15 @@ def test_a_tube_while_tracking_spans_every_position_of_x() -> None:
         failed += bool(info["solve_failed"])
         assert info["constraint_violation"] == 0
     assert failed == 0
+
+
+def test_a_goal_box_without_a_tube_says_what_to_shrink() -> None:
+    task = ReachEnv("two_link", disturbance="uniform", disturbance_bound=0.2)
+    s = MPCSettings(horizon=5, disturbance_bound=0.2, constants_samples=200, tightening="auto")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        env = ReachTriggerEnv(env=task, mpc_settings=s)
+    assert env.mpc.tightening_used == "lipschitz"
+    hints = [str(w.message) for w in caught if "goal box" in str(w.message)]
+    assert len(hints) == 1 and "spread=0.8, reach=0.8 rad" in hints[0] and "smaller" in hints[0]
+    assert all(issubclass(w.category, GuaranteeWarning) for w in caught if "goal box" in str(w.message))
