@@ -53,6 +53,8 @@ def sweep_cells(
             "progress_bar": not args.no_progress_bar and len(penalties) == 1,
             "verbose": args.verbose,
             "run": str((args.out / f"{args.algo}_p{penalty:g}").resolve()),
+            # only when asked: the cells of earlier sweeps keep their keys (and resume)
+            **({"vec_env": args.vec_env} if getattr(args, "vec_env", "auto") != "auto" else {}),
         }
         for penalty in penalties
     ]
@@ -106,6 +108,7 @@ def train_cell(cell: dict[str, Any]) -> dict[str, Any]:
         max_episode_steps=None if self_triggered else cell["steps"],
         progress_bar=cell["progress_bar"],
         verbose=cell["verbose"],
+        vec_env=cell.get("vec_env", "auto"),
     )
     result = train(config, Path(cell["run"]))
     return {

@@ -91,6 +91,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "itself, the others by worker processes (default: one per CPU, at most --n-envs; does not change "
         "the model)",
     )
+    parser.add_argument(
+        "--vec-env",
+        choices=("auto", "subproc", "dummy", "native"),
+        default="auto",
+        help="how the training environments step: 'native' is the id's native vector environment in the "
+        "training process (the batch as arrays); 'auto' (default) worker processes when --n-envs > 1",
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--disturbance", default="uniform:0.01", help="NAME:BOUND (or none)")
     parser.add_argument("--steps", type=int, default=200, help="steps per episode")
@@ -186,7 +193,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     cells = sweep_cells(args, robot_kwarg, penalties)
     # One worker per model, each with its own training workers: keep within the CPU count.
     cpus = os.cpu_count() or 1
-    env_workers = args.n_workers or min(args.n_envs, cpus)
+    in_process = args.vec_env in ("native", "dummy")  # every environment in the training process
+    env_workers = 1 if in_process else args.n_workers or min(args.n_envs, cpus)
     workers = args.workers or max(1, cpus // env_workers)
     backend = "serial" if len(cells) == 1 and args.backend == "process" else args.backend
     records = run_sweep(

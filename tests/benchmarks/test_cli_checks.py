@@ -206,3 +206,32 @@ def test_train_quick_sets_only_what_was_not_given(tmp_path, monkeypatch) -> None
     [cell] = seen
     assert (cell["timesteps"], cell["steps"]) == (300, 7)  # given
     assert (cell["n_envs"], cell["eval_freq"]) == (2, 128)  # --quick's
+
+
+def test_train_vec_env_reaches_the_training_config(tmp_path, monkeypatch) -> None:
+    pytest.importorskip("stable_baselines3")
+    from benchmarks import train_cells, train_trigger
+
+    seen = []
+
+    def stop(cells, *args, **kwargs):
+        seen.extend(cells)
+        raise RuntimeError("stopped before training")
+
+    monkeypatch.setattr(train_trigger, "run_sweep", stop)
+    base = ["--quick", "--timesteps", "300", "--steps", "7"]
+    with pytest.raises(RuntimeError, match="stopped"):
+        train_trigger.main([*base, "--out", str(tmp_path / "a")])
+    with pytest.raises(RuntimeError, match="stopped"):
+        train_trigger.main([*base, "--vec-env", "native", "--out", str(tmp_path / "b")])
+    default, native = seen
+    assert "vec_env" not in default  # earlier sweeps' cells keep their keys
+    assert native["vec_env"] == "native"
+    configs = []
+    monkeypatch.setattr("agents.learned.train", lambda config, run: configs.append(config) or 1 / 0)
+    for cell in (default, native):
+        with pytest.raises(ZeroDivisionError):
+            train_cells.train_cell(cell)
+    assert [c.vec_env for c in configs] == ["auto", "native"]
+    with pytest.raises(SystemExit):
+        train_trigger.main([*base, "--vec-env", "threads", "--out", str(tmp_path / "c")])
