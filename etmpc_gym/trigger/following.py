@@ -71,6 +71,9 @@ class PlanFollowing:
     rules: Any
     _global_bounds: Any
     _zero_gains: np.ndarray
+    #: The hold's gains (`_gains`), or the `(prediction, inputs)` they are still to be computed from.
+    _gains_value: np.ndarray | tuple[np.ndarray, np.ndarray]
+    _dropped_gains: np.ndarray | tuple[np.ndarray, np.ndarray] | None
     #: The terminal ingredients `_phi_screen` was computed for (`in_terminal_set`).
     _phi_terminal: Any = None
     _phi_screen: tuple[list[float], float, float]
@@ -82,7 +85,7 @@ class PlanFollowing:
         self._plan = None
         self._bounds: Any = self._global_bounds
         self._gains = self._zero_gains
-        self._dropped_gains: np.ndarray | None = None
+        self._dropped_gains = None
         self._set_prediction(self._x[None].copy())
         self._xhat_local: np.ndarray | None = None
         self._xhat_local_values: list[float] | None = None
@@ -162,6 +165,23 @@ class PlanFollowing:
         return self._e
 
     @property
+    def _gains(self) -> np.ndarray:
+        """The hold's gains along the plan, `(N, nu, nx)`; the tube's are computed at their first use.
+
+        A plan's tube gains (`RobustNMPC.ancillary_gains`) are only read when the plan is held from a
+        measured state (or checked as a candidate): periodic NMPC, which solves at every step, and a
+        self-triggered hold, which drops them, never compute them (on UR5 about 1.5 ms per solve).
+        """
+        gains = self._gains_value
+        if isinstance(gains, tuple):  # (prediction, inputs) of the adopted plan
+            gains = self._gains_value = self.mpc.ancillary_gains(*gains)
+        return gains
+
+    @_gains.setter
+    def _gains(self, value: np.ndarray) -> None:
+        self._gains_value = value
+
+    @property
     def rule_bounds(self) -> Any:
         """The bounds the rules evaluate: the plan's `PlanBounds`, or the `GlobalBounds` (`None`: neither)."""
         return self._bounds
@@ -172,8 +192,8 @@ class PlanFollowing:
         For a caller that holds without measuring (a self-triggered hold): the feedback of the hold law or
         of the tube acts on the predicted state there, where it is zero. `restore_hold_feedback` undoes it.
         """
-        if self._gains is not self._zero_gains:
-            self._dropped_gains = self._gains
+        if self._gains_value is not self._zero_gains:
+            self._dropped_gains = self._gains_value  # still uncomputed if they were never read
         self._gains = self._zero_gains
 
     def restore_hold_feedback(self) -> None:
@@ -182,9 +202,8 @@ class PlanFollowing:
         For a caller that measured again but has no new plan (its solve failed): the next step holds the
         old plan from a measured state, where its feedback corrects what the open-loop hold let drift.
         """
-        dropped = self._dropped_gains
-        if dropped is not None and self._plan is not None and len(dropped) == len(self._plan.u):
-            self._gains = dropped
+        if self._dropped_gains is not None and self._plan is not None:  # dropped from this plan (`_adopt`)
+            self._gains = self._dropped_gains
 
     def update_cost_check(self) -> None:
         """Recompute the cost check's candidate for the next decision (`cost_check=True`; else nothing).
@@ -247,7 +266,7 @@ class PlanFollowing:
                 self._bounds = analysis
             self._gains = analysis.gains if self.hold_mode == "feedback" else self._zero_gains
         if self.mpc.ancillary is not None:  # tightening="feedback": the tube's feedback on every plan input
-            self._gains = self.mpc.ancillary_gains(self._xhat, plan.u)
+            self._gains = (self._xhat.copy(), plan.u.copy())  # computed when first read (`_gains`)
         self._dropped_gains = None
         self._reference_cost = float(plan.cost) if math.isfinite(plan.cost) else 0.0
         self._age = 0
