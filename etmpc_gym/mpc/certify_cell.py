@@ -42,9 +42,13 @@ import numpy as np
 
 from etmpc_gym.mpc.ancillary import AncillaryFeedback
 from etmpc_gym.mpc.certify_taylor import TaylorFunction
+from etmpc_gym.mpc.certify_taylor3 import TaylorFunction3
 from etmpc_gym.mpc.tube_geometry import sqrtm_pair
 
-__all__ = ["CellEnclosure", "closed_loop_function"]
+__all__ = ["ORDERS", "CellEnclosure", "closed_loop_function"]
+
+#: Orders of the Taylor models a `CellEnclosure` can use.
+ORDERS = (2, 3)
 
 _NORM_SLACK = 1e-12
 # Relative widening of every cell (and of the region) over the round-off of its centre and half-width.
@@ -152,6 +156,10 @@ class CellEnclosure:
         F: The RK4 map of the design.
         anc: The design (metric, target, regions).
         tube_radius: The tube's `P`-norm radius (its bounding box enters every cell).
+        order: The Taylor models' order: 2 (`etmpc_gym.mpc.certify_taylor`) or 3
+            (`etmpc_gym.mpc.certify_taylor3`, the cubic terms of the split coordinates kept; about twice
+            the cost of a cell, and a remainder of fourth order instead of third). The cubic part enters
+            the norm's bound entrywise, with the remainder.
 
     Calling it on cells given by their corners in the region's unit coordinates, `(n, d)` each with
     `d = nx + nu` (`z`, then `v`), returns the bounds of the rate `(n,)` and of the spreads `(n, nu)` over
@@ -159,7 +167,10 @@ class CellEnclosure:
     in float64: attained values, not bounds).
     """
 
-    def __init__(self, F: ca.Function, anc: AncillaryFeedback, tube_radius: float) -> None:
+    def __init__(self, F: ca.Function, anc: AncillaryFeedback, tube_radius: float, order: int = 2) -> None:
+        if isinstance(order, bool) or order not in ORDERS:
+            raise ValueError(f"order must be one of {ORDERS}, got {order!r}")
+        self.order = order
         self.nx, self.nu = F.size1_in(0), F.size1_in(1)
         self.lo = np.r_[anc.x_lo, anc.u_lo].astype(float)
         self.width = np.r_[anc.x_hi - anc.x_lo, anc.u_hi - anc.u_lo].astype(float)
@@ -167,7 +178,8 @@ class CellEnclosure:
         centre = self.lo + self.width / 2
         T = _input_scaling(F, anc.P, centre[: self.nx], centre[self.nx :])
         self.function = closed_loop_function(F, anc.P, anc.A_star, T)
-        self.taylor = TaylorFunction(self.function)
+        split = self.nx + self.nu
+        self.taylor = TaylorFunction(self.function) if order == 2 else TaylorFunction3(self.function, split)
         self._maps: dict[int, ca.Function] = {}
         # The box around the tube's ellipsoid (raised over the round-off of the inverse of P).
         self.e_half = float(tube_radius) * np.sqrt(np.diag(np.linalg.inv(anc.P))) * (1 + 1e-9)
@@ -188,11 +200,20 @@ class CellEnclosure:
         half = half + _COVER * (np.abs(mid) + half) + 1e-300
         centres = [mid[:, :nx], mid[:, nx:], np.zeros((n, nx))]
         halves = [half[:, :nx], half[:, nx:], np.tile(self.e_half, (n, 1))]
-        g_forms, k_forms = self.taylor(centres, halves)
+        g_forms, k_forms = (self._quadratic(forms) for forms in self.taylor(centres, halves))
         g_up = _matrix_bounds(g_forms, nx, nx, self.split, self.vertices)
         s_up = _spread_bounds(k_forms, nu, nx, self.split, self.vertices)
         g_mid, s_mid = self.values(mid)
         return g_up, s_up, g_mid, s_mid
+
+    @staticmethod
+    def _quadratic(forms):
+        """A third-order form as a second-order one: the cubic part's absolute sum into the remainder."""
+        if len(forms) == 4:
+            return forms
+        c, a, Q, C, r = forms
+        with np.errstate(invalid="ignore", over="ignore"):
+            return c, a, Q, r + np.abs(C).sum(axis=(-3, -2, -1))
 
     def values(self, zv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The rate `(n,)` and spreads `(n, nu)` at the points `zv` `(n, d)` with `e = 0`, in float64."""

@@ -109,6 +109,8 @@ def certify_rate(
     max_cells: int = 400_000,
     max_seconds: float = 900.0,
     batch: int = 256,
+    order: int = 2,
+    workers: int = 1,
 ) -> RateCertificate:
     """Prove `sup g <= target` and `sup ||K_i P^-1/2|| <= spread_target_i` over the design's region.
 
@@ -121,6 +123,8 @@ def certify_rate(
         max_cells: Budget of cells evaluated.
         max_seconds: Budget of time (checked between batches).
         batch: Cells evaluated at once.
+        order: The Taylor models' order, 2 or 3 (`etmpc_gym.mpc.certify_cell.CellEnclosure`).
+        workers: Processes that evaluate each batch (its cells shared out between them; 1: this one).
 
     Returns:
         The `RateCertificate` (`certified=False` with the reason when a centre exceeds a target or a
@@ -143,19 +147,74 @@ def certify_rate(
     radius = float(anc.tube_radius if tube_radius is None else tube_radius)
     if not (math.isfinite(radius) and radius >= 0):
         raise ValueError(f"tube_radius must be finite and >= 0, got {tube_radius!r}")
-    for name, value in (("max_cells", max_cells), ("batch", batch)):
+    for name, value in (("max_cells", max_cells), ("batch", batch), ("workers", workers)):
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
             raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
-    evaluate = CellEnclosure(F, anc, radius)
-    d = evaluate.dimension
+    enclosure = CellEnclosure(F, anc, radius, order=order)
+    d = enclosure.dimension
+    with _Evaluator(enclosure, workers) as evaluate:
+        return _branch_and_bound(
+            evaluate, d, nu, target, spread_t, radius, max_cells, max_seconds, batch, order, start
+        )
 
-    # Weights of the split: each coordinate's own excess on the root cell, to the power 1/3.
+
+class _Evaluator:
+    """`enclosure(lo, hi)`, the cells shared out over `workers` forked processes when `workers > 1`."""
+
+    def __init__(self, enclosure: CellEnclosure, workers: int) -> None:
+        self.enclosure, self.workers, self.pool = enclosure, workers, None
+
+    def __enter__(self) -> _Evaluator:
+        if self.workers > 1:
+            import multiprocessing
+            from concurrent.futures import ProcessPoolExecutor
+
+            global _WORKER_ENCLOSURE
+            _WORKER_ENCLOSURE = self.enclosure  # inherited by the forked workers
+            self.pool = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("fork"))
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self.pool is not None:
+            self.pool.shutdown(cancel_futures=True)
+
+    def __call__(self, lo: np.ndarray, hi: np.ndarray):
+        if self.pool is None or lo.shape[0] < 2 * self.workers:
+            return self.enclosure(lo, hi)
+        parts = np.array_split(np.arange(lo.shape[0]), self.workers)
+        results = list(self.pool.map(_evaluate_in_worker, [lo[p] for p in parts], [hi[p] for p in parts]))
+        return tuple(np.concatenate([r[k] for r in results]) for k in range(4))
+
+
+_WORKER_ENCLOSURE: CellEnclosure | None = None
+
+
+def _evaluate_in_worker(lo: np.ndarray, hi: np.ndarray):
+    assert _WORKER_ENCLOSURE is not None
+    return _WORKER_ENCLOSURE(lo, hi)
+
+
+def _branch_and_bound(
+    evaluate: Any,
+    d: int,
+    nu: int,
+    target: float,
+    spread_t: np.ndarray,
+    radius: float,
+    max_cells: int,
+    max_seconds: float,
+    batch: int,
+    order: int,
+    start: float,
+) -> RateCertificate:
+    """The loop of `certify_rate` (its docstring) on the cells' enclosure `evaluate`."""
+    # Weights of the split: each coordinate's own excess on the root cell, to the power 1 / (order + 1).
     probe_lo, probe_hi = np.full((d, d), 0.5), np.full((d, d), 0.5)
     for k in range(d):
         probe_lo[k, k], probe_hi[k, k] = 0.375, 0.625
     g_probe, _, g_centre, _ = evaluate(probe_lo, probe_hi)
     excess = np.where(np.isfinite(g_probe), np.maximum(g_probe - g_centre, 1e-12), 1e6)
-    weights = excess ** (1.0 / 3.0)
+    weights = excess ** (1.0 / (order + 1))
     weights /= weights.max()
 
     active_lo, active_hi = np.zeros((1, d)), np.ones((1, d))
