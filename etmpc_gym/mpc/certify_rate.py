@@ -326,7 +326,8 @@ def cached_certificate(F: ca.Function, anc: AncillaryFeedback, **options: Any) -
         "rho": anc.rho,
         "input_spread": anc.input_spread,
         "tube_radius": anc.tube_radius,
-        "options": dict(sorted(options.items())),
+        # The processes that evaluate the cells change nothing in the result.
+        "options": {k: v for k, v in sorted(options.items()) if k != "workers"},
     }
 
     def compute() -> RateCertificate:
