@@ -12,7 +12,16 @@ the design that uses it; for every target, the bound the design *would* have if 
 1/8 .. 1/64 of its width (how small the cells must be where the enclosure is widest). A 1-DoF pendulum
 is certified first as a control (the method closing where its cells stay few).
 
+`--order` picks the Taylor models (2, or 3 with the cubic terms kept), `--workers` the processes that
+evaluate the cells. `--region restricted` designs on the smaller region of `RESTRICTED` (a narrower
+position margin and torque box of the shoulder, pinned through the settings) instead of the searched
+one. `--estimate LEVEL SAMPLES` estimates, per target, the cells a full certificate needs: it certifies
+`SAMPLES` random sub-boxes of `1/2^LEVEL` of the region's width in every coordinate (each a branch and
+bound of its own, `--max-cells` each) and scales the mean count by the `2^(6 LEVEL)` sub-boxes.
+
     python -m benchmarks.tube_certificate --gamma 0.005 0.01 0.03 --max-seconds 120 --scan
+    python -m benchmarks.tube_certificate --gamma 0.01 --region restricted --order 3 --estimate 2 10 \
+        --max-seconds 60
 """
 
 from __future__ import annotations
@@ -20,6 +29,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import itertools
+import math
 import time
 import warnings
 from typing import Any
@@ -29,23 +39,107 @@ import casadi as ca
 import numpy as np
 
 from benchmarks.tube_design import design_for
+from etmpc_gym.cost import QuadraticCost
 from etmpc_gym.errors import GuaranteeWarning
 from etmpc_gym.mpc import tube
 from etmpc_gym.mpc.certify_cell import CellEnclosure
-from etmpc_gym.mpc.certify_rate import MARGIN_STEPS, certified_ancillary
+from etmpc_gym.mpc.certify_rate import MARGIN_STEPS, certified_ancillary, certify_rate
+from etmpc_gym.mpc.design import constants_cache_key, design_robust
+from etmpc_gym.mpc.problem import OCPProblem
+from etmpc_gym.mpc.settings import MPCSettings
 from etmpc_gym.mpc.symbolic import continuous_dynamics, rk4_step
 from etmpc_gym.robots import load_robot
 
 ROBOT = "two_link"
-#: The issue's target for the 2-link arm's certified robust bound (N = 20, dt = 0.05).
+#: The target for the 2-link arm's certified robust bound (N = 20, dt = 0.05).
 TARGET_BOUND = 0.01
+#: The restricted region's settings: the position margin halved (0.06 rad), the shoulder's torque box
+#: 0.8 of the searched one (about the goal's gravity torque), the velocity box and the elbow's torques
+#: kept (their margins bound the tube-fit bound), the searched gains and metric.
+RESTRICTED = {
+    "feedback_position_margin": 0.06,
+    "feedback_velocity_fraction": 0.25,
+    "feedback_input_fraction": (0.475, 0.1586),
+    "feedback_metric": "identity",
+    "feedback_omega": 15.0,
+}
+REGIONS = {"searched": {}, "restricted": RESTRICTED}
 
 
-def design_using(anc: Any, gamma: float, horizon: int, dt: float) -> Any:
+def design_with(gamma: float, horizon: int, dt: float, **settings: Any) -> Any:
+    """The robust design (`RobustDesign`) of the 2-link arm's feedback tube with the given settings."""
+    if not settings:
+        return design_for(ROBOT, gamma, horizon, dt)[0]
+    robot = load_robot(ROBOT)
+    s = MPCSettings(tightening="feedback", horizon=horizon, dt=dt, disturbance_bound=gamma, **settings)
+    cost = QuadraticCost.for_robot(robot, s.Q, s.R)
+    f = continuous_dynamics(robot.model)
+    problem = OCPProblem.for_robot(robot, cost, f, rk4_step(f, dt), dt)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", GuaranteeWarning)
+        return design_robust(problem, s, robot, constants_cache_key(problem, s, robot.model))
+
+
+def design_using(anc: Any, gamma: float, horizon: int, dt: float, **settings: Any) -> Any:
     """The robust design of the 2-link arm with the tube `anc` in place of the searched one."""
     with mock.patch.object(tube, "design_tube", lambda *args, **kwargs: anc):
-        design, _ = design_for(ROBOT, gamma, horizon, dt)
-    return design
+        return design_with(gamma, horizon, dt, **settings)
+
+
+def estimate_cover(
+    F: ca.Function,
+    anc: Any,
+    *,
+    target: float,
+    spread_target: np.ndarray,
+    radius: float,
+    order: int,
+    level: int,
+    samples: int,
+    max_cells: int,
+    max_seconds: float,
+    seed: int = 5,
+) -> dict[str, Any]:
+    """Estimate the cells of a full certificate from certificates of random sub-boxes (module docstring).
+
+    A sub-box that does not close within its budget counts as `inf` (the estimate is then a lower bound
+    of nothing: it says the method does not close there within the budget).
+    """
+    rng = np.random.default_rng(seed)
+    lo = np.r_[anc.x_lo, anc.u_lo]
+    width = np.r_[anc.x_hi - anc.x_lo, anc.u_hi - anc.u_lo]
+    nx, d = anc.x_lo.size, width.size
+    size = 0.5**level
+    cells, evaluated, seconds, closed = [], 0, 0.0, 0
+    for _ in range(samples):
+        corner = lo + rng.integers(0, 2**level, d) * size * width
+        top = corner + size * width
+        sub = dataclasses.replace(anc, x_lo=corner[:nx], x_hi=top[:nx], u_lo=corner[nx:], u_hi=top[nx:])
+        cert = certify_rate(
+            F,
+            sub,
+            target=target,
+            spread_target=spread_target,
+            tube_radius=radius,
+            order=order,
+            max_cells=max_cells,
+            max_seconds=max_seconds,
+            batch=64,
+        )
+        closed += cert.certified
+        cells.append(cert.cells if cert.certified else np.inf)
+        evaluated += cert.evaluated
+        seconds += cert.seconds
+    boxes = 2.0 ** (d * level)
+    per_cell = seconds / max(evaluated, 1)
+    return {
+        "closed": closed,
+        "samples": samples,
+        "cells": float(np.mean(cells)) * boxes,
+        "evaluated": evaluated / samples * boxes if closed == samples else math.inf,
+        "ms_per_cell": 1e3 * per_cell,
+        "median_cells": float(np.median(cells)),
+    }
 
 
 def pendulum_control() -> str:
@@ -70,9 +164,9 @@ def pendulum_control() -> str:
     )
 
 
-def corner_scan(F: ca.Function, anc: Any) -> list[str]:
+def corner_scan(F: ca.Function, anc: Any, order: int = 2) -> list[str]:
     """The rate's enclosure on the 64 corner cells of the region, for shrinking cell sizes."""
-    enclosure = CellEnclosure(F, anc, anc.tube_radius)
+    enclosure = CellEnclosure(F, anc, anc.tube_radius, order=order)
     d = enclosure.dimension
     corners = np.array(list(itertools.product((0.0, 1.0), repeat=d)))
     lines = []
@@ -100,24 +194,38 @@ def main(argv: list[str] | None = None) -> dict[float, dict[str, Any]]:
     parser.add_argument("--max-seconds", type=float, default=120.0, help="budget per disturbance bound")
     parser.add_argument("--max-cells", type=int, default=400_000, help="budget of cells per target")
     parser.add_argument("--scan", action="store_true", help="print the corner cells' enclosures")
+    parser.add_argument("--order", type=int, choices=(2, 3), default=3, help="the Taylor models' order")
+    parser.add_argument("--workers", type=int, default=1, help="processes evaluating the cells")
+    parser.add_argument("--region", choices=sorted(REGIONS), default="searched")
+    parser.add_argument(
+        "--estimate",
+        type=int,
+        nargs=2,
+        metavar=("LEVEL", "SAMPLES"),
+        help="estimate each target's cover from SAMPLES sub-boxes of 1/2^LEVEL (no full run)",
+    )
     args = parser.parse_args(argv)
     if any(g <= 0 for g in args.gamma) or args.horizon < 1 or args.dt <= 0:
         parser.error("--gamma must be > 0, --horizon >= 1 and --dt > 0")
-    if args.max_seconds <= 0 or args.max_cells < 1:
-        parser.error("--max-seconds must be > 0 and --max-cells >= 1")
+    if args.max_seconds <= 0 or args.max_cells < 1 or args.workers < 1:
+        parser.error("--max-seconds must be > 0, --max-cells >= 1 and --workers >= 1")
+    if args.estimate is not None and (args.estimate[0] < 0 or args.estimate[1] < 1):
+        parser.error("--estimate needs LEVEL >= 0 and SAMPLES >= 1")
+    settings = REGIONS[args.region]
     print(pendulum_control(), flush=True)
     F = rk4_step(continuous_dynamics(load_robot(ROBOT).model), args.dt)
     results: dict[float, dict[str, Any]] = {}
     for gamma in args.gamma:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", GuaranteeWarning)
-            design, _ = design_for(ROBOT, gamma, args.horizon, args.dt)
+            design = design_with(gamma, args.horizon, args.dt, **settings)
             anc = design.ancillary
             print(
-                f"{ROBOT} at gamma {gamma:g}: falsified rho {anc.rho:.4f} (worst found {anc.rho_found:.4f}, "
-                f"sampled {anc.rho_sampled:.4f}), input spread {np.round(anc.input_spread, 3)}, robust bound "
-                f"{design.robust_bound:.4g} (terminal {design.robust_bound_terminal:.3g}, tube fit "
-                f"{design.robust_bound_fit:.3g})",
+                f"{ROBOT} ({args.region} region X_R {np.round(anc.x_lo, 3)} .. {np.round(anc.x_hi, 3)}, U_R "
+                f"{np.round(anc.u_lo, 2)} .. {np.round(anc.u_hi, 2)}) at gamma {gamma:g}: falsified rho "
+                f"{anc.rho:.4f} (worst found {anc.rho_found:.4f}, sampled {anc.rho_sampled:.4f}), input "
+                f"spread {np.round(anc.input_spread, 3)}, robust bound {design.robust_bound:.4g} (terminal "
+                f"{design.robust_bound_terminal:.3g}, tube fit {design.robust_bound_fit:.3g})",
                 flush=True,
             )
             row: dict[str, Any] = {
@@ -127,46 +235,79 @@ def main(argv: list[str] | None = None) -> dict[float, dict[str, Any]]:
             }
             budget = args.max_seconds / len(MARGIN_STEPS)
             for step in MARGIN_STEPS:
-                certified, cert = certified_ancillary(
-                    F, anc, gamma, margin_steps=(step,), max_seconds=budget, max_cells=args.max_cells
-                )
+                rho_t = 1.0 - (1.0 - anc.rho) * step
+                radius = anc.disturbance_gain * gamma / (1.0 - rho_t)
                 what_if = dataclasses.replace(
                     anc,
-                    rho=cert.target,
-                    input_spread=cert.spread_target,
-                    tube_radius=cert.tube_radius,
+                    rho=rho_t,
+                    input_spread=anc.input_spread * 1.05,
+                    tube_radius=radius,
                     certificate="certified",
                 )
-                bound_if = design_using(what_if, gamma, args.horizon, args.dt).robust_bound
+                bound_if = design_using(what_if, gamma, args.horizon, args.dt, **settings).robust_bound
+                entry: dict[str, Any] = {"target": rho_t, "radius": radius, "bound_if_proven": bound_if}
+                verdict = "met" if bound_if >= TARGET_BOUND else "missed"
+                head = (
+                    f"  target {rho_t:.4f} on the tube of radius {radius:.4g}: robust bound if proven "
+                    f"{bound_if:.4g} (target {TARGET_BOUND:g}: {verdict})"
+                )
+                if args.estimate is not None:
+                    level, samples = args.estimate
+                    est = estimate_cover(
+                        F,
+                        anc,
+                        target=rho_t,
+                        spread_target=anc.input_spread * 1.05,
+                        radius=radius,
+                        order=args.order,
+                        level=level,
+                        samples=samples,
+                        max_cells=args.max_cells,
+                        max_seconds=budget,
+                    )
+                    hours = est["evaluated"] * est["ms_per_cell"] / 3.6e6
+                    print(
+                        f"{head}; order {args.order}: {est['closed']}/{samples} sub-boxes of 1/{2**level} "
+                        f"closed, median {est['median_cells']:.0f} cells each -> a cover of "
+                        f"~{est['cells']:.3g} cells, ~{est['evaluated']:.3g} evaluated at "
+                        f"{est['ms_per_cell']:.0f} ms each "
+                        f"(~{hours:.3g} h on one core)",
+                        flush=True,
+                    )
+                    entry["estimate"] = est
+                    row["targets"].append(entry)
+                    continue
+                certified, cert = certified_ancillary(
+                    F,
+                    anc,
+                    gamma,
+                    margin_steps=(step,),
+                    max_seconds=budget,
+                    max_cells=args.max_cells,
+                    order=args.order,
+                    workers=args.workers,
+                )
                 status = (
                     f"CERTIFIED {cert.upper:.4f}"
                     if cert.certified
                     else f"not certified ({cert.reason}; largest value at a centre {cert.lower_found:.4f})"
                 )
                 line = (
-                    f"  target {cert.target:.4f} on the tube of radius {cert.tube_radius:.4g}: {status}; "
-                    f"{cert.evaluated} cells evaluated in {cert.seconds:.1f} s; robust bound if proven "
-                    f"{bound_if:.4g} (target {TARGET_BOUND:g}: "
-                    f"{'met' if bound_if >= TARGET_BOUND else 'missed'})"
+                    f"{head}; order {args.order}: {status}; {cert.evaluated} cells evaluated in "
+                    f"{cert.seconds:.1f} s"
                 )
                 if cert.certified:
-                    proven = design_using(certified, gamma, args.horizon, args.dt).robust_bound
+                    proven = design_using(certified, gamma, args.horizon, args.dt, **settings).robust_bound
                     line += f"; with the proven rate {proven:.4g}"
                 print(line, flush=True)
-                row["targets"].append(
-                    {
-                        "target": cert.target,
-                        "certified": cert.certified,
-                        "upper": cert.upper,
-                        "evaluated": cert.evaluated,
-                        "seconds": cert.seconds,
-                        "bound_if_proven": bound_if,
-                    }
+                entry.update(
+                    certified=cert.certified, upper=cert.upper, evaluated=cert.evaluated, seconds=cert.seconds
                 )
+                row["targets"].append(entry)
                 if cert.certified:
                     break
             if args.scan:
-                for line in corner_scan(F, anc):
+                for line in corner_scan(F, anc, args.order):
                     print(line, flush=True)
                 args.scan = False  # the region is the same at every bound: once is enough
         results[gamma] = row

@@ -111,6 +111,7 @@ def certify_rate(
     batch: int = 256,
     order: int = 2,
     workers: int = 1,
+    split_weights: np.ndarray | None = None,
 ) -> RateCertificate:
     """Prove `sup g <= target` and `sup ||K_i P^-1/2|| <= spread_target_i` over the design's region.
 
@@ -125,6 +126,9 @@ def certify_rate(
         batch: Cells evaluated at once.
         order: The Taylor models' order, 2 or 3 (`etmpc_gym.mpc.certify_cell.CellEnclosure`).
         workers: Processes that evaluate each batch (its cells shared out between them; 1: this one).
+        split_weights: The weights of the split, one per coordinate (`z`, then `v`), `> 0`: a cell is
+            halved along its largest weighted width in the region's unit coordinates. Default: measured
+            on the root cell (the module docstring).
 
     Returns:
         The `RateCertificate` (`certified=False` with the reason when a centre exceeds a target or a
@@ -152,9 +156,24 @@ def certify_rate(
             raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
     enclosure = CellEnclosure(F, anc, radius, order=order)
     d = enclosure.dimension
+    if split_weights is not None:
+        split_weights = np.asarray(split_weights, dtype=float)
+        if split_weights.shape != (d,) or not np.all(np.isfinite(split_weights) & (split_weights > 0)):
+            raise ValueError(f"split_weights must be {d} finite numbers > 0, got {split_weights!r}")
     with _Evaluator(enclosure, workers) as evaluate:
         return _branch_and_bound(
-            evaluate, d, nu, target, spread_t, radius, max_cells, max_seconds, batch, order, start
+            evaluate,
+            d,
+            nu,
+            target,
+            spread_t,
+            radius,
+            max_cells,
+            max_seconds,
+            batch,
+            order,
+            start,
+            split_weights,
         )
 
 
@@ -206,16 +225,18 @@ def _branch_and_bound(
     batch: int,
     order: int,
     start: float,
+    weights: np.ndarray | None,
 ) -> RateCertificate:
     """The loop of `certify_rate` (its docstring) on the cells' enclosure `evaluate`."""
-    # Weights of the split: each coordinate's own excess on the root cell, to the power 1 / (order + 1).
-    probe_lo, probe_hi = np.full((d, d), 0.5), np.full((d, d), 0.5)
-    for k in range(d):
-        probe_lo[k, k], probe_hi[k, k] = 0.375, 0.625
-    g_probe, _, g_centre, _ = evaluate(probe_lo, probe_hi)
-    excess = np.where(np.isfinite(g_probe), np.maximum(g_probe - g_centre, 1e-12), 1e6)
-    weights = excess ** (1.0 / (order + 1))
-    weights /= weights.max()
+    if weights is None:
+        # Weights of the split: each coordinate's own excess on the root cell, to the power 1 / (order + 1).
+        probe_lo, probe_hi = np.full((d, d), 0.5), np.full((d, d), 0.5)
+        for k in range(d):
+            probe_lo[k, k], probe_hi[k, k] = 0.375, 0.625
+        g_probe, _, g_centre, _ = evaluate(probe_lo, probe_hi)
+        excess = np.where(np.isfinite(g_probe), np.maximum(g_probe - g_centre, 1e-12), 1e6)
+        weights = excess ** (1.0 / (order + 1))
+    weights = weights / weights.max()
 
     active_lo, active_hi = np.zeros((1, d)), np.ones((1, d))
     closed_lo, closed_hi = [], []
