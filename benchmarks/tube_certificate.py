@@ -53,11 +53,12 @@ from etmpc_gym.robots import load_robot
 ROBOT = "two_link"
 #: The target for the 2-link arm's certified robust bound (N = 20, dt = 0.05).
 TARGET_BOUND = 0.01
-#: The restricted region's settings: the position margin halved (0.06 rad), the shoulder's torque box
-#: 0.8 of the searched one (about the goal's gravity torque), the velocity box and the elbow's torques
-#: kept (their margins bound the tube-fit bound), the searched gains and metric.
+#: The restricted region's settings: the shoulder's torque box 0.8 of the searched one (about the goal's
+#: gravity torque); the positions, the velocities and the elbow's torques kept (the elbow's velocity and
+#: torque margins bound the tube-fit bound; the velocity box is the travel floor), the searched gains
+#: and metric.
 RESTRICTED = {
-    "feedback_position_margin": 0.06,
+    "feedback_position_margin": 0.12,
     "feedback_velocity_fraction": 0.25,
     "feedback_input_fraction": (0.475, 0.1586),
     "feedback_metric": "identity",

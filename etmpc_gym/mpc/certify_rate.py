@@ -26,11 +26,14 @@ models).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import math
+import os
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import casadi as ca
@@ -112,6 +115,8 @@ def certify_rate(
     order: int = 2,
     workers: int = 1,
     split_weights: np.ndarray | None = None,
+    checkpoint: str | os.PathLike | None = None,
+    checkpoint_seconds: float = 300.0,
 ) -> RateCertificate:
     """Prove `sup g <= target` and `sup ||K_i P^-1/2|| <= spread_target_i` over the design's region.
 
@@ -129,13 +134,21 @@ def certify_rate(
         split_weights: The weights of the split, one per coordinate (`z`, then `v`), `> 0`: a cell is
             halved along its largest weighted width in the region's unit coordinates. Default: measured
             on the root cell (the module docstring).
+        checkpoint: A file (`.npz`) that keeps the branch and bound's state (its open and closed cells,
+            bounds and counts): written every `checkpoint_seconds` and when a budget runs out, read when
+            the call starts, so that a certificate too long for one run is finished by several calls
+            with the same arguments (the budgets are per call; `seconds` and `evaluated` add up). A file
+            of another certificate (another map, design, target, tube, order or split) is refused. It
+            is removed once the certificate closes or is disproved.
+        checkpoint_seconds: Seconds between the checkpoint's writes (> 0).
 
     Returns:
         The `RateCertificate` (`certified=False` with the reason when a centre exceeds a target or a
         budget runs out).
 
     Raises:
-        ValueError: On a design without a state region, or invalid targets or budgets.
+        ValueError: On a design without a state region, invalid targets or budgets, or a checkpoint of
+            another certificate.
     """
     start = time.perf_counter()
     if anc.x_lo is None or anc.x_hi is None:
@@ -160,6 +173,24 @@ def certify_rate(
         split_weights = np.asarray(split_weights, dtype=float)
         if split_weights.shape != (d,) or not np.all(np.isfinite(split_weights) & (split_weights > 0)):
             raise ValueError(f"split_weights must be {d} finite numbers > 0, got {split_weights!r}")
+    store = None
+    if checkpoint is not None:
+        if not (math.isfinite(checkpoint_seconds) and checkpoint_seconds > 0):
+            raise ValueError(f"checkpoint_seconds must be finite and > 0, got {checkpoint_seconds!r}")
+        from etmpc_gym.cache_keys import content_key
+
+        key = {
+            "F": F.serialize().encode(),
+            "P": anc.P,
+            "A_star": anc.A_star,
+            "region": [anc.x_lo, anc.x_hi, anc.u_lo, anc.u_hi],
+            "target": target,
+            "spread_target": spread_t,
+            "radius": radius,
+            "order": order,
+            "split_weights": split_weights,
+        }
+        store = _Checkpoint(Path(checkpoint), content_key(CERTIFICATE_FORMAT, key), checkpoint_seconds)
     with _Evaluator(enclosure, workers) as evaluate:
         return _branch_and_bound(
             evaluate,
@@ -174,7 +205,59 @@ def certify_rate(
             order,
             start,
             split_weights,
+            store,
         )
+
+
+class _Checkpoint:
+    """The branch and bound's state in an `.npz` file, tagged with the certificate's content key."""
+
+    _FIELDS = (
+        "weights",
+        "active_lo",
+        "active_hi",
+        "closed_lo",
+        "closed_hi",
+        "upper",
+        "spread_upper",
+        "lower_found",
+        "spread_found",
+        "evaluated",
+        "seconds",
+    )
+
+    def __init__(self, path: Path, key: str, interval: float) -> None:
+        self.path, self.key, self.interval = path, key, interval
+        self.written = time.perf_counter()
+
+    def load(self) -> dict[str, Any] | None:
+        """The stored state, or `None` without a file."""
+        if not self.path.exists():
+            return None
+        with np.load(self.path, allow_pickle=False) as data:
+            if str(data["key"]) != self.key:
+                raise ValueError(
+                    f"checkpoint {self.path} holds the state of another certificate (another map, design, "
+                    "target, tube, order or split): remove it or give another file"
+                )
+            return {name: data[name] for name in self._FIELDS}
+
+    def due(self) -> bool:
+        """Whether `interval` seconds have passed since the last write."""
+        return time.perf_counter() - self.written >= self.interval
+
+    def save(self, state: dict[str, Any]) -> None:
+        """Write `state` (atomically: a temporary file, then renamed over the checkpoint)."""
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        partial = self.path.with_name(self.path.name + ".partial.npz")
+        np.savez(partial, key=np.array(self.key), **{name: np.asarray(state[name]) for name in self._FIELDS})
+        os.replace(partial, self.path)
+        self.written = time.perf_counter()
+
+    def remove(self) -> None:
+        """Remove the file (the certificate closed or was disproved)."""
+        with contextlib.suppress(FileNotFoundError):
+            self.path.unlink()
 
 
 class _Evaluator:
@@ -226,9 +309,13 @@ def _branch_and_bound(
     order: int,
     start: float,
     weights: np.ndarray | None,
+    store: _Checkpoint | None = None,
 ) -> RateCertificate:
     """The loop of `certify_rate` (its docstring) on the cells' enclosure `evaluate`."""
-    if weights is None:
+    state = None if store is None else store.load()
+    if state is not None:
+        weights = state["weights"]
+    elif weights is None:
         # Weights of the split: each coordinate's own excess on the root cell, to the power 1 / (order + 1).
         probe_lo, probe_hi = np.full((d, d), 0.5), np.full((d, d), 0.5)
         for k in range(d):
@@ -242,9 +329,36 @@ def _branch_and_bound(
     closed_lo, closed_hi = [], []
     upper, spread_upper = 0.0, np.zeros(nu)
     lower_found, spread_found = 0.0, np.zeros(nu)
-    evaluated = 0
+    evaluated, before, evaluated_before = 0, 0.0, 0
+    if state is not None:
+        active_lo, active_hi = state["active_lo"], state["active_hi"]
+        closed_lo, closed_hi = [state["closed_lo"]], [state["closed_hi"]]
+        upper, spread_upper = float(state["upper"]), state["spread_upper"]
+        lower_found, spread_found = float(state["lower_found"]), state["spread_found"]
+        evaluated = evaluated_before = int(state["evaluated"])
+        before = float(state["seconds"])
+
+    def snapshot() -> dict[str, Any]:
+        return {
+            "weights": weights,
+            "active_lo": active_lo,
+            "active_hi": active_hi,
+            "closed_lo": np.concatenate(closed_lo) if closed_lo else np.zeros((0, d)),
+            "closed_hi": np.concatenate(closed_hi) if closed_hi else np.zeros((0, d)),
+            "upper": upper,
+            "spread_upper": spread_upper,
+            "lower_found": lower_found,
+            "spread_found": spread_found,
+            "evaluated": evaluated,
+            "seconds": before + time.perf_counter() - start,
+        }
 
     def outcome(certified: bool, reason: str) -> RateCertificate:
+        if store is not None:
+            if reason.startswith("budget"):
+                store.save(snapshot())
+            else:
+                store.remove()
         cells = int(sum(x.shape[0] for x in closed_lo))
         return RateCertificate(
             certified=certified,
@@ -254,7 +368,7 @@ def _branch_and_bound(
             spread_lower_found=spread_found,
             cells=cells if certified else 0,
             evaluated=evaluated,
-            seconds=time.perf_counter() - start,
+            seconds=before + time.perf_counter() - start,
             target=target,
             spread_target=spread_t,
             tube_radius=radius,
@@ -264,7 +378,7 @@ def _branch_and_bound(
         )
 
     while active_lo.shape[0]:
-        if evaluated >= max_cells or time.perf_counter() - start > max_seconds:
+        if evaluated - evaluated_before >= max_cells or time.perf_counter() - start > max_seconds:
             covered = float(
                 sum(np.prod(hi - lo, axis=1).sum() for lo, hi in zip(closed_lo, closed_hi, strict=True))
             )
@@ -299,6 +413,8 @@ def _branch_and_bound(
         halves_lo, halves_hi = bisect_cells(open_lo, open_hi, weights)
         active_lo = np.concatenate([active_lo, halves_lo])
         active_hi = np.concatenate([active_hi, halves_hi])
+        if store is not None and store.due():
+            store.save(snapshot())
     return outcome(True, "")
 
 

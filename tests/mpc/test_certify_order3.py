@@ -185,3 +185,50 @@ def test_invalid_order_and_workers_are_named(pendulum) -> None:
         CellEnclosure(F, anc, 0.1, order=True)
     with pytest.raises(ValueError, match="workers"):
         certify_rate(F, anc, workers=0)
+
+
+# ---- a certificate over several runs ----
+
+
+def test_a_checkpoint_finishes_a_certificate_over_several_calls(pendulum, tmp_path) -> None:
+    F, anc, _ = pendulum
+    whole = certify_rate(F, anc, order=3, batch=16)
+    path = tmp_path / "state.npz"
+    first = certify_rate(F, anc, order=3, batch=16, max_cells=40, checkpoint=path)
+    assert not first.certified and "budget" in first.reason and path.exists()
+    second = certify_rate(F, anc, order=3, batch=16, max_cells=40, checkpoint=path)
+    assert not second.certified and second.evaluated > first.evaluated  # the budget is per call
+    rest = certify_rate(F, anc, order=3, batch=16, checkpoint=path)
+    assert rest.certified and not path.exists()  # removed once closed
+    assert rest.upper == whole.upper and rest.cells == whole.cells and rest.evaluated == whole.evaluated
+    assert rest.seconds >= first.seconds
+    # The cells of the resumed certificate tile the region as the whole run's do.
+    assert np.prod(rest.cell_hi - rest.cell_lo, axis=1).sum() == pytest.approx(1.0, rel=1e-12)
+    order = np.lexsort(rest.cell_lo.T)
+    np.testing.assert_array_equal(rest.cell_lo[order], whole.cell_lo[np.lexsort(whole.cell_lo.T)])
+
+
+def test_a_checkpoint_of_another_certificate_is_refused(pendulum, tmp_path) -> None:
+    F, anc, _ = pendulum
+    path = tmp_path / "state.npz"
+    certify_rate(F, anc, order=3, max_cells=10, batch=8, checkpoint=path)
+    with pytest.raises(ValueError, match="another certificate"):
+        certify_rate(F, anc, order=3, target=anc.rho * 1.01, checkpoint=path)
+    with pytest.raises(ValueError, match="another certificate"):
+        certify_rate(F, anc, order=2, checkpoint=path)
+    with pytest.raises(ValueError, match="checkpoint_seconds"):
+        certify_rate(F, anc, order=3, checkpoint=path, checkpoint_seconds=0.0)
+    # A disproved target removes its own checkpoint.
+    other = tmp_path / "disproved.npz"
+    result = certify_rate(F, anc, order=3, target=0.5, checkpoint=other)
+    assert not result.certified and "exceeds" in result.reason and not other.exists()
+
+
+def test_split_weights_are_checked_and_used(pendulum) -> None:
+    F, anc, cert = pendulum
+    fixed = certify_rate(F, anc, order=3, split_weights=np.array([1.0, 1.0, 1.0]))
+    assert fixed.certified and fixed.upper <= fixed.target
+    with pytest.raises(ValueError, match="split_weights"):
+        certify_rate(F, anc, order=3, split_weights=np.array([1.0, 0.0, 1.0]))
+    with pytest.raises(ValueError, match="split_weights"):
+        certify_rate(F, anc, order=3, split_weights=np.array([1.0, 1.0]))
