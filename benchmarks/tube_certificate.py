@@ -199,6 +199,11 @@ def main(argv: list[str] | None = None) -> dict[float, dict[str, Any]]:
     parser.add_argument("--workers", type=int, default=1, help="processes evaluating the cells")
     parser.add_argument("--region", choices=sorted(REGIONS), default="searched")
     parser.add_argument(
+        "--checkpoint",
+        metavar="DIR",
+        help="keep each target's branch and bound in DIR (a run over its budget resumes from it)",
+    )
+    parser.add_argument(
         "--estimate",
         type=int,
         nargs=2,
@@ -278,6 +283,8 @@ def main(argv: list[str] | None = None) -> dict[float, dict[str, Any]]:
                     entry["estimate"] = est
                     row["targets"].append(entry)
                     continue
+                name = f"{args.region}-{gamma:g}-{rho_t:.6f}-order{args.order}.npz"
+                resume = {"checkpoint": f"{args.checkpoint}/{name}"} if args.checkpoint else {}
                 certified, cert = certified_ancillary(
                     F,
                     anc,
@@ -287,6 +294,7 @@ def main(argv: list[str] | None = None) -> dict[float, dict[str, Any]]:
                     max_cells=args.max_cells,
                     order=args.order,
                     workers=args.workers,
+                    **resume,
                 )
                 status = (
                     f"CERTIFIED {cert.upper:.4f}"

@@ -441,6 +441,10 @@ _STORED = (
 )
 
 
+#: Options of `certify_rate` that do not change its result (not part of the cache key).
+_NOT_KEYED = ("workers", "checkpoint", "checkpoint_seconds")
+
+
 def cached_certificate(F: ca.Function, anc: AncillaryFeedback, **options: Any) -> RateCertificate:
     """`certify_rate(F, anc, **options)`, from the disk cache when a certificate was stored for it.
 
@@ -463,8 +467,8 @@ def cached_certificate(F: ca.Function, anc: AncillaryFeedback, **options: Any) -
         "rho": anc.rho,
         "input_spread": anc.input_spread,
         "tube_radius": anc.tube_radius,
-        # The processes that evaluate the cells change nothing in the result.
-        "options": {k: v for k, v in sorted(options.items()) if k != "workers"},
+        # Neither the processes that evaluate the cells nor a checkpoint change the result.
+        "options": {k: v for k, v in sorted(options.items()) if k not in _NOT_KEYED},
     }
 
     def compute() -> RateCertificate:
