@@ -199,6 +199,13 @@ def main(argv: list[str] | None = None) -> dict[float, dict[str, Any]]:
     parser.add_argument("--workers", type=int, default=1, help="processes evaluating the cells")
     parser.add_argument("--region", choices=sorted(REGIONS), default="searched")
     parser.add_argument(
+        "--steps",
+        type=float,
+        nargs="+",
+        default=list(MARGIN_STEPS),
+        help="factors of the contraction margin tried as targets (default: MARGIN_STEPS)",
+    )
+    parser.add_argument(
         "--checkpoint",
         metavar="DIR",
         help="keep each target's branch and bound in DIR (a run over its budget resumes from it)",
@@ -215,6 +222,8 @@ def main(argv: list[str] | None = None) -> dict[float, dict[str, Any]]:
         parser.error("--gamma must be > 0, --horizon >= 1 and --dt > 0")
     if args.max_seconds <= 0 or args.max_cells < 1 or args.workers < 1:
         parser.error("--max-seconds must be > 0, --max-cells >= 1 and --workers >= 1")
+    if not all(0 < step <= 1 for step in args.steps):
+        parser.error("--steps must be factors in (0, 1]")
     if args.estimate is not None and (args.estimate[0] < 0 or args.estimate[1] < 1):
         parser.error("--estimate needs LEVEL >= 0 and SAMPLES >= 1")
     settings = REGIONS[args.region]
@@ -239,8 +248,8 @@ def main(argv: list[str] | None = None) -> dict[float, dict[str, Any]]:
                 "bound_falsified": design.robust_bound,
                 "targets": [],
             }
-            budget = args.max_seconds / len(MARGIN_STEPS)
-            for step in MARGIN_STEPS:
+            budget = args.max_seconds / len(args.steps)
+            for step in args.steps:
                 rho_t = 1.0 - (1.0 - anc.rho) * step
                 radius = anc.disturbance_gain * gamma / (1.0 - rho_t)
                 what_if = dataclasses.replace(
