@@ -292,7 +292,8 @@ def main(argv: list[str] | None = None) -> dict[float, dict[str, Any]]:
                     entry["estimate"] = est
                     row["targets"].append(entry)
                     continue
-                name = f"{args.region}-{gamma:g}-{rho_t:.6f}-order{args.order}.npz"
+                # certified_ancillary adds the target to the name: one file per target.
+                name = f"{args.region}-gamma{gamma:g}-order{args.order}.npz"
                 resume = {"checkpoint": f"{args.checkpoint}/{name}"} if args.checkpoint else {}
                 certified, cert = certified_ancillary(
                     F,

@@ -526,7 +526,9 @@ def certified_ancillary(
         margin_steps: Factors of the contraction margin tried, each in `(0, 1]`.
         spread_factor: Spread targets relative to the design's spreads (>= 1).
         cache: Use the disk cache (`cached_certificate`).
-        **options: Budgets for `certify_rate` (`max_cells`, `max_seconds`, `batch`).
+        **options: Budgets and options of `certify_rate` (`max_cells`, `max_seconds`, `batch`, `order`,
+            `workers`, `split_weights`, `checkpoint`: a path `dir/name.npz` stands for one file per target,
+            `dir/name-target<rho_T>.npz`).
 
     Returns:
         The design (certified, or `anc` itself) and the last certificate tried.
@@ -543,10 +545,14 @@ def certified_ancillary(
     if not (math.isfinite(spread_factor) and spread_factor >= 1):
         raise ValueError(f"spread_factor must be finite and >= 1, got {spread_factor!r}")
     run = cached_certificate if cache else certify_rate
+    checkpoint = options.pop("checkpoint", None)
     result = None
     for step in margin_steps:
         rho_t = 1.0 - (1.0 - anc.rho) * step
         radius = anc.disturbance_gain * gamma / (1.0 - rho_t)
+        if checkpoint is not None:  # one file per target
+            path = Path(checkpoint)
+            options["checkpoint"] = path.with_name(f"{path.stem}-target{rho_t:.8f}{path.suffix}")
         result = run(
             F,
             anc,

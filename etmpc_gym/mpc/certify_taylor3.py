@@ -16,10 +16,10 @@ leaves truncations of fourth order.
 
 With `|a|` the sum of absolute coefficients, `S(Q)`, `S(C)` those of `Q` and `C`, `D = |a| + S(Q) +
 S(C)` the polynomial's deviation bound, a product keeps every term of degree at most three (the cubic
-ones on split symbols) and bounds the rest:
+ones on split symbols only) and bounds the rest:
 
-    |delta| <= [cubic terms with a tube symbol] + |a_x| S(C_y) + |a_y| S(C_x) + (S(Q_x) + S(C_x))
-               (S(Q_y) + S(C_y)) - S(C_x) S(C_y)... (all the terms of degree four and more)
+    |delta| <= [|a_x| S(Q_y) + |a_y| S(Q_x) over the index triples with a tube symbol]
+               + |a_x| S(C_y) + |a_y| S(C_x) + (S(Q_x) + S(C_x)) (S(Q_y) + S(C_y))      (degree >= 4)
                + r_x (|c_y| + D_y) + r_y (|c_x| + D_x) + r_x r_y.
 
 A smooth unary `f` is expanded at the centre to third order with the Lagrange remainder

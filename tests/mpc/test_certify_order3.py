@@ -232,3 +232,19 @@ def test_split_weights_are_checked_and_used(pendulum) -> None:
         certify_rate(F, anc, order=3, split_weights=np.array([1.0, 0.0, 1.0]))
     with pytest.raises(ValueError, match="split_weights"):
         certify_rate(F, anc, order=3, split_weights=np.array([1.0, 1.0]))
+
+
+def test_certified_ancillary_keeps_one_checkpoint_per_target(pendulum, tmp_path) -> None:
+    from etmpc_gym.mpc.certify_rate import certified_ancillary
+
+    F, anc, _ = pendulum
+    path = tmp_path / "run.npz"
+    same, failed = certified_ancillary(
+        F, anc, margin_steps=(1.0, 0.95), cache=False, order=3, max_cells=4, batch=2, checkpoint=path
+    )
+    assert same is anc and not failed.certified
+    files = sorted(p.name for p in tmp_path.glob("run-target*.npz"))
+    assert len(files) == 2 and not path.exists()
+    design, cert = certified_ancillary(F, anc, margin_steps=(1.0,), cache=False, order=3, checkpoint=path)
+    assert design.certificate == "certified" and cert.certified
+    assert len(list(tmp_path.glob("run-target*.npz"))) == 1  # the closed target's file is gone
