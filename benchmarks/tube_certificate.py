@@ -13,9 +13,12 @@ the design that uses it; for every target, the bound the design *would* have if 
 is certified first as a control (the method closing where its cells stay few).
 
 `--order` picks the Taylor models (2, or 3 with the cubic terms kept), `--workers` the processes that
-evaluate the cells. `--region restricted` designs on the smaller region of `RESTRICTED` (a narrower
-position margin and torque box of the shoulder, pinned through the settings) instead of the searched
-one. `--estimate LEVEL SAMPLES` estimates, per target, the cells a full certificate needs: it certifies
+evaluate the cells; `--orders` prints, per target, the share of 32 random cells of 1/4, 1/8 and 1/16 of
+the width that close at each order (and their median bound). `--region restricted` designs on the
+smaller region of `RESTRICTED` (the shoulder's torque box 0.8 of the searched one, pinned through the
+settings) instead of the searched one; `--steps` picks the margin factors tried; `--checkpoint DIR`
+keeps each target's branch and bound in DIR, so that the same command resumes a run over its budget.
+`--estimate LEVEL SAMPLES` estimates, per target, the cells a full certificate needs: it certifies
 `SAMPLES` random sub-boxes of `1/2^LEVEL` of the region's width in every coordinate (each a branch and
 bound of its own, `--max-cells` each) and scales the mean count by the `2^(6 LEVEL)` sub-boxes.
 
@@ -184,6 +187,27 @@ def corner_scan(F: ca.Function, anc: Any, order: int = 2) -> list[str]:
     return lines
 
 
+def order_scan(F: ca.Function, anc: Any, target: float, radius: float, cells: int = 32) -> list[str]:
+    """Share of random cells closing at `target`, and the median bound, per cell size and order."""
+    rng = np.random.default_rng(1)
+    lines = []
+    enclosures = {order: CellEnclosure(F, anc, radius, order=order) for order in (2, 3)}
+    for level in (2, 3, 4):
+        size = 0.5**level
+        cell_lo = rng.uniform(0, 1 - size, (cells, enclosures[2].dimension))
+        parts = []
+        for order, enclosure in enclosures.items():
+            start = time.perf_counter()
+            bound = enclosure(cell_lo, cell_lo + size)[0]
+            ms = 1e3 * (time.perf_counter() - start) / cells
+            parts.append(
+                f"order {order}: {100 * np.mean(bound <= target):.0f} % closed, median bound "
+                f"{np.median(bound):.4g} ({ms:.0f} ms per cell)"
+            )
+        lines.append(f"  random cells of 1/{2**level} at the target {target:.4f}: " + "; ".join(parts))
+    return lines
+
+
 def main(argv: list[str] | None = None) -> dict[float, dict[str, Any]]:
     """Print one block per disturbance bound; return the numbers."""
     parser = argparse.ArgumentParser(
@@ -195,6 +219,9 @@ def main(argv: list[str] | None = None) -> dict[float, dict[str, Any]]:
     parser.add_argument("--max-seconds", type=float, default=120.0, help="budget per disturbance bound")
     parser.add_argument("--max-cells", type=int, default=400_000, help="budget of cells per target")
     parser.add_argument("--scan", action="store_true", help="print the corner cells' enclosures")
+    parser.add_argument(
+        "--orders", action="store_true", help="print random cells' bounds at orders 2 and 3 per target"
+    )
     parser.add_argument("--order", type=int, choices=(2, 3), default=3, help="the Taylor models' order")
     parser.add_argument("--workers", type=int, default=1, help="processes evaluating the cells")
     parser.add_argument("--region", choices=sorted(REGIONS), default="searched")
@@ -261,6 +288,9 @@ def main(argv: list[str] | None = None) -> dict[float, dict[str, Any]]:
                 )
                 bound_if = design_using(what_if, gamma, args.horizon, args.dt, **settings).robust_bound
                 entry: dict[str, Any] = {"target": rho_t, "radius": radius, "bound_if_proven": bound_if}
+                if args.orders:
+                    for line in order_scan(F, anc, rho_t, radius):
+                        print(line, flush=True)
                 verdict = "met" if bound_if >= TARGET_BOUND else "missed"
                 head = (
                     f"  target {rho_t:.4f} on the tube of radius {radius:.4g}: robust bound if proven "
