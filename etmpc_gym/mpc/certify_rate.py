@@ -50,6 +50,7 @@ __all__ = [
     "cached_certificate",
     "certified_ancillary",
     "certify_rate",
+    "proven_disturbance",
 ]
 
 _log = logging.getLogger(__name__)
@@ -581,3 +582,26 @@ def certified_ancillary(
             return certified, result
         _log.info("tube rate %.6g not certified: %s", rho_t, result.reason)
     return anc, result
+
+
+def proven_disturbance(anc: AncillaryFeedback) -> float:
+    """The largest disturbance bound whose limit tube lies in the tube `anc`'s rate holds on.
+
+    `anc.rho` is a supremum over deviations `||e||_P <= anc.tube_radius` (proven there for a
+    `certificate="certified"` design, found there for a falsified one). The tube of a disturbance
+    `gamma` reaches `disturbance_gain gamma / (1 - rho)`, so the rate covers it for
+
+        gamma <= tube_radius (1 - rho) / disturbance_gain,
+
+    and a robust-feasibility bound (`RobustDesign.robust_bound`) is backed by the rate only up to this
+    value: for a design from `certified_ancillary(F, anc, gamma)` it is at least `gamma`.
+
+    Raises:
+        ValueError: On a design whose rate does not contract (`rho >= 1`) or a gain of 0.
+    """
+    if not (anc.rho < 1 and anc.disturbance_gain > 0):
+        raise ValueError(
+            f"anc must contract (rho < 1, got {anc.rho!r}) with disturbance_gain > 0 (got "
+            f"{anc.disturbance_gain!r})"
+        )
+    return float(anc.tube_radius * (1.0 - anc.rho) / anc.disturbance_gain)

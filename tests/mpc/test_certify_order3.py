@@ -248,3 +248,19 @@ def test_certified_ancillary_keeps_one_checkpoint_per_target(pendulum, tmp_path)
     design, cert = certified_ancillary(F, anc, margin_steps=(1.0,), cache=False, order=3, checkpoint=path)
     assert design.certificate == "certified" and cert.certified
     assert len(list(tmp_path.glob("run-target*.npz"))) == 1  # the closed target's file is gone
+
+
+def test_the_proven_disturbance_covers_the_gamma_certified(pendulum) -> None:
+    import dataclasses
+
+    from etmpc_gym.mpc.certify_rate import certified_ancillary, proven_disturbance
+
+    F, anc, _ = pendulum
+    gamma = 0.02
+    design, cert = certified_ancillary(F, anc, gamma, margin_steps=(0.5,), cache=False, order=3)
+    assert cert.certified
+    assert proven_disturbance(design) >= gamma * (1 - 1e-12)
+    # Its limit tube lies in the tube the rate was proven on.
+    assert design.radius_limit(proven_disturbance(design)) <= cert.tube_radius * (1 + 1e-12)
+    with pytest.raises(ValueError, match="contract"):
+        proven_disturbance(dataclasses.replace(anc, rho=1.0))
