@@ -264,3 +264,23 @@ def test_the_proven_disturbance_covers_the_gamma_certified(pendulum) -> None:
     assert design.radius_limit(proven_disturbance(design)) <= cert.tube_radius * (1 + 1e-12)
     with pytest.raises(ValueError, match="contract"):
         proven_disturbance(dataclasses.replace(anc, rho=1.0))
+
+
+def test_the_benchmarks_cover_estimate_counts_the_cells_of_sub_boxes(pendulum) -> None:
+    from benchmarks.tube_certificate import estimate_cover
+
+    F, anc, cert = pendulum
+    options = {
+        "target": cert.target,
+        "spread_target": cert.spread_target,
+        "radius": cert.tube_radius,
+        "order": 3,
+        "max_cells": 10_000,
+        "max_seconds": 60.0,
+    }
+    whole = estimate_cover(F, anc, level=0, samples=1, **options)  # the one sub-box is the region
+    assert whole["closed"] == 1 and whole["cells"] == cert.cells
+    halves = estimate_cover(F, anc, level=1, samples=4, **options)
+    assert halves["closed"] == 4 and 8 <= halves["cells"] < np.inf and halves["evaluated"] >= halves["cells"]
+    short = estimate_cover(F, anc, level=0, samples=1, **{**options, "max_cells": 1})
+    assert short["closed"] == 0 and short["cells"] == np.inf and short["evaluated"] == np.inf
