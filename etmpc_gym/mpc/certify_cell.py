@@ -12,7 +12,8 @@ The certifier's branch and bound (`etmpc_gym.mpc.certify_rate`) needs, on each c
   around the ellipsoid, `|e_i| <= r sqrt((P^-1)_ii)`, never split) every entry of `G = P^1/2 J P^-1/2`
   and of `K P^-1/2` is enclosed by a second-order Taylor model in the cell's normalised coordinates
   (`etmpc_gym.mpc.certify_taylor`): `G(eps) = G_0 + sum_k G_k eps_k + eps' Q eps + Delta`, `|eps_k| <= 1`,
-  `|Delta| <= R` entrywise, with rigorous remainders and outward rounding. The expression enclosed is the
+  `|Delta| <= R` entrywise, with rigorous remainders and outward rounding (with `order=3` a third-order
+  model, `etmpc_gym.mpc.certify_taylor3`, whose cubic part joins `R`). The expression enclosed is the
   closed loop computed in a well-conditioned form: `K = -T (T'B'PBT)^-1 T'B'P (A - A*)` with
   `T = (B_0' P B_0)^-1/2` fixed at the region's centre, which is the design's gain
   `-(B'PB)^-1 B'P (A - A*)` exactly (the product is invariant under `B -> B T`) while its `nu x nu` system

@@ -8,15 +8,19 @@ The tube (`etmpc_gym.mpc.tube`) needs, over the design region `X_R x U_R` and th
 `certify_rate` proves both over the whole region:
 
 - **Enclosure on a cell** (`etmpc_gym.mpc.certify_cell.CellEnclosure`): on a cell of `X_R x U_R`, the
-  tube's deviations entering as the box around the ellipsoid, second-order Taylor models of every entry
-  of `G = P^1/2 J P^-1/2` and of `K P^-1/2` (`etmpc_gym.mpc.certify_taylor`), in a well-conditioned form
-  of the closed loop, give proven bounds of `||G||` and of each row's norm of `K P^-1/2` over the cell.
+  tube's deviations entering as the box around the ellipsoid, second-order (`order=2`,
+  `etmpc_gym.mpc.certify_taylor`) or third-order (`order=3`, `etmpc_gym.mpc.certify_taylor3`) Taylor
+  models of every entry of `G = P^1/2 J P^-1/2` and of `K P^-1/2`, in a well-conditioned form of the
+  closed loop, give proven bounds of `||G||` and of each row's norm of `K P^-1/2` over the cell.
 - **Branch and bound.** A cell whose bounds are at most the targets is closed; a cell whose centre
   already exceeds a target disproves it; any other is halved along the coordinate of the largest
-  weighted width (the weights measured once on the root cell: the cube root of each coordinate's own
-  excess, the remainder being of third order). The closed cells tile the region (each split replaces a
-  cell by its two halves), so when the queue empties the largest closed bound is a bound of the
-  supremum over the whole region.
+  weighted width (the weights measured once on the root cell: each coordinate's own excess to the power
+  `1 / (order + 1)`, the remainder being of order `order + 1`; or given, `split_weights`). The closed
+  cells tile the region (each split replaces a cell by its two halves), so when the queue empties the
+  largest closed bound is a bound of the supremum over the whole region.
+- **Several runs.** With a `checkpoint` file the state of the branch and bound survives the end of a
+  call (a budget), and the next call with the same arguments continues it; `workers` processes share
+  each batch of cells.
 
 What the certificate rests on: the RK4 map `F` as the CasADi SX graph the design uses (the same
 arithmetic the controller predicts with), the metric and target of the design, the region's boxes, and
