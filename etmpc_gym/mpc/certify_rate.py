@@ -8,15 +8,19 @@ The tube (`etmpc_gym.mpc.tube`) needs, over the design region `X_R x U_R` and th
 `certify_rate` proves both over the whole region:
 
 - **Enclosure on a cell** (`etmpc_gym.mpc.certify_cell.CellEnclosure`): on a cell of `X_R x U_R`, the
-  tube's deviations entering as the box around the ellipsoid, second-order Taylor models of every entry
-  of `G = P^1/2 J P^-1/2` and of `K P^-1/2` (`etmpc_gym.mpc.certify_taylor`), in a well-conditioned form
-  of the closed loop, give proven bounds of `||G||` and of each row's norm of `K P^-1/2` over the cell.
+  tube's deviations entering as the box around the ellipsoid, second-order (`order=2`,
+  `etmpc_gym.mpc.certify_taylor`) or third-order (`order=3`, `etmpc_gym.mpc.certify_taylor3`) Taylor
+  models of every entry of `G = P^1/2 J P^-1/2` and of `K P^-1/2`, in a well-conditioned form of the
+  closed loop, give proven bounds of `||G||` and of each row's norm of `K P^-1/2` over the cell.
 - **Branch and bound.** A cell whose bounds are at most the targets is closed; a cell whose centre
   already exceeds a target disproves it; any other is halved along the coordinate of the largest
-  weighted width (the weights measured once on the root cell: the cube root of each coordinate's own
-  excess, the remainder being of third order). The closed cells tile the region (each split replaces a
-  cell by its two halves), so when the queue empties the largest closed bound is a bound of the
-  supremum over the whole region.
+  weighted width (the weights measured once on the root cell: each coordinate's own excess to the power
+  `1 / (order + 1)`, the remainder being of order `order + 1`; or given, `split_weights`). The closed
+  cells tile the region (each split replaces a cell by its two halves), so when the queue empties the
+  largest closed bound is a bound of the supremum over the whole region.
+- **Several runs.** With a `checkpoint` file the state of the branch and bound survives the end of a
+  call (a budget), and the next call with the same arguments continues it; `workers` processes share
+  each batch of cells.
 
 What the certificate rests on: the RK4 map `F` as the CasADi SX graph the design uses (the same
 arithmetic the controller predicts with), the metric and target of the design, the region's boxes, and
@@ -26,11 +30,14 @@ models).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import math
+import os
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import casadi as ca
@@ -47,6 +54,7 @@ __all__ = [
     "cached_certificate",
     "certified_ancillary",
     "certify_rate",
+    "proven_disturbance",
 ]
 
 _log = logging.getLogger(__name__)
@@ -109,6 +117,11 @@ def certify_rate(
     max_cells: int = 400_000,
     max_seconds: float = 900.0,
     batch: int = 256,
+    order: int = 2,
+    workers: int = 1,
+    split_weights: np.ndarray | None = None,
+    checkpoint: str | os.PathLike | None = None,
+    checkpoint_seconds: float = 300.0,
 ) -> RateCertificate:
     """Prove `sup g <= target` and `sup ||K_i P^-1/2|| <= spread_target_i` over the design's region.
 
@@ -121,13 +134,26 @@ def certify_rate(
         max_cells: Budget of cells evaluated.
         max_seconds: Budget of time (checked between batches).
         batch: Cells evaluated at once.
+        order: The Taylor models' order, 2 or 3 (`etmpc_gym.mpc.certify_cell.CellEnclosure`).
+        workers: Processes that evaluate each batch (its cells shared out between them; 1: this one).
+        split_weights: The weights of the split, one per coordinate (`z`, then `v`), `> 0`: a cell is
+            halved along its largest weighted width in the region's unit coordinates. Default: measured
+            on the root cell (the module docstring).
+        checkpoint: A file (`.npz`) that keeps the branch and bound's state (its open and closed cells,
+            bounds and counts): written every `checkpoint_seconds` and when a budget runs out, read when
+            the call starts, so that a certificate too long for one run is finished by several calls
+            with the same arguments (the budgets are per call; `seconds` and `evaluated` add up). A file
+            of another certificate (another map, design, target, tube, order or split) is refused. It
+            is removed once the certificate closes or is disproved.
+        checkpoint_seconds: Seconds between the checkpoint's writes (> 0).
 
     Returns:
         The `RateCertificate` (`certified=False` with the reason when a centre exceeds a target or a
         budget runs out).
 
     Raises:
-        ValueError: On a design without a state region, or invalid targets or budgets.
+        ValueError: On a design without a state region, invalid targets or budgets, or a checkpoint of
+            another certificate.
     """
     start = time.perf_counter()
     if anc.x_lo is None or anc.x_hi is None:
@@ -143,28 +169,201 @@ def certify_rate(
     radius = float(anc.tube_radius if tube_radius is None else tube_radius)
     if not (math.isfinite(radius) and radius >= 0):
         raise ValueError(f"tube_radius must be finite and >= 0, got {tube_radius!r}")
-    for name, value in (("max_cells", max_cells), ("batch", batch)):
+    for name, value in (("max_cells", max_cells), ("batch", batch), ("workers", workers)):
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
             raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
-    evaluate = CellEnclosure(F, anc, radius)
-    d = evaluate.dimension
+    enclosure = CellEnclosure(F, anc, radius, order=order)
+    d = enclosure.dimension
+    if split_weights is not None:
+        split_weights = np.asarray(split_weights, dtype=float)
+        if split_weights.shape != (d,) or not np.all(np.isfinite(split_weights) & (split_weights > 0)):
+            raise ValueError(f"split_weights must be {d} finite numbers > 0, got {split_weights!r}")
+    store = None
+    if checkpoint is not None:
+        if not (math.isfinite(checkpoint_seconds) and checkpoint_seconds > 0):
+            raise ValueError(f"checkpoint_seconds must be finite and > 0, got {checkpoint_seconds!r}")
+        from etmpc_gym.cache_keys import content_key
 
-    # Weights of the split: each coordinate's own excess on the root cell, to the power 1/3.
-    probe_lo, probe_hi = np.full((d, d), 0.5), np.full((d, d), 0.5)
-    for k in range(d):
-        probe_lo[k, k], probe_hi[k, k] = 0.375, 0.625
-    g_probe, _, g_centre, _ = evaluate(probe_lo, probe_hi)
-    excess = np.where(np.isfinite(g_probe), np.maximum(g_probe - g_centre, 1e-12), 1e6)
-    weights = excess ** (1.0 / 3.0)
-    weights /= weights.max()
+        key = {
+            "F": F.serialize().encode(),
+            "P": anc.P,
+            "A_star": anc.A_star,
+            "region": [anc.x_lo, anc.x_hi, anc.u_lo, anc.u_hi],
+            "target": target,
+            "spread_target": spread_t,
+            "radius": radius,
+            "order": order,
+            "split_weights": split_weights,
+        }
+        store = _Checkpoint(Path(checkpoint), content_key(CERTIFICATE_FORMAT, key), checkpoint_seconds)
+    with _Evaluator(enclosure, workers) as evaluate:
+        return _branch_and_bound(
+            evaluate,
+            d,
+            nu,
+            target,
+            spread_t,
+            radius,
+            max_cells,
+            max_seconds,
+            batch,
+            order,
+            start,
+            split_weights,
+            store,
+        )
+
+
+class _Checkpoint:
+    """The branch and bound's state in an `.npz` file, tagged with the certificate's content key."""
+
+    _FIELDS = (
+        "weights",
+        "active_lo",
+        "active_hi",
+        "closed_lo",
+        "closed_hi",
+        "upper",
+        "spread_upper",
+        "lower_found",
+        "spread_found",
+        "evaluated",
+        "seconds",
+    )
+
+    def __init__(self, path: Path, key: str, interval: float) -> None:
+        self.path, self.key, self.interval = path, key, interval
+        self.written = time.perf_counter()
+
+    def load(self) -> dict[str, Any] | None:
+        """The stored state, or `None` without a file."""
+        if not self.path.exists():
+            return None
+        with np.load(self.path, allow_pickle=False) as data:
+            if str(data["key"]) != self.key:
+                raise ValueError(
+                    f"checkpoint {self.path} holds the state of another certificate (another map, design, "
+                    "target, tube, order or split): remove it or give another file"
+                )
+            return {name: data[name] for name in self._FIELDS}
+
+    def due(self) -> bool:
+        """Whether `interval` seconds have passed since the last write."""
+        return time.perf_counter() - self.written >= self.interval
+
+    def save(self, state: dict[str, Any]) -> None:
+        """Write `state` (atomically: a temporary file, then renamed over the checkpoint)."""
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        partial = self.path.with_name(self.path.name + ".partial.npz")
+        np.savez(partial, key=np.array(self.key), **{name: np.asarray(state[name]) for name in self._FIELDS})
+        os.replace(partial, self.path)
+        self.written = time.perf_counter()
+
+    def remove(self) -> None:
+        """Remove the file (the certificate closed or was disproved)."""
+        with contextlib.suppress(FileNotFoundError):
+            self.path.unlink()
+
+
+class _Evaluator:
+    """`enclosure(lo, hi)`, the cells shared out over `workers` forked processes when `workers > 1`."""
+
+    def __init__(self, enclosure: CellEnclosure, workers: int) -> None:
+        self.enclosure, self.workers, self.pool = enclosure, workers, None
+
+    def __enter__(self) -> _Evaluator:
+        if self.workers > 1:
+            import multiprocessing
+            from concurrent.futures import ProcessPoolExecutor
+
+            global _WORKER_ENCLOSURE
+            _WORKER_ENCLOSURE = self.enclosure  # inherited by the forked workers
+            self.pool = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("fork"))
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self.pool is not None:
+            self.pool.shutdown(cancel_futures=True)
+
+    def __call__(self, lo: np.ndarray, hi: np.ndarray):
+        if self.pool is None or lo.shape[0] < 2 * self.workers:
+            return self.enclosure(lo, hi)
+        parts = np.array_split(np.arange(lo.shape[0]), self.workers)
+        results = list(self.pool.map(_evaluate_in_worker, [lo[p] for p in parts], [hi[p] for p in parts]))
+        return tuple(np.concatenate([r[k] for r in results]) for k in range(4))
+
+
+_WORKER_ENCLOSURE: CellEnclosure | None = None
+
+
+def _evaluate_in_worker(lo: np.ndarray, hi: np.ndarray):
+    assert _WORKER_ENCLOSURE is not None
+    return _WORKER_ENCLOSURE(lo, hi)
+
+
+def _branch_and_bound(
+    evaluate: Any,
+    d: int,
+    nu: int,
+    target: float,
+    spread_t: np.ndarray,
+    radius: float,
+    max_cells: int,
+    max_seconds: float,
+    batch: int,
+    order: int,
+    start: float,
+    weights: np.ndarray | None,
+    store: _Checkpoint | None = None,
+) -> RateCertificate:
+    """The loop of `certify_rate` (its docstring) on the cells' enclosure `evaluate`."""
+    state = None if store is None else store.load()
+    if state is not None:
+        weights = state["weights"]
+    elif weights is None:
+        # Weights of the split: each coordinate's own excess on the root cell, to the power 1 / (order + 1).
+        probe_lo, probe_hi = np.full((d, d), 0.5), np.full((d, d), 0.5)
+        for k in range(d):
+            probe_lo[k, k], probe_hi[k, k] = 0.375, 0.625
+        g_probe, _, g_centre, _ = evaluate(probe_lo, probe_hi)
+        excess = np.where(np.isfinite(g_probe), np.maximum(g_probe - g_centre, 1e-12), 1e6)
+        weights = excess ** (1.0 / (order + 1))
+    weights = weights / weights.max()
 
     active_lo, active_hi = np.zeros((1, d)), np.ones((1, d))
     closed_lo, closed_hi = [], []
     upper, spread_upper = 0.0, np.zeros(nu)
     lower_found, spread_found = 0.0, np.zeros(nu)
-    evaluated = 0
+    evaluated, before, evaluated_before = 0, 0.0, 0
+    if state is not None:
+        active_lo, active_hi = state["active_lo"], state["active_hi"]
+        closed_lo, closed_hi = [state["closed_lo"]], [state["closed_hi"]]
+        upper, spread_upper = float(state["upper"]), state["spread_upper"]
+        lower_found, spread_found = float(state["lower_found"]), state["spread_found"]
+        evaluated = evaluated_before = int(state["evaluated"])
+        before = float(state["seconds"])
+
+    def snapshot() -> dict[str, Any]:
+        return {
+            "weights": weights,
+            "active_lo": active_lo,
+            "active_hi": active_hi,
+            "closed_lo": np.concatenate(closed_lo) if closed_lo else np.zeros((0, d)),
+            "closed_hi": np.concatenate(closed_hi) if closed_hi else np.zeros((0, d)),
+            "upper": upper,
+            "spread_upper": spread_upper,
+            "lower_found": lower_found,
+            "spread_found": spread_found,
+            "evaluated": evaluated,
+            "seconds": before + time.perf_counter() - start,
+        }
 
     def outcome(certified: bool, reason: str) -> RateCertificate:
+        if store is not None:
+            if reason.startswith("budget"):
+                store.save(snapshot())
+            else:
+                store.remove()
         cells = int(sum(x.shape[0] for x in closed_lo))
         return RateCertificate(
             certified=certified,
@@ -174,7 +373,7 @@ def certify_rate(
             spread_lower_found=spread_found,
             cells=cells if certified else 0,
             evaluated=evaluated,
-            seconds=time.perf_counter() - start,
+            seconds=before + time.perf_counter() - start,
             target=target,
             spread_target=spread_t,
             tube_radius=radius,
@@ -184,7 +383,7 @@ def certify_rate(
         )
 
     while active_lo.shape[0]:
-        if evaluated >= max_cells or time.perf_counter() - start > max_seconds:
+        if evaluated - evaluated_before >= max_cells or time.perf_counter() - start > max_seconds:
             covered = float(
                 sum(np.prod(hi - lo, axis=1).sum() for lo, hi in zip(closed_lo, closed_hi, strict=True))
             )
@@ -219,6 +418,8 @@ def certify_rate(
         halves_lo, halves_hi = bisect_cells(open_lo, open_hi, weights)
         active_lo = np.concatenate([active_lo, halves_lo])
         active_hi = np.concatenate([active_hi, halves_hi])
+        if store is not None and store.due():
+            store.save(snapshot())
     return outcome(True, "")
 
 
@@ -245,6 +446,10 @@ _STORED = (
 )
 
 
+#: Options of `certify_rate` that do not change its result (not part of the cache key).
+_NOT_KEYED = ("workers", "checkpoint", "checkpoint_seconds")
+
+
 def cached_certificate(F: ca.Function, anc: AncillaryFeedback, **options: Any) -> RateCertificate:
     """`certify_rate(F, anc, **options)`, from the disk cache when a certificate was stored for it.
 
@@ -267,7 +472,8 @@ def cached_certificate(F: ca.Function, anc: AncillaryFeedback, **options: Any) -
         "rho": anc.rho,
         "input_spread": anc.input_spread,
         "tube_radius": anc.tube_radius,
-        "options": dict(sorted(options.items())),
+        # Neither the processes that evaluate the cells nor a checkpoint change the result.
+        "options": {k: v for k, v in sorted(options.items()) if k not in _NOT_KEYED},
     }
 
     def compute() -> RateCertificate:
@@ -325,7 +531,9 @@ def certified_ancillary(
         margin_steps: Factors of the contraction margin tried, each in `(0, 1]`.
         spread_factor: Spread targets relative to the design's spreads (>= 1).
         cache: Use the disk cache (`cached_certificate`).
-        **options: Budgets for `certify_rate` (`max_cells`, `max_seconds`, `batch`).
+        **options: Budgets and options of `certify_rate` (`max_cells`, `max_seconds`, `batch`, `order`,
+            `workers`, `split_weights`, `checkpoint`: a path `dir/name.npz` stands for one file per target,
+            `dir/name-target<rho_T>.npz`).
 
     Returns:
         The design (certified, or `anc` itself) and the last certificate tried.
@@ -342,10 +550,14 @@ def certified_ancillary(
     if not (math.isfinite(spread_factor) and spread_factor >= 1):
         raise ValueError(f"spread_factor must be finite and >= 1, got {spread_factor!r}")
     run = cached_certificate if cache else certify_rate
+    checkpoint = options.pop("checkpoint", None)
     result = None
     for step in margin_steps:
         rho_t = 1.0 - (1.0 - anc.rho) * step
         radius = anc.disturbance_gain * gamma / (1.0 - rho_t)
+        if checkpoint is not None:  # one file per target
+            path = Path(checkpoint)
+            options["checkpoint"] = path.with_name(f"{path.stem}-target{rho_t:.8f}{path.suffix}")
         result = run(
             F,
             anc,
@@ -374,3 +586,26 @@ def certified_ancillary(
             return certified, result
         _log.info("tube rate %.6g not certified: %s", rho_t, result.reason)
     return anc, result
+
+
+def proven_disturbance(anc: AncillaryFeedback) -> float:
+    """The largest disturbance bound whose limit tube lies in the tube `anc`'s rate holds on.
+
+    `anc.rho` is a supremum over deviations `||e||_P <= anc.tube_radius` (proven there for a
+    `certificate="certified"` design, found there for a falsified one). The tube of a disturbance
+    `gamma` reaches `disturbance_gain gamma / (1 - rho)`, so the rate covers it for
+
+        gamma <= tube_radius (1 - rho) / disturbance_gain,
+
+    and a robust-feasibility bound (`RobustDesign.robust_bound`) is backed by the rate only up to this
+    value: for a design from `certified_ancillary(F, anc, gamma)` it is at least `gamma`.
+
+    Raises:
+        ValueError: On a design whose rate does not contract (`rho >= 1`) or a gain of 0.
+    """
+    if not (anc.rho < 1 and anc.disturbance_gain > 0):
+        raise ValueError(
+            f"anc must contract (rho < 1, got {anc.rho!r}) with disturbance_gain > 0 (got "
+            f"{anc.disturbance_gain!r})"
+        )
+    return float(anc.tube_radius * (1.0 - anc.rho) / anc.disturbance_gain)
