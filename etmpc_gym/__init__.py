@@ -25,6 +25,7 @@ MAX_EPISODE_STEPS = 200
 _TRIGGER = "etmpc_gym.trigger.env:TriggerEnv"
 _VECTOR = "etmpc_gym.vector.torque:"
 _VECTOR_TRIGGER = "etmpc_gym.vector.trigger:TriggerVectorEnv"
+_VECTOR_REACH_TRIGGER = "etmpc_gym.vector.reach:ReachTriggerVectorEnv"
 _REACH = "etmpc_gym.envs.reach:ReachEnv"
 _REACH_TRIGGER = "etmpc_gym.trigger.reach:ReachTriggerEnv"
 _SELF = "etmpc_gym.trigger.self_env:SelfTriggerEnv"
@@ -72,6 +73,10 @@ _VECTOR_ENVS: dict[str, str] = {
     "etmpc_gym/UR5Trigger-v0": _VECTOR_TRIGGER,
     "etmpc_gym/PandaTrigger-v0": _VECTOR_TRIGGER,
     "etmpc_gym/ManipulatorTrigger-v0": _VECTOR_TRIGGER,
+    "etmpc_gym/TwoLinkArmReachTrigger-v0": _VECTOR_REACH_TRIGGER,
+    "etmpc_gym/UR5ReachTrigger-v0": _VECTOR_REACH_TRIGGER,
+    "etmpc_gym/PandaReachTrigger-v0": _VECTOR_REACH_TRIGGER,
+    "etmpc_gym/ManipulatorReachTrigger-v0": _VECTOR_REACH_TRIGGER,
 }
 
 

@@ -110,10 +110,10 @@ class TriggerVectorEnv(BatchedVectorEnv):
             raise ValueError("pass robot= (a name or URDF path)")
         self.num_envs = n = check_num_envs(num_envs)
         check_solve_threads(solve_threads)  # before the NMPC is built
-        prototype = TriggerEnv(robot, **trigger_kwargs)
+        prototype = self._prototype(robot, trigger_kwargs)
         self.prototype = prototype
         self.mpc = prototype.mpc
-        self.lanes = [prototype] + [prototype.lane() for _ in range(n - 1)]
+        self.lanes = self._make_lanes(prototype, n)
         self.batch = TorqueBatch(prototype.torque_env, n, compile=compile)
         #: The batch's solves: one warm start per environment, the solve threads (`BatchSolves`).
         self.solves = BatchSolves(prototype, n, solve_threads)
@@ -144,6 +144,14 @@ class TriggerVectorEnv(BatchedVectorEnv):
     def disturbance_bound(self) -> float:
         """The bound on `||w||` of every environment."""
         return self.batch.disturbance_bound
+
+    def _prototype(self, robot: Any, trigger_kwargs: dict[str, Any]) -> TriggerEnv:
+        """The batch's first environment (its NMPC and compiled parts are the batch's)."""
+        return TriggerEnv(robot, **trigger_kwargs)
+
+    def _make_lanes(self, prototype: TriggerEnv, n: int) -> list[TriggerEnv]:
+        """The `n` environments of the batch (the prototype first, then its `lane()`s)."""
+        return [prototype] + [prototype.lane() for _ in range(n - 1)]
 
     def sync(self) -> None:
         """Write the holding environments' state into their lanes (`lanes[i]` is then up to date)."""
@@ -255,20 +263,41 @@ class TriggerVectorEnv(BatchedVectorEnv):
             )
         else:
             n_solves, ages, errors, terms = self._lane_fields()
-        dt = self.dt
-        cost_reward = -stage_array * dt
+        rewards, info = self._step_info(result, fields, U, (n_solves, ages, errors, terms))
+        return obs, rewards, result["diverged"], info
+
+    def _step_info(
+        self,
+        result: dict[str, Any],
+        fields: dict[str, np.ndarray],
+        U: np.ndarray,
+        counters: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        """The step's rewards and `info` arrays (`TriggerEnv`'s keys) from the plant's `result`.
+
+        Args:
+            result: `TorqueBatch.step_batch`'s arrays (`state_cost`, `control_cost`, `distance`, ...).
+            fields: The decisions' arrays (`solved`, `forced`, ..., `hold_source`).
+            U: The inputs asked for, `(B, nu)`.
+            counters: `n_solves`, `plan_age`, `prediction_error` and the rules' terms `(6, B)`.
+        """
+        n, dt = self.num_envs, self.dt
+        n_solves, ages, errors, terms = counters
+        state_cost, control_cost = result["state_cost"], result["control_cost"]
+        cost_reward = -(state_cost + control_cost) * dt
         reward_solve = -self.solve_penalty * fields["solved"]
         timing = self.prototype.report_timing
         info: dict[str, Any] = {
             "distance": result["distance"],
             "constraint_violation": result["violation"],
             "diverged": result["diverged"],
-            "time": batch.time.copy(),
+            "time": self.batch.time.copy(),
             "disturbance": result["disturbance"],
             "action_clipped": result["clipped"],
             "reward_state": -state_cost * dt,
             "reward_control": -control_cost * dt,
         }
+        path = result.get("path")
         if path is not None:
             info["substep_states"] = path
         constant = self._constant_info
@@ -296,7 +325,7 @@ class TriggerVectorEnv(BatchedVectorEnv):
         )
         for k, key in enumerate(RULE_INFO_KEYS):
             info[key] = terms[k]
-        return obs, cost_reward + reward_solve, result["diverged"], info
+        return cost_reward + reward_solve, info
 
     def close(self, **kwargs: Any) -> None:
         """Stop the solve threads (if any)."""
