@@ -104,6 +104,8 @@ class HoldArrays(RuleArrays):
         self.terms = np.zeros((n, 6))
         #: Whether environment `i`'s arrays moved on since its lane was written (`push`).
         self.dirty = np.zeros(n, dtype=bool)
+        #: Each environment's `EpisodeState` as last pulled (what its lane holds until the next push).
+        self._exported: list[EpisodeState | None] = [None] * n
         rules, c = env.rules, env.rules.constants
         #: Whether the rules are updated at every step (`observe_rules`; else their ratios stay 0).
         self.observe_rules = bool(env.observe_rules)
@@ -138,41 +140,80 @@ class HoldArrays(RuleArrays):
     # -- the lanes <-> the arrays ---------------------------------------------------------------------
     def pull(self, i: int, lane: Any) -> None:
         """Read environment `i`'s state from its lane (after a step of the general path or a reset)."""
-        state = lane.export_episode()
-        plan = state.plan
-        self.has_plan[i] = plan is not None
-        if plan is not None:
-            self.plan_u[i] = plan.u
-            if self.gains_t is not None:
-                self.gains_t[i] = np.swapaxes(state.gains, 1, 2)
-            self.xhat[i, : len(state.xhat)] = state.xhat
-            table = self.plan_table[i]
-            bounds = state.bounds
-            if isinstance(bounds, PlanBounds):
-                table[:, 0] = bounds.sensitivity
-                table[:, 1] = 0.5 * bounds.curvature_factor * bounds.curvature
-            dh = state.xhat - self.goal
-            off_goal = np.sqrt(np.einsum("ij,ij->i", dh, dh))
-            table[: len(off_goal), 2] = self.lambda_min_Q * off_goal * off_goal
-        self.has_local[i] = state.xhat_local is not None
-        if state.xhat_local is not None:
-            self.xhat_local[i] = state.xhat_local
-        self.reference_cost[i] = state.reference_cost
-        self.last_failed[i] = state.solve_next
-        self.age[i], self.e[i], self.in_phi[i] = state.age, state.e, state.in_phi
-        self.cost_since_solve[i], self.n_solves[i] = state.cost_since_solve, state.n_solves
-        rules = state.rules
-        self.sum[i], self.first_term[i], self.lhs_prev[i] = rules.sum, rules.first_term, rules.lhs_prev
-        self.lq[i], self.t_since[i] = rules.lq, rules.t_since_solve
-        self.ratios[i] = rules.ratios
-        self.terms[i] = rules.terms
-        self.dirty[i] = False
+        self.pull_many([i], [lane])
+
+    def pull_many(self, rows: list[int], lanes: list[Any]) -> None:
+        """`pull` of the environments `rows` from their `lanes` (one per row), the arrays written at once.
+
+        The same values as `pull` one row after another: the rows' arrays are stacked and written with one
+        numpy call per field instead of one per field and row (a step of the batch pulls every environment
+        that solved).
+        """
+        states = [lane.export_episode() for lane in lanes]
+        for i, state in zip(rows, states):
+            self._exported[i] = state  # what the lane holds until its next push
+        N = self.horizon
+        planned = [(i, state) for i, state in zip(rows, states) if state.plan is not None]
+        if planned:
+            full = [(i, state) for i, state in planned if len(state.xhat) == N + 1]
+            for i, state in planned:
+                if len(state.xhat) != N + 1:  # a shorter prediction: its own rows
+                    self._lay_plan([i], [state])
+            if full:
+                self._lay_plan([i for i, _ in full], [state for _, state in full])
+        index = np.array(rows)
+        self.has_plan[index] = [state.plan is not None for state in states]
+        self.has_local[index] = [state.xhat_local is not None for state in states]
+        for i, state in zip(rows, states):
+            if state.xhat_local is not None:
+                self.xhat_local[i] = state.xhat_local
+        rules = [state.rules for state in states]
+        self.reference_cost[index] = [state.reference_cost for state in states]
+        self.last_failed[index] = [state.solve_next for state in states]
+        self.age[index] = [state.age for state in states]
+        self.e[index] = [state.e for state in states]
+        self.in_phi[index] = [state.in_phi for state in states]
+        self.cost_since_solve[index] = [state.cost_since_solve for state in states]
+        self.n_solves[index] = [state.n_solves for state in states]
+        self.sum[index] = [r.sum for r in rules]
+        self.first_term[index] = [r.first_term for r in rules]
+        self.lhs_prev[index] = [r.lhs_prev for r in rules]
+        self.lq[index] = [r.lq for r in rules]
+        self.t_since[index] = [r.t_since_solve for r in rules]
+        self.ratios[index] = [r.ratios for r in rules]
+        self.terms[index] = [r.terms for r in rules]
+        self.dirty[index] = False
+
+    def _lay_plan(self, rows: list[int], states: list[EpisodeState]) -> None:
+        """The plans of `rows` (predictions of one length) into the plan arrays and the plan table."""
+        index = np.array(rows)
+        k = len(states[0].xhat)
+        self.plan_u[index] = np.array([state.plan.u for state in states])
+        if self.gains_t is not None:
+            self.gains_t[index] = np.swapaxes(np.array([state.gains for state in states]), 2, 3)
+        xhat = np.array([state.xhat for state in states])
+        self.xhat[index, :k] = xhat
+        analysed = [
+            (i, state.bounds) for i, state in zip(rows, states) if isinstance(state.bounds, PlanBounds)
+        ]
+        if analysed:
+            at = np.array([i for i, _ in analysed])
+            self.plan_table[at, :, 0] = np.array([bounds.sensitivity for _, bounds in analysed])
+            self.plan_table[at, :, 1] = np.array(
+                [0.5 * bounds.curvature_factor * bounds.curvature for _, bounds in analysed]
+            )
+        # One (rows * k, nx) product: per row the same sums as the (k, nx) one of a single pull.
+        dh = (xhat - self.goal).reshape(-1, self.nx)
+        off_goal = np.sqrt(np.einsum("ij,ij->i", dh, dh)).reshape(len(rows), k)
+        self.plan_table[index, :k, 2] = self.lambda_min_Q * off_goal * off_goal
 
     def push(self, i: int, lane: Any, x: np.ndarray) -> None:
         """Write environment `i`'s state into its lane (before a step of the general path), `x` its state."""
         if not self.dirty[i]:
             return
-        state = lane.export_episode()
+        state = self._exported[i]  # the lane is as its last pull left it (only push writes it)
+        if state is None:
+            state = lane.export_episode()
         rules = state.rules
         plan, xhat_local = state.plan, state.xhat_local
         if not self.has_plan[i]:  # dropped by a local-control hold (or none)

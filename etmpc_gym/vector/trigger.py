@@ -354,8 +354,8 @@ class TriggerVectorEnv(BatchedVectorEnv):
             solved[i], forced[i], failed[i], recovered[i] = d.solved, d.forced, d.failed, d.recovered
             solve_time[i], check_time[i] = d.solve_time, d.check_time
             status[i], source[i], fallback[i] = d.status, d.source, d.fallback
-            if arrays is not None:
-                arrays.pull(i, lane)
+        if arrays is not None:
+            arrays.pull_many(general, [lanes[i] for i in general])
         fields = {
             "solved": np.array(solved),
             "forced": np.array(forced),

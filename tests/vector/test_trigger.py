@@ -276,3 +276,26 @@ def test_solves_on_threads_equal_the_solves_in_turn() -> None:
     pooled.close()
     with pytest.raises(ValueError, match="solve_threads"):
         TriggerVectorEnv(2, "two_link", solve_threads=0, compile=False)
+
+
+def test_pulling_several_lanes_at_once_equals_pulling_them_one_by_one() -> None:
+    """`HoldArrays.pull_many` (a step, after its solves) writes what single `pull`s write, bit for bit."""
+    from etmpc_gym.vector.hold_arrays import HoldArrays
+
+    vec = _vec("etmpc_gym/TwoLinkArmTrigger-v0", 5, **DISTURBED)
+    vec.reset(seed=1)
+    rng = np.random.default_rng(4)
+    for _ in range(12):
+        vec.step((rng.uniform(size=5) < 0.4).astype(np.int64))
+    env = vec.unwrapped
+    env.sync()
+    lanes = env.lanes
+    assert sum(lane.plan is not None for lane in lanes) >= 3
+    together, apart = HoldArrays(env.prototype, 5), HoldArrays(env.prototype, 5)
+    together.pull_many([4, 0, 2, 3, 1], [lanes[i] for i in (4, 0, 2, 3, 1)])
+    for i, lane in enumerate(lanes):
+        apart.pull(i, lane)
+    names = [k for k, v in vars(together).items() if isinstance(v, np.ndarray)]
+    assert {"plan_u", "xhat", "plan_table", "age", "ratios", "terms"} <= set(names)
+    for name in names:
+        np.testing.assert_array_equal(getattr(together, name), getattr(apart, name), err_msg=name)
