@@ -19,7 +19,8 @@ vectorization_mode="vector_entry_point")`) instead: environment steps per second
 (`--batch-sizes`, default 1, 8, 64, 256) against the single environment, in the same rounds (and
 Reacher-v5 when MuJoCo is there), for the trigger ids at solve rates `--solve-rates` (default 0, 0.1, 0.5,
 1: every environment asks for a solve with that probability at every step; forced solves come on top)
-and the torque ids with random torques. The trigger environments run under their default settings with a
+and the torque ids with random torques (`--ids` picks the ids, the goal-conditioned trigger ids among them).
+The trigger environments run under their default settings with a
 uniform disturbance of bound `--disturbance-bound` (default 0.01: the feedback tube designs on both arms,
 so the holds apply its feedback and its hold limit forces solves; 0: nominal). Both run in this one
 process, on one core, so the ratio is per core. Also the cost of a hold step per environment (the steps
@@ -44,7 +45,14 @@ import numpy as np
 
 from benchmarks.checks import output_dir
 from benchmarks.speed.env_runner import REFERENCE, Runner, subprocess_json
-from benchmarks.speed.vector_throughput import SOLVE_RATES, VECTOR_SIZES, int_list, rate_list, vector_main
+from benchmarks.speed.vector_throughput import (
+    SOLVE_RATES,
+    VECTOR_SIZES,
+    id_list,
+    int_list,
+    rate_list,
+    vector_main,
+)
 
 CASES = [
     ("etmpc_gym/TwoLinkArm-v0", {}),
@@ -172,6 +180,13 @@ def main(argv: list[str] | None = None) -> dict:
         default=0.01,
         help="--vector: the trigger environments' uniform disturbance bound (default 0.01, where the default "
         "settings design the feedback tube on both arms; 0: nominal)",
+    )
+    parser.add_argument(
+        "--ids",
+        type=id_list,
+        default=None,
+        help="--vector: the environment ids, comma-separated (default the 2-link arm's and UR5's trigger and "
+        "torque ids; any registered id with a native vector twin, e.g. etmpc_gym/TwoLinkArmReachTrigger-v0)",
     )
     parser.add_argument(
         "--whole-episodes",

@@ -16,6 +16,7 @@ __all__ = [
     "VECTOR_SIZES",
     "VECTOR_TORQUE_IDS",
     "VECTOR_TRIGGER_IDS",
+    "id_list",
     "int_list",
     "rate_list",
     "trigger_arguments",
@@ -38,6 +39,24 @@ def int_list(text: str) -> tuple[int, ...]:
     values = tuple(int(v) for v in text.split(","))
     if not values or min(values) < 1:
         raise argparse.ArgumentTypeError(f"batch sizes must be integers >= 1, got {text!r}")
+    return values
+
+
+def id_list(text: str) -> tuple[str, ...]:
+    """`--ids`: comma-separated registered ids that have a native vector twin (`vector_entry_point`)."""
+    import gymnasium as gym
+
+    import etmpc_gym  # noqa: F401  (registers the ids)
+
+    values = tuple(v.strip() for v in text.split(",") if v.strip())
+    if not values:
+        raise argparse.ArgumentTypeError(f"--ids needs at least one id, got {text!r}")
+    for value in values:
+        spec = gym.registry.get(value)
+        if spec is None or spec.vector_entry_point is None:
+            raise argparse.ArgumentTypeError(
+                f"{value!r} is not a registered id with a native vector environment"
+            )
     return values
 
 
@@ -340,6 +359,7 @@ def vector_main(args: argparse.Namespace) -> dict:
         if not bound >= 0.0:
             raise SystemExit("--disturbance-bound must be >= 0")
         trigger_kwargs = trigger_arguments(bound)
+        ids = getattr(args, "ids", None) or VECTOR_TRIGGER_IDS + VECTOR_TORQUE_IDS
         results = vector_rates(
             sizes,
             rates,
@@ -347,13 +367,16 @@ def vector_main(args: argparse.Namespace) -> dict:
             args.repeats,
             args.seed,
             reference,
+            ids=tuple(ids),
             solve_threads=threads,
             trigger_kwargs=trigger_kwargs,
             whole_episodes=bool(getattr(args, "whole_episodes", False)),
         )
     big = max(sizes)
     results["memory"] = {
-        env_id: vector_memory(env_id, (1, big), trigger_kwargs) for env_id in VECTOR_TRIGGER_IDS if big > 1
+        env_id: vector_memory(env_id, (1, big), trigger_kwargs)
+        for env_id in ids
+        if "Trigger" in env_id and big > 1
     }
     results.update(
         steps=args.steps,
@@ -363,6 +386,7 @@ def vector_main(args: argparse.Namespace) -> dict:
         solve_threads=threads,
         trigger_kwargs=trigger_kwargs,
         whole_episodes=bool(getattr(args, "whole_episodes", False)),
+        ids=list(ids),
     )
     table = vector_markdown(results, args.repeats)
     print(table)
