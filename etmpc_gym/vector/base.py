@@ -91,6 +91,14 @@ class BatchedVectorEnv(VectorEnv):
         """
         raise NotImplementedError
 
+    def _own_truncations(self) -> np.ndarray | None:
+        """Truncations the environments decide themselves in the last `_step_rows` (`(B,)` bool), or `None`.
+
+        For environments whose episode is not counted in steps of the batch (a self-triggered environment
+        counts plant steps); `max_episode_steps` applies besides.
+        """
+        return None
+
     # -- gymnasium API ----------------------------------------------------------------------------------
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -170,8 +178,11 @@ class BatchedVectorEnv(VectorEnv):
             truncated = np.zeros(n, dtype=bool)
         else:
             truncated = self._elapsed >= self.max_episode_steps
-            if any_reset:
-                truncated &= active
+        own = self._own_truncations()
+        if own is not None:
+            truncated = truncated | own
+        if any_reset:
+            truncated &= active
         infos = _merge(step_info, active, reset_info)
         done = terminated | truncated
         if self.autoreset_mode is AutoresetMode.SAME_STEP and done.any():

@@ -136,6 +136,7 @@ class TriggerVectorEnv(BatchedVectorEnv):
             "rule_constants": np.full(n, prototype.rule_constants, dtype=object),
             "hold_mode": np.full(n, prototype.hold_mode, dtype=object),
             "dual_mode_invariant": np.full(n, prototype.dual_mode_invariant),
+            "max_hold": np.full(n, prototype.max_hold, dtype=np.int64),
             "held": np.full(n, "held", dtype=object),
             "plan": np.full(n, self._hold_source, dtype=object),
         }
@@ -313,6 +314,7 @@ class TriggerVectorEnv(BatchedVectorEnv):
                 "solver_status": fields["solver_status"],
                 "n_solves": n_solves,
                 "plan_age": ages,
+                "max_hold": constant["max_hold"].copy(),
                 "prediction_error": errors,
                 "reward_cost": cost_reward,
                 "reward_solve": reward_solve,

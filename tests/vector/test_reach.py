@@ -46,6 +46,7 @@ def _compare(steps: int, p: float, **kwargs) -> dict[str, int]:
         _assert_obs(vobs[0], obs)
         assert vreward[0] == pytest.approx(reward, rel=1e-9, abs=1e-12)
         assert (vterm[0], vtrunc[0]) == (terminated, truncated)
+        assert set(info) <= set(vinfo), set(info) - set(vinfo)  # every key of the single env
         for key in ("solved", "forced", "hold_source", "plan_age", "n_solves", "goal_switched"):
             assert vinfo[key][0] == info[key], key
         for key in ("distance", "reward_state", "reward_control", "prediction_error", "L_Zj_e_j"):

@@ -56,6 +56,7 @@ def _compare(
         _assert_obs(vobs[0], obs, slices, rules)
         assert vreward[0] == pytest.approx(reward, rel=1e-9, abs=1e-12)
         assert (vterm[0], vtrunc[0]) == (terminated, truncated)
+        assert set(info) <= set(vinfo), set(info) - set(vinfo)  # every key of the single env
         for key in ("solved", "forced", "solve_failed", "recovered", "hold_source", "plan_age", "n_solves"):
             assert vinfo[key][0] == info[key], key
         np.testing.assert_allclose(vinfo["applied_input"][0], info["applied_input"], rtol=1e-7, atol=1e-8)
