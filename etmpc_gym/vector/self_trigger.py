@@ -131,8 +131,8 @@ class SelfTriggerVectorEnv(BatchedVectorEnv):
         self._observations = np.zeros((n, self.single_observation_space.shape[0]))
         self._init_episodes(max_episode_steps, autoreset_mode)
         self._t = np.zeros(n, dtype=np.int64)
-        self.measurements = np.zeros(n, dtype=np.int64)
-        self._decisions: list[dict[str, Any]] = [{} for _ in range(n)]
+        #: Per environment, the single environment's decision logic over its lane (`_measure_and_solve`).
+        self._twins = [_twin(prototype, lane) for lane in self.lanes]
         self._truncated = np.zeros(n, dtype=bool)
 
     @property
@@ -147,23 +147,24 @@ class SelfTriggerVectorEnv(BatchedVectorEnv):
 
     # -- the decision point -------------------------------------------------------------------------
     def _measure_and_solve(self, i: int) -> None:
-        """`SelfTriggerEnv._measure_and_solve` for environment `i`: its next decision's plan."""
-        batch, lane = self.trigger_batch, self.lanes[i]
+        """`SelfTriggerEnv`'s measurement and solve for environment `i`: its next decision's plan.
+
+        The single environment's own code, on environment `i`'s twin (its lane as the trigger
+        environment), with the environment's warm start (and task) in the shared NMPC.
+        """
+        batch = self.trigger_batch
         tasks = getattr(batch, "tasks", None)
         if tasks is not None:
             tasks.load(i)
-        self.measurements[i] += 1
         warm = batch.solves.warm
         warm.load(i)
-        solve = lane.solve_now(force_after_recovery=False)
+        self._twins[i]._measure_and_solve()
         warm.store(i)
-        failed = solve.failed and not solve.recovered and solve.fallback == "none"
-        if lane.mpc.ancillary is not None and lane.plan is not None:
-            lane.drop_hold_feedback()  # the feedback acts on the predicted state, where it is zero
-        if lane.candidate is not None:
-            lane.update_cost_check()
-        solve_time = solve.solve_time if lane.report_timing else 0.0
-        self._decisions[i] = {"failed": failed, "status": solve.status, "solve_time": solve_time, "solves": 1}
+
+    @property
+    def measurements(self) -> np.ndarray:
+        """The measurements of every environment's episode so far (the decision at reset included)."""
+        return np.array([twin.measurements for twin in self._twins], dtype=np.int64)
 
     # -- BatchedVectorEnv ------------------------------------------------------------------------------
     def _own_truncations(self) -> np.ndarray:
@@ -176,7 +177,7 @@ class SelfTriggerVectorEnv(BatchedVectorEnv):
         obs = np.empty((len(rows), self._observations.shape[1]))
         for j, i in enumerate(rows.tolist()):
             self._t[i] = 0
-            self.measurements[i] = 0
+            self._twins[i].measurements = 0
             self._measure_and_solve(i)
             obs[j] = self.lanes[i].observe()
         info["measurements"] = self.measurements[rows].copy()
@@ -196,7 +197,7 @@ class SelfTriggerVectorEnv(BatchedVectorEnv):
         values = a.tolist()
         for i in rows:
             k[i] = decode_hold(values[i], self.max_hold)  # raises, naming the range
-        decisions = self._decisions
+        decisions = [twin._decision for twin in self._twins]
         solves = np.zeros(n, dtype=np.int64)
         for i in rows:
             solves[i] = decisions[i]["solves"]
@@ -270,7 +271,7 @@ class SelfTriggerVectorEnv(BatchedVectorEnv):
         solve_time = np.array([float(decisions[i].get("solve_time", 0.0)) for i in range(n)])
         for i in rows:
             if not (terminated[i] or truncated[i]):
-                self._measure_and_solve(i)
+                self._measure_and_solve(i)  # the twin's next decision (`decisions` keeps this one's)
         obs = self._observations.copy()
         for i in rows:
             obs[i] = lanes[i].observe()
@@ -307,6 +308,16 @@ class SelfTriggerVectorEnv(BatchedVectorEnv):
         )
         rewards = reward_cost + reward_solve + reward_measurement
         return obs, rewards, terminated, info
+
+
+def _twin(prototype: SelfTriggerEnv, lane: Any) -> SelfTriggerEnv:
+    """A self-triggered environment over `lane` (never stepped): its measurements and decisions."""
+    twin = object.__new__(type(prototype))  # it holds solvers: no copy
+    twin.__dict__.update(prototype.__dict__)
+    twin.trigger = lane
+    twin.measurements = 0
+    twin._decision = {}
+    return twin
 
 
 class ReachSelfTriggerVectorEnv(SelfTriggerVectorEnv):

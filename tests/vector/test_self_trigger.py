@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -128,3 +130,41 @@ def test_bad_input_is_refused() -> None:
         vec.step(np.array([0, 5]))
     with pytest.raises(ValueError, match="shape"):
         vec.step(np.array([0]))
+
+
+def _fail_solves(monkeypatch: pytest.MonkeyPatch, mpc, lanes) -> None:
+    """Every OCP solve fails (no plan, no warm start), the tube's rescue finds nothing."""
+    real = mpc.solve
+
+    def failing(x, *, shift=1, warm_start=True, relaxed=False):
+        plan = real(x, shift=shift, warm_start=warm_start, relaxed=relaxed)
+        if relaxed:
+            return plan
+        mpc.reset()
+        return dataclasses.replace(plan, success=False, status="Maximum_Iterations_Exceeded")
+
+    monkeypatch.setattr(mpc, "solve", failing)
+    for lane in lanes:
+        monkeypatch.setattr(lane, "_rescue", lambda x: None)
+
+
+def test_failed_measurements_equal_the_single_env(monkeypatch: pytest.MonkeyPatch) -> None:
+    """After a failed solve the decision holds one step and measures again, as the single environment."""
+    kwargs = {"mpc_settings": {"tightening": "feedback"}, "disturbance": "uniform", "disturbance_bound": 0.02}
+    single = gym.make("etmpc_gym/TwoLinkArmSelfTrigger-v0", report_timing=False, **kwargs).unwrapped
+    vec = SelfTriggerVectorEnv(1, "two_link", compile=False, report_timing=False, **kwargs)
+    assert vec.mpc.ancillary is not None
+    single.reset(seed=2)
+    vec.reset(seed=2)
+    for action in (1, 2, 4, 0, 3):
+        if action == 2:  # from the measurement after this hold on, every solve fails
+            _fail_solves(monkeypatch, single.mpc, [single.trigger])
+            _fail_solves(monkeypatch, vec.mpc, vec.lanes)
+        obs, reward, _, _, info = single.step(action)
+        vobs, vreward, _, _, vinfo = vec.step(np.array([action]))
+        _close(vobs[0], obs)
+        assert vreward[0] == pytest.approx(reward, rel=1e-9)
+        for key in ("steps", "forced", "solve_failed", "solves"):
+            assert vinfo[key][0] == info[key], key
+        _close(vinfo["inputs"][0], info["inputs"])
+    assert info["solve_failed"] and info["forced"] == "solve_failed" and info["steps"] == 1
