@@ -26,6 +26,8 @@ _TRIGGER = "etmpc_gym.trigger.env:TriggerEnv"
 _VECTOR = "etmpc_gym.vector.torque:"
 _VECTOR_TRIGGER = "etmpc_gym.vector.trigger:TriggerVectorEnv"
 _VECTOR_REACH_TRIGGER = "etmpc_gym.vector.reach:ReachTriggerVectorEnv"
+_VECTOR_SELF = "etmpc_gym.vector.self_trigger:SelfTriggerVectorEnv"
+_VECTOR_REACH_SELF = "etmpc_gym.vector.self_trigger:ReachSelfTriggerVectorEnv"
 _REACH = "etmpc_gym.envs.reach:ReachEnv"
 _REACH_TRIGGER = "etmpc_gym.trigger.reach:ReachTriggerEnv"
 _SELF = "etmpc_gym.trigger.self_env:SelfTriggerEnv"
@@ -77,6 +79,15 @@ _VECTOR_ENVS: dict[str, str] = {
     "etmpc_gym/UR5ReachTrigger-v0": _VECTOR_REACH_TRIGGER,
     "etmpc_gym/PandaReachTrigger-v0": _VECTOR_REACH_TRIGGER,
     "etmpc_gym/ManipulatorReachTrigger-v0": _VECTOR_REACH_TRIGGER,
+    # The self-triggered ids' batches (used once their registration below passes `vector_entry_point`).
+    "etmpc_gym/TwoLinkArmSelfTrigger-v0": _VECTOR_SELF,
+    "etmpc_gym/UR5SelfTrigger-v0": _VECTOR_SELF,
+    "etmpc_gym/PandaSelfTrigger-v0": _VECTOR_SELF,
+    "etmpc_gym/ManipulatorSelfTrigger-v0": _VECTOR_SELF,
+    "etmpc_gym/TwoLinkArmReachSelfTrigger-v0": _VECTOR_REACH_SELF,
+    "etmpc_gym/UR5ReachSelfTrigger-v0": _VECTOR_REACH_SELF,
+    "etmpc_gym/PandaReachSelfTrigger-v0": _VECTOR_REACH_SELF,
+    "etmpc_gym/ManipulatorReachSelfTrigger-v0": _VECTOR_REACH_SELF,
 }
 
 

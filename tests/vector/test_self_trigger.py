@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from gymnasium.vector import AutoresetMode
 
-import etmpc_gym  # noqa: F401  (registers the ids)
+import etmpc_gym
 from etmpc_gym.vector.self_trigger import ReachSelfTriggerVectorEnv, SelfTriggerVectorEnv
 
 DISTURBED = {"disturbance": "uniform", "disturbance_bound": 0.01}
@@ -168,3 +168,14 @@ def test_failed_measurements_equal_the_single_env(monkeypatch: pytest.MonkeyPatc
             assert vinfo[key][0] == info[key], key
         _close(vinfo["inputs"][0], info["inputs"])
     assert info["solve_failed"] and info["forced"] == "solve_failed" and info["steps"] == 1
+
+
+def test_every_self_triggered_id_has_its_batch_in_the_table() -> None:
+    """The table the registration reads names a batch of the right kind for every self-triggered id."""
+    import importlib
+
+    for env_id in etmpc_gym.SELF_TRIGGER_ENV_IDS:
+        module, name = etmpc_gym._VECTOR_ENVS[env_id].split(":")
+        cls = getattr(importlib.import_module(module), name)
+        expected = ReachSelfTriggerVectorEnv if "Reach" in env_id else SelfTriggerVectorEnv
+        assert cls is expected
