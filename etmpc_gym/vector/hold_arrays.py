@@ -220,6 +220,9 @@ class HoldArrays(RuleArrays):
             plan = None
         if self.has_local[i]:
             xhat_local = self.xhat_local[i].copy()
+        # What `drop_hold_feedback` took from the plan (for `restore_hold_feedback`): an `EpisodeState`
+        # does not carry it and `load_episode` forgets it; the plan is the same, so it still applies.
+        dropped = getattr(lane, "_dropped_gains", None)
         # The constructors, not `replace`: `dataclasses.replace` introspects the fields at every call,
         # which cost as much as the rest of the push.
         lane.load_episode(
@@ -252,6 +255,8 @@ class HoldArrays(RuleArrays):
                 ),
             )
         )
+        if dropped is not None and plan is not None:
+            lane._dropped_gains = dropped
         self.dirty[i] = False
 
     # -- a hold step ----------------------------------------------------------------------------------
@@ -283,6 +288,15 @@ class HoldArrays(RuleArrays):
         dx = x - self.xhat[rows, m]
         du = np.matmul(dx[:, None, :], self.gains_t[rows, m])[:, 0]
         return np.minimum(np.maximum(du + u, self.u_min), self.u_max)
+
+    def unclipped(self, rows: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """`inputs` before the clipping into U: `u*_m + K_m (x - xhat_m)` (`unclipped_hold_input`'s)."""
+        m = self.age[rows]
+        u = self.plan_u[rows, m]
+        if not self.feedback:
+            return u.copy()
+        dx = x - self.xhat[rows, m]
+        return np.matmul(dx[:, None, :], self.gains_t[rows, m])[:, 0] + u
 
     def local_inputs(self, rows: np.ndarray, x: np.ndarray) -> np.ndarray:
         """`h(x)` clipped into U at the states `x` of `rows` (`RobustNMPC.local_control`, same sums)."""

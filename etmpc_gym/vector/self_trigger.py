@@ -12,9 +12,11 @@ of the episode), and then solves for every environment whose episode goes on, ea
 
 Every decision solves, so the solves (and their Python around the solver) weigh more than in the trigger
 batch; the held steps, which the single environment takes one `TriggerEnv.step` at a time, are the part
-that batching cuts. The held steps run through the lanes' own code (`fast_holds=False`): a held input of a
-self-triggered hold needs its value before the clipping (`info["violation_U"]`), which the array holds do
-not keep.
+that batching cuts. Where the trigger batch takes its holds as arrays (`HoldArrays`: the default settings'
+open-loop self-triggered holds, whose tube feedback is dropped at every measurement), so do the held
+steps here, with the held input before the clipping (`info["violation_U"]`) from the arrays
+(`HoldArrays.unclipped`); the lanes are written from the arrays before each measurement. The goal-conditioned
+batch takes them through the lanes' own code.
 
 The episode counts plant steps (`episode_steps`, truncation as the single environment's), not decisions;
 autoreset, seeding and the `info` masks follow `etmpc_gym.vector.base`. `info` holds the single
@@ -54,13 +56,13 @@ class _GivenTrigger:
 
 
 class _TriggerBatch(_GivenTrigger, TriggerVectorEnv):
-    def __init__(self, trigger: Any, num_envs: int, compile: bool) -> None:
+    def __init__(self, trigger: Any, num_envs: int, compile: bool, fast_holds: bool) -> None:
         self._given = trigger
-        super().__init__(num_envs, "prototype", compile=compile, fast_holds=False)
+        super().__init__(num_envs, "prototype", compile=compile, fast_holds=fast_holds)
 
 
 class _ReachTriggerBatch(_GivenTrigger, ReachTriggerVectorEnv):
-    def __init__(self, trigger: Any, num_envs: int, compile: bool) -> None:
+    def __init__(self, trigger: Any, num_envs: int, compile: bool, fast_holds: bool) -> None:
         self._given = trigger
         super().__init__(num_envs, "prototype", compile=compile)
 
@@ -75,6 +77,9 @@ class SelfTriggerVectorEnv(BatchedVectorEnv):
             self-triggered ids).
         autoreset_mode: `"NextStep"` (default), `"SameStep"` or `"Disabled"` (or the `AutoresetMode`).
         compile: Compile the batched plant (default); `False`: CasADi's virtual machine.
+        fast_holds: Take the held steps as array operations where the trigger batch can
+            (`TriggerVectorEnv`'s `fast_holds`; the goal-conditioned batch never does); `False`: through
+            the lanes' own code.
         **kwargs: Every other argument of `SelfTriggerEnv` (`max_hold`, `measurement_penalty`,
             `solve_penalty`, `episode_steps`, `mpc_settings`, ...) and of its trigger and torque
             environments, the same for every environment. `env=` and a `render_mode` are refused.
@@ -101,6 +106,7 @@ class SelfTriggerVectorEnv(BatchedVectorEnv):
         max_episode_steps: int | None = None,
         autoreset_mode: Any = AutoresetMode.NEXT_STEP,
         compile: bool = True,
+        fast_holds: bool = True,
         **kwargs: Any,
     ) -> None:
         if "env" in kwargs:
@@ -113,7 +119,7 @@ class SelfTriggerVectorEnv(BatchedVectorEnv):
         prototype = self.single_class(robot, **kwargs)
         self.prototype = prototype
         batch_class = _ReachTriggerBatch if self.single_class is ReachSelfTriggerEnv else _TriggerBatch
-        self.trigger_batch = batch_class(prototype.trigger, n, compile)
+        self.trigger_batch = batch_class(prototype.trigger, n, compile, bool(fast_holds))
         self.lanes = self.trigger_batch.lanes
         self.mpc = prototype.mpc
         self.max_hold, self.episode_steps = prototype.max_hold, prototype.episode_steps
@@ -156,10 +162,15 @@ class SelfTriggerVectorEnv(BatchedVectorEnv):
         tasks = getattr(batch, "tasks", None)
         if tasks is not None:
             tasks.load(i)
+        arrays, lane = batch.hold_arrays, self.lanes[i]
+        if arrays is not None:  # the lane as the arrays left it
+            arrays.push(i, lane, batch.batch.state[i])
         warm = batch.solves.warm
         warm.load(i)
         self._twins[i]._measure_and_solve()
         warm.store(i)
+        if arrays is not None:
+            arrays.pull(i, lane)
 
     @property
     def measurements(self) -> np.ndarray:
@@ -188,6 +199,7 @@ class SelfTriggerVectorEnv(BatchedVectorEnv):
         self, actions: Any, active: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, np.ndarray]]:
         n, batch, lanes = self.num_envs, self.trigger_batch, self.lanes
+        physics = batch.batch
         batch._np_random = self.np_random
         a = np.asarray(actions)
         if a.shape != (n,):
@@ -198,105 +210,77 @@ class SelfTriggerVectorEnv(BatchedVectorEnv):
         for i in rows:
             k[i] = decode_hold(values[i], self.max_hold)  # raises, naming the range
         decisions = [twin._decision for twin in self._twins]
-        solves = np.zeros(n, dtype=np.int64)
-        for i in rows:
-            solves[i] = decisions[i]["solves"]
-        traces: dict[int, dict[str, list]] = {
-            i: {"states": [lanes[i].measured_state.copy()], "inputs": [], "stage_costs": [], "distances": []}
-            for i in rows
-        }
-        viol_x: dict[int, list[float]] = {i: [] for i in rows}
-        viol_u: dict[int, list[float]] = {i: [] for i in rows}
+        failed = np.array([bool(d.get("failed", False)) for d in decisions])
+        solves = np.array([int(d.get("solves", 0)) for d in decisions], dtype=np.int64)
+        start_states = physics.state.copy()  # the decisions' measured states
         reward_cost = np.zeros(n)
         forced: list[str | None] = [None] * n
         terminated = np.zeros(n, dtype=bool)
         self._truncated = truncated = np.zeros(n, dtype=bool)
         running = active.copy()
-        last: dict[str, np.ndarray] = {}
+        infos: list[dict[str, Any]] = []  # the sub-steps' info (fresh arrays every sub-step)
         zeros = np.zeros(n, dtype=np.int64)  # the held steps' action: hold
-        dt, horizon = self._dt, self.prototype.horizon
+        asked = np.zeros(n, dtype=bool)
+        dt, horizon, nu = self._dt, self.prototype.horizon, self._nu
+        stepped: list[np.ndarray] = []  # per sub-step: the environments it stepped, and what they did
+        record: dict[str, list[np.ndarray]] = {key: [] for key in ("x", "u", "cost", "distance", "vx", "vu")}
         for s in range(int(k.max(initial=0))):
-            unclipped: dict[int, np.ndarray | None] = {}
             for i in np.flatnonzero(running).tolist():
-                lane, failed = lanes[i], decisions[i]["failed"]
-                if failed and s >= 1:
+                if failed[i] and s >= 1:
                     forced[i] = "solve_failed"  # the fallback acted on the decision's measurement
                     running[i] = False
-                elif not failed and (lane.plan is None or lane.plan_age >= horizon):
+                elif not failed[i] and not self._has_plan_left(i, horizon):
                     forced[i] = "plan_end"  # a guard: with K <= N a fresh plan never runs out
                     running[i] = False
-                else:
-                    unclipped[i] = None if failed else lane.unclipped_hold_input()
             if not running.any():
                 break
+            raw, has_raw = self._unclipped(running & ~failed, asked)
             with np.errstate(all="ignore"):
                 _, _, diverged, info = batch._step_rows(zeros, running)
-            for key, value in info.items():
-                if key not in last:
-                    last[key] = np.array(value, copy=True)
-                else:
-                    last[key][running] = value[running]
-            applied, cost, distance = info["applied_input"], info["reward_cost"], info["distance"]
-            violation, solved = info["constraint_violation"], info["solved"]
+            infos.append(info)
+            applied, cost = info["applied_input"], info["reward_cost"]
+            raw = np.where(has_raw[:, None], raw, applied)
+            excess = np.maximum(raw - self._u_max, 0.0) + np.maximum(self._u_min - raw, 0.0)
+            stepped.append(running.copy())
+            record["x"].append(physics.state.copy())
+            record["u"].append(np.array(applied, dtype=float).reshape(n, nu))
+            record["cost"].append(-cost / dt)
+            record["distance"].append(np.array(info["distance"], dtype=float))
+            record["vx"].append(np.array(info["constraint_violation"], dtype=float))
+            record["vu"].append(np.linalg.norm(excess, axis=1))
+            run = np.flatnonzero(running)
+            solves[run] += info["solved"][run]  # forced by the trigger environment after a failed solve
+            reward_cost[run] += cost[run]
+            self._t[run] += 1
+            truncated[run] |= self._t[run] >= self.episode_steps
+            terminated[run] = diverged[run]
+            ended = running & (terminated | truncated)
             switched = info.get("goal_switched")
-            for i in np.flatnonzero(running).tolist():
-                trace = traces[i]
-                if solved[i]:  # forced by the trigger environment after a failed solve
-                    solves[i] += 1
-                u = applied[i]
-                raw = u if unclipped[i] is None else unclipped[i]
-                excess = np.maximum(raw - self._u_max, 0.0) + np.maximum(self._u_min - raw, 0.0)
-                trace["states"].append(lanes[i].measured_state.copy())
-                trace["inputs"].append(np.array(u, dtype=float))
-                trace["stage_costs"].append(-float(cost[i]) / dt)
-                trace["distances"].append(float(distance[i]))
-                viol_x[i].append(float(violation[i]))
-                viol_u[i].append(float(np.linalg.norm(excess)))
-                reward_cost[i] += float(cost[i])
-                self._t[i] += 1
-                if self._t[i] >= self.episode_steps:
-                    truncated[i] = True
-                terminated[i] = bool(diverged[i])
-                if terminated[i] or truncated[i]:
-                    running[i] = False
-                elif switched is not None and switched[i]:  # also after the hold's last step
-                    forced[i] = "goal_switch"
-                    running[i] = False
-                elif s + 1 >= k[i]:
-                    running[i] = False
+            cut = running & ~ended & (switched if switched is not None else False)
+            for i in np.flatnonzero(cut).tolist():
+                forced[i] = "goal_switch"  # also after the hold's last step
+            running &= ~ended & ~cut & (s + 1 < k)
         reward_solve = -self.solve_penalty * solves
         reward_measurement = np.full(n, -self.measurement_penalty)
-        failed = np.array([bool(decisions[i].get("failed", False)) for i in range(n)])
-        status = np.array([decisions[i].get("status", "") for i in range(n)], dtype=object)
-        solve_time = np.array([float(decisions[i].get("solve_time", 0.0)) for i in range(n)])
+        status = np.array([d.get("status", "") for d in decisions], dtype=object)
+        solve_time = np.array([float(d.get("solve_time", 0.0)) for d in decisions])
         for i in rows:
             if not (terminated[i] or truncated[i]):
                 self._measure_and_solve(i)  # the twin's next decision (`decisions` keeps this one's)
         obs = self._observations.copy()
+        arrays = batch.hold_arrays
         for i in rows:
+            if arrays is not None:  # an episode's end has no measurement: the lane as the arrays left it
+                arrays.push(i, lanes[i], physics.state[i])
             obs[i] = lanes[i].observe()
-        info = {key: value for key, value in last.items() if not key.startswith("_")}
-        steps = np.zeros(n, dtype=np.int64)
-        sequences = {key: np.empty(n, dtype=object) for key in _SEQUENCES}
-        for i in rows:
-            trace = traces[i]
-            steps[i] = len(trace["inputs"])
-            sequences["states"][i] = np.array(trace["states"])
-            sequences["inputs"][i] = np.array(trace["inputs"]).reshape(len(trace["inputs"]), self._nu)
-            sequences["stage_costs"][i] = np.array(trace["stage_costs"])
-            sequences["distances"][i] = np.array(trace["distances"])
-            sequences["violation_X"][i] = np.array(viol_x[i])
-            sequences["violation_U"][i] = np.array(viol_u[i])
+        info = _last_info(infos, stepped)
+        info.update(self._sequences(rows, start_states, stepped, record))
         info.update(
             {
                 "k": k,
-                "steps": steps,
-                "measurements": self.measurements.copy(),
+                "measurements": self.measurements,
                 "n_solves": np.array([lane.n_solves for lane in lanes], dtype=np.int64),
                 "solves": solves,
-                **sequences,
-                "max_violation_X": np.array([max(viol_x.get(i, []), default=0.0) for i in range(n)]),
-                "max_violation_U": np.array([max(viol_u.get(i, []), default=0.0) for i in range(n)]),
                 "forced": np.array(forced, dtype=object),
                 "solve_failed": failed,
                 "solver_status": status,
@@ -308,6 +292,88 @@ class SelfTriggerVectorEnv(BatchedVectorEnv):
         )
         rewards = reward_cost + reward_solve + reward_measurement
         return obs, rewards, terminated, info
+
+    def _has_plan_left(self, i: int, horizon: int) -> bool:
+        """Whether environment `i` holds a plan with inputs left (the arrays', which lead, or its lane's)."""
+        arrays = self.trigger_batch.hold_arrays
+        if arrays is not None:
+            return bool(arrays.has_plan[i]) and int(arrays.age[i]) < horizon
+        lane = self.lanes[i]
+        return lane.plan is not None and lane.plan_age < horizon
+
+    def _unclipped(self, rows: np.ndarray, asked: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The held inputs before the clipping of the environments `rows` (a mask) that hold their plan.
+
+        Returns:
+            `(B, nu)` inputs and the mask of the environments that have one (`unclipped_hold_input`: the
+            others solve, forced, and their applied input is their raw input).
+        """
+        n, nu = self.num_envs, self._nu
+        arrays = self.trigger_batch.hold_arrays
+        raw, has = np.zeros((n, nu)), np.zeros(n, dtype=bool)
+        if arrays is not None:
+            hold, _ = arrays.holding(asked, rows)
+            held = np.flatnonzero(hold)
+            if len(held):
+                raw[held] = arrays.unclipped(held, self.trigger_batch.batch.state[held])
+                has[held] = True
+            return raw, has
+        for i in np.flatnonzero(rows).tolist():
+            u = self.lanes[i].unclipped_hold_input()
+            if u is not None:
+                raw[i], has[i] = u, True
+        return raw, has
+
+    def _sequences(
+        self,
+        rows: list[int],
+        start: np.ndarray,
+        stepped: list[np.ndarray],
+        record: dict[str, list[np.ndarray]],
+    ) -> dict[str, np.ndarray]:
+        """Each environment's sequences of the decision (`states`, `inputs`, ...) from the sub-steps."""
+        n, nu, nx = self.num_envs, self._nu, self._nx
+        out = {key: np.empty(n, dtype=object) for key in _SEQUENCES}
+        steps = np.zeros(n, dtype=np.int64)
+        max_x, max_u = np.zeros(n), np.zeros(n)
+        if stepped:
+            mask = np.array(stepped)  # (S, B)
+            arrays = {key: np.array(values) for key, values in record.items()}  # (S, B, ...)
+        for i in rows:
+            if stepped:
+                sel = mask[:, i]
+                x, u = arrays["x"][sel, i], arrays["u"][sel, i]
+                cost, distance = arrays["cost"][sel, i], arrays["distance"][sel, i]
+                vx, vu = arrays["vx"][sel, i], arrays["vu"][sel, i]
+            else:
+                x, u = np.zeros((0, nx)), np.zeros((0, nu))
+                cost = distance = vx = vu = np.zeros(0)
+            steps[i] = len(u)
+            out["states"][i] = np.concatenate([start[i][None], x])
+            out["inputs"][i], out["stage_costs"][i], out["distances"][i] = u, cost, distance
+            out["violation_X"][i], out["violation_U"][i] = vx, vu
+            max_x[i] = vx.max(initial=0.0)
+            max_u[i] = vu.max(initial=0.0)
+        return {"steps": steps, **out, "max_violation_X": max_x, "max_violation_U": max_u}
+
+
+def _last_info(infos: list[dict[str, Any]], stepped: list[np.ndarray]) -> dict[str, Any]:
+    """Every environment's info of its last sub-step (one gather per key over the stacked sub-steps)."""
+    if not infos:
+        return {}
+    mask = np.array(stepped)  # (S, B)
+    count = len(infos)
+    last = count - 1 - np.argmax(mask[::-1], axis=0)  # an environment that never stepped: the last one
+    envs = np.arange(mask.shape[1])
+    out: dict[str, Any] = {}
+    for key in infos[0]:
+        if key.startswith("_"):
+            continue
+        if count == 1:
+            out[key] = infos[0][key]
+        else:
+            out[key] = np.stack([info[key] for info in infos])[last, envs]
+    return out
 
 
 def _twin(prototype: SelfTriggerEnv, lane: Any) -> SelfTriggerEnv:

@@ -179,3 +179,28 @@ def test_every_self_triggered_id_has_its_batch_in_the_table() -> None:
         cls = getattr(importlib.import_module(module), name)
         expected = ReachSelfTriggerVectorEnv if "Reach" in env_id else SelfTriggerVectorEnv
         assert cls is expected
+
+
+def test_array_holds_agree_with_the_lanes_code() -> None:
+    """The held steps as arrays against every held step through the lanes, a batch of 4 with resets."""
+    kwargs = {**DISTURBED, "episode_steps": 40, "report_timing": False}
+    fast = SelfTriggerVectorEnv(4, "two_link", compile=False, **kwargs)
+    slow = SelfTriggerVectorEnv(4, "two_link", compile=False, fast_holds=False, **kwargs)
+    assert fast.trigger_batch.hold_arrays is not None and slow.trigger_batch.hold_arrays is None
+    a, _ = fast.reset(seed=5)
+    b, _ = slow.reset(seed=5)
+    np.testing.assert_array_equal(a, b)
+    rng = np.random.default_rng(3)
+    ends = 0
+    for _ in range(25):
+        actions = rng.integers(fast.max_hold, size=4)
+        a, ra, ta, tra, ia = fast.step(actions)
+        b, rb, tb, trb, ib = slow.step(actions)
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-13)
+        np.testing.assert_allclose(ra, rb, rtol=1e-12, atol=1e-14)
+        assert (ta == tb).all() and (tra == trb).all() and (ia["steps"] == ib["steps"]).all()
+        for i in np.flatnonzero(ia["_states"]):  # the environments that decided (not those reset)
+            np.testing.assert_allclose(ia["states"][i], ib["states"][i], rtol=1e-12, atol=1e-13)
+            np.testing.assert_allclose(ia["violation_U"][i], ib["violation_U"][i], rtol=1e-12, atol=1e-14)
+        ends += int(tra.sum())
+    assert ends >= 4
