@@ -45,15 +45,21 @@ from etmpc_gym.vector.hold_rules import RuleArrays
 __all__ = ["HoldArrays"]
 
 
-def applies_to(env: Any) -> bool:
-    """Whether the hold steps of trigger environment `env`'s configuration can be taken as arrays."""
-    return (
+def applies_to(env: Any, goals: bool = False) -> bool:
+    """Whether the hold steps of trigger environment `env`'s configuration can be taken as arrays.
+
+    `goals`: for a goal-conditioned batch, which gives every environment its goal and `Phi`
+    (`HoldArrays.set_goal_row`): reaching goals at rest without dual mode (tracking moves the reference at
+    every step).
+    """
+    simple = (
         not env.continuous
         and env.candidate is None
         and (env.rule_constants == "plan" or not env.observe_rules)
-        and not env.mpc.settings.parametric
-        and not env.follows_goal
     )
+    if goals:
+        return simple and env.reach_env.task_mode == "reach" and not env.dual_mode
+    return simple and not env.mpc.settings.parametric and not env.follows_goal
 
 
 class HoldArrays(RuleArrays):
@@ -136,6 +142,23 @@ class HoldArrays(RuleArrays):
         self.h_goal = np.asarray(terminal.x_goal, dtype=float)
         self.h_u = np.asarray(terminal.u_goal, dtype=float)
         self.h_gain_t = np.asarray(terminal.K, dtype=float).T.copy()
+        #: Per environment, the rules' goal and `Phi` once `set_goal_row` gave one (goal-conditioned
+        #: batches); `None`: every environment's are the prototype's (`goal`, `phi_goal`, `P`, `alpha`).
+        self.goals: np.ndarray | None = None
+
+    def set_goal_row(self, i: int, goal: np.ndarray, terminal: Any) -> None:
+        """Environment `i` measures against `goal` and its `Phi` is `terminal`'s (before its `pull`)."""
+        if self.goals is None:
+            n = len(self.age)
+            self.goals = np.tile(self.goal, (n, 1))
+            self.phi_goals = np.tile(self.phi_goal, (n, 1))
+            self.phi_outsides, self.phi_insides = np.full(n, self.phi_outside), np.full(n, self.phi_inside)
+            self.Ps, self.alphas = np.tile(self.P, (n, 1, 1)), np.full(n, self.alpha)
+        _, outside, inside = phi_screen(terminal)
+        self.goals[i] = goal
+        self.phi_goals[i] = terminal.x_goal
+        self.phi_outsides[i], self.phi_insides[i] = outside, inside
+        self.Ps[i], self.alphas[i] = terminal.P, terminal.alpha
 
     # -- the lanes <-> the arrays ---------------------------------------------------------------------
     def pull(self, i: int, lane: Any) -> None:
@@ -203,7 +226,8 @@ class HoldArrays(RuleArrays):
                 [0.5 * bounds.curvature_factor * bounds.curvature for _, bounds in analysed]
             )
         # One (rows * k, nx) product: per row the same sums as the (k, nx) one of a single pull.
-        dh = (xhat - self.goal).reshape(-1, self.nx)
+        goal = self.goal if self.goals is None else self.goals[index][:, None, :]
+        dh = (xhat - goal).reshape(-1, self.nx)
         off_goal = np.sqrt(np.einsum("ij,ij->i", dh, dh)).reshape(len(rows), k)
         self.plan_table[index, :k, 2] = self.lambda_min_Q * off_goal * off_goal
 
@@ -303,8 +327,10 @@ class HoldArrays(RuleArrays):
         du = np.matmul((x - self.h_goal)[:, None, :], self.h_gain_t)[:, 0]
         return np.minimum(np.maximum(du + self.h_u, self.u_min), self.u_max)
 
-    def _measure(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """`||x - x_goal||` and `x in Phi` of the states `x` (the distance decides where it can)."""
+    def _measure(self, x: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`||x - x_goal||` and `x in Phi` of the states `x` of `rows` (the distance decides where it can)."""
+        if self.goals is not None:
+            return self._measure_rows(x, rows)
         dg = x - self.goal
         distance = np.sqrt(np.einsum("ij,ij->i", dg, dg))
         if self.phi_at_goal:
@@ -316,6 +342,19 @@ class HoldArrays(RuleArrays):
         edge = ~in_phi & (d_phi <= self.phi_outside)
         if edge.any():
             in_phi[edge] = np.einsum("ij,jk,ik->i", dp[edge], self.P, dp[edge]) <= self.alpha
+        return distance, in_phi
+
+    def _measure_rows(self, x: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`_measure` with a goal and `Phi` per environment (`set_goal_row`)."""
+        dg = x - self.goals[rows]
+        distance = np.sqrt(np.einsum("ij,ij->i", dg, dg))
+        dp = x - self.phi_goals[rows]
+        d_phi = np.sqrt(np.einsum("ij,ij->i", dp, dp))
+        in_phi = d_phi < self.phi_insides[rows]
+        edge = ~in_phi & (d_phi <= self.phi_outsides[rows])
+        if edge.any():
+            at = np.asarray(rows)[edge]
+            in_phi[edge] = np.einsum("ij,ijk,ik->i", dp[edge], self.Ps[at], dp[edge]) <= self.alphas[at]
         return distance, in_phi
 
     def advance_local(
@@ -339,7 +378,7 @@ class HoldArrays(RuleArrays):
         self.xhat_local[rows], self.has_local[rows] = xl, True
         d = x - xl
         e = np.sqrt(np.einsum("ij,ij->i", d, d))
-        distance, in_phi = self._measure(x)
+        distance, in_phi = self._measure(x, rows)
         ratios = self.ratios[rows]
         ratios[:, :2] = 0.0
         self.ratios[rows] = ratios
@@ -376,7 +415,7 @@ class HoldArrays(RuleArrays):
         # numpy's floating-point warnings are silenced by the caller (`BatchedVectorEnv.step`)
         d = x - xh
         e = np.sqrt(np.einsum("ij,ij->i", d, d))
-        distance, in_phi = self._measure(x)
+        distance, in_phi = self._measure(x, rows)
         k = len(rows)
         if self.observe_rules:
             ratios = self._rules(rows, r, every, m, e, distance, plan, ages)

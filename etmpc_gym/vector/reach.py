@@ -38,6 +38,7 @@ import numpy as np
 from etmpc_gym.cost import QuadraticCost
 from etmpc_gym.tasks import Task
 from etmpc_gym.trigger.reach import ReachTriggerEnv
+from etmpc_gym.vector.hold_arrays import HoldArrays, applies_to
 from etmpc_gym.vector.solves import check_solve_threads
 from etmpc_gym.vector.trigger import TriggerVectorEnv
 
@@ -266,10 +267,20 @@ class ReachTriggerVectorEnv(TriggerVectorEnv):
             raise ValueError(
                 f"solve_threads must be 1 for the goal-conditioned vector environment, got {solve_threads!r}"
             )
-        kwargs.pop("fast_holds", None)  # holds on moving goals always take the lanes' code
+        fast_holds = bool(kwargs.pop("fast_holds", True))
         super().__init__(num_envs, robot, fast_holds=False, **kwargs)
-        self.tasks = TaskSlots(self.mpc, self.num_envs)
-        self._track = self.prototype.reach_env.task_mode == "track"
+        n, prototype = self.num_envs, self.prototype
+        self.tasks = TaskSlots(self.mpc, n)
+        self._track = prototype.reach_env.task_mode == "track"
+        #: The hold steps as arrays, each environment with its goal and `Phi` (reaching, see `applies_to`).
+        self.hold_arrays = (
+            HoldArrays(prototype, n) if fast_holds and applies_to(prototype, goals=True) else None
+        )
+        nx, nu = self.robot.nx, self.robot.nu
+        # Every environment's reference and next switch as arrays (the cost and switches of the holds).
+        self._x_ref, self._u_ref = np.zeros((n, nx)), np.zeros((n, nu))
+        self._next_switch = np.full(n, np.inf)
+        self._Q, self._R = prototype.reach_env.cost.Q, prototype.reach_env.cost.R
 
     def _prototype(self, robot: Any, trigger_kwargs: dict[str, Any]) -> ReachTriggerEnv:
         return ReachTriggerEnv(robot, **trigger_kwargs)
@@ -296,6 +307,9 @@ class ReachTriggerVectorEnv(TriggerVectorEnv):
             tasks.store(i)
             self.solves.warm.forget(i)
             obs[j] = lane.start_episode(view.state)
+            self._task_arrays(i)
+            if self.hold_arrays is not None:
+                self._pull(i)
         zeros = np.zeros(len(rows))
         info = {
             "distance": distance,
@@ -306,19 +320,38 @@ class ReachTriggerVectorEnv(TriggerVectorEnv):
         }
         return obs, info
 
+    def _task_arrays(self, i: int) -> None:
+        """Environment `i`'s reference and next switch into the arrays (after a reset or a switch)."""
+        view = self.views[i]
+        self._x_ref[i], self._u_ref[i] = view.cost.x_goal, view.cost.u_goal
+        self._next_switch[i] = view._next_switch
+
+    def _pull(self, i: int) -> None:
+        """Lane `i` (its task loaded) into the hold arrays, with its goal and `Phi`."""
+        lane, arrays = self.lanes[i], self.hold_arrays
+        arrays.set_goal_row(i, lane.rules.x_goal, self.mpc.terminal)
+        arrays.pull(i, lane)
+
     def _step_rows(
         self, actions: Any, active: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, np.ndarray]]:
         n, batch, lanes, views, tasks = self.num_envs, self.batch, self.lanes, self.views, self.tasks
-        warm, rng = self.solves.warm, self.np_random
+        warm, rng, arrays = self.solves.warm, self.np_random, self.hold_arrays
         recompute = self._recompute(actions)
-        rows = np.flatnonzero(active).tolist()
+        if arrays is not None:
+            hold, _ = arrays.holding(recompute, active)
+        else:
+            hold = np.zeros(n, dtype=bool)
+        general = np.flatnonzero(active & ~hold).tolist()
+        hold_rows = np.flatnonzero(hold)
         wants = recompute.astype(np.int64).tolist()
         U = np.zeros((n, self.robot.nu))
         decisions: list[Any] = [None] * n
         # 1. decide, solve where asked or forced, take the input: each lane on its own task and warm start
-        for i in rows:
+        for i in general:
             lane = lanes[i]
+            if arrays is not None:
+                arrays.push(i, lane, batch.state[i])
             tasks.load(i)
             d = lane.begin_step(wants[i])
             if d.solved:
@@ -327,6 +360,8 @@ class ReachTriggerVectorEnv(TriggerVectorEnv):
                 warm.store(i)
             U[i] = lane.choose_input(d)
             decisions[i] = d
+        if len(hold_rows):
+            U[hold_rows] = arrays.inputs(hold_rows, batch.state[hold_rows])
         x_before = batch.state
         # 2. the plants in one call
         result = batch.step_batch(rng, U, active)
@@ -334,25 +369,57 @@ class ReachTriggerVectorEnv(TriggerVectorEnv):
         times = batch.time.tolist()
         state_cost, control_cost = np.zeros(n), np.zeros(n)
         distance = result["distance"]
-        goals = np.zeros((n, self._nx))
         switched = np.zeros(n, dtype=bool)
         obs = self._observations.copy()
         solved, forced, failed, recovered = [False] * n, [False] * n, [False] * n, [False] * n
         solve_time, check_time = [0.0] * n, [0.0] * n
         status, source, fallback = ["held"] * n, [self._hold_source] * n, ["none"] * n
-        # 3. each lane's task (reference, switch), prediction, rules and observation
-        for i in rows:
+        # 3a. the holds on arrays: cost on the reference, distance, the prediction and rules, switches due
+        switching: list[int] = []
+        if len(hold_rows):
+            h = hold_rows
+            dx, du = x_before[h] - self._x_ref[h], u_sat[h] - self._u_ref[h]
+            state_cost[h] = np.einsum("bi,ij,bj->b", dx, self._Q, dx)
+            control_cost[h] = np.einsum("bi,ij,bj->b", du, self._R, du)
+            dg = x_next[h] - self._x_ref[h]
+            distance[h] = np.sqrt(np.einsum("bi,bi->b", dg, dg))
+            advanced = arrays.advance(h, x_next[h], state_cost[h] + control_cost[h])
+            obs[h, : advanced.shape[1]] = advanced
+            obs[h, advanced.shape[1] :] = self._x_ref[h]
+            env = self.prototype.reach_env
+            due = batch.time[h] >= self._next_switch[h] - 1e-9
+            if env.goal_tolerance is not None:
+                due |= distance[h] <= env.goal_tolerance
+            for i in h.tolist():
+                view = views[i]
+                view._state, view._time = x_next[i], times[i]
+            switching = h[due].tolist()
+        # 3b. each general lane's task (reference, switch), prediction, rules and observation, and the
+        # holds whose goal switches (their lanes written from the arrays), in environment order: the
+        # switches draw from the batch's generator in that order
+        for i in sorted(general + switching):
             lane, view, d = lanes[i], views[i], decisions[i]
-            x_i, u_i = x_before[i], u_sat[i]
-            sc, cc = view.cost.terms(x_i, u_i)  # on the reference at the step's start
-            state_cost[i], control_cost[i] = sc, cc
             xn = x_next[i].copy()
+            if d is None:  # a hold on arrays whose goal switches
+                _, switched[i] = view.advance(xn, times[i], rng)
+                arrays.push(i, lane, xn)
+                tasks.load(i)
+                obs[i] = follow_task(lane, bool(switched[i]))
+                tasks.store(i)
+                self._task_arrays(i)
+                self._pull(i)
+                continue
+            sc, cc = view.cost.terms(x_before[i], u_sat[i])  # on the reference at the step's start
+            state_cost[i], control_cost[i] = sc, cc
             distance[i], switched[i] = view.advance(xn, times[i], rng)
             tasks.load(i)
             lane.finish_step(d, xn, sc + cc, None if path is None else path[i])
             obs[i] = follow_task(lane, bool(switched[i]))
             tasks.store(i)
-            goals[i] = view.cost.x_goal
+            if switched[i] or self._track:
+                self._task_arrays(i)
+            if arrays is not None:
+                self._pull(i)
             solved[i], forced[i], failed[i], recovered[i] = d.solved, d.forced, d.failed, d.recovered
             solve_time[i], check_time[i] = d.solve_time, d.check_time
             status[i], source[i], fallback[i] = d.status, d.source, d.fallback
@@ -368,9 +435,13 @@ class ReachTriggerVectorEnv(TriggerVectorEnv):
             "solver_status": np.array(status, dtype=object),
             "hold_source": np.array(source, dtype=object),
         }
-        rewards, info = self._step_info(result, fields, U, self._lane_fields())
+        if arrays is not None:
+            counters = (arrays.n_solves.copy(), arrays.age.copy(), arrays.e.copy(), arrays.terms.T.copy())
+        else:
+            counters = self._lane_fields()
+        rewards, info = self._step_info(result, fields, U, counters)
         info["dual_mode_invariant"] = np.array([lane.dual_mode_invariant for lane in lanes])
-        info["goal"] = goals
+        info["goal"] = self._x_ref.copy() if not self._track else np.array([v.cost.x_goal for v in views])
         info["goal_switched"] = switched
         return obs, rewards, result["diverged"], info
 

@@ -180,3 +180,34 @@ def test_bad_arguments() -> None:
     vec = _vec(1)
     with pytest.raises(ValueError, match="reset options"):
         vec.reset(seed=0, options={"goal": np.zeros(2)})
+
+
+@pytest.mark.parametrize(
+    "settings",
+    [{"goal_period": 0.6}, {"goal_tolerance": 0.25}, {"mpc_settings": {"tightening": "lipschitz"}}],
+    ids=["goal_period", "goal_tolerance", "open_loop"],
+)
+def test_array_holds_with_a_goal_per_environment_agree_with_the_lanes_code(settings: dict) -> None:
+    """The holds as arrays (each environment its goal and Phi) against every step through the lanes."""
+    kwargs = {**DISTURBED, "max_episode_steps": 30, **settings}
+    fast, slow = _vec(4, **kwargs), _vec(4, fast_holds=False, **kwargs)
+    assert fast.unwrapped.hold_arrays is not None and slow.unwrapped.hold_arrays is None
+    a, _ = fast.reset(seed=2)
+    b, _ = slow.reset(seed=2)
+    np.testing.assert_array_equal(a, b)
+    rng = np.random.default_rng(0)
+    held = switches = 0
+    for _ in range(70):
+        actions = (rng.uniform(size=4) < 0.15).astype(np.int64)
+        a, ra, ta, tra, ia = fast.step(actions)
+        b, rb, tb, trb, ib = slow.step(actions)
+        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(ra, rb, rtol=1e-10, atol=1e-13)
+        np.testing.assert_allclose(ia["goal"], ib["goal"], rtol=0, atol=0)
+        for key in ("hold_source", "n_solves", "plan_age", "goal_switched", "solved"):
+            assert (ia[key] == ib[key]).all(), key
+        for key in ("distance", "L_Zj_e_j", "S_j_over_sigma", "prediction_error", "reward_state"):
+            np.testing.assert_allclose(ia[key], ib[key], rtol=1e-10, atol=1e-13, err_msg=key)
+        held += int((~ia["solved"] & ia["_solved"]).sum())
+        switches += int(ia["goal_switched"].sum())
+    assert held > 150 and (switches >= 3 or "mpc_settings" in settings)
