@@ -21,8 +21,11 @@ are its lane's), and besides gives every environment a task of its own:
 
 The plant's compiled bookkeeping measures against one fixed goal, so the stage cost (on the reference at the
 step's start) and `distance` (to the goal before a switch, or to the reference at the step's end when
-tracking) are taken per environment, with `ReachEnv`'s formulas. The hold steps go through the lanes' own
-code (`HoldArrays` takes fixed goals only).
+tracking) are taken per environment, with `ReachEnv`'s formulas. Reaching without dual mode, the hold
+steps are array operations (`HoldArrays` with a goal and `Phi` per environment, `set_goal_row`; the holds'
+cost, distance and switch schedule on arrays of the references), and a hold whose goal switches goes
+through its lane after the arrays' step; tracking and dual mode take every step through the lanes' own
+code (`fast_holds=False` forces that).
 
 With `num_envs = 1` and the same seed and actions, a trajectory equals the single environment's to
 round-off (`tests/vector/test_reach.py`).
@@ -246,6 +249,8 @@ class ReachTriggerVectorEnv(TriggerVectorEnv):
         autoreset_mode: `"NextStep"` (default), `"SameStep"` or `"Disabled"` (or the `AutoresetMode`).
         compile: Compile the batched plant (default); `False`: CasADi's virtual machine.
         solve_threads: 1 (the environments' tasks are swapped through the one NMPC).
+        fast_holds: Take the hold steps as arrays where the configuration allows (default, see the module
+            docstring); `False`: every step through the lanes' own code.
         **kwargs: Every other argument of `ReachTriggerEnv` (`task`, `goal_period`, `goal_tolerance`, the
             task distribution's, `track_terminal`, `mpc_settings`, `dual_mode`, `cost_check`, ...), the same
             for every environment. `env=` and a `render_mode` are refused.

@@ -15,8 +15,8 @@ batch; the held steps, which the single environment takes one `TriggerEnv.step` 
 that batching cuts. Where the trigger batch takes its holds as arrays (`HoldArrays`: the default settings'
 open-loop self-triggered holds, whose tube feedback is dropped at every measurement), so do the held
 steps here, with the held input before the clipping (`info["violation_U"]`) from the arrays
-(`HoldArrays.unclipped`); the lanes are written from the arrays before each measurement. The goal-conditioned
-batch takes them through the lanes' own code.
+(`HoldArrays.unclipped`); the lanes are written from the arrays before each measurement. The
+goal-conditioned batch does so when reaching (not tracking).
 
 The episode counts plant steps (`episode_steps`, truncation as the single environment's), not decisions;
 autoreset, seeding and the `info` masks follow `etmpc_gym.vector.base`. `info` holds the single
@@ -64,7 +64,7 @@ class _TriggerBatch(_GivenTrigger, TriggerVectorEnv):
 class _ReachTriggerBatch(_GivenTrigger, ReachTriggerVectorEnv):
     def __init__(self, trigger: Any, num_envs: int, compile: bool, fast_holds: bool) -> None:
         self._given = trigger
-        super().__init__(num_envs, "prototype", compile=compile)
+        super().__init__(num_envs, "prototype", compile=compile, fast_holds=fast_holds)
 
 
 class SelfTriggerVectorEnv(BatchedVectorEnv):
@@ -78,8 +78,8 @@ class SelfTriggerVectorEnv(BatchedVectorEnv):
         autoreset_mode: `"NextStep"` (default), `"SameStep"` or `"Disabled"` (or the `AutoresetMode`).
         compile: Compile the batched plant (default); `False`: CasADi's virtual machine.
         fast_holds: Take the held steps as array operations where the trigger batch can
-            (`TriggerVectorEnv`'s `fast_holds`; the goal-conditioned batch never does); `False`: through
-            the lanes' own code.
+            (`TriggerVectorEnv`'s and `ReachTriggerVectorEnv`'s `fast_holds`); `False`: through the lanes'
+            own code.
         **kwargs: Every other argument of `SelfTriggerEnv` (`max_hold`, `measurement_penalty`,
             `solve_penalty`, `episode_steps`, `mpc_settings`, ...) and of its trigger and torque
             environments, the same for every environment. `env=` and a `render_mode` are refused.
