@@ -28,7 +28,7 @@ through its lane after the arrays' step; tracking and dual mode take every step 
 code (`fast_holds=False` forces that).
 
 With `num_envs = 1` and the same seed and actions, a trajectory equals the single environment's to
-round-off (`tests/vector/test_reach.py`).
+round-off (`tests/vector/test_reach_vector.py`).
 """
 
 from __future__ import annotations
@@ -314,7 +314,7 @@ class ReachTriggerVectorEnv(TriggerVectorEnv):
             obs[j] = lane.start_episode(view.state)
             self._task_arrays(i)
             if self.hold_arrays is not None:
-                self._pull(i)
+                self._pull(i, new_goal=True)
         zeros = np.zeros(len(rows))
         info = {
             "distance": distance,
@@ -331,10 +331,11 @@ class ReachTriggerVectorEnv(TriggerVectorEnv):
         self._x_ref[i], self._u_ref[i] = view.cost.x_goal, view.cost.u_goal
         self._next_switch[i] = view._next_switch
 
-    def _pull(self, i: int) -> None:
-        """Lane `i` (its task loaded) into the hold arrays, with its goal and `Phi`."""
+    def _pull(self, i: int, new_goal: bool) -> None:
+        """Lane `i` (its task loaded) into the hold arrays; `new_goal`: its goal and `Phi` too."""
         lane, arrays = self.lanes[i], self.hold_arrays
-        arrays.set_goal_row(i, lane.rules.x_goal, self.mpc.terminal)
+        if new_goal:
+            arrays.set_goal_row(i, lane.rules.x_goal, self.mpc.terminal)
         arrays.pull(i, lane)
 
     def _step_rows(
@@ -412,7 +413,7 @@ class ReachTriggerVectorEnv(TriggerVectorEnv):
                 obs[i] = follow_task(lane, bool(switched[i]))
                 tasks.store(i)
                 self._task_arrays(i)
-                self._pull(i)
+                self._pull(i, new_goal=bool(switched[i]))
                 continue
             sc, cc = view.cost.terms(x_before[i], u_sat[i])  # on the reference at the step's start
             state_cost[i], control_cost[i] = sc, cc
@@ -424,7 +425,7 @@ class ReachTriggerVectorEnv(TriggerVectorEnv):
             if switched[i] or self._track:
                 self._task_arrays(i)
             if arrays is not None:
-                self._pull(i)
+                self._pull(i, new_goal=bool(switched[i]))
             solved[i], forced[i], failed[i], recovered[i] = d.solved, d.forced, d.failed, d.recovered
             solve_time[i], check_time[i] = d.solve_time, d.check_time
             status[i], source[i], fallback[i] = d.status, d.source, d.fallback

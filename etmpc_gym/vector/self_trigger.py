@@ -25,7 +25,7 @@ environment's keys; the per-decision sequences (`states`, `inputs`, `stage_costs
 The keys of the trigger environment's last plant step are those of each environment's last sub-step.
 
 With `num_envs = 1` and the same seed and actions, a trajectory equals the single environment's to
-round-off (`tests/vector/test_self_trigger.py`).
+round-off (`tests/vector/test_self_trigger_vector.py`).
 """
 
 from __future__ import annotations
