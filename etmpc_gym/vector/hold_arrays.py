@@ -45,15 +45,21 @@ from etmpc_gym.vector.hold_rules import RuleArrays
 __all__ = ["HoldArrays"]
 
 
-def applies_to(env: Any) -> bool:
-    """Whether the hold steps of trigger environment `env`'s configuration can be taken as arrays."""
-    return (
+def applies_to(env: Any, goals: bool = False) -> bool:
+    """Whether the hold steps of trigger environment `env`'s configuration can be taken as arrays.
+
+    `goals`: for a goal-conditioned batch, which gives every environment its goal and `Phi`
+    (`HoldArrays.set_goal_row`): reaching goals at rest without dual mode (tracking moves the reference at
+    every step).
+    """
+    simple = (
         not env.continuous
         and env.candidate is None
         and (env.rule_constants == "plan" or not env.observe_rules)
-        and not env.mpc.settings.parametric
-        and not env.follows_goal
     )
+    if goals:
+        return simple and env.reach_env.task_mode == "reach" and not env.dual_mode
+    return simple and not env.mpc.settings.parametric and not env.follows_goal
 
 
 class HoldArrays(RuleArrays):
@@ -104,6 +110,8 @@ class HoldArrays(RuleArrays):
         self.terms = np.zeros((n, 6))
         #: Whether environment `i`'s arrays moved on since its lane was written (`push`).
         self.dirty = np.zeros(n, dtype=bool)
+        #: Each environment's `EpisodeState` as last pulled (what its lane holds until the next push).
+        self._exported: list[EpisodeState | None] = [None] * n
         rules, c = env.rules, env.rules.constants
         #: Whether the rules are updated at every step (`observe_rules`; else their ratios stay 0).
         self.observe_rules = bool(env.observe_rules)
@@ -134,51 +142,111 @@ class HoldArrays(RuleArrays):
         self.h_goal = np.asarray(terminal.x_goal, dtype=float)
         self.h_u = np.asarray(terminal.u_goal, dtype=float)
         self.h_gain_t = np.asarray(terminal.K, dtype=float).T.copy()
+        #: Per environment, the rules' goal and `Phi` once `set_goal_row` gave one (goal-conditioned
+        #: batches); `None`: every environment's are the prototype's (`goal`, `phi_goal`, `P`, `alpha`).
+        self.goals: np.ndarray | None = None
+
+    def set_goal_row(self, i: int, goal: np.ndarray, terminal: Any) -> None:
+        """Environment `i` measures against `goal` and its `Phi` is `terminal`'s (before its `pull`)."""
+        if self.goals is None:
+            n = len(self.age)
+            self.goals = np.tile(self.goal, (n, 1))
+            self.phi_goals = np.tile(self.phi_goal, (n, 1))
+            self.phi_outsides, self.phi_insides = np.full(n, self.phi_outside), np.full(n, self.phi_inside)
+            self.Ps, self.alphas = np.tile(self.P, (n, 1, 1)), np.full(n, self.alpha)
+        _, outside, inside = phi_screen(terminal)
+        self.goals[i] = goal
+        self.phi_goals[i] = terminal.x_goal
+        self.phi_outsides[i], self.phi_insides[i] = outside, inside
+        self.Ps[i], self.alphas[i] = terminal.P, terminal.alpha
 
     # -- the lanes <-> the arrays ---------------------------------------------------------------------
     def pull(self, i: int, lane: Any) -> None:
         """Read environment `i`'s state from its lane (after a step of the general path or a reset)."""
-        state = lane.export_episode()
-        plan = state.plan
-        self.has_plan[i] = plan is not None
-        if plan is not None:
-            self.plan_u[i] = plan.u
-            if self.gains_t is not None:
-                self.gains_t[i] = np.swapaxes(state.gains, 1, 2)
-            self.xhat[i, : len(state.xhat)] = state.xhat
-            table = self.plan_table[i]
-            bounds = state.bounds
-            if isinstance(bounds, PlanBounds):
-                table[:, 0] = bounds.sensitivity
-                table[:, 1] = 0.5 * bounds.curvature_factor * bounds.curvature
-            dh = state.xhat - self.goal
-            off_goal = np.sqrt(np.einsum("ij,ij->i", dh, dh))
-            table[: len(off_goal), 2] = self.lambda_min_Q * off_goal * off_goal
-        self.has_local[i] = state.xhat_local is not None
-        if state.xhat_local is not None:
-            self.xhat_local[i] = state.xhat_local
-        self.reference_cost[i] = state.reference_cost
-        self.last_failed[i] = state.solve_next
-        self.age[i], self.e[i], self.in_phi[i] = state.age, state.e, state.in_phi
-        self.cost_since_solve[i], self.n_solves[i] = state.cost_since_solve, state.n_solves
-        rules = state.rules
-        self.sum[i], self.first_term[i], self.lhs_prev[i] = rules.sum, rules.first_term, rules.lhs_prev
-        self.lq[i], self.t_since[i] = rules.lq, rules.t_since_solve
-        self.ratios[i] = rules.ratios
-        self.terms[i] = rules.terms
-        self.dirty[i] = False
+        self.pull_many([i], [lane])
+
+    def pull_many(self, rows: list[int], lanes: list[Any]) -> None:
+        """`pull` of the environments `rows` from their `lanes` (one per row), the arrays written at once.
+
+        The same values as `pull` one row after another: the rows' arrays are stacked and written with one
+        numpy call per field instead of one per field and row (a step of the batch pulls every environment
+        that solved).
+        """
+        states = [lane.export_episode() for lane in lanes]
+        for i, state in zip(rows, states):
+            self._exported[i] = state  # what the lane holds until its next push
+        N = self.horizon
+        planned = [(i, state) for i, state in zip(rows, states) if state.plan is not None]
+        if planned:
+            full = [(i, state) for i, state in planned if len(state.xhat) == N + 1]
+            for i, state in planned:
+                if len(state.xhat) != N + 1:  # a shorter prediction: its own rows
+                    self._lay_plan([i], [state])
+            if full:
+                self._lay_plan([i for i, _ in full], [state for _, state in full])
+        index = np.array(rows)
+        self.has_plan[index] = [state.plan is not None for state in states]
+        self.has_local[index] = [state.xhat_local is not None for state in states]
+        for i, state in zip(rows, states):
+            if state.xhat_local is not None:
+                self.xhat_local[i] = state.xhat_local
+        rules = [state.rules for state in states]
+        self.reference_cost[index] = [state.reference_cost for state in states]
+        self.last_failed[index] = [state.solve_next for state in states]
+        self.age[index] = [state.age for state in states]
+        self.e[index] = [state.e for state in states]
+        self.in_phi[index] = [state.in_phi for state in states]
+        self.cost_since_solve[index] = [state.cost_since_solve for state in states]
+        self.n_solves[index] = [state.n_solves for state in states]
+        self.sum[index] = [r.sum for r in rules]
+        self.first_term[index] = [r.first_term for r in rules]
+        self.lhs_prev[index] = [r.lhs_prev for r in rules]
+        self.lq[index] = [r.lq for r in rules]
+        self.t_since[index] = [r.t_since_solve for r in rules]
+        self.ratios[index] = [r.ratios for r in rules]
+        self.terms[index] = [r.terms for r in rules]
+        self.dirty[index] = False
+
+    def _lay_plan(self, rows: list[int], states: list[EpisodeState]) -> None:
+        """The plans of `rows` (predictions of one length) into the plan arrays and the plan table."""
+        index = np.array(rows)
+        k = len(states[0].xhat)
+        self.plan_u[index] = np.array([state.plan.u for state in states])
+        if self.gains_t is not None:
+            self.gains_t[index] = np.swapaxes(np.array([state.gains for state in states]), 2, 3)
+        xhat = np.array([state.xhat for state in states])
+        self.xhat[index, :k] = xhat
+        analysed = [
+            (i, state.bounds) for i, state in zip(rows, states) if isinstance(state.bounds, PlanBounds)
+        ]
+        if analysed:
+            at = np.array([i for i, _ in analysed])
+            self.plan_table[at, :, 0] = np.array([bounds.sensitivity for _, bounds in analysed])
+            self.plan_table[at, :, 1] = np.array(
+                [0.5 * bounds.curvature_factor * bounds.curvature for _, bounds in analysed]
+            )
+        # One (rows * k, nx) product: per row the same sums as the (k, nx) one of a single pull.
+        goal = self.goal if self.goals is None else self.goals[index][:, None, :]
+        dh = (xhat - goal).reshape(-1, self.nx)
+        off_goal = np.sqrt(np.einsum("ij,ij->i", dh, dh)).reshape(len(rows), k)
+        self.plan_table[index, :k, 2] = self.lambda_min_Q * off_goal * off_goal
 
     def push(self, i: int, lane: Any, x: np.ndarray) -> None:
         """Write environment `i`'s state into its lane (before a step of the general path), `x` its state."""
         if not self.dirty[i]:
             return
-        state = lane.export_episode()
+        state = self._exported[i]  # the lane is as its last pull left it (only push writes it)
+        if state is None:
+            state = lane.export_episode()
         rules = state.rules
         plan, xhat_local = state.plan, state.xhat_local
         if not self.has_plan[i]:  # dropped by a local-control hold (or none)
             plan = None
         if self.has_local[i]:
             xhat_local = self.xhat_local[i].copy()
+        # What `drop_hold_feedback` took from the plan (for `restore_hold_feedback`): an `EpisodeState`
+        # does not carry it and `load_episode` forgets it; the plan is the same, so it still applies.
+        dropped = getattr(lane, "_dropped_gains", None)
         # The constructors, not `replace`: `dataclasses.replace` introspects the fields at every call,
         # which cost as much as the rest of the push.
         lane.load_episode(
@@ -211,6 +279,8 @@ class HoldArrays(RuleArrays):
                 ),
             )
         )
+        if dropped is not None and plan is not None:
+            lane._dropped_gains = dropped
         self.dirty[i] = False
 
     # -- a hold step ----------------------------------------------------------------------------------
@@ -243,13 +313,24 @@ class HoldArrays(RuleArrays):
         du = np.matmul(dx[:, None, :], self.gains_t[rows, m])[:, 0]
         return np.minimum(np.maximum(du + u, self.u_min), self.u_max)
 
+    def unclipped(self, rows: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """`inputs` before the clipping into U: `u*_m + K_m (x - xhat_m)` (`unclipped_hold_input`'s)."""
+        m = self.age[rows]
+        u = self.plan_u[rows, m]
+        if not self.feedback:
+            return u.copy()
+        dx = x - self.xhat[rows, m]
+        return np.matmul(dx[:, None, :], self.gains_t[rows, m])[:, 0] + u
+
     def local_inputs(self, rows: np.ndarray, x: np.ndarray) -> np.ndarray:
         """`h(x)` clipped into U at the states `x` of `rows` (`RobustNMPC.local_control`, same sums)."""
         du = np.matmul((x - self.h_goal)[:, None, :], self.h_gain_t)[:, 0]
         return np.minimum(np.maximum(du + self.h_u, self.u_min), self.u_max)
 
-    def _measure(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """`||x - x_goal||` and `x in Phi` of the states `x` (the distance decides where it can)."""
+    def _measure(self, x: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`||x - x_goal||` and `x in Phi` of the states `x` of `rows` (the distance decides where it can)."""
+        if self.goals is not None:
+            return self._measure_rows(x, rows)
         dg = x - self.goal
         distance = np.sqrt(np.einsum("ij,ij->i", dg, dg))
         if self.phi_at_goal:
@@ -261,6 +342,19 @@ class HoldArrays(RuleArrays):
         edge = ~in_phi & (d_phi <= self.phi_outside)
         if edge.any():
             in_phi[edge] = np.einsum("ij,jk,ik->i", dp[edge], self.P, dp[edge]) <= self.alpha
+        return distance, in_phi
+
+    def _measure_rows(self, x: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`_measure` with a goal and `Phi` per environment (`set_goal_row`)."""
+        dg = x - self.goals[rows]
+        distance = np.sqrt(np.einsum("ij,ij->i", dg, dg))
+        dp = x - self.phi_goals[rows]
+        d_phi = np.sqrt(np.einsum("ij,ij->i", dp, dp))
+        in_phi = d_phi < self.phi_insides[rows]
+        edge = ~in_phi & (d_phi <= self.phi_outsides[rows])
+        if edge.any():
+            at = np.asarray(rows)[edge]
+            in_phi[edge] = np.einsum("ij,ijk,ik->i", dp[edge], self.Ps[at], dp[edge]) <= self.alphas[at]
         return distance, in_phi
 
     def advance_local(
@@ -284,7 +378,7 @@ class HoldArrays(RuleArrays):
         self.xhat_local[rows], self.has_local[rows] = xl, True
         d = x - xl
         e = np.sqrt(np.einsum("ij,ij->i", d, d))
-        distance, in_phi = self._measure(x)
+        distance, in_phi = self._measure(x, rows)
         ratios = self.ratios[rows]
         ratios[:, :2] = 0.0
         self.ratios[rows] = ratios
@@ -321,7 +415,7 @@ class HoldArrays(RuleArrays):
         # numpy's floating-point warnings are silenced by the caller (`BatchedVectorEnv.step`)
         d = x - xh
         e = np.sqrt(np.einsum("ij,ij->i", d, d))
-        distance, in_phi = self._measure(x)
+        distance, in_phi = self._measure(x, rows)
         k = len(rows)
         if self.observe_rules:
             ratios = self._rules(rows, r, every, m, e, distance, plan, ages)
