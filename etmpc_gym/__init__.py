@@ -103,7 +103,9 @@ def _register_all() -> None:
             )
     for env_id, (entry_point, kwargs) in _SELF_ENVS.items():
         if env_id not in registry:
-            register(id=env_id, entry_point=entry_point, kwargs=kwargs)
+            register(
+                id=env_id, entry_point=entry_point, vector_entry_point=_VECTOR_ENVS.get(env_id), kwargs=kwargs
+            )
 
 
 _register_all()

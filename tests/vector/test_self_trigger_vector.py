@@ -179,6 +179,22 @@ def test_every_self_triggered_id_has_its_batch_in_the_table() -> None:
         cls = getattr(importlib.import_module(module), name)
         expected = ReachSelfTriggerVectorEnv if "Reach" in env_id else SelfTriggerVectorEnv
         assert cls is expected
+        assert gym.spec(env_id).vector_entry_point == etmpc_gym._VECTOR_ENVS[env_id]  # registered
+
+
+def test_make_vec_builds_the_self_triggered_batch() -> None:
+    envs = gym.make_vec(
+        "etmpc_gym/TwoLinkArmSelfTrigger-v0",
+        num_envs=2,
+        vectorization_mode="vector_entry_point",
+        mpc_settings={"horizon": 5},
+        disturbance="uniform",
+        disturbance_bound=0.01,
+    )
+    assert isinstance(envs, SelfTriggerVectorEnv) and envs.num_envs == 2
+    envs.reset(seed=0)
+    _, _, _, _, info = envs.step(np.array([1, 2]))
+    np.testing.assert_array_equal(info["k"], [2, 3])
 
 
 def test_array_holds_agree_with_the_lanes_code() -> None:

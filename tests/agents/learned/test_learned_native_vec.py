@@ -72,7 +72,7 @@ def test_same_seed_same_run() -> None:
 
 def test_an_id_without_a_native_vector_env_is_refused() -> None:
     with pytest.raises(ValueError, match="vector_entry_point"):
-        NativeVecEnv("etmpc_gym/TwoLinkArmReachTrigger-v0", 2)
+        NativeVecEnv("etmpc_gym/TwoLinkArmReach-v0", 2)
 
 
 def test_a_tiny_ppo_run_on_the_native_vector_env(tmp_path) -> None:
