@@ -253,12 +253,14 @@ class HoldCertificate:
                 "the certificate reads the plan's bounds: make the environment with rule_constants='plan' "
                 "and observe_rules=True (the defaults)"
             )
-        if (
-            getattr(base.trigger, "reach_env", None) is not None
-            and base.trigger.reach_env.task_mode == "track"
-        ):
+        reach = getattr(base.trigger, "reach_env", None)
+        #: Whether the task tracks a moving reference (the terminal ingredients then move with it).
+        self.tracking = reach is not None and reach.task_mode == "track"
+        if self.tracking and getattr(base.trigger, "track_terminal", None) != "moving":
             raise ValueError(
-                "the hold certificates need a fixed goal (task='reach' or the fixed task), not 'track'"
+                "while tracking the hold certificates need the terminal set that moves with the reference: "
+                "make the environment with track_terminal='moving' (the self-triggered twin's default with "
+                f"task='track'), got track_terminal={getattr(base.trigger, 'track_terminal', None)!r}"
             )
         self.env, self.rule, self.sigma, self.level = base, rule, float(sigma), float(level)
         mpc = base.mpc
@@ -267,7 +269,7 @@ class HoldCertificate:
         self.x_min, self.x_max = np.asarray(robot.x_min, float), np.asarray(robot.x_max, float)
         self.u_min, self.u_max = np.asarray(robot.u_min, float), np.asarray(robot.u_max, float)
         self.candidate = None
-        if rule == "cost":
+        if rule == "cost" and not self.tracking:  # tracking: the nominal candidate in `_tracking_candidate`
             from etmpc_gym.trigger.cost_check import CandidateCheck
             from etmpc_gym.trigger.hold import HoldPolicy
 
@@ -292,11 +294,19 @@ class HoldCertificate:
         # (U): the open-loop inputs in U
         u_ok = np.all((u >= self.u_min - _TOL) & (u <= self.u_max + _TOL), axis=1)
         lower, upper = mpc.state_bounds()
-        terminal, Q = mpc.terminal, mpc.cost.Q
-        goal, u_goal = mpc.cost.x_goal, mpc.cost.u_goal
+        Q = mpc.cost.Q
+        track = self._moving_reference(K) if self.tracking else None
+        if track is None:
+            terminal = mpc.terminal
+            goal, u_goal = mpc.cost.x_goal, mpc.cost.u_goal
+            weight, centre, alpha = terminal.P, goal, terminal.alpha
+        else:  # the reference at each plan step; the moving set at the plan's end (module docstring)
+            goal, u_goal = track["x_ref"][: n + 1], track["u_ref"][:n]
+            weight, centre, alpha = track["P"][0], track["centre"][0], track["alpha"]
         dx, du = xhat - goal, u - u_goal
         stage = np.einsum("ja,ab,jb->j", dx[:n], Q, dx[:n]) + np.einsum("ja,ab,jb->j", du, mpc.cost.R, du)
-        v_end = float(dx[n] @ terminal.P @ dx[n])
+        end = xhat[n] - centre
+        v_end = float(end @ weight @ end)
         tail = np.concatenate([np.cumsum(stage[::-1])[::-1], [0.0]]) + v_end  # J_k(xhat_k), k = 0..N
         grad = 2 * np.linalg.norm(dx[:n] @ Q, axis=1)
         lower_cost = np.maximum(stage - grad * e[:n], 0.0)
@@ -306,10 +316,13 @@ class HoldCertificate:
             plan = env.trigger.plan
             bounds = env.trigger.analyzer.analyse(plan.x, plan.u, feedback=True)
             spread, du = self.tube.closed_loop_spread(bounds.gains, K)
-        sqrt_p = math.sqrt(float(np.max(np.linalg.eigvalsh(terminal.P))))
+        sqrt_p = math.sqrt(float(np.max(np.linalg.eigvalsh(weight))))
         k_x = k_u = k_f = k_c = 0
         best = 1
         ball_ok = self._ball_ok(xhat, goal, e)
+        nominal = None
+        if track is not None and self.rule == "cost":
+            nominal = self._tracking_candidate(xhat, u, stage, track, K)
         for k in range(1, K + 1):
             if not (x_ok[k] and u_ok[k - 1]):
                 break
@@ -319,24 +332,29 @@ class HoldCertificate:
             box_ok = np.all(xhat[k:] - dev >= lower[: n + 1 - k] - _TOL) and np.all(
                 xhat[k:] + dev <= upper[: n + 1 - k] + _TOL
             )
-            in_phi = math.sqrt(max(v_end, 0.0)) + sqrt_p * float(np.linalg.norm(dev[-1])) <= math.sqrt(
-                terminal.alpha
-            )
+            in_phi = math.sqrt(max(v_end, 0.0)) + sqrt_p * float(np.linalg.norm(dev[-1])) <= math.sqrt(alpha)
             if feedback:  # the candidate's feedback inputs stay in U
                 room = np.minimum(u[k:] - self.u_min, self.u_max - u[k:])
                 box_ok = box_ok and bool(np.all(du[k, k:n] <= room + _TOL))
+            if track is not None:  # the moving sets the candidate passes through exist
+                in_phi = in_phi and bool(np.all(track["certified"][: k + 1]))
             if not (box_ok and in_phi):
                 continue
             k_f = max(k_f, k)
             worst = bounds.tail_cost_change(k, float(e[k]))
             if self.rule == "tube":
                 bound = tail[k] + worst
+                if track is not None:  # the local controllers' steps about the reference, not the centres
+                    bound += float(track["offset"][:k].sum())
                 allowed = max(tail[0] - self.sigma * float(lower_cost[:k].sum()), self.level)
             else:
-                gains = bounds.gains if feedback else np.zeros((n, *mpc.terminal.K.shape))
-                plan = (u, xhat, gains)
-                inputs = self._holding.candidate(plan, k, goal, u_goal)
-                feasible, cost = self.candidate.decide(xhat[k], *inputs)
+                if nominal is not None:
+                    feasible, cost = nominal[0][k], float(nominal[1][k])
+                else:
+                    gains = bounds.gains if feedback else np.zeros((n, *mpc.terminal.K.shape))
+                    plan = (u, xhat, gains)
+                    inputs = self._holding.candidate(plan, k, goal, u_goal)
+                    feasible, cost = self.candidate.decide(xhat[k], *inputs)
                 if feasible < 0.5:
                     continue
                 bound = cost + worst
@@ -346,6 +364,91 @@ class HoldCertificate:
                 best = k
         self.last = {"k": best, "k_X": k_x, "k_U": k_u, "k_F": k_f, "k_C": k_c, "b": b, "e": e}
         return best
+
+    def _moving_reference(self, K: int) -> dict[str, Any]:
+        """Tracking: the reference over the plan and `K` steps beyond it, and the moving sets there.
+
+        Returns:
+            `x_ref (N + K + 1, nx)`, `u_ref (N + K, nu)` (the task's reference from the decision's time),
+            and for `j = 0..K` at the index `s + N + j` (`s` the decision's index): `P`, `centre`,
+            `gain`, `input` (the local controller `v + K (x - c)`), `certified`; `offset` (`j < K`): the
+            largest `L - L^c` over `Phi` under the local controller (module docstring); `alpha`,
+            `alpha_v`.
+        """
+        reach, moving, n = self.env.trigger.reach_env, self.env.trigger.moving_terminal, self.env.horizon
+        s = round(reach.time / reach.dt)
+        x_ref, u_ref = reach.task.window(reach.robot, reach.time, n + K, reach.dt)
+        parts = [moving.at(s + n + j) for j in range(K + 1)]
+        P = np.array([p.P for p in parts])
+        centre = np.array([p.x_goal for p in parts])
+        gain = np.array([p.K for p in parts])
+        inputs = np.array([p.u_goal for p in parts])
+        certified = np.array([moving.certified(s + n + j) for j in range(K + 1)])
+        Q, R = self.env.mpc.cost.Q, self.env.mpc.cost.R
+        root = math.sqrt(moving.alpha)
+        offset = np.empty(K)
+        for j in range(K):
+            dc, dv = centre[j] - x_ref[n + j], inputs[j] - u_ref[n + j]
+            g = Q @ dc + gain[j].T @ R @ dv
+            spread = math.sqrt(max(float(g @ np.linalg.solve(P[j], g)), 0.0))  # ||P^-1/2 g||
+            offset[j] = 2 * root * spread + float(dc @ Q @ dc + dv @ R @ dv)
+        return {
+            "x_ref": x_ref,
+            "u_ref": u_ref,
+            "P": P,
+            "centre": centre,
+            "gain": gain,
+            "input": inputs,
+            "certified": certified,
+            "offset": offset,
+            "alpha": float(moving.alpha),
+            "alpha_v": float(moving.alpha_v),
+        }
+
+    def _tracking_candidate(
+        self, xhat: np.ndarray, u: np.ndarray, stage: np.ndarray, track: dict[str, Any], K: int
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Tracking, `rule="cost"`: the nominal candidate of every hold `k = 1..K`, checked and costed.
+
+        From `xhat_k` the candidate's nominal states are the plan's own `xhat_k..xhat_N` (the plan's
+        feedback acts on a zero deviation), then `k` steps of the moving local controllers from
+        `xhat_N`: the first `k` steps of one simulation, shared by every `k`. It is checked against the
+        next OCP (at index `s + k`): its states in the tightened boxes, its inputs in the OCP's input
+        boxes, its end in the terminal set of index `s + k + N` where that one exists, and costed about the
+        reference of that OCP, with the terminal weight of index `s + k + N`.
+
+        Returns:
+            `feasible (K + 1,)` (1.0 or 0.0) and `cost (K + 1,)`, indexed by `k` (entry 0 unused).
+        """
+        from etmpc_gym.trigger.cost_check import BOX_TOL, TERMINAL_RTOL
+
+        mpc, n = self.env.mpc, self.env.horizon
+        Q, R = mpc.cost.Q, mpc.cost.R
+        x_lower, x_upper = mpc.state_bounds()
+        u_lower, u_upper = mpc.input_bounds()
+        z = [np.asarray(xhat[n], dtype=float)]
+        v = []
+        for j in range(K):
+            v.append(track["input"][j] + track["gain"][j] @ (z[j] - track["centre"][j]))
+            z.append(np.asarray(mpc.F(z[j], v[j]), dtype=float).ravel())
+        z, v = np.array(z), np.array(v)
+        dz, dv = z[:K] - track["x_ref"][n : n + K], v - track["u_ref"][n : n + K]
+        extension = np.einsum("ja,ab,jb->j", dz, Q, dz) + np.einsum("ja,ab,jb->j", dv, R, dv)
+        feasible, cost = np.zeros(K + 1), np.full(K + 1, np.inf)
+        for k in range(1, K + 1):
+            states = np.concatenate([xhat[k:], z[1 : k + 1]])  # candidate steps 0..N
+            inputs = np.concatenate([u[k:], v[:k]])  # candidate steps 0..N-1
+            if not np.all(np.isfinite(states)):
+                continue
+            ok = np.all(states >= x_lower - BOX_TOL) and np.all(states <= x_upper + BOX_TOL)
+            ok = ok and np.all(inputs >= u_lower - BOX_TOL) and np.all(inputs <= u_upper + BOX_TOL)
+            d_end = z[k] - track["centre"][k]
+            v_end = float(d_end @ track["P"][k] @ d_end)
+            if track["certified"][k]:
+                ok = ok and v_end <= track["alpha_v"] * (1 + TERMINAL_RTOL)
+            feasible[k] = 1.0 if ok else 0.0
+            cost[k] = float(stage[k:].sum() + extension[:k].sum()) + v_end
+        return feasible, cost
 
     def _ball_ok(self, xhat: np.ndarray, goal: np.ndarray, e: np.ndarray) -> np.ndarray:
         """`ok[k]`: the tube stays in the ball for every `j <= k` (`ok[0]` unused; all `False` without)."""
@@ -380,6 +483,9 @@ def paper_rule_hold(env: Any, sigma: float, tube: HoldTube, max_hold: int | None
     xhat, u = base.plan_states, base.plan_inputs
     _, e, _ = tube.bounds(xhat, u)
     goal = base.mpc.cost.x_goal
+    reach = getattr(base.trigger, "reach_env", None)
+    if reach is not None and reach.task_mode == "track":  # each state against the reference at its time
+        goal = reach.task.window(reach.robot, reach.time, base.horizon, reach.dt)[0]
     terms = np.linalg.norm(xhat - goal, axis=1) ** c.omega
     total, previous, k = 0.0, 0.0, 1
     for m in range(1, K):
