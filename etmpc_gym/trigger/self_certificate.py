@@ -275,7 +275,9 @@ class HoldCertificate:
 
             self.candidate = CandidateCheck(mpc, compile=mpc.settings.compile)
             self._holding = HoldPolicy(mpc, robot, base.torque_env.dt, "open_loop")
-        #: The last evaluation's parts (for tests and plots): `k_X`, `k_U`, `k_F`, `k_C`, the tube.
+        #: The last evaluation's parts (for tests and plots): `k_X`, `k_U`, `k_F`, `k_C`, the tube (`b`,
+        #: `e`), the plan's cost `J` as the certificate computes it and, tracking with `rule="cost"`, the
+        #: nominal candidates' costs (`candidate_cost[k]`, `inf` where infeasible).
         self.last: dict[str, Any] = {}
 
     def hold(self, max_hold: int | None = None) -> int:
@@ -362,7 +364,9 @@ class HoldCertificate:
             if bound <= allowed or ball_ok[k]:
                 k_c = max(k_c, k)
                 best = k
-        self.last = {"k": best, "k_X": k_x, "k_U": k_u, "k_F": k_f, "k_C": k_c, "b": b, "e": e}
+        self.last = {"k": best, "k_X": k_x, "k_U": k_u, "k_F": k_f, "k_C": k_c, "b": b, "e": e, "J": tail[0]}
+        if nominal is not None:
+            self.last["candidate_cost"] = nominal[1]
         return best
 
     def _moving_reference(self, K: int) -> dict[str, Any]:

@@ -241,3 +241,125 @@ def test_feedback_candidate_certifies_at_least_the_open_loop_one_here(env):
         obs, *_ = env.step(0)
     assert all(1 <= a <= env.max_hold and 1 <= b <= env.max_hold for a, b in pairs)
     assert sum(a for a, _ in pairs) >= sum(b for _, b in pairs)
+
+
+# -- tracking a moving reference: the certificate against the moving terminal ingredients -------------
+TRACK = {**KWARGS, "task": "track", "episode_steps": 30}
+
+
+def _make_track(**kwargs):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", GuaranteeWarning)
+        return gym.make("etmpc_gym/TwoLinkArmReachSelfTrigger-v0", **{**TRACK, **kwargs}).unwrapped
+
+
+@pytest.fixture(scope="module")
+def track_env():
+    return _make_track()
+
+
+@pytest.fixture(scope="module")
+def track_adversarial_env():
+    return _make_track(disturbance="adversarial", mpc_settings=MPCSettings(horizon=8))
+
+
+def test_the_track_twin_moves_its_terminal_set_and_the_certificate_needs_it(track_env):
+    from etmpc_gym.envs.reach import ReachEnv
+
+    assert track_env.trigger.track_terminal == "moving"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", GuaranteeWarning)
+        wrapped = gym.make(
+            "etmpc_gym/ManipulatorReachSelfTrigger-v0",
+            env=ReachEnv("two_link", task="track", disturbance="uniform", disturbance_bound=0.01),
+            mpc_settings=MPCSettings(horizon=6),
+        ).unwrapped
+    assert wrapped.trigger.track_terminal == "moving"
+    cost_only = _make_track(track_terminal="cost")
+    assert cost_only.trigger.track_terminal == "cost"
+    for rule in ("tube", "cost"):
+        with pytest.raises(ValueError, match="track_terminal='moving'"):
+            SelfTriggeredMPC(cost_only, rule)
+    # every:K and the paper's rule need no terminal set
+    assert FixedHoldMPC(cost_only, 2).hold() == 2
+
+
+def _episode(env, agent, seed):
+    obs, _ = env.reset(seed=seed)
+    ks, states = [], []
+    while True:
+        obs, _, terminated, truncated, info = env.step(agent.predict(obs)[0])
+        ks.append(info["steps"])
+        states.append(info["states"])
+        if terminated or truncated:
+            return ks, np.concatenate(states)
+
+
+@settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(seed=st.integers(0, 10_000), name=st.sampled_from(sorted(AGENTS)))
+def test_tracking_certified_holds_never_leave_x_or_u_under_sampled_disturbances(track_env, seed, name):
+    assert _certified_holds_stay_in_x_and_u(track_env, SelfTriggeredMPC(track_env, **AGENTS[name]), seed) >= 1
+
+
+@settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(seed=st.integers(0, 10_000), name=st.sampled_from(sorted(AGENTS)))
+def test_tracking_certified_holds_never_leave_x_or_u_under_the_adversary(track_adversarial_env, seed, name):
+    agent = SelfTriggeredMPC(track_adversarial_env, **AGENTS[name])
+    assert _certified_holds_stay_in_x_and_u(track_adversarial_env, agent, seed) >= 1
+
+
+@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(seed=st.integers(0, 10_000), level=st.sampled_from([0.0, 1e-4, 0.3]), warm=st.integers(0, 5))
+def test_tracking_hold_tube_contains_sampled_and_adversarial_errors(track_env, seed, level, warm):
+    agent = SelfTriggeredMPC(track_env, "tube", 0.5, level)
+    obs, _ = track_env.reset(seed=seed)
+    for _ in range(warm):
+        obs, *_ = track_env.step(agent.predict(obs)[0])
+    k = agent.hold()
+    b = agent.certificate.last.get("b")
+    if b is None:
+        return
+    assert np.all(_adversarial_hold(track_env, k, b, seed) <= b[1 : k + 1] + 1e-12)
+    info = track_env.step(k - 1)[4]
+    robot = track_env.torque_env.robot
+    assert np.all(info["states"] >= robot.x_min - 1e-12) and np.all(info["states"] <= robot.x_max + 1e-12)
+    assert info["max_violation_X"] == 0.0 and info["max_violation_U"] == 0.0
+
+
+def test_tracking_same_seed_same_trajectory(track_env):
+    for name in ("tube", "cost"):
+        agent = SelfTriggeredMPC(track_env, **AGENTS[name])
+        first, again, other = (_episode(track_env, agent, seed) for seed in (5, 5, 6))
+        assert first[0] == again[0] and np.array_equal(first[1], again[1])
+        assert not np.array_equal(first[1][: len(other[1])], other[1][: len(first[1])])
+        assert sum(first[0]) == TRACK["episode_steps"] and max(first[0]) >= 2  # it does hold
+
+
+def test_tracking_certificate_costs_the_ocp_it_certifies_for():
+    """Without a disturbance the hold lands on the prediction: the next OCP's optimum is at most the
+    candidate's cost the certificate computed for it, and the plan's cost is the solver's."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", GuaranteeWarning)
+        env = gym.make(
+            "etmpc_gym/TwoLinkArmReachSelfTrigger-v0",
+            task="track",
+            disturbance="none",
+            mpc_settings=MPCSettings(horizon=6, disturbance_bound=0.01),
+            report_timing=False,
+            episode_steps=40,
+        ).unwrapped
+    agent = SelfTriggeredMPC(env, "cost", 0.9, 0.12)
+    env.reset(seed=3)
+    checked = 0
+    while True:
+        k = agent.hold()
+        last = agent.certificate.last
+        assert last["J"] == pytest.approx(env.trigger.plan.cost, rel=1e-6, abs=1e-12)
+        candidate = float(last["candidate_cost"][k]) if k >= 2 else None
+        _, _, terminated, truncated, info = env.step(k - 1)
+        if terminated or truncated:
+            break
+        if candidate is not None and info["steps"] == k and env.decision_valid:
+            assert env.trigger.plan.cost <= candidate * (1 + 1e-6) + 1e-12
+            checked += 1
+    assert checked >= 3

@@ -134,3 +134,26 @@ def test_reach_twin_passes_the_checkers():
     from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
     sb3_check_env(make("etmpc_gym/TwoLinkArmReachSelfTrigger-v0"))
+
+
+def test_track_twin_moves_its_terminal_set_passes_the_checkers_and_replays():
+    from gymnasium.utils.env_checker import check_env
+
+    env = make("etmpc_gym/TwoLinkArmReachSelfTrigger-v0", task="track", episode_steps=20)
+    assert env.trigger.track_terminal == "moving"  # the certificates' terminal ingredients
+    assert make("etmpc_gym/TwoLinkArmReachSelfTrigger-v0", task="reach").trigger.track_terminal is None
+    with pytest.raises(ValueError, match="needs task='track'"):
+        make("etmpc_gym/TwoLinkArmReachSelfTrigger-v0", task="reach", track_terminal="moving")
+    check_env(env)
+
+    def run():
+        obs, _ = env.reset(seed=4)
+        rows = [obs]
+        for action in (2, 0, 4, 1):
+            obs, reward, *_, info = env.step(action)
+            rows.append(np.concatenate([obs, info["states"].ravel(), [reward]]))
+            # tracking switches no goal: every hold runs its k steps
+            assert info["forced"] is None
+        return np.concatenate(rows)
+
+    np.testing.assert_array_equal(run(), run())
