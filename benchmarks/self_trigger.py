@@ -7,7 +7,7 @@ over the last `--tail` steps, over periodic's), and the violations of X and U (s
 X, or an input before clipping outside U). Event-triggered agents (`cost:...`) run on the
 recompute-or-hold environment and measure every step. `ball:RADIUS[,SPREAD]` is the ball self-trigger
 (`SelfTriggeredMPC(env, "tube", 0.5, 0, ball=RADIUS, spread=SPREAD)`). Per robot and task (`--tasks fixed
-reach`; 10 seeds by default; the feedback tube by default, `--tightening`) the table ends with which
+reach track`; 10 seeds by default; the feedback tube by default, `--tightening`) the table ends with which
 self-triggers dominate each fixed schedule (more measurements saved at no larger UB or cost ratio) and
 the best self-trigger within the issue's target (UB ratio <= 1.6, cost ratio <= 1.01). Writes
 `self_trigger.json`, `self_trigger.md`, `frontier.png` (measurements saved against the ultimate-bound

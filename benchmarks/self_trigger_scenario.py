@@ -40,8 +40,9 @@ __all__ = [
     "run_self",
 ]
 
-#: The tasks: the robot's own start and goal (`fixed`), or a start and a goal drawn per seed (`reach`).
-TASKS = ("fixed", "reach")
+#: The tasks: the robot's own start and goal (`fixed`), a start and a goal drawn per seed (`reach`), or a
+#: reference drawn per seed to track (`track`, with the terminal set that moves with it for every agent).
+TASKS = ("fixed", "reach", "track")
 #: The ball self-trigger's short spec prefix: `ball:RADIUS[,SPREAD]` is `self:ball,RADIUS[,SPREAD]`.
 BALL = "ball"
 #: Periodic NMPC, which measures and solves every step: every ratio of the benchmark is against it.
@@ -84,13 +85,15 @@ class Scenario:
             "disturbance_bound": self.bound,
             "mpc_settings": MPCSettings(horizon=self.horizon, tightening=self.tightening),
         }
-        if self.task == "reach":
-            kwargs["task"] = "reach"
+        if self.task != "fixed":
+            kwargs["task"] = self.task
+        if self.task == "track":  # one OCP for every agent: the event-triggered ones too
+            kwargs["track_terminal"] = "moving"
         return kwargs
 
     def env_id(self, self_triggered: bool) -> str:
         """The registered id of the task's self-triggered or recompute-or-hold environment."""
-        reach = "Reach" if self.task == "reach" else ""
+        reach = "" if self.task == "fixed" else "Reach"
         return f"etmpc_gym/Manipulator{reach}{'SelfTrigger' if self_triggered else 'Trigger'}-v0"
 
 

@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from benchmarks import self_trigger
+from benchmarks import self_trigger, self_trigger_scenario
 from benchmarks.self_trigger_report import dominates, figures, learned_summary, short_name
 from benchmarks.self_trigger_scenario import Scenario, canonical, check_agent
 
@@ -39,6 +39,21 @@ def test_ball_agent_on_the_reach_task():
     assert by["ball:3,0.9"]["family"] == "self" and by["ball:3,0.9"]["task"] == "reach"
     assert sum(holds["ball:3,0.9"]) == 15
     assert by["ball:3,0.9"]["violations"] <= by["every:1"]["violations"]
+
+
+def test_track_task_runs_every_agent_on_the_moving_terminal_set():
+    scenario = Scenario("two_link", task="track", steps=12, horizon=5, tightening="lipschitz")
+    assert scenario.env_id(True) == "etmpc_gym/ManipulatorReachSelfTrigger-v0"
+    agents = ["every:2", "self:tube,0.5,0.3", "self:cost,0.9,0.12", "cost:1,0.01"]
+    rows, holds = self_trigger.benchmark(scenario, agents, [4], tail=5)
+    by = {r["agent"]: r for r in rows}
+    assert {by[a]["task"] for a in agents} == {"track"}
+    for agent in agents[:3]:
+        assert sum(holds[agent]) == 12
+    assert by["self:tube,0.5,0.3"]["measurements_saved_pct"] > 0  # it holds (was refused while tracking)
+    assert by["self:tube,0.5,0.3"]["violations"] == by["self:cost,0.9,0.12"]["violations"] == 0
+    env, _, self_triggered = self_trigger_scenario.build(scenario, "cost:1,0.01")
+    assert not self_triggered and env.unwrapped.track_terminal == "moving"
 
 
 def test_ball_spec_and_dominance():
