@@ -44,6 +44,16 @@ in the ball of radius `rho` about it (practical stability to that ball instead o
 from it the tube may reach a share `s` of the nominal distance beyond the ball. (X), (U) and (F) are
 checked as before. `paper_rule_hold` is the self-triggered reading of (24a)/(24b): the rules
 evaluated on the prediction, with the tube's radius in place of the measured error.
+
+While tracking (`task="track"`, the OCP built with `track_terminal="moving"`: the terminal ingredients of
+`etmpc_gym.mpc.tracking`) every goal-dependent quantity is read at its own index, `s` the decision's: the
+stage `j` about the reference `x_r(s+j)`, `u_r(s+j)`, the plan's end against `P_{s+N}` about the centre
+`c_{s+N}` and `Phi_{s+N}` in (F), which also needs the moving sets of `s+N..s+N+k` to exist. The local
+controllers after the plan are `kappa_{s+N+j}`; their decrease is about the centres, so for `rule="tube"`
+the candidate's bound adds the largest gap of the stage costs about the reference and about the centres
+over `Phi` (`sum_{j<k} delta_{s+N+j}`), and for `rule="cost"` the nominal candidate (the plan's tail,
+then the local controllers from `xhat_N`) is simulated here and checked and costed against the next OCP,
+that of index `s + k` (`docs/theory.md`, Section 12). X, U and the tube are unchanged.
 """
 
 from __future__ import annotations

@@ -124,3 +124,22 @@ def test_learned_cells_refuse_bad_arguments(tmp_path):
     assert [c["seed"] for c in self_trigger.learned_cells(scenario, 64, [0, 1, 0], tmp_path)] == [0, 1]
     with pytest.raises(SystemExit):
         self_trigger.main(["--workers", "0", "--out", str(tmp_path)])
+
+
+def test_self_triggered_agents_run_on_the_v2_tracking_task(tmp_path):
+    """The certified self-triggers were n/a on the bench's tracking tasks; they now run there."""
+    import dataclasses
+
+    from benchmarks import bench
+
+    (track,) = [t for t in bench.BENCH_V2_QUICK.tasks if "/track/" in t.name]
+    taskset = dataclasses.replace(
+        bench.BENCH_V2_QUICK, name="test-v2-track", tasks=(track,), seeds=(0,), steps=8
+    )
+    agents = ["self:tube,0.5,0.3", "self:cost,0.9,0.12", "every:2"]
+    doc = bench.bench(agents, taskset, tmp_path / "bench", backend="serial")
+    for agent in agents:
+        result = doc["agents"][agent]["tasks"][track.name]
+        assert result["status"] == "ok", (agent, result.get("reason"))
+        assert result["measurements_saved_pct"]["mean"] > 0
+        assert result["violations"] == 0
