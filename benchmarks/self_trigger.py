@@ -27,7 +27,6 @@ under the same path gets new episodes (its cells carry a hash of its files).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import time
 from pathlib import Path
 from typing import Any
@@ -98,7 +97,7 @@ def evaluation_cells(scenario: Scenario, agents: list[str], seeds: list[int]) ->
 
     cells = []
     for text in [BASELINE, *[a for a in agents if a != BASELINE]]:
-        cell: dict[str, Any] = {"scenario": dataclasses.asdict(scenario), "agent": text, "seeds": list(seeds)}
+        cell: dict[str, Any] = {"scenario": scenario.key(), "agent": text, "seeds": list(seeds)}
         spec = parse_agent_spec(canonical(text))
         if spec.kind == "learned":  # a retrained model under the same path is another cell
             cell["model"] = model_fingerprint(spec.path)
@@ -232,6 +231,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--horizon", type=int, default=20, help="NMPC horizon N")
     parser.add_argument("--tightening", default=TIGHTENING, help="the robust design (MPCSettings.tightening)")
     parser.add_argument("--tail", type=int, default=50, help="steps of the ultimate bound")
+    parser.add_argument(
+        "--goal-box",
+        type=float,
+        default=None,
+        help="reaching: half-width (rad) of the goal box and of each goal step (spread, reach; v2 UR5: 0.25)",
+    )
     parser.add_argument("--out", type=Path, default=Path("results/self_trigger"), help="output folder")
     parser.add_argument(
         "--train-ppo", type=int, default=0, help="train PPO self-triggers for this many steps"
@@ -251,8 +256,10 @@ def main(argv: list[str] | None = None) -> int:
     for text in args.agents:
         check_agent(text)  # bad specs fail before any episode
     args.out.mkdir(parents=True, exist_ok=True)
+    if args.goal_box is not None and set(args.tasks) != {"reach"}:
+        parser.error("--goal-box applies to --tasks reach only")
     scenarios = [
-        Scenario(robot, task, args.steps, args.bound, args.horizon, args.tightening)
+        Scenario(robot, task, args.steps, args.bound, args.horizon, args.tightening, goal_box=args.goal_box)
         for robot in args.robots
         for task in args.tasks
     ]

@@ -63,6 +63,10 @@ class Scenario:
         horizon: The NMPC's horizon `N`.
         tightening: The robust design (`MPCSettings.tightening`).
         disturbance: The disturbance's name (the torque environment's `disturbance`).
+        goal_box: Reaching only: the half-width (rad) of the workspace box about the robot's own goal and
+            of the box each goal is drawn from about the last (`TaskSampler`'s `spread` and `reach`;
+            `None`: their defaults, 0.8). `etmpc-bench-v2` reaches on UR5 within 0.25, where its feedback
+            tube designs.
     """
 
     robot: str
@@ -72,10 +76,23 @@ class Scenario:
     horizon: int = 20
     tightening: str = TIGHTENING
     disturbance: str = "uniform"
+    goal_box: float | None = None
 
     def __post_init__(self) -> None:
         if self.task not in TASKS:
             raise ValueError(f"task must be one of {TASKS}, got {self.task!r}")
+        if self.goal_box is not None:
+            if self.task != "reach":
+                raise ValueError(f"goal_box applies to task='reach' only, got task={self.task!r}")
+            if not (isinstance(self.goal_box, int | float) and 0 < self.goal_box < float("inf")):
+                raise ValueError(f"goal_box must be None or a finite number > 0, got {self.goal_box!r}")
+
+    def key(self) -> dict[str, Any]:
+        """The fields that determine the episodes (`goal_box` only when given: earlier cells keep theirs)."""
+        fields = dataclasses.asdict(self)
+        if fields["goal_box"] is None:
+            del fields["goal_box"]
+        return fields
 
     def env_kwargs(self) -> dict[str, Any]:
         """The environment arguments every agent shares."""
@@ -89,6 +106,8 @@ class Scenario:
             kwargs["task"] = self.task
         if self.task == "track":  # one OCP for every agent: the event-triggered ones too
             kwargs["track_terminal"] = "moving"
+        if self.goal_box is not None:
+            kwargs["spread"] = kwargs["reach"] = float(self.goal_box)
         return kwargs
 
     def env_id(self, self_triggered: bool) -> str:

@@ -10,7 +10,6 @@ while it trains, and `train_learned` runs the cells through `benchmarks.sweep` a
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import json
 import math
 import os
@@ -53,7 +52,7 @@ def learned_cells(
         raise ValueError(f"penalty must be finite and >= 0, got {penalty!r}")
     return [
         {
-            "scenario": dataclasses.asdict(scenario),
+            "scenario": scenario.key(),
             "algo": "ppo",
             "timesteps": int(timesteps),
             "seed": int(seed),

@@ -143,3 +143,19 @@ def test_self_triggered_agents_run_on_the_v2_tracking_task(tmp_path):
         assert result["status"] == "ok", (agent, result.get("reason"))
         assert result["measurements_saved_pct"]["mean"] > 0
         assert result["violations"] == 0
+
+
+def test_goal_box_reaches_within_a_smaller_box_and_keeps_earlier_cell_keys():
+    import dataclasses
+
+    plain = Scenario("ur5", task="reach")
+    assert plain.key() == {k: v for k, v in dataclasses.asdict(plain).items() if k != "goal_box"}
+    boxed = Scenario("ur5", task="reach", goal_box=0.25)
+    assert boxed.key()["goal_box"] == 0.25 and Scenario(**boxed.key()) == boxed
+    assert boxed.env_kwargs()["spread"] == boxed.env_kwargs()["reach"] == 0.25
+    assert "spread" not in plain.env_kwargs()
+    with pytest.raises(ValueError, match="goal_box applies to task='reach' only"):
+        Scenario("ur5", task="fixed", goal_box=0.25)
+    for bad in (0.0, -1.0, float("inf"), "0.25"):
+        with pytest.raises(ValueError, match="goal_box must be None or a finite number > 0"):
+            Scenario("ur5", task="reach", goal_box=bad)
