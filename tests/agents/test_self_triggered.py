@@ -314,7 +314,9 @@ def test_tracking_hold_tube_contains_sampled_and_adversarial_errors(track_env, s
     agent = SelfTriggeredMPC(track_env, "tube", 0.5, level)
     obs, _ = track_env.reset(seed=seed)
     for _ in range(warm):
-        obs, *_ = track_env.step(agent.predict(obs)[0])
+        obs, _, terminated, truncated, _ = track_env.step(agent.predict(obs)[0])
+        if terminated or truncated:  # the short episode ended: no decision left to check
+            return
     k = agent.hold()
     b = agent.certificate.last.get("b")
     if b is None:
