@@ -9,8 +9,8 @@
 
 They read the current plan from the environment (the controller's side of the loop knows its plan): one
 environment, not a vector of them. On a tracking task (`task="track"`) the certificates check the hold
-against the terminal ingredients that move with the reference (the reach twin's default
-`track_terminal="moving"`; with `"cost"` they refuse the environment). The theory is in
+against the terminal ingredients that move with the reference: make the reach twin with
+`track_terminal="moving"` (under the default `"cost"` they refuse it). The theory is in
 `docs/theory.md`, the usage in `docs/self_triggered.md`.
 """
 

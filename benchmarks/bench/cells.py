@@ -113,6 +113,8 @@ def run_cell(cell: dict[str, Any]) -> dict[str, Any]:
     task = taskset.tasks[0]
     agent = BenchAgent(cell["agent"], cell["factory"])
     options = agent.env_options()
+    if cell["agent"].startswith("self:") and dict(task.options).get("task") == "track":
+        options["track_terminal"] = "moving"  # the certified holds check against the moving terminal set
     time_model = options.get("time_model", "discrete")
     if time_model not in taskset.time_models:
         return {"status": "n/a", "reason": f"the benchmark's plant is the {taskset.time_models[0]}-time one"}

@@ -269,8 +269,8 @@ class HoldCertificate:
         if self.tracking and getattr(base.trigger, "track_terminal", None) != "moving":
             raise ValueError(
                 "while tracking the hold certificates need the terminal set that moves with the reference: "
-                "make the environment with track_terminal='moving' (the self-triggered twin's default with "
-                f"task='track'), got track_terminal={getattr(base.trigger, 'track_terminal', None)!r}"
+                "make the environment with track_terminal='moving' (the default keeps the terminal cost "
+                f"only), got track_terminal={getattr(base.trigger, 'track_terminal', None)!r}"
             )
         self.env, self.rule, self.sigma, self.level = base, rule, float(sigma), float(level)
         mpc = base.mpc

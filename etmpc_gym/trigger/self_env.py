@@ -335,16 +335,12 @@ class ReachSelfTriggerEnv(SelfTriggerEnv):
     The composed environment is a `ReachTriggerEnv`: the NMPC follows the task's goal (parametric solver),
     the observation carries the goal. A goal switch during a hold ends the hold (`info["forced"] =
     "goal_switch"`): the next decision measures and solves for the new goal. With `task="track"` the
-    OCP's terminal ingredients move with the reference (`track_terminal="moving"`, the default here:
-    the certified holds are checked against them; `track_terminal="cost"` keeps the terminal cost only,
-    and the certificates then refuse the environment). Arguments: those of `SelfTriggerEnv`, of
-    `ReachTriggerEnv` (`track_terminal`) and of `ReachEnv` (`task`, `goal_period`, `goal_tolerance`, ...).
+    terminal ingredients are `ReachTriggerEnv`'s (`track_terminal`): the certified holds
+    (`HoldCertificate`) are checked against the terminal set that moves with the reference and need
+    `track_terminal="moving"`; the default keeps the terminal cost only (`"cost"`: no dual mode or cost
+    check here), under which the fixed schedules and the paper's rule run and the certificates refuse the
+    environment. Arguments: those of `SelfTriggerEnv`, of `ReachTriggerEnv` (`track_terminal`) and of
+    `ReachEnv` (`task`, `goal_period`, `goal_tolerance`, ...).
     """
 
     trigger_class: ClassVar[type[TriggerEnv]] = ReachTriggerEnv
-
-    def __init__(self, robot: str | None = None, *, env: gym.Env | None = None, **kwargs: Any) -> None:
-        task = getattr(env.unwrapped, "task_mode", None) if env is not None else kwargs.get("task")
-        if task == "track" and kwargs.get("track_terminal") is None:
-            kwargs["track_terminal"] = "moving"
-        super().__init__(robot, env=env, **kwargs)

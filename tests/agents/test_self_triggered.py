@@ -244,7 +244,7 @@ def test_feedback_candidate_certifies_at_least_the_open_loop_one_here(env):
 
 
 # -- tracking a moving reference: the certificate against the moving terminal ingredients -------------
-TRACK = {**KWARGS, "task": "track", "episode_steps": 30}
+TRACK = {**KWARGS, "task": "track", "track_terminal": "moving", "episode_steps": 30}
 
 
 def _make_track(**kwargs):
@@ -263,25 +263,28 @@ def track_adversarial_env():
     return _make_track(disturbance="adversarial", mpc_settings=MPCSettings(horizon=8))
 
 
-def test_the_track_twin_moves_its_terminal_set_and_the_certificate_needs_it(track_env):
+def test_the_certificate_needs_the_moving_terminal_set_while_tracking(track_env):
     from etmpc_gym.envs.reach import ReachEnv
 
     assert track_env.trigger.track_terminal == "moving"
+    SelfTriggeredMPC(track_env, "tube")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", GuaranteeWarning)
         wrapped = gym.make(
             "etmpc_gym/ManipulatorReachSelfTrigger-v0",
             env=ReachEnv("two_link", task="track", disturbance="uniform", disturbance_bound=0.01),
             mpc_settings=MPCSettings(horizon=6),
+            track_terminal="moving",
         ).unwrapped
     assert wrapped.trigger.track_terminal == "moving"
-    cost_only = _make_track(track_terminal="cost")
-    assert cost_only.trigger.track_terminal == "cost"
-    for rule in ("tube", "cost"):
-        with pytest.raises(ValueError, match="track_terminal='moving'"):
-            SelfTriggeredMPC(cost_only, rule)
-    # every:K and the paper's rule need no terminal set
-    assert FixedHoldMPC(cost_only, 2).hold() == 2
+    for cost_only in (_make_track(track_terminal="cost"), _make_track(track_terminal=None)):
+        assert cost_only.trigger.track_terminal == "cost"  # the default: the terminal cost only
+        for rule in ("tube", "cost"):
+            with pytest.raises(ValueError, match="track_terminal='moving'"):
+                SelfTriggeredMPC(cost_only, rule)
+        # every:K and the paper's rule need no terminal set
+        assert FixedHoldMPC(cost_only, 2).hold() == 2
+        SelfTriggeredMPC(cost_only, "paper", 0.5)
 
 
 def _episode(env, agent, seed):
@@ -349,6 +352,7 @@ def test_tracking_certificate_costs_the_ocp_it_certifies_for():
             mpc_settings=MPCSettings(horizon=6, disturbance_bound=0.01),
             report_timing=False,
             episode_steps=40,
+            track_terminal="moving",
         ).unwrapped
     agent = SelfTriggeredMPC(env, "cost", 0.9, 0.12)
     env.reset(seed=3)

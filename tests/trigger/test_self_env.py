@@ -136,10 +136,16 @@ def test_reach_twin_passes_the_checkers():
     sb3_check_env(make("etmpc_gym/TwoLinkArmReachSelfTrigger-v0"))
 
 
-def test_track_twin_moves_its_terminal_set_passes_the_checkers_and_replays():
+def test_track_twin_passes_the_checkers_and_replays_with_either_terminal():
     from gymnasium.utils.env_checker import check_env
 
-    env = make("etmpc_gym/TwoLinkArmReachSelfTrigger-v0", task="track", episode_steps=20)
+    # the default is the trigger environment's: the terminal cost only, no dual mode or cost check here
+    plain = make("etmpc_gym/TwoLinkArmReachSelfTrigger-v0", task="track", episode_steps=20)
+    assert plain.trigger.track_terminal == "cost"
+    check_env(plain)
+    env = make(
+        "etmpc_gym/TwoLinkArmReachSelfTrigger-v0", task="track", track_terminal="moving", episode_steps=20
+    )
     assert env.trigger.track_terminal == "moving"  # the certificates' terminal ingredients
     assert make("etmpc_gym/TwoLinkArmReachSelfTrigger-v0", task="reach").trigger.track_terminal is None
     with pytest.raises(ValueError, match="needs task='track'"):
