@@ -340,8 +340,13 @@ class ReachSelfTriggerEnv(SelfTriggerEnv):
 
     The composed environment is a `ReachTriggerEnv`: the NMPC follows the task's goal (parametric solver),
     the observation carries the goal. A goal switch during a hold ends the hold (`info["forced"] =
-    "goal_switch"`): the next decision measures and solves for the new goal. Arguments: those of
-    `SelfTriggerEnv` and of `ReachEnv` (`task`, `goal_period`, `goal_tolerance`, ...).
+    "goal_switch"`): the next decision measures and solves for the new goal. With `task="track"` the
+    terminal ingredients are `ReachTriggerEnv`'s (`track_terminal`): the certified holds
+    (`HoldCertificate`) are checked against the terminal set that moves with the reference and need
+    `track_terminal="moving"`; the default keeps the terminal cost only (`"cost"`: no dual mode or cost
+    check here), under which the fixed schedules and the paper's rule run and the certificates refuse the
+    environment. Arguments: those of `SelfTriggerEnv`, of `ReachTriggerEnv` (`track_terminal`) and of
+    `ReachEnv` (`task`, `goal_period`, `goal_tolerance`, ...).
     """
 
     trigger_class: ClassVar[type[TriggerEnv]] = ReachTriggerEnv

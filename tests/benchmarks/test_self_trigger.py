@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from benchmarks import self_trigger
+from benchmarks import self_trigger, self_trigger_scenario
 from benchmarks.self_trigger_report import dominates, figures, learned_summary, short_name
 from benchmarks.self_trigger_scenario import Scenario, canonical, check_agent
 
@@ -39,6 +39,21 @@ def test_ball_agent_on_the_reach_task():
     assert by["ball:3,0.9"]["family"] == "self" and by["ball:3,0.9"]["task"] == "reach"
     assert sum(holds["ball:3,0.9"]) == 15
     assert by["ball:3,0.9"]["violations"] <= by["every:1"]["violations"]
+
+
+def test_track_task_runs_every_agent_on_the_moving_terminal_set():
+    scenario = Scenario("two_link", task="track", steps=12, horizon=5, tightening="lipschitz")
+    assert scenario.env_id(True) == "etmpc_gym/ManipulatorReachSelfTrigger-v0"
+    agents = ["every:2", "self:tube,0.5,0.3", "self:cost,0.9,0.12", "cost:1,0.01"]
+    rows, holds = self_trigger.benchmark(scenario, agents, [4], tail=5)
+    by = {r["agent"]: r for r in rows}
+    assert {by[a]["task"] for a in agents} == {"track"}
+    for agent in agents[:3]:
+        assert sum(holds[agent]) == 12
+    assert by["self:tube,0.5,0.3"]["measurements_saved_pct"] > 0  # it holds (was refused while tracking)
+    assert by["self:tube,0.5,0.3"]["violations"] == by["self:cost,0.9,0.12"]["violations"] == 0
+    env, _, self_triggered = self_trigger_scenario.build(scenario, "cost:1,0.01")
+    assert not self_triggered and env.unwrapped.track_terminal == "moving"
 
 
 def test_ball_spec_and_dominance():
@@ -109,3 +124,38 @@ def test_learned_cells_refuse_bad_arguments(tmp_path):
     assert [c["seed"] for c in self_trigger.learned_cells(scenario, 64, [0, 1, 0], tmp_path)] == [0, 1]
     with pytest.raises(SystemExit):
         self_trigger.main(["--workers", "0", "--out", str(tmp_path)])
+
+
+def test_self_triggered_agents_run_on_the_v2_tracking_task(tmp_path):
+    """The certified self-triggers were n/a on the bench's tracking tasks; they now run there."""
+    import dataclasses
+
+    from benchmarks import bench
+
+    (track,) = [t for t in bench.BENCH_V2_QUICK.tasks if "/track/" in t.name]
+    taskset = dataclasses.replace(
+        bench.BENCH_V2_QUICK, name="test-v2-track", tasks=(track,), seeds=(0,), steps=8
+    )
+    agents = ["self:tube,0.5,0.3", "self:cost,0.9,0.12", "every:2"]
+    doc = bench.bench(agents, taskset, tmp_path / "bench", backend="serial")
+    for agent in agents:
+        result = doc["agents"][agent]["tasks"][track.name]
+        assert result["status"] == "ok", (agent, result.get("reason"))
+        assert result["measurements_saved_pct"]["mean"] > 0
+        assert result["violations"] == 0
+
+
+def test_goal_box_reaches_within_a_smaller_box_and_keeps_earlier_cell_keys():
+    import dataclasses
+
+    plain = Scenario("ur5", task="reach")
+    assert plain.key() == {k: v for k, v in dataclasses.asdict(plain).items() if k != "goal_box"}
+    boxed = Scenario("ur5", task="reach", goal_box=0.25)
+    assert boxed.key()["goal_box"] == 0.25 and Scenario(**boxed.key()) == boxed
+    assert boxed.env_kwargs()["spread"] == boxed.env_kwargs()["reach"] == 0.25
+    assert "spread" not in plain.env_kwargs()
+    with pytest.raises(ValueError, match="goal_box applies to task='reach' only"):
+        Scenario("ur5", task="fixed", goal_box=0.25)
+    for bad in (0.0, -1.0, float("inf"), "0.25"):
+        with pytest.raises(ValueError, match="goal_box must be None or a finite number > 0"):
+            Scenario("ur5", task="reach", goal_box=bad)
