@@ -106,7 +106,7 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, Any]]:
                 choice = ", ".join(
                     f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}"
                     for k, v in r["choice"].items()
-                    if k != "input_fraction"
+                    if k not in ("input_fraction", "input_centre")
                 )
                 fraction = np.round(r["choice"].get("input_fraction", []), 3)
                 print(

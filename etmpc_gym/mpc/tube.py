@@ -60,6 +60,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from typing import Any
 
 import casadi as ca
@@ -72,6 +73,8 @@ from etmpc_gym.mpc.tube_region import input_region, metric_matrix, rate_model
 from etmpc_gym.mpc.tube_search import (
     ACCELERATIONS,
     FINALISTS,
+    INPUT_SHAPES,
+    METRIC_EXPONENTS,
     METRICS,
     OMEGAS,
     POSITION_MARGINS,
@@ -86,7 +89,14 @@ from etmpc_gym.mpc.tube_search import (
     grid_size,
 )
 
-__all__ = ["CERTIFY_MAX_NQ", "design_tube", "fit_bound"]
+#: Relief of the binding margin (`_relieve`): candidates, the factor per step and the most steps.
+RELIEF_CANDIDATES = 2
+RELIEF_FACTOR = 1.5
+RELIEF_STEPS = 8
+#: Smaller regions tried after failed finalists (`_retreat`), at most.
+RETREATS = 3
+
+__all__ = ["CERTIFY_MAX_NQ", "design_tube", "fit_bound", "fit_terms"]
 
 
 def fit_bound(anc: AncillaryFeedback, x_goal: np.ndarray, u_goal: np.ndarray, max_tightening: float) -> float:
@@ -94,18 +104,29 @@ def fit_bound(anc: AncillaryFeedback, x_goal: np.ndarray, u_goal: np.ndarray, ma
 
     The margins are the goal's to `X_R` and to `U_R`; the tube's radius for every horizon is
     `c_w / (1 - rho)`, its shrink of coordinate `i` that times `state_spread_i` (inputs: `input_spread`).
+    The bound is the smallest of `fit_terms`.
+    """
+    state, inputs = fit_terms(anc, x_goal, u_goal, max_tightening)
+    if np.any(state <= 0) or np.any(inputs <= 0):
+        return 0.0
+    return float(min(np.min(state), np.min(inputs)))
+
+
+def fit_terms(
+    anc: AncillaryFeedback, x_goal: np.ndarray, u_goal: np.ndarray, max_tightening: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The disturbance each state coordinate's and each joint's input margin alone admits (`fit_bound`).
+
+    Returns:
+        `(nx,)` and `(nu,)`: the margin's `max_tightening` share over the limit tube's shrink of the
+        coordinate per unit disturbance (0 where the goal has no margin).
     """
     state_cap = max_tightening * np.minimum(x_goal - anc.x_lo, anc.x_hi - x_goal)
     input_cap = max_tightening * np.minimum(u_goal - anc.u_lo, anc.u_hi - u_goal)
-    if np.any(state_cap <= 0) or np.any(input_cap <= 0):
-        return 0.0
     unit = anc.radius_limit(1.0)
-    return float(
-        min(
-            np.min(state_cap / (unit * anc.state_spread)),
-            np.min(input_cap / np.maximum(unit * anc.input_spread, 1e-300)),
-        )
-    )
+    state = np.where(state_cap > 0, state_cap / (unit * anc.state_spread), 0.0)
+    inputs = np.where(input_cap > 0, input_cap / np.maximum(unit * anc.input_spread, 1e-300), 0.0)
+    return state, inputs
 
 
 def design_tube(
@@ -180,6 +201,8 @@ def design_tube(
         "data": {k: getattr(data, k) for k in data.__dataclass_fields__},
         "grids": {
             "metrics": METRICS,
+            "metric_exponents": METRIC_EXPONENTS,
+            "input_shapes": INPUT_SHAPES,
             "omegas": OMEGAS,
             "position_margins": POSITION_MARGINS,
             "velocity_fractions": VELOCITY_FRACTIONS,
@@ -188,6 +211,8 @@ def design_tube(
             "screen_ascent": (SCREEN_STARTS, SCREEN_STEPS),
             "finalists": FINALISTS,
             "travel_factor": TRAVEL_FACTOR,
+            "relief": (RELIEF_CANDIDATES, RELIEF_FACTOR, RELIEF_STEPS),
+            "retreats": RETREATS,
         },
         **args,
     }
@@ -222,11 +247,14 @@ def _search(
 
     def regions(choice: TubeChoice) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         x_lo, x_hi = data.state_region(choice)
-        u_lo, u_hi = input_region(data.u_min, data.u_max, data.input_fraction_for(choice), data.u_goal)
+        fraction, centre = data.input_box(choice)
+        u_lo, u_hi = input_region(data.u_min, data.u_max, fraction, centre)
         return x_lo, x_hi, u_lo, u_hi
 
     best_exact = [0.0]  # the best screened fit so far: a candidate that cannot beat it is not ascended
     pruned: set[TubeChoice] = set()
+
+    terms: dict[TubeChoice, tuple[np.ndarray, np.ndarray]] = {}
 
     def fit_of(
         choice: TubeChoice, P: np.ndarray, A_star: np.ndarray, rho_s: float, spread: np.ndarray
@@ -248,6 +276,7 @@ def _search(
             x_lo=x_lo,
             x_hi=x_hi,
         )
+        terms[choice] = fit_terms(anc, data.x_goal, data.u_goal, max_tightening)
         return fit_bound(anc, data.x_goal, data.u_goal, max_tightening)
 
     def screen(choice: TubeChoice, exact: bool = False) -> float:
@@ -274,6 +303,13 @@ def _search(
                 return bound
         est = model.estimate(region, P, A_star, spread_ascent=False, **sizes)
         rho_s, spread = est.rho, est.input_spread
+        if gamma > 0 and np.isfinite(rho_s) and rho_s < 1:
+            # One round of the fixed point: the rate on the tube its own radius gives (the finalists'
+            # rate is evaluated there; a wide region whose rate contracts only on the plan fails there).
+            c_w = math.sqrt(float(np.linalg.eigvalsh(P[np.ix_(idx, idx)]).max()))
+            radius = c_w * gamma * safety_factor / (1.0 - rho_s)
+            tube = model.estimate(region.with_radius(radius), P, A_star, spread_ascent=False, **sizes)
+            rho_s = max(rho_s, tube.rho)
         if not (np.isfinite(rho_s) and rho_s < 1):
             screened[choice] = (rho_s, 0.0)
             return -min(rho_s, 1e12) if np.isfinite(rho_s) else -1e12
@@ -293,6 +329,7 @@ def _search(
         exact = {c: screen(c, exact=True) for c in lazy}
         pruned.difference_update(lazy)
         ranked = sorted(((exact.get(c, score), c) for score, c in ranked), key=lambda item: -item[0])
+    ranked = _relieve(ranked, screen, terms, data, pinned)
     errors: list[str] = []
 
     def full(
@@ -342,11 +379,18 @@ def _search(
     best: tuple[float, AncillaryFeedback] | None = None
     order = [c for _, c in sorted(reranked, key=lambda item: -item[0])]
     order += [c for c in contenders if c not in order]
-    for choice in order[: 2 * FINALISTS]:
+    attempts = order[: 2 * FINALISTS]
+    tried = 0
+    while tried < len(attempts) and tried < 2 * FINALISTS + RETREATS:
+        choice = attempts[tried]
+        tried += 1
         try:
             anc = full(choice, samples, True, first_rates.get(choice))
         except ValueError as err:
             errors.append(f"{choice.describe()}: {err}")
+            smaller = _retreat(choice, pinned)
+            if smaller is not None and smaller not in attempts:
+                attempts.insert(tried, smaller)  # the failed finalist's smaller region is tried next
             continue
         best = (fit_bound(anc, data.x_goal, data.u_goal, max_tightening), anc)
         break
@@ -357,7 +401,8 @@ def _search(
         raise ValueError(
             f"no ancillary feedback contracts: the search screened {len(screened)} of the "
             f"{grid_size(pinned)} grid points over metric {METRICS}, omega {OMEGAS}, position margin "
-            f"{POSITION_MARGINS}, velocity fraction {VELOCITY_FRACTIONS}, acceleration {ACCELERATIONS} "
+            f"{POSITION_MARGINS}, velocity fraction {VELOCITY_FRACTIONS}, acceleration {ACCELERATIONS}, "
+            f"input shape {INPUT_SHAPES} "
             f"(pinned: {pinned or 'none'}), lowest sampled rates {lowest}"
             + (f"; the finalists failed: {detail}" if detail else "")
             + ": give a smaller disturbance bound, or pin a smaller region (feedback_position_margin, "
@@ -371,7 +416,84 @@ def _search(
     return anc
 
 
+def _retreat(choice: TubeChoice, pinned: dict[str, object]) -> TubeChoice | None:
+    """A failed finalist's next smaller region, or `None`: the next smaller acceleration budget (its
+    per-joint scales kept), else velocity fraction, else position margin, of those not pinned.
+
+    The screening's short ascent at `e = 0` and one round on its tube can miss the worst case the full
+    design finds on the tube of its own radius: the finalist's region was too large for its gains.
+    """
+    for axis, values in (
+        ("acceleration", ACCELERATIONS),
+        ("velocity_fraction", VELOCITY_FRACTIONS),
+        ("position_margin", POSITION_MARGINS),
+    ):
+        if axis in pinned:
+            continue
+        value = getattr(choice, axis)
+        smaller = [v for v in values if v < value]
+        if smaller:
+            return dataclasses.replace(choice, **{axis: max(smaller)})
+    return None
+
+
+def _relieve(
+    ranked: list[tuple[float, TubeChoice]],
+    screen: Callable[..., float],
+    terms: dict[TubeChoice, tuple[np.ndarray, np.ndarray]],
+    data: TubeRegionData,
+    pinned: dict[str, object],
+) -> list[tuple[float, TubeChoice]]:
+    """Widen, per joint, the margin that binds the fit bound of the best screened candidates.
+
+    The fit bound is the smallest of per-coordinate terms (`fit_terms`): one joint's input margin, or one
+    joint's velocity margin, usually decides it alone. From each of the `RELIEF_CANDIDATES` best
+    candidates, that joint's budget torque (or velocity half width) is multiplied by `RELIEF_FACTOR`
+    while the screened fit grows (at most `RELIEF_STEPS` times); a wider box raises the rate, which the
+    screening sees. A binding position margin, a pinned knob (the acceleration, an explicit input
+    fraction, the velocity fraction) or a box already at `X`'s or `U`'s size ends the relief.
+
+    Returns:
+        `ranked` with the relieved candidates' screened fits added, best first.
+    """
+    nq = data.nq
+    can_input = "acceleration" not in pinned and data.input_fraction is None
+    can_velocity = "velocity_fraction" not in pinned
+    scores = {c: score for score, c in ranked}
+    starts = [c for score, c in ranked if score > 0][:RELIEF_CANDIDATES]
+    for current in starts:
+        best = scores[current]
+        for _ in range(RELIEF_STEPS):
+            if current not in terms:
+                break
+            state, inputs = terms[current]
+            coordinate = int(np.argmin(np.r_[state, inputs]))
+            if coordinate < nq:
+                break  # a position margin: the search's position margins decide it
+            if coordinate < 2 * nq:
+                if not can_velocity:
+                    break
+                trial = current.scaled("velocity", coordinate - nq, RELIEF_FACTOR, nq)
+                if np.array_equal(data.state_region(trial)[1], data.state_region(current)[1]):
+                    break
+            else:
+                joint = coordinate - 2 * nq
+                if not can_input or not math.isfinite(current.acceleration):
+                    break
+                trial = current.scaled("input", joint, RELIEF_FACTOR, nq)
+                if np.array_equal(data.input_box(trial)[0], data.input_box(current)[0]):
+                    break
+            if trial not in scores:
+                scores[trial] = screen(trial, exact=True)
+            if not scores[trial] > best:
+                break
+            current, best = trial, scores[trial]
+    return sorted(((score, c) for c, score in scores.items()), key=lambda item: -item[0])
+
+
 def _choice_record(choice: TubeChoice, data: TubeRegionData) -> dict:
     record = dataclasses.asdict(choice)
-    record["input_fraction"] = data.input_fraction_for(choice).tolist()
+    fraction, centre = data.input_box(choice)
+    record["input_fraction"] = fraction.tolist()
+    record["input_centre"] = np.asarray(centre, dtype=float).tolist()
     return record

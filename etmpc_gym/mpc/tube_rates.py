@@ -92,28 +92,48 @@ class RateModel:
         J = ca.jacobian(F(z + e, v + ca.mtimes(K, e)), e)
         self._closed = ca.Function("tube_closed_loop", [z, v, e, P, As], [J, K])
         self.instructions = int(self._closed.n_instructions())
-        # Gradients for the ascent: of ||Ph J Pih y||^2 (y fixed) and of ||K_i Pih||^2 (one per joint).
-        Ph, Pih, y = ca.SX.sym("Ph", nx, nx), ca.SX.sym("Pih", nx, nx), ca.SX.sym("y", nx)
-        value = ca.sumsqr(ca.mtimes([Ph, J, Pih, y]))
-        w = ca.vertcat(z, v, e)
-        self._rate_grad = ca.Function(
-            "tube_rate_gradient", [z, v, e, y, Ph, Pih, P, As], [value, ca.gradient(value, w)]
-        )
-        c = ca.SX.sym("c", nu)  # weights of the joints: c_i ||K_i Pih||^2 summed
-        spread = ca.sum1(c * ca.sum2(ca.mtimes(K, Pih) ** 2))
-        zv = ca.vertcat(z, v)
-        self._spread_grad = ca.Function(
-            "tube_spread_gradient", [z, v, c, Pih, P, As], [spread, ca.gradient(spread, zv)]
-        )
+        self._symbols = (z, v, e, P, As, J, K)
+        self._gradients: dict[str, ca.Function] = {}
         self._maps: dict[tuple[str, int], ca.Function] = {}
 
     def mapped(self, name: str, n: int) -> ca.Function:
         """`"closed"`, `"rate"` or `"spread"` (the closed loop, the gradients) mapped over `n` points."""
         key = (name, n)
         if key not in self._maps:
-            fun = {"closed": self._closed, "rate": self._rate_grad, "spread": self._spread_grad}[name]
+            fun = self._closed if name == "closed" else self._gradient(name)
             self._maps[key] = fun.map(n, "thread", self.threads)
         return self._maps[key]
+
+    def _gradient(self, name: str) -> ca.Function:
+        """The ascent's CasADi gradient `"rate"` or `"spread"`, built on first use.
+
+        With the analytical Jacobians the ascent differentiates numerically and never asks for them:
+        a large arm's symbolic gradients take seconds to build.
+        """
+        if name not in self._gradients:
+            z, v, e, P, As, J, K = self._symbols
+            nx, nu = self.nx, self.nu
+            Ph, Pih = ca.SX.sym("Ph", nx, nx), ca.SX.sym("Pih", nx, nx)
+            if name == "rate":
+                # Of ||Ph J Pih y||^2 (y fixed) in (z, v, e).
+                y = ca.SX.sym("y", nx)
+                value = ca.sumsqr(ca.mtimes([Ph, J, Pih, y]))
+                w = ca.vertcat(z, v, e)
+                fun = ca.Function(
+                    "tube_rate_gradient", [z, v, e, y, Ph, Pih, P, As], [value, ca.gradient(value, w)]
+                )
+            elif name == "spread":
+                # Of sum_i c_i ||K_i Pih||^2 (the joints' weights c) in (z, v).
+                c = ca.SX.sym("c", nu)
+                spread = ca.sum1(c * ca.sum2(ca.mtimes(K, Pih) ** 2))
+                zv = ca.vertcat(z, v)
+                fun = ca.Function(
+                    "tube_spread_gradient", [z, v, c, Pih, P, As], [spread, ca.gradient(spread, zv)]
+                )
+            else:
+                raise ValueError(f"name must be 'closed', 'rate' or 'spread', got {name!r}")
+            self._gradients[name] = fun
+        return self._gradients[name]
 
     def jacobians(
         self,

@@ -44,7 +44,9 @@ import numpy as np
 __all__ = [
     "ACCELERATIONS",
     "FINALISTS",
+    "INPUT_SHAPES",
     "METRICS",
+    "METRIC_EXPONENTS",
     "OMEGAS",
     "POSITION_MARGINS",
     "SCREEN_SAMPLES",
@@ -57,8 +59,12 @@ __all__ = [
     "coordinate_search",
 ]
 
-#: Metrics of the incremental Lyapunov function (module docstring).
-METRICS = ("inertia", "identity")
+#: Metrics of the incremental Lyapunov function (module docstring): `S = M^p` for the exponent below.
+METRICS = ("inertia", "sqrt_inertia", "identity")
+#: The mass matrix's exponent in each metric's `S`.
+METRIC_EXPONENTS = {"inertia": 1.0, "sqrt_inertia": 0.5, "identity": 0.0}
+#: Shapes of the input region (module docstring).
+INPUT_SHAPES = ("goal", "span")
 #: Natural frequencies searched (rad/s).
 OMEGAS = (4.5, 6.0, 8.0, 11.0, 15.0, 20.0)
 #: Margins of the position region about the start and the goal searched (rad; `inf`: all of X).
@@ -85,6 +91,7 @@ _START = {
     "position_margin": 0.5,
     "velocity_fraction": 0.25,
     "acceleration": 20.0,
+    "input_shape": "goal",
 }
 _AXES = {
     "metric": METRICS,
@@ -92,6 +99,7 @@ _AXES = {
     "position_margin": POSITION_MARGINS,
     "velocity_fraction": VELOCITY_FRACTIONS,
     "acceleration": ACCELERATIONS,
+    "input_shape": INPUT_SHAPES,
 }
 
 
@@ -104,13 +112,30 @@ class TubeChoice:
     position_margin: float
     velocity_fraction: float
     acceleration: float
+    input_shape: str = "goal"
+    input_scale: tuple[float, ...] | None = None
+    velocity_scale: tuple[float, ...] | None = None
 
     def describe(self) -> str:
         """`metric=inertia, omega=8, ...` for messages."""
         return (
             f"metric={self.metric}, omega={self.omega:g}, position_margin={self.position_margin:g}, "
-            f"velocity_fraction={self.velocity_fraction:g}, acceleration={self.acceleration:g}"
+            f"velocity_fraction={self.velocity_fraction:g}, acceleration={self.acceleration:g}, "
+            f"input_shape={self.input_shape}"
+            + ("" if self.input_scale is None else f", input_scale={_scales(self.input_scale)}")
+            + ("" if self.velocity_scale is None else f", velocity_scale={_scales(self.velocity_scale)}")
         )
+
+    def scaled(self, kind: str, joint: int, factor: float, nq: int) -> TubeChoice:
+        """This choice with joint `joint`'s `kind` (`"input"` or `"velocity"`) scale times `factor`."""
+        field = f"{kind}_scale"
+        scale = np.ones(nq) if getattr(self, field) is None else np.array(getattr(self, field), float)
+        scale[joint] *= factor
+        return replace(self, **{field: tuple(float(x) for x in scale)})
+
+
+def _scales(scale: tuple[float, ...]) -> str:
+    return "(" + ", ".join(f"{x:.3g}" for x in scale) + ")"
 
 
 @dataclass(frozen=True)
@@ -162,6 +187,8 @@ class TubeRegionData:
         middle = (self.x_min[nq:] + self.x_max[nq:]) / 2
         full = (self.x_max[nq:] - self.x_min[nq:]) / 2
         half = choice.velocity_fraction * full
+        if choice.velocity_scale is not None:
+            half = half * np.asarray(choice.velocity_scale, dtype=float)
         if self.horizon_time > 0:
             travel = np.abs(self.x_goal[:nq] - self.x_start[:nq]) / self.horizon_time
             half = np.minimum(full, np.maximum(half, TRAVEL_FACTOR * travel))
@@ -170,22 +197,53 @@ class TubeRegionData:
 
     def input_fraction_for(self, choice: TubeChoice) -> np.ndarray:
         """`U_R`'s size relative to `U` per joint (the explicit fraction, or the acceleration budget's)."""
-        if self.input_fraction is not None:
-            return np.broadcast_to(self.input_fraction, self.u_min.shape).astype(float)
+        return self.input_box(choice)[0]
+
+    def input_box(self, choice: TubeChoice) -> tuple[np.ndarray, np.ndarray]:
+        """`U_R` as its size relative to `U` per joint and its centre (`tube_region.input_region`).
+
+        An explicit fraction or an infinite budget is centred on the goal's input. Otherwise the budget's
+        torque per joint is `h = a / (M^-1)_ii`, and the box is (`choice.input_shape`)
+
+        - `"goal"`: centred on the goal's input, half width `h`, at least 1.5 times the change of the
+          joint's gravity torque between start and goal;
+        - `"span"`: the span of the start's and the goal's gravity torques widened by `h` on each side.
+          The torque a joint needs to hold the arm moves along that span while the net torque that
+          accelerates it (what the rate grows with) stays within `h` of it; a shoulder that lifts the arm
+          gets the span plus the budget instead of three times the span.
+        """
         width = self.u_max - self.u_min
+        if self.input_fraction is not None:
+            return np.broadcast_to(self.input_fraction, self.u_min.shape).astype(float), self.u_goal
         if not math.isfinite(choice.acceleration):
-            return np.ones_like(width)
+            return np.ones_like(width), self.u_goal
         inverse = np.diag(np.linalg.inv(self.mass_matrix))
         half = choice.acceleration / inverse
+        if choice.input_scale is not None:
+            half = half * np.asarray(choice.input_scale, dtype=float)
+        if choice.input_shape == "span":
+            lo = np.minimum(self.u_start, self.u_goal) - half
+            hi = np.maximum(self.u_start, self.u_goal) + half
+            return np.clip((hi - lo) / width, 1e-6, 1.0), (lo + hi) / 2
+        if choice.input_shape != "goal":
+            raise ValueError(f"input_shape must be one of {INPUT_SHAPES}, got {choice.input_shape!r}")
         half = np.maximum(half, 1.5 * np.abs(self.u_start - self.u_goal))
-        return np.clip(2 * half / width, 1e-6, 1.0)
+        return np.clip(2 * half / width, 1e-6, 1.0), self.u_goal
 
     def metric_weight(self, choice: TubeChoice) -> np.ndarray:
-        """`S` of `P = kron(P_1, S)`, normalised to `trace(S) = nq`."""
-        if choice.metric == "identity":
+        """`S = M^p` of `P = kron(P_1, S)` (`METRIC_EXPONENTS`), normalised to `trace(S) = nq`."""
+        if choice.metric not in METRIC_EXPONENTS:
+            raise ValueError(f"metric must be one of {METRICS}, got {choice.metric!r}")
+        exponent = METRIC_EXPONENTS[choice.metric]
+        if exponent == 0:
             return np.eye(self.nq)
         M = (self.mass_matrix + self.mass_matrix.T) / 2
-        return M * self.nq / np.trace(M)
+        if exponent == 1:
+            return M * self.nq / np.trace(M)
+        w, V = np.linalg.eigh(M)
+        S = (V * w**exponent) @ V.T
+        S = (S + S.T) / 2
+        return S * self.nq / np.trace(S)
 
 
 def coordinate_search(

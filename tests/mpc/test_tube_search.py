@@ -1,0 +1,189 @@
+"""The tube search's knobs: the metric's exponent, the input region's shape, the per-joint relief."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from etmpc_gym.mpc.ancillary import AncillaryFeedback
+from etmpc_gym.mpc.tube import RELIEF_FACTOR, RELIEF_STEPS, _relieve, fit_bound, fit_terms
+from etmpc_gym.mpc.tube_search import METRIC_EXPONENTS, METRICS, TubeChoice, TubeRegionData
+
+NQ = 3
+
+
+def _data(**overrides) -> TubeRegionData:
+    """A 3-joint region's data with a coupled mass matrix and a lifting middle joint."""
+    M = np.array([[2.0, 0.4, 0.1], [0.4, 1.0, 0.2], [0.1, 0.2, 0.05]])
+    fields = dict(
+        x_min=np.r_[np.full(NQ, -3.0), np.full(NQ, -2.0)],
+        x_max=np.r_[np.full(NQ, 3.0), np.full(NQ, 2.0)],
+        u_min=np.full(NQ, -50.0),
+        u_max=np.full(NQ, 50.0),
+        x_goal=np.zeros(2 * NQ),
+        u_goal=np.array([0.0, -4.0, 0.5]),
+        x_start=np.r_[0.2, -0.5, 0.0, np.zeros(NQ)],
+        u_start=np.array([0.0, -20.0, 0.6]),
+        mass_matrix=M,
+        horizon_time=1.0,
+    )
+    fields.update(overrides)
+    return TubeRegionData(**fields)
+
+
+def _choice(**overrides) -> TubeChoice:
+    fields = dict(metric="inertia", omega=11.0, position_margin=0.5, velocity_fraction=0.25, acceleration=5.0)
+    fields.update(overrides)
+    return TubeChoice(**fields)
+
+
+def test_the_span_box_spans_both_gravity_torques_widened_by_the_budget() -> None:
+    data = _data()
+    budget = 5.0 / np.diag(np.linalg.inv(data.mass_matrix))
+    fraction, centre = data.input_box(_choice(input_shape="span"))
+    half = fraction * (data.u_max - data.u_min) / 2
+    lo, hi = centre - half, centre + half
+    np.testing.assert_allclose(lo, np.minimum(data.u_start, data.u_goal) - budget)
+    np.testing.assert_allclose(hi, np.maximum(data.u_start, data.u_goal) + budget)
+    # The goal-centred box is three times the lifting joint's gravity change wide: the span is narrower.
+    goal_fraction, goal_centre = data.input_box(_choice())
+    np.testing.assert_array_equal(goal_centre, data.u_goal)
+    assert fraction[1] < goal_fraction[1]
+    np.testing.assert_array_equal(goal_fraction, data.input_fraction_for(_choice()))
+
+
+def test_an_explicit_fraction_or_infinite_budget_keeps_the_goal_centred_box() -> None:
+    fixed = _data(input_fraction=np.full(NQ, 0.3))
+    for shape in ("goal", "span"):
+        fraction, centre = fixed.input_box(_choice(input_shape=shape))
+        np.testing.assert_array_equal(fraction, np.full(NQ, 0.3))
+        np.testing.assert_array_equal(centre, fixed.u_goal)
+    fraction, _ = _data().input_box(_choice(acceleration=math.inf, input_shape="span"))
+    np.testing.assert_array_equal(fraction, np.ones(NQ))
+
+
+def test_the_input_scale_multiplies_one_joints_budget_only() -> None:
+    data = _data()
+    base = _choice(input_shape="span")
+    scaled = base.scaled("input", 2, 2.0, NQ)
+    assert scaled.input_scale == (1.0, 1.0, 2.0) and scaled.velocity_scale is None
+    f0, f1 = data.input_box(base)[0], data.input_box(scaled)[0]
+    width = data.u_max - data.u_min
+    np.testing.assert_array_equal(f0[:2], f1[:2])
+    budget = 5.0 / np.diag(np.linalg.inv(data.mass_matrix))[2]
+    assert f1[2] * width[2] / 2 - f0[2] * width[2] / 2 == pytest.approx(budget)
+    assert scaled.scaled("input", 2, 0.5, NQ).input_scale == (1.0, 1.0, 1.0)
+    assert "input_scale=(1, 1, 2)" in scaled.describe()
+
+
+def test_the_velocity_scale_widens_one_joint_up_to_the_velocity_box() -> None:
+    data = _data()
+    base = _choice()
+    lo0, hi0 = data.state_region(base)
+    lo1, hi1 = data.state_region(base.scaled("velocity", 0, 2.0, NQ))
+    np.testing.assert_array_equal(lo1[:NQ], lo0[:NQ])
+    assert hi1[NQ] == pytest.approx(2 * hi0[NQ]) and hi1[NQ + 1 :].tolist() == hi0[NQ + 1 :].tolist()
+    _, top = data.state_region(base.scaled("velocity", 0, 100.0, NQ))
+    assert top[NQ] == data.x_max[NQ]
+
+
+@settings(max_examples=30, deadline=None)
+@given(eigen=st.lists(st.floats(0.01, 10.0), min_size=NQ, max_size=NQ), angle=st.floats(0, math.pi))
+def test_every_metric_is_a_normalised_power_of_the_mass_matrix(eigen: list, angle: float) -> None:
+    c, s = math.cos(angle), math.sin(angle)
+    R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    M = R @ np.diag(eigen) @ R.T
+    data = _data(mass_matrix=M)
+    for metric in METRICS:
+        S = data.metric_weight(_choice(metric=metric))
+        assert np.trace(S) == pytest.approx(NQ)
+        np.testing.assert_allclose(S, S.T, atol=1e-12)
+        assert np.linalg.eigvalsh(S).min() > 0
+        p = METRIC_EXPONENTS[metric]
+        w, V = np.linalg.eigh(M)
+        expected = (V * w**p) @ V.T
+        np.testing.assert_allclose(S, expected * NQ / np.trace(expected), rtol=1e-9, atol=1e-12)
+
+
+def test_bad_shapes_and_metrics_are_rejected() -> None:
+    data = _data()
+    with pytest.raises(ValueError, match="input_shape"):
+        data.input_box(_choice(input_shape="wide"))
+    with pytest.raises(ValueError, match="metric"):
+        data.metric_weight(_choice(metric="energy"))
+
+
+def _anc(x_lo, x_hi, u_lo, u_hi, spread) -> AncillaryFeedback:
+    nx = x_lo.size
+    return AncillaryFeedback(
+        P=np.eye(nx),
+        A_star=np.eye(nx) * 0.5,
+        rho=0.9,
+        rho_sampled=0.9,
+        disturbance_gain=1.0,
+        state_spread=np.ones(nx),
+        input_spread=np.asarray(spread, float),
+        u_lo=u_lo,
+        u_hi=u_hi,
+        omega=10.0,
+        zeta=1.0,
+        _gain=None,
+        x_lo=x_lo,
+        x_hi=x_hi,
+    )
+
+
+def test_the_fit_bound_is_the_smallest_fit_term() -> None:
+    anc = _anc(
+        np.full(4, -1.0), np.array([1.0, 2.0, 0.5, 1.0]), np.array([-1.0, -3.0]), np.ones(2), [2.0, 1.0]
+    )
+    state, inputs = fit_terms(anc, np.zeros(4), np.zeros(2), 0.5)
+    # limit radius 1 / (1 - 0.9) = 10: a margin m gives 0.5 m / (10 spread).
+    np.testing.assert_allclose(state, [0.05, 0.05, 0.025, 0.05])
+    np.testing.assert_allclose(inputs, [0.025, 0.05])
+    assert fit_bound(anc, np.zeros(4), np.zeros(2), 0.5) == pytest.approx(0.025)
+    # A goal on the edge has no margin: no fit at all.
+    assert fit_bound(anc, np.r_[1.0, 0, 0, 0], np.zeros(2), 0.5) == 0.0
+
+
+def test_the_relief_widens_the_binding_joint_while_the_fit_grows() -> None:
+    data = _data()
+    start = _choice(input_shape="span")
+    calls: list[TubeChoice] = []
+
+    def screen(choice: TubeChoice, exact: bool = False) -> float:
+        """Joint 1's input binds until its scale reaches 1.5^2; wider, the rate costs more than it wins."""
+        calls.append(choice)
+        scale = 1.0 if choice.input_scale is None else choice.input_scale[1]
+        fit = min(0.01 * scale, 0.0225) - 0.001 * max(scale - 2.25, 0.0)
+        inputs = np.array([1.0, 0.01 * scale, 1.0])
+        terms[choice] = (np.ones(2 * NQ), inputs)
+        return fit
+
+    terms: dict = {}
+    ranked = [(screen(start), start)]
+    calls.clear()
+    out = _relieve(ranked, screen, terms, data, {})
+    best = out[0][1]
+    assert best.input_scale == pytest.approx((1.0, RELIEF_FACTOR**2, 1.0))
+    assert len(calls) == 3 and len(calls) <= RELIEF_STEPS  # two accepted widenings and one rejected
+    assert [score for score, _ in out] == sorted((score for score, _ in out), reverse=True)
+    # Same input, same result (no randomness), and a pinned budget is never relieved.
+    again = _relieve(ranked, screen, dict(terms), data, {})
+    assert [c for _, c in again] == [c for _, c in out]
+    assert _relieve(ranked, screen, terms, data, {"acceleration": 5.0}) == ranked
+
+
+def test_a_binding_position_margin_ends_the_relief() -> None:
+    data = _data()
+    start = _choice()
+    terms = {start: (np.r_[0.001, np.ones(2 * NQ - 1)], np.ones(NQ))}
+
+    def screen(choice: TubeChoice, exact: bool = False) -> float:
+        raise AssertionError("no candidate should be screened")
+
+    assert _relieve([(0.001, start)], screen, terms, data, {}) == [(0.001, start)]
