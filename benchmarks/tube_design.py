@@ -104,9 +104,13 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, Any]]:
                     else f" (target {target:g}: {'met' if r['robust_bound'] >= target else 'MISSED'})"
                 )
                 choice = ", ".join(
-                    f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}"
+                    f"{k}={v:g}"
+                    if isinstance(v, float)
+                    else f"{k}=({', '.join(f'{x:.3g}' for x in v)})"
+                    if isinstance(v, list | tuple)
+                    else f"{k}={v}"
                     for k, v in r["choice"].items()
-                    if k not in ("input_fraction", "input_centre")
+                    if k not in ("input_fraction", "input_centre") and v is not None
                 )
                 fraction = np.round(r["choice"].get("input_fraction", []), 3)
                 print(

@@ -329,7 +329,14 @@ def _search(
         exact = {c: screen(c, exact=True) for c in lazy}
         pruned.difference_update(lazy)
         ranked = sorted(((exact.get(c, score), c) for score, c in ranked), key=lambda item: -item[0])
-    ranked = _relieve(ranked, screen, terms, data, pinned)
+    relieved: dict[TubeChoice, float] = {}
+
+    def screen_once(choice: TubeChoice, exact: bool = False) -> float:
+        if choice not in relieved:
+            relieved[choice] = screen(choice, exact=True)
+        return relieved[choice]
+
+    ranked = _relieve(ranked, screen_once, terms, data, pinned)
     errors: list[str] = []
 
     def full(
@@ -389,8 +396,12 @@ def _search(
         except ValueError as err:
             errors.append(f"{choice.describe()}: {err}")
             smaller = _retreat(choice, pinned)
-            if smaller is not None and smaller not in attempts:
-                attempts.insert(tried, smaller)  # the failed finalist's smaller region is tried next
+            if smaller is not None:
+                # The failed finalist's smaller region is tried next, its binding margins relieved again.
+                start = [(screen_once(smaller), smaller)]
+                smaller = _relieve(start, screen_once, terms, data, pinned, candidates=1)[0][1]
+                if smaller not in attempts:
+                    attempts.insert(tried, smaller)
             continue
         best = (fit_bound(anc, data.x_goal, data.u_goal, max_tightening), anc)
         break
@@ -417,11 +428,12 @@ def _search(
 
 
 def _retreat(choice: TubeChoice, pinned: dict[str, object]) -> TubeChoice | None:
-    """A failed finalist's next smaller region, or `None`: the next smaller acceleration budget (its
-    per-joint scales kept), else velocity fraction, else position margin, of those not pinned.
+    """A failed finalist's next smaller region, or `None` when every region knob is pinned or smallest.
 
-    The screening's short ascent at `e = 0` and one round on its tube can miss the worst case the full
-    design finds on the tube of its own radius: the finalist's region was too large for its gains.
+    The next smaller acceleration budget (its per-joint scales kept), else velocity fraction, else
+    position margin, of those not pinned. The screening's short ascent at `e = 0` and one round on its
+    tube can miss the worst case the full design finds on the tube of its own radius: the finalist's
+    region was too large for its gains.
     """
     for axis, values in (
         ("acceleration", ACCELERATIONS),
@@ -433,7 +445,8 @@ def _retreat(choice: TubeChoice, pinned: dict[str, object]) -> TubeChoice | None
         value = getattr(choice, axis)
         smaller = [v for v in values if v < value]
         if smaller:
-            return dataclasses.replace(choice, **{axis: max(smaller)})
+            # The per-joint scales were relieved for the larger region: they start afresh.
+            return dataclasses.replace(choice, **{axis: max(smaller)}, input_scale=None, velocity_scale=None)
     return None
 
 
@@ -443,6 +456,7 @@ def _relieve(
     terms: dict[TubeChoice, tuple[np.ndarray, np.ndarray]],
     data: TubeRegionData,
     pinned: dict[str, object],
+    candidates: int = RELIEF_CANDIDATES,
 ) -> list[tuple[float, TubeChoice]]:
     """Widen, per joint, the margin that binds the fit bound of the best screened candidates.
 
@@ -460,7 +474,7 @@ def _relieve(
     can_input = "acceleration" not in pinned and data.input_fraction is None
     can_velocity = "velocity_fraction" not in pinned
     scores = {c: score for score, c in ranked}
-    starts = [c for score, c in ranked if score > 0][:RELIEF_CANDIDATES]
+    starts = [c for score, c in ranked if score > 0][:candidates]
     for current in starts:
         best = scores[current]
         for _ in range(RELIEF_STEPS):

@@ -5,9 +5,11 @@ that decide whether the closed loop contracts and how large the robust bound is.
 left at `None` is searched here (an explicit value wins):
 
 - **the metric** `P = kron(P_1, S)` (`feedback_metric`): `P_1` solves the scalar Lyapunov equation of the
-  PD target, `S` is the identity (`"identity"`: every joint's error weighs the same) or the mass matrix at
-  the goal (`"inertia"`: the error's kinetic energy, so that a light wrist's error does not count as much
-  as a heavy shoulder's). Both satisfy `P = A*' P A* + kron(diag(omega^2, 1), S)` (`A*` is per joint);
+  PD target, `S = M^p` a power of the mass matrix at the goal (`METRIC_EXPONENTS`): the identity
+  (`"identity"`, `p = 0`: every joint's error weighs the same), the mass matrix (`"inertia"`, `p = 1`: the
+  error's kinetic energy, so that a light wrist's error does not count as much as a heavy shoulder's) or
+  its square root (`"sqrt_inertia"`: the coupling kept, the wrist's tube less elongated). All satisfy
+  `P = A*' P A* + kron(diag(omega^2, 1), S)` (`A*` is per joint);
 - **the gains** (`feedback_omega`): the natural frequency of the target error dynamics;
 - **the state region** `X_R` (`feedback_position_margin`, `feedback_velocity_fraction`): the box of the
   start's and the goal's positions widened by the margin (`inf`: all of `X`'s positions) times the given
@@ -17,10 +19,12 @@ left at `None` is searched here (an explicit value wins):
   space (gravity and inertia change too much within a step); the plan is kept inside `X_R`
   (the OCP's state bounds are `X_R` tightened), so the state stays there;
 - **the input region** `U_R` (`feedback_acceleration`, or `feedback_input_fraction`): per joint the torque
-  that accelerates the joint alone by the given amount at the goal, `a / (M^-1)_ii`, at least 1.5 times
-  the change of its gravity torque between start and goal, at most `U`'s half width, about the goal's
-  input. A light distal link that opposite extreme torques throw across its range within one step is
-  what breaks the contraction; an acceleration budget gives each joint the torque its inertia tolerates.
+  that accelerates the joint alone by the given amount at the goal, `a / (M^-1)_ii`, about the goal's
+  input and at least 1.5 times the change of its gravity torque between start and goal (`"goal"`), or
+  added on both sides of the span of the start's and the goal's gravity torques (`"span"`;
+  `TubeRegionData.input_box`), at most `U`. A light distal link that opposite extreme torques throw
+  across its range within one step is what breaks the contraction; an acceleration budget gives each
+  joint the torque its inertia tolerates.
 
 **The search** maximises the tube-fit bound (the largest disturbance whose limit tube keeps the goal
 within `max_tightening` of its margins to `X_R` and `U_R`), a coordinate ascent over the grids below from
@@ -29,8 +33,10 @@ a middle point, each candidate screened with a rate at `e = 0`: the maximum of `
 starts, `SCREEN_STEPS` steps; without it the screening prefers aggressive gains whose worst case the
 full design then finds above 1). The best `FINALISTS` screened candidates are then designed in
 full (`etmpc_gym.mpc.tube_rates.fixed_point_rate`: the falsified rate on the tube of its own radius) and
-the one with the largest fit bound is kept. Without a contracting candidate it raises a `ValueError`
-that lists what was tried and the rates found.
+the one with the largest fit bound is kept. Per-joint scales of the budget and of the velocity box
+(`TubeChoice.input_scale`, `velocity_scale`) are not a grid: `etmpc_gym.mpc.tube` widens the joint whose
+margin binds the fit bound (the relief) and retreats a finalist that fails to a smaller region. Without a
+contracting candidate it raises a `ValueError` that lists what was tried and the rates found.
 """
 
 from __future__ import annotations
