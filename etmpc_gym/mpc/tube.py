@@ -25,8 +25,8 @@ It is affine in `x` for each plan step, so it is applied exactly as the feedback
 (`etmpc_gym.trigger.hold`), and `K(z, z) e = 0` at a solve: a fresh plan's first input is unchanged.
 
 **The metric.** `P = kron(P_1, S)`, `P_1` solving `P_1 = A_1*' P_1 A_1* + diag(omega^2, 1)` for one joint's
-target (an energy-like weight) and `S` the identity or the mass matrix at the goal
-(`etmpc_gym.mpc.tube_region.metric_matrix`).
+target (an energy-like weight) and `S` a power of the mass matrix at the goal: the identity, its square root
+or the mass matrix itself (`etmpc_gym.mpc.tube_region.metric_matrix`, `tube_search.METRIC_EXPONENTS`).
 
 **The rate (falsified).** `rho` bounds, over `(z, v)` in `X_R x U_R` and `e` in the tube `{||e||_P <= r}`,
 `||P^1/2 J P^-1/2||_2`, `J = dF/dx + dF/du K(z, v)` at `(z + e, v + K(z, v) e)`: the mean-value theorem along
@@ -46,8 +46,10 @@ plan there: its states in `X_R` shrunk by the tube, its inputs in `U_R` shrunk b
 torque, so the state stays in `X_R` and the applied input in `U_R` (inside `U`). `U_R` is centred on the
 goal's input (its gravity torque; `etmpc_gym.mpc.tube_region.input_region`): that torque headroom is the
 same on both sides of where the arm holds still. The knobs (metric, `omega`, `X_R`'s position margin and
-velocity fraction, `U_R`'s acceleration budget or a given fraction) are searched by `design_tube`
-(`etmpc_gym.mpc.tube_search`).
+velocity fraction, `U_R`'s acceleration budget or a given fraction and its shape, goal-centred or spanning
+the gravity torques) are searched by `design_tube` (`etmpc_gym.mpc.tube_search`); the joint whose margin
+binds the tube-fit bound is widened per joint (`_relieve`), and a finalist that does not contract on its own
+tube retreats to a smaller region (`_retreat`).
 
 **The design.** `AncillaryFeedback` (`etmpc_gym.mpc.ancillary`) holds it; `design_ancillary`
 (`etmpc_gym.mpc.tube_feedback`) designs it for given gains and regions. With `cache=True` it is stored on

@@ -10,8 +10,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from etmpc_gym.mpc.ancillary import AncillaryFeedback
-from etmpc_gym.mpc.tube import RELIEF_FACTOR, RELIEF_STEPS, _relieve, fit_bound, fit_terms
-from etmpc_gym.mpc.tube_search import METRIC_EXPONENTS, METRICS, TubeChoice, TubeRegionData
+from etmpc_gym.mpc.tube import RELIEF_FACTOR, RELIEF_STEPS, _relieve, _retreat, fit_bound, fit_terms
+from etmpc_gym.mpc.tube_search import ACCELERATIONS, METRIC_EXPONENTS, METRICS, TubeChoice, TubeRegionData
 
 NQ = 3
 
@@ -187,3 +187,17 @@ def test_a_binding_position_margin_ends_the_relief() -> None:
         raise AssertionError("no candidate should be screened")
 
     assert _relieve([(0.001, start)], screen, terms, data, {}) == [(0.001, start)]
+
+
+def test_a_retreat_shrinks_the_first_unpinned_region_knob_and_resets_the_scales() -> None:
+    relieved = _choice(acceleration=20.0).scaled("input", 0, 1.5, NQ).scaled("velocity", 1, 1.5, NQ)
+    smaller = _retreat(relieved, {})
+    assert smaller == _choice(acceleration=10.0)
+    assert _retreat(_choice(acceleration=min(ACCELERATIONS)), {}) == _choice(
+        acceleration=min(ACCELERATIONS), velocity_fraction=0.12
+    )
+    assert _retreat(relieved, {"acceleration": 20.0}).velocity_fraction == 0.12
+    smallest = _choice(acceleration=min(ACCELERATIONS), velocity_fraction=0.12, position_margin=0.12)
+    assert _retreat(smallest, {}) is None
+    pinned = {"acceleration": 20.0, "velocity_fraction": 0.25, "position_margin": 0.5}
+    assert _retreat(relieved, pinned) is None
