@@ -48,8 +48,9 @@ goal's input (its gravity torque; `etmpc_gym.mpc.tube_region.input_region`): tha
 same on both sides of where the arm holds still. The knobs (metric, `omega`, `X_R`'s position margin and
 velocity fraction, `U_R`'s acceleration budget or a given fraction and its shape, goal-centred or spanning
 the gravity torques) are searched by `design_tube` (`etmpc_gym.mpc.tube_search`); the joint whose margin
-binds the tube-fit bound is widened per joint (`_relieve`), and a finalist that does not contract on its own
-tube retreats to a smaller region (`_retreat`).
+binds the tube-fit bound is widened per joint (`_relieve`; a relieved finalist is compared with its origin
+designed in full), and a finalist that does not contract on its own tube retreats to a smaller region
+(`_retreat`).
 
 **The design.** `AncillaryFeedback` (`etmpc_gym.mpc.ancillary`) holds it; `design_ancillary`
 (`etmpc_gym.mpc.tube_feedback`) designs it for given gains and regions. With `cache=True` it is stored on
@@ -406,6 +407,17 @@ def _search(
                     attempts.insert(tried, smaller)
             continue
         best = (fit_bound(anc, data.x_goal, data.u_goal, max_tightening), anc)
+        origin = dataclasses.replace(choice, input_scale=None, velocity_scale=None)
+        if origin != choice and origin not in attempts[:tried]:
+            # The relief was judged by the screening: its origin designed in full is kept if it fits more.
+            try:
+                plain = full(origin, samples, True, first_rates.get(origin))
+            except ValueError as err:
+                errors.append(f"{origin.describe()}: {err}")
+            else:
+                fit = fit_bound(plain, data.x_goal, data.u_goal, max_tightening)
+                if fit > best[0]:
+                    best = (fit, plain)
         break
     if best is None:
         rates = sorted((r for r, _ in screened.values() if np.isfinite(r)), key=float)
