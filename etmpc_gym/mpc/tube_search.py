@@ -5,9 +5,11 @@ that decide whether the closed loop contracts and how large the robust bound is.
 left at `None` is searched here (an explicit value wins):
 
 - **the metric** `P = kron(P_1, S)` (`feedback_metric`): `P_1` solves the scalar Lyapunov equation of the
-  PD target, `S` is the identity (`"identity"`: every joint's error weighs the same) or the mass matrix at
-  the goal (`"inertia"`: the error's kinetic energy, so that a light wrist's error does not count as much
-  as a heavy shoulder's). Both satisfy `P = A*' P A* + kron(diag(omega^2, 1), S)` (`A*` is per joint);
+  PD target, `S = M^p` a power of the mass matrix at the goal (`METRIC_EXPONENTS`): the identity
+  (`"identity"`, `p = 0`: every joint's error weighs the same), the mass matrix (`"inertia"`, `p = 1`: the
+  error's kinetic energy, so that a light wrist's error does not count as much as a heavy shoulder's) or
+  its square root (`"sqrt_inertia"`: the coupling kept, the wrist's tube less elongated). All satisfy
+  `P = A*' P A* + kron(diag(omega^2, 1), S)` (`A*` is per joint);
 - **the gains** (`feedback_omega`): the natural frequency of the target error dynamics;
 - **the state region** `X_R` (`feedback_position_margin`, `feedback_velocity_fraction`): the box of the
   start's and the goal's positions widened by the margin (`inf`: all of `X`'s positions) times the given
@@ -17,10 +19,12 @@ left at `None` is searched here (an explicit value wins):
   space (gravity and inertia change too much within a step); the plan is kept inside `X_R`
   (the OCP's state bounds are `X_R` tightened), so the state stays there;
 - **the input region** `U_R` (`feedback_acceleration`, or `feedback_input_fraction`): per joint the torque
-  that accelerates the joint alone by the given amount at the goal, `a / (M^-1)_ii`, at least 1.5 times
-  the change of its gravity torque between start and goal, at most `U`'s half width, about the goal's
-  input. A light distal link that opposite extreme torques throw across its range within one step is
-  what breaks the contraction; an acceleration budget gives each joint the torque its inertia tolerates.
+  that accelerates the joint alone by the given amount at the goal, `a / (M^-1)_ii`, about the goal's
+  input and at least 1.5 times the change of its gravity torque between start and goal (`"goal"`), or
+  added on both sides of the span of the start's and the goal's gravity torques (`"span"`;
+  `TubeRegionData.input_box`), at most `U`. A light distal link that opposite extreme torques throw
+  across its range within one step is what breaks the contraction; an acceleration budget gives each
+  joint the torque its inertia tolerates.
 
 **The search** maximises the tube-fit bound (the largest disturbance whose limit tube keeps the goal
 within `max_tightening` of its margins to `X_R` and `U_R`), a coordinate ascent over the grids below from
@@ -29,8 +33,10 @@ a middle point, each candidate screened with a rate at `e = 0`: the maximum of `
 starts, `SCREEN_STEPS` steps; without it the screening prefers aggressive gains whose worst case the
 full design then finds above 1). The best `FINALISTS` screened candidates are then designed in
 full (`etmpc_gym.mpc.tube_rates.fixed_point_rate`: the falsified rate on the tube of its own radius) and
-the one with the largest fit bound is kept. Without a contracting candidate it raises a `ValueError`
-that lists what was tried and the rates found.
+the one with the largest fit bound is kept. Per-joint scales of the budget and of the velocity box
+(`TubeChoice.input_scale`, `velocity_scale`) are not a grid: `etmpc_gym.mpc.tube` widens the joint whose
+margin binds the fit bound (the relief) and retreats a finalist that fails to a smaller region. Without a
+contracting candidate it raises a `ValueError` that lists what was tried and the rates found.
 """
 
 from __future__ import annotations
@@ -43,8 +49,11 @@ import numpy as np
 
 __all__ = [
     "ACCELERATIONS",
+    "EXTENDED_METRICS",
     "FINALISTS",
+    "INPUT_SHAPES",
     "METRICS",
+    "METRIC_EXPONENTS",
     "OMEGAS",
     "POSITION_MARGINS",
     "SCREEN_SAMPLES",
@@ -57,8 +66,14 @@ __all__ = [
     "coordinate_search",
 ]
 
-#: Metrics of the incremental Lyapunov function (module docstring).
+#: Metrics of the incremental Lyapunov function searched first (module docstring).
 METRICS = ("inertia", "identity")
+#: Metrics of the extended search (module docstring): `S = M^p` for the exponents below.
+EXTENDED_METRICS = ("inertia", "sqrt_inertia", "identity")
+#: The mass matrix's exponent in each metric's `S`.
+METRIC_EXPONENTS = {"inertia": 1.0, "sqrt_inertia": 0.5, "identity": 0.0}
+#: Shapes of the input region (module docstring); the first search keeps `"goal"`.
+INPUT_SHAPES = ("goal", "span")
 #: Natural frequencies searched (rad/s).
 OMEGAS = (4.5, 6.0, 8.0, 11.0, 15.0, 20.0)
 #: Margins of the position region about the start and the goal searched (rad; `inf`: all of X).
@@ -86,6 +101,7 @@ _START = {
     "velocity_fraction": 0.25,
     "acceleration": 20.0,
 }
+# The axes of the first search, and of the extended one.
 _AXES = {
     "metric": METRICS,
     "omega": OMEGAS,
@@ -93,6 +109,7 @@ _AXES = {
     "velocity_fraction": VELOCITY_FRACTIONS,
     "acceleration": ACCELERATIONS,
 }
+_EXTENDED_AXES = {**_AXES, "metric": EXTENDED_METRICS, "input_shape": INPUT_SHAPES}
 
 
 @dataclass(frozen=True)
@@ -104,13 +121,30 @@ class TubeChoice:
     position_margin: float
     velocity_fraction: float
     acceleration: float
+    input_shape: str = "goal"
+    input_scale: tuple[float, ...] | None = None
+    velocity_scale: tuple[float, ...] | None = None
 
     def describe(self) -> str:
         """`metric=inertia, omega=8, ...` for messages."""
         return (
             f"metric={self.metric}, omega={self.omega:g}, position_margin={self.position_margin:g}, "
-            f"velocity_fraction={self.velocity_fraction:g}, acceleration={self.acceleration:g}"
+            f"velocity_fraction={self.velocity_fraction:g}, acceleration={self.acceleration:g}, "
+            f"input_shape={self.input_shape}"
+            + ("" if self.input_scale is None else f", input_scale={_scales(self.input_scale)}")
+            + ("" if self.velocity_scale is None else f", velocity_scale={_scales(self.velocity_scale)}")
         )
+
+    def scaled(self, kind: str, joint: int, factor: float, nq: int) -> TubeChoice:
+        """This choice with joint `joint`'s `kind` (`"input"` or `"velocity"`) scale times `factor`."""
+        field = f"{kind}_scale"
+        scale = np.ones(nq) if getattr(self, field) is None else np.array(getattr(self, field), float)
+        scale[joint] *= factor
+        return replace(self, **{field: tuple(float(x) for x in scale)})
+
+
+def _scales(scale: tuple[float, ...]) -> str:
+    return "(" + ", ".join(f"{x:.3g}" for x in scale) + ")"
 
 
 @dataclass(frozen=True)
@@ -162,6 +196,8 @@ class TubeRegionData:
         middle = (self.x_min[nq:] + self.x_max[nq:]) / 2
         full = (self.x_max[nq:] - self.x_min[nq:]) / 2
         half = choice.velocity_fraction * full
+        if choice.velocity_scale is not None:
+            half = half * np.asarray(choice.velocity_scale, dtype=float)
         if self.horizon_time > 0:
             travel = np.abs(self.x_goal[:nq] - self.x_start[:nq]) / self.horizon_time
             half = np.minimum(full, np.maximum(half, TRAVEL_FACTOR * travel))
@@ -170,21 +206,45 @@ class TubeRegionData:
 
     def input_fraction_for(self, choice: TubeChoice) -> np.ndarray:
         """`U_R`'s size relative to `U` per joint (the explicit fraction, or the acceleration budget's)."""
-        if self.input_fraction is not None:
-            return np.broadcast_to(self.input_fraction, self.u_min.shape).astype(float)
+        return self.input_box(choice)[0]
+
+    def input_box(self, choice: TubeChoice) -> tuple[np.ndarray, np.ndarray]:
+        """`U_R` as its size relative to `U` per joint and its centre (`tube_region.input_region`).
+
+        An explicit fraction or an infinite budget is centred on the goal's input. Otherwise the budget's
+        torque per joint is `h = a / (M^-1)_ii`, and the box is (`choice.input_shape`)
+
+        - `"goal"`: centred on the goal's input, half width `h`, at least 1.5 times the change of the
+          joint's gravity torque between start and goal;
+        - `"span"`: the span of the start's and the goal's gravity torques widened by `h` on each side.
+          The torque a joint needs to hold the arm moves along that span while the net torque that
+          accelerates it (what the rate grows with) stays within `h` of it; a shoulder that lifts the arm
+          gets the span plus the budget instead of three times the span.
+        """
         width = self.u_max - self.u_min
+        if self.input_fraction is not None:
+            return np.broadcast_to(self.input_fraction, self.u_min.shape).astype(float), self.u_goal
         if not math.isfinite(choice.acceleration):
-            return np.ones_like(width)
+            return np.ones_like(width), self.u_goal
         inverse = np.diag(np.linalg.inv(self.mass_matrix))
         half = choice.acceleration / inverse
+        if choice.input_scale is not None:
+            half = half * np.asarray(choice.input_scale, dtype=float)
+        if choice.input_shape == "span":
+            lo = np.minimum(self.u_start, self.u_goal) - half
+            hi = np.maximum(self.u_start, self.u_goal) + half
+            return np.clip((hi - lo) / width, 1e-6, 1.0), (lo + hi) / 2
+        if choice.input_shape != "goal":
+            raise ValueError(f"input_shape must be one of {INPUT_SHAPES}, got {choice.input_shape!r}")
         half = np.maximum(half, 1.5 * np.abs(self.u_start - self.u_goal))
-        return np.clip(2 * half / width, 1e-6, 1.0)
+        return np.clip(2 * half / width, 1e-6, 1.0), self.u_goal
 
     def input_region(self, choice: TubeChoice) -> tuple[np.ndarray, np.ndarray]:
-        """`U_R`: `input_fraction_for(choice)` of `U` about the goal's input (`tube_region.input_region`)."""
+        """`U_R`: the box of `input_box(choice)` inside `U` (`tube_region.input_region`)."""
         from etmpc_gym.mpc.tube_region import input_region
 
-        return input_region(self.u_min, self.u_max, self.input_fraction_for(choice), self.u_goal)
+        fraction, centre = self.input_box(choice)
+        return input_region(self.u_min, self.u_max, fraction, centre)
 
     def goal_margins(
         self, x_lo: np.ndarray, x_hi: np.ndarray, u_lo: np.ndarray, u_hi: np.ndarray
@@ -196,11 +256,19 @@ class TubeRegionData:
         )
 
     def metric_weight(self, choice: TubeChoice) -> np.ndarray:
-        """`S` of `P = kron(P_1, S)`, normalised to `trace(S) = nq`."""
-        if choice.metric == "identity":
+        """`S = M^p` of `P = kron(P_1, S)` (`METRIC_EXPONENTS`), normalised to `trace(S) = nq`."""
+        if choice.metric not in METRIC_EXPONENTS:
+            raise ValueError(f"metric must be one of {METRICS}, got {choice.metric!r}")
+        exponent = METRIC_EXPONENTS[choice.metric]
+        if exponent == 0:
             return np.eye(self.nq)
         M = (self.mass_matrix + self.mass_matrix.T) / 2
-        return M * self.nq / np.trace(M)
+        if exponent == 1:
+            return M * self.nq / np.trace(M)
+        w, V = np.linalg.eigh(M)
+        S = (V * w**exponent) @ V.T
+        S = (S + S.T) / 2
+        return S * self.nq / np.trace(S)
 
 
 def coordinate_search(
@@ -208,6 +276,7 @@ def coordinate_search(
     pinned: dict[str, object],
     *,
     sweeps: int = 2,
+    extended: bool = False,
 ) -> list[tuple[float, TubeChoice]]:
     """Coordinate ascent of `evaluate` over the grids, the `pinned` knobs held at their values.
 
@@ -215,6 +284,8 @@ def coordinate_search(
         evaluate: `choice -> score` (larger is better; memoised here).
         pinned: Knobs (field names of `TubeChoice`) with a fixed value.
         sweeps: At most this many sweeps over the axes.
+        extended: Search the extended grids (the square-root metric, the input region's shape) instead
+            of the first search's.
 
     Returns:
         Every evaluated `(score, choice)`, best first.
@@ -230,7 +301,7 @@ def coordinate_search(
     score(current)
     for _ in range(sweeps):
         before = current
-        for axis, values in _AXES.items():
+        for axis, values in (_EXTENDED_AXES if extended else _AXES).items():
             if axis in pinned:
                 continue
             options = [replace(current, **{axis: value}) for value in values]
@@ -242,6 +313,7 @@ def coordinate_search(
     return sorted(((s, c) for c, s in scores.items()), key=lambda item: -item[0])
 
 
-def grid_size(pinned: dict[str, object]) -> int:
+def grid_size(pinned: dict[str, object], extended: bool = False) -> int:
     """Number of points of the full grid with the `pinned` knobs fixed (for messages)."""
-    return math.prod(len(v) for k, v in _AXES.items() if k not in pinned)
+    axes = _EXTENDED_AXES if extended else _AXES
+    return math.prod(len(v) for k, v in axes.items() if k not in pinned)
