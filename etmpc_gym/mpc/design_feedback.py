@@ -106,7 +106,7 @@ def design_feedback(
         ValueError: No ancillary feedback contracts (the search says what it tried), or the goal input
             lies outside the input region.
     """
-    from etmpc_gym.mpc.tube import data_fit, design_tube
+    from etmpc_gym.mpc.tube import data_fit, design_margins, design_tube, input_band
 
     s, p = settings, problem
     n, gamma = s.horizon, (s.disturbance_bound if s.robust else 0.0)
@@ -133,9 +133,18 @@ def design_feedback(
             f"{anc.u_hi}]: raise feedback_input_fraction"
         )
     region = dataclasses.replace(p, x_min=anc.x_lo, x_max=anc.x_hi, u_min=anc.u_lo, u_max=anc.u_hi)
+    band = input_band(anc)
+    if band is not None:
+        # The terminal controller's inputs within half the band about the goal's input: the gravity's
+        # change over the terminal region may take the other half (`_banded_terminal` checks it).
+        region = dataclasses.replace(
+            region,
+            u_min=np.maximum(anc.u_lo, p.u_goal - band / 2),
+            u_max=np.minimum(anc.u_hi, p.u_goal + band / 2),
+        )
     tube_x = anc.state_tightening(gamma, n)
     input_radii = anc.input_tightening(gamma, n)
-    state_margin, input_margin = data.goal_margins(anc.x_lo, anc.x_hi, anc.u_lo, anc.u_hi)
+    state_margin, input_margin = design_margins(anc, data)
     state_cap, input_cap = s.max_tightening * state_margin, s.max_tightening * input_margin
     fit = data_fit(anc, data, s.max_tightening)
     over = np.any(tube_x > state_cap) or np.any(input_radii > input_cap)
@@ -149,6 +158,9 @@ def design_feedback(
         tube_x = np.minimum(tube_x, state_cap)
         input_radii = np.minimum(input_radii, input_cap)
     terminal = discrete_terminal(region, tightening=tube_x[-1], input_tightening=input_radii[-1], **common)
+    if band is not None:
+        terminal, band_issue = _banded_terminal(terminal, anc, band, input_radii, robot, s.seed)
+        issues += [band_issue] if band_issue else []
     terminal_bound = terminal_gap(anc, terminal) / (anc.disturbance_gain * anc.rho ** (n - 1))
     robust_bound = min(terminal_bound, fit)
     if s.robust and gamma > robust_bound and not over:
@@ -174,6 +186,38 @@ def design_feedback(
         certificate=anc.certificate,
     )
     return fields, issues
+
+
+def _banded_terminal(
+    terminal: TerminalIngredients,
+    anc: Any,
+    band: np.ndarray,
+    input_radii: np.ndarray,
+    robot: Any,
+    seed: int,
+) -> tuple[TerminalIngredients, str]:
+    """The terminal ingredients carrying the OCP's input band, and what the band's guarantee misses.
+
+    The terminal controller keeps `|u - u_g| <= h/2 - s r` on `Phi` (its input box); the band needs
+    `|u - g(q)| <= h - s r` there, which holds when the gravity's change over `Phi`, at most
+    `sqrt(alpha) max ||G_i P_f^-1/2||` over `X_R`'s positions, is within `h/2`.
+    """
+    from etmpc_gym.mpc.tube_band import BandedTerminal, InputBand, gravity_function, gravity_spread
+
+    nq = robot.nq
+    spread = gravity_spread(robot.model, anc.x_lo[:nq], anc.x_hi[:nq], terminal.P, seed=seed)
+    change = math.sqrt(terminal.alpha) * spread
+    issue = ""
+    if np.any(change > band / 2):
+        issue = (
+            f"the gravity torque changes by up to {np.round(change, 4)} over the terminal region, more "
+            f"than half the input band {np.round(band / 2, 4)}: the terminal controller may leave the band"
+        )
+    fields = {f.name: getattr(terminal, f.name) for f in dataclasses.fields(terminal)}
+    fields["input_band"] = InputBand(
+        gravity_function(robot.model), band, np.asarray(input_radii, dtype=float)
+    )
+    return BandedTerminal(**fields), issue
 
 
 def terminal_gap(anc: Any, terminal: TerminalIngredients) -> float:

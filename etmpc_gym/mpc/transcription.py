@@ -7,10 +7,13 @@ weight and level, the tightened boxes) into the NLP the solvers of `etmpc_gym.mp
          + (x_N - x_ref(N))' P (x_N - x_ref(N))
     s.t. x_{k+1} - F(x_k, u_k) = 0,   V(x_N) <= alpha_v (terminal="set"),   lbx <= w <= ubx,
 
-with the variables interleaved `w = x_0, u_0, x_1, ..., x_N` and `x_0` fixed by its bounds at every solve.
-`F` is one RK4 step (`etmpc_gym.mpc.symbolic.compact_rk4_step`) mapped `N` times. The reference is the
-goal (constants of the NLP), or with `MPCSettings(parametric=True)` the runtime parameter
-`p = [x_ref(0..N), u_ref(0..N-1), vec(P)]` (`task_parameter`).
+and, when the feedback tube's design keeps the plan's inputs in a gravity-relative band (its terminal
+ingredients carry an `etmpc_gym.mpc.tube_band.InputBand`), `|u_k - g(q_k)| <= h - s r_k` for `k < N`: rows
+of `g` between the gaps and the terminal level. The variables are interleaved, `w = x_0, u_0, x_1, ...,
+x_N`, and `x_0` is fixed by its bounds at every solve. `F` is one RK4 step
+(`etmpc_gym.mpc.symbolic.compact_rk4_step`) mapped `N` times. The reference is the goal (constants of
+the NLP), or with `MPCSettings(parametric=True)` the runtime parameter `p = [x_ref(0..N), u_ref(0..N-1),
+vec(P)]` (`task_parameter`).
 
 The linearisation of the NLP (`Transcription.linearisation`: `f`, `grad f`, `g`, `jac g` at a point, the
 `nlp_jac_fg` of sqpmethod and the first half of a real-time iteration) comes, with the default
@@ -92,7 +95,8 @@ def transcribe(
     Args:
         problem: The OCP (its continuous dynamics `f`, weights, goal and state box).
         settings: The settings (`horizon`, `dt`, `terminal`, `parametric`).
-        terminal: Terminal ingredients: the weight `P` and the level `alpha_v` of the terminal set.
+        terminal: Terminal ingredients: the weight `P` and the level `alpha_v` of the terminal set (and,
+            as `etmpc_gym.mpc.tube_band.BandedTerminal`, the input band the plan's inputs are kept in).
         state_radii: Per-coordinate shrink of `X` for every `x_j`, `(N + 1, nx)`.
         input_radii: Per-joint shrink of the input box for every `u_j`, `(N + 1, nu)`.
         u_lower: Lower corner of the input box before its tightening.
@@ -128,6 +132,16 @@ def transcribe(
     if s.terminal != "none":
         objective += terminal_value
     constraints = [ca.vec(gaps)]
+    band = getattr(terminal, "input_band", None)
+    if band is not None:
+        if s.qp_solver == "hpipm" and s.backend == "sqp":
+            raise ValueError(
+                "the feedback tube's input band needs qp_solver='qrqp' (hpipm takes no input band rows)"
+            )
+        nq = band.gravity.numel_in(0)
+        # u_k - g(q_k), stage by stage (column k of the (nu, N) matrix is stage k).
+        band_rows = ca.vec(us - band.gravity.map(n, "serial")(xs[:nq, :]))
+        constraints.append(band_rows)
     if s.terminal == "set":
         constraints.append(terminal_value)
     g = ca.vertcat(*constraints)
@@ -148,6 +162,10 @@ def transcribe(
         lbw[u_index[k]] = u_lower + input_radii[k]
         ubw[u_index[k]] = u_upper - input_radii[k]
     lbg, ubg = np.zeros(n_g), np.zeros(n_g)
+    if band is not None:
+        lower, upper = band.bounds(n)
+        rows = slice(n * nx, n * nx + n * nu)
+        lbg[rows], ubg[rows] = lower.ravel(), upper.ravel()
     if s.terminal == "set":
         lbg[-1], ubg[-1] = -np.inf, terminal.alpha_v
     bounds = {"lbx": lbw, "ubx": ubw, "lbg": lbg, "ubg": ubg}
@@ -160,6 +178,9 @@ def transcribe(
     if s.linearisation == "stage" and s.backend == "sqp":  # ipopt differentiates the NLP itself
         gap_jac, gap_values = _gap_jacobian(stage_jacobian(problem.f, s.dt), xs, us, x_n, n_w)
         values, jac_rows = [ca.vec(gap_values)], [gap_jac]
+        if band is not None:
+            values.append(band_rows)
+            jac_rows.append(ca.jacobian(band_rows, w))
         if s.terminal == "set":
             values.append(terminal_value)
             jac_rows.append(ca.jacobian(terminal_value, w))

@@ -103,9 +103,11 @@ RETREATS = 3
 __all__ = [
     "CERTIFY_MAX_NQ",
     "data_fit",
+    "design_margins",
     "design_tube",
     "fit_bound",
     "fit_terms",
+    "input_band",
     "margin_fit",
     "margin_terms",
 ]
@@ -160,7 +162,23 @@ def margin_terms(
 
 def data_fit(anc: AncillaryFeedback, data: TubeRegionData, max_tightening: float) -> float:
     """`fit_bound` at the margins of `data`'s goal (or goal set) to the design's regions."""
-    return margin_fit(anc, *data.goal_margins(anc.x_lo, anc.x_hi, anc.u_lo, anc.u_hi), max_tightening)
+    return margin_fit(anc, *design_margins(anc, data), max_tightening)
+
+
+def input_band(anc: AncillaryFeedback) -> np.ndarray | None:
+    """The half widths `h` of the design's gravity-relative input band (`tube_band`), or `None`."""
+    band = (anc.choice or {}).get("input_band")
+    return None if band is None else np.asarray(band, dtype=float)
+
+
+def design_margins(anc: AncillaryFeedback, data: TubeRegionData) -> tuple[np.ndarray, np.ndarray]:
+    """The goal's margins to `X_R` and to the inputs' region: `U_R`, and with a band also `h`.
+
+    The goal's input is its gravity torque, so its margin to the band `|v - g(q)| <= h` is `h`.
+    """
+    state, inputs = data.goal_margins(anc.x_lo, anc.x_hi, anc.u_lo, anc.u_hi)
+    band = input_band(anc)
+    return state, inputs if band is None else np.minimum(inputs, band)
 
 
 def design_tube(
@@ -183,7 +201,15 @@ def design_tube(
     """The self-designed tube: search the knobs not `pinned`, keep the design with the largest fit bound.
 
     See `etmpc_gym.mpc.tube_search`. The screening's samples are shared by every candidate; the
-    finalists are designed with the fixed-point, falsified rate. On an arm of at most `CERTIFY_MAX_NQ`
+    finalists are designed with the fixed-point, falsified rate. The search runs in two stages: the
+    first over `METRICS` and the goal-centred input box; only when it finds no design, or its design's
+    fit bound (`data_fit`) is below `gamma`, the extended stage runs: the square-root metric, the span box
+    and the gravity-relative band (`etmpc_gym.mpc.tube_band`, with `robot_model` on a single goal), the
+    screening's tube round, the per-joint relief of the binding margin (`_relieve`) and the retreat of a
+    failed finalist (`_retreat`). Of the two, the design with the larger fit bound is kept. A design the
+    first stage covers is therefore what the first stage alone gives (each stage is cached on its own). A
+    pinned shape or metric that only the extended stage has (`input_shape`, `"sqrt_inertia"`) goes to it
+    directly. On an arm of at most `CERTIFY_MAX_NQ`
     joints the chosen design's rate and input spread are then certified when `certify`
     (`etmpc_gym.mpc.tube_certify`; the certificate stays `"falsified"` when the bound it proves does
     not reach the rate used).
@@ -233,6 +259,8 @@ def design_tube(
         key = _cache_key(F, data, args, extended)
         return cached_failure(key, lambda: cached_ancillary(key, compute, F))
 
+    if pinned.get("input_shape", "goal") != "goal" or pinned.get("metric") not in (None, *METRICS):
+        return stage(True)  # a shape or metric only the extended search has
     first: AncillaryFeedback | None = None
     try:
         first = stage(False)
@@ -308,6 +336,12 @@ def _search(
     model = rate_model(F, robot_model, dt)
     idx = np.asarray(disturbed, dtype=int)
     screened: dict[TubeChoice, tuple[float, float]] = {}
+    # The gravity-relative band needs the robot's gravity (and is made about one start and goal).
+    band_model = None
+    if extended and robot_model is not None and type(data) is TubeRegionData:
+        from etmpc_gym.mpc.tube_band import gravity_function
+
+        band_model = rate_model(F, robot_model, dt, gravity=gravity_function(robot_model))
 
     def regions(choice: TubeChoice) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         x_lo, x_hi = data.state_region(choice)
@@ -320,7 +354,12 @@ def _search(
     terms: dict[TubeChoice, tuple[np.ndarray, np.ndarray]] = {}
 
     def fit_of(
-        choice: TubeChoice, P: np.ndarray, A_star: np.ndarray, rho_s: float, spread: np.ndarray
+        choice: TubeChoice,
+        P: np.ndarray,
+        A_star: np.ndarray,
+        rho_s: float,
+        spread: np.ndarray,
+        band: np.ndarray | None = None,
     ) -> float:
         x_lo, x_hi, u_lo, u_hi = regions(choice)
         anc = AncillaryFeedback(
@@ -340,6 +379,8 @@ def _search(
             x_hi=x_hi,
         )
         margins = data.goal_margins(anc.x_lo, anc.x_hi, anc.u_lo, anc.u_hi)
+        if band is not None:
+            margins = (margins[0], np.minimum(margins[1], band))
         terms[choice] = margin_terms(anc, *margins, max_tightening)
         return margin_fit(anc, *margins, max_tightening)
 
@@ -350,14 +391,25 @@ def _search(
             screened[choice] = (math.inf, 0.0)
             return -math.inf
         region = Region(x_lo, x_hi, u_lo, u_hi)
+        closed, band, gravity = model, None, 0.0
+        if choice.input_shape == "band":
+            band = data.band_half(choice)
+            if band_model is None or band is None:
+                screened[choice] = (math.inf, 0.0)
+                return -math.inf
+            # The rate and the feedback's spread over X_R x the band; the gravity's spread is added.
+            from etmpc_gym.mpc.tube_band import gravity_spread
+
+            closed, region = band_model, Region(x_lo, x_hi, -band, band)
+            gravity = gravity_spread(robot_model, x_lo[:nq], x_hi[:nq], P, samples=SCREEN_SAMPLES, seed=seed)
         sizes = {"samples": SCREEN_SAMPLES, "seed": seed, "starts": SCREEN_STARTS, "steps": SCREEN_STEPS}
         if best_exact[0] > 0 and not exact:
             # Early rejection: the ascent only raises the rate, and the fit falls with the rate, so the
             # samples' fit bounds the screened one. Below the best so far the candidate cannot be chosen
             # (the coordinate ascent's current point is the best evaluated), and its ascent is skipped.
-            est = model.estimate(region, P, A_star, ascent=False, **sizes)
+            est = closed.estimate(region, P, A_star, ascent=False, **sizes)
             bound = (
-                fit_of(choice, P, A_star, est.rho, est.input_spread)
+                fit_of(choice, P, A_star, est.rho, est.input_spread + gravity, band)
                 if np.isfinite(est.rho) and est.rho < 1
                 else -1.0
             )
@@ -365,19 +417,19 @@ def _search(
                 screened[choice] = (est.rho, min(bound, 0.0))
                 pruned.add(choice)
                 return bound
-        est = model.estimate(region, P, A_star, spread_ascent=False, **sizes)
-        rho_s, spread = est.rho, est.input_spread
+        est = closed.estimate(region, P, A_star, spread_ascent=False, **sizes)
+        rho_s, spread = est.rho, est.input_spread + gravity
         if extended and gamma > 0 and np.isfinite(rho_s) and rho_s < 1:
             # One round of the fixed point: the rate on the tube its own radius gives (the finalists'
             # rate is evaluated there; a wide region whose rate contracts only on the plan fails there).
             c_w = math.sqrt(float(np.linalg.eigvalsh(P[np.ix_(idx, idx)]).max()))
             radius = c_w * gamma * safety_factor / (1.0 - rho_s)
-            tube = model.estimate(region.with_radius(radius), P, A_star, spread_ascent=False, **sizes)
+            tube = closed.estimate(region.with_radius(radius), P, A_star, spread_ascent=False, **sizes)
             rho_s = max(rho_s, tube.rho)
         if not (np.isfinite(rho_s) and rho_s < 1):
             screened[choice] = (rho_s, 0.0)
             return -min(rho_s, 1e12) if np.isfinite(rho_s) else -1e12
-        fit = fit_of(choice, P, A_star, rho_s, spread)
+        fit = fit_of(choice, P, A_star, rho_s, spread, band)
         screened[choice] = (rho_s, fit)
         best_exact[0] = max(best_exact[0], fit)
         return fit
@@ -431,6 +483,7 @@ def _search(
             initial_rho=initial_rho,
             with_gain=ascent,
             robot_model=robot_model,
+            band_half=data.band_half(choice) if band_model is not None else None,
         )
 
     # Rank the best screened candidates again on the tube of their own radius (sampled), then design
@@ -572,7 +625,10 @@ def _relieve(
                 if not can_input or not math.isfinite(current.acceleration):
                     break
                 trial = current.scaled("input", joint, RELIEF_FACTOR, nq)
-                if np.array_equal(data.input_box(trial)[0], data.input_box(current)[0]):
+                band = data.band_half(trial)
+                if band is not None and np.array_equal(band, data.band_half(current)):
+                    break
+                if band is None and np.array_equal(data.input_box(trial)[0], data.input_box(current)[0]):
                     break
             if trial not in scores:
                 scores[trial] = screen(trial, exact=True)

@@ -40,6 +40,7 @@ def design_once(
     initial_rho: float | None = None,
     with_gain: bool = True,
     robot_model: Any = None,
+    band_half: np.ndarray | None = None,
 ) -> AncillaryFeedback:
     """One design on the checked arguments (never cached).
 
@@ -47,12 +48,26 @@ def design_once(
     `tube_radius=None` the rate is the fixed point on the tube of its own radius for `gamma`
     (`etmpc_gym.mpc.tube_rates.fixed_point_rate`), else it is evaluated on the tube of that radius.
     `robot_model`: the Pinocchio model of `F` (its analytical Jacobians; `tube_region.rate_model`).
+    `band_half`: the half widths `h` of the gravity-relative band `|v - g(z)| <= h` the plan's inputs are
+    kept in (`etmpc_gym.mpc.tube_band`; needs `robot_model`): the rate and the feedback's spread are then
+    taken over `X_R x` the band, `[u_lo, u_hi]` stays the box the OCP keeps the inputs in as well, and the
+    input spread adds the gravity's (`tube_band.gravity_spread`); the record `choice` gets `input_band`,
+    `feedback_spread` and `gravity_spread`.
     """
     P, A_star = metric_matrix(nq, dt, omega, zeta, S)
     idx = np.asarray(disturbed, dtype=int)
     disturbance_gain = math.sqrt(float(np.linalg.eigvalsh(P[np.ix_(idx, idx)]).max()))
-    model = rate_model(F, robot_model, dt)
-    region = Region(np.asarray(x_lo, float), np.asarray(x_hi, float), u_lo, u_hi)
+    if band_half is None:
+        model = rate_model(F, robot_model, dt)
+        region = Region(np.asarray(x_lo, float), np.asarray(x_hi, float), u_lo, u_hi)
+    else:
+        from etmpc_gym.mpc.tube_band import gravity_function
+
+        if robot_model is None:
+            raise ValueError("a gravity-relative input band needs the robot's Pinocchio model")
+        band_half = np.asarray(band_half, dtype=float)
+        model = rate_model(F, robot_model, dt, gravity=gravity_function(robot_model))
+        region = Region(np.asarray(x_lo, float), np.asarray(x_hi, float), -band_half, band_half)
     ideal = float(np.linalg.norm(sqrtm_pair(P)[0] @ A_star @ sqrtm_pair(P)[1], 2))
     where = (
         f"over X_R x U_R (X_R = [{np.round(x_lo, 3)}, {np.round(x_hi, 3)}], U_R = [{np.round(u_lo, 3)}, "
@@ -90,6 +105,18 @@ def design_once(
         )
     if not np.all(np.isfinite(estimate.input_spread)):
         raise ValueError(f"the ancillary feedback's gain is not finite {where}")
+    spread = np.asarray(estimate.input_spread, dtype=float)
+    spread_sampled = np.asarray(estimate.input_spread_sampled, dtype=float)
+    record = dict(choice or {"omega": float(omega)})
+    if band_half is not None:
+        from etmpc_gym.mpc.tube_band import gravity_spread
+
+        count = max(64, samples // 4)
+        gravity = gravity_spread(robot_model, x_lo[:nq], x_hi[:nq], P, samples=count, seed=seed)
+        record.update(
+            input_band=band_half.tolist(), feedback_spread=spread.tolist(), gravity_spread=gravity.tolist()
+        )
+        spread, spread_sampled = spread + gravity, spread_sampled + gravity
     return AncillaryFeedback(
         P=P,
         A_star=A_star,
@@ -97,7 +124,7 @@ def design_once(
         rho_sampled=float(max(estimate.rho_sampled, ideal)),
         disturbance_gain=disturbance_gain,
         state_spread=np.sqrt(np.diag(np.linalg.inv(P))),
-        input_spread=np.asarray(estimate.input_spread, dtype=float),
+        input_spread=spread,
         u_lo=np.asarray(u_lo, dtype=float),
         u_hi=np.asarray(u_hi, dtype=float),
         omega=float(omega),
@@ -106,11 +133,11 @@ def design_once(
         x_lo=np.asarray(x_lo, dtype=float),
         x_hi=np.asarray(x_hi, dtype=float),
         rho_found=float(rho_found),
-        input_spread_sampled=np.asarray(estimate.input_spread_sampled, dtype=float),
+        input_spread_sampled=spread_sampled,
         tube_radius=float(radius),
         certificate=estimate.kind,
         metric=metric,
-        choice=dict(choice or {"omega": float(omega)}),
+        choice=record,
     )
 
 

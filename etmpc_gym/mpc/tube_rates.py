@@ -70,26 +70,46 @@ class RateModel:
     serve every metric and gain of a region, and every round of the fixed point); the ascent's gradients
     stay CasADi's, evaluated only where an iterate is kept.
 
+    With `gravity` (`g(q)`, `etmpc_gym.mpc.tube_band.gravity_function`) the input coordinate `v` of every
+    method is the net torque `v - g(z)` (the plan's input is `g(z) + v`): a region whose inputs are a box
+    in it is the gravity-relative band `|u - g(q)| <= h` of `etmpc_gym.mpc.tube_band`. The gains and the
+    closed loop are the same as without it, at the plan's input.
+
     Args:
         F: The RK4 map `F(x, u)`.
         threads: Threads of the mapped evaluations.
         jacobians: The analytical Jacobians of `F`, or `None` (CasADi's throughout).
+        gravity: `g(q)` as a CasADi function, or `None` (the input coordinate is the input itself).
     """
 
-    def __init__(self, F: ca.Function, threads: int = 2, jacobians: RK4Jacobians | None = None) -> None:
+    def __init__(
+        self,
+        F: ca.Function,
+        threads: int = 2,
+        jacobians: RK4Jacobians | None = None,
+        gravity: ca.Function | None = None,
+    ) -> None:
         self.F = F
         self.nx, self.nu = F.size1_in(0), F.size1_in(1)
         self.threads = threads
+        self.gravity = gravity
         self.analytic = jacobians
         self._ab_cache: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
         nx, nu = self.nx, self.nu
         z, v, e = ca.SX.sym("z", nx), ca.SX.sym("v", nu), ca.SX.sym("e", nx)
         P, As = ca.SX.sym("P", nx, nx), ca.SX.sym("As", nx, nx)
-        x_next = F(z, v)
-        A, B = ca.jacobian(x_next, z), ca.jacobian(x_next, v)
+        if gravity is None:
+            u = v
+            x_next = F(z, v)
+            A, B = ca.jacobian(x_next, z), ca.jacobian(x_next, v)
+        else:
+            u = gravity(z[: nx // 2]) + v  # the plan's input; A, B are F's partial derivatives there
+            xs, us = ca.SX.sym("xs", nx), ca.SX.sym("us", nu)
+            step = F(xs, us)
+            A, B = ca.Function("tube_ab", [xs, us], [ca.jacobian(step, xs), ca.jacobian(step, us)])(z, u)
         BtP = ca.mtimes(B.T, P)
         K = -ca.solve(ca.mtimes(BtP, B), ca.mtimes(BtP, A - As))
-        J = ca.jacobian(F(z + e, v + ca.mtimes(K, e)), e)
+        J = ca.jacobian(F(z + e, u + ca.mtimes(K, e)), e)
         self._closed = ca.Function("tube_closed_loop", [z, v, e, P, As], [J, K])
         self.instructions = int(self._closed.n_instructions())
         self._symbols = (z, v, e, P, As, J, K)
@@ -154,16 +174,45 @@ class RateModel:
             J = np.array(J).reshape(nx, n, nx).transpose(1, 0, 2)
             K = np.array(K).reshape(nu, n, nx).transpose(1, 0, 2)
             return J, K
-        A, B = self._plan_jacobians(Z, V) if keep else self.analytic(Z, V)
+        if self.gravity is not None:
+            V = V + self.plan_gravity(Z)  # the plan's input
+        A, B = self._plan_jacobians(Z, V) if keep else self._analytic(Z, V)
         with np.errstate(all="ignore"):
             K = design_gains(A, B, P, A_star)
             J = A + B @ K
             moved = np.any(E != 0, axis=1)
             if np.any(moved):
                 Zm, Em, Km = Z[moved], E[moved], K[moved]
-                A1, B1 = self.analytic(Zm + Em, V[moved] + np.einsum("nij,nj->ni", Km, Em))
+                A1, B1 = self._analytic(Zm + Em, V[moved] + np.einsum("nij,nj->ni", Km, Em))
                 J[moved] = A1 + B1 @ Km
         return J, K
+
+    @property
+    def analytic(self) -> RK4Jacobians | None:
+        """The analytical Jacobians `(Z, V) -> (A, B)` at plan points in this model's coordinates.
+
+        With `gravity`, `V` is the net torque: they are evaluated at the input `g(z) + V`.
+        """
+        base = self._analytic
+        if base is None or self.gravity is None:
+            return base
+
+        def at_plan(Z: np.ndarray, V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            return base(Z, V + self.plan_gravity(Z))
+
+        return at_plan
+
+    @analytic.setter
+    def analytic(self, jacobians: RK4Jacobians | None) -> None:
+        self._analytic = jacobians
+
+    def plan_gravity(self, Z: np.ndarray) -> np.ndarray:
+        """`g(z)` at the rows of `Z (n, nx)`, `(n, nu)` (with `gravity`)."""
+        n = Z.shape[0]
+        key = ("gravity", n)
+        if key not in self._maps:
+            self._maps[key] = self.gravity.map(n, "thread", self.threads)
+        return np.array(self._maps[key](Z[:, : self.nx // 2].T)).T.reshape(n, self.nu)
 
     def _plan_jacobians(self, Z: np.ndarray, V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """`A`, `B` at the rows of `Z`, `V` (analytical), kept for the last few sets of points."""
@@ -171,7 +220,7 @@ class RateModel:
         if key not in self._ab_cache:
             if len(self._ab_cache) >= _AB_CACHE:
                 self._ab_cache.pop(next(iter(self._ab_cache)))
-            self._ab_cache[key] = self.analytic(Z, V)
+            self._ab_cache[key] = self._analytic(Z, V)
         return self._ab_cache[key]
 
     def rates(

@@ -70,18 +70,21 @@ _RATE_MODELS: dict[str, RateModel] = {}
 ANALYTIC_MIN_INSTRUCTIONS = 50_000
 
 
-def rate_model(F: ca.Function, model: Any = None, dt: float | None = None) -> RateModel:
+def rate_model(
+    F: ca.Function, model: Any = None, dt: float | None = None, gravity: ca.Function | None = None
+) -> RateModel:
     """The compiled `RateModel` of `F` (kept for the process's last few maps: the search reuses it).
 
     With the Pinocchio `model` and `dt` of which `F` is the RK4 step, the rate model of a large map
     (`ANALYTIC_MIN_INSTRUCTIONS`) evaluates its values with the analytical Jacobians
-    (`etmpc_gym.mpc.tube_jacobian`), once they match `F`'s own.
+    (`etmpc_gym.mpc.tube_jacobian`), once they match `F`'s own. With `gravity` (`g(q)`) its input
+    coordinate is the net torque `u - g(q)` (`RateModel`; the band of `etmpc_gym.mpc.tube_band`).
     """
-    key = F.serialize()
+    key = F.serialize() if gravity is None else F.serialize() + "|" + gravity.serialize()
     if key not in _RATE_MODELS:
         if len(_RATE_MODELS) >= 4:
             _RATE_MODELS.pop(next(iter(_RATE_MODELS)))
-        _RATE_MODELS[key] = RateModel(F)
+        _RATE_MODELS[key] = RateModel(F, gravity=gravity)
     found = _RATE_MODELS[key]
     big = found.instructions > ANALYTIC_MIN_INSTRUCTIONS
     if found.analytic is None and big and model is not None and dt is not None:

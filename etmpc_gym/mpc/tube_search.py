@@ -73,7 +73,7 @@ EXTENDED_METRICS = ("inertia", "sqrt_inertia", "identity")
 #: The mass matrix's exponent in each metric's `S`.
 METRIC_EXPONENTS = {"inertia": 1.0, "sqrt_inertia": 0.5, "identity": 0.0}
 #: Shapes of the input region (module docstring); the first search keeps `"goal"`.
-INPUT_SHAPES = ("goal", "span")
+INPUT_SHAPES = ("goal", "span", "band")
 #: Natural frequencies searched (rad/s).
 OMEGAS = (4.5, 6.0, 8.0, 11.0, 15.0, 20.0)
 #: Margins of the position region about the start and the goal searched (rad; `inf`: all of X).
@@ -224,7 +224,7 @@ class TubeRegionData:
         width = self.u_max - self.u_min
         if self.input_fraction is not None:
             return np.broadcast_to(self.input_fraction, self.u_min.shape).astype(float), self.u_goal
-        if not math.isfinite(choice.acceleration):
+        if not math.isfinite(choice.acceleration) or choice.input_shape == "band":
             return np.ones_like(width), self.u_goal
         inverse = np.diag(np.linalg.inv(self.mass_matrix))
         half = choice.acceleration / inverse
@@ -238,6 +238,21 @@ class TubeRegionData:
             raise ValueError(f"input_shape must be one of {INPUT_SHAPES}, got {choice.input_shape!r}")
         half = np.maximum(half, 1.5 * np.abs(self.u_start - self.u_goal))
         return np.clip(2 * half / width, 1e-6, 1.0), self.u_goal
+
+    def band_half(self, choice: TubeChoice) -> np.ndarray | None:
+        """`h` of the gravity-relative band `|v - g(z)| <= h` (`input_shape="band"`), else `None`.
+
+        The budget's torque `a / (M^-1)_ii` per joint (times `input_scale`), at most `U`'s half width;
+        `None` too for an explicit input fraction or an infinite budget (the box is then `U_R`).
+        """
+        if choice.input_shape != "band" or self.input_fraction is not None:
+            return None
+        if not math.isfinite(choice.acceleration):
+            return None
+        half = choice.acceleration / np.diag(np.linalg.inv(self.mass_matrix))
+        if choice.input_scale is not None:
+            half = half * np.asarray(choice.input_scale, dtype=float)
+        return np.minimum(half, (self.u_max - self.u_min) / 2)
 
     def input_region(self, choice: TubeChoice) -> tuple[np.ndarray, np.ndarray]:
         """`U_R`: the box of `input_box(choice)` inside `U` (`tube_region.input_region`)."""

@@ -140,7 +140,9 @@ def test_a_failed_search_is_remembered(tmp_path, monkeypatch) -> None:
     s = MPCSettings(tightening="feedback", horizon=4, disturbance_bound=0.01, **HOPELESS)
     with pytest.raises(ValueError, match="no ancillary feedback contracts") as first:
         RobustNMPC(load_robot("two_link"), s)
-    assert len(list((tmp_path / "ancillary").glob("*.json"))) == 1
+    # One entry per search stage: the first search, then the extended one it escalated to.
+    assert len(list((tmp_path / "ancillary").glob("*.json"))) == 2
+    assert "the extended search" in str(first.value)
 
     def no_search(*args, **kwargs):
         raise AssertionError("searched again")
