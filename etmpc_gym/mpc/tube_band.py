@@ -147,6 +147,23 @@ class InputBand:
         return -half, half
 
 
+    def admits(self, states: np.ndarray, inputs: np.ndarray, tol: float = 0.0) -> bool:
+        """Whether a plan's inputs lie in the band: `|u_j - g(q_j)| <= h - radii[j] + tol` for every `j`.
+
+        Args:
+            states: The plan's states, `(N + 1, nx)` (or `(N, nx)`: the states the inputs act at).
+            inputs: Its inputs, `(N, nu)`.
+            tol: Slack of the check.
+        """
+        inputs = np.asarray(inputs, dtype=float)
+        n, nq = inputs.shape[0], self.gravity.numel_in(0)
+        q = np.asarray(states, dtype=float)[:n, :nq]
+        gravity = np.array(self.gravity.map(n)(q.T)).T.reshape(n, -1)
+        lower, upper = self.bounds(n)
+        net = inputs - gravity
+        return bool(np.all(net >= lower - tol) and np.all(net <= upper + tol))
+
+
 @dataclass(frozen=True, eq=False)
 class BandedTerminal(TerminalIngredients):
     """Terminal ingredients with the OCP's input band (`transcribe` reads `input_band`)."""

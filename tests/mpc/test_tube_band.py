@@ -170,3 +170,6 @@ def test_an_nmpc_with_the_band_plans_inside_it(two_link, monkeypatch) -> None:
     g = gravity_function(robot.model)
     net = plan.u - np.array([np.array(g(x[:2])).ravel() for x in plan.x[:-1]])
     assert np.all(np.abs(net) <= h - mpc.input_radii[:-1] + 1e-6)
+    band = mpc.terminal.input_band
+    assert band.admits(plan.x, plan.u, 1e-6)
+    assert not band.admits(plan.x, plan.u + np.r_[0.0, h[1] + 1.0], 1e-6)

@@ -201,3 +201,82 @@ def test_a_retreat_shrinks_the_first_unpinned_region_knob_and_resets_the_scales(
     assert _retreat(smallest, {}) is None
     pinned = {"acceleration": 20.0, "velocity_fraction": 0.25, "position_margin": 0.5}
     assert _retreat(relieved, pinned) is None
+
+
+#: The 2-link arm's design before the extended search existed (N = 20, dt = 0.05, disturbance 0.005, every
+#: knob searched): the first stage must still give it, to the last digit.
+TWO_LINK_FIRST_STAGE = {
+    "rho": 0.8851547022681315,
+    "rho_sampled": 0.863420049175305,
+    "input_spread": [67.39623667451218, 27.428917201709325],
+    "robust_bound": 0.04227721928213589,
+    "alpha": 0.08656184975241704,
+}
+
+
+def _stages(monkeypatch) -> list[bool]:
+    """Record the stages `design_tube` runs (`extended` of each `_search`)."""
+    import etmpc_gym.mpc.tube as tube
+
+    calls: list[bool] = []
+    real = tube._search
+
+    def spy(*args, extended: bool = False, **kwargs):
+        calls.append(extended)
+        return real(*args, extended=extended, **kwargs)
+
+    monkeypatch.setattr(tube, "_search", spy)
+    return calls
+
+
+def test_the_two_link_default_design_is_the_first_stages_unchanged(tmp_path, monkeypatch) -> None:
+    from etmpc_gym.mpc.nmpc import RobustNMPC
+    from etmpc_gym.mpc.settings import MPCSettings
+    from etmpc_gym.robots import load_robot
+
+    monkeypatch.setenv("ETMPC_GYM_CACHE", str(tmp_path))
+    calls = _stages(monkeypatch)
+    mpc = RobustNMPC(load_robot("two_link"), MPCSettings(tightening="feedback"), disturbance_bound=0.005)
+    assert calls == [False]  # it covers 0.005: the extended search never runs
+    anc, expected = mpc.ancillary, TWO_LINK_FIRST_STAGE
+    assert anc.rho == expected["rho"] and anc.rho_sampled == expected["rho_sampled"]
+    assert anc.input_spread.tolist() == expected["input_spread"]
+    assert mpc.robust_bound == expected["robust_bound"] and mpc.terminal.alpha == expected["alpha"]
+    assert set(anc.choice) == {"metric", "omega", "position_margin", "velocity_fraction", "acceleration"} | {
+        "input_fraction"
+    }
+
+
+def test_a_bound_the_first_stage_does_not_cover_escalates(tmp_path, monkeypatch) -> None:
+    import contextlib
+    import warnings
+
+    from etmpc_gym.mpc.nmpc import RobustNMPC
+    from etmpc_gym.mpc.settings import MPCSettings
+    from etmpc_gym.robots import load_robot
+
+    monkeypatch.setenv("ETMPC_GYM_CACHE", str(tmp_path))
+    calls = _stages(monkeypatch)
+    pinned = dict(
+        feedback_omega=15.0,
+        feedback_metric="identity",
+        feedback_position_margin=0.12,
+        feedback_velocity_fraction=0.25,
+        feedback_acceleration=20.0,
+        constants_samples=300,
+    )
+    s = MPCSettings(tightening="feedback", horizon=6, **pinned)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        try:
+            RobustNMPC(load_robot("two_link"), s, disturbance_bound=0.3)
+        except ValueError as err:  # no stage designs at 0.3: the message names both
+            assert "the extended search" in str(err)
+    assert calls == [False, True]
+    # The stages are cached apart: again, neither searches.
+    calls.clear()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        with contextlib.suppress(ValueError):
+            RobustNMPC(load_robot("two_link"), s, disturbance_bound=0.3)
+    assert calls == []
