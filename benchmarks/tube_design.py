@@ -3,7 +3,8 @@
 For each robot, build the robust design of `MPCSettings(tightening="feedback")` (N = 20, dt = 0.05 by
 default) with nothing tuned, and print the searched knobs, the sampled and final contraction rates (and
 their gap), the certificate kind, the robust-feasibility bound (terminal; tube fit), the bound after
-holds of 4, 8 and N steps, the longest hold covered at the design disturbance and the design's time. The
+holds of 4, 8 and N steps, the longest hold covered at the design disturbance, the design's time and the
+search stage that gave it (the first, or the extended one it escalates to below the bound). The
 design is made in a fresh cache folder (the time is a first build; the OCP's solver is not built), then
 loaded again from it (the cached time).
 
@@ -110,11 +111,13 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, Any]]:
                     if isinstance(v, list | tuple)
                     else f"{k}={v}"
                     for k, v in r["choice"].items()
-                    if k not in ("input_fraction", "input_centre") and v is not None
+                    if k not in ("input_fraction", "input_centre", "feedback_spread", "gravity_spread")
+                    and v is not None
                 )
                 fraction = np.round(r["choice"].get("input_fraction", []), 3)
+                stage = "extended" if "input_shape" in r["choice"] else "first"
                 print(
-                    f"{robot}: {choice}, U_R fraction {fraction}\n"
+                    f"{robot}: [{stage} search] {choice}, U_R fraction {fraction}\n"
                     f"  rho sampled {r['rho_sampled']:.4f}, worst found {r['rho_found']:.4f}, used "
                     f"{r['rho']:.4f} (gap {r['gap']:.4f}, {r['certificate']}); input spread +"
                     f"{100 * r['spread_gap']:.1f} % over its samples\n"
