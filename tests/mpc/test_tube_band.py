@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import casadi as ca
 import numpy as np
 import pinocchio as pin
@@ -143,6 +145,9 @@ def test_the_ocp_keeps_its_inputs_in_the_band(two_link) -> None:
     np.testing.assert_allclose(np.array(lin[2]).ravel(), g, atol=1e-12)
     jac = np.array(ca.Function("j", [tr.nlp["x"]], [ca.jacobian(tr.nlp["g"], tr.nlp["x"])])(w))
     np.testing.assert_allclose(np.array(lin[3]), jac, atol=1e-9)
+    hpipm = dataclasses.replace(mpc.settings, qp_solver="hpipm")
+    with pytest.raises(ValueError, match="qrqp"):
+        transcribe(mpc.problem, hpipm, terminal, mpc.state_radii, mpc.input_radii, mpc.u_lower, mpc.u_upper)
     with pytest.raises(ValueError, match="tightening exceeds"):
         InputBand(gravity, np.array([3.0, 2.0]), np.full((7, 2), 2.5)).bounds(n)
 
