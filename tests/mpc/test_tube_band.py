@@ -152,15 +152,53 @@ def test_the_ocp_keeps_its_inputs_in_the_band(two_link) -> None:
         InputBand(gravity, np.array([3.0, 2.0]), np.full((7, 2), 2.5)).bounds(n)
 
 
-def test_an_nmpc_with_the_band_plans_inside_it(two_link, monkeypatch) -> None:
+@pytest.fixture(scope="module")
+def band_mpc(two_link):
     robot, _ = two_link
     pinned = design_feedback.tube_pinned
 
     def with_band(settings):
         return {**pinned(settings), "input_shape": "band"}
 
-    monkeypatch.setattr(design_feedback, "tube_pinned", with_band)
-    mpc = RobustNMPC(robot, MPCSettings(tightening="feedback", horizon=10, **BAND), disturbance_bound=0.005)
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(design_feedback, "tube_pinned", with_band)
+        return RobustNMPC(
+            robot, MPCSettings(tightening="feedback", horizon=10, **BAND), disturbance_bound=0.005
+        )
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    st.lists(st.floats(0.0, 1.0), min_size=4, max_size=4),
+    st.lists(st.floats(-1.0, 1.0), min_size=2, max_size=2),
+    st.lists(st.floats(-1.0, 1.0), min_size=4, max_size=4),
+)
+def test_the_bands_tightening_covers_the_feedback_and_the_gravity(
+    band_mpc, unit: list, net: list, e: list
+) -> None:
+    # For a plan point in X_R x the band and a deviation in the P-norm ball, the applied input's net torque
+    # moves by at most s_i ||e||_P per joint (s: the design's input spread, feedback plus gravity).
+    mpc = band_mpc
+    anc, h = mpc.ancillary, input_band(mpc.ancillary)
+    g = gravity_function(mpc.robot.model)
+    z = anc.x_lo + np.array(unit) * (anc.x_hi - anc.x_lo)
+    v = np.array(g(z[:2])).ravel() + np.array(net) * h
+    d = np.array(e)
+    norm = float(np.sqrt(d @ anc.P @ d))
+    if norm == 0:
+        return
+    d = d / norm * 0.5 * anc.radius_limit(0.005)  # inside the tube
+    x = np.clip(z + d, anc.x_lo, anc.x_hi)  # the state stays in X_R (the OCP's tightening)
+    d = x - z
+    K = anc.gains(z[None], v[None])[0]
+    before = v - np.array(g(z[:2])).ravel()
+    after = v + K @ d - np.array(g(x[:2])).ravel()
+    assert np.all(np.abs(after - before) <= anc.input_spread * np.sqrt(d @ anc.P @ d) + 1e-9)
+
+
+def test_an_nmpc_with_the_band_plans_inside_it(two_link, band_mpc) -> None:
+    robot, _ = two_link
+    mpc = band_mpc
     h = input_band(mpc.ancillary)
     assert h is not None and isinstance(mpc.terminal, BandedTerminal)
     choice = mpc.ancillary.choice
