@@ -9,6 +9,13 @@ design is made in a fresh cache folder (the time is a first build; the OCP's sol
 loaded again from it (the cached time).
 
     python -m benchmarks.tube_design --robots two_link ur5 panda z1 ur10 --gamma 0.005
+
+With `--closed-loop EPISODES` each robot's trigger environment (`tightening="feedback"`, designed for
+`--gamma`) then runs that many episodes of `--steps` steps under the adversarial disturbance at `--gamma`,
+solving at every step, from the goal plus `U(-s, s)` on every coordinate (`--start-noise`; the robot's own
+start may lie outside the OCP's feasible set), and counts the steps whose state leaves `X` (by more than
+1e-9) or the design region `X_R`, whose applied input leaves `U`, whose plan leaves the gravity-relative
+band (when the design has one), and the failed solves.
 """
 
 from __future__ import annotations
@@ -76,6 +83,62 @@ def report(robot: str, gamma: float, horizon: int, dt: float) -> dict[str, Any]:
     }
 
 
+def closed_loop(
+    robot: str, gamma: float, horizon: int, episodes: int, steps: int, noise: float
+) -> dict[str, Any]:
+    """The closed-loop counts of `--closed-loop` (module docstring), in the current cache folder."""
+    import gymnasium as gym
+
+    import etmpc_gym  # noqa: F401  (registers the environments)
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", GuaranteeWarning)
+        env = gym.make(
+            "etmpc_gym/ManipulatorTrigger-v0",
+            robot=robot,
+            disturbance="adversarial",
+            disturbance_bound=gamma,
+            mpc_settings=MPCSettings(horizon=horizon, tightening="feedback"),
+            solve_penalty=0.0,
+            report_timing=False,
+            max_episode_steps=steps,
+        )
+    base = env.unwrapped
+    mpc = base.mpc
+    x_min, x_max = mpc.robot.x_min, mpc.robot.x_max
+    u_min, u_max = mpc.robot.u_min, mpc.robot.u_max
+    anc = mpc.ancillary
+    band = getattr(mpc.terminal, "input_band", None)
+    counts = {
+        "steps": 0,
+        "x_violations": 0,
+        "x_r_exits": 0,
+        "u_violations": 0,
+        "band_violations": 0,
+        "failed_solves": 0,
+    }
+    start = time.perf_counter()
+    for seed in range(episodes):
+        rng = np.random.default_rng(seed)
+        x0 = mpc.problem.x_goal + rng.uniform(-noise, noise, mpc.problem.x_goal.size)
+        env.reset(seed=seed, options={"state": x0})
+        for _ in range(steps):
+            _, _, terminated, truncated, info = env.step(1)
+            x, u = base.torque_env.state, np.asarray(info["applied_input"])
+            counts["steps"] += 1
+            counts["x_violations"] += int(np.any(x < x_min - 1e-9) or np.any(x > x_max + 1e-9))
+            counts["x_r_exits"] += int(np.any(x < anc.x_lo - 1e-9) or np.any(x > anc.x_hi + 1e-9))
+            counts["u_violations"] += int(np.any(u < u_min - 1e-6) or np.any(u > u_max + 1e-6))
+            counts["failed_solves"] += int(bool(info["solve_failed"]))
+            plan = base.plan
+            if band is not None and plan is not None and not info["solve_failed"]:
+                counts["band_violations"] += int(not band.admits(plan.x, plan.u, 1e-6))
+            if terminated or truncated:
+                break
+    counts["seconds"] = time.perf_counter() - start
+    return counts
+
+
 def main(argv: list[str] | None = None) -> dict[str, dict[str, Any]]:
     """Print one block per robot; return the numbers."""
     parser = argparse.ArgumentParser(
@@ -85,6 +148,11 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, Any]]:
     parser.add_argument("--gamma", type=float, default=0.005, help="design disturbance bound")
     parser.add_argument("--horizon", type=int, default=20)
     parser.add_argument("--dt", type=float, default=0.05)
+    parser.add_argument("--closed-loop", type=int, default=0, metavar="EPISODES", help="adversarial episodes")
+    parser.add_argument("--steps", type=int, default=40, help="steps per closed-loop episode")
+    parser.add_argument(
+        "--start-noise", type=float, default=0.01, help="closed-loop start noise about the goal"
+    )
     args = parser.parse_args(argv)
     if args.gamma < 0 or args.horizon < 1 or args.dt <= 0:
         parser.error("--gamma must be >= 0, --horizon >= 1 and --dt > 0")
@@ -128,6 +196,16 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, Any]]:
                     f"  design {r['first_seconds']:.1f} s first, {r['cached_seconds']:.2f} s cached",
                     flush=True,
                 )
+                if args.closed_loop > 0:
+                    c = r["closed_loop"] = closed_loop(
+                        robot, args.gamma, args.horizon, args.closed_loop, args.steps, args.start_noise
+                    )
+                    print(
+                        f"  closed loop ({args.closed_loop} adversarial episodes of {args.steps} steps at "
+                        f"{args.gamma:g} from the goal +- {args.start_noise:g}, a solve every step): "
+                        + ", ".join(f"{k} {v:.0f}" if k == "seconds" else f"{k} {v}" for k, v in c.items()),
+                        flush=True,
+                    )
         finally:
             if previous is None:
                 os.environ.pop("ETMPC_GYM_CACHE", None)

@@ -257,6 +257,8 @@ def design_tube(
         if not cache:
             return compute()
         key = _cache_key(F, data, args, extended)
+        if extended:
+            key["band"] = robot_model is not None  # the band needs the robot's gravity
         return cached_failure(key, lambda: cached_ancillary(key, compute, F))
 
     if pinned.get("input_shape", "goal") != "goal" or pinned.get("metric") not in (None, *METRICS):
