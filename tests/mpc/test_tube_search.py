@@ -280,3 +280,43 @@ def test_a_bound_the_first_stage_does_not_cover_escalates(tmp_path, monkeypatch)
         with contextlib.suppress(ValueError):
             RobustNMPC(load_robot("two_link"), s, disturbance_bound=0.3)
     assert calls == []
+
+
+#: UR5's design of the 1000-episode adversarial campaign (N = 20, dt = 0.05, disturbance 0.01, every knob
+#: searched), as the search gave it before the extended stage existed.
+UR5_CAMPAIGN = {
+    "rho": 0.9141780585618655,
+    "input_spread": [
+        41.6083781559828,
+        69.45586576753715,
+        29.39306248153031,
+        8.528479028360563,
+        6.136195545498315,
+        0.4797174041885336,
+    ],
+    "robust_bound": 0.01763210057237241,
+}
+
+
+@pytest.mark.slow
+def test_the_ur5_campaign_design_is_the_first_stages_unchanged(tmp_path, monkeypatch) -> None:
+    from etmpc_gym.cost import QuadraticCost
+    from etmpc_gym.mpc.design import constants_cache_key, design_robust
+    from etmpc_gym.mpc.problem import OCPProblem
+    from etmpc_gym.mpc.settings import MPCSettings
+    from etmpc_gym.mpc.symbolic import continuous_dynamics, rk4_step
+    from etmpc_gym.robots import load_robot
+
+    monkeypatch.setenv("ETMPC_GYM_CACHE", str(tmp_path))
+    calls = _stages(monkeypatch)
+    robot = load_robot("ur5")
+    s = MPCSettings(tightening="feedback", disturbance_bound=0.01)
+    f = continuous_dynamics(robot.model)
+    problem = OCPProblem.for_robot(
+        robot, QuadraticCost.for_robot(robot, s.Q, s.R), f, rk4_step(f, s.dt), s.dt
+    )
+    design = design_robust(problem, s, robot, constants_cache_key(problem, s, robot.model))  # no solver
+    assert calls == [False]
+    assert design.ancillary.rho == UR5_CAMPAIGN["rho"]
+    assert design.ancillary.input_spread.tolist() == UR5_CAMPAIGN["input_spread"]
+    assert design.robust_bound == UR5_CAMPAIGN["robust_bound"]
