@@ -50,7 +50,9 @@ velocity fraction, `U_R`'s acceleration budget or a given fraction and its shape
 the gravity torques) are searched by `design_tube` (`etmpc_gym.mpc.tube_search`); the joint whose margin
 binds the tube-fit bound is widened per joint (`_relieve`; a relieved finalist is compared with its origin
 designed in full), and a finalist that does not contract on its own tube retreats to a smaller region
-(`_retreat`).
+(`_retreat`). These refinements, the square-root metric, the span box and the gravity-relative band
+`|v - g(z)| <= h` (`etmpc_gym.mpc.tube_band`: the OCP then keeps its plan's inputs in the band) belong to
+the extended stage of the search, which runs only where the first does not cover the disturbance.
 
 **The design.** `AncillaryFeedback` (`etmpc_gym.mpc.ancillary`) holds it; `design_ancillary`
 (`etmpc_gym.mpc.tube_feedback`) designs it for given gains and regions. With `cache=True` it is stored on

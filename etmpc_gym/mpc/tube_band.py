@@ -146,7 +146,6 @@ class InputBand:
             raise ValueError("the input band's tightening exceeds its half width: no input is admissible")
         return -half, half
 
-
     def admits(self, states: np.ndarray, inputs: np.ndarray, tol: float = 0.0) -> bool:
         """Whether a plan's inputs lie in the band: `|u_j - g(q_j)| <= h - radii[j] + tol` for every `j`.
 

@@ -22,9 +22,10 @@ left at `None` is searched here (an explicit value wins):
   that accelerates the joint alone by the given amount at the goal, `a / (M^-1)_ii`, about the goal's
   input and at least 1.5 times the change of its gravity torque between start and goal (`"goal"`), or
   added on both sides of the span of the start's and the goal's gravity torques (`"span"`;
-  `TubeRegionData.input_box`), at most `U`. A light distal link that opposite extreme torques throw
-  across its range within one step is what breaks the contraction; an acceleration budget gives each
-  joint the torque its inertia tolerates.
+  `TubeRegionData.input_box`), at most `U`; or the box `U` with the gravity-relative band `|v - g(z)| <= h`,
+  `h` the budget's torque (`"band"`, `TubeRegionData.band_half`, `etmpc_gym.mpc.tube_band`). A light
+  distal link that opposite extreme torques throw across its range within one step is what breaks the
+  contraction; an acceleration budget gives each joint the torque its inertia tolerates.
 
 **The search** maximises the tube-fit bound (the largest disturbance whose limit tube keeps the goal
 within `max_tightening` of its margins to `X_R` and `U_R`), a coordinate ascent over the grids below from
@@ -37,6 +38,10 @@ the one with the largest fit bound is kept. Per-joint scales of the budget and o
 (`TubeChoice.input_scale`, `velocity_scale`) are not a grid: `etmpc_gym.mpc.tube` widens the joint whose
 margin binds the fit bound (the relief) and retreats a finalist that fails to a smaller region. Without a
 contracting candidate it raises a `ValueError` that lists what was tried and the rates found.
+
+**Two stages** (`etmpc_gym.mpc.tube.design_tube`): the first searches `METRICS` and the `"goal"` box
+(`_AXES`); only when it finds no design or one that does not cover the disturbance, the extended stage
+searches `EXTENDED_METRICS` and `INPUT_SHAPES` too (`_EXTENDED_AXES`), with the relief and the retreat.
 """
 
 from __future__ import annotations
