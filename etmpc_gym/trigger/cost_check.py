@@ -177,6 +177,9 @@ class CandidateCheck:
         lower, upper = self.mpc.input_bounds()
         if not (np.all(inputs >= lower - BOX_TOL) and np.all(inputs <= upper + BOX_TOL)):
             return None
+        band = getattr(self.mpc.terminal, "input_band", None)  # the OCP's gravity-relative input rows
+        if band is not None and not band.admits(states, inputs, BOX_TOL):
+            return None
         return states, np.clip(inputs, lower, upper), result.cost
 
     def decide(

@@ -136,12 +136,10 @@ def test_falsify_raises_on_failed_cells(tmp_path) -> None:
 
 
 def test_failures_from_an_infeasible_start_are_counted_apart() -> None:
-    # At its own full robust bound the tube's tightened OCP cannot reach its terminal set from the robot's
-    # start: the first solves fail there (no guarantee covers a start outside the feasible set); once a
-    # solve succeeds, recursive feasibility holds and no solve fails again.
-    from benchmarks.falsify_cells import default_bound
-
-    bound = default_bound("two_link", "feedback", None, 20)
+    # Designed for a large bound (0.05) the tube's tightened OCP cannot reach its terminal set from the
+    # robot's start: the first solves fail there (no guarantee covers a start outside the feasible set);
+    # once a solve succeeds, recursive feasibility holds and no solve fails again.
+    bound = 0.05
     result = episodes(_cell(tightening="feedback", bound=bound, agent="periodic:1", steps=8))
     assert result["start_failed"] >= 1 and result["failed"] == 0
     assert result["solves"] == result["steps"] == 8
