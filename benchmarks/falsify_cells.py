@@ -243,7 +243,9 @@ def default_bound(robot: str, tightening: str, input_fraction: list[float] | Non
 
     Only the feedback tube has a bound worth its name (the Lipschitz tightening's is of order 1e-29):
     `FALLBACK_BOUND` stands in for it there. The tube is designed for `FALLBACK_BOUND` (its sampled rate,
-    and with it its bound, depend on the disturbance it is designed for).
+    and with it its bound, depend on the disturbance it is designed for), and its bound is taken where
+    the rate backs it (`RobustDesign.backed_bound`): no larger than the disturbance whose tube the rate
+    was searched on, so about `FALLBACK_BOUND` itself.
     """
     from etmpc_gym.errors import GuaranteeWarning
     from etmpc_gym.mpc.nmpc import RobustNMPC
@@ -259,4 +261,6 @@ def default_bound(robot: str, tightening: str, input_fraction: list[float] | Non
     if mpc.tightening_used != "feedback":  # auto fell back to the Lipschitz tightening
         return FALLBACK_BOUND
     bound = float(mpc.robust_bound)
+    if mpc.robust_bound_rate is not None:  # where the rate was searched: beyond it nothing backs the bound
+        bound = min(bound, float(mpc.robust_bound_rate))
     return bound if math.isfinite(bound) and bound > 0 else FALLBACK_BOUND

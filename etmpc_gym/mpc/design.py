@@ -61,6 +61,10 @@ class RobustDesign:
         ancillary: The ancillary feedback with `tightening="feedback"`, else `None`.
         robust_bound_terminal: Feedback tube: the bound from the terminal set's margin (else `None`).
         robust_bound_fit: Feedback tube: the largest bound whose tube fits the caps (else `None`).
+        robust_bound_rate: Feedback tube: the largest disturbance whose limit tube lies in the tube the
+            rate was searched (or proven) on (`etmpc_gym.mpc.certify_rate.proven_disturbance`, at least
+            the bound the design is for), else `None`. `robust_bound` above it rests on the rate where
+            nothing checked it: `backed_bound` is the smaller of the two.
         x_lower: Feedback tube: lower corner of the state region `X_R` the OCP's states are kept in
             (shrunk by `state_radii`), else `None` (`X`).
         x_upper: Its upper corner.
@@ -90,12 +94,20 @@ class RobustDesign:
     ancillary: Any = None
     robust_bound_terminal: float | None = None
     robust_bound_fit: float | None = None
+    robust_bound_rate: float | None = None
     x_lower: np.ndarray | None = None
     x_upper: np.ndarray | None = None
     horizon: int | None = None
     tightening_used: str = "lipschitz"
     certificate: str = "estimate"
     fallback: str | None = None
+
+    @property
+    def backed_bound(self) -> float:
+        """`robust_bound` where the rate backs it: `min(robust_bound, robust_bound_rate)` for the tube."""
+        if self.robust_bound_rate is None:
+            return float(self.robust_bound)
+        return float(min(self.robust_bound, self.robust_bound_rate))
 
     def hold_bound(self, m: int) -> float:
         """The robust-feasibility bound after an `m`-step hold, `1 <= m <= N` (feedback tube).

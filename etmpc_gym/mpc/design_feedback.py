@@ -179,6 +179,9 @@ def design_feedback(
         ancillary=anc,
         robust_bound_terminal=terminal_bound,
         robust_bound_fit=fit,
+        # the rate was searched (or proven) on the tube of radius `anc.tube_radius`: the disturbances
+        # whose limit tube lies in it (`certify_rate.proven_disturbance`; at least the design's own)
+        robust_bound_rate=max(gamma, _rate_backed(anc)),
         x_lower=anc.x_lo.copy(),
         x_upper=anc.x_hi.copy(),
         horizon=n,
@@ -229,3 +232,10 @@ def terminal_gap(anc: Any, terminal: TerminalIngredients) -> float:
     P_inv_half = np.linalg.inv(np.linalg.cholesky(anc.P)).T
     c_pv = math.sqrt(float(np.linalg.eigvalsh(P_inv_half.T @ terminal.P @ P_inv_half).max()))
     return (math.sqrt(terminal.alpha) - math.sqrt(terminal.alpha_v)) / c_pv
+
+
+def _rate_backed(anc: Any) -> float:
+    """`tube_radius (1 - rho) / disturbance_gain`: the disturbance whose limit tube is the rate's tube."""
+    if not (anc.rho < 1 and anc.disturbance_gain > 0):
+        return 0.0
+    return float(anc.tube_radius * (1.0 - anc.rho) / anc.disturbance_gain)

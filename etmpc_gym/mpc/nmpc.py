@@ -98,6 +98,9 @@ class RobustNMPC(ParametricTask):
             `max_hold(gamma)` give it after an `m`-step hold.
         robust_bound_terminal: With `tightening="feedback"`: the bound from the terminal set's margin.
         robust_bound_fit: With `tightening="feedback"`: the largest bound whose tube fits the caps.
+        robust_bound_rate: With `tightening="feedback"`: the largest disturbance whose tube lies in the
+            one the rate was searched or proven on (at least the design's own bound); `robust_bound`
+            beyond it is not backed by the rate (`RobustDesign.backed_bound`), else `None`.
         tightening_used: `"lipschitz"` or `"feedback"`: the tightening in force (`tightening="auto"`
             picks one, `etmpc_gym.mpc.design.RobustDesign.tightening_used`).
         certificate: How far `robust_bound` can be trusted: `"estimate"` (Lipschitz) or the tube
@@ -123,6 +126,7 @@ class RobustNMPC(ParametricTask):
         self.u_lower, self.u_upper = design.u_lower, design.u_upper
         self.robust_bound, self.robust_bound_fit = design.robust_bound, design.robust_bound_fit
         self.robust_bound_terminal = design.robust_bound_terminal
+        self.robust_bound_rate = design.robust_bound_rate
         self.tightening_used, self.certificate = design.tightening_used, design.certificate
         # The goal the design above was made for (the per-goal design is calibrated on it).
         self._nominal_goal = (self.cost.x_goal, self.cost.u_goal)

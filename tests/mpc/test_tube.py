@@ -35,6 +35,18 @@ def test_bound_covers_the_design_disturbance(mpc: RobustNMPC) -> None:
     assert mpc.robust_bound == min(mpc.robust_bound_terminal, mpc.robust_bound_fit)
 
 
+def test_the_rate_backs_the_bound_up_to_the_tube_it_was_searched_on(mpc: RobustNMPC) -> None:
+    from etmpc_gym.mpc.certify_rate import proven_disturbance
+
+    anc, design = mpc.ancillary, mpc._design
+    # the rate's tube is the limit tube of the design's own disturbance: the rate backs that, no more
+    assert mpc.robust_bound_rate == pytest.approx(GAMMA, rel=1e-12)
+    assert mpc.robust_bound_rate >= GAMMA and mpc.robust_bound_rate >= proven_disturbance(anc)
+    assert design.backed_bound == min(mpc.robust_bound, mpc.robust_bound_rate) <= mpc.robust_bound
+    assert design.backed_bound >= GAMMA  # the design's own bound stays covered
+    assert mpc.max_hold(GAMMA) >= 1
+
+
 def test_tightened_sets_are_nonempty_and_nested(mpc: RobustNMPC) -> None:
     lower, upper = mpc.state_bounds()
     assert np.all(lower < mpc.cost.x_goal) and np.all(mpc.cost.x_goal < upper)
