@@ -35,7 +35,7 @@ from typing import Any, ClassVar
 import casadi as ca
 import numpy as np
 
-from etmpc_gym.mpc.certify_taylor import ROUNDING, _abs_cos_max, _positive_min, sx_program
+from etmpc_gym.mpc.certify_taylor import ROUNDING, TaylorFunction, _abs_cos_max, _positive_min, sx_program
 
 __all__ = ["TaylorForms3", "TaylorFunction3", "form3_bounds"]
 
@@ -294,23 +294,8 @@ class TaylorFunction3:
             lambda lo, hi: np.nan_to_num(6.0 / _positive_min(lo) ** 4, nan=np.inf),
         ),
     }
-    _OTHER: ClassVar[set] = {
-        ca.OP_INPUT,
-        ca.OP_OUTPUT,
-        ca.OP_CONST,
-        ca.OP_ASSIGN,
-        ca.OP_ADD,
-        ca.OP_SUB,
-        ca.OP_NEG,
-        ca.OP_TWICE,
-        ca.OP_MUL,
-        ca.OP_DIV,
-        ca.OP_SQ,
-        ca.OP_INV,
-        ca.OP_FABS,
-        ca.OP_FMIN,
-        ca.OP_FMAX,
-    }
+    #: The operations handled without a Taylor expansion: the second-order models' own.
+    _OTHER: ClassVar[set] = TaylorFunction._OTHER
 
     def __init__(self, fun: ca.Function, cubic: int | None = None) -> None:
         if not isinstance(fun, ca.Function) or not fun.is_a("SXFunction"):
