@@ -43,7 +43,7 @@ from etmpc_gym.tasks import Task
 from etmpc_gym.trigger.reach import ReachTriggerEnv
 from etmpc_gym.vector.hold_arrays import HoldArrays, applies_to
 from etmpc_gym.vector.solves import check_solve_threads
-from etmpc_gym.vector.trigger import TriggerVectorEnv
+from etmpc_gym.vector.trigger import DecisionColumns, TriggerVectorEnv
 
 __all__ = ["LaneAnalyzer", "LaneTask", "ReachTriggerVectorEnv", "TaskSlots"]
 
@@ -377,9 +377,7 @@ class ReachTriggerVectorEnv(TriggerVectorEnv):
         distance = result["distance"]
         switched = np.zeros(n, dtype=bool)
         obs = self._observations.copy()
-        solved, forced, failed, recovered = [False] * n, [False] * n, [False] * n, [False] * n
-        solve_time, check_time = [0.0] * n, [0.0] * n
-        status, source, fallback = ["held"] * n, [self._hold_source] * n, ["none"] * n
+        columns = DecisionColumns(n, self._hold_source)
         # 3a. the holds on arrays: cost on the reference, distance, the prediction and rules, switches due
         switching: list[int] = []
         if len(hold_rows):
@@ -426,21 +424,9 @@ class ReachTriggerVectorEnv(TriggerVectorEnv):
                 self._task_arrays(i)
             if arrays is not None:
                 self._pull(i, new_goal=bool(switched[i]))
-            solved[i], forced[i], failed[i], recovered[i] = d.solved, d.forced, d.failed, d.recovered
-            solve_time[i], check_time[i] = d.solve_time, d.check_time
-            status[i], source[i], fallback[i] = d.status, d.source, d.fallback
+            columns.record(i, d)
         result["state_cost"], result["control_cost"], result["distance"] = state_cost, control_cost, distance
-        fields = {
-            "solved": np.array(solved),
-            "forced": np.array(forced),
-            "solve_failed": np.array(failed),
-            "recovered": np.array(recovered),
-            "solve_fallback": np.array(fallback, dtype=object),
-            "solve_time": np.array(solve_time),
-            "check_time": np.array(check_time),
-            "solver_status": np.array(status, dtype=object),
-            "hold_source": np.array(source, dtype=object),
-        }
+        fields = columns.fields()
         if arrays is not None:
             counters = (arrays.n_solves.copy(), arrays.age.copy(), arrays.e.copy(), arrays.terms.T.copy())
         else:

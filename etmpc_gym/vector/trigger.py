@@ -50,7 +50,7 @@ from etmpc_gym.vector.hold_arrays import HoldArrays, applies_to
 from etmpc_gym.vector.solves import BatchSolves, check_solve_threads
 from etmpc_gym.vector.torque import TorqueBatch
 
-__all__ = ["TriggerVectorEnv"]
+__all__ = ["DecisionColumns", "TriggerVectorEnv"]
 
 
 class TriggerVectorEnv(BatchedVectorEnv):
@@ -346,30 +346,15 @@ class TriggerVectorEnv(BatchedVectorEnv):
         n, lanes, arrays = self.num_envs, self.lanes, self.hold_arrays
         obs = self._observations.copy()
         stage, rows_next = stage_array.tolist(), x_next.tolist()
-        solved, forced, failed, recovered = [False] * n, [False] * n, [False] * n, [False] * n
-        solve_time, check_time = [0.0] * n, [0.0] * n
-        status, source, fallback = ["held"] * n, [self._hold_source] * n, ["none"] * n
+        columns = DecisionColumns(n, self._hold_source)
         for i in general:
             lane, d = lanes[i], decisions[i]
             lane.finish_step(d, np.array(rows_next[i]), stage[i], None if path is None else path[i])
             obs[i] = lane.observe()
-            solved[i], forced[i], failed[i], recovered[i] = d.solved, d.forced, d.failed, d.recovered
-            solve_time[i], check_time[i] = d.solve_time, d.check_time
-            status[i], source[i], fallback[i] = d.status, d.source, d.fallback
+            columns.record(i, d)
         if arrays is not None:
             arrays.pull_many(general, [lanes[i] for i in general])
-        fields = {
-            "solved": np.array(solved),
-            "forced": np.array(forced),
-            "solve_failed": np.array(failed),
-            "recovered": np.array(recovered),
-            "solve_fallback": np.array(fallback, dtype=object),
-            "solve_time": np.array(solve_time),
-            "check_time": np.array(check_time),
-            "solver_status": np.array(status, dtype=object),
-            "hold_source": np.array(source, dtype=object),
-        }
-        return obs, fields
+        return obs, columns.fields()
 
     def _lane_fields(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """`n_solves`, `plan_age`, `prediction_error` and the rules' terms `(6, B)`, read from the lanes."""
@@ -379,3 +364,38 @@ class TriggerVectorEnv(BatchedVectorEnv):
         errors = np.array([lane.prediction_error for lane in lanes])
         terms = np.array([lane.rules.terms for lane in lanes], dtype=float)
         return n_solves, ages, errors, terms.T.copy()
+
+
+class DecisionColumns:
+    """The batch's per-environment decision fields of a step (`info`'s `solved`, `solver_status`, ...).
+
+    Every environment starts as a hold on arrays (`"held"`, the batch's hold source); `record` writes the
+    decision of an environment that took its lane's own step.
+    """
+
+    def __init__(self, n: int, hold_source: str) -> None:
+        self.solved, self.forced = [False] * n, [False] * n
+        self.failed, self.recovered = [False] * n, [False] * n
+        self.solve_time, self.check_time = [0.0] * n, [0.0] * n
+        self.status, self.source, self.fallback = ["held"] * n, [hold_source] * n, ["none"] * n
+
+    def record(self, i: int, d: Any) -> None:
+        """Environment `i`'s decision `d` (a `StepDecision`)."""
+        self.solved[i], self.forced[i] = d.solved, d.forced
+        self.failed[i], self.recovered[i] = d.failed, d.recovered
+        self.solve_time[i], self.check_time[i] = d.solve_time, d.check_time
+        self.status[i], self.source[i], self.fallback[i] = d.status, d.source, d.fallback
+
+    def fields(self) -> dict[str, np.ndarray]:
+        """The columns as arrays, keyed as in `info`."""
+        return {
+            "solved": np.array(self.solved),
+            "forced": np.array(self.forced),
+            "solve_failed": np.array(self.failed),
+            "recovered": np.array(self.recovered),
+            "solve_fallback": np.array(self.fallback, dtype=object),
+            "solve_time": np.array(self.solve_time),
+            "check_time": np.array(self.check_time),
+            "solver_status": np.array(self.status, dtype=object),
+            "hold_source": np.array(self.source, dtype=object),
+        }
