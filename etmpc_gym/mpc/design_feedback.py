@@ -106,6 +106,7 @@ def design_feedback(
         ValueError: No ancillary feedback contracts (the search says what it tried), or the goal input
             lies outside the input region.
     """
+    from etmpc_gym.mpc.certify_rate import proven_disturbance
     from etmpc_gym.mpc.tube import data_fit, design_margins, design_tube, input_band
 
     s, p = settings, problem
@@ -181,7 +182,7 @@ def design_feedback(
         robust_bound_fit=fit,
         # the rate was searched (or proven) on the tube of radius `anc.tube_radius`: the disturbances
         # whose limit tube lies in it (`certify_rate.proven_disturbance`; at least the design's own)
-        robust_bound_rate=max(gamma, _rate_backed(anc)),
+        robust_bound_rate=max(gamma, proven_disturbance(anc)),
         x_lower=anc.x_lo.copy(),
         x_upper=anc.x_hi.copy(),
         horizon=n,
@@ -232,10 +233,3 @@ def terminal_gap(anc: Any, terminal: TerminalIngredients) -> float:
     P_inv_half = np.linalg.inv(np.linalg.cholesky(anc.P)).T
     c_pv = math.sqrt(float(np.linalg.eigvalsh(P_inv_half.T @ terminal.P @ P_inv_half).max()))
     return (math.sqrt(terminal.alpha) - math.sqrt(terminal.alpha_v)) / c_pv
-
-
-def _rate_backed(anc: Any) -> float:
-    """`tube_radius (1 - rho) / disturbance_gain`: the disturbance whose limit tube is the rate's tube."""
-    if not (anc.rho < 1 and anc.disturbance_gain > 0):
-        return 0.0
-    return float(anc.tube_radius * (1.0 - anc.rho) / anc.disturbance_gain)
