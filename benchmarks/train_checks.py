@@ -89,6 +89,8 @@ def check_self_options(args: argparse.Namespace, self_triggered: bool) -> None:
         raise ValueError(
             f"--measurement-penalty prices the measurements of a self-triggered id, not {args.env}"
         )
+    elif args.tightening is None:  # the trigger environment's own default, which the evaluation runs too
+        args.tightening = "auto"
     if args.tightening is not None:
         from etmpc_gym.mpc.settings import TIGHTENINGS
 

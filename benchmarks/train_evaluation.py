@@ -35,8 +35,12 @@ def evaluate(
     steps: int,
     horizon: int,
     out: Path,
+    tightening: str = "auto",
 ) -> dict[str, Any]:
-    """Run the learned models beside the baselines on held-out seeds; write the comparison's outputs."""
+    """Run the learned models beside the baselines on held-out seeds; write the comparison's outputs.
+
+    `tightening` is the NMPC's (`MPCSettings.tightening`), the one the models were trained on.
+    """
     return compare.run_comparison(
         [robot],
         [disturbance],
@@ -45,6 +49,7 @@ def evaluate(
         steps,
         MPCSettings(horizon=horizon),
         out,
+        tightening=tightening,
         learned=[str(m) for m in models],
     )
 
@@ -99,7 +104,15 @@ def evaluate_triggered(
     start = time.perf_counter()
     specs = [f"{Path(model).resolve()}@{options}" for model in models]
     evaluation = evaluate(
-        specs, robot, args.disturbance, args.baselines, args.test_seeds, args.steps, args.horizon, args.out
+        specs,
+        robot,
+        args.disturbance,
+        args.baselines,
+        args.test_seeds,
+        args.steps,
+        args.horizon,
+        args.out,
+        args.tightening or "auto",
     )
     table = {row["agent"]: row for row in evaluation["table"]}
     for entry, spec in zip(trained, specs, strict=True):

@@ -115,7 +115,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument(
         "--tightening",
         default=None,
-        help="the NMPC's tightening (default: the NMPC's, 'lipschitz'; 'feedback' on a self-triggered id)",
+        help="the NMPC's tightening, in training and evaluation (default: the environment's own, 'auto': the "
+        "feedback tube where it designs and covers the disturbance, else 'lipschitz'; 'feedback' on a "
+        "self-triggered id)",
     )
     parser.add_argument("--eval-freq", type=int, default=10_000, help="evaluate every this many steps")
     parser.add_argument("--eval-episodes", type=int, default=4)

@@ -45,7 +45,8 @@ def test_self_options_defaults_and_errors():
         check_self_options(_args(tightening="tube"), True)
     trigger = _args(env="etmpc_gym/TwoLinkArmTrigger-v0")
     check_self_options(trigger, False)
-    assert trigger.tightening is None and trigger.measurement_penalty is None  # the NMPC's defaults stay
+    # the trigger environment's own default, which its evaluation (`compare`) runs too
+    assert trigger.tightening == "auto" and trigger.measurement_penalty is None
 
 
 def test_bad_self_options_exit_before_training(tmp_path):
