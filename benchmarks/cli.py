@@ -40,6 +40,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "speed": ("benchmarks.speed", "NMPC solver speed per robot and backend (--slow: against do-mpc)"),
     "throughput": ("benchmarks.speed.throughput", "environment steps per second, against Reacher-v5"),
     "train": ("benchmarks.train_trigger", "train learned triggers (PPO, A2C, DQN) with stable-baselines3"),
+    "curve": ("benchmarks.learning_curve", "a trained run's learning curve (CSV and figure) from its logs"),
     "selftrigger": ("benchmarks.self_trigger", "self-triggered NMPC: measurements and solves saved, bounds"),
     "leaderboard": ("benchmarks.leaderboard", "a self-contained index.html leaderboard from bench's results"),
     "video": ("benchmarks.video", "one episode per agent as a GIF or MP4, with the solve instants marked"),
