@@ -89,14 +89,16 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         default=None,
         help="shares of a model's environments stepped side by side, the first by the training process "
         "itself, the others by worker processes (default: one per CPU, at most --n-envs; does not change "
-        "the model)",
+        "the model); with --vec-env native the native batches, one per process (default 1; more change "
+        "the episodes drawn)",
     )
     parser.add_argument(
         "--vec-env",
         choices=("auto", "subproc", "dummy", "native"),
         default="auto",
-        help="how the training environments step: 'native' is the id's native vector environment in the "
-        "training process (the batch as arrays); 'auto' (default) worker processes when --n-envs > 1",
+        help="how the training environments step: 'native' is the id's native vector environment (the "
+        "batch as arrays; --n-workers batches in as many processes); 'auto' (default) worker processes "
+        "when --n-envs > 1",
     )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--disturbance", default="uniform:0.01", help="NAME:BOUND (or none)")
@@ -195,8 +197,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     cells = sweep_cells(args, robot_kwarg, penalties)
     # One worker per model, each with its own training workers: keep within the CPU count.
     cpus = os.cpu_count() or 1
-    in_process = args.vec_env in ("native", "dummy")  # every environment in the training process
-    env_workers = 1 if in_process else args.n_workers or min(args.n_envs, cpus)
+    if args.vec_env == "dummy":  # every environment in the training process
+        env_workers = 1
+    elif args.vec_env == "native":  # one native batch per process, one by default
+        env_workers = args.n_workers or 1
+    else:
+        env_workers = args.n_workers or min(args.n_envs, cpus)
     workers = args.workers or max(1, cpus // env_workers)
     backend = "serial" if len(cells) == 1 and args.backend == "process" else args.backend
     records = run_sweep(

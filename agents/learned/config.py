@@ -81,7 +81,10 @@ class TrainConfig:
             construction). With the seed it determines the trained model.
         n_workers: Worker processes that step the environments, each a contiguous share of them (`None`:
             one per CPU, at most `n_envs`). It does not change the trained model: every environment keeps
-            its rank and seed whichever worker steps it (unused with `vec_env="dummy"`).
+            its rank and seed whichever worker steps it (unused with `vec_env="dummy"`). With
+            `vec_env="native"` it is the number of native batches stepped side by side (`None`: one, in the
+            training process; more: `agents.learned.native_shards.ShardedNativeVecEnv`, the first batch
+            in the training process, each other in a worker process), and it does change the episodes.
         seed: Seed of the algorithm and of the training environments (`seed + rank` at their first reset).
         eval_seed: Seed of the evaluation environment, reset to it before every evaluation so that every
             evaluation plays the same held-out episodes (keep it away from `seed + rank`).
@@ -110,7 +113,7 @@ class TrainConfig:
             `"dummy"` (all environments in the training process) or `"native"` (the id's native vector
             environment in the training process, `agents.learned.native_vec.NativeVecEnv`: the batch
             stepped as arrays; one generator for the batch, so not `"dummy"`'s trajectories for a seed;
-            the evaluation environments stay the usual ones).
+            with `n_workers > 1` one batch per worker; the evaluation environments stay the usual ones).
         in_process: With worker processes, the training process steps the first share of the environments
             itself while the workers step theirs (one worker process fewer, one message per step fewer). It
             does not change the trained model.

@@ -153,11 +153,24 @@ def train(config: TrainConfig, out: str | Path, callbacks: Sequence[BaseCallback
     (out / METADATA).write_text(json.dumps(metadata, indent=2))  # that of the checkpoints
     # The step timer sits under VecNormalize, in the evaluation environment too: SB3 syncs the
     # normalisation by walking both wrapper chains side by side.
-    if config.vec_env == "native":  # the batch stepped as arrays in this process
+    if config.vec_env == "native" and (config.n_workers or 1) > 1:  # one batch per process
+        from agents.learned.native_shards import ShardedNativeVecEnv
+
+        probe.close()
+        training_env: VecEnv = ShardedNativeVecEnv(
+            config.env_id,
+            config.n_envs,
+            config.n_workers,
+            config.env_kwargs,
+            config.features,
+            config.max_episode_steps,
+            info_keys=config.info_keys,
+        )
+    elif config.vec_env == "native":  # the batch stepped as arrays in this process
         from agents.learned.native_vec import NativeVecEnv
 
         probe.close()
-        training_env: VecEnv = NativeVecEnv(
+        training_env = NativeVecEnv(
             config.env_id,
             config.n_envs,
             config.env_kwargs,
