@@ -48,8 +48,11 @@ from typing import Any
 
 import gymnasium as gym
 
+from etmpc_gym.envs.reach import TASK_DISTRIBUTION_ARGS
+
 __all__ = [
     "AGENT_KINDS",
+    "REACH_ARGS",
     "RULE_BLIND_KINDS",
     "SELF_SPEC_RULES",
     "SELF_TRIGGER_KINDS",
@@ -69,6 +72,8 @@ SELF_SPEC_RULES = ("tube", "cost", "paper", "ball")
 #: The kinds whose agents never read the rules' ratios: they run with `observe_rules=False` (the
 #: trigger environment then skips the plan analysis and the per-step rule updates; same trajectory).
 RULE_BLIND_KINDS = ("periodic", "cost", "threshold", "random", "every")
+#: The environment arguments that only the goal-conditioned environments (`...Reach...-v0`) take.
+REACH_ARGS = frozenset({"task", "goal_period", "goal_tolerance", "track_terminal", *TASK_DISTRIBUTION_ARGS})
 #: The options after `@`, by the trigger-environment keyword they set.
 SPEC_OPTIONS: dict[str, tuple[str, ...]] = {
     "hold": ("open_loop", "feedback"),
@@ -282,12 +287,17 @@ def _self_values(text: str, raw: str) -> tuple[float, ...]:
 def make_self_trigger_env(robot: str, spec: AgentSpec, **kwargs: Any) -> gym.Env:
     """The environment a spec's agent runs on: the self-triggered twin or the trigger environment.
 
+    With a task's argument among `kwargs` (`task="reach"` or `"track"`, `goal_period`, `spread`, ...:
+    `REACH_ARGS`) it is the goal-conditioned one (`...ReachSelfTrigger-v0`, `...ReachTrigger-v0`), else the
+    fixed goal's.
+
     Args:
         robot: Robot name or URDF path.
         spec: The parsed spec.
-        **kwargs: Arguments of the environment (`disturbance`, `mpc_settings`, ...).
+        **kwargs: Arguments of the environment (`disturbance`, `mpc_settings`, `task`, ...).
     """
     options = spec.env_kwargs
     self_triggered = options.pop("self_triggered", False)
-    env_id = "etmpc_gym/ManipulatorSelfTrigger-v0" if self_triggered else "etmpc_gym/ManipulatorTrigger-v0"
+    reach = "Reach" if REACH_ARGS.intersection(kwargs) else ""
+    env_id = f"etmpc_gym/Manipulator{reach}{'SelfTrigger' if self_triggered else 'Trigger'}-v0"
     return gym.make(env_id, robot=robot, **kwargs, **options)

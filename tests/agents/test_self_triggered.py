@@ -198,6 +198,12 @@ def test_specs_build_self_agents(env):
         warnings.simplefilter("ignore", GuaranteeWarning)
         built = make_self_trigger_env("two_link", parse_agent_spec("every:2"), **KWARGS)
     assert built.unwrapped.max_hold == 6
+    with warnings.catch_warnings():  # a task's argument: the goal-conditioned twin and trigger environment
+        warnings.simplefilter("ignore", GuaranteeWarning)
+        twin = make_self_trigger_env("two_link", parse_agent_spec("every:2"), task="track", **KWARGS)
+        trigger = make_self_trigger_env("two_link", parse_agent_spec("periodic:2"), goal_period=1.0, **KWARGS)
+    assert type(twin.unwrapped).__name__ == "ReachSelfTriggerEnv" and twin.unwrapped.torque_env.task_mode == "track"
+    assert type(trigger.unwrapped).__name__ == "ReachTriggerEnv"
 
 
 def test_learned_self_trigger_trains_on_discrete_k(tmp_path):
