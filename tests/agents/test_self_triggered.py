@@ -202,7 +202,10 @@ def test_specs_build_self_agents(env):
         warnings.simplefilter("ignore", GuaranteeWarning)
         twin = make_self_trigger_env("two_link", parse_agent_spec("every:2"), task="track", **KWARGS)
         trigger = make_self_trigger_env("two_link", parse_agent_spec("periodic:2"), goal_period=1.0, **KWARGS)
-    assert type(twin.unwrapped).__name__ == "ReachSelfTriggerEnv" and twin.unwrapped.torque_env.task_mode == "track"
+    assert (
+        type(twin.unwrapped).__name__ == "ReachSelfTriggerEnv"
+        and twin.unwrapped.torque_env.task_mode == "track"
+    )
     assert type(trigger.unwrapped).__name__ == "ReachTriggerEnv"
 
 
