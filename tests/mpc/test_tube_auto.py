@@ -147,7 +147,7 @@ def test_a_failed_search_is_remembered(tmp_path, monkeypatch) -> None:
     def no_search(*args, **kwargs):
         raise AssertionError("searched again")
 
-    monkeypatch.setattr(tube, "_search", no_search)
+    monkeypatch.setattr(tube, "search_stage", no_search)
     with pytest.raises(ValueError) as again:
         RobustNMPC(load_robot("two_link"), s)
     assert str(again.value) == str(first.value)

@@ -10,8 +10,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from etmpc_gym.mpc.ancillary import AncillaryFeedback
-from etmpc_gym.mpc.tube import RELIEF_FACTOR, RELIEF_STEPS, _relieve, _retreat, fit_bound, fit_terms
+from etmpc_gym.mpc.tube import fit_bound, fit_terms
 from etmpc_gym.mpc.tube_search import ACCELERATIONS, METRIC_EXPONENTS, METRICS, TubeChoice, TubeRegionData
+from etmpc_gym.mpc.tube_stage import RELIEF_FACTOR, RELIEF_STEPS, _relieve, _retreat
 
 NQ = 3
 
@@ -215,17 +216,17 @@ TWO_LINK_FIRST_STAGE = {
 
 
 def _stages(monkeypatch) -> list[bool]:
-    """Record the stages `design_tube` runs (`extended` of each `_search`)."""
+    """Record the stages `design_tube` runs (`extended` of each `search_stage`)."""
     import etmpc_gym.mpc.tube as tube
 
     calls: list[bool] = []
-    real = tube._search
+    real = tube.search_stage
 
     def spy(*args, extended: bool = False, **kwargs):
         calls.append(extended)
         return real(*args, extended=extended, **kwargs)
 
-    monkeypatch.setattr(tube, "_search", spy)
+    monkeypatch.setattr(tube, "search_stage", spy)
     return calls
 
 
