@@ -22,12 +22,14 @@ workspace box `W = [c - spread, c + spread] ∩ [q_min + margin, q_max - margin]
   `a_i ~ U(0, amplitude / n_components)`, frequencies `f_i ~ U(f_min, f_max)` Hz, phases
   `phi_i ~ U(0, 2 pi)`; the episode starts on the reference, `x_0 = x_ref(0)`.
 
-With an `admissible` check (`TaskSampler.set_admissible`; reaching only) a start or goal it refuses is
-drawn again from the same generator (rejection sampling: the accepted ones are uniform over the admissible
-part of the box, and the same seed gives the same tasks). An NMPC with a feedback tube guarantees its
-constraints only for goals inside its design region shrunk by its tube
-(`etmpc_gym.mpc.tube_goal_set.goal_guard`); `etmpc_gym.mpc.tube_goal_set.goal_region(sampler)` is the
-sampler's own box, for designing the tube over it (`MPCSettings(feedback_goal_region=...)`).
+With an `admissible` check (`TaskSampler.set_admissible`: of a start's or goal's positions when reaching,
+of the whole trajectory when tracking) a draw it refuses is drawn again from the same generator (rejection
+sampling: the accepted ones are uniform over the admissible part, and the same seed gives the same tasks).
+An NMPC with a feedback tube guarantees its constraints only for goals inside its design region shrunk by
+its tube (`etmpc_gym.mpc.tube_goal_set.goal_guard`); `etmpc_gym.mpc.tube_goal_set.goal_region(sampler)` is
+the sampler's own box, for designing the tube over it (`MPCSettings(feedback_goal_region=...)`). Tracking,
+`TaskSampler.sweep` is the region every reference stays in for all time, `sweep_region(sampler)` the tube's
+design region made from it, and `reference_guard(mpc)` the check of a trajectory against its guarantee.
 """
 
 from __future__ import annotations
@@ -35,6 +37,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -184,6 +187,36 @@ class TaskSampler:
             raise ValueError(self._empty_message(np.flatnonzero(lo > hi), float(radius)))
         return lo, hi
 
+    def sweep(self, radius: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The region every tracked reference stays in, over all time: `(low, high, speed, acceleration)`.
+
+        Per joint: the positions `[low, high]` (the centres' box, `W` shrunk by `amplitude` or its middle,
+        widened by `amplitude`), and the largest speed `amplitude 2 pi f_max` and acceleration
+        `amplitude (2 pi f_max)^2` of a sum of sinusoids whose amplitudes add up to at most `amplitude`.
+        It is known before any episode (the sampler's bounds give it), and the tube of a tracking task is
+        designed over it (`etmpc_gym.mpc.tube_goal_set.sweep_region`).
+
+        Args:
+            radius: As `workspace`'s (the positions `radius` further from the limits).
+
+        Raises:
+            ValueError: For a reaching sampler (its references are goals at rest: `workspace`), or an
+                empty workspace box.
+        """
+        if self.mode != "track":
+            raise ValueError(f"sweep() is the region of tracked references (task='track'), not {self.mode!r}")
+        low, high = self.workspace(radius)
+        lo, hi = self._centre_box(low, high)
+        w = 2 * math.pi * self.frequency_range[1]
+        nq = self.robot.nq
+        speed = np.full(nq, self.amplitude * w)
+        return lo - self.amplitude, hi + self.amplitude, speed, speed * w
+
+    def _centre_box(self, low: np.ndarray, high: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The box the trajectories' centres are drawn from: `[low, high]` shrunk by `amplitude`."""
+        middle = (low + high) / 2
+        return np.minimum(low + self.amplitude, middle), np.maximum(high - self.amplitude, middle)
+
     def set_tightening(self, radius: float) -> None:
         """Keep every sampled position `radius` further from the limits (the NMPC's largest tightening).
 
@@ -192,22 +225,21 @@ class TaskSampler:
         """
         self.low, self.high = self.workspace(radius)
 
-    def set_admissible(self, admissible: Callable[[np.ndarray], bool] | None) -> None:
-        """Draw starts and goals only where `admissible(q)` holds (`None`: everywhere in the box).
+    def set_admissible(self, admissible: Callable[[Any], bool] | None) -> None:
+        """Draw only the tasks `admissible` accepts (`None`: every draw).
 
-        A rejected draw is drawn again from the same generator, up to `MAX_DRAWS` times (same seed, same
-        tasks). With a feedback tube, `etmpc_gym.mpc.tube_goal_set.goal_guard(mpc)` is the check of its
-        guarantee.
+        Reaching: `admissible(q)` checks a start's or a goal's positions `(nq,)`; tracking:
+        `admissible(task)` checks a whole trajectory (a `Task`). A rejected draw is drawn again from the
+        same generator, up to `MAX_DRAWS` times (same seed, same tasks). With a feedback tube,
+        `etmpc_gym.mpc.tube_goal_set.goal_guard(mpc)` (reaching) and `reference_guard(mpc)`
+        (tracking) are the checks of its guarantee.
 
         Raises:
             TypeError: If `admissible` is neither `None` nor callable.
         """
         if admissible is not None and not callable(admissible):
-            raise TypeError(
-                f"admissible must be None or a callable q -> bool, got {type(admissible).__name__}"
-            )
-        if admissible is not None and self.mode != "reach":
-            raise ValueError("admissible applies to task='reach' (a tracked trajectory is not checked)")
+            what = "q -> bool" if self.mode == "reach" else "Task -> bool"
+            raise TypeError(f"admissible must be None or a callable {what}, got {type(admissible).__name__}")
         self.admissible = admissible
 
     def _draw(self, rng: np.random.Generator, lo: np.ndarray, hi: np.ndarray, what: str) -> np.ndarray:
@@ -251,15 +283,26 @@ class TaskSampler:
             q0 = self._draw(rng, self.low, self.high, "start")
             start = np.concatenate([q0, zeros])
             return Task("reach", start, self.next_goal(rng, start), empty, empty, empty)
-        k = self.n_components
-        lo = np.minimum(self.low + self.amplitude, (self.low + self.high) / 2)
-        hi = np.maximum(self.high - self.amplitude, (self.low + self.high) / 2)
+        for _ in range(MAX_DRAWS):
+            task = self._trajectory(rng)
+            if self.admissible is None or self.admissible(task):
+                return task
+        raise ValueError(
+            f"no admissible trajectory in {MAX_DRAWS} draws: the NMPC's guarantee (its design region shrunk "
+            "by its tube) covers too little of the task's sweep; design the tube over the sweep "
+            "(etmpc_gym.mpc.tube_goal_set.sweep_region) or draw smaller trajectories (spread=, amplitude=)"
+        )
+
+    def _trajectory(self, rng: np.random.Generator) -> Task:
+        """One tracking task, drawn from the module docstring's distribution."""
+        nq, k = self.robot.nq, self.n_components
+        lo, hi = self._centre_box(self.low, self.high)
         centre = rng.uniform(lo, hi)
         amplitudes = rng.uniform(0.0, self.amplitude / k, (k, nq))
         frequencies = rng.uniform(*self.frequency_range, (k, nq))
         phases = rng.uniform(0.0, 2 * math.pi, (k, nq))
         task = Task(
-            "track", np.zeros(2 * nq), np.concatenate([centre, zeros]), amplitudes, frequencies, phases
+            "track", np.zeros(2 * nq), np.concatenate([centre, np.zeros(nq)]), amplitudes, frequencies, phases
         )
         x0, _ = task.reference(self.robot, 0.0)
         return Task("track", x0, task.goal, amplitudes, frequencies, phases)

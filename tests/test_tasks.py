@@ -51,11 +51,59 @@ def test_a_bad_or_impossible_admissible_check_raises_a_clear_error() -> None:
     sampler = TaskSampler(robot)
     with pytest.raises(TypeError, match="admissible must be None or a callable"):
         sampler.set_admissible(0.5)  # type: ignore[arg-type]
-    with pytest.raises(ValueError, match="task='reach'"):
-        TaskSampler(robot, "track").set_admissible(lambda q: True)
+    with pytest.raises(TypeError, match="Task -> bool"):
+        TaskSampler(robot, "track").set_admissible(1)  # type: ignore[arg-type]
     sampler.set_admissible(lambda q: False)
     with pytest.raises(ValueError, match=r"no admissible start in 1000 draws.*feedback_goal_region"):
         sampler.sample(np.random.default_rng(0))
+    tracking = TaskSampler(robot, "track")
+    tracking.set_admissible(lambda task: False)
+    with pytest.raises(ValueError, match=r"no admissible trajectory in 1000 draws.*sweep_region"):
+        tracking.sample(np.random.default_rng(0))
+
+
+def test_a_tracking_check_sees_whole_trajectories_and_redraws_them_deterministically() -> None:
+    robot = load_robot("two_link")
+    plain = TaskSampler(robot, "track")
+    before = [plain.sample(np.random.default_rng(s)) for s in range(8)]
+    plain.set_admissible(lambda task: True)  # a check that accepts all draws the same tasks
+    again = [plain.sample(np.random.default_rng(s)) for s in range(8)]
+    assert all(np.array_equal(a.amplitudes, b.amplitudes) for a, b in zip(before, again, strict=True))
+    guarded = TaskSampler(robot, "track")
+    guarded.set_admissible(lambda task: bool(task.goal[0] > guarded.centre[0]))
+    first = [guarded.sample(np.random.default_rng(s)) for s in range(8)]
+    second = [guarded.sample(np.random.default_rng(s)) for s in range(8)]
+    assert all(np.array_equal(a.phases, b.phases) for a, b in zip(first, second, strict=True))
+    assert all(task.goal[0] > guarded.centre[0] for task in first)
+    assert any(task.goal[0] <= plain.centre[0] for task in before)  # which the unchecked draws did not
+
+
+@pytest.mark.parametrize("robot_name", ["two_link", "ur5"])
+@pytest.mark.parametrize("options", [{}, {"spread": 0.05, "amplitude": 0.2}, {"frequency_range": (0.3, 0.9)}])
+def test_every_reference_stays_in_the_samplers_sweep(robot_name: str, options: dict) -> None:
+    robot = load_robot(robot_name)
+    sampler = TaskSampler(robot, "track", **options)
+    low, high, speed, acceleration = sampler.sweep()
+    nq, dt = robot.nq, 0.01
+    times = dt * np.arange(2000)
+    for seed in range(6):
+        task = sampler.sample(np.random.default_rng(seed))
+        x, _ = task.reference(robot, times)
+        q, v = x[:, :nq], x[:, nq:]
+        assert np.all(q >= low - 1e-12) and np.all(q <= high + 1e-12)
+        assert np.all(np.abs(v) <= speed + 1e-12)
+        a = np.diff(v, axis=0) / dt  # the accelerations, to the difference quotient's error
+        assert np.all(np.abs(a) <= acceleration * (1 + 1e-2) + 1e-9)
+    # the bounds are reached: the sweep is no larger than the sampler's bounds make it
+    w = 2 * np.pi * sampler.frequency_range[1]
+    assert np.allclose(speed, sampler.amplitude * w) and np.allclose(acceleration, speed * w)
+    centre_lo, centre_hi = sampler._centre_box(*sampler.workspace(0.0))
+    assert np.allclose(low, centre_lo - sampler.amplitude) and np.allclose(high, centre_hi + sampler.amplitude)
+
+
+def test_a_reaching_sampler_has_no_sweep() -> None:
+    with pytest.raises(ValueError, match="task='track'"):
+        TaskSampler(load_robot("two_link")).sweep()
 
 
 def test_the_workspace_box_is_the_sampled_one() -> None:

@@ -41,13 +41,20 @@ from etmpc_gym.mpc.tube_gravity import CORNER_MAX_NQ, _gravity_function, gravity
 from etmpc_gym.mpc.tube_search import TRAVEL_FACTOR, TubeChoice, TubeRegionData
 
 __all__ = [
+    "CHECK_SECONDS",
     "CORNER_MAX_NQ",
     "GoalRegion",
     "GoalSetRegionData",
+    "ReferenceGuard",
+    "SweepRegion",
+    "SweepRegionData",
+    "dynamic_torque_bound",
     "goal_guard",
     "goal_region",
     "goal_set_data",
     "gravity_range",
+    "reference_guard",
+    "sweep_region",
 ]
 
 
@@ -173,6 +180,41 @@ class GoalRegion:
 
 
 @dataclass(frozen=True)
+class SweepRegion(GoalRegion):
+    """The region a tracking task's references sweep: positions, speeds and accelerations (per joint).
+
+    A `GoalRegion` whose box is the references' positions (`low`, `high`, over all time), with the
+    largest speed and acceleration of a reference per joint: the tube's regions then hold every state
+    and input of every reference (`SweepRegionData`). `etmpc_gym.mpc.tube_goal_set.sweep_region` makes
+    it from a tracking `TaskSampler`.
+
+    Attributes (besides `GoalRegion`'s; `travel` defaults to 0, the episodes start on their reference):
+        speed: Per joint, the largest `|v_ref|` (rad/s).
+        acceleration: Per joint, the largest `|dv_ref/dt|` (rad/s^2).
+
+    Raises:
+        ValueError: As `GoalRegion`'s, or a speed or acceleration that is not a finite vector >= 0 of the
+            region's length.
+    """
+
+    speed: tuple[float, ...] = ()
+    acceleration: tuple[float, ...] = ()
+
+    def __post_init__(self) -> None:
+        if self.travel is None:
+            object.__setattr__(self, "travel", (0.0,) * len(np.atleast_1d(self.low)))
+        super().__post_init__()
+        for name in ("speed", "acceleration"):
+            value = np.asarray(getattr(self, name), dtype=float)
+            if value.shape != (self.nq,) or not (np.all(np.isfinite(value)) and np.all(value >= 0)):
+                raise ValueError(
+                    f"SweepRegion.{name} must be {self.nq} finite values >= 0 (one per joint), "
+                    f"got {getattr(self, name)!r}"
+                )
+            object.__setattr__(self, name, tuple(float(v) for v in value))
+
+
+@dataclass(frozen=True)
 class GoalSetRegionData(TubeRegionData):
     """`TubeRegionData` over a goal set (module docstring): the search's regions cover every goal of it.
 
@@ -241,6 +283,109 @@ class GoalSetRegionData(TubeRegionData):
         return state, np.minimum(self.gravity_low - u_lo, u_hi - self.gravity_high)
 
 
+@dataclass(frozen=True)
+class SweepRegionData(GoalSetRegionData):
+    """`GoalSetRegionData` over a tracking task's sweep (`SweepRegion`): its references are not at rest.
+
+    `gravity_low` and `gravity_high` hold the range of the references' torques (the gravity range over
+    the positions widened by `dynamic_torque_bound`), and the velocity region holds their speeds: per
+    joint its half width is the speed plus the searched fraction of `X`'s (at most `X`'s), so that the
+    fastest reference keeps the margin a goal at rest would have. The fit bound takes the worst point of
+    the sweep: its positions' and speeds' margins to `X_R`, its torques' to `U_R`. Unlike a goal set's,
+    the regions follow the search's per-joint scales (`TubeChoice.input_scale`, `velocity_scale`), so
+    that its relief can widen the joint whose margin binds.
+
+    Attributes (besides `GoalSetRegionData`'s):
+        speed: Per joint, the references' largest speed (rad/s).
+        rules: The version of the rules above (the design cache's key holds the data's fields).
+    """
+
+    speed: np.ndarray = None  # type: ignore[assignment]
+    rules: int = 1
+
+    def state_region(self, choice: TubeChoice) -> tuple[np.ndarray, np.ndarray]:
+        """`X_R`: the positions widened by the margin (inside `X`), the speeds plus a fraction of `X`'s."""
+        nq = self.nq
+        lo, hi = GoalSetRegionData.state_region(self, choice)
+        middle = (self.x_min[nq:] + self.x_max[nq:]) / 2
+        full = (self.x_max[nq:] - self.x_min[nq:]) / 2
+        room = choice.velocity_fraction * full
+        if choice.velocity_scale is not None:
+            room = room * np.asarray(choice.velocity_scale, dtype=float)
+        half = np.minimum(full, self.speed + room)
+        lo[nq:], hi[nq:] = middle - half, middle + half
+        return lo, hi
+
+    def _room(self, choice: TubeChoice) -> np.ndarray:
+        """As `GoalSetRegionData`'s, times the choice's per-joint `input_scale` (the search's relief)."""
+        room = GoalSetRegionData._room(self, choice)
+        if choice.input_scale is None or self.input_fraction is not None:
+            return room
+        return room * np.asarray(choice.input_scale, dtype=float)
+
+    def goal_margins(
+        self, x_lo: np.ndarray, x_hi: np.ndarray, u_lo: np.ndarray, u_hi: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The sweep's worst margins: of its positions and speeds to `X_R`, of its torques to `U_R`."""
+        nq = self.nq
+        state, inputs = GoalSetRegionData.goal_margins(self, x_lo, x_hi, u_lo, u_hi)
+        state[nq:] = np.minimum(x_hi[nq:] - self.speed, -self.speed - x_lo[nq:])
+        return state, inputs
+
+
+def dynamic_torque_bound(
+    model: Any,
+    low: np.ndarray,
+    high: np.ndarray,
+    speed: np.ndarray,
+    acceleration: np.ndarray,
+    *,
+    samples: int = 256,
+    seed: int = 0,
+) -> np.ndarray:
+    """Per joint, a bound of `|M(q) a + C(q, v) v|` over `q` in `[low, high]`, `|v| <= speed`, `|a| <= acc`.
+
+    At each of `samples` seeded positions of the box (with its centre) the bound is exact in `a` and an
+    upper bound in `v`: `sum_j |M_ij| acc_j + sum_jk |Q_i,jk| speed_j speed_k`, with `v' Q_i v` the
+    velocity torques `rnea(q, v, 0) - g(q)` (a quadratic form, its coefficients by polarisation). Over
+    `q` it is the largest of the samples: an estimate, as `gravity_range` is (`reference_guard` rejects
+    the references it misses).
+
+    Raises:
+        ValueError: Corners, speeds or accelerations that are not finite `(nq,)` vectors (>= 0 for the
+            last two), or `low > high`.
+    """
+    import pinocchio as pin
+
+    nq = model.nq
+    low, high = np.asarray(low, dtype=float), np.asarray(high, dtype=float)
+    speed, acceleration = np.asarray(speed, dtype=float), np.asarray(acceleration, dtype=float)
+    for name, value in (("low", low), ("high", high), ("speed", speed), ("acceleration", acceleration)):
+        if value.shape != (nq,) or not np.all(np.isfinite(value)):
+            raise ValueError(f"{name} must be a finite ({nq},) vector, got {value!r}")
+    if np.any(low > high) or np.any(speed < 0) or np.any(acceleration < 0):
+        raise ValueError("need low <= high, speed >= 0 and acceleration >= 0 per joint")
+    data = model.createData()
+    rng = np.random.default_rng(seed)
+    points = np.vstack([rng.uniform(low, high, (int(samples), nq)), (low + high) / 2])
+    zero = np.zeros(nq)
+    eye = np.eye(nq)
+    bound = np.zeros(nq)
+    for q in points:
+        g = np.array(pin.rnea(model, data, q, zero, zero))
+        M = np.array(pin.crba(model, data, q))
+        M = np.triu(M) + np.triu(M, 1).T
+        h = np.array([pin.rnea(model, data, q, e, zero) - g for e in eye])  # h[j] = Q_jj (per joint i)
+        coriolis = np.abs(h.T) @ (speed * speed)
+        for j in range(nq):
+            for k in range(j + 1, nq):
+                both = np.array(pin.rnea(model, data, q, eye[j] + eye[k], zero)) - g
+                cross = (both - h[j] - h[k]) / 2  # Q_i,jk for every i
+                coriolis += 2 * np.abs(cross) * speed[j] * speed[k]
+        bound = np.maximum(bound, np.abs(M) @ acceleration + coriolis)
+    return bound
+
+
 def goal_set_data(
     data: TubeRegionData, region: GoalRegion, robot: Any, max_tightening: float = 0.5
 ) -> GoalSetRegionData:
@@ -270,26 +415,49 @@ def goal_set_data(
     g_lo, g_hi = gravity_range(
         robot.model, np.array(region.low), np.array(region.high), samples=region.samples, seed=region.seed
     )
+    sweep = isinstance(region, SweepRegion)
+    if sweep:  # the references' torques: gravity plus what their speeds and accelerations take
+        extra = dynamic_torque_bound(
+            robot.model,
+            np.array(region.low),
+            np.array(region.high),
+            np.array(region.speed),
+            np.array(region.acceleration),
+            samples=max(1, region.samples // 2),
+            seed=region.seed,
+        )
+        g_lo, g_hi = g_lo - extra, g_hi + extra
     g_lo, g_hi = np.minimum(g_lo, data.u_goal), np.maximum(g_hi, data.u_goal)
     bad = np.flatnonzero((g_lo <= data.u_min) | (g_hi >= data.u_max))
     if bad.size:
+        what = "the references' torques over" if sweep else "the gravity torques over"
         raise ValueError(
-            f"the gravity torques over feedback_goal_region reach [{g_lo[bad]}, {g_hi[bad]}] at joint(s) "
+            f"{what} feedback_goal_region reach [{g_lo[bad]}, {g_hi[bad]}] at joint(s) "
             f"{bad.tolist()}, outside the input limits [{data.u_min[bad]}, {data.u_max[bad]}]: restrict "
             "the region"
         )
     own_goal = data.x_goal[:nq]  # the terminal set and the metric are designed there
     fields = {k: getattr(data, k) for k in TubeRegionData.__dataclass_fields__}
-    return GoalSetRegionData(
-        **fields,
-        goal_low=goal_lo,
-        goal_high=goal_hi,
-        position_low=np.minimum(pos_lo, own_goal),
-        position_high=np.maximum(pos_hi, own_goal),
-        travel=region.travel_distance() / (1.0 - max_tightening),
-        gravity_low=g_lo,
-        gravity_high=g_hi,
-    )
+    common = {
+        "goal_low": goal_lo,
+        "goal_high": goal_hi,
+        "position_low": np.minimum(pos_lo, own_goal),
+        "position_high": np.maximum(pos_hi, own_goal),
+        "travel": region.travel_distance() / (1.0 - max_tightening),
+        "gravity_low": g_lo,
+        "gravity_high": g_hi,
+    }
+    if sweep:
+        speed = np.array(region.speed)
+        v_half = (data.x_max[nq:] - data.x_min[nq:]) / 2
+        fast = np.flatnonzero(speed >= v_half)
+        if fast.size:
+            raise ValueError(
+                f"the references' speeds {speed[fast]} at joint(s) {fast.tolist()} reach the velocity limits "
+                f"{v_half[fast]}: restrict the sweep (a smaller amplitude or frequency)"
+            )
+        return SweepRegionData(**fields, **common, speed=speed)
+    return GoalSetRegionData(**fields, **common)
 
 
 def goal_region(sampler: Any) -> GoalRegion:
@@ -308,6 +476,23 @@ def goal_region(sampler: Any) -> GoalRegion:
     low, high = sampler.workspace(0.0)
     travel = np.minimum(high - low, sampler.reach)
     return GoalRegion(tuple(low), tuple(high), travel=tuple(travel))
+
+
+def sweep_region(sampler: Any) -> SweepRegion:
+    """The `SweepRegion` of a tracking `etmpc_gym.tasks.TaskSampler`: its `sweep()` at no tightening.
+
+    One design per environment, before any episode: the sampler's bounds on the centres, amplitudes and
+    frequencies give the box every reference stays in, and its speeds and accelerations.
+
+    Raises:
+        ValueError: The sampler draws goals at rest (`goal_region` is theirs).
+    """
+    if sampler.mode != "track":
+        raise ValueError(
+            f"a sweep region covers tracked references (task='track'), not task={sampler.mode!r}"
+        )
+    low, high, speed, acceleration = sampler.sweep(0.0)
+    return SweepRegion(tuple(low), tuple(high), speed=tuple(speed), acceleration=tuple(acceleration))
 
 
 def goal_guard(mpc: Any) -> Callable[[np.ndarray], bool] | None:
@@ -334,3 +519,93 @@ def goal_guard(mpc: Any) -> Callable[[np.ndarray], bool] | None:
         return bool(np.all(g > u_lo) and np.all(g < u_hi))
 
     return admissible
+
+
+#: Seconds of a tracked reference whose torques `ReferenceGuard` checks when the task is drawn (at the
+#: NMPC's sampling instants; the environment checks every window it solves for besides).
+CHECK_SECONDS = 30.0
+
+
+class ReferenceGuard:
+    """The check of tracked references against the guarantee of an NMPC's feedback tube (`reference_guard`).
+
+    A reference is covered where its states lie in `X_R` shrunk by the tube's largest state radius and its
+    inputs in `U_R` shrunk by the largest input radius (the OCP's last-step bounds): the tube's fit bound
+    was computed at such points, and a plan about them can stay inside the tightened regions.
+
+    Args:
+        x_lo: Lower corner of the covered states, `(nx,)`.
+        x_hi: Its upper corner.
+        u_lo: Lower corner of the covered inputs, `(nu,)`.
+        u_hi: Its upper corner.
+        robot: The robot (its model gives a reference's torques).
+        dt: The NMPC's sampling time (s): the instants at which a task's torques are checked.
+        duration: The seconds of a task's reference whose torques are checked (`CHECK_SECONDS`).
+    """
+
+    def __init__(
+        self,
+        x_lo: np.ndarray,
+        x_hi: np.ndarray,
+        u_lo: np.ndarray,
+        u_hi: np.ndarray,
+        robot: Any,
+        dt: float,
+        duration: float = CHECK_SECONDS,
+    ) -> None:
+        if not (math.isfinite(dt) and dt > 0 and math.isfinite(duration) and duration >= 0):
+            raise ValueError(
+                f"dt must be finite and > 0 and duration finite and >= 0, got {dt!r}, {duration!r}"
+            )
+        self.x_lo, self.x_hi = np.asarray(x_lo, dtype=float), np.asarray(x_hi, dtype=float)
+        self.u_lo, self.u_hi = np.asarray(u_lo, dtype=float), np.asarray(u_hi, dtype=float)
+        self.robot, self.dt, self.duration = robot, float(dt), float(duration)
+
+    def covers(self, x_ref: np.ndarray, u_ref: np.ndarray) -> bool:
+        """Whether every state `(n, nx)` and input `(m, nu)` of a reference lies in the covered boxes."""
+        x, u = np.atleast_2d(x_ref), np.atleast_2d(u_ref)
+        inside_x = np.all(x > self.x_lo) and np.all(x < self.x_hi)
+        return bool(inside_x and np.all(u > self.u_lo) and np.all(u < self.u_hi))
+
+    def __call__(self, task: Any) -> bool:
+        """Whether a tracking `etmpc_gym.tasks.Task` is covered.
+
+        Its positions and velocities over all time (the sums of its amplitudes, and of its amplitudes
+        times its angular frequencies, about its centre), and its torques at the NMPC's sampling
+        instants over `duration` seconds.
+        """
+        nq = self.robot.nq
+        amplitude = np.sum(np.abs(task.amplitudes), axis=0)
+        speed = np.sum(np.abs(task.amplitudes * 2 * math.pi * task.frequencies), axis=0)
+        centre = np.asarray(task.goal, dtype=float)[:nq]
+        if not (
+            np.all(centre - amplitude > self.x_lo[:nq])
+            and np.all(centre + amplitude < self.x_hi[:nq])
+            and np.all(-speed > self.x_lo[nq:])
+            and np.all(speed < self.x_hi[nq:])
+        ):
+            return False
+        times = self.dt * np.arange(math.floor(self.duration / self.dt) + 1)
+        _, u = task.reference(self.robot, times)
+        return bool(np.all(u > self.u_lo) and np.all(u < self.u_hi))
+
+
+def reference_guard(mpc: Any, duration: float = CHECK_SECONDS) -> ReferenceGuard | None:
+    """The check of tracked references against `mpc`'s feedback tube (`ReferenceGuard`), or `None`.
+
+    `None` for an NMPC without a feedback tube (e.g. where `tightening="auto"` fell back).
+    """
+    if getattr(mpc, "tightening_used", None) != "feedback" or mpc.ancillary is None:
+        return None
+    anc = mpc.ancillary
+    state_r = np.max(np.asarray(mpc.state_radii), axis=0)
+    input_r = np.max(np.asarray(mpc.input_radii), axis=0)
+    return ReferenceGuard(
+        anc.x_lo + state_r,
+        anc.x_hi - state_r,
+        anc.u_lo + input_r,
+        anc.u_hi - input_r,
+        mpc.robot,
+        mpc.settings.dt,
+        duration,
+    )

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import inspect
-import math
 from collections.abc import Mapping
 from typing import Any, ClassVar
 
@@ -50,8 +49,12 @@ class ReachTriggerEnv(TriggerEnv):
     reaching task the tube is designed over the sampler's whole goal box (`feedback_goal_region`, unless
     given: `etmpc_gym.mpc.tube_goal_set.goal_region`), and the sampler then draws only the starts and
     goals its guarantee covers (`goal_guard`: inside `X_R` and with their gravity torque inside `U_R`, both
-    shrunk by the tube); a tube about the robot's own goal would exclude every sampled goal. Tracking, its
-    positions region is all of `X`'s (`feedback_position_margin=inf`, unless given).
+    shrunk by the tube); a tube about the robot's own goal would exclude every sampled goal. Tracking, the
+    tube is designed over the region the sampler's references sweep (`sweep_region`: the box of their
+    positions, their largest speeds, and the range of their torques, known from the sampler's bounds
+    before any episode), and the sampler draws only the trajectories its guarantee covers
+    (`reference_guard`: states in `X_R` and torques in `U_R`, shrunk by the tube); every window the NMPC
+    takes is checked again (`reference_covered`, a `GuaranteeWarning` the first time one leaves).
 
     The paper's global constants (`rule_constants="box"`/`"terminal"`) and, reaching, the dual-mode
     invariance bound stay those of the robot's own goal. With `cost_check=True` the candidate is
@@ -114,9 +117,10 @@ class ReachTriggerEnv(TriggerEnv):
             from etmpc_gym.mpc.tube_goal_set import goal_region
 
             settings = dataclasses.replace(settings, feedback_goal_region=goal_region(env.sampler))
-        elif tube and env.task_mode == "track" and settings.feedback_position_margin is None:
-            # a tracked reference sweeps the workspace: the tube's positions are all of X's
-            settings = dataclasses.replace(settings, feedback_position_margin=math.inf)
+        elif tube and env.task_mode == "track":  # ... and at every state and torque of every reference
+            from etmpc_gym.mpc.tube_goal_set import sweep_region
+
+            settings = dataclasses.replace(settings, feedback_goal_region=sweep_region(env.sampler))
         super().__init__(env=env, mpc_settings=settings, **trigger_kwargs)
         if tube and env.task_mode == "reach" and self.mpc.tightening_used != "feedback":
             sampler = env.sampler
@@ -142,12 +146,21 @@ class ReachTriggerEnv(TriggerEnv):
         self.reach_env = env
         env.observe_goal = False
         env.sampler.set_tightening(float(np.max(self.mpc.radii)))
+        #: Tracking with a feedback tube: the check of the references against its guarantee
+        #: (`etmpc_gym.mpc.tube_goal_set.ReferenceGuard`), else `None`.
+        self.reference_guard: Any = None
+        #: Whether every reference window of the episode so far lay where the tube's guarantee holds
+        #: (always `True` without a `reference_guard`).
+        self.reference_covered = True
         if self.mpc.settings.feedback_goal_region is not None:
-            from etmpc_gym.mpc.tube_goal_set import goal_guard
+            from etmpc_gym.mpc.tube_goal_set import goal_guard, reference_guard
 
-            guard = goal_guard(self.mpc)  # None where the tube fell back (tightening="auto")
+            if env.task_mode == "track":
+                self.reference_guard = guard = reference_guard(self.mpc)
+            else:
+                guard = goal_guard(self.mpc)  # None where the tube fell back (tightening="auto")
             if guard is not None:
-                env.sampler.set_admissible(guard)  # draw only goals and starts the guarantee covers
+                env.sampler.set_admissible(guard)  # draw only the tasks the guarantee covers
         nx = env.robot.nx
         base = self.observation_space.shape[0]
         self.observation_space = spaces.Box(-np.inf, np.inf, (base + nx,), np.float64)
@@ -179,6 +192,7 @@ class ReachTriggerEnv(TriggerEnv):
         """Tracking: the reference over the horizon from now into the NMPC and the analysis."""
         env = self.reach_env
         x_ref, u_ref = env.task.window(env.robot, env.time, self.horizon, env.dt)
+        self._check_reference(x_ref, u_ref)
         self.mpc.set_reference(x_ref, u_ref, self._track_terminal)
         if self.analyzer is not None:
             self.analyzer.set_reference(x_ref, u_ref, self._track_terminal.P)
@@ -190,6 +204,7 @@ class ReachTriggerEnv(TriggerEnv):
         env, moving, n = self.reach_env, self._moving, self.horizon
         k = round(env.time / env.dt)
         x_ref, u_ref = env.task.window(env.robot, env.time, n, env.dt)
+        self._check_reference(x_ref, u_ref)
         x_ref[n] = moving.centre(k + n)
         weight = moving.weight(k + n)
         level = moving.alpha_v if moving.certified(k + n) else np.inf
@@ -201,6 +216,19 @@ class ReachTriggerEnv(TriggerEnv):
         self._window = (centres, inputs)
         self._window_gains = gains
         self._moving_index = k
+
+    def _check_reference(self, x_ref: np.ndarray, u_ref: np.ndarray) -> None:
+        """Tracking with a tube: warn (once per episode) when a reference window leaves its guarantee."""
+        guard = getattr(self, "reference_guard", None)
+        if guard is None or not self.reference_covered or guard.covers(x_ref, u_ref):
+            return
+        self.reference_covered = False
+        warn(
+            f"the tracked reference leaves the region the feedback tube's guarantee covers at t = "
+            f"{self.reach_env.time:.3g} s (X_R and U_R shrunk by the tube): the robust bound does not hold "
+            "for it",
+            GuaranteeWarning,
+        )
 
     def _moving_invariance(self) -> None:
         """Dual mode's invariance bound of the episode's moving set (and the warning when it is exceeded)."""
@@ -241,6 +269,7 @@ class ReachTriggerEnv(TriggerEnv):
         """Reset the task environment, write its goal into the NMPC, forget the plan."""
         super(TriggerEnv, self).reset(seed=seed)
         x, info = self.torque_env.reset(seed=seed, options=options)
+        self.reference_covered = True
         self._apply_goal()
         self.mpc.reset()
         obs = self.start_episode(x)
