@@ -98,7 +98,9 @@ def test_every_reference_stays_in_the_samplers_sweep(robot_name: str, options: d
     w = 2 * np.pi * sampler.frequency_range[1]
     assert np.allclose(speed, sampler.amplitude * w) and np.allclose(acceleration, speed * w)
     centre_lo, centre_hi = sampler._centre_box(*sampler.workspace(0.0))
-    assert np.allclose(low, centre_lo - sampler.amplitude) and np.allclose(high, centre_hi + sampler.amplitude)
+    assert np.allclose(low, centre_lo - sampler.amplitude) and np.allclose(
+        high, centre_hi + sampler.amplitude
+    )
 
 
 def test_a_reaching_sampler_has_no_sweep() -> None:

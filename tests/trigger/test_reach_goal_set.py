@@ -9,7 +9,7 @@ import numpy as np
 from etmpc_gym.envs.reach import ReachEnv
 from etmpc_gym.errors import GuaranteeWarning
 from etmpc_gym.mpc.settings import MPCSettings
-from etmpc_gym.mpc.tube_goal_set import goal_region
+from etmpc_gym.mpc.tube_goal_set import goal_region, sweep_region
 from etmpc_gym.trigger.reach import ReachTriggerEnv
 
 
@@ -53,22 +53,60 @@ def test_the_lipschitz_tightening_and_a_given_region_are_left_as_they_are() -> N
     assert env.mpc.settings.feedback_goal_region == small
 
 
-def test_a_tube_while_tracking_spans_every_position_of_x() -> None:
+def _tracking_env() -> tuple[ReachEnv, ReachTriggerEnv]:
     task = ReachEnv("two_link", task="track", disturbance="uniform", disturbance_bound=0.01)
     s = MPCSettings(tightening="feedback", horizon=8, disturbance_bound=0.01, constants_samples=200)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", GuaranteeWarning)
-        env = ReachTriggerEnv(env=task, mpc_settings=s)
-    assert env.mpc.settings.feedback_position_margin == np.inf
+        return task, ReachTriggerEnv(env=task, mpc_settings=s)
+
+
+def test_a_tube_while_tracking_is_designed_over_the_references_sweep_and_guards_it() -> None:
+    task, env = _tracking_env()
+    assert env.mpc.settings.feedback_goal_region == sweep_region(task.sampler)
+    assert env.mpc.tightening_used == "feedback"
+    guard = env.reference_guard
+    assert guard is not None and task.sampler.admissible is guard
     nq = task.robot.nq
-    np.testing.assert_array_equal(env.mpc.ancillary.x_lo[:nq], task.robot.x_min[:nq])
+    low, high, speed, _ = task.sampler.sweep(0.0)
+    anc = env.mpc.ancillary
+    # the design region holds the sweep (no longer all of X), with the tube's radii inside it
+    assert np.all(anc.x_lo[:nq] < low) and np.all(high < anc.x_hi[:nq])
+    assert np.any(anc.x_lo[:nq] > task.robot.x_min[:nq]) or np.any(anc.x_hi[:nq] < task.robot.x_max[:nq])
+    assert np.all(anc.x_hi[nq:] > speed)
     failed = 0
-    env.reset(seed=0)
-    for _ in range(20):
-        _, _, _, _, info = env.step(1)
-        failed += bool(info["solve_failed"])
-        assert info["constraint_violation"] == 0
+    for seed in range(2):
+        env.reset(seed=seed)
+        assert guard(task.task)
+        for _ in range(15):
+            _, _, _, _, info = env.step(1)
+            failed += bool(info["solve_failed"])
+            assert info["constraint_violation"] == 0
+        assert env.reference_covered
     assert failed == 0
+
+
+def test_a_reference_window_outside_the_guarantee_warns_once_per_episode() -> None:
+    from etmpc_gym.mpc.tube_goal_set import ReferenceGuard
+
+    task, env = _tracking_env()
+    g = env.reference_guard
+    env.reset(seed=0)
+    x_ref = task.task.reference(task.robot, 0.0)[0]
+    # a guard whose state box ends just above the reference's first state: a later window leaves it
+    env.reference_guard = ReferenceGuard(
+        g.x_lo, np.maximum(x_ref + 1e-6, g.x_lo + 1e-6), g.u_lo, g.u_hi, task.robot, g.dt
+    )
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        for _ in range(4):
+            env.step(1)
+    leaving = [w for w in caught if "leaves the region the feedback tube" in str(w.message)]
+    assert len(leaving) == 1 and issubclass(leaving[0].category, GuaranteeWarning)
+    assert not env.reference_covered
+    env.reference_guard = g
+    env.reset(seed=0)
+    assert env.reference_covered
 
 
 def test_a_goal_box_without_a_tube_says_what_to_shrink() -> None:
