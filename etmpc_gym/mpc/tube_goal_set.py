@@ -137,12 +137,16 @@ class GoalRegion:
     def coerce(cls, value: Any) -> GoalRegion | None:
         """`None`, a `GoalRegion`, or one from a mapping of its fields (what configuration files give).
 
+        A mapping with `speed` or `acceleration` makes a `SweepRegion` (a tracking task's).
+
         Raises:
             TypeError: Anything else, or a mapping with keys that are not fields.
         """
         if value is None or isinstance(value, GoalRegion):
             return value
         if isinstance(value, Mapping):
+            if cls is GoalRegion and {"speed", "acceleration"} & set(value):
+                cls = SweepRegion
             fields = set(cls.__dataclass_fields__)
             unknown = sorted(str(k) for k in value if k not in fields)
             if unknown:

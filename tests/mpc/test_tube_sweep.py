@@ -154,3 +154,15 @@ def test_the_reference_guard_checks_states_for_all_time_and_torques_at_the_insta
     assert guard.covers(x, u) and not guard.covers(x * 10, u)
     with pytest.raises(ValueError, match="dt must be finite"):
         ReferenceGuard(x_lo, x_hi, u_lo, u_hi, TWO_LINK, 0.0)
+
+
+def test_the_settings_take_a_sweep_region_as_a_mapping_of_its_fields() -> None:
+    from etmpc_gym.mpc.settings import MPCSettings
+    from etmpc_gym.mpc.tube_goal_set import GoalRegion
+
+    fields = {"low": (0.0, 0.0), "high": (1.0, 1.0), "speed": (0.5, 0.5), "acceleration": (1.0, 1.0)}
+    region = MPCSettings(feedback_goal_region=fields).feedback_goal_region
+    assert isinstance(region, SweepRegion) and region == SweepRegion(**fields)
+    assert type(GoalRegion.coerce({"low": (0.0,), "high": (1.0,)})) is GoalRegion
+    with pytest.raises(ValueError, match=r"feedback_goal_region: SweepRegion.acceleration"):
+        GoalRegion.coerce({"low": (0.0,), "high": (1.0,), "speed": (0.5,)})
