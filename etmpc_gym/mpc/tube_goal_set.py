@@ -26,6 +26,14 @@ ascent (pinocchio's analytical `dg/dq`) from the best samples (`etmpc_gym.mpc.tu
 check the task sampler applies (`TaskSampler.set_admissible`): a goal's position must lie in `X_R` shrunk
 by the tube's largest state radius and its gravity torque in `U_R` shrunk by the largest input radius, so
 a goal the estimate missed is rejected rather than solved for.
+
+**Tracking** (`SweepRegion`, `sweep_region(sampler)`): a tracked reference never rests, so the region is
+the one the task's references sweep for all time (`etmpc_gym.tasks.TaskSampler.sweep`: positions, speeds,
+accelerations), and `SweepRegionData` holds its states and torques: the velocity box is the speeds plus
+the searched fraction of `X`'s, the torque range is the gravity range widened by `dynamic_torque_bound`
+(the inertia and velocity torques the speeds and accelerations take), and the fit bound is the sweep's
+worst point. `reference_guard(mpc)` is the check of a whole trajectory (`ReferenceGuard`), which the
+tracking sampler applies, and of every reference window the environment solves for.
 """
 
 from __future__ import annotations
