@@ -110,6 +110,8 @@ V2_SEEDS = tuple(range(20))
 #: the tube's search contracts, and the task would run the Lipschitz tightening without a guarantee.
 V2_ROBOT_OPTIONS: dict[tuple[str, str], tuple[tuple[str, Any], ...]] = {
     ("ur5", "reach"): (("reach", 0.25), ("spread", 0.25)),
+    # over the default sweep (0.8 rad, amplitude 0.3) no tube covers 0.01 (best 0.00059): over this one 0.0128
+    ("ur5", "track"): (("amplitude", 0.2), ("spread", 0.25)),
 }
 BENCH_V2 = TaskSet(
     "etmpc-bench-v2",

@@ -356,7 +356,7 @@ def test_the_docs_list_every_task_set_with_its_hash() -> None:
 
 def test_v2_is_pinned_and_runs_the_self_designing_tube_on_three_arms() -> None:
     v2 = bench.BENCH_V2
-    assert v2.name == "etmpc-bench-v2" and v2.content_hash() == "356b924101853b28"
+    assert v2.name == "etmpc-bench-v2" and v2.content_hash() == "3613c2864646bb19"
     settings = v2.settings()
     assert (
         settings.tightening == "feedback" and settings.feedback_input_fraction is None
