@@ -56,7 +56,8 @@ from benchmarks.falsify_cells import (
     episodes,
     parse_kind,
 )
-from benchmarks.sweep import EXECUTORS, run_sweep
+from benchmarks.falsify_start import START_KINDS, feasible_start, robot_start
+from benchmarks.sweep import EXECUTORS, cell_key, run_sweep, write_atomic
 
 __all__ = ["AGENTS", "DISTURBANCE_KINDS", "falsify", "main"]
 
@@ -85,6 +86,7 @@ def falsify(
     input_fraction: list[float] | None = None,
     design_bound: float | None = None,
     reset_noise: float = 0.0,
+    start: str = "robot",
     chunk: int = 10,
     first_seed: int = 0,
     backend: str = "process",
@@ -99,7 +101,10 @@ def falsify(
         agents: Agent specs.
         bound: The disturbance bound; `None`: `default_bound` per robot.
         design_bound: The disturbance the NMPC is designed for (`None`: the bound itself).
-        reset_noise: Noise `U(-s, s)` on every coordinate of the start state (0: the robot's start).
+        reset_noise: Noise `U(-s, s)` on every coordinate of the start state (0: the start itself).
+        start: One of `START_KINDS`: the robot's start state, or the feasible point of the segment from
+            the goal to it (`benchmarks.falsify_start.feasible_start`, found once per robot and design and
+            kept in `out/starts`).
         episodes_per: Episodes per (robot, disturbance, agent), seeds `first_seed, first_seed + 1, ...`.
         steps: Steps per episode.
         horizon: The NMPC's horizon `N`.
@@ -110,17 +115,34 @@ def falsify(
         backend: One of `benchmarks.sweep.EXECUTORS`.
         workers: Worker processes (default: the CPU count).
 
+    Every row carries its `start` record (`kind`, `state`, `fraction`, `distance` from the goal).
+
     Raises:
         RuntimeError: A cell failed (its traceback is in its file under `out/cells`).
+        ValueError: `start` is unknown, or `"feasible"` and the goal itself has no feasible first plan.
     """
+    if start not in START_KINDS:
+        raise ValueError(f"start must be one of {', '.join(START_KINDS)}, got {start!r}")
     rows = []
     cells = []
     bounds = {}
+    starts = {}
     for robot in robots:
         bounds[robot] = default_bound(robot, tightening, input_fraction, horizon) if bound is None else bound
-        for kind in kinds:
-            for agent in agents:
-                for first in range(first_seed, first_seed + episodes_per, chunk):
+        design = {
+            "robot": robot,
+            "bound": bounds[robot],
+            "horizon": horizon,
+            "tightening": tightening,
+            "input_fraction": input_fraction,
+            "design_bound": design_bound,
+        }
+        starts[robot] = robot_start(robot) if start == "robot" else _feasible_start(out, design)
+        # chunk by chunk over the disturbances and agents: a run stopped early has as many episodes of each
+        # (then `--episodes` of what finished reads them back); the order is not part of a cell's key
+        for first in range(first_seed, first_seed + episodes_per, chunk):
+            for kind in kinds:
+                for agent in agents:
                     cells.append(
                         {
                             "robot": robot,
@@ -136,6 +158,8 @@ def falsify(
                             "reset_noise": reset_noise,
                             "counts": COUNTS_VERSION,  # a cell of an older count set is rerun
                         }
+                        # the robot's start adds no key: the cells of a run without --start keep theirs
+                        | ({} if start == "robot" else {"start": starts[robot]["state"]})
                     )
     records = run_sweep(cells, episodes, out, backend=backend, workers=workers, description="falsify")
     errors = [r for r in records if r["status"] != "ok"]
@@ -152,6 +176,7 @@ def falsify(
             key,
             {"robot": key[0], "disturbance": key[1], "agent": key[2], "bound": cell["bound"]}
             | {"design_bound": cell["bound"] if cell.get("design_bound") is None else cell["design_bound"]}
+            | {"start": starts[key[0]]}
             | {"examples": []}
             | dict.fromkeys(COUNTS, 0)
             | dict.fromkeys(MAXIMA, -math.inf)
@@ -170,6 +195,34 @@ def falsify(
     return rows
 
 
+def _feasible_start(out: Path, design: dict[str, Any]) -> dict[str, Any]:
+    """`feasible_start` of a robot and design, read from `out/starts` if an earlier run found it."""
+    path = out / "starts" / f"{cell_key(design)}.json"
+    if path.exists():
+        saved = json.loads(path.read_text())
+        if saved.get("design") == json.loads(json.dumps(design)):
+            return saved["start"]
+    found = feasible_start(design)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_atomic(path, json.dumps({"design": design, "start": found}, indent=1))
+    return found
+
+
+def _start_line(rows: list[dict[str, Any]]) -> str:
+    seen: dict[str, dict[str, Any]] = {}
+    for r in rows:
+        seen.setdefault(r["robot"], r["start"])
+    parts = []
+    for robot, s in seen.items():
+        where = (
+            "the robot's start state"
+            if s["kind"] == "robot"
+            else f"the feasible start, {s['fraction']:.3g} of the way from the goal to the robot's start"
+        )
+        parts.append(f"{robot}: {where}, {s['distance']:.4g} from the goal (Euclidean, in x)")
+    return "Starts (plus the noise): " + "; ".join(parts) + "."
+
+
 def _markdown(rows: list[dict[str, Any]], meta: dict[str, Any]) -> str:
     lines = [
         "# Falsification of the robust NMPC",
@@ -178,6 +231,7 @@ def _markdown(rows: list[dict[str, Any]], meta: dict[str, Any]) -> str:
         + (f", feedback input fraction {meta['input_fraction']}" if meta["input_fraction"] else "")
         + f"; N = {meta['horizon']}, {meta['steps']} steps per episode, {meta['episodes']} episodes per row, "
         f"start state noise {meta['reset_noise']:g}.",
+        _start_line(rows),
         "X and U violations count steps (U before any clipping); failed solves are those that left no plan "
         "feasible for the OCP (the solver's failures the certified candidate rescued are counted apart); "
         "the largest hold is the most consecutive "
@@ -266,6 +320,13 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         default=None,
         help="noise U(-s, s) on every coordinate of the start state (default 0.05; 0: the robot's start)",
     )
+    add(
+        "--start",
+        choices=START_KINDS,
+        default="robot",
+        help="where episodes start (plus the noise): the robot's start state (default), or 'feasible': the "
+        "point of the segment from the goal to it as far from the goal as the first solve succeeds",
+    )
     parser.add_argument("--chunk", type=int, default=None, help="episodes per sweep cell (10)")
     parser.add_argument("--seed", type=int, default=0, help="first episode seed")
     parser.add_argument("--out", type=Path, default=Path("results/falsify"), help="output folder (resumable)")
@@ -323,6 +384,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         input_fraction=args.input_fraction,
         design_bound=args.design_bound,
         reset_noise=reset_noise,
+        start=args.start,
         chunk=chunk,
         first_seed=args.seed,
         backend=args.backend,
@@ -339,6 +401,8 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         "bound": args.bound,
         "design_bound": args.design_bound,
         "reset_noise": reset_noise,
+        "start": args.start,
+        "starts": {row["robot"]: row["start"] for row in rows},
     }
     _write(out, rows, meta)
     print(_markdown(rows, meta))

@@ -158,6 +158,22 @@ def step_input(
     return u, float(np.max(np.r_[u_min - u, u - u_max]))
 
 
+def _start_options(cell: dict[str, Any], seed: int) -> dict[str, Any] | None:
+    """`reset`'s options of an episode with a start of its own (`cell["start"]`): it plus the reset noise.
+
+    The noise `U(-s, s)` on every coordinate comes from a generator seeded by the episode's seed (the
+    environment's own noise applies only about the robot's start). `None` without a start of the cell.
+    """
+    start = cell.get("start")
+    if start is None:
+        return None
+    x0 = np.asarray(start, dtype=float).copy()
+    noise = float(cell.get("reset_noise", 0.0))
+    if noise > 0:
+        x0 += np.random.default_rng([seed, 0x5A17]).uniform(-noise, noise, x0.shape)
+    return {"state": x0}
+
+
 def episodes(cell: dict[str, Any]) -> dict[str, Any]:
     """The episodes of one sweep cell: one robot, disturbance, agent and chunk of seeds.
 
@@ -165,7 +181,9 @@ def episodes(cell: dict[str, Any]) -> dict[str, Any]:
         cell: `robot`, `kind` (a disturbance, `parse_kind`), `agent` (a spec), `bound`, `seeds`
             (`[first, stop)`), `steps`, `horizon`, `tightening`, `input_fraction` (or `None`) and
             optionally `design_bound` (the disturbance the NMPC is designed for; default `bound`) and
-            `reset_noise` (the start state's noise, `ManipulatorEnv`'s `reset_noise_scale`; default 0).
+            `reset_noise` (the start state's noise, `ManipulatorEnv`'s `reset_noise_scale`; default 0) and
+            `start` (the state the episodes start from, plus the noise; default the robot's start,
+            `benchmarks.falsify_start`).
 
     Returns:
         The `COUNTS` and `MAXIMA` over the chunk, and `examples`: up to a few `[seed, step, what]` of
@@ -186,7 +204,7 @@ def episodes(cell: dict[str, Any]) -> dict[str, Any]:
     examples: list[list[Any]] = []
     for seed in range(*cell["seeds"]):
         agent = spec.build(env, seed)
-        obs, _ = env.reset(seed=seed)
+        obs, _ = env.reset(seed=seed, options=_start_options(cell, seed))
         reset = getattr(agent, "reset", None)
         if callable(reset):
             reset()
