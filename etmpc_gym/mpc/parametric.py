@@ -45,6 +45,7 @@ class ParametricTask:
     _goal_design: Any
     _nominal_goal: tuple[np.ndarray, np.ndarray]
     _nominal_terminal: Any
+    ancillary: Any
 
     def _require_parametric(self, what: str) -> None:
         if not self.settings.parametric:
@@ -107,6 +108,11 @@ class ParametricTask:
         The stage cost, the terminal weight `P`, the terminal set level `alpha_v` and the local controller
         `h` become those of the new goal (`goal_design`: the LQR of the linearisation at the goal and its
         levels, a few milliseconds); the warm start is kept (the next solve starts from the old plan).
+        With the feedback tube's gravity-relative input band (`etmpc_gym.mpc.tube_band`) the new terminal
+        ingredients keep the band (`input_band`), and the band's terminal check is redone at the new goal
+        (`tube_band.band_terminal_excess`): where the terminal controller may leave the band, a
+        `GuaranteeWarning` names the goal (the OCP still solves, but its recursive feasibility is not
+        guaranteed there).
 
         Args:
             x_goal: The goal state `(nx,)`; an equilibrium needs zero velocities.
@@ -119,6 +125,9 @@ class ParametricTask:
         Raises:
             ValueError: If the NMPC is not parametric, the goal has the wrong shape or lies outside the
                 tightened box, or its terminal design fails.
+
+        Warns:
+            GuaranteeWarning: With an input band, if its terminal check fails at the new goal.
         """
         from etmpc_gym._validation import finite_vector
 
@@ -128,7 +137,7 @@ class ParametricTask:
         u_goal = (
             self.gravity(x_goal[: self.robot.nq]) if u_goal is None else finite_vector(u_goal, nu, "u_goal")
         )
-        terminal = self.goal_design(x_goal, u_goal)
+        terminal = self._banded_goal_terminal(self.goal_design(x_goal, u_goal))
         self.terminal = terminal
         self.cost = QuadraticCost(self.cost.Q, self.cost.R, x_goal, u_goal)
         self._bounds["p"] = task_parameter(np.tile(x_goal, (n + 1, 1)), np.tile(u_goal, (n, 1)), terminal.P)
@@ -136,6 +145,34 @@ class ParametricTask:
             self._bounds["ubg"][-1] = terminal.alpha_v
         self._ocp.u_guess = np.tile(u_goal, (n, 1))
         return terminal
+
+    def _banded_goal_terminal(self, terminal: Any) -> Any:
+        """`terminal` with the design's input band, if it has one, checked at its goal (`set_goal`)."""
+        import warnings
+
+        from etmpc_gym.errors import GuaranteeWarning
+        from etmpc_gym.mpc.tube_band import BandedTerminal, band_terminal_excess
+
+        band = getattr(self._nominal_terminal, "input_band", None)
+        if band is None:
+            return terminal
+        fields = {f.name: getattr(terminal, f.name) for f in dataclasses.fields(terminal)}
+        banded = BandedTerminal(**(fields | {"input_band": band}))
+        nq, anc = self.robot.nq, self.ancillary
+        excess = band_terminal_excess(
+            band, self.robot.model, banded, anc.x_lo[:nq], anc.x_hi[:nq], seed=self.settings.seed
+        )
+        if np.any(excess > 0):
+            goal = "[" + ", ".join(f"{v:.4g}" for v in np.asarray(terminal.x_goal)) + "]"
+            warnings.warn(
+                f"set_goal({goal}): the terminal controller may leave the input band by up to "
+                f"{np.round(np.maximum(excess, 0.0), 4)} N m per joint on the terminal set of this goal: "
+                "recursive feasibility is not guaranteed there; choose a goal where the gravity torque "
+                "changes less (nearer the robot's own goal), or build the NMPC at this goal",
+                GuaranteeWarning,
+                stacklevel=3,
+            )
+        return banded
 
     def set_reference(
         self, x_ref: np.ndarray, u_ref: np.ndarray, terminal: Any, *, terminal_set: bool = False

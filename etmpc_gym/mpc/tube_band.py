@@ -22,10 +22,20 @@ Jacobian at a point of the segment, so `s_i = max ||K_i P^-1/2|| + max ||G_i P^-
   the box's centre and, up to `CORNER_MAX_NQ` joints, its corners).
 - `InputBand`: the band the OCP applies; `BandedTerminal`: the terminal ingredients that carry it to the
   OCP's transcription.
+- `band_terminal_excess`: whether a terminal set keeps the terminal controller inside the band, the check
+  a goal switch (`RobustNMPC.set_goal`) redoes at the new goal: on `Phi = {(x - x_g)' P (x - x_g) <= alpha}`
+  the controller's net torque `u_g + K e - g(q)` is at most, per joint,
+
+      |u_g - g(q_g)| + sqrt(alpha) (||K_i P^-1/2|| + max_q ||G_i(q) P^-1/2||)  <=  h - s r_N,
+
+  (`e = x - x_g`, the gravity's change by the mean-value theorem over the segment in `X_R`'s positions).
+  The design at the robot's goal checks the same with the room split in halves (the terminal controller's
+  input box `|u - u_g| <= h/2 - s r_N`, the gravity's change `<= h/2`), which implies it.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -36,7 +46,7 @@ from etmpc_gym.mpc.spatial import check_model, joint_motion
 from etmpc_gym.mpc.terminal import TerminalIngredients
 from etmpc_gym.mpc.tube_gravity import CORNER_MAX_NQ
 
-__all__ = ["BandedTerminal", "InputBand", "gravity_function", "gravity_spread"]
+__all__ = ["BandedTerminal", "InputBand", "band_terminal_excess", "gravity_function", "gravity_spread"]
 
 
 def gravity_function(model: Any) -> ca.Function:
@@ -168,3 +178,42 @@ class BandedTerminal(TerminalIngredients):
     """Terminal ingredients with the OCP's input band (`transcribe` reads `input_band`)."""
 
     input_band: InputBand | None = None
+
+
+def band_terminal_excess(
+    band: InputBand,
+    model: Any,
+    terminal: TerminalIngredients,
+    q_low: np.ndarray,
+    q_high: np.ndarray,
+    *,
+    seed: int = 0,
+) -> np.ndarray:
+    """Per joint, how far the terminal controller's net torque may exceed the band on `Phi` (module doc).
+
+    `<= 0` everywhere: the terminal set keeps the controller `h(x) = u_g + K (x - x_g)` inside the band's
+    last row `|u - g(q)| <= h - s r_N`, as the proofs' candidate needs after the plan's end; a positive
+    entry is the torque (N m) by which it may leave it. The gravity's Jacobian is bounded over the
+    positions `[q_low, q_high]` (`X_R`'s, which hold `Phi`) by `gravity_spread` (seeded samples: an
+    estimate of the supremum).
+
+    Args:
+        band: The OCP's band.
+        model: The Pinocchio model `band.gravity` was generated from.
+        terminal: The terminal ingredients (`P`, `K`, `x_goal`, `u_goal`, `alpha`).
+        q_low: Lower position bounds, `(nq,)`.
+        q_high: Upper position bounds, `(nq,)`.
+        seed: The samples' seed.
+    """
+    from etmpc_gym.mpc.tube_geometry import sqrtm_pair
+
+    nq = int(band.gravity.numel_in(0))
+    P, K = np.asarray(terminal.P, dtype=float), np.asarray(terminal.K, dtype=float)
+    _, P_inv_half = sqrtm_pair(P)
+    reach = math.sqrt(max(float(terminal.alpha), 0.0))
+    feedback = np.linalg.norm(K @ P_inv_half, axis=1)
+    gravity = gravity_spread(model, q_low, q_high, P, seed=seed)
+    q_goal = np.asarray(terminal.x_goal, dtype=float)[:nq]
+    offset = np.abs(np.asarray(terminal.u_goal, dtype=float) - np.array(band.gravity(q_goal)).ravel())
+    room = np.asarray(band.half_width, dtype=float) - np.asarray(band.radii, dtype=float)[-1]
+    return offset + reach * (feedback + gravity) - room
