@@ -27,12 +27,19 @@ The bound (`--bound`) defaults to the NMPC's robust-feasibility bound where its 
 feedback tube, `--tightening feedback`, designed for 0.01: its bound depends on the disturbance it is
 designed for), else to 0.01, the suite's standard disturbance. Every episode starts from the robot's start
 state plus `U(-s, s)` on every coordinate (`--reset-noise`, default 0.05): the adversary is deterministic,
-so without it all its episodes would be one. Episodes run in
+so without it all its episodes would be one. The guarantee is for starts in the OCP's feasible set, and on
+some designs the robot's start is outside it (Panda's tube): `--start feasible` starts the episodes instead
+at the point of the segment from the goal to the robot's start that is as far from the goal as the first
+solve still succeeds (`benchmarks.falsify_start`: a bisection of a few solves, kept in `--out/starts`),
+plus the same noise; a noisy start that is infeasible counts as a failed start, not a violation. The
+report names the start of every robot and its distance from the goal. Episodes run in
 chunks (`--chunk` seeds per cell) on the sweep engine (`benchmarks.sweep`): worker processes, one result file
 per cell under `--out/cells`, and a rerun skips the finished cells. The totals go to `falsify.json`,
 `falsify.csv` and `falsify.md` in `--out`.
 
     etmpc falsify --robots two_link --tightening feedback --input-fraction 1.0 0.3 --bound 0.03
+    etmpc falsify --robots panda --tightening feedback --bound 0.003 --disturbances adversarial \
+        --start feasible
 """
 
 from __future__ import annotations

@@ -125,7 +125,16 @@ def test_help(capsys) -> None:
     assert cli(["falsify", "--help"]) == 0
     text = capsys.readouterr().out
     assert text.startswith("usage: etmpc falsify ")
-    for option in ("--bound", "--design-bound", "--reset-noise", "--disturbances", "--agents", "--quick"):
+    options = (
+        "--bound",
+        "--design-bound",
+        "--reset-noise",
+        "--start",
+        "--disturbances",
+        "--agents",
+        "--quick",
+    )
+    for option in options:
         assert option in text
 
 
