@@ -94,6 +94,7 @@ def falsify(
     design_bound: float | None = None,
     reset_noise: float = 0.0,
     start: str = "robot",
+    seed_stride: int = 0,
     chunk: int = 10,
     first_seed: int = 0,
     backend: str = "process",
@@ -117,6 +118,10 @@ def falsify(
         horizon: The NMPC's horizon `N`.
         tightening: One of `TIGHTENINGS`.
         input_fraction: `feedback_input_fraction` of the tube (one value or one per joint), or `None`.
+        seed_stride: The `i`-th agent of `agents` runs the seeds from `first_seed + i seed_stride` (0:
+            every agent the same seeds; `>= episodes_per`: every agent seeds of its own). Where no agent
+            can hold (`max_hold = 1`: a solve at every step) every agent is the same controller, and the
+            same seeds would repeat the same episodes.
         chunk: Episodes per cell.
         first_seed: The first seed.
         backend: One of `benchmarks.sweep.EXECUTORS`.
@@ -128,6 +133,8 @@ def falsify(
         RuntimeError: A cell failed (its traceback is in its file under `out/cells`).
         ValueError: `start` is unknown, or `"feasible"` and the goal itself has no feasible first plan.
     """
+    if isinstance(seed_stride, bool) or not isinstance(seed_stride, int) or seed_stride < 0:
+        raise ValueError(f"seed_stride must be an integer >= 0, got {seed_stride!r}")
     if start not in START_KINDS:
         raise ValueError(f"start must be one of {', '.join(START_KINDS)}, got {start!r}")
     rows = []
@@ -147,16 +154,18 @@ def falsify(
         starts[robot] = robot_start(robot) if start == "robot" else _feasible_start(out, design)
         # chunk by chunk over the disturbances and agents: a run stopped early has as many episodes of each
         # (then `--episodes` of what finished reads them back); the order is not part of a cell's key
-        for first in range(first_seed, first_seed + episodes_per, chunk):
+        for offset in range(0, episodes_per, chunk):
             for kind in kinds:
-                for agent in agents:
+                for index, agent in enumerate(agents):
+                    base = first_seed + index * seed_stride
+                    first, stop = base + offset, min(base + offset + chunk, base + episodes_per)
                     cells.append(
                         {
                             "robot": robot,
                             "kind": kind,
                             "agent": agent,
                             "bound": bounds[robot],
-                            "seeds": [first, min(first + chunk, first_seed + episodes_per)],
+                            "seeds": [first, stop],
                             "steps": steps,
                             "horizon": horizon,
                             "tightening": tightening,
@@ -183,7 +192,7 @@ def falsify(
             key,
             {"robot": key[0], "disturbance": key[1], "agent": key[2], "bound": cell["bound"]}
             | {"design_bound": cell["bound"] if cell.get("design_bound") is None else cell["design_bound"]}
-            | {"start": starts[key[0]]}
+            | {"start": starts[key[0]], "first_seed": cell["seeds"][0]}
             | {"examples": []}
             | dict.fromkeys(COUNTS, 0)
             | dict.fromkeys(MAXIMA, -math.inf)
@@ -230,6 +239,15 @@ def _start_line(rows: list[dict[str, Any]]) -> str:
     return "Starts (plus the noise): " + "; ".join(parts) + "."
 
 
+def _seed_line(rows: list[dict[str, Any]], meta: dict[str, Any]) -> str:
+    if not meta.get("seed_stride"):
+        return f"Seeds: every row from {meta['first_seed']}."
+    firsts = {}
+    for r in rows:
+        firsts.setdefault(r["agent"], r["first_seed"])
+    return "Seeds of their own per agent, from: " + ", ".join(f"`{a}` {s}" for a, s in firsts.items()) + "."
+
+
 def _markdown(rows: list[dict[str, Any]], meta: dict[str, Any]) -> str:
     lines = [
         "# Falsification of the robust NMPC",
@@ -239,6 +257,7 @@ def _markdown(rows: list[dict[str, Any]], meta: dict[str, Any]) -> str:
         + f"; N = {meta['horizon']}, {meta['steps']} steps per episode, {meta['episodes']} episodes per row, "
         f"start state noise {meta['reset_noise']:g}.",
         _start_line(rows),
+        _seed_line(rows, meta),
         "X and U violations count steps (U before any clipping); failed solves are those that left no plan "
         "feasible for the OCP (the solver's failures the certified candidate rescued are counted apart); "
         "the largest hold is the most consecutive "
@@ -334,6 +353,13 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         help="where episodes start (plus the noise): the robot's start state (default), or 'feasible': the "
         "point of the segment from the goal to it as far from the goal as the first solve succeeds",
     )
+    add(
+        "--seed-stride",
+        type=int,
+        default=0,
+        help="the i-th agent runs the seeds from --seed + i * STRIDE (default 0: all the same seeds; "
+        "STRIDE >= --episodes gives every agent its own, where no agent holds and all are one controller)",
+    )
     parser.add_argument("--chunk", type=int, default=None, help="episodes per sweep cell (10)")
     parser.add_argument("--seed", type=int, default=0, help="first episode seed")
     parser.add_argument("--out", type=Path, default=Path("results/falsify"), help="output folder (resumable)")
@@ -355,6 +381,8 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         _positive(name, value)
     if args.workers is not None:
         _positive("workers", args.workers)
+    if args.seed_stride < 0:
+        raise ValueError(f"--seed-stride must be an integer >= 0, got {args.seed_stride}")
     if args.bound is not None and not (math.isfinite(args.bound) and args.bound >= 0):
         raise ValueError(f"--bound must be finite and >= 0, got {args.bound}")
     if args.design_bound is not None and not (math.isfinite(args.design_bound) and args.design_bound >= 0):
@@ -392,6 +420,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         design_bound=args.design_bound,
         reset_noise=reset_noise,
         start=args.start,
+        seed_stride=args.seed_stride,
         chunk=chunk,
         first_seed=args.seed,
         backend=args.backend,
@@ -409,6 +438,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         "design_bound": args.design_bound,
         "reset_noise": reset_noise,
         "start": args.start,
+        "seed_stride": args.seed_stride,
         "starts": {row["robot"]: row["start"] for row in rows},
     }
     _write(out, rows, meta)

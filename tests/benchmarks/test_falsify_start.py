@@ -118,3 +118,24 @@ def test_without_the_option_the_cells_keep_their_keys(tmp_path) -> None:
     assert "start" not in cell
     with pytest.raises(ValueError, match="start must be one of robot, feasible"):
         falsify(["two_link"], tmp_path, start="goal")
+
+
+def test_a_seed_stride_gives_every_agent_seeds_of_its_own(tmp_path) -> None:
+    def run(stride: int, episodes: int) -> list[dict]:
+        return falsify(
+            ["two_link"], tmp_path, kinds=("uniform",), agents=("periodic:1", "periodic:2"),
+            episodes_per=episodes, steps=1, chunk=1, tightening="lipschitz", backend="serial",
+            seed_stride=stride,
+        )  # fmt: skip
+
+    rows = run(5, 2)
+    assert [(r["agent"], r["first_seed"], r["episodes"]) for r in rows] == [
+        ("periodic:1", 0, 2),
+        ("periodic:2", 5, 2),
+    ]
+    seeds = sorted(json.loads(p.read_text())["cell"]["seeds"] for p in (tmp_path / "cells").glob("*.json"))
+    assert seeds == [[0, 1], [1, 2], [5, 6], [6, 7]]
+    assert [r["first_seed"] for r in run(0, 1)] == [0, 0]  # the default: the same seeds (read back)
+    assert len(list((tmp_path / "cells").glob("*.json"))) == 5
+    with pytest.raises(ValueError, match="seed_stride must be an integer >= 0"):
+        run(-1, 1)
