@@ -27,12 +27,19 @@ The bound (`--bound`) defaults to the NMPC's robust-feasibility bound where its 
 feedback tube, `--tightening feedback`, designed for 0.01: its bound depends on the disturbance it is
 designed for), else to 0.01, the suite's standard disturbance. Every episode starts from the robot's start
 state plus `U(-s, s)` on every coordinate (`--reset-noise`, default 0.05): the adversary is deterministic,
-so without it all its episodes would be one. Episodes run in
+so without it all its episodes would be one. The guarantee is for starts in the OCP's feasible set, and on
+some designs the robot's start is outside it (Panda's tube): `--start feasible` starts the episodes instead
+at the point of the segment from the goal to the robot's start that is as far from the goal as the first
+solve still succeeds (`benchmarks.falsify_start`: a bisection of a few solves, kept in `--out/starts`),
+plus the same noise; a noisy start that is infeasible counts as a failed start, not a violation. The
+report names the start of every robot and its distance from the goal. Episodes run in
 chunks (`--chunk` seeds per cell) on the sweep engine (`benchmarks.sweep`): worker processes, one result file
 per cell under `--out/cells`, and a rerun skips the finished cells. The totals go to `falsify.json`,
 `falsify.csv` and `falsify.md` in `--out`.
 
     etmpc falsify --robots two_link --tightening feedback --input-fraction 1.0 0.3 --bound 0.03
+    etmpc falsify --robots panda --tightening feedback --bound 0.003 --disturbances adversarial \
+        --start feasible
 """
 
 from __future__ import annotations
@@ -56,7 +63,8 @@ from benchmarks.falsify_cells import (
     episodes,
     parse_kind,
 )
-from benchmarks.sweep import EXECUTORS, run_sweep
+from benchmarks.falsify_start import START_KINDS, feasible_start, robot_start
+from benchmarks.sweep import EXECUTORS, cell_key, run_sweep, write_atomic
 
 __all__ = ["AGENTS", "DISTURBANCE_KINDS", "falsify", "main"]
 
@@ -85,6 +93,8 @@ def falsify(
     input_fraction: list[float] | None = None,
     design_bound: float | None = None,
     reset_noise: float = 0.0,
+    start: str = "robot",
+    seed_stride: int = 0,
     chunk: int = 10,
     first_seed: int = 0,
     backend: str = "process",
@@ -99,35 +109,63 @@ def falsify(
         agents: Agent specs.
         bound: The disturbance bound; `None`: `default_bound` per robot.
         design_bound: The disturbance the NMPC is designed for (`None`: the bound itself).
-        reset_noise: Noise `U(-s, s)` on every coordinate of the start state (0: the robot's start).
+        reset_noise: Noise `U(-s, s)` on every coordinate of the start state (0: the start itself).
+        start: One of `START_KINDS`: the robot's start state, or the feasible point of the segment from
+            the goal to it (`benchmarks.falsify_start.feasible_start`, found once per robot and design and
+            kept in `out/starts`).
         episodes_per: Episodes per (robot, disturbance, agent), seeds `first_seed, first_seed + 1, ...`.
         steps: Steps per episode.
         horizon: The NMPC's horizon `N`.
         tightening: One of `TIGHTENINGS`.
         input_fraction: `feedback_input_fraction` of the tube (one value or one per joint), or `None`.
+        seed_stride: The `i`-th agent of `agents` runs the seeds from `first_seed + i seed_stride` (0:
+            every agent the same seeds; `>= episodes_per`: every agent seeds of its own). Where no agent
+            can hold (`max_hold = 1`: a solve at every step) every agent is the same controller, and the
+            same seeds would repeat the same episodes.
         chunk: Episodes per cell.
         first_seed: The first seed.
         backend: One of `benchmarks.sweep.EXECUTORS`.
         workers: Worker processes (default: the CPU count).
 
+    Every row carries its `start` record (`kind`, `state`, `fraction`, `distance` from the goal).
+
     Raises:
         RuntimeError: A cell failed (its traceback is in its file under `out/cells`).
+        ValueError: `start` is unknown, or `"feasible"` and the goal itself has no feasible first plan.
     """
+    if isinstance(seed_stride, bool) or not isinstance(seed_stride, int) or seed_stride < 0:
+        raise ValueError(f"seed_stride must be an integer >= 0, got {seed_stride!r}")
+    if start not in START_KINDS:
+        raise ValueError(f"start must be one of {', '.join(START_KINDS)}, got {start!r}")
     rows = []
     cells = []
     bounds = {}
+    starts = {}
     for robot in robots:
         bounds[robot] = default_bound(robot, tightening, input_fraction, horizon) if bound is None else bound
-        for kind in kinds:
-            for agent in agents:
-                for first in range(first_seed, first_seed + episodes_per, chunk):
+        design = {
+            "robot": robot,
+            "bound": bounds[robot],
+            "horizon": horizon,
+            "tightening": tightening,
+            "input_fraction": input_fraction,
+            "design_bound": design_bound,
+        }
+        starts[robot] = robot_start(robot) if start == "robot" else _feasible_start(out, design)
+        # chunk by chunk over the disturbances and agents: a run stopped early has as many episodes of each
+        # (then `--episodes` of what finished reads them back); the order is not part of a cell's key
+        for offset in range(0, episodes_per, chunk):
+            for kind in kinds:
+                for index, agent in enumerate(agents):
+                    base = first_seed + index * seed_stride
+                    first, stop = base + offset, min(base + offset + chunk, base + episodes_per)
                     cells.append(
                         {
                             "robot": robot,
                             "kind": kind,
                             "agent": agent,
                             "bound": bounds[robot],
-                            "seeds": [first, min(first + chunk, first_seed + episodes_per)],
+                            "seeds": [first, stop],
                             "steps": steps,
                             "horizon": horizon,
                             "tightening": tightening,
@@ -136,6 +174,8 @@ def falsify(
                             "reset_noise": reset_noise,
                             "counts": COUNTS_VERSION,  # a cell of an older count set is rerun
                         }
+                        # the robot's start adds no key: the cells of a run without --start keep theirs
+                        | ({} if start == "robot" else {"start": starts[robot]["state"]})
                     )
     records = run_sweep(cells, episodes, out, backend=backend, workers=workers, description="falsify")
     errors = [r for r in records if r["status"] != "ok"]
@@ -152,6 +192,7 @@ def falsify(
             key,
             {"robot": key[0], "disturbance": key[1], "agent": key[2], "bound": cell["bound"]}
             | {"design_bound": cell["bound"] if cell.get("design_bound") is None else cell["design_bound"]}
+            | {"start": starts[key[0]], "first_seed": cell["seeds"][0]}
             | {"examples": []}
             | dict.fromkeys(COUNTS, 0)
             | dict.fromkeys(MAXIMA, -math.inf)
@@ -170,6 +211,43 @@ def falsify(
     return rows
 
 
+def _feasible_start(out: Path, design: dict[str, Any]) -> dict[str, Any]:
+    """`feasible_start` of a robot and design, read from `out/starts` if an earlier run found it."""
+    path = out / "starts" / f"{cell_key(design)}.json"
+    if path.exists():
+        saved = json.loads(path.read_text())
+        if saved.get("design") == json.loads(json.dumps(design)):
+            return saved["start"]
+    found = feasible_start(design)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_atomic(path, json.dumps({"design": design, "start": found}, indent=1))
+    return found
+
+
+def _start_line(rows: list[dict[str, Any]]) -> str:
+    seen: dict[str, dict[str, Any]] = {}
+    for r in rows:
+        seen.setdefault(r["robot"], r["start"])
+    parts = []
+    for robot, s in seen.items():
+        where = (
+            "the robot's start state"
+            if s["kind"] == "robot"
+            else f"the feasible start, {s['fraction']:.3g} of the way from the goal to the robot's start"
+        )
+        parts.append(f"{robot}: {where}, {s['distance']:.4g} from the goal (Euclidean, in x)")
+    return "Starts (plus the noise): " + "; ".join(parts) + "."
+
+
+def _seed_line(rows: list[dict[str, Any]], meta: dict[str, Any]) -> str:
+    if not meta.get("seed_stride"):
+        return f"Seeds: every row from {meta['first_seed']}."
+    firsts = {}
+    for r in rows:
+        firsts.setdefault(r["agent"], r["first_seed"])
+    return "Seeds of their own per agent, from: " + ", ".join(f"`{a}` {s}" for a, s in firsts.items()) + "."
+
+
 def _markdown(rows: list[dict[str, Any]], meta: dict[str, Any]) -> str:
     lines = [
         "# Falsification of the robust NMPC",
@@ -178,6 +256,8 @@ def _markdown(rows: list[dict[str, Any]], meta: dict[str, Any]) -> str:
         + (f", feedback input fraction {meta['input_fraction']}" if meta["input_fraction"] else "")
         + f"; N = {meta['horizon']}, {meta['steps']} steps per episode, {meta['episodes']} episodes per row, "
         f"start state noise {meta['reset_noise']:g}.",
+        _start_line(rows),
+        _seed_line(rows, meta),
         "X and U violations count steps (U before any clipping); failed solves are those that left no plan "
         "feasible for the OCP (the solver's failures the certified candidate rescued are counted apart); "
         "the largest hold is the most consecutive "
@@ -266,6 +346,20 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         default=None,
         help="noise U(-s, s) on every coordinate of the start state (default 0.05; 0: the robot's start)",
     )
+    add(
+        "--start",
+        choices=START_KINDS,
+        default="robot",
+        help="where episodes start (plus the noise): the robot's start state (default), or 'feasible': the "
+        "point of the segment from the goal to it as far from the goal as the first solve succeeds",
+    )
+    add(
+        "--seed-stride",
+        type=int,
+        default=0,
+        help="the i-th agent runs the seeds from --seed + i * STRIDE (default 0: all the same seeds; "
+        "STRIDE >= --episodes gives every agent its own, where no agent holds and all are one controller)",
+    )
     parser.add_argument("--chunk", type=int, default=None, help="episodes per sweep cell (10)")
     parser.add_argument("--seed", type=int, default=0, help="first episode seed")
     parser.add_argument("--out", type=Path, default=Path("results/falsify"), help="output folder (resumable)")
@@ -287,6 +381,8 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         _positive(name, value)
     if args.workers is not None:
         _positive("workers", args.workers)
+    if args.seed_stride < 0:
+        raise ValueError(f"--seed-stride must be an integer >= 0, got {args.seed_stride}")
     if args.bound is not None and not (math.isfinite(args.bound) and args.bound >= 0):
         raise ValueError(f"--bound must be finite and >= 0, got {args.bound}")
     if args.design_bound is not None and not (math.isfinite(args.design_bound) and args.design_bound >= 0):
@@ -323,6 +419,8 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         input_fraction=args.input_fraction,
         design_bound=args.design_bound,
         reset_noise=reset_noise,
+        start=args.start,
+        seed_stride=args.seed_stride,
         chunk=chunk,
         first_seed=args.seed,
         backend=args.backend,
@@ -339,6 +437,9 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         "bound": args.bound,
         "design_bound": args.design_bound,
         "reset_noise": reset_noise,
+        "start": args.start,
+        "seed_stride": args.seed_stride,
+        "starts": {row["robot"]: row["start"] for row in rows},
     }
     _write(out, rows, meta)
     print(_markdown(rows, meta))
