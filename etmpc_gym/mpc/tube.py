@@ -248,33 +248,3 @@ def _cache_key(F: ca.Function, data: TubeRegionData, args: dict[str, Any], exten
         "grids": grids,
         **args,
     }
-
-
-def _cache_key(F: ca.Function, data: TubeRegionData, args: dict[str, Any], extended: bool) -> dict[str, Any]:
-    """The disk cache's key of one search stage (the first stage's is the one it always had)."""
-    grids: dict[str, Any] = {
-        "metrics": METRICS,
-        "omegas": OMEGAS,
-        "position_margins": POSITION_MARGINS,
-        "velocity_fractions": VELOCITY_FRACTIONS,
-        "accelerations": ACCELERATIONS,
-        "screen_samples": SCREEN_SAMPLES,
-        "screen_ascent": (SCREEN_STARTS, SCREEN_STEPS),
-        "finalists": FINALISTS,
-        "travel_factor": TRAVEL_FACTOR,
-    }
-    if extended:
-        grids.update(
-            metrics=EXTENDED_METRICS,
-            metric_exponents=METRIC_EXPONENTS,
-            input_shapes=INPUT_SHAPES,
-            relief=(RELIEF_CANDIDATES, RELIEF_FACTOR, RELIEF_STEPS),
-            retreats=RETREATS,
-        )
-    return {
-        "F": F.serialize().encode(),
-        "kind": "search-extended" if extended else "search",
-        "data": {k: getattr(data, k) for k in data.__dataclass_fields__},
-        "grids": grids,
-        **args,
-    }
