@@ -18,16 +18,7 @@ from etmpc_gym.mpc.settings import MPCSettings
 from etmpc_gym.mpc.terminal import TerminalIngredients
 from etmpc_gym.mpc.tube_band import BandedTerminal, InputBand, band_terminal_excess, gravity_function
 from etmpc_gym.robots import load_robot
-
-#: The 2-link arm's tube pinned but for the band (as in test_tube_band).
-BAND = {
-    "feedback_omega": 15.0,
-    "feedback_metric": "identity",
-    "feedback_position_margin": 0.12,
-    "feedback_velocity_fraction": 0.25,
-    "feedback_acceleration": 80.0,
-    "constants_samples": 300,
-}
+from tests.mpc.test_tube_band import BAND  # the 2-link arm's tube pinned but for the band
 
 
 @pytest.fixture(scope="module")

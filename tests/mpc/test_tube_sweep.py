@@ -18,30 +18,13 @@ from etmpc_gym.mpc.tube_goal_set import (
     goal_set_data,
     sweep_region,
 )
-from etmpc_gym.mpc.tube_search import TubeChoice, TubeRegionData
+from etmpc_gym.mpc.tube_search import TubeChoice
 from etmpc_gym.robots import load_robot
 from etmpc_gym.tasks import Task, TaskSampler
+from tests.mpc.test_tube_goal_set import _data  # the 2-link boxes, goal and start of the goal-set tests
 
 TWO_LINK = load_robot("two_link")
 CHOICE = TubeChoice("inertia", 11.0, 0.5, 0.25, 20.0)
-
-
-def _data() -> TubeRegionData:
-    nq = TWO_LINK.nq
-    data = TWO_LINK.model.createData()
-    x_goal = np.array(TWO_LINK.x_goal, dtype=float)
-    return TubeRegionData(
-        x_min=np.concatenate([TWO_LINK.q_min, -np.full(nq, 4.0)]),
-        x_max=np.concatenate([TWO_LINK.q_max, np.full(nq, 4.0)]),
-        u_min=-np.full(nq, 150.0),
-        u_max=np.full(nq, 150.0),
-        x_goal=x_goal,
-        u_goal=np.array(pin.computeGeneralizedGravity(TWO_LINK.model, data, x_goal[:nq])),
-        x_start=np.zeros(2 * nq),
-        u_start=np.array(pin.computeGeneralizedGravity(TWO_LINK.model, data, np.zeros(nq))),
-        mass_matrix=np.eye(nq),
-        horizon_time=1.0,
-    )
 
 
 @pytest.mark.parametrize(
