@@ -22,6 +22,7 @@ __all__ = [
     "DEFAULT_TASK_SET",
     "QUICK_OF",
     "TASK_SETS",
+    "V2_ROBOT_BOUNDS",
     "V2_ROBOT_OPTIONS",
     "V2_SEEDS",
     "subset",
@@ -58,17 +59,27 @@ def _tasks(
     kinds: Sequence[str],
     disturbances: Sequence[TaskDisturbance],
     robot_options: dict[tuple[str, str], tuple[tuple[str, Any], ...]] | None = None,
+    robot_bounds: dict[str, float] | None = None,
 ) -> tuple[BenchTask, ...]:
-    extra_options = robot_options or {}
+    """The tasks `robots x kinds x disturbances`; `robot_bounds[robot]` replaces the continuous bound 0.01.
+
+    A robot's own bound replaces every disturbance's bound equal to `UNIFORM`'s (uniform, the adversary)
+    and, for the impulses, the bound the NMPC assumes; the kicks keep their amplitude.
+    """
+    extra_options, bounds = robot_options or {}, robot_bounds or {}
+
+    def own(robot: str, value: float | None) -> float | None:
+        return bounds.get(robot, value) if value == UNIFORM[1] else value
+
     return tuple(
         BenchTask(
             f"{robot}/{kind}/{name}",
             f"etmpc_gym/{_ROBOTS[robot]}{_KINDS[kind][0]}",
             tuple(sorted(_KINDS[kind][1] + extra_options.get((robot, kind), ()))),
             name,
-            bound,
+            own(robot, bound),
             extra,
-            assumed,
+            own(robot, assumed),
         )
         for robot in robots
         for kind in kinds
@@ -103,8 +114,9 @@ V2_SEEDS = tuple(range(20))
 #: Version 2: the NMPC with the self-designing feedback tube (`tightening="feedback"`, nothing tuned by
 #: hand), its robust bound and certificate kind recorded per task; 3 robots (the 2-link arm, UR5, Panda) x
 #: (fixed, reaching, tracking) x (uniform 0.01, v1's impulses, the adversary at 0.01) = 27 tasks, 20 seeds,
-#: 200 steps (10 s: the ultimate bound is read over the last 2 s), N = 20. Where the tube's design raises
-#: (Panda today) the task runs the Lipschitz tightening, labelled uncertified with the design's reason.
+#: 200 steps (10 s: the ultimate bound is read over the last 2 s), N = 20; Panda's at its own bound
+#: (`V2_ROBOT_BOUNDS`). Where the tube's design raises the task runs the Lipschitz tightening, labelled
+#: uncertified with the design's reason.
 #: v2's per-robot task options. UR5's reaching task draws its goals in a box of 0.25 rad about the robot's
 #: own goal, each at most 0.25 rad from the last: over the default box (0.8 rad) no ancillary feedback of
 #: the tube's search contracts, and the task would run the Lipschitz tightening without a guarantee.
@@ -112,7 +124,16 @@ V2_ROBOT_OPTIONS: dict[tuple[str, str], tuple[tuple[str, Any], ...]] = {
     ("ur5", "reach"): (("reach", 0.25), ("spread", 0.25)),
     # over the default sweep (0.8 rad, amplitude 0.3) no tube covers 0.01 (best 0.00059): over this one 0.0128
     ("ur5", "track"): (("amplitude", 0.2), ("spread", 0.25)),
+    # Panda at 0.003: its own start (0.80 from the goal) has no first plan; halfway the tube covers 0.0081
+    # with holds of up to 13 steps; reaching in 0.1 rad covers 0.0086 (0.25 rad: none covers 0.003);
+    # tracking references of amplitude 0.1 about goals in 0.1 rad cover 0.0064
+    ("panda", "fixed"): (("start_fraction", 0.5),),
+    ("panda", "reach"): (("reach", 0.1), ("spread", 0.1)),
+    ("panda", "track"): (("amplitude", 0.1), ("spread", 0.1)),
 }
+#: v2's per-robot disturbance bounds (in place of 0.01): Panda's tube covers no 0.01 on any task (its
+#: robust bound from the robot's own start is 0.0033, and 0.003 is the design target of the tube on Panda).
+V2_ROBOT_BOUNDS: dict[str, float] = {"panda": 0.003}
 BENCH_V2 = TaskSet(
     "etmpc-bench-v2",
     _tasks(
@@ -120,6 +141,7 @@ BENCH_V2 = TaskSet(
         ("fixed", "reach", "track"),
         (UNIFORM, IMPULSE_V1, ADVERSARIAL),
         V2_ROBOT_OPTIONS,
+        V2_ROBOT_BOUNDS,
     ),
     V2_SEEDS,
     200,

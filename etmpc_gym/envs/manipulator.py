@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 import os
 from collections.abc import Mapping
@@ -94,8 +95,13 @@ class ManipulatorEnv(Rendering, gym.Env[np.ndarray, np.ndarray]):
     `reward_state` and `reward_control` (each `-term dt`).
 
     ## Starting State
-    `robot.x_start` (the paper's arm: `[pi/2, 0, 0, 0]`), plus `U(-reset_noise_scale, reset_noise_scale)`
-    on every coordinate (default 0: a deterministic start). `reset(options={"state": x0})` starts at `x0`.
+    The start state `x_s = x_goal + start_fraction (robot.x_start - x_goal)`: the robot's own start with the
+    default `start_fraction=1` (the paper's arm: `[pi/2, 0, 0, 0]`), the goal with 0, in between on the
+    segment. `env.unwrapped.robot` is the robot with `x_start = x_s`, so an NMPC built for the environment
+    (`RobustNMPC.for_env`, the trigger environments) designs its regions over that start too (an arm whose
+    own start lies outside the robust OCP's feasible set, e.g. Panda at a small disturbance, gets a start
+    inside it). Plus `U(-reset_noise_scale, reset_noise_scale)` on every coordinate (default 0: a
+    deterministic start). `reset(options={"state": x0})` starts at `x0`.
 
     ## Episode End
     `terminated` when the state becomes non-finite (a huge but finite state overflows to `inf`, it never
@@ -110,7 +116,8 @@ class ManipulatorEnv(Rendering, gym.Env[np.ndarray, np.ndarray]):
     ## Arguments
     `robot` (name, URDF path or `Robot`), `dt=0.05`, `time_model="discrete"`, `substeps=None`,
     `disturbance="none"`, `disturbance_bound=None`, `disturbance_target="velocity"`,
-    `disturbance_kwargs=None`, `Q=None`, `R=None`, `reset_noise_scale=0.0`, `safety_factor=10.0`,
+    `disturbance_kwargs=None`, `Q=None`, `R=None`, `start_fraction=1.0` (in `[0, 1]`),
+    `reset_noise_scale=0.0`, `safety_factor=10.0`,
     `render_mode=None` (or `"rgb_array"`, `"human"`), `width=480`, `height=480`, `renderer="stick"` (or
     `"mesh"`); rendering is `etmpc_gym.viewer.env_view`'s.
 
@@ -138,6 +145,7 @@ class ManipulatorEnv(Rendering, gym.Env[np.ndarray, np.ndarray]):
         disturbance_kwargs: dict[str, Any] | None = None,
         Q: np.ndarray | list | None = None,
         R: np.ndarray | list | None = None,
+        start_fraction: float = 1.0,
         reset_noise_scale: float = 0.0,
         safety_factor: float = 10.0,
         render_mode: str | None = None,
@@ -150,7 +158,9 @@ class ManipulatorEnv(Rendering, gym.Env[np.ndarray, np.ndarray]):
                 f"robot must be a name (e.g. 'two_link'), a URDF path or a Robot, got {type(robot).__name__} "
                 f"{robot!r:.60}"
             )
-        self.robot = robot if isinstance(robot, Robot) else load_robot(robot)
+        start_fraction = real_number(start_fraction, "start_fraction", 0.0, 1.0)
+        self.robot = _with_start(robot if isinstance(robot, Robot) else load_robot(robot), start_fraction)
+        self.start_fraction = start_fraction
         self.plant = Plant(self.robot.model, dt, time_model, substeps)
         self.dt = self.plant.dt
         self.time_model = time_model
@@ -393,3 +403,11 @@ def _own_copy(disturbance: Disturbance) -> Disturbance:
         return copy.deepcopy(disturbance)
     except Exception:  # deepcopy raises whatever the object's own __deepcopy__ or __reduce_ex__ raises
         return disturbance
+
+
+def _with_start(robot: Robot, fraction: float) -> Robot:
+    """`robot`, or (`fraction < 1`) a copy whose start is `x_goal + fraction (x_start - x_goal)`."""
+    if fraction == 1.0:
+        return robot
+    goal, start = np.asarray(robot.x_goal, dtype=float), np.asarray(robot.x_start, dtype=float)
+    return dataclasses.replace(robot, x_start=goal + fraction * (start - goal))

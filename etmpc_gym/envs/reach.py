@@ -62,7 +62,8 @@ class ReachEnv(ManipulatorEnv):
     `robot`, `task="reach"` (or `"track"`), `goal_period=None` (seconds, > 0), `goal_tolerance=None` (> 0),
     the task distribution's arguments of `TaskSampler` (`TASK_DISTRIBUTION_ARGS`: `spread=0.8`,
     `reach=0.8`, `margin=0.1` (rad), `amplitude=0.3` (rad), `frequency_range=(0.1, 0.4)` (Hz),
-    `n_components=2`), and every argument of `ManipulatorEnv` except `reset_noise_scale`.
+    `n_components=2`), and every argument of `ManipulatorEnv`
+    except `reset_noise_scale` and `start_fraction`.
 
     ## Version History
     - v0: initial release.
@@ -80,10 +81,9 @@ class ReachEnv(ManipulatorEnv):
         goal_tolerance: float | None = None,
         **kwargs: Any,
     ) -> None:
-        if "reset_noise_scale" in kwargs:
-            raise ValueError(
-                "ReachEnv draws its starts from the task distribution; reset_noise_scale does not apply"
-            )
+        for name in ("reset_noise_scale", "start_fraction"):
+            if name in kwargs:
+                raise ValueError(f"ReachEnv draws its starts from its tasks; {name} does not apply")
         # The task distribution's arguments (and their defaults) are TaskSampler's own, defined once there.
         distribution = {k: kwargs.pop(k) for k in TASK_DISTRIBUTION_ARGS if k in kwargs}
         super().__init__(robot, **kwargs)

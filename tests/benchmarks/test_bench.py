@@ -356,16 +356,20 @@ def test_the_docs_list_every_task_set_with_its_hash() -> None:
 
 def test_v2_is_pinned_and_runs_the_self_designing_tube_on_three_arms() -> None:
     v2 = bench.BENCH_V2
-    assert v2.name == "etmpc-bench-v2" and v2.content_hash() == "3613c2864646bb19"
+    assert v2.name == "etmpc-bench-v2" and v2.content_hash() == "ea2ce3a3bf4e57bb"
     settings = v2.settings()
     assert (
         settings.tightening == "feedback" and settings.feedback_input_fraction is None
     )  # nothing hand-tuned
     assert {t.robot for t in v2.tasks} == {"two_link", "ur5", "panda"}
     assert {t.name.split("/")[1] for t in v2.tasks} == {"fixed", "reach", "track"}
+    # Panda at its own bound (0.003, also the bound its impulses' NMPC assumes), from halfway to the goal
+    panda = [t for t in v2.tasks if t.robot == "panda"]
+    assert {t.controller_bound for t in panda} == {0.003} and len(panda) == 9
+    assert all(dict(t.options).get("start_fraction") == 0.5 for t in panda if "/fixed/" in t.name)
+    assert {t.controller_bound for t in v2.tasks if t.robot != "panda"} == {0.01}
     assert {t.disturbance for t in v2.tasks} == {"uniform", "impulse", "adversarial"}
     assert len(v2.tasks) == 27 and len(v2.seeds) == 20 and v2.steps == 200
-    assert {t.controller_bound for t in v2.tasks} == {0.01}  # the tube is designed for the suite's bound
     assert v2.tube_fallback == "lipschitz" and v2.parameters()["statistics"] == bench.tasks.STATISTICS_DOC
     for old in (bench.BENCH_V0, bench.BENCH_V1, bench.BENCH_QUICK):  # the older sets carry none of it
         assert not {"tube_fallback", "time_models", "statistics"} & set(old.parameters())

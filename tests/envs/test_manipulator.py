@@ -12,6 +12,7 @@ from gymnasium.utils.env_checker import check_env as gym_check_env
 import etmpc_gym
 from etmpc_gym.cost import QuadraticCost
 from etmpc_gym.disturbances import BallUniform, ConstantBias, Sinusoidal
+from etmpc_gym.robots import load_robot
 
 # Every registered id, with the arguments it needs (Manipulator-v0 takes any compatible arm).
 ENV_CASES = [
@@ -61,6 +62,25 @@ def test_spaces_and_start() -> None:
     obs, info = env.reset(seed=0)
     np.testing.assert_allclose(obs, [math.pi / 2, 0, 0, 0])
     assert math.isclose(info["distance"], math.pi / 2)
+
+
+@pytest.mark.parametrize("fraction", [0.0, 0.25, 1.0])
+def test_start_fraction_moves_the_start_towards_the_goal(fraction: float) -> None:
+    env = gym.make("etmpc_gym/TwoLinkArm-v0", start_fraction=fraction)
+    robot = env.unwrapped.robot
+    obs, info = env.reset(seed=0)
+    np.testing.assert_allclose(obs, [fraction * math.pi / 2, 0, 0, 0], atol=1e-15)
+    np.testing.assert_array_equal(robot.x_start, obs)  # what an NMPC built for the env designs over
+    assert math.isclose(info["distance"], fraction * math.pi / 2, abs_tol=1e-15)
+    np.testing.assert_array_equal(load_robot("two_link").x_start, [math.pi / 2, 0, 0, 0])  # not changed
+
+
+def test_start_fraction_reaches_the_nmpc_design() -> None:
+    from etmpc_gym.mpc import RobustNMPC
+
+    env = gym.make("etmpc_gym/TwoLinkArm-v0", start_fraction=0.5)
+    mpc = RobustNMPC.for_env(env, horizon=5, tightening="lipschitz", compile=False)
+    np.testing.assert_array_equal(mpc.robot.x_start, [math.pi / 4, 0, 0, 0])
 
 
 def _rollout(seed: int, steps: int = 30, **kwargs) -> tuple[np.ndarray, np.ndarray]:
@@ -224,6 +244,8 @@ def test_episode_is_truncated_by_the_registration() -> None:
         ({"robot": "z1", "Q": np.eye(3)}, "Q must be"),
         ({"robot": "z1", "R": -np.eye(6)}, "positive definite"),
         ({"robot": "z1", "render_mode": "ansi"}, "render_mode must be None"),
+        ({"robot": "z1", "start_fraction": 1.5}, "start_fraction must be .*1"),
+        ({"robot": "z1", "start_fraction": -0.1}, "start_fraction must be"),
     ],
 )
 def test_bad_arguments(kwargs: dict, message: str) -> None:

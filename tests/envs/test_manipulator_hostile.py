@@ -37,6 +37,7 @@ ARGUMENTS = (
     "Q",
     "R",
     "reset_noise_scale",
+    "start_fraction",
     "safety_factor",
     "render_mode",
     "width",

@@ -58,8 +58,10 @@ def test_options_set_the_goal_and_reward_follows_it(two_link) -> None:
     assert reward == pytest.approx(-(0.3**2 + 0.2**2) * env.dt)
     with pytest.raises(ValueError, match="goal"):
         env.reset(options={"goal": [0.1, 0.2, 0.3]})
-    with pytest.raises(ValueError, match="reset_noise_scale"):
+    with pytest.raises(ValueError, match="reset_noise_scale does not apply"):
         ReachEnv(two_link, reset_noise_scale=0.1)
+    with pytest.raises(ValueError, match="start_fraction does not apply"):
+        ReachEnv(two_link, start_fraction=0.5)
 
 
 def test_goal_period_switches_goals(two_link) -> None:
