@@ -108,6 +108,9 @@ class ParametricTask:
         The stage cost, the terminal weight `P`, the terminal set level `alpha_v` and the local controller
         `h` become those of the new goal (`goal_design`: the LQR of the linearisation at the goal and its
         levels, a few milliseconds); the warm start is kept (the next solve starts from the old plan).
+        Under the feedback tube the levels are shrunk where the new terminal set would leave the tube's
+        tightened region `X_R x U_R` (`etmpc_gym.mpc.tube_goal_check`), and `goal_covered` says whether
+        the tube's terminal conditions hold at the goal.
         With the feedback tube's gravity-relative input band (`etmpc_gym.mpc.tube_band`) the new terminal
         ingredients keep the band (`input_band`), and the band's terminal check is redone at the new goal
         (`tube_band.band_terminal_excess`): where the terminal controller may leave the band, a
@@ -127,7 +130,9 @@ class ParametricTask:
                 tightened box, or its terminal design fails.
 
         Warns:
-            GuaranteeWarning: With an input band, if its terminal check fails at the new goal.
+            GuaranteeWarning: With an input band, if its terminal check fails at the new goal; with the
+                feedback tube, if the new goal's terminal set leaves the tube's tightened region or lacks
+                room for the disturbance (`goal_covered`, `etmpc_gym.mpc.tube_goal_check`).
         """
         from etmpc_gym._validation import finite_vector
 
@@ -137,7 +142,8 @@ class ParametricTask:
         u_goal = (
             self.gravity(x_goal[: self.robot.nq]) if u_goal is None else finite_vector(u_goal, nu, "u_goal")
         )
-        terminal = self._banded_goal_terminal(self.goal_design(x_goal, u_goal))
+        terminal = self._banded_goal_terminal(self._tube_goal_terminal(self.goal_design(x_goal, u_goal)))
+        self._check_goal_terminal(terminal)
         self.terminal = terminal
         self.cost = QuadraticCost(self.cost.Q, self.cost.R, x_goal, u_goal)
         self._bounds["p"] = task_parameter(np.tile(x_goal, (n + 1, 1)), np.tile(u_goal, (n, 1)), terminal.P)
@@ -145,6 +151,55 @@ class ParametricTask:
             self._bounds["ubg"][-1] = terminal.alpha_v
         self._ocp.u_guess = np.tile(u_goal, (n, 1))
         return terminal
+
+    @property
+    def goal_covered(self) -> bool:
+        """Whether the last goal of `set_goal` keeps the tube's terminal conditions (`True` without one).
+
+        `etmpc_gym.mpc.tube_goal_check`: its terminal set inside the tube's tightened `X_R x U_R` and
+        with room for the disturbance. At the design's own goal (before any `set_goal`) it is `True`.
+        """
+        return getattr(self, "_goal_covered", True)
+
+    def _goal_check(self, terminal: Any) -> Any:
+        """`tube_goal_check.check_goal_terminal` of a goal's ingredients, or `None` without the tube."""
+        from etmpc_gym.mpc.tube_goal_check import check_goal_terminal
+
+        if self.ancillary is None or self.settings.terminal != "set":
+            return None
+        s = self.settings
+        gamma = s.disturbance_bound if s.robust else 0.0
+        band = getattr(self._nominal_terminal, "input_band", None)
+        return check_goal_terminal(
+            terminal, self.ancillary, self.state_radii[-1], self.input_radii[-1], gamma, s.horizon, band
+        )
+
+    def _tube_goal_terminal(self, terminal: Any) -> Any:
+        """Under the feedback tube, `terminal` with its levels shrunk into the tube's region where needed."""
+        check = self._goal_check(terminal)
+        if check is None or not 0 < check.box_room < 1:
+            return terminal
+        scale = check.box_room * (1 - 1e-9)  # the linear level is exact: keep clear of the boundary
+        return dataclasses.replace(terminal, alpha=terminal.alpha * scale, alpha_v=terminal.alpha_v * scale)
+
+    def _check_goal_terminal(self, terminal: Any) -> None:
+        """Under the feedback tube, check a new goal's terminal set (`tube_goal_check`); warn if it fails."""
+        import warnings
+
+        from etmpc_gym.errors import GuaranteeWarning
+
+        check = self._goal_check(terminal)
+        self._goal_covered = check is None or check.covered
+        if check is None:
+            return
+        if not check.covered:
+            goal = "[" + ", ".join(f"{v:.4g}" for v in np.asarray(terminal.x_goal)) + "]"
+            warnings.warn(
+                f"set_goal({goal}): {check.reason()}: the tube's robust bound does not hold at this goal "
+                "(the OCP still solves)",
+                GuaranteeWarning,
+                stacklevel=3,
+            )
 
     def _banded_goal_terminal(self, terminal: Any) -> Any:
         """`terminal` with the design's input band, if it has one, checked at its goal (`set_goal`)."""
