@@ -127,6 +127,12 @@ def test_set_goal_warns_where_the_terminal_controller_may_leave_the_band(
             warnings.simplefilter("error", GuaranteeWarning)
             assert mpc.set_goal(goal).input_band is narrow
         high = np.array([anc.x_hi[0] - 0.05, 0.0, 0.0, 0.0])
+        with warnings.catch_warnings():  # the shrink into the tube's region keeps the band there too
+            warnings.simplefilter("error", GuaranteeWarning)
+            shrunk = mpc.set_goal(high)
+        assert mpc.goal_covered and shrunk.alpha < mpc.goal_design(high, mpc.gravity(high[:nq])).alpha
+        # the band's own check, without the shrink: the terminal set of the goal design alone
+        monkeypatch.setattr(mpc, "_tube_goal_terminal", lambda terminal: terminal)
         with pytest.warns(
             GuaranteeWarning, match=r"set_goal\(\[1\.64\d*, 0, 0, 0\]\): the terminal controller"
         ):
