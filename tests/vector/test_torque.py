@@ -54,6 +54,7 @@ def _compare(env_id: str, steps: int, seed: int = 3, scale: float = 1.2, **kwarg
         ("etmpc_gym/TwoLinkArm-v0", {}),
         ("etmpc_gym/UR5-v0", {"disturbance": "uniform", "disturbance_bound": 0.05}),
         ("etmpc_gym/Panda-v0", {"disturbance": "box", "disturbance_bound": 0.05, "reset_noise_scale": 0.05}),
+        ("etmpc_gym/Panda-v0", {"start_fraction": 0.5, "reset_noise_scale": 0.01}),
         ("etmpc_gym/Manipulator-v0", {"robot": "z1", "disturbance": "gaussian", "disturbance_bound": 0.02}),
     ],
 )
