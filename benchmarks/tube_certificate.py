@@ -51,7 +51,7 @@ from etmpc_gym.mpc.design import constants_cache_key, design_robust
 from etmpc_gym.mpc.problem import OCPProblem
 from etmpc_gym.mpc.settings import MPCSettings
 from etmpc_gym.mpc.symbolic import continuous_dynamics, rk4_step
-from etmpc_gym.robots import load_robot
+from etmpc_gym.robots import Robot, load_robot
 
 ROBOT = "two_link"
 #: The target for the 2-link arm's certified robust bound (N = 20, dt = 0.05).
@@ -70,11 +70,32 @@ RESTRICTED = {
 REGIONS = {"searched": {}, "restricted": RESTRICTED}
 
 
-def design_with(gamma: float, horizon: int, dt: float, **settings: Any) -> Any:
-    """The robust design (`RobustDesign`) of the 2-link arm's feedback tube with the given settings."""
-    if not settings:
+def moved_start(robot: Robot, fraction: float) -> Robot:
+    """`robot`, or (`fraction < 1`) a copy whose start is `x_goal + fraction (x_start - x_goal)`.
+
+    The start `ManipulatorEnv(start_fraction=fraction)` gives the robot it carries (and so the design's
+    regions: they span the start and the goal).
+
+    Raises:
+        ValueError: `fraction` is not a number in `(0, 1]`.
+    """
+    if isinstance(fraction, bool) or not isinstance(fraction, (int, float)) or not 0 < fraction <= 1:
+        raise ValueError(f"the start fraction must be a number in (0, 1], got {fraction!r}")
+    if fraction == 1:
+        return robot
+    goal, start = np.asarray(robot.x_goal, dtype=float), np.asarray(robot.x_start, dtype=float)
+    return dataclasses.replace(robot, x_start=goal + fraction * (start - goal))
+
+
+def design_with(gamma: float, horizon: int, dt: float, start_fraction: float = 1.0, **settings: Any) -> Any:
+    """The robust design (`RobustDesign`) of the 2-link arm's feedback tube with the given settings.
+
+    `start_fraction` moves the arm's start towards its goal (`moved_start`): the design is that of the
+    task that starts there.
+    """
+    robot = moved_start(load_robot(ROBOT), start_fraction)
+    if not settings and start_fraction == 1:
         return design_for(ROBOT, gamma, horizon, dt)[0]
-    robot = load_robot(ROBOT)
     s = MPCSettings(tightening="feedback", horizon=horizon, dt=dt, disturbance_bound=gamma, **settings)
     cost = QuadraticCost.for_robot(robot, s.Q, s.R)
     f = continuous_dynamics(robot.model)
@@ -84,10 +105,12 @@ def design_with(gamma: float, horizon: int, dt: float, **settings: Any) -> Any:
         return design_robust(problem, s, robot, constants_cache_key(problem, s, robot.model))
 
 
-def design_using(anc: Any, gamma: float, horizon: int, dt: float, **settings: Any) -> Any:
+def design_using(
+    anc: Any, gamma: float, horizon: int, dt: float, start_fraction: float = 1.0, **settings: Any
+) -> Any:
     """The robust design of the 2-link arm with the tube `anc` in place of the searched one."""
     with mock.patch.object(tube, "design_tube", lambda *args, **kwargs: anc):
-        return design_with(gamma, horizon, dt, **settings)
+        return design_with(gamma, horizon, dt, start_fraction, **settings)
 
 
 def estimate_cover(
@@ -244,6 +267,13 @@ def main(argv: list[str] | None = None) -> dict[float, dict[str, Any]]:
         metavar=("LEVEL", "SAMPLES"),
         help="estimate each target's cover from SAMPLES sub-boxes of 1/2^LEVEL (no full run)",
     )
+    parser.add_argument(
+        "--start-fraction",
+        type=float,
+        default=1.0,
+        metavar="F",
+        help="design for the task that starts at x_goal + F (x_start - x_goal), F in (0, 1] (default 1)",
+    )
     args = parser.parse_args(argv)
     if any(g <= 0 for g in args.gamma) or args.horizon < 1 or args.dt <= 0:
         parser.error("--gamma must be > 0, --horizon >= 1 and --dt > 0")
@@ -253,6 +283,9 @@ def main(argv: list[str] | None = None) -> dict[float, dict[str, Any]]:
         parser.error("--steps must be factors in (0, 1]")
     if args.estimate is not None and (args.estimate[0] < 0 or args.estimate[1] < 1):
         parser.error("--estimate needs LEVEL >= 0 and SAMPLES >= 1")
+    if not 0 < args.start_fraction <= 1:
+        parser.error("--start-fraction must be in (0, 1]")
+    fraction = args.start_fraction
     settings = REGIONS[args.region]
     print(pendulum_control(), flush=True)
     F = rk4_step(continuous_dynamics(load_robot(ROBOT).model), args.dt)
@@ -260,10 +293,11 @@ def main(argv: list[str] | None = None) -> dict[float, dict[str, Any]]:
     for gamma in args.gamma:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", GuaranteeWarning)
-            design = design_with(gamma, args.horizon, args.dt, **settings)
+            design = design_with(gamma, args.horizon, args.dt, fraction, **settings)
             anc = design.ancillary
             print(
-                f"{ROBOT} ({args.region} region X_R {np.round(anc.x_lo, 3)} .. {np.round(anc.x_hi, 3)}, U_R "
+                f"{ROBOT} ({args.region} region, start fraction {fraction:g}, X_R {np.round(anc.x_lo, 3)} .. "
+                f"{np.round(anc.x_hi, 3)}, U_R "
                 f"{np.round(anc.u_lo, 2)} .. {np.round(anc.u_hi, 2)}) at gamma {gamma:g}: falsified rho "
                 f"{anc.rho:.4f} (worst found {anc.rho_found:.4f}, sampled {anc.rho_sampled:.4f}), input "
                 f"spread {np.round(anc.input_spread, 3)}, robust bound {design.robust_bound:.4g} (terminal "
@@ -271,6 +305,10 @@ def main(argv: list[str] | None = None) -> dict[float, dict[str, Any]]:
                 flush=True,
             )
             row: dict[str, Any] = {
+                "x_lo": anc.x_lo,
+                "x_hi": anc.x_hi,
+                "u_lo": anc.u_lo,
+                "u_hi": anc.u_hi,
                 "falsified": anc.rho,
                 "bound_falsified": design.robust_bound,
                 "targets": [],
@@ -286,7 +324,9 @@ def main(argv: list[str] | None = None) -> dict[float, dict[str, Any]]:
                     tube_radius=radius,
                     certificate="certified",
                 )
-                bound_if = design_using(what_if, gamma, args.horizon, args.dt, **settings).robust_bound
+                bound_if = design_using(
+                    what_if, gamma, args.horizon, args.dt, fraction, **settings
+                ).robust_bound
                 entry: dict[str, Any] = {"target": rho_t, "radius": radius, "bound_if_proven": bound_if}
                 if args.orders:
                     for line in order_scan(F, anc, rho_t, radius):
@@ -323,7 +363,8 @@ def main(argv: list[str] | None = None) -> dict[float, dict[str, Any]]:
                     row["targets"].append(entry)
                     continue
                 # certified_ancillary adds the target to the name: one file per target.
-                name = f"{args.region}-gamma{gamma:g}-order{args.order}.npz"
+                start = "" if fraction == 1 else f"-start{fraction:g}"
+                name = f"{args.region}{start}-gamma{gamma:g}-order{args.order}.npz"
                 resume = {"checkpoint": f"{args.checkpoint}/{name}"} if args.checkpoint else {}
                 certified, cert = certified_ancillary(
                     F,
@@ -346,7 +387,9 @@ def main(argv: list[str] | None = None) -> dict[float, dict[str, Any]]:
                     f"{cert.seconds:.1f} s"
                 )
                 if cert.certified:
-                    proven = design_using(certified, gamma, args.horizon, args.dt, **settings).robust_bound
+                    proven = design_using(
+                        certified, gamma, args.horizon, args.dt, fraction, **settings
+                    ).robust_bound
                     line += f"; with the proven rate {proven:.4g}"
                 print(line, flush=True)
                 entry.update(
