@@ -67,7 +67,18 @@ RESTRICTED = {
     "feedback_metric": "identity",
     "feedback_omega": 15.0,
 }
-REGIONS = {"searched": {}, "restricted": RESTRICTED}
+#: The restricted region of the task that starts halfway (`--start-fraction 0.5`, start `q1 = pi/4`): the
+#: searched one's gains, metric, position margin and velocity fraction (0.12, which that search picks), and
+#: the shoulder's and elbow's torque boxes 0.3 and 0.12 of `U` about the goal's torques (0.51 and 0.76 of the
+#: searched ones); periodic NMPC from that start keeps its inputs in them with no failed solve.
+HALFWAY = {
+    "feedback_position_margin": 0.12,
+    "feedback_velocity_fraction": 0.12,
+    "feedback_input_fraction": (0.3, 0.12),
+    "feedback_metric": "identity",
+    "feedback_omega": 15.0,
+}
+REGIONS = {"searched": {}, "restricted": RESTRICTED, "halfway": HALFWAY}
 
 
 def moved_start(robot: Robot, fraction: float) -> Robot:
