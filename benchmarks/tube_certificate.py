@@ -22,9 +22,17 @@ keeps each target's branch and bound in DIR, so that the same command resumes a 
 `SAMPLES` random sub-boxes of `1/2^LEVEL` of the region's width in every coordinate (each a branch and
 bound of its own, `--max-cells` each) and scales the mean count by the `2^(6 LEVEL)` sub-boxes.
 
+`--start-fraction F` designs for the task that starts at `x_goal + F (x_start - x_goal)` (the start
+`ManipulatorEnv(start_fraction=F)` gives its robot; the region spans start and goal); `--region halfway`
+is the restricted region of the task that starts halfway (`HALFWAY`). `--closed-loop EPISODES` runs
+periodic NMPC from that start with the design (`--loop-steps` steps, uniform disturbance at the bound)
+and prints the applied inputs' range, the steps outside `U_R` and `X_R` and the failed solves.
+
     python -m benchmarks.tube_certificate --gamma 0.005 0.01 0.03 --max-seconds 120 --scan
     python -m benchmarks.tube_certificate --gamma 0.01 --region restricted --order 3 --estimate 2 10 \
         --max-seconds 60
+    python -m benchmarks.tube_certificate --gamma 0.01 --region halfway --start-fraction 0.5 --order 3 \
+        --steps 0.5 --max-seconds 5700 --max-cells 100000000 --checkpoint certificate-runs
 """
 
 from __future__ import annotations
@@ -180,6 +188,63 @@ def estimate_cover(
     }
 
 
+def closed_loop(
+    gamma: float,
+    horizon: int,
+    dt: float,
+    start_fraction: float,
+    settings: dict[str, Any],
+    episodes: int,
+    steps: int,
+) -> dict[str, Any]:
+    """Periodic NMPC on the 2-link arm's task from its (moved) start, with the design of `settings`.
+
+    Runs `episodes` episodes (seeds 0, 1, ...) of `steps` steps of the trigger environment
+    (`tightening="feedback"`, designed for `gamma`, uniform disturbance of bound `gamma`), solving at every
+    step, and collects the applied inputs' range, the steps whose applied input leaves `U_R` (by more than
+    1e-6) or whose state leaves `X_R` (by more than 1e-9), the failed solves and the final distance to the
+    goal.
+    """
+    import gymnasium as gym
+
+    import etmpc_gym  # noqa: F401  (registers the environments)
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", GuaranteeWarning)
+        env = gym.make(
+            "etmpc_gym/ManipulatorTrigger-v0",
+            robot=ROBOT,
+            disturbance="uniform",
+            disturbance_bound=gamma,
+            mpc_settings=MPCSettings(
+                tightening="feedback", horizon=horizon, dt=dt, disturbance_bound=gamma, **settings
+            ),
+            solve_penalty=0.0,
+            report_timing=False,
+            max_episode_steps=steps,
+            start_fraction=start_fraction,
+        )
+    base = env.unwrapped
+    anc = base.mpc.ancillary
+    counts = {"steps": 0, "u_r_exits": 0, "x_r_exits": 0, "failed_solves": 0}
+    u_low, u_high, final = np.full(anc.u_lo.size, np.inf), np.full(anc.u_lo.size, -np.inf), []
+    for seed in range(episodes):
+        env.reset(seed=seed)
+        for _ in range(steps):
+            _, _, terminated, truncated, info = env.step(1)
+            x, u = base.torque_env.state, np.asarray(info["applied_input"])
+            u_low, u_high = np.minimum(u_low, u), np.maximum(u_high, u)
+            counts["steps"] += 1
+            counts["u_r_exits"] += int(np.any(u < anc.u_lo - 1e-6) or np.any(u > anc.u_hi + 1e-6))
+            counts["x_r_exits"] += int(np.any(x < anc.x_lo - 1e-9) or np.any(x > anc.x_hi + 1e-9))
+            counts["failed_solves"] += int(bool(info["solve_failed"]))
+            if terminated or truncated:
+                break
+        final.append(float(np.linalg.norm(base.torque_env.state - base.mpc.problem.x_goal)))
+    env.close()
+    return {**counts, "u_low": u_low, "u_high": u_high, "final": max(final)}
+
+
 def pendulum_control() -> str:
     """Certify a pendulum's tube (the control): one line with the result."""
     from etmpc_gym.mpc.tube_feedback import design_ancillary
@@ -285,6 +350,14 @@ def main(argv: list[str] | None = None) -> dict[float, dict[str, Any]]:
         metavar="F",
         help="design for the task that starts at x_goal + F (x_start - x_goal), F in (0, 1] (default 1)",
     )
+    parser.add_argument(
+        "--closed-loop",
+        type=int,
+        default=0,
+        metavar="EPISODES",
+        help="run periodic NMPC from the task's start with each design (uniform disturbance at --gamma)",
+    )
+    parser.add_argument("--loop-steps", type=int, default=150, help="steps per --closed-loop episode")
     args = parser.parse_args(argv)
     if any(g <= 0 for g in args.gamma) or args.horizon < 1 or args.dt <= 0:
         parser.error("--gamma must be > 0, --horizon >= 1 and --dt > 0")
@@ -296,6 +369,8 @@ def main(argv: list[str] | None = None) -> dict[float, dict[str, Any]]:
         parser.error("--estimate needs LEVEL >= 0 and SAMPLES >= 1")
     if not 0 < args.start_fraction <= 1:
         parser.error("--start-fraction must be in (0, 1]")
+    if args.closed_loop < 0 or args.loop_steps < 1:
+        parser.error("--closed-loop must be >= 0 and --loop-steps >= 1")
     fraction = args.start_fraction
     settings = REGIONS[args.region]
     print(pendulum_control(), flush=True)
@@ -324,6 +399,18 @@ def main(argv: list[str] | None = None) -> dict[float, dict[str, Any]]:
                 "bound_falsified": design.robust_bound,
                 "targets": [],
             }
+            if args.closed_loop:
+                loop = row["closed_loop"] = closed_loop(
+                    gamma, args.horizon, args.dt, fraction, settings, args.closed_loop, args.loop_steps
+                )
+                print(
+                    f"  periodic NMPC from the start, {args.closed_loop} x {args.loop_steps} steps (uniform "
+                    f"{gamma:g}): applied inputs {np.round(loop['u_low'], 2)} .. "
+                    f"{np.round(loop['u_high'], 2)}, {loop['u_r_exits']} outside U_R, {loop['x_r_exits']} "
+                    f"states outside X_R, {loop['failed_solves']} failed solves, final distance to the goal "
+                    f"<= {loop['final']:.3g}",
+                    flush=True,
+                )
             budget = args.max_seconds / len(args.steps)
             for step in args.steps:
                 rho_t = 1.0 - (1.0 - anc.rho) * step

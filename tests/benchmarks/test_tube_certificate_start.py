@@ -56,3 +56,17 @@ def test_a_halfway_start_shrinks_the_designed_region(capsys) -> None:
     assert half["targets"][0]["target"] == pytest.approx(half["falsified"])
     assert 0 < half["targets"][0]["bound_if_proven"] <= half["bound_falsified"] * (1 + 1e-9)
     assert half["bound_falsified"] < full["bound_falsified"]  # the elbow's velocity box shrinks too
+
+
+def test_the_halfway_region_holds_periodic_nmpc_from_the_halfway_start(capsys) -> None:
+    args = [*TINY, "--region", "halfway", "--start-fraction", "0.5", "--closed-loop", "1"]
+    args += ["--loop-steps", "8"]
+    row = tube_certificate.main(args)[0.01]
+    loop = row["closed_loop"]
+    assert loop["steps"] == 8 and loop["failed_solves"] == 0
+    assert loop["u_r_exits"] == 0 and loop["x_r_exits"] == 0
+    # The first plan accelerates the shoulder with the box's lower torque, and the inputs lie in U_R.
+    assert np.all(row["u_lo"] - 1e-6 <= loop["u_low"]) and np.all(loop["u_high"] <= row["u_hi"] + 1e-6)
+    assert loop["u_low"][0] < row["u_lo"][0] + 1.0
+    assert row["x_hi"][0] < load_robot("two_link").x_start[0]  # the region stops short of the full start
+    assert "0 failed solves" in capsys.readouterr().out
