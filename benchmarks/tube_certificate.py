@@ -196,14 +196,15 @@ def closed_loop(
     settings: dict[str, Any],
     episodes: int,
     steps: int,
+    disturbance: str = "uniform",
 ) -> dict[str, Any]:
     """Periodic NMPC on the 2-link arm's task from its (moved) start, with the design of `settings`.
 
     Runs `episodes` episodes (seeds 0, 1, ...) of `steps` steps of the trigger environment
-    (`tightening="feedback"`, designed for `gamma`, uniform disturbance of bound `gamma`), solving at every
-    step, and collects the applied inputs' range, the steps whose applied input leaves `U_R` (by more than
-    1e-6) or whose state leaves `X_R` (by more than 1e-9), the failed solves and the final distance to the
-    goal.
+    (`tightening="feedback"`, designed for `gamma`, the `disturbance` of bound `gamma`), solving at
+    every step, and collects the applied inputs' range, the steps whose applied input leaves `U_R` (by
+    more than 1e-6) or whose state leaves `X_R` (by more than 1e-9), the failed solves and the final
+    distance to the goal.
     """
     import gymnasium as gym
 
@@ -214,7 +215,7 @@ def closed_loop(
         env = gym.make(
             "etmpc_gym/ManipulatorTrigger-v0",
             robot=ROBOT,
-            disturbance="uniform",
+            disturbance=disturbance,
             disturbance_bound=gamma,
             mpc_settings=MPCSettings(
                 tightening="feedback", horizon=horizon, dt=dt, disturbance_bound=gamma, **settings
@@ -358,6 +359,12 @@ def main(argv: list[str] | None = None) -> dict[float, dict[str, Any]]:
         help="run periodic NMPC from the task's start with each design (uniform disturbance at --gamma)",
     )
     parser.add_argument("--loop-steps", type=int, default=150, help="steps per --closed-loop episode")
+    parser.add_argument(
+        "--loop-disturbance",
+        choices=("uniform", "adversarial"),
+        default="uniform",
+        help="the --closed-loop episodes' disturbance (bound --gamma)",
+    )
     args = parser.parse_args(argv)
     if any(g <= 0 for g in args.gamma) or args.horizon < 1 or args.dt <= 0:
         parser.error("--gamma must be > 0, --horizon >= 1 and --dt > 0")
@@ -401,11 +408,18 @@ def main(argv: list[str] | None = None) -> dict[float, dict[str, Any]]:
             }
             if args.closed_loop:
                 loop = row["closed_loop"] = closed_loop(
-                    gamma, args.horizon, args.dt, fraction, settings, args.closed_loop, args.loop_steps
+                    gamma,
+                    args.horizon,
+                    args.dt,
+                    fraction,
+                    settings,
+                    args.closed_loop,
+                    args.loop_steps,
+                    args.loop_disturbance,
                 )
                 print(
-                    f"  periodic NMPC from the start, {args.closed_loop} x {args.loop_steps} steps (uniform "
-                    f"{gamma:g}): applied inputs {np.round(loop['u_low'], 2)} .. "
+                    f"  periodic NMPC from the start, {args.closed_loop} x {args.loop_steps} steps ("
+                    f"{args.loop_disturbance} {gamma:g}): applied inputs {np.round(loop['u_low'], 2)} .. "
                     f"{np.round(loop['u_high'], 2)}, {loop['u_r_exits']} outside U_R, {loop['x_r_exits']} "
                     f"states outside X_R, {loop['failed_solves']} failed solves, final distance to the goal "
                     f"<= {loop['final']:.3g}",
