@@ -25,8 +25,8 @@ bound of its own, `--max-cells` each) and scales the mean count by the `2^(6 LEV
 `--start-fraction F` designs for the task that starts at `x_goal + F (x_start - x_goal)` (the start
 `ManipulatorEnv(start_fraction=F)` gives its robot; the region spans start and goal); `--region halfway`
 is the restricted region of the task that starts halfway (`HALFWAY`). `--closed-loop EPISODES` runs
-periodic NMPC from that start with the design (`--loop-steps` steps, uniform disturbance at the bound)
-and prints the applied inputs' range, the steps outside `U_R` and `X_R` and the failed solves.
+periodic NMPC from that start with the design (`--loop-steps` steps, the `--loop-disturbance` at the
+bound) and prints the applied inputs' range, the steps outside `U_R` and `X_R` and the failed solves.
 
     python -m benchmarks.tube_certificate --gamma 0.005 0.01 0.03 --max-seconds 120 --scan
     python -m benchmarks.tube_certificate --gamma 0.01 --region restricted --order 3 --estimate 2 10 \
@@ -356,7 +356,7 @@ def main(argv: list[str] | None = None) -> dict[float, dict[str, Any]]:
         type=int,
         default=0,
         metavar="EPISODES",
-        help="run periodic NMPC from the task's start with each design (uniform disturbance at --gamma)",
+        help="run periodic NMPC from the task's start with each design (disturbance bound --gamma)",
     )
     parser.add_argument("--loop-steps", type=int, default=150, help="steps per --closed-loop episode")
     parser.add_argument(
