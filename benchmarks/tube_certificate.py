@@ -22,9 +22,17 @@ keeps each target's branch and bound in DIR, so that the same command resumes a 
 `SAMPLES` random sub-boxes of `1/2^LEVEL` of the region's width in every coordinate (each a branch and
 bound of its own, `--max-cells` each) and scales the mean count by the `2^(6 LEVEL)` sub-boxes.
 
+`--start-fraction F` designs for the task that starts at `x_goal + F (x_start - x_goal)` (the start
+`ManipulatorEnv(start_fraction=F)` gives its robot; the region spans start and goal); `--region halfway`
+is the restricted region of the task that starts halfway (`HALFWAY`). `--closed-loop EPISODES` runs
+periodic NMPC from that start with the design (`--loop-steps` steps, the `--loop-disturbance` at the
+bound) and prints the applied inputs' range, the steps outside `U_R` and `X_R` and the failed solves.
+
     python -m benchmarks.tube_certificate --gamma 0.005 0.01 0.03 --max-seconds 120 --scan
     python -m benchmarks.tube_certificate --gamma 0.01 --region restricted --order 3 --estimate 2 10 \
         --max-seconds 60
+    python -m benchmarks.tube_certificate --gamma 0.01 --region halfway --start-fraction 0.5 --order 3 \
+        --steps 0.5 --max-seconds 5700 --max-cells 100000000 --checkpoint certificate-runs
 """
 
 from __future__ import annotations
@@ -51,7 +59,7 @@ from etmpc_gym.mpc.design import constants_cache_key, design_robust
 from etmpc_gym.mpc.problem import OCPProblem
 from etmpc_gym.mpc.settings import MPCSettings
 from etmpc_gym.mpc.symbolic import continuous_dynamics, rk4_step
-from etmpc_gym.robots import load_robot
+from etmpc_gym.robots import Robot, load_robot
 
 ROBOT = "two_link"
 #: The target for the 2-link arm's certified robust bound (N = 20, dt = 0.05).
@@ -67,14 +75,46 @@ RESTRICTED = {
     "feedback_metric": "identity",
     "feedback_omega": 15.0,
 }
-REGIONS = {"searched": {}, "restricted": RESTRICTED}
+#: The restricted region of the task that starts halfway (`--start-fraction 0.5`, start `q1 = pi/4`): the
+#: searched one's gains, metric, position margin and velocity fraction (0.12, which that search picks), and
+#: the shoulder's and elbow's torque boxes 0.3 and 0.12 of `U` about the goal's torques (0.51 and 0.76 of the
+#: searched ones); periodic NMPC from that start keeps its inputs in them with no failed solve.
+HALFWAY = {
+    "feedback_position_margin": 0.12,
+    "feedback_velocity_fraction": 0.12,
+    "feedback_input_fraction": (0.3, 0.12),
+    "feedback_metric": "identity",
+    "feedback_omega": 15.0,
+}
+REGIONS = {"searched": {}, "restricted": RESTRICTED, "halfway": HALFWAY}
 
 
-def design_with(gamma: float, horizon: int, dt: float, **settings: Any) -> Any:
-    """The robust design (`RobustDesign`) of the 2-link arm's feedback tube with the given settings."""
-    if not settings:
+def moved_start(robot: Robot, fraction: float) -> Robot:
+    """`robot`, or (`fraction < 1`) a copy whose start is `x_goal + fraction (x_start - x_goal)`.
+
+    The start `ManipulatorEnv(start_fraction=fraction)` gives the robot it carries (and so the design's
+    regions: they span the start and the goal).
+
+    Raises:
+        ValueError: `fraction` is not a number in `(0, 1]`.
+    """
+    if isinstance(fraction, bool) or not isinstance(fraction, (int, float)) or not 0 < fraction <= 1:
+        raise ValueError(f"the start fraction must be a number in (0, 1], got {fraction!r}")
+    if fraction == 1:
+        return robot
+    goal, start = np.asarray(robot.x_goal, dtype=float), np.asarray(robot.x_start, dtype=float)
+    return dataclasses.replace(robot, x_start=goal + fraction * (start - goal))
+
+
+def design_with(gamma: float, horizon: int, dt: float, start_fraction: float = 1.0, **settings: Any) -> Any:
+    """The robust design (`RobustDesign`) of the 2-link arm's feedback tube with the given settings.
+
+    `start_fraction` moves the arm's start towards its goal (`moved_start`): the design is that of the
+    task that starts there.
+    """
+    robot = moved_start(load_robot(ROBOT), start_fraction)
+    if not settings and start_fraction == 1:
         return design_for(ROBOT, gamma, horizon, dt)[0]
-    robot = load_robot(ROBOT)
     s = MPCSettings(tightening="feedback", horizon=horizon, dt=dt, disturbance_bound=gamma, **settings)
     cost = QuadraticCost.for_robot(robot, s.Q, s.R)
     f = continuous_dynamics(robot.model)
@@ -84,10 +124,12 @@ def design_with(gamma: float, horizon: int, dt: float, **settings: Any) -> Any:
         return design_robust(problem, s, robot, constants_cache_key(problem, s, robot.model))
 
 
-def design_using(anc: Any, gamma: float, horizon: int, dt: float, **settings: Any) -> Any:
+def design_using(
+    anc: Any, gamma: float, horizon: int, dt: float, start_fraction: float = 1.0, **settings: Any
+) -> Any:
     """The robust design of the 2-link arm with the tube `anc` in place of the searched one."""
     with mock.patch.object(tube, "design_tube", lambda *args, **kwargs: anc):
-        return design_with(gamma, horizon, dt, **settings)
+        return design_with(gamma, horizon, dt, start_fraction, **settings)
 
 
 def estimate_cover(
@@ -144,6 +186,64 @@ def estimate_cover(
         "ms_per_cell": 1e3 * per_cell,
         "median_cells": float(np.median(cells)),
     }
+
+
+def closed_loop(
+    gamma: float,
+    horizon: int,
+    dt: float,
+    start_fraction: float,
+    settings: dict[str, Any],
+    episodes: int,
+    steps: int,
+    disturbance: str = "uniform",
+) -> dict[str, Any]:
+    """Periodic NMPC on the 2-link arm's task from its (moved) start, with the design of `settings`.
+
+    Runs `episodes` episodes (seeds 0, 1, ...) of `steps` steps of the trigger environment
+    (`tightening="feedback"`, designed for `gamma`, the `disturbance` of bound `gamma`), solving at
+    every step, and collects the applied inputs' range, the steps whose applied input leaves `U_R` (by
+    more than 1e-6) or whose state leaves `X_R` (by more than 1e-9), the failed solves and the final
+    distance to the goal.
+    """
+    import gymnasium as gym
+
+    import etmpc_gym  # noqa: F401  (registers the environments)
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", GuaranteeWarning)
+        env = gym.make(
+            "etmpc_gym/ManipulatorTrigger-v0",
+            robot=ROBOT,
+            disturbance=disturbance,
+            disturbance_bound=gamma,
+            mpc_settings=MPCSettings(
+                tightening="feedback", horizon=horizon, dt=dt, disturbance_bound=gamma, **settings
+            ),
+            solve_penalty=0.0,
+            report_timing=False,
+            max_episode_steps=steps,
+            start_fraction=start_fraction,
+        )
+    base = env.unwrapped
+    anc = base.mpc.ancillary
+    counts = {"steps": 0, "u_r_exits": 0, "x_r_exits": 0, "failed_solves": 0}
+    u_low, u_high, final = np.full(anc.u_lo.size, np.inf), np.full(anc.u_lo.size, -np.inf), []
+    for seed in range(episodes):
+        env.reset(seed=seed)
+        for _ in range(steps):
+            _, _, terminated, truncated, info = env.step(1)
+            x, u = base.torque_env.state, np.asarray(info["applied_input"])
+            u_low, u_high = np.minimum(u_low, u), np.maximum(u_high, u)
+            counts["steps"] += 1
+            counts["u_r_exits"] += int(np.any(u < anc.u_lo - 1e-6) or np.any(u > anc.u_hi + 1e-6))
+            counts["x_r_exits"] += int(np.any(x < anc.x_lo - 1e-9) or np.any(x > anc.x_hi + 1e-9))
+            counts["failed_solves"] += int(bool(info["solve_failed"]))
+            if terminated or truncated:
+                break
+        final.append(float(np.linalg.norm(base.torque_env.state - base.mpc.problem.x_goal)))
+    env.close()
+    return {**counts, "u_low": u_low, "u_high": u_high, "final": max(final)}
 
 
 def pendulum_control() -> str:
@@ -244,6 +344,27 @@ def main(argv: list[str] | None = None) -> dict[float, dict[str, Any]]:
         metavar=("LEVEL", "SAMPLES"),
         help="estimate each target's cover from SAMPLES sub-boxes of 1/2^LEVEL (no full run)",
     )
+    parser.add_argument(
+        "--start-fraction",
+        type=float,
+        default=1.0,
+        metavar="F",
+        help="design for the task that starts at x_goal + F (x_start - x_goal), F in (0, 1] (default 1)",
+    )
+    parser.add_argument(
+        "--closed-loop",
+        type=int,
+        default=0,
+        metavar="EPISODES",
+        help="run periodic NMPC from the task's start with each design (disturbance bound --gamma)",
+    )
+    parser.add_argument("--loop-steps", type=int, default=150, help="steps per --closed-loop episode")
+    parser.add_argument(
+        "--loop-disturbance",
+        choices=("uniform", "adversarial"),
+        default="uniform",
+        help="the --closed-loop episodes' disturbance (bound --gamma)",
+    )
     args = parser.parse_args(argv)
     if any(g <= 0 for g in args.gamma) or args.horizon < 1 or args.dt <= 0:
         parser.error("--gamma must be > 0, --horizon >= 1 and --dt > 0")
@@ -253,6 +374,11 @@ def main(argv: list[str] | None = None) -> dict[float, dict[str, Any]]:
         parser.error("--steps must be factors in (0, 1]")
     if args.estimate is not None and (args.estimate[0] < 0 or args.estimate[1] < 1):
         parser.error("--estimate needs LEVEL >= 0 and SAMPLES >= 1")
+    if not 0 < args.start_fraction <= 1:
+        parser.error("--start-fraction must be in (0, 1]")
+    if args.closed_loop < 0 or args.loop_steps < 1:
+        parser.error("--closed-loop must be >= 0 and --loop-steps >= 1")
+    fraction = args.start_fraction
     settings = REGIONS[args.region]
     print(pendulum_control(), flush=True)
     F = rk4_step(continuous_dynamics(load_robot(ROBOT).model), args.dt)
@@ -260,10 +386,11 @@ def main(argv: list[str] | None = None) -> dict[float, dict[str, Any]]:
     for gamma in args.gamma:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", GuaranteeWarning)
-            design = design_with(gamma, args.horizon, args.dt, **settings)
+            design = design_with(gamma, args.horizon, args.dt, fraction, **settings)
             anc = design.ancillary
             print(
-                f"{ROBOT} ({args.region} region X_R {np.round(anc.x_lo, 3)} .. {np.round(anc.x_hi, 3)}, U_R "
+                f"{ROBOT} ({args.region} region, start fraction {fraction:g}, X_R {np.round(anc.x_lo, 3)} .. "
+                f"{np.round(anc.x_hi, 3)}, U_R "
                 f"{np.round(anc.u_lo, 2)} .. {np.round(anc.u_hi, 2)}) at gamma {gamma:g}: falsified rho "
                 f"{anc.rho:.4f} (worst found {anc.rho_found:.4f}, sampled {anc.rho_sampled:.4f}), input "
                 f"spread {np.round(anc.input_spread, 3)}, robust bound {design.robust_bound:.4g} (terminal "
@@ -271,10 +398,33 @@ def main(argv: list[str] | None = None) -> dict[float, dict[str, Any]]:
                 flush=True,
             )
             row: dict[str, Any] = {
+                "x_lo": anc.x_lo,
+                "x_hi": anc.x_hi,
+                "u_lo": anc.u_lo,
+                "u_hi": anc.u_hi,
                 "falsified": anc.rho,
                 "bound_falsified": design.robust_bound,
                 "targets": [],
             }
+            if args.closed_loop:
+                loop = row["closed_loop"] = closed_loop(
+                    gamma,
+                    args.horizon,
+                    args.dt,
+                    fraction,
+                    settings,
+                    args.closed_loop,
+                    args.loop_steps,
+                    args.loop_disturbance,
+                )
+                print(
+                    f"  periodic NMPC from the start, {args.closed_loop} x {args.loop_steps} steps ("
+                    f"{args.loop_disturbance} {gamma:g}): applied inputs {np.round(loop['u_low'], 2)} .. "
+                    f"{np.round(loop['u_high'], 2)}, {loop['u_r_exits']} outside U_R, {loop['x_r_exits']} "
+                    f"states outside X_R, {loop['failed_solves']} failed solves, final distance to the goal "
+                    f"<= {loop['final']:.3g}",
+                    flush=True,
+                )
             budget = args.max_seconds / len(args.steps)
             for step in args.steps:
                 rho_t = 1.0 - (1.0 - anc.rho) * step
@@ -286,7 +436,9 @@ def main(argv: list[str] | None = None) -> dict[float, dict[str, Any]]:
                     tube_radius=radius,
                     certificate="certified",
                 )
-                bound_if = design_using(what_if, gamma, args.horizon, args.dt, **settings).robust_bound
+                bound_if = design_using(
+                    what_if, gamma, args.horizon, args.dt, fraction, **settings
+                ).robust_bound
                 entry: dict[str, Any] = {"target": rho_t, "radius": radius, "bound_if_proven": bound_if}
                 if args.orders:
                     for line in order_scan(F, anc, rho_t, radius):
@@ -323,7 +475,8 @@ def main(argv: list[str] | None = None) -> dict[float, dict[str, Any]]:
                     row["targets"].append(entry)
                     continue
                 # certified_ancillary adds the target to the name: one file per target.
-                name = f"{args.region}-gamma{gamma:g}-order{args.order}.npz"
+                start = "" if fraction == 1 else f"-start{fraction:g}"
+                name = f"{args.region}{start}-gamma{gamma:g}-order{args.order}.npz"
                 resume = {"checkpoint": f"{args.checkpoint}/{name}"} if args.checkpoint else {}
                 certified, cert = certified_ancillary(
                     F,
@@ -346,7 +499,9 @@ def main(argv: list[str] | None = None) -> dict[float, dict[str, Any]]:
                     f"{cert.seconds:.1f} s"
                 )
                 if cert.certified:
-                    proven = design_using(certified, gamma, args.horizon, args.dt, **settings).robust_bound
+                    proven = design_using(
+                        certified, gamma, args.horizon, args.dt, fraction, **settings
+                    ).robust_bound
                     line += f"; with the proven rate {proven:.4g}"
                 print(line, flush=True)
                 entry.update(
