@@ -241,7 +241,7 @@ def design_robust(
     constants = estimate_region(problem, s, s.constants_region, terminal, terminal_c, cache_key)
     base = {"terminal_continuous": terminal_c, "terminal_for_constants": terminal, "constants": constants}
     fallback = None
-    if s.tightening == "auto" and (not s.robust or s.disturbance_bound == 0):
+    if s.tightening == "auto" and not s.covers_disturbance:
         fallback = "no disturbance to cover: the nominal problem needs no tightening"  # exact, no warning
     elif s.tightening in ("feedback", "auto"):
         tube, fallback = _try_tube(problem, s, robot, common)
@@ -306,7 +306,7 @@ def _lipschitz_radii(problem: OCPProblem, settings: MPCSettings, constants: Cons
     """The paper's open-loop radii `r_0..r_N` (discrete or continuous time), capped (with a warning)."""
     s = settings
     n = s.horizon
-    if not s.robust or s.disturbance_bound == 0:
+    if not s.covers_disturbance:
         return np.zeros(n + 1)
     if s.time_model == "discrete":
         radii = np.asarray(constants.tightening_radii(s.disturbance_bound, n), dtype=float)

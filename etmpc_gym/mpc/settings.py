@@ -325,6 +325,14 @@ class MPCSettings:
         """`T_p = N dt` in seconds."""
         return self.horizon * self.dt
 
+    @property
+    def covers_disturbance(self) -> bool:
+        """Whether the design has a disturbance to cover (`robust` and `disturbance_bound > 0`).
+
+        Without one no tightening applies, and `tightening="auto"` designs no tube.
+        """
+        return self.robust and self.disturbance_bound > 0
+
 
 def settings_or_default(settings: Any) -> MPCSettings:
     """`settings` itself, `MPCSettings()` for `None`, `MPCSettings(**settings)` for a mapping of its fields.

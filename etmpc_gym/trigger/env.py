@@ -15,7 +15,7 @@ from etmpc_gym._validation import choice, real_number, switch
 from etmpc_gym.envs.manipulator import ManipulatorEnv
 from etmpc_gym.errors import GuaranteeWarning, warn
 from etmpc_gym.mpc.nmpc import Plan, RobustNMPC
-from etmpc_gym.mpc.settings import MPCSettings
+from etmpc_gym.mpc.settings import MPCSettings, settings_or_default
 from etmpc_gym.trigger.arguments import hold_limit, refuse_moving_goal, torque_env_of
 from etmpc_gym.trigger.bounds import RULE_CONSTANTS, GlobalBounds, PlanAnalyzer
 from etmpc_gym.trigger.cost_check import CandidateCheck
@@ -25,10 +25,20 @@ from etmpc_gym.trigger.interface import HOLD, RECOMPUTE, observation, observatio
 from etmpc_gym.trigger.phases import StepPhases
 from etmpc_gym.trigger.rules import RuleMonitor
 
-__all__ = ["DEFAULT_SETTINGS", "DEFAULT_SOLVE_PENALTY", "HOLD", "RECOMPUTE", "TriggerEnv"]
+__all__ = ["DEFAULT_SETTINGS", "DEFAULT_SOLVE_PENALTY", "HOLD", "RECOMPUTE", "TriggerEnv", "trigger_settings"]
 
 #: The NMPC settings of a trigger environment given none: the tube where it designs (`tightening="auto"`).
 DEFAULT_SETTINGS = MPCSettings(tightening="auto")
+
+
+def trigger_settings(mpc_settings: MPCSettings | Mapping[str, Any] | None) -> MPCSettings:
+    """A trigger environment's NMPC settings: `mpc_settings` (or a mapping of its fields), else the default.
+
+    `DEFAULT_SETTINGS` for `None`. Every trigger environment (and its goal-conditioned twin) takes its
+    settings here, so that they cannot drift apart.
+    """
+    return DEFAULT_SETTINGS if mpc_settings is None else settings_or_default(mpc_settings)
+
 
 DEFAULT_SOLVE_PENALTY = 0.01
 
@@ -199,7 +209,7 @@ class TriggerEnv(PlanFollowing, StepPhases, gym.Env[np.ndarray, np.int64]):
         self.dual_mode = bool(dual_mode)
         self.cost_check = bool(cost_check)
         self.observe_rules = bool(observe_rules)
-        self.mpc = RobustNMPC.for_env(env, DEFAULT_SETTINGS if mpc_settings is None else mpc_settings)
+        self.mpc = RobustNMPC.for_env(env, trigger_settings(mpc_settings))
         self.render_mode = env.render_mode
         if env.render_mode is not None:  # frames and the live view draw the plan being followed
             from etmpc_gym.viewer.scene import follow_plan

@@ -13,9 +13,9 @@ from gymnasium import spaces
 from etmpc_gym._validation import choice
 from etmpc_gym.envs.reach import ReachEnv
 from etmpc_gym.errors import GuaranteeWarning, warn
-from etmpc_gym.mpc.settings import MPCSettings, settings_or_default
+from etmpc_gym.mpc.settings import MPCSettings
 from etmpc_gym.trigger.arguments import torque_env_of
-from etmpc_gym.trigger.env import DEFAULT_SETTINGS, TriggerEnv
+from etmpc_gym.trigger.env import TriggerEnv, trigger_settings
 
 __all__ = ["TRACK_TERMINALS", "TRIGGER_ARGS", "ReachTriggerEnv"]
 
@@ -111,8 +111,7 @@ class ReachTriggerEnv(TriggerEnv):
         elif env.task_mode == "track":
             certified = trigger_kwargs.get("dual_mode") or trigger_kwargs.get("cost_check")
             track_terminal = "moving" if certified else "cost"
-        base = DEFAULT_SETTINGS if mpc_settings is None else settings_or_default(mpc_settings)
-        settings = dataclasses.replace(base, parametric=True)
+        settings = dataclasses.replace(trigger_settings(mpc_settings), parametric=True)
         tube = settings.tightening in ("feedback", "auto") and settings.feedback_goal_region is None
         if tube and env.task_mode == "reach":  # the tube must hold at every goal the task draws, not one
             from etmpc_gym.mpc.tube_goal_set import goal_region
@@ -123,9 +122,8 @@ class ReachTriggerEnv(TriggerEnv):
 
             settings = dataclasses.replace(settings, feedback_goal_region=sweep_region(env.sampler))
         super().__init__(env=env, mpc_settings=settings, **trigger_kwargs)
-        s = self.mpc.settings
-        needs_tube = s.robust and s.disturbance_bound > 0  # without a disturbance "auto" designs none
-        if tube and needs_tube and env.task_mode == "reach" and self.mpc.tightening_used != "feedback":
+        reaching = tube and env.task_mode == "reach" and self.mpc.settings.covers_disturbance
+        if reaching and self.mpc.tightening_used != "feedback":
             sampler = env.sampler
             warn(
                 f"no feedback tube covers this reaching task's goal box (spread={_sizes(sampler.spread)}, "
