@@ -22,7 +22,14 @@ from etmpc_gym.mpc.settings import MPCSettings
 from etmpc_gym.mpc.terminal import TerminalIngredients, discrete_terminal
 from etmpc_gym.mpc.tube_search import TubeRegionData
 
-__all__ = ["design_feedback", "terminal_gap", "tube_data", "tube_pinned"]
+__all__ = [
+    "design_feedback",
+    "terminal_gap",
+    "terminal_region",
+    "terminal_robust_bound",
+    "tube_data",
+    "tube_pinned",
+]
 
 
 def tube_data(problem: OCPProblem, settings: MPCSettings, robot: Any) -> TubeRegionData:
@@ -133,16 +140,8 @@ def design_feedback(
             f"the goal input {p.u_goal} is outside the feedback's input region U_R [{anc.u_lo}, "
             f"{anc.u_hi}]: raise feedback_input_fraction"
         )
-    region = dataclasses.replace(p, x_min=anc.x_lo, x_max=anc.x_hi, u_min=anc.u_lo, u_max=anc.u_hi)
     band = input_band(anc)
-    if band is not None:
-        # The terminal controller's inputs within half the band about the goal's input: the gravity's
-        # change over the terminal region may take the other half (`_banded_terminal` checks it).
-        region = dataclasses.replace(
-            region,
-            u_min=np.maximum(anc.u_lo, p.u_goal - band / 2),
-            u_max=np.minimum(anc.u_hi, p.u_goal + band / 2),
-        )
+    region = terminal_region(p, anc, band)
     tube_x = anc.state_tightening(gamma, n)
     input_radii = anc.input_tightening(gamma, n)
     state_margin, input_margin = design_margins(anc, data)
@@ -162,7 +161,7 @@ def design_feedback(
     if band is not None:
         terminal, band_issue = _banded_terminal(terminal, anc, band, input_radii, robot, s.seed)
         issues += [band_issue] if band_issue else []
-    terminal_bound = terminal_gap(anc, terminal) / (anc.disturbance_gain * anc.rho ** (n - 1))
+    terminal_bound = terminal_robust_bound(anc, terminal, n)
     robust_bound = min(terminal_bound, fit)
     if s.robust and gamma > robust_bound and not over:
         issues.append(
@@ -190,6 +189,31 @@ def design_feedback(
         certificate=anc.certificate,
     )
     return fields, issues
+
+
+def terminal_region(
+    problem: OCPProblem,
+    anc: Any,
+    band: np.ndarray | None,
+    goal: tuple[np.ndarray, np.ndarray] | None = None,
+) -> OCPProblem:
+    """`problem` with the boxes the tube's terminal set is designed in: `X_R` and `U_R`.
+
+    With a gravity-relative band (its half widths `band`) only half the band about the goal's input of
+    `U_R`: the gravity's change over the terminal region may take the other half (`_banded_terminal`
+    checks it). `goal` replaces the problem's goal `(x_goal, u_goal)`. `discrete_terminal` shrinks the
+    boxes further by the tube's last radii.
+
+    Raises:
+        ValueError: The goal is not strictly inside the boxes (`OCPProblem`'s check).
+    """
+    x_goal, u_goal = (problem.x_goal, problem.u_goal) if goal is None else goal
+    u_min, u_max = anc.u_lo, anc.u_hi
+    if band is not None:
+        u_min, u_max = np.maximum(u_min, u_goal - band / 2), np.minimum(u_max, u_goal + band / 2)
+    return dataclasses.replace(
+        problem, x_min=anc.x_lo, x_max=anc.x_hi, u_min=u_min, u_max=u_max, x_goal=x_goal, u_goal=u_goal
+    )
 
 
 def _banded_terminal(
@@ -222,6 +246,15 @@ def _banded_terminal(
         gravity_function(robot.model), band, np.asarray(input_radii, dtype=float)
     )
     return BandedTerminal(**fields), issue
+
+
+def terminal_robust_bound(anc: Any, terminal: TerminalIngredients, horizon: int) -> float:
+    """The terminal set's robust bound: the largest `gamma` its room covers.
+
+    The room `terminal_gap` from `X_f` to the edge of `Phi` must hold the shift
+    `disturbance_gain gamma rho^(N-1)`.
+    """
+    return terminal_gap(anc, terminal) / (anc.disturbance_gain * anc.rho ** (horizon - 1))
 
 
 def terminal_gap(anc: Any, terminal: TerminalIngredients) -> float:

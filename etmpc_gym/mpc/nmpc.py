@@ -146,6 +146,7 @@ class RobustNMPC(ParametricTask):
         )
         self.build_log, self.build_time = self._ocp.build_log, self._ocp.build_time
         self._goal_design: Any = None
+        self._goal_covered = True  # `goal_covered`: the design's own goal meets its terminal conditions
         self._rollouts: dict[int, BufferedFunction] = {}
 
     @classmethod

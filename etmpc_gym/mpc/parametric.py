@@ -45,6 +45,7 @@ class ParametricTask:
     _goal_design: Any
     _nominal_goal: tuple[np.ndarray, np.ndarray]
     _nominal_terminal: Any
+    _goal_covered: bool
     ancillary: Any
 
     def _require_parametric(self, what: str) -> None:
@@ -143,7 +144,6 @@ class ParametricTask:
             self.gravity(x_goal[: self.robot.nq]) if u_goal is None else finite_vector(u_goal, nu, "u_goal")
         )
         terminal = self._banded_goal_terminal(self._tube_goal_terminal(self.goal_design(x_goal, u_goal)))
-        self._check_goal_terminal(terminal)
         self.terminal = terminal
         self.cost = QuadraticCost(self.cost.Q, self.cost.R, x_goal, u_goal)
         self._bounds["p"] = task_parameter(np.tile(x_goal, (n + 1, 1)), np.tile(u_goal, (n, 1)), terminal.P)
@@ -159,47 +159,49 @@ class ParametricTask:
         `etmpc_gym.mpc.tube_goal_check`: its terminal set inside the tube's tightened `X_R x U_R` and
         with room for the disturbance. At the design's own goal (before any `set_goal`) it is `True`.
         """
-        return getattr(self, "_goal_covered", True)
-
-    def _goal_check(self, terminal: Any) -> Any:
-        """`tube_goal_check.check_goal_terminal` of a goal's ingredients, or `None` without the tube."""
-        from etmpc_gym.mpc.tube_goal_check import check_goal_terminal
-
-        if self.ancillary is None or self.settings.terminal != "set":
-            return None
-        s = self.settings
-        gamma = s.disturbance_bound if s.robust else 0.0
-        band = getattr(self._nominal_terminal, "input_band", None)
-        return check_goal_terminal(
-            terminal, self.ancillary, self.state_radii[-1], self.input_radii[-1], gamma, s.horizon, band
-        )
+        return self._goal_covered
 
     def _tube_goal_terminal(self, terminal: Any) -> Any:
-        """Under the feedback tube, `terminal` with its levels shrunk into the tube's region where needed."""
-        check = self._goal_check(terminal)
-        if check is None or not 0 < check.box_room < 1:
-            return terminal
-        scale = check.box_room * (1 - 1e-9)  # the linear level is exact: keep clear of the boundary
-        return dataclasses.replace(terminal, alpha=terminal.alpha * scale, alpha_v=terminal.alpha_v * scale)
+        """Under the feedback tube, a new goal's `terminal` shrunk into the tube's region, and checked.
 
-    def _check_goal_terminal(self, terminal: Any) -> None:
-        """Under the feedback tube, check a new goal's terminal set (`tube_goal_check`); warn if it fails."""
+        `tube_goal_check`: where the box room is below 1 the levels `alpha` and `alpha_v` are scaled by
+        it; `goal_covered` records whether the goal then meets the tube's terminal conditions, and a goal
+        that does not gets a `GuaranteeWarning`.
+        """
         import warnings
 
         from etmpc_gym.errors import GuaranteeWarning
+        from etmpc_gym.mpc.tube_goal_check import check_goal_terminal
 
-        check = self._goal_check(terminal)
-        self._goal_covered = check is None or check.covered
-        if check is None:
-            return
+        self._goal_covered = True
+        s, anc = self.settings, self.ancillary
+        if anc is None or s.terminal != "set":
+            return terminal
+        band = getattr(self._nominal_terminal, "input_band", None)
+        fixed = (
+            self.problem,
+            anc,
+            None if band is None else band.half_width,
+            self.state_radii[-1],
+            self.input_radii[-1],
+            s.disturbance_bound if s.robust else 0.0,
+            s.horizon,
+        )
+        check = check_goal_terminal(terminal, *fixed)
+        if 0 < check.box_room < 1:
+            scale = check.box_room * (1 - 1e-9)  # the linear level is exact: keep clear of the boundary
+            shrunk = {"alpha": terminal.alpha * scale, "alpha_v": terminal.alpha_v * scale}
+            terminal = dataclasses.replace(terminal, **shrunk)
+            check = check_goal_terminal(terminal, *fixed)
+        self._goal_covered = check.covered
         if not check.covered:
-            goal = "[" + ", ".join(f"{v:.4g}" for v in np.asarray(terminal.x_goal)) + "]"
             warnings.warn(
-                f"set_goal({goal}): {check.reason()}: the tube's robust bound does not hold at this goal "
-                "(the OCP still solves)",
+                f"set_goal({_goal_text(terminal)}): {check.reason()}: the tube's robust bound does not hold "
+                "at this goal (the OCP still solves)",
                 GuaranteeWarning,
                 stacklevel=3,
             )
+        return terminal
 
     def _banded_goal_terminal(self, terminal: Any) -> Any:
         """`terminal` with the design's input band, if it has one, checked at its goal (`set_goal`)."""
@@ -218,10 +220,9 @@ class ParametricTask:
             band, self.robot.model, banded, anc.x_lo[:nq], anc.x_hi[:nq], seed=self.settings.seed
         )
         if np.any(excess > 0):
-            goal = "[" + ", ".join(f"{v:.4g}" for v in np.asarray(terminal.x_goal)) + "]"
             warnings.warn(
-                f"set_goal({goal}): the terminal controller may leave the input band by up to "
-                f"{np.round(np.maximum(excess, 0.0), 4)} N m per joint on the terminal set of this goal: "
+                f"set_goal({_goal_text(terminal)}): the terminal controller may leave the input band by up "
+                f"to {np.round(np.maximum(excess, 0.0), 4)} N m per joint on the terminal set of this goal: "
                 "recursive feasibility is not guaranteed there; choose a goal where the gravity torque "
                 "changes less (nearer the robot's own goal), or build the NMPC at this goal",
                 GuaranteeWarning,
@@ -318,3 +319,8 @@ class ParametricTask:
         if self.settings.terminal == "set":
             self._bounds["ubg"][-1] = level
         self._ocp.u_guess = u_ref.copy()
+
+
+def _goal_text(terminal: Any) -> str:
+    """A goal state as the warnings of `set_goal` name it, e.g. `[1.64, 0, 0, 0]`."""
+    return "[" + ", ".join(f"{v:.4g}" for v in np.asarray(terminal.x_goal)) + "]"

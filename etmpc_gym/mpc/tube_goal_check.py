@@ -1,13 +1,14 @@
 """Whether a goal switch keeps the feedback tube's guarantee: the new goal's terminal set, checked.
 
 Under the feedback tube the nominal terminal set `Phi = {(x - x_g)' P (x - x_g) <= alpha}` of the design's
-own goal lies in the tube's tightened region, `X_R` shrunk by `r_{N-1} sqrt((P_a^-1)_ii)` per coordinate,
+own goal lies in the tube's tightened region, `X_R` shrunk by `r_N sqrt((P_a^-1)_ii)` per coordinate,
 with the terminal controller `h(x) = u_g + K (x - x_g)` inside `U_R` shrunk by the tube's input radius
 (with a gravity-relative band, inside half the band about `u_g` first), and the room from `X_f = {V <=
 alpha_v}` to the edge of `Phi` covers the disturbance (`design_feedback.terminal_gap`). `set_goal`
 designs a new goal's ingredients in milliseconds (`goal_design.GoalTerminalDesign`) against the robot's
 boxes with a scalar tightening, not against these sets, so `check_goal_terminal` checks them exactly at
-the new goal (closed forms: the ellipsoid's extent along each coordinate and each input):
+the new goal, with the closed forms the design itself uses (`levels.linear_level` in the boxes of
+`design_feedback.terminal_region`, `design_feedback.terminal_robust_bound`):
 
 - `box_room`: the largest `alpha` the tightened region admits at this goal, over the ingredients' `alpha`
   (`>= 1`: `Phi` and `h(Phi)` inside);
@@ -74,48 +75,41 @@ class GoalCheck:
 
 def check_goal_terminal(
     terminal: Any,
+    problem: Any,
     anc: Any,
+    band: np.ndarray | None,
     state_radius: np.ndarray,
     input_radius: np.ndarray,
     gamma: float,
     horizon: int,
-    band: Any = None,
 ) -> GoalCheck:
     """Check a goal's terminal ingredients against the tube's sets (module docstring).
 
+    The box condition is the design's own: `levels.linear_level` in the boxes of
+    `design_feedback.terminal_region` at this goal, shrunk by the tube's radii (`levels.tightened_boxes`),
+    as `discrete_terminal` designs the terminal set at the design's goal.
+
     Args:
-        terminal: The goal's `TerminalIngredients` (`x_goal`, `u_goal`, `P`, `K`, `alpha`, `alpha_v`;
-            with a band, `input_band.half_width`).
-        anc: The tube's `AncillaryFeedback` (`x_lo/x_hi`, `u_lo/u_hi`, `P`, `rho`, `disturbance_gain`).
-        state_radius: The tube's shrink of `X_R` at step `N - 1`, per state `(nx,)`.
-        input_radius: The tube's shrink of `U_R` at step `N - 1`, per input `(nu,)`.
+        terminal: The goal's `TerminalIngredients` (`x_goal`, `u_goal`, `P`, `K`, `alpha`, `alpha_v`).
+        problem: The NMPC's OCP (its weights and boxes; its goal is replaced by the terminal's).
+        anc: The tube's `AncillaryFeedback` (`X_R`, `U_R`, `P`, `rho`, `disturbance_gain`).
+        band: The half widths of the design's gravity-relative input band, or `None`.
+        state_radius: The tube's shrink of `X_R` at the terminal step, per state `(nx,)`.
+        input_radius: The tube's shrink of `U_R` at the terminal step, per input `(nu,)`.
         gamma: The disturbance bound the NMPC assumes.
         horizon: `N`.
-        band: The design's `InputBand` (default: the ingredients' own `input_band`, if any).
     """
-    from etmpc_gym.mpc.design_feedback import terminal_gap
+    from etmpc_gym.mpc.design_feedback import terminal_region, terminal_robust_bound
+    from etmpc_gym.mpc.levels import linear_level, tightened_boxes
 
-    x_g, u_g = np.asarray(terminal.x_goal, dtype=float), np.asarray(terminal.u_goal, dtype=float)
-    x_lo, x_hi = anc.x_lo + state_radius, anc.x_hi - state_radius
-    u_lo, u_hi = np.asarray(anc.u_lo, dtype=float), np.asarray(anc.u_hi, dtype=float)
-    band = getattr(terminal, "input_band", None) if band is None else band
-    if band is not None:  # the terminal controller keeps half the band about the goal's input
-        half = np.asarray(band.half_width, dtype=float) / 2
-        u_lo, u_hi = np.maximum(u_lo, u_g - half), np.minimum(u_hi, u_g + half)
-    u_lo, u_hi = u_lo + input_radius, u_hi - input_radius  # as the design's terminal set is tightened
-    room_x = np.minimum(x_hi - x_g, x_g - x_lo)
-    room_u = np.minimum(u_hi - u_g, u_g - u_lo)
-    if np.any(room_x <= 0) or np.any(room_u <= 0):
+    goal = (np.asarray(terminal.x_goal, dtype=float), np.asarray(terminal.u_goal, dtype=float))
+    try:
+        region = terminal_region(problem, anc, band, goal)
+        boxes = tightened_boxes(region, state_radius, input_radius)
+    except ValueError:  # the goal itself is not strictly inside the (tightened) region
         box_room = 0.0
     else:
-        P_inv = np.linalg.inv(terminal.P)
-        spread_x = np.sqrt(np.diag(P_inv))
-        K = np.asarray(terminal.K, dtype=float)
-        spread_u = np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", K, P_inv, K), 0.0))
-        levels = [float(np.min((room_x / spread_x) ** 2))]
-        if np.any(spread_u > 0):
-            levels.append(float(np.min((room_u[spread_u > 0] / spread_u[spread_u > 0]) ** 2)))
-        box_room = min(levels) / terminal.alpha if terminal.alpha > 0 else math.inf
-    gap = terminal_gap(anc, terminal)
-    bound = gap / (anc.disturbance_gain * anc.rho ** (horizon - 1))
+        level = linear_level(boxes, np.asarray(terminal.P, dtype=float), np.asarray(terminal.K, dtype=float))
+        box_room = level / terminal.alpha if terminal.alpha > 0 else math.inf
+    bound = terminal_robust_bound(anc, terminal, horizon)
     return GoalCheck(box_room=float(box_room), terminal_bound=float(bound), gamma=float(gamma))

@@ -27,11 +27,10 @@ def _env() -> tuple[ReachEnv, ReachTriggerEnv]:
 
 
 def _check(mpc, terminal) -> GoalCheck:
-    s = mpc.settings
     band = getattr(mpc._nominal_terminal, "input_band", None)
-    return check_goal_terminal(
-        terminal, mpc.ancillary, mpc.state_radii[-1], mpc.input_radii[-1], 0.01, s.horizon, band
-    )
+    half = None if band is None else band.half_width
+    radii = (mpc.state_radii[-1], mpc.input_radii[-1])
+    return check_goal_terminal(terminal, mpc.problem, mpc.ancillary, half, *radii, 0.01, mpc.settings.horizon)
 
 
 def _boundary_inside(mpc, terminal, rng: np.random.Generator, samples: int = 400) -> bool:
