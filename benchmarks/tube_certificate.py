@@ -59,7 +59,7 @@ from etmpc_gym.mpc.design import constants_cache_key, design_robust
 from etmpc_gym.mpc.problem import OCPProblem
 from etmpc_gym.mpc.settings import MPCSettings
 from etmpc_gym.mpc.symbolic import continuous_dynamics, rk4_step
-from etmpc_gym.robots import Robot, load_robot
+from etmpc_gym.robots import Robot, load_robot, start_towards_goal
 
 ROBOT = "two_link"
 #: The target for the 2-link arm's certified robust bound (N = 20, dt = 0.05).
@@ -100,10 +100,7 @@ def moved_start(robot: Robot, fraction: float) -> Robot:
     """
     if isinstance(fraction, bool) or not isinstance(fraction, (int, float)) or not 0 < fraction <= 1:
         raise ValueError(f"the start fraction must be a number in (0, 1], got {fraction!r}")
-    if fraction == 1:
-        return robot
-    goal, start = np.asarray(robot.x_goal, dtype=float), np.asarray(robot.x_start, dtype=float)
-    return dataclasses.replace(robot, x_start=goal + fraction * (start - goal))
+    return start_towards_goal(robot, fraction)
 
 
 def design_with(gamma: float, horizon: int, dt: float, start_fraction: float = 1.0, **settings: Any) -> Any:

@@ -17,7 +17,7 @@ from __future__ import annotations
 import functools
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -26,7 +26,15 @@ import pinocchio as pin
 from etmpc_gym.robot_catalog import RobotEntry, resolve
 from etmpc_gym.robot_limits import PRISMATIC, REVOLUTE, effort_limits, position_limits, velocity_limits
 
-__all__ = ["MAX_EFFORT", "MAX_POSITION_RANGE", "MAX_VELOCITY", "MIN_LIMIT", "Robot", "load_robot"]
+__all__ = [
+    "MAX_EFFORT",
+    "MAX_POSITION_RANGE",
+    "MAX_VELOCITY",
+    "MIN_LIMIT",
+    "Robot",
+    "load_robot",
+    "start_towards_goal",
+]
 
 
 @dataclass(frozen=True, eq=False)
@@ -334,3 +342,14 @@ def _state(value: Sequence[float] | np.ndarray | None, nv: int, what: str) -> np
     if not np.all(np.isfinite(array)):
         raise ValueError(f"{what} must be finite, got {array}")
     return array
+
+
+def start_towards_goal(robot: Robot, fraction: float) -> Robot:
+    """`robot`, or (`fraction != 1`) a copy whose start is `x_goal + fraction (x_start - x_goal)`.
+
+    The robot `ManipulatorEnv(start_fraction=fraction)` carries (its design regions span that start).
+    """
+    if fraction == 1:
+        return robot
+    goal, start = np.asarray(robot.x_goal, dtype=float), np.asarray(robot.x_start, dtype=float)
+    return replace(robot, x_start=goal + fraction * (start - goal))

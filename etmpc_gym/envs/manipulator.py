@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import copy
-import dataclasses
 import math
 import os
 from collections.abc import Mapping
@@ -30,7 +29,7 @@ from etmpc_gym.disturbances import (
     make_disturbance,
 )
 from etmpc_gym.dynamics import Plant
-from etmpc_gym.robots import Robot, load_robot
+from etmpc_gym.robots import Robot, load_robot, start_towards_goal
 from etmpc_gym.viewer.env_view import Rendering
 from etmpc_gym.viewer.options import MAX_FRAME_SIZE, RENDER_MODES, check_render_arguments
 
@@ -159,7 +158,8 @@ class ManipulatorEnv(Rendering, gym.Env[np.ndarray, np.ndarray]):
                 f"{robot!r:.60}"
             )
         start_fraction = real_number(start_fraction, "start_fraction", 0.0, 1.0)
-        self.robot = _with_start(robot if isinstance(robot, Robot) else load_robot(robot), start_fraction)
+        own = robot if isinstance(robot, Robot) else load_robot(robot)
+        self.robot = start_towards_goal(own, start_fraction)
         self.start_fraction = start_fraction
         self.plant = Plant(self.robot.model, dt, time_model, substeps)
         self.dt = self.plant.dt
@@ -403,11 +403,3 @@ def _own_copy(disturbance: Disturbance) -> Disturbance:
         return copy.deepcopy(disturbance)
     except Exception:  # deepcopy raises whatever the object's own __deepcopy__ or __reduce_ex__ raises
         return disturbance
-
-
-def _with_start(robot: Robot, fraction: float) -> Robot:
-    """`robot`, or (`fraction < 1`) a copy whose start is `x_goal + fraction (x_start - x_goal)`."""
-    if fraction == 1.0:
-        return robot
-    goal, start = np.asarray(robot.x_goal, dtype=float), np.asarray(robot.x_start, dtype=float)
-    return dataclasses.replace(robot, x_start=goal + fraction * (start - goal))
